@@ -417,6 +417,11 @@ def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
 # ----------------------------------------------------------------------------------------------
 
 
+_RESERVED_MANIFEST_KEYS = frozenset(
+    {"kind", "format_version", "code_version", "created", "host", "seed", "counts", "config", "checksums", "step"}
+)
+
+
 def save_checkpoint(
     dir: str | os.PathLike,  # noqa: A002 - the name of the brief's API
     *,
@@ -431,6 +436,7 @@ def save_checkpoint(
     keep_last: int | None = 3,
     exclude_prefixes: Iterable[str] = (),
     seed: int | None = None,
+    manifest_extra: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write ``dir/step_{step:06d}/`` atomically, point ``dir/latest`` at it, prune old ones.
 
@@ -449,6 +455,9 @@ def save_checkpoint(
         exclude_prefixes: model state keys to leave out (e.g. a frozen teacher that is rebuilt from
             its own weights); loading tolerates their absence.
         seed: recorded in the manifest (default: ``config["seed"]`` when present).
+        manifest_extra: more top-level manifest entries (JSON), e.g. the pre-training recipe's
+            ``"encoder"`` record (``clar_rl.models.encoder_record``) that lets an agent rebuild the
+            encoder from the checkpoint alone.
 
     Returns the path of the new checkpoint directory.
     """
@@ -507,6 +516,9 @@ def save_checkpoint(
         files += [STATE_NAME, INDEX_NAME]
         if seed is None and isinstance(config, Mapping) and isinstance(config.get("seed"), int):
             seed = config["seed"]
+        reserved = sorted(set(manifest_extra or {}) & _RESERVED_MANIFEST_KEYS)
+        if reserved:
+            raise ValueError(f"manifest_extra may not set the manifest's own entries {reserved}")
         write_manifest(
             tmp,
             kind=CHECKPOINT_KIND,
@@ -520,7 +532,7 @@ def save_checkpoint(
                 "bytes": sum((tmp / f).stat().st_size for f in files),
             },
             files=files,
-            extra={"step": step},
+            extra={**dict(manifest_extra or {}), "step": step},
         )
         _fsync_file(tmp / MANIFEST_NAME)
         _fsync_dir(tmp)

@@ -38,6 +38,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 import torch.distributed as dist
+from tensordict import TensorDictBase
 from torch import nn
 
 from clar_rl.checkpoint import (
@@ -626,6 +627,27 @@ class TrainResult:
 Hook = Callable[["Trainer", int, Any, Any], None]
 
 
+class _PlainOutput(nn.Module):
+    """Returns the wrapped model's TensorDict output as a plain ``dict`` of its entries.
+
+    DDP with ``find_unused_parameters=True`` walks the forward's output for tensors to trace the
+    graph from (``torch.nn.parallel.distributed._find_tensors``: tensors, lists, tuples, dicts,
+    dataclasses). A ``TensorDict`` is none of those, so DDP found no output tensor, marked every
+    parameter unused (ready) before the backward, and the backward's gradient hooks then marked
+    them ready a second time: "Expected to mark a variable ready only once" at step 1. Holding
+    the model as a child keeps the parameter order, so DDP's buckets and broadcasts are unchanged."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        out = self.model(*args, **kwargs)
+        if isinstance(out, TensorDictBase):
+            return dict(out.items())
+        return out
+
+
 class Trainer:
     """Step-based training loop over an indexable data set.
 
@@ -657,6 +679,8 @@ class Trainer:
         find_unused_parameters: passed to DDP (needed when an ablation leaves modules unused).
         handle_signals: on SIGINT/SIGTERM, finish the step, checkpoint, return ``interrupted``.
         config: recorded in every checkpoint's manifest.
+        manifest_extra: more top-level entries of every checkpoint's manifest (e.g. the encoder's
+            own config, so an agent can rebuild it without the recipe's config).
     """
 
     def __init__(
@@ -691,6 +715,7 @@ class Trainer:
         loss_key: str = "loss",
         stop_on_nonfinite: bool = True,
         sampler: ResumableSampler | None = None,
+        manifest_extra: Mapping[str, Any] | None = None,
     ):
         if dist_info is None:
             dist_info = DistInfo(get_rank(), int(os.environ.get("LOCAL_RANK", "0")), get_world_size(),
@@ -722,6 +747,7 @@ class Trainer:
         self.config = config
         self.loss_key = loss_key
         self.stop_on_nonfinite = stop_on_nonfinite
+        self.manifest_extra = dict(manifest_extra or {})
         self.sampler = sampler or ResumableSampler(
             _num_samples(data), self.batch_size, seed=self.seed, rank=dist_info.rank, world_size=dist_info.world_size
         )
@@ -737,7 +763,7 @@ class Trainer:
         module: nn.Module = self.model
         if dist_info.distributed:
             module = nn.parallel.DistributedDataParallel(
-                module,
+                _PlainOutput(module),
                 device_ids=[self.device.index] if self.device.type == "cuda" else None,
                 find_unused_parameters=find_unused_parameters,
             )
@@ -770,6 +796,7 @@ class Trainer:
                 keep_last=self.keep_last,
                 exclude_prefixes=self.checkpoint_exclude,
                 seed=self.seed,
+                manifest_extra=self.manifest_extra,
             )
             if self.plot_at_checkpoints:
                 self.plot()

@@ -1,25 +1,29 @@
-"""clar_rl.models: the CLAR point-cloud encoder, its pre-training losses, and 2D teachers.
+"""clar_rl.models: the CLAR point-cloud encoder, its pre-training objective, and 2D teachers.
 
-``clar``: ``CLAREncoder`` / ``CLAREncoderConfig`` (presets base / small / tiny), ``MAEDecoder``,
-``info_nce``, ``DeformableSampler``, ``CLARPretrainer`` / ``CLARPretrainConfig``,
-``build_pretrainer(cfg)``.
+``encoder``: ``CLAREncoder`` / ``CLAREncoderConfig`` (presets base / small / tiny),
+``CLAREncoder.from_checkpoint(path)``: what an agent loads.
+``pretrain_objective``: ``MAEDecoder``, ``info_nce``, ``DeformableSampler``, ``CLARPretrainer`` /
+``CLARPretrainConfig``, ``build_pretrainer(cfg)``: what only pre-training needs.
 ``teachers``: image / text teachers (open_clip, hf_clip, scratch, random_frozen, minilm),
 ``build_image_teacher`` / ``build_text_teacher``, ``TeacherFeatureCache``.
 """
 
-from clar_rl.models.clar import (
-    IMAGE_FEATURE_MAP,
-    IMAGE_UV_SCALE,
+from clar_rl.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
+from clar_rl.models.encoder import (
     CLAREncoder,
     CLAREncoderConfig,
+    PatchEmbed,
+    check_points,
+    encoder_config_from_checkpoint,
+    encoder_record,
+)
+from clar_rl.models.pretrain_objective import (
     CLARPretrainConfig,
     CLARPretrainer,
     DeformableSampler,
     LogitScale,
     MAEDecoder,
-    PatchEmbed,
     build_pretrainer,
-    check_points,
     info_nce,
     num_masked,
     patch_view_validity,
@@ -71,6 +75,8 @@ __all__ = [
     "check_points",
     "description_hash",
     "encode_task_descriptions",
+    "encoder_config_from_checkpoint",
+    "encoder_record",
     "info_nce",
     "num_masked",
     "patch_view_validity",

@@ -43,7 +43,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from clar_rl import keys
-from clar_rl.models.clar import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
+from clar_rl.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
 
 IMAGE_KINDS = ("open_clip", "hf_clip", "scratch", "random_frozen")
 TEXT_KINDS = ("minilm", "open_clip", "hf_clip", "precomputed", "none")
@@ -553,10 +553,40 @@ def build_text_teacher(cfg: Mapping[str, Any] | str | None) -> TextTeacher | Non
 # --------------------------------------------------------------------------------------------------
 
 
+def dataset_fingerprint(dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB), *, chunk: int = 256) -> str:
+    """sha256 naming the content a teacher cache is computed from.
+
+    A ``clar_rl.data.PretrainDataset`` (anything with a ``manifest`` listing its ``shards`` with
+    their ``content_sha256``, the checksums of every shard file): the hash of that list, no data
+    read. Anything else indexable (a TensorDict [N]): the hash of the ``rgb_key`` images themselves,
+    read in chunks of ``chunk`` samples. Either way two data sets of the same size but other
+    images get different fingerprints."""
+    h = hashlib.sha256()
+    manifest = getattr(dataset, "manifest", None)
+    shards = manifest.get("shards") if isinstance(manifest, Mapping) else None
+    if shards and all(isinstance(r, Mapping) and r.get("content_sha256") for r in shards):
+        h.update(b"shards:")
+        rows = sorted((int(r["index"]), int(r["samples"]), str(r["content_sha256"])) for r in shards)
+        h.update(json.dumps(rows).encode())
+        return h.hexdigest()
+    n = len(dataset)
+    h.update(f"images:{n}:".encode())
+    for start in range(0, n, chunk):
+        rgb = dataset[start : start + chunk].get(rgb_key)
+        rgb = torch.as_tensor(rgb).contiguous().cpu()
+        if start == 0:
+            h.update(f"{tuple(rgb.shape[1:])}:{rgb.dtype}:".encode())
+        h.update(rgb.view(torch.uint8).numpy().tobytes() if rgb.dtype != torch.uint8 else rgb.numpy().tobytes())
+    return h.hexdigest()
+
+
 class TeacherFeatureCache:
     """Frozen image-teacher outputs for a data set, computed once and memory-mapped.
 
-    Layout: ``root/<kind>-<hash of teacher.describe()>/`` holds a tensordict memmap with
+    Keyed on content: ``root/<kind>-<hash of teacher.describe()>/data-<key>/`` where the key hashes
+    the teacher's description, the image key, the storage dtype and the data set's content
+    (:func:`dataset_fingerprint`), so another data set (even of the same size), another teacher or
+    another image key never reuses these features. Each entry holds a tensordict memmap with
     ``views/image_feature`` (N, V, D), ``views/image_feature_map`` (N, V, C, h, w) (``dtype``,
     float16 by default to halve the disk), ``views/image_uv_scale`` (N, V, 2) float32, and a
     ``manifest.json`` written last (its presence marks a complete cache).
@@ -568,27 +598,45 @@ class TeacherFeatureCache:
         batch = dataset[idx].update(feats[idx]) # what CLARPretrainer reads
     """
 
-    FORMAT_VERSION = 1
+    FORMAT_VERSION = 2
 
     def __init__(self, root: str | os.PathLike, teacher: ImageTeacher, *, dtype: torch.dtype = torch.float16, batch_size: int = 32):
         if not teacher.frozen:
             raise ValueError(f"{teacher.kind} teacher is trainable: its outputs change every step and cannot be cached")
         self.teacher, self.dtype, self.batch_size = teacher, dtype, int(batch_size)
         self.description = teacher.describe()
-        self.key = description_hash(self.description)
-        self.directory = Path(root) / f"{teacher.kind}-{self.key}"
+        self.teacher_key = description_hash(self.description)
+        #: the teacher's directory; one sub-directory per data set content (:meth:`directory_for`)
+        self.directory = Path(root) / f"{teacher.kind}-{self.teacher_key}"
 
-    def load(self, num_samples: int | None = None) -> TensorDictBase | None:
-        """The complete cache, or None (missing, incomplete, other teacher or other sample count)."""
+    def key(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> tuple[str, dict[str, Any]]:
+        """(cache key, what it hashes) for ``dataset`` read at ``rgb_key``."""
+        identity = {
+            "teacher": self.description,
+            "rgb_key": list(rgb_key) if isinstance(rgb_key, tuple) else rgb_key,
+            "dtype": str(self.dtype),
+            "data": dataset_fingerprint(dataset, rgb_key),
+            "samples": len(dataset),
+            "format_version": self.FORMAT_VERSION,
+        }
+        return description_hash(identity), identity
+
+    def directory_for(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> Path:
+        return self.directory / f"data-{self.key(dataset, rgb_key)[0]}"
+
+    def load(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> TensorDictBase | None:
+        """The complete cache of exactly this content, or None (missing, incomplete or other content)."""
         from clar_rl.manifest import read_manifest
 
+        key, _ = self.key(dataset, rgb_key)
+        directory = self.directory / f"data-{key}"
         try:
-            manifest = read_manifest(self.directory)
+            manifest = read_manifest(directory)
         except FileNotFoundError:
             return None
-        if manifest.get("extra_key") != self.key or (num_samples is not None and manifest["counts"].get("samples") != num_samples):
+        if manifest.get("extra_key") != key or manifest.get("counts", {}).get("samples") != len(dataset):
             return None
-        return TensorDict.load_memmap(self.directory)
+        return TensorDict.load_memmap(directory)
 
     @torch.no_grad()
     def build(self, dataset: TensorDictBase, *, rgb_key: Any = (keys.VIEWS, keys.RGB), force: bool = False) -> TensorDictBase:
@@ -597,19 +645,21 @@ class TeacherFeatureCache:
 
         from clar_rl.manifest import write_manifest
 
-        N = dataset.batch_size[0]
-        if not force and (found := self.load(N)) is not None:
+        N = len(dataset)
+        key, identity = self.key(dataset, rgb_key)
+        directory = self.directory / f"data-{key}"
+        if not force and (found := self.load(dataset, rgb_key)) is not None:
             return found
-        if self.directory.exists():
-            shutil.rmtree(self.directory)
-        self.directory.mkdir(parents=True)
+        if directory.exists():
+            shutil.rmtree(directory)
+        directory.mkdir(parents=True)
         out = None
         for start in range(0, N, self.batch_size):
             rgb = dataset[start : start + self.batch_size].get(rgb_key)  # (b, V, H, W, 3)
             b, V = rgb.shape[:2]
             res = self.teacher.encode(rgb.reshape(b * V, *rgb.shape[2:]))
             if out is None:
-                out = TensorDict(batch_size=[N]).memmap_(self.directory)
+                out = TensorDict(batch_size=[N]).memmap_(directory)
                 out.make_memmap((keys.VIEWS, keys.IMAGE_FEATURE), (N, V, res.global_feature.shape[-1]), dtype=self.dtype)
                 out.make_memmap((keys.VIEWS, IMAGE_FEATURE_MAP), (N, V, *res.feature_map.shape[1:]), dtype=self.dtype)
                 out.make_memmap((keys.VIEWS, IMAGE_UV_SCALE), (N, V, 2), dtype=torch.float32)
@@ -620,10 +670,11 @@ class TeacherFeatureCache:
         if out is None:
             raise ValueError("dataset is empty")
         write_manifest(
-            self.directory, kind="teacher_feature_cache", format_version=self.FORMAT_VERSION,
-            config=self.description, counts={"samples": N, "views": V}, extra={"extra_key": self.key},
+            directory, kind="teacher_feature_cache", format_version=self.FORMAT_VERSION,
+            config=self.description, counts={"samples": N, "views": V},
+            extra={"extra_key": key, "identity": identity},
         )
-        return TensorDict.load_memmap(self.directory)
+        return TensorDict.load_memmap(directory)
 
 
 __all__ = [
@@ -642,6 +693,7 @@ __all__ = [
     "export_text_features",
     "TeacherFeatureCache",
     "TextTeacher",
+    "dataset_fingerprint",
     "build_image_teacher",
     "build_text_teacher",
     "description_hash",

@@ -108,48 +108,66 @@ class CLAREncode(TensorDictTransform):
 
             encoder = CLAREncoder(CLAREncoderConfig.preset(preset))
         self.encoder = encoder
-        self.frozen = frozen
         self._device = None if device is None else torch.device(device)
-        if frozen:
+        self.frozen = frozen
+
+    @property
+    def frozen(self) -> bool:
+        return self._frozen
+
+    @frozen.setter
+    def frozen(self, value: bool) -> None:
+        """Frozen: eval mode (no drop-path, BatchNorm uses its running statistics and never updates
+        them) and no gradients, whatever a parent's ``.train()`` does. Unfreezing (fine-tuning) is an
+        explicit choice: the encoder then gets gradients and follows its parent's ``.train()`` /
+        ``.eval()`` (its mode is left as it is until then)."""
+        self._frozen = bool(value)
+        self.encoder.requires_grad_(not self._frozen)
+        if self._frozen:
             self.encoder.eval()
-            self.encoder.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> "CLAREncode":
+        # Every TorchRL trainer / loss module calls .train() on the whole transform chain; a frozen
+        # encoder must stay in eval mode through it.
+        super().train(mode)
+        if self._frozen:
+            self.encoder.eval()
+        return self
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs: Any) -> "CLAREncode":
-        """Encoder weights and config from a ``recipes/pretrain.py`` checkpoint (a step dir, a
-        checkpoint root or a run dir)."""
-        from clar_rl.checkpoint import latest_checkpoint, load_encoder_weights
+        """Encoder config and weights from a ``recipes/pretrain.py`` checkpoint (a step dir, a
+        checkpoint root or a run dir: its latest checkpoint); ``kwargs`` go to ``CLAREncode``
+        (``frozen``, ``in_key``, ``out_key``, ...). See ``clar_rl.models.CLAREncoder.from_checkpoint``."""
         from clar_rl.models import CLAREncoder
-        from clar_rl.models.clar import CLAREncoderConfig
 
-        path = Path(path)
-        if not path.exists():
-            raise FileNotFoundError(f"no CLAR checkpoint at {path}")
-        step_dir = path if (path / "index.json").exists() else latest_checkpoint(path)
-        if step_dir is None:
-            raise FileNotFoundError(f"no CLAR checkpoint under {path} (expected step_*/index.json)")
-        import dataclasses
-
-        fields = {f.name for f in dataclasses.fields(CLAREncoderConfig)} | {"preset"}
-        enc_cfg = {k: v for k, v in _encoder_config(step_dir).items() if k in fields and v is not None}
-        encoder = CLAREncoder(CLAREncoderConfig.from_dict(enc_cfg))
-        load_encoder_weights(step_dir, encoder)
-        return cls(encoder, **kwargs)
+        return cls(CLAREncoder.from_checkpoint(path), **kwargs)
 
     @property
     def feature_dim(self) -> int:
         return int(getattr(self.encoder, "out_dim"))
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
-        pts = tensordict.get(self.in_keys[0])
+        key = self.in_keys[0]
+        pts = tensordict.get(key, None)
+        if pts is None:
+            raise KeyError(
+                f"CLAREncode reads the world-frame cloud {key!r} (*B, N, 3|6), which this tensordict lacks "
+                f"(it has {sorted(map(str, tensordict.keys(include_nested=True, leaves_only=True)))[:12]}). "
+                "It is written by the point-cloud chain (clar_rl.transforms.point_cloud_transforms: "
+                "... CropWorkspace, FarthestPointSample): put CLAREncode after it, or pass in_key= the "
+                "key that holds your cloud."
+            )
+        if self._frozen and self.encoder.training:
+            self.encoder.eval()  # someone called .train() on the encoder itself
         if pts.ndim < 2 or pts.shape[-1] < 3:
-            raise ValueError(f"{self.in_keys[0]!r} must be (*B, N, 3|6), got {tuple(pts.shape)}")
+            raise ValueError(f"{key!r} must be (*B, N, 3|6), got {tuple(pts.shape)}")
         batch, n = pts.shape[:-2], pts.shape[-2]
         flat = pts[..., :3].reshape(-1, n, 3)
         device = self._device or flat.device
         if next(self.encoder.parameters()).device != device:
             self.encoder.to(device)
-        with torch.set_grad_enabled(not self.frozen and torch.is_grad_enabled()):
+        with torch.set_grad_enabled(not self._frozen and torch.is_grad_enabled()):
             feature, tokens, centers = self.encoder(flat.to(device))
         tensordict.set(self.out_keys[0], feature.reshape(*batch, -1).to(pts.device))
         if len(self.out_keys) > 1:
@@ -169,31 +187,3 @@ class CLAREncode(TensorDictTransform):
             observation_spec[self.out_keys[2]] = Unbounded(shape=(*batch, cfg.num_groups, 3), dtype=torch.float32, device=src.device)
         return observation_spec
 
-
-def _encoder_config(step_dir: Path) -> dict:
-    """The encoder section of the run config saved with a checkpoint (``state.json`` / manifest)."""
-    import json
-
-    for name in ("manifest.json", "state.json"):
-        f = Path(step_dir) / name
-        if f.exists():
-            data = json.loads(f.read_text())
-            cfg = data.get("config") or {}
-            enc = _find_encoder_cfg(cfg)
-            if enc is not None:
-                return enc
-    raise ValueError(f"checkpoint {step_dir} carries no encoder config (expected config.model / config.encoder)")
-
-
-def _find_encoder_cfg(cfg: dict) -> dict | None:
-    if not isinstance(cfg, dict):
-        return None
-    if "encoder" in cfg and isinstance(cfg["encoder"], dict):
-        return cfg["encoder"]
-    model = cfg.get("model")
-    if isinstance(model, dict):
-        if "encoder" in model and isinstance(model["encoder"], dict):
-            return model["encoder"]
-        out = {k: v for k, v in model.items() if v is not None}
-        return out
-    return None

@@ -1,0 +1,478 @@
+"""The CLAR point-cloud encoder: what an agent loads (Point-MAE's encoder, ``Pang-Yatian/Point-MAE``,
+``models/Point_MAE.py``), readable top to bottom:
+
+1. ``PatchEmbed``: shared mini-PointNet over every centre-relative patch (per-point MLP
+   3-128-256, max-pool, concat [global, local], 512-512-D, max-pool) -> one token; Point-MAE's
+   Conv1d(kernel 1) layers written as the equivalent Linear layers on channel-last points.
+2. ``CLAREncoder``: FPS + KNN grouping (``clar_rl.ops.patches.group_patches``), patch tokens plus an
+   MLP(3-128-D) position embedding of the centres added before *every* block, pre-LN transformer
+   blocks (``torch.nn.functional.scaled_dot_product_attention``: fused flash / memory-efficient
+   kernels on GPU), stochastic depth, final LayerNorm.
+   Global feature = ``Linear(2D, feature_dim)(concat(max_g tokens, mean_g tokens))``: the max keeps
+   Point-MAE's fine-tuning pooling, the mean adds a smooth summary that is less dominated by a
+   single patch; one linear layer maps the 2D concat to the feature the policy / heads consume.
+3. ``CLAREncoder.from_checkpoint``: config and weights from a pre-training checkpoint; the
+   checkpoint's manifest carries this encoder's own config (``manifest["encoder"]``).
+
+What only pre-training needs (MAE decoder, losses, local alignment, ``CLARPretrainer``) is in
+``clar_rl.models.pretrain_objective``.
+
+Shapes: B batch, N points, G groups (patches), K points per group, D width.
+Units: world metres (the cloud is in the robot/world frame, see ``docs/CONTRACTS.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from clar_rl import keys
+from clar_rl.ops import patches as ops_patches
+
+#: Version of the ``manifest["encoder"]`` record written with every pre-training checkpoint.
+ENCODER_RECORD_VERSION = 1
+#: Model-state prefix of the encoder inside a ``CLARPretrainer`` checkpoint.
+ENCODER_PREFIX = "encoder."
+
+def _no_autocast(device: torch.device) -> torch.autocast:
+    """Geometry (FPS / KNN, projection) and the losses run in float32 even inside a bf16 autocast
+    region: bf16 keeps ~3 significant digits, i.e. ~0.5 px of projection error on a 100 px image
+    and a wrong neighbour order in KNN; logits scaled by up to 100 need the precision too."""
+    return torch.autocast(device_type=device.type, enabled=False)
+
+
+def check_points(points: torch.Tensor, name: str = "points") -> None:
+    """Raise ValueError unless ``points`` is a floating (B, N, 3) tensor."""
+    if not isinstance(points, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor of shape (B, N, 3), got {type(points).__name__}")
+    if points.dim() != 3 or points.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (B, N, 3) (xyz only), got shape {tuple(points.shape)}")
+    if not points.is_floating_point():
+        raise ValueError(f"{name} must be a floating tensor, got dtype {points.dtype}")
+
+
+
+# --------------------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class CLAREncoderConfig:
+    """Encoder + MAE decoder sizes. ``CLAREncoderConfig.preset("base")`` = Point-MAE's defaults.
+
+    Fields:
+        num_groups (G), group_size (K): FPS centres and KNN neighbours per patch.
+        trans_dim (D), depth, num_heads: transformer width / blocks / heads (D % num_heads == 0).
+        mlp_ratio, qkv_bias, drop_path_rate: block details (Point-MAE: 4, False, 0.1).
+        patch_embed_dims: mini-PointNet widths (c1, c2, c3): Conv1d 3-c1-c2, concat -> 2*c2,
+            Conv1d 2*c2-c3-D (Point-MAE: 128, 256, 512).
+        pos_embed_hidden: hidden width of the centre MLP (Point-MAE: 128).
+        feature_dim: size of the global feature (None -> D).
+        decoder_depth, decoder_num_heads, decoder_drop_path_rate: MAE decoder.
+        input_center, input_scale: the network sees ``(p - input_center) * input_scale`` (patches are
+            centre-relative, so only the scale reaches them); centres returned to the caller and
+            used for camera projection stay in world metres. MAE targets are in network units.
+    """
+
+    num_groups: int = 64
+    group_size: int = 32
+    trans_dim: int = 384
+    depth: int = 12
+    num_heads: int = 6
+    mlp_ratio: float = 4.0
+    qkv_bias: bool = False
+    drop_path_rate: float = 0.1
+    patch_embed_dims: tuple[int, int, int] = (128, 256, 512)
+    pos_embed_hidden: int = 128
+    feature_dim: int | None = None
+    decoder_depth: int = 4
+    decoder_num_heads: int = 6
+    decoder_drop_path_rate: float = 0.1
+    input_center: tuple[float, float, float] | None = None
+    input_scale: float = 1.0
+
+    PRESETS = {
+        # Point-MAE: 1024 points -> 64 x 32, width 384, depth 12, 6 heads, decoder depth 4.
+        "base": {},
+        # CPU-sized: a quarter of base's width, half its depth.
+        "small": dict(
+            trans_dim=192, depth=6, num_heads=3, patch_embed_dims=(64, 128, 256), pos_embed_hidden=64,
+            decoder_depth=2, decoder_num_heads=3,
+        ),
+        # Tests / smoke runs: 16 patches of 16 points, width 64.
+        "tiny": dict(
+            num_groups=16, group_size=16, trans_dim=64, depth=2, num_heads=2,
+            patch_embed_dims=(32, 64, 128), pos_embed_hidden=32, decoder_depth=1, decoder_num_heads=2,
+            drop_path_rate=0.0, decoder_drop_path_rate=0.0,
+        ),
+    }
+
+    def __post_init__(self) -> None:
+        self.patch_embed_dims = tuple(int(x) for x in self.patch_embed_dims)
+        if self.input_center is not None:
+            self.input_center = tuple(float(x) for x in self.input_center)
+        if self.trans_dim % self.num_heads or self.trans_dim % self.decoder_num_heads:
+            raise ValueError(
+                f"trans_dim={self.trans_dim} must be divisible by num_heads={self.num_heads} "
+                f"and decoder_num_heads={self.decoder_num_heads}"
+            )
+        if len(self.patch_embed_dims) != 3:
+            raise ValueError(f"patch_embed_dims needs 3 widths, got {self.patch_embed_dims}")
+
+    @property
+    def out_dim(self) -> int:
+        return self.feature_dim or self.trans_dim
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> CLAREncoderConfig:
+        if name not in cls.PRESETS:
+            raise ValueError(f"unknown encoder preset {name!r}; choices: {sorted(cls.PRESETS)}")
+        return cls(**{**cls.PRESETS[name], **overrides})
+
+    @classmethod
+    def from_dict(cls, cfg: Mapping[str, Any] | None) -> CLAREncoderConfig:
+        """``{"preset": "small", "drop_path_rate": 0.0, ...}`` -> config (preset defaults to base)."""
+        cfg = dict(cfg or {})
+        return cls.preset(cfg.pop("preset", "base"), **cfg)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+
+
+# --------------------------------------------------------------------------------------------------
+# Building blocks (Point-MAE)
+# --------------------------------------------------------------------------------------------------
+
+
+def drop_path(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Stochastic depth: drop the whole residual branch of a sample with probability ``p``."""
+    if p == 0.0 or not training:
+        return x
+    keep = 1.0 - p
+    mask = x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep)
+    return x * mask / keep
+
+
+class DropPath(nn.Module):
+    def __init__(self, p: float = 0.0):
+        super().__init__()
+        self.p = float(p)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return drop_path(x, self.p, self.training)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention on (B, L, D) through ``scaled_dot_product_attention``."""
+
+    def __init__(self, dim: int, num_heads: int, qkv_bias: bool = False):
+        super().__init__()
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, dim * 3, bias=qkv_bias)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, L, D = x.shape
+        q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, D // self.num_heads).permute(2, 0, 3, 1, 4)
+        x = F.scaled_dot_product_attention(q, k, v)  # (B, heads, L, D/heads)
+        return self.proj(x.transpose(1, 2).reshape(B, L, D))
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block: x + DropPath(Attn(LN x)), then x + DropPath(MLP(LN x))."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, qkv_bias: bool = False, drop_path: float = 0.0):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = Attention(dim, num_heads, qkv_bias)
+        self.norm2 = nn.LayerNorm(dim)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        self.drop_path = DropPath(drop_path)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.drop_path(self.attn(self.norm1(x)))
+        return x + self.drop_path(self.mlp(self.norm2(x)))
+
+
+class TransformerStack(nn.Module):
+    """Point-MAE's encoder/decoder body: the position embedding is added before *every* block."""
+
+    def __init__(self, dim: int, depth: int, num_heads: int, mlp_ratio: float, qkv_bias: bool, drop_path_rate: float):
+        super().__init__()
+        rates = torch.linspace(0, drop_path_rate, depth).tolist() if depth > 0 else []
+        self.blocks = nn.ModuleList([Block(dim, num_heads, mlp_ratio, qkv_bias, r) for r in rates])
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """x, pos: (B, L, D) -> (B, L, D) after the final LayerNorm."""
+        for block in self.blocks:
+            x = block(x + pos)
+        return self.norm(x)
+
+
+class _PointBatchNorm(nn.BatchNorm1d):
+    """BatchNorm1d over the channels of a channel-last (..., C) tensor (statistics over all
+    points of all patches, as Point-MAE's BatchNorm1d on (BG, C, K))."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x.reshape(-1, x.shape[-1])).view(x.shape)
+
+
+class PatchEmbed(nn.Module):
+    """Point-MAE's shared mini-PointNet: (B, G, K, 3) centre-relative patches -> (B, G, D) tokens.
+
+    Point-MAE writes the per-point MLPs as Conv1d(kernel 1) on (BG, C, K); here they are the
+    same maps as Linear layers on channel-last (BG, K, C): identical maths, but plain matmuls
+    (the Conv1d weight-gradient kernels took ~30 % of a base training step on an H100). The
+    layers before BatchNorm have no bias: BatchNorm would subtract it again (zero gradient).
+    """
+
+    def __init__(self, out_dim: int, dims: tuple[int, int, int] = (128, 256, 512)):
+        super().__init__()
+        c1, c2, c3 = dims
+        self.first_conv = nn.Sequential(
+            nn.Linear(3, c1, bias=False), _PointBatchNorm(c1), nn.ReLU(inplace=True), nn.Linear(c1, c2)
+        )
+        self.second_conv = nn.Sequential(
+            nn.Linear(2 * c2, c3, bias=False), _PointBatchNorm(c3), nn.ReLU(inplace=True), nn.Linear(c3, out_dim)
+        )
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        B, G, K, _ = patches.shape
+        x = self.first_conv(patches.reshape(B * G, K, 3))  # (BG, K, c2)
+        glob = x.max(dim=1, keepdim=True).values  # (BG, 1, c2)
+        x = torch.cat([glob.expand(-1, K, -1), x], dim=-1)  # (BG, K, 2 c2): each point sees its patch
+        x = self.second_conv(x)  # (BG, K, D)
+        return x.max(dim=1).values.view(B, G, -1)
+
+
+def _init_weights(m: nn.Module) -> None:
+    # Point-MAE's init: truncated normal for linear layers, unit LayerNorm.
+    if isinstance(m, nn.Linear):
+        nn.init.trunc_normal_(m.weight, std=0.02)
+        if m.bias is not None:
+            nn.init.zeros_(m.bias)
+    elif isinstance(m, nn.LayerNorm):
+        nn.init.ones_(m.weight)
+        nn.init.zeros_(m.bias)
+
+
+
+
+def mask_indices(mask: torch.Tensor, num_mask: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, G) bool mask (True = masked, ``num_mask`` per row) -> (visible (B, G - M), masked (B, M))
+    long indices, each in ascending patch order. A stable sort instead of boolean indexing keeps
+    shapes static, so no host-device sync; ``num_mask`` None reads it from row 0 (one sync)."""
+    M = int(mask[0].sum()) if num_mask is None else int(num_mask)
+    order = torch.sort(mask.to(torch.uint8), dim=1, stable=True).indices  # visible first, then masked
+    return order[:, : mask.shape[1] - M], order[:, mask.shape[1] - M :]
+
+
+def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (B, G, ...) , idx (B, L) -> (B, L, ...)."""
+    return x.gather(1, idx.view(*idx.shape, *([1] * (x.dim() - 2))).expand(*idx.shape, *x.shape[2:]))
+
+
+
+
+# --------------------------------------------------------------------------------------------------
+# Encoder
+# --------------------------------------------------------------------------------------------------
+
+
+class CLAREncoder(nn.Module):
+    """Point-MAE encoder: ``forward(points (B, N, 3)) -> (feature (B, F), patch_tokens (B, G, D),
+    centers (B, G, 3))`` with F = ``config.out_dim``; centres are in the input (world) frame.
+
+    ``feature`` = ``Linear(2D, F)(concat(max over patches, mean over patches))`` of the final,
+    LayerNorm-ed tokens. Lower-level steps (``group``, ``embed``, ``encode``, ``pool``) are public
+    so the pre-trainer can group once and run both the full and the masked pass.
+    """
+
+    def __init__(self, config: CLAREncoderConfig | None = None):
+        super().__init__()
+        self.config = config = config or CLAREncoderConfig()
+        D = config.trans_dim
+        self.patch_embed = PatchEmbed(D, config.patch_embed_dims)
+        self.pos_embed = nn.Sequential(nn.Linear(3, config.pos_embed_hidden), nn.GELU(), nn.Linear(config.pos_embed_hidden, D))
+        self.blocks = TransformerStack(D, config.depth, config.num_heads, config.mlp_ratio, config.qkv_bias, config.drop_path_rate)
+        self.head = nn.Linear(2 * D, config.out_dim)
+        center = torch.zeros(3) if config.input_center is None else torch.tensor(config.input_center, dtype=torch.float32)
+        self.register_buffer("input_center", center, persistent=False)
+        self.apply(_init_weights)
+
+    @property
+    def out_dim(self) -> int:
+        return self.config.out_dim
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True) -> CLAREncoder:
+        """Config and weights of the encoder of a ``recipes/pretrain.py`` checkpoint (a step dir, a
+        checkpoint root or a run dir: its latest checkpoint). Only the encoder's shards are read."""
+        from clar_rl.checkpoint import load_encoder_weights
+
+        step_dir = _step_dir(path)
+        encoder = cls(encoder_config_from_checkpoint(step_dir))
+        load_encoder_weights(step_dir, encoder, prefix=ENCODER_PREFIX, verify=verify)
+        return encoder
+
+    # -- steps ---------------------------------------------------------------------------------
+    def group(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """points (B, N, 3) world -> centers (B, G, 3) world, patches (B, G, K, 3) and centres
+        (B, G, 3) in network units (see ``input_center`` / ``input_scale``)."""
+        check_points(points)
+        c = self.config
+        if points.shape[1] < max(c.num_groups, c.group_size):
+            raise ValueError(
+                f"points has shape {tuple(points.shape)}: need N >= max(num_groups={c.num_groups}, "
+                f"group_size={c.group_size})"
+            )
+        with _no_autocast(points.device):
+            centers, patches, _ = ops_patches.group_patches(points.float(), c.num_groups, c.group_size)
+        net_centers = (centers - self.input_center.to(centers)) * c.input_scale
+        return centers, patches * c.input_scale, net_centers
+
+    def embed(self, patches: torch.Tensor) -> torch.Tensor:
+        """(B, G, K, 3) -> (B, G, D) patch tokens (before the transformer)."""
+        return self.patch_embed(patches)
+
+    def encode(
+        self, tokens: torch.Tensor, net_centers: torch.Tensor, mask: torch.Tensor | None = None, num_mask: int | None = None
+    ) -> torch.Tensor:
+        """Transformer over the tokens; with ``mask`` (B, G) bool (True = masked, ``num_mask``
+        per row; None reads it from the mask) only the visible ones: (B, G - num_mask, D) in their
+        original order."""
+        if mask is not None:
+            visible, _ = mask_indices(mask, num_mask)
+            tokens, net_centers = _gather(tokens, visible), _gather(net_centers, visible)
+        return self.blocks(tokens, self.pos_embed(net_centers))
+
+    def pool(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, G, D) encoded tokens -> (B, F) global feature (max + mean, then one linear layer)."""
+        return self.head(torch.cat([tokens.max(dim=1).values, tokens.mean(dim=1)], dim=-1))
+
+    # -- full passes ---------------------------------------------------------------------------
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        centers, patches, net_centers = self.group(points)
+        tokens = self.encode(self.embed(patches), net_centers)
+        return self.pool(tokens), tokens, centers
+
+    def forward_masked(self, points: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Masked path for MAE: visible tokens (B, Gv, D) plus what the decoder needs:
+        ``patches`` / ``net_centers`` (network units), ``centers`` (world), ``mask``."""
+        centers, patches, net_centers = self.group(points)
+        visible = self.encode(self.embed(patches), net_centers, mask)
+        return dict(visible_tokens=visible, patches=patches, net_centers=net_centers, centers=centers, mask=mask)
+
+    def as_tensordict_module(
+        self,
+        in_key: Any = keys.POINT_CLOUD,
+        out_keys: Sequence[Any] = (keys.FEATURE, keys.PATCH_TOKENS, keys.PATCH_CENTERS),
+    ) -> TensorDictModule:
+        """Wrap as a ``TensorDictModule`` reading ``in_key`` (B, N, 3) and writing the 3 outputs."""
+        out_keys = list(out_keys)
+        if len(out_keys) != 3:
+            raise ValueError(f"out_keys needs 3 names (feature, patch tokens, centres), got {out_keys}")
+        return TensorDictModule(self, in_keys=[in_key], out_keys=out_keys)
+
+
+
+# --------------------------------------------------------------------------------------------------
+# Checkpoints: the encoder's own record
+# --------------------------------------------------------------------------------------------------
+
+
+def encoder_record(config: CLAREncoderConfig, prefix: str = ENCODER_PREFIX) -> dict[str, Any]:
+    """What a checkpoint's manifest carries under ``"encoder"`` so the encoder can be rebuilt
+    without the recipe's config: ``{"version", "class", "config" (all fields), "state_prefix"}``."""
+    return {
+        "version": ENCODER_RECORD_VERSION,
+        "class": "clar_rl.models.CLAREncoder",
+        "config": config.to_dict(),
+        "state_prefix": prefix,
+    }
+
+
+def _legacy_encoder_config(run_config: Any) -> dict[str, Any] | None:
+    """Checkpoints written before the ``"encoder"`` record: the recipe's ``model`` group
+    (``{preset, <non-null overrides>}``) or an ``encoder`` section."""
+    if not isinstance(run_config, Mapping):
+        return None
+    for section in (run_config.get("encoder"), (run_config.get("model") or {}).get("encoder") if isinstance(run_config.get("model"), Mapping) else None, run_config.get("model")):
+        if isinstance(section, Mapping):
+            names = {f.name for f in dataclasses.fields(CLAREncoderConfig)} | {"preset"}
+            return {k: v for k, v in section.items() if k in names and v is not None}
+    return None
+
+
+def encoder_config_from_checkpoint(step_dir: str | os.PathLike) -> CLAREncoderConfig:
+    """The ``CLAREncoderConfig`` recorded in a checkpoint directory's ``manifest.json``."""
+    step_dir = Path(step_dir)
+    manifest_path = step_dir / "manifest.json"
+    if not manifest_path.is_file():
+        raise FileNotFoundError(
+            f"checkpoint {step_dir} has no manifest.json, the file that records the encoder's config "
+            "and the checksums of the weights (an incomplete copy?). Copy the whole step_* directory "
+            "as the pre-training recipe wrote it."
+        )
+    manifest = json.loads(manifest_path.read_text())
+    record = manifest.get("encoder")
+    if isinstance(record, Mapping) and isinstance(record.get("config"), Mapping):
+        version = int(record.get("version", 1))
+        if version > ENCODER_RECORD_VERSION:
+            raise ValueError(f"{manifest_path}: encoder record version {version} is newer than this code ({ENCODER_RECORD_VERSION})")
+        return CLAREncoderConfig(**dict(record["config"]))
+    legacy = _legacy_encoder_config(manifest.get("config"))
+    if legacy is None:
+        raise ValueError(
+            f"{manifest_path} records no encoder config (no 'encoder' record and no 'model' section in "
+            "its run config): it was not written by recipes/pretrain.py"
+        )
+    return CLAREncoderConfig.from_dict(legacy)
+
+
+def _step_dir(path: str | os.PathLike) -> Path:
+    """A step dir (holds index.json), or the latest complete checkpoint of a root / run dir."""
+    from clar_rl.checkpoint import latest_checkpoint
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no CLAR checkpoint at {path}")
+    if (path / "index.json").exists():
+        return path
+    step_dir = latest_checkpoint(path)
+    if step_dir is None:
+        raise FileNotFoundError(
+            f"no CLAR checkpoint under {path} (expected step_*/index.json + manifest.json, as written by "
+            "recipes/pretrain.py into <run_dir>/checkpoints/)"
+        )
+    return step_dir
+
+
+__all__ = [
+    "CLAREncoder",
+    "CLAREncoderConfig",
+    "ENCODER_PREFIX",
+    "PatchEmbed",
+    "check_points",
+    "encoder_config_from_checkpoint",
+    "encoder_record",
+    "mask_indices",
+]

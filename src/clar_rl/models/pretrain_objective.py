@@ -1,0 +1,777 @@
+"""The CLAR pre-training objective: what only pre-training needs. The encoder an agent loads is in
+``clar_rl.models.encoder``.
+
+CLAR pre-trains a Point-MAE encoder with MAE reconstruction, global contrastive alignment to
+frozen 2D image / text teachers, and local (patch-to-pixel) alignment through deformable attention:
+
+1. ``MAEDecoder``: mask tokens + full position embeddings, ``decoder_depth`` blocks, predicts only
+   the masked patches with ``Linear(D, 3 * K)``; the loss is ``clar_rl.ops.chamfer.chamfer_l2``.
+2. ``info_nce``: the paper's symmetric InfoNCE (denominator over j != i) or CLIP's (all j).
+3. ``DeformableSampler`` + ``patch_view_validity``: the local alignment of the paper
+   (Sec. "Adaptive Fine-Grained Cross-Modal Alignment").
+4. ``CLARPretrainer``: ``L = alpha L_mae + beta L_PI + gamma L_PT + theta L_local``
+   (alpha=1.5, beta=gamma=theta=0.5 as in the paper), with ablation switches.
+
+Shapes: B batch, N points, G groups (patches), K points per group, D width, V views.
+Units: world metres (the cloud is in the robot/world frame, see ``docs/CONTRACTS.md``).
+
+Choices the paper leaves open, made here and documented where they are implemented:
+
+- mask count: ``num_mask = int(mask_ratio * G)`` (floor), the same for every row (``random_mask``).
+- InfoNCE reduction: mean over the samples (the paper writes a sum; a sum makes the loss scale with
+  the batch / number of valid patches, which would let ``L_local`` swamp the others).
+- one learnable logit scale shared by the three contrastive losses (ULIP), init ``log(1/0.07)``,
+  clamped to ``[0, ln 100]``.
+- local alignment: a patch counts only if its centre projects inside the chosen view and is not
+  occluded there (camera depth of the centre > view depth at that pixel + ``occlusion_tolerance``);
+  a depth miss (0) at that pixel counts as *visible* (``miss_is_visible=True``) because nothing was
+  measured in front of the centre, and silhouette pixels next to a patch centre are often misses.
+- deformable offsets: the offset predictor's weight is zero, so offsets do not depend on the query
+  at init (Deformable DETR); its bias is Deformable DETR's fixed ring pattern by default
+  (``offset_init="grid"``). ``offset_init="zero"`` samples exactly the reference point at init, but
+  then all points of a head coincide, get identical gradients and never separate, and the
+  attention-weight predictor gets an exactly zero gradient; so zero is an option, not the default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from clar_rl import keys
+from clar_rl.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
+from clar_rl.models import teachers
+from clar_rl.models.encoder import (
+    CLAREncoder,
+    CLAREncoderConfig,
+    TransformerStack,
+    _gather,
+    _init_weights,
+    _no_autocast,
+    check_points,
+    mask_indices,
+)
+from clar_rl.ops import camera as ops_camera
+from clar_rl.ops import chamfer as ops_chamfer
+from clar_rl.ops import sampling as ops_sampling
+
+LOGIT_SCALE_INIT = math.log(1.0 / 0.07)
+LOGIT_SCALE_MAX = math.log(100.0)
+
+
+def num_masked(num_groups: int, ratio: float) -> int:
+    """floor(ratio * G), with a 1e-6 slack so float noise does not drop a patch
+    (0.29 * 100 = 28.999999999999996 in floats -> 29, where a bare ``int()`` gives 28)."""
+    return int(math.floor(ratio * num_groups + 1e-6))
+
+
+
+
+def random_mask(
+    batch_size: int,
+    num_groups: int,
+    ratio: float,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """Random patch mask (Point-MAE's ``_mask_center_rand``): (B, G) bool, True = masked.
+
+    Every row masks exactly ``num_mask = num_masked(G, ratio) = floor(ratio * G)`` patches (as
+    Point-MAE's ``int(mask_ratio * G)``; e.g. G=64, ratio 0.6 -> 38), so visible tokens reshape to a
+    dense (B, G - num_mask, D). ``generator`` (on ``device``) makes it reproducible.
+    """
+    if not 0.0 <= ratio <= 1.0:
+        raise ValueError(f"mask ratio must be in [0, 1], got {ratio}")
+    num_mask = num_masked(num_groups, ratio)
+    # Draw on the generator's device (a CPU generator can seed a CUDA run), return on ``device``.
+    noise = torch.rand(batch_size, num_groups, generator=generator, device=generator.device if generator is not None else device)
+    rank = noise.argsort(dim=1).argsort(dim=1)  # rank of each patch in its row's random order
+    return (rank < num_mask).to(device if device is not None else noise.device)
+
+
+
+
+# --------------------------------------------------------------------------------------------------
+# MAE decoder
+# --------------------------------------------------------------------------------------------------
+
+
+class MAEDecoder(nn.Module):
+    """Point-MAE decoder: visible tokens + learned mask tokens, full position embeddings before
+    every block; predicts only the masked patches: ``Linear(D, 3 K)``."""
+
+    def __init__(self, config: CLAREncoderConfig):
+        super().__init__()
+        D, K = config.trans_dim, config.group_size
+        self.group_size = K
+        self.mask_token = nn.Parameter(torch.zeros(1, 1, D))
+        self.pos_embed = nn.Sequential(nn.Linear(3, config.pos_embed_hidden), nn.GELU(), nn.Linear(config.pos_embed_hidden, D))
+        self.blocks = TransformerStack(
+            D, config.decoder_depth, config.decoder_num_heads, config.mlp_ratio, config.qkv_bias, config.decoder_drop_path_rate
+        )
+        self.head = nn.Linear(D, 3 * K)
+        self.apply(_init_weights)
+        nn.init.trunc_normal_(self.mask_token, std=0.02)
+
+    def forward(self, visible: torch.Tensor, net_centers: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """visible (B, Gv, D), net_centers (B, G, 3), mask (B, G) -> (B * M, K, 3), M = masked per
+        row, rows in the order of ``patches[mask]``."""
+        B, Gv, D = visible.shape
+        M = net_centers.shape[1] - Gv
+        vis_idx, mask_idx = mask_indices(mask, M)
+        pos = self.pos_embed(torch.cat([_gather(net_centers, vis_idx), _gather(net_centers, mask_idx)], 1))
+        x = torch.cat([visible, self.mask_token.expand(B, M, D)], dim=1)
+        x = self.blocks(x, pos)[:, Gv:]  # only the mask tokens are predicted
+        return self.head(x).reshape(B * M, self.group_size, 3)
+
+
+# --------------------------------------------------------------------------------------------------
+# Contrastive loss
+# --------------------------------------------------------------------------------------------------
+
+
+def info_nce(
+    u: torch.Tensor,
+    v: torch.Tensor,
+    logit_scale: torch.Tensor | float,
+    exclude_positive_from_denominator: bool = True,
+    *,
+    valid: torch.Tensor | None = None,
+    normalize: bool = True,
+    reduction: str = "mean",
+) -> torch.Tensor:
+    """Symmetric InfoNCE between paired rows of u (M, D) and v (M, D).
+
+    ``logit_scale`` is the multiplier 1/tau (already exponentiated). With s_ij = scale <u_i, v_j>:
+
+        S(U, V)_i = s_ii - log sum_{j in J(i)} exp(s_ij)
+        S(V, U)_i = s_ii - log sum_{j in J(i)} exp(s_ji)
+        loss      = -1/2 * reduce_i [S(U, V)_i + S(V, U)_i]
+
+    ``exclude_positive_from_denominator=True`` (default) is the paper's formula, J(i) = {j != i}
+    (needs M >= 2; the loss can go below 0). False is CLIP's cross-entropy, J(i) = all j.
+    ``reduction="mean"`` averages over i (the paper writes a sum; "sum" gives that).
+    ``normalize`` L2-normalises the rows first (ULIP / CLIP).
+    ``valid`` (M,) bool keeps only those pairs (as ``info_nce(u[valid], v[valid])``) with static
+    shapes, i.e. without a host-device sync; too few valid pairs give 0 (with a zero gradient).
+    """
+    if u.dim() != 2 or u.shape != v.shape:
+        raise ValueError(f"info_nce needs u, v of the same shape (M, D), got {tuple(u.shape)} and {tuple(v.shape)}")
+    if reduction not in ("mean", "sum"):
+        raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+    M = u.shape[0]
+    if valid is None and exclude_positive_from_denominator and M < 2:
+        raise ValueError(f"the paper's InfoNCE (denominator over j != i) needs at least 2 pairs, got {M}")
+    with _no_autocast(u.device):
+        u, v = u.float(), v.float()
+        if normalize:
+            u, v = F.normalize(u, dim=-1), F.normalize(v, dim=-1)
+        logits = logit_scale * (u @ v.t())
+        pos = logits.diagonal()
+        drop = None
+        if exclude_positive_from_denominator:
+            drop = torch.eye(M, dtype=torch.bool, device=logits.device)
+        if valid is not None:
+            invalid = ~valid.to(device=logits.device, dtype=torch.bool)
+            pair_drop = invalid[:, None] | invalid[None, :]
+            drop = pair_drop if drop is None else drop | pair_drop
+        if drop is not None:
+            # A finite fill (exp underflows to exactly 0): an all-dropped row then stays finite and
+            # its zero upstream gradient cannot turn into NaN as it would through -inf.
+            logits = logits.masked_fill(drop, -1e9)
+        s_uv = pos - torch.logsumexp(logits, dim=1)
+        s_vu = pos - torch.logsumexp(logits, dim=0)
+        per_pair = -0.5 * (s_uv + s_vu)
+        if valid is None:
+            return per_pair.mean() if reduction == "mean" else per_pair.sum()
+        n = valid.sum()
+        use = valid.to(torch.bool) & (n >= (2 if exclude_positive_from_denominator else 1))
+        total = torch.where(use, per_pair, torch.zeros_like(per_pair)).sum()
+        return total / use.sum().clamp_min(1) if reduction == "mean" else total
+
+
+class LogitScale(nn.Module):
+    """Learnable log(1/tau), init log(1/0.07); ``forward()`` returns exp(clamp(param, 0, ln 100)).
+
+    The clamp in forward keeps the used value in range; ``clamp_()`` (call after the optimiser
+    step, as OpenCLIP does) keeps the parameter itself there so its gradient does not die."""
+
+    def __init__(self, init: float = LOGIT_SCALE_INIT, max_log: float = LOGIT_SCALE_MAX):
+        super().__init__()
+        self.max_log = float(max_log)
+        self.log_scale = nn.Parameter(torch.tensor(float(init)))
+
+    def forward(self) -> torch.Tensor:
+        return self.log_scale.clamp(0.0, self.max_log).exp()
+
+    @torch.no_grad()
+    def clamp_(self) -> None:
+        self.log_scale.clamp_(0.0, self.max_log)
+
+
+# --------------------------------------------------------------------------------------------------
+# Local alignment
+# --------------------------------------------------------------------------------------------------
+
+
+def patch_view_validity(
+    centers: torch.Tensor,
+    intrinsics: torch.Tensor,
+    extrinsics: torch.Tensor,
+    depth: torch.Tensor | None,
+    *,
+    image_size: tuple[int, int],
+    occlusion_tolerance: float = 0.02,
+    miss_is_visible: bool = True,
+) -> dict[str, torch.Tensor]:
+    """Project patch centres into one view per sample and decide which may be aligned.
+
+    Args:
+        centers: (B, G, 3) world metres.
+        intrinsics (B, 3, 3), extrinsics (B, 4, 4) camera-to-world of the chosen view.
+        depth: (B, H, W) metres along the camera axis, 0 = miss; None skips the occlusion test.
+        image_size: (H, W) of the view.
+    Returns dict of (B, G) tensors: ``uv`` (B, G, 2) image pixels, ``cam_depth``, and bool masks
+    ``valid``, ``out_of_image`` (behind the camera or outside [0, W) x [0, H)), ``occluded``
+    (in the image and cam_depth > view depth at the centre's pixel + tolerance), ``miss`` (in the
+    image, view depth there is 0 / not finite; valid iff ``miss_is_visible``).
+    """
+    H, W = image_size
+    with _no_autocast(centers.device):
+        uv, cam_depth = ops_camera.project_points(centers.float(), intrinsics.float(), extrinsics.float())
+    u, v = uv[..., 0], uv[..., 1]
+    inside = (cam_depth > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H) & torch.isfinite(uv).all(-1)
+    out_of_image = ~inside
+    occluded = torch.zeros_like(inside)
+    miss = torch.zeros_like(inside)
+    if depth is not None:
+        # Depth of the pixel that contains the centre (pixel (i, j) spans u in [j, j+1)).
+        j = u.floor().clamp(0, W - 1).long()
+        i = v.floor().clamp(0, H - 1).long()
+        b = torch.arange(centers.shape[0], device=centers.device)[:, None].expand_as(i)
+        scene = depth[b, i, j]
+        no_depth = ~(torch.isfinite(scene) & (scene > 0))
+        miss = inside & no_depth
+        occluded = inside & ~no_depth & (cam_depth > scene + occlusion_tolerance)
+    valid = inside & ~occluded & (~miss if not miss_is_visible else torch.ones_like(miss))
+    return dict(uv=uv, cam_depth=cam_depth, valid=valid, out_of_image=out_of_image, occluded=occluded, miss=miss)
+
+
+class DeformableSampler(nn.Module):
+    """Single-scale deformable attention (Deformable DETR) with 3D patch queries on a 2D map.
+
+    For query q with reference point p_q (map pixels): per head h, offsets dp_hk and softmax
+    weights A_hk (over the ``num_points`` k) are predicted from q; the head's channel slice of the
+    value map is sampled bilinearly (``clar_rl.ops.sampling.bilinear_sample``) at p_q + dp_hk, the
+    samples are summed with A_hk, heads are concatenated and ``output_proj`` maps them to
+    ``out_dim``. Offsets are in feature-map pixels.
+
+    ``value_proj=False`` samples the teacher map itself (``value_dim % num_heads == 0`` needed), so
+    the sampled vector stays in the teacher's feature space, as in the paper's formula.
+    ``offset_init``: "grid" (default; Deformable DETR's ring: head h points along angle 2 pi h / H,
+    point k at ``offset_init_radius * (k + 1) / num_points`` pixels) or "zero" (every point at the
+    reference point at init; see the module docstring for why that is not the default).
+    """
+
+    def __init__(
+        self,
+        query_dim: int,
+        value_dim: int,
+        *,
+        num_heads: int = 8,
+        num_points: int = 4,
+        out_dim: int | None = None,
+        value_proj: bool = False,
+        embed_dim: int | None = None,
+        offset_init: str = "grid",
+        offset_init_radius: float = 1.0,
+    ):
+        super().__init__()
+        embed_dim = (embed_dim or value_dim) if value_proj else value_dim
+        if embed_dim % num_heads:
+            raise ValueError(
+                f"value channels {embed_dim} not divisible by num_heads={num_heads}; "
+                "use value_proj=True with a divisible embed_dim"
+            )
+        self.num_heads, self.num_points, self.embed_dim = num_heads, num_points, embed_dim
+        self.value_proj = nn.Conv2d(value_dim, embed_dim, 1) if value_proj else nn.Identity()
+        self.sampling_offsets = nn.Linear(query_dim, num_heads * num_points * 2)
+        self.attention_weights = nn.Linear(query_dim, num_heads * num_points)
+        self.output_proj = nn.Linear(embed_dim, out_dim or embed_dim)
+        self.reset_parameters(offset_init, offset_init_radius)
+
+    def reset_parameters(self, offset_init: str = "grid", radius: float = 1.0) -> None:
+        nn.init.zeros_(self.sampling_offsets.weight)  # offsets independent of the query at init
+        if offset_init == "zero":
+            nn.init.zeros_(self.sampling_offsets.bias)
+        elif offset_init == "grid":
+            theta = torch.arange(self.num_heads, dtype=torch.float32) * (2 * math.pi / self.num_heads)
+            ring = torch.stack([theta.cos(), theta.sin()], -1)
+            ring = ring / ring.abs().max(-1, keepdim=True).values  # Deformable DETR's square ring
+            scale = torch.arange(1, self.num_points + 1, dtype=torch.float32) * (radius / self.num_points)
+            with torch.no_grad():
+                self.sampling_offsets.bias.copy_((ring[:, None, :] * scale[None, :, None]).flatten())
+        else:
+            raise ValueError(f"offset_init must be 'grid' or 'zero', got {offset_init!r}")
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)  # uniform weights over the points at init
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def sample(self, query: torch.Tensor, ref_uv: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+        """query (B, Q, Dq), ref_uv (B, Q, 2) map pixels, value (B, C, h, w) -> (B, Q, E) before
+        ``output_proj`` (E = embed_dim)."""
+        B, Q, _ = query.shape
+        Hh, P, E = self.num_heads, self.num_points, self.embed_dim
+        offsets = self.sampling_offsets(query).view(B, Q, Hh, P, 2)
+        weights = self.attention_weights(query).view(B, Q, Hh, P).softmax(-1)
+        value = self.value_proj(value)
+        h, w = value.shape[-2:]
+        value = value.reshape(B * Hh, E // Hh, h, w)  # head-major channel split
+        loc = (ref_uv[:, :, None, None, :] + offsets).permute(0, 2, 1, 3, 4).reshape(B * Hh, Q, P, 2)
+        sampled = ops_sampling.bilinear_sample(value, loc)  # (B * Hh, Q, P, E / Hh)
+        sampled = sampled.view(B, Hh, Q, P, E // Hh).permute(0, 2, 1, 3, 4)  # (B, Q, Hh, P, c)
+        return (weights[..., None] * sampled).sum(3).reshape(B, Q, E)
+
+    def forward(self, query: torch.Tensor, ref_uv: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+        """(B, Q, Dq), (B, Q, 2), (B, C, h, w) -> (B, Q, out_dim)."""
+        return self.output_proj(self.sample(query, ref_uv, value))
+
+
+# --------------------------------------------------------------------------------------------------
+# Pre-trainer
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class CLARPretrainConfig:
+    """Loss weights, switches and local-alignment settings.
+
+    mask_ratio: MAE mask ratio (paper 0.6-0.8; Point-MAE 0.6).
+    alpha, beta, gamma, theta: weights of L_mae, L_PI, L_PT, L_local (paper: 1.5, 0.5, 0.5, 0.5).
+    use_mae, use_global, use_local: ablations (use_global drives both L_PI and L_PT; L_PT is also
+        off when the pre-trainer has no text dimension).
+    view: which view is aligned: "random" (one per sample per step) or an int index.
+    local_heads, local_points, local_dim: deformable sampler heads / points per head / shared
+        space of the local InfoNCE (None -> the image map's channels).
+    local_value_proj: 1x1 conv on the teacher map before sampling (needed when the map channels do
+        not divide by local_heads).
+    offset_init, offset_init_radius: see ``DeformableSampler``.
+    occlusion_tolerance (metres), miss_is_visible: see ``patch_view_validity``.
+    exclude_positive_from_denominator, reduction: see ``info_nce``.
+    logit_scale_init: log(1/tau) at init; shared_logit_scale: one scale for all three losses.
+    """
+
+    mask_ratio: float = 0.6
+    alpha: float = 1.5
+    beta: float = 0.5
+    gamma: float = 0.5
+    theta: float = 0.5
+    use_mae: bool = True
+    use_global: bool = True
+    use_local: bool = True
+    view: int | str = "random"
+    local_heads: int = 8
+    local_points: int = 4
+    local_dim: int | None = None
+    local_value_proj: bool = False
+    offset_init: str = "grid"
+    offset_init_radius: float = 1.0
+    occlusion_tolerance: float = 0.02
+    miss_is_visible: bool = True
+    exclude_positive_from_denominator: bool = True
+    reduction: str = "mean"
+    logit_scale_init: float = LOGIT_SCALE_INIT
+    shared_logit_scale: bool = True
+
+    @classmethod
+    def from_dict(cls, cfg: Mapping[str, Any] | None) -> CLARPretrainConfig:
+        cfg = dict(cfg or {})
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(cfg) - names)
+        if unknown:
+            raise ValueError(f"unknown pre-training options {unknown}; known: {sorted(names)}")
+        return cls(**cfg)
+
+
+def _pick_view(x: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
+    """x (B, V, ...), view (B,) long -> (B, ...)."""
+    return x[torch.arange(x.shape[0], device=x.device), view.to(x.device)]
+
+
+class CLARPretrainer(nn.Module):
+    """Encoder + MAE decoder + contrastive heads + local aligner; ``forward(batch) -> losses``.
+
+    Args:
+        config: ``CLARPretrainConfig``; encoder_config: ``CLAREncoderConfig``.
+        image_teacher: an ``ImageTeacher`` (``clar_rl.models.teachers``). A trainable one (scratch
+            tower) is a submodule and trained with the encoder; a frozen one is kept outside the
+            module tree (not in ``state_dict``, moved to the batch's device on use) and used only
+            when the batch carries no cached teacher outputs.
+        image_dim, image_map_dim: teacher global / map channels (taken from ``image_teacher`` if
+            given; needed when only cached features are used).
+        text_dim: teacher text feature size; None -> no L_PT.
+
+    Batch (``TensorDict`` with batch size [B], keys of ``docs/CONTRACTS.md`` "Pre-training samples"):
+        ``point_cloud`` (B, N, 3); for the image losses ``views/intrinsics`` (B, V, 3, 3),
+        ``views/extrinsics`` (B, V, 4, 4), ``views/depth`` (B, V, H, W) and either ``views/rgb``
+        (B, V, H, W, 3) uint8 (teacher run here) or cached teacher outputs ``views/image_feature``
+        (B, V, Di), ``views/image_feature_map`` (B, V, C, h, w), ``views/image_uv_scale`` (B, V, 2)
+        (+ ``views/rgb`` or ``views/depth`` for the image size); for L_PT either ``text_feature``
+        (B, Dt) or ``task_id`` (B,) with a table set by ``set_task_text_features``.
+
+    Returns a ``TensorDict`` (batch size []) of scalars: ``loss``, ``loss_mae``, ``loss_pi``,
+    ``loss_pt``, ``loss_local`` (disabled terms are 0 without a graph), ``local_valid_fraction``
+    (NaN when L_local is off), ``local_num_valid``, ``local_num_out_of_image``,
+    ``local_num_occluded``, ``local_num_miss``, ``logit_scale`` (1/tau in use).
+    """
+
+    def __init__(
+        self,
+        config: CLARPretrainConfig | None = None,
+        encoder_config: CLAREncoderConfig | None = None,
+        *,
+        image_teacher: nn.Module | None = None,
+        image_dim: int | None = None,
+        image_map_dim: int | None = None,
+        text_dim: int | None = None,
+    ):
+        super().__init__()
+        self.config = config = config or CLARPretrainConfig()
+        self.encoder = CLAREncoder(encoder_config)
+        ecfg = self.encoder.config
+        self.decoder = MAEDecoder(ecfg)
+        self.image_tower: nn.Module | None = None
+        self._frozen_teacher: list[nn.Module] = []  # a list so nn.Module does not register it
+        if image_teacher is not None:
+            image_dim = image_dim or image_teacher.global_dim
+            image_map_dim = image_map_dim or image_teacher.map_dim
+            if getattr(image_teacher, "frozen", True):
+                image_teacher.eval()
+                self._frozen_teacher.append(image_teacher)
+            else:
+                self.image_tower = image_teacher
+        if (config.use_global or config.use_local) and image_dim is None:
+            raise ValueError("CLARPretrainer needs image_teacher or image_dim / image_map_dim when use_global or use_local")
+        self.image_dim, self.image_map_dim, self.text_dim = image_dim, image_map_dim, text_dim
+        F_ = ecfg.out_dim
+        # Single linear projections of the point feature into each teacher space (ULIP).
+        self.image_head = nn.Linear(F_, image_dim) if image_dim else None
+        self.text_head = nn.Linear(F_, text_dim) if text_dim else None
+        if image_map_dim:
+            self.local_sampler = DeformableSampler(
+                ecfg.trans_dim, image_map_dim, num_heads=config.local_heads, num_points=config.local_points,
+                out_dim=config.local_dim, value_proj=config.local_value_proj,
+                offset_init=config.offset_init, offset_init_radius=config.offset_init_radius,
+            )
+            self.local_head = nn.Linear(ecfg.trans_dim, config.local_dim or self.local_sampler.embed_dim)
+        else:
+            self.local_sampler = self.local_head = None
+        for m in (self.image_head, self.text_head, self.local_head):
+            if m is not None:
+                _init_weights(m)
+        n_scales = 1 if config.shared_logit_scale else 3
+        self.logit_scales = nn.ModuleList([LogitScale(config.logit_scale_init) for _ in range(n_scales)])
+        self.register_buffer("task_text_features", None)
+
+    # -- helpers -------------------------------------------------------------------------------
+    @property
+    def frozen_image_teacher(self) -> nn.Module | None:
+        return self._frozen_teacher[0] if self._frozen_teacher else None
+
+    def set_task_text_features(self, table: torch.Tensor) -> None:
+        """(T, Dt) teacher text feature per task id (e.g. ``teachers.encode_task_descriptions``)."""
+        if table.dim() != 2 or (self.text_dim and table.shape[1] != self.text_dim):
+            raise ValueError(f"task text table must be (T, {self.text_dim}), got {tuple(table.shape)}")
+        p = next(self.parameters())
+        self.task_text_features = table.detach().to(device=p.device, dtype=p.dtype)
+
+    def logit_scale(self, which: int = 0) -> torch.Tensor:
+        return self.logit_scales[which if len(self.logit_scales) > 1 else 0]()
+
+    def clamp_parameters_(self) -> None:
+        """Call after each optimiser step: keeps the log logit scales in [0, ln 100]."""
+        for s in self.logit_scales:
+            s.clamp_()
+
+    def _nce(self, u: torch.Tensor, v: torch.Tensor, which: int, valid: torch.Tensor | None = None) -> torch.Tensor:
+        c = self.config
+        return info_nce(u, v, self.logit_scale(which), c.exclude_positive_from_denominator, valid=valid, reduction=c.reduction)
+
+    def mae_loss(self, visible: torch.Tensor, patches: torch.Tensor, net_centers: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Decode the masked patches; ``loss`` = mean over masked patches of ``ops.chamfer_l2``."""
+        pred = self.decoder(visible, net_centers, mask)
+        _, mask_idx = mask_indices(mask, net_centers.shape[1] - visible.shape[1])
+        target = _gather(patches, mask_idx).reshape(pred.shape)  # = patches[mask], without a sync
+        with _no_autocast(pred.device):
+            loss = ops_chamfer.chamfer_l2(pred.float(), target.float()).mean()
+        return dict(pred=pred, target=target, loss=loss)
+
+    def choose_views(self, batch_size: int, num_views: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
+        view = self.config.view
+        if view == "random":
+            if generator is not None:
+                return torch.randint(num_views, (batch_size,), generator=generator, device=generator.device).to(device)
+            return torch.randint(num_views, (batch_size,), device=device)
+        view = int(view)
+        if not 0 <= view < num_views:
+            raise ValueError(f"view index {view} out of range for {num_views} views")
+        return torch.full((batch_size,), view, dtype=torch.long, device=device)
+
+    def image_outputs(self, batch: TensorDictBase, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Teacher (global (B, Di), map (B, C, h, w), uv_scale (B, 2)) of the chosen view: from the
+        trainable tower, else from the batch's cache, else from the frozen teacher."""
+        cached = (keys.VIEWS, IMAGE_FEATURE_MAP) in batch.keys(include_nested=True)
+        teacher = self.image_tower
+        if teacher is None and not cached:
+            teacher = self.frozen_image_teacher
+            if teacher is None:
+                raise KeyError(f"batch has no cached ('views', '{IMAGE_FEATURE_MAP}') and the pre-trainer has no image teacher")
+        if teacher is None:
+            glob = _pick_view(batch.get((keys.VIEWS, keys.IMAGE_FEATURE)), view)
+            fmap = _pick_view(batch.get((keys.VIEWS, IMAGE_FEATURE_MAP)), view)
+            scale = _pick_view(batch.get((keys.VIEWS, IMAGE_UV_SCALE)), view)
+        else:
+            rgb = _pick_view(batch.get((keys.VIEWS, keys.RGB)), view)
+            p = next(teacher.parameters(), None)
+            if p is not None and p.device != rgb.device:
+                teacher.to(rgb.device)
+            with torch.set_grad_enabled(torch.is_grad_enabled() and teacher is self.image_tower):
+                glob, fmap, scale = teacher.encode(rgb)
+            scale = torch.as_tensor(scale, dtype=fmap.dtype, device=fmap.device).expand(rgb.shape[0], 2)
+        p = next(self.parameters())
+        return glob.to(p.dtype), fmap.to(p.dtype), scale.to(device=p.device, dtype=p.dtype)
+
+    def text_outputs(self, batch: TensorDictBase) -> torch.Tensor:
+        if keys.TEXT_FEATURE in batch.keys():
+            return batch.get(keys.TEXT_FEATURE)
+        if self.task_text_features is not None and keys.TASK_ID in batch.keys():
+            return self.task_text_features[batch.get(keys.TASK_ID).long().reshape(-1)]
+        raise KeyError(f"L_PT needs '{keys.TEXT_FEATURE}' in the batch or '{keys.TASK_ID}' + set_task_text_features()")
+
+    def local_features(
+        self,
+        patch_tokens: torch.Tensor,
+        centers: torch.Tensor,
+        feature_map: torch.Tensor,
+        uv_scale: torch.Tensor,
+        intrinsics: torch.Tensor,
+        extrinsics: torch.Tensor,
+        depth: torch.Tensor | None,
+        image_size: tuple[int, int],
+    ) -> dict[str, torch.Tensor]:
+        """Per-patch features for L_local. patch_tokens (B, G, D), centers (B, G, 3) world,
+        feature_map (B, C, h, w), uv_scale (B, 2) map px per image px, camera of the chosen view.
+        Returns ``point`` / ``image`` (B, G, E) for every patch (only ``valid`` ones enter the loss),
+        ``ref_uv`` (B, G, 2) map pixels, ``sampled`` (B, G, E) before ``output_proj`` and the masks of
+        ``patch_view_validity``."""
+        c = self.config
+        vis = patch_view_validity(
+            centers, intrinsics, extrinsics, depth, image_size=image_size,
+            occlusion_tolerance=c.occlusion_tolerance, miss_is_visible=c.miss_is_visible,
+        )
+        ref_uv = vis["uv"] * uv_scale[:, None, :]
+        # Invalid patches would sample garbage (or nothing, far outside): park them at the map's
+        # first pixel so the sampler stays finite; they are dropped below anyway.
+        ref_uv = torch.where(vis["valid"][..., None], ref_uv, torch.full_like(ref_uv, 0.5))
+        sampled = self.local_sampler.sample(patch_tokens, ref_uv, feature_map)
+        image = self.local_sampler.output_proj(sampled)
+        point = self.local_head(patch_tokens)
+        return dict(vis, point=point, image=image, ref_uv=ref_uv, sampled=sampled)
+
+    # -- inspection ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def attention_maps(self, batch: TensorDictBase, view: int = 0) -> dict[str, torch.Tensor]:
+        """What the model looks at, for logging (rerun) and debugging; batch as in ``forward``.
+
+        Returns per sample (B leading):
+            ``centers`` (B, G, 3) world; ``patch_attention`` (B, G): attention each patch receives in
+            the encoder's last block (mean over heads and queries); ``valid`` (B, G) patches usable
+            for the local loss in ``view``; ``ref_uv`` (B, G, 2) and ``sample_uv`` (B, G, H, P, 2)
+            the projected centres and the deformable sampling points in IMAGE pixels;
+            ``sample_weight`` (B, G, H, P) their softmax weights.
+        """
+        enc = self.encoder
+        points = batch.get(keys.POINT_CLOUD)
+        check_points(points, keys.POINT_CLOUD)
+        centers, patches, net_centers = enc.group(points)
+        x = enc.embed(patches)
+        pos = enc.pos_embed(net_centers)
+        blocks = enc.blocks.blocks
+        for blk in blocks[:-1]:
+            x = blk(x + pos)
+        last = blocks[-1]
+        h = last.norm1(x + pos)
+        B, G, D = h.shape
+        nh = last.attn.num_heads
+        q, k, _ = last.attn.qkv(h).view(B, G, 3, nh, D // nh).permute(2, 0, 3, 1, 4)
+        attn = (q @ k.transpose(-1, -2) / math.sqrt(D // nh)).softmax(-1)  # (B, heads, G, G)
+        out = {"centers": centers, "patch_attention": attn.mean(dim=(1, 2))}
+        if not self.config.use_local or self.local_sampler is None:
+            return out
+        full = enc.encode(enc.embed(patches), net_centers)
+        V = batch.get((keys.VIEWS, keys.INTRINSICS)).shape[1]
+        vidx = torch.full((B,), int(view) % V, dtype=torch.long, device=points.device)
+        _, fmap, uv_scale = self.image_outputs(batch, vidx)
+        depth = batch.get((keys.VIEWS, keys.DEPTH), None)
+        depth = None if depth is None else _pick_view(depth, vidx)
+        image_size = tuple(depth.shape[-2:]) if depth is not None else tuple(batch.get((keys.VIEWS, keys.RGB)).shape[-3:-1])
+        loc = self.local_features(
+            full, centers, fmap, uv_scale,
+            _pick_view(batch.get((keys.VIEWS, keys.INTRINSICS)), vidx).to(points),
+            _pick_view(batch.get((keys.VIEWS, keys.EXTRINSICS)), vidx).to(points), depth, image_size,
+        )
+        sampler = self.local_sampler
+        Hh, P = sampler.num_heads, sampler.num_points
+        offsets = sampler.sampling_offsets(full).view(B, G, Hh, P, 2)
+        weights = sampler.attention_weights(full).view(B, G, Hh, P).softmax(-1)
+        scale = uv_scale[:, None, None, None, :]
+        out.update(
+            valid=loc["valid"],
+            ref_uv=loc["ref_uv"] / uv_scale[:, None, :],
+            sample_uv=(loc["ref_uv"][:, :, None, None, :] + offsets) / scale,
+            sample_weight=weights,
+            view=vidx,
+        )
+        return out
+
+    # -- forward -------------------------------------------------------------------------------
+    def forward(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> TensorDict:
+        c = self.config
+        points = batch.get(keys.POINT_CLOUD)
+        check_points(points, keys.POINT_CLOUD)
+        B = points.shape[0]
+        zero = points.new_zeros(())
+        out: dict[str, torch.Tensor] = dict(
+            loss_mae=zero, loss_pi=zero, loss_pt=zero, loss_local=zero,
+            local_valid_fraction=points.new_full((), float("nan")),
+            local_num_valid=zero.long(), local_num_out_of_image=zero.long(),
+            local_num_occluded=zero.long(), local_num_miss=zero.long(),
+        )
+        enc = self.encoder
+        centers, patches, net_centers = enc.group(points)  # FPS + KNN once for both passes
+        # Embedded once for both passes: the masked pass then gathers its visible tokens. (Point-MAE
+        # embeds the visible patches only; the one difference is that the PatchEmbed BatchNorm
+        # statistics of this step also see the masked patches: batch-level moments, no per-patch
+        # information reaches the visible tokens.)
+        tokens = enc.embed(patches)
+
+        if c.use_mae:
+            mask = random_mask(B, enc.config.num_groups, c.mask_ratio, generator=generator, device=points.device)
+            M = num_masked(enc.config.num_groups, c.mask_ratio)
+            if M == 0 or M == enc.config.num_groups:
+                raise ValueError(f"mask_ratio={c.mask_ratio} masks {M} of {enc.config.num_groups} patches: need 0 < M < G")
+            visible = enc.encode(tokens, net_centers, mask, M)
+            out["loss_mae"] = self.mae_loss(visible, patches, net_centers, mask)["loss"]
+
+        use_pt = c.use_global and self.text_head is not None
+        if c.use_global or c.use_local:
+            full = enc.encode(tokens, net_centers)
+            V = batch.get((keys.VIEWS, keys.INTRINSICS)).shape[1]
+            view = self.choose_views(B, V, points.device, generator)
+            glob_i, fmap, uv_scale = self.image_outputs(batch, view)
+            if c.use_global:
+                feature = enc.pool(full)
+                out["loss_pi"] = self._nce(self.image_head(feature), glob_i, 0)
+                if use_pt:
+                    out["loss_pt"] = self._nce(self.text_head(feature), self.text_outputs(batch).to(feature), 1)
+            if c.use_local:
+                depth = batch.get((keys.VIEWS, keys.DEPTH), None)
+                if depth is not None:
+                    depth = _pick_view(depth, view)
+                    image_size = tuple(depth.shape[-2:])
+                else:
+                    image_size = tuple(batch.get((keys.VIEWS, keys.RGB)).shape[-3:-1])
+                loc = self.local_features(
+                    full, centers, fmap, uv_scale,
+                    _pick_view(batch.get((keys.VIEWS, keys.INTRINSICS)), view).to(points),
+                    _pick_view(batch.get((keys.VIEWS, keys.EXTRINSICS)), view).to(points),
+                    depth, image_size,
+                )
+                n_valid = loc["valid"].sum()
+                # Over all valid patches of the batch; the mask (not boolean indexing) keeps shapes
+                # static: no host sync, and < 2 valid patches give 0.
+                E = loc["point"].shape[-1]
+                out["loss_local"] = self._nce(loc["point"].reshape(-1, E), loc["image"].reshape(-1, E), 2, loc["valid"].reshape(-1))
+                out["local_valid_fraction"] = n_valid.to(points.dtype) / loc["valid"].numel()
+                out["local_num_valid"] = n_valid
+                out["local_num_out_of_image"] = loc["out_of_image"].sum()
+                out["local_num_occluded"] = loc["occluded"].sum()
+                out["local_num_miss"] = loc["miss"].sum()
+
+        out["loss"] = (
+            (c.alpha * out["loss_mae"] if c.use_mae else zero)
+            + (c.beta * out["loss_pi"] if c.use_global else zero)
+            + (c.gamma * out["loss_pt"] if use_pt else zero)
+            + (c.theta * out["loss_local"] if c.use_local else zero)
+        )
+        out["logit_scale"] = self.logit_scale(0).detach()
+        return TensorDict(out, batch_size=[])
+
+
+# --------------------------------------------------------------------------------------------------
+# Building from a config dict (Hydra)
+# --------------------------------------------------------------------------------------------------
+
+
+def build_pretrainer(
+    cfg: Mapping[str, Any],
+    task_descriptions: Sequence[Sequence[str]] | None = None,
+) -> CLARPretrainer:
+    """Build the pre-trainer from a plain / OmegaConf mapping::
+
+        encoder: {preset: small, drop_path_rate: 0.1}        # CLAREncoderConfig.from_dict
+        pretrain: {mask_ratio: 0.6, use_local: true, ...}   # CLARPretrainConfig.from_dict
+        image_teacher: {kind: scratch, global_dim: 256}     # teachers.build_image_teacher
+        text_teacher: {kind: minilm}                        # teachers.build_text_teacher ("none": no L_PT)
+
+    With ``task_descriptions`` (one list of strings per task id) the text teacher encodes them
+    once into the pre-trainer's task table (``set_task_text_features``).
+    """
+    cfg = _to_plain(cfg)
+    image_teacher = teachers.build_image_teacher(cfg.get("image_teacher") or {"kind": "scratch"})
+    text_teacher = teachers.build_text_teacher(cfg.get("text_teacher") or {"kind": "none"})
+    model = CLARPretrainer(
+        CLARPretrainConfig.from_dict(cfg.get("pretrain")),
+        CLAREncoderConfig.from_dict(cfg.get("encoder")),
+        image_teacher=image_teacher,
+        text_dim=text_teacher.dim if text_teacher is not None else None,
+    )
+    if text_teacher is not None and task_descriptions is not None:
+        model.set_task_text_features(teachers.encode_task_descriptions(text_teacher, task_descriptions))
+    return model
+
+
+def _to_plain(cfg: Any) -> dict[str, Any]:
+    if cfg is None:
+        return {}
+    try:
+        from omegaconf import DictConfig, OmegaConf
+
+        if isinstance(cfg, DictConfig):
+            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+    except ImportError:
+        pass
+    return dict(cfg)
+
+
+__all__ = [
+    "CLARPretrainConfig",
+    "CLARPretrainer",
+    "DeformableSampler",
+    "LogitScale",
+    "MAEDecoder",
+    "build_pretrainer",
+    "info_nce",
+    "num_masked",
+    "patch_view_validity",
+    "random_mask",
+]
