@@ -7,15 +7,29 @@
     torchrun --standalone --nproc_per_node=4 recipes/pretrain.py data.path=... run_dir=runs/pretrain/ddp4
 
 Writes into ``run_dir``: ``losses.csv`` (one row per step), ``loss_curves.png``, ``summary.json``
-(final and tail-mean losses), ``checkpoints/step_XXXXXX/`` (sharded safetensors + manifest) and
-Hydra's ``.hydra/`` config. SIGINT / SIGTERM: the current step finishes, a checkpoint is written and
-the process exits with 128 + signal; ``resume=true`` continues from there.
+(final and tail-mean losses), ``checkpoints/step_XXXXXX/`` (sharded safetensors + manifest, which
+also records the encoder's own config), ``pretrain.log`` (the run's log) and ``.hydra/config.yaml``
+(the run's config). Nothing is written before the run is accepted: a missing data set, a run dir
+that already holds checkpoints (without ``resume=true``) or a resume whose config differs from the
+checkpoint's is refused first, leaving the run dir (and its record) as it was.
+SIGINT / SIGTERM: the current step finishes, a checkpoint is written and the process exits with
+128 + signal; ``resume=true`` continues from there.
+
+Resume compares this run's config with the checkpoint's and names every field that differs; a
+change made on purpose is accepted with ``resume_allow_changes=[optim.total_steps,...]`` (never for
+``model.*``), and the previous config is then kept as ``.hydra/config.before_step_XXXXXX.yaml``.
+
+Sizes left null in the config (``optim.total_steps``, ``optim.warmup_steps``, ``optim.batch_size``,
+``checkpoint.every_n_steps``) come from ``device_defaults`` for the device the run uses: the GPU
+sizes of the paper-scale run, or CPU sizes that finish in minutes.
 
 Model and data set imports happen inside ``run`` so this module (and ``--help``) loads without them.
 """
 
 from __future__ import annotations
 
+import logging
+import os
 from pathlib import Path
 from typing import Any, Callable
 
@@ -37,6 +51,9 @@ from clar_rl.train import (
     to_device,
     write_summary,
 )
+
+log = logging.getLogger("clar_rl.pretrain")
+LOG_FORMAT = "[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"
 
 
 def model_config(cfg: DictConfig) -> dict[str, Any]:
@@ -68,14 +85,35 @@ def build_model(cfg: DictConfig, tasks: list[dict[str, Any]]) -> torch.nn.Module
 
     # One list of descriptions per task id; the text teacher encodes them once into a table.
     descriptions = [list(t.get("descriptions") or [t["name"]]) for t in tasks] if tasks else None
-    return build_pretrainer(model_config(cfg), descriptions)  # TODO(lead): reconcile (model helper's build_pretrainer as of writing)
+    return build_pretrainer(model_config(cfg), descriptions)
+
+
+BUILD_COMMAND = "python recipes/build_pretrain_data.py out_dir=<dir>"
+
+
+def data_path(cfg: DictConfig) -> Path:
+    """``cfg.data.path`` checked: set, and a pre-training data set (its ``manifest.json``)."""
+    path = cfg.data.get("path") if not OmegaConf.is_missing(cfg.data, "path") else None
+    if not path:
+        raise ValueError(
+            "data.path is not set: pass the pre-training data set, e.g. data.path=data/pretrain_small. "
+            f"Build one first with `{BUILD_COMMAND}` (e.g. out_dir=data/pretrain_small: CPU defaults, a few minutes)."
+        )
+    path = Path(str(path))
+    if not (path / "manifest.json").is_file():
+        what = "does not exist" if not path.exists() else "holds no manifest.json (not a pre-training data set)"
+        raise FileNotFoundError(
+            f"data.path={path} {what}. Build the data set with `{BUILD_COMMAND.replace('<dir>', str(path))}`, "
+            "or point data.path at an existing one."
+        )
+    return path
 
 
 def build_data(cfg: DictConfig) -> tuple[Any, list[dict[str, Any]]]:
     """(indexable data set of pre-training samples, the manifest's task list ``[{name, descriptions}]``)."""
     from clar_rl.data import PretrainDataset
 
-    data = PretrainDataset(cfg.data.path)  # TODO(lead): reconcile (data helper's reader as of writing)
+    data = PretrainDataset(data_path(cfg))
     return data, list(data.manifest.get("tasks", []))
 
 
@@ -99,13 +137,15 @@ def maybe_cache_teacher(cfg: DictConfig, model: torch.nn.Module, data: Any, is_m
         return data
     from clar_rl.models import TeacherFeatureCache
 
+    # Keyed on the data set's content (its shards' checksums), the teacher and the image key.
     cache = TeacherFeatureCache(cfg.teacher.cache_dir, teacher)
-    features = cache.load(len(data))
+    features = cache.load(data)
     if features is None:
         if is_main:
-            cache.build(data)  # TODO(lead): reconcile (TeacherFeatureCache.build(dataset) as documented)
+            log.info("computing frozen teacher features into %s", cache.directory_for(data))
+            cache.build(data)
         barrier()
-        features = cache.load(len(data))
+        features = cache.load(data)
     return JoinedData(data, features)
 
 
@@ -118,10 +158,10 @@ def make_prepare_batch(cfg: DictConfig, device: torch.device) -> Callable[[Any],
         if points.shape[-2] > num_points:
             # Random subset per sample, from the global RNG (restored on resume). The MetaWorld
             # builder already stores its own num_points (FPS), so this only acts when data.num_points
-            # asks for fewer. TODO(lead): reconcile (or FPS here instead of a random subset)
+            # asks for fewer.
             idx = torch.rand(points.shape[:-1], device=points.device).argsort(-1)[..., :num_points]
             batch.set(keys.POINT_CLOUD, points.gather(-2, idx[..., None].expand(*idx.shape, points.shape[-1])))
-            ckey = "point_cloud_colors"  # TODO(lead): reconcile (named in docs/CONTRACTS.md, not in keys.py)
+            ckey = keys.POINT_CLOUD_COLORS
             if ckey in batch.keys():
                 colors = batch.get(ckey)
                 batch.set(ckey, colors.gather(-2, idx[..., None].expand(*idx.shape, colors.shape[-1])))
@@ -165,6 +205,89 @@ def rerun_hook(cfg: DictConfig, run_dir: Path) -> Callable[..., None]:
     return hook
 
 
+#: Fields that do not change what is trained: they may differ on resume without a word.
+#: (``device_defaults`` only matters through the sizes it fills, which are compared as filled.)
+RESUME_IGNORED = ("resume", "resume_allow_changes", "progress", "rerun", "log_every_n_steps", "run_dir",
+                  "checkpoint.keep_last", "checkpoint.every_n_steps", "device_defaults")
+#: Fields that can never change on resume (the checkpoint's weights would not fit).
+RESUME_NEVER_ALLOWED = ("model",)
+#: Config fields filled from ``device_defaults`` when left null.
+DEVICE_SIZED = {"total_steps": ("optim", "total_steps"), "warmup_steps": ("optim", "warmup_steps"),
+                "batch_size": ("optim", "batch_size"), "checkpoint_every": ("checkpoint", "every_n_steps")}
+
+
+def apply_device_defaults(cfg: DictConfig, device: torch.device) -> dict[str, Any]:
+    """Fill the null sizes of ``DEVICE_SIZED`` from ``cfg.device_defaults[cuda|cpu]`` (in place);
+    returns what was filled."""
+    table = cfg.device_defaults["cuda" if device.type == "cuda" else "cpu"]
+    filled = {}
+    for name, (group, field) in DEVICE_SIZED.items():
+        if cfg[group][field] is None:
+            cfg[group][field] = table[name]
+            filled[f"{group}.{field}"] = table[name]
+    return filled
+
+
+def check_fresh_or_resumable(cfg: DictConfig, run_dir: Path, plain_cfg: dict[str, Any]) -> tuple[Path | None, list]:
+    """Before anything is written: a fresh run must not find checkpoints in ``run_dir``; a resume
+    must find the checkpoint's config equal to this run's (``resume_allow_changes`` aside).
+    Returns (checkpoint resumed from or None, the allowed differences)."""
+    from clar_rl.checkpoint import latest_checkpoint
+    from clar_rl.manifest import read_manifest
+    from clar_rl.train import check_resume_config
+
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None:
+        return None, []
+    if not cfg.resume:
+        raise FileExistsError(
+            f"{run_dir} already holds checkpoints ({ckpt.name}): pass resume=true to continue that run, "
+            "or choose another run_dir"
+        )
+    saved = read_manifest(ckpt).get("config")
+    allowed = check_resume_config(
+        saved, plain_cfg, allow=list(cfg.resume_allow_changes or []), ignore=RESUME_IGNORED,
+        never_allow=RESUME_NEVER_ALLOWED, checkpoint=ckpt,
+    )
+    return ckpt, allowed
+
+
+def write_run_record(cfg: DictConfig, run_dir: Path, resumed: Path | None, allowed: list) -> None:
+    """``run_dir/.hydra/config.yaml`` (+ ``overrides.yaml``), written once the run is accepted.
+    A resume with the same config leaves the record alone; one with allowed changes keeps the
+    previous record as ``config.before_<step dir>.yaml``."""
+    record = run_dir / ".hydra"
+    record.mkdir(parents=True, exist_ok=True)
+    target = record / "config.yaml"
+    if resumed is not None and target.exists():
+        if not allowed:
+            return
+        os.replace(target, record / f"config.before_{resumed.name}.yaml")
+    container = OmegaConf.to_container(cfg, resolve=False)
+    tmp = target.with_name(target.name + ".tmp")
+    tmp.write_text(OmegaConf.to_yaml(OmegaConf.create(container)))
+    os.replace(tmp, target)
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        overrides = list(HydraConfig.get().overrides.task)
+    except ValueError:  # not launched through Hydra (tests call run() directly)
+        return
+    (record / "overrides.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(overrides)))
+
+
+def attach_log_file(run_dir: Path) -> logging.Handler:
+    """The run's log into ``run_dir/pretrain.log`` (appended on resume), same format as Hydra's
+    console handler (``recipes/config/hydra/job_logging/clar.yaml``)."""
+    handler = logging.FileHandler(run_dir / "pretrain.log", mode="a", encoding="utf-8")
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    if root.level > logging.INFO or root.level == logging.NOTSET:
+        root.setLevel(logging.INFO)
+    return handler
+
+
 def run(
     cfg: DictConfig,
     *,
@@ -173,54 +296,85 @@ def run(
 ) -> TrainResult:
     """The recipe without Hydra's entry point (tests pass stand-in builders)."""
     info = init_distributed(device=cfg.device)
-    # Every rank must use rank 0's run dir (a ${now:...} name can differ by a second across ranks).
-    run_dir = Path(broadcast_object(str(cfg.run_dir)))
-    if info.device.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
-    seed_everything(cfg.seed)  # identical initial weights on every rank
-    data, tasks = data_builder(cfg)
-    model = model_builder(cfg, tasks).to(info.device)
-    data = maybe_cache_teacher(cfg, model, data, info.is_main)
-    optimizer = build_optimizer(model, cfg.optim.lr, cfg.optim.weight_decay, tuple(cfg.optim.betas))
-    scheduler = cosine_with_warmup(optimizer, cfg.optim.warmup_steps, cfg.optim.total_steps, cfg.optim.min_lr_ratio)
-    if info.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    hooks = [rerun_hook(cfg, run_dir)] if cfg.rerun.enabled and info.is_main else []
-    plain_cfg = OmegaConf.to_container(cfg, resolve=True)
-    plain_cfg["run_dir"] = str(run_dir)
-    trainer = Trainer(
-        model,
-        optimizer,
-        scheduler,
-        data,
-        run_dir=run_dir,
-        total_steps=cfg.optim.total_steps,
-        batch_size=cfg.optim.batch_size,
-        seed=cfg.seed,
-        device=info.device,
-        bf16=cfg.bf16,
-        compile=cfg.compile,
-        grad_clip=cfg.optim.grad_clip,
-        checkpoint_every=cfg.checkpoint.every_n_steps,
-        keep_last=cfg.checkpoint.keep_last,
-        max_shard_bytes=int(cfg.checkpoint.max_shard_mb * 1_000_000),
-        checkpoint_exclude=tuple(cfg.checkpoint.exclude_prefixes),
-        log_every=cfg.log_every_n_steps,
-        progress=cfg.progress,
-        prepare_batch=make_prepare_batch(cfg, info.device),
-        hooks=hooks,
-        after_optimizer_step=getattr(model, "clamp_parameters_", None),
-        dist_info=info,
-        find_unused_parameters=cfg.ddp.find_unused_parameters,
-        config=plain_cfg,
-    )
-    result = trainer.fit(resume=cfg.resume)
-    if info.is_main:
-        write_summary(run_dir, result, extra={"world_size": info.world_size, "device": str(info.device), "config": plain_cfg})
-    barrier()
-    cleanup_distributed()
-    return result
+    handler = None
+    try:
+        # Every rank must use rank 0's run dir (a ${now:...} name can differ by a second across ranks).
+        run_dir = Path(broadcast_object(str(cfg.run_dir)))
+        if info.device.type == "cuda":
+            torch.backends.cuda.matmul.allow_tf32 = True
+            torch.backends.cudnn.allow_tf32 = True
+        filled = apply_device_defaults(cfg, info.device)
+        data, tasks = data_builder(cfg)  # checks data.path first: nothing is written before this
+        plain_cfg = OmegaConf.to_container(cfg, resolve=True)
+        plain_cfg["run_dir"] = str(run_dir)
+        resumed, allowed = check_fresh_or_resumable(cfg, run_dir, plain_cfg)
+        barrier()
+        # Accepted: from here on the run dir is this run's.
+        if info.is_main:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_run_record(cfg, run_dir, resumed, allowed)
+            handler = attach_log_file(run_dir)
+            log.info("clar_rl pre-training -> %s (%d samples from %s, world size %d, device %s)",
+                     run_dir, len(data), cfg.data.get("path"), info.world_size, info.device)
+            if filled:
+                log.info("%s sizes (set them to override): %s", "GPU" if info.device.type == "cuda" else "CPU",
+                         " ".join(f"{k}={v}" for k, v in filled.items()))
+            for k, v0, v1 in allowed:
+                log.warning("resume_allow_changes: %s changed from %r to %r", k, v0, v1)
+        seed_everything(cfg.seed)  # identical initial weights on every rank
+        model = model_builder(cfg, tasks).to(info.device)
+        if info.is_main:
+            n_params = sum(p.numel() for p in model.parameters())
+            log.info("model: %s, %.2f M parameters", type(model).__name__, n_params / 1e6)
+        data = maybe_cache_teacher(cfg, model, data, info.is_main)
+        optimizer = build_optimizer(model, cfg.optim.lr, cfg.optim.weight_decay, tuple(cfg.optim.betas))
+        scheduler = cosine_with_warmup(optimizer, cfg.optim.warmup_steps, cfg.optim.total_steps, cfg.optim.min_lr_ratio)
+        hooks = [rerun_hook(cfg, run_dir)] if cfg.rerun.enabled and info.is_main else []
+        encoder = getattr(model, "encoder", None)
+        manifest_extra = {}
+        if encoder is not None and hasattr(encoder, "config") and hasattr(encoder.config, "to_dict"):
+            from clar_rl.models import encoder_record
+
+            manifest_extra["encoder"] = encoder_record(encoder.config)
+        trainer = Trainer(
+            model,
+            optimizer,
+            scheduler,
+            data,
+            run_dir=run_dir,
+            total_steps=cfg.optim.total_steps,
+            batch_size=cfg.optim.batch_size,
+            seed=cfg.seed,
+            device=info.device,
+            bf16=cfg.bf16,
+            compile=cfg.compile,
+            grad_clip=cfg.optim.grad_clip,
+            checkpoint_every=cfg.checkpoint.every_n_steps,
+            keep_last=cfg.checkpoint.keep_last,
+            max_shard_bytes=int(cfg.checkpoint.max_shard_mb * 1_000_000),
+            checkpoint_exclude=tuple(cfg.checkpoint.exclude_prefixes),
+            log_every=cfg.log_every_n_steps,
+            progress=cfg.progress,
+            prepare_batch=make_prepare_batch(cfg, info.device),
+            hooks=hooks,
+            after_optimizer_step=getattr(model, "clamp_parameters_", None),
+            dist_info=info,
+            find_unused_parameters=cfg.ddp.find_unused_parameters,
+            config=plain_cfg,
+            manifest_extra=manifest_extra,
+        )
+        result = trainer.fit(resume=resumed is not None)
+        if info.is_main:
+            write_summary(run_dir, result, extra={"world_size": info.world_size, "device": str(info.device), "config": plain_cfg})
+            log.info("done: step %d/%d in %.1f s, final loss %s; checkpoint %s", result.step, result.total_steps,
+                     result.wall_time_s, result.last.get("loss"), result.checkpoint)
+        barrier()
+        return result
+    finally:
+        if handler is not None:
+            logging.getLogger().removeHandler(handler)
+            handler.close()
+        cleanup_distributed()
 
 
 @hydra.main(config_path="config", config_name="pretrain", version_base=None)

@@ -280,12 +280,13 @@ def test_frozen_teacher_outside_state_dict_and_cache_matches(tmp_path):
     feats = cache.build(data)
     assert feats["views", "image_feature"].shape == (5, 2, 32)
     assert feats["views", IMAGE_FEATURE_MAP].shape == (5, 2, 32, 4, 4)
-    assert (cache.directory / "manifest.json").exists() and cache.directory.name.startswith("random_frozen-")
-    mtime = (cache.directory / "manifest.json").stat().st_mtime_ns
+    entry = cache.directory_for(data)
+    assert (entry / "manifest.json").exists() and cache.directory.name.startswith("random_frozen-")
+    mtime = (entry / "manifest.json").stat().st_mtime_ns
     again = cache.build(data)  # loaded, not recomputed
-    assert (cache.directory / "manifest.json").stat().st_mtime_ns == mtime
+    assert (entry / "manifest.json").stat().st_mtime_ns == mtime
     torch.testing.assert_close(again["views", IMAGE_FEATURE_MAP].clone(), feats["views", IMAGE_FEATURE_MAP].clone())
-    manifest = json.loads((cache.directory / "manifest.json").read_text())
+    manifest = json.loads((entry / "manifest.json").read_text())
     assert manifest["counts"] == {"samples": 5, "views": 2} and manifest["config"]["kind"] == "random_frozen"
     pre.eval()  # BatchNorm / drop path deterministic
     live = pre(data, generator=torch.Generator().manual_seed(0))

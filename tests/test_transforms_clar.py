@@ -91,3 +91,103 @@ def test_shipped_pretrained_checkpoint_loads_and_encodes():
     f = t(TensorDict({keys.POINT_CLOUD: pts}, batch_size=[2]))[keys.FEATURE]
     assert f.shape == (2, 192) and torch.isfinite(f).all()
     assert not torch.allclose(f[0], f[1])
+
+
+def _bn_encoder(seed=0):
+    """The small preset's structure at tiny size, with drop-path on: train mode makes features random
+    and moves the PatchEmbed BatchNorm running statistics."""
+    torch.manual_seed(seed)
+    return CLAREncoder(CLAREncoderConfig.preset("tiny", drop_path_rate=0.5))
+
+
+def test_frozen_clar_encode_stays_frozen_under_a_parent_train():
+    """Compose(...).train() (what TorchRL trainers and loss modules call) must not unfreeze it:
+    features stay deterministic and equal to eval features; weights and buffers do not move."""
+    from torchrl.envs.transforms import Compose
+
+    enc = _bn_encoder()
+    before = {k: v.clone() for k, v in enc.state_dict().items()}
+    assert any("running_mean" in k for k in before)
+    td = TensorDict({keys.POINT_CLOUD: _cloud(n=128)}, batch_size=[2])
+    expected = enc.eval()(td[keys.POINT_CLOUD])[0]
+    chain = Compose(PatchGroup(16, 16), CLAREncode(enc))
+    chain.train()
+    assert chain.training and not enc.training
+    a = chain(td.clone())[keys.FEATURE]
+    b = chain(td.clone())[keys.FEATURE]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)  # no drop-path noise
+    torch.testing.assert_close(a, expected, rtol=0, atol=0)  # = eval features
+    for k, v in enc.state_dict().items():
+        assert torch.equal(v, before[k]), k  # BatchNorm running stats untouched
+    assert not any(p.requires_grad for p in enc.parameters())
+    enc.train()  # even the encoder's own .train() is undone at the next call
+    torch.testing.assert_close(chain(td.clone())[keys.FEATURE], expected, rtol=0, atol=0)
+
+
+def test_unfrozen_clar_encode_follows_the_parent_mode():
+    from torchrl.envs.transforms import Compose
+
+    enc = _bn_encoder()
+    t = CLAREncode(enc, frozen=False)
+    chain = Compose(t)
+    chain.train()
+    assert enc.training and all(p.requires_grad for p in enc.parameters())
+    chain.eval()
+    assert not enc.training
+    t.frozen = True  # freezing later is the same as frozen=True
+    chain.train()
+    assert not enc.training and not any(p.requires_grad for p in enc.parameters())
+
+
+def test_clar_encode_names_its_missing_input_key():
+    t = CLAREncode(preset="tiny")
+    td = TensorDict({"observation": torch.zeros(2, 4)}, batch_size=[2])
+    with pytest.raises(KeyError, match=r"'point_cloud'.*point_cloud_transforms.*in_key="):
+        t(td)
+
+
+def test_checkpoint_carries_the_encoder_config_and_loads_without_the_recipe_config(tmp_path):
+    """A checkpoint written with the encoder record needs no run config at all; its weights and
+    config (including non-preset fields) come back."""
+    from clar_rl.checkpoint import save_checkpoint
+    from clar_rl.models import encoder_record
+
+    cfg = CLAREncoderConfig.preset("tiny", feature_dim=24, input_center=(0.0, 0.6, 0.0), input_scale=2.0)
+    torch.manual_seed(1)
+    model = torch.nn.Module()
+    model.encoder = CLAREncoder(cfg)
+    ckpt = save_checkpoint(tmp_path / "ckpt", model=model, step=3, config={"unrelated": 1},
+                           manifest_extra={"encoder": encoder_record(cfg)})
+    t = CLAREncode.from_checkpoint(tmp_path / "ckpt", frozen=True, out_key="f")
+    assert t.encoder.config == cfg and t.feature_dim == 24
+    for k, v in model.encoder.state_dict().items():
+        assert torch.equal(v, t.encoder.state_dict()[k]), k
+    pts = _cloud(n=128)
+    torch.testing.assert_close(t(TensorDict({keys.POINT_CLOUD: pts}, batch_size=[2]))["f"], model.encoder.eval()(pts)[0])
+    assert CLAREncoder.from_checkpoint(ckpt).config == cfg
+
+
+def test_checkpoint_without_manifest_says_so(tmp_path):
+    from clar_rl.checkpoint import save_checkpoint
+
+    model = torch.nn.Module()
+    model.encoder = CLAREncoder(CLAREncoderConfig.preset("tiny"))
+    ckpt = save_checkpoint(tmp_path / "ckpt", model=model, step=1, config={"model": {"preset": "tiny"}})
+    (ckpt / "manifest.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"has no manifest\.json"):
+        CLAREncode.from_checkpoint(ckpt)
+
+
+def test_shipped_checkpoint_record_matches_its_legacy_config():
+    """The shipped manifest gained the encoder record (its shards are unchanged: their checksums
+    still verify on load); the record equals what the old loader derived from the run config."""
+    import json
+    from pathlib import Path
+
+    from clar_rl.models.encoder import _legacy_encoder_config
+
+    ckpt = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "clar_small_metaworld35" / "step_001002"
+    manifest = json.loads((ckpt / "manifest.json").read_text())
+    legacy = CLAREncoderConfig.from_dict(_legacy_encoder_config(manifest["config"]))
+    assert CLAREncoderConfig(**manifest["encoder"]["config"]) == legacy
+    assert CLAREncoder.from_checkpoint(ckpt).config == legacy

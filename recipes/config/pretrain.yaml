@@ -2,9 +2,12 @@
 #   python recipes/pretrain.py model=tiny ablation=no_local data.path=data/pretrain optim.total_steps=2000
 # Resume an interrupted run:
 #   python recipes/pretrain.py run_dir=runs/pretrain/my_run resume=true   (same overrides as before)
+# A resume whose config differs from the checkpoint's is refused, naming each field; accept a change
+# made on purpose with e.g. resume_allow_changes=[optim.total_steps].
 defaults:
   - model: small            # tiny | small | base (base = Point-MAE's sizes)
   - ablation: full          # full | no_mae | no_local | no_local_no_contrastive
+  - override hydra/job_logging: clar   # console; the recipe adds <run_dir>/pretrain.log once the run is accepted
   - _self_
 
 seed: 0
@@ -31,21 +34,21 @@ teacher:
   cache_dir: null           # frozen image teacher: compute its outputs once into this directory
 
 data:
-  path: ???                 # pre-training data set written by clar_rl.data (required)
+  path: null                # required: a data set built by `python recipes/build_pretrain_data.py out_dir=<dir>`
   num_points: 1024
 
 optim:
   lr: 1.0e-3                # Point-MAE: AdamW lr 1e-3, wd 0.05, cosine with warm-up
   weight_decay: 0.05
   betas: [0.9, 0.999]
-  warmup_steps: 1000
-  total_steps: 30000
+  warmup_steps: null        # null: device_defaults (GPU 1000, CPU 20)
+  total_steps: null         # null: device_defaults (GPU 30000, CPU 200)
   min_lr_ratio: 0.01
-  batch_size: 128           # per process (DDP: global batch = batch_size * world size)
+  batch_size: null          # per process (DDP: global batch = batch_size * world size); null: GPU 128, CPU 16
   grad_clip: 10.0           # Point-MAE's grad_norm_clip; null disables
 
 checkpoint:
-  every_n_steps: 1000
+  every_n_steps: null       # null: device_defaults (GPU 1000, CPU 50)
   max_shard_mb: 15          # each safetensors shard <= 15 MB (a bigger single tensor gets its own shard)
   keep_last: 3
   exclude_prefixes: []      # model state prefixes not saved (e.g. a frozen teacher rebuilt from its checkpoint)
@@ -55,8 +58,15 @@ ddp:
   # visible patches), which plain DDP treats as an error.
   find_unused_parameters: true
 
+# Sizes for the fields above left null, by the device the run uses. The GPU row is the paper-scale
+# run; the CPU row finishes in minutes on 2 cores (model=small) instead of days.
+device_defaults:
+  cuda: {total_steps: 30000, warmup_steps: 1000, batch_size: 128, checkpoint_every: 1000}
+  cpu: {total_steps: 200, warmup_steps: 20, batch_size: 16, checkpoint_every: 50}
+
 run_dir: runs/pretrain/${now:%Y-%m-%d_%H-%M-%S}   # with torchrun pass run_dir explicitly
 resume: false               # true: continue the latest checkpoint in run_dir
+resume_allow_changes: []    # fields that may differ from the checkpoint's config on resume (not model.*)
 device: auto                # auto = cuda if available else cpu
 bf16: null                  # null = on for cuda, off for cpu
 compile: false
@@ -70,6 +80,10 @@ rerun:
 
 hydra:
   run:
-    dir: ${run_dir}         # Hydra's own logs and .hydra/ config go into the run dir
+    # Hydra creates this directory before the recipe runs: the current one, so that a refused run
+    # leaves nothing behind. The recipe writes <run_dir>/.hydra/config.yaml and pretrain.log itself,
+    # once the run is accepted (a refused resume never overwrites the record of the run).
+    dir: .
+  output_subdir: null
   job:
     chdir: false

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+import logging
 import math
 import os
 import random
@@ -49,6 +50,8 @@ from clar_rl.checkpoint import (
     save_checkpoint,
     unwrap_model,
 )
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "NO_DECAY_PATTERNS",
@@ -77,6 +80,9 @@ __all__ = [
     "TrainResult",
     "Trainer",
     "write_summary",
+    "ConfigMismatchError",
+    "config_differences",
+    "check_resume_config",
 ]
 
 # ----------------------------------------------------------------------------------------------
@@ -854,11 +860,25 @@ class Trainer:
         rows = [{"step": s, **dict(zip(cols, r)), "lr": lr} for s, r, lr in zip(steps, vals.cpu().tolist(), lrs)]
         if self.dist.is_main:
             self.history.extend(rows)
+            self._log_progress(rows[-1])
         self._last_row = rows[-1]
         if self.stop_on_nonfinite:
             bad = [r["step"] for r in rows if not math.isfinite(r[self.loss_key])]
             if bad:
                 raise FloatingPointError(f"non-finite {self.loss_key} at step(s) {bad[:5]}; last good checkpoint is kept")
+
+    def _log_progress(self, row: Mapping[str, Any]) -> None:
+        """One line per flush (every ``log_every`` steps) to the ``clar_rl.train`` logger: the
+        recipe's Hydra job logging puts it on the console and into ``<run_dir>/pretrain.log``."""
+        step = int(row["step"])
+        done = step - getattr(self, "_start_step", 0)
+        spent = time.monotonic() - self._t0 if hasattr(self, "_t0") else 0.0
+        per_step = spent / done if done > 0 else float("nan")
+        eta = per_step * (self.total_steps - step)
+        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) and eta < 86400 * 30 else "?"
+        others = "  ".join(f"{k} {row[k]:.4g}" for k in (self._log_keys or [])[1:] if k.startswith("loss_") and k in row)
+        log.info("step %d/%d  %s %.4g  %s  lr %.3g  %.3g s/step  ETA %s",
+                 step, self.total_steps, self.loss_key, row[self.loss_key], others, row["lr"], per_step, eta_s)
 
     def plot(self) -> Path | None:
         if not self.dist.is_main:
@@ -939,6 +959,13 @@ class Trainer:
 
         from tqdm.auto import tqdm
 
+        self._start_step = self.step
+        if self.dist.is_main:
+            if resumed_from is not None:
+                log.info("resumed %s at step %d of %d", self.run_dir, self.step, self.total_steps)
+            else:
+                log.info("training %s: %d steps, batch %d per rank x %d rank(s), device %s",
+                         self.run_dir, self.total_steps, self.batch_size, self.dist.world_size, self.device)
         pbar = tqdm(total=self.total_steps, initial=self.step, disable=not (self.progress and self.dist.is_main),
                     dynamic_ncols=True, desc="train")
         old_handlers = self._install_signals()
@@ -989,6 +1016,93 @@ class Trainer:
             wall_time_s=self._elapsed(),
             resumed_from=resumed_from,
         )
+
+
+# ----------------------------------------------------------------------------------------------
+# Resume: the run's config against the checkpoint's
+# ----------------------------------------------------------------------------------------------
+
+
+class ConfigMismatchError(ValueError):
+    """A resumed run's config differs from the config its checkpoint was trained with."""
+
+
+_ABSENT = "<absent>"
+
+
+def _flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(cfg, Mapping):
+        if not cfg and prefix:
+            return {prefix: {}}
+        out: dict[str, Any] = {}
+        for k, v in cfg.items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    if isinstance(cfg, tuple):
+        cfg = list(cfg)
+    return {prefix: cfg}
+
+
+def _under(key: str, prefixes: Iterable[str]) -> bool:
+    return any(key == p or key.startswith(p + ".") for p in prefixes)
+
+
+def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any], *, ignore: Iterable[str] = ()) -> list[tuple[str, Any, Any]]:
+    """``[(dotted field, saved value, current value)]`` for every leaf that differs (a field only
+    one side has shows ``"<absent>"`` on the other), skipping fields equal to or under ``ignore``."""
+    ignore = tuple(ignore)
+    a, b = _flatten(saved), _flatten(current)
+    diffs = []
+    for key in sorted(set(a) | set(b)):
+        if _under(key, ignore):
+            continue
+        va, vb = a.get(key, _ABSENT), b.get(key, _ABSENT)
+        if va != vb:
+            diffs.append((key, va, vb))
+    return diffs
+
+
+def check_resume_config(
+    saved: Mapping[str, Any] | None,
+    current: Mapping[str, Any],
+    *,
+    allow: Iterable[str] = (),
+    ignore: Iterable[str] = (),
+    never_allow: Iterable[str] = (),
+    checkpoint: str | os.PathLike | None = None,
+    allow_option: str = "resume_allow_changes",
+) -> list[tuple[str, Any, Any]]:
+    """Refuse to resume when ``current`` differs from ``saved`` (the checkpoint's config).
+
+    Raises :class:`ConfigMismatchError` naming every differing field with both values, unless the
+    field is equal to or under an entry of ``allow`` (an explicit, recorded choice: e.g. a longer
+    ``optim.total_steps``). Fields under ``never_allow`` (e.g. ``model``: the weights would not
+    fit) are refused even when allowed. Returns the allowed differences."""
+    where = f" {checkpoint}" if checkpoint else ""
+    if saved is None:
+        raise ConfigMismatchError(f"cannot resume from checkpoint{where}: it records no run config to compare with")
+    allow, never_allow = tuple(allow), tuple(never_allow)
+    diffs = config_differences(saved, current, ignore=ignore)
+    refused = [d for d in diffs if not _under(d[0], allow) or _under(d[0], never_allow)]
+    if not refused:
+        return diffs
+    lines = [f"  {k}: checkpoint has {v0!r}, this run has {v1!r}" for k, v0, v1 in refused]
+    hints = []
+    preset = [d for d in refused if d[0] == "model.preset"]
+    if preset:
+        hints.append(f"The checkpoint was trained with model preset {preset[0][1]!r}: resume with model={preset[0][1]}.")
+    if any(not _under(k, never_allow) for k, _, _ in refused):
+        fields = ",".join(k for k, _, _ in refused if not _under(k, never_allow))
+        hints.append(
+            f"Resume with the checkpoint's values (the same overrides as the first run), use a new run_dir, or "
+            f"accept the change on purpose with {allow_option}=[{fields}]."
+        )
+    if any(_under(k, never_allow) for k, _, _ in refused):
+        hints.append(f"Fields under {list(never_allow)} cannot be changed on resume (the checkpoint's weights would not fit).")
+    raise ConfigMismatchError(
+        f"cannot resume from checkpoint{where}: this run's config differs from the one it was trained with:\n"
+        + "\n".join(lines) + "\n" + " ".join(hints)
+    )
 
 
 def write_summary(run_dir: str | os.PathLike, result: TrainResult, *, tail: int = 50, extra: Mapping[str, Any] | None = None) -> Path:
