@@ -393,7 +393,8 @@ def test_pretrain_recipe_runs_with_stand_in(tmp_path):
     assert models[-1].clamped == 6  # after_optimizer_step wired to clamp_parameters_
     assert latest_checkpoint(run_dir).name == "step_000006"
     # resume=true with a longer schedule continues the same run dir
-    res = recipe.run(_compose(base[:3] + ["optim.total_steps=8"] + base[4:] + ["resume=true", "rerun.enabled=false"]),
+    res = recipe.run(_compose(base[:3] + ["optim.total_steps=8"] + base[4:] + ["resume=true", "rerun.enabled=false",
+                                                                               "resume_allow_changes=[optim.total_steps]"]),
                      model_builder=model_builder, data_builder=lambda cfg: (data, []))
     assert res.resumed_from == 6 and res.step == 8
     assert [r["step"] for r in LossHistory(run_dir / "losses.csv").read()] == list(range(1, 9))
@@ -452,8 +453,12 @@ def test_pretrain_recipe_end_to_end_with_clar_pretrainer(tmp_path):
     p = subprocess.run([sys.executable, str(RECIPES / "pretrain.py"), *overrides(tmp_path / "a")], env=env,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-4000:]
-    for name in ("losses.csv", "loss_curves.png", "summary.json", ".hydra/config.yaml"):
+    for name in ("losses.csv", "loss_curves.png", "summary.json", ".hydra/config.yaml", ".hydra/overrides.yaml"):
         assert (tmp_path / "a" / name).is_file(), name
+    log_text = (tmp_path / "a" / "pretrain.log").read_text()  # the recipe's log, not an empty file
+    assert "clar_rl pre-training" in log_text and "step 4/4" in log_text and "done: step 4/4" in log_text
+    manifest = json.loads((latest_checkpoint(tmp_path / "a") / "manifest.json").read_text())
+    assert manifest["encoder"]["config"]["trans_dim"] == 64 and manifest["encoder"]["state_prefix"] == "encoder."
     rows = LossHistory(tmp_path / "a" / "losses.csv").read()
     assert [r["step"] for r in rows] == [1, 2, 3, 4]
     assert {"loss", "loss_mae", "loss_pi", "loss_pt", "loss_local", "local_valid_fraction", "logit_scale"} <= set(rows[-1])
@@ -480,3 +485,167 @@ def test_pretrain_recipe_end_to_end_with_clar_pretrainer(tmp_path):
     assert LossHistory(tmp_path / "b" / "losses.csv").read() == rows
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert summary["final"]["loss"] == rows[-1]["loss"] and summary["resumed_from"] == 2
+
+
+# ------------------------------------------------------------------------------------------------
+# DDP with the real pre-trainer, resume checks, errors users hit
+
+
+def _write_dataset(root, n=16, num_points=160, seed=0):
+    """A small data set in the builder's on-disk format (``clar_rl.data.ShardedDatasetWriter``)."""
+    data_mod = pytest.importorskip("clar_rl.data")
+    samples = _contract_samples(n=n, num_points=num_points)
+    if seed:
+        g = torch.Generator().manual_seed(seed)
+        samples["views", "rgb"] = torch.randint(0, 255, samples["views", "rgb"].shape, dtype=torch.uint8, generator=g)
+    tasks = [{"name": "reach", "descriptions": ["reach the goal"]}]
+    half = n // 2
+    writer = data_mod.ShardedDatasetWriter(root, config={"synthetic": True, "seed": seed}, seed=seed, tasks=tasks,
+                                           num_samples=n, shard_size=half)
+    writer.open()
+    for k in range(2):
+        writer.write_shard(k, samples[half * k : half * (k + 1)].clone())
+    assert writer.finalize()
+    return root
+
+
+DDP_PRETRAIN_SCRIPT = textwrap.dedent(
+    """
+    import importlib.util, json, sys
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    recipes, out, overrides = sys.argv[1], sys.argv[2], sys.argv[3:]
+    spec = importlib.util.spec_from_file_location("pretrain_recipe", recipes + "/pretrain.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    with initialize_config_dir(config_dir=recipes + "/config", version_base=None):
+        cfg = compose("pretrain", overrides=overrides)
+    models = []
+
+    def builder(cfg, tasks):
+        models.append(recipe.build_model(cfg, tasks))
+        return models[-1]
+
+    torch.set_num_threads(1)
+    res = recipe.run(cfg, model_builder=builder)
+    import os
+    rank = int(os.environ.get("RANK", "0"))
+    # parameters (BatchNorm running statistics are per rank between DDP's buffer broadcasts)
+    torch.save({k: v.detach().cpu() for k, v in models[-1].named_parameters()}, f"{out}/rank{rank}.pt")
+    json.dump({"step": res.step}, open(f"{out}/info{rank}.json", "w"))
+    """
+)
+
+
+def test_ddp_pretraining_of_the_real_clar_model_with_two_gloo_ranks(tmp_path):
+    """The README's torchrun command with the real CLARPretrainer (tiny) and the default
+    ddp.find_unused_parameters=true: it crashed at step 1 ("Expected to mark a variable ready only
+    once"). Both ranks must finish with identical parameters, equal to rank 0's checkpoint.
+    (Buffers are not compared: DDP broadcasts rank 0's at the start of each forward, so after the
+    last step each rank holds its own BatchNorm running statistics; the checkpoint has rank 0's.)"""
+    pytest.importorskip("clar_rl.models")
+    ds = _write_dataset(tmp_path / "data")
+    script = tmp_path / "ddp_pretrain.py"
+    script.write_text(DDP_PRETRAIN_SCRIPT)
+    run_dir = tmp_path / "run"
+    overrides = ["model=tiny", "teacher.text=none", f"data.path={ds}", "data.num_points=128", f"run_dir={run_dir}",
+                 "optim.total_steps=3", "optim.warmup_steps=1", "optim.batch_size=4", "checkpoint.every_n_steps=3",
+                 "device=cpu", "progress=false", "log_every_n_steps=1"]
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+    env["OMP_NUM_THREADS"] = "1"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes=1", "--nproc_per_node=2",
+           str(script), str(RECIPES), str(tmp_path), *overrides]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, (p.stdout + p.stderr)[-4000:]
+    assert [json.loads((tmp_path / f"info{r}.json").read_text())["step"] for r in range(2)] == [3, 3]
+    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt") for r in range(2))
+    assert r0.keys() == r1.keys() and len(r0) > 50
+    from safetensors.torch import load_file
+
+    ckpt = latest_checkpoint(run_dir)
+    saved = {}
+    for f in sorted(ckpt.glob("model-*.safetensors")):
+        saved.update(load_file(str(f)))
+    for k in r0:
+        assert torch.equal(r0[k], r1[k]), k  # DDP kept the ranks identical
+        if k in saved:
+            assert torch.equal(r0[k], saved[k]), k
+    first = LossHistory(run_dir / "losses.csv").read()[0]
+    assert math.isfinite(first["loss"]) and first["loss_mae"] > 0 and first["loss_local"] != 0
+
+
+def _stand_in_run(recipe, overrides, data):
+    return recipe.run(_compose(overrides), model_builder=lambda cfg, tasks: StandIn(),
+                      data_builder=lambda cfg: (data, []))
+
+
+def test_resume_refuses_a_changed_config_naming_each_field_and_keeps_the_record(tmp_path):
+    recipe = _load_recipe()
+    data = _data(48)
+    data["point_cloud"] = torch.randn(48, 40, 3, generator=torch.Generator().manual_seed(0))
+    run_dir = tmp_path / "run"
+    base = ["data.path=unused", f"run_dir={run_dir}", "optim.total_steps=4", "optim.warmup_steps=1", "optim.batch_size=8",
+            "checkpoint.every_n_steps=2", "progress=false", "device=cpu", "model=small"]
+    _stand_in_run(recipe, base, data)
+    record = run_dir / ".hydra" / "config.yaml"
+    before = record.read_bytes()
+    assert b"total_steps: 4" in before
+    # a changed lr and total_steps: refused, both named with both values
+    with pytest.raises(ValueError, match=r"(?s)optim\.lr: checkpoint has 0\.001, this run has 0\.002.*optim\.total_steps: "
+                                         r"checkpoint has 4, this run has 6.*resume_allow_changes=\[optim\.lr,optim\.total_steps\]"):
+        _stand_in_run(recipe, base + ["resume=true", "optim.lr=2e-3", "optim.total_steps=6"], data)
+    # another model preset: says which preset the checkpoint has; cannot be allowed
+    with pytest.raises(ValueError, match=r"model preset 'small': resume with model=small"):
+        _stand_in_run(recipe, base + ["resume=true", "model=tiny", "resume_allow_changes=[model]"], data)
+    # a fresh run into a run dir with checkpoints is refused
+    with pytest.raises(FileExistsError, match="resume=true"):
+        _stand_in_run(recipe, base, data)
+    assert record.read_bytes() == before  # no refused run touched the run's record
+    assert [r["step"] for r in LossHistory(run_dir / "losses.csv").read()] == [1, 2, 3, 4]
+    # an explicit, allowed change: accepted, recorded, the previous record kept
+    res = _stand_in_run(recipe, base + ["resume=true", "optim.total_steps=6", "resume_allow_changes=[optim.total_steps]"], data)
+    assert res.resumed_from == 4 and res.step == 6
+    assert (run_dir / ".hydra" / "config.before_step_000004.yaml").read_bytes() == before
+    assert b"total_steps: 6" in record.read_bytes()
+    assert "resume_allow_changes: optim.total_steps changed from 4 to 6" in (run_dir / "pretrain.log").read_text()
+
+
+def test_pretraining_without_data_path_names_the_option_and_the_build_command(tmp_path):
+    """Through the Hydra command line: a clear error, and no (empty) run directory left behind."""
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+    for extra, needle in (([], "data.path is not set"), ([f"data.path={tmp_path / 'nope'}"], "does not exist")):
+        cwd = tmp_path / f"cwd{len(extra)}"
+        cwd.mkdir()
+        p = subprocess.run([sys.executable, str(RECIPES / "pretrain.py"), "model=tiny", "run_dir=runs/demo", "device=cpu", *extra],
+                           env=env, cwd=cwd, capture_output=True, text=True, timeout=120)
+        assert p.returncode != 0
+        assert needle in p.stderr and "python recipes/build_pretrain_data.py out_dir=" in p.stderr, p.stderr[-2000:]
+        assert list(cwd.iterdir()) == []  # no runs/demo, no .hydra, no log file
+
+
+def test_cpu_runs_get_cpu_sized_defaults():
+    recipe = _load_recipe()
+    cfg = _compose(["data.path=/d"])
+    filled = recipe.apply_device_defaults(cfg, torch.device("cpu"))
+    assert filled == {"optim.total_steps": 200, "optim.warmup_steps": 20, "optim.batch_size": 16, "checkpoint.every_n_steps": 50}
+    assert cfg.optim.total_steps == 200
+    gpu = _compose(["data.path=/d", "optim.total_steps=123"])
+    assert recipe.apply_device_defaults(gpu, torch.device("cuda", 0)) == {
+        "optim.warmup_steps": 1000, "optim.batch_size": 128, "checkpoint.every_n_steps": 1000}
+    assert gpu.optim.total_steps == 123  # a value given on the command line is kept
+
+
+def test_no_internal_notes_in_user_facing_code():
+    """No TODO / FIXME / XXX notes in src/ or recipes/ (they end up in users' tracebacks)."""
+    import re
+
+    pattern = re.compile(r"\b(TODO|FIXME|XXX)\b(?!X)")
+    hits = []
+    for root in (REPO / "src", REPO / "recipes"):
+        for f in sorted(root.rglob("*")):
+            if f.suffix in (".py", ".yaml") and f.is_file():
+                for i, line in enumerate(f.read_text().splitlines(), 1):
+                    if pattern.search(line):
+                        hits.append(f"{f.relative_to(REPO)}:{i}: {line.strip()}")
+    assert not hits, "\n".join(hits)

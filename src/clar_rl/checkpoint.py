@@ -423,7 +423,7 @@ _RESERVED_MANIFEST_KEYS = frozenset(
 
 
 def save_checkpoint(
-    dir: str | os.PathLike,  # noqa: A002 - the name of the brief's API
+    dir: str | os.PathLike,  # noqa: A002 - the public keyword name
     *,
     model: torch.nn.Module,
     optimizer: torch.optim.Optimizer | None = None,
