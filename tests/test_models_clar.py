@@ -437,3 +437,74 @@ def test_attention_maps_are_logged_to_rerun(tmp_path):
     text = subprocess.run([cli, "rrd", "print", "-v", str(tmp_path / "att.rrd")], capture_output=True, text=True, timeout=60).stdout
     for entity in ["attention/cloud", "attention/patches", "attention/image/centers", "attention/image/samples"]:
         assert entity in text, entity
+
+
+def test_teacher_cache_is_keyed_on_content_not_sample_count(tmp_path):
+    """Two data sets of the same size but other images must not share features (the cache used to
+    be keyed on the teacher and the sample count only); the same content is loaded, not recomputed."""
+    teacher = RandomFrozenImageTower(32, 16, seed=0)
+    cache = TeacherFeatureCache(tmp_path, teacher, dtype=torch.float32, batch_size=2)
+    a, b = make_batch(B=4, N=64, seed=0), make_batch(B=4, N=64, seed=1)
+    fa = cache.build(a)
+    fb = cache.build(b)
+    assert not torch.allclose(fa["views", "image_feature"], fb["views", "image_feature"])
+    live = teacher.encode(b["views", "rgb"].reshape(8, 32, 32, 3)).global_feature.reshape(4, 2, -1)
+    torch.testing.assert_close(fb["views", "image_feature"].clone(), live)
+    assert cache.directory_for(a) != cache.directory_for(b)
+    assert cache.load(a) is not None and cache.load(make_batch(B=4, N=64, seed=2)) is None
+    # another image key, another teacher: other entries too
+    c = a.clone()
+    c["views", "rgb2"] = c["views", "rgb"].flip(-2)
+    assert cache.directory_for(c, ("views", "rgb2")) != cache.directory_for(c)
+    other = TeacherFeatureCache(tmp_path, RandomFrozenImageTower(32, 16, seed=1))
+    assert other.directory_for(a) != cache.directory_for(a)
+
+
+def test_dataset_fingerprint_of_a_sharded_data_set_follows_its_shard_checksums():
+    from clar_rl.models.teachers import dataset_fingerprint
+
+    class Stored:  # what PretrainDataset exposes: its manifest with per-shard content checksums
+        def __init__(self, digests):
+            self.manifest = {"shards": [{"index": i, "samples": 8, "content_sha256": d} for i, d in enumerate(digests)]}
+
+        def __len__(self):
+            return 8 * len(self.manifest["shards"])
+
+    assert dataset_fingerprint(Stored(["a", "b"])) == dataset_fingerprint(Stored(["a", "b"]))
+    assert dataset_fingerprint(Stored(["a", "b"])) != dataset_fingerprint(Stored(["a", "c"]))
+
+
+def _module_imports(path):
+    import ast
+
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+        elif isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+    return names
+
+
+def test_models_split_encoder_from_pretraining_objective_without_an_import_circle():
+    """The encoder module (what an agent loads) imports neither the pre-training objective nor the
+    teachers; the teachers do not import the model (the circle clar.py <-> teachers.py is gone);
+    the old public names still import from clar_rl.models and clar_rl.models.clar."""
+    from pathlib import Path
+
+    import clar_rl.models as models
+    from clar_rl.models import clar as old_path
+    from clar_rl.models import encoder, pretrain_objective
+
+    pkg = Path(models.__file__).parent
+    model_modules = {"clar_rl.models", "clar_rl.models.clar", "clar_rl.models.pretrain_objective",
+                     "clar_rl.models.teachers", "clar_rl.models.encoder"}
+    assert not _module_imports(pkg / "encoder.py") & model_modules
+    assert not _module_imports(pkg / "teachers.py") & model_modules
+    for name in ("CLAREncoder", "CLAREncoderConfig", "CLARPretrainer", "CLARPretrainConfig", "MAEDecoder", "DeformableSampler",
+                 "info_nce", "build_pretrainer", "TeacherFeatureCache", "IMAGE_FEATURE_MAP", "IMAGE_UV_SCALE", "check_points"):
+        assert hasattr(models, name), name
+    assert old_path.CLAREncoder is models.CLAREncoder is encoder.CLAREncoder
+    assert old_path.CLARPretrainer is models.CLARPretrainer is pretrain_objective.CLARPretrainer
+    assert models.IMAGE_FEATURE_MAP == keys.IMAGE_FEATURE_MAP and models.IMAGE_UV_SCALE == keys.IMAGE_UV_SCALE

@@ -459,6 +459,9 @@ def test_pretrain_recipe_end_to_end_with_clar_pretrainer(tmp_path):
     assert "clar_rl pre-training" in log_text and "step 4/4" in log_text and "done: step 4/4" in log_text
     manifest = json.loads((latest_checkpoint(tmp_path / "a") / "manifest.json").read_text())
     assert manifest["encoder"]["config"]["trans_dim"] == 64 and manifest["encoder"]["state_prefix"] == "encoder."
+    from clar_rl.transforms.clar import CLAREncode
+
+    assert CLAREncode.from_checkpoint(tmp_path / "a").encoder.config.trans_dim == 64  # from the run dir alone
     rows = LossHistory(tmp_path / "a" / "losses.csv").read()
     assert [r["step"] for r in rows] == [1, 2, 3, 4]
     assert {"loss", "loss_mae", "loss_pi", "loss_pt", "loss_local", "local_valid_fraction", "logit_scale"} <= set(rows[-1])
@@ -628,8 +631,8 @@ def test_cpu_runs_get_cpu_sized_defaults():
     recipe = _load_recipe()
     cfg = _compose(["data.path=/d"])
     filled = recipe.apply_device_defaults(cfg, torch.device("cpu"))
-    assert filled == {"optim.total_steps": 200, "optim.warmup_steps": 20, "optim.batch_size": 16, "checkpoint.every_n_steps": 50}
-    assert cfg.optim.total_steps == 200
+    assert filled == {"optim.total_steps": 60, "optim.warmup_steps": 6, "optim.batch_size": 8, "checkpoint.every_n_steps": 30}
+    assert cfg.optim.total_steps == 60
     gpu = _compose(["data.path=/d", "optim.total_steps=123"])
     assert recipe.apply_device_defaults(gpu, torch.device("cuda", 0)) == {
         "optim.warmup_steps": 1000, "optim.batch_size": 128, "checkpoint.every_n_steps": 1000}

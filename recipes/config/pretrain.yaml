@@ -41,14 +41,14 @@ optim:
   lr: 1.0e-3                # Point-MAE: AdamW lr 1e-3, wd 0.05, cosine with warm-up
   weight_decay: 0.05
   betas: [0.9, 0.999]
-  warmup_steps: null        # null: device_defaults (GPU 1000, CPU 20)
-  total_steps: null         # null: device_defaults (GPU 30000, CPU 200)
+  warmup_steps: null        # null: device_defaults (GPU 1000, CPU 6)
+  total_steps: null         # null: device_defaults (GPU 30000, CPU 60)
   min_lr_ratio: 0.01
-  batch_size: null          # per process (DDP: global batch = batch_size * world size); null: GPU 128, CPU 16
+  batch_size: null          # per process (DDP: global batch = batch_size * world size); null: GPU 128, CPU 8
   grad_clip: 10.0           # Point-MAE's grad_norm_clip; null disables
 
 checkpoint:
-  every_n_steps: null       # null: device_defaults (GPU 1000, CPU 50)
+  every_n_steps: null       # null: device_defaults (GPU 1000, CPU 30)
   max_shard_mb: 15          # each safetensors shard <= 15 MB (a bigger single tensor gets its own shard)
   keep_last: 3
   exclude_prefixes: []      # model state prefixes not saved (e.g. a frozen teacher rebuilt from its checkpoint)
@@ -62,7 +62,7 @@ ddp:
 # run; the CPU row finishes in minutes on 2 cores (model=small) instead of days.
 device_defaults:
   cuda: {total_steps: 30000, warmup_steps: 1000, batch_size: 128, checkpoint_every: 1000}
-  cpu: {total_steps: 200, warmup_steps: 20, batch_size: 16, checkpoint_every: 50}
+  cpu: {total_steps: 60, warmup_steps: 6, batch_size: 8, checkpoint_every: 30}
 
 run_dir: runs/pretrain/${now:%Y-%m-%d_%H-%M-%S}   # with torchrun pass run_dir explicitly
 resume: false               # true: continue the latest checkpoint in run_dir
