@@ -281,10 +281,12 @@ def attach_log_file(run_dir: Path) -> logging.Handler:
     console handler (``recipes/config/hydra/job_logging/clar.yaml``)."""
     handler = logging.FileHandler(run_dir / "pretrain.log", mode="a", encoding="utf-8")
     handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    handler.setLevel(logging.INFO)
+    handler.previous_root_level = logging.getLogger().level  # type: ignore[attr-defined]
     root = logging.getLogger()
     root.addHandler(handler)
     if root.level > logging.INFO or root.level == logging.NOTSET:
-        root.setLevel(logging.INFO)
+        root.setLevel(logging.INFO)  # not launched through Hydra: its job logging did not set it
     return handler
 
 
@@ -373,6 +375,7 @@ def run(
     finally:
         if handler is not None:
             logging.getLogger().removeHandler(handler)
+            logging.getLogger().setLevel(handler.previous_root_level)  # type: ignore[attr-defined]
             handler.close()
         cleanup_distributed()
 
