@@ -26,7 +26,7 @@ from clar_rl.data import (
 from clar_rl.data import rh20t
 from clar_rl.manifest import read_manifest
 from clar_rl.ops.camera import project_points
-from clar_rl.transforms.pointcloud import workspace_for_task
+from clar_rl.envs.tasks import workspace_for_task
 
 TASKS = ("door-open", "pick-place")
 # 2 tasks x 2 episodes x 3 frames = 12 samples in shards of 5, 5, 2: shard 1 spans both tasks and
@@ -298,7 +298,7 @@ def test_fuse_views_empty_crop_raises():
     rgb = torch.zeros(1, 1, 4, 4, 3, dtype=torch.uint8)
     pts, cols, n = fuse_views(depth, rgb, K, E, num_points=20)
     assert pts.shape == (1, 20, 3) and int(n[0]) == 16 and torch.allclose(pts[..., 2], torch.full((1, 20), -1.0))
-    with pytest.raises(ValueError, match="no point left"):
+    with pytest.raises(ValueError, match=r"no point in batch rows \[0\].*low=\[5\.0, 5\.0, 5\.0\]"):
         fuse_views(depth, rgb, K, E, num_points=8, low=(5, 5, 5), high=(6, 6, 6))
 
 
@@ -425,9 +425,9 @@ def test_rh20t_layout_and_calibration(rh20t_scene):
     scene_dir, conf, _ = rh20t_scene
     assert rh20t.parse_scene_name(scene_dir.name) == {"task": "task_0007", "task_id": 7, "user": 1, "scene": 2, "cfg": 3}
     assert rh20t.depth_unit(SERIALS[0]) == 1e-3 and rh20t.depth_unit(SERIALS[1]) == 2.5e-4
-    sc = rh20t.RH20TScene(scene_dir, configuration={3: conf})
+    sc = rh20t.RH20TScene(scene_dir, configuration={3: conf}, allow_pickle=True)
     assert sc.serials == sorted(SERIALS)  # the in-hand camera is excluded
-    assert rh20t.RH20TScene(scene_dir).serials == sorted(SERIALS + (IN_HAND,))  # unknown without the config
+    assert rh20t.RH20TScene(scene_dir, allow_pickle=True).serials == sorted(SERIALS + (IN_HAND,))  # unknown without the config
     assert sc.nearest_timestamp(SERIALS[1], FRAMES[1]) == FRAMES[1] + 7
     K = sc.intrinsics(SERIALS[0], IMG_H, IMG_W)
     assert np.allclose(K, [[91.0, 0, 64.18], [0, 90.5, 35.73], [0, 0, 1]])
@@ -443,7 +443,7 @@ def test_rh20t_layout_and_calibration(rh20t_scene):
 
 def test_rh20t_fused_cloud_lies_on_the_known_surfaces(rh20t_scene):
     scene_dir, conf, _ = rh20t_scene
-    sc = rh20t.RH20TScene(scene_dir, configuration={3: conf})
+    sc = rh20t.RH20TScene(scene_dir, configuration={3: conf}, allow_pickle=True)
     x = sc.sample(FRAMES[0], num_points=512, low=(-0.4, -0.4, -0.05), high=(0.4, 0.4, 0.5))
     assert x[keys.POINT_CLOUD].shape == (512, 3) and x[keys.VIEWS, keys.DEPTH].shape == (2, IMG_H, IMG_W)
     assert x[keys.VIEWS, keys.RGB].dtype == torch.uint8 and x[keys.TASK_ID].dtype == torch.int64
@@ -464,7 +464,7 @@ def test_rh20t_fused_cloud_lies_on_the_known_surfaces(rh20t_scene):
 
 def test_rh20t_base_frame_follows_the_calibration_chain(rh20t_scene):
     scene_dir, conf, marker_from_base = rh20t_scene
-    sc = rh20t.RH20TScene(scene_dir, frame="base", configuration={3: conf})
+    sc = rh20t.RH20TScene(scene_dir, frame="base", configuration={3: conf}, allow_pickle=True)
     x = sc.sample(FRAMES[0], num_points=512)
     p_aligned = x[keys.POINT_CLOUD].double().numpy()
     align = np.asarray(conf["align_mat_base"], dtype=np.float64)
@@ -474,7 +474,7 @@ def test_rh20t_base_frame_follows_the_calibration_chain(rh20t_scene):
     assert float(_surface_distance(p_marker).max()) < 2e-3
     assert not np.allclose(p_marker, p_aligned, atol=0.05)  # the base frame really differs
     with pytest.raises(ValueError, match="configuration"):
-        rh20t.RH20TScene(scene_dir, frame="base")
+        rh20t.RH20TScene(scene_dir, frame="base", allow_pickle=True)
 
 
 def test_rh20t_calib_tcp_formats():
@@ -494,6 +494,7 @@ def test_convert_rh20t_to_pretrain_dataset(rh20t_scene, tmp_path):
         [scene_dir], tmp_path / "ds", interval_ms=100, num_points=256, image_size=(36, 64),
         low=(-0.4, -0.4, -0.05), high=(0.4, 0.4, 0.5),
         configurations=[conf], task_descriptions={"task_0007": ["push the ball"]}, shard_size=1, progress=False,
+        allow_pickle=True,
     )
     assert (summary.samples, summary.shards, summary.complete) == (2, 2, True)
     ds = PretrainDataset(tmp_path / "ds")
@@ -507,5 +508,6 @@ def test_convert_rh20t_to_pretrain_dataset(rh20t_scene, tmp_path):
         [scene_dir], tmp_path / "ds", interval_ms=100, num_points=256, image_size=(36, 64),
         low=(-0.4, -0.4, -0.05), high=(0.4, 0.4, 0.5),
         configurations=[conf], task_descriptions={"task_0007": ["push the ball"]}, shard_size=1, progress=False,
+        allow_pickle=True,
     )
     assert again.shards_built == 0

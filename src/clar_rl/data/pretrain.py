@@ -10,8 +10,8 @@ Sample format (``docs/CONTRACTS.md``, "Pre-training samples"), one row of a shar
     point_cloud            (N, 3)        float32  world metres: fused cloud of ALL V views, cropped
                                                   to the task's workspace box, FPS to N points
     point_cloud_colors     (N, 3)        float32  rgb in [0, 1] of those points
-    point_cloud_num_valid  ()            int64    distinct cropped points FPS drew from (extra key;
-                                                  < N means the cloud repeats points cyclically)
+    point_cloud_num_valid  ()            int64    distinct points in the cloud, min(cropped points, N)
+                                                  (extra key; < N means the cloud repeats points)
     views/rgb              (V, H, W, 3)  uint8
     views/depth            (V, H, W)     float32  metres along the camera axis, 0 = miss
     views/intrinsics       (V, 3, 3)     float32  pinhole K (u right, v down, pixel centres at +0.5)
@@ -214,9 +214,15 @@ class PretrainDataConfig:
     def validate(self) -> None:
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks must be distinct, got {list(self.tasks)}")
-        for name in ("episodes_per_task", "frame_stride", "num_views", "image_size", "num_points", "shard_size"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        from clar_rl.ops.cloud import check_num_points
+
+        check_num_points(self.num_points)
+        for name in ("episodes_per_task", "steps_per_episode", "frame_stride", "num_views", "image_size", "shard_size", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+            if name != "seed" and value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
         if not 1 <= self.steps_per_episode <= 200:
             raise ValueError(f"steps_per_episode must be in [1, 200] (the paper's episodes), got {self.steps_per_episode}")
         if self.action_noise < 0:
@@ -371,16 +377,15 @@ def fuse_views(
     max_depth: float | None = None,
     backend: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One fixed-size world-frame cloud per sample from all of its views.
+    """One fixed-size world-frame cloud per sample from all of its views, with its colours.
 
-    Back-projects every view (``clar_rl.ops.camera.depth_to_points``), concatenates the views,
-    keeps the points inside the box ``low <= xyz <= high`` and above ``table_z`` (each bound
-    optional), and draws ``num_points`` by farthest point sampling (deterministic start: the first
-    kept point). A sample with fewer kept points than ``num_points`` repeats its FPS order
-    cyclically (``docs/CONTRACTS.md``).
+    :func:`clar_rl.ops.cloud.depth_to_cloud`, the code behind the point-cloud transforms: each view
+    back-projected, the views fused, the box ``low <= xyz <= high`` and ``z > table_z`` kept (each
+    bound optional), ``num_points`` drawn by farthest point sampling (start: the first kept point;
+    fewer kept points than ``num_points``: the FPS order repeated cyclically, ``docs/CONTRACTS.md``).
 
     Args:
-        depth: (B, V, H, W) metres along the camera axis, 0 = miss.
+        depth: (B, V, H, W) float metres along the camera axis, 0 = miss.
         rgb: (B, V, H, W, 3) uint8.
         intrinsics: (B, V, 3, 3) pinhole K, pixel centres at +0.5.
         extrinsics: (B, V, 4, 4) camera-to-world (MuJoCo camera frame).
@@ -392,47 +397,18 @@ def fuse_views(
 
     Returns:
         points (B, N, 3) float32 world metres, colors (B, N, 3) float32 in [0, 1], num_valid (B,)
-        int64 kept points per sample (before FPS).
+        int64 distinct points in the cloud (``min(kept points, N)``).
 
     Raises:
         ValueError: a sample keeps no point (names the samples and the box).
     """
-    from clar_rl.ops.camera import depth_to_points
-    from clar_rl.ops.fps import farthest_point_sample
+    from clar_rl.ops.cloud import depth_to_cloud
 
-    B, V, H, W = depth.shape
-    pts, valid = depth_to_points(
-        depth.reshape(B * V, H, W), intrinsics.reshape(B * V, 3, 3), extrinsics.reshape(B * V, 4, 4), max_depth=max_depth
+    cloud = depth_to_cloud(
+        depth, intrinsics, extrinsics, num_points=num_points, rgb=rgb, low=low, high=high, table_z=table_z,
+        max_depth=max_depth, backend=backend,
     )
-    pts = pts.reshape(B, V * H * W, 3).float()
-    valid = valid.reshape(B, V * H * W)
-    cols = rgb.reshape(B, V * H * W, 3)
-    if low is not None:
-        valid &= (pts >= torch.as_tensor(low, dtype=pts.dtype, device=pts.device)).all(-1)
-    if high is not None:
-        valid &= (pts <= torch.as_tensor(high, dtype=pts.dtype, device=pts.device)).all(-1)
-    if table_z is not None:
-        valid &= pts[..., 2] > table_z
-    n_valid = valid.sum(-1)
-    empty = (n_valid == 0).nonzero().flatten().tolist()
-    if empty:
-        raise ValueError(
-            f"fuse_views: no point left in samples {empty[:10]} after the crop low={low} high={high} "
-            f"table_z={table_z}: the cameras see nothing inside the box"
-        )
-    # Move the kept points to the front (stable, so their order, and FPS's start point, is the
-    # pixel order) and drop the columns no row needs: FPS costs O(M) per pick, and the crop
-    # removes most pixels (floor, table, background).
-    order = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)
-    m = int(n_valid.max())
-    order = order[:, :m]
-    pts = pts.gather(1, order.unsqueeze(-1).expand(-1, -1, 3))
-    cols = cols.gather(1, order.unsqueeze(-1).expand(-1, -1, 3))
-    valid = valid.gather(1, order)
-    idx = farthest_point_sample(pts, num_points, valid=valid, backend=backend)
-    out_pts = pts.gather(1, idx.unsqueeze(-1).expand(-1, -1, 3))
-    out_cols = cols.gather(1, idx.unsqueeze(-1).expand(-1, -1, 3)).float() / 255.0
-    return out_pts, out_cols, n_valid.to(torch.int64)
+    return cloud.points, cloud.colors, cloud.num_valid
 
 
 # ================================================================================================
@@ -672,7 +648,7 @@ class _TaskWorkers:
 
     def use(self, task: str, n: int):
         from clar_rl.envs import ScriptedExpert, WarpScene, make_metaworld_env, task_model
-        from clar_rl.transforms.pointcloud import workspace_for_task
+        from clar_rl.envs.tasks import workspace_for_task
 
         if task != self.task:
             self.close()
@@ -767,6 +743,24 @@ def _generate_shard(cfg: PretrainDataConfig, index: int, workers: _TaskWorkers, 
     return buf
 
 
+def _render_views(workers: _TaskWorkers, render_state: TensorDictBase) -> dict[str, torch.Tensor]:
+    """The views of a batch of ``render_state`` (camera slots already posed): ``{rgb, depth,
+    intrinsics, extrinsics}``, each (B, V, ...), one batched render."""
+    out = workers.scene.render(render_state)
+    cams = workers.scene.cameras
+    return {k: torch.stack([out[c, k] for c in cams], dim=1) for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)}
+
+
+def _fuse_samples(cfg: PretrainDataConfig, workers: _TaskWorkers, views: Mapping[str, torch.Tensor]):
+    """The cloud of each sample: points (B, N, 3), colors (B, N, 3), num_valid (B,), by
+    :func:`fuse_views` (the ops behind the point-cloud transforms) with the task's workspace box."""
+    ws = workers.workspace
+    return fuse_views(
+        views[keys.DEPTH], views[keys.RGB], views[keys.INTRINSICS], views[keys.EXTRINSICS],
+        num_points=cfg.num_points, low=ws["low"], high=ws["high"], table_z=ws["table_z"], max_depth=cfg.max_depth,
+    )
+
+
 @torch.no_grad()
 def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf: TensorDict, pbar) -> None:
     n = len(episodes)
@@ -779,7 +773,6 @@ def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf:
     bursts = [0] * n
     last_frame = max(max(frames) for _, frames in episodes)
     t_max = last_frame * cfg.frame_stride
-    ws = workers.workspace
     for step in range(t_max + 1):
         if step % cfg.frame_stride == 0:
             f = step // cfg.frame_stride
@@ -789,15 +782,10 @@ def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf:
                 cam_pos, cam_mat = zip(*(sample_cameras(_rng(cfg.seed, task, e, f, _STREAM_CAMERAS), cfg.num_views, cfg.camera) for e, _ in episodes))
                 rs[keys.CAM_XPOS][:, workers.slots] = torch.stack(cam_pos)
                 rs[keys.CAM_XMAT][:, workers.slots] = torch.stack(cam_mat)
-                out = workers.scene.render(rs)
-                cams = workers.scene.cameras
-                views = {k: torch.stack([out[c, k] for c in cams], dim=1) for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)}
+                views = _render_views(workers, rs)
                 which = torch.tensor([i for i, _ in rows], device=views[keys.DEPTH].device)
                 views = {k: v[which] for k, v in views.items()}
-                pts, cols, nvalid = fuse_views(
-                    views[keys.DEPTH], views[keys.RGB], views[keys.INTRINSICS], views[keys.EXTRINSICS],
-                    num_points=cfg.num_points, low=ws["low"], high=ws["high"], table_z=ws["table_z"], max_depth=cfg.max_depth,
-                )
+                pts, cols, nvalid = _fuse_samples(cfg, workers, views)
                 dst = torch.tensor([r for _, r in rows])
                 buf[keys.POINT_CLOUD][dst] = pts.cpu()
                 buf["point_cloud_colors"][dst] = cols.cpu()

@@ -10,7 +10,8 @@ Sources followed (public code of ``rh20t/rh20t_api``, read through the search to
   timestamp (``metadata["calib"]``, -1 = none); the calibration lives in
   ``<parent of the scene folder>/calib/<timestamp>/`` (the grand-parent for scenes under an
   ``action/`` folder) with ``intrinsics.npy`` and ``extrinsics.npy``, each a pickled dict keyed by
-  camera serial (``np.load(..., allow_pickle=True).item()``); every extrinsics value is indexed
+  camera serial (``np.load(..., allow_pickle=True).item()``: pickle, so this adapter reads them only
+  with ``allow_pickle=True``, see :func:`load_npy`); every extrinsics value is indexed
   ``[0]`` (stored ``(1, 4, 4)``); intrinsics are ``3 x 4``. ``extrinsics_base_aligned`` =
   ``E[serial] @ inv(E[in_hand[0]]) @ tc_mat @ inv(T_tcp_calib) @ align_mat_base``. Camera folders are
   ``cam_<serial>``; frame timestamps come from the ``color/`` file names (first 13 characters,
@@ -91,6 +92,7 @@ __all__ = [
     "find_calib_dir",
     "is_l515",
     "load_calibration",
+    "load_npy",
     "load_configurations",
     "parse_scene_name",
 ]
@@ -147,18 +149,53 @@ class RH20TCalibration:
     directory: Path
 
 
-def _load_dict_npy(path: Path) -> dict:
-    return np.load(path, allow_pickle=True).item()
+#: How to opt in, named in the error a pickled file raises.
+_PICKLE_OPT_IN = (
+    "allow_pickle=True (RH20TScene(..., allow_pickle=True), convert_rh20t(..., allow_pickle=True) or "
+    "load_calibration(directory, allow_pickle=True))"
+)
 
 
-def load_calibration(directory: str | os.PathLike) -> RH20TCalibration:
-    """Read ``intrinsics.npy`` (serial -> 3x4 or 3x3), ``extrinsics.npy`` (serial -> (1,4,4) or (4,4)), ``tcp.npy``."""
+def load_npy(path: str | os.PathLike, *, allow_pickle: bool = False) -> np.ndarray:
+    """``np.load`` of one ``.npy`` file, without pickle unless asked.
+
+    A numeric array loads as is. A pickled file (an object array such as the per-camera dicts RH20T
+    stores its calibration and frame timestamps in) can run any code it holds while it is read, so it
+    is refused by default with a ``ValueError`` that says how to opt in.
+    """
+    try:
+        return np.load(path, allow_pickle=allow_pickle)
+    except ValueError as err:
+        if allow_pickle or "pickle" not in str(err):
+            raise
+        raise ValueError(
+            f"{path} is a pickled .npy (an object array, e.g. RH20T's dict of per-camera arrays); unpickling "
+            f"it can run arbitrary code stored in the file, so it is not loaded by default. If you trust "
+            f"this data set, pass {_PICKLE_OPT_IN}"
+        ) from None
+
+
+def _load_dict_npy(path: Path, *, allow_pickle: bool) -> dict:
+    value = load_npy(path, allow_pickle=allow_pickle)
+    item = value.item() if value.dtype == object and value.shape == () else None
+    if not isinstance(item, dict):
+        raise ValueError(f"{path} must hold a dict (RH20T's per-camera layout), got an array of {value.dtype} {value.shape}")
+    return item
+
+
+def load_calibration(directory: str | os.PathLike, *, allow_pickle: bool = False) -> RH20TCalibration:
+    """Read ``intrinsics.npy`` (serial -> 3x4 or 3x3), ``extrinsics.npy`` (serial -> (1,4,4) or (4,4)), ``tcp.npy``.
+
+    RH20T stores the first two as pickled dicts, so they load only with ``allow_pickle=True``
+    (see :func:`load_npy`: pickle can run code from the file; opt in for data you trust).
+    ``tcp.npy`` is numeric and always read without pickle.
+    """
     directory = Path(directory)
     intr, extr = {}, {}
-    for serial, K in _load_dict_npy(directory / "intrinsics.npy").items():
+    for serial, K in _load_dict_npy(directory / "intrinsics.npy", allow_pickle=allow_pickle).items():
         K = np.asarray(K, dtype=np.float64)
         intr[str(serial)] = K[:3, :3]
-    for serial, E in _load_dict_npy(directory / "extrinsics.npy").items():
+    for serial, E in _load_dict_npy(directory / "extrinsics.npy", allow_pickle=allow_pickle).items():
         E = np.asarray(E, dtype=np.float64)
         if E.ndim == 3:  # RH20TScene indexes [0]
             E = E[0]
@@ -166,7 +203,7 @@ def load_calibration(directory: str | os.PathLike) -> RH20TCalibration:
             raise ValueError(f"{directory}/extrinsics.npy[{serial!r}] has shape {E.shape}, expected (1, 4, 4) or (4, 4)")
         extr[str(serial)] = E
     tcp_path = directory / "tcp.npy"
-    tcp = np.asarray(np.load(tcp_path, allow_pickle=True), dtype=np.float64).reshape(-1) if tcp_path.exists() else None
+    tcp = np.asarray(load_npy(tcp_path), dtype=np.float64).reshape(-1) if tcp_path.exists() else None
     return RH20TCalibration(intrinsics=intr, extrinsics=extr, tcp=tcp, directory=directory)
 
 
@@ -275,6 +312,9 @@ class RH20TScene:
         serials: cameras to use (default: every calibrated camera with a ``cam_<serial>/color``
             folder, in-hand ones excluded, sorted).
         calib_size: (height, width) the intrinsics were calibrated for (RH20T: 720 x 1280).
+        allow_pickle: read RH20T's pickled ``.npy`` dicts (calibration; ``timestamps.npy`` when the
+            images are not there to name the frames). Pickle can run code stored in the file: the
+            default refuses such files with an error; pass True for data you trust.
 
     Frames of the outputs: see the module docstring. All matrices float64 numpy unless noted.
     """
@@ -288,13 +328,15 @@ class RH20TScene:
         configuration: Mapping[str, Any] | Mapping[int, Mapping[str, Any]] | None = None,
         serials: Sequence[str] | None = None,
         calib_size: tuple[int, int] = CALIB_SIZE,
+        allow_pickle: bool = False,
     ) -> None:
         self.scene_dir = Path(scene_dir)
+        self.allow_pickle = bool(allow_pickle)
         if not self.scene_dir.is_dir():
             raise FileNotFoundError(f"no scene folder {self.scene_dir}")
         self.info = parse_scene_name(self.scene_dir.name)
         self.metadata = json.loads((self.scene_dir / "metadata.json").read_text())
-        self.calib = load_calibration(find_calib_dir(self.scene_dir, calib_root))
+        self.calib = load_calibration(find_calib_dir(self.scene_dir, calib_root), allow_pickle=self.allow_pickle)
         if configuration is not None and "in_hand" not in configuration:
             by_num = configuration
             if int(self.info["cfg"]) not in by_num:
@@ -361,13 +403,15 @@ class RH20TScene:
 
     # ------------------------------------------------------------------ frames on disk
     def timestamps(self, serial: str) -> list[int]:
-        """Sorted frame timestamps (ms) of camera ``serial``."""
+        """Sorted frame timestamps (ms) of camera ``serial``: from the ``color/`` file names, else from
+        ``timestamps.npy`` (a pickled dict: needs ``allow_pickle=True``)."""
         if serial not in self._timestamps:
             cam = self.scene_dir / f"cam_{serial}"
-            if (cam / "timestamps.npy").exists():
-                ts = sorted(int(t) for t in _load_dict_npy(cam / "timestamps.npy")["color"])
-            else:
+            # the image names carry the timestamps without pickle; timestamps.npy is a pickled dict
+            if (cam / "color").is_dir():
                 ts = sorted(int(p.name[:13]) for p in (cam / "color").iterdir() if p.suffix in (".jpg", ".png"))
+            else:
+                ts = sorted(int(t) for t in _load_dict_npy(cam / "timestamps.npy", allow_pickle=self.allow_pickle)["color"])
             self._timestamps[serial] = ts
         return self._timestamps[serial]
 
@@ -381,7 +425,7 @@ class RH20TScene:
             if (cam / "depth").is_dir():
                 ts = sorted(int(p.name[:13]) for p in (cam / "depth").iterdir() if p.suffix == ".png")
             elif (cam / "timestamps.npy").exists():
-                ts = sorted(int(t) for t in _load_dict_npy(cam / "timestamps.npy").get("depth", []))
+                ts = sorted(int(t) for t in _load_dict_npy(cam / "timestamps.npy", allow_pickle=self.allow_pickle).get("depth", []))
             else:
                 ts = []
             self._timestamps[key] = ts
@@ -484,22 +528,23 @@ class RH20TScene:
         ``low``/``high``/``table_z`` crop in the output frame (metres); ``min_depth``/``max_depth``
         drop depth outside that range first (RH20T's visualiser uses 0.3 .. 0.8 m).
         """
-        from clar_rl.data.pretrain import fuse_views
+        from clar_rl.ops.cloud import depth_to_cloud
 
         v = self.views(t, image_size=image_size, serials=serials)
         depth = v[keys.DEPTH]
         if min_depth is not None:
             depth = torch.where(depth >= min_depth, depth, torch.zeros(()))
-        pts, cols, nvalid = fuse_views(
-            depth[None], v[keys.RGB][None], v[keys.INTRINSICS][None], v[keys.EXTRINSICS][None],
-            num_points=num_points, low=low, high=high, table_z=table_z, max_depth=max_depth,
+        # the same cloud code as the MetaWorld builder and the point-cloud transforms
+        cloud = depth_to_cloud(
+            depth, v[keys.INTRINSICS], v[keys.EXTRINSICS], rgb=v[keys.RGB], num_points=num_points,
+            low=low, high=high, table_z=table_z, max_depth=max_depth, cameras=list(serials or self.serials),
         )
         v.set(keys.DEPTH, depth)
         return TensorDict(
             {
-                keys.POINT_CLOUD: pts[0],
-                "point_cloud_colors": cols[0],
-                keys.POINT_CLOUD_NUM_VALID: nvalid[0],
+                keys.POINT_CLOUD: cloud.points,
+                keys.POINT_CLOUD_COLORS: cloud.colors,
+                keys.POINT_CLOUD_NUM_VALID: cloud.num_valid,
                 keys.VIEWS: v,
                 keys.TASK_ID: torch.tensor(int(task_id), dtype=torch.int64),
             },
@@ -531,6 +576,7 @@ def convert_rh20t(
     task_descriptions: Mapping[str, Sequence[str]] | None = None,
     shard_size: int = 256,
     progress: bool = True,
+    allow_pickle: bool = False,
 ):
     """Convert RH20T scenes into a pre-training data set readable by :class:`~clar_rl.data.PretrainDataset`.
 
@@ -541,7 +587,8 @@ def convert_rh20t(
     ``(H, W)`` (default: the first view's size). Tasks are the scenes' ``task_XXXX`` names in order
     of appearance, with ``task_descriptions[name]`` (default ``[]``). Shards, manifests and resuming
     work as for :func:`~clar_rl.data.build_pretrain_dataset`; the shard manifests record each
-    sample's ``{scene, timestamp}`` (``PretrainDataset.provenance``).
+    sample's ``{scene, timestamp}`` (``PretrainDataset.provenance``). ``allow_pickle``: see
+    :class:`RH20TScene` (RH20T's calibration files are pickled dicts: needed for real data).
 
     Returns:
         :class:`~clar_rl.data.pretrain.BuildSummary`.
@@ -553,7 +600,9 @@ def convert_rh20t(
     from clar_rl.data.pretrain import BuildSummary, ShardedDatasetWriter, _dir_bytes
 
     confs = load_configurations(configurations) if configurations is not None else None
-    scenes = [RH20TScene(d, calib_root=calib_root, frame=frame, configuration=confs) for d in scene_dirs]
+    scenes = [
+        RH20TScene(d, calib_root=calib_root, frame=frame, configuration=confs, allow_pickle=allow_pickle) for d in scene_dirs
+    ]
     if not scenes:
         raise ValueError("no scenes given")
     V = num_views or min(len(s.serials) for s in scenes)

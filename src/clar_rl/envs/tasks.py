@@ -1,4 +1,5 @@
-"""MetaWorld v3 task names, the paper's evaluation split, and natural-language instructions.
+"""MetaWorld v3 task names, the paper's evaluation split, natural-language instructions and
+per-task workspace crop boxes.
 
 Task names are MetaWorld's v3 names without the ``-v3`` suffix (``"reach"``, ``"bin-picking"``).
 Every function of :mod:`clar_rl.envs` accepts both ``"reach"`` and ``"reach-v3"``; use
@@ -15,8 +16,11 @@ __all__ = [
     "EVAL_TASKS_BY_DIFFICULTY",
     "PRETRAIN_TASKS",
     "TASK_DESCRIPTIONS",
+    "TASK_WORKSPACES",
+    "WORKSPACE_DEFAULT",
     "metaworld_name",
     "normalize_task",
+    "workspace_for_task",
 ]
 
 #: The 50 MetaWorld v3 tasks (sorted, without the ``-v3`` suffix).
@@ -370,3 +374,35 @@ def normalize_task(name: str) -> str:
 def metaworld_name(name: str) -> str:
     """MetaWorld's own name of a task: ``metaworld_name("reach") == "reach-v3"``."""
     return normalize_task(name) + _SUFFIX
+
+
+# ================================================================================================
+# Workspace crop boxes (world frame, metres)
+# ================================================================================================
+
+# MetaWorld's table top is the plane z = 0 of the world frame (table: x in [-0.7, 0.7], y in
+# [0.2, 1.0]); retaining walls 1 cm thick, 12 cm high, stand on its edges. The default box keeps
+# the table top inside the walls and the space above it where the arm and the objects move; points
+# at or below ``table_z`` (table top, floor) are removed.
+#: The crop box of every task without an override: ``low``/``high`` corners and the table plane.
+WORKSPACE_DEFAULT: dict[str, tuple[float, float, float] | float] = {
+    "low": (-0.675, 0.225, -0.05),
+    "high": (0.675, 0.975, 0.8),
+    "table_z": 0.003,
+}
+#: Per-task overrides (merged over WORKSPACE_DEFAULT), for tasks whose fixtures reach past the default.
+TASK_WORKSPACES: dict[str, dict] = {}
+
+
+def workspace_for_task(task: str | None = None, **overrides) -> dict:
+    """The crop box ``{low, high, table_z}`` of ``task`` (with or without ``-v3``; ``None``: the
+    default box), with the ``overrides`` that are not None on top.
+
+    Used by ``clar_rl.transforms.CropWorkspace`` and the pre-training builder alike, so both crop a
+    task's clouds to the same box. An unknown task raises ``ValueError`` naming the valid ones.
+    """
+    box = dict(WORKSPACE_DEFAULT)
+    if task is not None:
+        box.update(TASK_WORKSPACES.get(normalize_task(task), {}))
+    box.update({k: v for k, v in overrides.items() if v is not None})
+    return box

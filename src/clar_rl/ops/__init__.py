@@ -1,4 +1,4 @@
-"""clar_rl.ops: pure tensor functions (camera maths, FPS, KNN, Chamfer, feature sampling).
+"""clar_rl.ops: pure tensor functions (camera maths, depth views to clouds, FPS, KNN, Chamfer, feature sampling).
 
 No TorchRL and no MuJoCo here: every function takes and returns torch tensors, keeps their device,
 and is tested against brute-force references (``tests/test_ops_*.py``).
@@ -7,6 +7,7 @@ and is tested against brute-force references (``tests/test_ops_*.py``).
 from clar_rl.ops.camera import (
     camera_extrinsics,
     camera_to_world,
+    check_camera_inputs,
     depth_to_points,
     fovy_intrinsics,
     pixel_centers,
@@ -14,16 +15,22 @@ from clar_rl.ops.camera import (
     world_to_camera,
 )
 from clar_rl.ops.chamfer import chamfer_l2
+from clar_rl.ops.cloud import Cloud, check_num_points, compact_valid, depth_to_cloud
 from clar_rl.ops.fps import farthest_point_sample, fpsample_available, triton_available
 from clar_rl.ops.knn import knn_indices, pairwise_sq_dist
 from clar_rl.ops.patches import gather_points, group_patches
 from clar_rl.ops.sampling import bilinear_sample, pixels_to_grid
 
 __all__ = [
+    "Cloud",
     "bilinear_sample",
     "camera_extrinsics",
     "camera_to_world",
     "chamfer_l2",
+    "check_camera_inputs",
+    "check_num_points",
+    "compact_valid",
+    "depth_to_cloud",
     "depth_to_points",
     "farthest_point_sample",
     "fovy_intrinsics",

@@ -133,6 +133,29 @@ def pixel_centers(
     return u.reshape(-1), v.reshape(-1)
 
 
+def check_camera_inputs(depth: Tensor | None, intrinsics: Tensor, extrinsics: Tensor) -> None:
+    """Reject inputs that would give silently wrong points.
+
+    * ``depth`` must be floating-point metres: an integer depth image is almost always in sensor
+      units (millimetres for most RGB-D cameras) and would be read as metres.
+    * ``intrinsics`` must be (..., 3, 3) pinhole K, ``extrinsics`` (..., 4, 4) camera-to-world: a
+      4x4 or 3x4 "intrinsics" is a projection matrix whose entries do not sit where K's do.
+    """
+    if depth is not None and not torch.is_floating_point(depth):
+        raise TypeError(
+            f"depth must be floating-point metres along the camera axis, got dtype {depth.dtype}; an "
+            "integer depth image is in sensor units (millimetres for most RGB-D cameras): convert it "
+            "first, e.g. depth.float() / 1000 for millimetres"
+        )
+    if intrinsics.dim() < 2 or intrinsics.shape[-2:] != (3, 3):
+        raise ValueError(
+            f"intrinsics must be (..., 3, 3) pinhole K in pixels, got shape {tuple(intrinsics.shape)}; "
+            "from a 3x4 or 4x4 projection matrix P = K [R | t] pass its K (for P = [K | 0], P[..., :3, :3])"
+        )
+    if extrinsics.dim() < 2 or extrinsics.shape[-2:] != (4, 4):
+        raise ValueError(f"extrinsics must be (..., 4, 4) camera-to-world, got shape {tuple(extrinsics.shape)}")
+
+
 def depth_to_points(
     depth: Tensor,
     intrinsics: Tensor,
@@ -154,7 +177,12 @@ def depth_to_points(
     Returns:
         points: (..., H*W, 3) world metres, row-major pixel order; invalid pixels are exactly 0.
         valid: (..., H*W) bool, True where depth is finite, > 0 (and <= max_depth).
+
+    Raises:
+        TypeError: integer depth (sensor units, not metres); ValueError: intrinsics not (..., 3, 3)
+        or extrinsics not (..., 4, 4) (see :func:`check_camera_inputs`).
     """
+    check_camera_inputs(depth, intrinsics, extrinsics)
     H, W = depth.shape[-2:]
     dtype = torch.promote_types(torch.promote_types(depth.dtype, intrinsics.dtype), extrinsics.dtype)
     d = depth.reshape(*depth.shape[:-2], H * W).to(dtype)
@@ -194,6 +222,7 @@ def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tu
             1e-6 so that it stays finite; mask such points with ``depth > 0``.
         depth: (..., N) metres along the camera axis, positive in front of the camera.
     """
+    check_camera_inputs(None, intrinsics, extrinsics)
     dtype = torch.promote_types(torch.promote_types(points.dtype, intrinsics.dtype), extrinsics.dtype)
     p = world_to_camera(points.to(dtype), extrinsics.to(dtype))
     depth = -p[..., 2]

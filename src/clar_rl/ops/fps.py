@@ -30,6 +30,7 @@ Backends:
 from __future__ import annotations
 
 import functools
+import operator
 from typing import Callable, Literal
 
 import torch
@@ -99,6 +100,12 @@ def _flatten_inputs(points: Tensor, valid: Tensor | None, num_samples: int) -> t
     """Check shapes; return xyz (B, M, 3), valid (B, M) bool and the leading shape."""
     if points.dim() < 2 or points.shape[-1] < 3:
         raise ValueError(f"points must be (..., M, C>=3), got {tuple(points.shape)}")
+    try:
+        if isinstance(num_samples, bool):
+            raise TypeError
+        operator.index(num_samples)  # a float such as 2.5 is refused, never rounded
+    except TypeError:
+        raise ValueError(f"num_samples must be a positive integer, got {num_samples!r} ({type(num_samples).__name__})") from None
     if num_samples < 1:
         raise ValueError(f"num_samples must be >= 1, got {num_samples}")
     lead, M = points.shape[:-2], points.shape[-2]

@@ -1,20 +1,23 @@
 """Depth images to a fixed-size world-frame point cloud, as TorchRL transforms.
 
 ``DepthToPointCloud`` -> ``FusePointClouds`` -> ``CropWorkspace`` -> ``FarthestPointSample``.
-Each keeps the device and batch shape of its input and transforms its specs.
+Each keeps the device and batch shape of its input and transforms its specs. The maths is
+:mod:`clar_rl.ops.cloud` (one stage per transform), the same code the pre-training data builder and
+the RH20T adapter run through :func:`clar_rl.ops.cloud.depth_to_cloud`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl import keys
-from clar_rl.ops.camera import depth_to_points
-from clar_rl.ops.fps import farthest_point_sample
+from clar_rl.envs.tasks import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
+from clar_rl.ops import cloud as ops_cloud
+from clar_rl.ops.cloud import compact_valid
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
 __all__ = [
@@ -67,23 +70,19 @@ class DepthToPointCloud(TensorDictTransform):
             node = tensordict.get((self.root, cam), None)
             if node is None:
                 raise KeyError(f"{type(self).__name__}: no ({self.root!r}, {cam!r}) in the tensordict")
-            depth = node.get(keys.DEPTH)
-            batch = depth.shape[:-2]
-            h, w = depth.shape[-2:]
-            flat = depth.reshape(-1, h, w)
-            pts, valid = depth_to_points(
-                flat,
-                node.get(keys.INTRINSICS).reshape(-1, 3, 3),
-                node.get(keys.EXTRINSICS).reshape(-1, 4, 4),
-                max_depth=self.max_depth,
-            )
-            node.set(keys.POINTS, pts.reshape(*batch, h * w, 3))
-            node.set(keys.VALID, valid.reshape(*batch, h * w))
+            rgb = None
             if self.colors:
                 rgb = node.get(keys.RGB, None)
                 if rgb is None:
                     raise KeyError(f"colors=True needs ({self.root!r}, {cam!r}, 'rgb'): render rgb")
-                node.set(keys.COLORS, rgb.reshape(*batch, h * w, 3).to(torch.float32) / 255.0)
+            pts, valid, colors = ops_cloud.back_project(
+                node.get(keys.DEPTH), node.get(keys.INTRINSICS), node.get(keys.EXTRINSICS),
+                rgb=rgb, max_depth=self.max_depth,
+            )
+            node.set(keys.POINTS, pts)
+            node.set(keys.VALID, valid)
+            if self.colors:
+                node.set(keys.COLORS, colors)
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -122,16 +121,14 @@ class FusePointClouds(TensorDictTransform):
         self.root = root
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
-        pts, valid = [], []
-        for cam in self.cameras:
-            node = tensordict.get((self.root, cam))
-            p = node.get(keys.POINTS)
-            if self.colors:
-                p = torch.cat([p, node.get(keys.COLORS)], dim=-1)
-            pts.append(p)
-            valid.append(node.get(keys.VALID))
-        tensordict.set(self.out_keys[0], torch.cat(pts, dim=-2))
-        tensordict.set(self.out_keys[1], torch.cat(valid, dim=-1))
+        nodes = [tensordict.get((self.root, cam)) for cam in self.cameras]
+        pts, valid = ops_cloud.fuse(
+            [n.get(keys.POINTS) for n in nodes],
+            [n.get(keys.VALID) for n in nodes],
+            [n.get(keys.COLORS) for n in nodes] if self.colors else None,
+        )
+        tensordict.set(self.out_keys[0], pts)
+        tensordict.set(self.out_keys[1], valid)
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -148,29 +145,6 @@ class FusePointClouds(TensorDictTransform):
         observation_spec[self.out_keys[0]] = Unbounded(shape=(*batch, m, c), dtype=torch.float32, device=dev)
         observation_spec[self.out_keys[1]] = Unbounded(shape=(*batch, m), dtype=torch.bool, device=dev)
         return observation_spec
-
-
-# World-frame workspace boxes (metres). MetaWorld's table top is the plane z = 0 of the world frame
-# (table: x in [-0.7, 0.7], y in [0.2, 1.0]); retaining walls 1 cm thick, 12 cm high, stand on its
-# edges. The default box keeps the table top inside the walls and the space above it where the arm
-# and the objects move; points at or below ``table_z`` (table top, floor) are removed.
-WORKSPACE_DEFAULT: dict[str, tuple[float, float, float] | float] = {
-    "low": (-0.675, 0.225, -0.05),
-    "high": (0.675, 0.975, 0.8),
-    "table_z": 0.003,
-}
-# Per-task overrides (merged over WORKSPACE_DEFAULT), for tasks whose fixtures reach past the default.
-TASK_WORKSPACES: dict[str, dict] = {}
-
-
-def workspace_for_task(task: str | None = None, **overrides) -> dict:
-    """The crop box for ``task`` (MetaWorld name, with or without ``-v3``), with ``overrides`` on top."""
-    box = dict(WORKSPACE_DEFAULT)
-    if task is not None:
-        name = task[:-3] if task.endswith("-v3") else task
-        box.update(TASK_WORKSPACES.get(name, {}))
-    box.update({k: v for k, v in overrides.items() if v is not None})
-    return box
 
 
 class CropWorkspace(TensorDictTransform):
@@ -201,30 +175,15 @@ class CropWorkspace(TensorDictTransform):
         box = workspace_for_task(task, low=low, high=high)
         if table_z != "default":
             box["table_z"] = table_z
-        self.low = torch.as_tensor(box["low"], dtype=torch.float32)
-        self.high = torch.as_tensor(box["high"], dtype=torch.float32)
-        if self.low.shape != (3,) or self.high.shape != (3,) or bool((self.low >= self.high).any()):
-            raise ValueError(f"crop box needs low < high in x, y, z; got low={box['low']}, high={box['high']}")
+        self.low, self.high = ops_cloud.check_box(box["low"], box["high"])
         self.table_z = box["table_z"]
         self.cameras = list(cameras) if cameras is not None else None
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
-        pts = tensordict.get(self.in_keys[0])
-        valid = tensordict.get(self.in_keys[1])
-        xyz = pts[..., :3]
-        low, high = self.low.to(xyz.device), self.high.to(xyz.device)
-        inside = ((xyz >= low) & (xyz <= high)).all(-1)
-        if self.table_z is not None:
-            inside &= xyz[..., 2] > self.table_z
-        valid = valid & inside
-        empty = ~valid.any(-1)
-        if bool(empty.any()):
-            rows = empty.reshape(-1).nonzero().flatten().tolist()
-            raise ValueError(
-                f"CropWorkspace left no point in batch rows {rows[:10]}{'...' if len(rows) > 10 else ''}: "
-                f"box low={self.low.tolist()} high={self.high.tolist()} table_z={self.table_z}, "
-                f"cameras={self.cameras or self._parent_cameras()}; widen the box or check the cameras"
-            )
+        valid = ops_cloud.crop(
+            tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]),
+            low=self.low, high=self.high, table_z=self.table_z, cameras=self.cameras or self._parent_cameras(),
+        )
         tensordict.set(self.out_keys[0], valid)
         return tensordict
 
@@ -238,33 +197,12 @@ class CropWorkspace(TensorDictTransform):
         return "unknown"
 
 
-def compact_valid(points: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Move each row's valid points to the front, keeping their order, and drop the columns past the
-    largest valid count.
-
-    A cropped camera cloud is mostly invalid (misses, table, outside the box); FPS cost grows with
-    the number of columns, so this pays for itself. The stable order keeps FPS's start point (first
-    valid point) and its lowest-index tie rule, so the sampled points are the same as without it.
-
-    Args:
-        points: (B, M, C); valid: (B, M) bool.
-    Returns:
-        points (B, M', C), valid (B, M') with M' = max_b valid[b].sum().
-    """
-    m_keep = int(valid.sum(-1).max())
-    if m_keep >= points.shape[1] * 0.75:
-        return points, valid
-    order = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)[:, :m_keep]
-    pts = torch.gather(points, 1, order.unsqueeze(-1).expand(-1, -1, points.shape[-1]))
-    return pts, torch.gather(valid, 1, order)
-
-
 class FarthestPointSample(TensorDictTransform):
     """A fixed-size cloud: ``num_points`` points by farthest point sampling of the valid points.
 
     Reads ``in_key`` ``(*B, M, C)`` and ``valid_key`` ``(*B, M)``; writes ``out_key`` ``(*B, N, C)``
-    (C = 3 xyz or 6 xyz+rgb) and ``num_valid_key`` ``(*B,)`` int64, the number of distinct valid points
-    the sample drew from; removes ``valid_key`` (it no longer matches the cloud).
+    (C = 3 xyz or 6 xyz+rgb) and ``num_valid_key`` ``(*B,)`` int64, the number of distinct points in
+    the sample (``min(valid points, num_points)``); removes ``valid_key`` (it no longer matches the cloud).
 
     Start: the first valid point (deterministic). When a row has fewer than ``num_points`` valid
     points, the sample is all of them in FPS order, then that sequence repeated cyclically
@@ -284,26 +222,16 @@ class FarthestPointSample(TensorDictTransform):
     ):
         out_key = out_key or in_key
         super().__init__(in_keys=[in_key, valid_key], out_keys=[out_key, num_valid_key])
-        if num_points <= 0:
-            raise ValueError(f"num_points must be positive, got {num_points}")
-        self.num_points = int(num_points)
+        self.num_points = ops_cloud.check_num_points(num_points)
         self.backend = backend
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
-        pts = tensordict.get(self.in_keys[0])
         valid = tensordict.get(self.in_keys[1], None)
-        batch, (m, c) = pts.shape[:-2], pts.shape[-2:]
-        flat = pts.reshape(-1, m, c)
-        fvalid = None if valid is None else valid.reshape(-1, m)
-        if fvalid is not None:
-            flat, fvalid = compact_valid(flat, fvalid)
-        idx = farthest_point_sample(flat, self.num_points, valid=fvalid, backend=self.backend)
-        out = torch.gather(flat, 1, idx.unsqueeze(-1).expand(-1, -1, c))
-        nvalid = fvalid.sum(-1) if fvalid is not None else torch.full((flat.shape[0],), m, device=pts.device)
+        out, nvalid = ops_cloud.sample(tensordict.get(self.in_keys[0]), valid, self.num_points, backend=self.backend)
         if valid is not None:
             tensordict.exclude(self.in_keys[1], inplace=True)
-        tensordict.set(self.out_keys[0], out.reshape(*batch, self.num_points, c))
-        tensordict.set(self.out_keys[1], nvalid.clamp(max=self.num_points).reshape(batch).to(torch.int64))
+        tensordict.set(self.out_keys[0], out)
+        tensordict.set(self.out_keys[1], nvalid)
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
