@@ -511,3 +511,41 @@ def test_convert_rh20t_to_pretrain_dataset(rh20t_scene, tmp_path):
         allow_pickle=True,
     )
     assert again.shards_built == 0
+
+
+class _RunsCode:
+    """Unpickling this calls touch(path): what a malicious data file could do."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (Path.touch, (Path(self.path),))
+
+
+def test_rh20t_pickled_npy_is_refused_by_default_and_says_how_to_opt_in(rh20t_scene, tmp_path):
+    scene_dir, conf, _ = rh20t_scene
+    calib = scene_dir.parent / "calib" / str(CALIB_TS)
+    pattern = r"pickled \.npy.*arbitrary code.*allow_pickle=True.*RH20TScene\(\.\.\., allow_pickle=True\)"
+    with pytest.raises(ValueError, match=pattern):
+        rh20t.RH20TScene(scene_dir, configuration={3: conf})
+    with pytest.raises(ValueError, match=pattern):
+        rh20t.load_calibration(calib)
+    with pytest.raises(ValueError, match=pattern):
+        rh20t.convert_rh20t([scene_dir], tmp_path / "ds", configurations=[conf], progress=False)
+    assert not (tmp_path / "ds").exists()  # refused before anything is written
+    # a file whose unpickling runs code: refused by default, and the code did not run
+    marker = tmp_path / "ran"
+    evil = tmp_path / "evil.npy"
+    np.save(evil, np.array([_RunsCode(marker)], dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError, match=pattern):
+        rh20t.load_npy(evil)
+    assert not marker.exists()
+    # numeric .npy (RH20T's tcp.npy) loads without pickle; opting in reads the calibration
+    assert np.allclose(rh20t.load_npy(calib / "tcp.npy"), np.load(calib / "tcp.npy"))
+    cal = rh20t.load_calibration(calib, allow_pickle=True)
+    assert sorted(cal.extrinsics) == sorted(SERIALS + (IN_HAND,)) and cal.tcp.shape == (7,)
+    # a pickled file that is not the dict layout is named as such
+    np.save(tmp_path / "intrinsics.npy", np.array(["x"], dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError, match="must hold a dict"):
+        rh20t.load_calibration(tmp_path, allow_pickle=True)
