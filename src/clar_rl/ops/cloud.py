@@ -151,7 +151,7 @@ def crop(
     Args:
         points: (*B, M, C>=3) world metres; valid: (*B, M) bool.
         low, high: (3,) box corners, world metres; table_z: points with ``z <= table_z`` are removed.
-        cameras: named in the error message only.
+        cameras: named in the error message only (a zero-argument callable is called only then).
 
     Returns:
         valid (*B, M) bool.
@@ -171,6 +171,8 @@ def crop(
     empty = ~valid.any(-1)
     if bool(empty.any()):
         rows = empty.reshape(-1).nonzero().flatten().tolist()
+        if callable(cameras):
+            cameras = cameras()
         raise ValueError(
             f"the crop left no point in batch rows {rows[:10]}{'...' if len(rows) > 10 else ''}: box "
             f"low={None if lo is None else lo.tolist()} high={None if hi is None else hi.tolist()} "

@@ -182,7 +182,7 @@ class CropWorkspace(TensorDictTransform):
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         valid = ops_cloud.crop(
             tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]),
-            low=self.low, high=self.high, table_z=self.table_z, cameras=self.cameras or self._parent_cameras(),
+            low=self.low, high=self.high, table_z=self.table_z, cameras=self.cameras or self._parent_cameras,
         )
         tensordict.set(self.out_keys[0], valid)
         return tensordict
