@@ -221,6 +221,8 @@ def test_4x4_or_3x4_intrinsics_are_refused():
             depth_to_points(depth, K, E)
         with pytest.raises(ValueError, match="intrinsics must be"):
             project_points(torch.zeros(9, 2, 3), K, E)
+    with pytest.raises(ValueError, match="one camera per depth image"):
+        ops_cloud.back_project(depth, torch.eye(3).expand(3, 3, 3), E)  # 3 cameras for 9 images
     with pytest.raises(ValueError, match=r"extrinsics must be \(\.\.\., 4, 4\)"):
         depth_to_points(depth, torch.eye(3).expand(9, 3, 3), torch.eye(3).expand(9, 3, 3))
 

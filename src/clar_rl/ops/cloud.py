@@ -94,6 +94,11 @@ def back_project(
     """
     check_camera_inputs(depth, intrinsics, extrinsics)
     batch, (h, w) = depth.shape[:-2], depth.shape[-2:]
+    if intrinsics.shape[:-2] != batch or extrinsics.shape[:-2] != batch:
+        raise ValueError(
+            f"one camera per depth image: depth {tuple(depth.shape)} needs intrinsics {(*batch, 3, 3)} and extrinsics "
+            f"{(*batch, 4, 4)}, got {tuple(intrinsics.shape)} and {tuple(extrinsics.shape)}"
+        )
     pts, valid = depth_to_points(
         depth.reshape(-1, h, w), intrinsics.reshape(-1, 3, 3), extrinsics.reshape(-1, 4, 4), max_depth=max_depth
     )
