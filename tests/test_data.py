@@ -549,3 +549,25 @@ def test_rh20t_pickled_npy_is_refused_by_default_and_says_how_to_opt_in(rh20t_sc
     np.save(tmp_path / "intrinsics.npy", np.array(["x"], dtype=object), allow_pickle=True)
     with pytest.raises(ValueError, match="must hold a dict"):
         rh20t.load_calibration(tmp_path, allow_pickle=True)
+
+
+def test_rh20t_timestamps_from_image_names_need_no_pickle(rh20t_scene, tmp_path):
+    """Frame times come from the image names (no pickle); a camera known only by its pickled
+    timestamps.npy (RH20T's resized layout) needs the opt-in."""
+    scene_dir, conf, _ = rh20t_scene
+    cfg_dir = tmp_path / "RH20T_cfg3"
+    shutil.copytree(scene_dir.parent, cfg_dir)
+    scene = cfg_dir / scene_dir.name
+    cam = scene / f"cam_{SERIALS[0]}"
+    times = sorted(int(p.name[:13]) for p in (cam / "color").iterdir())
+    shutil.rmtree(cam / "color")
+    np.save(cam / "timestamps.npy", {"color": times, "depth": times}, allow_pickle=True)
+    # the calibration is pickled too, so the scene opens only with the opt-in; timestamps then follow it
+    trusted = rh20t.RH20TScene(scene, configuration={3: conf}, allow_pickle=True)
+    assert trusted.timestamps(SERIALS[0]) == times
+    assert trusted.timestamps(SERIALS[1]) == [t + 7 for t in FRAMES]  # from its colour file names
+    trusted.allow_pickle = False
+    trusted._timestamps.clear()
+    assert trusted.timestamps(SERIALS[1]) == [t + 7 for t in FRAMES]  # names: no pickle needed
+    with pytest.raises(ValueError, match="pickled .npy.*allow_pickle=True"):
+        trusted.timestamps(SERIALS[0])
