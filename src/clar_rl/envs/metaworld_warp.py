@@ -561,7 +561,9 @@ class MetaWorldWarpEnv(EnvBase):
             return
         mw = self._mw
         d = mw.data
-        names = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart")
+        # geom_xpos/xmat: mujoco-warp computes the poses of geoms welded to the world only in
+        # make_data, so fixtures moved by MetaWorld's body_pos edits get their poses from here.
+        names = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "geom_xpos", "geom_xmat")
         rows: dict[str, list[np.ndarray]] = {k: [] for k in names + ("body_pos", "site_pos", "obs", "target")}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
