@@ -1,0 +1,302 @@
+"""MetaWorld's scripted experts as torch code over a batch (any device), for the 15 evaluation tasks.
+
+:class:`BatchedScriptedExpert` computes, for a whole batch at once and without leaving the device,
+the same actions as MetaWorld's per-env policies (``metaworld.policies.ENV_POLICY_MAP``) wrapped by
+:class:`~clar_rl.envs.ScriptedExpert`: each policy's ``if / elif`` cascade becomes a ``torch.where``
+cascade (first true branch wins), in float64 like the numpy originals, and the result is cast to
+float32 and clipped to [-1, 1] (MetaWorld's ``Action`` array is float32; ``ScriptedExpert`` clips).
+Quirks are kept, e.g. handle-pull's second branch returns a scalar target height, so numpy
+broadcasts it to all three axes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from clar_rl import keys
+from clar_rl.envs.tasks import normalize_task
+
+__all__ = ["BATCHED_EXPERT_TASKS", "BatchedScriptedExpert", "batched_expert_action"]
+
+
+def _v(o: torch.Tensor, *xyz: float) -> torch.Tensor:
+    return o.new_tensor(xyz)
+
+
+def _xy(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a[:, :2] - b[:, :2]).norm(dim=-1)
+
+
+def _dz(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a[:, 2] - b[:, 2]).abs()
+
+
+def _cascade(branches: list[tuple[torch.Tensor, torch.Tensor]], default: torch.Tensor) -> torch.Tensor:
+    """``if c0: v0 elif c1: v1 ... else: default`` for (B,) conditions and (B, k) values."""
+    out = default
+    for cond, val in reversed(branches):
+        out = torch.where(cond[:, None], val, out)
+    return out
+
+
+def _grab(cond_open: torch.Tensor, open_value: float, closed_value: float) -> torch.Tensor:
+    return torch.where(cond_open, cond_open.new_tensor(open_value, dtype=torch.float64),
+                       cond_open.new_tensor(closed_value, dtype=torch.float64))
+
+
+def _xyz(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor | float) -> torch.Tensor:
+    if not torch.is_tensor(z):
+        z = torch.full_like(x, z)
+    return torch.stack([x, y, z], -1)
+
+
+def _reach(o):
+    hand, goal = o[:, :3], o[:, 36:39]
+    return goal, 5.0, torch.zeros_like(hand[:, 0])
+
+
+def _lever_pull(o):
+    hand = o[:, :3]
+    lever = o[:, 4:7] + _v(o, 0.0, -0.055, 0.0)
+    target = _cascade(
+        [(_xy(hand, lever) > 0.02, lever + _v(o, 0.0, 0.0, -0.1)), (_dz(hand, lever) > 0.02, lever)],
+        lever + _v(o, 0.0, 0.08, 0.02),
+    )
+    return target, 25.0, torch.ones_like(hand[:, 0])
+
+
+def _handle_pull(o):
+    hand = o[:, :3]
+    handle = o[:, 4:7] + _v(o, 0.0, -0.04, 0.0)
+    target = _cascade(
+        [(_xy(hand, handle) > 0.02, handle), (_dz(hand, handle) > 0.02, handle[:, 2:3].expand(-1, 3))],
+        handle + _v(o, 0.0, 0.0, 0.1),
+    )
+    return target, 25.0, torch.ones_like(hand[:, 0])
+
+
+def _peg_unplug_side(o):
+    hand = o[:, :3]
+    peg = o[:, 4:7] + _v(o, -0.02, 0.0, 0.035)
+    target = _cascade(
+        [(_xy(hand, peg) > 0.04, peg + _v(o, 0.0, 0.0, 0.2)),
+         ((hand[:, 2] - 0.15).abs() > 0.02, _xyz(peg[:, 0], peg[:, 1], 0.15))],
+        hand + _v(o, 0.01, 0.0, 0.0),
+    )
+    grab = _grab((_xy(hand, peg) > 0.04) | (_dz(hand, peg) > 0.15), -1.0, 0.1)
+    return target, 25.0, grab
+
+
+def _dial_turn(o):
+    hand = o[:, :3]
+    dial = o[:, 4:7] + _v(o, 0.05, 0.02, 0.09)
+    target = _cascade(
+        [(_xy(hand, dial) > 0.02, _xyz(dial[:, 0], dial[:, 1], 0.2)), (_dz(hand, dial) > 0.02, dial)],
+        dial + _v(o, -0.05, 0.005, 0.0),
+    )
+    return target, 10.0, torch.ones_like(hand[:, 0])
+
+
+def _hammer(o):
+    hand = o[:, :3]
+    puck = o[:, 4:7] + _v(o, -0.04, 0.0, -0.01)
+    goal = _v(o, 0.24, 0.71, 0.11) + _v(o, -0.19, 0.0, 0.05)
+    goal_b = goal.expand_as(hand)
+    xz = (hand[:, [0, 2]] - goal[[0, 2]]).norm(dim=-1)
+    target = _cascade(
+        [(_xy(hand, puck) > 0.04, puck + _v(o, 0.0, 0.0, 0.1)),
+         ((_dz(hand, puck) > 0.05) & (puck[:, 2] < 0.03), puck + _v(o, 0.0, 0.0, 0.03)),
+         (xz > 0.02, _xyz(goal_b[:, 0], hand[:, 1], goal_b[:, 2]))],
+        goal_b,
+    )
+    grab = _grab((_xy(hand, puck) > 0.04) | (_dz(hand, puck) > 0.1), 0.0, 0.8)
+    return target, 10.0, grab
+
+
+def _sweep_into(o):
+    hand, obj, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
+    cube = obj + _v(o, -0.005, 0.0, 0.01)
+    target = _cascade(
+        [(_xy(hand, cube) > 0.04, cube + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, cube) > 0.04, cube)], goal
+    )
+    grab = _grab((_xy(hand, obj) > 0.04) | (_dz(hand, obj) > 0.15), -1.0, 0.7)
+    return target, 25.0, grab
+
+
+def _bin_picking(o):
+    hand = o[:, :3]
+    cube = o[:, 4:7] + _v(o, 0.0, 0.0, 0.03)
+    cube = torch.stack([cube[:, 0], cube[:, 1].clamp(max=0.725).clamp(min=0.675), cube[:, 2]], -1)
+    bin_ = _v(o, 0.12, 0.7, 0.02).expand_as(hand)
+    lift = torch.where((hand[:, 2] < 0.15)[:, None], hand + _v(o, 0.0, 0.0, 0.1), _xyz(bin_[:, 0], bin_[:, 1], 0.18))
+    target = _cascade(
+        [(_xy(hand, cube) > 0.02, cube + _v(o, 0.0, 0.0, 0.15)), (_dz(hand, cube) > 0.01, cube),
+         (_xy(hand, bin_) > 0.02, lift)],
+        bin_,
+    )
+    grab = _grab((_xy(hand, cube) > 0.02) | (_dz(hand, cube) > 0.02), -1.0, 0.6)
+    return target, 25.0, grab
+
+
+def _push_wall(o):
+    hand, obj, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
+    p = obj + _v(o, -0.005, 0.0, 0.0)
+    x, y = p[:, 0], p[:, 1]
+    around = (-0.1 <= x) & (x <= 0.3) & (0.65 <= y) & (y <= 0.75)
+    past = (((-0.15 < x) & (x < 0.05)) | ((0.15 < x) & (x < 0.35))) & (0.695 <= y) & (y <= 0.755)
+    target = _cascade(
+        [(_xy(hand, p) > 0.02, p + _v(o, 0.0, 0.0, 0.2)), (_dz(hand, p) > 0.04, p + _v(o, 0.0, 0.0, 0.03)),
+         (around, hand + _v(o, -1.0, 0.0, 0.0)), (past, hand + _v(o, 0.0, 1.0, 0.0))],
+        goal,
+    )
+    grab = _grab((_xy(hand, obj) > 0.02) | (_dz(hand, obj) > 0.1), 0.0, 0.6)
+    return target, 10.0, grab
+
+
+def _box_close(o):
+    hand = o[:, :3]
+    lid = o[:, 4:7] + _v(o, 0.0, 0.0, 0.02)
+    box = _xyz(o[:, 36], o[:, 37], 0.15)
+    target = _cascade(
+        [(_xy(hand, lid) > 0.01, _xyz(lid[:, 0], lid[:, 1], 0.2)), (_dz(hand, lid) > 0.05, lid),
+         (_dz(hand, box) > 0.04, _xyz(hand[:, 0], hand[:, 1], box[:, 2]))],
+        box,
+    )
+    grab = _grab((_xy(hand, lid) > 0.01) | (_dz(hand, lid) > 0.13), 0.5, 1.0)
+    return target, 25.0, grab
+
+
+def _assembly(o):
+    hand = o[:, :3]
+    wrench = o[:, 4:7] + _v(o, -0.02, 0.0, 0.0)
+    peg = o[:, 36:39] + _v(o, 0.12, 0.0, 0.14)
+    target = _cascade(
+        [(_xy(hand, wrench) > 0.02, wrench + _v(o, 0.0, 0.0, 0.1)),
+         (_xy(hand, peg) <= 0.02, peg + _v(o, 0.0, 0.0, -0.2)),
+         (_dz(hand, wrench) > 0.05, wrench + _v(o, 0.0, 0.0, 0.03)),
+         (_dz(hand, peg) > 0.04, _xyz(hand[:, 0], hand[:, 1], peg[:, 2]))],
+        peg,
+    )
+    grab = _grab((_xy(hand, wrench) > 0.02) | (_dz(hand, wrench) > 0.12), 0.0, 0.6)
+    return target, 10.0, grab
+
+
+def _hand_insert(o):
+    hand, obj, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
+    target = _cascade(
+        [(_xy(hand, obj) > 0.02, obj + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, obj) > 0.05, obj + _v(o, 0.0, 0.0, 0.03)),
+         (_xy(hand, goal) > 0.04, _xyz(goal[:, 0], goal[:, 1], hand[:, 2]))],
+        goal,
+    )
+    grab = _grab((_xy(hand, obj) > 0.02) | (_dz(hand, obj) > 0.1), 0.0, 0.65)
+    return target, 10.0, grab
+
+
+def _shelf_place(o):
+    hand, obj = o[:, :3], o[:, 4:7]
+    block = obj + _v(o, -0.005, 0.0, 0.015)
+    shelf_x = o[:, 36]
+    target = _cascade(
+        [(_xy(hand, block) > 0.04, block + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, block) > 0.04, block),
+         ((hand[:, 0] - shelf_x).abs() > 0.02, _xyz(shelf_x, hand[:, 1], 0.3)),
+         (hand[:, 2] < 0.30, hand + _v(o, 0.0, 0.0, 0.30))],
+        hand + _v(o, 0.0, 0.05, 0.0),
+    )
+    grab = _grab((_xy(hand, obj) > 0.04) | (_dz(hand, obj) > 0.15), -1.0, 0.7)
+    return target, 25.0, grab
+
+
+def _pick_place_wall(o):
+    hand, obj, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
+    puck = obj + _v(o, -0.005, 0.0, 0.0)
+    in_box = (-0.15 <= hand[:, 0]) & (hand[:, 0] <= 0.35) & (0.60 <= hand[:, 1]) & (hand[:, 1] <= 0.80)
+    target = _cascade(
+        [(_xy(hand, puck) > 0.015, puck + _v(o, 0.0, 0.0, 0.1)),
+         ((_dz(hand, puck) > 0.04) & (puck[:, 2] < 0.03), puck + _v(o, 0.0, 0.0, 0.03)),
+         (in_box & (hand[:, 2] < 0.25), hand + _v(o, 0.0, 0.0, 1.0)),
+         (in_box & (hand[:, 2] < 0.35), _xyz(goal[:, 0], goal[:, 1], hand[:, 2])),
+         (_dz(hand, goal) > 0.01, _xyz(hand[:, 0], hand[:, 1], goal[:, 2]))],
+        goal,
+    )
+    grab = _grab((_xy(hand, obj) > 0.015) | (_dz(hand, obj) > 0.1), 0.0, 0.9)
+    return target, 10.0, grab
+
+
+def _disassemble(o):
+    hand = o[:, :3]
+    wrench = o[:, 4:7] + _v(o, -0.02, 0.0, 0.01)
+    target = _cascade(
+        [(_xy(hand, wrench) > 0.02, wrench + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, wrench) > 0.03, wrench)],
+        hand + _v(o, 0.0, 0.0, 0.1),
+    )
+    grab = _grab((_xy(hand, wrench) > 0.02) | (_dz(hand, wrench) > 0.07), 0.0, 0.8)
+    return target, 10.0, grab
+
+
+_POLICIES: dict[str, Callable] = {
+    "reach": _reach,
+    "lever-pull": _lever_pull,
+    "handle-pull": _handle_pull,
+    "peg-unplug-side": _peg_unplug_side,
+    "dial-turn": _dial_turn,
+    "hammer": _hammer,
+    "sweep-into": _sweep_into,
+    "bin-picking": _bin_picking,
+    "push-wall": _push_wall,
+    "box-close": _box_close,
+    "assembly": _assembly,
+    "hand-insert": _hand_insert,
+    "shelf-place": _shelf_place,
+    "pick-place-wall": _pick_place_wall,
+    "disassemble": _disassemble,
+}
+
+#: Tasks with a batched expert.
+BATCHED_EXPERT_TASKS: tuple[str, ...] = tuple(_POLICIES)
+
+
+def _policy(task: str) -> Callable:
+    name = normalize_task(task)
+    if name not in _POLICIES:
+        raise ValueError(f"no batched expert for task {name!r}; available: " + ", ".join(_POLICIES))
+    return _POLICIES[name]
+
+
+def batched_expert_action(task: str, state: torch.Tensor) -> torch.Tensor:
+    """Expert actions of ``task``: ``state`` (*B, 39) -> (*B, 4) float32 in [-1, 1], same device."""
+    if state.shape[-1:] != (39,):
+        raise ValueError(f"expected state of shape (*B, 39), got {tuple(state.shape)}")
+    flat = state.reshape(-1, 39).to(torch.float64)
+    target, p, grab = _policy(task)(flat)
+    delta = p * (target - flat[:, :3])
+    action = torch.cat([delta, grab[:, None]], -1).to(torch.float32).clamp(-1.0, 1.0)
+    return action.reshape(*state.shape[:-1], 4)
+
+
+class BatchedScriptedExpert(TensorDictModuleBase):
+    """Batched torch port of MetaWorld's expert of ``task``: reads ``state``, writes ``action``.
+
+    Shapes: in ``state`` (*B, 39) (goal observable); out ``action`` (*B, 4) float32 in [-1, 1]
+    on the input's device. Same actions as :class:`~clar_rl.envs.ScriptedExpert`.
+
+    Raises:
+        ValueError: task without a batched expert (the message lists the available ones).
+    """
+
+    def __init__(self, task: str) -> None:
+        super().__init__()
+        _policy(task)
+        self.task = normalize_task(task)
+        self.in_keys = [keys.STATE]
+        self.out_keys = ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("action", batched_expert_action(self.task, tensordict.get(keys.STATE)))
+        return tensordict
+
+    def extra_repr(self) -> str:
+        return f"task={self.task!r}"
