@@ -1,0 +1,264 @@
+"""MetaWorldWarpEnv (MetaWorld physics batched on mujoco-warp) against MetaWorld on MuJoCo's C engine.
+
+Everything runs on Warp's CPU device with 1-10 worlds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from clar_rl import keys
+from clar_rl.envs import EVAL_TASKS, ScriptedExpert, make_metaworld_env
+from clar_rl.envs.batched_experts import BatchedScriptedExpert, batched_expert_action
+from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, matrix_to_quat_scipy
+
+# Largest |warp - C| of hand and object positions (metres) over 50 expert steps from the same
+# initial state, measured here on seeds 0 and 1, with about 2x margin. Free-space reaching tracks to
+# ~1e-5 m; contact-rich pushes/grasps (sweep-into, peg-unplug-side) drift to ~1 cm by step 50:
+# float32 (warp) vs float64 (C) contact solutions amplify.
+TRACKING_TOL = {
+    "reach": 1e-3, "lever-pull": 1e-3, "handle-pull": 1e-3, "peg-unplug-side": 3e-2, "dial-turn": 3e-3,
+    "hammer": 3e-3, "sweep-into": 3e-2, "bin-picking": 1e-3, "push-wall": 3e-3, "box-close": 1e-2,
+    "assembly": 2e-3, "hand-insert": 1e-2, "shelf-place": 1e-2, "pick-place-wall": 1e-3, "disassemble": 3e-3,
+}
+
+
+def _cpu_rollout_pair(task: str, seed: int, steps: int):
+    """Warp env (1 world, exact reset) and C env from the same seed, stepped with the C side's expert."""
+    env = MetaWorldWarpEnv(task, 1, device="cpu", seed=seed, exact_reset=True)
+    cpu = make_metaworld_env(task, seed=seed)
+    expert = ScriptedExpert(task)
+    td, ctd = env.reset(), cpu.reset()
+    yield 0, td, ctd
+    for k in range(steps):
+        action = expert(ctd.select(keys.STATE))["action"]
+        td["action"] = action[None]
+        td = env.step(td)["next"]
+        ctd["action"] = action
+        ctd = cpu.step(ctd)["next"]
+        yield k + 1, td, ctd
+    cpu.close()
+
+
+@pytest.mark.parametrize("task", EVAL_TASKS)
+def test_tracks_c_mujoco_for_50_steps(task):
+    hand = obj = 0.0
+    for k, td, ctd in _cpu_rollout_pair(task, seed=0, steps=50):
+        w, c = td[keys.STATE][0], ctd[keys.STATE]
+        if k == 0:
+            torch.testing.assert_close(w, c, rtol=0, atol=1e-6)  # same initial state
+        hand = max(hand, (w[:3] - c[:3]).abs().max().item())
+        obj = max(obj, (w[4:7] - c[4:7]).abs().max().item())
+        assert td[keys.ROBOT_STATE].shape == (1, 4)
+    tol = TRACKING_TOL[task]
+    assert hand <= tol and obj <= tol, f"{task}: hand {hand:.2e}, object {obj:.2e} > {tol:.0e}"
+
+
+def test_static_fixture_poses_follow_reset_edits():
+    """lever-pull moves a world-welded fixture (body_pos) at reset; mujoco-warp computes such
+    geoms' poses only in make_data, so the env must upload them (else phantom contacts)."""
+    env = MetaWorldWarpEnv("lever-pull", 2, device="cpu", seed=3, exact_reset=True)
+    td = env.reset()
+    for i in range(2):
+        cpu = make_metaworld_env("lever-pull", seed=3 + i)
+        ctd = cpu.reset()
+        torch.testing.assert_close(
+            td[keys.RENDER_STATE, keys.GEOM_XPOS][i], ctd[keys.RENDER_STATE, keys.GEOM_XPOS], rtol=0, atol=1e-5
+        )
+        cpu.close()
+    td["action"] = torch.zeros(2, 4)
+    env.step(td)
+    assert int(env.warp_data.nacon.numpy()[0]) == 0  # the idle robot touches nothing
+
+
+def _recorded(task: str, seed: int, steps: int = 200):
+    """States of a C-MuJoCo expert episode with MetaWorld's success and what success reads."""
+    cpu = make_metaworld_env(task, seed=seed)
+    mw = cpu.metaworld_env
+    expert = ScriptedExpert(task)
+    td = cpu.reset()
+    rec = {k: [] for k in ("state", "success", "target", "tcp", "qpos", "site_xpos")}
+    for _ in range(steps):
+        td = cpu.step(expert(td))["next"]
+        rec["state"].append(td[keys.STATE].double())
+        rec["success"].append(bool(td[keys.SUCCESS]))
+        rec["target"].append(torch.as_tensor(np.array(mw._target_pos)))
+        rec["tcp"].append(torch.as_tensor(np.array(mw.tcp_center)))
+        rec["qpos"].append(torch.as_tensor(np.array(cpu.mj_data.qpos)))
+        rec["site_xpos"].append(torch.as_tensor(np.array(cpu.mj_data.site_xpos)))
+    cpu.close()
+    return {k: (torch.tensor(v) if k == "success" else torch.stack(v)) for k, v in rec.items()}
+
+
+@pytest.mark.parametrize("task", EVAL_TASKS)
+def test_success_equals_metaworld_on_recorded_states(task):
+    env = MetaWorldWarpEnv(task, 1, device="cpu", seed=0)
+    seen = set()
+    for seed in range(3):
+        rec = _recorded(task, seed)
+        ours = env.success_from(rec["state"], rec["target"],
+                                {"tcp": rec["tcp"], "qpos": rec["qpos"], "site_xpos": rec["site_xpos"]})
+        assert torch.equal(ours, rec["success"]), f"{task} seed {seed}: success differs at steps " \
+            f"{torch.nonzero(ours != rec['success']).flatten().tolist()}"
+        seen |= set(rec["success"].tolist())
+        if seen == {True, False}:
+            break
+    assert seen == {True, False}, f"{task}: recorded episodes never showed both outcomes"
+
+
+def test_matrix_to_quat_matches_scipy():
+    from scipy.spatial.transform import Rotation
+
+    rots = Rotation.random(200, random_state=0)
+    mats = rots.as_matrix()
+    mats[:3] = np.eye(3)  # trace branch
+    mats[3] = Rotation.from_euler("x", 179.9, degrees=True).as_matrix()  # diagonal branches
+    mats[4] = Rotation.from_euler("y", 179.9, degrees=True).as_matrix()
+    mats[5] = Rotation.from_euler("z", 179.9, degrees=True).as_matrix()
+    ref = Rotation.from_matrix(mats).as_quat()
+    ours = matrix_to_quat_scipy(torch.as_tensor(mats))
+    np.testing.assert_allclose(ours.numpy(), ref, atol=1e-12)
+
+
+def test_batched_expert_equals_metaworld_policies_on_recorded_states():
+    """Same actions as metaworld.policies on states from expert and random-action rollouts."""
+    gen = torch.Generator().manual_seed(0)
+    for task in EVAL_TASKS:
+        cpu = make_metaworld_env(task, seed=1)
+        expert = ScriptedExpert(task)
+        td = cpu.reset()
+        states = [td[keys.STATE]]
+        for t in range(120):
+            if t < 90:
+                td = cpu.step(expert(td))["next"]
+            else:
+                td["action"] = torch.rand(4, generator=gen) * 2 - 1
+                td = cpu.step(td)["next"]
+            states.append(td[keys.STATE])
+        cpu.close()
+        states = torch.stack(states)
+        ref = torch.from_numpy(expert.act(states.numpy()))
+        torch.testing.assert_close(batched_expert_action(task, states), ref, rtol=0, atol=0, msg=task)
+    out = BatchedScriptedExpert("reach")(TensorDict({keys.STATE: states[:4]}, [4]))
+    assert out["action"].shape == (4, 4) and out["action"].dtype == torch.float32
+
+
+def _success_rate_cpu(task, seeds, max_steps):
+    wins = 0
+    for s in seeds:
+        env = make_metaworld_env(task, seed=s, max_steps=max_steps)
+        expert = ScriptedExpert(task)
+        td = env.reset()
+        ok = False
+        for _ in range(max_steps):
+            td = env.step(expert(td))["next"]
+            ok |= bool(td[keys.SUCCESS])
+        wins += ok
+        env.close()
+    return wins / len(seeds)
+
+
+def _success_rate_warp(task, n, seed, max_steps):
+    env = MetaWorldWarpEnv(task, n, device="cpu", seed=seed, max_steps=max_steps, render_state=False)
+    expert = BatchedScriptedExpert(task)
+    td = env.reset()
+    ever = torch.zeros(n, dtype=torch.bool)
+    for _ in range(max_steps):
+        td = env.step(expert(td))["next"]
+        ever |= td[keys.SUCCESS][:, 0]
+    assert bool(td["truncated"].all())
+    return ever.float().mean().item()
+
+
+@pytest.mark.parametrize("task,max_steps", [("reach", 60), ("lever-pull", 100)])
+def test_expert_success_rates_agree(task, max_steps):
+    n = 10
+    cpu = _success_rate_cpu(task, range(100, 100 + n), max_steps)
+    warp = _success_rate_warp(task, n, 100, max_steps)
+    assert abs(cpu - warp) <= 0.1 + 1e-9, f"{task}: C {cpu:.0%} vs warp {warp:.0%}"
+
+
+def test_check_env_specs_and_keys_match_cpu_env():
+    from torchrl.envs.utils import check_env_specs
+
+    env = MetaWorldWarpEnv("reach", 2, device="cpu", seed=0)
+    check_env_specs(env)
+    cpu = make_metaworld_env("reach", seed=0)
+    assert set(env.observation_spec.keys(True, True)) == set(cpu.observation_spec.keys(True, True))
+    for key in cpu.observation_spec.keys(True, True):
+        assert env.observation_spec[key].shape[1:] == cpu.observation_spec[key].shape, key
+        assert env.observation_spec[key].dtype == cpu.observation_spec[key].dtype, key
+    assert env.action_spec.shape == (2, 4) and env.done_spec["truncated"].shape == (2, 1)
+    cpu.close()
+
+
+def test_partial_reset_touches_only_masked_worlds():
+    env = MetaWorldWarpEnv("push-wall", 3, device="cpu", seed=5)
+    td = env.reset()
+    expert = BatchedScriptedExpert("push-wall")
+    for _ in range(3):
+        td = env.step(expert(td))["next"]
+    before = {k: env._v[k].clone() for k in ("qpos", "qvel", "mocap_pos", "body_pos", "site_pos")}
+    state_before = td[keys.STATE].clone()
+    mask = torch.tensor([[False], [True], [False]])
+    td.set("_reset", mask)
+    out = env.reset(td)  # as collectors do: the current tensordict with the mask
+    keep = [0, 2]
+    for k, v in before.items():
+        assert torch.equal(env._v[k][keep], v[keep]), k
+    assert torch.equal(out[keys.STATE][keep], state_before[keep])
+    assert not torch.equal(env._v["qpos"][1], before["qpos"][1])
+    assert env.step_count.tolist() == [3, 0, 3]
+    # world 1's second episode is MetaWorld's second reset for seed 5 + 1
+    cpu = make_metaworld_env("push-wall", seed=6)
+    cpu.reset()
+    second = cpu.reset()
+    torch.testing.assert_close(out[keys.STATE][1], second[keys.STATE], rtol=0, atol=1e-6)
+    cpu.close()
+
+
+def test_same_seed_same_episode_and_world_seeds():
+    def episode(seed):
+        env = MetaWorldWarpEnv("bin-picking", 2, device="cpu", seed=seed, render_state=False)
+        expert = BatchedScriptedExpert("bin-picking")
+        td = env.reset()
+        states = [td[keys.STATE]]
+        for _ in range(5):
+            td = env.step(expert(td))["next"]
+            states.append(td[keys.STATE])
+        return torch.stack(states)
+
+    a, b, c = episode(11), episode(11), episode(12)
+    assert torch.equal(a, b)
+    assert not torch.equal(a[0], c[0])
+    torch.testing.assert_close(a[0, 1], c[0, 0])  # world 1 of seed 11 is world 0 of seed 12
+    cpu = make_metaworld_env("bin-picking", seed=12)
+    torch.testing.assert_close(a[0, 1], cpu.reset()[keys.STATE], rtol=0, atol=1e-6)
+    cpu.close()
+
+
+# Largest |fast - exact| reset state (any of the 39 numbers) over 4 seeds, measured: 0 or < 1e-4 for
+# all tasks but box-close (~1e-3: its reset steps the physics once more) and disassemble (~0.04:
+# the nut's orientation after the hand homing depends on where the previous episode put the peg).
+FAST_RESET_TOL = {"box-close": 5e-3, "disassemble": 0.1}
+
+
+@pytest.mark.parametrize("task", EVAL_TASKS)
+def test_fast_reset_matches_exact_reset(task):
+    fast = MetaWorldWarpEnv(task, 4, device="cpu", seed=20)
+    exact = MetaWorldWarpEnv(task, 4, device="cpu", seed=20, exact_reset=True)
+    a, b = fast.reset()[keys.STATE], exact.reset()[keys.STATE]
+    torch.testing.assert_close(a[:, -3:], b[:, -3:], rtol=0, atol=1e-6)  # same goals
+    assert (a - b).abs().max().item() <= FAST_RESET_TOL.get(task, 2e-4)
+
+
+def test_unsupported_task_and_bad_sizes_raise():
+    with pytest.raises(ValueError, match="not ported.*reach"):
+        MetaWorldWarpEnv("door-open", 2, device="cpu")
+    with pytest.raises(ValueError, match="num_worlds"):
+        MetaWorldWarpEnv("reach", 0, device="cpu")
+    with pytest.raises(ValueError, match="no batched expert"):
+        BatchedScriptedExpert("door-open")
