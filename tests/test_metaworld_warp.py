@@ -262,3 +262,21 @@ def test_unsupported_task_and_bad_sizes_raise():
         MetaWorldWarpEnv("reach", 0, device="cpu")
     with pytest.raises(ValueError, match="no batched expert"):
         BatchedScriptedExpert("door-open")
+
+
+def test_reset_workers_give_the_same_resets():
+    """Prefetched resets in worker processes equal in-process resets (same per-world RNG streams)."""
+    envs = [MetaWorldWarpEnv("hammer", 3, device="cpu", seed=7, reset_workers=w, render_state=False) for w in (0, 2)]
+    try:
+        outs = [[env.reset()[keys.STATE]] for env in envs]
+        for env, out in zip(envs, outs):
+            td = env.reset()
+            td.set("_reset", torch.tensor([[True], [False], [True]]))
+            out.append(env.reset(td)[keys.STATE])  # partial: worlds 0 and 2 draw their third reset
+            out.append(env.reset()[keys.STATE])
+        for a, b in zip(*outs):
+            assert torch.equal(a, b)
+        assert not torch.equal(outs[0][0], outs[0][1])
+    finally:
+        for env in envs:
+            env.close()

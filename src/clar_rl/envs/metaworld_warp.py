@@ -47,6 +47,7 @@ Only the 15 evaluation tasks are ported (:data:`clar_rl.envs.warp_tasks.WARP_TAS
 from __future__ import annotations
 
 import math
+import os
 import secrets
 import warnings
 from typing import Any
@@ -150,6 +151,88 @@ def _apply_action_kernel():
     return apply_action
 
 
+_HAND_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qacc_warmstart", "time")
+# geom_xpos/xmat: mujoco-warp computes the poses of geoms welded to the world only in make_data, so
+# fixtures moved by MetaWorld's body_pos edits get their poses from the CPU reset.
+_RESET_FIELDS = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "geom_xpos", "geom_xmat")
+
+
+def install_fast_hand_reset(mw: Any) -> None:
+    """Replace ``mw._reset_hand`` (50 simulated env steps) by a replay of its result.
+
+    The result is simulated once, from MuJoCo's reset state (``mj_resetData``), at the first call.
+    """
+    original = mw._reset_hand
+    cache: dict[str, Any] = {}
+
+    def fast_reset_hand(steps: int = 50) -> None:
+        if steps != 50:
+            return original(steps)
+        if not cache:
+            mujoco.mj_resetData(mw.model, mw.data)
+            original()
+            cache.update({f: np.array(getattr(mw.data, f), copy=True) for f in _HAND_FIELDS})
+            cache["init_tcp"] = np.array(mw.init_tcp, copy=True)
+        for f in _HAND_FIELDS:
+            if f == "time":
+                mw.data.time = float(cache[f])
+            else:
+                getattr(mw.data, f)[...] = cache[f]
+        mujoco.mj_forward(mw.model, mw.data)
+        mw.init_tcp = cache["init_tcp"].copy()
+
+    mw._reset_hand = fast_reset_hand
+
+
+def metaworld_reset_records(mw: Any, rngs: list[np.random.Generator]) -> dict[str, np.ndarray]:
+    """MetaWorld's ``reset`` once per generator (each world's own RNG, advanced in place).
+
+    Returns stacked float32 arrays, one row per generator: the ``MjData`` fields of
+    ``_RESET_FIELDS``, the model's ``body_pos``/``site_pos`` after the reset-time edits,
+    MetaWorld's reset observation ``obs`` and its ``target`` (``_target_pos``).
+    """
+    d = mw.data
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in _RESET_FIELDS + ("body_pos", "site_pos", "obs", "target")}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for rng in rngs:
+            mw.np_random = rng
+            obs, _ = mw.reset()
+            mujoco.mj_forward(mw.model, d)  # as the CPU env: x* fields reflect the final model edits
+            for k in _RESET_FIELDS:
+                rows[k].append(np.array(getattr(d, k), dtype=np.float32))
+            rows["body_pos"].append(mw.model.body_pos.astype(np.float32))
+            rows["site_pos"].append(mw.model.site_pos.astype(np.float32))
+            rows["obs"].append(np.asarray(obs, dtype=np.float32))
+            rows["target"].append(np.asarray(mw._target_pos, dtype=np.float32))
+    return {k: np.stack(v) for k, v in rows.items()}
+
+
+def _generator(state: dict) -> np.random.Generator:
+    g = np.random.Generator(np.random.PCG64())
+    g.bit_generator.state = state
+    return g
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(task: str, exact: bool) -> None:
+    import clar_rl.envs  # noqa: F401  (applies the MetaWorld weld patch)
+
+    mw = _build_metaworld_env(task)
+    if not exact:
+        install_fast_hand_reset(mw)
+    _WORKER["mw"] = mw
+
+
+def _worker_reset(ids: list[int], states: list[dict]):
+    rngs = [_generator(s) for s in states]
+    rec = metaworld_reset_records(_WORKER["mw"], rngs)
+    return ids, rec, [g.bit_generator.state for g in rngs]
+
+
+
 class MetaWorldWarpEnv(EnvBase):
     """``num_worlds`` worlds of one MetaWorld v3 task stepped together on mujoco-warp.
 
@@ -168,6 +251,9 @@ class MetaWorldWarpEnv(EnvBase):
         exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: ~35 ms per
             world); default replays the cached hand homing (see the module docstring).
         terminate_on_success: ``terminated`` (and ``done``) at the first successful step.
+        reset_workers: processes that compute MetaWorld resets (each with its own CPU MetaWorld
+            instance), prefetching every world's next reset while the device steps. ``None``: 0
+            on the CPU device, ``min(16, cores - 1)`` on CUDA. 0: resets run in this process.
 
     Raises:
         ValueError: task not ported (the message lists the supported ones), bad sizes.
@@ -187,6 +273,7 @@ class MetaWorldWarpEnv(EnvBase):
         graph: bool = True,
         exact_reset: bool = False,
         terminate_on_success: bool = False,
+        reset_workers: int | None = None,
     ) -> None:
         wp = _warp()
         import mujoco_warp as mjw
@@ -217,9 +304,8 @@ class MetaWorldWarpEnv(EnvBase):
         self.mj_model = mjm
         self.substeps = int(mw.frame_skip)
         self.camera_names = tuple(mjm.camera(i).name for i in range(mjm.ncam))
-        self._hand_cache: dict[str, Any] | None = None
         if not self.exact_reset:
-            self._install_fast_hand_reset()
+            install_fast_hand_reset(mw)
 
         self.nconmax = int(nconmax or self.spec_row.nconmax)
         self.njmax = int(njmax or self.spec_row.njmax)
@@ -249,40 +335,26 @@ class MetaWorldWarpEnv(EnvBase):
         self._rngs: list[np.random.Generator] = []
         self._seeds: list[int] = []
         self._make_specs()
+        self._ready: dict[int, tuple[dict[str, np.ndarray], dict]] = {}
+        self._future_of: dict[int, Any] = {}
+        if reset_workers is None:
+            reset_workers = min(16, (os.cpu_count() or 1) - 1) if wp_device.is_cuda else 0
+        self._reset_workers = max(0, int(reset_workers))
+        self._pool = None
+        if self._reset_workers:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(
+                self._reset_workers, mp_context=mp.get_context("spawn"),
+                initializer=_worker_init, initargs=(task, self.exact_reset),
+            )
         self._graph = None
         self._graph_tried = not (graph and wp_device.is_cuda)
         self.graph_error: str | None = None
         self.set_seed(seed)
 
     # ------------------------------------------------------------------ setup
-    def _install_fast_hand_reset(self) -> None:
-        """Replace the CPU instance's ``_reset_hand`` by a replay of its result from MuJoCo's reset state."""
-        mw = self._mw
-        original = mw._reset_hand
-        fields = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qacc_warmstart", "time")
-
-        def snapshot() -> dict[str, Any]:
-            mujoco.mj_resetData(mw.model, mw.data)
-            original()
-            snap = {f: np.array(getattr(mw.data, f), copy=True) for f in fields}
-            snap["init_tcp"] = np.array(mw.init_tcp, copy=True)
-            return snap
-
-        def fast_reset_hand(steps: int = 50) -> None:
-            if steps != 50:
-                return original(steps)
-            if self._hand_cache is None:
-                self._hand_cache = snapshot()
-            for f in fields:
-                if f == "time":
-                    mw.data.time = float(self._hand_cache[f])
-                else:
-                    getattr(mw.data, f)[...] = self._hand_cache[f]
-            mujoco.mj_forward(mw.model, mw.data)
-            mw.init_tcp = self._hand_cache["init_tcp"].copy()
-
-        mw._reset_hand = fast_reset_hand
-
     def _build_tables(self) -> None:
         m, mw, dev = self.mj_model, self._mw, self.device
         body = lambda name: m.body(name).id  # noqa: E731
@@ -559,27 +631,13 @@ class MetaWorldWarpEnv(EnvBase):
         """MetaWorld's reset for the worlds ``idx`` (host), then one upload of their states."""
         if not idx:
             return
-        mw = self._mw
-        d = mw.data
-        # geom_xpos/xmat: mujoco-warp computes the poses of geoms welded to the world only in
-        # make_data, so fixtures moved by MetaWorld's body_pos edits get their poses from here.
-        names = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "geom_xpos", "geom_xmat")
-        rows: dict[str, list[np.ndarray]] = {k: [] for k in names + ("body_pos", "site_pos", "obs", "target")}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            for i in idx:
-                mw.np_random = self._rngs[i]
-                obs, _ = mw.reset()
-                mujoco.mj_forward(mw.model, d)  # as the CPU env: x* fields reflect the final model edits
-                for k in names:
-                    rows[k].append(np.array(getattr(d, k), dtype=np.float32))
-                rows["body_pos"].append(mw.model.body_pos.astype(np.float32))
-                rows["site_pos"].append(mw.model.site_pos.astype(np.float32))
-                rows["obs"].append(np.asarray(obs, dtype=np.float32))
-                rows["target"].append(np.asarray(mw._target_pos, dtype=np.float32))
+        if self._pool is None:
+            rec = metaworld_reset_records(self._mw, [self._rngs[i] for i in idx])
+        else:
+            rec = self._gather(idx)
         ids = torch.as_tensor(idx, dtype=torch.long, device=self.device)
-        up = {k: torch.from_numpy(np.stack(v)).to(self.device) for k, v in rows.items()}
-        for k in names + ("body_pos", "site_pos"):
+        up = {k: torch.from_numpy(v).to(self.device) for k, v in rec.items()}
+        for k in _RESET_FIELDS + ("body_pos", "site_pos"):
             dst = self._v[k]
             dst[ids] = up[k].reshape(dst[ids].shape)
         self._target[ids] = up["target"]
@@ -588,6 +646,34 @@ class MetaWorldWarpEnv(EnvBase):
         self._success[ids] = False
         self._steps[ids] = 0
         self._run(lambda stream: self._kinematics())
+        if self._pool is not None:
+            self._submit(idx)  # prefetch these worlds' next resets while the device steps
+
+    # -- reset workers: each world's next reset is the next draw of its own RNG, so it can be
+    # computed ahead, in worker processes, while the device steps the current episode.
+    def _submit(self, idx: list[int]) -> None:
+        k = max(1, min(self._reset_workers, len(idx)))
+        bounds = [round(j * len(idx) / k) for j in range(k + 1)]
+        for j in range(k):
+            chunk = idx[bounds[j] : bounds[j + 1]]
+            fut = self._pool.submit(_worker_reset, chunk, [self._rngs[i].bit_generator.state for i in chunk])
+            for i in chunk:
+                self._future_of[i] = fut
+
+    def _gather(self, idx: list[int]) -> dict[str, np.ndarray]:
+        missing = [i for i in idx if i not in self._ready and i not in self._future_of]
+        if missing:
+            self._submit(missing)
+        for fut in {id(self._future_of[i]): self._future_of[i] for i in idx if i in self._future_of}.values():
+            ids, rec, states = fut.result()
+            for j, i in enumerate(ids):
+                if self._future_of.get(i) is fut:
+                    del self._future_of[i]
+                    self._ready[i] = ({k: v[j] for k, v in rec.items()}, states[j])
+        rows = [self._ready.pop(i) for i in idx]
+        for i, (_, state) in zip(idx, rows):
+            self._rngs[i].bit_generator.state = state
+        return {k: np.stack([r[k] for r, _ in rows]) for k in rows[0][0]}
 
     def _check_overflow(self) -> None:
         """Warn when a world used its whole constraint budget (host sync: called at resets only)."""
@@ -640,9 +726,14 @@ class MetaWorldWarpEnv(EnvBase):
             raise ValueError(f"seed must be >= 0, got {seed}")
         self._seeds = [seed + i for i in range(self.num_worlds)]
         self._rngs = [seeding.np_random(s)[0] for s in self._seeds]
+        self._ready, self._future_of = {}, {}  # prefetched resets drew from the old seeds
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         self.is_closed = True
+        pool = self.__dict__.get("_pool")
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
         mw = self.__dict__.get("_mw")
         if mw is not None:
             with warnings.catch_warnings():
