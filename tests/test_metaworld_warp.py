@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from clar_rl import keys
 from clar_rl.envs import EVAL_TASKS, ScriptedExpert, make_metaworld_env
 from clar_rl.envs.batched_experts import BatchedScriptedExpert, batched_expert_action
-from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, matrix_to_quat_scipy
+from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, matrix_to_quat_scipy, shutdown_reset_workers
 
 # Largest |warp - C| of hand and object positions (metres) over 50 expert steps from the same
 # initial state, measured here on seeds 0 and 1, with about 2x margin. Free-space reaching tracks to
@@ -280,3 +280,4 @@ def test_reset_workers_give_the_same_resets():
     finally:
         for env in envs:
             env.close()
+        shutdown_reset_workers()

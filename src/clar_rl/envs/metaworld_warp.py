@@ -64,7 +64,7 @@ from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metawor
 from clar_rl.envs.tasks import normalize_task
 from clar_rl.envs.warp_tasks import WarpTaskSpec, warp_task_spec
 
-__all__ = ["MetaWorldWarpEnv", "default_warp_device", "matrix_to_quat_scipy"]
+__all__ = ["MetaWorldWarpEnv", "default_warp_device", "matrix_to_quat_scipy", "shutdown_reset_workers"]
 
 _STATE_DIM = 39
 _ACTION_DIM = 4
@@ -226,6 +226,33 @@ def _worker_init(task: str, exact: bool) -> None:
     _WORKER["mw"] = mw
 
 
+_POOLS: dict[tuple, Any] = {}
+
+
+def _reset_pool(task: str, exact: bool, workers: int):
+    """A process pool of reset workers for ``task``, shared by every env of the same task.
+
+    Sharing is safe: a worker's result depends only on the RNG states it is sent (its fast hand
+    reset cache is deterministic). Spawned (not forked) processes: the parent may hold CUDA.
+    """
+    key = (task, bool(exact), int(workers))
+    if key not in _POOLS:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        _POOLS[key] = ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(task, bool(exact))
+        )
+    return _POOLS[key]
+
+
+def shutdown_reset_workers() -> None:
+    """Stop every reset worker process started by :class:`MetaWorldWarpEnv` (they are reused)."""
+    while _POOLS:
+        _, pool = _POOLS.popitem()
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _worker_reset(ids: list[int], states: list[dict]):
     rngs = [_generator(s) for s in states]
     rec = metaworld_reset_records(_WORKER["mw"], rngs)
@@ -340,15 +367,7 @@ class MetaWorldWarpEnv(EnvBase):
         if reset_workers is None:
             reset_workers = min(16, (os.cpu_count() or 1) - 1) if wp_device.is_cuda else 0
         self._reset_workers = max(0, int(reset_workers))
-        self._pool = None
-        if self._reset_workers:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            self._pool = ProcessPoolExecutor(
-                self._reset_workers, mp_context=mp.get_context("spawn"),
-                initializer=_worker_init, initargs=(task, self.exact_reset),
-            )
+        self._pool = _reset_pool(task, self.exact_reset, self._reset_workers) if self._reset_workers else None
         self._graph = None
         self._graph_tried = not (graph and wp_device.is_cuda)
         self.graph_error: str | None = None
@@ -730,10 +749,7 @@ class MetaWorldWarpEnv(EnvBase):
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         self.is_closed = True
-        pool = self.__dict__.get("_pool")
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
+        self._pool = None  # the worker pool is shared by envs of the task (shutdown_reset_workers)
         mw = self.__dict__.get("_mw")
         if mw is not None:
             with warnings.catch_warnings():
