@@ -370,6 +370,7 @@ class MetaWorldWarpEnv(EnvBase):
         self._pool = _reset_pool(task, self.exact_reset, self._reset_workers) if self._reset_workers else None
         self._graph = None
         self._graph_tried = not (graph and wp_device.is_cuda)
+        self._sync_mode: str | None = None
         self.graph_error: str | None = None
         self.set_seed(seed)
 
@@ -500,15 +501,35 @@ class MetaWorldWarpEnv(EnvBase):
         mjw.camlight(self._m, self._d)
 
     def _run(self, fn) -> None:
-        """Run warp work ordered with torch's current stream (CUDA) on the env's device."""
+        """Run warp work on the env's device, ordered after and before torch's current stream.
+
+        On CUDA, Warp launches on its own stream of the device (where the graph is captured);
+        torch's current stream and that stream wait for each other around ``fn`` (stream waits,
+        no host sync). If that fails, the env falls back to full device synchronisation.
+        """
         wp = _warp()
         with wp.ScopedDevice(self._wp_device):
-            if self._wp_device.is_cuda:
-                stream = wp.stream_from_torch(torch.cuda.current_stream(self.device))
-                with wp.ScopedStream(stream):
-                    fn(stream)
-            else:
+            if not self._wp_device.is_cuda:
                 fn(None)
+                return
+            if self._sync_mode is None:
+                try:
+                    self._wp_stream = wp.get_stream(self._wp_device)
+                    self._wp_stream_t = wp.stream_to_torch(self._wp_stream)
+                    self._sync_mode = "streams"
+                except Exception as err:  # noqa: BLE001
+                    warnings.warn(f"MetaWorldWarpEnv: stream interop unavailable ({err}); synchronising",
+                                  RuntimeWarning, stacklevel=3)
+                    self._sync_mode = "sync"
+            if self._sync_mode == "streams":
+                current = torch.cuda.current_stream(self.device)
+                self._wp_stream_t.wait_stream(current)
+                fn(self._wp_stream)
+                current.wait_stream(self._wp_stream_t)
+            else:
+                torch.cuda.synchronize(self.device)
+                fn(None)
+                wp.synchronize_device(self._wp_device)
 
     def _try_capture(self) -> None:
         """Capture ``_physics`` as a CUDA graph once (after one uncaptured warm-up step)."""
@@ -517,7 +538,7 @@ class MetaWorldWarpEnv(EnvBase):
         try:
             with wp.ScopedDevice(self._wp_device):
                 torch.cuda.synchronize(self.device)
-                with wp.ScopedCapture() as capture:
+                with wp.ScopedCapture(device=self._wp_device) as capture:
                     self._physics()
                 self._graph = capture.graph
         except Exception as err:  # noqa: BLE001 - any capture failure falls back to plain launches
