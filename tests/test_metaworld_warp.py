@@ -281,3 +281,22 @@ def test_reset_workers_give_the_same_resets():
         for env in envs:
             env.close()
         shutdown_reset_workers()
+
+
+def test_backend_switch_gives_the_same_initial_states():
+    from clar_rl.envs.batched import batched_expert, make_batched_env, resolve_backend
+
+    assert resolve_backend("auto", "reach") == "cpu"  # no GPU here
+    assert resolve_backend("auto", "door-open") == "cpu"
+    with pytest.raises(ValueError, match="backend must be one of"):
+        resolve_backend("gpu", "reach")
+    cpu = make_batched_env("reach", 2, backend="cpu", seed=4)
+    warp = make_batched_env("reach", 2, backend="warp", device="cpu", seed=4)
+    a, b = cpu.reset(), warp.reset()
+    torch.testing.assert_close(a[keys.STATE], b[keys.STATE], rtol=0, atol=1e-6)
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    assert isinstance(batched_expert("reach"), BatchedScriptedExpert)
+    b = warp.step(batched_expert("reach")(b))["next"]
+    assert b[keys.STATE].shape == (2, 39)
+    cpu.close()
+    warp.close()

@@ -7,6 +7,8 @@ from clar_rl.envs.compat import apply_metaworld_patch
 
 apply_metaworld_patch()
 
+from clar_rl.envs.batched import batched_expert, make_batched_env  # noqa: E402
+from clar_rl.envs.batched_experts import BatchedScriptedExpert  # noqa: E402
 from clar_rl.envs.expert import ScriptedExpert  # noqa: E402
 from clar_rl.envs.metaworld_env import (  # noqa: E402
     METAWORLD_MAX_PATH_LENGTH,
@@ -14,7 +16,9 @@ from clar_rl.envs.metaworld_env import (  # noqa: E402
     make_metaworld_env,
     task_model,
 )
+from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv  # noqa: E402
 from clar_rl.envs.scene import WarpScene, default_render_device, render_state_from_data  # noqa: E402
+from clar_rl.envs.warp_tasks import WARP_TASKS  # noqa: E402
 from clar_rl.envs.tasks import (  # noqa: E402
     ALL_TASKS,
     EVAL_TASKS,
@@ -26,6 +30,11 @@ from clar_rl.envs.tasks import (  # noqa: E402
 )
 
 __all__ = [
+    "BatchedScriptedExpert",
+    "MetaWorldWarpEnv",
+    "WARP_TASKS",
+    "batched_expert",
+    "make_batched_env",
     "ALL_TASKS",
     "EVAL_TASKS",
     "EVAL_TASKS_BY_DIFFICULTY",

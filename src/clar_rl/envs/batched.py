@@ -1,0 +1,94 @@
+"""One switch between the two batched MetaWorld backends: C MuJoCo per env, or mujoco-warp batched.
+
+:func:`make_batched_env` returns an env with ``batch_size=[num_envs]`` and the keys of
+:class:`~clar_rl.envs.MetaWorldEnv`, from either backend:
+
+* ``backend="cpu"``: ``SerialEnv`` (``workers=0``) or ``ParallelEnv`` of CPU
+  :class:`~clar_rl.envs.MetaWorldEnv` (MuJoCo's C physics), env ``i`` seeded ``seed + i``;
+* ``backend="warp"``: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` (physics of all
+  worlds batched on the device), world ``i`` seeded ``seed + i``: the same initial states as the
+  CPU backend's env ``i`` (up to the fast hand reset, see that module);
+* ``backend="auto"``: ``"warp"`` when Warp sees a GPU and the task is ported, else ``"cpu"``.
+
+:func:`batched_expert` gives the scripted expert for either (the batched torch port where it
+exists: same actions as MetaWorld's policies, computed on the env's device).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+from torchrl.envs import EnvBase
+
+from clar_rl.envs.tasks import normalize_task
+
+__all__ = ["BACKENDS", "batched_expert", "make_batched_env", "resolve_backend"]
+
+BACKENDS = ("cpu", "warp", "auto")
+
+
+def resolve_backend(backend: str, task: str) -> str:
+    """``"cpu"`` or ``"warp"`` for ``backend`` in :data:`BACKENDS` (``"auto"`` picks warp on a GPU)."""
+    from clar_rl.envs.warp_tasks import WARP_TASKS
+
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend != "auto":
+        return backend
+    from clar_rl.envs.metaworld_warp import default_warp_device
+
+    return "warp" if default_warp_device() != "cpu" and normalize_task(task) in WARP_TASKS else "cpu"
+
+
+def make_batched_env(
+    task: str,
+    num_envs: int,
+    *,
+    backend: str = "cpu",
+    device: str | None = None,
+    seed: int = 0,
+    max_steps: int = 200,
+    workers: int = 0,
+    **warp_kwargs,
+) -> EnvBase:
+    """``num_envs`` MetaWorld envs of ``task`` as one env of ``batch_size=[num_envs]``.
+
+    Args:
+        backend: ``"cpu"``, ``"warp"`` or ``"auto"`` (see the module docstring).
+        device: output device (cpu backend; default ``"cpu"``) or Warp device (warp backend;
+            default: GPU if Warp sees one).
+        seed: env ``i`` is seeded ``seed + i`` on both backends.
+        workers: cpu backend only: 0 steps the envs in this process (``SerialEnv``), k > 0 in k
+            ``ParallelEnv`` processes (``num_envs`` must then be a multiple of k).
+        warp_kwargs: passed to :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`.
+    """
+    from torchrl.envs import ParallelEnv, SerialEnv
+
+    from clar_rl.envs.metaworld_env import make_metaworld_env
+
+    backend = resolve_backend(backend, task)
+    if backend == "warp":
+        from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+
+        return MetaWorldWarpEnv(task, num_envs, device=device, seed=seed, max_steps=max_steps, **warp_kwargs)
+    if warp_kwargs:
+        raise ValueError(f"options {sorted(warp_kwargs)} only apply to backend='warp'")
+    dev = device or "cpu"
+    makers = [partial(make_metaworld_env, task, seed=seed + i, max_steps=max_steps) for i in range(num_envs)]
+    if workers <= 0:
+        return SerialEnv(num_envs, makers, device=dev)
+    if num_envs % workers:
+        raise ValueError(f"num_envs={num_envs} must be a multiple of workers={workers}")
+    per = num_envs // workers
+    groups = [partial(SerialEnv, per, makers[w * per : (w + 1) * per]) for w in range(workers)]
+    return ParallelEnv(workers, groups, device=dev)
+
+
+def batched_expert(task: str):
+    """The scripted expert of ``task`` for a batched env: the torch port when one exists
+    (:class:`~clar_rl.envs.batched_experts.BatchedScriptedExpert`), else MetaWorld's own
+    (:class:`~clar_rl.envs.ScriptedExpert`, numpy on the host)."""
+    from clar_rl.envs.batched_experts import BATCHED_EXPERT_TASKS, BatchedScriptedExpert
+    from clar_rl.envs.expert import ScriptedExpert
+
+    return BatchedScriptedExpert(task) if normalize_task(task) in BATCHED_EXPERT_TASKS else ScriptedExpert(task)
