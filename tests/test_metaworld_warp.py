@@ -300,3 +300,12 @@ def test_backend_switch_gives_the_same_initial_states():
     assert b[keys.STATE].shape == (2, 39)
     cpu.close()
     warp.close()
+
+
+def test_constraint_budget_overflow_warns():
+    env = MetaWorldWarpEnv("assembly", 1, device="cpu", seed=0, njmax=4)
+    td = env.reset()
+    td["action"] = torch.zeros(1, 4)
+    env.step(td)
+    with pytest.warns(RuntimeWarning, match="njmax"):
+        env.reset()

@@ -716,12 +716,13 @@ class MetaWorldWarpEnv(EnvBase):
         return {k: np.stack([r[k] for r, _ in rows]) for k in rows[0][0]}
 
     def _check_overflow(self) -> None:
-        """Warn when a world used its whole constraint budget (host sync: called at resets only)."""
+        """Warn when the contact or constraint budget was used up (host sync: at resets only)."""
         nefc = int(self._v["nefc"].max())
-        if nefc >= self.njmax:
+        nacon = int(self._d.nacon.numpy()[0])
+        if nefc >= self.njmax or nacon >= self._d.naconmax:
             warnings.warn(
-                f"MetaWorldWarpEnv({self.task!r}): a world reached njmax={self.njmax} constraint rows; "
-                "pass a larger njmax (constraints beyond it are dropped)",
+                f"MetaWorldWarpEnv({self.task!r}): constraint rows {nefc}/{self.njmax} per world, contacts "
+                f"{nacon}/{self._d.naconmax} in all; pass larger njmax/nconmax (the excess is dropped)",
                 RuntimeWarning,
                 stacklevel=3,
             )
