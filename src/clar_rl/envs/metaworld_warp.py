@@ -771,7 +771,10 @@ class MetaWorldWarpEnv(EnvBase):
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         self.is_closed = True
-        self._pool = None  # the worker pool is shared by envs of the task (shutdown_reset_workers)
+        for fut in set(self.__dict__.get("_future_of", {}).values()):
+            fut.cancel()  # prefetches nobody will read; the pool itself is shared (shutdown_reset_workers)
+        self._future_of, self._ready = {}, {}
+        self._pool = None
         mw = self.__dict__.get("_mw")
         if mw is not None:
             with warnings.catch_warnings():
