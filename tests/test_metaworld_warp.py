@@ -309,3 +309,15 @@ def test_constraint_budget_overflow_warns():
     env.step(td)
     with pytest.warns(RuntimeWarning, match="njmax"):
         env.reset()
+
+
+def test_terminate_on_success_and_truncation():
+    env = MetaWorldWarpEnv("reach", 2, device="cpu", seed=0, max_steps=40, terminate_on_success=True,
+                           render_state=False)
+    expert = BatchedScriptedExpert("reach")
+    td = env.reset()
+    for _ in range(40):
+        td = env.step(expert(td))["next"]
+        assert torch.equal(td["terminated"], td[keys.SUCCESS])
+        assert torch.equal(td["done"], td["terminated"] | td["truncated"])
+    assert bool(td["truncated"].all()) and env.step_count.tolist() == [40, 40]
