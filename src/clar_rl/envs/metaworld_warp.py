@@ -24,7 +24,9 @@ Resets (every ``max_steps`` steps, or masked worlds through ``_reset``) run Meta
 upload the result: ``qpos``, ``qvel``, ``mocap_pos/quat``, ``ctrl``, ``qacc_warmstart`` and the
 reset-time model edits ``body_pos``/``site_pos`` (per-world model rows: ``put_model(batch_sizes=...)``).
 The reset observation is MetaWorld's own (as in the CPU env). World ``i`` of an env seeded with
-``s`` draws the same initial states as ``MetaWorldEnv(task, seed=s + i)``.
+``s`` draws the same initial states as ``MetaWorldEnv(task, seed=s + i)``. With ``reset_workers``
+(default on CUDA), worker processes compute every world's next reset while the device steps the
+current episode (a world's next reset is the next draw of its own RNG), so a reset costs an upload.
 
 Fast hand reset (``exact_reset=False``, the default): MetaWorld's ``reset`` simulates 2 x 50 env
 steps to bring the hand home (about 35 ms of C physics per world: 5 minutes for 8192 worlds). The
