@@ -242,7 +242,8 @@ def test_same_seed_same_episode_and_world_seeds():
 
 # Largest |fast - exact| reset state (any of the 39 numbers) over 4 seeds, measured: 0 or < 1e-4 for
 # all tasks but box-close (~1e-3: its reset steps the physics once more) and disassemble (~0.04:
-# the nut's orientation after the hand homing depends on where the previous episode put the peg).
+# the nut's orientation after the hand homing depends on where MetaWorld's first reset_model call
+# of the same reset put the peg).
 FAST_RESET_TOL = {"box-close": 5e-3, "disassemble": 0.1}
 
 
@@ -321,3 +322,19 @@ def test_terminate_on_success_and_truncation():
         assert torch.equal(td["terminated"], td[keys.SUCCESS])
         assert torch.equal(td["done"], td["terminated"] | td["truncated"])
     assert bool(td["truncated"].all()) and env.step_count.tolist() == [40, 40]
+
+
+def test_graph_capture_failure_falls_back_with_identical_steps():
+    """The CUDA-graph path's fallback: a failed capture warns once and the steps stay the same
+    (forced here on the CPU device, where capture always fails)."""
+    plain = MetaWorldWarpEnv("reach", 2, device="cpu", seed=1, render_state=False)
+    tried = MetaWorldWarpEnv("reach", 2, device="cpu", seed=1, render_state=False)
+    tried._graph_tried = False  # as on CUDA with graph=True
+    expert = BatchedScriptedExpert("reach")
+    a, b = plain.reset(), tried.reset()
+    with pytest.warns(RuntimeWarning, match="graph capture failed"):
+        b = tried.step(expert(b))["next"]
+    a = plain.step(expert(a))["next"]
+    for _ in range(3):
+        a, b = plain.step(expert(a))["next"], tried.step(expert(b))["next"]
+    assert torch.equal(a[keys.STATE], b[keys.STATE]) and tried.graph_error is not None

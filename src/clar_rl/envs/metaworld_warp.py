@@ -32,8 +32,11 @@ Fast hand reset (``exact_reset=False``, the default): MetaWorld's ``reset`` simu
 steps to bring the hand home (about 35 ms of C physics per world: 5 minutes for 8192 worlds). The
 result of that simulation from MuJoCo's reset state is computed once and replayed instead; the
 random object/goal placement and every model edit still run MetaWorld's own code. It differs from
-the exact reset only where the hand-homing simulation interacts with objects placed by the previous
-episode (free objects that tumble during homing keep their settled orientation); the test
+the exact reset only where the homing simulation moves objects: MetaWorld's ``reset`` runs
+``reset_model`` twice, and the second homing runs with the fixtures where the first call's random
+draw put them, so a free object resting against a fixture can settle differently (disassemble: the
+nut's orientation, up to ~0.04 in quaternion components; box-close ~1e-3; the other 13 tasks
+< 1e-4). The test
 ``test_fast_reset_matches_exact_reset`` bounds the difference.
 
 Not faithful to MetaWorld (documented limits):
