@@ -29,7 +29,7 @@ The reset observation is MetaWorld's own (as in the CPU env). World ``i`` of an 
 current episode (a world's next reset is the next draw of its own RNG), so a reset costs an upload.
 
 Fast hand reset (``exact_reset=False``, the default): MetaWorld's ``reset`` simulates 2 x 50 env
-steps to bring the hand home (about 35 ms of C physics per world: 5 minutes for 8192 worlds). The
+steps to bring the hand home (27 ms per world measured here vs 2.7 ms fast: 4 minutes for 8192). The
 result of that simulation from MuJoCo's reset state is computed once and replayed instead; the
 random object/goal placement and every model edit still run MetaWorld's own code. It differs from
 the exact reset only where the homing simulation moves objects: MetaWorld's ``reset`` runs
@@ -280,7 +280,7 @@ class MetaWorldWarpEnv(EnvBase):
             saves one device copy of every geom pose per step.
         nconmax, njmax: per-world contact / constraint budgets (default: the task table's).
         graph: capture the physics step as a CUDA graph (CUDA only; falls back with a warning).
-        exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: ~35 ms per
+        exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: ~27 ms per
             world); default replays the cached hand homing (see the module docstring).
         terminate_on_success: ``terminated`` (and ``done``) at the first successful step.
         reset_workers: processes that compute MetaWorld resets (each with its own CPU MetaWorld
