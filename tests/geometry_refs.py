@@ -9,6 +9,26 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+# Analytic primitives (box, sphere, capsule) seen by two cameras; shared by the render tests.
+PRIMITIVES_XML = """
+<mujoco>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1"/>
+    <camera name="front" pos="0.0 -1.2 0.6" xyaxes="1 0 0 0 0.447 0.894" fovy="50"/>
+    <camera name="side" pos="1.1 0.2 0.5" xyaxes="-0.2 1 0 -0.3 -0.06 1" fovy="60"/>
+    <body name="box" pos="0.15 0.05 0.1" euler="0.3 -0.2 0.7">
+      <geom name="box" type="box" size="0.08 0.05 0.04" rgba="1 0 0 1"/>
+    </body>
+    <body name="ball" pos="-0.2 0.1 0.12" >
+      <geom name="ball" type="sphere" size="0.07" rgba="0 1 0 1"/>
+    </body>
+    <body name="pill" pos="0.0 0.3 0.15" euler="1.2 0.4 0">
+      <geom name="pill" type="capsule" size="0.03 0.08" rgba="0 0 1 1"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
 
 def box_distance(points: np.ndarray, center: np.ndarray, rot: np.ndarray, half: np.ndarray) -> np.ndarray:
     """Unsigned distance of world points (N, 3) to the surface of a box (centre, 3x3 rot, half sizes)."""
@@ -103,10 +123,35 @@ def pixel_ray(model, data, camera: str, height: int, width: int, i: int, j: int)
     return data.cam_xpos[cid].copy(), d_world / np.linalg.norm(d_world)
 
 
+def _group_mask(groups) -> np.ndarray:
+    mask = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
+    mask[list(groups)] = 1
+    return mask
+
+
 def cast_ray(model, data, origin, direction, groups=(0, 1, 2)) -> tuple[float, int]:
     """Distance along the ray to the first visible geom (-1 for none) and that geom's id."""
-    group_mask = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
-    group_mask[list(groups)] = 1
     geom = np.zeros(1, dtype=np.int32)
-    dist = mujoco.mj_ray(model, data, origin, direction, group_mask, 1, -1, geom)
+    dist = mujoco.mj_ray(model, data, origin, direction, _group_mask(groups), 1, -1, geom)
     return float(dist), int(geom[0])
+
+
+def camera_depth_by_mj_ray(model, data, camera: str, height: int, width: int, groups=(0, 1, 2)):
+    """Depth along the camera axis (0 for a miss) and first geom id (-1) of every pixel centre's ray,
+    cast with ``mujoco.mj_multiRay`` (MuJoCo's ray caster: mesh triangles count from both sides).
+    Returns ``(depth (H*W,), geom (H*W,))`` in row-major pixel order."""
+    cid = model.camera(camera).id
+    f = 0.5 * height / np.tan(np.deg2rad(model.cam_fovy[cid]) / 2)
+    jj, ii = np.meshgrid(np.arange(width), np.arange(height))
+    d_cam = np.stack([(jj + 0.5 - width / 2) / f, -(ii + 0.5 - height / 2) / f, -np.ones(jj.shape)], -1).reshape(-1, 3)
+    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+    d_world = d_cam @ data.cam_xmat[cid].reshape(3, 3).T
+    n = height * width
+    geom = np.zeros(n, dtype=np.int32)
+    dist = np.zeros(n)
+    mujoco.mj_multiRay(
+        model, data, data.cam_xpos[cid].copy(), d_world.reshape(-1).copy(), _group_mask(groups), 1, -1, geom, dist,
+        None, n, mujoco.mjMAXVAL,
+    )
+    hit = geom >= 0
+    return np.where(hit, dist * -d_cam[:, 2], 0.0), geom

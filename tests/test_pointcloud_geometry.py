@@ -16,7 +16,9 @@ from clar_rl.envs.scene import WarpScene, render_state_from_data
 from clar_rl.ops.camera import depth_to_points, project_points
 
 from geometry_refs import (
+    PRIMITIVES_XML,
     box_distance,
+    camera_depth_by_mj_ray,
     capsule_distance,
     cast_ray,
     fit_sphere,
@@ -27,25 +29,6 @@ from geometry_refs import (
 )
 
 H = W = 128
-
-PRIMITIVES_XML = """
-<mujoco>
-  <worldbody>
-    <light pos="0 0 3" dir="0 0 -1"/>
-    <camera name="front" pos="0.0 -1.2 0.6" xyaxes="1 0 0 0 0.447 0.894" fovy="50"/>
-    <camera name="side" pos="1.1 0.2 0.5" xyaxes="-0.2 1 0 -0.3 -0.06 1" fovy="60"/>
-    <body name="box" pos="0.15 0.05 0.1" euler="0.3 -0.2 0.7">
-      <geom name="box" type="box" size="0.08 0.05 0.04" rgba="1 0 0 1"/>
-    </body>
-    <body name="ball" pos="-0.2 0.1 0.12" >
-      <geom name="ball" type="sphere" size="0.07" rgba="0 1 0 1"/>
-    </body>
-    <body name="pill" pos="0.0 0.3 0.15" euler="1.2 0.4 0">
-      <geom name="pill" type="capsule" size="0.03 0.08" rgba="0 0 1 1"/>
-    </body>
-  </worldbody>
-</mujoco>
-"""
 
 
 def _cloud(out, cam):
@@ -129,6 +112,29 @@ def test_depth_pixels_agree_with_mj_ray(cam):
     # float32 rays can graze the other side of a silhouette edge: allow a few such pixels
     assert np.median(errs) < 1e-5, np.median(errs)
     assert (errs < 1e-3).mean() >= 0.99, np.sort(errs)[-5:]
+
+
+@pytest.mark.parametrize("cam", ["topview", "corner3"])
+def test_open_arm_shells_are_solid_like_mj_ray(cam):
+    """The Sawyer's arm, pedestal and head meshes are open shells: with back-face culling a camera
+    saw through them to the table or floor (67 topview, 34 corner3 pixels at reach's reset). Every
+    pixel whose mj_ray (both faces count) first hits a robot mesh must render that mesh at mj_ray's
+    depth, not something behind it."""
+    env = _metaworld("reach", 0)
+    model, data = env.model, env.data
+    out = WarpScene(model, [cam], H, W, rgb=False, segmentation=True, device="cpu").render(render_state_from_data(data))
+    depth = out[cam][keys.DEPTH].reshape(-1).double().numpy()
+    ref_depth, ref_geom = camera_depth_by_mj_ray(model, data, cam, H, W)
+    g = np.maximum(ref_geom, 0)
+    robot_mesh = (model.body_rootid[model.geom_bodyid[g]] == model.body("base").id) & (
+        model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
+    )
+    on_robot = (ref_geom >= 0) & robot_mesh
+    assert on_robot.sum() > 300, f"robot meshes barely visible from {cam}"
+    behind = on_robot & (depth > ref_depth + 0.01)  # rendered something more than 1 cm behind the mesh
+    assert behind.sum() == 0, f"{cam}: {behind.sum()} pixels see through the robot's meshes"
+    close = np.abs(depth[on_robot] - ref_depth[on_robot]) < 1e-3
+    assert close.mean() > 0.99, close.mean()
 
 
 def _cloud_noseg(out, cam):

@@ -9,12 +9,18 @@ run on the device, so whatever MetaWorld edited in its model at reset (``body_po
 
 The scene runs on ``cuda`` when Warp sees a GPU and on Warp's ``cpu`` device otherwise; outputs are
 torch tensors on that device.
+
+Every render checks that depth and segmentation agree (a hit has depth > 0, a miss has depth 0) and
+raises ``RuntimeError`` naming the camera and world when they do not: a wrong image never passes
+silently.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
@@ -27,6 +33,16 @@ from clar_rl import keys
 from clar_rl.ops.camera import camera_extrinsics, fovy_intrinsics
 
 __all__ = ["WarpScene", "camera_names", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
+
+
+# Held while a render context is created and while it renders for the first time. Warp's ``@wp.func``
+# decorator (warp 1.19) registers a new function in a module-wide dict under its qualified name and
+# then returns what that dict holds, so two threads declaring closures of one name at once can each
+# get the other's. mujoco-warp declares its megakernel's closures in a context's first ``render``
+# (``cast_ray`` for camera rays and, with ``first_hit=True``, for shadow rays): sub-scenes rendering
+# for the first time in parallel sometimes got a megakernel whose camera rays were the any-hit
+# shadow cast, so every mesh hit had depth 0 (primitives the first hit found) for the scene's life.
+_WARP_DECLARE_LOCK = threading.Lock()
 
 
 def _warp():
@@ -83,7 +99,14 @@ class WarpScene:
         threads: CPU only: render with this many threads (default: the machine's cores, at most 8).
             Warp's CPU kernels run on one core but release the GIL, so the batch is split into
             chunks of worlds (or, for one world, groups of cameras) rendered by sub-scenes in
-            parallel (2.07x measured for 16 worlds on 2 cores). Ignored on CUDA.
+            parallel (2.07x measured for 16 worlds on 2 cores). Ignored on CUDA. Threaded renders
+            are bit-identical to ``threads=1``.
+        backface_culling: drop triangles facing away from the camera, as MuJoCo's OpenGL renderer
+            does. Off by default: the Sawyer's arm, pedestal and head meshes are open shells, and
+            with culling a world-mounted camera sees through them to the table or floor (8-67
+            pixels of a 128 px MetaWorld camera), which a depth sensor would not. Turn it on only
+            for a camera that sits inside a mesh and must see out (MetaWorld's ``behindGripper``
+            starts inside the arm's first link at reset).
 
     Images follow ``clar_rl.keys``: rgb ``(B, H, W, 3) uint8``, depth ``(B, H, W)`` metres along the
     camera axis with 0 for a miss, segmentation ``(B, H, W) int32`` geom id with -1 for a miss.
@@ -103,6 +126,7 @@ class WarpScene:
         nworld: int = 1,
         enabled_geom_groups: Sequence[int] = (0, 1, 2),
         threads: int | None = None,
+        backface_culling: bool = False,
     ):
         if height <= 0 or width <= 0:
             raise ValueError(f"image size must be positive, got height={height}, width={width}")
@@ -114,6 +138,7 @@ class WarpScene:
         self.height, self.width = int(height), int(width)
         self.rgb, self.depth, self.segmentation = bool(rgb), bool(depth), bool(segmentation)
         self.enabled_geom_groups = list(enabled_geom_groups)
+        self.backface_culling = bool(backface_culling)
         for cid in self.camera_ids:
             if mj_model.cam_projection[cid] != mujoco.mjtProjection.mjPROJ_PERSPECTIVE:
                 raise ValueError(f"camera {camera_names(mj_model)[cid]!r} is not a perspective camera")
@@ -138,7 +163,7 @@ class WarpScene:
         wp = _warp()
         import mujoco_warp as mjw
 
-        with wp.ScopedDevice(self._wp_device):
+        with _WARP_DECLARE_LOCK, wp.ScopedDevice(self._wp_device):
             if not hasattr(self, "_m"):
                 self._m = mjw.put_model(self.mj_model)
             self._d = mjw.make_data(self.mj_model, nworld=nworld)
@@ -148,10 +173,13 @@ class WarpScene:
                 cam_res=(self.width, self.height),
                 render_rgb=self.rgb,
                 render_depth=self.depth,
-                render_seg=self.segmentation,
+                # with depth, segmentation is always rendered: the consistency check needs it
+                render_seg=self.segmentation or self.depth,
                 cam_active=list(self.camera_ids),
                 enabled_geom_groups=self.enabled_geom_groups,
+                enable_backface_culling=self.backface_culling,
             )
+        self._rendered = False  # this context's first render declares Warp code: under the lock
         to_t = wp.to_torch
         self._views = {
             keys.GEOM_XPOS: to_t(self._d.geom_xpos),
@@ -163,7 +191,7 @@ class WarpScene:
         }
         self._depth = to_t(self._rc.depth_data) if self.depth else None
         self._rgb = to_t(self._rc.rgb_data) if self.rgb else None
-        self._seg = to_t(self._rc.seg_data) if self.segmentation else None
+        self._seg = to_t(self._rc.seg_data) if (self.segmentation or self.depth) else None
         self._nworld = nworld
         self.__dict__.pop("_adr_cache", None)
 
@@ -198,7 +226,7 @@ class WarpScene:
             self._subs[key] = WarpScene(
                 self.mj_model, cameras, self.height, self.width, rgb=self.rgb, depth=self.depth,
                 segmentation=self.segmentation, device=str(self._wp_device), nworld=nworld,
-                enabled_geom_groups=self.enabled_geom_groups, threads=1,
+                enabled_geom_groups=self.enabled_geom_groups, threads=1, backface_culling=self.backface_culling,
             )
         return self._subs[key]
 
@@ -239,9 +267,13 @@ class WarpScene:
                     continue
                 raise KeyError(f"render_state lacks {key!r}; it needs {list(self._views)}")
             view.copy_(src.reshape(view.shape), non_blocking=True)
-        with wp.ScopedDevice(self._wp_device):
+        first = _WARP_DECLARE_LOCK if not self._rendered else contextlib.nullcontext()
+        with first, wp.ScopedDevice(self._wp_device):
             mjw.refit_bvh(self._m, self._d, self._rc)
             mjw.render(self._m, self._d, self._rc)
+        self._rendered = True
+        if self.depth:
+            self._check_consistent(n)
         out = TensorDict({}, batch_size=batch, device=self.device)
         hw = self.height * self.width
         cam_xpos = self._views[keys.CAM_XPOS][:, self._cam_ids_t]  # (n, C, 3)
@@ -266,6 +298,29 @@ class WarpScene:
             out[name] = TensorDict(cam, batch_size=batch, device=self.device)
         return out
 
+    def _check_consistent(self, n: int) -> None:
+        """Raise if any pixel is a hit (segmentation >= 0) with depth 0, or has depth without a hit.
+
+        Both images come from the same ray, so they disagree only when the render itself is wrong
+        (as a megakernel built with the shadow-ray cast gave: every mesh hit at depth 0). With
+        depth and segmentation rendered for every camera, their buffers share one layout.
+        """
+        hit = self._seg[:n, :, 0] >= 0  # (n, C*H*W)
+        bad = hit != (self._depth[:n] > 0)
+        if not bool(bad.any()):
+            return
+        per = bad.reshape(n, len(self.cameras), -1).sum(-1)  # (n, C): cameras are laid out in order
+        w, c = (int(i) for i in torch.nonzero(per)[0])
+        cam = self.cameras[c]
+        zero_depth = int((hit & (self._depth[:n] == 0)).reshape(n, len(self.cameras), -1)[w, c].sum())
+        raise RuntimeError(
+            f"WarpScene rendered an inconsistent image: camera {cam!r}, world {w}: {int(per[w, c])} of "
+            f"{self.height * self.width} pixels disagree between depth and segmentation ({zero_depth} hits "
+            f"with depth 0, {int(per[w, c]) - zero_depth} depths without a hit); {int((per > 0).sum())} "
+            f"(world, camera) images are affected. The render context is corrupt and stays so: build a new "
+            f"WarpScene; if this repeats, report it with your warp and mujoco-warp versions."
+        )
+
     def _adr(self, which: str) -> list[int]:
         cache = self.__dict__.setdefault("_adr_cache", {})
         if which not in cache:
@@ -276,7 +331,8 @@ class WarpScene:
     def __repr__(self) -> str:
         return (
             f"WarpScene(cameras={self.cameras}, size={self.height}x{self.width}, rgb={self.rgb}, "
-            f"depth={self.depth}, segmentation={self.segmentation}, device={self.device}, nworld={self._nworld})"
+            f"depth={self.depth}, segmentation={self.segmentation}, backface_culling={self.backface_culling}, "
+            f"device={self.device}, nworld={self._nworld})"
         )
 
 

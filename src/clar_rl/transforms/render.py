@@ -31,12 +31,16 @@ class RenderRGBD(TensorDictTransform):
         rgb, depth, segmentation: outputs to produce.
         device: render device (``None``: ``cuda`` when Warp sees one, else ``cpu``).
         threads: CPU render threads (see :class:`~clar_rl.envs.scene.WarpScene`; ``None``: all cores).
+        backface_culling: drop back-facing triangles like MuJoCo's OpenGL renderer (default off: the
+            Sawyer's open mesh shells are then solid to every camera; see
+            :class:`~clar_rl.envs.scene.WarpScene`).
         in_key: where the poses are read (``"render_state"``).
         out_key: root of the per-camera outputs (``"cameras"``).
 
     Writes ``(out_key, camera, field)`` for field in ``rgb (*B, H, W, 3) uint8``, ``depth (*B, H, W)``
     float32 metres along the camera axis (0 = miss), ``segmentation (*B, H, W) int32`` geom id (-1 = miss),
-    ``intrinsics (*B, 3, 3)`` and ``extrinsics (*B, 4, 4)`` camera-to-world.
+    ``intrinsics (*B, 3, 3)`` and ``extrinsics (*B, 4, 4)`` camera-to-world. A render whose depth and
+    segmentation disagree raises ``RuntimeError`` (see :class:`~clar_rl.envs.scene.WarpScene`).
     """
 
     def __init__(
@@ -51,6 +55,7 @@ class RenderRGBD(TensorDictTransform):
         segmentation: bool = False,
         device: str | None = None,
         threads: int | None = None,
+        backface_culling: bool = False,
         in_key: str = keys.RENDER_STATE,
         out_key: str = keys.CAMERAS,
     ):
@@ -67,6 +72,7 @@ class RenderRGBD(TensorDictTransform):
         self.outputs = {"rgb": rgb, "depth": depth, "segmentation": segmentation}
         self._device = device
         self._threads = threads
+        self._backface_culling = bool(backface_culling)
         self._scene: WarpScene | None = None
 
     @property
@@ -75,7 +81,7 @@ class RenderRGBD(TensorDictTransform):
         if self._scene is None:
             self._scene = WarpScene(
                 self.mj_model, self.cameras, self.height, self.width, device=self._device, threads=self._threads,
-                **self.outputs,
+                backface_culling=self._backface_culling, **self.outputs,
             )
         return self._scene
 
