@@ -117,7 +117,7 @@ def test_depth_pixels_agree_with_mj_ray(cam):
 @pytest.mark.parametrize("cam", ["topview", "corner3"])
 def test_open_arm_shells_are_solid_like_mj_ray(cam):
     """The Sawyer's arm, pedestal and head meshes are open shells: with back-face culling a camera
-    saw through them to the table or floor (67 topview, 34 corner3 pixels at reach's reset). Every
+    saw through them to the table or floor (67 topview, 33 corner3 pixels at reach's reset). Every
     pixel whose mj_ray (both faces count) first hits a robot mesh must render that mesh at mj_ray's
     depth, not something behind it."""
     env = _metaworld("reach", 0)
