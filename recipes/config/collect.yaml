@@ -1,0 +1,25 @@
+# Expert demonstrations for behaviour cloning (recipes/collect.py): MetaWorld's scripted experts,
+# an episode kept only if it succeeds, clouds of the configured cameras stored as memory-mapped
+# tensordicts under out_dir/<task>/. Resumable: rerun the same command to finish a collection.
+tasks: [reach]            # any MetaWorld tasks; `tasks=main` = the paper's 15 evaluation tasks
+out_dir: data/demos
+episodes: 30              # kept episodes per task (Lift3D: 25 train + 5 validation)
+steps: 200                # steps per episode
+cameras: [corner]         # Lift3D/CLAR: one camera
+height: 128
+width: 128
+num_points: 1024
+crop: null                # CropWorkspace overrides (low, high, table_z); null = per-task default
+colors: false
+envs_per_task: 0          # tries per task per round; 0 = episodes + 20 %
+max_attempts: 0           # per task; 0 = 3 x episodes
+num_workers: 1            # ParallelEnv workers (1 = everything in this process)
+device: null              # render device: null = cuda if Warp sees a GPU, else cpu
+fps_backend: auto
+
+hydra:
+  run:
+    dir: ${out_dir}/.hydra_run
+  output_subdir: null
+  job:
+    chdir: false
