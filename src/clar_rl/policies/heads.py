@@ -1,0 +1,105 @@
+"""The behaviour-cloning head, as T independent heads in stacked tensors (one or many tasks).
+
+Lift3D's head (its issue #7): BatchNorm1d on [visual feature, robot state] (+ a language feature
+projected to the visual width for multi-task), MLP 256-256-256 ReLU, last layer scaled by 0.01,
+MSE to the expert action. ``StackedHead(T, ...)`` holds T such heads with weights of shape
+``(T, ...)`` so that the heads of 15 tasks train in one batched matmul per layer (tiny MLPs with
+batch 16 are launch-bound on a GPU: one launch for all heads instead of 15). ``T = 1`` is the
+single-task head; per head it computes exactly ``nn.BatchNorm1d`` followed by ``nn.Linear`` layers
+(tested against them).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["StackedHead"]
+
+
+class StackedHead(nn.Module):
+    """T heads ``x (T, B, in_dim) -> (T, B, out_dim)``: BatchNorm1d, Linear+ReLU x len(hidden), Linear.
+
+    Args:
+        num_heads: T.
+        in_dim: input width (visual feature + robot state [+ projected language]).
+        hidden: hidden widths (Lift3D: 256, 256, 256).
+        out_dim: action width (4).
+        last_scale: the last layer's initial weight and bias are multiplied by this (0.01), so the
+            initial policy outputs near-zero actions.
+        bn_momentum, bn_eps: as ``nn.BatchNorm1d``'s defaults.
+
+    BatchNorm statistics are per head (over that head's batch, dim 1) in training mode and the
+    running statistics in eval mode. Initialisation per head equals ``nn.Linear``'s default.
+    """
+
+    def __init__(
+        self,
+        num_heads: int,
+        in_dim: int,
+        hidden: Sequence[int] = (256, 256, 256),
+        out_dim: int = 4,
+        *,
+        last_scale: float = 0.01,
+        bn_momentum: float = 0.1,
+        bn_eps: float = 1e-5,
+    ) -> None:
+        super().__init__()
+        if num_heads < 1 or in_dim < 1:
+            raise ValueError(f"num_heads and in_dim must be >= 1, got {num_heads}, {in_dim}")
+        T = int(num_heads)
+        self.num_heads, self.in_dim, self.out_dim = T, int(in_dim), int(out_dim)
+        self.hidden = tuple(int(h) for h in hidden)
+        self.bn_momentum, self.bn_eps = bn_momentum, bn_eps
+        self.bn_weight = nn.Parameter(torch.ones(T, in_dim))
+        self.bn_bias = nn.Parameter(torch.zeros(T, in_dim))
+        self.register_buffer("running_mean", torch.zeros(T, in_dim))
+        self.register_buffer("running_var", torch.ones(T, in_dim))
+        self.register_buffer("num_batches_tracked", torch.zeros((), dtype=torch.long))
+        dims = [in_dim, *self.hidden, out_dim]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+            bound = 1.0 / math.sqrt(a)  # nn.Linear's default init (kaiming_uniform a=sqrt(5))
+            w = torch.empty(T, a, b).uniform_(-bound, bound)
+            bias = torch.empty(T, 1, b).uniform_(-bound, bound)
+            if i == len(dims) - 2:
+                w.mul_(last_scale)
+                bias.mul_(last_scale)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(bias))
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """BatchNorm1d per head on ``x`` (T, B, in_dim)."""
+        if self.training:
+            mean = x.mean(1)
+            var = x.var(1, unbiased=False)
+            with torch.no_grad():
+                n = x.shape[1]
+                m = self.bn_momentum
+                self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
+                self.running_var.mul_(1 - m).add_(var.detach() * (n / max(n - 1, 1)), alpha=m)
+                self.num_batches_tracked += 1
+        else:
+            mean, var = self.running_mean, self.running_var
+        x = (x - mean.unsqueeze(1)) * torch.rsqrt(var.unsqueeze(1) + self.bn_eps)
+        return x * self.bn_weight.unsqueeze(1) + self.bn_bias.unsqueeze(1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 3 or x.shape[0] != self.num_heads or x.shape[2] != self.in_dim:
+            raise ValueError(f"expected (T={self.num_heads}, B, {self.in_dim}), got {tuple(x.shape)}")
+        if self.training and x.shape[1] < 2:
+            raise ValueError("BatchNorm in training mode needs a batch of at least 2 per head")
+        h = self.normalize(x)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = torch.relu(h)
+        return h
+
+    def extra_repr(self) -> str:
+        return f"num_heads={self.num_heads}, in_dim={self.in_dim}, hidden={self.hidden}, out_dim={self.out_dim}"

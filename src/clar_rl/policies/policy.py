@@ -1,0 +1,112 @@
+"""``BCPolicy``: point cloud (+ robot state, + language) -> action, as a tensordict module.
+
+Usable in ``env.rollout``, any TorchRL collector and :meth:`clar_rl.rollout.TaskPool.rollout`::
+
+    policy = BCPolicy(encoder, StackedHead(1, encoder.out_dim + 4))
+    td = env.rollout(200, policy)          # env yields point_cloud + robot_state
+
+Reads ``point_cloud (*B, N, 3|6)`` (or, with ``encoder=None``, a precomputed ``feature (*B, D)``),
+``robot_state (*B, 4)``, with several heads ``task_id (*B,)`` (which head acts on each row) and,
+with ``lang_dim``, ``text_feature (*B, L)``; writes ``action (*B, 4)``.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from clar_rl import keys
+from clar_rl.policies.heads import StackedHead
+
+__all__ = ["BCPolicy", "ROBOT_STATE_DIM"]
+
+ROBOT_STATE_DIM = 4
+
+
+class BCPolicy(TensorDictModuleBase):
+    """Encoder + T stacked heads (+ a language projection).
+
+    Args:
+        encoder: ``(B, N, 3) -> (B, D)`` module with ``out_dim``, or ``None`` to read ``feature``.
+        head: :class:`StackedHead` with ``in_dim = D + 4 (+ D with language)``.
+        feature_dim: D when ``encoder`` is None.
+        lang_dim: width of the text feature (e.g. 384 for MiniLM); projected to D by a Linear.
+        frozen_encoder: run the encoder without gradients in eval mode.
+    """
+
+    def __init__(
+        self,
+        encoder: nn.Module | None,
+        head: StackedHead,
+        *,
+        feature_dim: int | None = None,
+        lang_dim: int | None = None,
+        frozen_encoder: bool = True,
+    ) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.feature_dim = int(encoder.out_dim if encoder is not None else feature_dim)
+        self.lang_dim = lang_dim
+        self.lang_proj = nn.Linear(lang_dim, self.feature_dim) if lang_dim else None
+        self.head = head
+        self.frozen_encoder = frozen_encoder
+        expect = self.feature_dim * (2 if lang_dim else 1) + ROBOT_STATE_DIM
+        if head.in_dim != expect:
+            raise ValueError(f"head.in_dim must be {expect} (feature {self.feature_dim} + robot state 4"
+                             f"{' + language ' + str(self.feature_dim) if lang_dim else ''}), got {head.in_dim}")
+        if frozen_encoder and encoder is not None:
+            encoder.requires_grad_(False)
+        self.in_keys = ([keys.POINT_CLOUD] if encoder is not None else [keys.FEATURE]) + [keys.ROBOT_STATE]
+        if head.num_heads > 1:
+            self.in_keys.append(keys.TASK_ID)
+        if lang_dim:
+            self.in_keys.append(keys.TEXT_FEATURE)
+        self.out_keys = ["action"]
+
+    def train(self, mode: bool = True) -> "BCPolicy":
+        super().train(mode)
+        if self.frozen_encoder and self.encoder is not None:
+            self.encoder.eval()
+        return self
+
+    def encode(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3|6) -> (B, D) (no gradients when the encoder is frozen)."""
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_encoder):
+            return self.encoder(points[..., :3])
+
+    def head_input(self, feature: torch.Tensor, robot_state: torch.Tensor, text: torch.Tensor | None = None) -> torch.Tensor:
+        """[feature, robot_state(, lang_proj(text))] along the last dim."""
+        parts = [feature, robot_state]
+        if self.lang_proj is not None:
+            if text is None:
+                raise KeyError(f"this policy needs {keys.TEXT_FEATURE!r} (a language feature)")
+            parts.append(self.lang_proj(text))
+        return torch.cat(parts, -1)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        rs = td.get(keys.ROBOT_STATE)
+        batch = rs.shape[:-1]
+        rs = rs.reshape(-1, rs.shape[-1]).float()
+        if self.encoder is not None:
+            pts = td.get(keys.POINT_CLOUD)
+            feature = self.encode(pts.reshape(-1, *pts.shape[-2:]).float())
+        else:
+            feature = td.get(keys.FEATURE).reshape(-1, self.feature_dim).float()
+        text = td.get(keys.TEXT_FEATURE, None)
+        if text is not None:
+            text = text.reshape(-1, text.shape[-1]).float()
+        x = self.head_input(feature, rs.to(feature.device), None if text is None else text.to(feature.device))
+        T = self.head.num_heads
+        if T == 1:
+            action = self.head(x.unsqueeze(0))[0]
+        else:
+            if self.head.training:
+                raise RuntimeError("a multi-head policy acts in eval mode (per-head BatchNorm statistics); call .eval()")
+            tid = td.get(keys.TASK_ID).reshape(-1).to(x.device).long()
+            # every head on every row, then each row's own head: exact in eval mode (row-wise ops)
+            out = self.head(x.unsqueeze(0).expand(T, -1, -1))
+            action = out[tid, torch.arange(x.shape[0], device=x.device)]
+        td.set("action", action.reshape(*batch, -1).to(td.get(keys.ROBOT_STATE).device))
+        return td
