@@ -1,0 +1,41 @@
+# Behaviour cloning on point-cloud features (recipes/bc.py), the Lift3D protocol by default:
+# 25 train + 5 val demos per task, Lift3D's MLP head, Adam 1e-3, batch 16, 150 epochs, an evaluation
+# of 25 rollouts x 200 steps every 10 epochs (success at any step), best AND final success.
+# Demos come from recipes/collect.py (same cameras / points; the error says the command).
+tasks: [reach]            # several tasks = independent heads trained concurrently
+multitask: false          # true: ONE head over all tasks with a language feature
+demos: data/demos
+num_train: 25
+num_val: 5
+encoder:
+  kind: clar              # clar | clar_scratch | pointnet | dp3
+  checkpoint: assets/checkpoints/clar_small_metaworld35/step_001002
+  preset: small           # clar_scratch's size
+  frozen: null            # null: frozen for clar (features cached), trained for the others
+  lr: null                # encoder lr when trained (null: lr); fine-tune CLAR with frozen=false lr=1e-4
+hidden: [256, 256, 256]
+epochs: 150
+lr: 1.0e-3
+batch_size: 16
+eval_every: 10
+eval_episodes: 25
+eval_steps: null          # null: the demos' episode length
+eval_cameras: null        # null: the demos' cameras; e.g. [corner2] for a perspective change
+seed: 0
+device: auto              # head / encoder device
+render_device: null       # null: cuda if Warp sees a GPU, else cpu
+num_workers: 1            # ParallelEnv workers of the evaluation rollouts
+run_dir: runs/bc/${encoder.kind}_seed${seed}
+resume: false             # true: continue run_dir from its last checkpoint
+rerun_episodes: 0         # rerun logs of this many rollouts (per task) of the final evaluation
+text_features: assets/minilm_task_descriptions.pt
+feature_batch: 256
+stop_when_all_succeeded: true
+progress: true
+
+hydra:
+  run:
+    dir: ${run_dir}/.hydra_run
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,696 @@
+"""Behaviour cloning on point-cloud features: training, batched evaluation, results.
+
+The protocol of the closest public code (Lift3D; ``shared/REFERENCE.md``): per task 25 train +
+5 validation expert episodes of 200 steps, Lift3D's MLP head on [visual feature, robot state],
+MSE, Adam 1e-3, batch 16, 150 epochs; every 10 epochs 25 rollouts of 200 steps from seeds disjoint
+from the demos' (:func:`clar_rl.rollout.eval_seeds`), success at ANY step; best AND final success.
+
+Several tasks train CONCURRENTLY: their heads live in one :class:`~clar_rl.policies.StackedHead`
+(each head sees only its own task's batches; the loss is the sum of per-head means, so every head
+gets exactly the gradient it would get alone, and Adam is per parameter element) and one
+evaluation rolls out every task's episodes as one batch (:class:`~clar_rl.rollout.TaskPool`).
+``multitask=True`` instead trains ONE head on all tasks with a language feature.
+
+A frozen encoder's features are computed once per demo set and cached beside it
+(``<demos>/<task>/features/<key>.safetensors``); trainable encoders (PointNet, DP3, CLAR without
+pre-training, fine-tuned CLAR) see the clouds every step (one task at a time).
+
+Run directory::
+
+    config.json            the resolved config
+    checkpoints/step_*/    last checkpoints (safetensors, clar_rl.checkpoint), one per evaluation
+    best/step_*/           the checkpoint of the best mean success so far
+    history.csv            one row per (evaluation, task): epoch, success, val MSE, train loss
+    results.json / .csv / .md   best and final success per task, seeds, 95 % Wilson intervals
+    success.png            success against epoch
+    eval_rollouts/*.rrd    rerun logs of some evaluation rollouts (rerun_episodes > 0)
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from clar_rl import keys
+from clar_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
+from clar_rl.data.demos import DemoSetMismatch, MissingDemos, load_demos, read_identity
+from clar_rl.envs import TASK_DESCRIPTIONS, normalize_task
+from clar_rl.policies import BCPolicy, StackedHead, build_encoder
+from clar_rl.rollout import TaskPool, eval_seeds
+
+__all__ = [
+    "EncoderConfig",
+    "BCConfig",
+    "ConfigMismatch",
+    "MissingDemos",
+    "DemoSetMismatch",
+    "train_bc",
+    "evaluate_policy",
+    "load_policy",
+    "wilson_interval",
+    "write_results",
+]
+
+BC_FORMAT_VERSION = 1
+
+
+class ConfigMismatch(CheckpointError, ValueError):
+    """A checkpoint was written with a config that differs from the one asked for."""
+
+
+@dataclass
+class EncoderConfig:
+    kind: str = "clar"                      # clar | clar_scratch | pointnet | dp3
+    checkpoint: str | None = "assets/checkpoints/clar_small_metaworld35/step_001002"
+    preset: str = "small"                   # clar_scratch's size
+    frozen: bool | None = None              # None: frozen for clar, trained for the others
+    lr: float | None = None                 # encoder learning rate when trained (None: the head's lr)
+
+    @property
+    def is_frozen(self) -> bool:
+        return (self.kind == "clar") if self.frozen is None else bool(self.frozen)
+
+
+@dataclass
+class BCConfig:
+    tasks: list[str] = field(default_factory=lambda: ["reach"])
+    multitask: bool = False                 # one head over all tasks with a language feature
+    demos: str = "data/demos"
+    num_train: int = 25
+    num_val: int = 5
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    hidden: list[int] = field(default_factory=lambda: [256, 256, 256])
+    epochs: int = 150
+    lr: float = 1e-3
+    batch_size: int = 16
+    eval_every: int = 10
+    eval_episodes: int = 25
+    eval_steps: int | None = None           # None: the demos' episode length (200)
+    eval_cameras: list[str] | None = None   # None: the demos' cameras (else: perspective change)
+    seed: int = 0
+    device: str = "auto"                    # training / encoder device
+    render_device: str | None = None        # None: cuda if Warp sees a GPU
+    num_workers: int = 1                    # ParallelEnv workers for evaluation rollouts
+    run_dir: str = "runs/bc/default"
+    resume: bool = False
+    rerun_episodes: int = 0                 # rerun logs of this many rollouts of the final evaluation
+    text_features: str = "assets/minilm_task_descriptions.pt"
+    feature_batch: int = 256
+    stop_when_all_succeeded: bool = True    # end a rollout batch early once every episode succeeded
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.encoder, dict):
+            self.encoder = EncoderConfig(**self.encoder)
+        self.tasks = [normalize_task(t) for t in ([self.tasks] if isinstance(self.tasks, str) else self.tasks)]
+        self.hidden = [int(h) for h in self.hidden]
+        if self.eval_cameras is not None:
+            self.eval_cameras = [self.eval_cameras] if isinstance(self.eval_cameras, str) else list(self.eval_cameras)
+        if self.num_train < 1 or self.num_val < 0:
+            raise ValueError(f"num_train must be >= 1 and num_val >= 0, got {self.num_train}, {self.num_val}")
+        if self.eval_every < 1 or self.epochs < 1:
+            raise ValueError(f"epochs and eval_every must be >= 1, got {self.epochs}, {self.eval_every}")
+        trainable = not self.encoder.is_frozen
+        if trainable and len(self.tasks) > 1 and not self.multitask:
+            raise ValueError("a trained encoder supports one task per run (or multitask=true); "
+                             f"got tasks={self.tasks} with encoder.kind={self.encoder.kind!r}, frozen=false")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "BCConfig":
+        d = dict(d)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown BC config fields {unknown}; valid: {sorted(names)}")
+        return cls(**d)
+
+    def identity(self) -> dict[str, Any]:
+        """The fields a checkpoint must share with the config to be resumed / evaluated under it."""
+        return {
+            "tasks": list(self.tasks), "multitask": self.multitask, "num_train": self.num_train,
+            "num_val": self.num_val, "encoder.kind": self.encoder.kind,
+            "encoder.checkpoint": self.encoder.checkpoint if self.encoder.kind == "clar" else None,
+            "encoder.preset": self.encoder.preset if self.encoder.kind == "clar_scratch" else None,
+            "encoder.frozen": self.encoder.is_frozen, "encoder.lr": self.encoder.lr, "hidden": list(self.hidden),
+            "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
+            "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
+        }
+
+
+def _diff(want: dict[str, Any], have: dict[str, Any]) -> list[str]:
+    return [f"{k}: config {want.get(k)!r}, checkpoint {have.get(k)!r}" for k in sorted(set(want) | set(have))
+            if want.get(k) != have.get(k)]
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+# ----------------------------------------------------------------------------------------------
+# data
+# ----------------------------------------------------------------------------------------------
+def load_text_features(path: str | Path) -> dict[str, torch.Tensor]:
+    """text -> (L,) feature from a precomputed text-teacher file (``{"texts", "features"}``)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no text features at {path} (the precomputed text teacher file)")
+    d = torch.load(path, map_location="cpu", weights_only=True)
+    return {t: f.float() for t, f in zip(d["texts"], d["features"])}
+
+
+def instruction_features(task: str, n: int, table: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(n, L): episode i gets instruction ``i % k`` of the task's k instructions."""
+    texts = TASK_DESCRIPTIONS[task]
+    missing = [t for t in texts if t not in table]
+    if missing:
+        raise KeyError(f"text features lack {missing[:2]} (task {task!r}); re-export the text teacher file")
+    feats = torch.stack([table[t] for t in texts])
+    return feats[torch.arange(n) % len(texts)]
+
+
+def _encoder_key(encoder: torch.nn.Module, extra: dict[str, Any]) -> str:
+    h = hashlib.sha256(json.dumps(extra, sort_keys=True, default=str).encode())
+    for name, t in sorted(encoder.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()[:16]
+
+
+@torch.no_grad()
+def compute_features(encoder: torch.nn.Module, points: torch.Tensor, device: torch.device, batch: int = 256,
+                     progress: bool = False, desc: str = "features") -> torch.Tensor:
+    """(M, N, 3|6) clouds -> (M, D) features on the CPU, ``batch`` clouds per encoder call."""
+    from tqdm import tqdm
+
+    encoder.eval()
+    out = []
+    for i in tqdm(range(0, points.shape[0], batch), desc=desc, unit="batch", disable=not progress, leave=False):
+        out.append(encoder(points[i:i + batch, :, :3].to(device).float()).float().cpu())
+    return torch.cat(out)
+
+
+def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
+                    device: torch.device, batch: int = 256, progress: bool = False) -> torch.Tensor:
+    """Features of a frozen encoder, computed once per (encoder weights, data) and cached."""
+    from safetensors.torch import load_file, save_file
+
+    key = _encoder_key(encoder, key_extra)
+    path = cache_dir / f"{key}.safetensors"
+    if path.exists():
+        f = load_file(str(path))["feature"]
+        if f.shape[0] == points.shape[0]:
+            return f
+    f = compute_features(encoder, points, device, batch, progress, desc=f"features {cache_dir.parent.name}")
+    try:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        save_file({"feature": f.contiguous()}, str(tmp))
+        tmp.replace(path)
+    except OSError:  # read-only demo set: compute every run
+        pass
+    return f
+
+
+@dataclass
+class TaskData:
+    """Flattened samples of one task: train / val rows of (points|feature, robot_state, action)."""
+
+    task: str
+    train: TensorDict
+    val: TensorDict
+
+
+def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) -> tuple[list[TaskData], dict[str, Any]]:
+    identity = None
+    out = []
+    text_table = load_text_features(cfg.text_features) if cfg.multitask else None
+    n_ep = cfg.num_train + cfg.num_val
+    for task in cfg.tasks:
+        demos = load_demos(cfg.demos, task, num_episodes=n_ep)
+        ident = read_identity(cfg.demos)
+        identity = identity or ident
+        E, T = demos.batch_size
+        pts = demos.get(keys.POINT_CLOUD)
+        rows: dict[str, torch.Tensor] = {
+            keys.ROBOT_STATE: demos.get(keys.ROBOT_STATE).float(),
+            "action": demos.get("action").float(),
+        }
+        if cfg.encoder.is_frozen:
+            flat = pts.reshape(E * T, *pts.shape[2:])
+            feat = cached_features(encoder, flat, Path(cfg.demos) / task / "features",
+                                   {"task": task, "episodes": n_ep, "identity": ident}, device, cfg.feature_batch, cfg.progress)
+            rows[keys.FEATURE] = feat.reshape(E, T, -1)
+        else:
+            rows[keys.POINT_CLOUD] = pts[..., :3].float()
+        if text_table is not None:
+            rows[keys.TEXT_FEATURE] = instruction_features(task, E, text_table).unsqueeze(1).expand(E, T, -1).clone()
+        td = TensorDict(rows, batch_size=[E, T])
+        out.append(TaskData(task, td[: cfg.num_train].reshape(-1), td[cfg.num_train:].reshape(-1)))
+    return out, identity
+
+
+# ----------------------------------------------------------------------------------------------
+# model
+# ----------------------------------------------------------------------------------------------
+def build_policy(cfg: BCConfig, lang_dim: int | None = None) -> BCPolicy:
+    torch.manual_seed(cfg.seed)
+    enc = build_encoder(cfg.encoder.kind, checkpoint=cfg.encoder.checkpoint, preset=cfg.encoder.preset)
+    frozen = cfg.encoder.is_frozen
+    if not frozen:
+        enc.requires_grad_(True)
+    d = enc.out_dim
+    heads = 1 if cfg.multitask else len(cfg.tasks)
+    in_dim = d * (2 if lang_dim else 1) + 4
+    head = StackedHead(heads, in_dim, cfg.hidden)
+    return BCPolicy(enc, head, lang_dim=lang_dim, frozen_encoder=frozen)
+
+
+def _param_groups(cfg: BCConfig, policy: BCPolicy) -> list[dict[str, Any]]:
+    groups = [{"params": [p for n, p in policy.named_parameters() if not n.startswith("encoder.")], "lr": cfg.lr}]
+    if not cfg.encoder.is_frozen:
+        groups.append({"params": list(policy.encoder.parameters()), "lr": cfg.encoder.lr or cfg.lr})
+    return groups
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation
+# ----------------------------------------------------------------------------------------------
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+class _SlotFeatures:
+    """Adds per-slot constant entries (e.g. the instruction's text feature) to observations."""
+
+    def __init__(self, values: dict[str, torch.Tensor]):
+        self.values = values
+
+    def __call__(self, td):
+        for k, v in self.values.items():
+            td.set(k, v.to(td.device) if td.device is not None else v)
+        return td
+
+
+def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *, keep_images: bool = False) -> TaskPool:
+    """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings."""
+    steps = cfg.eval_steps or identity["steps"]
+    return TaskPool(
+        [t for t in tasks for _ in range(cfg.eval_episodes)],
+        cameras=cfg.eval_cameras or identity["cameras"], height=identity["height"], width=identity["width"],
+        num_points=identity["num_points"], crop=identity.get("crop"), colors=identity.get("colors", False),
+        num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
+    )
+
+
+@torch.no_grad()
+def evaluate_policy(
+    policy: BCPolicy,
+    pool: TaskPool,
+    cfg: BCConfig,
+    *,
+    text_table: dict[str, torch.Tensor] | None = None,
+    rerun_dir: Path | None = None,
+    rerun_episodes: int = 0,
+    desc: str = "eval",
+) -> dict[str, dict[str, Any]]:
+    """Roll ``policy`` out once in every slot of ``pool`` (one batch), from the tasks' eval seeds.
+
+    Returns task -> {n, successes, success_rate, seeds, success, ci95}. Episode i of a task starts
+    from ``eval_seeds(task, n)[i]``.
+    """
+    from tqdm import tqdm
+
+    policy.eval()
+    tasks = pool.task_names
+    seeds: list[int] = []
+    for t in tasks:
+        seeds += eval_seeds(t, len(pool.groups[t]))
+    # slots are grouped by task in pool order: map seeds to slots
+    slot_seeds = [0] * pool.num_slots
+    k = 0
+    for t in tasks:
+        for i in pool.groups[t].tolist():
+            slot_seeds[i] = seeds[k]
+            k += 1
+    extra = {}
+    if policy.lang_dim:
+        feats = torch.zeros(pool.num_slots, policy.lang_dim)
+        for t in tasks:
+            idx = pool.groups[t]
+            feats[idx] = instruction_features(t, len(idx), text_table)
+        extra[keys.TEXT_FEATURE] = feats
+    if policy.head.num_heads > 1:
+        # head index of each slot = position of its task in cfg.tasks
+        extra[keys.TASK_ID] = torch.tensor([cfg.tasks.index(t) for t in pool.tasks])
+    loggers = []
+    if rerun_dir is not None and rerun_episodes > 0:
+        from clar_rl.transforms import RerunLogger
+
+        rerun_dir.mkdir(parents=True, exist_ok=True)
+        for t in tasks:
+            for j, i in enumerate(pool.groups[t].tolist()[:rerun_episodes]):
+                loggers.append((i, RerunLogger(rerun_dir / f"{t}_ep{j}.rrd", env_index=i)))
+
+    def on_step(step, td):
+        for i, lg in loggers:
+            lg.log(td, step=step)
+            try:
+                import rerun as rr
+
+                for d, v in enumerate(td.get("action")[i].tolist()):
+                    lg.rec.log(f"action/{d}", rr.Scalars([v]))
+            except Exception:  # noqa: BLE001 - action plots are a nicety of newer rerun versions
+                pass
+
+    steps = cfg.eval_steps or pool.max_steps
+    bar = tqdm(total=steps, desc=desc, unit="step", leave=False, disable=not cfg.progress)
+    try:
+        result = pool.rollout(
+            policy, slot_seeds, steps, transform=_SlotFeatures(extra) if extra else None,
+            stop_when_all_succeeded=cfg.stop_when_all_succeeded and not loggers,
+            on_step=on_step if loggers else None, progress=bar,
+        )
+    finally:
+        bar.close()
+        for _, lg in loggers:
+            lg.close()
+    out = result.per_task()
+    for t, r in out.items():
+        r["ci95"] = wilson_interval(r["successes"], r["n"])
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# training
+# ----------------------------------------------------------------------------------------------
+def _val_mse(policy: BCPolicy, data: list[TaskData], device: torch.device) -> list[float]:
+    policy.eval()
+    out = []
+    with torch.no_grad():
+        for h, d in enumerate(data):
+            if d.val.batch_size[0] == 0:
+                out.append(float("nan"))
+                continue
+            pred = _predict(policy, d.val, device, head=0 if policy.head.num_heads == 1 else h)
+            out.append(float(((pred - d.val.get("action").to(device)) ** 2).mean()))
+    return out
+
+
+def _predict(policy: BCPolicy, rows: TensorDict, device: torch.device, head: int, chunk: int = 1024) -> torch.Tensor:
+    preds = []
+    for i in range(0, rows.batch_size[0], chunk):
+        r = rows[i:i + chunk].to(device)
+        feat = r.get(keys.FEATURE) if policy.encoder is None or keys.FEATURE in r.keys() else policy.encode(r.get(keys.POINT_CLOUD))
+        x = policy.head_input(feat, r.get(keys.ROBOT_STATE), r.get(keys.TEXT_FEATURE, None))
+        xs = x.unsqueeze(0).expand(policy.head.num_heads, -1, -1)
+        preds.append(policy.head(xs)[head])
+    return torch.cat(preds)
+
+
+def _epoch_order(cfg: BCConfig, epoch: int, n: int, streams: int) -> torch.Tensor:
+    """(streams, n) sample permutations of ``epoch``: a function of (seed, epoch) only (resumable)."""
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+    return torch.stack([torch.randperm(n, generator=g) for _ in range(streams)])
+
+
+def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskData], cfg: BCConfig, epoch: int,
+                device: torch.device) -> float:
+    """One epoch over the train rows; every head steps on a batch of its own task at once."""
+    policy.train()
+    if cfg.multitask:
+        streams = [TensorDict.cat([d.train for d in data])] if len(data) > 1 else [data[0].train]
+    else:
+        streams = [d.train for d in data]
+    n = min(s.batch_size[0] for s in streams)
+    bs = cfg.batch_size
+    steps = n // bs if n >= bs else 1
+    order = _epoch_order(cfg, epoch, n, len(streams))
+    dev_streams = [s.to(device) for s in streams]
+    total = 0.0
+    for i in range(steps):
+        idx = order[:, i * bs:(i + 1) * bs].to(device)
+        batch = [s[idx[h]] for h, s in enumerate(dev_streams)]
+        xs, ys = [], []
+        for b in batch:
+            feat = b.get(keys.FEATURE) if keys.FEATURE in b.keys() else policy.encode(b.get(keys.POINT_CLOUD))
+            xs.append(policy.head_input(feat, b.get(keys.ROBOT_STATE), b.get(keys.TEXT_FEATURE, None)))
+            ys.append(b.get("action"))
+        pred = policy.head(torch.stack(xs))
+        per_head = ((pred - torch.stack(ys)) ** 2).mean(dim=(1, 2))
+        loss = per_head.sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        total += float(per_head.detach().mean())
+    return total / steps
+
+
+def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int) -> Path:
+    exclude = ("encoder.",) if cfg.encoder.is_frozen else ()
+    return save_checkpoint(
+        run_dir / sub, model=policy, optimizer=opt, step=epoch, config=cfg.to_dict(),
+        extra={"history": json.dumps(history), "identity": json.dumps(cfg.identity()), "epoch": epoch,
+               "format_version": BC_FORMAT_VERSION},
+        keep_last=keep, exclude_prefixes=exclude, seed=cfg.seed,
+    )
+
+
+def check_checkpoint_config(path: Path, cfg: BCConfig) -> dict[str, Any]:
+    """The checkpoint's extra state, after checking it was made under ``cfg`` (else ConfigMismatch)."""
+    from clar_rl.manifest import read_manifest
+
+    stored = read_manifest(path).get("config") or {}
+    try:
+        have = BCConfig.from_dict(stored).identity()
+    except (TypeError, ValueError) as err:
+        raise ConfigMismatch(f"checkpoint {path} carries no readable BC config ({err})") from err
+    diffs = _diff(cfg.identity(), have)
+    if diffs:
+        raise ConfigMismatch(f"checkpoint {path} does not match the config: " + "; ".join(diffs))
+    return stored
+
+
+def train_bc(cfg: BCConfig) -> dict[str, Any]:
+    """Train (or resume) and evaluate; writes the run directory; returns the results dict."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    run_dir = Path(cfg.run_dir)
+    device = _device(cfg.device)
+    lang_dim = None
+    text_table = None
+    if cfg.multitask:
+        text_table = load_text_features(cfg.text_features)
+        lang_dim = next(iter(text_table.values())).shape[-1]
+    policy = build_policy(cfg, lang_dim).to(device)
+    # demos and (cached) features
+    ts = time.perf_counter()
+    data, identity = prepare_data(cfg, policy.encoder, device)
+    timings["features_s"] = time.perf_counter() - ts
+    opt = torch.optim.Adam(_param_groups(cfg, policy))
+    history: list[dict[str, Any]] = []
+    start = 0
+    last = latest_checkpoint(run_dir / "checkpoints") if run_dir.exists() else None
+    if last is not None and not cfg.resume:
+        raise FileExistsError(f"{run_dir} already holds a run (checkpoint {last.name}): pass resume=true to continue "
+                              "it, or choose another run_dir")
+    if cfg.resume and last is not None:
+        check_checkpoint_config(last, cfg)
+        ck = load_checkpoint(last, policy, opt, map_location=device, restore_rng=True, strict=True)
+        history = json.loads(ck.extra["history"])
+        start = int(ck.extra["epoch"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
+    ts = time.perf_counter()
+    pool = make_eval_pool(cfg, identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0) if start < cfg.epochs else None
+    timings["pool_start_s"] = time.perf_counter() - ts
+    timings["train_s"] = 0.0
+    timings["eval_s"] = 0.0
+    best_mean = max((h["mean_success"] for h in history if "mean_success" in h), default=-1.0)
+    bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"bc {'+'.join(cfg.tasks)}",
+               unit="epoch", disable=not cfg.progress)
+    loss = float("nan")
+    try:
+        for epoch in bar:
+            ts = time.perf_counter()
+            loss = train_epoch(policy, opt, data, cfg, epoch, device)
+            timings["train_s"] += time.perf_counter() - ts
+            done = epoch + 1
+            if done % cfg.eval_every == 0 or done == cfg.epochs:
+                ts = time.perf_counter()
+                val = _val_mse(policy, data, device)
+                final = done == cfg.epochs
+                res = evaluate_policy(
+                    policy, pool, cfg, text_table=text_table,
+                    rerun_dir=run_dir / "eval_rollouts" if final else None,
+                    rerun_episodes=cfg.rerun_episodes if final else 0, desc=f"eval epoch {done}",
+                )
+                timings["eval_s"] += time.perf_counter() - ts
+                mean = sum(r["success_rate"] for r in res.values()) / len(res)
+                row = {"epoch": done, "train_loss": loss, "mean_success": mean,
+                       "tasks": {t: {"success_rate": r["success_rate"], "successes": r["successes"], "n": r["n"],
+                                     "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)]} for t, r in res.items()}}
+                history.append(row)
+                bar.set_postfix(loss=f"{loss:.4f}", success=f"{mean:.2f}")
+                _save(run_dir, "checkpoints", policy, opt, done, cfg, history, keep=2)
+                if mean > best_mean:
+                    best_mean = mean
+                    _save(run_dir, "best", policy, opt, done, cfg, history, keep=1)
+    finally:
+        if pool is not None:
+            pool.close()
+    timings["total_s"] = time.perf_counter() - t0
+    results = summarize(cfg, history, identity, timings)
+    write_results(run_dir, results, history)
+    return results
+
+
+def summarize(cfg: BCConfig, history: list[dict[str, Any]], identity: dict[str, Any], timings: dict[str, float]) -> dict[str, Any]:
+    """best / final success per task from the evaluation history."""
+    tasks = {}
+    for t in cfg.tasks:
+        rows = [(h["epoch"], h["tasks"][t]) for h in history]
+        if not rows:
+            continue
+        best_epoch, best = max(rows, key=lambda r: (r[1]["success_rate"], -r[0]))
+        final_epoch, final = rows[-1]
+        tasks[t] = {
+            "best_success": best["success_rate"], "best_epoch": best_epoch,
+            "best_ci95": wilson_interval(best["successes"], best["n"]),
+            "final_success": final["success_rate"], "final_epoch": final_epoch,
+            "final_ci95": wilson_interval(final["successes"], final["n"]),
+            "final_val_mse": final["val_mse"], "episodes": final["n"],
+            "eval_seeds": [eval_seeds(t, final["n"])[0], eval_seeds(t, final["n"])[-1]],
+        }
+    mean = lambda k: sum(v[k] for v in tasks.values()) / max(1, len(tasks))  # noqa: E731
+    return {
+        "config": cfg.to_dict(), "demos": identity, "seed": cfg.seed, "tasks": tasks,
+        "mean_best_success": mean("best_success"), "mean_final_success": mean("final_success"),
+        "timings": timings, "interval": "95 % Wilson score interval over the episodes of one evaluation",
+    }
+
+
+def results_table(results: dict[str, Any]) -> str:
+    lines = [
+        "| task | best success | (95 % CI) | best epoch | final success | (95 % CI) | val MSE | episodes |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for t, r in results["tasks"].items():
+        lines.append(
+            f"| {t} | {100 * r['best_success']:.0f} % | {100 * r['best_ci95'][0]:.0f}-{100 * r['best_ci95'][1]:.0f} | "
+            f"{r['best_epoch']} | {100 * r['final_success']:.0f} % | {100 * r['final_ci95'][0]:.0f}-"
+            f"{100 * r['final_ci95'][1]:.0f} | {r['final_val_mse']:.4f} | {r['episodes']} |"
+        )
+    lines.append(f"| **mean** | **{100 * results['mean_best_success']:.1f} %** | | | "
+                 f"**{100 * results['mean_final_success']:.1f} %** | | | |")
+    return "\n".join(lines)
+
+
+def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str, Any]]) -> None:
+    """results.json / .csv / .md, history.csv and success.png."""
+    run_dir = Path(run_dir)
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    with open(run_dir / "results.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["task", "best_success", "best_ci_low", "best_ci_high", "best_epoch", "final_success",
+                    "final_ci_low", "final_ci_high", "final_val_mse", "episodes", "seed"])
+        for t, r in results["tasks"].items():
+            w.writerow([t, r["best_success"], *r["best_ci95"], r["best_epoch"], r["final_success"], *r["final_ci95"],
+                        r["final_val_mse"], r["episodes"], results["seed"]])
+    with open(run_dir / "history.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["epoch", "task", "success_rate", "successes", "n", "val_mse", "train_loss"])
+        for h in history:
+            for t, r in h["tasks"].items():
+                w.writerow([h["epoch"], t, r["success_rate"], r["successes"], r["n"], r["val_mse"], h["train_loss"]])
+    cfg = results["config"]
+    enc = cfg["encoder"]
+    md = [f"# behaviour cloning: {', '.join(results['tasks'])}", "",
+          f"encoder {enc['kind']} ({'frozen' if enc['frozen'] in (None, True) and enc['kind'] == 'clar' or enc['frozen'] else 'trained'}"
+          f"{', ' + str(enc['checkpoint']) if enc['kind'] == 'clar' else ''}); {cfg['num_train']} train + {cfg['num_val']} val "
+          f"demos; {cfg['epochs']} epochs, batch {cfg['batch_size']}, Adam {cfg['lr']}; evaluation every "
+          f"{cfg['eval_every']} epochs, {cfg['eval_episodes']} rollouts, success at any step; seed {results['seed']}; "
+          f"{results['interval']}.", "", results_table(results), "",
+          "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in results["timings"].items())]
+    (run_dir / "results.md").write_text("\n".join(md) + "\n")
+    plot_history(history, run_dir / "success.png")
+
+
+def plot_history(history: list[dict[str, Any]], path: Path) -> Path | None:
+    if not history:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    tasks = list(history[0]["tasks"])
+    epochs = [h["epoch"] for h in history]
+    for t in tasks:
+        ax.plot(epochs, [100 * h["tasks"][t]["success_rate"] for h in history], marker="o", label=t, alpha=0.7)
+    if len(tasks) > 1:
+        ax.plot(epochs, [100 * h["mean_success"] for h in history], color="k", lw=2, label="mean")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-5, 105)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation of a saved run
+# ----------------------------------------------------------------------------------------------
+def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | None = None,
+                device: str | torch.device = "cpu") -> tuple[BCPolicy, BCConfig]:
+    """The policy of a run (``which``: ``best`` or ``last``) and its config.
+
+    With ``cfg``, the checkpoint must have been made under it (else :class:`ConfigMismatch`
+    naming the differing fields).
+    """
+    run_dir = Path(run_dir)
+    sub = {"best": "best", "last": "checkpoints"}.get(which)
+    if sub is None:
+        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
+    path = latest_checkpoint(run_dir / sub) if (run_dir / sub).exists() else None
+    if path is None:
+        raise FileNotFoundError(f"no {which} checkpoint under {run_dir} (expected {run_dir / sub}/step_*)")
+    stored = check_checkpoint_config(path, cfg) if cfg is not None else None
+    if stored is None:
+        from clar_rl.manifest import read_manifest
+
+        stored = read_manifest(path)["config"]
+    run_cfg = BCConfig.from_dict(stored)
+    lang_dim = None
+    if run_cfg.multitask:
+        lang_dim = next(iter(load_text_features(run_cfg.text_features).values())).shape[-1]
+    policy = build_policy(run_cfg, lang_dim)
+    load_checkpoint(path, policy, map_location="cpu", restore_rng=False, strict=True)
+    return policy.to(device).eval(), run_cfg
