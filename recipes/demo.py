@@ -3,7 +3,7 @@
     python recipes/demo.py                          # embedded defaults (assembly, 3 cameras)
     python recipes/demo.py task=shelf-place cameras=[corner] steps=50 rerun=false
 
-Writes to ``out_dir``: ``demo.rrd`` (clouds, images, camera frusta per step), ``cloud.png``,
+Seeds: env i starts from ``seed + i``. Writes to ``out_dir``: ``demo.rrd`` (clouds, images, camera frusta per step), ``cloud.png``,
 ``summary.md`` / ``summary.csv`` (per-env success and cloud sizes) and ``manifest.json``.
 """
 
@@ -11,20 +11,18 @@ from __future__ import annotations
 
 import csv
 import time
-from functools import partial
 from pathlib import Path
 
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.envs import SerialEnv, TransformedEnv
 from tqdm import tqdm
 
 from clar_rl import keys
-from clar_rl.envs import ScriptedExpert, make_metaworld_env
+from clar_rl.data.demos import TaskExperts
 from clar_rl.manifest import write_manifest
 from clar_rl.plotting import save_cloud_png
-from clar_rl.transforms import point_cloud_transforms
+from clar_rl.rollout import TaskPool
 
 
 @hydra.main(config_path="config", config_name="demo", version_base=None)
@@ -32,38 +30,38 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cameras = list(cfg.cameras)
-    base = SerialEnv(cfg.num_envs, partial(make_metaworld_env, cfg.task))
-    chain = point_cloud_transforms(
-        cfg.task, cameras, height=cfg.height, width=cfg.width, num_points=cfg.num_points,
-        colors=cfg.colors, keep_images=bool(cfg.rerun), device=cfg.device,
+    # one implementation of batched rollouts: clar_rl.rollout (envs in-process, one batched render)
+    pool = TaskPool(
+        [cfg.task] * cfg.num_envs, cameras=cameras, height=cfg.height, width=cfg.width,
+        num_points=cfg.num_points, colors=cfg.colors, keep_images=bool(cfg.rerun), device=cfg.device,
+        num_workers=1, max_steps=cfg.steps,
     )
-    env = TransformedEnv(base, chain)
     logger = None
     if cfg.rerun:
         from clar_rl.transforms import RerunLogger
 
         logger = RerunLogger(out / "demo.rrd", cameras=cameras)
-    env.set_seed(cfg.seed)
-    policy = ScriptedExpert(cfg.task)
-    td = env.reset()
-    success = torch.zeros(cfg.num_envs, dtype=torch.bool)
     nvalid = []
-    t0 = time.perf_counter()
-    for step in tqdm(range(cfg.steps), desc=f"{cfg.task} expert", unit="step"):
-        td = policy(td)
-        td, next_td = env.step_and_maybe_reset(td)
-        obs = td["next"]
-        success |= obs[keys.SUCCESS].reshape(cfg.num_envs).cpu()
+
+    def on_step(step, obs):
         nvalid.append(obs[keys.POINT_CLOUD_NUM_VALID].cpu())
         if logger is not None:
             logger.log(obs, step=step)
         if step == cfg.picture_step or step == cfg.steps - 1 and not (out / "cloud.png").exists():
             save_cloud_png(obs[keys.POINT_CLOUD][0], out / "cloud.png", title=f"{cfg.task}, step {step}, {'+'.join(cameras)}")
-        td = next_td
+
+    t0 = time.perf_counter()
+    bar = tqdm(total=cfg.steps, desc=f"{cfg.task} expert", unit="step")
+    try:
+        result = pool.rollout(TaskExperts(pool.task_names), [cfg.seed + i for i in range(cfg.num_envs)], cfg.steps,
+                              on_step=on_step, progress=bar)
+    finally:
+        bar.close()
+        pool.close()
     elapsed = time.perf_counter() - t0
     if logger is not None:
         logger.close()
-    env.close()
+    success = result.success
     nvalid = torch.stack(nvalid)  # (steps, envs)
     rows = [
         {"env": i, "success": bool(success[i]), "min_valid_points": int(nvalid[:, i].min()),

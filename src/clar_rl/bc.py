@@ -694,3 +694,64 @@ def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | Non
     policy = build_policy(run_cfg, lang_dim)
     load_checkpoint(path, policy, map_location="cpu", restore_rng=False, strict=True)
     return policy.to(device).eval(), run_cfg
+
+
+def evaluate_run(
+    run_dir: str | Path,
+    *,
+    which: str = "best",
+    episodes: int | None = None,
+    cameras: list[str] | None = None,
+    steps: int | None = None,
+    num_workers: int = 1,
+    render_device: str | None = None,
+    rerun_episodes: int = 0,
+    out_dir: str | Path | None = None,
+    expect: dict[str, Any] | None = None,
+    device: str = "auto",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate a saved run's policy (``recipes/eval.py``): one batched evaluation of its tasks.
+
+    ``expect``: identity fields (``BCConfig.identity`` names, e.g. ``{"encoder.kind": "clar"}``) the
+    checkpoint must have; a difference raises :class:`ConfigMismatch` naming the fields.
+    Writes ``eval.json`` / ``eval.md`` to ``out_dir`` (default ``<run_dir>/eval_<which>``).
+    """
+    dev = _device(device)
+    policy, run_cfg = load_policy(run_dir, which=which, device=dev)
+    if expect:
+        have = run_cfg.identity()
+        unknown = sorted(set(expect) - set(have))
+        if unknown:
+            raise ValueError(f"unknown expect fields {unknown}; valid: {sorted(have)}")
+        diffs = [f"{k}: expected {v!r}, checkpoint {have[k]!r}" for k, v in expect.items() if have[k] != v]
+        if diffs:
+            raise ConfigMismatch(f"run {run_dir} ({which}) does not match: " + "; ".join(diffs))
+    cfg = dataclasses.replace(
+        run_cfg, eval_episodes=episodes or run_cfg.eval_episodes, eval_cameras=cameras or run_cfg.eval_cameras,
+        eval_steps=steps or run_cfg.eval_steps, num_workers=num_workers, render_device=render_device,
+        progress=progress, device=str(dev),
+    )
+    identity = read_identity(run_cfg.demos) if (Path(run_cfg.demos) / "manifest.json").exists() else None
+    if identity is None:
+        identity = json.loads((Path(run_dir) / "results.json").read_text())["demos"]
+    text_table = load_text_features(cfg.text_features) if cfg.multitask else None
+    out_dir = Path(out_dir or Path(run_dir) / f"eval_{which}")
+    t0 = time.perf_counter()
+    with make_eval_pool(cfg, identity, cfg.tasks, keep_images=rerun_episodes > 0) as pool:
+        res = evaluate_policy(policy, pool, cfg, text_table=text_table, rerun_dir=out_dir / "rollouts",
+                              rerun_episodes=rerun_episodes, desc=f"eval {which}")
+    out = {"run_dir": str(run_dir), "which": which, "cameras": cfg.eval_cameras or identity["cameras"],
+           "train_cameras": identity["cameras"], "seconds": time.perf_counter() - t0, "tasks": res,
+           "mean_success": sum(r["success_rate"] for r in res.values()) / len(res),
+           "interval": "95 % Wilson score interval"}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "eval.json").write_text(json.dumps(out, indent=2, default=str))
+    lines = [f"# evaluation of {run_dir} ({which}), cameras {out['cameras']} (trained on {out['train_cameras']})", "",
+             "| task | success | (95 % CI) | episodes |", "|---|---|---|---|"]
+    for t, r in res.items():
+        lines.append(f"| {t} | {100 * r['success_rate']:.0f} % | {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f} | {r['n']} |")
+    lines.append(f"| **mean** | **{100 * out['mean_success']:.1f} %** | | |")
+    (out_dir / "eval.md").write_text("\n".join(lines) + "\n")
+    out["table"] = "\n".join(lines)
+    return out

@@ -225,11 +225,12 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
     t_start = time.perf_counter()
     while True:
         status = {t: demo_task_status(root, t) for t in cfg.tasks}
-        todo = [t for t in cfg.tasks if not status[t]["complete"]]
+        todo = list(cfg.tasks)
         for t in list(todo):
             s = status[t]
             if s["kept"] >= cfg.episodes or s["attempts"] >= max_attempts:
-                _finish_task(root, t, s, cfg)
+                if not s["complete"] or read_manifest(root / t)["counts"].get("kept") != s["kept"]:
+                    _finish_task(root, t, s, cfg)
                 todo.remove(t)
         if not todo:
             break

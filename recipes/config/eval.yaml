@@ -1,0 +1,20 @@
+# Evaluate a behaviour-cloning run (recipes/eval.py): the run's policy, one batched evaluation.
+run_dir: ???              # a recipes/bc.py run directory
+which: best               # best | last
+episodes: null            # null: the run's eval_episodes
+cameras: null             # null: the run's cameras; e.g. [corner2] for a perspective change
+steps: null               # null: the run's eval_steps
+num_workers: 1
+render_device: null
+device: auto
+rerun_episodes: 0         # rerun logs of this many rollouts per task
+out_dir: null             # null: <run_dir>/eval_<which>
+expect: {}                # fields the checkpoint must have, e.g. {encoder.kind: clar, tasks: [reach]}
+progress: true
+
+hydra:
+  run:
+    dir: /tmp/clar_rl_eval_hydra
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,29 @@
+"""Evaluate a behaviour-cloning run's policy (Hydra; see config/eval.yaml).
+
+    python recipes/eval.py run_dir=runs/bc/clar_seed0                      # best checkpoint
+    python recipes/eval.py run_dir=runs/bc/clar_seed0 which=last cameras=[corner2]   # perspective change
+
+Same batched evaluation as training (clar_rl.bc.evaluate_policy): every rollout in one batch, from
+evaluation seeds disjoint from the demos'. Writes eval.json / eval.md and prints the table.
+"""
+
+from __future__ import annotations
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from clar_rl.bc import evaluate_run
+
+
+@hydra.main(config_path="config", config_name="eval", version_base=None)
+def main(cfg: DictConfig) -> None:
+    d = OmegaConf.to_container(cfg, resolve=True)
+    d.pop("hydra", None)
+    run_dir = d.pop("run_dir")
+    out = evaluate_run(run_dir, **d)
+    print(out["table"])
+    print(f"({out['seconds']:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
