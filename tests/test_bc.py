@@ -1,0 +1,179 @@
+"""Behaviour cloning: head, policy, tiny end-to-end run, resume, mismatch errors, eval recipe."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from functools import partial
+
+import pytest
+import torch
+from torch import nn
+
+from clar_rl import bc as bc_mod
+from clar_rl import keys
+from clar_rl.bc import BCConfig, ConfigMismatch, EncoderConfig, evaluate_run, load_policy, train_bc, wilson_interval
+from clar_rl.data.demos import DemoConfig, MissingDemos, collect_demos
+from clar_rl.policies import BCPolicy, DP3Encoder, PointNetEncoder, StackedHead
+
+DEMO = dict(steps=60, cameras=["corner"], height=48, width=48, num_points=128, envs_per_task=4, device="cpu")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bc") / "demos"
+    collect_demos(DemoConfig(tasks=["reach"], out_dir=str(out), episodes=3, **DEMO), progress=False)
+    return out
+
+
+def tiny_cfg(demos, run_dir, **kw) -> BCConfig:
+    base = dict(
+        tasks=["reach"], demos=str(demos), num_train=2, num_val=1,
+        encoder=EncoderConfig(kind="clar_scratch", preset="tiny", frozen=True, checkpoint=None),
+        hidden=[32, 32], epochs=2, eval_every=1, eval_episodes=2, eval_steps=10, run_dir=str(run_dir),
+        progress=False, device="cpu", render_device="cpu", stop_when_all_succeeded=False,
+    )
+    base.update(kw)
+    return BCConfig(**base)
+
+
+# ---------------------------------------------------------------------------------------------- head
+def test_stacked_head_equals_batchnorm_mlp():
+    torch.manual_seed(0)
+    head = StackedHead(1, 10, (16, 16), 4)
+    ref = nn.Sequential(nn.BatchNorm1d(10), nn.Linear(10, 16), nn.ReLU(), nn.Linear(16, 16), nn.ReLU(), nn.Linear(16, 4))
+    with torch.no_grad():
+        for i, lin in enumerate([ref[1], ref[3], ref[5]]):
+            lin.weight.copy_(head.weights[i][0].T)
+            lin.bias.copy_(head.biases[i][0, 0])
+    x = torch.randn(8, 10) * 3 + 1
+    for _ in range(3):  # train mode: batch statistics, running stats updated identically
+        torch.testing.assert_close(head(x.unsqueeze(0))[0], ref(x))
+    torch.testing.assert_close(head.running_mean[0], ref[0].running_mean)
+    torch.testing.assert_close(head.running_var[0], ref[0].running_var)
+    head.eval(), ref.eval()
+    torch.testing.assert_close(head(x.unsqueeze(0))[0], ref(x))
+
+
+def test_stacked_heads_are_independent_and_start_small():
+    torch.manual_seed(0)
+    head = StackedHead(3, 6, (8,), 4)
+    x = torch.randn(3, 5, 6)
+    assert head(x).abs().max() < 0.1  # last layer scaled by 0.01
+    y = torch.randn(3, 5, 4)
+    loss = ((head(x) - y) ** 2).mean(dim=(1, 2))
+    g_all = torch.autograd.grad(loss.sum(), head.weights[0])[0]
+    x2 = x.clone()
+    x2[1:] = torch.randn(2, 5, 6)  # other heads' data change
+    loss2 = ((head(x2) - y) ** 2).mean(dim=(1, 2))
+    g0 = torch.autograd.grad(loss2[0], head.weights[0])[0]
+    torch.testing.assert_close(g_all[0], g0[0])  # head 0's gradient depends on its own batch only
+    with pytest.raises(ValueError, match="expected"):
+        head(torch.randn(2, 5, 6))
+
+
+def test_baseline_encoders_shapes():
+    pts = torch.randn(3, 64, 3)
+    assert PointNetEncoder()(pts).shape == (3, 256)
+    dp3 = DP3Encoder()
+    assert dp3(pts).shape == (3, 64)
+    assert [m.normalized_shape[0] for m in dp3.modules() if isinstance(m, nn.LayerNorm)] == [64, 128, 256, 64]
+    with pytest.raises(ValueError, match="choices"):
+        bc_mod.build_encoder("resnet")
+
+
+def test_policy_in_env_rollout():
+    """BCPolicy is a tensordict module: TorchRL's env.rollout drives it on a point-cloud env."""
+    from torchrl.envs import TransformedEnv
+
+    from clar_rl.envs import make_metaworld_env
+    from clar_rl.transforms import point_cloud_transforms
+
+    env = TransformedEnv(make_metaworld_env("reach", seed=3),
+                         point_cloud_transforms("reach", ["corner"], height=48, width=48, num_points=128, device="cpu"))
+    enc = PointNetEncoder()
+    policy = BCPolicy(enc, StackedHead(1, enc.out_dim + 4, (16,))).eval()
+    td = env.rollout(3, policy)
+    env.close()
+    assert td["action"].shape == (3, 4)
+    assert td["next", keys.POINT_CLOUD].shape == (3, 128, 3)
+
+
+# ---------------------------------------------------------------------------------------------- runs
+def test_head_fits_demo_actions(demos, tmp_path):
+    cfg = tiny_cfg(demos, tmp_path / "fit", hidden=[64, 64])
+    policy = bc_mod.build_policy(cfg)
+    data, _ = bc_mod.prepare_data(cfg, policy.encoder, torch.device("cpu"))
+    opt = torch.optim.Adam(bc_mod._param_groups(cfg, policy))
+    losses = [bc_mod.train_epoch(policy, opt, data, cfg, e, torch.device("cpu")) for e in range(12)]
+    assert losses[-1] <= 0.5 * losses[0], losses
+
+
+def test_tiny_run_writes_results_and_checkpoints(demos, tmp_path):
+    run = tmp_path / "run"
+    res = train_bc(tiny_cfg(demos, run))
+    for name in ("results.json", "results.csv", "results.md", "history.csv", "success.png", "config.json"):
+        assert (run / name).exists(), name
+    assert (run / "checkpoints" / "latest").exists() and (run / "best" / "latest").exists()
+    r = res["tasks"]["reach"]
+    assert r["episodes"] == 2 and 0 <= r["best_success"] <= 1 and r["final_epoch"] == 2
+    assert r["best_success"] >= r["final_success"]
+    assert r["final_val_mse"] > 0
+    assert json.loads((run / "results.json").read_text())["tasks"]["reach"]["final_success"] == r["final_success"]
+    # the stand-alone evaluation (recipes/eval.py) of the last checkpoint = the run's final evaluation
+    ev = evaluate_run(run, which="last", render_device="cpu", device="cpu", progress=False)
+    assert ev["tasks"]["reach"]["success_rate"] == r["final_success"]
+    # a checkpoint made under another config: a clear error naming the fields
+    with pytest.raises(ConfigMismatch, match="hidden"):
+        train_bc(tiny_cfg(demos, run, hidden=[16, 16], resume=True))
+    with pytest.raises(ConfigMismatch, match="encoder.kind"):
+        load_policy(run, cfg=tiny_cfg(demos, run, encoder=EncoderConfig(kind="dp3")))
+    with pytest.raises(ConfigMismatch, match="tasks"):
+        evaluate_run(run, expect={"tasks": ["lever-pull"]}, progress=False)
+    with pytest.raises(FileExistsError, match="resume=true"):
+        train_bc(tiny_cfg(demos, run))
+
+
+def test_interrupted_run_resumes_to_the_same_result(demos, tmp_path, monkeypatch):
+    full = train_bc(tiny_cfg(demos, tmp_path / "full", epochs=3))
+    real = bc_mod.train_epoch
+
+    def killed_at_epoch_2(policy, opt, data, cfg, epoch, device):
+        if epoch == 2:
+            raise KeyboardInterrupt
+        return real(policy, opt, data, cfg, epoch, device)
+
+    monkeypatch.setattr(bc_mod, "train_epoch", killed_at_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        train_bc(tiny_cfg(demos, tmp_path / "cut", epochs=3))
+    epochs_run = []
+
+    def counting(policy, opt, data, cfg, epoch, device):
+        epochs_run.append(epoch)
+        return real(policy, opt, data, cfg, epoch, device)
+
+    monkeypatch.setattr(bc_mod, "train_epoch", counting)
+    resumed = train_bc(tiny_cfg(demos, tmp_path / "cut", epochs=3, resume=True))
+    assert epochs_run == [2]  # resumed from the epoch-2 checkpoint, not from scratch
+    assert resumed["tasks"] == full["tasks"]
+    a, _ = load_policy(tmp_path / "full", which="last")
+    b, _ = load_policy(tmp_path / "cut", which="last")
+    for (n, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        torch.testing.assert_close(x, y, msg=n)
+
+
+def test_missing_demos_error_says_how_to_collect(tmp_path):
+    cfg = tiny_cfg(tmp_path / "no_demos", tmp_path / "run")
+    with pytest.raises(MissingDemos, match="python recipes/collect.py .*tasks=\\[reach\\]"):
+        train_bc(cfg)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="one task per run"):
+        BCConfig(tasks=["reach", "lever-pull"], encoder=EncoderConfig(kind="dp3"))
+    with pytest.raises(ValueError, match="unknown BC config fields"):
+        BCConfig.from_dict({"taks": ["reach"]})
+    lo, hi = wilson_interval(0, 25)
+    assert lo == 0 and 0.1 < hi < 0.15  # Wilson: 0/25 -> [0, 13.3 %]
+    lo, hi = wilson_interval(25, 25)
+    assert hi == 1 and 0.86 < lo < 0.87

@@ -1,0 +1,67 @@
+"""clar_rl.data.demos: collection keeps successful episodes, resumes, refuses a mismatched set."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from clar_rl import keys
+from clar_rl.data import demos as demos_mod
+from clar_rl.data.demos import DemoConfig, DemoSetMismatch, MissingDemos, collect_demos, load_demos
+from clar_rl.manifest import read_manifest
+from clar_rl.rollout import demo_seeds
+
+SMALL = dict(tasks=["reach"], steps=60, cameras=["corner"], height=48, width=48, num_points=128,
+             envs_per_task=1, device="cpu")
+
+
+def test_collect_resume_and_mismatch(tmp_path, monkeypatch):
+    out = tmp_path / "demos"
+    cfg = DemoConfig(out_dir=str(out), episodes=2, **SMALL)
+    real = demos_mod._write_shard
+    calls = []
+
+    def interrupt_after_first(task_dir, index, episodes, meta):
+        real(task_dir, index, episodes, meta)
+        calls.append(index)
+        if len(calls) == 1:
+            raise KeyboardInterrupt  # the collection is killed after its first round
+
+    monkeypatch.setattr(demos_mod, "_write_shard", interrupt_after_first)
+    with pytest.raises(KeyboardInterrupt):
+        collect_demos(cfg, progress=False)
+    first = out / "reach" / "shard_00000"
+    stamp = (first / "manifest.json").stat().st_mtime_ns
+    with pytest.raises(MissingDemos, match="recipes/collect.py"):
+        load_demos(out, "reach")  # not complete yet
+    monkeypatch.setattr(demos_mod, "_write_shard", real)
+    stats = collect_demos(cfg, progress=False)
+    assert (first / "manifest.json").stat().st_mtime_ns == stamp  # the finished round was not redone
+    assert stats["reach"]["kept"] == 2
+    data = load_demos(out, "reach", num_episodes=2)
+    assert data.batch_size == (2, 60)
+    assert data.get(keys.POINT_CLOUD).shape == (2, 60, 128, 3)
+    assert data.get("action").abs().max() <= 1.0
+    assert data.get(keys.SUCCESS)[:, -1].all()  # kept episodes succeeded (and stay succeeded)
+    assert data.get("step")[0].tolist() == list(range(60))
+    assert data.get("episode")[:, 0].tolist() == [0, 1]
+    seeds = data.get("seed")[:, 0].tolist()
+    assert set(seeds) <= set(demo_seeds("reach", 10))
+    # every round's tried seeds are recorded, in order, with which were kept
+    m = read_manifest(out / "reach")
+    assert m["counts"]["kept"] == 2 and 0 < m["acceptance"] <= 1
+    # a different request for the same directory is an error naming the field, not a reuse
+    with pytest.raises(DemoSetMismatch, match="num_points"):
+        collect_demos(DemoConfig(out_dir=str(out), episodes=2, **{**SMALL, "num_points": 256}), progress=False)
+    with pytest.raises(DemoSetMismatch, match="cameras"):
+        load_demos(out, "reach", expect={"cameras": ["corner2"]})
+    # asking for more episodes than stored says how to collect them
+    with pytest.raises(MissingDemos, match="recipes/collect.py"):
+        load_demos(out, "reach", num_episodes=5)
+
+
+def test_missing_demo_set_says_how_to_collect(tmp_path):
+    with pytest.raises(MissingDemos) as err:
+        load_demos(tmp_path / "nothing", "reach", num_episodes=30)
+    msg = str(err.value)
+    assert "python recipes/collect.py" in msg and "tasks=[reach]" in msg and "episodes=30" in msg
