@@ -446,25 +446,36 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
     n = min(s.batch_size[0] for s in streams)
     bs = cfg.batch_size
     steps = n // bs if n >= bs else 1
-    order = _epoch_order(cfg, epoch, n, len(streams))
-    dev_streams = [s.to(device) for s in streams]
-    total = 0.0
+    order = _epoch_order(cfg, epoch, n, len(streams)).to(device)
+    total = torch.zeros((), device=device)
+    fast = all(keys.FEATURE in s.keys() for s in streams) and policy.lang_proj is None
+    if fast:
+        # frozen features, no language: the head inputs are fixed, so stack them once per epoch
+        # and gather each step's (T, B, D) batch with one indexing op (launch-bound otherwise)
+        X = torch.stack([torch.cat([s.get(keys.FEATURE)[:n], s.get(keys.ROBOT_STATE)[:n]], -1) for s in streams]).to(device)
+        Y = torch.stack([s.get("action")[:n] for s in streams]).to(device)
+        rows = torch.arange(len(streams), device=device).unsqueeze(1)
+    else:
+        dev_streams = [s.to(device) for s in streams]
     for i in range(steps):
-        idx = order[:, i * bs:(i + 1) * bs].to(device)
-        batch = [s[idx[h]] for h, s in enumerate(dev_streams)]
-        xs, ys = [], []
-        for b in batch:
-            feat = b.get(keys.FEATURE) if keys.FEATURE in b.keys() else policy.encode(b.get(keys.POINT_CLOUD))
-            xs.append(policy.head_input(feat, b.get(keys.ROBOT_STATE), b.get(keys.TEXT_FEATURE, None)))
-            ys.append(b.get("action"))
-        pred = policy.head(torch.stack(xs))
-        per_head = ((pred - torch.stack(ys)) ** 2).mean(dim=(1, 2))
+        idx = order[:, i * bs:(i + 1) * bs]
+        if fast:
+            x, y = X[rows, idx], Y[rows, idx]
+        else:
+            xs, ys = [], []
+            for h, s in enumerate(dev_streams):
+                b = s[idx[h]]
+                feat = b.get(keys.FEATURE) if keys.FEATURE in b.keys() else policy.encode(b.get(keys.POINT_CLOUD))
+                xs.append(policy.head_input(feat, b.get(keys.ROBOT_STATE), b.get(keys.TEXT_FEATURE, None)))
+                ys.append(b.get("action"))
+            x, y = torch.stack(xs), torch.stack(ys)
+        per_head = ((policy.head(x) - y) ** 2).mean(dim=(1, 2))
         loss = per_head.sum()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        total += float(per_head.detach().mean())
-    return total / steps
+        total += per_head.detach().mean()
+    return float(total) / steps
 
 
 def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int) -> Path:

@@ -86,18 +86,19 @@ class BCPolicy(TensorDictModuleBase):
         return torch.cat(parts, -1)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
+        dev = self.head.bn_weight.device  # inputs follow the policy (the env may render elsewhere)
         rs = td.get(keys.ROBOT_STATE)
         batch = rs.shape[:-1]
-        rs = rs.reshape(-1, rs.shape[-1]).float()
+        rs = rs.reshape(-1, rs.shape[-1]).to(dev, torch.float32)
         if self.encoder is not None:
             pts = td.get(keys.POINT_CLOUD)
-            feature = self.encode(pts.reshape(-1, *pts.shape[-2:]).float())
+            feature = self.encode(pts.reshape(-1, *pts.shape[-2:]).to(dev, torch.float32))
         else:
-            feature = td.get(keys.FEATURE).reshape(-1, self.feature_dim).float()
+            feature = td.get(keys.FEATURE).reshape(-1, self.feature_dim).to(dev, torch.float32)
         text = td.get(keys.TEXT_FEATURE, None)
         if text is not None:
-            text = text.reshape(-1, text.shape[-1]).float()
-        x = self.head_input(feature, rs.to(feature.device), None if text is None else text.to(feature.device))
+            text = text.reshape(-1, text.shape[-1]).to(dev, torch.float32)
+        x = self.head_input(feature, rs, text)
         T = self.head.num_heads
         if T == 1:
             action = self.head(x.unsqueeze(0))[0]

@@ -1,0 +1,62 @@
+# The paper's MetaWorld tables in clar_rl's behaviour-cloning harness (recipes/experiments/tables.py).
+#   python recipes/experiments/tables.py table=main          # 15 tasks, frozen CLAR (GPU host: ~20 min)
+#   python recipes/experiments/tables.py --config-name experiments_tiny   # the same code paths, CPU, minutes
+table: main               # main | perspective | multitask | ablation | baselines
+out_dir: outputs/experiments/${table}
+seeds: [0]
+groups: null              # main table: null = the paper's easy / medium / hard split of the 15 tasks
+perspective_tasks: [button-press, reach, box-close]
+multitask_tasks: [button-press, reach, lever-pull]
+ablation_tasks: [hammer, bin-picking, assembly, shelf-place]
+baseline_tasks: [reach, lever-pull, hammer, assembly]
+ablation_checkpoints:     # one pre-training checkpoint per row; null = 'not run'
+  full: assets/checkpoints/clar_small_metaworld35/step_001002
+  no_mae: null
+  no_local: null
+  no_local_no_contrastive: null
+demo:                     # clar_rl.data.demos.DemoConfig
+  out_dir: data/demos_protocol
+  episodes: 30            # 25 train + 5 validation
+  steps: 200
+  cameras: [corner]
+  height: 128
+  width: 128
+  num_points: 1024
+  crop: null
+  colors: false
+  envs_per_task: 0
+  max_attempts: 0
+  num_workers: 16
+  device: null
+  fps_backend: auto
+bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed are set per table)
+  num_train: 25
+  num_val: 5
+  encoder:
+    kind: clar
+    checkpoint: assets/checkpoints/clar_small_metaworld35/step_001002
+    preset: small
+    frozen: null
+    lr: null
+  hidden: [256, 256, 256]
+  epochs: 150
+  lr: 1.0e-3
+  batch_size: 16
+  eval_every: 10
+  eval_episodes: 25
+  eval_steps: null
+  device: auto
+  render_device: null
+  num_workers: 16
+  rerun_episodes: 0
+  text_features: assets/minilm_task_descriptions.pt
+  feature_batch: 512
+  stop_when_all_succeeded: true
+  progress: true
+
+hydra:
+  run:
+    dir: ${out_dir}/.hydra_run
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,33 @@
+# Tiny sizes for the table runners: the same code paths as the GPU protocol, minutes on a CPU.
+defaults:
+  - experiments
+  - _self_
+
+out_dir: outputs/experiments_tiny/${table}
+groups: {easy: [reach], medium: [lever-pull]}
+perspective_tasks: [reach]
+multitask_tasks: [reach, lever-pull]
+ablation_tasks: [reach]
+baseline_tasks: [reach]
+demo:
+  out_dir: outputs/experiments_tiny/demos
+  episodes: 3
+  steps: 60
+  height: 48
+  width: 48
+  num_points: 128
+  num_workers: 2
+  envs_per_task: 4
+bc:
+  num_train: 2
+  num_val: 1
+  encoder: {kind: clar_scratch, preset: tiny, frozen: true, checkpoint: null}
+  hidden: [32, 32]
+  epochs: 2
+  eval_every: 1
+  eval_episodes: 2
+  eval_steps: 10
+  num_workers: 2
+  device: cpu
+  render_device: cpu
+  progress: false

@@ -1,0 +1,56 @@
+"""The paper's MetaWorld tables with our numbers beside the paper's (Hydra; config/experiments.yaml).
+
+    python recipes/experiments/tables.py table=main                      # 15 tasks, frozen CLAR
+    python recipes/experiments/tables.py table=perspective               # corner <-> corner2
+    python recipes/experiments/tables.py table=multitask                 # one policy + language
+    python recipes/experiments/tables.py table=ablation ablation_checkpoints.no_mae=runs/pretrain/no_mae
+    python recipes/experiments/tables.py table=baselines                 # PointNet, DP3, CLAR w/o pre-training
+    python recipes/experiments/tables.py --config-name experiments_tiny  # same code paths, CPU, tiny
+
+Every stage resumes (demos, runs); per-stage wall clock is printed and written to the table files
+under ``out_dir`` (``<table>_table.md/.csv/.json``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from clar_rl import bc_tables
+from clar_rl.bc import BCConfig
+from clar_rl.data.demos import DemoConfig
+
+
+def build(cfg: DictConfig) -> tuple[DemoConfig, BCConfig, dict]:
+    d = OmegaConf.to_container(cfg, resolve=True)
+    d.pop("hydra", None)
+    demo = DemoConfig(tasks=["reach"], **d["demo"])
+    bc = BCConfig(tasks=["reach"], demos=demo.out_dir, run_dir=str(Path(d["out_dir"]) / "run"), **d["bc"])
+    return demo, bc, d
+
+
+@hydra.main(config_path="../config", config_name="experiments", version_base=None)
+def main(cfg: DictConfig) -> None:
+    demo, bc, d = build(cfg)
+    out = Path(d["out_dir"])
+    seeds = list(d["seeds"])
+    table = d["table"]
+    if table == "main":
+        bc_tables.main_table(demo, bc, seeds, out, groups=d.get("groups"))
+    elif table == "perspective":
+        bc_tables.perspective_table(demo, bc, seeds, out, tasks=d["perspective_tasks"])
+    elif table == "multitask":
+        bc_tables.multitask_table(demo, bc, seeds, out, tasks=d["multitask_tasks"])
+    elif table == "ablation":
+        bc_tables.ablation_table(demo, bc, seeds, out, d["ablation_checkpoints"], tasks=d["ablation_tasks"])
+    elif table == "baselines":
+        bc_tables.baselines_table(demo, bc, seeds, out, tasks=d["baseline_tasks"])
+    else:
+        raise ValueError(f"unknown table {table!r}; choices: main, perspective, multitask, ablation, baselines")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,311 @@
+"""The paper's MetaWorld tables, measured with clar_rl's behaviour-cloning harness.
+
+Each function collects what is missing (resumable), trains, evaluates and writes a Markdown + CSV
+table laid out like the paper's, with the paper's numbers beside ours, best AND final success, the
+seeds, and 95 % Wilson intervals (pooled over every rollout of the cell). Used by
+``recipes/experiments/*.py``.
+
+How our setting differs from the paper (printed under every table):
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, train_bc, wilson_interval
+from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
+from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
+
+__all__ = ["PAPER", "SETTING_NOTE", "main_table", "perspective_table", "multitask_table", "ablation_table",
+           "baselines_table", "group_rows"]
+
+#: numbers from shared/paper/clar.tex (EXPERIMENT section), success in %
+PAPER = {
+    "main": {  # Table 1, MetaWorld columns
+        "CLAR": {"easy": 96.0, "medium": 80.8, "hard": 71.2, "mean": 82.6},
+        "Lift3D": {"easy": 89.2, "medium": 80.4, "hard": 60.8, "mean": 76.8},
+        "DP3": {"easy": 79.2, "medium": 51.2, "hard": 50.5, "mean": 60.3},
+        "PointNet": {"easy": 70.4, "medium": 52.4, "hard": 44.0, "mean": 55.6},
+        "PointNet++": {"easy": 82.0, "medium": 60.8, "hard": 57.6, "mean": 66.8},
+    },
+    "multitask": {"CLAR": {"button-press": 60.0, "reach": 60.0, "lever-pull": 100.0, "mean": 73.3},
+                  "PointNet": {"button-press": 60.0, "reach": 40.0, "lever-pull": 60.0, "mean": 53.3},
+                  "Lift3D": {"button-press": 60.0, "reach": 40.0, "lever-pull": 80.0, "mean": 60.0}},
+    # perspective: (train corner, test corner2) and in brackets the same camera
+    "perspective": {"CLAR": {"button-press": (100.0, 100.0), "reach": (80.0, 88.0), "box-close": (72.0, 96.0),
+                             "mean": (84.0, 94.6)}},
+    "ablation": {"full": 83.0, "no_mae": 73.0, "no_local": 77.0, "no_local_no_contrastive": 70.0, "no_pretraining": 65.0},
+}
+
+SETTING_NOTE = (
+    "Setting vs. the paper: pre-trained on MetaWorld's 35 non-evaluation tasks rendered here (no RH20T / "
+    "RLBench), with a jointly trained image tower and MiniLM text features (no pretrained CLIP teacher); the "
+    "shipped encoder had a small budget (1,002 steps on 2,100 samples, `small` preset: 192-d, 6 blocks); "
+    "clouds from clar_rl's calibrated cameras in the world frame (Lift3D/DP3 use hand-tuned matrices); "
+    "best = best of the periodic evaluations (optimistic, as in the paper), final = the last one."
+)
+
+DEFAULT_CHECKPOINT = "assets/checkpoints/clar_small_metaworld35/step_001002"
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def _ci(succ: int, n: int) -> str:
+    lo, hi = wilson_interval(succ, n)
+    return f"{100 * lo:.0f}-{100 * hi:.0f}"
+
+
+def _collect(demo: DemoConfig, timings: dict[str, float], key: str = "collect_s") -> dict[str, Any]:
+    t = time.perf_counter()
+    stats = collect_demos(demo)
+    timings[key] = timings.get(key, 0.0) + time.perf_counter() - t
+    print(summary_table(stats))
+    return stats
+
+
+def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, timings: dict[str, float]) -> list[dict[str, Any]]:
+    results = []
+    for seed in seeds:
+        cfg = dataclasses.replace(base, seed=int(seed), run_dir=str(out / f"{name}_seed{seed}"), resume=True)
+        r = train_bc(cfg)
+        for k, v in r["timings"].items():
+            timings[f"{name}.{k}"] = timings.get(f"{name}.{k}", 0.0) + v
+        results.append(r)
+    return results
+
+
+def _pooled(results: list[dict[str, Any]], tasks: Sequence[str], which: str) -> tuple[float, int, int]:
+    """(mean success, successes, rollouts) over seeds and tasks of ``which`` (best|final)."""
+    succ = n = 0
+    rates = []
+    for r in results:
+        for t in tasks:
+            tr = r["tasks"][t]
+            k = tr["episodes"]
+            s = round(tr[f"{which}_success"] * k)
+            succ, n = succ + s, n + k
+            rates.append(tr[f"{which}_success"])
+    return (sum(rates) / max(1, len(rates)), succ, n)
+
+
+def group_rows(results: list[dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
+    rows = []
+    for g, tasks in groups.items():
+        b, bs, bn = _pooled(results, tasks, "best")
+        f, fs, fn = _pooled(results, tasks, "final")
+        rows.append({"group": g, "best": b, "best_ci": _ci(bs, bn), "final": f, "final_ci": _ci(fs, fn), "rollouts": bn})
+    return rows
+
+
+def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.md").write_text("\n".join(md) + "\n")
+    if rows:
+        with open(out / f"{name}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    (out / f"{name}.json").write_text(json.dumps({"rows": rows, **extra}, indent=2, default=str))
+    print("\n".join(md))
+    return out / f"{name}.md"
+
+
+# ----------------------------------------------------------------------------------------------
+# main table: 15 tasks, frozen CLAR, all heads trained concurrently, evaluations batched
+# ----------------------------------------------------------------------------------------------
+def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
+               groups: dict[str, Sequence[str]] | None = None, label: str = "CLAR (ours, frozen)") -> dict[str, Any]:
+    """Collect -> cache features -> train every task's head at once -> batched evaluations -> table."""
+    groups = dict(groups or EVAL_TASKS_BY_DIFFICULTY)
+    tasks = [t for g in groups.values() for t in g]
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    _collect(dataclasses.replace(demo, tasks=tasks), timings)
+    base = dataclasses.replace(base, tasks=tasks, demos=demo.out_dir)
+    results = _runs_by_seed(base, seeds, out, "main", timings)
+    timings["total_s"] = time.perf_counter() - t0
+    rows = group_rows(results, {**groups, "mean": tasks})
+    paper = PAPER["main"]["CLAR"]
+    md = [f"# MetaWorld main table: {label}", "",
+          f"{len(tasks)} tasks, {base.num_train} train + {base.num_val} val demos, {base.epochs} epochs, evaluation every "
+          f"{base.eval_every} epochs of {base.eval_episodes} rollouts x {base.eval_steps or demo.steps} steps, seeds "
+          f"{list(seeds)}, encoder {base.encoder.kind} {base.encoder.checkpoint or ''}; 95 % Wilson intervals over the "
+          "pooled rollouts of each cell.", "",
+          "| | " + " | ".join(r["group"] for r in rows) + " |", "|---|" + "---|" * len(rows),
+          "| paper CLAR | " + " | ".join(f"{paper.get(r['group'], float('nan')):.1f}" for r in rows) + " |",
+          "| paper Lift3D | " + " | ".join(f"{PAPER['main']['Lift3D'].get(r['group'], float('nan')):.1f}" for r in rows) + " |",
+          "| ours, best | " + " | ".join(f"{_pct(r['best'])} ({r['best_ci']})" for r in rows) + " |",
+          "| ours, final | " + " | ".join(f"{_pct(r['final'])} ({r['final_ci']})" for r in rows) + " |",
+          "", "Per task (mean over seeds):", "", "| group | task | best | final | val MSE |", "|---|---|---|---|---|"]
+    task_rows = []
+    for g, ts in groups.items():
+        for t in ts:
+            b = sum(r["tasks"][t]["best_success"] for r in results) / len(results)
+            f = sum(r["tasks"][t]["final_success"] for r in results) / len(results)
+            v = sum(r["tasks"][t]["final_val_mse"] for r in results) / len(results)
+            md.append(f"| {g} | {t} | {_pct(b)} | {_pct(f)} | {v:.4f} |")
+            task_rows.append({"group": g, "task": t, "best": b, "final": f, "val_mse": v})
+    md += ["", "Wall clock per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    _write(out, "main_table", md, rows, {"tasks": task_rows, "timings": timings, "seeds": list(seeds), "paper": paper})
+    (out / "timings.json").write_text(json.dumps(timings, indent=2))
+    return {"rows": rows, "tasks": task_rows, "timings": timings}
+
+
+# ----------------------------------------------------------------------------------------------
+# perspective change: train on one camera, evaluate on another (and the reverse)
+# ----------------------------------------------------------------------------------------------
+def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
+                      tasks: Sequence[str] = ("button-press", "reach", "box-close"),
+                      cameras: tuple[str, str] = ("corner", "corner2")) -> dict[str, Any]:
+    timings: dict[str, float] = {}
+    rows = []
+    for train_cam, test_cam in (cameras, cameras[::-1]):
+        d = dataclasses.replace(demo, tasks=list(tasks), cameras=[train_cam], out_dir=f"{demo.out_dir}_{train_cam}")
+        _collect(d, timings)
+        b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir)
+        results = _runs_by_seed(b, seeds, out, f"train_{train_cam}", timings)
+        for r in results:
+            run = Path(r["config"]["run_dir"])
+            t = time.perf_counter()
+            ev = evaluate_run(run, which="best", cameras=[test_cam], num_workers=base.num_workers,
+                              render_device=base.render_device, device=base.device, progress=base.progress)
+            timings["cross_eval_s"] = timings.get("cross_eval_s", 0.0) + time.perf_counter() - t
+            r["cross"] = ev
+        for t in tasks:
+            same = sum(r["tasks"][t]["best_success"] for r in results) / len(results)
+            cross = sum(r["cross"]["tasks"][t]["success_rate"] for r in results) / len(results)
+            n = sum(r["cross"]["tasks"][t]["n"] for r in results)
+            s = sum(r["cross"]["tasks"][t]["successes"] for r in results)
+            rows.append({"train": train_cam, "test": test_cam, "task": t, "cross": cross, "cross_ci": _ci(s, n), "same_best": same})
+    paper = PAPER["perspective"]["CLAR"]
+    md = ["# Perspective change (best checkpoint of the same-camera run, evaluated on the other camera)", "",
+          "| train -> test | task | ours cross | (95 % CI) | ours same camera (best) | paper cross (same), corner -> corner2 |",
+          "|---|---|---|---|---|---|"]
+    for r in rows:
+        p = paper.get(r["task"])
+        ptxt = f"{p[0]:.0f} ({p[1]:.0f})" if p and r["train"] == cameras[0] else "-"
+        md.append(f"| {r['train']} -> {r['test']} | {r['task']} | {_pct(r['cross'])} | {r['cross_ci']} | {_pct(r['same_best'])} | {ptxt} |")
+    for train_cam in (cameras[0], cameras[1]):
+        rs = [r for r in rows if r["train"] == train_cam]
+        md.append(f"| {train_cam} -> other | **mean** | {_pct(sum(r['cross'] for r in rs) / len(rs))} | | "
+                  f"{_pct(sum(r['same_best'] for r in rs) / len(rs))} | "
+                  f"{'84 (94.6)' if train_cam == cameras[0] else '-'} |")
+    md += ["", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    _write(out, "perspective_table", md, rows, {"timings": timings})
+    return {"rows": rows, "timings": timings}
+
+
+# ----------------------------------------------------------------------------------------------
+# multi-task with language: one head, three tasks, instruction features
+# ----------------------------------------------------------------------------------------------
+def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
+                    tasks: Sequence[str] = ("button-press", "reach", "lever-pull")) -> dict[str, Any]:
+    from clar_rl.envs import TASK_DESCRIPTIONS
+
+    timings: dict[str, float] = {}
+    d = dataclasses.replace(demo, tasks=list(tasks))
+    _collect(d, timings)
+    b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, multitask=True)
+    results = _runs_by_seed(b, seeds, out, "multitask", timings)
+    paper = PAPER["multitask"]["CLAR"]
+    rows = []
+    for t in list(tasks) + ["mean"]:
+        ts = list(tasks) if t == "mean" else [t]
+        bm, bs, bn = _pooled(results, ts, "best")
+        fm, fs, fn = _pooled(results, ts, "final")
+        rows.append({"task": t, "best": bm, "best_ci": _ci(bs, bn), "final": fm, "final_ci": _ci(fs, fn), "paper": paper.get(t)})
+    k = {t: len(TASK_DESCRIPTIONS[t]) for t in tasks}
+    md = ["# Multi-task with language (one policy, per-task success)", "",
+          "| task | ours best | (95 % CI) | ours final | (95 % CI) | paper CLAR |", "|---|---|---|---|---|---|"]
+    md += [f"| {r['task']} | {_pct(r['best'])} | {r['best_ci']} | {_pct(r['final'])} | {r['final_ci']} | {r['paper']} |" for r in rows]
+    md += ["", f"Instructions per task: {k} (the paper uses 6; clar_rl ships {max(k.values())} per task in "
+           "TASK_DESCRIPTIONS), text features from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), "
+           "projected to the visual width. " f"Seeds {list(seeds)}. Wall clock (s): "
+           + ", ".join(f"{k_} {v:.1f}" for k_, v in timings.items()), "", SETTING_NOTE]
+    _write(out, "multitask_table", md, rows, {"timings": timings})
+    return {"rows": rows, "timings": timings}
+
+
+# ----------------------------------------------------------------------------------------------
+# ablation: one row per pre-training checkpoint
+# ----------------------------------------------------------------------------------------------
+ABLATION_ROWS = ("full", "no_mae", "no_local", "no_local_no_contrastive", "no_pretraining")
+
+
+def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, checkpoints: dict[str, str | None],
+                   tasks: Sequence[str] = ("hammer", "bin-picking", "assembly", "shelf-place")) -> dict[str, Any]:
+    """``checkpoints``: row -> pre-training checkpoint path (``no_pretraining`` needs none: CLAR of
+    the base preset, randomly initialised and trained with the head). A row without a checkpoint
+    is printed as 'not run'."""
+    timings: dict[str, float] = {}
+    d = dataclasses.replace(demo, tasks=list(tasks))
+    _collect(d, timings)
+    rows = []
+    for row in ABLATION_ROWS:
+        ck = checkpoints.get(row)
+        if row == "no_pretraining":
+            enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None)
+        elif ck:
+            enc = dataclasses.replace(base.encoder, kind="clar", checkpoint=ck)
+        else:
+            rows.append({"row": row, "best": None, "final": None, "paper": PAPER["ablation"][row], "note": "not run (no checkpoint)"})
+            continue
+        per_task = []
+        if enc.is_frozen:  # frozen: every task's head in one run
+            per_task = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc),
+                                     seeds, out / row, "all", timings)
+        else:  # a trained encoder is one task per run
+            for t in tasks:
+                b = dataclasses.replace(base, tasks=[t], demos=d.out_dir, encoder=enc)
+                per_task += _runs_by_seed(b, seeds, out / row, t, timings)
+        best = sum(r["mean_best_success"] for r in per_task) / len(per_task)
+        final = sum(r["mean_final_success"] for r in per_task) / len(per_task)
+        rows.append({"row": row, "best": best, "final": final, "paper": PAPER["ablation"][row], "note": enc.checkpoint or "random init"})
+    md = ["# Ablation (mean over hammer, bin-picking, assembly, shelf-place)", "",
+          "| row | ours best | ours final | paper | checkpoint |", "|---|---|---|---|---|"]
+    md += [f"| {r['row']} | {_pct(r['best'])} | {_pct(r['final'])} | {r['paper']:.0f} | {r['note']} |" for r in rows]
+    md += ["", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    _write(out, "ablation_table", md, rows, {"timings": timings})
+    return {"rows": rows, "timings": timings}
+
+
+# ----------------------------------------------------------------------------------------------
+# baselines in the same harness
+# ----------------------------------------------------------------------------------------------
+def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, tasks: Sequence[str],
+                    kinds: Sequence[str] = ("clar", "clar_scratch", "pointnet", "dp3")) -> dict[str, Any]:
+    timings: dict[str, float] = {}
+    d = dataclasses.replace(demo, tasks=list(tasks))
+    _collect(d, timings)
+    rows = []
+    paper_name = {"clar": "CLAR", "pointnet": "PointNet", "dp3": "DP3", "clar_scratch": None}
+    for kind in kinds:
+        enc = dataclasses.replace(base.encoder, kind=kind, frozen=None)
+        results = []
+        if kind == "clar":
+            results = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc), seeds, out / kind, "all", timings)
+        else:
+            for t in tasks:
+                results += _runs_by_seed(dataclasses.replace(base, tasks=[t], demos=d.out_dir, encoder=enc), seeds, out / kind, t, timings)
+        best = sum(r["mean_best_success"] for r in results) / len(results)
+        final = sum(r["mean_final_success"] for r in results) / len(results)
+        p = paper_name[kind]
+        rows.append({"encoder": kind, "best": best, "final": final,
+                     "paper_mean_15_tasks": PAPER["main"][p]["mean"] if p else None})
+    md = [f"# Baselines in the same harness ({', '.join(tasks)})", "",
+          "| encoder | ours best | ours final | paper (15-task mean) |", "|---|---|---|---|"]
+    md += [f"| {r['encoder']} | {_pct(r['best'])} | {_pct(r['final'])} | {r['paper_mean_15_tasks'] or '-'} |" for r in rows]
+    md += ["", "clar = frozen pre-trained CLAR; clar_scratch = the same architecture randomly initialised and trained "
+           "with the head (the paper's 'w/o Pre.'); pointnet / dp3 trained with the head. Paper numbers are 15-task "
+           f"means, ours are over the tasks listed. Seeds {list(seeds)}. Wall clock (s): "
+           + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    _write(out, "baselines_table", md, rows, {"timings": timings})
+    return {"rows": rows, "timings": timings}
