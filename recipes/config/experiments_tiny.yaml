@@ -4,11 +4,11 @@ defaults:
   - _self_
 
 out_dir: outputs/experiments_tiny/${table}
-groups: {easy: [reach], medium: [lever-pull]}
-perspective_tasks: [reach]
-multitask_tasks: [reach, lever-pull]
-ablation_tasks: [reach]
-baseline_tasks: [reach]
+groups: {easy: [handle-press], medium: [coffee-button]}
+perspective_tasks: [handle-press]
+multitask_tasks: [handle-press, coffee-button]
+ablation_tasks: [handle-press]
+baseline_tasks: [handle-press]
 demo:
   out_dir: outputs/experiments_tiny/demos
   episodes: 3

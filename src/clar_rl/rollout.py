@@ -183,7 +183,7 @@ class RolloutResult:
             idx = [i for i, t in enumerate(self.tasks) if t == task]
             s = self.success[idx]
             out[task] = {
-                "n": len(idx), "successes": int(s.sum()), "success_rate": float(s.float().mean()),
+                "n": len(idx), "successes": int(s.sum()), "success_rate": int(s.sum()) / len(idx),
                 "seeds": [self.seeds[i] for i in idx], "success": s.tolist(),
             }
         return out
