@@ -9,7 +9,7 @@ render_device: null
 device: auto
 rerun_episodes: 0         # rerun logs of this many rollouts per task
 out_dir: null             # null: <run_dir>/eval_<which>
-expect: {}                # fields the checkpoint must have, e.g. {encoder.kind: clar, tasks: [reach]}
+expect: null              # fields the checkpoint must have, e.g. expect={encoder: {kind: clar}, tasks: [reach]}
 progress: true
 
 hydra:

@@ -707,6 +707,17 @@ def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | Non
     return policy.to(device).eval(), run_cfg
 
 
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{"encoder": {"kind": "clar"}} -> {"encoder.kind": "clar"} (identity field names)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def evaluate_run(
     run_dir: str | Path,
     *,
@@ -731,6 +742,7 @@ def evaluate_run(
     dev = _device(device)
     policy, run_cfg = load_policy(run_dir, which=which, device=dev)
     if expect:
+        expect = _flatten(expect)
         have = run_cfg.identity()
         unknown = sorted(set(expect) - set(have))
         if unknown:
