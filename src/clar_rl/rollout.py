@@ -289,7 +289,9 @@ class TaskPool:
         raw = raw.reshape(-1)[: self.num_slots]
         clouds: dict[str, TensorDictBase] = {}
         for task, idx in self.groups.items():
-            sub = raw[idx].select(keys.RENDER_STATE).clone()
+            # no device on the sub-tensordict: the chain's outputs stay where it renders (the GPU),
+            # instead of being copied back to the workers' CPU device
+            sub = raw[idx].select(keys.RENDER_STATE).clone().clear_device_()
             rs = sub.get(keys.RENDER_STATE)
             c = self.counts[task]
             for name, x in list(rs.items()):
