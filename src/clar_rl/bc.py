@@ -547,7 +547,13 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     try:
         for epoch in bar:
             ts = time.perf_counter()
-            loss = train_epoch(policy, opt, data, cfg, epoch, device)
+            threads = torch.get_num_threads()
+            if device.type == "cpu" and cfg.encoder.is_frozen:
+                torch.set_num_threads(1)  # a batch-16 MLP gains nothing from threads; contention costs 10x+
+            try:
+                loss = train_epoch(policy, opt, data, cfg, epoch, device)
+            finally:
+                torch.set_num_threads(threads)
             timings["train_s"] += time.perf_counter() - ts
             done = epoch + 1
             if done % cfg.eval_every == 0 or done == cfg.epochs:
