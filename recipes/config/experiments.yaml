@@ -4,6 +4,7 @@
 table: main               # main | perspective | multitask | ablation | baselines
 out_dir: outputs/experiments/${table}
 seeds: [0]
+collect_only: false       # true: only collect the table's demos (every stage resumes anyway)
 groups: null              # main table: null = the paper's easy / medium / hard split of the 15 tasks
 perspective_tasks: [button-press, reach, box-close]
 multitask_tasks: [button-press, reach, lever-pull]

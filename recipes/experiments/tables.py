@@ -38,6 +38,17 @@ def main(cfg: DictConfig) -> None:
     out = Path(d["out_dir"])
     seeds = list(d["seeds"])
     table = d["table"]
+    if d.get("collect_only"):  # stage 1 alone (e.g. to split a run under a per-command time limit)
+        from clar_rl.envs import EVAL_TASKS
+
+        tasks = {"main": [t for g in (d.get("groups") or {"all": EVAL_TASKS}).values() for t in g],
+                 "multitask": d["multitask_tasks"], "ablation": d["ablation_tasks"],
+                 "baselines": d["baseline_tasks"]}.get(table)
+        if tasks is None:
+            raise ValueError(f"collect_only supports tables main, multitask, ablation, baselines; got {table!r}")
+        stats = bc_tables.collect_demos(dataclasses.replace(demo, tasks=list(tasks)))
+        print(bc_tables.summary_table(stats))
+        return
     if table == "main":
         bc_tables.main_table(demo, bc, seeds, out, groups=d.get("groups"))
     elif table == "perspective":
