@@ -1,0 +1,56 @@
+"""The shipped recipe configs parse into the library's configs (cheap: no env, no training)."""
+
+from __future__ import annotations
+
+import inspect
+import sys
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = str(REPO / "recipes" / "config")
+
+
+def _compose(name, overrides=()):
+    with initialize_config_dir(CONFIG, version_base=None):
+        return compose(name, overrides=list(overrides))
+
+
+def test_quickstart_and_bc_configs():
+    sys.path.insert(0, str(REPO / "recipes"))
+    import bc as bc_recipe  # recipes/bc.py
+
+    cfg, extra = bc_recipe.bc_config(_compose("quickstart"))
+    assert cfg.tasks == ["handle-press"] and extra["collect"] is True
+    assert cfg.encoder.kind == "clar" and cfg.encoder.is_frozen and Path(REPO / cfg.encoder.checkpoint).exists()
+    assert cfg.run_dir.startswith("outputs/") and cfg.rerun_episodes >= 1
+    full, _ = bc_recipe.bc_config(_compose("bc"))
+    # the protocol defaults (Lift3D): 25 + 5 demos, 150 epochs, Adam 1e-3, batch 16, 25 rollouts every 10 epochs
+    assert (full.num_train, full.num_val, full.epochs, full.lr, full.batch_size, full.eval_every, full.eval_episodes) == (
+        25, 5, 150, 1e-3, 16, 10, 25)
+    assert full.hidden == [256, 256, 256]
+    main, _ = bc_recipe.bc_config(_compose("bc", ["tasks=main"]))
+    assert len(main.tasks) == 15
+
+
+def test_collect_eval_and_experiment_configs():
+    from omegaconf import OmegaConf
+
+    from clar_rl.bc import evaluate_run
+    from clar_rl.data.demos import DemoConfig
+
+    d = OmegaConf.to_container(_compose("collect"), resolve=True)
+    d.pop("hydra", None)
+    demo = DemoConfig(**d)
+    assert (demo.episodes, demo.steps, demo.cameras) == (30, 200, ["corner"])
+    e = OmegaConf.to_container(_compose("eval", ["run_dir=x"]), resolve=True)
+    e.pop("hydra", None)
+    e.pop("run_dir")
+    assert set(e) <= set(inspect.signature(evaluate_run).parameters)
+    sys.path.insert(0, str(REPO / "recipes" / "experiments"))
+    import tables
+
+    demo, bc, raw = tables.build(_compose("experiments", ["table=main"]))
+    assert demo.episodes == bc.num_train + bc.num_val == 30
+    assert demo.num_workers == bc.num_workers == 16 and bc.device == "auto"
