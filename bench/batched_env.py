@@ -37,6 +37,18 @@ from clar_rl.envs.batched_experts import BatchedScriptedExpert  # noqa: E402
 from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, shutdown_reset_workers  # noqa: E402
 
 
+def _timed_steps(env, expert, td, warmup, steps, device):
+    """Step ``warmup`` untimed then ``steps`` timed expert steps (auto-resetting); (last td, seconds)."""
+    for _ in range(warmup):
+        td = env.step_and_maybe_reset(expert(td))[1]
+    pc.sync(device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        td = env.step_and_maybe_reset(expert(td))[1]
+    pc.sync(device)
+    return td, time.perf_counter() - t0
+
+
 def bench_warp(task, n, device, steps, render_state, max_steps=200, warmup=3):
     """Env steps/s of n worlds over ``steps`` steps (resets included where the window crosses one)."""
     env = MetaWorldWarpEnv(task, n, device=device, seed=0, max_steps=max_steps, render_state=render_state)
@@ -44,16 +56,7 @@ def bench_warp(task, n, device, steps, render_state, max_steps=200, warmup=3):
     t0 = time.perf_counter()
     td = env.reset()
     reset_s = time.perf_counter() - t0
-    for _ in range(warmup):  # includes the CUDA graph capture
-        td, nxt = env.step_and_maybe_reset(expert(td))
-        td = nxt
-    pc.sync(device)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        td, nxt = env.step_and_maybe_reset(expert(td))
-        td = nxt
-    pc.sync(device)
-    dt = time.perf_counter() - t0
+    td, dt = _timed_steps(env, expert, td, warmup, steps, device)  # warm-up includes the CUDA graph capture
     resets_in_window = (warmup + steps) // max_steps
     row = {"stage": "warp", "worlds": n, "render_state": render_state, "steps": steps,
            "resets_in_window": resets_in_window, "steps_per_s": n * steps / dt,
@@ -73,17 +76,7 @@ def bench_warp_clouds(task, n, cams, size, device, num_points, fps_backend, step
     env = TransformedEnv(base, point_cloud_transforms(task, cams, height=size, width=size, num_points=num_points,
                                                       device=device, fps_backend=fps_backend))
     expert = BatchedScriptedExpert(task)
-    td = env.reset()
-    for _ in range(warmup):
-        td, nxt = env.step_and_maybe_reset(expert(td))
-        td = nxt
-    pc.sync(device)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        td, nxt = env.step_and_maybe_reset(expert(td))
-        td = nxt
-    pc.sync(device)
-    dt = time.perf_counter() - t0
+    td, dt = _timed_steps(env, expert, env.reset(), warmup, steps, device)
     pts = td["point_cloud"]
     env.close()
     return {"stage": "warp+clouds", "worlds": n, "cameras": len(cams), "px": size, "steps": steps,
