@@ -225,10 +225,16 @@ def test_sigint_checkpoints_then_resume_is_exact(tmp_path, reference):
         if step == 7:
             os.kill(os.getpid(), signal.SIGINT)
 
-    res = _trainer(tmp_path, hooks=[interrupt]).fit()
+    # A process started in the background by a non-interactive shell (as CI may be) inherits an
+    # ignored SIGINT: install Python's usual handler for this test, so "restored" has one meaning.
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        res = _trainer(tmp_path, hooks=[interrupt]).fit()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    finally:
+        signal.signal(signal.SIGINT, outer)
     assert res.interrupted and res.signal == signal.SIGINT and res.step == 7
     assert latest_checkpoint(tmp_path).name == "step_000007"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
 
     t = _trainer(tmp_path, model_seed=1)
     res = t.fit(resume=True)
