@@ -20,7 +20,7 @@ python3 -m pip install -q --no-deps --disable-pip-version-check --only-binary=:a
   farama-notifications torchrl==0.15.0 tensordict==0.15.7 hoptorch pyvers glfw pyopengl \
   hydra-core==1.3.8 omegaconf==2.3.1 antlr4-python3-runtime==4.9.3 2> >(grep -v "WARNING" >&2)
 # the GPU host has its own numpy/torch/etc.: never shadow them
-rm -rf /tmp/pack_site/site_gpu/{numpy,torch,bin}* 2>/dev/null || true
+rm -rf /tmp/pack_site/site_gpu/{numpy,numpy-*,torch,torch-*,bin} 2>/dev/null || true
 # imported by nothing here: MuJoCo Studio/ImGui (41 MB), torchrl example scripts
 rm -rf /tmp/pack_site/site_gpu/mujoco/experimental /tmp/pack_site/site_gpu/sota-implementations
 (cd /tmp/pack_site && tar cf - site_gpu | xz -T2 -6 | split -b "${PART_MB}m" -d - "$OLDPWD/$OUT/site-")

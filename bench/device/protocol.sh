@@ -2,18 +2,23 @@
 # GPU host, one call of at most ~590 s: unpack the carried stack, then the 15-task behaviour-cloning
 # main table (frozen CLAR; every stage resumes, so a second call continues it), then the batched-env
 # benchmark in whatever time is left. Results under $OUT.
-#   CALL_S: this call's budget in seconds (default 585); BC_S: at most this much for the table.
+#   CALL_S: this call's budget in seconds (default 585); BC_S: at most this much for the table;
+#   BC_ARGS: extra Hydra overrides of the table (e.g. bc.eval_every=25).
 set -uo pipefail
 T0=$(date +%s)
 CALL_S=${CALL_S:-585}
 BC_S=${BC_S:-560}
 bash bench/device/setup.sh 2>&1 | tail -3
+# wheels carried beside the parts (.whl/, e.g. a package a part lacks) go into the same site
+if ls .whl/*.whl >/dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site_gpu .whl/*.whl
+fi
 source bench/device/env.sh
 left() { echo $(( CALL_S - ($(date +%s) - T0) )); }
 if [ "$BC_S" -gt 0 ]; then
   t=$(( $(left) < BC_S ? $(left) : BC_S ))
   timeout -s INT $t python recipes/experiments/tables.py table=main seeds=[0] out_dir=outputs/experiments/main \
-    demo.out_dir=outputs/demos_protocol bc.progress=false 2>&1 | grep -v "^Module " | tee "$OUT/main_table_log.txt" | tail -40
+    demo.out_dir=outputs/demos_protocol bc.progress=false ${BC_ARGS:-} 2>&1 | grep -v "^Module " | tee "$OUT/main_table_log.txt" | tail -40
   cp outputs/experiments/main/main_table.md outputs/experiments/main/main_table.csv "$OUT/" 2>/dev/null
 fi
 t=$(( $(left) - 15 ))
