@@ -9,10 +9,6 @@ T0=$(date +%s)
 CALL_S=${CALL_S:-585}
 BC_S=${BC_S:-560}
 bash bench/device/setup.sh 2>&1 | tail -3
-# wheels carried beside the parts (.whl/, e.g. a package a part lacks) go into the same site
-if ls .whl/*.whl >/dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site_gpu .whl/*.whl
-fi
 source bench/device/env.sh
 left() { echo $(( CALL_S - ($(date +%s) - T0) )); }
 if [ "$BC_S" -gt 0 ]; then

@@ -4,6 +4,10 @@ set -euo pipefail
 if [ ! -d /tmp/site_gpu/warp ]; then
   cat /tmp/dd/site-* | xz -d -T8 | tar -C /tmp -xf -
 fi
+# wheels carried beside the parts (.whl/, e.g. a package a part lacks) go into the same site
+if ls .whl/*.whl >/dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site_gpu .whl/*.whl
+fi
 for f in .gl/*.deb; do dpkg -x "$f" /; done
 ldconfig
 source bench/device/env.sh
