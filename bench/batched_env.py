@@ -37,6 +37,13 @@ from clar_rl.envs.batched_experts import BatchedScriptedExpert  # noqa: E402
 from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, shutdown_reset_workers  # noqa: E402
 
 
+def _ratio_to(cloud_rows, cameras, column, reference):
+    """Write each warp cloud row's speed-up over ``reference`` (same camera count) into ``column``."""
+    for r in cloud_rows:
+        if r["cameras"] == cameras:
+            r[column] = r["clouds_per_s"] / reference["clouds_per_s"]
+
+
 def _timed_steps(env, expert, td, warmup, steps, device):
     """Step ``warmup`` untimed then ``steps`` timed expert steps (auto-resetting); (last td, seconds)."""
     for _ in range(warmup):
@@ -195,18 +202,14 @@ def main(argv=None):
                 whole["stage"] = "cpu ParallelEnv pipeline"
                 print(f"  cpu pipeline cams={nc} envs={whole['envs']}: {whole['clouds_per_s']:,.0f} clouds/s", flush=True)
                 cpu_rows.append(whole)
-                for r in cloud_rows:
-                    if r["cameras"] == nc:
-                        r["x_cpu_pipeline"] = r["clouds_per_s"] / whole["clouds_per_s"]
+                _ratio_to(cloud_rows, nc, "x_cpu_pipeline", whole)
             if not a.skip_baseline:
                 base = guarded(f"baseline cams={nc}", lambda: pc.bench_baseline(a.task, cams, a.size, device, a.num_points))
                 if base:
                     base["stage"] = "one-env baseline"
                     print(f"  one-env baseline cams={nc}: {base['clouds_per_s']:.1f} clouds/s", flush=True)
                     cpu_rows.append(base)
-                    for r in cloud_rows:
-                        if r["cameras"] == nc:
-                            r["x_baseline"] = r["clouds_per_s"] / base["clouds_per_s"]
+                    _ratio_to(cloud_rows, nc, "x_baseline", base)
             report()
     print(report())
 
