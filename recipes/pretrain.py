@@ -207,7 +207,7 @@ def rerun_hook(cfg: DictConfig, run_dir: Path) -> Callable[..., None]:
 
 #: Fields that do not change what is trained: they may differ on resume without a word.
 #: (``device_defaults`` only matters through the sizes it fills, which are compared as filled.)
-RESUME_IGNORED = ("resume", "resume_allow_changes", "progress", "rerun", "log_every_n_steps", "run_dir",
+RESUME_IGNORED = ("resume", "resume_allow_changes", "progress", "rerun", "log_every_n_steps", "run_dir", "optim.stop_at_step",
                   "checkpoint.keep_last", "checkpoint.every_n_steps", "device_defaults")
 #: Fields that can never change on resume (the checkpoint's weights would not fit).
 RESUME_NEVER_ALLOWED = ("model",)
@@ -346,6 +346,7 @@ def run(
             run_dir=run_dir,
             total_steps=cfg.optim.total_steps,
             batch_size=cfg.optim.batch_size,
+            stop_at_step=cfg.optim.get("stop_at_step"),
             seed=cfg.seed,
             device=info.device,
             bf16=cfg.bf16,

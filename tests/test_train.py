@@ -242,6 +242,27 @@ def test_sigint_checkpoints_then_resume_is_exact(tmp_path, reference):
     _assert_same_run(tmp_path, t, reference)
 
 
+def test_stop_at_step_cuts_the_schedule_and_resumes_to_the_same_run(tmp_path, reference):
+    """stop_at_step=6 ends at step 6 (checkpointed) with the 20-step schedule's learning rates, and
+    a resume without it ends exactly like the uninterrupted 20-step run."""
+    res = _trainer(tmp_path, stop_at_step=6).fit()
+    assert res.step == 6 and res.total_steps == TOTAL and not res.interrupted
+    assert latest_checkpoint(tmp_path).name == "step_000006"
+    rows = LossHistory(tmp_path / "losses.csv").read()
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert [r["lr"] for r in rows] == [r["lr"] for r in reference[0][:6]]  # not a 6-step schedule
+    t = _trainer(tmp_path, model_seed=5)
+    res = t.fit(resume=True)
+    assert res.resumed_from == 6 and res.step == TOTAL
+    _assert_same_run(tmp_path, t, reference)
+
+
+@pytest.mark.parametrize("bad", [0, TOTAL + 1])
+def test_stop_at_step_outside_the_schedule_is_refused(tmp_path, bad):
+    with pytest.raises(ValueError, match=r"stop_at_step must be in \[1, total_steps=20\]"):
+        _trainer(tmp_path, stop_at_step=bad)
+
+
 def test_fresh_run_refuses_existing_checkpoints(tmp_path):
     _trainer(tmp_path, total=2, checkpoint_every=0).fit()
     with pytest.raises(FileExistsError, match="resume"):
@@ -404,6 +425,16 @@ def test_pretrain_recipe_runs_with_stand_in(tmp_path):
                      model_builder=model_builder, data_builder=lambda cfg: (data, []))
     assert res.resumed_from == 6 and res.step == 8
     assert [r["step"] for r in LossHistory(run_dir / "losses.csv").read()] == list(range(1, 9))
+    # optim.stop_at_step ends a run early (a budget cut from a longer schedule); lifting it on
+    # resume is no config change
+    run2 = tmp_path / "run2"
+    cut = [f"run_dir={run2}"] + base[3:] + ["optim.stop_at_step=4", "rerun.enabled=false"]
+    res = recipe.run(_compose(base[:2] + cut), model_builder=model_builder, data_builder=lambda cfg: (data, []))
+    assert res.step == 4 and res.total_steps == 6 and latest_checkpoint(run2).name == "step_000004"
+    assert not json.loads((run2 / "summary.json").read_text())["completed"]
+    res = recipe.run(_compose(base[:2] + cut[:-2] + ["resume=true", "rerun.enabled=false"]),
+                     model_builder=model_builder, data_builder=lambda cfg: (data, []))
+    assert res.resumed_from == 4 and res.step == 6
 
 
 def _contract_samples(n: int = 12, num_points: int = 160, views: int = 2, hw: int = 32) -> TensorDict:

@@ -43,6 +43,7 @@ optim:
   betas: [0.9, 0.999]
   warmup_steps: null        # null: device_defaults (GPU 1000, CPU 6)
   total_steps: null         # null: device_defaults (GPU 30000, CPU 60)
+  stop_at_step: null        # end the run at this step (checkpointed, resumable); the schedule still spans total_steps
   min_lr_ratio: 0.01
   batch_size: null          # per process (DDP: global batch = batch_size * world size); null: GPU 128, CPU 8
   grad_clip: 10.0           # Point-MAE's grad_norm_clip; null disables

@@ -666,6 +666,9 @@ class Trainer:
         run_dir: gets ``losses.csv``, ``loss_curves.png`` and ``checkpoints/``.
         total_steps: optimizer steps of the whole run (resumes count from the checkpoint's step).
         batch_size: per rank.
+        stop_at_step: end this run after this step (checkpointed; ``resume`` continues it) while
+            the learning-rate schedule still spans ``total_steps``: a fixed budget cut from a
+            longer schedule, e.g. to match another run stopped there. ``None``: ``total_steps``.
         seed: sampler seed and (fresh runs) the global RNG seed of rank ``r`` is ``seed + r``.
         device: where the model and batches live (``"auto"``: cuda if available).
         bf16: autocast in bf16 (None: on for CUDA, off on CPU).
@@ -699,6 +702,7 @@ class Trainer:
         run_dir: str | os.PathLike,
         total_steps: int,
         batch_size: int,
+        stop_at_step: int | None = None,
         seed: int = 0,
         device: str | torch.device | None = "auto",
         bf16: bool | None = None,
@@ -735,6 +739,9 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.checkpoint_root = self.run_dir / CHECKPOINTS_SUBDIR
         self.total_steps = int(total_steps)
+        if stop_at_step is not None and not 1 <= int(stop_at_step) <= self.total_steps:
+            raise ValueError(f"stop_at_step must be in [1, total_steps={self.total_steps}], got {stop_at_step}")
+        self.stop_at_step = self.total_steps if stop_at_step is None else int(stop_at_step)
         self.batch_size = int(batch_size)
         self.seed = int(seed)
         self.bf16 = bf16
@@ -940,7 +947,7 @@ class Trainer:
         return out
 
     def fit(self, resume: bool = False) -> TrainResult:
-        """Train until ``total_steps`` (or a signal). ``resume``: continue from the latest
+        """Train until ``stop_at_step`` (default ``total_steps``) or a signal. ``resume``: continue from the latest
         checkpoint of the run dir (a fresh start if there is none). Without ``resume`` a run dir
         that already holds checkpoints is refused rather than silently overwritten."""
         self._t0 = time.monotonic()
@@ -972,14 +979,14 @@ class Trainer:
         self.ddp_model.train()
         interrupted = False
         try:
-            while self.step < self.total_steps:
+            while self.step < self.stop_at_step:
                 batch = self.prepare_batch(fetch_batch(self.data, self.sampler.next_batch()))
                 out = self.train_step(batch)
                 step = self.step
                 if self.dist.is_main:
                     for hook in self.hooks:
                         hook(self, step, batch, out)
-                boundary = step % self.log_every == 0 or step == self.total_steps
+                boundary = step % self.log_every == 0 or step in (self.total_steps, self.stop_at_step)
                 ckpt_due = self.checkpoint_every > 0 and step % self.checkpoint_every == 0
                 if boundary or ckpt_due or not self.dist.distributed and self._stop_signal is not None:
                     self._flush()
