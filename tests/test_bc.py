@@ -160,6 +160,13 @@ def test_interrupted_run_resumes_to_the_same_result(demos, tmp_path, monkeypatch
     b, _ = load_policy(tmp_path / "cut", which="last")
     for (n, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
         torch.testing.assert_close(x, y, msg=n)
+    # a complete run asked again returns its recorded results (timings included) without training
+    # or evaluating: no evaluation pool is started
+    epochs_run.clear()
+    monkeypatch.setattr(bc_mod, "make_eval_pool", lambda *a, **k: pytest.fail("a complete run started a pool"))
+    again = train_bc(tiny_cfg(demos, tmp_path / "cut", epochs=3, resume=True))
+    assert epochs_run == [] and again == json.loads((tmp_path / "cut" / "results.json").read_text())
+    assert again["timings"] == resumed["timings"]
 
 
 def test_missing_demos_error_says_how_to_collect(tmp_path):

@@ -61,7 +61,12 @@ def test_multitask_and_ablation_tables(tiny):
     rows = {r["row"]: r for r in res["rows"]}
     assert rows["full"]["note"].startswith("not run") and rows["full"]["best"] is None
     assert rows["no_pretraining"]["best"] is not None  # CLAR trained from scratch with the head
+    assert rows["no_pretraining_frozen"]["best"] is not None and rows["no_pretraining_frozen"]["note"] == "random init, frozen"
+    assert rows["no_pretraining_frozen"]["rollouts"] == 2 and rows["no_pretraining_frozen"]["paper"] is None
     assert "not run" in (out / "ablation_table.md").read_text()
+    assert (out / "ablation_table.csv").read_text().count("\n") == 1 + len(bc_tables.ABLATION_ROWS)
+    with pytest.raises(ValueError, match=r"unknown ablation rows \['no_teacher'\]; choices: \['full'"):
+        bc_tables.ablation_table(demo, bc, d["seeds"], out, {}, tasks=d["ablation_tasks"], rows=["full", "no_teacher"])
 
 
 @pytest.mark.slow
@@ -75,3 +80,9 @@ def test_baselines_and_perspective_tables(tiny):
     res = bc_tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"])
     assert [(r["train"], r["test"]) for r in res["rows"]] == [("corner", "corner2"), ("corner2", "corner")]
     assert "corner -> corner2" in (out / "perspective_table.md").read_text()
+    # one direction at a time (e.g. two processes), then both: the cross evaluations are read back
+    one = bc_tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["reverse"])
+    assert [(r["train"], r["test"]) for r in one["rows"]] == [("corner2", "corner")]
+    assert one["rows"] == res["rows"][1:] and one["timings"]["cross_eval_s"] == 0.0
+    with pytest.raises(ValueError, match=r"non-empty subset of \['forward', 'reverse'\]"):
+        bc_tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["sideways"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import warnings
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -80,6 +81,22 @@ def test_task_descriptions():
         assert len(set(texts)) == 3, task
         all_texts += texts
     assert len(set(all_texts)) == len(all_texts)  # no instruction shared by two tasks
+
+
+def test_task_instructions_six_for_the_language_experiments_and_all_exported():
+    from clar_rl.envs import EXTRA_INSTRUCTIONS, task_instructions
+
+    assert set(EXTRA_INSTRUCTIONS) == set(EVAL_TASKS) | {"button-press"}
+    seen: dict[str, str] = {}
+    for task in ALL_TASKS:
+        texts = task_instructions(task + "-v3")
+        assert texts[:3] == TASK_DESCRIPTIONS[task]  # the pre-training descriptions come first, unchanged
+        assert len(texts) == (6 if task in EXTRA_INSTRUCTIONS else 3) and len(set(texts)) == len(texts), task
+        for t in texts:
+            assert 2 <= len(t.split()) <= 16 and seen.setdefault(t, task) == task, (t, task, seen.get(t))
+    shipped = torch.load(Path(__file__).resolve().parents[1] / "assets/minilm_task_descriptions.pt", weights_only=True)
+    assert set(seen) <= set(shipped["texts"])  # the precomputed text teacher knows every instruction
+    assert shipped["features"].shape == (len(shipped["texts"]), 384)
 
 
 def test_normalize_task():

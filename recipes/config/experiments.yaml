@@ -7,9 +7,14 @@ seeds: [0]
 collect_only: false       # true: only collect the table's demos (every stage resumes anyway)
 groups: null              # main table: null = the paper's easy / medium / hard split of the 15 tasks
 perspective_tasks: [button-press, reach, box-close]
+perspective_directions: [forward, reverse]   # forward: train corner -> test corner2; reverse: the other way
 multitask_tasks: [button-press, reach, lever-pull]
 ablation_tasks: [hammer, bin-picking, assembly, shelf-place]
 baseline_tasks: [reach, lever-pull, hammer, assembly]
+# rows of the ablation table to run: full | no_mae | no_local | no_local_no_contrastive (each needs
+# its checkpoint below) | no_pretraining_frozen (random-init CLAR, frozen) | no_pretraining (random-init
+# CLAR trained with the head: one run per task, the costliest row)
+ablation_rows: [full, no_mae, no_local, no_local_no_contrastive, no_pretraining_frozen, no_pretraining]
 ablation_checkpoints:     # one pre-training checkpoint per row; null = 'not run'
   full: assets/checkpoints/clar_small_metaworld35/step_001002
   no_mae: null

@@ -52,11 +52,13 @@ def main(cfg: DictConfig) -> None:
     if table == "main":
         bc_tables.main_table(demo, bc, seeds, out, groups=d.get("groups"))
     elif table == "perspective":
-        bc_tables.perspective_table(demo, bc, seeds, out, tasks=d["perspective_tasks"])
+        bc_tables.perspective_table(demo, bc, seeds, out, tasks=d["perspective_tasks"],
+                                    directions=d.get("perspective_directions") or ("forward", "reverse"))
     elif table == "multitask":
         bc_tables.multitask_table(demo, bc, seeds, out, tasks=d["multitask_tasks"])
     elif table == "ablation":
-        bc_tables.ablation_table(demo, bc, seeds, out, d["ablation_checkpoints"], tasks=d["ablation_tasks"])
+        bc_tables.ablation_table(demo, bc, seeds, out, d["ablation_checkpoints"], tasks=d["ablation_tasks"],
+                                 rows=d.get("ablation_rows") or bc_tables.ABLATION_ROWS)
     elif table == "baselines":
         bc_tables.baselines_table(demo, bc, seeds, out, tasks=d["baseline_tasks"])
     else:

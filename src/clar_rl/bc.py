@@ -44,7 +44,7 @@ from tensordict import TensorDict
 from clar_rl import keys
 from clar_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
 from clar_rl.data.demos import DemoSetMismatch, MissingDemos, load_demos, read_identity
-from clar_rl.envs import TASK_DESCRIPTIONS, normalize_task
+from clar_rl.envs import normalize_task, task_instructions
 from clar_rl.policies import BCPolicy, StackedHead, build_encoder
 from clar_rl.rollout import TaskPool, eval_seeds
 
@@ -174,8 +174,9 @@ def load_text_features(path: str | Path) -> dict[str, torch.Tensor]:
 
 
 def instruction_features(task: str, n: int, table: dict[str, torch.Tensor]) -> torch.Tensor:
-    """(n, L): episode i gets instruction ``i % k`` of the task's k instructions."""
-    texts = TASK_DESCRIPTIONS[task]
+    """(n, L): episode i gets instruction ``i % k`` of the task's k instructions
+    (:func:`clar_rl.envs.task_instructions`)."""
+    texts = task_instructions(task)
     missing = [t for t in texts if t not in table]
     if missing:
         raise KeyError(f"text features lack {missing[:2]} (task {task!r}); re-export the text teacher file")
@@ -533,6 +534,8 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
         ck = load_checkpoint(last, policy, opt, map_location=device, restore_rng=True, strict=True)
         history = json.loads(ck.extra["history"])
         start = int(ck.extra["epoch"])
+        if start >= cfg.epochs and (run_dir / "results.json").exists():
+            return json.loads((run_dir / "results.json").read_text())  # complete: its results, as recorded
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     ts = time.perf_counter()

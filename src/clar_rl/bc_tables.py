@@ -82,12 +82,17 @@ def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, ti
     return results
 
 
-def _pooled(results: list[dict[str, Any]], tasks: Sequence[str], which: str) -> tuple[float, int, int]:
-    """(mean success, successes, rollouts) over seeds and tasks of ``which`` (best|final)."""
+def _paper(x: float | None) -> str:
+    return "-" if x is None else f"{x:.0f}"
+
+
+def _pooled(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> tuple[float, int, int]:
+    """(mean success, successes, rollouts) over seeds and tasks of ``which`` (best|final);
+    ``tasks=None``: every task of each run (e.g. one run per task)."""
     succ = n = 0
     rates = []
     for r in results:
-        for t in tasks:
+        for t in (r["tasks"] if tasks is None else tasks):
             tr = r["tasks"][t]
             k = tr["episodes"]
             s = round(tr[f"{which}_success"] * k)
@@ -162,23 +167,43 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
 # ----------------------------------------------------------------------------------------------
 # perspective change: train on one camera, evaluate on another (and the reverse)
 # ----------------------------------------------------------------------------------------------
+def _cross_eval(run: Path, test_cam: str, base: BCConfig) -> tuple[dict[str, Any], float]:
+    """The best checkpoint of ``run`` evaluated on ``test_cam``; a finished evaluation of the same
+    checkpoint, camera and rollout count is read back, not repeated (seconds spent: 0)."""
+    out_dir = run / f"eval_best_{test_cam}"
+    done = out_dir / "eval.json"
+    best = [p.stat().st_mtime for p in (run / "best").rglob("*") if p.is_file()]
+    if done.exists() and best and done.stat().st_mtime > max(best):  # evaluated after the best was saved
+        ev = json.loads(done.read_text())
+        if ev.get("cameras") == [test_cam] and all(r["n"] == base.eval_episodes for r in ev["tasks"].values()):
+            return ev, 0.0
+    t = time.perf_counter()
+    ev = evaluate_run(run, which="best", cameras=[test_cam], num_workers=base.num_workers, out_dir=out_dir,
+                      render_device=base.render_device, device=base.device, progress=base.progress)
+    return ev, time.perf_counter() - t
+
+
 def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
                       tasks: Sequence[str] = ("button-press", "reach", "box-close"),
-                      cameras: tuple[str, str] = ("corner", "corner2")) -> dict[str, Any]:
+                      cameras: tuple[str, str] = ("corner", "corner2"),
+                      directions: Sequence[str] = ("forward", "reverse")) -> dict[str, Any]:
+    """Train on one camera, evaluate the best checkpoint on the other. ``directions``: ``forward``
+    (``cameras[0] -> cameras[1]``) and/or ``reverse``; each direction resumes on its own, so the two
+    can run in separate processes and a last call with both writes the whole table from their results."""
+    unknown = sorted(set(directions) - {"forward", "reverse"})
+    if unknown or not directions:
+        raise ValueError(f"perspective directions must be a non-empty subset of ['forward', 'reverse'], got {list(directions)}")
     timings: dict[str, float] = {}
     rows = []
-    for train_cam, test_cam in (cameras, cameras[::-1]):
+    pairs = [p for p, name in ((tuple(cameras), "forward"), (tuple(cameras[::-1]), "reverse")) if name in directions]
+    for train_cam, test_cam in pairs:
         d = dataclasses.replace(demo, tasks=list(tasks), cameras=[train_cam], out_dir=f"{demo.out_dir}_{train_cam}")
         _collect(d, timings)
         b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir)
         results = _runs_by_seed(b, seeds, out, f"train_{train_cam}", timings)
         for r in results:
-            run = Path(r["config"]["run_dir"])
-            t = time.perf_counter()
-            ev = evaluate_run(run, which="best", cameras=[test_cam], num_workers=base.num_workers,
-                              render_device=base.render_device, device=base.device, progress=base.progress)
-            timings["cross_eval_s"] = timings.get("cross_eval_s", 0.0) + time.perf_counter() - t
-            r["cross"] = ev
+            r["cross"], dt = _cross_eval(Path(r["config"]["run_dir"]), test_cam, base)
+            timings["cross_eval_s"] = timings.get("cross_eval_s", 0.0) + dt
         for t in tasks:
             same = sum(r["tasks"][t]["best_success"] for r in results) / len(results)
             cross = sum(r["cross"]["tasks"][t]["success_rate"] for r in results) / len(results)
@@ -193,7 +218,7 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
         p = paper.get(r["task"])
         ptxt = f"{p[0]:.0f} ({p[1]:.0f})" if p and r["train"] == cameras[0] else "-"
         md.append(f"| {r['train']} -> {r['test']} | {r['task']} | {_pct(r['cross'])} | {r['cross_ci']} | {_pct(r['same_best'])} | {ptxt} |")
-    for train_cam in (cameras[0], cameras[1]):
+    for train_cam, _ in pairs:
         rs = [r for r in rows if r["train"] == train_cam]
         md.append(f"| {train_cam} -> other | **mean** | {_pct(sum(r['cross'] for r in rs) / len(rs))} | | "
                   f"{_pct(sum(r['same_best'] for r in rs) / len(rs))} | "
@@ -208,7 +233,7 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
 # ----------------------------------------------------------------------------------------------
 def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
                     tasks: Sequence[str] = ("button-press", "reach", "lever-pull")) -> dict[str, Any]:
-    from clar_rl.envs import TASK_DESCRIPTIONS
+    from clar_rl.envs import task_instructions
 
     timings: dict[str, float] = {}
     d = dataclasses.replace(demo, tasks=list(tasks))
@@ -222,12 +247,12 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
         bm, bs, bn = _pooled(results, ts, "best")
         fm, fs, fn = _pooled(results, ts, "final")
         rows.append({"task": t, "best": bm, "best_ci": _ci(bs, bn), "final": fm, "final_ci": _ci(fs, fn), "paper": paper.get(t)})
-    k = {t: len(TASK_DESCRIPTIONS[t]) for t in tasks}
+    k = {t: len(task_instructions(t)) for t in tasks}
     md = ["# Multi-task with language (one policy, per-task success)", "",
           "| task | ours best | (95 % CI) | ours final | (95 % CI) | paper CLAR |", "|---|---|---|---|---|---|"]
     md += [f"| {r['task']} | {_pct(r['best'])} | {r['best_ci']} | {_pct(r['final'])} | {r['final_ci']} | {r['paper']} |" for r in rows]
-    md += ["", f"Instructions per task: {k} (the paper uses 6; clar_rl ships {max(k.values())} per task in "
-           "TASK_DESCRIPTIONS), text features from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), "
+    md += ["", f"Instructions per task: {k} (the paper uses 6; `clar_rl.envs.task_instructions`), text features "
+           "from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), "
            "projected to the visual width. " f"Seeds {list(seeds)}. Wall clock (s): "
            + ", ".join(f"{k_} {v:.1f}" for k_, v in timings.items()), "", SETTING_NOTE]
     _write(out, "multitask_table", md, rows, {"timings": timings})
@@ -237,26 +262,48 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
 # ----------------------------------------------------------------------------------------------
 # ablation: one row per pre-training checkpoint
 # ----------------------------------------------------------------------------------------------
-ABLATION_ROWS = ("full", "no_mae", "no_local", "no_local_no_contrastive", "no_pretraining")
+ABLATION_ROWS = ("full", "no_mae", "no_local", "no_local_no_contrastive", "no_pretraining_frozen", "no_pretraining")
 
 
 def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, checkpoints: dict[str, str | None],
-                   tasks: Sequence[str] = ("hammer", "bin-picking", "assembly", "shelf-place")) -> dict[str, Any]:
-    """``checkpoints``: row -> pre-training checkpoint path (``no_pretraining`` needs none: CLAR of
-    the base preset, randomly initialised and trained with the head). A row without a checkpoint
-    is printed as 'not run'."""
+                   tasks: Sequence[str] = ("hammer", "bin-picking", "assembly", "shelf-place"),
+                   rows: Sequence[str] = ABLATION_ROWS) -> dict[str, Any]:
+    """One row per pre-training variant, each a frozen encoder under one head per task.
+
+    ``checkpoints``: row -> pre-training checkpoint path for the pre-trained rows (``full``,
+    ``no_mae``, ``no_local``, ``no_local_no_contrastive``); a row without one is printed as 'not
+    run'. The two rows without pre-training need none: ``no_pretraining_frozen`` is CLAR of
+    ``encoder.preset`` randomly initialised (seeded by the run's seed) and frozen (the same protocol as the pre-trained rows, so
+    it isolates what pre-training adds to the features); ``no_pretraining`` is that encoder
+    trained end to end with the head (the paper's 'w/o Pre.'; one run per task, far costlier).
+    ``rows``: which rows to run (the others are printed as 'not run').
+    """
+    unknown = sorted(set(rows) - set(ABLATION_ROWS))
+    if unknown:
+        raise ValueError(f"unknown ablation rows {unknown}; choices: {list(ABLATION_ROWS)}")
     timings: dict[str, float] = {}
     d = dataclasses.replace(demo, tasks=list(tasks))
     _collect(d, timings)
-    rows = []
+    table = []
+
+    def not_run(row: str, why: str) -> dict[str, Any]:
+        return {"row": row, "best": None, "best_ci": "", "final": None, "final_ci": "", "rollouts": 0,
+                "paper": PAPER["ablation"].get(row), "note": why}
+
     for row in ABLATION_ROWS:
         ck = checkpoints.get(row)
+        paper = PAPER["ablation"].get(row)
+        if row not in rows:
+            table.append(not_run(row, "not run"))
+            continue
         if row == "no_pretraining":
             enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None)
+        elif row == "no_pretraining_frozen":
+            enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None, frozen=True)
         elif ck:
             enc = dataclasses.replace(base.encoder, kind="clar", checkpoint=ck)
         else:
-            rows.append({"row": row, "best": None, "final": None, "paper": PAPER["ablation"][row], "note": "not run (no checkpoint)"})
+            table.append(not_run(row, "not run (no checkpoint)"))
             continue
         per_task = []
         if enc.is_frozen:  # frozen: every task's head in one run
@@ -266,12 +313,16 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
             for t in tasks:
                 b = dataclasses.replace(base, tasks=[t], demos=d.out_dir, encoder=enc)
                 per_task += _runs_by_seed(b, seeds, out / row, t, timings)
-        best = sum(r["mean_best_success"] for r in per_task) / len(per_task)
-        final = sum(r["mean_final_success"] for r in per_task) / len(per_task)
-        rows.append({"row": row, "best": best, "final": final, "paper": PAPER["ablation"][row], "note": enc.checkpoint or "random init"})
-    md = ["# Ablation (mean over hammer, bin-picking, assembly, shelf-place)", "",
-          "| row | ours best | ours final | paper | checkpoint |", "|---|---|---|---|---|"]
-    md += [f"| {r['row']} | {_pct(r['best'])} | {_pct(r['final'])} | {r['paper']:.0f} | {r['note']} |" for r in rows]
+        b_m, b_s, b_n = _pooled(per_task, None, "best")
+        f_m, f_s, f_n = _pooled(per_task, None, "final")
+        note = enc.checkpoint or ("random init, frozen" if enc.is_frozen else "random init, trained with the head")
+        table.append({"row": row, "best": b_m, "best_ci": _ci(b_s, b_n), "final": f_m, "final_ci": _ci(f_s, f_n),
+                      "rollouts": b_n, "paper": paper, "note": note})
+    rows = table
+    md = [f"# Ablation (mean over {', '.join(tasks)})", "",
+          "| row | ours best | (95 % CI) | ours final | (95 % CI) | paper | encoder |", "|---|---|---|---|---|---|---|"]
+    md += [f"| {r['row']} | {_pct(r['best'])} | {r['best_ci']} | {_pct(r['final'])} | {r['final_ci']} | "
+           f"{_paper(r['paper'])} | {r['note']} |" for r in rows]
     md += ["", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
     _write(out, "ablation_table", md, rows, {"timings": timings})
     return {"rows": rows, "timings": timings}

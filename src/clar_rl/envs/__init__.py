@@ -24,9 +24,11 @@ from clar_rl.envs.tasks import (  # noqa: E402
     EVAL_TASKS,
     EVAL_TASKS_BY_DIFFICULTY,
     PRETRAIN_TASKS,
+    EXTRA_INSTRUCTIONS,
     TASK_DESCRIPTIONS,
     metaworld_name,
     normalize_task,
+    task_instructions,
 )
 
 __all__ = [
@@ -43,6 +45,8 @@ __all__ = [
     "PRETRAIN_TASKS",
     "ScriptedExpert",
     "TASK_DESCRIPTIONS",
+    "EXTRA_INSTRUCTIONS",
+    "task_instructions",
     "WarpScene",
     "default_render_device",
     "render_state_from_data",

@@ -14,12 +14,14 @@ __all__ = [
     "ALL_TASKS",
     "EVAL_TASKS",
     "EVAL_TASKS_BY_DIFFICULTY",
+    "EXTRA_INSTRUCTIONS",
     "PRETRAIN_TASKS",
     "TASK_DESCRIPTIONS",
     "TASK_WORKSPACES",
     "WORKSPACE_DEFAULT",
     "metaworld_name",
     "normalize_task",
+    "task_instructions",
     "workspace_for_task",
 ]
 
@@ -343,6 +345,37 @@ TASK_DESCRIPTIONS: dict[str, list[str]] = {
         "push the window open sideways",
     ],
 }
+
+
+#: Three more instructions for the tasks of the paper's language experiments (the 15 evaluation
+#: tasks and button-press), so that a language-conditioned policy sees six per task as in the
+#: paper. Kept apart from :data:`TASK_DESCRIPTIONS` (the text teacher's targets in pre-training,
+#: which the shipped checkpoint was trained on). :func:`task_instructions` joins the two.
+EXTRA_INSTRUCTIONS: dict[str, list[str]] = {
+    "reach": ["bring the end effector to the goal point", "go to the target location", "reach out to the goal"],
+    "lever-pull": ["raise the lever arm", "pull the lever towards the top", "swing the lever up"],
+    "handle-pull": ["pull up on the handle", "raise the handle from below", "lift the handle to the top"],
+    "peg-unplug-side": ["slide the peg out of its socket", "take the peg out to the side", "extract the peg sideways"],
+    "dial-turn": ["twist the dial", "turn the dial clockwise", "rotate the knob on the dial"],
+    "hammer": ["use the hammer on the nail", "strike the nail with the hammer", "drive the nail in with the hammer"],
+    "sweep-into": ["push the puck into the hole in the table", "sweep the block into the goal", "slide the puck into the opening"],
+    "bin-picking": ["transfer the cube to the other bin", "carry the block into the second bin", "move the cube between the bins"],
+    "push-wall": ["push the puck past the wall", "slide the puck around the wall to the target", "move the block behind the wall"],
+    "box-close": ["close the box with its lid", "put the lid on the box", "cover the box"],
+    "assembly": ["slide the nut down onto the peg", "fit the ring over the peg", "place the nut around the peg"],
+    "hand-insert": ["lower the gripper into the hole", "reach down into the hole", "put the hand in the opening"],
+    "shelf-place": ["place the block on the shelf", "move the cube up onto the shelf", "set the block onto the shelf"],
+    "pick-place-wall": ["carry the puck over the wall to the target", "lift the puck over the wall and place it", "move the puck across the wall"],
+    "disassemble": ["take the nut off the peg", "pull the nut up off the peg", "lift the nut away from the peg"],
+    "button-press": ["push the button in", "press the button on the wall forward", "press in the button"],
+}
+
+
+def task_instructions(task: str) -> list[str]:
+    """The language instructions of ``task``: its :data:`TASK_DESCRIPTIONS` followed by its
+    :data:`EXTRA_INSTRUCTIONS` (6 for the tasks of the language experiments, 3 for the others)."""
+    key = normalize_task(task)
+    return list(TASK_DESCRIPTIONS[key]) + list(EXTRA_INSTRUCTIONS.get(key, []))
 
 _SUFFIX = "-v3"
 
