@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU host: the paper's multi-task, perspective and ablation tables plus the issue-9 benchmarks, in
 # phases of one call (at most ~590 s) each, back to back on one warm machine. Every stage resumes
-# (demos, pre-training, BC runs, cross evaluations), so a phase cut short by its time limit is
+# (demos, pre-training, BC runs, cross evaluations), so a phase cut short by its deadline is
 # continued by the next. State lives under /tmp (kept while the machine stays warm).
 #
 #   PHASE=A  unpack the carried stack; in parallel: build the pre-training data set and pre-train
@@ -11,85 +11,91 @@
 #   PHASE=B  finish what A left; the ablation table (one process per row), then the merged tables.
 #   PHASE=C  bench/batched_env.py, bench/expert_parity.py (15 tasks x 100 episodes) and the
 #            recipes' stages on the warp backend (before/after).
-# CALL_S: this call's budget in seconds. Results: $OUT/tables_<phase>.tar.gz (+ logs).
+# CALL_S: this call's budget in seconds. Results: $OUT/tables_<phase>.tar.gz.
 set -uo pipefail
 T0=$(date +%s)
 CALL_S=${CALL_S:-585}
 PHASE=${PHASE:-A}
-left() { echo $(( CALL_S - ($(date +%s) - T0) )); }
 if [ ! -f /tmp/site_gpu/.ok ]; then
   bash bench/device/setup.sh 2>&1 | tail -3 && touch /tmp/site_gpu/.ok
 fi
 source bench/device/env.sh
 export WARP_CACHE_PATH=/tmp/warpcache OMP_NUM_THREADS=2 MKL_NUM_THREADS=2
 L=/tmp/logs; E=/tmp/exp; mkdir -p $L $E
-TXT=$PWD/assets/minilm_task_descriptions.pt
-# run NAME SECONDS cmd...: in the background, log to $L/NAME.log, exit status to $L/NAME.rc
-run() { local n=$1 t=$2; shift 2; ( timeout -s INT "$t" "$@" > "$L/$n.log" 2>&1; echo $? > "$L/$n.rc" ) & }
-TAB="python recipes/experiments/tables.py seeds=[0] bc.progress=false bc.eval_every=25 demo.backend=cpu bc.backend=cpu"
-pretrain() {  # ABLATION: one encoder at the shipped checkpoint's budget (resumes)
-  local a=$1 r=""
-  [ -d /tmp/pre_$a/checkpoints ] && r="resume=true"
-  python recipes/pretrain.py data.path=/tmp/data model=small ablation=$a teacher.text=precomputed \
+export L E TXT=$PWD/assets/minilm_task_descriptions.pt
+# every python process gets its own timeout to the phase's DEADLINE (SIGINT: trainers checkpoint;
+# -k: killed 15 s later whatever it does), so no job outlives the call
+export DEADLINE=$(( T0 + CALL_S - 45 ))
+tl() { local t=$(( DEADLINE - $(date +%s) )); [ $t -gt 5 ] && echo $t || echo 5; }
+py() { timeout -k 15 -s INT "$(tl)" python "$@"; }
+export -f tl py
+# job NAME cmd...: in the background, output to $L/NAME.log, exit status to $L/NAME.rc
+job() { local n=$1; shift; ( "$@" > "$L/$n.log" 2>&1; echo $? > "$L/$n.rc" ) & }
+TAB="recipes/experiments/tables.py seeds=[0] bc.progress=false bc.eval_every=25 bc.backend=cpu"
+export TAB
+pretrain() {  # $1 = ablation: one encoder at the shipped checkpoint's budget (resumes)
+  local r=""
+  [ -d /tmp/pre_$1/checkpoints ] && r="resume=true"
+  py recipes/pretrain.py data.path=/tmp/data model=small ablation=$1 teacher.text=precomputed \
     teacher.text_checkpoint=$TXT optim.batch_size=256 optim.total_steps=2000 optim.warmup_steps=100 \
-    optim.stop_at_step=1002 checkpoint.every_n_steps=250 run_dir=/tmp/pre_$a progress=false $r
+    optim.stop_at_step=1002 checkpoint.every_n_steps=250 run_dir=/tmp/pre_$1 progress=false $r
 }
-export -f pretrain; export TXT
 pretrain_all() {
-  [ -f /tmp/data/.done ] || { python recipes/build_pretrain_data.py out_dir=/tmp/data episodes_per_task=2 \
-      steps_per_episode=60 frame_stride=2 image_size=128 shard_size=512 num_envs=16 num_threads=4 device=cuda \
-      progress=false && touch /tmp/data/.done; } || return 1
+  if [ ! -f /tmp/data/.done ]; then
+    py recipes/build_pretrain_data.py out_dir=/tmp/data episodes_per_task=2 steps_per_episode=60 frame_stride=2 \
+      image_size=128 shard_size=512 num_envs=16 num_threads=4 device=cuda progress=false && touch /tmp/data/.done || return 1
+  fi
   for a in no_mae no_local no_local_no_contrastive; do
     ( pretrain $a > $L/pretrain_$a.log 2>&1; echo $? > $L/pretrain_$a.rc ) &
   done
   wait
 }
-export -f pretrain_all
-B=$(( $(left) - 40 ))   # background jobs end (SIGINT: they checkpoint) 40 s before the call ends
+warmup() {  # the warp env's kernels (physics of the 15 tasks, render, clouds) into $WARP_CACHE_PATH
+  py bench/expert_parity.py --device cuda --episodes 2 --max-steps 3 --procs 1
+  py bench/batched_env.py --device cuda --worlds 8 --cloud-worlds 8 --cameras 1,3 --steps 3 --cloud-steps 2 --skip-cpu
+}
+export -f pretrain pretrain_all warmup
 
 if [ "$PHASE" = A ] || [ "$PHASE" = B ]; then
-  run pretrain_chain $B bash -c pretrain_all
-  run multitask $B $TAB table=multitask out_dir=$E/multitask demo.out_dir=/tmp/demos_mt demo.num_workers=4 bc.num_workers=4
+  job pretrain_chain pretrain_all
+  job multitask py $TAB table=multitask out_dir=$E/multitask demo.out_dir=/tmp/demos_mt demo.backend=cpu \
+    demo.num_workers=4 bc.num_workers=4
   for dir in forward reverse; do
-    run persp_$dir $B $TAB table=perspective perspective_directions=[$dir] out_dir=$E/perspective \
-      demo.out_dir=/tmp/demos_p demo.num_workers=3 bc.num_workers=3
+    job persp_$dir py $TAB table=perspective perspective_directions=[$dir] out_dir=$E/perspective \
+      demo.out_dir=/tmp/demos_p demo.backend=cpu demo.num_workers=3 bc.num_workers=3
   done
-  run abl_collect $B $TAB table=ablation collect_only=true demo.out_dir=/tmp/demos_abl demo.num_workers=3
-  if [ "$PHASE" = A ]; then  # compile the warp env's kernels (step, render) for PHASE=C, on the side
-    run warmup $B bash -c "python bench/expert_parity.py --device cuda --episodes 2 --max-steps 3 --procs 1; \
-      python bench/batched_env.py --device cuda --worlds 8 --cloud-worlds 8 --cameras 1,3 --steps 3 --cloud-steps 2 --skip-cpu"
-  fi
+  job abl_collect py $TAB table=ablation collect_only=true demo.out_dir=/tmp/demos_abl demo.backend=cpu demo.num_workers=3
+  [ "$PHASE" = A ] && job warmup warmup
   wait
 fi
 if [ "$PHASE" = B ]; then
   ck="ablation_checkpoints.no_mae=/tmp/pre_no_mae ablation_checkpoints.no_local=/tmp/pre_no_local"
   ck="$ck ablation_checkpoints.no_local_no_contrastive=/tmp/pre_no_local_no_contrastive"
-  B=$(( $(left) - 60 ))
+  export DEADLINE=$(( T0 + CALL_S - 100 ))
   for row in full no_mae no_local no_local_no_contrastive no_pretraining_frozen; do
-    run abl_$row $B $TAB table=ablation ablation_rows=[$row] $ck out_dir=$E/ablation demo.out_dir=/tmp/demos_abl bc.num_workers=3
+    job abl_$row py $TAB table=ablation ablation_rows=[$row] $ck out_dir=$E/ablation demo.out_dir=/tmp/demos_abl \
+      demo.backend=cpu bc.num_workers=3
   done
   wait
   # the merged tables: every run and cross evaluation is complete, so these read results back
-  run merge_abl 50 $TAB table=ablation "ablation_rows=[full,no_mae,no_local,no_local_no_contrastive,no_pretraining_frozen]" \
-    $ck out_dir=$E/ablation demo.out_dir=/tmp/demos_abl
-  run merge_persp 50 $TAB table=perspective out_dir=$E/perspective demo.out_dir=/tmp/demos_p
+  export DEADLINE=$(( T0 + CALL_S - 45 ))
+  job merge_abl py $TAB table=ablation "ablation_rows=[full,no_mae,no_local,no_local_no_contrastive,no_pretraining_frozen]" \
+    $ck out_dir=$E/ablation demo.out_dir=/tmp/demos_abl demo.backend=cpu
+  job merge_persp py $TAB table=perspective out_dir=$E/perspective demo.out_dir=/tmp/demos_p demo.backend=cpu
   wait
 fi
 if [ "$PHASE" = C ]; then
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $L/gpu.txt
-  timeout -s INT 230 python bench/batched_env.py --device cuda --out $E/bench --worlds 256,1024,4096,8192 \
+  timeout -k 10 -s INT 230 python bench/batched_env.py --device cuda --out $E/bench --worlds 256,1024,4096,8192 \
     --cloud-worlds 256,1024,4096 --cameras 1,3 --workers 16 --envs-per-worker 16 > $L/batched_env.log 2>&1
-  timeout -s INT 120 python bench/expert_parity.py --device cuda --out $E/bench --episodes 100 --time-budget 100 \
+  timeout -k 10 -s INT 120 python bench/expert_parity.py --device cuda --out $E/bench --episodes 100 --time-budget 100 \
     > $L/expert_parity.log 2>&1
-  t=$(( $(left) - 40 ))
-  # the recipes' stages on the warp backend, beside the CPU-physics timings of phases A/B
-  timeout -s INT $t bash -c "python recipes/eval.py run_dir=$E/ablation/full/all_seed0 which=best backend=warp \
-      progress=false > $L/eval_warp.log 2>&1; \
-    $TAB table=ablation collect_only=true demo.out_dir=/tmp/demos_abl_warp demo.backend=warp > $L/collect_warp.log 2>&1"
+  # the recipes' stages on the warp backend, beside their CPU-physics timings from phases A/B
+  py recipes/eval.py run_dir=$E/ablation/full/all_seed0 which=best backend=warp progress=false > $L/eval_warp.log 2>&1
+  py $TAB table=ablation collect_only=true demo.out_dir=/tmp/demos_abl_warp demo.backend=warp > $L/collect_warp.log 2>&1
 fi
 for f in $L/*.rc; do echo "$(basename $f .rc): rc $(cat $f)"; done
-for f in $L/*.log; do echo "== $f"; grep -v "^Module \|it/s\]" "$f" | tail -6; done
-find $E -name "*.md" -newer /tmp/site_gpu/.ok | sort | head -40
-tar czf $OUT/tables_$PHASE.tar.gz -C /tmp --exclude='*.safetensors' --exclude='*.memmap' \
-  --exclude='checkpoints' --exclude='best' exp logs $(ls -d pre_*/losses.csv pre_*/summary.json pre_*/pretrain.log 2>/dev/null | sed 's#^/tmp/##') 2>/dev/null
+for f in $L/*.log; do echo "== $f"; grep -v "^Module \|it/s\]" "$f" | tail -5; done
+tar czf $OUT/tables_$PHASE.tar.gz -C /tmp --exclude='*.safetensors' --exclude='*.memmap' --exclude='*.npy' \
+  --exclude='checkpoints' --exclude='best' exp logs $(cd /tmp && ls -d pre_*/losses.csv pre_*/summary.json pre_*/pretrain.log 2>/dev/null)
 ls -la $OUT; echo "call elapsed $(( $(date +%s) - T0 )) s"
