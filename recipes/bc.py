@@ -40,6 +40,7 @@ def main(cfg: DictConfig) -> None:
         stats = collect_demos(DemoConfig(
             tasks=bc.tasks, out_dir=bc.demos, episodes=bc.num_train + bc.num_val,
             steps=int(extra.get("collect_steps") or 200), num_workers=bc.num_workers, device=bc.render_device,
+            backend=bc.backend,
         ), progress=bc.progress)
         print(summary_table(stats))
         if not bc.resume and Path(bc.run_dir).exists() and cfg.get("collect"):

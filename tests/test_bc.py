@@ -120,9 +120,13 @@ def test_tiny_run_writes_results_and_checkpoints(demos, tmp_path):
     assert r["best_success"] >= r["final_success"]
     assert r["final_val_mse"] > 0
     assert json.loads((run / "results.json").read_text())["tasks"]["reach"]["final_success"] == r["final_success"]
+    assert res["eval_backend"] == "cpu" and "cpu physics" in (run / "results.md").read_text()
     # the stand-alone evaluation (recipes/eval.py) of the last checkpoint = the run's final evaluation
     ev = evaluate_run(run, which="last", render_device="cpu", device="cpu", progress=False)
     assert ev["tasks"]["reach"]["success_rate"] == r["final_success"]
+    assert ev["backend"] == "cpu" and "cpu physics" in (run / "eval_last" / "eval.md").read_text()
+    with pytest.raises(ValueError, match="backend must be one of"):
+        evaluate_run(run, which="last", backend="bogus", progress=False)
     # a checkpoint made under another config: a clear error naming the fields
     with pytest.raises(ConfigMismatch, match="hidden"):
         train_bc(tiny_cfg(demos, run, hidden=[16, 16], resume=True))

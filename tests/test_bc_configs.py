@@ -6,6 +6,7 @@ import inspect
 import sys
 from pathlib import Path
 
+import pytest
 from hydra import compose, initialize_config_dir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -25,6 +26,7 @@ def test_quickstart_and_bc_configs():
     assert cfg.tasks == ["handle-press"] and extra["collect"] is True
     assert cfg.encoder.kind == "clar" and cfg.encoder.is_frozen and Path(REPO / cfg.encoder.checkpoint).exists()
     assert cfg.run_dir.startswith("outputs/") and cfg.rerun_episodes >= 1
+    assert cfg.backend == "auto"  # collection and evaluation on warp where there is a GPU
     full, _ = bc_recipe.bc_config(_compose("bc"))
     # the protocol defaults (Lift3D): 25 + 5 demos, 150 epochs, Adam 1e-3, batch 16, 25 rollouts every 10 epochs
     assert (full.num_train, full.num_val, full.epochs, full.lr, full.batch_size, full.eval_every, full.eval_episodes) == (
@@ -43,7 +45,7 @@ def test_collect_eval_and_experiment_configs():
     d = OmegaConf.to_container(_compose("collect"), resolve=True)
     d.pop("hydra", None)
     demo = DemoConfig(**d)
-    assert (demo.episodes, demo.steps, demo.cameras) == (30, 200, ["corner"])
+    assert (demo.episodes, demo.steps, demo.cameras, demo.backend) == (30, 200, ["corner"], "auto")
     e = OmegaConf.to_container(_compose("eval", ["run_dir=x"]), resolve=True)
     e.pop("hydra", None)
     e.pop("run_dir")
@@ -54,3 +56,27 @@ def test_collect_eval_and_experiment_configs():
     demo, bc, raw = tables.build(_compose("experiments", ["table=main"]))
     assert demo.episodes == bc.num_train + bc.num_val == 30
     assert demo.num_workers == bc.num_workers == 16 and bc.device == "auto"
+    assert demo.backend == bc.backend == e["backend"] == "auto"  # warp on a GPU host, cpu here
+    from clar_rl.envs.batched import resolve_backend
+
+    tiny_demo, tiny_bc, _ = tables.build(_compose("experiments_tiny", ["table=main"]))
+    assert tiny_demo.backend == tiny_bc.backend == "auto"
+    assert resolve_backend(tiny_bc.backend, tiny_bc.tasks, tiny_bc.render_device) == "cpu"  # render_device: cpu
+
+
+def test_backend_is_validated():
+    from clar_rl.bc import BCConfig
+    from clar_rl.data.demos import DemoConfig
+
+    full, _ = _bc_recipe().bc_config(_compose("bc", ["backend=warp"]))
+    assert full.backend == "warp"
+    for make in (lambda: BCConfig(backend="mujoco"), lambda: DemoConfig(tasks=["reach"], backend="mujoco")):
+        with pytest.raises(ValueError, match="backend must be one of \\('cpu', 'warp', 'auto'\\), got 'mujoco'"):
+            make()
+
+
+def _bc_recipe():
+    sys.path.insert(0, str(REPO / "recipes"))
+    import bc as bc_recipe  # recipes/bc.py
+
+    return bc_recipe

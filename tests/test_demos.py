@@ -65,3 +65,30 @@ def test_missing_demo_set_says_how_to_collect(tmp_path):
         load_demos(tmp_path / "nothing", "reach", num_episodes=30)
     msg = str(err.value)
     assert "python recipes/collect.py" in msg and "tasks=[reach]" in msg and "episodes=30" in msg
+
+
+def test_manifest_records_the_physics_backend(tmp_path):
+    """C MuJoCo and mujoco-warp demos differ: the backend is part of the set's identity."""
+    import json
+
+    with pytest.raises(ValueError, match="'cpu', 'warp', 'auto'.*gpu"):
+        DemoConfig(tasks=["reach"], backend="gpu")
+    out = tmp_path / "demos"
+    small = {**SMALL, "steps": 50}
+    collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **small), progress=False)
+    assert read_manifest(out)["identity"]["backend"] == "cpu"
+    assert read_manifest(out / "reach")["identity"]["backend"] == "cpu"
+    with pytest.raises(DemoSetMismatch, match="backend: requested 'warp', stored 'cpu'"):
+        collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="warp", **small), progress=False)
+    with pytest.raises(DemoSetMismatch, match="backend"):
+        load_demos(out, "reach", expect={"backend": "warp"})
+    # a set written before the field was recorded ran on C MuJoCo: it reads as backend cpu
+    path = out / "manifest.json"
+    m = json.loads(path.read_text())
+    del m["identity"]["backend"]
+    path.write_text(json.dumps(m))
+    stats = collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **small), progress=False)
+    assert stats["reach"]["kept"] == 1
+    assert load_demos(out, "reach", expect={"backend": "cpu"}).batch_size == (1, 50)
+    with pytest.raises(DemoSetMismatch, match="backend: requested 'warp', stored 'cpu'"):
+        collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="warp", **small), progress=False)

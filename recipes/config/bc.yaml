@@ -25,6 +25,7 @@ seed: 0
 device: auto              # head / encoder device
 render_device: null       # null: cuda if Warp sees a GPU, else cpu
 num_workers: 1            # ParallelEnv workers of the evaluation rollouts
+backend: auto             # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
 run_dir: runs/bc/${encoder.kind}_seed${seed}
 resume: false             # true: continue run_dir from its last checkpoint
 rerun_episodes: 0         # rerun logs of this many rollouts (per task) of the final evaluation

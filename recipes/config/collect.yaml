@@ -16,6 +16,7 @@ max_attempts: 0           # per task; 0 = 3 x episodes
 num_workers: 1            # ParallelEnv workers (1 = everything in this process)
 device: null              # render device: null = cuda if Warp sees a GPU, else cpu
 fps_backend: auto
+backend: auto             # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU); recorded in the manifest
 
 hydra:
   run:

@@ -7,6 +7,7 @@ steps: null               # null: the run's eval_steps
 num_workers: 1
 render_device: null
 device: auto
+backend: auto             # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
 rerun_episodes: 0         # rerun logs of this many rollouts per task
 out_dir: null             # null: <run_dir>/eval_<which>
 expect: null              # fields the checkpoint must have, e.g. expect={encoder: {kind: clar}, tasks: [reach]}

@@ -30,6 +30,7 @@ demo:                     # clar_rl.data.demos.DemoConfig
   num_workers: 16
   device: null
   fps_backend: auto
+  backend: auto          # physics: cpu | warp | auto (warp on a GPU)
 bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed are set per table)
   num_train: 25
   num_val: 5
@@ -49,6 +50,7 @@ bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed 
   device: auto
   render_device: null
   num_workers: 16
+  backend: auto          # evaluation physics: cpu | warp | auto (warp on a GPU)
   rerun_episodes: 0
   text_features: assets/minilm_task_descriptions.pt
   feature_batch: 512

@@ -18,6 +18,7 @@ demo:
   num_points: 128
   num_workers: 2
   envs_per_task: 4
+  backend: auto          # warp on a GPU, else cpu (the CPU run is unchanged)
 bc:
   num_train: 2
   num_val: 1
@@ -30,4 +31,5 @@ bc:
   num_workers: 2
   device: cpu
   render_device: cpu
+  backend: auto          # render_device cpu: auto resolves to cpu physics
   progress: false

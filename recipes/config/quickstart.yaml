@@ -20,3 +20,4 @@ eval_steps: 60
 run_dir: outputs/quickstart/run
 resume: false
 rerun_episodes: 1
+backend: auto             # physics of collection and evaluation: warp on a GPU, else cpu

@@ -8,7 +8,8 @@ from the demos' (:func:`clar_rl.rollout.eval_seeds`), success at ANY step; best 
 Several tasks train CONCURRENTLY: their heads live in one :class:`~clar_rl.policies.StackedHead`
 (each head sees only its own task's batches; the loss is the sum of per-head means, so every head
 gets exactly the gradient it would get alone, and Adam is per parameter element) and one
-evaluation rolls out every task's episodes as one batch (:class:`~clar_rl.rollout.TaskPool`).
+evaluation rolls out every task's episodes as one batch (:class:`~clar_rl.rollout.TaskPool`), on
+C MuJoCo or mujoco-warp physics (``backend``; results.json's ``eval_backend`` records which).
 ``multitask=True`` instead trains ONE head on all tasks with a language feature.
 
 A frozen encoder's features are computed once per demo set and cached beside it
@@ -45,6 +46,7 @@ from clar_rl import keys
 from clar_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
 from clar_rl.data.demos import DemoSetMismatch, MissingDemos, load_demos, read_identity
 from clar_rl.envs import TASK_DESCRIPTIONS, normalize_task
+from clar_rl.envs.batched import BACKENDS
 from clar_rl.policies import BCPolicy, StackedHead, build_encoder
 from clar_rl.rollout import TaskPool, eval_seeds
 
@@ -101,6 +103,7 @@ class BCConfig:
     device: str = "auto"                    # training / encoder device
     render_device: str | None = None        # None: cuda if Warp sees a GPU
     num_workers: int = 1                    # ParallelEnv workers for evaluation rollouts
+    backend: str = "cpu"                    # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto
     run_dir: str = "runs/bc/default"
     resume: bool = False
     rerun_episodes: int = 0                 # rerun logs of this many rollouts of the final evaluation
@@ -116,6 +119,8 @@ class BCConfig:
         self.hidden = [int(h) for h in self.hidden]
         if self.eval_cameras is not None:
             self.eval_cameras = [self.eval_cameras] if isinstance(self.eval_cameras, str) else list(self.eval_cameras)
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.num_train < 1 or self.num_val < 0:
             raise ValueError(f"num_train must be >= 1 and num_val >= 0, got {self.num_train}, {self.num_val}")
         if self.eval_every < 1 or self.epochs < 1:
@@ -314,13 +319,15 @@ class _SlotFeatures:
 
 
 def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *, keep_images: bool = False) -> TaskPool:
-    """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings."""
+    """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings, on the
+    physics of ``cfg.backend`` (the pool's ``backend`` says which one ``"auto"`` picked)."""
     steps = cfg.eval_steps or identity["steps"]
     return TaskPool(
         [t for t in tasks for _ in range(cfg.eval_episodes)],
         cameras=cfg.eval_cameras or identity["cameras"], height=identity["height"], width=identity["width"],
         num_points=identity["num_points"], crop=identity.get("crop"), colors=identity.get("colors", False),
         num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
+        backend=cfg.backend,
     )
 
 
@@ -567,7 +574,7 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
                 )
                 timings["eval_s"] += time.perf_counter() - ts
                 mean = sum(r["success_rate"] for r in res.values()) / len(res)
-                row = {"epoch": done, "train_loss": loss, "mean_success": mean,
+                row = {"epoch": done, "train_loss": loss, "mean_success": mean, "backend": pool.backend,
                        "tasks": {t: {"success_rate": r["success_rate"], "successes": r["successes"], "n": r["n"],
                                      "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)]} for t, r in res.items()}}
                 history.append(row)
@@ -583,6 +590,12 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     results = summarize(cfg, history, identity, timings)
     write_results(run_dir, results, history)
     return results
+
+
+def eval_backend(history: list[dict[str, Any]]) -> str:
+    """The physics the evaluations of ``history`` ran on (``"cpu"``, ``"warp"``; ``"cpu+warp"`` for a
+    run resumed on the other backend). Rows written before the backend was recorded ran on cpu."""
+    return "+".join(dict.fromkeys(h.get("backend", "cpu") for h in history)) or "none"
 
 
 def summarize(cfg: BCConfig, history: list[dict[str, Any]], identity: dict[str, Any], timings: dict[str, float]) -> dict[str, Any]:
@@ -605,6 +618,7 @@ def summarize(cfg: BCConfig, history: list[dict[str, Any]], identity: dict[str, 
     mean = lambda k: sum(v[k] for v in tasks.values()) / max(1, len(tasks))  # noqa: E731
     return {
         "config": cfg.to_dict(), "demos": identity, "seed": cfg.seed, "tasks": tasks,
+        "eval_backend": eval_backend(history),
         "mean_best_success": mean("best_success"), "mean_final_success": mean("final_success"),
         "timings": timings, "interval": "95 % Wilson score interval over the episodes of one evaluation",
     }
@@ -649,7 +663,8 @@ def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str
           f"encoder {enc['kind']} ({'frozen' if enc['frozen'] in (None, True) and enc['kind'] == 'clar' or enc['frozen'] else 'trained'}"
           f"{', ' + str(enc['checkpoint']) if enc['kind'] == 'clar' else ''}); {cfg['num_train']} train + {cfg['num_val']} val "
           f"demos; {cfg['epochs']} epochs, batch {cfg['batch_size']}, Adam {cfg['lr']}; evaluation every "
-          f"{cfg['eval_every']} epochs, {cfg['eval_episodes']} rollouts, success at any step; seed {results['seed']}; "
+          f"{cfg['eval_every']} epochs, {cfg['eval_episodes']} rollouts, success at any step, "
+          f"{results.get('eval_backend', 'cpu')} physics; seed {results['seed']}; "
           f"{results['interval']}.", "", results_table(results), "",
           "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in results["timings"].items())]
     (run_dir / "results.md").write_text("\n".join(md) + "\n")
@@ -737,9 +752,13 @@ def evaluate_run(
     out_dir: str | Path | None = None,
     expect: dict[str, Any] | None = None,
     device: str = "auto",
+    backend: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a saved run's policy (``recipes/eval.py``): one batched evaluation of its tasks.
+
+    ``backend``: physics of the rollouts (``cpu``, ``warp``, ``auto``; ``None``: the run's own
+    ``backend``); the one used is returned and written as ``backend``.
 
     ``expect``: identity fields (``BCConfig.identity`` names, e.g. ``{"encoder.kind": "clar"}``) the
     checkpoint must have; a difference raises :class:`ConfigMismatch` naming the fields.
@@ -759,7 +778,7 @@ def evaluate_run(
     cfg = dataclasses.replace(
         run_cfg, eval_episodes=episodes or run_cfg.eval_episodes, eval_cameras=cameras or run_cfg.eval_cameras,
         eval_steps=steps or run_cfg.eval_steps, num_workers=num_workers, render_device=render_device,
-        progress=progress, device=str(dev),
+        progress=progress, device=str(dev), backend=backend or run_cfg.backend,
     )
     identity = read_identity(run_cfg.demos) if (Path(run_cfg.demos) / "manifest.json").exists() else None
     if identity is None:
@@ -770,13 +789,16 @@ def evaluate_run(
     with make_eval_pool(cfg, identity, cfg.tasks, keep_images=rerun_episodes > 0) as pool:
         res = evaluate_policy(policy, pool, cfg, text_table=text_table, rerun_dir=out_dir / "rollouts",
                               rerun_episodes=rerun_episodes, desc=f"eval {which}")
-    out = {"run_dir": str(run_dir), "which": which, "cameras": cfg.eval_cameras or identity["cameras"],
+        physics = pool.backend
+    out = {"run_dir": str(run_dir), "which": which, "backend": physics,
+           "cameras": cfg.eval_cameras or identity["cameras"],
            "train_cameras": identity["cameras"], "seconds": time.perf_counter() - t0, "tasks": res,
            "mean_success": sum(r["success_rate"] for r in res.values()) / len(res),
            "interval": "95 % Wilson score interval"}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "eval.json").write_text(json.dumps(out, indent=2, default=str))
-    lines = [f"# evaluation of {run_dir} ({which}), cameras {out['cameras']} (trained on {out['train_cameras']})", "",
+    lines = [f"# evaluation of {run_dir} ({which}), cameras {out['cameras']} (trained on {out['train_cameras']}), "
+             f"{physics} physics", "",
              "| task | success | (95 % CI) | episodes |", "|---|---|---|---|"]
     for t, r in res.items():
         lines.append(f"| {t} | {100 * r['success_rate']:.0f} % | {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f} | {r['n']} |")

@@ -176,7 +176,8 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
             run = Path(r["config"]["run_dir"])
             t = time.perf_counter()
             ev = evaluate_run(run, which="best", cameras=[test_cam], num_workers=base.num_workers,
-                              render_device=base.render_device, device=base.device, progress=base.progress)
+                              render_device=base.render_device, device=base.device, backend=base.backend,
+                              progress=base.progress)
             timings["cross_eval_s"] = timings.get("cross_eval_s", 0.0) + time.perf_counter() - t
             r["cross"] = ev
         for t in tasks:

@@ -8,17 +8,28 @@ evaluation (``clar_rl.bc``) and ``recipes/demo.py``::
     result.success          # (25,) bool: success at ANY step of the episode
 
 Design:
-- CPU physics runs in ``ParallelEnv`` workers (a ``SerialEnv`` of several envs each; everything
-  in-process through one ``SerialEnv`` when ``num_workers <= 1``). The workers write
-  ``render_state``; the parent renders every env of a task with ONE batched call of that task's
-  :func:`~clar_rl.transforms.point_cloud_transforms` chain (used as a module, as it is).
-- Several tasks can share one pool (an evaluation of 15 tasks x 25 rollouts is one batch). Their
-  ``render_state`` arrays differ in length (ngeom, ncam, nlight), so each worker env pads them to the
-  pool's maximum (:class:`PadRenderState`) and the parent slices each task's rows back before
-  rendering.
-- Every episode is started from an explicit seed (``reset(episode_seed=...)`` re-seeds the env's
-  own RNG first), so an episode's initial state depends on its seed only, never on its slot in the
-  batch or on earlier episodes: a batch of seeds gives the same episodes as the seeds one by one.
+- Physics has two backends behind one pool (``backend=``, :data:`clar_rl.envs.batched.BACKENDS`):
+  ``"cpu"``: MetaWorld on C MuJoCo in ``ParallelEnv`` workers (a ``SerialEnv`` of several envs
+  each; everything in-process through one ``SerialEnv`` when ``num_workers <= 1``);
+  ``"warp"``: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` per distinct task (its
+  slots are that env's worlds), stepped on the device. Either returns, per task, the raw
+  ``state``/``robot_state``/``success``/``render_state`` of that task's slots; one
+  :meth:`TaskPool.observe` turns them into observations and one :meth:`TaskPool.rollout` loop
+  drives both.
+- The parent renders every env of a task with ONE batched call of that task's
+  :func:`~clar_rl.transforms.point_cloud_transforms` chain (used as a module, as it is), from the
+  ``render_state`` the physics wrote; on the warp backend that ``render_state`` is already on the
+  device, so the chain reads it there (no host copy).
+- Several tasks can share one pool (an evaluation of 15 tasks x 25 rollouts is one batch). On the
+  cpu backend their ``render_state`` arrays differ in length (ngeom, ncam, nlight), so each worker
+  env pads them to the pool's maximum (:class:`PadRenderState`) and each task's rows are sliced
+  back before rendering.
+- Every episode is started from an explicit seed, so an episode's initial state depends on its
+  seed only, never on its slot in the batch or on earlier episodes: a batch of seeds gives the same
+  episodes as the seeds one by one. On the cpu backend ``reset(episode_seed=s)`` re-seeds the
+  slot's env first; on the warp backend ``set_world_seeds`` seeds each world from its slot's seed,
+  so slot i starts from the same state on both backends (up to the warp env's fast hand reset,
+  see :mod:`clar_rl.envs.metaworld_warp`; ``exact_reset=True`` removes that difference).
 - Success counts at ANY step (Lift3D's protocol: ``info["success"]`` at any step within 200 steps).
 
 Seeds: demonstrations and evaluations draw from disjoint ranges, defined here only
@@ -28,7 +39,7 @@ Seeds: demonstrations and evaluations draw from disjoint ranges, defined here on
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -114,7 +125,7 @@ class PadRenderState(Transform):
     """Zero-pad every ``render_state`` array along its element axis to fixed counts.
 
     ``counts = {"geom": G, "cam": C, "light": L}``. Lets envs of different tasks (different ngeom)
-    share one batched env; :meth:`TaskPool.observe` slices each task's rows back before rendering.
+    share one batched env; the pool slices each task's rows back before rendering.
     Operates on unbatched env outputs (``(n, ...)`` arrays, element axis first).
     """
 
@@ -158,6 +169,139 @@ def _make_worker_env(task: str, max_steps: int, counts: dict[str, int] | None):
 
 
 # ----------------------------------------------------------------------------------------------
+# Physics backends of a pool: both return, per task, the raw outputs of that task's slots
+# ----------------------------------------------------------------------------------------------
+#: what a physics backend hands to :meth:`TaskPool.observe` for each task
+_RAW_KEYS = (keys.STATE, keys.ROBOT_STATE, keys.SUCCESS, keys.RENDER_STATE)
+
+
+class _CpuPhysics:
+    """C MuJoCo physics: one :class:`SeededMetaWorldEnv` per slot, in ``ParallelEnv``/``SerialEnv``.
+
+    ``reset(seeds)`` / ``step(action (E, 4))`` return ``{task: raw}`` with ``raw`` of batch
+    ``(len(groups[task]),)`` in the order of ``groups[task]``: ``state (n, 39)``, ``robot_state
+    (n, 4)``, ``success (n, 1)`` and ``render_state`` with the task's own ngeom/ncam/nlight rows
+    (the padding of mixed-task pools removed), on the CPU.
+    """
+
+    backend = "cpu"
+
+    def __init__(self, tasks: list[str], groups: dict[str, torch.Tensor], max_steps: int, num_workers: int) -> None:
+        self.num_slots = len(tasks)
+        self.groups = groups
+        self.counts = {t: _render_state_counts(t) for t in groups}
+        pad = None
+        if len(groups) > 1:
+            pad = {k: max(c[k] for c in self.counts.values()) for k in ("geom", "cam", "light")}
+        # slots beyond E (to fill the last worker) run copies of the last task and are ignored
+        workers = max(1, min(int(num_workers), self.num_slots))
+        per_worker = math.ceil(self.num_slots / workers)
+        slots = tasks + [tasks[-1]] * (workers * per_worker - self.num_slots)
+        self._total = len(slots)
+        fns = [partial(_make_worker_env, t, max_steps, pad) for t in slots]
+        if workers == 1:
+            self.env = SerialEnv(len(fns), fns)
+            self._nested = False
+        else:
+            self.env = ParallelEnv(
+                workers, [partial(SerialEnv, per_worker, fns[w * per_worker:(w + 1) * per_worker]) for w in range(workers)]
+            )
+            self._nested = True
+        self._per_worker = per_worker
+
+    def _reset_kwargs(self, seeds: Sequence[int]) -> dict[str, Any]:
+        seeds = [int(s) for s in seeds] + [int(seeds[-1])] * (self._total - len(seeds))
+        per_env = [{"episode_seed": s} for s in seeds]
+        if not self._nested:
+            return {"list_of_kwargs": per_env}
+        k = self._per_worker
+        return {"list_of_kwargs": [{"list_of_kwargs": per_env[w * k:(w + 1) * k]} for w in range(len(per_env) // k)]}
+
+    def _split(self, raw: TensorDictBase) -> dict[str, TensorDictBase]:
+        raw = raw.reshape(-1)[: self.num_slots]
+        out = {}
+        for task, idx in self.groups.items():
+            sub = raw[idx].select(*_RAW_KEYS)
+            rs = sub.get(keys.RENDER_STATE)
+            c = self.counts[task]
+            for name, x in list(rs.items()):
+                rs.set(name, x[:, : c[_leaf_kind(name)]].contiguous())
+            out[task] = sub
+        return out
+
+    def reset(self, seeds: Sequence[int]) -> dict[str, TensorDictBase]:
+        return self._split(self.env.reset(**self._reset_kwargs(seeds)))
+
+    def step(self, action: torch.Tensor) -> dict[str, TensorDictBase]:
+        a = action.detach().to("cpu", torch.float32)
+        if a.shape[0] < self._total:
+            a = torch.cat([a, a.new_zeros(self._total - a.shape[0], *a.shape[1:])])
+        a = a.reshape(*self.env.batch_size, *a.shape[1:])
+        out = self.env.step(TensorDict({"action": a}, batch_size=self.env.batch_size))
+        return self._split(out.get("next"))
+
+    def close(self) -> None:
+        if not self.env.is_closed:
+            self.env.close()
+
+
+class _WarpPhysics:
+    """mujoco-warp physics: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` per task.
+
+    The env of task ``t`` has ``len(groups[t])`` worlds; world ``j`` is slot ``groups[t][j]``.
+    ``reset(seeds)`` seeds world ``j`` with ``seeds[groups[t][j]]`` (``set_world_seeds``) and
+    resets every world; ``step(action (E, 4))`` moves the action to the env device (no copy when it
+    is already there) and steps each task's env with its slots' rows. Both return ``{task: raw}`` as
+    :class:`_CpuPhysics` does, on the env device (``render_state`` included).
+
+    Args:
+        reset_workers: reset worker processes per task (0: resets in this process).
+        exact_reset: MetaWorld's full reset, hand homing simulated (see ``MetaWorldWarpEnv``).
+        device: Warp device of the envs (``None``: GPU if Warp sees one).
+    """
+
+    backend = "warp"
+
+    def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, *, reset_workers: int, exact_reset: bool,
+                 device: str | None) -> None:
+        from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+
+        self.groups = groups
+        self.envs: dict[str, MetaWorldWarpEnv] = {}
+        try:
+            for task, idx in groups.items():
+                self.envs[task] = MetaWorldWarpEnv(
+                    task, len(idx), device=device, max_steps=max_steps, render_state=True,
+                    exact_reset=exact_reset, reset_workers=reset_workers,
+                )
+        except BaseException:
+            self.close()
+            raise
+        self.device = next(iter(self.envs.values())).device
+        self._rows = {t: idx.to(self.device) for t, idx in groups.items()}
+
+    def reset(self, seeds: Sequence[int]) -> dict[str, TensorDictBase]:
+        out = {}
+        for task, env in self.envs.items():
+            env.set_world_seeds([seeds[i] for i in self.groups[task].tolist()])
+            out[task] = env.reset().select(*_RAW_KEYS)
+        return out
+
+    def step(self, action: torch.Tensor) -> dict[str, TensorDictBase]:
+        a = action.detach().to(self.device, torch.float32)
+        out = {}
+        for task, env in self.envs.items():
+            td = TensorDict({"action": a[self._rows[task]]}, batch_size=env.batch_size, device=env.device)
+            out[task] = env.step(td).get("next").select(*_RAW_KEYS)
+        return out
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            if not env.is_closed:
+                env.close()
+
+
+# ----------------------------------------------------------------------------------------------
 # The pool
 # ----------------------------------------------------------------------------------------------
 @dataclass
@@ -196,11 +340,25 @@ class TaskPool:
         tasks: one task name per slot (E slots), any mix of MetaWorld tasks.
         cameras, height, width, num_points, crop, colors, fps_backend: the point-cloud chain
             (:func:`~clar_rl.transforms.point_cloud_transforms`), one chain per distinct task.
-        num_workers: ``ParallelEnv`` worker processes (each steps ``ceil(E / num_workers)`` envs
-            in a ``SerialEnv``); ``<= 1``: every env in this process (``SerialEnv``).
+        backend: physics, ``"cpu"`` (C MuJoCo in ``ParallelEnv`` workers), ``"warp"`` (one
+            ``MetaWorldWarpEnv`` per distinct task, on ``device``) or ``"auto"`` (warp when
+            ``device`` is a GPU, or ``None`` and Warp sees one, and EVERY task of the pool is
+            ported; else cpu). One backend per pool: a pool is never split between the two. The
+            chosen one is :attr:`backend`.
+        num_workers: cpu backend: ``ParallelEnv`` worker processes (each steps
+            ``ceil(E / num_workers)`` envs in a ``SerialEnv``); ``<= 1``: every env in this
+            process (``SerialEnv``). warp backend: reset worker processes, shared out among the
+            tasks (``num_workers // num_tasks`` each); ``<= 1``: resets in this process.
         max_steps: episode length of the envs (rollouts run at most this many steps).
-        device: render device (``None``: GPU if Warp sees one); clouds come out there.
+        device: render device (``None``: GPU if Warp sees one); clouds come out there. The warp
+            backend steps its physics on the same device.
         keep_images: keep per-camera images in the observations (for rerun logging).
+        exact_reset: warp backend only: MetaWorld's full reset (hand homing simulated, ~27 ms
+            per world) instead of the cached one; the cpu backend always runs MetaWorld's reset.
+
+    Raises:
+        ValueError: no slot, ``backend`` not in cpu|warp|auto, or ``backend="warp"`` with a task
+            that is not ported (the messages list the valid choices).
 
     Call :meth:`close` (or use as a context manager) to stop the workers.
     """
@@ -216,11 +374,14 @@ class TaskPool:
         crop: dict | None = None,
         colors: bool = False,
         fps_backend: str = "auto",
+        backend: str = "cpu",
         num_workers: int = 1,
         max_steps: int = 200,
         device: str | None = None,
         keep_images: bool = False,
+        exact_reset: bool = False,
     ) -> None:
+        from clar_rl.envs.batched import resolve_backend
         from clar_rl.transforms import point_cloud_transforms
 
         self.tasks = [normalize_task(t) for t in tasks]
@@ -229,28 +390,9 @@ class TaskPool:
         self.num_slots = len(self.tasks)
         self.max_steps = int(max_steps)
         self.task_names = list(dict.fromkeys(self.tasks))
+        self.backend = resolve_backend(backend, self.task_names, device)
         self.task_index = torch.tensor([self.task_names.index(t) for t in self.tasks])
         self.groups = {t: torch.tensor([i for i, s in enumerate(self.tasks) if s == t]) for t in self.task_names}
-        counts = {t: _render_state_counts(t) for t in self.task_names}
-        self.counts = counts
-        pad = None
-        if len(self.task_names) > 1:
-            pad = {k: max(c[k] for c in counts.values()) for k in ("geom", "cam", "light")}
-        # slots beyond E (to fill the last worker) run copies of the last task and are ignored
-        workers = max(1, min(int(num_workers), self.num_slots))
-        per_worker = math.ceil(self.num_slots / workers)
-        slots = self.tasks + [self.tasks[-1]] * (workers * per_worker - self.num_slots)
-        self._total = len(slots)
-        fns = [partial(_make_worker_env, t, self.max_steps, pad) for t in slots]
-        if workers == 1:
-            self.env = SerialEnv(len(fns), fns)
-            self._nested = False
-        else:
-            self.env = ParallelEnv(
-                workers, [partial(SerialEnv, per_worker, fns[w * per_worker:(w + 1) * per_worker]) for w in range(workers)]
-            )
-            self._nested = True
-        self._per_worker = per_worker
         self.chains = {
             t: point_cloud_transforms(
                 t, list(cameras), height=height, width=width, num_points=num_points, colors=colors,
@@ -259,6 +401,13 @@ class TaskPool:
             for t in self.task_names
         }
         self.keep_images = keep_images
+        if self.backend == "warp":
+            workers = int(num_workers) // len(self.task_names) if int(num_workers) > 1 else 0
+            self.physics: _CpuPhysics | _WarpPhysics = _WarpPhysics(
+                self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device
+            )
+        else:
+            self.physics = _CpuPhysics(self.tasks, self.groups, self.max_steps, num_workers)
 
     # ------------------------------------------------------------------ plumbing
     def __enter__(self) -> "TaskPool":
@@ -268,69 +417,44 @@ class TaskPool:
         self.close()
 
     def close(self) -> None:
-        if not self.env.is_closed:
-            self.env.close()
+        self.physics.close()
 
-    def _reset_kwargs(self, seeds: Sequence[int]) -> dict[str, Any]:
-        seeds = [int(s) for s in seeds] + [int(seeds[-1])] * (self._total - len(seeds))
-        per_env = [{"episode_seed": s} for s in seeds]
-        if not self._nested:
-            return {"list_of_kwargs": per_env}
-        k = self._per_worker
-        return {"list_of_kwargs": [{"list_of_kwargs": per_env[w * k:(w + 1) * k]} for w in range(len(per_env) // k)]}
+    def observe(self, raw: Mapping[str, TensorDictBase]) -> TensorDict:
+        """Raw physics outputs ``{task: (n_task,) tensordict}`` -> observation of the E slots.
 
-    def observe(self, raw: TensorDictBase) -> TensorDict:
-        """Env output (``(E_total,)``, with ``render_state``) -> observation of the E slots.
-
-        Returns ``point_cloud`` (E, N, 3|6) on the render device, ``point_cloud_num_valid``,
-        ``robot_state``, ``state``, ``success`` (E, 1), ``task_id`` (E,) int64 (index into
-        :attr:`task_names`) and, with ``keep_images``, ``cameras``. All on the render device.
+        ``raw[task]`` holds the slots ``groups[task]`` in that order, with ``state``,
+        ``robot_state``, ``success`` and ``render_state`` (the task's own rows), on any device
+        (the physics backend's). Returns ``point_cloud`` (E, N, 3|6), ``point_cloud_num_valid``,
+        ``robot_state`` (E, 4), ``state`` (E, 39), ``success`` (E, 1), ``task_id`` (E,) int64
+        (index into :attr:`task_names`) and, with ``keep_images``, ``cameras``. All on the render
+        device, in slot order.
         """
-        raw = raw.reshape(-1)[: self.num_slots]
-        clouds: dict[str, TensorDictBase] = {}
-        for task, idx in self.groups.items():
-            # no device on the sub-tensordict: the chain's outputs stay where it renders (the GPU),
-            # instead of being copied back to the workers' CPU device
-            sub = raw[idx].select(keys.RENDER_STATE).clone().clear_device_()
-            rs = sub.get(keys.RENDER_STATE)
-            c = self.counts[task]
-            for name, x in list(rs.items()):
-                rs.set(name, x[:, : c[_leaf_kind(name)]].contiguous())
-            clouds[task] = self.chains[task](sub).exclude(keys.RENDER_STATE)
-        first = next(iter(clouds.values()))
-        device = first.get(keys.POINT_CLOUD).device
-        out = TensorDict(
-            {
-                keys.STATE: raw.get(keys.STATE),
-                keys.ROBOT_STATE: raw.get(keys.ROBOT_STATE),
-                keys.SUCCESS: raw.get(keys.SUCCESS),
-                keys.TASK_ID: self.task_index.clone(),
-            },
-            batch_size=[self.num_slots],
-        ).to(device)
-        for task, idx in self.groups.items():
-            part = clouds[task]
+        parts: dict[str, TensorDictBase] = {}
+        for task, sub in raw.items():
+            # no device on the chain's input: its outputs stay where it renders (the GPU), instead of
+            # being copied to the physics' device; render_state is read where the physics wrote it
+            cloud = self.chains[task](sub.select(keys.RENDER_STATE).clear_device_()).exclude(keys.RENDER_STATE)
+            parts[task] = cloud.update(sub.select(keys.STATE, keys.ROBOT_STATE, keys.SUCCESS).clear_device_())
+        device = next(iter(parts.values())).get(keys.POINT_CLOUD).device
+        out = TensorDict({keys.TASK_ID: self.task_index.to(device)}, batch_size=[self.num_slots], device=device)
+        for task, part in parts.items():
+            idx = self.groups[task].to(device)
             for key in part.keys(True, True):
-                v = part.get(key)
+                v = part.get(key).to(device)
                 if key not in out.keys(True, True):
                     out.set(key, v.new_zeros((self.num_slots, *v.shape[1:])))
-                out.get(key)[idx.to(device)] = v
+                out.get(key)[idx] = v
         return out
 
     def reset(self, seeds: Sequence[int]) -> TensorDict:
         """Reset every slot, slot i from ``seeds[i]``; returns :meth:`observe` of the reset."""
         if len(seeds) != self.num_slots:
             raise ValueError(f"need one seed per slot ({self.num_slots}), got {len(seeds)}")
-        return self.observe(self.env.reset(**self._reset_kwargs(seeds)))
+        return self.observe(self.physics.reset([int(s) for s in seeds]))
 
     def step(self, action: torch.Tensor) -> TensorDict:
-        """Step every slot with ``action`` (E, 4); returns :meth:`observe` of the next state."""
-        a = action.detach().to("cpu", torch.float32)
-        if a.shape[0] < self._total:
-            a = torch.cat([a, a.new_zeros(self._total - a.shape[0], *a.shape[1:])])
-        a = a.reshape(*self.env.batch_size, *a.shape[1:])
-        out = self.env.step(TensorDict({"action": a}, batch_size=self.env.batch_size))
-        return self.observe(out.get("next"))
+        """Step every slot with ``action`` (E, 4), on any device; returns :meth:`observe` of the next state."""
+        return self.observe(self.physics.step(action))
 
     # ------------------------------------------------------------------ rollout
     @torch.no_grad()

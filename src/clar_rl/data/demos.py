@@ -3,7 +3,8 @@
 Layout of a demo set (``out_dir``)::
 
     manifest.json                  what every episode was made with: cameras, image size, points,
-                                   crop, colors, steps, expert; code version (informative)
+                                   crop, colors, steps, expert, physics backend (cpu: C MuJoCo,
+                                   warp: mujoco-warp); code version (informative)
     <task>/shard_00000/            memory-mapped TensorDict (TensorDict.memmap) of the episodes kept
                                    in round 0, batch (e, T):
         point_cloud       (e, T, N, 3|6) float32 world metres (observation the action was taken on)
@@ -41,7 +42,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from clar_rl import keys
-from clar_rl.envs import ALL_TASKS, ScriptedExpert, normalize_task
+from clar_rl.envs import ALL_TASKS, BatchedScriptedExpert, ScriptedExpert, batched_expert, normalize_task
+from clar_rl.envs.batched import BACKENDS, resolve_backend
+from clar_rl.envs.batched_experts import batched_expert_action
 from clar_rl.manifest import read_manifest, write_manifest
 
 __all__ = [
@@ -59,7 +62,10 @@ __all__ = [
 DEMO_FORMAT_VERSION = 1
 EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to [-1, 1]"
 #: the fields of a demo set that must match a request for it to be reused
-MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version")
+MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version",
+                "backend")
+#: the value of a field for demo sets written before it was recorded (they all ran C MuJoCo)
+LEGACY_IDENTITY = {"backend": "cpu"}
 
 
 class MissingDemos(FileNotFoundError):
@@ -87,22 +93,31 @@ class DemoConfig:
     envs_per_task: int = 0      # episodes tried per task per round; 0: episodes + 20 %
     max_attempts: int = 0       # per task; 0: 3 x episodes
     num_workers: int = 1
-    device: str | None = None   # render device
+    device: str | None = None   # render device (and the warp backend's physics device)
     fps_backend: str = "auto"
+    backend: str = "cpu"        # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
 
     def __post_init__(self) -> None:
         self.tasks = [normalize_task(t) for t in self.tasks]
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         self.cameras = [self.cameras] if isinstance(self.cameras, str) else list(self.cameras)
         self.crop = None if self.crop is None else dict(self.crop)
         if self.episodes < 1 or self.steps < 1:
             raise ValueError(f"episodes and steps must be >= 1, got {self.episodes}, {self.steps}")
 
+    def physics_backend(self) -> str:
+        """The backend the collection runs: ``backend`` with ``"auto"`` resolved for all ``tasks``."""
+        return resolve_backend(self.backend, self.tasks, self.device)
+
     def identity(self) -> dict[str, Any]:
-        """The fields that define the data (compared on reuse)."""
+        """The fields that define the data (compared on reuse); ``backend`` is the resolved one:
+        C MuJoCo and mujoco-warp trajectories differ, so a set is never extended with the other."""
         return {
             "cameras": list(self.cameras), "height": int(self.height), "width": int(self.width),
             "num_points": int(self.num_points), "crop": self.crop, "colors": bool(self.colors),
             "steps": int(self.steps), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION,
+            "backend": self.physics_backend(),
         }
 
 
@@ -111,15 +126,21 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
     parts = ["python recipes/collect.py", f"out_dir={out_dir}", "tasks=[" + ",".join(tasks) + "]"]
     if episodes is not None:
         parts.append(f"episodes={episodes}")
-    for k in ("cameras", "height", "width", "num_points", "steps", "colors"):
+    for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend"):
         if k in identity and identity[k] is not None:
             v = identity[k]
             parts.append(f"{k}=[{','.join(v)}]" if isinstance(v, (list, tuple)) else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
     return " ".join(parts)
 
 
-def _diff(want: dict[str, Any], have: dict[str, Any]) -> list[str]:
-    return [f"{k}: requested {want.get(k)!r}, stored {have.get(k)!r}" for k in MATCH_FIELDS if want.get(k) != have.get(k)]
+def _stored(have: dict[str, Any], key: str) -> Any:
+    """A stored identity field; sets older than the field get its :data:`LEGACY_IDENTITY` value."""
+    return have.get(key, LEGACY_IDENTITY.get(key))
+
+
+def _diff(want: dict[str, Any], have: dict[str, Any], fields: Sequence[str] = MATCH_FIELDS) -> list[str]:
+    return [f"{k}: requested {want.get(k)!r}, stored {_stored(have, k)!r}" for k in fields
+            if want.get(k) != _stored(have, k)]
 
 
 def _check_root(root: Path, identity: dict[str, Any], *, create: bool) -> None:
@@ -140,24 +161,40 @@ def _check_root(root: Path, identity: dict[str, Any], *, create: bool) -> None:
 class TaskExperts(TensorDictModuleBase):
     """Scripted experts of several tasks over one batch: row i uses the expert of ``task_id[i]``.
 
-    in: ``state`` (E, 39), ``task_id`` (E,) index into ``tasks``; out: ``action`` (E, 4).
+    in: ``state`` (E, 39), ``task_id`` (E,) index into ``tasks``; out: ``action`` (E, 4) float32 on
+    ``state``'s device.
+
+    Args:
+        tasks: the tasks ``task_id`` indexes.
+        batched: use the torch port of a task's expert where it has one
+            (:func:`clar_rl.envs.batched.batched_expert`: computed on ``state``'s device, the same
+            actions as MetaWorld's policies), MetaWorld's numpy policies for the others. ``False``:
+            MetaWorld's numpy policies for every task (rows computed on the host).
     """
 
-    def __init__(self, tasks: Sequence[str]):
+    def __init__(self, tasks: Sequence[str], *, batched: bool = False):
         super().__init__()
-        self.experts = [ScriptedExpert(t) for t in tasks]
+        self.experts = [batched_expert(t) if batched else ScriptedExpert(t) for t in tasks]
         self.in_keys = [keys.STATE, keys.TASK_ID]
         self.out_keys = ["action"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        state = td.get(keys.STATE).detach().cpu().double().numpy()
+        state = td.get(keys.STATE).detach()
         tid = td.get(keys.TASK_ID).cpu()
-        action = torch.zeros(state.shape[0], 4)
+        action = torch.zeros(state.shape[0], 4, device=state.device)
+        host_state = None
         for i, expert in enumerate(self.experts):
-            m = tid == i
-            if bool(m.any()):
-                action[m] = torch.from_numpy(expert.act(state[m.numpy()]))
-        td.set("action", action.to(td.get(keys.STATE).device))
+            rows = (tid == i).nonzero().flatten()
+            if not rows.numel():
+                continue
+            if isinstance(expert, BatchedScriptedExpert):
+                r = rows.to(state.device)
+                action[r] = batched_expert_action(expert.task, state[r])
+            else:
+                if host_state is None:
+                    host_state = state.cpu().double().numpy()
+                action[rows.to(state.device)] = torch.from_numpy(expert.act(host_state[rows.numpy()])).to(state.device)
+        td.set("action", action)
         return td
 
 
@@ -206,8 +243,9 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
     """Collect ``cfg.episodes`` successful expert episodes of every task (resumable).
 
     Rounds run every unfinished task at once in one :class:`~clar_rl.rollout.TaskPool`
-    (``envs_per_task`` slots each); a task is complete once it has ``episodes`` kept episodes or
-    ``max_attempts`` tries. Returns task -> {attempts, kept, acceptance, complete, seconds}.
+    (``envs_per_task`` slots each) on the physics of ``cfg.backend`` (recorded in the manifest:
+    ``"auto"`` is stored as what it resolved to); a task is complete once it has ``episodes`` kept
+    episodes or ``max_attempts`` tries. Returns task -> {attempts, kept, acceptance, complete, seconds}.
 
     Raises:
         DemoSetMismatch: ``out_dir`` holds a demo set made with other settings (names the fields).
@@ -245,12 +283,14 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
         pool = TaskPool(
             slots, cameras=cfg.cameras, height=cfg.height, width=cfg.width, num_points=cfg.num_points,
             crop=cfg.crop, colors=cfg.colors, fps_backend=cfg.fps_backend, num_workers=cfg.num_workers,
-            max_steps=cfg.steps, device=cfg.device,
+            max_steps=cfg.steps, device=cfg.device, backend=identity["backend"],
         )
         rec = [keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID, keys.ROBOT_STATE, keys.STATE, "action"]
         try:
+            # on the warp backend the experts' torch port runs where the states are (same actions)
+            expert = TaskExperts(pool.task_names, batched=pool.backend == "warp")
             bar = tqdm(total=cfg.steps, desc=f"collect {len(todo)} task(s) x {per_round}", unit="step", disable=not progress)
-            result = pool.rollout(TaskExperts(pool.task_names), seeds, cfg.steps, record=rec, progress=bar)
+            result = pool.rollout(expert, seeds, cfg.steps, record=rec, progress=bar)
             bar.close()
         finally:
             pool.close()
@@ -338,7 +378,7 @@ def load_demos(
         raise MissingDemos(f"no collected demonstrations of {task!r} under {root}. Collect them with:\n  {cmd}")
     if expect:
         have = read_manifest(root).get("identity", {})
-        diffs = [f"{k}: requested {v!r}, stored {have.get(k)!r}" for k, v in expect.items() if have.get(k) != v]
+        diffs = _diff(expect, have, list(expect))
         if diffs:
             raise DemoSetMismatch(f"demo set {root} was made with different settings: " + "; ".join(diffs)
                                   + f". Collect a matching set with:\n  {cmd.replace(str(root), str(root) + '_new')}")

@@ -8,7 +8,8 @@
 * ``backend="warp"``: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` (physics of all
   worlds batched on the device), world ``i`` seeded ``seed + i``: the same initial states as the
   CPU backend's env ``i`` (up to the fast hand reset, see that module);
-* ``backend="auto"``: ``"warp"`` when Warp sees a GPU and the task is ported, else ``"cpu"``.
+* ``backend="auto"``: ``"warp"`` when the device is a GPU (``device=None``: Warp sees one) and the
+  task is ported, else ``"cpu"``.
 
 :func:`batched_expert` gives the scripted expert for either (the batched torch port where it
 exists: same actions as MetaWorld's policies, computed on the env's device).
@@ -16,6 +17,7 @@ exists: same actions as MetaWorld's policies, computed on the env's device).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import partial
 
 from torchrl.envs import EnvBase
@@ -27,17 +29,35 @@ __all__ = ["BACKENDS", "batched_expert", "make_batched_env", "resolve_backend"]
 BACKENDS = ("cpu", "warp", "auto")
 
 
-def resolve_backend(backend: str, task: str) -> str:
-    """``"cpu"`` or ``"warp"`` for ``backend`` in :data:`BACKENDS` (``"auto"`` picks warp on a GPU)."""
+def resolve_backend(backend: str, task: str | Sequence[str], device: str | None = None) -> str:
+    """``"cpu"`` or ``"warp"`` for ``backend`` in :data:`BACKENDS`, for one task or a batch of tasks.
+
+    ``"auto"`` picks ``"warp"`` when the device is a GPU (``device=None``: Warp sees one) and every
+    task is ported (:data:`clar_rl.envs.warp_tasks.WARP_TASKS`), else ``"cpu"``: one backend for the
+    whole batch.
+
+    Raises:
+        ValueError: ``backend`` not in :data:`BACKENDS`, or ``"warp"`` asked for a task that is not
+            ported (both messages list the valid choices).
+    """
     from clar_rl.envs.warp_tasks import WARP_TASKS
 
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    tasks = [normalize_task(t) for t in ([task] if isinstance(task, str) else task)]
+    unported = [t for t in dict.fromkeys(tasks) if t not in WARP_TASKS]
+    if backend == "warp" and unported:
+        raise ValueError(
+            f"backend='warp': task(s) {unported} are not ported to mujoco-warp; ported: {', '.join(WARP_TASKS)} "
+            "(or use backend='cpu' / 'auto')"
+        )
     if backend != "auto":
         return backend
+    if unported:
+        return "cpu"
     from clar_rl.envs.metaworld_warp import default_warp_device
 
-    return "warp" if default_warp_device() != "cpu" and normalize_task(task) in WARP_TASKS else "cpu"
+    return "warp" if str(device if device is not None else default_warp_device()).startswith("cuda") else "cpu"
 
 
 def make_batched_env(
@@ -66,7 +86,7 @@ def make_batched_env(
 
     from clar_rl.envs.metaworld_env import make_metaworld_env
 
-    backend = resolve_backend(backend, task)
+    backend = resolve_backend(backend, task, device)
     if backend == "warp":
         from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
 

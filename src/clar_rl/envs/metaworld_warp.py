@@ -24,7 +24,10 @@ Resets (every ``max_steps`` steps, or masked worlds through ``_reset``) run Meta
 upload the result: ``qpos``, ``qvel``, ``mocap_pos/quat``, ``ctrl``, ``qacc_warmstart`` and the
 reset-time model edits ``body_pos``/``site_pos`` (per-world model rows: ``put_model(batch_sizes=...)``).
 The reset observation is MetaWorld's own (as in the CPU env). World ``i`` of an env seeded with
-``s`` draws the same initial states as ``MetaWorldEnv(task, seed=s + i)``. With ``reset_workers``
+``s`` draws the same initial states as ``MetaWorldEnv(task, seed=s + i)``;
+``set_world_seeds([s0, s1, ...])`` seeds every world on its own (world ``i`` then draws what
+``MetaWorldEnv(task, seed=s_i)`` draws: per-episode seeds, as :class:`clar_rl.rollout.TaskPool`
+uses them). With ``reset_workers``
 (default on CUDA), worker processes compute every world's next reset while the device steps the
 current episode (a world's next reset is the next draw of its own RNG), so a reset costs an upload.
 
@@ -55,6 +58,7 @@ import math
 import os
 import secrets
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import mujoco
@@ -470,7 +474,7 @@ class MetaWorldWarpEnv(EnvBase):
 
     @property
     def seeds(self) -> list[int]:
-        """Per-world seeds given by the last :meth:`set_seed`."""
+        """Per-world seeds given by the last :meth:`set_seed` or :meth:`set_world_seeds`."""
         return list(self._seeds)
 
     @property
@@ -763,22 +767,49 @@ class MetaWorldWarpEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         """World ``i`` gets ``seed + i`` (MetaWorld's ``env.seed``: gymnasium's ``np_random``)."""
-        from gymnasium.utils import seeding
-
         if seed is None:
             seed = secrets.randbits(31)
         seed = int(seed)
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
-        self._seeds = [seed + i for i in range(self.num_worlds)]
-        self._rngs = [seeding.np_random(s)[0] for s in self._seeds]
-        self._ready, self._future_of = {}, {}  # prefetched resets drew from the old seeds
+        self.set_world_seeds([seed + i for i in range(self.num_worlds)])
+
+    def set_world_seeds(self, seeds: Sequence[int]) -> None:
+        """Seed every world's RNG with its own seed: world ``i`` gets ``seeds[i]``.
+
+        The next reset of world ``i`` (and every later one) draws what ``MetaWorldEnv(task,
+        seed=seeds[i])`` draws (MetaWorld's ``env.seed``: gymnasium's ``np_random``), whatever the
+        world drew before; ``set_seed(s)`` is ``set_world_seeds([s, s + 1, ...])``. Resets already
+        prefetched by the reset workers came from the old RNG states: they are dropped (and
+        cancelled where they have not started), so the next reset computes the new seeds' states.
+
+        Args:
+            seeds: ``num_worlds`` integers ``>= 0``.
+
+        Raises:
+            ValueError: not one seed per world, or a negative seed.
+        """
+        from gymnasium.utils import seeding
+
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != self.num_worlds:
+            raise ValueError(f"set_world_seeds needs one seed per world ({self.num_worlds}), got {len(seeds)}")
+        negative = [s for s in seeds if s < 0]
+        if negative:
+            raise ValueError(f"seeds must be >= 0, got {negative}")
+        self._drop_prefetched()
+        self._seeds = seeds
+        self._rngs = [seeding.np_random(s)[0] for s in seeds]
+
+    def _drop_prefetched(self) -> None:
+        """Forget (and cancel, where not started) every prefetched reset: they drew from old RNG states."""
+        for fut in set(self.__dict__.get("_future_of", {}).values()):
+            fut.cancel()  # the pool itself is shared by every env of the task (shutdown_reset_workers)
+        self._ready, self._future_of = {}, {}
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         self.is_closed = True
-        for fut in set(self.__dict__.get("_future_of", {}).values()):
-            fut.cancel()  # prefetches nobody will read; the pool itself is shared (shutdown_reset_workers)
-        self._future_of, self._ready = {}, {}
+        self._drop_prefetched()
         self._pool = None
         mw = self.__dict__.get("_mw")
         if mw is not None:

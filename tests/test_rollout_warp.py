@@ -1,0 +1,152 @@
+"""TaskPool on the warp backend (mujoco-warp on Warp's CPU device) against the cpu backend.
+
+Same seeds, same slots: the same initial states and clouds, the same expert episodes (up to
+float32 physics), the same rollout contract. Pools of 3 slots over 2 tasks, 48x48 renders.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from clar_rl import keys
+from clar_rl.data.demos import TaskExperts
+from clar_rl.envs import make_metaworld_env
+from clar_rl.envs.batched import resolve_backend
+from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, shutdown_reset_workers
+from clar_rl.rollout import TaskPool, eval_seeds
+
+SMALL = dict(cameras=["corner"], height=48, width=48, num_points=128, device="cpu")
+# two tasks interleaved, the two reach slots with different seeds (slot order is visible)
+TASKS = ["reach", "lever-pull", "reach"]
+SEEDS = [eval_seeds("reach", 2)[1], eval_seeds("lever-pull", 1)[0], eval_seeds("reach", 1)[0]]
+# the reach expert succeeds at steps 37 and 44 from these seeds (C MuJoCo); lever-pull needs ~80
+STEPS = 46
+# documented bound of the warp env's fast hand reset for these tasks (< 1e-4; exact reset: 0)
+FAST_RESET_TOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def pools():
+    cpu = TaskPool(TASKS, max_steps=STEPS, backend="cpu", **SMALL)
+    warp = TaskPool(TASKS, max_steps=STEPS, backend="warp", **SMALL)
+    yield cpu, warp
+    cpu.close()
+    warp.close()
+
+
+def test_warp_pool_reset_equals_cpu_pool(pools):
+    cpu, warp = pools
+    assert (cpu.backend, warp.backend) == ("cpu", "warp")
+    a, b = cpu.reset(SEEDS), warp.reset(SEEDS)
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert b.get(key).shape == a.get(key).shape and b.get(key).dtype == a.get(key).dtype, key
+        assert b.get(key).device == a.get(key).device, key
+    torch.testing.assert_close(b[keys.STATE], a[keys.STATE], rtol=0, atol=FAST_RESET_TOL)
+    torch.testing.assert_close(b[keys.ROBOT_STATE], a[keys.ROBOT_STATE], rtol=0, atol=FAST_RESET_TOL)
+    assert torch.equal(b[keys.TASK_ID], a[keys.TASK_ID]) and not b[keys.SUCCESS].any()
+    # slots really differ (a slot mix-up would show below): the two reach slots start apart
+    assert (a[keys.STATE][0] - a[keys.STATE][2]).abs().max() > 0.01
+    # the same render pipeline on poses equal up to float32 kinematics: the same points, in the same
+    # order, well within a millimetre (a wrong slot or world moves them by centimetres)
+    assert torch.equal(b[keys.POINT_CLOUD_NUM_VALID], a[keys.POINT_CLOUD_NUM_VALID])
+    assert (b[keys.POINT_CLOUD] - a[keys.POINT_CLOUD]).abs().max().item() < 1e-3
+    with TaskPool(TASKS, max_steps=2, backend="warp", exact_reset=True, **SMALL) as exact:
+        torch.testing.assert_close(exact.reset(SEEDS)[keys.STATE], a[keys.STATE], rtol=0, atol=1e-6)
+
+
+def test_warp_pool_expert_rollout_keeps_slot_order(pools):
+    cpu, warp = pools
+    steps_seen, bar = [], _Counter()
+    ref = cpu.rollout(TaskExperts(cpu.task_names), SEEDS, STEPS, record=[keys.STATE, "action"])
+    res = warp.rollout(
+        TaskExperts(warp.task_names, batched=True), SEEDS, STEPS, record=[keys.STATE, "action"],
+        on_step=lambda t, td: steps_seen.append((t, td.get("action").shape)), progress=bar,
+    )
+    assert res.tasks == TASKS and res.seeds == SEEDS and res.steps == STEPS
+    assert res.success.shape == (3,) and res.success.dtype == torch.bool
+    assert res.first_success.shape == (3,) and res.first_success.dtype == torch.int64
+    assert res.records[keys.STATE].shape == (STEPS, 3, 39) and res.records["action"].shape == (STEPS, 3, 4)
+    assert res.records[keys.STATE].device.type == "cpu"
+    assert steps_seen == [(t, (3, 4)) for t in range(STEPS)] and bar.n == STEPS
+    # both reach slots succeed, lever-pull not yet, on both backends, within a step or two
+    assert res.success.tolist() == ref.success.tolist() == [True, False, True]
+    assert (res.first_success - ref.first_success).abs().max() <= 2
+    # the same episodes slot by slot: free-space reaching tracks C MuJoCo to ~1e-4 m
+    assert (res.records[keys.STATE] - ref.records[keys.STATE]).abs().max().item() < 1e-2
+    # the torch-port experts acted exactly as MetaWorld's numpy policies on the same states
+    flat = res.records[keys.STATE].reshape(-1, 39)
+    tid = warp.task_index.repeat(STEPS)
+    numpy_actions = TaskExperts(warp.task_names)(_td(flat, tid))["action"]
+    assert torch.equal(res.records["action"].reshape(-1, 4), numpy_actions)
+    # per_task keeps the slots of a task together, in slot order
+    per = res.per_task()
+    assert per["reach"]["seeds"] == [SEEDS[0], SEEDS[2]] and per["lever-pull"]["n"] == 1
+
+
+def test_set_world_seeds_gives_metaworld_initial_states_and_drops_prefetch():
+    seeds = [13, 5]
+    env = MetaWorldWarpEnv("reach", 2, device="cpu", seed=0, render_state=False, exact_reset=True, reset_workers=1)
+    try:
+        env.reset()  # the reset worker now prefetches both worlds' next draws of seeds 0 and 1
+        env.set_world_seeds(seeds)
+        assert env.seeds == seeds
+        state = env.reset()[keys.STATE]
+        env.set_world_seeds(seeds)
+        assert torch.equal(env.reset()[keys.STATE], state)  # the same again, whatever came before
+        for i, s in enumerate(seeds):
+            cpu = make_metaworld_env("reach", seed=s)
+            torch.testing.assert_close(state[i], cpu.reset()[keys.STATE], rtol=0, atol=1e-6)
+            cpu.close()
+        with pytest.raises(ValueError, match="one seed per world \\(2\\), got 3"):
+            env.set_world_seeds([1, 2, 3])
+        with pytest.raises(ValueError, match=">= 0.*-4"):
+            env.set_world_seeds([1, -4])
+    finally:
+        env.close()
+        shutdown_reset_workers()
+
+
+def test_backend_choice_and_errors():
+    with pytest.raises(ValueError, match="'cpu', 'warp', 'auto'.*bogus"):
+        TaskPool(["reach"], backend="bogus", **SMALL)
+    with pytest.raises(ValueError, match="door-open.*not ported.*ported: reach"):
+        TaskPool(["reach", "door-open"], backend="warp", **SMALL)
+    # one backend per pool: auto takes warp only where the device is a GPU and every task is ported
+    assert resolve_backend("auto", ["reach", "lever-pull"], "cuda:0") == "warp"
+    assert resolve_backend("auto", ["reach", "door-open"], "cuda:0") == "cpu"
+    assert resolve_backend("auto", ["reach"], "cpu") == "cpu"
+    with TaskPool(["reach"], backend="auto", max_steps=2, **SMALL) as pool:
+        assert pool.backend == "cpu"  # the render device is the CPU
+
+
+def test_demo_collection_on_warp_records_the_backend(tmp_path):
+    from clar_rl.data.demos import DemoConfig, collect_demos, load_demos
+    from clar_rl.manifest import read_manifest
+
+    out = tmp_path / "demos"
+    cfg = DemoConfig(tasks=["reach"], out_dir=str(out), episodes=1, steps=60, envs_per_task=2, backend="warp",
+                     cameras=["corner"], height=48, width=48, num_points=128, device="cpu")
+    assert collect_demos(cfg, progress=False)["reach"]["kept"] == 1
+    assert read_manifest(out)["identity"]["backend"] == "warp"
+    data = load_demos(out, "reach", num_episodes=1, expect={"backend": "warp"})
+    assert data.get(keys.POINT_CLOUD).shape == (1, 60, 128, 3) and data.get(keys.SUCCESS)[0, -1]
+    # the stored actions are MetaWorld's numpy expert's on the stored (mujoco-warp) states
+    state = data.get(keys.STATE)[0]
+    ref = TaskExperts(["reach"])(_td(state, torch.zeros(60, dtype=torch.int64)))["action"]
+    assert torch.equal(data.get("action")[0], ref)
+
+
+class _Counter:
+    def __init__(self):
+        self.n = 0
+
+    def update(self, k):
+        self.n += k
+
+
+def _td(state, tid):
+    from tensordict import TensorDict
+
+    return TensorDict({keys.STATE: state, keys.TASK_ID: tid}, batch_size=[state.shape[0]])
