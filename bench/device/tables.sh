@@ -4,9 +4,9 @@
 # (demos, pre-training, BC runs, cross evaluations), so a phase cut short by its deadline is
 # continued by the next. State lives under /tmp (kept while the machine stays warm).
 #
-#   PHASE=A  unpack the carried stack; in parallel: build the pre-training data set and pre-train
-#            the three ablation encoders at the shipped checkpoint's budget (step 1002 of a
-#            2000-step schedule); the multi-task table; the perspective table (one process per
+#   PHASE=A  unpack the carried stack; in parallel: build the pre-training data set (the shipped
+#            checkpoint's) and pre-train the four ablation encoders (full and the three ablations)
+#            at the shipped checkpoint's budget (step 1002 of a 2000-step schedule); the multi-task table; the perspective table (one process per
 #            direction); the ablation demos; a Warp kernel warm-up for PHASE=C.
 #   PHASE=B  finish what A left; the ablation table (one process per row), then the merged tables.
 #   PHASE=C  bench/batched_env.py, bench/expert_parity.py (15 tasks x 100 episodes) and the
@@ -45,7 +45,7 @@ pretrain_all() {
     py recipes/build_pretrain_data.py out_dir=/tmp/data episodes_per_task=2 steps_per_episode=60 frame_stride=2 \
       image_size=128 shard_size=512 num_envs=16 num_threads=4 device=cuda progress=false && touch /tmp/data/.done || return 1
   fi
-  for a in no_mae no_local no_local_no_contrastive; do
+  for a in full no_mae no_local no_local_no_contrastive; do
     ( pretrain $a > $L/pretrain_$a.log 2>&1; echo $? > $L/pretrain_$a.rc ) &
   done
   wait
@@ -69,7 +69,7 @@ if [ "$PHASE" = A ] || [ "$PHASE" = B ]; then
   wait
 fi
 if [ "$PHASE" = B ]; then
-  ck="ablation_checkpoints.no_mae=/tmp/pre_no_mae ablation_checkpoints.no_local=/tmp/pre_no_local"
+  ck="ablation_checkpoints.full=/tmp/pre_full ablation_checkpoints.no_mae=/tmp/pre_no_mae ablation_checkpoints.no_local=/tmp/pre_no_local"
   ck="$ck ablation_checkpoints.no_local_no_contrastive=/tmp/pre_no_local_no_contrastive"
   export DEADLINE=$(( T0 + CALL_S - 100 ))
   for row in full no_mae no_local no_local_no_contrastive no_pretraining_frozen; do

@@ -169,17 +169,20 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
 # ----------------------------------------------------------------------------------------------
 def _cross_eval(run: Path, test_cam: str, base: BCConfig) -> tuple[dict[str, Any], float]:
     """The best checkpoint of ``run`` evaluated on ``test_cam``; a finished evaluation of the same
-    checkpoint, camera and rollout count is read back, not repeated (seconds spent: 0)."""
+    checkpoint, camera, rollout count and physics backend (any, for ``auto``) is read back, not
+    repeated (seconds spent: 0)."""
     out_dir = run / f"eval_best_{test_cam}"
     done = out_dir / "eval.json"
     best = [p.stat().st_mtime for p in (run / "best").rglob("*") if p.is_file()]
     if done.exists() and best and done.stat().st_mtime > max(best):  # evaluated after the best was saved
         ev = json.loads(done.read_text())
-        if ev.get("cameras") == [test_cam] and all(r["n"] == base.eval_episodes for r in ev["tasks"].values()):
+        same_physics = base.backend == "auto" or ev.get("backend", "cpu") == base.backend
+        if ev.get("cameras") == [test_cam] and same_physics and all(r["n"] == base.eval_episodes for r in ev["tasks"].values()):
             return ev, 0.0
     t = time.perf_counter()
     ev = evaluate_run(run, which="best", cameras=[test_cam], num_workers=base.num_workers, out_dir=out_dir,
-                      render_device=base.render_device, device=base.device, progress=base.progress)
+                      render_device=base.render_device, device=base.device, backend=base.backend,
+                      progress=base.progress)
     return ev, time.perf_counter() - t
 
 
