@@ -90,9 +90,14 @@ if [ "$PHASE" = C ]; then
     --cloud-worlds 256,1024,4096 --cameras 1,3 --workers 16 --envs-per-worker 16 > $L/batched_env.log 2>&1
   timeout -k 10 -s INT 120 python bench/expert_parity.py --device cuda --out $E/bench --episodes 100 --time-budget 100 \
     > $L/expert_parity.log 2>&1
-  # the recipes' stages on the warp backend, beside their CPU-physics timings from phases A/B
-  py recipes/eval.py run_dir=$E/ablation/full/all_seed0 which=best backend=warp progress=false > $L/eval_warp.log 2>&1
-  py $TAB table=ablation collect_only=true demo.out_dir=/tmp/demos_abl_warp demo.backend=warp > $L/collect_warp.log 2>&1
+  # the recipes' stages on each physics backend, alone on the machine (before/after)
+  R=$E/ablation/full/all_seed0
+  for b in warp cpu; do
+    py recipes/eval.py run_dir=$R which=best backend=$b num_workers=16 out_dir=$E/bench/eval_$b progress=false \
+      > $L/eval_$b.log 2>&1
+    py $TAB table=ablation collect_only=true demo.out_dir=/tmp/demos_abl_$b demo.backend=$b demo.num_workers=16 \
+      > $L/collect_$b.log 2>&1
+  done
 fi
 for f in $L/*.rc; do echo "$(basename $f .rc): rc $(cat $f)"; done
 for f in $L/*.log; do echo "== $f"; grep -v "^Module \|it/s\]" "$f" | tail -5; done
