@@ -157,8 +157,13 @@ def test_interrupted_run_resumes_to_the_same_result(demos, tmp_path, monkeypatch
         return real(policy, opt, data, cfg, epoch, device)
 
     monkeypatch.setattr(bc_mod, "train_epoch", counting)
+    cut = sorted((tmp_path / "cut" / "checkpoints").glob("step_*"))[-1]
+    cut_timings = json.loads(json.loads((cut / "state.json").read_text())["extra"]["timings"])
     resumed = train_bc(tiny_cfg(demos, tmp_path / "cut", epochs=3, resume=True))
     assert epochs_run == [2]  # resumed from the epoch-2 checkpoint, not from scratch
+    # wall clock counts the interrupted part too
+    assert cut_timings["train_s"] > 0 and resumed["timings"]["train_s"] > cut_timings["train_s"]
+    assert resumed["timings"]["eval_s"] > cut_timings["eval_s"] > 0
     assert resumed["tasks"] == full["tasks"]
     a, _ = load_policy(tmp_path / "full", which="last")
     b, _ = load_policy(tmp_path / "cut", which="last")

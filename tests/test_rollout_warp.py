@@ -121,6 +121,28 @@ def test_backend_choice_and_errors():
         assert pool.backend == "cpu"  # the render device is the CPU
 
 
+def test_small_warp_pools_reset_in_process_large_ones_use_workers(monkeypatch):
+    """Every rollout re-seeds (dropping prefetched resets), so a small pool's reset workers would
+    only add their spawn time; num_workers becomes reset workers from WARP_RESET_WORKERS_FROM slots."""
+    import clar_rl.rollout as rollout
+
+    with TaskPool(["reach", "lever-pull"], backend="warp", num_workers=8, max_steps=2, **SMALL) as pool:
+        assert {t: e._reset_workers for t, e in pool.physics.envs.items()} == {"reach": 0, "lever-pull": 0}
+    made = []
+
+    class RecordingPhysics:  # records what the pool asks of the warp envs, builds none
+        def __init__(self, groups, max_steps, **kw):
+            made.append(kw)
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(rollout, "WARP_RESET_WORKERS_FROM", 2)
+    monkeypatch.setattr(rollout, "_WarpPhysics", RecordingPhysics)
+    with TaskPool(["reach", "reach", "lever-pull"], backend="warp", num_workers=8, max_steps=2, **SMALL):
+        assert made[0]["reset_workers"] == 4  # 8 workers shared by the 2 tasks
+
+
 def test_demo_collection_on_warp_records_the_backend(tmp_path):
     from clar_rl.data.demos import DemoConfig, collect_demos, load_demos
     from clar_rl.manifest import read_manifest

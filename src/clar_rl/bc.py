@@ -486,12 +486,13 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
     return float(total) / steps
 
 
-def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int) -> Path:
+def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int,
+          timings: dict[str, float] | None = None) -> Path:
     exclude = ("encoder.",) if cfg.encoder.is_frozen else ()
     return save_checkpoint(
         run_dir / sub, model=policy, optimizer=opt, step=epoch, config=cfg.to_dict(),
         extra={"history": json.dumps(history), "identity": json.dumps(cfg.identity()), "epoch": epoch,
-               "format_version": BC_FORMAT_VERSION},
+               "format_version": BC_FORMAT_VERSION, "timings": json.dumps(timings or {})},
         keep_last=keep, exclude_prefixes=exclude, seed=cfg.seed,
     )
 
@@ -532,6 +533,7 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     opt = torch.optim.Adam(_param_groups(cfg, policy))
     history: list[dict[str, Any]] = []
     start = 0
+    before: dict[str, float] = {}
     last = latest_checkpoint(run_dir / "checkpoints") if run_dir.exists() else None
     if last is not None and not cfg.resume:
         raise FileExistsError(f"{run_dir} already holds a run (checkpoint {last.name}): pass resume=true to continue "
@@ -541,6 +543,7 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
         ck = load_checkpoint(last, policy, opt, map_location=device, restore_rng=True, strict=True)
         history = json.loads(ck.extra["history"])
         start = int(ck.extra["epoch"])
+        before = json.loads(ck.extra.get("timings") or "{}")  # the interrupted part's training / evaluation time
         if start >= cfg.epochs and (run_dir / "results.json").exists():
             return json.loads((run_dir / "results.json").read_text())  # complete: its results, as recorded
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -548,8 +551,8 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     ts = time.perf_counter()
     pool = make_eval_pool(cfg, identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0) if start < cfg.epochs else None
     timings["pool_start_s"] = time.perf_counter() - ts
-    timings["train_s"] = 0.0
-    timings["eval_s"] = 0.0
+    timings["train_s"] = float(before.get("train_s", 0.0))
+    timings["eval_s"] = float(before.get("eval_s", 0.0))
     best_mean = max((h["mean_success"] for h in history if "mean_success" in h), default=-1.0)
     bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"bc {'+'.join(cfg.tasks)}",
                unit="epoch", disable=not cfg.progress)
@@ -582,10 +585,10 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
                                      "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)]} for t, r in res.items()}}
                 history.append(row)
                 bar.set_postfix(loss=f"{loss:.4f}", success=f"{mean:.2f}")
-                _save(run_dir, "checkpoints", policy, opt, done, cfg, history, keep=2)
+                _save(run_dir, "checkpoints", policy, opt, done, cfg, history, keep=2, timings=timings)
                 if mean > best_mean:
                     best_mean = mean
-                    _save(run_dir, "best", policy, opt, done, cfg, history, keep=1)
+                    _save(run_dir, "best", policy, opt, done, cfg, history, keep=1, timings=timings)
     finally:
         if pool is not None:
             pool.close()

@@ -245,6 +245,10 @@ class _CpuPhysics:
             self.env.close()
 
 
+#: Warp-backend pools with fewer slots per task than this reset in-process (no reset workers).
+WARP_RESET_WORKERS_FROM = 1024
+
+
 class _WarpPhysics:
     """mujoco-warp physics: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` per task.
 
@@ -348,7 +352,9 @@ class TaskPool:
         num_workers: cpu backend: ``ParallelEnv`` worker processes (each steps
             ``ceil(E / num_workers)`` envs in a ``SerialEnv``); ``<= 1``: every env in this
             process (``SerialEnv``). warp backend: reset worker processes, shared out among the
-            tasks (``num_workers // num_tasks`` each); ``<= 1``: resets in this process.
+            tasks (``num_workers // num_tasks`` each), used only when a task has at least
+            :data:`WARP_RESET_WORKERS_FROM` slots (smaller pools reset in this process, which is
+            faster: every rollout re-seeds, so prefetching never pays); ``<= 1``: resets in this process.
         max_steps: episode length of the envs (rollouts run at most this many steps).
         device: render device (``None``: GPU if Warp sees one); clouds come out there. The warp
             backend steps its physics on the same device.
@@ -402,7 +408,12 @@ class TaskPool:
         }
         self.keep_images = keep_images
         if self.backend == "warp":
-            workers = int(num_workers) // len(self.task_names) if int(num_workers) > 1 else 0
+            # Every rollout re-seeds its worlds, which drops prefetched resets, so reset workers
+            # only parallelise the reset itself (~2.7 ms per world) and cost a spawn of seconds
+            # per worker (first reset of 4 tasks x 25 worlds: 19.4 s with 8 workers, 2.2 s
+            # without, Warp CPU device here). Only large pools use them.
+            big = max(len(idx) for idx in self.groups.values()) >= WARP_RESET_WORKERS_FROM
+            workers = int(num_workers) // len(self.task_names) if big and int(num_workers) > 1 else 0
             self.physics: _CpuPhysics | _WarpPhysics = _WarpPhysics(
                 self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device
             )
