@@ -181,6 +181,34 @@ def test_expert_success_rates_agree(task, max_steps):
     assert abs(cpu - warp) <= 0.1 + 1e-9, f"{task}: C {cpu:.0%} vs warp {warp:.0%}"
 
 
+@pytest.mark.parametrize("box_box", ["primitive", "convex"])
+def test_shelf_place_grasp_slips_like_c_mujoco_with_the_primitive_box_box_collider(box_box):
+    """Seed 1001: C MuJoCo's expert drops shelf-place's block during the lift (steps 50-80) and
+    fails. With C's box-box collider (the default) the warp env drops it at the same steps; with
+    mujoco-warp's convex path (2 instead of 4 contacts per pad/block pair) the grasp holds."""
+    env = MetaWorldWarpEnv("shelf-place", 1, device="cpu", max_steps=200, render_state=False, box_box=box_box)
+    env.set_world_seeds([1001])
+    cpu = make_metaworld_env("shelf-place", seed=1001)
+    expert_w, expert_c = BatchedScriptedExpert("shelf-place"), ScriptedExpert("shelf-place")
+    td, ctd = env.reset(), cpu.reset()
+    gap = 0.0
+    for _ in range(90):
+        td = env.step(expert_w(td))["next"]
+        ctd = cpu.step(expert_c(ctd))["next"]
+        gap = max(gap, abs(float(td[keys.STATE][0, 6]) - float(ctd[keys.STATE][6])))  # block height
+    cpu.close()
+    assert float(ctd[keys.STATE][6]) < 0.05  # C MuJoCo dropped the block (lifted to ~0.23 first)
+    if box_box == "primitive":
+        assert gap < 5e-3, f"block height differs from C MuJoCo's by {gap:.3f} m"
+    else:
+        assert float(td[keys.STATE][0, 6]) > 0.2  # still held: the documented divergence
+
+
+def test_box_box_collider_choices():
+    with pytest.raises(ValueError, match=r"box_box must be one of \('primitive', 'convex'\), got 'gjk'"):
+        MetaWorldWarpEnv("reach", 1, device="cpu", box_box="gjk")
+
+
 def test_check_env_specs_and_keys_match_cpu_env():
     from torchrl.envs.utils import check_env_specs
 

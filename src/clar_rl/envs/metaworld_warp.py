@@ -73,8 +73,10 @@ from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metawor
 from clar_rl.envs.tasks import normalize_task
 from clar_rl.envs.warp_tasks import WarpTaskSpec, warp_task_spec
 
-__all__ = ["MetaWorldWarpEnv", "default_warp_device", "matrix_to_quat_scipy", "shutdown_reset_workers"]
+__all__ = ["BOX_BOX_COLLIDERS", "MetaWorldWarpEnv", "default_warp_device", "matrix_to_quat_scipy", "shutdown_reset_workers"]
 
+#: Colliders of box-box geom pairs (``MetaWorldWarpEnv(box_box=...)``).
+BOX_BOX_COLLIDERS = ("primitive", "convex")
 _STATE_DIM = 39
 _ACTION_DIM = 4
 _HAND_LOW = (-0.525, 0.348, -0.0525)  # SawyerXYZEnv._HAND_SPACE
@@ -287,6 +289,10 @@ class MetaWorldWarpEnv(EnvBase):
         exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: ~27 ms per
             world); default replays the cached hand homing (see the module docstring).
         terminate_on_success: ``terminated`` (and ``done``) at the first successful step.
+        box_box: collider of box-box geom pairs: ``"primitive"`` (default; C MuJoCo's box-box
+            routine, which the CPU env uses: the same contact points) or ``"convex"``
+            (mujoco-warp's default GJK/EPA multi-contact path; shelf-place's expert then never
+            drops the block, 100 % success against C MuJoCo's 85 % measured on an H200).
         reset_workers: processes that compute MetaWorld resets (each with its own CPU MetaWorld
             instance), prefetching every world's next reset while the device steps. ``None``: 0
             on the CPU device, ``min(16, cores - 1)`` on CUDA. 0: resets run in this process.
@@ -310,6 +316,7 @@ class MetaWorldWarpEnv(EnvBase):
         exact_reset: bool = False,
         terminate_on_success: bool = False,
         reset_workers: int | None = None,
+        box_box: str = "primitive",
     ) -> None:
         wp = _warp()
         import mujoco_warp as mjw
@@ -345,8 +352,20 @@ class MetaWorldWarpEnv(EnvBase):
 
         self.nconmax = int(nconmax or self.spec_row.nconmax)
         self.njmax = int(njmax or self.spec_row.njmax)
+        if box_box not in BOX_BOX_COLLIDERS:
+            raise ValueError(f"box_box must be one of {BOX_BOX_COLLIDERS}, got {box_box!r}")
+        self.box_box = box_box
         with wp.ScopedDevice(wp_device):
             self._m = mjw.put_model(mjm, batch_sizes={"body_pos": num_worlds, "site_pos": num_worlds})
+            if box_box == "primitive":
+                # C MuJoCo collides box pairs with its dedicated box-box routine (up to 8 contacts);
+                # mujoco-warp's default sends them through its convex GJK/EPA path, whose contact
+                # manifold differs (2 instead of 4 points per gripper-pad/block pair in
+                # shelf-place's grasp) and makes grasps hold where C MuJoCo's slip. mujoco-warp's
+                # NATIVECCD disable bit does one thing only: it selects the primitive box-box path.
+                from mujoco_warp._src.types import DisableBit
+
+                self._m.opt.disableflags = int(self._m.opt.disableflags) | int(DisableBit.NATIVECCD)
             self._d = mjw.make_data(mjm, nworld=num_worlds, nconmax=self.nconmax, njmax=self.njmax)
             self._action_wp = wp.zeros((num_worlds, _ACTION_DIM), dtype=wp.float32)
         t = wp.to_torch
