@@ -516,9 +516,20 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     """Train (or resume) and evaluate; writes the run directory; returns the results dict."""
     from tqdm import tqdm
 
+    from clar_rl.manifest import read_manifest
+
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     run_dir = Path(cfg.run_dir)
+    last = latest_checkpoint(run_dir / "checkpoints") if run_dir.exists() else None
+    if last is not None and not cfg.resume:
+        raise FileExistsError(f"{run_dir} already holds a run (checkpoint {last.name}): pass resume=true to continue "
+                              "it, or choose another run_dir")
+    if cfg.resume and last is not None:
+        check_checkpoint_config(last, cfg)
+        if read_manifest(last)["counts"]["step"] >= cfg.epochs and (run_dir / "results.json").exists():
+            # complete: its results as recorded, without loading demos, features or the policy
+            return json.loads((run_dir / "results.json").read_text())
     device = _device(cfg.device)
     lang_dim = None
     text_table = None
@@ -534,18 +545,11 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     history: list[dict[str, Any]] = []
     start = 0
     before: dict[str, float] = {}
-    last = latest_checkpoint(run_dir / "checkpoints") if run_dir.exists() else None
-    if last is not None and not cfg.resume:
-        raise FileExistsError(f"{run_dir} already holds a run (checkpoint {last.name}): pass resume=true to continue "
-                              "it, or choose another run_dir")
     if cfg.resume and last is not None:
-        check_checkpoint_config(last, cfg)
         ck = load_checkpoint(last, policy, opt, map_location=device, restore_rng=True, strict=True)
         history = json.loads(ck.extra["history"])
         start = int(ck.extra["epoch"])
         before = json.loads(ck.extra.get("timings") or "{}")  # the interrupted part's training / evaluation time
-        if start >= cfg.epochs and (run_dir / "results.json").exists():
-            return json.loads((run_dir / "results.json").read_text())  # complete: its results, as recorded
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     ts = time.perf_counter()

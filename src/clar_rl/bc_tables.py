@@ -295,7 +295,6 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
 
     for row in ABLATION_ROWS:
         ck = checkpoints.get(row)
-        paper = PAPER["ablation"].get(row)
         if row not in rows:
             table.append(not_run(row, "not run"))
             continue
@@ -320,15 +319,14 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
         f_m, f_s, f_n = _pooled(per_task, None, "final")
         note = enc.checkpoint or ("random init, frozen" if enc.is_frozen else "random init, trained with the head")
         table.append({"row": row, "best": b_m, "best_ci": _ci(b_s, b_n), "final": f_m, "final_ci": _ci(f_s, f_n),
-                      "rollouts": b_n, "paper": paper, "note": note})
-    rows = table
+                      "rollouts": b_n, "paper": PAPER["ablation"].get(row), "note": note})
     md = [f"# Ablation (mean over {', '.join(tasks)})", "",
           "| row | ours best | (95 % CI) | ours final | (95 % CI) | paper | encoder |", "|---|---|---|---|---|---|---|"]
     md += [f"| {r['row']} | {_pct(r['best'])} | {r['best_ci']} | {_pct(r['final'])} | {r['final_ci']} | "
-           f"{_paper(r['paper'])} | {r['note']} |" for r in rows]
+           f"{_paper(r['paper'])} | {r['note']} |" for r in table]
     md += ["", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
-    _write(out, "ablation_table", md, rows, {"timings": timings})
-    return {"rows": rows, "timings": timings}
+    _write(out, "ablation_table", md, table, {"timings": timings})
+    return {"rows": table, "timings": timings}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -363,9 +363,7 @@ class MetaWorldWarpEnv(EnvBase):
                 # manifold differs (2 instead of 4 points per gripper-pad/block pair in
                 # shelf-place's grasp) and makes grasps hold where C MuJoCo's slip. mujoco-warp's
                 # NATIVECCD disable bit does one thing only: it selects the primitive box-box path.
-                from mujoco_warp._src.types import DisableBit
-
-                self._m.opt.disableflags = int(self._m.opt.disableflags) | int(DisableBit.NATIVECCD)
+                self._m.opt.disableflags = int(self._m.opt.disableflags) | int(mjw.DisableBit.NATIVECCD)
             self._d = mjw.make_data(mjm, nworld=num_worlds, nconmax=self.nconmax, njmax=self.njmax)
             self._action_wp = wp.zeros((num_worlds, _ACTION_DIM), dtype=wp.float32)
         t = wp.to_torch
