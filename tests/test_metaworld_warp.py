@@ -11,9 +11,10 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl import keys
-from clar_rl.envs import EVAL_TASKS, ScriptedExpert, make_metaworld_env
+from clar_rl.envs import ScriptedExpert, make_metaworld_env
 from clar_rl.envs.batched_experts import BatchedScriptedExpert, batched_expert_action
 from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, matrix_to_quat_scipy, shutdown_reset_workers
+from clar_rl.envs.warp_tasks import WARP_TASKS
 
 # Largest |warp - C| of hand and object positions (metres) over 50 expert steps from the same
 # initial state, measured here on seeds 0 and 1, with about 2x margin. Free-space reaching tracks to
@@ -43,7 +44,7 @@ def _cpu_rollout_pair(task: str, seed: int, steps: int):
     cpu.close()
 
 
-@pytest.mark.parametrize("task", EVAL_TASKS)
+@pytest.mark.parametrize("task", WARP_TASKS)
 def test_tracks_c_mujoco_for_50_steps(task):
     hand = obj = 0.0
     for k, td, ctd in _cpu_rollout_pair(task, seed=0, steps=50):
@@ -80,6 +81,8 @@ def _recorded(task: str, seed: int, steps: int = 200):
     mw = cpu.metaworld_env
     expert = ScriptedExpert(task)
     td = cpu.reset()
+    attrs = {a: torch.as_tensor(np.asarray(getattr(mw, a), dtype=np.float32).reshape(-1))
+             for a in WARP_TASKS[task].reset_attrs}
     rec = {k: [] for k in ("state", "success", "target", "tcp", "qpos", "site_xpos")}
     for _ in range(steps):
         td = cpu.step(expert(td))["next"]
@@ -90,17 +93,20 @@ def _recorded(task: str, seed: int, steps: int = 200):
         rec["qpos"].append(torch.as_tensor(np.array(cpu.mj_data.qpos)))
         rec["site_xpos"].append(torch.as_tensor(np.array(cpu.mj_data.site_xpos)))
     cpu.close()
-    return {k: (torch.tensor(v) if k == "success" else torch.stack(v)) for k, v in rec.items()}
+    out = {k: (torch.tensor(v) if k == "success" else torch.stack(v)) for k, v in rec.items()}
+    out["reset_attrs"] = {a: v.expand(steps, -1) for a, v in attrs.items()}
+    return out
 
 
-@pytest.mark.parametrize("task", EVAL_TASKS)
+@pytest.mark.parametrize("task", WARP_TASKS)
 def test_success_equals_metaworld_on_recorded_states(task):
     env = MetaWorldWarpEnv(task, 1, device="cpu", seed=0)
     seen = set()
     for seed in range(3):
         rec = _recorded(task, seed)
         ours = env.success_from(rec["state"], rec["target"],
-                                {"tcp": rec["tcp"], "qpos": rec["qpos"], "site_xpos": rec["site_xpos"]})
+                                {"tcp": rec["tcp"], "qpos": rec["qpos"], "site_xpos": rec["site_xpos"],
+                                 "reset_attrs": rec["reset_attrs"]})
         assert torch.equal(ours, rec["success"]), f"{task} seed {seed}: success differs at steps " \
             f"{torch.nonzero(ours != rec['success']).flatten().tolist()}"
         seen |= set(rec["success"].tolist())
@@ -123,26 +129,26 @@ def test_matrix_to_quat_matches_scipy():
     np.testing.assert_allclose(ours.numpy(), ref, atol=1e-12)
 
 
-def test_batched_expert_equals_metaworld_policies_on_recorded_states():
+@pytest.mark.parametrize("task", WARP_TASKS)
+def test_batched_expert_equals_metaworld_policies_on_recorded_states(task):
     """Same actions as metaworld.policies on states from expert and random-action rollouts."""
     gen = torch.Generator().manual_seed(0)
-    for task in EVAL_TASKS:
-        cpu = make_metaworld_env(task, seed=1)
-        expert = ScriptedExpert(task)
-        td = cpu.reset()
-        states = [td[keys.STATE]]
-        for t in range(120):
-            if t < 90:
-                td = cpu.step(expert(td))["next"]
-            else:
-                td["action"] = torch.rand(4, generator=gen) * 2 - 1
-                td = cpu.step(td)["next"]
-            states.append(td[keys.STATE])
-        cpu.close()
-        states = torch.stack(states)
-        ref = torch.from_numpy(expert.act(states.numpy()))
-        torch.testing.assert_close(batched_expert_action(task, states), ref, rtol=0, atol=0, msg=task)
-    out = BatchedScriptedExpert("reach")(TensorDict({keys.STATE: states[:4]}, [4]))
+    cpu = make_metaworld_env(task, seed=1)
+    expert = ScriptedExpert(task)
+    td = cpu.reset()
+    states = [td[keys.STATE]]
+    for t in range(120):
+        if t < 90:
+            td = cpu.step(expert(td))["next"]
+        else:
+            td["action"] = torch.rand(4, generator=gen) * 2 - 1
+            td = cpu.step(td)["next"]
+        states.append(td[keys.STATE])
+    cpu.close()
+    states = torch.stack(states)
+    ref = torch.from_numpy(expert.act(states.numpy()))
+    torch.testing.assert_close(batched_expert_action(task, states), ref, rtol=0, atol=0, msg=task)
+    out = BatchedScriptedExpert(task)(TensorDict({keys.STATE: states[:4]}, [4]))
     assert out["action"].shape == (4, 4) and out["action"].dtype == torch.float32
 
 
@@ -275,7 +281,7 @@ def test_same_seed_same_episode_and_world_seeds():
 FAST_RESET_TOL = {"box-close": 5e-3, "disassemble": 0.1}
 
 
-@pytest.mark.parametrize("task", EVAL_TASKS)
+@pytest.mark.parametrize("task", WARP_TASKS)
 def test_fast_reset_matches_exact_reset(task):
     fast = MetaWorldWarpEnv(task, 4, device="cpu", seed=20)
     exact = MetaWorldWarpEnv(task, 4, device="cpu", seed=20, exact_reset=True)
@@ -284,13 +290,18 @@ def test_fast_reset_matches_exact_reset(task):
     assert (a - b).abs().max().item() <= FAST_RESET_TOL.get(task, 2e-4)
 
 
-def test_unsupported_task_and_bad_sizes_raise():
+def test_unsupported_task_and_bad_sizes_raise(monkeypatch):
+    import clar_rl.envs.batched_experts as be
+    import clar_rl.envs.warp_tasks as wt
+
+    monkeypatch.delitem(wt.WARP_TASKS, "hammer")
+    monkeypatch.delitem(be._POLICIES, "hammer")
     with pytest.raises(ValueError, match="not ported.*reach"):
-        MetaWorldWarpEnv("door-open", 2, device="cpu")
+        MetaWorldWarpEnv("hammer", 2, device="cpu")
+    with pytest.raises(ValueError, match="no batched expert.*reach"):
+        BatchedScriptedExpert("hammer")
     with pytest.raises(ValueError, match="num_worlds"):
         MetaWorldWarpEnv("reach", 0, device="cpu")
-    with pytest.raises(ValueError, match="no batched expert"):
-        BatchedScriptedExpert("door-open")
 
 
 def test_reset_workers_give_the_same_resets():

@@ -108,14 +108,17 @@ def test_set_world_seeds_gives_metaworld_initial_states_and_drops_prefetch():
         shutdown_reset_workers()
 
 
-def test_backend_choice_and_errors():
+def test_backend_choice_and_errors(monkeypatch):
+    import clar_rl.envs.warp_tasks as wt
+
+    monkeypatch.delitem(wt.WARP_TASKS, "hammer")  # as if hammer were not ported
     with pytest.raises(ValueError, match="'cpu', 'warp', 'auto'.*bogus"):
         TaskPool(["reach"], backend="bogus", **SMALL)
-    with pytest.raises(ValueError, match="door-open.*not ported.*ported: reach"):
-        TaskPool(["reach", "door-open"], backend="warp", **SMALL)
+    with pytest.raises(ValueError, match="hammer.*not ported.*ported: reach"):
+        TaskPool(["reach", "hammer"], backend="warp", **SMALL)
     # one backend per pool: auto takes warp only where the device is a GPU and every task is ported
     assert resolve_backend("auto", ["reach", "lever-pull"], "cuda:0") == "warp"
-    assert resolve_backend("auto", ["reach", "door-open"], "cuda:0") == "cpu"
+    assert resolve_backend("auto", ["reach", "hammer"], "cuda:0") == "cpu"
     assert resolve_backend("auto", ["reach"], "cpu") == "cpu"
     with TaskPool(["reach"], backend="auto", max_steps=2, **SMALL) as pool:
         assert pool.backend == "cpu"  # the render device is the CPU

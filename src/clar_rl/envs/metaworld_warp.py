@@ -49,7 +49,7 @@ Not faithful to MetaWorld (documented limits):
   state and actions drift apart (bounded per task by the parity tests);
 * MetaWorld's unstable-simulation fallback (``_did_see_sim_exception``) is not reproduced.
 
-Only the 15 evaluation tasks are ported (:data:`clar_rl.envs.warp_tasks.WARP_TASKS`).
+The ported tasks are those of :data:`clar_rl.envs.warp_tasks.WARP_TASKS`.
 """
 
 from __future__ import annotations
@@ -195,15 +195,19 @@ def install_fast_hand_reset(mw: Any) -> None:
     mw._reset_hand = fast_reset_hand
 
 
-def metaworld_reset_records(mw: Any, rngs: list[np.random.Generator]) -> dict[str, np.ndarray]:
+def metaworld_reset_records(mw: Any, rngs: list[np.random.Generator], attrs: Sequence[str] = ()) -> dict[str, np.ndarray]:
     """MetaWorld's ``reset`` once per generator (each world's own RNG, advanced in place).
 
     Returns stacked float32 arrays, one row per generator: the ``MjData`` fields of
     ``_RESET_FIELDS``, the model's ``body_pos``/``site_pos`` after the reset-time edits,
-    MetaWorld's reset observation ``obs`` and its ``target`` (``_target_pos``).
+    MetaWorld's reset observation ``obs``, its ``target`` (``_target_pos``) and, for each name of
+    ``attrs``, the env attribute after the reset as ``attr/<name>`` (flattened).
     """
     d = mw.data
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in _RESET_FIELDS + ("body_pos", "site_pos", "obs", "target")}
+    attr_keys = tuple(f"attr/{a}" for a in attrs)
+    rows: dict[str, list[np.ndarray]] = {
+        k: [] for k in _RESET_FIELDS + ("body_pos", "site_pos", "obs", "target") + attr_keys
+    }
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for rng in rngs:
@@ -216,6 +220,8 @@ def metaworld_reset_records(mw: Any, rngs: list[np.random.Generator]) -> dict[st
             rows["site_pos"].append(mw.model.site_pos.astype(np.float32))
             rows["obs"].append(np.asarray(obs, dtype=np.float32))
             rows["target"].append(np.asarray(mw._target_pos, dtype=np.float32))
+            for a, k in zip(attrs, attr_keys):
+                rows[k].append(np.asarray(getattr(mw, a), dtype=np.float32).reshape(-1))
     return {k: np.stack(v) for k, v in rows.items()}
 
 
@@ -235,6 +241,7 @@ def _worker_init(task: str, exact: bool) -> None:
     if not exact:
         install_fast_hand_reset(mw)
     _WORKER["mw"] = mw
+    _WORKER["attrs"] = warp_task_spec(task).reset_attrs
 
 
 _POOLS: dict[tuple, Any] = {}
@@ -266,7 +273,7 @@ def shutdown_reset_workers() -> None:
 
 def _worker_reset(ids: list[int], states: list[dict]):
     rngs = [_generator(s) for s in states]
-    rec = metaworld_reset_records(_WORKER["mw"], rngs)
+    rec = metaworld_reset_records(_WORKER["mw"], rngs, _WORKER["attrs"])
     return ids, rec, [g.bit_generator.state for g in rngs]
 
 
@@ -381,6 +388,7 @@ class MetaWorldWarpEnv(EnvBase):
         self._build_tables()
         n, dev = num_worlds, self.device
         self._target = torch.zeros(n, 3, device=dev)
+        self._reset_attrs: dict[str, torch.Tensor] = {}  # spec_row.reset_attrs, (N, k) per name
         self._prev = torch.zeros(n, 18, device=dev)
         self._state = torch.zeros(n, _STATE_DIM, device=dev)
         self._success = torch.zeros(n, 1, dtype=torch.bool, device=dev)
@@ -626,7 +634,8 @@ class MetaWorldWarpEnv(EnvBase):
     def success_from(self, state: torch.Tensor, target: torch.Tensor, extra: dict[str, torch.Tensor]) -> torch.Tensor:
         """MetaWorld's ``info["success"]`` of the task. ``state`` (N, 39) clipped observation,
         ``target`` (N, 3) ``_target_pos``, ``extra``: ``tcp`` (N, 3), ``qpos`` (N, nq),
-        ``site_xpos`` (N, nsite, 3) as needed by the task. Returns (N,) bool."""
+        ``site_xpos`` (N, nsite, 3), ``reset_attrs`` ({name: (N, k)}, the task's
+        ``spec_row.reset_attrs``) as needed by the task. Returns (N,) bool."""
         s = self.spec_row.success
         obj = state[:, 4:7]
         kind = s[0]
@@ -653,7 +662,8 @@ class MetaWorldWarpEnv(EnvBase):
     def _success_now(self, state: torch.Tensor) -> torch.Tensor:
         v = self._v
         tcp = v["site_xpos"][:, self._tcp_sites].mean(dim=1)
-        return self.success_from(state, self._target, {"tcp": tcp, "qpos": v["qpos"], "site_xpos": v["site_xpos"]})
+        return self.success_from(state, self._target, {"tcp": tcp, "qpos": v["qpos"], "site_xpos": v["site_xpos"],
+                                                       "reset_attrs": self._reset_attrs})
 
     def _render_state(self) -> TensorDict:
         v, n = self._v, self.num_worlds
@@ -698,7 +708,7 @@ class MetaWorldWarpEnv(EnvBase):
         if not idx:
             return
         if self._pool is None:
-            rec = metaworld_reset_records(self._mw, [self._rngs[i] for i in idx])
+            rec = metaworld_reset_records(self._mw, [self._rngs[i] for i in idx], self.spec_row.reset_attrs)
         else:
             rec = self._gather(idx)
         ids = torch.as_tensor(idx, dtype=torch.long, device=self.device)
@@ -707,6 +717,11 @@ class MetaWorldWarpEnv(EnvBase):
             dst = self._v[k]
             dst[ids] = up[k].reshape(dst[ids].shape)
         self._target[ids] = up["target"]
+        for name in self.spec_row.reset_attrs:
+            vals = up[f"attr/{name}"]
+            if name not in self._reset_attrs:
+                self._reset_attrs[name] = torch.zeros(self.num_worlds, vals.shape[1], device=self.device)
+            self._reset_attrs[name][ids] = vals
         self._state[ids] = up["obs"]
         self._prev[ids] = up["obs"][:, :18]
         self._success[ids] = False

@@ -31,6 +31,11 @@ Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target``
     ("assembly", site)           target - site: |xy| < 0.02 and z > 0 (nut over the peg)
     ("obj_z_above_target",)      obj.z > target.z            (disassemble)
 
+Reset-time attributes (``WarpTaskSpec.reset_attrs``): names of MetaWorld env attributes that a
+success test reads besides the observation and ``_target_pos`` (e.g. ``"obj_init_pos"``). They
+are read after every reset of a world (MetaWorld's own value for that episode), kept per world
+and passed to the success test as ``extra["reset_attrs"][name]`` (N, k) float32.
+
 Buffer sizes (``nconmax``, ``njmax``): per-world contact and constraint-row budgets for
 ``mujoco_warp.make_data``, about 2x the most seen by C MuJoCo over expert episodes of the task
 (mujoco-warp's defaults overflowed on assembly).
@@ -38,6 +43,7 @@ Buffer sizes (``nconmax``, ``njmax``): per-world contact and constraint-row budg
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -55,6 +61,7 @@ class WarpTaskSpec:
     success: tuple
     nconmax: int = 48
     njmax: int = 256
+    reset_attrs: tuple[str, ...] = ()
 
 
 _OBJ = (("body", "obj"),)
@@ -101,9 +108,9 @@ _BUFFERS = {
     "shelf-place": (48, 256), "pick-place-wall": (32, 128), "disassemble": (48, 192),
 }
 WARP_TASKS = {
-    t: WarpTaskSpec(s.positions, s.quats, s.success, *_BUFFERS[t]) for t, s in WARP_TASKS.items()
+    t: dataclasses.replace(s, nconmax=_BUFFERS[t][0], njmax=_BUFFERS[t][1]) for t, s in WARP_TASKS.items()
 }
-assert set(WARP_TASKS) == set(EVAL_TASKS)
+assert set(EVAL_TASKS) <= set(WARP_TASKS)
 
 
 def warp_task_spec(task: str) -> WarpTaskSpec:
