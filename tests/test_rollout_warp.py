@@ -175,3 +175,62 @@ def _td(state, tid):
     from tensordict import TensorDict
 
     return TensorDict({keys.STATE: state, keys.TASK_ID: tid}, batch_size=[state.shape[0]])
+
+
+def test_render_in_place_gives_the_render_state_images():
+    """RenderRGBD reading a warp env's data in place (appended to the env, or bound to it) renders
+    the very images it renders from that env's render_state copy, and needs no render_state."""
+    from torchrl.envs import TransformedEnv
+
+    from clar_rl.transforms import RenderRGBD, point_cloud_transforms
+
+    cams = ["corner", "corner2"]
+    env = MetaWorldWarpEnv("lever-pull", 2, device="cpu", seed=5, render_state=True)
+    try:
+        td = env.reset()
+        td["action"] = torch.tensor([[0.5, -0.3, 0.2, 1.0], [-1.0, 0.4, 0.0, -1.0]])
+        td = env.step(td)["next"]
+        copy = RenderRGBD("lever-pull", cams, 40, 40, segmentation=True, device="cpu", source="render_state")
+        bound = RenderRGBD("lever-pull", cams, 40, 40, segmentation=True, device="cpu", source="env").bind_env(env)
+        a, b = copy(td.clone()), bound(td.exclude(keys.RENDER_STATE))
+        for cam in cams:
+            for k in (keys.RGB, keys.DEPTH, keys.SEGMENTATION, keys.INTRINSICS, keys.EXTRINSICS):
+                assert torch.equal(a[keys.CAMERAS, cam, k], b[keys.CAMERAS, cam, k]), (cam, k)
+        assert "source='env'" in repr(bound)
+        with pytest.raises(ValueError, match="renders the 2 worlds of its env.*batch \\(1,\\)"):
+            bound(td[:1].exclude(keys.RENDER_STATE))
+    finally:
+        env.close()
+    # appended to the env: the parent's base env is found; the env writes no render_state
+    env = MetaWorldWarpEnv("reach", 2, device="cpu", seed=5, render_state=False)
+    chain = point_cloud_transforms("reach", ["corner"], height=40, width=40, num_points=64, device="cpu")
+    chain[0].source = "env"
+    tenv = TransformedEnv(env, chain)
+    try:
+        out = tenv.reset()
+        assert keys.RENDER_STATE not in out.keys() and out[keys.POINT_CLOUD].shape == (2, 64, 3)
+        assert chain[0].source_env() is env
+        ref = MetaWorldWarpEnv("reach", 2, device="cpu", seed=5, render_state=True)
+        ref_chain = point_cloud_transforms("reach", ["corner"], height=40, width=40, num_points=64, device="cpu")
+        torch.testing.assert_close(ref_chain(ref.reset())[keys.POINT_CLOUD], out[keys.POINT_CLOUD], rtol=0, atol=0)
+        ref.close()
+    finally:
+        tenv.close()
+    with pytest.raises(RuntimeError, match="source='env'.*TransformedEnv.*bind_env"):
+        RenderRGBD("reach", ["corner"], 8, 8, device="cpu", source="env")(td)
+    with pytest.raises(ValueError, match="source must be one of.*'env'.*bogus"):
+        RenderRGBD("reach", ["corner"], 8, 8, device="cpu", source="bogus")
+    with pytest.raises(TypeError, match="MetaWorldWarpEnv"):
+        RenderRGBD("reach", ["corner"], 8, 8, device="cpu").bind_env(make_metaworld_env("reach"))
+
+
+def test_pool_rendering_in_place_equals_render_state_pool(pools):
+    _, warp = pools
+    assert not warp.render_in_place  # Warp's CPU device: render_state path by default
+    with TaskPool(TASKS, max_steps=STEPS, backend="warp", render_in_place=True, **SMALL) as inplace:
+        assert inplace.render_in_place and all(env.write_render_state is False for env in inplace.physics.envs.values())
+        a, b = warp.reset(SEEDS), inplace.reset(SEEDS)
+        torch.testing.assert_close(a[keys.POINT_CLOUD], b[keys.POINT_CLOUD], rtol=0, atol=0)
+        act = torch.tensor([[0.3, 0.2, -0.1, 1.0]]).expand(3, 4)
+        a, b = warp.step(act), inplace.step(act)
+        torch.testing.assert_close(a[keys.POINT_CLOUD], b[keys.POINT_CLOUD], rtol=0, atol=0)

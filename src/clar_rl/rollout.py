@@ -17,9 +17,10 @@ Design:
   :meth:`TaskPool.observe` turns them into observations and one :meth:`TaskPool.rollout` loop
   drives both.
 - The parent renders every env of a task with ONE batched call of that task's
-  :func:`~clar_rl.transforms.point_cloud_transforms` chain (used as a module, as it is), from the
-  ``render_state`` the physics wrote; on the warp backend that ``render_state`` is already on the
-  device, so the chain reads it there (no host copy).
+  :func:`~clar_rl.transforms.point_cloud_transforms` chain (used as a module, as it is). On the
+  cpu backend it renders from the ``render_state`` the workers wrote. On the warp backend on a GPU
+  the chain's ``RenderRGBD`` is bound to the task's env and reads its mujoco-warp data in place
+  (no ``render_state`` is written or copied; ``render_in_place``).
 - Several tasks can share one pool (an evaluation of 15 tasks x 25 rollouts is one batch). On the
   cpu backend their ``render_state`` arrays differ in length (ngeom, ncam, nlight), so each worker
   env pads them to the pool's maximum (:class:`PadRenderState`) and each task's rows are sliced
@@ -262,12 +263,14 @@ class _WarpPhysics:
         reset_workers: reset worker processes per task (0: resets in this process).
         exact_reset: MetaWorld's full reset, hand homing simulated (see ``MetaWorldWarpEnv``).
         device: Warp device of the envs (``None``: GPU if Warp sees one).
+        render_state: write ``render_state`` (off when the renderer reads the envs' data in place:
+            ``raw`` then has no ``render_state``).
     """
 
     backend = "warp"
 
     def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, *, reset_workers: int, exact_reset: bool,
-                 device: str | None) -> None:
+                 device: str | None, render_state: bool = True) -> None:
         from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
 
         self.groups = groups
@@ -275,7 +278,7 @@ class _WarpPhysics:
         try:
             for task, idx in groups.items():
                 self.envs[task] = MetaWorldWarpEnv(
-                    task, len(idx), device=device, max_steps=max_steps, render_state=True,
+                    task, len(idx), device=device, max_steps=max_steps, render_state=render_state,
                     exact_reset=exact_reset, reset_workers=reset_workers,
                 )
         except BaseException:
@@ -288,7 +291,7 @@ class _WarpPhysics:
         out = {}
         for task, env in self.envs.items():
             env.set_world_seeds([seeds[i] for i in self.groups[task].tolist()])
-            out[task] = env.reset().select(*_RAW_KEYS)
+            out[task] = env.reset().select(*_RAW_KEYS, strict=False)
         return out
 
     def step(self, action: torch.Tensor) -> dict[str, TensorDictBase]:
@@ -296,7 +299,7 @@ class _WarpPhysics:
         out = {}
         for task, env in self.envs.items():
             td = TensorDict({"action": a[self._rows[task]]}, batch_size=env.batch_size, device=env.device)
-            out[task] = env.step(td).get("next").select(*_RAW_KEYS)
+            out[task] = env.step(td).get("next").select(*_RAW_KEYS, strict=False)
         return out
 
     def close(self) -> None:
@@ -361,6 +364,10 @@ class TaskPool:
         keep_images: keep per-camera images in the observations (for rerun logging).
         exact_reset: warp backend only: MetaWorld's full reset (hand homing simulated, ~27 ms
             per world) instead of the cached one; the cpu backend always runs MetaWorld's reset.
+        render_in_place: warp backend only: each task's renderer reads its env's mujoco-warp data
+            where it lies (``RenderRGBD.bind_env``; the envs then write no ``render_state``) instead
+            of a ``render_state`` copy. ``None``: when the envs run on a GPU (on Warp's CPU device
+            the ``render_state`` path renders faster, split over threads). Same images either way.
 
     Raises:
         ValueError: no slot, ``backend`` not in cpu|warp|auto, or ``backend="warp"`` with a task
@@ -386,6 +393,7 @@ class TaskPool:
         device: str | None = None,
         keep_images: bool = False,
         exact_reset: bool = False,
+        render_in_place: bool | None = None,
     ) -> None:
         from clar_rl.envs.batched import resolve_backend
         from clar_rl.transforms import point_cloud_transforms
@@ -414,10 +422,20 @@ class TaskPool:
             # without, Warp CPU device here). Only large pools use them.
             big = max(len(idx) for idx in self.groups.values()) >= WARP_RESET_WORKERS_FROM
             workers = int(num_workers) // len(self.task_names) if big and int(num_workers) > 1 else 0
+            first = next(iter(self.chains.values()))[0]
+            if render_in_place is None:
+                render_in_place = first.scene.device.type == "cuda"
+            self.render_in_place = bool(render_in_place)
             self.physics: _CpuPhysics | _WarpPhysics = _WarpPhysics(
-                self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device
+                self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device,
+                render_state=not self.render_in_place,
             )
+            if self.render_in_place:
+                for task, chain in self.chains.items():
+                    chain[0].source = "env"
+                    chain[0].bind_env(self.physics.envs[task])
         else:
+            self.render_in_place = False
             self.physics = _CpuPhysics(self.tasks, self.groups, self.max_steps, num_workers)
 
     # ------------------------------------------------------------------ plumbing
@@ -444,7 +462,7 @@ class TaskPool:
         for task, sub in raw.items():
             # no device on the chain's input: its outputs stay where it renders (the GPU), instead of
             # being copied to the physics' device; render_state is read where the physics wrote it
-            cloud = self.chains[task](sub.select(keys.RENDER_STATE).clear_device_()).exclude(keys.RENDER_STATE)
+            cloud = self.chains[task](sub.select(keys.RENDER_STATE, strict=False).clear_device_()).exclude(keys.RENDER_STATE)
             parts[task] = cloud.update(sub.select(keys.STATE, keys.ROBOT_STATE, keys.SUCCESS).clear_device_())
         device = next(iter(parts.values())).get(keys.POINT_CLOUD).device
         out = TensorDict({keys.TASK_ID: self.task_index.to(device)}, batch_size=[self.num_slots], device=device)

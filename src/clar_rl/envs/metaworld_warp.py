@@ -512,6 +512,13 @@ class MetaWorldWarpEnv(EnvBase):
         """(N, 3): MetaWorld's ``_target_pos`` of each world's episode."""
         return self._target
 
+    def render_in_place(self, scene) -> TensorDict:
+        """Images of every world rendered by ``scene`` (a :class:`~clar_rl.envs.WarpScene` of this
+        task's model on this env's device) from this env's mujoco-warp data, read where it lies:
+        no copy of poses, ordered after the last step on the device. Returns ``(N,)`` images as
+        :meth:`WarpScene.render <clar_rl.envs.WarpScene.render>` does."""
+        return scene.render_data(self._m, self._d, self.num_worlds, run=self._run)
+
     # ------------------------------------------------------------------ physics
     def _physics(self) -> None:
         wp = _warp()

@@ -156,6 +156,7 @@ class WarpScene:
         self.threads = max(1, int(threads if threads is not None else min(os.cpu_count() or 1, 8))) if cpu else 1
         self._subs: dict[tuple, WarpScene] = {}
         self._pool: ThreadPoolExecutor | None = None
+        self._bound: _RenderTarget | None = None  # render context over an external Data (render_data)
         self._resize(max(int(nworld), 1))
 
     # ------------------------------------------------------------------ device state
@@ -167,19 +168,7 @@ class WarpScene:
             if not hasattr(self, "_m"):
                 self._m = mjw.put_model(self.mj_model)
             self._d = mjw.make_data(self.mj_model, nworld=nworld)
-            self._rc = mjw.create_render_context(
-                self.mj_model,
-                nworld=nworld,
-                cam_res=(self.width, self.height),
-                render_rgb=self.rgb,
-                render_depth=self.depth,
-                # with depth, segmentation is always rendered: the consistency check needs it
-                render_seg=self.segmentation or self.depth,
-                cam_active=list(self.camera_ids),
-                enabled_geom_groups=self.enabled_geom_groups,
-                enable_backface_culling=self.backface_culling,
-            )
-        self._rendered = False  # this context's first render declares Warp code: under the lock
+        self._own = _RenderTarget(self, self._m, self._d, nworld)
         to_t = wp.to_torch
         self._views = {
             keys.GEOM_XPOS: to_t(self._d.geom_xpos),
@@ -189,11 +178,7 @@ class WarpScene:
             keys.LIGHT_XPOS: to_t(self._d.light_xpos),
             keys.LIGHT_XDIR: to_t(self._d.light_xdir),
         }
-        self._depth = to_t(self._rc.depth_data) if self.depth else None
-        self._rgb = to_t(self._rc.rgb_data) if self.rgb else None
-        self._seg = to_t(self._rc.seg_data) if (self.segmentation or self.depth) else None
         self._nworld = nworld
-        self.__dict__.pop("_adr_cache", None)
 
     @property
     def nworld(self) -> int:
@@ -220,6 +205,43 @@ class WarpScene:
         if self.threads > 1 and (n > 1 or len(self.cameras) > 1):
             return self._render_threaded(flat).reshape(batch)
         return self._render_flat(flat).reshape(batch)
+
+    def render_data(self, warp_model, warp_data, nworld: int, *, run=None) -> TensorDict:
+        """Render every camera of every world of a mujoco-warp ``Data`` where it lies (no pose copy).
+
+        For a simulation that already runs on mujoco-warp (``MetaWorldWarpEnv``): the render reads
+        that ``Data``'s geom, camera and light poses in place. ``warp_model``/``warp_data`` must be of
+        this scene's model (same geoms, cameras, lights; per-world ``body_pos`` edits are fine: they
+        are folded into the poses) and on this scene's device; call this where those poses are
+        current (after the simulation's kinematics). The first call for a ``Data`` builds a render
+        context of ``nworld`` worlds for it (kept for later calls on the same ``Data``).
+
+        ``run``: the simulation's way to order Warp work with torch's stream: ``run(fn)`` calls
+        ``fn(stream)`` once, with torch's current stream ordered before and after it (e.g.
+        ``MetaWorldWarpEnv``'s); the images are read on torch's current stream after it returns.
+
+        Returns:
+            TensorDict of batch ``(nworld,)``, as :meth:`render`.
+        """
+        m = self.mj_model
+        if (warp_data.geom_xpos.shape[1], warp_data.cam_xpos.shape[1], warp_data.light_xpos.shape[1]) != (
+                m.ngeom, m.ncam, m.nlight):
+            raise ValueError(
+                f"render_data: the Data has {warp_data.geom_xpos.shape[1]} geoms, {warp_data.cam_xpos.shape[1]} "
+                f"cameras, {warp_data.light_xpos.shape[1]} lights; this scene's model has {m.ngeom}, {m.ncam}, "
+                f"{m.nlight}: it is not the same model"
+            )
+        if str(warp_data.geom_xpos.device) != str(self._wp_device):
+            raise ValueError(f"render_data: the Data is on {warp_data.geom_xpos.device}, this scene renders on "
+                             f"{self._wp_device}")
+        target = self._bound
+        if target is None or target.d is not warp_data or target.nworld != int(nworld):
+            target = self._bound = _RenderTarget(self, warp_model, warp_data, int(nworld))
+        if run is None:
+            target.launch()
+        else:
+            run(lambda stream: target.launch())
+        return target.read()
 
     def _sub_scene(self, key: tuple, cameras: list[str], nworld: int) -> WarpScene:
         if key not in self._subs:
@@ -253,11 +275,7 @@ class WarpScene:
 
     def _render_flat(self, flat: TensorDictBase) -> TensorDict:
         """Render ``flat`` (batch ``(n,)``) with this scene's own device data, in one launch."""
-        wp = _warp()
-        import mujoco_warp as mjw
-
         n = flat.batch_size[0]
-        batch = (n,)
         if n != self._nworld:
             self._resize(n)
         for key, view in self._views.items():
@@ -267,66 +285,7 @@ class WarpScene:
                     continue
                 raise KeyError(f"render_state lacks {key!r}; it needs {list(self._views)}")
             view.copy_(src.reshape(view.shape), non_blocking=True)
-        first = _WARP_DECLARE_LOCK if not self._rendered else contextlib.nullcontext()
-        with first, wp.ScopedDevice(self._wp_device):
-            mjw.refit_bvh(self._m, self._d, self._rc)
-            mjw.render(self._m, self._d, self._rc)
-        self._rendered = True
-        if self.depth:
-            self._check_consistent(n)
-        out = TensorDict({}, batch_size=batch, device=self.device)
-        hw = self.height * self.width
-        cam_xpos = self._views[keys.CAM_XPOS][:, self._cam_ids_t]  # (n, C, 3)
-        cam_xmat = self._views[keys.CAM_XMAT][:, self._cam_ids_t]  # (n, C, 3, 3)
-        extr = camera_extrinsics(cam_xpos, cam_xmat)  # (n, C, 4, 4)
-        for c, name in enumerate(self.cameras):
-            cam = {}
-            if self.depth:
-                adr = self._adr("depth")[c]
-                cam[keys.DEPTH] = self._depth[:, adr : adr + hw].reshape(*batch, self.height, self.width).clone()
-            if self.rgb:
-                adr = self._adr("rgb")[c]
-                # packed little-endian ARGB uint32 -> bytes (b, g, r, a)
-                packed = self._rgb[:, adr : adr + hw].contiguous().view(torch.uint8).reshape(n, hw, 4)
-                cam[keys.RGB] = packed[..., [2, 1, 0]].reshape(*batch, self.height, self.width, 3)
-            if self.segmentation:
-                adr = self._adr("seg")[c]
-                seg = self._seg[:, adr : adr + hw, 0]
-                cam[keys.SEGMENTATION] = seg.reshape(*batch, self.height, self.width).clone()
-            cam[keys.INTRINSICS] = self.intrinsics[c].expand(*batch, 3, 3).clone()
-            cam[keys.EXTRINSICS] = extr[:, c].reshape(*batch, 4, 4)
-            out[name] = TensorDict(cam, batch_size=batch, device=self.device)
-        return out
-
-    def _check_consistent(self, n: int) -> None:
-        """Raise if any pixel is a hit (segmentation >= 0) with depth 0, or has depth without a hit.
-
-        Both images come from the same ray, so they disagree only when the render itself is wrong
-        (as a megakernel built with the shadow-ray cast gave: every mesh hit at depth 0). With
-        depth and segmentation rendered for every camera, their buffers share one layout.
-        """
-        hit = self._seg[:n, :, 0] >= 0  # (n, C*H*W)
-        bad = hit != (self._depth[:n] > 0)
-        if not bool(bad.any()):
-            return
-        per = bad.reshape(n, len(self.cameras), -1).sum(-1)  # (n, C): cameras are laid out in order
-        w, c = (int(i) for i in torch.nonzero(per)[0])
-        cam = self.cameras[c]
-        zero_depth = int((hit & (self._depth[:n] == 0)).reshape(n, len(self.cameras), -1)[w, c].sum())
-        raise RuntimeError(
-            f"WarpScene rendered an inconsistent image: camera {cam!r}, world {w}: {int(per[w, c])} of "
-            f"{self.height * self.width} pixels disagree between depth and segmentation ({zero_depth} hits "
-            f"with depth 0, {int(per[w, c]) - zero_depth} depths without a hit); {int((per > 0).sum())} "
-            f"(world, camera) images are affected. The render context is corrupt and stays so: build a new "
-            f"WarpScene; if this repeats, report it with your warp and mujoco-warp versions."
-        )
-
-    def _adr(self, which: str) -> list[int]:
-        cache = self.__dict__.setdefault("_adr_cache", {})
-        if which not in cache:
-            arr = {"rgb": self._rc.rgb_adr, "depth": self._rc.depth_adr, "seg": self._rc.seg_adr}[which]
-            cache[which] = [int(a) for a in arr.numpy()]
-        return cache[which]
+        return self._own.render()
 
     def __repr__(self) -> str:
         return (
@@ -334,6 +293,113 @@ class WarpScene:
             f"depth={self.depth}, segmentation={self.segmentation}, backface_culling={self.backface_culling}, "
             f"device={self.device}, nworld={self._nworld})"
         )
+
+
+class _RenderTarget:
+    """A mujoco-warp render context over one ``Data`` (the scene's own, or a simulation's), with torch
+    views of its image buffers; :meth:`render` ray-traces every camera of every world in one launch."""
+
+    def __init__(self, scene: WarpScene, warp_model, warp_data, nworld: int) -> None:
+        wp = _warp()
+        import mujoco_warp as mjw
+
+        self.scene, self.m, self.d, self.nworld = scene, warp_model, warp_data, int(nworld)
+        with _WARP_DECLARE_LOCK, wp.ScopedDevice(scene._wp_device):
+            self.rc = mjw.create_render_context(
+                scene.mj_model,
+                nworld=self.nworld,
+                cam_res=(scene.width, scene.height),
+                render_rgb=scene.rgb,
+                render_depth=scene.depth,
+                # with depth, segmentation is always rendered: the consistency check needs it
+                render_seg=scene.segmentation or scene.depth,
+                cam_active=list(scene.camera_ids),
+                enabled_geom_groups=scene.enabled_geom_groups,
+                enable_backface_culling=scene.backface_culling,
+            )
+        self.rendered = False  # this context's first render declares Warp code: under the lock
+        to_t = wp.to_torch
+        self.depth = to_t(self.rc.depth_data) if scene.depth else None
+        self.rgb = to_t(self.rc.rgb_data) if scene.rgb else None
+        self.seg = to_t(self.rc.seg_data) if (scene.segmentation or scene.depth) else None
+        self.cam_xpos = to_t(warp_data.cam_xpos)
+        self.cam_xmat = to_t(warp_data.cam_xmat)
+        self._adr_cache: dict[str, list[int]] = {}
+
+    def render(self) -> TensorDict:
+        self.launch()
+        return self.read()
+
+    def launch(self) -> None:
+        """The Warp launches of one render (on Warp's current stream of the device)."""
+        wp = _warp()
+        import mujoco_warp as mjw
+
+        first = _WARP_DECLARE_LOCK if not self.rendered else contextlib.nullcontext()
+        with first, wp.ScopedDevice(self.scene._wp_device):
+            mjw.refit_bvh(self.m, self.d, self.rc)
+            mjw.render(self.m, self.d, self.rc)
+        self.rendered = True
+
+    def read(self) -> TensorDict:
+        """The images of the last render, checked, as torch tensors (torch's current stream)."""
+        sc, n = self.scene, self.nworld
+        if sc.depth:
+            self._check_consistent()
+        batch = (n,)
+        out = TensorDict({}, batch_size=batch, device=sc.device)
+        hw = sc.height * sc.width
+        cam_xpos = self.cam_xpos[:n, sc._cam_ids_t]  # (n, C, 3)
+        cam_xmat = self.cam_xmat[:n, sc._cam_ids_t]  # (n, C, 3, 3)
+        extr = camera_extrinsics(cam_xpos, cam_xmat)  # (n, C, 4, 4)
+        for c, name in enumerate(sc.cameras):
+            cam = {}
+            if sc.depth:
+                adr = self._adr("depth")[c]
+                cam[keys.DEPTH] = self.depth[:n, adr : adr + hw].reshape(*batch, sc.height, sc.width).clone()
+            if sc.rgb:
+                adr = self._adr("rgb")[c]
+                # packed little-endian ARGB uint32 -> bytes (b, g, r, a)
+                packed = self.rgb[:n, adr : adr + hw].contiguous().view(torch.uint8).reshape(n, hw, 4)
+                cam[keys.RGB] = packed[..., [2, 1, 0]].reshape(*batch, sc.height, sc.width, 3)
+            if sc.segmentation:
+                adr = self._adr("seg")[c]
+                seg = self.seg[:n, adr : adr + hw, 0]
+                cam[keys.SEGMENTATION] = seg.reshape(*batch, sc.height, sc.width).clone()
+            cam[keys.INTRINSICS] = sc.intrinsics[c].expand(*batch, 3, 3).clone()
+            cam[keys.EXTRINSICS] = extr[:, c].reshape(*batch, 4, 4)
+            out[name] = TensorDict(cam, batch_size=batch, device=sc.device)
+        return out
+
+    def _check_consistent(self) -> None:
+        """Raise if any pixel is a hit (segmentation >= 0) with depth 0, or has depth without a hit.
+
+        Both images come from the same ray, so they disagree only when the render itself is wrong
+        (as a megakernel built with the shadow-ray cast gave: every mesh hit at depth 0). With
+        depth and segmentation rendered for every camera, their buffers share one layout.
+        """
+        sc, n = self.scene, self.nworld
+        hit = self.seg[:n, :, 0] >= 0  # (n, C*H*W)
+        bad = hit != (self.depth[:n] > 0)
+        if not bool(bad.any()):
+            return
+        per = bad.reshape(n, len(sc.cameras), -1).sum(-1)  # (n, C): cameras are laid out in order
+        w, c = (int(i) for i in torch.nonzero(per)[0])
+        cam = sc.cameras[c]
+        zero_depth = int((hit & (self.depth[:n] == 0)).reshape(n, len(sc.cameras), -1)[w, c].sum())
+        raise RuntimeError(
+            f"WarpScene rendered an inconsistent image: camera {cam!r}, world {w}: {int(per[w, c])} of "
+            f"{sc.height * sc.width} pixels disagree between depth and segmentation ({zero_depth} hits "
+            f"with depth 0, {int(per[w, c]) - zero_depth} depths without a hit); {int((per > 0).sum())} "
+            f"(world, camera) images are affected. The render context is corrupt and stays so: build a new "
+            f"WarpScene; if this repeats, report it with your warp and mujoco-warp versions."
+        )
+
+    def _adr(self, which: str) -> list[int]:
+        if which not in self._adr_cache:
+            arr = {"rgb": self.rc.rgb_adr, "depth": self.rc.depth_adr, "seg": self.rc.seg_adr}[which]
+            self._adr_cache[which] = [int(a) for a in arr.numpy()]
+        return self._adr_cache[which]
 
 
 def render_state_dict(mj_data: mujoco.MjData, dtype=torch.float32) -> dict[str, torch.Tensor]:

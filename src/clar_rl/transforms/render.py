@@ -13,7 +13,10 @@ from clar_rl import keys
 from clar_rl.envs.scene import WarpScene, resolve_cameras
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
-__all__ = ["RenderRGBD"]
+__all__ = ["RENDER_SOURCES", "RenderRGBD"]
+
+#: Where :class:`RenderRGBD` reads the poses it renders (``source=``).
+RENDER_SOURCES = ("auto", "render_state", "env")
 
 
 class RenderRGBD(TensorDictTransform):
@@ -34,6 +37,13 @@ class RenderRGBD(TensorDictTransform):
         backface_culling: drop back-facing triangles like MuJoCo's OpenGL renderer (default off: the
             Sawyer's open mesh shells are then solid to every camera; see
             :class:`~clar_rl.envs.scene.WarpScene`).
+        source: where the scene's poses come from. ``"render_state"``: the ``in_key`` entry of the
+            tensordict (any env, stored samples). ``"env"``: the mujoco-warp ``Data`` of a
+            :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`, read in place on the device (no
+            copy of poses): the env this transform is appended to (``TransformedEnv(warp_env, ...)``)
+            or the one given to :meth:`bind_env`; it then needs no ``render_state`` (build the env
+            with ``render_state=False``). ``"auto"`` (default): ``"env"`` when there is such an env on
+            this transform's CUDA render device, else ``"render_state"``.
         in_key: where the poses are read (``"render_state"``).
         out_key: root of the per-camera outputs (``"cameras"``).
 
@@ -56,10 +66,15 @@ class RenderRGBD(TensorDictTransform):
         device: str | None = None,
         threads: int | None = None,
         backface_culling: bool = False,
+        source: str = "auto",
         in_key: str = keys.RENDER_STATE,
         out_key: str = keys.CAMERAS,
     ):
         super().__init__(in_keys=[in_key], out_keys=[out_key])
+        if source not in RENDER_SOURCES:
+            raise ValueError(f"source must be one of {RENDER_SOURCES}, got {source!r}")
+        self.source = source
+        self._bound_env = None
         if isinstance(model, str):
             from clar_rl.envs import task_model
 
@@ -89,16 +104,59 @@ class RenderRGBD(TensorDictTransform):
         state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
         state = dict(state)
         state["_scene"] = None  # device buffers never travel
+        state["_bound_env"] = None
         return state
 
+    def bind_env(self, env) -> "RenderRGBD":
+        """Render from ``env``'s mujoco-warp data (a ``MetaWorldWarpEnv`` of this transform's task),
+        for a transform used as a module next to the env rather than appended to it; ``None`` unbinds."""
+        if env is not None:
+            from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+
+            if not isinstance(env, MetaWorldWarpEnv):
+                raise TypeError(f"bind_env needs a MetaWorldWarpEnv, got {type(env).__name__}")
+        self._bound_env = env
+        return self
+
+    def source_env(self):
+        """The ``MetaWorldWarpEnv`` rendered from in place, or ``None`` (poses from ``render_state``)."""
+        if self.source == "render_state":
+            return None
+        env = self._bound_env
+        if env is None:
+            parent = self.parent
+            base = getattr(parent, "base_env", None) if parent is not None else None
+            from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+
+            env = base if isinstance(base, MetaWorldWarpEnv) else None
+        if env is None:
+            if self.source == "env":
+                raise RuntimeError(
+                    f"{type(self).__name__}(source='env') renders from a MetaWorldWarpEnv: append it to one "
+                    f"(TransformedEnv(env, ...)) or call bind_env(env); use source='render_state' otherwise"
+                )
+            return None
+        if self.source == "auto" and not (self.scene.device.type == "cuda" and env.device == self.scene.device):
+            return None  # CPU renders are faster split over threads from render_state (WarpScene)
+        return env
+
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
-        render_state = tensordict.get(self.in_keys[0], None)
-        if render_state is None:
-            raise KeyError(
-                f"{type(self).__name__} needs {self.in_keys[0]!r} in the tensordict (written by clar_rl's "
-                f"MetaWorld envs); found keys {list(tensordict.keys())}"
-            )
-        images = self.scene.render(render_state)
+        env = self.source_env()
+        if env is not None:
+            if tuple(tensordict.batch_size) != tuple(env.batch_size):
+                raise ValueError(
+                    f"{type(self).__name__} renders the {env.num_worlds} worlds of its env; got a tensordict of "
+                    f"batch {tuple(tensordict.batch_size)} (with other batches use source='render_state')"
+                )
+            images = env.render_in_place(self.scene)
+        else:
+            render_state = tensordict.get(self.in_keys[0], None)
+            if render_state is None:
+                raise KeyError(
+                    f"{type(self).__name__} needs {self.in_keys[0]!r} in the tensordict (written by clar_rl's "
+                    f"MetaWorld envs); found keys {list(tensordict.keys())}"
+                )
+            images = self.scene.render(render_state)
         if tensordict.device is not None and images.device != tensordict.device:
             images = images.to(tensordict.device)
         tensordict.set(self.out_keys[0], images)
@@ -124,4 +182,5 @@ class RenderRGBD(TensorDictTransform):
         return observation_spec
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(cameras={self.cameras}, size={self.height}x{self.width}, outputs={self.outputs})"
+        return (f"{type(self).__name__}(cameras={self.cameras}, size={self.height}x{self.width}, outputs={self.outputs}, "
+                f"source={self.source!r})")

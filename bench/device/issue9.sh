@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# GPU host: issue 9's measurements, in phases of one call each, back to back on one warm machine.
+#
+#   PHASE=parity  unpack the carried stack; bench/expert_parity.py (TASKS, 100 episodes each, C MuJoCo
+#                 in 15 processes beside the GPU); a small bench/eval_speed.py run that compiles the
+#                 render kernels for the next phase.
+#   PHASE=eval    bench/eval_speed.py: one evaluation of the 15 tasks x 25 rollouts x 200 steps on
+#                 warp (stages + torch.profiler tables), then CPU_TASKS on C MuJoCo.
+# The Warp kernel cache goes back as $OUT/warpcache.tar.gz.* (15 MB parts) for the next machine.
+set -uo pipefail
+T0=$(date +%s)
+PHASE=${PHASE:-parity}
+TASKS=${TASKS:-}
+CPU_TASKS=${CPU_TASKS:-reach,hammer,assembly,shelf-place}
+if [ ! -f /tmp/site_gpu/.ok ]; then
+  bash bench/device/setup.sh 2>&1 | tail -3 && touch /tmp/site_gpu/.ok
+fi
+source bench/device/env.sh
+export WARP_CACHE_PATH=/tmp/warpcache
+if [ ! -d /tmp/warpcache ] && ls .wc/warpcache.tar.gz.* >/dev/null 2>&1; then
+  mkdir -p /tmp/warpcache && cat .wc/warpcache.tar.gz.* | tar -C /tmp -xzf - && echo "warp cache restored"
+fi
+mkdir -p /tmp/r9
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee /tmp/r9/gpu.txt
+if [ "$PHASE" = parity ]; then
+  T=${TASKS:+--tasks $TASKS}
+  timeout -k 10 -s INT ${PARITY_S:-420} python bench/expert_parity.py --device cuda --out /tmp/r9/parity --episodes 100 \
+    --procs 15 $T 2>&1 | tee /tmp/r9/parity.log | grep -v "^Module "
+  timeout -k 10 -s INT 90 python bench/eval_speed.py --device cuda --tasks reach --episodes 2 --steps 3 --repeats 1 \
+    --backends warp --no-stages > /tmp/r9/warm.log 2>&1; echo "warm-up rc $?"
+fi
+if [ "$PHASE" = eval ]; then
+  timeout -k 10 -s INT 330 python bench/eval_speed.py --device cuda --backends warp --profile --out /tmp/r9/eval_warp \
+    2>&1 | tee /tmp/r9/eval_warp.log | grep -v "^Module "
+  timeout -k 10 -s INT 200 python bench/eval_speed.py --device cuda --backends cpu --tasks $CPU_TASKS --repeats 1 \
+    --no-stages --out /tmp/r9/eval_cpu 2>&1 | tee /tmp/r9/eval_cpu.log | grep -v "^Module "
+fi
+tar czf $OUT/r9_$PHASE.tar.gz -C /tmp r9
+du -sh /tmp/warpcache
+(cd /tmp && tar czf - warpcache) | split -b 15M - $OUT/warpcache.tar.gz.
+ls -la $OUT; echo "call elapsed $(( $(date +%s) - T0 )) s"
