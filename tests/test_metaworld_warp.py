@@ -24,6 +24,8 @@ TRACKING_TOL = {
     "reach": 1e-3, "lever-pull": 1e-3, "handle-pull": 1e-3, "peg-unplug-side": 3e-2, "dial-turn": 3e-3,
     "hammer": 3e-3, "sweep-into": 3e-2, "bin-picking": 1e-3, "push-wall": 3e-3, "box-close": 1e-2,
     "assembly": 2e-3, "hand-insert": 1e-2, "shelf-place": 1e-2, "pick-place-wall": 1e-3, "disassemble": 3e-3,
+    "door-close": 1e-3, "door-lock": 1e-3, "door-open": 3e-3, "door-unlock": 1e-3, "drawer-close": 1e-3,
+    "drawer-open": 1e-3, "faucet-close": 2e-3, "faucet-open": 1e-3, "window-close": 1e-3, "window-open": 1e-3,
 }
 
 

@@ -237,6 +237,105 @@ def _disassemble(o):
     return target, 10.0, grab
 
 
+def _door_close(o):
+    hand, goal = o[:, :3], o[:, 36:39]
+    door = o[:, 4:7] + _v(o, 0.05, 0.12, 0.1)
+    right_of_handle = hand[:, 0] > door[:, 0]
+    target = _cascade(
+        [(right_of_handle & (hand[:, 2] < door[:, 2] + 0.2), _xyz(hand[:, 0], hand[:, 1], door[:, 2] + 0.25)),
+         (right_of_handle, _xyz(door[:, 0] - 0.02, door[:, 1], hand[:, 2])),
+         (_dz(hand, door) > 0.04, door + _v(o, -0.02, 0.0, 0.0))],
+        goal,
+    )
+    return target, 25.0, torch.ones_like(hand[:, 0])
+
+
+def _door_open(o):
+    hand = o[:, :3]
+    door = o[:, 4:7] + _v(o, -0.05, 0.0, 0.0)  # MetaWorld: pos_door[0] -= 0.05
+    target = _cascade(
+        [(_xy(hand, door) > 0.12, door + _v(o, 0.06, 0.02, 0.2)),
+         (_dz(hand, door) > 0.04, door + _v(o, 0.06, 0.02, 0.0))],
+        door,
+    )
+    return target, 25.0, torch.ones_like(hand[:, 0])
+
+
+def _door_lock(o):
+    hand = o[:, :3]
+    lock = o[:, 4:7] + _v(o, -0.02, -0.02, 0.0)
+    far = _xy(hand, lock) > 0.02
+    target = _cascade(
+        [(far & (hand[:, 2] < 0.25), hand + _v(o, 0.0, -0.1, 0.1)), (far, lock + _v(o, 0.0, 0.0, 0.3)),
+         (_dz(hand, lock) > 0.02, lock)],
+        lock + _v(o, -0.1, 0.0, -0.1),
+    )
+    return target, 25.0, -torch.ones_like(hand[:, 0])
+
+
+def _door_unlock(o):
+    hand = o[:, :3]
+    lock = o[:, 4:7] + _v(o, -0.04, -0.02, -0.03)
+    far = _xy(hand, lock) > 0.02
+    target = _cascade(
+        [(far & (hand[:, 2] > 0.15), hand + _v(o, 0.0, -0.1, -0.1)), (far, lock)], lock + _v(o, 0.1, 0.0, 0.01)
+    )
+    return target, 25.0, torch.ones_like(hand[:, 0])
+
+
+def _drawer_close(o):
+    hand = o[:, :3]
+    drawer = o[:, 4:7] + _v(o, 0.0, 0.0, -0.02)
+    in_front = hand[:, 1] > drawer[:, 1]
+    target = _cascade(
+        [(in_front & (hand[:, 2] < drawer[:, 2] + 0.23), _xyz(hand[:, 0], hand[:, 1], drawer[:, 2] + 0.5)),
+         (in_front, drawer + _v(o, 0.0, -0.075, 0.23)),
+         (_dz(hand, drawer) > 0.04, drawer + _v(o, 0.0, -0.075, 0.0))],
+        drawer,
+    )
+    return target, 25.0, torch.ones_like(hand[:, 0])
+
+
+def _drawer_open(o):
+    """The one policy whose gain changes by branch: p is (B, 1)."""
+    hand = o[:, :3]
+    drawer = o[:, 4:7] + _v(o, 0.0, 0.0, -0.02)
+    far, high = _xy(hand, drawer) > 0.06, _dz(hand, drawer) > 0.04
+    target = _cascade([(far, drawer + _v(o, 0.0, 0.0, 0.3)), (high, drawer)], drawer + _v(o, 0.0, -0.06, 0.0))
+    p = torch.where(far | high, 4.0, 50.0).to(o.dtype)[:, None]
+    return target, p, -torch.ones_like(hand[:, 0])
+
+
+def _faucet(dx, push_x):
+    """faucet-close / faucet-open: the same policy up to the grip offset and the push direction."""
+
+    def policy(o):
+        hand = o[:, :3]
+        faucet = o[:, 4:7] + _v(o, dx, 0.0, 0.03)
+        target = _cascade(
+            [(_xy(hand, faucet) > 0.04, faucet + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, faucet) > 0.04, faucet)],
+            faucet + _v(o, push_x, 0.05, 0.0),
+        )
+        return target, 25.0, torch.ones_like(hand[:, 0])
+
+    return policy
+
+
+def _window(dx, lift, push_x):
+    """window-close / window-open: the same policy up to the grip offset, lift and push direction."""
+
+    def policy(o):
+        hand = o[:, :3]
+        window = o[:, 4:7] + _v(o, dx, -0.03, -0.08)
+        target = _cascade(
+            [(_xy(hand, window) > 0.04, window + _v(o, 0.0, 0.0, lift)), (_dz(hand, window) > 0.02, window)],
+            window + _v(o, push_x, 0.0, 0.0),
+        )
+        return target, 25.0, torch.ones_like(hand[:, 0])
+
+    return policy
+
+
 _POLICIES: dict[str, Callable] = {
     "reach": _reach,
     "lever-pull": _lever_pull,
@@ -253,6 +352,16 @@ _POLICIES: dict[str, Callable] = {
     "shelf-place": _shelf_place,
     "pick-place-wall": _pick_place_wall,
     "disassemble": _disassemble,
+    "door-close": _door_close,
+    "door-open": _door_open,
+    "door-lock": _door_lock,
+    "door-unlock": _door_unlock,
+    "drawer-close": _drawer_close,
+    "drawer-open": _drawer_open,
+    "faucet-close": _faucet(0.04, -0.1),
+    "faucet-open": _faucet(-0.04, 0.1),
+    "window-close": _window(0.03, 0.25, -0.1),
+    "window-open": _window(-0.03, 0.3, 0.1),
 }
 
 #: Tasks with a batched expert.

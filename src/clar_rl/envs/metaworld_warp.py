@@ -427,6 +427,9 @@ class MetaWorldWarpEnv(EnvBase):
                 self._pos_src.append(("geom", m.geom(src[1]).id))
             elif kind == "dial":
                 self._pos_src.append(("dial", body(src[1]), int(m.jnt_qposadr[m.joint(src[2]).id])))
+            elif kind in ("body_offset", "site_offset"):
+                idx = body(src[1]) if kind == "body_offset" else m.site(src[1]).id
+                self._pos_src.append((kind, idx, torch.tensor(src[2], dtype=torch.float32, device=dev)))
             else:
                 raise ValueError(f"unknown position source {src}")
         self._quat_src = []
@@ -615,6 +618,10 @@ class MetaWorldWarpEnv(EnvBase):
                 p = v["site_xpos"][:, pos[1]]
             elif kind == "geom":
                 p = v["geom_xpos"][:, pos[1]]
+            elif kind == "body_offset":
+                p = xpos[:, pos[1]] + pos[2]
+            elif kind == "site_offset":
+                p = v["site_xpos"][:, pos[1]] + pos[2]
             else:  # dial: centre + 0.05 * (sin q, -cos q, 0)
                 q = v["qpos"][:, pos[2]]
                 p = xpos[:, pos[1]] + 0.05 * torch.stack([torch.sin(q), -torch.cos(q), torch.zeros_like(q)], -1)
@@ -646,6 +653,10 @@ class MetaWorldWarpEnv(EnvBase):
             return (obj[:, :2] - target[:, :2]).norm(dim=-1) <= s[1]
         if kind == "obj_dist_z":
             return (target[:, 2] - obj[:, 2]).abs() <= s[1]
+        if kind == "obj_dist_x":
+            return (target[:, 0] - obj[:, 0]).abs() <= s[1]
+        if kind == "obj_offset_dist":
+            return (obj + obj.new_tensor(s[1]) - target).norm(dim=-1) <= s[2]
         if kind == "tcp_dist":
             return (extra["tcp"] - target).norm(dim=-1) <= s[1]
         if kind == "joint_neg_near":

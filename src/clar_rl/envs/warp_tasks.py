@@ -12,6 +12,8 @@ Object position sources (``WarpTaskSpec.positions``), each 3 numbers, world metr
     ("site", name)          data.site(name).xpos
     ("geom", name)          data.geom(name).xpos
     ("dial", body, joint)   body xpos + 0.05 * (sin q, -cos q, 0), q the joint's angle (dial-turn)
+    ("body_offset", name, (dx, dy, dz))   body xpos + a constant offset (drawers)
+    ("site_offset", name, (dx, dy, dz))   site xpos + a constant offset (faucets)
 
 Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
 
@@ -24,7 +26,9 @@ Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target``
 
     ("obj_dist", thr, strict)    |obj - target| <= thr  (``<`` when strict)
     ("obj_dist_xy", thr)         |obj.xy - target.xy| <= thr  (sweep-into: target z := obj z)
-    ("obj_dist_z", thr)          |obj.z - target.z| <= thr   (handle-pull)
+    ("obj_dist_z", thr)          |obj.z - target.z| <= thr   (handle-pull, door-lock)
+    ("obj_dist_x", thr)          |obj.x - target.x| <= thr   (door-open, door-unlock, windows)
+    ("obj_offset_dist", (dx, dy, dz), thr)  |obj + offset - target| <= thr  (faucet-open)
     ("tcp_dist", thr)            |tcp_center - target| <= thr (reach; tcp = mean of the finger sites)
     ("joint_neg_near", joint, value, thr)  |-q - value| <= thr   (lever-pull: lever straight up)
     ("joint_above", joint, value)          q > value              (hammer: nail driven in)
@@ -95,17 +99,45 @@ WARP_TASKS: dict[str, WarpTaskSpec] = {
     "disassemble": WarpTaskSpec(
         (("site", "RoundNut-8"),), (("body", "RoundNut"),), ("obj_z_above_target",)
     ),
+    # group "doors": doors, locks, drawers, faucets, windows (articulated fixtures, one object slot)
+    "door-close": WarpTaskSpec((("geom", "handle"),), (("geom_mat", "handle"),), ("obj_dist", 0.08, False)),
+    "door-open": WarpTaskSpec((("geom", "handle"),), (("geom_mat", "handle"),), ("obj_dist_x", 0.08)),
+    "door-lock": WarpTaskSpec((("site", "lockStartLock"),), (("body", "door_link"),), ("obj_dist_z", 0.02)),
+    "door-unlock": WarpTaskSpec((("site", "lockStartUnlock"),), (("body", "door_link"),), ("obj_dist_x", 0.02)),
+    # drawer-close: MetaWorld's TARGET_RADIUS (0.05) + 0.015, written as MetaWorld sums it
+    "drawer-close": WarpTaskSpec(
+        (("body_offset", "drawer_link", (0.0, -0.16, 0.05)),), (("zeros",),), ("obj_dist", 0.05 + 0.015, False)
+    ),
+    "drawer-open": WarpTaskSpec(
+        (("body_offset", "drawer_link", (0.0, -0.16, 0.0)),), (("body", "drawer_link"),), ("obj_dist", 0.03, False)
+    ),
+    "faucet-close": WarpTaskSpec(
+        (("site_offset", "handleStartClose", (0.0, 0.0, -0.01)),), (("body", "faucetBase"),),
+        ("obj_dist", 0.07, False),
+    ),
+    "faucet-open": WarpTaskSpec(
+        (("site_offset", "handleStartOpen", (0.0, 0.0, -0.01)),), (("body", "faucetBase"),),
+        ("obj_offset_dist", (-0.04, 0.0, 0.03), 0.07),
+    ),
+    # windows: MetaWorld tests the handle site's x (the observation's obj.x) against TARGET_RADIUS
+    "window-close": WarpTaskSpec((("site", "handleCloseStart"),), (("zeros",),), ("obj_dist_x", 0.05)),
+    "window-open": WarpTaskSpec((("site", "handleOpenStart"),), (("zeros",),), ("obj_dist_x", 0.05)),
 }
 # (nconmax, njmax): C MuJoCo's maxima over 2 expert episodes x 200 steps (contacts, constraint
 # rows) were reach 4/24, lever-pull 8/42, handle-pull 4/26, peg-unplug-side 24/80, dial-turn 16/73,
 # hammer 25/88, sweep-into 36/152, bin-picking 19/83, push-wall 10/47, box-close 30/124,
-# assembly 16/70, hand-insert 38/159, shelf-place 23/100, pick-place-wall 8/39, disassemble 21/78;
+# assembly 16/70, hand-insert 38/159, shelf-place 23/100, pick-place-wall 8/39, disassemble 21/78,
+# door-close 10/41, door-lock 10/49, door-open 12/52, door-unlock 5/24, drawer-close 12/50,
+# drawer-open 4/25, faucet-close 16/72, faucet-open 11/52, window-close 7/31, window-open 10/43;
 # budgets: max(32, 2 x contacts), max(128, 2 x rows + 32), rounded up.
 _BUFFERS = {
     "reach": (32, 128), "lever-pull": (32, 128), "handle-pull": (32, 128), "peg-unplug-side": (48, 192),
     "dial-turn": (32, 192), "hammer": (64, 224), "sweep-into": (80, 352), "bin-picking": (48, 224),
     "push-wall": (32, 128), "box-close": (64, 288), "assembly": (32, 192), "hand-insert": (80, 352),
     "shelf-place": (48, 256), "pick-place-wall": (32, 128), "disassemble": (48, 192),
+    "door-close": (32, 128), "door-lock": (32, 144), "door-open": (32, 144), "door-unlock": (32, 128),
+    "drawer-close": (32, 144), "drawer-open": (32, 128), "faucet-close": (32, 176), "faucet-open": (32, 144),
+    "window-close": (32, 128), "window-open": (32, 128),
 }
 WARP_TASKS = {
     t: dataclasses.replace(s, nconmax=_BUFFERS[t][0], njmax=_BUFFERS[t][1]) for t, s in WARP_TASKS.items()
