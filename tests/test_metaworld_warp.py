@@ -279,8 +279,11 @@ def test_same_seed_same_episode_and_world_seeds():
 # Largest |fast - exact| reset state (any of the 39 numbers) over 4 seeds, measured: 0 or < 1e-4 for
 # all tasks but box-close (~1e-3: its reset steps the physics once more) and disassemble (~0.04:
 # the nut's orientation after the hand homing depends on where MetaWorld's first reset_model call
-# of the same reset put the peg).
-FAST_RESET_TOL = {"box-close": 5e-3, "disassemble": 0.1}
+# of the same reset put the peg). door-lock/door-unlock: MetaWorld's second hand homing of a reset
+# runs with the door where the first reset_model call put it, and for ~2 seeds in 5 the fingers touch
+# the lock and the hand ends up to ~2.6 cm (40 seeds) from the contact-free homing that the fast
+# reset replays (7e-3 on these 4 seeds).
+FAST_RESET_TOL = {"box-close": 5e-3, "disassemble": 0.1, "door-lock": 0.05, "door-unlock": 0.05}
 
 
 @pytest.mark.parametrize("task", WARP_TASKS)
@@ -290,6 +293,19 @@ def test_fast_reset_matches_exact_reset(task):
     a, b = fast.reset()[keys.STATE], exact.reset()[keys.STATE]
     torch.testing.assert_close(a[:, -3:], b[:, -3:], rtol=0, atol=1e-6)  # same goals
     assert (a - b).abs().max().item() <= FAST_RESET_TOL.get(task, 2e-4)
+
+
+@pytest.mark.parametrize("task", ["door-lock", "door-unlock"])
+def test_contact_free_homing_equals_exact_resets_that_touch_nothing(task):
+    """Seeds 21 and 23: MetaWorld's own homing touches nothing, so the fast reset (homing replayed
+    without contacts) gives the exact reset's state; a homing cached with contacts, with the door
+    at its construction-time placement, touched the lock and put every hand ~9 mm off."""
+    fast = MetaWorldWarpEnv(task, 2, device="cpu", render_state=False)
+    exact = MetaWorldWarpEnv(task, 2, device="cpu", render_state=False, exact_reset=True)
+    for env in (fast, exact):
+        env.set_world_seeds([21, 23])
+    a, b = fast.reset()[keys.STATE], exact.reset()[keys.STATE]
+    assert (a - b).abs().max().item() <= 2e-4
 
 
 def test_unsupported_task_and_bad_sizes_raise(monkeypatch):

@@ -40,7 +40,10 @@ the exact reset only where the homing simulation moves objects: MetaWorld's ``re
 draw put them, so a free object resting against a fixture can settle differently (disassemble: the
 nut's orientation, up to ~0.04 in quaternion components; box-close ~1e-3; the other 13 tasks
 < 1e-4). The test
-``test_fast_reset_matches_exact_reset`` bounds the difference.
+``test_fast_reset_matches_exact_reset`` bounds the difference. Where the homing fingers can touch a
+fixture (door-lock, door-unlock: the lock), the replayed homing is simulated without contacts: it
+then equals the exact homings that touch nothing (24 of 40 seeds); those that touch the lock end
+with the hand up to ~3 cm away.
 
 Not faithful to MetaWorld (documented limits):
 
@@ -168,10 +171,11 @@ _HAND_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qacc_
 _RESET_FIELDS = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "geom_xpos", "geom_xmat")
 
 
-def install_fast_hand_reset(mw: Any) -> None:
+def install_fast_hand_reset(mw: Any, contact_free: bool = False) -> None:
     """Replace ``mw._reset_hand`` (50 simulated env steps) by a replay of its result.
 
-    The result is simulated once, from MuJoCo's reset state (``mj_resetData``), at the first call.
+    The result is simulated once, from MuJoCo's reset state (``mj_resetData``), at the first call;
+    with ``contact_free``, with contacts disabled (``WarpTaskSpec.contact_free_homing``).
     """
     original = mw._reset_hand
     cache: dict[str, Any] = {}
@@ -181,7 +185,13 @@ def install_fast_hand_reset(mw: Any) -> None:
             return original(steps)
         if not cache:
             mujoco.mj_resetData(mw.model, mw.data)
-            original()
+            flags = int(mw.model.opt.disableflags)
+            if contact_free:
+                mw.model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+            try:
+                original()
+            finally:
+                mw.model.opt.disableflags = flags
             cache.update({f: np.array(getattr(mw.data, f), copy=True) for f in _HAND_FIELDS})
             cache["init_tcp"] = np.array(mw.init_tcp, copy=True)
         for f in _HAND_FIELDS:
@@ -239,7 +249,7 @@ def _worker_init(task: str, exact: bool) -> None:
 
     mw = _build_metaworld_env(task)
     if not exact:
-        install_fast_hand_reset(mw)
+        install_fast_hand_reset(mw, warp_task_spec(task).contact_free_homing)
     _WORKER["mw"] = mw
     _WORKER["attrs"] = warp_task_spec(task).reset_attrs
 
@@ -355,7 +365,7 @@ class MetaWorldWarpEnv(EnvBase):
         self.substeps = int(mw.frame_skip)
         self.camera_names = tuple(mjm.camera(i).name for i in range(mjm.ncam))
         if not self.exact_reset:
-            install_fast_hand_reset(mw)
+            install_fast_hand_reset(mw, self.spec_row.contact_free_homing)
 
         self.nconmax = int(nconmax or self.spec_row.nconmax)
         self.njmax = int(njmax or self.spec_row.njmax)

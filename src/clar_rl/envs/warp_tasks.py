@@ -40,6 +40,11 @@ success test reads besides the observation and ``_target_pos`` (e.g. ``"obj_init
 are read after every reset of a world (MetaWorld's own value for that episode), kept per world
 and passed to the success test as ``extra["reset_attrs"][name]`` (N, k) float32.
 
+Contact-free homing (``WarpTaskSpec.contact_free_homing``): the fast reset's cached hand homing
+(:func:`clar_rl.envs.metaworld_warp.install_fast_hand_reset`) is simulated with contacts disabled,
+for tasks whose fingers would touch a fixture at its construction-time placement during that one
+simulation (door-lock, door-unlock: the lock), which biased every fast reset's hand by ~9 mm.
+
 Buffer sizes (``nconmax``, ``njmax``): per-world contact and constraint-row budgets for
 ``mujoco_warp.make_data``, about 2x the most seen by C MuJoCo over expert episodes of the task
 (mujoco-warp's defaults overflowed on assembly).
@@ -66,6 +71,7 @@ class WarpTaskSpec:
     nconmax: int = 48
     njmax: int = 256
     reset_attrs: tuple[str, ...] = ()
+    contact_free_homing: bool = False
 
 
 _OBJ = (("body", "obj"),)
@@ -102,8 +108,12 @@ WARP_TASKS: dict[str, WarpTaskSpec] = {
     # group "doors": doors, locks, drawers, faucets, windows (articulated fixtures, one object slot)
     "door-close": WarpTaskSpec((("geom", "handle"),), (("geom_mat", "handle"),), ("obj_dist", 0.08, False)),
     "door-open": WarpTaskSpec((("geom", "handle"),), (("geom_mat", "handle"),), ("obj_dist_x", 0.08)),
-    "door-lock": WarpTaskSpec((("site", "lockStartLock"),), (("body", "door_link"),), ("obj_dist_z", 0.02)),
-    "door-unlock": WarpTaskSpec((("site", "lockStartUnlock"),), (("body", "door_link"),), ("obj_dist_x", 0.02)),
+    "door-lock": WarpTaskSpec(
+        (("site", "lockStartLock"),), (("body", "door_link"),), ("obj_dist_z", 0.02), contact_free_homing=True
+    ),
+    "door-unlock": WarpTaskSpec(
+        (("site", "lockStartUnlock"),), (("body", "door_link"),), ("obj_dist_x", 0.02), contact_free_homing=True
+    ),
     # drawer-close: MetaWorld's TARGET_RADIUS (0.05) + 0.015, written as MetaWorld sums it
     "drawer-close": WarpTaskSpec(
         (("body_offset", "drawer_link", (0.0, -0.16, 0.05)),), (("zeros",),), ("obj_dist", 0.05 + 0.015, False)
