@@ -40,7 +40,10 @@ the exact reset only where the homing simulation moves objects: MetaWorld's ``re
 draw put them, so a free object resting against a fixture can settle differently (disassemble: the
 nut's orientation, up to ~0.04 in quaternion components; box-close ~1e-3; the other 13 tasks
 < 1e-4). The test
-``test_fast_reset_matches_exact_reset`` bounds the difference.
+``test_fast_reset_matches_exact_reset`` bounds the difference. Where the homing fingers can touch a
+fixture (door-lock, door-unlock: the lock), the replayed homing is simulated without contacts: it
+then equals the exact homings that touch nothing (24 of 40 seeds); those that touch the lock end
+with the hand up to ~3 cm away.
 
 Not faithful to MetaWorld (documented limits):
 
@@ -168,10 +171,11 @@ _HAND_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qacc_
 _RESET_FIELDS = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "geom_xpos", "geom_xmat")
 
 
-def install_fast_hand_reset(mw: Any) -> None:
+def install_fast_hand_reset(mw: Any, contact_free: bool = False) -> None:
     """Replace ``mw._reset_hand`` (50 simulated env steps) by a replay of its result.
 
-    The result is simulated once, from MuJoCo's reset state (``mj_resetData``), at the first call.
+    The result is simulated once, from MuJoCo's reset state (``mj_resetData``), at the first call;
+    with ``contact_free``, with contacts disabled (``WarpTaskSpec.contact_free_homing``).
     """
     original = mw._reset_hand
     cache: dict[str, Any] = {}
@@ -181,7 +185,13 @@ def install_fast_hand_reset(mw: Any) -> None:
             return original(steps)
         if not cache:
             mujoco.mj_resetData(mw.model, mw.data)
-            original()
+            flags = int(mw.model.opt.disableflags)
+            if contact_free:
+                mw.model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+            try:
+                original()
+            finally:
+                mw.model.opt.disableflags = flags
             cache.update({f: np.array(getattr(mw.data, f), copy=True) for f in _HAND_FIELDS})
             cache["init_tcp"] = np.array(mw.init_tcp, copy=True)
         for f in _HAND_FIELDS:
@@ -239,7 +249,7 @@ def _worker_init(task: str, exact: bool) -> None:
 
     mw = _build_metaworld_env(task)
     if not exact:
-        install_fast_hand_reset(mw)
+        install_fast_hand_reset(mw, warp_task_spec(task).contact_free_homing)
     _WORKER["mw"] = mw
     _WORKER["attrs"] = warp_task_spec(task).reset_attrs
 
@@ -355,7 +365,7 @@ class MetaWorldWarpEnv(EnvBase):
         self.substeps = int(mw.frame_skip)
         self.camera_names = tuple(mjm.camera(i).name for i in range(mjm.ncam))
         if not self.exact_reset:
-            install_fast_hand_reset(mw)
+            install_fast_hand_reset(mw, self.spec_row.contact_free_homing)
 
         self.nconmax = int(nconmax or self.spec_row.nconmax)
         self.njmax = int(njmax or self.spec_row.njmax)
@@ -427,6 +437,9 @@ class MetaWorldWarpEnv(EnvBase):
                 self._pos_src.append(("geom", m.geom(src[1]).id))
             elif kind == "dial":
                 self._pos_src.append(("dial", body(src[1]), int(m.jnt_qposadr[m.joint(src[2]).id])))
+            elif kind in ("body_offset", "site_offset"):
+                idx = body(src[1]) if kind == "body_offset" else m.site(src[1]).id
+                self._pos_src.append((kind, idx, torch.tensor(src[2], dtype=torch.float32, device=dev)))
             else:
                 raise ValueError(f"unknown position source {src}")
         self._quat_src = []
@@ -622,6 +635,10 @@ class MetaWorldWarpEnv(EnvBase):
                 p = v["site_xpos"][:, pos[1]]
             elif kind == "geom":
                 p = v["geom_xpos"][:, pos[1]]
+            elif kind == "body_offset":
+                p = xpos[:, pos[1]] + pos[2]
+            elif kind == "site_offset":
+                p = v["site_xpos"][:, pos[1]] + pos[2]
             else:  # dial: centre + 0.05 * (sin q, -cos q, 0)
                 q = v["qpos"][:, pos[2]]
                 p = xpos[:, pos[1]] + 0.05 * torch.stack([torch.sin(q), -torch.cos(q), torch.zeros_like(q)], -1)
@@ -653,6 +670,10 @@ class MetaWorldWarpEnv(EnvBase):
             return (obj[:, :2] - target[:, :2]).norm(dim=-1) <= s[1]
         if kind == "obj_dist_z":
             return (target[:, 2] - obj[:, 2]).abs() <= s[1]
+        if kind == "obj_dist_x":
+            return (target[:, 0] - obj[:, 0]).abs() <= s[1]
+        if kind == "obj_offset_dist":
+            return (obj + obj.new_tensor(s[1]) - target).norm(dim=-1) <= s[2]
         if kind == "tcp_dist":
             return (extra["tcp"] - target).norm(dim=-1) <= s[1]
         if kind == "joint_neg_near":
