@@ -24,6 +24,12 @@ TRACKING_TOL = {
     "reach": 1e-3, "lever-pull": 1e-3, "handle-pull": 1e-3, "peg-unplug-side": 3e-2, "dial-turn": 3e-3,
     "hammer": 3e-3, "sweep-into": 3e-2, "bin-picking": 1e-3, "push-wall": 3e-3, "box-close": 1e-2,
     "assembly": 2e-3, "hand-insert": 1e-2, "shelf-place": 1e-2, "pick-place-wall": 1e-3, "disassemble": 3e-3,
+    # measured (seeds 0, 1): basketball 1.4e-4, peg-insert-side 1.7e-5, pick-out-of-hole 1.4e-4, pick-place
+    # 1.8e-4, plate-slide 1.2e-5, plate-slide-back 1.0e-5, plate-slide-back-side 9.2e-6 (the pucks with
+    # their flush_geoms margin; 4e-2 without), plate-slide-side 1.3e-3 (the closed gripper's push
+    # switches between 1 and 3 contacts); 1e-3 is the floor, as above
+    "basketball": 1e-3, "peg-insert-side": 1e-3, "pick-out-of-hole": 1e-3, "pick-place": 1e-3,
+    "plate-slide": 1e-3, "plate-slide-back": 1e-3, "plate-slide-back-side": 1e-3, "plate-slide-side": 3e-3,
 }
 
 

@@ -237,6 +237,101 @@ def _disassemble(o):
     return target, 10.0, grab
 
 
+def _basketball(o):
+    hand, ball = o[:, :3], o[:, 4:7]
+    ball_up = ball + _v(o, 0.0, 0.0, 0.01)
+    hoop = _xyz(o[:, 36], torch.full_like(o[:, 36], 0.875), 0.35)
+    target = _cascade(
+        [(_xy(hand, ball_up) > 0.04, ball_up + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, ball_up) > 0.025, ball_up),
+         (_dz(ball_up, hoop) > 0.025, _xyz(hand[:, 0], hand[:, 1], 0.35))],
+        hoop,
+    )
+    grab = _grab((_xy(hand, ball) > 0.04) | (_dz(hand, ball) > 0.15), -1.0, 0.6)
+    return target, 25.0, grab
+
+
+def _peg_insert_side(o):
+    hand, peg = o[:, :3], o[:, 4:7]
+    hole = _xyz(torch.full_like(o[:, 37], -0.35), o[:, 37], 0.16)
+    yz = (peg[:, 1:] - hole[:, 1:]).norm(dim=-1)
+    target = _cascade(
+        [(_xy(hand, peg) > 0.04, peg + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, peg) > 0.025, peg),
+         (yz > 0.03, hole + _v(o, 0.4, 0.0, 0.0))],
+        hole,
+    )
+    grab = _grab((_xy(hand, peg) > 0.04) | (_dz(hand, peg) > 0.15), -1.0, 0.6)
+    return target, 25.0, grab
+
+
+def _pick_out_of_hole(o):
+    hand, goal = o[:, :3], o[:, 36:39]
+    puck = o[:, 4:7] + _v(o, 0.0, 0.0, 0.02)
+    target = _cascade(
+        [(_xy(hand, puck) > 0.02, puck + _v(o, 0.0, 0.0, 0.15)), (_dz(hand, puck) > 0.01, puck),
+         (_dz(hand, goal) > 0.04, _xyz(hand[:, 0], hand[:, 1], goal[:, 2]))],
+        goal,
+    )
+    grab = _grab((_xy(hand, puck) > 0.02) | (_dz(hand, puck) > 0.15), 0.0, 0.1)
+    return target, 25.0, grab
+
+
+def _pick_place(o):
+    hand, obj, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
+    puck = obj + _v(o, -0.005, 0.0, 0.0)
+    target = _cascade(
+        [(_xy(hand, puck) > 0.02, puck + _v(o, 0.0, 0.0, 0.1)),
+         ((_dz(hand, puck) > 0.05) & (puck[:, 2] < 0.04), puck + _v(o, 0.0, 0.0, 0.03)),
+         (o[:, 3] > 0.73, hand)],  # wait for the gripper to close
+        goal,
+    )
+    grab = _grab((hand - obj).norm(dim=-1) < 0.07, 1.0, 0.0)  # 3-D distance, unlike the others
+    return target, 10.0, grab
+
+
+def _plate_slide(o):
+    hand = o[:, :3]
+    puck = o[:, 4:7] + _v(o, 0.0, -0.055, 0.03)
+    target = _cascade(
+        [(_xy(hand, puck) > 0.03, puck + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, puck) > 0.04, puck)],
+        _xyz(o[:, 36], torch.full_like(o[:, 36], 0.9), puck[:, 2]),
+    )
+    return target, 10.0, torch.full_like(hand[:, 0], -1.0)
+
+
+def _plate_slide_back(o):
+    hand = o[:, :3]
+    puck = o[:, 4:7] + _v(o, 0.0, -0.065, 0.025)
+    y055 = torch.full_like(hand[:, 0], 0.55)
+    target = _cascade(
+        [(_xy(hand, puck) > 0.01, puck + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, puck) > 0.04, puck),
+         (hand[:, 1] > 0.7, hand + _v(o, 0.0, -0.1, 0.0)),
+         (hand[:, 1] > 0.6, _xyz(torch.full_like(y055, 0.15), y055, hand[:, 2]))],
+        _xyz(hand[:, 0] - 0.1, y055, hand[:, 2]),
+    )
+    return target, 10.0, torch.full_like(hand[:, 0], -1.0)
+
+
+def _plate_slide_back_side(o):
+    hand = o[:, :3]
+    puck = o[:, 4:7] + _v(o, 0.023, 0.0, 0.025)
+    target = _cascade(
+        [(_xy(hand, puck) > 0.01, puck + _v(o, 0.0, 0.0, 0.07)), (_dz(hand, puck) > 0.04, puck)],
+        _xyz(hand[:, 0] + 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2]),
+    )
+    return target, 10.0, torch.ones_like(hand[:, 0])
+
+
+def _plate_slide_side(o):
+    hand = o[:, :3]
+    puck = o[:, 4:7] + _v(o, 0.07, 0.0, -0.005)
+    target = _cascade(
+        [(_xy(hand, puck) > 0.04, puck + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, puck) > 0.04, puck),
+         (hand[:, 0] > -0.2, _xyz(hand[:, 0] - 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2]))],
+        puck + _v(o, -0.1, 0.0, 0.0),
+    )
+    return target, 25.0, torch.ones_like(hand[:, 0])
+
+
 _POLICIES: dict[str, Callable] = {
     "reach": _reach,
     "lever-pull": _lever_pull,
@@ -253,6 +348,14 @@ _POLICIES: dict[str, Callable] = {
     "shelf-place": _shelf_place,
     "pick-place-wall": _pick_place_wall,
     "disassemble": _disassemble,
+    "basketball": _basketball,
+    "peg-insert-side": _peg_insert_side,
+    "pick-out-of-hole": _pick_out_of_hole,
+    "pick-place": _pick_place,
+    "plate-slide": _plate_slide,
+    "plate-slide-back": _plate_slide_back,
+    "plate-slide-back-side": _plate_slide_back_side,
+    "plate-slide-side": _plate_slide_side,
 }
 
 #: Tasks with a batched expert.

@@ -81,6 +81,7 @@ _STATE_DIM = 39
 _ACTION_DIM = 4
 _HAND_LOW = (-0.525, 0.348, -0.0525)  # SawyerXYZEnv._HAND_SPACE
 _HAND_HIGH = (0.525, 1.025, 0.7)
+_FLUSH_MARGIN = 1e-6  # metres: margin removed from spec_row.flush_geoms, above float32 distance noise
 
 
 def _warp():
@@ -371,6 +372,13 @@ class MetaWorldWarpEnv(EnvBase):
                 # shelf-place's grasp) and makes grasps hold where C MuJoCo's slip. mujoco-warp's
                 # NATIVECCD disable bit does one thing only: it selects the primitive box-box path.
                 self._m.opt.disableflags = int(self._m.opt.disableflags) | int(mjw.DisableBit.NATIVECCD)
+            if self.spec_row.flush_geoms:
+                # float32 puts geoms flush in C (distance 0.0) a hair inside: keep that contact off
+                # (see clar_rl.envs.warp_tasks, "Flush geoms")
+                margin = self._m.geom_margin.numpy()
+                for name in self.spec_row.flush_geoms:
+                    margin[:, mjm.geom(name).id] -= _FLUSH_MARGIN
+                self._m.geom_margin = wp.array(margin, dtype=self._m.geom_margin.dtype)
             self._d = mjw.make_data(mjm, nworld=num_worlds, nconmax=self.nconmax, njmax=self.njmax)
             self._action_wp = wp.zeros((num_worlds, _ACTION_DIM), dtype=wp.float32)
         t = wp.to_torch
@@ -378,7 +386,7 @@ class MetaWorldWarpEnv(EnvBase):
         self._v = {
             name: t(getattr(d, name))
             for name in ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "xpos", "xquat",
-                         "site_xpos", "geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat", "light_xpos", "light_xdir",
+                         "site_xpos", "site_xmat", "geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat", "light_xpos", "light_xdir",
                          "nefc")
         }
         self._v["body_pos"] = t(m.body_pos)
@@ -435,6 +443,8 @@ class MetaWorldWarpEnv(EnvBase):
                 self._quat_src.append(("body", body(src[1])))
             elif src[0] == "geom_mat":
                 self._quat_src.append(("geom_mat", m.geom(src[1]).id))
+            elif src[0] == "site_mat":
+                self._quat_src.append(("site_mat", m.site(src[1]).id))
             elif src[0] == "zeros":
                 self._quat_src.append(("zeros",))
             else:
@@ -443,7 +453,7 @@ class MetaWorldWarpEnv(EnvBase):
         self._succ_kind = s[0]
         if s[0] in ("joint_neg_near", "joint_above"):
             self._succ_qadr = int(m.jnt_qposadr[m.joint(s[1]).id])
-        if s[0] == "assembly":
+        if s[0] in ("assembly", "site_dist_scaled"):
             self._succ_site = m.site(s[1]).id
         goal_low, goal_high = mw.goal_space.low, mw.goal_space.high
         inf = math.inf
@@ -622,6 +632,8 @@ class MetaWorldWarpEnv(EnvBase):
                 r = v["xquat"][:, quat[1]]
             elif quat[0] == "geom_mat":
                 r = matrix_to_quat_scipy(v["geom_xmat"][:, quat[1]])
+            elif quat[0] == "site_mat":
+                r = matrix_to_quat_scipy(v["site_xmat"][:, quat[1]])
             else:
                 r = torch.zeros(self.num_worlds, 4, device=self.device)
             parts += [p, r]
@@ -657,6 +669,12 @@ class MetaWorldWarpEnv(EnvBase):
             return (err[:, :2].norm(dim=-1) < 0.02) & (err[:, 2] > 0.0)
         if kind == "obj_z_above_target":
             return obj[:, 2] > target[:, 2]
+        if kind == "obj_dist_scaled":
+            goal = torch.cat([target[:, :2], torch.full_like(target[:, 2:], s[3])], -1)
+            return ((obj - goal) * obj.new_tensor(s[1])).norm(dim=-1) <= s[2]
+        if kind == "site_dist_scaled":
+            site = extra["site_xpos"][:, self._succ_site]
+            return ((site - target) * site.new_tensor(s[2])).norm(dim=-1) <= s[3]
         raise ValueError(f"unknown success test {s}")
 
     def _success_now(self, state: torch.Tensor) -> torch.Tensor:

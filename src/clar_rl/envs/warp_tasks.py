@@ -17,6 +17,7 @@ Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
 
     ("body", name)          data.body(name).xquat, MuJoCo order (w, x, y, z)
     ("geom_mat", name)      scipy ``Rotation.from_matrix(geom xmat).as_quat()``, order (x, y, z, w)
+    ("site_mat", name)      the same from the site's xmat (peg-insert-side)
     ("zeros",)              four zeros
 
 Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target`` MetaWorld's
@@ -30,11 +31,22 @@ Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target``
     ("joint_above", joint, value)          q > value              (hammer: nail driven in)
     ("assembly", site)           target - site: |xy| < 0.02 and z > 0 (nut over the peg)
     ("obj_z_above_target",)      obj.z > target.z            (disassemble)
+    ("obj_dist_scaled", scale, thr, z)     |(obj - (target.x, target.y, z)) * scale| <= thr
+                                 (basketball: the ball over the hoop, z weighted twice)
+    ("site_dist_scaled", site, scale, thr) |(site - target) * scale| <= thr
+                                 (peg-insert-side: the peg's head in the hole, y and z weighted twice)
 
 Reset-time attributes (``WarpTaskSpec.reset_attrs``): names of MetaWorld env attributes that a
 success test reads besides the observation and ``_target_pos`` (e.g. ``"obj_init_pos"``). They
 are read after every reset of a world (MetaWorld's own value for that episode), kept per world
 and passed to the success test as ``extra["reset_attrs"][name]`` (N, k) float32.
+
+Flush geoms (``WarpTaskSpec.flush_geoms``): geoms that C MuJoCo keeps exactly flush with another
+surface (contact distance 0.0: within no margin, so no constraint), e.g. the plate-slide pucks,
+whose slide joints hold them on the table top. In float32 that distance comes out ~ -1e-8, a
+penetration, and the contact's friction then drags the sliding puck (plate-slide's puck lagged C's
+by 4 cm after 50 expert steps). The env lowers these geoms' margin by 1e-6 m in the mujoco-warp
+model only, so such a contact stays inactive as in C; real contacts shift by 1e-6 m.
 
 Buffer sizes (``nconmax``, ``njmax``): per-world contact and constraint-row budgets for
 ``mujoco_warp.make_data``, about 2x the most seen by C MuJoCo over expert episodes of the task
@@ -62,6 +74,7 @@ class WarpTaskSpec:
     nconmax: int = 48
     njmax: int = 256
     reset_attrs: tuple[str, ...] = ()
+    flush_geoms: tuple[str, ...] = ()
 
 
 _OBJ = (("body", "obj"),)
@@ -96,16 +109,40 @@ WARP_TASKS: dict[str, WarpTaskSpec] = {
         (("site", "RoundNut-8"),), (("body", "RoundNut"),), ("obj_z_above_target",)
     ),
 }
+_PUCK = (("geom", "puck"),)
+_PUCK_QUAT = (("geom_mat", "puck"),)
+# Further MetaWorld v3 tasks (pick group). basketball's ``_target_pos`` is a view of the goal
+# site's xpos (the hoop's frame: C MuJoCo ignores that site's edited ``site_pos``, it shares the
+# hoop body's frame), constant over an episode; the reset record reads it after ``mj_forward``.
+WARP_TASKS.update({
+    "basketball": WarpTaskSpec(
+        (("body", "bsktball"),), (("body", "bsktball"),), ("obj_dist_scaled", (1.0, 1.0, 2.0), 0.08, 0.3)
+    ),
+    "peg-insert-side": WarpTaskSpec(
+        (("site", "pegGrasp"),), (("site_mat", "pegGrasp"),), ("site_dist_scaled", "pegHead", (1.0, 2.0, 2.0), 0.07)
+    ),
+    "pick-out-of-hole": WarpTaskSpec(_OBJ, (("body", "obj"),), ("obj_dist", 0.07, False)),
+    "pick-place": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("obj_dist", 0.07, False)),
+    "plate-slide": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
+    "plate-slide-back": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
+    "plate-slide-back-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
+    "plate-slide-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
+})
 # (nconmax, njmax): C MuJoCo's maxima over 2 expert episodes x 200 steps (contacts, constraint
 # rows) were reach 4/24, lever-pull 8/42, handle-pull 4/26, peg-unplug-side 24/80, dial-turn 16/73,
 # hammer 25/88, sweep-into 36/152, bin-picking 19/83, push-wall 10/47, box-close 30/124,
-# assembly 16/70, hand-insert 38/159, shelf-place 23/100, pick-place-wall 8/39, disassemble 21/78;
+# assembly 16/70, hand-insert 38/159, shelf-place 23/100, pick-place-wall 8/39, disassemble 21/78,
+# basketball 10/48, peg-insert-side 40/168, pick-out-of-hole 22/95, pick-place 8/39, plate-slide 12/41,
+# plate-slide-back 12/42, plate-slide-back-side 21/79, plate-slide-side 26/92;
 # budgets: max(32, 2 x contacts), max(128, 2 x rows + 32), rounded up.
 _BUFFERS = {
     "reach": (32, 128), "lever-pull": (32, 128), "handle-pull": (32, 128), "peg-unplug-side": (48, 192),
     "dial-turn": (32, 192), "hammer": (64, 224), "sweep-into": (80, 352), "bin-picking": (48, 224),
     "push-wall": (32, 128), "box-close": (64, 288), "assembly": (32, 192), "hand-insert": (80, 352),
     "shelf-place": (48, 256), "pick-place-wall": (32, 128), "disassemble": (48, 192),
+    "basketball": (32, 128), "peg-insert-side": (80, 368), "pick-out-of-hole": (48, 224),
+    "pick-place": (32, 128), "plate-slide": (32, 128), "plate-slide-back": (32, 128),
+    "plate-slide-back-side": (48, 192), "plate-slide-side": (64, 224),
 }
 WARP_TASKS = {
     t: dataclasses.replace(s, nconmax=_BUFFERS[t][0], njmax=_BUFFERS[t][1]) for t, s in WARP_TASKS.items()
