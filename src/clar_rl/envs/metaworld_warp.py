@@ -386,8 +386,8 @@ class MetaWorldWarpEnv(EnvBase):
         self._v = {
             name: t(getattr(d, name))
             for name in ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "xpos", "xquat",
-                         "site_xpos", "site_xmat", "geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat", "light_xpos", "light_xdir",
-                         "nefc")
+                         "site_xpos", "site_xmat", "geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat", "light_xpos",
+                         "light_xdir", "nefc")
         }
         self._v["body_pos"] = t(m.body_pos)
         self._v["site_pos"] = t(m.site_pos)

@@ -111,9 +111,10 @@ WARP_TASKS: dict[str, WarpTaskSpec] = {
 }
 _PUCK = (("geom", "puck"),)
 _PUCK_QUAT = (("geom_mat", "puck"),)
-# Further MetaWorld v3 tasks (pick group). basketball's ``_target_pos`` is a view of the goal
-# site's xpos (the hoop's frame: C MuJoCo ignores that site's edited ``site_pos``, it shares the
-# hoop body's frame), constant over an episode; the reset record reads it after ``mj_forward``.
+# Further MetaWorld v3 tasks. basketball's ``_target_pos`` is a view of the goal site's xpos: the
+# static hoop's frame (C MuJoCo ignores that site's edited ``site_pos``: the site shares its body's
+# frame; mujoco-warp adds it, but nothing reads that site here), so the target of the reset record
+# (read after ``mj_forward``) holds for the whole episode.
 WARP_TASKS.update({
     "basketball": WarpTaskSpec(
         (("body", "bsktball"),), (("body", "bsktball"),), ("obj_dist_scaled", (1.0, 1.0, 2.0), 0.08, 0.3)
