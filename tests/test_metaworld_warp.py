@@ -26,6 +26,12 @@ TRACKING_TOL = {
     "assembly": 2e-3, "hand-insert": 1e-2, "shelf-place": 1e-2, "pick-place-wall": 1e-3, "disassemble": 3e-3,
     "door-close": 1e-3, "door-lock": 1e-3, "door-open": 3e-3, "door-unlock": 1e-3, "drawer-close": 1e-3,
     "drawer-open": 1e-3, "faucet-close": 2e-3, "faucet-open": 1e-3, "window-close": 1e-3, "window-open": 1e-3,
+    # measured (seeds 0, 1): basketball 1.4e-4, peg-insert-side 1.7e-5, pick-out-of-hole 1.4e-4, pick-place
+    # 1.8e-4, plate-slide 1.2e-5, plate-slide-back 1.0e-5, plate-slide-back-side 9.2e-6 (the pucks with
+    # their flush_geoms margin; 4e-2 without), plate-slide-side 1.3e-3 (the closed gripper's push
+    # switches between 1 and 3 contacts); 1e-3 is the floor, as above
+    "basketball": 1e-3, "peg-insert-side": 1e-3, "pick-out-of-hole": 1e-3, "pick-place": 1e-3,
+    "plate-slide": 1e-3, "plate-slide-back": 1e-3, "plate-slide-back-side": 1e-3, "plate-slide-side": 3e-3,
 }
 
 

@@ -19,6 +19,7 @@ Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
 
     ("body", name)          data.body(name).xquat, MuJoCo order (w, x, y, z)
     ("geom_mat", name)      scipy ``Rotation.from_matrix(geom xmat).as_quat()``, order (x, y, z, w)
+    ("site_mat", name)      the same from the site's xmat (peg-insert-side)
     ("zeros",)              four zeros
 
 Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target`` MetaWorld's
@@ -34,6 +35,10 @@ Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target``
     ("joint_above", joint, value)          q > value              (hammer: nail driven in)
     ("assembly", site)           target - site: |xy| < 0.02 and z > 0 (nut over the peg)
     ("obj_z_above_target",)      obj.z > target.z            (disassemble)
+    ("obj_dist_scaled", scale, thr, z)     |(obj - (target.x, target.y, z)) * scale| <= thr
+                                 (basketball: the ball over the hoop, z weighted twice)
+    ("site_dist_scaled", site, scale, thr) |(site - target) * scale| <= thr
+                                 (peg-insert-side: the peg's head in the hole, y and z weighted twice)
 
 Reset-time attributes (``WarpTaskSpec.reset_attrs``): names of MetaWorld env attributes that a
 success test reads besides the observation and ``_target_pos`` (e.g. ``"obj_init_pos"``). They
@@ -44,6 +49,12 @@ Contact-free homing (``WarpTaskSpec.contact_free_homing``): the fast reset's cac
 (:func:`clar_rl.envs.metaworld_warp.install_fast_hand_reset`) is simulated with contacts disabled,
 for tasks whose fingers would touch a fixture at its construction-time placement during that one
 simulation (door-lock, door-unlock: the lock), which biased every fast reset's hand by ~9 mm.
+Flush geoms (``WarpTaskSpec.flush_geoms``): geoms that C MuJoCo keeps exactly flush with another
+surface (contact distance 0.0: within no margin, so no constraint), e.g. the plate-slide pucks,
+whose slide joints hold them on the table top. In float32 that distance comes out ~ -1e-8, a
+penetration, and the contact's friction then drags the sliding puck (plate-slide's puck lagged C's
+by 4 cm after 50 expert steps). The env lowers these geoms' margin by 1e-6 m in the mujoco-warp
+model only, so such a contact stays inactive as in C; real contacts shift by 1e-6 m.
 
 Buffer sizes (``nconmax``, ``njmax``): per-world contact and constraint-row budgets for
 ``mujoco_warp.make_data``, about 2x the most seen by C MuJoCo over expert episodes of the task
@@ -72,6 +83,7 @@ class WarpTaskSpec:
     njmax: int = 256
     reset_attrs: tuple[str, ...] = ()
     contact_free_homing: bool = False
+    flush_geoms: tuple[str, ...] = ()
 
 
 _OBJ = (("body", "obj"),)
@@ -133,12 +145,34 @@ WARP_TASKS: dict[str, WarpTaskSpec] = {
     "window-close": WarpTaskSpec((("site", "handleCloseStart"),), (("zeros",),), ("obj_dist_x", 0.05)),
     "window-open": WarpTaskSpec((("site", "handleOpenStart"),), (("zeros",),), ("obj_dist_x", 0.05)),
 }
+_PUCK = (("geom", "puck"),)
+_PUCK_QUAT = (("geom_mat", "puck"),)
+# Further MetaWorld v3 tasks. basketball's ``_target_pos`` is a view of the goal site's xpos: the
+# static hoop's frame (C MuJoCo ignores that site's edited ``site_pos``: the site shares its body's
+# frame; mujoco-warp adds it, but nothing reads that site here), so the target of the reset record
+# (read after ``mj_forward``) holds for the whole episode.
+WARP_TASKS.update({
+    "basketball": WarpTaskSpec(
+        (("body", "bsktball"),), (("body", "bsktball"),), ("obj_dist_scaled", (1.0, 1.0, 2.0), 0.08, 0.3)
+    ),
+    "peg-insert-side": WarpTaskSpec(
+        (("site", "pegGrasp"),), (("site_mat", "pegGrasp"),), ("site_dist_scaled", "pegHead", (1.0, 2.0, 2.0), 0.07)
+    ),
+    "pick-out-of-hole": WarpTaskSpec(_OBJ, (("body", "obj"),), ("obj_dist", 0.07, False)),
+    "pick-place": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("obj_dist", 0.07, False)),
+    "plate-slide": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
+    "plate-slide-back": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
+    "plate-slide-back-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
+    "plate-slide-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
+})
 # (nconmax, njmax): C MuJoCo's maxima over 2 expert episodes x 200 steps (contacts, constraint
 # rows) were reach 4/24, lever-pull 8/42, handle-pull 4/26, peg-unplug-side 24/80, dial-turn 16/73,
 # hammer 25/88, sweep-into 36/152, bin-picking 19/83, push-wall 10/47, box-close 30/124,
 # assembly 16/70, hand-insert 38/159, shelf-place 23/100, pick-place-wall 8/39, disassemble 21/78,
 # door-close 10/41, door-lock 10/49, door-open 12/52, door-unlock 5/24, drawer-close 12/50,
-# drawer-open 4/25, faucet-close 16/72, faucet-open 11/52, window-close 7/31, window-open 10/43;
+# drawer-open 4/25, faucet-close 16/72, faucet-open 11/52, window-close 7/31, window-open 10/43,
+# basketball 10/48, peg-insert-side 40/168, pick-out-of-hole 22/95, pick-place 8/39, plate-slide 12/41,
+# plate-slide-back 12/42, plate-slide-back-side 21/79, plate-slide-side 26/92;
 # budgets: max(32, 2 x contacts), max(128, 2 x rows + 32), rounded up.
 _BUFFERS = {
     "reach": (32, 128), "lever-pull": (32, 128), "handle-pull": (32, 128), "peg-unplug-side": (48, 192),
@@ -148,6 +182,9 @@ _BUFFERS = {
     "door-close": (32, 128), "door-lock": (32, 144), "door-open": (32, 144), "door-unlock": (32, 128),
     "drawer-close": (32, 144), "drawer-open": (32, 128), "faucet-close": (32, 176), "faucet-open": (32, 144),
     "window-close": (32, 128), "window-open": (32, 128),
+    "basketball": (32, 128), "peg-insert-side": (80, 368), "pick-out-of-hole": (48, 224),
+    "pick-place": (32, 128), "plate-slide": (32, 128), "plate-slide-back": (32, 128),
+    "plate-slide-back-side": (48, 192), "plate-slide-side": (64, 224),
 }
 WARP_TASKS = {
     t: dataclasses.replace(s, nconmax=_BUFFERS[t][0], njmax=_BUFFERS[t][1]) for t, s in WARP_TASKS.items()
