@@ -237,6 +237,108 @@ def _disassemble(o):
     return target, 10.0, grab
 
 
+def _isclose(a: torch.Tensor, b: torch.Tensor, atol: float) -> torch.Tensor:
+    """``np.isclose(a, b, atol=atol)`` for finite values (numpy's default ``rtol=1e-5`` included)."""
+    return (a - b).abs() <= atol + 1e-5 * b.abs()
+
+
+def _const(o: torch.Tensor, value: float) -> torch.Tensor:
+    return torch.full_like(o[:, 0], value)
+
+
+def _button_press(o):
+    hand = o[:, :3]
+    button = o[:, 4:7] + _v(o, 0.0, 0.0, -0.07)
+    aligned = _isclose(hand[:, 0], button[:, 0], 0.02) & _isclose(hand[:, 2], button[:, 2], 0.02)
+    target = _cascade(
+        [(~aligned, _xyz(button[:, 0], hand[:, 1] - 0.1, button[:, 2]))],
+        _xyz(button[:, 0], button[:, 1] + 0.02, button[:, 2]),
+    )
+    return target, 25.0, _const(o, 0.0)
+
+
+def _button_press_topdown(o):
+    hand, button = o[:, :3], o[:, 4:7]
+    target = _cascade([(_xy(hand, button) > 0.04, button + _v(o, 0.0, 0.0, 0.1))], button)
+    return target, 25.0, _const(o, 1.0)
+
+
+def _button_press_topdown_wall(o):
+    hand = o[:, :3]
+    button = o[:, 4:7] + _v(o, 0.0, -0.06, 0.0)
+    target = _cascade([(_xy(hand, button) > 0.04, button + _v(o, 0.0, 0.0, 0.1))], button)
+    return target, 25.0, _const(o, -1.0)
+
+
+def _button_press_wall(o):
+    hand = o[:, :3]
+    button = o[:, 4:7] + _v(o, 0.0, 0.0, 0.04)
+    off_x = (hand[:, 0] - button[:, 0]).abs() > 0.02
+    far_y = button[:, 1] - hand[:, 1] > 0.09
+    off_z = _dz(hand, button) > 0.02
+    target = _cascade(
+        [(off_x, _xyz(button[:, 0], hand[:, 1], 0.3)), (far_y, _xyz(button[:, 0], button[:, 1], 0.3)),
+         (off_z, button + _v(o, 0.0, -0.05, 0.0))],
+        button + _v(o, 0.0, -0.02, 0.0),
+    )
+    return target, 15.0, _grab(off_x | far_y | off_z, 1.0, -1.0)
+
+
+def _coffee_button(o):
+    hand = o[:, :3]
+    button = o[:, 4:7] + _v(o, 0.0, 0.0, -0.07)
+    xz = (hand[:, [0, 2]] - button[:, [0, 2]]).norm(dim=-1)
+    target = _cascade(
+        [(xz > 0.02, _xyz(button[:, 0], hand[:, 1], button[:, 2]))], button + _v(o, 0.0, 0.2, 0.0)
+    )
+    return target, 10.0, _const(o, -1.0)
+
+
+def _coffee_pull(o):
+    hand, goal = o[:, :3], o[:, 36:39]
+    mug = o[:, 4:7] + _v(o, -0.005, 0.0, 0.05)
+    target = _cascade(
+        [(_xy(hand, mug) > 0.06, mug + _v(o, 0.0, 0.0, 0.15)), (_dz(hand, mug) > 0.02, mug)], goal
+    )
+    handle = o[:, 4:7] + _v(o, 0.01, 0.0, 0.05)  # the grab test uses another offset
+    grab = _grab((_xy(hand, handle) > 0.06) | (_dz(hand, handle) > 0.1), -1.0, 0.7)
+    return target, 10.0, grab
+
+
+def _coffee_push(o):
+    hand, goal = o[:, :3], o[:, 36:39]
+    mug = o[:, 4:7] + _v(o, 0.01, 0.0, 0.05)
+    target = _cascade(
+        [(_xy(hand, mug) > 0.06, mug + _v(o, 0.0, 0.0, 0.2)), (_dz(hand, mug) > 0.02, mug)],
+        _xyz(goal[:, 0], goal[:, 1], 0.1),
+    )
+    grab = _grab((_xy(hand, mug) > 0.06) | (_dz(hand, mug) > 0.1), -1.0, 0.5)
+    return target, 10.0, grab
+
+
+def _handle_press(o):
+    hand = o[:, :3]
+    handle = o[:, 4:7] + _v(o, 0.0, -0.02, 0.0)
+    target = _cascade([(_xy(hand, handle) > 0.02, handle + _v(o, 0.0, 0.0, 0.2))], handle + _v(o, 0.0, 0.0, -0.5))
+    return target, 25.0, _const(o, -1.0)
+
+
+def _handle_press_side(o):
+    hand, handle = o[:, :3], o[:, 4:7]
+    target = _cascade([(_xy(hand, handle) > 0.02, handle + _v(o, 0.0, 0.0, 0.2))], handle + _v(o, 0.0, 0.0, -0.5))
+    return target, 25.0, _const(o, 1.0)
+
+
+def _handle_pull_side(o):
+    hand, handle = o[:, :3], o[:, 4:7]
+    target = _cascade(
+        [(_xy(hand, handle) > 0.04, handle + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, handle) > 0.03, handle)],
+        handle + _v(o, 0.0, 0.0, 1.0),
+    )
+    grab = _grab((_xy(hand, handle) > 0.04) | (_dz(hand, handle) > 0.04), 0.0, 0.6)
+    return target, 25.0, grab
+
+
 _POLICIES: dict[str, Callable] = {
     "reach": _reach,
     "lever-pull": _lever_pull,
@@ -253,6 +355,16 @@ _POLICIES: dict[str, Callable] = {
     "shelf-place": _shelf_place,
     "pick-place-wall": _pick_place_wall,
     "disassemble": _disassemble,
+    "button-press": _button_press,
+    "button-press-topdown": _button_press_topdown,
+    "button-press-topdown-wall": _button_press_topdown_wall,
+    "button-press-wall": _button_press_wall,
+    "coffee-button": _coffee_button,
+    "coffee-pull": _coffee_pull,
+    "coffee-push": _coffee_push,
+    "handle-press": _handle_press,
+    "handle-press-side": _handle_press_side,
+    "handle-pull-side": _handle_pull_side,
 }
 
 #: Tasks with a batched expert.

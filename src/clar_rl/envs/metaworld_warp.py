@@ -427,6 +427,8 @@ class MetaWorldWarpEnv(EnvBase):
                 self._pos_src.append(("geom", m.geom(src[1]).id))
             elif kind == "dial":
                 self._pos_src.append(("dial", body(src[1]), int(m.jnt_qposadr[m.joint(src[2]).id])))
+            elif kind == "body_offset":
+                self._pos_src.append(("body_offset", body(src[1]), torch.tensor(src[2], device=dev)))
             else:
                 raise ValueError(f"unknown position source {src}")
         self._quat_src = []
@@ -437,6 +439,8 @@ class MetaWorldWarpEnv(EnvBase):
                 self._quat_src.append(("geom_mat", m.geom(src[1]).id))
             elif src[0] == "zeros":
                 self._quat_src.append(("zeros",))
+            elif src[0] == "const":
+                self._quat_src.append(("const", torch.tensor(src[1], device=dev)))
             else:
                 raise ValueError(f"unknown quaternion source {src}")
         s = self.spec_row.success
@@ -615,6 +619,8 @@ class MetaWorldWarpEnv(EnvBase):
                 p = v["site_xpos"][:, pos[1]]
             elif kind == "geom":
                 p = v["geom_xpos"][:, pos[1]]
+            elif kind == "body_offset":
+                p = xpos[:, pos[1]] + pos[2]
             else:  # dial: centre + 0.05 * (sin q, -cos q, 0)
                 q = v["qpos"][:, pos[2]]
                 p = xpos[:, pos[1]] + 0.05 * torch.stack([torch.sin(q), -torch.cos(q), torch.zeros_like(q)], -1)
@@ -622,6 +628,8 @@ class MetaWorldWarpEnv(EnvBase):
                 r = v["xquat"][:, quat[1]]
             elif quat[0] == "geom_mat":
                 r = matrix_to_quat_scipy(v["geom_xmat"][:, quat[1]])
+            elif quat[0] == "const":
+                r = quat[1].expand(self.num_worlds, 4)
             else:
                 r = torch.zeros(self.num_worlds, 4, device=self.device)
             parts += [p, r]
@@ -646,6 +654,8 @@ class MetaWorldWarpEnv(EnvBase):
             return (obj[:, :2] - target[:, :2]).norm(dim=-1) <= s[1]
         if kind == "obj_dist_z":
             return (target[:, 2] - obj[:, 2]).abs() <= s[1]
+        if kind == "obj_dist_y":
+            return (target[:, 1] - obj[:, 1]).abs() <= s[1]
         if kind == "tcp_dist":
             return (extra["tcp"] - target).norm(dim=-1) <= s[1]
         if kind == "joint_neg_near":

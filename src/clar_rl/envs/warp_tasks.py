@@ -12,12 +12,15 @@ Object position sources (``WarpTaskSpec.positions``), each 3 numbers, world metr
     ("site", name)          data.site(name).xpos
     ("geom", name)          data.geom(name).xpos
     ("dial", body, joint)   body xpos + 0.05 * (sin q, -cos q, 0), q the joint's angle (dial-turn)
+    ("body_offset", name, (dx, dy, dz))   data.body(name).xpos + (dx, dy, dz) (button-press: the
+                            button's face, 0.193 m from the body frame)
 
 Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
 
     ("body", name)          data.body(name).xquat, MuJoCo order (w, x, y, z)
     ("geom_mat", name)      scipy ``Rotation.from_matrix(geom xmat).as_quat()``, order (x, y, z, w)
     ("zeros",)              four zeros
+    ("const", (w, x, y, z)) a constant quaternion (coffee-button: MetaWorld returns (1, 0, 0, 0))
 
 Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target`` MetaWorld's
 ``_target_pos`` of the episode:
@@ -25,6 +28,7 @@ Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target``
     ("obj_dist", thr, strict)    |obj - target| <= thr  (``<`` when strict)
     ("obj_dist_xy", thr)         |obj.xy - target.xy| <= thr  (sweep-into: target z := obj z)
     ("obj_dist_z", thr)          |obj.z - target.z| <= thr   (handle-pull)
+    ("obj_dist_y", thr)          |obj.y - target.y| <= thr   (button-press: pushed in along y)
     ("tcp_dist", thr)            |tcp_center - target| <= thr (reach; tcp = mean of the finger sites)
     ("joint_neg_near", joint, value, thr)  |-q - value| <= thr   (lever-pull: lever straight up)
     ("joint_above", joint, value)          q > value              (hammer: nail driven in)
@@ -96,16 +100,49 @@ WARP_TASKS: dict[str, WarpTaskSpec] = {
         (("site", "RoundNut-8"),), (("body", "RoundNut"),), ("obj_z_above_target",)
     ),
 }
+# Buttons and handles. Every target here is fixed at reset (a site of the moved fixture, or the
+# sampled goal) and is the observation's goal; none of their success tests reads a reset attribute.
+_BUTTON = (("body", "button"),)
+WARP_TASKS.update({
+    "button-press": WarpTaskSpec(
+        (("body_offset", "button", (0.0, -0.193, 0.0)),), _BUTTON, ("obj_dist_y", 0.02)
+    ),
+    "button-press-topdown": WarpTaskSpec(
+        (("body_offset", "button", (0.0, 0.0, 0.193)),), _BUTTON, ("obj_dist_z", 0.024)
+    ),
+    "button-press-topdown-wall": WarpTaskSpec(
+        (("body_offset", "button", (0.0, 0.0, 0.193)),), _BUTTON, ("obj_dist_z", 0.024)
+    ),
+    "button-press-wall": WarpTaskSpec(
+        (("body_offset", "button", (0.0, -0.193, 0.0)),), _BUTTON, ("obj_dist_y", 0.03)
+    ),
+    "coffee-button": WarpTaskSpec(
+        (("site", "buttonStart"),), (("const", (1.0, 0.0, 0.0, 0.0)),), ("obj_dist_y", 0.02)
+    ),
+    "coffee-pull": WarpTaskSpec(_OBJ, (("geom_mat", "mug"),), ("obj_dist", 0.07, False)),
+    "coffee-push": WarpTaskSpec(_OBJ, (("geom_mat", "mug"),), ("obj_dist", 0.07, False)),
+    # handle-press(-side): MetaWorld's success reads _get_pos_objects() (the site), which is obs[4:7]
+    "handle-press": WarpTaskSpec((("site", "handleStart"),), (("zeros",),), ("obj_dist_z", 0.02)),
+    "handle-press-side": WarpTaskSpec((("site", "handleStart"),), (("zeros",),), ("obj_dist_z", 0.02)),
+    "handle-pull-side": WarpTaskSpec((("site", "handleCenter"),), (("zeros",),), ("obj_dist", 0.08, False)),
+})
 # (nconmax, njmax): C MuJoCo's maxima over 2 expert episodes x 200 steps (contacts, constraint
 # rows) were reach 4/24, lever-pull 8/42, handle-pull 4/26, peg-unplug-side 24/80, dial-turn 16/73,
 # hammer 25/88, sweep-into 36/152, bin-picking 19/83, push-wall 10/47, box-close 30/124,
-# assembly 16/70, hand-insert 38/159, shelf-place 23/100, pick-place-wall 8/39, disassemble 21/78;
+# assembly 16/70, hand-insert 38/159, shelf-place 23/100, pick-place-wall 8/39, disassemble 21/78,
+# button-press 50/169, button-press-topdown 58/219, button-press-topdown-wall 35/129,
+# button-press-wall 33/116, coffee-button 22/84, coffee-pull 20/82, coffee-push 12/51,
+# handle-press 12/58, handle-press-side 24/106, handle-pull-side 18/79;
 # budgets: max(32, 2 x contacts), max(128, 2 x rows + 32), rounded up.
 _BUFFERS = {
     "reach": (32, 128), "lever-pull": (32, 128), "handle-pull": (32, 128), "peg-unplug-side": (48, 192),
     "dial-turn": (32, 192), "hammer": (64, 224), "sweep-into": (80, 352), "bin-picking": (48, 224),
     "push-wall": (32, 128), "box-close": (64, 288), "assembly": (32, 192), "hand-insert": (80, 352),
     "shelf-place": (48, 256), "pick-place-wall": (32, 128), "disassemble": (48, 192),
+    "button-press": (112, 384), "button-press-topdown": (128, 480), "button-press-topdown-wall": (80, 304),
+    "button-press-wall": (80, 272), "coffee-button": (48, 208), "coffee-pull": (48, 208),
+    "coffee-push": (32, 144), "handle-press": (32, 160), "handle-press-side": (48, 256),
+    "handle-pull-side": (48, 192),
 }
 WARP_TASKS = {
     t: dataclasses.replace(s, nconmax=_BUFFERS[t][0], njmax=_BUFFERS[t][1]) for t, s in WARP_TASKS.items()
