@@ -24,6 +24,14 @@ TRACKING_TOL = {
     "reach": 1e-3, "lever-pull": 1e-3, "handle-pull": 1e-3, "peg-unplug-side": 3e-2, "dial-turn": 3e-3,
     "hammer": 3e-3, "sweep-into": 3e-2, "bin-picking": 1e-3, "push-wall": 3e-3, "box-close": 1e-2,
     "assembly": 2e-3, "hand-insert": 1e-2, "shelf-place": 1e-2, "pick-place-wall": 1e-3, "disassemble": 3e-3,
+    "button-press": 1e-3, "button-press-topdown": 1e-4, "button-press-topdown-wall": 1e-4,
+    "button-press-wall": 3e-5, "coffee-button": 1e-4, "coffee-push": 3e-4, "handle-press": 5e-5,
+    "handle-press-side": 1e-4, "handle-pull-side": 5e-5,
+    # seed 0 (the test's): 2e-5. Seed 1 leaves this bound at step 37: mujoco-warp's float32 GJK/EPA
+    # returns a phantom 0.76 m deep mug/table contact (cylinder resting flat on the table box; C
+    # MuJoCo's float64 collider gives the 4 shallow contacts at the identical state, and perturbing
+    # that state by ~1e-6 m makes the phantom rare) and the mug is thrown off the table.
+    "coffee-pull": 5e-5,
 }
 
 
