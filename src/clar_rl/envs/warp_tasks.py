@@ -12,8 +12,8 @@ Object position sources (``WarpTaskSpec.positions``), each 3 numbers, world metr
     ("site", name)          data.site(name).xpos
     ("geom", name)          data.geom(name).xpos
     ("dial", body, joint)   body xpos + 0.05 * (sin q, -cos q, 0), q the joint's angle (dial-turn)
-    ("body_offset", name, (dx, dy, dz))   data.body(name).xpos + (dx, dy, dz) (button-press: the
-                            button's face, 0.193 m from the body frame)
+    ("body_offset", name, (dx, dy, dz))   data.body(name).xpos + (dx, dy, dz) (button-press*:
+                            MetaWorld adds a fixed 0.193 m to the button body's position)
 
 Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
 
