@@ -32,6 +32,18 @@ TRACKING_TOL = {
     # switches between 1 and 3 contacts); 1e-3 is the floor, as above
     "basketball": 1e-3, "peg-insert-side": 1e-3, "pick-out-of-hole": 1e-3, "pick-place": 1e-3,
     "plate-slide": 1e-3, "plate-slide-back": 1e-3, "plate-slide-back-side": 1e-3, "plate-slide-side": 3e-3,
+    # measured (seeds 0, 1): button-press 5.0e-4, button-press-topdown 2.9e-5, button-press-topdown-wall
+    # 2.9e-5, button-press-wall 1.4e-5, coffee-button 4.5e-5, coffee-push 1.4e-4, handle-press 1.8e-5,
+    # handle-press-side 3.6e-5, handle-pull-side 1.6e-5; 1e-3 is the floor, as above (Warp's CPU code
+    # is compiled for the host CPU: last bits may differ on another machine)
+    "button-press": 1e-3, "button-press-topdown": 1e-3, "button-press-topdown-wall": 1e-3,
+    "button-press-wall": 1e-3, "coffee-button": 1e-3, "coffee-push": 1e-3, "handle-press": 1e-3,
+    "handle-press-side": 1e-3, "handle-pull-side": 1e-3,
+    # seed 0 (the test's): 2e-5. Seed 1 leaves this bound at step 37: mujoco-warp's float32 GJK/EPA
+    # returns a phantom 0.76 m deep mug/table contact (cylinder resting flat on the table box; C
+    # MuJoCo's float64 collider gives the 4 shallow contacts at the identical state, and perturbing
+    # that state by ~1e-6 m makes the phantom rare) and the mug is thrown off the table.
+    "coffee-pull": 1e-3,
 }
 
 

@@ -460,6 +460,8 @@ class MetaWorldWarpEnv(EnvBase):
                 self._quat_src.append(("site_mat", m.site(src[1]).id))
             elif src[0] == "zeros":
                 self._quat_src.append(("zeros",))
+            elif src[0] == "const":
+                self._quat_src.append(("const", torch.tensor(src[1], device=dev)))
             else:
                 raise ValueError(f"unknown quaternion source {src}")
         s = self.spec_row.success
@@ -658,6 +660,8 @@ class MetaWorldWarpEnv(EnvBase):
                 r = matrix_to_quat_scipy(v["geom_xmat"][:, quat[1]])
             elif quat[0] == "site_mat":
                 r = matrix_to_quat_scipy(v["site_xmat"][:, quat[1]])
+            elif quat[0] == "const":
+                r = quat[1].expand(self.num_worlds, 4)
             else:
                 r = torch.zeros(self.num_worlds, 4, device=self.device)
             parts += [p, r]
@@ -686,6 +690,8 @@ class MetaWorldWarpEnv(EnvBase):
             return (target[:, 0] - obj[:, 0]).abs() <= s[1]
         if kind == "obj_offset_dist":
             return (obj + obj.new_tensor(s[1]) - target).norm(dim=-1) <= s[2]
+        if kind == "obj_dist_y":
+            return (target[:, 1] - obj[:, 1]).abs() <= s[1]
         if kind == "tcp_dist":
             return (extra["tcp"] - target).norm(dim=-1) <= s[1]
         if kind == "joint_neg_near":

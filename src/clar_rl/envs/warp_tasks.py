@@ -12,7 +12,8 @@ Object position sources (``WarpTaskSpec.positions``), each 3 numbers, world metr
     ("site", name)          data.site(name).xpos
     ("geom", name)          data.geom(name).xpos
     ("dial", body, joint)   body xpos + 0.05 * (sin q, -cos q, 0), q the joint's angle (dial-turn)
-    ("body_offset", name, (dx, dy, dz))   body xpos + a constant offset (drawers)
+    ("body_offset", name, (dx, dy, dz))   body xpos + a constant offset (drawers; button-press*:
+                            MetaWorld adds a fixed 0.193 m to the button body's position)
     ("site_offset", name, (dx, dy, dz))   site xpos + a constant offset (faucets)
 
 Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
@@ -21,6 +22,7 @@ Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
     ("geom_mat", name)      scipy ``Rotation.from_matrix(geom xmat).as_quat()``, order (x, y, z, w)
     ("site_mat", name)      the same from the site's xmat (peg-insert-side)
     ("zeros",)              four zeros
+    ("const", (w, x, y, z)) a constant quaternion (coffee-button: MetaWorld returns (1, 0, 0, 0))
 
 Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target`` MetaWorld's
 ``_target_pos`` of the episode:
@@ -30,6 +32,7 @@ Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target``
     ("obj_dist_z", thr)          |obj.z - target.z| <= thr   (handle-pull, door-lock)
     ("obj_dist_x", thr)          |obj.x - target.x| <= thr   (door-open, door-unlock, windows)
     ("obj_offset_dist", (dx, dy, dz), thr)  |obj + offset - target| <= thr  (faucet-open)
+    ("obj_dist_y", thr)          |obj.y - target.y| <= thr   (button-press: pushed in along y)
     ("tcp_dist", thr)            |tcp_center - target| <= thr (reach; tcp = mean of the finger sites)
     ("joint_neg_near", joint, value, thr)  |-q - value| <= thr   (lever-pull: lever straight up)
     ("joint_above", joint, value)          q > value              (hammer: nail driven in)
@@ -165,6 +168,32 @@ WARP_TASKS.update({
     "plate-slide-back-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
     "plate-slide-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
 })
+# Buttons and handles. Every target here is fixed at reset (a site of the moved fixture, or the
+# sampled goal) and is the observation's goal; none of their success tests reads a reset attribute.
+_BUTTON = (("body", "button"),)
+WARP_TASKS.update({
+    "button-press": WarpTaskSpec(
+        (("body_offset", "button", (0.0, -0.193, 0.0)),), _BUTTON, ("obj_dist_y", 0.02)
+    ),
+    "button-press-topdown": WarpTaskSpec(
+        (("body_offset", "button", (0.0, 0.0, 0.193)),), _BUTTON, ("obj_dist_z", 0.024)
+    ),
+    "button-press-topdown-wall": WarpTaskSpec(
+        (("body_offset", "button", (0.0, 0.0, 0.193)),), _BUTTON, ("obj_dist_z", 0.024)
+    ),
+    "button-press-wall": WarpTaskSpec(
+        (("body_offset", "button", (0.0, -0.193, 0.0)),), _BUTTON, ("obj_dist_y", 0.03)
+    ),
+    "coffee-button": WarpTaskSpec(
+        (("site", "buttonStart"),), (("const", (1.0, 0.0, 0.0, 0.0)),), ("obj_dist_y", 0.02)
+    ),
+    "coffee-pull": WarpTaskSpec(_OBJ, (("geom_mat", "mug"),), ("obj_dist", 0.07, False)),
+    "coffee-push": WarpTaskSpec(_OBJ, (("geom_mat", "mug"),), ("obj_dist", 0.07, False)),
+    # handle-press(-side): MetaWorld's success reads _get_pos_objects() (the site), which is obs[4:7]
+    "handle-press": WarpTaskSpec((("site", "handleStart"),), (("zeros",),), ("obj_dist_z", 0.02)),
+    "handle-press-side": WarpTaskSpec((("site", "handleStart"),), (("zeros",),), ("obj_dist_z", 0.02)),
+    "handle-pull-side": WarpTaskSpec((("site", "handleCenter"),), (("zeros",),), ("obj_dist", 0.08, False)),
+})
 # (nconmax, njmax): C MuJoCo's maxima over 2 expert episodes x 200 steps (contacts, constraint
 # rows) were reach 4/24, lever-pull 8/42, handle-pull 4/26, peg-unplug-side 24/80, dial-turn 16/73,
 # hammer 25/88, sweep-into 36/152, bin-picking 19/83, push-wall 10/47, box-close 30/124,
@@ -172,7 +201,10 @@ WARP_TASKS.update({
 # door-close 10/41, door-lock 10/49, door-open 12/52, door-unlock 5/24, drawer-close 12/50,
 # drawer-open 4/25, faucet-close 16/72, faucet-open 11/52, window-close 7/31, window-open 10/43,
 # basketball 10/48, peg-insert-side 40/168, pick-out-of-hole 22/95, pick-place 8/39, plate-slide 12/41,
-# plate-slide-back 12/42, plate-slide-back-side 21/79, plate-slide-side 26/92;
+# plate-slide-back 12/42, plate-slide-back-side 21/79, plate-slide-side 26/92,
+# button-press 50/169, button-press-topdown 58/219, button-press-topdown-wall 35/129,
+# button-press-wall 33/116, coffee-button 22/84, coffee-pull 20/82, coffee-push 12/51,
+# handle-press 12/58, handle-press-side 24/106, handle-pull-side 18/79;
 # budgets: max(32, 2 x contacts), max(128, 2 x rows + 32), rounded up.
 _BUFFERS = {
     "reach": (32, 128), "lever-pull": (32, 128), "handle-pull": (32, 128), "peg-unplug-side": (48, 192),
@@ -185,6 +217,10 @@ _BUFFERS = {
     "basketball": (32, 128), "peg-insert-side": (80, 368), "pick-out-of-hole": (48, 224),
     "pick-place": (32, 128), "plate-slide": (32, 128), "plate-slide-back": (32, 128),
     "plate-slide-back-side": (48, 192), "plate-slide-side": (64, 224),
+    "button-press": (112, 384), "button-press-topdown": (128, 480), "button-press-topdown-wall": (80, 304),
+    "button-press-wall": (80, 272), "coffee-button": (48, 208), "coffee-pull": (48, 208),
+    "coffee-push": (32, 144), "handle-press": (32, 160), "handle-press-side": (48, 256),
+    "handle-pull-side": (48, 192),
 }
 WARP_TASKS = {
     t: dataclasses.replace(s, nconmax=_BUFFERS[t][0], njmax=_BUFFERS[t][1]) for t, s in WARP_TASKS.items()
