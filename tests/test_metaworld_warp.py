@@ -24,6 +24,8 @@ TRACKING_TOL = {
     "reach": 1e-3, "lever-pull": 1e-3, "handle-pull": 1e-3, "peg-unplug-side": 3e-2, "dial-turn": 3e-3,
     "hammer": 3e-3, "sweep-into": 3e-2, "bin-picking": 1e-3, "push-wall": 3e-3, "box-close": 1e-2,
     "assembly": 2e-3, "hand-insert": 1e-2, "shelf-place": 1e-2, "pick-place-wall": 1e-3, "disassemble": 3e-3,
+    "push": 1e-3, "push-back": 1e-4, "reach-wall": 1e-4, "soccer": 5e-4, "stick-pull": 5e-4, "stick-push": 2e-4,
+    "sweep": 1e-4,
 }
 
 
@@ -83,7 +85,7 @@ def _recorded(task: str, seed: int, steps: int = 200):
     td = cpu.reset()
     attrs = {a: torch.as_tensor(np.asarray(getattr(mw, a), dtype=np.float32).reshape(-1))
              for a in WARP_TASKS[task].reset_attrs}
-    rec = {k: [] for k in ("state", "success", "target", "tcp", "qpos", "site_xpos")}
+    rec = {k: [] for k in ("state", "success", "target", "tcp", "qpos", "site_xpos", "touching")}
     for _ in range(steps):
         td = cpu.step(expert(td))["next"]
         rec["state"].append(td[keys.STATE].double())
@@ -92,21 +94,27 @@ def _recorded(task: str, seed: int, steps: int = 200):
         rec["tcp"].append(torch.as_tensor(np.array(mw.tcp_center)))
         rec["qpos"].append(torch.as_tensor(np.array(cpu.mj_data.qpos)))
         rec["site_xpos"].append(torch.as_tensor(np.array(cpu.mj_data.site_xpos)))
+        rec["touching"].append(bool(mw.touching_main_object))
     cpu.close()
-    out = {k: (torch.tensor(v) if k == "success" else torch.stack(v)) for k, v in rec.items()}
+    out = {k: (torch.tensor(v) if k in ("success", "touching") else torch.stack(v)) for k, v in rec.items()}
     out["reset_attrs"] = {a: v.expand(steps, -1) for a, v in attrs.items()}
     return out
+
+
+# Seeds of the recorded episodes: 0..2, more where MetaWorld's expert fails all three (push-back:
+# it succeeds in about 40 % of C MuJoCo episodes, first on seed 3).
+SUCCESS_SEEDS = {"push-back": range(4)}
 
 
 @pytest.mark.parametrize("task", WARP_TASKS)
 def test_success_equals_metaworld_on_recorded_states(task):
     env = MetaWorldWarpEnv(task, 1, device="cpu", seed=0)
     seen = set()
-    for seed in range(3):
+    for seed in SUCCESS_SEEDS.get(task, range(3)):
         rec = _recorded(task, seed)
         ours = env.success_from(rec["state"], rec["target"],
                                 {"tcp": rec["tcp"], "qpos": rec["qpos"], "site_xpos": rec["site_xpos"],
-                                 "reset_attrs": rec["reset_attrs"]})
+                                 "reset_attrs": rec["reset_attrs"], "touching": rec["touching"]})
         assert torch.equal(ours, rec["success"]), f"{task} seed {seed}: success differs at steps " \
             f"{torch.nonzero(ours != rec['success']).flatten().tolist()}"
         seen |= set(rec["success"].tolist())

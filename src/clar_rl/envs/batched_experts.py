@@ -237,6 +237,89 @@ def _disassemble(o):
     return target, 10.0, grab
 
 
+def _push(o):
+    hand, obj, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
+    puck = obj + _v(o, -0.005, 0.0, 0.0)
+    target = _cascade(
+        [(_xy(hand, puck) > 0.02, puck + _v(o, 0.0, 0.0, 0.2)), (_dz(hand, puck) > 0.04, puck + _v(o, 0.0, 0.0, 0.03))],
+        goal,
+    )
+    grab = _grab((_xy(hand, obj) > 0.02) | (_dz(hand, obj) > 0.10), 0.0, 0.6)
+    return target, 10.0, grab
+
+
+def _push_back(o):
+    hand, puck, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
+    target = _cascade(
+        [(_xy(hand, puck) > 0.04, puck + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, puck) > 0.055, puck)],
+        _xyz(goal[:, 0], goal[:, 1], goal[:, 2] + hand[:, 2]),  # quirk: goal z + hand z
+    )
+    grab = _grab((_xy(hand, puck) > 0.04) | (_dz(hand, puck) > 0.05), 0.0, 0.9)
+    return target, 10.0, grab
+
+
+def _reach_wall(o):
+    hand, goal = o[:, :3], o[:, 36:39]
+    x, y = hand[:, 0], hand[:, 1]
+    at_wall = (-0.1 <= x) & (x <= 0.3) & (0.60 <= y) & (y <= 0.80) & (hand[:, 2] < 0.25)
+    target = torch.where(at_wall[:, None], goal + _v(o, 0.0, 0.0, 1.0), goal)
+    return target, 5.0, torch.zeros_like(hand[:, 0])
+
+
+def _soccer(o):
+    hand, goal = o[:, :3], o[:, 36:39]
+    ball = o[:, 4:7] + _v(o, 0.0, 0.0, 0.03)
+    desired_z = torch.where(_xy(hand, ball) < 0.02, o.new_tensor(0.1), o.new_tensor(0.03))
+    side = _cascade(
+        [(ball[:, 0] - goal[:, 0] < -0.05, ball + _v(o, -0.03, 0.0, 0.0)),
+         (ball[:, 0] - goal[:, 0] > 0.05, ball + _v(o, 0.03, 0.0, 0.0))],
+        ball + _v(o, 0.0, -0.03, 0.0),
+    )
+    push = _xyz(side[:, 0], side[:, 1], desired_z)
+    target = torch.where(((hand - push).norm(dim=-1) > 0.01)[:, None], push, ball)
+    return target, 25.0, torch.ones_like(hand[:, 0])
+
+
+def _stick(o, stick, thermos, goal):
+    """Stick-pull/-push cascade: grab the stick, line it up with the thermos, then go to the goal."""
+    hand = o[:, :3]
+    to_thermos = _cascade(
+        [(_xy(hand, stick) > 0.02, stick + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, stick) > 0.02, stick),
+         ((stick[:, 1] - thermos[:, 1]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], stick[:, 2])),
+         ((stick[:, 2] - thermos[:, 2]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], thermos[:, 2]))],
+        thermos,
+    )
+    target = torch.where(((stick[:, 0] - thermos[:, 0]).abs() > 0.04)[:, None], to_thermos, goal)
+    grab = _grab((_xy(hand, stick) > 0.02) | (_dz(hand, stick) > 0.1), -1.0, 0.7)
+    return target, grab
+
+
+def _stick_pull(o):
+    stick = o[:, 4:7] + _v(o, -0.015, 0.0, 0.03)
+    thermos = o[:, 11:14] + _v(o, -0.015, 0.0, 0.03)
+    target, grab = _stick(o, stick, thermos, o[:, 36:39] + _v(o, -0.05, 0.0, 0.0))
+    return target, 25.0, grab
+
+
+def _stick_push(o):
+    stick = o[:, 4:7] + _v(o, 0.015, 0.0, 0.03)
+    target, grab = _stick(o, stick, o[:, 11:14], o[:, 36:39] + _v(o, 0.0, 0.0, 0.132))
+    return target, 10.0, grab
+
+
+def _sweep(o):
+    hand, obj, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
+    cube = obj + _v(o, 0.0, 0.0, 0.015)
+    left = hand[:, 0] < 0.2
+    target = _cascade(
+        [(left & (_xy(hand, cube) > 0.04), cube + _v(o, 0.0, 0.0, 0.3)), (left & (_dz(hand, cube) > 0.04), cube)],
+        goal + _v(o, 0.0, 0.0, 0.1),
+    )
+    # -1 away from the cube, 0.7 while it is left of x = 0.4, then -1 again (let go)
+    grab = _grab((_xy(hand, obj) > 0.04) | (_dz(hand, obj) > 0.15) | ~(obj[:, 0] < 0.4), -1.0, 0.7)
+    return target, 25.0, grab
+
+
 _POLICIES: dict[str, Callable] = {
     "reach": _reach,
     "lever-pull": _lever_pull,
@@ -253,6 +336,13 @@ _POLICIES: dict[str, Callable] = {
     "shelf-place": _shelf_place,
     "pick-place-wall": _pick_place_wall,
     "disassemble": _disassemble,
+    "push": _push,
+    "push-back": _push_back,
+    "reach-wall": _reach_wall,
+    "soccer": _soccer,
+    "stick-pull": _stick_pull,
+    "stick-push": _stick_push,
+    "sweep": _sweep,
 }
 
 #: Tasks with a batched expert.

@@ -162,6 +162,9 @@ def _apply_action_kernel():
     return apply_action
 
 
+#: Success kinds that read MetaWorld's ``touching_main_object`` (``extra["touching"]``).
+_TOUCHING_KINDS = ("obj2_dist_grasped",)
+
 _HAND_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qacc_warmstart", "time")
 # geom_xpos/xmat: mujoco-warp computes the poses of geoms welded to the world only in make_data, so
 # fixtures moved by MetaWorld's body_pos edits get their poses from the CPU reset.
@@ -379,7 +382,7 @@ class MetaWorldWarpEnv(EnvBase):
             name: t(getattr(d, name))
             for name in ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "xpos", "xquat",
                          "site_xpos", "geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat", "light_xpos", "light_xdir",
-                         "nefc")
+                         "nefc", "xmat")
         }
         self._v["body_pos"] = t(m.body_pos)
         self._v["site_pos"] = t(m.site_pos)
@@ -427,6 +430,8 @@ class MetaWorldWarpEnv(EnvBase):
                 self._pos_src.append(("geom", m.geom(src[1]).id))
             elif kind == "dial":
                 self._pos_src.append(("dial", body(src[1]), int(m.jnt_qposadr[m.joint(src[2]).id])))
+            elif kind == "site_offset":
+                self._pos_src.append(("site_offset", m.site(src[1]).id, torch.tensor(src[2], device=dev)))
             else:
                 raise ValueError(f"unknown position source {src}")
         self._quat_src = []
@@ -435,6 +440,8 @@ class MetaWorldWarpEnv(EnvBase):
                 self._quat_src.append(("body", body(src[1])))
             elif src[0] == "geom_mat":
                 self._quat_src.append(("geom_mat", m.geom(src[1]).id))
+            elif src[0] == "body_mat":
+                self._quat_src.append(("body_mat", body(src[1])))
             elif src[0] == "zeros":
                 self._quat_src.append(("zeros",))
             else:
@@ -443,8 +450,15 @@ class MetaWorldWarpEnv(EnvBase):
         self._succ_kind = s[0]
         if s[0] in ("joint_neg_near", "joint_above"):
             self._succ_qadr = int(m.jnt_qposadr[m.joint(s[1]).id])
-        if s[0] == "assembly":
+        if s[0] in ("assembly", "obj2_dist_inserted"):
             self._succ_site = m.site(s[1]).id
+        # MetaWorld's touching_main_object reads contact forces after its post-step mj_forward
+        self._needs_touching = s[0] in _TOUCHING_KINDS
+        if self._needs_touching:
+            self._touch_geoms = (m.geom("leftpad_geom").id, m.geom("rightpad_geom").id, m.geom("objGeom").id)
+            t, d = _warp().to_torch, self._d
+            self._contact_v = {"geom": t(d.contact.geom), "efc_address": t(d.contact.efc_address),
+                               "worldid": t(d.contact.worldid), "nacon": t(d.nacon), "efc_force": t(d.efc.force)}
         goal_low, goal_high = mw.goal_space.low, mw.goal_space.high
         inf = math.inf
         low = list(_HAND_LOW) + [-1.0] + [-inf] * 14 + list(_HAND_LOW) + [-1.0] + [-inf] * 14 + list(goal_low)
@@ -525,7 +539,18 @@ class MetaWorldWarpEnv(EnvBase):
         )
         for _ in range(self.substeps):
             mjw.step(self._m, self._d)
-        self._kinematics()
+        self._after_step()
+
+    def _after_step(self) -> None:
+        """Kinematics and camera poses, or, where success reads contact forces, a full forward:
+        contacts and constraint forces at the step's final state, as after MetaWorld's
+        ``mj_forward`` (it leaves ``qacc_warmstart`` alone, so the next step is the same)."""
+        import mujoco_warp as mjw
+
+        if self._needs_touching:
+            mjw.forward(self._m, self._d)
+        else:
+            self._kinematics()
 
     def _kinematics(self) -> None:
         import mujoco_warp as mjw
@@ -597,7 +622,7 @@ class MetaWorldWarpEnv(EnvBase):
             self._try_capture()
             for k, v in state.items():
                 self._v[k].copy_(v)
-            self._run(lambda stream: self._kinematics())
+            self._run(lambda stream: self._after_step())
 
     # ------------------------------------------------------------------ observation / success
     def _current_obs(self) -> torch.Tensor:
@@ -615,6 +640,8 @@ class MetaWorldWarpEnv(EnvBase):
                 p = v["site_xpos"][:, pos[1]]
             elif kind == "geom":
                 p = v["geom_xpos"][:, pos[1]]
+            elif kind == "site_offset":
+                p = v["site_xpos"][:, pos[1]] + pos[2]
             else:  # dial: centre + 0.05 * (sin q, -cos q, 0)
                 q = v["qpos"][:, pos[2]]
                 p = xpos[:, pos[1]] + 0.05 * torch.stack([torch.sin(q), -torch.cos(q), torch.zeros_like(q)], -1)
@@ -622,6 +649,8 @@ class MetaWorldWarpEnv(EnvBase):
                 r = v["xquat"][:, quat[1]]
             elif quat[0] == "geom_mat":
                 r = matrix_to_quat_scipy(v["geom_xmat"][:, quat[1]])
+            elif quat[0] == "body_mat":
+                r = matrix_to_quat_scipy(v["xmat"][:, quat[1]])
             else:
                 r = torch.zeros(self.num_worlds, 4, device=self.device)
             parts += [p, r]
@@ -635,7 +664,8 @@ class MetaWorldWarpEnv(EnvBase):
         """MetaWorld's ``info["success"]`` of the task. ``state`` (N, 39) clipped observation,
         ``target`` (N, 3) ``_target_pos``, ``extra``: ``tcp`` (N, 3), ``qpos`` (N, nq),
         ``site_xpos`` (N, nsite, 3), ``reset_attrs`` ({name: (N, k)}, the task's
-        ``spec_row.reset_attrs``) as needed by the task. Returns (N,) bool."""
+        ``spec_row.reset_attrs``), ``touching`` ((N,) bool, MetaWorld's ``touching_main_object``)
+        as needed by the task. Returns (N,) bool."""
         s = self.spec_row.success
         obj = state[:, 4:7]
         kind = s[0]
@@ -657,13 +687,46 @@ class MetaWorldWarpEnv(EnvBase):
             return (err[:, :2].norm(dim=-1) < 0.02) & (err[:, 2] > 0.0)
         if kind == "obj_z_above_target":
             return obj[:, 2] > target[:, 2]
+        obj2 = state[:, 11:14]
+        if kind == "obj2_dist_inserted":  # stick-pull: _stick_is_inserted(handle, stick end)
+            end = extra["site_xpos"][:, self._succ_site]
+            inserted = ((end[:, 0] >= obj2[:, 0]) & ((end[:, 1] - obj2[:, 1]).abs() <= 0.04)
+                        & ((end[:, 2] - obj2[:, 2]).abs() <= 0.06))
+            return ((obj2 - target).norm(dim=-1) <= s[2]) & inserted
+        if kind == "obj2_dist_grasped":  # stick-push: grasp_success and container near the goal
+            lifted = obj[:, 2] - s[2] > extra["reset_attrs"][s[3]][:, 2]
+            grasped = extra["touching"] & (state[:, 3] > 0) & lifted
+            return ((obj2 - target).norm(dim=-1) <= s[1]) & grasped
         raise ValueError(f"unknown success test {s}")
 
     def _success_now(self, state: torch.Tensor) -> torch.Tensor:
         v = self._v
         tcp = v["site_xpos"][:, self._tcp_sites].mean(dim=1)
-        return self.success_from(state, self._target, {"tcp": tcp, "qpos": v["qpos"], "site_xpos": v["site_xpos"],
-                                                       "reset_attrs": self._reset_attrs})
+        extra = {"tcp": tcp, "qpos": v["qpos"], "site_xpos": v["site_xpos"], "reset_attrs": self._reset_attrs}
+        if self._needs_touching:
+            extra["touching"] = self._touching()
+        return self.success_from(state, self._target, extra)
+
+    def _touching(self) -> torch.Tensor:
+        """(N,) bool: MetaWorld's ``touching_main_object`` from the last step's contacts.
+
+        Both gripper pads' summed ``efc_force`` at their contacts' first constraint row
+        (``efc_address``) with the main object geom is > 0. Contacts not in the constraint set
+        (``efc_address`` -1) count 0 (MetaWorld's numpy indexing would read the last row instead;
+        MetaWorld's geoms have no gap, so every contact has rows).
+        """
+        c = self._contact_v
+        geom, adr, world = c["geom"], c["efc_address"][:, 0].long(), c["worldid"].long().clamp(min=0)
+        active = (torch.arange(geom.shape[0], device=self.device) < c["nacon"][0]) & (adr >= 0)
+        f = torch.where(active, c["efc_force"][world, adr.clamp(min=0)], 0.0)
+        left, right, obj = self._touch_geoms
+        with_obj = (geom[:, 0] == obj) | (geom[:, 1] == obj)
+        sums = []
+        for pad in (left, right):
+            hit = with_obj & ((geom[:, 0] == pad) | (geom[:, 1] == pad))
+            sums.append(torch.zeros(self.num_worlds, device=self.device, dtype=f.dtype)
+                        .index_add_(0, world, torch.where(hit, f, 0.0)))
+        return (sums[0] > 0) & (sums[1] > 0)
 
     def _render_state(self) -> TensorDict:
         v, n = self._v, self.num_worlds
