@@ -123,6 +123,33 @@ def test_success_equals_metaworld_on_recorded_states(task):
     assert seen == {True, False}, f"{task}: recorded episodes never showed both outcomes"
 
 
+def test_touching_main_object_equals_metaworld_on_c_states():
+    """stick-push's success reads MetaWorld's touching_main_object (contact forces of both pads on
+    the stick): the env's own value, from mujoco-warp's contacts after a forward at C MuJoCo's
+    states of an expert episode (one state per world), equals MetaWorld's at every step."""
+    task, steps = "stick-push", 200
+    cpu = make_metaworld_env(task, seed=0)
+    mw, expert = cpu.metaworld_env, ScriptedExpert(task)
+    fields = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart")
+    states, touching = {f: [] for f in fields}, []
+    td = cpu.reset()
+    for _ in range(steps):
+        td = cpu.step(expert(td))["next"]
+        for f in fields:
+            states[f].append(np.array(getattr(cpu.mj_data, f)))
+        touching.append(bool(mw.touching_main_object))
+    cpu.close()
+    env = MetaWorldWarpEnv(task, steps, device="cpu", render_state=False)
+    env.set_world_seeds([0] * steps)  # every world: seed 0's reset (the same model edits)
+    env.reset()
+    for f, v in states.items():
+        env._v[f].copy_(torch.as_tensor(np.stack(v), dtype=torch.float32).reshape(env._v[f].shape))
+    env._run(lambda stream: env._after_step())
+    ref = torch.tensor(touching)
+    assert ref.any() and not ref.all()
+    assert torch.equal(env._touching(), ref)
+
+
 def test_matrix_to_quat_matches_scipy():
     from scipy.spatial.transform import Rotation
 
