@@ -716,9 +716,10 @@ class MetaWorldWarpEnv(EnvBase):
         MetaWorld's geoms have no gap, so every contact has rows).
         """
         c = self._contact_v
-        geom, adr, world = c["geom"], c["efc_address"][:, 0].long(), c["worldid"].long().clamp(min=0)
+        geom, adr = c["geom"], c["efc_address"][:, 0].long()
         active = (torch.arange(geom.shape[0], device=self.device) < c["nacon"][0]) & (adr >= 0)
-        f = torch.where(active, c["efc_force"][world, adr.clamp(min=0)], 0.0)
+        world = torch.where(active, c["worldid"].long(), 0)  # rows past nacon hold stale values
+        f = torch.where(active, c["efc_force"][world, torch.where(active, adr, 0)], 0.0)
         left, right, obj = self._touch_geoms
         with_obj = (geom[:, 0] == obj) | (geom[:, 1] == obj)
         sums = []
