@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from clar_rl import keys
 from clar_rl.envs import ScriptedExpert, make_metaworld_env
 from clar_rl.envs.batched_experts import BatchedScriptedExpert, batched_expert_action
-from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, matrix_to_quat_scipy, shutdown_reset_workers
+from clar_rl.envs.metaworld_warp import _TOUCHING_KINDS, MetaWorldWarpEnv, matrix_to_quat_scipy, shutdown_reset_workers
 from clar_rl.envs.warp_tasks import WARP_TASKS
 
 # Largest |warp - C| of hand and object positions (metres) over 50 expert steps from the same
@@ -86,6 +86,7 @@ def _recorded(task: str, seed: int, steps: int = 200):
     attrs = {a: torch.as_tensor(np.asarray(getattr(mw, a), dtype=np.float32).reshape(-1))
              for a in WARP_TASKS[task].reset_attrs}
     rec = {k: [] for k in ("state", "success", "target", "tcp", "qpos", "site_xpos", "touching")}
+    touching = WARP_TASKS[task].success[0] in _TOUCHING_KINDS
     for _ in range(steps):
         td = cpu.step(expert(td))["next"]
         rec["state"].append(td[keys.STATE].double())
@@ -94,7 +95,9 @@ def _recorded(task: str, seed: int, steps: int = 200):
         rec["tcp"].append(torch.as_tensor(np.array(mw.tcp_center)))
         rec["qpos"].append(torch.as_tensor(np.array(cpu.mj_data.qpos)))
         rec["site_xpos"].append(torch.as_tensor(np.array(cpu.mj_data.site_xpos)))
-        rec["touching"].append(bool(mw.touching_main_object))
+        # only where success reads it (hammer's and assembly's _get_id_main_object call a removed
+        # mujoco API)
+        rec["touching"].append(bool(mw.touching_main_object) if touching else False)
     cpu.close()
     out = {k: (torch.tensor(v) if k in ("success", "touching") else torch.stack(v)) for k, v in rec.items()}
     out["reset_attrs"] = {a: v.expand(steps, -1) for a, v in attrs.items()}
@@ -102,7 +105,7 @@ def _recorded(task: str, seed: int, steps: int = 200):
 
 
 # Seeds of the recorded episodes: 0..2, more where MetaWorld's expert fails all three (push-back:
-# it succeeds in about 40 % of C MuJoCo episodes, first on seed 3).
+# it fails seeds 0-2 and succeeds first on seed 3; 5 of seeds 0..11 and 13 of 20 from seed 1000).
 SUCCESS_SEEDS = {"push-back": range(4)}
 
 
