@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from clar_rl import keys
 from clar_rl.envs import ScriptedExpert, make_metaworld_env
 from clar_rl.envs.batched_experts import BatchedScriptedExpert, batched_expert_action
-from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, matrix_to_quat_scipy, shutdown_reset_workers
+from clar_rl.envs.metaworld_warp import _TOUCHING_KINDS, MetaWorldWarpEnv, matrix_to_quat_scipy, shutdown_reset_workers
 from clar_rl.envs.warp_tasks import WARP_TASKS
 
 # Largest |warp - C| of hand and object positions (metres) over 50 expert steps from the same
@@ -44,6 +44,10 @@ TRACKING_TOL = {
     # MuJoCo's float64 collider gives the 4 shallow contacts at the identical state, and perturbing
     # that state by ~1e-6 m makes the phantom rare) and the mug is thrown off the table.
     "coffee-pull": 1e-3,
+    # measured (seeds 0, 1): push 3.0e-4, push-back 2.0e-5, reach-wall 2.1e-5, soccer 1.6e-4, stick-pull
+    # 1.8e-4, stick-push 6.1e-5, sweep 2.1e-5; 1e-3 is the floor, as above
+    "push": 1e-3, "push-back": 1e-3, "reach-wall": 1e-3, "soccer": 1e-3, "stick-pull": 1e-3, "stick-push": 1e-3,
+    "sweep": 1e-3,
 }
 
 
@@ -103,7 +107,8 @@ def _recorded(task: str, seed: int, steps: int = 200):
     td = cpu.reset()
     attrs = {a: torch.as_tensor(np.asarray(getattr(mw, a), dtype=np.float32).reshape(-1))
              for a in WARP_TASKS[task].reset_attrs}
-    rec = {k: [] for k in ("state", "success", "target", "tcp", "qpos", "site_xpos")}
+    rec = {k: [] for k in ("state", "success", "target", "tcp", "qpos", "site_xpos", "touching")}
+    touching = WARP_TASKS[task].success[0] in _TOUCHING_KINDS
     for _ in range(steps):
         td = cpu.step(expert(td))["next"]
         rec["state"].append(td[keys.STATE].double())
@@ -112,27 +117,62 @@ def _recorded(task: str, seed: int, steps: int = 200):
         rec["tcp"].append(torch.as_tensor(np.array(mw.tcp_center)))
         rec["qpos"].append(torch.as_tensor(np.array(cpu.mj_data.qpos)))
         rec["site_xpos"].append(torch.as_tensor(np.array(cpu.mj_data.site_xpos)))
+        # only where success reads it (hammer's and assembly's _get_id_main_object call a removed
+        # mujoco API)
+        rec["touching"].append(bool(mw.touching_main_object) if touching else False)
     cpu.close()
-    out = {k: (torch.tensor(v) if k == "success" else torch.stack(v)) for k, v in rec.items()}
+    out = {k: (torch.tensor(v) if k in ("success", "touching") else torch.stack(v)) for k, v in rec.items()}
     out["reset_attrs"] = {a: v.expand(steps, -1) for a, v in attrs.items()}
     return out
+
+
+# Seeds of the recorded episodes: 0..2, more where MetaWorld's expert fails all three (push-back:
+# it fails seeds 0-2 and succeeds first on seed 3; 5 of seeds 0..11 and 13 of 20 from seed 1000).
+SUCCESS_SEEDS = {"push-back": range(4)}
 
 
 @pytest.mark.parametrize("task", WARP_TASKS)
 def test_success_equals_metaworld_on_recorded_states(task):
     env = MetaWorldWarpEnv(task, 1, device="cpu", seed=0)
     seen = set()
-    for seed in range(3):
+    for seed in SUCCESS_SEEDS.get(task, range(3)):
         rec = _recorded(task, seed)
         ours = env.success_from(rec["state"], rec["target"],
                                 {"tcp": rec["tcp"], "qpos": rec["qpos"], "site_xpos": rec["site_xpos"],
-                                 "reset_attrs": rec["reset_attrs"]})
+                                 "reset_attrs": rec["reset_attrs"], "touching": rec["touching"]})
         assert torch.equal(ours, rec["success"]), f"{task} seed {seed}: success differs at steps " \
             f"{torch.nonzero(ours != rec['success']).flatten().tolist()}"
         seen |= set(rec["success"].tolist())
         if seen == {True, False}:
             break
     assert seen == {True, False}, f"{task}: recorded episodes never showed both outcomes"
+
+
+def test_touching_main_object_equals_metaworld_on_c_states():
+    """stick-push's success reads MetaWorld's touching_main_object (contact forces of both pads on
+    the stick): the env's own value, from mujoco-warp's contacts after a forward at C MuJoCo's
+    states of an expert episode (one state per world), equals MetaWorld's at every step."""
+    task, steps = "stick-push", 200
+    cpu = make_metaworld_env(task, seed=0)
+    mw, expert = cpu.metaworld_env, ScriptedExpert(task)
+    fields = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart")
+    states, touching = {f: [] for f in fields}, []
+    td = cpu.reset()
+    for _ in range(steps):
+        td = cpu.step(expert(td))["next"]
+        for f in fields:
+            states[f].append(np.array(getattr(cpu.mj_data, f)))
+        touching.append(bool(mw.touching_main_object))
+    cpu.close()
+    env = MetaWorldWarpEnv(task, steps, device="cpu", render_state=False)
+    env.set_world_seeds([0] * steps)  # every world: seed 0's reset (the same model edits)
+    env.reset()
+    for f, v in states.items():
+        env._v[f].copy_(torch.as_tensor(np.stack(v), dtype=torch.float32).reshape(env._v[f].shape))
+    env._run(lambda stream: env._after_step())
+    ref = torch.tensor(touching)
+    assert ref.any() and not ref.all()
+    assert torch.equal(env._touching(), ref)
 
 
 def test_matrix_to_quat_matches_scipy():

@@ -14,13 +14,14 @@ Object position sources (``WarpTaskSpec.positions``), each 3 numbers, world metr
     ("dial", body, joint)   body xpos + 0.05 * (sin q, -cos q, 0), q the joint's angle (dial-turn)
     ("body_offset", name, (dx, dy, dz))   body xpos + a constant offset (drawers; button-press*:
                             MetaWorld adds a fixed 0.193 m to the button body's position)
-    ("site_offset", name, (dx, dy, dz))   site xpos + a constant offset (faucets)
+    ("site_offset", name, (dx, dy, dz))   site xpos + a constant offset (faucets, stick-push's thermos)
 
 Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
 
     ("body", name)          data.body(name).xquat, MuJoCo order (w, x, y, z)
     ("geom_mat", name)      scipy ``Rotation.from_matrix(geom xmat).as_quat()``, order (x, y, z, w)
     ("site_mat", name)      the same from the site's xmat (peg-insert-side)
+    ("body_mat", name)      scipy ``Rotation.from_matrix(body xmat).as_quat()``, order (x, y, z, w)
     ("zeros",)              four zeros
     ("const", (w, x, y, z)) a constant quaternion (coffee-button: MetaWorld returns (1, 0, 0, 0))
 
@@ -42,6 +43,19 @@ Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target``
                                  (basketball: the ball over the hoop, z weighted twice)
     ("site_dist_scaled", site, scale, thr) |(site - target) * scale| <= thr
                                  (peg-insert-side: the peg's head in the hole, y and z weighted twice)
+    ("obj2_dist_inserted", site, thr)  |obj2 - target| <= thr, site.x >= obj2.x, |site.y - obj2.y| <= 0.04
+                                 and |site.z - obj2.z| <= 0.06, obj2 = obs[11:14] (stick-pull: the
+                                 stick's end in the thermos handle, the handle near the goal)
+    ("obj2_dist_grasped", thr, lift, attr)  |obj2 - target| <= thr and MetaWorld's grasp: both pads
+                                 push on the main object (``touching_main_object``), obs[3] > 0 and
+                                 obj.z - lift > attr[2] (stick-push: attr ``stick_init_pos``)
+
+Success tests that read MetaWorld's ``touching_main_object`` (``obj2_dist_grasped``) get it as
+``extra["touching"]`` (N,) bool: the summed ``efc_force`` of each gripper pad's contacts with the
+task's main object geom (``objGeom``) is > 0 for both pads. MetaWorld evaluates it after its
+``mj_forward`` at the step's final state, so for these tasks the env runs mujoco-warp's
+``forward`` after the substeps (instead of kinematics only); ``forward`` leaves ``qacc_warmstart``
+alone (as C MuJoCo's does), so the dynamics are unchanged.
 
 Reset-time attributes (``WarpTaskSpec.reset_attrs``): names of MetaWorld env attributes that a
 success test reads besides the observation and ``_target_pos`` (e.g. ``"obj_init_pos"``). They
@@ -194,6 +208,23 @@ WARP_TASKS.update({
     "handle-press-side": WarpTaskSpec((("site", "handleStart"),), (("zeros",),), ("obj_dist_z", 0.02)),
     "handle-pull-side": WarpTaskSpec((("site", "handleCenter"),), (("zeros",),), ("obj_dist", 0.08, False)),
 })
+_STICK_QUATS = (("body_mat", "stick"), ("zeros",))
+#: Further MetaWorld tasks.
+WARP_TASKS.update({
+    "push": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("obj_dist", 0.05, False)),
+    "push-back": WarpTaskSpec(_GEOM_OBJ, _GEOM_QUAT, ("obj_dist", 0.07, False)),
+    "reach-wall": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("tcp_dist", 0.05)),
+    # success: the unscaled distance (compute_reward's 4th value), not its x-scaled reward distance
+    "soccer": WarpTaskSpec((("body", "soccer_ball"),), (("body_mat", "soccer_ball"),), ("obj_dist", 0.07, False)),
+    "stick-pull": WarpTaskSpec(
+        (("body", "stick"), ("site", "insertion")), _STICK_QUATS, ("obj2_dist_inserted", "stick_end", 0.12)
+    ),
+    "stick-push": WarpTaskSpec(
+        (("body", "stick"), ("site_offset", "insertion", (0.0, 0.09, 0.0))), _STICK_QUATS,
+        ("obj2_dist_grasped", 0.12, 0.01, "stick_init_pos"), reset_attrs=("stick_init_pos",),
+    ),
+    "sweep": WarpTaskSpec(_OBJ, (("body", "obj"),), ("obj_dist", 0.05, False)),
+})
 # (nconmax, njmax): C MuJoCo's maxima over 2 expert episodes x 200 steps (contacts, constraint
 # rows) were reach 4/24, lever-pull 8/42, handle-pull 4/26, peg-unplug-side 24/80, dial-turn 16/73,
 # hammer 25/88, sweep-into 36/152, bin-picking 19/83, push-wall 10/47, box-close 30/124,
@@ -204,7 +235,9 @@ WARP_TASKS.update({
 # plate-slide-back 12/42, plate-slide-back-side 21/79, plate-slide-side 26/92,
 # button-press 50/169, button-press-topdown 58/219, button-press-topdown-wall 35/129,
 # button-press-wall 33/116, coffee-button 22/84, coffee-pull 20/82, coffee-push 12/51,
-# handle-press 12/58, handle-press-side 24/106, handle-pull-side 18/79;
+# handle-press 12/58, handle-press-side 24/106, handle-pull-side 18/79,
+# push 7/35, push-back 16/71, reach-wall 4/24, soccer 14/61, stick-pull 40/167, stick-push 26/110,
+# sweep 16/71 (soccer: 33/131 over the 20 parity seeds 1000-1019, so its budget uses those);
 # budgets: max(32, 2 x contacts), max(128, 2 x rows + 32), rounded up.
 _BUFFERS = {
     "reach": (32, 128), "lever-pull": (32, 128), "handle-pull": (32, 128), "peg-unplug-side": (48, 192),
@@ -221,6 +254,8 @@ _BUFFERS = {
     "button-press-wall": (80, 272), "coffee-button": (48, 208), "coffee-pull": (48, 208),
     "coffee-push": (32, 144), "handle-press": (32, 160), "handle-press-side": (48, 256),
     "handle-pull-side": (48, 192),
+    "push": (32, 128), "push-back": (32, 176), "reach-wall": (32, 128), "soccer": (80, 304),
+    "stick-pull": (80, 368), "stick-push": (64, 256), "sweep": (32, 176),
 }
 WARP_TASKS = {
     t: dataclasses.replace(s, nconmax=_BUFFERS[t][0], njmax=_BUFFERS[t][1]) for t, s in WARP_TASKS.items()
