@@ -1,4 +1,4 @@
-"""MetaWorld's scripted experts as torch code over a batch (any device), for the 15 evaluation tasks.
+"""MetaWorld's scripted experts as torch code over a batch (any device), for all 50 MetaWorld v3 tasks.
 
 :class:`BatchedScriptedExpert` computes, for a whole batch at once and without leaving the device,
 the same actions as MetaWorld's per-env policies (``metaworld.policies.ENV_POLICY_MAP``) wrapped by

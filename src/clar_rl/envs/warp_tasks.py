@@ -1,9 +1,9 @@
 """Per-task tables of the batched MetaWorld env: observation sources, success tests, buffer sizes.
 
 MetaWorld defines, per task class, ``_get_pos_objects`` / ``_get_quat_objects`` (what fills the 14
-object slots of the 39-D observation) and ``evaluate_state`` (``info["success"]``). For the paper's
-15 evaluation tasks (:data:`clar_rl.envs.EVAL_TASKS`) they reduce to a few patterns, written here
-as one small table (:data:`WARP_TASKS`) instead of 15 classes; :mod:`clar_rl.envs.metaworld_warp`
+object slots of the 39-D observation) and ``evaluate_state`` (``info["success"]``). For all 50
+MetaWorld v3 tasks (:data:`clar_rl.envs.ALL_TASKS`) they reduce to a few patterns, written here as
+one small table (:data:`WARP_TASKS`) instead of 50 classes; :mod:`clar_rl.envs.metaworld_warp`
 evaluates the table in torch over a batch of worlds.
 
 Object position sources (``WarpTaskSpec.positions``), each 3 numbers, world metres:
@@ -84,7 +84,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from clar_rl.envs.tasks import EVAL_TASKS, normalize_task
+from clar_rl.envs.tasks import ALL_TASKS, normalize_task
 
 __all__ = ["WARP_TASKS", "WarpTaskSpec", "warp_task_spec"]
 
@@ -107,7 +107,7 @@ _OBJ = (("body", "obj"),)
 _GEOM_OBJ = (("geom", "objGeom"),)
 _GEOM_QUAT = (("geom_mat", "objGeom"),)
 
-#: The 15 evaluation tasks.
+#: Every MetaWorld v3 task: the paper's 15 evaluation tasks, then the other 35 by family.
 WARP_TASKS: dict[str, WarpTaskSpec] = {
     "reach": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("tcp_dist", 0.05)),
     "lever-pull": WarpTaskSpec(
@@ -260,7 +260,7 @@ _BUFFERS = {
 WARP_TASKS = {
     t: dataclasses.replace(s, nconmax=_BUFFERS[t][0], njmax=_BUFFERS[t][1]) for t, s in WARP_TASKS.items()
 }
-assert set(EVAL_TASKS) <= set(WARP_TASKS)
+assert set(WARP_TASKS) == set(ALL_TASKS)
 
 
 def warp_task_spec(task: str) -> WarpTaskSpec:
