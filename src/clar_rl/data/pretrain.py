@@ -43,9 +43,22 @@ content depends only on the config and its index: a resumed build equals an unin
 re-running a shard (or an episode split over two shards) reproduces it bit for bit on the same
 device. Different render devices (Warp CPU vs CUDA) may differ in the last bits of depth.
 
-Physics runs on MuJoCo's C engine (one :class:`~clar_rl.envs.MetaWorldEnv` per world); the views of
-all worlds of a batch are rendered by ONE :class:`~clar_rl.envs.WarpScene` call per kept step, with
-the camera slots' poses overwritten by randomised look-at cameras.
+Physics (``backend``, :data:`clar_rl.envs.batched.BACKENDS`) runs on one of the two backends of
+:mod:`clar_rl.rollout`, the library's one way to step MetaWorld: ``"cpu"``, MuJoCo's C engine (one
+:class:`~clar_rl.rollout.SeededMetaWorldEnv` per world in a ``SerialEnv``, MetaWorld's scripted
+expert in numpy); ``"warp"``, the batched mujoco-warp env
+(:class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`, all episodes of a chunk as its worlds, on
+the render device), the expert's torch port acting on the device states
+(:class:`~clar_rl.envs.batched_experts.BatchedScriptedExpert`, the same actions as MetaWorld's
+policies); ``"auto"``, warp when the render device is a GPU and every task of the build is ported
+(:data:`clar_rl.envs.warp_tasks.WARP_TASKS`), else cpu. World ``i`` of a chunk is seeded with the
+same per-episode seed on both backends (``set_world_seeds``), so both start the same episodes (up to
+the warp env's fast hand reset); the trajectories then drift apart (float32 mujoco-warp vs float64 C
+MuJoCo), so the backend that ran is part of the config: a build is never resumed on the other one.
+The expert's action is perturbed on the host with the same per-episode generators on both. The
+views of all worlds of a batch are rendered by ONE :class:`~clar_rl.envs.WarpScene` call per kept
+step from the physics' ``render_state`` (on the warp backend: where the physics wrote it, no host
+round trip), with the camera slots' poses overwritten by randomised look-at cameras.
 """
 
 from __future__ import annotations
@@ -163,7 +176,7 @@ class PretrainDataConfig:
 
     Two builds with equal configs write equal samples (same render device); the config is stored in
     the manifest and a resume with a different one is refused. Runtime settings (output directory,
-    device, number of envs, progress bar, threads) are not part of it.
+    device, number of envs, progress bar, threads) are not part of it; the physics ``backend`` is.
 
     Args:
         tasks: MetaWorld task names (without ``-v3``); the manifest's task list, in this order.
@@ -184,6 +197,11 @@ class PretrainDataConfig:
         seed: root seed of every random draw.
         max_depth: optional far limit of the depth images used for the cloud, metres (``None``:
             none; the workspace crop removes the far background anyway).
+        backend: physics, ``"cpu"`` (C MuJoCo), ``"warp"`` (mujoco-warp on the render device) or
+            ``"auto"`` (warp when the render device is a GPU and every task is ported, else cpu;
+            see the module docstring). :func:`build_pretrain_dataset` resolves ``"auto"`` before
+            it compares or stores the config (:meth:`resolved`), so a manifest always names the
+            backend that ran. Manifests written before this field existed ran cpu.
     """
 
     tasks: tuple[str, ...] = ()
@@ -200,6 +218,7 @@ class PretrainDataConfig:
     shard_size: int = 512
     seed: int = 0
     max_depth: float | None = None
+    backend: str = "cpu"
 
     def __post_init__(self) -> None:
         from clar_rl.envs.tasks import PRETRAIN_TASKS, normalize_task
@@ -234,6 +253,22 @@ class PretrainDataConfig:
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         self.camera.validate()
+        from clar_rl.envs.batched import BACKENDS
+
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+
+    def resolved(self, device: str | None = None) -> PretrainDataConfig:
+        """This config with ``backend`` resolved for ``device`` (the render device; ``None``: GPU if
+        Warp sees one) and every task: ``"cpu"`` or ``"warp"``
+        (:func:`clar_rl.envs.batched.resolve_backend`).
+
+        Raises:
+            ValueError: ``backend="warp"`` with a task that is not ported (names it).
+        """
+        from clar_rl.envs.batched import resolve_backend
+
+        return dataclasses.replace(self, backend=resolve_backend(self.backend, self.tasks, device))
 
     # ------------------------------------------------------------------ layout
     @property
@@ -280,6 +315,7 @@ class BuildSummary:
     seconds: float
     complete: bool
     built_samples: int = 0  # samples of the shards built in this call
+    backend: str = ""  # physics the MetaWorld builder ran ("cpu" | "warp"; "" for other sources)
 
     @property
     def samples_per_second(self) -> float:
@@ -297,6 +333,8 @@ class BuildSummary:
             ("complete", f"{self.complete}"),
             ("out_dir", f"{self.out_dir}"),
         ]
+        if self.backend:
+            rows.insert(0, ("physics backend", self.backend))
         lines = ["| field | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
         return "\n".join(lines)
 
@@ -446,6 +484,8 @@ class ShardedDatasetWriter:
         tasks: ``[{"name": str, "descriptions": [str, ...]}, ...]`` (``task_id`` indexes this list).
         num_samples, shard_size: layout; shard ``k`` holds samples ``[k * shard_size, ...)``.
         layout: extra JSON-ready description of how samples map to the source (stored as is).
+        legacy_config: values of config fields that manifests written before those fields existed
+            lack (an on-disk config missing such a field is compared as if it held this value).
 
     Use :meth:`open` first (checks / cleans the directory), then :meth:`is_complete` and
     :meth:`write_shard` per shard, then :meth:`finalize`.
@@ -461,6 +501,7 @@ class ShardedDatasetWriter:
         num_samples: int,
         shard_size: int,
         layout: Mapping[str, Any] | None = None,
+        legacy_config: Mapping[str, Any] | None = None,
     ) -> None:
         self.out_dir = Path(out_dir)
         self.config = json.loads(json.dumps(config))
@@ -470,6 +511,7 @@ class ShardedDatasetWriter:
         self.shard_size = int(shard_size)
         self.num_shards = math.ceil(self.num_samples / self.shard_size)
         self.layout = dict(layout or {})
+        self.legacy_config = json.loads(json.dumps(dict(legacy_config or {})))
         self._records: dict[int, dict[str, Any]] = {}
 
     def shard_range(self, index: int) -> tuple[int, int]:
@@ -494,7 +536,7 @@ class ShardedDatasetWriter:
                     f"{self.out_dir} holds format_version {old.get('format_version')}, this code writes {FORMAT_VERSION}: "
                     "use another out_dir"
                 )
-            diff = _config_diff(old.get("config") or {}, self.config)
+            diff = _config_diff({**self.legacy_config, **(old.get("config") or {})}, self.config)
             if diff:
                 raise ValueError(
                     f"{self.out_dir} already holds a data set built with another config; differing fields:\n  "
@@ -635,25 +677,55 @@ def _rng(seed: int, task: str, *words: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, _task_word(task), *words])))
 
 
+def _episode_seed(cfg: PretrainDataConfig, task: str, episode: int) -> int:
+    """The env seed of ``episode`` of ``task`` (its initial state), the same on both backends."""
+    return int(np.random.SeedSequence([cfg.seed, _task_word(task), episode, _STREAM_ENV]).generate_state(1)[0])
+
+
 class _TaskWorkers:
-    """The envs, expert and render scene of the task being rolled out (rebuilt when the task changes)."""
+    """The physics, expert and render scene of the task being rolled out (rebuilt when the task changes).
+
+    Physics is one of :mod:`clar_rl.rollout`'s two backends (``cfg.backend``, already resolved):
+
+    * ``"cpu"``: a ``_CpuPhysics`` of exactly ``n`` :class:`~clar_rl.rollout.SeededMetaWorldEnv`
+      in one in-process ``SerialEnv`` per chunk size ``n`` (kept while the task lasts: a task's
+      chunks have one or two sizes); MetaWorld's numpy expert on the host states.
+    * ``"warp"``: one ``_WarpPhysics`` (one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`)
+      of ``min(max_envs, episodes_per_task)`` worlds per task, on the render device; a chunk of
+      ``n`` episodes runs in worlds ``0..n-1`` and the other worlds shadow world ``n-1`` (same
+      seed, same actions), their rows dropped. The expert's torch port acts on the device states
+      where it exists (:func:`clar_rl.envs.batched.batched_expert`), else MetaWorld's numpy one.
+
+    :meth:`reset`, :meth:`step` and :meth:`expert_actions` work on the ``n`` episodes of the
+    current chunk; raw outputs hold ``state``, ``robot_state``, ``success`` and ``render_state``
+    on the physics' device.
+    """
 
     def __init__(self, cfg: PretrainDataConfig, device: str, max_envs: int) -> None:
+        from clar_rl.envs.batched import BACKENDS
+
+        if cfg.backend not in BACKENDS[:2]:
+            raise ValueError(f"_TaskWorkers needs a resolved backend (cpu | warp), got {cfg.backend!r}")
         self.cfg, self.device, self.max_envs = cfg, device, max_envs
+        self.backend = cfg.backend
         self.task: str | None = None
-        self.envs: list = []
+        self.physics: dict[int, Any] = {}  # number of worlds -> physics of self.task
         self.expert = None
         self.scene = None
         self.workspace: dict = {}
+        self.n = 0
+        self._current = None
 
-    def use(self, task: str, n: int):
-        from clar_rl.envs import ScriptedExpert, WarpScene, make_metaworld_env, task_model
+    def use(self, task: str, n: int) -> None:
+        """Make ``task`` current with ``n`` episodes per chunk (physics, expert, scene)."""
+        from clar_rl.envs import ScriptedExpert, WarpScene, task_model
+        from clar_rl.envs.batched import batched_expert
         from clar_rl.envs.tasks import workspace_for_task
 
         if task != self.task:
             self.close()
             self.task = task
-            self.expert = ScriptedExpert(task)
+            self.expert = batched_expert(task) if self.backend == "warp" else ScriptedExpert(task)
             self.workspace = workspace_for_task(task)
             model = copy.deepcopy(task_model(task))
             names = [model.camera(i).name for i in range(model.ncam)]
@@ -674,15 +746,55 @@ class _TaskWorkers:
                 model, [names[i] for i in self.slots], self.cfg.image_size, self.cfg.image_size,
                 device=self.device, nworld=min(n, self.max_envs),
             )
-        while len(self.envs) < n:
+        self.n = n
+        worlds = n if self.backend == "cpu" else max(n, min(self.max_envs, self.cfg.episodes_per_task))
+        if worlds not in self.physics:
+            from clar_rl.rollout import _CpuPhysics, _WarpPhysics
+
+            groups = {task: torch.arange(worlds)}
             # max_steps=200: one env serves many episodes of any length <= 200
-            self.envs.append(make_metaworld_env(task, seed=0, max_steps=200))
-        return self.envs[:n]
+            if self.backend == "cpu":
+                self.physics[worlds] = _CpuPhysics([task] * worlds, groups, 200, num_workers=1)
+            else:
+                # every chunk re-seeds its worlds (dropping prefetched resets): no reset workers
+                self.physics[worlds] = _WarpPhysics(groups, 200, reset_workers=0, exact_reset=False, device=self.device)
+        self._current = self.physics[worlds]
+
+    def _rows(self, raw: Mapping[str, TensorDictBase]) -> TensorDictBase:
+        out = raw[self.task]
+        return out if out.batch_size[0] == self.n else out[: self.n]
+
+    def _pad(self, rows: Sequence[Any] | torch.Tensor, worlds: int):
+        """``rows`` (n first) extended to ``worlds`` by repeating the last one (shadow worlds)."""
+        extra = worlds - self.n
+        if not extra:
+            return rows
+        if isinstance(rows, torch.Tensor):
+            return torch.cat([rows, rows[-1:].expand(extra, *rows.shape[1:])])
+        return list(rows) + [rows[-1]] * extra
+
+    def reset(self, seeds: Sequence[int]) -> TensorDictBase:
+        """Start the chunk's episodes, episode ``i`` from ``seeds[i]``; raw outputs of batch ``(n,)``."""
+        worlds = self._current.groups[self.task].numel()
+        return self._rows(self._current.reset(self._pad([int(s) for s in seeds], worlds)))
+
+    def step(self, action: torch.Tensor) -> TensorDictBase:
+        """Step the chunk's episodes with ``action`` (n, 4); raw outputs of batch ``(n,)``."""
+        worlds = self._current.groups[self.task].numel()
+        return self._rows(self._current.step(self._pad(action, worlds)))
+
+    def expert_actions(self, state: torch.Tensor) -> np.ndarray:
+        """The expert's actions (n, 4) float32 numpy of ``state`` (n, 39), on its device."""
+        from clar_rl.envs.batched_experts import BatchedScriptedExpert, batched_expert_action
+
+        if isinstance(self.expert, BatchedScriptedExpert):
+            return batched_expert_action(self.task, state).cpu().numpy()
+        return self.expert.act(state.cpu().numpy())
 
     def close(self) -> None:
-        for env in self.envs:
-            env.close()
-        self.envs, self.scene, self.expert, self.task = [], None, None, None
+        for physics in self.physics.values():
+            physics.close()
+        self.physics, self._current, self.scene, self.expert, self.task = {}, None, None, None, None
 
 
 def _alloc_shard(cfg: PretrainDataConfig, n: int) -> TensorDict:
@@ -764,11 +876,8 @@ def _fuse_samples(cfg: PretrainDataConfig, workers: _TaskWorkers, views: Mapping
 @torch.no_grad()
 def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf: TensorDict, pbar) -> None:
     n = len(episodes)
-    envs = workers.use(task, n)
-    tds = []
-    for env, (e, _) in zip(envs, episodes):
-        env.set_seed(int(np.random.SeedSequence([cfg.seed, _task_word(task), e, _STREAM_ENV]).generate_state(1)[0]))
-        tds.append(env.reset())
+    workers.use(task, n)
+    raw = workers.reset([_episode_seed(cfg, task, e) for e, _ in episodes])
     action_rngs = [_rng(cfg.seed, task, e, _STREAM_ACTIONS) for e, _ in episodes]
     bursts = [0] * n
     last_frame = max(max(frames) for _, frames in episodes)
@@ -778,10 +887,11 @@ def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf:
             f = step // cfg.frame_stride
             rows = [(i, frames[f]) for i, (_, frames) in enumerate(episodes) if f in frames]
             if rows:
-                rs = torch.stack([td[keys.RENDER_STATE] for td in tds])
+                rs = raw.get(keys.RENDER_STATE).clone()  # on the physics' device (warp: no host copy)
                 cam_pos, cam_mat = zip(*(sample_cameras(_rng(cfg.seed, task, e, f, _STREAM_CAMERAS), cfg.num_views, cfg.camera) for e, _ in episodes))
-                rs[keys.CAM_XPOS][:, workers.slots] = torch.stack(cam_pos)
-                rs[keys.CAM_XMAT][:, workers.slots] = torch.stack(cam_mat)
+                dev = rs.get(keys.CAM_XPOS).device
+                rs[keys.CAM_XPOS][:, workers.slots] = torch.stack(cam_pos).to(dev)
+                rs[keys.CAM_XMAT][:, workers.slots] = torch.stack(cam_mat).to(dev)
                 views = _render_views(workers, rs)
                 which = torch.tensor([i for i, _ in rows], device=views[keys.DEPTH].device)
                 views = {k: v[which] for k, v in views.items()}
@@ -797,11 +907,8 @@ def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf:
                     pbar.update(len(rows))
         if step == t_max:
             break
-        states = np.stack([td[keys.STATE].numpy() for td in tds])
-        actions = _perturbed_actions(cfg, workers.expert.act(states), action_rngs, bursts)
-        for i, env in enumerate(envs):
-            tds[i].set("action", torch.from_numpy(actions[i]))
-            tds[i] = env.step(tds[i])["next"]
+        actions = _perturbed_actions(cfg, workers.expert_actions(raw.get(keys.STATE)), action_rngs, bursts)
+        raw = workers.step(torch.from_numpy(actions))
 
 
 def build_pretrain_dataset(
@@ -821,6 +928,7 @@ def build_pretrain_dataset(
     shard_size: int = 512,
     seed: int = 0,
     max_depth: float | None = None,
+    backend: str = "cpu",
     device: str | None = None,
     num_envs: int = 8,
     max_shards: int | None = None,
@@ -831,12 +939,15 @@ def build_pretrain_dataset(
     """Build (or resume) a multi-view MetaWorld pre-training data set in ``out_dir``.
 
     Data arguments: see :class:`PretrainDataConfig` (``tasks=None``: the 35 ``PRETRAIN_TASKS``, the
-    tasks not evaluated in the paper). Runtime arguments (not part of the config):
+    tasks not evaluated in the paper). ``backend`` (``cpu | warp | auto``) is resolved for
+    ``device`` and the tasks first; the resolved one is stored in the config (and
+    :attr:`BuildSummary.backend`). Runtime arguments (not part of the config):
 
     Args:
         device: render device (``None``: ``cuda`` when Warp sees a GPU, else ``cpu``); depth to
-            points and FPS run there too.
-        num_envs: episodes stepped together and rendered by one batched WarpScene call.
+            points and FPS run there too, and so does the physics on the warp backend.
+        num_envs: episodes stepped together (cpu: that many C MuJoCo envs; warp: the worlds of
+            one env) and rendered by one batched WarpScene call.
         max_shards: build at most this many missing shards in this call, then return (the data set
             stays incomplete and a later call resumes).
         num_threads: torch intra-op threads during the build (restored afterwards); ``None`` keeps
@@ -846,7 +957,13 @@ def build_pretrain_dataset(
             raised there stops the build, leaving a resumable directory).
 
     Resuming: complete shards (by their manifests' checksums) are kept, a partial tmp shard is
-    discarded, missing shards are built; a directory built with another config raises ValueError.
+    discarded, missing shards are built; a directory built with another config raises ValueError
+    (naming the differing fields, the backend included: a build never mixes the two physics).
+
+    Raises:
+        ValueError: a bad config value (``backend`` outside ``cpu | warp | auto`` lists the
+            choices), ``backend="warp"`` with a task that is not ported (names it), or an
+            ``out_dir`` holding another data set.
 
     Returns:
         :class:`BuildSummary`.
@@ -861,14 +978,16 @@ def build_pretrain_dataset(
         frame_stride=frame_stride, num_views=num_views, image_size=image_size, num_points=num_points,
         action_noise=action_noise, perturb_prob=perturb_prob, perturb_steps=perturb_steps,
         camera=camera if camera is not None else CameraRandomization(), shard_size=shard_size, seed=seed,
-        max_depth=max_depth,
+        max_depth=max_depth, backend=backend,
     )
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     device = device or default_render_device()
+    cfg = cfg.resolved(device)
     writer = ShardedDatasetWriter(
         out_dir,
         config=cfg.to_dict(),
+        legacy_config={"backend": "cpu"},  # builds made before the field existed ran C MuJoCo
         seed=cfg.seed,
         tasks=[{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in cfg.tasks],
         num_samples=cfg.num_samples,
@@ -882,7 +1001,12 @@ def build_pretrain_dataset(
         },
     )
     t0 = time.perf_counter()
-    writer.open()
+    try:
+        writer.open()
+    except ValueError as err:
+        if backend == "auto" and "backend:" in str(err):
+            raise ValueError(f"{err}\n(backend='auto' resolved to {cfg.backend!r} on render device {device!r})") from None
+        raise
     todo = writer.missing()
     skipped = writer.num_shards - len(todo)
     if max_shards is not None:
@@ -916,6 +1040,7 @@ def build_pretrain_dataset(
         seconds=time.perf_counter() - t0,
         complete=complete,
         built_samples=built_samples,
+        backend=cfg.backend,
     )
     return summary
 
