@@ -404,6 +404,9 @@ class MetaWorldWarpEnv(EnvBase):
         }
         self._v["body_pos"] = t(m.body_pos)
         self._v["site_pos"] = t(m.site_pos)
+        # velocity terms reset with each world (see _reset_worlds)
+        self._v["cvel"] = t(d.cvel)
+        self._v["cdof_dot"] = t(d.cdof_dot)
         self._action_t = t(self._action_wp)
 
         self._build_tables()
@@ -838,6 +841,12 @@ class MetaWorldWarpEnv(EnvBase):
         self._prev[ids] = up["obs"][:, :18]
         self._success[ids] = False
         self._steps[ids] = 0
+        # mujoco-warp's equality constraints (the mocap weld) read cvel/cdof_dot before a step
+        # recomputes them: left from the world's previous episode, they made an episode depend on
+        # the one before (1e-5 after one step). Zero, as in a fresh env: an episode is a function of
+        # its seed and actions alone, whatever ran before it or beside it.
+        self._v["cvel"][ids] = 0.0
+        self._v["cdof_dot"][ids] = 0.0
         self._run(lambda stream: self._kinematics())
         if self._pool is not None:
             self._submit(idx)  # prefetch these worlds' next resets while the device steps
