@@ -4,8 +4,15 @@
     python recipes/build_pretrain_data.py out_dir=data/pretrain episodes_per_task=8 \
         steps_per_episode=200 frame_stride=2 image_size=128 shard_size=1024 num_envs=16
 
+Physics: ``backend=auto`` (default) steps the batched mujoco-warp env on the GPU when the render
+device is one and every task is ported, else MuJoCo's C engine; ``backend=cpu`` / ``backend=warp``
+force one. The backend that ran is stored in the data set's config (a resume on the other one is
+refused)::
+
+    python recipes/build_pretrain_data.py backend=cpu                       # C MuJoCo whatever the device
+
 See ``recipes/config/build_pretrain_data.yaml`` for every setting and ``clar_rl.data.pretrain`` for
-the format. Prints a summary table (samples, shards, bytes, seconds) at the end.
+the format. Prints a summary table (physics backend, samples, shards, bytes, seconds) at the end.
 """
 
 from __future__ import annotations

@@ -43,12 +43,8 @@ def builder_batch():
 
     cfg = PretrainDataConfig(tasks=(TASK,), num_views=2, image_size=SIZE, num_points=POINTS, seed=5)
     workers = _TaskWorkers(cfg, "cpu", 2)
-    envs = workers.use(TASK, 2)
-    tds = []
-    for i, env in enumerate(envs):
-        env.set_seed(10 + i)
-        tds.append(env.reset())
-    rs = torch.stack([td[keys.RENDER_STATE] for td in tds])
+    workers.use(TASK, 2)
+    rs = workers.reset([10, 11]).get(keys.RENDER_STATE)
     pos, mat = zip(*(sample_cameras(_rng(cfg.seed, TASK, e, 0, _STREAM_CAMERAS), cfg.num_views, cfg.camera) for e in range(2)))
     rs[keys.CAM_XPOS][:, workers.slots] = torch.stack(pos)
     rs[keys.CAM_XMAT][:, workers.slots] = torch.stack(mat)

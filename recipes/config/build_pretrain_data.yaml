@@ -4,8 +4,14 @@
 # Defaults: a small CPU build (about 1-2 minutes on 2 cores): 35 tasks x 1 episode x 40 steps,
 # every 4th step kept -> 350 samples, 2 random views of 96 px, 1024 points (~55 MB).
 #
+# Physics: backend=auto (the default) steps the batched mujoco-warp env on the GPU when the render
+# device is one and every task of the build is ported (clar_rl.envs.warp_tasks.WARP_TASKS), else
+# MuJoCo's C engine on the CPU; backend=cpu / backend=warp force one (warp with an unported task is
+# an error naming it). The two give slightly different trajectories (float32 vs float64 physics),
+# so the backend that ran is stored in the data set's config: a build is never resumed on the other.
+#
 # Larger settings for the GPU run (35 x 8 x 200 steps, stride 2 -> 28,000 samples, 2 views of 128 px,
-# about 7 GB on disk; physics stays on the CPU, rendering / FPS on the GPU):
+# about 7 GB on disk; rendering / FPS on the GPU, physics too once every task is ported):
 #   python recipes/build_pretrain_data.py out_dir=data/pretrain episodes_per_task=8 \
 #       steps_per_episode=200 frame_stride=2 image_size=128 shard_size=1024 num_envs=16 num_threads=null
 #
@@ -33,10 +39,14 @@ camera:                     # look-at cameras sampled around the table centre
 shard_size: 256             # samples per shard
 seed: 0
 max_depth: null
+backend: auto               # physics: cpu (C MuJoCo) | warp (mujoco-warp, on the render device) | auto
+                            # (warp on a GPU when every task is ported, else cpu); the resolved one
+                            # is part of the data set's config and printed in the summary
 
 # runtime (not part of the data set's config)
 device: null                # render device: null = cuda if Warp sees a GPU, else cpu
-num_envs: 8                 # episodes stepped together, rendered by one batched call
+num_envs: 8                 # episodes stepped together (cpu: C MuJoCo envs; warp: worlds of one env),
+                            # rendered by one batched call
 max_shards: null            # stop after this many new shards (resume later)
 num_threads: 1              # torch threads during the build; 1 avoids oversubscription on a busy CPU
 progress: true
