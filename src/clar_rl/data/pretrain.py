@@ -41,7 +41,11 @@ sample comes from a generator seeded by ``(seed, task name, episode[, frame])`` 
 state, action noise and random-action bursts per episode; camera poses per sample. So a shard's
 content depends only on the config and its index: a resumed build equals an uninterrupted one, and
 re-running a shard (or an episode split over two shards) reproduces it bit for bit on the same
-device. Different render devices (Warp CPU vs CUDA) may differ in the last bits of depth.
+device. Different render devices (Warp CPU vs CUDA) may differ in the last bits of depth. On the
+warp backend this rests on an episode being a function of its seed and actions alone, whatever ran
+before it in its world and whichever world of the env runs it (tested on Warp's CPU device); on
+CUDA it holds as far as mujoco-warp's kernels are deterministic there (its contact and constraint
+rows are allocated with atomics), which the tests here cannot check.
 
 Physics (``backend``, :data:`clar_rl.envs.batched.BACKENDS`) runs on one of the two backends of
 :mod:`clar_rl.rollout`, the library's one way to step MetaWorld: ``"cpu"``, MuJoCo's C engine (one
@@ -688,8 +692,8 @@ class _TaskWorkers:
     Physics is one of :mod:`clar_rl.rollout`'s two backends (``cfg.backend``, already resolved):
 
     * ``"cpu"``: a ``_CpuPhysics`` of exactly ``n`` :class:`~clar_rl.rollout.SeededMetaWorldEnv`
-      in one in-process ``SerialEnv`` per chunk size ``n`` (kept while the task lasts: a task's
-      chunks have one or two sizes); MetaWorld's numpy expert on the host states.
+      in one in-process ``SerialEnv`` per chunk size ``n``, kept while the task lasts (no padding
+      world is ever stepped on the CPU); MetaWorld's numpy expert on the host states.
     * ``"warp"``: one ``_WarpPhysics`` (one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`)
       of ``min(max_envs, episodes_per_task)`` worlds per task, on the render device; a chunk of
       ``n`` episodes runs in worlds ``0..n-1`` and the other worlds shadow world ``n-1`` (same
@@ -702,9 +706,7 @@ class _TaskWorkers:
     """
 
     def __init__(self, cfg: PretrainDataConfig, device: str, max_envs: int) -> None:
-        from clar_rl.envs.batched import BACKENDS
-
-        if cfg.backend not in BACKENDS[:2]:
+        if cfg.backend not in ("cpu", "warp"):
             raise ValueError(f"_TaskWorkers needs a resolved backend (cpu | warp), got {cfg.backend!r}")
         self.cfg, self.device, self.max_envs = cfg, device, max_envs
         self.backend = cfg.backend
