@@ -322,3 +322,27 @@ def test_builds_from_before_the_backend_field_resume_on_cpu_only(builds, tmp_pat
     s = build_pretrain_dataset(old, **WARP_SMALL, **RUNTIME)
     assert (s.shards_built, s.shards_skipped, s.complete) == (0, 3, True)
     assert read_manifest(old)["config"]["backend"] == "cpu"  # rewritten with the field
+
+
+def _warp_sees_a_gpu() -> bool:
+    try:
+        from clar_rl.envs.metaworld_warp import default_warp_device
+
+        return default_warp_device().startswith("cuda")
+    except Exception:  # noqa: BLE001 - no Warp / no driver: no GPU
+        return False
+
+
+@pytest.mark.skipif(not _warp_sees_a_gpu(), reason="needs a GPU that Warp sees")
+def test_auto_on_a_gpu_runs_warp_and_reproduces_itself(tmp_path):
+    """On CUDA: auto picks warp for ported tasks, and a resumed build and another shard layout give
+    the uninterrupted build's samples bit for bit (mujoco-warp's CUDA kernels deterministic)."""
+    gpu = {**RUNTIME, "device": "cuda"}
+    a = build_pretrain_dataset(tmp_path / "a", **WARP_SMALL, **gpu, backend="auto")
+    assert a.backend == "warp"
+    build_pretrain_dataset(tmp_path / "b", **WARP_SMALL, **gpu, backend="auto", max_shards=1)
+    build_pretrain_dataset(tmp_path / "b", **WARP_SMALL, **gpu, backend="auto")
+    build_pretrain_dataset(tmp_path / "c", **{**WARP_SMALL, "shard_size": 40}, **gpu, backend="auto")
+    ref = PretrainDataset(tmp_path / "a")[:]
+    _assert_same(ref, PretrainDataset(tmp_path / "b")[:])
+    _assert_same(ref, PretrainDataset(tmp_path / "c")[:])
