@@ -4,6 +4,7 @@
 #   PHASE=parity  unpack the carried stack; bench/expert_parity.py (TASKS, 100 episodes each, C MuJoCo
 #                 in 15 processes beside the GPU); a small bench/eval_speed.py run that compiles the
 #                 render kernels for the next phase.
+#   PHASE=parity2 the 35 other tasks' expert parity, then the pre-training builder (8 tasks) on warp and cpu.
 #   PHASE=eval    bench/eval_speed.py: one evaluation of the 15 tasks x 25 rollouts x 200 steps on
 #                 warp (stages + torch.profiler tables), then CPU_TASKS on C MuJoCo.
 # The Warp kernel cache goes back as $OUT/warpcache.tar.gz.* (15 MB parts) for the next machine.
@@ -28,6 +29,22 @@ if [ "$PHASE" = parity ]; then
     --procs 15 $T 2>&1 | tee /tmp/r9/parity.log | grep -v "^Module "
   timeout -k 10 -s INT 90 python bench/eval_speed.py --device cuda --tasks reach --episodes 2 --steps 3 --repeats 1 \
     --backends warp --no-stages > /tmp/r9/warm.log 2>&1; echo "warm-up rc $?"
+fi
+if [ "$PHASE" = parity2 ]; then
+  # the 35 tasks ported after the first GPU run, then the pre-training builder on both backends
+  timeout -k 5 -s INT 60 python bench/device/gpu_checks.py 2>&1 | grep -v "^Module " | tee /tmp/r9/gpu_checks.log | tail -4
+  T=$(python -c "from clar_rl.envs.tasks import PRETRAIN_TASKS; print(','.join(PRETRAIN_TASKS))" 2>/dev/null)
+  timeout -k 10 -s INT ${PARITY_S:-300} python bench/expert_parity.py --device cuda --out /tmp/r9/parity2 \
+    --episodes 100 --procs 15 --tasks $T --time-budget $(( ${PARITY_S:-300} - 40 )) 2>&1 | tee /tmp/r9/parity2.log \
+    | grep -v "^Module "
+  BT="[button-press,door-open,drawer-close,faucet-open,pick-place,plate-slide,push,window-open]"
+  for b in warp cpu; do
+    /usr/bin/time -f "builder $b wall %e s" timeout -k 5 -s INT ${BUILD_S:-80} python recipes/build_pretrain_data.py \
+      out_dir=/tmp/r9/pd_$b tasks=$BT episodes_per_task=2 steps_per_episode=60 frame_stride=2 image_size=128 \
+      shard_size=512 num_envs=16 num_threads=4 device=cuda backend=$b progress=false 2>&1 | grep -v "^Module " \
+      | tee /tmp/r9/builder_$b.log | tail -14
+    rm -rf /tmp/r9/pd_$b/shard_*
+  done
 fi
 if [ "$PHASE" = eval ]; then
   timeout -k 10 -s INT 330 python bench/eval_speed.py --device cuda --backends warp --profile --out /tmp/r9/eval_warp \
