@@ -379,6 +379,22 @@ def test_expert_batch_shapes():
     env.close()
 
 
+def test_expert_leaves_float64_states_untouched():
+    """door-open's MetaWorld policy edits its observation in place; float64 states (which numpy
+    and torch hand over without a copy) must come back unchanged, and the actions stay the same."""
+    env = make_metaworld_env("door-open", seed=0)
+    state = env.reset()[keys.STATE].double()
+    env.close()
+    expert = ScriptedExpert("door-open")
+    before = state.clone()
+    first = expert(TensorDict({keys.STATE: state}, batch_size=()))["action"]
+    assert torch.equal(state, before)
+    array = before.numpy().copy()
+    again = expert.act(array)
+    np.testing.assert_array_equal(array, before.numpy())
+    np.testing.assert_array_equal(again, first.numpy())
+
+
 # ----------------------------------------------------------------------------- render state
 
 

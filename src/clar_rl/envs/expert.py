@@ -54,7 +54,9 @@ class ScriptedExpert(TensorDictModuleBase):
             # MetaWorld warns on every call whose raw action exceeds [-1, 1]; we clip below.
             warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
             for i, row in enumerate(flat):
-                out[i] = self.policy.get_action(row)
+                # a copy: some policies edit their observation in place (door-open's
+                # ``pos_door[0] -= 0.05`` on a view of obs), which would change the caller's states
+                out[i] = self.policy.get_action(row.copy())
         np.clip(out, -1.0, 1.0, out=out)
         return out.reshape(*state.shape[:-1], _ACTION_DIM)
 
