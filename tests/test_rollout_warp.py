@@ -141,7 +141,7 @@ def test_small_warp_pools_reset_in_process_large_ones_use_workers(monkeypatch):
             pass
 
     monkeypatch.setattr(rollout, "WARP_RESET_WORKERS_FROM", 2)
-    monkeypatch.setattr(rollout, "_WarpPhysics", RecordingPhysics)
+    monkeypatch.setattr(rollout, "WarpPhysics", RecordingPhysics)
     with TaskPool(["reach", "reach", "lever-pull"], backend="warp", num_workers=8, max_steps=2, **SMALL):
         assert made[0]["reset_workers"] == 4  # 8 workers shared by the 2 tasks
 

@@ -64,6 +64,8 @@ __all__ = [
     "PadRenderState",
     "TaskPool",
     "RolloutResult",
+    "CpuPhysics",
+    "WarpPhysics",
 ]
 
 # ----------------------------------------------------------------------------------------------
@@ -176,7 +178,7 @@ def _make_worker_env(task: str, max_steps: int, counts: dict[str, int] | None):
 _RAW_KEYS = (keys.STATE, keys.ROBOT_STATE, keys.SUCCESS, keys.RENDER_STATE)
 
 
-class _CpuPhysics:
+class CpuPhysics:
     """C MuJoCo physics: one :class:`SeededMetaWorldEnv` per slot, in ``ParallelEnv``/``SerialEnv``.
 
     ``reset(seeds)`` / ``step(action (E, 4))`` return ``{task: raw}`` with ``raw`` of batch
@@ -250,14 +252,14 @@ class _CpuPhysics:
 WARP_RESET_WORKERS_FROM = 1024
 
 
-class _WarpPhysics:
+class WarpPhysics:
     """mujoco-warp physics: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` per task.
 
     The env of task ``t`` has ``len(groups[t])`` worlds; world ``j`` is slot ``groups[t][j]``.
     ``reset(seeds)`` seeds world ``j`` with ``seeds[groups[t][j]]`` (``set_world_seeds``) and
     resets every world; ``step(action (E, 4))`` moves the action to the env device (no copy when it
     is already there) and steps each task's env with its slots' rows. Both return ``{task: raw}`` as
-    :class:`_CpuPhysics` does, on the env device (``render_state`` included).
+    :class:`CpuPhysics` does, on the env device (``render_state`` included).
 
     Args:
         reset_workers: reset worker processes per task (0: resets in this process).
@@ -426,7 +428,7 @@ class TaskPool:
             if render_in_place is None:
                 render_in_place = first.scene.device.type == "cuda"
             self.render_in_place = bool(render_in_place)
-            self.physics: _CpuPhysics | _WarpPhysics = _WarpPhysics(
+            self.physics: CpuPhysics | WarpPhysics = WarpPhysics(
                 self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device,
                 render_state=not self.render_in_place,
             )
@@ -436,7 +438,7 @@ class TaskPool:
                     chain[0].bind_env(self.physics.envs[task])
         else:
             self.render_in_place = False
-            self.physics = _CpuPhysics(self.tasks, self.groups, self.max_steps, num_workers)
+            self.physics = CpuPhysics(self.tasks, self.groups, self.max_steps, num_workers)
 
     # ------------------------------------------------------------------ plumbing
     def __enter__(self) -> "TaskPool":

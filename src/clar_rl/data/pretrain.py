@@ -691,10 +691,10 @@ class _TaskWorkers:
 
     Physics is one of :mod:`clar_rl.rollout`'s two backends (``cfg.backend``, already resolved):
 
-    * ``"cpu"``: a ``_CpuPhysics`` of exactly ``n`` :class:`~clar_rl.rollout.SeededMetaWorldEnv`
+    * ``"cpu"``: a ``CpuPhysics`` of exactly ``n`` :class:`~clar_rl.rollout.SeededMetaWorldEnv`
       in one in-process ``SerialEnv`` per chunk size ``n``, kept while the task lasts (no padding
       world is ever stepped on the CPU); MetaWorld's numpy expert on the host states.
-    * ``"warp"``: one ``_WarpPhysics`` (one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`)
+    * ``"warp"``: one ``WarpPhysics`` (one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`)
       of ``min(max_envs, episodes_per_task)`` worlds per task, on the render device; a chunk of
       ``n`` episodes runs in worlds ``0..n-1`` and the other worlds shadow world ``n-1`` (same
       seed, same actions), their rows dropped. The expert's torch port acts on the device states
@@ -751,15 +751,15 @@ class _TaskWorkers:
         self.n = n
         worlds = n if self.backend == "cpu" else max(n, min(self.max_envs, self.cfg.episodes_per_task))
         if worlds not in self.physics:
-            from clar_rl.rollout import _CpuPhysics, _WarpPhysics
+            from clar_rl.rollout import CpuPhysics, WarpPhysics
 
             groups = {task: torch.arange(worlds)}
             # max_steps=200: one env serves many episodes of any length <= 200
             if self.backend == "cpu":
-                self.physics[worlds] = _CpuPhysics([task] * worlds, groups, 200, num_workers=1)
+                self.physics[worlds] = CpuPhysics([task] * worlds, groups, 200, num_workers=1)
             else:
                 # every chunk re-seeds its worlds (dropping prefetched resets): no reset workers
-                self.physics[worlds] = _WarpPhysics(groups, 200, reset_workers=0, exact_reset=False, device=self.device)
+                self.physics[worlds] = WarpPhysics(groups, 200, reset_workers=0, exact_reset=False, device=self.device)
         self._current = self.physics[worlds]
 
     def _rows(self, raw: Mapping[str, TensorDictBase]) -> TensorDictBase:
