@@ -11,7 +11,7 @@
 # so the backend that ran is stored in the data set's config: a build is never resumed on the other.
 #
 # Larger settings for the GPU run (35 x 8 x 200 steps, stride 2 -> 28,000 samples, 2 views of 128 px,
-# about 7 GB on disk; rendering / FPS on the GPU, physics too once every task is ported):
+# about 7 GB on disk; rendering, FPS and, with backend=auto, physics on the GPU: every task is ported):
 #   python recipes/build_pretrain_data.py out_dir=data/pretrain episodes_per_task=8 \
 #       steps_per_episode=200 frame_stride=2 image_size=128 shard_size=1024 num_envs=16 num_threads=null
 #
