@@ -54,7 +54,8 @@ def _assert_same(a: TensorDict, b: TensorDict) -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-# Reference: the builder's rollout before the backend switch (commit 360b9be), verbatim.
+# Reference: the builder's rollout before the backend switch (commit 360b9be), verbatim but for
+# the scene set-up, which the switch left unchanged (pretrain.random_view_scene).
 # ------------------------------------------------------------------------------------------------
 class _OldTaskWorkers:
     """The envs, expert and render scene of the task being rolled out (rebuilt when the task changes)."""
@@ -68,9 +69,8 @@ class _OldTaskWorkers:
         self.workspace: dict = {}
 
     def use(self, task: str, n: int):
-        import copy
-
-        from clar_rl.envs import ScriptedExpert, WarpScene, make_metaworld_env, task_model
+        # the scene set-up is unchanged by the switch: the builder's own function
+        from clar_rl.envs import ScriptedExpert, make_metaworld_env
         from clar_rl.envs.tasks import workspace_for_task
 
         if task != self.task:
@@ -78,24 +78,8 @@ class _OldTaskWorkers:
             self.task = task
             self.expert = ScriptedExpert(task)
             self.workspace = workspace_for_task(task)
-            model = copy.deepcopy(task_model(task))
-            names = [model.camera(i).name for i in range(model.ncam)]
-            if self.cfg.num_views > model.ncam:
-                raise ValueError(f"num_views={self.cfg.num_views} exceeds the {model.ncam} camera slots of {task!r}")
-            fovy = self.cfg.camera.fovy_deg
-            if fovy is None:
-                fovy = float(model.cam_fovy[names.index("corner")]) if "corner" in names else 45.0
-            # The first num_views camera slots are re-used as the random cameras: their poses are
-            # overwritten in every render_state, their fovy here (WarpScene reads it from the model).
-            self.slots = list(range(self.cfg.num_views))
-            for i in self.slots:
-                model.cam_fovy[i] = fovy
-                model.cam_sensorsize[i] = 0.0
-                model.cam_projection[i] = 0  # perspective
-            self.fovy = fovy
-            self.scene = WarpScene(
-                model, [names[i] for i in self.slots], self.cfg.image_size, self.cfg.image_size,
-                device=self.device, nworld=min(n, self.max_envs),
+            self.scene, self.slots, self.fovy = pretrain.random_view_scene(
+                self.cfg, task, min(n, self.max_envs), self.device
             )
         while len(self.envs) < n:
             # max_steps=200: one env serves many episodes of any length <= 200

@@ -686,6 +686,31 @@ def _episode_seed(cfg: PretrainDataConfig, task: str, episode: int) -> int:
     return int(np.random.SeedSequence([cfg.seed, _task_word(task), episode, _STREAM_ENV]).generate_state(1)[0])
 
 
+def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: str | None):
+    """The render scene of ``task``'s random views: ``(scene, slots, fovy)``.
+
+    The first ``cfg.num_views`` camera slots of (a copy of) the task's model are re-used as the
+    random cameras: their poses are overwritten in every ``render_state``, their fovy here
+    (``WarpScene`` reads it from the model). ``slots`` are those camera ids.
+    """
+    from clar_rl.envs import WarpScene, task_model
+
+    model = copy.deepcopy(task_model(task))
+    names = [model.camera(i).name for i in range(model.ncam)]
+    if cfg.num_views > model.ncam:
+        raise ValueError(f"num_views={cfg.num_views} exceeds the {model.ncam} camera slots of {task!r}")
+    fovy = cfg.camera.fovy_deg
+    if fovy is None:
+        fovy = float(model.cam_fovy[names.index("corner")]) if "corner" in names else 45.0
+    slots = list(range(cfg.num_views))
+    for i in slots:
+        model.cam_fovy[i] = fovy
+        model.cam_sensorsize[i] = 0.0
+        model.cam_projection[i] = 0  # perspective
+    scene = WarpScene(model, [names[i] for i in slots], cfg.image_size, cfg.image_size, device=device, nworld=nworld)
+    return scene, slots, fovy
+
+
 class _TaskWorkers:
     """The physics, expert and render scene of the task being rolled out (rebuilt when the task changes).
 
@@ -720,7 +745,7 @@ class _TaskWorkers:
 
     def use(self, task: str, n: int) -> None:
         """Make ``task`` current with ``n`` episodes per chunk (physics, expert, scene)."""
-        from clar_rl.envs import ScriptedExpert, WarpScene, task_model
+        from clar_rl.envs import ScriptedExpert
         from clar_rl.envs.batched import batched_expert
         from clar_rl.envs.tasks import workspace_for_task
 
@@ -729,25 +754,7 @@ class _TaskWorkers:
             self.task = task
             self.expert = batched_expert(task) if self.backend == "warp" else ScriptedExpert(task)
             self.workspace = workspace_for_task(task)
-            model = copy.deepcopy(task_model(task))
-            names = [model.camera(i).name for i in range(model.ncam)]
-            if self.cfg.num_views > model.ncam:
-                raise ValueError(f"num_views={self.cfg.num_views} exceeds the {model.ncam} camera slots of {task!r}")
-            fovy = self.cfg.camera.fovy_deg
-            if fovy is None:
-                fovy = float(model.cam_fovy[names.index("corner")]) if "corner" in names else 45.0
-            # The first num_views camera slots are re-used as the random cameras: their poses are
-            # overwritten in every render_state, their fovy here (WarpScene reads it from the model).
-            self.slots = list(range(self.cfg.num_views))
-            for i in self.slots:
-                model.cam_fovy[i] = fovy
-                model.cam_sensorsize[i] = 0.0
-                model.cam_projection[i] = 0  # perspective
-            self.fovy = fovy
-            self.scene = WarpScene(
-                model, [names[i] for i in self.slots], self.cfg.image_size, self.cfg.image_size,
-                device=self.device, nworld=min(n, self.max_envs),
-            )
+            self.scene, self.slots, self.fovy = random_view_scene(self.cfg, task, min(n, self.max_envs), self.device)
         self.n = n
         worlds = n if self.backend == "cpu" else max(n, min(self.max_envs, self.cfg.episodes_per_task))
         if worlds not in self.physics:
