@@ -185,8 +185,15 @@ def test_missing_demos_error_says_how_to_collect(tmp_path):
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="one task per run"):
-        BCConfig(tasks=["reach", "lever-pull"], encoder=EncoderConfig(kind="dp3"))
+    # a trained encoder over several tasks: one encoder per task in one run (tests/test_stacked_encoders.py)
+    assert not BCConfig(tasks=["reach", "lever-pull"], encoder=EncoderConfig(kind="dp3")).encoder.is_frozen
+    with pytest.raises(ValueError, match=r"unknown encoder.kind 'resnet'; choices: clar, clar_scratch, pointnet, dp3, state"):
+        EncoderConfig(kind="resnet")
+    with pytest.raises(ValueError, match=r"unknown encoder.normalize 'unit'; choices: none, lift3d"):
+        EncoderConfig(kind="pointnet", normalize="unit")
+    with pytest.raises(ValueError, match="kind=state has no weights"):
+        EncoderConfig(kind="state", frozen=False)
+    assert EncoderConfig(kind="state").is_frozen
     with pytest.raises(ValueError, match="unknown BC config fields"):
         BCConfig.from_dict({"taks": ["reach"]})
     lo, hi = wilson_interval(0, 25)

@@ -14,7 +14,10 @@ C MuJoCo or mujoco-warp physics (``backend``; results.json's ``eval_backend`` re
 
 A frozen encoder's features are computed once per demo set and cached beside it
 (``<demos>/<task>/features/<key>.safetensors``); trainable encoders (PointNet, DP3, CLAR without
-pre-training, fine-tuned CLAR) see the clouds every step (one task at a time).
+pre-training, fine-tuned CLAR) see the clouds every step, every task's encoder in one
+:class:`~clar_rl.policies.StackedEncoder` (stacked parameters, ``vmap``: each task's encoder and
+head get exactly the gradients of a one-task run), with CLAR's FPS + KNN grouping computed once
+per demo frame and cached (``<demos>/<task>/patches/<key>.safetensors``).
 
 Run directory::
 
@@ -47,7 +50,8 @@ from clar_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoi
 from clar_rl.data.demos import DemoSetMismatch, MissingDemos, load_demos, read_identity
 from clar_rl.envs import normalize_task, task_instructions
 from clar_rl.envs.batched import BACKENDS
-from clar_rl.policies import BCPolicy, StackedHead, build_encoder
+from clar_rl.policies import BCPolicy, StackedEncoder, StackedHead, build_encoder
+from clar_rl.policies.grouping import cached_group_index
 from clar_rl.rollout import TaskPool, eval_seeds
 
 __all__ = [
@@ -72,15 +76,27 @@ class ConfigMismatch(CheckpointError, ValueError):
 
 @dataclass
 class EncoderConfig:
-    kind: str = "clar"                      # clar | clar_scratch | pointnet | dp3
+    kind: str = "clar"                      # clar | clar_scratch | pointnet | dp3 | state
     checkpoint: str | None = "assets/checkpoints/clar_small_metaworld35/step_001002"
     preset: str = "small"                   # clar_scratch's size
-    frozen: bool | None = None              # None: frozen for clar, trained for the others
+    frozen: bool | None = None              # None: frozen for clar (and state), trained for the others
     lr: float | None = None                 # encoder learning rate when trained (None: the head's lr)
+    normalize: str = "none"                 # none | lift3d (per-cloud centring + unit radius, Lift3D's)
+
+    def __post_init__(self) -> None:
+        from clar_rl.policies.encoders import ENCODER_KINDS, NORMALIZE_MODES
+
+        if self.kind not in ENCODER_KINDS:
+            raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
+        if self.normalize not in NORMALIZE_MODES:
+            raise ValueError(f"unknown encoder.normalize {self.normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
+        if self.kind == "state" and (self.frozen is False or self.normalize != "none"):
+            raise ValueError("encoder.kind=state has no weights and reads no cloud: it takes neither "
+                             f"encoder.frozen=false nor encoder.normalize (got frozen={self.frozen}, normalize={self.normalize!r})")
 
     @property
     def is_frozen(self) -> bool:
-        return (self.kind == "clar") if self.frozen is None else bool(self.frozen)
+        return (self.kind in ("clar", "state")) if self.frozen is None else bool(self.frozen)
 
 
 @dataclass
@@ -125,10 +141,6 @@ class BCConfig:
             raise ValueError(f"num_train must be >= 1 and num_val >= 0, got {self.num_train}, {self.num_val}")
         if self.eval_every < 1 or self.epochs < 1:
             raise ValueError(f"epochs and eval_every must be >= 1, got {self.epochs}, {self.eval_every}")
-        trainable = not self.encoder.is_frozen
-        if trainable and len(self.tasks) > 1 and not self.multitask:
-            raise ValueError("a trained encoder supports one task per run (or multitask=true); "
-                             f"got tasks={self.tasks} with encoder.kind={self.encoder.kind!r}, frozen=false")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -149,7 +161,8 @@ class BCConfig:
             "num_val": self.num_val, "encoder.kind": self.encoder.kind,
             "encoder.checkpoint": self.encoder.checkpoint if self.encoder.kind == "clar" else None,
             "encoder.preset": self.encoder.preset if self.encoder.kind == "clar_scratch" else None,
-            "encoder.frozen": self.encoder.is_frozen, "encoder.lr": self.encoder.lr, "hidden": list(self.hidden),
+            "encoder.frozen": self.encoder.is_frozen, "encoder.lr": self.encoder.lr,
+            "encoder.normalize": self.encoder.normalize, "hidden": list(self.hidden),
             "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
             "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
         }
@@ -234,7 +247,9 @@ def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: P
 
 @dataclass
 class TaskData:
-    """Flattened samples of one task: train / val rows of (points|feature, robot_state, action)."""
+    """Flattened samples of one task: train / val rows of (points|feature, robot_state, action;
+    a trained CLAR encoder's cached grouping indices). With a trained encoder the train rows are
+    on the training device (they are read every step)."""
 
     task: str
     train: TensorDict
@@ -256,17 +271,28 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
             keys.ROBOT_STATE: demos.get(keys.ROBOT_STATE).float(),
             "action": demos.get("action").float(),
         }
-        if cfg.encoder.is_frozen:
+        extra = {"task": task, "episodes": n_ep, "identity": ident}
+        if cfg.encoder.normalize != "none":  # (keeps the keys of the caches made before the option)
+            extra["normalize"] = cfg.encoder.normalize
+        if cfg.encoder.is_frozen and getattr(encoder, "in_key", keys.POINT_CLOUD) != keys.POINT_CLOUD:  # the state: no weights, nothing to cache
+            rows[keys.FEATURE] = encoder(demos.get(encoder.in_key).float())
+        elif cfg.encoder.is_frozen:
             flat = pts.reshape(E * T, *pts.shape[2:])
-            feat = cached_features(encoder, flat, Path(cfg.demos) / task / "features",
-                                   {"task": task, "episodes": n_ep, "identity": ident}, device, cfg.feature_batch, cfg.progress)
+            feat = cached_features(encoder, flat, Path(cfg.demos) / task / "features", extra, device,
+                                   cfg.feature_batch, cfg.progress)
             rows[keys.FEATURE] = feat.reshape(E, T, -1)
         else:
             rows[keys.POINT_CLOUD] = pts[..., :3].float()
+            flat = pts.reshape(E * T, *pts.shape[2:])
+            index = cached_group_index(encoder, flat, Path(cfg.demos) / task / "patches", extra, device,
+                                       cfg.feature_batch, cfg.progress)
+            for k, v in (index or {}).items():  # weight-free FPS + KNN of every frame, once
+                rows[k] = v.reshape(E, T, *v.shape[1:])
         if text_table is not None:
             rows[keys.TEXT_FEATURE] = instruction_features(task, E, text_table).unsqueeze(1).expand(E, T, -1).clone()
         td = TensorDict(rows, batch_size=[E, T])
-        out.append(TaskData(task, td[: cfg.num_train].reshape(-1), td[cfg.num_train:].reshape(-1)))
+        train = td[: cfg.num_train].reshape(-1)
+        out.append(TaskData(task, train if cfg.encoder.is_frozen else train.to(device), td[cfg.num_train:].reshape(-1)))
     return out, identity
 
 
@@ -274,13 +300,19 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
 # model
 # ----------------------------------------------------------------------------------------------
 def build_policy(cfg: BCConfig, lang_dim: int | None = None) -> BCPolicy:
+    """The policy of ``cfg``: encoder (+ language projection) and one head per task (one for
+    multitask). A trained encoder over several tasks is a :class:`StackedEncoder` of one copy of
+    the seeded initialisation per task (what each task would start from alone)."""
     torch.manual_seed(cfg.seed)
-    enc = build_encoder(cfg.encoder.kind, checkpoint=cfg.encoder.checkpoint, preset=cfg.encoder.preset)
+    enc = build_encoder(cfg.encoder.kind, checkpoint=cfg.encoder.checkpoint, preset=cfg.encoder.preset,
+                        normalize=cfg.encoder.normalize)
     frozen = cfg.encoder.is_frozen
     if not frozen:
         enc.requires_grad_(True)
     d = enc.out_dim
     heads = 1 if cfg.multitask else len(cfg.tasks)
+    if not frozen and heads > 1:
+        enc = StackedEncoder([enc] * heads)
     in_dim = d * (2 if lang_dim else 1) + 4
     head = StackedHead(heads, in_dim, cfg.hidden)
     return BCPolicy(enc, head, lang_dim=lang_dim, frozen_encoder=frozen)
@@ -428,9 +460,15 @@ def _val_mse(policy: BCPolicy, data: list[TaskData], device: torch.device) -> li
 
 def _predict(policy: BCPolicy, rows: TensorDict, device: torch.device, head: int, chunk: int = 1024) -> torch.Tensor:
     preds = []
+    index_keys = (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX)
     for i in range(0, rows.batch_size[0], chunk):
         r = rows[i:i + chunk].to(device)
-        feat = r.get(keys.FEATURE) if policy.encoder is None or keys.FEATURE in r.keys() else policy.encode(r.get(keys.POINT_CLOUD))
+        if policy.encoder is None or keys.FEATURE in r.keys():
+            feat = r.get(keys.FEATURE)
+        else:
+            index = {k: r.get(k) for k in index_keys if k in r.keys()} or None
+            tid = torch.full((r.batch_size[0],), head, dtype=torch.long, device=device) if policy.stacked else None
+            feat = policy.encode(r.get(policy.encoder_key), tid, index)
         x = policy.head_input(feat, r.get(keys.ROBOT_STATE), r.get(keys.TEXT_FEATURE, None))
         xs = x.unsqueeze(0).expand(policy.head.num_heads, -1, -1)
         preds.append(policy.head(xs)[head])
@@ -443,9 +481,27 @@ def _epoch_order(cfg: BCConfig, epoch: int, n: int, streams: int) -> torch.Tenso
     return torch.stack([torch.randperm(n, generator=g) for _ in range(streams)])
 
 
+def train_step(policy: BCPolicy, opt: torch.optim.Optimizer, batch: TensorDict) -> torch.Tensor:
+    """One optimizer step on ``batch (T, B)``: row block t is task t's batch (T = the heads; T = 1
+    for one task or multitask). The loss is the sum over tasks of each task's mean squared error,
+    so every head, and with a stacked encoder every task's encoder, gets exactly the gradient of
+    its own task's loss (what a one-task run would get from the same batch). Returns the (T,)
+    per-task losses."""
+    return _fit(policy, opt, policy.head_inputs(batch), batch.get("action"))
+
+
+def _fit(policy: BCPolicy, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Step on the heads' input ``x (T, B, in_dim)`` and targets ``y (T, B, 4)``; (T,) losses."""
+    per_head = ((policy.head(x) - y) ** 2).mean(dim=(1, 2))
+    opt.zero_grad(set_to_none=True)
+    per_head.sum().backward()
+    opt.step()
+    return per_head.detach()
+
+
 def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskData], cfg: BCConfig, epoch: int,
                 device: torch.device) -> float:
-    """One epoch over the train rows; every head steps on a batch of its own task at once."""
+    """One epoch over the train rows; every head (and trained encoder) steps on a batch of its own task at once."""
     policy.train()
     if cfg.multitask:
         streams = [TensorDict.cat([d.train for d in data])] if len(data) > 1 else [data[0].train]
@@ -457,32 +513,23 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
     order = _epoch_order(cfg, epoch, n, len(streams)).to(device)
     total = torch.zeros((), device=device)
     fast = all(keys.FEATURE in s.keys() for s in streams) and policy.lang_proj is None
+    rows = torch.arange(len(streams), device=device).unsqueeze(1)
     if fast:
         # frozen features, no language: the head inputs are fixed, so stack them once per epoch
         # and gather each step's (T, B, D) batch with one indexing op (launch-bound otherwise)
         X = torch.stack([torch.cat([s.get(keys.FEATURE)[:n], s.get(keys.ROBOT_STATE)[:n]], -1) for s in streams]).to(device)
         Y = torch.stack([s.get("action")[:n] for s in streams]).to(device)
-        rows = torch.arange(len(streams), device=device).unsqueeze(1)
     else:
-        dev_streams = [s.to(device) for s in streams]
+        # (T, n) rows on the device (a trained encoder's rows already are); one gather per step
+        S = torch.stack([s[:n].to(device) for s in streams])
     for i in range(steps):
         idx = order[:, i * bs:(i + 1) * bs]
         if fast:
-            x, y = X[rows, idx], Y[rows, idx]
+            per_head = _fit(policy, opt, X[rows, idx], Y[rows, idx])
         else:
-            xs, ys = [], []
-            for h, s in enumerate(dev_streams):
-                b = s[idx[h]]
-                feat = b.get(keys.FEATURE) if keys.FEATURE in b.keys() else policy.encode(b.get(keys.POINT_CLOUD))
-                xs.append(policy.head_input(feat, b.get(keys.ROBOT_STATE), b.get(keys.TEXT_FEATURE, None)))
-                ys.append(b.get("action"))
-            x, y = torch.stack(xs), torch.stack(ys)
-        per_head = ((policy.head(x) - y) ** 2).mean(dim=(1, 2))
-        loss = per_head.sum()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        total += per_head.detach().mean()
+            batch = TensorDict({k: v[rows, idx] for k, v in S.items(True, True)}, batch_size=idx.shape, device=S.device)
+            per_head = train_step(policy, opt, batch)
+        total += per_head.mean()
     return float(total) / steps
 
 

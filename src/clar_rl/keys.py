@@ -51,6 +51,8 @@ PATCHES = "patches"  # (*B, G, K, 3) centre-relative
 PATCH_CENTERS = "patch_centers"  # (*B, G, 3) world metres
 FEATURE = "feature"  # (*B, D)
 PATCH_TOKENS = "patch_tokens"  # (*B, G, D)
+PATCH_CENTER_INDEX = "patch_center_index"  # (*B, G) int16/int32/int64 FPS centre indices into the cloud's N
+PATCH_INDEX = "patch_index"  # (*B, G, K) int16/int32/int64 KNN patch indices into the cloud's N
 
 # multi-view pre-training samples
 VIEWS = "views"  # nested: rgb (*B, V, H, W, 3) uint8, depth (*B, V, H, W), intrinsics (*B, V, 3, 3), extrinsics (*B, V, 4, 4)

@@ -334,9 +334,11 @@ class CLAREncoder(nn.Module):
         return encoder
 
     # -- steps ---------------------------------------------------------------------------------
-    def group(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """points (B, N, 3) world -> centers (B, G, 3) world, patches (B, G, K, 3) and centres
-        (B, G, 3) in network units (see ``input_center`` / ``input_scale``)."""
+    def group_indices(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The weight-free part of :meth:`group`: points (B, N, 3) -> FPS centre indices (B, G) and
+        KNN patch indices (B, G, K) into N (:func:`clar_rl.ops.patches.patch_indices`). A caller that
+        sees the same cloud many times (behaviour-cloning epochs) computes these once and passes them
+        to :meth:`group`."""
         check_points(points)
         c = self.config
         if points.shape[1] < max(c.num_groups, c.group_size):
@@ -345,7 +347,22 @@ class CLAREncoder(nn.Module):
                 f"group_size={c.group_size})"
             )
         with _no_autocast(points.device):
-            centers, patches, _ = ops_patches.group_patches(points.float(), c.num_groups, c.group_size)
+            return ops_patches.patch_indices(points.float(), c.num_groups, c.group_size)
+
+    def group(
+        self, points: torch.Tensor, indices: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """points (B, N, 3) world -> centers (B, G, 3) world, patches (B, G, K, 3) and centres
+        (B, G, 3) in network units (see ``input_center`` / ``input_scale``). ``indices``: this
+        cloud's :meth:`group_indices` (computed earlier; the same output, bit for bit)."""
+        c = self.config
+        if indices is None:
+            indices = self.group_indices(points)
+        else:
+            check_points(points)
+        with _no_autocast(points.device):
+            # at least float32 (a bf16 cloud is upcast; a float64 one stays float64)
+            centers, patches = ops_patches.patches_from_indices(points.to(torch.promote_types(points.dtype, torch.float32)), *indices)
         net_centers = (centers - self.input_center.to(centers)) * c.input_scale
         return centers, patches * c.input_scale, net_centers
 

@@ -18,7 +18,7 @@ from clar_rl.ops.chamfer import chamfer_l2
 from clar_rl.ops.cloud import Cloud, check_num_points, compact_valid, depth_to_cloud
 from clar_rl.ops.fps import farthest_point_sample, fpsample_available, triton_available
 from clar_rl.ops.knn import knn_indices, pairwise_sq_dist
-from clar_rl.ops.patches import gather_points, group_patches
+from clar_rl.ops.patches import gather_points, group_patches, patch_indices, patches_from_indices
 from clar_rl.ops.sampling import bilinear_sample, pixels_to_grid
 
 __all__ = [
@@ -39,6 +39,8 @@ __all__ = [
     "group_patches",
     "knn_indices",
     "pairwise_sq_dist",
+    "patch_indices",
+    "patches_from_indices",
     "pixel_centers",
     "pixels_to_grid",
     "project_points",

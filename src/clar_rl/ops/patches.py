@@ -25,6 +25,56 @@ def gather_points(points: Tensor, idx: Tensor) -> Tensor:
     return out.reshape(*idx.shape, C)
 
 
+def patch_indices(
+    points: Tensor,
+    num_groups: int,
+    group_size: int,
+    *,
+    valid: Tensor | None = None,
+    backend: Backend = "auto",
+) -> tuple[Tensor, Tensor]:
+    """The weight-free half of patch grouping: FPS centres and their k nearest points, as indices.
+
+    Args:
+        points: (..., N, 3+) world metres (only xyz is read).
+        num_groups, group_size, valid, backend: as :func:`group_patches`.
+
+    Returns:
+        center_idx: (..., G) int64 into N (the FPS centres).
+        idx: (..., G, K) int64 into N (each centre's K nearest points, the centre itself first).
+    """
+    lead, N, C = points.shape[:-2], points.shape[-2], points.shape[-1]
+    flat = points.reshape(-1, N, C)
+    flat_valid = None if valid is None else valid.reshape(-1, N)
+    center_idx = farthest_point_sample(flat, num_groups, valid=flat_valid, backend=backend)
+    centers = gather_points(flat[..., :3], center_idx)
+    idx = knn_indices(centers, flat[..., :3], group_size, valid=flat_valid)
+    return center_idx.reshape(*lead, num_groups), idx.reshape(*lead, num_groups, group_size)
+
+
+def patches_from_indices(points: Tensor, center_idx: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+    """Patches of ``points`` from :func:`patch_indices`' output (e.g. cached per frame): the same
+    tensors, bit for bit, as :func:`group_patches` on the same cloud.
+
+    Args:
+        points: (..., N, C) world metres (xyz first).
+        center_idx: (..., G) integer indices into N (any integer dtype).
+        idx: (..., G, K) integer indices into N.
+
+    Returns:
+        centers: (..., G, 3) world metres.
+        patches: (..., G, K, C), xyz relative to the patch centre (metres).
+    """
+    lead, N, C = points.shape[:-2], points.shape[-2], points.shape[-1]
+    G, K = idx.shape[-2], idx.shape[-1]
+    flat = points.reshape(-1, N, C)
+    centers = gather_points(flat[..., :3], center_idx.reshape(-1, G).long())
+    patches = gather_points(flat, idx.reshape(-1, G, K).long())
+    xyz = patches[..., :3] - centers.unsqueeze(-2)
+    patches = xyz if C == 3 else torch.cat((xyz, patches[..., 3:]), dim=-1)
+    return centers.reshape(*lead, G, 3), patches.reshape(*lead, G, K, C)
+
+
 def group_patches(
     points: Tensor,
     num_groups: int,
@@ -33,7 +83,8 @@ def group_patches(
     valid: Tensor | None = None,
     backend: Backend = "auto",
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Split each cloud into patches: FPS centres, their k nearest points, centre-relative.
+    """Split each cloud into patches: FPS centres, their k nearest points, centre-relative
+    (:func:`patch_indices`, then :func:`patches_from_indices`).
 
     Args:
         points: (..., N, 3) world metres. (Extra channels (..., N, C>3) are grouped too; only the
@@ -48,18 +99,6 @@ def group_patches(
         patches: (..., G, K, C) with xyz relative to the patch centre (metres).
         idx: (..., G, K) int64 into N.
     """
-    lead, N, C = points.shape[:-2], points.shape[-2], points.shape[-1]
-    flat = points.reshape(-1, N, C)
-    flat_valid = None if valid is None else valid.reshape(-1, N)
-    center_idx = farthest_point_sample(flat, num_groups, valid=flat_valid, backend=backend)
-    centers = gather_points(flat[..., :3], center_idx)
-    idx = knn_indices(centers, flat[..., :3], group_size, valid=flat_valid)
-    patches = gather_points(flat, idx)
-    xyz = patches[..., :3] - centers.unsqueeze(-2)
-    patches = xyz if C == 3 else torch.cat((xyz, patches[..., 3:]), dim=-1)
-    return (
-        centers.reshape(*lead, num_groups, 3),
-        patches.reshape(*lead, num_groups, group_size, C),
-        idx.reshape(*lead, num_groups, group_size),
-    )
-
+    center_idx, idx = patch_indices(points, num_groups, group_size, valid=valid, backend=backend)
+    centers, patches = patches_from_indices(points, center_idx, idx)
+    return centers, patches, idx

@@ -1,42 +1,129 @@
-"""Point-cloud encoders for behaviour cloning: CLAR (pre-trained or not), PointNet, DP3's encoder.
+"""Encoders for behaviour cloning: CLAR (pre-trained or not), PointNet, DP3's encoder, the state.
 
-Every encoder maps ``points (B, N, 3)`` world-frame metres to ``feature (B, out_dim)`` and has an
-``out_dim`` attribute. Clouds are NOT re-normalised per sample: the encoders see world-frame metres
-as CLAR saw them in pre-training (Lift3D normalises each cloud to a unit sphere inside its actor;
-that discards where the cloud is, which a policy needs, and our workspace crop already bounds
-coordinates to about a metre).
+Every point encoder maps ``points (B, N, 3)`` world-frame metres to ``feature (B, out_dim)`` and has
+an ``out_dim`` attribute. By default clouds are NOT re-normalised per sample: the encoders see
+world-frame metres as CLAR saw them in pre-training (our workspace crop already bounds coordinates to
+about a metre). ``normalize="lift3d"`` applies Lift3D's per-cloud normalisation (centre on the
+points' mean, divide by the largest distance to it) inside the encoder, for the baselines measured
+both ways; it discards where the cloud is, which a policy may need.
+
+A point encoder's forward is split in two (:class:`PointEncoder`): ``prepare(points)``, the
+weight-free work (normalisation; CLAR's FPS + KNN patch grouping), and ``forward_prepared``, the
+part with weights. :class:`~clar_rl.policies.StackedEncoder` runs ``prepare`` once for every task
+outside ``vmap``, and a trainer caches the expensive part of it (:meth:`PointEncoder.group_index`)
+per demo frame.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
 
-__all__ = ["ENCODER_KINDS", "CLARFeature", "PointNetEncoder", "DP3Encoder", "build_encoder"]
+from clar_rl import keys
+from clar_rl.policies.state import StateEncoder
 
-ENCODER_KINDS = ("clar", "clar_scratch", "pointnet", "dp3")
+__all__ = ["ENCODER_KINDS", "NORMALIZE_MODES", "PointEncoder", "CLARFeature", "PointNetEncoder", "DP3Encoder",
+           "StateEncoder", "build_encoder", "normalize_cloud"]
+
+ENCODER_KINDS = ("clar", "clar_scratch", "pointnet", "dp3", "state")
+NORMALIZE_MODES = ("none", "lift3d")
 
 
-class CLARFeature(nn.Module):
-    """A ``clar_rl.models.CLAREncoder`` as ``(B, N, 3) -> (B, D)`` (its pooled global feature)."""
+def normalize_cloud(points: torch.Tensor, mode: str = "none") -> torch.Tensor:
+    """``(..., N, 3)`` -> the same shape. ``"none"``: unchanged; ``"lift3d"``: Lift3D's (PointNet's
+    ``pc_normalize``) per-cloud centring on the mean point and scaling to unit largest radius."""
+    if mode == "none":
+        return points
+    if mode != "lift3d":
+        raise ValueError(f"unknown cloud normalisation {mode!r}; choices: {', '.join(NORMALIZE_MODES)}")
+    centred = points - points.mean(dim=-2, keepdim=True)
+    radius = centred.norm(dim=-1).amax(dim=-1).clamp_min(1e-12)  # a one-point cloud stays at the origin
+    return centred / radius[..., None, None]
 
-    def __init__(self, encoder: nn.Module) -> None:
+
+class PointEncoder(nn.Module):
+    """Base of the point-cloud encoders: ``forward(points) = forward_prepared(*prepare(points))``.
+
+    Args:
+        normalize: ``"none"`` or ``"lift3d"`` (see :func:`normalize_cloud`), applied in ``prepare``.
+    """
+
+    in_key = keys.POINT_CLOUD
+    out_dim: int
+
+    def __init__(self, normalize: str = "none") -> None:
         super().__init__()
+        if normalize not in NORMALIZE_MODES:
+            raise ValueError(f"unknown cloud normalisation {normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
+        self.normalize = normalize
+
+    def grouping_key(self) -> dict[str, Any] | None:
+        """What :meth:`group_index` depends on besides the cloud (a cache key); ``None``: this
+        encoder has no per-frame work worth caching."""
+        return None
+
+    def group_index(self, points: torch.Tensor) -> dict[str, torch.Tensor] | None:
+        """The weight-free per-cloud work worth caching, as index tensors, for ``points (B, N, 3)``;
+        pass them back to :meth:`prepare` (``None``: nothing to cache)."""
+        return None
+
+    def prepare(self, points: torch.Tensor, index: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
+        """Weight-free: ``points (*B, N, 3|6)`` -> the inputs of :meth:`forward_prepared`."""
+        return (normalize_cloud(points[..., :3], self.normalize),)
+
+    def forward_prepared(self, *inputs: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        return self.forward_prepared(*self.prepare(points))
+
+    def extra_repr(self) -> str:
+        return f"normalize={self.normalize!r}" if self.normalize != "none" else ""
+
+
+class CLARFeature(PointEncoder):
+    """A ``clar_rl.models.CLAREncoder`` as ``(B, N, 3) -> (B, D)`` (its pooled global feature).
+
+    ``prepare`` is the FPS + KNN grouping (``CLAREncoder.group``), ``forward_prepared(patches,
+    net_centers)`` the patch embedding, transformer and pooling. :meth:`group_index` returns the
+    grouping's indices (``patch_center_index`` (B, G), ``patch_index`` (B, G, K)); ``prepare`` with
+    them gives the same tensors, bit for bit, without FPS or KNN.
+    """
+
+    def __init__(self, encoder: nn.Module, normalize: str = "none") -> None:
+        super().__init__(normalize)
         self.encoder = encoder
         self.out_dim = int(encoder.out_dim)
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        out = self.encoder(points[..., :3].contiguous())
-        return out[0] if isinstance(out, (tuple, list)) else out
+    def _cloud(self, points: torch.Tensor) -> torch.Tensor:
+        return normalize_cloud(points[..., :3].contiguous(), self.normalize)
+
+    def grouping_key(self) -> dict[str, Any]:
+        c = self.encoder.config
+        return {"num_groups": c.num_groups, "group_size": c.group_size, "normalize": self.normalize}
+
+    def group_index(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
+        center_idx, idx = self.encoder.group_indices(self._cloud(points))
+        return {keys.PATCH_CENTER_INDEX: center_idx, keys.PATCH_INDEX: idx}
+
+    def prepare(self, points: torch.Tensor, index: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
+        indices = None if index is None else (index[keys.PATCH_CENTER_INDEX], index[keys.PATCH_INDEX])
+        _, patches, net_centers = self.encoder.group(self._cloud(points), indices)
+        return patches, net_centers
+
+    def forward_prepared(self, patches: torch.Tensor, net_centers: torch.Tensor) -> torch.Tensor:
+        enc = self.encoder
+        return enc.pool(enc.encode(enc.embed(patches), net_centers))
 
 
-class PointNetEncoder(nn.Module):
+class PointNetEncoder(PointEncoder):
     """PointNet (no transform nets): shared per-point MLP 3-64-128-256 ReLU, max-pool, Linear 256->256."""
 
-    def __init__(self, dims: tuple[int, ...] = (64, 128, 256), out_dim: int = 256) -> None:
-        super().__init__()
+    def __init__(self, dims: tuple[int, ...] = (64, 128, 256), out_dim: int = 256, normalize: str = "none") -> None:
+        super().__init__(normalize)
         layers: list[nn.Module] = []
         a = 3
         for b in dims:
@@ -46,16 +133,16 @@ class PointNetEncoder(nn.Module):
         self.proj = nn.Linear(a, out_dim)
         self.out_dim = out_dim
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        return self.proj(self.mlp(points[..., :3]).amax(dim=-2))
+    def forward_prepared(self, points: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.mlp(points).amax(dim=-2))
 
 
-class DP3Encoder(nn.Module):
+class DP3Encoder(PointEncoder):
     """DP3's point encoder: per-point MLP 3-64-128-256 with LayerNorm + ReLU, max-pool,
     Linear 256->64 + LayerNorm."""
 
-    def __init__(self, dims: tuple[int, ...] = (64, 128, 256), out_dim: int = 64) -> None:
-        super().__init__()
+    def __init__(self, dims: tuple[int, ...] = (64, 128, 256), out_dim: int = 64, normalize: str = "none") -> None:
+        super().__init__(normalize)
         layers: list[nn.Module] = []
         a = 3
         for b in dims:
@@ -65,29 +152,36 @@ class DP3Encoder(nn.Module):
         self.proj = nn.Sequential(nn.Linear(a, out_dim), nn.LayerNorm(out_dim))
         self.out_dim = out_dim
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        return self.proj(self.mlp(points[..., :3]).amax(dim=-2))
+    def forward_prepared(self, points: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.mlp(points).amax(dim=-2))
 
 
-def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "small") -> nn.Module:
+def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "small", normalize: str = "none") -> nn.Module:
     """An encoder by name.
 
     ``clar``: CLAR from ``checkpoint`` (a ``recipes/pretrain.py`` step dir / run dir);
     ``clar_scratch``: CLAR of ``preset`` randomly initialised (the no-pre-training row);
-    ``pointnet``, ``dp3``: trained from scratch.
+    ``pointnet``, ``dp3``: trained from scratch; ``state``: the simulator's state instead of a cloud
+    (:class:`StateEncoder`, no weights). ``normalize``: see :func:`normalize_cloud` (point encoders).
     """
     from clar_rl.transforms import CLAREncode
 
+    if kind not in ENCODER_KINDS:
+        raise ValueError(f"unknown encoder kind {kind!r}; choices: {', '.join(ENCODER_KINDS)}")
+    if normalize not in NORMALIZE_MODES:
+        raise ValueError(f"unknown cloud normalisation {normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
+    if kind == "state":
+        if normalize != "none":
+            raise ValueError(f"encoder kind 'state' reads no cloud: normalize must be 'none', got {normalize!r}")
+        return StateEncoder()
     if kind == "clar":
         if not checkpoint:
             raise ValueError("encoder kind 'clar' needs encoder.checkpoint (a pre-training checkpoint dir)")
         if not Path(checkpoint).exists():
             raise FileNotFoundError(f"no CLAR checkpoint at {checkpoint}")
-        return CLARFeature(CLAREncode.from_checkpoint(checkpoint).encoder)
+        return CLARFeature(CLAREncode.from_checkpoint(checkpoint).encoder, normalize)
     if kind == "clar_scratch":
-        return CLARFeature(CLAREncode(preset=preset).encoder)
+        return CLARFeature(CLAREncode(preset=preset).encoder, normalize)
     if kind == "pointnet":
-        return PointNetEncoder()
-    if kind == "dp3":
-        return DP3Encoder()
-    raise ValueError(f"unknown encoder kind {kind!r}; choices: {', '.join(ENCODER_KINDS)}")
+        return PointNetEncoder(normalize=normalize)
+    return DP3Encoder(normalize=normalize)

@@ -5,9 +5,11 @@ Usable in ``env.rollout``, any TorchRL collector and :meth:`clar_rl.rollout.Task
     policy = BCPolicy(encoder, StackedHead(1, encoder.out_dim + 4))
     td = env.rollout(200, policy)          # env yields point_cloud + robot_state
 
-Reads ``point_cloud (*B, N, 3|6)`` (or, with ``encoder=None``, a precomputed ``feature (*B, D)``),
-``robot_state (*B, 4)``, with several heads ``task_id (*B,)`` (which head acts on each row) and,
-with ``lang_dim``, ``text_feature (*B, L)``; writes ``action (*B, 4)``.
+Reads the encoder's input (``point_cloud (*B, N, 3|6)``; ``state (*B, 39)`` for the state encoder;
+with ``encoder=None``, a precomputed ``feature (*B, D)``), ``robot_state (*B, 4)``, with several heads
+``task_id (*B,)`` (which head, and with a :class:`~clar_rl.policies.StackedEncoder` which encoder,
+acts on each row) and, with ``lang_dim``, ``text_feature (*B, L)``; writes ``action (*B, 4)``.
+Cached grouping indices (``patch_center_index``, ``patch_index``) are used where present.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from torch import nn
 
 from clar_rl import keys
 from clar_rl.policies.heads import StackedHead
+from clar_rl.policies.stacked import StackedEncoder
 
 __all__ = ["BCPolicy", "ROBOT_STATE_DIM"]
 
@@ -29,7 +32,9 @@ class BCPolicy(TensorDictModuleBase):
     """Encoder + T stacked heads (+ a language projection).
 
     Args:
-        encoder: ``(B, N, 3) -> (B, D)`` module with ``out_dim``, or ``None`` to read ``feature``.
+        encoder: ``(B, N, 3) -> (B, D)`` module with ``out_dim`` (and ``in_key``, default
+            ``point_cloud``), a :class:`StackedEncoder` of one encoder per head, or ``None`` to
+            read ``feature``.
         head: :class:`StackedHead` with ``in_dim = D + 4 (+ D with language)``.
         feature_dim: D when ``encoder`` is None.
         lang_dim: width of the text feature (e.g. 384 for MiniLM); projected to D by a Linear.
@@ -56,9 +61,12 @@ class BCPolicy(TensorDictModuleBase):
         if head.in_dim != expect:
             raise ValueError(f"head.in_dim must be {expect} (feature {self.feature_dim} + robot state 4"
                              f"{' + language ' + str(self.feature_dim) if lang_dim else ''}), got {head.in_dim}")
+        if isinstance(encoder, StackedEncoder) and encoder.num_tasks != head.num_heads:
+            raise ValueError(f"a StackedEncoder of {encoder.num_tasks} encoders needs as many heads, got {head.num_heads}")
         if frozen_encoder and encoder is not None:
             encoder.requires_grad_(False)
-        self.in_keys = ([keys.POINT_CLOUD] if encoder is not None else [keys.FEATURE]) + [keys.ROBOT_STATE]
+        self.encoder_key = getattr(encoder, "in_key", keys.POINT_CLOUD) if encoder is not None else keys.FEATURE
+        self.in_keys = [self.encoder_key, keys.ROBOT_STATE]
         if head.num_heads > 1:
             self.in_keys.append(keys.TASK_ID)
         if lang_dim:
@@ -71,10 +79,42 @@ class BCPolicy(TensorDictModuleBase):
             self.encoder.eval()
         return self
 
-    def encode(self, points: torch.Tensor) -> torch.Tensor:
-        """(B, N, 3|6) -> (B, D) (no gradients when the encoder is frozen)."""
+    @property
+    def stacked(self) -> bool:
+        """One encoder per head (:class:`StackedEncoder`)."""
+        return isinstance(self.encoder, StackedEncoder)
+
+    def encode(self, x: torch.Tensor, task_id: torch.Tensor | None = None,
+               index: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """Encoder input ``(B, ...)`` (e.g. a cloud (B, N, 3|6)) -> (B, D) (no gradients when the
+        encoder is frozen). A stacked encoder needs ``task_id (B,)``: row i is encoded by encoder
+        ``task_id[i]`` (eval mode). ``index``: the clouds' cached grouping indices."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_encoder):
-            return self.encoder(points[..., :3])
+            if self.stacked:
+                if task_id is None:
+                    raise KeyError(f"a policy with one encoder per task needs {keys.TASK_ID!r} to encode")
+                return self.encoder.forward_rows(x, task_id, index)
+            if index is not None and hasattr(self.encoder, "prepare"):
+                return self.encoder.forward_prepared(*self.encoder.prepare(x, index))
+            return self.encoder(x)
+
+    def encode_tasks(self, batch: TensorDictBase) -> torch.Tensor:
+        """Training rows of T tasks ``batch (T, B)`` -> ``(T, B, D)``: the cached ``feature`` if present,
+        else slice t through task t's encoder (stacked) or every row through the one encoder."""
+        if keys.FEATURE in batch.keys():
+            return batch.get(keys.FEATURE)
+        T, B = batch.batch_size[:2]
+        x = batch.get(self.encoder_key)
+        index = {k: batch.get(k) for k in (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX) if k in batch.keys()} or None
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_encoder):
+            if self.stacked:
+                return self.encoder(*self.encoder.prepare(x, index))
+            flat = None if index is None else {k: v.reshape(T * B, *v.shape[2:]) for k, v in index.items()}
+            return self.encode(x.reshape(T * B, *x.shape[2:]), index=flat).reshape(T, B, -1)
+
+    def head_inputs(self, batch: TensorDictBase) -> torch.Tensor:
+        """Training rows of T tasks ``batch (T, B)`` -> the heads' input ``(T, B, in_dim)``."""
+        return self.head_input(self.encode_tasks(batch), batch.get(keys.ROBOT_STATE), batch.get(keys.TEXT_FEATURE, None))
 
     def head_input(self, feature: torch.Tensor, robot_state: torch.Tensor, text: torch.Tensor | None = None) -> torch.Tensor:
         """[feature, robot_state(, lang_proj(text))] along the last dim."""
@@ -91,8 +131,10 @@ class BCPolicy(TensorDictModuleBase):
         batch = rs.shape[:-1]
         rs = rs.reshape(-1, rs.shape[-1]).to(dev, torch.float32)
         if self.encoder is not None:
-            pts = td.get(keys.POINT_CLOUD)
-            feature = self.encode(pts.reshape(-1, *pts.shape[-2:]).to(dev, torch.float32))
+            x = td.get(self.encoder_key)
+            x = x.reshape(-1, *x.shape[len(batch):]).to(dev, torch.float32)
+            tid = td.get(keys.TASK_ID).reshape(-1).to(dev) if self.stacked else None
+            feature = self.encode(x, tid)
         else:
             feature = td.get(keys.FEATURE).reshape(-1, self.feature_dim).to(dev, torch.float32)
         text = td.get(keys.TEXT_FEATURE, None)

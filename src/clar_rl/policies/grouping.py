@@ -1,0 +1,70 @@
+"""The weight-free per-frame work of a trained encoder (CLAR's FPS + KNN patch grouping), computed
+once per demo frame and cached beside the demos.
+
+A trained CLAR encoder sees every demo frame once per epoch; its grouping depends only on the
+cloud (and the encoder's ``num_groups``, ``group_size``, ``normalize``), never on the weights, so
+150 epochs of grouping the same clouds would repeat the same FPS + KNN 150 times. No augmentation
+changes the clouds in this harness (an augmentation that did would have to group on the fly:
+``prepare(points)`` without an index). The indices are stored as int16 when the clouds have at most
+32,767 points (a quarter of a float32 cloud's size), and ``prepare(points, index)`` rebuilds the
+exact patches from them (``tests/test_stacked_encoders.py``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = ["cached_group_index", "compute_group_index"]
+
+
+@torch.no_grad()
+def compute_group_index(encoder: nn.Module, points: torch.Tensor, device: torch.device, batch: int = 1024,
+                        progress: bool = False, desc: str = "grouping") -> dict[str, torch.Tensor] | None:
+    """``encoder.group_index`` of ``points (M, N, 3|6)``, ``batch`` clouds per call, on the CPU in the
+    smallest integer dtype that holds N (``None``: the encoder has nothing to cache)."""
+    from tqdm import tqdm
+
+    if encoder.grouping_key() is None:
+        return None
+    dtype = torch.int16 if points.shape[-2] <= torch.iinfo(torch.int16).max else torch.int32
+    parts: dict[str, list[torch.Tensor]] = {}
+    for i in tqdm(range(0, points.shape[0], batch), desc=desc, unit="batch", disable=not progress, leave=False):
+        out = encoder.group_index(points[i:i + batch, :, :3].to(device).float())
+        for k, v in out.items():
+            parts.setdefault(k, []).append(v.to("cpu", dtype))
+    return {k: torch.cat(v) for k, v in parts.items()}
+
+
+def cached_group_index(encoder: nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
+                       device: torch.device, batch: int = 1024, progress: bool = False) -> dict[str, torch.Tensor] | None:
+    """:func:`compute_group_index`, cached under ``cache_dir`` by (grouping settings, ``key_extra``:
+    e.g. task, episodes, the demo set's identity); a read-only demo set is grouped every run."""
+    from safetensors.torch import load_file, save_file
+
+    spec = encoder.grouping_key()
+    if spec is None:
+        return None
+    key = hashlib.sha256(json.dumps({"grouping": spec, **key_extra}, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    path = Path(cache_dir) / f"{key}.safetensors"
+    if path.exists():
+        try:
+            cached = load_file(str(path))
+        except Exception:  # noqa: BLE001 - a torn or foreign file: group again and overwrite it
+            cached = {}
+        if cached and all(v.shape[0] == points.shape[0] for v in cached.values()):
+            return cached
+    out = compute_group_index(encoder, points, device, batch, progress, desc=f"grouping {Path(cache_dir).parent.name}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        save_file({k: v.contiguous() for k, v in out.items()}, str(tmp))
+        tmp.replace(path)
+    except OSError:  # read-only demo set: group every run
+        pass
+    return out
