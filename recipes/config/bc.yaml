@@ -2,17 +2,18 @@
 # 25 train + 5 val demos per task, Lift3D's MLP head, Adam 1e-3, batch 16, 150 epochs, an evaluation
 # of 25 rollouts x 200 steps every 10 epochs (success at any step), best AND final success.
 # Demos come from recipes/collect.py (same cameras / points; the error says the command).
-tasks: [reach]            # several tasks = independent heads trained concurrently
+tasks: [reach]            # several tasks = independent heads (and trained encoders) trained concurrently
 multitask: false          # true: ONE head over all tasks with a language feature
 demos: data/demos
 num_train: 25
 num_val: 5
 encoder:
-  kind: clar              # clar | clar_scratch | pointnet | dp3
+  kind: clar              # clar | clar_scratch | pointnet | dp3 | state (simulator state, no cloud)
   checkpoint: assets/checkpoints/clar_small_metaworld35/step_001002
   preset: small           # clar_scratch's size
-  frozen: null            # null: frozen for clar (features cached), trained for the others
+  frozen: null            # null: frozen for clar and state (features cached), trained for the others
   lr: null                # encoder lr when trained (null: lr); fine-tune CLAR with frozen=false lr=1e-4
+  normalize: none         # none | lift3d: Lift3D's per-cloud centring + unit-radius scaling
 hidden: [256, 256, 256]
 epochs: 150
 lr: 1.0e-3

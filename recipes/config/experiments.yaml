@@ -1,11 +1,19 @@
 # The paper's MetaWorld tables in clar_rl's behaviour-cloning harness (recipes/experiments/tables.py).
-#   python recipes/experiments/tables.py table=main          # 15 tasks, frozen CLAR (GPU host: ~20 min)
+#   python recipes/experiments/tables.py table=main          # 15 tasks, every row of main_rows, 3 seeds (GPU host)
 #   python recipes/experiments/tables.py --config-name experiments_tiny   # the same code paths, CPU, minutes
 table: main               # main | perspective | multitask | ablation | baselines
 out_dir: outputs/experiments/${table}
-seeds: [0]
+seeds: [0, 1, 2]          # the paper's protocol: 3 seeds, intervals pooled over them
 collect_only: false       # true: only collect the table's demos (every stage resumes anyway)
 groups: null              # main table: null = the paper's easy / medium / hard split of the 15 tasks
+# rows of the main table (clar_rl.bc_tables.MAIN_ROWS), each one run per seed with every task at once:
+# clar_frozen | clar_finetuned (encoder lr finetune_lr) | clar_scratch (random init, trained end to end) |
+# pointnet | dp3 | state (simulator state instead of a cloud) | pointnet_lift3d | dp3_lift3d (Lift3D's
+# per-cloud centring + unit-radius scaling)
+main_rows: [clar_frozen, clar_finetuned, clar_scratch, pointnet, dp3, state, pointnet_lift3d, dp3_lift3d]
+clar_checkpoint: assets/checkpoints/clar_small_metaworld35/step_001002   # the clar rows' pre-training checkpoint
+scratch_preset: small     # the clar_scratch row's size (the shipped checkpoint's)
+finetune_lr: 1.0e-4       # the clar_finetuned row's encoder learning rate (the head's: bc.lr)
 perspective_tasks: [button-press, reach, box-close]
 perspective_directions: [forward, reverse]   # forward: train corner -> test corner2; reverse: the other way
 multitask_tasks: [button-press, reach, lever-pull]
@@ -45,6 +53,7 @@ bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed 
     preset: small
     frozen: null
     lr: null
+    normalize: none
   hidden: [256, 256, 256]
   epochs: 150
   lr: 1.0e-3

@@ -4,6 +4,8 @@ defaults:
   - _self_
 
 out_dir: outputs/experiments_tiny/${table}
+seeds: [0]
+scratch_preset: tiny
 groups: {easy: [handle-press], medium: [coffee-button]}
 perspective_tasks: [handle-press]
 multitask_tasks: [handle-press, coffee-button]
@@ -13,8 +15,8 @@ demo:
   out_dir: outputs/experiments_tiny/demos
   episodes: 3
   steps: 60
-  height: 48
-  width: 48
+  height: 32
+  width: 32
   num_points: 128
   num_workers: 2
   envs_per_task: 4

@@ -1,6 +1,7 @@
 """The paper's MetaWorld tables with our numbers beside the paper's (Hydra; config/experiments.yaml).
 
-    python recipes/experiments/tables.py table=main                      # 15 tasks, frozen CLAR
+    python recipes/experiments/tables.py table=main                      # 15 tasks, every encoder row, 3 seeds
+    python recipes/experiments/tables.py table=main main_rows=[clar_finetuned] seeds=[0]   # one row, one seed
     python recipes/experiments/tables.py table=perspective               # corner <-> corner2
     python recipes/experiments/tables.py table=multitask                 # one policy + language
     python recipes/experiments/tables.py table=ablation ablation_checkpoints.no_mae=runs/pretrain/no_mae
@@ -50,7 +51,9 @@ def main(cfg: DictConfig) -> None:
         print(bc_tables.summary_table(stats))
         return
     if table == "main":
-        bc_tables.main_table(demo, bc, seeds, out, groups=d.get("groups"))
+        bc_tables.main_table(demo, bc, seeds, out, groups=d.get("groups"), rows=d.get("main_rows"),
+                             checkpoint=d.get("clar_checkpoint"), preset=d.get("scratch_preset"),
+                             finetune_lr=float(d.get("finetune_lr") or 1e-4))
     elif table == "perspective":
         bc_tables.perspective_table(demo, bc, seeds, out, tasks=d["perspective_tasks"],
                                     directions=d.get("perspective_directions") or ("forward", "reverse"))

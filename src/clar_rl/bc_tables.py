@@ -22,8 +22,8 @@ from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, train_bc, wilson_i
 from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
 
-__all__ = ["PAPER", "SETTING_NOTE", "main_table", "perspective_table", "multitask_table", "ablation_table",
-           "baselines_table", "group_rows"]
+__all__ = ["PAPER", "SETTING_NOTE", "MAIN_ROWS", "DEFAULT_MAIN_ROWS", "main_table", "perspective_table",
+           "multitask_table", "ablation_table", "baselines_table", "group_rows", "row_encoder", "expert_success"]
 
 #: numbers from shared/paper/clar.tex (EXPERIMENT section), success in %
 PAPER = {
@@ -102,11 +102,17 @@ def _pooled(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: s
 
 
 def group_rows(results: list[dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
+    """Per group of tasks: best and final (and, where the results carry it, the last-3 mean)
+    success, each the mean over tasks and seeds with a 95 % Wilson interval over the pooled rollouts."""
     rows = []
     for g, tasks in groups.items():
         b, bs, bn = _pooled(results, tasks, "best")
         f, fs, fn = _pooled(results, tasks, "final")
-        rows.append({"group": g, "best": b, "best_ci": _ci(bs, bn), "final": f, "final_ci": _ci(fs, fn), "rollouts": bn})
+        row = {"group": g, "best": b, "best_ci": _ci(bs, bn), "final": f, "final_ci": _ci(fs, fn), "rollouts": bn}
+        if all("last3_success" in r["tasks"][t] for r in results for t in tasks):
+            m, ms, mn = _pooled(results, tasks, "last3")
+            row.update(last3=m, last3_ci=_ci(ms, mn))
+        rows.append(row)
     return rows
 
 
@@ -124,44 +130,181 @@ def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extr
 
 
 # ----------------------------------------------------------------------------------------------
-# main table: 15 tasks, frozen CLAR, all heads trained concurrently, evaluations batched
+# main table: 15 tasks, one row per encoder, every task's head (and trained encoder) in one run
 # ----------------------------------------------------------------------------------------------
+#: rows of the main table: name -> (label, encoder settings, the paper's row of PAPER["main"]).
+#: ``lr: "finetune"`` is the table's ``finetune_lr``; clar rows use the table's checkpoint, the
+#: scratch row its preset.
+MAIN_ROWS: dict[str, tuple[str, dict[str, Any], str | None]] = {
+    "clar_frozen": ("CLAR (ours), frozen", {"kind": "clar", "frozen": True}, "CLAR"),
+    "clar_finetuned": ("CLAR (ours), fine-tuned", {"kind": "clar", "frozen": False, "lr": "finetune"}, "CLAR"),
+    "clar_scratch": ("CLAR from random init, trained end to end", {"kind": "clar_scratch", "frozen": False}, None),
+    "pointnet": ("PointNet, trained end to end", {"kind": "pointnet"}, "PointNet"),
+    "dp3": ("DP3 encoder, trained end to end", {"kind": "dp3"}, "DP3"),
+    "state": ("state (hand, gripper, object poses)", {"kind": "state"}, None),
+    "pointnet_lift3d": ("PointNet, Lift3D-normalised clouds", {"kind": "pointnet", "normalize": "lift3d"}, "PointNet"),
+    "dp3_lift3d": ("DP3 encoder, Lift3D-normalised clouds", {"kind": "dp3", "normalize": "lift3d"}, "DP3"),
+}
+#: the paper's rows printed above ours (Table 1, MetaWorld)
+PAPER_MAIN_ROWS = ("CLAR", "Lift3D", "DP3", "PointNet")
+#: the rows the issue's protocol measures, in table order
+DEFAULT_MAIN_ROWS = tuple(MAIN_ROWS)
+
+
+def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None, preset: str | None = None,
+                finetune_lr: float = 1e-4) -> EncoderConfig:
+    """The encoder config of main-table row ``row`` (see :data:`MAIN_ROWS`)."""
+    if row not in MAIN_ROWS:
+        raise ValueError(f"unknown main-table row {row!r}; choices: {list(MAIN_ROWS)}")
+    spec = dict(MAIN_ROWS[row][1])
+    if spec.get("lr") == "finetune":
+        spec["lr"] = float(finetune_lr)
+    kind = spec["kind"]
+    return EncoderConfig(
+        kind=kind, checkpoint=(checkpoint or base.checkpoint or DEFAULT_CHECKPOINT) if kind == "clar" else None,
+        preset=preset or base.preset, frozen=spec.get("frozen"), lr=spec.get("lr"), normalize=spec.get("normalize", "none"),
+    )
+
+
+def _with_last3(result: dict[str, Any], k: int = 3) -> dict[str, Any]:
+    """``result`` with ``tasks[t]["last3_success"]``: the mean success of the run's last ``k``
+    evaluations (read from its history.csv; fewer if it has fewer)."""
+    rows: dict[str, list[tuple[int, float]]] = {}
+    with open(Path(result["config"]["run_dir"]) / "history.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            rows.setdefault(r["task"], []).append((int(r["epoch"]), float(r["success_rate"])))
+    for t, tr in result["tasks"].items():
+        last = [v for _, v in sorted(rows.get(t, []))[-k:]]
+        tr["last3_success"] = sum(last) / len(last) if last else tr["final_success"]
+    return result
+
+
+def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[str, dict[str, Any]]:
+    """The scripted expert's own success on the evaluation seeds and steps of ``base`` (the same
+    slots, seeds and physics as a policy's evaluation): task -> {n, successes, success_rate}.
+    Written to ``cache`` and read back by a later call with the same tasks, rollouts, steps,
+    physics setting and demo set."""
+    from clar_rl.bc import make_eval_pool
+    from clar_rl.data.demos import TaskExperts, read_identity
+    from clar_rl.rollout import eval_seeds
+
+    identity = read_identity(base.demos)
+    steps = base.eval_steps or identity["steps"]
+    key = json.loads(json.dumps({"tasks": list(tasks), "episodes": base.eval_episodes, "steps": steps,
+                                 "backend": base.backend, "identity": identity}, default=str))
+    if cache.exists():
+        done = json.loads(cache.read_text())
+        if done.get("key") == key:
+            return done["tasks"]
+    with make_eval_pool(base, identity, list(tasks)) as pool:
+        seeds = [0] * pool.num_slots  # slot i of task t starts from eval_seeds(t, n)[i], as in evaluate_policy
+        for t in pool.task_names:
+            for i, s in zip(pool.groups[t].tolist(), eval_seeds(t, len(pool.groups[t]))):
+                seeds[i] = s
+        expert = TaskExperts(pool.task_names, batched=pool.backend == "warp")
+        res = pool.rollout(expert, seeds, steps, stop_when_all_succeeded=True).per_task()
+        physics = pool.backend
+    out = {t: {k: res[t][k] for k in ("n", "successes", "success_rate")} for t in tasks}
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps({"key": key, "physics": physics, "tasks": out}, indent=2))
+    return out
+
+
+def _expert_rows(expert: dict[str, dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
+    rows = []
+    for g, ts in groups.items():
+        s, n = sum(expert[t]["successes"] for t in ts), sum(expert[t]["n"] for t in ts)
+        rows.append({"group": g, "success": sum(expert[t]["success_rate"] for t in ts) / len(ts), "ci": _ci(s, n), "rollouts": n})
+    return rows
+
+
 def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
-               groups: dict[str, Sequence[str]] | None = None, label: str = "CLAR (ours, frozen)") -> dict[str, Any]:
-    """Collect -> cache features -> train every task's head at once -> batched evaluations -> table."""
+               groups: dict[str, Sequence[str]] | None = None, rows: Sequence[str] | None = None, *,
+               checkpoint: str | None = None, preset: str | None = None, finetune_lr: float = 1e-4) -> dict[str, Any]:
+    """Collect -> per row and seed one run of every task at once (frozen features cached, or one
+    trained encoder per task stacked; grouping cached) -> batched evaluations -> the table.
+
+    ``rows``: names of :data:`MAIN_ROWS` (default all); ``checkpoint``: the CLAR rows' pre-training
+    checkpoint (default ``base.encoder.checkpoint``); ``preset``: the scratch row's size (default
+    ``base.encoder.preset``); ``finetune_lr``: the fine-tuned row's encoder learning rate. Every row
+    prints best (the plain maximum over evaluations, as the paper and Lift3D report), final and the
+    mean of the last 3 evaluations, pooled over tasks and seeds with 95 % Wilson intervals, and the
+    expert's own success on the same evaluation seeds. Each run and the expert's evaluation resume.
+    """
     groups = dict(groups or EVAL_TASKS_BY_DIFFICULTY)
     tasks = [t for g in groups.values() for t in g]
+    rows = list(DEFAULT_MAIN_ROWS if rows is None else rows)
+    unknown = sorted(set(rows) - set(MAIN_ROWS))
+    if unknown or not rows:
+        raise ValueError(f"main-table rows must be a non-empty list of {list(MAIN_ROWS)}; unknown: {unknown}")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     _collect(dataclasses.replace(demo, tasks=tasks), timings)
     base = dataclasses.replace(base, tasks=tasks, demos=demo.out_dir)
-    results = _runs_by_seed(base, seeds, out, "main", timings)
+    t = time.perf_counter()
+    expert = expert_success(base, tasks, out / "expert.json")
+    timings["expert_eval_s"] = time.perf_counter() - t
+    results: dict[str, list[dict[str, Any]]] = {}
+    encoders: dict[str, EncoderConfig] = {}
+    for row in rows:
+        encoders[row] = row_encoder(row, base.encoder, checkpoint=checkpoint, preset=preset, finetune_lr=finetune_lr)
+        runs = _runs_by_seed(dataclasses.replace(base, encoder=encoders[row]), seeds, out, row, timings)
+        results[row] = [_with_last3(r) for r in runs]
     timings["total_s"] = time.perf_counter() - t0
-    rows = group_rows(results, {**groups, "mean": tasks})
-    paper = PAPER["main"]["CLAR"]
-    md = [f"# MetaWorld main table: {label}", "",
+    all_groups = {**groups, "mean": tasks}
+    table = []
+    for row in rows:
+        for r in group_rows(results[row], all_groups):
+            table.append({"row": row, "label": MAIN_ROWS[row][0], **r, "seeds": len(results[row])})
+    expert_rows = _expert_rows(expert, all_groups)
+    cols = list(all_groups)
+    head = ["| row | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    expert_line = "| expert (same evaluation seeds) | " + " | ".join(f"{_pct(e['success'])} ({e['ci']})" for e in expert_rows) + " |"
+
+    def block(which: str) -> list[str]:
+        lines = list(head)
+        if which == "best":
+            for p in PAPER_MAIN_ROWS:
+                lines.append(f"| paper {p} | " + " | ".join(f"{PAPER['main'][p][g]:.1f}" if g in PAPER["main"][p] else "-"
+                                                         for g in cols) + " |")
+        lines.append(expert_line)
+        for row in rows:
+            cells = [r for r in table if r["row"] == row]
+            lines.append(f"| {MAIN_ROWS[row][0]} | " + " | ".join(f"{_pct(c[which])} ({c[which + '_ci']})" for c in cells) + " |")
+        return lines
+
+    enc_lines = [f"- {MAIN_ROWS[row][0]} (`{row}`): " + ", ".join(
+        f"{k}={v}" for k, v in dataclasses.asdict(encoders[row]).items() if v is not None) for row in rows]
+    md = [f"# MetaWorld main table: {len(rows)} rows", "",
           f"{len(tasks)} tasks, {base.num_train} train + {base.num_val} val demos, {base.epochs} epochs, evaluation every "
           f"{base.eval_every} epochs of {base.eval_episodes} rollouts x {base.eval_steps or demo.steps} steps, seeds "
-          f"{list(seeds)}, encoder {base.encoder.kind} {base.encoder.checkpoint or ''}; 95 % Wilson intervals over the "
-          "pooled rollouts of each cell.", "",
-          "| | " + " | ".join(r["group"] for r in rows) + " |", "|---|" + "---|" * len(rows),
-          "| paper CLAR | " + " | ".join(f"{paper.get(r['group'], float('nan')):.1f}" for r in rows) + " |",
-          "| paper Lift3D | " + " | ".join(f"{PAPER['main']['Lift3D'].get(r['group'], float('nan')):.1f}" for r in rows) + " |",
-          "| ours, best | " + " | ".join(f"{_pct(r['best'])} ({r['best_ci']})" for r in rows) + " |",
-          "| ours, final | " + " | ".join(f"{_pct(r['final'])} ({r['final_ci']})" for r in rows) + " |",
-          "", "Per task (mean over seeds):", "", "| group | task | best | final | val MSE |", "|---|---|---|---|---|"]
+          f"{list(seeds)}; success in %, (95 % Wilson interval over the pooled rollouts of the cell: tasks x seeds; "
+          "for the last-3 mean, counted as one evaluation's rollouts, since the three share their seeds).", "",
+          "Best (the plain maximum over evaluations, as the paper and Lift3D report):", "", *block("best"), "",
+          "Final (the last evaluation):", "", *block("final"), "",
+          "Mean of the last 3 evaluations:", "", *block("last3"), "",
+          "Rows:", "", *enc_lines, "",
+          "The paper's CLAR w/o pre-training row (its ablation, a 4-task mean) is "
+          f"{PAPER['ablation']['no_pretraining']:.0f} %.", "",
+          "Per task (best / final, mean over seeds):", "",
+          "| group | task | expert | " + " | ".join(rows) + " |", "|---|---|---|" + "---|" * len(rows)]
     task_rows = []
     for g, ts in groups.items():
         for t in ts:
-            b = sum(r["tasks"][t]["best_success"] for r in results) / len(results)
-            f = sum(r["tasks"][t]["final_success"] for r in results) / len(results)
-            v = sum(r["tasks"][t]["final_val_mse"] for r in results) / len(results)
-            md.append(f"| {g} | {t} | {_pct(b)} | {_pct(f)} | {v:.4f} |")
-            task_rows.append({"group": g, "task": t, "best": b, "final": f, "val_mse": v})
+            cells, rec = [], {"group": g, "task": t, "expert": expert[t]["success_rate"]}
+            for row in rows:
+                rs = results[row]
+                b = sum(r["tasks"][t]["best_success"] for r in rs) / len(rs)
+                f = sum(r["tasks"][t]["final_success"] for r in rs) / len(rs)
+                cells.append(f"{_pct(b)} / {_pct(f)}")
+                rec[row] = {"best": b, "final": f, "val_mse": sum(r["tasks"][t]["final_val_mse"] for r in rs) / len(rs)}
+            md.append(f"| {g} | {t} | {_pct(expert[t]['success_rate'])} | " + " | ".join(cells) + " |")
+            task_rows.append(rec)
     md += ["", "Wall clock per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
-    _write(out, "main_table", md, rows, {"tasks": task_rows, "timings": timings, "seeds": list(seeds), "paper": paper})
+    _write(out, "main_table", md, table, {"expert": expert_rows, "tasks": task_rows, "timings": timings,
+                                          "seeds": list(seeds), "paper": PAPER["main"]})
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
-    return {"rows": rows, "tasks": task_rows, "timings": timings}
+    return {"rows": table, "expert": expert_rows, "tasks": task_rows, "timings": timings}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -278,7 +421,8 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
     run'. The two rows without pre-training need none: ``no_pretraining_frozen`` is CLAR of
     ``encoder.preset`` randomly initialised (seeded by the run's seed) and frozen (the same protocol as the pre-trained rows, so
     it isolates what pre-training adds to the features); ``no_pretraining`` is that encoder
-    trained end to end with the head (the paper's 'w/o Pre.'; one run per task, far costlier).
+    trained end to end with the head (the paper's 'w/o Pre.'; every task's encoder in one run,
+    stacked).
     ``rows``: which rows to run (the others are printed as 'not run').
     """
     unknown = sorted(set(rows) - set(ABLATION_ROWS))
@@ -299,7 +443,7 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
             table.append(not_run(row, "not run"))
             continue
         if row == "no_pretraining":
-            enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None)
+            enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None, frozen=False)
         elif row == "no_pretraining_frozen":
             enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None, frozen=True)
         elif ck:
@@ -307,14 +451,9 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
         else:
             table.append(not_run(row, "not run (no checkpoint)"))
             continue
-        per_task = []
-        if enc.is_frozen:  # frozen: every task's head in one run
-            per_task = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc),
-                                     seeds, out / row, "all", timings)
-        else:  # a trained encoder is one task per run
-            for t in tasks:
-                b = dataclasses.replace(base, tasks=[t], demos=d.out_dir, encoder=enc)
-                per_task += _runs_by_seed(b, seeds, out / row, t, timings)
+        # every task's head (and trained encoder, stacked) in one run
+        per_task = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc),
+                                 seeds, out / row, "all", timings)
         b_m, b_s, b_n = _pooled(per_task, None, "best")
         f_m, f_s, f_n = _pooled(per_task, None, "final")
         note = enc.checkpoint or ("random init, frozen" if enc.is_frozen else "random init, trained with the head")
@@ -334,19 +473,17 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
 # ----------------------------------------------------------------------------------------------
 def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, tasks: Sequence[str],
                     kinds: Sequence[str] = ("clar", "clar_scratch", "pointnet", "dp3")) -> dict[str, Any]:
+    """One row per encoder kind (default settings: ``clar`` frozen, the others trained with the
+    head; ``state`` too), every task of a kind in one run."""
     timings: dict[str, float] = {}
     d = dataclasses.replace(demo, tasks=list(tasks))
     _collect(d, timings)
     rows = []
-    paper_name = {"clar": "CLAR", "pointnet": "PointNet", "dp3": "DP3", "clar_scratch": None}
+    paper_name = {"clar": "CLAR", "pointnet": "PointNet", "dp3": "DP3", "clar_scratch": None, "state": None}
     for kind in kinds:
-        enc = dataclasses.replace(base.encoder, kind=kind, frozen=None)
-        results = []
-        if kind == "clar":
-            results = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc), seeds, out / kind, "all", timings)
-        else:
-            for t in tasks:
-                results += _runs_by_seed(dataclasses.replace(base, tasks=[t], demos=d.out_dir, encoder=enc), seeds, out / kind, t, timings)
+        enc = dataclasses.replace(base.encoder, kind=kind, frozen=None, normalize="none")
+        results = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc), seeds,
+                                out / kind, "all", timings)
         best = sum(r["mean_best_success"] for r in results) / len(results)
         final = sum(r["mean_final_success"] for r in results) / len(results)
         p = paper_name[kind]
