@@ -4,6 +4,7 @@ cross-camera evaluation) run end to end on the CPU and write their tables."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -31,21 +32,85 @@ def tiny(tmp_path_factory):
     return make
 
 
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    """A CLAR pre-training checkpoint of the tiny preset (what recipes/pretrain.py writes for the encoder)."""
+    from torch import nn
+
+    from clar_rl.checkpoint import save_checkpoint
+    from clar_rl.models import CLAREncoder, CLAREncoderConfig, encoder_record
+
+    cfg = CLAREncoderConfig.preset("tiny")
+    model = nn.Module()
+    model.encoder = CLAREncoder(cfg)
+    return save_checkpoint(tmp_path_factory.mktemp("ckpt"), model=model, step=1,
+                           manifest_extra={"encoder": encoder_record(cfg)})
+
+
 def test_main_table_two_tasks_parallel_workers(tiny):
+    """A trained encoder per task (stacked) over two tasks, evaluations in ParallelEnv workers; the
+    run resumes, and its saved policy re-evaluates to the run's own final evaluation."""
     from clar_rl import bc_tables
+    from clar_rl.bc import evaluate_run
 
     (demo, bc, d), out = tiny("main")
-    res = bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"])
+    res = bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["dp3"])
     md = (out / "main_table.md").read_text()
-    assert "paper CLAR" in md and "82.6" in md and "ours, best" in md and "ours, final" in md
-    assert [r["group"] for r in res["rows"]] == ["easy", "medium", "mean"]
+    assert "paper CLAR" in md and "82.6" in md and "DP3 encoder, trained end to end" in md
+    assert "expert (same evaluation seeds)" in md and "Mean of the last 3 evaluations" in md
+    assert [(r["row"], r["group"]) for r in res["rows"]] == [("dp3", "easy"), ("dp3", "medium"), ("dp3", "mean")]
     assert res["rows"][-1]["rollouts"] == 4  # 2 tasks x 2 rollouts, pooled
-    assert {"collect_s", "main.train_s", "main.eval_s", "main.features_s"} <= set(res["timings"])
+    assert [e["rollouts"] for e in res["expert"]] == [2, 2, 4]
+    assert {"collect_s", "expert_eval_s", "dp3.train_s", "dp3.eval_s", "dp3.features_s"} <= set(res["timings"])
     data = json.loads((out / "main_table.json").read_text())
     assert [t["task"] for t in data["tasks"]] == ["handle-press", "coffee-button"]
-    # rerunning resumes everything: demos and runs are complete, same numbers
-    again = bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"])
-    assert again["rows"] == res["rows"]
+    run = out / "dp3_seed0"
+    results = json.loads((run / "results.json").read_text())
+    assert results["config"]["encoder"]["kind"] == "dp3" and results["config"]["tasks"] == ["handle-press", "coffee-button"]
+    ev = evaluate_run(run, which="last", render_device="cpu", device="cpu", progress=False)
+    assert {t: r["success_rate"] for t, r in ev["tasks"].items()} == {t: r["final_success"] for t, r in results["tasks"].items()}
+    # rerunning resumes everything: demos, runs and the expert's evaluation are complete, same numbers
+    again = bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["dp3"])
+    assert again["rows"] == res["rows"] and again["expert"] == res["expert"]
+    with pytest.raises(ValueError, match=r"main-table rows must be a non-empty list of \['clar_frozen'"):
+        bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["resnet"])
+
+
+@pytest.mark.slow
+def test_main_table_every_row(tiny, tiny_checkpoint):
+    """Every row of the main table end to end on the CPU: CLAR frozen and fine-tuned (its own encoder
+    lr), CLAR from random init trained end to end, PointNet, DP3 (with and without Lift3D's
+    normalisation) and the state; best, final and the last-3 mean; the expert's own success."""
+    import csv
+
+    from clar_rl import bc_tables
+
+    (demo, bc, d), out = tiny("main_rows", **{"bc.num_workers": 1, "clar_checkpoint": str(tiny_checkpoint)})
+    rows = list(bc_tables.MAIN_ROWS)
+    assert d["main_rows"] == rows and d["seeds"] == [0]
+    res = bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=d["main_rows"],
+                               checkpoint=d["clar_checkpoint"], preset=d["scratch_preset"], finetune_lr=d["finetune_lr"])
+    assert [r["row"] for r in res["rows"] if r["group"] == "mean"] == rows
+    md = (out / "main_table.md").read_text()
+    for row, (label, _, _) in bc_tables.MAIN_ROWS.items():
+        assert md.count(f"| {label} |") == 3, row  # best, final, last-3 blocks
+        enc = json.loads((out / f"{row}_seed0" / "results.json").read_text())["config"]["encoder"]
+        want = bc_tables.row_encoder(row, bc.encoder, checkpoint=str(tiny_checkpoint), preset="tiny",
+                                     finetune_lr=d["finetune_lr"])
+        assert enc == dataclasses.asdict(want), row
+    assert json.loads((out / "clar_finetuned_seed0" / "results.json").read_text())["config"]["encoder"]["lr"] == 1e-4
+    for r in res["rows"]:
+        assert 0 <= r["best"] <= 1 and 0 <= r["last3"] <= 1 and r["final"] <= r["best"] and r["rollouts"] == (
+            4 if r["group"] == "mean" else 2)
+    # last-3 mean = the mean of the run's last (here: both) evaluations, from its history
+    hist = list(csv.DictReader(open(out / "state_seed0" / "history.csv")))
+    rates = [float(h["success_rate"]) for h in hist if h["task"] == "handle-press"]
+    easy = next(r for r in res["rows"] if r["row"] == "state" and r["group"] == "easy")
+    assert len(rates) == 2 and easy["last3"] == pytest.approx(sum(rates) / 2)
+    # the expert on the same seeds, over the demos' full episode: it solves handle-press
+    full = dataclasses.replace(bc, tasks=["handle-press"], demos=demo.out_dir, eval_steps=None)
+    expert = bc_tables.expert_success(full, ["handle-press"], out / "expert_full.json")
+    assert expert["handle-press"]["n"] == 2 and expert["handle-press"]["success_rate"] == 1.0
 
 
 @pytest.mark.slow

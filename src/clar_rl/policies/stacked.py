@@ -24,6 +24,7 @@ changes nothing).
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -124,7 +125,11 @@ class StackedEncoder(nn.Module):
         def one(p, b, *x):
             return functional_call(self.net, (p, b), x)
 
-        return vmap(one, randomness=self.randomness)(params, buffers, *inputs)
+        with warnings.catch_warnings():
+            # CPU attention has no vmap rule: torch loops over the tasks (correct, and said once per
+            # call otherwise); CUDA's flash / memory-efficient attention kernels have one
+            warnings.filterwarnings("ignore", message="There is a performance drop because we have not yet implemented the batching rule")
+            return vmap(one, randomness=self.randomness)(params, buffers, *inputs)
 
     def forward(self, *prepared: torch.Tensor) -> torch.Tensor:
         """Prepared inputs ``(T, B, ...)`` (slice t = task t's rows) -> ``(T, B, D)``."""
