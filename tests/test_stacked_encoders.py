@@ -106,7 +106,7 @@ def test_stacked_training_equals_one_task_runs(kind):
         for name, p in one.head.state_dict().items():
             if p.ndim:
                 torch.testing.assert_close(stacked.head.state_dict()[name][t], p[0], rtol=0, atol=1e-8, msg=name)
-    moved = [max(float((enc_params[n][t] - init[n][t]).abs().max()) for n in init) for t in range(3)]
+    moved = [max(float((enc_params[n][t].detach() - init[n][t]).abs().max()) for n in init) for t in range(3)]
     assert min(moved) > 1e-5, moved  # the encoders were trained
     w = next(n for n in init if init[n].ndim >= 3)
     assert not torch.allclose(enc_params[w][0], enc_params[w][1])  # ... each on its own task
