@@ -210,6 +210,21 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
     return out
 
 
+def _encoder_note(enc: EncoderConfig, head_lr: float) -> str:
+    """``kind=clar (checkpoint ...), fine-tuned at lr 0.0001, world-frame clouds``-style summary."""
+    parts = [f"kind={enc.kind}"]
+    if enc.kind == "clar":
+        parts.append(f"checkpoint {enc.checkpoint}")
+    elif enc.kind == "clar_scratch":
+        parts.append(f"preset {enc.preset}, random init")
+    if enc.kind != "state":
+        parts.append("frozen (features cached)" if enc.is_frozen else f"trained at lr {enc.lr or head_lr}")
+        parts.append("Lift3D-normalised clouds" if enc.normalize == "lift3d" else "world-frame clouds")
+    else:
+        parts.append("no weights, no cloud")
+    return ", ".join(parts)
+
+
 def _expert_rows(expert: dict[str, dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
     rows = []
     for g, ts in groups.items():
@@ -273,8 +288,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
             lines.append(f"| {MAIN_ROWS[row][0]} | " + " | ".join(f"{_pct(c[which])} ({c[which + '_ci']})" for c in cells) + " |")
         return lines
 
-    enc_lines = [f"- {MAIN_ROWS[row][0]} (`{row}`): " + ", ".join(
-        f"{k}={v}" for k, v in dataclasses.asdict(encoders[row]).items() if v is not None) for row in rows]
+    enc_lines = [f"- {MAIN_ROWS[row][0]} (`{row}`): {_encoder_note(encoders[row], base.lr)}" for row in rows]
     md = [f"# MetaWorld main table: {len(rows)} rows", "",
           f"{len(tasks)} tasks, {base.num_train} train + {base.num_val} val demos, {base.epochs} epochs, evaluation every "
           f"{base.eval_every} epochs of {base.eval_episodes} rollouts x {base.eval_steps or demo.steps} steps, seeds "
