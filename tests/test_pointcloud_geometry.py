@@ -13,6 +13,7 @@ import torch
 from clar_rl import keys
 from clar_rl.envs.compat import apply_metaworld_patch
 from clar_rl.envs.scene import WarpScene, render_state_from_data
+from clar_rl.envs.sites import NO_SITES  # these tests check geoms against mj_ray, which never hits a site
 from clar_rl.ops.camera import depth_to_points, project_points
 
 from geometry_refs import (
@@ -52,7 +53,7 @@ def primitives():
     model = mujoco.MjModel.from_xml_string(PRIMITIVES_XML)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    scene = WarpScene(model, ["front", "side"], H, W, segmentation=True, device="cpu")
+    scene = WarpScene(model, ["front", "side"], H, W, segmentation=True, device="cpu", sitegroup=NO_SITES)
     return model, data, scene.render(render_state_from_data(data))
 
 
@@ -93,7 +94,7 @@ def test_points_reproject_to_their_pixels(primitives):
 def test_depth_pixels_agree_with_mj_ray(cam):
     env = _metaworld("assembly", 0)
     model, data = env.model, env.data
-    out = WarpScene(model, [cam], H, W, device="cpu").render(render_state_from_data(data))
+    out = WarpScene(model, [cam], H, W, device="cpu", sitegroup=NO_SITES).render(render_state_from_data(data))
     pts, valid = _cloud_noseg(out, cam)
     rng = np.random.default_rng(0)
     errs, agree = [], 0
@@ -122,7 +123,8 @@ def test_open_arm_shells_are_solid_like_mj_ray(cam):
     depth, not something behind it."""
     env = _metaworld("reach", 0)
     model, data = env.model, env.data
-    out = WarpScene(model, [cam], H, W, rgb=False, segmentation=True, device="cpu").render(render_state_from_data(data))
+    out = WarpScene(model, [cam], H, W, rgb=False, segmentation=True, device="cpu", sitegroup=NO_SITES).render(
+        render_state_from_data(data))
     depth = out[cam][keys.DEPTH].reshape(-1).double().numpy()
     ref_depth, ref_geom = camera_depth_by_mj_ray(model, data, cam, H, W)
     g = np.maximum(ref_geom, 0)
@@ -155,7 +157,8 @@ def test_sphere_in_metaworld_scene_seen_alike_from_two_cameras():
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     gid = model.geom("probe").id
-    out = WarpScene(model, ["corner", "corner2", "corner3"], H, W, segmentation=True, device="cpu").render(
+    out = WarpScene(model, ["corner", "corner2", "corner3"], H, W, segmentation=True, device="cpu",
+                    sitegroup=NO_SITES).render(
         render_state_from_data(data)
     )
     centers = {}
@@ -175,7 +178,8 @@ def test_sphere_in_metaworld_scene_seen_alike_from_two_cameras():
 
 def _mesh_points_near_surface(env, cams, tol=3e-3, min_points=20):
     model, data = env.model, env.data
-    out = WarpScene(model, cams, H, W, segmentation=True, device="cpu").render(render_state_from_data(data))
+    out = WarpScene(model, cams, H, W, segmentation=True, device="cpu", sitegroup=NO_SITES).render(
+        render_state_from_data(data))
     n_checked = 0
     for cam in cams:
         pts, valid, seg = _cloud(out, cam)
@@ -204,7 +208,8 @@ def test_fixture_moved_at_reset_is_drawn_where_the_simulator_puts_it():
         shelf = env.model.body("shelf").id
         shelf_positions.append(env.data.xpos[shelf].copy())
         model, data = env.model, env.data
-        out = WarpScene(model, ["corner"], H, W, segmentation=True, device="cpu").render(render_state_from_data(data))
+        out = WarpScene(model, ["corner"], H, W, segmentation=True, device="cpu", sitegroup=NO_SITES).render(
+            render_state_from_data(data))
         pts, valid, seg = _cloud(out, "corner")
         shelf_geoms = [
             g for g in range(model.ngeom) if model.body_rootid[model.geom_bodyid[g]] == shelf and model.geom_group[g] <= 2
@@ -229,7 +234,7 @@ def test_one_batched_render_equals_each_world_alone():
     envs = [_metaworld("shelf-place", s) for s in (1, 2, 3)]
     model = envs[0].model
     states = torch.stack([render_state_from_data(e.data) for e in envs])
-    scene = WarpScene(model, ["corner", "corner2"], 64, 64, segmentation=True, device="cpu")
+    scene = WarpScene(model, ["corner", "corner2"], 64, 64, segmentation=True, device="cpu", sitegroup=NO_SITES)
     batched = scene.render(states)
     assert batched.batch_size == (3,)
     for b, e in enumerate(envs):
@@ -243,4 +248,4 @@ def test_one_batched_render_equals_each_world_alone():
 def test_unknown_camera_lists_valid_names():
     model = mujoco.MjModel.from_xml_string(PRIMITIVES_XML)
     with pytest.raises(ValueError, match=r"unknown camera 'top'.*front.*side"):
-        WarpScene(model, ["top"], 32, 32, device="cpu")
+        WarpScene(model, ["top"], 32, 32, device="cpu", sitegroup=NO_SITES)

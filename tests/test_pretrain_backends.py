@@ -330,3 +330,20 @@ def test_auto_on_a_gpu_runs_warp_and_reproduces_itself(tmp_path):
     ref = PretrainDataset(tmp_path / "a")[:]
     _assert_same(ref, PretrainDataset(tmp_path / "b")[:])
     _assert_same(ref, PretrainDataset(tmp_path / "c")[:])
+
+
+def test_builds_from_before_sites_were_drawn_read_as_sites_off(builds, tmp_path):
+    """The manifest records ``sitegroup``; one without it (built before sites were drawn) reads as
+    no sites: resuming it with sites on is refused naming the field, with sites off it resumes."""
+    assert read_manifest(builds["cpu"])["config"]["sitegroup"] == [1, 1, 1, 0, 0, 0]
+    old = tmp_path / "old"
+    shutil.copytree(builds["cpu"], old)
+    manifest = json.loads((old / MANIFEST_NAME).read_text())
+    del manifest["config"]["sitegroup"]
+    (old / MANIFEST_NAME).write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"sitegroup: \[0, 0, 0, 0, 0, 0\] \(on disk\) != \[1, 1, 1, 0, 0, 0\]"):
+        build_pretrain_dataset(old, **WARP_SMALL, **RUNTIME, backend="cpu")
+    s = build_pretrain_dataset(old, **WARP_SMALL, **RUNTIME, backend="cpu", sitegroup=[0] * 6)
+    assert s.complete and read_manifest(old)["config"]["sitegroup"] == [0, 0, 0, 0, 0, 0]
+    with pytest.raises(ValueError, match="sitegroup must be 6 flags"):
+        PretrainDataConfig(**WARP_SMALL, sitegroup=[1, 1, 1])

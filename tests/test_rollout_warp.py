@@ -197,6 +197,10 @@ def test_render_in_place_gives_the_render_state_images():
             for k in (keys.RGB, keys.DEPTH, keys.SEGMENTATION, keys.INTRINSICS, keys.EXTRINSICS):
                 assert torch.equal(a[keys.CAMERAS, cam, k], b[keys.CAMERAS, cam, k]), (cam, k)
         assert "source='env'" in repr(bound)
+        from clar_rl.envs import task_model
+
+        site_label = task_model("lever-pull").ngeom  # sites are drawn in place too (lever-pull's goal)
+        assert any(bool((a[keys.CAMERAS, c, keys.SEGMENTATION] >= site_label).any()) for c in cams)
         with pytest.raises(ValueError, match="renders the 2 worlds of its env.*batch \\(1,\\)"):
             bound(td[:1].exclude(keys.RENDER_STATE))
     finally:

@@ -42,6 +42,8 @@ max_depth: null
 backend: auto               # physics: cpu (C MuJoCo) | warp (mujoco-warp, on the render device) | auto
                             # (warp on a GPU when every task is ported, else cpu); the resolved one
                             # is part of the data set's config and printed in the summary
+sitegroup: [1, 1, 1, 0, 0, 0]   # site groups drawn (MuJoCo's mjvOption.sitegroup: goal markers and
+                            # arm spheres, as MuJoCo's renderer draws them); [0,0,0,0,0,0]: geoms only
 
 # runtime (not part of the data set's config)
 device: null                # render device: null = cuda if Warp sees a GPU, else cpu

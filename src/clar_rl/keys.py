@@ -4,7 +4,7 @@ Per-camera data is nested under ``("cameras", <camera name>, <field>)``::
 
     ("cameras", "corner", "rgb")         (*B, H, W, 3) uint8
     ("cameras", "corner", "depth")       (*B, H, W) float32 metres along the camera axis, 0 = miss
-    ("cameras", "corner", "segmentation")(*B, H, W) int32 geom id, -1 = miss
+    ("cameras", "corner", "segmentation")(*B, H, W) int32 geom id, ngeom + site id for a site, -1 = miss
     ("cameras", "corner", "intrinsics")  (*B, 3, 3) float32 pinhole K (u right, v down, pixel centres at +0.5)
     ("cameras", "corner", "extrinsics")  (*B, 4, 4) float32 camera-to-world (MuJoCo camera frame: -z forward, +x right, +y up)
     ("cameras", "corner", "points")      (*B, H*W, 3) float32 world metres
@@ -45,6 +45,8 @@ CAM_XPOS = "cam_xpos"  # (*B, ncam, 3)
 CAM_XMAT = "cam_xmat"  # (*B, ncam, 3, 3)
 LIGHT_XPOS = "light_xpos"  # (*B, nlight, 3)
 LIGHT_XDIR = "light_xdir"  # (*B, nlight, 3)
+SITE_XPOS = "site_xpos"  # (*B, nsite, 3): sites are drawn like MuJoCo's renderer does (clar_rl.envs.sites)
+SITE_XMAT = "site_xmat"  # (*B, nsite, 3, 3)
 
 # CLAR
 PATCHES = "patches"  # (*B, G, K, 3) centre-relative

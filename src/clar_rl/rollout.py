@@ -114,14 +114,16 @@ class SeededMetaWorldEnv(MetaWorldEnv):
 
 def _render_state_counts(task: str) -> dict[str, int]:
     m = task_model(task)
-    return {"geom": m.ngeom, "cam": m.ncam, "light": m.nlight}
+    return {"geom": m.ngeom, "cam": m.ncam, "light": m.nlight, "site": m.nsite}
 
 
 def _leaf_kind(name: str) -> str:
-    for kind in ("geom", "cam", "light"):
+    for kind in ("geom", "cam", "light", "site"):
         if name.startswith(kind + "_"):
             return kind
-    raise KeyError(f"render_state entry {name!r} is not a geom_*/cam_*/light_* array; PadRenderState cannot size it")
+    raise KeyError(
+        f"render_state entry {name!r} is not a geom_*/cam_*/light_*/site_* array; PadRenderState cannot size it"
+    )
 
 
 class PadRenderState(Transform):
@@ -195,7 +197,7 @@ class CpuPhysics:
         self.counts = {t: _render_state_counts(t) for t in groups}
         pad = None
         if len(groups) > 1:
-            pad = {k: max(c[k] for c in self.counts.values()) for k in ("geom", "cam", "light")}
+            pad = {k: max(c[k] for c in self.counts.values()) for k in ("geom", "cam", "light", "site")}
         # slots beyond E (to fill the last worker) run copies of the last task and are ignored
         workers = max(1, min(int(num_workers), self.num_slots))
         per_worker = math.ceil(self.num_slots / workers)
@@ -347,8 +349,8 @@ class TaskPool:
 
     Args:
         tasks: one task name per slot (E slots), any mix of MetaWorld tasks.
-        cameras, height, width, num_points, crop, colors, fps_backend: the point-cloud chain
-            (:func:`~clar_rl.transforms.point_cloud_transforms`), one chain per distinct task.
+        cameras, height, width, num_points, crop, colors, fps_backend, sitegroup: the point-cloud
+            chain (:func:`~clar_rl.transforms.point_cloud_transforms`), one chain per distinct task.
         backend: physics, ``"cpu"`` (C MuJoCo in ``ParallelEnv`` workers), ``"warp"`` (one
             ``MetaWorldWarpEnv`` per distinct task, on ``device``) or ``"auto"`` (warp when
             ``device`` is a GPU, or ``None`` and Warp sees one, and EVERY task of the pool is
@@ -396,6 +398,7 @@ class TaskPool:
         keep_images: bool = False,
         exact_reset: bool = False,
         render_in_place: bool | None = None,
+        sitegroup: Sequence[int] | None = None,
     ) -> None:
         from clar_rl.envs.batched import resolve_backend
         from clar_rl.transforms import point_cloud_transforms
@@ -412,7 +415,7 @@ class TaskPool:
         self.chains = {
             t: point_cloud_transforms(
                 t, list(cameras), height=height, width=width, num_points=num_points, colors=colors,
-                crop=crop, keep_images=keep_images, device=device, fps_backend=fps_backend,
+                crop=crop, keep_images=keep_images, device=device, fps_backend=fps_backend, sitegroup=sitegroup,
             )
             for t in self.task_names
         }

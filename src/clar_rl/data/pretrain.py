@@ -86,6 +86,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from clar_rl import keys
+from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, sha256_file, verify_checksums, write_manifest
 
 __all__ = [
@@ -206,6 +207,11 @@ class PretrainDataConfig:
             see the module docstring). :func:`build_pretrain_dataset` resolves ``"auto"`` before
             it compares or stores the config (:meth:`resolved`), so a manifest always names the
             backend that ran. Manifests written before this field existed ran cpu.
+        sitegroup: site groups drawn into the views and clouds, MuJoCo's ``mjvOption.sitegroup``
+            (default ``(1, 1, 1, 0, 0, 0)``: goal markers and arm spheres, as MuJoCo's renderer
+            draws them; see :mod:`clar_rl.envs.sites`). Manifests written before this field
+            existed drew no sites (``(0, 0, 0, 0, 0, 0)``); resuming such a build with sites on is
+            refused, naming the field.
     """
 
     tasks: tuple[str, ...] = ()
@@ -223,12 +229,14 @@ class PretrainDataConfig:
     seed: int = 0
     max_depth: float | None = None
     backend: str = "cpu"
+    sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
 
     def __post_init__(self) -> None:
         from clar_rl.envs.tasks import PRETRAIN_TASKS, normalize_task
 
         tasks = tuple(normalize_task(t) for t in (self.tasks or PRETRAIN_TASKS))
         object.__setattr__(self, "tasks", tasks)
+        object.__setattr__(self, "sitegroup", check_sitegroup(self.sitegroup))
         if isinstance(self.camera, Mapping):
             cam = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in self.camera.items()}
             object.__setattr__(self, "camera", CameraRandomization(**cam))
@@ -301,9 +309,15 @@ class PretrainDataConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PretrainDataConfig:
-        data = dict(data)
+        """The config of a stored data set; fields it predates take the values those builds had."""
+        data = {**LEGACY_CONFIG, **dict(data)}
         data["tasks"] = tuple(data.get("tasks") or ())
         return cls(**data)
+
+
+#: Values of config fields for data sets built before the field existed: those builds ran C MuJoCo
+#: and drew no sites.
+LEGACY_CONFIG: dict[str, Any] = {"backend": "cpu", "sitegroup": list(NO_SITES)}
 
 
 @dataclass
@@ -694,8 +708,10 @@ def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: s
     (``WarpScene`` reads it from the model). ``slots`` are those camera ids.
     """
     from clar_rl.envs import WarpScene, task_model
+    from clar_rl.envs.sites import model_source, register_model_source
 
     model = copy.deepcopy(task_model(task))
+    register_model_source(model, model_source(task_model(task)))  # the copy draws its sites too
     names = [model.camera(i).name for i in range(model.ncam)]
     if cfg.num_views > model.ncam:
         raise ValueError(f"num_views={cfg.num_views} exceeds the {model.ncam} camera slots of {task!r}")
@@ -707,7 +723,8 @@ def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: s
         model.cam_fovy[i] = fovy
         model.cam_sensorsize[i] = 0.0
         model.cam_projection[i] = 0  # perspective
-    scene = WarpScene(model, [names[i] for i in slots], cfg.image_size, cfg.image_size, device=device, nworld=nworld)
+    scene = WarpScene(model, [names[i] for i in slots], cfg.image_size, cfg.image_size, device=device, nworld=nworld,
+                      sitegroup=cfg.sitegroup)
     return scene, slots, fovy
 
 
@@ -938,6 +955,7 @@ def build_pretrain_dataset(
     seed: int = 0,
     max_depth: float | None = None,
     backend: str = "cpu",
+    sitegroup: Sequence[int] | None = None,
     device: str | None = None,
     num_envs: int = 8,
     max_shards: int | None = None,
@@ -987,7 +1005,7 @@ def build_pretrain_dataset(
         frame_stride=frame_stride, num_views=num_views, image_size=image_size, num_points=num_points,
         action_noise=action_noise, perturb_prob=perturb_prob, perturb_steps=perturb_steps,
         camera=camera if camera is not None else CameraRandomization(), shard_size=shard_size, seed=seed,
-        max_depth=max_depth, backend=backend,
+        max_depth=max_depth, backend=backend, sitegroup=check_sitegroup(sitegroup),
     )
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -996,7 +1014,7 @@ def build_pretrain_dataset(
     writer = ShardedDatasetWriter(
         out_dir,
         config=cfg.to_dict(),
-        legacy_config={"backend": "cpu"},  # builds made before the field existed ran C MuJoCo
+        legacy_config=LEGACY_CONFIG,
         seed=cfg.seed,
         tasks=[{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in cfg.tasks],
         num_samples=cfg.num_samples,

@@ -19,6 +19,8 @@ world-frame poses a batched renderer needs (``render_state``), all read from the
                                                       frame: -z forward, +x right, +y up)
     render_state/light_xpos   (nlight, 3)    float32  world metres
     render_state/light_xdir   (nlight, 3)    float32  unit direction, world
+    render_state/site_xpos    (nsite, 3)     float32  world metres (sites are drawn as MuJoCo draws them)
+    render_state/site_xmat    (nsite, 3, 3)  float32  world-from-site rotation
     action                    (4,)           float32  in [-1, 1]: hand dxyz (x 1 cm, MetaWorld's
                                                       action_scale) and gripper effort
 
@@ -53,6 +55,7 @@ from torchrl.envs import EnvBase
 
 from clar_rl import keys
 from clar_rl.envs.compat import apply_metaworld_patch, fix_weld_eq_data
+from clar_rl.envs.sites import register_model_source
 from clar_rl.envs.tasks import metaworld_name, normalize_task
 
 __all__ = ["METAWORLD_MAX_PATH_LENGTH", "MetaWorldEnv", "make_metaworld_env", "task_model"]
@@ -83,6 +86,7 @@ def _build_metaworld_env(task: str) -> Any:
     # Draw a fresh random vector at every reset, from env.np_random (not the global RNG).
     env._freeze_rand_vec = False
     env.seeded_rand_vec = True
+    register_model_source(env.model, env.model_name)  # so a WarpScene of env.model can draw its sites
     return env
 
 
@@ -91,6 +95,7 @@ def _task_model_cached(task: str) -> mujoco.MjModel:
     env = _build_metaworld_env(task)
     model = mujoco.MjModel.from_xml_path(env.model_name)
     fix_weld_eq_data(model)
+    register_model_source(model, env.model_name)  # so a WarpScene can draw its sites
     env.close()
     return model
 
@@ -230,6 +235,8 @@ class MetaWorldEnv(EnvBase):
                 keys.CAM_XMAT: Unbounded((m.ncam, 3, 3), dtype=f32),
                 keys.LIGHT_XPOS: Unbounded((m.nlight, 3), dtype=f32),
                 keys.LIGHT_XDIR: Unbounded((m.nlight, 3), dtype=f32),
+                keys.SITE_XPOS: Unbounded((m.nsite, 3), dtype=f32),
+                keys.SITE_XMAT: Unbounded((m.nsite, 3, 3), dtype=f32),
             },
             shape=(),
         )

@@ -506,6 +506,8 @@ class MetaWorldWarpEnv(EnvBase):
                 keys.CAM_XMAT: Unbounded((n, m.ncam, 3, 3), dtype=f32),
                 keys.LIGHT_XPOS: Unbounded((n, m.nlight, 3), dtype=f32),
                 keys.LIGHT_XDIR: Unbounded((n, m.nlight, 3), dtype=f32),
+                keys.SITE_XPOS: Unbounded((n, m.nsite, 3), dtype=f32),
+                keys.SITE_XMAT: Unbounded((n, m.nsite, 3, 3), dtype=f32),
             },
             shape=(n,),
         )
@@ -790,6 +792,8 @@ class MetaWorldWarpEnv(EnvBase):
                 keys.CAM_XMAT: v["cam_xmat"].clone(),
                 keys.LIGHT_XPOS: v["light_xpos"].clone(),
                 keys.LIGHT_XDIR: v["light_xdir"].clone(),
+                keys.SITE_XPOS: v["site_xpos"].clone(),
+                keys.SITE_XMAT: v["site_xmat"].clone(),
             },
             batch_size=[n],
             device=self.device,

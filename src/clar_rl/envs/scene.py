@@ -10,6 +10,10 @@ run on the device, so whatever MetaWorld edited in its model at reset (``body_po
 The scene runs on ``cuda`` when Warp sees a GPU and on Warp's ``cpu`` device otherwise; outputs are
 torch tensors on that device.
 
+Sites are drawn as MuJoCo's renderer draws them (``sitegroup``, default groups 0-2, alpha > 0;
+see :mod:`clar_rl.envs.sites`): the scene renders a copy of the model with one geom per drawn
+site appended after the model's geoms, posed from ``site_xpos``/``site_xmat`` every render.
+
 Every render checks that depth and segmentation agree (a hit has depth > 0, a miss has depth 0) and
 raises ``RuntimeError`` naming the camera and world when they do not: a wrong image never passes
 silently.
@@ -18,6 +22,7 @@ silently.
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import os
 import threading
@@ -30,6 +35,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from clar_rl import keys
+from clar_rl.envs.sites import SiteGeoms, check_sitegroup, site_geoms
 from clar_rl.ops.camera import camera_extrinsics, fovy_intrinsics
 
 __all__ = ["WarpScene", "camera_names", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
@@ -96,6 +102,14 @@ class WarpScene:
         device: ``"cuda"``, ``"cuda:N"``, ``"cpu"`` or ``None`` (GPU if Warp sees one).
         nworld: initial number of worlds; :meth:`render` re-sizes for other batch sizes.
         enabled_geom_groups: geom groups to draw (MuJoCo's viewer default: 0, 1, 2).
+        sitegroup: which site groups to draw, MuJoCo's ``mjvOption.sitegroup`` convention: 6 flags
+            of 0/1 (default ``(1, 1, 1, 0, 0, 0)``, MuJoCo's: groups 0-2; ``(0,) * 6``: no sites).
+            A site is drawn when its group is on and its alpha is above 0, as an opaque primitive
+            of its type, size and colour at its simulated pose (``site_xpos``/``site_xmat``, which
+            ``render_state`` then needs). Sites never touch the physics model.
+        spec: the ``MjSpec`` ``mj_model`` was compiled from, to draw its sites (not needed for
+            MetaWorld task models, whose XML ``task_model`` registers; see
+            :func:`clar_rl.envs.sites.site_geoms`).
         threads: CPU only: render with this many threads (default: the machine's cores, at most 8).
             Warp's CPU kernels run on one core but release the GIL, so the batch is split into
             chunks of worlds (or, for one world, groups of cameras) rendered by sub-scenes in
@@ -109,7 +123,8 @@ class WarpScene:
             starts inside the arm's first link at reset).
 
     Images follow ``clar_rl.keys``: rgb ``(B, H, W, 3) uint8``, depth ``(B, H, W)`` metres along the
-    camera axis with 0 for a miss, segmentation ``(B, H, W) int32`` geom id with -1 for a miss.
+    camera axis with 0 for a miss, segmentation ``(B, H, W) int32``: geom id in ``[0, ngeom)``,
+    ``ngeom + site id`` for a site (:attr:`site_label_offset`), -1 for a miss.
     """
 
     def __init__(
@@ -127,6 +142,9 @@ class WarpScene:
         enabled_geom_groups: Sequence[int] = (0, 1, 2),
         threads: int | None = None,
         backface_culling: bool = False,
+        sitegroup: Sequence[int] | None = None,
+        spec: mujoco.MjSpec | None = None,
+        _sites: SiteGeoms | None | bool = False,
     ):
         if height <= 0 or width <= 0:
             raise ValueError(f"image size must be positive, got height={height}, width={width}")
@@ -139,6 +157,10 @@ class WarpScene:
         self.rgb, self.depth, self.segmentation = bool(rgb), bool(depth), bool(segmentation)
         self.enabled_geom_groups = list(enabled_geom_groups)
         self.backface_culling = bool(backface_culling)
+        self.sitegroup = check_sitegroup(sitegroup)
+        # _sites: a sub-scene shares its parent's render model (False: build it here)
+        self.sites = site_geoms(mj_model, self.sitegroup, spec=spec) if _sites is False else _sites
+        self._render_mjm, self._render_groups = self._render_model()
         for cid in self.camera_ids:
             if mj_model.cam_projection[cid] != mujoco.mjtProjection.mjPROJ_PERSPECTIVE:
                 raise ValueError(f"camera {camera_names(mj_model)[cid]!r} is not a perspective camera")
@@ -149,6 +171,7 @@ class WarpScene:
         self._wp_device = wp.get_device(device or default_render_device())
         self.device = _torch_device(self._wp_device)
         self._cam_ids_t = torch.as_tensor(self.camera_ids, device=self.device)
+        self._site_ids_t = torch.as_tensor(self.site_ids, dtype=torch.int32, device=self.device)
         fovy = torch.as_tensor(mj_model.cam_fovy[self.camera_ids], dtype=torch.float32)
         self.intrinsics = fovy_intrinsics(fovy, self.height, self.width).to(self.device)  # (C, 3, 3)
         self._nworld = 0
@@ -160,24 +183,57 @@ class WarpScene:
         self._resize(max(int(nworld), 1))
 
     # ------------------------------------------------------------------ device state
+    @property
+    def site_label_offset(self) -> int:
+        """Segmentation label of site 0: a pixel labelled ``l >= site_label_offset`` shows site
+        ``l - site_label_offset`` (the model's ``ngeom``)."""
+        return int(self.mj_model.ngeom)
+
+    @property
+    def site_ids(self) -> list[int]:
+        """Ids of the sites this scene draws (empty when none is)."""
+        return [] if self.sites is None else [int(i) for i in self.sites.site_ids]
+
+    def _render_model(self) -> tuple[mujoco.MjModel, list[int]]:
+        """The model the renderer sees, and the geom groups it draws.
+
+        Without sites it is the model itself. With sites it is a private copy of the site render
+        model whose groups say only "drawn" (0) or not (1): the physics geoms of the enabled groups
+        and every site geom are drawn, whatever the sites' own groups.
+        """
+        if self.sites is None:
+            return self.mj_model, self.enabled_geom_groups
+        render = copy.deepcopy(self.sites.model)
+        ngeom = self.mj_model.ngeom
+        drawn = np.isin(self.mj_model.geom_group, self.enabled_geom_groups)
+        render.geom_group[:ngeom] = np.where(drawn, 0, 1)
+        render.geom_group[ngeom:] = 0
+        return render, [0]
+
     def _resize(self, nworld: int) -> None:
         wp = _warp()
         import mujoco_warp as mjw
 
         with _WARP_DECLARE_LOCK, wp.ScopedDevice(self._wp_device):
             if not hasattr(self, "_m"):
-                self._m = mjw.put_model(self.mj_model)
-            self._d = mjw.make_data(self.mj_model, nworld=nworld)
+                self._m = mjw.put_model(self._render_mjm)
+            self._d = mjw.make_data(self._render_mjm, nworld=nworld)
         self._own = _RenderTarget(self, self._m, self._d, nworld)
         to_t = wp.to_torch
-        self._views = {
-            keys.GEOM_XPOS: to_t(self._d.geom_xpos),
-            keys.GEOM_XMAT: to_t(self._d.geom_xmat),
-            keys.CAM_XPOS: to_t(self._d.cam_xpos),
-            keys.CAM_XMAT: to_t(self._d.cam_xmat),
-            keys.LIGHT_XPOS: to_t(self._d.light_xpos),
-            keys.LIGHT_XDIR: to_t(self._d.light_xdir),
-        }
+        ngeom = self.mj_model.ngeom
+        geom_xpos, geom_xmat = to_t(self._d.geom_xpos), to_t(self._d.geom_xmat)
+        # (destination view, render_state key, rows of the source to take: None = all)
+        self._copies = [
+            (geom_xpos[:, :ngeom], keys.GEOM_XPOS, None),
+            (geom_xmat[:, :ngeom], keys.GEOM_XMAT, None),
+            (to_t(self._d.cam_xpos), keys.CAM_XPOS, None),
+            (to_t(self._d.cam_xmat), keys.CAM_XMAT, None),
+            (to_t(self._d.light_xpos), keys.LIGHT_XPOS, None),
+            (to_t(self._d.light_xdir), keys.LIGHT_XDIR, None),
+        ]
+        if self.sites is not None:
+            rows = torch.as_tensor(self.sites.site_ids, device=self.device)
+            self._copies += [(geom_xpos[:, ngeom:], keys.SITE_XPOS, rows), (geom_xmat[:, ngeom:], keys.SITE_XMAT, rows)]
         self._nworld = nworld
 
     @property
@@ -191,7 +247,8 @@ class WarpScene:
         Args:
             render_state: tensordict with batch shape ``(*B,)`` (``()`` for one env) holding
                 ``geom_xpos (*B, ngeom, 3)``, ``geom_xmat (*B, ngeom, 3, 3)``, ``cam_xpos (*B, ncam, 3)``,
-                ``cam_xmat (*B, ncam, 3, 3)``, ``light_xpos/light_xdir (*B, nlight, 3)``, world frame.
+                ``cam_xmat (*B, ncam, 3, 3)``, ``light_xpos/light_xdir (*B, nlight, 3)``, and when the
+                scene draws sites ``site_xpos (*B, nsite, 3)``, ``site_xmat (*B, nsite, 3, 3)``, world frame.
 
         Returns:
             TensorDict of batch ``(*B,)`` on the scene's device: ``<camera>/{rgb, depth,
@@ -234,6 +291,11 @@ class WarpScene:
         if str(warp_data.geom_xpos.device) != str(self._wp_device):
             raise ValueError(f"render_data: the Data is on {warp_data.geom_xpos.device}, this scene renders on "
                              f"{self._wp_device}")
+        if self.sites is not None:
+            # The site geoms live only in this scene's render model: copy the simulation's poses
+            # into its Data (on torch's current stream, which the simulation's steps are ordered
+            # with) and render that.
+            return self._render_flat(self._data_views(warp_data, int(nworld)))
         target = self._bound
         if target is None or target.d is not warp_data or target.nworld != int(nworld):
             target = self._bound = _RenderTarget(self, warp_model, warp_data, int(nworld))
@@ -243,12 +305,29 @@ class WarpScene:
             run(lambda stream: target.launch())
         return target.read()
 
+    def _data_views(self, warp_data, nworld: int) -> TensorDict:
+        """Torch views (no copies) of a mujoco-warp ``Data``'s poses, as a ``(nworld,)`` render_state."""
+        cached = getattr(self, "_data_views_cache", None)
+        if cached is not None and cached[0] is warp_data and cached[1] == nworld:
+            return cached[2]
+        wp = _warp()
+        names = {
+            keys.GEOM_XPOS: "geom_xpos", keys.GEOM_XMAT: "geom_xmat", keys.CAM_XPOS: "cam_xpos",
+            keys.CAM_XMAT: "cam_xmat", keys.LIGHT_XPOS: "light_xpos", keys.LIGHT_XDIR: "light_xdir",
+            keys.SITE_XPOS: "site_xpos", keys.SITE_XMAT: "site_xmat",
+        }
+        views = TensorDict({k: wp.to_torch(getattr(warp_data, a))[:nworld] for k, a in names.items()},
+                           batch_size=[nworld], device=self.device)
+        self._data_views_cache = (warp_data, nworld, views)
+        return views
+
     def _sub_scene(self, key: tuple, cameras: list[str], nworld: int) -> WarpScene:
         if key not in self._subs:
             self._subs[key] = WarpScene(
                 self.mj_model, cameras, self.height, self.width, rgb=self.rgb, depth=self.depth,
                 segmentation=self.segmentation, device=str(self._wp_device), nworld=nworld,
                 enabled_geom_groups=self.enabled_geom_groups, threads=1, backface_culling=self.backface_culling,
+                sitegroup=self.sitegroup, _sites=self.sites,
             )
         return self._subs[key]
 
@@ -278,20 +357,30 @@ class WarpScene:
         n = flat.batch_size[0]
         if n != self._nworld:
             self._resize(n)
-        for key, view in self._views.items():
+        for view, key, rows in self._copies:
             src = flat.get(key, None)
             if src is None:
                 if key in (keys.LIGHT_XPOS, keys.LIGHT_XDIR) and view.shape[1] == 0:
                     continue
-                raise KeyError(f"render_state lacks {key!r}; it needs {list(self._views)}")
+                needed = [k for _, k, _ in self._copies]
+                if key in (keys.SITE_XPOS, keys.SITE_XMAT):
+                    raise KeyError(
+                        f"render_state lacks {key!r}: this scene draws {len(self.site_ids)} site(s) "
+                        f"(sitegroup={list(self.sitegroup)}) and needs {needed}. It was written without site "
+                        f"poses (by an older clar_rl?): write it again, or render geoms only with "
+                        f"sitegroup=[0, 0, 0, 0, 0, 0]"
+                    )
+                raise KeyError(f"render_state lacks {key!r}; it needs {needed}")
+            if rows is not None:
+                src = src.reshape(n, *src.shape[-(view.dim() - 1):]).index_select(1, rows)
             view.copy_(src.reshape(view.shape), non_blocking=True)
-        return self._own.render()
+        return self._own.render(on_torch_stream=True)
 
     def __repr__(self) -> str:
         return (
             f"WarpScene(cameras={self.cameras}, size={self.height}x{self.width}, rgb={self.rgb}, "
             f"depth={self.depth}, segmentation={self.segmentation}, backface_culling={self.backface_culling}, "
-            f"device={self.device}, nworld={self._nworld})"
+            f"sites={len(self.site_ids)}, device={self.device}, nworld={self._nworld})"
         )
 
 
@@ -306,7 +395,7 @@ class _RenderTarget:
         self.scene, self.m, self.d, self.nworld = scene, warp_model, warp_data, int(nworld)
         with _WARP_DECLARE_LOCK, wp.ScopedDevice(scene._wp_device):
             self.rc = mjw.create_render_context(
-                scene.mj_model,
+                scene._render_mjm,
                 nworld=self.nworld,
                 cam_res=(scene.width, scene.height),
                 render_rgb=scene.rgb,
@@ -314,7 +403,7 @@ class _RenderTarget:
                 # with depth, segmentation is always rendered: the consistency check needs it
                 render_seg=scene.segmentation or scene.depth,
                 cam_active=list(scene.camera_ids),
-                enabled_geom_groups=scene.enabled_geom_groups,
+                enabled_geom_groups=scene._render_groups,
                 enable_backface_culling=scene.backface_culling,
             )
         self.rendered = False  # this context's first render declares Warp code: under the lock
@@ -326,17 +415,22 @@ class _RenderTarget:
         self.cam_xmat = to_t(warp_data.cam_xmat)
         self._adr_cache: dict[str, list[int]] = {}
 
-    def render(self) -> TensorDict:
-        self.launch()
+    def render(self, *, on_torch_stream: bool = False) -> TensorDict:
+        self.launch(on_torch_stream=on_torch_stream)
         return self.read()
 
-    def launch(self) -> None:
-        """The Warp launches of one render (on Warp's current stream of the device)."""
+    def launch(self, *, on_torch_stream: bool = False) -> None:
+        """The Warp launches of one render: on Warp's current stream of the device, or, with
+        ``on_torch_stream`` on CUDA, on torch's current stream (ordered after the pose copies that
+        torch made into this target's Data and before torch reads the images)."""
         wp = _warp()
         import mujoco_warp as mjw
 
         first = _WARP_DECLARE_LOCK if not self.rendered else contextlib.nullcontext()
-        with first, wp.ScopedDevice(self.scene._wp_device):
+        stream = contextlib.nullcontext()
+        if on_torch_stream and self.scene._wp_device.is_cuda:
+            stream = wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.scene.device)))
+        with first, wp.ScopedDevice(self.scene._wp_device), stream:
             mjw.refit_bvh(self.m, self.d, self.rc)
             mjw.render(self.m, self.d, self.rc)
         self.rendered = True
@@ -364,8 +458,12 @@ class _RenderTarget:
                 cam[keys.RGB] = packed[..., [2, 1, 0]].reshape(*batch, sc.height, sc.width, 3)
             if sc.segmentation:
                 adr = self._adr("seg")[c]
-                seg = self.seg[:n, adr : adr + hw, 0]
-                cam[keys.SEGMENTATION] = seg.reshape(*batch, sc.height, sc.width).clone()
+                seg = self.seg[:n, adr : adr + hw, 0].reshape(*batch, sc.height, sc.width).clone()
+                if sc.sites is not None:  # render geom ngeom + k draws site site_ids[k]
+                    ngeom = sc.site_label_offset
+                    is_site = seg >= ngeom
+                    seg[is_site] = ngeom + sc._site_ids_t[seg[is_site] - ngeom]
+                cam[keys.SEGMENTATION] = seg
             cam[keys.INTRINSICS] = sc.intrinsics[c].expand(*batch, 3, 3).clone()
             cam[keys.EXTRINSICS] = extr[:, c].reshape(*batch, 4, 4)
             out[name] = TensorDict(cam, batch_size=batch, device=sc.device)
@@ -409,6 +507,7 @@ def render_state_dict(mj_data: mujoco.MjData, dtype=torch.float32) -> dict[str, 
         return torch.as_tensor(np.array(x, dtype=np.float32).reshape(shape), dtype=dtype)
 
     ngeom, ncam, nlight = mj_data.geom_xpos.shape[0], mj_data.cam_xpos.shape[0], mj_data.light_xpos.shape[0]
+    nsite = mj_data.site_xpos.shape[0]
     return {
         keys.GEOM_XPOS: t(mj_data.geom_xpos, (ngeom, 3)),
         keys.GEOM_XMAT: t(mj_data.geom_xmat, (ngeom, 3, 3)),
@@ -416,6 +515,8 @@ def render_state_dict(mj_data: mujoco.MjData, dtype=torch.float32) -> dict[str, 
         keys.CAM_XMAT: t(mj_data.cam_xmat, (ncam, 3, 3)),
         keys.LIGHT_XPOS: t(mj_data.light_xpos, (nlight, 3)),
         keys.LIGHT_XDIR: t(mj_data.light_xdir, (nlight, 3)),
+        keys.SITE_XPOS: t(mj_data.site_xpos, (nsite, 3)),
+        keys.SITE_XMAT: t(mj_data.site_xmat, (nsite, 3, 3)),
     }
 
 

@@ -69,6 +69,7 @@ def point_cloud_transforms(
     keep_images: bool = False,
     device: str | None = None,
     fps_backend: str = "auto",
+    sitegroup: Sequence[int] | None = None,
 ) -> Compose:
     """The observation chain from ``render_state`` to a ``(*B, num_points, 3|6)`` world-frame cloud.
 
@@ -83,12 +84,15 @@ def point_cloud_transforms(
             the cloud (and ``render_state``) stay.
         device: render device (``None``: GPU if Warp sees one).
         fps_backend: backend of :func:`clar_rl.ops.fps.farthest_point_sample`.
+        sitegroup: site groups drawn into the cloud (MuJoCo's ``mjvOption.sitegroup``; default
+            ``(1, 1, 1, 0, 0, 0)`` as MuJoCo's renderer: goal markers and arm spheres are points).
     """
     cameras = [cameras] if isinstance(cameras, str) else list(cameras)
     task_name = task if isinstance(task, str) else None
     crop = dict(crop or {})
     transforms = [
-        RenderRGBD(task, cameras, height, width, rgb=colors or keep_images, depth=True, device=device),
+        RenderRGBD(task, cameras, height, width, rgb=colors or keep_images, depth=True, device=device,
+                   sitegroup=sitegroup),
         DepthToPointCloud(cameras, colors=colors),
         FusePointClouds(cameras, colors=colors),
         CropWorkspace(task=task_name, cameras=cameras, **crop),

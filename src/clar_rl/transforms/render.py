@@ -11,6 +11,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl import keys
 from clar_rl.envs.scene import WarpScene, resolve_cameras
+from clar_rl.envs.sites import check_sitegroup, site_geoms
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
 __all__ = ["RENDER_SOURCES", "RenderRGBD"]
@@ -37,6 +38,9 @@ class RenderRGBD(TensorDictTransform):
         backface_culling: drop back-facing triangles like MuJoCo's OpenGL renderer (default off: the
             Sawyer's open mesh shells are then solid to every camera; see
             :class:`~clar_rl.envs.scene.WarpScene`).
+        sitegroup: site groups to draw, MuJoCo's ``mjvOption.sitegroup`` (6 flags; default
+            ``(1, 1, 1, 0, 0, 0)``, MuJoCo's renderer's: MetaWorld's goal markers and arm/finger
+            spheres are drawn; ``(0,) * 6`` draws geoms only). See :mod:`clar_rl.envs.sites`.
         source: where the scene's poses come from. ``"render_state"``: the ``in_key`` entry of the
             tensordict (any env, stored samples). ``"env"``: the mujoco-warp ``Data`` of a
             :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`, read in place on the device (no
@@ -48,7 +52,8 @@ class RenderRGBD(TensorDictTransform):
         out_key: root of the per-camera outputs (``"cameras"``).
 
     Writes ``(out_key, camera, field)`` for field in ``rgb (*B, H, W, 3) uint8``, ``depth (*B, H, W)``
-    float32 metres along the camera axis (0 = miss), ``segmentation (*B, H, W) int32`` geom id (-1 = miss),
+    float32 metres along the camera axis (0 = miss), ``segmentation (*B, H, W) int32`` geom id (``ngeom +
+    site id`` for a site, -1 = miss),
     ``intrinsics (*B, 3, 3)`` and ``extrinsics (*B, 4, 4)`` camera-to-world. A render whose depth and
     segmentation disagree raises ``RuntimeError`` (see :class:`~clar_rl.envs.scene.WarpScene`).
     """
@@ -66,6 +71,7 @@ class RenderRGBD(TensorDictTransform):
         device: str | None = None,
         threads: int | None = None,
         backface_culling: bool = False,
+        sitegroup: Sequence[int] | None = None,
         source: str = "auto",
         in_key: str = keys.RENDER_STATE,
         out_key: str = keys.CAMERAS,
@@ -80,6 +86,8 @@ class RenderRGBD(TensorDictTransform):
 
             model = task_model(model)
         self.mj_model = model
+        self.sitegroup = check_sitegroup(sitegroup)
+        site_geoms(model, self.sitegroup)  # fail early when the sites cannot be drawn (no spec)
         cameras = [cameras] if isinstance(cameras, str) else list(cameras)
         resolve_cameras(model, cameras)  # fail early, naming the valid cameras
         self.cameras = cameras
@@ -96,7 +104,7 @@ class RenderRGBD(TensorDictTransform):
         if self._scene is None:
             self._scene = WarpScene(
                 self.mj_model, self.cameras, self.height, self.width, device=self._device, threads=self._threads,
-                backface_culling=self._backface_culling, **self.outputs,
+                backface_culling=self._backface_culling, sitegroup=self.sitegroup, **self.outputs,
             )
         return self._scene
 
@@ -183,4 +191,4 @@ class RenderRGBD(TensorDictTransform):
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(cameras={self.cameras}, size={self.height}x{self.width}, outputs={self.outputs}, "
-                f"source={self.source!r})")
+                f"sitegroup={list(self.sitegroup)}, source={self.source!r})")
