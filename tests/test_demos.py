@@ -92,3 +92,40 @@ def test_manifest_records_the_physics_backend(tmp_path):
     assert load_demos(out, "reach", expect={"backend": "cpu"}).batch_size == (1, 50)
     with pytest.raises(DemoSetMismatch, match="backend: requested 'warp', stored 'cpu'"):
         collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="warp", **small), progress=False)
+
+
+def test_manifest_records_the_sites_drawn(tmp_path):
+    """Clouds with and without MuJoCo's sites differ: ``sitegroup`` is part of the set's identity,
+    a set written before the field existed drew no sites, and evaluation renders what the demos showed."""
+    import json
+
+    from clar_rl.data.demos import stored_sitegroup
+
+    out = tmp_path / "demos"
+    small = {**SMALL, "steps": 50}
+    collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **small), progress=False)
+    identity = read_manifest(out)["identity"]
+    assert identity["sitegroup"] == [1, 1, 1, 0, 0, 0] and stored_sitegroup(identity) == [1, 1, 1, 0, 0, 0]
+    with pytest.raises(DemoSetMismatch, match=r"sitegroup: requested \[0, 0, 0, 0, 0, 0\], stored \[1, 1, 1, 0, 0, 0\]"):
+        collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", sitegroup=[0] * 6, **small),
+                      progress=False)
+    path = out / "manifest.json"
+    m = json.loads(path.read_text())
+    del m["identity"]["sitegroup"]
+    path.write_text(json.dumps(m))
+    assert stored_sitegroup(read_manifest(out)["identity"]) == [0, 0, 0, 0, 0, 0]
+    with pytest.raises(DemoSetMismatch, match=r"sitegroup: requested \[1, 1, 1, 0, 0, 0\], stored \[0, 0, 0, 0, 0, 0\]"):
+        collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **small), progress=False)
+    with pytest.raises(ValueError, match="sitegroup must be 6 flags"):
+        DemoConfig(tasks=["reach"], sitegroup=[1, 1])
+    # evaluation pools render the demo set's sites
+    from clar_rl.bc import BCConfig, make_eval_pool
+
+    for stored, drawn in (({"sitegroup": [1, 1, 1, 0, 0, 0]}, True), ({}, False)):
+        ident = {"cameras": ["corner"], "height": 32, "width": 32, "num_points": 64, "steps": 5, **stored}
+        pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"),
+                              ident, ["reach"])
+        try:
+            assert (pool.chains["reach"][0].sitegroup == (1, 1, 1, 0, 0, 0)) == drawn
+        finally:
+            pool.close()

@@ -17,6 +17,7 @@ num_workers: 1            # ParallelEnv workers (1 = everything in this process)
 device: null              # render device: null = cuda if Warp sees a GPU, else cpu
 fps_backend: auto
 backend: auto             # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU); recorded in the manifest
+sitegroup: [1, 1, 1, 0, 0, 0]   # sites drawn (MuJoCo's mjvOption.sitegroup: goal markers, arm spheres); [0,0,0,0,0,0]: none
 
 hydra:
   run:

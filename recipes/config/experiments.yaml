@@ -36,6 +36,7 @@ demo:                     # clar_rl.data.demos.DemoConfig
   device: null
   fps_backend: auto
   backend: auto          # physics: cpu | warp | auto (warp on a GPU)
+  sitegroup: [1, 1, 1, 0, 0, 0]  # sites drawn into the clouds, as MuJoCo's renderer draws them; [0,0,0,0,0,0]: none
 bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed are set per table)
   num_train: 25
   num_val: 5

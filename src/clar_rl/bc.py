@@ -44,7 +44,7 @@ from tensordict import TensorDict
 
 from clar_rl import keys
 from clar_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
-from clar_rl.data.demos import DemoSetMismatch, MissingDemos, load_demos, read_identity
+from clar_rl.data.demos import DemoSetMismatch, MissingDemos, load_demos, read_identity, stored_sitegroup
 from clar_rl.envs import normalize_task, task_instructions
 from clar_rl.envs.batched import BACKENDS
 from clar_rl.policies import BCPolicy, StackedHead, build_encoder
@@ -328,7 +328,7 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *,
         cameras=cfg.eval_cameras or identity["cameras"], height=identity["height"], width=identity["width"],
         num_points=identity["num_points"], crop=identity.get("crop"), colors=identity.get("colors", False),
         num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
-        backend=cfg.backend,
+        backend=cfg.backend, sitegroup=stored_sitegroup(identity),  # the policy sees what its demos showed
     )
 
 

@@ -45,6 +45,7 @@ from clar_rl import keys
 from clar_rl.envs import ALL_TASKS, BatchedScriptedExpert, ScriptedExpert, batched_expert, normalize_task
 from clar_rl.envs.batched import BACKENDS, resolve_backend
 from clar_rl.envs.batched_experts import batched_expert_action
+from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
 from clar_rl.manifest import read_manifest, write_manifest
 
 __all__ = [
@@ -63,9 +64,10 @@ DEMO_FORMAT_VERSION = 1
 EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to [-1, 1]"
 #: the fields of a demo set that must match a request for it to be reused
 MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version",
-                "backend")
-#: the value of a field for demo sets written before it was recorded (they all ran C MuJoCo)
-LEGACY_IDENTITY = {"backend": "cpu"}
+                "backend", "sitegroup")
+#: the value of a field for demo sets written before it was recorded (they all ran C MuJoCo and drew
+#: no sites)
+LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": list(NO_SITES)}
 
 
 class MissingDemos(FileNotFoundError):
@@ -96,9 +98,11 @@ class DemoConfig:
     device: str | None = None   # render device (and the warp backend's physics device)
     fps_backend: str = "auto"
     backend: str = "cpu"        # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
+    sitegroup: list[int] = field(default_factory=lambda: list(MUJOCO_SITEGROUP))  # sites drawn (MuJoCo's)
 
     def __post_init__(self) -> None:
         self.tasks = [normalize_task(t) for t in self.tasks]
+        self.sitegroup = list(check_sitegroup(self.sitegroup))
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         self.cameras = [self.cameras] if isinstance(self.cameras, str) else list(self.cameras)
@@ -117,7 +121,7 @@ class DemoConfig:
             "cameras": list(self.cameras), "height": int(self.height), "width": int(self.width),
             "num_points": int(self.num_points), "crop": self.crop, "colors": bool(self.colors),
             "steps": int(self.steps), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION,
-            "backend": self.physics_backend(),
+            "backend": self.physics_backend(), "sitegroup": list(self.sitegroup),
         }
 
 
@@ -126,11 +130,17 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
     parts = ["python recipes/collect.py", f"out_dir={out_dir}", "tasks=[" + ",".join(tasks) + "]"]
     if episodes is not None:
         parts.append(f"episodes={episodes}")
-    for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend"):
+    for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "sitegroup"):
         if k in identity and identity[k] is not None:
             v = identity[k]
-            parts.append(f"{k}=[{','.join(v)}]" if isinstance(v, (list, tuple)) else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
+            parts.append(f"{k}=[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
+                         else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
     return " ".join(parts)
+
+
+def stored_sitegroup(identity: dict[str, Any]) -> list[int]:
+    """The sites a demo set's clouds show (``identity`` as stored; older sets drew none)."""
+    return list(_stored(identity, "sitegroup"))
 
 
 def _stored(have: dict[str, Any], key: str) -> Any:
@@ -283,7 +293,7 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
         pool = TaskPool(
             slots, cameras=cfg.cameras, height=cfg.height, width=cfg.width, num_points=cfg.num_points,
             crop=cfg.crop, colors=cfg.colors, fps_backend=cfg.fps_backend, num_workers=cfg.num_workers,
-            max_steps=cfg.steps, device=cfg.device, backend=identity["backend"],
+            max_steps=cfg.steps, device=cfg.device, backend=identity["backend"], sitegroup=cfg.sitegroup,
         )
         rec = [keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID, keys.ROBOT_STATE, keys.STATE, "action"]
         try:
