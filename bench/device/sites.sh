@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# GPU host, issue 14: the behaviour-cloning tables with MuJoCo's sites drawn into the clouds, beside
+# the same tables without them, run side by side as detached jobs that outlive each call (the machine
+# stays warm between back-to-back calls). Every stage resumes.
+#
+#   PHASE=launch  unpack the carried stack (/tmp/dd/site-*), then start, each in its own session:
+#                 main table with sites (MuJoCo's default sitegroup) and without (sitegroup all 0),
+#                 the multi-task and perspective tables with sites. Then wait like PHASE=wait.
+#   PHASE=wait    wait until the jobs end or CALL_S passes; copy finished tables and log tails to $OUT.
+# Same protocol as the README's earlier (sites-off) tables: one seed, 6 evaluations (every 25 epochs)
+# of 25 rollouts x 200 steps, 30 expert demos per task, frozen shipped CLAR.
+set -uo pipefail
+T0=$(date +%s)
+CALL_S=${CALL_S:-570}
+PHASE=${PHASE:-launch}
+JOB_S=${JOB_S:-1500}       # each job's own time limit (SIGINT: it checkpoints and stops)
+if [ ! -f /tmp/site_gpu/.ok ]; then
+  bash bench/device/setup.sh 2>&1 | tail -3 && touch /tmp/site_gpu/.ok
+fi
+source bench/device/env.sh
+export WARP_CACHE_PATH=/tmp/warpcache OMP_NUM_THREADS=2 MKL_NUM_THREADS=2
+L=/tmp/sites_logs; E=/tmp/sites_exp; mkdir -p $L $E
+TAB="recipes/experiments/tables.py seeds=[0] bc.progress=false bc.eval_every=25"
+NOSITES="demo.sitegroup=[0,0,0,0,0,0]"
+start() {  # start NAME args...: a detached job (own session), output in $L/NAME.log, status in $L/NAME.rc
+  local n=$1; shift
+  [ -f $L/$n.started ] && return 0
+  touch $L/$n.started
+  setsid nohup bash -c "timeout -k 20 -s INT $JOB_S python $* > $L/$n.log 2>&1; echo \$? > $L/$n.rc" \
+    > /dev/null 2>&1 < /dev/null &
+}
+if [ "$PHASE" = launch ]; then
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+  start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites
+  start main_nosites $TAB table=main $NOSITES out_dir=$E/main_nosites demo.out_dir=/tmp/demos_nosites
+  start multitask_sites $TAB table=multitask out_dir=$E/multitask_sites demo.out_dir=/tmp/demos_mt_sites
+  start perspective_sites $TAB table=perspective out_dir=$E/perspective_sites demo.out_dir=/tmp/demos_persp_sites
+  sleep 5
+fi
+jobs_left() { local k=0; for s in $L/*.started; do [ -f "${s%.started}.rc" ] || k=$((k + 1)); done; echo $k; }
+while [ "$(jobs_left)" -gt 0 ] && [ $(( $(date +%s) - T0 )) -lt $(( CALL_S - 25 )) ]; do sleep 10; done
+for s in $L/*.started; do
+  n=$(basename "${s%.started}")
+  echo "== $n: rc=$(cat $L/$n.rc 2>/dev/null || echo running)"
+  grep -v "^Module \|Warp\|^   " $L/$n.log | tail -4
+done
+nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
+# results: the tables written so far (markdown/csv/json at the top of each out_dir) and every job's
+# log, in one archive (at most 8 files come back)
+(cd /tmp && find sites_exp -maxdepth 2 \( -name "*.md" -o -name "*.csv" -o -name "*.json" \) -print0 |
+  tar czf "$OUT/sites_results.tar.gz" --null -T - sites_logs) 2>/dev/null
+for f in $E/*/*.md; do [ -f "$f" ] && { echo "---- $f"; head -30 "$f"; }; done
+echo "call elapsed $(( $(date +%s) - T0 )) s; jobs still running: $(jobs_left)"
