@@ -16,8 +16,9 @@ A frozen encoder's features are computed once per demo set and cached beside it
 (``<demos>/<task>/features/<key>.safetensors``); trainable encoders (PointNet, DP3, CLAR without
 pre-training, fine-tuned CLAR) see the clouds every step (one task at a time).
 
-Run directory::
+Run directory (:mod:`clar_rl.bc_run`: what a run's identity is, which folders a run may write)::
 
+    run.json               the run's marker: identity (config, demo data, cameras, backend), paths
     config.json            the resolved config
     checkpoints/step_*/    last checkpoints (safetensors, clar_rl.checkpoint), one per evaluation
     best/step_*/           the checkpoint of the best mean success so far
@@ -25,6 +26,12 @@ Run directory::
     results.json / .csv / .md   best and final success per task, seeds, 95 % Wilson intervals
     success.png            success against epoch
     eval_rollouts/*.rrd    rerun logs of some evaluation rollouts (rerun_episodes > 0)
+    .lock                  held by the process training the run (one at a time)
+
+Guarantees: every config field is checked before anything is written; a resume (or ``expect``)
+under another identity is refused naming each field (``resume_allow_changes`` accepts some on
+purpose, recorded in run.json); demo shards and feature caches are verified by checksum when read
+(a bad cache is recomputed); a non-finite loss stops training naming the epoch and batch.
 """
 
 from __future__ import annotations
@@ -34,7 +41,9 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,18 +51,31 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
-from clar_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
-from clar_rl.data.demos import DemoSetMismatch, MissingDemos, load_demos, read_identity
-from clar_rl.envs import normalize_task, task_instructions
-from clar_rl.envs.batched import BACKENDS
-from clar_rl.policies import BCPolicy, StackedHead, build_encoder
+from clar_rl import bc_run, keys
+from clar_rl.bc_run import ConfigMismatch, NothingToResume
+from clar_rl.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from clar_rl.data.demos import (
+    DemoSetMismatch,
+    MissingDemos,
+    check_cameras,
+    check_int,
+    check_tasks,
+    load_demo_task,
+    read_identity,
+)
+from clar_rl.envs import task_instructions
+from clar_rl.envs.batched import BACKENDS, resolve_backend
+from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.policies import ENCODER_KINDS, BCPolicy, StackedHead, build_encoder
 from clar_rl.rollout import TaskPool, eval_seeds
+from clar_rl.store import CorruptArtifact, FolderLock, atomic_file, check_identity, read_verified
 
 __all__ = [
     "EncoderConfig",
     "BCConfig",
     "ConfigMismatch",
+    "NothingToResume",
+    "NonFiniteLoss",
     "MissingDemos",
     "DemoSetMismatch",
     "train_bc",
@@ -66,8 +88,8 @@ __all__ = [
 BC_FORMAT_VERSION = 1
 
 
-class ConfigMismatch(CheckpointError, ValueError):
-    """A checkpoint was written with a config that differs from the one asked for."""
+class NonFiniteLoss(FloatingPointError):
+    """Training produced a non-finite loss (the message names the epoch, batch and task)."""
 
 
 @dataclass
@@ -105,7 +127,8 @@ class BCConfig:
     num_workers: int = 1                    # ParallelEnv workers for evaluation rollouts
     backend: str = "cpu"                    # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto
     run_dir: str = "runs/bc/default"
-    resume: bool = False
+    resume: bool | str = False              # true: continue run_dir (error if it holds no run); "auto": continue or start
+    resume_allow_changes: list[str] = field(default_factory=list)  # identity fields a resume may change on purpose
     rerun_episodes: int = 0                 # rerun logs of this many rollouts of the final evaluation
     text_features: str = "assets/minilm_task_descriptions.pt"
     feature_batch: int = 256
@@ -113,18 +136,38 @@ class BCConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        """Every field is checked here, before anything is written (errors name the field)."""
         if isinstance(self.encoder, dict):
             self.encoder = EncoderConfig(**self.encoder)
-        self.tasks = [normalize_task(t) for t in ([self.tasks] if isinstance(self.tasks, str) else self.tasks)]
-        self.hidden = [int(h) for h in self.hidden]
-        if self.eval_cameras is not None:
-            self.eval_cameras = [self.eval_cameras] if isinstance(self.eval_cameras, str) else list(self.eval_cameras)
+        self.tasks = check_tasks(self.tasks)
+        if self.encoder.kind not in ENCODER_KINDS:
+            raise ValueError(f"encoder.kind must be one of {', '.join(ENCODER_KINDS)}, got {self.encoder.kind!r}")
+        if not self.hidden:
+            raise ValueError("hidden is empty: give the head's layer widths, e.g. hidden=[256,256,256]")
+        self.hidden = [check_int("hidden", h, low=1) for h in self.hidden]
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.num_train < 1 or self.num_val < 0:
-            raise ValueError(f"num_train must be >= 1 and num_val >= 0, got {self.num_train}, {self.num_val}")
-        if self.eval_every < 1 or self.epochs < 1:
-            raise ValueError(f"epochs and eval_every must be >= 1, got {self.epochs}, {self.eval_every}")
+        for name, low in (("num_train", 1), ("num_val", 0), ("epochs", 1), ("eval_every", 1), ("batch_size", 1),
+                          ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0),
+                          ("seed", 0)):
+            setattr(self, name, check_int(name, getattr(self, name), low=low))
+        self.eval_steps = check_int("eval_steps", self.eval_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
+                                    none="the demos' episode length")
+        if self.rerun_episodes > self.eval_episodes:
+            raise ValueError(f"rerun_episodes must be in [0, eval_episodes={self.eval_episodes}], got {self.rerun_episodes}")
+        for name, lr in (("lr", self.lr), ("encoder.lr", self.encoder.lr)):
+            if lr is not None and (isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0 < lr < math.inf):
+                raise ValueError(f"{name} must be a positive number, got {lr!r}")
+        if self.eval_cameras is not None:
+            self.eval_cameras = check_cameras(self.eval_cameras, self.tasks, "eval_cameras")
+        if self.resume not in (True, False, "auto"):
+            raise ValueError(f"resume must be true, false or auto (continue run_dir if it holds a run, else start "
+                             f"one), got {self.resume!r}")
+        self.resume_allow_changes = [self.resume_allow_changes] if isinstance(self.resume_allow_changes, str) \
+            else list(self.resume_allow_changes or [])
+        if os.path.realpath(self.run_dir) == os.path.realpath(self.demos):
+            raise ValueError(f"run_dir and demos are the same folder ({self.run_dir}): a run never writes into its "
+                             "demo set; choose another run_dir")
         trainable = not self.encoder.is_frozen
         if trainable and len(self.tasks) > 1 and not self.multitask:
             raise ValueError("a trained encoder supports one task per run (or multitask=true); "
@@ -153,11 +196,6 @@ class BCConfig:
             "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
             "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
         }
-
-
-def _diff(want: dict[str, Any], have: dict[str, Any]) -> list[str]:
-    return [f"{k}: config {want.get(k)!r}, checkpoint {have.get(k)!r}" for k in sorted(set(want) | set(have))
-            if want.get(k) != have.get(k)]
 
 
 def _device(name: str) -> torch.device:
@@ -210,23 +248,49 @@ def compute_features(encoder: torch.nn.Module, points: torch.Tensor, device: tor
     return torch.cat(out)
 
 
+def _read_feature_cache(path: Path, rows: int) -> torch.Tensor | None:
+    """The cached (rows, D) features at ``path`` if they verify, else ``None`` (with a warning).
+
+    The cache's sidecar ``<key>.json`` records sha256 and size (checked before the file is read;
+    read-only, never rewritten here). A cache written before sidecars existed (legacy) is read
+    if it parses and has the right shape."""
+    from safetensors.torch import load as load_bytes
+
+    meta_path = path.with_suffix(".json")
+    try:
+        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+        buf = read_verified(path, size=meta.get("bytes"), sha256=meta.get("sha256"),
+                            redo="It is recomputed now.")
+        f = load_bytes(bytes(buf))["feature"]
+        if f.dim() != 2 or f.shape[0] != rows:
+            raise CorruptArtifact(f"{path}: holds {tuple(f.shape)} features, ({rows}, D) expected", path)
+        return f
+    except Exception as err:  # noqa: BLE001 - a bad cache of any kind is recomputed, never trusted
+        warnings.warn(f"feature cache {path} is unusable ({type(err).__name__}: {err}); recomputing it",
+                      RuntimeWarning, stacklevel=3)
+        return None
+
+
 def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
                     device: torch.device, batch: int = 256, progress: bool = False) -> torch.Tensor:
-    """Features of a frozen encoder, computed once per (encoder weights, data) and cached."""
-    from safetensors.torch import load_file, save_file
+    """Features of a frozen encoder, computed once per (encoder weights, data) and cached with a
+    checksum (:func:`_read_feature_cache`); a missing, truncated or changed cache is recomputed."""
+    from safetensors.torch import save as save_bytes
 
     key = _encoder_key(encoder, key_extra)
     path = cache_dir / f"{key}.safetensors"
     if path.exists():
-        f = load_file(str(path))["feature"]
-        if f.shape[0] == points.shape[0]:
+        f = _read_feature_cache(path, points.shape[0])
+        if f is not None:
             return f
     f = compute_features(encoder, points, device, batch, progress, desc=f"features {cache_dir.parent.name}")
+    data = save_bytes({"feature": f.contiguous()})
     try:
-        cache_dir.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        save_file({"feature": f.contiguous()}, str(tmp))
-        tmp.replace(path)
+        with atomic_file(path) as tmp:
+            tmp.write_bytes(data)
+        with atomic_file(path.with_suffix(".json")) as tmp:
+            tmp.write_text(json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+                                       "shape": list(f.shape), "key": key_extra}, default=str))
     except OSError:  # read-only demo set: compute every run
         pass
     return f
@@ -242,13 +306,14 @@ class TaskData:
 
 
 def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) -> tuple[list[TaskData], dict[str, Any]]:
+    """Train / val rows of every task (demos verified on load) and the demo set's identity."""
     identity = None
     out = []
     text_table = load_text_features(cfg.text_features) if cfg.multitask else None
     n_ep = cfg.num_train + cfg.num_val
     for task in cfg.tasks:
-        demos = load_demos(cfg.demos, task, num_episodes=n_ep)
-        ident = read_identity(cfg.demos)
+        loaded = load_demo_task(cfg.demos, task, num_episodes=n_ep)
+        demos, ident = loaded.data, loaded.identity
         identity = identity or ident
         E, T = demos.batch_size
         pts = demos.get(keys.POINT_CLOUD)
@@ -259,7 +324,8 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
         if cfg.encoder.is_frozen:
             flat = pts.reshape(E * T, *pts.shape[2:])
             feat = cached_features(encoder, flat, Path(cfg.demos) / task / "features",
-                                   {"task": task, "episodes": n_ep, "identity": ident}, device, cfg.feature_batch, cfg.progress)
+                                   {"task": task, "episodes": n_ep, "identity": ident, "data": loaded.digest},
+                                   device, cfg.feature_batch, cfg.progress)
             rows[keys.FEATURE] = feat.reshape(E, T, -1)
         else:
             rows[keys.POINT_CLOUD] = pts[..., :3].float()
@@ -455,7 +521,7 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
     bs = cfg.batch_size
     steps = n // bs if n >= bs else 1
     order = _epoch_order(cfg, epoch, n, len(streams)).to(device)
-    total = torch.zeros((), device=device)
+    step_losses = torch.zeros(steps, len(streams), device=device)  # checked once per epoch: no per-batch sync
     fast = all(keys.FEATURE in s.keys() for s in streams) and policy.lang_proj is None
     if fast:
         # frozen features, no language: the head inputs are fixed, so stack them once per epoch
@@ -482,23 +548,41 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        total += per_head.detach().mean()
-    return float(total) / steps
+        step_losses[i] = per_head.detach()
+    _check_finite_losses(step_losses, epoch, cfg)
+    return float(step_losses.mean(1).sum()) / steps
+
+
+def _check_finite_losses(step_losses: torch.Tensor, epoch: int, cfg: BCConfig) -> None:
+    """(steps, heads) losses of one epoch: raise :class:`NonFiniteLoss` at the first non-finite one
+    (before the epoch is checkpointed or evaluated, so no result is written from it)."""
+    bad = ~torch.isfinite(step_losses)
+    if not bool(bad.any()):
+        return
+    batch, head = (int(v) for v in bad.nonzero()[0])
+    task = "all tasks (multitask)" if cfg.multitask else cfg.tasks[head]
+    raise NonFiniteLoss(
+        f"training stopped: the loss is {float(step_losses[batch, head])} at epoch {epoch + 1} of {cfg.epochs}, "
+        f"batch {batch + 1} of {step_losses.shape[0]} (task {task}). Nothing of this epoch was saved; the run "
+        f"resumes from its last checkpoint. Check the demos (values far outside the actions' [-1, 1]) or lower lr "
+        f"(now {cfg.lr})."
+    )
 
 
 def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int,
-          timings: dict[str, float] | None = None) -> Path:
+          timings: dict[str, float] | None = None, identity: dict[str, Any] | None = None) -> Path:
     exclude = ("encoder.",) if cfg.encoder.is_frozen else ()
     return save_checkpoint(
         run_dir / sub, model=policy, optimizer=opt, step=epoch, config=cfg.to_dict(),
         extra={"history": json.dumps(history), "identity": json.dumps(cfg.identity()), "epoch": epoch,
+               "run_identity": json.dumps(identity or {}), "paths": json.dumps(bc_run.recorded_paths(cfg.to_dict(), run_dir)),
                "format_version": BC_FORMAT_VERSION, "timings": json.dumps(timings or {})},
         keep_last=keep, exclude_prefixes=exclude, seed=cfg.seed,
     )
 
 
 def check_checkpoint_config(path: Path, cfg: BCConfig) -> dict[str, Any]:
-    """The checkpoint's extra state, after checking it was made under ``cfg`` (else ConfigMismatch)."""
+    """The checkpoint's config, after checking it was made under ``cfg`` (else ConfigMismatch)."""
     from clar_rl.manifest import read_manifest
 
     stored = read_manifest(path).get("config") or {}
@@ -506,30 +590,63 @@ def check_checkpoint_config(path: Path, cfg: BCConfig) -> dict[str, Any]:
         have = BCConfig.from_dict(stored).identity()
     except (TypeError, ValueError) as err:
         raise ConfigMismatch(f"checkpoint {path} carries no readable BC config ({err})") from err
-    diffs = _diff(cfg.identity(), have)
-    if diffs:
-        raise ConfigMismatch(f"checkpoint {path} does not match the config: " + "; ".join(diffs))
+    check_identity(have, cfg.identity(), what=f"checkpoint {path} does not match the config",
+                   line="{field}: config {requested!r}, checkpoint {stored!r}", error=ConfigMismatch)
     return stored
 
 
 def train_bc(cfg: BCConfig) -> dict[str, Any]:
-    """Train (or resume) and evaluate; writes the run directory; returns the results dict."""
-    from tqdm import tqdm
+    """Train (or resume) and evaluate; writes the run directory; returns the results dict.
 
+    Before anything is written: ``run_dir`` must be empty, absent or a run (never a data set:
+    :class:`~clar_rl.store.ForeignFolder`); ``resume=true`` needs a checkpoint
+    (:class:`NothingToResume`); a resumed run's identity (config, demo data, evaluation cameras,
+    backend) must match the checkpoint's (:class:`ConfigMismatch` naming each field; allow a
+    deliberate change with ``resume_allow_changes``); the demos must exist (:class:`MissingDemos`
+    with the command that collects them). One process trains a run at a time (the run's lock).
+    """
     from clar_rl.manifest import read_manifest
 
     t0 = time.perf_counter()
-    timings: dict[str, float] = {}
     run_dir = Path(cfg.run_dir)
-    last = latest_checkpoint(run_dir / "checkpoints") if run_dir.exists() else None
+    last = bc_run.check_run_dir(run_dir, cfg.demos)
+    if last is None and cfg.resume is True:
+        raise NothingToResume(f"resume=true, but {run_dir} holds no checkpoint to resume. Drop resume=true to start "
+                              "the run, or pass resume=auto (continue a run if there is one, else start it)")
     if last is not None and not cfg.resume:
         raise FileExistsError(f"{run_dir} already holds a run (checkpoint {last.name}): pass resume=true to continue "
                               "it, or choose another run_dir")
-    if cfg.resume and last is not None:
-        check_checkpoint_config(last, cfg)
+    stored = legacy = None
+    if last is not None:
+        stored, legacy = bc_run.stored_identity(last, BCConfig)
+        # the config first (cheap, before a demo is read)
+        bc_run.check_resume({k: v for k, v in stored.items() if k in cfg.identity()}, cfg.identity(), checkpoint=last,
+                            legacy=False, allow=cfg.resume_allow_changes)
+        complete = read_manifest(last)["counts"]["step"] >= cfg.epochs and (run_dir / "results.json").exists()
+        if complete and not (Path(cfg.demos) / "manifest.json").exists():
+            warnings.warn(f"{cfg.demos} holds no demo set: returning the recorded results of the complete run "
+                          f"{run_dir} without checking its data", stacklevel=2)
+            return json.loads((run_dir / "results.json").read_text())
+    backend = resolve_backend(cfg.backend, cfg.tasks, cfg.render_device)
+    data_id = bc_run.data_identity(cfg.demos, cfg.tasks, cfg.num_train + cfg.num_val)
+    identity = bc_run.run_identity(cfg, data_id, backend)
+    accepted = []
+    if last is not None:
+        accepted = bc_run.check_resume(stored, identity, checkpoint=last, legacy=legacy, allow=cfg.resume_allow_changes)
         if read_manifest(last)["counts"]["step"] >= cfg.epochs and (run_dir / "results.json").exists():
             # complete: its results as recorded, without loading demos, features or the policy
             return json.loads((run_dir / "results.json").read_text())
+    with FolderLock(run_dir, purpose="training a behaviour-cloning run in"):
+        if bc_run.check_run_dir(run_dir, cfg.demos) != last:
+            raise RuntimeError(f"{run_dir} changed while this run was starting (another process wrote a checkpoint)")
+        bc_run.write_run_record(run_dir, identity, cfg.to_dict(), accepted, fresh=last is None)
+        return _train(cfg, run_dir, last, identity, t0)
+
+
+def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, Any], t0: float) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    timings: dict[str, float] = {}
     device = _device(cfg.device)
     lang_dim = None
     text_table = None
@@ -539,21 +656,22 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     policy = build_policy(cfg, lang_dim).to(device)
     # demos and (cached) features
     ts = time.perf_counter()
-    data, identity = prepare_data(cfg, policy.encoder, device)
+    data, demo_identity = prepare_data(cfg, policy.encoder, device)
     timings["features_s"] = time.perf_counter() - ts
     opt = torch.optim.Adam(_param_groups(cfg, policy))
     history: list[dict[str, Any]] = []
     start = 0
     before: dict[str, float] = {}
-    if cfg.resume and last is not None:
+    if last is not None:
         ck = load_checkpoint(last, policy, opt, map_location=device, restore_rng=True, strict=True)
         history = json.loads(ck.extra["history"])
         start = int(ck.extra["epoch"])
         before = json.loads(ck.extra.get("timings") or "{}")  # the interrupted part's training / evaluation time
-    run_dir.mkdir(parents=True, exist_ok=True)
+    # wall clock of the earlier part(s) (runs saved before total_s was: at least their training and evaluation)
+    before_total = float(before.get("total_s", before.get("train_s", 0.0) + before.get("eval_s", 0.0)))
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     ts = time.perf_counter()
-    pool = make_eval_pool(cfg, identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0) if start < cfg.epochs else None
+    pool = make_eval_pool(cfg, demo_identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0) if start < cfg.epochs else None
     timings["pool_start_s"] = time.perf_counter() - ts
     timings["train_s"] = float(before.get("train_s", 0.0))
     timings["eval_s"] = float(before.get("eval_s", 0.0))
@@ -585,19 +703,21 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
                 timings["eval_s"] += time.perf_counter() - ts
                 mean = sum(r["success_rate"] for r in res.values()) / len(res)
                 row = {"epoch": done, "train_loss": loss, "mean_success": mean, "backend": pool.backend,
+                       "cameras": list(identity["eval_cameras"]),
                        "tasks": {t: {"success_rate": r["success_rate"], "successes": r["successes"], "n": r["n"],
                                      "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)]} for t, r in res.items()}}
                 history.append(row)
                 bar.set_postfix(loss=f"{loss:.4f}", success=f"{mean:.2f}")
-                _save(run_dir, "checkpoints", policy, opt, done, cfg, history, keep=2, timings=timings)
+                timings["total_s"] = before_total + time.perf_counter() - t0
+                _save(run_dir, "checkpoints", policy, opt, done, cfg, history, keep=2, timings=timings, identity=identity)
                 if mean > best_mean:
                     best_mean = mean
-                    _save(run_dir, "best", policy, opt, done, cfg, history, keep=1, timings=timings)
+                    _save(run_dir, "best", policy, opt, done, cfg, history, keep=1, timings=timings, identity=identity)
     finally:
         if pool is not None:
             pool.close()
-    timings["total_s"] = time.perf_counter() - t0
-    results = summarize(cfg, history, identity, timings)
+    timings["total_s"] = before_total + time.perf_counter() - t0
+    results = summarize(cfg, history, demo_identity, timings)
     write_results(run_dir, results, history)
     return results
 
@@ -606,6 +726,18 @@ def eval_backend(history: list[dict[str, Any]]) -> str:
     """The physics the evaluations of ``history`` ran on (``"cpu"``, ``"warp"``; ``"cpu+warp"`` for a
     run resumed on the other backend). Rows written before the backend was recorded ran on cpu."""
     return "+".join(dict.fromkeys(h.get("backend", "cpu") for h in history)) or "none"
+
+
+def eval_cameras(history: list[dict[str, Any]], default: list[str] | None = None) -> list[list[str]]:
+    """The distinct camera sets the evaluations of ``history`` rendered, in order (more than one only
+    for a run resumed with ``resume_allow_changes=[eval_cameras]``). Rows written before cameras
+    were recorded get ``default``."""
+    out: list[list[str]] = []
+    for h in history:
+        c = h.get("cameras", default)
+        if c is not None and c not in out:
+            out.append(list(c))
+    return out
 
 
 def summarize(cfg: BCConfig, history: list[dict[str, Any]], identity: dict[str, Any], timings: dict[str, float]) -> dict[str, Any]:
@@ -629,6 +761,7 @@ def summarize(cfg: BCConfig, history: list[dict[str, Any]], identity: dict[str, 
     return {
         "config": cfg.to_dict(), "demos": identity, "seed": cfg.seed, "tasks": tasks,
         "eval_backend": eval_backend(history),
+        "eval_cameras": eval_cameras(history, cfg.eval_cameras or identity.get("cameras")),
         "mean_best_success": mean("best_success"), "mean_final_success": mean("final_success"),
         "timings": timings, "interval": "95 % Wilson score interval over the episodes of one evaluation",
     }
@@ -674,7 +807,8 @@ def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str
           f"{', ' + str(enc['checkpoint']) if enc['kind'] == 'clar' else ''}); {cfg['num_train']} train + {cfg['num_val']} val "
           f"demos; {cfg['epochs']} epochs, batch {cfg['batch_size']}, Adam {cfg['lr']}; evaluation every "
           f"{cfg['eval_every']} epochs, {cfg['eval_episodes']} rollouts, success at any step, "
-          f"{results.get('eval_backend', 'cpu')} physics; seed {results['seed']}; "
+          f"{results.get('eval_backend', 'cpu')} physics, cameras "
+          f"{' then '.join('+'.join(c) for c in results.get('eval_cameras') or []) or '-'}; seed {results['seed']}; "
           f"{results['interval']}.", "", results_table(results), "",
           "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in results["timings"].items())]
     (run_dir / "results.md").write_text("\n".join(md) + "\n")
@@ -715,8 +849,18 @@ def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | Non
     """The policy of a run (``which``: ``best`` or ``last``) and its config.
 
     With ``cfg``, the checkpoint must have been made under it (else :class:`ConfigMismatch`
-    naming the differing fields).
+    naming the differing fields). The frozen encoder's checkpoint (and the text features) are
+    found from any directory (:func:`clar_rl.bc_run.find_recorded_path`).
     """
+    policy, run_cfg, _ = _load_run_policy(run_dir, which=which, cfg=cfg, device=device)
+    return policy, run_cfg
+
+
+def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
+                     device: str | torch.device) -> tuple[BCPolicy, BCConfig, dict[str, Any]]:
+    """(policy, config, recorded identity) of a run's checkpoint."""
+    from clar_rl.manifest import read_manifest
+
     run_dir = Path(run_dir)
     sub = {"best": "best", "last": "checkpoints"}.get(which)
     if sub is None:
@@ -724,29 +868,33 @@ def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | Non
     path = latest_checkpoint(run_dir / sub) if (run_dir / sub).exists() else None
     if path is None:
         raise FileNotFoundError(f"no {which} checkpoint under {run_dir} (expected {run_dir / sub}/step_*)")
-    stored = check_checkpoint_config(path, cfg) if cfg is not None else None
-    if stored is None:
-        from clar_rl.manifest import read_manifest
-
-        stored = read_manifest(path)["config"]
+    stored = check_checkpoint_config(path, cfg) if cfg is not None else read_manifest(path)["config"]
+    extra = json.loads((path / "state.json").read_text()).get("extra") or {}
+    paths = json.loads(extra.get("paths") or "{}")
+    stored = json.loads(json.dumps(stored))
+    stored["encoder"]["checkpoint"] = bc_run.find_recorded_path(stored["encoder"].get("checkpoint"),
+                                                                "encoder.checkpoint", run_dir, paths)
+    stored["text_features"] = bc_run.find_recorded_path(stored.get("text_features"), "text_features", run_dir, paths)
     run_cfg = BCConfig.from_dict(stored)
+    identity, _ = bc_run.stored_identity(path, BCConfig)
     lang_dim = None
     if run_cfg.multitask:
         lang_dim = next(iter(load_text_features(run_cfg.text_features).values())).shape[-1]
     policy = build_policy(run_cfg, lang_dim)
     load_checkpoint(path, policy, map_location="cpu", restore_rng=False, strict=True)
-    return policy.to(device).eval(), run_cfg
+    return policy.to(device).eval(), run_cfg, identity
 
 
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """{"encoder": {"kind": "clar"}} -> {"encoder.kind": "clar"} (identity field names)."""
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
+def _recorded_demos(run_dir: Path, run_cfg: BCConfig, identity: dict[str, Any]) -> dict[str, Any]:
+    """The demo set identity the run trained on: as recorded in its checkpoint; legacy runs: their
+    results.json, else the demo folder as it is now (with a warning: it may have changed)."""
+    if identity.get("data", {}).get("demos"):
+        return identity["data"]["demos"]
+    if (run_dir / "results.json").exists():
+        return json.loads((run_dir / "results.json").read_text())["demos"]
+    warnings.warn(f"{run_dir} records no demo identity (a legacy run): using {run_cfg.demos} as it is now",
+                  stacklevel=3)
+    return read_identity(run_cfg.demos)
 
 
 def evaluate_run(
@@ -767,32 +915,38 @@ def evaluate_run(
 ) -> dict[str, Any]:
     """Evaluate a saved run's policy (``recipes/eval.py``): one batched evaluation of its tasks.
 
-    ``backend``: physics of the rollouts (``cpu``, ``warp``, ``auto``; ``None``: the run's own
-    ``backend``); the one used is returned and written as ``backend``.
+    Uses what the run recorded (its demo set's clouds settings, evaluation cameras and backend),
+    not the demo folder as it is now; works from any directory.
+    ``backend``: physics of the rollouts (``cpu``, ``warp``, ``auto``; ``None``: the run's own);
+    ``cameras``/``episodes``/``steps``: ``None`` the run's. The ones used are returned and written.
 
-    ``expect``: identity fields (``BCConfig.identity`` names, e.g. ``{"encoder.kind": "clar"}``) the
-    checkpoint must have; a difference raises :class:`ConfigMismatch` naming the fields.
+    ``expect``: identity fields (:mod:`clar_rl.bc_run` names, e.g. ``{"encoder.kind": "clar"}``,
+    ``{"data": {"demos": {"num_points": 1024}}}``) the checkpoint must have; a difference raises
+    :class:`ConfigMismatch` naming the fields.
     Writes ``eval.json`` / ``eval.md`` to ``out_dir`` (default ``<run_dir>/eval_<which>``).
     """
+    run_dir = Path(run_dir)
+    episodes = check_int("episodes", episodes, low=1, none="the run's eval_episodes")
+    steps = check_int("steps", steps, low=1, high=METAWORLD_MAX_PATH_LENGTH, none="the run's eval_steps")
+    rerun_episodes = check_int("rerun_episodes", rerun_episodes, low=0)
+    num_workers = check_int("num_workers", num_workers, low=1)
+    if backend is not None and backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     dev = _device(device)
-    policy, run_cfg = load_policy(run_dir, which=which, device=dev)
+    policy, run_cfg, identity = _load_run_policy(run_dir, which=which, cfg=None, device=dev)
     if expect:
-        expect = _flatten(expect)
-        have = run_cfg.identity()
-        unknown = sorted(set(expect) - set(have))
-        if unknown:
-            raise ValueError(f"unknown expect fields {unknown}; valid: {sorted(have)}")
-        diffs = [f"{k}: expected {v!r}, checkpoint {have[k]!r}" for k, v in expect.items() if have[k] != v]
-        if diffs:
-            raise ConfigMismatch(f"run {run_dir} ({which}) does not match: " + "; ".join(diffs))
+        bc_run.expect_check(identity, expect, f"{run_dir} ({which})")
+    if cameras is not None:
+        cameras = check_cameras(cameras, run_cfg.tasks, "cameras")
+    demos = _recorded_demos(run_dir, run_cfg, identity)
     cfg = dataclasses.replace(
-        run_cfg, eval_episodes=episodes or run_cfg.eval_episodes, eval_cameras=cameras or run_cfg.eval_cameras,
+        run_cfg, eval_episodes=episodes or run_cfg.eval_episodes,
+        eval_cameras=cameras or identity.get("eval_cameras") or run_cfg.eval_cameras,
         eval_steps=steps or run_cfg.eval_steps, num_workers=num_workers, render_device=render_device,
-        progress=progress, device=str(dev), backend=backend or run_cfg.backend,
+        progress=progress, device=str(dev), backend=backend or identity.get("backend") or run_cfg.backend,
+        rerun_episodes=min(rerun_episodes, episodes or run_cfg.eval_episodes),
     )
-    identity = read_identity(run_cfg.demos) if (Path(run_cfg.demos) / "manifest.json").exists() else None
-    if identity is None:
-        identity = json.loads((Path(run_dir) / "results.json").read_text())["demos"]
+    identity = demos
     text_table = load_text_features(cfg.text_features) if cfg.multitask else None
     out_dir = Path(out_dir or Path(run_dir) / f"eval_{which}")
     t0 = time.perf_counter()

@@ -17,19 +17,29 @@ Layout of a demo set (``out_dir``)::
         episode           (e, T)     int64   index of the episode among the task's kept episodes
         seed              (e, T)     int64   the episode's seed (clar_rl.rollout.demo_seeds)
         task_id           (e, T)     int64   index of the task in clar_rl.envs.ALL_TASKS
-      shard_00000/manifest.json    seeds tried in that round, which were kept (written last: a
-                                   shard without it is incomplete and is redone)
+      shard_00000/manifest.json    seeds tried in that round, which were kept; sha256 and size of
+                                   every file under data/ (verified on load)
     <task>/manifest.json           the task is complete: attempts, kept, acceptance rate
+    .lock                          held by the collection writing the set (one writer at a time)
+
+A shard is written under ``.tmp-shard_NNNNN-<pid>`` and renamed when complete
+(:func:`clar_rl.store.atomic_dir`). Shards written before checksums were recorded (legacy: no
+``checksums`` in their manifest) are still read: their sizes are checked against ``meta.json``
+and their values must be finite, but a changed byte cannot be detected.
 
 Episodes are kept only if the expert succeeds at some step. Seeds are tried in order
 (``demo_seeds(task, n, offset)``), so the kept set does not depend on how many envs ran at once,
 and an interrupted collection resumes at the first incomplete round without redoing finished
-rounds or tasks.
+rounds or tasks. Every field of :class:`DemoConfig` is checked before anything is written, and the
+set's ``manifest.json`` is written with its first shard, so a refused or failed request leaves no
+set behind that would refuse the corrected one.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import operator
 import shutil
 import time
 from collections.abc import Sequence
@@ -45,16 +55,33 @@ from clar_rl import keys
 from clar_rl.envs import ALL_TASKS, BatchedScriptedExpert, ScriptedExpert, batched_expert, normalize_task
 from clar_rl.envs.batched import BACKENDS, resolve_backend
 from clar_rl.envs.batched_experts import batched_expert_action
-from clar_rl.manifest import read_manifest, write_manifest
+from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH, task_model
+from clar_rl.envs.scene import resolve_cameras
+from clar_rl.manifest import MANIFEST_NAME, read_manifest, write_manifest
+from clar_rl.store import (
+    ArtifactMismatch,
+    CorruptArtifact,
+    FolderLock,
+    ForeignFolder,
+    atomic_dir,
+    check_identity,
+    read_memmap_dir,
+    remove_stale_tmp,
+)
 
 __all__ = [
     "DEMO_FORMAT_VERSION",
     "DemoConfig",
     "DemoSetMismatch",
     "MissingDemos",
+    "DemoTask",
     "TaskExperts",
     "collect_demos",
     "load_demos",
+    "load_demo_task",
+    "demo_digest",
+    "check_cameras",
+    "check_int",
     "collect_command",
     "demo_task_status",
 ]
@@ -72,8 +99,58 @@ class MissingDemos(FileNotFoundError):
     """The demo set (or a task in it) has not been collected."""
 
 
-class DemoSetMismatch(ValueError):
+class DemoSetMismatch(ArtifactMismatch):
     """A demo set exists but was made with different settings than requested."""
+
+
+#: the recorded fields of every shard (shape after the (e, T) batch; None: any size)
+SHARD_FIELDS = {keys.POINT_CLOUD: (None, None), keys.POINT_CLOUD_NUM_VALID: (), keys.ROBOT_STATE: (4,),
+                keys.STATE: (39,), "action": (4,), keys.SUCCESS: (), "step": (), "episode": (), "seed": (),
+                keys.TASK_ID: ()}
+
+
+def check_int(name: str, value: Any, *, low: int | None = None, high: int | None = None, none: str | None = None) -> int | None:
+    """``value`` as an int within ``[low, high]``, else ``ValueError`` naming the field and the valid
+    values (bools and non-integers such as 2.5 are refused, never rounded). ``none``: what ``None``
+    means (then ``None`` is valid and returned as is)."""
+    if value is None and none is not None:
+        return None
+    valid = (f">= {low}" if high is None else f"in [{low}, {high}]") if low is not None else f"<= {high}"
+    alt = f", or null for {none}" if none is not None else ""
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        v = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an integer {valid}{alt}; got {value!r}") from None
+    if (low is not None and v < low) or (high is not None and v > high):
+        raise ValueError(f"{name} must be an integer {valid}{alt}; got {v}")
+    return int(v)
+
+
+def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> list[str]:
+    """``cameras`` as a list of distinct camera names that every task's model has, else
+    ``ValueError`` naming the field and the valid cameras."""
+    cams = [cameras] if isinstance(cameras, str) else list(cameras or [])
+    for task in tasks:
+        try:
+            resolve_cameras(task_model(task), cams)
+        except ValueError as err:
+            raise ValueError(f"{name}={cams}: {err}") from None
+    return cams
+
+
+def check_tasks(tasks: Any, name: str = "tasks") -> list[str]:
+    """A non-empty list of distinct canonical task names (``ValueError`` naming the field otherwise)."""
+    tasks = [tasks] if isinstance(tasks, str) else list(tasks or [])
+    if not tasks:
+        raise ValueError(f"{name} is empty: name at least one task, e.g. {name}=[reach], or {name}=main for the "
+                         f"15 evaluation tasks; valid names: {', '.join(ALL_TASKS)}")
+    tasks = [normalize_task(t) for t in tasks]
+    dup = sorted({t for t in tasks if tasks.count(t) > 1})
+    if dup:
+        raise ValueError(f"{name} lists {dup} more than once")
+    return tasks
 
 
 @dataclass
@@ -98,13 +175,35 @@ class DemoConfig:
     backend: str = "cpu"        # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
 
     def __post_init__(self) -> None:
-        self.tasks = [normalize_task(t) for t in self.tasks]
+        """Every field is checked here, before anything is written (errors name the field)."""
+        from clar_rl.ops.cloud import check_box, check_num_points
+        from clar_rl.ops.fps import BACKENDS as FPS_BACKENDS
+
+        self.tasks = check_tasks(self.tasks)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        self.cameras = [self.cameras] if isinstance(self.cameras, str) else list(self.cameras)
-        self.crop = None if self.crop is None else dict(self.crop)
-        if self.episodes < 1 or self.steps < 1:
-            raise ValueError(f"episodes and steps must be >= 1, got {self.episodes}, {self.steps}")
+        if self.fps_backend not in FPS_BACKENDS:
+            raise ValueError(f"fps_backend must be one of {FPS_BACKENDS}, got {self.fps_backend!r}")
+        self.episodes = check_int("episodes", self.episodes, low=1)
+        self.steps = check_int("steps", self.steps, low=1, high=METAWORLD_MAX_PATH_LENGTH)
+        self.height = check_int("height", self.height, low=1)
+        self.width = check_int("width", self.width, low=1)
+        self.num_points = check_num_points(self.num_points)
+        self.envs_per_task = check_int("envs_per_task", self.envs_per_task, low=0)
+        self.max_attempts = check_int("max_attempts", self.max_attempts, low=0)
+        self.num_workers = check_int("num_workers", self.num_workers, low=1)
+        if not isinstance(self.colors, bool):
+            raise ValueError(f"colors must be true or false, got {self.colors!r}")
+        self.cameras = check_cameras(self.cameras, self.tasks)
+        if self.crop is not None:
+            self.crop = dict(self.crop)
+            unknown = sorted(set(self.crop) - {"low", "high", "table_z"})
+            if unknown:
+                raise ValueError(f"crop has unknown keys {unknown}; valid: low, high, table_z (or crop=null)")
+            try:
+                check_box(self.crop.get("low"), self.crop.get("high"))
+            except ValueError as err:
+                raise ValueError(f"crop: {err}") from None
 
     def physics_backend(self) -> str:
         """The backend the collection runs: ``backend`` with ``"auto"`` resolved for all ``tasks``."""
@@ -130,32 +229,43 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
         if k in identity and identity[k] is not None:
             v = identity[k]
             parts.append(f"{k}=[{','.join(v)}]" if isinstance(v, (list, tuple)) else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
+    if identity.get("crop"):  # quoted: the shell would brace-expand {low:..,high:..}
+        box = ",".join(f"{k}:{json.dumps(v)}" for k, v in identity["crop"].items()).replace(" ", "")
+        parts.append(f"'crop={{{box}}}'")
     return " ".join(parts)
 
 
-def _stored(have: dict[str, Any], key: str) -> Any:
-    """A stored identity field; sets older than the field get its :data:`LEGACY_IDENTITY` value."""
-    return have.get(key, LEGACY_IDENTITY.get(key))
+DEMO_KIND = "clar_rl.demos"
 
 
-def _diff(want: dict[str, Any], have: dict[str, Any], fields: Sequence[str] = MATCH_FIELDS) -> list[str]:
-    return [f"{k}: requested {want.get(k)!r}, stored {_stored(have, k)!r}" for k in fields
-            if want.get(k) != _stored(have, k)]
+def _check_identity(root: Path, stored: dict[str, Any], requested: dict[str, Any], fields: Sequence[str], fix: str) -> None:
+    """The one identity check (:func:`clar_rl.store.check_identity`); sets older than a field get
+    its :data:`LEGACY_IDENTITY` value."""
+    check_identity(stored, requested, what=f"demo set {root} was made with different settings", fields=fields,
+                   legacy=LEGACY_IDENTITY, line="{field}: requested {requested!r}, stored {stored!r}", fix=fix,
+                   error=DemoSetMismatch)
 
 
-def _check_root(root: Path, identity: dict[str, Any], *, create: bool) -> None:
-    if (root / "manifest.json").exists():
-        have = read_manifest(root).get("identity", {})
-        diffs = _diff(identity, have)
-        if diffs:
-            raise DemoSetMismatch(
-                f"demo set {root} was made with different settings: " + "; ".join(diffs)
-                + ". Use another out_dir, or delete it to recollect."
-            )
-    elif create:
-        write_manifest(root, kind="clar_rl.demos", format_version=DEMO_FORMAT_VERSION, extra={"identity": identity})
-    else:
-        raise MissingDemos(f"no demo set at {root}")
+def _check_root(root: Path, identity: dict[str, Any]) -> None:
+    """Refuse ``root`` if it holds a set made otherwise, or something that is not a demo set.
+    Writes nothing (the manifest is written with the first shard: :func:`_ensure_root`)."""
+    if (root / MANIFEST_NAME).exists():
+        m = read_manifest(root)
+        if m.get("kind") not in (None, DEMO_KIND):
+            raise ForeignFolder(f"{root} holds a {m.get('kind')!r} artifact, not a demo set: use another out_dir")
+        _check_identity(root, m.get("identity", {}), identity, MATCH_FIELDS,
+                        "Use another out_dir, or delete it to recollect.")
+    elif root.exists():
+        # only task folders of a first round that was interrupted before its shard was renamed
+        foreign = sorted(p.name for p in root.iterdir() if not p.name.startswith(".") and p.name not in ALL_TASKS)
+        if foreign:
+            raise ForeignFolder(f"{root} is not empty ({', '.join(foreign[:5])}) and holds no demo set "
+                                f"({MANIFEST_NAME}): refusing to write demonstrations into it; use another out_dir")
+
+
+def _ensure_root(root: Path, identity: dict[str, Any]) -> None:
+    if not (root / MANIFEST_NAME).exists():
+        write_manifest(root, kind=DEMO_KIND, format_version=DEMO_FORMAT_VERSION, extra={"identity": identity})
 
 
 class TaskExperts(TensorDictModuleBase):
@@ -202,7 +312,15 @@ class TaskExperts(TensorDictModuleBase):
 # status of a task on disk
 # ----------------------------------------------------------------------------------------------
 def _shards(task_dir: Path) -> list[Path]:
+    # ``shard_NNNNN.tmp``: the temp name of shards before clar_rl.store (legacy; never complete)
     return sorted(p for p in task_dir.glob("shard_*") if p.is_dir() and not p.name.endswith(".tmp"))
+
+
+def _remove_stale_temps(task_dir: Path) -> None:
+    """Interrupted shard writes (call with the set's lock held): today's and the legacy temp names."""
+    remove_stale_tmp(task_dir, "shard_*")
+    for p in task_dir.glob("shard_*.tmp"):
+        shutil.rmtree(p, ignore_errors=True)
 
 
 def demo_task_status(root: str | Path, task: str) -> dict[str, Any]:
@@ -223,17 +341,16 @@ def demo_task_status(root: str | Path, task: str) -> dict[str, Any]:
 
 
 def _write_shard(task_dir: Path, index: int, episodes: TensorDict | None, meta: dict[str, Any]) -> None:
-    final = task_dir / f"shard_{index:05d}"
-    tmp = task_dir / f"shard_{index:05d}.tmp"
-    for p in (tmp, final):
-        if p.exists():
-            shutil.rmtree(p)
-    tmp.mkdir(parents=True)
-    if episodes is not None and episodes.batch_size[0] > 0:
-        episodes.memmap_(prefix=tmp / "data")
-    write_manifest(tmp, kind="clar_rl.demos.shard", format_version=DEMO_FORMAT_VERSION, extra=meta,
-                   counts={"kept": int(sum(meta["kept"])), "tried": len(meta["seeds"])})
-    tmp.rename(final)
+    """Shard ``index``: memmap the episodes into a temp dir, record sha256 + size of every file in
+    its manifest (written last), rename into place."""
+    with atomic_dir(task_dir / f"shard_{index:05d}") as tmp:
+        files = []
+        if episodes is not None and episodes.batch_size[0] > 0:
+            episodes.memmap_(prefix=tmp / "data")
+            files = sorted(p.relative_to(tmp).as_posix() for p in (tmp / "data").rglob("*") if p.is_file())
+        write_manifest(tmp, kind="clar_rl.demos.shard", format_version=DEMO_FORMAT_VERSION, files=files,
+                       extra={**meta, "bytes": {f: (tmp / f).stat().st_size for f in files}},
+                       counts={"kept": int(sum(meta["kept"])), "tried": len(meta["seeds"])})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -247,17 +364,28 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
     ``"auto"`` is stored as what it resolved to); a task is complete once it has ``episodes`` kept
     episodes or ``max_attempts`` tries. Returns task -> {attempts, kept, acceptance, complete, seconds}.
 
+    One collection at a time writes ``out_dir`` (:class:`~clar_rl.store.FolderLock`).
+
     Raises:
         DemoSetMismatch: ``out_dir`` holds a demo set made with other settings (names the fields).
+        ForeignFolder: ``out_dir`` holds something that is not a demo set.
+        FolderLocked: another process is collecting into ``out_dir``.
         RuntimeError: a task cannot reach ``episodes`` kept episodes within ``max_attempts``.
     """
+    root = Path(cfg.out_dir)
+    identity = cfg.identity()
+    _check_root(root, identity)  # before the lock: a refused request creates nothing
+    with FolderLock(root, purpose="collecting demonstrations into"):
+        _check_root(root, identity)
+        for t in cfg.tasks:
+            _remove_stale_temps(root / t)
+        return _collect(cfg, root, identity, progress)
+
+
+def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bool) -> dict[str, dict[str, Any]]:
     from tqdm import tqdm
 
     from clar_rl.rollout import TaskPool, demo_seeds
-
-    root = Path(cfg.out_dir)
-    identity = cfg.identity()
-    _check_root(root, identity, create=True)
     per_round = cfg.envs_per_task or max(1, cfg.episodes + (cfg.episodes + 4) // 5)
     max_attempts = cfg.max_attempts or 3 * cfg.episodes
     t_start = time.perf_counter()
@@ -317,6 +445,7 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
             meta = {"task": t, "seeds": [seeds[i] for i in idx], "kept": kept_flags,
                     "succeeded": [bool(result.success[i]) for i in idx],
                     "first_success": [int(result.first_success[i]) for i in idx]}
+            _ensure_root(root, identity)
             _write_shard(root / t, status[t]["rounds"], episodes, meta)
     out = {}
     for t in cfg.tasks:
@@ -350,15 +479,110 @@ def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig)
 # ----------------------------------------------------------------------------------------------
 # loading
 # ----------------------------------------------------------------------------------------------
-def load_demos(
+@dataclass
+class DemoTask:
+    """The kept episodes of one task as loaded and verified by :func:`load_demo_task`.
+
+    data: ``(E, T)`` episodes; identity: the set's identity (its ``manifest.json``); digest: sha256
+    over the checksums of the shards the episodes came from (what a BC run records as its data).
+    legacy: some shard predates checksums (sizes checked, bytes not verifiable).
+    """
+
+    data: TensorDict
+    identity: dict[str, Any]
+    digest: str
+    legacy: bool = False
+
+
+def _redo_hint(root: Path, task: str, identity: dict[str, Any], episodes: int | None) -> str:
+    fields = {k: identity.get(k) for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop")}
+    return (f"Recollect the task: delete {root / task} and run\n  "
+            + collect_command(root, [task], episodes, **{**LEGACY_IDENTITY, **fields}))
+
+
+def _shard_digest(digests: dict[str, str]) -> str:
+    return hashlib.sha256(json.dumps(sorted(digests.items())).encode()).hexdigest()
+
+
+def _used_shards(task_dir: Path, num_episodes: int | None, redo: str) -> list[tuple[Path, dict[str, Any]]]:
+    """(shard, manifest) of the complete shards holding episodes, in order, up to ``num_episodes``."""
+    out = []
+    kept = 0
+    for shard in _shards(task_dir):
+        if not (shard / MANIFEST_NAME).exists():
+            continue  # incomplete: a write that never finished (legacy temp layout)
+        try:
+            m = read_manifest(shard)
+            n = int(m["counts"]["kept"])
+        except (ValueError, KeyError, TypeError) as err:
+            raise CorruptArtifact(f"{shard / MANIFEST_NAME}: unreadable shard manifest ({err}). {redo}", shard) from None
+        if n == 0:
+            continue
+        out.append((shard, m))
+        kept += n
+        if num_episodes is not None and kept >= num_episodes:
+            break
+    return out
+
+
+def _records(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    sizes = m.get("bytes", {})
+    return {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in m.get("checksums", {}).items()}
+
+
+def demo_digest(root: str | Path, task: str, num_episodes: int | None = None) -> str:
+    """The :attr:`DemoTask.digest` of ``task``'s first ``num_episodes`` episodes, from the shard
+    manifests' checksums (no data read; legacy shards without checksums are hashed). Equal to what
+    :func:`load_demo_task` returns when the files verify."""
+    root = Path(root)
+    task = normalize_task(task)
+    digests = {}
+    for shard, m in _used_shards(root / task, num_episodes, ""):
+        files = m.get("checksums") or {}
+        if not files:  # legacy shard: hash what is there (a broken one fails at load, naming the file)
+            from clar_rl.manifest import sha256_file
+
+            files = {p.relative_to(shard).as_posix(): sha256_file(p) for p in sorted((shard / "data").glob("*")) if p.is_file()}
+        digests.update({f"{shard.name}/{f}": d for f, d in files.items()})
+    return _shard_digest(digests)
+
+
+def _check_shard(shard: Path, td: TensorDict, m: dict[str, Any], identity: dict[str, Any], redo: str) -> None:
+    """Shapes and values of one loaded shard against its manifest and the set's identity."""
+    e = int(m["counts"]["kept"])
+    steps = identity.get("steps")
+    if td.batch_size[0] != e or (steps is not None and td.batch_size[1] != steps):
+        raise CorruptArtifact(f"{shard}: holds episodes of batch {tuple(td.batch_size)}, its manifest and set say "
+                              f"({e}, {steps}). {redo}", shard)
+    missing = sorted(set(SHARD_FIELDS) - set(td.keys()))
+    if missing:
+        raise CorruptArtifact(f"{shard}: lacks {missing}. {redo}", shard)
+    for k, tail in SHARD_FIELDS.items():
+        t = td.get(k)
+        if k == keys.POINT_CLOUD:
+            n = identity.get("num_points")
+            ok = t.dim() == 4 and t.shape[-1] in (3, 6) and (n is None or t.shape[2] == n)
+        else:
+            ok = tuple(t.shape[2:]) == tail
+        if not ok:
+            raise CorruptArtifact(f"{shard}: {k} has shape {tuple(t.shape)}, expected (e, T, "
+                                  f"{'N, 3|6' if k == keys.POINT_CLOUD else ', '.join(map(str, tail))}). {redo}", shard)
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise CorruptArtifact(f"{shard}: {k} holds non-finite values. {redo}", shard)
+
+
+def load_demo_task(
     root: str | Path,
     task: str,
     *,
     num_episodes: int | None = None,
     expect: dict[str, Any] | None = None,
     collect_hint: dict[str, Any] | None = None,
-) -> TensorDict:
-    """The kept episodes of ``task``, ``(E, T)`` in episode order, loaded into memory.
+) -> DemoTask:
+    """The kept episodes of ``task``, ``(E, T)`` in episode order, loaded into memory and verified.
+
+    Every file is opened read-only and checked before use (size, then sha256 against the shard's
+    manifest; legacy shards: size only), shapes against the set's identity, float values finite.
 
     Args:
         num_episodes: the first this many episodes (error if fewer are stored).
@@ -368,24 +592,34 @@ def load_demos(
 
     Raises:
         MissingDemos: no demo set / task, or fewer episodes than asked; the message gives the
-            collection command.
+            collection command (with the set's stored settings, so it extends this set).
+        CorruptArtifact: a shard file is missing, truncated, changed or malformed; names the file
+            and the command that recollects the task.
     """
     root = Path(root)
     task = normalize_task(task)
-    hint = collect_hint or {}
-    cmd = collect_command(root, [task], num_episodes, **{**(expect or {}), **hint})
-    if not (root / "manifest.json").exists() or not (root / task / "manifest.json").exists():
+    stored = read_identity(root) if (root / MANIFEST_NAME).exists() else {}
+    fields = {k: stored[k] for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop")
+              if k in stored}
+    cmd = collect_command(root, [task], num_episodes, **{**fields, **(expect or {}), **(collect_hint or {})})
+    if not stored or not (root / task / MANIFEST_NAME).exists():
         raise MissingDemos(f"no collected demonstrations of {task!r} under {root}. Collect them with:\n  {cmd}")
     if expect:
-        have = read_manifest(root).get("identity", {})
-        diffs = _diff(expect, have, list(expect))
-        if diffs:
-            raise DemoSetMismatch(f"demo set {root} was made with different settings: " + "; ".join(diffs)
-                                  + f". Collect a matching set with:\n  {cmd.replace(str(root), str(root) + '_new')}")
+        _check_identity(root, stored, expect, list(expect),
+                        f"Collect a matching set with:\n  {cmd.replace(str(root), str(root) + '_new', 1)}")
+    redo = _redo_hint(root, task, stored, read_manifest(root / task)["counts"].get("kept"))
     parts = []
-    for shard in _shards(root / task):
-        if (shard / "data").exists():
-            parts.append(TensorDict.load_memmap(shard / "data").to_tensordict())
+    digests: dict[str, str] = {}
+    legacy = False
+    for shard, m in _used_shards(root / task, num_episodes, redo):
+        records = _records(m)
+        legacy = legacy or not records
+        if not (shard / "data").is_dir():
+            raise CorruptArtifact(f"{shard / 'data'}: missing (the shard records {m['counts']['kept']} episodes). {redo}", shard)
+        td, d = read_memmap_dir(shard / "data", records=records, prefix="data/", redo=redo)
+        _check_shard(shard, td, m, stored, redo)
+        parts.append(td)
+        digests.update({f"{shard.name}/{f}": v for f, v in d.items()})
     if not parts:
         raise MissingDemos(f"{root / task} holds no kept episodes. Collect them with:\n  {cmd}")
     data = torch.cat(parts, 0)
@@ -395,7 +629,19 @@ def load_demos(
                 f"{root / task} holds {data.batch_size[0]} episodes, {num_episodes} needed. Collect more with:\n  {cmd}"
             )
         data = data[:num_episodes]
-    return data
+    return DemoTask(data, stored, _shard_digest(digests), legacy)
+
+
+def load_demos(
+    root: str | Path,
+    task: str,
+    *,
+    num_episodes: int | None = None,
+    expect: dict[str, Any] | None = None,
+    collect_hint: dict[str, Any] | None = None,
+) -> TensorDict:
+    """The episodes of :func:`load_demo_task` (``(E, T)``, verified)."""
+    return load_demo_task(root, task, num_episodes=num_episodes, expect=expect, collect_hint=collect_hint).data
 
 
 def read_identity(root: str | Path) -> dict[str, Any]:

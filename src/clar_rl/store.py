@@ -1,0 +1,516 @@
+"""The artifact store: how clar_rl writes, checks and reads what it keeps on disk.
+
+One implementation of each idea, shared by demo sets, feature caches and behaviour-cloning runs
+(the layer below everything that writes artifacts: it imports only :mod:`clar_rl.manifest`):
+
+- **atomic writes**: a directory (or file) is written under ``.tmp-<name>-<pid>`` beside its final
+  name and renamed into place when complete (:func:`atomic_dir`, :func:`atomic_file`), so a kill at
+  any point leaves either the old artifact or nothing, never half of one. Checkpoints
+  (:mod:`clar_rl.checkpoint`) use the same ``.tmp-`` convention.
+- **checksums**: sha256 and size of every file, recorded when written and verified when read
+  (:func:`read_verified`, :func:`read_memmap_dir`): the size is checked before a byte is read, files
+  are opened read-only, and a loader never grows, truncates or rewrites a file. A mismatch raises
+  :class:`CorruptArtifact` naming the file and the command that redoes it.
+- **identity**: :func:`check_identity` compares what an artifact was made with against what is
+  asked for and raises ONE exception type, :class:`ArtifactMismatch` (the older names
+  ``DemoSetMismatch``, ``bc.ConfigMismatch`` and ``train.ConfigMismatchError`` are subclasses), naming
+  every differing field and the fix.
+- **one writer per folder**: :class:`FolderLock` (``fcntl.flock`` on ``<folder>/.lock``); a second
+  writer gets :class:`FolderLocked` naming the folder and the process that holds it. The lock dies
+  with its process (kill -9 included), so it never needs cleaning up.
+- **owned folders**: :func:`remove_owned_dir` deletes a folder only when it holds nothing but what
+  its writer writes, never one that is or contains a data set.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import fnmatch
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from clar_rl.manifest import MANIFEST_NAME
+
+__all__ = [
+    "TMP_PREFIX",
+    "LOCK_NAME",
+    "ABSENT",
+    "ArtifactMismatch",
+    "CorruptArtifact",
+    "FolderLocked",
+    "ForeignFolder",
+    "Difference",
+    "tmp_path",
+    "is_tmp",
+    "remove_stale_tmp",
+    "atomic_dir",
+    "atomic_file",
+    "file_record",
+    "file_records",
+    "read_verified",
+    "read_memmap_dir",
+    "flatten",
+    "differences",
+    "check_identity",
+    "FolderLock",
+    "manifest_kinds_inside",
+    "remove_owned_dir",
+]
+
+TMP_PREFIX = ".tmp-"
+LOCK_NAME = ".lock"
+#: how a field that one side lacks is shown
+ABSENT = "<absent>"
+
+
+# ----------------------------------------------------------------------------------------------
+# errors
+# ----------------------------------------------------------------------------------------------
+class ArtifactMismatch(ValueError):
+    """What is stored was made with other settings than what is asked for.
+
+    ``differences``: the :class:`Difference` of every field that is refused.
+    """
+
+    def __init__(self, message: str, differences: Sequence["Difference"] = ()):
+        super().__init__(message)
+        self.differences = list(differences)
+
+
+class CorruptArtifact(ValueError):
+    """A stored file is missing, truncated or changed since it was written (``path`` names it)."""
+
+    def __init__(self, message: str, path: str | os.PathLike | None = None):
+        super().__init__(message)
+        self.path = None if path is None else Path(path)
+
+
+class FolderLocked(RuntimeError):
+    """Another process is writing the folder (it holds the folder's lock)."""
+
+
+class ForeignFolder(FileExistsError):
+    """A folder holds things its would-be writer did not write (e.g. a data set): it is left alone."""
+
+
+# ----------------------------------------------------------------------------------------------
+# atomic writes: one temp convention
+# ----------------------------------------------------------------------------------------------
+def tmp_path(final: str | os.PathLike) -> Path:
+    """Where ``final`` is written before it is renamed into place: ``.tmp-<name>-<pid>`` beside it
+    (hidden, and unique per process, so two writers never share a temp)."""
+    final = Path(final)
+    return final.parent / f"{TMP_PREFIX}{final.name}-{os.getpid()}"
+
+
+def is_tmp(path: str | os.PathLike) -> bool:
+    return Path(path).name.startswith(TMP_PREFIX)
+
+
+def remove_stale_tmp(parent: str | os.PathLike, pattern: str = "*") -> list[Path]:
+    """Remove the temps under ``parent`` of final names matching ``pattern`` (interrupted writes).
+
+    Only call it while holding ``parent``'s :class:`FolderLock` (or its artifact's): a temp of a
+    live writer would be removed too."""
+    parent = Path(parent)
+    removed = []
+    if not parent.is_dir():
+        return removed
+    for p in parent.glob(f"{TMP_PREFIX}{pattern}"):
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def atomic_dir(final: str | os.PathLike) -> Iterator[Path]:
+    """Write a directory atomically: yields an empty temp directory; when the block ends without
+    an exception it is renamed to ``final`` (which must not exist: an artifact is never silently
+    replaced), else removed.
+
+    >>> with atomic_dir(root / "shard_00003") as tmp:   # doctest: +SKIP
+    ...     write_files(tmp)
+    """
+    final = Path(final)
+    if final.exists():
+        raise FileExistsError(f"{final} already exists: refusing to replace it")
+    tmp = tmp_path(final)
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        _fsync_dir(tmp)
+        os.rename(tmp, final)  # fails (rather than replacing) if a writer made ``final`` meanwhile
+        _fsync_dir(final.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+@contextmanager
+def atomic_file(final: str | os.PathLike) -> Iterator[Path]:
+    """Write a file atomically: yields a temp path to write; renamed over ``final`` on success."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path(final)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+# ----------------------------------------------------------------------------------------------
+# checksums
+# ----------------------------------------------------------------------------------------------
+def file_record(path: str | os.PathLike, chunk: int = 1 << 20) -> dict[str, Any]:
+    """``{"sha256": hex, "bytes": size}`` of one file."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+            size += len(block)
+    return {"sha256": h.hexdigest(), "bytes": size}
+
+
+def file_records(directory: str | os.PathLike, files: Iterable[str]) -> dict[str, dict[str, Any]]:
+    """:func:`file_record` of ``files`` (paths relative to ``directory``), by relative path."""
+    directory = Path(directory)
+    return {f: file_record(directory / f) for f in sorted(files)}
+
+
+def _corrupt(path: Path, problem: str, redo: str) -> CorruptArtifact:
+    return CorruptArtifact(f"{path}: {problem}. {redo}".rstrip(), path)
+
+
+def read_verified(path: str | os.PathLike, *, size: int | None = None, sha256: str | None = None,
+                  redo: str = "") -> bytearray:
+    """The bytes of ``path``, after checking its size (before reading) and its sha256 (when given).
+
+    Opened read-only; raises :class:`CorruptArtifact` (message: the file, what is wrong, ``redo``)."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise _corrupt(path, "the file is missing", redo) from None
+    if size is not None and st.st_size != size:
+        what = "truncated" if st.st_size < size else "longer than written"
+        raise _corrupt(path, f"{what}: {st.st_size} bytes on disk, {size} expected", redo)
+    buf = bytearray(st.st_size)
+    with open(path, "rb") as f:
+        n = f.readinto(buf)
+    if n != st.st_size:
+        raise _corrupt(path, f"read {n} of {st.st_size} bytes", redo)
+    if sha256 is not None and hashlib.sha256(buf).hexdigest() != sha256:
+        raise _corrupt(path, "its sha256 differs from the one recorded when it was written (changed on disk)", redo)
+    return buf
+
+
+def _torch_dtype(name: str) -> torch.dtype:
+    dtype = getattr(torch, str(name).removeprefix("torch."), None)
+    if not isinstance(dtype, torch.dtype):
+        raise ValueError(f"unknown dtype {name!r}")
+    return dtype
+
+
+def read_memmap_dir(directory: str | os.PathLike, *, records: Mapping[str, Mapping[str, Any]] | None = None,
+                    prefix: str = "", redo: str = "") -> tuple[Any, dict[str, str]]:
+    """Read a ``TensorDict.memmap_`` directory (``meta.json`` + ``<key>.memmap`` per tensor) into memory.
+
+    Unlike ``TensorDict.load_memmap`` (which maps files read-write and, for a short file, grows it
+    back with zeros), every file is opened read-only and checked before it is used: its size against
+    the shape and dtype in ``meta.json`` (and ``records``), its sha256 against ``records`` when given
+    (``{relative path: {"sha256", "bytes"}}``, paths as ``prefix + name``).
+
+    Returns ``(tensordict, {relative path: sha256})`` of the files read. Raises
+    :class:`CorruptArtifact` (names the file and ``redo``).
+    """
+    from tensordict import TensorDict
+
+    directory = Path(directory)
+    records = records or {}
+    digests: dict[str, str] = {}
+
+    def rec(name: str) -> Mapping[str, Any]:
+        return records.get(prefix + name, {})
+
+    meta_path = directory / "meta.json"
+    raw = read_verified(meta_path, size=rec("meta.json").get("bytes"), sha256=rec("meta.json").get("sha256"), redo=redo)
+    digests[prefix + "meta.json"] = hashlib.sha256(raw).hexdigest()
+    try:
+        meta = json.loads(bytes(raw).decode())
+        batch = [int(s) for s in meta["shape"]]
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as err:
+        raise _corrupt(meta_path, f"not a readable tensordict memmap description ({err})", redo) from None
+    tensors = {}
+    for key, leaf in meta.items():
+        if not isinstance(leaf, dict) or "dtype" not in leaf:
+            continue
+        path = directory / f"{key}.memmap"
+        try:
+            dtype = _torch_dtype(leaf["dtype"])
+            shape = [int(s) for s in leaf["shape"]]
+        except (ValueError, KeyError, TypeError) as err:
+            raise _corrupt(meta_path, f"entry {key!r} is not readable ({err})", redo) from None
+        expected = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+        r = rec(path.name)
+        if r.get("bytes") not in (None, expected):
+            raise _corrupt(meta_path, f"entry {key!r} describes {expected} bytes, {r['bytes']} were written", redo)
+        buf = read_verified(path, size=expected, sha256=r.get("sha256"), redo=redo)
+        digests[prefix + path.name] = r.get("sha256") or hashlib.sha256(buf).hexdigest()
+        t = torch.frombuffer(buf, dtype=dtype) if expected else torch.empty(0, dtype=dtype)
+        tensors[key] = t.reshape(shape)
+    missing = sorted(set(records) - set(digests) - {prefix + MANIFEST_NAME})
+    missing = [m for m in missing if m.startswith(prefix) and "/" not in m[len(prefix):]]
+    if missing:
+        raise _corrupt(directory, f"files recorded when it was written are not described by meta.json: {missing}", redo)
+    try:
+        td = TensorDict(tensors, batch_size=batch)
+    except RuntimeError as err:
+        raise _corrupt(meta_path, f"shapes do not fit the batch {batch} ({err})", redo) from None
+    return td, digests
+
+
+# ----------------------------------------------------------------------------------------------
+# identity: one check
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Difference:
+    """One field that differs: its dotted name and both values (:data:`ABSENT` where missing)."""
+
+    field: str
+    stored: Any
+    requested: Any
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}, "c": (2,)} -> {"a.b": 1, "c": [2]}`` (an empty nested mapping stays a leaf)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, Mapping) and v:
+            out.update(flatten(v, name + "."))
+        else:
+            out[name] = list(v) if isinstance(v, tuple) else (dict(v) if isinstance(v, Mapping) else v)
+    return out
+
+
+def _under(name: str, prefixes: Iterable[str]) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+def differences(stored: Mapping[str, Any], requested: Mapping[str, Any], *, fields: Iterable[str] | None = None,
+                ignore: Iterable[str] = (), legacy: Mapping[str, Any] | None = None) -> list[Difference]:
+    """Every leaf (dotted names) that differs between ``stored`` and ``requested``.
+
+    Args:
+        fields: compare only these (dotted names or prefixes); default every field of either side.
+        ignore: skip fields equal to or under these.
+        legacy: the value a stored artifact older than a field has for it (e.g. ``{"backend": "cpu"}``).
+    """
+    a = {**flatten(dict(legacy or {})), **flatten(stored)}
+    b = flatten(requested)
+    ignore = tuple(ignore)
+    names = sorted(set(a) | set(b))
+    if fields is not None:
+        fields = tuple(fields)
+        names = [n for n in names if _under(n, fields)]
+    out = []
+    for name in names:
+        if _under(name, ignore):
+            continue
+        va, vb = a.get(name, ABSENT), b.get(name, ABSENT)
+        if va != vb:
+            out.append(Difference(name, va, vb))
+    return out
+
+
+def check_identity(
+    stored: Mapping[str, Any],
+    requested: Mapping[str, Any],
+    *,
+    what: str,
+    fix: str = "",
+    allow: Iterable[str] = (),
+    never: Iterable[str] = (),
+    never_fix: str = "Fields under {never} cannot be changed.",
+    fields: Iterable[str] | None = None,
+    ignore: Iterable[str] = (),
+    legacy: Mapping[str, Any] | None = None,
+    line: str = "{field}: stored {stored!r}, requested {requested!r}",
+    head: str = ": ",
+    join: str = "; ",
+    tail: str = ". ",
+    hints: Sequence[str] = (),
+    error: type[ArtifactMismatch] = ArtifactMismatch,
+) -> list[Difference]:
+    """Refuse ``requested`` when it differs from ``stored``, naming every field and the fix.
+
+    A differing field is accepted when it is equal to or under an entry of ``allow`` (a deliberate,
+    recorded change, e.g. ``resume_allow_changes=[epochs]``), unless it is under ``never`` (e.g. the
+    model's shape: the stored weights would not fit). Returns the accepted differences; raises
+    ``error`` (an :class:`ArtifactMismatch`) for the others, with the message
+    ``what + head + join(lines) + tail + hints + fix`` where ``fix`` may name the refused fields
+    that could be allowed as ``{fields}`` (comma-separated) and ``never_fix`` the ``{never}`` list.
+    """
+    allow, never = tuple(allow), tuple(never)
+    diffs = differences(stored, requested, fields=fields, ignore=ignore, legacy=legacy)
+    refused = [d for d in diffs if not _under(d.field, allow) or _under(d.field, never)]
+    if not refused:
+        return diffs
+    lines = join.join(line.format(field=d.field, stored=d.stored, requested=d.requested) for d in refused)
+    advice = list(hints)
+    allowable = [d.field for d in refused if not _under(d.field, never)]
+    if allowable and fix:
+        advice.append(fix.format(fields=",".join(allowable)))
+    if len(allowable) < len(refused) and never_fix:
+        advice.append(never_fix.format(never=list(never)))
+    raise error(f"{what}{head}{lines}{tail}{' '.join(advice)}".rstrip(), refused)
+
+
+# ----------------------------------------------------------------------------------------------
+# one writer per folder
+# ----------------------------------------------------------------------------------------------
+_HELD: dict[str, list[Any]] = {}  # realpath -> [fd, depth]: re-entrant within a process
+
+
+class FolderLock:
+    """Exclusive lock of an output folder for the life of a ``with`` block (``fcntl.flock`` on
+    ``<folder>/.lock``; the folder is created). Re-entrant within one process; a second process
+    gets :class:`FolderLocked` at once (no waiting) naming the folder and the holder.
+
+    The kernel releases the lock when its process dies, so a killed writer never leaves the folder
+    locked; the lock file itself stays (removing it would race with a new writer)."""
+
+    def __init__(self, folder: str | os.PathLike, *, purpose: str = "writing"):
+        self.folder = Path(folder)
+        self.purpose = purpose
+        self._key: str | None = None
+
+    def __enter__(self) -> "FolderLock":
+        self.folder.mkdir(parents=True, exist_ok=True)
+        key = os.path.realpath(self.folder)
+        if key in _HELD:
+            _HELD[key][1] += 1
+            self._key = key
+            return self
+        path = self.folder / LOCK_NAME
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            holder = ""
+            try:
+                holder = os.pread(fd, 4096, 0).decode(errors="replace").strip()
+            except OSError:
+                pass
+            os.close(fd)
+            if err.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise
+            raise FolderLocked(
+                f"{self.folder} is locked by another process ({holder or 'holder unknown'}; lock file {path}): "
+                f"only one process may be {self.purpose} it at a time. Wait for that process to finish, or use "
+                "another folder."
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()}: {' '.join(sys.argv)[:300]}\n".encode(), 0)
+        _HELD[key] = [fd, 1]
+        self._key = key
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        entry = _HELD.get(self._key or "")
+        if entry is None:
+            return
+        entry[1] -= 1
+        if entry[1] == 0:
+            del _HELD[self._key]
+            fcntl.flock(entry[0], fcntl.LOCK_UN)
+            os.close(entry[0])
+        self._key = None
+
+
+# ----------------------------------------------------------------------------------------------
+# owned folders
+# ----------------------------------------------------------------------------------------------
+def manifest_kinds_inside(folder: str | os.PathLike) -> dict[Path, str]:
+    """``{manifest path: kind}`` of every ``manifest.json`` in or under ``folder`` (an unreadable
+    one reads as ``"<unreadable>"``)."""
+    out: dict[Path, str] = {}
+    for path in Path(folder).rglob(MANIFEST_NAME):
+        try:
+            out[path] = str(json.loads(path.read_text()).get("kind"))
+        except (OSError, ValueError, AttributeError):
+            out[path] = "<unreadable>"
+    return out
+
+
+def remove_owned_dir(folder: str | os.PathLike, *, entries: Iterable[str], kinds: Iterable[str], what: str,
+                     keep: Iterable[str | os.PathLike] = (), dry_run: bool = False) -> None:
+    """Delete ``folder`` only if everything in it is what its writer writes, else raise
+    :class:`ForeignFolder` naming what is not (nothing is deleted then).
+
+    Args:
+        entries: glob patterns of the top-level names the writer makes (its lock and temps are
+            always allowed).
+        kinds: the ``manifest.json`` kinds it writes (any other manifest, e.g. a data set's, makes
+            the folder foreign, wherever it lies inside).
+        what: the writer's artifact, for the message (e.g. "behaviour-cloning run").
+        keep: paths that must survive (e.g. a demo folder): if ``folder`` is or contains one of
+            them, it is foreign.
+        dry_run: only check (raise or return), delete nothing.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        return
+    patterns = [*entries, LOCK_NAME, f"{TMP_PREFIX}*"]
+    kinds = set(kinds)
+    real = Path(os.path.realpath(folder))
+    inside = [Path(k) for k in keep if Path(os.path.realpath(k)) == real or real in Path(os.path.realpath(k)).parents]
+    foreign = sorted(p.name for p in folder.iterdir() if not any(fnmatch.fnmatch(p.name, pat) for pat in patterns))
+    data = {str(p.relative_to(folder)): k for p, k in manifest_kinds_inside(folder).items() if k not in kinds}
+    if inside or foreign or data:
+        parts = []
+        if inside:
+            parts.append(f"it is or contains {', '.join(map(str, inside))}")
+        if data:
+            parts.append("it holds other artifacts (" + ", ".join(f"{p}: {k}" for p, k in sorted(data.items())[:4]) + ")")
+        if foreign:
+            parts.append(f"it holds files a {what} does not write ({', '.join(foreign[:6])}{', ...' if len(foreign) > 6 else ''})")
+        raise ForeignFolder(f"refusing to delete {folder}: " + "; ".join(parts) + ". Choose another folder, or "
+                            "move those files away yourself.")
+    if not dry_run:
+        shutil.rmtree(folder)
