@@ -27,7 +27,8 @@ render_device: null       # null: cuda if Warp sees a GPU, else cpu
 num_workers: 1            # ParallelEnv workers of the evaluation rollouts
 backend: auto             # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
 run_dir: runs/bc/${encoder.kind}_seed${seed}
-resume: false             # true: continue run_dir from its last checkpoint
+resume: false             # true: continue run_dir from its last checkpoint (error if there is none); auto: continue or start
+resume_allow_changes: []  # identity fields a resume may change on purpose, e.g. [epochs] or [eval_cameras] (recorded in run.json)
 rerun_episodes: 0         # rerun logs of this many rollouts (per task) of the final evaluation
 text_features: assets/minilm_task_descriptions.pt
 feature_batch: 256

@@ -74,7 +74,7 @@ def _collect(demo: DemoConfig, timings: dict[str, float], key: str = "collect_s"
 def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, timings: dict[str, float]) -> list[dict[str, Any]]:
     results = []
     for seed in seeds:
-        cfg = dataclasses.replace(base, seed=int(seed), run_dir=str(out / f"{name}_seed{seed}"), resume=True)
+        cfg = dataclasses.replace(base, seed=int(seed), run_dir=str(out / f"{name}_seed{seed}"), resume="auto")
         r = train_bc(cfg)
         for k, v in r["timings"].items():
             timings[f"{name}.{k}"] = timings.get(f"{name}.{k}", 0.0) + v

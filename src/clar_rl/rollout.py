@@ -52,6 +52,7 @@ from torchrl.envs import ParallelEnv, SerialEnv, Transform, TransformedEnv
 
 from clar_rl import keys
 from clar_rl.envs import EVAL_TASKS, MetaWorldEnv, normalize_task, task_model
+from clar_rl.envs.actions import check_action
 from clar_rl.envs.tasks import ALL_TASKS
 
 __all__ = [
@@ -403,6 +404,8 @@ class TaskPool:
         self.tasks = [normalize_task(t) for t in tasks]
         if not self.tasks:
             raise ValueError("TaskPool needs at least one slot")
+        self._seeds: list[int] = []  # of the last reset, and the steps since (named by step's errors)
+        self._t = 0
         self.num_slots = len(self.tasks)
         self.max_steps = int(max_steps)
         self.task_names = list(dict.fromkeys(self.tasks))
@@ -481,10 +484,17 @@ class TaskPool:
         """Reset every slot, slot i from ``seeds[i]``; returns :meth:`observe` of the reset."""
         if len(seeds) != self.num_slots:
             raise ValueError(f"need one seed per slot ({self.num_slots}), got {len(seeds)}")
-        return self.observe(self.physics.reset([int(s) for s in seeds]))
+        self._seeds, self._t = [int(s) for s in seeds], 0
+        return self.observe(self.physics.reset(self._seeds))
 
     def step(self, action: torch.Tensor) -> TensorDict:
-        """Step every slot with ``action`` (E, 4), on any device; returns :meth:`observe` of the next state."""
+        """Step every slot with ``action`` (E, 4), on any device; returns :meth:`observe` of the next state.
+
+        A wrong shape or a non-finite value is refused here, in this process, naming the slot, its
+        task and seed and the step (the envs refuse it too: :func:`clar_rl.envs.actions.check_action`)."""
+        check_action(action.detach(), (self.num_slots, 4), env=f"TaskPool ({self.backend} physics)", steps=self._t,
+                     label=lambda i: f"{self.tasks[i]}, seed {self._seeds[i]}", unit="slot")
+        self._t += 1
         return self.observe(self.physics.step(action))
 
     # ------------------------------------------------------------------ rollout

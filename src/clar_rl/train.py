@@ -50,6 +50,7 @@ from clar_rl.checkpoint import (
     save_checkpoint,
     unwrap_model,
 )
+from clar_rl.store import ABSENT, ArtifactMismatch, check_identity, differences
 
 log = logging.getLogger(__name__)
 
@@ -1030,43 +1031,15 @@ class Trainer:
 # ----------------------------------------------------------------------------------------------
 
 
-class ConfigMismatchError(ValueError):
+class ConfigMismatchError(ArtifactMismatch):
     """A resumed run's config differs from the config its checkpoint was trained with."""
-
-
-_ABSENT = "<absent>"
-
-
-def _flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(cfg, Mapping):
-        if not cfg and prefix:
-            return {prefix: {}}
-        out: dict[str, Any] = {}
-        for k, v in cfg.items():
-            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
-        return out
-    if isinstance(cfg, tuple):
-        cfg = list(cfg)
-    return {prefix: cfg}
-
-
-def _under(key: str, prefixes: Iterable[str]) -> bool:
-    return any(key == p or key.startswith(p + ".") for p in prefixes)
 
 
 def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any], *, ignore: Iterable[str] = ()) -> list[tuple[str, Any, Any]]:
     """``[(dotted field, saved value, current value)]`` for every leaf that differs (a field only
-    one side has shows ``"<absent>"`` on the other), skipping fields equal to or under ``ignore``."""
-    ignore = tuple(ignore)
-    a, b = _flatten(saved), _flatten(current)
-    diffs = []
-    for key in sorted(set(a) | set(b)):
-        if _under(key, ignore):
-            continue
-        va, vb = a.get(key, _ABSENT), b.get(key, _ABSENT)
-        if va != vb:
-            diffs.append((key, va, vb))
-    return diffs
+    one side has shows ``"<absent>"`` on the other), skipping fields equal to or under ``ignore``
+    (:func:`clar_rl.store.differences`)."""
+    return [(d.field, d.stored, d.requested) for d in differences(saved, current, ignore=ignore)]
 
 
 def check_resume_config(
@@ -1084,32 +1057,22 @@ def check_resume_config(
     Raises :class:`ConfigMismatchError` naming every differing field with both values, unless the
     field is equal to or under an entry of ``allow`` (an explicit, recorded choice: e.g. a longer
     ``optim.total_steps``). Fields under ``never_allow`` (e.g. ``model``: the weights would not
-    fit) are refused even when allowed. Returns the allowed differences."""
+    fit) are refused even when allowed. Returns the allowed differences. The one identity check:
+    :func:`clar_rl.store.check_identity`."""
     where = f" {checkpoint}" if checkpoint else ""
     if saved is None:
         raise ConfigMismatchError(f"cannot resume from checkpoint{where}: it records no run config to compare with")
-    allow, never_allow = tuple(allow), tuple(never_allow)
-    diffs = config_differences(saved, current, ignore=ignore)
-    refused = [d for d in diffs if not _under(d[0], allow) or _under(d[0], never_allow)]
-    if not refused:
-        return diffs
-    lines = [f"  {k}: checkpoint has {v0!r}, this run has {v1!r}" for k, v0, v1 in refused]
-    hints = []
-    preset = [d for d in refused if d[0] == "model.preset"]
-    if preset:
-        hints.append(f"The checkpoint was trained with model preset {preset[0][1]!r}: resume with model={preset[0][1]}.")
-    if any(not _under(k, never_allow) for k, _, _ in refused):
-        fields = ",".join(k for k, _, _ in refused if not _under(k, never_allow))
-        hints.append(
-            f"Resume with the checkpoint's values (the same overrides as the first run), use a new run_dir, or "
-            f"accept the change on purpose with {allow_option}=[{fields}]."
-        )
-    if any(_under(k, never_allow) for k, _, _ in refused):
-        hints.append(f"Fields under {list(never_allow)} cannot be changed on resume (the checkpoint's weights would not fit).")
-    raise ConfigMismatchError(
-        f"cannot resume from checkpoint{where}: this run's config differs from the one it was trained with:\n"
-        + "\n".join(lines) + "\n" + " ".join(hints)
+    preset = [d for d in differences(saved, current, ignore=ignore) if d.field == "model.preset"]
+    hints = [f"The checkpoint was trained with model preset {preset[0].stored!r}: resume with model={preset[0].stored}."] if preset else []
+    accepted = check_identity(
+        saved, current, ignore=ignore, allow=allow, never=never_allow, hints=hints, error=ConfigMismatchError,
+        what=f"cannot resume from checkpoint{where}: this run's config differs from the one it was trained with",
+        line="  {field}: checkpoint has {stored!r}, this run has {requested!r}", head=":\n", join="\n", tail="\n",
+        fix="Resume with the checkpoint's values (the same overrides as the first run), use a new run_dir, or "
+            f"accept the change on purpose with {allow_option}=[{{fields}}].",
+        never_fix="Fields under {never} cannot be changed on resume (the checkpoint's weights would not fit).",
     )
+    return [(d.field, d.stored, d.requested) for d in accepted]
 
 
 def write_summary(run_dir: str | os.PathLike, result: TrainResult, *, tail: int = 50, extra: Mapping[str, Any] | None = None) -> Path:

@@ -87,6 +87,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from clar_rl import keys
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, sha256_file, verify_checksums, write_manifest
+from clar_rl.store import ArtifactMismatch, check_identity
 
 __all__ = [
     "FORMAT_VERSION",
@@ -343,18 +344,6 @@ class BuildSummary:
         return "\n".join(lines)
 
 
-def _config_diff(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
-    """Names of the fields that differ between two JSON-like dicts (nested names joined by '.')."""
-    out = []
-    for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k, "<missing>"), b.get(k, "<missing>")
-        if isinstance(va, Mapping) and isinstance(vb, Mapping):
-            out += _config_diff(va, vb, f"{prefix}{k}.")
-        elif va != vb:
-            out.append(f"{prefix}{k}: {va!r} (on disk) != {vb!r} (requested)")
-    return out
-
-
 # ================================================================================================
 # Geometry: randomised cameras and view fusion
 # ================================================================================================
@@ -540,13 +529,12 @@ class ShardedDatasetWriter:
                     f"{self.out_dir} holds format_version {old.get('format_version')}, this code writes {FORMAT_VERSION}: "
                     "use another out_dir"
                 )
-            diff = _config_diff({**self.legacy_config, **(old.get("config") or {})}, self.config)
-            if diff:
-                raise ValueError(
-                    f"{self.out_dir} already holds a data set built with another config; differing fields:\n  "
-                    + "\n  ".join(diff)
-                    + "\nuse another out_dir, or delete this one to rebuild"
-                )
+            check_identity(
+                old.get("config") or {}, self.config, legacy=self.legacy_config,
+                what=f"{self.out_dir} already holds a data set built with another config; differing fields",
+                line="{field}: {stored!r} (on disk) != {requested!r} (requested)", head=":\n  ", join="\n  ",
+                tail="\n", fix="use another out_dir, or delete this one to rebuild",
+            )
         else:
             visible = [p.name for p in self.out_dir.iterdir() if not p.name.startswith(".")]
             if visible:
@@ -1014,7 +1002,10 @@ def build_pretrain_dataset(
         writer.open()
     except ValueError as err:
         if backend == "auto" and "backend:" in str(err):
-            raise ValueError(f"{err}\n(backend='auto' resolved to {cfg.backend!r} on render device {device!r})") from None
+            msg = f"{err}\n(backend='auto' resolved to {cfg.backend!r} on render device {device!r})"
+            if isinstance(err, ArtifactMismatch):
+                raise ArtifactMismatch(msg, err.differences) from None
+            raise ValueError(msg) from None
         raise
     todo = writer.missing()
     skipped = writer.num_shards - len(todo)

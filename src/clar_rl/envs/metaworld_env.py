@@ -52,6 +52,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from clar_rl import keys
+from clar_rl.envs.actions import check_action
 from clar_rl.envs.compat import apply_metaworld_patch, fix_weld_eq_data
 from clar_rl.envs.tasks import metaworld_name, normalize_task
 
@@ -304,8 +305,9 @@ class MetaWorldEnv(EnvBase):
                 f"MetaWorldEnv({self.task!r}) stepped past max_steps={self.max_steps}: "
                 "reset it first (truncated was True)"
             )
-        action = tensordict.get("action").detach().to("cpu", torch.float32).numpy()
-        action = np.clip(action.reshape(_ACTION_DIM), -1.0, 1.0)
+        action = check_action(tensordict.get("action").detach(), (_ACTION_DIM,), env=f"MetaWorldEnv({self.task!r})",
+                              steps=[self._step_count], label=lambda _: f"seed {self._seed}")
+        action = np.clip(action.to("cpu", torch.float32).numpy(), -1.0, 1.0)
         obs, reward, _, _, info = self._env.step(action)
         self._step_count += 1
         success = bool(float(info.get("success", 0.0)) > 0.5)

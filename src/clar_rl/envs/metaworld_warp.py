@@ -72,6 +72,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from clar_rl import keys
+from clar_rl.envs.actions import check_action
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metaworld_env
 from clar_rl.envs.tasks import normalize_task
 from clar_rl.envs.warp_tasks import WarpTaskSpec, warp_task_spec
@@ -904,8 +905,10 @@ class MetaWorldWarpEnv(EnvBase):
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        action = tensordict.get("action")
-        self._action_t.copy_(action.detach().reshape(self.num_worlds, _ACTION_DIM).to(torch.float32))
+        action = check_action(tensordict.get("action").detach(), (self.num_worlds, _ACTION_DIM),
+                              env=f"MetaWorldWarpEnv({self.task!r})", steps=self._steps,
+                              label=lambda w: f"seed {self._seeds[w]}" if self._seeds else None)
+        self._action_t.copy_(action.to(torch.float32))
         self._step_physics()
         cur = self._current_obs()
         obs = torch.cat([cur, self._prev, self._target], -1)
