@@ -50,7 +50,7 @@ from clar_rl.checkpoint import (
     save_checkpoint,
     unwrap_model,
 )
-from clar_rl.store import ABSENT, ArtifactMismatch, check_identity, differences
+from clar_rl.store import ArtifactMismatch, check_identity, differences
 
 log = logging.getLogger(__name__)
 
