@@ -1,0 +1,215 @@
+"""clar_rl.store: atomic writes, verified reads, the one identity check, folder locks, owned folders."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from clar_rl import store
+from clar_rl.store import (
+    ArtifactMismatch,
+    CorruptArtifact,
+    FolderLock,
+    FolderLocked,
+    ForeignFolder,
+    atomic_dir,
+    atomic_file,
+    check_identity,
+    file_records,
+    read_memmap_dir,
+    read_verified,
+    remove_owned_dir,
+)
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+
+# ---------------------------------------------------------------------------------------------- atomic writes
+def test_atomic_dir_renames_when_complete_and_leaves_nothing_when_interrupted(tmp_path):
+    final = tmp_path / "shard_00000"
+    with atomic_dir(final) as tmp:
+        assert tmp.name == f".tmp-shard_00000-{os.getpid()}" and tmp.parent == tmp_path  # one hidden convention
+        (tmp / "a.bin").write_bytes(b"x")
+        assert not final.exists()  # nothing visible until it is complete
+    assert (final / "a.bin").read_bytes() == b"x"
+    with pytest.raises(FileExistsError, match="refusing to replace"):
+        with atomic_dir(final):
+            pass
+    other = tmp_path / "shard_00001"
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_dir(other) as tmp:
+            (tmp / "half").write_bytes(b"y")
+            raise KeyboardInterrupt
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shard_00000"]  # no temp, no half shard
+
+
+def test_atomic_file_replaces_only_when_complete(tmp_path):
+    path = tmp_path / "f.json"
+    path.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_file(path) as tmp:
+            tmp.write_text("new, half")
+            raise RuntimeError
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["f.json"]
+    with atomic_file(path) as tmp:
+        tmp.write_text("new")
+    assert path.read_text() == "new"
+
+
+# ---------------------------------------------------------------------------------------------- verified reads
+def _memmap_dir(root: Path) -> tuple[Path, dict]:
+    td = TensorDict({"action": torch.arange(24, dtype=torch.float32).reshape(2, 3, 4),
+                     "step": torch.arange(6).reshape(2, 3), "success": torch.ones(2, 3, dtype=torch.bool)}, [2, 3])
+    td.memmap_(prefix=root)
+    files = [p.name for p in root.iterdir()]
+    return root, file_records(root, files)
+
+
+def test_read_memmap_dir_round_trip_and_checksums(tmp_path):
+    d, rec = _memmap_dir(tmp_path / "data")
+    td, digests = read_memmap_dir(d, records=rec)
+    assert td.batch_size == (2, 3) and torch.equal(td["action"], torch.arange(24.0).reshape(2, 3, 4))
+    assert td["success"].dtype == torch.bool and td["step"].dtype == torch.int64
+    assert digests == {k: v["sha256"] for k, v in rec.items()}
+    # one flipped byte: refused, naming the file and the command that redoes it
+    p = d / "action.memmap"
+    raw = bytearray(p.read_bytes())
+    raw[5] ^= 0xFF
+    p.write_bytes(bytes(raw))
+    with pytest.raises(CorruptArtifact, match=r"action\.memmap: its sha256 differs.*redo me"):
+        read_memmap_dir(d, records=rec, redo="redo me")
+    td, _ = read_memmap_dir(d)  # without records, only sizes can be checked (legacy)
+    assert td.batch_size == (2, 3)
+
+
+def test_truncated_file_is_refused_and_never_grown(tmp_path):
+    d, _ = _memmap_dir(tmp_path / "data")
+    p = d / "action.memmap"
+    with open(p, "r+b") as f:
+        f.truncate(40)
+    stamp = p.stat().st_mtime_ns
+    with pytest.raises(CorruptArtifact, match=r"action\.memmap: truncated: 40 bytes on disk, 96 expected"):
+        read_memmap_dir(d)
+    assert p.stat().st_size == 40 and p.stat().st_mtime_ns == stamp  # read-only: never grown back
+    with pytest.raises(CorruptArtifact, match="the file is missing"):
+        read_verified(d / "nope.memmap", size=4)
+
+
+def test_broken_meta_or_deleted_file_names_the_file(tmp_path):
+    d, _ = _memmap_dir(tmp_path / "a")
+    (d / "step.memmap").unlink()
+    with pytest.raises(CorruptArtifact, match=r"step\.memmap: the file is missing"):
+        read_memmap_dir(d)
+    d, _ = _memmap_dir(tmp_path / "b")
+    (d / "meta.json").write_text('{"action": {"shape": [2, 3')
+    with pytest.raises(CorruptArtifact, match=r"meta\.json: not a readable tensordict memmap description"):
+        read_memmap_dir(d)
+
+
+# ---------------------------------------------------------------------------------------------- identity
+def test_check_identity_names_every_field_and_the_fix():
+    stored = {"cameras": ["corner"], "size": {"h": 128, "w": 128}, "steps": 200}
+    with pytest.raises(ArtifactMismatch) as err:
+        check_identity(stored, {"cameras": ["corner2"], "size": {"h": 64, "w": 128}, "steps": 200},
+                       what="set X was made otherwise", fix="use another folder")
+    msg = str(err.value)
+    assert msg == ("set X was made otherwise: cameras: stored ['corner'], requested ['corner2']; "
+                   "size.h: stored 128, requested 64. use another folder")
+    assert [d.field for d in err.value.differences] == ["cameras", "size.h"]
+    # allowed on purpose: returned; never-changeable fields refused even when allowed
+    acc = check_identity(stored, {**stored, "steps": 300}, what="w", allow=["steps"])
+    assert [(d.field, d.stored, d.requested) for d in acc] == [("steps", 200, 300)]
+    with pytest.raises(ArtifactMismatch) as err:
+        check_identity(stored, {**stored, "size": {"h": 1, "w": 128}, "steps": 1}, what="w", allow=["size"],
+                       never=["size"], fix="allow=[{fields}]", never_fix="Fields under {never} cannot be changed.")
+    assert str(err.value) == ("w: size.h: stored 128, requested 1; steps: stored 200, requested 1. allow=[steps] "
+                              "Fields under ['size'] cannot be changed.")
+    # a field the stored artifact predates gets its legacy value; a missing one reads as <absent>
+    assert check_identity({"a": 1}, {"a": 1, "backend": "cpu"}, what="w", legacy={"backend": "cpu"}) == []
+    with pytest.raises(ArtifactMismatch, match="backend: stored '<absent>', requested 'cpu'"):
+        check_identity({"a": 1}, {"a": 1, "backend": "cpu"}, what="w")
+
+
+def test_old_exception_names_are_the_one_type():
+    from clar_rl.bc import ConfigMismatch
+    from clar_rl.checkpoint import CheckpointError
+    from clar_rl.data.demos import DemoSetMismatch
+    from clar_rl.train import ConfigMismatchError
+
+    for cls in (DemoSetMismatch, ConfigMismatch, ConfigMismatchError):
+        assert issubclass(cls, ArtifactMismatch) and issubclass(cls, ValueError)
+    assert issubclass(ConfigMismatch, CheckpointError)  # old `except CheckpointError` still catches it
+
+
+# ---------------------------------------------------------------------------------------------- locks
+def _hold_lock_in_child(folder: Path, ready: Path) -> subprocess.Popen:
+    code = textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {SRC!r})
+        from pathlib import Path
+        from clar_rl.store import FolderLock
+        with FolderLock({str(folder)!r}):
+            Path({str(ready)!r}).write_text("x")
+            time.sleep(60)
+    """)
+    return subprocess.Popen([sys.executable, "-c", code])
+
+
+def _wait_for(path: Path, proc: subprocess.Popen) -> None:
+    for _ in range(600):
+        if path.exists() or proc.poll() is not None:
+            break
+        import time
+
+        time.sleep(0.05)
+    assert path.exists(), "the child never took the lock"
+
+
+def test_folder_lock_refuses_a_second_process_and_dies_with_its_holder(tmp_path):
+    folder = tmp_path / "out"
+    child = _hold_lock_in_child(folder, tmp_path / "ready")
+    try:
+        _wait_for(tmp_path / "ready", child)
+        with pytest.raises(FolderLocked, match=rf"{folder}.*locked by another process \(pid {child.pid}"):
+            with FolderLock(folder):
+                pass
+    finally:
+        child.kill()  # as kill -9: the kernel releases the lock
+        child.wait()
+    with FolderLock(folder):
+        with FolderLock(folder):  # re-entrant within a process
+            pass
+
+
+# ---------------------------------------------------------------------------------------------- owned folders
+def test_remove_owned_dir_deletes_only_what_its_writer_wrote(tmp_path):
+    kw = dict(entries=["results.json", "checkpoints"], kinds=["clar_rl.checkpoint"], what="run")
+    run = tmp_path / "run"
+    (run / "checkpoints" / "step_1").mkdir(parents=True)
+    (run / "checkpoints" / "step_1" / "manifest.json").write_text('{"kind": "clar_rl.checkpoint"}')
+    (run / "results.json").write_text("{}")
+    (run / "notes.txt").write_text("mine")
+    with pytest.raises(ForeignFolder, match=r"refusing to delete .*notes\.txt"):
+        remove_owned_dir(run, **kw)
+    assert (run / "notes.txt").exists()
+    (run / "notes.txt").unlink()
+    (run / "checkpoints" / "data").mkdir()
+    (run / "checkpoints" / "data" / "manifest.json").write_text('{"kind": "clar_rl.demos"}')
+    with pytest.raises(ForeignFolder, match=r"other artifacts \(checkpoints/data/manifest\.json: clar_rl\.demos\)"):
+        remove_owned_dir(run, **kw)
+    with pytest.raises(ForeignFolder, match="it is or contains"):
+        remove_owned_dir(run, **kw, keep=[run / "checkpoints"])
+    store.remove_stale_tmp(run)  # nothing to remove
+    (run / "checkpoints" / "data" / "manifest.json").unlink()
+    (run / "checkpoints" / "data").rmdir()
+    remove_owned_dir(run, **kw, dry_run=True)
+    assert run.exists()
+    remove_owned_dir(run, **kw)
+    assert not run.exists()
