@@ -4,7 +4,9 @@
     python recipes/eval.py run_dir=runs/bc/clar_seed0 which=last cameras=[corner2]   # perspective change
 
 Same batched evaluation as training (clar_rl.bc.evaluate_policy): every rollout in one batch, from
-evaluation seeds disjoint from the demos'. Writes eval.json / eval.md and prints the table.
+evaluation seeds disjoint from the demos'. The clouds are made as the run recorded (its demo set's
+cameras, size, points, crop), not from the demo folder as it is now; the run's frozen encoder is
+found from any working directory. Writes eval.json / eval.md and prints the table.
 """
 
 from __future__ import annotations

@@ -7,10 +7,11 @@ steps: null               # null: the run's eval_steps
 num_workers: 1
 render_device: null
 device: auto
-backend: auto             # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
+backend: auto             # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU); null: the run's recorded one
 rerun_episodes: 0         # rerun logs of this many rollouts per task
 out_dir: null             # null: <run_dir>/eval_<which>
-expect: null              # fields the checkpoint must have, e.g. expect={encoder: {kind: clar}, tasks: [reach]}
+expect: null              # identity fields the run must have, e.g. expect={encoder: {kind: clar}, tasks: [reach]} or
+                          # expect={data: {demos: {num_points: 1024}}, eval_cameras: [corner], backend: cpu}
 progress: true
 
 hydra:
