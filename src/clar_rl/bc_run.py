@@ -97,15 +97,24 @@ def check_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike) -> Path 
         return None
     if not run_dir.is_dir():
         raise ForeignFolder(f"run_dir {run_dir} is a file, not a folder")
-    kinds = {str(p.relative_to(run_dir)): k for p, k in manifest_kinds_inside(run_dir).items() if k not in RUN_MANIFEST_KINDS}
-    if kinds or _contains(run_dir, demos):
-        what = ", ".join(f"{p} ({k})" for p, k in sorted(kinds.items())[:3]) or str(demos)
-        raise ForeignFolder(f"run_dir {run_dir} is or contains a data set ({what}): a run never writes into one. "
-                            "Choose another run_dir.")
+    def data_set(what: str) -> ForeignFolder:
+        return ForeignFolder(f"run_dir {run_dir} is or contains a data set ({what}): a run never writes into one. "
+                             "Choose another run_dir.")
+
+    if _contains(run_dir, demos):
+        raise data_set(f"the demos, {demos}")
+    if (run_dir / MANIFEST_NAME).exists():
+        raise data_set(f"{run_dir / MANIFEST_NAME}: {read_manifest(run_dir).get('kind')}")
     visible = [p.name for p in run_dir.iterdir() if not p.name.startswith(".")]
-    if visible and not _is_run_marker(run_dir):
+    if visible and not _is_run_marker(run_dir):  # checked before walking the tree: it may be large
+        sets = [n for n in visible if (run_dir / n / MANIFEST_NAME).is_file()]
+        if sets:
+            raise data_set(", ".join(f"{n}/{MANIFEST_NAME}" for n in sorted(sets)[:3]))
         raise ForeignFolder(f"run_dir {run_dir} is not empty ({', '.join(sorted(visible)[:5])}) and holds no "
                             f"behaviour-cloning run ({RUN_RECORD}): refusing to write a run into it. Choose another run_dir.")
+    kinds = {str(p.relative_to(run_dir)): k for p, k in manifest_kinds_inside(run_dir).items() if k not in RUN_MANIFEST_KINDS}
+    if kinds:
+        raise data_set(", ".join(f"{p}: {k}" for p, k in sorted(kinds.items())[:3]))
     return latest_checkpoint(run_dir / "checkpoints") if (run_dir / "checkpoints").exists() else None
 
 

@@ -386,6 +386,7 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
     from tqdm import tqdm
 
     from clar_rl.rollout import TaskPool, demo_seeds
+
     per_round = cfg.envs_per_task or max(1, cfg.episodes + (cfg.episodes + 4) // 5)
     max_attempts = cfg.max_attempts or 3 * cfg.episodes
     t_start = time.perf_counter()
