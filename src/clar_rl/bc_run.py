@@ -188,8 +188,9 @@ def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoin
     ignore: list[str] = []
     if legacy:  # what a legacy checkpoint does not record cannot be compared
         ignore = ["data"] + [k for k in ("eval_cameras", "backend") if stored.get(k) is None]
-        warnings.warn(f"{checkpoint} was written before runs recorded their data (a legacy run): its demos, "
-                      f"{'and ' if ignore[1:] else ''}{', '.join(ignore[1:])} cannot be verified", stacklevel=3)
+        unknown = " and ".join(["its demo data"] + ignore[1:])
+        warnings.warn(f"{checkpoint} was written before runs recorded their identity (a legacy run): "
+                      f"{unknown} cannot be verified", stacklevel=3)
     return check_identity(
         stored, requested, what=f"cannot resume from checkpoint {checkpoint}: this run differs from the one it "
         "continues", line="{field}: checkpoint {stored!r}, config {requested!r}", ignore=ignore, allow=allow,
