@@ -147,12 +147,12 @@ def test_the_photo_is_seen_as_clothing_also_through_the_teachers_global_feature(
     whole = teacher.classify(grace_hopper()[None])[0]  # (H, W, 3) uint8 photo, 600 x 512
     for logits in (crop, whole):
         assert set(logits.topk(3).indices.tolist()) <= set(clothing), logits.topk(5)
-    assert logits.softmax(-1)[list(clothing)].sum() > 0.5
+        assert logits.softmax(-1)[list(clothing)].sum() > 0.5  # 0.93 and 0.74 measured
     # a random-init network of the same architecture does not
     torch.manual_seed(0)
     rand = MobileNetV2().eval()
     with torch.no_grad():
-        assert rand((grace_hopper_224() - teacher.mean) / teacher.std)[0].softmax(-1)[list(clothing)].sum() < 0.1
+        assert rand((grace_hopper_224() - teacher.mean) / teacher.std)[0].softmax(-1)[list(clothing)].sum() < 0.1  # 0.007
 
 
 # -- outputs ---------------------------------------------------------------------------------------
