@@ -5,7 +5,8 @@
 #
 #   PHASE=launch  unpack the carried stack (/tmp/dd/site-*), then start, each in its own session:
 #                 main table with sites (MuJoCo's default sitegroup) and without (sitegroup all 0),
-#                 the multi-task and perspective tables with sites. Then wait like PHASE=wait.
+#                 the multi-task table with sites (PERSPECTIVE=1: the perspective table too). Then
+#                 wait like PHASE=wait.
 #   PHASE=wait    wait until the jobs end or CALL_S passes; copy finished tables and log tails to $OUT.
 # Same protocol as the README's earlier (sites-off) tables: one seed, 6 evaluations (every 25 epochs)
 # of 25 rollouts x 200 steps, 30 expert demos per task, frozen shipped CLAR.
@@ -34,7 +35,9 @@ if [ "$PHASE" = launch ]; then
   start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites
   start main_nosites $TAB table=main $NOSITES out_dir=$E/main_nosites demo.out_dir=/tmp/demos_nosites
   start multitask_sites $TAB table=multitask out_dir=$E/multitask_sites demo.out_dir=/tmp/demos_mt_sites
-  start perspective_sites $TAB table=perspective out_dir=$E/perspective_sites demo.out_dir=/tmp/demos_persp_sites
+  if [ "${PERSPECTIVE:-0}" = 1 ]; then
+    start perspective_sites $TAB table=perspective out_dir=$E/perspective_sites demo.out_dir=/tmp/demos_persp_sites
+  fi
   sleep 5
 fi
 jobs_left() { local k=0; for s in $L/*.started; do [ -f "${s%.started}.rc" ] || k=$((k + 1)); done; echo $k; }
