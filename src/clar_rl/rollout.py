@@ -52,6 +52,7 @@ from torchrl.envs import ParallelEnv, SerialEnv, Transform, TransformedEnv
 
 from clar_rl import keys
 from clar_rl.envs import EVAL_TASKS, MetaWorldEnv, normalize_task, task_model
+from clar_rl.envs.actions import check_action
 from clar_rl.envs.tasks import ALL_TASKS
 
 __all__ = [
@@ -114,14 +115,16 @@ class SeededMetaWorldEnv(MetaWorldEnv):
 
 def _render_state_counts(task: str) -> dict[str, int]:
     m = task_model(task)
-    return {"geom": m.ngeom, "cam": m.ncam, "light": m.nlight}
+    return {"geom": m.ngeom, "cam": m.ncam, "light": m.nlight, "site": m.nsite}
 
 
 def _leaf_kind(name: str) -> str:
-    for kind in ("geom", "cam", "light"):
+    for kind in ("geom", "cam", "light", "site"):
         if name.startswith(kind + "_"):
             return kind
-    raise KeyError(f"render_state entry {name!r} is not a geom_*/cam_*/light_* array; PadRenderState cannot size it")
+    raise KeyError(
+        f"render_state entry {name!r} is not a geom_*/cam_*/light_*/site_* array; PadRenderState cannot size it"
+    )
 
 
 class PadRenderState(Transform):
@@ -195,7 +198,7 @@ class CpuPhysics:
         self.counts = {t: _render_state_counts(t) for t in groups}
         pad = None
         if len(groups) > 1:
-            pad = {k: max(c[k] for c in self.counts.values()) for k in ("geom", "cam", "light")}
+            pad = {k: max(c[k] for c in self.counts.values()) for k in ("geom", "cam", "light", "site")}
         # slots beyond E (to fill the last worker) run copies of the last task and are ignored
         workers = max(1, min(int(num_workers), self.num_slots))
         per_worker = math.ceil(self.num_slots / workers)
@@ -347,8 +350,8 @@ class TaskPool:
 
     Args:
         tasks: one task name per slot (E slots), any mix of MetaWorld tasks.
-        cameras, height, width, num_points, crop, colors, fps_backend: the point-cloud chain
-            (:func:`~clar_rl.transforms.point_cloud_transforms`), one chain per distinct task.
+        cameras, height, width, num_points, crop, colors, fps_backend, sitegroup: the point-cloud
+            chain (:func:`~clar_rl.transforms.point_cloud_transforms`), one chain per distinct task.
         backend: physics, ``"cpu"`` (C MuJoCo in ``ParallelEnv`` workers), ``"warp"`` (one
             ``MetaWorldWarpEnv`` per distinct task, on ``device``) or ``"auto"`` (warp when
             ``device`` is a GPU, or ``None`` and Warp sees one, and EVERY task of the pool is
@@ -396,6 +399,7 @@ class TaskPool:
         keep_images: bool = False,
         exact_reset: bool = False,
         render_in_place: bool | None = None,
+        sitegroup: Sequence[int] | None = None,
     ) -> None:
         from clar_rl.envs.batched import resolve_backend
         from clar_rl.transforms import point_cloud_transforms
@@ -403,6 +407,8 @@ class TaskPool:
         self.tasks = [normalize_task(t) for t in tasks]
         if not self.tasks:
             raise ValueError("TaskPool needs at least one slot")
+        self._seeds: list[int] = []  # of the last reset, and the steps since (named by step's errors)
+        self._t = 0
         self.num_slots = len(self.tasks)
         self.max_steps = int(max_steps)
         self.task_names = list(dict.fromkeys(self.tasks))
@@ -412,7 +418,7 @@ class TaskPool:
         self.chains = {
             t: point_cloud_transforms(
                 t, list(cameras), height=height, width=width, num_points=num_points, colors=colors,
-                crop=crop, keep_images=keep_images, device=device, fps_backend=fps_backend,
+                crop=crop, keep_images=keep_images, device=device, fps_backend=fps_backend, sitegroup=sitegroup,
             )
             for t in self.task_names
         }
@@ -481,10 +487,17 @@ class TaskPool:
         """Reset every slot, slot i from ``seeds[i]``; returns :meth:`observe` of the reset."""
         if len(seeds) != self.num_slots:
             raise ValueError(f"need one seed per slot ({self.num_slots}), got {len(seeds)}")
-        return self.observe(self.physics.reset([int(s) for s in seeds]))
+        self._seeds, self._t = [int(s) for s in seeds], 0
+        return self.observe(self.physics.reset(self._seeds))
 
     def step(self, action: torch.Tensor) -> TensorDict:
-        """Step every slot with ``action`` (E, 4), on any device; returns :meth:`observe` of the next state."""
+        """Step every slot with ``action`` (E, 4), on any device; returns :meth:`observe` of the next state.
+
+        A wrong shape or a non-finite value is refused here, in this process, naming the slot, its
+        task and seed and the step (the envs refuse it too: :func:`clar_rl.envs.actions.check_action`)."""
+        check_action(action.detach(), (self.num_slots, 4), env=f"TaskPool ({self.backend} physics)", steps=self._t,
+                     label=lambda i: f"{self.tasks[i]}, seed {self._seeds[i]}", unit="slot")
+        self._t += 1
         return self.observe(self.physics.step(action))
 
     # ------------------------------------------------------------------ rollout
