@@ -4,9 +4,9 @@
 # stays warm between back-to-back calls). Every stage resumes.
 #
 #   PHASE=launch  unpack the carried stack (/tmp/dd/site-*), then start, each in its own session:
-#                 main table with sites (MuJoCo's default sitegroup) and without (sitegroup all 0),
-#                 the multi-task table with sites (PERSPECTIVE=1: the perspective table too). Then
-#                 wait like PHASE=wait.
+#                 the main table and the multi-task table with sites (MuJoCo's default sitegroup);
+#                 NOSITES_TOO=1: the main table without them too (sitegroup all 0); PERSPECTIVE=1:
+#                 the perspective table with sites. Then wait like PHASE=wait.
 #   PHASE=wait    wait until the jobs end or CALL_S passes; copy finished tables and log tails to $OUT.
 # Same protocol as the README's earlier (sites-off) tables: one seed, 6 evaluations (every 25 epochs)
 # of 25 rollouts x 200 steps, 30 expert demos per task, frozen shipped CLAR.
@@ -21,7 +21,10 @@ fi
 source bench/device/env.sh
 export WARP_CACHE_PATH=/tmp/warpcache OMP_NUM_THREADS=2 MKL_NUM_THREADS=2
 L=/tmp/sites_logs; E=/tmp/sites_exp; mkdir -p $L $E
-TAB="recipes/experiments/tables.py seeds=[0] bc.progress=false bc.eval_every=25"
+# PHYSICS=cpu|warp|auto (default cpu: C MuJoCo in 16 workers, as the README's earlier tables ran)
+PHYSICS=${PHYSICS:-cpu}
+TAB="recipes/experiments/tables.py seeds=[0] main_rows=[clar_frozen] bc.progress=false bc.eval_every=25"
+TAB="$TAB demo.backend=$PHYSICS bc.backend=$PHYSICS"
 NOSITES="demo.sitegroup=[0,0,0,0,0,0]"
 start() {  # start NAME args...: a detached job (own session), output in $L/NAME.log, status in $L/NAME.rc
   local n=$1; shift
@@ -33,8 +36,11 @@ start() {  # start NAME args...: a detached job (own session), output in $L/NAME
 if [ "$PHASE" = launch ]; then
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
   start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites
-  start main_nosites $TAB table=main $NOSITES out_dir=$E/main_nosites demo.out_dir=/tmp/demos_nosites
-  start multitask_sites $TAB table=multitask out_dir=$E/multitask_sites demo.out_dir=/tmp/demos_mt_sites
+  start multitask_sites $TAB table=multitask out_dir=$E/multitask_sites demo.out_dir=/tmp/demos_mt_sites \
+    demo.num_workers=4 bc.num_workers=4
+  if [ "${NOSITES_TOO:-0}" = 1 ]; then
+    start main_nosites $TAB table=main $NOSITES out_dir=$E/main_nosites demo.out_dir=/tmp/demos_nosites
+  fi
   if [ "${PERSPECTIVE:-0}" = 1 ]; then
     start perspective_sites $TAB table=perspective out_dir=$E/perspective_sites demo.out_dir=/tmp/demos_persp_sites
   fi
