@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, sha256_file, write_manifest
+from clar_rl.store import fsync_dir as _fsync_dir
 
 __all__ = [
     "CHECKPOINT_FORMAT_VERSION",
@@ -232,19 +233,6 @@ def plan_shards(tensors: Mapping[str, torch.Tensor], max_shard_bytes: int) -> li
 def _fsync_file(path: Path) -> None:
     with open(path, "rb") as f:
         os.fsync(f.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # not supported on every platform / filesystem
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _write_shard(path: Path, tensors: dict[str, torch.Tensor]) -> None:

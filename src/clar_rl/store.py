@@ -57,6 +57,7 @@ __all__ = [
     "remove_stale_tmp",
     "atomic_dir",
     "atomic_file",
+    "fsync_dir",
     "file_record",
     "file_records",
     "read_verified",
@@ -137,7 +138,8 @@ def remove_stale_tmp(parent: str | os.PathLike, pattern: str = "*") -> list[Path
     return removed
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Make a rename inside ``path`` durable (a no-op where the platform cannot fsync a folder)."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -168,9 +170,9 @@ def atomic_dir(final: str | os.PathLike) -> Iterator[Path]:
     tmp.mkdir(parents=True)
     try:
         yield tmp
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         os.rename(tmp, final)  # fails (rather than replacing) if a writer made ``final`` meanwhile
-        _fsync_dir(final.parent)
+        fsync_dir(final.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
