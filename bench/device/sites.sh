@@ -35,7 +35,9 @@ start() {  # start NAME args...: a detached job (own session), output in $L/NAME
 }
 if [ "$PHASE" = launch ]; then
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-  start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites
+  if [ "${MAIN:-1}" = 1 ]; then
+    start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites
+  fi
   start multitask_sites $TAB table=multitask out_dir=$E/multitask_sites demo.out_dir=/tmp/demos_mt_sites \
     demo.num_workers=4 bc.num_workers=4
   if [ "${NOSITES_TOO:-0}" = 1 ]; then
@@ -45,6 +47,7 @@ if [ "$PHASE" = launch ]; then
     start perspective_sites $TAB table=perspective out_dir=$E/perspective_sites demo.out_dir=/tmp/demos_persp_sites
   fi
   sleep 5
+  timeout 240 python bench/device/sites_check.py "$OUT" 2>&1 | grep -v "^Module \|^Warp\|^   " | tail -12
 fi
 jobs_left() { local k=0; for s in $L/*.started; do [ -f "${s%.started}.rc" ] || k=$((k + 1)); done; echo $k; }
 while [ "$(jobs_left)" -gt 0 ] && [ $(( $(date +%s) - T0 )) -lt $(( CALL_S - 25 )) ]; do sleep 10; done

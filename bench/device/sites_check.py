@@ -1,0 +1,76 @@
+"""GPU check of drawn sites (issue 14): the CUDA scene against Warp's CPU device, and the cost of sites.
+
+For 8 reach worlds (C MuJoCo states, seeds 0-7): segmentation and depth of one camera rendered on
+CUDA with MuJoCo's default sitegroup equal those rendered on the CPU device (site pixels included);
+then the render time of a batch with sites against the same batch without, in the same process.
+
+    python bench/device/sites_check.py OUT_DIR
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from clar_rl import keys
+from clar_rl.envs import WarpScene, make_metaworld_env, task_model
+from clar_rl.envs.sites import NO_SITES
+
+
+def _states(task: str, n: int):
+    out = []
+    for seed in range(n):
+        env = make_metaworld_env(task, seed=seed)
+        out.append(env.reset()[keys.RENDER_STATE])
+        env.close()
+    return torch.stack(out)
+
+
+def _time(scene: WarpScene, rs, reps: int = 20) -> float:
+    scene.render(rs)
+    torch.cuda.synchronize()
+    t = time.perf_counter()
+    for _ in range(reps):
+        scene.render(rs)
+    torch.cuda.synchronize()
+    return (time.perf_counter() - t) / reps
+
+
+def main(out_dir: str) -> None:
+    lines = ["# Sites on CUDA (issue 14)", "", f"GPU: {torch.cuda.get_device_name()}", ""]
+    task, size = "reach", 128
+    model = task_model(task)
+    rs = _states(task, 8)
+    cuda = WarpScene(model, ["corner"], size, size, segmentation=True, device="cuda").render(rs.to("cuda"))
+    cpu = WarpScene(model, ["corner"], size, size, segmentation=True, device="cpu", threads=1).render(rs)
+    seg_c, seg_p = cuda["corner", keys.SEGMENTATION].cpu(), cpu["corner", keys.SEGMENTATION]
+    site_c, site_p = seg_c >= model.ngeom, seg_p >= model.ngeom
+    goal = model.ngeom + model.site("goal").id
+    depth_err = (cuda["corner", keys.DEPTH].cpu() - cpu["corner", keys.DEPTH]).abs()
+    lines += [
+        f"reach, 8 worlds, corner {size} px: site pixels CUDA {int(site_c.sum())}, CPU device {int(site_p.sum())}; "
+        f"goal pixels per world CUDA {(seg_c == goal).sum((1, 2)).tolist()}, CPU {(seg_p == goal).sum((1, 2)).tolist()}",
+        f"segmentation equal on {float((seg_c == seg_p).float().mean()) * 100:.4f} % of pixels; "
+        f"site labels equal on {float((seg_c[site_c | site_p] == seg_p[site_c | site_p]).float().mean()) * 100:.2f} % "
+        f"of site pixels; max |depth CUDA - CPU| {float(depth_err.max()):.2e} m, median {float(depth_err.median()):.2e} m",
+        "",
+        "| worlds | render with sites | without | ratio |",
+        "|---|---|---|---|",
+    ]
+    for n in (8, 256, 1024):
+        big = rs[torch.arange(n) % rs.shape[0]].to("cuda")
+        on = WarpScene(model, ["corner"], size, size, device="cuda", nworld=n)
+        off = WarpScene(model, ["corner"], size, size, device="cuda", nworld=n, sitegroup=NO_SITES)
+        t_on, t_off = _time(on, big), _time(off, big)
+        lines.append(f"| {n} | {t_on * 1e3:.2f} ms | {t_off * 1e3:.2f} ms | {t_on / t_off:.2f}x |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    (Path(out_dir) / "sites_check.md").write_text(text)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else ".")
