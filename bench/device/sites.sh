@@ -39,7 +39,7 @@ if [ "$PHASE" = launch ]; then
     start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites
   fi
   start multitask_sites $TAB table=multitask out_dir=$E/multitask_sites demo.out_dir=/tmp/demos_mt_sites \
-    demo.num_workers=4 bc.num_workers=4
+    demo.num_workers=${MT_WORKERS:-4} bc.num_workers=${MT_WORKERS:-4}
   if [ "${NOSITES_TOO:-0}" = 1 ]; then
     start main_nosites $TAB table=main $NOSITES out_dir=$E/main_nosites demo.out_dir=/tmp/demos_nosites
   fi
