@@ -414,9 +414,11 @@ class _SlotFeatures:
         return td
 
 
-def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *, keep_images: bool = False) -> TaskPool:
+def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *, keep_images: bool = False,
+                   camera_poses: dict | None = None) -> TaskPool:
     """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings, on the
-    physics of ``cfg.backend`` (the pool's ``backend`` says which one ``"auto"`` picked)."""
+    physics of ``cfg.backend`` (the pool's ``backend`` says which one ``"auto"`` picked);
+    ``camera_poses``: moved cameras (:class:`~clar_rl.rollout.TaskPool`)."""
     steps = cfg.eval_steps or identity["steps"]
     return TaskPool(
         [t for t in tasks for _ in range(cfg.eval_episodes)],
@@ -424,6 +426,7 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *,
         num_points=identity["num_points"], crop=identity.get("crop"), colors=identity.get("colors", False),
         num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
         backend=cfg.backend, sitegroup=stored_sitegroup(identity),  # the policy sees what its demos showed
+        camera_poses=camera_poses,
     )
 
 
@@ -837,6 +840,7 @@ def evaluate_run(
     device: str = "auto",
     backend: str | None = None,
     progress: bool = True,
+    camera_poses: dict | None = None,
 ) -> dict[str, Any]:
     """Evaluate a saved run's policy (``recipes/eval.py``): one batched evaluation of its tasks.
 
@@ -848,6 +852,8 @@ def evaluate_run(
     ``expect``: identity fields (:mod:`clar_rl.bc_run` names, e.g. ``{"encoder.kind": "clar"}``,
     ``{"data": {"demos": {"num_points": 1024}}}``) the checkpoint must have; a difference raises
     :class:`ConfigMismatch` naming the fields.
+    ``camera_poses``: moved evaluation cameras ``{camera: (xpos, xmat, fovy)}`` (the camera
+    sweep, :mod:`clar_rl.camera_sweep`); ``None``: the cameras as the model has them.
     Writes ``eval.json`` / ``eval.md`` to ``out_dir`` (default ``<run_dir>/eval_<which>``).
     """
     run_dir = Path(run_dir)
@@ -875,7 +881,7 @@ def evaluate_run(
     text_table = load_text_features(cfg.text_features) if cfg.multitask else None
     out_dir = Path(out_dir or Path(run_dir) / f"eval_{which}")
     t0 = time.perf_counter()
-    with make_eval_pool(cfg, identity, cfg.tasks, keep_images=rerun_episodes > 0) as pool:
+    with make_eval_pool(cfg, identity, cfg.tasks, keep_images=rerun_episodes > 0, camera_poses=camera_poses) as pool:
         res = evaluate_policy(policy, pool, cfg, text_table=text_table, rerun_dir=out_dir / "rollouts",
                               rerun_episodes=rerun_episodes, desc=f"eval {which}")
         physics = pool.backend

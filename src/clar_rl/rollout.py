@@ -345,6 +345,13 @@ class RolloutResult:
         return out
 
 
+def _renderer(chain):
+    """The ``RenderRGBD`` of a point-cloud chain (the first transform, or the one after a camera override)."""
+    from clar_rl.transforms import RenderRGBD
+
+    return next(t for t in chain.transforms if isinstance(t, RenderRGBD))
+
+
 class TaskPool:
     """A fixed batch of env slots (``tasks[i]`` is slot i's task) with the point-cloud chains.
 
@@ -373,6 +380,10 @@ class TaskPool:
             where it lies (``RenderRGBD.bind_env``; the envs then write no ``render_state``) instead
             of a ``render_state`` copy. ``None``: when the envs run on a GPU (on Warp's CPU device
             the ``render_state`` path renders faster, split over threads). Same images either way.
+        camera_poses: moved cameras ``{camera: (xpos, xmat, fovy)}`` for every task's chain (see
+            :func:`~clar_rl.transforms.point_cloud_transforms`). They are drawn from
+            ``render_state``, so a warp pool then renders from a copy of its poses
+            (``render_in_place=None`` picks that; ``True`` raises).
 
     Raises:
         ValueError: no slot, ``backend`` not in cpu|warp|auto, or ``backend="warp"`` with a task
@@ -400,6 +411,7 @@ class TaskPool:
         exact_reset: bool = False,
         render_in_place: bool | None = None,
         sitegroup: Sequence[int] | None = None,
+        camera_poses: Mapping[str, tuple] | None = None,
     ) -> None:
         from clar_rl.envs.batched import resolve_backend
         from clar_rl.transforms import point_cloud_transforms
@@ -419,9 +431,11 @@ class TaskPool:
             t: point_cloud_transforms(
                 t, list(cameras), height=height, width=width, num_points=num_points, colors=colors,
                 crop=crop, keep_images=keep_images, device=device, fps_backend=fps_backend, sitegroup=sitegroup,
+                camera_poses=camera_poses,
             )
             for t in self.task_names
         }
+        self.camera_poses = dict(camera_poses or {})
         self.keep_images = keep_images
         if self.backend == "warp":
             # Every rollout re-seeds its worlds, which drops prefetched resets, so reset workers
@@ -430,9 +444,14 @@ class TaskPool:
             # without, Warp CPU device here). Only large pools use them.
             big = max(len(idx) for idx in self.groups.values()) >= WARP_RESET_WORKERS_FROM
             workers = int(num_workers) // len(self.task_names) if big and int(num_workers) > 1 else 0
-            first = next(iter(self.chains.values()))[0]
+            first = _renderer(next(iter(self.chains.values())))
+            if render_in_place and self.camera_poses:
+                raise ValueError(
+                    "render_in_place=True reads the warp envs' own camera poses, so camera_poses would be ignored: "
+                    "pass render_in_place=None or False (moved cameras render from render_state)"
+                )
             if render_in_place is None:
-                render_in_place = first.scene.device.type == "cuda"
+                render_in_place = first.scene.device.type == "cuda" and not self.camera_poses
             self.render_in_place = bool(render_in_place)
             self.physics: CpuPhysics | WarpPhysics = WarpPhysics(
                 self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device,
@@ -440,8 +459,8 @@ class TaskPool:
             )
             if self.render_in_place:
                 for task, chain in self.chains.items():
-                    chain[0].source = "env"
-                    chain[0].bind_env(self.physics.envs[task])
+                    _renderer(chain).source = "env"
+                    _renderer(chain).bind_env(self.physics.envs[task])
         else:
             self.render_in_place = False
             self.physics = CpuPhysics(self.tasks, self.groups, self.max_steps, num_workers)

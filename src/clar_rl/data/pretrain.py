@@ -88,6 +88,7 @@ from tensordict import TensorDict, TensorDictBase
 from clar_rl import keys
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, sha256_file, verify_checksums, write_manifest
+from clar_rl.ops.camera import look_at  # re-exported: the random views' cameras are look-at cameras
 from clar_rl.store import ArtifactMismatch, check_identity
 
 __all__ = [
@@ -361,33 +362,6 @@ class BuildSummary:
 # ================================================================================================
 # Geometry: randomised cameras and view fusion
 # ================================================================================================
-
-
-def look_at(eye: torch.Tensor, target: torch.Tensor, up: Sequence[float] = (0.0, 0.0, 1.0)) -> torch.Tensor:
-    """World-from-camera rotation of cameras at ``eye`` looking at ``target`` (MuJoCo convention).
-
-    Args:
-        eye: (..., 3) camera positions, world metres.
-        target: (..., 3) look-at points, world metres.
-        up: world direction that appears "up" in the image (default +z).
-
-    Returns:
-        xmat: (..., 3, 3) whose columns are the camera's x (right), y (up) and z (backward: the
-        camera looks along -z) axes in world coordinates, i.e. MuJoCo's ``cam_xmat``. Proper
-        rotation (det +1). Raises ValueError where the view direction is parallel to ``up``.
-    """
-    eye, target = torch.broadcast_tensors(eye, target)
-    forward = target - eye
-    forward = forward / forward.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    up_t = torch.as_tensor(up, dtype=eye.dtype, device=eye.device).expand_as(forward)
-    right = torch.linalg.cross(forward, up_t, dim=-1)
-    norm = right.norm(dim=-1, keepdim=True)
-    if bool((norm < 1e-6).any()):
-        raise ValueError("look_at: view direction parallel to 'up'; the camera roll is undefined")
-    right = right / norm
-    cam_up = torch.linalg.cross(right, forward, dim=-1)
-    # columns x = right, y = up, z = -forward: x cross y = right x (right x f) = -f = z (right-handed)
-    return torch.stack((right, cam_up, -forward), dim=-1)
 
 
 def sample_cameras(rng: np.random.Generator, num_views: int, camera: CameraRandomization) -> tuple[torch.Tensor, torch.Tensor]:

@@ -5,13 +5,17 @@ and is tested against brute-force references (``tests/test_ops_*.py``).
 """
 
 from clar_rl.ops.camera import (
+    CameraOffset,
     camera_extrinsics,
     camera_to_world,
     check_camera_inputs,
     depth_to_points,
     fovy_intrinsics,
+    look_at,
+    orbit_camera,
     pixel_centers,
     project_points,
+    spherical_about,
     world_to_camera,
 )
 from clar_rl.ops.chamfer import chamfer_l2
@@ -22,6 +26,7 @@ from clar_rl.ops.patches import gather_points, group_patches, patch_indices, pat
 from clar_rl.ops.sampling import bilinear_sample, pixels_to_grid
 
 __all__ = [
+    "CameraOffset",
     "Cloud",
     "bilinear_sample",
     "camera_extrinsics",
@@ -35,6 +40,8 @@ __all__ = [
     "farthest_point_sample",
     "fovy_intrinsics",
     "fpsample_available",
+    "look_at",
+    "orbit_camera",
     "gather_points",
     "group_patches",
     "knn_indices",
@@ -44,6 +51,7 @@ __all__ = [
     "pixel_centers",
     "pixels_to_grid",
     "project_points",
+    "spherical_about",
     "triton_available",
     "world_to_camera",
 ]

@@ -14,6 +14,8 @@ other, and return tensors on the device of their inputs in the promoted dtype of
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -233,3 +235,134 @@ def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tu
     u = fx * p[..., 0] / d + cx
     v = -fy * p[..., 1] / d + cy
     return torch.stack((u, v), dim=-1), depth
+
+
+# ------------------------------------------------------------------------------------------------
+# Cameras from a pose: look-at and orbits about a target
+# ------------------------------------------------------------------------------------------------
+
+
+def look_at(eye: Tensor, target: Tensor, up: Sequence[float] = (0.0, 0.0, 1.0)) -> Tensor:
+    """World-from-camera rotation of cameras at ``eye`` looking at ``target`` (MuJoCo convention).
+
+    Args:
+        eye: (..., 3) camera positions, world metres.
+        target: (..., 3) look-at points, world metres.
+        up: world direction that appears "up" in the image (default +z).
+
+    Returns:
+        xmat: (..., 3, 3) whose columns are the camera's x (right), y (up) and z (backward: the
+        camera looks along -z) axes in world coordinates, i.e. MuJoCo's ``cam_xmat``. Proper
+        rotation (det +1). Raises ValueError where the view direction is parallel to ``up``.
+    """
+    eye, target = torch.broadcast_tensors(eye, target)
+    forward = target - eye
+    forward = forward / forward.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    up_t = torch.as_tensor(up, dtype=eye.dtype, device=eye.device).expand_as(forward)
+    right = torch.linalg.cross(forward, up_t, dim=-1)
+    norm = right.norm(dim=-1, keepdim=True)
+    if bool((norm < 1e-6).any()):
+        raise ValueError("look_at: view direction parallel to 'up'; the camera roll is undefined")
+    right = right / norm
+    cam_up = torch.linalg.cross(right, forward, dim=-1)
+    # columns x = right, y = up, z = -forward: x cross y = right x (right x f) = -f = z (right-handed)
+    return torch.stack((right, cam_up, -forward), dim=-1)
+
+
+@dataclass(frozen=True)
+class CameraOffset:
+    """A camera moved about a target relative to a base camera (all zero / one: the base camera).
+
+    Attributes:
+        azimuth_deg: rotation of the camera about the vertical axis through the target (degrees,
+            counter-clockwise seen from above).
+        elevation_deg: change of the camera's elevation angle above the target's horizontal plane
+            (degrees; the result must stay strictly inside (-90, 90)).
+        distance_scale: camera-target distance as a multiple of the base camera's (> 0).
+        fovy_deg: change of the vertical field of view (degrees; the result in (0, 180)).
+    """
+
+    azimuth_deg: float = 0.0
+    elevation_deg: float = 0.0
+    distance_scale: float = 1.0
+    fovy_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("azimuth_deg", "elevation_deg", "distance_scale", "fovy_deg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"CameraOffset.{name} must be a finite number, got {v!r}")
+        if self.distance_scale <= 0:
+            raise ValueError(f"CameraOffset.distance_scale must be > 0, got {self.distance_scale}")
+
+    @property
+    def label(self) -> str:
+        """Short stable name, e.g. ``az+30_el+0_d1_fov+0`` (file names, table rows)."""
+        return (f"az{self.azimuth_deg:+g}_el{self.elevation_deg:+g}_d{self.distance_scale:g}"
+                f"_fov{self.fovy_deg:+g}")
+
+
+def spherical_about(eye: Tensor, target: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Azimuth, elevation (radians) and distance (metres) of ``eye`` (..., 3) about ``target`` (..., 3).
+
+    ``eye = target + r (cos el cos az, cos el sin az, sin el)``; each output is (...,).
+    """
+    d = eye - target
+    r = d.norm(dim=-1)
+    az = torch.atan2(d[..., 1], d[..., 0])
+    el = torch.asin((d[..., 2] / r.clamp_min(1e-12)).clamp(-1.0, 1.0))
+    return az, el, r
+
+
+def orbit_camera(
+    base_xpos: Tensor,
+    base_xmat: Tensor,
+    target: Tensor,
+    offset: CameraOffset,
+    base_fovy: float,
+) -> tuple[Tensor, Tensor, float]:
+    """A camera moved by ``offset`` about ``target`` from a base camera, as MuJoCo poses.
+
+    The base camera's spherical coordinates about ``target`` (:func:`spherical_about`) are shifted
+    by the offset and the eye rebuilt; its rotation is :func:`look_at` of the new eye and the target
+    times the base camera's rotation relative to its own look-at frame, so a base camera that does
+    not aim exactly at the target, or has a roll, keeps that relative orientation, and the zero
+    offset returns the base pose itself (to rounding).
+
+    Args:
+        base_xpos: (3,) base camera position, world metres (MuJoCo ``cam_xpos``).
+        base_xmat: (3, 3) or (9,) base world-from-camera rotation (``cam_xmat``).
+        target: (3,) the orbit centre, world metres (e.g. the workspace centre).
+        offset: the move.
+        base_fovy: the base camera's vertical field of view, degrees.
+
+    Returns:
+        xpos (3,), xmat (3, 3) in the inputs' promoted dtype (compute in float64 for 1e-6 poses),
+        fovy (degrees).
+
+    Raises:
+        ValueError: the moved elevation leaves (-90, 90) (the view would turn over the pole), or
+        the fovy leaves (0, 180).
+    """
+    base_xmat = base_xmat.reshape(3, 3)
+    dtype = torch.promote_types(torch.promote_types(base_xpos.dtype, base_xmat.dtype), target.dtype)
+    base_xpos, base_xmat, target = base_xpos.to(dtype), base_xmat.to(dtype), target.to(dtype)
+    az, el, r = spherical_about(base_xpos, target)
+    el_new = el + math.radians(offset.elevation_deg)
+    if not (-math.pi / 2 < float(el_new) < math.pi / 2):
+        raise ValueError(
+            f"elevation {math.degrees(float(el)):.1f} + {offset.elevation_deg} deg leaves (-90, 90): "
+            "the camera would pass over the pole; use a smaller elevation offset"
+        )
+    fovy = float(base_fovy) + offset.fovy_deg
+    if not 0.0 < fovy < 180.0:
+        raise ValueError(f"fovy {base_fovy} + {offset.fovy_deg} deg leaves (0, 180)")
+    az_new = az + math.radians(offset.azimuth_deg)
+    r_new = r * offset.distance_scale
+    direction = torch.stack((torch.cos(el_new) * torch.cos(az_new), torch.cos(el_new) * torch.sin(az_new),
+                             torch.sin(el_new)))
+    xpos = target + r_new * direction
+    # the base camera's rotation in its look-at frame (identity for a roll-free camera aimed at target)
+    relative = look_at(base_xpos, target).transpose(-1, -2) @ base_xmat
+    xmat = look_at(xpos, target) @ relative
+    return xpos, xmat, fovy

@@ -9,13 +9,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import mujoco
 from torchrl.envs.transforms import Compose
 
 from clar_rl import keys
 from clar_rl.transforms._base import DropKeys, TensorDictTransform
+from clar_rl.transforms.camera import OverrideCameraPose, model_camera_pose, model_with_fovy
 from clar_rl.transforms.pointcloud import (
     TASK_WORKSPACES,
     WORKSPACE_DEFAULT,
@@ -29,6 +30,9 @@ from clar_rl.transforms.render import RenderRGBD
 
 __all__ = [
     "RenderRGBD",
+    "OverrideCameraPose",
+    "model_camera_pose",
+    "model_with_fovy",
     "DropKeys",
     "TensorDictTransform",
     "DepthToPointCloud",
@@ -70,6 +74,7 @@ def point_cloud_transforms(
     device: str | None = None,
     fps_backend: str = "auto",
     sitegroup: Sequence[int] | None = None,
+    camera_poses: Mapping[str, tuple] | None = None,
 ) -> Compose:
     """The observation chain from ``render_state`` to a ``(*B, num_points, 3|6)`` world-frame cloud.
 
@@ -86,13 +91,27 @@ def point_cloud_transforms(
         fps_backend: backend of :func:`clar_rl.ops.fps.farthest_point_sample`.
         sitegroup: site groups drawn into the cloud (MuJoCo's ``mjvOption.sitegroup``; default
             ``(1, 1, 1, 0, 0, 0)`` as MuJoCo's renderer: goal markers and arm spheres are points).
+        camera_poses: moved cameras, ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``
+            (e.g. from :func:`clar_rl.ops.camera.orbit_camera`): an :class:`OverrideCameraPose`
+            before the renderer writes the pose into every ``render_state``, and the renderer draws
+            a model copy with that fovy. The renderer then reads ``render_state`` only
+            (``source="render_state"``), never a warp env's data in place.
     """
     cameras = [cameras] if isinstance(cameras, str) else list(cameras)
     task_name = task if isinstance(task, str) else None
     crop = dict(crop or {})
-    transforms = [
-        RenderRGBD(task, cameras, height, width, rgb=colors or keep_images, depth=True, device=device,
-                   sitegroup=sitegroup),
+    model, pre, source = task, [], "auto"
+    if camera_poses:
+        from clar_rl.envs import task_model
+
+        model = task_model(task) if isinstance(task, str) else task
+        pre = [OverrideCameraPose(model, camera_poses)]
+        fovy = {name: pose[2] for name, pose in camera_poses.items() if len(pose) == 3 and pose[2] is not None}
+        model = model_with_fovy(model, fovy) if fovy else model
+        source = "render_state"  # the override lives in render_state: an in-place render would miss it
+    transforms = pre + [
+        RenderRGBD(model, cameras, height, width, rgb=colors or keep_images, depth=True, device=device,
+                   sitegroup=sitegroup, source=source),
         DepthToPointCloud(cameras, colors=colors),
         FusePointClouds(cameras, colors=colors),
         CropWorkspace(task=task_name, cameras=cameras, **crop),

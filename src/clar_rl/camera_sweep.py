@@ -1,0 +1,266 @@
+"""Camera-robustness sweep: a trained BC run evaluated with its camera moved along a grid.
+
+The camera is orbited about a target (default: the workspace centre on the table) from the run's
+own evaluation camera (:func:`clar_rl.ops.camera.orbit_camera`): azimuth about the vertical,
+elevation, distance (a multiple of the base camera's) and field of view. Every grid point runs the
+same evaluation seeds (:func:`clar_rl.bc.evaluate_run` with ``camera_poses``), so points differ
+only by the camera. Results (``recipes/experiments/camera_sweep.py``), under ``out_dir``:
+
+* ``points/<label>.json``: one grid point's evaluation (kept; a rerun reads it back instead of
+  evaluating again, so an interrupted sweep resumes);
+* ``camera_sweep.md`` / ``camera_sweep.csv``: success against offset, per task and over all
+  episodes, with 95 % Wilson intervals;
+* ``camera_sweep.png``: one panel per varied axis.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from clar_rl.bc_results import wilson_interval
+from clar_rl.ops.camera import CameraOffset, orbit_camera
+
+__all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep"]
+
+#: The grid's axes: ``CameraOffset`` field -> (its base value, its unit in tables and plots).
+AXES: dict[str, tuple[float, str]] = {
+    "azimuth_deg": (0.0, "azimuth offset (deg)"),
+    "elevation_deg": (0.0, "elevation offset (deg)"),
+    "distance_scale": (1.0, "distance (x base)"),
+    "fovy_deg": (0.0, "fovy offset (deg)"),
+}
+GRIDS = ("axes", "product")
+
+
+@dataclass
+class CameraSweepConfig:
+    """What to sweep (``recipes/config/camera_sweep.yaml``).
+
+    Attributes:
+        run_dir: a ``recipes/bc.py`` run. which: ``best`` | ``last`` checkpoint.
+        camera: the camera moved (``None``: the run's evaluation camera, which must be one camera).
+        target: orbit centre, world metres (``None``: the default workspace box's centre in x, y on
+            the table top z = 0, i.e. (0, 0.6, 0)).
+        azimuth_deg, elevation_deg, distance_scale, fovy_deg: each axis's values (offsets from the
+            base camera; ``distance_scale`` a multiple of its distance).
+        grid: ``axes`` (each axis varied alone, the others at the base camera) or ``product``.
+        episodes, steps, backend, num_workers, render_device, device, progress: as
+            :func:`clar_rl.bc.evaluate_run` (``None``: the run's).
+        out_dir: results folder (``None``: ``<run_dir>/camera_sweep_<which>_<camera>``).
+    """
+
+    run_dir: str
+    which: str = "best"
+    camera: str | None = None
+    target: Sequence[float] | None = None
+    azimuth_deg: Sequence[float] = (-90.0, -60.0, -30.0, -15.0, 0.0, 15.0, 30.0, 60.0, 90.0)
+    elevation_deg: Sequence[float] = (-15.0, 0.0, 15.0, 30.0)
+    distance_scale: Sequence[float] = (0.8, 1.0, 1.25)
+    fovy_deg: Sequence[float] = (-10.0, 0.0, 10.0)
+    grid: str = "axes"
+    episodes: int | None = None
+    steps: int | None = None
+    backend: str | None = None
+    num_workers: int = 1
+    render_device: str | None = None
+    device: str = "auto"
+    progress: bool = True
+    out_dir: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)  # recorded as is (e.g. the encoder's name)
+
+    def __post_init__(self) -> None:
+        if self.which not in ("best", "last"):
+            raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
+        if self.grid not in GRIDS:
+            raise ValueError(f"grid must be one of {GRIDS}, got {self.grid!r}")
+        if self.target is not None and len(self.target) != 3:
+            raise ValueError(f"target must be 3 numbers (world metres), got {self.target!r}")
+        for axis in AXES:
+            if len(getattr(self, axis)) == 0:
+                raise ValueError(f"{axis} needs at least one value (its base value {AXES[axis][0]} for none)")
+
+
+def sweep_offsets(cfg: CameraSweepConfig) -> list[CameraOffset]:
+    """The grid's points, in a stable order, without repeats (the base camera at most once)."""
+    values = {axis: [float(v) for v in getattr(cfg, axis)] for axis in AXES}
+    points: list[CameraOffset] = []
+    if cfg.grid == "product":
+        import itertools
+
+        for combo in itertools.product(*values.values()):
+            points.append(CameraOffset(**dict(zip(AXES, combo))))
+    else:
+        for axis, vals in values.items():
+            for v in vals:
+                points.append(CameraOffset(**{axis: v}))
+    return list(dict.fromkeys(points))
+
+
+def default_target() -> tuple[float, float, float]:
+    """Centre of the default workspace box in x, y, on the table top (z = 0)."""
+    from clar_rl.envs.tasks import WORKSPACE_DEFAULT
+
+    low, high = WORKSPACE_DEFAULT["low"], WORKSPACE_DEFAULT["high"]
+    return ((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, 0.0)
+
+
+def base_camera_pose(tasks: Sequence[str], camera: str) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """``camera``'s pose ``(xpos (3,), xmat (3, 3) float64, fovy)`` in the tasks' models.
+
+    Raises ``ValueError`` when the tasks place it differently (one moved pose would then not be one
+    offset for all of them: sweep such tasks one at a time).
+    """
+    from clar_rl.envs import task_model
+    from clar_rl.transforms.camera import model_camera_pose
+
+    poses = {t: model_camera_pose(task_model(t), camera) for t in tasks}
+    first_task, (xpos, xmat, fovy) = next(iter(poses.items()))
+    for t, (p, m, f) in poses.items():
+        if not (torch.allclose(p, xpos, atol=1e-9) and torch.allclose(m, xmat, atol=1e-9) and f == fovy):
+            raise ValueError(f"camera {camera!r} sits differently in {t!r} and {first_task!r}: sweep them separately")
+    return xpos, xmat, fovy
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=str))
+    os.replace(tmp, path)  # a point is either absent or whole
+
+
+def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
+    """Evaluate every grid point (reading back those already in ``out_dir``) and write the tables and plot.
+
+    Returns ``{"points": [point record, ...], "table": markdown, "out_dir": str, "files": {...}}``;
+    a point record holds ``offset``, ``pose`` (xpos, xmat, fovy), ``tasks`` (evaluate_run's per-task
+    results: n, successes, success_rate, seeds, ci95) and ``all`` (pooled over tasks).
+
+    Raises:
+        ValueError: the run evaluates on several cameras and ``camera`` is unset; ``out_dir`` holds
+            points of another sweep (names the differing fields); an offset leaves the valid range.
+    """
+    from clar_rl import bc
+
+    run_dir = Path(cfg.run_dir)
+    _, run_cfg, identity = bc._load_run_policy(run_dir, which=cfg.which, cfg=None, device="cpu")
+    camera = cfg.camera
+    if camera is None:
+        cams = identity.get("eval_cameras") or run_cfg.eval_cameras or bc._recorded_demos(run_dir, run_cfg, identity)["cameras"]
+        if len(cams) != 1:
+            raise ValueError(f"the run evaluates on cameras {list(cams)}: choose the one to move with camera=<name>")
+        camera = cams[0]
+    target = torch.tensor(cfg.target if cfg.target is not None else default_target(), dtype=torch.float64)
+    xpos0, xmat0, fovy0 = base_camera_pose(run_cfg.tasks, camera)
+    out_dir = Path(cfg.out_dir or run_dir / f"camera_sweep_{cfg.which}_{camera}")
+    points_dir = out_dir / "points"
+    points_dir.mkdir(parents=True, exist_ok=True)
+    sweep_id = {"run_dir": str(run_dir.resolve()), "which": cfg.which, "camera": camera, "target": target.tolist(),
+                "episodes": cfg.episodes, "steps": cfg.steps, "backend": cfg.backend}
+    offsets = sweep_offsets(cfg)
+    # check every pose before the first evaluation: a bad offset fails in seconds, not after hours
+    poses = {o: orbit_camera(xpos0, xmat0, target, o, fovy0) for o in offsets}
+    records = []
+    for offset in offsets:
+        path = points_dir / f"{offset.label}.json"
+        if path.exists():
+            rec = json.loads(path.read_text())
+            diff = {k: (rec["sweep"].get(k), v) for k, v in sweep_id.items() if rec["sweep"].get(k) != v}
+            if diff:
+                raise ValueError(
+                    f"{path} was written by another sweep; differing fields (stored, requested): {diff}; "
+                    "use another out_dir"
+                )
+            records.append(rec)
+            continue
+        xpos, xmat, fovy = poses[offset]
+        ev = bc.evaluate_run(
+            run_dir, which=cfg.which, episodes=cfg.episodes, cameras=[camera], steps=cfg.steps,
+            num_workers=cfg.num_workers, render_device=cfg.render_device, out_dir=points_dir / offset.label,
+            device=cfg.device, backend=cfg.backend, progress=cfg.progress,
+            camera_poses={camera: (xpos, xmat, fovy)},
+        )
+        successes = sum(r["successes"] for r in ev["tasks"].values())
+        n = sum(r["n"] for r in ev["tasks"].values())
+        rec = {
+            "sweep": sweep_id, "offset": dataclasses.asdict(offset), "label": offset.label,
+            "pose": {"xpos": xpos.tolist(), "xmat": xmat.tolist(), "fovy": fovy},
+            "backend": ev["backend"], "seconds": ev["seconds"], "tasks": ev["tasks"],
+            "all": {"n": n, "successes": successes, "success_rate": successes / n, "ci95": wilson_interval(successes, n)},
+            "extra": cfg.extra,
+        }
+        _write_json(path, rec)
+        records.append(rec)
+    files = write_sweep_results(records, out_dir, title=f"{run_dir} ({cfg.which}), camera {camera!r} about "
+                                f"{[round(v, 3) for v in target.tolist()]}")
+    return {"points": records, "out_dir": str(out_dir), "files": files,
+            "table": (out_dir / "camera_sweep.md").read_text()}
+
+
+def _axis_of(offset: dict[str, float]) -> str:
+    """The one axis a point moves (``base`` for the base camera, ``grid`` for a product point)."""
+    moved = [a for a, (base, _) in AXES.items() if offset[a] != base]
+    return moved[0] if len(moved) == 1 else ("base" if not moved else "grid")
+
+
+def write_sweep_results(records: list[dict[str, Any]], out_dir: Path, *, title: str) -> dict[str, str]:
+    """``camera_sweep.md``, ``camera_sweep.csv`` and ``camera_sweep.png`` from the point records."""
+    tasks = list(records[0]["tasks"])
+    csv_path, md_path, png_path = out_dir / "camera_sweep.csv", out_dir / "camera_sweep.md", out_dir / "camera_sweep.png"
+    with csv_path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["label", *AXES, "task", "n", "successes", "success_rate", "ci95_low", "ci95_high"])
+        for rec in records:
+            rows = [(t, r) for t, r in rec["tasks"].items()] + [("all", rec["all"])]
+            for t, r in rows:
+                lo, hi = wilson_interval(r["successes"], r["n"])
+                w.writerow([rec["label"], *(rec["offset"][a] for a in AXES), t, r["n"], r["successes"],
+                            f"{r['success_rate']:.4f}", f"{lo:.4f}", f"{hi:.4f}"])
+
+    def cell(r):
+        lo, hi = wilson_interval(r["successes"], r["n"])
+        return f"{100 * r['success_rate']:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})"
+
+    head = "| " + " | ".join([*AXES, *tasks, "all"]) + " |"
+    lines = [f"# camera sweep: {title}", "",
+             "success (95 % Wilson interval); the same evaluation seeds at every point", "",
+             head, "|" + "---|" * (len(AXES) + len(tasks) + 1)]
+    for rec in sorted(records, key=lambda r: tuple(r["offset"][a] for a in AXES)):
+        lines.append("| " + " | ".join([*(f"{rec['offset'][a]:g}" for a in AXES),
+                                        *(cell(rec["tasks"][t]) for t in tasks), cell(rec["all"])]) + " |")
+    md_path.write_text("\n".join(lines) + "\n")
+    _plot(records, png_path)
+    return {"md": str(md_path), "csv": str(csv_path), "png": str(png_path)}
+
+
+def _plot(records: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    base = [r for r in records if _axis_of(r["offset"]) == "base"]
+    axes = [a for a in AXES if any(_axis_of(r["offset"]) == a for r in records)] or ["azimuth_deg"]
+    fig, panels = plt.subplots(1, len(axes), figsize=(3.6 * len(axes), 3.2), squeeze=False)
+    for ax, axis in zip(panels[0], axes):
+        pts = sorted(base + [r for r in records if _axis_of(r["offset"]) == axis], key=lambda r: r["offset"][axis])
+        x = [r["offset"][axis] for r in pts]
+        y = [100 * r["all"]["success_rate"] for r in pts]
+        ci = [wilson_interval(r["all"]["successes"], r["all"]["n"]) for r in pts]
+        err = [[yi - 100 * lo for yi, (lo, _) in zip(y, ci)], [100 * hi - yi for yi, (_, hi) in zip(y, ci)]]
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3)
+        ax.axvline(AXES[axis][0], color="k", lw=0.5, alpha=0.4)
+        ax.set_xlabel(AXES[axis][1])
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+    panels[0][0].set_ylabel("success (%), 95 % Wilson")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,131 @@
+"""``OverrideCameraPose``: render a moved camera (evaluation under a camera change).
+
+``RenderRGBD`` draws each camera at the pose its env wrote into ``render_state``
+(``cam_xpos``/``cam_xmat``) with the field of view of the model it was given. A moved camera is
+therefore two edits: the pose, written into ``render_state`` by :class:`OverrideCameraPose` placed
+before the renderer, and the fovy, set on a copy of the model the renderer draws
+(:func:`model_with_fovy`). :func:`clar_rl.transforms.point_cloud_transforms` does both from
+``camera_poses={name: (xpos, xmat, fovy)}``.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping, Sequence
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from clar_rl import keys
+from clar_rl.envs.scene import resolve_cameras
+from clar_rl.transforms._base import TensorDictTransform
+
+__all__ = ["OverrideCameraPose", "check_camera_poses", "model_camera_pose", "model_with_fovy"]
+
+
+def model_camera_pose(model: mujoco.MjModel, camera: str) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """World pose of ``camera`` at the model's reference configuration: ``(xpos (3,), xmat (3, 3))``
+    float64 (MuJoCo's ``cam_xpos``/``cam_xmat`` after ``mj_forward``) and its fovy in degrees.
+
+    For a world-fixed camera (MetaWorld's ``corner``, ``corner2``, ...) this is its pose at every step.
+    """
+    (cid,) = resolve_cameras(model, [camera])
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    xpos = torch.from_numpy(np.array(data.cam_xpos[cid], dtype=np.float64))
+    xmat = torch.from_numpy(np.array(data.cam_xmat[cid], dtype=np.float64)).reshape(3, 3)
+    return xpos, xmat, float(model.cam_fovy[cid])
+
+
+def model_with_fovy(model: mujoco.MjModel, fovy: Mapping[str, float]) -> mujoco.MjModel:
+    """A copy of ``model`` whose cameras ``fovy`` (name -> degrees) have that field of view.
+
+    The copy draws the original's sites (:func:`clar_rl.envs.sites.register_model_source`); the
+    original is untouched. An unknown camera name raises ``ValueError`` naming the valid ones.
+    """
+    from clar_rl.envs.sites import model_source, register_model_source
+
+    ids = resolve_cameras(model, list(fovy))
+    out = copy.deepcopy(model)
+    source = model_source(model)
+    if source is not None:  # the copy draws the same sites
+        register_model_source(out, source)
+    for cid, value in zip(ids, fovy.values()):
+        out.cam_fovy[cid] = float(value)
+    return out
+
+
+def check_camera_poses(model: mujoco.MjModel, camera_poses: Mapping) -> dict[str, tuple]:
+    """Validate ``{name: (xpos (3,), xmat (3, 3) or (9,), fovy or None)}``; returns it with float64 tensors.
+
+    Raises ``ValueError`` naming the camera and what is wrong (unknown name, shapes, a rotation that
+    is not proper orthonormal to 1e-4, fovy outside (0, 180)).
+    """
+    out = {}
+    resolve_cameras(model, list(camera_poses))  # names the valid cameras
+    for name, pose in camera_poses.items():
+        if not isinstance(pose, Sequence) or len(pose) not in (2, 3):
+            raise ValueError(f"camera_poses[{name!r}] must be (xpos, xmat) or (xpos, xmat, fovy), got {pose!r}")
+        xpos = torch.as_tensor(np.asarray(pose[0], dtype=np.float64))
+        xmat = torch.as_tensor(np.asarray(pose[1], dtype=np.float64))
+        fovy = pose[2] if len(pose) == 3 else None
+        if xpos.shape != (3,):
+            raise ValueError(f"camera_poses[{name!r}] xpos must have shape (3,), got {tuple(xpos.shape)}")
+        if xmat.shape not in ((3, 3), (9,)):
+            raise ValueError(f"camera_poses[{name!r}] xmat must have shape (3, 3) or (9,), got {tuple(xmat.shape)}")
+        xmat = xmat.reshape(3, 3)
+        if not (torch.allclose(xmat.T @ xmat, torch.eye(3, dtype=xmat.dtype), atol=1e-4)
+                and float(torch.linalg.det(xmat)) > 0):
+            raise ValueError(f"camera_poses[{name!r}] xmat is not a rotation (orthonormal, det +1)")
+        if fovy is not None and not 0.0 < float(fovy) < 180.0:
+            raise ValueError(f"camera_poses[{name!r}] fovy must be in (0, 180) degrees, got {fovy}")
+        out[name] = (xpos, xmat, None if fovy is None else float(fovy))
+    return out
+
+
+class OverrideCameraPose(TensorDictTransform):
+    """Write fixed world poses of some cameras into ``render_state``, for the renderer after it.
+
+    Args:
+        model: the task's model (camera names -> ids).
+        poses: ``{camera: (xpos (3,), xmat (3, 3) or (9,))}`` world metres / world-from-camera
+            rotation in MuJoCo's convention (``clar_rl.ops.camera.look_at``, ``orbit_camera``);
+            a third element (fovy) is accepted and ignored here: fovy lives in the renderer's model
+            (:func:`model_with_fovy`).
+        in_key: the poses' entry (``"render_state"``).
+
+    Every sample of the batch gets the same pose; ``cam_xpos (*B, ncam, 3)`` and
+    ``cam_xmat (*B, ncam, 3, 3)`` are replaced by new tensors (the input's are never written, so a
+    physics backend's buffers stay as they were). Needs the ``render_state`` path: a renderer that
+    reads a warp env's data in place (``RenderRGBD(source="env")``) would not see the override.
+    """
+
+    def __init__(self, model: mujoco.MjModel, poses: Mapping, *, in_key: str = keys.RENDER_STATE) -> None:
+        super().__init__(in_keys=[in_key], out_keys=[in_key])
+        checked = check_camera_poses(model, poses)
+        self.camera_ids = resolve_cameras(model, list(checked))
+        self.cameras = list(checked)
+        self._xpos = torch.stack([p[0] for p in checked.values()])  # (C, 3) float64
+        self._xmat = torch.stack([p[1] for p in checked.values()])  # (C, 3, 3) float64
+
+    def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
+        rs = tensordict.get(self.in_keys[0], None)
+        if rs is None:
+            raise KeyError(
+                f"{type(self).__name__} needs {self.in_keys[0]!r} in the tensordict (a camera override works "
+                f"on the render_state path only); found keys {list(tensordict.keys())}"
+            )
+        rs = rs.clone(recurse=False)  # a shallow copy: the caller's render_state keeps its tensors
+        for key, value in ((keys.CAM_XPOS, self._xpos), (keys.CAM_XMAT, self._xmat)):
+            old = rs.get(key)  # (*B, ncam, 3) | (*B, ncam, 3, 3)
+            new = old.clone()
+            index = (slice(None),) * rs.batch_dims + (torch.as_tensor(self.camera_ids, device=old.device),)
+            new[index] = value.to(device=old.device, dtype=old.dtype)  # broadcast over the batch
+            rs.set(key, new)
+        tensordict.set(self.in_keys[0], rs)
+        return tensordict
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(cameras={self.cameras})"
