@@ -7,6 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from clar_rl.ops import CameraOffset, camera_extrinsics, fovy_intrinsics, look_at, orbit_camera, project_points
 
@@ -108,3 +109,84 @@ def test_bad_offsets_are_refused_naming_the_problem(mj_cameras):
     with pytest.raises(ValueError, match="azimuth_deg must be a finite number"):
         CameraOffset(azimuth_deg=float("nan"))
     assert CameraOffset(azimuth_deg=-30).label == "az-30_el+0_d1_fov+0"
+
+
+# ---------------------------------------------------------------------------------------------- rendering
+SMALL = dict(height=48, width=48, num_points=128, device="cpu", keep_images=True)
+
+
+def _render_state(model):
+    from clar_rl.envs import render_state_from_data
+
+    d = mujoco.MjData(model)
+    mujoco.mj_forward(model, d)
+    return render_state_from_data(d)
+
+
+def test_override_with_the_models_own_pose_gives_bit_identical_clouds(mj_cameras):
+    from clar_rl import keys
+    from clar_rl.envs import task_model
+    from clar_rl.transforms import OverrideCameraPose, RenderRGBD, point_cloud_transforms
+
+    rs = _render_state(task_model("reach"))
+    before = rs.clone()
+    plain = point_cloud_transforms("reach", ["corner"], **SMALL)
+    moved = point_cloud_transforms("reach", ["corner"], camera_poses={"corner": mj_cameras["corner"]}, **SMALL)
+    assert isinstance(moved[0], OverrideCameraPose) and isinstance(moved[1], RenderRGBD)
+    assert moved[1].source == "render_state"
+    a = plain(TensorDict({keys.RENDER_STATE: rs.expand(2).clone()}, [2]))
+    b = moved(TensorDict({keys.RENDER_STATE: rs.expand(2).clone()}, [2]))
+    assert torch.equal(a[keys.POINT_CLOUD], b[keys.POINT_CLOUD])
+    assert torch.equal(a[keys.CAMERAS, "corner", keys.DEPTH], b[keys.CAMERAS, "corner", keys.DEPTH])
+    assert (rs == before).all()  # the input's poses are never written
+
+
+@pytest.mark.parametrize("offset", [CameraOffset(azimuth_deg=30.0, elevation_deg=10.0),
+                                    CameraOffset(azimuth_deg=-60.0, distance_scale=1.2, fovy_deg=10.0)])
+def test_moved_camera_renders_as_a_model_whose_camera_sits_at_that_pose(mj_cameras, offset):
+    """Reference: a copy of the model with the camera itself moved there (cam_pos/cam_quat/fovy),
+    rendered without any override; MuJoCo computes that camera's pose in mj_forward."""
+    from clar_rl import keys
+    from clar_rl.envs import task_model
+    from clar_rl.transforms import model_with_fovy, point_cloud_transforms
+
+    xpos0, xmat0, fovy0 = mj_cameras["corner"]
+    xpos, xmat, fovy = orbit_camera(xpos0, xmat0, TARGET, offset, fovy0)
+    base = task_model("reach")
+    ref_model = model_with_fovy(base, {"corner": fovy})
+    cid = ref_model.camera("corner").id
+    assert ref_model.cam_bodyid[cid] == 0  # a world camera: cam_pos/cam_quat are world poses
+    ref_model.cam_pos[cid] = xpos.numpy()
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, xmat.reshape(-1).numpy())
+    ref_model.cam_quat[cid] = quat
+    assert base.cam_fovy[cid] == fovy0  # the copy, not the task's model, was edited
+    ref = point_cloud_transforms(ref_model, ["corner"], **SMALL)(
+        TensorDict({keys.RENDER_STATE: _render_state(ref_model)}, []))
+    moved = point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos, xmat, fovy)}, **SMALL)(
+        TensorDict({keys.RENDER_STATE: _render_state(base)}, []))
+    cam_ref, cam = ref[keys.CAMERAS, "corner"], moved[keys.CAMERAS, "corner"]
+    assert torch.allclose(cam[keys.EXTRINSICS], cam_ref[keys.EXTRINSICS], atol=1e-6)
+    assert torch.equal(cam[keys.INTRINSICS], cam_ref[keys.INTRINSICS])
+    assert torch.allclose(cam[keys.EXTRINSICS][:3, 3].double(), xpos, atol=1e-6)
+    dref, d = cam_ref[keys.DEPTH], cam[keys.DEPTH]
+    close = (d - dref).abs() <= 1e-4
+    assert float(close.float().mean()) > 0.99  # float32 pose rounding may move an edge pixel
+    # and the view did move: the base camera's depth differs
+    plain = point_cloud_transforms("reach", ["corner"], **SMALL)(TensorDict({keys.RENDER_STATE: _render_state(base)}, []))
+    assert float(((plain[keys.CAMERAS, "corner", keys.DEPTH] - d).abs() > 1e-3).float().mean()) > 0.2
+    # the moved cloud is world-frame: inside the crop box, above the table plane
+    pts = moved[keys.POINT_CLOUD]
+    assert bool((pts[:, 2] > 0.003).all()) and bool((pts[:, 0].abs() <= 0.675).all())
+
+
+def test_bad_camera_poses_are_refused_naming_the_camera(mj_cameras):
+    from clar_rl.transforms import point_cloud_transforms
+
+    xpos, xmat, fovy = mj_cameras["corner"]
+    with pytest.raises(ValueError, match="corner"):
+        point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos, 2 * xmat, fovy)}, **SMALL)
+    with pytest.raises(ValueError, match=r"xpos must have shape \(3,\)"):
+        point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos[:2], xmat, fovy)}, **SMALL)
+    with pytest.raises(ValueError, match="nocam"):
+        point_cloud_transforms("reach", ["corner"], camera_poses={"nocam": (xpos, xmat, fovy)}, **SMALL)

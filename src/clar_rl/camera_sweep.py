@@ -196,6 +196,7 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
             "all": {"n": n, "successes": successes, "success_rate": successes / n, "ci95": wilson_interval(successes, n)},
             "extra": cfg.extra,
         }
+        rec = json.loads(json.dumps(rec, default=str))  # as it reads back: a resumed sweep returns the same
         _write_json(path, rec)
         records.append(rec)
     files = write_sweep_results(records, out_dir, title=f"{run_dir} ({cfg.which}), camera {camera!r} about "
