@@ -190,3 +190,15 @@ def test_bad_camera_poses_are_refused_naming_the_camera(mj_cameras):
         point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos[:2], xmat, fovy)}, **SMALL)
     with pytest.raises(ValueError, match="nocam"):
         point_cloud_transforms("reach", ["corner"], camera_poses={"nocam": (xpos, xmat, fovy)}, **SMALL)
+
+
+def test_warp_pool_renders_moved_cameras_from_render_state_and_refuses_in_place(mj_cameras):
+    from clar_rl.rollout import TaskPool, _renderer
+
+    poses = {"corner": mj_cameras["corner"]}
+    with pytest.raises(ValueError, match="render_in_place=True .* camera_poses would be ignored"):
+        TaskPool(["reach"], backend="warp", device="cpu", camera_poses=poses, render_in_place=True,
+                 height=32, width=32, num_points=64, max_steps=5)
+    with TaskPool(["reach"], backend="warp", device="cpu", camera_poses=poses, height=32, width=32,
+                  num_points=64, max_steps=5) as pool:
+        assert pool.render_in_place is False and _renderer(pool.chains["reach"]).source == "render_state"

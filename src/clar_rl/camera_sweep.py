@@ -199,8 +199,8 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
         rec = json.loads(json.dumps(rec, default=str))  # as it reads back: a resumed sweep returns the same
         _write_json(path, rec)
         records.append(rec)
-    files = write_sweep_results(records, out_dir, title=f"{run_dir} ({cfg.which}), camera {camera!r} about "
-                                f"{[round(v, 3) for v in target.tolist()]}")
+    files = write_sweep_results(records, out_dir, title=f"{run_dir} ({cfg.which}, encoder {run_cfg.encoder.kind}), "
+                                f"camera {camera!r} about {[round(v, 3) for v in target.tolist()]}")
     return {"points": records, "out_dir": str(out_dir), "files": files,
             "table": (out_dir / "camera_sweep.md").read_text()}
 
@@ -256,7 +256,12 @@ def _plot(records: list[dict[str, Any]], path: Path) -> None:
         y = [100 * r["all"]["success_rate"] for r in pts]
         ci = [wilson_interval(r["all"]["successes"], r["all"]["n"]) for r in pts]
         err = [[yi - 100 * lo for yi, (lo, _) in zip(y, ci)], [100 * hi - yi for yi, (_, hi) in zip(y, ci)]]
-        ax.errorbar(x, y, yerr=err, marker="o", capsize=3)
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, color="k", label="all tasks")
+        tasks = list(pts[0]["tasks"])
+        if len(tasks) > 1:  # per-task lines, faint, beside the pooled one
+            for t in tasks:
+                ax.plot(x, [100 * r["tasks"][t]["success_rate"] for r in pts], marker=".", alpha=0.5, label=t)
+            ax.legend(fontsize=6)
         ax.axvline(AXES[axis][0], color="k", lw=0.5, alpha=0.4)
         ax.set_xlabel(AXES[axis][1])
         ax.set_ylim(-5, 105)
