@@ -1,9 +1,10 @@
-"""clar_rl.ops: pure tensor functions (camera maths, depth views to clouds, FPS, KNN, Chamfer, feature sampling).
+"""clar_rl.ops: pure tensor functions (camera maths, depth views to clouds, FPS, KNN, Chamfer, feature sampling, cloud augmentations).
 
 No TorchRL and no MuJoCo here: every function takes and returns torch tensors, keeps their device,
 and is tested against brute-force references (``tests/test_ops_*.py``).
 """
 
+from clar_rl.ops.augment import cutout, point_dropout, rigid_jitter
 from clar_rl.ops.camera import (
     CameraOffset,
     camera_extrinsics,
@@ -35,6 +36,7 @@ __all__ = [
     "check_camera_inputs",
     "check_num_points",
     "compact_valid",
+    "cutout",
     "depth_to_cloud",
     "depth_to_points",
     "farthest_point_sample",
@@ -50,7 +52,9 @@ __all__ = [
     "patches_from_indices",
     "pixel_centers",
     "pixels_to_grid",
+    "point_dropout",
     "project_points",
+    "rigid_jitter",
     "spherical_about",
     "triton_available",
     "world_to_camera",

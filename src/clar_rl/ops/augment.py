@@ -1,0 +1,154 @@
+"""Cloud augmentations for camera robustness (pure torch): small rigid jitter, point dropout, cut-outs.
+
+Clouds are fixed-size ``(B, N, C)`` rows (``C >= 3``: xyz world metres first, then any features such
+as rgb, which move with their point). Dropout and cut-outs keep ``N``: a removed point is replaced by
+a copy of a kept point of the same row, drawn uniformly, the same way a cloud with fewer distinct
+points than ``N`` repeats points (``docs/CONTRACTS.md``), so an augmented cloud is a valid input of
+every encoder. Every function takes an optional ``torch.Generator`` (on the clouds' device) and is
+deterministic given it. Not wired into training yet (issue 17, item 2(c)).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+__all__ = ["rigid_jitter", "point_dropout", "cutout", "refill"]
+
+
+def _check(points: Tensor) -> None:
+    if points.dim() != 3 or points.shape[-1] < 3:
+        raise ValueError(f"points must be (B, N, C >= 3) with xyz first, got shape {tuple(points.shape)}")
+    if not torch.is_floating_point(points):
+        raise TypeError(f"points must be floating point, got {points.dtype}")
+
+
+def _rand(shape, points: Tensor, generator: torch.Generator | None) -> Tensor:
+    return torch.rand(shape, generator=generator, device=points.device, dtype=points.dtype)
+
+
+def refill(points: Tensor, keep: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Replace the points where ``keep`` is False by copies of kept points of the same row.
+
+    Args:
+        points: (B, N, C). keep: (B, N) bool, at least one True per row.
+
+    Returns:
+        (B, N, C): kept points in place, each other one a uniformly drawn kept point of its row.
+    """
+    _check(points)
+    if keep.shape != points.shape[:2] or keep.dtype != torch.bool:
+        raise ValueError(f"keep must be a (B, N) bool mask, got {tuple(keep.shape)} {keep.dtype}")
+    count = keep.sum(dim=1)  # (B,)
+    if bool((count == 0).any()):
+        raise ValueError(f"rows {torch.nonzero(count == 0).flatten().tolist()} keep no point; nothing to refill from")
+    # kept positions first (stable), then pick among the first count[b] of them
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)  # (B, N)
+    pick = (_rand(keep.shape, points, generator) * count[:, None]).long().clamp_max(count[:, None] - 1)
+    source = torch.where(keep, torch.arange(keep.shape[1], device=keep.device).expand_as(keep),
+                         torch.gather(order, 1, pick))
+    return torch.gather(points, 1, source.unsqueeze(-1).expand_as(points))
+
+
+def _axis_angle_matrix(axis: Tensor, angle: Tensor) -> Tensor:
+    """Rodrigues: (B, 3) unit axes, (B,) radians -> (B, 3, 3) rotations."""
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    k = torch.stack((zero, -z, y, z, zero, -x, -y, x, zero), dim=-1).reshape(-1, 3, 3)
+    eye = torch.eye(3, dtype=axis.dtype, device=axis.device).expand_as(k)
+    s, c = torch.sin(angle)[:, None, None], torch.cos(angle)[:, None, None]
+    return eye + s * k + (1 - c) * (k @ k)
+
+
+def rigid_jitter(
+    points: Tensor,
+    *,
+    max_rotation_deg: float = 3.0,
+    max_translation: float = 0.01,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """One small random rigid motion per cloud, about the cloud's centroid.
+
+    The rotation has a uniformly random axis and an angle uniform in ``[0, max_rotation_deg]``; the
+    translation is uniform in the cube ``[-max_translation, max_translation]^3`` (metres). Features
+    after xyz are unchanged.
+
+    Args:
+        points: (B, N, C) xyz world metres first.
+
+    Returns:
+        (B, N, C), same dtype and device.
+    """
+    _check(points)
+    if max_rotation_deg < 0 or max_translation < 0:
+        raise ValueError(f"max_rotation_deg and max_translation must be >= 0, got {max_rotation_deg}, {max_translation}")
+    B = points.shape[0]
+    u = _rand((B, 6), points, generator)
+    axis = torch.randn(B, 3, generator=generator, device=points.device, dtype=points.dtype)
+    axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    R = _axis_angle_matrix(axis, u[:, 0] * math.radians(max_rotation_deg))  # (B, 3, 3)
+    t = (2 * u[:, 1:4] - 1) * max_translation  # (B, 3)
+    xyz = points[..., :3]
+    centre = xyz.mean(dim=1, keepdim=True)
+    moved = (xyz - centre) @ R.transpose(-1, -2) + centre + t[:, None]
+    return torch.cat((moved, points[..., 3:]), dim=-1)
+
+
+def point_dropout(points: Tensor, ratio: float = 0.1, *, generator: torch.Generator | None = None) -> Tensor:
+    """Drop ``round(ratio * N)`` random points of each cloud (at most ``N - 1``), refilled by :func:`refill`.
+
+    Args:
+        points: (B, N, C). ratio: in [0, 1).
+
+    Returns:
+        (B, N, C) whose points are all points of the input row.
+    """
+    _check(points)
+    if not 0.0 <= ratio < 1.0:
+        raise ValueError(f"ratio must be in [0, 1), got {ratio}")
+    B, N = points.shape[:2]
+    drop = min(round(ratio * N), N - 1)
+    if drop == 0:
+        return points.clone()
+    rank = torch.argsort(_rand((B, N), points, generator), dim=1)  # a random permutation per row
+    keep = rank >= drop
+    return refill(points, keep, generator)
+
+
+def cutout(
+    points: Tensor,
+    *,
+    num_regions: int = 1,
+    radius: float = 0.05,
+    min_keep: float = 0.5,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Occlusion-like holes: remove every point within ``radius`` of ``num_regions`` centres per cloud.
+
+    Centres are points of the cloud drawn uniformly (a hole is where there is surface). A row that
+    would keep fewer than ``ceil(min_keep * N)`` points is left whole (a cut-out must not erase
+    the scene). Removed points are refilled by :func:`refill`.
+
+    Args:
+        points: (B, N, C). num_regions: >= 0. radius: metres, >= 0. min_keep: in (0, 1].
+
+    Returns:
+        (B, N, C).
+    """
+    _check(points)
+    if num_regions < 0 or radius < 0 or not 0.0 < min_keep <= 1.0:
+        raise ValueError(f"need num_regions >= 0, radius >= 0, min_keep in (0, 1]; got {num_regions}, {radius}, {min_keep}")
+    B, N = points.shape[:2]
+    if num_regions == 0:
+        return points.clone()
+    xyz = points[..., :3]
+    idx = (_rand((B, num_regions), points, generator) * N).long().clamp_max(N - 1)
+    centres = torch.gather(xyz, 1, idx.unsqueeze(-1).expand(B, num_regions, 3))  # (B, R, 3)
+    # exact differences, not cdist (its matmul path rounds at ~1e-8 and would blur the ball's edge)
+    inside = ((xyz[:, :, None, :] - centres[:, None, :, :]).norm(dim=-1) < radius).any(dim=-1)  # (B, N)
+    keep = ~inside
+    too_few = keep.sum(dim=1) < math.ceil(min_keep * N)
+    keep = keep | too_few[:, None]
+    return refill(points, keep, generator)
