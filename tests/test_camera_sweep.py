@@ -119,3 +119,25 @@ def test_a_run_on_several_cameras_needs_the_camera_named(run, tmp_path, monkeypa
     monkeypatch.setattr(bc_mod, "_load_run_policy", two_cameras)
     with pytest.raises(ValueError, match=r"camera=<name>"):
         run_camera_sweep(_cfg(run, tmp_path / "x"))
+
+
+def test_compare_sweeps_puts_each_sweep_in_a_column(run, tmp_path):
+    from clar_rl.camera_sweep import compare_sweeps
+
+    a = run_camera_sweep(_cfg(run, tmp_path / "a", elevation_deg=[0]))
+    b = run_camera_sweep(_cfg(run, tmp_path / "b", azimuth_deg=[0], elevation_deg=[0, 10]))
+    files = compare_sweeps({"enc_a": a["out_dir"], "enc_b": b["out_dir"]}, tmp_path / "cmp")
+    md = Path(files["md"]).read_text()
+    assert "| azimuth_deg | elevation_deg | distance_scale | fovy_deg | enc_a | enc_b |" in md
+    rows = [line for line in md.splitlines() if line.startswith("| ") and "azimuth_deg" not in line]
+    cells = [[c.strip() for c in row.strip("|").split("|")] for row in rows]
+    # sorted by offset: base, el+10 (enc_b only), az+30 (enc_a only); a point a sweep lacks: an empty cell
+    assert [c[:2] for c in cells] == [["0", "0"], ["0", "10"], ["30", "0"]]
+    assert all(cells[0][4:]) and cells[1][4] == "" and cells[1][5] and cells[2][4] and cells[2][5] == ""
+    got = list(csv.DictReader(open(files["csv"])))
+    assert sorted((r["sweep"], r["label"]) for r in got) == sorted(
+        [("enc_a", "az+0_el+0_d1_fov+0"), ("enc_a", "az+30_el+0_d1_fov+0"),
+         ("enc_b", "az+0_el+0_d1_fov+0"), ("enc_b", "az+0_el+10_d1_fov+0")])
+    assert Path(files["png"]).read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(FileNotFoundError, match="no sweep points"):
+        compare_sweeps({"x": tmp_path / "empty"}, tmp_path / "cmp2")

@@ -2,7 +2,7 @@
 # the run's evaluation camera orbited about the workspace centre, the same evaluation seeds at every point.
 #   python recipes/experiments/camera_sweep.py run_dir=runs/bc/clar_seed0
 #   python recipes/experiments/camera_sweep.py run_dir=runs/bc/clar_seed0 grid=product azimuth_deg=[-30,0,30] elevation_deg=[0,15]
-run_dir: ???              # a recipes/bc.py run directory
+run_dir: ???              # a recipes/bc.py run directory (unused with compare)
 which: best               # best | last checkpoint
 camera: null              # the camera moved; null: the run's evaluation camera (must be one)
 target: null              # orbit centre [x, y, z] world metres; null: the workspace centre on the table, (0, 0.6, 0)
@@ -20,6 +20,7 @@ device: auto              # policy device
 progress: true
 out_dir: null             # null: <run_dir>/camera_sweep_<which>_<camera>; each point kept in points/ (resumable)
 extra: {}                 # recorded with every point as is, e.g. extra={encoder: clar_frozen}
+compare: null             # {label: sweep out_dir}: only write one table + plot of finished sweeps to out_dir
 
 hydra:
   run:

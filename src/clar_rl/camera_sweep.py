@@ -29,7 +29,8 @@ import torch
 from clar_rl.bc_results import wilson_interval
 from clar_rl.ops.camera import CameraOffset, orbit_camera
 
-__all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep"]
+__all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep", "read_sweep",
+           "compare_sweeps"]
 
 #: The grid's axes: ``CameraOffset`` field -> (its base value, its unit in tables and plots).
 AXES: dict[str, tuple[float, str]] = {
@@ -242,31 +243,97 @@ def write_sweep_results(records: list[dict[str, Any]], out_dir: Path, *, title: 
 
 
 def _plot(records: list[dict[str, Any]], path: Path) -> None:
+    _plot_many({"all tasks": records}, path, per_task=True)
+
+
+def _plot_many(sweeps: dict[str, list[dict[str, Any]]], path: Path, *, per_task: bool = False) -> None:
+    """One panel per varied axis; one pooled line (with Wilson bars) per sweep, and with ``per_task``
+    (one sweep) faint per-task lines."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    base = [r for r in records if _axis_of(r["offset"]) == "base"]
-    axes = [a for a in AXES if any(_axis_of(r["offset"]) == a for r in records)] or ["azimuth_deg"]
+    everything = [r for recs in sweeps.values() for r in recs]
+    axes = [a for a in AXES if any(_axis_of(r["offset"]) == a for r in everything)] or ["azimuth_deg"]
     fig, panels = plt.subplots(1, len(axes), figsize=(3.6 * len(axes), 3.2), squeeze=False)
     for ax, axis in zip(panels[0], axes):
-        pts = sorted(base + [r for r in records if _axis_of(r["offset"]) == axis], key=lambda r: r["offset"][axis])
-        x = [r["offset"][axis] for r in pts]
-        y = [100 * r["all"]["success_rate"] for r in pts]
-        ci = [wilson_interval(r["all"]["successes"], r["all"]["n"]) for r in pts]
-        err = [[yi - 100 * lo for yi, (lo, _) in zip(y, ci)], [100 * hi - yi for yi, (_, hi) in zip(y, ci)]]
-        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, color="k", label="all tasks")
-        tasks = list(pts[0]["tasks"])
-        if len(tasks) > 1:  # per-task lines, faint, beside the pooled one
-            for t in tasks:
-                ax.plot(x, [100 * r["tasks"][t]["success_rate"] for r in pts], marker=".", alpha=0.5, label=t)
-            ax.legend(fontsize=6)
+        for label, records in sweeps.items():
+            pts = sorted([r for r in records if _axis_of(r["offset"]) in ("base", axis)], key=lambda r: r["offset"][axis])
+            if not pts:
+                continue
+            x = [r["offset"][axis] for r in pts]
+            y = [100 * r["all"]["success_rate"] for r in pts]
+            ci = [wilson_interval(r["all"]["successes"], r["all"]["n"]) for r in pts]
+            err = [[yi - 100 * lo for yi, (lo, _) in zip(y, ci)], [100 * hi - yi for yi, (_, hi) in zip(y, ci)]]
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
+            tasks = list(pts[0]["tasks"])
+            if per_task and len(tasks) > 1:  # per-task lines, faint, beside the pooled one
+                for t in tasks:
+                    ax.plot(x, [100 * r["tasks"][t]["success_rate"] for r in pts], marker=".", alpha=0.5, label=t)
         ax.axvline(AXES[axis][0], color="k", lw=0.5, alpha=0.4)
         ax.set_xlabel(AXES[axis][1])
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
+        if len(sweeps) > 1 or per_task:
+            ax.legend(fontsize=6)
     panels[0][0].set_ylabel("success (%), 95 % Wilson")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def read_sweep(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
+    """The point records kept in a sweep folder (``points/*.json``), sorted by offset."""
+    paths = sorted(Path(out_dir, "points").glob("*.json"))
+    if not paths:
+        raise FileNotFoundError(f"{out_dir} holds no sweep points (expected {Path(out_dir, 'points')}/*.json)")
+    records = [json.loads(p.read_text()) for p in paths]
+    return sorted(records, key=lambda r: tuple(r["offset"][a] for a in AXES))
+
+
+def compare_sweeps(sweeps: dict[str, str | os.PathLike], out_dir: str | os.PathLike) -> dict[str, str]:
+    """One table and plot of several sweeps (e.g. one per encoder): pooled success per grid point.
+
+    Args:
+        sweeps: label (e.g. ``clar_frozen``) -> a sweep's ``out_dir``. Points present in only some
+            sweeps get an empty cell.
+        out_dir: where ``camera_sweep_compare.md`` / ``.csv`` / ``.png`` are written.
+
+    Returns the three paths.
+    """
+    if not sweeps:
+        raise ValueError("compare_sweeps needs at least one sweep: {label: out_dir}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = {label: {r["label"]: r for r in read_sweep(d)} for label, d in sweeps.items()}
+    offsets = {}
+    for recs in data.values():
+        for r in recs.values():
+            offsets[r["label"]] = r["offset"]
+    order = sorted(offsets, key=lambda k: tuple(offsets[k][a] for a in AXES))
+
+    def cell(rec):
+        if rec is None:
+            return ""
+        lo, hi = wilson_interval(rec["all"]["successes"], rec["all"]["n"])
+        return f"{100 * rec['all']['success_rate']:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})"
+
+    lines = ["# camera sweep comparison: pooled success over the tasks (95 % Wilson interval)", "",
+             "| " + " | ".join([*AXES, *data]) + " |", "|" + "---|" * (len(AXES) + len(data))]
+    with (out / "camera_sweep_compare.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["sweep", "label", *AXES, "n", "successes", "success_rate", "ci95_low", "ci95_high"])
+        for key in order:
+            lines.append("| " + " | ".join([*(f"{offsets[key][a]:g}" for a in AXES),
+                                            *(cell(recs.get(key)) for recs in data.values())]) + " |")
+            for label, recs in data.items():
+                if key in recs:
+                    a = recs[key]["all"]
+                    lo, hi = wilson_interval(a["successes"], a["n"])
+                    w.writerow([label, key, *(offsets[key][x] for x in AXES), a["n"], a["successes"],
+                                f"{a['success_rate']:.4f}", f"{lo:.4f}", f"{hi:.4f}"])
+    (out / "camera_sweep_compare.md").write_text("\n".join(lines) + "\n")
+    _plot_many({label: list(recs.values()) for label, recs in data.items()}, out / "camera_sweep_compare.png")
+    return {"md": str(out / "camera_sweep_compare.md"), "csv": str(out / "camera_sweep_compare.csv"),
+            "png": str(out / "camera_sweep_compare.png")}
