@@ -184,12 +184,18 @@ def test_bad_camera_poses_are_refused_naming_the_camera(mj_cameras):
     from clar_rl.transforms import point_cloud_transforms
 
     xpos, xmat, fovy = mj_cameras["corner"]
-    with pytest.raises(ValueError, match="corner"):
+    with pytest.raises(ValueError, match=r"camera_poses\['corner'\] xmat is not a rotation"):
         point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos, 2 * xmat, fovy)}, **SMALL)
+    with pytest.raises(ValueError, match=r"camera_poses\['corner'\] xmat is not a rotation"):  # a reflection
+        point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos, -xmat, fovy)}, **SMALL)
+    with pytest.raises(ValueError, match=r"fovy must be in \(0, 180\) degrees, got 180"):
+        point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos, xmat, 180.0)}, **SMALL)
     with pytest.raises(ValueError, match=r"xpos must have shape \(3,\)"):
         point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos[:2], xmat, fovy)}, **SMALL)
-    with pytest.raises(ValueError, match="nocam"):
-        point_cloud_transforms("reach", ["corner"], camera_poses={"nocam": (xpos, xmat, fovy)}, **SMALL)
+    with pytest.raises(ValueError, match=r"moves \['corner2'\], which this chain does not render"):
+        point_cloud_transforms("reach", ["corner"], camera_poses={"corner2": (xpos, xmat, fovy)}, **SMALL)
+    with pytest.raises(ValueError, match="unknown camera .nocam.; valid cameras of this model"):
+        point_cloud_transforms("reach", ["nocam"], camera_poses={"nocam": (xpos, xmat, fovy)}, **SMALL)
 
 
 def test_warp_pool_renders_moved_cameras_from_render_state_and_refuses_in_place(mj_cameras):

@@ -163,8 +163,12 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     out_dir = Path(cfg.out_dir or run_dir / f"camera_sweep_{cfg.which}_{camera}")
     points_dir = out_dir / "points"
     points_dir.mkdir(parents=True, exist_ok=True)
-    sweep_id = {"run_dir": str(run_dir.resolve()), "which": cfg.which, "camera": camera, "target": target.tolist(),
-                "episodes": cfg.episodes, "steps": cfg.steps, "backend": cfg.backend}
+    from clar_rl.checkpoint import latest_checkpoint
+
+    checkpoint = latest_checkpoint(run_dir / {"best": "best", "last": "checkpoints"}[cfg.which])
+    # a point evaluated from another checkpoint (the run trained on since) is not this sweep's
+    sweep_id = {"run_dir": str(run_dir.resolve()), "which": cfg.which, "checkpoint": checkpoint.name, "camera": camera,
+                "target": target.tolist(), "episodes": cfg.episodes, "steps": cfg.steps, "backend": cfg.backend}
     offsets = sweep_offsets(cfg)
     # check every pose before the first evaluation: a bad offset fails in seconds, not after hours
     poses = {o: orbit_camera(xpos0, xmat0, target, o, fovy0) for o in offsets}
