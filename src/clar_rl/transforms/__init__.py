@@ -107,7 +107,6 @@ def point_cloud_transforms(
         unused = [name for name in camera_poses if name not in cameras]
         if unused:
             raise ValueError(f"camera_poses moves {unused}, which this chain does not render (cameras={cameras})")
-
         model = task_model(task) if isinstance(task, str) else task
         pre = [OverrideCameraPose(model, camera_poses)]
         fovy = {name: pose[2] for name, pose in camera_poses.items() if len(pose) == 3 and pose[2] is not None}
