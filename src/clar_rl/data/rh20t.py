@@ -597,7 +597,8 @@ def convert_rh20t(
 
     from tqdm.auto import tqdm
 
-    from clar_rl.data.pretrain import BuildSummary, ShardedDatasetWriter, _dir_bytes
+    from clar_rl.data.pretrain_config import BuildSummary
+    from clar_rl.data.shards import ShardedDatasetWriter, _dir_bytes
 
     confs = load_configurations(configurations) if configurations is not None else None
     scenes = [

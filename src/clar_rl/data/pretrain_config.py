@@ -1,0 +1,250 @@
+"""Configuration of a MetaWorld pre-training data set and the summary of a build.
+
+:class:`PretrainDataConfig` is everything that defines the content of a build (stored in its
+manifest, compared on resume); :class:`CameraRandomization` the random look-at cameras of its
+views; :class:`BuildSummary` what one build call did. The builder is :mod:`clar_rl.data.pretrain`,
+the on-disk format :mod:`clar_rl.data.shards`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
+
+__all__ = ["CameraRandomization", "PretrainDataConfig", "BuildSummary", "LEGACY_CONFIG"]
+
+
+@dataclass(frozen=True)
+class CameraRandomization:
+    """Look-at cameras sampled around the workspace, independently per view and per sample.
+
+    Position = ``target + radius * (cos(el) cos(az), cos(el) sin(az), sin(el))`` in the world frame,
+    looking at ``target`` plus a uniform jitter in ``[-target_jitter, target_jitter]^3``, with the
+    world +z as "up" (no roll).
+
+    Args:
+        azimuth_deg: range of the azimuth, degrees from the world +x axis in the table plane. The
+            default (-180, 0) is the half-circle on the robot's side of the table centre (y < 0.6),
+            where MetaWorld's own ``corner``/``corner2``/``corner3`` cameras sit (azimuths of about
+            -138, -32 and -34 degrees), so pre-training views bracket the evaluation views.
+        elevation_deg: range of the elevation above the table plane, degrees.
+        radius: range of the distance to the look-at point, metres.
+        target: look-at point before jitter, world metres (MetaWorld's table centre is (0, 0.6, 0)).
+        target_jitter: half-width of the uniform jitter of the look-at point, metres.
+        fovy_deg: vertical field of view of every view; ``None`` takes the task model's ``corner``
+            camera's (45 degrees in MetaWorld v3).
+    """
+
+    azimuth_deg: tuple[float, float] = (-180.0, 0.0)
+    elevation_deg: tuple[float, float] = (20.0, 60.0)
+    radius: tuple[float, float] = (1.0, 1.6)
+    target: tuple[float, float, float] = (0.0, 0.6, 0.0)
+    target_jitter: float = 0.05
+    fovy_deg: float | None = None
+
+    def validate(self) -> None:
+        for name in ("azimuth_deg", "elevation_deg", "radius"):
+            lo, hi = getattr(self, name)
+            if not lo <= hi:
+                raise ValueError(f"camera.{name} must be (low, high) with low <= high, got {(lo, hi)}")
+        lo, hi = self.elevation_deg
+        if not (-89.0 <= lo and hi <= 89.0):
+            # at +-90 the look-at direction is parallel to "up" and the camera roll is undefined
+            raise ValueError(f"camera.elevation_deg must lie in [-89, 89], got {(lo, hi)}")
+        if self.radius[0] <= 0:
+            raise ValueError(f"camera.radius must be positive, got {self.radius}")
+        if self.target_jitter < 0:
+            raise ValueError(f"camera.target_jitter must be >= 0, got {self.target_jitter}")
+        if self.fovy_deg is not None and not 0 < self.fovy_deg < 180:
+            raise ValueError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
+
+
+@dataclass(frozen=True)
+class PretrainDataConfig:
+    """Everything that defines the content of a MetaWorld pre-training data set.
+
+    Two builds with equal configs write equal samples (same render device); the config is stored in
+    the manifest and a resume with a different one is refused. Runtime settings (output directory,
+    device, number of envs, progress bar, threads) are not part of it; the physics ``backend`` is.
+
+    Args:
+        tasks: MetaWorld task names (without ``-v3``); the manifest's task list, in this order.
+        episodes_per_task: episodes rolled out per task.
+        steps_per_episode: env steps of an episode (1..200, the paper's episode length).
+        frame_stride: keep the observation after every ``frame_stride``-th step (the reset
+            observation, step 0, is always kept): ``ceil(steps_per_episode / frame_stride)`` samples
+            per episode.
+        num_views: cameras per sample (at most the model's camera count, 6).
+        image_size: square image side, pixels.
+        num_points: points per fused cloud (FPS).
+        action_noise: std of the Gaussian added to the expert's action (action units; actions are
+            clipped to [-1, 1] afterwards).
+        perturb_prob: per-step probability of starting a burst of uniformly random actions.
+        perturb_steps: length of such a burst, steps.
+        camera: :class:`CameraRandomization`.
+        shard_size: samples per shard (the last shard may be smaller).
+        seed: root seed of every random draw.
+        max_depth: optional far limit of the depth images used for the cloud, metres (``None``:
+            none; the workspace crop removes the far background anyway).
+        backend: physics, ``"cpu"`` (C MuJoCo), ``"warp"`` (mujoco-warp on the render device) or
+            ``"auto"`` (warp when the render device is a GPU and every task is ported, else cpu;
+            see the module docstring). :func:`build_pretrain_dataset` resolves ``"auto"`` before
+            it compares or stores the config (:meth:`resolved`), so a manifest always names the
+            backend that ran. Manifests written before this field existed ran cpu.
+        sitegroup: site groups drawn into the views and clouds, MuJoCo's ``mjvOption.sitegroup``
+            (default ``(1, 1, 1, 0, 0, 0)``: goal markers and arm spheres, as MuJoCo's renderer
+            draws them; see :mod:`clar_rl.envs.sites`). Manifests written before this field
+            existed drew no sites (``(0, 0, 0, 0, 0, 0)``); resuming such a build with sites on is
+            refused, naming the field.
+    """
+
+    tasks: tuple[str, ...] = ()
+    episodes_per_task: int = 1
+    steps_per_episode: int = 40
+    frame_stride: int = 4
+    num_views: int = 2
+    image_size: int = 128
+    num_points: int = 1024
+    action_noise: float = 0.1
+    perturb_prob: float = 0.05
+    perturb_steps: int = 5
+    camera: CameraRandomization = field(default_factory=CameraRandomization)
+    shard_size: int = 512
+    seed: int = 0
+    max_depth: float | None = None
+    backend: str = "cpu"
+    sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
+
+    def __post_init__(self) -> None:
+        from clar_rl.envs.tasks import PRETRAIN_TASKS, normalize_task
+
+        tasks = tuple(normalize_task(t) for t in (self.tasks or PRETRAIN_TASKS))
+        object.__setattr__(self, "tasks", tasks)
+        object.__setattr__(self, "sitegroup", check_sitegroup(self.sitegroup))
+        if isinstance(self.camera, Mapping):
+            cam = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in self.camera.items()}
+            object.__setattr__(self, "camera", CameraRandomization(**cam))
+        self.validate()
+
+    def validate(self) -> None:
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"tasks must be distinct, got {list(self.tasks)}")
+        from clar_rl.ops.cloud import check_num_points
+
+        check_num_points(self.num_points)
+        for name in ("episodes_per_task", "steps_per_episode", "frame_stride", "num_views", "image_size", "shard_size", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+            if name != "seed" and value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if not 1 <= self.steps_per_episode <= 200:
+            raise ValueError(f"steps_per_episode must be in [1, 200] (the paper's episodes), got {self.steps_per_episode}")
+        if self.action_noise < 0:
+            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+        if not 0 <= self.perturb_prob <= 1:
+            raise ValueError(f"perturb_prob must be in [0, 1], got {self.perturb_prob}")
+        if self.perturb_steps < 0:
+            raise ValueError(f"perturb_steps must be >= 0, got {self.perturb_steps}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        self.camera.validate()
+        from clar_rl.envs.batched import BACKENDS
+
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+
+    def resolved(self, device: str | None = None) -> PretrainDataConfig:
+        """This config with ``backend`` resolved for ``device`` (the render device; ``None``: GPU if
+        Warp sees one) and every task: ``"cpu"`` or ``"warp"``
+        (:func:`clar_rl.envs.batched.resolve_backend`).
+
+        Raises:
+            ValueError: ``backend="warp"`` with a task that is not ported (names it).
+        """
+        from clar_rl.envs.batched import resolve_backend
+
+        return dataclasses.replace(self, backend=resolve_backend(self.backend, self.tasks, device))
+
+    # ------------------------------------------------------------------ layout
+    @property
+    def frames_per_episode(self) -> int:
+        return math.ceil(self.steps_per_episode / self.frame_stride)
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.tasks) * self.episodes_per_task * self.frames_per_episode
+
+    @property
+    def num_shards(self) -> int:
+        return math.ceil(self.num_samples / self.shard_size)
+
+    def locate(self, sample: int) -> tuple[int, int, int]:
+        """``(task index, episode, frame)`` of global sample index ``sample``; env step = frame * frame_stride."""
+        if not 0 <= sample < self.num_samples:
+            raise IndexError(f"sample {sample} out of range [0, {self.num_samples})")
+        episode_global, frame = divmod(sample, self.frames_per_episode)
+        task, episode = divmod(episode_global, self.episodes_per_task)
+        return task, episode, frame
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (lists for tuples): what the manifest stores and compares."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PretrainDataConfig:
+        """The config of a stored data set; fields it predates take the values those builds had."""
+        data = {**LEGACY_CONFIG, **dict(data)}
+        data["tasks"] = tuple(data.get("tasks") or ())
+        return cls(**data)
+
+
+#: Values of config fields for data sets built before the field existed: those builds ran C MuJoCo
+#: and drew no sites.
+LEGACY_CONFIG: dict[str, Any] = {"backend": "cpu", "sitegroup": list(NO_SITES)}
+
+
+@dataclass
+class BuildSummary:
+    """What a build did: counts, bytes on disk, wall time (``seconds``: this call, verification included)."""
+
+    out_dir: Path
+    samples: int
+    shards: int
+    shards_built: int
+    shards_skipped: int
+    bytes: int
+    seconds: float
+    complete: bool
+    built_samples: int = 0  # samples of the shards built in this call
+    backend: str = ""  # physics the MetaWorld builder ran ("cpu" | "warp"; "" for other sources)
+
+    @property
+    def samples_per_second(self) -> float:
+        """Samples built in this call per second of this call (0 if none were built)."""
+        return self.built_samples / self.seconds if self.built_samples and self.seconds > 0 else 0.0
+
+    def table(self) -> str:
+        """Markdown table of the summary."""
+        rows = [
+            ("samples", f"{self.samples}"),
+            ("shards", f"{self.shards} ({self.shards_built} built, {self.shards_skipped} already complete)"),
+            ("bytes", f"{self.bytes} ({self.bytes / 2**20:.1f} MiB)"),
+            ("seconds", f"{self.seconds:.1f}"),
+            ("samples/s (this run)", f"{self.samples_per_second:.2f}"),
+            ("complete", f"{self.complete}"),
+            ("out_dir", f"{self.out_dir}"),
+        ]
+        if self.backend:
+            rows.insert(0, ("physics backend", self.backend))
+        lines = ["| field | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
+        return "\n".join(lines)

@@ -1,0 +1,472 @@
+"""The on-disk format of pre-training data sets: shard names, the resumable writer and the reader.
+
+Written by the MetaWorld builder (:mod:`clar_rl.data.pretrain`) and the RH20T converter
+(:mod:`clar_rl.data.rh20t`) alike.
+
+Sample format (``docs/CONTRACTS.md``, "Pre-training samples"), one row of a shard::
+
+    point_cloud            (N, 3)        float32  world metres: fused cloud of ALL V views, cropped
+                                                  to the task's workspace box, FPS to N points
+    point_cloud_colors     (N, 3)        float32  rgb in [0, 1] of those points
+    point_cloud_num_valid  ()            int64    distinct points in the cloud, min(cropped points, N)
+                                                  (extra key; < N means the cloud repeats points)
+    views/rgb              (V, H, W, 3)  uint8
+    views/depth            (V, H, W)     float32  metres along the camera axis, 0 = miss
+    views/intrinsics       (V, 3, 3)     float32  pinhole K (u right, v down, pixel centres at +0.5)
+    views/extrinsics       (V, 4, 4)     float32  camera-to-world (MuJoCo camera frame: -z forward,
+                                                  +x right, +y up)
+    task_id                ()            int64    index into the manifest's task list
+
+On disk::
+
+    out_dir/
+      manifest.json        kind, format_version, config, code version, seed, counts, tasks
+                           [{name, descriptions}], layout, shards [{name, samples, first_sample,
+                           manifest_sha256, content_sha256}], complete
+      shard_00000/         a tensordict memmap (``TensorDict.load_memmap``) + its own manifest.json
+      shard_00001/         (sha256 of every file of the shard)
+      ...
+
+A shard is written under a hidden tmp name and renamed when complete, so a directory named
+``shard_*`` is either complete or was damaged afterwards (which its manifest detects).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from clar_rl import keys
+from clar_rl.data.pretrain_config import PretrainDataConfig
+from clar_rl.manifest import MANIFEST_NAME, read_manifest, sha256_file, verify_checksums, write_manifest
+from clar_rl.store import check_identity
+
+__all__ = [
+    "FORMAT_VERSION",
+    "DATASET_KIND",
+    "SHARD_KIND",
+    "PretrainDataset",
+    "ShardedDatasetWriter",
+    "shard_name",
+]
+
+FORMAT_VERSION = 1
+DATASET_KIND = "clar_pretrain_dataset"
+SHARD_KIND = "clar_pretrain_shard"
+_SHARD_PREFIX = "shard_"
+
+
+def shard_name(index: int) -> str:
+    """Directory name of shard ``index`` (``shard_00000``)."""
+    return f"{_SHARD_PREFIX}{index:05d}"
+
+
+def _tmp_shard_name(index: int) -> str:
+    return f".{shard_name(index)}.tmp"
+
+
+def _shard_files(directory: Path) -> list[str]:
+    """Relative paths of every file under ``directory`` except its manifest, sorted."""
+    out = []
+    for root, _, files in os.walk(directory):
+        for f in files:
+            rel = os.path.relpath(os.path.join(root, f), directory)
+            if rel not in (MANIFEST_NAME, MANIFEST_NAME + ".tmp"):
+                out.append(rel.replace(os.sep, "/"))
+    return sorted(out)
+
+
+def _content_sha256(checksums: Mapping[str, str]) -> str:
+    """Digest of a shard's content: its files' names and sha256, independent of when it was written."""
+    return hashlib.sha256(json.dumps(sorted(checksums.items())).encode()).hexdigest()
+
+
+def _dir_bytes(directory: Path) -> int:
+    return sum(p.stat().st_size for p in directory.rglob("*") if p.is_file())
+
+
+class ShardedDatasetWriter:
+    """Resumable writer of a sharded pre-training data set (format in the module docstring).
+
+    Args:
+        out_dir: data set directory (created).
+        config: JSON-ready dict that defines the content; a directory holding another config raises.
+        seed: recorded in the manifests.
+        tasks: ``[{"name": str, "descriptions": [str, ...]}, ...]`` (``task_id`` indexes this list).
+        num_samples, shard_size: layout; shard ``k`` holds samples ``[k * shard_size, ...)``.
+        layout: extra JSON-ready description of how samples map to the source (stored as is).
+        legacy_config: values of config fields that manifests written before those fields existed
+            lack (an on-disk config missing such a field is compared as if it held this value).
+
+    Use :meth:`open` first (checks / cleans the directory), then :meth:`is_complete` and
+    :meth:`write_shard` per shard, then :meth:`finalize`.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | os.PathLike,
+        *,
+        config: Mapping[str, Any],
+        seed: int | None,
+        tasks: Sequence[Mapping[str, Any]],
+        num_samples: int,
+        shard_size: int,
+        layout: Mapping[str, Any] | None = None,
+        legacy_config: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.out_dir = Path(out_dir)
+        self.config = json.loads(json.dumps(config))
+        self.seed = seed
+        self.tasks = [{"name": str(t["name"]), "descriptions": [str(d) for d in t.get("descriptions", [])]} for t in tasks]
+        self.num_samples = int(num_samples)
+        self.shard_size = int(shard_size)
+        self.num_shards = math.ceil(self.num_samples / self.shard_size)
+        self.layout = dict(layout or {})
+        self.legacy_config = json.loads(json.dumps(dict(legacy_config or {})))
+        self._records: dict[int, dict[str, Any]] = {}
+
+    def shard_range(self, index: int) -> tuple[int, int]:
+        start = index * self.shard_size
+        return start, min(start + self.shard_size, self.num_samples)
+
+    # ------------------------------------------------------------------ open / resume
+    def open(self) -> None:
+        """Check the directory: refuse another config, drop partial tmp shards and damaged shards.
+
+        Every existing ``shard_*`` is verified against its manifest (sha256 of all its files); the
+        top-level manifest is rewritten from what verified.
+        """
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        manifest_path = self.out_dir / MANIFEST_NAME
+        if manifest_path.exists():
+            old = read_manifest(self.out_dir)
+            if old.get("kind") != DATASET_KIND:
+                raise ValueError(f"{self.out_dir} holds a {old.get('kind')!r} artifact, not a {DATASET_KIND!r}")
+            if old.get("format_version") != FORMAT_VERSION:
+                raise ValueError(
+                    f"{self.out_dir} holds format_version {old.get('format_version')}, this code writes {FORMAT_VERSION}: "
+                    "use another out_dir"
+                )
+            check_identity(
+                old.get("config") or {}, self.config, legacy=self.legacy_config,
+                what=f"{self.out_dir} already holds a data set built with another config; differing fields",
+                line="{field}: {stored!r} (on disk) != {requested!r} (requested)", head=":\n  ", join="\n  ",
+                tail="\n", fix="use another out_dir, or delete this one to rebuild",
+            )
+        else:
+            visible = [p.name for p in self.out_dir.iterdir() if not p.name.startswith(".")]
+            if visible:
+                raise ValueError(
+                    f"{self.out_dir} is not empty ({sorted(visible)[:5]}) and holds no {MANIFEST_NAME}: "
+                    "refusing to write a data set into it"
+                )
+        # A tmp shard is a shard whose writing was interrupted: discard it.
+        for p in self.out_dir.glob(f".{_SHARD_PREFIX}*.tmp"):
+            shutil.rmtree(p, ignore_errors=True)
+        self._records = {}
+        for index in range(self.num_shards):
+            directory = self.out_dir / shard_name(index)
+            if not directory.exists():
+                continue
+            manifest = self._verified_manifest(index)
+            if manifest is None:  # damaged after it was written: rebuild it
+                shutil.rmtree(directory)
+            else:
+                self._records[index] = self._record(index, directory, manifest)
+        self._write_top(complete=self.all_complete())
+
+    def _verified_manifest(self, index: int) -> dict[str, Any] | None:
+        """The shard's manifest if the shard is complete and matches its checksums, else None."""
+        directory = self.out_dir / shard_name(index)
+        if not directory.is_dir():
+            return None
+        try:
+            manifest = read_manifest(directory)
+        except (FileNotFoundError, json.JSONDecodeError):
+            return None
+        start, stop = self.shard_range(index)
+        if manifest.get("kind") != SHARD_KIND or manifest.get("counts", {}).get("samples") != stop - start:
+            return None
+        if manifest.get("shard_index") != index or manifest.get("first_sample") != start:
+            return None
+        if sorted(manifest.get("checksums", {})) != _shard_files(directory):
+            return None
+        if verify_checksums(directory, manifest):
+            return None
+        return manifest
+
+    def is_complete(self, index: int) -> bool:
+        """True when shard ``index`` verified in :meth:`open` or was written since."""
+        return index in self._records
+
+    def missing(self) -> list[int]:
+        """Indices of the shards still to write."""
+        return [i for i in range(self.num_shards) if i not in self._records]
+
+    def all_complete(self) -> bool:
+        return not self.missing()
+
+    # ------------------------------------------------------------------ writing
+    def write_shard(self, index: int, samples: TensorDictBase, extra: Mapping[str, Any] | None = None) -> Path:
+        """Write ``samples`` (batch ``[n]``, CPU) as shard ``index``: memmap to a tmp dir, manifest, rename."""
+        start, stop = self.shard_range(index)
+        if samples.batch_size != torch.Size([stop - start]):
+            raise ValueError(f"shard {index} needs {stop - start} samples, got batch {tuple(samples.batch_size)}")
+        final = self.out_dir / shard_name(index)
+        tmp = self.out_dir / _tmp_shard_name(index)
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        samples.memmap_(tmp)
+        write_manifest(
+            tmp,
+            kind=SHARD_KIND,
+            format_version=FORMAT_VERSION,
+            seed=self.seed,
+            counts={"samples": stop - start},
+            files=_shard_files(tmp),
+            extra={"shard_index": index, "first_sample": start, **dict(extra or {})},
+        )
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        self._records[index] = self._record(index, final, read_manifest(final))
+        self._write_top(complete=self.all_complete())
+        return final
+
+    def _record(self, index: int, directory: Path, manifest: Mapping[str, Any]) -> dict[str, Any]:
+        start, stop = self.shard_range(index)
+        return {
+            "index": index,
+            "name": shard_name(index),
+            "samples": stop - start,
+            "first_sample": start,
+            "manifest_sha256": sha256_file(directory / MANIFEST_NAME),
+            "content_sha256": _content_sha256(manifest.get("checksums", {})),
+        }
+
+    def _write_top(self, *, complete: bool) -> None:
+        write_manifest(
+            self.out_dir,
+            kind=DATASET_KIND,
+            format_version=FORMAT_VERSION,
+            config=self.config,
+            seed=self.seed,
+            counts={
+                "samples": self.num_samples,
+                "shards": self.num_shards,
+                "tasks": len(self.tasks),
+                "shards_complete": len(self._records),
+            },
+            extra={
+                "complete": bool(complete),
+                "tasks": self.tasks,
+                "layout": {"shard_size": self.shard_size, **self.layout},
+                "shards": [self._records[i] for i in sorted(self._records)],
+            },
+        )
+
+    def finalize(self) -> bool:
+        """Rewrite the top manifest; return True when every shard is complete."""
+        complete = self.all_complete()
+        self._write_top(complete=complete)
+        return complete
+
+
+# ================================================================================================
+# Reader
+# ================================================================================================
+
+
+class PretrainDataset:
+    """Read a data set written by :func:`build_pretrain_dataset` or :mod:`clar_rl.data.rh20t`.
+
+    All shards are opened as memory-mapped tensordicts (nothing is read until indexed).
+
+    Args:
+        root: the data set directory (holds ``manifest.json``).
+        allow_incomplete: open an unfinished build (only its complete shards); default raises.
+
+    Indexing:
+        ``ds[i]`` -> TensorDict with batch ``()``; ``ds[idx]`` for a 1-D tensor / list / slice of
+        indices -> TensorDict with batch ``(len(idx),)`` in that order (in RAM, copied from the
+        memmaps). Keys: see the module docstring. ``len(ds)``, ``ds.batch_size`` (``[len]``).
+
+    With a torch DataLoader (batched reads through ``__getitems__``)::
+
+        DataLoader(ds, batch_size=32, shuffle=True, collate_fn=PretrainDataset.collate)
+
+    With torchrl: :meth:`replay_buffer` copies the samples into a ``LazyMemmapStorage``.
+    """
+
+    def __init__(self, root: str | os.PathLike, *, allow_incomplete: bool = False) -> None:
+        self.root = Path(root)
+        self.manifest = read_manifest(self.root)
+        if self.manifest.get("kind") != DATASET_KIND:
+            raise ValueError(f"{self.root} holds a {self.manifest.get('kind')!r}, not a {DATASET_KIND!r}")
+        if self.manifest.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{self.root}: format_version {self.manifest.get('format_version')} is not {FORMAT_VERSION}")
+        if not self.manifest.get("complete") and not allow_incomplete:
+            done = self.manifest.get("counts", {}).get("shards_complete")
+            raise ValueError(
+                f"{self.root} is an incomplete build ({done} of {self.manifest['counts']['shards']} shards): "
+                "resume the build, or pass allow_incomplete=True"
+            )
+        self._records = sorted(self.manifest.get("shards", []), key=lambda r: r["index"])
+        self._shards = [TensorDict.load_memmap(self.root / r["name"]) for r in self._records]
+        sizes = [s.batch_size[0] for s in self._shards]
+        for r, n in zip(self._records, sizes):
+            if n != r["samples"]:
+                raise ValueError(f"{self.root / r['name']} has {n} samples, the manifest says {r['samples']}")
+        self._offsets = torch.tensor([0] + list(np.cumsum(sizes)), dtype=torch.int64)
+
+    # ------------------------------------------------------------------ metadata
+    @property
+    def tasks(self) -> list[str]:
+        """Task names; ``task_id`` indexes this list."""
+        return [t["name"] for t in self.manifest["tasks"]]
+
+    def descriptions(self, task_id: int) -> list[str]:
+        """Natural-language descriptions of task ``task_id``."""
+        return list(self.manifest["tasks"][int(task_id)]["descriptions"])
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.manifest.get("config") or {}
+
+    @property
+    def layout(self) -> dict[str, Any]:
+        return self.manifest.get("layout") or {}
+
+    @property
+    def num_views(self) -> int:
+        return int(self._shards[0][keys.VIEWS, keys.DEPTH].shape[1]) if self._shards else 0
+
+    def provenance(self, index: int) -> dict[str, Any]:
+        """Where sample ``index`` came from: ``{task, episode, step}`` for MetaWorld builds,
+        ``{scene, timestamp}`` for RH20T conversions (when the layout records them)."""
+        layout = self.layout
+        if layout.get("source") == "metaworld":
+            cfg = PretrainDataConfig.from_dict(self.config)
+            t, e, f = cfg.locate(self._global_index(index))
+            return {"task": cfg.tasks[t], "episode": e, "step": f * cfg.frame_stride}
+        shard, local = self._locate(torch.tensor([index]))
+        manifest = read_manifest(self.root / self._records[int(shard[0])]["name"])
+        samples = manifest.get("samples")
+        return dict(samples[int(local[0])]) if samples else {}
+
+    # ------------------------------------------------------------------ indexing
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    @property
+    def batch_size(self) -> torch.Size:
+        return torch.Size([len(self)])
+
+    def _global_index(self, index: int) -> int:
+        # samples of an incomplete build are numbered by their shard's first_sample
+        shard, local = self._locate(torch.tensor([index]))
+        return int(self._records[int(shard[0])]["first_sample"]) + int(local[0])
+
+    def _locate(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        n = len(self)
+        if idx.numel() and (int(idx.min()) < -n or int(idx.max()) >= n):
+            raise IndexError(f"index out of range for a data set of {n} samples")
+        idx = torch.where(idx < 0, idx + n, idx)
+        shard = torch.searchsorted(self._offsets, idx, right=True) - 1
+        return shard, idx - self._offsets[shard]
+
+    def __getitem__(self, index: int | slice | Sequence[int] | torch.Tensor) -> TensorDict:
+        if isinstance(index, (int, np.integer)) or (isinstance(index, torch.Tensor) and index.dim() == 0):
+            shard, local = self._locate(torch.tensor([int(index)]))
+            return self._shards[int(shard[0])][int(local[0])].to_tensordict()
+        if isinstance(index, slice):
+            index = torch.arange(len(self))[index]
+        idx = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
+        shard, local = self._locate(idx)
+        parts, positions = [], []
+        for s in torch.unique(shard).tolist():
+            where = (shard == s).nonzero().flatten()
+            parts.append(self._shards[s][local[where]].to_tensordict())
+            positions.append(where)
+        if not parts:
+            return self._shards[0][torch.zeros(0, dtype=torch.int64)].to_tensordict()
+        out = torch.cat(parts) if len(parts) > 1 else parts[0]
+        order = torch.cat(positions)
+        if len(parts) > 1 or not bool((order == torch.arange(len(order))).all()):
+            inverse = torch.empty_like(order)
+            inverse[order] = torch.arange(len(order))
+            out = out[inverse]
+        return out
+
+    def __getitems__(self, indices: Sequence[int]) -> TensorDict:
+        """Batched read for ``torch.utils.data.DataLoader`` (one memmap gather per shard)."""
+        return self[list(indices)]
+
+    def get_batch(self, idx: torch.Tensor) -> TensorDict:
+        """``self[idx]`` (the hook ``clar_rl.train.fetch_batch`` looks for)."""
+        return self[idx]
+
+    @staticmethod
+    def collate(batch: TensorDictBase | Sequence[TensorDictBase]) -> TensorDictBase:
+        """DataLoader ``collate_fn``: a batched TensorDict passes through, a list of samples is stacked."""
+        if isinstance(batch, TensorDictBase):
+            return batch
+        return torch.stack(list(batch))
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self[i]
+
+    # ------------------------------------------------------------------ integrity / export
+    def verify(self) -> list[str]:
+        """Problems found (empty list = all good): every shard file against its manifest's sha256,
+        and every shard manifest against the sha256 the top-level manifest recorded for it."""
+        problems = []
+        for r in self._records:
+            directory = self.root / r["name"]
+            try:
+                manifest = read_manifest(directory)
+            except (FileNotFoundError, json.JSONDecodeError) as err:
+                problems.append(f"{r['name']}: unreadable manifest ({err})")
+                continue
+            if sha256_file(directory / MANIFEST_NAME) != r.get("manifest_sha256"):
+                problems.append(f"{r['name']}/{MANIFEST_NAME}: sha256 differs from the top-level manifest")
+            checksums = manifest.get("checksums", {})
+            present = set(_shard_files(directory))
+            problems += [f"{r['name']}/{f}: missing" for f in sorted(set(checksums) - present)]
+            problems += [f"{r['name']}/{f}: not in the shard manifest" for f in sorted(present - set(checksums))]
+            problems += [
+                f"{r['name']}/{f}: sha256 mismatch"
+                for f, digest in sorted(checksums.items())
+                if f in present and sha256_file(directory / f) != digest
+            ]
+        return problems
+
+    def replay_buffer(self, batch_size: int, *, scratch_dir: str | os.PathLike | None = None, sampler=None, **kwargs):
+        """A torchrl ``TensorDictReplayBuffer`` over a ``LazyMemmapStorage`` holding every sample.
+
+        The samples are copied shard by shard into the storage (``scratch_dir``: where its memmap
+        lives; ``None`` = a temporary directory), so this doubles the disk use; prefer indexing the
+        data set directly (or a DataLoader) for large builds.
+        """
+        from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
+        rb = TensorDictReplayBuffer(
+            storage=LazyMemmapStorage(len(self), scratch_dir=scratch_dir), sampler=sampler, batch_size=batch_size, **kwargs
+        )
+        for shard in self._shards:
+            rb.extend(shard.to_tensordict())
+        return rb
+
+    def __repr__(self) -> str:
+        return f"PretrainDataset(root={str(self.root)!r}, samples={len(self)}, shards={len(self._shards)}, tasks={len(self.tasks)})"
