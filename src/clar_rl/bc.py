@@ -35,18 +35,18 @@ Guarantees: every config field is checked before anything is written; a resume (
 under another identity is refused naming each field (``resume_allow_changes`` accepts some on
 purpose, recorded in run.json); demo shards and feature caches are verified by checksum when read
 (a bad cache is recomputed); a non-finite loss stops training naming the epoch and batch.
+
+Modules: the config is :mod:`clar_rl.bc_config`, the training rows and feature caches
+:mod:`clar_rl.bc_data`, the run folder :mod:`clar_rl.bc_run`, results :mod:`clar_rl.bc_results`;
+this module trains and evaluates, and re-exports their public names.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
-import math
-import os
 import time
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +63,15 @@ from clar_rl.bc_results import (  # noqa: F401 (re-exported: clar_rl.bc is where
     wilson_interval,
     write_results,
 )
+from clar_rl.bc_config import BCConfig, EncoderConfig
+from clar_rl.bc_data import (  # noqa: F401 (re-exported: clar_rl.bc is where users find them)
+    TaskData,
+    cached_features,
+    compute_features,
+    instruction_features,
+    load_text_features,
+    prepare_data,
+)
 from clar_rl.bc_run import ConfigMismatch, NothingToResume
 from clar_rl.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from clar_rl.data.demos import (
@@ -70,18 +79,14 @@ from clar_rl.data.demos import (
     MissingDemos,
     check_cameras,
     check_int,
-    check_tasks,
-    load_demo_task,
     read_identity,
     stored_sitegroup,
 )
-from clar_rl.envs import task_instructions
 from clar_rl.envs.batched import BACKENDS, resolve_backend
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
-from clar_rl.policies import ENCODER_KINDS, BCPolicy, StackedEncoder, StackedHead, build_encoder
-from clar_rl.policies.grouping import cached_group_index
+from clar_rl.policies import BCPolicy, StackedEncoder, StackedHead, build_encoder
 from clar_rl.rollout import TaskPool, eval_seeds
-from clar_rl.store import CorruptArtifact, FolderLock, atomic_file, check_identity, read_verified
+from clar_rl.store import FolderLock, check_identity
 
 __all__ = [
     "EncoderConfig",
@@ -105,269 +110,10 @@ class NonFiniteLoss(FloatingPointError):
     """Training produced a non-finite loss (the message names the epoch, batch and task)."""
 
 
-@dataclass
-class EncoderConfig:
-    kind: str = "clar"                      # clar | clar_scratch | pointnet | dp3 | state
-    checkpoint: str | None = "assets/checkpoints/clar_small_metaworld35/step_001002"
-    preset: str = "small"                   # clar_scratch's size
-    frozen: bool | None = None              # None: frozen for clar (and state), trained for the others
-    lr: float | None = None                 # encoder learning rate when trained (None: the head's lr)
-    normalize: str = "none"                 # none | lift3d (per-cloud centring + unit radius, Lift3D's)
-
-    def __post_init__(self) -> None:
-        from clar_rl.policies.encoders import ENCODER_KINDS, NORMALIZE_MODES
-
-        if self.kind not in ENCODER_KINDS:
-            raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
-        if self.normalize not in NORMALIZE_MODES:
-            raise ValueError(f"unknown encoder.normalize {self.normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
-        if self.kind == "state" and (self.frozen is False or self.normalize != "none"):
-            raise ValueError("encoder.kind=state has no weights and reads no cloud: it takes neither "
-                             f"encoder.frozen=false nor encoder.normalize (got frozen={self.frozen}, normalize={self.normalize!r})")
-
-    @property
-    def is_frozen(self) -> bool:
-        return (self.kind in ("clar", "state")) if self.frozen is None else bool(self.frozen)
-
-
-@dataclass
-class BCConfig:
-    tasks: list[str] = field(default_factory=lambda: ["reach"])
-    multitask: bool = False                 # one head over all tasks with a language feature
-    demos: str = "data/demos"
-    num_train: int = 25
-    num_val: int = 5
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    hidden: list[int] = field(default_factory=lambda: [256, 256, 256])
-    epochs: int = 150
-    lr: float = 1e-3
-    batch_size: int = 16
-    eval_every: int = 10
-    eval_episodes: int = 25
-    eval_steps: int | None = None           # None: the demos' episode length (200)
-    eval_cameras: list[str] | None = None   # None: the demos' cameras (else: perspective change)
-    seed: int = 0
-    device: str = "auto"                    # training / encoder device
-    render_device: str | None = None        # None: cuda if Warp sees a GPU
-    num_workers: int = 1                    # ParallelEnv workers for evaluation rollouts
-    backend: str = "cpu"                    # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto
-    run_dir: str = "runs/bc/default"
-    resume: bool | str = False              # true: continue run_dir (error if it holds no run); "auto": continue or start
-    resume_allow_changes: list[str] = field(default_factory=list)  # identity fields a resume may change on purpose
-    rerun_episodes: int = 0                 # rerun logs of this many rollouts of the final evaluation
-    text_features: str = "assets/minilm_task_descriptions.pt"
-    feature_batch: int = 256
-    stop_when_all_succeeded: bool = True    # end a rollout batch early once every episode succeeded
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        """Every field is checked here, before anything is written (errors name the field)."""
-        if isinstance(self.encoder, dict):
-            self.encoder = EncoderConfig(**self.encoder)
-        self.tasks = check_tasks(self.tasks)
-        if self.encoder.kind not in ENCODER_KINDS:
-            raise ValueError(f"encoder.kind must be one of {', '.join(ENCODER_KINDS)}, got {self.encoder.kind!r}")
-        if not self.hidden:
-            raise ValueError("hidden is empty: give the head's layer widths, e.g. hidden=[256,256,256]")
-        self.hidden = [check_int("hidden", h, low=1) for h in self.hidden]
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        for name, low in (("num_train", 1), ("num_val", 0), ("epochs", 1), ("eval_every", 1), ("batch_size", 1),
-                          ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0),
-                          ("seed", 0)):
-            setattr(self, name, check_int(name, getattr(self, name), low=low))
-        self.eval_steps = check_int("eval_steps", self.eval_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
-                                    none="the demos' episode length")
-        if self.rerun_episodes > self.eval_episodes:
-            raise ValueError(f"rerun_episodes must be in [0, eval_episodes={self.eval_episodes}], got {self.rerun_episodes}")
-        for name, lr in (("lr", self.lr), ("encoder.lr", self.encoder.lr)):
-            if lr is not None and (isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0 < lr < math.inf):
-                raise ValueError(f"{name} must be a positive number, got {lr!r}")
-        if self.eval_cameras is not None:
-            self.eval_cameras = check_cameras(self.eval_cameras, self.tasks, "eval_cameras")
-        if self.resume not in (True, False, "auto"):
-            raise ValueError(f"resume must be true, false or auto (continue run_dir if it holds a run, else start "
-                             f"one), got {self.resume!r}")
-        self.resume_allow_changes = [self.resume_allow_changes] if isinstance(self.resume_allow_changes, str) \
-            else list(self.resume_allow_changes or [])
-        if os.path.realpath(self.run_dir) == os.path.realpath(self.demos):
-            raise ValueError(f"run_dir and demos are the same folder ({self.run_dir}): a run never writes into its "
-                             "demo set; choose another run_dir")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "BCConfig":
-        d = dict(d)
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown BC config fields {unknown}; valid: {sorted(names)}")
-        return cls(**d)
-
-    def identity(self) -> dict[str, Any]:
-        """The fields a checkpoint must share with the config to be resumed / evaluated under it."""
-        return {
-            "tasks": list(self.tasks), "multitask": self.multitask, "num_train": self.num_train,
-            "num_val": self.num_val, "encoder.kind": self.encoder.kind,
-            "encoder.checkpoint": self.encoder.checkpoint if self.encoder.kind == "clar" else None,
-            "encoder.preset": self.encoder.preset if self.encoder.kind == "clar_scratch" else None,
-            "encoder.frozen": self.encoder.is_frozen, "encoder.lr": self.encoder.lr,
-            "encoder.normalize": self.encoder.normalize, "hidden": list(self.hidden),
-            "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
-            "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
-        }
-
-
 def _device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
-
-
-# ----------------------------------------------------------------------------------------------
-# data
-# ----------------------------------------------------------------------------------------------
-def load_text_features(path: str | Path) -> dict[str, torch.Tensor]:
-    """text -> (L,) feature from a precomputed text-teacher file (``{"texts", "features"}``)."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no text features at {path} (the precomputed text teacher file)")
-    d = torch.load(path, map_location="cpu", weights_only=True)
-    return {t: f.float() for t, f in zip(d["texts"], d["features"])}
-
-
-def instruction_features(task: str, n: int, table: dict[str, torch.Tensor]) -> torch.Tensor:
-    """(n, L): episode i gets instruction ``i % k`` of the task's k instructions
-    (:func:`clar_rl.envs.task_instructions`)."""
-    texts = task_instructions(task)
-    missing = [t for t in texts if t not in table]
-    if missing:
-        raise KeyError(f"text features lack {missing[:2]} (task {task!r}); re-export the text teacher file")
-    feats = torch.stack([table[t] for t in texts])
-    return feats[torch.arange(n) % len(texts)]
-
-
-def _encoder_key(encoder: torch.nn.Module, extra: dict[str, Any]) -> str:
-    h = hashlib.sha256(json.dumps(extra, sort_keys=True, default=str).encode())
-    for name, t in sorted(encoder.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()[:16]
-
-
-@torch.no_grad()
-def compute_features(encoder: torch.nn.Module, points: torch.Tensor, device: torch.device, batch: int = 256,
-                     progress: bool = False, desc: str = "features") -> torch.Tensor:
-    """(M, N, 3|6) clouds -> (M, D) features on the CPU, ``batch`` clouds per encoder call."""
-    from tqdm import tqdm
-
-    encoder.eval()
-    out = []
-    for i in tqdm(range(0, points.shape[0], batch), desc=desc, unit="batch", disable=not progress, leave=False):
-        out.append(encoder(points[i:i + batch, :, :3].to(device).float()).float().cpu())
-    return torch.cat(out)
-
-
-def _read_feature_cache(path: Path, rows: int) -> torch.Tensor | None:
-    """The cached (rows, D) features at ``path`` if they verify, else ``None`` (with a warning).
-
-    The cache's sidecar ``<key>.json`` records sha256 and size (checked before the file is read;
-    read-only, never rewritten here). A cache written before sidecars existed (legacy) is read
-    if it parses and has the right shape."""
-    from safetensors.torch import load as load_bytes
-
-    meta_path = path.with_suffix(".json")
-    try:
-        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-        buf = read_verified(path, size=meta.get("bytes"), sha256=meta.get("sha256"),
-                            redo="It is recomputed now.")
-        f = load_bytes(bytes(buf))["feature"]
-        if f.dim() != 2 or f.shape[0] != rows:
-            raise CorruptArtifact(f"{path}: holds {tuple(f.shape)} features, ({rows}, D) expected", path)
-        return f
-    except Exception as err:  # noqa: BLE001 - a bad cache of any kind is recomputed, never trusted
-        warnings.warn(f"feature cache {path} is unusable ({type(err).__name__}: {err}); recomputing it",
-                      RuntimeWarning, stacklevel=3)
-        return None
-
-
-def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
-                    device: torch.device, batch: int = 256, progress: bool = False) -> torch.Tensor:
-    """Features of a frozen encoder, computed once per (encoder weights, data) and cached with a
-    checksum (:func:`_read_feature_cache`); a missing, truncated or changed cache is recomputed."""
-    from safetensors.torch import save as save_bytes
-
-    key = _encoder_key(encoder, key_extra)
-    path = cache_dir / f"{key}.safetensors"
-    if path.exists():
-        f = _read_feature_cache(path, points.shape[0])
-        if f is not None:
-            return f
-    f = compute_features(encoder, points, device, batch, progress, desc=f"features {cache_dir.parent.name}")
-    data = save_bytes({"feature": f.contiguous()})
-    try:
-        with atomic_file(path) as tmp:
-            tmp.write_bytes(data)
-        with atomic_file(path.with_suffix(".json")) as tmp:
-            tmp.write_text(json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
-                                       "shape": list(f.shape), "key": key_extra}, default=str))
-    except OSError:  # read-only demo set: compute every run
-        pass
-    return f
-
-
-@dataclass
-class TaskData:
-    """Flattened samples of one task: train / val rows of (points|feature, robot_state, action;
-    a trained CLAR encoder's cached grouping indices). With a trained encoder the train rows are
-    on the training device (they are read every step)."""
-
-    task: str
-    train: TensorDict
-    val: TensorDict
-
-
-def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) -> tuple[list[TaskData], dict[str, Any]]:
-    """Train / val rows of every task (demos verified on load) and the demo set's identity."""
-    identity = None
-    out = []
-    text_table = load_text_features(cfg.text_features) if cfg.multitask else None
-    n_ep = cfg.num_train + cfg.num_val
-    for task in cfg.tasks:
-        loaded = load_demo_task(cfg.demos, task, num_episodes=n_ep)
-        demos, ident = loaded.data, loaded.identity
-        identity = identity or ident
-        E, T = demos.batch_size
-        pts = demos.get(keys.POINT_CLOUD)
-        rows: dict[str, torch.Tensor] = {
-            keys.ROBOT_STATE: demos.get(keys.ROBOT_STATE).float(),
-            "action": demos.get("action").float(),
-        }
-        extra = {"task": task, "episodes": n_ep, "identity": ident, "data": loaded.digest}
-        if cfg.encoder.normalize != "none":  # (keeps the keys of the caches made before the option)
-            extra["normalize"] = cfg.encoder.normalize
-        if cfg.encoder.is_frozen and getattr(encoder, "in_key", keys.POINT_CLOUD) != keys.POINT_CLOUD:  # the state: no weights, nothing to cache
-            rows[keys.FEATURE] = encoder(demos.get(encoder.in_key).float())
-        elif cfg.encoder.is_frozen:
-            flat = pts.reshape(E * T, *pts.shape[2:])
-            feat = cached_features(encoder, flat, Path(cfg.demos) / task / "features", extra, device,
-                                   cfg.feature_batch, cfg.progress)
-            rows[keys.FEATURE] = feat.reshape(E, T, -1)
-        else:
-            rows[keys.POINT_CLOUD] = pts[..., :3].float()
-            flat = pts.reshape(E * T, *pts.shape[2:])
-            index = cached_group_index(encoder, flat, Path(cfg.demos) / task / "patches", extra, device,
-                                       cfg.feature_batch, cfg.progress)
-            for k, v in (index or {}).items():  # weight-free FPS + KNN of every frame, once
-                rows[k] = v.reshape(E, T, *v.shape[1:])
-        if text_table is not None:
-            rows[keys.TEXT_FEATURE] = instruction_features(task, E, text_table).unsqueeze(1).expand(E, T, -1).clone()
-        td = TensorDict(rows, batch_size=[E, T])
-        train = td[: cfg.num_train].reshape(-1)
-        out.append(TaskData(task, train if cfg.encoder.is_frozen else train.to(device), td[cfg.num_train:].reshape(-1)))
-    return out, identity
 
 
 # ----------------------------------------------------------------------------------------------

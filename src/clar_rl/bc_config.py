@@ -1,0 +1,137 @@
+"""The configuration of a behaviour-cloning run: :class:`BCConfig` and its :class:`EncoderConfig`.
+
+Every field is checked when the config is made, before anything is written (errors name the
+field and the valid choices). :meth:`BCConfig.identity` is what a checkpoint must share with a
+config to be resumed or evaluated under it. Training and evaluation: :mod:`clar_rl.bc` (which
+re-exports both classes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+from clar_rl.data.demos import check_cameras, check_int, check_tasks
+from clar_rl.envs.batched import BACKENDS
+from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.policies import ENCODER_KINDS
+
+__all__ = ["EncoderConfig", "BCConfig"]
+
+
+@dataclass
+class EncoderConfig:
+    kind: str = "clar"                      # clar | clar_scratch | pointnet | dp3 | state
+    checkpoint: str | None = "assets/checkpoints/clar_small_metaworld35/step_001002"
+    preset: str = "small"                   # clar_scratch's size
+    frozen: bool | None = None              # None: frozen for clar (and state), trained for the others
+    lr: float | None = None                 # encoder learning rate when trained (None: the head's lr)
+    normalize: str = "none"                 # none | lift3d (per-cloud centring + unit radius, Lift3D's)
+
+    def __post_init__(self) -> None:
+        from clar_rl.policies.encoders import ENCODER_KINDS, NORMALIZE_MODES
+
+        if self.kind not in ENCODER_KINDS:
+            raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
+        if self.normalize not in NORMALIZE_MODES:
+            raise ValueError(f"unknown encoder.normalize {self.normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
+        if self.kind == "state" and (self.frozen is False or self.normalize != "none"):
+            raise ValueError("encoder.kind=state has no weights and reads no cloud: it takes neither "
+                             f"encoder.frozen=false nor encoder.normalize (got frozen={self.frozen}, normalize={self.normalize!r})")
+
+    @property
+    def is_frozen(self) -> bool:
+        return (self.kind in ("clar", "state")) if self.frozen is None else bool(self.frozen)
+
+
+@dataclass
+class BCConfig:
+    tasks: list[str] = field(default_factory=lambda: ["reach"])
+    multitask: bool = False                 # one head over all tasks with a language feature
+    demos: str = "data/demos"
+    num_train: int = 25
+    num_val: int = 5
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    hidden: list[int] = field(default_factory=lambda: [256, 256, 256])
+    epochs: int = 150
+    lr: float = 1e-3
+    batch_size: int = 16
+    eval_every: int = 10
+    eval_episodes: int = 25
+    eval_steps: int | None = None           # None: the demos' episode length (200)
+    eval_cameras: list[str] | None = None   # None: the demos' cameras (else: perspective change)
+    seed: int = 0
+    device: str = "auto"                    # training / encoder device
+    render_device: str | None = None        # None: cuda if Warp sees a GPU
+    num_workers: int = 1                    # ParallelEnv workers for evaluation rollouts
+    backend: str = "cpu"                    # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto
+    run_dir: str = "runs/bc/default"
+    resume: bool | str = False              # true: continue run_dir (error if it holds no run); "auto": continue or start
+    resume_allow_changes: list[str] = field(default_factory=list)  # identity fields a resume may change on purpose
+    rerun_episodes: int = 0                 # rerun logs of this many rollouts of the final evaluation
+    text_features: str = "assets/minilm_task_descriptions.pt"
+    feature_batch: int = 256
+    stop_when_all_succeeded: bool = True    # end a rollout batch early once every episode succeeded
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        """Every field is checked here, before anything is written (errors name the field)."""
+        if isinstance(self.encoder, dict):
+            self.encoder = EncoderConfig(**self.encoder)
+        self.tasks = check_tasks(self.tasks)
+        if self.encoder.kind not in ENCODER_KINDS:
+            raise ValueError(f"encoder.kind must be one of {', '.join(ENCODER_KINDS)}, got {self.encoder.kind!r}")
+        if not self.hidden:
+            raise ValueError("hidden is empty: give the head's layer widths, e.g. hidden=[256,256,256]")
+        self.hidden = [check_int("hidden", h, low=1) for h in self.hidden]
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        for name, low in (("num_train", 1), ("num_val", 0), ("epochs", 1), ("eval_every", 1), ("batch_size", 1),
+                          ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0),
+                          ("seed", 0)):
+            setattr(self, name, check_int(name, getattr(self, name), low=low))
+        self.eval_steps = check_int("eval_steps", self.eval_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
+                                    none="the demos' episode length")
+        if self.rerun_episodes > self.eval_episodes:
+            raise ValueError(f"rerun_episodes must be in [0, eval_episodes={self.eval_episodes}], got {self.rerun_episodes}")
+        for name, lr in (("lr", self.lr), ("encoder.lr", self.encoder.lr)):
+            if lr is not None and (isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0 < lr < math.inf):
+                raise ValueError(f"{name} must be a positive number, got {lr!r}")
+        if self.eval_cameras is not None:
+            self.eval_cameras = check_cameras(self.eval_cameras, self.tasks, "eval_cameras")
+        if self.resume not in (True, False, "auto"):
+            raise ValueError(f"resume must be true, false or auto (continue run_dir if it holds a run, else start "
+                             f"one), got {self.resume!r}")
+        self.resume_allow_changes = [self.resume_allow_changes] if isinstance(self.resume_allow_changes, str) \
+            else list(self.resume_allow_changes or [])
+        if os.path.realpath(self.run_dir) == os.path.realpath(self.demos):
+            raise ValueError(f"run_dir and demos are the same folder ({self.run_dir}): a run never writes into its "
+                             "demo set; choose another run_dir")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "BCConfig":
+        d = dict(d)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown BC config fields {unknown}; valid: {sorted(names)}")
+        return cls(**d)
+
+    def identity(self) -> dict[str, Any]:
+        """The fields a checkpoint must share with the config to be resumed / evaluated under it."""
+        return {
+            "tasks": list(self.tasks), "multitask": self.multitask, "num_train": self.num_train,
+            "num_val": self.num_val, "encoder.kind": self.encoder.kind,
+            "encoder.checkpoint": self.encoder.checkpoint if self.encoder.kind == "clar" else None,
+            "encoder.preset": self.encoder.preset if self.encoder.kind == "clar_scratch" else None,
+            "encoder.frozen": self.encoder.is_frozen, "encoder.lr": self.encoder.lr,
+            "encoder.normalize": self.encoder.normalize, "hidden": list(self.hidden),
+            "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
+            "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
+        }

@@ -1,0 +1,170 @@
+"""The training rows of a behaviour-cloning run: demos -> per-task train / val rows.
+
+A frozen encoder's features are computed once per demo set and cached beside it with a checksum
+(``<demos>/<task>/features/<key>.safetensors`` + ``<key>.json``); a trained CLAR encoder's FPS +
+KNN grouping is cached once per demo frame (:func:`clar_rl.policies.grouping.cached_group_index`);
+multitask runs add each episode's instruction feature. Used by :mod:`clar_rl.bc` (which
+re-exports these names).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from clar_rl import keys
+from clar_rl.bc_config import BCConfig
+from clar_rl.data.demos import load_demo_task
+from clar_rl.envs import task_instructions
+from clar_rl.policies.grouping import cached_group_index
+from clar_rl.store import CorruptArtifact, atomic_file, read_verified
+
+__all__ = ["TaskData", "cached_features", "compute_features", "instruction_features", "load_text_features", "prepare_data"]
+
+
+def load_text_features(path: str | Path) -> dict[str, torch.Tensor]:
+    """text -> (L,) feature from a precomputed text-teacher file (``{"texts", "features"}``)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no text features at {path} (the precomputed text teacher file)")
+    d = torch.load(path, map_location="cpu", weights_only=True)
+    return {t: f.float() for t, f in zip(d["texts"], d["features"])}
+
+
+def instruction_features(task: str, n: int, table: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(n, L): episode i gets instruction ``i % k`` of the task's k instructions
+    (:func:`clar_rl.envs.task_instructions`)."""
+    texts = task_instructions(task)
+    missing = [t for t in texts if t not in table]
+    if missing:
+        raise KeyError(f"text features lack {missing[:2]} (task {task!r}); re-export the text teacher file")
+    feats = torch.stack([table[t] for t in texts])
+    return feats[torch.arange(n) % len(texts)]
+
+
+def _encoder_key(encoder: torch.nn.Module, extra: dict[str, Any]) -> str:
+    h = hashlib.sha256(json.dumps(extra, sort_keys=True, default=str).encode())
+    for name, t in sorted(encoder.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()[:16]
+
+
+@torch.no_grad()
+def compute_features(encoder: torch.nn.Module, points: torch.Tensor, device: torch.device, batch: int = 256,
+                     progress: bool = False, desc: str = "features") -> torch.Tensor:
+    """(M, N, 3|6) clouds -> (M, D) features on the CPU, ``batch`` clouds per encoder call."""
+    from tqdm import tqdm
+
+    encoder.eval()
+    out = []
+    for i in tqdm(range(0, points.shape[0], batch), desc=desc, unit="batch", disable=not progress, leave=False):
+        out.append(encoder(points[i:i + batch, :, :3].to(device).float()).float().cpu())
+    return torch.cat(out)
+
+
+def _read_feature_cache(path: Path, rows: int) -> torch.Tensor | None:
+    """The cached (rows, D) features at ``path`` if they verify, else ``None`` (with a warning).
+
+    The cache's sidecar ``<key>.json`` records sha256 and size (checked before the file is read;
+    read-only, never rewritten here). A cache written before sidecars existed (legacy) is read
+    if it parses and has the right shape."""
+    from safetensors.torch import load as load_bytes
+
+    meta_path = path.with_suffix(".json")
+    try:
+        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+        buf = read_verified(path, size=meta.get("bytes"), sha256=meta.get("sha256"),
+                            redo="It is recomputed now.")
+        f = load_bytes(bytes(buf))["feature"]
+        if f.dim() != 2 or f.shape[0] != rows:
+            raise CorruptArtifact(f"{path}: holds {tuple(f.shape)} features, ({rows}, D) expected", path)
+        return f
+    except Exception as err:  # noqa: BLE001 - a bad cache of any kind is recomputed, never trusted
+        warnings.warn(f"feature cache {path} is unusable ({type(err).__name__}: {err}); recomputing it",
+                      RuntimeWarning, stacklevel=3)
+        return None
+
+
+def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
+                    device: torch.device, batch: int = 256, progress: bool = False) -> torch.Tensor:
+    """Features of a frozen encoder, computed once per (encoder weights, data) and cached with a
+    checksum (:func:`_read_feature_cache`); a missing, truncated or changed cache is recomputed."""
+    from safetensors.torch import save as save_bytes
+
+    key = _encoder_key(encoder, key_extra)
+    path = cache_dir / f"{key}.safetensors"
+    if path.exists():
+        f = _read_feature_cache(path, points.shape[0])
+        if f is not None:
+            return f
+    f = compute_features(encoder, points, device, batch, progress, desc=f"features {cache_dir.parent.name}")
+    data = save_bytes({"feature": f.contiguous()})
+    try:
+        with atomic_file(path) as tmp:
+            tmp.write_bytes(data)
+        with atomic_file(path.with_suffix(".json")) as tmp:
+            tmp.write_text(json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+                                       "shape": list(f.shape), "key": key_extra}, default=str))
+    except OSError:  # read-only demo set: compute every run
+        pass
+    return f
+
+
+@dataclass
+class TaskData:
+    """Flattened samples of one task: train / val rows of (points|feature, robot_state, action;
+    a trained CLAR encoder's cached grouping indices). With a trained encoder the train rows are
+    on the training device (they are read every step)."""
+
+    task: str
+    train: TensorDict
+    val: TensorDict
+
+
+def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) -> tuple[list[TaskData], dict[str, Any]]:
+    """Train / val rows of every task (demos verified on load) and the demo set's identity."""
+    identity = None
+    out = []
+    text_table = load_text_features(cfg.text_features) if cfg.multitask else None
+    n_ep = cfg.num_train + cfg.num_val
+    for task in cfg.tasks:
+        loaded = load_demo_task(cfg.demos, task, num_episodes=n_ep)
+        demos, ident = loaded.data, loaded.identity
+        identity = identity or ident
+        E, T = demos.batch_size
+        pts = demos.get(keys.POINT_CLOUD)
+        rows: dict[str, torch.Tensor] = {
+            keys.ROBOT_STATE: demos.get(keys.ROBOT_STATE).float(),
+            "action": demos.get("action").float(),
+        }
+        extra = {"task": task, "episodes": n_ep, "identity": ident, "data": loaded.digest}
+        if cfg.encoder.normalize != "none":  # (keeps the keys of the caches made before the option)
+            extra["normalize"] = cfg.encoder.normalize
+        if cfg.encoder.is_frozen and getattr(encoder, "in_key", keys.POINT_CLOUD) != keys.POINT_CLOUD:  # the state: no weights, nothing to cache
+            rows[keys.FEATURE] = encoder(demos.get(encoder.in_key).float())
+        elif cfg.encoder.is_frozen:
+            flat = pts.reshape(E * T, *pts.shape[2:])
+            feat = cached_features(encoder, flat, Path(cfg.demos) / task / "features", extra, device,
+                                   cfg.feature_batch, cfg.progress)
+            rows[keys.FEATURE] = feat.reshape(E, T, -1)
+        else:
+            rows[keys.POINT_CLOUD] = pts[..., :3].float()
+            flat = pts.reshape(E * T, *pts.shape[2:])
+            index = cached_group_index(encoder, flat, Path(cfg.demos) / task / "patches", extra, device,
+                                       cfg.feature_batch, cfg.progress)
+            for k, v in (index or {}).items():  # weight-free FPS + KNN of every frame, once
+                rows[k] = v.reshape(E, T, *v.shape[1:])
+        if text_table is not None:
+            rows[keys.TEXT_FEATURE] = instruction_features(task, E, text_table).unsqueeze(1).expand(E, T, -1).clone()
+        td = TensorDict(rows, batch_size=[E, T])
+        train = td[: cfg.num_train].reshape(-1)
+        out.append(TaskData(task, train if cfg.encoder.is_frozen else train.to(device), td[cfg.num_train:].reshape(-1)))
+    return out, identity
