@@ -4,15 +4,19 @@ An action must have the env's action shape exactly (never reshaped) and be finit
 outside [-1, 1] are clipped as MetaWorld does. A NaN or inf is refused with an error naming the
 world and the step: C MuJoCo would warn, reset the simulation and teleport the hand mid-episode,
 mujoco-warp's clamp would read NaN as -1; neither is an action anyone meant.
+
+On mujoco-warp, :func:`apply_action_kernel` applies MetaWorld's action semantics (the clipping
+included) to every world in one kernel.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 
-__all__ = ["check_action"]
+__all__ = ["apply_action_kernel", "check_action"]
 
 
 def check_action(action: torch.Tensor, shape: tuple[int, ...], *, env: str, steps: int | Sequence[int] | torch.Tensor,
@@ -45,3 +49,42 @@ def check_action(action: torch.Tensor, shape: tuple[int, ...], *, env: str, step
     raise ValueError(f"{env}: non-finite action {rows[w].tolist()} in {where} at step {int(steps if isinstance(steps, int) else steps[w])}{more}. Actions "
                      "must be finite (values outside [-1, 1] are clipped); check the policy that produced it.")
 
+
+_KERNELS: dict[str, Any] = {}
+
+
+def apply_action_kernel():
+    """Warp kernel: MetaWorld's ``set_xyz_action`` + ``do_simulation`` ctrl for every world of the
+    batched warp env (:class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`): ``mocap_pos +=
+    clip(a[:3], -1, 1) * scale`` clipped to ``[low, high]``, ``ctrl = [g, -g]`` with ``g = clip(a[3], -1, 1)``."""
+    if "apply" in _KERNELS:
+        return _KERNELS["apply"]
+    import warp as wp
+
+    wp.config.quiet = True
+
+    @wp.kernel
+    def apply_action(
+        action: wp.array2d(dtype=wp.float32),
+        scale: wp.float32,
+        low: wp.vec3,
+        high: wp.vec3,
+        mocap_pos: wp.array2d(dtype=wp.vec3),
+        ctrl: wp.array2d(dtype=wp.float32),
+    ):
+        w = wp.tid()
+        a0 = wp.clamp(action[w, 0], -1.0, 1.0)
+        a1 = wp.clamp(action[w, 1], -1.0, 1.0)
+        a2 = wp.clamp(action[w, 2], -1.0, 1.0)
+        g = wp.clamp(action[w, 3], -1.0, 1.0)
+        p = mocap_pos[w, 0]
+        mocap_pos[w, 0] = wp.vec3(
+            wp.clamp(p[0] + a0 * scale, low[0], high[0]),
+            wp.clamp(p[1] + a1 * scale, low[1], high[1]),
+            wp.clamp(p[2] + a2 * scale, low[2], high[2]),
+        )
+        ctrl[w, 0] = g
+        ctrl[w, 1] = -g
+
+    _KERNELS["apply"] = apply_action
+    return apply_action

@@ -31,19 +31,9 @@ uses them). With ``reset_workers``
 (default on CUDA), worker processes compute every world's next reset while the device steps the
 current episode (a world's next reset is the next draw of its own RNG), so a reset costs an upload.
 
-Fast hand reset (``exact_reset=False``, the default): MetaWorld's ``reset`` simulates 2 x 50 env
-steps to bring the hand home (27 ms per world measured here vs 2.7 ms fast: 4 minutes for 8192). The
-result of that simulation from MuJoCo's reset state is computed once and replayed instead; the
-random object/goal placement and every model edit still run MetaWorld's own code. It differs from
-the exact reset only where the homing simulation moves objects: MetaWorld's ``reset`` runs
-``reset_model`` twice, and the second homing runs with the fixtures where the first call's random
-draw put them, so a free object resting against a fixture can settle differently (disassemble: the
-nut's orientation, up to ~0.04 in quaternion components; box-close ~1e-3; the other 13 tasks
-< 1e-4). The test
-``test_fast_reset_matches_exact_reset`` bounds the difference. Where the homing fingers can touch a
-fixture (door-lock, door-unlock: the lock), the replayed homing is simulated without contacts: it
-then equals the exact homings that touch nothing (24 of 40 seeds); those that touch the lock end
-with the hand up to ~3 cm away.
+Fast hand reset (``exact_reset=False``, the default): MetaWorld's 50-step homing of the hand is
+replayed from one simulation instead of run per reset; what that changes, and where, is written
+in :mod:`clar_rl.envs.warp_resets`.
 
 Not faithful to MetaWorld (documented limits):
 
@@ -64,7 +54,6 @@ import warnings
 from collections.abc import Sequence
 from typing import Any
 
-import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -72,9 +61,25 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from clar_rl import keys
-from clar_rl.envs.actions import check_action
+from clar_rl.envs.actions import apply_action_kernel, check_action
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metaworld_env
 from clar_rl.envs.tasks import normalize_task
+from clar_rl.envs.warp_task_kinds import TOUCHING_KINDS as _TOUCHING_KINDS  # noqa: F401 (tests read it here)
+from clar_rl.envs.warp_resets import (  # noqa: F401 (install_fast_hand_reset, metaworld_reset_records: re-exported)
+    _RESET_FIELDS,
+    _reset_pool,
+    _worker_reset,
+    install_fast_hand_reset,
+    metaworld_reset_records,
+    shutdown_reset_workers,
+)
+from clar_rl.envs.warp_task_kinds import (
+    compile_task,
+    matrix_to_quat_scipy,
+    object_poses,
+    success_test,
+    touching_main_object,
+)
 from clar_rl.envs.warp_tasks import WarpTaskSpec, warp_task_spec
 
 __all__ = ["BOX_BOX_COLLIDERS", "MetaWorldWarpEnv", "default_warp_device", "matrix_to_quat_scipy", "shutdown_reset_workers"]
@@ -100,197 +105,8 @@ def default_warp_device() -> str:
     return "cuda:0" if _warp().is_cuda_available() else "cpu"
 
 
-def matrix_to_quat_scipy(mat: torch.Tensor) -> torch.Tensor:
-    """``scipy.spatial.transform.Rotation.from_matrix(mat).as_quat()`` in torch.
-
-    Same algorithm and sign convention as scipy (largest of the 4 Shepperd candidates, no
-    canonical sign), order (x, y, z, w). ``mat`` (*B, 3, 3) -> (*B, 4).
-    """
-    m = mat
-    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    decision = torch.stack([m[..., 0, 0], m[..., 1, 1], m[..., 2, 2], tr], -1)
-    choice = decision.argmax(-1)
-    cands = []
-    for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        q = [None] * 4
-        q[i] = 1 - tr + 2 * m[..., i, i]
-        q[j] = m[..., j, i] + m[..., i, j]
-        q[k] = m[..., k, i] + m[..., i, k]
-        q[3] = m[..., k, j] - m[..., j, k]
-        cands.append(torch.stack(q, -1))
-    cands.append(
-        torch.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1)
-    )
-    cands = torch.stack(cands, -2)  # (*B, 4, 4)
-    q = torch.gather(cands, -2, choice[..., None, None].expand(*choice.shape, 1, 4)).squeeze(-2)
-    return q / q.norm(dim=-1, keepdim=True)
-
-
 def _bool_spec(n: int) -> Categorical:
     return Categorical(n=2, shape=(n, 1), dtype=torch.bool)
-
-
-_KERNELS: dict[str, Any] = {}
-
-
-def _apply_action_kernel():
-    """Warp kernel: MetaWorld's ``set_xyz_action`` + ``do_simulation`` ctrl for every world."""
-    if "apply" in _KERNELS:
-        return _KERNELS["apply"]
-    wp = _warp()
-
-    @wp.kernel
-    def apply_action(
-        action: wp.array2d(dtype=wp.float32),
-        scale: wp.float32,
-        low: wp.vec3,
-        high: wp.vec3,
-        mocap_pos: wp.array2d(dtype=wp.vec3),
-        ctrl: wp.array2d(dtype=wp.float32),
-    ):
-        w = wp.tid()
-        a0 = wp.clamp(action[w, 0], -1.0, 1.0)
-        a1 = wp.clamp(action[w, 1], -1.0, 1.0)
-        a2 = wp.clamp(action[w, 2], -1.0, 1.0)
-        g = wp.clamp(action[w, 3], -1.0, 1.0)
-        p = mocap_pos[w, 0]
-        mocap_pos[w, 0] = wp.vec3(
-            wp.clamp(p[0] + a0 * scale, low[0], high[0]),
-            wp.clamp(p[1] + a1 * scale, low[1], high[1]),
-            wp.clamp(p[2] + a2 * scale, low[2], high[2]),
-        )
-        ctrl[w, 0] = g
-        ctrl[w, 1] = -g
-
-    _KERNELS["apply"] = apply_action
-    return apply_action
-
-
-#: Success kinds that read MetaWorld's ``touching_main_object`` (``extra["touching"]``).
-_TOUCHING_KINDS = ("obj2_dist_grasped",)
-
-_HAND_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qacc_warmstart", "time")
-# geom_xpos/xmat: mujoco-warp computes the poses of geoms welded to the world only in make_data, so
-# fixtures moved by MetaWorld's body_pos edits get their poses from the CPU reset.
-_RESET_FIELDS = ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "geom_xpos", "geom_xmat")
-
-
-def install_fast_hand_reset(mw: Any, contact_free: bool = False) -> None:
-    """Replace ``mw._reset_hand`` (50 simulated env steps) by a replay of its result.
-
-    The result is simulated once, from MuJoCo's reset state (``mj_resetData``), at the first call;
-    with ``contact_free``, with contacts disabled (``WarpTaskSpec.contact_free_homing``).
-    """
-    original = mw._reset_hand
-    cache: dict[str, Any] = {}
-
-    def fast_reset_hand(steps: int = 50) -> None:
-        if steps != 50:
-            return original(steps)
-        if not cache:
-            mujoco.mj_resetData(mw.model, mw.data)
-            flags = int(mw.model.opt.disableflags)
-            if contact_free:
-                mw.model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-            try:
-                original()
-            finally:
-                mw.model.opt.disableflags = flags
-            cache.update({f: np.array(getattr(mw.data, f), copy=True) for f in _HAND_FIELDS})
-            cache["init_tcp"] = np.array(mw.init_tcp, copy=True)
-        for f in _HAND_FIELDS:
-            if f == "time":
-                mw.data.time = float(cache[f])
-            else:
-                getattr(mw.data, f)[...] = cache[f]
-        mujoco.mj_forward(mw.model, mw.data)
-        mw.init_tcp = cache["init_tcp"].copy()
-
-    mw._reset_hand = fast_reset_hand
-
-
-def metaworld_reset_records(mw: Any, rngs: list[np.random.Generator], attrs: Sequence[str] = ()) -> dict[str, np.ndarray]:
-    """MetaWorld's ``reset`` once per generator (each world's own RNG, advanced in place).
-
-    Returns stacked float32 arrays, one row per generator: the ``MjData`` fields of
-    ``_RESET_FIELDS``, the model's ``body_pos``/``site_pos`` after the reset-time edits,
-    MetaWorld's reset observation ``obs``, its ``target`` (``_target_pos``) and, for each name of
-    ``attrs``, the env attribute after the reset as ``attr/<name>`` (flattened).
-    """
-    d = mw.data
-    attr_keys = tuple(f"attr/{a}" for a in attrs)
-    rows: dict[str, list[np.ndarray]] = {
-        k: [] for k in _RESET_FIELDS + ("body_pos", "site_pos", "obs", "target") + attr_keys
-    }
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for rng in rngs:
-            mw.np_random = rng
-            obs, _ = mw.reset()
-            mujoco.mj_forward(mw.model, d)  # as the CPU env: x* fields reflect the final model edits
-            for k in _RESET_FIELDS:
-                rows[k].append(np.array(getattr(d, k), dtype=np.float32))
-            rows["body_pos"].append(mw.model.body_pos.astype(np.float32))
-            rows["site_pos"].append(mw.model.site_pos.astype(np.float32))
-            rows["obs"].append(np.asarray(obs, dtype=np.float32))
-            rows["target"].append(np.asarray(mw._target_pos, dtype=np.float32))
-            for a, k in zip(attrs, attr_keys):
-                rows[k].append(np.asarray(getattr(mw, a), dtype=np.float32).reshape(-1))
-    return {k: np.stack(v) for k, v in rows.items()}
-
-
-def _generator(state: dict) -> np.random.Generator:
-    g = np.random.Generator(np.random.PCG64())
-    g.bit_generator.state = state
-    return g
-
-
-_WORKER: dict[str, Any] = {}
-
-
-def _worker_init(task: str, exact: bool) -> None:
-    import clar_rl.envs  # noqa: F401  (applies the MetaWorld weld patch)
-
-    mw = _build_metaworld_env(task)
-    if not exact:
-        install_fast_hand_reset(mw, warp_task_spec(task).contact_free_homing)
-    _WORKER["mw"] = mw
-    _WORKER["attrs"] = warp_task_spec(task).reset_attrs
-
-
-_POOLS: dict[tuple, Any] = {}
-
-
-def _reset_pool(task: str, exact: bool, workers: int):
-    """A process pool of reset workers for ``task``, shared by every env of the same task.
-
-    Sharing is safe: a worker's result depends only on the RNG states it is sent (its fast hand
-    reset cache is deterministic). Spawned (not forked) processes: the parent may hold CUDA.
-    """
-    key = (task, bool(exact), int(workers))
-    if key not in _POOLS:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        _POOLS[key] = ProcessPoolExecutor(
-            workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(task, bool(exact))
-        )
-    return _POOLS[key]
-
-
-def shutdown_reset_workers() -> None:
-    """Stop every reset worker process started by :class:`MetaWorldWarpEnv` (they are reused)."""
-    while _POOLS:
-        _, pool = _POOLS.popitem()
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _worker_reset(ids: list[int], states: list[dict]):
-    rngs = [_generator(s) for s in states]
-    rec = metaworld_reset_records(_WORKER["mw"], rngs, _WORKER["attrs"])
-    return ids, rec, [g.bit_generator.state for g in rngs]
-
 
 
 class MetaWorldWarpEnv(EnvBase):
@@ -441,46 +257,10 @@ class MetaWorldWarpEnv(EnvBase):
         self._rclaw_id = body("rightclaw")
         self._lclaw_id = body("leftclaw")
         self._tcp_sites = [m.site("rightEndEffector").id, m.site("leftEndEffector").id]
-        self._pos_src = []
-        for src in self.spec_row.positions:
-            kind = src[0]
-            if kind == "body":
-                self._pos_src.append(("body", body(src[1])))
-            elif kind == "site":
-                self._pos_src.append(("site", m.site(src[1]).id))
-            elif kind == "geom":
-                self._pos_src.append(("geom", m.geom(src[1]).id))
-            elif kind == "dial":
-                self._pos_src.append(("dial", body(src[1]), int(m.jnt_qposadr[m.joint(src[2]).id])))
-            elif kind in ("body_offset", "site_offset"):
-                idx = body(src[1]) if kind == "body_offset" else m.site(src[1]).id
-                self._pos_src.append((kind, idx, torch.tensor(src[2], dtype=torch.float32, device=dev)))
-            else:
-                raise ValueError(f"unknown position source {src}")
-        self._quat_src = []
-        for src in self.spec_row.quats:
-            if src[0] == "body":
-                self._quat_src.append(("body", body(src[1])))
-            elif src[0] == "geom_mat":
-                self._quat_src.append(("geom_mat", m.geom(src[1]).id))
-            elif src[0] == "site_mat":
-                self._quat_src.append(("site_mat", m.site(src[1]).id))
-            elif src[0] == "body_mat":
-                self._quat_src.append(("body_mat", body(src[1])))
-            elif src[0] == "zeros":
-                self._quat_src.append(("zeros",))
-            elif src[0] == "const":
-                self._quat_src.append(("const", torch.tensor(src[1], device=dev)))
-            else:
-                raise ValueError(f"unknown quaternion source {src}")
-        s = self.spec_row.success
-        self._succ_kind = s[0]
-        if s[0] in ("joint_neg_near", "joint_above"):
-            self._succ_qadr = int(m.jnt_qposadr[m.joint(s[1]).id])
-        if s[0] in ("assembly", "site_dist_scaled", "obj2_dist_inserted"):
-            self._succ_site = m.site(s[1]).id
+        # the task table's sources and success test, resolved to this model (warp_task_kinds)
+        self._task = compile_task(m, self.spec_row, dev)
         # MetaWorld's touching_main_object reads contact forces after its post-step mj_forward
-        self._needs_touching = s[0] in _TOUCHING_KINDS
+        self._needs_touching = self._task.needs_touching
         if self._needs_touching:
             self._touch_geoms = (m.geom("leftpad_geom").id, m.geom("rightpad_geom").id, m.geom("objGeom").id)
             t, d = _warp().to_torch, self._d
@@ -568,7 +348,7 @@ class MetaWorldWarpEnv(EnvBase):
         import mujoco_warp as mjw
 
         wp.launch(
-            _apply_action_kernel(),
+            apply_action_kernel(),
             dim=self.num_worlds,
             inputs=[self._action_wp, self._action_scale, self._mocap_low, self._mocap_high,
                     self._d.mocap_pos, self._d.ctrl],
@@ -668,34 +448,7 @@ class MetaWorldWarpEnv(EnvBase):
         hand = xpos[:, self._hand_id]
         gap = (xpos[:, self._rclaw_id] - xpos[:, self._lclaw_id]).norm(dim=-1, keepdim=True)
         parts = [hand, (gap / 0.1).clamp(0.0, 1.0)]
-        for pos, quat in zip(self._pos_src, self._quat_src):
-            kind = pos[0]
-            if kind == "body":
-                p = xpos[:, pos[1]]
-            elif kind == "site":
-                p = v["site_xpos"][:, pos[1]]
-            elif kind == "geom":
-                p = v["geom_xpos"][:, pos[1]]
-            elif kind == "body_offset":
-                p = xpos[:, pos[1]] + pos[2]
-            elif kind == "site_offset":
-                p = v["site_xpos"][:, pos[1]] + pos[2]
-            else:  # dial: centre + 0.05 * (sin q, -cos q, 0)
-                q = v["qpos"][:, pos[2]]
-                p = xpos[:, pos[1]] + 0.05 * torch.stack([torch.sin(q), -torch.cos(q), torch.zeros_like(q)], -1)
-            if quat[0] == "body":
-                r = v["xquat"][:, quat[1]]
-            elif quat[0] == "geom_mat":
-                r = matrix_to_quat_scipy(v["geom_xmat"][:, quat[1]])
-            elif quat[0] == "site_mat":
-                r = matrix_to_quat_scipy(v["site_xmat"][:, quat[1]])
-            elif quat[0] == "const":
-                r = quat[1].expand(self.num_worlds, 4)
-            elif quat[0] == "body_mat":
-                r = matrix_to_quat_scipy(v["xmat"][:, quat[1]])
-            else:
-                r = torch.zeros(self.num_worlds, 4, device=self.device)
-            parts += [p, r]
+        parts += object_poses(self._task, v, self.num_worlds, self.device)
         cur = torch.cat(parts, -1)
         pad = 18 - cur.shape[-1]
         if pad:
@@ -708,50 +461,7 @@ class MetaWorldWarpEnv(EnvBase):
         ``site_xpos`` (N, nsite, 3), ``reset_attrs`` ({name: (N, k)}, the task's
         ``spec_row.reset_attrs``), ``touching`` ((N,) bool, MetaWorld's ``touching_main_object``)
         as needed by the task. Returns (N,) bool."""
-        s = self.spec_row.success
-        obj = state[:, 4:7]
-        kind = s[0]
-        if kind == "obj_dist":
-            dist = (obj - target).norm(dim=-1)
-            return dist < s[1] if s[2] else dist <= s[1]
-        if kind == "obj_dist_xy":
-            return (obj[:, :2] - target[:, :2]).norm(dim=-1) <= s[1]
-        if kind == "obj_dist_z":
-            return (target[:, 2] - obj[:, 2]).abs() <= s[1]
-        if kind == "obj_dist_x":
-            return (target[:, 0] - obj[:, 0]).abs() <= s[1]
-        if kind == "obj_offset_dist":
-            return (obj + obj.new_tensor(s[1]) - target).norm(dim=-1) <= s[2]
-        if kind == "obj_dist_y":
-            return (target[:, 1] - obj[:, 1]).abs() <= s[1]
-        if kind == "tcp_dist":
-            return (extra["tcp"] - target).norm(dim=-1) <= s[1]
-        if kind == "joint_neg_near":
-            return (-extra["qpos"][:, self._succ_qadr] - s[2]).abs() <= s[3]
-        if kind == "joint_above":
-            return extra["qpos"][:, self._succ_qadr] > s[2]
-        if kind == "assembly":
-            err = target - extra["site_xpos"][:, self._succ_site]
-            return (err[:, :2].norm(dim=-1) < 0.02) & (err[:, 2] > 0.0)
-        if kind == "obj_z_above_target":
-            return obj[:, 2] > target[:, 2]
-        if kind == "obj_dist_scaled":
-            goal = torch.cat([target[:, :2], torch.full_like(target[:, 2:], s[3])], -1)
-            return ((obj - goal) * obj.new_tensor(s[1])).norm(dim=-1) <= s[2]
-        if kind == "site_dist_scaled":
-            site = extra["site_xpos"][:, self._succ_site]
-            return ((site - target) * site.new_tensor(s[2])).norm(dim=-1) <= s[3]
-        obj2 = state[:, 11:14]
-        if kind == "obj2_dist_inserted":  # stick-pull: _stick_is_inserted(handle, stick end)
-            end = extra["site_xpos"][:, self._succ_site]
-            inserted = ((end[:, 0] >= obj2[:, 0]) & ((end[:, 1] - obj2[:, 1]).abs() <= 0.04)
-                        & ((end[:, 2] - obj2[:, 2]).abs() <= 0.06))
-            return ((obj2 - target).norm(dim=-1) <= s[2]) & inserted
-        if kind == "obj2_dist_grasped":  # stick-push: grasp_success and container near the goal
-            lifted = obj[:, 2] - s[2] > extra["reset_attrs"][s[3]][:, 2]
-            grasped = extra["touching"] & (state[:, 3] > 0) & lifted
-            return ((obj2 - target).norm(dim=-1) <= s[1]) & grasped
-        raise ValueError(f"unknown success test {s}")
+        return success_test(self._task, state, target, extra)
 
     def _success_now(self, state: torch.Tensor) -> torch.Tensor:
         v = self._v
@@ -762,26 +472,8 @@ class MetaWorldWarpEnv(EnvBase):
         return self.success_from(state, self._target, extra)
 
     def _touching(self) -> torch.Tensor:
-        """(N,) bool: MetaWorld's ``touching_main_object`` from the last step's contacts.
-
-        Both gripper pads' summed ``efc_force`` at their contacts' first constraint row
-        (``efc_address``) with the main object geom is > 0. Contacts not in the constraint set
-        (``efc_address`` -1) count 0 (MetaWorld's numpy indexing would read the last row instead;
-        MetaWorld's geoms have no gap, so every contact has rows).
-        """
-        c = self._contact_v
-        geom, adr = c["geom"], c["efc_address"][:, 0].long()
-        active = (torch.arange(geom.shape[0], device=self.device) < c["nacon"][0]) & (adr >= 0)
-        world = torch.where(active, c["worldid"].long(), 0)  # rows past nacon hold stale values
-        f = torch.where(active, c["efc_force"][world, torch.where(active, adr, 0)], 0.0)
-        left, right, obj = self._touch_geoms
-        with_obj = (geom[:, 0] == obj) | (geom[:, 1] == obj)
-        sums = []
-        for pad in (left, right):
-            hit = with_obj & ((geom[:, 0] == pad) | (geom[:, 1] == pad))
-            sums.append(torch.zeros(self.num_worlds, device=self.device, dtype=f.dtype)
-                        .index_add_(0, world, torch.where(hit, f, 0.0)))
-        return (sums[0] > 0) & (sums[1] > 0)
+        """(N,) bool: MetaWorld's ``touching_main_object`` (:func:`~clar_rl.envs.warp_task_kinds.touching_main_object`)."""
+        return touching_main_object(self._contact_v, self._touch_geoms, self.num_worlds, self.device)
 
     def _render_state(self) -> TensorDict:
         v, n = self._v, self.num_worlds
