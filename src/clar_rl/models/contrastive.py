@@ -1,0 +1,102 @@
+"""CLAR's contrastive alignment loss: :func:`info_nce` and the learnable :class:`LogitScale`.
+
+The paper's symmetric InfoNCE (denominator over j != i) or CLIP's (all j), averaged over the
+samples (the paper writes a sum; a sum makes the loss scale with the batch / number of valid
+patches, which would let ``L_local`` swamp the others). One learnable logit scale is shared by the
+three contrastive losses (ULIP), init ``log(1/0.07)``, clamped to ``[0, ln 100]``. Used by
+:class:`~clar_rl.models.pretrain_objective.CLARPretrainer`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from clar_rl.models.encoder import _no_autocast
+
+__all__ = ["LOGIT_SCALE_INIT", "LOGIT_SCALE_MAX", "LogitScale", "info_nce"]
+
+LOGIT_SCALE_INIT = math.log(1.0 / 0.07)
+LOGIT_SCALE_MAX = math.log(100.0)
+
+
+def info_nce(
+    u: torch.Tensor,
+    v: torch.Tensor,
+    logit_scale: torch.Tensor | float,
+    exclude_positive_from_denominator: bool = True,
+    *,
+    valid: torch.Tensor | None = None,
+    normalize: bool = True,
+    reduction: str = "mean",
+) -> torch.Tensor:
+    """Symmetric InfoNCE between paired rows of u (M, D) and v (M, D).
+
+    ``logit_scale`` is the multiplier 1/tau (already exponentiated). With s_ij = scale <u_i, v_j>:
+
+        S(U, V)_i = s_ii - log sum_{j in J(i)} exp(s_ij)
+        S(V, U)_i = s_ii - log sum_{j in J(i)} exp(s_ji)
+        loss      = -1/2 * reduce_i [S(U, V)_i + S(V, U)_i]
+
+    ``exclude_positive_from_denominator=True`` (default) is the paper's formula, J(i) = {j != i}
+    (needs M >= 2; the loss can go below 0). False is CLIP's cross-entropy, J(i) = all j.
+    ``reduction="mean"`` averages over i (the paper writes a sum; "sum" gives that).
+    ``normalize`` L2-normalises the rows first (ULIP / CLIP).
+    ``valid`` (M,) bool keeps only those pairs (as ``info_nce(u[valid], v[valid])``) with static
+    shapes, i.e. without a host-device sync; too few valid pairs give 0 (with a zero gradient).
+    """
+    if u.dim() != 2 or u.shape != v.shape:
+        raise ValueError(f"info_nce needs u, v of the same shape (M, D), got {tuple(u.shape)} and {tuple(v.shape)}")
+    if reduction not in ("mean", "sum"):
+        raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+    M = u.shape[0]
+    if valid is None and exclude_positive_from_denominator and M < 2:
+        raise ValueError(f"the paper's InfoNCE (denominator over j != i) needs at least 2 pairs, got {M}")
+    with _no_autocast(u.device):
+        u, v = u.float(), v.float()
+        if normalize:
+            u, v = F.normalize(u, dim=-1), F.normalize(v, dim=-1)
+        logits = logit_scale * (u @ v.t())
+        pos = logits.diagonal()
+        drop = None
+        if exclude_positive_from_denominator:
+            drop = torch.eye(M, dtype=torch.bool, device=logits.device)
+        if valid is not None:
+            invalid = ~valid.to(device=logits.device, dtype=torch.bool)
+            pair_drop = invalid[:, None] | invalid[None, :]
+            drop = pair_drop if drop is None else drop | pair_drop
+        if drop is not None:
+            # A finite fill (exp underflows to exactly 0): an all-dropped row then stays finite and
+            # its zero upstream gradient cannot turn into NaN as it would through -inf.
+            logits = logits.masked_fill(drop, -1e9)
+        s_uv = pos - torch.logsumexp(logits, dim=1)
+        s_vu = pos - torch.logsumexp(logits, dim=0)
+        per_pair = -0.5 * (s_uv + s_vu)
+        if valid is None:
+            return per_pair.mean() if reduction == "mean" else per_pair.sum()
+        n = valid.sum()
+        use = valid.to(torch.bool) & (n >= (2 if exclude_positive_from_denominator else 1))
+        total = torch.where(use, per_pair, torch.zeros_like(per_pair)).sum()
+        return total / use.sum().clamp_min(1) if reduction == "mean" else total
+
+
+class LogitScale(nn.Module):
+    """Learnable log(1/tau), init log(1/0.07); ``forward()`` returns exp(clamp(param, 0, ln 100)).
+
+    The clamp in forward keeps the used value in range; ``clamp_()`` (call after the optimiser
+    step, as OpenCLIP does) keeps the parameter itself there so its gradient does not die."""
+
+    def __init__(self, init: float = LOGIT_SCALE_INIT, max_log: float = LOGIT_SCALE_MAX):
+        super().__init__()
+        self.max_log = float(max_log)
+        self.log_scale = nn.Parameter(torch.tensor(float(init)))
+
+    def forward(self) -> torch.Tensor:
+        return self.log_scale.clamp(0.0, self.max_log).exp()
+
+    @torch.no_grad()
+    def clamp_(self) -> None:
+        self.log_scale.clamp_(0.0, self.max_log)

@@ -1,0 +1,144 @@
+"""CLAR's local (patch-to-pixel) alignment: which patches a view sees, and deformable attention.
+
+The paper's Sec. "Adaptive Fine-Grained Cross-Modal Alignment": :func:`patch_view_validity` (a
+patch counts only if its centre projects inside the chosen view and is not occluded there) and
+:class:`DeformableSampler` (deformable attention of each patch over the view's feature map).
+Used by :class:`~clar_rl.models.pretrain_objective.CLARPretrainer`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from clar_rl.models.encoder import _no_autocast
+from clar_rl.ops import camera as ops_camera
+from clar_rl.ops import sampling as ops_sampling
+
+__all__ = ["DeformableSampler", "patch_view_validity"]
+
+
+def patch_view_validity(
+    centers: torch.Tensor,
+    intrinsics: torch.Tensor,
+    extrinsics: torch.Tensor,
+    depth: torch.Tensor | None,
+    *,
+    image_size: tuple[int, int],
+    occlusion_tolerance: float = 0.02,
+    miss_is_visible: bool = True,
+) -> dict[str, torch.Tensor]:
+    """Project patch centres into one view per sample and decide which may be aligned.
+
+    Args:
+        centers: (B, G, 3) world metres.
+        intrinsics (B, 3, 3), extrinsics (B, 4, 4) camera-to-world of the chosen view.
+        depth: (B, H, W) metres along the camera axis, 0 = miss; None skips the occlusion test.
+        image_size: (H, W) of the view.
+    Returns dict of (B, G) tensors: ``uv`` (B, G, 2) image pixels, ``cam_depth``, and bool masks
+    ``valid``, ``out_of_image`` (behind the camera or outside [0, W) x [0, H)), ``occluded``
+    (in the image and cam_depth > view depth at the centre's pixel + tolerance), ``miss`` (in the
+    image, view depth there is 0 / not finite; valid iff ``miss_is_visible``).
+    """
+    H, W = image_size
+    with _no_autocast(centers.device):
+        uv, cam_depth = ops_camera.project_points(centers.float(), intrinsics.float(), extrinsics.float())
+    u, v = uv[..., 0], uv[..., 1]
+    inside = (cam_depth > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H) & torch.isfinite(uv).all(-1)
+    out_of_image = ~inside
+    occluded = torch.zeros_like(inside)
+    miss = torch.zeros_like(inside)
+    if depth is not None:
+        # Depth of the pixel that contains the centre (pixel (i, j) spans u in [j, j+1)).
+        j = u.floor().clamp(0, W - 1).long()
+        i = v.floor().clamp(0, H - 1).long()
+        b = torch.arange(centers.shape[0], device=centers.device)[:, None].expand_as(i)
+        scene = depth[b, i, j]
+        no_depth = ~(torch.isfinite(scene) & (scene > 0))
+        miss = inside & no_depth
+        occluded = inside & ~no_depth & (cam_depth > scene + occlusion_tolerance)
+    valid = inside & ~occluded & (~miss if not miss_is_visible else torch.ones_like(miss))
+    return dict(uv=uv, cam_depth=cam_depth, valid=valid, out_of_image=out_of_image, occluded=occluded, miss=miss)
+
+
+class DeformableSampler(nn.Module):
+    """Single-scale deformable attention (Deformable DETR) with 3D patch queries on a 2D map.
+
+    For query q with reference point p_q (map pixels): per head h, offsets dp_hk and softmax
+    weights A_hk (over the ``num_points`` k) are predicted from q; the head's channel slice of the
+    value map is sampled bilinearly (``clar_rl.ops.sampling.bilinear_sample``) at p_q + dp_hk, the
+    samples are summed with A_hk, heads are concatenated and ``output_proj`` maps them to
+    ``out_dim``. Offsets are in feature-map pixels.
+
+    ``value_proj=False`` samples the teacher map itself (``value_dim % num_heads == 0`` needed), so
+    the sampled vector stays in the teacher's feature space, as in the paper's formula.
+    ``offset_init``: "grid" (default; Deformable DETR's ring: head h points along angle 2 pi h / H,
+    point k at ``offset_init_radius * (k + 1) / num_points`` pixels) or "zero" (every point at the
+    reference point at init; see the module docstring for why that is not the default).
+    """
+
+    def __init__(
+        self,
+        query_dim: int,
+        value_dim: int,
+        *,
+        num_heads: int = 8,
+        num_points: int = 4,
+        out_dim: int | None = None,
+        value_proj: bool = False,
+        embed_dim: int | None = None,
+        offset_init: str = "grid",
+        offset_init_radius: float = 1.0,
+    ):
+        super().__init__()
+        embed_dim = (embed_dim or value_dim) if value_proj else value_dim
+        if embed_dim % num_heads:
+            raise ValueError(
+                f"value channels {embed_dim} not divisible by num_heads={num_heads}; "
+                "use value_proj=True with a divisible embed_dim"
+            )
+        self.num_heads, self.num_points, self.embed_dim = num_heads, num_points, embed_dim
+        self.value_proj = nn.Conv2d(value_dim, embed_dim, 1) if value_proj else nn.Identity()
+        self.sampling_offsets = nn.Linear(query_dim, num_heads * num_points * 2)
+        self.attention_weights = nn.Linear(query_dim, num_heads * num_points)
+        self.output_proj = nn.Linear(embed_dim, out_dim or embed_dim)
+        self.reset_parameters(offset_init, offset_init_radius)
+
+    def reset_parameters(self, offset_init: str = "grid", radius: float = 1.0) -> None:
+        nn.init.zeros_(self.sampling_offsets.weight)  # offsets independent of the query at init
+        if offset_init == "zero":
+            nn.init.zeros_(self.sampling_offsets.bias)
+        elif offset_init == "grid":
+            theta = torch.arange(self.num_heads, dtype=torch.float32) * (2 * math.pi / self.num_heads)
+            ring = torch.stack([theta.cos(), theta.sin()], -1)
+            ring = ring / ring.abs().max(-1, keepdim=True).values  # Deformable DETR's square ring
+            scale = torch.arange(1, self.num_points + 1, dtype=torch.float32) * (radius / self.num_points)
+            with torch.no_grad():
+                self.sampling_offsets.bias.copy_((ring[:, None, :] * scale[None, :, None]).flatten())
+        else:
+            raise ValueError(f"offset_init must be 'grid' or 'zero', got {offset_init!r}")
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)  # uniform weights over the points at init
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def sample(self, query: torch.Tensor, ref_uv: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+        """query (B, Q, Dq), ref_uv (B, Q, 2) map pixels, value (B, C, h, w) -> (B, Q, E) before
+        ``output_proj`` (E = embed_dim)."""
+        B, Q, _ = query.shape
+        Hh, P, E = self.num_heads, self.num_points, self.embed_dim
+        offsets = self.sampling_offsets(query).view(B, Q, Hh, P, 2)
+        weights = self.attention_weights(query).view(B, Q, Hh, P).softmax(-1)
+        value = self.value_proj(value)
+        h, w = value.shape[-2:]
+        value = value.reshape(B * Hh, E // Hh, h, w)  # head-major channel split
+        loc = (ref_uv[:, :, None, None, :] + offsets).permute(0, 2, 1, 3, 4).reshape(B * Hh, Q, P, 2)
+        sampled = ops_sampling.bilinear_sample(value, loc)  # (B * Hh, Q, P, E / Hh)
+        sampled = sampled.view(B, Hh, Q, P, E // Hh).permute(0, 2, 1, 3, 4)  # (B, Q, Hh, P, c)
+        return (weights[..., None] * sampled).sum(3).reshape(B, Q, E)
+
+    def forward(self, query: torch.Tensor, ref_uv: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+        """(B, Q, Dq), (B, Q, 2), (B, C, h, w) -> (B, Q, out_dim)."""
+        return self.output_proj(self.sample(query, ref_uv, value))
