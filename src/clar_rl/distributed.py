@@ -14,18 +14,9 @@ import torch
 import torch.distributed as dist
 
 __all__ = [
-    "resolve_device",
-    "DistInfo",
-    "init_distributed",
-    "cleanup_distributed",
-    "is_distributed",
-    "get_rank",
-    "get_world_size",
-    "is_main_process",
-    "barrier",
-    "all_reduce_mean",
-    "all_gather_objects",
-    "broadcast_object",
+    "resolve_device", "DistInfo", "init_distributed", "cleanup_distributed", "is_distributed",
+    "get_rank", "get_world_size", "is_main_process", "barrier", "all_reduce_mean",
+    "all_gather_objects", "broadcast_object"
 ]
 
 

@@ -16,8 +16,9 @@ The loop's pieces live one idea per module (all re-exported here, so ``from clar
   CUDA else gloo; :func:`resolve_device`.
 - :mod:`clar_rl.train_resume`: :func:`check_resume_config`: a resumed run's config against its
   checkpoint's.
+- :mod:`clar_rl.rng`: :func:`seed_everything` and the RNG state a checkpoint stores.
 - here: :func:`autocast_context` (bf16 autocast on CUDA, a no-op on CPU unless asked for),
-  :func:`seed_everything`, :class:`Trainer` (the loop: progress bar on rank 0, periodic + final
+  :class:`Trainer` (the loop: progress bar on rank 0, periodic + final
   checkpoints, resume, graceful SIGINT/SIGTERM, optional ``torch.compile``) and
   :func:`write_summary`.
 
@@ -35,7 +36,6 @@ import json
 import logging
 import math
 import os
-import random
 import signal
 import threading
 import time
@@ -51,7 +51,6 @@ from torch import nn
 
 from clar_rl.checkpoint import (
     CHECKPOINTS_SUBDIR,
-    capture_rng_state,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
@@ -72,6 +71,7 @@ from clar_rl.distributed import (
     is_main_process,
     resolve_device,
 )
+from clar_rl.rng import capture_rng_state, seed_everything
 from clar_rl.train_log import LossHistory
 from clar_rl.train_optim import (
     NO_DECAY_PATTERNS,
@@ -120,7 +120,7 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------------------------
-# Precision, seeds
+# Precision
 # ----------------------------------------------------------------------------------------------
 
 
@@ -132,13 +132,6 @@ def autocast_context(device: str | torch.device, enabled: bool | None = None, dt
     if not on:
         return contextlib.nullcontext()
     return torch.autocast(device_type=dev.type, dtype=dtype)
-
-
-def seed_everything(seed: int) -> None:
-    """Seed torch (CPU and CUDA), numpy's global RNG and Python's ``random``."""
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
 
 
 

@@ -14,11 +14,8 @@ import torch
 from torch import nn
 
 __all__ = [
-    "NO_DECAY_PATTERNS",
-    "split_weight_decay_params",
-    "build_optimizer",
-    "cosine_warmup_factor",
-    "cosine_with_warmup",
+    "NO_DECAY_PATTERNS", "split_weight_decay_params", "build_optimizer", "cosine_warmup_factor",
+    "cosine_with_warmup"
 ]
 
 
