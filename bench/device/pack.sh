@@ -6,7 +6,7 @@
 # usage: bash bench/device/pack.sh            then carry .devdeps/site-NN one per call:
 #   call k: mkdir -p /tmp/dd && cp .devdeps/site-NN /tmp/dd/   (carry [".devdeps/site-NN"])
 set -euo pipefail
-PART_MB=${PART_MB:-46}
+PART_MB=${PART_MB:-39}  # + the ~18 MiB working tree stays under the 64 MiB a call carries
 OUT=.devdeps
 grep -qxF "/$OUT/" .git/info/exclude 2>/dev/null || echo "/$OUT/" >> .git/info/exclude
 rm -rf "$OUT" /tmp/pack_site && mkdir -p "$OUT" /tmp/pack_site/site_gpu /tmp/pack_site/whl
