@@ -270,12 +270,15 @@ class WarpPhysics:
         device: Warp device of the envs (``None``: GPU if Warp sees one).
         render_state: write ``render_state`` (off when the renderer reads the envs' data in place:
             ``raw`` then has no ``render_state``).
+        check_actions: each env refuses non-finite actions (``MetaWorldWarpEnv(check_actions=)``);
+            off where the caller checked the whole batch already (``TaskPool.step``: one host sync
+            per step instead of one per task).
     """
 
     backend = "warp"
 
     def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, *, reset_workers: int, exact_reset: bool,
-                 device: str | None, render_state: bool = True) -> None:
+                 device: str | None, render_state: bool = True, check_actions: bool = True) -> None:
         from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
 
         self.groups = groups
@@ -285,6 +288,7 @@ class WarpPhysics:
                 self.envs[task] = MetaWorldWarpEnv(
                     task, len(idx), device=device, max_steps=max_steps, render_state=render_state,
                     exact_reset=exact_reset, reset_workers=reset_workers,
+                    check_actions=check_actions,
                 )
         except BaseException:
             self.close()
@@ -456,6 +460,7 @@ class TaskPool:
             self.physics: CpuPhysics | WarpPhysics = WarpPhysics(
                 self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device,
                 render_state=not self.render_in_place,
+                check_actions=False,  # step() checks the whole batch once, naming slot, task and seed
             )
             if self.render_in_place:
                 for task, chain in self.chains.items():

@@ -134,6 +134,10 @@ class MetaWorldWarpEnv(EnvBase):
         reset_workers: processes that compute MetaWorld resets (each with its own CPU MetaWorld
             instance), prefetching every world's next reset while the device steps. ``None``: 0
             on the CPU device, ``min(16, cores - 1)`` on CUDA. 0: resets run in this process.
+        check_actions: refuse a non-finite action naming the world and step
+            (:func:`clar_rl.envs.actions.check_action`; one host sync per step on a GPU). Turn it
+            off only where the caller has already checked the batch (``TaskPool`` does, once for
+            all its tasks); the shape is always checked.
 
     Raises:
         ValueError: task not ported (the message lists the supported ones), bad sizes.
@@ -155,6 +159,7 @@ class MetaWorldWarpEnv(EnvBase):
         terminate_on_success: bool = False,
         reset_workers: int | None = None,
         box_box: str = "primitive",
+        check_actions: bool = True,
     ) -> None:
         wp = _warp()
         import mujoco_warp as mjw
@@ -176,6 +181,7 @@ class MetaWorldWarpEnv(EnvBase):
         self.write_render_state = bool(render_state)
         self.exact_reset = bool(exact_reset)
         self.terminate_on_success = bool(terminate_on_success)
+        self.check_actions = bool(check_actions)
         self._wp_device = wp_device
 
         # One CPU MetaWorld instance does every reset (MetaWorld's own randomisation code).
@@ -601,9 +607,14 @@ class MetaWorldWarpEnv(EnvBase):
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        action = check_action(tensordict.get("action").detach(), (self.num_worlds, _ACTION_DIM),
-                              env=f"MetaWorldWarpEnv({self.task!r})", steps=self._steps,
-                              label=lambda w: f"seed {self._seeds[w]}" if self._seeds else None)
+        action = tensordict.get("action").detach()
+        shape = (self.num_worlds, _ACTION_DIM)
+        if self.check_actions:
+            action = check_action(action, shape, env=f"MetaWorldWarpEnv({self.task!r})", steps=self._steps,
+                                  label=lambda w: f"seed {self._seeds[w]}" if self._seeds else None)
+        elif tuple(action.shape) != shape:
+            raise ValueError(f"MetaWorldWarpEnv({self.task!r}): action must have shape {shape}, got "
+                             f"{tuple(action.shape)}; actions are never reshaped")
         self._action_t.copy_(action.to(torch.float32))
         self._step_physics()
         cur = self._current_obs()

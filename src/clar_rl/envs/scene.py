@@ -35,7 +35,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from clar_rl import keys
-from clar_rl.envs.sites import SiteGeoms, check_sitegroup, site_geoms
+from clar_rl.envs.sites import check_sitegroup, site_geoms
 from clar_rl.ops.camera import camera_extrinsics, fovy_intrinsics
 
 __all__ = ["WarpScene", "camera_names", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
@@ -144,7 +144,7 @@ class WarpScene:
         backface_culling: bool = False,
         sitegroup: Sequence[int] | None = None,
         spec: mujoco.MjSpec | None = None,
-        _sites: SiteGeoms | None | bool = False,
+        _shared: "WarpScene | None" = None,
     ):
         if height <= 0 or width <= 0:
             raise ValueError(f"image size must be positive, got height={height}, width={width}")
@@ -158,9 +158,12 @@ class WarpScene:
         self.enabled_geom_groups = list(enabled_geom_groups)
         self.backface_culling = bool(backface_culling)
         self.sitegroup = check_sitegroup(sitegroup)
-        # _sites: a sub-scene shares its parent's render model (False: build it here)
-        self.sites = site_geoms(mj_model, self.sitegroup, spec=spec) if _sites is False else _sites
-        self._render_mjm, self._render_groups = self._render_model()
+        if _shared is None:
+            self.sites = site_geoms(mj_model, self.sitegroup, spec=spec)
+            self._render_mjm, self._render_groups = self._render_model()
+        else:  # a sub-scene of a threaded render shares its parent's render model (read-only)
+            self.sites = _shared.sites
+            self._render_mjm, self._render_groups = _shared._render_mjm, _shared._render_groups
         for cid in self.camera_ids:
             if mj_model.cam_projection[cid] != mujoco.mjtProjection.mjPROJ_PERSPECTIVE:
                 raise ValueError(f"camera {camera_names(mj_model)[cid]!r} is not a perspective camera")
@@ -180,6 +183,7 @@ class WarpScene:
         self._subs: dict[tuple, WarpScene] = {}
         self._pool: ThreadPoolExecutor | None = None
         self._bound: _RenderTarget | None = None  # render context over an external Data (render_data)
+        self._data_views_cache: tuple | None = None  # (Data, nworld, views) of the last in-place render with sites
         self._resize(max(int(nworld), 1))
 
     # ------------------------------------------------------------------ device state
@@ -307,7 +311,7 @@ class WarpScene:
 
     def _data_views(self, warp_data, nworld: int) -> TensorDict:
         """Torch views (no copies) of a mujoco-warp ``Data``'s poses, as a ``(nworld,)`` render_state."""
-        cached = getattr(self, "_data_views_cache", None)
+        cached = self._data_views_cache
         if cached is not None and cached[0] is warp_data and cached[1] == nworld:
             return cached[2]
         wp = _warp()
@@ -327,7 +331,7 @@ class WarpScene:
                 self.mj_model, cameras, self.height, self.width, rgb=self.rgb, depth=self.depth,
                 segmentation=self.segmentation, device=str(self._wp_device), nworld=nworld,
                 enabled_geom_groups=self.enabled_geom_groups, threads=1, backface_culling=self.backface_culling,
-                sitegroup=self.sitegroup, _sites=self.sites,
+                sitegroup=self.sitegroup, _shared=self,
             )
         return self._subs[key]
 
