@@ -6,7 +6,11 @@
 # usage: bash bench/device/pack.sh            then carry .devdeps/site-NN one per call:
 #   call k: mkdir -p /tmp/dd && cp .devdeps/site-NN /tmp/dd/   (carry [".devdeps/site-NN"])
 set -euo pipefail
-PART_MB=${PART_MB:-39}  # + the ~18 MiB working tree stays under the 64 MiB a call carries
+# LEAN=1 (CUDA-only work): leave out Warp's CPU JIT (warp-clang, 19 MB compressed) and its tests and
+# examples, so the stack fits three calls of 44 MiB parts; the GPU host then has no Warp CPU device
+# (bench/device/sites_check.py takes a CPU reference made here instead).
+LEAN=${LEAN:-0}
+PART_MB=${PART_MB:-$([ "$LEAN" = 1 ] && echo 44 || echo 39)}  # + the ~18 MiB working tree stays under the 64 MiB a call carries
 OUT=.devdeps
 grep -qxF "/$OUT/" .git/info/exclude 2>/dev/null || echo "/$OUT/" >> .git/info/exclude
 rm -rf "$OUT" /tmp/pack_site && mkdir -p "$OUT" /tmp/pack_site/site_gpu /tmp/pack_site/whl
@@ -23,5 +27,8 @@ python3 -m pip install -q --no-deps --disable-pip-version-check --only-binary=:a
 rm -rf /tmp/pack_site/site_gpu/{numpy,numpy-*,torch,torch-*,bin} 2>/dev/null || true
 # imported by nothing here: MuJoCo Studio/ImGui (41 MB), torchrl example scripts
 rm -rf /tmp/pack_site/site_gpu/mujoco/experimental /tmp/pack_site/site_gpu/sota-implementations
+if [ "$LEAN" = 1 ]; then
+  rm -rf /tmp/pack_site/site_gpu/warp/bin/warp-clang.so /tmp/pack_site/site_gpu/warp/tests /tmp/pack_site/site_gpu/warp/examples
+fi
 (cd /tmp/pack_site && tar cf - site_gpu | xz -T2 -6 | split -b "${PART_MB}m" -d - "$OLDPWD/$OUT/site-")
 ls -la "$OUT"

@@ -47,7 +47,7 @@ if [ "$PHASE" = launch ]; then
     start perspective_sites $TAB table=perspective out_dir=$E/perspective_sites demo.out_dir=/tmp/demos_persp_sites
   fi
   sleep 5
-  timeout 240 python bench/device/sites_check.py "$OUT" 2>&1 | grep -v "^Module \|^Warp\|^   " | tail -12
+  timeout 240 python bench/device/sites_check.py "$OUT" $(ls /tmp/dd/sites_ref.pt 2>/dev/null) 2>&1 | grep -v "^Module \|^Warp\|^   " | tail -12
 fi
 jobs_left() { local k=0; for s in $L/*.started; do [ -f "${s%.started}.rc" ] || k=$((k + 1)); done; echo $k; }
 while [ "$(jobs_left)" -gt 0 ] && [ $(( $(date +%s) - T0 )) -lt $(( CALL_S - 25 )) ]; do sleep 10; done

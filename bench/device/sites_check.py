@@ -4,7 +4,12 @@ For 8 reach worlds (C MuJoCo states, seeds 0-7): segmentation and depth of one c
 CUDA with MuJoCo's default sitegroup equal those rendered on the CPU device (site pixels included);
 then the render time of a batch with sites against the same batch without, in the same process.
 
-    python bench/device/sites_check.py OUT_DIR
+    python bench/device/sites_check.py OUT_DIR [REF]      # on the GPU host
+    python bench/device/sites_check.py --make-ref REF      # here, on the CPU: the CPU-device reference
+
+With REF (made here by ``--make-ref``: the 8 states and their CPU-device segmentation and depth), the GPU
+host needs no Warp CPU device (the carried stack then leaves out warp-clang); without it the reference
+is rendered on the GPU host's CPU device.
 """
 
 from __future__ import annotations
@@ -39,17 +44,27 @@ def _time(scene: WarpScene, rs, reps: int = 20) -> float:
     return (time.perf_counter() - t) / reps
 
 
-def main(out_dir: str) -> None:
+TASK, SIZE = "reach", 128
+
+
+def cpu_reference(rs=None) -> dict:
+    """The 8 reach states and their segmentation / depth rendered on Warp's CPU device."""
+    rs = _states(TASK, 8) if rs is None else rs
+    cpu = WarpScene(task_model(TASK), ["corner"], SIZE, SIZE, segmentation=True, device="cpu", threads=1).render(rs)
+    return {"render_state": rs, "seg": cpu["corner", keys.SEGMENTATION], "depth": cpu["corner", keys.DEPTH]}
+
+
+def main(out_dir: str, ref_path: str | None = None) -> None:
     lines = ["# Sites on CUDA (issue 14)", "", f"GPU: {torch.cuda.get_device_name()}", ""]
-    task, size = "reach", 128
+    task, size = TASK, SIZE
     model = task_model(task)
-    rs = _states(task, 8)
+    ref = torch.load(ref_path, weights_only=False) if ref_path else cpu_reference()
+    rs = ref["render_state"]
     cuda = WarpScene(model, ["corner"], size, size, segmentation=True, device="cuda").render(rs.to("cuda"))
-    cpu = WarpScene(model, ["corner"], size, size, segmentation=True, device="cpu", threads=1).render(rs)
-    seg_c, seg_p = cuda["corner", keys.SEGMENTATION].cpu(), cpu["corner", keys.SEGMENTATION]
+    seg_c, seg_p = cuda["corner", keys.SEGMENTATION].cpu(), ref["seg"]
     site_c, site_p = seg_c >= model.ngeom, seg_p >= model.ngeom
     goal = model.ngeom + model.site("goal").id
-    depth_err = (cuda["corner", keys.DEPTH].cpu() - cpu["corner", keys.DEPTH]).abs()
+    depth_err = (cuda["corner", keys.DEPTH].cpu() - ref["depth"]).abs()
     lines += [
         f"reach, 8 worlds, corner {size} px: site pixels CUDA {int(site_c.sum())}, CPU device {int(site_p.sum())}; "
         f"goal pixels per world CUDA {(seg_c == goal).sum((1, 2)).tolist()}, CPU {(seg_p == goal).sum((1, 2)).tolist()}",
@@ -73,4 +88,7 @@ def main(out_dir: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if sys.argv[1:2] == ["--make-ref"]:
+        torch.save(cpu_reference(), sys.argv[2])
+    else:
+        main(sys.argv[1] if len(sys.argv) > 1 else ".", sys.argv[2] if len(sys.argv) > 2 else None)
