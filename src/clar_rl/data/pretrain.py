@@ -45,10 +45,12 @@ round trip), with the camera slots' poses overwritten by randomised look-at came
 from __future__ import annotations
 
 import copy
+import functools
 import os
 import time
 import zlib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Container, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -329,15 +331,20 @@ def _alloc_shard(cfg: PretrainDataConfig, n: int) -> TensorDict:
     )
 
 
-def _perturbed_actions(cfg: PretrainDataConfig, expert_actions: np.ndarray, rngs: list, bursts: list[int]) -> np.ndarray:
-    """Expert action + Gaussian noise, or a uniformly random action during a burst (per env, in place on ``bursts``)."""
+def _perturbed_actions(
+    cfg: PretrainDataConfig, expert_actions: np.ndarray, rngs: list, bursts: list[int], random_episode: Sequence[bool] | None = None
+) -> np.ndarray:
+    """Expert action + Gaussian noise, or a uniformly random action during a burst (per env, in place
+    on ``bursts``) or throughout a random-action episode (``random_episode[i]``, the streaming source's)."""
     out = np.empty_like(expert_actions)
     for i, rng in enumerate(rngs):
         # Draw the same numbers every step whatever the branch, so the stream stays aligned.
         start, noise, rand = rng.random(), rng.normal(size=4), rng.uniform(-1.0, 1.0, size=4)
         if bursts[i] == 0 and cfg.perturb_steps > 0 and start < cfg.perturb_prob:
             bursts[i] = cfg.perturb_steps
-        if bursts[i] > 0:
+        if random_episode is not None and random_episode[i]:
+            out[i] = rand
+        elif bursts[i] > 0:
             out[i] = rand
             bursts[i] -= 1
         else:
@@ -383,42 +390,109 @@ def _fuse_samples(cfg: PretrainDataConfig, workers: _TaskWorkers, views: Mapping
     )
 
 
+def sample_batch(task_id: int, views: Mapping[str, torch.Tensor], points: torch.Tensor, colors: torch.Tensor,
+                 num_valid: torch.Tensor) -> TensorDict:
+    """The samples of one render in the sample format (:mod:`clar_rl.data.shards`), on the render
+    device: the one place the builder and the streaming source assemble a sample.
+
+    Args:
+        task_id: index of the task in the task list.
+        views: ``{rgb (B, V, H, W, 3) uint8, depth (B, V, H, W), intrinsics (B, V, 3, 3),
+            extrinsics (B, V, 4, 4)}``.
+        points, colors: (B, N, 3) float32 (world metres; rgb in [0, 1]); num_valid: (B,) int64.
+    """
+    b, v = views[keys.DEPTH].shape[:2]
+    return TensorDict(
+        {
+            keys.POINT_CLOUD: points,
+            keys.POINT_CLOUD_COLORS: colors,
+            keys.POINT_CLOUD_NUM_VALID: num_valid,
+            keys.VIEWS: TensorDict({k: views[k] for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)},
+                                   batch_size=[b, v]),
+            keys.TASK_ID: torch.full((b,), int(task_id), dtype=torch.int64, device=points.device),
+        },
+        batch_size=[b],
+    )
+
+
+@dataclass
+class EpisodePlan:
+    """One episode to roll out: where it starts, how its actions are perturbed, what is kept.
+
+    Attributes:
+        seed: env seed (its initial state; the same on both backends).
+        actions: its action-perturbation generator (:func:`_perturbed_actions`).
+        cameras: frame -> camera sets ``[(cam_xpos (V, 3), cam_xmat (V, 3, 3)), ...]`` to render
+            that frame from (the builder: one set drawn per frame; the stream: the episode's sets).
+        frames: the frames kept (frame ``f`` = the observation after env step ``f * frame_stride``).
+        random_actions: every action uniformly random (a random-action episode).
+    """
+
+    seed: int
+    actions: np.random.Generator
+    cameras: Callable[[int], Sequence[tuple[torch.Tensor, torch.Tensor]]]
+    frames: Container[int]
+    random_actions: bool = False
+
+
 @torch.no_grad()
-def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf: TensorDict, pbar) -> None:
-    n = len(episodes)
+def rollout_episodes(cfg: PretrainDataConfig, task: str, plans: Sequence[EpisodePlan], workers: _TaskWorkers,
+                     on_frame: Callable[[int, list[int], int, dict, tuple], None], last_frame: int) -> None:
+    """Roll out ``plans`` together (one chunk of ``task`` on ``workers``) up to ``last_frame``.
+
+    At every kept frame ``f`` and for every camera set ``j`` the worlds are rendered in ONE batched
+    call with the camera slots posed, and ``on_frame(f, rows, j, views, (points, colors, num_valid))``
+    gets the episodes ``rows`` that keep ``f`` with their views (each ``(len(rows), V, ...)``, on the
+    render device) and fused clouds (:func:`fuse_views`, the task's workspace box).
+    """
+    n = len(plans)
     workers.use(task, n)
-    raw = workers.reset([_episode_seed(cfg, task, e) for e, _ in episodes])
-    action_rngs = [_rng(cfg.seed, task, e, _STREAM_ACTIONS) for e, _ in episodes]
+    raw = workers.reset([p.seed for p in plans])
+    action_rngs = [p.actions for p in plans]
+    randoms = [p.random_actions for p in plans]
     bursts = [0] * n
-    last_frame = max(max(frames) for _, frames in episodes)
     t_max = last_frame * cfg.frame_stride
     for step in range(t_max + 1):
         if step % cfg.frame_stride == 0:
             f = step // cfg.frame_stride
-            rows = [(i, frames[f]) for i, (_, frames) in enumerate(episodes) if f in frames]
+            rows = [i for i, p in enumerate(plans) if f in p.frames]
             if rows:
-                rs = raw.get(keys.RENDER_STATE).clone()  # on the physics' device (warp: no host copy)
-                cam_pos, cam_mat = zip(*(sample_cameras(_rng(cfg.seed, task, e, f, _STREAM_CAMERAS), cfg.num_views, cfg.camera) for e, _ in episodes))
-                dev = rs.get(keys.CAM_XPOS).device
-                rs[keys.CAM_XPOS][:, workers.slots] = torch.stack(cam_pos).to(dev)
-                rs[keys.CAM_XMAT][:, workers.slots] = torch.stack(cam_mat).to(dev)
-                views = _render_views(workers, rs)
-                which = torch.tensor([i for i, _ in rows], device=views[keys.DEPTH].device)
-                views = {k: v[which] for k, v in views.items()}
-                pts, cols, nvalid = _fuse_samples(cfg, workers, views)
-                dst = torch.tensor([r for _, r in rows])
-                buf[keys.POINT_CLOUD][dst] = pts.cpu()
-                buf["point_cloud_colors"][dst] = cols.cpu()
-                buf[keys.POINT_CLOUD_NUM_VALID][dst] = nvalid.cpu()
-                buf[keys.TASK_ID][dst] = t
-                for k, v in views.items():
-                    buf[keys.VIEWS, k][dst] = v.cpu()
-                if pbar is not None:
-                    pbar.update(len(rows))
+                sets = [p.cameras(f) for p in plans]
+                for j in range(len(sets[0])):
+                    rs = raw.get(keys.RENDER_STATE).clone()  # on the physics' device (warp: no host copy)
+                    dev = rs.get(keys.CAM_XPOS).device
+                    rs[keys.CAM_XPOS][:, workers.slots] = torch.stack([s[j][0] for s in sets]).to(dev)
+                    rs[keys.CAM_XMAT][:, workers.slots] = torch.stack([s[j][1] for s in sets]).to(dev)
+                    views = _render_views(workers, rs)
+                    which = torch.tensor(rows, device=views[keys.DEPTH].device)
+                    views = {k: v[which] for k, v in views.items()}
+                    on_frame(f, rows, j, views, _fuse_samples(cfg, workers, views))
         if step == t_max:
             break
-        actions = _perturbed_actions(cfg, workers.expert_actions(raw.get(keys.STATE)), action_rngs, bursts)
+        actions = _perturbed_actions(cfg, workers.expert_actions(raw.get(keys.STATE)), action_rngs, bursts, randoms)
         raw = workers.step(torch.from_numpy(actions))
+
+
+def _frame_cameras(cfg: PretrainDataConfig, task: str, episode: int, frame: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The builder's views: one camera set per sample, drawn from ``(seed, task, episode, frame)``."""
+    return [sample_cameras(_rng(cfg.seed, task, episode, frame, _STREAM_CAMERAS), cfg.num_views, cfg.camera)]
+
+
+def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf: TensorDict, pbar) -> None:
+    """The builder's chunk: ``episodes`` = ``[(episode, {frame: row of buf})]`` rolled out into ``buf``."""
+    plans = [
+        EpisodePlan(_episode_seed(cfg, task, e), _rng(cfg.seed, task, e, _STREAM_ACTIONS),
+                    functools.partial(_frame_cameras, cfg, task, e), frames)
+        for e, frames in episodes
+    ]
+
+    def write(f: int, rows: list[int], _set: int, views: dict, cloud: tuple) -> None:
+        dst = torch.tensor([episodes[i][1][f] for i in rows])
+        buf[dst] = sample_batch(t, views, *cloud).cpu()
+        if pbar is not None:
+            pbar.update(len(rows))
+
+    rollout_episodes(cfg, task, plans, workers, write, max(max(frames) for _, frames in episodes))
 
 
 def build_pretrain_dataset(

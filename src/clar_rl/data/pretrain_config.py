@@ -3,7 +3,8 @@
 :class:`PretrainDataConfig` is everything that defines the content of a build (stored in its
 manifest, compared on resume); :class:`CameraRandomization` the random look-at cameras of its
 views; :class:`BuildSummary` what one build call did. The builder is :mod:`clar_rl.data.pretrain`,
-the on-disk format :mod:`clar_rl.data.shards`.
+the on-disk format :mod:`clar_rl.data.shards`. :class:`StreamConfig` is the streaming source's
+(:mod:`clar_rl.data.stream`): the same data fields, episodes without end.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
 
-__all__ = ["CameraRandomization", "PretrainDataConfig", "BuildSummary", "LEGACY_CONFIG"]
+__all__ = ["CameraRandomization", "PretrainDataConfig", "StreamConfig", "BuildSummary", "LEGACY_CONFIG"]
 
 
 @dataclass(frozen=True)
@@ -205,6 +206,100 @@ class PretrainDataConfig:
         """The config of a stored data set; fields it predates take the values those builds had."""
         data = {**LEGACY_CONFIG, **dict(data)}
         data["tasks"] = tuple(data.get("tasks") or ())
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """What the streaming pre-training source (:class:`clar_rl.data.stream.StreamingPretrainSource`)
+    renders: the builder's data fields (same meaning as :class:`PretrainDataConfig`'s) plus the
+    stream's own. Runtime settings (device, DDP rank, prefetch depth) are not part of it.
+
+    Args:
+        tasks: task names (``()``: the 35 ``PRETRAIN_TASKS``, the tasks the paper does not evaluate).
+        worlds: episodes of one task rolled out together (the worlds of its env, one batched render).
+        steps_per_episode, frame_stride, num_views, image_size, num_points, action_noise,
+            perturb_prob, perturb_steps, camera, max_depth, sitegroup: as in
+            :class:`PretrainDataConfig`.
+        views_per_episode: camera sets (of ``num_views`` random views each) drawn per episode, held
+            for the whole episode; every kept frame is rendered from each, so a kept frame gives
+            ``views_per_episode`` samples of one state.
+        random_action_frac: probability that an episode acts uniformly at random throughout
+            (states off the expert's path); the others are the expert's actions with noise and bursts.
+        mix_chunks: chunks (one task each, consecutive tasks) pooled and shuffled before they are
+            cut into batches, so a batch mixes tasks and episodes.
+        seed: root seed. Training episode ``k`` of a task starts and is perturbed exactly as the
+            builder's episode ``k`` of that task with the same seed; the held-out episodes come from
+            separate streams.
+        backend: physics, ``cpu | warp | auto`` (auto: warp on a GPU when every task is ported).
+    """
+
+    tasks: tuple[str, ...] = ()
+    worlds: int = 16
+    steps_per_episode: int = 60
+    frame_stride: int = 4
+    num_views: int = 2
+    views_per_episode: int = 1
+    image_size: int = 128
+    num_points: int = 1024
+    action_noise: float = 0.1
+    perturb_prob: float = 0.05
+    perturb_steps: int = 5
+    random_action_frac: float = 0.1
+    mix_chunks: int = 4
+    camera: CameraRandomization = field(default_factory=CameraRandomization)
+    seed: int = 0
+    max_depth: float | None = None
+    backend: str = "auto"
+    sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
+
+    def __post_init__(self) -> None:
+        if isinstance(self.camera, Mapping):
+            cam = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in self.camera.items()}
+            object.__setattr__(self, "camera", CameraRandomization(**cam))
+        for name in ("worlds", "views_per_episode", "mix_chunks"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if not 0 <= self.random_action_frac <= 1:
+            raise ValueError(f"random_action_frac must be in [0, 1], got {self.random_action_frac}")
+        object.__setattr__(self, "tasks", self.data_config().tasks)  # normalised, and every other field checked
+
+    def data_config(self) -> PretrainDataConfig:
+        """The builder's config of the same data (``episodes_per_task`` = ``worlds``: one chunk per
+        task), the config the builder's shared functions read."""
+        return PretrainDataConfig(
+            tasks=tuple(self.tasks), episodes_per_task=self.worlds, steps_per_episode=self.steps_per_episode,
+            frame_stride=self.frame_stride, num_views=self.num_views, image_size=self.image_size,
+            num_points=self.num_points, action_noise=self.action_noise, perturb_prob=self.perturb_prob,
+            perturb_steps=self.perturb_steps, camera=self.camera, seed=self.seed, max_depth=self.max_depth,
+            backend=self.backend, sitegroup=self.sitegroup,
+        )
+
+    @property
+    def frames_per_episode(self) -> int:
+        return math.ceil(self.steps_per_episode / self.frame_stride)
+
+    @property
+    def samples_per_episode(self) -> int:
+        return self.frames_per_episode * self.views_per_episode
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any] | None) -> StreamConfig:
+        """From a (Hydra) mapping: entries that are ``None`` take the defaults; an unknown name is an
+        error that lists the fields."""
+        data = {k: v for k, v in dict(data or {}).items() if v is not None}
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise ValueError(f"unknown stream config field(s) {unknown}; the fields are {names}")
+        if "tasks" in data:
+            data["tasks"] = tuple(data["tasks"])
+        if "sitegroup" in data:
+            data["sitegroup"] = tuple(data["sitegroup"])
         return cls(**data)
 
 
