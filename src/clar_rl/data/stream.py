@@ -1,0 +1,450 @@
+"""Streaming pre-training source: samples rendered from MetaWorld while the model trains.
+
+The disk builder (:mod:`clar_rl.data.pretrain`) stays the way to make CPU-reproducible data sets;
+this source removes its disk ceiling. It runs the builder's own pieces, not copies of them: the
+physics and render scene of a task (``_TaskWorkers``: C MuJoCo or batched mujoco-warp, the expert's
+torch port on the device), the random look-at views (:func:`~clar_rl.data.pretrain.sample_cameras`),
+the rollout of episode plans (:func:`~clar_rl.data.pretrain.rollout_episodes`: one batched render
+per kept frame, clouds by :func:`~clar_rl.data.pretrain.fuse_views`) and the sample assembler
+(:func:`~clar_rl.data.pretrain.sample_batch`). So a streamed batch has exactly the keys, shapes and
+dtypes of ``PretrainDataset(...)[idx]`` (:mod:`clar_rl.data.shards`), on the render device.
+
+What differs from the builder (:class:`~clar_rl.data.pretrain_config.StreamConfig`):
+
+* episodes without end: chunks of ``worlds`` episodes, one task after the other (the 35
+  non-evaluation tasks by default), each task's physics and scene built once and kept;
+* every episode holds its own random camera set(s) for its whole length (``views_per_episode``
+  sets; each kept frame is rendered from each), where the builder draws new views per sample;
+* a fraction of the episodes (``random_action_frac``) acts uniformly at random throughout;
+* ``mix_chunks`` chunks are pooled and shuffled before they are cut into batches.
+
+Seeds: training episode ``k`` of a task starts from, and is perturbed by, the builder's streams of
+its episode ``k`` (same ``seed``); DDP rank ``r`` of ``w`` runs episodes ``k = r, r + w, ...``, so
+ranks never repeat each other. Held-out episodes (:meth:`StreamingPretrainSource.held_out`) come
+from separate streams (an extra seed word), so they never appear in training; the set is a function
+of the config's data fields and ``n`` alone (not of ``worlds``, the rank or what ran before, on the
+same render device).
+
+:class:`PrefetchQueue` runs any batch iterator in a background thread with a bounded queue (on
+CUDA on its own stream); :class:`StreamData` is what the trainer indexes (``get_batch``), and
+:func:`stream_training_data` the hook the pre-training recipe calls for ``data.source=stream``.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+import zlib
+from collections.abc import Iterable, Iterator, Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from clar_rl.data.pretrain import (
+    _STREAM_ACTIONS,
+    _STREAM_CAMERAS,
+    _STREAM_ENV,
+    EpisodePlan,
+    _TaskWorkers,
+    rollout_episodes,
+    sample_batch,
+    sample_cameras,
+)
+from clar_rl.data.pretrain_config import StreamConfig
+
+__all__ = [
+    "DATA_SOURCES",
+    "StreamConfig",
+    "StreamingPretrainSource",
+    "PrefetchQueue",
+    "StreamData",
+    "data_source",
+    "stream_training_data",
+]
+
+#: ``data.source`` of the pre-training recipe.
+DATA_SOURCES = ("disk", "stream")
+
+# Extra seed words of the stream (the builder's streams are 1-3).
+_STREAM_RANDOM_EPISODE = 4
+_STREAM_SHUFFLE = 5
+_HELD_OUT = 6  # inserted after the episode number: held-out episodes have streams of their own
+
+
+def _task_word(task: str) -> int:
+    return zlib.crc32(task.encode())  # as the builder: seeds keyed by the task NAME
+
+
+def _seq(seed: int, task: str, k: int, split: tuple[int, ...], stream: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([seed, _task_word(task), k, *split, stream])
+
+
+def _rng(seed: int, task: str, k: int, split: tuple[int, ...], stream: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(_seq(seed, task, k, split, stream)))
+
+
+class StreamingPretrainSource:
+    """Pre-training samples rendered from MetaWorld rollouts, without end.
+
+    Args:
+        cfg: :class:`StreamConfig` (or a mapping of its fields).
+        device: render device (``None``: ``cuda`` when Warp sees a GPU, else ``cpu``); physics runs
+            there too on the warp backend; samples are produced there.
+        rank, world_size: DDP rank of this source (ranks roll out disjoint episodes).
+
+    Use :meth:`batches` (an endless iterator of shuffled batches), :meth:`chunks` (the unshuffled
+    samples of each chunk), :meth:`held_out` (a fixed validation set); :meth:`close` frees the
+    physics. Sample ``s`` of episode ``k``: frame ``s // views_per_episode`` (env step ``frame *
+    frame_stride``), camera set ``s % views_per_episode``.
+    """
+
+    def __init__(self, cfg: StreamConfig | Mapping[str, Any] | None = None, *, device: str | None = None,
+                 rank: int = 0, world_size: int = 1) -> None:
+        from clar_rl.envs import default_render_device
+
+        self.cfg = cfg if isinstance(cfg, StreamConfig) else StreamConfig.from_mapping(cfg)
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world_size {world_size}")
+        self.device = device or default_render_device()
+        self.data_cfg = self.cfg.data_config().resolved(self.device)
+        self.rank, self.world_size = int(rank), int(world_size)
+        self._workers: dict[str, _TaskWorkers] = {}
+        self._next_episode = [self.rank] * len(self.tasks)  # next training episode per task
+        self._next_task = 0
+        self._held_out: TensorDict | None = None
+
+    # ------------------------------------------------------------------ metadata
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        """Task names; ``task_id`` indexes this list."""
+        return self.data_cfg.tasks
+
+    @property
+    def backend(self) -> str:
+        """The physics that runs (``cpu | warp``, resolved)."""
+        return self.data_cfg.backend
+
+    def task_records(self) -> list[dict[str, Any]]:
+        """``[{name, descriptions}]``, as a data set's manifest lists its tasks."""
+        from clar_rl.envs.tasks import TASK_DESCRIPTIONS
+
+        return [{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in self.tasks]
+
+    # ------------------------------------------------------------------ episodes
+    def episode_cameras(self, task: str, k: int, held_out: bool = False) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The camera sets of episode ``k`` of ``task``: ``views_per_episode`` x ``(cam_xpos (V, 3),
+        cam_xmat (V, 3, 3))`` float32, world metres, drawn by the builder's ``sample_cameras``."""
+        cfg, V = self.cfg, self.cfg.num_views
+        split = (_HELD_OUT,) if held_out else ()
+        pos, mat = sample_cameras(_rng(cfg.seed, task, k, split, _STREAM_CAMERAS), V * cfg.views_per_episode, cfg.camera)
+        return [(pos[j * V:(j + 1) * V], mat[j * V:(j + 1) * V]) for j in range(cfg.views_per_episode)]
+
+    def is_random_episode(self, task: str, k: int, held_out: bool = False) -> bool:
+        """Whether episode ``k`` of ``task`` acts uniformly at random throughout."""
+        split = (_HELD_OUT,) if held_out else ()
+        return bool(_rng(self.cfg.seed, task, k, split, _STREAM_RANDOM_EPISODE).random() < self.cfg.random_action_frac)
+
+    def episode_plan(self, task: str, k: int, held_out: bool = False) -> EpisodePlan:
+        """The plan of episode ``k`` of ``task``: every frame kept, from the episode's camera sets.
+        A training episode's env seed and action stream are the builder's episode ``k``'s."""
+        split = (_HELD_OUT,) if held_out else ()
+        seed = int(_seq(self.cfg.seed, task, k, split, _STREAM_ENV).generate_state(1)[0])
+        sets = self.episode_cameras(task, k, held_out)
+        return EpisodePlan(seed, _rng(self.cfg.seed, task, k, split, _STREAM_ACTIONS), lambda f: sets,
+                           range(self.cfg.frames_per_episode), self.is_random_episode(task, k, held_out))
+
+    def _workers_of(self, task: str) -> _TaskWorkers:
+        if task not in self._workers:
+            # one per task, kept: a warp env's set-up (model upload, graph capture) is paid once
+            self._workers[task] = _TaskWorkers(self.data_cfg, self.device, self.cfg.worlds)
+        return self._workers[task]
+
+    def rollout(self, task_id: int, episodes: list[int], held_out: bool = False) -> TensorDict:
+        """The samples of ``episodes`` (at most ``worlds``) of task ``task_id``, episode-major
+        (``len(episodes) * samples_per_episode``), on the render device."""
+        if len(episodes) > self.cfg.worlds:
+            raise ValueError(f"{len(episodes)} episodes exceed worlds={self.cfg.worlds}")
+        task, cfg = self.tasks[task_id], self.cfg
+        plans = [self.episode_plan(task, k, held_out) for k in episodes]
+        parts, order = [], []
+        S = cfg.views_per_episode
+
+        def keep(f: int, rows: list[int], j: int, views: dict, cloud: tuple) -> None:
+            parts.append(sample_batch(task_id, views, *cloud))
+            order.extend(i * cfg.samples_per_episode + f * S + j for i in rows)
+
+        rollout_episodes(self.data_cfg, task, plans, self._workers_of(task), keep, cfg.frames_per_episode - 1)
+        out = torch.cat(parts)
+        return out[torch.as_tensor(np.argsort(order), device=out.device)]
+
+    def chunks(self) -> Iterator[TensorDict]:
+        """Endless: one chunk of ``worlds`` new training episodes per task in turn (unshuffled)."""
+        while True:
+            t = self._next_task
+            k0 = self._next_episode[t]
+            ks = [k0 + i * self.world_size for i in range(self.cfg.worlds)]
+            self._next_episode[t] = k0 + self.cfg.worlds * self.world_size
+            self._next_task = (t + 1) % len(self.tasks)
+            yield self.rollout(t, ks)
+
+    def batches(self, batch_size: int) -> Iterator[TensorDict]:
+        """Endless shuffled batches of ``batch_size``: ``mix_chunks`` chunks pooled (with what the
+        previous pool left over), permuted by a generator seeded by ``(seed, rank, pool)``."""
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        chunks, left, pool = self.chunks(), None, 0
+        while True:
+            parts = ([left] if left is not None else []) + [next(chunks) for _ in range(self.cfg.mix_chunks)]
+            samples = torch.cat(parts)
+            words = np.random.SeedSequence([self.cfg.seed, self.rank, pool, _STREAM_SHUFFLE]).generate_state(1)[0]
+            perm = torch.randperm(len(samples), generator=torch.Generator().manual_seed(int(words)))
+            samples = samples[perm.to(samples.device)]
+            full = len(samples) // batch_size * batch_size
+            for b in range(0, full, batch_size):
+                yield samples[b:b + batch_size]
+            left = samples[full:] if full < len(samples) else None
+            pool += 1
+
+    # ------------------------------------------------------------------ validation
+    def held_out(self, n: int) -> TensorDict:
+        """A fixed validation set of ``n`` samples, never seen in training: held-out episode ``j``
+        is episode ``j // T`` of task ``j % T`` (``T`` tasks) on the held-out streams, its samples
+        in order; the first ``n`` samples of as many episodes as needed. Identical across calls,
+        processes and ranks (a function of the data fields and ``n``); computed once, extended if
+        a later call asks for more. Returned on the render device (a copy)."""
+        if n < 1:
+            raise ValueError(f"held_out needs n >= 1, got {n}")
+        have = 0 if self._held_out is None else len(self._held_out)
+        if n > have:
+            T, per = len(self.tasks), self.cfg.samples_per_episode
+            episodes = math.ceil(n / per)
+            by_episode: dict[int, TensorDict] = {}
+            for t in range(T):
+                ks = list(range(0, (episodes - t + T - 1) // T))  # episodes j = k * T + t < episodes
+                for c in range(0, len(ks), self.cfg.worlds):
+                    chunk = ks[c:c + self.cfg.worlds]
+                    samples = self.rollout(t, chunk, held_out=True)
+                    for i, k in enumerate(chunk):
+                        by_episode[k * T + t] = samples[i * per:(i + 1) * per]
+            self._held_out = torch.cat([by_episode[j] for j in range(episodes)])
+        return self._held_out[:n].clone()
+
+    def close(self) -> None:
+        for w in self._workers.values():
+            w.close()
+        self._workers = {}
+
+
+class PrefetchQueue:
+    """Items of ``make_iter()`` produced in a background thread into a bounded queue.
+
+    The producer runs ahead by at most ``maxsize`` items (a full queue blocks it), so memory stays
+    bounded while the consumer (the training step) finds the next batch ready. On a CUDA
+    ``device`` the producer issues its work on a stream of its own and synchronises the device
+    before it hands an item over, so an item is complete when the consumer gets it. An exception in
+    the producer is raised, as it was, by the consumer's next :meth:`get`.
+
+    Counters (for benchmarks, never for tests' timings): ``produced``, ``consumed``,
+    ``consumer_wait_s`` (seconds :meth:`get` waited for an item), ``producer_blocked_s`` (seconds the
+    producer waited for room).
+    """
+
+    _DONE = object()
+
+    def __init__(self, make_iter: Any, maxsize: int = 2, *, device: str | torch.device | None = None) -> None:
+        if maxsize < 1:
+            raise ValueError(f"maxsize must be >= 1, got {maxsize}")
+        self.maxsize = int(maxsize)
+        self._queue: queue.Queue = queue.Queue(maxsize=self.maxsize)
+        self._stop = threading.Event()
+        self._device = torch.device(device) if device is not None else None
+        self.produced = self.consumed = 0
+        self.consumer_wait_s = self.producer_blocked_s = 0.0
+        self._finished = False
+        self._thread = threading.Thread(target=self._run, args=(make_iter,), name="clar-stream-producer", daemon=True)
+        self._thread.start()
+
+    def _put(self, item: Any) -> bool:
+        t0 = time.perf_counter()
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.05)
+                self.producer_blocked_s += time.perf_counter() - t0
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self, make_iter: Any) -> None:
+        cuda = self._device is not None and self._device.type == "cuda"
+        try:
+            stream = torch.cuda.Stream(self._device) if cuda else None
+            with torch.cuda.stream(stream) if cuda else _nullcontext():
+                it = iter(make_iter() if callable(make_iter) else make_iter)
+                while not self._stop.is_set():
+                    try:
+                        item = next(it)
+                    except StopIteration:
+                        break
+                    if cuda:
+                        # Warp launches on its own streams: wait for everything, not one stream
+                        torch.cuda.synchronize(self._device)
+                    self.produced += 1
+                    if not self._put(item):
+                        return
+        except BaseException as err:  # handed to the consumer, raised there
+            self._put(_Failure(err))
+            return
+        self._put(self._DONE)
+
+    def get(self) -> Any:
+        """The next item (waits for it); ``StopIteration`` once the producer has finished."""
+        if self._finished:
+            raise StopIteration
+        t0 = time.perf_counter()
+        item = self._queue.get()
+        self.consumer_wait_s += time.perf_counter() - t0
+        if item is self._DONE:
+            self._finished = True
+            raise StopIteration
+        if isinstance(item, _Failure):
+            self._finished = True
+            raise item.error
+        self.consumed += 1
+        return item
+
+    def __iter__(self) -> Iterator[Any]:
+        return self
+
+    def __next__(self) -> Any:
+        return self.get()
+
+    def qsize(self) -> int:
+        return self._queue.qsize()
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop the producer (after the item it is making) and wait for its thread."""
+        self._stop.set()
+        while True:  # unblock a producer waiting for room
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+
+class _Failure:
+    def __init__(self, error: BaseException) -> None:
+        self.error = error
+
+
+class _nullcontext:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return False
+
+
+class StreamData:
+    """A streaming source as the trainer's data (``clar_rl.train.Trainer`` calls ``get_batch``).
+
+    ``get_batch(idx)`` returns the next streamed batch; the indices the trainer's sampler draws
+    only fix its size (they index no stored sample). ``len()`` is a nominal epoch of
+    ``epoch_batches`` batches, for the sampler's bookkeeping. A resumed run continues with a fresh
+    stream (new episodes), not the batches the interrupted run would have seen next.
+
+    Args:
+        source: :class:`StreamingPretrainSource`.
+        batch_size: samples per batch (the trainer's per-rank batch).
+        prefetch: batches produced ahead in a background thread (0: produced in ``get_batch``).
+        epoch_batches: batches of the nominal epoch.
+    """
+
+    def __init__(self, source: StreamingPretrainSource, batch_size: int, *, prefetch: int = 2,
+                 epoch_batches: int = 1000) -> None:
+        self.source, self.batch_size = source, int(batch_size)
+        self._len = self.batch_size * source.world_size * int(epoch_batches)
+        if prefetch > 0:
+            self._iter: Any = PrefetchQueue(lambda: source.batches(self.batch_size), prefetch, device=_torch_device(source.device))
+        else:
+            self._iter = source.batches(self.batch_size)
+
+    def __len__(self) -> int:
+        return self._len
+
+    def get_batch(self, idx: torch.Tensor) -> TensorDict:
+        if len(idx) != self.batch_size:
+            raise ValueError(f"the stream makes batches of {self.batch_size} samples, {len(idx)} were asked for")
+        return next(self._iter)
+
+    def held_out(self, n: int) -> TensorDict:
+        """:meth:`StreamingPretrainSource.held_out` (computed in the caller's thread)."""
+        return self.source.held_out(n)
+
+    @property
+    def prefetcher(self) -> PrefetchQueue | None:
+        return self._iter if isinstance(self._iter, PrefetchQueue) else None
+
+    def close(self) -> None:
+        if isinstance(self._iter, PrefetchQueue):
+            self._iter.close()
+        self.source.close()
+
+
+def _torch_device(device: str) -> torch.device:
+    dev = torch.device(device)
+    return torch.device("cuda", torch.cuda.current_device()) if dev.type == "cuda" and dev.index is None else dev
+
+
+def data_source(data_cfg: Mapping[str, Any]) -> str:
+    """``data.source`` of a pre-training config (``disk`` when absent), checked against :data:`DATA_SOURCES`."""
+    source = data_cfg.get("source") or "disk"
+    if source not in DATA_SOURCES:
+        raise ValueError(f"data.source must be one of {DATA_SOURCES}, got {source!r}")
+    return source
+
+
+def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[str, Any]]]:
+    """The pre-training recipe's data for ``data.source=stream``: ``(StreamData, task records)``.
+
+    Reads ``cfg.data.stream`` (:class:`StreamConfig` fields, plus the runtime entries ``device``
+    and ``prefetch``), ``cfg.data.num_points`` when the stream's is unset, and
+    ``cfg.optim.batch_size``; this process's DDP rank seeds its episodes. On CUDA under torchrun,
+    rank ``r`` renders on ``cuda:<LOCAL_RANK>``.
+
+    Raises:
+        ValueError: ``teacher.cache_dir`` is set (a feature cache needs a fixed data set), or a bad
+            stream field (named, with the valid fields).
+    """
+    import os
+
+    from clar_rl.distributed import get_rank, get_world_size
+
+    data = cfg["data"]
+    teacher = cfg.get("teacher") or {}
+    if teacher.get("cache_dir"):
+        raise ValueError("teacher.cache_dir needs a data set on disk (data.source=disk): a stream has no fixed samples "
+                         "to cache features of. Unset teacher.cache_dir, or use data.source=disk data.path=...")
+    fields = dict(data.get("stream") or {})
+    device, prefetch = fields.pop("device", None), fields.pop("prefetch", None)
+    if fields.get("num_points") is None and data.get("num_points") is not None:
+        fields["num_points"] = int(data["num_points"])
+    if device is None:
+        from clar_rl.envs import default_render_device
+
+        device = default_render_device()
+        if device == "cuda" and "LOCAL_RANK" in os.environ:
+            device = f"cuda:{int(os.environ['LOCAL_RANK'])}"
+    source = StreamingPretrainSource(StreamConfig.from_mapping(fields), device=device, rank=get_rank(),
+                                     world_size=get_world_size())
+    stream = StreamData(source, int(cfg["optim"]["batch_size"]), prefetch=2 if prefetch is None else int(prefetch))
+    return stream, source.task_records()
