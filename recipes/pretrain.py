@@ -112,7 +112,10 @@ def data_path(cfg: DictConfig) -> Path:
 def build_data(cfg: DictConfig) -> tuple[Any, list[dict[str, Any]]]:
     """(indexable data set of pre-training samples, the manifest's task list ``[{name, descriptions}]``)."""
     from clar_rl.data import PretrainDataset
+    from clar_rl.data.stream import data_source, stream_training_data
 
+    if data_source(cfg.data) == "stream":  # rendered while training (clar_rl.data.stream)
+        return stream_training_data(cfg)
     data = PretrainDataset(data_path(cfg))
     return data, list(data.manifest.get("tasks", []))
 

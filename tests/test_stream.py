@@ -10,8 +10,10 @@ The background prefetcher is tested with fake producers.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -322,3 +324,63 @@ def test_prefetch_close_stops_an_endless_producer():
     assert not q.alive
     with pytest.raises(ValueError, match="maxsize must be >= 1"):
         PrefetchQueue(produce, maxsize=0)
+
+
+
+# ------------------------------------------------------------------------------------------------
+# The pre-training recipe on a stream
+# ------------------------------------------------------------------------------------------------
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
+
+def _compose(overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base=None):
+        return compose("pretrain", overrides=overrides, return_hydra_config=False)
+
+
+def _load_recipe():
+    spec = importlib.util.spec_from_file_location("pretrain_recipe", RECIPES / "pretrain.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_recipe_config_reaches_the_stream():
+    """``data.source=stream`` overrides arrive in the source's config; unset fields keep the
+    StreamConfig defaults, the stream's points default to ``data.num_points``."""
+    cfg = _compose(["data.source=stream", "data.stream.tasks=[reach]", "data.stream.worlds=2", "data.num_points=32",
+                    "data.stream.prefetch=0", "data.stream.device=cpu", "optim.batch_size=4",
+                    "data.stream.camera={radius:[1.1,1.2]}"])
+    data, tasks = _load_recipe().build_data(cfg)
+    try:
+        assert isinstance(data, StreamData) and data.prefetcher is None and data.batch_size == 4
+        got = data.source.cfg
+        assert got.tasks == ("reach",) and got.worlds == 2 and got.num_points == 32
+        assert got.camera.radius == (1.1, 1.2) and got.camera.elevation_deg == (20.0, 60.0)
+        assert got.steps_per_episode == StreamConfig().steps_per_episode
+        assert [t["name"] for t in tasks] == ["reach"] and tasks[0]["descriptions"]
+    finally:
+        data.close()
+
+
+def test_recipe_trains_clar_on_prefetched_stream_batches(source, tmp_path):
+    """Two CLAR steps (tiny model) on batches made by the background producer: the stream's
+    samples are what the objective consumes, every loss finite."""
+    recipe = _load_recipe()
+    made = []
+
+    def data_builder(cfg):
+        made.append(StreamData(source, int(cfg.optim.batch_size), prefetch=1))
+        return made[-1], source.task_records()
+
+    cfg = _compose(["data.source=stream", "model=tiny", "teacher.text=none", "data.num_points=64", f"run_dir={tmp_path}",
+                    "optim.total_steps=2", "optim.warmup_steps=1", "optim.batch_size=4", "progress=false", "device=cpu"])
+    try:
+        res = recipe.run(cfg, data_builder=data_builder)
+    finally:
+        made[-1].prefetcher.close()
+    assert res.step == 2 and not res.interrupted
+    assert made[-1].prefetcher.consumed == 2
+    assert all(math.isfinite(v) for k, v in res.last.items() if k.startswith("loss"))

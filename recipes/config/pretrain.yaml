@@ -36,8 +36,30 @@ teacher:
   cache_dir: null           # frozen image teacher: compute its outputs once into this directory
 
 data:
-  path: null                # required: a data set built by `python recipes/build_pretrain_data.py out_dir=<dir>`
+  source: disk              # disk (data.path) | stream (rendered while training: clar_rl.data.stream)
+  path: null                # source=disk: a data set built by `python recipes/build_pretrain_data.py out_dir=<dir>`
   num_points: 1024
+  stream:                   # source=stream: clar_rl.data.StreamConfig fields (null: its default)
+    tasks: null             # null: the 35 tasks the paper does not evaluate
+    worlds: null            # episodes per task rolled out together (16)
+    steps_per_episode: null # 60
+    frame_stride: null      # 4
+    num_views: null         # 2
+    views_per_episode: null # camera sets per episode, each frame rendered from each (1)
+    image_size: null        # 128
+    num_points: null        # null: data.num_points
+    action_noise: null      # 0.1
+    perturb_prob: null      # 0.05
+    perturb_steps: null     # 5
+    random_action_frac: null  # episodes acting at random throughout (0.1)
+    mix_chunks: null        # chunks shuffled together before batching (4)
+    camera: null            # CameraRandomization fields
+    seed: null              # 0
+    max_depth: null
+    backend: null           # auto | warp | cpu (auto)
+    sitegroup: null
+    device: null            # render device (null: cuda:<LOCAL_RANK> when Warp sees a GPU, else cpu)
+    prefetch: null          # batches made ahead in a background thread (2; 0: none)
 
 optim:
   lr: 1.0e-3                # Point-MAE: AdamW lr 1e-3, wd 0.05, cosine with warm-up

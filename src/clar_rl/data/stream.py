@@ -434,7 +434,12 @@ def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[
     if teacher.get("cache_dir"):
         raise ValueError("teacher.cache_dir needs a data set on disk (data.source=disk): a stream has no fixed samples "
                          "to cache features of. Unset teacher.cache_dir, or use data.source=disk data.path=...")
-    fields = dict(data.get("stream") or {})
+    fields = data.get("stream") or {}
+    if hasattr(fields, "_metadata"):  # an OmegaConf node: plain lists and dicts for the dataclasses
+        from omegaconf import OmegaConf
+
+        fields = OmegaConf.to_container(fields, resolve=True)
+    fields = dict(fields)
     device, prefetch = fields.pop("device", None), fields.pop("prefetch", None)
     if fields.get("num_points") is None and data.get("num_points") is not None:
         fields["num_points"] = int(data["num_points"])
