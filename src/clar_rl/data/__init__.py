@@ -2,6 +2,8 @@
 
 - :func:`build_pretrain_dataset`: multi-view MetaWorld rollouts -> fused world-frame clouds + views.
 - :class:`PretrainDataset`: reader of such a data set (lazy memmaps, batched indexing).
+- :class:`StreamingPretrainSource` (:mod:`clar_rl.data.stream`): the same samples rendered while
+  training, without a disk ceiling (``data.source=stream`` in the pre-training recipe).
 - :mod:`clar_rl.data.rh20t`: RH20T scenes (real multi-view RGB-D) -> the same sample format.
 
 The sample format is ``docs/CONTRACTS.md`` "Pre-training samples" (see :mod:`clar_rl.data.pretrain`).
@@ -20,6 +22,8 @@ from clar_rl.data.pretrain import (
     look_at,
     sample_cameras,
 )
+from clar_rl.data.pretrain_config import StreamConfig
+from clar_rl.data.stream import StreamData, StreamingPretrainSource
 
 __all__ = [
     "DATASET_KIND",
@@ -33,4 +37,7 @@ __all__ = [
     "fuse_views",
     "look_at",
     "sample_cameras",
+    "StreamConfig",
+    "StreamData",
+    "StreamingPretrainSource",
 ]

@@ -40,6 +40,10 @@ The expert's action is perturbed on the host with the same per-episode generator
 views of all worlds of a batch are rendered by ONE :class:`~clar_rl.envs.WarpScene` call per kept
 step from the physics' ``render_state`` (on the warp backend: where the physics wrote it, no host
 round trip), with the camera slots' poses overwritten by randomised look-at cameras.
+
+The streaming source (:mod:`clar_rl.data.stream`) renders the same samples without a disk: it runs
+this module's pieces (``_TaskWorkers``, :func:`sample_cameras`, :func:`rollout_episodes` over
+:class:`EpisodePlan` s, :func:`sample_batch`), so the two cannot drift apart.
 """
 
 from __future__ import annotations
@@ -80,11 +84,14 @@ __all__ = [
     "CameraRandomization",
     "PretrainDataConfig",
     "BuildSummary",
+    "EpisodePlan",
     "PretrainDataset",
     "ShardedDatasetWriter",
     "build_pretrain_dataset",
     "fuse_views",
     "look_at",
+    "rollout_episodes",
+    "sample_batch",
     "sample_cameras",
     "shard_name",
 ]

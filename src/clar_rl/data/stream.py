@@ -26,7 +26,7 @@ of the config's data fields and ``n`` alone (not of ``worlds``, the rank or what
 same render device).
 
 :class:`PrefetchQueue` runs any batch iterator in a background thread with a bounded queue (on
-CUDA on its own stream); :class:`StreamData` is what the trainer indexes (``get_batch``), and
+CUDA on its own stream, its batches recorded on the consumer's stream); :class:`StreamData` is what the trainer indexes (``get_batch``), and
 :func:`stream_training_data` the hook the pre-training recipe calls for ``data.source=stream``.
 """
 
@@ -315,6 +315,15 @@ class PrefetchQueue:
             self._finished = True
             raise item.error
         self.consumed += 1
+        if self._device is not None and self._device.type == "cuda":
+            # made on the producer's stream, used on the consumer's: the caching allocator must not
+            # hand the memory back to the producer before the consumer's queued kernels are done
+            current = torch.cuda.current_stream(self._device)
+            leaves = item.values(include_nested=True, leaves_only=True) if hasattr(item, "batch_size") else (
+                [item] if isinstance(item, torch.Tensor) else [])
+            for t in leaves:
+                if t.is_cuda:
+                    t.record_stream(current)
         return item
 
     def __iter__(self) -> Iterator[Any]:
