@@ -273,6 +273,21 @@ def test_stream_data_serves_the_trainer(source):
         data.get_batch(torch.arange(3))
 
 
+def test_held_out_while_the_producer_runs(source):
+    """held_out() from the training thread while the background producer rolls out chunks on the
+    same physics: the same set as computed alone, and the stream goes on."""
+    want = source.held_out(5)
+    data = StreamData(source, 4, prefetch=1)
+    try:
+        data.get_batch(torch.arange(4))
+        source._held_out = None  # recompute it now, beside the producer
+        got = data.held_out(5)
+        assert data.get_batch(torch.arange(4)).batch_size == torch.Size([4])
+    finally:
+        data.prefetcher.close()
+    assert (got == want).all()
+
+
 def _wait(cond, timeout=20.0):
     end = time.monotonic() + timeout
     while not cond() and time.monotonic() < end:

@@ -32,12 +32,13 @@ CUDA on its own stream, its batches recorded on the consumer's stream); :class:`
 
 from __future__ import annotations
 
+import contextlib
 import math
 import queue
 import threading
 import time
 import zlib
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -116,6 +117,9 @@ class StreamingPretrainSource:
         self._next_episode = [self.rank] * len(self.tasks)  # next training episode per task
         self._next_task = 0
         self._held_out: TensorDict | None = None
+        # one rollout at a time: held_out() from the training thread shares the physics with a
+        # background producer
+        self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ metadata
     @property
@@ -177,7 +181,8 @@ class StreamingPretrainSource:
             parts.append(sample_batch(task_id, views, *cloud))
             order.extend(i * cfg.samples_per_episode + f * S + j for i in rows)
 
-        rollout_episodes(self.data_cfg, task, plans, self._workers_of(task), keep, cfg.frames_per_episode - 1)
+        with self._lock:
+            rollout_episodes(self.data_cfg, task, plans, self._workers_of(task), keep, cfg.frames_per_episode - 1)
         out = torch.cat(parts)
         return out[torch.as_tensor(np.argsort(order), device=out.device)]
 
@@ -282,8 +287,10 @@ class PrefetchQueue:
     def _run(self, make_iter: Any) -> None:
         cuda = self._device is not None and self._device.type == "cuda"
         try:
+            if cuda:
+                torch.cuda.set_device(self._device)  # a new thread starts on device 0
             stream = torch.cuda.Stream(self._device) if cuda else None
-            with torch.cuda.stream(stream) if cuda else _nullcontext():
+            with torch.cuda.stream(stream) if cuda else contextlib.nullcontext():
                 it = iter(make_iter() if callable(make_iter) else make_iter)
                 while not self._stop.is_set():
                     try:
@@ -335,8 +342,9 @@ class PrefetchQueue:
     def qsize(self) -> int:
         return self._queue.qsize()
 
-    def close(self, timeout: float = 10.0) -> None:
-        """Stop the producer (after the item it is making) and wait for its thread."""
+    def close(self, timeout: float | None = None) -> None:
+        """Stop the producer (after the item it is making) and wait for its thread (``timeout``
+        seconds; ``None``: until it has stopped, so nothing else shares its source afterwards)."""
         self._stop.set()
         while True:  # unblock a producer waiting for room
             try:
@@ -353,14 +361,6 @@ class PrefetchQueue:
 class _Failure:
     def __init__(self, error: BaseException) -> None:
         self.error = error
-
-
-class _nullcontext:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *exc):
-        return False
 
 
 class StreamData:
@@ -396,7 +396,8 @@ class StreamData:
         return next(self._iter)
 
     def held_out(self, n: int) -> TensorDict:
-        """:meth:`StreamingPretrainSource.held_out` (computed in the caller's thread)."""
+        """:meth:`StreamingPretrainSource.held_out`, computed in the caller's thread (between the
+        producer's chunks: the source runs one rollout at a time)."""
         return self.source.held_out(n)
 
     @property
