@@ -236,6 +236,7 @@ def check_fresh_or_resumable(cfg: DictConfig, run_dir: Path, plain_cfg: dict[str
     must find the checkpoint's config equal to this run's (``resume_allow_changes`` aside).
     Returns (checkpoint resumed from or None, the allowed differences)."""
     from clar_rl.checkpoint import latest_checkpoint
+    from clar_rl.data.stream import legacy_run_config
     from clar_rl.manifest import read_manifest
     from clar_rl.train import check_resume_config
 
@@ -250,7 +251,7 @@ def check_fresh_or_resumable(cfg: DictConfig, run_dir: Path, plain_cfg: dict[str
     saved = read_manifest(ckpt).get("config")
     allowed = check_resume_config(
         saved, plain_cfg, allow=list(cfg.resume_allow_changes or []), ignore=RESUME_IGNORED,
-        never_allow=RESUME_NEVER_ALLOWED, checkpoint=ckpt,
+        never_allow=RESUME_NEVER_ALLOWED, checkpoint=ckpt, legacy=legacy_run_config(plain_cfg),
     )
     return ckpt, allowed
 

@@ -26,8 +26,9 @@ of the config's data fields and ``n`` alone (not of ``worlds``, the rank or what
 same render device).
 
 :class:`PrefetchQueue` runs any batch iterator in a background thread with a bounded queue (on
-CUDA on its own stream, its batches recorded on the consumer's stream); :class:`StreamData` is what the trainer indexes (``get_batch``), and
-:func:`stream_training_data` the hook the pre-training recipe calls for ``data.source=stream``.
+CUDA on its own stream, its batches recorded on the consumer's stream); :class:`StreamData` is
+what the trainer indexes (``get_batch``), and :func:`stream_training_data` the hook the
+pre-training recipe calls for ``data.source=stream``.
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ __all__ = [
     "PrefetchQueue",
     "StreamData",
     "data_source",
+    "legacy_run_config",
     "stream_training_data",
 ]
 
@@ -463,3 +465,11 @@ def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[
                                      world_size=get_world_size())
     stream = StreamData(source, int(cfg["optim"]["batch_size"]), prefetch=2 if prefetch is None else int(prefetch))
     return stream, source.task_records()
+
+
+def legacy_run_config(current: Mapping[str, Any]) -> dict[str, Any]:
+    """What a pre-training run config written before ``data.source`` existed stands for, for the
+    resume check: ``data.source=disk`` (the only source then), and the stream fields (unused on
+    disk) as ``current`` has them. So such a run resumes on disk and is refused on a stream."""
+    data = current.get("data") or {}
+    return {"data": {"source": "disk", "stream": data.get("stream")}}
