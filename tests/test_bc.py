@@ -200,3 +200,96 @@ def test_config_validation():
     assert lo == 0 and 0.1 < hi < 0.15  # Wilson: 0/25 -> [0, 13.3 %]
     lo, hi = wilson_interval(25, 25)
     assert hi == 1 and 0.86 < lo < 0.87
+
+
+# ---------------------------------------------------------------------------------------------- augmentation
+def _spy_clouds(monkeypatch) -> list[torch.Tensor]:
+    """The (T, B, N, 3) clouds every training batch feeds the encoder."""
+    seen: list[torch.Tensor] = []
+    real = BCPolicy.encode_tasks
+
+    def spy(self, batch):
+        if keys.POINT_CLOUD in batch.keys():
+            seen.append(batch.get(keys.POINT_CLOUD).detach().clone())
+        return real(self, batch)
+
+    monkeypatch.setattr(BCPolicy, "encode_tasks", spy)
+    return seen
+
+
+def _stored_batches(cfg, train_rows, epoch=0):
+    """The stored clouds of each batch of ``epoch``, in the order train_epoch draws them."""
+    n, bs = train_rows.batch_size[0], cfg.batch_size
+    order = bc_mod._epoch_order(cfg, epoch, n, 1)[0]
+    pc = train_rows.get(keys.POINT_CLOUD)
+    return [pc[order[i * bs:(i + 1) * bs]] for i in range(n // bs)]
+
+
+def _one_epoch(cfg, monkeypatch):
+    cpu = torch.device("cpu")
+    policy = bc_mod.build_policy(cfg)
+    data, _ = bc_mod.prepare_data(cfg, policy.encoder, cpu)
+    seen = _spy_clouds(monkeypatch)
+    bc_mod.train_epoch(policy, torch.optim.Adam(bc_mod._param_groups(cfg, policy)), data, cfg, 0, cpu)
+    monkeypatch.undo()
+    return policy, data, [s[0] for s in seen]
+
+
+def test_augment_is_off_by_default_and_keeps_runs_as_they_were(demos, tmp_path):
+    cfg = tiny_cfg(demos, tmp_path / "off")
+    assert not cfg.augment.enabled and "augment" not in cfg.identity()  # old runs' identities are unchanged
+    old = {k: v for k, v in cfg.to_dict().items() if k != "augment"}  # a config written before the field
+    assert BCConfig.from_dict(old).identity() == cfg.identity() and BCConfig(**{**old, "augment": None}).augment == cfg.augment
+    data, _ = bc_mod.prepare_data(cfg, bc_mod.build_policy(cfg).encoder, torch.device("cpu"))
+    assert keys.FEATURE in data[0].train.keys() and keys.POINT_CLOUD not in data[0].train.keys()  # cached features
+
+
+def test_augment_changes_each_training_batch_as_specified_and_is_seeded(demos, tmp_path, monkeypatch):
+    enc = EncoderConfig(kind="pointnet")
+    off = tiny_cfg(demos, tmp_path / "a", encoder=enc)
+    _, data, seen = _one_epoch(off, monkeypatch)
+    stored = _stored_batches(off, data[0].train)
+    assert len(seen) == len(stored) > 1 and all(torch.equal(a, b) for a, b in zip(seen, stored))  # off: as stored
+    on = tiny_cfg(demos, tmp_path / "b", encoder=enc, augment={"jitter_rot_deg": 10.0, "jitter_trans_m": 0.02})
+    assert on.identity()["augment"]["jitter_rot_deg"] == 10.0
+    p1, _, seen1 = _one_epoch(on, monkeypatch)
+
+    def dist(x):
+        return (x[:, :, None] - x[:, None]).norm(dim=-1)
+
+    for a, b in zip(seen1, stored):  # each cloud a small rigid motion of the stored one at that index
+        assert not torch.equal(a, b)
+        torch.testing.assert_close(dist(a), dist(b), atol=2e-5, rtol=0)
+        assert float((a.mean(1) - b.mean(1)).abs().max()) <= 0.02 + 1e-5
+    p2, _, seen2 = _one_epoch(on, monkeypatch)  # the same seed: the same draws and weights
+    assert all(torch.equal(a, b) for a, b in zip(seen1, seen2))
+    for (n, x), (_, y) in zip(p1.state_dict().items(), p2.state_dict().items()):
+        assert torch.equal(x, y), n
+    _, _, seen3 = _one_epoch(dataclasses.replace(on, seed=1), monkeypatch)
+    assert not torch.equal(seen3[0], seen1[0])
+
+
+def test_augment_with_a_frozen_encoder_encodes_augmented_clouds_per_batch(demos, tmp_path, monkeypatch):
+    cfg = tiny_cfg(demos, tmp_path / "frozen", augment={"dropout": 0.25})
+    assert cfg.encoder.is_frozen
+    before = {k: v.clone() for k, v in bc_mod.build_policy(cfg).encoder.state_dict().items()}
+    policy, data, seen = _one_epoch(cfg, monkeypatch)
+    assert keys.FEATURE not in data[0].train.keys() and keys.PATCH_INDEX not in data[0].train.keys()
+    for a, b in zip(seen, _stored_batches(cfg, data[0].train)):  # dropout: points of the stored cloud, some repeated
+        assert not torch.equal(a, b)
+        assert bool(((a[:, :, None] - b[:, None]).abs().amax(-1) == 0).any(-1).all())
+    for k, v in policy.encoder.state_dict().items():
+        assert torch.equal(v, before[k]), k  # frozen: unchanged weights and buffers
+
+
+def test_augmented_run_records_it_and_refuses_another_on_resume(demos, tmp_path):
+    run = tmp_path / "aug_run"
+    train_bc(tiny_cfg(demos, run, epochs=1, augment={"dropout": 0.1}))
+    ident = json.loads((run / "run.json").read_text())["identity"]
+    assert ident["augment"]["dropout"] == 0.1
+    with pytest.raises(ConfigMismatch, match=r"augment.dropout: checkpoint 0.1, config 0.2"):
+        train_bc(tiny_cfg(demos, run, epochs=2, augment={"dropout": 0.2}, resume=True))
+    with pytest.raises(ConfigMismatch, match="augment"):  # dropping it is a change too
+        train_bc(tiny_cfg(demos, run, epochs=2, resume=True))
+    with pytest.raises(ValueError, match="encoder.kind=state reads no cloud"):
+        tiny_cfg(demos, run, encoder=EncoderConfig(kind="state"), augment={"dropout": 0.1})

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from clar_rl.ops.augment import cutout, point_dropout, refill, rigid_jitter
+from clar_rl.ops.augment import CloudAugment, cutout, point_dropout, refill, rigid_jitter
 
 
 def _cloud(B=3, N=200, C=6, seed=0):
@@ -98,3 +98,39 @@ def test_refill_refuses_an_empty_row_and_bad_masks():
         refill(pts, torch.ones(2, 4, dtype=torch.bool))
     with pytest.raises(ValueError, match=r"\(B, N, C >= 3\)"):
         rigid_jitter(torch.zeros(5, 3))
+
+
+def test_cloud_augment_is_the_three_functions_in_order_and_off_by_default():
+    pts = _cloud(B=4, N=60, C=3)
+    off = CloudAugment()
+    assert not off.enabled and off(pts) is pts  # off: the clouds themselves, no draw
+    aug = CloudAugment(jitter_rot_deg=4.0, jitter_trans_m=0.01, dropout=0.25, cutout_regions=1, cutout_radius_m=0.2)
+    assert aug.enabled
+    g = torch.Generator().manual_seed(11)
+    ref = rigid_jitter(pts, max_rotation_deg=4.0, max_translation=0.01, generator=g)
+    ref = point_dropout(ref, 0.25, generator=g)
+    ref = cutout(ref, num_regions=1, radius=0.2, min_keep=0.5, generator=g)
+    out = aug(pts, generator=torch.Generator().manual_seed(11))
+    assert torch.equal(out, ref) and not torch.equal(out, pts)
+    assert torch.equal(aug(pts, generator=torch.Generator().manual_seed(11)), out)  # deterministic under a seed
+    assert not torch.equal(aug(pts, generator=torch.Generator().manual_seed(12)), out)
+    # one setting alone: only that function (dropout alone moves no point: every output is an input point)
+    assert _rows_are_input_points(CloudAugment(dropout=0.5)(pts, torch.Generator().manual_seed(0)), pts)
+    assert CloudAugment.from_any(None) == off and CloudAugment.from_any({"dropout": 0.1}) == CloudAugment(dropout=0.1)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(dropout=1.0), r"augment.dropout must be in \[0, 1\)"),
+    (dict(jitter_rot_deg=-1.0), "augment.jitter_rot_deg must be a finite number >= 0"),
+    (dict(cutout_regions=1.5), "augment.cutout_regions must be an integer >= 0"),
+    (dict(cutout_regions=2, cutout_radius_m=0.0), "augment.cutout_radius_m must be > 0 with cutout_regions=2"),
+    (dict(cutout_min_keep=0.0), r"augment.cutout_min_keep must be in \(0, 1\]"),
+])
+def test_cloud_augment_refuses_bad_settings_naming_the_field(kw, match):
+    with pytest.raises(ValueError, match=match):
+        CloudAugment(**kw)
+
+
+def test_cloud_augment_from_a_config_names_unknown_fields():
+    with pytest.raises(ValueError, match=r"unknown augment fields \['drop'\]; valid: .*'dropout'"):
+        CloudAugment.from_any({"drop": 0.1})

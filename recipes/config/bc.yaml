@@ -35,6 +35,15 @@ text_features: assets/minilm_task_descriptions.pt
 feature_batch: 256
 stop_when_all_succeeded: true
 progress: true
+# training-batch cloud augmentation (clar_rl.ops.CloudAugment); all 0: off (the default). With a frozen
+# encoder the feature cache is then off: features are computed per batch from the augmented clouds.
+augment:
+  jitter_rot_deg: 0.0     # largest rotation of a cloud about its centroid, degrees
+  jitter_trans_m: 0.0     # largest translation per axis, metres
+  dropout: 0.0            # fraction of points dropped (refilled by copies of kept points), in [0, 1)
+  cutout_regions: 0       # occlusion-like holes per cloud
+  cutout_radius_m: 0.05   # hole radius, metres
+  cutout_min_keep: 0.5    # a cloud that would keep less than this fraction is left whole
 
 hydra:
   run:

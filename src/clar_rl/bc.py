@@ -17,7 +17,10 @@ A frozen encoder's features are computed once per demo set and cached beside it
 pre-training, fine-tuned CLAR) see the clouds every step, every task's encoder in one
 :class:`~clar_rl.policies.StackedEncoder` (stacked parameters, ``vmap``: each task's encoder and
 head get exactly the gradients of a one-task run), with CLAR's FPS + KNN grouping computed once
-per demo frame and cached (``<demos>/<task>/patches/<key>.safetensors``).
+per demo frame and cached (``<demos>/<task>/patches/<key>.safetensors``). ``augment``
+(:class:`~clar_rl.ops.CloudAugment`: rigid jitter, point dropout, cut-outs) changes every training
+batch's clouds, drawn from (seed, epoch); no cache is then used: a frozen encoder encodes each
+augmented batch (validation and evaluation clouds are never augmented).
 
 Run directory (:mod:`clar_rl.bc_run`: what a run's identity is, which folders a run may write)::
 
@@ -293,6 +296,22 @@ def _epoch_order(cfg: BCConfig, epoch: int, n: int, streams: int) -> torch.Tenso
     return torch.stack([torch.randperm(n, generator=g) for _ in range(streams)])
 
 
+def _augment_generator(cfg: BCConfig, epoch: int, device: torch.device) -> torch.Generator | None:
+    """The augmentation draws of ``epoch``: a function of (seed, epoch) only, like the sample order
+    (a resumed run augments exactly as the uninterrupted one); ``None`` with augmentation off."""
+    if not cfg.augment.enabled:
+        return None
+    return torch.Generator(device=device).manual_seed(2**40 + cfg.seed * 1_000_003 + epoch)
+
+
+def _augmented(batch: TensorDict, cfg: BCConfig, generator: torch.Generator) -> TensorDict:
+    """``batch (T, B)`` with its clouds ``(T, B, N, 3)`` replaced by ``cfg.augment`` of them (independent
+    draws per cloud)."""
+    pc = batch.get(keys.POINT_CLOUD)
+    batch.set(keys.POINT_CLOUD, cfg.augment(pc.reshape(-1, *pc.shape[2:]), generator=generator).reshape(pc.shape))
+    return batch
+
+
 def train_step(policy: BCPolicy, opt: torch.optim.Optimizer, batch: TensorDict) -> torch.Tensor:
     """One optimizer step on ``batch (T, B)``: row block t is task t's batch (T = the heads; T = 1
     for one task or multitask). The loss is the sum over tasks of each task's mean squared error,
@@ -323,6 +342,7 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
     bs = cfg.batch_size
     steps = n // bs if n >= bs else 1
     order = _epoch_order(cfg, epoch, n, len(streams)).to(device)
+    generator = _augment_generator(cfg, epoch, device)
     step_losses = torch.zeros(steps, len(streams), device=device)  # checked once per epoch: no per-batch sync
     fast = all(keys.FEATURE in s.keys() for s in streams) and policy.lang_proj is None
     rows = torch.arange(len(streams), device=device).unsqueeze(1)
@@ -340,6 +360,8 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
             per_head = _fit(policy, opt, X[rows, idx], Y[rows, idx])
         else:
             batch = TensorDict({k: v[rows, idx] for k, v in S.items(True, True)}, batch_size=idx.shape, device=S.device)
+            if generator is not None:
+                batch = _augmented(batch, cfg, generator)
             per_head = train_step(policy, opt, batch)
         step_losses[i] = per_head
     _check_finite_losses(step_losses, epoch, cfg)
@@ -476,7 +498,7 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
         for epoch in bar:
             ts = time.perf_counter()
             threads = torch.get_num_threads()
-            if device.type == "cpu" and cfg.encoder.is_frozen:
+            if device.type == "cpu" and cfg.encoder.is_frozen and not cfg.augment.enabled:
                 torch.set_num_threads(1)  # a batch-16 MLP gains nothing from threads; contention costs 10x+
             try:
                 loss = train_epoch(policy, opt, data, cfg, epoch, device)

@@ -17,6 +17,7 @@ from typing import Any
 from clar_rl.data.demos import check_cameras, check_int, check_tasks
 from clar_rl.envs.batched import BACKENDS
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.ops.augment import CloudAugment
 from clar_rl.policies import ENCODER_KINDS
 
 __all__ = ["EncoderConfig", "BCConfig"]
@@ -76,11 +77,18 @@ class BCConfig:
     feature_batch: int = 256
     stop_when_all_succeeded: bool = True    # end a rollout batch early once every episode succeeded
     progress: bool = True
+    # training-batch cloud augmentation (rigid jitter, point dropout, cut-outs); all zero: off. With a
+    # frozen encoder it turns the feature cache off: features are computed per batch from the augmented clouds
+    augment: CloudAugment = field(default_factory=CloudAugment)
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
         if isinstance(self.encoder, dict):
             self.encoder = EncoderConfig(**self.encoder)
+        self.augment = CloudAugment.from_any(self.augment)
+        if self.augment.enabled and self.encoder.kind == "state":
+            raise ValueError("augment changes point clouds, but encoder.kind=state reads no cloud: drop augment "
+                             "(augment=null) or choose a point-cloud encoder (clar, clar_scratch, pointnet, dp3)")
         self.tasks = check_tasks(self.tasks)
         if self.encoder.kind not in ENCODER_KINDS:
             raise ValueError(f"encoder.kind must be one of {', '.join(ENCODER_KINDS)}, got {self.encoder.kind!r}")
@@ -134,4 +142,6 @@ class BCConfig:
             "encoder.normalize": self.encoder.normalize, "hidden": list(self.hidden),
             "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
             "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
+            # recorded only when on, so runs made before the option keep their identity
+            **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
         }

@@ -3,7 +3,9 @@
 A frozen encoder's features are computed once per demo set and cached beside it with a checksum
 (``<demos>/<task>/features/<key>.safetensors`` + ``<key>.json``); a trained CLAR encoder's FPS +
 KNN grouping is cached once per demo frame (:func:`clar_rl.policies.grouping.cached_group_index`);
-multitask runs add each episode's instruction feature. Used by :mod:`clar_rl.bc` (which
+multitask runs add each episode's instruction feature. With ``augment`` on, neither cache is used:
+the clouds themselves are kept and every batch is augmented, grouped and (frozen or not) encoded
+on the fly. Used by :mod:`clar_rl.bc` (which
 re-exports these names).
 """
 
@@ -121,8 +123,8 @@ def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: P
 @dataclass
 class TaskData:
     """Flattened samples of one task: train / val rows of (points|feature, robot_state, action;
-    a trained CLAR encoder's cached grouping indices). With a trained encoder the train rows are
-    on the training device (they are read every step)."""
+    a trained CLAR encoder's cached grouping indices). Train rows of clouds (a trained encoder, or
+    augmentation) are on the training device (they are read every step)."""
 
     task: str
     train: TensorDict
@@ -150,21 +152,23 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
             extra["normalize"] = cfg.encoder.normalize
         if cfg.encoder.is_frozen and getattr(encoder, "in_key", keys.POINT_CLOUD) != keys.POINT_CLOUD:  # the state: no weights, nothing to cache
             rows[keys.FEATURE] = encoder(demos.get(encoder.in_key).float())
-        elif cfg.encoder.is_frozen:
+        elif cfg.encoder.is_frozen and not cfg.augment.enabled:
             flat = pts.reshape(E * T, *pts.shape[2:])
             feat = cached_features(encoder, flat, Path(cfg.demos) / task / "features", extra, device,
                                    cfg.feature_batch, cfg.progress)
             rows[keys.FEATURE] = feat.reshape(E, T, -1)
-        else:
+        else:  # a trained encoder, or a frozen one on augmented clouds: the clouds, encoded per batch
             rows[keys.POINT_CLOUD] = pts[..., :3].float()
-            flat = pts.reshape(E * T, *pts.shape[2:])
-            index = cached_group_index(encoder, flat, Path(cfg.demos) / task / "patches", extra, device,
-                                       cfg.feature_batch, cfg.progress)
-            for k, v in (index or {}).items():  # weight-free FPS + KNN of every frame, once
-                rows[k] = v.reshape(E, T, *v.shape[1:])
+            if not cfg.augment.enabled:  # augmented clouds are grouped on the fly (the cache holds the stored ones')
+                flat = pts.reshape(E * T, *pts.shape[2:])
+                index = cached_group_index(encoder, flat, Path(cfg.demos) / task / "patches", extra, device,
+                                           cfg.feature_batch, cfg.progress)
+                for k, v in (index or {}).items():  # weight-free FPS + KNN of every frame, once
+                    rows[k] = v.reshape(E, T, *v.shape[1:])
         if text_table is not None:
             rows[keys.TEXT_FEATURE] = instruction_features(task, E, text_table).unsqueeze(1).expand(E, T, -1).clone()
         td = TensorDict(rows, batch_size=[E, T])
         train = td[: cfg.num_train].reshape(-1)
-        out.append(TaskData(task, train if cfg.encoder.is_frozen else train.to(device), td[cfg.num_train:].reshape(-1)))
+        per_batch = keys.FEATURE not in rows  # the train rows are read every step: kept on the device
+        out.append(TaskData(task, train.to(device) if per_batch else train, td[cfg.num_train:].reshape(-1)))
     return out, identity

@@ -5,7 +5,7 @@ No TorchRL and no MuJoCo here: every function takes and returns torch tensors, k
 and is tested against brute-force references (``tests/test_ops_*.py``).
 """
 
-from clar_rl.ops.augment import cutout, point_dropout, rigid_jitter
+from clar_rl.ops.augment import CloudAugment, cutout, point_dropout, rigid_jitter
 from clar_rl.ops.camera import (
     CameraOffset,
     camera_extrinsics,
@@ -37,6 +37,7 @@ __all__ = [
     "check_camera_inputs",
     "check_num_points",
     "compact_valid",
+    "CloudAugment",
     "cutout",
     "depth_to_cloud",
     "depth_to_points",

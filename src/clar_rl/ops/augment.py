@@ -5,17 +5,21 @@ as rgb, which move with their point). Dropout and cut-outs keep ``N``: a removed
 a copy of a kept point of the same row, drawn uniformly, the same way a cloud with fewer distinct
 points than ``N`` repeats points (``docs/CONTRACTS.md``), so an augmented cloud is a valid input of
 every encoder. Every function takes an optional ``torch.Generator`` (on the clouds' device) and is
-deterministic given it. Not wired into training yet (issue 17, item 2(c)).
+deterministic given it. :class:`CloudAugment` chains the three with one set of settings: behaviour
+cloning applies it to every training batch (``BCConfig.augment``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
 
-__all__ = ["rigid_jitter", "point_dropout", "cutout", "refill"]
+__all__ = ["CloudAugment", "rigid_jitter", "point_dropout", "cutout", "refill"]
 
 
 def _check(points: Tensor) -> None:
@@ -152,3 +156,78 @@ def cutout(
     too_few = keep.sum(dim=1) < math.ceil(min_keep * N)
     keep = keep | too_few[:, None]
     return refill(points, keep, generator)
+
+
+@dataclass(frozen=True)
+class CloudAugment:
+    """Training-time augmentation of clouds: :func:`rigid_jitter`, then :func:`point_dropout`, then
+    :func:`cutout`, each skipped when its setting is zero. All zero (the default): off, and calling
+    it returns the clouds themselves (no copy, no random draw).
+
+    Attributes:
+        jitter_rot_deg: largest rotation of a cloud about its centroid (degrees, >= 0).
+        jitter_trans_m: largest translation per axis (metres, >= 0).
+        dropout: fraction of each cloud's points dropped and refilled, in [0, 1).
+        cutout_regions: occlusion-like holes per cloud (>= 0).
+        cutout_radius_m: radius of each hole (metres, > 0 when ``cutout_regions`` > 0).
+        cutout_min_keep: a cloud that would keep less than this fraction is left whole, in (0, 1].
+    """
+
+    jitter_rot_deg: float = 0.0
+    jitter_trans_m: float = 0.0
+    dropout: float = 0.0
+    cutout_regions: int = 0
+    cutout_radius_m: float = 0.05
+    cutout_min_keep: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("jitter_rot_deg", "jitter_trans_m", "dropout", "cutout_radius_m", "cutout_min_keep"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"augment.{name} must be a finite number >= 0, got {v!r}")
+        if not self.dropout < 1.0:
+            raise ValueError(f"augment.dropout must be in [0, 1) (the fraction of points dropped), got {self.dropout!r}")
+        r = self.cutout_regions
+        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+            raise ValueError(f"augment.cutout_regions must be an integer >= 0 (holes per cloud), got {r!r}")
+        if not 0.0 < self.cutout_min_keep <= 1.0:
+            raise ValueError(f"augment.cutout_min_keep must be in (0, 1], got {self.cutout_min_keep!r}")
+        if r > 0 and self.cutout_radius_m <= 0:
+            raise ValueError(f"augment.cutout_radius_m must be > 0 with cutout_regions={r}, got {self.cutout_radius_m!r}")
+
+    @classmethod
+    def from_any(cls, value: "CloudAugment | dict[str, Any] | None") -> "CloudAugment":
+        """``None`` (off), a dict of the fields (a config file's), or an instance."""
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, dict):
+            names = {f.name for f in dataclasses.fields(cls)}
+            unknown = sorted(set(value) - names)
+            if unknown:
+                raise ValueError(f"unknown augment fields {unknown}; valid: {sorted(names)}")
+            return cls(**value)
+        raise ValueError(f"augment must be a mapping of {[f.name for f in dataclasses.fields(cls)]} or null, got {value!r}")
+
+    @property
+    def enabled(self) -> bool:
+        """Whether any augmentation changes the clouds."""
+        return (self.jitter_rot_deg > 0 or self.jitter_trans_m > 0 or self.dropout > 0 or self.cutout_regions > 0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def __call__(self, points: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """(B, N, C) clouds -> (B, N, C) augmented clouds (independent draws per cloud)."""
+        if not self.enabled:
+            return points
+        if self.jitter_rot_deg > 0 or self.jitter_trans_m > 0:
+            points = rigid_jitter(points, max_rotation_deg=self.jitter_rot_deg, max_translation=self.jitter_trans_m,
+                                  generator=generator)
+        if self.dropout > 0:
+            points = point_dropout(points, self.dropout, generator=generator)
+        if self.cutout_regions > 0:
+            points = cutout(points, num_regions=self.cutout_regions, radius=self.cutout_radius_m,
+                            min_keep=self.cutout_min_keep, generator=generator)
+        return points

@@ -3,9 +3,9 @@ once per demo frame and cached beside the demos.
 
 A trained CLAR encoder sees every demo frame once per epoch; its grouping depends only on the
 cloud (and the encoder's ``num_groups``, ``group_size``, ``normalize``), never on the weights, so
-150 epochs of grouping the same clouds would repeat the same FPS + KNN 150 times. No augmentation
-changes the clouds in this harness (an augmentation that did would have to group on the fly:
-``prepare(points)`` without an index). The indices are stored as int16 when the clouds have at most
+150 epochs of grouping the same clouds would repeat the same FPS + KNN 150 times. Augmented
+clouds (``BCConfig.augment``) are not the stored ones, so a run with augmentation uses no cache and
+groups on the fly (``prepare(points)`` without an index). The indices are stored as int16 when the clouds have at most
 32,767 points (a quarter of a float32 cloud's size), and ``prepare(points, index)`` rebuilds the
 exact patches from them (``tests/test_stacked_encoders.py``).
 """
