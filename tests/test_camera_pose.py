@@ -208,3 +208,91 @@ def test_warp_pool_renders_moved_cameras_from_render_state_and_refuses_in_place(
     with TaskPool(["reach"], backend="warp", device="cpu", camera_poses=poses, height=32, width=32,
                   num_points=64, max_steps=5) as pool:
         assert pool.render_in_place is False and _renderer(pool.chains["reach"]).source == "render_state"
+
+
+# ---------------------------------------------------------------------------------------------- randomised cameras
+def test_orbit_poses_is_orbit_camera_for_many_offsets_at_once(mj_cameras):
+    from clar_rl.ops import orbit_poses
+
+    xpos0, xmat0, fovy0 = mj_cameras["corner2"]
+    az, el, sc = (torch.tensor(v, dtype=F64) for v in ([-40.0, 0.0, 25.0], [10.0, -5.0, 0.0], [0.8, 1.0, 1.3]))
+    xpos, xmat = orbit_poses(xpos0, xmat0, TARGET, az, el, sc)
+    assert xpos.shape == (3, 3) and xmat.shape == (3, 3, 3)
+    for i in range(3):
+        p, m, _ = orbit_camera(xpos0, xmat0, TARGET, CameraOffset(float(az[i]), float(el[i]), float(sc[i])), fovy0)
+        assert torch.allclose(xpos[i], p, atol=1e-12) and torch.allclose(xmat[i], m, atol=1e-12)
+    with pytest.raises(ValueError, match=r"leaves \(-90, 90\)"):
+        orbit_poses(xpos0, xmat0, TARGET, az, el + 85.0, sc)
+
+
+def test_camera_randomization_draws_lie_in_range_and_follow_the_seeds():
+    from clar_rl.ops import CameraRandomization
+
+    lo, hi = torch.tensor([-30.0, -10.0, 0.9], dtype=F64), torch.tensor([30.0, 5.0, 1.2], dtype=F64)
+    ep = CameraRandomization(azimuth_deg=(-30, 30), elevation_deg=(-10, 5), distance_scale=(0.9, 1.2), seed=4)
+    draws = torch.stack([ep.draw(s, 7, 2) for s in range(40)])  # (episodes, steps, cameras, 3)
+    assert draws.shape == (40, 7, 2, 3) and draws.dtype == F64
+    assert bool(((draws >= lo) & (draws <= hi)).all())
+    assert bool((draws == draws[:, :1]).all())  # per episode: the same camera at every step
+    assert len({tuple(d[0, 0].tolist()) for d in draws}) == 40  # a different camera in every episode
+    assert not torch.equal(draws[:, 0, 0], draws[:, 0, 1])  # cameras drawn independently
+    assert (draws[:, 0, :, 0].amin() < -20) and (draws[:, 0, :, 0].amax() > 20)  # the range is covered
+    assert torch.equal(ep.draw(3, 7, 2), draws[3])  # a function of the seeds alone
+    assert not torch.equal(CameraRandomization(azimuth_deg=(-30, 30), seed=5).draw(3, 7, 2)[..., 0], draws[3][..., 0])
+    st = CameraRandomization(azimuth_deg=(-30, 30), per="step")
+    d = st.draw(0, 50, 1)
+    assert len(set(d[:, 0, 0].tolist())) == 50 and bool(((d[..., 1] == 0) & (d[..., 2] == 1)).all())
+    assert torch.equal(CameraRandomization().draw(9, 3, 1), torch.tensor([[[0.0, 0.0, 1.0]]], dtype=F64).expand(3, 1, 3))
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(azimuth_deg=(10, -10)), r"camera_randomization.azimuth_deg must be \[low, high\] with low <= high"),
+    (dict(distance_scale=(0.0, 1.0)), r"camera_randomization.distance_scale must be \[low, high\] with 0 < low"),
+    (dict(elevation_deg=(0, 200)), r"camera_randomization.elevation_deg must lie in \(-180, 180\)"),
+    (dict(per="episodes"), "camera_randomization.per must be one of episode, step"),
+    (dict(seed=-1), "camera_randomization.seed must be an integer >= 0"),
+])
+def test_camera_randomization_refuses_bad_settings_naming_the_field(kw, match):
+    from clar_rl.ops import CameraRandomization
+
+    with pytest.raises(ValueError, match=match):
+        CameraRandomization(**kw)
+
+
+def test_camera_randomization_from_a_config():
+    from clar_rl.ops import CameraRandomization
+
+    r = CameraRandomization.from_any({"azimuth_deg": [-5, 5], "per": "step"})
+    assert r == CameraRandomization(azimuth_deg=(-5.0, 5.0), per="step") and CameraRandomization.from_any(None) is None
+    assert r.to_dict() == {"azimuth_deg": [-5.0, 5.0], "elevation_deg": [0.0, 0.0], "distance_scale": [1.0, 1.0],
+                           "per": "step", "seed": 0}
+    with pytest.raises(ValueError, match=r"unknown camera_randomization fields \['fovy_deg'\]; valid: \['azimuth_deg'"):
+        CameraRandomization.from_any({"fovy_deg": [0, 5]})
+
+
+def test_per_sample_poses_move_each_row_to_its_own_camera(mj_cameras):
+    """``set_rows``: row i rendered as a chain with row i's pose as its fixed pose; bad rows refused."""
+    from clar_rl import keys
+    from clar_rl.envs import task_model
+    from clar_rl.transforms import point_cloud_transforms
+
+    xpos0, xmat0, fovy0 = mj_cameras["corner"]
+    poses = [orbit_camera(xpos0, xmat0, TARGET, CameraOffset(azimuth_deg=a), fovy0)[:2] for a in (-25.0, 35.0)]
+    rs = _render_state(task_model("reach"))
+    chain = point_cloud_transforms("reach", ["corner"], camera_poses={"corner": mj_cameras["corner"][:2]}, **SMALL)
+    chain[0].set_rows(torch.stack([p[0] for p in poses])[:, None], torch.stack([p[1] for p in poses])[:, None])
+    both = chain(TensorDict({keys.RENDER_STATE: rs.expand(2).clone()}, [2]))[keys.POINT_CLOUD]
+    for i, pose in enumerate(poses):
+        ref = point_cloud_transforms("reach", ["corner"], camera_poses={"corner": pose}, **SMALL)
+        one = ref(TensorDict({keys.RENDER_STATE: rs.expand(1).clone()}, [1]))[keys.POINT_CLOUD]
+        torch.testing.assert_close(both[i], one[0], atol=1e-6, rtol=0)
+    assert not torch.allclose(both[0], both[1], atol=1e-3)
+    with pytest.raises(ValueError, match=r"holds per-sample poses of 2 samples"):
+        chain(TensorDict({keys.RENDER_STATE: rs.expand(3).clone()}, [3]))
+    with pytest.raises(ValueError, match=r"set_rows needs xpos \(B, 1, 3\)"):
+        chain[0].set_rows(torch.zeros(2, 3), torch.eye(3).expand(2, 3, 3))
+    with pytest.raises(ValueError, match="not a rotation"):
+        chain[0].set_rows(torch.zeros(1, 1, 3), 2 * torch.eye(3).expand(1, 1, 3, 3))
+    chain[0].set_rows(None)  # the fixed pose again
+    fixed = chain(TensorDict({keys.RENDER_STATE: rs.expand(3).clone()}, [3]))[keys.POINT_CLOUD]
+    assert torch.equal(fixed[0], fixed[2])

@@ -129,3 +129,85 @@ def test_manifest_records_the_sites_drawn(tmp_path):
             assert (pool.chains["reach"][0].sitegroup == (1, 1, 1, 0, 0, 0)) == drawn
         finally:
             pool.close()
+
+
+# ---------------------------------------------------------------------------------------------- randomised cameras
+RAND_SMALL = {**SMALL, "steps": 50, "height": 32, "width": 32, "num_points": 64, "envs_per_task": 2}
+
+
+def _reference_clouds(task, seed, pose, steps):
+    """(steps, N, 3): the expert's episode from ``seed`` seen by a fixed ``corner`` at ``pose`` (an
+    independent render: a pool built with that pose, no per-slot override)."""
+    from clar_rl.data.demos import TaskExperts
+    from clar_rl.rollout import TaskPool
+
+    with TaskPool([task], cameras=["corner"], height=32, width=32, num_points=64, max_steps=steps, device="cpu",
+                  camera_poses={"corner": pose}) as pool:
+        res = pool.rollout(TaskExperts([task]), [seed], steps, record=[keys.POINT_CLOUD])
+    return res.records[keys.POINT_CLOUD][:, 0]
+
+
+def test_demo_cameras_drawn_per_episode_render_the_drawn_poses(tmp_path):
+    from clar_rl.data.demo_cameras import episode_camera_poses
+    from clar_rl.ops import CameraRandomization
+
+    rand = {"azimuth_deg": [-40, 40], "elevation_deg": [-10, 10], "distance_scale": [0.9, 1.1], "seed": 2}
+    out = tmp_path / "rand"
+    collect_demos(DemoConfig(out_dir=str(out), episodes=2, camera_randomization=rand, **RAND_SMALL), progress=False)
+    identity = read_manifest(out)["identity"]
+    assert identity["camera_randomization"] == {**CameraRandomization.from_any(rand).to_dict(), "per": "episode"}
+    d = load_demos(out, "reach")
+    seeds = d.get("seed")[:, 0].tolist()
+    r = CameraRandomization.from_any(identity["camera_randomization"])
+    offsets, xpos, xmat = zip(*(episode_camera_poses(r, "reach", s, ["corner"], 50) for s in seeds))
+    assert not torch.equal(offsets[0], offsets[1])  # each episode its own camera...
+    assert all(bool((o == o[0]).all()) for o in offsets)  # ...for all its steps
+    for e, s in enumerate(seeds):  # the stored clouds are the drawn camera's (steps 0 and 3)
+        ref = _reference_clouds("reach", s, (xpos[e][0, 0], xmat[e][0, 0]), 4)
+        torch.testing.assert_close(d.get(keys.POINT_CLOUD)[e, [0, 3]], ref[[0, 3]], atol=1e-5, rtol=0)
+    named = tmp_path / "named"  # the same episodes from the named camera: other clouds
+    collect_demos(DemoConfig(out_dir=str(named), episodes=2, **RAND_SMALL), progress=False)
+    plain = load_demos(named, "reach")
+    assert torch.equal(plain.get("seed"), d.get("seed")) and torch.equal(plain.get("action"), d.get("action"))
+    assert not torch.allclose(plain.get(keys.POINT_CLOUD)[:, 0], d.get(keys.POINT_CLOUD)[:, 0], atol=1e-3)
+    # a set is never mixed with another randomisation (or none); a set written before the field drew none
+    with pytest.raises(DemoSetMismatch, match=r"camera_randomization.seed: requested 3, stored 2"):
+        collect_demos(DemoConfig(out_dir=str(out), episodes=2, camera_randomization={**rand, "seed": 3}, **RAND_SMALL),
+                      progress=False)
+    import json
+
+    path = named / "manifest.json"
+    m = json.loads(path.read_text())
+    del m["identity"]["camera_randomization"]
+    path.write_text(json.dumps(m))
+    collect_demos(DemoConfig(out_dir=str(named), episodes=2, **RAND_SMALL), progress=False)  # accepted: none
+    with pytest.raises(DemoSetMismatch, match=r"camera_randomization.azimuth_deg: requested \[-40.0, 40.0\], stored"):
+        collect_demos(DemoConfig(out_dir=str(named), episodes=2, camera_randomization=rand, **RAND_SMALL), progress=False)
+    # evaluation renders the named camera: the randomisation is not carried over
+    from clar_rl.bc import BCConfig, make_eval_pool
+    from clar_rl.transforms import OverrideCameraPose
+
+    pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"), identity, ["reach"])
+    try:
+        assert pool.camera_poses == {}
+        assert not any(isinstance(t, OverrideCameraPose) for t in pool.chains["reach"].transforms)
+        with pytest.raises(ValueError, match="this pool has none: build it with camera_poses"):
+            pool.set_slot_camera_poses(xpos[0][0][None], xmat[0][0][None])
+    finally:
+        pool.close()
+
+
+def test_demo_cameras_drawn_per_step_move_every_step(tmp_path):
+    from clar_rl.data.demo_cameras import episode_camera_poses
+    from clar_rl.ops import CameraRandomization
+
+    rand = CameraRandomization(azimuth_deg=(-30, 30), distance_scale=(0.9, 1.1), per="step", seed=1)
+    out = tmp_path / "per_step"
+    collect_demos(DemoConfig(out_dir=str(out), episodes=1, camera_randomization=rand, **RAND_SMALL), progress=False)
+    d = load_demos(out, "reach")
+    seed = int(d.get("seed")[0, 0])
+    offsets, xpos, xmat = episode_camera_poses(rand, "reach", seed, ["corner"], 50)
+    assert len(set(offsets[:, 0, 0].tolist())) == 50  # a new camera every step
+    for t in (0, 1, 2):  # step t's cloud is the one seen from step t's camera
+        ref = _reference_clouds("reach", seed, (xpos[t, 0], xmat[t, 0]), t + 1)
+        torch.testing.assert_close(d.get(keys.POINT_CLOUD)[0, t], ref[t], atol=1e-5, rtol=0)

@@ -507,6 +507,21 @@ class TaskPool:
                 out.get(key)[idx] = v
         return out
 
+    def set_slot_camera_poses(self, xpos: torch.Tensor | None, xmat: torch.Tensor | None = None) -> None:
+        """One pose per slot of the moved cameras for the observations that follow (cameras redrawn
+        per episode or per step: :mod:`clar_rl.data.demo_cameras`): ``xpos (E, C, 3)``, ``xmat
+        (E, C, 3, 3)``, C = the cameras of ``camera_poses`` in its order, slots in pool order;
+        ``None``: the fixed ``camera_poses`` again."""
+        from clar_rl.transforms import OverrideCameraPose
+
+        if not self.camera_poses:
+            raise ValueError("set_slot_camera_poses moves the cameras of camera_poses, and this pool has none: "
+                             "build it with camera_poses={camera: (xpos, xmat)} for every camera to move")
+        for task, chain in self.chains.items():
+            override = next(t for t in chain.transforms if isinstance(t, OverrideCameraPose))
+            idx = self.groups[task]
+            override.set_rows(None if xpos is None else xpos[idx], None if xpos is None else xmat[idx])
+
     def reset(self, seeds: Sequence[int]) -> TensorDict:
         """Reset every slot, slot i from ``seeds[i]``; returns :meth:`observe` of the reset."""
         if len(seeds) != self.num_slots:

@@ -2,7 +2,7 @@
 
 Layout of a demo set (``out_dir``)::
 
-    manifest.json                  what every episode was made with: cameras, image size, points,
+    manifest.json                  what every episode was made with: cameras (and their randomisation), image size, points,
                                    crop, colors, steps, expert, physics backend (cpu: C MuJoCo,
                                    warp: mujoco-warp); code version (informative)
     <task>/shard_00000/            memory-mapped TensorDict (TensorDict.memmap) of the episodes kept
@@ -59,6 +59,7 @@ from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH, task_model
 from clar_rl.envs.scene import resolve_cameras
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, write_manifest
+from clar_rl.ops.camera import CameraRandomization
 from clar_rl.store import (
     ArtifactMismatch,
     CorruptArtifact,
@@ -91,10 +92,10 @@ DEMO_FORMAT_VERSION = 1
 EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to [-1, 1]"
 #: the fields of a demo set that must match a request for it to be reused
 MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version",
-                "backend", "sitegroup")
-#: the value of a field for demo sets written before it was recorded (they all ran C MuJoCo and drew
-#: no sites)
-LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": list(NO_SITES)}
+                "backend", "sitegroup", "camera_randomization")
+#: the value of a field for demo sets written before it was recorded (they all ran C MuJoCo, drew
+#: no sites and rendered the named cameras)
+LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": list(NO_SITES), "camera_randomization": None}
 
 
 class MissingDemos(FileNotFoundError):
@@ -176,6 +177,8 @@ class DemoConfig:
     fps_backend: str = "auto"
     backend: str = "cpu"        # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
     sitegroup: list[int] = field(default_factory=lambda: list(MUJOCO_SITEGROUP))  # sites drawn (MuJoCo's)
+    # cameras orbited by drawn offsets, per episode or per step (clar_rl.data.demo_cameras); None: as named
+    camera_randomization: CameraRandomization | None = None
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
@@ -184,6 +187,7 @@ class DemoConfig:
 
         self.tasks = check_tasks(self.tasks)
         self.sitegroup = list(check_sitegroup(self.sitegroup))
+        self.camera_randomization = CameraRandomization.from_any(self.camera_randomization)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.fps_backend not in FPS_BACKENDS:
@@ -221,6 +225,7 @@ class DemoConfig:
             "num_points": int(self.num_points), "crop": self.crop, "colors": bool(self.colors),
             "steps": int(self.steps), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION,
             "backend": self.physics_backend(), "sitegroup": list(self.sitegroup),
+            "camera_randomization": self.camera_randomization and self.camera_randomization.to_dict(),
         }
 
 
@@ -234,9 +239,10 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
             v = identity[k]
             parts.append(f"{k}=[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
                          else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
-    if identity.get("crop"):  # quoted: the shell would brace-expand {low:..,high:..}
-        box = ",".join(f"{k}:{json.dumps(v)}" for k, v in identity["crop"].items()).replace(" ", "")
-        parts.append(f"'crop={{{box}}}'")
+    for name in ("crop", "camera_randomization"):  # quoted: the shell would brace-expand {low:..,high:..}
+        if identity.get(name):
+            box = ",".join(f"{k}:{json.dumps(v)}" for k, v in identity[name].items()).replace(" ", "")
+            parts.append(f"'{name}={{{box}}}'")
     return " ".join(parts)
 
 
@@ -395,6 +401,7 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
 def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bool) -> dict[str, dict[str, Any]]:
     from tqdm import tqdm
 
+    from clar_rl.data.demo_cameras import CameraSchedule
     from clar_rl.rollout import TaskPool, demo_seeds
 
     per_round = cfg.envs_per_task or max(1, cfg.episodes + (cfg.episodes + 4) // 5)
@@ -419,17 +426,23 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
             n = min(per_round, max_attempts - s["attempts"])
             slots += [t] * n
             seeds += demo_seeds(t, n, offset=s["attempts"])
+        cams = None if cfg.camera_randomization is None else \
+            CameraSchedule(cfg.camera_randomization, slots, seeds, cfg.cameras, cfg.steps)
         pool = TaskPool(
             slots, cameras=cfg.cameras, height=cfg.height, width=cfg.width, num_points=cfg.num_points,
             crop=cfg.crop, colors=cfg.colors, fps_backend=cfg.fps_backend, num_workers=cfg.num_workers,
             max_steps=cfg.steps, device=cfg.device, backend=identity["backend"], sitegroup=cfg.sitegroup,
+            camera_poses=cams and cams.pool_poses,
         )
         rec = [keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID, keys.ROBOT_STATE, keys.STATE, "action"]
         try:
             # on the warp backend the experts' torch port runs where the states are (same actions)
             expert = TaskExperts(pool.task_names, batched=pool.backend == "warp")
             bar = tqdm(total=cfg.steps, desc=f"collect {len(todo)} task(s) x {per_round}", unit="step", disable=not progress)
-            result = pool.rollout(expert, seeds, cfg.steps, record=rec, progress=bar)
+            if cams is not None:  # every slot's drawn cameras, from its seed (per step: redrawn after each step)
+                cams.start(pool)
+            result = pool.rollout(expert, seeds, cfg.steps, record=rec, progress=bar,
+                                  on_step=cams and cams.on_step(pool))
             bar.close()
         finally:
             pool.close()
@@ -506,7 +519,8 @@ class DemoTask:
 
 
 def _redo_hint(root: Path, task: str, identity: dict[str, Any], episodes: int | None) -> str:
-    fields = {k: identity.get(k) for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop")}
+    fields = {k: identity.get(k) for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop",
+                                           "camera_randomization")}
     return (f"Recollect the task: delete {root / task} and run\n  "
             + collect_command(root, [task], episodes, **{**LEGACY_IDENTITY, **fields}))
 

@@ -8,6 +8,7 @@ and is tested against brute-force references (``tests/test_ops_*.py``).
 from clar_rl.ops.augment import CloudAugment, cutout, point_dropout, rigid_jitter
 from clar_rl.ops.camera import (
     CameraOffset,
+    CameraRandomization,
     camera_extrinsics,
     camera_to_world,
     check_camera_inputs,
@@ -15,6 +16,7 @@ from clar_rl.ops.camera import (
     fovy_intrinsics,
     look_at,
     orbit_camera,
+    orbit_poses,
     pixel_centers,
     project_points,
     spherical_about,
@@ -29,6 +31,7 @@ from clar_rl.ops.sampling import bilinear_sample, pixels_to_grid
 
 __all__ = [
     "CameraOffset",
+    "CameraRandomization",
     "Cloud",
     "bilinear_sample",
     "camera_extrinsics",
@@ -46,6 +49,7 @@ __all__ = [
     "fpsample_available",
     "look_at",
     "orbit_camera",
+    "orbit_poses",
     "gather_points",
     "group_patches",
     "knn_indices",

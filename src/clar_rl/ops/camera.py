@@ -13,6 +13,7 @@ other, and return tensors on the device of their inputs in the promoted dtype of
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -314,6 +315,53 @@ def spherical_about(eye: Tensor, target: Tensor) -> tuple[Tensor, Tensor, Tensor
     return az, el, r
 
 
+def orbit_poses(
+    base_xpos: Tensor,
+    base_xmat: Tensor,
+    target: Tensor,
+    azimuth_deg: Tensor,
+    elevation_deg: Tensor,
+    distance_scale: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """Cameras moved about ``target`` from a base camera, many at once (the maths of :func:`orbit_camera`).
+
+    Args:
+        base_xpos: (3,) base camera position, world metres. base_xmat: (3, 3) or (9,) its rotation.
+        target: (3,) orbit centre, world metres.
+        azimuth_deg, elevation_deg, distance_scale: (...,) offsets (as :class:`CameraOffset`'s fields).
+
+    Returns:
+        xpos (..., 3), xmat (..., 3, 3) in the promoted dtype of the inputs.
+
+    Raises:
+        ValueError: a moved elevation leaves (-90, 90) (the view would turn over the pole).
+    """
+    base_xmat = base_xmat.reshape(3, 3)
+    dtype = torch.promote_types(torch.promote_types(base_xpos.dtype, base_xmat.dtype), target.dtype)
+    base_xpos, base_xmat, target = base_xpos.to(dtype), base_xmat.to(dtype), target.to(dtype)
+    d_az, d_el, scale = (torch.as_tensor(v, dtype=dtype, device=target.device) for v in
+                         (azimuth_deg, elevation_deg, distance_scale))
+    d_az, d_el, scale = torch.broadcast_tensors(d_az, d_el, scale)
+    az, el, r = spherical_about(base_xpos, target)
+    el_new = el + torch.deg2rad(d_el)
+    bad = ~((el_new > -math.pi / 2) & (el_new < math.pi / 2))
+    if bool(bad.any()):
+        worst = float(d_el[bad].flatten()[0])
+        raise ValueError(
+            f"elevation {math.degrees(float(el)):.1f} + {worst} deg leaves (-90, 90): "
+            "the camera would pass over the pole; use a smaller elevation offset"
+        )
+    az_new = az + torch.deg2rad(d_az)
+    r_new = r * scale
+    direction = torch.stack((torch.cos(el_new) * torch.cos(az_new), torch.cos(el_new) * torch.sin(az_new),
+                             torch.sin(el_new)), dim=-1)
+    xpos = target + r_new[..., None] * direction
+    # the base camera's rotation in its look-at frame (identity for a roll-free camera aimed at target)
+    relative = look_at(base_xpos, target).transpose(-1, -2) @ base_xmat
+    xmat = look_at(xpos, target.expand_as(xpos)) @ relative
+    return xpos, xmat
+
+
 def orbit_camera(
     base_xpos: Tensor,
     base_xmat: Tensor,
@@ -327,7 +375,7 @@ def orbit_camera(
     by the offset and the eye rebuilt; its rotation is :func:`look_at` of the new eye and the target
     times the base camera's rotation relative to its own look-at frame, so a base camera that does
     not aim exactly at the target, or has a roll, keeps that relative orientation, and the zero
-    offset returns the base pose itself (to rounding).
+    offset returns the base pose itself (to rounding). Many offsets at once: :func:`orbit_poses`.
 
     Args:
         base_xpos: (3,) base camera position, world metres (MuJoCo ``cam_xpos``).
@@ -344,25 +392,87 @@ def orbit_camera(
         ValueError: the moved elevation leaves (-90, 90) (the view would turn over the pole), or
         the fovy leaves (0, 180).
     """
-    base_xmat = base_xmat.reshape(3, 3)
-    dtype = torch.promote_types(torch.promote_types(base_xpos.dtype, base_xmat.dtype), target.dtype)
-    base_xpos, base_xmat, target = base_xpos.to(dtype), base_xmat.to(dtype), target.to(dtype)
-    az, el, r = spherical_about(base_xpos, target)
-    el_new = el + math.radians(offset.elevation_deg)
-    if not (-math.pi / 2 < float(el_new) < math.pi / 2):
-        raise ValueError(
-            f"elevation {math.degrees(float(el)):.1f} + {offset.elevation_deg} deg leaves (-90, 90): "
-            "the camera would pass over the pole; use a smaller elevation offset"
-        )
     fovy = float(base_fovy) + offset.fovy_deg
+    xpos, xmat = orbit_poses(base_xpos, base_xmat, target, torch.tensor(float(offset.azimuth_deg)),
+                             torch.tensor(float(offset.elevation_deg)), torch.tensor(float(offset.distance_scale)))
     if not 0.0 < fovy < 180.0:
         raise ValueError(f"fovy {base_fovy} + {offset.fovy_deg} deg leaves (0, 180)")
-    az_new = az + math.radians(offset.azimuth_deg)
-    r_new = r * offset.distance_scale
-    direction = torch.stack((torch.cos(el_new) * torch.cos(az_new), torch.cos(el_new) * torch.sin(az_new),
-                             torch.sin(el_new)))
-    xpos = target + r_new * direction
-    # the base camera's rotation in its look-at frame (identity for a roll-free camera aimed at target)
-    relative = look_at(base_xpos, target).transpose(-1, -2) @ base_xmat
-    xmat = look_at(xpos, target) @ relative
     return xpos, xmat, fovy
+
+
+#: the ways a :class:`CameraRandomization` redraws cameras
+RANDOMIZE_PER = ("episode", "step")
+
+
+def _check_range(name: str, value, *, positive: bool = False) -> tuple[float, float]:
+    ok = (isinstance(value, Sequence) and not isinstance(value, str) and len(value) == 2
+          and all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in value))
+    if not ok or value[0] > value[1] or (positive and value[0] <= 0):
+        need = "0 < low <= high" if positive else "low <= high"
+        raise ValueError(f"camera_randomization.{name} must be [low, high] with {need}, got {value!r}")
+    return float(value[0]), float(value[1])
+
+
+@dataclass(frozen=True)
+class CameraRandomization:
+    """Cameras orbited about a target by offsets drawn uniformly from ranges, per episode or per step.
+
+    The offsets are :class:`CameraOffset`'s (azimuth and elevation change in degrees, distance as a
+    multiple of the base camera's); the field of view is not drawn (a renderer draws one fovy per
+    camera for a whole batch). Every camera gets its own draw. Draws are a function of ``seed`` and
+    the episode's own seed only (:meth:`draw`), so they do not depend on which episodes ran together.
+
+    Attributes:
+        azimuth_deg, elevation_deg, distance_scale: ``(low, high)`` ranges (all zero / one: the base camera).
+        per: ``"episode"`` (one camera per episode) or ``"step"`` (a new camera every step).
+        seed: the draws' seed (>= 0).
+    """
+
+    azimuth_deg: tuple[float, float] = (0.0, 0.0)
+    elevation_deg: tuple[float, float] = (0.0, 0.0)
+    distance_scale: tuple[float, float] = (1.0, 1.0)
+    per: str = "episode"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "azimuth_deg", _check_range("azimuth_deg", self.azimuth_deg))
+        el = _check_range("elevation_deg", self.elevation_deg)
+        if not -180.0 < el[0] <= el[1] < 180.0:
+            raise ValueError(f"camera_randomization.elevation_deg must lie in (-180, 180), got {list(el)}")
+        object.__setattr__(self, "elevation_deg", el)
+        object.__setattr__(self, "distance_scale", _check_range("distance_scale", self.distance_scale, positive=True))
+        if self.per not in RANDOMIZE_PER:
+            raise ValueError(f"camera_randomization.per must be one of {', '.join(RANDOMIZE_PER)}, got {self.per!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"camera_randomization.seed must be an integer >= 0, got {self.seed!r}")
+
+    @classmethod
+    def from_any(cls, value) -> "CameraRandomization | None":
+        """``None`` (no randomisation), a dict of the fields (a config file's), or an instance."""
+        if value is None or isinstance(value, cls):
+            return value
+        if isinstance(value, dict):
+            names = [f.name for f in dataclasses.fields(cls)]
+            unknown = sorted(set(value) - set(names))
+            if unknown:
+                raise ValueError(f"unknown camera_randomization fields {unknown}; valid: {names}")
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+        raise ValueError(f"camera_randomization must be a mapping of {[f.name for f in dataclasses.fields(cls)]} "
+                         f"or null, got {value!r}")
+
+    def to_dict(self) -> dict:
+        """JSON-ready fields (ranges as lists)."""
+        return {"azimuth_deg": list(self.azimuth_deg), "elevation_deg": list(self.elevation_deg),
+                "distance_scale": list(self.distance_scale), "per": self.per, "seed": self.seed}
+
+    def draw(self, episode_seed: int, steps: int, num_cameras: int) -> Tensor:
+        """The offsets of one episode: ``(steps, num_cameras, 3)`` float64 columns (azimuth_deg,
+        elevation_deg, distance_scale), constant over the steps with ``per="episode"``.
+
+        A function of (``seed``, ``episode_seed``) only (its own generator)."""
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + int(episode_seed))
+        n = steps if self.per == "step" else 1
+        u = torch.rand(n, num_cameras, 3, generator=g, dtype=torch.float64)
+        low = torch.tensor([self.azimuth_deg[0], self.elevation_deg[0], self.distance_scale[0]], dtype=torch.float64)
+        high = torch.tensor([self.azimuth_deg[1], self.elevation_deg[1], self.distance_scale[1]], dtype=torch.float64)
+        return (low + u * (high - low)).expand(steps, num_cameras, 3).clone()

@@ -96,7 +96,8 @@ class OverrideCameraPose(TensorDictTransform):
             (:func:`model_with_fovy`).
         in_key: the poses' entry (``"render_state"``).
 
-    Every sample of the batch gets the same pose; ``cam_xpos (*B, ncam, 3)`` and
+    Every sample of the batch gets the same pose, unless :meth:`set_rows` gave one pose per sample
+    (cameras redrawn per episode or per step); ``cam_xpos (*B, ncam, 3)`` and
     ``cam_xmat (*B, ncam, 3, 3)`` are replaced by new tensors (the input's are never written, so a
     physics backend's buffers stay as they were). Needs the ``render_state`` path: a renderer that
     reads a warp env's data in place (``RenderRGBD(source="env")``) would not see the override.
@@ -109,6 +110,25 @@ class OverrideCameraPose(TensorDictTransform):
         self.cameras = list(checked)
         self._xpos = torch.stack([p[0] for p in checked.values()])  # (C, 3) float64
         self._xmat = torch.stack([p[1] for p in checked.values()])  # (C, 3, 3) float64
+        self._rows: tuple[torch.Tensor, torch.Tensor] | None = None  # per-sample poses (set_rows)
+
+    def set_rows(self, xpos: torch.Tensor | None, xmat: torch.Tensor | None = None) -> None:
+        """One pose per sample for the calls that follow: ``xpos (B, C, 3)``, ``xmat (B, C, 3, 3)``
+        world metres / rotations, C = :attr:`cameras` in order, rows in the batch's order (a batch of
+        another size is refused). ``None``: the fixed poses again."""
+        if xpos is None:
+            self._rows = None
+            return
+        xpos, xmat = torch.as_tensor(xpos, dtype=torch.float64), torch.as_tensor(xmat, dtype=torch.float64)
+        C = len(self.cameras)
+        if xpos.dim() != 3 or xpos.shape[1:] != (C, 3) or xmat.shape != (xpos.shape[0], C, 3, 3):
+            raise ValueError(f"set_rows needs xpos (B, {C}, 3) and xmat (B, {C}, 3, 3) for cameras {self.cameras}, "
+                             f"got {tuple(xpos.shape)} and {tuple(xmat.shape)}")
+        eye = torch.eye(3, dtype=xmat.dtype)
+        if not (torch.allclose(xmat.transpose(-1, -2) @ xmat, eye.expand_as(xmat), atol=1e-4)
+                and bool((torch.linalg.det(xmat) > 0).all())):
+            raise ValueError("set_rows: some xmat is not a rotation (orthonormal, det +1)")
+        self._rows = (xpos, xmat)
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         rs = tensordict.get(self.in_keys[0], None)
@@ -117,8 +137,12 @@ class OverrideCameraPose(TensorDictTransform):
                 f"{type(self).__name__} needs {self.in_keys[0]!r} in the tensordict (a camera override works "
                 f"on the render_state path only); found keys {list(tensordict.keys())}"
             )
+        xpos, xmat = self._rows or (self._xpos, self._xmat)
+        if self._rows is not None and tuple(rs.batch_size) != (xpos.shape[0],):
+            raise ValueError(f"{type(self).__name__} holds per-sample poses of {xpos.shape[0]} samples (set_rows), "
+                             f"but the batch is {tuple(rs.batch_size)}")
         rs = rs.clone(recurse=False)  # a shallow copy: the caller's render_state keeps its tensors
-        for key, value in ((keys.CAM_XPOS, self._xpos), (keys.CAM_XMAT, self._xmat)):
+        for key, value in ((keys.CAM_XPOS, xpos), (keys.CAM_XMAT, xmat)):
             old = rs.get(key)  # (*B, ncam, 3) | (*B, ncam, 3, 3)
             new = old.clone()
             index = (slice(None),) * rs.batch_dims + (torch.as_tensor(self.camera_ids, device=old.device),)
