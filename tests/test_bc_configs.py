@@ -90,3 +90,29 @@ def _bc_recipe():
     import bc as bc_recipe  # recipes/bc.py
 
     return bc_recipe
+
+
+def test_tables_expose_augmentation_and_randomised_demo_cameras():
+    sys.path.insert(0, str(REPO / "recipes" / "experiments"))
+    import tables
+
+    from clar_rl.ops import CameraRandomization, CloudAugment
+
+    demo, bc, _ = tables.build(_compose("experiments", ["table=perspective"]))
+    assert demo.camera_randomization is None and not bc.augment.enabled  # off by default
+    demo, bc, _ = tables.build(_compose("experiments", [
+        "table=perspective", "bc.augment.jitter_rot_deg=5", "bc.augment.dropout=0.1",
+        "demo.camera_randomization={azimuth_deg:[-30,30],per:step,seed:2}"]))
+    assert bc.augment == CloudAugment(jitter_rot_deg=5.0, dropout=0.1)
+    assert demo.camera_randomization == CameraRandomization(azimuth_deg=(-30.0, 30.0), per="step", seed=2)
+    assert demo.identity()["camera_randomization"]["per"] == "step" and bc.identity()["augment"]["dropout"] == 0.1
+    full, _ = _bc_recipe().bc_config(_compose("bc", ["augment.cutout_regions=2"]))
+    assert full.augment.cutout_regions == 2 and full.augment.cutout_radius_m == 0.05
+    from omegaconf import OmegaConf
+
+    from clar_rl.data.demos import DemoConfig
+
+    d = OmegaConf.to_container(_compose("collect", ["camera_randomization={elevation_deg:[-5,5]}"]), resolve=True)
+    d.pop("hydra", None)
+
+    assert DemoConfig(**d).camera_randomization.elevation_deg == (-5.0, 5.0)

@@ -151,3 +151,22 @@ def test_baselines_and_perspective_tables(tiny):
     assert one["rows"] == res["rows"][1:] and one["timings"]["cross_eval_s"] == 0.0
     with pytest.raises(ValueError, match=r"non-empty subset of \['forward', 'reverse'\]"):
         bc_tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["sideways"])
+
+
+@pytest.mark.slow
+def test_perspective_table_with_augmentation_and_randomised_demo_cameras(tiny, tmp_path):
+    """The robustness options flow from the table's config into its demos, runs and table."""
+    from clar_rl import bc_tables
+    from clar_rl.manifest import read_manifest
+
+    (demo, bc, d), out = tiny("perspective", **{"bc.augment.dropout": 0.1, "out_dir": tmp_path / "out",
+                                              "demo.out_dir": tmp_path / "demos",
+                                              "demo.camera_randomization": "{azimuth_deg:[-20,20]}"})
+    res = bc_tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["forward"])
+    assert [(r["train"], r["test"]) for r in res["rows"]] == [("corner", "corner2")]
+    assert read_manifest(tmp_path / "demos_corner")["identity"]["camera_randomization"]["azimuth_deg"] == [-20.0, 20.0]
+    run = json.loads((out / "train_corner_seed0" / "run.json").read_text())["identity"]
+    assert run["augment"]["dropout"] == 0.1 and run["data"]["demos"]["camera_randomization"]["per"] == "episode"
+    md = (out / "perspective_table.md").read_text()
+    assert "augmentation {'jitter_rot_deg': 0.0" in md and "'dropout': 0.1" in md and "randomised {'azimuth_deg'" in md
+    assert json.loads((out / "perspective_table.json").read_text())["training"]["augment"]["dropout"] == 0.1

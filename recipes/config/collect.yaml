@@ -18,6 +18,9 @@ device: null              # render device: null = cuda if Warp sees a GPU, else 
 fps_backend: auto
 backend: auto             # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU); recorded in the manifest
 sitegroup: [1, 1, 1, 0, 0, 0]   # sites drawn (MuJoCo's mjvOption.sitegroup: goal markers, arm spheres); [0,0,0,0,0,0]: none
+# cameras orbited about the workspace centre by offsets drawn per episode or per step (recorded in the manifest), e.g.
+# 'camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'
+camera_randomization: null
 
 hydra:
   run:

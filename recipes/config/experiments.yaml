@@ -45,6 +45,11 @@ demo:                     # clar_rl.data.demos.DemoConfig
   fps_backend: auto
   backend: auto          # physics: cpu | warp | auto (warp on a GPU)
   sitegroup: [1, 1, 1, 0, 0, 0]  # sites drawn into the clouds, as MuJoCo's renderer draws them; [0,0,0,0,0,0]: none
+  # demo clouds from randomised cameras (clar_rl.ops.CameraRandomization), e.g.
+  # 'demo.camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'
+  # (per: episode | step); null: the named cameras. Evaluation always renders the named cameras.
+  # A changed setting needs another demo.out_dir and out_dir (the sets and runs refuse to mix, naming the field).
+  camera_randomization: null
 bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed are set per table)
   num_train: 25
   num_val: 5

@@ -7,6 +7,12 @@
     python recipes/experiments/tables.py table=ablation ablation_checkpoints.no_mae=runs/pretrain/no_mae
     python recipes/experiments/tables.py table=baselines                 # PointNet, DP3, CLAR w/o pre-training
     python recipes/experiments/tables.py --config-name experiments_tiny  # same code paths, CPU, tiny
+    # training that survives a moved camera (each its own out_dir; demos: its own demo.out_dir):
+    python recipes/experiments/tables.py table=perspective bc.augment.jitter_rot_deg=5 bc.augment.jitter_trans_m=0.01 \
+        bc.augment.dropout=0.1 bc.augment.cutout_regions=1 out_dir=outputs/experiments/perspective_aug
+    python recipes/experiments/tables.py table=perspective demo.out_dir=data/demos_randcam \
+        'demo.camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],per:episode}' \
+        out_dir=outputs/experiments/perspective_randcam
 
 Every stage resumes (demos, runs); per-stage wall clock is printed and written to the table files
 under ``out_dir`` (``<table>_table.md/.csv/.json``).

@@ -383,8 +383,13 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
         md.append(f"| {train_cam} -> other | **mean** | {_pct(sum(r['cross'] for r in rs) / len(rs))} | | "
                   f"{_pct(sum(r['same_best'] for r in rs) / len(rs))} | "
                   f"{'84 (94.6)' if train_cam == cameras[0] else '-'} |")
-    md += ["", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
-    _write(out, "perspective_table", md, rows, {"timings": timings})
+    rand = demo.camera_randomization
+    robust = {"augment": base.augment.to_dict() if base.augment.enabled else None,
+              "camera_randomization": rand.to_dict() if rand else None}
+    md += ["", f"Training clouds: augmentation {robust['augment'] or 'off'}; demo cameras "
+           f"{'randomised ' + str(robust['camera_randomization']) if rand else 'as named'} (evaluation: the named camera).",
+           "", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    _write(out, "perspective_table", md, rows, {"timings": timings, "training": robust})
     return {"rows": rows, "timings": timings}
 
 
