@@ -59,6 +59,9 @@ def test_sweep_end_to_end_writes_tables_and_plot_and_resumes(run, tmp_path, monk
     base, moved = recs["az+0_el+0_d1_fov+0"], recs["az+30_el+0_d1_fov+0"]
     # same seeds at every point; the base camera equals a plain evaluation (its override is the model's pose)
     assert base["tasks"]["reach"]["seeds"] == moved["tasks"]["reach"]["seeds"]
+    # how the run was trained (no augmentation, the named camera) is recorded with every point
+    assert base["training"] == moved["training"] == {"augment": None, "camera_randomization": None}
+    assert "trained with" not in res["table"]
     plain = evaluate_run(run, which="last", episodes=2, steps=10, device="cpu", render_device="cpu",
                          progress=False, out_dir=tmp_path / "plain")
     assert base["tasks"]["reach"]["success"] == plain["tasks"]["reach"]["success"]

@@ -160,6 +160,9 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
         camera = cams[0]
     target = torch.tensor(cfg.target if cfg.target is not None else default_target(), dtype=torch.float64)
     xpos0, xmat0, fovy0 = base_camera_pose(run_cfg.tasks, camera)
+    # how the run was made robust (BCConfig.augment, DemoConfig.camera_randomization): recorded with every point
+    training = {"augment": identity.get("augment"),
+                "camera_randomization": bc._recorded_demos(run_dir, run_cfg, identity).get("camera_randomization")}
     out_dir = Path(cfg.out_dir or run_dir / f"camera_sweep_{cfg.which}_{camera}")
     points_dir = out_dir / "points"
     points_dir.mkdir(parents=True, exist_ok=True)
@@ -199,13 +202,15 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
             "pose": {"xpos": xpos.tolist(), "xmat": xmat.tolist(), "fovy": fovy},
             "backend": ev["backend"], "seconds": ev["seconds"], "tasks": ev["tasks"],
             "all": {"n": n, "successes": successes, "success_rate": successes / n, "ci95": wilson_interval(successes, n)},
-            "extra": cfg.extra,
+            "extra": cfg.extra, "training": training,
         }
         rec = json.loads(json.dumps(rec, default=str))  # as it reads back: a resumed sweep returns the same
         _write_json(path, rec)
         records.append(rec)
+    trained = "; ".join(f"{k} {v}" for k, v in training.items() if v)
     files = write_sweep_results(records, out_dir, title=f"{run_dir} ({cfg.which}, encoder {run_cfg.encoder.kind}), "
-                                f"camera {camera!r} about {[round(v, 3) for v in target.tolist()]}")
+                                f"camera {camera!r} about {[round(v, 3) for v in target.tolist()]}"
+                                + (f", trained with {trained}" if trained else ""))
     return {"points": records, "out_dir": str(out_dir), "files": files,
             "table": (out_dir / "camera_sweep.md").read_text()}
 
