@@ -211,3 +211,43 @@ def test_demo_cameras_drawn_per_step_move_every_step(tmp_path):
     for t in (0, 1, 2):  # step t's cloud is the one seen from step t's camera
         ref = _reference_clouds("reach", seed, (xpos[t, 0], xmat[t, 0]), t + 1)
         torch.testing.assert_close(d.get(keys.POINT_CLOUD)[0, t], ref[t], atol=1e-5, rtol=0)
+
+
+# ---------------------------------------------------------------------------------------------- fused cameras
+def _distinct(cloud, n_valid):
+    return {tuple(round(v, 6) for v in p) for p in cloud[:n_valid].tolist()}
+
+
+def test_two_cameras_fuse_in_the_demos_and_in_evaluation(tmp_path):
+    """With more cloud points than pixels, a fused cloud holds exactly the union of each camera's points
+    (reference: one pool per camera, same seed), in the stored demos and in a BC evaluation pool."""
+    from clar_rl.bc import BCConfig, make_eval_pool
+    from clar_rl.rollout import TaskPool, eval_seeds
+
+    small = {**SMALL, "steps": 50, "height": 16, "width": 16, "num_points": 1024, "cameras": ["corner", "corner2"]}
+    out = tmp_path / "pair"
+    collect_demos(DemoConfig(out_dir=str(out), episodes=1, **small), progress=False)
+    d = load_demos(out, "reach")
+    identity = read_manifest(out)["identity"]
+    assert identity["cameras"] == ["corner", "corner2"]
+
+    def single(camera, seed):
+        with TaskPool(["reach"], cameras=[camera], height=16, width=16, num_points=1024, max_steps=5, device="cpu") as p:
+            obs = p.reset([seed])
+        n = int(obs[keys.POINT_CLOUD_NUM_VALID][0])
+        return _distinct(obs[keys.POINT_CLOUD][0], n), n
+
+    seed = int(d.get("seed")[0, 0])
+    (a, na), (b, nb) = single("corner", seed), single("corner2", seed)
+    assert na > 0 and nb > 0 and not (a & b)
+    n = int(d.get(keys.POINT_CLOUD_NUM_VALID)[0, 0])
+    assert n == na + nb and _distinct(d.get(keys.POINT_CLOUD)[0, 0], n) == a | b  # train time: the demos
+    pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"), identity, ["reach"])
+    try:  # test time: the evaluation renders the demos' cameras, fused
+        (seed,) = eval_seeds("reach", 1)
+        obs = pool.reset([seed])
+    finally:
+        pool.close()
+    (a, na), (b, nb) = single("corner", seed), single("corner2", seed)
+    n = int(obs[keys.POINT_CLOUD_NUM_VALID][0])
+    assert n == na + nb and _distinct(obs[keys.POINT_CLOUD][0], n) == a | b
