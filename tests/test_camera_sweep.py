@@ -144,3 +144,22 @@ def test_compare_sweeps_puts_each_sweep_in_a_column(run, tmp_path):
     assert Path(files["png"]).read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(FileNotFoundError, match="no sweep points"):
         compare_sweeps({"x": tmp_path / "empty"}, tmp_path / "cmp2")
+
+
+def test_a_sweep_records_how_its_run_was_trained(tmp_path):
+    """A run trained with augmentation on demos from randomised cameras: every point names both."""
+    rand = {"azimuth_deg": [-20, 20], "seed": 1}
+    collect_demos(DemoConfig(tasks=["reach"], out_dir=str(tmp_path / "demos"), episodes=2, camera_randomization=rand,
+                             **DEMO), progress=False)
+    cfg = BCConfig(
+        tasks=["reach"], demos=str(tmp_path / "demos"), num_train=1, num_val=1,
+        encoder=EncoderConfig(kind="clar_scratch", preset="tiny", frozen=True, checkpoint=None),
+        hidden=[16, 16], epochs=1, eval_every=1, eval_episodes=1, eval_steps=5, run_dir=str(tmp_path / "run"),
+        progress=False, device="cpu", render_device="cpu", stop_when_all_succeeded=False, augment={"dropout": 0.2},
+    )
+    train_bc(cfg)
+    res = run_camera_sweep(_cfg(tmp_path / "run", tmp_path / "sweep", azimuth_deg=[0], elevation_deg=[0], episodes=1, steps=5))
+    (point,) = res["points"]
+    assert point["training"]["augment"]["dropout"] == 0.2
+    assert point["training"]["camera_randomization"]["azimuth_deg"] == [-20.0, 20.0]
+    assert "trained with augment {" in res["table"] and "camera_randomization {'azimuth_deg': [-20.0, 20.0]" in res["table"]
