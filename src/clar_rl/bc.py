@@ -74,15 +74,8 @@ from clar_rl.bc_data import (  # noqa: F401 (re-exported: clar_rl.bc is where us
 )
 from clar_rl.bc_run import ConfigMismatch, NothingToResume
 from clar_rl.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from clar_rl.data.demos import (
-    DemoSetMismatch,
-    MissingDemos,
-    check_cameras,
-    check_int,
-    read_identity,
-    stored_sitegroup,
-)
-from clar_rl.envs.batched import BACKENDS, resolve_backend
+from clar_rl.cloud_spec import Backend, check_cameras, check_int
+from clar_rl.data.demos import DemoSetMismatch, MissingDemos, read_identity, stored_cloud
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.policies import BCPolicy, StackedEncoder, StackedHead, build_encoder
 from clar_rl.rollout import TaskPool, eval_seeds
@@ -162,17 +155,19 @@ class _SlotFeatures:
 
 def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *, keep_images: bool = False,
                    camera_poses: dict | None = None) -> TaskPool:
-    """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings, on the
-    physics of ``cfg.backend`` (the pool's ``backend`` says which one ``"auto"`` picked);
-    ``camera_poses``: moved cameras (:class:`~clar_rl.rollout.TaskPool`)."""
+    """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings
+    (:func:`~clar_rl.data.demos.stored_cloud` of ``identity``: the policy sees what its demos
+    showed, sites included), the run's evaluation cameras, on the physics of ``cfg.backend`` (the
+    pool's ``backend`` says which one ``"auto"`` picked); ``camera_poses``: moved cameras
+    (:class:`~clar_rl.rollout.TaskPool`)."""
     steps = cfg.eval_steps or identity["steps"]
+    cloud = stored_cloud(identity)
+    if cfg.eval_cameras or camera_poses:
+        cloud = cloud.replace(cameras=cfg.eval_cameras or cloud.cameras, camera_poses=camera_poses)
     return TaskPool(
-        [t for t in tasks for _ in range(cfg.eval_episodes)],
-        cameras=cfg.eval_cameras or identity["cameras"], height=identity["height"], width=identity["width"],
-        num_points=identity["num_points"], crop=identity.get("crop"), colors=identity.get("colors", False),
+        [t for t in tasks for _ in range(cfg.eval_episodes)], cloud=cloud,
         num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
-        backend=cfg.backend, sitegroup=stored_sitegroup(identity),  # the policy sees what its demos showed
-        camera_poses=camera_poses,
+        backend=cfg.backend,
     )
 
 
@@ -420,7 +415,7 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
             warnings.warn(f"{cfg.demos} holds no demo set: returning the recorded results of the complete run "
                           f"{run_dir} without checking its data", stacklevel=2)
             return json.loads((run_dir / "results.json").read_text())
-    backend = resolve_backend(cfg.backend, cfg.tasks, cfg.render_device)
+    backend = str(Backend.parse(cfg.backend, cfg.tasks, cfg.render_device))
     data_id = bc_run.data_identity(cfg.demos, cfg.tasks, cfg.num_train + cfg.num_val)
     identity = bc_run.run_identity(cfg, data_id, backend)
     accepted = []
@@ -607,8 +602,8 @@ def evaluate_run(
     steps = check_int("steps", steps, low=1, high=METAWORLD_MAX_PATH_LENGTH, none="the run's eval_steps")
     rerun_episodes = check_int("rerun_episodes", rerun_episodes, low=0)
     num_workers = check_int("num_workers", num_workers, low=1)
-    if backend is not None and backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend is not None:
+        backend = Backend.check(backend)
     dev = _device(device)
     policy, run_cfg, identity = _load_run_policy(run_dir, which=which, cfg=None, device=dev)
     if expect:

@@ -14,8 +14,8 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
-from clar_rl.data.demos import check_cameras, check_int, check_tasks
-from clar_rl.envs.batched import BACKENDS
+from clar_rl.cloud_spec import DEFAULT_BACKEND, Backend, check_cameras, check_int
+from clar_rl.data.demos import check_tasks
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.policies import ENCODER_KINDS
 
@@ -67,7 +67,7 @@ class BCConfig:
     device: str = "auto"                    # training / encoder device
     render_device: str | None = None        # None: cuda if Warp sees a GPU
     num_workers: int = 1                    # ParallelEnv workers for evaluation rollouts
-    backend: str = "cpu"                    # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto
+    backend: str = DEFAULT_BACKEND          # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto
     run_dir: str = "runs/bc/default"
     resume: bool | str = False              # true: continue run_dir (error if it holds no run); "auto": continue or start
     resume_allow_changes: list[str] = field(default_factory=list)  # identity fields a resume may change on purpose
@@ -87,8 +87,7 @@ class BCConfig:
         if not self.hidden:
             raise ValueError("hidden is empty: give the head's layer widths, e.g. hidden=[256,256,256]")
         self.hidden = [check_int("hidden", h, low=1) for h in self.hidden]
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        self.backend = Backend.check(self.backend)
         for name, low in (("num_train", 1), ("num_val", 0), ("epochs", 1), ("eval_every", 1), ("batch_size", 1),
                           ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0),
                           ("seed", 0)):

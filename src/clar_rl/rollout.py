@@ -3,12 +3,12 @@
 One implementation serves demonstration collection (``clar_rl.data.demos``), behaviour-cloning
 evaluation (``clar_rl.bc``) and ``recipes/demo.py``::
 
-    pool = TaskPool(["reach"] * 25, cameras=["corner"], num_workers=8)
+    pool = TaskPool(["reach"] * 25, cloud=CloudSpec(cameras=("corner",)), num_workers=8)
     result = pool.rollout(policy, seeds=eval_seeds("reach", 25), steps=200)
     result.success          # (25,) bool: success at ANY step of the episode
 
 Design:
-- Physics has two backends behind one pool (``backend=``, :data:`clar_rl.envs.batched.BACKENDS`):
+- Physics has two backends behind one pool (``backend=``, :class:`clar_rl.cloud_spec.Backend`):
   ``"cpu"``: MetaWorld on C MuJoCo in ``ParallelEnv`` workers (a ``SerialEnv`` of several envs
   each; everything in-process through one ``SerialEnv`` when ``num_workers <= 1``);
   ``"warp"``: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` per distinct task (its
@@ -51,6 +51,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import ParallelEnv, SerialEnv, Transform, TransformedEnv
 
 from clar_rl import keys
+from clar_rl.cloud_spec import DEFAULT_BACKEND, Backend, CloudSpec
 from clar_rl.envs import EVAL_TASKS, MetaWorldEnv, normalize_task, task_model
 from clar_rl.envs.actions import check_action
 from clar_rl.envs.tasks import ALL_TASKS
@@ -361,13 +362,18 @@ class TaskPool:
 
     Args:
         tasks: one task name per slot (E slots), any mix of MetaWorld tasks.
-        cameras, height, width, num_points, crop, colors, fps_backend, sitegroup: the point-cloud
-            chain (:func:`~clar_rl.transforms.point_cloud_transforms`), one chain per distinct task.
-        backend: physics, ``"cpu"`` (C MuJoCo in ``ParallelEnv`` workers), ``"warp"`` (one
-            ``MetaWorldWarpEnv`` per distinct task, on ``device``) or ``"auto"`` (warp when
-            ``device`` is a GPU, or ``None`` and Warp sees one, and EVERY task of the pool is
-            ported; else cpu). One backend per pool: a pool is never split between the two. The
-            chosen one is :attr:`backend`.
+        cloud: the point-cloud settings (:class:`~clar_rl.cloud_spec.CloudSpec`) of the chains
+            (:func:`~clar_rl.transforms.point_cloud_transforms`, one per distinct task); or,
+            instead, ``cameras``, ``height``, ``width``, ``num_points``, ``crop``, ``colors``,
+            ``sitegroup``, ``camera_poses`` one by one (unset: the spec's defaults). Kept as
+            :attr:`cloud`.
+        fps_backend: the chains' FPS backend.
+        backend: physics (a choice, or a :class:`~clar_rl.cloud_spec.Backend` resolved already),
+            ``"cpu"`` (C MuJoCo in ``ParallelEnv`` workers), ``"warp"`` (one
+            ``MetaWorldWarpEnv`` per distinct task, on ``device``) or ``"auto"`` (the default:
+            warp when ``device`` is a GPU, or ``None`` and Warp sees one, and EVERY task of the
+            pool is ported; else cpu). One backend per pool: a pool is never split between the
+            two. The chosen one is :attr:`backend`.
         num_workers: cpu backend: ``ParallelEnv`` worker processes (each steps
             ``ceil(E / num_workers)`` envs in a ``SerialEnv``); ``<= 1``: every env in this
             process (``SerialEnv``). warp backend: reset worker processes, shared out among the
@@ -384,10 +390,10 @@ class TaskPool:
             where it lies (``RenderRGBD.bind_env``; the envs then write no ``render_state``) instead
             of a ``render_state`` copy. ``None``: when the envs run on a GPU (on Warp's CPU device
             the ``render_state`` path renders faster, split over threads). Same images either way.
-        camera_poses: moved cameras ``{camera: (xpos, xmat, fovy)}`` for every task's chain (see
-            :func:`~clar_rl.transforms.point_cloud_transforms`). They are drawn from
-            ``render_state``, so a warp pool then renders from a copy of its poses
-            (``render_in_place=None`` picks that; ``True`` raises).
+        Moved cameras (``cloud.camera_poses``, ``{camera: (xpos, xmat, fovy)}``, see
+        :func:`~clar_rl.transforms.point_cloud_transforms`) are drawn from ``render_state``, so a
+        warp pool then renders from a copy of its poses (``render_in_place=None`` picks that;
+        ``True`` raises).
 
     Raises:
         ValueError: no slot, ``backend`` not in cpu|warp|auto, or ``backend="warp"`` with a task
@@ -400,14 +406,15 @@ class TaskPool:
         self,
         tasks: Sequence[str],
         *,
-        cameras: Sequence[str] = ("corner",),
-        height: int = 128,
-        width: int = 128,
-        num_points: int = 1024,
+        cloud: CloudSpec | None = None,
+        cameras: Sequence[str] | None = None,
+        height: int | None = None,
+        width: int | None = None,
+        num_points: int | None = None,
         crop: dict | None = None,
-        colors: bool = False,
+        colors: bool | None = None,
         fps_backend: str = "auto",
-        backend: str = "cpu",
+        backend: str | Backend = DEFAULT_BACKEND,
         num_workers: int = 1,
         max_steps: int = 200,
         device: str | None = None,
@@ -417,7 +424,6 @@ class TaskPool:
         sitegroup: Sequence[int] | None = None,
         camera_poses: Mapping[str, tuple] | None = None,
     ) -> None:
-        from clar_rl.envs.batched import resolve_backend
         from clar_rl.transforms import point_cloud_transforms
 
         self.tasks = [normalize_task(t) for t in tasks]
@@ -428,18 +434,19 @@ class TaskPool:
         self.num_slots = len(self.tasks)
         self.max_steps = int(max_steps)
         self.task_names = list(dict.fromkeys(self.tasks))
-        self.backend = resolve_backend(backend, self.task_names, device)
+        #: the resolved physics (a :class:`~clar_rl.cloud_spec.Backend`: ``"cpu"`` or ``"warp"``)
+        self.backend = Backend.parse(backend, self.task_names, device)
+        #: the cloud settings of every task's chain
+        self.cloud = CloudSpec.resolve(cloud, "TaskPool", cameras=cameras, height=height, width=width,
+                                       num_points=num_points, crop=crop, colors=colors, sitegroup=sitegroup,
+                                       camera_poses=camera_poses)
         self.task_index = torch.tensor([self.task_names.index(t) for t in self.tasks])
         self.groups = {t: torch.tensor([i for i, s in enumerate(self.tasks) if s == t]) for t in self.task_names}
         self.chains = {
-            t: point_cloud_transforms(
-                t, list(cameras), height=height, width=width, num_points=num_points, colors=colors,
-                crop=crop, keep_images=keep_images, device=device, fps_backend=fps_backend, sitegroup=sitegroup,
-                camera_poses=camera_poses,
-            )
+            t: point_cloud_transforms(t, cloud=self.cloud, keep_images=keep_images, device=device, fps_backend=fps_backend)
             for t in self.task_names
         }
-        self.camera_poses = dict(camera_poses or {})
+        self.camera_poses = dict(self.cloud.camera_poses or {})
         self.keep_images = keep_images
         if self.backend == "warp":
             # Every rollout re-seeds its worlds, which drops prefetched resets, so reset workers

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import operator
 import shutil
 import time
 from collections.abc import Sequence
@@ -52,12 +51,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from clar_rl import keys
+from clar_rl.cloud_spec import CLOUD_LEGACY, DEFAULT_BACKEND, Backend, CloudSpec, check_cameras, check_int
 from clar_rl.envs import ALL_TASKS, BatchedScriptedExpert, ScriptedExpert, batched_expert, normalize_task
-from clar_rl.envs.batched import BACKENDS, resolve_backend
 from clar_rl.envs.batched_experts import batched_expert_action
-from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
-from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH, task_model
-from clar_rl.envs.scene import resolve_cameras
+from clar_rl.envs.sites import MUJOCO_SITEGROUP
+from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, write_manifest
 from clar_rl.store import (
     ArtifactMismatch,
@@ -85,6 +83,7 @@ __all__ = [
     "check_int",
     "collect_command",
     "demo_task_status",
+    "stored_cloud",
 ]
 
 DEMO_FORMAT_VERSION = 1
@@ -93,8 +92,8 @@ EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to 
 MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version",
                 "backend", "sitegroup")
 #: the value of a field for demo sets written before it was recorded (they all ran C MuJoCo and drew
-#: no sites)
-LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": list(NO_SITES)}
+#: no sites: :data:`clar_rl.cloud_spec.CLOUD_LEGACY`)
+LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": CLOUD_LEGACY["sitegroup"]}
 
 
 class MissingDemos(FileNotFoundError):
@@ -109,37 +108,6 @@ class DemoSetMismatch(ArtifactMismatch):
 SHARD_FIELDS = {keys.POINT_CLOUD: (None, None), keys.POINT_CLOUD_NUM_VALID: (), keys.ROBOT_STATE: (4,),
                 keys.STATE: (39,), "action": (4,), keys.SUCCESS: (), "step": (), "episode": (), "seed": (),
                 keys.TASK_ID: ()}
-
-
-def check_int(name: str, value: Any, *, low: int | None = None, high: int | None = None, none: str | None = None) -> int | None:
-    """``value`` as an int within ``[low, high]``, else ``ValueError`` naming the field and the valid
-    values (bools and non-integers such as 2.5 are refused, never rounded). ``none``: what ``None``
-    means (then ``None`` is valid and returned as is)."""
-    if value is None and none is not None:
-        return None
-    valid = (f">= {low}" if high is None else f"in [{low}, {high}]") if low is not None else f"<= {high}"
-    alt = f", or null for {none}" if none is not None else ""
-    try:
-        if isinstance(value, bool):
-            raise TypeError
-        v = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an integer {valid}{alt}; got {value!r}") from None
-    if (low is not None and v < low) or (high is not None and v > high):
-        raise ValueError(f"{name} must be an integer {valid}{alt}; got {v}")
-    return int(v)
-
-
-def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> list[str]:
-    """``cameras`` as a list of distinct camera names that every task's model has, else
-    ``ValueError`` naming the field and the valid cameras."""
-    cams = [cameras] if isinstance(cameras, str) else list(cameras or [])
-    for task in tasks:
-        try:
-            resolve_cameras(task_model(task), cams)
-        except ValueError as err:
-            raise ValueError(f"{name}={cams}: {err}") from None
-    return cams
 
 
 def check_tasks(tasks: Any, name: str = "tasks") -> list[str]:
@@ -157,7 +125,12 @@ def check_tasks(tasks: Any, name: str = "tasks") -> list[str]:
 
 @dataclass
 class DemoConfig:
-    """What to collect (see ``recipes/config/collect.yaml``)."""
+    """What to collect (see ``recipes/config/collect.yaml``).
+
+    The cloud settings are flat fields (Hydra overrides: ``cameras=[corner] num_points=512``);
+    :attr:`cloud` is them as one checked :class:`~clar_rl.cloud_spec.CloudSpec` (every field of
+    the spec that the config has, by name), which is what the collection passes on.
+    """
 
     tasks: list[str]
     out_dir: str = "data/demos"
@@ -174,53 +147,43 @@ class DemoConfig:
     num_workers: int = 1
     device: str | None = None   # render device (and the warp backend's physics device)
     fps_backend: str = "auto"
-    backend: str = "cpu"        # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
+    backend: str = DEFAULT_BACKEND  # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
     sitegroup: list[int] = field(default_factory=lambda: list(MUJOCO_SITEGROUP))  # sites drawn (MuJoCo's)
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
-        from clar_rl.ops.cloud import check_box, check_num_points
         from clar_rl.ops.fps import BACKENDS as FPS_BACKENDS
 
         self.tasks = check_tasks(self.tasks)
-        self.sitegroup = list(check_sitegroup(self.sitegroup))
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        self.backend = Backend.check(self.backend)
         if self.fps_backend not in FPS_BACKENDS:
             raise ValueError(f"fps_backend must be one of {FPS_BACKENDS}, got {self.fps_backend!r}")
         self.episodes = check_int("episodes", self.episodes, low=1)
         self.steps = check_int("steps", self.steps, low=1, high=METAWORLD_MAX_PATH_LENGTH)
-        self.height = check_int("height", self.height, low=1)
-        self.width = check_int("width", self.width, low=1)
-        self.num_points = check_num_points(self.num_points)
         self.envs_per_task = check_int("envs_per_task", self.envs_per_task, low=0)
         self.max_attempts = check_int("max_attempts", self.max_attempts, low=0)
         self.num_workers = check_int("num_workers", self.num_workers, low=1)
-        if not isinstance(self.colors, bool):
-            raise ValueError(f"colors must be true or false, got {self.colors!r}")
-        self.cameras = check_cameras(self.cameras, self.tasks)
-        if self.crop is not None:
-            self.crop = dict(self.crop)
-            unknown = sorted(set(self.crop) - {"low", "high", "table_z"})
-            if unknown:
-                raise ValueError(f"crop has unknown keys {unknown}; valid: low, high, table_z (or crop=null)")
-            try:
-                check_box(self.crop.get("low"), self.crop.get("high"))
-            except ValueError as err:
-                raise ValueError(f"crop: {err}") from None
+        cloud = CloudSpec.from_fields(self).check_tasks(self.tasks)
+        # the flat fields as the spec normalised them (lists: what Hydra and the manifest hold)
+        for name, value in cloud.to_dict().items():
+            setattr(self, name, value)
 
-    def physics_backend(self) -> str:
+    @property
+    def cloud(self) -> CloudSpec:
+        """The cloud settings as one :class:`~clar_rl.cloud_spec.CloudSpec`."""
+        return CloudSpec.from_fields(self)
+
+    def physics_backend(self) -> Backend:
         """The backend the collection runs: ``backend`` with ``"auto"`` resolved for all ``tasks``."""
-        return resolve_backend(self.backend, self.tasks, self.device)
+        return Backend.parse(self.backend, self.tasks, self.device)
 
     def identity(self) -> dict[str, Any]:
-        """The fields that define the data (compared on reuse); ``backend`` is the resolved one:
-        C MuJoCo and mujoco-warp trajectories differ, so a set is never extended with the other."""
+        """The fields that define the data (compared on reuse): the cloud's
+        (:meth:`CloudSpec.to_dict`), the episodes', and ``backend``, the resolved one: C MuJoCo and
+        mujoco-warp trajectories differ, so a set is never extended with the other."""
         return {
-            "cameras": list(self.cameras), "height": int(self.height), "width": int(self.width),
-            "num_points": int(self.num_points), "crop": self.crop, "colors": bool(self.colors),
-            "steps": int(self.steps), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION,
-            "backend": self.physics_backend(), "sitegroup": list(self.sitegroup),
+            **self.cloud.to_dict(), "steps": int(self.steps), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION,
+            "backend": str(self.physics_backend()),
         }
 
 
@@ -240,9 +203,15 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
     return " ".join(parts)
 
 
+def stored_cloud(identity: dict[str, Any]) -> CloudSpec:
+    """The cloud settings a demo set was made with (``identity`` as stored; fields older sets lack
+    take their :data:`~clar_rl.cloud_spec.CLOUD_LEGACY` values: no sites drawn)."""
+    return CloudSpec.from_dict(identity)
+
+
 def stored_sitegroup(identity: dict[str, Any]) -> list[int]:
     """The sites a demo set's clouds show (``identity`` as stored; older sets drew none)."""
-    return list(identity.get("sitegroup", LEGACY_IDENTITY["sitegroup"]))
+    return list(stored_cloud(identity).sitegroup)
 
 
 DEMO_KIND = "clar_rl.demos"
@@ -420,9 +389,8 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
             slots += [t] * n
             seeds += demo_seeds(t, n, offset=s["attempts"])
         pool = TaskPool(
-            slots, cameras=cfg.cameras, height=cfg.height, width=cfg.width, num_points=cfg.num_points,
-            crop=cfg.crop, colors=cfg.colors, fps_backend=cfg.fps_backend, num_workers=cfg.num_workers,
-            max_steps=cfg.steps, device=cfg.device, backend=identity["backend"], sitegroup=cfg.sitegroup,
+            slots, cloud=cfg.cloud, fps_backend=cfg.fps_backend, num_workers=cfg.num_workers,
+            max_steps=cfg.steps, device=cfg.device, backend=identity["backend"],
         )
         rec = [keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID, keys.ROBOT_STATE, keys.STATE, "action"]
         try:

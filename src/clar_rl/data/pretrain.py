@@ -24,7 +24,7 @@ before it in its world and whichever world of the env runs it (tested on Warp's 
 CUDA it holds as far as mujoco-warp's kernels are deterministic there (its contact and constraint
 rows are allocated with atomics), which the tests here cannot check.
 
-Physics (``backend``, :data:`clar_rl.envs.batched.BACKENDS`) runs on one of the two backends of
+Physics (``backend``, :class:`clar_rl.cloud_spec.Backend`) runs on one of the two backends of
 :mod:`clar_rl.rollout`, the library's one way to step MetaWorld: ``"cpu"``, MuJoCo's C engine (one
 :class:`~clar_rl.rollout.SeededMetaWorldEnv` per world in a ``SerialEnv``, MetaWorld's scripted
 expert in numpy); ``"warp"``, the batched mujoco-warp env
@@ -67,6 +67,7 @@ from clar_rl.data.shards import (
     _dir_bytes,
     shard_name,
 )
+from clar_rl.cloud_spec import DEFAULT_BACKEND
 from clar_rl.envs.sites import check_sitegroup
 from clar_rl.ops.camera import look_at  # re-exported: the random views' cameras are look-at cameras
 from clar_rl.store import ArtifactMismatch
@@ -438,7 +439,7 @@ def build_pretrain_dataset(
     shard_size: int = 512,
     seed: int = 0,
     max_depth: float | None = None,
-    backend: str = "cpu",
+    backend: str = DEFAULT_BACKEND,
     sitegroup: Sequence[int] | None = None,
     device: str | None = None,
     num_envs: int = 8,

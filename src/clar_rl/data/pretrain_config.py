@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from clar_rl.cloud_spec import DEFAULT_BACKEND
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
 
 __all__ = ["CameraRandomization", "PretrainDataConfig", "BuildSummary", "LEGACY_CONFIG"]
@@ -121,7 +122,7 @@ class PretrainDataConfig:
     shard_size: int = 512
     seed: int = 0
     max_depth: float | None = None
-    backend: str = "cpu"
+    backend: str = DEFAULT_BACKEND
     sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
 
     def __post_init__(self) -> None:
@@ -158,22 +159,21 @@ class PretrainDataConfig:
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         self.camera.validate()
-        from clar_rl.envs.batched import BACKENDS
+        from clar_rl.cloud_spec import Backend
 
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        Backend.check(self.backend)
 
     def resolved(self, device: str | None = None) -> PretrainDataConfig:
         """This config with ``backend`` resolved for ``device`` (the render device; ``None``: GPU if
         Warp sees one) and every task: ``"cpu"`` or ``"warp"``
-        (:func:`clar_rl.envs.batched.resolve_backend`).
+        (:meth:`clar_rl.cloud_spec.Backend.parse`).
 
         Raises:
             ValueError: ``backend="warp"`` with a task that is not ported (names it).
         """
-        from clar_rl.envs.batched import resolve_backend
+        from clar_rl.cloud_spec import Backend
 
-        return dataclasses.replace(self, backend=resolve_backend(self.backend, self.tasks, device))
+        return dataclasses.replace(self, backend=str(Backend.parse(self.backend, self.tasks, device)))
 
     # ------------------------------------------------------------------ layout
     @property

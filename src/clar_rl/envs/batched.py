@@ -26,45 +26,33 @@ from clar_rl.envs.tasks import normalize_task
 
 __all__ = ["BACKENDS", "batched_expert", "make_batched_env", "resolve_backend"]
 
-BACKENDS = ("cpu", "warp", "auto")
+def __getattr__(name: str):
+    # the choices live in clar_rl.cloud_spec (imported lazily: it imports clar_rl.envs.sites)
+    if name == "BACKENDS":
+        from clar_rl.cloud_spec import BACKEND_CHOICES
+
+        return BACKEND_CHOICES
+    raise AttributeError(name)
 
 
 def resolve_backend(backend: str, task: str | Sequence[str], device: str | None = None) -> str:
-    """``"cpu"`` or ``"warp"`` for ``backend`` in :data:`BACKENDS`, for one task or a batch of tasks.
-
-    ``"auto"`` picks ``"warp"`` when the device is a GPU (``device=None``: Warp sees one) and every
-    task is ported (:data:`clar_rl.envs.warp_tasks.WARP_TASKS`), else ``"cpu"``: one backend for the
-    whole batch.
+    """``"cpu"`` or ``"warp"`` for ``backend`` in :data:`~clar_rl.cloud_spec.BACKEND_CHOICES`:
+    :meth:`clar_rl.cloud_spec.Backend.parse` (a :class:`~clar_rl.cloud_spec.Backend`, which is a ``str``).
 
     Raises:
-        ValueError: ``backend`` not in :data:`BACKENDS`, or ``"warp"`` asked for a task that is not
-            ported (both messages list the valid choices).
+        ValueError: ``backend`` not a choice, or ``"warp"`` asked for a task that is not ported
+            (both messages list the valid choices).
     """
-    from clar_rl.envs.warp_tasks import WARP_TASKS
+    from clar_rl.cloud_spec import Backend
 
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    tasks = [normalize_task(t) for t in ([task] if isinstance(task, str) else task)]
-    unported = [t for t in dict.fromkeys(tasks) if t not in WARP_TASKS]
-    if backend == "warp" and unported:
-        raise ValueError(
-            f"backend='warp': task(s) {unported} are not ported to mujoco-warp; ported: {', '.join(WARP_TASKS)} "
-            "(or use backend='cpu' / 'auto')"
-        )
-    if backend != "auto":
-        return backend
-    if unported:
-        return "cpu"
-    from clar_rl.envs.metaworld_warp import default_warp_device
-
-    return "warp" if str(device if device is not None else default_warp_device()).startswith("cuda") else "cpu"
+    return Backend.parse(backend, task, device)
 
 
 def make_batched_env(
     task: str,
     num_envs: int,
     *,
-    backend: str = "cpu",
+    backend: str | None = None,
     device: str | None = None,
     seed: int = 0,
     max_steps: int = 200,
@@ -74,7 +62,8 @@ def make_batched_env(
     """``num_envs`` MetaWorld envs of ``task`` as one env of ``batch_size=[num_envs]``.
 
     Args:
-        backend: ``"cpu"``, ``"warp"`` or ``"auto"`` (see the module docstring).
+        backend: ``"cpu"``, ``"warp"`` or ``"auto"`` (see the module docstring); ``None``:
+            :data:`~clar_rl.cloud_spec.DEFAULT_BACKEND`.
         device: output device (cpu backend; default ``"cpu"``) or Warp device (warp backend;
             default: GPU if Warp sees one).
         seed: env ``i`` is seeded ``seed + i`` on both backends.
@@ -86,7 +75,9 @@ def make_batched_env(
 
     from clar_rl.envs.metaworld_env import make_metaworld_env
 
-    backend = resolve_backend(backend, task, device)
+    from clar_rl.cloud_spec import DEFAULT_BACKEND
+
+    backend = resolve_backend(DEFAULT_BACKEND if backend is None else backend, task, device)
     if backend == "warp":
         from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
 

@@ -15,6 +15,7 @@ import mujoco
 from torchrl.envs.transforms import Compose
 
 from clar_rl import keys
+from clar_rl.cloud_spec import CloudSpec
 from clar_rl.transforms._base import DropKeys, TensorDictTransform
 from clar_rl.transforms.camera import OverrideCameraPose, model_camera_pose, model_with_fovy
 from clar_rl.transforms.pointcloud import (
@@ -63,12 +64,13 @@ from clar_rl.transforms.clar import CLAREncode, PatchGroup  # noqa: E402
 
 def point_cloud_transforms(
     task: str | mujoco.MjModel,
-    cameras: str | Sequence[str] = ("corner",),
+    cameras: str | Sequence[str] | None = None,
     *,
-    height: int = 128,
-    width: int = 128,
-    num_points: int = 1024,
-    colors: bool = False,
+    cloud: CloudSpec | None = None,
+    height: int | None = None,
+    width: int | None = None,
+    num_points: int | None = None,
+    colors: bool | None = None,
     crop: dict | None = None,
     keep_images: bool = False,
     device: str | None = None,
@@ -80,45 +82,44 @@ def point_cloud_transforms(
 
     Args:
         task: MetaWorld task name (its model and default crop box are used) or a ``MjModel``.
-        cameras: cameras to fuse.
-        height, width: render size in pixels.
-        num_points: FPS output size.
-        colors: append rgb in [0, 1] to each point (``(*B, N, 6)``).
-        crop: overrides for :class:`CropWorkspace` (``low``, ``high``, ``table_z``).
+        cloud: the cloud settings as one :class:`~clar_rl.cloud_spec.CloudSpec` (cameras, size,
+            points, crop, colours, sites, moved cameras). Or, instead, the settings one by one:
+            ``cameras``, ``height``, ``width``, ``num_points``, ``colors``, ``crop``, ``sitegroup``,
+            ``camera_poses`` (unset: the spec's defaults: ``("corner",)``, 128 x 128 px, 1024
+            points, no colours, the task's crop box, MuJoCo's site groups ``(1, 1, 1, 0, 0, 0)``).
+            Passing both is an error.
         keep_images: keep the per-camera images and points in the output (large); by default only
             the cloud (and ``render_state``) stay.
         device: render device (``None``: GPU if Warp sees one).
         fps_backend: backend of :func:`clar_rl.ops.fps.farthest_point_sample`.
-        sitegroup: site groups drawn into the cloud (MuJoCo's ``mjvOption.sitegroup``; default
-            ``(1, 1, 1, 0, 0, 0)`` as MuJoCo's renderer: goal markers and arm spheres are points).
-        camera_poses: moved cameras, ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``
-            (e.g. from :func:`clar_rl.ops.camera.orbit_camera`): an :class:`OverrideCameraPose`
-            before the renderer writes the pose into every ``render_state``, and the renderer draws
-            a model copy with that fovy. The renderer then reads ``render_state`` only
-            (``source="render_state"``), never a warp env's data in place.
+
+    Moved cameras (``camera_poses``, ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``,
+    e.g. from :func:`clar_rl.ops.camera.orbit_camera`): an :class:`OverrideCameraPose` before the
+    renderer writes the pose into every ``render_state``, and the renderer draws a model copy with
+    that fovy. The renderer then reads ``render_state`` only (``source="render_state"``), never a
+    warp env's data in place.
     """
-    cameras = [cameras] if isinstance(cameras, str) else list(cameras)
+    cloud = CloudSpec.resolve(cloud, "point_cloud_transforms", cameras=cameras, height=height, width=width,
+                              num_points=num_points, colors=colors, crop=crop, sitegroup=sitegroup,
+                              camera_poses=camera_poses)
+    cameras = list(cloud.cameras)
     task_name = task if isinstance(task, str) else None
-    crop = dict(crop or {})
     model, pre, source = task, [], "auto"
-    if camera_poses:
+    if cloud.camera_poses:
         from clar_rl.envs import task_model
 
-        unused = [name for name in camera_poses if name not in cameras]
-        if unused:
-            raise ValueError(f"camera_poses moves {unused}, which this chain does not render (cameras={cameras})")
         model = task_model(task) if isinstance(task, str) else task
-        pre = [OverrideCameraPose(model, camera_poses)]
-        fovy = {name: pose[2] for name, pose in camera_poses.items() if len(pose) == 3 and pose[2] is not None}
+        pre = [OverrideCameraPose(model, cloud.camera_poses)]
+        fovy = {name: pose[2] for name, pose in cloud.camera_poses.items() if len(pose) == 3 and pose[2] is not None}
         model = model_with_fovy(model, fovy) if fovy else model
         source = "render_state"  # the override lives in render_state: an in-place render would miss it
     transforms = pre + [
-        RenderRGBD(model, cameras, height, width, rgb=colors or keep_images, depth=True, device=device,
-                   sitegroup=sitegroup, source=source),
-        DepthToPointCloud(cameras, colors=colors),
-        FusePointClouds(cameras, colors=colors),
-        CropWorkspace(task=task_name, cameras=cameras, **crop),
-        FarthestPointSample(num_points, backend=fps_backend),
+        RenderRGBD(model, cameras, cloud.height, cloud.width, rgb=cloud.colors or keep_images, depth=True,
+                   device=device, sitegroup=cloud.sitegroup, source=source),
+        DepthToPointCloud(cameras, colors=cloud.colors),
+        FusePointClouds(cameras, colors=cloud.colors),
+        CropWorkspace(task=task_name, cameras=cameras, **(cloud.crop or {})),
+        FarthestPointSample(cloud.num_points, backend=fps_backend),
     ]
     if not keep_images:
         transforms.append(DropKeys(keys.CAMERAS))

@@ -15,6 +15,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl import keys
+from clar_rl.cloud_spec import normalize_cameras
 from clar_rl.envs.tasks import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
 from clar_rl.ops import cloud as ops_cloud
 from clar_rl.ops.cloud import compact_valid
@@ -60,7 +61,7 @@ class DepthToPointCloud(TensorDictTransform):
         root: str = keys.CAMERAS,
     ):
         super().__init__(in_keys=[], out_keys=[])
-        self.cameras = [cameras] if isinstance(cameras, str) else list(cameras)
+        self.cameras = list(normalize_cameras(cameras))
         self.colors = colors
         self.max_depth = max_depth
         self.root = root
@@ -116,7 +117,7 @@ class FusePointClouds(TensorDictTransform):
         valid_key: str = keys.POINT_CLOUD_VALID,
     ):
         super().__init__(in_keys=[], out_keys=[out_key, valid_key])
-        self.cameras = [cameras] if isinstance(cameras, str) else list(cameras)
+        self.cameras = list(normalize_cameras(cameras))
         self.colors = colors
         self.root = root
 

@@ -10,6 +10,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl import keys
+from clar_rl.cloud_spec import normalize_cameras
 from clar_rl.envs.scene import WarpScene, resolve_cameras
 from clar_rl.envs.sites import check_sitegroup, site_geoms
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
@@ -88,9 +89,8 @@ class RenderRGBD(TensorDictTransform):
         self.mj_model = model
         self.sitegroup = check_sitegroup(sitegroup)
         site_geoms(model, self.sitegroup)  # fail early when the sites cannot be drawn (no spec)
-        cameras = [cameras] if isinstance(cameras, str) else list(cameras)
         resolve_cameras(model, cameras)  # fail early, naming the valid cameras
-        self.cameras = cameras
+        self.cameras = list(normalize_cameras(cameras))
         self.height, self.width = int(height), int(width)
         self.outputs = {"rgb": rgb, "depth": depth, "segmentation": segmentation}
         self._device = device

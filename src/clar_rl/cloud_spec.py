@@ -1,0 +1,309 @@
+"""What a point cloud is made with (:class:`CloudSpec`) and which physics runs (:class:`Backend`).
+
+Both are validated once, where they enter (a config, a manifest, a caller's keyword arguments),
+and then passed whole: demo collection, the evaluation pool, :class:`~clar_rl.rollout.TaskPool`
+and :func:`~clar_rl.transforms.point_cloud_transforms` take a ``CloudSpec``, never seven loose
+settings that each layer would re-check and re-normalise.
+
+:meth:`CloudSpec.to_dict` gives the fields of a demo set's identity (``cameras`` as a list,
+``sitegroup`` as a list: the manifests' JSON) and :meth:`CloudSpec.from_dict` reads them back, with
+the value of a field for manifests written before it existed (:data:`CLOUD_LEGACY`: no sites drawn,
+no colours, no crop override).
+
+Adding a cloud setting: give :class:`CloudSpec` the field (with its default and its check in
+``__post_init__``), add its pre-existence value to :data:`CLOUD_LEGACY` if old manifests lack it,
+and give a config the flat field of the same name: :meth:`CloudSpec.from_fields` picks it up
+(``DemoConfig.cloud``, the identity, the pool and the chain then carry it).
+
+This module sits beside :mod:`clar_rl.ops` (it imports no data, rollout or bc module); the checks
+that need a task's model (its cameras, its warp port) import :mod:`clar_rl.envs` when called.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import operator
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
+
+__all__ = [
+    "BACKEND_CHOICES",
+    "DEFAULT_BACKEND",
+    "CLOUD_LEGACY",
+    "Backend",
+    "CloudSpec",
+    "check_cameras",
+    "check_int",
+    "normalize_cameras",
+]
+
+#: the physics a caller may ask for; ``"auto"`` resolves to one of the other two
+BACKEND_CHOICES = ("cpu", "warp", "auto")
+#: the one default of every signature and config that takes a backend
+DEFAULT_BACKEND = "auto"
+#: the value of a cloud field for manifests written before the field was recorded
+CLOUD_LEGACY: dict[str, Any] = {"sitegroup": list(NO_SITES), "colors": False, "crop": None}
+
+
+def check_int(name: str, value: Any, *, low: int | None = None, high: int | None = None, none: str | None = None) -> int | None:
+    """``value`` as an int within ``[low, high]``, else ``ValueError`` naming the field and the valid
+    values (bools and non-integers such as 2.5 are refused, never rounded). ``none``: what ``None``
+    means (then ``None`` is valid and returned as is)."""
+    if value is None and none is not None:
+        return None
+    valid = (f">= {low}" if high is None else f"in [{low}, {high}]") if low is not None else f"<= {high}"
+    alt = f", or null for {none}" if none is not None else ""
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        v = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an integer {valid}{alt}; got {value!r}") from None
+    if (low is not None and v < low) or (high is not None and v > high):
+        raise ValueError(f"{name} must be an integer {valid}{alt}; got {v}")
+    return int(v)
+
+
+def normalize_cameras(cameras: Any, name: str = "cameras") -> tuple[str, ...]:
+    """The one normalisation of ``cameras``: a name or a sequence of distinct names -> a tuple
+    (``ValueError`` naming ``name`` for none, a non-name or a repeated one)."""
+    cams = (cameras,) if isinstance(cameras, str) else tuple(cameras or ())
+    if not cams:
+        raise ValueError(f"{name} is empty: name at least one camera, e.g. {name}=[corner]")
+    bad = [c for c in cams if not isinstance(c, str)]
+    if bad:
+        raise ValueError(f"{name} must be camera names, got {list(cams)!r}")
+    dup = sorted({c for c in cams if cams.count(c) > 1})
+    if dup:
+        raise ValueError(f"{name}={list(cams)} lists {dup} more than once: cameras must be distinct")
+    return cams
+
+
+def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> list[str]:
+    """``cameras`` as a list of distinct camera names that every task's model has, else
+    ``ValueError`` naming the field and the valid cameras."""
+    from clar_rl.envs.metaworld_env import task_model
+    from clar_rl.envs.scene import resolve_cameras
+
+    cams = list(normalize_cameras(cameras, name))
+    for task in tasks:
+        try:
+            resolve_cameras(task_model(task), cams)
+        except ValueError as err:
+            raise ValueError(f"{name}={cams}: {err}") from None
+    return cams
+
+
+def _check_crop(crop: Any) -> dict | None:
+    from clar_rl.ops.cloud import check_box
+
+    if crop is None:
+        return None
+    if not isinstance(crop, Mapping):
+        raise ValueError(f"crop must be a mapping with keys low, high, table_z (or crop=null), got {crop!r}")
+    crop = dict(crop)
+    unknown = sorted(set(crop) - {"low", "high", "table_z"})
+    if unknown:
+        raise ValueError(f"crop has unknown keys {unknown}; valid: low, high, table_z (or crop=null)")
+    try:
+        check_box(crop.get("low"), crop.get("high"))
+    except ValueError as err:
+        raise ValueError(f"crop: {err}") from None
+    return crop
+
+
+@dataclass(frozen=True)
+class CloudSpec:
+    """How observations become a world-frame cloud: ``(*B, num_points, 3|6)`` float32 metres.
+
+    Args:
+        cameras: cameras fused into the cloud (a name or distinct names; stored as a tuple).
+        height, width: render size, pixels.
+        num_points: FPS output size.
+        crop: overrides of the task's workspace box (``low``, ``high`` ``(x, y, z)`` metres,
+            ``table_z``); ``None``: the task's default box.
+        colors: append rgb in [0, 1] to each point (``(*B, N, 6)``).
+        sitegroup: site groups drawn (MuJoCo's ``mjvOption.sitegroup``, 6 flags of 0/1; ``None``:
+            MuJoCo's default ``(1, 1, 1, 0, 0, 0)``).
+        camera_poses: moved cameras ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``
+            (checked against the model where the chain is built); ``None``: the model's poses.
+
+    Every field is checked here (``ValueError`` naming the field and the valid values); nothing
+    downstream re-checks or re-normalises it. ``dataclasses.replace(spec, cameras=...)`` makes a
+    variant (checked again).
+    """
+
+    cameras: tuple[str, ...] = ("corner",)
+    height: int = 128
+    width: int = 128
+    num_points: int = 1024
+    crop: dict | None = None
+    colors: bool = False
+    sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
+    camera_poses: Mapping[str, tuple] | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        from clar_rl.ops.cloud import check_num_points
+
+        cams = normalize_cameras(self.cameras, "cameras")
+        set_ = object.__setattr__
+        set_(self, "cameras", cams)
+        set_(self, "height", check_int("height", self.height, low=1))
+        set_(self, "width", check_int("width", self.width, low=1))
+        set_(self, "num_points", check_num_points(self.num_points))
+        set_(self, "crop", _check_crop(self.crop))
+        if not isinstance(self.colors, bool):
+            raise ValueError(f"colors must be true or false, got {self.colors!r}")
+        set_(self, "sitegroup", check_sitegroup(self.sitegroup))
+        if self.camera_poses:
+            poses = dict(self.camera_poses)
+            unused = [name for name in poses if name not in cams]
+            if unused:
+                raise ValueError(f"camera_poses moves {unused}, which this chain does not render (cameras={list(cams)})")
+            set_(self, "camera_poses", poses)
+        else:
+            set_(self, "camera_poses", None)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_fields(cls, obj: Any) -> "CloudSpec":
+        """The spec of a config with flat fields of the same names (e.g. ``DemoConfig``); fields
+        the object lacks keep their defaults."""
+        return cls(**{n: getattr(obj, n) for n in cls.field_names() if hasattr(obj, n)})
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "CloudSpec":
+        """The spec recorded in an identity or manifest dict (other keys are ignored). A field the
+        dict lacks (a manifest written before it was recorded) takes its :data:`CLOUD_LEGACY`
+        value (``sitegroup``: no sites), else the default."""
+        values = {**CLOUD_LEGACY, **{n: d[n] for n in cls.field_names() if n in d}}
+        return cls(**values)
+
+    @classmethod
+    def resolve(cls, cloud: "CloudSpec | None", where: str, **kwargs: Any) -> "CloudSpec":
+        """``cloud``, or a spec of the loose keyword arguments given (``None``: not given).
+
+        For the functions that still take the settings one by one (``point_cloud_transforms``,
+        ``TaskPool``): passing both ``cloud`` and a setting is an error naming them."""
+        given = {k: v for k, v in kwargs.items() if v is not None}
+        unknown = sorted(set(given) - set(cls.field_names()))
+        if unknown:
+            raise TypeError(f"{where}: unknown cloud settings {unknown}; valid: {', '.join(cls.field_names())}")
+        if cloud is None:
+            return cls(**given)
+        if not isinstance(cloud, CloudSpec):
+            raise TypeError(f"{where}: cloud must be a CloudSpec, got {type(cloud).__name__}")
+        if given:
+            raise ValueError(f"{where}: pass the cloud settings either as cloud=CloudSpec(...) or one by one, not "
+                             f"both (got cloud and {sorted(given)}); use dataclasses.replace(cloud, ...) for a variant")
+        return cloud
+
+    def replace(self, **changes: Any) -> "CloudSpec":
+        """A checked copy with ``changes`` (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    # ------------------------------------------------------------------ checks and views
+    def check_tasks(self, tasks: Sequence[str]) -> "CloudSpec":
+        """``self`` when every task's model has :attr:`cameras`, else ``ValueError`` naming the
+        valid cameras (the check that needs the models, done once where the tasks are known)."""
+        check_cameras(self.cameras, tasks)
+        return self
+
+    @property
+    def channels(self) -> int:
+        """3 (xyz) or 6 (xyz + rgb)."""
+        return 6 if self.colors else 3
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form recorded in identities and manifests: ``cameras``, ``height``, ``width``,
+        ``num_points``, ``crop``, ``colors``, ``sitegroup`` (lists, not tuples), and ``camera_poses``
+        (as nested lists) only when cameras are moved."""
+        out = {"cameras": list(self.cameras), "height": self.height, "width": self.width,
+               "num_points": self.num_points, "crop": None if self.crop is None else dict(self.crop),
+               "colors": self.colors, "sitegroup": list(self.sitegroup)}
+        if self.camera_poses:
+            out["camera_poses"] = {name: [_plain(v) for v in pose] for name, pose in self.camera_poses.items()}
+        return out
+
+
+def _plain(v: Any) -> Any:
+    """Arrays and tensors as nested lists (JSON), numbers and None as they are."""
+    return v.tolist() if hasattr(v, "tolist") else v
+
+
+# ----------------------------------------------------------------------------------------------
+# Physics backend
+# ----------------------------------------------------------------------------------------------
+class Backend(str):
+    """The physics a batch of tasks runs on, resolved: ``"cpu"`` (C MuJoCo) or ``"warp"``
+    (mujoco-warp). A ``str`` (``pool.backend == "warp"``, JSON, ``repr`` and identities as the
+    plain name), with :attr:`requested` the choice it came from (``"cpu"``, ``"warp"`` or ``"auto"``).
+
+    ``"auto"`` picks ``"warp"`` when the device is a GPU (``device=None``: Warp sees one) and every
+    task is ported (:data:`clar_rl.envs.warp_tasks.WARP_TASKS`), else ``"cpu"``: one backend for
+    the whole batch.
+    """
+
+    requested: str
+
+    def __new__(cls, name: str, requested: str | None = None) -> "Backend":
+        if name not in ("cpu", "warp"):
+            raise ValueError(f"a resolved backend is 'cpu' or 'warp', got {name!r}")
+        self = super().__new__(cls, name)
+        self.requested = requested or name
+        return self
+
+    def __reduce__(self):  # pickles (ParallelEnv workers, multiprocessing) with its choice
+        return (Backend, (str(self), self.requested))
+
+    @staticmethod
+    def check(value: Any, name: str = "backend") -> str:
+        """``value`` if it is one of :data:`BACKEND_CHOICES`, else ``ValueError`` naming ``name``
+        and the choices. For configs, which resolve ``"auto"`` only where the device is known."""
+        if isinstance(value, Backend):
+            return value.requested
+        if value not in BACKEND_CHOICES:
+            raise ValueError(f"{name} must be one of {BACKEND_CHOICES}, got {value!r}")
+        return value
+
+    @classmethod
+    def parse(cls, value: Any, tasks: str | Sequence[str], device: str | None = None, name: str = "backend") -> "Backend":
+        """The backend ``value`` (a choice, or a :class:`Backend` already resolved) gives for
+        ``tasks`` on ``device``.
+
+        Raises:
+            ValueError: ``value`` not in :data:`BACKEND_CHOICES`, or warp for a task that is not
+                ported (both messages list the valid choices).
+        """
+        from clar_rl.envs.tasks import normalize_task
+        from clar_rl.envs.warp_tasks import WARP_TASKS
+
+        requested = cls.check(value, name)
+        tasks = [normalize_task(t) for t in ([tasks] if isinstance(tasks, str) else tasks)]
+        unported = [t for t in dict.fromkeys(tasks) if t not in WARP_TASKS]
+        if isinstance(value, Backend):  # resolved already: only check that it fits these tasks
+            if value == "warp" and unported:
+                raise ValueError(_unported(unported, WARP_TASKS, name))
+            return value
+        if requested == "warp" and unported:
+            raise ValueError(_unported(unported, WARP_TASKS, name))
+        if requested != "auto":
+            return cls(requested)
+        if unported:
+            return cls("cpu", "auto")
+        from clar_rl.envs.metaworld_warp import default_warp_device
+
+        gpu = str(device if device is not None else default_warp_device()).startswith("cuda")
+        return cls("warp" if gpu else "cpu", "auto")
+
+
+def _unported(unported: list[str], ported: Any, name: str) -> str:
+    return (f"{name}='warp': task(s) {unported} are not ported to mujoco-warp; ported: {', '.join(ported)} "
+            f"(or use {name}='cpu' / 'auto')")
