@@ -204,21 +204,26 @@ def test_truncated_or_missing_shard_files_are_refused_and_left_as_they_are(demos
 
 
 def test_bad_feature_cache_is_recomputed_with_a_warning(demos, tmp_path):
-    from safetensors.torch import load
-
     d = _copy(demos, tmp_path / "demos")
     first = train_bc(tiny_cfg(d, tmp_path / "a"))
-    cache = next((d / "reach" / "features").glob("*.safetensors"))
-    good = load(cache.read_bytes())["feature"]  # (not a memory map of a file the test truncates)
-    cache.write_bytes(cache.read_bytes()[:100])  # truncated
-    with pytest.warns(RuntimeWarning, match="recomputing"):
+    entry = next(p for p in (d / "reach" / "features").iterdir() if not p.name.startswith("."))
+    cache = entry / "data" / "feature.memmap"
+    good = cache.read_bytes()
+    cache.write_bytes(good[:100])  # truncated
+    with pytest.warns(RuntimeWarning, match=r"feature\.memmap: truncated.*recomputing"):
         again = train_bc(tiny_cfg(d, tmp_path / "b"))
     assert again["tasks"] == first["tasks"]
-    torch.testing.assert_close(load(cache.read_bytes())["feature"], good)  # rewritten whole
-    cache.with_suffix(".json").unlink()  # a cache from before checksums (legacy), then broken
-    cache.write_bytes(b"not a safetensors file")
-    with pytest.warns(RuntimeWarning, match="recomputing"):
+    assert cache.read_bytes() == good  # rewritten whole
+    flipped = bytearray(good)
+    flipped[-1] ^= 0xFF  # same size, one changed byte
+    cache.write_bytes(bytes(flipped))
+    with pytest.warns(RuntimeWarning, match="sha256 differs.*recomputing"):
         train_bc(tiny_cfg(d, tmp_path / "c"))
+    assert cache.read_bytes() == good
+    (entry / "manifest.json").write_text("{broken")
+    with pytest.warns(RuntimeWarning, match="recomputing"):
+        train_bc(tiny_cfg(d, tmp_path / "d"))
+    assert cache.read_bytes() == good
 
 
 def test_nonfinite_loss_stops_training_naming_epoch_and_batch(demos, tmp_path):

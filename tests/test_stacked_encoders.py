@@ -174,7 +174,7 @@ def test_grouping_cache_gives_the_features_of_grouping_on_the_fly(tmp_path, norm
     pts = torch.rand(6, 128, 3) - 0.5
     index = cached_group_index(enc, pts, tmp_path, {"task": "x"}, torch.device("cpu"), batch=4)
     assert {v.dtype for v in index.values()} == {torch.int16}  # 128 points: a quarter of a float32 cloud
-    assert len(list(tmp_path.glob("*.safetensors"))) == 1
+    assert len(list(tmp_path.glob("*/manifest.json"))) == 1  # one clar_rl.store.FeatureCache entry
     again = cached_group_index(enc, pts, tmp_path, {"task": "x"}, torch.device("cpu"))  # read from the file
     assert all(torch.equal(index[k], again[k]) for k in index)
     with torch.no_grad():
@@ -187,7 +187,7 @@ def test_grouping_cache_gives_the_features_of_grouping_on_the_fly(tmp_path, norm
     _, patches, _ = group_patches(cloud, c.num_groups, c.group_size)
     assert torch.equal(enc.prepare(pts, index)[0], patches * c.input_scale)
     other = cached_group_index(enc, pts, tmp_path, {"task": "y"}, torch.device("cpu"))
-    assert all(torch.equal(index[k], other[k]) for k in index) and len(list(tmp_path.glob("*.safetensors"))) == 2
+    assert all(torch.equal(index[k], other[k]) for k in index) and len(list(tmp_path.glob("*/manifest.json"))) == 2
     assert cached_group_index(PointNetEncoder(), pts, tmp_path, {}, torch.device("cpu")) is None  # nothing to cache
 
 

@@ -1,7 +1,7 @@
 """The training rows of a behaviour-cloning run: demos -> per-task train / val rows.
 
-A frozen encoder's features are computed once per demo set and cached beside it with a checksum
-(``<demos>/<task>/features/<key>.safetensors`` + ``<key>.json``); a trained CLAR encoder's FPS +
+A frozen encoder's features are computed once per demo set and cached beside it, checksummed
+(``<demos>/<task>/features/<key>/``, a :class:`clar_rl.store.FeatureCache` entry); a trained CLAR encoder's FPS +
 KNN grouping is cached once per demo frame (:func:`clar_rl.policies.grouping.cached_group_index`);
 multitask runs add each episode's instruction feature. Used by :mod:`clar_rl.bc` (which
 re-exports these names).
@@ -10,8 +10,6 @@ re-exports these names).
 from __future__ import annotations
 
 import hashlib
-import json
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +22,7 @@ from clar_rl.bc_config import BCConfig
 from clar_rl.data.demos import load_demo_task
 from clar_rl.envs import task_instructions
 from clar_rl.policies.grouping import cached_group_index
-from clar_rl.store import CorruptArtifact, atomic_file, read_verified
+from clar_rl.store import CorruptArtifact, FeatureCache
 
 __all__ = ["TaskData", "cached_features", "compute_features", "instruction_features", "load_text_features", "prepare_data"]
 
@@ -49,12 +47,13 @@ def instruction_features(task: str, n: int, table: dict[str, torch.Tensor]) -> t
     return feats[torch.arange(n) % len(texts)]
 
 
-def _encoder_key(encoder: torch.nn.Module, extra: dict[str, Any]) -> str:
-    h = hashlib.sha256(json.dumps(extra, sort_keys=True, default=str).encode())
+def encoder_digest(encoder: torch.nn.Module) -> str:
+    """sha256 of an encoder's state dict (names, values): what its features depend on."""
+    h = hashlib.sha256()
     for name, t in sorted(encoder.state_dict().items()):
         h.update(name.encode())
         h.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()[:16]
+    return h.hexdigest()
 
 
 @torch.no_grad()
@@ -70,52 +69,31 @@ def compute_features(encoder: torch.nn.Module, points: torch.Tensor, device: tor
     return torch.cat(out)
 
 
-def _read_feature_cache(path: Path, rows: int) -> torch.Tensor | None:
-    """The cached (rows, D) features at ``path`` if they verify, else ``None`` (with a warning).
-
-    The cache's sidecar ``<key>.json`` records sha256 and size (checked before the file is read;
-    read-only, never rewritten here). A cache written before sidecars existed (legacy) is read
-    if it parses and has the right shape."""
-    from safetensors.torch import load as load_bytes
-
-    meta_path = path.with_suffix(".json")
-    try:
-        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-        buf = read_verified(path, size=meta.get("bytes"), sha256=meta.get("sha256"),
-                            redo="It is recomputed now.")
-        f = load_bytes(bytes(buf))["feature"]
-        if f.dim() != 2 or f.shape[0] != rows:
-            raise CorruptArtifact(f"{path}: holds {tuple(f.shape)} features, ({rows}, D) expected", path)
-        return f
-    except Exception as err:  # noqa: BLE001 - a bad cache of any kind is recomputed, never trusted
-        warnings.warn(f"feature cache {path} is unusable ({type(err).__name__}: {err}); recomputing it",
-                      RuntimeWarning, stacklevel=3)
-        return None
+#: the manifest kind of a frozen encoder's features beside a demo set
+FEATURE_CACHE_KIND = "clar_rl.bc.features"
 
 
 def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
                     device: torch.device, batch: int = 256, progress: bool = False) -> torch.Tensor:
-    """Features of a frozen encoder, computed once per (encoder weights, data) and cached with a
-    checksum (:func:`_read_feature_cache`); a missing, truncated or changed cache is recomputed."""
-    from safetensors.torch import save as save_bytes
+    """``(M, D)`` features of a frozen encoder for ``points (M, N, 3|6)``, computed once per
+    (encoder weights, ``key_extra``: task, episodes, the demo set's identity and shard checksums)
+    and kept in ``cache_dir`` (:class:`clar_rl.store.FeatureCache`, checksummed); a missing,
+    truncated or changed entry is recomputed (with a warning when it was damaged)."""
+    rows = points.shape[0]
 
-    key = _encoder_key(encoder, key_extra)
-    path = cache_dir / f"{key}.safetensors"
-    if path.exists():
-        f = _read_feature_cache(path, points.shape[0])
-        if f is not None:
-            return f
-    f = compute_features(encoder, points, device, batch, progress, desc=f"features {cache_dir.parent.name}")
-    data = save_bytes({"feature": f.contiguous()})
-    try:
-        with atomic_file(path) as tmp:
-            tmp.write_bytes(data)
-        with atomic_file(path.with_suffix(".json")) as tmp:
-            tmp.write_text(json.dumps({"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
-                                       "shape": list(f.shape), "key": key_extra}, default=str))
-    except OSError:  # read-only demo set: compute every run
-        pass
-    return f
+    def check(td) -> None:
+        f = td.get("feature", None)
+        if f is None or f.dim() != 2 or f.shape[0] != rows:
+            raise CorruptArtifact(f"holds {None if f is None else tuple(f.shape)} features, ({rows}, D) expected")
+
+    def compute(folder: Path) -> dict[str, int]:
+        f = compute_features(encoder, points, device, batch, progress, desc=f"features {cache_dir.parent.name}")
+        TensorDict({"feature": f.contiguous()}, batch_size=[rows]).memmap_(folder)
+        return {"rows": rows, "dim": f.shape[1]}
+
+    cache = FeatureCache(cache_dir, kind=FEATURE_CACHE_KIND)
+    identity = {"encoder": encoder_digest(encoder), **key_extra}
+    return cache.get(identity, compute, check=check).get("feature")
 
 
 @dataclass

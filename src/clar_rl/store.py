@@ -20,6 +20,10 @@ One implementation of each idea, shared by demo sets, feature caches and behavio
   with its process (kill -9 included), so it never needs cleaning up.
 - **owned folders**: :func:`remove_owned_dir` deletes a folder only when it holds nothing but what
   its writer writes, never one that is or contains a data set.
+- **one feature cache**: :class:`FeatureCache`, values computed once and kept keyed on everything
+  they depend on (a frozen encoder's features beside a demo set, a frozen teacher's outputs of a
+  pre-training set, a trained encoder's patch grouping); a damaged entry is recomputed with a
+  warning.
 """
 
 from __future__ import annotations
@@ -68,6 +72,8 @@ __all__ = [
     "FolderLock",
     "manifest_kinds_inside",
     "remove_owned_dir",
+    "identity_key",
+    "FeatureCache",
 ]
 
 TMP_PREFIX = ".tmp-"
@@ -516,3 +522,125 @@ def remove_owned_dir(folder: str | os.PathLike, *, entries: Iterable[str], kinds
                             "move those files away yourself.")
     if not dry_run:
         shutil.rmtree(folder)
+
+
+# ----------------------------------------------------------------------------------------------
+# one feature cache
+# ----------------------------------------------------------------------------------------------
+def identity_key(identity: Mapping[str, Any]) -> str:
+    """Short stable hash (16 hex digits) of an identity dict (keys sorted, JSON)."""
+    return hashlib.sha256(json.dumps(dict(identity), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class FeatureCache:
+    """Values computed once from their inputs and kept on disk, keyed on everything they depend on.
+
+    Entry ``<root>/<prefix><key>/`` (``key = identity_key(identity)``): ``data/``, a
+    ``TensorDict.memmap_`` directory, and ``manifest.json`` (kind, the identity, sha256 and size of
+    every file). An entry is written under a temp name and renamed when complete
+    (:func:`atomic_dir`), so a half-written one never exists; it is verified whenever it is read
+    (sizes, then sha256; read-only), and an entry that does not verify, or that ``check`` refuses,
+    is recomputed with a ``RuntimeWarning`` naming it (never trusted, never an error). Where the
+    root cannot be written (a read-only data set) the values are computed every time.
+
+    Args:
+        root: the folder of the entries.
+        kind: the manifests' ``kind`` (what the values are).
+        prefix: of the entry names.
+        format_version: stored in the manifests; part of the key.
+
+    Usage::
+
+        cache = FeatureCache(demos / "reach" / "features", kind="clar_rl.bc_features")
+        td = cache.get(identity, lambda d: TensorDict({"feature": f()}, [M]).memmap_(d))
+    """
+
+    def __init__(self, root: str | os.PathLike, *, kind: str, prefix: str = "", format_version: int = 1):
+        self.root, self.kind, self.prefix, self.format_version = Path(root), kind, prefix, int(format_version)
+
+    def key(self, identity: Mapping[str, Any]) -> str:
+        return identity_key({**identity, "format_version": self.format_version})
+
+    def entry(self, identity: Mapping[str, Any]) -> Path:
+        """The entry folder of ``identity`` (whether or not it exists)."""
+        return self.root / f"{self.prefix}{self.key(identity)}"
+
+    def load(self, identity: Mapping[str, Any], *, check: Any = None, mmap: bool = False) -> Any:
+        """The stored values of ``identity`` (a TensorDict), or ``None`` when there are none, or
+        (with a warning) when they do not verify or ``check(values)`` raises.
+
+        ``mmap``: memory-map the verified files (large values) instead of reading them into memory."""
+        entry = self.entry(identity)
+        if not (entry / MANIFEST_NAME).exists():
+            return None
+        try:
+            from clar_rl.manifest import read_manifest
+
+            m = read_manifest(entry)
+            if m.get("kind") != self.kind or m.get("key") != self.key(identity):
+                raise CorruptArtifact(f"{entry}: holds {m.get('kind')!r} key {m.get('key')!r}, not this entry", entry)
+            sizes = m.get("bytes", {})
+            records = {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in m.get("checksums", {}).items()}
+            if mmap:
+                from tensordict import TensorDict
+
+                for f, r in records.items():  # streamed: never the whole of a large file in memory
+                    if file_record(entry / f) != r:
+                        raise _corrupt(entry / f, "its size or sha256 differs from the ones recorded when it was written", "")
+                values = TensorDict.load_memmap(entry / "data")
+            else:
+                values, _ = read_memmap_dir(entry / "data", records=records, prefix="data/")
+            if check is not None:
+                check(values)
+            return values
+        except Exception as err:  # noqa: BLE001 - a bad cache of any kind is recomputed, never trusted
+            import warnings
+
+            warnings.warn(f"feature cache {entry} is unusable ({type(err).__name__}: {err}); recomputing it",
+                          RuntimeWarning, stacklevel=3)
+            return None
+
+    def get(self, identity: Mapping[str, Any], compute: Any, *, check: Any = None, mmap: bool = False,
+            config: Any = None, force: bool = False) -> Any:
+        """The values of ``identity``: loaded (:meth:`load`) or computed and stored.
+
+        ``compute(folder)`` writes them into the empty ``folder`` as a tensordict memmap
+        (``td.memmap_(folder)``, or ``make_memmap`` piece by piece for values larger than memory)
+        and may return counts for the manifest. ``config``: recorded in the manifest as it is.
+        ``force``: recompute even when a valid entry exists."""
+        if not force and (found := self.load(identity, check=check, mmap=mmap)) is not None:
+            return found
+        entry = self.entry(identity)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            writable = os.access(self.root, os.W_OK)
+        except OSError:
+            writable = False
+        if not writable:  # a read-only data set: compute into a temp folder, every time
+            import tempfile
+
+            with tempfile.TemporaryDirectory() as d:
+                compute(Path(d) / "data")
+                return read_memmap_dir(Path(d) / "data")[0]
+        if entry.exists():  # unusable (warned) or forced: replaced whole
+            shutil.rmtree(entry)
+        try:
+            with atomic_dir(entry) as tmp:
+                counts = compute(tmp / "data")
+                files = sorted(p.relative_to(tmp).as_posix() for p in (tmp / "data").rglob("*") if p.is_file())
+                recs = file_records(tmp, files)
+                from clar_rl.manifest import write_manifest
+
+                write_manifest(tmp, kind=self.kind, format_version=self.format_version, config=config,
+                               counts=dict(counts or {}),
+                               extra={"key": self.key(identity), "identity": dict(identity),
+                                      "checksums": {f: r["sha256"] for f, r in recs.items()},
+                                      "bytes": {f: r["bytes"] for f, r in recs.items()}})
+        except OSError:
+            if not (entry / MANIFEST_NAME).exists():
+                raise
+            # another process stored the same entry meanwhile (the rename found it): read theirs
+        values = self.load(identity, check=check, mmap=mmap)
+        if values is None:
+            raise CorruptArtifact(f"{entry}: the feature cache just written does not read back", entry)
+        return values

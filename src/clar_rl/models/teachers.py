@@ -590,15 +590,17 @@ def dataset_fingerprint(dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB), *, 
 
 
 class TeacherFeatureCache:
-    """Frozen image-teacher outputs for a data set, computed once and memory-mapped.
+    """Frozen image-teacher outputs for a data set, computed once and memory-mapped: a
+    :class:`clar_rl.store.FeatureCache` (checksummed, written atomically, a damaged entry
+    recomputed with a warning) laid out per teacher.
 
     Keyed on content: ``root/<kind>-<hash of teacher.describe()>/data-<key>/`` where the key hashes
     the teacher's description, the image key, the storage dtype and the data set's content
     (:func:`dataset_fingerprint`), so another data set (even of the same size), another teacher or
-    another image key never reuses these features. Each entry holds a tensordict memmap with
-    ``views/image_feature`` (N, V, D), ``views/image_feature_map`` (N, V, C, h, w) (``dtype``,
+    another image key never reuses these features. Each entry holds a tensordict memmap (``data/``)
+    with ``views/image_feature`` (N, V, D), ``views/image_feature_map`` (N, V, C, h, w) (``dtype``,
     float16 by default to halve the disk), ``views/image_uv_scale`` (N, V, 2) float32, and a
-    ``manifest.json`` written last (its presence marks a complete cache).
+    ``manifest.json`` (the teacher's description, counts, checksums).
 
     Usage::
 
@@ -607,9 +609,12 @@ class TeacherFeatureCache:
         batch = dataset[idx].update(feats[idx]) # what CLARPretrainer reads
     """
 
-    FORMAT_VERSION = 2
+    FORMAT_VERSION = 3  # 3: a clar_rl.store.FeatureCache entry (data/ + checksummed manifest)
+    KIND = "teacher_feature_cache"
 
     def __init__(self, root: str | os.PathLike, teacher: ImageTeacher, *, dtype: torch.dtype = torch.float16, batch_size: int = 32):
+        from clar_rl.store import FeatureCache
+
         if not teacher.frozen:
             raise ValueError(f"{teacher.kind} teacher is trainable: its outputs change every step and cannot be cached")
         self.teacher, self.dtype, self.batch_size = teacher, dtype, int(batch_size)
@@ -617,73 +622,65 @@ class TeacherFeatureCache:
         self.teacher_key = description_hash(self.description)
         #: the teacher's directory; one sub-directory per data set content (:meth:`directory_for`)
         self.directory = Path(root) / f"{teacher.kind}-{self.teacher_key}"
+        self._cache = FeatureCache(self.directory, kind=self.KIND, prefix="data-", format_version=self.FORMAT_VERSION)
 
-    def key(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> tuple[str, dict[str, Any]]:
-        """(cache key, what it hashes) for ``dataset`` read at ``rgb_key``."""
-        identity = {
+    def identity(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> dict[str, Any]:
+        """What the features of ``dataset`` read at ``rgb_key`` depend on."""
+        return {
             "teacher": self.description,
             "rgb_key": list(rgb_key) if isinstance(rgb_key, tuple) else rgb_key,
             "dtype": str(self.dtype),
             "data": dataset_fingerprint(dataset, rgb_key),
             "samples": len(dataset),
-            "format_version": self.FORMAT_VERSION,
         }
-        return description_hash(identity), identity
+
+    def key(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> tuple[str, dict[str, Any]]:
+        """(cache key, what it hashes) for ``dataset`` read at ``rgb_key``."""
+        identity = self.identity(dataset, rgb_key)
+        return self._cache.key(identity), identity
 
     def directory_for(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> Path:
-        return self.directory / f"data-{self.key(dataset, rgb_key)[0]}"
+        return self._cache.entry(self.identity(dataset, rgb_key))
+
+    def _check(self, n: int):
+        def check(td: TensorDictBase) -> None:
+            if td.batch_size[:1] != torch.Size([n]) or (keys.VIEWS, keys.IMAGE_FEATURE) not in td.keys(True):
+                raise ValueError(f"holds {tuple(td.batch_size)} samples without the teacher's keys; {n} expected")
+        return check
 
     def load(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> TensorDictBase | None:
-        """The complete cache of exactly this content, or None (missing, incomplete or other content)."""
-        from clar_rl.manifest import read_manifest
-
-        key, _ = self.key(dataset, rgb_key)
-        directory = self.directory / f"data-{key}"
-        try:
-            manifest = read_manifest(directory)
-        except FileNotFoundError:
-            return None
-        if manifest.get("extra_key") != key or manifest.get("counts", {}).get("samples") != len(dataset):
-            return None
-        return TensorDict.load_memmap(directory)
+        """The complete cache of exactly this content (memory-mapped), or None (missing, or
+        damaged: then with a warning)."""
+        return self._cache.load(self.identity(dataset, rgb_key), check=self._check(len(dataset)), mmap=True)
 
     @torch.no_grad()
     def build(self, dataset: TensorDictBase, *, rgb_key: Any = (keys.VIEWS, keys.RGB), force: bool = False) -> TensorDictBase:
         """Compute (or load) the features of every sample of ``dataset`` (batch size [N])."""
-        import shutil
-
-        from clar_rl.manifest import write_manifest
-
         N = len(dataset)
-        key, identity = self.key(dataset, rgb_key)
-        directory = self.directory / f"data-{key}"
-        if not force and (found := self.load(dataset, rgb_key)) is not None:
-            return found
-        if directory.exists():
-            shutil.rmtree(directory)
-        directory.mkdir(parents=True)
-        out = None
-        for start in range(0, N, self.batch_size):
-            rgb = dataset[start : start + self.batch_size].get(rgb_key)  # (b, V, H, W, 3)
-            b, V = rgb.shape[:2]
-            res = self.teacher.encode(rgb.reshape(b * V, *rgb.shape[2:]))
+
+        def compute(folder: Path) -> dict[str, int]:
+            folder.mkdir(parents=True)
+            out = None
+            V = 0
+            for start in range(0, N, self.batch_size):
+                rgb = dataset[start : start + self.batch_size].get(rgb_key)  # (b, V, H, W, 3)
+                b, V = rgb.shape[:2]
+                res = self.teacher.encode(rgb.reshape(b * V, *rgb.shape[2:]))
+                if out is None:  # written piece by piece: the whole never has to fit in memory
+                    out = TensorDict(batch_size=[N]).memmap_(folder)
+                    out.make_memmap((keys.VIEWS, keys.IMAGE_FEATURE), (N, V, res.global_feature.shape[-1]), dtype=self.dtype)
+                    out.make_memmap((keys.VIEWS, IMAGE_FEATURE_MAP), (N, V, *res.feature_map.shape[1:]), dtype=self.dtype)
+                    out.make_memmap((keys.VIEWS, IMAGE_UV_SCALE), (N, V, 2), dtype=torch.float32)
+                sl = slice(start, start + b)
+                out.get((keys.VIEWS, keys.IMAGE_FEATURE))[sl] = res.global_feature.reshape(b, V, -1).to("cpu", self.dtype)
+                out.get((keys.VIEWS, IMAGE_FEATURE_MAP))[sl] = res.feature_map.reshape(b, V, *res.feature_map.shape[1:]).to("cpu", self.dtype)
+                out.get((keys.VIEWS, IMAGE_UV_SCALE))[sl] = res.uv_scale.to("cpu", torch.float32).expand(b, V, 2)
             if out is None:
-                out = TensorDict(batch_size=[N]).memmap_(directory)
-                out.make_memmap((keys.VIEWS, keys.IMAGE_FEATURE), (N, V, res.global_feature.shape[-1]), dtype=self.dtype)
-                out.make_memmap((keys.VIEWS, IMAGE_FEATURE_MAP), (N, V, *res.feature_map.shape[1:]), dtype=self.dtype)
-                out.make_memmap((keys.VIEWS, IMAGE_UV_SCALE), (N, V, 2), dtype=torch.float32)
-            sl = slice(start, start + b)
-            out.get((keys.VIEWS, keys.IMAGE_FEATURE))[sl] = res.global_feature.reshape(b, V, -1).to("cpu", self.dtype)
-            out.get((keys.VIEWS, IMAGE_FEATURE_MAP))[sl] = res.feature_map.reshape(b, V, *res.feature_map.shape[1:]).to("cpu", self.dtype)
-            out.get((keys.VIEWS, IMAGE_UV_SCALE))[sl] = res.uv_scale.to("cpu", torch.float32).expand(b, V, 2)
-        if out is None:
-            raise ValueError("dataset is empty")
-        write_manifest(
-            directory, kind="teacher_feature_cache", format_version=self.FORMAT_VERSION,
-            config=self.description, counts={"samples": N, "views": V},
-            extra={"extra_key": key, "identity": identity},
-        )
-        return TensorDict.load_memmap(directory)
+                raise ValueError("dataset is empty")
+            return {"samples": N, "views": V}
+
+        return self._cache.get(self.identity(dataset, rgb_key), compute, check=self._check(N), mmap=True,
+                               config=self.description, force=force)
 
 
 __all__ = [

@@ -12,8 +12,6 @@ exact patches from them (``tests/test_stacked_encoders.py``).
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -44,27 +42,27 @@ def compute_group_index(encoder: nn.Module, points: torch.Tensor, device: torch.
 def cached_group_index(encoder: nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
                        device: torch.device, batch: int = 1024, progress: bool = False) -> dict[str, torch.Tensor] | None:
     """:func:`compute_group_index`, cached under ``cache_dir`` by (grouping settings, ``key_extra``:
-    e.g. task, episodes, the demo set's identity); a read-only demo set is grouped every run."""
-    from safetensors.torch import load_file, save_file
+    e.g. task, episodes, the demo set's identity) in a :class:`clar_rl.store.FeatureCache`
+    (checksummed; a damaged entry is grouped again with a warning); a read-only demo set is
+    grouped every run."""
+    from tensordict import TensorDict
+
+    from clar_rl.store import FeatureCache
 
     spec = encoder.grouping_key()
     if spec is None:
         return None
-    key = hashlib.sha256(json.dumps({"grouping": spec, **key_extra}, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    path = Path(cache_dir) / f"{key}.safetensors"
-    if path.exists():
-        try:
-            cached = load_file(str(path))
-        except Exception:  # noqa: BLE001 - a torn or foreign file: group again and overwrite it
-            cached = {}
-        if cached and all(v.shape[0] == points.shape[0] for v in cached.values()):
-            return cached
-    out = compute_group_index(encoder, points, device, batch, progress, desc=f"grouping {Path(cache_dir).parent.name}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        save_file({k: v.contiguous() for k, v in out.items()}, str(tmp))
-        tmp.replace(path)
-    except OSError:  # read-only demo set: group every run
-        pass
-    return out
+    rows = points.shape[0]
+
+    def check(td) -> None:
+        if td.batch_size != torch.Size([rows]) or not list(td.keys()):
+            raise ValueError(f"holds {tuple(td.batch_size)} rows, ({rows},) expected")
+
+    def compute(folder: Path) -> dict[str, int]:
+        out = compute_group_index(encoder, points, device, batch, progress, desc=f"grouping {Path(cache_dir).parent.name}")
+        TensorDict({k: v.contiguous() for k, v in out.items()}, batch_size=[rows]).memmap_(folder)
+        return {"rows": rows}
+
+    cache = FeatureCache(cache_dir, kind="clar_rl.bc.grouping")
+    td = cache.get({"grouping": spec, **key_extra}, compute, check=check)
+    return {k: td.get(k) for k in td.keys()}
