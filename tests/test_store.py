@@ -213,3 +213,110 @@ def test_remove_owned_dir_deletes_only_what_its_writer_wrote(tmp_path):
     assert run.exists()
     remove_owned_dir(run, **kw)
     assert not run.exists()
+
+
+# -- the one feature cache -------------------------------------------------------------------------
+class _Counted:
+    """compute() of a FeatureCache entry: (rows, 3) values of a seed, counting its calls."""
+
+    def __init__(self, rows=5, seed=0):
+        self.rows, self.seed, self.calls = rows, seed, 0
+
+    def values(self):
+        return torch.arange(self.rows * 3, dtype=torch.float32).reshape(self.rows, 3) + self.seed
+
+    def __call__(self, folder):
+        self.calls += 1
+        TensorDict({"feature": self.values()}, batch_size=[self.rows]).memmap_(folder)
+        return {"rows": self.rows}
+
+
+def test_feature_cache_computes_once_per_identity_and_records_it(tmp_path):
+    import json
+
+    from clar_rl.store import FeatureCache
+
+    cache = FeatureCache(tmp_path / "c", kind="test.features", prefix="data-")
+    ident = {"encoder": "abc", "data": "sha-1", "task": "reach"}
+    compute = _Counted()
+    first = cache.get(ident, compute)
+    assert compute.calls == 1 and torch.equal(first["feature"], compute.values())
+    again = cache.get(ident, compute)
+    assert compute.calls == 1 and torch.equal(again["feature"], compute.values())  # read, not recomputed
+    mapped = cache.load(ident, mmap=True)
+    assert torch.equal(mapped["feature"].clone(), compute.values())
+    entry = cache.entry(ident)
+    assert entry.parent == tmp_path / "c" and entry.name == f"data-{cache.key(ident)}"
+    m = json.loads((entry / "manifest.json").read_text())
+    assert m["kind"] == "test.features" and m["identity"] == ident and m["counts"] == {"rows": 5}
+    assert set(m["checksums"]) == set(m["bytes"]) == {"data/meta.json", "data/feature.memmap"}
+    assert m["bytes"]["data/feature.memmap"] == 5 * 3 * 4
+    # anything the values depend on makes another entry
+    other = _Counted(seed=7)
+    for changed in ({**ident, "data": "sha-2"}, {**ident, "encoder": "abd"}, {"encoder": "abc", "data": "sha-1"}):
+        assert cache.entry(changed) != entry and cache.load(changed) is None
+    assert torch.equal(cache.get({**ident, "data": "sha-2"}, other)["feature"], other.values()) and other.calls == 1
+    assert FeatureCache(tmp_path / "c", kind="test.features", prefix="data-", format_version=2).entry(ident) != entry
+    assert not [p for p in (tmp_path / "c").iterdir() if p.name.startswith(".tmp-")]
+
+
+@pytest.mark.parametrize("damage, match", [
+    ("truncate", r"feature\.memmap: truncated: 30 bytes on disk, 60 expected"),
+    ("flip", r"feature\.memmap: its sha256 differs"),
+    ("manifest", r"manifest\.json|Expecting"),
+    ("other_kind", r"holds 'other' key"),
+    ("check", r"wrong rows"),
+])
+def test_feature_cache_recomputes_a_damaged_entry_with_a_warning(tmp_path, damage, match):
+    import json
+
+    from clar_rl.store import FeatureCache
+
+    cache = FeatureCache(tmp_path, kind="test.features")
+    ident = {"data": "x"}
+    compute = _Counted()
+    cache.get(ident, compute)
+    f = cache.entry(ident) / "data" / "feature.memmap"
+    check = None
+    if damage == "truncate":
+        f.write_bytes(f.read_bytes()[:30])
+    elif damage == "flip":
+        b = bytearray(f.read_bytes())
+        b[5] ^= 0xFF
+        f.write_bytes(bytes(b))
+    elif damage == "manifest":
+        (cache.entry(ident) / "manifest.json").write_text("{broken")
+    elif damage == "other_kind":
+        m = cache.entry(ident) / "manifest.json"
+        m.write_text(json.dumps({**json.loads(m.read_text()), "kind": "other"}))
+    else:  # e.g. a caller expecting other rows: refused once, the recomputed entry passes
+        calls = []
+
+        def check(td):
+            calls.append(1)
+            if len(calls) == 1:
+                raise ValueError("wrong rows")
+    with pytest.warns(RuntimeWarning, match=f"feature cache .* is unusable .*{match}.*recomputing"):
+        out = cache.get(ident, compute, check=check) if damage == "check" else cache.get(ident, compute)
+    assert compute.calls == 2 and torch.equal(out["feature"], compute.values())
+    if damage != "check":
+        assert torch.equal(cache.load(ident)["feature"], compute.values())  # rewritten whole: verifies again
+
+
+def test_feature_cache_failed_compute_leaves_nothing_and_a_read_only_root_computes_every_time(tmp_path, monkeypatch):
+    from clar_rl.store import FeatureCache
+
+    cache = FeatureCache(tmp_path / "c", kind="test.features")
+
+    def broken(folder):
+        TensorDict({"feature": torch.zeros(2, 3)}, batch_size=[2]).memmap_(folder)
+        raise KeyboardInterrupt  # killed half-way
+
+    with pytest.raises(KeyboardInterrupt):
+        cache.get({"data": "x"}, broken)
+    assert list((tmp_path / "c").iterdir()) == []  # no entry, no temp
+    monkeypatch.setattr(store.os, "access", lambda path, mode: False)  # as a read-only demo set
+    compute = _Counted()
+    for _ in range(2):
+        assert torch.equal(cache.get({"data": "x"}, compute)["feature"], compute.values())
+    assert compute.calls == 2 and list((tmp_path / "c").iterdir()) == []
