@@ -271,7 +271,8 @@ def test_auto_picks_cpu_on_a_cpu_render_device(builds, tmp_path):
     # auto resolves on the device string and the task list (no GPU needed to ask)
     cfg = PretrainDataConfig(**WARP_SMALL, backend="auto")
     assert cfg.resolved("cpu").backend == "cpu" and cfg.resolved("cuda:0").backend == "warp"
-    assert cfg.backend == "auto" and PretrainDataConfig(**WARP_SMALL).backend == "cpu"
+    assert cfg.backend == "auto" and PretrainDataConfig(**WARP_SMALL).backend == "auto"  # the one default
+    assert PretrainDataConfig(**WARP_SMALL).resolved("cpu").backend == "cpu"
 
 
 def test_warp_with_an_unported_task_names_it(monkeypatch, tmp_path):

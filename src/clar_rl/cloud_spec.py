@@ -130,6 +130,7 @@ class CloudSpec:
             MuJoCo's default ``(1, 1, 1, 0, 0, 0)``).
         camera_poses: moved cameras ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``
             (checked against the model where the chain is built); ``None``: the model's poses.
+            Not compared by ``==`` (arrays); :meth:`to_dict` records them.
 
     Every field is checked here (``ValueError`` naming the field and the valid values); nothing
     downstream re-checks or re-normalises it. ``dataclasses.replace(spec, cameras=...)`` makes a

@@ -182,7 +182,9 @@ class MetaWorldEnv(EnvBase):
         model = self._env.model
         self.camera_names: tuple[str, ...] = tuple(model.camera(i).name for i in range(model.ncam))
         if cameras is not None:
-            cameras = tuple(cameras)
+            from clar_rl.cloud_spec import normalize_cameras  # (lazy: cloud_spec imports clar_rl.envs)
+
+            cameras = normalize_cameras(cameras)
             unknown = [c for c in cameras if c not in self.camera_names]
             if unknown:
                 raise ValueError(
