@@ -460,6 +460,25 @@ def test_teacher_cache_is_keyed_on_content_not_sample_count(tmp_path):
     assert other.directory_for(a) != cache.directory_for(a)
 
 
+def test_damaged_teacher_cache_is_recomputed_with_a_warning(tmp_path):
+    """The teacher cache is a clar_rl.store.FeatureCache entry: checksummed files under data/; a
+    changed byte is found at load and the entry is recomputed (the old cache trusted any file)."""
+    teacher = RandomFrozenImageTower(32, 16, seed=0)
+    cache = TeacherFeatureCache(tmp_path, teacher, dtype=torch.float32, batch_size=2)
+    data = make_batch(B=3, N=64, V=2)
+    good = cache.build(data)["views", "image_feature"].clone()
+    f = cache.directory_for(data) / "data" / "views" / "image_feature.memmap"
+    raw = bytearray(f.read_bytes())
+    raw[0] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    with pytest.warns(RuntimeWarning, match=r"image_feature\.memmap: its size or sha256 differs.*recomputing"):
+        assert cache.load(data) is None
+    with pytest.warns(RuntimeWarning, match="recomputing"):
+        again = cache.build(data)
+    torch.testing.assert_close(again["views", "image_feature"].clone(), good, rtol=0, atol=0)
+    assert cache.load(data) is not None
+
+
 def test_dataset_fingerprint_of_a_sharded_data_set_follows_its_shard_checksums():
     from clar_rl.models.teachers import dataset_fingerprint
 
