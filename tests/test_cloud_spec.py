@@ -148,6 +148,7 @@ def test_point_cloud_transforms_takes_the_spec_whole():
     loose = point_cloud_transforms("reach", "corner2", height=24, width=32, num_points=48, crop={"low": [-0.4, 0.3, 0.0]},
                                    sitegroup=[0, 0, 0, 0, 0, 0], colors=True, device="cpu")
     assert _settings(loose) == expected
+    assert _settings(point_cloud_transforms("reach", spec, device="cpu")) == expected  # the spec as second argument
     with pytest.raises(ValueError, match="not both"):
         point_cloud_transforms("reach", cloud=spec, num_points=16)
 

@@ -64,7 +64,7 @@ from clar_rl.transforms.clar import CLAREncode, PatchGroup  # noqa: E402
 
 def point_cloud_transforms(
     task: str | mujoco.MjModel,
-    cameras: str | Sequence[str] | None = None,
+    cameras: str | Sequence[str] | CloudSpec | None = None,
     *,
     cloud: CloudSpec | None = None,
     height: int | None = None,
@@ -99,6 +99,8 @@ def point_cloud_transforms(
     that fovy. The renderer then reads ``render_state`` only (``source="render_state"``), never a
     warp env's data in place.
     """
+    if isinstance(cameras, CloudSpec) and cloud is None:  # point_cloud_transforms(task, spec)
+        cloud, cameras = cameras, None
     cloud = CloudSpec.resolve(cloud, "point_cloud_transforms", cameras=cameras, height=height, width=width,
                               num_points=num_points, colors=colors, crop=crop, sitegroup=sitegroup,
                               camera_poses=camera_poses)
