@@ -215,3 +215,12 @@ def test_configs_check_the_backend_where_it_enters():
     # one default everywhere
     assert DemoConfig(tasks=["reach"]).backend == BCConfig().backend == PretrainDataConfig(tasks=("reach",)).backend \
         == DEFAULT_BACKEND
+
+
+def test_metaworld_env_takes_a_bare_camera_name():
+    from clar_rl.envs import make_metaworld_env
+
+    env = make_metaworld_env("reach", cameras="corner")  # was split into letters: unknown camera 'c'
+    assert env.cameras == ("corner",)
+    with pytest.raises(ValueError, match=r"lists \['corner'\] more than once"):
+        make_metaworld_env("reach", cameras=["corner", "corner"])
