@@ -24,7 +24,7 @@ before it in its world and whichever world of the env runs it (tested on Warp's 
 CUDA it holds as far as mujoco-warp's kernels are deterministic there (its contact and constraint
 rows are allocated with atomics), which the tests here cannot check.
 
-Physics (``backend``, :data:`clar_rl.envs.batched.BACKENDS`) runs on one of the two backends of
+Physics (``backend``, :class:`clar_rl.cloud_spec.Backend`) runs on one of the two backends of
 :mod:`clar_rl.rollout`, the library's one way to step MetaWorld: ``"cpu"``, MuJoCo's C engine (one
 :class:`~clar_rl.rollout.SeededMetaWorldEnv` per world in a ``SerialEnv``, MetaWorld's scripted
 expert in numpy); ``"warp"``, the batched mujoco-warp env
@@ -73,6 +73,7 @@ from clar_rl.data.shards import (
     _dir_bytes,
     shard_name,
 )
+from clar_rl.cloud_spec import DEFAULT_BACKEND
 from clar_rl.envs.sites import check_sitegroup
 from clar_rl.ops.camera import look_at  # re-exported: the random views' cameras are look-at cameras
 from clar_rl.store import ArtifactMismatch
@@ -224,7 +225,8 @@ def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: s
 class _TaskWorkers:
     """The physics, expert and render scene of the task being rolled out (rebuilt when the task changes).
 
-    Physics is one of :mod:`clar_rl.rollout`'s two backends (``cfg.backend``, already resolved):
+    Physics is one of :mod:`clar_rl.rollout`'s two backends (``cfg.backend``, ``"auto"`` resolved
+    for ``device``):
 
     * ``"cpu"``: a ``CpuPhysics`` of exactly ``n`` :class:`~clar_rl.rollout.SeededMetaWorldEnv`
       in one in-process ``SerialEnv`` per chunk size ``n``, kept while the task lasts (no padding
@@ -241,8 +243,8 @@ class _TaskWorkers:
     """
 
     def __init__(self, cfg: PretrainDataConfig, device: str, max_envs: int) -> None:
-        if cfg.backend not in ("cpu", "warp"):
-            raise ValueError(f"_TaskWorkers needs a resolved backend (cpu | warp), got {cfg.backend!r}")
+        if cfg.backend not in ("cpu", "warp"):  # as build_pretrain_dataset resolves it: on this device
+            cfg = cfg.resolved(device)
         self.cfg, self.device, self.max_envs = cfg, device, max_envs
         self.backend = cfg.backend
         self.task: str | None = None
@@ -519,7 +521,7 @@ def build_pretrain_dataset(
     shard_size: int = 512,
     seed: int = 0,
     max_depth: float | None = None,
-    backend: str = "cpu",
+    backend: str = DEFAULT_BACKEND,
     sitegroup: Sequence[int] | None = None,
     device: str | None = None,
     num_envs: int = 8,
