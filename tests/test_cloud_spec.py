@@ -86,10 +86,11 @@ def test_legacy_manifest_reads_as_no_sites_and_demo_identity_keeps_its_fields():
                              sitegroup=(0, 0, 0, 0, 0, 0))
     assert stored_sitegroup(stored) == [0, 0, 0, 0, 0, 0]
     assert CloudSpec.from_dict({"cameras": ["corner"], "height": 8, "width": 8, "num_points": 4}).sitegroup == (0,) * 6
-    # the identity a config writes now: the same keys and values as the fixture's, plus the sites
+    # the identity a config writes now: the same keys and values as the fixture's, plus the sites and
+    # the camera randomisation (off)
     cfg = DemoConfig(tasks=["handle-press"], steps=20, cameras="corner", height=32, width=32, num_points=16,
                      sitegroup=[0, 0, 0, 0, 0, 0], backend="cpu")
-    assert cfg.identity() == {**stored, "sitegroup": [0, 0, 0, 0, 0, 0]}
+    assert cfg.identity() == {**stored, "sitegroup": [0, 0, 0, 0, 0, 0], "camera_randomization": None}
     assert cfg.cameras == ["corner"] and cfg.cloud == dataclasses.replace(spec)
 
 
