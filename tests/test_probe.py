@@ -102,6 +102,19 @@ def test_bad_input_is_refused_naming_the_problem():
         probe_targets(torch.zeros(5, 18))
 
 
+def test_probe_config_names_the_bad_field(tmp_path):
+    from clar_rl.probe import ProbeConfig
+
+    with pytest.raises(ValueError, match=r"num_test must be an integer >= 1"):
+        ProbeConfig(tasks=["reach"], checkpoint=str(CHECKPOINT), num_test=0)
+    with pytest.raises(ValueError, match=r"episodes must be an integer >= 11"):
+        ProbeConfig(tasks=["reach"], checkpoint=str(CHECKPOINT), episodes=10)
+    with pytest.raises(FileNotFoundError, match=r"checkpoint: no CLAR checkpoint"):
+        ProbeConfig(tasks=["reach"], checkpoint=str(tmp_path / "none"))
+    with pytest.raises(ValueError, match=r"tasks is empty"):
+        ProbeConfig(tasks=[], checkpoint=str(CHECKPOINT))
+
+
 def test_targets_are_the_hand_and_first_object_columns_of_the_state():
     state = torch.arange(2 * 39, dtype=torch.float32).reshape(2, 39)
     t = probe_targets(state)

@@ -13,7 +13,9 @@ demo:                     # DemoConfig fields (recipes/config/collect.yaml) used
   height: 128
   width: 128
   num_points: 1024
+  envs_per_task: 0        # 0: episodes + 20 %
   num_workers: 1
+  device: null            # render device; null: GPU if Warp sees one
   backend: auto
 checkpoint: assets/checkpoints/clar_small_metaworld35/step_001002
 random_seed: 0            # initialisation of the random-init encoder (the checkpoint's architecture)

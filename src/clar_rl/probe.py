@@ -314,7 +314,7 @@ def probe_table(results: Mapping[str, Mapping[str, Any]], cfg: ProbeConfig | Non
         any_r = next(iter(results.values()))["checkpoint"]
         head.append(f"checkpoint `{cfg.checkpoint}`; random init: the same architecture, seed {cfg.random_seed}; "
                     f"episodes per task train/val/test {any_r['episodes']['train']}/{any_r['episodes']['val']}/"
-                    f"{any_r['episodes']['test']}, every {cfg.frame_stride}. frame; alphas {cfg.alphas}.")
+                    f"{any_r['episodes']['test']}, frame stride {cfg.frame_stride}; alphas {cfg.alphas}.")
     return "\n".join(head) + "\n\n" + "\n".join(lines) + "\n"
 
 
