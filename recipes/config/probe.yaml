@@ -23,7 +23,7 @@ episodes: null            # the first this many episodes per task; null: all sto
 num_val: 5                # episodes for choosing alpha (the ones before the test episodes)
 num_test: 5               # held-out episodes (the last stored); the rest train the probe
 frame_stride: 1           # every k-th frame of each episode
-alphas: [1.0e-6, 1.0e-5, 1.0e-4, 1.0e-3, 1.0e-2, 1.0e-1, 1.0, 10.0]   # ridge strengths (standardised features)
+alphas: [1.0e-8, 1.0e-7, 1.0e-6, 1.0e-5, 1.0e-4, 1.0e-3, 1.0e-2, 1.0e-1, 1.0, 10.0]   # ridge strengths (standardised features)
 device: auto              # encoder device
 feature_batch: 256
 out_dir: outputs/probe

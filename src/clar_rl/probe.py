@@ -51,7 +51,7 @@ __all__ = [
 #: target name -> the columns of MetaWorld's 39-D ``state`` that hold it (world-frame xyz, metres)
 PROBE_TARGETS: dict[str, slice] = {"hand": slice(0, 3), "object": slice(4, 7)}
 #: ridge strengths tried (per-row penalty: mean squared error + alpha ||W||^2 on standardised features)
-DEFAULT_ALPHAS: tuple[float, ...] = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
+DEFAULT_ALPHAS: tuple[float, ...] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
 #: the encoders a probe compares; "mean" is the feature-free baseline
 ENCODER_ROWS = ("checkpoint", "random")
 
