@@ -133,7 +133,7 @@ def test_random_encoder_has_the_checkpoints_architecture_and_not_its_weights():
     assert all(torch.equal(sd_r[k], again[k]) for k in sd_r)  # seeded
 
 
-def test_recipe_end_to_end_on_tiny_demos(tmp_path):
+def test_recipe_end_to_end_on_tiny_demos(tmp_path, monkeypatch):
     from hydra import compose, initialize_config_dir
 
     from clar_rl.data.demos import load_demos
@@ -161,6 +161,12 @@ def test_recipe_end_to_end_on_tiny_demos(tmp_path):
     hand = d.get("state")[..., :3].double()
     ref = position_rmse(hand[:3].reshape(-1, 3).mean(0).expand(hand.shape[1], 3), hand[4])
     assert res["results"]["reach"]["mean"]["test"]["hand"] == pytest.approx(ref, rel=1e-9)
-    # features were cached beside the demos, and a rerun reads them back to the same table
-    assert list((demos / "reach" / "features").glob("*.safetensors"))
+    # features were cached beside the demos, and a rerun reads them back (no encoder call) to the same table
+    assert len(list((demos / "reach" / "features").glob("*.safetensors"))) == 2
+    import clar_rl.bc_data as bc_data
+
+    def no_encoder_call(*a, **k):
+        raise AssertionError("features recomputed although cached")
+
+    monkeypatch.setattr(bc_data, "compute_features", no_encoder_call)
     assert recipe.main(cfg)["table"] == res["table"]
