@@ -1,6 +1,6 @@
 """Side by side, task by task: a table made with sites drawn against one made without (issue 14).
 
-    python bench/sites_compare.py OFF.md ON.md [OUT.md]
+    python bench/sites_compare.py OFF.md|OFF.json ON.md|ON.json [OUT.md]
 
 Reads the per-task rows (``| group | task | best | final | ... |``, as ``recipes/experiments/tables.py``
 writes them in ``main_table.md``) of two main tables and prints one table with both, their
@@ -9,6 +9,7 @@ difference, and whether the task's goal is marked by a site.
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -17,7 +18,12 @@ GOAL_SITE_TASKS = {"reach", "lever-pull", "peg-unplug-side", "dial-turn", "sweep
                    "box-close", "hand-insert", "shelf-place", "pick-place-wall"}
 
 
-def per_task(path: str) -> dict[str, tuple[str, float, float]]:
+def per_task(path: str, row: str = "clar_frozen") -> dict[str, tuple[str, float, float]]:
+    """``{task: (group, best %, final %)}`` of a ``main_table.json`` (its ``row``) or of a main table's
+    Markdown with per-task rows ``| group | task | best | final | ...`` (the earlier layout)."""
+    if path.endswith(".json"):
+        tasks = json.loads(Path(path).read_text())["tasks"]
+        return {t["task"]: (t["group"], 100 * t[row]["best"], 100 * t[row]["final"]) for t in tasks}
     rows = {}
     for line in Path(path).read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
