@@ -4,7 +4,7 @@
 # stays warm between back-to-back calls). Every stage resumes.
 #
 #   PHASE=launch  unpack the carried stack (/tmp/dd/site-*), then start, each in its own session:
-#                 the main table and the multi-task table with sites (MuJoCo's default sitegroup);
+#                 the main table (MAIN=1) and the multi-task table (MULTITASK=1) with sites (MuJoCo's default sitegroup);
 #                 NOSITES_TOO=1: the main table without them too (sitegroup all 0); PERSPECTIVE=1:
 #                 the perspective table with sites. Then wait like PHASE=wait.
 #   PHASE=wait    wait until the jobs end or CALL_S passes; copy finished tables and log tails to $OUT.
@@ -38,8 +38,10 @@ if [ "$PHASE" = launch ]; then
   if [ "${MAIN:-1}" = 1 ]; then
     start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites
   fi
-  start multitask_sites $TAB table=multitask out_dir=$E/multitask_sites demo.out_dir=/tmp/demos_mt_sites \
-    demo.num_workers=${MT_WORKERS:-4} bc.num_workers=${MT_WORKERS:-4}
+  if [ "${MULTITASK:-1}" = 1 ]; then
+    start multitask_sites $TAB table=multitask out_dir=$E/multitask_sites demo.out_dir=/tmp/demos_mt_sites \
+      demo.num_workers=${MT_WORKERS:-4} bc.num_workers=${MT_WORKERS:-4}
+  fi
   if [ "${NOSITES_TOO:-0}" = 1 ]; then
     start main_nosites $TAB table=main $NOSITES out_dir=$E/main_nosites demo.out_dir=/tmp/demos_nosites
   fi
