@@ -255,22 +255,22 @@ def test_feature_cache_is_keyed_on_this_teacher(tmp_path, teacher):
 
 @needs_weights
 def test_tiny_pretraining_run_with_the_mobilenet_teacher(tmp_path):
-    """recipes/pretrain.py with teacher.image=mobilenet_v2 end to end on the CPU (tiny model, the
+    """A pre-training run (clar_rl.pretrain_run) with teacher.image=mobilenet_v2 end to end on the CPU (tiny model, the
     builder's on-disk format), once with the teacher live in the step and once from its cache."""
-    from test_train import _compose, _load_recipe, _write_dataset
+    from test_train import _compose, _write_dataset
 
+    from clar_rl import pretrain_run
     from clar_rl.checkpoint import latest_checkpoint
     from clar_rl.train import LossHistory
 
     ds = _write_dataset(tmp_path / "data", n=8)
-    recipe = _load_recipe()
     for run, extra in (("live", []), ("cached", [f"teacher.cache_dir={tmp_path / 'cache'}"])):
         run_dir = tmp_path / run
         cfg = _compose(["model=tiny", "teacher.image=mobilenet_v2", "teacher.text=none", f"data.path={ds}",
                         "data.num_points=128", f"run_dir={run_dir}", "optim.total_steps=2", "optim.warmup_steps=1",
                         "optim.batch_size=4", "checkpoint.every_n_steps=2", "device=cpu", "progress=false",
                         "log_every_n_steps=1", *extra])
-        res = recipe.run(cfg)
+        res = pretrain_run.run(cfg)
         assert res.step == 2 and not res.interrupted
         rows = LossHistory(run_dir / "losses.csv").read()
         assert [r["step"] for r in rows] == [1, 2] and all(math.isfinite(r["loss"]) for r in rows)

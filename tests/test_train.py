@@ -1,10 +1,9 @@
 """clar_rl.train: schedule, weight-decay groups, sampler, autocast, loss history, exact resume
-(after a crash and after SIGINT), DDP (2 gloo processes via torchrun) and the pre-training recipe's
-config / wiring. Uses a small stand-in for ``CLARPretrainer`` (same forward contract)."""
+(after a crash and after SIGINT), DDP (2 gloo processes via torchrun) and the pre-training run's
+config / wiring (clar_rl.pretrain_run; recipes/pretrain.py end to end). Uses a small stand-in for ``CLARPretrainer`` (same forward contract)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -21,7 +20,9 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
+from clar_rl import pretrain_run
 from clar_rl.checkpoint import latest_checkpoint
+from clar_rl.pretrain_config import PretrainRunConfig
 from clar_rl.train import (
     LossHistory,
     ResumableSampler,
@@ -365,18 +366,10 @@ def test_pretrain_config_presets(ablation, flags):
     assert cfg.device == "auto" and cfg.compile is False and cfg.resume is False and cfg.rerun.enabled is False
 
 
-def _load_recipe():
-    spec = importlib.util.spec_from_file_location("pretrain_recipe", RECIPES / "pretrain.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)  # imports fine without clar_rl.models / clar_rl.data being used
-    return mod
-
-
-def test_pretrain_recipe_maps_config_onto_model_builder():
-    recipe = _load_recipe()
-    cfg = _compose(["ablation=no_local", "model=small", "model.trans_dim=256", "teacher.image=open_clip",
-                    "teacher.image_checkpoint=/w/clip.bin", "teacher.text=none", "data.path=/d"])
-    mc = recipe.model_config(cfg)
+def test_pretrain_run_maps_config_onto_model_builder():
+    cfg = PretrainRunConfig.from_dict(_compose(["ablation=no_local", "model=small", "model.trans_dim=256", "teacher.image=open_clip",
+                                                "teacher.image_checkpoint=/w/clip.bin", "teacher.text=none", "data.path=/d"]))
+    mc = pretrain_run.model_config(cfg)
     assert mc["encoder"] == {"preset": "small", "trans_dim": 256}
     assert mc["pretrain"] == {"mask_ratio": 0.6, "alpha": 1.5, "beta": 0.5, "gamma": 0.5, "theta": 0.5,
                               "use_mae": True, "use_global": True, "use_local": False}
@@ -384,8 +377,7 @@ def test_pretrain_recipe_maps_config_onto_model_builder():
     assert mc["text_teacher"] == {"kind": "none"}
 
 
-def test_pretrain_recipe_runs_with_stand_in(tmp_path):
-    recipe = _load_recipe()
+def test_pretrain_run_with_stand_in(tmp_path):
     n = 48
     g = torch.Generator().manual_seed(0)
     data = TensorDict(x=torch.randn(n, 6, generator=g), y=torch.randn(n, 1, generator=g),
@@ -411,7 +403,7 @@ def test_pretrain_recipe_runs_with_stand_in(tmp_path):
     base = ["data.path=unused", "data.num_points=32", f"run_dir={run_dir}", "optim.total_steps=6",
             "optim.warmup_steps=2", "optim.batch_size=8", "checkpoint.every_n_steps=3", "progress=false",
             "log_every_n_steps=2", "device=cpu", "rerun.enabled=true", "rerun.every_n_steps=3"]
-    res = recipe.run(_compose(base), model_builder=model_builder, data_builder=lambda cfg: (data, []))
+    res = pretrain_run.run(_compose(base), model_builder=model_builder, data_builder=lambda cfg: (data, []))
     assert res.step == 6 and not res.interrupted
     for name in ("losses.csv", "loss_curves.png", "summary.json", "pretrain.rrd"):
         assert (run_dir / name).is_file(), name
@@ -420,20 +412,20 @@ def test_pretrain_recipe_runs_with_stand_in(tmp_path):
     assert models[-1].clamped == 6  # after_optimizer_step wired to clamp_parameters_
     assert latest_checkpoint(run_dir).name == "step_000006"
     # resume=true with a longer schedule continues the same run dir
-    res = recipe.run(_compose(base[:3] + ["optim.total_steps=8"] + base[4:] + ["resume=true", "rerun.enabled=false",
-                                                                               "resume_allow_changes=[optim.total_steps]"]),
-                     model_builder=model_builder, data_builder=lambda cfg: (data, []))
+    res = pretrain_run.run(_compose(base[:3] + ["optim.total_steps=8"] + base[4:] + ["resume=true", "rerun.enabled=false",
+                                                                                     "resume_allow_changes=[optim.total_steps]"]),
+                           model_builder=model_builder, data_builder=lambda cfg: (data, []))
     assert res.resumed_from == 6 and res.step == 8
     assert [r["step"] for r in LossHistory(run_dir / "losses.csv").read()] == list(range(1, 9))
     # optim.stop_at_step ends a run early (a budget cut from a longer schedule); lifting it on
     # resume is no config change
     run2 = tmp_path / "run2"
     cut = [f"run_dir={run2}"] + base[3:] + ["optim.stop_at_step=4", "rerun.enabled=false"]
-    res = recipe.run(_compose(base[:2] + cut), model_builder=model_builder, data_builder=lambda cfg: (data, []))
+    res = pretrain_run.run(_compose(base[:2] + cut), model_builder=model_builder, data_builder=lambda cfg: (data, []))
     assert res.step == 4 and res.total_steps == 6 and latest_checkpoint(run2).name == "step_000004"
     assert not json.loads((run2 / "summary.json").read_text())["completed"]
-    res = recipe.run(_compose(base[:2] + cut[:-2] + ["resume=true", "rerun.enabled=false"]),
-                     model_builder=model_builder, data_builder=lambda cfg: (data, []))
+    res = pretrain_run.run(_compose(base[:2] + cut[:-2] + ["resume=true", "rerun.enabled=false"]),
+                           model_builder=model_builder, data_builder=lambda cfg: (data, []))
     assert res.resumed_from == 4 and res.step == 6
 
 
@@ -464,7 +456,7 @@ def _contract_samples(n: int = 12, num_points: int = 160, views: int = 2, hw: in
     )
 
 
-def test_pretrain_recipe_end_to_end_with_clar_pretrainer(tmp_path):
+def test_pretrain_recipe_end_to_end_with_clar_pretrainer(tmp_path, monkeypatch):
     """The real model (tiny preset, scratch image tower, no text teacher) and the real data reader,
     on a small synthetic data set in the builder's on-disk format. Run A goes through the Hydra
     command line; run B crashes after its step-2 checkpoint and is resumed (resume=true): its CSV
@@ -504,23 +496,18 @@ def test_pretrain_recipe_end_to_end_with_clar_pretrainer(tmp_path):
     assert {"loss", "loss_mae", "loss_pi", "loss_pt", "loss_local", "local_valid_fraction", "logit_scale"} <= set(rows[-1])
     assert all(math.isfinite(r["loss"]) for r in rows)
 
-    recipe = _load_recipe()
-
     def crash(cfg, run_dir):
         def hook(trainer, step, batch, out):
             if step == 3:
                 raise RuntimeError("simulated crash")
         return hook
 
-    real_hook = recipe.rerun_hook
-    recipe.rerun_hook = crash
-    try:
+    with monkeypatch.context() as m:
+        m.setattr(pretrain_run, "rerun_hook", crash)
         with pytest.raises(RuntimeError, match="simulated crash"):
-            recipe.run(_compose(overrides(tmp_path / "b", "rerun.enabled=true")))
-    finally:
-        recipe.rerun_hook = real_hook
+            pretrain_run.run(_compose(overrides(tmp_path / "b", "rerun.enabled=true")))
     torch.manual_seed(99)
-    res = recipe.run(_compose(overrides(tmp_path / "b", "resume=true")))
+    res = pretrain_run.run(_compose(overrides(tmp_path / "b", "resume=true")))
     assert res.resumed_from == 2 and res.step == 4
     assert LossHistory(tmp_path / "b" / "losses.csv").read() == rows
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
@@ -551,24 +538,23 @@ def _write_dataset(root, n=16, num_points=160, seed=0):
 
 DDP_PRETRAIN_SCRIPT = textwrap.dedent(
     """
-    import importlib.util, json, sys
+    import json, sys
     import torch
     from hydra import compose, initialize_config_dir
 
+    from clar_rl import pretrain_run
+
     recipes, out, overrides = sys.argv[1], sys.argv[2], sys.argv[3:]
-    spec = importlib.util.spec_from_file_location("pretrain_recipe", recipes + "/pretrain.py")
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
     with initialize_config_dir(config_dir=recipes + "/config", version_base=None):
         cfg = compose("pretrain", overrides=overrides)
     models = []
 
     def builder(cfg, tasks):
-        models.append(recipe.build_model(cfg, tasks))
+        models.append(pretrain_run.build_model(cfg, tasks))
         return models[-1]
 
     torch.set_num_threads(1)
-    res = recipe.run(cfg, model_builder=builder)
+    res = pretrain_run.run(cfg, model_builder=builder)
     import os
     rank = int(os.environ.get("RANK", "0"))
     # parameters (BatchNorm running statistics are per rank between DDP's buffer broadcasts)
@@ -615,36 +601,35 @@ def test_ddp_pretraining_of_the_real_clar_model_with_two_gloo_ranks(tmp_path):
     assert math.isfinite(first["loss"]) and first["loss_mae"] > 0 and first["loss_local"] != 0
 
 
-def _stand_in_run(recipe, overrides, data):
-    return recipe.run(_compose(overrides), model_builder=lambda cfg, tasks: StandIn(),
+def _stand_in_run(overrides, data):
+    return pretrain_run.run(_compose(overrides), model_builder=lambda cfg, tasks: StandIn(),
                       data_builder=lambda cfg: (data, []))
 
 
 def test_resume_refuses_a_changed_config_naming_each_field_and_keeps_the_record(tmp_path):
-    recipe = _load_recipe()
     data = _data(48)
     data["point_cloud"] = torch.randn(48, 40, 3, generator=torch.Generator().manual_seed(0))
     run_dir = tmp_path / "run"
     base = ["data.path=unused", f"run_dir={run_dir}", "optim.total_steps=4", "optim.warmup_steps=1", "optim.batch_size=8",
             "checkpoint.every_n_steps=2", "progress=false", "device=cpu", "model=small"]
-    _stand_in_run(recipe, base, data)
+    _stand_in_run(base, data)
     record = run_dir / ".hydra" / "config.yaml"
     before = record.read_bytes()
     assert b"total_steps: 4" in before
     # a changed lr and total_steps: refused, both named with both values
     with pytest.raises(ValueError, match=r"(?s)optim\.lr: checkpoint has 0\.001, this run has 0\.002.*optim\.total_steps: "
                                          r"checkpoint has 4, this run has 6.*resume_allow_changes=\[optim\.lr,optim\.total_steps\]"):
-        _stand_in_run(recipe, base + ["resume=true", "optim.lr=2e-3", "optim.total_steps=6"], data)
+        _stand_in_run(base + ["resume=true", "optim.lr=2e-3", "optim.total_steps=6"], data)
     # another model preset: says which preset the checkpoint has; cannot be allowed
     with pytest.raises(ValueError, match=r"model preset 'small': resume with model=small"):
-        _stand_in_run(recipe, base + ["resume=true", "model=tiny", "resume_allow_changes=[model]"], data)
+        _stand_in_run(base + ["resume=true", "model=tiny", "resume_allow_changes=[model]"], data)
     # a fresh run into a run dir with checkpoints is refused
     with pytest.raises(FileExistsError, match="resume=true"):
-        _stand_in_run(recipe, base, data)
+        _stand_in_run(base, data)
     assert record.read_bytes() == before  # no refused run touched the run's record
     assert [r["step"] for r in LossHistory(run_dir / "losses.csv").read()] == [1, 2, 3, 4]
     # an explicit, allowed change: accepted, recorded, the previous record kept
-    res = _stand_in_run(recipe, base + ["resume=true", "optim.total_steps=6", "resume_allow_changes=[optim.total_steps]"], data)
+    res = _stand_in_run(base + ["resume=true", "optim.total_steps=6", "resume_allow_changes=[optim.total_steps]"], data)
     assert res.resumed_from == 4 and res.step == 6
     assert (run_dir / ".hydra" / "config.before_step_000004.yaml").read_bytes() == before
     assert b"total_steps: 6" in record.read_bytes()
@@ -665,15 +650,15 @@ def test_pretraining_without_data_path_names_the_option_and_the_build_command(tm
 
 
 def test_cpu_runs_get_cpu_sized_defaults():
-    recipe = _load_recipe()
-    cfg = _compose(["data.path=/d"])
-    filled = recipe.apply_device_defaults(cfg, torch.device("cpu"))
+    cfg = PretrainRunConfig.from_dict(_compose(["data.path=/d"]))
+    sized, filled = cfg.with_device_sizes(torch.device("cpu"))
     assert filled == {"optim.total_steps": 60, "optim.warmup_steps": 6, "optim.batch_size": 8, "checkpoint.every_n_steps": 30}
-    assert cfg.optim.total_steps == 60
-    gpu = _compose(["data.path=/d", "optim.total_steps=123"])
-    assert recipe.apply_device_defaults(gpu, torch.device("cuda", 0)) == {
-        "optim.warmup_steps": 1000, "optim.batch_size": 128, "checkpoint.every_n_steps": 1000}
-    assert gpu.optim.total_steps == 123  # a value given on the command line is kept
+    assert sized.optim.total_steps == 60 and sized.checkpoint.every_n_steps == 30
+    assert cfg.optim.total_steps is None and cfg.checkpoint.every_n_steps is None  # the caller's config is left as it was
+    gpu = PretrainRunConfig.from_dict(_compose(["data.path=/d", "optim.total_steps=123"]))
+    sized, filled = gpu.with_device_sizes(torch.device("cuda", 0))
+    assert filled == {"optim.warmup_steps": 1000, "optim.batch_size": 128, "checkpoint.every_n_steps": 1000}
+    assert sized.optim.total_steps == 123  # a value given on the command line is kept
 
 
 def test_no_internal_notes_in_user_facing_code():

@@ -1,0 +1,343 @@
+"""The configuration of a CLAR pre-training run: :class:`PretrainRunConfig`.
+
+The same tree as ``recipes/config/pretrain.yaml`` (one dataclass per group), checked once when it
+is made, before anything is written: an unknown field, a wrong type or a value out of range is a
+``ValueError`` naming the dotted field and the valid choices. :meth:`PretrainRunConfig.to_dict`
+is exactly the mapping the recipe stored in every checkpoint manifest, so runs written before this
+class existed resume under it (:meth:`PretrainRunConfig.from_dict` fills fields a stored config
+predates with their defaults). The run itself: :func:`clar_rl.pretrain_run.run`.
+
+The data set's own config (cameras, tasks, shards) is :class:`clar_rl.data.PretrainDataConfig`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import torch
+
+__all__ = [
+    "LossWeights", "TeacherSettings", "DataSettings", "OptimSettings", "CheckpointSettings", "DDPSettings",
+    "DeviceSizes", "DeviceDefaults", "RerunSettings", "AblationSettings", "PretrainRunConfig", "DEVICE_SIZED",
+    "MODEL_SIZE_FIELDS",
+]
+
+#: Config fields filled from ``device_defaults`` when left null: name in the table -> (group, field).
+DEVICE_SIZED = {"total_steps": ("optim", "total_steps"), "warmup_steps": ("optim", "warmup_steps"),
+                "batch_size": ("optim", "batch_size"), "checkpoint_every": ("checkpoint", "every_n_steps")}
+
+
+def _int(name: str, value: Any, low: int, none: str | None = None) -> int | None:
+    if value is None and none is not None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        alt = f", or null for {none}" if none else ""
+        raise ValueError(f"{name} must be an integer >= {low}{alt}; got {value!r}")
+    return value
+
+
+def _number(name: str, value: Any, low: float = 0.0, high: float = math.inf, *, none: str | None = None,
+            low_open: bool = False) -> float | None:
+    if value is None and none is not None:
+        return None
+    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and \
+        (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        rng = f"in {'(' if low_open else '['}{low}, {high}]" if high < math.inf else f"{'>' if low_open else '>='} {low}"
+        alt = f", or null for {none}" if none else ""
+        raise ValueError(f"{name} must be a finite number {rng}{alt}; got {value!r}")
+    return float(value)
+
+
+def _bool(name: str, value: Any, none: str | None = None) -> bool | None:
+    if value is None and none is not None:
+        return None
+    if not isinstance(value, bool):
+        alt = f", or null for {none}" if none else ""
+        raise ValueError(f"{name} must be true or false{alt}; got {value!r}")
+    return value
+
+
+@dataclass
+class LossWeights:
+    """total = mae * L_mae + pi * L_PI + pt * L_PT + local * L_local (paper: 1.5, 0.5, 0.5, 0.5)."""
+
+    mae: float = 1.5
+    pi: float = 0.5
+    pt: float = 0.5
+    local: float = 0.5
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            _number(f"loss_weights.{f.name}", getattr(self, f.name))
+
+
+@dataclass
+class TeacherSettings:
+    """2D teachers (kinds are checked by ``clar_rl.models.teachers`` when the model is built)."""
+
+    image: str = "scratch"                  # scratch | random_frozen | mobilenet_v2 | open_clip | hf_clip
+    image_checkpoint: str | None = None     # local weights (no model hub here)
+    image_options: dict[str, Any] = field(default_factory=dict)
+    text: str = "minilm"                    # minilm | precomputed | open_clip | hf_clip | none
+    text_checkpoint: str | None = None
+    text_options: dict[str, Any] = field(default_factory=dict)
+    cache_dir: str | None = None            # frozen image teacher: its outputs computed once into this folder
+
+
+@dataclass
+class DataSettings:
+    path: str | None = None                 # a data set built by recipes/build_pretrain_data.py (required to run)
+    num_points: int = 1024                  # a random subset per sample when the data set stores more
+
+    def __post_init__(self) -> None:
+        _int("data.num_points", self.num_points, 1)
+
+
+@dataclass
+class OptimSettings:
+    """Point-MAE's AdamW + cosine with warm-up; null sizes come from ``device_defaults``."""
+
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    warmup_steps: int | None = None
+    total_steps: int | None = None
+    stop_at_step: int | None = None         # end the run here (checkpointed); the schedule still spans total_steps
+    min_lr_ratio: float = 0.01
+    batch_size: int | None = None           # per process (DDP: global batch = batch_size * world size)
+    grad_clip: float | None = 10.0
+
+    def __post_init__(self) -> None:
+        _number("optim.lr", self.lr, low_open=True)
+        _number("optim.weight_decay", self.weight_decay)
+        self.betas = list(self.betas)
+        if len(self.betas) != 2:
+            raise ValueError(f"optim.betas must be two numbers in [0, 1), e.g. [0.9, 0.999]; got {self.betas!r}")
+        for b in self.betas:
+            _number("optim.betas", b, high=1.0)
+        _int("optim.warmup_steps", self.warmup_steps, 0, none="device_defaults")
+        _int("optim.total_steps", self.total_steps, 1, none="device_defaults")
+        _int("optim.stop_at_step", self.stop_at_step, 1, none="total_steps")
+        _number("optim.min_lr_ratio", self.min_lr_ratio, high=1.0)
+        _int("optim.batch_size", self.batch_size, 1, none="device_defaults")
+        _number("optim.grad_clip", self.grad_clip, low_open=True, none="no clipping")
+
+
+@dataclass
+class CheckpointSettings:
+    every_n_steps: int | None = None
+    max_shard_mb: float = 15                # each safetensors shard <= this (a bigger single tensor gets its own)
+    keep_last: int = 3
+    exclude_prefixes: list[str] = field(default_factory=list)  # model state prefixes not saved
+
+    def __post_init__(self) -> None:
+        _int("checkpoint.every_n_steps", self.every_n_steps, 1, none="device_defaults")
+        _number("checkpoint.max_shard_mb", self.max_shard_mb, low_open=True)
+        _int("checkpoint.keep_last", self.keep_last, 1)
+        self.exclude_prefixes = list(self.exclude_prefixes)
+
+
+@dataclass
+class DDPSettings:
+    # CLAR's losses can leave modules without gradient on a step, which plain DDP treats as an error.
+    find_unused_parameters: bool = True
+
+    def __post_init__(self) -> None:
+        _bool("ddp.find_unused_parameters", self.find_unused_parameters)
+
+
+@dataclass
+class DeviceSizes:
+    total_steps: int
+    warmup_steps: int
+    batch_size: int
+    checkpoint_every: int
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            _int(f"device_defaults.{f.name}", getattr(self, f.name), 0 if f.name == "warmup_steps" else 1)
+
+
+@dataclass
+class DeviceDefaults:
+    """Sizes for the null fields of ``DEVICE_SIZED``: the paper-scale GPU run, or minutes on a CPU."""
+
+    cuda: DeviceSizes = field(default_factory=lambda: DeviceSizes(30000, 1000, 128, 1000))
+    cpu: DeviceSizes = field(default_factory=lambda: DeviceSizes(60, 6, 8, 30))
+
+
+@dataclass
+class RerunSettings:
+    enabled: bool = False
+    path: str | None = None                 # None: <run_dir>/pretrain.rrd
+    every_n_steps: int = 200
+
+    def __post_init__(self) -> None:
+        _bool("rerun.enabled", self.enabled)
+        _int("rerun.every_n_steps", self.every_n_steps, 1)
+
+
+@dataclass
+class AblationSettings:
+    """The paper's ablations (``recipes/config/ablation/*.yaml``): which losses are on."""
+
+    name: str = "full"
+    use_mae: bool = True
+    use_global: bool = True
+    use_local: bool = True
+
+    def __post_init__(self) -> None:
+        for f in ("use_mae", "use_global", "use_local"):
+            _bool(f"ablation.{f}", getattr(self, f))
+
+
+#: Groups of :class:`PretrainRunConfig` that are dataclasses (built from mappings by ``from_dict``).
+_GROUPS = {"loss_weights": LossWeights, "teacher": TeacherSettings, "data": DataSettings, "optim": OptimSettings,
+           "checkpoint": CheckpointSettings, "ddp": DDPSettings, "device_defaults": DeviceDefaults,
+           "rerun": RerunSettings, "ablation": AblationSettings}
+
+
+@dataclass
+class PretrainRunConfig:
+    """One pre-training run (``recipes/config/pretrain.yaml`` holds the same defaults).
+
+    ``model``: ``{preset: tiny|small|base, <CLAREncoderConfig field>: value or null}`` (a non-null
+    field overrides the preset). ``pretrain_options``: extra ``CLARPretrainConfig`` fields.
+    ``resume``: continue the latest checkpoint in ``run_dir``, refusing a config that differs from
+    the checkpoint's except fields in ``resume_allow_changes`` (never ``model.*``)."""
+
+    model: dict[str, Any] = field(default_factory=lambda: {"preset": "small"})
+    ablation: AblationSettings = field(default_factory=AblationSettings)
+    seed: int = 0
+    mask_ratio: float = 0.6
+    loss_weights: LossWeights = field(default_factory=LossWeights)
+    pretrain_options: dict[str, Any] = field(default_factory=dict)
+    teacher: TeacherSettings = field(default_factory=TeacherSettings)
+    data: DataSettings = field(default_factory=DataSettings)
+    optim: OptimSettings = field(default_factory=OptimSettings)
+    checkpoint: CheckpointSettings = field(default_factory=CheckpointSettings)
+    ddp: DDPSettings = field(default_factory=DDPSettings)
+    device_defaults: DeviceDefaults = field(default_factory=DeviceDefaults)
+    run_dir: str = "runs/pretrain/default"
+    resume: bool = False
+    resume_allow_changes: list[str] = field(default_factory=list)
+    device: str = "auto"                    # auto = cuda if available else cpu
+    bf16: bool | None = None                # None: on for cuda, off for cpu
+    compile: bool = False
+    log_every_n_steps: int = 10
+    progress: bool = True
+    rerun: RerunSettings = field(default_factory=RerunSettings)
+
+    def __post_init__(self) -> None:
+        """Every field is checked here, before anything is written (errors name the field)."""
+        for name, cls in _GROUPS.items():
+            value = getattr(self, name)
+            if isinstance(value, Mapping):
+                setattr(self, name, _build(cls, value, name))
+            elif not isinstance(value, cls):
+                raise ValueError(f"{name} must be a {cls.__name__} or a mapping of its fields; got {value!r}")
+        self.model = _check_model(self.model)
+        _int("seed", self.seed, 0)
+        _number("mask_ratio", self.mask_ratio, 0.0, 1.0, low_open=True)
+        if self.mask_ratio >= 1.0:
+            raise ValueError(f"mask_ratio must be in (0, 1): some patches must stay visible; got {self.mask_ratio}")
+        self.pretrain_options = dict(self.pretrain_options or {})
+        self.run_dir = str(self.run_dir)
+        _bool("resume", self.resume)
+        allow = self.resume_allow_changes
+        self.resume_allow_changes = [allow] if isinstance(allow, str) else list(allow or [])
+        try:
+            if str(self.device) != "auto":
+                torch.device(self.device)
+        except (RuntimeError, TypeError):
+            raise ValueError(f"device must be auto, cpu, cuda or cuda:N; got {self.device!r}") from None
+        self.device = str(self.device)
+        _bool("bf16", self.bf16, none="on for cuda, off for cpu")
+        _bool("compile", self.compile)
+        _int("log_every_n_steps", self.log_every_n_steps, 1)
+        _bool("progress", self.progress)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, JSON-ready: the layout every checkpoint manifest stores (and resume compares)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "PretrainRunConfig":
+        """From a plain mapping or a composed Hydra config; fields it lacks take their defaults
+        (a config stored before a field existed), an unknown field is an error naming the valid ones."""
+        try:
+            from omegaconf import DictConfig, OmegaConf
+
+            if isinstance(d, DictConfig):
+                d = OmegaConf.to_container(d, resolve=True)  # type: ignore[assignment]
+        except ImportError:  # pragma: no cover - omegaconf comes with hydra, a dependency
+            pass
+        d = dict(d)
+        d.pop("hydra", None)  # a config composed with return_hydra_config=True
+        return _build(cls, d, "")
+
+    def with_device_sizes(self, device: torch.device | str) -> tuple["PretrainRunConfig", dict[str, Any]]:
+        """A copy with the null sizes of ``DEVICE_SIZED`` filled from ``device_defaults[cuda|cpu]``,
+        and ``{dotted field: value}`` of what was filled (this config is left as it is)."""
+        table = self.device_defaults.cuda if torch.device(device).type == "cuda" else self.device_defaults.cpu
+        groups = {"optim": {}, "checkpoint": {}}
+        filled = {}
+        for name, (group, attr) in DEVICE_SIZED.items():
+            if getattr(getattr(self, group), attr) is None:
+                groups[group][attr] = filled[f"{group}.{attr}"] = getattr(table, name)
+        out = dataclasses.replace(self, optim=dataclasses.replace(self.optim, **groups["optim"]),
+                                  checkpoint=dataclasses.replace(self.checkpoint, **groups["checkpoint"]))
+        return out, filled
+
+
+def _build(cls: type, d: Mapping[str, Any], where: str) -> Any:
+    """``cls(**d)`` with nested dataclass fields built from mappings; unknown keys name the valid ones."""
+    prefix = f"{where}." if where else ""
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{where} must be a mapping of {cls.__name__} fields; got {d!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown pre-training config field{'s' if len(unknown) > 1 else ''} "
+                         f"{', '.join(prefix + k for k in unknown)}; valid {where or 'top-level'} fields: "
+                         f"{', '.join(fields)}")
+    kwargs = {}
+    for name, value in d.items():
+        sub = {"cuda": DeviceSizes, "cpu": DeviceSizes}.get(name) if cls is DeviceDefaults else _GROUPS.get(name)
+        if sub is not None and cls is not DeviceSizes and isinstance(value, Mapping):
+            value = _build(sub, value, prefix + name)
+        kwargs[name] = value
+    if cls is DeviceSizes:
+        missing = sorted(set(fields) - set(d))
+        if missing:
+            raise ValueError(f"{where} lacks {', '.join(missing)}; give all of {', '.join(fields)}")
+    return cls(**kwargs)
+
+
+#: The model fields of ``recipes/config/model/*.yaml`` (None: the preset's value); always present in
+#: :meth:`PretrainRunConfig.to_dict`, so a run made from Python and one made by the recipe compare equal.
+MODEL_SIZE_FIELDS = ("num_groups", "group_size", "trans_dim", "depth", "num_heads", "drop_path_rate", "feature_dim",
+                     "decoder_depth", "decoder_num_heads")
+
+
+def _check_model(model: Any) -> dict[str, Any]:
+    """``{preset, <CLAREncoderConfig field>: value or None}``: preset a known one, fields real ones,
+    the fields of :data:`MODEL_SIZE_FIELDS` filled with None where absent."""
+    from clar_rl.models.encoder import CLAREncoderConfig
+
+    if not isinstance(model, Mapping):
+        raise ValueError(f"model must be a mapping such as {{preset: small, trans_dim: null}}; got {model!r}")
+    model = dict(model)
+    presets = list(CLAREncoderConfig.PRESETS)
+    if model.get("preset") not in presets:
+        raise ValueError(f"model.preset must be one of {', '.join(presets)}; got {model.get('preset')!r}")
+    sizes = [f.name for f in dataclasses.fields(CLAREncoderConfig)]
+    unknown = sorted(set(model) - {"preset", "name"} - set(sizes))
+    if unknown:
+        raise ValueError(f"unknown model field{'s' if len(unknown) > 1 else ''} {', '.join('model.' + k for k in unknown)}; "
+                         f"valid: preset, {', '.join(sizes)}")
+    return {"preset": model["preset"], **{k: None for k in MODEL_SIZE_FIELDS}, **model}
