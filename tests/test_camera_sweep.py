@@ -13,8 +13,8 @@ import torch
 from clar_rl import bc as bc_mod
 from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, train_bc
 from clar_rl.bc_results import wilson_interval
-from clar_rl.camera_sweep import CameraSweepConfig, run_camera_sweep, sweep_offsets
 from clar_rl.data.demos import DemoConfig, collect_demos
+from clar_rl.experiments.camera_sweep import CameraSweepConfig, run_camera_sweep, sweep_offsets
 from clar_rl.ops import CameraOffset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -122,7 +122,7 @@ def test_a_run_on_several_cameras_needs_the_camera_named(run, tmp_path, monkeypa
 
 
 def test_compare_sweeps_puts_each_sweep_in_a_column(run, tmp_path):
-    from clar_rl.camera_sweep import compare_sweeps
+    from clar_rl.experiments.camera_sweep import compare_sweeps
 
     a = run_camera_sweep(_cfg(run, tmp_path / "a", elevation_deg=[0]))
     b = run_camera_sweep(_cfg(run, tmp_path / "b", azimuth_deg=[0], elevation_deg=[0, 10]))

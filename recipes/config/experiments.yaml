@@ -6,7 +6,7 @@ out_dir: outputs/experiments/${table}
 seeds: [0, 1, 2]          # the paper's protocol: 3 seeds, intervals pooled over them
 collect_only: false       # true: only collect the table's demos (every stage resumes anyway)
 groups: null              # main table: null = the paper's easy / medium / hard split of the 15 tasks
-# rows of the main table (clar_rl.bc_tables.MAIN_ROWS), each one run per seed with every task at once:
+# rows of the main table (clar_rl.experiments.tables.MAIN_ROWS), each one run per seed with every task at once:
 # clar_frozen | clar_finetuned (encoder lr finetune_lr) | clar_scratch (random init, trained end to end) |
 # pointnet | dp3 | state (simulator state instead of a cloud) | pointnet_lift3d | dp3_lift3d (Lift3D's
 # per-cloud centring + unit-radius scaling)

@@ -5,7 +5,7 @@
         elevation_deg=[0] distance_scale=[1] fovy_deg=[0]                                 # azimuth only
 
 The run's evaluation camera is orbited about the workspace centre (clar_rl.ops.camera.orbit_camera)
-and the policy evaluated at every grid point from the same seeds (clar_rl.camera_sweep). Each
+and the policy evaluated at every grid point from the same seeds (clar_rl.experiments.camera_sweep). Each
 point's result is kept under <out_dir>/points and read back on a rerun (resumable); the table
 (camera_sweep.md / .csv, 95 % Wilson intervals) and the plot (camera_sweep.png) are rewritten.
 
@@ -20,7 +20,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl.camera_sweep import CameraSweepConfig, compare_sweeps, run_camera_sweep
+from clar_rl.experiments.camera_sweep import CameraSweepConfig, compare_sweeps, run_camera_sweep
 
 
 def build(cfg: DictConfig) -> CameraSweepConfig:

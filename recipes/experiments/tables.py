@@ -20,9 +20,9 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl import bc_tables
 from clar_rl.bc import BCConfig
 from clar_rl.data.demos import DemoConfig
+from clar_rl.experiments import tables
 
 
 def build(cfg: DictConfig) -> tuple[DemoConfig, BCConfig, dict]:
@@ -47,23 +47,23 @@ def main(cfg: DictConfig) -> None:
                  "baselines": d["baseline_tasks"]}.get(table)
         if tasks is None:
             raise ValueError(f"collect_only supports tables main, multitask, ablation, baselines; got {table!r}")
-        stats = bc_tables.collect_demos(dataclasses.replace(demo, tasks=list(tasks)))
-        print(bc_tables.summary_table(stats))
+        stats = tables.collect_demos(dataclasses.replace(demo, tasks=list(tasks)))
+        print(tables.summary_table(stats))
         return
     if table == "main":
-        bc_tables.main_table(demo, bc, seeds, out, groups=d.get("groups"), rows=d.get("main_rows"),
+        tables.main_table(demo, bc, seeds, out, groups=d.get("groups"), rows=d.get("main_rows"),
                              checkpoint=d.get("clar_checkpoint"), preset=d.get("scratch_preset"),
                              finetune_lr=float(d.get("finetune_lr") or 1e-4))
     elif table == "perspective":
-        bc_tables.perspective_table(demo, bc, seeds, out, tasks=d["perspective_tasks"],
+        tables.perspective_table(demo, bc, seeds, out, tasks=d["perspective_tasks"],
                                     directions=d.get("perspective_directions") or ("forward", "reverse"))
     elif table == "multitask":
-        bc_tables.multitask_table(demo, bc, seeds, out, tasks=d["multitask_tasks"])
+        tables.multitask_table(demo, bc, seeds, out, tasks=d["multitask_tasks"])
     elif table == "ablation":
-        bc_tables.ablation_table(demo, bc, seeds, out, d["ablation_checkpoints"], tasks=d["ablation_tasks"],
-                                 rows=d.get("ablation_rows") or bc_tables.ABLATION_ROWS)
+        tables.ablation_table(demo, bc, seeds, out, d["ablation_checkpoints"], tasks=d["ablation_tasks"],
+                                 rows=d.get("ablation_rows") or tables.ABLATION_ROWS)
     elif table == "baselines":
-        bc_tables.baselines_table(demo, bc, seeds, out, tasks=d["baseline_tasks"])
+        tables.baselines_table(demo, bc, seeds, out, tasks=d["baseline_tasks"])
     else:
         raise ValueError(f"unknown table {table!r}; choices: main, perspective, multitask, ablation, baselines")
 

@@ -599,7 +599,7 @@ def evaluate_run(
     ``{"data": {"demos": {"num_points": 1024}}}``) the checkpoint must have; a difference raises
     :class:`ConfigMismatch` naming the fields.
     ``camera_poses``: moved evaluation cameras ``{camera: (xpos, xmat, fovy)}`` (the camera
-    sweep, :mod:`clar_rl.camera_sweep`); ``None``: the cameras as the model has them.
+    sweep, :mod:`clar_rl.experiments.camera_sweep`); ``None``: the cameras as the model has them.
     Writes ``eval.json`` / ``eval.md`` to ``out_dir`` (default ``<run_dir>/eval_<which>``).
     """
     run_dir = Path(run_dir)

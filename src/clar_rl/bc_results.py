@@ -2,7 +2,7 @@
 Wilson intervals, and the files a run writes (results.json / .csv / .md, history.csv, success.png).
 
 Pure functions of the history (no training, no envs): :mod:`clar_rl.bc` calls them at the end of a
-run, the tables (:mod:`clar_rl.bc_tables`) read what they wrote.
+run, the tables (:mod:`clar_rl.experiments.tables`) read what they wrote.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The table runners (recipes/experiments/tables.py) on tiny sizes: the GPU protocol's code paths
+"""The table runners (clar_rl.experiments.tables, through recipes/experiments/tables.py) on tiny sizes: the GPU protocol's code paths
 (ParallelEnv workers, several tasks in one padded pool, stacked heads, trained encoders, language,
 cross-camera evaluation) run end to end on the CPU and write their tables."""
 
@@ -50,11 +50,11 @@ def tiny_checkpoint(tmp_path_factory):
 def test_main_table_two_tasks_parallel_workers(tiny):
     """A trained encoder per task (stacked) over two tasks, evaluations in ParallelEnv workers; the
     run resumes, and its saved policy re-evaluates to the run's own final evaluation."""
-    from clar_rl import bc_tables
     from clar_rl.bc import evaluate_run
+    from clar_rl.experiments import tables
 
     (demo, bc, d), out = tiny("main")
-    res = bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["dp3"])
+    res = tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["dp3"])
     md = (out / "main_table.md").read_text()
     assert "paper CLAR" in md and "82.6" in md and "DP3 encoder, trained end to end" in md
     assert "expert (same evaluation seeds)" in md and "Mean of the last 3 evaluations" in md
@@ -70,10 +70,10 @@ def test_main_table_two_tasks_parallel_workers(tiny):
     ev = evaluate_run(run, which="last", render_device="cpu", device="cpu", progress=False)
     assert {t: r["success_rate"] for t, r in ev["tasks"].items()} == {t: r["final_success"] for t, r in results["tasks"].items()}
     # rerunning resumes everything: demos, runs and the expert's evaluation are complete, same numbers
-    again = bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["dp3"])
+    again = tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["dp3"])
     assert again["rows"] == res["rows"] and again["expert"] == res["expert"]
     with pytest.raises(ValueError, match=r"main-table rows must be a non-empty list of \['clar_frozen'"):
-        bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["resnet"])
+        tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["resnet"])
 
 
 @pytest.mark.slow
@@ -83,19 +83,19 @@ def test_main_table_every_row(tiny, tiny_checkpoint):
     normalisation) and the state; best, final and the last-3 mean; the expert's own success."""
     import csv
 
-    from clar_rl import bc_tables
+    from clar_rl.experiments import tables
 
     (demo, bc, d), out = tiny("main_rows", **{"bc.num_workers": 1, "clar_checkpoint": str(tiny_checkpoint)})
-    rows = list(bc_tables.MAIN_ROWS)
+    rows = list(tables.MAIN_ROWS)
     assert d["main_rows"] == rows and d["seeds"] == [0]
-    res = bc_tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=d["main_rows"],
+    res = tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=d["main_rows"],
                                checkpoint=d["clar_checkpoint"], preset=d["scratch_preset"], finetune_lr=d["finetune_lr"])
     assert [r["row"] for r in res["rows"] if r["group"] == "mean"] == rows
     md = (out / "main_table.md").read_text()
-    for row, (label, _, _) in bc_tables.MAIN_ROWS.items():
+    for row, (label, _, _) in tables.MAIN_ROWS.items():
         assert md.count(f"| {label} |") == 3, row  # best, final, last-3 blocks
         enc = json.loads((out / f"{row}_seed0" / "results.json").read_text())["config"]["encoder"]
-        want = bc_tables.row_encoder(row, bc.encoder, checkpoint=str(tiny_checkpoint), preset="tiny",
+        want = tables.row_encoder(row, bc.encoder, checkpoint=str(tiny_checkpoint), preset="tiny",
                                      finetune_lr=d["finetune_lr"])
         assert enc == dataclasses.asdict(want), row
     assert json.loads((out / "clar_finetuned_seed0" / "results.json").read_text())["config"]["encoder"]["lr"] == 1e-4
@@ -109,45 +109,45 @@ def test_main_table_every_row(tiny, tiny_checkpoint):
     assert len(rates) == 2 and easy["last3"] == pytest.approx(sum(rates) / 2)
     # the expert on the same seeds, over the demos' full episode: it solves handle-press
     full = dataclasses.replace(bc, tasks=["handle-press"], demos=demo.out_dir, eval_steps=None)
-    expert = bc_tables.expert_success(full, ["handle-press"], out / "expert_full.json")
+    expert = tables.expert_success(full, ["handle-press"], out / "expert_full.json")
     assert expert["handle-press"]["n"] == 2 and expert["handle-press"]["success_rate"] == 1.0
 
 
 @pytest.mark.slow
 def test_multitask_and_ablation_tables(tiny):
-    from clar_rl import bc_tables
+    from clar_rl.experiments import tables
 
     (demo, bc, d), out = tiny("multitask")
-    res = bc_tables.multitask_table(demo, bc, d["seeds"], out, tasks=d["multitask_tasks"])
+    res = tables.multitask_table(demo, bc, d["seeds"], out, tasks=d["multitask_tasks"])
     assert [r["task"] for r in res["rows"]] == ["handle-press", "coffee-button", "mean"]
     assert "Instructions per task" in (out / "multitask_table.md").read_text()
     (demo, bc, d), out = tiny("ablation", **{"bc.encoder.preset": "tiny"})
-    res = bc_tables.ablation_table(demo, bc, d["seeds"], out, {"full": None}, tasks=d["ablation_tasks"])
+    res = tables.ablation_table(demo, bc, d["seeds"], out, {"full": None}, tasks=d["ablation_tasks"])
     rows = {r["row"]: r for r in res["rows"]}
     assert rows["full"]["note"].startswith("not run") and rows["full"]["best"] is None
     assert rows["no_pretraining"]["best"] is not None  # CLAR trained from scratch with the head
     assert rows["no_pretraining_frozen"]["best"] is not None and rows["no_pretraining_frozen"]["note"] == "random init, frozen"
     assert rows["no_pretraining_frozen"]["rollouts"] == 2 and rows["no_pretraining_frozen"]["paper"] is None
     assert "not run" in (out / "ablation_table.md").read_text()
-    assert (out / "ablation_table.csv").read_text().count("\n") == 1 + len(bc_tables.ABLATION_ROWS)
+    assert (out / "ablation_table.csv").read_text().count("\n") == 1 + len(tables.ABLATION_ROWS)
     with pytest.raises(ValueError, match=r"unknown ablation rows \['no_teacher'\]; choices: \['full'"):
-        bc_tables.ablation_table(demo, bc, d["seeds"], out, {}, tasks=d["ablation_tasks"], rows=["full", "no_teacher"])
+        tables.ablation_table(demo, bc, d["seeds"], out, {}, tasks=d["ablation_tasks"], rows=["full", "no_teacher"])
 
 
 @pytest.mark.slow
 def test_baselines_and_perspective_tables(tiny):
-    from clar_rl import bc_tables
+    from clar_rl.experiments import tables
 
     (demo, bc, d), out = tiny("baselines")
-    res = bc_tables.baselines_table(demo, bc, d["seeds"], out, tasks=d["baseline_tasks"], kinds=("pointnet", "dp3"))
+    res = tables.baselines_table(demo, bc, d["seeds"], out, tasks=d["baseline_tasks"], kinds=("pointnet", "dp3"))
     assert [r["encoder"] for r in res["rows"]] == ["pointnet", "dp3"]
     (demo, bc, d), out = tiny("perspective")
-    res = bc_tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"])
+    res = tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"])
     assert [(r["train"], r["test"]) for r in res["rows"]] == [("corner", "corner2"), ("corner2", "corner")]
     assert "corner -> corner2" in (out / "perspective_table.md").read_text()
     # one direction at a time (e.g. two processes), then both: the cross evaluations are read back
-    one = bc_tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["reverse"])
+    one = tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["reverse"])
     assert [(r["train"], r["test"]) for r in one["rows"]] == [("corner2", "corner")]
     assert one["rows"] == res["rows"][1:] and one["timings"]["cross_eval_s"] == 0.0
     with pytest.raises(ValueError, match=r"non-empty subset of \['forward', 'reverse'\]"):
-        bc_tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["sideways"])
+        tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["sideways"])

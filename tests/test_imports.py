@@ -1,0 +1,142 @@
+"""The import graph of src/clar_rl: no cycle among module-level imports, layers import downwards
+only (lazy imports inside functions included), and every module imports in a fresh interpreter.
+
+The graph is read from the source (``ast``), so it sees every module, including those no test
+imports; the subprocess test checks the same thing by running the imports."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+PACKAGE = SRC / "clar_rl"
+
+#: Layer of each top-level module or package of clar_rl (lower never imports higher; a layer may
+#: import within itself). A new module must be placed here.
+LAYERS = {
+    # base: key names, artifact store, RNG, checkpoints and the model-agnostic training loop
+    **dict.fromkeys(["keys", "manifest", "store", "rng", "distributed", "plotting", "checkpoint", "train",
+                     "train_log", "train_optim", "train_resume", "train_sampling"], 0),
+    "ops": 1,
+    "envs": 2,
+    "models": 3,
+    "transforms": 4,
+    "policies": 5, "rollout": 5,
+    "data": 6,
+    **dict.fromkeys(["bc", "bc_config", "bc_data", "bc_run", "bc_results", "pretrain_config", "pretrain_run"], 7),
+    "experiments": 8,
+}
+
+
+def _name(path: Path) -> str:
+    parts = list(path.relative_to(SRC).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+def _targets(node: ast.AST, here: str, is_package: bool) -> set[str]:
+    """clar_rl modules an import statement loads: the imported module (``from P import sub``: the
+    submodule P.sub when it is one; ``from P import name``: P itself, even from inside P, whose
+    ``__init__`` may not have defined ``name`` yet) and every package above it that ``here`` is not
+    inside (Python runs those packages' ``__init__`` first)."""
+    names = []
+    if isinstance(node, ast.Import):
+        names = [a.name for a in node.names]
+    elif isinstance(node, ast.ImportFrom):
+        base = node.module or ""
+        if node.level:
+            pkg = here.split(".") if is_package else here.split(".")[:-1]
+            base = ".".join(pkg[: len(pkg) - node.level + 1] + ([node.module] if node.module else []))
+        subs = [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in MODULES]
+        names = subs if len(subs) == len(node.names) else [base, *subs]
+    out = {name for name in names if name in MODULES and name not in (here, "clar_rl")}
+    for name in names:
+        name = name.rpartition(".")[0]
+        while name in MODULES and name != "clar_rl":
+            if name != here and not here.startswith(name + "."):
+                out.add(name)
+            name = name.rpartition(".")[0]
+    return out
+
+
+def _imports(module: str, top_level_only: bool) -> set[str]:
+    path = MODULES[module]
+    tree = ast.parse(path.read_text())
+    is_package = path.name == "__init__.py"
+    if not top_level_only:
+        return set().union(*(_targets(n, module, is_package) for n in ast.walk(tree)))
+    out, stack = set(), list(tree.body)
+    while stack:  # statements that run at import: the body, and the branches of if / try at top level
+        n = stack.pop()
+        if isinstance(n, (ast.If, ast.Try)):
+            stack += n.body + n.orelse + [s for h in getattr(n, "handlers", []) for s in h.body] + getattr(n, "finalbody", [])
+        else:
+            out |= _targets(n, module, is_package)
+    return out
+
+
+def _layer(module: str) -> int:
+    top = module.split(".")[1]
+    if top not in LAYERS:
+        raise AssertionError(f"clar_rl.{top} has no layer: add it to LAYERS in {Path(__file__).name}")
+    return LAYERS[top]
+
+
+def test_the_graph_reader_sees_known_imports():
+    """The reader is not vacuous: known module-level and lazy imports are found."""
+    assert "clar_rl.train" in _imports("clar_rl.pretrain_run", top_level_only=True)
+    assert "clar_rl.models" in _imports("clar_rl.pretrain_run", top_level_only=False)  # inside build_model
+    assert "clar_rl.models" not in _imports("clar_rl.pretrain_run", top_level_only=True)
+    assert "clar_rl.models.teachers" in _imports("clar_rl.models.pretrain_objective", top_level_only=True)
+    assert "clar_rl.envs" in _imports("clar_rl.envs.warp_resets", top_level_only=False)
+
+
+def test_no_import_cycle_at_module_level():
+    graph = {m: _imports(m, top_level_only=True) for m in MODULES}
+    state: dict[str, int] = {}
+    cycles = []
+
+    def visit(m: str, path: list[str]) -> None:  # path: the modules being imported, m last
+        state[m] = 1
+        for t in sorted(graph[m]):
+            if state.get(t) == 1:
+                cycles.append(" -> ".join(path[path.index(t):] + [t]))
+            elif t not in state:
+                visit(t, path + [t])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+    assert not cycles, "module-level import cycles:\n" + "\n".join(cycles)
+
+
+def test_layers_import_downwards_only():
+    upward = [f"{m} (layer {_layer(m)}) imports {t} (layer {_layer(t)})"
+              for m in MODULES if m != "clar_rl" for t in sorted(_imports(m, top_level_only=False))
+              if _layer(t) > _layer(m)]
+    assert not upward, "upward imports:\n" + "\n".join(upward)
+
+
+def test_every_module_imports_in_a_fresh_interpreter():
+    """Deepest modules first, so a module that only imports because another one ran before it
+    (an order-dependent cycle) fails here."""
+    order = sorted(MODULES, key=lambda m: (-m.count("."), m), reverse=False)
+    code = "import importlib, sys\nfor m in sys.argv[1:]:\n    importlib.import_module(m)\n"
+    p = subprocess.run([sys.executable, "-c", code, *order], capture_output=True, text=True, timeout=600,
+                       env={"PYTHONPATH": str(SRC), "PATH": "/usr/bin:/bin", "HOME": str(Path.home())})
+    assert p.returncode == 0, p.stderr[-3000:]
+
+
+@pytest.mark.parametrize("module", ["clar_rl.bc_tables", "clar_rl.camera_sweep"])
+def test_experiment_code_lives_in_clar_rl_experiments(module):
+    """The paper's tables and the camera sweep moved to clar_rl.experiments (no alias beside the core)."""
+    assert module not in MODULES
+    assert f"clar_rl.experiments.{module.rsplit('.', 1)[1].removeprefix('bc_')}" in MODULES
