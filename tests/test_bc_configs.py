@@ -53,23 +53,25 @@ def test_collect_eval_and_experiment_configs():
     sys.path.insert(0, str(REPO / "recipes" / "experiments"))
     import tables as tables_recipe  # recipes/experiments/tables.py
 
-    demo, bc, raw = tables_recipe.build(_compose("experiments", ["table=main"]))
+    config = tables_recipe.build(_compose("experiments", ["table=main"]))
+    demo, bc = config.demo, config.bc
     assert demo.episodes == bc.num_train + bc.num_val == 30
     assert demo.num_workers == bc.num_workers == 16 and bc.device == "auto"
     assert demo.backend == bc.backend == e["backend"] == "auto"  # warp on a GPU host, cpu here
     # the paper's schedule in the tables: 150 epochs, 25 rollouts every 10 epochs, 3 seeds; every row
     from clar_rl.experiments import tables
 
-    assert (bc.epochs, bc.eval_every, bc.eval_episodes, raw["seeds"]) == (150, 10, 25, [0, 1, 2])
-    assert raw["main_rows"] == list(tables.MAIN_ROWS) and (REPO / raw["clar_checkpoint"]).exists()
-    encs = {row: tables.row_encoder(row, bc.encoder, checkpoint=raw["clar_checkpoint"], preset=raw["scratch_preset"],
-                                       finetune_lr=raw["finetune_lr"]) for row in raw["main_rows"]}
+    assert (bc.epochs, bc.eval_every, bc.eval_episodes, config.seeds) == (150, 10, 25, [0, 1, 2])
+    assert config.main_rows == list(tables.MAIN_ROWS) and (REPO / config.clar_checkpoint).exists()
+    encs = {row: tables.row_encoder(row, bc.encoder, checkpoint=config.clar_checkpoint, preset=config.scratch_preset,
+                                    finetune_lr=config.finetune_lr) for row in config.main_rows}
     assert encs["clar_frozen"].is_frozen and not encs["clar_finetuned"].is_frozen and encs["clar_finetuned"].lr == 1e-4
     assert not encs["clar_scratch"].is_frozen and encs["clar_scratch"].preset == "small" and encs["state"].is_frozen
     assert encs["dp3_lift3d"].normalize == "lift3d" and encs["dp3"].normalize == "none"
     from clar_rl.envs.batched import resolve_backend
 
-    tiny_demo, tiny_bc, _ = tables_recipe.build(_compose("experiments_tiny", ["table=main"]))
+    tiny = tables_recipe.build(_compose("experiments_tiny", ["table=main"]))
+    tiny_demo, tiny_bc = tiny.demo, tiny.bc
     assert tiny_demo.backend == tiny_bc.backend == "auto"
     assert resolve_backend(tiny_bc.backend, tiny_bc.tasks, tiny_bc.render_device) == "cpu"  # render_device: cpu
 

@@ -27,7 +27,8 @@ def tiny(tmp_path_factory):
         ov += [f"{k}={v}" for k, v in over.items()]
         with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
             cfg = compose("experiments_tiny", overrides=ov)
-        return tables.build(cfg), root / table
+        config = tables.build(cfg)
+        return (config.demo, config.bc, dataclasses.asdict(config)), root / table
 
     return make
 
@@ -89,14 +90,14 @@ def test_main_table_every_row(tiny, tiny_checkpoint):
     rows = list(tables.MAIN_ROWS)
     assert d["main_rows"] == rows and d["seeds"] == [0]
     res = tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=d["main_rows"],
-                               checkpoint=d["clar_checkpoint"], preset=d["scratch_preset"], finetune_lr=d["finetune_lr"])
+                            checkpoint=d["clar_checkpoint"], preset=d["scratch_preset"], finetune_lr=d["finetune_lr"])
     assert [r["row"] for r in res["rows"] if r["group"] == "mean"] == rows
     md = (out / "main_table.md").read_text()
     for row, (label, _, _) in tables.MAIN_ROWS.items():
         assert md.count(f"| {label} |") == 3, row  # best, final, last-3 blocks
         enc = json.loads((out / f"{row}_seed0" / "results.json").read_text())["config"]["encoder"]
         want = tables.row_encoder(row, bc.encoder, checkpoint=str(tiny_checkpoint), preset="tiny",
-                                     finetune_lr=d["finetune_lr"])
+                                  finetune_lr=d["finetune_lr"])
         assert enc == dataclasses.asdict(want), row
     assert json.loads((out / "clar_finetuned_seed0" / "results.json").read_text())["config"]["encoder"]["lr"] == 1e-4
     for r in res["rows"]:
@@ -151,3 +152,37 @@ def test_baselines_and_perspective_tables(tiny):
     assert one["rows"] == res["rows"][1:] and one["timings"]["cross_eval_s"] == 0.0
     with pytest.raises(ValueError, match=r"non-empty subset of \['forward', 'reverse'\]"):
         tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["sideways"])
+
+
+def test_tables_config_has_the_yaml_defaults_and_refuses_bad_tables():
+    """One set of defaults (experiments.yaml = TablesConfig's, but the table-named out_dir); a bad
+    table, a collect_only the table cannot do, or an unknown field is refused before any work."""
+    from omegaconf import OmegaConf
+
+    from clar_rl.experiments.tables import TablesConfig
+    from clar_rl.store import differences
+
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
+        raw = OmegaConf.to_container(compose("experiments", overrides=["table=ablation"]), resolve=True)
+    config = TablesConfig.from_dict(raw)
+    assert config.table == "ablation" and config.out_dir == "outputs/experiments/ablation"
+    assert config.demo.out_dir == config.bc.demos == "data/demos_protocol" and config.bc.epochs == 150
+    default = TablesConfig(demo=config.demo, bc=config.bc)
+    assert [d.field for d in differences(dataclasses.asdict(default), dataclasses.asdict(config))] == ["out_dir", "table"]
+    for bad, message in (({"table": "mian"}, r"unknown table 'mian'; choices: main, perspective, multitask"),
+                         ({"table": "perspective", "collect_only": True}, r"collect_only supports tables main, multitask"),
+                         ({"tabel": "main"}, r"unknown experiments config fields \['tabel'\]"),
+                         ({"seeds": []}, r"seeds is empty")):
+        with pytest.raises(ValueError, match=message):
+            TablesConfig.from_dict({**raw, **bad})
+
+
+def test_run_with_collect_only_collects_the_tables_demos_and_nothing_else(tiny):
+    from clar_rl.experiments import tables
+
+    (demo, bc, d), out = tiny("baselines")
+    config = tables.TablesConfig(demo=demo, bc=bc, table="baselines", baseline_tasks=["handle-press"],
+                                 collect_only=True, out_dir=str(out / "collect_only"))
+    stats = tables.run(config)
+    assert stats["handle-press"]["kept"] == demo.episodes and set(stats) - {"handle-press"} <= {"_seconds"}
+    assert not (out / "collect_only").exists()  # no table, no run

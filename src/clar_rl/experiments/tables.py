@@ -2,8 +2,8 @@
 
 Each function collects what is missing (resumable), trains, evaluates and writes a Markdown + CSV
 table laid out like the paper's, with the paper's numbers beside ours, best AND final success, the
-seeds, and 95 % Wilson intervals (pooled over every rollout of the cell). Used by
-``recipes/experiments/*.py``.
+seeds, and 95 % Wilson intervals (pooled over every rollout of the cell). :class:`TablesConfig` +
+:func:`run` make one table from a config (``recipes/experiments/tables.py`` is their Hydra wrapper).
 
 How our setting differs from the paper (printed under every table):
 """
@@ -23,7 +23,8 @@ from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
 
 __all__ = ["PAPER", "SETTING_NOTE", "MAIN_ROWS", "DEFAULT_MAIN_ROWS", "main_table", "perspective_table",
-           "multitask_table", "ablation_table", "baselines_table", "group_rows", "row_encoder", "expert_success"]
+           "multitask_table", "ablation_table", "baselines_table", "group_rows", "row_encoder", "expert_success",
+           "TABLES", "TablesConfig", "run"]
 
 #: numbers from shared/paper/clar.tex (EXPERIMENT section), success in %
 PAPER = {
@@ -512,3 +513,88 @@ def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
            + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
     _write(out, "baselines_table", md, rows, {"timings": timings})
     return {"rows": rows, "timings": timings}
+
+
+# ----------------------------------------------------------------------------------------------
+# one config and one entry point (recipes/experiments/tables.py is its Hydra wrapper)
+# ----------------------------------------------------------------------------------------------
+TABLES = ("main", "perspective", "multitask", "ablation", "baselines")
+
+
+@dataclasses.dataclass
+class TablesConfig:
+    """Which table to make and how (``recipes/config/experiments.yaml`` holds the defaults).
+
+    ``demo`` / ``bc``: the demo collection and the BC runs every cell shares; their tasks, demo
+    folder and run dirs are set per table. ``collect_only``: only collect the table's demos (every
+    stage resumes anyway; splits a table across calls with a time limit)."""
+
+    demo: DemoConfig
+    bc: BCConfig
+    table: str = "main"
+    out_dir: str = "outputs/experiments/main"
+    seeds: list[int] = dataclasses.field(default_factory=lambda: [0, 1, 2])
+    collect_only: bool = False
+    groups: dict[str, list[str]] | None = None      # main table; None: the paper's easy / medium / hard split
+    main_rows: list[str] = dataclasses.field(default_factory=lambda: list(DEFAULT_MAIN_ROWS))
+    clar_checkpoint: str | None = DEFAULT_CHECKPOINT
+    scratch_preset: str | None = "small"
+    finetune_lr: float = 1e-4
+    perspective_tasks: list[str] = dataclasses.field(default_factory=lambda: ["button-press", "reach", "box-close"])
+    perspective_directions: list[str] = dataclasses.field(default_factory=lambda: ["forward", "reverse"])
+    multitask_tasks: list[str] = dataclasses.field(default_factory=lambda: ["button-press", "reach", "lever-pull"])
+    ablation_tasks: list[str] = dataclasses.field(default_factory=lambda: ["hammer", "bin-picking", "assembly", "shelf-place"])
+    ablation_rows: list[str] = dataclasses.field(default_factory=lambda: list(ABLATION_ROWS))
+    ablation_checkpoints: dict[str, str | None] = dataclasses.field(default_factory=lambda: {
+        "full": DEFAULT_CHECKPOINT, "no_mae": None, "no_local": None, "no_local_no_contrastive": None})
+    baseline_tasks: list[str] = dataclasses.field(default_factory=lambda: ["reach", "lever-pull", "hammer", "assembly"])
+
+    def __post_init__(self) -> None:
+        if self.table not in TABLES:
+            raise ValueError(f"unknown table {self.table!r}; choices: {', '.join(TABLES)}")
+        if self.collect_only and self.table == "perspective":
+            raise ValueError("collect_only supports tables main, multitask, ablation, baselines; got 'perspective' "
+                             "(its two cameras collect two demo sets: run the table itself, it resumes)")
+        if not self.seeds:
+            raise ValueError("seeds is empty: give the BC seeds of every cell, e.g. seeds=[0,1,2]")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TablesConfig":
+        """From the plain mapping of ``experiments.yaml`` (``demo`` / ``bc`` as mappings of their fields)."""
+        d = dict(d)
+        d.pop("hydra", None)
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ValueError(f"unknown experiments config fields {unknown}; valid: {names}")
+        # placeholder tasks and folders: every table sets its own (``tasks=['reach']`` only makes them valid)
+        demo = DemoConfig(tasks=["reach"], **dict(d.pop("demo", {})))
+        out = str(d.get("out_dir", "outputs/experiments/main"))
+        bc = BCConfig(tasks=["reach"], demos=demo.out_dir, run_dir=str(Path(out) / "run"), **dict(d.pop("bc", {})))
+        return cls(demo=demo, bc=bc, **d)
+
+    def collect_tasks(self) -> list[str]:
+        """The tasks whose demos the table trains on (``collect_only``)."""
+        return {"main": [t for g in (self.groups or EVAL_TASKS_BY_DIFFICULTY).values() for t in g],
+                "multitask": self.multitask_tasks, "ablation": self.ablation_tasks,
+                "baselines": self.baseline_tasks}[self.table]
+
+
+def run(cfg: TablesConfig) -> dict[str, Any]:
+    """Make ``cfg.table`` (every stage resumes); returns the table function's result, or the
+    collection's statistics with ``collect_only``."""
+    demo, bc, seeds, out = cfg.demo, cfg.bc, list(cfg.seeds), Path(cfg.out_dir)
+    if cfg.collect_only:
+        return collect_demos(dataclasses.replace(demo, tasks=cfg.collect_tasks()))
+    if cfg.table == "main":
+        return main_table(demo, bc, seeds, out, groups=cfg.groups, rows=cfg.main_rows, checkpoint=cfg.clar_checkpoint,
+                          preset=cfg.scratch_preset, finetune_lr=float(cfg.finetune_lr or 1e-4))
+    if cfg.table == "perspective":
+        return perspective_table(demo, bc, seeds, out, tasks=cfg.perspective_tasks,
+                                 directions=cfg.perspective_directions or ("forward", "reverse"))
+    if cfg.table == "multitask":
+        return multitask_table(demo, bc, seeds, out, tasks=cfg.multitask_tasks)
+    if cfg.table == "ablation":
+        return ablation_table(demo, bc, seeds, out, cfg.ablation_checkpoints, tasks=cfg.ablation_tasks,
+                              rows=cfg.ablation_rows or ABLATION_ROWS)
+    return baselines_table(demo, bc, seeds, out, tasks=cfg.baseline_tasks)
