@@ -20,15 +20,15 @@ sys.path.insert(0, str(REPO / "recipes" / "experiments"))
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("tables")
 
-    def make(table, **over):
+    def make(table, folder=None, **over):
         import tables  # recipes/experiments/tables.py
 
-        ov = [f"table={table}", f"out_dir={root / table}", f"demo.out_dir={root / 'demos'}"]
+        ov = [f"table={table}", f"out_dir={root / (folder or table)}", f"demo.out_dir={root / 'demos'}"]
         ov += [f"{k}={v}" for k, v in over.items()]
         with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
             cfg = compose("experiments_tiny", overrides=ov)
         config = tables.build(cfg)
-        return (config.demo, config.bc, dataclasses.asdict(config)), root / table
+        return (config.demo, config.bc, dataclasses.asdict(config)), root / (folder or table)
 
     return make
 
@@ -86,7 +86,7 @@ def test_main_table_every_row(tiny, tiny_checkpoint):
 
     from clar_rl.experiments import tables
 
-    (demo, bc, d), out = tiny("main_rows", **{"bc.num_workers": 1, "clar_checkpoint": str(tiny_checkpoint)})
+    (demo, bc, d), out = tiny("main", "main_rows", **{"bc.num_workers": 1, "clar_checkpoint": str(tiny_checkpoint)})
     rows = list(tables.MAIN_ROWS)
     assert d["main_rows"] == rows and d["seeds"] == [0]
     res = tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=d["main_rows"],
