@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from clar_rl.data.stream import legacy_run_config
 from clar_rl.pretrain_config import PretrainRunConfig
 from clar_rl.pretrain_run import RESUME_IGNORED, RESUME_NEVER_ALLOWED
 from clar_rl.store import differences
@@ -46,13 +47,15 @@ def test_a_config_stored_by_the_earlier_recipe_resumes_unchanged():
     cfg = PretrainRunConfig.from_dict(saved)
     assert cfg.optim.total_steps == 2000 and cfg.model["preset"] == "small" and cfg.teacher.text == "precomputed"
     rebuilt = cfg.to_dict()
-    changed = [d.field for d in differences(saved, rebuilt)]
+    legacy = legacy_run_config(rebuilt)  # data.source / data.stream: added since, stand for disk
+    changed = [d.field for d in differences(saved, rebuilt, legacy=legacy)]
     assert "optim.stop_at_step" in changed and "resume_allow_changes" in changed  # fields added since
     assert all(any(f == i or f.startswith(i + ".") for i in RESUME_IGNORED) for f in changed), changed
-    assert check_resume_config(saved, rebuilt, ignore=RESUME_IGNORED, never_allow=RESUME_NEVER_ALLOWED) == []
+    check = dict(ignore=RESUME_IGNORED, never_allow=RESUME_NEVER_ALLOWED, legacy=legacy)
+    assert check_resume_config(saved, rebuilt, **check) == []
     rebuilt["optim"]["lr"] = 2e-3
     with pytest.raises(ConfigMismatchError, match=r"optim\.lr: checkpoint has 0\.001, this run has 0\.002"):
-        check_resume_config(saved, rebuilt, ignore=RESUME_IGNORED, never_allow=RESUME_NEVER_ALLOWED)
+        check_resume_config(saved, rebuilt, **check)
 
 
 @pytest.mark.parametrize(
@@ -72,6 +75,7 @@ def test_a_config_stored_by_the_earlier_recipe_resumes_unchanged():
         ({"data": {"num_points": 0}}, r"data\.num_points must be an integer >= 1; got 0"),
         ({"device_defaults": {"cpu": {"total_steps": 3}}}, r"device_defaults\.cpu lacks batch_size, checkpoint_every, warmup_steps"),
         ({"teacher": "scratch"}, r"teacher must be a TeacherSettings or a mapping of its fields; got 'scratch'"),
+        ({"data": {"source": "s3"}}, r"data\.source must be one of disk, stream; got 's3'"),
     ],
 )
 def test_bad_values_are_refused_naming_the_field(overrides, message):

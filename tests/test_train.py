@@ -1,6 +1,7 @@
 """clar_rl.train: schedule, weight-decay groups, sampler, autocast, loss history, exact resume
 (after a crash and after SIGINT), DDP (2 gloo processes via torchrun) and the pre-training run's
-config / wiring (clar_rl.pretrain_run; recipes/pretrain.py end to end). Uses a small stand-in for ``CLARPretrainer`` (same forward contract)."""
+config / wiring (clar_rl.pretrain_run; recipes/pretrain.py end to end). Uses a small stand-in for
+``CLARPretrainer`` (same forward contract)."""
 
 from __future__ import annotations
 

@@ -45,6 +45,11 @@ demo:                     # clar_rl.data.demos.DemoConfig
   fps_backend: auto
   backend: auto          # physics: cpu | warp | auto (warp on a GPU)
   sitegroup: [1, 1, 1, 0, 0, 0]  # sites drawn into the clouds, as MuJoCo's renderer draws them; [0,0,0,0,0,0]: none
+  # demo clouds from randomised cameras (clar_rl.ops.CameraRandomization), e.g.
+  # 'demo.camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'
+  # (per: episode | step); null: the named cameras. Evaluation always renders the named cameras.
+  # A changed setting needs another demo.out_dir and out_dir (the sets and runs refuse to mix, naming the field).
+  camera_randomization: null
 bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed are set per table)
   num_train: 25
   num_val: 5
@@ -71,6 +76,13 @@ bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed 
   feature_batch: 512
   stop_when_all_succeeded: true
   progress: true
+  augment:                  # training-batch cloud augmentation (clar_rl.ops.CloudAugment); all 0: off (the default)
+    jitter_rot_deg: 0.0     # largest rotation of a cloud about its centroid, degrees
+    jitter_trans_m: 0.0     # largest translation per axis, metres
+    dropout: 0.0            # fraction of points dropped (refilled by copies of kept points), in [0, 1)
+    cutout_regions: 0       # occlusion-like holes per cloud
+    cutout_radius_m: 0.05   # hole radius, metres
+    cutout_min_keep: 0.5    # a cloud that would keep less than this fraction is left whole
 
 hydra:
   run:

@@ -88,13 +88,34 @@ class TeacherSettings:
     cache_dir: str | None = None            # frozen image teacher: its outputs computed once into this folder
 
 
+def _stream_fields() -> dict[str, Any]:
+    """``data.stream`` as the YAML has it: every :class:`clar_rl.data.StreamConfig` field, plus the
+    runtime entries ``device`` and ``prefetch``, None (the stream's default)."""
+    from clar_rl.data.pretrain_config import StreamConfig
+
+    return {**{f.name: None for f in dataclasses.fields(StreamConfig)}, "device": None, "prefetch": None}
+
+
 @dataclass
 class DataSettings:
-    path: str | None = None                 # a data set built by recipes/build_pretrain_data.py (required to run)
-    num_points: int = 1024                  # a random subset per sample when the data set stores more
+    """Where samples come from: a data set on disk, or a stream rendered while training."""
+
+    source: str = "disk"                    # disk (path) | stream (clar_rl.data.stream)
+    path: str | None = None                 # source=disk: a data set built by recipes/build_pretrain_data.py
+    num_points: int = 1024                  # a random subset per sample when the data stores more
+    # source=stream: StreamConfig fields + device, prefetch (checked by clar_rl.data.stream when it starts)
+    stream: dict[str, Any] = field(default_factory=_stream_fields)
 
     def __post_init__(self) -> None:
+        from clar_rl.data.stream import DATA_SOURCES
+
+        if self.source not in DATA_SOURCES:
+            raise ValueError(f"data.source must be one of {', '.join(DATA_SOURCES)}; got {self.source!r}")
         _int("data.num_points", self.num_points, 1)
+        if not isinstance(self.stream, Mapping):
+            raise ValueError(f"data.stream must be a mapping of StreamConfig fields; got {self.stream!r}")
+        # every field present (None: the default), so a config from Python and the recipe's compare equal
+        self.stream = {**_stream_fields(), **self.stream}
 
 
 @dataclass

@@ -112,9 +112,15 @@ def data_path(cfg: PretrainRunConfig) -> Path:
 
 
 def build_data(cfg: PretrainRunConfig) -> tuple[Any, list[dict[str, Any]]]:
-    """(indexable data set of pre-training samples, the manifest's task list ``[{name, descriptions}]``)."""
+    """(indexable data set of pre-training samples, the task list ``[{name, descriptions}]``): the
+    data set at ``data.path``, or for ``data.source=stream`` a stream rendered while training
+    (:func:`clar_rl.data.stream.stream_training_data`)."""
     from clar_rl.data import PretrainDataset
 
+    if cfg.data.source == "stream":
+        from clar_rl.data.stream import stream_training_data
+
+        return stream_training_data(cfg.to_dict())
     data = PretrainDataset(data_path(cfg))
     return data, list(data.manifest.get("tasks", []))
 
@@ -212,6 +218,7 @@ def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: M
     must find the checkpoint's config equal to this run's (``resume_allow_changes`` aside).
     Returns (checkpoint resumed from or None, the allowed differences)."""
     from clar_rl.checkpoint import latest_checkpoint
+    from clar_rl.data.stream import legacy_run_config
     from clar_rl.manifest import read_manifest
     from clar_rl.train import check_resume_config
 
@@ -226,7 +233,7 @@ def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: M
     saved = read_manifest(ckpt).get("config")
     allowed = check_resume_config(
         saved, plain_cfg, allow=cfg.resume_allow_changes, ignore=RESUME_IGNORED,
-        never_allow=RESUME_NEVER_ALLOWED, checkpoint=ckpt,
+        never_allow=RESUME_NEVER_ALLOWED, checkpoint=ckpt, legacy=legacy_run_config(plain_cfg),
     )
     return ckpt, allowed
 

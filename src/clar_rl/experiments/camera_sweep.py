@@ -27,6 +27,7 @@ from typing import Any
 import torch
 
 from clar_rl.bc_results import wilson_interval
+from clar_rl.data.demo_cameras import default_target
 from clar_rl.ops.camera import CameraOffset, orbit_camera
 
 __all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep", "read_sweep",
@@ -106,14 +107,6 @@ def sweep_offsets(cfg: CameraSweepConfig) -> list[CameraOffset]:
     return list(dict.fromkeys(points))
 
 
-def default_target() -> tuple[float, float, float]:
-    """Centre of the default workspace box in x, y, on the table top (z = 0)."""
-    from clar_rl.envs.tasks import WORKSPACE_DEFAULT
-
-    low, high = WORKSPACE_DEFAULT["low"], WORKSPACE_DEFAULT["high"]
-    return ((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, 0.0)
-
-
 def base_camera_pose(tasks: Sequence[str], camera: str) -> tuple[torch.Tensor, torch.Tensor, float]:
     """``camera``'s pose ``(xpos (3,), xmat (3, 3) float64, fovy)`` in the tasks' models.
 
@@ -160,6 +153,9 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
         camera = cams[0]
     target = torch.tensor(cfg.target if cfg.target is not None else default_target(), dtype=torch.float64)
     xpos0, xmat0, fovy0 = base_camera_pose(run_cfg.tasks, camera)
+    # how the run was made robust (BCConfig.augment, DemoConfig.camera_randomization): recorded with every point
+    training = {"augment": identity.get("augment"),
+                "camera_randomization": bc._recorded_demos(run_dir, run_cfg, identity).get("camera_randomization")}
     out_dir = Path(cfg.out_dir or run_dir / f"camera_sweep_{cfg.which}_{camera}")
     points_dir = out_dir / "points"
     points_dir.mkdir(parents=True, exist_ok=True)
@@ -199,13 +195,15 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
             "pose": {"xpos": xpos.tolist(), "xmat": xmat.tolist(), "fovy": fovy},
             "backend": ev["backend"], "seconds": ev["seconds"], "tasks": ev["tasks"],
             "all": {"n": n, "successes": successes, "success_rate": successes / n, "ci95": wilson_interval(successes, n)},
-            "extra": cfg.extra,
+            "extra": cfg.extra, "training": training,
         }
         rec = json.loads(json.dumps(rec, default=str))  # as it reads back: a resumed sweep returns the same
         _write_json(path, rec)
         records.append(rec)
+    trained = "; ".join(f"{k} {v}" for k, v in training.items() if v)
     files = write_sweep_results(records, out_dir, title=f"{run_dir} ({cfg.which}, encoder {run_cfg.encoder.kind}), "
-                                f"camera {camera!r} about {[round(v, 3) for v in target.tolist()]}")
+                                f"camera {camera!r} about {[round(v, 3) for v in target.tolist()]}"
+                                + (f", trained with {trained}" if trained else ""))
     return {"points": records, "out_dir": str(out_dir), "files": files,
             "table": (out_dir / "camera_sweep.md").read_text()}
 
