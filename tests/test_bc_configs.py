@@ -96,15 +96,17 @@ def _bc_recipe():
 
 def test_tables_expose_augmentation_and_randomised_demo_cameras():
     sys.path.insert(0, str(REPO / "recipes" / "experiments"))
-    import tables
+    import tables  # recipes/experiments/tables.py
 
     from clar_rl.ops import CameraRandomization, CloudAugment
 
-    demo, bc, _ = tables.build(_compose("experiments", ["table=perspective"]))
+    config = tables.build(_compose("experiments", ["table=perspective"]))
+    demo, bc = config.demo, config.bc
     assert demo.camera_randomization is None and not bc.augment.enabled  # off by default
-    demo, bc, _ = tables.build(_compose("experiments", [
+    config = tables.build(_compose("experiments", [
         "table=perspective", "bc.augment.jitter_rot_deg=5", "bc.augment.dropout=0.1",
         "demo.camera_randomization={azimuth_deg:[-30,30],per:step,seed:2}"]))
+    demo, bc = config.demo, config.bc
     assert bc.augment == CloudAugment(jitter_rot_deg=5.0, dropout=0.1)
     assert demo.camera_randomization == CameraRandomization(azimuth_deg=(-30.0, 30.0), per="step", seed=2)
     assert demo.identity()["camera_randomization"]["per"] == "step" and bc.identity()["augment"]["dropout"] == 0.1

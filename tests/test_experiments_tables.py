@@ -194,8 +194,9 @@ def test_perspective_table_with_augmentation_and_randomised_demo_cameras(tiny, t
     from clar_rl.experiments import tables
     from clar_rl.manifest import read_manifest
 
-    (demo, bc, d), out = tiny("perspective", **{"bc.augment.dropout": 0.1, "out_dir": tmp_path / "out",
-                                              "demo.out_dir": tmp_path / "demos",
+    # its own folders: the plain perspective test's runs in "perspective" would be resumed (and refused)
+    (demo, bc, d), out = tiny("perspective", "perspective_robust", **{"bc.augment.dropout": 0.1,
+                                                                     "demo.out_dir": tmp_path / "demos",
                                               "demo.camera_randomization": "{azimuth_deg:[-20,20]}"})
     res = tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["forward"])
     assert [(r["train"], r["test"]) for r in res["rows"]] == [("corner", "corner2")]
