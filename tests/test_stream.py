@@ -10,7 +10,6 @@ The background prefetcher is tested with fake producers.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import time
@@ -21,7 +20,7 @@ import pytest
 import torch
 
 import clar_rl.data.pretrain as pretrain
-from clar_rl import keys
+from clar_rl import keys, pretrain_run
 from clar_rl.data import PretrainDataset, build_pretrain_dataset
 from clar_rl.data.stream import (
     PrefetchQueue,
@@ -32,6 +31,7 @@ from clar_rl.data.stream import (
     stream_training_data,
 )
 from clar_rl.envs.tasks import workspace_for_task
+from clar_rl.pretrain_config import PretrainRunConfig
 
 TINY = dict(tasks=("reach", "lever-pull"), worlds=4, steps_per_episode=4, frame_stride=2, num_views=2,
             image_size=32, num_points=64, action_noise=0.3, perturb_prob=0.0, random_action_frac=0.5,
@@ -344,7 +344,7 @@ def test_prefetch_close_stops_an_endless_producer():
 
 
 # ------------------------------------------------------------------------------------------------
-# The pre-training recipe on a stream
+# The pre-training run (clar_rl.pretrain_run, recipes/pretrain.py) on a stream
 # ------------------------------------------------------------------------------------------------
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
@@ -356,20 +356,13 @@ def _compose(overrides):
         return compose("pretrain", overrides=overrides, return_hydra_config=False)
 
 
-def _load_recipe():
-    spec = importlib.util.spec_from_file_location("pretrain_recipe", RECIPES / "pretrain.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_recipe_config_reaches_the_stream():
     """``data.source=stream`` overrides arrive in the source's config; unset fields keep the
     StreamConfig defaults, the stream's points default to ``data.num_points``."""
     cfg = _compose(["data.source=stream", "data.stream.tasks=[reach]", "data.stream.worlds=2", "data.num_points=32",
                     "data.stream.prefetch=0", "data.stream.device=cpu", "optim.batch_size=4",
                     "data.stream.camera={radius:[1.1,1.2]}"])
-    data, tasks = _load_recipe().build_data(cfg)
+    data, tasks = pretrain_run.build_data(PretrainRunConfig.from_dict(cfg))
     try:
         assert isinstance(data, StreamData) and data.prefetcher is None and data.batch_size == 4
         got = data.source.cfg
@@ -384,7 +377,6 @@ def test_recipe_config_reaches_the_stream():
 def test_recipe_trains_clar_on_prefetched_stream_batches(source, tmp_path):
     """Two CLAR steps (tiny model) on batches made by the background producer: the stream's
     samples are what the objective consumes, every loss finite."""
-    recipe = _load_recipe()
     made = []
 
     def data_builder(cfg):
@@ -394,7 +386,7 @@ def test_recipe_trains_clar_on_prefetched_stream_batches(source, tmp_path):
     cfg = _compose(["data.source=stream", "model=tiny", "teacher.text=none", "data.num_points=64", f"run_dir={tmp_path}",
                     "optim.total_steps=2", "optim.warmup_steps=1", "optim.batch_size=4", "progress=false", "device=cpu"])
     try:
-        res = recipe.run(cfg, data_builder=data_builder)
+        res = pretrain_run.run(cfg, data_builder=data_builder)
     finally:
         made[-1].prefetcher.close()
     assert res.step == 2 and not res.interrupted
@@ -417,11 +409,10 @@ def test_runs_from_before_data_source_resume_on_disk_only(tmp_path):
         def forward(self, batch):
             return {"loss": self.lin(batch[keys.POINT_CLOUD]).pow(2).mean()}
 
-    recipe = _load_recipe()
     data = TensorDict({keys.POINT_CLOUD: torch.randn(16, 8, 3, generator=torch.Generator().manual_seed(0))}, batch_size=[16])
     base = ["data.path=unused", "data.num_points=8", f"run_dir={tmp_path}", "optim.total_steps=2", "optim.warmup_steps=1",
             "optim.batch_size=4", "progress=false", "device=cpu", "checkpoint.every_n_steps=1"]
-    run = lambda overrides, builder=lambda cfg: (data, []): recipe.run(  # noqa: E731
+    run = lambda overrides, builder=lambda cfg: (data, []): pretrain_run.run(  # noqa: E731
         _compose(overrides), model_builder=lambda cfg, tasks: Tiny(), data_builder=builder)
     assert run(base + ["optim.stop_at_step=1"]).step == 1
     manifest = latest_checkpoint(tmp_path) / "manifest.json"

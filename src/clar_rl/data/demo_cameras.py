@@ -1,7 +1,7 @@
 """Demo clouds rendered from randomised cameras (``DemoConfig.camera_randomization``).
 
 Every camera of a demo set is orbited about the workspace centre on the table, (0, 0.6, 0)
-(:func:`clar_rl.camera_sweep.default_target`, the camera sweep's centre), by offsets that
+(:func:`default_target`, also the camera sweep's centre), by offsets that
 :meth:`clar_rl.ops.camera.CameraRandomization.draw` draws from the episode's own seed: one camera
 per episode, or a new one every step. An episode's cameras are therefore reproducible from the set's
 identity and its ``seed`` field alone (:func:`episode_camera_poses`), whatever ran beside it.
@@ -17,7 +17,16 @@ import torch
 
 from clar_rl.ops.camera import CameraRandomization, orbit_poses
 
-__all__ = ["CameraSchedule", "episode_camera_poses"]
+__all__ = ["CameraSchedule", "episode_camera_poses", "default_target"]
+
+
+def default_target() -> tuple[float, float, float]:
+    """Centre of the default workspace box in x, y, on the table top (z = 0): the point moved
+    cameras orbit (here and in :mod:`clar_rl.experiments.camera_sweep`)."""
+    from clar_rl.envs.tasks import WORKSPACE_DEFAULT
+
+    low, high = WORKSPACE_DEFAULT["low"], WORKSPACE_DEFAULT["high"]
+    return ((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, 0.0)
 
 
 def _base_poses(task: str, cameras: Sequence[str]) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -36,8 +45,6 @@ def episode_camera_poses(rand: CameraRandomization, task: str, seed: int, camera
 
     Raises ``ValueError`` (naming ``camera_randomization.elevation_deg``) when a drawn elevation would
     turn a camera over the pole."""
-    from clar_rl.camera_sweep import default_target
-
     target = torch.tensor(default_target(), dtype=torch.float64)
     offsets = rand.draw(seed, steps, len(cameras))
     xpos, xmat = [], []

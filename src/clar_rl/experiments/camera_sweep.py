@@ -27,6 +27,7 @@ from typing import Any
 import torch
 
 from clar_rl.bc_results import wilson_interval
+from clar_rl.data.demo_cameras import default_target
 from clar_rl.ops.camera import CameraOffset, orbit_camera
 
 __all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep", "read_sweep",
@@ -104,14 +105,6 @@ def sweep_offsets(cfg: CameraSweepConfig) -> list[CameraOffset]:
             for v in vals:
                 points.append(CameraOffset(**{axis: v}))
     return list(dict.fromkeys(points))
-
-
-def default_target() -> tuple[float, float, float]:
-    """Centre of the default workspace box in x, y, on the table top (z = 0)."""
-    from clar_rl.envs.tasks import WORKSPACE_DEFAULT
-
-    low, high = WORKSPACE_DEFAULT["low"], WORKSPACE_DEFAULT["high"]
-    return ((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, 0.0)
 
 
 def base_camera_pose(tasks: Sequence[str], camera: str) -> tuple[torch.Tensor, torch.Tensor, float]:
