@@ -24,12 +24,12 @@ LAYERS = {
                      "train_log", "train_optim", "train_resume", "train_sampling"], 0),
     "ops": 1,
     "envs": 2,
-    "models": 3,
+    "models": 3, "cloud_spec": 3,
     "transforms": 4,
     "policies": 5, "rollout": 5,
     "data": 6,
     **dict.fromkeys(["bc", "bc_config", "bc_data", "bc_run", "bc_results", "pretrain_config", "pretrain_run",
-                     "demo_run"], 7),
+                     "demo_run", "probe"], 7),
     "experiments": 8,
 }
 

@@ -15,8 +15,9 @@ Adding a cloud setting: give :class:`CloudSpec` the field (with its default and 
 and give a config the flat field of the same name: :meth:`CloudSpec.from_fields` picks it up
 (``DemoConfig.cloud``, the identity, the pool and the chain then carry it).
 
-This module sits beside :mod:`clar_rl.ops` (it imports no data, rollout or bc module); the checks
-that need a task's model (its cameras, its warp port) import :mod:`clar_rl.envs` when called.
+This module sits just above :mod:`clar_rl.envs` (it imports no models, data, rollout or bc
+module). :class:`Backend` and :func:`normalize_cameras` live in :mod:`clar_rl.envs.backend` and
+:mod:`clar_rl.envs.scene` (the envs use them) and are re-exported here.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from clar_rl.envs.backend import BACKEND_CHOICES, DEFAULT_BACKEND, Backend
+from clar_rl.envs.scene import normalize_cameras
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
 
 __all__ = [
@@ -40,10 +43,6 @@ __all__ = [
     "normalize_cameras",
 ]
 
-#: the physics a caller may ask for; ``"auto"`` resolves to one of the other two
-BACKEND_CHOICES = ("cpu", "warp", "auto")
-#: the one default of every signature and config that takes a backend
-DEFAULT_BACKEND = "auto"
 #: the value of a cloud field for manifests written before the field was recorded
 CLOUD_LEGACY: dict[str, Any] = {"sitegroup": list(NO_SITES), "colors": False, "crop": None}
 
@@ -65,21 +64,6 @@ def check_int(name: str, value: Any, *, low: int | None = None, high: int | None
     if (low is not None and v < low) or (high is not None and v > high):
         raise ValueError(f"{name} must be an integer {valid}{alt}; got {v}")
     return int(v)
-
-
-def normalize_cameras(cameras: Any, name: str = "cameras") -> tuple[str, ...]:
-    """The one normalisation of ``cameras``: a name or a sequence of distinct names -> a tuple
-    (``ValueError`` naming ``name`` for none, a non-name or a repeated one)."""
-    cams = (cameras,) if isinstance(cameras, str) else tuple(cameras or ())
-    if not cams:
-        raise ValueError(f"{name} is empty: name at least one camera, e.g. {name}=[corner]")
-    bad = [c for c in cams if not isinstance(c, str)]
-    if bad:
-        raise ValueError(f"{name} must be camera names, got {list(cams)!r}")
-    dup = sorted({c for c in cams if cams.count(c) > 1})
-    if dup:
-        raise ValueError(f"{name}={list(cams)} lists {dup} more than once: cameras must be distinct")
-    return cams
 
 
 def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> list[str]:
@@ -237,74 +221,3 @@ class CloudSpec:
 def _plain(v: Any) -> Any:
     """Arrays and tensors as nested lists (JSON), numbers and None as they are."""
     return v.tolist() if hasattr(v, "tolist") else v
-
-
-# ----------------------------------------------------------------------------------------------
-# Physics backend
-# ----------------------------------------------------------------------------------------------
-class Backend(str):
-    """The physics a batch of tasks runs on, resolved: ``"cpu"`` (C MuJoCo) or ``"warp"``
-    (mujoco-warp). A ``str`` (``pool.backend == "warp"``, JSON, ``repr`` and identities as the
-    plain name), with :attr:`requested` the choice it came from (``"cpu"``, ``"warp"`` or ``"auto"``).
-
-    ``"auto"`` picks ``"warp"`` when the device is a GPU (``device=None``: Warp sees one) and every
-    task is ported (:data:`clar_rl.envs.warp_tasks.WARP_TASKS`), else ``"cpu"``: one backend for
-    the whole batch.
-    """
-
-    requested: str
-
-    def __new__(cls, name: str, requested: str | None = None) -> "Backend":
-        if name not in ("cpu", "warp"):
-            raise ValueError(f"a resolved backend is 'cpu' or 'warp', got {name!r}")
-        self = super().__new__(cls, name)
-        self.requested = requested or name
-        return self
-
-    def __reduce__(self):  # pickles (ParallelEnv workers, multiprocessing) with its choice
-        return (Backend, (str(self), self.requested))
-
-    @staticmethod
-    def check(value: Any, name: str = "backend") -> str:
-        """``value`` if it is one of :data:`BACKEND_CHOICES`, else ``ValueError`` naming ``name``
-        and the choices. For configs, which resolve ``"auto"`` only where the device is known."""
-        if isinstance(value, Backend):
-            return value.requested
-        if value not in BACKEND_CHOICES:
-            raise ValueError(f"{name} must be one of {BACKEND_CHOICES}, got {value!r}")
-        return value
-
-    @classmethod
-    def parse(cls, value: Any, tasks: str | Sequence[str], device: str | None = None, name: str = "backend") -> "Backend":
-        """The backend ``value`` (a choice, or a :class:`Backend` already resolved) gives for
-        ``tasks`` on ``device``.
-
-        Raises:
-            ValueError: ``value`` not in :data:`BACKEND_CHOICES`, or warp for a task that is not
-                ported (both messages list the valid choices).
-        """
-        from clar_rl.envs.tasks import normalize_task
-        from clar_rl.envs.warp_tasks import WARP_TASKS
-
-        requested = cls.check(value, name)
-        tasks = [normalize_task(t) for t in ([tasks] if isinstance(tasks, str) else tasks)]
-        unported = [t for t in dict.fromkeys(tasks) if t not in WARP_TASKS]
-        if isinstance(value, Backend):  # resolved already: only check that it fits these tasks
-            if value == "warp" and unported:
-                raise ValueError(_unported(unported, WARP_TASKS, name))
-            return value
-        if requested == "warp" and unported:
-            raise ValueError(_unported(unported, WARP_TASKS, name))
-        if requested != "auto":
-            return cls(requested)
-        if unported:
-            return cls("cpu", "auto")
-        from clar_rl.envs.metaworld_warp import default_warp_device
-
-        gpu = str(device if device is not None else default_warp_device()).startswith("cuda")
-        return cls("warp" if gpu else "cpu", "auto")
-
-
-def _unported(unported: list[str], ported: Any, name: str) -> str:
-    return (f"{name}='warp': task(s) {unported} are not ported to mujoco-warp; ported: {', '.join(ported)} "
-            f"(or use {name}='cpu' / 'auto')")

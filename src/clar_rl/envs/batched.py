@@ -22,29 +22,23 @@ from functools import partial
 
 from torchrl.envs import EnvBase
 
+from clar_rl.envs.backend import BACKEND_CHOICES, DEFAULT_BACKEND, Backend
 from clar_rl.envs.tasks import normalize_task
 
 __all__ = ["BACKENDS", "batched_expert", "make_batched_env", "resolve_backend"]
 
-def __getattr__(name: str):
-    # the choices live in clar_rl.cloud_spec (imported lazily: it imports clar_rl.envs.sites)
-    if name == "BACKENDS":
-        from clar_rl.cloud_spec import BACKEND_CHOICES
-
-        return BACKEND_CHOICES
-    raise AttributeError(name)
+#: the physics a caller may ask for (:data:`clar_rl.envs.backend.BACKEND_CHOICES`)
+BACKENDS = BACKEND_CHOICES
 
 
 def resolve_backend(backend: str, task: str | Sequence[str], device: str | None = None) -> str:
-    """``"cpu"`` or ``"warp"`` for ``backend`` in :data:`~clar_rl.cloud_spec.BACKEND_CHOICES`:
-    :meth:`clar_rl.cloud_spec.Backend.parse` (a :class:`~clar_rl.cloud_spec.Backend`, which is a ``str``).
+    """``"cpu"`` or ``"warp"`` for ``backend`` in :data:`BACKENDS`: :meth:`Backend.parse` (a
+    :class:`~clar_rl.envs.backend.Backend`, which is a ``str``).
 
     Raises:
         ValueError: ``backend`` not a choice, or ``"warp"`` asked for a task that is not ported
             (both messages list the valid choices).
     """
-    from clar_rl.cloud_spec import Backend
-
     return Backend.parse(backend, task, device)
 
 
@@ -63,7 +57,7 @@ def make_batched_env(
 
     Args:
         backend: ``"cpu"``, ``"warp"`` or ``"auto"`` (see the module docstring); ``None``:
-            :data:`~clar_rl.cloud_spec.DEFAULT_BACKEND`.
+            :data:`~clar_rl.envs.backend.DEFAULT_BACKEND`.
         device: output device (cpu backend; default ``"cpu"``) or Warp device (warp backend;
             default: GPU if Warp sees one).
         seed: env ``i`` is seeded ``seed + i`` on both backends.
@@ -74,8 +68,6 @@ def make_batched_env(
     from torchrl.envs import ParallelEnv, SerialEnv
 
     from clar_rl.envs.metaworld_env import make_metaworld_env
-
-    from clar_rl.cloud_spec import DEFAULT_BACKEND
 
     backend = resolve_backend(DEFAULT_BACKEND if backend is None else backend, task, device)
     if backend == "warp":

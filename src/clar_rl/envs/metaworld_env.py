@@ -182,7 +182,7 @@ class MetaWorldEnv(EnvBase):
         model = self._env.model
         self.camera_names: tuple[str, ...] = tuple(model.camera(i).name for i in range(model.ncam))
         if cameras is not None:
-            from clar_rl.cloud_spec import normalize_cameras  # (lazy: cloud_spec imports clar_rl.envs)
+            from clar_rl.envs.scene import normalize_cameras
 
             cameras = normalize_cameras(cameras)
             unknown = [c for c in cameras if c not in self.camera_names]

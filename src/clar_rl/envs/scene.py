@@ -27,6 +27,7 @@ import math
 import os
 import threading
 from collections.abc import Sequence
+from typing import Any
 from concurrent.futures import ThreadPoolExecutor
 
 import mujoco
@@ -38,7 +39,7 @@ from clar_rl import keys
 from clar_rl.envs.sites import check_sitegroup, site_geoms
 from clar_rl.ops.camera import camera_extrinsics, fovy_intrinsics
 
-__all__ = ["WarpScene", "camera_names", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
+__all__ = ["WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
 
 
 # Held while a render context is created and while it renders for the first time. Warp's ``@wp.func``
@@ -61,6 +62,21 @@ def _warp():
 def camera_names(mj_model: mujoco.MjModel) -> list[str]:
     """Names of the model's cameras, in MuJoCo id order."""
     return [mj_model.camera(i).name for i in range(mj_model.ncam)]
+
+
+def normalize_cameras(cameras: Any, name: str = "cameras") -> tuple[str, ...]:
+    """The one normalisation of ``cameras``: a name or a sequence of distinct names -> a tuple
+    (``ValueError`` naming ``name`` for none, a non-name or a repeated one)."""
+    cams = (cameras,) if isinstance(cameras, str) else tuple(cameras or ())
+    if not cams:
+        raise ValueError(f"{name} is empty: name at least one camera, e.g. {name}=[corner]")
+    bad = [c for c in cams if not isinstance(c, str)]
+    if bad:
+        raise ValueError(f"{name} must be camera names, got {list(cams)!r}")
+    dup = sorted({c for c in cams if cams.count(c) > 1})
+    if dup:
+        raise ValueError(f"{name}={list(cams)} lists {dup} more than once: cameras must be distinct")
+    return cams
 
 
 def resolve_cameras(mj_model: mujoco.MjModel, cameras: str | Sequence[str]) -> list[int]:
