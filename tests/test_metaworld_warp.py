@@ -108,7 +108,7 @@ def _recorded(task: str, seed: int, steps: int = 200):
     attrs = {a: torch.as_tensor(np.asarray(getattr(mw, a), dtype=np.float32).reshape(-1))
              for a in WARP_TASKS[task].reset_attrs}
     rec = {k: [] for k in ("state", "success", "target", "tcp", "qpos", "site_xpos", "touching")}
-    touching = WARP_TASKS[task].success[0] in _TOUCHING_KINDS
+    touching = isinstance(WARP_TASKS[task].success, _TOUCHING_KINDS)
     for _ in range(steps):
         td = cpu.step(expert(td))["next"]
         rec["state"].append(td[keys.STATE].double())

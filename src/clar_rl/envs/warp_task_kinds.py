@@ -1,14 +1,14 @@
 """The interpreter of the batched MetaWorld env's task table (:data:`clar_rl.envs.warp_tasks.WARP_TASKS`).
 
 :mod:`clar_rl.envs.warp_tasks` writes each task's object-observation sources and success test as
-data (the kinds and their meaning are listed there); this module gives them meaning on a batch
-of mujoco-warp worlds, in torch:
+small frozen dataclasses (the types and their meaning are listed there); this module gives them
+meaning on a batch of mujoco-warp worlds, in torch:
 
 - :func:`compile_task`: a table row -> :class:`CompiledTask`, its names resolved to the ids of one
-  MuJoCo model (an unknown kind raises, naming it);
+  MuJoCo model (an unknown type raises, naming the valid ones);
 - :func:`object_poses`: the object slots of MetaWorld's current-frame observation;
 - :func:`success_test`: MetaWorld's ``info["success"]`` of the task, and
-  :func:`touching_main_object`, the grasp test its ``TOUCHING_KINDS`` read.
+  :func:`touching_main_object`, the grasp test the ``TOUCHING_KINDS`` read.
 
 :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` calls these once per build / step.
 """
@@ -20,10 +20,41 @@ from typing import Any
 
 import torch
 
+from clar_rl.envs.warp_tasks import (
+    POSITION_SOURCES,
+    QUAT_SOURCES,
+    SUCCESS_TESTS,
+    BodyMatQuat,
+    BodyQuat,
+    BodyRef,
+    ConstQuat,
+    DialRef,
+    GeomMatQuat,
+    GeomRef,
+    JointAbove,
+    JointNegNear,
+    NutOverPeg,
+    Obj2Grasped,
+    Obj2Inserted,
+    ObjAboveTarget,
+    ObjAxisDist,
+    ObjDist,
+    ObjDistScaled,
+    ObjDistXY,
+    ObjOffsetDist,
+    SiteDistScaled,
+    SiteMatQuat,
+    SiteRef,
+    SuccessTest,
+    TcpDist,
+    WarpTaskSpec,
+    ZeroQuat,
+)
+
 __all__ = ["TOUCHING_KINDS", "CompiledTask", "compile_task", "matrix_to_quat_scipy", "object_poses", "success_test", "touching_main_object"]
 
-#: Success kinds that read MetaWorld's ``touching_main_object`` (``extra["touching"]``).
-TOUCHING_KINDS = ("obj2_dist_grasped",)
+#: Success tests that read MetaWorld's ``touching_main_object`` (``extra["touching"]``).
+TOUCHING_KINDS = (Obj2Grasped,)
 
 
 def matrix_to_quat_scipy(mat: torch.Tensor) -> torch.Tensor:
@@ -58,63 +89,65 @@ class CompiledTask:
     """A task-table row with its names resolved to one model's ids.
 
     ``positions`` / ``quats``: one tuple per object slot, ``(kind, id[, extra])`` (offsets and
-    constants as tensors on the env's device); ``success``: the row's success test as written;
-    ``qpos_adr``: the success joint's qpos address (``joint_*`` kinds), ``site``: the success
-    site's id (site kinds), else ``None``; ``needs_touching``: the test reads ``extra["touching"]``.
+    constants as tensors on the env's device; ids so that a step indexes tensors, never looks up
+    names); ``success``: the row's success test (a :data:`~clar_rl.envs.warp_tasks.SUCCESS_TESTS`
+    instance); ``qpos_adr``: the success joint's qpos address (``Joint*`` tests), ``site``: the
+    success site's id (tests with a ``site``), else ``None``; ``needs_touching``: the test reads
+    ``extra["touching"]``.
     """
 
     positions: list[tuple]
     quats: list[tuple]
-    success: Any
+    success: SuccessTest
     qpos_adr: int | None
     site: int | None
     needs_touching: bool
 
 
-def compile_task(m: Any, spec_row: Any, device: torch.device | str) -> CompiledTask:
-    """Resolve ``spec_row`` (a :class:`~clar_rl.envs.warp_tasks.WarpTaskSpec`) against the MuJoCo
-    model ``m``. Raises ValueError on an unknown position, quaternion or (later) success kind."""
+def compile_task(m: Any, spec_row: WarpTaskSpec, device: torch.device | str) -> CompiledTask:
+    """Resolve ``spec_row`` against the MuJoCo model ``m``. Raises ValueError on a source or
+    success test of a type this interpreter does not know."""
     dev = device
-    body = lambda name: m.body(name).id  # noqa: E731
     positions: list[tuple] = []
     for src in spec_row.positions:
-        kind = src[0]
-        if kind == "body":
-            positions.append(("body", body(src[1])))
-        elif kind == "site":
-            positions.append(("site", m.site(src[1]).id))
-        elif kind == "geom":
-            positions.append(("geom", m.geom(src[1]).id))
-        elif kind == "dial":
-            positions.append(("dial", body(src[1]), int(m.jnt_qposadr[m.joint(src[2]).id])))
-        elif kind in ("body_offset", "site_offset"):
-            idx = body(src[1]) if kind == "body_offset" else m.site(src[1]).id
-            positions.append((kind, idx, torch.tensor(src[2], dtype=torch.float32, device=dev)))
-        else:
-            raise ValueError(f"unknown position source {src}")
+        match src:
+            case BodyRef(name=name, offset=None):
+                positions.append(("body", m.body(name).id))
+            case SiteRef(name=name, offset=None):
+                positions.append(("site", m.site(name).id))
+            case GeomRef(name=name):
+                positions.append(("geom", m.geom(name).id))
+            case DialRef(name=name, joint=joint):
+                positions.append(("dial", m.body(name).id, int(m.jnt_qposadr[m.joint(joint).id])))
+            case BodyRef(name=name, offset=offset):
+                positions.append(("body_offset", m.body(name).id, torch.tensor(offset, dtype=torch.float32, device=dev)))
+            case SiteRef(name=name, offset=offset):
+                positions.append(("site_offset", m.site(name).id, torch.tensor(offset, dtype=torch.float32, device=dev)))
+            case _:
+                raise ValueError(f"unknown position source {src!r}; valid: {', '.join(t.__name__ for t in POSITION_SOURCES)}")
     quats: list[tuple] = []
     for src in spec_row.quats:
-        if src[0] == "body":
-            quats.append(("body", body(src[1])))
-        elif src[0] == "geom_mat":
-            quats.append(("geom_mat", m.geom(src[1]).id))
-        elif src[0] == "site_mat":
-            quats.append(("site_mat", m.site(src[1]).id))
-        elif src[0] == "body_mat":
-            quats.append(("body_mat", body(src[1])))
-        elif src[0] == "zeros":
-            quats.append(("zeros",))
-        elif src[0] == "const":
-            quats.append(("const", torch.tensor(src[1], device=dev)))
-        else:
-            raise ValueError(f"unknown quaternion source {src}")
+        match src:
+            case BodyQuat(name=name):
+                quats.append(("body", m.body(name).id))
+            case GeomMatQuat(name=name):
+                quats.append(("geom_mat", m.geom(name).id))
+            case SiteMatQuat(name=name):
+                quats.append(("site_mat", m.site(name).id))
+            case BodyMatQuat(name=name):
+                quats.append(("body_mat", m.body(name).id))
+            case ZeroQuat():
+                quats.append(("zeros",))
+            case ConstQuat(wxyz=wxyz):
+                quats.append(("const", torch.tensor(wxyz, device=dev)))
+            case _:
+                raise ValueError(f"unknown quaternion source {src!r}; valid: {', '.join(t.__name__ for t in QUAT_SOURCES)}")
     s = spec_row.success
-    qpos_adr = site = None
-    if s[0] in ("joint_neg_near", "joint_above"):
-        qpos_adr = int(m.jnt_qposadr[m.joint(s[1]).id])
-    if s[0] in ("assembly", "site_dist_scaled", "obj2_dist_inserted"):
-        site = m.site(s[1]).id
-    return CompiledTask(positions, quats, s, qpos_adr, site, s[0] in TOUCHING_KINDS)
+    if not isinstance(s, SUCCESS_TESTS):
+        raise ValueError(f"unknown success test {s!r}; valid: {', '.join(t.__name__ for t in SUCCESS_TESTS)}")
+    qpos_adr = int(m.jnt_qposadr[m.joint(s.joint).id]) if isinstance(s, (JointNegNear, JointAbove)) else None
+    site = m.site(s.site).id if isinstance(s, (NutOverPeg, SiteDistScaled, Obj2Inserted)) else None
+    return CompiledTask(positions, quats, s, qpos_adr, site, isinstance(s, TOUCHING_KINDS))
 
 
 def object_poses(task: CompiledTask, v: dict[str, torch.Tensor], num_worlds: int, device: torch.device | str) -> list[torch.Tensor]:
@@ -158,50 +191,46 @@ def success_test(task: CompiledTask, state: torch.Tensor, target: torch.Tensor, 
     """MetaWorld's ``info["success"]`` of ``task``: (N,) bool. ``state`` (N, 39) clipped
     observation, ``target`` (N, 3) ``_target_pos``, ``extra`` as
     :meth:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv.success_from` documents."""
-    s = task.success
     obj = state[:, 4:7]
-    kind = s[0]
-    if kind == "obj_dist":
-        dist = (obj - target).norm(dim=-1)
-        return dist < s[1] if s[2] else dist <= s[1]
-    if kind == "obj_dist_xy":
-        return (obj[:, :2] - target[:, :2]).norm(dim=-1) <= s[1]
-    if kind == "obj_dist_z":
-        return (target[:, 2] - obj[:, 2]).abs() <= s[1]
-    if kind == "obj_dist_x":
-        return (target[:, 0] - obj[:, 0]).abs() <= s[1]
-    if kind == "obj_offset_dist":
-        return (obj + obj.new_tensor(s[1]) - target).norm(dim=-1) <= s[2]
-    if kind == "obj_dist_y":
-        return (target[:, 1] - obj[:, 1]).abs() <= s[1]
-    if kind == "tcp_dist":
-        return (extra["tcp"] - target).norm(dim=-1) <= s[1]
-    if kind == "joint_neg_near":
-        return (-extra["qpos"][:, task.qpos_adr] - s[2]).abs() <= s[3]
-    if kind == "joint_above":
-        return extra["qpos"][:, task.qpos_adr] > s[2]
-    if kind == "assembly":
-        err = target - extra["site_xpos"][:, task.site]
-        return (err[:, :2].norm(dim=-1) < 0.02) & (err[:, 2] > 0.0)
-    if kind == "obj_z_above_target":
-        return obj[:, 2] > target[:, 2]
-    if kind == "obj_dist_scaled":
-        goal = torch.cat([target[:, :2], torch.full_like(target[:, 2:], s[3])], -1)
-        return ((obj - goal) * obj.new_tensor(s[1])).norm(dim=-1) <= s[2]
-    if kind == "site_dist_scaled":
-        site = extra["site_xpos"][:, task.site]
-        return ((site - target) * site.new_tensor(s[2])).norm(dim=-1) <= s[3]
     obj2 = state[:, 11:14]
-    if kind == "obj2_dist_inserted":  # stick-pull: _stick_is_inserted(handle, stick end)
-        end = extra["site_xpos"][:, task.site]
-        inserted = ((end[:, 0] >= obj2[:, 0]) & ((end[:, 1] - obj2[:, 1]).abs() <= 0.04)
-                    & ((end[:, 2] - obj2[:, 2]).abs() <= 0.06))
-        return ((obj2 - target).norm(dim=-1) <= s[2]) & inserted
-    if kind == "obj2_dist_grasped":  # stick-push: grasp_success and container near the goal
-        lifted = obj[:, 2] - s[2] > extra["reset_attrs"][s[3]][:, 2]
-        grasped = extra["touching"] & (state[:, 3] > 0) & lifted
-        return ((obj2 - target).norm(dim=-1) <= s[1]) & grasped
-    raise ValueError(f"unknown success test {s}")
+    match task.success:
+        case ObjDist(threshold=thr, strict=strict):
+            dist = (obj - target).norm(dim=-1)
+            return dist < thr if strict else dist <= thr
+        case ObjDistXY(threshold=thr):
+            return (obj[:, :2] - target[:, :2]).norm(dim=-1) <= thr
+        case ObjAxisDist(threshold=thr) as s:
+            i = s.index
+            return (target[:, i] - obj[:, i]).abs() <= thr
+        case ObjOffsetDist(offset=offset, threshold=thr):
+            return (obj + obj.new_tensor(offset) - target).norm(dim=-1) <= thr
+        case TcpDist(threshold=thr):
+            return (extra["tcp"] - target).norm(dim=-1) <= thr
+        case JointNegNear(value=value, threshold=thr):
+            return (-extra["qpos"][:, task.qpos_adr] - value).abs() <= thr
+        case JointAbove(value=value):
+            return extra["qpos"][:, task.qpos_adr] > value
+        case NutOverPeg():
+            err = target - extra["site_xpos"][:, task.site]
+            return (err[:, :2].norm(dim=-1) < 0.02) & (err[:, 2] > 0.0)
+        case ObjAboveTarget():
+            return obj[:, 2] > target[:, 2]
+        case ObjDistScaled(scale=scale, threshold=thr, z=z):
+            goal = torch.cat([target[:, :2], torch.full_like(target[:, 2:], z)], -1)
+            return ((obj - goal) * obj.new_tensor(scale)).norm(dim=-1) <= thr
+        case SiteDistScaled(scale=scale, threshold=thr):
+            site = extra["site_xpos"][:, task.site]
+            return ((site - target) * site.new_tensor(scale)).norm(dim=-1) <= thr
+        case Obj2Inserted(threshold=thr):  # stick-pull: _stick_is_inserted(handle, stick end)
+            end = extra["site_xpos"][:, task.site]
+            inserted = ((end[:, 0] >= obj2[:, 0]) & ((end[:, 1] - obj2[:, 1]).abs() <= 0.04)
+                        & ((end[:, 2] - obj2[:, 2]).abs() <= 0.06))
+            return ((obj2 - target).norm(dim=-1) <= thr) & inserted
+        case Obj2Grasped(threshold=thr, lift=lift, init_attr=attr):  # stick-push: grasp_success, container near the goal
+            lifted = obj[:, 2] - lift > extra["reset_attrs"][attr][:, 2]
+            grasped = extra["touching"] & (state[:, 3] > 0) & lifted
+            return ((obj2 - target).norm(dim=-1) <= thr) & grasped
+    raise ValueError(f"unknown success test {task.success!r}; valid: {', '.join(t.__name__ for t in SUCCESS_TESTS)}")
 
 
 def touching_main_object(contact: dict[str, torch.Tensor], geoms: tuple[int, int, int], num_worlds: int,

@@ -3,54 +3,58 @@
 MetaWorld defines, per task class, ``_get_pos_objects`` / ``_get_quat_objects`` (what fills the 14
 object slots of the 39-D observation) and ``evaluate_state`` (``info["success"]``). For all 50
 MetaWorld v3 tasks (:data:`clar_rl.envs.ALL_TASKS`) they reduce to a few patterns, written here as
-one small table (:data:`WARP_TASKS`) instead of 50 classes; :mod:`clar_rl.envs.metaworld_warp`
-evaluates the table in torch over a batch of worlds.
+one small table (:data:`WARP_TASKS`) of small frozen dataclasses instead of 50 classes;
+:mod:`clar_rl.envs.warp_task_kinds` evaluates the table in torch over a batch of worlds.
 
 Object position sources (``WarpTaskSpec.positions``), each 3 numbers, world metres:
 
-    ("body", name)          data.body(name).xpos (MetaWorld's ``get_body_com``)
-    ("site", name)          data.site(name).xpos
-    ("geom", name)          data.geom(name).xpos
-    ("dial", body, joint)   body xpos + 0.05 * (sin q, -cos q, 0), q the joint's angle (dial-turn)
-    ("body_offset", name, (dx, dy, dz))   body xpos + a constant offset (drawers; button-press*:
+    BodyRef(name)           data.body(name).xpos (MetaWorld's ``get_body_com``)
+    SiteRef(name)           data.site(name).xpos
+    GeomRef(name)           data.geom(name).xpos
+    DialRef(body, joint)    body xpos + 0.05 * (sin q, -cos q, 0), q the joint's angle (dial-turn)
+    BodyRef(name, offset=(dx, dy, dz))  body xpos + a constant offset (drawers; button-press*:
                             MetaWorld adds a fixed 0.193 m to the button body's position)
-    ("site_offset", name, (dx, dy, dz))   site xpos + a constant offset (faucets, stick-push's thermos)
+    SiteRef(name, offset=(dx, dy, dz))  site xpos + a constant offset (faucets, stick-push's thermos)
 
 Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
 
-    ("body", name)          data.body(name).xquat, MuJoCo order (w, x, y, z)
-    ("geom_mat", name)      scipy ``Rotation.from_matrix(geom xmat).as_quat()``, order (x, y, z, w)
-    ("site_mat", name)      the same from the site's xmat (peg-insert-side)
-    ("body_mat", name)      scipy ``Rotation.from_matrix(body xmat).as_quat()``, order (x, y, z, w)
-    ("zeros",)              four zeros
-    ("const", (w, x, y, z)) a constant quaternion (coffee-button: MetaWorld returns (1, 0, 0, 0))
+    BodyQuat(name)          data.body(name).xquat, MuJoCo order (w, x, y, z)
+    GeomMatQuat(name)       scipy ``Rotation.from_matrix(geom xmat).as_quat()``, order (x, y, z, w)
+    SiteMatQuat(name)       the same from the site's xmat (peg-insert-side)
+    BodyMatQuat(name)       the same from the body's xmat
+    ZeroQuat()              four zeros
+    ConstQuat((w, x, y, z)) a constant quaternion (coffee-button: MetaWorld returns (1, 0, 0, 0))
 
 Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target`` MetaWorld's
 ``_target_pos`` of the episode:
 
-    ("obj_dist", thr, strict)    |obj - target| <= thr  (``<`` when strict)
-    ("obj_dist_xy", thr)         |obj.xy - target.xy| <= thr  (sweep-into: target z := obj z)
-    ("obj_dist_z", thr)          |obj.z - target.z| <= thr   (handle-pull, door-lock)
-    ("obj_dist_x", thr)          |obj.x - target.x| <= thr   (door-open, door-unlock, windows)
-    ("obj_offset_dist", (dx, dy, dz), thr)  |obj + offset - target| <= thr  (faucet-open)
-    ("obj_dist_y", thr)          |obj.y - target.y| <= thr   (button-press: pushed in along y)
-    ("tcp_dist", thr)            |tcp_center - target| <= thr (reach; tcp = mean of the finger sites)
-    ("joint_neg_near", joint, value, thr)  |-q - value| <= thr   (lever-pull: lever straight up)
-    ("joint_above", joint, value)          q > value              (hammer: nail driven in)
-    ("assembly", site)           target - site: |xy| < 0.02 and z > 0 (nut over the peg)
-    ("obj_z_above_target",)      obj.z > target.z            (disassemble)
-    ("obj_dist_scaled", scale, thr, z)     |(obj - (target.x, target.y, z)) * scale| <= thr
-                                 (basketball: the ball over the hoop, z weighted twice)
-    ("site_dist_scaled", site, scale, thr) |(site - target) * scale| <= thr
-                                 (peg-insert-side: the peg's head in the hole, y and z weighted twice)
-    ("obj2_dist_inserted", site, thr)  |obj2 - target| <= thr, site.x >= obj2.x, |site.y - obj2.y| <= 0.04
-                                 and |site.z - obj2.z| <= 0.06, obj2 = obs[11:14] (stick-pull: the
-                                 stick's end in the thermos handle, the handle near the goal)
-    ("obj2_dist_grasped", thr, lift, attr)  |obj2 - target| <= thr and MetaWorld's grasp: both pads
-                                 push on the main object (``touching_main_object``), obs[3] > 0 and
-                                 obj.z - lift > attr[2] (stick-push: attr ``stick_init_pos``)
+    ObjDist(threshold, strict=False)   |obj - target| <= threshold  (``<`` when strict)
+    ObjDistXY(threshold)               |obj.xy - target.xy| <= threshold  (sweep-into: target z := obj z)
+    ObjAxisDist(axis, threshold)       |obj[axis] - target[axis]| <= threshold, axis "x" (door-open,
+                                       door-unlock, windows), "y" (button-press: pushed in along y)
+                                       or "z" (handle-pull, door-lock)
+    ObjOffsetDist(offset, threshold)   |obj + offset - target| <= threshold  (faucet-open)
+    TcpDist(threshold)                 |tcp_center - target| <= threshold (reach; tcp = mean of the
+                                       finger sites)
+    JointNegNear(joint, value, threshold)  |-q - value| <= threshold   (lever-pull: lever straight up)
+    JointAbove(joint, value)           q > value              (hammer: nail driven in)
+    NutOverPeg(site)                   target - site: |xy| < 0.02 and z > 0 (assembly: the nut over
+                                       the peg)
+    ObjAboveTarget()                   obj.z > target.z            (disassemble)
+    ObjDistScaled(scale, threshold, z) |(obj - (target.x, target.y, z)) * scale| <= threshold
+                                       (basketball: the ball over the hoop, z weighted twice)
+    SiteDistScaled(site, scale, threshold)  |(site - target) * scale| <= threshold
+                                       (peg-insert-side: the peg's head in the hole, y and z weighted twice)
+    Obj2Inserted(site, threshold)      |obj2 - target| <= threshold, site.x >= obj2.x,
+                                       |site.y - obj2.y| <= 0.04 and |site.z - obj2.z| <= 0.06,
+                                       obj2 = obs[11:14] (stick-pull: the stick's end in the thermos
+                                       handle, the handle near the goal)
+    Obj2Grasped(threshold, lift, init_attr)  |obj2 - target| <= threshold and MetaWorld's grasp: both
+                                       pads push on the main object (``touching_main_object``),
+                                       obs[3] > 0 and obj.z - lift > init_attr[2] (stick-push:
+                                       init_attr ``"stick_init_pos"``)
 
-Success tests that read MetaWorld's ``touching_main_object`` (``obj2_dist_grasped``) get it as
+Success tests that read MetaWorld's ``touching_main_object`` (``Obj2Grasped``) get it as
 ``extra["touching"]`` (N,) bool: the summed ``efc_force`` of each gripper pad's contacts with the
 task's main object geom (``objGeom``) is > 0 for both pads. MetaWorld evaluates it after its
 ``mj_forward`` at the step's final state, so for these tasks the env runs mujoco-warp's
@@ -83,19 +87,303 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from numbers import Real
+from typing import Union
 
 from clar_rl.envs.tasks import ALL_TASKS, normalize_task
 
-__all__ = ["WARP_TASKS", "WarpTaskSpec", "warp_task_spec"]
+__all__ = [
+    "POSITION_SOURCES", "QUAT_SOURCES", "SUCCESS_TESTS", "WARP_TASKS", "BodyMatQuat", "BodyQuat", "BodyRef",
+    "ConstQuat", "DialRef", "GeomMatQuat", "GeomRef", "JointAbove", "JointNegNear", "NutOverPeg", "Obj2Grasped",
+    "Obj2Inserted", "ObjAboveTarget", "ObjAxisDist", "ObjDist", "ObjDistScaled", "ObjDistXY", "ObjOffsetDist",
+    "SiteDistScaled", "SiteMatQuat", "SiteRef", "TcpDist", "WarpTaskSpec", "check_task_table", "warp_task_spec",
+]
+
+
+def _name(cls: type, field: str, value: object) -> None:
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{cls.__name__}.{field} must be a non-empty MuJoCo name (str), got {value!r}")
+
+
+def _vector(cls: type, field: str, value: object, n: int) -> None:
+    if not (isinstance(value, tuple) and len(value) == n and all(isinstance(x, Real) for x in value)):
+        raise ValueError(f"{cls.__name__}.{field} must be a tuple of {n} numbers, got {value!r}")
+
+
+def _number(cls: type, field: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise ValueError(f"{cls.__name__}.{field} must be a number, got {value!r}")
+
+
+class _Named:
+    """Checks a ref's MuJoCo name (and offset, where it has one) at construction."""
+
+    def __post_init__(self) -> None:
+        _name(type(self), "name", self.name)
+        if getattr(self, "offset", None) is not None:
+            _vector(type(self), "offset", self.offset, 3)
+
+
+# ---------------------------------------------------------------- object position sources (3 numbers)
+@dataclass(frozen=True)
+class BodyRef(_Named):
+    """A body's world position ``xpos`` (+ ``offset``, metres, when given)."""
+
+    name: str
+    offset: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class SiteRef(_Named):
+    """A site's world position ``site_xpos`` (+ ``offset``, metres, when given)."""
+
+    name: str
+    offset: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class GeomRef(_Named):
+    """A geom's world position ``geom_xpos``."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class DialRef(_Named):
+    """dial-turn's knob tip: body ``name``'s xpos + 0.05 * (sin q, -cos q, 0), q = ``joint``'s angle."""
+
+    name: str
+    joint: str
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _name(type(self), "joint", self.joint)
+
+
+# ---------------------------------------------------------------- object quaternion sources (4 numbers)
+@dataclass(frozen=True)
+class BodyQuat(_Named):
+    """A body's ``xquat``, MuJoCo order (w, x, y, z)."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class GeomMatQuat(_Named):
+    """scipy's quaternion of a geom's ``xmat``, order (x, y, z, w)."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class SiteMatQuat(_Named):
+    """scipy's quaternion of a site's ``xmat``, order (x, y, z, w)."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class BodyMatQuat(_Named):
+    """scipy's quaternion of a body's ``xmat``, order (x, y, z, w)."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class ZeroQuat:
+    """Four zeros (MetaWorld's quaternion of an object slot it leaves empty)."""
+
+
+@dataclass(frozen=True)
+class ConstQuat:
+    """A constant quaternion ``wxyz``, as MetaWorld returns it."""
+
+    wxyz: tuple[float, float, float, float]
+
+    def __post_init__(self) -> None:
+        _vector(type(self), "wxyz", self.wxyz, 4)
+
+
+# ---------------------------------------------------------------- success tests (module docstring)
+@dataclass(frozen=True)
+class _Threshold:
+    threshold: float
+
+    def __post_init__(self) -> None:
+        _number(type(self), "threshold", self.threshold)
+
+
+@dataclass(frozen=True)
+class ObjDist(_Threshold):
+    """|obj - target| <= threshold (``<`` when ``strict``)."""
+
+    strict: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not isinstance(self.strict, bool):
+            raise ValueError(f"ObjDist.strict must be True or False, got {self.strict!r}")
+
+
+@dataclass(frozen=True)
+class ObjDistXY(_Threshold):
+    """|obj.xy - target.xy| <= threshold."""
+
+
+_AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class ObjAxisDist:
+    """|obj[axis] - target[axis]| <= threshold, ``axis`` one of "x", "y", "z"."""
+
+    axis: str
+    threshold: float
+
+    def __post_init__(self) -> None:
+        if self.axis not in _AXES:
+            raise ValueError(f"ObjAxisDist.axis must be one of {_AXES}, got {self.axis!r}")
+        _number(type(self), "threshold", self.threshold)
+
+    @property
+    def index(self) -> int:
+        """The axis as an index into a position (x 0, y 1, z 2)."""
+        return _AXES.index(self.axis)
+
+
+@dataclass(frozen=True)
+class ObjOffsetDist:
+    """|obj + offset - target| <= threshold."""
+
+    offset: tuple[float, float, float]
+    threshold: float
+
+    def __post_init__(self) -> None:
+        _vector(type(self), "offset", self.offset, 3)
+        _number(type(self), "threshold", self.threshold)
+
+
+@dataclass(frozen=True)
+class TcpDist(_Threshold):
+    """|tcp_center - target| <= threshold."""
+
+
+@dataclass(frozen=True)
+class JointNegNear:
+    """|-q - value| <= threshold, q the angle of ``joint``."""
+
+    joint: str
+    value: float
+    threshold: float
+
+    def __post_init__(self) -> None:
+        _name(type(self), "joint", self.joint)
+        _number(type(self), "value", self.value)
+        _number(type(self), "threshold", self.threshold)
+
+
+@dataclass(frozen=True)
+class JointAbove:
+    """q > value, q the position of ``joint``."""
+
+    joint: str
+    value: float
+
+    def __post_init__(self) -> None:
+        _name(type(self), "joint", self.joint)
+        _number(type(self), "value", self.value)
+
+
+@dataclass(frozen=True)
+class NutOverPeg:
+    """target - site: |xy| < 0.02 and z > 0 (MetaWorld's assembly)."""
+
+    site: str
+
+    def __post_init__(self) -> None:
+        _name(type(self), "site", self.site)
+
+
+@dataclass(frozen=True)
+class ObjAboveTarget:
+    """obj.z > target.z."""
+
+
+@dataclass(frozen=True)
+class ObjDistScaled:
+    """|(obj - (target.x, target.y, z)) * scale| <= threshold."""
+
+    scale: tuple[float, float, float]
+    threshold: float
+    z: float
+
+    def __post_init__(self) -> None:
+        _vector(type(self), "scale", self.scale, 3)
+        _number(type(self), "threshold", self.threshold)
+        _number(type(self), "z", self.z)
+
+
+@dataclass(frozen=True)
+class SiteDistScaled:
+    """|(site - target) * scale| <= threshold."""
+
+    site: str
+    scale: tuple[float, float, float]
+    threshold: float
+
+    def __post_init__(self) -> None:
+        _name(type(self), "site", self.site)
+        _vector(type(self), "scale", self.scale, 3)
+        _number(type(self), "threshold", self.threshold)
+
+
+@dataclass(frozen=True)
+class Obj2Inserted:
+    """stick-pull: |obj2 - target| <= threshold and ``site`` (the stick's end) inside obj2's handle."""
+
+    site: str
+    threshold: float
+
+    def __post_init__(self) -> None:
+        _name(type(self), "site", self.site)
+        _number(type(self), "threshold", self.threshold)
+
+
+@dataclass(frozen=True)
+class Obj2Grasped:
+    """stick-push: |obj2 - target| <= threshold, the main object grasped and lifted by more than
+    ``lift`` over the reset attribute ``init_attr``'s z."""
+
+    threshold: float
+    lift: float
+    init_attr: str
+
+    def __post_init__(self) -> None:
+        _number(type(self), "threshold", self.threshold)
+        _number(type(self), "lift", self.lift)
+        _name(type(self), "init_attr", self.init_attr)
+
+
+#: The types each field of :class:`WarpTaskSpec` accepts (what :func:`check_task_table` enforces).
+POSITION_SOURCES = (BodyRef, SiteRef, GeomRef, DialRef)
+QUAT_SOURCES = (BodyQuat, GeomMatQuat, SiteMatQuat, BodyMatQuat, ZeroQuat, ConstQuat)
+SUCCESS_TESTS = (ObjDist, ObjDistXY, ObjAxisDist, ObjOffsetDist, TcpDist, JointNegNear, JointAbove, NutOverPeg,
+                 ObjAboveTarget, ObjDistScaled, SiteDistScaled, Obj2Inserted, Obj2Grasped)
+PositionSource = Union[BodyRef, SiteRef, GeomRef, DialRef]
+QuatSource = Union[BodyQuat, GeomMatQuat, SiteMatQuat, BodyMatQuat, ZeroQuat, ConstQuat]
+SuccessTest = Union[ObjDist, ObjDistXY, ObjAxisDist, ObjOffsetDist, TcpDist, JointNegNear, JointAbove, NutOverPeg,
+                    ObjAboveTarget, ObjDistScaled, SiteDistScaled, Obj2Inserted, Obj2Grasped]
 
 
 @dataclass(frozen=True)
 class WarpTaskSpec:
-    """How one MetaWorld task fills its observation and decides success (see module docstring)."""
+    """How one MetaWorld task fills its observation and decides success (see module docstring).
 
-    positions: tuple[tuple, ...]
-    quats: tuple[tuple, ...]
-    success: tuple
+    ``positions[i]`` and ``quats[i]`` fill object slot ``i`` of the observation."""
+
+    positions: tuple[PositionSource, ...]
+    quats: tuple[QuatSource, ...]
+    success: SuccessTest
     nconmax: int = 48
     njmax: int = 256
     reset_attrs: tuple[str, ...] = ()
@@ -103,127 +391,154 @@ class WarpTaskSpec:
     flush_geoms: tuple[str, ...] = ()
 
 
-_OBJ = (("body", "obj"),)
-_GEOM_OBJ = (("geom", "objGeom"),)
-_GEOM_QUAT = (("geom_mat", "objGeom"),)
+def _names(types: tuple[type, ...]) -> str:
+    return ", ".join(t.__name__ for t in types)
+
+
+def check_task_table(table: dict[str, WarpTaskSpec]) -> None:
+    """Raise ``ValueError`` naming the task and the field where a row of ``table`` is not built
+    from this module's types (a stray tuple, a success test in the wrong field, a slot without
+    its quaternion); also checks every ``Obj2Grasped.init_attr`` is read at reset."""
+    for task, row in table.items():
+        where = f"task table row {task!r}"
+        if not isinstance(row, WarpTaskSpec):
+            raise ValueError(f"{where}: expected a WarpTaskSpec, got {row!r}")
+        for field, items, types in (("positions", row.positions, POSITION_SOURCES), ("quats", row.quats, QUAT_SOURCES)):
+            if not isinstance(items, tuple) or not items:
+                raise ValueError(f"{where}: {field} must be a non-empty tuple, got {items!r}")
+            for i, item in enumerate(items):
+                if not isinstance(item, types):
+                    raise ValueError(f"{where}: {field}[{i}] = {item!r} is not one of {_names(types)}")
+        if len(row.positions) != len(row.quats):
+            raise ValueError(f"{where}: {len(row.positions)} positions but {len(row.quats)} quats (one of each per object slot)")
+        if not isinstance(row.success, SUCCESS_TESTS):
+            raise ValueError(f"{where}: success = {row.success!r} is not one of {_names(SUCCESS_TESTS)}")
+        if isinstance(row.success, Obj2Grasped) and row.success.init_attr not in row.reset_attrs:
+            raise ValueError(f"{where}: success reads {row.success.init_attr!r}, which is not in reset_attrs {row.reset_attrs}")
+
+
+_OBJ = (BodyRef("obj"),)
+_OBJ_QUAT = (BodyQuat("obj"),)
+_GEOM_OBJ = (GeomRef("objGeom"),)
+_GEOM_QUAT = (GeomMatQuat("objGeom"),)
 
 #: Every MetaWorld v3 task: the paper's 15 evaluation tasks, then the other 35 by family.
 WARP_TASKS: dict[str, WarpTaskSpec] = {
-    "reach": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("tcp_dist", 0.05)),
+    "reach": WarpTaskSpec(_OBJ, _GEOM_QUAT, TcpDist(0.05)),
     "lever-pull": WarpTaskSpec(
-        (("site", "leverStart"),), _GEOM_QUAT, ("joint_neg_near", "LeverAxis", math.pi / 2, math.pi / 24)
+        (SiteRef("leverStart"),), _GEOM_QUAT, JointNegNear("LeverAxis", value=math.pi / 2, threshold=math.pi / 24)
     ),
-    "handle-pull": WarpTaskSpec((("site", "handleRight"),), (("zeros",),), ("obj_dist_z", 0.05)),
-    "peg-unplug-side": WarpTaskSpec((("site", "pegEnd"),), (("body", "plug1"),), ("obj_dist", 0.07, False)),
-    "dial-turn": WarpTaskSpec((("dial", "dial", "knob_Joint_1"),), (("body", "dial"),), ("obj_dist", 0.07, False)),
+    "handle-pull": WarpTaskSpec((SiteRef("handleRight"),), (ZeroQuat(),), ObjAxisDist("z", 0.05)),
+    "peg-unplug-side": WarpTaskSpec((SiteRef("pegEnd"),), (BodyQuat("plug1"),), ObjDist(0.07)),
+    "dial-turn": WarpTaskSpec((DialRef("dial", joint="knob_Joint_1"),), (BodyQuat("dial"),), ObjDist(0.07)),
     "hammer": WarpTaskSpec(
-        (("body", "hammer"), ("body", "nail_link")),
-        (("body", "hammer"), ("body", "nail_link")),
-        ("joint_above", "NailSlideJoint", 0.09),
+        (BodyRef("hammer"), BodyRef("nail_link")),
+        (BodyQuat("hammer"), BodyQuat("nail_link")),
+        JointAbove("NailSlideJoint", value=0.09),
     ),
-    "sweep-into": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("obj_dist_xy", 0.05)),
-    "bin-picking": WarpTaskSpec(_OBJ, (("body", "obj"),), ("obj_dist", 0.05, False)),
-    "push-wall": WarpTaskSpec(_GEOM_OBJ, _GEOM_QUAT, ("obj_dist", 0.07, False)),
-    "box-close": WarpTaskSpec((("body", "top_link"),), (("body", "top_link"),), ("obj_dist", 0.08, True)),
+    "sweep-into": WarpTaskSpec(_OBJ, _GEOM_QUAT, ObjDistXY(0.05)),
+    "bin-picking": WarpTaskSpec(_OBJ, _OBJ_QUAT, ObjDist(0.05)),
+    "push-wall": WarpTaskSpec(_GEOM_OBJ, _GEOM_QUAT, ObjDist(0.07)),
+    "box-close": WarpTaskSpec((BodyRef("top_link"),), (BodyQuat("top_link"),), ObjDist(0.08, strict=True)),
     "assembly": WarpTaskSpec(
-        (("site", "RoundNut-8"),), (("body", "RoundNut"),), ("assembly", "RoundNut")
+        (SiteRef("RoundNut-8"),), (BodyQuat("RoundNut"),), NutOverPeg("RoundNut")
     ),
-    "hand-insert": WarpTaskSpec(_OBJ, (("body", "obj"),), ("obj_dist", 0.05, False)),
-    "shelf-place": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("obj_dist", 0.07, False)),
-    "pick-place-wall": WarpTaskSpec(_GEOM_OBJ, _GEOM_QUAT, ("obj_dist", 0.07, False)),
+    "hand-insert": WarpTaskSpec(_OBJ, _OBJ_QUAT, ObjDist(0.05)),
+    "shelf-place": WarpTaskSpec(_OBJ, _GEOM_QUAT, ObjDist(0.07)),
+    "pick-place-wall": WarpTaskSpec(_GEOM_OBJ, _GEOM_QUAT, ObjDist(0.07)),
     "disassemble": WarpTaskSpec(
-        (("site", "RoundNut-8"),), (("body", "RoundNut"),), ("obj_z_above_target",)
+        (SiteRef("RoundNut-8"),), (BodyQuat("RoundNut"),), ObjAboveTarget()
     ),
     # group "doors": doors, locks, drawers, faucets, windows (articulated fixtures, one object slot)
-    "door-close": WarpTaskSpec((("geom", "handle"),), (("geom_mat", "handle"),), ("obj_dist", 0.08, False)),
-    "door-open": WarpTaskSpec((("geom", "handle"),), (("geom_mat", "handle"),), ("obj_dist_x", 0.08)),
+    "door-close": WarpTaskSpec((GeomRef("handle"),), (GeomMatQuat("handle"),), ObjDist(0.08)),
+    "door-open": WarpTaskSpec((GeomRef("handle"),), (GeomMatQuat("handle"),), ObjAxisDist("x", 0.08)),
     "door-lock": WarpTaskSpec(
-        (("site", "lockStartLock"),), (("body", "door_link"),), ("obj_dist_z", 0.02), contact_free_homing=True
+        (SiteRef("lockStartLock"),), (BodyQuat("door_link"),), ObjAxisDist("z", 0.02), contact_free_homing=True
     ),
     "door-unlock": WarpTaskSpec(
-        (("site", "lockStartUnlock"),), (("body", "door_link"),), ("obj_dist_x", 0.02), contact_free_homing=True
+        (SiteRef("lockStartUnlock"),), (BodyQuat("door_link"),), ObjAxisDist("x", 0.02), contact_free_homing=True
     ),
     # drawer-close: MetaWorld's TARGET_RADIUS (0.05) + 0.015, written as MetaWorld sums it
     "drawer-close": WarpTaskSpec(
-        (("body_offset", "drawer_link", (0.0, -0.16, 0.05)),), (("zeros",),), ("obj_dist", 0.05 + 0.015, False)
+        (BodyRef("drawer_link", offset=(0.0, -0.16, 0.05)),), (ZeroQuat(),), ObjDist(0.05 + 0.015)
     ),
     "drawer-open": WarpTaskSpec(
-        (("body_offset", "drawer_link", (0.0, -0.16, 0.0)),), (("body", "drawer_link"),), ("obj_dist", 0.03, False)
+        (BodyRef("drawer_link", offset=(0.0, -0.16, 0.0)),), (BodyQuat("drawer_link"),), ObjDist(0.03)
     ),
     "faucet-close": WarpTaskSpec(
-        (("site_offset", "handleStartClose", (0.0, 0.0, -0.01)),), (("body", "faucetBase"),),
-        ("obj_dist", 0.07, False),
+        (SiteRef("handleStartClose", offset=(0.0, 0.0, -0.01)),), (BodyQuat("faucetBase"),),
+        ObjDist(0.07),
     ),
     "faucet-open": WarpTaskSpec(
-        (("site_offset", "handleStartOpen", (0.0, 0.0, -0.01)),), (("body", "faucetBase"),),
-        ("obj_offset_dist", (-0.04, 0.0, 0.03), 0.07),
+        (SiteRef("handleStartOpen", offset=(0.0, 0.0, -0.01)),), (BodyQuat("faucetBase"),),
+        ObjOffsetDist((-0.04, 0.0, 0.03), 0.07),
     ),
     # windows: MetaWorld tests the handle site's x (the observation's obj.x) against TARGET_RADIUS
-    "window-close": WarpTaskSpec((("site", "handleCloseStart"),), (("zeros",),), ("obj_dist_x", 0.05)),
-    "window-open": WarpTaskSpec((("site", "handleOpenStart"),), (("zeros",),), ("obj_dist_x", 0.05)),
+    "window-close": WarpTaskSpec((SiteRef("handleCloseStart"),), (ZeroQuat(),), ObjAxisDist("x", 0.05)),
+    "window-open": WarpTaskSpec((SiteRef("handleOpenStart"),), (ZeroQuat(),), ObjAxisDist("x", 0.05)),
 }
-_PUCK = (("geom", "puck"),)
-_PUCK_QUAT = (("geom_mat", "puck"),)
+_PUCK = (GeomRef("puck"),)
+_PUCK_QUAT = (GeomMatQuat("puck"),)
 # Further MetaWorld v3 tasks. basketball's ``_target_pos`` is a view of the goal site's xpos: the
 # static hoop's frame (C MuJoCo ignores that site's edited ``site_pos``: the site shares its body's
 # frame; mujoco-warp adds it, but nothing reads that site here), so the target of the reset record
 # (read after ``mj_forward``) holds for the whole episode.
 WARP_TASKS.update({
     "basketball": WarpTaskSpec(
-        (("body", "bsktball"),), (("body", "bsktball"),), ("obj_dist_scaled", (1.0, 1.0, 2.0), 0.08, 0.3)
+        (BodyRef("bsktball"),), (BodyQuat("bsktball"),), ObjDistScaled((1.0, 1.0, 2.0), 0.08, z=0.3)
     ),
     "peg-insert-side": WarpTaskSpec(
-        (("site", "pegGrasp"),), (("site_mat", "pegGrasp"),), ("site_dist_scaled", "pegHead", (1.0, 2.0, 2.0), 0.07)
+        (SiteRef("pegGrasp"),), (SiteMatQuat("pegGrasp"),), SiteDistScaled("pegHead", (1.0, 2.0, 2.0), 0.07)
     ),
-    "pick-out-of-hole": WarpTaskSpec(_OBJ, (("body", "obj"),), ("obj_dist", 0.07, False)),
-    "pick-place": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("obj_dist", 0.07, False)),
-    "plate-slide": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
-    "plate-slide-back": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
-    "plate-slide-back-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
-    "plate-slide-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ("obj_dist", 0.07, False), flush_geoms=("puck",)),
+    "pick-out-of-hole": WarpTaskSpec(_OBJ, _OBJ_QUAT, ObjDist(0.07)),
+    "pick-place": WarpTaskSpec(_OBJ, _GEOM_QUAT, ObjDist(0.07)),
+    "plate-slide": WarpTaskSpec(_PUCK, _PUCK_QUAT, ObjDist(0.07), flush_geoms=("puck",)),
+    "plate-slide-back": WarpTaskSpec(_PUCK, _PUCK_QUAT, ObjDist(0.07), flush_geoms=("puck",)),
+    "plate-slide-back-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ObjDist(0.07), flush_geoms=("puck",)),
+    "plate-slide-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ObjDist(0.07), flush_geoms=("puck",)),
 })
 # Buttons and handles. Every target here is fixed at reset (a site of the moved fixture, or the
 # sampled goal) and is the observation's goal; none of their success tests reads a reset attribute.
-_BUTTON = (("body", "button"),)
+_BUTTON_QUAT = (BodyQuat("button"),)
 WARP_TASKS.update({
     "button-press": WarpTaskSpec(
-        (("body_offset", "button", (0.0, -0.193, 0.0)),), _BUTTON, ("obj_dist_y", 0.02)
+        (BodyRef("button", offset=(0.0, -0.193, 0.0)),), _BUTTON_QUAT, ObjAxisDist("y", 0.02)
     ),
     "button-press-topdown": WarpTaskSpec(
-        (("body_offset", "button", (0.0, 0.0, 0.193)),), _BUTTON, ("obj_dist_z", 0.024)
+        (BodyRef("button", offset=(0.0, 0.0, 0.193)),), _BUTTON_QUAT, ObjAxisDist("z", 0.024)
     ),
     "button-press-topdown-wall": WarpTaskSpec(
-        (("body_offset", "button", (0.0, 0.0, 0.193)),), _BUTTON, ("obj_dist_z", 0.024)
+        (BodyRef("button", offset=(0.0, 0.0, 0.193)),), _BUTTON_QUAT, ObjAxisDist("z", 0.024)
     ),
     "button-press-wall": WarpTaskSpec(
-        (("body_offset", "button", (0.0, -0.193, 0.0)),), _BUTTON, ("obj_dist_y", 0.03)
+        (BodyRef("button", offset=(0.0, -0.193, 0.0)),), _BUTTON_QUAT, ObjAxisDist("y", 0.03)
     ),
     "coffee-button": WarpTaskSpec(
-        (("site", "buttonStart"),), (("const", (1.0, 0.0, 0.0, 0.0)),), ("obj_dist_y", 0.02)
+        (SiteRef("buttonStart"),), (ConstQuat((1.0, 0.0, 0.0, 0.0)),), ObjAxisDist("y", 0.02)
     ),
-    "coffee-pull": WarpTaskSpec(_OBJ, (("geom_mat", "mug"),), ("obj_dist", 0.07, False)),
-    "coffee-push": WarpTaskSpec(_OBJ, (("geom_mat", "mug"),), ("obj_dist", 0.07, False)),
+    "coffee-pull": WarpTaskSpec(_OBJ, (GeomMatQuat("mug"),), ObjDist(0.07)),
+    "coffee-push": WarpTaskSpec(_OBJ, (GeomMatQuat("mug"),), ObjDist(0.07)),
     # handle-press(-side): MetaWorld's success reads _get_pos_objects() (the site), which is obs[4:7]
-    "handle-press": WarpTaskSpec((("site", "handleStart"),), (("zeros",),), ("obj_dist_z", 0.02)),
-    "handle-press-side": WarpTaskSpec((("site", "handleStart"),), (("zeros",),), ("obj_dist_z", 0.02)),
-    "handle-pull-side": WarpTaskSpec((("site", "handleCenter"),), (("zeros",),), ("obj_dist", 0.08, False)),
+    "handle-press": WarpTaskSpec((SiteRef("handleStart"),), (ZeroQuat(),), ObjAxisDist("z", 0.02)),
+    "handle-press-side": WarpTaskSpec((SiteRef("handleStart"),), (ZeroQuat(),), ObjAxisDist("z", 0.02)),
+    "handle-pull-side": WarpTaskSpec((SiteRef("handleCenter"),), (ZeroQuat(),), ObjDist(0.08)),
 })
-_STICK_QUATS = (("body_mat", "stick"), ("zeros",))
+_STICK_QUATS = (BodyMatQuat("stick"), ZeroQuat())
 #: Further MetaWorld tasks.
 WARP_TASKS.update({
-    "push": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("obj_dist", 0.05, False)),
-    "push-back": WarpTaskSpec(_GEOM_OBJ, _GEOM_QUAT, ("obj_dist", 0.07, False)),
-    "reach-wall": WarpTaskSpec(_OBJ, _GEOM_QUAT, ("tcp_dist", 0.05)),
+    "push": WarpTaskSpec(_OBJ, _GEOM_QUAT, ObjDist(0.05)),
+    "push-back": WarpTaskSpec(_GEOM_OBJ, _GEOM_QUAT, ObjDist(0.07)),
+    "reach-wall": WarpTaskSpec(_OBJ, _GEOM_QUAT, TcpDist(0.05)),
     # success: the unscaled distance (compute_reward's 4th value), not its x-scaled reward distance
-    "soccer": WarpTaskSpec((("body", "soccer_ball"),), (("body_mat", "soccer_ball"),), ("obj_dist", 0.07, False)),
+    "soccer": WarpTaskSpec((BodyRef("soccer_ball"),), (BodyMatQuat("soccer_ball"),), ObjDist(0.07)),
     "stick-pull": WarpTaskSpec(
-        (("body", "stick"), ("site", "insertion")), _STICK_QUATS, ("obj2_dist_inserted", "stick_end", 0.12)
+        (BodyRef("stick"), SiteRef("insertion")), _STICK_QUATS, Obj2Inserted("stick_end", 0.12)
     ),
     "stick-push": WarpTaskSpec(
-        (("body", "stick"), ("site_offset", "insertion", (0.0, 0.09, 0.0))), _STICK_QUATS,
-        ("obj2_dist_grasped", 0.12, 0.01, "stick_init_pos"), reset_attrs=("stick_init_pos",),
+        (BodyRef("stick"), SiteRef("insertion", offset=(0.0, 0.09, 0.0))), _STICK_QUATS,
+        Obj2Grasped(0.12, lift=0.01, init_attr="stick_init_pos"), reset_attrs=("stick_init_pos",),
     ),
-    "sweep": WarpTaskSpec(_OBJ, (("body", "obj"),), ("obj_dist", 0.05, False)),
+    "sweep": WarpTaskSpec(_OBJ, _OBJ_QUAT, ObjDist(0.05)),
 })
 # (nconmax, njmax): C MuJoCo's maxima over 2 expert episodes x 200 steps (contacts, constraint
 # rows) were reach 4/24, lever-pull 8/42, handle-pull 4/26, peg-unplug-side 24/80, dial-turn 16/73,
@@ -261,6 +576,7 @@ WARP_TASKS = {
     t: dataclasses.replace(s, nconmax=_BUFFERS[t][0], njmax=_BUFFERS[t][1]) for t, s in WARP_TASKS.items()
 }
 assert set(WARP_TASKS) == set(ALL_TASKS)
+check_task_table(WARP_TASKS)
 
 
 def warp_task_spec(task: str) -> WarpTaskSpec:
