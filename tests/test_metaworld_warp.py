@@ -366,16 +366,12 @@ def test_contact_free_homing_equals_exact_resets_that_touch_nothing(task):
     assert (a - b).abs().max().item() <= 2e-4
 
 
-def test_unsupported_task_and_bad_sizes_raise(monkeypatch):
-    import clar_rl.envs.batched_experts as be
-    import clar_rl.envs.warp_tasks as wt
-
-    monkeypatch.delitem(wt.WARP_TASKS, "hammer")
-    monkeypatch.delitem(be._POLICIES, "hammer")
-    with pytest.raises(ValueError, match="not ported.*reach"):
-        MetaWorldWarpEnv("hammer", 2, device="cpu")
-    with pytest.raises(ValueError, match="no batched expert.*reach"):
-        BatchedScriptedExpert("hammer")
+def test_unknown_task_and_bad_sizes_raise():
+    # every MetaWorld task is ported (both tables cover ALL_TASKS): only a bad name is refused
+    with pytest.raises(ValueError, match="Unknown MetaWorld task 'hamer'. Did you mean 'hammer'.*reach"):
+        MetaWorldWarpEnv("hamer", 2, device="cpu")
+    with pytest.raises(ValueError, match="Unknown MetaWorld task 'hamer'. Did you mean 'hammer'.*reach"):
+        BatchedScriptedExpert("hamer")
     with pytest.raises(ValueError, match="num_worlds"):
         MetaWorldWarpEnv("reach", 0, device="cpu")
 

@@ -64,7 +64,3 @@ IMAGE_FEATURE_MAP = "image_feature_map"  # (*B, V, C, h, w) teacher feature map 
 IMAGE_UV_SCALE = "image_uv_scale"  # (*B, V, 2) teacher-map pixels per image pixel, (u, v) order
 TEXT_FEATURE = "text_feature"
 
-
-def camera_key(camera: str, field: str) -> tuple[str, str, str]:
-    """Nested key of one camera field, e.g. ``camera_key("corner", DEPTH)``."""
-    return (CAMERAS, camera, field)

@@ -11,8 +11,8 @@
 * ``backend="auto"``: ``"warp"`` when the device is a GPU (``device=None``: Warp sees one) and the
   task is ported, else ``"cpu"``.
 
-:func:`batched_expert` gives the scripted expert for either (the batched torch port where it
-exists: same actions as MetaWorld's policies, computed on the env's device).
+:func:`batched_expert` gives the scripted expert for either (the batched torch port: same actions
+as MetaWorld's policies, computed on the env's device).
 """
 
 from __future__ import annotations
@@ -21,8 +21,6 @@ from collections.abc import Sequence
 from functools import partial
 
 from torchrl.envs import EnvBase
-
-from clar_rl.envs.tasks import normalize_task
 
 __all__ = ["BACKENDS", "batched_expert", "make_batched_env", "resolve_backend"]
 
@@ -96,10 +94,9 @@ def make_batched_env(
 
 
 def batched_expert(task: str):
-    """The scripted expert of ``task`` for a batched env: the torch port when one exists
-    (:class:`~clar_rl.envs.batched_experts.BatchedScriptedExpert`), else MetaWorld's own
-    (:class:`~clar_rl.envs.ScriptedExpert`, numpy on the host)."""
-    from clar_rl.envs.batched_experts import BATCHED_EXPERT_TASKS, BatchedScriptedExpert
-    from clar_rl.envs.expert import ScriptedExpert
+    """The scripted expert of ``task`` for a batched env: the torch port
+    (:class:`~clar_rl.envs.batched_experts.BatchedScriptedExpert`, every task has one; the same
+    actions as MetaWorld's numpy policies, computed on the env's device)."""
+    from clar_rl.envs.batched_experts import BatchedScriptedExpert
 
-    return BatchedScriptedExpert(task) if normalize_task(task) in BATCHED_EXPERT_TASKS else ScriptedExpert(task)
+    return BatchedScriptedExpert(task)

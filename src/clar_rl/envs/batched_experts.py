@@ -19,20 +19,19 @@ from tensordict.nn import TensorDictModuleBase
 
 from clar_rl import keys
 from clar_rl.envs.expert_policies import POLICIES as _POLICIES
-from clar_rl.envs.tasks import normalize_task
+from clar_rl.envs.tasks import ALL_TASKS, normalize_task
 
 __all__ = ["BATCHED_EXPERT_TASKS", "BatchedScriptedExpert", "batched_expert_action"]
 
 
-#: Tasks with a batched expert.
+#: Tasks with a batched expert: every MetaWorld v3 task.
 BATCHED_EXPERT_TASKS: tuple[str, ...] = tuple(_POLICIES)
+assert set(_POLICIES) == set(ALL_TASKS)
 
 
 def _policy(task: str) -> Callable:
-    name = normalize_task(task)
-    if name not in _POLICIES:
-        raise ValueError(f"no batched expert for task {name!r}; available: " + ", ".join(_POLICIES))
-    return _POLICIES[name]
+    """An unknown name raises ``normalize_task``'s ``ValueError`` listing the valid ones."""
+    return _POLICIES[normalize_task(task)]
 
 
 def batched_expert_action(task: str, state: torch.Tensor) -> torch.Tensor:
@@ -53,7 +52,7 @@ class BatchedScriptedExpert(TensorDictModuleBase):
     on the input's device. Same actions as :class:`~clar_rl.envs.ScriptedExpert`.
 
     Raises:
-        ValueError: task without a batched expert (the message lists the available ones).
+        ValueError: unknown task (the message lists the valid ones).
     """
 
     def __init__(self, task: str) -> None:

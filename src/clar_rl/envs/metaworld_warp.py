@@ -42,7 +42,7 @@ Not faithful to MetaWorld (documented limits):
   state and actions drift apart (bounded per task by the parity tests);
 * MetaWorld's unstable-simulation fallback (``_did_see_sim_exception``) is not reproduced.
 
-The ported tasks are those of :data:`clar_rl.envs.warp_tasks.WARP_TASKS`.
+Every MetaWorld v3 task is ported: :data:`clar_rl.envs.warp_tasks.WARP_TASKS` has a row for each.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ class MetaWorldWarpEnv(EnvBase):
     """``num_worlds`` worlds of one MetaWorld v3 task stepped together on mujoco-warp.
 
     Args:
-        task: one of the ported tasks (:data:`clar_rl.envs.warp_tasks.WARP_TASKS`), with or
+        task: a MetaWorld v3 task (:data:`clar_rl.envs.warp_tasks.WARP_TASKS`), with or
             without ``-v3``.
         num_worlds: N, the batch size.
         device: ``"cuda"``, ``"cuda:N"``, ``"cpu"`` (Warp's CPU device) or ``None`` (GPU if Warp
@@ -140,7 +140,7 @@ class MetaWorldWarpEnv(EnvBase):
             all its tasks); the shape is always checked.
 
     Raises:
-        ValueError: task not ported (the message lists the supported ones), bad sizes.
+        ValueError: unknown task (the message lists the valid ones), bad sizes.
     """
 
     def __init__(

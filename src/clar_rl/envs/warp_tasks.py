@@ -580,11 +580,6 @@ check_task_table(WARP_TASKS)
 
 
 def warp_task_spec(task: str) -> WarpTaskSpec:
-    """The table row of ``task``; a task outside the table raises ``ValueError`` naming the valid ones."""
-    name = normalize_task(task)
-    if name not in WARP_TASKS:
-        raise ValueError(
-            f"task {name!r} is not ported to the batched mujoco-warp env yet; supported tasks: "
-            + ", ".join(WARP_TASKS)
-        )
-    return WARP_TASKS[name]
+    """The table row of ``task`` (with or without ``-v3``). Every MetaWorld v3 task has one (checked
+    at import); an unknown name raises ``normalize_task``'s ``ValueError`` listing the valid ones."""
+    return WARP_TASKS[normalize_task(task)]
