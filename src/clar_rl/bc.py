@@ -494,7 +494,7 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
             ts = time.perf_counter()
             threads = torch.get_num_threads()
             if device.type == "cpu" and cfg.encoder.is_frozen and not cfg.augment.enabled:
-                torch.set_num_threads(1)  # a batch-16 MLP gains nothing from threads; contention costs 10x+
+                torch.set_num_threads(1)  # a batch-16 MLP gains nothing from threads; on shared cores contention slows it
             try:
                 loss = train_epoch(policy, opt, data, cfg, epoch, device)
             finally:

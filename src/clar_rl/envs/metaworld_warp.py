@@ -124,13 +124,15 @@ class MetaWorldWarpEnv(EnvBase):
             saves one device copy of every geom pose per step.
         nconmax, njmax: per-world contact / constraint budgets (default: the task table's).
         graph: capture the physics step as a CUDA graph (CUDA only; falls back with a warning).
-        exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: ~27 ms per
-            world); default replays the cached hand homing (see the module docstring).
+        exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: 100 C
+            physics steps per world); default replays the cached hand homing (see
+            :mod:`clar_rl.envs.warp_resets`).
         terminate_on_success: ``terminated`` (and ``done``) at the first successful step.
         box_box: collider of box-box geom pairs: ``"primitive"`` (default; C MuJoCo's box-box
             routine, which the CPU env uses: the same contact points) or ``"convex"``
             (mujoco-warp's default GJK/EPA multi-contact path; shelf-place's expert then never
-            drops the block, 100 % success against C MuJoCo's 85 % measured on an H200).
+            drops the block and succeeds more often than on C MuJoCo:
+            bench/results/expert_parity_h200.md).
         reset_workers: processes that compute MetaWorld resets (each with its own CPU MetaWorld
             instance), prefetching every world's next reset while the device steps. ``None``: 0
             on the CPU device, ``min(16, cores - 1)`` on CUDA. 0: resets run in this process.

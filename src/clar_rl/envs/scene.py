@@ -113,7 +113,7 @@ class WarpScene:
         threads: CPU only: render with this many threads (default: the machine's cores, at most 8).
             Warp's CPU kernels run on one core but release the GIL, so the batch is split into
             chunks of worlds (or, for one world, groups of cameras) rendered by sub-scenes in
-            parallel (2.07x measured for 16 worlds on 2 cores). Ignored on CUDA. Threaded renders
+            parallel (bench/results/code_comment_figures.md). Ignored on CUDA. Threaded renders
             are bit-identical to ``threads=1``.
         backface_culling: drop triangles facing away from the camera, as MuJoCo's OpenGL renderer
             does. Off by default: the Sawyer's arm, pedestal and head meshes are open shells, and

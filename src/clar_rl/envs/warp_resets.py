@@ -7,7 +7,8 @@
   while the device steps (shared by every env of a task; :func:`shutdown_reset_workers` stops them).
 
 Fast hand reset (``exact_reset=False``, the default): MetaWorld's ``reset`` simulates 2 x 50 env
-steps to bring the hand home (27 ms per world measured here vs 2.7 ms fast: 4 minutes for 8192). The
+steps to bring the hand home: most of a reset's cost, which adds up over thousands of worlds
+(figures in bench/results/code_comment_figures.md). The
 result of that simulation from MuJoCo's reset state is computed once and replayed instead; the
 random object/goal placement and every model edit still run MetaWorld's own code. It differs from
 the exact reset only where the homing simulation moves objects: MetaWorld's ``reset`` runs

@@ -240,7 +240,8 @@ class PatchEmbed(nn.Module):
 
     Point-MAE writes the per-point MLPs as Conv1d(kernel 1) on (BG, C, K); here they are the
     same maps as Linear layers on channel-last (BG, K, C): identical maths, but plain matmuls
-    (the Conv1d weight-gradient kernels took ~30 % of a base training step on an H100). The
+    (the Conv1d weight-gradient kernels took a large share of a base training step on CUDA:
+    bench/results/pretrain_cuda.md). The
     layers before BatchNorm have no bias: BatchNorm would subtract it again (zero gradient).
     """
 

@@ -155,12 +155,13 @@ def _resolve_backend(backend: str, xyz: Tensor) -> str:
 def _auto_backend(xyz: Tensor) -> str:
     """The fastest backend that returns the reference's indices for this input.
 
-    CUDA: "triton" when importable (20-120x the torch backend on an H100), else "torch".
-    CPU: "fpsample" for float32 input when installed, else "torch". Measured with bench/fps.py on
-    2 shared cores: fpsample (one core) is 2.7x faster than torch for one cloud, and per core faster
-    at every shape; batched torch on 2 idle cores was up to 1.4x faster for B >= 16, but its ~12
-    parallel ops per step slowed 5-10x whenever another process held a core, fpsample did not.
-    fpsample computes in float32, so float64 input always uses "torch".
+    CUDA: "triton" when importable (one kernel launch per batch instead of one launch per pick:
+    many times the torch backend), else "torch".
+    CPU: "fpsample" for float32 input when installed, else "warp" (the same arithmetic, compiled).
+    fpsample runs on one core and is faster per core than batched torch at every shape; torch's
+    dozen parallel ops per pick slow down sharply whenever another process holds a core, which
+    fpsample does not (bench/fps.py; figures in bench/results/code_comment_figures.md). fpsample
+    computes in float32, so float64 input always uses "torch".
     """
     if xyz.device.type == "cuda":
         return "triton" if triton_available() else "torch"
