@@ -100,93 +100,102 @@ __all__ = [
 ]
 
 
-def _name(cls: type, field: str, value: object) -> None:
-    if not isinstance(value, str) or not value:
-        raise ValueError(f"{cls.__name__}.{field} must be a non-empty MuJoCo name (str), got {value!r}")
+def _name(value: object) -> str | None:
+    return None if isinstance(value, str) and value else "must be a non-empty MuJoCo name (str)"
 
 
-def _vector(cls: type, field: str, value: object, n: int) -> None:
-    if not (isinstance(value, tuple) and len(value) == n and all(isinstance(x, Real) for x in value)):
-        raise ValueError(f"{cls.__name__}.{field} must be a tuple of {n} numbers, got {value!r}")
+def _number(value: object) -> str | None:
+    return None if isinstance(value, Real) and not isinstance(value, bool) else "must be a number"
 
 
-def _number(cls: type, field: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, Real):
-        raise ValueError(f"{cls.__name__}.{field} must be a number, got {value!r}")
+def _vector(n: int):
+    def check(value: object) -> str | None:
+        ok = isinstance(value, tuple) and len(value) == n and all(_number(x) is None for x in value)
+        return None if ok else f"must be a tuple of {n} numbers"
+    return check
 
 
-class _Named:
-    """Checks a ref's MuJoCo name (and offset, where it has one) at construction."""
+_AXES = ("x", "y", "z")
+# Each field of the table's types is checked by its annotation (a string: postponed annotations).
+_FIELD_CHECKS = {
+    "str": _name,
+    "float": _number,
+    "bool": lambda v: None if isinstance(v, bool) else "must be True or False",
+    "Axis": lambda v: None if v in _AXES else f"must be one of {_AXES}",
+    "Vec3": _vector(3),
+    "Vec3 | None": lambda v: None if v is None else _vector(3)(v),
+    "Quat": _vector(4),
+}
+Axis = str  # "x", "y" or "z"
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+class _Checked:
+    """Refuses a bad field value at construction, naming the type, the field and the value."""
 
     def __post_init__(self) -> None:
-        _name(type(self), "name", self.name)
-        if getattr(self, "offset", None) is not None:
-            _vector(type(self), "offset", self.offset, 3)
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            problem = _FIELD_CHECKS[f.type](value)
+            if problem:
+                raise ValueError(f"{type(self).__name__}.{f.name} {problem}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class _Named(_Checked):
+    # the subclasses below only name what ``name`` refers to: same fields, distinct types (a
+    # dataclass compares equal only to its own class)
+    name: str
+
+
+@dataclass(frozen=True)
+class _Offset(_Checked):
+    name: str
+    offset: Vec3 | None = None
+
+
+@dataclass(frozen=True)
+class _Threshold(_Checked):
+    threshold: float
 
 
 # ---------------------------------------------------------------- object position sources (3 numbers)
-@dataclass(frozen=True)
-class BodyRef(_Named):
+class BodyRef(_Offset):
     """A body's world position ``xpos`` (+ ``offset``, metres, when given)."""
 
-    name: str
-    offset: tuple[float, float, float] | None = None
 
-
-@dataclass(frozen=True)
-class SiteRef(_Named):
+class SiteRef(_Offset):
     """A site's world position ``site_xpos`` (+ ``offset``, metres, when given)."""
 
-    name: str
-    offset: tuple[float, float, float] | None = None
 
-
-@dataclass(frozen=True)
 class GeomRef(_Named):
     """A geom's world position ``geom_xpos``."""
 
-    name: str
-
 
 @dataclass(frozen=True)
-class DialRef(_Named):
+class DialRef(_Checked):
     """dial-turn's knob tip: body ``name``'s xpos + 0.05 * (sin q, -cos q, 0), q = ``joint``'s angle."""
 
     name: str
     joint: str
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _name(type(self), "joint", self.joint)
-
 
 # ---------------------------------------------------------------- object quaternion sources (4 numbers)
-@dataclass(frozen=True)
 class BodyQuat(_Named):
     """A body's ``xquat``, MuJoCo order (w, x, y, z)."""
 
-    name: str
 
-
-@dataclass(frozen=True)
 class GeomMatQuat(_Named):
     """scipy's quaternion of a geom's ``xmat``, order (x, y, z, w)."""
 
-    name: str
 
-
-@dataclass(frozen=True)
 class SiteMatQuat(_Named):
     """scipy's quaternion of a site's ``xmat``, order (x, y, z, w)."""
 
-    name: str
 
-
-@dataclass(frozen=True)
 class BodyMatQuat(_Named):
     """scipy's quaternion of a body's ``xmat``, order (x, y, z, w)."""
-
-    name: str
 
 
 @dataclass(frozen=True)
@@ -195,55 +204,31 @@ class ZeroQuat:
 
 
 @dataclass(frozen=True)
-class ConstQuat:
+class ConstQuat(_Checked):
     """A constant quaternion ``wxyz``, as MetaWorld returns it."""
 
-    wxyz: tuple[float, float, float, float]
-
-    def __post_init__(self) -> None:
-        _vector(type(self), "wxyz", self.wxyz, 4)
+    wxyz: Quat
 
 
 # ---------------------------------------------------------------- success tests (module docstring)
 @dataclass(frozen=True)
-class _Threshold:
-    threshold: float
-
-    def __post_init__(self) -> None:
-        _number(type(self), "threshold", self.threshold)
-
-
-@dataclass(frozen=True)
-class ObjDist(_Threshold):
+class ObjDist(_Checked):
     """|obj - target| <= threshold (``<`` when ``strict``)."""
 
+    threshold: float
     strict: bool = False
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if not isinstance(self.strict, bool):
-            raise ValueError(f"ObjDist.strict must be True or False, got {self.strict!r}")
 
-
-@dataclass(frozen=True)
 class ObjDistXY(_Threshold):
     """|obj.xy - target.xy| <= threshold."""
 
 
-_AXES = ("x", "y", "z")
-
-
 @dataclass(frozen=True)
-class ObjAxisDist:
+class ObjAxisDist(_Checked):
     """|obj[axis] - target[axis]| <= threshold, ``axis`` one of "x", "y", "z"."""
 
-    axis: str
+    axis: Axis
     threshold: float
-
-    def __post_init__(self) -> None:
-        if self.axis not in _AXES:
-            raise ValueError(f"ObjAxisDist.axis must be one of {_AXES}, got {self.axis!r}")
-        _number(type(self), "threshold", self.threshold)
 
     @property
     def index(self) -> int:
@@ -252,56 +237,39 @@ class ObjAxisDist:
 
 
 @dataclass(frozen=True)
-class ObjOffsetDist:
+class ObjOffsetDist(_Checked):
     """|obj + offset - target| <= threshold."""
 
-    offset: tuple[float, float, float]
+    offset: Vec3
     threshold: float
 
-    def __post_init__(self) -> None:
-        _vector(type(self), "offset", self.offset, 3)
-        _number(type(self), "threshold", self.threshold)
 
-
-@dataclass(frozen=True)
 class TcpDist(_Threshold):
     """|tcp_center - target| <= threshold."""
 
 
 @dataclass(frozen=True)
-class JointNegNear:
+class JointNegNear(_Checked):
     """|-q - value| <= threshold, q the angle of ``joint``."""
 
     joint: str
     value: float
     threshold: float
 
-    def __post_init__(self) -> None:
-        _name(type(self), "joint", self.joint)
-        _number(type(self), "value", self.value)
-        _number(type(self), "threshold", self.threshold)
-
 
 @dataclass(frozen=True)
-class JointAbove:
+class JointAbove(_Checked):
     """q > value, q the position of ``joint``."""
 
     joint: str
     value: float
 
-    def __post_init__(self) -> None:
-        _name(type(self), "joint", self.joint)
-        _number(type(self), "value", self.value)
-
 
 @dataclass(frozen=True)
-class NutOverPeg:
+class NutOverPeg(_Checked):
     """target - site: |xy| < 0.02 and z > 0 (MetaWorld's assembly)."""
 
     site: str
-
-    def __post_init__(self) -> None:
-        _name(type(self), "site", self.site)
 
 
 @dataclass(frozen=True)
@@ -310,58 +278,39 @@ class ObjAboveTarget:
 
 
 @dataclass(frozen=True)
-class ObjDistScaled:
+class ObjDistScaled(_Checked):
     """|(obj - (target.x, target.y, z)) * scale| <= threshold."""
 
-    scale: tuple[float, float, float]
+    scale: Vec3
     threshold: float
     z: float
 
-    def __post_init__(self) -> None:
-        _vector(type(self), "scale", self.scale, 3)
-        _number(type(self), "threshold", self.threshold)
-        _number(type(self), "z", self.z)
-
 
 @dataclass(frozen=True)
-class SiteDistScaled:
+class SiteDistScaled(_Checked):
     """|(site - target) * scale| <= threshold."""
 
     site: str
-    scale: tuple[float, float, float]
+    scale: Vec3
     threshold: float
-
-    def __post_init__(self) -> None:
-        _name(type(self), "site", self.site)
-        _vector(type(self), "scale", self.scale, 3)
-        _number(type(self), "threshold", self.threshold)
 
 
 @dataclass(frozen=True)
-class Obj2Inserted:
+class Obj2Inserted(_Checked):
     """stick-pull: |obj2 - target| <= threshold and ``site`` (the stick's end) inside obj2's handle."""
 
     site: str
     threshold: float
 
-    def __post_init__(self) -> None:
-        _name(type(self), "site", self.site)
-        _number(type(self), "threshold", self.threshold)
-
 
 @dataclass(frozen=True)
-class Obj2Grasped:
+class Obj2Grasped(_Checked):
     """stick-push: |obj2 - target| <= threshold, the main object grasped and lifted by more than
     ``lift`` over the reset attribute ``init_attr``'s z."""
 
     threshold: float
     lift: float
     init_attr: str
-
-    def __post_init__(self) -> None:
-        _number(type(self), "threshold", self.threshold)
-        _number(type(self), "lift", self.lift)
-        _name(type(self), "init_attr", self.init_attr)
 
 
 #: The types each field of :class:`WarpTaskSpec` accepts (what :func:`check_task_table` enforces).
