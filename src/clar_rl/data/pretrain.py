@@ -235,7 +235,7 @@ class _TaskWorkers:
       of ``min(max_envs, episodes_per_task)`` worlds per task, on the render device; a chunk of
       ``n`` episodes runs in worlds ``0..n-1`` and the other worlds shadow world ``n-1`` (same
       seed, same actions), their rows dropped. The expert's torch port acts on the device states
-      where it exists (:func:`clar_rl.envs.batched.batched_expert`), else MetaWorld's numpy one.
+      (:func:`clar_rl.envs.batched.batched_expert`; every task has one).
 
     :meth:`reset`, :meth:`step` and :meth:`expert_actions` work on the ``n`` episodes of the
     current chunk; raw outputs hold ``state``, ``robot_state``, ``success`` and ``render_state``
