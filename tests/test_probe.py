@@ -162,7 +162,7 @@ def test_recipe_end_to_end_on_tiny_demos(tmp_path, monkeypatch):
     ref = position_rmse(hand[:3].reshape(-1, 3).mean(0).expand(hand.shape[1], 3), hand[4])
     assert res["results"]["reach"]["mean"]["test"]["hand"] == pytest.approx(ref, rel=1e-9)
     # features were cached beside the demos, and a rerun reads them back (no encoder call) to the same table
-    assert len(list((demos / "reach" / "features").glob("*.safetensors"))) == 2
+    assert len(list((demos / "reach" / "features").glob("*/manifest.json"))) == 2  # two clar_rl.store.FeatureCache entries
     import clar_rl.bc_data as bc_data
 
     def no_encoder_call(*a, **k):
