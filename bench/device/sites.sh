@@ -6,7 +6,9 @@
 #   PHASE=launch  unpack the carried stack (/tmp/dd/site-*), then start, each in its own session:
 #                 the main table (MAIN=1) and the multi-task table (MULTITASK=1) with sites (MuJoCo's default sitegroup);
 #                 NOSITES_TOO=1: the main table without them too (sitegroup all 0); PERSPECTIVE=1:
-#                 the perspective table with sites. Then wait like PHASE=wait.
+#                 the perspective table with sites. MAIN_ARGS: extra overrides of the main table (e.g.
+#                 'groups={easy:[reach,lever-pull,handle-pull,peg-unplug-side,dial-turn]}'). Then wait
+#                 like PHASE=wait.
 #   PHASE=wait    wait until the jobs end or CALL_S passes; copy finished tables and log tails to $OUT.
 # Same protocol as the README's earlier (sites-off) tables: one seed, 6 evaluations (every 25 epochs)
 # of 25 rollouts x 200 steps, 30 expert demos per task, frozen shipped CLAR.
@@ -36,7 +38,7 @@ start() {  # start NAME args...: a detached job (own session), output in $L/NAME
 if [ "$PHASE" = launch ]; then
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
   if [ "${MAIN:-1}" = 1 ]; then
-    start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites
+    start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites ${MAIN_ARGS:-}
   fi
   if [ "${MULTITASK:-1}" = 1 ]; then
     start multitask_sites $TAB table=multitask out_dir=$E/multitask_sites demo.out_dir=/tmp/demos_mt_sites \
