@@ -12,7 +12,8 @@ refused)::
     python recipes/build_pretrain_data.py backend=cpu                       # C MuJoCo whatever the device
 
 See ``recipes/config/build_pretrain_data.yaml`` for every setting and ``clar_rl.data.pretrain`` for
-the format. Prints a summary table (physics backend, samples, shards, bytes, seconds) at the end.
+the format. The config is checked once into a ``clar_rl.data.PretrainBuildConfig`` (an unknown or
+bad field is an error naming it) and built by ``clar_rl.data.pretrain.run``. Prints a summary table (physics backend, samples, shards, bytes, seconds) at the end.
 """
 
 from __future__ import annotations
@@ -20,14 +21,12 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl.data import build_pretrain_dataset
+from clar_rl.data.pretrain import PretrainBuildConfig, run
 
 
 @hydra.main(config_path="config", config_name="build_pretrain_data", version_base=None)
 def main(cfg: DictConfig) -> None:
-    kwargs = OmegaConf.to_container(cfg, resolve=True)
-    out_dir = kwargs.pop("out_dir")
-    summary = build_pretrain_dataset(out_dir, **kwargs)
+    summary = run(PretrainBuildConfig.from_dict(OmegaConf.to_container(cfg, resolve=True)))
     print(summary.table())
 
 

@@ -4,7 +4,8 @@
     python recipes/collect.py tasks=main num_workers=16 out_dir=data/demos_main   # 15 tasks
 
 Rerunning the same command resumes; a different camera / size / point count for an existing
-out_dir is an error naming the fields. Prints the acceptance rate per task.
+out_dir is an error naming the fields; ``tasks=main`` is the 15 evaluation tasks (expanded by
+``DemoConfig``). Prints the acceptance rate per task.
 """
 
 from __future__ import annotations
@@ -13,20 +14,12 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
-from clar_rl.envs import EVAL_TASKS
-
-
-def resolve_tasks(tasks) -> list[str]:
-    if isinstance(tasks, str):
-        return list(EVAL_TASKS) if tasks == "main" else [tasks]
-    return list(tasks)
 
 
 @hydra.main(config_path="config", config_name="collect", version_base=None)
 def main(cfg: DictConfig) -> None:
     d = OmegaConf.to_container(cfg, resolve=True)
     d.pop("hydra", None)
-    d["tasks"] = resolve_tasks(d["tasks"])
     stats = collect_demos(DemoConfig(**d))
     print(summary_table(stats))
     print(f"demonstrations in {cfg.out_dir} ({stats['_seconds']:.0f} s)")

@@ -6,7 +6,8 @@
 Same batched evaluation as training (clar_rl.bc.evaluate_policy): every rollout in one batch, from
 evaluation seeds disjoint from the demos'. The clouds are made as the run recorded (its demo set's
 cameras, size, points, crop), not from the demo folder as it is now; the run's frozen encoder is
-found from any working directory. Writes eval.json / eval.md and prints the table.
+found from any working directory. The config is checked once into a ``clar_rl.bc.EvalConfig`` (an
+unknown or bad field is an error naming it). Writes eval.json / eval.md and prints the table.
 """
 
 from __future__ import annotations
@@ -14,15 +15,12 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl.bc import evaluate_run
+from clar_rl.bc import EvalConfig, evaluate
 
 
 @hydra.main(config_path="config", config_name="eval", version_base=None)
 def main(cfg: DictConfig) -> None:
-    d = OmegaConf.to_container(cfg, resolve=True)
-    d.pop("hydra", None)
-    run_dir = d.pop("run_dir")
-    out = evaluate_run(run_dir, **d)
+    out = evaluate(EvalConfig.from_dict(OmegaConf.to_container(cfg, resolve=True)))
     print(out["table"])
     print(f"({out['seconds']:.0f} s)")
 

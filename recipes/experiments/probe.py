@@ -16,22 +16,15 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
-from clar_rl.envs import EVAL_TASKS
+from clar_rl.data.demos import DemoConfig, check_tasks, collect_demos, summary_table
 from clar_rl.probe import ProbeConfig, run_probe
-
-
-def resolve_tasks(tasks) -> list[str]:
-    if isinstance(tasks, str):
-        return list(EVAL_TASKS) if tasks == "main" else [tasks]
-    return list(tasks)
 
 
 def build(cfg: DictConfig) -> tuple[ProbeConfig, DemoConfig | None]:
     """The probe's config, and the demo collection to run first (None: collect=false)."""
     d = OmegaConf.to_container(cfg, resolve=True)
     d.pop("hydra", None)
-    d["tasks"] = resolve_tasks(d["tasks"])
+    d["tasks"] = check_tasks(d["tasks"])  # tasks=main: the 15 evaluation tasks
     collect, demo = d.pop("collect"), d.pop("demo")
     if collect not in (True, False):
         raise ValueError(f"collect must be true or false, got {collect!r}")

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 import warnings
 from pathlib import Path
@@ -66,7 +67,7 @@ from clar_rl.bc_results import (  # noqa: F401 (re-exported: clar_rl.bc is where
     wilson_interval,
     write_results,
 )
-from clar_rl.bc_config import BCConfig, EncoderConfig
+from clar_rl.bc_config import BCConfig, EncoderConfig, EvalConfig
 from clar_rl.bc_data import (  # noqa: F401 (re-exported: clar_rl.bc is where users find them)
     TaskData,
     cached_features,
@@ -77,9 +78,8 @@ from clar_rl.bc_data import (  # noqa: F401 (re-exported: clar_rl.bc is where us
 )
 from clar_rl.bc_run import ConfigMismatch, NothingToResume
 from clar_rl.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from clar_rl.cloud_spec import Backend, check_cameras, check_int
+from clar_rl.cloud_spec import Backend, check_cameras
 from clar_rl.data.demos import DemoSetMismatch, MissingDemos, read_identity, stored_cloud
-from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.policies import BCPolicy, StackedEncoder, StackedHead, build_encoder
 from clar_rl.rollout import TaskPool, eval_seeds
 from clar_rl.store import FolderLock, check_identity
@@ -87,12 +87,15 @@ from clar_rl.store import FolderLock, check_identity
 __all__ = [
     "EncoderConfig",
     "BCConfig",
+    "EvalConfig",
     "ConfigMismatch",
     "NothingToResume",
     "NonFiniteLoss",
     "MissingDemos",
     "DemoSetMismatch",
     "train_bc",
+    "evaluate",
+    "evaluate_run",
     "evaluate_policy",
     "load_policy",
     "wilson_interval",
@@ -588,68 +591,48 @@ def _recorded_demos(run_dir: Path, run_cfg: BCConfig, identity: dict[str, Any]) 
     return read_identity(run_cfg.demos)
 
 
-def evaluate_run(
-    run_dir: str | Path,
-    *,
-    which: str = "best",
-    episodes: int | None = None,
-    cameras: list[str] | None = None,
-    steps: int | None = None,
-    num_workers: int = 1,
-    render_device: str | None = None,
-    rerun_episodes: int = 0,
-    out_dir: str | Path | None = None,
-    expect: dict[str, Any] | None = None,
-    device: str = "auto",
-    backend: str | None = None,
-    progress: bool = True,
-    camera_poses: dict | None = None,
-) -> dict[str, Any]:
+def evaluate_run(run_dir: str | Path, *, camera_poses: dict | None = None, **options: Any) -> dict[str, Any]:
+    """The keyword form of :func:`evaluate`: ``evaluate(EvalConfig(run_dir=run_dir, **options))``
+    (``options``: :class:`EvalConfig`'s fields, with its defaults)."""
+    return evaluate(EvalConfig(run_dir=os.fspath(run_dir), **options), camera_poses=camera_poses)
+
+
+def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, Any]:
     """Evaluate a saved run's policy (``recipes/eval.py``): one batched evaluation of its tasks.
 
     Uses what the run recorded (its demo set's clouds settings, evaluation cameras and backend),
-    not the demo folder as it is now; works from any directory.
-    ``backend``: physics of the rollouts (``cpu``, ``warp``, ``auto``; ``None``: the run's own);
-    ``cameras``/``episodes``/``steps``: ``None`` the run's. The ones used are returned and written.
-
-    ``expect``: identity fields (:mod:`clar_rl.bc_run` names, e.g. ``{"encoder.kind": "clar"}``,
-    ``{"data": {"demos": {"num_points": 1024}}}``) the checkpoint must have; a difference raises
-    :class:`ConfigMismatch` naming the fields.
+    not the demo folder as it is now; works from any directory. The episodes, cameras, steps and
+    backend used are returned and written (see :class:`EvalConfig`). A run without the identity
+    fields ``cfg.expect`` names raises :class:`ConfigMismatch` naming them.
     ``camera_poses``: moved evaluation cameras ``{camera: (xpos, xmat, fovy)}`` (the camera
     sweep, :mod:`clar_rl.experiments.camera_sweep`); ``None``: the cameras as the model has them.
-    Writes ``eval.json`` / ``eval.md`` to ``out_dir`` (default ``<run_dir>/eval_<which>``).
+    Writes ``eval.json`` / ``eval.md`` to ``cfg.out_dir`` (default ``<run_dir>/eval_<which>``).
     """
-    run_dir = Path(run_dir)
-    episodes = check_int("episodes", episodes, low=1, none="the run's eval_episodes")
-    steps = check_int("steps", steps, low=1, high=METAWORLD_MAX_PATH_LENGTH, none="the run's eval_steps")
-    rerun_episodes = check_int("rerun_episodes", rerun_episodes, low=0)
-    num_workers = check_int("num_workers", num_workers, low=1)
-    if backend is not None:
-        backend = Backend.check(backend)
-    dev = _device(device)
+    run_dir, which, episodes, cameras, rerun_episodes = Path(cfg.run_dir), cfg.which, cfg.episodes, cfg.cameras, cfg.rerun_episodes
+    dev = _device(cfg.device)
     policy, run_cfg, identity = _load_run_policy(run_dir, which=which, cfg=None, device=dev)
-    if expect:
-        bc_run.expect_check(identity, expect, f"{run_dir} ({which})")
+    if cfg.expect:
+        bc_run.expect_check(identity, cfg.expect, f"{run_dir} ({which})")
     if cameras is not None:
         cameras = check_cameras(cameras, run_cfg.tasks, "cameras")
     demos = _recorded_demos(run_dir, run_cfg, identity)
-    cfg = dataclasses.replace(
+    bc = dataclasses.replace(  # the run's config, as this evaluation runs it
         run_cfg, eval_episodes=episodes or run_cfg.eval_episodes,
         eval_cameras=cameras or identity.get("eval_cameras") or run_cfg.eval_cameras,
-        eval_steps=steps or run_cfg.eval_steps, num_workers=num_workers, render_device=render_device,
-        progress=progress, device=str(dev), backend=backend or identity.get("backend") or run_cfg.backend,
+        eval_steps=cfg.steps or run_cfg.eval_steps, num_workers=cfg.num_workers, render_device=cfg.render_device,
+        progress=cfg.progress, device=str(dev), backend=cfg.backend or identity.get("backend") or run_cfg.backend,
         rerun_episodes=min(rerun_episodes, episodes or run_cfg.eval_episodes),
     )
     identity = demos
-    text_table = load_text_features(cfg.text_features) if cfg.multitask else None
-    out_dir = Path(out_dir or Path(run_dir) / f"eval_{which}")
+    text_table = load_text_features(bc.text_features) if bc.multitask else None
+    out_dir = Path(cfg.out_dir or run_dir / f"eval_{which}")
     t0 = time.perf_counter()
-    with make_eval_pool(cfg, identity, cfg.tasks, keep_images=rerun_episodes > 0, camera_poses=camera_poses) as pool:
-        res = evaluate_policy(policy, pool, cfg, text_table=text_table, rerun_dir=out_dir / "rollouts",
+    with make_eval_pool(bc, identity, bc.tasks, keep_images=rerun_episodes > 0, camera_poses=camera_poses) as pool:
+        res = evaluate_policy(policy, pool, bc, text_table=text_table, rerun_dir=out_dir / "rollouts",
                               rerun_episodes=rerun_episodes, desc=f"eval {which}")
         physics = pool.backend
     out = {"run_dir": str(run_dir), "which": which, "backend": physics,
-           "cameras": cfg.eval_cameras or identity["cameras"],
+           "cameras": bc.eval_cameras or identity["cameras"],
            "train_cameras": identity["cameras"], "seconds": time.perf_counter() - t0, "tasks": res,
            "mean_success": sum(r["success_rate"] for r in res.values()) / len(res),
            "interval": "95 % Wilson score interval"}

@@ -1,4 +1,5 @@
-"""The configuration of a behaviour-cloning run: :class:`BCConfig` and its :class:`EncoderConfig`.
+"""The configuration of a behaviour-cloning run: :class:`BCConfig` and its :class:`EncoderConfig`;
+and of the evaluation of a saved run, :class:`EvalConfig`.
 
 Every field is checked when the config is made, before anything is written (errors name the
 field and the valid choices). :meth:`BCConfig.identity` is what a checkpoint must share with a
@@ -14,13 +15,13 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
-from clar_rl.cloud_spec import DEFAULT_BACKEND, Backend, check_cameras, check_int
+from clar_rl.cloud_spec import DEFAULT_BACKEND, Backend, check_cameras, check_int, normalize_cameras
 from clar_rl.data.demos import check_tasks
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.ops.augment import CloudAugment
 from clar_rl.policies import ENCODER_KINDS
 
-__all__ = ["EncoderConfig", "BCConfig"]
+__all__ = ["EncoderConfig", "BCConfig", "EvalConfig"]
 
 
 @dataclass
@@ -144,3 +145,68 @@ class BCConfig:
             # recorded only when on, so runs made before the option keep their identity
             **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
         }
+
+
+@dataclass
+class EvalConfig:
+    """The evaluation of a saved run (``recipes/config/eval.yaml`` holds the same fields and
+    defaults): :func:`clar_rl.bc.evaluate`. ``None`` for ``episodes`` / ``cameras`` / ``steps`` /
+    ``backend``: the run's own (its ``eval_episodes``, evaluation cameras, ``eval_steps``, recorded
+    physics). Cameras are checked against the run's tasks when the run is read.
+
+    ``expect``: identity fields the run must have (:mod:`clar_rl.bc_run` names, nested or dotted,
+    e.g. ``{"encoder": {"kind": "clar"}}``, ``{"data": {"demos": {"num_points": 1024}}}``).
+    ``out_dir``: where eval.json / eval.md go (``None``: ``<run_dir>/eval_<which>``).
+    """
+
+    run_dir: str
+    which: str = "best"                     # best | last
+    episodes: int | None = None
+    cameras: list[str] | None = None
+    steps: int | None = None
+    num_workers: int = 1
+    render_device: str | None = None        # None: cuda if Warp sees a GPU
+    device: str = "auto"                    # policy device: auto | cpu | cuda[:i]
+    backend: str | None = DEFAULT_BACKEND   # physics: cpu | warp | auto; None: the run's recorded one
+    rerun_episodes: int = 0                 # rerun logs of this many rollouts per task
+    out_dir: str | None = None
+    expect: dict[str, Any] | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        """Every field is checked here, before the run is read (errors name the field)."""
+        if not isinstance(self.run_dir, (str, os.PathLike)) or not str(self.run_dir):
+            raise ValueError(f"run_dir must be a recipes/bc.py run directory, got {self.run_dir!r}")
+        self.run_dir = os.fspath(self.run_dir)
+        if self.which not in ("best", "last"):
+            raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
+        self.episodes = check_int("episodes", self.episodes, low=1, none="the run's eval_episodes")
+        self.steps = check_int("steps", self.steps, low=1, high=METAWORLD_MAX_PATH_LENGTH, none="the run's eval_steps")
+        self.rerun_episodes = check_int("rerun_episodes", self.rerun_episodes, low=0)
+        self.num_workers = check_int("num_workers", self.num_workers, low=1)
+        if self.cameras is not None:
+            self.cameras = list(normalize_cameras(self.cameras, "cameras"))
+        if self.backend is not None:
+            self.backend = Backend.check(self.backend)
+        if not isinstance(self.device, str) or not self.device:
+            raise ValueError(f"device must be auto, cpu or cuda[:i], got {self.device!r}")
+        if self.out_dir is not None:
+            self.out_dir = os.fspath(self.out_dir)
+        if self.expect is not None and not isinstance(self.expect, dict):
+            raise ValueError(f"expect must be a mapping of identity fields, e.g. expect={{tasks: [reach]}}, "
+                             f"got {self.expect!r}")
+        if not isinstance(self.progress, bool):
+            raise ValueError(f"progress must be true or false, got {self.progress!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "EvalConfig":
+        """From the plain mapping of ``eval.yaml`` (``hydra`` ignored); an unknown name is an error
+        listing the valid ones."""
+        d = {k: v for k, v in dict(d).items() if k != "hydra"}
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ValueError(f"unknown eval config fields {unknown}; valid: {names}")
+        if "run_dir" not in d:
+            raise ValueError("run_dir is missing: name a recipes/bc.py run directory, e.g. run_dir=runs/bc/clar_seed0")
+        return cls(**d)

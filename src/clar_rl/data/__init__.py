@@ -1,6 +1,7 @@
 """clar_rl.data: pre-training data sets (memory-mapped tensordict shards) and adapters.
 
-- :func:`build_pretrain_dataset`: multi-view MetaWorld rollouts -> fused world-frame clouds + views.
+- :func:`build_pretrain_dataset`: multi-view MetaWorld rollouts -> fused world-frame clouds + views
+  (the keyword form of ``clar_rl.data.pretrain.run(PretrainBuildConfig(...))``).
 - :class:`PretrainDataset`: reader of such a data set (lazy memmaps, batched indexing).
 - :class:`StreamingPretrainSource` (:mod:`clar_rl.data.stream`): the same samples rendered while
   training, without a disk ceiling (``data.source=stream`` in the pre-training recipe).
@@ -14,6 +15,7 @@ from clar_rl.data.pretrain import (
     FORMAT_VERSION,
     BuildSummary,
     CameraRandomization,
+    PretrainBuildConfig,
     PretrainDataConfig,
     PretrainDataset,
     ShardedDatasetWriter,
@@ -30,6 +32,7 @@ __all__ = [
     "FORMAT_VERSION",
     "BuildSummary",
     "CameraRandomization",
+    "PretrainBuildConfig",
     "PretrainDataConfig",
     "PretrainDataset",
     "ShardedDatasetWriter",

@@ -52,7 +52,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from clar_rl import keys
 from clar_rl.cloud_spec import CLOUD_LEGACY, DEFAULT_BACKEND, Backend, CloudSpec, check_cameras, check_int
-from clar_rl.envs import ALL_TASKS, BatchedScriptedExpert, ScriptedExpert, batched_expert, normalize_task
+from clar_rl.envs import ALL_TASKS, EVAL_TASKS, BatchedScriptedExpert, ScriptedExpert, batched_expert, normalize_task
 from clar_rl.envs.batched_experts import batched_expert_action
 from clar_rl.envs.sites import MUJOCO_SITEGROUP
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
@@ -112,7 +112,12 @@ SHARD_FIELDS = {keys.POINT_CLOUD: (None, None), keys.POINT_CLOUD_NUM_VALID: (), 
 
 
 def check_tasks(tasks: Any, name: str = "tasks") -> list[str]:
-    """A non-empty list of distinct canonical task names (``ValueError`` naming the field otherwise)."""
+    """A non-empty list of distinct canonical task names (``ValueError`` naming the field otherwise).
+
+    ``"main"`` (the bare string, as ``tasks=main`` on a command line) is the paper's 15 evaluation
+    tasks, :data:`clar_rl.envs.EVAL_TASKS`: the one place that name is expanded."""
+    if isinstance(tasks, str) and tasks == "main":
+        tasks = list(EVAL_TASKS)
     tasks = [tasks] if isinstance(tasks, str) else list(tasks or [])
     if not tasks:
         raise ValueError(f"{name} is empty: name at least one task, e.g. {name}=[reach], or {name}=main for the "

@@ -63,7 +63,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from clar_rl import keys
-from clar_rl.data.pretrain_config import LEGACY_CONFIG, BuildSummary, CameraRandomization, PretrainDataConfig
+from clar_rl.data.pretrain_config import (
+    LEGACY_CONFIG,
+    BuildSummary,
+    CameraRandomization,
+    PretrainBuildConfig,
+    PretrainDataConfig,
+)
 from clar_rl.data.shards import (
     DATASET_KIND,
     FORMAT_VERSION,
@@ -73,8 +79,6 @@ from clar_rl.data.shards import (
     _dir_bytes,
     shard_name,
 )
-from clar_rl.cloud_spec import DEFAULT_BACKEND
-from clar_rl.envs.sites import check_sitegroup
 from clar_rl.ops.camera import look_at  # re-exported: the random views' cameras are look-at cameras
 from clar_rl.store import ArtifactMismatch
 
@@ -84,6 +88,7 @@ __all__ = [
     "SHARD_KIND",
     "CameraRandomization",
     "PretrainDataConfig",
+    "PretrainBuildConfig",
     "BuildSummary",
     "EpisodePlan",
     "PretrainDataset",
@@ -92,6 +97,7 @@ __all__ = [
     "fuse_views",
     "look_at",
     "rollout_episodes",
+    "run",
     "sample_batch",
     "sample_cameras",
     "shard_name",
@@ -505,59 +511,33 @@ def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf:
 
 
 def build_pretrain_dataset(
-    out_dir: str | os.PathLike,
-    *,
-    tasks: Sequence[str] | None = None,
-    episodes_per_task: int = 1,
-    steps_per_episode: int = 40,
-    frame_stride: int = 4,
-    num_views: int = 2,
-    image_size: int = 128,
-    num_points: int = 1024,
-    action_noise: float = 0.1,
-    perturb_prob: float = 0.05,
-    perturb_steps: int = 5,
-    camera: CameraRandomization | Mapping[str, Any] | None = None,
-    shard_size: int = 512,
-    seed: int = 0,
-    max_depth: float | None = None,
-    backend: str = DEFAULT_BACKEND,
-    sitegroup: Sequence[int] | None = None,
-    device: str | None = None,
-    num_envs: int = 8,
-    max_shards: int | None = None,
-    num_threads: int | None = None,
-    progress: bool = True,
-    on_shard: Callable[[int, Path], None] | None = None,
+    out_dir: str | os.PathLike, *, on_shard: Callable[[int, Path], None] | None = None, **fields: Any
 ) -> BuildSummary:
-    """Build (or resume) a multi-view MetaWorld pre-training data set in ``out_dir``.
+    """Build (or resume) a multi-view MetaWorld pre-training data set in ``out_dir``: the keyword
+    form of :func:`run`, ``run(PretrainBuildConfig.from_dict({"out_dir": out_dir, **fields}))``.
 
-    Data arguments: see :class:`PretrainDataConfig` (``tasks=None``: the 35 ``PRETRAIN_TASKS``, the
-    tasks not evaluated in the paper). ``backend`` (``cpu | warp | auto``) is resolved for
-    ``device`` and the tasks first; the resolved one is stored in the config (and
-    :attr:`BuildSummary.backend`). Runtime arguments (not part of the config):
+    ``fields``: any of :class:`PretrainDataConfig`'s (``tasks=None``: the 35 ``PRETRAIN_TASKS``)
+    and the run options of :class:`PretrainBuildConfig` (``device``, ``num_envs``, ``max_shards``,
+    ``num_threads``, ``progress``), with their defaults; an unknown name is an error listing them.
+    """
+    return run(PretrainBuildConfig.from_dict({"out_dir": os.fspath(out_dir), **fields}), on_shard=on_shard)
 
-    Args:
-        device: render device (``None``: ``cuda`` when Warp sees a GPU, else ``cpu``); depth to
-            points and FPS run there too, and so does the physics on the warp backend.
-        num_envs: episodes stepped together (cpu: that many C MuJoCo envs; warp: the worlds of
-            one env) and rendered by one batched WarpScene call.
-        max_shards: build at most this many missing shards in this call, then return (the data set
-            stays incomplete and a later call resumes).
-        num_threads: torch intra-op threads during the build (restored afterwards); ``None`` keeps
-            the current setting. On a busy CPU, 1 avoids thread oversubscription in FPS.
-        progress: tqdm bar over samples.
-        on_shard: called as ``on_shard(index, path)`` after each shard is written (an exception
-            raised there stops the build, leaving a resumable directory).
+
+def run(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Path], None] | None = None) -> BuildSummary:
+    """Build (or resume) the data set ``cfg.data`` in ``cfg.out_dir`` (``recipes/build_pretrain_data.py``).
+
+    ``cfg.data.backend`` (``cpu | warp | auto``) is resolved for the render device and the tasks
+    first; the resolved one is stored in the data set's config (and :attr:`BuildSummary.backend`).
+    ``on_shard`` is called as ``on_shard(index, path)`` after each shard is written (an exception
+    raised there stops the build, leaving a resumable directory).
 
     Resuming: complete shards (by their manifests' checksums) are kept, a partial tmp shard is
     discarded, missing shards are built; a directory built with another config raises ValueError
     (naming the differing fields, the backend included: a build never mixes the two physics).
 
     Raises:
-        ValueError: a bad config value (``backend`` outside ``cpu | warp | auto`` lists the
-            choices), ``backend="warp"`` with a task that is not ported (names it), or an
-            ``out_dir`` holding another data set.
+        ValueError: ``backend="warp"`` with a task that is not ported (names it), or an
+            ``out_dir`` holding another data set (bad field values are refused by the config).
 
     Returns:
         :class:`BuildSummary`.
@@ -567,17 +547,10 @@ def build_pretrain_dataset(
     from clar_rl.envs import default_render_device
     from clar_rl.envs.tasks import TASK_DESCRIPTIONS
 
-    cfg = PretrainDataConfig(
-        tasks=tuple(tasks or ()), episodes_per_task=episodes_per_task, steps_per_episode=steps_per_episode,
-        frame_stride=frame_stride, num_views=num_views, image_size=image_size, num_points=num_points,
-        action_noise=action_noise, perturb_prob=perturb_prob, perturb_steps=perturb_steps,
-        camera=camera if camera is not None else CameraRandomization(), shard_size=shard_size, seed=seed,
-        max_depth=max_depth, backend=backend, sitegroup=check_sitegroup(sitegroup),
-    )
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    device = device or default_render_device()
-    cfg = cfg.resolved(device)
+    out_dir, num_envs, max_shards, num_threads, progress = cfg.out_dir, cfg.num_envs, cfg.max_shards, cfg.num_threads, cfg.progress
+    backend = cfg.data.backend
+    device = cfg.device or default_render_device()
+    cfg = cfg.data.resolved(device)  # from here on: the data set's config, as stored
     writer = ShardedDatasetWriter(
         out_dir,
         config=cfg.to_dict(),
@@ -607,11 +580,11 @@ def build_pretrain_dataset(
     todo = writer.missing()
     skipped = writer.num_shards - len(todo)
     if max_shards is not None:
-        todo = todo[: max(int(max_shards), 0)]
+        todo = todo[:max_shards]
     done_samples = sum(writer.shard_range(i)[1] - writer.shard_range(i)[0] for i in range(writer.num_shards) if i not in todo)
     old_threads = torch.get_num_threads()
     if num_threads is not None:
-        torch.set_num_threads(int(num_threads))
+        torch.set_num_threads(num_threads)
     workers = _TaskWorkers(cfg, device, num_envs)
     built_samples = 0
     try:

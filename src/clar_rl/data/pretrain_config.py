@@ -2,7 +2,9 @@
 
 :class:`PretrainDataConfig` is everything that defines the content of a build (stored in its
 manifest, compared on resume); :class:`CameraRandomization` the random look-at cameras of its
-views; :class:`BuildSummary` what one build call did. The builder is :mod:`clar_rl.data.pretrain`,
+views; :class:`PretrainBuildConfig` one build call (output folder, data config and run options:
+what ``recipes/build_pretrain_data.py`` checks its flat YAML into); :class:`BuildSummary` what one
+build call did. The builder is :mod:`clar_rl.data.pretrain`,
 the on-disk format :mod:`clar_rl.data.shards`. :class:`StreamConfig` is the streaming source's
 (:mod:`clar_rl.data.stream`): the same data fields, episodes without end.
 """
@@ -22,7 +24,8 @@ import numpy as np
 from clar_rl.cloud_spec import DEFAULT_BACKEND
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
 
-__all__ = ["CameraRandomization", "PretrainDataConfig", "StreamConfig", "BuildSummary", "LEGACY_CONFIG"]
+__all__ = ["CameraRandomization", "PretrainDataConfig", "PretrainBuildConfig", "StreamConfig", "BuildSummary",
+           "LEGACY_CONFIG"]
 
 
 @dataclass(frozen=True)
@@ -207,6 +210,93 @@ class PretrainDataConfig:
         data = {**LEGACY_CONFIG, **dict(data)}
         data["tasks"] = tuple(data.get("tasks") or ())
         return cls(**data)
+
+
+@dataclass(frozen=True)
+class PretrainBuildConfig:
+    """One build (or resume) of a MetaWorld pre-training data set: :func:`clar_rl.data.pretrain.run`.
+
+    Flat as ``recipes/config/build_pretrain_data.yaml`` is (:meth:`from_dict`): ``data`` holds the
+    fields that define the content (:class:`PretrainDataConfig`, stored in the manifest), the others
+    are run options, not part of the data set's config.
+
+    Args:
+        out_dir: the data set's folder (created; an existing build there is resumed).
+        data: :class:`PretrainDataConfig` (a mapping of its fields is converted).
+        device: render device (``None``: ``cuda`` when Warp sees a GPU, else ``cpu``); depth to
+            points and FPS run there too, and so does the physics on the warp backend.
+        num_envs: episodes stepped together (cpu: that many C MuJoCo envs; warp: the worlds of
+            one env) and rendered by one batched WarpScene call.
+        max_shards: build at most this many missing shards, then return (the data set stays
+            incomplete and a later call resumes); ``None``: all.
+        num_threads: torch intra-op threads during the build (restored afterwards); ``None`` keeps
+            the current setting. On a busy CPU, 1 avoids thread oversubscription in FPS.
+        progress: tqdm bar over samples.
+    """
+
+    out_dir: str
+    data: PretrainDataConfig = field(default_factory=PretrainDataConfig)
+    device: str | None = None
+    num_envs: int = 8
+    max_shards: int | None = None
+    num_threads: int | None = None
+    progress: bool = True
+
+    #: run options: the fields that are not the data set's
+    RUNTIME = ("device", "num_envs", "max_shards", "num_threads", "progress")
+
+    def __post_init__(self) -> None:
+        """Every field is checked here, before anything is written (errors name the field)."""
+        from clar_rl.cloud_spec import check_int
+
+        if not isinstance(self.out_dir, (str, Path)) or not str(self.out_dir):
+            raise ValueError(f"out_dir must be a folder path, got {self.out_dir!r}")
+        object.__setattr__(self, "out_dir", str(self.out_dir))
+        if isinstance(self.data, Mapping):
+            object.__setattr__(self, "data", PretrainDataConfig(**_data_fields(self.data)))
+        elif not isinstance(self.data, PretrainDataConfig):
+            raise ValueError(f"data must be a PretrainDataConfig or a mapping of its fields, got {type(self.data).__name__}")
+        object.__setattr__(self, "num_envs", check_int("num_envs", self.num_envs, low=1))
+        object.__setattr__(self, "max_shards", check_int("max_shards", self.max_shards, low=0, none="no limit"))
+        object.__setattr__(self, "num_threads", check_int("num_threads", self.num_threads, low=1,
+                                                          none="the current torch setting"))
+        if self.device is not None and not isinstance(self.device, str):
+            raise ValueError(f"device must be a torch device name (cpu, cuda, cuda:1) or null, got {self.device!r}")
+        if not isinstance(self.progress, bool):
+            raise ValueError(f"progress must be true or false, got {self.progress!r}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PretrainBuildConfig:
+        """From the flat mapping of ``build_pretrain_data.yaml`` (data fields and run options side by
+        side; ``hydra`` ignored). An unknown name is an error listing the valid ones."""
+        d = {k: v for k, v in dict(d).items() if k != "hydra"}
+        data_names = [f.name for f in dataclasses.fields(PretrainDataConfig)]
+        valid = ["out_dir", *data_names, *cls.RUNTIME]
+        unknown = sorted(set(d) - set(valid))
+        if unknown:
+            raise ValueError(f"unknown build_pretrain_data config field(s) {unknown}; valid: {valid}")
+        if "out_dir" not in d:
+            raise ValueError("out_dir is missing: name the data set's folder, e.g. out_dir=data/pretrain_small")
+        return cls(out_dir=d["out_dir"], data={k: d[k] for k in data_names if k in d},
+                   **{k: d[k] for k in cls.RUNTIME if k in d})
+
+    def to_dict(self) -> dict[str, Any]:
+        """The flat mapping :meth:`from_dict` reads (JSON-ready: lists for tuples)."""
+        return {"out_dir": self.out_dir, **self.data.to_dict(), **{k: getattr(self, k) for k in self.RUNTIME}}
+
+
+def _data_fields(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A mapping of :class:`PretrainDataConfig` fields as the dataclass takes them (YAML lists and
+    ``tasks: null`` -> tuples; ``camera: null`` -> the default cameras)."""
+    out = dict(data)
+    names = [f.name for f in dataclasses.fields(PretrainDataConfig)]
+    unknown = sorted(set(out) - set(names))
+    if unknown:
+        raise ValueError(f"unknown data config field(s) {unknown}; valid: {names}")
+    out["tasks"] = tuple(out.get("tasks") or ())
+    if out.get("camera") is None:
+        out.pop("camera", None)
+    return out
 
 
 @dataclass(frozen=True)
