@@ -8,50 +8,27 @@
 Writes ``run_dir``: run.json, results.{json,csv,md}, history.csv, success.png, checkpoints/, best/
 and, with ``rerun_episodes``, eval_rollouts/*.rrd. Prints the success table. With ``collect=true``
 and no ``resume``, an existing ``run_dir`` is replaced only if it holds a run and nothing else
-(never a demo set or any other data).
+(never a demo set or any other data). The stage is ``clar_rl.bc_stage`` (``BCStageConfig`` + ``run``).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl.bc import BCConfig, results_table, train_bc
-from clar_rl.bc_run import clear_run_dir
+from clar_rl import bc_stage
+from clar_rl.bc import results_table
+from clar_rl.bc_stage import BCStageConfig
 
 
-def bc_config(cfg: DictConfig) -> tuple[BCConfig, dict]:
-    d = OmegaConf.to_container(cfg, resolve=True)
-    d.pop("hydra", None)
-    extra = {k: d.pop(k) for k in ("collect", "collect_steps") if k in d}
-    if isinstance(d.get("tasks"), str) and d["tasks"] == "main":
-        from clar_rl.envs import EVAL_TASKS
-
-        d["tasks"] = list(EVAL_TASKS)
-    return BCConfig.from_dict(d), extra
+def config(cfg: DictConfig) -> BCStageConfig:
+    """The recipe's config, checked once (``tasks=main``: the 15 evaluation tasks)."""
+    return BCStageConfig.from_dict(OmegaConf.to_container(cfg, resolve=True))
 
 
 def run(cfg: DictConfig) -> dict:
-    """Collect (``collect=true``), train and evaluate; returns the results (``train_bc``)."""
-    bc, extra = bc_config(cfg)
-    if extra.get("collect"):
-        from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
-
-        fresh = not bc.resume and Path(bc.run_dir).exists()
-        if fresh:  # the quickstart starts afresh each time: only ever deletes a run (checked before collecting)
-            clear_run_dir(bc.run_dir, bc.demos, dry_run=True)
-        demo = DemoConfig(
-            tasks=bc.tasks, out_dir=bc.demos, episodes=bc.num_train + bc.num_val,
-            steps=int(extra.get("collect_steps") or 200), num_workers=bc.num_workers, device=bc.render_device,
-            backend=bc.backend,
-        )
-        stats = collect_demos(demo, progress=bc.progress)
-        print(summary_table(stats))
-        if fresh:
-            clear_run_dir(bc.run_dir, bc.demos)
-    return train_bc(bc)
+    """Collect (``collect=true``), train and evaluate (``clar_rl.bc_stage.run``); returns the results."""
+    return bc_stage.run(config(cfg))
 
 
 @hydra.main(config_path="config", config_name="bc", version_base=None)

@@ -122,7 +122,8 @@ def test_tiny_run_writes_results_and_checkpoints(demos, tmp_path):
     assert json.loads((run / "results.json").read_text())["tasks"]["reach"]["final_success"] == r["final_success"]
     assert res["eval_backend"] == "cpu" and "cpu physics" in (run / "results.md").read_text()
     # the stand-alone evaluation (recipes/eval.py) of the last checkpoint = the run's final evaluation
-    ev = evaluate_run(run, which="last", render_device="cpu", device="cpu", progress=False)
+    ev = bc_mod.evaluate(bc_mod.EvalConfig(run_dir=str(run), which="last", render_device="cpu", device="cpu",
+                                           progress=False))
     assert ev["tasks"]["reach"]["success_rate"] == r["final_success"]
     assert ev["backend"] == "cpu" and "cpu physics" in (run / "eval_last" / "eval.md").read_text()
     with pytest.raises(ValueError, match="backend must be one of"):

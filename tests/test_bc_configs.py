@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import sys
 from pathlib import Path
 
@@ -22,24 +21,24 @@ def test_quickstart_and_bc_configs():
     sys.path.insert(0, str(REPO / "recipes"))
     import bc as bc_recipe  # recipes/bc.py
 
-    cfg, extra = bc_recipe.bc_config(_compose("quickstart"))
-    assert cfg.tasks == ["handle-press"] and extra["collect"] is True
+    stage = bc_recipe.config(_compose("quickstart"))
+    cfg = stage.bc
+    assert cfg.tasks == ["handle-press"] and stage.collect is True and stage.collect_steps == 60
     assert cfg.encoder.kind == "clar" and cfg.encoder.is_frozen and Path(REPO / cfg.encoder.checkpoint).exists()
     assert cfg.run_dir.startswith("outputs/") and cfg.rerun_episodes >= 1
     assert cfg.backend == "auto"  # collection and evaluation on warp where there is a GPU
-    full, _ = bc_recipe.bc_config(_compose("bc"))
+    full = bc_recipe.config(_compose("bc")).bc
     # the protocol defaults (Lift3D): 25 + 5 demos, 150 epochs, Adam 1e-3, batch 16, 25 rollouts every 10 epochs
     assert (full.num_train, full.num_val, full.epochs, full.lr, full.batch_size, full.eval_every, full.eval_episodes) == (
         25, 5, 150, 1e-3, 16, 10, 25)
     assert full.hidden == [256, 256, 256]
-    main, _ = bc_recipe.bc_config(_compose("bc", ["tasks=main"]))
+    main = bc_recipe.config(_compose("bc", ["tasks=main"])).bc
     assert len(main.tasks) == 15
 
 
 def test_collect_eval_and_experiment_configs():
     from omegaconf import OmegaConf
 
-    from clar_rl.bc import evaluate_run
     from clar_rl.data.demos import DemoConfig
 
     d = OmegaConf.to_container(_compose("collect"), resolve=True)
@@ -48,8 +47,6 @@ def test_collect_eval_and_experiment_configs():
     assert (demo.episodes, demo.steps, demo.cameras, demo.backend) == (30, 200, ["corner"], "auto")
     e = OmegaConf.to_container(_compose("eval", ["run_dir=x"]), resolve=True)
     e.pop("hydra", None)
-    e.pop("run_dir")
-    assert set(e) <= set(inspect.signature(evaluate_run).parameters)
     sys.path.insert(0, str(REPO / "recipes" / "experiments"))
     import tables as tables_recipe  # recipes/experiments/tables.py
 
@@ -80,7 +77,7 @@ def test_backend_is_validated():
     from clar_rl.bc import BCConfig
     from clar_rl.data.demos import DemoConfig
 
-    full, _ = _bc_recipe().bc_config(_compose("bc", ["backend=warp"]))
+    full = _bc_recipe().config(_compose("bc", ["backend=warp"])).bc
     assert full.backend == "warp"
     for make in (lambda: BCConfig(backend="mujoco"), lambda: DemoConfig(tasks=["reach"], backend="mujoco")):
         with pytest.raises(ValueError, match="backend must be one of \\('cpu', 'warp', 'auto'\\), got 'mujoco'"):
@@ -110,7 +107,7 @@ def test_tables_expose_augmentation_and_randomised_demo_cameras():
     assert bc.augment == CloudAugment(jitter_rot_deg=5.0, dropout=0.1)
     assert demo.camera_randomization == CameraRandomization(azimuth_deg=(-30.0, 30.0), per="step", seed=2)
     assert demo.identity()["camera_randomization"]["per"] == "step" and bc.identity()["augment"]["dropout"] == 0.1
-    full, _ = _bc_recipe().bc_config(_compose("bc", ["augment.cutout_regions=2"]))
+    full = _bc_recipe().config(_compose("bc", ["augment.cutout_regions=2"])).bc
     assert full.augment.cutout_regions == 2 and full.augment.cutout_radius_m == 0.05
     from omegaconf import OmegaConf
 
@@ -120,3 +117,81 @@ def test_tables_expose_augmentation_and_randomised_demo_cameras():
     d.pop("hydra", None)
 
     assert DemoConfig(**d).camera_randomization.elevation_deg == (-5.0, 5.0)
+
+
+def _container(name, overrides=()):
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(_compose(name, overrides), resolve=True)
+
+
+def test_eval_config_has_the_yaml_fields_and_defaults():
+    import dataclasses
+
+    from clar_rl.bc import EvalConfig
+
+    e = _container("eval", ["run_dir=runs/x"])
+    assert sorted(e) == sorted(f.name for f in dataclasses.fields(EvalConfig))  # no field only on one side
+    assert EvalConfig.from_dict(e) == EvalConfig(run_dir="runs/x")  # the recipe's defaults are the library's
+    cfg = EvalConfig.from_dict(_container("eval", ["run_dir=r", "which=last", "cameras=[corner2]", "episodes=3",
+                                                   "backend=null", "expect={tasks: [reach]}"]))
+    assert (cfg.which, cfg.cameras, cfg.episodes, cfg.backend, cfg.expect) == ("last", ["corner2"], 3, None,
+                                                                              {"tasks": ["reach"]})
+
+
+@pytest.mark.parametrize("override, message", [
+    ("which=middle", "which must be 'best' or 'last', got 'middle'"),
+    ("episodes=0", r"episodes must be an integer >= 1, or null for the run's eval_episodes; got 0"),
+    ("steps=501", r"steps must be an integer in \[1, 500\], or null for the run's eval_steps; got 501"),
+    ("num_workers=0", "num_workers must be an integer >= 1"),
+    ("rerun_episodes=-1", "rerun_episodes must be an integer >= 0"),
+    ("backend=gpu", r"backend must be one of \('cpu', 'warp', 'auto'\), got 'gpu'"),
+    ("cameras=[]", "cameras is empty"),
+    ("cameras=[corner,corner]", "lists \\['corner'\\] more than once"),
+    ("expect=reach", "expect must be a mapping"),
+    ("progress=3", "progress must be true or false"),
+    ("+whch=last", r"unknown eval config fields \['whch'\]; valid: \['run_dir', 'which'"),
+])
+def test_eval_config_refuses_bad_fields_naming_them(override, message):
+    from clar_rl.bc import EvalConfig, evaluate_run
+
+    with pytest.raises(ValueError, match=message):
+        EvalConfig.from_dict(_container("eval", ["run_dir=r", override]))
+    if not override.startswith("+"):  # the keyword form refuses the same, before it looks for the run
+        key = override.partition("=")[0]
+        with pytest.raises(ValueError, match=message):
+            evaluate_run("no/such/run", **{key: _container("eval", ["run_dir=r", override])[key]})
+    with pytest.raises(ValueError, match="run_dir is missing"):
+        EvalConfig.from_dict({"which": "best"})
+
+
+def test_tasks_main_is_expanded_in_one_place():
+    from clar_rl.bc import BCConfig
+    from clar_rl.data.demos import DemoConfig, check_tasks
+    from clar_rl.envs import EVAL_TASKS
+
+    assert len(EVAL_TASKS) == 15 and check_tasks("main") == list(EVAL_TASKS)
+    assert DemoConfig(tasks="main").tasks == BCConfig(tasks="main").tasks == list(EVAL_TASKS)
+    assert DemoConfig(**{k: v for k, v in _container("collect", ["tasks=main"]).items() if k != "hydra"}).tasks \
+        == list(EVAL_TASKS)  # recipes/collect.py: the config expands it, the recipe does not
+    assert _bc_recipe().config(_compose("bc", ["tasks=main"])).bc.tasks == list(EVAL_TASKS)
+    with pytest.raises(ValueError, match="Unknown MetaWorld task 'main'"):  # inside a list it is a task name
+        check_tasks(["main"])
+
+
+def test_bc_stage_config_holds_the_collection():
+    from clar_rl.bc_stage import BCStageConfig
+
+    qs = _bc_recipe().config(_compose("quickstart"))
+    demo = qs.demo_config()
+    assert (demo.tasks, demo.out_dir, demo.episodes, demo.steps) == (["handle-press"], qs.bc.demos, 8, 60)
+    assert (demo.num_workers, demo.device, demo.backend) == (qs.bc.num_workers, qs.bc.render_device, qs.bc.backend)
+    plain = _bc_recipe().config(_compose("bc"))
+    assert (plain.collect, plain.collect_steps, plain.demo_config()) == (False, None, None)
+    assert BCStageConfig(bc={"tasks": ["reach"]}, collect=True).demo_config().steps == 200
+    for override, message in (("collect_steps=0", "collect_steps must be an integer in \\[1, 500\\]"),
+                              ("collect=yes", "collect must be true or false, got 'yes'"),
+                              ("+collect_stepz=3", "unknown BC config fields \\['collect_stepz'\\]"),
+                              ("num_val=-1", "num_val must be an integer >= 0")):
+        with pytest.raises(ValueError, match=message):
+            _bc_recipe().config(_compose("quickstart", [override]))
