@@ -16,6 +16,7 @@ from tensordict import TensorDict
 from clar_rl import keys
 from clar_rl.data import (
     CameraRandomization,
+    PretrainBuildConfig,
     PretrainDataConfig,
     PretrainDataset,
     build_pretrain_dataset,
@@ -273,6 +274,67 @@ def test_config_validation_and_layout():
         PretrainDataConfig(camera=CameraRandomization(elevation_deg=(20, 90)))
     with pytest.raises(ValueError, match="(?i)unknown"):
         PretrainDataConfig(tasks=("not-a-task",))
+
+
+def _build_yaml(overrides=()) -> dict:
+    """recipes/config/build_pretrain_data.yaml as the recipe reads it (Hydra, resolved)."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    config = str(Path(__file__).resolve().parents[1] / "recipes" / "config")
+    with initialize_config_dir(config, version_base=None):
+        return OmegaConf.to_container(compose("build_pretrain_data", overrides=list(overrides)), resolve=True)
+
+
+def test_build_config_reads_the_recipe_yaml():
+    from clar_rl.envs.tasks import PRETRAIN_TASKS
+
+    y = _build_yaml()
+    cfg = PretrainBuildConfig.from_dict(y)
+    assert cfg.to_dict() == {**y, "tasks": list(PRETRAIN_TASKS)}  # every field kept as given (tasks: null = the 35)
+    assert (cfg.out_dir, cfg.num_envs, cfg.num_threads, cfg.data.image_size) == ("data/pretrain_small", 8, 1, 96)
+    # the YAML is the small CPU build; the library keeps its own defaults for exactly these fields
+    defaults = PretrainBuildConfig(out_dir=y["out_dir"]).to_dict()
+    assert {k for k in y if defaults[k] != cfg.to_dict()[k]} == {"image_size", "shard_size", "num_threads"}
+    assert PretrainBuildConfig.from_dict(cfg.to_dict()) == cfg
+    assert PretrainBuildConfig.from_dict(_build_yaml(["tasks=[reach]", "camera.radius=[1.2,1.3]"])).data == \
+        PretrainDataConfig(**{**{k: v for k, v in y.items() if k not in ("out_dir", *PretrainBuildConfig.RUNTIME)},
+                              "tasks": ("reach",), "camera": {**y["camera"], "radius": [1.2, 1.3]}})
+
+
+@pytest.mark.parametrize("override, message", [
+    ("num_envs=0", "num_envs must be an integer >= 1; got 0"),
+    ("max_shards=-1", "max_shards must be an integer >= 0, or null for no limit; got -1"),
+    ("num_threads=0", "num_threads must be an integer >= 1, or null for the current torch setting; got 0"),
+    ("num_threads=1.5", "num_threads must be an integer >= 1"),
+    ("progress=maybe", "progress must be true or false, got 'maybe'"),
+    ("device=3", "device must be a torch device name"),
+    ("steps_per_episode=201", "steps_per_episode must be in \\[1, 200\\]"),
+    ("camera.elevation_deg=[20,90]", "camera.elevation_deg must lie in \\[-89, 89\\]"),
+    ("backend=gpu", "backend must be one of"),
+    ("+num_env=4", "unknown build_pretrain_data config field\\(s\\) \\['num_env'\\]; valid: \\['out_dir', 'tasks'"),
+    ("+camera.fov=40", r"unknown camera field\(s\) \['fov'\]; valid: \['azimuth_deg'"),
+])
+def test_build_config_refuses_bad_fields_before_writing(override, message, tmp_path):
+    with pytest.raises(ValueError, match=message):
+        PretrainBuildConfig.from_dict(_build_yaml([override]))
+    key = override.lstrip("+").partition("=")[0]
+    if "." not in key:  # the keyword form refuses the same before it writes anything
+        value = _build_yaml([override])[key]
+        with pytest.raises(ValueError, match=message):
+            build_pretrain_dataset(tmp_path / "never", **{**SMALL, **RUNTIME, key: value})
+        assert not (tmp_path / "never").exists()
+    with pytest.raises(ValueError, match="out_dir is missing"):
+        PretrainBuildConfig.from_dict({"tasks": ["reach"]})
+
+
+def test_run_on_a_config_equals_the_keyword_build(built, tmp_path):
+    from clar_rl.data.pretrain import run
+
+    s = run(PretrainBuildConfig(out_dir=str(tmp_path / "c"), data=PretrainDataConfig(**SMALL), **RUNTIME))
+    assert (s.samples, s.shards, s.complete, s.backend) == (12, 3, True, "cpu")
+    assert read_manifest(tmp_path / "c")["config"] == read_manifest(built["a"])["config"]
+    _assert_same_data(PretrainDataset(tmp_path / "c"), PretrainDataset(built["a"]))
 
 
 def test_look_at_and_sample_cameras():

@@ -73,6 +73,15 @@ class CameraRandomization:
             raise ValueError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
 
 
+def _camera(d: Mapping[str, Any]) -> CameraRandomization:
+    """A :class:`CameraRandomization` from a (YAML) mapping; an unknown name is an error listing the valid ones."""
+    names = [f.name for f in dataclasses.fields(CameraRandomization)]
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ValueError(f"unknown camera field(s) {unknown}; valid: {names}")
+    return CameraRandomization(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in d.items()})
+
+
 @dataclass(frozen=True)
 class PretrainDataConfig:
     """Everything that defines the content of a MetaWorld pre-training data set.
@@ -136,8 +145,7 @@ class PretrainDataConfig:
         object.__setattr__(self, "tasks", tasks)
         object.__setattr__(self, "sitegroup", check_sitegroup(self.sitegroup))
         if isinstance(self.camera, Mapping):
-            cam = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in self.camera.items()}
-            object.__setattr__(self, "camera", CameraRandomization(**cam))
+            object.__setattr__(self, "camera", _camera(self.camera))
         self.validate()
 
     def validate(self) -> None:
@@ -345,8 +353,7 @@ class StreamConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.camera, Mapping):
-            cam = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in self.camera.items()}
-            object.__setattr__(self, "camera", CameraRandomization(**cam))
+            object.__setattr__(self, "camera", _camera(self.camera))
         for name in ("worlds", "views_per_episode", "mix_chunks"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
