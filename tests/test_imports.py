@@ -28,8 +28,8 @@ LAYERS = {
     "transforms": 4,
     "policies": 5, "rollout": 5,
     "data": 6,
-    **dict.fromkeys(["bc", "bc_config", "bc_data", "bc_run", "bc_results", "pretrain_config", "pretrain_run",
-                     "demo_run", "probe"], 7),
+    **dict.fromkeys(["bc", "bc_config", "bc_data", "bc_run", "bc_results", "bc_stage", "pretrain_config",
+                     "pretrain_run", "demo_run", "probe"], 7),
     "experiments": 8,
 }
 
