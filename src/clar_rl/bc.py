@@ -608,7 +608,8 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
     sweep, :mod:`clar_rl.experiments.camera_sweep`); ``None``: the cameras as the model has them.
     Writes ``eval.json`` / ``eval.md`` to ``cfg.out_dir`` (default ``<run_dir>/eval_<which>``).
     """
-    run_dir, which, episodes, cameras, rerun_episodes = Path(cfg.run_dir), cfg.which, cfg.episodes, cfg.cameras, cfg.rerun_episodes
+    run_dir, which, episodes, cameras = Path(cfg.run_dir), cfg.which, cfg.episodes, cfg.cameras
+    rerun_episodes = cfg.rerun_episodes
     dev = _device(cfg.device)
     policy, run_cfg, identity = _load_run_policy(run_dir, which=which, cfg=None, device=dev)
     if cfg.expect:

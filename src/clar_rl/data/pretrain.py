@@ -547,7 +547,8 @@ def run(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Path], None] | Non
     from clar_rl.envs import default_render_device
     from clar_rl.envs.tasks import TASK_DESCRIPTIONS
 
-    out_dir, num_envs, max_shards, num_threads, progress = cfg.out_dir, cfg.num_envs, cfg.max_shards, cfg.num_threads, cfg.progress
+    out_dir, num_envs, max_shards, num_threads = cfg.out_dir, cfg.num_envs, cfg.max_shards, cfg.num_threads
+    progress = cfg.progress
     backend = cfg.data.backend
     device = cfg.device or default_render_device()
     cfg = cfg.data.resolved(device)  # from here on: the data set's config, as stored
