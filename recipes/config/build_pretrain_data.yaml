@@ -2,7 +2,9 @@
 # clar_rl.data.pretrain.run on a clar_rl.data.PretrainBuildConfig). Every field can be overridden on the command line.
 #
 # Defaults: a small CPU build (about 1-2 minutes on 2 cores): 35 tasks x 1 episode x 40 steps,
-# every 4th step kept -> 350 samples, 2 random views of 96 px, 1024 points (~55 MB).
+# every 4th step kept -> 350 samples, 2 random views of 96 px, 1024 points (~55 MB). Three fields
+# differ from the library's defaults (clar_rl.data.PretrainBuildConfig, build_pretrain_dataset):
+# image_size 96 (library 128), shard_size 256 (512), num_threads 1 (null: torch's setting left alone).
 #
 # Physics: backend=auto (the default) steps the batched mujoco-warp env on the GPU when the render
 # device is one and every task of the build is ported (clar_rl.envs.warp_tasks.WARP_TASKS), else
