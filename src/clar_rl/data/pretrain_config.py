@@ -83,7 +83,36 @@ def _camera(d: Mapping[str, Any]) -> CameraRandomization:
 
 
 @dataclass(frozen=True)
-class PretrainDataConfig:
+class SampleFields:
+    """The fields that define rendered pre-training samples, shared by a disk build
+    (:class:`PretrainDataConfig`, where each is described) and the stream (:class:`StreamConfig`)."""
+
+    tasks: tuple[str, ...] = ()
+    steps_per_episode: int = 40
+    frame_stride: int = 4
+    num_views: int = 2
+    image_size: int = 128
+    num_points: int = 1024
+    action_noise: float = 0.1
+    perturb_prob: float = 0.05
+    perturb_steps: int = 5
+    camera: CameraRandomization = field(default_factory=CameraRandomization)
+    seed: int = 0
+    max_depth: float | None = None
+    backend: str = DEFAULT_BACKEND
+    sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
+
+    @property
+    def frames_per_episode(self) -> int:
+        return math.ceil(self.steps_per_episode / self.frame_stride)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (lists for tuples): what a manifest stores and compares."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+@dataclass(frozen=True)
+class PretrainDataConfig(SampleFields):
     """Everything that defines the content of a MetaWorld pre-training data set.
 
     Two builds with equal configs write equal samples (same render device); the config is stored in
@@ -121,22 +150,8 @@ class PretrainDataConfig:
             refused, naming the field.
     """
 
-    tasks: tuple[str, ...] = ()
     episodes_per_task: int = 1
-    steps_per_episode: int = 40
-    frame_stride: int = 4
-    num_views: int = 2
-    image_size: int = 128
-    num_points: int = 1024
-    action_noise: float = 0.1
-    perturb_prob: float = 0.05
-    perturb_steps: int = 5
-    camera: CameraRandomization = field(default_factory=CameraRandomization)
     shard_size: int = 512
-    seed: int = 0
-    max_depth: float | None = None
-    backend: str = DEFAULT_BACKEND
-    sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
 
     def __post_init__(self) -> None:
         from clar_rl.envs.tasks import PRETRAIN_TASKS, normalize_task
@@ -189,10 +204,6 @@ class PretrainDataConfig:
 
     # ------------------------------------------------------------------ layout
     @property
-    def frames_per_episode(self) -> int:
-        return math.ceil(self.steps_per_episode / self.frame_stride)
-
-    @property
     def num_samples(self) -> int:
         return len(self.tasks) * self.episodes_per_task * self.frames_per_episode
 
@@ -207,10 +218,6 @@ class PretrainDataConfig:
         episode_global, frame = divmod(sample, self.frames_per_episode)
         task, episode = divmod(episode_global, self.episodes_per_task)
         return task, episode, frame
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (lists for tuples): what the manifest stores and compares."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PretrainDataConfig:
@@ -308,7 +315,7 @@ def _data_fields(data: Mapping[str, Any]) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
-class StreamConfig:
+class StreamConfig(SampleFields):
     """What the streaming pre-training source (:class:`clar_rl.data.stream.StreamingPretrainSource`)
     renders: the builder's data fields (same meaning as :class:`PretrainDataConfig`'s) plus the
     stream's own. Runtime settings (device, DDP rank, prefetch depth) are not part of it.
@@ -332,24 +339,11 @@ class StreamConfig:
         backend: physics, ``cpu | warp | auto`` (auto: warp on a GPU when every task is ported).
     """
 
-    tasks: tuple[str, ...] = ()
-    worlds: int = 16
     steps_per_episode: int = 60
-    frame_stride: int = 4
-    num_views: int = 2
+    worlds: int = 16
     views_per_episode: int = 1
-    image_size: int = 128
-    num_points: int = 1024
-    action_noise: float = 0.1
-    perturb_prob: float = 0.05
-    perturb_steps: int = 5
     random_action_frac: float = 0.1
     mix_chunks: int = 4
-    camera: CameraRandomization = field(default_factory=CameraRandomization)
-    seed: int = 0
-    max_depth: float | None = None
-    backend: str = "auto"
-    sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
 
     def __post_init__(self) -> None:
         if isinstance(self.camera, Mapping):
@@ -365,24 +359,12 @@ class StreamConfig:
     def data_config(self) -> PretrainDataConfig:
         """The builder's config of the same data (``episodes_per_task`` = ``worlds``: one chunk per
         task), the config the builder's shared functions read."""
-        return PretrainDataConfig(
-            tasks=tuple(self.tasks), episodes_per_task=self.worlds, steps_per_episode=self.steps_per_episode,
-            frame_stride=self.frame_stride, num_views=self.num_views, image_size=self.image_size,
-            num_points=self.num_points, action_noise=self.action_noise, perturb_prob=self.perturb_prob,
-            perturb_steps=self.perturb_steps, camera=self.camera, seed=self.seed, max_depth=self.max_depth,
-            backend=self.backend, sitegroup=self.sitegroup,
-        )
-
-    @property
-    def frames_per_episode(self) -> int:
-        return math.ceil(self.steps_per_episode / self.frame_stride)
+        shared = {f.name: getattr(self, f.name) for f in dataclasses.fields(SampleFields)}
+        return PretrainDataConfig(**{**shared, "tasks": tuple(self.tasks)}, episodes_per_task=self.worlds)
 
     @property
     def samples_per_episode(self) -> int:
         return self.frames_per_episode * self.views_per_episode
-
-    def to_dict(self) -> dict[str, Any]:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any] | None) -> StreamConfig:
