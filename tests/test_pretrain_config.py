@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from clar_rl.data.stream import legacy_run_config
+from clar_rl.pretrain_config import legacy_run_config
 from clar_rl.pretrain_config import PretrainRunConfig
 from clar_rl.pretrain_run import RESUME_IGNORED, RESUME_NEVER_ALLOWED
 from clar_rl.store import differences

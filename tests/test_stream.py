@@ -27,7 +27,6 @@ from clar_rl.data.stream import (
     StreamConfig,
     StreamData,
     StreamingPretrainSource,
-    data_source,
     stream_training_data,
 )
 from clar_rl.envs.tasks import workspace_for_task
@@ -257,9 +256,10 @@ def test_bad_config_is_named():
         StreamConfig(tasks=("reach",), random_action_frac=1.5)
     with pytest.raises(ValueError, match="worlds must be an integer >= 1"):
         StreamConfig(tasks=("reach",), worlds=0)
-    with pytest.raises(ValueError, match=r"data.source must be one of \('disk', 'stream'\), got 'dsik'"):
-        data_source({"source": "dsik"})
-    assert data_source({}) == "disk" and data_source({"source": "stream"}) == "stream"
+    with pytest.raises(ValueError, match=r"data.source must be one of disk, stream; got 'dsik'"):
+        PretrainRunConfig.from_dict({"data": {"source": "dsik"}})
+    assert PretrainRunConfig.from_dict({}).data.source == "disk"
+    assert PretrainRunConfig.from_dict({"data": {"source": "stream"}}).data.source == "stream"
     cfg = {"data": {"source": "stream", "stream": {}}, "optim": {"batch_size": 4}, "teacher": {"cache_dir": "x"}}
     with pytest.raises(ValueError, match="teacher.cache_dir needs a data set on disk"):
         stream_training_data(cfg)

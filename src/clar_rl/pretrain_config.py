@@ -22,7 +22,7 @@ import torch
 __all__ = [
     "LossWeights", "TeacherSettings", "DataSettings", "OptimSettings", "CheckpointSettings", "DDPSettings",
     "DeviceSizes", "DeviceDefaults", "RerunSettings", "AblationSettings", "PretrainRunConfig", "DEVICE_SIZED",
-    "MODEL_SIZE_FIELDS",
+    "MODEL_SIZE_FIELDS", "legacy_run_config",
 ]
 
 #: Config fields filled from ``device_defaults`` when left null: name in the table -> (group, field).
@@ -362,3 +362,11 @@ def _check_model(model: Any) -> dict[str, Any]:
         raise ValueError(f"unknown model field{'s' if len(unknown) > 1 else ''} {', '.join('model.' + k for k in unknown)}; "
                          f"valid: preset, {', '.join(sizes)}")
     return {"preset": model["preset"], **{k: None for k in MODEL_SIZE_FIELDS}, **model}
+
+
+def legacy_run_config(current: Mapping[str, Any]) -> dict[str, Any]:
+    """What a pre-training run config written before ``data.source`` existed stands for, for the
+    resume check: ``data.source=disk`` (the only source then), and the stream fields (unused on
+    disk) as ``current`` has them. So such a run resumes on disk and is refused on a stream."""
+    data = current.get("data") or {}
+    return {"data": {"source": "disk", "stream": data.get("stream")}}

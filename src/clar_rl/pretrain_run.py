@@ -33,7 +33,7 @@ from typing import Any, Callable, Mapping, Sequence
 import torch
 
 from clar_rl import keys
-from clar_rl.pretrain_config import PretrainRunConfig
+from clar_rl.pretrain_config import PretrainRunConfig, legacy_run_config
 from clar_rl.store import atomic_file
 from clar_rl.train import (
     Trainer,
@@ -218,7 +218,6 @@ def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: M
     must find the checkpoint's config equal to this run's (``resume_allow_changes`` aside).
     Returns (checkpoint resumed from or None, the allowed differences)."""
     from clar_rl.checkpoint import latest_checkpoint
-    from clar_rl.data.stream import legacy_run_config
     from clar_rl.manifest import read_manifest
     from clar_rl.train import check_resume_config
 

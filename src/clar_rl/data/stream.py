@@ -64,8 +64,6 @@ __all__ = [
     "StreamingPretrainSource",
     "PrefetchQueue",
     "StreamData",
-    "data_source",
-    "legacy_run_config",
     "stream_training_data",
 ]
 
@@ -417,16 +415,10 @@ def _torch_device(device: str) -> torch.device:
     return torch.device("cuda", torch.cuda.current_device()) if dev.type == "cuda" and dev.index is None else dev
 
 
-def data_source(data_cfg: Mapping[str, Any]) -> str:
-    """``data.source`` of a pre-training config (``disk`` when absent), checked against :data:`DATA_SOURCES`."""
-    source = data_cfg.get("source") or "disk"
-    if source not in DATA_SOURCES:
-        raise ValueError(f"data.source must be one of {DATA_SOURCES}, got {source!r}")
-    return source
-
-
 def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[str, Any]]]:
     """The pre-training recipe's data for ``data.source=stream``: ``(StreamData, task records)``.
+    ``cfg``: the run config as plain data (:meth:`clar_rl.pretrain_config.PretrainRunConfig.to_dict`,
+    which has checked ``data.source``).
 
     Reads ``cfg.data.stream`` (:class:`StreamConfig` fields, plus the runtime entries ``device``
     and ``prefetch``), ``cfg.data.num_points`` when the stream's is unset, and
@@ -446,12 +438,7 @@ def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[
     if teacher.get("cache_dir"):
         raise ValueError("teacher.cache_dir needs a data set on disk (data.source=disk): a stream has no fixed samples "
                          "to cache features of. Unset teacher.cache_dir, or use data.source=disk data.path=...")
-    fields = data.get("stream") or {}
-    if hasattr(fields, "_metadata"):  # an OmegaConf node: plain lists and dicts for the dataclasses
-        from omegaconf import OmegaConf
-
-        fields = OmegaConf.to_container(fields, resolve=True)
-    fields = dict(fields)
+    fields = dict(data.get("stream") or {})
     device, prefetch = fields.pop("device", None), fields.pop("prefetch", None)
     if fields.get("num_points") is None and data.get("num_points") is not None:
         fields["num_points"] = int(data["num_points"])
@@ -465,11 +452,3 @@ def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[
                                      world_size=get_world_size())
     stream = StreamData(source, int(cfg["optim"]["batch_size"]), prefetch=2 if prefetch is None else int(prefetch))
     return stream, source.task_records()
-
-
-def legacy_run_config(current: Mapping[str, Any]) -> dict[str, Any]:
-    """What a pre-training run config written before ``data.source`` existed stands for, for the
-    resume check: ``data.source=disk`` (the only source then), and the stream fields (unused on
-    disk) as ``current`` has them. So such a run resumes on disk and is refused on a stream."""
-    data = current.get("data") or {}
-    return {"data": {"source": "disk", "stream": data.get("stream")}}
