@@ -110,6 +110,13 @@ def test_recipe_builds_the_config_from_hydra(run, tmp_path):
     built = recipe.build(cfg)
     assert built.azimuth_deg == [-90, 0, 90] and built.grid == "product" and built.which == "best"
     assert len(sweep_offsets(built)) == 3 * 4 * 3 * 3
+    assert built.extra == {}
+    # the config's own example: a mapping given on the command line, recorded as is
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
+        cfg = compose("camera_sweep", overrides=[f"run_dir={run}", "extra={encoder: clar_frozen, seed: 0}"])
+    assert recipe.build(cfg).extra == {"encoder": "clar_frozen", "seed": 0}
+    with pytest.raises(ValueError, match="extra must be a mapping"):
+        CameraSweepConfig(run_dir=str(run), extra="clar_frozen")
 
 
 def test_a_run_on_several_cameras_needs_the_camera_named(run, tmp_path, monkeypatch):

@@ -19,7 +19,7 @@ render_device: null       # null: GPU if Warp sees one
 device: auto              # policy device
 progress: true
 out_dir: null             # null: <run_dir>/camera_sweep_<which>_<camera>; each point kept in points/ (resumable)
-extra: {}                 # recorded with every point as is, e.g. extra={encoder: clar_frozen}
+extra: null               # recorded with every point as is, e.g. extra={encoder: clar_frozen}
 compare: null             # {label: sweep out_dir}: only write one table + plot of finished sweeps to out_dir
 # Training that survives a moved camera is set where the run is made, and every point records it
 # ("training": the run's augment and its demos' camera_randomization): train with recipes/bc.py augment.dropout=0.1 ...

@@ -77,9 +77,13 @@ class CameraSweepConfig:
     device: str = "auto"
     progress: bool = True
     out_dir: str | None = None
-    extra: dict[str, Any] = field(default_factory=dict)  # recorded as is (e.g. the encoder's name)
+    extra: dict[str, Any] | None = field(default_factory=dict)  # recorded as is (e.g. the encoder's name)
 
     def __post_init__(self) -> None:
+        if self.extra is None:
+            self.extra = {}
+        if not isinstance(self.extra, dict):
+            raise ValueError(f"extra must be a mapping recorded with every point (e.g. extra={{encoder: clar_frozen}}), got {self.extra!r}")
         if self.which not in ("best", "last"):
             raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
         if self.grid not in GRIDS:
