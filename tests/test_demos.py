@@ -170,6 +170,10 @@ def test_demo_cameras_drawn_per_episode_render_the_drawn_poses(tmp_path):
     plain = load_demos(named, "reach")
     assert torch.equal(plain.get("seed"), d.get("seed")) and torch.equal(plain.get("action"), d.get("action"))
     assert not torch.allclose(plain.get(keys.POINT_CLOUD)[:, 0], d.get(keys.POINT_CLOUD)[:, 0], atol=1e-3)
+    # the same command again finds the set complete (it used to refuse its own set: the legacy "none"
+    # shadowed the stored randomisation)
+    collect_demos(DemoConfig(out_dir=str(out), episodes=2, camera_randomization=rand, **RAND_SMALL), progress=False)
+    assert torch.equal(load_demos(out, "reach").get(keys.POINT_CLOUD), d.get(keys.POINT_CLOUD))
     # a set is never mixed with another randomisation (or none); a set written before the field drew none
     with pytest.raises(DemoSetMismatch, match=r"camera_randomization.seed: requested 3, stored 2"):
         collect_demos(DemoConfig(out_dir=str(out), episodes=2, camera_randomization={**rand, "seed": 3}, **RAND_SMALL),

@@ -137,6 +137,22 @@ def test_check_identity_names_every_field_and_the_fix():
         check_identity({"a": 1}, {"a": 1, "backend": "cpu"}, what="w")
 
 
+def test_a_legacy_default_never_shadows_a_stored_mapping():
+    # a field whose legacy value is None (older artifacts had none) but that this artifact stores as a
+    # mapping: the stored leaves are compared, the legacy leaf is not added beside them
+    rand = {"azimuth_deg": [-30.0, 30.0], "per": "episode"}
+    legacy = {"camera_randomization": None, "backend": "cpu"}
+    assert check_identity({"camera_randomization": rand}, {"camera_randomization": rand, "backend": "cpu"},
+                          what="w", legacy=legacy) == []
+    with pytest.raises(ArtifactMismatch, match=r"camera_randomization.per: stored 'episode', requested 'step'"):
+        check_identity({"camera_randomization": rand}, {"camera_randomization": {**rand, "per": "step"}},
+                       what="w", legacy=legacy)
+    # an older artifact (no field) still reads as the legacy value
+    with pytest.raises(ArtifactMismatch, match=r"camera_randomization.azimuth_deg: stored '<absent>'"):
+        check_identity({}, {"camera_randomization": rand}, what="w", legacy=legacy)
+    assert check_identity({}, {"camera_randomization": None, "backend": "cpu"}, what="w", legacy=legacy) == []
+
+
 def test_old_exception_names_are_the_one_type():
     from clar_rl.bc import ConfigMismatch
     from clar_rl.checkpoint import CheckpointError

@@ -349,7 +349,11 @@ def differences(stored: Mapping[str, Any], requested: Mapping[str, Any], *, fiel
         ignore: skip fields equal to or under these.
         legacy: the value a stored artifact older than a field has for it (e.g. ``{"backend": "cpu"}``).
     """
-    a = {**flatten(dict(legacy or {})), **flatten(stored)}
+    a = flatten(stored)
+    # a legacy value stands in for a field the stored side lacks entirely: not for one it stores as
+    # a mapping (whose leaves flatten to ``field.sub``), else the legacy leaf would shadow them
+    a.update({k: v for k, v in flatten(dict(legacy or {})).items()
+              if k not in a and not any(name.startswith(k + ".") for name in a)})
     b = flatten(requested)
     ignore = tuple(ignore)
     names = sorted(set(a) | set(b))

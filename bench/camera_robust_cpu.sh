@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Issue 17 at CPU scale: does a policy trained on `corner` survive a moved camera, and do the
+# training options help? button-press, frozen shipped CLAR, one seed, 20 train + 5 val demos of 100
+# steps, 30 epochs; each run evaluated on its own camera (in-run), on corner2 (recipes/eval.py) and
+# on an azimuth sweep of corner (recipes/experiments/camera_sweep.py). Resumable: rerun to finish.
+#   bash bench/camera_robust_cpu.sh            (outputs under outputs/camera_cpu/)
+set -euo pipefail
+O=${O:-outputs/camera_cpu}
+TASK=${TASK:-button-press}
+COLLECT="tasks=[$TASK] episodes=25 steps=100 num_workers=1 backend=cpu"
+COMMON="tasks=[$TASK] collect=false collect_steps=100 eval_steps=100 num_train=20 num_val=5 eval_episodes=25 epochs=30 eval_every=10 progress=false rerun_episodes=0 num_workers=1 backend=cpu"
+AUG="augment.jitter_rot_deg=5 augment.jitter_trans_m=0.01 augment.dropout=0.1 augment.cutout_regions=1"
+RAND='camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'
+SWEEP="azimuth_deg=[-30,-15,0,15,30] elevation_deg=[0] distance_scale=[1] fovy_deg=[0] episodes=25 backend=cpu progress=false"
+python recipes/collect.py $COLLECT out_dir=$O/demos_plain
+python recipes/collect.py $COLLECT out_dir=$O/demos_rand "$RAND"
+run() {  # run NAME DEMOS extra...
+  local n=$1 d=$2; shift 2
+  [ -f $O/$n/.done ] || { python recipes/bc.py --config-name quickstart $COMMON demos=$O/$d run_dir=$O/$n resume=auto "$@" && touch $O/$n/.done; }
+  [ -d $O/$n/eval_best_corner2 ] || python recipes/eval.py run_dir=$O/$n cameras=[corner2] backend=cpu progress=false out_dir=$O/$n/eval_best_corner2
+  python recipes/experiments/camera_sweep.py run_dir=$O/$n $SWEEP "extra={training: $n}"
+}
+run plain demos_plain
+run augment demos_plain $AUG
+run randomised_cameras demos_rand
+run randomised_augment demos_rand $AUG
+python recipes/experiments/camera_sweep.py "compare={plain: $O/plain/camera_sweep_best_corner, augment: $O/augment/camera_sweep_best_corner, randomised_cameras: $O/randomised_cameras/camera_sweep_best_corner, randomised_augment: $O/randomised_augment/camera_sweep_best_corner}" out_dir=$O/compare
