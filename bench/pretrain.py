@@ -5,7 +5,13 @@ backward, AdamW) of the same model and batch:
 
 * ``eager fp32``: the baseline, plain eager PyTorch in float32 (TF32 off);
 * ``bf16``: bf16 autocast (fused scaled-dot-product attention kernels), fused AdamW;
-* ``bf16 + compile``: the same under ``torch.compile`` (skipped with ``--no-compile``).
+* ``bf16 + compile``: the same under ``torch.compile`` (skipped with ``--no-compile``); other
+  ``torch.compile`` modes with ``--compile-modes default,max-autotune,reduce-overhead`` (CUDA graphs);
+* every bf16 variant at each batch of ``--batch 256,512`` (eager fp32 at the first only).
+
+``--profile N``: ``torch.profiler`` over N steps of bf16 and of bf16 + compile at the first batch; the kernels with the most
+GPU time and the fraction of the step the GPU is busy (a launch-bound step leaves it idle) go into
+``pretrain_profile.md`` beside the table.
 
 Model FLOPs per step are counted by ``torch.utils.flop_counter.FlopCounterMode`` (matrix products,
 convolutions, attention; forward + backward) and divided by the step time; MFU is that rate over the
@@ -13,6 +19,7 @@ bf16 matrix-product rate measured on this card in the same process (8192^3 bf16 
 
     python bench/pretrain.py                       # GPU host: base preset, batch 256
     python bench/pretrain.py --preset tiny --batch 8 --steps 3 --device cpu   # smoke run
+    python bench/pretrain.py --batch 256,512 --compile-modes default,max-autotune --profile 3 --out OUT
 """
 
 from __future__ import annotations
@@ -28,6 +35,9 @@ from tensordict import TensorDict
 from clar_rl import keys
 from clar_rl.models import build_pretrainer
 from clar_rl.ops.camera import fovy_intrinsics
+
+
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 def synthetic_batch(b: int, n: int, views: int, size: int, num_tasks: int, device: str, seed: int = 0) -> TensorDict:
@@ -100,6 +110,36 @@ def time_steps(fn, device: str, steps: int, warmup: int) -> float:
     return statistics.median(times)
 
 
+def profile_steps(fn, device: str, steps: int, top: int = 15) -> list[str]:
+    """``steps`` profiled calls of ``fn``: Markdown lines with the wall time, the GPU-busy fraction
+    (summed kernel time / wall time) and the ``top`` kernels by GPU time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = device.startswith("cuda")
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    fn()
+    if cuda:
+        torch.cuda.synchronize()
+    with profile(activities=acts) as prof:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            fn()
+        if cuda:
+            torch.cuda.synchronize()
+        wall = time.perf_counter() - t0
+    events = [e for e in prof.key_averages() if (e.self_device_time_total if cuda else e.self_cpu_time_total) > 0]
+    attr = "self_device_time_total" if cuda else "self_cpu_time_total"
+    busy = sum(getattr(e, attr) for e in events) / 1e6 if cuda else float("nan")
+    lines = [f"{steps} steps, {wall / steps * 1e3:.1f} ms/step wall; GPU kernels {busy / steps * 1e3:.1f} ms/step "
+             f"({busy / wall:.0%} of the wall time busy); {sum(e.count for e in events) // max(steps, 1)} kernel/op calls per step",
+             "", "| kernel / op | calls per step | ms per step | share of kernel time |", "|---|---|---|---|"]
+    total = sum(getattr(e, attr) for e in events) or 1.0
+    for e in sorted(events, key=lambda e: -getattr(e, attr))[:top]:
+        name = e.key.replace("|", "/")[:90]
+        lines.append(f"| `{name}` | {e.count / steps:.0f} | {getattr(e, attr) / steps / 1e3:.2f} | {getattr(e, attr) / total:.0%} |")
+    return lines
+
+
 def matmul_rate(device: str) -> float:
     """Measured bf16 matrix-product FLOP/s of this card (8192^3)."""
     n = 8192 if device.startswith("cuda") else 1024
@@ -113,70 +153,87 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--preset", default="base")
-    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--batch", default="256", help="one batch size or several, comma-separated")
     p.add_argument("--points", type=int, default=1024)
     p.add_argument("--views", type=int, default=2)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--no-compile", action="store_true")
+    p.add_argument("--compile-modes", default="default", help="torch.compile modes, comma-separated "
+                   "(default, reduce-overhead, max-autotune, max-autotune-no-cudagraphs)")
+    p.add_argument("--profile", type=int, default=0, help="profile this many bf16 steps at the first batch")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     dev = a.device
     cuda = dev.startswith("cuda")
     hw = torch.cuda.get_device_name() if cuda else "CPU"
     num_tasks = 35
-    batch = synthetic_batch(a.batch, a.points, a.views, a.image_size, num_tasks, dev)
+    batches = [int(b) for b in str(a.batch).split(",")]
+    modes = [m.strip() for m in a.compile_modes.split(",") if m.strip()]
+    bad = [m for m in modes if m not in COMPILE_MODES]
+    if bad:
+        p.error(f"unknown --compile-modes {bad}; valid: {list(COMPILE_MODES)}")
     peak = matmul_rate(dev)
     print(f"# CLAR pre-training benchmark: {hw}, preset {a.preset}, batch {a.batch}, {a.points} points, "
           f"{a.views} views {a.image_size} px; measured bf16 matmul {peak / 1e12:.0f} TFLOP/s", flush=True)
     rows = []
-    configs = [("eager fp32", False, False), ("bf16", True, False)]
-    if not a.no_compile:
-        configs.append(("bf16 + compile", True, True))
-    flops = None
-    for name, bf16, compile_ in configs:
+    configs = [(batches[0], "eager fp32", False, None)]
+    for b in batches:
+        configs.append((b, "bf16", True, None))
+        if not a.no_compile:
+            configs += [(b, "bf16 + compile" + ("" if m == "default" else f" ({m})"), True, m) for m in modes]
+    flops: dict[int, int] = {}
+    profile_lines: list[str] = []
+    for b, name, bf16, mode in configs:
         torch.manual_seed(0)
         if cuda:
             torch.backends.cuda.matmul.allow_tf32 = False
             torch.backends.cudnn.allow_tf32 = False
+        batch = synthetic_batch(b, a.points, a.views, a.image_size, num_tasks, dev)
         model = build(a.preset, dev, num_tasks)
-        run_model = torch.compile(model) if compile_ else model
+        run_model = torch.compile(model, mode=mode) if mode else model
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=cuda and bf16)
         fn = step_fn(run_model, batch, opt, bf16=bf16, device=dev)
-        if flops is None:
-            flops = count_flops(step_fn(model, batch, opt, bf16=False, device=dev))
+        if b not in flops:
+            flops[b] = count_flops(step_fn(model, batch, opt, bf16=False, device=dev))
         try:
-            sec = time_steps(fn, dev, a.steps, a.warmup + (2 if compile_ else 0))
+            sec = time_steps(fn, dev, a.steps, a.warmup + (2 if mode else 0))
+            out = fn()
         except Exception as err:  # noqa: BLE001 - a failing variant is reported, not fatal
-            print(f"  {name}: failed: {type(err).__name__}: {err}", flush=True)
+            print(f"  {name}, batch {b}: failed: {type(err).__name__}: {str(err)[:300]}", flush=True)
             continue
-        out = fn()
-        rows.append({"config": name, "ms_per_step": sec * 1e3, "samples_per_s": a.batch / sec,
-                     "model_tflops": flops / sec / 1e12, "mfu": flops / sec / peak, "loss": float(out["loss"].detach())})
-        print(f"  {name}: {a.batch / sec:,.0f} samples/s, {sec * 1e3:.1f} ms/step, "
-              f"{flops / sec / 1e12:.1f} TFLOP/s, MFU {flops / sec / peak:.1%}", flush=True)
-        del model, run_model, opt
+        rows.append({"batch": b, "config": name, "ms_per_step": sec * 1e3, "samples_per_s": b / sec,
+                     "model_tflops": flops[b] / sec / 1e12, "mfu": flops[b] / sec / peak, "loss": float(out["loss"].detach())})
+        print(f"  {name}, batch {b}: {b / sec:,.0f} samples/s, {sec * 1e3:.1f} ms/step, "
+              f"{flops[b] / sec / 1e12:.1f} TFLOP/s, MFU {flops[b] / sec / peak:.1%}", flush=True)
+        if a.profile and b == batches[0] and name in ("bf16", "bf16 + compile"):  # before and after compile
+            profile_lines += ["", f"## profile: {name}, batch {b}", ""] + profile_steps(fn, dev, a.profile)
+        del model, run_model, opt, batch
         if cuda:
             torch.cuda.empty_cache()
-    base = rows[0]["samples_per_s"] if rows and rows[0]["config"] == "eager fp32" else None
+    base = rows[0]["samples_per_s"] / rows[0]["batch"] if rows and rows[0]["config"] == "eager fp32" else None
     lines = [
         f"# CLAR pre-training benchmark ({hw})",
-        f"preset {a.preset}, batch {a.batch}, {a.points} points, {a.views} views at {a.image_size} px, "
-        f"model FLOPs/step {flops / 1e12:.2f} TFLOP (fwd+bwd, FlopCounterMode), bf16 matmul peak measured {peak / 1e12:.0f} TFLOP/s",
+        f"preset {a.preset}, {a.points} points, {a.views} views at {a.image_size} px, model FLOPs/sample "
+        f"{flops[batches[0]] / batches[0] / 1e9:.1f} GFLOP (fwd+bwd, FlopCounterMode), bf16 matmul peak measured {peak / 1e12:.0f} TFLOP/s",
         "",
-        "| config | ms/step | samples/s | x eager fp32 | model TFLOP/s | MFU |",
-        "|---|---|---|---|---|---|",
+        "| config | batch | ms/step | samples/s | x eager fp32 | model TFLOP/s | MFU |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        ratio = f"{r['samples_per_s'] / base:.2f}" if base else ""
-        lines.append(f"| {r['config']} | {r['ms_per_step']:.1f} | {r['samples_per_s']:,.0f} | {ratio} | "
+        ratio = f"{r['samples_per_s'] / r['batch'] / base:.2f}" if base else ""
+        lines.append(f"| {r['config']} | {r['batch']} | {r['ms_per_step']:.1f} | {r['samples_per_s']:,.0f} | {ratio} | "
                      f"{r['model_tflops']:.1f} | {r['mfu']:.1%} |")
     text = "\n".join(lines)
     print(text)
     if a.out:
         Path(a.out).mkdir(parents=True, exist_ok=True)
         (Path(a.out) / "pretrain_bench.md").write_text(text + "\n")
+        if profile_lines:
+            (Path(a.out) / "pretrain_profile.md").write_text("\n".join(["# CLAR pre-training step profile (" + hw + ")"] + profile_lines) + "\n")
+    if profile_lines:
+        print("\n".join(profile_lines))
 
 
 if __name__ == "__main__":
