@@ -60,7 +60,11 @@ def main(out_dir: str, ref_path: str | None = None) -> None:
     model = task_model(task)
     ref = torch.load(ref_path, weights_only=False) if ref_path else cpu_reference()
     rs = ref["render_state"]
-    cuda = WarpScene(model, ["corner"], size, size, segmentation=True, device="cuda").render(rs.to("cuda"))
+    scene = WarpScene(model, ["corner"], size, size, segmentation=True, device="cuda")
+    cuda = scene.render(rs.to("cuda"))
+    # a render_state held on the CPU (C MuJoCo physics: collection, evaluation workers) renders the same
+    held = scene.render(rs)
+    cpu_held_equal = bool(torch.equal(held["corner", keys.SEGMENTATION], cuda["corner", keys.SEGMENTATION]))
     seg_c, seg_p = cuda["corner", keys.SEGMENTATION].cpu(), ref["seg"]
     site_c, site_p = seg_c >= model.ngeom, seg_p >= model.ngeom
     goal = model.ngeom + model.site("goal").id
@@ -71,6 +75,7 @@ def main(out_dir: str, ref_path: str | None = None) -> None:
         f"segmentation equal on {float((seg_c == seg_p).float().mean()) * 100:.4f} % of pixels; "
         f"site labels equal on {float((seg_c[site_c | site_p] == seg_p[site_c | site_p]).float().mean()) * 100:.2f} % "
         f"of site pixels; max |depth CUDA - CPU| {float(depth_err.max()):.2e} m, median {float(depth_err.median()):.2e} m",
+        f"a CPU-held render_state renders the same on CUDA: {cpu_held_equal}",
         "",
         "| worlds | render with sites | without | ratio |",
         "|---|---|---|---|",

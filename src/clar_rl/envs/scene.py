@@ -392,7 +392,8 @@ class WarpScene:
                     )
                 raise KeyError(f"render_state lacks {key!r}; it needs {needed}")
             if rows is not None:
-                src = src.reshape(n, *src.shape[-(view.dim() - 1):]).index_select(1, rows)
+                # rows live on the scene's device; a CPU-physics render_state is indexed where it lies
+                src = src.reshape(n, *src.shape[-(view.dim() - 1):]).index_select(1, rows.to(src.device))
             view.copy_(src.reshape(view.shape), non_blocking=True)
         return self._own.render(on_torch_stream=True)
 
