@@ -66,8 +66,9 @@ def synthetic_batch(b: int, n: int, views: int, size: int, num_tasks: int, devic
     return batch.to(device)
 
 
-def build(preset: str, device: str, num_tasks: int, text_dim: int = 384):
-    model = build_pretrainer({"encoder": {"preset": preset}, "image_teacher": {"kind": "scratch"}, "text_teacher": {"kind": "none"}})
+def build(preset: str, device: str, num_tasks: int, text_dim: int = 384, local_negatives: str = "batch"):
+    model = build_pretrainer({"encoder": {"preset": preset}, "image_teacher": {"kind": "scratch"}, "text_teacher": {"kind": "none"},
+                              "pretrain": {"local_negatives": local_negatives}})
     # a task-text table as the recipe builds from a text teacher (precomputed, so no text model runs here)
     model.text_dim = text_dim
     model.text_head = torch.nn.Linear(model.encoder.out_dim, text_dim)
@@ -127,12 +128,15 @@ def profile_steps(fn, device: str, steps: int, top: int = 15) -> list[str]:
         if cuda:
             torch.cuda.synchronize()
         wall = time.perf_counter() - t0
-    events = [e for e in prof.key_averages() if (e.self_device_time_total if cuda else e.self_cpu_time_total) > 0]
+    from torch.autograd import DeviceType
+
     attr = "self_device_time_total" if cuda else "self_cpu_time_total"
+    # on CUDA the kernels themselves (an op's own entry repeats its kernels' time)
+    events = [e for e in prof.key_averages() if getattr(e, attr) > 0 and (not cuda or e.device_type == DeviceType.CUDA)]
     busy = sum(getattr(e, attr) for e in events) / 1e6 if cuda else float("nan")
     lines = [f"{steps} steps, {wall / steps * 1e3:.1f} ms/step wall; GPU kernels {busy / steps * 1e3:.1f} ms/step "
-             f"({busy / wall:.0%} of the wall time busy); {sum(e.count for e in events) // max(steps, 1)} kernel/op calls per step",
-             "", "| kernel / op | calls per step | ms per step | share of kernel time |", "|---|---|---|---|"]
+             f"({busy / wall:.0%} of the wall time busy); {sum(e.count for e in events) // max(steps, 1)} kernels per step",
+             "", "| kernel | calls per step | ms per step | share of kernel time |", "|---|---|---|---|"]
     total = sum(getattr(e, attr) for e in events) or 1.0
     for e in sorted(events, key=lambda e: -getattr(e, attr))[:top]:
         name = e.key.replace("|", "/")[:90]
@@ -162,6 +166,8 @@ def main(argv=None):
     p.add_argument("--no-compile", action="store_true")
     p.add_argument("--compile-modes", default="default", help="torch.compile modes, comma-separated "
                    "(default, reduce-overhead, max-autotune, max-autotune-no-cudagraphs)")
+    p.add_argument("--local-negatives", default="batch", choices=["batch", "sample"],
+                   help="the local InfoNCE's negatives (CLARPretrainConfig.local_negatives)")
     p.add_argument("--profile", type=int, default=0, help="profile this many bf16 steps at the first batch")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -191,7 +197,7 @@ def main(argv=None):
             torch.backends.cuda.matmul.allow_tf32 = False
             torch.backends.cudnn.allow_tf32 = False
         batch = synthetic_batch(b, a.points, a.views, a.image_size, num_tasks, dev)
-        model = build(a.preset, dev, num_tasks)
+        model = build(a.preset, dev, num_tasks, local_negatives=a.local_negatives)
         run_model = torch.compile(model, mode=mode) if mode else model
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=cuda and bf16)
         fn = step_fn(run_model, batch, opt, bf16=bf16, device=dev)
@@ -215,7 +221,7 @@ def main(argv=None):
     base = rows[0]["samples_per_s"] / rows[0]["batch"] if rows and rows[0]["config"] == "eager fp32" else None
     lines = [
         f"# CLAR pre-training benchmark ({hw})",
-        f"preset {a.preset}, {a.points} points, {a.views} views at {a.image_size} px, model FLOPs/sample "
+        f"preset {a.preset}, local negatives per {a.local_negatives}, {a.points} points, {a.views} views at {a.image_size} px, model FLOPs/sample "
         f"{flops[batches[0]] / batches[0] / 1e9:.1f} GFLOP (fwd+bwd, FlopCounterMode), bf16 matmul peak measured {peak / 1e12:.0f} TFLOP/s",
         "",
         "| config | batch | ms/step | samples/s | x eager fp32 | model TFLOP/s | MFU |",

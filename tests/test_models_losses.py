@@ -104,6 +104,33 @@ def test_info_nce_valid_mask_equals_subset_and_handles_too_few():
         u.grad = None
 
 
+def test_grouped_info_nce_contrasts_each_group_alone():
+    """u, v (B, M, D): each group's pairs only against each other; the mean over every usable pair
+    equals the per-group losses (boolean subsets, summed) over the pair count; a group with one
+    valid pair adds nothing."""
+    torch.manual_seed(1)
+    B, M, D = 4, 6, 5
+    u, v = torch.randn(B, M, D, requires_grad=True), torch.randn(B, M, D)
+    valid = torch.rand(B, M) > 0.3
+    valid[2] = False
+    valid[2, 4] = True  # one valid pair: no negative, no contribution
+    for exclude in (True, False):
+        got_sum = info_nce(u, v, 9.0, exclude, valid=valid, reduction="sum")
+        got_mean = info_nce(u, v, 9.0, exclude, valid=valid)
+        need = 2 if exclude else 1
+        groups = [b for b in range(B) if int(valid[b].sum()) >= need]
+        ref_sum = sum(info_nce(u[b][valid[b]], v[b][valid[b]], 9.0, exclude, reduction="sum") for b in groups)
+        torch.testing.assert_close(got_sum, ref_sum)
+        torch.testing.assert_close(got_mean, ref_sum / sum(int(valid[b].sum()) for b in groups))
+    # without a mask: the mean of the per-group means (equal group sizes)
+    ref = torch.stack([info_nce(u[b], v[b], 9.0) for b in range(B)]).mean()
+    torch.testing.assert_close(info_nce(u, v, 9.0), ref)
+    # grouping changes the negatives: not the loss over all B*M pairs at once
+    assert not torch.allclose(info_nce(u, v, 9.0), info_nce(u.reshape(-1, D), v.reshape(-1, D), 9.0))
+    with pytest.raises(ValueError, match=r"valid must have shape \(4, 6\)"):
+        info_nce(u, v, 9.0, valid=valid.reshape(-1))
+
+
 def test_logit_scale_init_and_clamp():
     s = LogitScale()
     assert s().item() == pytest.approx(1 / 0.07, rel=1e-6)
@@ -271,6 +298,19 @@ def test_forward_counts_local_patches():
     assert 0 < n_valid < total and n_out > 0
     assert n_valid + n_out + out["local_num_occluded"].item() == total
     assert out["local_valid_fraction"].item() == pytest.approx(n_valid / total)
+    # the same patches with each sample's own patches as the only negatives: a loss of its own
+    torch.manual_seed(0)
+    per_sample = CLARPretrainer(CLARPretrainConfig(local_heads=2, local_points=2, local_negatives="sample"), TINY,
+                                image_dim=8, image_map_dim=8)
+    per_sample.load_state_dict(pre.state_dict())
+    torch.manual_seed(0)
+    loss_batch = pre(batch)["loss_local"]
+    torch.manual_seed(0)
+    got = per_sample(batch)
+    assert torch.isfinite(got["loss_local"]) and got["local_num_valid"].item() == n_valid
+    assert not torch.allclose(got["loss_local"], loss_batch)
+    with pytest.raises(ValueError, match=r"local_negatives must be one of \['batch', 'sample'\], got 'all'"):
+        CLARPretrainConfig(local_negatives="all")
 
 
 # -- MAE -----------------------------------------------------------------------------------------

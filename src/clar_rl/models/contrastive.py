@@ -33,7 +33,7 @@ def info_nce(
     normalize: bool = True,
     reduction: str = "mean",
 ) -> torch.Tensor:
-    """Symmetric InfoNCE between paired rows of u (M, D) and v (M, D).
+    """Symmetric InfoNCE between paired rows of u (..., M, D) and v (..., M, D).
 
     ``logit_scale`` is the multiplier 1/tau (already exponentiated). With s_ij = scale <u_i, v_j>:
 
@@ -45,39 +45,46 @@ def info_nce(
     (needs M >= 2; the loss can go below 0). False is CLIP's cross-entropy, J(i) = all j.
     ``reduction="mean"`` averages over i (the paper writes a sum; "sum" gives that).
     ``normalize`` L2-normalises the rows first (ULIP / CLIP).
-    ``valid`` (M,) bool keeps only those pairs (as ``info_nce(u[valid], v[valid])``) with static
+    ``valid`` (..., M) bool keeps only those pairs (as ``info_nce(u[valid], v[valid])``) with static
     shapes, i.e. without a host-device sync; too few valid pairs give 0 (with a zero gradient).
+
+    Leading dimensions are independent groups: the pairs of group b are contrasted only with each
+    other (e.g. the patches of one sample), at cost linear in the number of groups rather than
+    quadratic in all pairs; ``reduce_i`` then runs over every usable pair of every group (a group
+    with too few valid pairs adds nothing).
     """
-    if u.dim() != 2 or u.shape != v.shape:
-        raise ValueError(f"info_nce needs u, v of the same shape (M, D), got {tuple(u.shape)} and {tuple(v.shape)}")
+    if u.dim() < 2 or u.shape != v.shape:
+        raise ValueError(f"info_nce needs u, v of the same shape (..., M, D), got {tuple(u.shape)} and {tuple(v.shape)}")
     if reduction not in ("mean", "sum"):
         raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
-    M = u.shape[0]
+    M = u.shape[-2]
     if valid is None and exclude_positive_from_denominator and M < 2:
         raise ValueError(f"the paper's InfoNCE (denominator over j != i) needs at least 2 pairs, got {M}")
+    if valid is not None and tuple(valid.shape) != tuple(u.shape[:-1]):
+        raise ValueError(f"valid must have shape {tuple(u.shape[:-1])} (one flag per pair), got {tuple(valid.shape)}")
     with _no_autocast(u.device):
         u, v = u.float(), v.float()
         if normalize:
             u, v = F.normalize(u, dim=-1), F.normalize(v, dim=-1)
-        logits = logit_scale * (u @ v.t())
-        pos = logits.diagonal()
+        logits = logit_scale * (u @ v.transpose(-1, -2))
+        pos = logits.diagonal(dim1=-2, dim2=-1)
         drop = None
         if exclude_positive_from_denominator:
             drop = torch.eye(M, dtype=torch.bool, device=logits.device)
         if valid is not None:
             invalid = ~valid.to(device=logits.device, dtype=torch.bool)
-            pair_drop = invalid[:, None] | invalid[None, :]
+            pair_drop = invalid[..., :, None] | invalid[..., None, :]
             drop = pair_drop if drop is None else drop | pair_drop
         if drop is not None:
             # A finite fill (exp underflows to exactly 0): an all-dropped row then stays finite and
             # its zero upstream gradient cannot turn into NaN as it would through -inf.
             logits = logits.masked_fill(drop, -1e9)
-        s_uv = pos - torch.logsumexp(logits, dim=1)
-        s_vu = pos - torch.logsumexp(logits, dim=0)
+        s_uv = pos - torch.logsumexp(logits, dim=-1)
+        s_vu = pos - torch.logsumexp(logits, dim=-2)
         per_pair = -0.5 * (s_uv + s_vu)
         if valid is None:
             return per_pair.mean() if reduction == "mean" else per_pair.sum()
-        n = valid.sum()
+        n = valid.sum(-1, keepdim=True)
         use = valid.to(torch.bool) & (n >= (2 if exclude_positive_from_denominator else 1))
         total = torch.where(use, per_pair, torch.zeros_like(per_pair)).sum()
         return total / use.sum().clamp_min(1) if reduction == "mean" else total

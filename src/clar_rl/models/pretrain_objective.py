@@ -151,6 +151,11 @@ class CLARPretrainConfig:
     offset_init, offset_init_radius: see ``DeformableSampler``.
     occlusion_tolerance (metres), miss_is_visible: see ``patch_view_validity``.
     exclude_positive_from_denominator, reduction: see ``info_nce``.
+    local_negatives: the local InfoNCE's negatives of a patch: "batch" (every valid patch of the
+        batch, a (B*G)^2 logit matrix: cost quadratic in the batch) or "sample" (the other patches
+        of its own sample, B matrices of G^2: linear in the batch; a patch must then be told from
+        its scene's other parts, which is the fine-grained signal the loss is for). The paper does
+        not say which; "batch" is the default (the earlier checkpoints' objective).
     logit_scale_init: log(1/tau) at init; shared_logit_scale: one scale for all three losses.
     """
 
@@ -173,6 +178,7 @@ class CLARPretrainConfig:
     miss_is_visible: bool = True
     exclude_positive_from_denominator: bool = True
     reduction: str = "mean"
+    local_negatives: str = "batch"
     logit_scale_init: float = LOGIT_SCALE_INIT
     shared_logit_scale: bool = True
 
@@ -184,6 +190,13 @@ class CLARPretrainConfig:
         if unknown:
             raise ValueError(f"unknown pre-training options {unknown}; known: {sorted(names)}")
         return cls(**cfg)
+
+    def __post_init__(self) -> None:
+        if self.local_negatives not in LOCAL_NEGATIVES:
+            raise ValueError(f"local_negatives must be one of {list(LOCAL_NEGATIVES)}, got {self.local_negatives!r}")
+
+
+LOCAL_NEGATIVES = ("batch", "sample")
 
 
 def _pick_view(x: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
@@ -484,7 +497,11 @@ class CLARPretrainer(nn.Module):
                 # Over all valid patches of the batch; the mask (not boolean indexing) keeps shapes
                 # static: no host sync, and < 2 valid patches give 0.
                 E = loc["point"].shape[-1]
-                out["loss_local"] = self._nce(loc["point"].reshape(-1, E), loc["image"].reshape(-1, E), 2, loc["valid"].reshape(-1))
+                if c.local_negatives == "sample":  # (B, G, E): each sample's patches against each other
+                    out["loss_local"] = self._nce(loc["point"], loc["image"], 2, loc["valid"])
+                else:
+                    out["loss_local"] = self._nce(loc["point"].reshape(-1, E), loc["image"].reshape(-1, E), 2,
+                                                  loc["valid"].reshape(-1))
                 out["local_valid_fraction"] = n_valid.to(points.dtype) / loc["valid"].numel()
                 out["local_num_valid"] = n_valid
                 out["local_num_out_of_image"] = loc["out_of_image"].sum()
