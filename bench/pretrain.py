@@ -34,10 +34,8 @@ from tensordict import TensorDict
 
 from clar_rl import keys
 from clar_rl.models import build_pretrainer
+from clar_rl.train import COMPILE_MODES
 from clar_rl.ops.camera import fovy_intrinsics
-
-
-COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 def synthetic_batch(b: int, n: int, views: int, size: int, num_tasks: int, device: str, seed: int = 0) -> TensorDict:
@@ -198,7 +196,9 @@ def main(argv=None):
             torch.backends.cudnn.allow_tf32 = False
         batch = synthetic_batch(b, a.points, a.views, a.image_size, num_tasks, dev)
         model = build(a.preset, dev, num_tasks, local_negatives=a.local_negatives)
-        run_model = torch.compile(model, mode=mode) if mode else model
+        # dynamic=False: each batch size its own graph (a second size otherwise makes the batch
+        # dimension symbolic, which the MAE mask's torch.rand cannot trace)
+        run_model = torch.compile(model, mode=mode, dynamic=False) if mode else model
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=cuda and bf16)
         fn = step_fn(run_model, batch, opt, bf16=bf16, device=dev)
         if b not in flops:

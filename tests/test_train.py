@@ -367,6 +367,21 @@ def test_pretrain_config_presets(ablation, flags):
     assert cfg.device == "auto" and cfg.compile is False and cfg.resume is False and cfg.rerun.enabled is False
 
 
+def test_compile_takes_a_torch_compile_mode(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(torch, "compile", lambda module, **kw: seen.append(kw) or module)
+    _trainer(tmp_path / "a", compile="reduce-overhead")
+    _trainer(tmp_path / "b", compile=True)
+    _trainer(tmp_path / "c")
+    assert seen == [{"mode": "reduce-overhead", "dynamic": False}, {"mode": None, "dynamic": False}]
+    with pytest.raises(ValueError, match=r"compile must be True, False or one of \['default', 'reduce-overhead'"):
+        _trainer(tmp_path / "d", compile="fast")
+    cfg = _compose(["model=tiny", "data.path=/data/x", "compile=reduce-overhead"])
+    assert PretrainRunConfig.from_dict(cfg).compile == "reduce-overhead"
+    with pytest.raises(ValueError, match=r"compile must be true, false or a torch.compile mode \['default'"):
+        PretrainRunConfig.from_dict(_compose(["model=tiny", "data.path=/data/x", "compile=fast"]))
+
+
 def test_pretrain_run_maps_config_onto_model_builder():
     cfg = PretrainRunConfig.from_dict(_compose(["ablation=no_local", "model=small", "model.trans_dim=256", "teacher.image=open_clip",
                                                 "teacher.image_checkpoint=/w/clip.bin", "teacher.text=none", "data.path=/d"]))

@@ -94,7 +94,7 @@ resume: false               # true: continue the latest checkpoint in run_dir
 resume_allow_changes: []    # fields that may differ from the checkpoint's config on resume (not model.*)
 device: auto                # auto = cuda if available else cpu
 bf16: null                  # null = on for cuda, off for cpu
-compile: false
+compile: false              # true, or a torch.compile mode: reduce-overhead (CUDA graphs: the fastest on an H100), max-autotune, ...
 log_every_n_steps: 10
 progress: true
 

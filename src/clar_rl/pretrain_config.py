@@ -19,6 +19,8 @@ from typing import Any, Mapping
 
 import torch
 
+from clar_rl.train import COMPILE_MODES
+
 __all__ = [
     "LossWeights", "TeacherSettings", "DataSettings", "OptimSettings", "CheckpointSettings", "DDPSettings",
     "DeviceSizes", "DeviceDefaults", "RerunSettings", "AblationSettings", "PretrainRunConfig", "DEVICE_SIZED",
@@ -248,7 +250,7 @@ class PretrainRunConfig:
     resume_allow_changes: list[str] = field(default_factory=list)
     device: str = "auto"                    # auto = cuda if available else cpu
     bf16: bool | None = None                # None: on for cuda, off for cpu
-    compile: bool = False
+    compile: bool | str = False             # true | a torch.compile mode (COMPILE_MODES), e.g. reduce-overhead
     log_every_n_steps: int = 10
     progress: bool = True
     rerun: RerunSettings = field(default_factory=RerunSettings)
@@ -278,7 +280,8 @@ class PretrainRunConfig:
             raise ValueError(f"device must be auto, cpu, cuda or cuda:N; got {self.device!r}") from None
         self.device = str(self.device)
         _bool("bf16", self.bf16, none="on for cuda, off for cpu")
-        _bool("compile", self.compile)
+        if not (isinstance(self.compile, bool) or self.compile in COMPILE_MODES):
+            raise ValueError(f"compile must be true, false or a torch.compile mode {list(COMPILE_MODES)}; got {self.compile!r}")
         _int("log_every_n_steps", self.log_every_n_steps, 1)
         _bool("progress", self.progress)
 

@@ -83,6 +83,9 @@ from clar_rl.train_optim import (
 from clar_rl.train_resume import ConfigMismatchError, check_resume_config, config_differences
 from clar_rl.train_sampling import ResumableSampler, _num_samples, fetch_batch, to_device
 
+#: ``torch.compile`` modes a run may name (``compile=<mode>``; ``True`` is ``"default"``)
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -195,7 +198,9 @@ class Trainer:
         seed: sampler seed and (fresh runs) the global RNG seed of rank ``r`` is ``seed + r``.
         device: where the model and batches live (``"auto"``: cuda if available).
         bf16: autocast in bf16 (None: on for CUDA, off on CPU).
-        compile: wrap the forward in ``torch.compile``.
+        compile: wrap the forward in ``torch.compile`` (``True``: its default mode; or a mode of
+            :data:`COMPILE_MODES`: ``"reduce-overhead"`` replays the step as CUDA graphs, the fastest
+            on an H100 in ``bench/pretrain.py``). Static shapes: a new batch size is a new graph.
         grad_clip: max global grad norm (None/0: no clipping, no ``grad_norm`` column).
         checkpoint_every: steps between checkpoints (0: only at the end / on a signal).
         keep_last, max_shard_bytes, checkpoint_exclude: passed to :func:`save_checkpoint`.
@@ -229,7 +234,7 @@ class Trainer:
         seed: int = 0,
         device: str | torch.device | None = "auto",
         bf16: bool | None = None,
-        compile: bool = False,  # noqa: A002 - mirrors the config field
+        compile: bool | str = False,  # noqa: A002 - mirrors the config field
         grad_clip: float | None = None,
         checkpoint_every: int = 1000,
         keep_last: int | None = 3,
@@ -304,7 +309,10 @@ class Trainer:
                 find_unused_parameters=find_unused_parameters,
             )
         self.ddp_model = module
-        self.forward_model: Callable[[Any], Any] = torch.compile(module) if compile else module
+        if not (isinstance(compile, bool) or compile in COMPILE_MODES):
+            raise ValueError(f"compile must be True, False or one of {list(COMPILE_MODES)}; got {compile!r}")
+        self.forward_model: Callable[[Any], Any] = (
+            torch.compile(module, mode=None if compile is True else compile, dynamic=False) if compile else module)
 
     # -- checkpoints -------------------------------------------------------------------------
 
