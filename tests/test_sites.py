@@ -248,6 +248,18 @@ def test_threaded_and_batched_site_renders_equal_single_renders(reach):
             assert torch.equal(one[cam, f], many[cam, f]), (cam, f)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_cpu_held_render_state_renders_on_a_cuda_scene(reach):
+    """C MuJoCo physics (collection, evaluation workers) hands CPU tensors to a CUDA scene."""
+    env, td = reach
+    rs = torch.stack([td[keys.RENDER_STATE]] * 2)
+    scene = WarpScene(task_model("reach"), ["corner"], 48, 48, segmentation=True, device="cuda")
+    moved, held = scene.render(rs.to("cuda")), scene.render(rs)
+    assert int((moved["corner", keys.SEGMENTATION] >= task_model("reach").ngeom).sum()) > 0  # sites drawn
+    for f in (keys.DEPTH, keys.SEGMENTATION):
+        assert torch.equal(moved["corner", f], held["corner", f]), f
+
+
 def test_render_state_without_site_poses_names_the_fix(reach):
     _, td = reach
     scene = WarpScene(task_model("reach"), ["corner"], 32, 32, device="cpu", threads=1)
