@@ -294,3 +294,45 @@ def test_augmented_run_records_it_and_refuses_another_on_resume(demos, tmp_path)
         train_bc(tiny_cfg(demos, run, epochs=2, resume=True))
     with pytest.raises(ValueError, match="encoder.kind=state reads no cloud"):
         tiny_cfg(demos, run, encoder=EncoderConfig(kind="state"), augment={"dropout": 0.1})
+
+
+def test_state_encoder_sees_the_goal_and_older_state_runs_keep_none(demos, tmp_path):
+    from clar_rl.policies import StateEncoder
+
+    s = torch.arange(39.0).reshape(1, 39)
+    assert torch.equal(StateEncoder()(s), torch.cat([s[:, :18], s[:, 36:39]], -1)) and StateEncoder().out_dim == 21
+    assert torch.equal(StateEncoder(goal=False)(s), s[:, :18]) and StateEncoder(goal=False).out_dim == 18
+    with pytest.raises(ValueError, match="encoder.state_goal must be true or false"):
+        EncoderConfig(kind="state", state_goal="yes")
+    run = tmp_path / "state"
+    train_bc(tiny_cfg(demos, run, epochs=1, encoder=EncoderConfig(kind="state", state_goal=False)))
+
+    def strip(x):  # what a run made before the option records: no state_goal anywhere (JSON in strings too)
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if k not in ("state_goal", "encoder.state_goal")}
+        if isinstance(x, list):
+            return [strip(v) for v in x]
+        if isinstance(x, str) and x[:1] in "{[" and "state_goal" in x:
+            return json.dumps(strip(json.loads(x)))
+        return x
+
+    import hashlib
+
+    for f in run.rglob("*.json"):
+        if "state_goal" in f.read_text():
+            f.write_text(json.dumps(strip(json.loads(f.read_text()))))
+            manifest = f.parent / "manifest.json"  # a checkpoint's file: its recorded sha256 follows
+            m = json.loads(manifest.read_text()) if manifest.exists() and manifest != f else {}
+            if f.name in (m.get("checksums") or {}):
+                m["checksums"][f.name] = hashlib.sha256(f.read_bytes()).hexdigest()
+                manifest.write_text(json.dumps(m))
+    assert "state_goal" not in "".join(f.read_text() for f in run.rglob("*.json"))
+    policy, run_cfg, ident = bc_mod._load_run_policy(run, which="last", cfg=None, device="cpu")
+    assert policy.encoder.out_dim == 18 and run_cfg.encoder.state_goal is False and ident["encoder.state_goal"] is False
+    # resuming it under the new default (with the goal) is refused, naming the field
+    with pytest.raises(ConfigMismatch, match=r"encoder.state_goal: checkpoint False, config True"):
+        train_bc(tiny_cfg(demos, run, epochs=2, encoder=EncoderConfig(kind="state"), resume=True))
+    new = tmp_path / "state_goal"
+    train_bc(tiny_cfg(demos, new, epochs=1, encoder=EncoderConfig(kind="state")))
+    assert json.loads((new / "run.json").read_text())["identity"]["encoder.state_goal"] is True
+    assert bc_mod._load_run_policy(new, which="last", cfg=None, device="cpu")[0].encoder.out_dim == 21

@@ -14,6 +14,7 @@ encoder:
   frozen: null            # null: frozen for clar and state (features cached), trained for the others
   lr: null                # encoder lr when trained (null: lr); fine-tune CLAR with frozen=false lr=1e-4
   normalize: none         # none | lift3d: Lift3D's per-cloud centring + unit-radius scaling
+  state_goal: true        # kind=state: the goal xyz too (the clouds show it as the goal site); false: without
 hidden: [256, 256, 256]
 epochs: 150
 lr: 1.0e-3

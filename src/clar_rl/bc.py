@@ -124,7 +124,7 @@ def build_policy(cfg: BCConfig, lang_dim: int | None = None) -> BCPolicy:
     the seeded initialisation per task (what each task would start from alone)."""
     torch.manual_seed(cfg.seed)
     enc = build_encoder(cfg.encoder.kind, checkpoint=cfg.encoder.checkpoint, preset=cfg.encoder.preset,
-                        normalize=cfg.encoder.normalize)
+                        normalize=cfg.encoder.normalize, state_goal=cfg.encoder.state_goal)
     frozen = cfg.encoder.is_frozen
     if not frozen:
         enc.requires_grad_(True)
@@ -566,6 +566,7 @@ def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
     extra = json.loads((path / "state.json").read_text()).get("extra") or {}
     paths = json.loads(extra.get("paths") or "{}")
     stored = json.loads(json.dumps(stored))
+    bc_run.legacy_state_goal(stored["encoder"])
     stored["encoder"]["checkpoint"] = bc_run.find_recorded_path(stored["encoder"].get("checkpoint"),
                                                                 "encoder.checkpoint", run_dir, paths)
     stored["text_features"] = bc_run.find_recorded_path(stored.get("text_features"), "text_features", run_dir, paths)

@@ -32,6 +32,7 @@ class EncoderConfig:
     frozen: bool | None = None              # None: frozen for clar (and state), trained for the others
     lr: float | None = None                 # encoder learning rate when trained (None: the head's lr)
     normalize: str = "none"                 # none | lift3d (per-cloud centring + unit radius, Lift3D's)
+    state_goal: bool = True                 # kind=state: the goal xyz too (the clouds show it as the goal site)
 
     def __post_init__(self) -> None:
         from clar_rl.policies.encoders import ENCODER_KINDS, NORMALIZE_MODES
@@ -40,6 +41,8 @@ class EncoderConfig:
             raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
         if self.normalize not in NORMALIZE_MODES:
             raise ValueError(f"unknown encoder.normalize {self.normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
+        if not isinstance(self.state_goal, bool):
+            raise ValueError(f"encoder.state_goal must be true or false, got {self.state_goal!r}")
         if self.kind == "state" and (self.frozen is False or self.normalize != "none"):
             raise ValueError("encoder.kind=state has no weights and reads no cloud: it takes neither "
                              f"encoder.frozen=false nor encoder.normalize (got frozen={self.frozen}, normalize={self.normalize!r})")
@@ -144,6 +147,7 @@ class BCConfig:
             "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
             # recorded only when on, so runs made before the option keep their identity
             **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
+            **({"encoder.state_goal": self.encoder.state_goal} if self.encoder.kind == "state" else {}),
         }
 
 

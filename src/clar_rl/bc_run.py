@@ -168,8 +168,10 @@ def stored_identity(checkpoint: Path, cfg_type: Any) -> tuple[dict[str, Any], bo
     state = json.loads((checkpoint / "state.json").read_text())
     extra = state.get("extra") or {}
     if extra.get("run_identity"):
-        return json.loads(extra["run_identity"]), False
-    stored = m.get("config") or {}
+        return legacy_state_goal(json.loads(extra["run_identity"])), False
+    stored = dict(m.get("config") or {})
+    if isinstance(stored.get("encoder"), dict):
+        stored["encoder"] = legacy_state_goal(dict(stored["encoder"]))
     try:
         cfg = cfg_type.from_dict(stored)
     except (TypeError, ValueError) as err:
@@ -179,6 +181,14 @@ def stored_identity(checkpoint: Path, cfg_type: Any) -> tuple[dict[str, Any], bo
     if cfg.eval_cameras is not None:
         ident["eval_cameras"] = list(cfg.eval_cameras)
     return ident, True
+
+
+def legacy_state_goal(encoder: dict[str, Any]) -> dict[str, Any]:
+    """A stored encoder config (or dotted identity) of a state run made before ``state_goal``
+    existed: its encoder had no goal (``False``). Filled in place; returned."""
+    if encoder.get("kind", encoder.get("encoder.kind")) == "state":
+        encoder.setdefault("state_goal" if "kind" in encoder else "encoder.state_goal", False)
+    return encoder
 
 
 def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoint: Path, legacy: bool,

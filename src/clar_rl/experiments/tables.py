@@ -142,7 +142,7 @@ MAIN_ROWS: dict[str, tuple[str, dict[str, Any], str | None]] = {
     "clar_scratch": ("CLAR from random init, trained end to end", {"kind": "clar_scratch", "frozen": False}, None),
     "pointnet": ("PointNet, trained end to end", {"kind": "pointnet"}, "PointNet"),
     "dp3": ("DP3 encoder, trained end to end", {"kind": "dp3"}, "DP3"),
-    "state": ("state (hand, gripper, object poses)", {"kind": "state"}, None),
+    "state": ("state (hand, gripper, object poses, goal)", {"kind": "state"}, None),
     "pointnet_lift3d": ("PointNet, Lift3D-normalised clouds", {"kind": "pointnet", "normalize": "lift3d"}, "PointNet"),
     "dp3_lift3d": ("DP3 encoder, Lift3D-normalised clouds", {"kind": "dp3", "normalize": "lift3d"}, "DP3"),
 }

@@ -156,13 +156,14 @@ class DP3Encoder(PointEncoder):
         return self.proj(self.mlp(points).amax(dim=-2))
 
 
-def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "small", normalize: str = "none") -> nn.Module:
+def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "small", normalize: str = "none",
+                  state_goal: bool = True) -> nn.Module:
     """An encoder by name.
 
     ``clar``: CLAR from ``checkpoint`` (a ``recipes/pretrain.py`` step dir / run dir);
     ``clar_scratch``: CLAR of ``preset`` randomly initialised (the no-pre-training row);
     ``pointnet``, ``dp3``: trained from scratch; ``state``: the simulator's state instead of a cloud
-    (:class:`StateEncoder`, no weights). ``normalize``: see :func:`normalize_cloud` (point encoders).
+    (:class:`StateEncoder`, no weights; ``state_goal``: with the goal xyz). ``normalize``: see :func:`normalize_cloud` (point encoders).
     """
     from clar_rl.transforms import CLAREncode
 
@@ -173,7 +174,7 @@ def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "sm
     if kind == "state":
         if normalize != "none":
             raise ValueError(f"encoder kind 'state' reads no cloud: normalize must be 'none', got {normalize!r}")
-        return StateEncoder()
+        return StateEncoder(goal=state_goal)
     if kind == "clar":
         if not checkpoint:
             raise ValueError("encoder kind 'clar' needs encoder.checkpoint (a pre-training checkpoint dir)")
