@@ -335,4 +335,5 @@ def test_state_encoder_sees_the_goal_and_older_state_runs_keep_none(demos, tmp_p
     new = tmp_path / "state_goal"
     train_bc(tiny_cfg(demos, new, epochs=1, encoder=EncoderConfig(kind="state")))
     assert json.loads((new / "run.json").read_text())["identity"]["encoder.state_goal"] is True
+    assert "encoder state (frozen)" in (new / "results.md").read_text()  # no weights: never "trained"
     assert bc_mod._load_run_policy(new, which="last", cfg=None, device="cpu")[0].encoder.out_dim == 21

@@ -47,6 +47,12 @@ class EncoderConfig:
             raise ValueError("encoder.kind=state has no weights and reads no cloud: it takes neither "
                              f"encoder.frozen=false nor encoder.normalize (got frozen={self.frozen}, normalize={self.normalize!r})")
 
+    @classmethod
+    def from_stored(cls, d: dict[str, Any]) -> "EncoderConfig":
+        """From a recorded encoder config (fields it does not know, from other versions, ignored)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
     @property
     def is_frozen(self) -> bool:
         return (self.kind in ("clar", "state")) if self.frozen is None else bool(self.frozen)

@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from clar_rl.bc_config import EncoderConfig
 from clar_rl.rollout import eval_seeds
 
 __all__ = ["wilson_interval", "eval_backend", "eval_cameras", "summarize", "results_table", "write_results",
@@ -110,8 +111,9 @@ def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str
                 w.writerow([h["epoch"], t, r["success_rate"], r["successes"], r["n"], r["val_mse"], h["train_loss"]])
     cfg = results["config"]
     enc = cfg["encoder"]
+    frozen = EncoderConfig.from_stored(enc).is_frozen
     md = [f"# behaviour cloning: {', '.join(results['tasks'])}", "",
-          f"encoder {enc['kind']} ({'frozen' if enc['frozen'] in (None, True) and enc['kind'] == 'clar' or enc['frozen'] else 'trained'}"
+          f"encoder {enc['kind']} ({'frozen' if frozen else 'trained'}"
           f"{', ' + str(enc['checkpoint']) if enc['kind'] == 'clar' else ''}); {cfg['num_train']} train + {cfg['num_val']} val "
           f"demos; {cfg['epochs']} epochs, batch {cfg['batch_size']}, Adam {cfg['lr']}; evaluation every "
           f"{cfg['eval_every']} epochs, {cfg['eval_episodes']} rollouts, success at any step, "
