@@ -213,12 +213,15 @@ def test_lift3d_normalisation():
 def test_state_encoder_reads_the_current_hand_gripper_and_object_poses():
     state = torch.arange(2 * 39, dtype=torch.float32).reshape(2, 39)
     enc = build_encoder("state")
-    assert isinstance(enc, StateEncoder) and enc.in_key == keys.STATE and enc.out_dim == 18
-    assert torch.equal(enc(state), state[:, :18])  # not the previous frame (18:36) nor the goal (36:39)
+    assert isinstance(enc, StateEncoder) and enc.in_key == keys.STATE and enc.out_dim == 21
+    # the current frame (0:18) and the goal (36:39), not the previous frame (18:36)
+    assert torch.equal(enc(state), torch.cat([state[:, :18], state[:, 36:39]], -1))
+    no_goal = build_encoder("state", state_goal=False)
+    assert no_goal.out_dim == 18 and torch.equal(no_goal(state), state[:, :18])
     assert not list(enc.parameters())
     with pytest.raises(ValueError, match="39-D 'state'"):
         enc(torch.zeros(2, 18))
-    policy = BCPolicy(enc, StackedHead(1, 18 + 4, (8,))).eval()
+    policy = BCPolicy(enc, StackedHead(1, 21 + 4, (8,))).eval()
     assert policy.in_keys == [keys.STATE, keys.ROBOT_STATE]
     td = policy(TensorDict({keys.STATE: state, keys.ROBOT_STATE: torch.zeros(2, 4)}, [2]))
     assert td.get("action").shape == (2, 4)
