@@ -34,6 +34,7 @@ from tensordict import TensorDict
 
 from clar_rl import keys
 from clar_rl.models import build_pretrainer
+from clar_rl.models.pretrain_objective import LOCAL_NEGATIVES
 from clar_rl.train import COMPILE_MODES
 from clar_rl.ops.camera import fovy_intrinsics
 
@@ -112,6 +113,7 @@ def time_steps(fn, device: str, steps: int, warmup: int) -> float:
 def profile_steps(fn, device: str, steps: int, top: int = 15) -> list[str]:
     """``steps`` profiled calls of ``fn``: Markdown lines with the wall time, the GPU-busy fraction
     (summed kernel time / wall time) and the ``top`` kernels by GPU time."""
+    from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
 
     cuda = device.startswith("cuda")
@@ -126,8 +128,6 @@ def profile_steps(fn, device: str, steps: int, top: int = 15) -> list[str]:
         if cuda:
             torch.cuda.synchronize()
         wall = time.perf_counter() - t0
-    from torch.autograd import DeviceType
-
     attr = "self_device_time_total" if cuda else "self_cpu_time_total"
     # on CUDA the kernels themselves (an op's own entry repeats its kernels' time)
     events = [e for e in prof.key_averages() if getattr(e, attr) > 0 and (not cuda or e.device_type == DeviceType.CUDA)]
@@ -162,9 +162,8 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--no-compile", action="store_true")
-    p.add_argument("--compile-modes", default="default", help="torch.compile modes, comma-separated "
-                   "(default, reduce-overhead, max-autotune, max-autotune-no-cudagraphs)")
-    p.add_argument("--local-negatives", default="batch", choices=["batch", "sample"],
+    p.add_argument("--compile-modes", default="default", help=f"torch.compile modes, comma-separated, of {list(COMPILE_MODES)}")
+    p.add_argument("--local-negatives", default="batch", choices=list(LOCAL_NEGATIVES),
                    help="the local InfoNCE's negatives (CLARPretrainConfig.local_negatives)")
     p.add_argument("--profile", type=int, default=0, help="profile this many bf16 steps at the first batch")
     p.add_argument("--out", default=None)

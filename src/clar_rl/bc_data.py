@@ -128,8 +128,6 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
         extra = {"task": task, "episodes": n_ep, "identity": ident, "data": loaded.digest}
         if cfg.encoder.normalize != "none":  # (keeps the keys of the caches made before the option)
             extra["normalize"] = cfg.encoder.normalize
-        if cfg.encoder.kind == "state" and cfg.encoder.state_goal:  # a weight-free encoder: its digest cannot tell
-            extra["state_goal"] = True
         if cfg.encoder.is_frozen and getattr(encoder, "in_key", keys.POINT_CLOUD) != keys.POINT_CLOUD:  # the state: no weights, nothing to cache
             rows[keys.FEATURE] = encoder(demos.get(encoder.in_key).float())
         elif cfg.encoder.is_frozen and not cfg.augment.enabled:

@@ -168,7 +168,7 @@ def stored_identity(checkpoint: Path, cfg_type: Any) -> tuple[dict[str, Any], bo
     state = json.loads((checkpoint / "state.json").read_text())
     extra = state.get("extra") or {}
     if extra.get("run_identity"):
-        return legacy_state_goal(json.loads(extra["run_identity"])), False
+        return legacy_state_goal(json.loads(extra["run_identity"]), prefix="encoder."), False
     stored = dict(m.get("config") or {})
     if isinstance(stored.get("encoder"), dict):
         stored["encoder"] = legacy_state_goal(dict(stored["encoder"]))
@@ -183,12 +183,13 @@ def stored_identity(checkpoint: Path, cfg_type: Any) -> tuple[dict[str, Any], bo
     return ident, True
 
 
-def legacy_state_goal(encoder: dict[str, Any]) -> dict[str, Any]:
-    """A stored encoder config (or dotted identity) of a state run made before ``state_goal``
-    existed: its encoder had no goal (``False``). Filled in place; returned."""
-    if encoder.get("kind", encoder.get("encoder.kind")) == "state":
-        encoder.setdefault("state_goal" if "kind" in encoder else "encoder.state_goal", False)
-    return encoder
+def legacy_state_goal(record: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A state run made before ``state_goal`` existed had no goal: ``record`` (a stored encoder
+    config, or with ``prefix="encoder."`` a run identity) gets ``state_goal=False`` when it lacks
+    the field. Filled in place; returned."""
+    if record.get(prefix + "kind") == "state":
+        record.setdefault(prefix + "state_goal", False)
+    return record
 
 
 def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoint: Path, legacy: bool,
