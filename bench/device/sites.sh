@@ -8,7 +8,7 @@
 #                 NOSITES_TOO=1: the main table without them too (sitegroup all 0); PERSPECTIVE=1:
 #                 the perspective table with sites. MAIN_ARGS: extra overrides of the main table (e.g.
 #                 'groups={easy:[reach,lever-pull,handle-pull,peg-unplug-side,dial-turn]}'). Then wait
-#                 like PHASE=wait.
+#                 like PHASE=wait. SITES_CHECK=0 skips the render check.
 #   PHASE=wait    wait until the jobs end or CALL_S passes; copy finished tables and log tails to $OUT.
 # Same protocol as the README's earlier (sites-off) tables: one seed, 6 evaluations (every 25 epochs)
 # of 25 rollouts x 200 steps, 30 expert demos per task, frozen shipped CLAR.
@@ -51,7 +51,8 @@ if [ "$PHASE" = launch ]; then
     start perspective_sites $TAB table=perspective out_dir=$E/perspective_sites demo.out_dir=/tmp/demos_persp_sites
   fi
   sleep 5
-  timeout 240 python bench/device/sites_check.py "$OUT" $(ls /tmp/dd/sites_ref.pt 2>/dev/null) 2>&1 | grep -v "^Module \|^Warp\|^   " | tail -12
+  # SITES_CHECK=0: skip the CUDA-against-CPU render check (measured before; its timings would share the GPU)
+  [ "${SITES_CHECK:-1}" = 1 ] && timeout 240 python bench/device/sites_check.py "$OUT" $(ls /tmp/dd/sites_ref.pt 2>/dev/null) 2>&1 | grep -v "^Module \|^Warp\|^   " | tail -12
 fi
 jobs_left() { local k=0; for s in $L/*.started; do [ -f "${s%.started}.rc" ] || k=$((k + 1)); done; echo $k; }
 while [ "$(jobs_left)" -gt 0 ] && [ $(( $(date +%s) - T0 )) -lt $(( CALL_S - 25 )) ]; do sleep 10; done
