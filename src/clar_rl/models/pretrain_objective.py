@@ -223,7 +223,10 @@ class CLARPretrainer(nn.Module):
         (B, V, H, W, 3) uint8 (teacher run here) or cached teacher outputs ``views/image_feature``
         (B, V, Di), ``views/image_feature_map`` (B, V, C, h, w), ``views/image_uv_scale`` (B, V, 2)
         (+ ``views/rgb`` or ``views/depth`` for the image size); for L_PT either ``text_feature``
-        (B, Dt) or ``task_id`` (B,) with a table set by ``set_task_text_features``.
+        (B, Dt) or ``task_id`` (B,) with a table set by ``set_task_text_features``. Optional: the
+        cloud's grouping ``patch_center_index`` (B, G) and ``patch_index`` (B, G, K) from
+        :meth:`add_group_indices` (then no FPS / KNN runs inside ``forward``: a compiled step without
+        graph breaks); without them ``forward`` groups the cloud itself.
 
     Returns a ``TensorDict`` (batch size []) of scalars: ``loss``, ``loss_mae``, ``loss_pi``,
     ``loss_pt``, ``loss_local`` (disabled terms are 0 without a graph), ``local_valid_fraction``
@@ -384,6 +387,45 @@ class CLARPretrainer(nn.Module):
         point = self.local_head(patch_tokens)
         return dict(vis, point=point, image=image, ref_uv=ref_uv, sampled=sampled)
 
+    # -- precomputed grouping --------------------------------------------------------------------
+    @torch.no_grad()
+    def add_group_indices(self, batch: TensorDictBase) -> TensorDictBase:
+        """Write this cloud's grouping into ``batch`` (in place; also returned): FPS centre indices
+        ``patch_center_index`` (B, G) and KNN indices ``patch_index`` (B, G, K), int64 into N.
+
+        FPS + KNN do not depend on the weights, and they sync with the host (their input checks);
+        run this eagerly, outside a ``torch.compile``'d ``forward``, so the compiled step holds no
+        grouping and no graph break. ``forward`` then gives the same losses, bit for bit. Call it
+        after anything that changes ``point_cloud`` (subsampling, augmentation)."""
+        points = batch.get(keys.POINT_CLOUD)
+        check_points(points, keys.POINT_CLOUD)
+        center_idx, idx = self.encoder.group_indices(points)
+        batch.set(keys.PATCH_CENTER_INDEX, center_idx)
+        batch.set(keys.PATCH_INDEX, idx)
+        return batch
+
+    def batch_group_indices(self, batch: TensorDictBase, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The batch's precomputed grouping (:meth:`add_group_indices`) after a shape check, or None
+        when it carries none. Shapes only: checking the index values would sync with the host."""
+        present = [k for k in (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX) if k in batch.keys()]
+        if not present:
+            return None
+        if len(present) == 1:
+            missing = keys.PATCH_INDEX if present[0] == keys.PATCH_CENTER_INDEX else keys.PATCH_CENTER_INDEX
+            raise ValueError(f"batch has '{present[0]}' but not '{missing}': precomputed grouping needs both "
+                             "(CLARPretrainer.add_group_indices writes them)")
+        c = self.encoder.config
+        B = points.shape[0]
+        center_idx, idx = batch.get(keys.PATCH_CENTER_INDEX), batch.get(keys.PATCH_INDEX)
+        for key, t, shape in ((keys.PATCH_CENTER_INDEX, center_idx, (B, c.num_groups)),
+                              (keys.PATCH_INDEX, idx, (B, c.num_groups, c.group_size))):
+            if tuple(t.shape) != shape or t.is_floating_point() or t.dtype == torch.bool:
+                raise ValueError(
+                    f"'{key}' must be an integer tensor of shape {shape} (B, num_groups, group_size of this "
+                    f"encoder), got {t.dtype} {tuple(t.shape)}; CLARPretrainer.add_group_indices writes it"
+                )
+        return center_idx, idx
+
     # -- inspection ----------------------------------------------------------------------------
     @torch.no_grad()
     def attention_maps(self, batch: TensorDictBase, view: int = 0) -> dict[str, torch.Tensor]:
@@ -399,7 +441,7 @@ class CLARPretrainer(nn.Module):
         enc = self.encoder
         points = batch.get(keys.POINT_CLOUD)
         check_points(points, keys.POINT_CLOUD)
-        centers, patches, net_centers = enc.group(points)
+        centers, patches, net_centers = enc.group(points, self.batch_group_indices(batch, points))
         x = enc.embed(patches)
         pos = enc.pos_embed(net_centers)
         blocks = enc.blocks.blocks
@@ -454,7 +496,8 @@ class CLARPretrainer(nn.Module):
             local_num_occluded=zero.long(), local_num_miss=zero.long(),
         )
         enc = self.encoder
-        centers, patches, net_centers = enc.group(points)  # FPS + KNN once for both passes
+        # FPS + KNN once for both passes (or the batch's precomputed indices: add_group_indices)
+        centers, patches, net_centers = enc.group(points, self.batch_group_indices(batch, points))
         # Embedded once for both passes: the masked pass then gathers its visible tokens. (Point-MAE
         # embeds the visible patches only; the one difference is that the PatchEmbed BatchNorm
         # statistics of this step also see the masked patches: batch-level moments, no per-patch
