@@ -419,6 +419,86 @@ def test_attention_maps_for_logging():
     assert torch.isfinite(tokens_model).all()
 
 
+# -- precomputed grouping (outside a compiled step) --------------------------------------------
+
+
+def _losses_and_grads(pre, batch):
+    torch.manual_seed(5)  # drop path; the generator draws the mask and the view
+    pre.zero_grad(set_to_none=True)
+    out = pre(batch, generator=torch.Generator().manual_seed(3))
+    out["loss"].backward()
+    return out, {n: p.grad.clone() for n, p in pre.named_parameters() if p.grad is not None}
+
+
+def test_precomputed_group_indices_give_the_same_losses_and_gradients():
+    pre = make_pretrainer().train()
+    batch = make_batch()
+    ref, ref_grads = _losses_and_grads(pre, batch)
+    grouped = pre.add_group_indices(batch.clone())
+    c = pre.encoder.config
+    center_idx, idx = grouped[keys.PATCH_CENTER_INDEX], grouped[keys.PATCH_INDEX]
+    assert center_idx.shape == (4, c.num_groups) and idx.shape == (4, c.num_groups, c.group_size)
+    assert center_idx.dtype == idx.dtype == torch.int64
+    assert torch.equal(idx[..., 0], center_idx)  # each patch starts at its FPS centre (KNN of itself)
+    out, grads = _losses_and_grads(pre, grouped)
+    assert set(out.keys()) == set(ref.keys())
+    for k in ref.keys():
+        torch.testing.assert_close(out[k], ref[k], msg=k)
+    assert grads.keys() == ref_grads.keys() and len(grads) > 0
+    for n, g in grads.items():
+        torch.testing.assert_close(g, ref_grads[n], msg=n)
+    # ... and forward really reads them: the same indices shifted by one patch change the losses
+    shifted = grouped.clone()
+    shifted.set(keys.PATCH_CENTER_INDEX, center_idx.roll(1, dims=0))
+    shifted.set(keys.PATCH_INDEX, idx.roll(1, dims=0))
+    moved, _ = _losses_and_grads(pre, shifted)
+    assert not torch.allclose(moved["loss_mae"], ref["loss_mae"])
+    # attention_maps takes the same path
+    pre.eval()
+    a, b = pre.attention_maps(batch), pre.attention_maps(grouped)
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], msg=k)
+
+
+@pytest.mark.parametrize(
+    "key, bad, message",
+    [
+        (keys.PATCH_CENTER_INDEX, lambda t: t[:, :-1], r"'patch_center_index' must be an integer tensor of shape \(4, 16\)"),
+        (keys.PATCH_INDEX, lambda t: t[..., :-1], r"'patch_index' must be an integer tensor of shape \(4, 16, 16\)"),
+        (keys.PATCH_INDEX, lambda t: t.float(), r"'patch_index' must be an integer tensor.*got torch.float32"),
+        (keys.PATCH_INDEX, None, r"batch has 'patch_center_index' but not 'patch_index'"),
+    ],
+)
+def test_wrong_precomputed_group_indices_name_the_key_and_shape(key, bad, message):
+    pre = make_pretrainer()
+    c = pre.encoder.config
+    assert (c.num_groups, c.group_size) == (16, 16)  # the shapes the messages above name
+    batch = pre.add_group_indices(make_batch())
+    if bad is None:
+        del batch[key]
+    else:
+        batch.set(key, bad(batch[key]))
+    with pytest.raises(ValueError, match=message):
+        pre(batch)
+
+
+@pytest.mark.parametrize("local_negatives", ["batch", "sample"])
+def test_forward_with_precomputed_group_indices_has_no_graph_break(local_negatives):
+    """The compiled step is one graph: no host sync (``.item()``, ``.tolist()``, ``bool(tensor)``)
+    or data-dependent shape is left once FPS + KNN run outside (``add_group_indices``)."""
+    import torch._dynamo
+
+    pre = make_pretrainer(CLARPretrainConfig(local_heads=4, local_points=2, local_negatives=local_negatives)).train()
+    batch = pre.add_group_indices(make_batch())
+    torch._dynamo.reset()
+    try:
+        explain = torch._dynamo.explain(pre)(batch)
+    finally:
+        torch._dynamo.reset()
+    assert explain.graph_break_count == 0, [r.reason for r in explain.break_reasons]
+    assert explain.graph_count == 1
+
+
 def test_attention_maps_are_logged_to_rerun(tmp_path):
     rr = pytest.importorskip("rerun")
     import shutil

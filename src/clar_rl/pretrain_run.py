@@ -157,8 +157,13 @@ def maybe_cache_teacher(cfg: PretrainRunConfig, model: torch.nn.Module, data: An
     return JoinedData(data, features)
 
 
-def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device) -> Callable[[Any], Any]:
+def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device, model: Any = None) -> Callable[[Any], Any]:
+    """``batch -> batch`` on ``device``: moved, subsampled to ``data.num_points``, and (a model with
+    ``add_group_indices``, e.g. ``CLARPretrainer``) grouped: the FPS + KNN indices are computed here,
+    eagerly and outside the (maybe compiled) forward, whose graph then has no host-syncing grouping
+    in it; the losses are the same, bit for bit."""
     num_points = cfg.data.num_points
+    add_group_indices = getattr(model, "add_group_indices", None)
 
     def prepare(batch: Any) -> Any:
         batch = to_device(batch, device)
@@ -173,6 +178,8 @@ def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device) -> Callable
             if ckey in batch.keys():
                 colors = batch.get(ckey)
                 batch.set(ckey, colors.gather(-2, idx[..., None].expand(*idx.shape, colors.shape[-1])))
+        if add_group_indices is not None:  # after the subsampling: the indices are into this cloud
+            batch = add_group_indices(batch)
         return batch
 
     return prepare
@@ -355,7 +362,7 @@ def _fit(cfg: PretrainRunConfig, plain_cfg: dict[str, Any], run_dir: Path, info:
         stop_at_step=o.stop_at_step, seed=cfg.seed, device=info.device, bf16=cfg.bf16, compile=cfg.compile,
         grad_clip=o.grad_clip, checkpoint_every=c.every_n_steps, keep_last=c.keep_last,
         max_shard_bytes=int(c.max_shard_mb * 1_000_000), checkpoint_exclude=tuple(c.exclude_prefixes),
-        log_every=cfg.log_every_n_steps, progress=cfg.progress, prepare_batch=make_prepare_batch(cfg, info.device),
+        log_every=cfg.log_every_n_steps, progress=cfg.progress, prepare_batch=make_prepare_batch(cfg, info.device, model),
         hooks=hooks, after_optimizer_step=getattr(model, "clamp_parameters_", None), dist_info=info,
         find_unused_parameters=cfg.ddp.find_unused_parameters, config=plain_cfg, manifest_extra=manifest_extra,
     )

@@ -80,7 +80,11 @@ def build_optimizer(
 ) -> torch.optim.AdamW:
     """AdamW with two param groups, ``"decay"`` (``weight_decay``) and ``"no_decay"`` (0), see
     :func:`split_weight_decay_params`. Groups carry ``group_name`` and ``param_names`` so a
-    checkpoint says which tensor each optimizer slot belongs to."""
+    checkpoint says which tensor each optimizer slot belongs to.
+
+    ``fused``: None picks the fused CUDA kernel when every parameter is on CUDA (one launch per
+    step instead of torch's default multi-tensor "foreach" path: the pre-training step is launch
+    bound there, ``bench/pretrain.py``) and torch's own default otherwise (CPU unchanged)."""
     decay, no_decay = split_weight_decay_params(model, no_decay_patterns)
     groups = []
     for group_name, items, wd in (("decay", decay, weight_decay), ("no_decay", no_decay, 0.0)):
@@ -95,6 +99,8 @@ def build_optimizer(
             )
     if not groups:
         raise ValueError("model has no trainable parameters")
+    if fused is None and all(p.is_cuda for _, p in decay + no_decay):
+        fused = True
     return torch.optim.AdamW(groups, lr=lr, betas=tuple(betas), eps=eps, fused=fused)
 
 
