@@ -382,6 +382,49 @@ def test_compile_takes_a_torch_compile_mode(tmp_path, monkeypatch):
         PretrainRunConfig.from_dict(_compose(["model=tiny", "data.path=/data/x", "compile=fast"]))
 
 
+def test_compiled_pretraining_step_groups_outside_the_graph(tmp_path, monkeypatch):
+    """The driver's batches carry the grouping (computed eagerly after the subsampling), so the
+    compiled forward + backward of the real tiny pre-trainer is one graph: ``fullgraph=True`` turns
+    any graph break into an error. ``aot_eager`` traces forward and backward like inductor does,
+    without generating code (slow on a small CPU); its losses match the eager run's."""
+    from clar_rl import keys
+
+    real_compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda module, mode=None, dynamic=None: real_compile(
+        module, backend="aot_eager", fullgraph=True, dynamic=dynamic))
+    cfg = PretrainRunConfig.from_dict(_compose(["model=tiny", "teacher.text=none", "data.path=/data/x", "data.num_points=128"]))
+    rows, seen = [], []
+    for compile_ in (False, True):
+        torch.manual_seed(0)
+        model = pretrain_run.build_model(cfg, [])
+        opt = build_optimizer(model, lr=1e-3, weight_decay=0.05)
+        hook = lambda trainer, step, batch, out: seen.append(batch)  # noqa: E731
+        trainer = Trainer(model, opt, None, _contract_samples(), run_dir=tmp_path / str(compile_), total_steps=2,
+                          batch_size=4, seed=1, device="cpu", compile=compile_, checkpoint_every=0, log_every=1,
+                          progress=False, plot_at_checkpoints=False, hooks=[hook],
+                          prepare_batch=pretrain_run.make_prepare_batch(cfg, torch.device("cpu"), model))
+        assert trainer.fit().step == 2
+        rows.append(LossHistory(tmp_path / str(compile_) / "losses.csv").read())
+    torch._dynamo.reset()
+    batch = seen[-1]
+    assert batch[keys.POINT_CLOUD].shape == (4, 128, 3)  # subsampled first, then grouped
+    c = model.encoder.config
+    assert batch[keys.PATCH_INDEX].shape == (4, c.num_groups, c.group_size)
+    center_idx, idx = model.encoder.group_indices(batch[keys.POINT_CLOUD])
+    assert torch.equal(batch[keys.PATCH_CENTER_INDEX], center_idx) and torch.equal(batch[keys.PATCH_INDEX], idx)
+    for eager, compiled in zip(*rows):
+        for k in ("loss", "loss_mae", "loss_pi", "loss_local"):
+            assert compiled[k] == pytest.approx(eager[k], rel=1e-4, abs=1e-6), (k, eager["step"])
+
+
+def test_build_optimizer_fuses_adamw_on_cuda_only():
+    model = nn.Linear(3, 2)
+    assert not build_optimizer(model, 1e-3, 0.05).defaults["fused"]  # CPU: torch's default path
+    assert build_optimizer(model, 1e-3, 0.05, fused=False).defaults["fused"] is False
+    if torch.cuda.is_available():
+        assert build_optimizer(model.cuda(), 1e-3, 0.05).defaults["fused"] is True
+
+
 def test_pretrain_run_maps_config_onto_model_builder():
     cfg = PretrainRunConfig.from_dict(_compose(["ablation=no_local", "model=small", "model.trans_dim=256", "teacher.image=open_clip",
                                                 "teacher.image_checkpoint=/w/clip.bin", "teacher.text=none", "data.path=/d"]))
