@@ -4,10 +4,17 @@ A benchmark, not a test. In one process it times full training steps (forward wi
 backward, AdamW) of the same model and batch:
 
 * ``eager fp32``: the baseline, plain eager PyTorch in float32 (TF32 off);
-* ``bf16``: bf16 autocast (fused scaled-dot-product attention kernels), fused AdamW;
+* ``bf16``: bf16 autocast (fused scaled-dot-product attention kernels);
 * ``bf16 + compile``: the same under ``torch.compile`` (skipped with ``--no-compile``); other
   ``torch.compile`` modes with ``--compile-modes default,max-autotune,reduce-overhead`` (CUDA graphs);
 * every bf16 variant at each batch of ``--batch 256,512`` (eager fp32 at the first only).
+
+Every configuration uses the recipe's optimizer (``clar_rl.train.build_optimizer``: fused AdamW on
+CUDA). ``--group outside`` (default) computes the patch grouping (FPS + KNN, which sync with the host)
+eagerly inside each timed step, then runs the (compiled) forward on the batch's precomputed indices,
+as the pre-training driver does (``CLARPretrainer.add_group_indices``); ``--group inside`` leaves
+it in the forward, where each host sync breaks the compiled graph. The table's ``graph breaks`` column
+is ``torch._dynamo.explain``'s count for the forward of each compiled configuration.
 
 ``--profile N``: ``torch.profiler`` over N steps of bf16 and of bf16 + compile at the first batch; the kernels with the most
 GPU time and the fraction of the step the GPU is busy (a launch-bound step leaves it idle) go into
@@ -35,7 +42,7 @@ from tensordict import TensorDict
 from clar_rl import keys
 from clar_rl.models import build_pretrainer
 from clar_rl.models.pretrain_objective import LOCAL_NEGATIVES
-from clar_rl.train import COMPILE_MODES
+from clar_rl.train import COMPILE_MODES, build_optimizer
 from clar_rl.ops.camera import fovy_intrinsics
 
 
@@ -75,16 +82,47 @@ def build(preset: str, device: str, num_tasks: int, text_dim: int = 384, local_n
     return model.to(device)
 
 
-def step_fn(model, batch, opt, *, bf16: bool, device: str):
+GROUPING = ("outside", "inside")
+_INDEX_KEYS = (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX)
+
+
+def step_fn(model, batch, opt, *, bf16: bool, device: str, group: str = "outside", grouper=None):
+    """One training step. ``group="outside"``: ``grouper`` (the uncompiled pre-trainer) writes the
+    grouping into the batch eagerly first, so the step pays for it but ``model`` (maybe compiled)
+    does not run it; ``"inside"``: ``model`` groups the cloud itself."""
+    grouper = grouper or model
+    if group == "inside":
+        for k in _INDEX_KEYS:
+            if k in batch.keys():
+                del batch[k]
+
     def step():
         opt.zero_grad(set_to_none=True)
-        with torch.autocast(device_type="cuda" if device.startswith("cuda") else "cpu", dtype=torch.bfloat16, enabled=bf16):
+        if group == "outside":
+            grouper.add_group_indices(batch)
+        with autocast(device, bf16):
             out = model(batch)
         out["loss"].backward()
         opt.step()
         return out
 
     return step
+
+
+def autocast(device: str, bf16: bool):
+    return torch.autocast(device_type="cuda" if device.startswith("cuda") else "cpu", dtype=torch.bfloat16, enabled=bf16)
+
+
+def graph_breaks(model, batch, *, bf16: bool, device: str) -> int:
+    """``torch._dynamo.explain``'s graph-break count of ``model(batch)`` (forward only; tracing, no
+    code generation: cheap next to a compile)."""
+    import torch._dynamo
+
+    torch._dynamo.reset()
+    with autocast(device, bf16):
+        n = torch._dynamo.explain(model)(batch).graph_break_count
+    torch._dynamo.reset()
+    return n
 
 
 def count_flops(fn) -> int:
@@ -165,6 +203,8 @@ def main(argv=None):
     p.add_argument("--compile-modes", default="default", help=f"torch.compile modes, comma-separated, of {list(COMPILE_MODES)}")
     p.add_argument("--local-negatives", default="batch", choices=list(LOCAL_NEGATIVES),
                    help="the local InfoNCE's negatives (CLARPretrainConfig.local_negatives)")
+    p.add_argument("--group", default="outside", choices=list(GROUPING),
+                   help="patch grouping (FPS + KNN) eagerly outside the compiled forward, or inside it")
     p.add_argument("--profile", type=int, default=0, help="profile this many bf16 steps at the first batch")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -178,7 +218,7 @@ def main(argv=None):
     if bad:
         p.error(f"unknown --compile-modes {bad}; valid: {list(COMPILE_MODES)}")
     peak = matmul_rate(dev)
-    print(f"# CLAR pre-training benchmark: {hw}, preset {a.preset}, batch {a.batch}, {a.points} points, "
+    print(f"# CLAR pre-training benchmark: {hw}, preset {a.preset}, batch {a.batch}, {a.points} points, grouping {a.group}, "
           f"{a.views} views {a.image_size} px; measured bf16 matmul {peak / 1e12:.0f} TFLOP/s", flush=True)
     rows = []
     configs = [(batches[0], "eager fp32", False, None)]
@@ -198,20 +238,26 @@ def main(argv=None):
         # dynamic=False: each batch size its own graph (a second size otherwise makes the batch
         # dimension symbolic, which the MAE mask's torch.rand cannot trace)
         run_model = torch.compile(model, mode=mode, dynamic=False) if mode else model
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-4, fused=cuda and bf16)
-        fn = step_fn(run_model, batch, opt, bf16=bf16, device=dev)
-        if b not in flops:
-            flops[b] = count_flops(step_fn(model, batch, opt, bf16=False, device=dev))
+        opt = build_optimizer(model, lr=1e-4, weight_decay=0.05)  # the recipe's: fused AdamW on CUDA
+        fn = step_fn(run_model, batch, opt, bf16=bf16, device=dev, group=a.group, grouper=model)
+        if b not in flops:  # the same ops in either grouping (the step groups the cloud itself)
+            flops[b] = count_flops(step_fn(model, batch, opt, bf16=False, device=dev, group=a.group))
+        breaks = None
+        if mode:
+            if a.group == "outside":
+                model.add_group_indices(batch)
+            breaks = graph_breaks(model, batch, bf16=bf16, device=dev)
         try:
             sec = time_steps(fn, dev, a.steps, a.warmup + (2 if mode else 0))
             out = fn()
         except Exception as err:  # noqa: BLE001 - a failing variant is reported, not fatal
             print(f"  {name}, batch {b}: failed: {type(err).__name__}: {str(err)[:300]}", flush=True)
             continue
-        rows.append({"batch": b, "config": name, "ms_per_step": sec * 1e3, "samples_per_s": b / sec,
+        rows.append({"batch": b, "config": name, "graph_breaks": breaks, "ms_per_step": sec * 1e3, "samples_per_s": b / sec,
                      "model_tflops": flops[b] / sec / 1e12, "mfu": flops[b] / sec / peak, "loss": float(out["loss"].detach())})
         print(f"  {name}, batch {b}: {b / sec:,.0f} samples/s, {sec * 1e3:.1f} ms/step, "
-              f"{flops[b] / sec / 1e12:.1f} TFLOP/s, MFU {flops[b] / sec / peak:.1%}", flush=True)
+              + ("" if breaks is None else f"{breaks} graph breaks, ")
+              + f"{flops[b] / sec / 1e12:.1f} TFLOP/s, MFU {flops[b] / sec / peak:.1%}", flush=True)
         if a.profile and b == batches[0] and name in ("bf16", "bf16 + compile"):  # before and after compile
             profile_lines += ["", f"## profile: {name}, batch {b}", ""] + profile_steps(fn, dev, a.profile)
         del model, run_model, opt, batch
@@ -220,15 +266,16 @@ def main(argv=None):
     base = rows[0]["samples_per_s"] / rows[0]["batch"] if rows and rows[0]["config"] == "eager fp32" else None
     lines = [
         f"# CLAR pre-training benchmark ({hw})",
-        f"preset {a.preset}, local negatives per {a.local_negatives}, {a.points} points, {a.views} views at {a.image_size} px, model FLOPs/sample "
+        f"preset {a.preset}, local negatives per {a.local_negatives}, grouping {a.group} the compiled forward, {a.points} points, {a.views} views at {a.image_size} px, model FLOPs/sample "
         f"{flops[batches[0]] / batches[0] / 1e9:.1f} GFLOP (fwd+bwd, FlopCounterMode), bf16 matmul peak measured {peak / 1e12:.0f} TFLOP/s",
         "",
-        "| config | batch | ms/step | samples/s | x eager fp32 | model TFLOP/s | MFU |",
-        "|---|---|---|---|---|---|---|",
+        "| config | batch | graph breaks | ms/step | samples/s | x eager fp32 | model TFLOP/s | MFU |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ratio = f"{r['samples_per_s'] / r['batch'] / base:.2f}" if base else ""
-        lines.append(f"| {r['config']} | {r['batch']} | {r['ms_per_step']:.1f} | {r['samples_per_s']:,.0f} | {ratio} | "
+        gb = "" if r["graph_breaks"] is None else r["graph_breaks"]
+        lines.append(f"| {r['config']} | {r['batch']} | {gb} | {r['ms_per_step']:.1f} | {r['samples_per_s']:,.0f} | {ratio} | "
                      f"{r['model_tflops']:.1f} | {r['mfu']:.1%} |")
     text = "\n".join(lines)
     print(text)
