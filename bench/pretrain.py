@@ -258,7 +258,7 @@ def main(argv=None):
         print(f"  {name}, batch {b}: {b / sec:,.0f} samples/s, {sec * 1e3:.1f} ms/step, "
               + ("" if breaks is None else f"{breaks} graph breaks, ")
               + f"{flops[b] / sec / 1e12:.1f} TFLOP/s, MFU {flops[b] / sec / peak:.1%}", flush=True)
-        if a.profile and b == batches[0] and name in ("bf16", "bf16 + compile"):  # before and after compile
+        if a.profile and b == batches[0] and (name == "bf16" or name.startswith("bf16 + compile")):  # before and after compile
             profile_lines += ["", f"## profile: {name}, batch {b}", ""] + profile_steps(fn, dev, a.profile)
         del model, run_model, opt, batch
         if cuda:
