@@ -4,6 +4,12 @@
 # /tmp/dd for a later bench/device/sites.sh call on the same warm machine.
 #   ARGS: bench/pretrain.py arguments (default: base, batch 256,512, per-sample negatives,
 #   reduce-overhead, grouping outside the compiled step, a 3-step profile)
+# A session's sequence (calls back to back, the machine stays warm 30 s):
+#   1. bash bench/device/pretrain_mfu.sh        carry .devdeps/site-02, .devdeps/sites_ref.pt, .benchwhl
+#   2. mkdir -p /tmp/dd && cp .devdeps/site-00 /tmp/dd/                     carry .devdeps/site-00
+#   3. cp .devdeps/site-01 /tmp/dd/ && PHASE=launch SITES_CHECK=0 MULTITASK=0 CALL_S=555 bash bench/device/sites.sh
+#                                                                            carry .devdeps/site-01 (+ .wc)
+#   4. PHASE=wait CALL_S=555 bash bench/device/sites.sh                      until the jobs end
 set -uo pipefail
 mkdir -p /tmp/dd && cp .devdeps/site-* .devdeps/sites_ref.pt /tmp/dd/ 2>/dev/null; ls /tmp/dd
 python3 -m pip install -q --no-index --no-deps --target /tmp/bw .benchwhl/*.whl || exit 1
