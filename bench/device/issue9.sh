@@ -17,10 +17,6 @@ if [ ! -f /tmp/site_gpu/.ok ]; then
   bash bench/device/setup.sh 2>&1 | tail -3 && touch /tmp/site_gpu/.ok
 fi
 source bench/device/env.sh
-export WARP_CACHE_PATH=/tmp/warpcache
-if [ ! -d /tmp/warpcache ] && ls .wc/warpcache.tar.gz.* >/dev/null 2>&1; then
-  mkdir -p /tmp/warpcache && cat .wc/warpcache.tar.gz.* | tar -C /tmp -xzf - && echo "warp cache restored"
-fi
 mkdir -p /tmp/r9
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee /tmp/r9/gpu.txt
 if [ "$PHASE" = parity ]; then
@@ -53,6 +49,5 @@ if [ "$PHASE" = eval ]; then
     --no-stages --out /tmp/r9/eval_cpu 2>&1 | tee /tmp/r9/eval_cpu.log | grep -v "^Module "
 fi
 tar czf $OUT/r9_$PHASE.tar.gz -C /tmp r9
-du -sh /tmp/warpcache
-(cd /tmp && tar czf - warpcache) | split -b 15M - $OUT/warpcache.tar.gz.
+save_warp_cache 7
 ls -la $OUT; echo "call elapsed $(( $(date +%s) - T0 )) s"

@@ -22,10 +22,6 @@ if [ ! -f /tmp/site_gpu/.ok ]; then
 fi
 source bench/device/env.sh
 export WARP_CACHE_PATH=/tmp/warpcache OMP_NUM_THREADS=2 MKL_NUM_THREADS=2
-# a Warp kernel cache an earlier machine sent back (.wc/warpcache.tar.gz.*, carried) saves its ~3 min compile
-if [ ! -d /tmp/warpcache ] && ls .wc/warpcache.tar.gz.* >/dev/null 2>&1; then
-  mkdir -p /tmp/warpcache && cat .wc/warpcache.tar.gz.* | tar -C /tmp -xzf - && echo "warp cache restored"
-fi
 L=/tmp/sites_logs; E=/tmp/sites_exp; mkdir -p $L $E
 # PHYSICS=cpu|warp|auto (default cpu: C MuJoCo in 16 workers, as the README's earlier tables ran)
 PHYSICS=${PHYSICS:-cpu}
@@ -71,11 +67,6 @@ nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
 (cd /tmp && find sites_exp -maxdepth 2 \( -name "*.md" -o -name "*.csv" -o -name "*.json" \) -print0 |
   tar czf "$OUT/sites_results.tar.gz" --null -T - sites_logs) 2>/dev/null
 # the Warp kernel cache, for the next machine (SAVE_WARP_CACHE=0: not), if it fits the 8 files back
-if [ "${SAVE_WARP_CACHE:-1}" = 1 ] && [ -d /tmp/warpcache ]; then
-  (cd /tmp && tar czf - warpcache) | split -b 15M - /tmp/warpcache.tar.gz.
-  n=$(ls /tmp/warpcache.tar.gz.* | wc -l); echo "warp cache: $(du -sh /tmp/warpcache | cut -f1), $n parts of 15 MB"
-  [ "$n" -le 6 ] && mv /tmp/warpcache.tar.gz.* "$OUT"/
-  rm -f /tmp/warpcache.tar.gz.*
-fi
+[ "${SAVE_WARP_CACHE:-1}" = 1 ] && save_warp_cache 6
 for f in $E/*/*.md; do [ -f "$f" ] && { echo "---- $f"; head -30 "$f"; }; done
 echo "call elapsed $(( $(date +%s) - T0 )) s; jobs still running: $(jobs_left)"
