@@ -133,6 +133,9 @@ class OptimSettings:
     min_lr_ratio: float = 0.01
     batch_size: int | None = None           # per process (DDP: global batch = batch_size * world size)
     grad_clip: float | None = 10.0
+    # after a resume from a travel checkpoint (no AdamW moments): LR ramped back linearly over this
+    # many steps (0: none). Fresh moments make the first updates ~lr per element whatever the gradient.
+    rewarmup_steps: int = 100
 
     def __post_init__(self) -> None:
         _number("optim.lr", self.lr, low_open=True)
@@ -148,6 +151,7 @@ class OptimSettings:
         _number("optim.min_lr_ratio", self.min_lr_ratio, high=1.0)
         _int("optim.batch_size", self.batch_size, 1, none="device_defaults")
         _number("optim.grad_clip", self.grad_clip, low_open=True, none="no clipping")
+        _int("optim.rewarmup_steps", self.rewarmup_steps, 0)
 
 
 @dataclass

@@ -61,8 +61,10 @@ BUILD_COMMAND = "python recipes/build_pretrain_data.py out_dir=<dir>"
 
 #: Fields that do not change what is trained: they may differ on resume without a word.
 #: (``device_defaults`` only matters through the sizes it fills, which are compared as filled.)
+#: (``optim.rewarmup_steps`` acts only when a travel checkpoint is resumed; a ramp under way is
+#: stored in the checkpoint and continues as it started.)
 RESUME_IGNORED = ("resume", "resume_allow_changes", "progress", "rerun", "log_every_n_steps", "run_dir", "optim.stop_at_step",
-                  "checkpoint.keep_last", "checkpoint.every_n_steps", "device_defaults")
+                  "checkpoint.keep_last", "checkpoint.every_n_steps", "device_defaults", "optim.rewarmup_steps")
 #: Fields that can never change on resume (the checkpoint's weights would not fit).
 RESUME_NEVER_ALLOWED = ("model",)
 
@@ -365,5 +367,6 @@ def _fit(cfg: PretrainRunConfig, plain_cfg: dict[str, Any], run_dir: Path, info:
         log_every=cfg.log_every_n_steps, progress=cfg.progress, prepare_batch=make_prepare_batch(cfg, info.device, model),
         hooks=hooks, after_optimizer_step=getattr(model, "clamp_parameters_", None), dist_info=info,
         find_unused_parameters=cfg.ddp.find_unused_parameters, config=plain_cfg, manifest_extra=manifest_extra,
+        rewarmup_steps=o.rewarmup_steps,
     )
     return trainer.fit(resume=resumed is not None)

@@ -204,6 +204,12 @@ class Trainer:
         grad_clip: max global grad norm (None/0: no clipping, no ``grad_norm`` column).
         checkpoint_every: steps between checkpoints (0: only at the end / on a signal).
         keep_last, max_shard_bytes, checkpoint_exclude: passed to :func:`save_checkpoint`.
+        rewarmup_steps: after a resume from a travel checkpoint (no optimizer state,
+            :mod:`clar_rl.checkpoint_travel`), the scheduled LR is multiplied by ``(k + 1) /
+            rewarmup_steps`` on the k-th step after the resume (k < rewarmup_steps): AdamW restarts
+            from zero moments, whose first updates are ~``lr`` per element whatever the gradient's
+            size. 0: no ramp. The ramp (start step, length) is saved in every checkpoint's ``extra``,
+            so a normal resume inside it continues it; a normal resume without one is unchanged.
         log_every: steps between flushes of the buffered losses to the CSV and progress bar. In a
             multi-process run this is also where ranks agree on a pending stop signal, so it
             bounds how many steps a SIGTERM takes to be honoured.
@@ -254,6 +260,7 @@ class Trainer:
         stop_on_nonfinite: bool = True,
         sampler: ResumableSampler | None = None,
         manifest_extra: Mapping[str, Any] | None = None,
+        rewarmup_steps: int = 100,
     ):
         if dist_info is None:
             dist_info = DistInfo(get_rank(), int(os.environ.get("LOCAL_RANK", "0")), get_world_size(),
@@ -289,6 +296,11 @@ class Trainer:
         self.loss_key = loss_key
         self.stop_on_nonfinite = stop_on_nonfinite
         self.manifest_extra = dict(manifest_extra or {})
+        if isinstance(rewarmup_steps, bool) or not isinstance(rewarmup_steps, int) or rewarmup_steps < 0:
+            raise ValueError(f"rewarmup_steps must be an integer >= 0 (0: no ramp after a travel resume); got {rewarmup_steps!r}")
+        self.rewarmup_steps = rewarmup_steps
+        #: (first step, length) of the LR ramp after a travel resume; None: no ramp
+        self.rewarmup: tuple[int, int] | None = None
         self.sampler = sampler or ResumableSampler(
             _num_samples(data), self.batch_size, seed=self.seed, rank=dist_info.rank, world_size=dist_info.world_size
         )
@@ -335,7 +347,7 @@ class Trainer:
                 step=self.step,
                 rng_state=rng,
                 config=self.config,
-                extra={"elapsed_s": self._elapsed(), "total_steps": self.total_steps},
+                extra=self._extra_state(),
                 max_shard_bytes=self.max_shard_bytes,
                 keep_last=self.keep_last,
                 exclude_prefixes=self.checkpoint_exclude,
@@ -347,16 +359,30 @@ class Trainer:
         self._last_saved_step = self.step
         return path
 
+    def _extra_state(self) -> dict[str, Any]:
+        extra: dict[str, Any] = {"elapsed_s": self._elapsed(), "total_steps": self.total_steps}
+        if self.rewarmup is not None:  # only after a travel resume: a plain run's extra is as it always was
+            extra["rewarmup"] = {"start": self.rewarmup[0], "steps": self.rewarmup[1]}
+        return extra
+
     def restore(self, path: str | os.PathLike | None = None) -> int:
         """Load ``path`` (default: the latest checkpoint of the run dir) into model, optimizer,
-        scheduler, sampler and this rank's RNG; truncate the loss CSV to the restored step."""
+        scheduler, sampler and this rank's RNG; truncate the loss CSV to the restored step.
+
+        A travel checkpoint (:mod:`clar_rl.checkpoint_travel`: no optimizer state) is accepted:
+        its weights are cast to the parameters' dtype, the optimizer starts from empty state at the
+        schedule's LR, step / scheduler / sampler / RNG continue, and the LR is ramped back over
+        ``rewarmup_steps`` steps (logged as a warning)."""
+        from clar_rl.checkpoint_travel import travel_record
+
         target = path or latest_checkpoint(self.run_dir)
         if target is None:
             raise FileNotFoundError(f"no checkpoint in {self.run_dir}")
+        travel = travel_record(target)
         info = load_checkpoint(
             target,
             self.model,
-            self.optimizer,
+            None if travel is not None else self.optimizer,
             self.scheduler,
             map_location="cpu",
             sampler=self.sampler,
@@ -365,11 +391,42 @@ class Trainer:
         )
         self.step = info.step
         self._last_saved_step = info.step
+        self.rewarmup = None
         if isinstance(info.extra, Mapping):
             self._elapsed_before = float(info.extra.get("elapsed_s", 0.0))
+            ramp = info.extra.get("rewarmup")
+            if isinstance(ramp, Mapping):
+                self.rewarmup = (int(ramp["start"]), int(ramp["steps"]))
+        if travel is not None:
+            self._start_fresh_optimizer(info.path, travel)
         if self.dist.is_main:
             self.history.truncate(self.step)
         return self.step
+
+    def _start_fresh_optimizer(self, path: Path, travel: Mapping[str, Any]) -> None:
+        """After a travel checkpoint: empty optimizer state, the groups' LR where the restored
+        schedule is (a full checkpoint's param groups would carry it), and a new LR ramp."""
+        self.optimizer.state.clear()
+        last_lr = getattr(self.scheduler, "get_last_lr", None)
+        if last_lr is not None:
+            for group, lr in zip(self.optimizer.param_groups, last_lr()):
+                group["lr"] = lr
+        n = self.rewarmup_steps
+        self.rewarmup = (self.step, n) if n > 0 else None
+        if self.dist.is_main:
+            ramp = (f"the LR is re-warmed linearly over {n} steps (steps {self.step + 1}-{self.step + n}, "
+                    "optim.rewarmup_steps)") if n else "no LR re-warm-up (rewarmup_steps=0)"
+            log.warning("resuming from travel checkpoint %s (weights stored in %s): the optimizer state was dropped, "
+                        "AdamW restarts from zero moments; %s", path, travel.get("dtype", "?"), ramp)
+
+    def rewarmup_factor(self, step: int) -> float | None:
+        """LR multiplier of 0-based optimizer step ``step``: ``(step - start + 1) / steps`` inside
+        the ramp, ``None`` outside it (the scheduled LR unchanged)."""
+        if self.rewarmup is None:
+            return None
+        start, n = self.rewarmup
+        k = step - start
+        return (k + 1) / n if 0 <= k < n else None
 
     # -- logging -----------------------------------------------------------------------------
 
@@ -464,8 +521,21 @@ class Trainer:
             grad_norm = torch.nn.utils.clip_grad_norm_(
                 [p for g in self.optimizer.param_groups for p in g["params"]], self.grad_clip
             )
-        lr = float(self.optimizer.param_groups[0]["lr"])
-        self.optimizer.step()
+        ramp = self.rewarmup_factor(self.step)
+        if ramp is None:
+            lr = float(self.optimizer.param_groups[0]["lr"])
+            self.optimizer.step()
+        else:
+            # Scale for this step only: the groups keep the schedule's LR (checkpoints store it).
+            scheduled = [g["lr"] for g in self.optimizer.param_groups]
+            for g in self.optimizer.param_groups:
+                g["lr"] = g["lr"] * ramp
+            lr = float(self.optimizer.param_groups[0]["lr"])
+            try:
+                self.optimizer.step()
+            finally:
+                for g, v in zip(self.optimizer.param_groups, scheduled):
+                    g["lr"] = v
         if self.after_optimizer_step is not None:
             self.after_optimizer_step()
         if self.scheduler is not None:
