@@ -16,6 +16,10 @@ SIGINT / SIGTERM: the current step finishes, a checkpoint is written and the res
 Resume compares this run's config with the checkpoint's and names every field that differs; a
 change made on purpose is accepted with ``resume_allow_changes=[optim.total_steps, ...]`` (never
 ``model.*``), and the previous record is then kept as ``.hydra/config.before_step_XXXXXX.yaml``.
+A run dir whose ``checkpoints/`` holds a travel checkpoint (``python -m clar_rl.checkpoint_travel
+RUN DST``: bf16 weights, no optimizer state, small enough for a GPU session's file channel) resumes
+from it the same way: AdamW restarts from zero moments and the LR is re-warmed over
+``optim.rewarmup_steps`` steps (:meth:`clar_rl.train.Trainer.restore`).
 Sizes left null (``optim.total_steps``, ``optim.warmup_steps``, ``optim.batch_size``,
 ``checkpoint.every_n_steps``) come from ``device_defaults`` for the device the run uses.
 

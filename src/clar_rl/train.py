@@ -26,7 +26,9 @@ The model contract is the one of ``clar_rl.models.CLARPretrainer``: ``model(batc
 TensorDict (or dict) with a scalar ``loss`` and any other scalar entries worth logging.
 Determinism: on CPU, a run resumed from a checkpoint reproduces the uninterrupted run's losses
 bit for bit (same seed, same thread count), because the model, optimizer, scheduler, sampler and
-every global RNG are restored exactly.
+every global RNG are restored exactly. A resume from a travel checkpoint
+(:mod:`clar_rl.checkpoint_travel`: bf16 weights, no optimizer state) continues the step, schedule,
+sampler and RNG but not the optimizer's moments, so it is not bit-identical by design.
 """
 
 from __future__ import annotations
