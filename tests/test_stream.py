@@ -392,6 +392,23 @@ def test_recipe_trains_clar_on_prefetched_stream_batches(source, tmp_path):
     assert res.step == 2 and not res.interrupted
     assert made[-1].prefetcher.consumed == 2
     assert all(math.isfinite(v) for k, v in res.last.items() if k.startswith("loss"))
+    # Resumed, the trainer moves a new stream past the episodes the first run can have rendered.
+    starts = []
+    fresh = StreamingPretrainSource(StreamConfig(**TINY), device="cpu")
+    fresh.start_at = lambda episode, _orig=fresh.start_at: (starts.append(episode), _orig(episode))[1]
+
+    def resumed_builder(cfg):
+        made.append(StreamData(fresh, int(cfg.optim.batch_size), prefetch=0))
+        return made[-1], fresh.task_records()
+
+    cfg["resume"], cfg["optim"]["total_steps"] = True, 3
+    cfg["resume_allow_changes"] = ["optim.total_steps"]
+    try:
+        res = pretrain_run.run(cfg, data_builder=resumed_builder)
+    finally:
+        fresh.close()
+    assert res.step == 3 and res.resumed_from == 2
+    assert starts == [(2 + 0 + 1) * 4 + (TINY["mix_chunks"] + 1) * TINY["worlds"]]
 
 
 def test_runs_from_before_data_source_resume_on_disk_only(tmp_path):
@@ -422,3 +439,45 @@ def test_runs_from_before_data_source_resume_on_disk_only(tmp_path):
     with pytest.raises(ValueError, match=r"data\.source: checkpoint has 'disk', this run has 'stream'"):
         run(base + ["resume=true", "data.source=stream"], builder=lambda cfg: (data, []))
     assert run(base + ["resume=true"]).step == 2
+
+
+def _counting_source(monkeypatch, rendered):
+    """A TINY source whose rollouts are stand-ins (no physics): each records (task, episodes) in
+    ``rendered`` and returns 2 samples per episode tagged with the episode index."""
+    from tensordict import TensorDict
+
+    src = StreamingPretrainSource(StreamConfig(**TINY), device="cpu")
+
+    def rollout(task_id, episodes, held_out=False):
+        rendered.append((task_id, list(episodes)))
+        ks = torch.tensor(episodes).repeat_interleave(2)
+        return TensorDict({"episode": ks}, batch_size=[len(ks)])
+
+    monkeypatch.setattr(src, "rollout", rollout)
+    return src
+
+
+def test_resumed_stream_renders_episodes_the_run_before_never_did(monkeypatch):
+    """A run resumed at step n (``StreamData.resume_at``, called by the trainer) renders only
+    training episodes above every one the first n steps rendered, prefetched and pooled ones too;
+    a fresh run (step 0) numbers episodes from 0 as before."""
+    first, second = [], []
+    data = StreamData(_counting_source(monkeypatch, first), 4, prefetch=2)
+    assert data.resume_at(0) == 0
+    for _ in range(5):
+        data.get_batch(torch.arange(4))
+    assert _wait(lambda: data.prefetcher.qsize() == 2)  # the producer is as far ahead as it goes
+    data.prefetcher.close()
+    assert min(min(ks) for _, ks in first) == 0
+    seen = max(max(ks) for _, ks in first)
+    resumed = StreamData(_counting_source(monkeypatch, second), 4, prefetch=0)
+    start = resumed.resume_at(5)
+    got = resumed.get_batch(torch.arange(4))
+    assert start > seen and min(min(ks) for _, ks in second) == start
+    assert bool((got["episode"] >= start).all())
+    with pytest.raises(RuntimeError, match="before the first batch"):
+        resumed.resume_at(6)
+    with pytest.raises(RuntimeError, match="before the first chunk"):
+        resumed.source.start_at(0)
+    with pytest.raises(ValueError, match="integer >= 0"):
+        StreamingPretrainSource(StreamConfig(**TINY), device="cpu").start_at(-1)

@@ -566,6 +566,12 @@ class Trainer:
                 self.history.reset()
             seed_everything(self.seed + self.dist.rank)
         barrier()
+        # A stream (clar_rl.data.StreamData) renders new episodes after a resume, not those seen.
+        resume_at = getattr(self.data, "resume_at", None)
+        if callable(resume_at):
+            first = resume_at(self.step)
+            if first and self.dist.is_main:
+                log.info("stream resumed at step %d: training episodes from %d on", self.step, first)
 
         from tqdm.auto import tqdm
 

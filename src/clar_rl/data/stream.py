@@ -98,8 +98,8 @@ class StreamingPretrainSource:
         rank, world_size: DDP rank of this source (ranks roll out disjoint episodes).
 
     Use :meth:`batches` (an endless iterator of shuffled batches), :meth:`chunks` (the unshuffled
-    samples of each chunk), :meth:`held_out` (a fixed validation set); :meth:`close` frees the
-    physics. Sample ``s`` of episode ``k``: frame ``s // views_per_episode`` (env step ``frame *
+    samples of each chunk), :meth:`held_out` (a fixed validation set); :meth:`start_at` moves the
+    first training episode (a resumed run); :meth:`close` frees the physics. Sample ``s`` of episode ``k``: frame ``s // views_per_episode`` (env step ``frame *
     frame_stride``), camera set ``s % views_per_episode``.
     """
 
@@ -116,6 +116,7 @@ class StreamingPretrainSource:
         self._workers: dict[str, _TaskWorkers] = {}
         self._next_episode = [self.rank] * len(self.tasks)  # next training episode per task
         self._next_task = 0
+        self._started = False  # a chunk was rolled out: the episode numbering is fixed
         self._held_out: TensorDict | None = None
         # one rollout at a time: held_out() from the training thread shares the physics with a
         # background producer
@@ -186,8 +187,19 @@ class StreamingPretrainSource:
         out = torch.cat(parts)
         return out[torch.as_tensor(np.argsort(order), device=out.device)]
 
+    def start_at(self, episode: int) -> None:
+        """Number this rank's training episodes from ``episode`` (per task: ``episode + rank``,
+        then every ``world_size``-th) instead of from 0: a resumed run renders episodes the run
+        before it never did. Only before the first chunk."""
+        if isinstance(episode, bool) or not isinstance(episode, int) or episode < 0:
+            raise ValueError(f"episode must be an integer >= 0, got {episode!r}")
+        if self._started:
+            raise RuntimeError("start_at() must come before the first chunk is rolled out")
+        self._next_episode = [episode + self.rank] * len(self.tasks)
+
     def chunks(self) -> Iterator[TensorDict]:
         """Endless: one chunk of ``worlds`` new training episodes per task in turn (unshuffled)."""
+        self._started = True
         while True:
             t = self._next_task
             k0 = self._next_episode[t]
@@ -368,8 +380,10 @@ class StreamData:
 
     ``get_batch(idx)`` returns the next streamed batch; the indices the trainer's sampler draws
     only fix its size (they index no stored sample). ``len()`` is a nominal epoch of
-    ``epoch_batches`` batches, for the sampler's bookkeeping. A resumed run continues with a fresh
-    stream (new episodes), not the batches the interrupted run would have seen next.
+    ``epoch_batches`` batches, for the sampler's bookkeeping. The stream starts at the first batch
+    asked for; before that the trainer calls :meth:`resume_at` with the step it resumes at, so a
+    resumed run renders episodes the interrupted run never did (not the batches it would have seen
+    next: those were never stored).
 
     Args:
         source: :class:`StreamingPretrainSource`.
@@ -382,18 +396,40 @@ class StreamData:
                  epoch_batches: int = 1000) -> None:
         self.source, self.batch_size = source, int(batch_size)
         self._len = self.batch_size * source.world_size * int(epoch_batches)
-        if prefetch > 0:
-            self._iter: Any = PrefetchQueue(lambda: source.batches(self.batch_size), prefetch, device=_torch_device(source.device))
-        else:
-            self._iter = source.batches(self.batch_size)
+        self._prefetch = int(prefetch)
+        self._iter: Any = None  # started by the first get_batch (after resume_at)
 
     def __len__(self) -> int:
         return self._len
 
+    def _start(self) -> Any:
+        if self._prefetch > 0:
+            self._iter = PrefetchQueue(lambda: self.source.batches(self.batch_size), self._prefetch,
+                                       device=_torch_device(self.source.device))
+        else:
+            self._iter = self.source.batches(self.batch_size)
+        return self._iter
+
+    def resume_at(self, step: int) -> int:
+        """Called by the trainer before the first batch with the step the run starts at (0: a
+        fresh run, nothing changes). Moves the source's first training episode past every episode
+        ``step`` steps can have rendered: ``step * batch`` consumed samples (each episode gives at
+        least one), plus the batches prefetched and the chunks pooled ahead, on every rank.
+        Returns that first episode."""
+        if self._iter is not None:
+            raise RuntimeError("resume_at() must come before the first batch")
+        if step == 0:
+            return 0
+        c = self.source.cfg
+        ahead = (step + self._prefetch + 1) * self.batch_size + (c.mix_chunks + 1) * c.worlds
+        first = ahead * self.source.world_size
+        self.source.start_at(first)
+        return first
+
     def get_batch(self, idx: torch.Tensor) -> TensorDict:
         if len(idx) != self.batch_size:
             raise ValueError(f"the stream makes batches of {self.batch_size} samples, {len(idx)} were asked for")
-        return next(self._iter)
+        return next(self._iter if self._iter is not None else self._start())
 
     def held_out(self, n: int) -> TensorDict:
         """:meth:`StreamingPretrainSource.held_out`, computed in the caller's thread (between the
