@@ -15,7 +15,7 @@
 #   PHASE=launch  unpack the parts, restore a carried travel checkpoint, STREAM_BENCH=1: time the
 #                 stream's samples/s produced against consumed first (bench/stream_source.py), then
 #                 start the pre-training job; then wait like PHASE=wait.
-#   PHASE=wait    wait until the job ends, CALL_S passes, or STOP_S after the launch (then SIGINT:
+#   PHASE=wait    wait until the job ends, CALL_S passes, or STOP_S after the launch (then SIGTERM:
 #                 the trainer checkpoints and exits); on its exit, export the travel checkpoint.
 #   PT_ARGS: more recipes/pretrain.py overrides. TOTAL_STEPS: the cosine schedule's length (keep it
 #   the same in every session of one run). COMPILE: the recipe's compile field (default false).
@@ -53,7 +53,7 @@ if [ "$PHASE" = launch ]; then
     compile=${COMPILE:-false} run_dir=$R progress=false resume=$RESUME ${PT_ARGS:-}"
   echo "pretrain: $ARGS" | tr -s ' \n' ' '; echo
   date +%s > $L/launched
-  setsid nohup bash -c "python recipes/pretrain.py $(echo $ARGS) > $L/pretrain.log 2>&1; echo \$? > $L/pretrain.rc" \
+  setsid nohup bash -c "python recipes/pretrain.py $(echo $ARGS) > $L/pretrain.log 2>&1 & echo \$! > $L/pretrain.pid; wait \$!; echo \$? > $L/pretrain.rc" \
     > /dev/null 2>&1 < /dev/null &
   sleep 2
 fi
@@ -63,8 +63,8 @@ while running && [ $(( $(date +%s) - T0 )) -lt $(( CALL_S - 60 )) ] && [ $(( $(d
   sleep 10
 done
 if running && [ $(( $(date +%s) - launched )) -ge $STOP_S ]; then
-  echo "STOP_S reached: interrupting the job (it checkpoints)"
-  pkill -INT -f "recipes/pretrain.py" || true
+  echo "STOP_S reached: SIGTERM to the job (the trainer checkpoints and exits)"
+  kill -TERM "$(cat $L/pretrain.pid)" || true
   for _ in $(seq 45); do running || break; sleep 1; done
 fi
 grep -v "^Module \|Warp\|^   " $L/pretrain.log | tail -${LOG_LINES:-12}
