@@ -20,7 +20,7 @@ PACKAGE = SRC / "clar_rl"
 #: import within itself). A new module must be placed here.
 LAYERS = {
     # base: key names, artifact store, RNG, checkpoints and the model-agnostic training loop
-    **dict.fromkeys(["keys", "manifest", "store", "rng", "distributed", "plotting", "checkpoint", "train",
+    **dict.fromkeys(["keys", "manifest", "store", "rng", "distributed", "plotting", "checkpoint", "checkpoint_travel", "train",
                      "train_log", "train_optim", "train_resume", "train_sampling"], 0),
     "ops": 1,
     "envs": 2,
