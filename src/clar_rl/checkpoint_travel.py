@@ -5,7 +5,7 @@ through the file channels between GPU sessions (8 files of <= 16 MiB coming back
 checkpoint keeps what a resume cannot rebuild and drops what it can:
 
 - the trained weights in ``dtype`` (bf16 by default: 2 bytes a parameter, base ~60 MB; the rounding,
-  2^-9 relative, is below one optimizer update);
+  at most 2^-8 relative, is below one AdamW step of lr 1e-3 on weights of ~0.02);
 - every other model tensor (buffers such as BatchNorm statistics or a stored text-feature table,
   integer counters) unchanged: training does not correct them, so they are not perturbed;
 - the scheduler, the RNG / sampler state and ``extra``, exactly;
