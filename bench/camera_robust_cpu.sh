@@ -4,6 +4,7 @@
 # steps, 30 epochs; each run evaluated on its own camera (in-run), on corner2 (recipes/eval.py) and
 # on an azimuth sweep of corner (recipes/experiments/camera_sweep.py). Resumable: rerun to finish.
 #   bash bench/camera_robust_cpu.sh            (outputs under outputs/camera_cpu/)
+#   TASK=reach O=outputs/camera_cpu_reach RUNS="plain randomised_cameras" bash bench/camera_robust_cpu.sh
 set -euo pipefail
 O=${O:-outputs/camera_cpu}
 TASK=${TASK:-button-press}
@@ -20,8 +21,13 @@ run() {  # run NAME DEMOS extra...
   [ -d $O/$n/eval_best_corner2 ] || python recipes/eval.py run_dir=$O/$n cameras=[corner2] backend=cpu progress=false out_dir=$O/$n/eval_best_corner2
   python recipes/experiments/camera_sweep.py run_dir=$O/$n $SWEEP "extra={training: $n}"
 }
-run plain demos_plain
-run augment demos_plain $AUG
-run randomised_cameras demos_rand
-run randomised_augment demos_rand $AUG
-python recipes/experiments/camera_sweep.py "compare={plain: $O/plain/camera_sweep_best_corner, augment: $O/augment/camera_sweep_best_corner, randomised_cameras: $O/randomised_cameras/camera_sweep_best_corner, randomised_augment: $O/randomised_augment/camera_sweep_best_corner}" out_dir=$O/compare
+RUNS=${RUNS:-plain augment randomised_cameras randomised_augment}  # a subset: e.g. RUNS="plain randomised_cameras"
+declare -A DEMOS=([plain]=demos_plain [augment]=demos_plain [randomised_cameras]=demos_rand [randomised_augment]=demos_rand)
+declare -A EXTRA=([plain]="" [augment]="$AUG" [randomised_cameras]="" [randomised_augment]="$AUG")
+compare=""
+for n in $RUNS; do
+  [ -n "${DEMOS[$n]:-}" ] || { echo "unknown run '$n'; choices: plain augment randomised_cameras randomised_augment" >&2; exit 2; }
+  run $n ${DEMOS[$n]} ${EXTRA[$n]}
+  compare="$compare${compare:+, }$n: $O/$n/camera_sweep_best_corner"
+done
+python recipes/experiments/camera_sweep.py "compare={$compare}" out_dir=$O/compare
