@@ -8,8 +8,9 @@
 set -euo pipefail
 O=${O:-outputs/camera_cpu}
 TASK=${TASK:-button-press}
-COLLECT="tasks=[$TASK] episodes=25 steps=100 num_workers=1 backend=cpu"
-COMMON="tasks=[$TASK] collect=false collect_steps=100 eval_steps=100 num_train=20 num_val=5 eval_episodes=25 epochs=30 eval_every=10 progress=false rerun_episodes=0 num_workers=1 backend=cpu"
+STEPS=${STEPS:-100}   # episode length of demos and evaluations (box-close's expert needs 200)
+COLLECT="tasks=[$TASK] episodes=25 steps=$STEPS num_workers=1 backend=cpu"
+COMMON="tasks=[$TASK] collect=false collect_steps=$STEPS eval_steps=$STEPS num_train=20 num_val=5 eval_episodes=25 epochs=30 eval_every=10 progress=false rerun_episodes=0 num_workers=1 backend=cpu"
 AUG="augment.jitter_rot_deg=5 augment.jitter_trans_m=0.01 augment.dropout=0.1 augment.cutout_regions=1"
 RAND='camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'
 SWEEP="azimuth_deg=[-30,-15,0,15,30] elevation_deg=[0] distance_scale=[1] fovy_deg=[0] episodes=25 backend=cpu progress=false"
