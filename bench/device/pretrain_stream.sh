@@ -46,7 +46,6 @@ if [ "$PHASE" = launch ]; then
     touch $L/stream_bench.done
   fi
   STEPS=${TOTAL_STEPS:-12000}
-  # resume_allow_changes: the data teacher file's path is this machine's (the same file, sha256-checked)
   ARGS="data.source=stream model=base $TEACHER teacher.text=precomputed
     teacher.text_checkpoint=$PWD/assets/minilm_task_descriptions.pt optim.batch_size=256
     optim.total_steps=$STEPS optim.warmup_steps=$((STEPS / 24)) checkpoint.every_n_steps=500 checkpoint.keep_last=2
