@@ -60,7 +60,7 @@ from clar_rl.checkpoint import (
     list_checkpoints,
     save_checkpoint,
 )
-from clar_rl.manifest import MANIFEST_NAME, read_manifest
+from clar_rl.manifest import read_manifest
 
 __all__ = ["TRAVEL_KEY", "TRAVEL_DTYPES", "export_travel_checkpoint", "travel_record", "main"]
 
@@ -226,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         size = p.stat().st_size
         total += size
         print(f"{size:>12,d}  {p}")
-    mf = json.loads((out / MANIFEST_NAME).read_text())[TRAVEL_KEY]
+    mf = travel_record(out)
     print(f"{len(files) + 1} files, {total / 2**20:.1f} MiB ({total:,d} bytes); weights in {mf['dtype']}, "
           f"step {mf['source_step']}, optimizer state dropped")
     return 0
