@@ -5,7 +5,8 @@
 #   ARGS: bench/pretrain.py arguments (default: base, batch 256,512, per-sample negatives,
 #   reduce-overhead, grouping outside the compiled step, a 3-step profile)
 # A session's sequence (calls back to back, the machine stays warm 30 s):
-#   1. bash bench/device/pretrain_mfu.sh        carry .devdeps/site-02, .devdeps/sites_ref.pt, .benchwhl
+#   1. bash bench/device/pretrain_mfu.sh        carry .devdeps/site-02, .devdeps/sites_ref.pt, .benchwhl, .wc
+#      (.wc: Warp's sm_90 kernel cache, built here without a GPU by python bench/device/warp_aot.py)
 #   2. mkdir -p /tmp/dd && cp .devdeps/site-00 /tmp/dd/                     carry .devdeps/site-00
 #   3. cp .devdeps/site-01 /tmp/dd/ && PHASE=launch SITES_CHECK=0 MULTITASK=0 CALL_S=555 bash bench/device/sites.sh
 #                                                                            carry .devdeps/site-01 (+ .wc)
