@@ -11,6 +11,7 @@ Module ids are content hashes, the same on every device. Packed as ``.wc/warpcac
 
     python bench/device/warp_aot.py                      # the main table's 15 tasks, sm_90 (H100/H200)
     python bench/device/warp_aot.py --tasks reach --out /tmp/wc --no-pack
+    python bench/device/warp_aot.py --stream 35 --out .wc_stream   # also the pre-training stream's physics
 
 What it cannot know: kernels built only on a CUDA device (mujoco-warp's physics picks CUDA-only
 variants; ``--physics warp`` covers the CPU ones only) and launches whose block size differs on the
@@ -47,6 +48,20 @@ def exercise(tasks: list[str], physics: str, steps: int) -> None:
             for _ in range(steps):
                 pool.step(torch.zeros(2, 4))
         print(f"  {task}: {time.perf_counter() - t0:.1f} s", flush=True)
+
+
+def exercise_stream(num_tasks: int, image_size: int, num_points: int) -> None:
+    """One chunk per task of the streaming pre-training source (warp physics, moved cameras)."""
+    from clar_rl.data.stream import StreamConfig, StreamingPretrainSource
+    from clar_rl.envs.tasks import PRETRAIN_TASKS
+
+    cfg = StreamConfig(tasks=PRETRAIN_TASKS[:num_tasks], worlds=2, steps_per_episode=8, frame_stride=4,
+                       image_size=image_size, num_points=num_points, backend="warp")
+    chunks = StreamingPretrainSource(cfg, device="cpu").chunks()
+    for task in cfg.tasks:
+        t0 = time.perf_counter()
+        next(chunks)
+        print(f"  stream {task}: {time.perf_counter() - t0:.1f} s", flush=True)
 
 
 def loaded_modules() -> list:
@@ -94,11 +109,15 @@ def pack(cache: Path, out: Path, part_mb: int = 15) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--tasks", nargs="+", default=list(MAIN_TASKS), help="MetaWorld tasks to exercise (default: the main table's 15 and button-press)")
+    ap.add_argument("--tasks", nargs="*", default=list(MAIN_TASKS), help="MetaWorld tasks to exercise (default: the main table's 15 and button-press)")
     ap.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100/H200)")
     ap.add_argument("--ptx", action="store_true", help="also build the PTX variant Warp uses when the host driver is new")
     ap.add_argument("--physics", choices=("cpu", "warp"), default="cpu", help="the rollout physics to exercise (the tables' default: cpu)")
     ap.add_argument("--steps", type=int, default=2, help="env steps per task")
+    ap.add_argument("--stream", type=int, default=0, metavar="N",
+                    help="also exercise the streaming pre-training source over the first N of its 35 tasks")
+    ap.add_argument("--stream-image-size", type=int, default=128)
+    ap.add_argument("--stream-points", type=int, default=1024)
     ap.add_argument("--out", type=Path, default=Path(".wc"), help="where the 15 MB parts go (carry it)")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/warp_aot/warpcache"), help="the kernel-cache directory built")
     ap.add_argument("--no-pack", action="store_true", help="build the cache directory only")
@@ -110,7 +129,10 @@ def main(argv: list[str] | None = None) -> int:
     wp.init()
     t0 = time.perf_counter()
     print(f"exercising {len(args.tasks)} task(s) on Warp's CPU device ({args.physics} physics)", flush=True)
-    exercise(args.tasks, args.physics, args.steps)
+    if args.tasks:
+        exercise(args.tasks, args.physics, args.steps)
+    if args.stream:
+        exercise_stream(args.stream, args.stream_image_size, args.stream_points)
     shutil.rmtree(args.cache, ignore_errors=True)
     args.cache.mkdir(parents=True)
     n, failed = compile_all(args.cache, args.arch, args.ptx)
