@@ -8,9 +8,14 @@ fi
 # ~3 min compile; save_warp_cache [MAX_PARTS] sends this machine's back in 15 MB parts under $OUT
 # (only if it fits MAX_PARTS, default 6: the 8 files a call returns).
 export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warpcache}
-if [ ! -d "$WARP_CACHE_PATH" ] && ls .wc/warpcache.tar.gz.* >/dev/null 2>&1; then
-  mkdir -p "$WARP_CACHE_PATH" && cat .wc/warpcache.tar.gz.* | tar -C "$(dirname "$WARP_CACHE_PATH")" -xzf - && echo "warp cache restored"
-fi
+# Every carried .wc* folder (.wc: the tables' render path, .wc_stream: the pre-training stream; see
+# bench/device/warp_aot.py) is one archive; they merge into one cache, once per machine.
+for wc in .wc*/; do
+  [ -f "$WARP_CACHE_PATH/.restored_${wc%/}" ] && continue
+  ls "$wc"warpcache.tar.gz.* >/dev/null 2>&1 || continue
+  mkdir -p "$WARP_CACHE_PATH" && cat "$wc"warpcache.tar.gz.* | tar -C "$(dirname "$WARP_CACHE_PATH")" -xzf - \
+    && touch "$WARP_CACHE_PATH/.restored_${wc%/}" && echo "warp cache restored from $wc"
+done
 save_warp_cache() {
   [ -d "$WARP_CACHE_PATH" ] || return 0
   (cd "$(dirname "$WARP_CACHE_PATH")" && tar czf - "$(basename "$WARP_CACHE_PATH")") | split -b 15M - /tmp/warpcache.tar.gz.
