@@ -9,6 +9,8 @@
 #   1..3  mkdir -p /tmp/dd && cp .devdeps/site-NN /tmp/dd/                  carry .devdeps/site-NN
 #   4..   mkdir -p /tmp/dd && cp .devdeps/xtra-NN /tmp/dd/                  carry .devdeps/xtra-NN
 #         (the last of these instead runs: PHASE=launch bash bench/device/pretrain_stream.sh)
+#         carry .wc_stream with the last one: Warp's sm_90 kernels of the stream's physics and render,
+#         built here without a GPU (python bench/device/warp_aot.py --tasks --stream 35 --out .wc_stream)
 #   then  PHASE=wait bash bench/device/pretrain_stream.sh    until STOP_S after the launch: the job
 #         is interrupted (it checkpoints), its travel checkpoint and logs come back under $OUT.
 #
