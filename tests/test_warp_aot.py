@@ -54,8 +54,6 @@ def test_compiles_loaded_modules_under_their_cuda_identifier(aot, tmp_path):
 def test_pack_restores_as_env_sh_does(aot, tmp_path):
     cache = tmp_path / "build" / "cache"
     (cache / "wp_mod_abc").mkdir(parents=True)
-
-
     payload = os.urandom(2_300_000)
     (cache / "wp_mod_abc" / "wp_mod_abc.sm90.cubin").write_bytes(payload)
     parts = aot.pack(cache, tmp_path / "wc", part_mb=1)

@@ -23,7 +23,6 @@ Warp 1.19 = 13.4: CUBIN), else PTX at ``min(arch, default PTX arch)``: ``--ptx``
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import subprocess
 import sys
@@ -89,22 +88,14 @@ def compile_all(cache: Path, arch: int, ptx: bool) -> tuple[int, list[str]]:
 
 
 def pack(cache: Path, out: Path, part_mb: int = 15) -> list[Path]:
-    """``out/warpcache.tar.gz.aa, ab, ...``: ``cache`` as ``warpcache/`` (the name env.sh restores)."""
+    """``out/warpcache.tar.gz.aa, ab, ...``: ``cache`` as ``warpcache/`` (the name env.sh restores),
+    split as ``save_warp_cache`` in env.sh splits the cache a host sends back."""
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("warpcache.tar.gz.*"):
         old.unlink()
-    staging = cache.parent / "warpcache"
-    if staging != cache:
-        shutil.rmtree(staging, ignore_errors=True)
-        shutil.copytree(cache, staging)
-    tar = subprocess.run(["tar", "czf", "-", "-C", str(staging.parent), "warpcache"], check=True, capture_output=True).stdout
-    parts, size = [], part_mb * 1_000_000
-    for i in range(0, len(tar), size):
-        suffix = chr(ord("a") + i // size // 26) + chr(ord("a") + i // size % 26)
-        p = out / f"warpcache.tar.gz.{suffix}"
-        p.write_bytes(tar[i:i + size])
-        parts.append(p)
-    return parts
+    subprocess.run(f"tar czf - -C '{cache.parent}' --transform 's,^{cache.name},warpcache,' '{cache.name}'"
+                   f" | split -b {part_mb}M - '{out}/warpcache.tar.gz.'", shell=True, check=True)
+    return sorted(out.glob("warpcache.tar.gz.*"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -128,8 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.quiet = True
     wp.init()
     t0 = time.perf_counter()
-    print(f"exercising {len(args.tasks)} task(s) on Warp's CPU device ({args.physics} physics)", flush=True)
     if args.tasks:
+        print(f"exercising {len(args.tasks)} task(s) on Warp's CPU device ({args.physics} physics)", flush=True)
         exercise(args.tasks, args.physics, args.steps)
     if args.stream:
         exercise_stream(args.stream, args.stream_image_size, args.stream_points)
