@@ -43,8 +43,9 @@ def test_compiles_loaded_modules_under_their_cuda_identifier(aot, tmp_path):
     cuda_id = module.get_module_identifier(block_dim=module.options["block_dim"])
     assert cuda_id != module.get_module_identifier(block_dim=1)  # the CPU's id: it would never be found
 
-    n, failed = aot.compile_all(tmp_path / "warpcache", arch=90, ptx=True)
-    assert not [f for f in failed if "warp_aot_kernel" in f]
+    # only the fixture's module: the suite's other tests load dozens of mujoco-warp modules
+    n, failed = aot.compile_all(tmp_path / "warpcache", arch=90, ptx=True, modules=[module])
+    assert failed == [] and n == 2
     d = tmp_path / "warpcache" / cuda_id
     assert (d / f"{cuda_id}.sm90.cubin").stat().st_size > 0
     assert (d / f"{cuda_id}.sm{min(90, runtime.default_ptx_arch)}.ptx").stat().st_size > 0

@@ -70,14 +70,15 @@ def loaded_modules() -> list:
     return [m for m in user_modules.values() if getattr(m, "execs", None)]
 
 
-def compile_all(cache: Path, arch: int, ptx: bool) -> tuple[int, list[str]]:
-    """Compile every loaded module for ``arch`` into ``cache``; returns (count, failures)."""
+def compile_all(cache: Path, arch: int, ptx: bool, modules: list | None = None) -> tuple[int, list[str]]:
+    """Compile ``modules`` (default: every loaded module) for ``arch`` into ``cache``; returns
+    (count, failures)."""
     import warp as wp
     from warp._src.context import runtime
 
     targets = [(arch, False)] + ([(min(arch, runtime.default_ptx_arch), True)] if ptx else [])
     n, failed = 0, []
-    for m in loaded_modules():
+    for m in loaded_modules() if modules is None else modules:
         for a, use_ptx in targets:
             try:
                 wp.compile_aot_module(m, arch=a, module_dir=cache / m.get_module_identifier(), use_ptx=use_ptx)
