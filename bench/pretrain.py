@@ -82,15 +82,21 @@ def build(preset: str, device: str, num_tasks: int, text_dim: int = 384, local_n
     return model.to(device)
 
 
-GROUPING = ("outside", "inside")
+GROUPING = ("outside", "inside", "producer")
+GROUPING_WORDS = {"outside": "in each step outside the compiled forward", "inside": "inside the compiled forward",
+                  "producer": "by the data producer"}
 _INDEX_KEYS = (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX)
 
 
 def step_fn(model, batch, opt, *, bf16: bool, device: str, group: str = "outside", grouper=None):
     """One training step. ``group="outside"``: ``grouper`` (the uncompiled pre-trainer) writes the
     grouping into the batch eagerly first, so the step pays for it but ``model`` (maybe compiled)
-    does not run it; ``"inside"``: ``model`` groups the cloud itself."""
+    does not run it; ``"inside"``: ``model`` groups the cloud itself; ``"producer"``: the batch
+    arrives grouped (the stream's producer thread groups it, ``StreamData(group=...)``), so the
+    step holds no grouping at all (the grouping is written here once, and timed on its own)."""
     grouper = grouper or model
+    if group == "producer":
+        grouper.add_group_indices(batch)
     if group == "inside":
         for k in _INDEX_KEYS:
             if k in batch.keys():
@@ -204,7 +210,8 @@ def main(argv=None):
     p.add_argument("--local-negatives", default="batch", choices=list(LOCAL_NEGATIVES),
                    help="the local InfoNCE's negatives (CLARPretrainConfig.local_negatives)")
     p.add_argument("--group", default="outside", choices=list(GROUPING),
-                   help="patch grouping (FPS + KNN) eagerly outside the compiled forward, or inside it")
+                   help="patch grouping (FPS + KNN): eagerly in each step outside the compiled forward, inside it, "
+                        "or by the data producer (not in the step; timed alone)")
     p.add_argument("--profile", type=int, default=0, help="profile this many bf16 steps at the first batch")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -244,7 +251,7 @@ def main(argv=None):
             flops[b] = count_flops(step_fn(model, batch, opt, bf16=False, device=dev, group=a.group))
         breaks = None
         if mode:
-            if a.group == "outside":
+            if a.group != "inside":
                 model.add_group_indices(batch)
             breaks = graph_breaks(model, batch, bf16=bf16, device=dev)
         try:
@@ -263,15 +270,25 @@ def main(argv=None):
         del model, run_model, opt, batch
         if cuda:
             torch.cuda.empty_cache()
+    group_ms = None
+    if a.group == "producer":  # the producer thread's share of a batch: FPS + KNN alone
+        batch = synthetic_batch(batches[0], a.points, a.views, a.image_size, num_tasks, dev)
+        model = build(a.preset, dev, num_tasks, local_negatives=a.local_negatives)
+        group_ms = time_steps(lambda: model.add_group_indices(batch), dev, a.steps, a.warmup) * 1e3
+        print(f"  grouping (FPS + KNN) alone, batch {batches[0]}: {group_ms:.1f} ms (in the producer thread)", flush=True)
+        del model, batch
     base = rows[0]["samples_per_s"] / rows[0]["batch"] if rows and rows[0]["config"] == "eager fp32" else None
     lines = [
         f"# CLAR pre-training benchmark ({hw})",
-        f"preset {a.preset}, local negatives per {a.local_negatives}, grouping {a.group} the compiled forward, {a.points} points, {a.views} views at {a.image_size} px, model FLOPs/sample "
+        f"preset {a.preset}, local negatives per {a.local_negatives}, grouping {GROUPING_WORDS[a.group]}, {a.points} points, {a.views} views at {a.image_size} px, model FLOPs/sample "
         f"{flops[batches[0]] / batches[0] / 1e9:.1f} GFLOP (fwd+bwd, FlopCounterMode), bf16 matmul peak measured {peak / 1e12:.0f} TFLOP/s",
         "",
         "| config | batch | graph breaks | ms/step | samples/s | x eager fp32 | model TFLOP/s | MFU |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    if group_ms is not None:
+        lines[1] += (f"; grouping (FPS + KNN) {group_ms:.1f} ms per batch of {batches[0]}, done by the stream's producer "
+                     "thread and not in these step times")
     for r in rows:
         ratio = f"{r['samples_per_s'] / r['batch'] / base:.2f}" if base else ""
         gb = "" if r["graph_breaks"] is None else r["graph_breaks"]

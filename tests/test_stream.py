@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 import clar_rl.data.pretrain as pretrain
 from clar_rl import keys, pretrain_run
@@ -289,6 +291,58 @@ def test_held_out_while_the_producer_runs(source):
     assert (got == want).all()
 
 
+def test_stream_groups_each_batch_in_the_producer_thread(source):
+    """``StreamData(group=...)``: the grouping runs where the batch is made (the producer thread),
+    and its indices are those of the batch's own cloud."""
+    from clar_rl.ops.patches import patch_indices
+
+    threads = []
+
+    def group(batch):
+        threads.append(threading.current_thread().name)
+        center, idx = patch_indices(batch[keys.POINT_CLOUD].float(), 8, 8)
+        batch.set(keys.PATCH_CENTER_INDEX, center)
+        batch.set(keys.PATCH_INDEX, idx)
+        return batch
+
+    data = StreamData(source, 4, prefetch=1, group=group)
+    try:
+        batch = data.get_batch(torch.arange(4))
+        with pytest.raises(RuntimeError, match="before the first batch"):
+            data.set_group(None)
+    finally:
+        data.prefetcher.close()
+    assert threads and set(threads) == {"clar-stream-producer"}
+    center, idx = patch_indices(batch[keys.POINT_CLOUD].float(), 8, 8)
+    assert torch.equal(batch[keys.PATCH_CENTER_INDEX], center) and torch.equal(batch[keys.PATCH_INDEX], idx)
+
+
+def test_prepare_keeps_producer_grouping_unless_it_subsamples():
+    """The trainer's batch preparation groups a batch that arrives without indices, keeps the
+    indices of one that arrives grouped, and regroups one whose cloud it subsamples."""
+    calls = []
+
+    class Grouper:
+        def add_group_indices(self, batch):
+            calls.append(batch[keys.POINT_CLOUD].shape[-2])
+            batch.set(keys.PATCH_CENTER_INDEX, torch.zeros(2, 4, dtype=torch.long))
+            batch.set(keys.PATCH_INDEX, torch.zeros(2, 4, 8, dtype=torch.long))
+            return batch
+
+    def batch(n, grouped):
+        td = TensorDict({keys.POINT_CLOUD: torch.randn(2, n, 3)}, batch_size=[2])
+        if grouped:
+            td.set(keys.PATCH_CENTER_INDEX, torch.ones(2, 4, dtype=torch.long))
+            td.set(keys.PATCH_INDEX, torch.ones(2, 4, 8, dtype=torch.long))
+        return td
+
+    cfg = _compose(["data.num_points=64"])
+    prepare = pretrain_run.make_prepare_batch(PretrainRunConfig.from_dict(cfg), torch.device("cpu"), Grouper())
+    assert prepare(batch(64, grouped=False))[keys.PATCH_CENTER_INDEX].eq(0).all() and calls == [64]
+    assert prepare(batch(64, grouped=True))[keys.PATCH_CENTER_INDEX].eq(1).all() and calls == [64]
+    assert prepare(batch(96, grouped=True))[keys.PATCH_CENTER_INDEX].eq(0).all() and calls == [64, 64]
+
+
 def _wait(cond, timeout=20.0):
     end = time.monotonic() + timeout
     while not cond() and time.monotonic() < end:
@@ -391,6 +445,7 @@ def test_recipe_trains_clar_on_prefetched_stream_batches(source, tmp_path):
         made[-1].prefetcher.close()
     assert res.step == 2 and not res.interrupted
     assert made[-1].prefetcher.consumed == 2
+    assert made[-1]._group is not None  # the run handed its grouping to the producer thread
     assert all(math.isfinite(v) for k, v in res.last.items() if k.startswith("loss"))
     # Resumed, the trainer moves a new stream past the episodes the first run can have rendered.
     starts = []

@@ -167,14 +167,18 @@ def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device, model: Any 
     """``batch -> batch`` on ``device``: moved, subsampled to ``data.num_points``, and (a model with
     ``add_group_indices``, e.g. ``CLARPretrainer``) grouped: the FPS + KNN indices are computed here,
     eagerly and outside the (maybe compiled) forward, whose graph then has no host-syncing grouping
-    in it; the losses are the same, bit for bit."""
+    in it; the losses are the same, bit for bit. A batch that arrives grouped (a stream groups in
+    its producer thread) keeps its indices unless the subsampling changed its cloud."""
     num_points = cfg.data.num_points
     add_group_indices = getattr(model, "add_group_indices", None)
 
     def prepare(batch: Any) -> Any:
         batch = to_device(batch, device)
         points = batch.get(keys.POINT_CLOUD)
+        # grouped where it was produced (a stream's producer thread, StreamData.set_group)
+        grouped = all(k in batch.keys() for k in (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX))
         if points.shape[-2] > num_points:
+            grouped = False  # the indices were into the full cloud
             # Random subset per sample, from the global RNG (restored on resume). The MetaWorld
             # builder already stores its own num_points (FPS), so this only acts when data.num_points
             # asks for fewer.
@@ -184,7 +188,7 @@ def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device, model: Any 
             if ckey in batch.keys():
                 colors = batch.get(ckey)
                 batch.set(ckey, colors.gather(-2, idx[..., None].expand(*idx.shape, colors.shape[-1])))
-        if add_group_indices is not None:  # after the subsampling: the indices are into this cloud
+        if add_group_indices is not None and not grouped:  # after the subsampling: indices into this cloud
             batch = add_group_indices(batch)
         return batch
 
@@ -353,6 +357,9 @@ def _fit(cfg: PretrainRunConfig, plain_cfg: dict[str, Any], run_dir: Path, info:
     if info.is_main:
         log.info("model: %s, %.2f M parameters", type(model).__name__, sum(p.numel() for p in model.parameters()) / 1e6)
     data = maybe_cache_teacher(cfg, model, data, info.is_main)
+    if hasattr(data, "set_group") and hasattr(model, "add_group_indices"):
+        # a stream groups each batch in its producer thread, beside the training step
+        data.set_group(model.add_group_indices)
     o, c = cfg.optim, cfg.checkpoint
     optimizer = build_optimizer(model, o.lr, o.weight_decay, tuple(o.betas))
     scheduler = cosine_with_warmup(optimizer, o.warmup_steps, o.total_steps, o.min_lr_ratio)

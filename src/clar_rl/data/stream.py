@@ -39,7 +39,7 @@ import queue
 import threading
 import time
 import zlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -390,24 +390,39 @@ class StreamData:
         batch_size: samples per batch (the trainer's per-rank batch).
         prefetch: batches produced ahead in a background thread (0: produced in ``get_batch``).
         epoch_batches: batches of the nominal epoch.
+        group: ``batch -> batch`` applied to every batch where it is produced (in the producer
+            thread when prefetching), e.g. ``CLARPretrainer.add_group_indices``: the FPS + KNN
+            grouping, which syncs with the host, then runs beside the training step instead of in
+            it. Also settable with :meth:`set_group` before the first batch.
     """
 
     def __init__(self, source: StreamingPretrainSource, batch_size: int, *, prefetch: int = 2,
-                 epoch_batches: int = 1000) -> None:
+                 epoch_batches: int = 1000, group: Callable[[TensorDict], TensorDict] | None = None) -> None:
         self.source, self.batch_size = source, int(batch_size)
         self._len = self.batch_size * source.world_size * int(epoch_batches)
         self._prefetch = int(prefetch)
+        self._group = group
         self._iter: Any = None  # started by the first get_batch (after resume_at)
+
+    def set_group(self, group: Callable[[TensorDict], TensorDict] | None) -> None:
+        """Set the per-batch ``group`` function (see the class); only before the first batch."""
+        if self._iter is not None:
+            raise RuntimeError("set_group() must come before the first batch")
+        self._group = group
+
+    def _batches(self) -> Iterator[TensorDict]:
+        group = self._group
+        for batch in self.source.batches(self.batch_size):
+            yield batch if group is None else group(batch)
 
     def __len__(self) -> int:
         return self._len
 
     def _start(self) -> Any:
         if self._prefetch > 0:
-            self._iter = PrefetchQueue(lambda: self.source.batches(self.batch_size), self._prefetch,
-                                       device=_torch_device(self.source.device))
+            self._iter = PrefetchQueue(self._batches, self._prefetch, device=_torch_device(self.source.device))
         else:
-            self._iter = self.source.batches(self.batch_size)
+            self._iter = self._batches()
         return self._iter
 
     def resume_at(self, step: int) -> int:
