@@ -5,6 +5,7 @@
 # on an azimuth sweep of corner (recipes/experiments/camera_sweep.py). Resumable: rerun to finish.
 #   bash bench/camera_robust_cpu.sh            (outputs under outputs/camera_cpu/)
 #   TASK=reach O=outputs/camera_cpu_reach RUNS="plain randomised_cameras" bash bench/camera_robust_cpu.sh
+#   RAND='camera_randomization={azimuth_deg:[-120,120],...}' O=... RUNS=randomised_cameras bash bench/camera_robust_cpu.sh
 set -euo pipefail
 O=${O:-outputs/camera_cpu}
 TASK=${TASK:-button-press}
@@ -12,7 +13,8 @@ STEPS=${STEPS:-100}   # episode length of demos and evaluations (box-close's exp
 COLLECT="tasks=[$TASK] episodes=25 steps=$STEPS num_workers=1 backend=cpu"
 COMMON="tasks=[$TASK] collect=false collect_steps=$STEPS eval_steps=$STEPS num_train=20 num_val=5 eval_episodes=25 epochs=30 eval_every=10 progress=false rerun_episodes=0 num_workers=1 backend=cpu"
 AUG="augment.jitter_rot_deg=5 augment.jitter_trans_m=0.01 augment.dropout=0.1 augment.cutout_regions=1"
-RAND='camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'
+# RAND: the randomised demo cameras (default +-30 deg azimuth, +-10 elevation, 0.9-1.1 distance, per episode)
+RAND=${RAND:-'camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'}
 SWEEP="azimuth_deg=[-30,-15,0,15,30] elevation_deg=[0] distance_scale=[1] fovy_deg=[0] episodes=25 backend=cpu progress=false"
 python recipes/collect.py $COLLECT out_dir=$O/demos_plain
 python recipes/collect.py $COLLECT out_dir=$O/demos_rand "$RAND"
