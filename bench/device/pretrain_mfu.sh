@@ -3,7 +3,8 @@
 # tensordict wheels). Also stages carried dependency parts (.devdeps/site-*, sites_ref.pt) in
 # /tmp/dd for a later bench/device/sites.sh call on the same warm machine.
 #   ARGS: bench/pretrain.py arguments (default: base, batch 256,512, per-sample negatives,
-#   reduce-overhead, grouping outside the compiled step, a 3-step profile)
+#   reduce-overhead, grouping outside the compiled step, a 3-step profile); '--group producer' times
+#   the step with the grouping done by the stream's producer thread, and the grouping alone
 # A session's sequence (calls back to back, the machine stays warm 30 s):
 #   1. bash bench/device/pretrain_mfu.sh        carry .devdeps/site-02, .devdeps/sites_ref.pt, .benchwhl, .wc
 #      (.wc: Warp's sm_90 kernel cache, built here without a GPU by python bench/device/warp_aot.py)
