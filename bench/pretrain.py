@@ -235,6 +235,7 @@ def main(argv=None):
             configs += [(b, "bf16 + compile" + ("" if m == "default" else f" ({m})"), True, m) for m in modes]
     flops: dict[int, int] = {}
     profile_lines: list[str] = []
+    group_ms = None  # --group producer: the grouping's own time, at the first configuration
     for b, name, bf16, mode in configs:
         torch.manual_seed(0)
         if cuda:
@@ -251,7 +252,7 @@ def main(argv=None):
             flops[b] = count_flops(step_fn(model, batch, opt, bf16=False, device=dev, group=a.group))
         breaks = None
         if mode:
-            if a.group != "inside":
+            if a.group == "outside":  # "producer": step_fn has grouped the batch already
                 model.add_group_indices(batch)
             breaks = graph_breaks(model, batch, bf16=bf16, device=dev)
         try:
@@ -265,18 +266,14 @@ def main(argv=None):
         print(f"  {name}, batch {b}: {b / sec:,.0f} samples/s, {sec * 1e3:.1f} ms/step, "
               + ("" if breaks is None else f"{breaks} graph breaks, ")
               + f"{flops[b] / sec / 1e12:.1f} TFLOP/s, MFU {flops[b] / sec / peak:.1%}", flush=True)
+        if a.group == "producer" and group_ms is None:  # the producer thread's share of a batch: FPS + KNN alone
+            group_ms = time_steps(lambda: model.add_group_indices(batch), dev, a.steps, a.warmup) * 1e3
+            print(f"  grouping (FPS + KNN) alone, batch {b}: {group_ms:.1f} ms (in the producer thread)", flush=True)
         if a.profile and b == batches[0] and (name == "bf16" or name.startswith("bf16 + compile")):  # before and after compile
             profile_lines += ["", f"## profile: {name}, batch {b}", ""] + profile_steps(fn, dev, a.profile)
         del model, run_model, opt, batch
         if cuda:
             torch.cuda.empty_cache()
-    group_ms = None
-    if a.group == "producer":  # the producer thread's share of a batch: FPS + KNN alone
-        batch = synthetic_batch(batches[0], a.points, a.views, a.image_size, num_tasks, dev)
-        model = build(a.preset, dev, num_tasks, local_negatives=a.local_negatives)
-        group_ms = time_steps(lambda: model.add_group_indices(batch), dev, a.steps, a.warmup) * 1e3
-        print(f"  grouping (FPS + KNN) alone, batch {batches[0]}: {group_ms:.1f} ms (in the producer thread)", flush=True)
-        del model, batch
     base = rows[0]["samples_per_s"] / rows[0]["batch"] if rows and rows[0]["config"] == "eager fp32" else None
     lines = [
         f"# CLAR pre-training benchmark ({hw})",
