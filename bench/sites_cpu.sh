@@ -6,10 +6,48 @@
 # a task run side by side. Resumable: rerun to finish; a finished task is skipped.
 #   TASKS="hand-insert shelf-place" STEPS=200 bash bench/sites_cpu.sh      (outputs under outputs/sites_cpu_tasks/)
 #   A task whose run_on/ exists from an earlier run of the same protocol (copied in) is not retrained.
+#   MULTITASK=1: one multi-task head with language over all TASKS (the paper's multi-task table), on
+#   against off, outputs under $O/multitask/:
+#   MULTITASK=1 TASKS="button-press reach lever-pull" O=outputs/sites_cpu_multitask bash bench/sites_cpu.sh
 set -euo pipefail
 O=${O:-outputs/sites_cpu_tasks}
 TASKS=${TASKS:-hand-insert shelf-place sweep-into dial-turn}
 STEPS=${STEPS:-200}
+if [ "${MULTITASK:-0}" = 1 ]; then
+  d=$O/multitask; mkdir -p $d
+  list=$(echo $TASKS | tr ' ' ',')
+  COLLECT="tasks=[$list] episodes=25 steps=$STEPS num_workers=1 backend=cpu"
+  COMMON="tasks=[$list] multitask=true collect=false collect_steps=$STEPS eval_steps=$STEPS num_train=20 num_val=5 eval_episodes=25 epochs=30 eval_every=10 progress=false rerun_episodes=0 num_workers=1 backend=cpu"
+  [ -f $d/demos_on/.done ] || { python recipes/collect.py $COLLECT out_dir=$d/demos_on && touch $d/demos_on/.done; }
+  [ -f $d/demos_off/.done ] || { python recipes/collect.py $COLLECT out_dir=$d/demos_off "sitegroup=[0,0,0,0,0,0]" && touch $d/demos_off/.done; }
+  train() {  # train on|off
+    [ -f $d/run_$1/.done ] || { python recipes/bc.py --config-name quickstart $COMMON demos=$d/demos_$1 run_dir=$d/run_$1 resume=auto \
+      > $d/run_$1.log 2>&1 && touch $d/run_$1/.done; }
+  }
+  train on & train off & wait
+  python - "$d" <<'PY'
+import json, sys
+from pathlib import Path
+d = Path(sys.argv[1])
+on, off = (json.loads((d / f"run_{s}/results.json").read_text())["tasks"] for s in ("on", "off"))
+pct = lambda x: f"{100 * x:.0f} %"
+ci = lambda c: f"{100 * c[0]:.0f}-{100 * c[1]:.0f}"
+lines = ["| task | best on | best off | final on | final off | Δ best | Δ final |", "|---|---|---|---|---|---|---|"]
+for task in on:
+    a, b = on[task], off[task]
+    lines.append(f"| {task} | {pct(a['best_success'])} ({ci(a['best_ci95'])}) | {pct(b['best_success'])} ({ci(b['best_ci95'])}) "
+                 f"| {pct(a['final_success'])} ({ci(a['final_ci95'])}) | {pct(b['final_success'])} ({ci(b['final_ci95'])}) "
+                 f"| {100 * (a['best_success'] - b['best_success']):+.0f} | {100 * (a['final_success'] - b['final_success']):+.0f} |")
+m = lambda r, k: 100 * sum(v[k] for v in r.values()) / len(r)
+lines.append(f"| mean | {m(on, 'best_success'):.1f} % | {m(off, 'best_success'):.1f} % | {m(on, 'final_success'):.1f} % "
+             f"| {m(off, 'final_success'):.1f} % | {m(on, 'best_success') - m(off, 'best_success'):+.1f} "
+             f"| {m(on, 'final_success') - m(off, 'final_success'):+.1f} |")
+text = "\n".join(lines) + "\n"
+(d / "sites_cpu_multitask.md").write_text(text)
+print(text)
+PY
+  exit 0
+fi
 for task in $TASKS; do
   d=$O/$task
   COLLECT="tasks=[$task] episodes=25 steps=$STEPS num_workers=1 backend=cpu"
