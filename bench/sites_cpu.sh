@@ -13,18 +13,22 @@ set -euo pipefail
 O=${O:-outputs/sites_cpu_tasks}
 TASKS=${TASKS:-hand-insert shelf-place sweep-into dial-turn}
 STEPS=${STEPS:-200}
-if [ "${MULTITASK:-0}" = 1 ]; then
-  d=$O/multitask; mkdir -p $d
-  list=$(echo $TASKS | tr ' ' ',')
-  COLLECT="tasks=[$list] episodes=25 steps=$STEPS num_workers=1 backend=cpu"
-  COMMON="tasks=[$list] multitask=true collect=false collect_steps=$STEPS eval_steps=$STEPS num_train=20 num_val=5 eval_episodes=25 epochs=30 eval_every=10 progress=false rerun_episodes=0 num_workers=1 backend=cpu"
+pair() {  # pair DIR TASK[,TASK...] [EXTRA]: collect on/off demos into DIR, then train on and off side by side
+  local d=$1 list=$2 extra=${3:-}
+  local COLLECT="tasks=[$list] episodes=25 steps=$STEPS num_workers=1 backend=cpu"
+  local COMMON="tasks=[$list] $extra collect=false collect_steps=$STEPS eval_steps=$STEPS num_train=20 num_val=5 eval_episodes=25 epochs=30 eval_every=10 progress=false rerun_episodes=0 num_workers=1 backend=cpu"
+  mkdir -p $d
   [ -f $d/demos_on/.done ] || { python recipes/collect.py $COLLECT out_dir=$d/demos_on && touch $d/demos_on/.done; }
   [ -f $d/demos_off/.done ] || { python recipes/collect.py $COLLECT out_dir=$d/demos_off "sitegroup=[0,0,0,0,0,0]" && touch $d/demos_off/.done; }
-  train() {  # train on|off
-    [ -f $d/run_$1/.done ] || { python recipes/bc.py --config-name quickstart $COMMON demos=$d/demos_$1 run_dir=$d/run_$1 resume=auto \
-      > $d/run_$1.log 2>&1 && touch $d/run_$1/.done; }
-  }
-  train on & train off & wait
+  for s in on off; do
+    [ -f $d/run_$s/.done ] || { python recipes/bc.py --config-name quickstart $COMMON demos=$d/demos_$s run_dir=$d/run_$s resume=auto \
+      > $d/run_$s.log 2>&1 && touch $d/run_$s/.done; } &
+  done
+  wait
+}
+if [ "${MULTITASK:-0}" = 1 ]; then
+  d=$O/multitask
+  pair $d "$(echo $TASKS | tr ' ' ',')" multitask=true
   python - "$d" <<'PY'
 import json, sys
 from pathlib import Path
@@ -39,9 +43,10 @@ for task in on:
                  f"| {pct(a['final_success'])} ({ci(a['final_ci95'])}) | {pct(b['final_success'])} ({ci(b['final_ci95'])}) "
                  f"| {100 * (a['best_success'] - b['best_success']):+.0f} | {100 * (a['final_success'] - b['final_success']):+.0f} |")
 m = lambda r, k: 100 * sum(v[k] for v in r.values()) / len(r)
+signed = lambda x: f"{round(x, 1) + 0.0:+.1f}"  # + 0.0: no "-0.0"
 lines.append(f"| mean | {m(on, 'best_success'):.1f} % | {m(off, 'best_success'):.1f} % | {m(on, 'final_success'):.1f} % "
-             f"| {m(off, 'final_success'):.1f} % | {m(on, 'best_success') - m(off, 'best_success'):+.1f} "
-             f"| {m(on, 'final_success') - m(off, 'final_success'):+.1f} |")
+             f"| {m(off, 'final_success'):.1f} % | {signed(m(on, 'best_success') - m(off, 'best_success'))} "
+             f"| {signed(m(on, 'final_success') - m(off, 'final_success'))} |")
 text = "\n".join(lines) + "\n"
 (d / "sites_cpu_multitask.md").write_text(text)
 print(text)
@@ -49,16 +54,7 @@ PY
   exit 0
 fi
 for task in $TASKS; do
-  d=$O/$task
-  COLLECT="tasks=[$task] episodes=25 steps=$STEPS num_workers=1 backend=cpu"
-  COMMON="tasks=[$task] collect=false collect_steps=$STEPS eval_steps=$STEPS num_train=20 num_val=5 eval_episodes=25 epochs=30 eval_every=10 progress=false rerun_episodes=0 num_workers=1 backend=cpu"
-  [ -f $d/demos_on/.done ] || { python recipes/collect.py $COLLECT out_dir=$d/demos_on && touch $d/demos_on/.done; }
-  [ -f $d/demos_off/.done ] || { python recipes/collect.py $COLLECT out_dir=$d/demos_off "sitegroup=[0,0,0,0,0,0]" && touch $d/demos_off/.done; }
-  train() {  # train on|off
-    [ -f $d/run_$1/.done ] || { python recipes/bc.py --config-name quickstart $COMMON demos=$d/demos_$1 run_dir=$d/run_$1 resume=auto \
-      > $d/run_$1.log 2>&1 && touch $d/run_$1/.done; }
-  }
-  train on & train off & wait
+  pair $O/$task $task
 done
 # the table: every finished task under $O, sites on against off (95 % Wilson intervals of one evaluation)
 python - "$O" <<'PY'
