@@ -26,60 +26,52 @@ pair() {  # pair DIR TASK[,TASK...] [EXTRA]: collect on/off demos into DIR, then
   done
   wait
 }
-if [ "${MULTITASK:-0}" = 1 ]; then
-  d=$O/multitask
-  pair $d "$(echo $TASKS | tr ' ' ',')" multitask=true
-  python - "$d" <<'PY'
+# the table, sites on against off (95 % Wilson intervals of one evaluation): MULTITASK=1 the tasks of
+# $O/multitask's one run, else every finished task under $O
+table() {  # table multitask|tasks
+  python - "$O" "$1" <<'PY'
 import json, sys
 from pathlib import Path
-d = Path(sys.argv[1])
-on, off = (json.loads((d / f"run_{s}/results.json").read_text())["tasks"] for s in ("on", "off"))
+root, mode = Path(sys.argv[1]), sys.argv[2]
+load = lambda d, s: json.loads((d / f"run_{s}/results.json").read_text())
+rows = []  # (task, episode steps, on, off)
+if mode == "multitask":
+    on, off = (load(root / "multitask", s)["tasks"] for s in ("on", "off"))
+    rows = [(task, None, on[task], off[task]) for task in on]
+    out = root / "multitask" / "sites_cpu_multitask.md"
+else:
+    for d in sorted(p for p in root.iterdir() if (p / "run_on/results.json").exists() and (p / "run_off/results.json").exists()):
+        on, off = load(d, "on"), load(d, "off")
+        rows.append((d.name, on["config"]["eval_steps"], on["tasks"][d.name], off["tasks"][d.name]))
+    out = root / "sites_cpu.md"
+steps = mode != "multitask"  # a steps column: the tasks' runs may differ in episode length
 pct = lambda x: f"{100 * x:.0f} %"
 ci = lambda c: f"{100 * c[0]:.0f}-{100 * c[1]:.0f}"
-lines = ["| task | best on | best off | final on | final off | Δ best | Δ final |", "|---|---|---|---|---|---|---|"]
-for task in on:
-    a, b = on[task], off[task]
-    lines.append(f"| {task} | {pct(a['best_success'])} ({ci(a['best_ci95'])}) | {pct(b['best_success'])} ({ci(b['best_ci95'])}) "
-                 f"| {pct(a['final_success'])} ({ci(a['final_ci95'])}) | {pct(b['final_success'])} ({ci(b['final_ci95'])}) "
-                 f"| {100 * (a['best_success'] - b['best_success']):+.0f} | {100 * (a['final_success'] - b['final_success']):+.0f} |")
-m = lambda r, k: 100 * sum(v[k] for v in r.values()) / len(r)
 signed = lambda x: f"{round(x, 1) + 0.0:+.1f}"  # + 0.0: no "-0.0"
-lines.append(f"| mean | {m(on, 'best_success'):.1f} % | {m(off, 'best_success'):.1f} % | {m(on, 'final_success'):.1f} % "
-             f"| {m(off, 'final_success'):.1f} % | {signed(m(on, 'best_success') - m(off, 'best_success'))} "
-             f"| {signed(m(on, 'final_success') - m(off, 'final_success'))} |")
+cols = ["task"] + (["steps"] if steps else []) + ["best on", "best off", "final on", "final off", "Δ best", "Δ final"]
+lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+for task, n_steps, a, b in rows:
+    lines.append(f"| {task} | " + (f"{n_steps} | " if steps else "") + f"{pct(a['best_success'])} ({ci(a['best_ci95'])}) "
+                 f"| {pct(b['best_success'])} ({ci(b['best_ci95'])}) | {pct(a['final_success'])} ({ci(a['final_ci95'])}) "
+                 f"| {pct(b['final_success'])} ({ci(b['final_ci95'])}) "
+                 f"| {100 * (a['best_success'] - b['best_success']):+.0f} | {100 * (a['final_success'] - b['final_success']):+.0f} |")
+if rows:
+    m = lambda i, k: 100 * sum(r[i][k] for r in rows) / len(rows)
+    label = f"mean ({len(rows)} tasks) |" if steps else "mean"
+    lines.append(f"| {label} | {m(2, 'best_success'):.1f} % | {m(3, 'best_success'):.1f} % | {m(2, 'final_success'):.1f} % "
+                 f"| {m(3, 'final_success'):.1f} % | {signed(m(2, 'best_success') - m(3, 'best_success'))} "
+                 f"| {signed(m(2, 'final_success') - m(3, 'final_success'))} |")
 text = "\n".join(lines) + "\n"
-(d / "sites_cpu_multitask.md").write_text(text)
+out.write_text(text)
 print(text)
 PY
-  exit 0
+}
+if [ "${MULTITASK:-0}" = 1 ]; then
+  pair $O/multitask "$(echo $TASKS | tr ' ' ',')" multitask=true
+  table multitask
+else
+  for task in $TASKS; do
+    pair $O/$task $task
+  done
+  table tasks
 fi
-for task in $TASKS; do
-  pair $O/$task $task
-done
-# the table: every finished task under $O, sites on against off (95 % Wilson intervals of one evaluation)
-python - "$O" <<'PY'
-import json, sys
-from pathlib import Path
-root = Path(sys.argv[1])
-pct = lambda x: f"{100 * x:.0f} %"
-ci = lambda c: f"{100 * c[0]:.0f}-{100 * c[1]:.0f}"
-lines = ["| task | steps | best on | best off | final on | final off | Δ best | Δ final |", "|---|---|---|---|---|---|---|---|"]
-sums = [0.0, 0.0, 0.0, 0.0, 0]
-for d in sorted(p for p in root.iterdir() if (p / "run_on/results.json").exists() and (p / "run_off/results.json").exists()):
-    on, off = (json.loads((d / f"run_{s}/results.json").read_text()) for s in ("on", "off"))
-    t_on, t_off = on["tasks"][d.name], off["tasks"][d.name]
-    lines.append(f"| {d.name} | {on['config']['eval_steps']} | {pct(t_on['best_success'])} ({ci(t_on['best_ci95'])}) "
-                 f"| {pct(t_off['best_success'])} ({ci(t_off['best_ci95'])}) | {pct(t_on['final_success'])} ({ci(t_on['final_ci95'])}) "
-                 f"| {pct(t_off['final_success'])} ({ci(t_off['final_ci95'])}) "
-                 f"| {100 * (t_on['best_success'] - t_off['best_success']):+.0f} | {100 * (t_on['final_success'] - t_off['final_success']):+.0f} |")
-    for i, v in enumerate((t_on["best_success"], t_off["best_success"], t_on["final_success"], t_off["final_success"])):
-        sums[i] += v
-    sums[4] += 1
-if sums[4]:
-    n = sums[4]
-    lines.append(f"| mean ({n} tasks) | | {100 * sums[0] / n:.1f} % | {100 * sums[1] / n:.1f} % | {100 * sums[2] / n:.1f} % "
-                 f"| {100 * sums[3] / n:.1f} % | {100 * (sums[0] - sums[1]) / n:+.1f} | {100 * (sums[2] - sums[3]) / n:+.1f} |")
-text = "\n".join(lines) + "\n"
-(root / "sites_cpu.md").write_text(text)
-print(text)
-PY
