@@ -15,21 +15,22 @@ COMMON="tasks=[$TASK] collect=false collect_steps=$STEPS eval_steps=$STEPS num_t
 AUG="augment.jitter_rot_deg=5 augment.jitter_trans_m=0.01 augment.dropout=0.1 augment.cutout_regions=1"
 # RAND: the randomised demo cameras (default +-30 deg azimuth, +-10 elevation, 0.9-1.1 distance, per episode)
 RAND=${RAND:-'camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'}
-SWEEP="azimuth_deg=[-30,-15,0,15,30] elevation_deg=[0] distance_scale=[1] fovy_deg=[0] episodes=25 backend=cpu progress=false"
+SWEEP="camera=corner azimuth_deg=[-30,-15,0,15,30] elevation_deg=[0] distance_scale=[1] fovy_deg=[0] episodes=25 backend=cpu progress=false"
+RUNS=${RUNS:-plain augment randomised_cameras randomised_augment}  # a subset: e.g. RUNS="plain randomised_cameras"; fused: corner + corner2
 python recipes/collect.py $COLLECT out_dir=$O/demos_plain
-python recipes/collect.py $COLLECT out_dir=$O/demos_rand "$RAND"
+case " $RUNS " in *" randomised_"*) python recipes/collect.py $COLLECT out_dir=$O/demos_rand "$RAND";; esac
+case " $RUNS " in *" fused "*) python recipes/collect.py $COLLECT out_dir=$O/demos_fused cameras=[corner,corner2];; esac
 run() {  # run NAME DEMOS extra...
   local n=$1 d=$2; shift 2
   [ -f $O/$n/.done ] || { python recipes/bc.py --config-name quickstart $COMMON demos=$O/$d run_dir=$O/$n resume=auto "$@" && touch $O/$n/.done; }
   [ -d $O/$n/eval_best_corner2 ] || python recipes/eval.py run_dir=$O/$n cameras=[corner2] backend=cpu progress=false out_dir=$O/$n/eval_best_corner2
   python recipes/experiments/camera_sweep.py run_dir=$O/$n $SWEEP "extra={training: $n}"
 }
-RUNS=${RUNS:-plain augment randomised_cameras randomised_augment}  # a subset: e.g. RUNS="plain randomised_cameras"
-declare -A DEMOS=([plain]=demos_plain [augment]=demos_plain [randomised_cameras]=demos_rand [randomised_augment]=demos_rand)
-declare -A EXTRA=([plain]="" [augment]="$AUG" [randomised_cameras]="" [randomised_augment]="$AUG")
+declare -A DEMOS=([plain]=demos_plain [augment]=demos_plain [randomised_cameras]=demos_rand [randomised_augment]=demos_rand [fused]=demos_fused)
+declare -A EXTRA=([plain]="" [augment]="$AUG" [randomised_cameras]="" [randomised_augment]="$AUG" [fused]="")
 compare=""
 for n in $RUNS; do
-  [ -n "${DEMOS[$n]:-}" ] || { echo "unknown run '$n'; choices: plain augment randomised_cameras randomised_augment" >&2; exit 2; }
+  [ -n "${DEMOS[$n]:-}" ] || { echo "unknown run '$n'; choices: plain augment randomised_cameras randomised_augment fused" >&2; exit 2; }
   run $n ${DEMOS[$n]} ${EXTRA[$n]}
   compare="$compare${compare:+, }$n: $O/$n/camera_sweep_best_corner"
 done
