@@ -24,6 +24,7 @@ from tensordict import TensorDict
 
 from clar_rl import keys
 from clar_rl.bc import BCConfig, EncoderConfig, _param_groups, build_policy, train_step
+from clar_rl.envs.tasks import ALL_TASKS
 
 CHECKPOINT = "assets/checkpoints/clar_small_metaworld35/step_001002"
 
@@ -50,7 +51,9 @@ def _batch(policy, T: int, B: int, N: int, device: torch.device, g: torch.Genera
 
 
 def bench_kind(kind: str, args, device: torch.device) -> dict:
-    tasks = ["reach"] * args.tasks  # task names only label the heads here
+    if not 1 <= args.tasks <= len(ALL_TASKS):
+        raise SystemExit(f"--tasks must be in 1..{len(ALL_TASKS)}, got {args.tasks}")
+    tasks = list(ALL_TASKS[:args.tasks])  # distinct names (a config refuses repeats); they only label the heads here
     enc = _encoder(kind, args.preset)
     cfg = BCConfig(tasks=tasks, encoder=enc, batch_size=args.batch)
     stacked = build_policy(cfg).to(device).train()
