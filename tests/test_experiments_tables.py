@@ -77,7 +77,6 @@ def test_main_table_two_tasks_parallel_workers(tiny):
         tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["resnet"])
 
 
-@pytest.mark.slow
 def test_main_table_every_row(tiny, tiny_checkpoint):
     """Every row of the main table end to end on the CPU: CLAR frozen and fine-tuned (its own encoder
     lr), CLAR from random init trained end to end, PointNet, DP3 (with and without Lift3D's

@@ -14,6 +14,7 @@ from clar_rl import keys
 from clar_rl.envs import ScriptedExpert, make_metaworld_env
 from clar_rl.envs.batched_experts import BatchedScriptedExpert, batched_expert_action
 from clar_rl.envs.metaworld_warp import _TOUCHING_KINDS, MetaWorldWarpEnv, matrix_to_quat_scipy, shutdown_reset_workers
+from clar_rl.envs.tasks import EVAL_TASKS
 from clar_rl.envs.warp_tasks import WARP_TASKS
 
 # Largest |warp - C| of hand and object positions (metres) over 50 expert steps from the same
@@ -68,7 +69,15 @@ def _cpu_rollout_pair(task: str, seed: int, steps: int):
     cpu.close()
 
 
-@pytest.mark.parametrize("task", WARP_TASKS)
+# Run by default: the 15 tasks the tables evaluate and the other tasks whose tolerance notes name a
+# special case (pucks' flush margins, the phantom mug contact, 1-3 contact switching); the other
+# tasks are marked slow (README: the slow set).
+TRACKED_BY_DEFAULT = set(EVAL_TASKS) | {"coffee-pull", "plate-slide-back-side", "plate-slide-side", "basketball",
+                                        "door-open", "button-press"}
+
+
+@pytest.mark.parametrize("task", [t if t in TRACKED_BY_DEFAULT else pytest.param(t, marks=pytest.mark.slow)
+                                  for t in WARP_TASKS])
 def test_tracks_c_mujoco_for_50_steps(task):
     hand = obj = 0.0
     for k, td, ctd in _cpu_rollout_pair(task, seed=0, steps=50):
