@@ -54,7 +54,7 @@ if [ "$PHASE" = launch ]; then
     compile=${COMPILE:-false} run_dir=$R progress=false resume=$RESUME ${PT_ARGS:-}"
   echo "pretrain: $ARGS" | tr -s ' \n' ' '; echo
   date +%s > $L/launched
-  setsid nohup bash -c "python recipes/pretrain.py $(echo $ARGS) > $L/pretrain.log 2>&1 & echo \$! > $L/pretrain.pid; wait \$!; echo \$? > $L/pretrain.rc" \
+  setsid nohup bash -c "python recipes/pretrain.py $(set -f; printf '%q ' $ARGS) > $L/pretrain.log 2>&1 & echo \$! > $L/pretrain.pid; wait \$!; echo \$? > $L/pretrain.rc" \
     > /dev/null 2>&1 < /dev/null &
   sleep 2
 fi

@@ -32,10 +32,14 @@ start() {  # start NAME args...: a detached job (own session), output in $L/NAME
   local n=$1; shift
   [ -f $L/$n.started ] && return 0
   touch $L/$n.started
-  setsid nohup bash -c "timeout -k 20 -s INT $JOB_S python $* > $L/$n.log 2>&1; echo \$? > $L/$n.rc" \
+  # each argument quoted for the inner shell: an override such as groups={easy:[reach],hard:[..]} would
+  # otherwise be brace-expanded there into several words
+  local args; args=$(printf '%q ' "$@")
+  setsid nohup bash -c "timeout -k 20 -s INT $JOB_S python $args > $L/$n.log 2>&1; echo \$? > $L/$n.rc" \
     > /dev/null 2>&1 < /dev/null &
 }
 if [ "$PHASE" = launch ]; then
+  set -f  # no globbing of the overrides' [..] while the jobs' arguments are split
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
   if [ "${MAIN:-1}" = 1 ]; then
     start main_sites $TAB table=main out_dir=$E/main_sites demo.out_dir=/tmp/demos_sites ${MAIN_ARGS:-}
@@ -50,6 +54,7 @@ if [ "$PHASE" = launch ]; then
   if [ "${PERSPECTIVE:-0}" = 1 ]; then
     start perspective_sites $TAB table=perspective out_dir=$E/perspective_sites demo.out_dir=/tmp/demos_persp_sites
   fi
+  set +f
   sleep 5
   # SITES_CHECK=0: skip the CUDA-against-CPU render check (measured before; its timings would share the GPU)
   [ "${SITES_CHECK:-1}" = 1 ] && timeout 240 python bench/device/sites_check.py "$OUT" $(ls /tmp/dd/sites_ref.pt 2>/dev/null) 2>&1 | grep -v "^Module \|^Warp\|^   " | tail -12
