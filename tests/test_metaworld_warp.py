@@ -69,9 +69,9 @@ def _cpu_rollout_pair(task: str, seed: int, steps: int):
     cpu.close()
 
 
-# Run by default: the 15 tasks the tables evaluate and the other tasks whose tolerance notes name a
-# special case (pucks' flush margins, the phantom mug contact, 1-3 contact switching); the other
-# tasks are marked slow (README: the slow set).
+# Run by default: the 15 tasks the tables evaluate and six more (coffee-pull's phantom mug contact,
+# a puck with flush margins, plate-slide-side's 1-3 contact switching, a hinged door, a thrown ball,
+# and button-press of the multi-task and perspective tables); the other 29 are slow (README).
 TRACKED_BY_DEFAULT = set(EVAL_TASKS) | {"coffee-pull", "plate-slide-back-side", "plate-slide-side", "basketball",
                                         "door-open", "button-press"}
 
