@@ -255,3 +255,35 @@ def test_two_cameras_fuse_in_the_demos_and_in_evaluation(tmp_path):
     (a, na), (b, nb) = single("corner", seed), single("corner2", seed)
     n = int(obs[keys.POINT_CLOUD_NUM_VALID][0])
     assert n == na + nb and _distinct(obs[keys.POINT_CLOUD][0], n) == a | b
+
+
+def test_readers_share_a_finished_set_while_another_process_holds_its_lock(tmp_path):
+    """Any number of jobs read one complete set: a complete set is never locked for reading, so a
+    process holding the set's lock (a second job) blocks nobody; an unfinished set still has one
+    writer."""
+    import subprocess
+    import sys
+    import textwrap
+
+    from clar_rl.store import FolderLocked
+
+    out = tmp_path / "demos"
+    cfg = DemoConfig(out_dir=str(out), episodes=1, **SMALL)
+    first = collect_demos(cfg, progress=False)
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        from clar_rl.store import FolderLock
+        with FolderLock({str(out)!r}):
+            print("held", flush=True)
+            sys.stdin.readline()
+    """)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        again = collect_demos(cfg, progress=False)  # the set is complete: read without the lock
+        assert again["reach"]["kept"] == first["reach"]["kept"] == 1
+        assert again["_seconds"] == 0.0
+        assert load_demos(out, "reach").batch_size[0] == 1
+        with pytest.raises(FolderLocked, match="another process"):  # more episodes: a writer, refused
+            collect_demos(DemoConfig(out_dir=str(out), episodes=2, **SMALL), progress=False)
+    finally:
+        holder.communicate("\n", timeout=30)

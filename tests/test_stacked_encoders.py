@@ -225,3 +225,31 @@ def test_state_encoder_reads_the_current_hand_gripper_and_object_poses():
     assert policy.in_keys == [keys.STATE, keys.ROBOT_STATE]
     td = policy(TensorDict({keys.STATE: state, keys.ROBOT_STATE: torch.zeros(2, 4)}, [2]))
     assert td.get("action").shape == (2, 4)
+
+
+def test_stacked_attention_is_batched_by_vmap_and_matches_the_fused_kernel():
+    """The stacked copy runs attention as plain matmuls (the fused kernels fail under vmap on CUDA
+    and have no batching rule on the CPU, where torch fell back to a loop over tasks with a
+    warning); the same maths as the fused kernel, and an unstacked encoder is fused again."""
+    import warnings
+
+    from clar_rl.models.encoder import Attention
+
+    torch.manual_seed(0)
+    encs = [build_encoder("clar_scratch", preset="tiny") for _ in range(2)]
+    stacked = StackedEncoder(encs).eval()
+    assert [m.fused for m in stacked.modules() if isinstance(m, Attention)] and \
+        not any(m.fused for m in stacked.modules() if isinstance(m, Attention))
+    pts = torch.rand(2, 3, 128, 3) - 0.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "performance drop ... batching rule" fallback
+        out = stacked(*stacked.prepare(pts))
+    for t in range(2):
+        alone = stacked.unstack(t).eval()
+        assert all(m.fused for m in alone.modules() if isinstance(m, Attention))
+        torch.testing.assert_close(out[t], encs[t].eval()(pts[t]), rtol=1e-5, atol=1e-5)
+    attn = Attention(32, 4)
+    x = torch.randn(5, 7, 32)
+    fused = attn(x)
+    attn.fused = False
+    torch.testing.assert_close(attn(x), fused, rtol=1e-5, atol=1e-6)

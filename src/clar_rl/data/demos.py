@@ -354,7 +354,8 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
     ``"auto"`` is stored as what it resolved to); a task is complete once it has ``episodes`` kept
     episodes or ``max_attempts`` tries. Returns task -> {attempts, kept, acceptance, complete, seconds}.
 
-    One collection at a time writes ``out_dir`` (:class:`~clar_rl.store.FolderLock`).
+    One collection at a time writes ``out_dir`` (:class:`~clar_rl.store.FolderLock`); a set that is
+    already complete is only read, without the lock, so any number of jobs share a finished set.
 
     Raises:
         DemoSetMismatch: ``out_dir`` holds a demo set made with other settings (names the fields).
@@ -365,11 +366,29 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
     root = Path(cfg.out_dir)
     identity = cfg.identity()
     _check_root(root, identity)  # before the lock: a refused request creates nothing
+    done = _complete_summary(cfg, root)
+    if done is not None:  # nothing to write: readers never take the writer's lock
+        return {**done, "_seconds": 0.0}
     with FolderLock(root, purpose="collecting demonstrations into"):
         _check_root(root, identity)
         for t in cfg.tasks:
             _remove_stale_temps(root / t)
         return _collect(cfg, root, identity, progress)
+
+
+def _complete_summary(cfg: DemoConfig, root: Path) -> dict[str, dict[str, Any]] | None:
+    """task -> its finished manifest's counts when every task of ``cfg`` is complete with at least
+    ``cfg.episodes`` kept episodes (what :func:`_collect` would leave as is); else ``None``."""
+    out = {}
+    for t in cfg.tasks:
+        s = demo_task_status(root, t)
+        if not s["complete"] or s["kept"] < cfg.episodes:
+            return None
+        m = read_manifest(root / t)
+        if m["counts"].get("kept") != s["kept"]:
+            return None
+        out[t] = {**m["counts"], "acceptance": m["acceptance"], "complete": True}
+    return out
 
 
 def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bool) -> dict[str, dict[str, Any]]:
@@ -444,10 +463,8 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
                     "first_success": [int(result.first_success[i]) for i in idx]}
             _ensure_root(root, identity)
             _write_shard(root / t, status[t]["rounds"], episodes, meta)
-    out = {}
-    for t in cfg.tasks:
-        m = read_manifest(root / t)
-        out[t] = {**m["counts"], "acceptance": m["acceptance"], "complete": True}
+    out = _complete_summary(cfg, root)
+    assert out is not None, "every task finished above"
     out["_seconds"] = time.perf_counter() - t_start  # type: ignore[assignment]
     return out
 

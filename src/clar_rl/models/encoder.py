@@ -179,19 +179,35 @@ class DropPath(nn.Module):
 
 
 class Attention(nn.Module):
-    """Multi-head self-attention on (B, L, D) through ``scaled_dot_product_attention``."""
+    """Multi-head self-attention on (B, L, D).
+
+    ``fused=True`` (default): ``scaled_dot_product_attention`` (flash / memory-efficient kernels on
+    GPU). ``fused=False``: the same maths as two matmuls and a softmax, which every ``vmap`` batching
+    rule covers: :class:`~clar_rl.policies.StackedEncoder` switches its copy to it, because under
+    ``vmap`` the fused CUDA kernels fail in the backward (torch 2.11 + CUDA 13: "LSE is not correctly
+    aligned (strideH)") and CPU attention has no batching rule at all (a Python loop over tasks).
+    """
 
     def __init__(self, dim: int, num_heads: int, qkv_bias: bool = False):
         super().__init__()
         self.num_heads = num_heads
+        self.fused = True
         self.qkv = nn.Linear(dim, dim * 3, bias=qkv_bias)
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, L, D = x.shape
         q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, D // self.num_heads).permute(2, 0, 3, 1, 4)
-        x = F.scaled_dot_product_attention(q, k, v)  # (B, heads, L, D/heads)
+        if self.fused:
+            x = F.scaled_dot_product_attention(q, k, v)  # (B, heads, L, D/heads)
+        else:
+            # L is the patch count (64 for the presets): the (B, heads, L, L) weights are small
+            weights = (q @ k.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
+            x = weights.softmax(dim=-1) @ v
         return self.proj(x.transpose(1, 2).reshape(B, L, D))
+
+    def extra_repr(self) -> str:
+        return "" if self.fused else "fused=False"
 
 
 class Block(nn.Module):

@@ -24,12 +24,13 @@ changes nothing).
 from __future__ import annotations
 
 import copy
-import warnings
 from collections.abc import Sequence
 
 import torch
 from torch import nn
 from torch.func import functional_call, vmap
+
+from clar_rl.models.encoder import Attention
 
 __all__ = ["StackedEncoder"]
 
@@ -43,6 +44,14 @@ def _replace(module: nn.Module, name: str, value: torch.Tensor) -> None:
         m._parameters[leaf] = value if isinstance(value, nn.Parameter) else nn.Parameter(value, value.requires_grad)
     else:
         m._buffers[leaf] = value
+
+
+def _set_fused_attention(module: nn.Module, fused: bool) -> None:
+    """Switch every :class:`~clar_rl.models.encoder.Attention` in ``module`` between the fused
+    kernel and plain matmuls (the fused CUDA kernels fail under ``vmap``; see ``Attention``)."""
+    for m in module.modules():
+        if isinstance(m, Attention):
+            m.fused = fused
 
 
 class _Prepared(nn.Module):
@@ -86,6 +95,7 @@ class StackedEncoder(nn.Module):
         self.in_key = first.in_key
         self.randomness = randomness
         net = copy.deepcopy(first)
+        _set_fused_attention(net, False)  # plain matmuls: vmap batches them on every device
         for name, p in first.named_parameters():
             stacked = torch.stack([dict(e.named_parameters())[name].detach() for e in encoders]).clone()
             _replace(net, name, nn.Parameter(stacked, requires_grad=p.requires_grad))
@@ -125,11 +135,7 @@ class StackedEncoder(nn.Module):
         def one(p, b, *x):
             return functional_call(self.net, (p, b), x)
 
-        with warnings.catch_warnings():
-            # CPU attention has no vmap rule: torch loops over the tasks (correct, and said once per
-            # call otherwise); CUDA's flash / memory-efficient attention kernels have one
-            warnings.filterwarnings("ignore", message="There is a performance drop because we have not yet implemented the batching rule")
-            return vmap(one, randomness=self.randomness)(params, buffers, *inputs)
+        return vmap(one, randomness=self.randomness)(params, buffers, *inputs)
 
     def forward(self, *prepared: torch.Tensor) -> torch.Tensor:
         """Prepared inputs ``(T, B, ...)`` (slice t = task t's rows) -> ``(T, B, D)``."""
@@ -177,6 +183,7 @@ class StackedEncoder(nn.Module):
     def unstack(self, t: int) -> nn.Module:
         """Encoder ``t`` as a standalone module (a copy: e.g. a one-task policy, or a test's reference)."""
         enc = copy.deepcopy(self.net.m)  # the live module (its settings, e.g. a drop-path rate changed since)
+        _set_fused_attention(enc, True)  # alone, it runs outside vmap again
         for name, p in self.net.m.named_parameters():
             _replace(enc, name, nn.Parameter(p[t].detach().clone(), requires_grad=p.requires_grad))
         for name, b in self.net.m.named_buffers():
