@@ -14,7 +14,7 @@
 # checkpoints, no demos; at most ~16 MB) and printing each stage's time and the GPU's utilisation.
 # A fresh machine starts again from the staging; the archives that came back hold every finished row.
 #
-# ROWS: the rows (default all six); EVAL_EVERY (10), EPOCHS (150); PHYSICS: the evaluation physics
+# PIPELINE=0: the stacked-encoder check alone (a short window). ROWS: the rows (default all six); EVAL_EVERY (10), EPOCHS (150); PHYSICS: the evaluation physics
 # (warp: on the GPU, default; cpu: C MuJoCo workers, which 6 concurrent rows share); BC_WORKERS (cpu only).
 set -uo pipefail
 T0=$(date +%s)
@@ -55,7 +55,7 @@ if [ "$PHASE" = launch ] && [ ! -f $L/pipeline.started ]; then
   # the check first: it shares the GPU only with the collection (CPU physics)
   setsid nohup bash -c "t=\$(date +%s); timeout 400 python bench/device/stacked_check.py > $L/stacked_check.md 2> $L/stacked_check.err; \
     echo \$? > $L/stacked_check.rc; echo \"stacked_check \$(( \$(date +%s) - t )) s\" >> $L/stages.txt" > /dev/null 2>&1 < /dev/null &
-  cat > /tmp/mt_pipeline.sh <<EOF
+  [ "${PIPELINE:-1}" = 1 ] && cat > /tmp/mt_pipeline.sh <<EOF
 set -uf
 stage() { local n=\$1; shift; local t=\$(date +%s); touch $L/\$n.started
   timeout -k 20 -s INT $JOB_S python "\$@" > $L/\$n.log 2>&1; local rc=\$?; echo \$rc > $L/\$n.rc
@@ -76,7 +76,7 @@ rows=""
 for r in $ROWS; do ln -sfn $E/row_\$r/\${r}_seed$SEED $E/merged/\${r}_seed$SEED; rows="\$rows,\$r"; done
 stage merge $TAB main_rows=[\${rows#,}] out_dir=$E/merged
 EOF
-  setsid nohup bash /tmp/mt_pipeline.sh > $L/pipeline.log 2>&1 < /dev/null &
+  [ "${PIPELINE:-1}" = 1 ] && setsid nohup bash /tmp/mt_pipeline.sh > $L/pipeline.log 2>&1 < /dev/null &
   sleep 5
 fi
 
