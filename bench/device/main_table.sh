@@ -14,7 +14,7 @@
 # checkpoints, no demos; at most ~16 MB) and printing each stage's time and the GPU's utilisation.
 # A fresh machine starts again from the staging; the archives that came back hold every finished row.
 #
-# PIPELINE=0: the stacked-encoder check alone (a short window). ROWS: the rows (default all six); EVAL_EVERY (10), EPOCHS (150); PHYSICS: the evaluation physics
+# PIPELINE=0: the stacked-encoder check alone (a short window; CHECK_ARGS: its arguments, CHECK_S: its limit). ROWS: the rows (default all six); EVAL_EVERY (10), EPOCHS (150); PHYSICS: the evaluation physics
 # (warp: on the GPU, default; cpu: C MuJoCo workers, which 6 concurrent rows share); BC_WORKERS (cpu only).
 set -uo pipefail
 T0=$(date +%s)
@@ -53,7 +53,7 @@ if [ "$PHASE" = launch ] && [ ! -f $L/pipeline.started ]; then
   setsid nohup bash -c "while true; do echo \"\$(date +%s) \$(nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader)\"; sleep 10; done > $L/gpu_util.log" \
     > /dev/null 2>&1 < /dev/null &
   # the check first: it shares the GPU only with the collection (CPU physics)
-  setsid nohup bash -c "t=\$(date +%s); timeout 400 python bench/device/stacked_check.py > $L/stacked_check.md 2> $L/stacked_check.err; \
+  setsid nohup bash -c "t=\$(date +%s); timeout ${CHECK_S:-400} python bench/device/stacked_check.py ${CHECK_ARGS:-} > $L/stacked_check.md 2> $L/stacked_check.err; \
     echo \$? > $L/stacked_check.rc; echo \"stacked_check \$(( \$(date +%s) - t )) s\" >> $L/stages.txt" > /dev/null 2>&1 < /dev/null &
   [ "${PIPELINE:-1}" = 1 ] && cat > /tmp/mt_pipeline.sh <<EOF
 set -uf
