@@ -16,11 +16,14 @@ from omegaconf import DictConfig, OmegaConf
 from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 
 
+def config(cfg: DictConfig) -> DemoConfig:
+    """The recipe's config, checked once (an unknown or bad field is an error naming it)."""
+    return DemoConfig.from_dict(OmegaConf.to_container(cfg, resolve=True))
+
+
 @hydra.main(config_path="config", config_name="collect", version_base=None)
 def main(cfg: DictConfig) -> None:
-    d = OmegaConf.to_container(cfg, resolve=True)
-    d.pop("hydra", None)
-    stats = collect_demos(DemoConfig(**d))
+    stats = collect_demos(config(cfg))
     print(summary_table(stats))
     print(f"demonstrations in {cfg.out_dir} ({stats['_seconds']:.0f} s)")
 

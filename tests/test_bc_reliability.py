@@ -232,6 +232,7 @@ def test_nonfinite_loss_stops_training_naming_epoch_and_batch(demos, tmp_path):
     m = json.loads((_shard(d) / "manifest.json").read_text())
     m.pop("checksums", None)
     m.pop("bytes", None)
+    m.pop("episode_sha256", None)  # (recorded since issue 32; a set from before checksums has none)
     (_shard(d) / "manifest.json").write_text(json.dumps(m))
     a = np.memmap(_shard(d) / "data" / "action.memmap", dtype=np.float32, mode="r+")
     a[:] = 3e38  # finite, but its square is not
@@ -318,7 +319,7 @@ def test_a_second_writer_of_a_folder_is_refused_naming_it(demos, tmp_path):
     (dict(eval_episodes=-1), r"eval_episodes must be an integer >= 1; got -1"),
     (dict(eval_steps=0), r"eval_steps must be an integer in \[1, 500\], or null for the demos' episode length; got 0"),
     (dict(eval_cameras=["corner9"]), r"eval_cameras=\['corner9'\]: unknown camera"),
-    (dict(lr=0.0), r"lr must be a positive number"),
+    (dict(lr=0.0), r"lr must be a finite number > 0"),
     (dict(hidden=[]), r"hidden is empty"),
     (dict(num_train=2.5), r"num_train must be an integer >= 1; got 2\.5"),
     (dict(rerun_episodes=3, eval_episodes=2), r"rerun_episodes must be in \[0, eval_episodes=2\]"),

@@ -217,8 +217,10 @@ def test_different_config_raises(built):
 
 
 def test_not_a_dataset_dir_raises(tmp_path):
+    from clar_rl.store import ForeignFolder
+
     (tmp_path / "something.txt").write_text("x")
-    with pytest.raises(ValueError, match="not empty"):
+    with pytest.raises(ForeignFolder, match=r"not empty \(something\.txt\)"):
         build_pretrain_dataset(tmp_path, **SMALL, **RUNTIME)
 
 

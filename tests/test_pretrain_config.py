@@ -70,7 +70,7 @@ def test_a_config_stored_by_the_earlier_recipe_resumes_unchanged():
         ({"model": {"preset": "tiny", "width": 8}}, r"unknown model field model\.width; valid: preset, num_groups"),
         ({"mask_ratio": 1.0}, r"mask_ratio must be in \(0, 1\)"),
         ({"device": "gpu"}, r"device must be auto, cpu, cuda or cuda:N; got 'gpu'"),
-        ({"resume": "yes"}, r"resume must be true or false; got 'yes'"),
+        ({"resume": "yes"}, r"resume must be true or false, got 'yes'"),
         ({"ablation": {"use_mae": 1}}, r"ablation\.use_mae must be true or false"),
         ({"data": {"num_points": 0}}, r"data\.num_points must be an integer >= 1; got 0"),
         ({"device_defaults": {"cpu": {"total_steps": 3}}}, r"device_defaults\.cpu lacks batch_size, checkpoint_every, warmup_steps"),

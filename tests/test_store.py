@@ -22,10 +22,11 @@ from clar_rl.store import (
     atomic_dir,
     atomic_file,
     check_identity,
+    check_owned_dir,
+    clear_owned_dir,
     file_records,
     read_memmap_dir,
     read_verified,
-    remove_owned_dir,
 )
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
@@ -205,30 +206,31 @@ def test_folder_lock_refuses_a_second_process_and_dies_with_its_holder(tmp_path)
 
 
 # ---------------------------------------------------------------------------------------------- owned folders
-def test_remove_owned_dir_deletes_only_what_its_writer_wrote(tmp_path):
-    kw = dict(entries=["results.json", "checkpoints"], kinds=["clar_rl.checkpoint"], what="run")
+def test_clear_owned_dir_deletes_only_what_its_writer_wrote(tmp_path):
+    kw = dict(files=["results.json", "checkpoints/step_*/manifest.json"], kinds=["clar_rl.checkpoint"], what="run")
     run = tmp_path / "run"
     (run / "checkpoints" / "step_1").mkdir(parents=True)
     (run / "checkpoints" / "step_1" / "manifest.json").write_text('{"kind": "clar_rl.checkpoint"}')
     (run / "results.json").write_text("{}")
     (run / "notes.txt").write_text("mine")
-    with pytest.raises(ForeignFolder, match=r"refusing to delete .*notes\.txt"):
-        remove_owned_dir(run, **kw)
+    with pytest.raises(ForeignFolder, match=r"refusing to delete it: .*notes\.txt"):
+        clear_owned_dir(run, **kw)
     assert (run / "notes.txt").exists()
     (run / "notes.txt").unlink()
     (run / "checkpoints" / "data").mkdir()
     (run / "checkpoints" / "data" / "manifest.json").write_text('{"kind": "clar_rl.demos"}')
-    with pytest.raises(ForeignFolder, match=r"other artifacts \(checkpoints/data/manifest\.json: clar_rl\.demos\)"):
-        remove_owned_dir(run, **kw)
+    with pytest.raises(ForeignFolder, match=r"other artifacts, e\.g\. a data set \(checkpoints/data/manifest\.json: clar_rl\.demos\)"):
+        clear_owned_dir(run, **kw)
     with pytest.raises(ForeignFolder, match="it is or contains"):
-        remove_owned_dir(run, **kw, keep=[run / "checkpoints"])
+        check_owned_dir(run, **kw, keep=[run / "checkpoints"])
     store.remove_stale_tmp(run)  # nothing to remove
     (run / "checkpoints" / "data" / "manifest.json").unlink()
     (run / "checkpoints" / "data").rmdir()
-    remove_owned_dir(run, **kw, dry_run=True)
-    assert run.exists()
-    remove_owned_dir(run, **kw)
-    assert not run.exists()
+    assert check_owned_dir(run, **kw)
+    with FolderLock(run):
+        clear_owned_dir(run, **kw)  # emptied; the folder and the lock it holds stay
+        assert [p.name for p in run.iterdir()] == [".lock"]
+    assert not check_owned_dir(run, **kw)  # nothing left: anyone's
 
 
 # -- the one feature cache -------------------------------------------------------------------------

@@ -118,12 +118,16 @@ def _device(name: str) -> torch.device:
 # ----------------------------------------------------------------------------------------------
 # model
 # ----------------------------------------------------------------------------------------------
-def build_policy(cfg: BCConfig, lang_dim: int | None = None) -> BCPolicy:
+def build_policy(cfg: BCConfig, lang_dim: int | None = None, *, checkpoint: str | None = None) -> BCPolicy:
     """The policy of ``cfg``: encoder (+ language projection) and one head per task (one for
     multitask). A trained encoder over several tasks is a :class:`StackedEncoder` of one copy of
-    the seeded initialisation per task (what each task would start from alone)."""
+    the seeded initialisation per task (what each task would start from alone). ``checkpoint``:
+    where the frozen encoder's weights are read (default ``cfg.encoder.checkpoint``, found from any
+    directory: :func:`clar_rl.bc_run.find_recorded_path`)."""
     torch.manual_seed(cfg.seed)
-    enc = build_encoder(cfg.encoder.kind, checkpoint=cfg.encoder.checkpoint, preset=cfg.encoder.preset,
+    if cfg.encoder.kind == "clar" and checkpoint is None:
+        checkpoint = bc_run.find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint")
+    enc = build_encoder(cfg.encoder.kind, checkpoint=checkpoint, preset=cfg.encoder.preset,
                         normalize=cfg.encoder.normalize, state_goal=cfg.encoder.state_goal)
     frozen = cfg.encoder.is_frozen
     if not frozen:
@@ -422,6 +426,7 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     run_dir = Path(cfg.run_dir)
+    inputs = bc_run.check_inputs(cfg)  # the frozen encoder and the text features exist (nothing written yet)
     last = bc_run.check_run_dir(run_dir, cfg.demos)
     if last is None and cfg.resume is True:
         raise NothingToResume(f"resume=true, but {run_dir} holds no checkpoint to resume. Drop resume=true to start "
@@ -435,14 +440,21 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
         # the config first (cheap, before a demo is read)
         bc_run.check_resume({k: v for k, v in stored.items() if k in cfg.identity()}, cfg.identity(), checkpoint=last,
                             legacy=False, allow=cfg.resume_allow_changes)
-        complete = read_manifest(last)["counts"]["step"] >= cfg.epochs and (run_dir / "results.json").exists()
+        done = int(read_manifest(last)["counts"]["step"])
+        if done > cfg.epochs:
+            from clar_rl.store import Difference
+
+            raise ConfigMismatch(f"cannot resume from checkpoint {last}: the run has trained {done} epochs and epochs="
+                                 f"{cfg.epochs} asks for fewer (its results are those of {done} epochs). Pass epochs="
+                                 f"{done} or more, or use another run_dir.", [Difference("epochs", done, cfg.epochs)])
+        complete = done >= cfg.epochs and (run_dir / "results.json").exists()
         if complete and not (Path(cfg.demos) / "manifest.json").exists():
             warnings.warn(f"{cfg.demos} holds no demo set: returning the recorded results of the complete run "
                           f"{run_dir} without checking its data", stacklevel=2)
             return json.loads((run_dir / "results.json").read_text())
     backend = str(Backend.parse(cfg.backend, cfg.tasks, cfg.render_device))
     data_id = bc_run.data_identity(cfg.demos, cfg.tasks, cfg.num_train + cfg.num_val)
-    identity = bc_run.run_identity(cfg, data_id, backend)
+    identity = bc_run.run_identity(cfg, data_id, backend, inputs)
     accepted = []
     if last is not None:
         accepted = bc_run.check_resume(stored, identity, checkpoint=last, legacy=legacy, allow=cfg.resume_allow_changes)
@@ -453,10 +465,11 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
         if bc_run.check_run_dir(run_dir, cfg.demos) != last:
             raise RuntimeError(f"{run_dir} changed while this run was starting (another process wrote a checkpoint)")
         bc_run.write_run_record(run_dir, identity, cfg.to_dict(), accepted, fresh=last is None)
-        return _train(cfg, run_dir, last, identity, t0)
+        return _train(cfg, run_dir, last, identity, t0, inputs)
 
 
-def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, Any], t0: float) -> dict[str, Any]:
+def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, Any], t0: float,
+           inputs: dict[str, str]) -> dict[str, Any]:
     from tqdm import tqdm
 
     timings: dict[str, float] = {}
@@ -464,9 +477,10 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     lang_dim = None
     text_table = None
     if cfg.multitask:
-        text_table = load_text_features(cfg.text_features)
+        text_table = load_text_features(inputs["text_features"])
         lang_dim = next(iter(text_table.values())).shape[-1]
-    policy = build_policy(cfg, lang_dim).to(device)
+    # the encoder whose content the identity records (the step its path resolved to when checked)
+    policy = build_policy(cfg, lang_dim, checkpoint=inputs.get("encoder.checkpoint")).to(device)
     # demos and (cached) features
     ts = time.perf_counter()
     data, demo_identity = prepare_data(cfg, policy.encoder, device)
@@ -530,9 +544,7 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
         if pool is not None:
             pool.close()
     timings["total_s"] = before_total + time.perf_counter() - t0
-    results = summarize(cfg, history, demo_identity, timings)
-    write_results(run_dir, results, history)
-    return results
+    return write_results(run_dir, summarize(cfg, history, demo_identity, timings), history)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -609,7 +621,16 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
     sweep, :mod:`clar_rl.experiments.camera_sweep`); ``None``: the cameras as the model has them.
     Writes ``eval.json`` / ``eval.md`` to ``cfg.out_dir`` (default ``<run_dir>/eval_<which>``).
     """
+    from clar_rl.manifest import MANIFEST_NAME, to_json, write_manifest
+    from clar_rl.store import check_owned_dir, owned_dir
+
     run_dir, which, episodes, cameras = Path(cfg.run_dir), cfg.which, cfg.episodes, cfg.cameras
+    out_dir = Path(cfg.out_dir or run_dir / f"eval_{which}")
+    # an evaluation writes only into an empty folder or one of its own (never a data set, a run, or a
+    # user's eval.json): checked before the run is read, and again under the folder's lock
+    own = dict(files=bc_run.EVAL_FILES, kinds=[bc_run.EVAL_KIND], what="evaluation", marker=MANIFEST_NAME,
+               doing="write an evaluation into it")
+    check_owned_dir(out_dir, **own)
     rerun_episodes = cfg.rerun_episodes
     dev = _device(cfg.device)
     policy, run_cfg, identity = _load_run_policy(run_dir, which=which, cfg=None, device=dev)
@@ -627,25 +648,30 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
     )
     identity = demos
     text_table = load_text_features(bc.text_features) if bc.multitask else None
-    out_dir = Path(cfg.out_dir or run_dir / f"eval_{which}")
-    t0 = time.perf_counter()
-    with make_eval_pool(bc, identity, bc.tasks, keep_images=rerun_episodes > 0, camera_poses=camera_poses) as pool:
-        res = evaluate_policy(policy, pool, bc, text_table=text_table, rerun_dir=out_dir / "rollouts",
-                              rerun_episodes=rerun_episodes, desc=f"eval {which}")
-        physics = pool.backend
-    out = {"run_dir": str(run_dir), "which": which, "backend": physics,
-           "cameras": bc.eval_cameras or identity["cameras"],
-           "train_cameras": identity["cameras"], "seconds": time.perf_counter() - t0, "tasks": res,
-           "mean_success": sum(r["success_rate"] for r in res.values()) / len(res),
-           "interval": "95 % Wilson score interval"}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "eval.json").write_text(json.dumps(out, indent=2, default=str))
-    lines = [f"# evaluation of {run_dir} ({which}), cameras {out['cameras']} (trained on {out['train_cameras']}), "
-             f"{physics} physics", "",
-             "| task | success | (95 % CI) | episodes |", "|---|---|---|---|"]
-    for t, r in res.items():
-        lines.append(f"| {t} | {100 * r['success_rate']:.0f} % | {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f} | {r['n']} |")
-    lines.append(f"| **mean** | **{100 * out['mean_success']:.1f} %** | | |")
-    (out_dir / "eval.md").write_text("\n".join(lines) + "\n")
+    config = dataclasses.asdict(cfg)
+    with owned_dir(out_dir, purpose="writing an evaluation into", **own):
+        # the folder's marker first: an interrupted evaluation leaves a folder the next one may write
+        write_manifest(out_dir, kind=bc_run.EVAL_KIND, format_version=1, config=config)
+        t0 = time.perf_counter()
+        with make_eval_pool(bc, identity, bc.tasks, keep_images=rerun_episodes > 0, camera_poses=camera_poses) as pool:
+            res = evaluate_policy(policy, pool, bc, text_table=text_table, rerun_dir=out_dir / "rollouts",
+                                  rerun_episodes=rerun_episodes, desc=f"eval {which}")
+            physics = pool.backend
+        out = {"run_dir": str(run_dir), "which": which, "backend": physics,
+               "cameras": bc.eval_cameras or identity["cameras"],
+               "train_cameras": identity["cameras"], "seconds": time.perf_counter() - t0, "tasks": res,
+               "mean_success": sum(r["success_rate"] for r in res.values()) / len(res),
+               "interval": "95 % Wilson score interval"}
+        (out_dir / "eval.json").write_text(to_json(out, indent=2))
+        lines = [f"# evaluation of {run_dir} ({which}), cameras {out['cameras']} (trained on {out['train_cameras']}), "
+                 f"{physics} physics", "",
+                 "| task | success | (95 % CI) | episodes |", "|---|---|---|---|"]
+        for t, r in res.items():
+            lines.append(f"| {t} | {100 * r['success_rate']:.0f} % | {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f} | {r['n']} |")
+        lines.append(f"| **mean** | **{100 * out['mean_success']:.1f} %** | | |")
+        (out_dir / "eval.md").write_text("\n".join(lines) + "\n")
+        write_manifest(out_dir, kind=bc_run.EVAL_KIND, format_version=1, config=config,
+                       counts={"tasks": len(res), "episodes": sum(r["n"] for r in res.values())},
+                       files=["eval.json", "eval.md"])
     out["table"] = "\n".join(lines)
     return out

@@ -10,18 +10,32 @@ re-exports both classes).
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass, field
 from typing import Any
 
-from clar_rl.cloud_spec import DEFAULT_BACKEND, Backend, check_cameras, check_int, normalize_cameras
+from clar_rl.cloud_spec import (
+    DEFAULT_BACKEND,
+    Backend,
+    check_bool,
+    check_cameras,
+    check_device,
+    check_fields,
+    check_int,
+    check_number,
+    normalize_cameras,
+)
 from clar_rl.data.demos import check_tasks
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.ops.augment import CloudAugment
 from clar_rl.policies import ENCODER_KINDS
 
-__all__ = ["EncoderConfig", "BCConfig", "EvalConfig"]
+__all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "MAX_SEED", "MAX_HIDDEN"]
+
+#: the largest seed (numpy's and MuJoCo's seeds are 32-bit; the epoch streams derive from it)
+MAX_SEED = 2**32 - 1
+#: the widest head layer (a wider one is a typo: its weights would not fit in memory)
+MAX_HIDDEN = 8192
 
 
 @dataclass
@@ -35,17 +49,31 @@ class EncoderConfig:
     state_goal: bool = True                 # kind=state: the goal xyz too (the clouds show it as the goal site)
 
     def __post_init__(self) -> None:
+        from clar_rl.models.encoder import CLAREncoderConfig
         from clar_rl.policies.encoders import ENCODER_KINDS, NORMALIZE_MODES
 
         if self.kind not in ENCODER_KINDS:
             raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
         if self.normalize not in NORMALIZE_MODES:
             raise ValueError(f"unknown encoder.normalize {self.normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
-        if not isinstance(self.state_goal, bool):
-            raise ValueError(f"encoder.state_goal must be true or false, got {self.state_goal!r}")
+        if self.preset not in CLAREncoderConfig.PRESETS:
+            raise ValueError(f"unknown encoder.preset {self.preset!r}; choices: {', '.join(CLAREncoderConfig.PRESETS)}")
+        if self.checkpoint is not None and (not isinstance(self.checkpoint, str) or not self.checkpoint):
+            raise ValueError(f"encoder.checkpoint must be a pre-training checkpoint (a path) or null; got {self.checkpoint!r}")
+        if self.kind == "clar" and not self.checkpoint:
+            raise ValueError("encoder.kind=clar needs encoder.checkpoint (a recipes/pretrain.py checkpoint or run "
+                             "directory); for CLAR without pre-training use encoder.kind=clar_scratch")
+        self.frozen = check_bool("encoder.frozen", self.frozen, none="frozen for clar and state, trained for the others")
+        self.state_goal = check_bool("encoder.state_goal", self.state_goal)
         if self.kind == "state" and (self.frozen is False or self.normalize != "none"):
             raise ValueError("encoder.kind=state has no weights and reads no cloud: it takes neither "
                              f"encoder.frozen=false nor encoder.normalize (got frozen={self.frozen}, normalize={self.normalize!r})")
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str = "encoder") -> "EncoderConfig":
+        """From the mapping of ``bc.yaml``'s ``encoder`` group (an unknown field is an error naming
+        ``<where>.<field>`` and the valid ones)."""
+        return cls(**check_fields(where, d, [f.name for f in dataclasses.fields(cls)], "BC"))
 
     @classmethod
     def from_stored(cls, d: dict[str, Any]) -> "EncoderConfig":
@@ -93,8 +121,8 @@ class BCConfig:
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
-        if isinstance(self.encoder, dict):
-            self.encoder = EncoderConfig(**self.encoder)
+        if not isinstance(self.encoder, EncoderConfig):
+            self.encoder = EncoderConfig.from_dict(self.encoder)
         self.augment = CloudAugment.from_any(self.augment)
         if self.augment.enabled and self.encoder.kind == "state":
             raise ValueError("augment changes point clouds, but encoder.kind=state reads no cloud: drop augment "
@@ -104,19 +132,30 @@ class BCConfig:
             raise ValueError(f"encoder.kind must be one of {', '.join(ENCODER_KINDS)}, got {self.encoder.kind!r}")
         if not self.hidden:
             raise ValueError("hidden is empty: give the head's layer widths, e.g. hidden=[256,256,256]")
-        self.hidden = [check_int("hidden", h, low=1) for h in self.hidden]
+        self.hidden = [check_int("hidden", h, low=1, high=MAX_HIDDEN) for h in self.hidden]
         self.backend = Backend.check(self.backend)
         for name, low in (("num_train", 1), ("num_val", 0), ("epochs", 1), ("eval_every", 1), ("batch_size", 1),
-                          ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0),
-                          ("seed", 0)):
+                          ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0)):
             setattr(self, name, check_int(name, getattr(self, name), low=low))
+        self.seed = check_int("seed", self.seed, low=0, high=MAX_SEED)
+        for name in ("multitask", "stop_when_all_succeeded", "progress"):
+            setattr(self, name, check_bool(name, getattr(self, name)))
+        self.device = check_device("device", self.device)
+        self.render_device = check_device("render_device", self.render_device, auto=False,
+                                          none="cuda if Warp sees a GPU, else cpu")
+        for name in ("demos", "run_dir", "text_features"):
+            value = getattr(self, name)
+            if isinstance(value, os.PathLike):
+                value = os.fspath(value)
+            if not isinstance(value, str) or not value.strip():
+                raise ValueError(f"{name} must be a path; got {value!r}")
+            setattr(self, name, value)
         self.eval_steps = check_int("eval_steps", self.eval_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
                                     none="the demos' episode length")
         if self.rerun_episodes > self.eval_episodes:
             raise ValueError(f"rerun_episodes must be in [0, eval_episodes={self.eval_episodes}], got {self.rerun_episodes}")
-        for name, lr in (("lr", self.lr), ("encoder.lr", self.encoder.lr)):
-            if lr is not None and (isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0 < lr < math.inf):
-                raise ValueError(f"{name} must be a positive number, got {lr!r}")
+        self.lr = check_number("lr", self.lr, low=0.0, low_open=True)
+        self.encoder.lr = check_number("encoder.lr", self.encoder.lr, low=0.0, low_open=True, none="the head's lr")
         if self.eval_cameras is not None:
             self.eval_cameras = check_cameras(self.eval_cameras, self.tasks, "eval_cameras")
         if self.resume not in (True, False, "auto"):
@@ -132,12 +171,12 @@ class BCConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "BCConfig":
-        d = dict(d)
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown BC config fields {unknown}; valid: {sorted(names)}")
+    def from_dict(cls, d: dict[str, Any], where: str = "") -> "BCConfig":
+        """From a mapping of the fields (``where``: the group's dotted name in a larger config, e.g.
+        ``bc`` in the tables'); an unknown field is an error naming it and the valid ones."""
+        d = check_fields(where, d, [f.name for f in dataclasses.fields(cls)], "BC")
+        if isinstance(d.get("encoder"), dict):
+            d["encoder"] = EncoderConfig.from_dict(d["encoder"], f"{where}.encoder" if where else "encoder")
         return cls(**d)
 
     def identity(self) -> dict[str, Any]:
@@ -198,25 +237,25 @@ class EvalConfig:
             self.cameras = list(normalize_cameras(self.cameras, "cameras"))
         if self.backend is not None:
             self.backend = Backend.check(self.backend)
-        if not isinstance(self.device, str) or not self.device:
-            raise ValueError(f"device must be auto, cpu or cuda[:i], got {self.device!r}")
+        self.device = check_device("device", self.device)
+        self.render_device = check_device("render_device", self.render_device, auto=False,
+                                          none="cuda if Warp sees a GPU, else cpu")
         if self.out_dir is not None:
             self.out_dir = os.fspath(self.out_dir)
+            if not self.out_dir.strip():
+                raise ValueError("out_dir is empty: name the folder of eval.json / eval.md, or null for "
+                                 "<run_dir>/eval_<which>")
         if self.expect is not None and not isinstance(self.expect, dict):
             raise ValueError(f"expect must be a mapping of identity fields, e.g. expect={{tasks: [reach]}}, "
                              f"got {self.expect!r}")
-        if not isinstance(self.progress, bool):
-            raise ValueError(f"progress must be true or false, got {self.progress!r}")
+        self.progress = check_bool("progress", self.progress)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "EvalConfig":
         """From the plain mapping of ``eval.yaml`` (``hydra`` ignored); an unknown name is an error
         listing the valid ones."""
-        d = {k: v for k, v in dict(d).items() if k != "hydra"}
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(d) - set(names))
-        if unknown:
-            raise ValueError(f"unknown eval config fields {unknown}; valid: {names}")
+        d = check_fields("", {k: v for k, v in dict(d).items() if k != "hydra"}, [f.name for f in dataclasses.fields(cls)],
+                         "eval")
         if "run_dir" not in d:
             raise ValueError("run_dir is missing: name a recipes/bc.py run directory, e.g. run_dir=runs/bc/clar_seed0")
         return cls(**d)

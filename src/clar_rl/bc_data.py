@@ -21,7 +21,7 @@ from tensordict import TensorDict
 
 from clar_rl import keys
 from clar_rl.bc_config import BCConfig
-from clar_rl.data.demos import load_demo_task
+from clar_rl.data.demos import FEATURE_CACHE_KIND, load_demo_task
 from clar_rl.envs import task_instructions
 from clar_rl.policies.grouping import cached_group_index
 from clar_rl.store import CorruptArtifact, FeatureCache
@@ -31,7 +31,9 @@ __all__ = ["TaskData", "cached_features", "compute_features", "instruction_featu
 
 def load_text_features(path: str | Path) -> dict[str, torch.Tensor]:
     """text -> (L,) feature from a precomputed text-teacher file (``{"texts", "features"}``)."""
-    path = Path(path)
+    from clar_rl.bc_run import find_recorded_path
+
+    path = Path(find_recorded_path(str(path), "text_features"))
     if not path.exists():
         raise FileNotFoundError(f"no text features at {path} (the precomputed text teacher file)")
     d = torch.load(path, map_location="cpu", weights_only=True)
@@ -71,14 +73,23 @@ def compute_features(encoder: torch.nn.Module, points: torch.Tensor, device: tor
     return torch.cat(out)
 
 
-#: the manifest kind of a frozen encoder's features beside a demo set
-FEATURE_CACHE_KIND = "clar_rl.bc.features"
+def encoder_settings(encoder: torch.nn.Module) -> dict[str, Any]:
+    """What an encoder's output depends on besides its weights: its class, cloud normalisation and,
+    for CLAR, its whole config (``num_groups``, ``group_size``, ...: equal weights with other
+    grouping give other features)."""
+    out: dict[str, Any] = {"class": type(encoder).__name__, "normalize": getattr(encoder, "normalize", None)}
+    inner = getattr(encoder, "encoder", None)
+    config = getattr(inner, "config", None)
+    if config is not None and hasattr(config, "to_dict"):
+        out["config"] = config.to_dict()
+    return out
 
 
 def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
                     device: torch.device, batch: int = 256, progress: bool = False) -> torch.Tensor:
     """``(M, D)`` features of a frozen encoder for ``points (M, N, 3|6)``, computed once per
-    (encoder weights, ``key_extra``: task, episodes, the demo set's identity and shard checksums)
+    (encoder weights and settings (:func:`encoder_settings`), ``key_extra``: task, episodes, the demo
+    set's identity and episodes' digest)
     and kept in ``cache_dir`` (:class:`clar_rl.store.FeatureCache`, checksummed); a missing,
     truncated or changed entry is recomputed (with a warning when it was damaged)."""
     rows = points.shape[0]
@@ -94,7 +105,7 @@ def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: P
         return {"rows": rows, "dim": f.shape[1]}
 
     cache = FeatureCache(cache_dir, kind=FEATURE_CACHE_KIND)
-    identity = {"encoder": encoder_digest(encoder), **key_extra}
+    identity = {"encoder": encoder_digest(encoder), "encoder_settings": encoder_settings(encoder), **key_extra}
     return cache.get(identity, compute, check=check).get("feature")
 
 
@@ -113,7 +124,7 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
     """Train / val rows of every task (demos verified on load) and the demo set's identity."""
     identity = None
     out = []
-    text_table = load_text_features(cfg.text_features) if cfg.multitask else None
+    text_table = load_text_features(cfg.text_features) if cfg.multitask else None  # found from any directory
     n_ep = cfg.num_train + cfg.num_val
     for task in cfg.tasks:
         loaded = load_demo_task(cfg.demos, task, num_episodes=n_ep)

@@ -8,12 +8,12 @@ run, the tables (:mod:`clar_rl.experiments.tables`) read what they wrote.
 from __future__ import annotations
 
 import csv
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 from clar_rl.bc_config import EncoderConfig
+from clar_rl.manifest import strict, to_json
 from clar_rl.rollout import eval_seeds
 
 __all__ = ["wilson_interval", "eval_backend", "eval_cameras", "summarize", "results_table", "write_results",
@@ -85,17 +85,24 @@ def results_table(results: dict[str, Any]) -> str:
         lines.append(
             f"| {t} | {100 * r['best_success']:.0f} % | {100 * r['best_ci95'][0]:.0f}-{100 * r['best_ci95'][1]:.0f} | "
             f"{r['best_epoch']} | {100 * r['final_success']:.0f} % | {100 * r['final_ci95'][0]:.0f}-"
-            f"{100 * r['final_ci95'][1]:.0f} | {r['final_val_mse']:.4f} | {r['episodes']} |"
+            f"{100 * r['final_ci95'][1]:.0f} | {_mse(r['final_val_mse'])} | {r['episodes']} |"
         )
     lines.append(f"| **mean** | **{100 * results['mean_best_success']:.1f} %** | | | "
                  f"**{100 * results['mean_final_success']:.1f} %** | | | |")
     return "\n".join(lines)
 
 
-def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str, Any]]) -> None:
-    """results.json / .csv / .md, history.csv and success.png."""
+def _mse(v: float | None) -> str:
+    """A validation MSE for the table: ``-`` where there is none (no validation demos: null in results.json)."""
+    return "-" if v is None or not math.isfinite(v) else f"{v:.4f}"
+
+
+def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str, Any]]) -> dict[str, Any]:
+    """results.json / .csv / .md, history.csv and success.png; returns the results as results.json
+    holds them (strict JSON: a validation MSE without validation demos is ``null``, not NaN)."""
     run_dir = Path(run_dir)
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    results = strict(results)
+    (run_dir / "results.json").write_text(to_json(results, indent=2))
     with open(run_dir / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["task", "best_success", "best_ci_low", "best_ci_high", "best_epoch", "final_success",
@@ -123,6 +130,7 @@ def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str
           "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in results["timings"].items())]
     (run_dir / "results.md").write_text("\n".join(md) + "\n")
     plot_history(history, run_dir / "success.png")
+    return results
 
 
 def plot_history(history: list[dict[str, Any]], path: Path) -> Path | None:

@@ -5,11 +5,16 @@ A run's **identity** is what its checkpoints only make sense with (compared on r
 
     BCConfig.identity()      tasks, multitask, demo counts, encoder, head, optimiser, evaluation
                              settings, seed
+    encoder.checkpoint_sha256  (encoder.kind=clar) the frozen encoder's checkpoint by content: sha256
+                             over its files' checksums, of the step its path resolved to (other
+                             weights copied to the same path, or a run whose ``latest`` moved on,
+                             are another encoder)
     eval_cameras             the cameras the evaluations render (``None`` in the config resolved
                              to the demos' cameras)
     backend                  the evaluation physics (``auto`` resolved: cpu | warp)
     data.demos               the demo set's identity (its manifest: cameras, size, points, ...)
-    data.episodes.<task>     sha256 over the checksums of the demo shards the run trains on
+    data.episodes.<task>     sha256 of the episodes the run trains on (their content: the same
+                             episodes collected in other rounds give the same digest)
 
 It is recorded in every checkpoint (``extra.run_identity``) and in ``run.json`` (the run's marker:
 a folder holding one, and nothing but what a run writes, is the only kind ``recipes/bc.py`` ever
@@ -26,14 +31,25 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from clar_rl.checkpoint import CheckpointError, latest_checkpoint
+from clar_rl.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND, CheckpointError, checkpoint_digest, latest_checkpoint
 from clar_rl.data.demos import DEMO_KIND, MissingDemos, demo_digest, load_demo_task, read_identity
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, write_manifest
-from clar_rl.store import ArtifactMismatch, ForeignFolder, check_identity, flatten, manifest_kinds_inside, remove_owned_dir
+from clar_rl.store import (
+    ArtifactMismatch,
+    ForeignFolder,
+    check_identity,
+    check_owned_dir,
+    clear_owned_dir,
+    differences,
+    flatten,
+)
 
 __all__ = [
     "RUN_KIND",
     "RUN_RECORD",
+    "RUN_FILES",
+    "EVAL_KIND",
+    "EVAL_FILES",
     "NEVER_CHANGED",
     "ConfigMismatch",
     "NothingToResume",
@@ -43,6 +59,7 @@ __all__ = [
     "run_identity",
     "stored_identity",
     "check_resume",
+    "check_inputs",
     "recorded_paths",
     "find_recorded_path",
     "write_run_record",
@@ -52,14 +69,22 @@ __all__ = [
 RUN_KIND = "clar_rl.bc.run"
 RUN_RECORD = "run.json"
 RUN_FORMAT_VERSION = 1
-#: what a run writes at its top level (recipes/eval.py adds eval_<which>/; Hydra .hydra_run/)
-RUN_ENTRIES = ("run.json", "config.json", "checkpoints", "best", "history.csv", "results.json", "results.csv",
-               "results.md", "success.png", "eval_rollouts", "eval_*", ".hydra_run")
-#: manifest kinds found inside a run (its checkpoints)
-RUN_MANIFEST_KINDS = ("clar_rl.checkpoint",)
+#: what ``recipes/eval.py`` writes into its ``out_dir`` (``manifest.json``, of :data:`EVAL_KIND`, first)
+EVAL_KIND = "clar_rl.bc.eval"
+EVAL_FILES = ("manifest.json", "eval.json", "eval.md", "rollouts/*.rrd")
+#: every path a run writes (``clar_rl.store.check_owned_dir`` patterns): its record, results, checkpoints,
+#: rerun logs, the evaluations recipes/eval.py adds (eval_<which>/), Hydra's log (.hydra_run/)
+RUN_FILES = ("run.json", "config.json", "history.csv", "results.json", "results.csv", "results.md", "success.png",
+             *(f"{sub}/{f}" for sub in ("checkpoints", "best") for f in CHECKPOINT_FILES), "eval_rollouts/*.rrd",
+             *(f"eval_*/{f}" for f in EVAL_FILES), ".hydra_run/*")
+#: manifest kinds found inside a run (its checkpoints, its evaluations)
+RUN_MANIFEST_KINDS = (CHECKPOINT_KIND, EVAL_KIND)
 #: identity fields a resume can never change: the checkpoint's weights (or the features its head
 #: learnt on) would not fit
-NEVER_CHANGED = ("tasks", "multitask", "encoder.kind", "encoder.checkpoint", "encoder.preset", "encoder.frozen", "hidden")
+NEVER_CHANGED = ("tasks", "multitask", "encoder.kind", "encoder.checkpoint", "encoder.checkpoint_sha256", "encoder.preset",
+                 "encoder.frozen", "hidden")
+#: the identity field of the frozen encoder's content
+ENCODER_DIGEST = "encoder.checkpoint_sha256"
 
 
 class ConfigMismatch(ArtifactMismatch, CheckpointError):
@@ -91,12 +116,14 @@ def check_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike) -> Path 
     """Before a run writes ``run_dir``: its latest checkpoint (``None``: a fresh run may start).
 
     Raises :class:`~clar_rl.store.ForeignFolder` when ``run_dir`` is or contains a data set (a demo
-    set, the ``demos`` folder, a pre-training set), or holds files a run does not write."""
+    set, the ``demos`` folder, a pre-training set), or holds, at any depth, files a run does not
+    write (:data:`RUN_FILES`; a folder with files needs the run's marker, ``run.json``)."""
     run_dir = Path(run_dir)
     if not run_dir.exists():
         return None
     if not run_dir.is_dir():
         raise ForeignFolder(f"run_dir {run_dir} is a file, not a folder")
+
     def data_set(what: str) -> ForeignFolder:
         return ForeignFolder(f"run_dir {run_dir} is or contains a data set ({what}): a run never writes into one. "
                              "Choose another run_dir.")
@@ -104,17 +131,9 @@ def check_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike) -> Path 
     if _contains(run_dir, demos):
         raise data_set(f"the demos, {demos}")
     if (run_dir / MANIFEST_NAME).exists():
-        raise data_set(f"{run_dir / MANIFEST_NAME}: {read_manifest(run_dir).get('kind')}")
-    visible = [p.name for p in run_dir.iterdir() if not p.name.startswith(".")]
-    if visible and not _is_run_marker(run_dir):  # checked before walking the tree: it may be large
-        sets = [n for n in visible if (run_dir / n / MANIFEST_NAME).is_file()]
-        if sets:
-            raise data_set(", ".join(f"{n}/{MANIFEST_NAME}" for n in sorted(sets)[:3]))
-        raise ForeignFolder(f"run_dir {run_dir} is not empty ({', '.join(sorted(visible)[:5])}) and holds no "
-                            f"behaviour-cloning run ({RUN_RECORD}): refusing to write a run into it. Choose another run_dir.")
-    kinds = {str(p.relative_to(run_dir)): k for p, k in manifest_kinds_inside(run_dir).items() if k not in RUN_MANIFEST_KINDS}
-    if kinds:
-        raise data_set(", ".join(f"{p}: {k}" for p, k in sorted(kinds.items())[:3]))
+        raise data_set(f"{run_dir / MANIFEST_NAME}")
+    check_owned_dir(run_dir, files=RUN_FILES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run",
+                    marker=_is_run_marker, doing="write a behaviour-cloning run into it")
     return latest_checkpoint(run_dir / "checkpoints") if (run_dir / "checkpoints").exists() else None
 
 
@@ -124,15 +143,17 @@ def _contains(folder: Path, path: str | os.PathLike) -> bool:
 
 
 def clear_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike, *, dry_run: bool = False) -> None:
-    """Delete a run directory (the quick start starts afresh), only if it holds a run and nothing
-    else: never a data set, never the ``demos`` folder. ``dry_run``: only check (raises the same
+    """Empty a run directory (the quick start starts afresh; call it holding the run's lock), only
+    if it holds a run and nothing else, at any depth: never a data set, never the ``demos``
+    folder, never a file a run does not write. ``dry_run``: only check (raises the same
     :class:`~clar_rl.store.ForeignFolder`)."""
     run_dir = Path(run_dir)
     if not run_dir.exists():
         return
-    check_run_dir(run_dir, demos)  # no data set inside; visible files only with a run's marker
-    remove_owned_dir(run_dir, entries=RUN_ENTRIES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run",
-                     keep=[demos], dry_run=dry_run)
+    check_run_dir(run_dir, demos)
+    if not dry_run:
+        clear_owned_dir(run_dir, files=RUN_FILES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run",
+                        marker=_is_run_marker, keep=[demos], spare=[".hydra_run"])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -155,10 +176,39 @@ def data_identity(demos: str | os.PathLike, tasks: Sequence[str], episodes: int)
     return {"demos": read_identity(root), "episodes": {t: demo_digest(root, t, episodes) for t in tasks}}
 
 
-def run_identity(cfg: Any, data: dict[str, Any], backend: str) -> dict[str, Any]:
-    """The run identity of ``cfg`` (a :class:`~clar_rl.bc.BCConfig`) on ``data`` and ``backend``."""
-    return {**cfg.identity(), "eval_cameras": list(cfg.eval_cameras or data["demos"]["cameras"]),
+def run_identity(cfg: Any, data: dict[str, Any], backend: str, inputs: dict[str, str] | None = None) -> dict[str, Any]:
+    """The run identity of ``cfg`` (a :class:`~clar_rl.bc.BCConfig`) on ``data`` and ``backend``;
+    ``inputs``: :func:`check_inputs` of ``cfg`` (the frozen encoder's checkpoint, by content)."""
+    digest = {}
+    if cfg.encoder.kind == "clar":
+        digest[ENCODER_DIGEST] = checkpoint_digest((inputs or check_inputs(cfg))["encoder.checkpoint"])
+    return {**cfg.identity(), **digest, "eval_cameras": list(cfg.eval_cameras or data["demos"]["cameras"]),
             "backend": backend, "data": data}
+
+
+def check_inputs(cfg: Any) -> dict[str, str]:
+    """The files ``cfg`` reads besides its demos, found (:func:`find_recorded_path`: as given, else
+    in the package's checkout, so the shipped default works from any directory) and checked before
+    anything is written: ``{"encoder.checkpoint": the step dir it resolves to}`` (kind clar) and
+    ``{"text_features": path}`` (multitask). Raises ``FileNotFoundError`` naming the field."""
+    from clar_rl.checkpoint import CheckpointError, _resolve
+
+    out = {}
+    if cfg.encoder.kind == "clar":
+        found = find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint")
+        try:
+            out["encoder.checkpoint"] = str(found if Path(found).is_file() else _resolve(found))
+        except (CheckpointError, OSError) as err:
+            raise FileNotFoundError(f"encoder.checkpoint={cfg.encoder.checkpoint}: no pre-training checkpoint there "
+                                    f"({err}). Give a recipes/pretrain.py step dir, checkpoint root or run dir, e.g. "
+                                    "encoder.checkpoint=assets/checkpoints/clar_small_metaworld35/step_001002") from None
+    if cfg.multitask:
+        found = find_recorded_path(cfg.text_features, "text_features")
+        if not Path(found).is_file():
+            raise FileNotFoundError(f"text_features={cfg.text_features}: no such file (multitask=true reads the "
+                                    "instructions' text features; export them with recipes/export_text_features.py)")
+        out["text_features"] = str(found)
+    return out
 
 
 def stored_identity(checkpoint: Path, cfg_type: Any) -> tuple[dict[str, Any], bool]:
@@ -202,10 +252,21 @@ def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoin
         unknown = " and ".join(["its demo data"] + ignore[1:])
         warnings.warn(f"{checkpoint} was written before runs recorded their identity (a legacy run): "
                       f"{unknown} cannot be verified", stacklevel=3)
+    if ENCODER_DIGEST in requested and ENCODER_DIGEST not in stored:
+        ignore.append(ENCODER_DIGEST)
+        warnings.warn(f"{checkpoint} was written before runs recorded their encoder's content: its encoder "
+                      f"({requested.get('encoder.checkpoint')}) is verified by path only", stacklevel=3)
+    hints = []
+    if any(f.startswith("data.episodes.") for f in (d.field for d in differences(stored, requested, ignore=ignore))):
+        hints.append("data.episodes.<task> is a digest of the episodes' content: the demos differ from the ones the "
+                     "run trained on (recollected with other settings, or replaced).")
+    if any(d.field == ENCODER_DIGEST for d in differences(stored, requested, ignore=ignore)):
+        hints.append("encoder.checkpoint_sha256 is the frozen encoder's content: the checkpoint at encoder.checkpoint "
+                     "holds other weights than the run trained on (replaced, or a run whose latest moved on).")
     return check_identity(
         stored, requested, what=f"cannot resume from checkpoint {checkpoint}: this run differs from the one it "
         "continues", line="{field}: checkpoint {stored!r}, config {requested!r}", ignore=ignore, allow=allow,
-        never=NEVER_CHANGED, head=":\n  ", join="\n  ", tail="\n",
+        never=NEVER_CHANGED, head=":\n  ", join="\n  ", tail="\n", hints=hints,
         fix="Resume with the run's own settings, use another run_dir, or accept the change on purpose with "
             "resume_allow_changes=[{fields}].",
         never_fix="Fields {never} cannot be changed on resume (the checkpoint's head would not fit).",
@@ -230,26 +291,29 @@ PATH_FIELDS = ("encoder.checkpoint", "text_features")
 
 
 def recorded_paths(cfg_dict: dict[str, Any], run_dir: Path) -> dict[str, dict[str, str]]:
-    """``{field: {"absolute", "from_run"}}`` of the config's relative paths, as resolved now."""
+    """``{field: {"absolute", "from_run"}}`` of the config's paths, as found now (:func:`find_recorded_path`)."""
     flat = flatten(cfg_dict)
     out = {}
     for f in PATH_FIELDS:
         v = flat.get(f)
-        if isinstance(v, str) and v and Path(v).exists():
-            a = os.path.abspath(v)
+        found = find_recorded_path(v, f) if isinstance(v, str) and v else None
+        if found and Path(found).exists():
+            a = os.path.abspath(found)
             out[f] = {"absolute": a, "from_run": os.path.relpath(a, os.path.abspath(run_dir))}
     return out
 
 
-def find_recorded_path(value: str | None, field: str, run_dir: Path, paths: dict[str, Any] | None) -> str | None:
+def find_recorded_path(value: str | None, field: str, run_dir: Path | None = None,
+                       paths: dict[str, Any] | None = None) -> str | None:
     """Where ``value`` (a path of the run's config) is now: as given (absolute, or relative to
     the current directory), else relative to the run directory as recorded, else the recorded
-    absolute path, else relative to the package's checkout (the shipped ``assets/``)."""
+    absolute path, else relative to the package's checkout (the shipped ``assets/``); else
+    ``value`` as it is (for the caller's error)."""
     if not value or Path(value).exists():
         return value
     rec = (paths or {}).get(field, {})
     candidates = []
-    if rec.get("from_run"):
+    if rec.get("from_run") and run_dir is not None:
         candidates.append(Path(run_dir) / rec["from_run"])
     if rec.get("absolute"):
         candidates.append(Path(rec["absolute"]))

@@ -4,20 +4,20 @@ A stage is a :class:`~clar_rl.bc_config.BCConfig` (train and evaluate, :func:`cl
 plus, for the quick start, an optional collection of the demos first (``collect=true``: the
 missing demos of ``bc.tasks`` are collected into ``bc.demos`` with :func:`clar_rl.data.demos.collect_demos`,
 ``bc.num_train + bc.num_val`` episodes of ``collect_steps`` steps each; a complete set is only
-verified). A collecting stage that does not resume starts afresh: an existing ``bc.run_dir`` is
-replaced, and only if it holds a run and nothing else (:func:`clar_rl.bc_run.clear_run_dir`,
-checked before anything is collected).
+verified). A collecting stage holds the run's lock from before it collects until the run is
+trained, so two of them on one ``run_dir`` never mix; one that does not resume starts afresh: an
+existing ``bc.run_dir`` is emptied, and only if it holds a run and nothing else, at any depth
+(:func:`clar_rl.bc_run.clear_run_dir`, checked before anything is collected).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from clar_rl.bc_config import BCConfig
-from clar_rl.cloud_spec import check_int
+from clar_rl.cloud_spec import check_bool, check_fields, check_int
 from clar_rl.data.demos import DemoConfig
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 
@@ -46,8 +46,7 @@ class BCStageConfig:
         """Every field is checked here, the collection's included, before anything is written."""
         if isinstance(self.bc, dict):
             self.bc = BCConfig.from_dict(self.bc)
-        if not isinstance(self.collect, bool):
-            raise ValueError(f"collect must be true or false, got {self.collect!r}")
+        self.collect = check_bool("collect", self.collect)
         self.collect_steps = check_int("collect_steps", self.collect_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
                                        none=f"{DEFAULT_COLLECT_STEPS} steps")
         self.demo_config()  # the collection's own checks, now
@@ -56,11 +55,8 @@ class BCStageConfig:
     def from_dict(cls, d: dict[str, Any]) -> BCStageConfig:
         """From the flat mapping of ``bc.yaml`` (``hydra`` ignored; an unknown name is an error listing
         the valid ones)."""
-        d = {k: v for k, v in dict(d).items() if k != "hydra"}
-        names = sorted({f.name for f in dataclasses.fields(BCConfig)} | {"collect", "collect_steps"})
-        unknown = sorted(set(d) - set(names))
-        if unknown:
-            raise ValueError(f"unknown BC config fields {unknown}; valid: {names}")
+        names = [f.name for f in dataclasses.fields(BCConfig)] + ["collect", "collect_steps"]
+        d = check_fields("", {k: v for k, v in dict(d).items() if k != "hydra"}, names, "BC")
         stage = {f.name: d.pop(f.name) for f in dataclasses.fields(cls) if f.name != "bc" and f.name in d}
         return cls(bc=BCConfig.from_dict(d), **stage)
 
@@ -79,15 +75,22 @@ class BCStageConfig:
 def run(cfg: BCStageConfig) -> dict[str, Any]:
     """Collect (``cfg.collect``), train and evaluate; returns :func:`clar_rl.bc.train_bc`'s results."""
     from clar_rl.bc import train_bc
-    from clar_rl.bc_run import clear_run_dir
+    from clar_rl.bc_run import check_inputs, check_run_dir, clear_run_dir
     from clar_rl.data.demos import collect_demos, summary_table
+    from clar_rl.store import FolderLock
 
     bc, demo = cfg.bc, cfg.demo_config()
-    if demo is not None:
-        fresh = not bc.resume and Path(bc.run_dir).exists()
-        if fresh:  # only ever deletes a run: checked before collecting, so a refusal costs nothing
+    if demo is None:
+        return train_bc(bc)
+    check_inputs(bc)  # the encoder and text features exist: checked before anything is collected or created
+    check_run_dir(bc.run_dir, bc.demos)
+    # the run's lock from here to the end (train_bc takes it again, re-entrantly): a second stage on
+    # this run_dir is refused before it collects, clears or writes anything
+    with FolderLock(bc.run_dir, purpose="training a behaviour-cloning run in"):
+        fresh = not bc.resume
+        if fresh:  # only ever empties a run: checked before collecting, so a refusal costs nothing
             clear_run_dir(bc.run_dir, bc.demos, dry_run=True)
         print(summary_table(collect_demos(demo, progress=bc.progress)))
         if fresh:
             clear_run_dir(bc.run_dir, bc.demos)
-    return train_bc(bc)
+        return train_bc(bc)

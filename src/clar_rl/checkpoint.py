@@ -43,10 +43,13 @@ import torch
 
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, sha256_file, write_manifest
 from clar_rl.rng import capture_rng_state, restore_rng_state
+from clar_rl.store import CorruptArtifact, confined
 from clar_rl.store import fsync_dir as _fsync_dir
 
 __all__ = [
     "CHECKPOINT_FORMAT_VERSION",
+    "CHECKPOINT_KIND",
+    "CHECKPOINT_FILES",
     "CheckpointError",
     "LoadedCheckpoint",
     "capture_rng_state",
@@ -56,6 +59,7 @@ __all__ = [
     "load_checkpoint",
     "latest_checkpoint",
     "list_checkpoints",
+    "checkpoint_digest",
     "load_encoder_weights",
     "plan_shards",
 ]
@@ -68,6 +72,9 @@ LATEST_NAME = "latest"
 CHECKPOINTS_SUBDIR = "checkpoints"
 STEP_PREFIX = "step_"
 TMP_PREFIX = ".tmp-"
+#: every path a checkpoint root holds (``clar_rl.store.check_owned_dir`` patterns)
+CHECKPOINT_FILES = (LATEST_NAME, f"{LATEST_NAME}.tmp", f"{STEP_PREFIX}*/*.safetensors", f"{STEP_PREFIX}*/{INDEX_NAME}",
+                    f"{STEP_PREFIX}*/{STATE_NAME}", f"{STEP_PREFIX}*/{MANIFEST_NAME}")
 _SAFETENSORS_META = {"format": "pt"}
 _WARNED_OVERSIZE: set[tuple[str, str]] = set()
 
@@ -273,7 +280,7 @@ def _read_group(directory: Path, entry: Mapping[str, Any], map_location: Any, na
     device = str(map_location) if map_location is not None else "cpu"
     out: dict[str, torch.Tensor] = {}
     for fname, srcs in by_file.items():
-        with safe_open(str(directory / fname), framework="pt", device=device) as f:
+        with safe_open(str(_inside(directory, fname)), framework="pt", device=device) as f:
             for src in dict.fromkeys(srcs):
                 out[src] = f.get_tensor(src)
     return {name: out[aliases.get(name, name)] for name in wanted}
@@ -302,6 +309,25 @@ def _is_complete(path: Path) -> bool:
     return (path / MANIFEST_NAME).is_file() and (path / INDEX_NAME).is_file() and (path / STATE_NAME).is_file()
 
 
+def _is_usable(path: Path) -> bool:
+    """Complete, with a readable checkpoint manifest (a damaged one is passed over for the previous
+    checkpoint by :func:`latest_checkpoint`)."""
+    if not _is_complete(path):
+        return False
+    try:
+        return read_manifest(path).get("kind") == CHECKPOINT_KIND
+    except (OSError, ValueError):
+        return False
+
+
+def _inside(path: Path, fname: str) -> Path:
+    """``path / fname`` for a file name a checkpoint records, refused when it leads outside ``path``."""
+    try:
+        return confined(path, fname, what="the recorded file")
+    except CorruptArtifact as err:
+        raise CheckpointError(f"corrupted checkpoint {path}: {err}") from None
+
+
 def _checkpoint_roots(run_dir: Path) -> list[Path]:
     return [run_dir, run_dir / CHECKPOINTS_SUBDIR]
 
@@ -311,22 +337,30 @@ def list_checkpoints(root: str | os.PathLike) -> list[Path]:
     found: list[Path] = []
     for r in _checkpoint_roots(Path(root)):
         if r.is_dir():
-            found += [p for p in r.iterdir() if p.is_dir() and _step_of(p) is not None and _is_complete(p)]
+            found += [p for p in r.iterdir() if p.is_dir() and not p.is_symlink() and _step_of(p) is not None
+                      and _is_usable(p)]
     return sorted(found, key=lambda p: (_step_of(p), p.stat().st_mtime_ns))
 
 
 def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
     """The checkpoint named by the ``latest`` pointer under ``run_dir`` or ``run_dir/checkpoints``;
-    if the pointer is missing or names an incomplete directory, the highest complete step directory
-    (with a warning). ``None`` when there is no checkpoint at all."""
+    if the pointer is missing, names an incomplete or damaged directory (an unreadable manifest),
+    or names anything but a step directory beside it (``../x`` is never followed), the highest
+    complete step directory (with a warning). ``None`` when there is no checkpoint at all."""
     run_dir = Path(run_dir)
     for r in _checkpoint_roots(run_dir):
         pointer = r / LATEST_NAME
         if pointer.is_file():
-            target = r / pointer.read_text().strip()
-            if _is_complete(target):
+            name = pointer.read_text().strip()
+            target = r / name
+            if "/" in name or os.sep in name or _step_of(target) is None or target.is_symlink():
+                warnings.warn(f"{pointer} names {name!r}, not a step directory of {r}; using the newest complete step",
+                              stacklevel=2)
+            elif _is_usable(target):
                 return target
-            warnings.warn(f"{pointer} names {target.name}, which is missing or incomplete; using the newest complete step", stacklevel=2)
+            else:
+                warnings.warn(f"{pointer} names {target.name}, which is missing, incomplete or damaged; using the newest "
+                              "complete step", stacklevel=2)
     found = list_checkpoints(run_dir)
     return found[-1] if found else None
 
@@ -343,6 +377,19 @@ def _resolve(path: str | os.PathLike) -> Path:
             raise CheckpointError(f"{path} is an incomplete checkpoint (missing {MANIFEST_NAME}/{INDEX_NAME}/{STATE_NAME})")
         raise CheckpointError(f"no checkpoint found in {path} (looked for {LATEST_NAME} and {STEP_PREFIX}* directories)")
     raise CheckpointError(f"checkpoint path {path} does not exist")
+
+
+def checkpoint_digest(path: str | os.PathLike) -> str:
+    """What a checkpoint holds, by content: sha256 over the sha256 of its files as its manifest
+    records them (verified whenever it is loaded), so no weight is read. ``path``: a step dir, a
+    checkpoint root or run dir (its latest step), or a bare ``.safetensors`` file (its sha256)."""
+    import hashlib
+
+    path = Path(path)
+    if path.is_file():
+        return sha256_file(path)
+    files = read_manifest(_resolve(path)).get("checksums") or {}
+    return hashlib.sha256(json.dumps(sorted(files.items())).encode()).hexdigest()
 
 
 def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
@@ -521,7 +568,7 @@ def _verify(path: Path, manifest: Mapping[str, Any], only: Iterable[str] | None 
     names = list(checksums) if only is None else [f for f in only]
     bad: list[str] = []
     for fname in names:
-        fpath = path / fname
+        fpath = _inside(path, fname)
         if fname not in checksums:
             bad.append(f"{fpath} (not listed in the manifest)")
         elif not fpath.is_file():

@@ -16,7 +16,12 @@ It is written by :func:`clar_rl.checkpoint.save_checkpoint` itself, so it is the
 ``CLAREncode.from_checkpoint`` and verification work on it unchanged. Its manifest adds::
 
     "travel": {"dtype": "bfloat16", "source_step": N, "optimizer": "dropped", "cast": <count>,
-               "kept": [model tensors kept at their own dtype], "source_code_version": ...}
+               "kept": [model tensors kept at their own dtype], "source_code_version": ...,
+               "source_sha256": <the source checkpoint's content digest>}
+
+The destination is a checkpoint root: absent, empty or holding checkpoints only (anything else
+is refused, ``ForeignFolder``); one export writes it at a time (its lock); a step directory there
+is replaced only by the export of the same source checkpoint, never another run's.
 
 :meth:`clar_rl.train.Trainer.restore` (and so ``fit(resume=True)`` and ``recipes/pretrain.py
 resume=true``) accepts it: the weights are cast back to the parameters' dtype, AdamW starts from
@@ -49,6 +54,8 @@ import torch
 
 from clar_rl.checkpoint import (
     _RESERVED_MANIFEST_KEYS,
+    CHECKPOINT_FILES,
+    CHECKPOINT_KIND,
     STATE_NAME,
     CheckpointError,
     _decode,
@@ -57,10 +64,12 @@ from clar_rl.checkpoint import (
     _resolve,
     _step_dirname,
     _verify,
+    checkpoint_digest,
     list_checkpoints,
     save_checkpoint,
 )
 from clar_rl.manifest import read_manifest
+from clar_rl.store import ForeignFolder, owned_dir
 
 __all__ = ["TRAVEL_KEY", "TRAVEL_DTYPES", "export_travel_checkpoint", "travel_record", "main"]
 
@@ -138,7 +147,8 @@ def export_travel_checkpoint(
         max_shard_bytes: cap on each shard file (header included), as in :func:`save_checkpoint`.
 
     Returns the new step directory. Raises :class:`CheckpointError` naming ``src`` when it is not
-    a (complete, intact) checkpoint.
+    a (complete, intact) checkpoint, or when ``dst_root`` holds another checkpoint of the same step;
+    :class:`~clar_rl.store.ForeignFolder` when ``dst_root`` holds anything but checkpoints.
     """
     dtype = _dtype(dtype)
     path = _resolve(src)
@@ -150,6 +160,23 @@ def export_travel_checkpoint(
     if (dst_root / _step_dirname(step)).resolve() == path.resolve():
         raise CheckpointError(f"cannot export {path} into {dst_root}: the travel checkpoint would replace its source; "
                               "choose another destination folder")
+    source = checkpoint_digest(path)
+    with owned_dir(dst_root, files=CHECKPOINT_FILES, kinds=[CHECKPOINT_KIND], what="checkpoint root",
+                   doing="write a travel checkpoint into it", purpose="writing a travel checkpoint into"):
+        existing = dst_root / _step_dirname(step)
+        if existing.exists():
+            try:
+                mine = (read_manifest(existing).get(TRAVEL_KEY) or {}).get("source_sha256") == source
+            except (OSError, ValueError, AttributeError):
+                mine = False
+            if not mine:
+                raise CheckpointError(f"{existing} holds another checkpoint of step {step} (not the export of {path}): "
+                                      "refusing to replace it. Export into another folder, or move it away yourself.")
+        return _export(path, manifest, index, skeleton, step, dst_root, dtype, max_shard_bytes, source)
+
+
+def _export(path: Path, manifest: Mapping[str, Any], index: Mapping[str, Any], skeleton: Mapping[str, Any], step: int,
+            dst_root: Path, dtype: torch.dtype, max_shard_bytes: int, source: str) -> Path:
     others = [p.name for p in list_checkpoints(dst_root) if p.name != _step_dirname(step)]
     if others:
         warnings.warn(f"{dst_root} also holds checkpoints {others}: copy only {_step_dirname(step)} and latest if the "
@@ -181,6 +208,7 @@ def export_travel_checkpoint(
         "cast": sum(1 for n in out if id(state[n]) in cast_ids),
         "kept": kept,
         "source_code_version": manifest.get("code_version"),
+        "source_sha256": source,
     }
     carried = {k: v for k, v in manifest.items() if k not in _RESERVED_MANIFEST_KEYS and k != TRAVEL_KEY}
     return save_checkpoint(
@@ -216,7 +244,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--max-shard-mb must be > 0; got {args.max_shard_mb}")
     try:
         out = export_travel_checkpoint(args.src, args.dst, dtype=args.dtype, max_shard_bytes=int(args.max_shard_mb * 1e6))
-    except (CheckpointError, ValueError, FileNotFoundError) as e:
+    except (CheckpointError, ValueError, FileNotFoundError, ForeignFolder) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     files = sorted(p for p in out.iterdir() if p.is_file())

@@ -23,6 +23,7 @@ module). :class:`Backend` and :func:`normalize_cameras` live in :mod:`clar_rl.en
 from __future__ import annotations
 
 import dataclasses
+import math
 import operator
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -38,8 +39,12 @@ __all__ = [
     "CLOUD_LEGACY",
     "Backend",
     "CloudSpec",
+    "check_bool",
     "check_cameras",
+    "check_device",
+    "check_fields",
     "check_int",
+    "check_number",
     "normalize_cameras",
 ]
 
@@ -64,6 +69,76 @@ def check_int(name: str, value: Any, *, low: int | None = None, high: int | None
     if (low is not None and v < low) or (high is not None and v > high):
         raise ValueError(f"{name} must be an integer {valid}{alt}; got {v}")
     return int(v)
+
+
+def check_number(name: str, value: Any, *, low: float = -math.inf, high: float = math.inf, none: str | None = None,
+                 low_open: bool = False) -> float | None:
+    """``value`` as a finite float within ``[low, high]`` (``(low, high]`` with ``low_open``), else
+    ``ValueError`` naming the field and the valid values (NaN, infinities, bools and strings are
+    refused). ``none``: what ``None`` means (then ``None`` is valid and returned)."""
+    if value is None and none is not None:
+        return None
+    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and \
+        (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        if high < math.inf and low > -math.inf:
+            rng = f" in {'(' if low_open else '['}{low}, {high}]"
+        elif low > -math.inf:
+            rng = f" {'>' if low_open else '>='} {low}"
+        else:
+            rng = f" <= {high}" if high < math.inf else ""
+        alt = f", or null for {none}" if none else ""
+        raise ValueError(f"{name} must be a finite number{rng}{alt}; got {value!r}")
+    return float(value)
+
+
+def check_bool(name: str, value: Any, *, none: str | None = None) -> bool | None:
+    """``value`` when it is ``True`` or ``False``, else ``ValueError`` naming the field: the one
+    place a config flag is read. Strings are refused, never parsed (Hydra hands ``multitask=no``
+    over as the string ``'no'``, which plain Python takes for true). ``none``: what ``None`` means
+    (then ``None`` is valid)."""
+    if value is None and none is not None:
+        return None
+    if not isinstance(value, bool):
+        alt = f", or null for {none}" if none else ""
+        hint = " (write true or false: yes/no/on/off are not read as flags)" if isinstance(value, str) else ""
+        raise ValueError(f"{name} must be true or false{alt}, got {value!r}{hint}")
+    return value
+
+
+def check_device(name: str, value: Any, *, auto: bool = True, none: str | None = None) -> str | None:
+    """A torch device name (``cpu``, ``cuda``, ``cuda:1``; ``auto`` when allowed), else
+    ``ValueError`` naming the field and the valid values. ``none``: what ``None`` means."""
+    import torch
+
+    if value is None and none is not None:
+        return None
+    valid = ("auto, " if auto else "") + "cpu, cuda or cuda:N" + (f", or null for {none}" if none else "")
+    if isinstance(value, str) and (value == "auto" and auto):
+        return value
+    try:
+        if not isinstance(value, (str, torch.device)) or not str(value):
+            raise TypeError
+        dev = torch.device(value)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"{name} must be {valid}; got {value!r}") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name} must be {valid}; got {value!r}")
+    return str(value)
+
+
+def check_fields(where: str, d: Any, valid: Sequence[str], what: str) -> dict[str, Any]:
+    """``d`` as a dict whose keys are all in ``valid``, else ``ValueError`` naming every unknown
+    field by its dotted name (``<where>.<name>``) and the valid ones: the check of a config group's
+    names (a bare ``TypeError`` from a constructor never reaches the user). ``what``: the config's
+    name in the message (``unknown BC config fields ['encoder.foo']; valid: [...]``)."""
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{where or what} must be a mapping of its fields {list(valid)}; got {d!r}")
+    unknown = sorted(set(d) - set(valid), key=str)
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise ValueError(f"unknown {what} config fields {[prefix + str(k) for k in unknown]}; valid: {list(valid)}")
+    return dict(d)
 
 
 def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> list[str]:
@@ -92,6 +167,14 @@ def _check_crop(crop: Any) -> dict | None:
     unknown = sorted(set(crop) - {"low", "high", "table_z"})
     if unknown:
         raise ValueError(f"crop has unknown keys {unknown}; valid: low, high, table_z (or crop=null)")
+    for key in ("low", "high"):
+        bound = crop.get(key)
+        if bound is not None:
+            if not isinstance(bound, (list, tuple)) or len(bound) != 3:
+                raise ValueError(f"crop.{key} must be (x, y, z) in world metres, or absent; got {bound!r}")
+            crop[key] = [check_number(f"crop.{key}[{i}]", v) for i, v in enumerate(bound)]
+    if "table_z" in crop:
+        crop["table_z"] = check_number("crop.table_z", crop["table_z"], none="no table cut")
     try:
         check_box(crop.get("low"), crop.get("high"))
     except ValueError as err:
@@ -140,8 +223,7 @@ class CloudSpec:
         set_(self, "width", check_int("width", self.width, low=1))
         set_(self, "num_points", check_num_points(self.num_points))
         set_(self, "crop", _check_crop(self.crop))
-        if not isinstance(self.colors, bool):
-            raise ValueError(f"colors must be true or false, got {self.colors!r}")
+        set_(self, "colors", check_bool("colors", self.colors))
         set_(self, "sitegroup", check_sitegroup(self.sitegroup))
         if self.camera_poses:
             poses = dict(self.camera_poses)

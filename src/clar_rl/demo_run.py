@@ -5,7 +5,10 @@ recording, a picture of one cloud and a summary table (``recipes/demo.py`` is it
 (one batched render per step; env i starts from ``seed + i``) and writes to ``out_dir``:
 ``demo.rrd`` (clouds, images, camera frusta per step; with ``rerun``), ``cloud.png`` (the cloud of
 env 0 at ``picture_step``, or at the last step if the episode is shorter), ``summary.md`` /
-``summary.csv`` (per env: success, fewest and mean valid points) and ``manifest.json``.
+``summary.csv`` (per env: success, fewest and mean valid points) and ``manifest.json`` (written
+first, the folder's marker). ``out_dir`` must be absent, empty or an earlier demo's (whose files
+are replaced): never a data set, a run or a folder of other files (``ForeignFolder``); one demo
+writes it at a time (its lock).
 Not to be confused with expert *demonstrations* for behaviour cloning (:mod:`clar_rl.data.demos`).
 """
 
@@ -21,12 +24,17 @@ from typing import Any
 import torch
 
 from clar_rl import keys
+from clar_rl.cloud_spec import check_bool, check_device, check_fields
 from clar_rl.data.demos import TaskExperts, check_cameras, check_int, check_tasks
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
-from clar_rl.manifest import write_manifest
+from clar_rl.manifest import MANIFEST_NAME, write_manifest
 from clar_rl.plotting import save_cloud_png
 
-__all__ = ["DemoRunConfig", "run"]
+__all__ = ["DemoRunConfig", "run", "DEMO_RUN_KIND", "DEMO_RUN_FILES"]
+
+#: the manifest kind of a demo's out_dir, and every file it writes there
+DEMO_RUN_KIND = "demo"
+DEMO_RUN_FILES = ("manifest.json", "demo.rrd", "cloud.png", "summary.md", "summary.csv", ".hydra_run/*")
 
 
 @dataclass
@@ -56,28 +64,34 @@ class DemoRunConfig:
                                 ("picture_step", 0, None)):
             setattr(self, name, check_int(name, getattr(self, name), low=low, high=high))
         for name in ("colors", "rerun"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false; got {getattr(self, name)!r}")
+            setattr(self, name, check_bool(name, getattr(self, name)))
+        self.device = check_device("device", self.device, auto=False, none="cuda if Warp sees a GPU, else cpu")
+        if not isinstance(self.out_dir, str) or not self.out_dir.strip():
+            raise ValueError(f"out_dir must name the folder the demo writes, e.g. out_dir=outputs/demo; got {self.out_dir!r}")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "DemoRunConfig":
-        d = {k: v for k, v in d.items() if k != "hydra"}
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(d) - set(names))
-        if unknown:
-            raise ValueError(f"unknown demo config fields {unknown}; valid: {names}")
-        return cls(**d)
+        return cls(**check_fields("", {k: v for k, v in d.items() if k != "hydra"},
+                                  [f.name for f in dataclasses.fields(cls)], "demo"))
 
 
 def run(cfg: DemoRunConfig) -> dict[str, Any]:
     """Render the expert episode as ``cfg`` says; returns ``{"rows": per-env summary, "table":
     the Markdown table, "files": names written, "seconds": rollout wall clock}``."""
+    from clar_rl.store import clear_owned_dir, owned_dir
+
+    own = dict(files=DEMO_RUN_FILES, kinds=[DEMO_RUN_KIND], what="demo", marker=MANIFEST_NAME, doing="write a demo into it")
+    with owned_dir(cfg.out_dir, purpose="writing a demo into", **own) as out:
+        clear_owned_dir(out, spare=[".hydra_run"], **own)  # an earlier demo's files: this one's replace them
+        write_manifest(out, kind=DEMO_RUN_KIND, format_version=1, config=dataclasses.asdict(cfg), seed=cfg.seed)
+        return _run(cfg, out)
+
+
+def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
     from tqdm import tqdm
 
     from clar_rl.rollout import TaskPool
 
-    out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     # one implementation of batched rollouts: clar_rl.rollout (envs in-process, one batched render)
     pool = TaskPool(
         [cfg.task] * cfg.num_envs, cameras=cfg.cameras, height=cfg.height, width=cfg.width,
@@ -123,7 +137,7 @@ def run(cfg: DemoRunConfig) -> dict[str, Any]:
              "| env | success | min valid points | mean valid points |", "|---|---|---|---|"]
     lines += [f"| {r['env']} | {r['success']} | {r['min_valid_points']} | {r['mean_valid_points']:.0f} |" for r in rows]
     (out / "summary.md").write_text("\n".join(lines) + "\n")
-    files = sorted(p.name for p in out.iterdir() if p.is_file() and p.suffix in (".png", ".csv", ".md", ".rrd"))
+    files = sorted(["summary.csv", "summary.md"] + (["cloud.png"] if drawn else []) + (["demo.rrd"] if cfg.rerun else []))
     write_manifest(out, kind="demo", format_version=1, config=dataclasses.asdict(cfg), seed=cfg.seed,
                    counts={"steps": cfg.steps, "envs": cfg.num_envs}, files=files)
     return {"rows": rows, "table": "\n".join(lines), "files": files, "seconds": elapsed}

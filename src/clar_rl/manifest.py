@@ -1,10 +1,12 @@
 """Small manifests that every artifact carries: format version, config, code version, seed, counts,
-checksums. Written as ``manifest.json`` beside (or inside) the artifact."""
+checksums. Written as ``manifest.json`` beside (or inside) the artifact, as strict JSON
+(:func:`to_json`: no NaN or Infinity; every JSON record clar_rl writes goes through it)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import platform
 import subprocess
@@ -15,6 +17,23 @@ from typing import Any
 import clar_rl
 
 MANIFEST_NAME = "manifest.json"
+
+
+def strict(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, +-Infinity, which strict JSON has no words for)
+    replaced by ``None``; mappings, lists and tuples walked."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict(v) for v in obj]
+    return obj
+
+
+def to_json(obj: Any, **kwargs: Any) -> str:
+    """``obj`` as strict JSON text (non-finite floats as ``null``; other objects by ``str``)."""
+    return json.dumps(strict(obj), allow_nan=False, default=str, **kwargs)
 
 
 def code_version() -> str:
@@ -79,21 +98,37 @@ def write_manifest(
     }
     if extra:
         data.update(extra)
-    tmp = directory / (name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
+    tmp = directory / f".tmp-{name}-{os.getpid()}"  # clar_rl.store's temp convention
+    tmp.write_text(to_json(data, indent=2, sort_keys=True))
     os.replace(tmp, directory / name)
     return directory / name
 
 
 def read_manifest(directory: str | os.PathLike, name: str = MANIFEST_NAME) -> dict[str, Any]:
+    """The manifest ``directory/name``. Raises ``FileNotFoundError`` when there is none, and
+    :class:`clar_rl.store.CorruptArtifact` (a ``ValueError``) naming the file when it is not a
+    JSON object (truncated, edited, not a manifest)."""
+    from clar_rl.store import CorruptArtifact
+
     path = Path(directory) / name
     if not path.exists():
         raise FileNotFoundError(f"no manifest at {path}")
-    return json.loads(path.read_text())
+    try:
+        data = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise CorruptArtifact(f"{path}: not a readable manifest ({err}); it was damaged after it was written. "
+                              "Rewrite the artifact it describes (rerun the command that made it).", path) from None
+    if not isinstance(data, dict):
+        raise CorruptArtifact(f"{path}: not a manifest (a JSON {type(data).__name__}, not an object)", path)
+    return data
 
 
 def verify_checksums(directory: str | os.PathLike, manifest: dict[str, Any] | None = None) -> list[str]:
-    """Return the files whose sha256 no longer matches the manifest (empty list = all good)."""
+    """Return the files whose sha256 no longer matches the manifest (empty list = all good); a
+    listed name that leads outside ``directory`` raises :class:`clar_rl.store.CorruptArtifact`."""
+    from clar_rl.store import confined
+
     directory = Path(directory)
     manifest = manifest or read_manifest(directory)
-    return [f for f, digest in manifest.get("checksums", {}).items() if sha256_file(directory / f) != digest]
+    return [f for f, digest in manifest.get("checksums", {}).items()
+            if sha256_file(confined(directory, f, what="the listed file")) != digest]

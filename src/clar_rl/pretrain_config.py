@@ -13,12 +13,13 @@ The data set's own config (cameras, tasks, shards) is :class:`clar_rl.data.Pretr
 from __future__ import annotations
 
 import dataclasses
-import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import torch
 
+from clar_rl.cloud_spec import check_bool, check_device, check_int, check_number
 from clar_rl.train import COMPILE_MODES
 
 __all__ = [
@@ -32,37 +33,6 @@ DEVICE_SIZED = {"total_steps": ("optim", "total_steps"), "warmup_steps": ("optim
                 "batch_size": ("optim", "batch_size"), "checkpoint_every": ("checkpoint", "every_n_steps")}
 
 
-def _int(name: str, value: Any, low: int, none: str | None = None) -> int | None:
-    if value is None and none is not None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        alt = f", or null for {none}" if none else ""
-        raise ValueError(f"{name} must be an integer >= {low}{alt}; got {value!r}")
-    return value
-
-
-def _number(name: str, value: Any, low: float = 0.0, high: float = math.inf, *, none: str | None = None,
-            low_open: bool = False) -> float | None:
-    if value is None and none is not None:
-        return None
-    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and \
-        (value > low if low_open else value >= low) and value <= high
-    if not ok:
-        rng = f"in {'(' if low_open else '['}{low}, {high}]" if high < math.inf else f"{'>' if low_open else '>='} {low}"
-        alt = f", or null for {none}" if none else ""
-        raise ValueError(f"{name} must be a finite number {rng}{alt}; got {value!r}")
-    return float(value)
-
-
-def _bool(name: str, value: Any, none: str | None = None) -> bool | None:
-    if value is None and none is not None:
-        return None
-    if not isinstance(value, bool):
-        alt = f", or null for {none}" if none else ""
-        raise ValueError(f"{name} must be true or false{alt}; got {value!r}")
-    return value
-
-
 @dataclass
 class LossWeights:
     """total = mae * L_mae + pi * L_PI + pt * L_PT + local * L_local (paper: 1.5, 0.5, 0.5, 0.5)."""
@@ -74,7 +44,7 @@ class LossWeights:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            _number(f"loss_weights.{f.name}", getattr(self, f.name))
+            check_number(f"loss_weights.{f.name}", getattr(self, f.name), low=0.0)
 
 
 @dataclass
@@ -113,7 +83,7 @@ class DataSettings:
 
         if self.source not in DATA_SOURCES:
             raise ValueError(f"data.source must be one of {', '.join(DATA_SOURCES)}; got {self.source!r}")
-        _int("data.num_points", self.num_points, 1)
+        check_int("data.num_points", self.num_points, low=1)
         if not isinstance(self.stream, Mapping):
             raise ValueError(f"data.stream must be a mapping of StreamConfig fields; got {self.stream!r}")
         # every field present (None: the default), so a config from Python and the recipe's compare equal
@@ -138,20 +108,20 @@ class OptimSettings:
     rewarmup_steps: int = 100
 
     def __post_init__(self) -> None:
-        _number("optim.lr", self.lr, low_open=True)
-        _number("optim.weight_decay", self.weight_decay)
+        check_number("optim.lr", self.lr, low=0.0, low_open=True)
+        check_number("optim.weight_decay", self.weight_decay, low=0.0)
         self.betas = list(self.betas)
         if len(self.betas) != 2:
             raise ValueError(f"optim.betas must be two numbers in [0, 1), e.g. [0.9, 0.999]; got {self.betas!r}")
         for b in self.betas:
-            _number("optim.betas", b, high=1.0)
-        _int("optim.warmup_steps", self.warmup_steps, 0, none="device_defaults")
-        _int("optim.total_steps", self.total_steps, 1, none="device_defaults")
-        _int("optim.stop_at_step", self.stop_at_step, 1, none="total_steps")
-        _number("optim.min_lr_ratio", self.min_lr_ratio, high=1.0)
-        _int("optim.batch_size", self.batch_size, 1, none="device_defaults")
-        _number("optim.grad_clip", self.grad_clip, low_open=True, none="no clipping")
-        _int("optim.rewarmup_steps", self.rewarmup_steps, 0)
+            check_number("optim.betas", b, low=0.0, high=1.0)
+        check_int("optim.warmup_steps", self.warmup_steps, low=0, none="device_defaults")
+        check_int("optim.total_steps", self.total_steps, low=1, none="device_defaults")
+        check_int("optim.stop_at_step", self.stop_at_step, low=1, none="total_steps")
+        check_number("optim.min_lr_ratio", self.min_lr_ratio, low=0.0, high=1.0)
+        check_int("optim.batch_size", self.batch_size, low=1, none="device_defaults")
+        check_number("optim.grad_clip", self.grad_clip, low=0.0, low_open=True, none="no clipping")
+        check_int("optim.rewarmup_steps", self.rewarmup_steps, low=0)
 
 
 @dataclass
@@ -162,9 +132,9 @@ class CheckpointSettings:
     exclude_prefixes: list[str] = field(default_factory=list)  # model state prefixes not saved
 
     def __post_init__(self) -> None:
-        _int("checkpoint.every_n_steps", self.every_n_steps, 1, none="device_defaults")
-        _number("checkpoint.max_shard_mb", self.max_shard_mb, low_open=True)
-        _int("checkpoint.keep_last", self.keep_last, 1)
+        check_int("checkpoint.every_n_steps", self.every_n_steps, low=1, none="device_defaults")
+        check_number("checkpoint.max_shard_mb", self.max_shard_mb, low=0.0, low_open=True)
+        check_int("checkpoint.keep_last", self.keep_last, low=1)
         self.exclude_prefixes = list(self.exclude_prefixes)
 
 
@@ -174,7 +144,7 @@ class DDPSettings:
     find_unused_parameters: bool = True
 
     def __post_init__(self) -> None:
-        _bool("ddp.find_unused_parameters", self.find_unused_parameters)
+        check_bool("ddp.find_unused_parameters", self.find_unused_parameters)
 
 
 @dataclass
@@ -186,7 +156,7 @@ class DeviceSizes:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            _int(f"device_defaults.{f.name}", getattr(self, f.name), 0 if f.name == "warmup_steps" else 1)
+            check_int(f"device_defaults.{f.name}", getattr(self, f.name), low=0 if f.name == "warmup_steps" else 1)
 
 
 @dataclass
@@ -204,8 +174,8 @@ class RerunSettings:
     every_n_steps: int = 200
 
     def __post_init__(self) -> None:
-        _bool("rerun.enabled", self.enabled)
-        _int("rerun.every_n_steps", self.every_n_steps, 1)
+        check_bool("rerun.enabled", self.enabled)
+        check_int("rerun.every_n_steps", self.every_n_steps, low=1)
 
 
 @dataclass
@@ -219,7 +189,7 @@ class AblationSettings:
 
     def __post_init__(self) -> None:
         for f in ("use_mae", "use_global", "use_local"):
-            _bool(f"ablation.{f}", getattr(self, f))
+            check_bool(f"ablation.{f}", getattr(self, f))
 
 
 #: Groups of :class:`PretrainRunConfig` that are dataclasses (built from mappings by ``from_dict``).
@@ -268,26 +238,25 @@ class PretrainRunConfig:
             elif not isinstance(value, cls):
                 raise ValueError(f"{name} must be a {cls.__name__} or a mapping of its fields; got {value!r}")
         self.model = _check_model(self.model)
-        _int("seed", self.seed, 0)
-        _number("mask_ratio", self.mask_ratio, 0.0, 1.0, low_open=True)
+        check_int("seed", self.seed, low=0)
+        check_number("mask_ratio", self.mask_ratio, low=0.0, high=1.0, low_open=True)
         if self.mask_ratio >= 1.0:
             raise ValueError(f"mask_ratio must be in (0, 1): some patches must stay visible; got {self.mask_ratio}")
         self.pretrain_options = dict(self.pretrain_options or {})
-        self.run_dir = str(self.run_dir)
-        _bool("resume", self.resume)
+        if isinstance(self.run_dir, os.PathLike):
+            self.run_dir = os.fspath(self.run_dir)
+        if not isinstance(self.run_dir, str) or not self.run_dir.strip():
+            raise ValueError(f"run_dir must name the run's folder, e.g. run_dir=runs/pretrain/tiny; got {self.run_dir!r} "
+                             "(an empty run_dir would write into the current directory)")
+        check_bool("resume", self.resume)
         allow = self.resume_allow_changes
         self.resume_allow_changes = [allow] if isinstance(allow, str) else list(allow or [])
-        try:
-            if str(self.device) != "auto":
-                torch.device(self.device)
-        except (RuntimeError, TypeError):
-            raise ValueError(f"device must be auto, cpu, cuda or cuda:N; got {self.device!r}") from None
-        self.device = str(self.device)
-        _bool("bf16", self.bf16, none="on for cuda, off for cpu")
+        self.device = check_device("device", self.device)
+        check_bool("bf16", self.bf16, none="on for cuda, off for cpu")
         if not (isinstance(self.compile, bool) or self.compile in COMPILE_MODES):
             raise ValueError(f"compile must be true, false or a torch.compile mode {list(COMPILE_MODES)}; got {self.compile!r}")
-        _int("log_every_n_steps", self.log_every_n_steps, 1)
-        _bool("progress", self.progress)
+        check_int("log_every_n_steps", self.log_every_n_steps, low=1)
+        check_bool("progress", self.progress)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain, JSON-ready: the layout every checkpoint manifest stores (and resume compares)."""

@@ -7,9 +7,12 @@
 Writes into ``run_dir``: ``losses.csv`` (one row per step), ``loss_curves.png``, ``summary.json``
 (final and tail-mean losses), ``checkpoints/step_XXXXXX/`` (sharded safetensors + manifest, which
 also records the encoder's own config), ``pretrain.log`` (the run's log) and ``.hydra/config.yaml``
-(the run's config, sizes filled). Nothing is written before the run is accepted: a missing data
-set, a run dir that already holds checkpoints (without ``resume=True``) or a resume whose config
-differs from the checkpoint's is refused first, leaving the run dir (and its record) as it was.
+(the run's config, sizes filled) and ``run.json`` (the run's marker). Nothing is written before the run
+is accepted: a missing data set, a run dir that holds anything but a pre-training run's files (a
+data set, a user's folder; at any depth), a run dir that already holds checkpoints (without
+``resume=True``) or a resume whose config differs from the checkpoint's is refused first, leaving the
+run dir (and its record) as it was. One process (rank 0 under torchrun) holds the run dir's lock
+for the whole run: a second run on it is refused (``FolderLocked``).
 SIGINT / SIGTERM: the current step finishes, a checkpoint is written and the result says
 ``interrupted`` with the signal (the recipe exits with 128 + signal); ``resume=True`` continues.
 
@@ -31,14 +34,16 @@ from __future__ import annotations
 
 import logging
 import os
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import torch
 
 from clar_rl import keys
+from clar_rl.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND
 from clar_rl.pretrain_config import PretrainRunConfig, legacy_run_config
-from clar_rl.store import atomic_file
+from clar_rl.store import FolderLock, FolderLocked, atomic_file, check_owned_dir
 from clar_rl.train import (
     Trainer,
     TrainResult,
@@ -55,7 +60,8 @@ from clar_rl.train import (
 
 __all__ = [
     "run", "model_config", "build_model", "build_data", "data_path", "JoinedData", "check_fresh_or_resumable",
-    "RESUME_IGNORED", "RESUME_NEVER_ALLOWED", "BUILD_COMMAND", "LOG_FORMAT",
+    "RESUME_IGNORED", "RESUME_NEVER_ALLOWED", "BUILD_COMMAND", "LOG_FORMAT", "PRETRAIN_RUN_KIND", "PRETRAIN_RUN_FILES",
+    "check_run_dir",
 ]
 
 log = logging.getLogger("clar_rl.pretrain")
@@ -71,6 +77,13 @@ RESUME_IGNORED = ("resume", "resume_allow_changes", "progress", "rerun", "log_ev
                   "checkpoint.keep_last", "checkpoint.every_n_steps", "device_defaults", "optim.rewarmup_steps")
 #: Fields that can never change on resume (the checkpoint's weights would not fit).
 RESUME_NEVER_ALLOWED = ("model",)
+
+#: the marker of a pre-training run dir (``run.json``) and every path a run writes there
+PRETRAIN_RUN_KIND = "clar_rl.pretrain.run"
+RUN_RECORD = "run.json"
+PRETRAIN_RUN_FILES = (RUN_RECORD, "losses.csv", "losses.csv.tmp", "loss_curves.png", "loss_curves.png.tmp",
+                      "summary.json", "summary.json.tmp", "pretrain.log", "pretrain.rrd", ".hydra/*",
+                      *(f"checkpoints/{f}" for f in CHECKPOINT_FILES))
 
 ModelBuilder = Callable[[PretrainRunConfig, list], torch.nn.Module]
 DataBuilder = Callable[[PretrainRunConfig], "tuple[Any, list]"]
@@ -230,6 +243,27 @@ def rerun_hook(cfg: PretrainRunConfig, run_dir: Path) -> Callable[..., None]:
     return hook
 
 
+def _is_run(run_dir: Path) -> bool:
+    """``run_dir`` holds a pre-training run: its ``run.json``, or (a run made before it was
+    written) a checkpoint of its own."""
+    from clar_rl.checkpoint import latest_checkpoint
+    from clar_rl.manifest import read_manifest
+
+    if (run_dir / RUN_RECORD).is_file():
+        try:
+            return read_manifest(run_dir, RUN_RECORD).get("kind") == PRETRAIN_RUN_KIND
+        except (OSError, ValueError):
+            return False
+    return latest_checkpoint(run_dir / "checkpoints") is not None if (run_dir / "checkpoints").is_dir() else False
+
+
+def check_run_dir(run_dir: Path) -> None:
+    """Before a run writes ``run_dir``: absent, empty or a pre-training run's, holding nothing else
+    at any depth (:data:`PRETRAIN_RUN_FILES`), else :class:`~clar_rl.store.ForeignFolder` naming what."""
+    check_owned_dir(run_dir, files=PRETRAIN_RUN_FILES, kinds=[CHECKPOINT_KIND, PRETRAIN_RUN_KIND],
+                    what="pre-training run", marker=_is_run, doing="write a pre-training run into it")
+
+
 def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: Mapping[str, Any]) -> tuple[Path | None, list]:
     """Before anything is written: a fresh run must not find checkpoints in ``run_dir``; a resume
     must find the checkpoint's config equal to this run's (``resume_allow_changes`` aside).
@@ -256,11 +290,15 @@ def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: M
 
 def write_run_record(plain_cfg: Mapping[str, Any], run_dir: Path, resumed: Path | None, allowed: list,
                      overrides: Sequence[str] | None) -> None:
-    """``run_dir/.hydra/config.yaml`` (+ ``overrides.yaml`` with the command line's overrides),
-    written once the run is accepted. A resume with the same config leaves the record alone; one
+    """``run_dir/run.json`` (the run's marker) and ``run_dir/.hydra/config.yaml`` (+ ``overrides.yaml``
+    with the command line's overrides), written once the run is accepted. A resume with the same config leaves the record alone; one
     with allowed changes keeps the previous record as ``config.before_<step dir>.yaml``."""
     from omegaconf import OmegaConf
 
+    from clar_rl.manifest import write_manifest
+
+    write_manifest(run_dir, kind=PRETRAIN_RUN_KIND, format_version=1, config=dict(plain_cfg), seed=plain_cfg.get("seed"),
+                   name=RUN_RECORD)
     record = run_dir / ".hydra"
     record.mkdir(parents=True, exist_ok=True)
     target = record / "config.yaml"
@@ -312,6 +350,7 @@ def run(
         cfg = PretrainRunConfig.from_dict(cfg)
     info = init_distributed(device=cfg.device)
     handler = None
+    held = ExitStack()
     try:
         # Every rank must use rank 0's run dir (a ${now:...} name can differ by a second across ranks).
         run_dir = Path(broadcast_object(cfg.run_dir))
@@ -322,6 +361,18 @@ def run(
         data, tasks = data_builder(cfg)  # checks data.path first: nothing is written before this
         plain_cfg = cfg.to_dict()
         plain_cfg["run_dir"] = str(run_dir)
+        check_run_dir(run_dir)  # a data set or a user's folder: refused before anything is created
+        # one run per run dir: rank 0 holds its lock to the end (every rank learns if it is refused)
+        refused = None
+        if info.is_main:
+            try:
+                held.enter_context(FolderLock(run_dir, purpose="pre-training a run in"))
+                check_run_dir(run_dir)
+            except FolderLocked as err:
+                refused = str(err)
+        refused = broadcast_object(refused)
+        if refused:
+            raise FolderLocked(refused)
         resumed, allowed = check_fresh_or_resumable(cfg, run_dir, plain_cfg)
         barrier()
         # Accepted: from here on the run dir is this run's.
@@ -346,6 +397,7 @@ def run(
     finally:
         if handler is not None:
             _detach_log_file(handler)
+        held.close()
         cleanup_distributed()
 
 

@@ -51,7 +51,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import ParallelEnv, SerialEnv, Transform, TransformedEnv
 
 from clar_rl import keys
-from clar_rl.cloud_spec import DEFAULT_BACKEND, Backend, CloudSpec
+from clar_rl.cloud_spec import DEFAULT_BACKEND, Backend, CloudSpec, check_int
 from clar_rl.envs import EVAL_TASKS, MetaWorldEnv, normalize_task, task_model
 from clar_rl.envs.actions import check_action
 from clar_rl.envs.tasks import ALL_TASKS
@@ -375,11 +375,11 @@ class TaskPool:
             pool is ported; else cpu). One backend per pool: a pool is never split between the
             two. The chosen one is :attr:`backend`.
         num_workers: cpu backend: ``ParallelEnv`` worker processes (each steps
-            ``ceil(E / num_workers)`` envs in a ``SerialEnv``); ``<= 1``: every env in this
-            process (``SerialEnv``). warp backend: reset worker processes, shared out among the
+            ``ceil(E / num_workers)`` envs in a ``SerialEnv``); 1: every env in this
+            process (``SerialEnv``); at least 1. warp backend: reset worker processes, shared out among the
             tasks (``num_workers // num_tasks`` each), used only when a task has at least
             :data:`WARP_RESET_WORKERS_FROM` slots (smaller pools reset in this process, which is
-            faster: every rollout re-seeds, so prefetching never pays); ``<= 1``: resets in this process.
+            faster: every rollout re-seeds, so prefetching never pays); 1: resets in this process.
         max_steps: episode length of the envs (rollouts run at most this many steps).
         device: render device (``None``: GPU if Warp sees one); clouds come out there. The warp
             backend steps its physics on the same device.
@@ -429,6 +429,8 @@ class TaskPool:
         self.tasks = [normalize_task(t) for t in tasks]
         if not self.tasks:
             raise ValueError("TaskPool needs at least one slot")
+        num_workers = check_int("num_workers", num_workers, low=1)
+        max_steps = check_int("max_steps", max_steps, low=1)
         self._seeds: list[int] = []  # of the last reset, and the steps since (named by step's errors)
         self._t = 0
         self.num_slots = len(self.tasks)

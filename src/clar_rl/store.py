@@ -5,7 +5,9 @@ One implementation of each idea, shared by demo sets, feature caches and behavio
 
 - **atomic writes**: a directory (or file) is written under ``.tmp-<name>-<pid>`` beside its final
   name and renamed into place when complete (:func:`atomic_dir`, :func:`atomic_file`), so a kill at
-  any point leaves either the old artifact or nothing, never half of one. Checkpoints
+  any point leaves either the old artifact or nothing, never half of one; memory-mapped data is
+  written only into space reserved first (:func:`write_memmap`: a full disk is an error, not a
+  SIGBUS). Checkpoints
   (:mod:`clar_rl.checkpoint`) use the same ``.tmp-`` convention.
 - **checksums**: sha256 and size of every file, recorded when written and verified when read
   (:func:`read_verified`, :func:`read_memmap_dir`): the size is checked before a byte is read, files
@@ -18,8 +20,10 @@ One implementation of each idea, shared by demo sets, feature caches and behavio
 - **one writer per folder**: :class:`FolderLock` (``fcntl.flock`` on ``<folder>/.lock``); a second
   writer gets :class:`FolderLocked` naming the folder and the process that holds it. The lock dies
   with its process (kill -9 included), so it never needs cleaning up.
-- **owned folders**: :func:`remove_owned_dir` deletes a folder only when it holds nothing but what
-  its writer writes, never one that is or contains a data set.
+- **owned folders**: every writer writes only into an absent or empty folder, or one that holds
+  nothing (at any depth) but what it writes (:func:`check_owned_dir`, :func:`owned_dir`: checked,
+  locked, checked again), and :func:`clear_owned_dir` empties a folder only then; names recorded in
+  an artifact never lead outside it (:func:`confined`).
 - **one feature cache**: :class:`FeatureCache`, values computed once and kept keyed on everything
   they depend on (a frozen encoder's features beside a demo set, a frozen teacher's outputs of a
   pre-training set, a trained encoder's patch grouping); a damaged entry is recomputed with a
@@ -61,6 +65,8 @@ __all__ = [
     "remove_stale_tmp",
     "atomic_dir",
     "atomic_file",
+    "write_memmap",
+    "reserve_space",
     "fsync_dir",
     "file_record",
     "file_records",
@@ -70,8 +76,10 @@ __all__ = [
     "differences",
     "check_identity",
     "FolderLock",
-    "manifest_kinds_inside",
-    "remove_owned_dir",
+    "confined",
+    "check_owned_dir",
+    "clear_owned_dir",
+    "owned_dir",
     "identity_key",
     "FeatureCache",
 ]
@@ -198,6 +206,36 @@ def atomic_file(final: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_memmap(td: Any, folder: str | os.PathLike) -> None:
+    """``td.memmap_(folder)`` (the same files), with the disk space of every file reserved before a
+    byte is written through the memory map: a full disk is then an ``OSError`` (ENOSPC) naming the
+    file, never a SIGBUS that kills the process without a word."""
+    folder = Path(folder)
+    mm = td.memmap_like(folder)  # meta.json and files of the right sizes (sparse)
+    for path in sorted(folder.rglob("*.memmap")):
+        reserve_space(path)
+    mm.update_(td)
+
+
+def reserve_space(path: str | os.PathLike) -> None:
+    """Allocate the blocks of ``path`` for its whole size (``posix_fallocate``); raises ``OSError``
+    (ENOSPC) naming the file and what it needs when the disk cannot hold it."""
+    size = os.path.getsize(path)
+    if size == 0:
+        return
+    fd = os.open(path, os.O_RDWR)
+    try:
+        os.posix_fallocate(fd, 0, size)
+    except OSError as err:
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise OSError(err.errno, f"no space left on the device for {path} ({size} bytes): free some space and run "
+                                     "the same command again (it resumes where it stopped)") from None
+        if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):  # a file system without fallocate: written as before
+            raise
+    finally:
+        os.close(fd)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -478,54 +516,143 @@ class FolderLock:
 # ----------------------------------------------------------------------------------------------
 # owned folders
 # ----------------------------------------------------------------------------------------------
-def manifest_kinds_inside(folder: str | os.PathLike) -> dict[Path, str]:
-    """``{manifest path: kind}`` of every ``manifest.json`` in or under ``folder`` (an unreadable
-    one reads as ``"<unreadable>"``)."""
-    out: dict[Path, str] = {}
-    for path in Path(folder).rglob(MANIFEST_NAME):
-        try:
-            out[path] = str(json.loads(path.read_text()).get("kind"))
-        except (OSError, ValueError, AttributeError):
-            out[path] = "<unreadable>"
-    return out
+def confined(base: str | os.PathLike, rel: str, *, what: str = "a file") -> Path:
+    """``base / rel`` when ``rel`` (a name read from a manifest, index or pointer) is a relative
+    path that stays inside ``base``; else :class:`CorruptArtifact` naming it. The one check that
+    what an artifact lists never reaches outside it (``../x``, ``/etc/x``, a link out)."""
+    base = Path(base)
+    p = Path(str(rel))
+    inside = bool(str(rel)) and not p.is_absolute() and ".." not in p.parts
+    if inside:
+        real_base = os.path.realpath(base)
+        real = os.path.realpath(base / p)
+        inside = real == real_base or real.startswith(real_base.rstrip(os.sep) + os.sep)
+    if not inside:
+        raise CorruptArtifact(f"{base}: {what} {str(rel)!r} lies outside it (a name recorded in an artifact must be "
+                              "a path inside it): refusing to follow it", base)
+    return base / p
 
 
-def remove_owned_dir(folder: str | os.PathLike, *, entries: Iterable[str], kinds: Iterable[str], what: str,
-                     keep: Iterable[str | os.PathLike] = (), dry_run: bool = False) -> None:
-    """Delete ``folder`` only if everything in it is what its writer writes, else raise
-    :class:`ForeignFolder` naming what is not (nothing is deleted then).
+def _kind_of(path: Path) -> str:
+    try:
+        return str(json.loads(path.read_text()).get("kind"))
+    except (OSError, ValueError, AttributeError):
+        return "<unreadable>"
+
+
+def _walk_files(folder: Path) -> Iterator[Path]:
+    """Every file (and link) in or under ``folder``, temps of interrupted writes and its lock left
+    out; links to folders are yielded, never followed."""
+    for root, dirs, files in os.walk(folder):
+        here = Path(root)
+        for d in list(dirs):
+            if d.startswith(TMP_PREFIX):
+                dirs.remove(d)
+            elif (here / d).is_symlink():
+                dirs.remove(d)
+                yield here / d
+        for f in files:
+            if f.startswith(TMP_PREFIX) or f == LOCK_NAME:  # temps, and the locks of writers inside (an evaluation)
+                continue
+            yield here / f
+
+
+def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: Iterable[str], what: str,
+                    marker: str | Any = None, keep: Iterable[str | os.PathLike] = (),
+                    doing: str = "write into it") -> bool:
+    """Whether ``folder`` holds any file (its lock and temps aside), after checking that all it
+    holds, at any depth, is what a ``what`` writes; else :class:`ForeignFolder` naming what is not.
+
+    The one ownership check of every writer (runs, evaluations, demo and pre-training sets, travel
+    checkpoints): a writer writes only into an absent or empty folder or one it owns, and replaces
+    only what it wrote.
 
     Args:
-        entries: glob patterns of the top-level names the writer makes (its lock and temps are
-            always allowed).
-        kinds: the ``manifest.json`` kinds it writes (any other manifest, e.g. a data set's, makes
-            the folder foreign, wherever it lies inside).
-        what: the writer's artifact, for the message (e.g. "behaviour-cloning run").
-        keep: paths that must survive (e.g. a demo folder): if ``folder`` is or contains one of
-            them, it is foreign.
-        dry_run: only check (raise or return), delete nothing.
+        files: glob patterns (``fnmatch``: ``*`` also matches ``/``) of the paths relative to
+            ``folder`` that the writer makes, e.g. ``checkpoints/step_*/index.json``.
+        kinds: the ``manifest.json`` kinds it writes; a readable manifest of another kind anywhere
+            inside (a data set) makes the folder foreign. An unreadable one at a path the writer
+            makes is its own damaged file (its reader says so), not another artifact.
+        marker: what a folder of the writer holds: a file name (a manifest of one of ``kinds``)
+            or ``marker(folder) -> bool``; a folder holding visible files but not the marker is
+            foreign (a user's ``eval.json`` is never taken for the evaluation's; hidden files, e.g.
+            a recipe's ``.hydra_run/`` log, need no marker). ``None``: the files decide.
+        keep: paths that must survive (e.g. a demo folder): ``folder`` being or containing one of
+            them is foreign.
+        doing: for the message (``refusing to <doing>``).
     """
     folder = Path(folder)
     if not folder.exists():
-        return
-    patterns = [*entries, LOCK_NAME, f"{TMP_PREFIX}*"]
+        return False
+    if not folder.is_dir():
+        raise ForeignFolder(f"{folder} is a file, not a folder: refusing to {doing}. Choose another folder.")
+    patterns = list(files)
     kinds = set(kinds)
     real = Path(os.path.realpath(folder))
     inside = [Path(k) for k in keep if Path(os.path.realpath(k)) == real or real in Path(os.path.realpath(k)).parents]
-    foreign = sorted(p.name for p in folder.iterdir() if not any(fnmatch.fnmatch(p.name, pat) for pat in patterns))
-    data = {str(p.relative_to(folder)): k for p, k in manifest_kinds_inside(folder).items() if k not in kinds}
-    if inside or foreign or data:
-        parts = []
-        if inside:
-            parts.append(f"it is or contains {', '.join(map(str, inside))}")
-        if data:
-            parts.append("it holds other artifacts (" + ", ".join(f"{p}: {k}" for p, k in sorted(data.items())[:4]) + ")")
-        if foreign:
-            parts.append(f"it holds files a {what} does not write ({', '.join(foreign[:6])}{', ...' if len(foreign) > 6 else ''})")
-        raise ForeignFolder(f"refusing to delete {folder}: " + "; ".join(parts) + ". Choose another folder, or "
-                            "move those files away yourself.")
-    if not dry_run:
-        shutil.rmtree(folder)
+    held = sorted(p.relative_to(folder).as_posix() for p in _walk_files(folder))
+    if not held and not inside:
+        return False  # nothing but empty folders
+    links = {h for h in held if (folder / h).is_symlink()}
+    foreign = [h for h in held if h in links or not any(fnmatch.fnmatch(h, pat) for pat in patterns)]
+    data = {h: k for h in held if h not in links and (folder / h).name == MANIFEST_NAME
+            and (k := _kind_of(folder / h)) not in kinds and k != "<unreadable>"}
+    unmarked = False
+    if marker is not None and any(not h.startswith(".") for h in held):  # hidden ones (a recipe's log) need no marker
+        if callable(marker):
+            unmarked = not marker(folder)
+        else:
+            unmarked = not ((folder / marker).is_file() and _kind_of(folder / marker) in kinds)
+    if not (inside or foreign or data or unmarked):
+        return True
+    parts = []
+    if inside:
+        parts.append(f"it is or contains {', '.join(map(str, inside))}")
+    if data:
+        parts.append("it holds other artifacts, e.g. a data set (" + ", ".join(f"{p}: {k}" for p, k in sorted(data.items())[:4])
+                     + ")")
+    if unmarked:
+        top = sorted({h.split("/", 1)[0] for h in held})
+        name = marker if isinstance(marker, str) else "its record"
+        parts.append(f"it is not empty ({', '.join(top[:5])}{', ...' if len(top) > 5 else ''}) and holds no {what} "
+                     f"({name})")
+    foreign = [f for f in foreign if f not in data]
+    if foreign and not unmarked:
+        parts.append(f"it holds files a {what} does not write ({', '.join(foreign[:6])}"
+                     f"{', ...' if len(foreign) > 6 else ''})")
+    raise ForeignFolder(f"{folder}: refusing to {doing}: " + "; ".join(parts) + ". Choose another folder, or move "
+                        "those files away yourself.")
+
+
+def clear_owned_dir(folder: str | os.PathLike, *, spare: Iterable[str] = (), **check: Any) -> None:
+    """Empty ``folder`` (a writer starting afresh) only if all it holds is what its writer writes
+    (:func:`check_owned_dir`, same arguments), else :class:`ForeignFolder` and nothing is deleted.
+    The folder itself and its lock stay (a link stays a link: what it points at is emptied), so
+    the writer holding the lock keeps holding it; call it with the lock held. ``spare``: top-level
+    names left as they are (e.g. the running recipe's own log folder)."""
+    folder = Path(folder)
+    if not check_owned_dir(folder, **{"doing": "delete it", **check}):
+        return
+    spare = {LOCK_NAME, *spare}
+    for p in folder.iterdir():
+        if p.name in spare:
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+@contextmanager
+def owned_dir(folder: str | os.PathLike, *, purpose: str, **check: Any) -> Iterator[Path]:
+    """The folder a writer writes, for the life of a ``with`` block: checked
+    (:func:`check_owned_dir`, same arguments) before anything is created, then locked
+    (:class:`FolderLock`: one writer at a time) and checked again under the lock."""
+    folder = Path(folder)
+    check_owned_dir(folder, **check)
+    with FolderLock(folder, purpose=purpose):
+        check_owned_dir(folder, **check)
+        yield folder
 
 
 # ----------------------------------------------------------------------------------------------

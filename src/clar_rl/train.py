@@ -73,6 +73,7 @@ from clar_rl.distributed import (
     is_main_process,
     resolve_device,
 )
+from clar_rl.manifest import to_json
 from clar_rl.rng import capture_rng_state, seed_everything
 from clar_rl.train_log import LossHistory
 from clar_rl.train_optim import (
@@ -662,16 +663,6 @@ def write_summary(run_dir: str | os.PathLike, result: TrainResult, *, tail: int 
     }
     path = run_dir / "summary.json"
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_finite_or_none(summary), indent=2, default=str, allow_nan=False))
+    tmp.write_text(to_json(summary, indent=2))
     os.replace(tmp, path)
     return path
-
-
-def _finite_or_none(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_none(v) for v in obj]
-    return obj

@@ -37,10 +37,13 @@ set behind that would refuse the corrected one.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import shlex
 import shutil
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -65,8 +68,11 @@ from clar_rl.store import (
     ForeignFolder,
     atomic_dir,
     check_identity,
+    check_owned_dir,
+    clear_owned_dir,
     read_memmap_dir,
     remove_stale_tmp,
+    write_memmap,
 )
 
 __all__ = [
@@ -75,6 +81,7 @@ __all__ = [
     "DemoSetMismatch",
     "MissingDemos",
     "DemoTask",
+    "NotEnoughDemos",
     "TaskExperts",
     "collect_demos",
     "load_demos",
@@ -96,6 +103,17 @@ MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "s
 #: no sites (:data:`clar_rl.cloud_spec.CLOUD_LEGACY`) and rendered the named cameras)
 LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": CLOUD_LEGACY["sitegroup"], "camera_randomization": None}
 
+DEMO_KIND = "clar_rl.demos"
+DEMO_TASK_KIND = "clar_rl.demos.task"
+DEMO_SHARD_KIND = "clar_rl.demos.shard"
+#: the caches a behaviour-cloning run keeps beside a demo set (``<task>/features/``, ``<task>/patches/``)
+FEATURE_CACHE_KIND = "clar_rl.bc.features"
+GROUPING_CACHE_KIND = "clar_rl.bc.grouping"
+#: every path of a demo set (``clar_rl.store.check_owned_dir`` patterns; task folders are checked by name)
+DEMO_FILES = ("manifest.json", "*/manifest.json", "*/shard_*/manifest.json", "*/shard_*/data/*", "*/features/*",
+              "*/patches/*", ".hydra_run/*")
+DEMO_KINDS = (DEMO_KIND, DEMO_TASK_KIND, DEMO_SHARD_KIND, FEATURE_CACHE_KIND, GROUPING_CACHE_KIND)
+
 
 class MissingDemos(FileNotFoundError):
     """The demo set (or a task in it) has not been collected."""
@@ -103,6 +121,10 @@ class MissingDemos(FileNotFoundError):
 
 class DemoSetMismatch(ArtifactMismatch):
     """A demo set exists but was made with different settings than requested."""
+
+
+class NotEnoughDemos(RuntimeError):
+    """A task's expert did not succeed often enough within ``max_attempts`` (names the task)."""
 
 
 #: the recorded fields of every shard (shape after the (e, T) batch; None: any size)
@@ -177,6 +199,15 @@ class DemoConfig:
         for name, value in cloud.to_dict().items():
             setattr(self, name, value)
 
+    @classmethod
+    def from_dict(cls, d: Any, where: str = "") -> "DemoConfig":
+        """From the mapping of ``collect.yaml`` (``hydra`` ignored; ``where``: the group's name in a
+        larger config, e.g. ``demo`` in the tables'); an unknown field is an error naming it."""
+        from clar_rl.cloud_spec import check_fields
+
+        d = {k: v for k, v in dict(d).items() if k != "hydra"}
+        return cls(**check_fields(where, d, [f.name for f in dataclasses.fields(cls)], "collect"))
+
     @property
     def cloud(self) -> CloudSpec:
         """The cloud settings as one :class:`~clar_rl.cloud_spec.CloudSpec`."""
@@ -197,9 +228,20 @@ class DemoConfig:
         }
 
 
+def _hydra_value(path: str | Path) -> str:
+    """A path as a Hydra override value: as it is when plain, else single-quoted (commas, brackets,
+    quotes and the like are Hydra grammar)."""
+    text = str(path)
+    if text and all(c.isalnum() or c in "/._-+~ " for c in text):
+        return text
+    return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
 def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | None = None, **identity: Any) -> str:
-    """The ``recipes/collect.py`` command line that makes this demo set."""
-    parts = ["python recipes/collect.py", f"out_dir={out_dir}", "tasks=[" + ",".join(tasks) + "]"]
+    """The ``recipes/collect.py`` command line that makes this demo set: every identity field given
+    (sites and camera randomisation included), each argument quoted for the shell (paths with
+    spaces, Hydra's braces)."""
+    parts = [f"out_dir={_hydra_value(out_dir)}", "tasks=[" + ",".join(tasks) + "]"]
     if episodes is not None:
         parts.append(f"episodes={episodes}")
     for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "sitegroup"):
@@ -207,11 +249,11 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
             v = identity[k]
             parts.append(f"{k}=[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
                          else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
-    for name in ("crop", "camera_randomization"):  # quoted: the shell would brace-expand {low:..,high:..}
+    for name in ("crop", "camera_randomization"):
         if identity.get(name):
             box = ",".join(f"{k}:{json.dumps(v)}" for k, v in identity[name].items()).replace(" ", "")
-            parts.append(f"'{name}={{{box}}}'")
-    return " ".join(parts)
+            parts.append(f"{name}={{{box}}}")
+    return "python recipes/collect.py " + " ".join(shlex.quote(p) for p in parts)
 
 
 def stored_cloud(identity: dict[str, Any]) -> CloudSpec:
@@ -225,9 +267,6 @@ def stored_sitegroup(identity: dict[str, Any]) -> list[int]:
     return list(stored_cloud(identity).sitegroup)
 
 
-DEMO_KIND = "clar_rl.demos"
-
-
 def _check_identity(root: Path, stored: dict[str, Any], requested: dict[str, Any], fields: Sequence[str], fix: str) -> None:
     """The one identity check (:func:`clar_rl.store.check_identity`); sets older than a field get
     its :data:`LEGACY_IDENTITY` value."""
@@ -237,20 +276,24 @@ def _check_identity(root: Path, stored: dict[str, Any], requested: dict[str, Any
 
 
 def _check_root(root: Path, identity: dict[str, Any]) -> None:
-    """Refuse ``root`` if it holds a set made otherwise, or something that is not a demo set.
-    Writes nothing (the manifest is written with the first shard: :func:`_ensure_root`)."""
+    """Refuse ``root`` if it holds a set made otherwise, or anything, at any depth, that a demo set
+    does not hold (another artifact, a user's files). Writes nothing (the manifest is written with
+    the first shard: :func:`_ensure_root`)."""
     if (root / MANIFEST_NAME).exists():
         m = read_manifest(root)
         if m.get("kind") not in (None, DEMO_KIND):
             raise ForeignFolder(f"{root} holds a {m.get('kind')!r} artifact, not a demo set: use another out_dir")
-        _check_identity(root, m.get("identity", {}), identity, MATCH_FIELDS,
-                        "Use another out_dir, or delete it to recollect.")
-    elif root.exists():
-        # only task folders of a first round that was interrupted before its shard was renamed
-        foreign = sorted(p.name for p in root.iterdir() if not p.name.startswith(".") and p.name not in ALL_TASKS)
+    if root.is_dir():
+        # task folders by name (a first round interrupted before its shard was renamed leaves only those)
+        foreign = sorted(p.name for p in root.iterdir() if not p.name.startswith(".") and p.name not in ALL_TASKS
+                         and p.name != MANIFEST_NAME)
         if foreign:
-            raise ForeignFolder(f"{root} is not empty ({', '.join(foreign[:5])}) and holds no demo set "
-                                f"({MANIFEST_NAME}): refusing to write demonstrations into it; use another out_dir")
+            raise ForeignFolder(f"{root} holds {', '.join(foreign[:5])}, which no demo set holds: refusing to write "
+                                "demonstrations into it; use another out_dir")
+    check_owned_dir(root, files=DEMO_FILES, kinds=DEMO_KINDS, what="demo set", doing="write demonstrations into it")
+    if (root / MANIFEST_NAME).exists():
+        _check_identity(root, read_manifest(root).get("identity", {}), identity, MATCH_FIELDS,
+                        "Use another out_dir, or delete it to recollect.")
 
 
 def _ensure_root(root: Path, identity: dict[str, Any]) -> None:
@@ -313,14 +356,28 @@ def _remove_stale_temps(task_dir: Path) -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
+def _damaged_shard(root: Path, task: str, shard: Path) -> CorruptArtifact:
+    """A shard folder without its manifest: shards are renamed into place complete, so it was
+    damaged afterwards (never skipped: its episodes would be served under others' indices)."""
+    stored = read_identity(root) if (root / MANIFEST_NAME).is_file() else {}
+    try:
+        kept = read_manifest(root / task)["counts"]["kept"]
+    except (OSError, ValueError, KeyError, TypeError):
+        kept = None
+    return CorruptArtifact(f"{shard}: its {MANIFEST_NAME} is missing (the shard was damaged after it was written); "
+                           f"its episodes cannot be verified. {_redo_hint(root, task, stored, kept)}", shard)
+
+
 def demo_task_status(root: str | Path, task: str) -> dict[str, Any]:
-    """Attempts and kept episodes so far for ``task`` (complete shards only)."""
-    task_dir = Path(root) / normalize_task(task)
+    """Attempts and kept episodes so far for ``task`` (complete shards; a damaged one raises
+    :class:`~clar_rl.store.CorruptArtifact` with the command that recollects the task)."""
+    task = normalize_task(task)
+    task_dir = Path(root) / task
     attempts = kept = succeeded = 0
     rounds = 0
     for shard in _shards(task_dir):
-        if not (shard / "manifest.json").exists():
-            continue
+        if not (shard / MANIFEST_NAME).exists():
+            raise _damaged_shard(Path(root), task, shard)
         m = read_manifest(shard)
         attempts += len(m["seeds"])
         kept += sum(m["kept"])
@@ -330,16 +387,33 @@ def demo_task_status(root: str | Path, task: str) -> dict[str, Any]:
     return {"attempts": attempts, "kept": kept, "succeeded": succeeded, "rounds": rounds, "complete": done}
 
 
+def episode_digests(episodes: TensorDict) -> list[str]:
+    """sha256 of each episode of ``(e, T)`` episodes: every field's bytes, by sorted key (what the
+    episode is, whichever shard or round holds it)."""
+    out = []
+    names = sorted(episodes.keys(include_nested=True, leaves_only=True), key=str)
+    for i in range(episodes.batch_size[0]):
+        h = hashlib.sha256()
+        for k in names:
+            t = episodes.get(k)[i].contiguous()
+            h.update(str(k).encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        out.append(h.hexdigest())
+    return out
+
+
 def _write_shard(task_dir: Path, index: int, episodes: TensorDict | None, meta: dict[str, Any]) -> None:
-    """Shard ``index``: memmap the episodes into a temp dir, record sha256 + size of every file in
-    its manifest (written last), rename into place."""
+    """Shard ``index``: the episodes memory-mapped into a temp dir (space reserved first: a full
+    disk is an error naming the file), sha256 + size of every file and each episode's digest in
+    its manifest (written last), renamed into place."""
     with atomic_dir(task_dir / f"shard_{index:05d}") as tmp:
-        files = []
+        files, digests = [], []
         if episodes is not None and episodes.batch_size[0] > 0:
-            episodes.memmap_(prefix=tmp / "data")
+            write_memmap(episodes, tmp / "data")
             files = sorted(p.relative_to(tmp).as_posix() for p in (tmp / "data").rglob("*") if p.is_file())
-        write_manifest(tmp, kind="clar_rl.demos.shard", format_version=DEMO_FORMAT_VERSION, files=files,
-                       extra={**meta, "bytes": {f: (tmp / f).stat().st_size for f in files}},
+            digests = episode_digests(episodes)
+        write_manifest(tmp, kind=DEMO_SHARD_KIND, format_version=DEMO_FORMAT_VERSION, files=files,
+                       extra={**meta, "bytes": {f: (tmp / f).stat().st_size for f in files}, "episode_sha256": digests},
                        counts={"kept": int(sum(meta["kept"])), "tried": len(meta["seeds"])})
 
 
@@ -359,9 +433,11 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
 
     Raises:
         DemoSetMismatch: ``out_dir`` holds a demo set made with other settings (names the fields).
-        ForeignFolder: ``out_dir`` holds something that is not a demo set.
+        ForeignFolder: ``out_dir`` holds something that is not a demo set (at any depth).
         FolderLocked: another process is collecting into ``out_dir``.
-        RuntimeError: a task cannot reach ``episodes`` kept episodes within ``max_attempts``.
+        NotEnoughDemos: a task cannot reach ``episodes`` kept episodes within ``max_attempts`` (a
+            first collection that completed no task leaves ``out_dir`` empty then).
+        OSError: the disk is full (the collection resumes once there is space).
     """
     root = Path(cfg.out_dir)
     identity = cfg.identity()
@@ -371,9 +447,19 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
         return {**done, "_seconds": 0.0}
     with FolderLock(root, purpose="collecting demonstrations into"):
         _check_root(root, identity)
+        first = not (root / MANIFEST_NAME).exists()
         for t in cfg.tasks:
             _remove_stale_temps(root / t)
-        return _collect(cfg, root, identity, progress)
+        try:
+            return _collect(cfg, root, identity, progress)
+        except NotEnoughDemos as err:
+            # a first collection that completed no task holds nothing worth keeping, and its manifest
+            # would refuse the corrected command (e.g. more steps): it leaves the folder empty
+            if first and not any((root / t / MANIFEST_NAME).exists() for t in ALL_TASKS):
+                clear_owned_dir(root, files=DEMO_FILES, kinds=DEMO_KINDS, what="demo set", spare=[".hydra_run"])
+                raise NotEnoughDemos(f"{err}. Nothing was kept: {root} was left empty, so a corrected command "
+                                     "starts afresh") from None
+            raise
 
 
 def _complete_summary(cfg: DemoConfig, root: Path) -> dict[str, dict[str, Any]] | None:
@@ -407,7 +493,7 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
             s = status[t]
             if s["kept"] >= cfg.episodes or s["attempts"] >= max_attempts:
                 if not s["complete"] or read_manifest(root / t)["counts"].get("kept") != s["kept"]:
-                    _finish_task(root, t, s, cfg)
+                    _finish_task(root, t, s, cfg, per_round)
                 todo.remove(t)
         if not todo:
             break
@@ -460,7 +546,7 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
                 episodes = TensorDict(data, batch_size=[e, T])
             meta = {"task": t, "seeds": [seeds[i] for i in idx], "kept": kept_flags,
                     "succeeded": [bool(result.success[i]) for i in idx],
-                    "first_success": [int(result.first_success[i]) for i in idx]}
+                    "first_success": [int(result.first_success[i]) for i in idx], "envs_per_task": per_round}
             _ensure_root(root, identity)
             _write_shard(root / t, status[t]["rounds"], episodes, meta)
     out = _complete_summary(cfg, root)
@@ -477,16 +563,17 @@ def _success_per_step(result) -> torch.Tensor:
     return (fs >= 0) & (t >= fs)
 
 
-def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig) -> None:
+def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig, per_round: int) -> None:
     if status["kept"] < cfg.episodes:
-        raise RuntimeError(
+        raise NotEnoughDemos(
             f"{task}: only {status['kept']} of {status['attempts']} expert episodes succeeded within "
             f"{cfg.steps} steps; {cfg.episodes} needed (raise max_attempts or lower episodes)"
         )
     write_manifest(
-        root / task, kind="clar_rl.demos.task", format_version=DEMO_FORMAT_VERSION,
+        root / task, kind=DEMO_TASK_KIND, format_version=DEMO_FORMAT_VERSION,
         counts={"attempts": status["attempts"], "kept": status["kept"], "succeeded": status["succeeded"]},
-        extra={"task": task, "acceptance": status["succeeded"] / max(1, status["attempts"]), "identity": cfg.identity()},
+        extra={"task": task, "acceptance": status["succeeded"] / max(1, status["attempts"]), "identity": cfg.identity(),
+               "envs_per_task": per_round},
     )
 
 
@@ -508,11 +595,23 @@ class DemoTask:
     legacy: bool = False
 
 
+#: the identity fields a collection command carries (what a set's own command must repeat)
+COMMAND_FIELDS = ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop", "sitegroup",
+                  "camera_randomization")
+
+
+def _command_fields(stored: dict[str, Any]) -> dict[str, Any]:
+    """The collection settings of a stored set (fields older sets lack at their legacy values:
+    a set made before sites were drawn is collected without them again)."""
+    if not stored:
+        return {}
+    full = {**LEGACY_IDENTITY, **stored}
+    return {k: full[k] for k in COMMAND_FIELDS if k in full}
+
+
 def _redo_hint(root: Path, task: str, identity: dict[str, Any], episodes: int | None) -> str:
-    fields = {k: identity.get(k) for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop",
-                                           "camera_randomization")}
-    return (f"Recollect the task: delete {root / task} and run\n  "
-            + collect_command(root, [task], episodes, **{**LEGACY_IDENTITY, **fields}))
+    return (f"Recollect the task: delete {shlex.quote(str(root / task))} and run\n  "
+            + collect_command(root, [task], episodes, **_command_fields(identity)))
 
 
 def _shard_digest(digests: dict[str, str]) -> str:
@@ -520,12 +619,13 @@ def _shard_digest(digests: dict[str, str]) -> str:
 
 
 def _used_shards(task_dir: Path, num_episodes: int | None, redo: str) -> list[tuple[Path, dict[str, Any]]]:
-    """(shard, manifest) of the complete shards holding episodes, in order, up to ``num_episodes``."""
+    """(shard, manifest) of the complete shards holding episodes, in order, up to ``num_episodes``
+    (a shard folder without its manifest is damaged: :class:`CorruptArtifact`)."""
     out = []
     kept = 0
     for shard in _shards(task_dir):
         if not (shard / MANIFEST_NAME).exists():
-            continue  # incomplete: a write that never finished (legacy temp layout)
+            raise _damaged_shard(task_dir.parent, task_dir.name, shard)
         try:
             m = read_manifest(shard)
             n = int(m["counts"]["kept"])
@@ -545,14 +645,32 @@ def _records(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in m.get("checksums", {}).items()}
 
 
+def _episodes_digest(used: list[tuple[Path, dict[str, Any]]], num_episodes: int | None) -> str | None:
+    """sha256 over the recorded digests of the first ``num_episodes`` episodes (their content,
+    whichever shards hold them), or ``None`` when a shard predates episode digests."""
+    eps: list[str] = []
+    for _, m in used:
+        d = m.get("episode_sha256")
+        if not isinstance(d, list) or len(d) != int(m["counts"]["kept"]):
+            return None
+        eps += [str(x) for x in d]
+    return hashlib.sha256(json.dumps({"episodes": eps[:num_episodes]}).encode()).hexdigest()
+
+
 def demo_digest(root: str | Path, task: str, num_episodes: int | None = None) -> str:
-    """The :attr:`DemoTask.digest` of ``task``'s first ``num_episodes`` episodes, from the shard
-    manifests' checksums (no data read; legacy shards without checksums are hashed). Equal to what
-    :func:`load_demo_task` returns when the files verify."""
+    """The :attr:`DemoTask.digest` of ``task``'s first ``num_episodes`` episodes: over each
+    episode's recorded digest (the same episodes collected in other rounds, e.g. with another
+    ``envs_per_task``, give the same digest); for shards written before episodes had digests, over
+    the shard files' checksums (legacy shards without checksums are hashed). No data read; equal to
+    what :func:`load_demo_task` returns when the files verify."""
     root = Path(root)
     task = normalize_task(task)
+    used = _used_shards(root / task, num_episodes, "")
+    by_episode = _episodes_digest(used, num_episodes)
+    if by_episode is not None:
+        return by_episode
     digests = {}
-    for shard, m in _used_shards(root / task, num_episodes, ""):
+    for shard, m in used:
         files = m.get("checksums") or {}
         if not files:  # legacy shard: hash what is there (a broken one fails at load, naming the file)
             from clar_rl.manifest import sha256_file
@@ -613,26 +731,39 @@ def load_demo_task(
     """
     root = Path(root)
     task = normalize_task(task)
-    stored = read_identity(root) if (root / MANIFEST_NAME).exists() else {}
-    fields = {k: stored[k] for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop")
-              if k in stored}
-    cmd = collect_command(root, [task], num_episodes, **{**fields, **(expect or {}), **(collect_hint or {})})
+    kind = read_manifest(root).get("kind") if (root / MANIFEST_NAME).exists() else None
+    stored = read_identity(root) if kind in (None, DEMO_KIND) and (root / MANIFEST_NAME).exists() else {}
+    fields = _command_fields(stored)
+    settings = {**fields, **(expect or {}), **(collect_hint or {})}
+    if kind not in (None, DEMO_KIND):  # another artifact: never suggest collecting into it
+        other = root.parent / f"{root.name}_demos"
+        raise MissingDemos(f"{root} holds a {kind!r} artifact, not a demo set: point demos at a demo set, or collect "
+                           f"one into another folder, e.g.\n  {collect_command(other, [task], num_episodes, **settings)}")
+    cmd = collect_command(root, [task], num_episodes, **settings)
     if not stored or not (root / task / MANIFEST_NAME).exists():
         raise MissingDemos(f"no collected demonstrations of {task!r} under {root}. Collect them with:\n  {cmd}")
     if expect:
-        _check_identity(root, stored, expect, list(expect),
-                        f"Collect a matching set with:\n  {cmd.replace(str(root), str(root) + '_new', 1)}")
+        _check_identity(root, stored, expect, list(expect), "Collect a matching set with:\n  "
+                        + collect_command(root.parent / f"{root.name}_new", [task], num_episodes, **settings))
     redo = _redo_hint(root, task, stored, read_manifest(root / task)["counts"].get("kept"))
     parts = []
     digests: dict[str, str] = {}
     legacy = False
-    for shard, m in _used_shards(root / task, num_episodes, redo):
+    used = _used_shards(root / task, num_episodes, redo)
+    for shard, m in used:
         records = _records(m)
-        legacy = legacy or not records
+        if not records:
+            legacy = True
+            warnings.warn(f"{shard / MANIFEST_NAME} records no checksums (a shard written before they were, or an "
+                          "edited manifest): its files' sizes and values are checked, its bytes cannot be verified",
+                          RuntimeWarning, stacklevel=2)
         if not (shard / "data").is_dir():
             raise CorruptArtifact(f"{shard / 'data'}: missing (the shard records {m['counts']['kept']} episodes). {redo}", shard)
         td, d = read_memmap_dir(shard / "data", records=records, prefix="data/", redo=redo)
         _check_shard(shard, td, m, stored, redo)
+        if m.get("episode_sha256") is not None and episode_digests(td) != list(m["episode_sha256"]):
+            raise CorruptArtifact(f"{shard}: its episodes differ from the digests recorded when it was written. {redo}",
+                                  shard)
         parts.append(td)
         digests.update({f"{shard.name}/{f}": v for f, v in d.items()})
     if not parts:
@@ -644,7 +775,8 @@ def load_demo_task(
                 f"{root / task} holds {data.batch_size[0]} episodes, {num_episodes} needed. Collect more with:\n  {cmd}"
             )
         data = data[:num_episodes]
-    return DemoTask(data, stored, _shard_digest(digests), legacy)
+    by_episode = _episodes_digest(used, num_episodes)
+    return DemoTask(data, stored, by_episode if by_episode is not None else _shard_digest(digests), legacy)
 
 
 def load_demos(

@@ -80,7 +80,7 @@ from clar_rl.data.shards import (
     shard_name,
 )
 from clar_rl.ops.camera import look_at  # re-exported: the random views' cameras are look-at cameras
-from clar_rl.store import ArtifactMismatch
+from clar_rl.store import ArtifactMismatch, owned_dir
 
 __all__ = [
     "FORMAT_VERSION",
@@ -535,13 +535,31 @@ def run(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Path], None] | Non
     discarded, missing shards are built; a directory built with another config raises ValueError
     (naming the differing fields, the backend included: a build never mixes the two physics).
 
+    One build writes ``out_dir`` at a time (its lock), and only an empty one or a data set of its
+    own (``ForeignFolder``: a folder holding anything else, at any depth).
+
     Raises:
         ValueError: ``backend="warp"`` with a task that is not ported (names it), or an
             ``out_dir`` holding another data set (bad field values are refused by the config).
+        ForeignFolder: ``out_dir`` holds files a data set does not.
+        FolderLocked: another build writes ``out_dir``.
 
     Returns:
         :class:`BuildSummary`.
     """
+    from clar_rl.manifest import MANIFEST_NAME
+
+    with owned_dir(cfg.out_dir, files=PRETRAIN_SET_FILES, kinds=[DATASET_KIND, SHARD_KIND], what="pre-training data set",
+                   marker=MANIFEST_NAME, doing="build a data set into it", purpose="building a pre-training data set in"):
+        return _run(cfg, on_shard)
+
+
+#: every path of a pre-training data set (``clar_rl.store.check_owned_dir`` patterns), its
+#: interrupted shards (``.shard_*.tmp/``) and Hydra's log included
+PRETRAIN_SET_FILES = ("manifest.json", "shard_*/*", ".shard_*.tmp/*", ".hydra_run/*")
+
+
+def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None) -> BuildSummary:
     from tqdm.auto import tqdm
 
     from clar_rl.envs import default_render_device

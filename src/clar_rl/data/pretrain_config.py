@@ -57,10 +57,21 @@ class CameraRandomization:
     fovy_deg: float | None = None
 
     def validate(self) -> None:
+        from clar_rl.cloud_spec import check_number
+
         for name in ("azimuth_deg", "elevation_deg", "radius"):
-            lo, hi = getattr(self, name)
+            value = getattr(self, name)
+            if not isinstance(value, (list, tuple)) or len(value) != 2:
+                raise ValueError(f"camera.{name} must be (low, high), got {value!r}")
+            lo, hi = (check_number(f"camera.{name}", v) for v in value)
             if not lo <= hi:
                 raise ValueError(f"camera.{name} must be (low, high) with low <= high, got {(lo, hi)}")
+        if not isinstance(self.target, (list, tuple)) or len(self.target) != 3:
+            raise ValueError(f"camera.target must be (x, y, z) in world metres, got {self.target!r}")
+        for v in self.target:
+            check_number("camera.target", v)
+        check_number("camera.target_jitter", self.target_jitter, low=0.0)
+        check_number("camera.fovy_deg", self.fovy_deg, low=0.0, high=180.0, low_open=True, none="the corner camera's")
         lo, hi = self.elevation_deg
         if not (-89.0 <= lo and hi <= 89.0):
             # at +-90 the look-at direction is parallel to "up" and the camera roll is undefined
@@ -177,14 +188,14 @@ class PretrainDataConfig(SampleFields):
                 raise ValueError(f"{name} must be >= 1, got {value}")
         if not 1 <= self.steps_per_episode <= 200:
             raise ValueError(f"steps_per_episode must be in [1, 200] (the paper's episodes), got {self.steps_per_episode}")
-        if self.action_noise < 0:
-            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
-        if not 0 <= self.perturb_prob <= 1:
-            raise ValueError(f"perturb_prob must be in [0, 1], got {self.perturb_prob}")
-        if self.perturb_steps < 0:
-            raise ValueError(f"perturb_steps must be >= 0, got {self.perturb_steps}")
+        from clar_rl.cloud_spec import check_int, check_number
+
+        check_number("action_noise", self.action_noise, low=0.0)
+        check_number("perturb_prob", self.perturb_prob, low=0.0, high=1.0)
+        check_int("perturb_steps", self.perturb_steps, low=0)
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        check_number("max_depth", self.max_depth, low=0.0, low_open=True, none="no far limit")
         self.camera.validate()
         from clar_rl.cloud_spec import Backend
 
@@ -262,7 +273,7 @@ class PretrainBuildConfig:
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
-        from clar_rl.cloud_spec import check_int
+        from clar_rl.cloud_spec import check_bool, check_int
 
         if not isinstance(self.out_dir, (str, Path)) or not str(self.out_dir):
             raise ValueError(f"out_dir must be a folder path, got {self.out_dir!r}")
@@ -277,8 +288,7 @@ class PretrainBuildConfig:
                                                           none="the current torch setting"))
         if self.device is not None and not isinstance(self.device, str):
             raise ValueError(f"device must be a torch device name (cpu, cuda, cuda:1) or null, got {self.device!r}")
-        if not isinstance(self.progress, bool):
-            raise ValueError(f"progress must be true or false, got {self.progress!r}")
+        object.__setattr__(self, "progress", check_bool("progress", self.progress))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PretrainBuildConfig:
@@ -352,8 +362,9 @@ class StreamConfig(SampleFields):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if not 0 <= self.random_action_frac <= 1:
-            raise ValueError(f"random_action_frac must be in [0, 1], got {self.random_action_frac}")
+        from clar_rl.cloud_spec import check_number
+
+        check_number("random_action_frac", self.random_action_frac, low=0.0, high=1.0)
         object.__setattr__(self, "tasks", self.data_config().tasks)  # normalised, and every other field checked
 
     def data_config(self) -> PretrainDataConfig:

@@ -49,7 +49,7 @@ from tensordict import TensorDict, TensorDictBase
 from clar_rl import keys
 from clar_rl.data.pretrain_config import PretrainDataConfig
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, sha256_file, verify_checksums, write_manifest
-from clar_rl.store import check_identity
+from clar_rl.store import TMP_PREFIX, check_identity, write_memmap
 
 __all__ = [
     "FORMAT_VERSION",
@@ -81,7 +81,7 @@ def _shard_files(directory: Path) -> list[str]:
     for root, _, files in os.walk(directory):
         for f in files:
             rel = os.path.relpath(os.path.join(root, f), directory)
-            if rel not in (MANIFEST_NAME, MANIFEST_NAME + ".tmp"):
+            if rel != MANIFEST_NAME and not Path(rel).name.startswith(TMP_PREFIX):
                 out.append(rel.replace(os.sep, "/"))
     return sorted(out)
 
@@ -144,11 +144,14 @@ class ShardedDatasetWriter:
         """Check the directory: refuse another config, drop partial tmp shards and damaged shards.
 
         Every existing ``shard_*`` is verified against its manifest (sha256 of all its files); the
-        top-level manifest is rewritten from what verified.
+        top-level manifest is rewritten from what verified. A data set that holds no shard yet (a
+        first build that failed before its first shard was written) holds nothing to protect: its
+        config is replaced by this one, so it never refuses the corrected command.
         """
         self.out_dir.mkdir(parents=True, exist_ok=True)
         manifest_path = self.out_dir / MANIFEST_NAME
-        if manifest_path.exists():
+        built = any(p.is_dir() for p in self.out_dir.glob(f"{_SHARD_PREFIX}*"))
+        if manifest_path.exists() and (built or read_manifest(self.out_dir).get("kind") != DATASET_KIND):
             old = read_manifest(self.out_dir)
             if old.get("kind") != DATASET_KIND:
                 raise ValueError(f"{self.out_dir} holds a {old.get('kind')!r} artifact, not a {DATASET_KIND!r}")
@@ -163,7 +166,7 @@ class ShardedDatasetWriter:
                 line="{field}: {stored!r} (on disk) != {requested!r} (requested)", head=":\n  ", join="\n  ",
                 tail="\n", fix="use another out_dir, or delete this one to rebuild",
             )
-        else:
+        elif not manifest_path.exists():
             visible = [p.name for p in self.out_dir.iterdir() if not p.name.startswith(".")]
             if visible:
                 raise ValueError(
@@ -192,7 +195,7 @@ class ShardedDatasetWriter:
             return None
         try:
             manifest = read_manifest(directory)
-        except (FileNotFoundError, json.JSONDecodeError):
+        except (FileNotFoundError, ValueError):  # missing or unreadable: damaged
             return None
         start, stop = self.shard_range(index)
         if manifest.get("kind") != SHARD_KIND or manifest.get("counts", {}).get("samples") != stop - start:
@@ -226,7 +229,7 @@ class ShardedDatasetWriter:
         tmp = self.out_dir / _tmp_shard_name(index)
         if tmp.exists():
             shutil.rmtree(tmp)
-        samples.memmap_(tmp)
+        write_memmap(samples, tmp)  # space reserved first: a full disk is an error naming the file
         write_manifest(
             tmp,
             kind=SHARD_KIND,
@@ -436,7 +439,7 @@ class PretrainDataset:
             directory = self.root / r["name"]
             try:
                 manifest = read_manifest(directory)
-            except (FileNotFoundError, json.JSONDecodeError) as err:
+            except (FileNotFoundError, ValueError) as err:
                 problems.append(f"{r['name']}: unreadable manifest ({err})")
                 continue
             if sha256_file(directory / MANIFEST_NAME) != r.get("manifest_sha256"):

@@ -19,8 +19,13 @@ from pathlib import Path
 from typing import Any
 
 from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, train_bc, wilson_interval
+from clar_rl.bc_config import MAX_SEED
+from clar_rl.bc_run import RUN_FILES, RUN_MANIFEST_KINDS
+from clar_rl.cloud_spec import check_bool, check_fields, check_int
 from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
+from clar_rl.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
+from clar_rl.store import owned_dir
 
 __all__ = ["PAPER", "SETTING_NOTE", "MAIN_ROWS", "DEFAULT_MAIN_ROWS", "main_table", "perspective_table",
            "multitask_table", "ablation_table", "baselines_table", "group_rows", "row_encoder", "expert_success",
@@ -125,7 +130,7 @@ def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extr
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-    (out / f"{name}.json").write_text(json.dumps({"rows": rows, **extra}, indent=2, default=str))
+    (out / f"{name}.json").write_text(to_json({"rows": rows, **extra}, indent=2))
     print("\n".join(md))
     return out / f"{name}.md"
 
@@ -207,7 +212,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
         physics = pool.backend
     out = {t: {k: res[t][k] for k in ("n", "successes", "success_rate")} for t in tasks}
     cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_text(json.dumps({"key": key, "physics": physics, "tasks": out}, indent=2))
+    cache.write_text(to_json({"key": key, "physics": physics, "tasks": out}, indent=2))
     return out
 
 
@@ -312,13 +317,14 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
                 b = sum(r["tasks"][t]["best_success"] for r in rs) / len(rs)
                 f = sum(r["tasks"][t]["final_success"] for r in rs) / len(rs)
                 cells.append(f"{_pct(b)} / {_pct(f)}")
-                rec[row] = {"best": b, "final": f, "val_mse": sum(r["tasks"][t]["final_val_mse"] for r in rs) / len(rs)}
+                mse = [r["tasks"][t]["final_val_mse"] for r in rs if r["tasks"][t]["final_val_mse"] is not None]
+                rec[row] = {"best": b, "final": f, "val_mse": sum(mse) / len(mse) if mse else None}
             md.append(f"| {g} | {t} | {_pct(expert[t]['success_rate'])} | " + " | ".join(cells) + " |")
             task_rows.append(rec)
     md += ["", "Wall clock per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
     _write(out, "main_table", md, table, {"expert": expert_rows, "tasks": task_rows, "timings": timings,
                                           "seeds": list(seeds), "paper": PAPER["main"]})
-    (out / "timings.json").write_text(json.dumps(timings, indent=2))
+    (out / "timings.json").write_text(to_json(timings, indent=2))
     return {"rows": table, "expert": expert_rows, "tasks": task_rows, "timings": timings}
 
 
@@ -555,8 +561,19 @@ class TablesConfig:
     baseline_tasks: list[str] = dataclasses.field(default_factory=lambda: ["reach", "lever-pull", "hammer", "assembly"])
 
     def __post_init__(self) -> None:
+        """Every field is checked here, before anything is collected or written."""
         if self.table not in TABLES:
             raise ValueError(f"unknown table {self.table!r}; choices: {', '.join(TABLES)}")
+        self.collect_only = check_bool("collect_only", self.collect_only)
+        if isinstance(self.seeds, (str, int)) or not isinstance(self.seeds, (list, tuple)):
+            raise ValueError(f"seeds must be a list of BC seeds, e.g. seeds=[0,1,2]; got {self.seeds!r}")
+        self.seeds = [check_int("seeds", s, low=0, high=MAX_SEED) for s in self.seeds]
+        repeated = sorted({s for s in self.seeds if self.seeds.count(s) > 1})
+        if repeated:
+            raise ValueError(f"seeds lists {repeated} more than once: a cell would pool one run twice (and its "
+                             f"interval would narrow); give distinct seeds, e.g. seeds={sorted(set(self.seeds))}")
+        if not isinstance(self.out_dir, str) or not self.out_dir.strip():
+            raise ValueError(f"out_dir must name the tables' folder; got {self.out_dir!r}")
         if self.collect_only and self.table == "perspective":
             raise ValueError("collect_only supports tables main, multitask, ablation, baselines; got 'perspective' "
                              "(its two cameras collect two demo sets: run the table itself, it resumes)")
@@ -568,14 +585,12 @@ class TablesConfig:
         """From the plain mapping of ``experiments.yaml`` (``demo`` / ``bc`` as mappings of their fields)."""
         d = dict(d)
         d.pop("hydra", None)
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(d) - set(names))
-        if unknown:
-            raise ValueError(f"unknown experiments config fields {unknown}; valid: {names}")
+        d = check_fields("", d, [f.name for f in dataclasses.fields(cls)], "experiments")
         # placeholder tasks and folders: every table sets its own (``tasks=['reach']`` only makes them valid)
-        demo = DemoConfig(tasks=["reach"], **dict(d.pop("demo", {})))
+        demo = DemoConfig.from_dict({"tasks": ["reach"], **(d.pop("demo", None) or {})}, "demo")
         out = str(d.get("out_dir", "outputs/experiments/main"))
-        bc = BCConfig(tasks=["reach"], demos=demo.out_dir, run_dir=str(Path(out) / "run"), **dict(d.pop("bc", {})))
+        bc = BCConfig.from_dict({"tasks": ["reach"], "demos": demo.out_dir, "run_dir": str(Path(out) / "run"),
+                                 **(d.pop("bc", None) or {})}, "bc")
         return cls(demo=demo, bc=bc, **d)
 
     def collect_tasks(self) -> list[str]:
@@ -585,12 +600,38 @@ class TablesConfig:
                 "baselines": self.baseline_tasks}[self.table]
 
 
+#: the marker of a tables' out_dir, and every path the tables write there: table files, the expert's
+#: evaluation, and the runs of every cell (``<row>_seed<k>/``, ``<row>/all_seed<k>/``, ... with their evaluations)
+TABLES_KIND = "clar_rl.tables"
+TABLES_FILES = (MANIFEST_NAME, "*_table.md", "*_table.csv", "*_table.json", "expert.json", "timings.json", ".hydra_run/*",
+                *(f"*_seed*/{f}" for f in RUN_FILES))
+
+
+def _is_tables(folder: Path) -> bool:
+    """``folder`` holds tables' outputs: their manifest, or (tables made before it was written) a
+    table or a run of a cell."""
+    if (folder / MANIFEST_NAME).is_file():
+        try:
+            return read_manifest(folder).get("kind") == TABLES_KIND
+        except (OSError, ValueError):
+            return False
+    return any(folder.glob("*_table.json")) or any(folder.glob("*_seed*/run.json")) or any(folder.glob("*/*_seed*/run.json"))
+
+
 def run(cfg: TablesConfig) -> dict[str, Any]:
     """Make ``cfg.table`` (every stage resumes); returns the table function's result, or the
-    collection's statistics with ``collect_only``."""
+    collection's statistics with ``collect_only``. One process writes ``out_dir`` at a time (its
+    lock), and only an empty one or one holding tables' outputs alone (``ForeignFolder`` else)."""
     demo, bc, seeds, out = cfg.demo, cfg.bc, list(cfg.seeds), Path(cfg.out_dir)
     if cfg.collect_only:
         return collect_demos(dataclasses.replace(demo, tasks=cfg.collect_tasks()))
+    with owned_dir(out, files=TABLES_FILES, kinds=[TABLES_KIND, *RUN_MANIFEST_KINDS], what="tables' folder",
+                   marker=_is_tables, doing="write tables into it", purpose="making tables in"):
+        write_manifest(out, kind=TABLES_KIND, format_version=1, config={"table": cfg.table, "seeds": seeds})
+        return _run(cfg, demo, bc, seeds, out)
+
+
+def _run(cfg: TablesConfig, demo: DemoConfig, bc: BCConfig, seeds: list[int], out: Path) -> dict[str, Any]:
     if cfg.table == "main":
         return main_table(demo, bc, seeds, out, groups=cfg.groups, rows=cfg.main_rows, checkpoint=cfg.clar_checkpoint,
                           preset=cfg.scratch_preset, finetune_lr=float(cfg.finetune_lr or 1e-4))

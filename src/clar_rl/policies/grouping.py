@@ -63,6 +63,8 @@ def cached_group_index(encoder: nn.Module, points: torch.Tensor, cache_dir: Path
         TensorDict({k: v.contiguous() for k, v in out.items()}, batch_size=[rows]).memmap_(folder)
         return {"rows": rows}
 
-    cache = FeatureCache(cache_dir, kind="clar_rl.bc.grouping")
+    from clar_rl.data.demos import GROUPING_CACHE_KIND
+
+    cache = FeatureCache(cache_dir, kind=GROUPING_CACHE_KIND)
     td = cache.get({"grouping": spec, **key_extra}, compute, check=check)
     return {k: td.get(k) for k in td.keys()}
