@@ -232,21 +232,31 @@ def test_two_pretrainings_never_share_a_run_dir(tmp_path):
 
 
 def test_build_pretrain_data_and_tables_write_only_into_their_own_folders(tmp_path, monkeypatch):
-    """Items 1-5 (every writer): recipes/build_pretrain_data.py and the tables runner wrote into a
-    folder of user files, and took no lock."""
+    """Items 1-5 (every writer): the tables runner wrote into a folder of user files; the data set
+    builder checked visible top-level names only and took no lock."""
     from clar_rl.data import pretrain
     from clar_rl.data.pretrain import PretrainBuildConfig
     from clar_rl.experiments import tables
 
+    def boom(*args, **kw):
+        raise RuntimeError("the build started")
+
+    monkeypatch.setattr(pretrain, "_TaskWorkers", boom)
     user = tmp_path / "user"
     (user / "sub").mkdir(parents=True)
     (user / "sub" / "notes.txt").write_text("mine")
-    build = {"out_dir": str(user), "tasks": ["reach"], "steps_per_episode": 2, "device": "cpu", "progress": False}
-    with pytest.raises(ForeignFolder, match=r"refusing to build a data set into it"):
-        pretrain.run(PretrainBuildConfig.from_dict(build))
+    demo = {"out_dir": str(tmp_path / "d"), "episodes": 1, "steps": 1, "envs_per_task": 1, "max_attempts": 1,
+            "height": 16, "width": 16, "num_points": 32, "device": "cpu", "backend": "cpu"}
     with pytest.raises(ForeignFolder, match=r"refusing to write tables into it.*sub"):
-        tables.run(tables.TablesConfig.from_dict({"out_dir": str(user), "demo": {"out_dir": str(tmp_path / "d")}}))
-    assert [p.name for p in user.rglob("*")] == ["sub", "notes.txt"] and not (tmp_path / "d").exists()
+        tables.run(tables.TablesConfig.from_dict({"table": "multitask", "out_dir": str(user), "demo": demo}))
+    assert not (tmp_path / "d").exists()  # refused before collecting
+    (tmp_path / "hidden").mkdir()
+    (tmp_path / "hidden" / ".notes").write_text("mine")
+    build = {"out_dir": str(tmp_path / "hidden"), "tasks": ["reach"], "steps_per_episode": 2, "device": "cpu",
+             "progress": False}
+    with pytest.raises(ForeignFolder, match=r"refusing to build a data set into it.*\.notes"):
+        pretrain.run(PretrainBuildConfig.from_dict(build))
+    assert [p.name for p in (tmp_path / "hidden").iterdir()] == [".notes"]
     with _LockHolder(tmp_path / "set"):
         with pytest.raises(FolderLocked, match="another process"):
             pretrain.run(PretrainBuildConfig.from_dict({**build, "out_dir": str(tmp_path / "set")}))
