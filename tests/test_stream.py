@@ -254,7 +254,7 @@ def test_held_out_is_fixed_and_independent_of_worlds(source):
 def test_bad_config_is_named():
     with pytest.raises(ValueError, match=r"unknown stream config field\(s\) \['wrolds'\].*'worlds'"):
         StreamConfig.from_mapping({"wrolds": 4})
-    with pytest.raises(ValueError, match="random_action_frac must be in"):
+    with pytest.raises(ValueError, match="random_action_frac must be a finite number in"):
         StreamConfig(tasks=("reach",), random_action_frac=1.5)
     with pytest.raises(ValueError, match="worlds must be an integer >= 1"):
         StreamConfig(tasks=("reach",), worlds=0)

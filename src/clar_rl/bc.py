@@ -35,7 +35,7 @@ Run directory (:mod:`clar_rl.bc_run`: what a run's identity is, which folders a 
     .lock                  held by the process training the run (one at a time)
 
 Guarantees: every config field is checked before anything is written; a resume (or ``expect``)
-under another identity is refused naming each field (``resume_allow_changes`` accepts some on
+under another identity (the frozen encoder's checkpoint by content included) is refused naming each field (``resume_allow_changes`` accepts some on
 purpose, recorded in run.json); demo shards and feature caches are verified by checksum when read
 (a bad cache is recomputed); a non-finite loss stops training naming the epoch and batch.
 
@@ -415,8 +415,11 @@ def check_checkpoint_config(path: Path, cfg: BCConfig) -> dict[str, Any]:
 def train_bc(cfg: BCConfig) -> dict[str, Any]:
     """Train (or resume) and evaluate; writes the run directory; returns the results dict.
 
-    Before anything is written: ``run_dir`` must be empty, absent or a run (never a data set:
-    :class:`~clar_rl.store.ForeignFolder`); ``resume=true`` needs a checkpoint
+    Before anything is written: the frozen encoder's checkpoint and (multitask) the text features
+    must exist (``FileNotFoundError`` naming the field; found from any directory); ``run_dir`` must
+    be empty, absent or a run holding nothing else at any depth (never a data set:
+    :class:`~clar_rl.store.ForeignFolder`); a complete run asked for fewer epochs than it trained is
+    refused (:class:`ConfigMismatch`); ``resume=true`` needs a checkpoint
     (:class:`NothingToResume`); a resumed run's identity (config, demo data, evaluation cameras,
     backend) must match the checkpoint's (:class:`ConfigMismatch` naming each field; allow a
     deliberate change with ``resume_allow_changes``); the demos must exist (:class:`MissingDemos`

@@ -245,6 +245,9 @@ class ProbeConfig:
         self.feature_batch = check_int("feature_batch", self.feature_batch, low=1)
         self.random_seed = check_int("random_seed", self.random_seed, low=0)
         self.alphas = _check_alphas(self.alphas)
+        from clar_rl.cloud_spec import check_bool
+
+        self.progress = check_bool("progress", self.progress)
         if not self.checkpoint or not Path(self.checkpoint).exists():
             raise FileNotFoundError(f"checkpoint: no CLAR checkpoint at {self.checkpoint!r} (a recipes/pretrain.py step dir or run dir)")
 

@@ -61,6 +61,7 @@ from clar_rl.envs.sites import MUJOCO_SITEGROUP
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, write_manifest
 from clar_rl.ops.camera import CameraRandomization
+from clar_rl.policies.grouping import GROUPING_CACHE_KIND
 from clar_rl.store import (
     ArtifactMismatch,
     CorruptArtifact,
@@ -106,9 +107,9 @@ LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": CLOUD_LEGACY["sitegroup"], "ca
 DEMO_KIND = "clar_rl.demos"
 DEMO_TASK_KIND = "clar_rl.demos.task"
 DEMO_SHARD_KIND = "clar_rl.demos.shard"
-#: the caches a behaviour-cloning run keeps beside a demo set (``<task>/features/``, ``<task>/patches/``)
+#: the caches a behaviour-cloning run keeps beside a demo set: a frozen encoder's features
+#: (``<task>/features/``) and a trained encoder's grouping (``<task>/patches/``, :data:`GROUPING_CACHE_KIND`)
 FEATURE_CACHE_KIND = "clar_rl.bc.features"
-GROUPING_CACHE_KIND = "clar_rl.bc.grouping"
 #: every path of a demo set (``clar_rl.store.check_owned_dir`` patterns; task folders are checked by name)
 DEMO_FILES = ("manifest.json", "*/manifest.json", "*/shard_*/manifest.json", "*/shard_*/data/*", "*/features/*",
               "*/patches/*", ".hydra_run/*")

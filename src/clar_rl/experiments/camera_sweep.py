@@ -86,6 +86,9 @@ class CameraSweepConfig:
             raise ValueError(f"extra must be a mapping recorded with every point (e.g. extra={{encoder: clar_frozen}}), got {self.extra!r}")
         if self.which not in ("best", "last"):
             raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
+        from clar_rl.cloud_spec import check_bool
+
+        self.progress = check_bool("progress", self.progress)
         if self.grid not in GRIDS:
             raise ValueError(f"grid must be one of {GRIDS}, got {self.grid!r}")
         if self.target is not None and len(self.target) != 3:

@@ -18,7 +18,10 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["cached_group_index", "compute_group_index"]
+__all__ = ["GROUPING_CACHE_KIND", "cached_group_index", "compute_group_index"]
+
+#: the manifest kind of a grouping cache entry (beside a demo set: ``<demos>/<task>/patches/``)
+GROUPING_CACHE_KIND = "clar_rl.bc.grouping"
 
 
 @torch.no_grad()
@@ -62,8 +65,6 @@ def cached_group_index(encoder: nn.Module, points: torch.Tensor, cache_dir: Path
         out = compute_group_index(encoder, points, device, batch, progress, desc=f"grouping {Path(cache_dir).parent.name}")
         TensorDict({k: v.contiguous() for k, v in out.items()}, batch_size=[rows]).memmap_(folder)
         return {"rows": rows}
-
-    from clar_rl.data.demos import GROUPING_CACHE_KIND
 
     cache = FeatureCache(cache_dir, kind=GROUPING_CACHE_KIND)
     td = cache.get({"grouping": spec, **key_extra}, compute, check=check)
