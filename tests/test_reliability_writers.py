@@ -427,13 +427,13 @@ def test_a_failed_first_collection_leaves_nothing_that_refuses_the_corrected_one
     """Item 14: a collection that failed (no success) left a manifest, so the corrected command
     (more steps) was refused as a mismatch."""
     out = tmp_path / "demos"
-    with pytest.raises(RuntimeError, match=r"reach: only 0 of 2 expert episodes succeeded within 1 steps"):
-        collect_demos(DemoConfig(tasks=["reach"], out_dir=str(out), episodes=1,
-                                 **{**SMALL, "steps": 1, "envs_per_task": 2, "max_attempts": 2}), progress=False)
+    quick = {**SMALL, "steps": 25, "envs_per_task": 1}  # handle-press: the expert succeeds in ~20 steps
+    with pytest.raises(RuntimeError, match=r"handle-press: only 0 of 1 expert episodes succeeded within 1 steps"):
+        collect_demos(DemoConfig(tasks=["handle-press"], out_dir=str(out), episodes=1,
+                                 **{**quick, "steps": 1, "max_attempts": 1}), progress=False)
     assert [p.name for p in out.iterdir() if not p.name.startswith(".")] == []
-    done = collect_demos(DemoConfig(tasks=["reach"], out_dir=str(out), episodes=1, **{**SMALL, "envs_per_task": 2}),
-                         progress=False)
-    assert done["reach"]["kept"] == 1
+    done = collect_demos(DemoConfig(tasks=["handle-press"], out_dir=str(out), episodes=1, **quick), progress=False)
+    assert done["handle-press"]["kept"] == 1
 
 
 @pytest.mark.parametrize("field, value, match", [
@@ -532,14 +532,14 @@ def test_a_full_disk_while_writing_a_shard_is_an_error_and_the_collection_resume
         raise OSError(errno.ENOSPC, "No space left on device")
 
     out = tmp_path / "demos"
-    cfg = DemoConfig(tasks=["reach"], out_dir=str(out), episodes=1, **{**SMALL, "envs_per_task": 1})
+    cfg = DemoConfig(tasks=["handle-press"], out_dir=str(out), episodes=1, **{**SMALL, "steps": 25, "envs_per_task": 1})
     with monkeypatch.context() as m:
         m.setattr(os, "posix_fallocate", full)
         with pytest.raises(OSError, match=r"no space left on the device for .*shard_00000.*run the same command again") as err:
             collect_demos(cfg, progress=False)
     assert err.value.errno == errno.ENOSPC
-    assert not list((out / "reach").glob(".tmp-*")) and not list((out / "reach").glob("shard_*"))
-    assert collect_demos(cfg, progress=False)["reach"]["kept"] == 1
+    assert not list((out / "handle-press").glob(".tmp-*")) and not list((out / "handle-press").glob("shard_*"))
+    assert collect_demos(cfg, progress=False)["handle-press"]["kept"] == 1
 
 
 def test_missing_demos_command_repeats_every_setting_and_quotes_paths(tmp_path):

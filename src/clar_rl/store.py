@@ -39,6 +39,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import sys
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -594,7 +595,8 @@ def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: I
     if not held and not inside:
         return False  # nothing but empty folders
     links = {h for h in held if (folder / h).is_symlink()}
-    foreign = [h for h in held if h in links or not any(fnmatch.fnmatch(h, pat) for pat in patterns)]
+    owned = re.compile("|".join(f"(?:{fnmatch.translate(pat)})" for pat in patterns) or "(?!)")
+    foreign = [h for h in held if h in links or not owned.match(h)]
     data = {h: k for h in held if h not in links and (folder / h).name == MANIFEST_NAME
             and (k := _kind_of(folder / h)) not in kinds and k != "<unreadable>"}
     unmarked = False

@@ -110,9 +110,11 @@ DEMO_SHARD_KIND = "clar_rl.demos.shard"
 #: the caches a behaviour-cloning run keeps beside a demo set: a frozen encoder's features
 #: (``<task>/features/``) and a trained encoder's grouping (``<task>/patches/``, :data:`GROUPING_CACHE_KIND`)
 FEATURE_CACHE_KIND = "clar_rl.bc.features"
-#: every path of a demo set (``clar_rl.store.check_owned_dir`` patterns; task folders are checked by name)
-DEMO_FILES = ("manifest.json", "*/manifest.json", "*/shard_*/manifest.json", "*/shard_*/data/*", "*/features/*",
-              "*/patches/*", ".hydra_run/*")
+#: every path of a demo set (``clar_rl.store.check_owned_dir`` patterns): its manifest, and per task
+#: folder (named after its task) the task's manifest, its shards and the caches kept beside them
+DEMO_FILES = ("manifest.json", ".hydra_run/*",
+              *(f"{t}/{rel}" for t in ALL_TASKS for rel in ("manifest.json", "shard_*/manifest.json", "shard_*/data/*",
+                                                            "features/*", "patches/*")))
 DEMO_KINDS = (DEMO_KIND, DEMO_TASK_KIND, DEMO_SHARD_KIND, FEATURE_CACHE_KIND, GROUPING_CACHE_KIND)
 
 
@@ -284,13 +286,6 @@ def _check_root(root: Path, identity: dict[str, Any]) -> None:
         m = read_manifest(root)
         if m.get("kind") not in (None, DEMO_KIND):
             raise ForeignFolder(f"{root} holds a {m.get('kind')!r} artifact, not a demo set: use another out_dir")
-    if root.is_dir():
-        # task folders by name (a first round interrupted before its shard was renamed leaves only those)
-        foreign = sorted(p.name for p in root.iterdir() if not p.name.startswith(".") and p.name not in ALL_TASKS
-                         and p.name != MANIFEST_NAME)
-        if foreign:
-            raise ForeignFolder(f"{root} holds {', '.join(foreign[:5])}, which no demo set holds: refusing to write "
-                                "demonstrations into it; use another out_dir")
     check_owned_dir(root, files=DEMO_FILES, kinds=DEMO_KINDS, what="demo set", doing="write demonstrations into it")
     if (root / MANIFEST_NAME).exists():
         _check_identity(root, read_manifest(root).get("identity", {}), identity, MATCH_FIELDS,
