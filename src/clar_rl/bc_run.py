@@ -73,10 +73,13 @@ RUN_FORMAT_VERSION = 1
 EVAL_KIND = "clar_rl.bc.eval"
 EVAL_FILES = ("manifest.json", "eval.json", "eval.md", "rollouts/*.rrd")
 #: every path a run writes (``clar_rl.store.check_owned_dir`` patterns): its record, results, checkpoints,
-#: rerun logs, the evaluations recipes/eval.py adds (eval_<which>/), Hydra's log (.hydra_run/)
+#: rerun logs, the evaluations recipes/eval.py adds (eval_<which>/), the camera sweeps
+#: (clar_rl.experiments.camera_sweep, camera_sweep_<which>_<camera>/: tables, points, their evaluations),
+#: Hydra's log (.hydra_run/)
 RUN_FILES = ("run.json", "config.json", "history.csv", "results.json", "results.csv", "results.md", "success.png",
              *(f"{sub}/{f}" for sub in ("checkpoints", "best") for f in CHECKPOINT_FILES), "eval_rollouts/*.rrd",
-             *(f"eval_*/{f}" for f in EVAL_FILES), ".hydra_run/*")
+             *(f"eval_*/{f}" for f in EVAL_FILES), *(f"camera_sweep_*/camera_sweep.{x}" for x in ("csv", "md", "png")),
+             "camera_sweep_*/points/*.json", *(f"camera_sweep_*/points/*/{f}" for f in EVAL_FILES), ".hydra_run/*")
 #: manifest kinds found inside a run (its checkpoints, its evaluations)
 RUN_MANIFEST_KINDS = (CHECKPOINT_KIND, EVAL_KIND)
 #: identity fields a resume can never change: the checkpoint's weights (or the features its head
