@@ -17,8 +17,10 @@ Layout of a demo set (``out_dir``)::
         episode           (e, T)     int64   index of the episode among the task's kept episodes
         seed              (e, T)     int64   the episode's seed (clar_rl.rollout.demo_seeds)
         task_id           (e, T)     int64   index of the task in clar_rl.envs.ALL_TASKS
-      shard_00000/manifest.json    seeds tried in that round, which were kept; sha256 and size of
-                                   every file under data/ (verified on load)
+      shard_00000/manifest.json    seeds tried in that round (``envs_per_task`` of them), which were
+                                   kept; sha256 and size of every file under data/ (verified on
+                                   load); each kept episode's sha256 (a run's data identity: the
+                                   same episodes in other rounds are the same data)
     <task>/manifest.json           the task is complete: attempts, kept, acceptance rate
     .lock                          held by the collection writing the set (one writer at a time)
 
@@ -31,8 +33,11 @@ Episodes are kept only if the expert succeeds at some step. Seeds are tried in o
 (``demo_seeds(task, n, offset)``), so the kept set does not depend on how many envs ran at once,
 and an interrupted collection resumes at the first incomplete round without redoing finished
 rounds or tasks. Every field of :class:`DemoConfig` is checked before anything is written, and the
-set's ``manifest.json`` is written with its first shard, so a refused or failed request leaves no
-set behind that would refuse the corrected one.
+set's ``manifest.json`` is written with its first shard, so a refused request leaves no set behind
+that would refuse the corrected one; a first collection that fails before any task is complete
+leaves the folder empty. A folder holding anything a demo set does not (at any depth) is refused;
+a shard folder without its manifest is an error naming it and the command that recollects the
+task, never skipped.
 """
 
 from __future__ import annotations
