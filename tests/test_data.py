@@ -21,12 +21,11 @@ from clar_rl.data import (
     PretrainDataset,
     build_pretrain_dataset,
     fuse_views,
-    look_at,
     rh20t,
     sample_cameras,
 )
 from clar_rl.envs.tasks import workspace_for_task
-from clar_rl.ops.camera import project_points
+from clar_rl.ops.camera import look_at, project_points
 from clar_rl.storage.manifest import read_manifest
 
 TASKS = ("door-open", "pick-place")
