@@ -13,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-# MetaWorld tasks whose goal marker is a drawn site (group 0, alpha 1): see README, "Sites".
+# MetaWorld tasks whose goal marker is a drawn site (group 0, alpha 1): see docs/BEHAVIOUR_CLONING.md, "Sites".
 GOAL_SITE_TASKS = {"reach", "lever-pull", "peg-unplug-side", "dial-turn", "sweep-into", "push-wall",
                    "box-close", "hand-insert", "shelf-place", "pick-place-wall"}
 

@@ -10,7 +10,7 @@
 #                 'groups={easy:[reach,lever-pull,handle-pull,peg-unplug-side,dial-turn]}'). Then wait
 #                 like PHASE=wait. SITES_CHECK=0 skips the render check.
 #   PHASE=wait    wait until the jobs end or CALL_S passes; copy finished tables and log tails to $OUT.
-# Same protocol as the README's earlier (sites-off) tables: one seed, 6 evaluations (every 25 epochs)
+# Same protocol as the earlier (sites-off) tables of docs/BEHAVIOUR_CLONING.md: one seed, 6 evaluations (every 25 epochs)
 # of 25 rollouts x 200 steps, 30 expert demos per task, frozen shipped CLAR.
 set -uo pipefail
 T0=$(date +%s)
@@ -23,7 +23,7 @@ fi
 source bench/device/env.sh
 export WARP_CACHE_PATH=/tmp/warpcache OMP_NUM_THREADS=2 MKL_NUM_THREADS=2
 L=/tmp/sites_logs; E=/tmp/sites_exp; mkdir -p $L $E
-# PHYSICS=cpu|warp|auto (default cpu: C MuJoCo in 16 workers, as the README's earlier tables ran)
+# PHYSICS=cpu|warp|auto (default cpu: C MuJoCo in 16 workers, as the earlier tables of docs/BEHAVIOUR_CLONING.md ran)
 PHYSICS=${PHYSICS:-cpu}
 TAB="recipes/experiments/tables.py seeds=[0] main_rows=[clar_frozen] bc.progress=false bc.eval_every=25"
 TAB="$TAB demo.backend=$PHYSICS bc.backend=$PHYSICS"
