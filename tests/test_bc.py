@@ -246,9 +246,8 @@ def _one_epoch(cfg, monkeypatch):
 
 def test_augment_is_off_by_default_and_keeps_runs_as_they_were(demos, tmp_path):
     cfg = tiny_cfg(demos, tmp_path / "off")
-    assert not cfg.augment.enabled and "augment" not in cfg.identity()  # old runs' identities are unchanged
-    old = {k: v for k, v in cfg.to_dict().items() if k != "augment"}  # a config written before the field
-    assert BCConfig.from_dict(old).identity() == cfg.identity() and BCConfig(**{**old, "augment": None}).augment == cfg.augment
+    assert not cfg.augment.enabled and "augment" not in cfg.identity()  # recorded only when on
+    assert BCConfig(**{**cfg.to_dict(), "augment": None}).augment == cfg.augment
     data, _ = bc_mod.prepare_data(cfg, bc_mod.build_policy(cfg).encoder, torch.device("cpu"))
     assert keys.FEATURE in data[0].train.keys() and keys.POINT_CLOUD not in data[0].train.keys()  # cached features
 
@@ -304,7 +303,7 @@ def test_augmented_run_records_it_and_refuses_another_on_resume(demos, tmp_path)
         tiny_cfg(demos, run, encoder=EncoderConfig(kind="state"), augment={"dropout": 0.1})
 
 
-def test_state_encoder_sees_the_goal_and_older_state_runs_keep_none(demos, tmp_path):
+def test_state_encoder_sees_the_goal_unless_state_goal_is_false(demos, tmp_path):
     from clar_rl.policies import StateEncoder
 
     s = torch.arange(39.0).reshape(1, 39)
@@ -314,27 +313,6 @@ def test_state_encoder_sees_the_goal_and_older_state_runs_keep_none(demos, tmp_p
         EncoderConfig(kind="state", state_goal="yes")
     run = tmp_path / "state"
     train_bc(tiny_cfg(demos, run, epochs=1, encoder=EncoderConfig(kind="state", state_goal=False)))
-
-    def strip(x):  # what a run made before the option records: no state_goal anywhere (JSON in strings too)
-        if isinstance(x, dict):
-            return {k: strip(v) for k, v in x.items() if k not in ("state_goal", "encoder.state_goal")}
-        if isinstance(x, list):
-            return [strip(v) for v in x]
-        if isinstance(x, str) and x[:1] in "{[" and "state_goal" in x:
-            return json.dumps(strip(json.loads(x)))
-        return x
-
-    import hashlib
-
-    for f in run.rglob("*.json"):
-        if "state_goal" in f.read_text():
-            f.write_text(json.dumps(strip(json.loads(f.read_text()))))
-            manifest = f.parent / "manifest.json"  # a checkpoint's file: its recorded sha256 follows
-            m = json.loads(manifest.read_text()) if manifest.exists() and manifest != f else {}
-            if f.name in (m.get("checksums") or {}):
-                m["checksums"][f.name] = hashlib.sha256(f.read_bytes()).hexdigest()
-                manifest.write_text(json.dumps(m))
-    assert "state_goal" not in "".join(f.read_text() for f in run.rglob("*.json"))
     policy, run_cfg, ident = bc_mod._load_run_policy(run, which="last", cfg=None, device="cpu")
     assert policy.encoder.out_dim == 18 and run_cfg.encoder.state_goal is False and ident["encoder.state_goal"] is False
     # resuming it under the new default (with the goal) is refused, naming the field

@@ -7,7 +7,6 @@ against the old code each test fails on its own defect, not on an import.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shlex
 import shutil
@@ -27,7 +26,6 @@ from clar_rl.stages.bc import _training as bc_mod
 from clar_rl.stages.bc import BCConfig, EncoderConfig, evaluate_run, train_bc
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURE = REPO / "tests" / "fixtures" / "legacy_3d0d454"  # written by 3d0d454 (make_legacy_3d0d454.py)
 CLAR = "assets/checkpoints/clar_small_metaworld35/step_001002"
 SMALL = dict(steps=60, cameras=["corner"], height=48, width=48, num_points=128, envs_per_task=4, device="cpu",
              backend="cpu")
@@ -227,17 +225,21 @@ def test_bad_feature_cache_is_recomputed_with_a_warning(demos, tmp_path):
 
 
 def test_nonfinite_loss_stops_training_naming_epoch_and_batch(demos, tmp_path):
-    """A set from before checksums (legacy: nothing detects a changed byte) with absurd actions."""
+    """A set with absurd actions, its checksums and episode digests recorded for them (nothing on
+    disk is damaged: the loss itself is not finite)."""
+    from clar_rl.data.demos import episode_digests
+    from clar_rl.storage.manifest import sha256_file
+    from clar_rl.storage.store import read_memmap_dir
+
     d = _copy(demos, tmp_path / "demos")
-    m = json.loads((_shard(d) / "manifest.json").read_text())
-    m.pop("checksums", None)
-    m.pop("bytes", None)
-    m.pop("episode_sha256", None)  # (recorded since issue 32; a set from before checksums has none)
-    (_shard(d) / "manifest.json").write_text(json.dumps(m))
     a = np.memmap(_shard(d) / "data" / "action.memmap", dtype=np.float32, mode="r+")
     a[:] = 3e38  # finite, but its square is not
     a.flush()
     del a
+    m = json.loads((_shard(d) / "manifest.json").read_text())
+    m["checksums"]["data/action.memmap"] = sha256_file(_shard(d) / "data" / "action.memmap")
+    m["episode_sha256"] = episode_digests(read_memmap_dir(_shard(d) / "data")[0])
+    (_shard(d) / "manifest.json").write_text(json.dumps(m))
     run = tmp_path / "run"
     with pytest.raises(FloatingPointError, match=r"epoch 1 of 2, batch 1 of \d+ \(task reach\)"):
         train_bc(tiny_cfg(d, run, epochs=2))
@@ -452,26 +454,24 @@ def test_total_time_covers_the_interrupted_part_after_a_resume(demos, tmp_path, 
     assert t["total_s"] >= t["train_s"] + t["eval_s"] > 0
 
 
-# ---------------------------------------------------------------------------------------------- legacy artifacts
-def test_demo_set_and_run_written_by_3d0d454_still_open(tmp_path, monkeypatch):
-    from clar_rl.data.demos import load_demo_task
+# ---------------------------------------------------------------------------------------------- older artifacts
+def test_a_run_written_by_an_older_clar_rl_is_neither_resumed_nor_evaluated(demos, tmp_path):
+    """A checkpoint whose identity lacks a field this code records (here: the evaluation backend)
+    is refused by resume and by evaluation: the one older-artifact error, naming the checkpoint,
+    what it lacks and the command that makes the run afresh."""
+    from clar_rl.storage.store import OlderArtifact
 
-    root = _copy(FIXTURE, tmp_path / "legacy")
-    task = load_demo_task(root / "demos", "handle-press", num_episodes=1)
-    assert task.legacy and task.data.batch_size == (1, 20)  # no checksums to verify: sizes and values checked
-    recorded = (root / "run" / "results.json").read_text()
-    cfg = BCConfig.from_dict({**json.loads((root / "run" / "config.json").read_text()), "demos": str(root / "demos"),
-                              "run_dir": str(root / "run"), "resume": True})
-    monkeypatch.chdir(tmp_path)  # not where the run was made: its relative paths do not resolve here
-    ev = evaluate_run(root / "run", which="last", render_device="cpu", device="cpu", progress=False)
-    assert ev["train_cameras"] == ["corner"] and ev["tasks"]["handle-press"]["n"] == 1
-    with pytest.warns(UserWarning, match="legacy run"):
-        again = train_bc(cfg)  # complete: its recorded results
-    assert json.dumps(again) == json.dumps(json.loads(recorded))
-    with pytest.warns(UserWarning, match="legacy run"):
-        more = train_bc(dataclasses.replace(cfg, epochs=2))  # continued with more epochs
-    assert more["tasks"]["handle-press"]["final_epoch"] == 2
-    with open(root / "demos" / "handle-press" / "shard_00000" / "data" / "state.memmap", "r+b") as f:
-        f.truncate(100)
-    with pytest.raises(ValueError, match=r"state\.memmap: truncated"):
-        load_demos(root / "demos", "handle-press")
+    run = tmp_path / "run"
+    train_bc(tiny_cfg(demos, run))
+    (step,) = sorted((run / "checkpoints").glob("step_*"))
+    state = json.loads((step / "state.json").read_text())
+    identity = json.loads(state["extra"]["run_identity"])
+    del identity["backend"]
+    state["extra"]["run_identity"] = json.dumps(identity)
+    (step / "state.json").write_text(json.dumps(state))
+    older = r"step_000001: written by an older clar_rl \(it records no identity backend\); not read: re-create it " \
+            r"with a fresh run: python recipes/bc.py"
+    with pytest.raises(OlderArtifact, match=older):
+        train_bc(tiny_cfg(demos, run, epochs=2, resume=True))
+    with pytest.raises(OlderArtifact, match=older):
+        evaluate_run(run, which="last", render_device="cpu", device="cpu", progress=False)

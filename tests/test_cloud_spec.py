@@ -3,7 +3,6 @@
 import dataclasses
 import json
 import pickle
-from pathlib import Path
 
 import pytest
 import torch
@@ -11,7 +10,6 @@ import torch
 from clar_rl.envs.backend import BACKEND_CHOICES, DEFAULT_BACKEND, Backend
 from clar_rl.transforms.cloud_spec import CloudSpec
 
-FIXTURE = Path(__file__).parent / "fixtures" / "legacy_3d0d454"
 EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to [-1, 1]"
 
 
@@ -77,21 +75,19 @@ def test_round_trip_through_the_manifest_json():
     assert "camera_poses" not in plain.to_dict() and CloudSpec.from_dict(plain.to_dict()) == plain
 
 
-def test_legacy_manifest_reads_as_no_sites_and_demo_identity_keeps_its_fields():
-    from clar_rl.data.demos import DemoConfig, read_identity, stored_cloud, stored_sitegroup
+def test_a_record_lacking_a_field_is_refused_and_demo_identity_holds_every_field():
+    from clar_rl.data.demos import MATCH_FIELDS, DemoConfig, stored_cloud
 
-    stored = read_identity(FIXTURE / "demos")  # written before sitegroup existed
-    assert "sitegroup" not in stored
-    spec = stored_cloud(stored)
-    assert spec == CloudSpec(cameras=("corner",), height=32, width=32, num_points=16, crop=None, colors=False,
-                             sitegroup=(0, 0, 0, 0, 0, 0))
-    assert stored_sitegroup(stored) == [0, 0, 0, 0, 0, 0]
-    assert CloudSpec.from_dict({"cameras": ["corner"], "height": 8, "width": 8, "num_points": 4}).sitegroup == (0,) * 6
-    # the identity a config writes now: the same keys and values as the fixture's, plus the sites and
-    # the camera randomisation (off)
+    with pytest.raises(ValueError, match=r"a recorded point-cloud spec lacks sitegroup"):
+        CloudSpec.from_dict({"cameras": ["corner"], "height": 8, "width": 8, "num_points": 4, "crop": None,
+                             "colors": False})  # what an older clar_rl recorded: no sites field
     cfg = DemoConfig(tasks=["handle-press"], steps=20, cameras="corner", height=32, width=32, num_points=16,
                      sitegroup=[0, 0, 0, 0, 0, 0], backend="cpu")
-    assert cfg.identity() == {**stored, "sitegroup": [0, 0, 0, 0, 0, 0], "camera_randomization": None}
+    identity = json.loads(json.dumps(cfg.identity()))  # what the set's manifest holds
+    assert set(identity) == set(MATCH_FIELDS)
+    spec = stored_cloud(identity)
+    assert spec == CloudSpec(cameras=("corner",), height=32, width=32, num_points=16, crop=None, colors=False,
+                             sitegroup=(0, 0, 0, 0, 0, 0))
     assert cfg.cameras == ["corner"] and cfg.cloud == dataclasses.replace(spec)
 
 
@@ -164,8 +160,11 @@ def test_task_pool_and_eval_pool_carry_the_spec(tmp_path):
     with TaskPool(["reach"], cloud=spec, max_steps=2, device="cpu") as pool:
         assert pool.cloud is spec and _renderer(pool.chains["reach"]).height == 24
         assert pool.backend == "cpu" and pool.backend.requested == DEFAULT_BACKEND == "auto"
-    # the evaluation pool: the demos' cloud as recorded (a legacy set: no sites), the run's eval cameras
-    stored = json.loads((FIXTURE / "demos" / "manifest.json").read_text())["identity"]
+    # the evaluation pool: the demos' cloud as recorded (here: no sites), the run's eval cameras
+    from clar_rl.data.demos import DemoConfig
+
+    stored = DemoConfig(tasks=["handle-press"], steps=20, cameras="corner", height=32, width=32, num_points=16,
+                        sitegroup=[0] * 6, backend="cpu").identity()
     cfg = BCConfig(tasks=["handle-press"], demos=str(tmp_path / "d"), run_dir=str(tmp_path / "r"), eval_episodes=1,
                    eval_cameras=["corner2"], render_device="cpu", backend="cpu")
     with make_eval_pool(cfg, stored, cfg.tasks) as pool:

@@ -69,8 +69,6 @@ def test_missing_demo_set_says_how_to_collect(tmp_path):
 
 def test_manifest_records_the_physics_backend(tmp_path):
     """C MuJoCo and mujoco-warp demos differ: the backend is part of the set's identity."""
-    import json
-
     with pytest.raises(ValueError, match="'cpu', 'warp', 'auto'.*gpu"):
         DemoConfig(tasks=["reach"], backend="gpu")
     out = tmp_path / "demos"
@@ -82,23 +80,45 @@ def test_manifest_records_the_physics_backend(tmp_path):
         collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="warp", **small), progress=False)
     with pytest.raises(DemoSetMismatch, match="backend"):
         load_demos(out, "reach", expect={"backend": "warp"})
-    # a set written before the field was recorded ran on C MuJoCo: it reads as backend cpu
+    assert load_demos(out, "reach", expect={"backend": "cpu"}).batch_size == (1, 50)
+
+
+def test_a_set_or_shard_written_by_an_older_clar_rl_is_refused(tmp_path):
+    """A set whose identity lacks a field (an older clar_rl's: no backend recorded), or a shard
+    whose manifest records no checksums, is neither read nor extended: the one older-artifact error,
+    naming the file, what it lacks and the command that recollects it."""
+    import json
+
+    from clar_rl.storage.store import OlderArtifact
+
+    out = tmp_path / "demos"
+    cfg = DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **{**SMALL, "steps": 50})
+    collect_demos(cfg, progress=False)
     path = out / "manifest.json"
-    m = json.loads(path.read_text())
+    good = path.read_text()
+    m = json.loads(good)
     del m["identity"]["backend"]
     path.write_text(json.dumps(m))
-    stats = collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **small), progress=False)
-    assert stats["reach"]["kept"] == 1
-    assert load_demos(out, "reach", expect={"backend": "cpu"}).batch_size == (1, 50)
-    with pytest.raises(DemoSetMismatch, match="backend: requested 'warp', stored 'cpu'"):
-        collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="warp", **small), progress=False)
+    older = r"manifest\.json: written by an older clar_rl \(its identity lacks backend\); not read: re-create it " \
+            r"with a new collection: delete .*demos and run\n  python recipes/collect.py .*tasks=\[reach\]"
+    with pytest.raises(OlderArtifact, match=older):
+        load_demos(out, "reach")
+    with pytest.raises(OlderArtifact, match=older):
+        collect_demos(cfg, progress=False)
+    path.write_text(good)
+    shard = out / "reach" / "shard_00000" / "manifest.json"
+    m = json.loads(shard.read_text())
+    m.pop("checksums")
+    shard.write_text(json.dumps(m))
+    with pytest.raises(OlderArtifact, match=r"shard_00000/manifest\.json: written by an older clar_rl \(its manifest "
+                                            r"records no checksums\); not read: re-create it with a new collection of "
+                                            r"the task: delete .*reach and run\n  python recipes/collect.py"):
+        load_demos(out, "reach")
 
 
 def test_manifest_records_the_sites_drawn(tmp_path):
     """Clouds with and without MuJoCo's sites differ: ``sitegroup`` is part of the set's identity,
-    a set written before the field existed drew no sites, and evaluation renders what the demos showed."""
-    import json
-
+    and evaluation renders what the demos showed."""
     from clar_rl.data.demos import stored_sitegroup
 
     out = tmp_path / "demos"
@@ -109,21 +129,15 @@ def test_manifest_records_the_sites_drawn(tmp_path):
     with pytest.raises(DemoSetMismatch, match=r"sitegroup: requested \[0, 0, 0, 0, 0, 0\], stored \[1, 1, 1, 0, 0, 0\]"):
         collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", sitegroup=[0] * 6, **small),
                       progress=False)
-    path = out / "manifest.json"
-    m = json.loads(path.read_text())
-    del m["identity"]["sitegroup"]
-    path.write_text(json.dumps(m))
-    assert stored_sitegroup(read_manifest(out)["identity"]) == [0, 0, 0, 0, 0, 0]
-    with pytest.raises(DemoSetMismatch, match=r"sitegroup: requested \[1, 1, 1, 0, 0, 0\], stored \[0, 0, 0, 0, 0, 0\]"):
-        collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **small), progress=False)
     with pytest.raises(ValueError, match="sitegroup must be 6 flags"):
         DemoConfig(tasks=["reach"], sitegroup=[1, 1])
     # evaluation pools render the demo set's sites
     from clar_rl.stages.bc import BCConfig
     from clar_rl.stages.bc._training import make_eval_pool
 
-    for stored, drawn in (({"sitegroup": [1, 1, 1, 0, 0, 0]}, True), ({}, False)):
-        ident = {"cameras": ["corner"], "height": 32, "width": 32, "num_points": 64, "steps": 5, **stored}
+    for sites, drawn in (([1, 1, 1, 0, 0, 0], True), ([0] * 6, False)):
+        ident = {"cameras": ["corner"], "height": 32, "width": 32, "num_points": 64, "crop": None, "colors": False,
+                 "steps": 5, "sitegroup": sites}
         pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"),
                               ident, ["reach"])
         try:
@@ -171,21 +185,13 @@ def test_demo_cameras_drawn_per_episode_render_the_drawn_poses(tmp_path):
     plain = load_demos(named, "reach")
     assert torch.equal(plain.get("seed"), d.get("seed")) and torch.equal(plain.get("action"), d.get("action"))
     assert not torch.allclose(plain.get(keys.POINT_CLOUD)[:, 0], d.get(keys.POINT_CLOUD)[:, 0], atol=1e-3)
-    # the same command again finds the set complete (it used to refuse its own set: the legacy "none"
-    # shadowed the stored randomisation)
+    # the same command again finds the set complete (the stored randomisation compares equal to the request)
     collect_demos(DemoConfig(out_dir=str(out), episodes=2, camera_randomization=rand, **RAND_SMALL), progress=False)
     assert torch.equal(load_demos(out, "reach").get(keys.POINT_CLOUD), d.get(keys.POINT_CLOUD))
-    # a set is never mixed with another randomisation (or none); a set written before the field drew none
+    # a set is never mixed with another randomisation (or none)
     with pytest.raises(DemoSetMismatch, match=r"camera_randomization.seed: requested 3, stored 2"):
         collect_demos(DemoConfig(out_dir=str(out), episodes=2, camera_randomization={**rand, "seed": 3}, **RAND_SMALL),
                       progress=False)
-    import json
-
-    path = named / "manifest.json"
-    m = json.loads(path.read_text())
-    del m["identity"]["camera_randomization"]
-    path.write_text(json.dumps(m))
-    collect_demos(DemoConfig(out_dir=str(named), episodes=2, **RAND_SMALL), progress=False)  # accepted: none
     with pytest.raises(DemoSetMismatch, match=r"camera_randomization.azimuth_deg: requested \[-40.0, 40.0\], stored"):
         collect_demos(DemoConfig(out_dir=str(named), episodes=2, camera_randomization=rand, **RAND_SMALL), progress=False)
     # evaluation renders the named camera: the randomisation is not carried over

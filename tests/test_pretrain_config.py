@@ -1,5 +1,6 @@
-"""clar_rl.stages.pretrain.PretrainRunConfig: the recipe's YAML and the dataclass agree, configs
-stored by earlier runs still resume under it, and bad values are refused naming the field."""
+"""clar_rl.stages.pretrain.PretrainRunConfig: the recipe's YAML and the dataclass agree, a stored
+config resumes only under the same values (an older clar_rl's is refused), and bad values are
+refused naming the field."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from clar_rl.stages.pretrain import RESUME_IGNORED, RESUME_NEVER_ALLOWED, PretrainRunConfig, legacy_run_config
+from clar_rl.stages.pretrain import RESUME_IGNORED, RESUME_NEVER_ALLOWED, PretrainRunConfig
 from clar_rl.storage.store import differences
 from clar_rl.training import ConfigMismatchError, check_resume_config
 
@@ -37,23 +38,22 @@ def test_yaml_defaults_equal_the_dataclass_defaults():
         assert PretrainRunConfig(model={"preset": preset}).to_dict()["model"] == plain["model"] | {"preset": preset}
 
 
-def test_a_config_stored_by_the_earlier_recipe_resumes_unchanged():
-    """The shipped checkpoint's manifest holds the config the 392-line recipe stored: rebuilt
-    through from_dict, it differs only in fields resume ignores (fields added since), so the run
-    resumes; a real change is still refused."""
-    saved = json.loads(SHIPPED.read_text())["config"]
-    cfg = PretrainRunConfig.from_dict(saved)
-    assert cfg.optim.total_steps == 2000 and cfg.model["preset"] == "small" and cfg.teacher.text == "precomputed"
-    rebuilt = cfg.to_dict()
-    legacy = legacy_run_config(rebuilt)  # data.source / data.stream: added since, stand for disk
-    changed = [d.field for d in differences(saved, rebuilt, legacy=legacy)]
-    assert "optim.stop_at_step" in changed and "resume_allow_changes" in changed  # fields added since
-    assert all(any(f == i or f.startswith(i + ".") for i in RESUME_IGNORED) for f in changed), changed
-    check = dict(ignore=RESUME_IGNORED, never_allow=RESUME_NEVER_ALLOWED, legacy=legacy)
-    assert check_resume_config(saved, rebuilt, **check) == []
-    rebuilt["optim"]["lr"] = 2e-3
+def test_a_stored_config_resumes_only_unchanged_and_an_older_one_is_refused():
+    """A config this code stored resumes (fields resume ignores aside) and a real change is
+    refused; the shipped checkpoint's config, stored by an older clar_rl (no data.source or
+    data.stream), is refused as older, naming what it lacks: it loads as an encoder, never resumes."""
+    from clar_rl.storage.store import OlderArtifact
+
+    saved = PretrainRunConfig(model={"preset": "small"}).to_dict()
+    check = dict(ignore=RESUME_IGNORED, never_allow=RESUME_NEVER_ALLOWED)
+    assert check_resume_config(saved, {**saved, "progress": False}, **check) == []
+    changed = {**saved, "optim": {**saved["optim"], "lr": 2e-3}}
     with pytest.raises(ConfigMismatchError, match=r"optim\.lr: checkpoint has 0\.001, this run has 0\.002"):
-        check_resume_config(saved, rebuilt, **check)
+        check_resume_config(saved, changed, **check)
+    old = json.loads(SHIPPED.read_text())["config"]
+    with pytest.raises(OlderArtifact, match=r"step_001002: written by an older clar_rl \(its run config lacks "
+                                            r"data\.source, data\.stream\); not read: re-create it with a fresh run"):
+        check_resume_config(old, PretrainRunConfig.from_dict(old).to_dict(), checkpoint=SHIPPED.parent, **check)
 
 
 @pytest.mark.parametrize(

@@ -307,20 +307,20 @@ def test_a_runs_identity_holds_its_encoders_content(tmp_path):
     cfg = BCConfig(tasks=["reach"], encoder=EncoderConfig(kind="clar", checkpoint=str(tmp_path / "pretrain_run")))
     data = {"demos": {"cameras": ["corner"]}, "episodes": {"reach": "x"}}
     first = run_identity(cfg, data, "cpu")
-    assert check_resume(first, run_identity(cfg, data, "cpu"), checkpoint=enc, legacy=False) == []
+    assert check_resume(first, run_identity(cfg, data, "cpu"), checkpoint=enc) == []
     # other weights copied to the same path
     shutil.rmtree(enc / CLAR.name)
     shutil.copytree(_checkpoint(tmp_path / "other", seed=3, step=1002), enc / CLAR.name)
     with pytest.raises(ConfigMismatch, match=r"encoder\.checkpoint_sha256"):
-        check_resume(first, run_identity(cfg, data, "cpu"), checkpoint=enc, legacy=False,
+        check_resume(first, run_identity(cfg, data, "cpu"), checkpoint=enc,
                      allow=["encoder.checkpoint_sha256"])
     # the pre-training run's latest moves on
     shutil.rmtree(enc / CLAR.name)
     shutil.copytree(CLAR, enc / CLAR.name)
-    assert check_resume(first, run_identity(cfg, data, "cpu"), checkpoint=enc, legacy=False) == []
+    assert check_resume(first, run_identity(cfg, data, "cpu"), checkpoint=enc) == []
     _checkpoint(enc, seed=3, step=2000)  # written as the run goes on: latest -> step_002000
     with pytest.raises(ConfigMismatch, match=r"encoder\.checkpoint_sha256"):
-        check_resume(first, run_identity(cfg, data, "cpu"), checkpoint=enc, legacy=False)
+        check_resume(first, run_identity(cfg, data, "cpu"), checkpoint=enc)
 
 
 def test_a_shard_without_its_manifest_is_refused_with_a_command_that_works(demos_by_one, tmp_path):
@@ -590,15 +590,50 @@ def test_the_same_episodes_collected_in_other_rounds_are_the_same_data(demos, de
 
 
 # ---------------------------------------------------------------------------------------------- low
-def test_a_shard_manifest_without_checksums_warns(demos, tmp_path):
-    """Item 22: removing `checksums` from a shard manifest turned verification off without a word."""
+def test_a_shard_manifest_without_checksums_is_refused(demos, tmp_path):
+    """Item 22: removing `checksums` from a shard manifest turned verification off without a word
+    (now: such a shard, an older clar_rl's, is not read)."""
+    from clar_rl.storage.store import OlderArtifact
+
     d = _copy(demos, tmp_path / "demos")
     shard = d / "reach" / "shard_00000"
     m = json.loads((shard / "manifest.json").read_text())
     del m["checksums"]
     (shard / "manifest.json").write_text(json.dumps(m))
-    with pytest.warns(RuntimeWarning, match=r"shard_00000/manifest\.json records no checksums"):
+    with pytest.raises(OlderArtifact, match=r"shard_00000/manifest\.json: written by an older clar_rl \(its manifest "
+                                            r"records no checksums\)"):
         load_demo_task(d, "reach")
+
+
+def test_a_pretraining_set_written_by_an_older_clar_rl_is_neither_read_nor_extended(tmp_path):
+    """A pre-training data set whose config lacks a field this code records (here: backend) is
+    refused by the reader and by a resumed build: the one older-artifact error, naming the
+    manifest, what it lacks and the command that rebuilds it."""
+    from tensordict import TensorDict
+
+    from clar_rl.data.pretrain_config import PretrainDataConfig
+    from clar_rl.data.shards import PretrainDataset, ShardedDatasetWriter
+    from clar_rl.storage.store import OlderArtifact
+
+    config = PretrainDataConfig(tasks=["reach"], backend="cpu").to_dict()
+
+    def writer():
+        return ShardedDatasetWriter(tmp_path / "set", config=config, seed=0, num_samples=2, shard_size=2,
+                                    tasks=[{"name": "reach", "descriptions": []}], layout={"source": "metaworld"})
+
+    w = writer()
+    w.open()
+    w.write_shard(0, TensorDict({"task_id": torch.zeros(2, dtype=torch.int64)}, batch_size=[2]))
+    assert w.finalize() and len(PretrainDataset(tmp_path / "set")) == 2
+    m = read_manifest(tmp_path / "set")
+    del m["config"]["backend"]
+    (tmp_path / "set" / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(OlderArtifact, match=r"set/manifest\.json: written by an older clar_rl \(its manifest lacks "
+                                            r"config\.backend\); not read: re-create it with python "
+                                            r"recipes/build_pretrain_data\.py"):
+        PretrainDataset(tmp_path / "set")
+    with pytest.raises(OlderArtifact, match=r"\(its config lacks backend\); not read: re-create it with another "):
+        writer().open()
 
 
 def test_latest_and_listed_files_never_lead_outside_the_checkpoint(tmp_path):

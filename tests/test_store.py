@@ -86,7 +86,7 @@ def test_read_memmap_dir_round_trip_and_checksums(tmp_path):
     p.write_bytes(bytes(raw))
     with pytest.raises(CorruptArtifact, match=r"action\.memmap: its sha256 differs.*redo me"):
         read_memmap_dir(d, records=rec, redo="redo me")
-    td, _ = read_memmap_dir(d)  # without records, only sizes can be checked (legacy)
+    td, _ = read_memmap_dir(d)  # without records (a folder just computed), only sizes can be checked
     assert td.batch_size == (2, 3)
 
 
@@ -132,29 +132,28 @@ def test_check_identity_names_every_field_and_the_fix():
                        never=["size"], fix="allow=[{fields}]", never_fix="Fields under {never} cannot be changed.")
     assert str(err.value) == ("w: size.h: stored 128, requested 1; steps: stored 200, requested 1. allow=[steps] "
                               "Fields under ['size'] cannot be changed.")
-    # a field the stored artifact predates gets its legacy value; a missing one reads as <absent>
-    assert check_identity({"a": 1}, {"a": 1, "backend": "cpu"}, what="w", legacy={"backend": "cpu"}) == []
+    # a missing field reads as <absent>
     with pytest.raises(ArtifactMismatch, match="backend: stored '<absent>', requested 'cpu'"):
         check_identity({"a": 1}, {"a": 1, "backend": "cpu"}, what="w")
 
 
-def test_a_legacy_default_never_shadows_a_stored_mapping():
-    # a field whose legacy value is None (older artifacts had none) but that this artifact stores as a
-    # mapping: the stored leaves are compared, the legacy leaf is not added beside them
+def test_absent_fields_and_the_one_older_artifact_message():
+    """What a stored config lacks (never what it stores as a mapping or null above or below a
+    field), and the one message every reader refuses an older artifact with."""
     rand = {"azimuth_deg": [-30.0, 30.0], "per": "episode"}
-    legacy = {"camera_randomization": None, "backend": "cpu"}
-    assert check_identity({"camera_randomization": rand}, {"camera_randomization": rand, "backend": "cpu"},
-                          what="w", legacy=legacy) == []
-    with pytest.raises(ArtifactMismatch, match=r"camera_randomization.per: stored 'episode', requested 'step'"):
-        check_identity({"camera_randomization": rand}, {"camera_randomization": {**rand, "per": "step"}},
-                       what="w", legacy=legacy)
-    # an older artifact (no field) still reads as the legacy value
-    with pytest.raises(ArtifactMismatch, match=r"camera_randomization.azimuth_deg: stored '<absent>'"):
-        check_identity({}, {"camera_randomization": rand}, what="w", legacy=legacy)
-    assert check_identity({}, {"camera_randomization": None, "backend": "cpu"}, what="w", legacy=legacy) == []
+    assert store.absent_fields({"camera_randomization": rand}, {"camera_randomization": None}) == []
+    assert store.absent_fields({"camera_randomization": None}, {"camera_randomization": rand}) == []
+    assert store.absent_fields({"a": 1}, {"a": 1, "backend": "cpu", "data": {"source": "disk", "path": "d"}}) == \
+        ["backend", "data"]  # the shallowest absent field, not each leaf under it
+    assert store.absent_fields({"data": {"path": "d"}}, {"data": {"source": "disk", "path": "d"}}) == ["data.source"]
+    assert store.absent_fields({"a": 1}, {"a": 1, "data": {"source": "disk"}}, ignore=["data"]) == []
+    err = store.OlderArtifact("runs/x/manifest.json", "its config lacks backend", "python recipes/collect.py ...")
+    assert isinstance(err, ValueError) and str(err) == ("runs/x/manifest.json: written by an older clar_rl (its "
+                                                        "config lacks backend); not read: re-create it with python "
+                                                        "recipes/collect.py ...")
 
 
-def test_old_exception_names_are_the_one_type():
+def test_stage_exception_types_are_the_one_type():
     from clar_rl.data.demos import DemoSetMismatch
     from clar_rl.stages.bc import ConfigMismatch
     from clar_rl.storage.checkpoint import CheckpointError
@@ -162,7 +161,7 @@ def test_old_exception_names_are_the_one_type():
 
     for cls in (DemoSetMismatch, ConfigMismatch, ConfigMismatchError):
         assert issubclass(cls, ArtifactMismatch) and issubclass(cls, ValueError)
-    assert issubclass(ConfigMismatch, CheckpointError)  # old `except CheckpointError` still catches it
+    assert issubclass(ConfigMismatch, CheckpointError)  # an `except CheckpointError` catches it too
 
 
 # ---------------------------------------------------------------------------------------------- locks

@@ -65,13 +65,15 @@ def test_clar_encode_matches_the_encoder_and_trains_when_not_frozen():
 
 
 def test_clar_encode_from_checkpoint_restores_the_pretrained_encoder(tmp_path):
+    from clar_rl.models import encoder_record
     from clar_rl.storage.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     model = torch.nn.Module()
     model.encoder = CLAREncoder(CLAREncoderConfig.preset("tiny"))
     model.head = torch.nn.Linear(4, 4)
-    save_checkpoint(tmp_path / "ckpt", model=model, step=5, config={"model": {"preset": "tiny", "depth": None}})
+    save_checkpoint(tmp_path / "ckpt", model=model, step=5, config={"model": {"preset": "tiny", "depth": None}},
+                    manifest_extra={"encoder": encoder_record(model.encoder.config)})
     t = CLAREncode.from_checkpoint(tmp_path / "ckpt")
     for (n1, p1), (n2, p2) in zip(model.encoder.state_dict().items(), t.encoder.state_dict().items()):
         assert n1 == n2 and torch.equal(p1, p2)
@@ -178,16 +180,16 @@ def test_checkpoint_without_manifest_says_so(tmp_path):
         CLAREncode.from_checkpoint(ckpt)
 
 
-def test_shipped_checkpoint_record_matches_its_legacy_config():
-    """The shipped manifest gained the encoder record (its shards are unchanged: their checksums
-    still verify on load); the record equals what the old loader derived from the run config."""
-    import json
-    from pathlib import Path
+def test_checkpoint_without_the_encoder_record_is_refused_as_older(tmp_path):
+    """A pre-training checkpoint written before the encoder record (its encoder config only in the
+    run config) is not read: the one older-artifact error, naming the manifest."""
+    from clar_rl.storage.checkpoint import save_checkpoint
+    from clar_rl.storage.store import OlderArtifact
 
-    from clar_rl.models.encoder import _legacy_encoder_config
+    model = torch.nn.Module()
+    model.encoder = CLAREncoder(CLAREncoderConfig.preset("tiny"))
+    ckpt = save_checkpoint(tmp_path / "ckpt", model=model, step=1, config={"model": {"preset": "tiny"}})
+    with pytest.raises(OlderArtifact, match=r"manifest\.json: written by an older clar_rl \(it records no 'encoder' "
+                                            r"record\); not read: re-create it with python recipes/pretrain\.py"):
+        CLAREncode.from_checkpoint(ckpt)
 
-    ckpt = Path(__file__).resolve().parents[1] / "assets" / "checkpoints" / "clar_small_metaworld35" / "step_001002"
-    manifest = json.loads((ckpt / "manifest.json").read_text())
-    legacy = CLAREncoderConfig.from_dict(_legacy_encoder_config(manifest["config"]))
-    assert CLAREncoderConfig(**manifest["encoder"]["config"]) == legacy
-    assert CLAREncoder.from_checkpoint(ckpt).config == legacy

@@ -25,9 +25,10 @@ Layout of a demo set (``out_dir``)::
     .lock                          held by the collection writing the set (one writer at a time)
 
 A shard is written under ``.tmp-shard_NNNNN-<pid>`` and renamed when complete
-(:func:`clar_rl.storage.store.atomic_dir`). Shards written before checksums were recorded (legacy: no
-``checksums`` in their manifest) are still read: their sizes are checked against ``meta.json``
-and their values must be finite, but a changed byte cannot be detected.
+(:func:`clar_rl.storage.store.atomic_dir`). A set whose identity lacks a field of
+:data:`MATCH_FIELDS`, or a shard whose manifest records no checksums or episode digests, was
+written by an older clar_rl: it is refused (:class:`~clar_rl.storage.store.OlderArtifact`, with the
+command that recollects it), never read.
 
 Episodes are kept only if the expert succeeds at some step. Seeds are tried in order
 (``demo_seeds(task, n, offset)``), so the kept set does not depend on how many envs ran at once,
@@ -46,9 +47,7 @@ import dataclasses
 import hashlib
 import json
 import shlex
-import shutil
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -72,6 +71,7 @@ from clar_rl.storage.store import (
     CorruptArtifact,
     FolderLock,
     ForeignFolder,
+    OlderArtifact,
     atomic_dir,
     check_identity,
     check_owned_dir,
@@ -80,7 +80,7 @@ from clar_rl.storage.store import (
     remove_stale_tmp,
     write_memmap,
 )
-from clar_rl.transforms.cloud_spec import CLOUD_LEGACY, CloudSpec, check_int
+from clar_rl.transforms.cloud_spec import CloudSpec, check_int
 
 __all__ = [
     "DEMO_FORMAT_VERSION",
@@ -104,9 +104,8 @@ EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to 
 #: the fields of a demo set that must match a request for it to be reused
 MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version",
                 "backend", "sitegroup", "camera_randomization")
-#: the value of a field for demo sets written before it was recorded (they all ran C MuJoCo, drew
-#: no sites (:data:`clar_rl.transforms.cloud_spec.CLOUD_LEGACY`) and rendered the named cameras)
-LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": CLOUD_LEGACY["sitegroup"], "camera_randomization": None}
+#: what a shard's manifest records besides its counts (written by :func:`_write_shard`)
+SHARD_RECORDS = ("checksums", "bytes", "episode_sha256")
 
 DEMO_KIND = "clar_rl.demos"
 DEMO_TASK_KIND = "clar_rl.demos.task"
@@ -264,22 +263,19 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
 
 
 def stored_cloud(identity: dict[str, Any]) -> CloudSpec:
-    """The cloud settings a demo set was made with (``identity`` as stored; fields older sets lack
-    take their :data:`~clar_rl.transforms.cloud_spec.CLOUD_LEGACY` values: no sites drawn)."""
+    """The cloud settings a demo set was made with (``identity`` as :func:`read_identity` returns it)."""
     return CloudSpec.from_dict(identity)
 
 
 def stored_sitegroup(identity: dict[str, Any]) -> list[int]:
-    """The sites a demo set's clouds show (``identity`` as stored; older sets drew none)."""
+    """The sites a demo set's clouds show (``identity`` as :func:`read_identity` returns it)."""
     return list(stored_cloud(identity).sitegroup)
 
 
 def _check_identity(root: Path, stored: dict[str, Any], requested: dict[str, Any], fields: Sequence[str], fix: str) -> None:
-    """The one identity check (:func:`clar_rl.storage.store.check_identity`); sets older than a field get
-    its :data:`LEGACY_IDENTITY` value."""
+    """The one identity check (:func:`clar_rl.storage.store.check_identity`)."""
     check_identity(stored, requested, what=f"demo set {root} was made with different settings", fields=fields,
-                   legacy=LEGACY_IDENTITY, line="{field}: requested {requested!r}, stored {stored!r}", fix=fix,
-                   error=DemoSetMismatch)
+                   line="{field}: requested {requested!r}, stored {stored!r}", fix=fix, error=DemoSetMismatch)
 
 
 def _check_root(root: Path, identity: dict[str, Any]) -> None:
@@ -288,11 +284,11 @@ def _check_root(root: Path, identity: dict[str, Any]) -> None:
     the first shard: :func:`_ensure_root`)."""
     if (root / MANIFEST_NAME).exists():
         m = read_manifest(root)
-        if m.get("kind") not in (None, DEMO_KIND):
+        if m.get("kind") != DEMO_KIND:
             raise ForeignFolder(f"{root} holds a {m.get('kind')!r} artifact, not a demo set: use another out_dir")
     check_owned_dir(root, files=DEMO_FILES, kinds=DEMO_KINDS, what="demo set", doing="write demonstrations into it")
     if (root / MANIFEST_NAME).exists():
-        _check_identity(root, read_manifest(root).get("identity", {}), identity, MATCH_FIELDS,
+        _check_identity(root, read_identity(root), identity, MATCH_FIELDS,
                         "Use another out_dir, or delete it to recollect.")
 
 
@@ -345,27 +341,24 @@ class TaskExperts(TensorDictModuleBase):
 # status of a task on disk
 # ----------------------------------------------------------------------------------------------
 def _shards(task_dir: Path) -> list[Path]:
-    # ``shard_NNNNN.tmp``: the temp name of shards before clar_rl.storage.store (legacy; never complete)
-    return sorted(p for p in task_dir.glob("shard_*") if p.is_dir() and not p.name.endswith(".tmp"))
-
-
-def _remove_stale_temps(task_dir: Path) -> None:
-    """Interrupted shard writes (call with the set's lock held): today's and the legacy temp names."""
-    remove_stale_tmp(task_dir, "shard_*")
-    for p in task_dir.glob("shard_*.tmp"):
-        shutil.rmtree(p, ignore_errors=True)
+    return sorted(p for p in task_dir.glob("shard_*") if p.is_dir())
 
 
 def _damaged_shard(root: Path, task: str, shard: Path) -> CorruptArtifact:
     """A shard folder without its manifest: shards are renamed into place complete, so it was
     damaged afterwards (never skipped: its episodes would be served under others' indices)."""
+    return CorruptArtifact(f"{shard}: its {MANIFEST_NAME} is missing (the shard was damaged after it was written); "
+                           f"its episodes cannot be verified. {_task_redo_hint(root, task)}", shard)
+
+
+def _task_redo_hint(root: Path, task: str, lead: str = "Recollect the task") -> str:
+    """:func:`_redo_hint` of ``task`` with the set's stored settings and kept count, as far as they read."""
     stored = read_identity(root) if (root / MANIFEST_NAME).is_file() else {}
     try:
         kept = read_manifest(root / task)["counts"]["kept"]
     except (OSError, ValueError, KeyError, TypeError):
         kept = None
-    return CorruptArtifact(f"{shard}: its {MANIFEST_NAME} is missing (the shard was damaged after it was written); "
-                           f"its episodes cannot be verified. {_redo_hint(root, task, stored, kept)}", shard)
+    return _redo_hint(root, task, stored, kept, lead)
 
 
 def demo_task_status(root: str | Path, task: str) -> dict[str, Any]:
@@ -449,7 +442,7 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
         _check_root(root, identity)
         first = not (root / MANIFEST_NAME).exists()
         for t in cfg.tasks:
-            _remove_stale_temps(root / t)
+            remove_stale_tmp(root / t, "shard_*")  # interrupted shard writes
         try:
             return _collect(cfg, root, identity, progress)
         except NotEnoughDemos as err:
@@ -585,14 +578,13 @@ class DemoTask:
     """The kept episodes of one task as loaded and verified by :func:`load_demo_task`.
 
     data: ``(E, T)`` episodes; identity: the set's identity (its ``manifest.json``); digest: sha256
-    over the checksums of the shards the episodes came from (what a BC run records as its data).
-    legacy: some shard predates checksums (sizes checked, bytes not verifiable).
+    over the recorded digests of the episodes (what a BC run records as its data: the same
+    episodes collected in other rounds give the same digest).
     """
 
     data: TensorDict
     identity: dict[str, Any]
     digest: str
-    legacy: bool = False
 
 
 #: the identity fields a collection command carries (what a set's own command must repeat)
@@ -601,26 +593,20 @@ COMMAND_FIELDS = ("cameras", "height", "width", "num_points", "steps", "colors",
 
 
 def _command_fields(stored: dict[str, Any]) -> dict[str, Any]:
-    """The collection settings of a stored set (fields older sets lack at their legacy values:
-    a set made before sites were drawn is collected without them again)."""
-    if not stored:
-        return {}
-    full = {**LEGACY_IDENTITY, **stored}
-    return {k: full[k] for k in COMMAND_FIELDS if k in full}
+    """The collection settings of a stored set (those it records)."""
+    return {k: stored[k] for k in COMMAND_FIELDS if k in stored}
 
 
-def _redo_hint(root: Path, task: str, identity: dict[str, Any], episodes: int | None) -> str:
-    return (f"Recollect the task: delete {shlex.quote(str(root / task))} and run\n  "
+def _redo_hint(root: Path, task: str, identity: dict[str, Any], episodes: int | None,
+               lead: str = "Recollect the task") -> str:
+    return (f"{lead}: delete {shlex.quote(str(root / task))} and run\n  "
             + collect_command(root, [task], episodes, **_command_fields(identity)))
-
-
-def _shard_digest(digests: dict[str, str]) -> str:
-    return hashlib.sha256(json.dumps(sorted(digests.items())).encode()).hexdigest()
 
 
 def _used_shards(task_dir: Path, num_episodes: int | None, redo: str) -> list[tuple[Path, dict[str, Any]]]:
     """(shard, manifest) of the complete shards holding episodes, in order, up to ``num_episodes``
-    (a shard folder without its manifest is damaged: :class:`CorruptArtifact`)."""
+    (a shard folder without its manifest is damaged: :class:`CorruptArtifact`; one whose manifest
+    lacks :data:`SHARD_RECORDS` was written by an older clar_rl: :class:`OlderArtifact`)."""
     out = []
     kept = 0
     for shard in _shards(task_dir):
@@ -633,6 +619,13 @@ def _used_shards(task_dir: Path, num_episodes: int | None, redo: str) -> list[tu
             raise CorruptArtifact(f"{shard / MANIFEST_NAME}: unreadable shard manifest ({err}). {redo}", shard) from None
         if n == 0:
             continue
+        lacks = [k for k in SHARD_RECORDS if not m.get(k)]
+        if lacks:
+            raise OlderArtifact(shard / MANIFEST_NAME, f"its manifest records no {', '.join(lacks)}",
+                                _task_redo_hint(task_dir.parent, task_dir.name, "a new collection of the task"))
+        if not isinstance(m["episode_sha256"], list) or len(m["episode_sha256"]) != n:
+            raise CorruptArtifact(f"{shard / MANIFEST_NAME}: records {n} kept episodes but not as many episode "
+                                  f"digests. {redo}", shard)
         out.append((shard, m))
         kept += n
         if num_episodes is not None and kept >= num_episodes:
@@ -645,39 +638,21 @@ def _records(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in m.get("checksums", {}).items()}
 
 
-def _episodes_digest(used: list[tuple[Path, dict[str, Any]]], num_episodes: int | None) -> str | None:
+def _episodes_digest(used: list[tuple[Path, dict[str, Any]]], num_episodes: int | None) -> str:
     """sha256 over the recorded digests of the first ``num_episodes`` episodes (their content,
-    whichever shards hold them), or ``None`` when a shard predates episode digests."""
-    eps: list[str] = []
-    for _, m in used:
-        d = m.get("episode_sha256")
-        if not isinstance(d, list) or len(d) != int(m["counts"]["kept"]):
-            return None
-        eps += [str(x) for x in d]
+    whichever shards hold them)."""
+    eps = [str(x) for _, m in used for x in m["episode_sha256"]]
     return hashlib.sha256(json.dumps({"episodes": eps[:num_episodes]}).encode()).hexdigest()
 
 
 def demo_digest(root: str | Path, task: str, num_episodes: int | None = None) -> str:
     """The :attr:`DemoTask.digest` of ``task``'s first ``num_episodes`` episodes: over each
     episode's recorded digest (the same episodes collected in other rounds, e.g. with another
-    ``envs_per_task``, give the same digest); for shards written before episodes had digests, over
-    the shard files' checksums (legacy shards without checksums are hashed). No data read; equal to
-    what :func:`load_demo_task` returns when the files verify."""
+    ``envs_per_task``, give the same digest). No data read; equal to what :func:`load_demo_task`
+    returns when the files verify."""
     root = Path(root)
     task = normalize_task(task)
-    used = _used_shards(root / task, num_episodes, "")
-    by_episode = _episodes_digest(used, num_episodes)
-    if by_episode is not None:
-        return by_episode
-    digests = {}
-    for shard, m in used:
-        files = m.get("checksums") or {}
-        if not files:  # legacy shard: hash what is there (a broken one fails at load, naming the file)
-            from clar_rl.storage.manifest import sha256_file
-
-            files = {p.relative_to(shard).as_posix(): sha256_file(p) for p in sorted((shard / "data").glob("*")) if p.is_file()}
-        digests.update({f"{shard.name}/{f}": d for f, d in files.items()})
-    return _shard_digest(digests)
+    return _episodes_digest(_used_shards(root / task, num_episodes, ""), num_episodes)
 
 
 def _check_shard(shard: Path, td: TensorDict, m: dict[str, Any], identity: dict[str, Any], redo: str) -> None:
@@ -715,7 +690,7 @@ def load_demo_task(
     """The kept episodes of ``task``, ``(E, T)`` in episode order, loaded into memory and verified.
 
     Every file is opened read-only and checked before use (size, then sha256 against the shard's
-    manifest; legacy shards: size only), shapes against the set's identity, float values finite.
+    manifest), shapes against the set's identity, float values finite.
 
     Args:
         num_episodes: the first this many episodes (error if fewer are stored).
@@ -728,11 +703,12 @@ def load_demo_task(
             collection command (with the set's stored settings, so it extends this set).
         CorruptArtifact: a shard file is missing, truncated, changed or malformed; names the file
             and the command that recollects the task.
+        OlderArtifact: the set or a shard was written by an older clar_rl (names it and the command).
     """
     root = Path(root)
     task = normalize_task(task)
     kind = read_manifest(root).get("kind") if (root / MANIFEST_NAME).exists() else None
-    stored = read_identity(root) if kind in (None, DEMO_KIND) and (root / MANIFEST_NAME).exists() else {}
+    stored = read_identity(root) if kind == DEMO_KIND else {}
     fields = _command_fields(stored)
     settings = {**fields, **(expect or {}), **(collect_hint or {})}
     if kind not in (None, DEMO_KIND):  # another artifact: never suggest collecting into it
@@ -747,25 +723,17 @@ def load_demo_task(
                         + collect_command(root.parent / f"{root.name}_new", [task], num_episodes, **settings))
     redo = _redo_hint(root, task, stored, read_manifest(root / task)["counts"].get("kept"))
     parts = []
-    digests: dict[str, str] = {}
-    legacy = False
     used = _used_shards(root / task, num_episodes, redo)
     for shard, m in used:
         records = _records(m)
-        if not records:
-            legacy = True
-            warnings.warn(f"{shard / MANIFEST_NAME} records no checksums (a shard written before they were, or an "
-                          "edited manifest): its files' sizes and values are checked, its bytes cannot be verified",
-                          RuntimeWarning, stacklevel=2)
         if not (shard / "data").is_dir():
             raise CorruptArtifact(f"{shard / 'data'}: missing (the shard records {m['counts']['kept']} episodes). {redo}", shard)
-        td, d = read_memmap_dir(shard / "data", records=records, prefix="data/", redo=redo)
+        td, _ = read_memmap_dir(shard / "data", records=records, prefix="data/", redo=redo)
         _check_shard(shard, td, m, stored, redo)
-        if m.get("episode_sha256") is not None and episode_digests(td) != list(m["episode_sha256"]):
+        if episode_digests(td) != list(m["episode_sha256"]):
             raise CorruptArtifact(f"{shard}: its episodes differ from the digests recorded when it was written. {redo}",
                                   shard)
         parts.append(td)
-        digests.update({f"{shard.name}/{f}": v for f, v in d.items()})
     if not parts:
         raise MissingDemos(f"{root / task} holds no kept episodes. Collect them with:\n  {cmd}")
     data = torch.cat(parts, 0)
@@ -775,8 +743,7 @@ def load_demo_task(
                 f"{root / task} holds {data.batch_size[0]} episodes, {num_episodes} needed. Collect more with:\n  {cmd}"
             )
         data = data[:num_episodes]
-    by_episode = _episodes_digest(used, num_episodes)
-    return DemoTask(data, stored, by_episode if by_episode is not None else _shard_digest(digests), legacy)
+    return DemoTask(data, stored, _episodes_digest(used, num_episodes))
 
 
 def load_demos(
@@ -792,7 +759,18 @@ def load_demos(
 
 
 def read_identity(root: str | Path) -> dict[str, Any]:
-    return read_manifest(root).get("identity", {})
+    """The identity a demo set's ``manifest.json`` records; one that lacks a field of
+    :data:`MATCH_FIELDS` was written by an older clar_rl (:class:`~clar_rl.storage.store.OlderArtifact`
+    with the command that recollects the set)."""
+    root = Path(root)
+    identity = read_manifest(root).get("identity") or {}
+    missing = [k for k in MATCH_FIELDS if k not in identity]
+    if missing:
+        tasks = sorted(p.name for p in root.iterdir() if (p / MANIFEST_NAME).is_file())
+        raise OlderArtifact(root / MANIFEST_NAME, f"its identity lacks {', '.join(missing)}",
+                            f"a new collection: delete {shlex.quote(str(root))} and run\n  "
+                            + collect_command(root, tasks or ["<tasks>"], **_command_fields(identity)))
+    return identity
 
 
 def summary_table(stats: dict[str, dict[str, Any]]) -> str:

@@ -64,7 +64,6 @@ from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
 from clar_rl.data.pretrain_config import (
-    LEGACY_CONFIG,
     BuildSummary,
     CameraRandomization,
     PretrainBuildConfig,
@@ -554,7 +553,6 @@ def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None)
     writer = ShardedDatasetWriter(
         out_dir,
         config=cfg.to_dict(),
-        legacy_config=LEGACY_CONFIG,
         seed=cfg.seed,
         tasks=[{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in cfg.tasks],
         num_samples=cfg.num_samples,

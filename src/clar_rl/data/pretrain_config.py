@@ -22,10 +22,9 @@ from typing import Any
 import numpy as np
 
 from clar_rl.envs.backend import DEFAULT_BACKEND
-from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
+from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 
-__all__ = ["CameraRandomization", "PretrainDataConfig", "PretrainBuildConfig", "StreamConfig", "BuildSummary",
-           "LEGACY_CONFIG"]
+__all__ = ["CameraRandomization", "PretrainDataConfig", "PretrainBuildConfig", "StreamConfig", "BuildSummary"]
 
 
 @dataclass(frozen=True)
@@ -153,12 +152,10 @@ class PretrainDataConfig(SampleFields):
             ``"auto"`` (warp when the render device is a GPU and every task is ported, else cpu;
             see the module docstring). :func:`build_pretrain_dataset` resolves ``"auto"`` before
             it compares or stores the config (:meth:`resolved`), so a manifest always names the
-            backend that ran. Manifests written before this field existed ran cpu.
+            backend that ran.
         sitegroup: site groups drawn into the views and clouds, MuJoCo's ``mjvOption.sitegroup``
             (default ``(1, 1, 1, 0, 0, 0)``: goal markers and arm spheres, as MuJoCo's renderer
-            draws them; see :mod:`clar_rl.envs.sites`). Manifests written before this field
-            existed drew no sites (``(0, 0, 0, 0, 0, 0)``); resuming such a build with sites on is
-            refused, naming the field.
+            draws them; see :mod:`clar_rl.envs.sites`).
     """
 
     episodes_per_task: int = 1
@@ -232,9 +229,13 @@ class PretrainDataConfig(SampleFields):
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PretrainDataConfig:
-        """The config of a stored data set; fields it predates take the values those builds had."""
-        data = {**LEGACY_CONFIG, **dict(data)}
-        data["tasks"] = tuple(data.get("tasks") or ())
+        """The config of a stored data set (:meth:`to_dict`'s form, every field; one that lacks a
+        field was written by an older clar_rl: ``ValueError`` naming the fields)."""
+        data = dict(data)
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in data]
+        if missing:
+            raise ValueError(f"a stored pre-training data config lacks {', '.join(missing)}")
+        data["tasks"] = tuple(data["tasks"] or ())
         return cls(**data)
 
 
@@ -391,11 +392,6 @@ class StreamConfig(SampleFields):
         if "sitegroup" in data:
             data["sitegroup"] = tuple(data["sitegroup"])
         return cls(**data)
-
-
-#: Values of config fields for data sets built before the field existed: those builds ran C MuJoCo
-#: and drew no sites.
-LEGACY_CONFIG: dict[str, Any] = {"backend": "cpu", "sitegroup": list(NO_SITES)}
 
 
 @dataclass

@@ -33,6 +33,7 @@ A shard is written under a hidden tmp name and renamed when complete, so a direc
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -49,7 +50,7 @@ from tensordict import TensorDict, TensorDictBase
 from clar_rl.core import keys
 from clar_rl.data.pretrain_config import PretrainDataConfig
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, sha256_file, verify_checksums, write_manifest
-from clar_rl.storage.store import TMP_PREFIX, check_identity, write_memmap
+from clar_rl.storage.store import TMP_PREFIX, OlderArtifact, absent_fields, check_identity, write_memmap
 
 __all__ = [
     "FORMAT_VERSION",
@@ -64,6 +65,8 @@ FORMAT_VERSION = 1
 DATASET_KIND = "clar_pretrain_dataset"
 SHARD_KIND = "clar_pretrain_shard"
 _SHARD_PREFIX = "shard_"
+#: what the top manifest records of every shard (:meth:`ShardedDatasetWriter._record`)
+_SHARD_RECORD = ("index", "name", "samples", "first_sample", "manifest_sha256", "content_sha256")
 
 
 def shard_name(index: int) -> str:
@@ -105,8 +108,6 @@ class ShardedDatasetWriter:
         tasks: ``[{"name": str, "descriptions": [str, ...]}, ...]`` (``task_id`` indexes this list).
         num_samples, shard_size: layout; shard ``k`` holds samples ``[k * shard_size, ...)``.
         layout: extra JSON-ready description of how samples map to the source (stored as is).
-        legacy_config: values of config fields that manifests written before those fields existed
-            lack (an on-disk config missing such a field is compared as if it held this value).
 
     Use :meth:`open` first (checks / cleans the directory), then :meth:`is_complete` and
     :meth:`write_shard` per shard, then :meth:`finalize`.
@@ -122,7 +123,6 @@ class ShardedDatasetWriter:
         num_samples: int,
         shard_size: int,
         layout: Mapping[str, Any] | None = None,
-        legacy_config: Mapping[str, Any] | None = None,
     ) -> None:
         self.out_dir = Path(out_dir)
         self.config = json.loads(json.dumps(config))
@@ -132,7 +132,6 @@ class ShardedDatasetWriter:
         self.shard_size = int(shard_size)
         self.num_shards = math.ceil(self.num_samples / self.shard_size)
         self.layout = dict(layout or {})
-        self.legacy_config = json.loads(json.dumps(dict(legacy_config or {})))
         self._records: dict[int, dict[str, Any]] = {}
 
     def shard_range(self, index: int) -> tuple[int, int]:
@@ -160,8 +159,12 @@ class ShardedDatasetWriter:
                     f"{self.out_dir} holds format_version {old.get('format_version')}, this code writes {FORMAT_VERSION}: "
                     "use another out_dir"
                 )
+            missing = absent_fields(old.get("config") or {}, self.config)
+            if missing:
+                raise OlderArtifact(self.out_dir / MANIFEST_NAME, f"its config lacks {', '.join(missing)}",
+                                    "another out_dir, or delete this one to rebuild")
             check_identity(
-                old.get("config") or {}, self.config, legacy=self.legacy_config,
+                old.get("config") or {}, self.config,
                 what=f"{self.out_dir} already holds a data set built with another config; differing fields",
                 line="{field}: {stored!r} (on disk) != {requested!r} (requested)", head=":\n  ", join="\n  ",
                 tail="\n", fix="use another out_dir, or delete this one to rebuild",
@@ -325,6 +328,12 @@ class PretrainDataset:
                 "resume the build, or pass allow_incomplete=True"
             )
         self._records = sorted(self.manifest.get("shards", []), key=lambda r: r["index"])
+        lacks = sorted({k for r in self._records for k in _SHARD_RECORD if k not in r})
+        if self.layout.get("source") == "metaworld":
+            lacks += [f"config.{f.name}" for f in dataclasses.fields(PretrainDataConfig) if f.name not in self.config]
+        if lacks:
+            raise OlderArtifact(self.root / MANIFEST_NAME, f"its manifest lacks {', '.join(lacks)}",
+                                "python recipes/build_pretrain_data.py out_dir=<a new dir> (or delete this one)")
         self._shards = [TensorDict.load_memmap(self.root / r["name"]) for r in self._records]
         sizes = [s.batch_size[0] for s in self._shards]
         for r, n in zip(self._records, sizes):

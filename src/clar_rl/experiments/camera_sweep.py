@@ -154,7 +154,7 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     _, run_cfg, identity = bc._load_run_policy(run_dir, which=cfg.which, cfg=None, device="cpu")
     camera = cfg.camera
     if camera is None:
-        cams = identity.get("eval_cameras") or run_cfg.eval_cameras or bc._recorded_demos(run_dir, run_cfg, identity)["cameras"]
+        cams = identity["eval_cameras"]
         if len(cams) != 1:
             raise ValueError(f"the run evaluates on cameras {list(cams)}: choose the one to move with camera=<name>")
         camera = cams[0]
@@ -162,7 +162,7 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     xpos0, xmat0, fovy0 = base_camera_pose(run_cfg.tasks, camera)
     # how the run was made robust (BCConfig.augment, DemoConfig.camera_randomization): recorded with every point
     training = {"augment": identity.get("augment"),
-                "camera_randomization": bc._recorded_demos(run_dir, run_cfg, identity).get("camera_randomization")}
+                "camera_randomization": identity["data"]["demos"]["camera_randomization"]}
     out_dir = Path(cfg.out_dir or run_dir / f"camera_sweep_{cfg.which}_{camera}")
     points_dir = out_dir / "points"
     points_dir.mkdir(parents=True, exist_ok=True)

@@ -615,14 +615,11 @@ TABLES_FILES = (MANIFEST_NAME, "*_table.md", "*_table.csv", "*_table.json", "exp
 
 
 def _is_tables(folder: Path) -> bool:
-    """``folder`` holds tables' outputs: their manifest, or (tables made before it was written) a
-    table or a run of a cell."""
-    if (folder / MANIFEST_NAME).is_file():
-        try:
-            return read_manifest(folder).get("kind") == TABLES_KIND
-        except (OSError, ValueError):
-            return False
-    return any(folder.glob("*_table.json")) or any(folder.glob("*_seed*/run.json")) or any(folder.glob("*/*_seed*/run.json"))
+    """``folder`` holds tables' outputs: their manifest (of :data:`TABLES_KIND`)."""
+    try:
+        return read_manifest(folder).get("kind") == TABLES_KIND
+    except (OSError, ValueError):
+        return False
 
 
 def run(cfg: TablesConfig) -> dict[str, Any]:

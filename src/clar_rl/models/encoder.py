@@ -444,18 +444,6 @@ def encoder_record(config: CLAREncoderConfig, prefix: str = ENCODER_PREFIX) -> d
     }
 
 
-def _legacy_encoder_config(run_config: Any) -> dict[str, Any] | None:
-    """Checkpoints written before the ``"encoder"`` record: the recipe's ``model`` group
-    (``{preset, <non-null overrides>}``) or an ``encoder`` section."""
-    if not isinstance(run_config, Mapping):
-        return None
-    for section in (run_config.get("encoder"), (run_config.get("model") or {}).get("encoder") if isinstance(run_config.get("model"), Mapping) else None, run_config.get("model")):
-        if isinstance(section, Mapping):
-            names = {f.name for f in dataclasses.fields(CLAREncoderConfig)} | {"preset"}
-            return {k: v for k, v in section.items() if k in names and v is not None}
-    return None
-
-
 def encoder_config_from_checkpoint(step_dir: str | os.PathLike) -> CLAREncoderConfig:
     """The ``CLAREncoderConfig`` recorded in a checkpoint directory's ``manifest.json``."""
     step_dir = Path(step_dir)
@@ -473,13 +461,9 @@ def encoder_config_from_checkpoint(step_dir: str | os.PathLike) -> CLAREncoderCo
         if version > ENCODER_RECORD_VERSION:
             raise ValueError(f"{manifest_path}: encoder record version {version} is newer than this code ({ENCODER_RECORD_VERSION})")
         return CLAREncoderConfig(**dict(record["config"]))
-    legacy = _legacy_encoder_config(manifest.get("config"))
-    if legacy is None:
-        raise ValueError(
-            f"{manifest_path} records no encoder config (no 'encoder' record and no 'model' section in "
-            "its run config): it was not written by recipes/pretrain.py"
-        )
-    return CLAREncoderConfig.from_dict(legacy)
+    from clar_rl.storage.store import OlderArtifact
+
+    raise OlderArtifact(manifest_path, "it records no 'encoder' record", "python recipes/pretrain.py (a new run)")
 
 
 def _step_dir(path: str | os.PathLike) -> Path:

@@ -6,8 +6,8 @@ for the current step, the same 18 values for the previous step, then the goal xy
 :class:`StateEncoder` keeps the current step's 18 values and, by default, the goal xyz: what a
 perfect perception of the cloud could give (hand, gripper, the objects' positions and orientations,
 and the goal, which the clouds show as MuJoCo's goal-marker site in most tasks). It leaves out the
-previous step (a cloud policy sees one frame). ``goal=False`` drops the goal (the encoder of runs
-made before the option: clouds then drew no sites). A row with this encoder therefore separates
+previous step (a cloud policy sees one frame). ``goal=False`` drops the goal (what clouds without
+sites show). A row with this encoder therefore separates
 what vision costs from what the protocol itself (25 demos, the MLP head, 200 steps) costs.
 """
 

@@ -14,9 +14,13 @@ One implementation of each idea, shared by demo sets, feature caches and behavio
   are opened read-only, and a loader never grows, truncates or rewrites a file. A mismatch raises
   :class:`CorruptArtifact` naming the file and the command that redoes it.
 - **identity**: :func:`check_identity` compares what an artifact was made with against what is
-  asked for and raises ONE exception type, :class:`ArtifactMismatch` (the older names
-  ``DemoSetMismatch``, ``bc.ConfigMismatch`` and ``train.ConfigMismatchError`` are subclasses), naming
-  every differing field and the fix.
+  asked for and raises ONE exception type, :class:`ArtifactMismatch` (the stage-specific
+  ``DemoSetMismatch``, ``bc.ConfigMismatch`` and ``training.ConfigMismatchError`` are subclasses),
+  naming every differing field and the fix.
+- **one format**: an artifact written by an older clar_rl (it lacks what this code records:
+  checksums, an identity field, a run record) is never read, migrated or defaulted: the reader
+  raises :class:`OlderArtifact` (one message: the artifact, what it lacks, the command that
+  re-creates it).
 - **one writer per folder**: :class:`FolderLock` (``fcntl.flock`` on ``<folder>/.lock``); a second
   writer gets :class:`FolderLocked` naming the folder and the process that holds it. The lock dies
   with its process (kill -9 included), so it never needs cleaning up.
@@ -58,6 +62,7 @@ __all__ = [
     "ABSENT",
     "ArtifactMismatch",
     "CorruptArtifact",
+    "OlderArtifact",
     "FolderLocked",
     "ForeignFolder",
     "Difference",
@@ -75,6 +80,7 @@ __all__ = [
     "read_memmap_dir",
     "flatten",
     "differences",
+    "absent_fields",
     "check_identity",
     "FolderLock",
     "confined",
@@ -111,6 +117,15 @@ class CorruptArtifact(ValueError):
     def __init__(self, message: str, path: str | os.PathLike | None = None):
         super().__init__(message)
         self.path = None if path is None else Path(path)
+
+
+class OlderArtifact(ValueError):
+    """An artifact written by an older clar_rl, in a format this code does not read (no
+    compatibility path): ``path`` names it, ``problem`` what it lacks, ``redo`` how to re-create it."""
+
+    def __init__(self, path: str | os.PathLike, problem: str, redo: str):
+        super().__init__(f"{path}: written by an older clar_rl ({problem}); not read: re-create it with {redo}")
+        self.path, self.problem, self.redo = Path(path), problem, redo
 
 
 class FolderLocked(RuntimeError):
@@ -380,19 +395,14 @@ def _under(name: str, prefixes: Iterable[str]) -> bool:
 
 
 def differences(stored: Mapping[str, Any], requested: Mapping[str, Any], *, fields: Iterable[str] | None = None,
-                ignore: Iterable[str] = (), legacy: Mapping[str, Any] | None = None) -> list[Difference]:
+                ignore: Iterable[str] = ()) -> list[Difference]:
     """Every leaf (dotted names) that differs between ``stored`` and ``requested``.
 
     Args:
         fields: compare only these (dotted names or prefixes); default every field of either side.
         ignore: skip fields equal to or under these.
-        legacy: the value a stored artifact older than a field has for it (e.g. ``{"backend": "cpu"}``).
     """
     a = flatten(stored)
-    # a legacy value stands in for a field the stored side lacks entirely: not for one it stores as
-    # a mapping (whose leaves flatten to ``field.sub``), else the legacy leaf would shadow them
-    a.update({k: v for k, v in flatten(dict(legacy or {})).items()
-              if k not in a and not any(name.startswith(k + ".") for name in a)})
     b = flatten(requested)
     ignore = tuple(ignore)
     names = sorted(set(a) | set(b))
@@ -409,6 +419,30 @@ def differences(stored: Mapping[str, Any], requested: Mapping[str, Any], *, fiel
     return out
 
 
+def absent_fields(stored: Mapping[str, Any], requested: Mapping[str, Any], *, ignore: Iterable[str] = ()) -> list[str]:
+    """The fields of ``requested`` (dotted names, the shallowest absent one: ``data.stream``, not
+    each of its leaves) that ``stored`` lacks entirely: neither the field, nor a value above it (a
+    ``None`` where a mapping is asked for), nor leaves under it (``ignore``: skipped). A stored config
+    or identity that lacks a field this code writes was written by an older clar_rl
+    (:class:`OlderArtifact`)."""
+    have = flatten(stored)
+    ignore = tuple(ignore)
+
+    def known(name: str) -> bool:
+        return name in have or any(h.startswith(name + ".") for h in have)
+
+    out: set[str] = set()
+    for name in flatten(requested):
+        parts = name.split(".")
+        prefixes = [".".join(parts[:i]) for i in range(1, len(parts) + 1)]
+        if _under(name, ignore) or any(p in have for p in prefixes[:-1]):
+            continue
+        missing = next((p for p in prefixes if not known(p)), None)
+        if missing is not None:
+            out.add(missing)
+    return sorted(out)
+
+
 def check_identity(
     stored: Mapping[str, Any],
     requested: Mapping[str, Any],
@@ -420,7 +454,6 @@ def check_identity(
     never_fix: str = "Fields under {never} cannot be changed.",
     fields: Iterable[str] | None = None,
     ignore: Iterable[str] = (),
-    legacy: Mapping[str, Any] | None = None,
     line: str = "{field}: stored {stored!r}, requested {requested!r}",
     head: str = ": ",
     join: str = "; ",
@@ -438,7 +471,7 @@ def check_identity(
     that could be allowed as ``{fields}`` (comma-separated) and ``never_fix`` the ``{never}`` list.
     """
     allow, never = tuple(allow), tuple(never)
-    diffs = differences(stored, requested, fields=fields, ignore=ignore, legacy=legacy)
+    diffs = differences(stored, requested, fields=fields, ignore=ignore)
     refused = [d for d in diffs if not _under(d.field, allow) or _under(d.field, never)]
     if not refused:
         return diffs

@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 from typing import Any, Iterable, Mapping
 
-from clar_rl.storage.store import ArtifactMismatch, check_identity, differences
+from clar_rl.storage.store import ArtifactMismatch, OlderArtifact, absent_fields, check_identity, differences
 
 __all__ = ["ConfigMismatchError", "config_differences", "check_resume_config"]
 
@@ -32,23 +32,27 @@ def check_resume_config(
     never_allow: Iterable[str] = (),
     checkpoint: str | os.PathLike | None = None,
     allow_option: str = "resume_allow_changes",
-    legacy: Mapping[str, Any] | None = None,
+    redo: str = "a fresh run in a new run_dir",
 ) -> list[tuple[str, Any, Any]]:
     """Refuse to resume when ``current`` differs from ``saved`` (the checkpoint's config).
 
     Raises :class:`ConfigMismatchError` naming every differing field with both values, unless the
     field is equal to or under an entry of ``allow`` (an explicit, recorded choice: e.g. a longer
     ``optim.total_steps``). Fields under ``never_allow`` (e.g. ``model``: the weights would not
-    fit) are refused even when allowed. ``legacy``: the values a checkpoint's config written
-    before a field existed stands for (nested like the config). Returns the allowed differences. The one identity check:
+    fit) are refused even when allowed. A saved config that lacks a field of ``current`` (not
+    ignored) was written by an older clar_rl: :class:`~clar_rl.storage.store.OlderArtifact` (``redo``:
+    how to re-create it). Returns the allowed differences. The one identity check:
     :func:`clar_rl.storage.store.check_identity`."""
     where = f" {checkpoint}" if checkpoint else ""
     if saved is None:
         raise ConfigMismatchError(f"cannot resume from checkpoint{where}: it records no run config to compare with")
-    preset = [d for d in differences(saved, current, ignore=ignore, legacy=legacy) if d.field == "model.preset"]
+    missing = absent_fields(saved, current, ignore=ignore)
+    if missing:
+        raise OlderArtifact(checkpoint or "the checkpoint", f"its run config lacks {', '.join(missing)}", redo)
+    preset = [d for d in differences(saved, current, ignore=ignore) if d.field == "model.preset"]
     hints = [f"The checkpoint was trained with model preset {preset[0].stored!r}: resume with model={preset[0].stored}."] if preset else []
     accepted = check_identity(
-        saved, current, ignore=ignore, allow=allow, never=never_allow, hints=hints, error=ConfigMismatchError, legacy=legacy,
+        saved, current, ignore=ignore, allow=allow, never=never_allow, hints=hints, error=ConfigMismatchError,
         what=f"cannot resume from checkpoint{where}: this run's config differs from the one it was trained with",
         line="  {field}: checkpoint has {stored!r}, this run has {requested!r}", head=":\n", join="\n", tail="\n",
         fix="Resume with the checkpoint's values (the same overrides as the first run), use a new run_dir, or "

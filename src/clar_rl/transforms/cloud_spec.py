@@ -6,14 +6,14 @@ and :func:`~clar_rl.transforms.point_cloud_transforms` take a ``CloudSpec``, nev
 settings that each layer would re-check and re-normalise.
 
 :meth:`CloudSpec.to_dict` gives the fields of a demo set's identity (``cameras`` as a list,
-``sitegroup`` as a list: the manifests' JSON) and :meth:`CloudSpec.from_dict` reads them back, with
-the value of a field for manifests written before it existed (:data:`CLOUD_LEGACY`: no sites drawn,
-no colours, no crop override).
+``sitegroup`` as a list: the manifests' JSON) and :meth:`CloudSpec.from_dict` reads them back
+(every field is required: a record without one was written by an older clar_rl).
 
 Adding a cloud setting: give :class:`CloudSpec` the field (with its default and its check in
-``__post_init__``), add its pre-existence value to :data:`CLOUD_LEGACY` if old manifests lack it,
-and give a config the flat field of the same name: :meth:`CloudSpec.from_fields` picks it up
-(``DemoConfig.cloud``, the identity, the pool and the chain then carry it).
+``__post_init__``) and give a config the flat field of the same name: :meth:`CloudSpec.from_fields`
+picks it up (``DemoConfig.cloud``, the identity, the pool and the chain then carry it). Demo sets
+written before it are then refused (:class:`~clar_rl.storage.store.OlderArtifact`), never read with a
+guessed value.
 
 This module sits just above :mod:`clar_rl.envs` (it imports no models, data, rollout or bc
 module). :class:`Backend` and :func:`normalize_cameras` live in :mod:`clar_rl.envs.backend` and
@@ -27,13 +27,12 @@ import math
 import operator
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from clar_rl.envs.scene import normalize_cameras
-from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
+from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 
 __all__ = [
-    "CLOUD_LEGACY",
     "CloudSpec",
     "check_bool",
     "check_cameras",
@@ -42,10 +41,6 @@ __all__ = [
     "check_int",
     "check_number",
 ]
-
-#: the value of a cloud field for manifests written before the field was recorded
-CLOUD_LEGACY: dict[str, Any] = {"sitegroup": list(NO_SITES), "colors": False, "crop": None}
-
 
 def check_int(name: str, value: Any, *, low: int | None = None, high: int | None = None, none: str | None = None) -> int | None:
     """``value`` as an int within ``[low, high]``, else ``ValueError`` naming the field and the valid
@@ -208,6 +203,9 @@ class CloudSpec:
     sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
     camera_poses: Mapping[str, tuple] | None = field(default=None, compare=False)
 
+    #: the fields every record (:meth:`to_dict`) holds
+    RECORDED: ClassVar[tuple[str, ...]] = ("cameras", "height", "width", "num_points", "crop", "colors", "sitegroup")
+
     def __post_init__(self) -> None:
         from clar_rl.ops.cloud import check_num_points
 
@@ -242,11 +240,13 @@ class CloudSpec:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "CloudSpec":
-        """The spec recorded in an identity or manifest dict (other keys are ignored). A field the
-        dict lacks (a manifest written before it was recorded) takes its :data:`CLOUD_LEGACY`
-        value (``sitegroup``: no sites), else the default."""
-        values = {**CLOUD_LEGACY, **{n: d[n] for n in cls.field_names() if n in d}}
-        return cls(**values)
+        """The spec recorded in an identity or manifest dict (:meth:`to_dict`'s form; other keys
+        are ignored). Every field but ``camera_poses`` is required: ``ValueError`` naming the
+        missing ones (a record written by an older clar_rl)."""
+        missing = [n for n in cls.RECORDED if n not in d]
+        if missing:
+            raise ValueError(f"a recorded point-cloud spec lacks {', '.join(missing)}")
+        return cls(**{n: d[n] for n in cls.field_names() if n in d})
 
     @classmethod
     def resolve(cls, cloud: "CloudSpec | None", where: str, **kwargs: Any) -> "CloudSpec":

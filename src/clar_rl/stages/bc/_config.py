@@ -181,7 +181,7 @@ class BCConfig:
             "encoder.normalize": self.encoder.normalize, "hidden": list(self.hidden),
             "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
             "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
-            # recorded only when on, so runs made before the option keep their identity
+            # recorded only when they apply (augment: when on; state_goal: for the state encoder)
             **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
             **({"encoder.state_goal": self.encoder.state_goal} if self.encoder.kind == "state" else {}),
         }

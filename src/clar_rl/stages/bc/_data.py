@@ -136,7 +136,7 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
             "action": demos.get("action").float(),
         }
         extra = {"task": task, "episodes": n_ep, "identity": ident, "data": loaded.digest}
-        if cfg.encoder.normalize != "none":  # (keeps the keys of the caches made before the option)
+        if cfg.encoder.normalize != "none":  # part of the cache key only when it changes the clouds
             extra["normalize"] = cfg.encoder.normalize
         if cfg.encoder.is_frozen and getattr(encoder, "in_key", keys.POINT_CLOUD) != keys.POINT_CLOUD:  # the state: no weights, nothing to cache
             rows[keys.FEATURE] = encoder(demos.get(encoder.in_key).float())

@@ -33,19 +33,17 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 def eval_backend(history: list[dict[str, Any]]) -> str:
     """The physics the evaluations of ``history`` ran on (``"cpu"``, ``"warp"``; ``"cpu+warp"`` for a
-    run resumed on the other backend). Rows written before the backend was recorded ran on cpu."""
-    return "+".join(dict.fromkeys(h.get("backend", "cpu") for h in history)) or "none"
+    run resumed on the other backend)."""
+    return "+".join(dict.fromkeys(h["backend"] for h in history)) or "none"
 
 
-def eval_cameras(history: list[dict[str, Any]], default: list[str] | None = None) -> list[list[str]]:
+def eval_cameras(history: list[dict[str, Any]]) -> list[list[str]]:
     """The distinct camera sets the evaluations of ``history`` rendered, in order (more than one only
-    for a run resumed with ``resume_allow_changes=[eval_cameras]``). Rows written before cameras
-    were recorded get ``default``."""
+    for a run resumed with ``resume_allow_changes=[eval_cameras]``)."""
     out: list[list[str]] = []
     for h in history:
-        c = h.get("cameras", default)
-        if c is not None and c not in out:
-            out.append(list(c))
+        if h["cameras"] not in out:
+            out.append(list(h["cameras"]))
     return out
 
 
@@ -70,7 +68,7 @@ def summarize(cfg: Any, history: list[dict[str, Any]], identity: dict[str, Any],
     return {
         "config": cfg.to_dict(), "demos": identity, "seed": cfg.seed, "tasks": tasks,
         "eval_backend": eval_backend(history),
-        "eval_cameras": eval_cameras(history, cfg.eval_cameras or identity.get("cameras")),
+        "eval_cameras": eval_cameras(history),
         "mean_best_success": mean("best_success"), "mean_final_success": mean("final_success"),
         "timings": timings, "interval": "95 % Wilson score interval over the episodes of one evaluation",
     }

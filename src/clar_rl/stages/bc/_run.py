@@ -18,15 +18,14 @@ A run's **identity** is what its checkpoints only make sense with (compared on r
 
 It is recorded in every checkpoint (``extra.run_identity``) and in ``run.json`` (the run's marker:
 a folder holding one, and nothing but what a run writes, is the only kind ``recipes/bc.py`` ever
-deletes). Runs written before identities were recorded (legacy) are compared on their config and
-history alone; their data cannot be verified (a warning says so).
+deletes). A checkpoint whose config or identity lacks a field this code records was written by
+an older clar_rl: it is neither resumed nor evaluated (:class:`~clar_rl.storage.store.OlderArtifact`).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -43,6 +42,8 @@ from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, write_manifes
 from clar_rl.storage.store import (
     ArtifactMismatch,
     ForeignFolder,
+    OlderArtifact,
+    absent_fields,
     check_identity,
     check_owned_dir,
     clear_owned_dir,
@@ -108,17 +109,11 @@ class NothingToResume(FileNotFoundError):
 # the folder
 # ----------------------------------------------------------------------------------------------
 def _is_run_marker(run_dir: Path) -> bool:
-    if (run_dir / RUN_RECORD).is_file():
-        try:
-            return read_manifest(run_dir, RUN_RECORD).get("kind") == RUN_KIND
-        except (OSError, ValueError):
-            return False
-    # legacy runs (before run.json): their config.json is a BC config
+    """``run_dir`` holds a run's record (``run.json`` of :data:`RUN_KIND`)."""
     try:
-        cfg = json.loads((run_dir / "config.json").read_text())
+        return read_manifest(run_dir, RUN_RECORD).get("kind") == RUN_KIND
     except (OSError, ValueError):
         return False
-    return isinstance(cfg, dict) and {"tasks", "encoder", "demos", "run_dir"} <= set(cfg)
 
 
 def check_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike) -> Path | None:
@@ -180,7 +175,7 @@ def data_identity(demos: str | os.PathLike, tasks: Sequence[str], episodes: int)
             enough = False
         if not enough:
             load_demo_task(root, t, num_episodes=episodes)  # raises MissingDemos naming the command
-    if read_manifest(root).get("kind") not in (None, DEMO_KIND):
+    if read_manifest(root).get("kind") != DEMO_KIND:
         raise MissingDemos(f"{root} is not a demo set")
     return {"demos": read_identity(root), "episodes": {t: demo_digest(root, t, episodes) for t in tasks}}
 
@@ -220,61 +215,44 @@ def check_inputs(cfg: Any) -> dict[str, str]:
     return out
 
 
-def stored_identity(checkpoint: Path, cfg_type: Any) -> tuple[dict[str, Any], bool]:
-    """(identity, legacy) of a checkpoint. Legacy checkpoints (no ``run_identity``) get theirs from
-    their config (``cfg_type.from_dict``) and history: ``data`` is then unknown (absent)."""
-    m = read_manifest(checkpoint)
-    state = json.loads((checkpoint / "state.json").read_text())
-    extra = state.get("extra") or {}
-    if extra.get("run_identity"):
-        return legacy_state_goal(json.loads(extra["run_identity"]), prefix="encoder."), False
-    stored = dict(m.get("config") or {})
-    if isinstance(stored.get("encoder"), dict):
-        stored["encoder"] = legacy_state_goal(dict(stored["encoder"]))
+def stored_identity(checkpoint: Path, cfg_type: Any) -> dict[str, Any]:
+    """The run identity a checkpoint records (``extra.run_identity``), after checking that its
+    config (``cfg_type``: the run's config class) and identity hold every field this code writes;
+    else :class:`~clar_rl.storage.store.OlderArtifact`."""
+    stored = dict(read_manifest(checkpoint).get("config") or {})
+    extra = json.loads((checkpoint / "state.json").read_text()).get("extra") or {}
     try:
         cfg = cfg_type.from_dict(stored)
     except (TypeError, ValueError) as err:
         raise ConfigMismatch(f"checkpoint {checkpoint} carries no readable BC config ({err})") from err
-    history = json.loads(extra.get("history") or "[]")
-    ident = {**cfg.identity(), "backend": history[-1].get("backend", "cpu") if history else None}
-    if cfg.eval_cameras is not None:
-        ident["eval_cameras"] = list(cfg.eval_cameras)
-    return ident, True
+    identity = json.loads(extra.get("run_identity") or "{}")
+    want = [*cfg.identity(), "eval_cameras", "backend", "data"]
+    if cfg.encoder.kind == "clar":
+        want.append(ENCODER_DIGEST)
+    lacks = [f"config.{n}" for n in absent_fields(stored, cfg.to_dict())]
+    lacks += [f"identity {k}" for k in want if k not in identity]
+    lacks += [f"identity data.{k}" for k in ("demos", "episodes") if "data" in identity and k not in identity["data"]]
+    if lacks:
+        raise OlderArtifact(checkpoint, f"it records no {', '.join(lacks)}",
+                            "a fresh run: python recipes/bc.py run_dir=<a new dir> (the same settings)")
+    return identity
 
 
-def legacy_state_goal(record: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """A state run made before ``state_goal`` existed had no goal: ``record`` (a stored encoder
-    config, or with ``prefix="encoder."`` a run identity) gets ``state_goal=False`` when it lacks
-    the field. Filled in place; returned."""
-    if record.get(prefix + "kind") == "state":
-        record.setdefault(prefix + "state_goal", False)
-    return record
-
-
-def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoint: Path, legacy: bool,
+def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoint: Path,
                  allow: Iterable[str] = ()) -> list[Any]:
     """Refuse to resume ``checkpoint`` under a differing identity (:class:`ConfigMismatch` naming
     every field and ``resume_allow_changes``); returns the accepted differences."""
-    ignore: list[str] = []
-    if legacy:  # what a legacy checkpoint does not record cannot be compared
-        ignore = ["data"] + [k for k in ("eval_cameras", "backend") if stored.get(k) is None]
-        unknown = " and ".join(["its demo data"] + ignore[1:])
-        warnings.warn(f"{checkpoint} was written before runs recorded their identity (a legacy run): "
-                      f"{unknown} cannot be verified", stacklevel=3)
-    if ENCODER_DIGEST in requested and ENCODER_DIGEST not in stored:
-        ignore.append(ENCODER_DIGEST)
-        warnings.warn(f"{checkpoint} was written before runs recorded their encoder's content: its encoder "
-                      f"({requested.get('encoder.checkpoint')}) is verified by path only", stacklevel=3)
     hints = []
-    if any(f.startswith("data.episodes.") for f in (d.field for d in differences(stored, requested, ignore=ignore))):
+    diffs = [d.field for d in differences(stored, requested)]
+    if any(f.startswith("data.episodes.") for f in diffs):
         hints.append("data.episodes.<task> is a digest of the episodes' content: the demos differ from the ones the "
                      "run trained on (recollected with other settings, or replaced).")
-    if any(d.field == ENCODER_DIGEST for d in differences(stored, requested, ignore=ignore)):
+    if ENCODER_DIGEST in diffs:
         hints.append("encoder.checkpoint_sha256 is the frozen encoder's content: the checkpoint at encoder.checkpoint "
                      "holds other weights than the run trained on (replaced, or a run whose latest moved on).")
     return check_identity(
         stored, requested, what=f"cannot resume from checkpoint {checkpoint}: this run differs from the one it "
-        "continues", line="{field}: checkpoint {stored!r}, config {requested!r}", ignore=ignore, allow=allow,
+        "continues", line="{field}: checkpoint {stored!r}, config {requested!r}", allow=allow,
         never=NEVER_CHANGED, head=":\n  ", join="\n  ", tail="\n", hints=hints,
         fix="Resume with the run's own settings, use another run_dir, or accept the change on purpose with "
             "resume_allow_changes=[{fields}].",

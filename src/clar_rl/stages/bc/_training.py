@@ -58,7 +58,7 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.data.demos import read_identity, stored_cloud
+from clar_rl.data.demos import stored_cloud
 from clar_rl.envs.backend import Backend
 from clar_rl.policies import BCPolicy, StackedEncoder, StackedHead, build_encoder
 from clar_rl.rollout import TaskPool, eval_seeds
@@ -415,12 +415,12 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     if last is not None and not cfg.resume:
         raise FileExistsError(f"{run_dir} already holds a run (checkpoint {last.name}): pass resume=true to continue "
                               "it, or choose another run_dir")
-    stored = legacy = None
+    stored = None
     if last is not None:
-        stored, legacy = bc_run.stored_identity(last, BCConfig)
+        stored = bc_run.stored_identity(last, BCConfig)  # an older run's checkpoint: OlderArtifact
         # the config first (cheap, before a demo is read)
         bc_run.check_resume({k: v for k, v in stored.items() if k in cfg.identity()}, cfg.identity(), checkpoint=last,
-                            legacy=False, allow=cfg.resume_allow_changes)
+                            allow=cfg.resume_allow_changes)
         done = int(read_manifest(last)["counts"]["step"])
         if done > cfg.epochs:
             from clar_rl.storage.store import Difference
@@ -438,7 +438,7 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     identity = bc_run.run_identity(cfg, data_id, backend, inputs)
     accepted = []
     if last is not None:
-        accepted = bc_run.check_resume(stored, identity, checkpoint=last, legacy=legacy, allow=cfg.resume_allow_changes)
+        accepted = bc_run.check_resume(stored, identity, checkpoint=last, allow=cfg.resume_allow_changes)
         if read_manifest(last)["counts"]["step"] >= cfg.epochs and (run_dir / "results.json").exists():
             # complete: its results as recorded, without loading demos, features or the policy
             return json.loads((run_dir / "results.json").read_text())
@@ -555,34 +555,21 @@ def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
     path = latest_checkpoint(run_dir / sub) if (run_dir / sub).exists() else None
     if path is None:
         raise FileNotFoundError(f"no {which} checkpoint under {run_dir} (expected {run_dir / sub}/step_*)")
+    identity = bc_run.stored_identity(path, BCConfig)  # an older run's checkpoint: OlderArtifact
     stored = check_checkpoint_config(path, cfg) if cfg is not None else read_manifest(path)["config"]
     extra = json.loads((path / "state.json").read_text()).get("extra") or {}
     paths = json.loads(extra.get("paths") or "{}")
     stored = json.loads(json.dumps(stored))
-    bc_run.legacy_state_goal(stored["encoder"])
     stored["encoder"]["checkpoint"] = bc_run.find_recorded_path(stored["encoder"].get("checkpoint"),
                                                                 "encoder.checkpoint", run_dir, paths)
     stored["text_features"] = bc_run.find_recorded_path(stored.get("text_features"), "text_features", run_dir, paths)
     run_cfg = BCConfig.from_dict(stored)
-    identity, _ = bc_run.stored_identity(path, BCConfig)
     lang_dim = None
     if run_cfg.multitask:
         lang_dim = next(iter(load_text_features(run_cfg.text_features).values())).shape[-1]
     policy = build_policy(run_cfg, lang_dim)
     load_checkpoint(path, policy, map_location="cpu", restore_rng=False, strict=True)
     return policy.to(device).eval(), run_cfg, identity
-
-
-def _recorded_demos(run_dir: Path, run_cfg: BCConfig, identity: dict[str, Any]) -> dict[str, Any]:
-    """The demo set identity the run trained on: as recorded in its checkpoint; legacy runs: their
-    results.json, else the demo folder as it is now (with a warning: it may have changed)."""
-    if identity.get("data", {}).get("demos"):
-        return identity["data"]["demos"]
-    if (run_dir / "results.json").exists():
-        return json.loads((run_dir / "results.json").read_text())["demos"]
-    warnings.warn(f"{run_dir} records no demo identity (a legacy run): using {run_cfg.demos} as it is now",
-                  stacklevel=3)
-    return read_identity(run_cfg.demos)
 
 
 def evaluate_run(run_dir: str | Path, *, camera_poses: dict | None = None, **options: Any) -> dict[str, Any]:
@@ -619,12 +606,12 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
         bc_run.expect_check(identity, cfg.expect, f"{run_dir} ({which})")
     if cameras is not None:
         cameras = check_cameras(cameras, run_cfg.tasks, "cameras")
-    demos = _recorded_demos(run_dir, run_cfg, identity)
+    demos = identity["data"]["demos"]  # as the run recorded it, not the demo folder as it is now
     bc = dataclasses.replace(  # the run's config, as this evaluation runs it
         run_cfg, eval_episodes=episodes or run_cfg.eval_episodes,
-        eval_cameras=cameras or identity.get("eval_cameras") or run_cfg.eval_cameras,
+        eval_cameras=cameras or identity["eval_cameras"],
         eval_steps=cfg.steps or run_cfg.eval_steps, num_workers=cfg.num_workers, render_device=cfg.render_device,
-        progress=cfg.progress, device=str(dev), backend=cfg.backend or identity.get("backend") or run_cfg.backend,
+        progress=cfg.progress, device=str(dev), backend=cfg.backend or identity["backend"],
         rerun_episodes=min(rerun_episodes, episodes or run_cfg.eval_episodes),
     )
     identity = demos

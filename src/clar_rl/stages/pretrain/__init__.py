@@ -9,7 +9,7 @@ Modules (private: import the names from here):
 from clar_rl.stages.pretrain._config import (
     DEVICE_SIZED, LossWeights, TeacherSettings, DataSettings, OptimSettings, CheckpointSettings,
     DDPSettings, DeviceSizes, DeviceDefaults, RerunSettings, AblationSettings, PretrainRunConfig,
-    MODEL_SIZE_FIELDS, legacy_run_config,
+    MODEL_SIZE_FIELDS,
 )
 from clar_rl.stages.pretrain._run import (
     LOG_FORMAT, BUILD_COMMAND, RESUME_IGNORED, RESUME_NEVER_ALLOWED, PRETRAIN_RUN_KIND,
@@ -20,7 +20,7 @@ from clar_rl.stages.pretrain._run import (
 __all__ = [
     "DEVICE_SIZED", "LossWeights", "TeacherSettings", "DataSettings", "OptimSettings",
     "CheckpointSettings", "DDPSettings", "DeviceSizes", "DeviceDefaults", "RerunSettings",
-    "AblationSettings", "PretrainRunConfig", "MODEL_SIZE_FIELDS", "legacy_run_config", "LOG_FORMAT",
+    "AblationSettings", "PretrainRunConfig", "MODEL_SIZE_FIELDS", "LOG_FORMAT",
     "BUILD_COMMAND", "RESUME_IGNORED", "RESUME_NEVER_ALLOWED", "PRETRAIN_RUN_KIND",
     "PRETRAIN_RUN_FILES", "model_config", "build_model", "data_path", "build_data", "JoinedData",
     "check_run_dir", "check_fresh_or_resumable", "run",

@@ -3,9 +3,8 @@
 The same tree as ``recipes/config/pretrain.yaml`` (one dataclass per group), checked once when it
 is made, before anything is written: an unknown field, a wrong type or a value out of range is a
 ``ValueError`` naming the dotted field and the valid choices. :meth:`PretrainRunConfig.to_dict`
-is exactly the mapping the recipe stored in every checkpoint manifest, so runs written before this
-class existed resume under it (:meth:`PretrainRunConfig.from_dict` fills fields a stored config
-predates with their defaults). The run itself: :func:`clar_rl.stages.pretrain.run`.
+is exactly the mapping the recipe stores in every checkpoint manifest (and a resume compares).
+The run itself: :func:`clar_rl.stages.pretrain.run`.
 
 The data set's own config (cameras, tasks, shards) is :class:`clar_rl.data.PretrainDataConfig`.
 """
@@ -25,7 +24,7 @@ from clar_rl.transforms.cloud_spec import check_bool, check_device, check_int, c
 __all__ = [
     "LossWeights", "TeacherSettings", "DataSettings", "OptimSettings", "CheckpointSettings", "DDPSettings",
     "DeviceSizes", "DeviceDefaults", "RerunSettings", "AblationSettings", "PretrainRunConfig", "DEVICE_SIZED",
-    "MODEL_SIZE_FIELDS", "legacy_run_config",
+    "MODEL_SIZE_FIELDS",
 ]
 
 #: Config fields filled from ``device_defaults`` when left null: name in the table -> (group, field).
@@ -264,8 +263,8 @@ class PretrainRunConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "PretrainRunConfig":
-        """From a plain mapping or a composed Hydra config; fields it lacks take their defaults
-        (a config stored before a field existed), an unknown field is an error naming the valid ones."""
+        """From a plain mapping or a composed Hydra config; fields it lacks take their defaults, an
+        unknown field is an error naming the valid ones."""
         try:
             from omegaconf import DictConfig, OmegaConf
 
@@ -338,11 +337,3 @@ def _check_model(model: Any) -> dict[str, Any]:
         raise ValueError(f"unknown model field{'s' if len(unknown) > 1 else ''} {', '.join('model.' + k for k in unknown)}; "
                          f"valid: preset, {', '.join(sizes)}")
     return {"preset": model["preset"], **{k: None for k in MODEL_SIZE_FIELDS}, **model}
-
-
-def legacy_run_config(current: Mapping[str, Any]) -> dict[str, Any]:
-    """What a pre-training run config written before ``data.source`` existed stands for, for the
-    resume check: ``data.source=disk`` (the only source then), and the stream fields (unused on
-    disk) as ``current`` has them. So such a run resumes on disk and is refused on a stream."""
-    data = current.get("data") or {}
-    return {"data": {"source": "disk", "stream": data.get("stream")}}

@@ -42,7 +42,7 @@ import torch
 
 from clar_rl.core import keys
 from clar_rl.core.rng import seed_everything
-from clar_rl.stages.pretrain._config import PretrainRunConfig, legacy_run_config
+from clar_rl.stages.pretrain._config import PretrainRunConfig
 from clar_rl.storage.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND
 from clar_rl.storage.store import FolderLock, FolderLocked, atomic_file, check_owned_dir
 from clar_rl.training import (
@@ -243,25 +243,12 @@ def rerun_hook(cfg: PretrainRunConfig, run_dir: Path) -> Callable[..., None]:
     return hook
 
 
-def _is_run(run_dir: Path) -> bool:
-    """``run_dir`` holds a pre-training run: its ``run.json``, or (a run made before it was
-    written) a checkpoint of its own."""
-    from clar_rl.storage.checkpoint import latest_checkpoint
-    from clar_rl.storage.manifest import read_manifest
-
-    if (run_dir / RUN_RECORD).is_file():
-        try:
-            return read_manifest(run_dir, RUN_RECORD).get("kind") == PRETRAIN_RUN_KIND
-        except (OSError, ValueError):
-            return False
-    return latest_checkpoint(run_dir / "checkpoints") is not None if (run_dir / "checkpoints").is_dir() else False
-
-
 def check_run_dir(run_dir: Path) -> None:
-    """Before a run writes ``run_dir``: absent, empty or a pre-training run's, holding nothing else
-    at any depth (:data:`PRETRAIN_RUN_FILES`), else :class:`~clar_rl.storage.store.ForeignFolder` naming what."""
+    """Before a run writes ``run_dir``: absent, empty or a pre-training run's (its ``run.json``),
+    holding nothing else at any depth (:data:`PRETRAIN_RUN_FILES`), else
+    :class:`~clar_rl.storage.store.ForeignFolder` naming what."""
     check_owned_dir(run_dir, files=PRETRAIN_RUN_FILES, kinds=[CHECKPOINT_KIND, PRETRAIN_RUN_KIND],
-                    what="pre-training run", marker=_is_run, doing="write a pre-training run into it")
+                    what="pre-training run", marker=RUN_RECORD, doing="write a pre-training run into it")
 
 
 def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: Mapping[str, Any]) -> tuple[Path | None, list]:
@@ -283,7 +270,8 @@ def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: M
     saved = read_manifest(ckpt).get("config")
     allowed = check_resume_config(
         saved, plain_cfg, allow=cfg.resume_allow_changes, ignore=RESUME_IGNORED,
-        never_allow=RESUME_NEVER_ALLOWED, checkpoint=ckpt, legacy=legacy_run_config(plain_cfg),
+        never_allow=RESUME_NEVER_ALLOWED, checkpoint=ckpt,
+        redo="a fresh run: python recipes/pretrain.py run_dir=<a new dir> (the same overrides)",
     )
     return ckpt, allowed
 
