@@ -6,13 +6,17 @@ call) take the first ``--steps`` behaviour-cloning steps on random batches, and 
 take the same steps on their own slices of the same batches. Printed per (kind, T, precision): the
 largest parameter difference between stacked encoder t and one-task encoder t after the steps
 (and the largest change), their ratio over the whole encoder (norm of the difference / norm of the
-change), the first step's whole-encoder gradient error, and the milliseconds of a stacked step. Drop-path is off (its draws differ by construction).
+change), the first step's whole-encoder gradient error, the milliseconds of a stacked step, and the
+noise floor: the same ratio between two one-task runs on the same kernels whose start differs by
+1e-7 (relative) in every trainable encoder weight. Drop-path is off (its draws differ by construction).
 
     python bench/device/stacked_check.py                      # CUDA, T = 1, 2, 5, 15, fp32 + bf16
     python bench/device/stacked_check.py --device cpu --tasks 1,2 --steps 3 --points 256
 
 Exit status 1 when a step fails or a difference is not finite (a crash is the bug this checks for).
-bf16 (autocast) differences are rounding-sized by nature; fp32 ones should stay near 1e-5.
+The first step's fp32 gradients agree to rounding; over 20 Adam steps any rounding-sized difference
+grows (Adam turns near-zero gradients into +-lr steps), which the noise floor measures: compare the
+ratio with it, not with zero. bf16 (autocast) differences are rounding-sized by nature.
 """
 
 from __future__ import annotations
@@ -87,6 +91,34 @@ def check(kind: str, T: int, precision: str, args, device: torch.device) -> dict
             "step_ms": step_ms}
 
 
+def noise_floor(kind: str, precision: str, args, device: torch.device) -> float:
+    """diff / change (whole encoder) between two one-task runs of the same steps on the same kernels,
+    the second started 1e-7 (relative) away in every trainable encoder weight."""
+    cfg = BCConfig(tasks=[ALL_TASKS[0]], encoder=_encoder(kind, args.preset), batch_size=args.batch)
+    a, b = build_policy(cfg).to(device).train(), build_policy(cfg).to(device).train()
+    b.load_state_dict(a.state_dict())
+    for p in (a, b):
+        _no_drop_path(p)
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for p in b.encoder.parameters():
+            if p.requires_grad:
+                p.mul_(1 + 1e-7 * torch.randn(p.shape, generator=g).to(device))
+    init = {n: p.detach().clone() for n, p in a.encoder.named_parameters()}
+    opts = [torch.optim.Adam(_param_groups(cfg, a)), torch.optim.Adam(_param_groups(cfg, b))]
+    gen = torch.Generator().manual_seed(0)
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+    for _ in range(args.steps):
+        batch = _batch(a, 1, args.batch, args.points, device, gen)
+        with autocast:
+            train_step(a, opts[0], batch)
+            train_step(b, opts[1], batch)
+    pa = dict(a.encoder.named_parameters())
+    d = torch.cat([(pa[n] - p).detach().flatten() for n, p in b.encoder.named_parameters()])
+    c = torch.cat([(pa[n] - init[n]).detach().flatten() for n in pa])
+    return float(d.norm() / c.norm().clamp_min(1e-30))
+
+
 class _Leading:
     """A one-task encoder's parameter indexed like a stacked one: ``x[0]`` is the parameter."""
 
@@ -129,24 +161,28 @@ def main() -> int:
     print(f"# stacked encoders, {args.steps} steps: stacked vs one-task runs, batch {args.batch}, "
           f"{args.points} points, {name}, torch {torch.__version__}\n")
     print("| encoder | T | precision | max param diff | max param change | diff / change (whole encoder) | "
-          "grad error (1st step, rel.) | stacked step (ms) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "grad error (1st step, rel.) | stacked step (ms) | noise floor (diff / change) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     failed = 0
+    floors: dict[tuple[str, str], float] = {}
     for kind in kinds:
         for T in Ts:
             for prec in precisions:
                 try:
+                    if (kind, prec) not in floors:
+                        floors[kind, prec] = noise_floor(kind, prec, args, device)
                     r = check(kind, T, prec, args, device)
                 except Exception as err:  # noqa: BLE001 (the crash is the finding: report it and go on)
                     failed += 1
                     msg = str(err).splitlines()[0][:120]
-                    print(f"| {kind} | {T} | {prec} | FAILED: {type(err).__name__}: {msg} | | | | |", flush=True)
+                    print(f"| {kind} | {T} | {prec} | FAILED: {type(err).__name__}: {msg} | | | | | |", flush=True)
                     traceback.print_exc(file=sys.stderr)
                     continue
                 ok = all(map(lambda v: v == v and v != float("inf"), r.values()))
                 failed += not ok
                 print(f"| {kind} | {T} | {prec} | {r['max_param_diff']:.2e} | {r['max_param_change']:.2e} | "
-                      f"{r['rel_diff']:.1e} | {r['grad_rel_err']:.1e} | {r['step_ms']:.1f} |", flush=True)
+                      f"{r['rel_diff']:.1e} | {r['grad_rel_err']:.1e} | {r['step_ms']:.1f} | {floors[kind, prec]:.1e} |",
+                      flush=True)
     print(f"\n{'ALL PASSED' if not failed else f'{failed} FAILED'}")
     return 1 if failed else 0
 

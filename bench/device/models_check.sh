@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# GPU host, one call (carry [".devdeps/models.tar.xz", ".devdeps/models_x"], built by pack_models.sh):
+# the stacked trained encoders' CUDA check and their speed against one-task steps in a loop.
+# Results: $OUT/stacked_check.md, $OUT/stacked_speed.md (bench/results/stacked_check_h200.md: the H200 run).
+set -uo pipefail
+mkdir -p /tmp/models_site
+[ -d /tmp/models_site/torchrl ] || tar -C /tmp/models_site -xJf .devdeps/models.tar.xz
+export PYTHONPATH=/tmp/models_site:$PWD/.devdeps/models_x:$PWD/src
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
+timeout ${CHECK_S:-420} python -W ignore bench/device/stacked_check.py ${CHECK_ARGS:-} | tee "$OUT/stacked_check.md"
+timeout ${SPEED_S:-150} python -W ignore bench/stacked_encoders.py --device cuda --tasks 15 --batch 16 --points 1024 \
+  --steps 10 | tee "$OUT/stacked_speed.md"
