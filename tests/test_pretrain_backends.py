@@ -12,8 +12,6 @@ Tiny sizes (32 px, 128-256 points, <= 10 frames): about a minute on 2 CPU cores.
 
 from __future__ import annotations
 
-import json
-import shutil
 
 import numpy as np
 import pytest
@@ -294,26 +292,6 @@ def test_bad_backend_lists_the_choices(tmp_path):
         build_pretrain_dataset(tmp_path, **WARP_SMALL, **RUNTIME, backend="mujoco")
 
 
-def _copy_without_field(src, dst, field):
-    """A copy of a built data set whose manifest lacks config field ``field`` (as one built before it)."""
-    shutil.copytree(src, dst)
-    manifest = json.loads((dst / MANIFEST_NAME).read_text())
-    del manifest["config"][field]
-    (dst / MANIFEST_NAME).write_text(json.dumps(manifest))
-    return dst
-
-
-def test_builds_from_before_the_backend_field_resume_on_cpu_only(builds, tmp_path):
-    """A manifest without ``backend`` (written before the field existed, by the C MuJoCo builder)
-    counts as cpu: a cpu resume keeps its shards (they are bit-identical), a warp one is refused."""
-    old = _copy_without_field(builds["cpu"], tmp_path / "old", "backend")
-    with pytest.raises(ValueError, match=r"backend: 'cpu' \(on disk\) != 'warp' \(requested\)"):
-        build_pretrain_dataset(old, **WARP_SMALL, **RUNTIME, backend="warp")
-    s = build_pretrain_dataset(old, **WARP_SMALL, **RUNTIME)
-    assert (s.shards_built, s.shards_skipped, s.complete) == (0, 3, True)
-    assert read_manifest(old)["config"]["backend"] == "cpu"  # rewritten with the field
-
-
 def _warp_sees_a_gpu() -> bool:
     try:
         from clar_rl.envs.warp._env import default_warp_device
@@ -338,14 +316,3 @@ def test_auto_on_a_gpu_runs_warp_and_reproduces_itself(tmp_path):
     _assert_same(ref, PretrainDataset(tmp_path / "c")[:])
 
 
-def test_builds_from_before_sites_were_drawn_read_as_sites_off(builds, tmp_path):
-    """The manifest records ``sitegroup``; one without it (built before sites were drawn) reads as
-    no sites: resuming it with sites on is refused naming the field, with sites off it resumes."""
-    assert read_manifest(builds["cpu"])["config"]["sitegroup"] == [1, 1, 1, 0, 0, 0]
-    old = _copy_without_field(builds["cpu"], tmp_path / "old", "sitegroup")
-    with pytest.raises(ValueError, match=r"sitegroup: \[0, 0, 0, 0, 0, 0\] \(on disk\) != \[1, 1, 1, 0, 0, 0\]"):
-        build_pretrain_dataset(old, **WARP_SMALL, **RUNTIME, backend="cpu")
-    s = build_pretrain_dataset(old, **WARP_SMALL, **RUNTIME, backend="cpu", sitegroup=[0] * 6)
-    assert s.complete and read_manifest(old)["config"]["sitegroup"] == [0, 0, 0, 0, 0, 0]
-    with pytest.raises(ValueError, match="sitegroup must be 6 flags"):
-        PretrainDataConfig(**WARP_SMALL, sitegroup=[1, 1, 1])

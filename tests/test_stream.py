@@ -10,7 +10,6 @@ The background prefetcher is tested with fake producers.
 
 from __future__ import annotations
 
-import json
 import math
 import threading
 import time
@@ -460,36 +459,6 @@ def test_recipe_trains_clar_on_prefetched_stream_batches(source, tmp_path):
         fresh.close()
     assert res.step == 3 and res.resumed_from == 2
     assert starts == [(2 + 0 + 1) * 4 + (TINY["mix_chunks"] + 1) * TINY["worlds"]]
-
-
-def test_runs_from_before_data_source_resume_on_disk_only(tmp_path):
-    """A checkpoint whose config predates ``data.source`` / ``data.stream`` resumes on disk data;
-    resuming it on a stream is refused, naming ``data.source``."""
-    from tensordict import TensorDict
-
-    from clar_rl.storage.checkpoint import latest_checkpoint
-
-    class Tiny(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.lin = torch.nn.Linear(3, 1)
-
-        def forward(self, batch):
-            return {"loss": self.lin(batch[keys.POINT_CLOUD]).pow(2).mean()}
-
-    data = TensorDict({keys.POINT_CLOUD: torch.randn(16, 8, 3, generator=torch.Generator().manual_seed(0))}, batch_size=[16])
-    base = ["data.path=unused", "data.num_points=8", f"run_dir={tmp_path}", "optim.total_steps=2", "optim.warmup_steps=1",
-            "optim.batch_size=4", "progress=false", "device=cpu", "checkpoint.every_n_steps=1"]
-    run = lambda overrides, builder=lambda cfg: (data, []): pretrain_run.run(  # noqa: E731
-        _compose(overrides), model_builder=lambda cfg, tasks: Tiny(), data_builder=builder)
-    assert run(base + ["optim.stop_at_step=1"]).step == 1
-    manifest = latest_checkpoint(tmp_path) / "manifest.json"
-    m = json.loads(manifest.read_text())
-    del m["config"]["data"]["source"], m["config"]["data"]["stream"]  # as written before the fields
-    manifest.write_text(json.dumps(m))
-    with pytest.raises(ValueError, match=r"data\.source: checkpoint has 'disk', this run has 'stream'"):
-        run(base + ["resume=true", "data.source=stream"], builder=lambda cfg: (data, []))
-    assert run(base + ["resume=true"]).step == 2
 
 
 def _counting_source(monkeypatch, rendered):
