@@ -295,7 +295,7 @@ def test_augmented_run_records_it_and_refuses_another_on_resume(demos, tmp_path)
     train_bc(tiny_cfg(demos, run, epochs=1, augment={"dropout": 0.1}))
     ident = json.loads((run / "run.json").read_text())["identity"]
     assert ident["augment"]["dropout"] == 0.1
-    with pytest.raises(ConfigMismatch, match=r"augment.dropout: checkpoint 0.1, config 0.2"):
+    with pytest.raises(ConfigMismatch, match=r"augment.dropout: stored 0.1, requested 0.2"):
         train_bc(tiny_cfg(demos, run, epochs=2, augment={"dropout": 0.2}, resume=True))
     with pytest.raises(ConfigMismatch, match="augment"):  # dropping it is a change too
         train_bc(tiny_cfg(demos, run, epochs=2, resume=True))

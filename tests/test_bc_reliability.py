@@ -126,12 +126,12 @@ def test_quickstart_replaces_only_its_own_run(tmp_path):
 def test_resume_refuses_other_demos_cameras_and_backend_by_name(demos, other_demos, tmp_path):
     run = tmp_path / "run"
     train_bc(tiny_cfg(demos, run))
-    with pytest.raises(ValueError, match=r"data\.demos\.num_points: checkpoint 128, config 64"):
+    with pytest.raises(ValueError, match=r"data\.demos\.num_points: stored 128, requested 64"):
         train_bc(tiny_cfg(other_demos, run, epochs=2, resume=True))
-    with pytest.raises(ValueError, match=r"(?s)eval_cameras: checkpoint \['corner'\], config \['corner3'\].*"
+    with pytest.raises(ValueError, match=r"(?s)eval_cameras: stored \['corner'\], requested \['corner3'\].*"
                                                r"resume_allow_changes=\[eval_cameras\]"):
         train_bc(tiny_cfg(demos, run, epochs=2, resume=True, eval_cameras=["corner3"]))
-    with pytest.raises(ValueError, match=r"backend: checkpoint 'cpu', config 'warp'"):
+    with pytest.raises(ValueError, match=r"backend: stored 'cpu', requested 'warp'"):
         train_bc(tiny_cfg(demos, run, epochs=2, resume=True, backend="warp"))
     assert json.loads((run / "results.json").read_text())["tasks"]["reach"]["final_epoch"] == 1  # nothing continued
     # a deliberate change: accepted, recorded per evaluation and in the results, never merged silently
@@ -159,7 +159,7 @@ def test_eval_uses_what_the_run_recorded_not_the_folder_as_it_is_now(demos, othe
     monkeypatch.setattr(bc_mod, "make_eval_pool", spy)
     ev = evaluate_run(run, which="last", render_device="cpu", device="cpu", progress=False)
     assert seen == [128] and ev["tasks"]["reach"]["success_rate"] == res["tasks"]["reach"]["final_success"]
-    with pytest.raises(ValueError, match=r"data\.demos\.num_points: expected 64, checkpoint 128"):
+    with pytest.raises(ValueError, match=r"data\.demos\.num_points: stored 128, requested 64"):
         evaluate_run(run, which="last", expect={"data": {"demos": {"num_points": 64}}}, progress=False)
 
 

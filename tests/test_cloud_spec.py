@@ -69,17 +69,17 @@ def test_round_trip_through_the_manifest_json():
                  "crop": {"low": [-0.5, 0.2, 0.0], "high": [0.5, 1.0, 0.6], "table_z": 0.01}, "colors": True,
                  "sitegroup": [1, 0, 0, 0, 0, 0],
                  "camera_poses": {"corner2": [[0.0, 1.0, 1.0], xmat.tolist(), 40.0]}}
-    back = CloudSpec.from_dict({**d, "steps": 60, "backend": "cpu"})  # other identity fields are ignored
+    back = CloudSpec.from_record({**d, "steps": 60, "backend": "cpu"})  # other identity fields are ignored
     assert back == spec and back.to_dict() == d
     plain = CloudSpec(cameras=["corner"], num_points=16)
-    assert "camera_poses" not in plain.to_dict() and CloudSpec.from_dict(plain.to_dict()) == plain
+    assert "camera_poses" not in plain.to_dict() and CloudSpec.from_record(plain.to_dict()) == plain
 
 
 def test_a_record_lacking_a_field_is_refused_and_demo_identity_holds_every_field():
     from clar_rl.data.demos import MATCH_FIELDS, DemoConfig, stored_cloud
 
     with pytest.raises(ValueError, match=r"a recorded point-cloud spec lacks sitegroup"):
-        CloudSpec.from_dict({"cameras": ["corner"], "height": 8, "width": 8, "num_points": 4, "crop": None,
+        CloudSpec.from_record({"cameras": ["corner"], "height": 8, "width": 8, "num_points": 4, "crop": None,
                              "colors": False})  # what an older clar_rl recorded: no sites field
     cfg = DemoConfig(tasks=["handle-press"], steps=20, cameras="corner", height=32, width=32, num_points=16,
                      sitegroup=[0, 0, 0, 0, 0, 0], backend="cpu")

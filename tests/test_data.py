@@ -313,8 +313,8 @@ def test_build_config_reads_the_recipe_yaml():
     ("steps_per_episode=201", "steps_per_episode must be in \\[1, 200\\]"),
     ("camera.elevation_deg=[20,90]", "camera.elevation_deg must lie in \\[-89, 89\\]"),
     ("backend=gpu", "backend must be one of"),
-    ("+num_env=4", "unknown build_pretrain_data config field\\(s\\) \\['num_env'\\]; valid: \\['out_dir', 'tasks'"),
-    ("+camera.fov=40", r"unknown camera field\(s\) \['fov'\]; valid: \['azimuth_deg'"),
+    ("+num_env=4", "unknown build_pretrain_data config fields \\['num_env'\\]; valid: \\['out_dir', 'tasks'"),
+    ("+camera.fov=40", r"unknown camera config fields \['camera\.fov'\]; valid: \['azimuth_deg'"),
 ])
 def test_build_config_refuses_bad_fields_before_writing(override, message, tmp_path):
     with pytest.raises(ValueError, match=message):

@@ -76,7 +76,7 @@ def test_manifest_records_the_physics_backend(tmp_path):
     collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **small), progress=False)
     assert read_manifest(out)["identity"]["backend"] == "cpu"
     assert read_manifest(out / "reach")["identity"]["backend"] == "cpu"
-    with pytest.raises(DemoSetMismatch, match="backend: requested 'warp', stored 'cpu'"):
+    with pytest.raises(DemoSetMismatch, match="backend: stored 'cpu', requested 'warp'"):
         collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="warp", **small), progress=False)
     with pytest.raises(DemoSetMismatch, match="backend"):
         load_demos(out, "reach", expect={"backend": "warp"})
@@ -126,7 +126,7 @@ def test_manifest_records_the_sites_drawn(tmp_path):
     collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **small), progress=False)
     identity = read_manifest(out)["identity"]
     assert identity["sitegroup"] == [1, 1, 1, 0, 0, 0] and stored_sitegroup(identity) == [1, 1, 1, 0, 0, 0]
-    with pytest.raises(DemoSetMismatch, match=r"sitegroup: requested \[0, 0, 0, 0, 0, 0\], stored \[1, 1, 1, 0, 0, 0\]"):
+    with pytest.raises(DemoSetMismatch, match=r"sitegroup: stored \[1, 1, 1, 0, 0, 0\], requested \[0, 0, 0, 0, 0, 0\]"):
         collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", sitegroup=[0] * 6, **small),
                       progress=False)
     with pytest.raises(ValueError, match="sitegroup must be 6 flags"):
@@ -189,10 +189,10 @@ def test_demo_cameras_drawn_per_episode_render_the_drawn_poses(tmp_path):
     collect_demos(DemoConfig(out_dir=str(out), episodes=2, camera_randomization=rand, **RAND_SMALL), progress=False)
     assert torch.equal(load_demos(out, "reach").get(keys.POINT_CLOUD), d.get(keys.POINT_CLOUD))
     # a set is never mixed with another randomisation (or none)
-    with pytest.raises(DemoSetMismatch, match=r"camera_randomization.seed: requested 3, stored 2"):
+    with pytest.raises(DemoSetMismatch, match=r"camera_randomization.seed: stored 2, requested 3"):
         collect_demos(DemoConfig(out_dir=str(out), episodes=2, camera_randomization={**rand, "seed": 3}, **RAND_SMALL),
                       progress=False)
-    with pytest.raises(DemoSetMismatch, match=r"camera_randomization.azimuth_deg: requested \[-40.0, 40.0\], stored"):
+    with pytest.raises(DemoSetMismatch, match=r"camera_randomization.azimuth_deg: stored .*, requested \[-40.0, 40.0\]"):
         collect_demos(DemoConfig(out_dir=str(named), episodes=2, camera_randomization=rand, **RAND_SMALL), progress=False)
     # evaluation renders the named camera: the randomisation is not carried over
     from clar_rl.stages.bc import BCConfig

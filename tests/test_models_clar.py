@@ -106,7 +106,7 @@ def test_encoder_shapes(preset):
 def test_presets_and_config_dict():
     base = CLAREncoderConfig.preset("base")
     assert (base.num_groups, base.group_size, base.trans_dim, base.depth, base.num_heads, base.decoder_depth) == (64, 32, 384, 12, 6, 4)
-    cfg = CLAREncoderConfig.from_dict({"preset": "small", "feature_dim": 128})
+    cfg = CLAREncoderConfig.preset("small", feature_dim=128)
     assert cfg.trans_dim == 192 and cfg.out_dim == 128
     with pytest.raises(ValueError, match="preset"):
         CLAREncoderConfig.preset("huge")

@@ -257,9 +257,9 @@ def test_warp_episode_does_not_depend_on_the_previous_one_or_its_world():
 # Config: backend choice, mismatch, errors
 # ------------------------------------------------------------------------------------------------
 def test_resume_with_another_backend_names_both(builds):
-    with pytest.raises(ValueError, match=r"backend: 'cpu' \(on disk\) != 'warp' \(requested\)"):
+    with pytest.raises(ValueError, match=r"backend: stored 'cpu', requested 'warp'"):
         build_pretrain_dataset(builds["cpu"], **WARP_SMALL, **RUNTIME, backend="warp")
-    with pytest.raises(ValueError, match=r"(?s)backend: 'warp' \(on disk\) != 'cpu' \(requested\).*'auto' resolved to 'cpu'"):
+    with pytest.raises(ValueError, match=r"(?s)backend: stored 'warp', requested 'cpu'.*'auto' resolved to 'cpu'"):
         build_pretrain_dataset(builds["warp"], **WARP_SMALL, **RUNTIME, backend="auto")
     assert read_manifest(builds["warp"])["complete"]  # refused before touching anything
 
@@ -307,7 +307,7 @@ def test_builds_from_before_the_backend_field_resume_on_cpu_only(builds, tmp_pat
     """A manifest without ``backend`` (written before the field existed, by the C MuJoCo builder)
     counts as cpu: a cpu resume keeps its shards (they are bit-identical), a warp one is refused."""
     old = _copy_without_field(builds["cpu"], tmp_path / "old", "backend")
-    with pytest.raises(ValueError, match=r"backend: 'cpu' \(on disk\) != 'warp' \(requested\)"):
+    with pytest.raises(ValueError, match=r"backend: stored 'cpu', requested 'warp'"):
         build_pretrain_dataset(old, **WARP_SMALL, **RUNTIME, backend="warp")
     s = build_pretrain_dataset(old, **WARP_SMALL, **RUNTIME)
     assert (s.shards_built, s.shards_skipped, s.complete) == (0, 3, True)

@@ -48,7 +48,7 @@ def test_a_stored_config_resumes_only_unchanged_and_an_older_one_is_refused():
     check = dict(ignore=RESUME_IGNORED, never_allow=RESUME_NEVER_ALLOWED)
     assert check_resume_config(saved, {**saved, "progress": False}, **check) == []
     changed = {**saved, "optim": {**saved["optim"], "lr": 2e-3}}
-    with pytest.raises(ConfigMismatchError, match=r"optim\.lr: checkpoint has 0\.001, this run has 0\.002"):
+    with pytest.raises(ConfigMismatchError, match=r"optim\.lr: stored 0\.001, requested 0\.002"):
         check_resume_config(saved, changed, **check)
     old = json.loads(SHIPPED.read_text())["config"]
     with pytest.raises(OlderArtifact, match=r"step_001002: written by an older clar_rl \(its run config lacks "
@@ -62,8 +62,8 @@ def test_a_stored_config_resumes_only_unchanged_and_an_older_one_is_refused():
         ({"optim": {"lr": 0}}, r"optim\.lr must be a finite number > 0"),
         ({"optim": {"total_steps": 2.5}}, r"optim\.total_steps must be an integer >= 1, or null for device_defaults; got 2\.5"),
         ({"optim": {"betas": [0.9]}}, r"optim\.betas must be two numbers"),
-        ({"optim": {"lrate": 1e-3}}, r"unknown pre-training config field optim\.lrate; valid optim fields: lr, weight_decay"),
-        ({"epochs": 3}, r"unknown pre-training config field epochs; valid top-level fields: model, ablation"),
+        ({"optim": {"lrate": 1e-3}}, r"unknown pre-training config fields \['optim\.lrate'\]; valid: \['lr', 'weight_decay'"),
+        ({"epochs": 3}, r"unknown pre-training config fields \['epochs'\]; valid: \['model', 'ablation'"),
         ({"model": {"preset": "huge"}}, r"model\.preset must be one of base, small, tiny; got 'huge'"),
         ({"model": {"preset": "tiny", "width": 8}}, r"unknown model field model\.width; valid: preset, num_groups"),
         ({"mask_ratio": 1.0}, r"mask_ratio must be in \(0, 1\)"),
@@ -71,7 +71,8 @@ def test_a_stored_config_resumes_only_unchanged_and_an_older_one_is_refused():
         ({"resume": "yes"}, r"resume must be true or false, got 'yes'"),
         ({"ablation": {"use_mae": 1}}, r"ablation\.use_mae must be true or false"),
         ({"data": {"num_points": 0}}, r"data\.num_points must be an integer >= 1; got 0"),
-        ({"device_defaults": {"cpu": {"total_steps": 3}}}, r"device_defaults\.cpu lacks batch_size, checkpoint_every, warmup_steps"),
+        ({"device_defaults": {"cpu": {"total_steps": 3}}}, r"device_defaults\.cpu\.warmup_steps, device_defaults\.cpu\.batch_size, device_defaults\.cpu\.checkpoint_every "
+                                                         r"are missing: give all of"),
         ({"teacher": "scratch"}, r"teacher must be a TeacherSettings or a mapping of its fields; got 'scratch'"),
         ({"data": {"source": "s3"}}, r"data\.source must be one of disk, stream; got 's3'"),
     ],

@@ -121,17 +121,17 @@ def test_check_identity_names_every_field_and_the_fix():
         check_identity(stored, {"cameras": ["corner2"], "size": {"h": 64, "w": 128}, "steps": 200},
                        what="set X was made otherwise", fix="use another folder")
     msg = str(err.value)
-    assert msg == ("set X was made otherwise: cameras: stored ['corner'], requested ['corner2']; "
-                   "size.h: stored 128, requested 64. use another folder")
+    assert msg == ("set X was made otherwise:\n  cameras: stored ['corner'], requested ['corner2']\n"
+                   "  size.h: stored 128, requested 64\nuse another folder")
     assert [d.field for d in err.value.differences] == ["cameras", "size.h"]
     # allowed on purpose: returned; never-changeable fields refused even when allowed
     acc = check_identity(stored, {**stored, "steps": 300}, what="w", allow=["steps"])
     assert [(d.field, d.stored, d.requested) for d in acc] == [("steps", 200, 300)]
     with pytest.raises(ArtifactMismatch) as err:
         check_identity(stored, {**stored, "size": {"h": 1, "w": 128}, "steps": 1}, what="w", allow=["size"],
-                       never=["size"], fix="allow=[{fields}]", never_fix="Fields under {never} cannot be changed.")
-    assert str(err.value) == ("w: size.h: stored 128, requested 1; steps: stored 200, requested 1. allow=[steps] "
-                              "Fields under ['size'] cannot be changed.")
+                       never=["size"], fix="allow=[{fields}]")
+    assert str(err.value) == ("w:\n  size.h: stored 128, requested 1\n  steps: stored 200, requested 1\nallow=[steps] "
+                              "Fields under ['size'] cannot be changed (the stored weights would not fit).")
     # a missing field reads as <absent>
     with pytest.raises(ArtifactMismatch, match="backend: stored '<absent>', requested 'cpu'"):
         check_identity({"a": 1}, {"a": 1, "backend": "cpu"}, what="w")

@@ -248,8 +248,8 @@ def test_held_out_is_fixed_and_independent_of_worlds(source):
 # Config, recipe hook, prefetcher
 # ------------------------------------------------------------------------------------------------
 def test_bad_config_is_named():
-    with pytest.raises(ValueError, match=r"unknown stream config field\(s\) \['wrolds'\].*'worlds'"):
-        StreamConfig.from_mapping({"wrolds": 4})
+    with pytest.raises(ValueError, match=r"unknown stream config fields \['wrolds'\].*'worlds'"):
+        StreamConfig.from_dict({"wrolds": 4})
     with pytest.raises(ValueError, match="random_action_frac must be a finite number in"):
         StreamConfig(tasks=("reach",), random_action_frac=1.5)
     with pytest.raises(ValueError, match="worlds must be an integer >= 1"):
@@ -487,7 +487,7 @@ def test_runs_from_before_data_source_resume_on_disk_only(tmp_path):
     m = json.loads(manifest.read_text())
     del m["config"]["data"]["source"], m["config"]["data"]["stream"]  # as written before the fields
     manifest.write_text(json.dumps(m))
-    with pytest.raises(ValueError, match=r"data\.source: checkpoint has 'disk', this run has 'stream'"):
+    with pytest.raises(ValueError, match=r"data\.source: stored 'disk', requested 'stream'"):
         run(base + ["resume=true", "data.source=stream"], builder=lambda cfg: (data, []))
     assert run(base + ["resume=true"]).step == 2
 

@@ -676,8 +676,8 @@ def test_resume_refuses_a_changed_config_naming_each_field_and_keeps_the_record(
     before = record.read_bytes()
     assert b"total_steps: 4" in before
     # a changed lr and total_steps: refused, both named with both values
-    with pytest.raises(ValueError, match=r"(?s)optim\.lr: checkpoint has 0\.001, this run has 0\.002.*optim\.total_steps: "
-                                         r"checkpoint has 4, this run has 6.*resume_allow_changes=\[optim\.lr,optim\.total_steps\]"):
+    with pytest.raises(ValueError, match=r"(?s)optim\.lr: stored 0\.001, requested 0\.002.*optim\.total_steps: "
+                                         r"stored 4, requested 6.*resume_allow_changes=\[optim\.lr,optim\.total_steps\]"):
         _stand_in_run(base + ["resume=true", "optim.lr=2e-3", "optim.total_steps=6"], data)
     # another model preset: says which preset the checkpoint has; cannot be allowed
     with pytest.raises(ValueError, match=r"model preset 'small': resume with model=small"):

@@ -55,7 +55,8 @@ from clar_rl.envs import EVAL_TASKS, MetaWorldEnv, normalize_task, task_model
 from clar_rl.envs.actions import check_action
 from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
 from clar_rl.envs.tasks import ALL_TASKS
-from clar_rl.transforms.cloud_spec import CloudSpec, check_int
+from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.core.config import check_int
 
 __all__ = [
     "DEMO_SEED_RANGE",

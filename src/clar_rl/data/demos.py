@@ -43,13 +43,12 @@ task, never skipped.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import shlex
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +57,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from clar_rl.core import keys
+from clar_rl.core.config import Config, check_int, setting
 from clar_rl.envs import ALL_TASKS, EVAL_TASKS, BatchedScriptedExpert, ScriptedExpert, batched_expert, normalize_task
 from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
 from clar_rl.envs.experts import batched_expert_action
@@ -80,7 +80,7 @@ from clar_rl.storage.store import (
     remove_stale_tmp,
     write_memmap,
 )
-from clar_rl.transforms.cloud_spec import CloudSpec, check_int
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 __all__ = [
     "DEMO_FORMAT_VERSION",
@@ -158,7 +158,7 @@ def check_tasks(tasks: Any, name: str = "tasks") -> list[str]:
 
 
 @dataclass
-class DemoConfig:
+class DemoConfig(Config):
     """What to collect (see ``recipes/config/collect.yaml``).
 
     The cloud settings are flat fields (Hydra overrides: ``cameras=[corner] num_points=512``);
@@ -166,25 +166,29 @@ class DemoConfig:
     the spec that the config has, by name), which is what the collection passes on.
     """
 
-    tasks: list[str]
+    NAME = "collect"
+
+    tasks: list[str] = setting()
     out_dir: str = "data/demos"
     episodes: int = 30          # kept (successful) episodes per task
-    steps: int = 200            # steps per episode
-    cameras: list[str] = field(default_factory=lambda: ["corner"])
-    height: int = 128
-    width: int = 128
-    num_points: int = 1024
-    crop: dict | None = None
-    colors: bool = False
+    steps: int = setting(200, identity=lambda c: int(c.steps))  # steps per episode
+    cameras: list[str] = setting(factory=lambda: ["corner"], identity=True)
+    height: int = setting(128, identity=True)
+    width: int = setting(128, identity=True)
+    num_points: int = setting(1024, identity=True)
+    crop: dict | None = setting(None, identity=True)
+    colors: bool = setting(False, identity=True)
     envs_per_task: int = 0      # episodes tried per task per round; 0: episodes + 20 %
     max_attempts: int = 0       # per task; 0: 3 x episodes
     num_workers: int = 1
     device: str | None = None   # render device (and the warp backend's physics device)
     fps_backend: str = "auto"
-    backend: str = DEFAULT_BACKEND  # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU)
-    sitegroup: list[int] = field(default_factory=lambda: list(MUJOCO_SITEGROUP))  # sites drawn (MuJoCo's)
+    # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU); recorded as resolved
+    backend: str = setting(DEFAULT_BACKEND, identity=lambda c: str(c.physics_backend()))
+    sitegroup: list[int] = setting(factory=lambda: list(MUJOCO_SITEGROUP), identity=True)  # sites drawn (MuJoCo's)
     # cameras orbited by drawn offsets, per episode or per step (clar_rl.data.demo_cameras); None: as named
-    camera_randomization: CameraRandomization | None = None
+    camera_randomization: CameraRandomization | None = setting(
+        None, identity=lambda c: c.camera_randomization and c.camera_randomization.to_dict())
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
@@ -205,15 +209,6 @@ class DemoConfig:
         for name, value in cloud.to_dict().items():
             setattr(self, name, value)
 
-    @classmethod
-    def from_dict(cls, d: Any, where: str = "") -> "DemoConfig":
-        """From the mapping of ``collect.yaml`` (``hydra`` ignored; ``where``: the group's name in a
-        larger config, e.g. ``demo`` in the tables'); an unknown field is an error naming it."""
-        from clar_rl.transforms.cloud_spec import check_fields
-
-        d = {k: v for k, v in dict(d).items() if k != "hydra"}
-        return cls(**check_fields(where, d, [f.name for f in dataclasses.fields(cls)], "collect"))
-
     @property
     def cloud(self) -> CloudSpec:
         """The cloud settings as one :class:`~clar_rl.transforms.cloud_spec.CloudSpec`."""
@@ -224,14 +219,10 @@ class DemoConfig:
         return Backend.parse(self.backend, self.tasks, self.device)
 
     def identity(self) -> dict[str, Any]:
-        """The fields that define the data (compared on reuse): the cloud's
-        (:meth:`CloudSpec.to_dict`), the episodes', and ``backend``, the resolved one: C MuJoCo and
-        mujoco-warp trajectories differ, so a set is never extended with the other."""
-        return {
-            **self.cloud.to_dict(), "steps": int(self.steps), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION,
-            "backend": str(self.physics_backend()),
-            "camera_randomization": self.camera_randomization and self.camera_randomization.to_dict(),
-        }
+        """The fields that define the data (compared on reuse; marked ``identity``): the cloud's, the
+        episodes', and ``backend``, the resolved one (C MuJoCo and mujoco-warp trajectories differ,
+        so a set is never extended with the other); with the expert and the format."""
+        return {**super().identity(), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION}
 
 
 def _hydra_value(path: str | Path) -> str:
@@ -264,7 +255,7 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
 
 def stored_cloud(identity: dict[str, Any]) -> CloudSpec:
     """The cloud settings a demo set was made with (``identity`` as :func:`read_identity` returns it)."""
-    return CloudSpec.from_dict(identity)
+    return CloudSpec.from_record(identity)
 
 
 def stored_sitegroup(identity: dict[str, Any]) -> list[int]:
@@ -275,7 +266,7 @@ def stored_sitegroup(identity: dict[str, Any]) -> list[int]:
 def _check_identity(root: Path, stored: dict[str, Any], requested: dict[str, Any], fields: Sequence[str], fix: str) -> None:
     """The one identity check (:func:`clar_rl.storage.store.check_identity`)."""
     check_identity(stored, requested, what=f"demo set {root} was made with different settings", fields=fields,
-                   line="{field}: requested {requested!r}, stored {stored!r}", fix=fix, error=DemoSetMismatch)
+                   fix=fix, error=DemoSetMismatch)
 
 
 def _check_root(root: Path, identity: dict[str, Any]) -> None:

@@ -568,12 +568,10 @@ def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None)
     t0 = time.perf_counter()
     try:
         writer.open()
-    except ValueError as err:
-        if backend == "auto" and "backend:" in str(err):
+    except ArtifactMismatch as err:
+        if backend == "auto" and any(d.field == "backend" for d in err.differences):
             msg = f"{err}\n(backend='auto' resolved to {cfg.backend!r} on render device {device!r})"
-            if isinstance(err, ArtifactMismatch):
-                raise ArtifactMismatch(msg, err.differences) from None
-            raise ValueError(msg) from None
+            raise ArtifactMismatch(msg, err.differences) from None
         raise
     todo = writer.missing()
     skipped = writer.num_shards - len(todo)

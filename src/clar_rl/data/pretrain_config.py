@@ -12,15 +12,14 @@ the on-disk format :mod:`clar_rl.data.shards`. :class:`StreamConfig` is the stre
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from clar_rl.core.config import Config, setting
 from clar_rl.envs.backend import DEFAULT_BACKEND
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 
@@ -28,7 +27,7 @@ __all__ = ["CameraRandomization", "PretrainDataConfig", "PretrainBuildConfig", "
 
 
 @dataclass(frozen=True)
-class CameraRandomization:
+class CameraRandomization(Config):
     """Look-at cameras sampled around the workspace, independently per view and per sample.
 
     Position = ``target + radius * (cos(el) cos(az), cos(el) sin(az), sin(el))`` in the world frame,
@@ -55,8 +54,10 @@ class CameraRandomization:
     target_jitter: float = 0.05
     fovy_deg: float | None = None
 
+    NAME = "camera"
+
     def validate(self) -> None:
-        from clar_rl.transforms.cloud_spec import check_number
+        from clar_rl.core.config import check_number
 
         for name in ("azimuth_deg", "elevation_deg", "radius"):
             value = getattr(self, name)
@@ -83,17 +84,8 @@ class CameraRandomization:
             raise ValueError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
 
 
-def _camera(d: Mapping[str, Any]) -> CameraRandomization:
-    """A :class:`CameraRandomization` from a (YAML) mapping; an unknown name is an error listing the valid ones."""
-    names = [f.name for f in dataclasses.fields(CameraRandomization)]
-    unknown = sorted(set(d) - set(names))
-    if unknown:
-        raise ValueError(f"unknown camera field(s) {unknown}; valid: {names}")
-    return CameraRandomization(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in d.items()})
-
-
 @dataclass(frozen=True)
-class SampleFields:
+class SampleFields(Config):
     """The fields that define rendered pre-training samples, shared by a disk build
     (:class:`PretrainDataConfig`, where each is described) and the stream (:class:`StreamConfig`)."""
 
@@ -115,10 +107,6 @@ class SampleFields:
     @property
     def frames_per_episode(self) -> int:
         return math.ceil(self.steps_per_episode / self.frame_stride)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (lists for tuples): what a manifest stores and compares."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
 @dataclass(frozen=True)
@@ -161,15 +149,21 @@ class PretrainDataConfig(SampleFields):
     episodes_per_task: int = 1
     shard_size: int = 512
 
+    NAME = "pre-training data"
+
     def __post_init__(self) -> None:
         from clar_rl.envs.tasks import PRETRAIN_TASKS, normalize_task
 
         tasks = tuple(normalize_task(t) for t in (self.tasks or PRETRAIN_TASKS))
         object.__setattr__(self, "tasks", tasks)
         object.__setattr__(self, "sitegroup", check_sitegroup(self.sitegroup))
-        if isinstance(self.camera, Mapping):
-            object.__setattr__(self, "camera", _camera(self.camera))
+        self.groups_from_mappings()
         self.validate()
+
+    @classmethod
+    def _fill(cls, d: dict[str, Any]) -> dict[str, Any]:
+        """``camera: null`` (YAML): the default cameras."""
+        return {k: v for k, v in d.items() if not (k == "camera" and v is None)}
 
     def validate(self) -> None:
         if len(set(self.tasks)) != len(self.tasks):
@@ -185,7 +179,7 @@ class PretrainDataConfig(SampleFields):
                 raise ValueError(f"{name} must be >= 1, got {value}")
         if not 1 <= self.steps_per_episode <= 200:
             raise ValueError(f"steps_per_episode must be in [1, 200] (the paper's episodes), got {self.steps_per_episode}")
-        from clar_rl.transforms.cloud_spec import check_int, check_number
+        from clar_rl.core.config import check_int, check_number
 
         check_number("action_noise", self.action_noise, low=0.0)
         check_number("perturb_prob", self.perturb_prob, low=0.0, high=1.0)
@@ -227,20 +221,10 @@ class PretrainDataConfig(SampleFields):
         task, episode = divmod(episode_global, self.episodes_per_task)
         return task, episode, frame
 
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> PretrainDataConfig:
-        """The config of a stored data set (:meth:`to_dict`'s form, every field; one that lacks a
-        field was written by an older clar_rl: ``ValueError`` naming the fields)."""
-        data = dict(data)
-        missing = [f.name for f in dataclasses.fields(cls) if f.name not in data]
-        if missing:
-            raise ValueError(f"a stored pre-training data config lacks {', '.join(missing)}")
-        data["tasks"] = tuple(data["tasks"] or ())
-        return cls(**data)
 
 
 @dataclass(frozen=True)
-class PretrainBuildConfig:
+class PretrainBuildConfig(Config):
     """One build (or resume) of a MetaWorld pre-training data set: :func:`clar_rl.data.pretrain.run`.
 
     Flat as ``recipes/config/build_pretrain_data.yaml`` is (:meth:`from_dict`): ``data`` holds the
@@ -261,8 +245,8 @@ class PretrainBuildConfig:
         progress: tqdm bar over samples.
     """
 
-    out_dir: str
-    data: PretrainDataConfig = field(default_factory=PretrainDataConfig)
+    out_dir: str = setting(missing="name the data set's folder, e.g. out_dir=data/pretrain_small")
+    data: PretrainDataConfig = setting(factory=PretrainDataConfig, inline=True)
     device: str | None = None
     num_envs: int = 8
     max_shards: int | None = None
@@ -271,18 +255,16 @@ class PretrainBuildConfig:
 
     #: run options: the fields that are not the data set's
     RUNTIME = ("device", "num_envs", "max_shards", "num_threads", "progress")
+    NAME = "build_pretrain_data"
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
-        from clar_rl.transforms.cloud_spec import check_bool, check_int
+        from clar_rl.core.config import check_bool, check_int
 
         if not isinstance(self.out_dir, (str, Path)) or not str(self.out_dir):
             raise ValueError(f"out_dir must be a folder path, got {self.out_dir!r}")
         object.__setattr__(self, "out_dir", str(self.out_dir))
-        if isinstance(self.data, Mapping):
-            object.__setattr__(self, "data", PretrainDataConfig(**_data_fields(self.data)))
-        elif not isinstance(self.data, PretrainDataConfig):
-            raise ValueError(f"data must be a PretrainDataConfig or a mapping of its fields, got {type(self.data).__name__}")
+        self.groups_from_mappings()
         object.__setattr__(self, "num_envs", check_int("num_envs", self.num_envs, low=1))
         object.__setattr__(self, "max_shards", check_int("max_shards", self.max_shards, low=0, none="no limit"))
         object.__setattr__(self, "num_threads", check_int("num_threads", self.num_threads, low=1,
@@ -290,39 +272,6 @@ class PretrainBuildConfig:
         if self.device is not None and not isinstance(self.device, str):
             raise ValueError(f"device must be a torch device name (cpu, cuda, cuda:1) or null, got {self.device!r}")
         object.__setattr__(self, "progress", check_bool("progress", self.progress))
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> PretrainBuildConfig:
-        """From the flat mapping of ``build_pretrain_data.yaml`` (data fields and run options side by
-        side; ``hydra`` ignored). An unknown name is an error listing the valid ones."""
-        d = {k: v for k, v in dict(d).items() if k != "hydra"}
-        data_names = [f.name for f in dataclasses.fields(PretrainDataConfig)]
-        valid = ["out_dir", *data_names, *cls.RUNTIME]
-        unknown = sorted(set(d) - set(valid))
-        if unknown:
-            raise ValueError(f"unknown build_pretrain_data config field(s) {unknown}; valid: {valid}")
-        if "out_dir" not in d:
-            raise ValueError("out_dir is missing: name the data set's folder, e.g. out_dir=data/pretrain_small")
-        return cls(out_dir=d["out_dir"], data={k: d[k] for k in data_names if k in d},
-                   **{k: d[k] for k in cls.RUNTIME if k in d})
-
-    def to_dict(self) -> dict[str, Any]:
-        """The flat mapping :meth:`from_dict` reads (JSON-ready: lists for tuples)."""
-        return {"out_dir": self.out_dir, **self.data.to_dict(), **{k: getattr(self, k) for k in self.RUNTIME}}
-
-
-def _data_fields(data: Mapping[str, Any]) -> dict[str, Any]:
-    """A mapping of :class:`PretrainDataConfig` fields as the dataclass takes them (YAML lists and
-    ``tasks: null`` -> tuples; ``camera: null`` -> the default cameras)."""
-    out = dict(data)
-    names = [f.name for f in dataclasses.fields(PretrainDataConfig)]
-    unknown = sorted(set(out) - set(names))
-    if unknown:
-        raise ValueError(f"unknown data config field(s) {unknown}; valid: {names}")
-    out["tasks"] = tuple(out.get("tasks") or ())
-    if out.get("camera") is None:
-        out.pop("camera", None)
-    return out
 
 
 @dataclass(frozen=True)
@@ -356,14 +305,15 @@ class StreamConfig(SampleFields):
     random_action_frac: float = 0.1
     mix_chunks: int = 4
 
+    NAME = "stream"
+
     def __post_init__(self) -> None:
-        if isinstance(self.camera, Mapping):
-            object.__setattr__(self, "camera", _camera(self.camera))
+        self.groups_from_mappings()
         for name in ("worlds", "views_per_episode", "mix_chunks"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        from clar_rl.transforms.cloud_spec import check_number
+        from clar_rl.core.config import check_number
 
         check_number("random_action_frac", self.random_action_frac, low=0.0, high=1.0)
         object.__setattr__(self, "tasks", self.data_config().tasks)  # normalised, and every other field checked
@@ -379,19 +329,9 @@ class StreamConfig(SampleFields):
         return self.frames_per_episode * self.views_per_episode
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any] | None) -> StreamConfig:
-        """From a (Hydra) mapping: entries that are ``None`` take the defaults; an unknown name is an
-        error that lists the fields."""
-        data = {k: v for k, v in dict(data or {}).items() if v is not None}
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(data) - set(names))
-        if unknown:
-            raise ValueError(f"unknown stream config field(s) {unknown}; the fields are {names}")
-        if "tasks" in data:
-            data["tasks"] = tuple(data["tasks"])
-        if "sitegroup" in data:
-            data["sitegroup"] = tuple(data["sitegroup"])
-        return cls(**data)
+    def _fill(cls, d: dict[str, Any]) -> dict[str, Any]:
+        """Entries that are ``None`` (the YAML's ``data.stream``) take the defaults."""
+        return {k: v for k, v in d.items() if v is not None}
 
 
 @dataclass

@@ -165,9 +165,8 @@ class ShardedDatasetWriter:
                                     "another out_dir, or delete this one to rebuild")
             check_identity(
                 old.get("config") or {}, self.config,
-                what=f"{self.out_dir} already holds a data set built with another config; differing fields",
-                line="{field}: {stored!r} (on disk) != {requested!r} (requested)", head=":\n  ", join="\n  ",
-                tail="\n", fix="use another out_dir, or delete this one to rebuild",
+                what=f"{self.out_dir} already holds a data set built with another config (stored)",
+                fix="Use another out_dir, or delete this one to rebuild.",
             )
         elif not manifest_path.exists():
             visible = [p.name for p in self.out_dir.iterdir() if not p.name.startswith(".")]
@@ -368,7 +367,7 @@ class PretrainDataset:
         ``{scene, timestamp}`` for RH20T conversions (when the layout records them)."""
         layout = self.layout
         if layout.get("source") == "metaworld":
-            cfg = PretrainDataConfig.from_dict(self.config)
+            cfg = PretrainDataConfig.from_dict(self.config, complete=True)
             t, e, f = cfg.locate(self._global_index(index))
             return {"task": cfg.tasks[t], "episode": e, "step": f * cfg.frame_stride}
         shard, local = self._locate(torch.tensor([index]))

@@ -106,7 +106,7 @@ class StreamingPretrainSource:
                  rank: int = 0, world_size: int = 1) -> None:
         from clar_rl.envs import default_render_device
 
-        self.cfg = cfg if isinstance(cfg, StreamConfig) else StreamConfig.from_mapping(cfg)
+        self.cfg = cfg if isinstance(cfg, StreamConfig) else StreamConfig.from_dict(cfg or {})
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} outside world_size {world_size}")
         self.device = device or default_render_device()
@@ -498,7 +498,7 @@ def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[
         device = default_render_device()
         if device == "cuda" and "LOCAL_RANK" in os.environ:
             device = f"cuda:{int(os.environ['LOCAL_RANK'])}"
-    source = StreamingPretrainSource(StreamConfig.from_mapping(fields), device=device, rank=get_rank(),
+    source = StreamingPretrainSource(StreamConfig.from_dict(fields), device=device, rank=get_rank(),
                                      world_size=get_world_size())
     stream = StreamData(source, int(cfg["optim"]["batch_size"]), prefetch=2 if prefetch is None else int(prefetch))
     return stream, source.task_records()

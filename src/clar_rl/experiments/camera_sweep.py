@@ -86,7 +86,7 @@ class CameraSweepConfig:
             raise ValueError(f"extra must be a mapping recorded with every point (e.g. extra={{encoder: clar_frozen}}), got {self.extra!r}")
         if self.which not in ("best", "last"):
             raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
-        from clar_rl.transforms.cloud_spec import check_bool
+        from clar_rl.core.config import check_bool
 
         self.progress = check_bool("progress", self.progress)
         if self.grid not in GRIDS:

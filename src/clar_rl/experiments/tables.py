@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from clar_rl.core.config import Config, check_bool, check_int
 from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
 from clar_rl.stages.bc import (
@@ -32,7 +33,6 @@ from clar_rl.stages.bc import (
 )
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
 from clar_rl.storage.store import owned_dir
-from clar_rl.transforms.cloud_spec import check_bool, check_fields, check_int
 
 __all__ = ["PAPER", "SETTING_NOTE", "MAIN_ROWS", "DEFAULT_MAIN_ROWS", "main_table", "perspective_table",
            "multitask_table", "ablation_table", "baselines_table", "group_rows", "row_encoder", "expert_success",
@@ -540,12 +540,14 @@ TABLES = ("main", "perspective", "multitask", "ablation", "baselines")
 
 
 @dataclasses.dataclass
-class TablesConfig:
+class TablesConfig(Config):
     """Which table to make and how (``recipes/config/experiments.yaml`` holds the defaults).
 
     ``demo`` / ``bc``: the demo collection and the BC runs every cell shares; their tasks, demo
     folder and run dirs are set per table. ``collect_only``: only collect the table's demos (every
     stage resumes anyway; splits a table across calls with a time limit)."""
+
+    NAME = "experiments"
 
     demo: DemoConfig
     bc: BCConfig
@@ -588,17 +590,14 @@ class TablesConfig:
             raise ValueError("seeds is empty: give the BC seeds of every cell, e.g. seeds=[0,1,2]")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TablesConfig":
-        """From the plain mapping of ``experiments.yaml`` (``demo`` / ``bc`` as mappings of their fields)."""
-        d = dict(d)
-        d.pop("hydra", None)
-        d = check_fields("", d, [f.name for f in dataclasses.fields(cls)], "experiments")
-        # placeholder tasks and folders: every table sets its own (``tasks=['reach']`` only makes them valid)
-        demo = DemoConfig.from_dict({"tasks": ["reach"], **(d.pop("demo", None) or {})}, "demo")
+    def _fill(cls, d: dict[str, Any]) -> dict[str, Any]:
+        """``demo`` / ``bc`` with placeholder tasks and folders: every table sets its own
+        (``tasks=['reach']`` only makes them valid)."""
+        demo = {"tasks": ["reach"], **(d.get("demo") or {})}
         out = str(d.get("out_dir", "outputs/experiments/main"))
-        bc = BCConfig.from_dict({"tasks": ["reach"], "demos": demo.out_dir, "run_dir": str(Path(out) / "run"),
-                                 **(d.pop("bc", None) or {})}, "bc")
-        return cls(demo=demo, bc=bc, **d)
+        bc = {"tasks": ["reach"], "demos": demo.get("out_dir", "data/demos"), "run_dir": str(Path(out) / "run"),
+              **(d.get("bc") or {})}
+        return {**d, "demo": demo, "bc": bc}
 
     def collect_tasks(self) -> list[str]:
         """The tasks whose demos the table trains on (``collect_only``)."""

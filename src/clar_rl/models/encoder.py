@@ -140,12 +140,6 @@ class CLAREncoderConfig:
             raise ValueError(f"unknown encoder preset {name!r}; choices: {sorted(cls.PRESETS)}")
         return cls(**{**cls.PRESETS[name], **overrides})
 
-    @classmethod
-    def from_dict(cls, cfg: Mapping[str, Any] | None) -> CLAREncoderConfig:
-        """``{"preset": "small", "drop_path_rate": 0.0, ...}`` -> config (preset defaults to base)."""
-        cfg = dict(cfg or {})
-        return cls.preset(cfg.pop("preset", "base"), **cfg)
-
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 

@@ -36,7 +36,6 @@ Choices the paper leaves open, made here and documented where they are implement
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -47,6 +46,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from clar_rl.core import keys
+from clar_rl.core.config import Config
 from clar_rl.core.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
 from clar_rl.models.contrastive import LOGIT_SCALE_INIT, LogitScale, info_nce
 from clar_rl.models.encoder import (
@@ -136,7 +136,7 @@ class MAEDecoder(nn.Module):
 
 
 @dataclass
-class CLARPretrainConfig:
+class CLARPretrainConfig(Config):
     """Loss weights, switches and local-alignment settings.
 
     mask_ratio: MAE mask ratio (paper 0.6-0.8; Point-MAE 0.6).
@@ -182,14 +182,7 @@ class CLARPretrainConfig:
     logit_scale_init: float = LOGIT_SCALE_INIT
     shared_logit_scale: bool = True
 
-    @classmethod
-    def from_dict(cls, cfg: Mapping[str, Any] | None) -> CLARPretrainConfig:
-        cfg = dict(cfg or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(cfg) - names)
-        if unknown:
-            raise ValueError(f"unknown pre-training options {unknown}; known: {sorted(names)}")
-        return cls(**cfg)
+    NAME = "pre-training options"
 
     def __post_init__(self) -> None:
         if self.local_negatives not in LOCAL_NEGATIVES:
@@ -572,7 +565,7 @@ def build_pretrainer(
 ) -> CLARPretrainer:
     """Build the pre-trainer from a plain / OmegaConf mapping::
 
-        encoder: {preset: small, drop_path_rate: 0.1}        # CLAREncoderConfig.from_dict
+        encoder: {preset: small, drop_path_rate: 0.1}        # CLAREncoderConfig.preset (default base)
         pretrain: {mask_ratio: 0.6, use_local: true, ...}   # CLARPretrainConfig.from_dict
         image_teacher: {kind: scratch, global_dim: 256}     # teachers.build_image_teacher
         text_teacher: {kind: minilm}                        # teachers.build_text_teacher ("none": no L_PT)
@@ -581,11 +574,12 @@ def build_pretrainer(
     once into the pre-trainer's task table (``set_task_text_features``).
     """
     cfg = _to_plain(cfg)
+    encoder = dict(cfg.get("encoder") or {})
     image_teacher = teachers.build_image_teacher(cfg.get("image_teacher") or {"kind": "scratch"})
     text_teacher = teachers.build_text_teacher(cfg.get("text_teacher") or {"kind": "none"})
     model = CLARPretrainer(
-        CLARPretrainConfig.from_dict(cfg.get("pretrain")),
-        CLAREncoderConfig.from_dict(cfg.get("encoder")),
+        CLARPretrainConfig.from_dict(cfg.get("pretrain") or {}),
+        CLAREncoderConfig.preset(encoder.pop("preset", "base"), **encoder),
         image_teacher=image_teacher,
         text_dim=text_teacher.dim if text_teacher is not None else None,
     )

@@ -24,11 +24,12 @@ from typing import Any
 import torch
 
 from clar_rl.core import keys
+from clar_rl.core.config import Config, check_bool, check_int
 from clar_rl.core.plotting import save_cloud_png
 from clar_rl.data.demos import TaskExperts, check_tasks
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.storage.manifest import MANIFEST_NAME, write_manifest
-from clar_rl.transforms.cloud_spec import check_bool, check_cameras, check_device, check_fields, check_int
+from clar_rl.transforms.cloud_spec import check_cameras, check_device
 
 __all__ = ["DemoRunConfig", "run", "DEMO_RUN_KIND", "DEMO_RUN_FILES"]
 
@@ -38,8 +39,10 @@ DEMO_RUN_FILES = ("manifest.json", "demo.rrd", "cloud.png", "summary.md", "summa
 
 
 @dataclass
-class DemoRunConfig:
+class DemoRunConfig(Config):
     """What to render (``recipes/config/demo.yaml`` holds the same defaults)."""
+
+    NAME = "demo"
 
     task: str = "assembly"
     cameras: list[str] = field(default_factory=lambda: ["corner", "corner2", "corner3"])
@@ -68,11 +71,6 @@ class DemoRunConfig:
         self.device = check_device("device", self.device, auto=False, none="cuda if Warp sees a GPU, else cpu")
         if not isinstance(self.out_dir, str) or not self.out_dir.strip():
             raise ValueError(f"out_dir must name the folder the demo writes, e.g. out_dir=outputs/demo; got {self.out_dir!r}")
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DemoRunConfig":
-        return cls(**check_fields("", {k: v for k, v in d.items() if k != "hydra"},
-                                  [f.name for f in dataclasses.fields(cls)], "demo"))
 
 
 def run(cfg: DemoRunConfig) -> dict[str, Any]:

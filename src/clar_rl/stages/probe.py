@@ -235,7 +235,7 @@ class ProbeConfig:
 
     def __post_init__(self) -> None:
         from clar_rl.data.demos import check_tasks
-        from clar_rl.transforms.cloud_spec import check_int
+        from clar_rl.core.config import check_int
 
         self.tasks = check_tasks(self.tasks)
         self.num_val = check_int("num_val", self.num_val, low=1)
@@ -246,7 +246,7 @@ class ProbeConfig:
         self.feature_batch = check_int("feature_batch", self.feature_batch, low=1)
         self.random_seed = check_int("random_seed", self.random_seed, low=0)
         self.alphas = _check_alphas(self.alphas)
-        from clar_rl.transforms.cloud_spec import check_bool
+        from clar_rl.core.config import check_bool
 
         self.progress = check_bool("progress", self.progress)
         if not self.checkpoint or not Path(self.checkpoint).exists():

@@ -451,13 +451,8 @@ def check_identity(
     fix: str = "",
     allow: Iterable[str] = (),
     never: Iterable[str] = (),
-    never_fix: str = "Fields under {never} cannot be changed.",
     fields: Iterable[str] | None = None,
     ignore: Iterable[str] = (),
-    line: str = "{field}: stored {stored!r}, requested {requested!r}",
-    head: str = ": ",
-    join: str = "; ",
-    tail: str = ". ",
     hints: Sequence[str] = (),
     error: type[ArtifactMismatch] = ArtifactMismatch,
 ) -> list[Difference]:
@@ -466,23 +461,28 @@ def check_identity(
     A differing field is accepted when it is equal to or under an entry of ``allow`` (a deliberate,
     recorded change, e.g. ``resume_allow_changes=[epochs]``), unless it is under ``never`` (e.g. the
     model's shape: the stored weights would not fit). Returns the accepted differences; raises
-    ``error`` (an :class:`ArtifactMismatch`) for the others, with the message
-    ``what + head + join(lines) + tail + hints + fix`` where ``fix`` may name the refused fields
-    that could be allowed as ``{fields}`` (comma-separated) and ``never_fix`` the ``{never}`` list.
+    ``error`` (an :class:`ArtifactMismatch`) for the others, in the one message format::
+
+        <what>:
+          <field>: stored <value>, requested <value>
+        <hints> <fix> Fields under [<never>] cannot be changed (the stored weights would not fit).
+
+    where ``fix`` may name the refused fields that could be allowed as ``{fields}`` (comma-separated)
+    and the last sentence appears when a field under ``never`` is refused.
     """
     allow, never = tuple(allow), tuple(never)
     diffs = differences(stored, requested, fields=fields, ignore=ignore)
     refused = [d for d in diffs if not _under(d.field, allow) or _under(d.field, never)]
     if not refused:
         return diffs
-    lines = join.join(line.format(field=d.field, stored=d.stored, requested=d.requested) for d in refused)
+    lines = "".join(f"\n  {d.field}: stored {d.stored!r}, requested {d.requested!r}" for d in refused)
     advice = list(hints)
     allowable = [d.field for d in refused if not _under(d.field, never)]
     if allowable and fix:
         advice.append(fix.format(fields=",".join(allowable)))
-    if len(allowable) < len(refused) and never_fix:
-        advice.append(never_fix.format(never=list(never)))
-    raise error(f"{what}{head}{lines}{tail}{' '.join(advice)}".rstrip(), refused)
+    if len(allowable) < len(refused):
+        advice.append(f"Fields under {list(never)} cannot be changed (the stored weights would not fit).")
+    raise error(f"{what}:{lines}\n{' '.join(advice)}".rstrip(), refused)
 
 
 # ----------------------------------------------------------------------------------------------

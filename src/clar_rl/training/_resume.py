@@ -53,10 +53,9 @@ def check_resume_config(
     hints = [f"The checkpoint was trained with model preset {preset[0].stored!r}: resume with model={preset[0].stored}."] if preset else []
     accepted = check_identity(
         saved, current, ignore=ignore, allow=allow, never=never_allow, hints=hints, error=ConfigMismatchError,
-        what=f"cannot resume from checkpoint{where}: this run's config differs from the one it was trained with",
-        line="  {field}: checkpoint has {stored!r}, this run has {requested!r}", head=":\n", join="\n", tail="\n",
+        what=f"cannot resume from checkpoint{where}: this run's config (requested) differs from the one it was "
+             "trained with (stored)",
         fix="Resume with the checkpoint's values (the same overrides as the first run), use a new run_dir, or "
             f"accept the change on purpose with {allow_option}=[{{fields}}].",
-        never_fix="Fields under {never} cannot be changed on resume (the checkpoint's weights would not fit).",
     )
     return [(d.field, d.stored, d.requested) for d in accepted]

@@ -6,7 +6,7 @@ and :func:`~clar_rl.transforms.point_cloud_transforms` take a ``CloudSpec``, nev
 settings that each layer would re-check and re-normalise.
 
 :meth:`CloudSpec.to_dict` gives the fields of a demo set's identity (``cameras`` as a list,
-``sitegroup`` as a list: the manifests' JSON) and :meth:`CloudSpec.from_dict` reads them back
+``sitegroup`` as a list: the manifests' JSON) and :meth:`CloudSpec.from_record` reads them back
 (every field is required: a record without one was written by an older clar_rl).
 
 Adding a cloud setting: give :class:`CloudSpec` the field (with its default and its check in
@@ -23,77 +23,19 @@ module). :class:`Backend` and :func:`normalize_cameras` live in :mod:`clar_rl.en
 from __future__ import annotations
 
 import dataclasses
-import math
-import operator
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from clar_rl.core.config import check_bool, check_int, check_number
 from clar_rl.envs.scene import normalize_cameras
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 
 __all__ = [
     "CloudSpec",
-    "check_bool",
     "check_cameras",
     "check_device",
-    "check_fields",
-    "check_int",
-    "check_number",
 ]
-
-def check_int(name: str, value: Any, *, low: int | None = None, high: int | None = None, none: str | None = None) -> int | None:
-    """``value`` as an int within ``[low, high]``, else ``ValueError`` naming the field and the valid
-    values (bools and non-integers such as 2.5 are refused, never rounded). ``none``: what ``None``
-    means (then ``None`` is valid and returned as is)."""
-    if value is None and none is not None:
-        return None
-    valid = (f">= {low}" if high is None else f"in [{low}, {high}]") if low is not None else f"<= {high}"
-    alt = f", or null for {none}" if none is not None else ""
-    try:
-        if isinstance(value, bool):
-            raise TypeError
-        v = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an integer {valid}{alt}; got {value!r}") from None
-    if (low is not None and v < low) or (high is not None and v > high):
-        raise ValueError(f"{name} must be an integer {valid}{alt}; got {v}")
-    return int(v)
-
-
-def check_number(name: str, value: Any, *, low: float = -math.inf, high: float = math.inf, none: str | None = None,
-                 low_open: bool = False) -> float | None:
-    """``value`` as a finite float within ``[low, high]`` (``(low, high]`` with ``low_open``), else
-    ``ValueError`` naming the field and the valid values (NaN, infinities, bools and strings are
-    refused). ``none``: what ``None`` means (then ``None`` is valid and returned)."""
-    if value is None and none is not None:
-        return None
-    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and \
-        (value > low if low_open else value >= low) and value <= high
-    if not ok:
-        if high < math.inf and low > -math.inf:
-            rng = f" in {'(' if low_open else '['}{low}, {high}]"
-        elif low > -math.inf:
-            rng = f" {'>' if low_open else '>='} {low}"
-        else:
-            rng = f" <= {high}" if high < math.inf else ""
-        alt = f", or null for {none}" if none else ""
-        raise ValueError(f"{name} must be a finite number{rng}{alt}; got {value!r}")
-    return float(value)
-
-
-def check_bool(name: str, value: Any, *, none: str | None = None) -> bool | None:
-    """``value`` when it is ``True`` or ``False``, else ``ValueError`` naming the field: the one
-    place a config flag is read. Strings are refused, never parsed (Hydra hands ``multitask=no``
-    over as the string ``'no'``, which plain Python takes for true). ``none``: what ``None`` means
-    (then ``None`` is valid)."""
-    if value is None and none is not None:
-        return None
-    if not isinstance(value, bool):
-        alt = f", or null for {none}" if none else ""
-        hint = " (write true or false: yes/no/on/off are not read as flags)" if isinstance(value, str) else ""
-        raise ValueError(f"{name} must be true or false{alt}, got {value!r}{hint}")
-    return value
 
 
 def check_device(name: str, value: Any, *, auto: bool = True, none: str | None = None) -> str | None:
@@ -115,20 +57,6 @@ def check_device(name: str, value: Any, *, auto: bool = True, none: str | None =
     if dev.type not in ("cpu", "cuda"):
         raise ValueError(f"{name} must be {valid}; got {value!r}")
     return str(value)
-
-
-def check_fields(where: str, d: Any, valid: Sequence[str], what: str) -> dict[str, Any]:
-    """``d`` as a dict whose keys are all in ``valid``, else ``ValueError`` naming every unknown
-    field by its dotted name (``<where>.<name>``) and the valid ones: the check of a config group's
-    names (a bare ``TypeError`` from a constructor never reaches the user). ``what``: the config's
-    name in the message (``unknown BC config fields ['encoder.foo']; valid: [...]``)."""
-    if not isinstance(d, Mapping):
-        raise ValueError(f"{where or what} must be a mapping of its fields {list(valid)}; got {d!r}")
-    unknown = sorted(set(d) - set(valid), key=str)
-    if unknown:
-        prefix = f"{where}." if where else ""
-        raise ValueError(f"unknown {what} config fields {[prefix + str(k) for k in unknown]}; valid: {list(valid)}")
-    return dict(d)
 
 
 def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> list[str]:
@@ -239,7 +167,7 @@ class CloudSpec:
         return cls(**{n: getattr(obj, n) for n in cls.field_names() if hasattr(obj, n)})
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "CloudSpec":
+    def from_record(cls, d: Mapping[str, Any]) -> "CloudSpec":
         """The spec recorded in an identity or manifest dict (:meth:`to_dict`'s form; other keys
         are ignored). Every field but ``camera_poses`` is required: ``ValueError`` naming the
         missing ones (a record written by an older clar_rl)."""

@@ -3,23 +3,24 @@ and of the evaluation of a saved run, :class:`EvalConfig`.
 
 Every field is checked when the config is made, before anything is written (errors name the
 field and the valid choices). :meth:`BCConfig.identity` is what a checkpoint must share with a
-config to be resumed or evaluated under it. Training and evaluation: :mod:`clar_rl.stages.bc._training`.
+config to be resumed or evaluated under it, read from the fields' metadata (``identity``, ``never``:
+:func:`clar_rl.core.config.setting`). Training and evaluation: :mod:`clar_rl.stages.bc._training`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
+from clar_rl.core.config import OMIT, Config, check_bool, check_int, check_number, setting
 from clar_rl.data.demos import check_tasks
 from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.envs.scene import normalize_cameras
 from clar_rl.ops.augment import CloudAugment
 from clar_rl.policies import ENCODER_KINDS
-from clar_rl.transforms.cloud_spec import check_bool, check_cameras, check_device, check_fields, check_int, check_number
+from clar_rl.transforms.cloud_spec import check_cameras, check_device
 
 __all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "MAX_SEED", "MAX_HIDDEN"]
 
@@ -30,14 +31,21 @@ MAX_HIDDEN = 8192
 
 
 @dataclass
-class EncoderConfig:
-    kind: str = "clar"                      # clar | clar_scratch | pointnet | dp3 | state
-    checkpoint: str | None = "assets/checkpoints/clar_small_metaworld35/step_001002"
-    preset: str = "small"                   # clar_scratch's size
-    frozen: bool | None = None              # None: frozen for clar (and state), trained for the others
-    lr: float | None = None                 # encoder learning rate when trained (None: the head's lr)
-    normalize: str = "none"                 # none | lift3d (per-cloud centring + unit radius, Lift3D's)
-    state_goal: bool = True                 # kind=state: the goal xyz too (the clouds show it as the goal site)
+class EncoderConfig(Config):
+    NAME = "BC"
+
+    kind: str = setting("clar", identity=True, never=True)  # clar | clar_scratch | pointnet | dp3 | state
+    # recorded for clar only (the others read no checkpoint)
+    checkpoint: str | None = setting("assets/checkpoints/clar_small_metaworld35/step_001002", never=True,
+                                     identity=lambda e: e.checkpoint if e.kind == "clar" else None)
+    # clar_scratch's size (recorded for it only)
+    preset: str = setting("small", never=True, identity=lambda e: e.preset if e.kind == "clar_scratch" else None)
+    # None: frozen for clar (and state), trained for the others (recorded as resolved)
+    frozen: bool | None = setting(None, never=True, identity=lambda e: e.is_frozen)
+    lr: float | None = setting(None, identity=True)  # encoder learning rate when trained (None: the head's lr)
+    normalize: str = setting("none", identity=True)  # none | lift3d (per-cloud centring + unit radius, Lift3D's)
+    # kind=state: the goal xyz too (the clouds show it as the goal site); recorded for kind=state only
+    state_goal: bool = setting(True, identity=lambda e: e.state_goal if e.kind == "state" else OMIT)
 
     def __post_init__(self) -> None:
         from clar_rl.models.encoder import CLAREncoderConfig
@@ -61,16 +69,9 @@ class EncoderConfig:
                              f"encoder.frozen=false nor encoder.normalize (got frozen={self.frozen}, normalize={self.normalize!r})")
 
     @classmethod
-    def from_dict(cls, d: Any, where: str = "encoder") -> "EncoderConfig":
-        """From the mapping of ``bc.yaml``'s ``encoder`` group (an unknown field is an error naming
-        ``<where>.<field>`` and the valid ones)."""
-        return cls(**check_fields(where, d, [f.name for f in dataclasses.fields(cls)], "BC"))
-
-    @classmethod
     def from_stored(cls, d: dict[str, Any]) -> "EncoderConfig":
         """From a recorded encoder config (fields it does not know, from other versions, ignored)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+        return cls(**{k: v for k, v in d.items() if k in cls.field_names()})
 
     @property
     def is_frozen(self) -> bool:
@@ -78,42 +79,45 @@ class EncoderConfig:
 
 
 @dataclass
-class BCConfig:
-    tasks: list[str] = field(default_factory=lambda: ["reach"])
-    multitask: bool = False                 # one head over all tasks with a language feature
+class BCConfig(Config):
+    NAME = "BC"
+
+    tasks: list[str] = setting(factory=lambda: ["reach"], identity=True, never=True)
+    multitask: bool = setting(False, identity=True, never=True)  # one head over all tasks with a language feature
     demos: str = "data/demos"
-    num_train: int = 25
-    num_val: int = 5
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    hidden: list[int] = field(default_factory=lambda: [256, 256, 256])
+    num_train: int = setting(25, identity=True)
+    num_val: int = setting(5, identity=True)
+    encoder: EncoderConfig = setting(factory=EncoderConfig, identity=True)
+    hidden: list[int] = setting(factory=lambda: [256, 256, 256], identity=True, never=True)
     epochs: int = 150
-    lr: float = 1e-3
-    batch_size: int = 16
-    eval_every: int = 10
-    eval_episodes: int = 25
-    eval_steps: int | None = None           # None: the demos' episode length (200)
+    lr: float = setting(1e-3, identity=True)
+    batch_size: int = setting(16, identity=True)
+    eval_every: int = setting(10, identity=True)
+    eval_episodes: int = setting(25, identity=True)
+    eval_steps: int | None = setting(None, identity=True)  # None: the demos' episode length (200)
     eval_cameras: list[str] | None = None   # None: the demos' cameras (else: perspective change)
-    seed: int = 0
+    seed: int = setting(0, identity=True)
     device: str = "auto"                    # training / encoder device
     render_device: str | None = None        # None: cuda if Warp sees a GPU
     num_workers: int = 1                    # ParallelEnv workers for evaluation rollouts
     backend: str = DEFAULT_BACKEND          # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto
     run_dir: str = "runs/bc/default"
     resume: bool | str = False              # true: continue run_dir (error if it holds no run); "auto": continue or start
-    resume_allow_changes: list[str] = field(default_factory=list)  # identity fields a resume may change on purpose
+    resume_allow_changes: list[str] = setting(factory=list)  # identity fields a resume may change on purpose
     rerun_episodes: int = 0                 # rerun logs of this many rollouts of the final evaluation
     text_features: str = "assets/minilm_task_descriptions.pt"
     feature_batch: int = 256
     stop_when_all_succeeded: bool = True    # end a rollout batch early once every episode succeeded
     progress: bool = True
     # training-batch cloud augmentation (rigid jitter, point dropout, cut-outs); all zero: off. With a
-    # frozen encoder it turns the feature cache off: features are computed per batch from the augmented clouds
-    augment: CloudAugment = field(default_factory=CloudAugment)
+    # frozen encoder it turns the feature cache off: features are computed per batch from the augmented
+    # clouds. Recorded in the identity when on.
+    augment: CloudAugment = setting(factory=CloudAugment,
+                                    identity=lambda c: c.augment.to_dict() if c.augment.enabled else OMIT)
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
-        if not isinstance(self.encoder, EncoderConfig):
-            self.encoder = EncoderConfig.from_dict(self.encoder)
+        self.groups_from_mappings()
         self.augment = CloudAugment.from_any(self.augment)
         if self.augment.enabled and self.encoder.kind == "state":
             raise ValueError("augment changes point clouds, but encoder.kind=state reads no cloud: drop augment "
@@ -158,37 +162,9 @@ class BCConfig:
             raise ValueError(f"run_dir and demos are the same folder ({self.run_dir}): a run never writes into its "
                              "demo set; choose another run_dir")
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any], where: str = "") -> "BCConfig":
-        """From a mapping of the fields (``where``: the group's dotted name in a larger config, e.g.
-        ``bc`` in the tables'); an unknown field is an error naming it and the valid ones."""
-        d = check_fields(where, d, [f.name for f in dataclasses.fields(cls)], "BC")
-        if isinstance(d.get("encoder"), dict):
-            d["encoder"] = EncoderConfig.from_dict(d["encoder"], f"{where}.encoder" if where else "encoder")
-        return cls(**d)
-
-    def identity(self) -> dict[str, Any]:
-        """The fields a checkpoint must share with the config to be resumed / evaluated under it."""
-        return {
-            "tasks": list(self.tasks), "multitask": self.multitask, "num_train": self.num_train,
-            "num_val": self.num_val, "encoder.kind": self.encoder.kind,
-            "encoder.checkpoint": self.encoder.checkpoint if self.encoder.kind == "clar" else None,
-            "encoder.preset": self.encoder.preset if self.encoder.kind == "clar_scratch" else None,
-            "encoder.frozen": self.encoder.is_frozen, "encoder.lr": self.encoder.lr,
-            "encoder.normalize": self.encoder.normalize, "hidden": list(self.hidden),
-            "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
-            "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
-            # recorded only when they apply (augment: when on; state_goal: for the state encoder)
-            **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
-            **({"encoder.state_goal": self.encoder.state_goal} if self.encoder.kind == "state" else {}),
-        }
-
 
 @dataclass
-class EvalConfig:
+class EvalConfig(Config):
     """The evaluation of a saved run (``recipes/config/eval.yaml`` holds the same fields and
     defaults): :func:`clar_rl.stages.bc.evaluate`. ``None`` for ``episodes`` / ``cameras`` / ``steps`` /
     ``backend``: the run's own (its ``eval_episodes``, evaluation cameras, ``eval_steps``, recorded
@@ -199,7 +175,7 @@ class EvalConfig:
     ``out_dir``: where eval.json / eval.md go (``None``: ``<run_dir>/eval_<which>``).
     """
 
-    run_dir: str
+    run_dir: str = setting(missing="name a recipes/bc.py run directory, e.g. run_dir=runs/bc/clar_seed0")
     which: str = "best"                     # best | last
     episodes: int | None = None
     cameras: list[str] | None = None
@@ -212,6 +188,8 @@ class EvalConfig:
     out_dir: str | None = None
     expect: dict[str, Any] | None = None
     progress: bool = True
+
+    NAME = "eval"
 
     def __post_init__(self) -> None:
         """Every field is checked here, before the run is read (errors name the field)."""
@@ -240,13 +218,3 @@ class EvalConfig:
             raise ValueError(f"expect must be a mapping of identity fields, e.g. expect={{tasks: [reach]}}, "
                              f"got {self.expect!r}")
         self.progress = check_bool("progress", self.progress)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "EvalConfig":
-        """From the plain mapping of ``eval.yaml`` (``hydra`` ignored); an unknown name is an error
-        listing the valid ones."""
-        d = check_fields("", {k: v for k, v in dict(d).items() if k != "hydra"}, [f.name for f in dataclasses.fields(cls)],
-                         "eval")
-        if "run_dir" not in d:
-            raise ValueError("run_dir is missing: name a recipes/bc.py run directory, e.g. run_dir=runs/bc/clar_seed0")
-        return cls(**d)

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from clar_rl.data.demos import DEMO_KIND, MissingDemos, demo_digest, load_demo_task, read_identity
+from clar_rl.stages.bc._config import BCConfig
 from clar_rl.storage.checkpoint import (
     CHECKPOINT_FILES,
     CHECKPOINT_KIND,
@@ -89,12 +90,11 @@ RUN_FILES = ("run.json", "config.json", "history.csv", "results.json", "results.
              "camera_sweep_*/points/*.json", *(f"camera_sweep_*/points/*/{f}" for f in EVAL_FILES), ".hydra_run/*")
 #: manifest kinds found inside a run (its checkpoints, its evaluations)
 RUN_MANIFEST_KINDS = (CHECKPOINT_KIND, EVAL_KIND)
-#: identity fields a resume can never change: the checkpoint's weights (or the features its head
-#: learnt on) would not fit
-NEVER_CHANGED = ("tasks", "multitask", "encoder.kind", "encoder.checkpoint", "encoder.checkpoint_sha256", "encoder.preset",
-                 "encoder.frozen", "hidden")
 #: the identity field of the frozen encoder's content
 ENCODER_DIGEST = "encoder.checkpoint_sha256"
+#: identity fields a resume can never change: the checkpoint's weights (or the features its head
+#: learnt on) would not fit (the config's fields marked ``never``, and the encoder's content)
+NEVER_CHANGED = (*BCConfig.never_changed(), ENCODER_DIGEST)
 
 
 class ConfigMismatch(ArtifactMismatch, CheckpointError):
@@ -251,12 +251,10 @@ def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoin
         hints.append("encoder.checkpoint_sha256 is the frozen encoder's content: the checkpoint at encoder.checkpoint "
                      "holds other weights than the run trained on (replaced, or a run whose latest moved on).")
     return check_identity(
-        stored, requested, what=f"cannot resume from checkpoint {checkpoint}: this run differs from the one it "
-        "continues", line="{field}: checkpoint {stored!r}, config {requested!r}", allow=allow,
-        never=NEVER_CHANGED, head=":\n  ", join="\n  ", tail="\n", hints=hints,
+        stored, requested, what=f"cannot resume from checkpoint {checkpoint}: this run (requested) differs from the "
+        "one it continues (stored)", allow=allow, never=NEVER_CHANGED, hints=hints,
         fix="Resume with the run's own settings, use another run_dir, or accept the change on purpose with "
             "resume_allow_changes=[{fields}].",
-        never_fix="Fields {never} cannot be changed on resume (the checkpoint's head would not fit).",
         error=ConfigMismatch,
     )
 
@@ -267,8 +265,8 @@ def expect_check(identity: dict[str, Any], expect: dict[str, Any], where: str) -
     unknown = sorted(k for k in want if not any(h == k or h.startswith(k + ".") for h in have))
     if unknown:
         raise ValueError(f"unknown expect fields {unknown}; valid: {sorted(have)}")
-    check_identity(identity, expect, what=f"run {where} does not match", fields=list(want),
-                   line="{field}: expected {requested!r}, checkpoint {stored!r}", error=ConfigMismatch)
+    check_identity(identity, expect, what=f"run {where} does not match expect (stored: the run's, requested: expect)",
+                   fields=list(want), error=ConfigMismatch)
 
 
 # ----------------------------------------------------------------------------------------------

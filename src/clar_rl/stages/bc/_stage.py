@@ -12,14 +12,13 @@ existing ``bc.run_dir`` is emptied, and only if it holds a run and nothing else,
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from clar_rl.core.config import Config, check_bool, check_int, setting
 from clar_rl.data.demos import DemoConfig
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.stages.bc._config import BCConfig
-from clar_rl.transforms.cloud_spec import check_bool, check_fields, check_int
 
 __all__ = ["BCStageConfig", "run"]
 
@@ -28,7 +27,7 @@ DEFAULT_COLLECT_STEPS = 200
 
 
 @dataclass
-class BCStageConfig:
+class BCStageConfig(Config):
     """``recipes/config/bc.yaml`` / ``quickstart.yaml`` checked (:meth:`from_dict`: the flat
     mapping; every field but ``collect`` / ``collect_steps`` is :class:`BCConfig`'s).
 
@@ -38,27 +37,19 @@ class BCStageConfig:
         collect_steps: steps per collected episode (``None``: 200).
     """
 
-    bc: BCConfig
+    NAME = "BC"
+
+    bc: BCConfig = setting(inline=True)
     collect: bool = False
     collect_steps: int | None = None
 
     def __post_init__(self) -> None:
         """Every field is checked here, the collection's included, before anything is written."""
-        if isinstance(self.bc, dict):
-            self.bc = BCConfig.from_dict(self.bc)
+        self.groups_from_mappings()
         self.collect = check_bool("collect", self.collect)
         self.collect_steps = check_int("collect_steps", self.collect_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
                                        none=f"{DEFAULT_COLLECT_STEPS} steps")
         self.demo_config()  # the collection's own checks, now
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> BCStageConfig:
-        """From the flat mapping of ``bc.yaml`` (``hydra`` ignored; an unknown name is an error listing
-        the valid ones)."""
-        names = [f.name for f in dataclasses.fields(BCConfig)] + ["collect", "collect_steps"]
-        d = check_fields("", {k: v for k, v in dict(d).items() if k != "hydra"}, names, "BC")
-        stage = {f.name: d.pop(f.name) for f in dataclasses.fields(cls) if f.name != "bc" and f.name in d}
-        return cls(bc=BCConfig.from_dict(d), **stage)
 
     def demo_config(self) -> DemoConfig | None:
         """The collection run first (``None`` without ``collect``): the run's tasks, demo folder,

@@ -385,8 +385,8 @@ def check_checkpoint_config(path: Path, cfg: BCConfig) -> dict[str, Any]:
         have = BCConfig.from_dict(stored).identity()
     except (TypeError, ValueError) as err:
         raise ConfigMismatch(f"checkpoint {path} carries no readable BC config ({err})") from err
-    check_identity(have, cfg.identity(), what=f"checkpoint {path} does not match the config",
-                   line="{field}: config {requested!r}, checkpoint {stored!r}", error=ConfigMismatch)
+    check_identity(have, cfg.identity(), what=f"checkpoint {path} (stored) does not match the config (requested)",
+                   error=ConfigMismatch)
     return stored
 
 

@@ -3,7 +3,8 @@
 The same tree as ``recipes/config/pretrain.yaml`` (one dataclass per group), checked once when it
 is made, before anything is written: an unknown field, a wrong type or a value out of range is a
 ``ValueError`` naming the dotted field and the valid choices. :meth:`PretrainRunConfig.to_dict`
-is exactly the mapping the recipe stores in every checkpoint manifest (and a resume compares).
+is exactly the mapping the recipe stores in every checkpoint manifest (and a resume compares: every
+field but those marked ``identity=False``; ``model`` is marked ``never``).
 The run itself: :func:`clar_rl.stages.pretrain.run`.
 
 The data set's own config (cameras, tasks, shards) is :class:`clar_rl.data.PretrainDataConfig`.
@@ -18,8 +19,9 @@ from typing import Any, Mapping
 
 import torch
 
+from clar_rl.core.config import Config, check_bool, check_int, check_number, setting
 from clar_rl.training import COMPILE_MODES
-from clar_rl.transforms.cloud_spec import check_bool, check_device, check_int, check_number
+from clar_rl.transforms.cloud_spec import check_device
 
 __all__ = [
     "LossWeights", "TeacherSettings", "DataSettings", "OptimSettings", "CheckpointSettings", "DDPSettings",
@@ -27,13 +29,21 @@ __all__ = [
     "MODEL_SIZE_FIELDS",
 ]
 
+
+class _Settings(Config):
+    """A group of the pre-training config: every field is part of the identity unless marked."""
+
+    NAME = "pre-training"
+    IDENTITY_BY_DEFAULT = True
+
+
 #: Config fields filled from ``device_defaults`` when left null: name in the table -> (group, field).
 DEVICE_SIZED = {"total_steps": ("optim", "total_steps"), "warmup_steps": ("optim", "warmup_steps"),
                 "batch_size": ("optim", "batch_size"), "checkpoint_every": ("checkpoint", "every_n_steps")}
 
 
 @dataclass
-class LossWeights:
+class LossWeights(_Settings):
     """total = mae * L_mae + pi * L_PI + pt * L_PT + local * L_local (paper: 1.5, 0.5, 0.5, 0.5)."""
 
     mae: float = 1.5
@@ -47,7 +57,7 @@ class LossWeights:
 
 
 @dataclass
-class TeacherSettings:
+class TeacherSettings(_Settings):
     """2D teachers (kinds are checked by ``clar_rl.models.teachers`` when the model is built)."""
 
     image: str = "scratch"                  # scratch | random_frozen | mobilenet_v2 | open_clip | hf_clip
@@ -68,7 +78,7 @@ def _stream_fields() -> dict[str, Any]:
 
 
 @dataclass
-class DataSettings:
+class DataSettings(_Settings):
     """Where samples come from: a data set on disk, or a stream rendered while training."""
 
     source: str = "disk"                    # disk (path) | stream (clar_rl.data.stream)
@@ -90,7 +100,7 @@ class DataSettings:
 
 
 @dataclass
-class OptimSettings:
+class OptimSettings(_Settings):
     """Point-MAE's AdamW + cosine with warm-up; null sizes come from ``device_defaults``."""
 
     lr: float = 1e-3
@@ -98,13 +108,13 @@ class OptimSettings:
     betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
     warmup_steps: int | None = None
     total_steps: int | None = None
-    stop_at_step: int | None = None         # end the run here (checkpointed); the schedule still spans total_steps
+    stop_at_step: int | None = setting(None, identity=False)  # end the run here (checkpointed); the schedule still spans total_steps
     min_lr_ratio: float = 0.01
     batch_size: int | None = None           # per process (DDP: global batch = batch_size * world size)
     grad_clip: float | None = 10.0
     # after a resume from a travel checkpoint (no AdamW moments): LR ramped back linearly over this
     # many steps (0: none). Fresh moments make the first updates ~lr per element whatever the gradient.
-    rewarmup_steps: int = 100
+    rewarmup_steps: int = setting(100, identity=False)
 
     def __post_init__(self) -> None:
         check_number("optim.lr", self.lr, low=0.0, low_open=True)
@@ -124,10 +134,10 @@ class OptimSettings:
 
 
 @dataclass
-class CheckpointSettings:
-    every_n_steps: int | None = None
+class CheckpointSettings(_Settings):
+    every_n_steps: int | None = setting(None, identity=False)
     max_shard_mb: float = 15                # each safetensors shard <= this (a bigger single tensor gets its own)
-    keep_last: int = 3
+    keep_last: int = setting(3, identity=False)
     exclude_prefixes: list[str] = field(default_factory=list)  # model state prefixes not saved
 
     def __post_init__(self) -> None:
@@ -138,7 +148,7 @@ class CheckpointSettings:
 
 
 @dataclass
-class DDPSettings:
+class DDPSettings(_Settings):
     # CLAR's losses can leave modules without gradient on a step, which plain DDP treats as an error.
     find_unused_parameters: bool = True
 
@@ -146,12 +156,15 @@ class DDPSettings:
         check_bool("ddp.find_unused_parameters", self.find_unused_parameters)
 
 
+_ALL_SIZES = "give all of total_steps, warmup_steps, batch_size, checkpoint_every"
+
+
 @dataclass
-class DeviceSizes:
-    total_steps: int
-    warmup_steps: int
-    batch_size: int
-    checkpoint_every: int
+class DeviceSizes(_Settings):
+    total_steps: int = setting(missing=_ALL_SIZES)
+    warmup_steps: int = setting(missing=_ALL_SIZES)
+    batch_size: int = setting(missing=_ALL_SIZES)
+    checkpoint_every: int = setting(missing=_ALL_SIZES)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -159,7 +172,7 @@ class DeviceSizes:
 
 
 @dataclass
-class DeviceDefaults:
+class DeviceDefaults(_Settings):
     """Sizes for the null fields of ``DEVICE_SIZED``: the paper-scale GPU run, or minutes on a CPU."""
 
     cuda: DeviceSizes = field(default_factory=lambda: DeviceSizes(30000, 1000, 128, 1000))
@@ -167,7 +180,7 @@ class DeviceDefaults:
 
 
 @dataclass
-class RerunSettings:
+class RerunSettings(_Settings):
     enabled: bool = False
     path: str | None = None                 # None: <run_dir>/pretrain.rrd
     every_n_steps: int = 200
@@ -178,7 +191,7 @@ class RerunSettings:
 
 
 @dataclass
-class AblationSettings:
+class AblationSettings(_Settings):
     """The paper's ablations (``recipes/config/ablation/*.yaml``): which losses are on."""
 
     name: str = "full"
@@ -191,14 +204,8 @@ class AblationSettings:
             check_bool(f"ablation.{f}", getattr(self, f))
 
 
-#: Groups of :class:`PretrainRunConfig` that are dataclasses (built from mappings by ``from_dict``).
-_GROUPS = {"loss_weights": LossWeights, "teacher": TeacherSettings, "data": DataSettings, "optim": OptimSettings,
-           "checkpoint": CheckpointSettings, "ddp": DDPSettings, "device_defaults": DeviceDefaults,
-           "rerun": RerunSettings, "ablation": AblationSettings}
-
-
 @dataclass
-class PretrainRunConfig:
+class PretrainRunConfig(_Settings):
     """One pre-training run (``recipes/config/pretrain.yaml`` holds the same defaults).
 
     ``model``: ``{preset: tiny|small|base, <CLAREncoderConfig field>: value or null}`` (a non-null
@@ -206,7 +213,7 @@ class PretrainRunConfig:
     ``resume``: continue the latest checkpoint in ``run_dir``, refusing a config that differs from
     the checkpoint's except fields in ``resume_allow_changes`` (never ``model.*``)."""
 
-    model: dict[str, Any] = field(default_factory=lambda: {"preset": "small"})
+    model: dict[str, Any] = setting(factory=lambda: {"preset": "small"}, never=True)
     ablation: AblationSettings = field(default_factory=AblationSettings)
     seed: int = 0
     mask_ratio: float = 0.6
@@ -217,25 +224,20 @@ class PretrainRunConfig:
     optim: OptimSettings = field(default_factory=OptimSettings)
     checkpoint: CheckpointSettings = field(default_factory=CheckpointSettings)
     ddp: DDPSettings = field(default_factory=DDPSettings)
-    device_defaults: DeviceDefaults = field(default_factory=DeviceDefaults)
-    run_dir: str = "runs/pretrain/default"
-    resume: bool = False
-    resume_allow_changes: list[str] = field(default_factory=list)
+    device_defaults: DeviceDefaults = setting(factory=DeviceDefaults, identity=False)
+    run_dir: str = setting("runs/pretrain/default", identity=False)
+    resume: bool = setting(False, identity=False)
+    resume_allow_changes: list[str] = setting(factory=list, identity=False)
     device: str = "auto"                    # auto = cuda if available else cpu
     bf16: bool | None = None                # None: on for cuda, off for cpu
     compile: bool | str = False             # true | a torch.compile mode (COMPILE_MODES), e.g. reduce-overhead
-    log_every_n_steps: int = 10
-    progress: bool = True
-    rerun: RerunSettings = field(default_factory=RerunSettings)
+    log_every_n_steps: int = setting(10, identity=False)
+    progress: bool = setting(True, identity=False)
+    rerun: RerunSettings = setting(factory=RerunSettings, identity=False)
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
-        for name, cls in _GROUPS.items():
-            value = getattr(self, name)
-            if isinstance(value, Mapping):
-                setattr(self, name, _build(cls, value, name))
-            elif not isinstance(value, cls):
-                raise ValueError(f"{name} must be a {cls.__name__} or a mapping of its fields; got {value!r}")
+        self.groups_from_mappings()
         self.model = _check_model(self.model)
         check_int("seed", self.seed, low=0)
         check_number("mask_ratio", self.mask_ratio, low=0.0, high=1.0, low_open=True)
@@ -257,25 +259,6 @@ class PretrainRunConfig:
         check_int("log_every_n_steps", self.log_every_n_steps, low=1)
         check_bool("progress", self.progress)
 
-    def to_dict(self) -> dict[str, Any]:
-        """Plain, JSON-ready: the layout every checkpoint manifest stores (and resume compares)."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PretrainRunConfig":
-        """From a plain mapping or a composed Hydra config; fields it lacks take their defaults, an
-        unknown field is an error naming the valid ones."""
-        try:
-            from omegaconf import DictConfig, OmegaConf
-
-            if isinstance(d, DictConfig):
-                d = OmegaConf.to_container(d, resolve=True)  # type: ignore[assignment]
-        except ImportError:  # pragma: no cover - omegaconf comes with hydra, a dependency
-            pass
-        d = dict(d)
-        d.pop("hydra", None)  # a config composed with return_hydra_config=True
-        return _build(cls, d, "")
-
     def with_device_sizes(self, device: torch.device | str) -> tuple["PretrainRunConfig", dict[str, Any]]:
         """A copy with the null sizes of ``DEVICE_SIZED`` filled from ``device_defaults[cuda|cpu]``,
         and ``{dotted field: value}`` of what was filled (this config is left as it is)."""
@@ -288,30 +271,6 @@ class PretrainRunConfig:
         out = dataclasses.replace(self, optim=dataclasses.replace(self.optim, **groups["optim"]),
                                   checkpoint=dataclasses.replace(self.checkpoint, **groups["checkpoint"]))
         return out, filled
-
-
-def _build(cls: type, d: Mapping[str, Any], where: str) -> Any:
-    """``cls(**d)`` with nested dataclass fields built from mappings; unknown keys name the valid ones."""
-    prefix = f"{where}." if where else ""
-    if not isinstance(d, Mapping):
-        raise ValueError(f"{where} must be a mapping of {cls.__name__} fields; got {d!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - set(fields))
-    if unknown:
-        raise ValueError(f"unknown pre-training config field{'s' if len(unknown) > 1 else ''} "
-                         f"{', '.join(prefix + k for k in unknown)}; valid {where or 'top-level'} fields: "
-                         f"{', '.join(fields)}")
-    kwargs = {}
-    for name, value in d.items():
-        sub = {"cuda": DeviceSizes, "cpu": DeviceSizes}.get(name) if cls is DeviceDefaults else _GROUPS.get(name)
-        if sub is not None and cls is not DeviceSizes and isinstance(value, Mapping):
-            value = _build(sub, value, prefix + name)
-        kwargs[name] = value
-    if cls is DeviceSizes:
-        missing = sorted(set(fields) - set(d))
-        if missing:
-            raise ValueError(f"{where} lacks {', '.join(missing)}; give all of {', '.join(fields)}")
-    return cls(**kwargs)
 
 
 #: The model fields of ``recipes/config/model/*.yaml`` (None: the preset's value); always present in

@@ -73,10 +73,10 @@ BUILD_COMMAND = "python recipes/build_pretrain_data.py out_dir=<dir>"
 #: (``device_defaults`` only matters through the sizes it fills, which are compared as filled.)
 #: (``optim.rewarmup_steps`` acts only when a travel checkpoint is resumed; a ramp under way is
 #: stored in the checkpoint and continues as it started.)
-RESUME_IGNORED = ("resume", "resume_allow_changes", "progress", "rerun", "log_every_n_steps", "run_dir", "optim.stop_at_step",
-                  "checkpoint.keep_last", "checkpoint.every_n_steps", "device_defaults", "optim.rewarmup_steps")
-#: Fields that can never change on resume (the checkpoint's weights would not fit).
-RESUME_NEVER_ALLOWED = ("model",)
+#: (The fields marked ``identity=False`` on :class:`PretrainRunConfig`.)
+RESUME_IGNORED = PretrainRunConfig.not_identity()
+#: Fields that can never change on resume (the checkpoint's weights would not fit): those marked ``never``.
+RESUME_NEVER_ALLOWED = PretrainRunConfig.never_changed()
 
 #: the marker of a pre-training run dir (``run.json``) and every path a run writes there
 PRETRAIN_RUN_KIND = "clar_rl.pretrain.run"
