@@ -316,7 +316,7 @@ def test_state_encoder_sees_the_goal_unless_state_goal_is_false(demos, tmp_path)
     policy, run_cfg, ident = bc_mod._load_run_policy(run, which="last", cfg=None, device="cpu")
     assert policy.encoder.out_dim == 18 and run_cfg.encoder.state_goal is False and ident["encoder.state_goal"] is False
     # resuming it under the new default (with the goal) is refused, naming the field
-    with pytest.raises(ConfigMismatch, match=r"encoder.state_goal: checkpoint False, config True"):
+    with pytest.raises(ConfigMismatch, match=r"encoder.state_goal: stored False, requested True"):
         train_bc(tiny_cfg(demos, run, epochs=2, encoder=EncoderConfig(kind="state"), resume=True))
     new = tmp_path / "state_goal"
     train_bc(tiny_cfg(demos, new, epochs=1, encoder=EncoderConfig(kind="state")))
