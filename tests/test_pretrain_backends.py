@@ -255,9 +255,9 @@ def test_warp_episode_does_not_depend_on_the_previous_one_or_its_world():
 # Config: backend choice, mismatch, errors
 # ------------------------------------------------------------------------------------------------
 def test_resume_with_another_backend_names_both(builds):
-    with pytest.raises(ValueError, match=r"backend: 'cpu' \(on disk\) != 'warp' \(requested\)"):
+    with pytest.raises(ValueError, match=r"backend: stored 'cpu', requested 'warp'"):
         build_pretrain_dataset(builds["cpu"], **WARP_SMALL, **RUNTIME, backend="warp")
-    with pytest.raises(ValueError, match=r"(?s)backend: 'warp' \(on disk\) != 'cpu' \(requested\).*'auto' resolved to 'cpu'"):
+    with pytest.raises(ValueError, match=r"(?s)backend: stored 'warp', requested 'cpu'.*'auto' resolved to 'cpu'"):
         build_pretrain_dataset(builds["warp"], **WARP_SMALL, **RUNTIME, backend="auto")
     assert read_manifest(builds["warp"])["complete"]  # refused before touching anything
 
