@@ -78,9 +78,10 @@ def bench_warp_clouds(task, n, cams, size, device, num_points, fps_backend, step
     from torchrl.envs import TransformedEnv
 
     from clar_rl.transforms import point_cloud_transforms
+    from clar_rl.transforms.cloud_spec import CloudSpec
 
     base = MetaWorldWarpEnv(task, n, device=device, seed=0)
-    env = TransformedEnv(base, point_cloud_transforms(task, cams, height=size, width=size, num_points=num_points,
+    env = TransformedEnv(base, point_cloud_transforms(task, CloudSpec(cameras=cams, height=size, width=size, num_points=num_points),
                                                       device=device, fps_backend=fps_backend))
     expert = BatchedScriptedExpert(task)
     td, dt = _timed_steps(env, expert, env.reset(), warmup, steps, device)

@@ -36,6 +36,7 @@ from pathlib import Path
 import torch
 
 from clar_rl.envs import EVAL_TASKS
+from clar_rl.envs.backend import Backend
 from clar_rl.stages.bc import BCConfig, EncoderConfig, build_policy, evaluate_policy, make_eval_pool
 
 CHECKPOINT = str(Path(__file__).resolve().parents[1] / "assets/checkpoints/clar_small_metaworld35/step_001002")
@@ -89,7 +90,7 @@ def bench_backend(backend: str, a, tasks: list[str]) -> tuple[dict, list[dict]]:
                 "num_points": a.points, "crop": None, "colors": False}
     policy = build_policy(cfg).to(a.device).eval()
     t0 = time.perf_counter()
-    pool = make_eval_pool(cfg, identity, tasks)
+    pool = make_eval_pool(cfg, identity, tasks, Backend.parse(cfg.backend, tasks, cfg.render_device))
     build_s = time.perf_counter() - t0
     row = {"backend": pool.backend, "tasks": len(tasks), "episodes_per_task": a.episodes, "steps": a.steps,
            "build_s": build_s}

@@ -46,6 +46,7 @@ from clar_rl.core import keys
 from clar_rl.envs import ScriptedExpert, make_metaworld_env, render_state_from_data, task_model
 from clar_rl.ops.fps import farthest_point_sample
 from clar_rl.transforms import point_cloud_transforms, workspace_for_task
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 CAMERA_SETS = {1: ["corner"], 3: ["corner", "corner2", "corner3"]}
 
@@ -99,8 +100,8 @@ def tile(states: TensorDict, b: int, device: str) -> TensorDict:
 
 def bench_render_to_fps(task, cams, size, batches, device, num_points, states, fps_backend):
     rows = []
-    chain = point_cloud_transforms(task, cams, height=size, width=size, num_points=num_points, device=device,
-                                   fps_backend=fps_backend)
+    chain = point_cloud_transforms(task, CloudSpec(cameras=cams, height=size, width=size, num_points=num_points),
+                                   device=device, fps_backend=fps_backend)
     for b in batches:
         td = TensorDict({keys.RENDER_STATE: tile(states, b, device)}, batch_size=[b], device=device)
         try:
@@ -119,8 +120,8 @@ def bench_render_to_fps(task, cams, size, batches, device, num_points, states, f
 
 def bench_render_stages(task, cams, size, b, device, num_points, states, fps_backend):
     """Time of each stage at one batch size (where the time goes)."""
-    chain = point_cloud_transforms(task, cams, height=size, width=size, num_points=num_points, device=device,
-                                   fps_backend=fps_backend)
+    chain = point_cloud_transforms(task, CloudSpec(cameras=cams, height=size, width=size, num_points=num_points),
+                                   device=device, fps_backend=fps_backend)
     td = TensorDict({keys.RENDER_STATE: tile(states, b, device)}, batch_size=[b], device=device)
     rows, cur = [], td
     for t in chain:
@@ -179,7 +180,7 @@ def bench_whole(task, cams, size, workers, envs_per_worker, device, num_points, 
         base = ParallelEnv(workers, partial(SerialEnv, envs_per_worker, maker), device=device)
     else:
         base = ParallelEnv(workers, maker, device=device)
-    env = TransformedEnv(base, point_cloud_transforms(task, cams, height=size, width=size, num_points=num_points,
+    env = TransformedEnv(base, point_cloud_transforms(task, CloudSpec(cameras=cams, height=size, width=size, num_points=num_points),
                                                       device=device, fps_backend=fps_backend))
     env.set_seed(0)
     td = env.reset()

@@ -23,6 +23,7 @@ from clar_rl.stages.bc import (
     train_bc,
     wilson_interval,
 )
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 DEMO = dict(steps=60, cameras=["corner"], height=48, width=48, num_points=128, envs_per_task=4, device="cpu")
 
@@ -98,7 +99,7 @@ def test_policy_in_env_rollout():
     from clar_rl.transforms import point_cloud_transforms
 
     env = TransformedEnv(make_metaworld_env("reach", seed=3),
-                         point_cloud_transforms("reach", ["corner"], height=48, width=48, num_points=128, device="cpu"))
+                         point_cloud_transforms("reach", CloudSpec(cameras=("corner",), height=48, width=48, num_points=128), device="cpu"))
     enc = PointNetEncoder()
     policy = BCPolicy(enc, StackedHead(1, enc.out_dim + 4, (16,))).eval()
     td = env.rollout(3, policy)

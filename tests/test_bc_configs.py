@@ -65,12 +65,12 @@ def test_collect_eval_and_experiment_configs():
     assert encs["clar_frozen"].is_frozen and not encs["clar_finetuned"].is_frozen and encs["clar_finetuned"].lr == 1e-4
     assert not encs["clar_scratch"].is_frozen and encs["clar_scratch"].preset == "small" and encs["state"].is_frozen
     assert encs["dp3_lift3d"].normalize == "lift3d" and encs["dp3"].normalize == "none"
-    from clar_rl.envs.batched import resolve_backend
+    from clar_rl.envs.backend import Backend
 
     tiny = tables_recipe.build(_compose("experiments_tiny", ["table=main"]))
     tiny_demo, tiny_bc = tiny.demo, tiny.bc
     assert tiny_demo.backend == tiny_bc.backend == "auto"
-    assert resolve_backend(tiny_bc.backend, tiny_bc.tasks, tiny_bc.render_device) == "cpu"  # render_device: cpu
+    assert Backend.parse(tiny_bc.backend, tiny_bc.tasks, tiny_bc.render_device) == "cpu"  # render_device: cpu
 
 
 def test_backend_is_validated():

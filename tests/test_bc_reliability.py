@@ -22,8 +22,10 @@ import pytest
 import torch
 
 from clar_rl.data.demos import DemoConfig, MissingDemos, collect_demos, load_demos
+from clar_rl.envs.backend import Backend
 from clar_rl.stages.bc import _training as bc_mod
 from clar_rl.stages.bc import BCConfig, EncoderConfig, evaluate_run, train_bc
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 REPO = Path(__file__).resolve().parents[1]
 CLAR = "assets/checkpoints/clar_small_metaworld35/step_001002"
@@ -152,9 +154,9 @@ def test_eval_uses_what_the_run_recorded_not_the_folder_as_it_is_now(demos, othe
     seen = []
     real = bc_mod.make_eval_pool
 
-    def spy(cfg, identity, tasks, **kw):
+    def spy(cfg, identity, tasks, backend, **kw):
         seen.append(identity["num_points"])
-        return real(cfg, identity, tasks, **kw)
+        return real(cfg, identity, tasks, backend, **kw)
 
     monkeypatch.setattr(bc_mod, "make_eval_pool", spy)
     ev = evaluate_run(run, which="last", render_device="cpu", device="cpu", progress=False)
@@ -354,7 +356,7 @@ def test_actions_of_the_wrong_shape_are_refused_not_reshaped():
     with pytest.raises(ValueError, match=r"action must have shape \(2, 4\).*got \(2, 2, 2\)"):
         warp.step(td.set("action", torch.zeros(2, 2, 2)))
     warp.close()
-    pool = TaskPool(["reach", "reach"], cameras=["corner"], height=32, width=32, num_points=16, max_steps=5, device="cpu")
+    pool = TaskPool(["reach", "reach"], cloud=CloudSpec(cameras=("corner",), height=32, width=32, num_points=16), max_steps=5, device="cpu", backend=Backend("cpu"))
     try:
         pool.reset([5, 6])
         with pytest.raises(ValueError, match=r"action must have shape \(2, 4\).*got \(2, 2, 2\)"):
@@ -384,7 +386,7 @@ def test_nonfinite_actions_are_refused_on_both_backends_naming_world_and_step():
         warp.step(td.set("action", a))
     warp.close()
     # a pool says which slot (task, seed), in this process, whatever the backend's workers
-    pool = TaskPool(["reach", "reach"], cameras=["corner"], height=32, width=32, num_points=16, max_steps=5, device="cpu")
+    pool = TaskPool(["reach", "reach"], cloud=CloudSpec(cameras=("corner",), height=32, width=32, num_points=16), max_steps=5, device="cpu", backend=Backend("cpu"))
     try:
         pool.reset([5, 6])
         pool.step(torch.zeros(2, 4))

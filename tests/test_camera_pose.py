@@ -1,5 +1,5 @@
 """Cameras from a pose (clar_rl.ops.camera.look_at / orbit_camera) against MuJoCo's own camera poses
-and closed forms; moved cameras rendered through point_cloud_transforms(camera_poses=...)."""
+and closed forms; moved cameras rendered through point_cloud_transforms(CloudSpec(camera_poses=...))."""
 
 import math
 
@@ -9,7 +9,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from clar_rl.envs.backend import Backend
 from clar_rl.ops import CameraOffset, camera_extrinsics, fovy_intrinsics, look_at, orbit_camera, project_points
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 F64 = torch.float64
 TARGET = torch.tensor([0.0, 0.6, 0.0], dtype=F64)
@@ -105,7 +107,8 @@ def test_bad_offsets_are_refused_naming_the_problem(mj_cameras):
 
 
 # ---------------------------------------------------------------------------------------------- rendering
-SMALL = dict(height=48, width=48, num_points=128, device="cpu", keep_images=True)
+CLOUD = dict(height=48, width=48, num_points=128)
+SMALL = dict(device="cpu", keep_images=True)
 
 
 def _render_state(model):
@@ -123,8 +126,8 @@ def test_override_with_the_models_own_pose_gives_bit_identical_clouds(mj_cameras
 
     rs = _render_state(task_model("reach"))
     before = rs.clone()
-    plain = point_cloud_transforms("reach", ["corner"], **SMALL)
-    moved = point_cloud_transforms("reach", ["corner"], camera_poses={"corner": mj_cameras["corner"]}, **SMALL)
+    plain = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), **CLOUD), **SMALL)
+    moved = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), camera_poses={"corner": mj_cameras["corner"]}, **CLOUD), **SMALL)
     assert isinstance(moved[0], OverrideCameraPose) and isinstance(moved[1], RenderRGBD)
     assert moved[1].source == "render_state"
     a = plain(TensorDict({keys.RENDER_STATE: rs.expand(2).clone()}, [2]))
@@ -154,9 +157,9 @@ def test_moved_camera_renders_as_a_model_whose_camera_sits_at_that_pose(mj_camer
     mujoco.mju_mat2Quat(quat, xmat.reshape(-1).numpy())
     ref_model.cam_quat[cid] = quat
     assert base.cam_fovy[cid] == fovy0  # the copy, not the task's model, was edited
-    ref = point_cloud_transforms(ref_model, ["corner"], **SMALL)(
+    ref = point_cloud_transforms(ref_model, CloudSpec(cameras=("corner",), **CLOUD), **SMALL)(
         TensorDict({keys.RENDER_STATE: _render_state(ref_model)}, []))
-    moved = point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos, xmat, fovy)}, **SMALL)(
+    moved = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), camera_poses={"corner": (xpos, xmat, fovy)}, **CLOUD), **SMALL)(
         TensorDict({keys.RENDER_STATE: _render_state(base)}, []))
     cam_ref, cam = ref[keys.CAMERAS, "corner"], moved[keys.CAMERAS, "corner"]
     assert torch.allclose(cam[keys.EXTRINSICS], cam_ref[keys.EXTRINSICS], atol=1e-6)
@@ -166,7 +169,7 @@ def test_moved_camera_renders_as_a_model_whose_camera_sits_at_that_pose(mj_camer
     close = (d - dref).abs() <= 1e-4
     assert float(close.float().mean()) > 0.99  # float32 pose rounding may move an edge pixel
     # and the view did move: the base camera's depth differs
-    plain = point_cloud_transforms("reach", ["corner"], **SMALL)(TensorDict({keys.RENDER_STATE: _render_state(base)}, []))
+    plain = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), **CLOUD), **SMALL)(TensorDict({keys.RENDER_STATE: _render_state(base)}, []))
     assert float(((plain[keys.CAMERAS, "corner", keys.DEPTH] - d).abs() > 1e-3).float().mean()) > 0.2
     # the moved cloud is world-frame: inside the crop box, above the table plane
     pts = moved[keys.POINT_CLOUD]
@@ -178,17 +181,17 @@ def test_bad_camera_poses_are_refused_naming_the_camera(mj_cameras):
 
     xpos, xmat, fovy = mj_cameras["corner"]
     with pytest.raises(ValueError, match=r"camera_poses\['corner'\] xmat is not a rotation"):
-        point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos, 2 * xmat, fovy)}, **SMALL)
+        point_cloud_transforms("reach", CloudSpec(cameras=("corner",), camera_poses={"corner": (xpos, 2 * xmat, fovy)}, **CLOUD), **SMALL)
     with pytest.raises(ValueError, match=r"camera_poses\['corner'\] xmat is not a rotation"):  # a reflection
-        point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos, -xmat, fovy)}, **SMALL)
+        point_cloud_transforms("reach", CloudSpec(cameras=("corner",), camera_poses={"corner": (xpos, -xmat, fovy)}, **CLOUD), **SMALL)
     with pytest.raises(ValueError, match=r"fovy must be in \(0, 180\) degrees, got 180"):
-        point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos, xmat, 180.0)}, **SMALL)
+        point_cloud_transforms("reach", CloudSpec(cameras=("corner",), camera_poses={"corner": (xpos, xmat, 180.0)}, **CLOUD), **SMALL)
     with pytest.raises(ValueError, match=r"xpos must have shape \(3,\)"):
-        point_cloud_transforms("reach", ["corner"], camera_poses={"corner": (xpos[:2], xmat, fovy)}, **SMALL)
+        point_cloud_transforms("reach", CloudSpec(cameras=("corner",), camera_poses={"corner": (xpos[:2], xmat, fovy)}, **CLOUD), **SMALL)
     with pytest.raises(ValueError, match=r"moves \['corner2'\], which this chain does not render"):
-        point_cloud_transforms("reach", ["corner"], camera_poses={"corner2": (xpos, xmat, fovy)}, **SMALL)
+        point_cloud_transforms("reach", CloudSpec(cameras=("corner",), camera_poses={"corner2": (xpos, xmat, fovy)}, **CLOUD), **SMALL)
     with pytest.raises(ValueError, match="unknown camera .nocam.; valid cameras of this model"):
-        point_cloud_transforms("reach", ["nocam"], camera_poses={"nocam": (xpos, xmat, fovy)}, **SMALL)
+        point_cloud_transforms("reach", CloudSpec(cameras=("nocam",), camera_poses={"nocam": (xpos, xmat, fovy)}, **CLOUD), **SMALL)
 
 
 def test_warp_pool_renders_moved_cameras_from_render_state_and_refuses_in_place(mj_cameras):
@@ -196,10 +199,8 @@ def test_warp_pool_renders_moved_cameras_from_render_state_and_refuses_in_place(
 
     poses = {"corner": mj_cameras["corner"]}
     with pytest.raises(ValueError, match="render_in_place=True .* camera_poses would be ignored"):
-        TaskPool(["reach"], backend="warp", device="cpu", camera_poses=poses, render_in_place=True,
-                 height=32, width=32, num_points=64, max_steps=5)
-    with TaskPool(["reach"], backend="warp", device="cpu", camera_poses=poses, height=32, width=32,
-                  num_points=64, max_steps=5) as pool:
+        TaskPool(["reach"], cloud=CloudSpec(camera_poses=poses, height=32, width=32, num_points=64), backend=Backend("warp"), device="cpu", render_in_place=True, max_steps=5)
+    with TaskPool(["reach"], cloud=CloudSpec(camera_poses=poses, height=32, width=32, num_points=64), backend=Backend("warp"), device="cpu", max_steps=5) as pool:
         assert pool.render_in_place is False and _renderer(pool.chains["reach"]).source == "render_state"
 
 
@@ -272,11 +273,11 @@ def test_per_sample_poses_move_each_row_to_its_own_camera(mj_cameras):
     xpos0, xmat0, fovy0 = mj_cameras["corner"]
     poses = [orbit_camera(xpos0, xmat0, TARGET, CameraOffset(azimuth_deg=a), fovy0)[:2] for a in (-25.0, 35.0)]
     rs = _render_state(task_model("reach"))
-    chain = point_cloud_transforms("reach", ["corner"], camera_poses={"corner": mj_cameras["corner"][:2]}, **SMALL)
+    chain = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), camera_poses={"corner": mj_cameras["corner"][:2]}, **CLOUD), **SMALL)
     chain[0].set_rows(torch.stack([p[0] for p in poses])[:, None], torch.stack([p[1] for p in poses])[:, None])
     both = chain(TensorDict({keys.RENDER_STATE: rs.expand(2).clone()}, [2]))[keys.POINT_CLOUD]
     for i, pose in enumerate(poses):
-        ref = point_cloud_transforms("reach", ["corner"], camera_poses={"corner": pose}, **SMALL)
+        ref = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), camera_poses={"corner": pose}, **CLOUD), **SMALL)
         one = ref(TensorDict({keys.RENDER_STATE: rs.expand(1).clone()}, [1]))[keys.POINT_CLOUD]
         torch.testing.assert_close(both[i], one[0], atol=1e-6, rtol=0)
     assert not torch.allclose(both[0], both[1], atol=1e-3)

@@ -103,21 +103,12 @@ def test_demo_config_cloud_and_identity():
         "crop": {"low": [-1, 0, 0], "high": [1, 1, 1]}, "colors": True, "sitegroup": [1, 1, 1, 0, 0, 0], "camera_randomization": None,
         "steps": 60, "expert": EXPERT, "format_version": 1, "backend": "cpu",  # auto on the CPU
     }
-    assert type(cfg.identity()["backend"]) is str  # the manifest holds the plain name
+    backend = cfg.identity()["backend"]  # resolved once; the manifest (JSON) holds the plain name
+    assert isinstance(backend, Backend) and json.loads(json.dumps(cfg.identity()))["backend"] == "cpu"
     with pytest.raises(ValueError, match=r"cameras=\['bogus'\]: unknown camera"):
         DemoConfig(tasks=["reach"], cameras=["bogus"])
     with pytest.raises(ValueError, match=r"num_points must be a positive integer"):
         DemoConfig(tasks=["reach"], num_points=0)
-
-
-def test_resolve_takes_a_spec_or_loose_settings_never_both():
-    spec = CloudSpec(num_points=64)
-    assert CloudSpec.resolve(spec, "f") is spec
-    assert CloudSpec.resolve(None, "f", height=32, cameras=None) == CloudSpec(height=32)
-    with pytest.raises(ValueError, match=r"f: pass the cloud settings either as cloud=CloudSpec\(...\) or one by one.*\['height'\]"):
-        CloudSpec.resolve(spec, "f", height=32)
-    with pytest.raises(TypeError, match="cloud must be a CloudSpec"):
-        CloudSpec.resolve({"height": 32}, "f")
 
 
 def _settings(chain):
@@ -137,18 +128,15 @@ def test_point_cloud_transforms_takes_the_spec_whole():
 
     spec = CloudSpec(cameras=["corner2"], height=24, width=32, num_points=48, crop={"low": [-0.4, 0.3, 0.0]},
                      sitegroup=[0, 0, 0, 0, 0, 0], colors=True)
-    chain = point_cloud_transforms("reach", cloud=spec, device="cpu")
+    chain = point_cloud_transforms("reach", spec, device="cpu")
     box = workspace_for_task("reach")
     expected = {"cameras": ["corner2"], "size": (24, 32), "sitegroup": (0, 0, 0, 0, 0, 0), "colors": True,
                 "low": pytest.approx([-0.4, 0.3, 0.0]), "high": pytest.approx(list(box["high"])),
                 "table_z": box["table_z"], "num_points": 48}
     assert _settings(chain) == expected
-    loose = point_cloud_transforms("reach", "corner2", height=24, width=32, num_points=48, crop={"low": [-0.4, 0.3, 0.0]},
-                                   sitegroup=[0, 0, 0, 0, 0, 0], colors=True, device="cpu")
-    assert _settings(loose) == expected
-    assert _settings(point_cloud_transforms("reach", spec, device="cpu")) == expected  # the spec as second argument
-    with pytest.raises(ValueError, match="not both"):
-        point_cloud_transforms("reach", cloud=spec, num_points=16)
+    # the loose settings are gone: a camera list where the spec belongs is refused, naming the form
+    with pytest.raises(TypeError, match=r"one CloudSpec.*CloudSpec\(cameras=.*got list"):
+        point_cloud_transforms("reach", ["corner2"])
 
 
 def test_task_pool_and_eval_pool_carry_the_spec(tmp_path):
@@ -157,9 +145,12 @@ def test_task_pool_and_eval_pool_carry_the_spec(tmp_path):
     from clar_rl.stages.bc._training import make_eval_pool
 
     spec = CloudSpec(height=24, width=24, num_points=32)
-    with TaskPool(["reach"], cloud=spec, max_steps=2, device="cpu") as pool:
+    backend = Backend.parse(DEFAULT_BACKEND, ["reach"], "cpu")
+    with TaskPool(["reach"], cloud=spec, backend=backend, max_steps=2, device="cpu") as pool:
         assert pool.cloud is spec and _renderer(pool.chains["reach"]).height == 24
-        assert pool.backend == "cpu" and pool.backend.requested == DEFAULT_BACKEND == "auto"
+        assert pool.backend is backend and pool.backend == "cpu" and pool.backend.requested == "auto"
+    with pytest.raises(TypeError, match=r"backend must be a Backend.*Backend.parse\('auto', tasks, device\)"):
+        TaskPool(["reach"], cloud=spec, backend="auto")
     # the evaluation pool: the demos' cloud as recorded (here: no sites), the run's eval cameras
     from clar_rl.data.demos import DemoConfig
 
@@ -167,7 +158,7 @@ def test_task_pool_and_eval_pool_carry_the_spec(tmp_path):
                         sitegroup=[0] * 6, backend="cpu").identity()
     cfg = BCConfig(tasks=["handle-press"], demos=str(tmp_path / "d"), run_dir=str(tmp_path / "r"), eval_episodes=1,
                    eval_cameras=["corner2"], render_device="cpu", backend="cpu")
-    with make_eval_pool(cfg, stored, cfg.tasks) as pool:
+    with make_eval_pool(cfg, stored, cfg.tasks, Backend("cpu")) as pool:
         assert pool.cloud == CloudSpec(cameras=("corner2",), height=32, width=32, num_points=16, sitegroup=(0,) * 6)
 
 
@@ -190,7 +181,6 @@ def test_backend_is_checked_once_and_resolved_once(monkeypatch):
     assert (w, w.requested) == ("warp", "warp") and Backend.check(w) == "warp"
     again = pickle.loads(pickle.dumps(b))
     assert (again, again.requested, type(again)) == ("cpu", "auto", Backend)
-    assert Backend.parse(b, ["hammer"]) is b  # resolved already: kept, only checked against the tasks
 
 
 def test_backend_refuses_warp_for_unported_tasks(monkeypatch):
@@ -199,8 +189,6 @@ def test_backend_refuses_warp_for_unported_tasks(monkeypatch):
     monkeypatch.delitem(wt.WARP_TASKS, "hammer")
     with pytest.raises(ValueError, match=r"backend='warp': task\(s\) \['hammer'\] are not ported.*ported: reach"):
         Backend.parse("warp", ["reach", "hammer"])
-    with pytest.raises(ValueError, match=r"not ported"):  # a warp Backend resolved for other tasks
-        Backend.parse(Backend.parse("warp", ["reach"]), ["hammer"])
     assert Backend.parse("auto", ["reach", "hammer"], "cuda:0") == "cpu"  # one backend per batch
 
 

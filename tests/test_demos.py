@@ -8,8 +8,10 @@ import torch
 from clar_rl.core import keys
 from clar_rl.data import demos as demos_mod
 from clar_rl.data.demos import DemoConfig, DemoSetMismatch, MissingDemos, collect_demos, load_demos
+from clar_rl.envs.backend import Backend
 from clar_rl.rollout import demo_seeds
 from clar_rl.storage.manifest import read_manifest
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 SMALL = dict(tasks=["reach"], steps=60, cameras=["corner"], height=48, width=48, num_points=128,
              envs_per_task=1, device="cpu")
@@ -139,7 +141,7 @@ def test_manifest_records_the_sites_drawn(tmp_path):
         ident = {"cameras": ["corner"], "height": 32, "width": 32, "num_points": 64, "crop": None, "colors": False,
                  "steps": 5, "sitegroup": sites}
         pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"),
-                              ident, ["reach"])
+                              ident, ["reach"], Backend("cpu"))
         try:
             assert (pool.chains["reach"][0].sitegroup == (1, 1, 1, 0, 0, 0)) == drawn
         finally:
@@ -156,8 +158,7 @@ def _reference_clouds(task, seed, pose, steps):
     from clar_rl.data.demos import TaskExperts
     from clar_rl.rollout import TaskPool
 
-    with TaskPool([task], cameras=["corner"], height=32, width=32, num_points=64, max_steps=steps, device="cpu",
-                  camera_poses={"corner": pose}) as pool:
+    with TaskPool([task], cloud=CloudSpec(cameras=("corner",), height=32, width=32, num_points=64, camera_poses={"corner": pose}), max_steps=steps, device="cpu", backend=Backend("cpu")) as pool:
         res = pool.rollout(TaskExperts([task]), [seed], steps, record=[keys.POINT_CLOUD])
     return res.records[keys.POINT_CLOUD][:, 0]
 
@@ -199,7 +200,7 @@ def test_demo_cameras_drawn_per_episode_render_the_drawn_poses(tmp_path):
     from clar_rl.stages.bc._training import make_eval_pool
     from clar_rl.transforms import OverrideCameraPose
 
-    pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"), identity, ["reach"])
+    pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"), identity, ["reach"], Backend("cpu"))
     try:
         assert pool.camera_poses == {}
         assert not any(isinstance(t, OverrideCameraPose) for t in pool.chains["reach"].transforms)
@@ -245,7 +246,7 @@ def test_two_cameras_fuse_in_the_demos_and_in_evaluation(tmp_path):
     assert identity["cameras"] == ["corner", "corner2"]
 
     def single(camera, seed):
-        with TaskPool(["reach"], cameras=[camera], height=16, width=16, num_points=1024, max_steps=5, device="cpu") as p:
+        with TaskPool(["reach"], cloud=CloudSpec(cameras=(camera,), height=16, width=16, num_points=1024), max_steps=5, device="cpu", backend=Backend("cpu")) as p:
             obs = p.reset([seed])
         n = int(obs[keys.POINT_CLOUD_NUM_VALID][0])
         return _distinct(obs[keys.POINT_CLOUD][0], n), n
@@ -255,7 +256,7 @@ def test_two_cameras_fuse_in_the_demos_and_in_evaluation(tmp_path):
     assert na > 0 and nb > 0 and not (a & b)
     n = int(d.get(keys.POINT_CLOUD_NUM_VALID)[0, 0])
     assert n == na + nb and _distinct(d.get(keys.POINT_CLOUD)[0, 0], n) == a | b  # train time: the demos
-    pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"), identity, ["reach"])
+    pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"), identity, ["reach"], Backend("cpu"))
     try:  # test time: the evaluation renders the demos' cameras, fused
         (seed,) = eval_seeds("reach", 1)
         obs = pool.reset([seed])

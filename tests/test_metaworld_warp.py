@@ -410,14 +410,17 @@ def test_reset_workers_give_the_same_resets():
 
 
 def test_backend_switch_gives_the_same_initial_states():
-    from clar_rl.envs.batched import batched_expert, make_batched_env, resolve_backend
+    from clar_rl.envs.backend import Backend
+    from clar_rl.envs.batched import batched_expert, make_batched_env
 
-    assert resolve_backend("auto", "reach") == "cpu"  # no GPU here
-    assert resolve_backend("auto", "door-open") == "cpu"
+    assert Backend.parse("auto", "reach") == "cpu"  # no GPU here
+    assert Backend.parse("auto", "door-open") == "cpu"
     with pytest.raises(ValueError, match="backend must be one of"):
-        resolve_backend("gpu", "reach")
-    cpu = make_batched_env("reach", 2, backend="cpu", seed=4)
-    warp = make_batched_env("reach", 2, backend="warp", device="cpu", seed=4)
+        Backend.parse("gpu", "reach")
+    with pytest.raises(TypeError, match=r"backend must be a Backend.*Backend.parse\('cpu', task, device\)"):
+        make_batched_env("reach", 2, backend="cpu")
+    cpu = make_batched_env("reach", 2, backend=Backend("cpu"), seed=4)
+    warp = make_batched_env("reach", 2, backend=Backend("warp"), device="cpu", seed=4)
     a, b = cpu.reset(), warp.reset()
     torch.testing.assert_close(a[keys.STATE], b[keys.STATE], rtol=0, atol=1e-6)
     assert set(a.keys(True, True)) == set(b.keys(True, True))

@@ -22,6 +22,7 @@ from clar_rl.transforms import (
     FusePointClouds,
     point_cloud_transforms,
 )
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 TASK = "pick-place"
 SIZE, POINTS = 32, 128
@@ -90,8 +91,7 @@ def test_builder_cloud_equals_transform_chain_for_the_same_render_state(builder_
     from clar_rl.envs.tasks import workspace_for_task
 
     b = builder_batch
-    chain = point_cloud_transforms(b["model"], b["cameras"], height=SIZE, width=SIZE, num_points=POINTS, colors=True,
-                                   keep_images=True, crop=workspace_for_task(TASK), device="cpu")
+    chain = point_cloud_transforms(b["model"], CloudSpec(cameras=b["cameras"], height=SIZE, width=SIZE, num_points=POINTS, colors=True, crop=workspace_for_task(TASK)), keep_images=True, device="cpu")
     out = chain(TensorDict({keys.RENDER_STATE: b["render_state"]}, batch_size=[2]))
     for i, cam in enumerate(b["cameras"]):
         for k in (keys.DEPTH, keys.RGB, keys.INTRINSICS, keys.EXTRINSICS):
@@ -149,10 +149,10 @@ def test_crop_error_names_rows_box_and_views():
 
 @pytest.mark.parametrize("bad", [2.5, 1024.0, "1024", True, 0, -3])
 def test_non_integer_point_counts_are_refused(bad):
-    pattern = "positive integer"
-    with pytest.raises(ValueError, match=pattern):
-        FarthestPointSample(bad)
-    with pytest.raises(ValueError, match=pattern):
+    # checked once where a count enters (CloudSpec, a config); the kernels refuse one too (FPS: num_samples)
+    with pytest.raises(ValueError, match="num_points must be a positive integer"):
+        CloudSpec(num_points=bad)
+    with pytest.raises(ValueError, match="num_samples must be"):
         ops_cloud.depth_to_cloud(torch.ones(1, 1, 2, 2), torch.eye(3).expand(1, 1, 3, 3), torch.eye(4).expand(1, 1, 4, 4),
                                  num_points=bad)
     with pytest.raises(ValueError, match="num_samples must be"):
@@ -165,12 +165,12 @@ def test_point_cloud_transforms_and_builder_config_refuse_a_float_point_count():
     from clar_rl.data import PretrainDataConfig, fuse_views
 
     with pytest.raises(ValueError, match=r"num_points must be a positive integer.*2\.5"):
-        point_cloud_transforms("reach", ["corner"], num_points=2.5)
+        point_cloud_transforms("reach", CloudSpec(cameras=("corner",), num_points=2.5))
     with pytest.raises(ValueError, match=r"num_points must be a positive integer.*2\.5"):
         PretrainDataConfig(tasks=("reach",), num_points=2.5)
     with pytest.raises(ValueError, match="image_size must be an integer"):
         PretrainDataConfig(tasks=("reach",), image_size=32.0)
-    with pytest.raises(ValueError, match=r"num_points must be a positive integer.*2\.5"):
+    with pytest.raises(ValueError, match=r"num_samples must be a positive integer.*2\.5"):
         fuse_views(torch.ones(1, 1, 2, 2), torch.zeros(1, 1, 2, 2, 3, dtype=torch.uint8), torch.eye(3).expand(1, 1, 3, 3),
                    torch.eye(4).expand(1, 1, 4, 4), num_points=2.5)
     # integer types that are integers are fine
@@ -189,7 +189,7 @@ def test_integer_depth_is_refused_not_read_as_metres(dtype):
     E = torch.eye(4).expand(1, 4, 4)
     pattern = r"depth must be floating-point metres.*millimetres.*depth\.float\(\) / 1000"
     with pytest.raises(TypeError, match=pattern):
-        DepthToPointCloud("cam")(_camera_td(depth, K, E))
+        DepthToPointCloud(["cam"])(_camera_td(depth, K, E))
     with pytest.raises(TypeError, match=pattern):
         depth_to_points(depth, K, E)
     with pytest.raises(TypeError, match=pattern):
@@ -205,7 +205,7 @@ def test_4x4_or_3x4_intrinsics_are_refused():
     for shape in ((4, 4), (3, 4)):
         K = torch.eye(*shape).expand(9, *shape)
         with pytest.raises(ValueError, match=r"intrinsics must be \(\.\.\., 3, 3\) pinhole K.*got shape \(9, " + str(shape[0])):
-            DepthToPointCloud("cam")(_camera_td(depth, K, E))
+            DepthToPointCloud(["cam"])(_camera_td(depth, K, E))
         with pytest.raises(ValueError, match="intrinsics must be"):
             depth_to_points(depth, K, E)
         with pytest.raises(ValueError, match="intrinsics must be"):

@@ -22,6 +22,7 @@ import pytest
 import torch
 
 from clar_rl.data.demos import DemoConfig, MissingDemos, collect_demos, load_demo_task, load_demos
+from clar_rl.envs.backend import Backend
 from clar_rl.stages.bc import BCConfig, EncoderConfig, train_bc
 from clar_rl.storage.manifest import read_manifest, write_manifest
 from clar_rl.storage.store import CorruptArtifact, FolderLocked, ForeignFolder
@@ -490,7 +491,7 @@ def test_crop_seeds_eval_device_and_pool_workers_are_checked(tmp_path):
     with pytest.raises(ValueError, match="device must be auto, cpu, cuda or cuda:N; got 'banana'"):
         EvalConfig(run_dir="runs/x", device="banana")
     with pytest.raises(ValueError, match="num_workers must be an integer >= 1; got 0"):
-        TaskPool(["reach"], num_workers=0, device="cpu", backend="cpu")
+        TaskPool(["reach"], num_workers=0, device="cpu", backend=Backend("cpu"))
     assert not (tmp_path / "d").exists()
 
 

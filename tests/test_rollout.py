@@ -9,9 +9,11 @@ from tensordict import TensorDict
 from clar_rl.core import keys
 from clar_rl.data.demos import TaskExperts
 from clar_rl.envs import ALL_TASKS, EVAL_TASKS
+from clar_rl.envs.backend import Backend
 from clar_rl.rollout import DEMO_SEED_RANGE, EVAL_SEED_RANGE, SEEDS_PER_TASK, TaskPool, demo_seeds, eval_seeds
+from clar_rl.transforms.cloud_spec import CloudSpec
 
-SMALL = dict(cameras=["corner"], height=48, width=48, num_points=128, device="cpu")
+SMALL = dict(cloud=CloudSpec(cameras=("corner",), height=48, width=48, num_points=128), device="cpu")
 
 
 def test_eval_seeds_never_overlap_demo_seeds():
@@ -74,11 +76,11 @@ def test_batched_rollout_equals_one_by_one_and_mixed_tasks():
     tasks = ["reach", "lever-pull", "reach"]
     seeds = [eval_seeds(t, 3)[i] for i, t in enumerate(tasks)]
     rec = [keys.STATE, keys.POINT_CLOUD, "action"]
-    with TaskPool(tasks, num_workers=2, max_steps=6, **SMALL) as pool:
+    with TaskPool(tasks, num_workers=2, max_steps=6, **SMALL, backend=Backend("cpu")) as pool:
         batched = pool.rollout(TaskExperts(pool.task_names), seeds, 6, record=rec)
     assert batched.records[keys.POINT_CLOUD].shape == (6, 3, 128, 3)
     for i, (t, s) in enumerate(zip(tasks, seeds)):
-        with TaskPool([t], num_workers=1, max_steps=6, **SMALL) as one:
+        with TaskPool([t], num_workers=1, max_steps=6, **SMALL, backend=Backend("cpu")) as one:
             alone = one.rollout(TaskExperts(one.task_names), [s], 6, record=rec)
         assert torch.equal(alone.success, batched.success[i:i + 1])
         torch.testing.assert_close(alone.records[keys.STATE][:, 0], batched.records[keys.STATE][:, i])
@@ -88,7 +90,7 @@ def test_batched_rollout_equals_one_by_one_and_mixed_tasks():
 
 
 def test_reset_needs_one_seed_per_slot():
-    with TaskPool(["reach"], max_steps=2, **SMALL) as pool:
+    with TaskPool(["reach"], max_steps=2, **SMALL, backend=Backend("cpu")) as pool:
         with pytest.raises(ValueError, match="one seed per slot"):
             pool.reset([1, 2])
         with pytest.raises(ValueError, match="steps must be in"):

@@ -12,11 +12,12 @@ import torch
 from clar_rl.core import keys
 from clar_rl.data.demos import TaskExperts
 from clar_rl.envs import make_metaworld_env
-from clar_rl.envs.batched import resolve_backend
+from clar_rl.envs.backend import Backend
 from clar_rl.envs.warp import MetaWorldWarpEnv, shutdown_reset_workers
 from clar_rl.rollout import TaskPool, eval_seeds
+from clar_rl.transforms.cloud_spec import CloudSpec
 
-SMALL = dict(cameras=["corner"], height=48, width=48, num_points=128, device="cpu")
+SMALL = dict(cloud=CloudSpec(cameras=("corner",), height=48, width=48, num_points=128), device="cpu")
 # two tasks interleaved, the two reach slots with different seeds (slot order is visible)
 TASKS = ["reach", "lever-pull", "reach"]
 SEEDS = [eval_seeds("reach", 2)[1], eval_seeds("lever-pull", 1)[0], eval_seeds("reach", 1)[0]]
@@ -28,8 +29,8 @@ FAST_RESET_TOL = 1e-4
 
 @pytest.fixture(scope="module")
 def pools():
-    cpu = TaskPool(TASKS, max_steps=STEPS, backend="cpu", **SMALL)
-    warp = TaskPool(TASKS, max_steps=STEPS, backend="warp", **SMALL)
+    cpu = TaskPool(TASKS, max_steps=STEPS, backend=Backend("cpu"), **SMALL)
+    warp = TaskPool(TASKS, max_steps=STEPS, backend=Backend("warp"), **SMALL)
     yield cpu, warp
     cpu.close()
     warp.close()
@@ -52,7 +53,7 @@ def test_warp_pool_reset_equals_cpu_pool(pools):
     # order, well within a millimetre (a wrong slot or world moves them by centimetres)
     assert torch.equal(b[keys.POINT_CLOUD_NUM_VALID], a[keys.POINT_CLOUD_NUM_VALID])
     assert (b[keys.POINT_CLOUD] - a[keys.POINT_CLOUD]).abs().max().item() < 1e-3
-    with TaskPool(TASKS, max_steps=2, backend="warp", exact_reset=True, **SMALL) as exact:
+    with TaskPool(TASKS, max_steps=2, backend=Backend("warp"), exact_reset=True, **SMALL) as exact:
         torch.testing.assert_close(exact.reset(SEEDS)[keys.STATE], a[keys.STATE], rtol=0, atol=1e-6)
 
 
@@ -113,14 +114,14 @@ def test_backend_choice_and_errors(monkeypatch):
 
     monkeypatch.delitem(wt.WARP_TASKS, "hammer")  # as if hammer were not ported
     with pytest.raises(ValueError, match="'cpu', 'warp', 'auto'.*bogus"):
-        TaskPool(["reach"], backend="bogus", **SMALL)
+        Backend.parse("bogus", ["reach"])
     with pytest.raises(ValueError, match="hammer.*not ported.*ported: reach"):
-        TaskPool(["reach", "hammer"], backend="warp", **SMALL)
+        Backend.parse("warp", ["reach", "hammer"])
     # one backend per pool: auto takes warp only where the device is a GPU and every task is ported
-    assert resolve_backend("auto", ["reach", "lever-pull"], "cuda:0") == "warp"
-    assert resolve_backend("auto", ["reach", "hammer"], "cuda:0") == "cpu"
-    assert resolve_backend("auto", ["reach"], "cpu") == "cpu"
-    with TaskPool(["reach"], backend="auto", max_steps=2, **SMALL) as pool:
+    assert Backend.parse("auto", ["reach", "lever-pull"], "cuda:0") == "warp"
+    assert Backend.parse("auto", ["reach", "hammer"], "cuda:0") == "cpu"
+    assert Backend.parse("auto", ["reach"], "cpu") == "cpu"
+    with TaskPool(["reach"], backend=Backend.parse("auto", ["reach"], "cpu"), max_steps=2, **SMALL) as pool:
         assert pool.backend == "cpu"  # the render device is the CPU
 
 
@@ -129,7 +130,7 @@ def test_small_warp_pools_reset_in_process_large_ones_use_workers(monkeypatch):
     only add their spawn time; num_workers becomes reset workers from WARP_RESET_WORKERS_FROM slots."""
     import clar_rl.rollout as rollout
 
-    with TaskPool(["reach", "lever-pull"], backend="warp", num_workers=8, max_steps=2, **SMALL) as pool:
+    with TaskPool(["reach", "lever-pull"], backend=Backend("warp"), num_workers=8, max_steps=2, **SMALL) as pool:
         assert {t: e._reset_workers for t, e in pool.physics.envs.items()} == {"reach": 0, "lever-pull": 0}
     made = []
 
@@ -142,7 +143,7 @@ def test_small_warp_pools_reset_in_process_large_ones_use_workers(monkeypatch):
 
     monkeypatch.setattr(rollout, "WARP_RESET_WORKERS_FROM", 2)
     monkeypatch.setattr(rollout, "WarpPhysics", RecordingPhysics)
-    with TaskPool(["reach", "reach", "lever-pull"], backend="warp", num_workers=8, max_steps=2, **SMALL):
+    with TaskPool(["reach", "reach", "lever-pull"], backend=Backend("warp"), num_workers=8, max_steps=2, **SMALL):
         assert made[0]["reset_workers"] == 4  # 8 workers shared by the 2 tasks
 
 
@@ -207,7 +208,7 @@ def test_render_in_place_gives_the_render_state_images():
         env.close()
     # appended to the env: the parent's base env is found; the env writes no render_state
     env = MetaWorldWarpEnv("reach", 2, device="cpu", seed=5, render_state=False)
-    chain = point_cloud_transforms("reach", ["corner"], height=40, width=40, num_points=64, device="cpu")
+    chain = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), height=40, width=40, num_points=64), device="cpu")
     chain[0].source = "env"
     tenv = TransformedEnv(env, chain)
     try:
@@ -215,7 +216,7 @@ def test_render_in_place_gives_the_render_state_images():
         assert keys.RENDER_STATE not in out.keys() and out[keys.POINT_CLOUD].shape == (2, 64, 3)
         assert chain[0].source_env() is env
         ref = MetaWorldWarpEnv("reach", 2, device="cpu", seed=5, render_state=True)
-        ref_chain = point_cloud_transforms("reach", ["corner"], height=40, width=40, num_points=64, device="cpu")
+        ref_chain = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), height=40, width=40, num_points=64), device="cpu")
         torch.testing.assert_close(ref_chain(ref.reset())[keys.POINT_CLOUD], out[keys.POINT_CLOUD], rtol=0, atol=0)
         ref.close()
     finally:
@@ -231,7 +232,7 @@ def test_render_in_place_gives_the_render_state_images():
 def test_pool_rendering_in_place_equals_render_state_pool(pools):
     _, warp = pools
     assert not warp.render_in_place  # Warp's CPU device: render_state path by default
-    with TaskPool(TASKS, max_steps=STEPS, backend="warp", render_in_place=True, **SMALL) as inplace:
+    with TaskPool(TASKS, max_steps=STEPS, backend=Backend("warp"), render_in_place=True, **SMALL) as inplace:
         assert inplace.render_in_place and all(env.write_render_state is False for env in inplace.physics.envs.values())
         a, b = warp.reset(SEEDS), inplace.reset(SEEDS)
         torch.testing.assert_close(a[keys.POINT_CLOUD], b[keys.POINT_CLOUD], rtol=0, atol=0)

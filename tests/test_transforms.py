@@ -25,12 +25,13 @@ from clar_rl.transforms import (
     RenderRGBD,
     point_cloud_transforms,
 )
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 SMALL = dict(height=48, width=48, num_points=128)
 
 
 def test_transformed_env_passes_check_env_specs_alone():
-    env = TransformedEnv(make_metaworld_env("reach", seed=0), point_cloud_transforms("reach", ["corner", "corner2"], **SMALL))
+    env = TransformedEnv(make_metaworld_env("reach", seed=0), point_cloud_transforms("reach", CloudSpec(cameras=("corner", "corner2"), **SMALL)))
     check_env_specs(env)
     td = env.rollout(3, ScriptedExpert("reach"))
     assert td["next", keys.POINT_CLOUD].shape == (3, 128, 3)
@@ -41,7 +42,7 @@ def test_transformed_env_passes_check_env_specs_alone():
 def test_transformed_serial_env_passes_check_env_specs():
     env = TransformedEnv(
         SerialEnv(2, partial(make_metaworld_env, "reach")),
-        point_cloud_transforms("reach", ["corner"], colors=True, keep_images=True, **SMALL),
+        point_cloud_transforms("reach", CloudSpec(cameras=("corner",), colors=True, **SMALL), keep_images=True),
     )
     check_env_specs(env)
     td = env.rollout(2)
@@ -54,7 +55,7 @@ def test_transformed_serial_env_passes_check_env_specs():
 def test_parallel_env_is_rendered_by_one_batched_scene_in_the_parent():
     """Workers only step physics; one scene of nworld = number of envs renders them all, and what
     it renders for each env equals that env's state rendered alone."""
-    chain = point_cloud_transforms("reach", ["corner"], keep_images=True, **SMALL)
+    chain = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), **SMALL), keep_images=True)
     render = chain[0]
     assert isinstance(render, RenderRGBD)
     render._threads = 1  # one scene, one launch (CPU threads would split the batch over sub-scenes)
@@ -92,10 +93,10 @@ def test_threaded_cpu_render_equals_one_launch():
 
 def test_chain_works_as_a_module_on_replay_buffer_samples():
     """The same transforms applied to stored render states (no env) give the env's clouds."""
-    env = TransformedEnv(make_metaworld_env("reach", seed=1), point_cloud_transforms("reach", ["corner"], **SMALL))
+    env = TransformedEnv(make_metaworld_env("reach", seed=1), point_cloud_transforms("reach", CloudSpec(cameras=("corner",), **SMALL)))
     roll = env.rollout(4, ScriptedExpert("reach"))
     stored = TensorDict({keys.RENDER_STATE: roll["next", keys.RENDER_STATE]}, batch_size=[4])
-    again = point_cloud_transforms("reach", ["corner"], **SMALL)(stored)
+    again = point_cloud_transforms("reach", CloudSpec(cameras=("corner",), **SMALL))(stored)
     assert torch.equal(again[keys.POINT_CLOUD], roll["next", keys.POINT_CLOUD])
 
 
@@ -115,7 +116,7 @@ def test_bad_depths_never_become_points():
     depth[0, 2, 2] = float("inf")
     depth[0, 3, 3] = -0.2
     depth[0, 3, 4] = float("-inf")
-    td = DepthToPointCloud("cam")(_plane_batch(depth))
+    td = DepthToPointCloud(["cam"])(_plane_batch(depth))
     valid = td[keys.CAMERAS, "cam", keys.VALID].reshape(4, 5)
     pts = td[keys.CAMERAS, "cam", keys.POINTS]
     assert valid.sum() == 15
@@ -166,7 +167,7 @@ def test_unknown_camera_is_rejected_with_valid_names():
 
 def test_unknown_task_is_rejected_with_valid_names():
     with pytest.raises(ValueError, match="reach"):
-        point_cloud_transforms("reech", ["corner"])
+        point_cloud_transforms("reech", CloudSpec(cameras=("corner",)))
 
 
 def test_fused_cloud_contains_each_camera_in_the_world_frame():
@@ -189,7 +190,7 @@ def test_rerun_logger_writes_clouds_images_and_frusta(tmp_path):
 
     path = tmp_path / "run.rrd"
     logger = RerunLogger(path, cameras=["corner"])
-    env = TransformedEnv(make_metaworld_env("reach", seed=0), point_cloud_transforms("reach", ["corner"], keep_images=True, colors=True, **SMALL))
+    env = TransformedEnv(make_metaworld_env("reach", seed=0), point_cloud_transforms("reach", CloudSpec(cameras=("corner",), colors=True, **SMALL), keep_images=True))
     env.append_transform(logger)
     env.rollout(3)
     logger.close()

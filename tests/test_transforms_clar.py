@@ -13,6 +13,7 @@ from clar_rl.envs import make_metaworld_env
 from clar_rl.models import CLAREncoder, CLAREncoderConfig
 from clar_rl.transforms import point_cloud_transforms
 from clar_rl.transforms.clar import CLAREncode, PatchGroup
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 
 def _cloud(b=2, n=256, seed=0):
@@ -43,7 +44,7 @@ def test_patch_group_rejects_bad_shapes():
 
 def test_clar_encode_in_an_env_passes_check_env_specs_and_is_frozen():
     enc = CLAREncoder(CLAREncoderConfig.preset("tiny"))
-    env = TransformedEnv(make_metaworld_env("reach", seed=0), point_cloud_transforms("reach", ["corner"], height=48, width=48, num_points=128))
+    env = TransformedEnv(make_metaworld_env("reach", seed=0), point_cloud_transforms("reach", CloudSpec(cameras=("corner",), height=48, width=48, num_points=128)))
     env.append_transform(CLAREncode(enc, patch_tokens_key=keys.PATCH_TOKENS))
     check_env_specs(env)
     td = env.rollout(2)

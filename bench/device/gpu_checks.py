@@ -12,12 +12,15 @@ import sys
 import torch
 
 from clar_rl.core import keys
+from clar_rl.envs.backend import Backend
 from clar_rl.rollout import TaskPool, eval_seeds
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 TASKS = ["reach", "lever-pull", "stick-push", "reach"]
 SEEDS = eval_seeds("reach", 2) + eval_seeds("lever-pull", 1) + eval_seeds("stick-push", 1)
 SEEDS = [SEEDS[0], SEEDS[2], SEEDS[3], SEEDS[1]]
-KW = dict(cameras=["corner", "corner2"], height=64, width=64, num_points=256, device="cuda", backend="warp", max_steps=10)
+KW = dict(cloud=CloudSpec(cameras=("corner", "corner2"), height=64, width=64, num_points=256), device="cuda",
+          backend=Backend("warp"), max_steps=10)
 
 
 def run(pool, steps=5):

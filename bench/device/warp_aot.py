@@ -38,11 +38,12 @@ def exercise(tasks: list[str], physics: str, steps: int) -> None:
     """Run each task's rollout path on Warp's CPU device, so that its modules are registered and loaded."""
     import torch
 
+    from clar_rl.envs.backend import Backend
     from clar_rl.rollout import TaskPool
 
     for task in tasks:
         t0 = time.perf_counter()
-        with TaskPool([task] * 2, backend=physics, num_workers=1, max_steps=steps + 1, device="cpu") as pool:
+        with TaskPool([task] * 2, backend=Backend.parse(physics, [task], "cpu"), num_workers=1, max_steps=steps + 1, device="cpu") as pool:
             pool.reset([0, 1])
             for _ in range(steps):
                 pool.step(torch.zeros(2, 4))

@@ -3,7 +3,8 @@
 One implementation serves demonstration collection (``clar_rl.data.demos``), behaviour-cloning
 evaluation (``clar_rl.stages.bc``) and ``recipes/demo.py``::
 
-    pool = TaskPool(["reach"] * 25, cloud=CloudSpec(cameras=("corner",)), num_workers=8)
+    pool = TaskPool(["reach"] * 25, cloud=CloudSpec(cameras=("corner",)), backend=Backend.parse("auto", ["reach"]),
+                    num_workers=8)
     result = pool.rollout(policy, seeds=eval_seeds("reach", 25), steps=200)
     result.success          # (25,) bool: success at ANY step of the episode
 
@@ -53,7 +54,7 @@ from torchrl.envs import ParallelEnv, SerialEnv, Transform, TransformedEnv
 from clar_rl.core import keys
 from clar_rl.envs import EVAL_TASKS, MetaWorldEnv, normalize_task, task_model
 from clar_rl.envs.actions import check_action
-from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
+from clar_rl.envs.backend import Backend
 from clar_rl.envs.tasks import ALL_TASKS
 from clar_rl.transforms.cloud_spec import CloudSpec, check_int
 
@@ -363,18 +364,15 @@ class TaskPool:
 
     Args:
         tasks: one task name per slot (E slots), any mix of MetaWorld tasks.
-        cloud: the point-cloud settings (:class:`~clar_rl.transforms.cloud_spec.CloudSpec`) of the chains
-            (:func:`~clar_rl.transforms.point_cloud_transforms`, one per distinct task); or,
-            instead, ``cameras``, ``height``, ``width``, ``num_points``, ``crop``, ``colors``,
-            ``sitegroup``, ``camera_poses`` one by one (unset: the spec's defaults). Kept as
-            :attr:`cloud`.
+        cloud: the point-cloud settings of every task's chain, checked already
+            (:class:`~clar_rl.transforms.cloud_spec.CloudSpec`; :func:`~clar_rl.transforms.point_cloud_transforms`,
+            one chain per distinct task; ``None``: ``CloudSpec()``). Kept as :attr:`cloud`.
+        backend: the physics, resolved already for these tasks and ``device``
+            (:class:`~clar_rl.envs.backend.Backend`, e.g. ``Backend.parse("auto", tasks, device)``):
+            ``"cpu"`` (C MuJoCo in ``ParallelEnv`` workers) or ``"warp"`` (one ``MetaWorldWarpEnv``
+            per distinct task, on ``device``). One backend per pool: a pool is never split between
+            the two. Kept as :attr:`backend`.
         fps_backend: the chains' FPS backend.
-        backend: physics (a choice, or a :class:`~clar_rl.envs.backend.Backend` resolved already),
-            ``"cpu"`` (C MuJoCo in ``ParallelEnv`` workers), ``"warp"`` (one
-            ``MetaWorldWarpEnv`` per distinct task, on ``device``) or ``"auto"`` (the default:
-            warp when ``device`` is a GPU, or ``None`` and Warp sees one, and EVERY task of the
-            pool is ported; else cpu). One backend per pool: a pool is never split between the
-            two. The chosen one is :attr:`backend`.
         num_workers: cpu backend: ``ParallelEnv`` worker processes (each steps
             ``ceil(E / num_workers)`` envs in a ``SerialEnv``); 1: every env in this
             process (``SerialEnv``); at least 1. warp backend: reset worker processes, shared out among the
@@ -397,8 +395,8 @@ class TaskPool:
         ``True`` raises).
 
     Raises:
-        ValueError: no slot, ``backend`` not in cpu|warp|auto, or ``backend="warp"`` with a task
-            that is not ported (the messages list the valid choices).
+        ValueError: no slot. TypeError: ``backend`` not a
+            ``Backend`` (a choice such as ``"auto"`` is resolved by ``Backend.parse``, once).
 
     Call :meth:`close` (or use as a context manager) to stop the workers.
     """
@@ -408,22 +406,14 @@ class TaskPool:
         tasks: Sequence[str],
         *,
         cloud: CloudSpec | None = None,
-        cameras: Sequence[str] | None = None,
-        height: int | None = None,
-        width: int | None = None,
-        num_points: int | None = None,
-        crop: dict | None = None,
-        colors: bool | None = None,
-        fps_backend: str = "auto",
-        backend: str | Backend = DEFAULT_BACKEND,
+        backend: Backend,
         num_workers: int = 1,
         max_steps: int = 200,
         device: str | None = None,
+        fps_backend: str = "auto",
         keep_images: bool = False,
         exact_reset: bool = False,
         render_in_place: bool | None = None,
-        sitegroup: Sequence[int] | None = None,
-        camera_poses: Mapping[str, tuple] | None = None,
     ) -> None:
         from clar_rl.transforms import point_cloud_transforms
 
@@ -437,16 +427,17 @@ class TaskPool:
         self.num_slots = len(self.tasks)
         self.max_steps = int(max_steps)
         self.task_names = list(dict.fromkeys(self.tasks))
-        #: the resolved physics (a :class:`~clar_rl.envs.backend.Backend`: ``"cpu"`` or ``"warp"``)
-        self.backend = Backend.parse(backend, self.task_names, device)
+        if not isinstance(backend, Backend):
+            raise TypeError(f"TaskPool: backend must be a Backend resolved for the tasks, e.g. "
+                            f"Backend.parse({backend!r}, tasks, device); got {type(backend).__name__}")
+        #: the physics (a :class:`~clar_rl.envs.backend.Backend`: ``"cpu"`` or ``"warp"``)
+        self.backend = backend
         #: the cloud settings of every task's chain
-        self.cloud = CloudSpec.resolve(cloud, "TaskPool", cameras=cameras, height=height, width=width,
-                                       num_points=num_points, crop=crop, colors=colors, sitegroup=sitegroup,
-                                       camera_poses=camera_poses)
+        self.cloud = CloudSpec() if cloud is None else cloud
         self.task_index = torch.tensor([self.task_names.index(t) for t in self.tasks])
         self.groups = {t: torch.tensor([i for i, s in enumerate(self.tasks) if s == t]) for t in self.task_names}
         self.chains = {
-            t: point_cloud_transforms(t, cloud=self.cloud, keep_images=keep_images, device=device, fps_backend=fps_backend)
+            t: point_cloud_transforms(t, self.cloud, keep_images=keep_images, device=device, fps_backend=fps_backend)
             for t in self.task_names
         }
         self.camera_poses = dict(self.cloud.camera_poses or {})

@@ -229,7 +229,7 @@ class DemoConfig:
         mujoco-warp trajectories differ, so a set is never extended with the other."""
         return {
             **self.cloud.to_dict(), "steps": int(self.steps), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION,
-            "backend": str(self.physics_backend()),
+            "backend": self.physics_backend(),
             "camera_randomization": self.camera_randomization and self.camera_randomization.to_dict(),
         }
 
@@ -486,7 +486,7 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
             s = status[t]
             if s["kept"] >= cfg.episodes or s["attempts"] >= max_attempts:
                 if not s["complete"] or read_manifest(root / t)["counts"].get("kept") != s["kept"]:
-                    _finish_task(root, t, s, cfg, per_round)
+                    _finish_task(root, t, s, cfg, per_round, identity)
                 todo.remove(t)
         if not todo:
             break
@@ -556,7 +556,8 @@ def _success_per_step(result) -> torch.Tensor:
     return (fs >= 0) & (t >= fs)
 
 
-def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig, per_round: int) -> None:
+def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig, per_round: int,
+                 identity: dict[str, Any]) -> None:
     if status["kept"] < cfg.episodes:
         raise NotEnoughDemos(
             f"{task}: only {status['kept']} of {status['attempts']} expert episodes succeeded within "
@@ -565,7 +566,7 @@ def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig,
     write_manifest(
         root / task, kind=DEMO_TASK_KIND, format_version=DEMO_FORMAT_VERSION,
         counts={"attempts": status["attempts"], "kept": status["kept"], "succeeded": status["succeeded"]},
-        extra={"task": task, "acceptance": status["succeeded"] / max(1, status["attempts"]), "identity": cfg.identity(),
+        extra={"task": task, "acceptance": status["succeeded"] / max(1, status["attempts"]), "identity": identity,
                "envs_per_task": per_round},
     )
 

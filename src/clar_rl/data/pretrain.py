@@ -211,8 +211,8 @@ def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: s
 class _TaskWorkers:
     """The physics, expert and render scene of the task being rolled out (rebuilt when the task changes).
 
-    Physics is one of :mod:`clar_rl.rollout`'s two backends (``cfg.backend``, ``"auto"`` resolved
-    for ``device``):
+    Physics is one of :mod:`clar_rl.rollout`'s two backends (``cfg.backend``, resolved already for
+    ``device``: :meth:`~clar_rl.data.pretrain_config.PretrainDataConfig.resolved`):
 
     * ``"cpu"``: a ``CpuPhysics`` of exactly ``n`` :class:`~clar_rl.rollout.SeededMetaWorldEnv`
       in one in-process ``SerialEnv`` per chunk size ``n``, kept while the task lasts (no padding
@@ -229,8 +229,6 @@ class _TaskWorkers:
     """
 
     def __init__(self, cfg: PretrainDataConfig, device: str, max_envs: int) -> None:
-        if cfg.backend not in ("cpu", "warp"):  # as build_pretrain_dataset resolves it: on this device
-            cfg = cfg.resolved(device)
         self.cfg, self.device, self.max_envs = cfg, device, max_envs
         self.backend = cfg.backend
         self.task: str | None = None

@@ -208,7 +208,7 @@ class PretrainDataConfig(SampleFields):
         """
         from clar_rl.envs.backend import Backend
 
-        return dataclasses.replace(self, backend=str(Backend.parse(self.backend, self.tasks, device)))
+        return dataclasses.replace(self, backend=Backend.parse(self.backend, self.tasks, device))
 
     # ------------------------------------------------------------------ layout
     @property

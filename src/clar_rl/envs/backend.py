@@ -50,8 +50,8 @@ class Backend(str):
 
     @classmethod
     def parse(cls, value: Any, tasks: str | Sequence[str], device: str | None = None, name: str = "backend") -> "Backend":
-        """The backend ``value`` (a choice, or a :class:`Backend` already resolved) gives for
-        ``tasks`` on ``device``.
+        """The backend the choice ``value`` gives for ``tasks`` on ``device``: the one place a
+        choice is resolved (a config's, once; the result is passed whole, never parsed again).
 
         Raises:
             ValueError: ``value`` not in :data:`BACKEND_CHOICES`, or warp for a task that is not
@@ -63,10 +63,6 @@ class Backend(str):
         requested = cls.check(value, name)
         tasks = [normalize_task(t) for t in ([tasks] if isinstance(tasks, str) else tasks)]
         unported = [t for t in dict.fromkeys(tasks) if t not in WARP_TASKS]
-        if isinstance(value, Backend):  # resolved already: only check that it fits these tasks
-            if value == "warp" and unported:
-                raise ValueError(_unported(unported, WARP_TASKS, name))
-            return value
         if requested == "warp" and unported:
             raise ValueError(_unported(unported, WARP_TASKS, name))
         if requested != "auto":

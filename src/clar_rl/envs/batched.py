@@ -3,13 +3,13 @@
 :func:`make_batched_env` returns an env with ``batch_size=[num_envs]`` and the keys of
 :class:`~clar_rl.envs.MetaWorldEnv`, from either backend:
 
-* ``backend="cpu"``: ``SerialEnv`` (``workers=0``) or ``ParallelEnv`` of CPU
+* ``backend=Backend("cpu")``: ``SerialEnv`` (``workers=0``) or ``ParallelEnv`` of CPU
   :class:`~clar_rl.envs.MetaWorldEnv` (MuJoCo's C physics), env ``i`` seeded ``seed + i``;
-* ``backend="warp"``: one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` (physics of all
+* ``backend=Backend("warp")``: one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` (physics of all
   worlds batched on the device), world ``i`` seeded ``seed + i``: the same initial states as the
   CPU backend's env ``i`` (up to the fast hand reset, see that module);
-* ``backend="auto"``: ``"warp"`` when the device is a GPU (``device=None``: Warp sees one) and the
-  task is ported, else ``"cpu"``.
+* ``Backend.parse("auto", task, device)`` picks ``"warp"`` when the device is a GPU
+  (``device=None``: Warp sees one) and the task is ported, else ``"cpu"``.
 
 :func:`batched_expert` gives the scripted expert for either (the batched torch port: same actions
 as MetaWorld's policies, computed on the env's device).
@@ -17,35 +17,20 @@ as MetaWorld's policies, computed on the env's device).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from functools import partial
 
 from torchrl.envs import EnvBase
 
-from clar_rl.envs.backend import BACKEND_CHOICES, DEFAULT_BACKEND, Backend
+from clar_rl.envs.backend import Backend
 
-__all__ = ["BACKENDS", "batched_expert", "make_batched_env", "resolve_backend"]
-
-#: the physics a caller may ask for (:data:`clar_rl.envs.backend.BACKEND_CHOICES`)
-BACKENDS = BACKEND_CHOICES
-
-
-def resolve_backend(backend: str, task: str | Sequence[str], device: str | None = None) -> str:
-    """``"cpu"`` or ``"warp"`` for ``backend`` in :data:`BACKENDS`: :meth:`Backend.parse` (a
-    :class:`~clar_rl.envs.backend.Backend`, which is a ``str``).
-
-    Raises:
-        ValueError: ``backend`` not a choice, or ``"warp"`` asked for a task that is not ported
-            (both messages list the valid choices).
-    """
-    return Backend.parse(backend, task, device)
+__all__ = ["batched_expert", "make_batched_env"]
 
 
 def make_batched_env(
     task: str,
     num_envs: int,
     *,
-    backend: str | None = None,
+    backend: Backend,
     device: str | None = None,
     seed: int = 0,
     max_steps: int = 200,
@@ -55,8 +40,8 @@ def make_batched_env(
     """``num_envs`` MetaWorld envs of ``task`` as one env of ``batch_size=[num_envs]``.
 
     Args:
-        backend: ``"cpu"``, ``"warp"`` or ``"auto"`` (see the module docstring); ``None``:
-            :data:`~clar_rl.envs.backend.DEFAULT_BACKEND`.
+        backend: the physics, resolved already (:class:`~clar_rl.envs.backend.Backend`, e.g.
+            ``Backend.parse("auto", task, device)``; see the module docstring).
         device: output device (cpu backend; default ``"cpu"``) or Warp device (warp backend;
             default: GPU if Warp sees one).
         seed: env ``i`` is seeded ``seed + i`` on both backends.
@@ -68,7 +53,9 @@ def make_batched_env(
 
     from clar_rl.envs.metaworld_env import make_metaworld_env
 
-    backend = resolve_backend(DEFAULT_BACKEND if backend is None else backend, task, device)
+    if not isinstance(backend, Backend):
+        raise TypeError(f"make_batched_env: backend must be a Backend, e.g. Backend.parse({backend!r}, task, device); "
+                        f"got {type(backend).__name__}")
     if backend == "warp":
         from clar_rl.envs.warp import MetaWorldWarpEnv
 

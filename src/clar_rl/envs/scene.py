@@ -36,7 +36,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
-from clar_rl.envs.sites import check_sitegroup, site_geoms
+from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
 from clar_rl.ops.camera import camera_extrinsics, fovy_intrinsics
 
 __all__ = ["WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
@@ -158,7 +158,7 @@ class WarpScene:
         enabled_geom_groups: Sequence[int] = (0, 1, 2),
         threads: int | None = None,
         backface_culling: bool = False,
-        sitegroup: Sequence[int] | None = None,
+        sitegroup: Sequence[int] = MUJOCO_SITEGROUP,
         spec: mujoco.MjSpec | None = None,
         _shared: "WarpScene | None" = None,
     ):
@@ -173,7 +173,7 @@ class WarpScene:
         self.rgb, self.depth, self.segmentation = bool(rgb), bool(depth), bool(segmentation)
         self.enabled_geom_groups = list(enabled_geom_groups)
         self.backface_culling = bool(backface_culling)
-        self.sitegroup = check_sitegroup(sitegroup)
+        self.sitegroup = tuple(sitegroup)
         if _shared is None:
             self.sites = site_geoms(mj_model, self.sitegroup, spec=spec)
             self._render_mjm, self._render_groups = self._render_model()

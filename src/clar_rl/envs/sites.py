@@ -78,9 +78,9 @@ def check_sitegroup(sitegroup: Sequence[int] | None) -> tuple[int, ...]:
     return tuple(int(f) for f in flags)
 
 
-def drawn_site_ids(model: mujoco.MjModel, sitegroup: Sequence[int] | None = None) -> np.ndarray:
+def drawn_site_ids(model: mujoco.MjModel, sitegroup: Sequence[int] = MUJOCO_SITEGROUP) -> np.ndarray:
     """Ids of the sites MuJoCo's renderer draws under ``sitegroup``: group on, alpha > 0. ``(S,) int``."""
-    flags = np.asarray(check_sitegroup(sitegroup), dtype=bool)
+    flags = np.asarray(sitegroup, dtype=bool)
     if model.nsite == 0:
         return np.zeros(0, dtype=np.int64)
     groups = np.clip(model.site_group, 0, _NGROUP - 1)
@@ -142,7 +142,7 @@ def _spec_of(model: mujoco.MjModel) -> mujoco.MjSpec | None:
 
 def site_geoms(
     model: mujoco.MjModel,
-    sitegroup: Sequence[int] | None = None,
+    sitegroup: Sequence[int] = MUJOCO_SITEGROUP,
     *,
     spec: mujoco.MjSpec | None = None,
 ) -> SiteGeoms | None:
@@ -158,7 +158,7 @@ def site_geoms(
         ValueError: sites are to be drawn but no spec is known for ``model``, or the spec does not
             compile to ``model``'s geoms.
     """
-    flags = check_sitegroup(sitegroup)
+    flags = tuple(sitegroup)
     ids = drawn_site_ids(model, flags)
     if ids.size == 0:
         return None

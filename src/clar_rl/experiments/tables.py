@@ -198,6 +198,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
     Written to ``cache`` and read back by a later call with the same tasks, rollouts, steps,
     physics setting and demo set."""
     from clar_rl.data.demos import TaskExperts, read_identity
+    from clar_rl.envs.backend import Backend
     from clar_rl.rollout import eval_seeds
     from clar_rl.stages.bc._training import make_eval_pool
 
@@ -209,7 +210,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
         done = json.loads(cache.read_text())
         if done.get("key") == key:
             return done["tasks"]
-    with make_eval_pool(base, identity, list(tasks)) as pool:
+    with make_eval_pool(base, identity, list(tasks), Backend.parse(base.backend, list(tasks), base.render_device)) as pool:
         seeds = [0] * pool.num_slots  # slot i of task t starts from eval_seeds(t, n)[i], as in evaluate_policy
         for t in pool.task_names:
             for i, s in zip(pool.groups[t].tolist(), eval_seeds(t, len(pool.groups[t]))):

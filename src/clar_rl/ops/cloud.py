@@ -222,7 +222,7 @@ def sample(points: Tensor, valid: Tensor | None, num_points: int, *, backend: st
     Returns:
         points (*B, N, C), num_valid (*B,) int64 = ``min(valid points, N)``, the distinct points.
     """
-    n = check_num_points(num_points)
+    n = num_points  # checked where it entered (CloudSpec, a config); FPS refuses a non-count
     batch, (m, c) = points.shape[:-2], points.shape[-2:]
     flat = points.reshape(-1, m, c)
     fvalid = None if valid is None else valid.reshape(-1, m)
@@ -268,7 +268,7 @@ def depth_to_cloud(
         :class:`Cloud`: points (*B, N, 3) world metres, colors (*B, N, 3) float32 in [0, 1] or
         None, num_valid (*B,) int64.
     """
-    n = check_num_points(num_points)
+    n = num_points
     if depth.dim() < 3:
         raise ValueError(f"depth must be (*B, V, H, W) (V views), got {tuple(depth.shape)}")
     check_camera_inputs(depth, intrinsics, extrinsics)

@@ -26,9 +26,10 @@ import torch
 from clar_rl.core import keys
 from clar_rl.core.plotting import save_cloud_png
 from clar_rl.data.demos import TaskExperts, check_tasks
+from clar_rl.envs.backend import Backend
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.storage.manifest import MANIFEST_NAME, write_manifest
-from clar_rl.transforms.cloud_spec import check_bool, check_cameras, check_device, check_fields, check_int
+from clar_rl.transforms.cloud_spec import CloudSpec, check_bool, check_device, check_fields, check_int
 
 __all__ = ["DemoRunConfig", "run", "DEMO_RUN_KIND", "DEMO_RUN_FILES"]
 
@@ -58,16 +59,20 @@ class DemoRunConfig:
     def __post_init__(self) -> None:
         """Every field is checked before anything is rendered or written (errors name the field)."""
         self.task = check_tasks([self.task], "task")[0]
-        self.cameras = check_cameras(self.cameras, [self.task])
-        for name, low, high in (("height", 1, None), ("width", 1, None), ("num_points", 1, None),
-                                ("steps", 1, METAWORLD_MAX_PATH_LENGTH), ("num_envs", 1, None), ("seed", 0, None),
+        cloud = self.cloud.check_tasks([self.task])  # the cloud fields, checked once (CloudSpec)
+        self.cameras = list(cloud.cameras)
+        for name, low, high in (("steps", 1, METAWORLD_MAX_PATH_LENGTH), ("num_envs", 1, None), ("seed", 0, None),
                                 ("picture_step", 0, None)):
             setattr(self, name, check_int(name, getattr(self, name), low=low, high=high))
-        for name in ("colors", "rerun"):
-            setattr(self, name, check_bool(name, getattr(self, name)))
+        self.rerun = check_bool("rerun", self.rerun)
         self.device = check_device("device", self.device, auto=False, none="cuda if Warp sees a GPU, else cpu")
         if not isinstance(self.out_dir, str) or not self.out_dir.strip():
             raise ValueError(f"out_dir must name the folder the demo writes, e.g. out_dir=outputs/demo; got {self.out_dir!r}")
+
+    @property
+    def cloud(self) -> CloudSpec:
+        """The cloud fields (cameras, height, width, num_points, colors) as one checked spec."""
+        return CloudSpec.from_fields(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "DemoRunConfig":
@@ -94,9 +99,8 @@ def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
 
     # one implementation of batched rollouts: clar_rl.rollout (envs in-process, one batched render)
     pool = TaskPool(
-        [cfg.task] * cfg.num_envs, cameras=cfg.cameras, height=cfg.height, width=cfg.width,
-        num_points=cfg.num_points, colors=cfg.colors, keep_images=cfg.rerun, device=cfg.device,
-        num_workers=1, max_steps=cfg.steps,
+        [cfg.task] * cfg.num_envs, cloud=cfg.cloud, backend=Backend.parse("auto", [cfg.task], cfg.device),
+        keep_images=cfg.rerun, device=cfg.device, num_workers=1, max_steps=cfg.steps,
     )
     logger = None
     if cfg.rerun:

@@ -4,12 +4,10 @@
 ``torchrl.envs.transforms.R3MTransform`` bundles its preprocessing::
 
     env = TransformedEnv(ParallelEnv(4, partial(make_metaworld_env, "assembly")),
-                         point_cloud_transforms("assembly", cameras=["corner", "corner2"]))
+                         point_cloud_transforms("assembly", CloudSpec(cameras=("corner", "corner2"))))
 """
 
 from __future__ import annotations
-
-from collections.abc import Mapping, Sequence
 
 import mujoco
 from torchrl.envs.transforms import Compose
@@ -57,46 +55,35 @@ from clar_rl.transforms.clar import CLAREncode, PatchGroup  # noqa: E402
 
 def point_cloud_transforms(
     task: str | mujoco.MjModel,
-    cameras: str | Sequence[str] | CloudSpec | None = None,
+    spec: CloudSpec,
     *,
-    cloud: CloudSpec | None = None,
-    height: int | None = None,
-    width: int | None = None,
-    num_points: int | None = None,
-    colors: bool | None = None,
-    crop: dict | None = None,
     keep_images: bool = False,
     device: str | None = None,
     fps_backend: str = "auto",
-    sitegroup: Sequence[int] | None = None,
-    camera_poses: Mapping[str, tuple] | None = None,
 ) -> Compose:
     """The observation chain from ``render_state`` to a ``(*B, num_points, 3|6)`` world-frame cloud.
 
     Args:
         task: MetaWorld task name (its model and default crop box are used) or a ``MjModel``.
-        cloud: the cloud settings as one :class:`~clar_rl.transforms.cloud_spec.CloudSpec` (cameras, size,
-            points, crop, colours, sites, moved cameras). Or, instead, the settings one by one:
-            ``cameras``, ``height``, ``width``, ``num_points``, ``colors``, ``crop``, ``sitegroup``,
-            ``camera_poses`` (unset: the spec's defaults: ``("corner",)``, 128 x 128 px, 1024
-            points, no colours, the task's crop box, MuJoCo's site groups ``(1, 1, 1, 0, 0, 0)``).
-            Passing both is an error.
+        spec: the cloud settings, checked already (:class:`~clar_rl.transforms.cloud_spec.CloudSpec`:
+            cameras, render size in pixels, points, crop box, colours, sites, moved cameras;
+            ``CloudSpec()``: ``("corner",)``, 128 x 128 px, 1024 points, no colours, the task's crop
+            box, MuJoCo's site groups ``(1, 1, 1, 0, 0, 0)``).
         keep_images: keep the per-camera images and points in the output (large); by default only
             the cloud (and ``render_state``) stay.
         device: render device (``None``: GPU if Warp sees one).
         fps_backend: backend of :func:`clar_rl.ops.fps.farthest_point_sample`.
 
-    Moved cameras (``camera_poses``, ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``,
+    Moved cameras (``spec.camera_poses``, ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``,
     e.g. from :func:`clar_rl.ops.camera.orbit_camera`): an :class:`OverrideCameraPose` before the
     renderer writes the pose into every ``render_state``, and the renderer draws a model copy with
     that fovy. The renderer then reads ``render_state`` only (``source="render_state"``), never a
     warp env's data in place.
     """
-    if isinstance(cameras, CloudSpec) and cloud is None:  # point_cloud_transforms(task, spec)
-        cloud, cameras = cameras, None
-    cloud = CloudSpec.resolve(cloud, "point_cloud_transforms", cameras=cameras, height=height, width=width,
-                              num_points=num_points, colors=colors, crop=crop, sitegroup=sitegroup,
-                              camera_poses=camera_poses)
+    if not isinstance(spec, CloudSpec):
+        raise TypeError(f"point_cloud_transforms takes the cloud settings as one CloudSpec, e.g. "
+                        f"point_cloud_transforms(task, CloudSpec(cameras=('corner',))); got {type(spec).__name__}")
+    cloud = spec
     cameras = list(cloud.cameras)
     task_name = task if isinstance(task, str) else None
     model, pre, source = task, [], "auto"

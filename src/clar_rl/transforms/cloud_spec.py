@@ -1,6 +1,6 @@
 """What a point cloud is made with (:class:`CloudSpec`) and which physics runs (:class:`Backend`).
 
-Both are validated once, where they enter (a config, a manifest, a caller's keyword arguments),
+Both are validated once, where they enter (a config, a manifest, a caller's constructor call),
 and then passed whole: demo collection, the evaluation pool, :class:`~clar_rl.rollout.TaskPool`
 and :func:`~clar_rl.transforms.point_cloud_transforms` take a ``CloudSpec``, never seven loose
 settings that each layer would re-check and re-normalise.
@@ -247,25 +247,6 @@ class CloudSpec:
         if missing:
             raise ValueError(f"a recorded point-cloud spec lacks {', '.join(missing)}")
         return cls(**{n: d[n] for n in cls.field_names() if n in d})
-
-    @classmethod
-    def resolve(cls, cloud: "CloudSpec | None", where: str, **kwargs: Any) -> "CloudSpec":
-        """``cloud``, or a spec of the loose keyword arguments given (``None``: not given).
-
-        For the functions that still take the settings one by one (``point_cloud_transforms``,
-        ``TaskPool``): passing both ``cloud`` and a setting is an error naming them."""
-        given = {k: v for k, v in kwargs.items() if v is not None}
-        unknown = sorted(set(given) - set(cls.field_names()))
-        if unknown:
-            raise TypeError(f"{where}: unknown cloud settings {unknown}; valid: {', '.join(cls.field_names())}")
-        if cloud is None:
-            return cls(**given)
-        if not isinstance(cloud, CloudSpec):
-            raise TypeError(f"{where}: cloud must be a CloudSpec, got {type(cloud).__name__}")
-        if given:
-            raise ValueError(f"{where}: pass the cloud settings either as cloud=CloudSpec(...) or one by one, not "
-                             f"both (got cloud and {sorted(given)}); use dataclasses.replace(cloud, ...) for a variant")
-        return cloud
 
     def replace(self, **changes: Any) -> "CloudSpec":
         """A checked copy with ``changes`` (``dataclasses.replace``)."""

@@ -15,7 +15,6 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl.core import keys
-from clar_rl.envs.scene import normalize_cameras
 from clar_rl.envs.tasks import workspace_for_task
 from clar_rl.ops import cloud as ops_cloud
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
@@ -49,14 +48,14 @@ class DepthToPointCloud(TensorDictTransform):
 
     def __init__(
         self,
-        cameras: str | Sequence[str],
+        cameras: Sequence[str],
         *,
         colors: bool = False,
         max_depth: float | None = None,
         root: str = keys.CAMERAS,
     ):
         super().__init__(in_keys=[], out_keys=[])
-        self.cameras = list(normalize_cameras(cameras))
+        self.cameras = list(cameras)
         self.colors = colors
         self.max_depth = max_depth
         self.root = root
@@ -104,7 +103,7 @@ class FusePointClouds(TensorDictTransform):
 
     def __init__(
         self,
-        cameras: str | Sequence[str],
+        cameras: Sequence[str],
         *,
         colors: bool = False,
         root: str = keys.CAMERAS,
@@ -112,7 +111,7 @@ class FusePointClouds(TensorDictTransform):
         valid_key: str = keys.POINT_CLOUD_VALID,
     ):
         super().__init__(in_keys=[], out_keys=[out_key, valid_key])
-        self.cameras = list(normalize_cameras(cameras))
+        self.cameras = list(cameras)
         self.colors = colors
         self.root = root
 
@@ -218,7 +217,7 @@ class FarthestPointSample(TensorDictTransform):
     ):
         out_key = out_key or in_key
         super().__init__(in_keys=[in_key, valid_key], out_keys=[out_key, num_valid_key])
-        self.num_points = ops_cloud.check_num_points(num_points)
+        self.num_points = num_points
         self.backend = backend
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -10,8 +10,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl.core import keys
-from clar_rl.envs.scene import WarpScene, normalize_cameras, resolve_cameras
-from clar_rl.envs.sites import check_sitegroup, site_geoms
+from clar_rl.envs.scene import WarpScene, resolve_cameras
+from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
 __all__ = ["RENDER_SOURCES", "RenderRGBD"]
@@ -61,7 +61,7 @@ class RenderRGBD(TensorDictTransform):
     def __init__(
         self,
         model: mujoco.MjModel | str,
-        cameras: str | Sequence[str] = ("corner",),
+        cameras: Sequence[str] = ("corner",),
         height: int = 128,
         width: int = 128,
         *,
@@ -71,7 +71,7 @@ class RenderRGBD(TensorDictTransform):
         device: str | None = None,
         threads: int | None = None,
         backface_culling: bool = False,
-        sitegroup: Sequence[int] | None = None,
+        sitegroup: Sequence[int] = MUJOCO_SITEGROUP,
         source: str = "auto",
         in_key: str = keys.RENDER_STATE,
         out_key: str = keys.CAMERAS,
@@ -86,10 +86,10 @@ class RenderRGBD(TensorDictTransform):
 
             model = task_model(model)
         self.mj_model = model
-        self.sitegroup = check_sitegroup(sitegroup)
+        self.sitegroup = tuple(sitegroup)
         site_geoms(model, self.sitegroup)  # fail early when the sites cannot be drawn (no spec)
         resolve_cameras(model, cameras)  # fail early, naming the valid cameras
-        self.cameras = list(normalize_cameras(cameras))
+        self.cameras = list(cameras)
         self.height, self.width = int(height), int(width)
         self.outputs = {"rgb": rgb, "depth": depth, "segmentation": segmentation}
         self._device = device

@@ -69,7 +69,6 @@ from clar_rl.stages.bc._results import eval_cameras, summarize, wilson_interval,
 from clar_rl.stages.bc._run import ConfigMismatch, NothingToResume
 from clar_rl.storage.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from clar_rl.storage.store import FolderLock, check_identity
-from clar_rl.transforms.cloud_spec import check_cameras
 
 __all__ = [
     "NonFiniteLoss",
@@ -141,13 +140,13 @@ class _SlotFeatures:
         return td
 
 
-def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *, keep_images: bool = False,
-                   camera_poses: dict | None = None) -> TaskPool:
+def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], backend: Backend, *,
+                   keep_images: bool = False, camera_poses: dict | None = None) -> TaskPool:
     """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings
     (:func:`~clar_rl.data.demos.stored_cloud` of ``identity``: the policy sees what its demos
-    showed, sites included), the run's evaluation cameras, on the physics of ``cfg.backend`` (the
-    pool's ``backend`` says which one ``"auto"`` picked); ``camera_poses``: moved cameras
-    (:class:`~clar_rl.rollout.TaskPool`)."""
+    showed, sites included), the run's evaluation cameras, on ``backend`` (``cfg.backend`` resolved
+    once by the caller: ``Backend.parse(cfg.backend, tasks, cfg.render_device)``); ``camera_poses``:
+    moved cameras (:class:`~clar_rl.rollout.TaskPool`)."""
     steps = cfg.eval_steps or identity["steps"]
     cloud = stored_cloud(identity)
     if cfg.eval_cameras or camera_poses:
@@ -155,7 +154,7 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *,
     return TaskPool(
         [t for t in tasks for _ in range(cfg.eval_episodes)], cloud=cloud,
         num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
-        backend=cfg.backend,
+        backend=backend,
     )
 
 
@@ -433,7 +432,7 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
             warnings.warn(f"{cfg.demos} holds no demo set: returning the recorded results of the complete run "
                           f"{run_dir} without checking its data", stacklevel=2)
             return json.loads((run_dir / "results.json").read_text())
-    backend = str(Backend.parse(cfg.backend, cfg.tasks, cfg.render_device))
+    backend = Backend.parse(cfg.backend, cfg.tasks, cfg.render_device)
     data_id = bc_run.data_identity(cfg.demos, cfg.tasks, cfg.num_train + cfg.num_val)
     identity = bc_run.run_identity(cfg, data_id, backend, inputs)
     accepted = []
@@ -479,7 +478,8 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     before_total = float(before.get("total_s", before.get("train_s", 0.0) + before.get("eval_s", 0.0)))
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     ts = time.perf_counter()
-    pool = make_eval_pool(cfg, demo_identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0) if start < cfg.epochs else None
+    pool = make_eval_pool(cfg, demo_identity, cfg.tasks, identity["backend"],
+                          keep_images=cfg.rerun_episodes > 0) if start < cfg.epochs else None
     timings["pool_start_s"] = time.perf_counter() - ts
     timings["train_s"] = float(before.get("train_s", 0.0))
     timings["eval_s"] = float(before.get("eval_s", 0.0))
@@ -604,8 +604,6 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
     policy, run_cfg, identity = _load_run_policy(run_dir, which=which, cfg=None, device=dev)
     if cfg.expect:
         bc_run.expect_check(identity, cfg.expect, f"{run_dir} ({which})")
-    if cameras is not None:
-        cameras = check_cameras(cameras, run_cfg.tasks, "cameras")
     demos = identity["data"]["demos"]  # as the run recorded it, not the demo folder as it is now
     bc = dataclasses.replace(  # the run's config, as this evaluation runs it
         run_cfg, eval_episodes=episodes or run_cfg.eval_episodes,
@@ -615,13 +613,15 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
         rerun_episodes=min(rerun_episodes, episodes or run_cfg.eval_episodes),
     )
     identity = demos
+    backend = Backend.parse(bc.backend, bc.tasks, bc.render_device)  # resolved once, before anything is written
     text_table = load_text_features(bc.text_features) if bc.multitask else None
     config = dataclasses.asdict(cfg)
     with owned_dir(out_dir, purpose="writing an evaluation into", **own):
         # the folder's marker first: an interrupted evaluation leaves a folder the next one may write
         write_manifest(out_dir, kind=bc_run.EVAL_KIND, format_version=1, config=config)
         t0 = time.perf_counter()
-        with make_eval_pool(bc, identity, bc.tasks, keep_images=rerun_episodes > 0, camera_poses=camera_poses) as pool:
+        with make_eval_pool(bc, identity, bc.tasks, backend, keep_images=rerun_episodes > 0,
+                            camera_poses=camera_poses) as pool:
             res = evaluate_policy(policy, pool, bc, text_table=text_table, rerun_dir=out_dir / "rollouts",
                                   rerun_episodes=rerun_episodes, desc=f"eval {which}")
             physics = pool.backend
