@@ -184,7 +184,7 @@ class DemoConfig(Config):
     device: str | None = None   # render device (and the warp backend's physics device)
     fps_backend: str = "auto"
     # physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto (warp on a GPU); recorded as resolved
-    backend: str = setting(DEFAULT_BACKEND, identity=lambda c: str(c.physics_backend()))
+    backend: str = setting(DEFAULT_BACKEND, identity=lambda c: c.physics_backend())
     sitegroup: list[int] = setting(factory=lambda: list(MUJOCO_SITEGROUP), identity=True)  # sites drawn (MuJoCo's)
     # cameras orbited by drawn offsets, per episode or per step (clar_rl.data.demo_cameras); None: as named
     camera_randomization: CameraRandomization | None = setting(
