@@ -143,19 +143,19 @@ def test_interrupted_run_resumes_to_the_same_result(demos, tmp_path, monkeypatch
     full = train_bc(tiny_cfg(demos, tmp_path / "full", epochs=3))
     real = bc_mod.train_epoch
 
-    def killed_at_epoch_2(policy, opt, data, cfg, epoch, device):
+    def killed_at_epoch_2(policy, opt, data, cfg, epoch, device, **kw):
         if epoch == 2:
             raise KeyboardInterrupt
-        return real(policy, opt, data, cfg, epoch, device)
+        return real(policy, opt, data, cfg, epoch, device, **kw)
 
     monkeypatch.setattr(bc_mod, "train_epoch", killed_at_epoch_2)
     with pytest.raises(KeyboardInterrupt):
         train_bc(tiny_cfg(demos, tmp_path / "cut", epochs=3))
     epochs_run = []
 
-    def counting(policy, opt, data, cfg, epoch, device):
+    def counting(policy, opt, data, cfg, epoch, device, **kw):
         epochs_run.append(epoch)
-        return real(policy, opt, data, cfg, epoch, device)
+        return real(policy, opt, data, cfg, epoch, device, **kw)
 
     monkeypatch.setattr(bc_mod, "train_epoch", counting)
     cut = sorted((tmp_path / "cut" / "checkpoints").glob("step_*"))[-1]

@@ -438,10 +438,10 @@ def test_resume_true_with_nothing_to_resume_is_an_error(demos, tmp_path):
 def test_total_time_covers_the_interrupted_part_after_a_resume(demos, tmp_path, monkeypatch):
     real = bc_mod.train_epoch
 
-    def killed_at_epoch_3(policy, opt, data, cfg, epoch, device):
+    def killed_at_epoch_3(policy, opt, data, cfg, epoch, device, **kw):
         if epoch == 2:
             raise KeyboardInterrupt
-        return real(policy, opt, data, cfg, epoch, device)
+        return real(policy, opt, data, cfg, epoch, device, **kw)
 
     monkeypatch.setattr(bc_mod, "train_epoch", killed_at_epoch_3)
     with pytest.raises(KeyboardInterrupt):

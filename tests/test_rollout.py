@@ -8,18 +8,21 @@ from tensordict import TensorDict
 
 from clar_rl import keys
 from clar_rl.envs import ALL_TASKS, EVAL_TASKS
-from clar_rl.rollout import DEMO_SEED_RANGE, EVAL_SEED_RANGE, SEEDS_PER_TASK, TaskPool, demo_seeds, eval_seeds
+from clar_rl.rollout import (DEMO_SEED_RANGE, EVAL_SEED_RANGE, SEEDS_PER_TASK, VAL_SEED_RANGE, TaskPool, demo_seeds,
+                             eval_seeds, val_seeds)
 from clar_rl.data.demos import TaskExperts
 
 SMALL = dict(cameras=["corner"], height=48, width=48, num_points=128, device="cpu")
 
 
-def test_eval_seeds_never_overlap_demo_seeds():
+def test_eval_seeds_never_overlap_demo_or_validation_seeds():
     assert set(DEMO_SEED_RANGE).isdisjoint(EVAL_SEED_RANGE)
+    assert set(VAL_SEED_RANGE).isdisjoint(set(DEMO_SEED_RANGE) | set(EVAL_SEED_RANGE))
     demo = {s for t in ALL_TASKS for s in demo_seeds(t, SEEDS_PER_TASK)}
     ev = {s for t in ALL_TASKS for s in eval_seeds(t, SEEDS_PER_TASK)}
-    assert demo.isdisjoint(ev)
-    assert len(demo) == len(ev) == len(ALL_TASKS) * SEEDS_PER_TASK  # no two tasks share seeds either
+    val = {s for t in ALL_TASKS for s in val_seeds(t, SEEDS_PER_TASK)}
+    assert demo.isdisjoint(ev) and val.isdisjoint(demo | ev)
+    assert len(demo) == len(ev) == len(val) == len(ALL_TASKS) * SEEDS_PER_TASK  # no two tasks share seeds either
     assert demo_seeds("reach", 3, offset=2) == demo_seeds("reach-v3", 5)[2:]
     with pytest.raises(ValueError, match="seed indices"):
         eval_seeds("reach", 2, offset=SEEDS_PER_TASK - 1)
@@ -40,7 +43,7 @@ class _StubPool(TaskPool):
         self.t = 0
         return self._obs(False)
 
-    def step(self, action):
+    def step(self, action, active=None):
         self.t += 1
         return self._obs(self.t == self.success_step + 1)  # outcome of step index success_step
 

@@ -36,6 +36,20 @@ text_features: assets/minilm_task_descriptions.pt
 feature_batch: 256
 stop_when_all_succeeded: true
 progress: true
+# the training protocol (clar_rl.bc_config.PROTOCOLS): paper = Lift3D's (Adam 1e-3 constant, nothing else: the
+# tables' default) | ours (the settings that keep the final checkpoint near the best; README). The five settings
+# below are null = the protocol's; protocol=paper takes no other value
+protocol: paper
+ema: null                 # decay per step of a moving average of the weights, which is evaluated and saved; 0: off
+lr_schedule: null         # constant | cosine (to 0 at the last step)
+weight_decay: null        # decoupled (AdamW) weight decay; 0: Adam
+grad_clip: null           # largest gradient norm of each task's head (and encoder); 0: off
+obs_noise: null           # training noise on the head's input, in units of each column's batch std; 0: off
+# the `selected` checkpoint, chosen per task without the evaluation rollouts (written to run_dir/selected/):
+# val_mse (lowest MSE on the validation demos) | val_rollouts (most successes in val_episodes rollouts per task
+# from validation seeds, disjoint from the evaluation's; ties: lowest MSE)
+select: val_mse
+val_episodes: 25
 # training-batch cloud augmentation (clar_rl.ops.CloudAugment); all 0: off (the default). With a frozen
 # encoder the feature cache is then off: features are computed per batch from the augmented clouds.
 augment:

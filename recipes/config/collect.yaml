@@ -21,6 +21,7 @@ sitegroup: [1, 1, 1, 0, 0, 0]   # sites drawn (MuJoCo's mjvOption.sitegroup: goa
 # cameras orbited about the workspace centre by offsets drawn per episode or per step (recorded in the manifest), e.g.
 # 'camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'
 camera_randomization: null
+clouds: true              # false: render nothing, store no point cloud (demos of the state row, encoder.kind=state)
 
 hydra:
   run:

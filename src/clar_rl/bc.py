@@ -46,8 +46,10 @@ this module trains and evaluates, and re-exports their public names.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
+import math
 import os
 import time
 import warnings
@@ -63,11 +65,12 @@ from clar_rl.bc_results import (  # noqa: F401 (re-exported: clar_rl.bc is where
     eval_cameras,
     plot_history,
     results_table,
+    selected_epochs,
     summarize,
     wilson_interval,
     write_results,
 )
-from clar_rl.bc_config import BCConfig, EncoderConfig, EvalConfig
+from clar_rl.bc_config import CHECKPOINT_KINDS, BCConfig, EncoderConfig, EvalConfig
 from clar_rl.bc_data import (  # noqa: F401 (re-exported: clar_rl.bc is where users find them)
     TaskData,
     cached_features,
@@ -81,7 +84,7 @@ from clar_rl.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoi
 from clar_rl.cloud_spec import Backend, check_cameras
 from clar_rl.data.demos import DemoSetMismatch, MissingDemos, read_identity, stored_cloud
 from clar_rl.policies import BCPolicy, StackedEncoder, StackedHead, build_encoder
-from clar_rl.rollout import TaskPool, eval_seeds
+from clar_rl.rollout import TaskPool, eval_seeds, val_seeds
 from clar_rl.store import FolderLock, check_identity
 
 __all__ = [
@@ -144,6 +147,77 @@ def _param_groups(cfg: BCConfig, policy: BCPolicy) -> list[dict[str, Any]]:
     return groups
 
 
+def make_optimizer(cfg: BCConfig, policy: BCPolicy) -> torch.optim.Optimizer:
+    """Adam over the head (and a trained encoder, at its own lr): the paper's; AdamW (decoupled
+    weight decay) when ``cfg.weight_decay`` is on. The fused kernels where the parameters are on
+    the CPU or a GPU: the same update (to float rounding), with one kernel for all tensors (on
+    this 2-core CPU 20 ms against 39 ms a step for 4 heads, 33 against 92 for 15)."""
+    fused = {"fused": True} if all(p.device.type in ("cpu", "cuda") for p in policy.parameters()) else {}
+    if cfg.weight_decay:
+        return torch.optim.AdamW(_param_groups(cfg, policy), weight_decay=cfg.weight_decay, **fused)
+    return torch.optim.Adam(_param_groups(cfg, policy), **fused)
+
+
+def _lr_factor(cfg: BCConfig, step: int, total: int) -> float:
+    """The learning rate of optimizer step ``step`` of ``total``, as a fraction of the configured one
+    (a function of the step alone, so a resumed run follows the same schedule)."""
+    if cfg.lr_schedule == "cosine":
+        return 0.5 * (1.0 + math.cos(math.pi * step / max(1, total)))
+    return 1.0
+
+
+def _saved_prefixes(cfg: BCConfig) -> tuple[str, ...]:
+    """State-dict prefixes a checkpoint leaves out: a frozen encoder (rebuilt from its own weights)."""
+    return ("encoder.",) if cfg.encoder.is_frozen else ()
+
+
+def _saved_state(model: torch.nn.Module, cfg: BCConfig) -> dict[str, torch.Tensor]:
+    """The tensors of ``model`` a checkpoint holds (a frozen encoder's left out), detached copies."""
+    skip = _saved_prefixes(cfg)
+    return {k: v.detach().clone() for k, v in model.state_dict().items() if not (skip and k.startswith(skip))}
+
+
+def _load_saved_state(model: torch.nn.Module, state: dict[str, torch.Tensor], cfg: BCConfig, what: str) -> None:
+    result = model.load_state_dict(state, strict=False)
+    skip = _saved_prefixes(cfg)
+    missing = [k for k in result.missing_keys if not (skip and k.startswith(skip))]
+    if missing or result.unexpected_keys:
+        raise ConfigMismatch(f"{what} does not fit the policy: missing {missing[:5]}, unexpected {result.unexpected_keys[:5]}")
+
+
+class WeightAverage:
+    """An exponential moving average of a policy's weights (``cfg.ema``): what is evaluated and saved.
+
+    :attr:`model` is a copy of the policy whose trained tensors (everything a checkpoint holds:
+    parameters and BatchNorm statistics) follow ``avg <- d * avg + (1 - d) * live`` after every
+    optimizer step ``n`` (0-based, counted over the whole run), ``d = min(decay, (1 + n) / (10 + n))``
+    (a short warm-up, so the first evaluations do not average the initialisation in); integer
+    buffers are copied. A function of the live weights and ``n`` alone, so a resumed run averages as
+    the uninterrupted one did.
+    """
+
+    def __init__(self, policy: BCPolicy, decay: float, skip: tuple[str, ...] = ()) -> None:
+        if not 0 < decay < 1:
+            raise ValueError(f"decay must be in (0, 1), got {decay}")
+        self.decay = float(decay)
+        self.model = copy.deepcopy(policy)
+        live, avg = policy.state_dict(), self.model.state_dict()  # views of the modules' own tensors
+        names = [n for n in live if not (skip and n.startswith(skip))]
+        self._avg = [avg[n] for n in names if live[n].is_floating_point()]
+        self._live = [live[n] for n in names if live[n].is_floating_point()]
+        self._copied = [(avg[n], live[n]) for n in names if not live[n].is_floating_point()]
+
+    def rate(self, step: int) -> float:
+        """``d`` of optimizer step ``step``."""
+        return min(self.decay, (1.0 + step) / (10.0 + step))
+
+    @torch.no_grad()
+    def update(self, step: int) -> None:
+        torch._foreach_lerp_(self._avg, self._live, 1.0 - self.rate(step))
+        for a, b in self._copied:
+            a.copy_(b)
+
+
 # ----------------------------------------------------------------------------------------------
 # evaluation
 # ----------------------------------------------------------------------------------------------
@@ -160,20 +234,25 @@ class _SlotFeatures:
 
 
 def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *, keep_images: bool = False,
-                   camera_poses: dict | None = None) -> TaskPool:
+                   camera_poses: dict | None = None, episodes: int | None = None) -> TaskPool:
     """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings
     (:func:`~clar_rl.data.demos.stored_cloud` of ``identity``: the policy sees what its demos
     showed, sites included), the run's evaluation cameras, on the physics of ``cfg.backend`` (the
     pool's ``backend`` says which one ``"auto"`` picked); ``camera_poses``: moved cameras
-    (:class:`~clar_rl.rollout.TaskPool`)."""
+    (:class:`~clar_rl.rollout.TaskPool`); ``episodes``: slots per task (``None``:
+    ``cfg.eval_episodes``). A policy that reads no cloud (``encoder.kind=state``)
+    is evaluated without rendering (the same episodes: rendering never touches the physics),
+    unless images are kept for rerun logs."""
     steps = cfg.eval_steps or identity["steps"]
     cloud = stored_cloud(identity)
     if cfg.eval_cameras or camera_poses:
         cloud = cloud.replace(cameras=cfg.eval_cameras or cloud.cameras, camera_poses=camera_poses)
+    render = cfg.encoder.reads_clouds or keep_images
     return TaskPool(
-        [t for t in tasks for _ in range(cfg.eval_episodes)], cloud=cloud,
+        [t for t in tasks for _ in range(episodes or cfg.eval_episodes)],
+        cloud=cloud if render else cloud.replace(camera_poses=None),
         num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
-        backend=cfg.backend,
+        backend=cfg.backend, render=render,
     )
 
 
@@ -187,11 +266,13 @@ def evaluate_policy(
     rerun_dir: Path | None = None,
     rerun_episodes: int = 0,
     desc: str = "eval",
+    seeds_of: Any = eval_seeds,
 ) -> dict[str, dict[str, Any]]:
     """Roll ``policy`` out once in every slot of ``pool`` (one batch), from the tasks' eval seeds.
 
     Returns task -> {n, successes, success_rate, seeds, success, ci95}. Episode i of a task starts
-    from ``eval_seeds(task, n)[i]``.
+    from ``seeds_of(task, n)[i]`` (:func:`~clar_rl.rollout.eval_seeds`; the validation rollouts
+    that choose a checkpoint: :func:`~clar_rl.rollout.val_seeds`).
     """
     from tqdm import tqdm
 
@@ -199,7 +280,7 @@ def evaluate_policy(
     tasks = pool.task_names
     seeds: list[int] = []
     for t in tasks:
-        seeds += eval_seeds(t, len(pool.groups[t]))
+        seeds += seeds_of(t, len(pool.groups[t]))
     # slots are grouped by task in pool order: map seeds to slots
     slot_seeds = [0] * pool.num_slots
     k = 0
@@ -310,27 +391,68 @@ def _augmented(batch: TensorDict, cfg: BCConfig, generator: torch.Generator) -> 
     return batch
 
 
-def train_step(policy: BCPolicy, opt: torch.optim.Optimizer, batch: TensorDict) -> torch.Tensor:
+def train_step(policy: BCPolicy, opt: torch.optim.Optimizer, batch: TensorDict, *,
+               noise: tuple[float, torch.Generator] | None = None, clip: float = 0.0) -> torch.Tensor:
     """One optimizer step on ``batch (T, B)``: row block t is task t's batch (T = the heads; T = 1
     for one task or multitask). The loss is the sum over tasks of each task's mean squared error,
     so every head, and with a stacked encoder every task's encoder, gets exactly the gradient of
-    its own task's loss (what a one-task run would get from the same batch). Returns the (T,)
-    per-task losses."""
-    return _fit(policy, opt, policy.head_inputs(batch), batch.get("action"))
+    its own task's loss (what a one-task run would get from the same batch). ``noise`` and
+    ``clip``: :func:`_fit`'s. Returns the (T,) per-task losses."""
+    return _fit(policy, opt, policy.head_inputs(batch), batch.get("action"), noise=noise, clip=clip)
 
 
-def _fit(policy: BCPolicy, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Step on the heads' input ``x (T, B, in_dim)`` and targets ``y (T, B, 4)``; (T,) losses."""
+def _fit(policy: BCPolicy, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch.Tensor, *,
+         noise: tuple[float, torch.Generator] | None = None, clip: float = 0.0) -> torch.Tensor:
+    """Step on the heads' input ``x (T, B, in_dim)`` and targets ``y (T, B, 4)``; (T,) losses.
+
+    ``noise = (scale, generator)``: Gaussian noise of ``scale`` times each input column's standard
+    deviation over its head's batch is added to ``x`` first (``cfg.obs_noise``). ``clip``: each
+    head's gradient (with a stacked encoder, that task's encoder's too) is scaled to a norm of at
+    most ``clip`` (``cfg.grad_clip``), per task, so no task's clipping depends on another's batch."""
+    if noise is not None:
+        scale, generator = noise
+        std = x.detach().std(1, correction=0, keepdim=True)
+        x = x + scale * std * torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
     per_head = ((policy.head(x) - y) ** 2).mean(dim=(1, 2))
     opt.zero_grad(set_to_none=True)
     per_head.sum().backward()
+    if clip:
+        _clip_per_head(opt, policy.head.num_heads, clip)
     opt.step()
     return per_head.detach()
 
 
+@torch.no_grad()
+def _clip_per_head(opt: torch.optim.Optimizer, heads: int, max_norm: float) -> torch.Tensor:
+    """Scale the gradients of ``opt``'s parameters so that each head's norm is at most ``max_norm``
+    (``torch.nn.utils.clip_grad_norm_`` per task). With several heads every trained tensor is stacked
+    ``(heads, ...)``; returns the (heads,) norms before clipping."""
+    grads = [p.grad for g in opt.param_groups for p in g["params"] if p.grad is not None]
+    if heads > 1 and any(g.dim() == 0 or g.shape[0] != heads for g in grads):
+        raise RuntimeError(f"grad_clip per task needs every trained tensor stacked ({heads}, ...)")
+    sq = torch.stack([g.pow(2).reshape(heads, -1).sum(1) for g in grads]).sum(0)
+    norm = sq.sqrt()
+    factor = (max_norm / (norm + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(factor.view(heads, *([1] * (g.dim() - 1))) if heads > 1 else factor)
+    return norm
+
+
+def _noise_generator(cfg: BCConfig, epoch: int, device: torch.device) -> torch.Generator | None:
+    """The input-noise draws of ``epoch`` (``cfg.obs_noise``): a function of (seed, epoch) only, like
+    the sample order; ``None`` with the noise off."""
+    if not cfg.obs_noise:
+        return None
+    return torch.Generator(device=device).manual_seed(2**41 + cfg.seed * 1_000_003 + epoch)
+
+
 def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskData], cfg: BCConfig, epoch: int,
-                device: torch.device) -> float:
-    """One epoch over the train rows; every head (and trained encoder) steps on a batch of its own task at once."""
+                device: torch.device, average: WeightAverage | None = None) -> float:
+    """One epoch over the train rows; every head (and trained encoder) steps on a batch of its own task at once.
+
+    The protocol's settings (:data:`~clar_rl.bc_config.PROTOCOLS`) act here: the learning rate of
+    each step (``lr_schedule``, over all ``cfg.epochs``), the input noise, per-task gradient
+    clipping, and ``average`` (``cfg.ema``) updated after every step."""
     policy.train()
     if cfg.multitask:
         streams = [TensorDict.cat([d.train for d in data])] if len(data) > 1 else [data[0].train]
@@ -341,6 +463,9 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
     steps = n // bs if n >= bs else 1
     order = _epoch_order(cfg, epoch, n, len(streams)).to(device)
     generator = _augment_generator(cfg, epoch, device)
+    noise_gen = _noise_generator(cfg, epoch, device)
+    noise = (cfg.obs_noise, noise_gen) if noise_gen is not None else None
+    base_lrs = [g["lr"] for g in _param_groups(cfg, policy)] if cfg.lr_schedule != "constant" else None
     step_losses = torch.zeros(steps, len(streams), device=device)  # checked once per epoch: no per-batch sync
     fast = all(keys.FEATURE in s.keys() for s in streams) and policy.lang_proj is None
     rows = torch.arange(len(streams), device=device).unsqueeze(1)
@@ -353,14 +478,21 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
         # (T, n) rows on the device (a trained encoder's rows already are); one gather per step
         S = torch.stack([s[:n].to(device) for s in streams])
     for i in range(steps):
+        step = epoch * steps + i
+        if base_lrs is not None:
+            f = _lr_factor(cfg, step, cfg.epochs * steps)
+            for group, lr in zip(opt.param_groups, base_lrs):
+                group["lr"] = lr * f
         idx = order[:, i * bs:(i + 1) * bs]
         if fast:
-            per_head = _fit(policy, opt, X[rows, idx], Y[rows, idx])
+            per_head = _fit(policy, opt, X[rows, idx], Y[rows, idx], noise=noise, clip=cfg.grad_clip)
         else:
             batch = TensorDict({k: v[rows, idx] for k, v in S.items(True, True)}, batch_size=idx.shape, device=S.device)
             if generator is not None:
                 batch = _augmented(batch, cfg, generator)
-            per_head = train_step(policy, opt, batch)
+            per_head = train_step(policy, opt, batch, noise=noise, clip=cfg.grad_clip)
+        if average is not None:
+            average.update(step)
         step_losses[i] = per_head
     _check_finite_losses(step_losses, epoch, cfg)
     return float(step_losses.mean(1).sum()) / steps
@@ -383,15 +515,36 @@ def _check_finite_losses(step_losses: torch.Tensor, epoch: int, cfg: BCConfig) -
 
 
 def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int,
-          timings: dict[str, float] | None = None, identity: dict[str, Any] | None = None) -> Path:
-    exclude = ("encoder.",) if cfg.encoder.is_frozen else ()
+          timings: dict[str, float] | None = None, identity: dict[str, Any] | None = None,
+          tensors: dict[str, dict[str, torch.Tensor]] | None = None) -> Path:
+    """Checkpoint ``policy`` (the evaluated weights: the average with ``cfg.ema``) under ``run_dir/sub``;
+    ``tensors``: more state dicts kept in ``extra`` (``train_state``: the live weights when they
+    differ; ``selected_state``: the selection so far), what a resume needs to continue exactly."""
     return save_checkpoint(
         run_dir / sub, model=policy, optimizer=opt, step=epoch, config=cfg.to_dict(),
         extra={"history": json.dumps(history), "identity": json.dumps(cfg.identity()), "epoch": epoch,
                "run_identity": json.dumps(identity or {}), "paths": json.dumps(bc_run.recorded_paths(cfg.to_dict(), run_dir)),
-               "format_version": BC_FORMAT_VERSION, "timings": json.dumps(timings or {})},
-        keep_last=keep, exclude_prefixes=exclude, seed=cfg.seed,
+               "format_version": BC_FORMAT_VERSION, "timings": json.dumps(timings or {}), **(tensors or {})},
+        keep_last=keep, exclude_prefixes=_saved_prefixes(cfg), seed=cfg.seed,
     )
+
+
+@torch.no_grad()
+def _take_heads(dst: BCPolicy, src: BCPolicy, heads: list[int], cfg: BCConfig) -> None:
+    """Copy heads ``heads`` of ``src`` into ``dst`` (with a stacked encoder, those tasks' encoders
+    too): every saved tensor stacked ``(T, ...)`` per head is copied for those rows; the others (one
+    head: the whole policy) are copied whole."""
+    T = src.head.num_heads
+    have = src.state_dict()
+    skip = _saved_prefixes(cfg)
+    rows = torch.tensor(heads, dtype=torch.long)
+    for k, v in dst.state_dict().items():
+        if skip and k.startswith(skip):
+            continue
+        if T > 1 and v.dim() >= 1 and v.shape[0] == T:
+            v[rows.to(v.device)] = have[k][rows.to(v.device)]
+        else:
+            v.copy_(have[k])
 
 
 def check_checkpoint_config(path: Path, cfg: BCConfig) -> dict[str, Any]:
@@ -457,6 +610,12 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
 
 
 def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, Any], t0: float) -> dict[str, Any]:
+    """The one training loop: epochs, then every ``eval_every`` the evaluated weights (the live ones,
+    or their average with ``cfg.ema``) are scored on the validation demos (MSE) and, with
+    ``select=val_rollouts``, on validation rollouts, then rolled out on the evaluation seeds; each
+    task's ``selected`` head is updated where the validation score improved (``selected/``), the
+    checkpoint of the best mean evaluation success kept (``best/``) and the last one written
+    (``checkpoints/``, with what a resume needs to continue exactly)."""
     from tqdm import tqdm
 
     timings: dict[str, float] = {}
@@ -471,23 +630,36 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     ts = time.perf_counter()
     data, demo_identity = prepare_data(cfg, policy.encoder, device)
     timings["features_s"] = time.perf_counter() - ts
-    opt = torch.optim.Adam(_param_groups(cfg, policy))
+    opt = make_optimizer(cfg, policy)
+    average = WeightAverage(policy, cfg.ema, _saved_prefixes(cfg)) if cfg.ema else None
+    evaluated = average.model if average is not None else policy  # what is evaluated and saved
+    chosen = copy.deepcopy(evaluated)  # every task's selected head so far
     history: list[dict[str, Any]] = []
     start = 0
     before: dict[str, float] = {}
     if last is not None:
-        ck = load_checkpoint(last, policy, opt, map_location=device, restore_rng=True, strict=True)
+        ck = load_checkpoint(last, evaluated, opt, map_location=device, restore_rng=True, strict=True)
         history = json.loads(ck.extra["history"])
         start = int(ck.extra["epoch"])
         before = json.loads(ck.extra.get("timings") or "{}")  # the interrupted part's training / evaluation time
+        if average is not None:
+            _load_saved_state(policy, ck.extra["train_state"], cfg, f"{last}'s train_state")
+        if "selected_state" in ck.extra:
+            _load_saved_state(chosen, ck.extra["selected_state"], cfg, f"{last}'s selected_state")
     # wall clock of the earlier part(s) (runs saved before total_s was: at least their training and evaluation)
     before_total = float(before.get("total_s", before.get("train_s", 0.0) + before.get("eval_s", 0.0)))
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     ts = time.perf_counter()
-    pool = make_eval_pool(cfg, demo_identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0) if start < cfg.epochs else None
+    pool = val_pool = None
+    val_rollouts = cfg.select == "val_rollouts"
+    if start < cfg.epochs:
+        pool = make_eval_pool(cfg, demo_identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0)
+        if val_rollouts:
+            val_pool = pool if cfg.val_episodes == cfg.eval_episodes else \
+                make_eval_pool(cfg, demo_identity, cfg.tasks, episodes=cfg.val_episodes)
     timings["pool_start_s"] = time.perf_counter() - ts
-    timings["train_s"] = float(before.get("train_s", 0.0))
-    timings["eval_s"] = float(before.get("eval_s", 0.0))
+    for k in ("train_s", "eval_s") + (("val_eval_s",) if val_rollouts else ()):
+        timings[k] = float(before.get(k, 0.0))
     best_mean = max((h["mean_success"] for h in history if "mean_success" in h), default=-1.0)
     bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"bc {'+'.join(cfg.tasks)}",
                unit="epoch", disable=not cfg.progress)
@@ -499,36 +671,58 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
             if device.type == "cpu" and cfg.encoder.is_frozen and not cfg.augment.enabled:
                 torch.set_num_threads(1)  # a batch-16 MLP gains nothing from threads; on shared cores contention slows it
             try:
-                loss = train_epoch(policy, opt, data, cfg, epoch, device)
+                loss = train_epoch(policy, opt, data, cfg, epoch, device, average=average)
             finally:
                 torch.set_num_threads(threads)
             timings["train_s"] += time.perf_counter() - ts
             done = epoch + 1
             if done % cfg.eval_every == 0 or done == cfg.epochs:
                 ts = time.perf_counter()
-                val = _val_mse(policy, data, device)
+                val = _val_mse(evaluated, data, device)
+                vres = None
+                if val_pool is not None:
+                    vres = evaluate_policy(evaluated, val_pool, cfg, text_table=text_table, seeds_of=val_seeds,
+                                           desc=f"validation rollouts epoch {done}")
+                    timings["val_eval_s"] += time.perf_counter() - ts
+                    ts = time.perf_counter()
                 final = done == cfg.epochs
                 res = evaluate_policy(
-                    policy, pool, cfg, text_table=text_table,
+                    evaluated, pool, cfg, text_table=text_table,
                     rerun_dir=run_dir / "eval_rollouts" if final else None,
                     rerun_episodes=cfg.rerun_episodes if final else 0, desc=f"eval epoch {done}",
                 )
                 timings["eval_s"] += time.perf_counter() - ts
                 mean = sum(r["success_rate"] for r in res.values()) / len(res)
+                tasks = {}
+                for t, r in res.items():
+                    tasks[t] = {"success_rate": r["success_rate"], "successes": r["successes"], "n": r["n"],
+                                "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)]}
+                    if vres is not None:
+                        tasks[t].update(val_successes=vres[t]["successes"], val_n=vres[t]["n"])
                 row = {"epoch": done, "train_loss": loss, "mean_success": mean, "backend": pool.backend,
-                       "cameras": list(identity["eval_cameras"]),
-                       "tasks": {t: {"success_rate": r["success_rate"], "successes": r["successes"], "n": r["n"],
-                                     "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)]} for t, r in res.items()}}
+                       "cameras": list(identity["eval_cameras"]), "tasks": tasks}
                 history.append(row)
                 bar.set_postfix(loss=f"{loss:.4f}", success=f"{mean:.2f}")
                 timings["total_s"] = before_total + time.perf_counter() - t0
-                _save(run_dir, "checkpoints", policy, opt, done, cfg, history, keep=2, timings=timings, identity=identity)
+                picked = selected_epochs(history, cfg.tasks, cfg.select, multitask=cfg.multitask)
+                heads = sorted({0 if cfg.multitask else cfg.tasks.index(t) for t, e in picked.items() if e == done})
+                if heads:
+                    _take_heads(chosen, evaluated, heads, cfg)
+                    _save(run_dir, "selected", chosen, None, done, cfg, history, keep=1, timings=timings, identity=identity)
                 if mean > best_mean:
                     best_mean = mean
-                    _save(run_dir, "best", policy, opt, done, cfg, history, keep=1, timings=timings, identity=identity)
+                    _save(run_dir, "best", evaluated, opt, done, cfg, history, keep=1, timings=timings, identity=identity)
+                tensors = {"selected_state": _saved_state(chosen, cfg)}
+                if average is not None:
+                    tensors["train_state"] = _saved_state(policy, cfg)
+                # last: a resume continues from it, so the selection and best above are never behind it
+                _save(run_dir, "checkpoints", evaluated, opt, done, cfg, history, keep=2, timings=timings,
+                      identity=identity, tensors=tensors)
     finally:
         if pool is not None:
             pool.close()
+        if val_pool is not None and val_pool is not pool:
+            val_pool.close()
     timings["total_s"] = before_total + time.perf_counter() - t0
     results = summarize(cfg, history, demo_identity, timings)
     write_results(run_dir, results, history)
@@ -540,7 +734,9 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
 # ----------------------------------------------------------------------------------------------
 def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | None = None,
                 device: str | torch.device = "cpu") -> tuple[BCPolicy, BCConfig]:
-    """The policy of a run (``which``: ``best`` or ``last``) and its config.
+    """The policy of a run (``which``: ``last``, ``best`` or ``selected``, see
+    :data:`~clar_rl.bc_config.CHECKPOINT_KINDS`; the evaluated weights, i.e. the average with
+    ``ema``) and its config.
 
     With ``cfg``, the checkpoint must have been made under it (else :class:`ConfigMismatch`
     naming the differing fields). The frozen encoder's checkpoint (and the text features) are
@@ -556,9 +752,9 @@ def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
     from clar_rl.manifest import read_manifest
 
     run_dir = Path(run_dir)
-    sub = {"best": "best", "last": "checkpoints"}.get(which)
+    sub = CHECKPOINT_KINDS.get(which)
     if sub is None:
-        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
+        raise ValueError(f"which must be one of {', '.join(CHECKPOINT_KINDS)}, got {which!r}")
     path = latest_checkpoint(run_dir / sub) if (run_dir / sub).exists() else None
     if path is None:
         raise FileNotFoundError(f"no {which} checkpoint under {run_dir} (expected {run_dir / sub}/step_*)")

@@ -21,7 +21,29 @@ from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.ops.augment import CloudAugment
 from clar_rl.policies import ENCODER_KINDS
 
-__all__ = ["EncoderConfig", "BCConfig", "EvalConfig"]
+__all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "PROTOCOLS", "PROTOCOL_FIELDS", "IDENTITY_LEGACY", "SELECT_MODES",
+           "CHECKPOINT_KINDS"]
+
+#: the training settings a protocol fixes
+PROTOCOL_FIELDS = ("ema", "lr_schedule", "weight_decay", "grad_clip", "obs_noise")
+#: ``paper``: Lift3D's protocol (Adam 1e-3 constant, nothing else: the tables' default, so the
+#: comparison with the paper stays exact); ``ours``: the settings that keep the final checkpoint
+#: near the best (README, "Behaviour cloning that keeps its best": what was tried, with figures)
+PROTOCOLS: dict[str, dict[str, Any]] = {
+    "paper": {"ema": 0.0, "lr_schedule": "constant", "weight_decay": 0.0, "grad_clip": 0.0, "obs_noise": 0.0},
+    "ours": {"ema": 0.999, "lr_schedule": "cosine", "weight_decay": 0.0, "grad_clip": 0.0, "obs_noise": 0.0},
+}
+LR_SCHEDULES = ("constant", "cosine")
+SELECT_MODES = ("val_mse", "val_rollouts")
+#: identity values of runs made before the field was recorded (they all ran the paper's protocol)
+IDENTITY_LEGACY: dict[str, Any] = {"protocol": "paper", **PROTOCOLS["paper"], "select": "val_mse"}
+#: a run's checkpoints (``load_policy(which=...)``) and their folders: the last evaluated, the best
+#: mean success on the evaluation rollouts, the per-task choice made without them (``select``)
+CHECKPOINT_KINDS = {"last": "checkpoints", "best": "best", "selected": "selected"}
+
+
+def _describe(settings: dict[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in settings.items())
 
 
 @dataclass
@@ -52,6 +74,12 @@ class EncoderConfig:
         """From a recorded encoder config (fields it does not know, from other versions, ignored)."""
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
+
+    @property
+    def reads_clouds(self) -> bool:
+        """Whether the encoder reads point clouds (every kind but ``state``): its demos and
+        evaluations need rendered clouds."""
+        return self.kind != "state"
 
     @property
     def is_frozen(self) -> bool:
@@ -90,6 +118,22 @@ class BCConfig:
     # training-batch cloud augmentation (rigid jitter, point dropout, cut-outs); all zero: off. With a
     # frozen encoder it turns the feature cache off: features are computed per batch from the augmented clouds
     augment: CloudAugment = field(default_factory=CloudAugment)
+    # the training protocol (PROTOCOLS): paper (Lift3D's: Adam 1e-3 constant, nothing else) | ours. The
+    # five settings below default (null) to the protocol's values; protocol=paper takes no others
+    protocol: str = "paper"
+    ema: float | None = None                # decay per step of an exponential moving average of the weights,
+    #                                         which is what is evaluated and saved (0: off)
+    lr_schedule: str | None = None          # constant | cosine (to 0 at the last step)
+    weight_decay: float | None = None       # decoupled (AdamW) weight decay (0: Adam)
+    grad_clip: float | None = None          # largest gradient norm of each task's head (and encoder) (0: off)
+    obs_noise: float | None = None          # training-batch Gaussian noise on the head's input, in units of
+    #                                         each input column's batch standard deviation (0: off)
+    # `selected`: the checkpoint chosen without the evaluation rollouts, per task: val_mse (lowest MSE on the
+    # validation demos) | val_rollouts (most successes in val_episodes rollouts per task from validation
+    # seeds, disjoint from the demos' and the evaluation's; ties: lowest MSE). Without validation demos
+    # (num_val=0) val_mse selects the last evaluation
+    select: str = "val_mse"
+    val_episodes: int = 25
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
@@ -124,9 +168,39 @@ class BCConfig:
                              f"one), got {self.resume!r}")
         self.resume_allow_changes = [self.resume_allow_changes] if isinstance(self.resume_allow_changes, str) \
             else list(self.resume_allow_changes or [])
+        self._resolve_protocol()
+        if self.select not in SELECT_MODES:
+            raise ValueError(f"select must be one of {', '.join(SELECT_MODES)}, got {self.select!r}")
+        self.val_episodes = check_int("val_episodes", self.val_episodes, low=1)
         if os.path.realpath(self.run_dir) == os.path.realpath(self.demos):
             raise ValueError(f"run_dir and demos are the same folder ({self.run_dir}): a run never writes into its "
                              "demo set; choose another run_dir")
+
+    def _resolve_protocol(self) -> None:
+        """The protocol's settings for the unset ones, each checked; ``paper`` refuses any other."""
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {self.protocol!r}")
+        preset = PROTOCOLS[self.protocol]
+        for name in PROTOCOL_FIELDS:
+            if getattr(self, name) is None:
+                setattr(self, name, preset[name])
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        for name, high in (("ema", 1.0), ("weight_decay", math.inf), ("grad_clip", math.inf), ("obs_noise", math.inf)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < high:
+                raise ValueError(f"{name} must be a number in [0, {high}) (0: off), got {v!r}")
+            setattr(self, name, float(v))
+        if self.protocol == "paper":
+            other = {n: getattr(self, n) for n in PROTOCOL_FIELDS if getattr(self, n) != preset[n]}
+            if other:
+                raise ValueError(f"protocol=paper is Lift3D's protocol exactly ({_describe(preset)}), so it takes no "
+                                 f"other {', '.join(f'{k}={v}' for k, v in other.items())}: use protocol=ours "
+                                 f"({_describe(PROTOCOLS['ours'])}) and set them there")
+
+    def protocol_settings(self) -> dict[str, Any]:
+        """The training settings of the run's protocol (resolved): ``ema``, ``lr_schedule``, ..."""
+        return {n: getattr(self, n) for n in PROTOCOL_FIELDS}
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -154,6 +228,10 @@ class BCConfig:
             # recorded only when on, so runs made before the option keep their identity
             **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
             **({"encoder.state_goal": self.encoder.state_goal} if self.encoder.kind == "state" else {}),
+            "protocol": self.protocol, **self.protocol_settings(), "select": self.select,
+            **({"val_episodes": self.val_episodes} if self.select == "val_rollouts" else {}),
+            # a schedule over the run's length: the epochs are part of what the weights are
+            **({"epochs": self.epochs} if self.lr_schedule != "constant" else {}),
         }
 
 
@@ -170,7 +248,7 @@ class EvalConfig:
     """
 
     run_dir: str
-    which: str = "best"                     # best | last
+    which: str = "best"                     # last | best | selected (CHECKPOINT_KINDS)
     episodes: int | None = None
     cameras: list[str] | None = None
     steps: int | None = None
@@ -188,8 +266,8 @@ class EvalConfig:
         if not isinstance(self.run_dir, (str, os.PathLike)) or not str(self.run_dir):
             raise ValueError(f"run_dir must be a recipes/bc.py run directory, got {self.run_dir!r}")
         self.run_dir = os.fspath(self.run_dir)
-        if self.which not in ("best", "last"):
-            raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
+        if self.which not in CHECKPOINT_KINDS:
+            raise ValueError(f"which must be one of {', '.join(CHECKPOINT_KINDS)}, got {self.which!r}")
         self.episodes = check_int("episodes", self.episodes, low=1, none="the run's eval_episodes")
         self.steps = check_int("steps", self.steps, low=1, high=METAWORLD_MAX_PATH_LENGTH, none="the run's eval_steps")
         self.rerun_episodes = check_int("rerun_episodes", self.rerun_episodes, low=0)

@@ -21,7 +21,7 @@ from tensordict import TensorDict
 
 from clar_rl import keys
 from clar_rl.bc_config import BCConfig
-from clar_rl.data.demos import load_demo_task
+from clar_rl.data.demos import DemoSetMismatch, load_demo_task
 from clar_rl.envs import task_instructions
 from clar_rl.policies.grouping import cached_group_index
 from clar_rl.store import CorruptArtifact, FeatureCache
@@ -120,7 +120,11 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
         demos, ident = loaded.data, loaded.identity
         identity = identity or ident
         E, T = demos.batch_size
-        pts = demos.get(keys.POINT_CLOUD)
+        pts = demos.get(keys.POINT_CLOUD, None)
+        if pts is None and cfg.encoder.reads_clouds:
+            raise DemoSetMismatch(f"demo set {cfg.demos} was collected with clouds=false and holds no point clouds, "
+                                  f"but encoder.kind={cfg.encoder.kind} reads them: collect a set with clouds (drop "
+                                  "clouds=false) into another out_dir, or train encoder.kind=state on this one")
         rows: dict[str, torch.Tensor] = {
             keys.ROBOT_STATE: demos.get(keys.ROBOT_STATE).float(),
             "action": demos.get("action").float(),

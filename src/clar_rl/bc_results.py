@@ -16,8 +16,8 @@ from typing import Any
 from clar_rl.bc_config import EncoderConfig
 from clar_rl.rollout import eval_seeds
 
-__all__ = ["wilson_interval", "eval_backend", "eval_cameras", "summarize", "results_table", "write_results",
-           "plot_history"]
+__all__ = ["MEASURES", "wilson_interval", "eval_backend", "eval_cameras", "selected_epochs", "summarize", "results_table",
+           "write_results", "plot_history"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -49,46 +49,101 @@ def eval_cameras(history: list[dict[str, Any]], default: list[str] | None = None
     return out
 
 
+#: what each reported checkpoint of a run is (the tables print these under their blocks)
+MEASURES = {
+    "best": "the plain maximum over the evaluations, per task (optimistic: chosen on the very rollouts it "
+            "reports; the paper's and Lift3D's figure)",
+    "final": "the last evaluation",
+    "last3": "the mean of the last 3 evaluations (DP3 averages its top evaluations)",
+    "selected": "the evaluation of each task's checkpoint chosen without the evaluation rollouts "
+                "(select: val_mse, lowest MSE on the validation demos; val_rollouts, most successes in "
+                "rollouts from validation seeds, disjoint from the evaluation's); deployable as selected/",
+}
+
+
+def selected_epochs(history: list[dict[str, Any]], tasks: list[str], select: str,
+                    multitask: bool = False) -> dict[str, int]:
+    """task -> the epoch of its ``selected`` checkpoint among the evaluations of ``history``, chosen
+    without the evaluation rollouts: ``select="val_mse"``, the lowest MSE on the validation demos;
+    ``"val_rollouts"``, the most successes in the validation rollouts (ties: the lowest MSE).
+    Remaining ties: the earliest. ``multitask``: one head, so one epoch for every task (validation
+    MSEs averaged, successes summed). Without validation demos (a NaN MSE), ``val_mse`` selects
+    the last evaluation. The choice over a prefix of ``history`` is either the prefix's own or its
+    new last row, so a run can update its selection as it goes."""
+    if not history:
+        return {}
+    out: dict[str, int] = {}
+    for group in ([list(tasks)] if multitask else [[t] for t in tasks]):
+        def score(h: dict[str, Any]) -> tuple[float, ...]:
+            rows = [h["tasks"][t] for t in group]
+            mse = sum(r["val_mse"] for r in rows) / len(rows)
+            if select == "val_rollouts":
+                return (-float(sum(r["val_successes"] for r in rows)), mse)
+            return (mse,)
+
+        if select == "val_mse" and any(math.isnan(score(h)[0]) for h in history):
+            pick = history[-1]
+        else:
+            pick = min(history, key=lambda h: (*score(h), h["epoch"]))
+        for t in group:
+            out[t] = int(pick["epoch"])
+    return out
+
+
 def summarize(cfg: Any, history: list[dict[str, Any]], identity: dict[str, Any], timings: dict[str, float]) -> dict[str, Any]:
-    """best / final success per task from the evaluation history."""
+    """best / final / last-3 / selected success per task from the evaluation history (see :data:`MEASURES`)."""
     tasks = {}
+    picked = selected_epochs(history, list(cfg.tasks), cfg.select, multitask=cfg.multitask)
     for t in cfg.tasks:
         rows = [(h["epoch"], h["tasks"][t]) for h in history]
         if not rows:
             continue
         best_epoch, best = max(rows, key=lambda r: (r[1]["success_rate"], -r[0]))
         final_epoch, final = rows[-1]
+        sel = dict(rows)[picked[t]]
+        last3 = [r["success_rate"] for _, r in rows[-3:]]
         tasks[t] = {
             "best_success": best["success_rate"], "best_epoch": best_epoch,
             "best_ci95": wilson_interval(best["successes"], best["n"]),
             "final_success": final["success_rate"], "final_epoch": final_epoch,
             "final_ci95": wilson_interval(final["successes"], final["n"]),
+            "last3_success": sum(last3) / len(last3),
+            "selected_success": sel["success_rate"], "selected_epoch": picked[t],
+            "selected_ci95": wilson_interval(sel["successes"], sel["n"]), "selected_val_mse": sel["val_mse"],
             "final_val_mse": final["val_mse"], "episodes": final["n"],
             "eval_seeds": [eval_seeds(t, final["n"])[0], eval_seeds(t, final["n"])[-1]],
         }
+        if "val_successes" in sel:
+            tasks[t]["selected_val_success"] = sel["val_successes"] / sel["val_n"]
     mean = lambda k: sum(v[k] for v in tasks.values()) / max(1, len(tasks))  # noqa: E731
     return {
         "config": cfg.to_dict(), "demos": identity, "seed": cfg.seed, "tasks": tasks,
+        "protocol": cfg.protocol, "protocol_settings": cfg.protocol_settings(), "select": cfg.select,
         "eval_backend": eval_backend(history),
         "eval_cameras": eval_cameras(history, cfg.eval_cameras or identity.get("cameras")),
         "mean_best_success": mean("best_success"), "mean_final_success": mean("final_success"),
+        "mean_last3_success": mean("last3_success"), "mean_selected_success": mean("selected_success"),
         "timings": timings, "interval": "95 % Wilson score interval over the episodes of one evaluation",
+        "measures": MEASURES,
     }
+
+
+def _cell(r: dict[str, Any], which: str) -> str:
+    lo, hi = r[f"{which}_ci95"]
+    return f"{100 * r[f'{which}_success']:.0f} % | {100 * lo:.0f}-{100 * hi:.0f} | {r[f'{which}_epoch']}"
 
 
 def results_table(results: dict[str, Any]) -> str:
     lines = [
-        "| task | best success | (95 % CI) | best epoch | final success | (95 % CI) | val MSE | episodes |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | best success | (95 % CI) | best epoch | final success | (95 % CI) | final epoch | selected success "
+        "| (95 % CI) | selected epoch | last-3 mean | val MSE | episodes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for t, r in results["tasks"].items():
-        lines.append(
-            f"| {t} | {100 * r['best_success']:.0f} % | {100 * r['best_ci95'][0]:.0f}-{100 * r['best_ci95'][1]:.0f} | "
-            f"{r['best_epoch']} | {100 * r['final_success']:.0f} % | {100 * r['final_ci95'][0]:.0f}-"
-            f"{100 * r['final_ci95'][1]:.0f} | {r['final_val_mse']:.4f} | {r['episodes']} |"
-        )
-    lines.append(f"| **mean** | **{100 * results['mean_best_success']:.1f} %** | | | "
-                 f"**{100 * results['mean_final_success']:.1f} %** | | | |")
+        lines.append(f"| {t} | {_cell(r, 'best')} | {_cell(r, 'final')} | {_cell(r, 'selected')} | "
+                     f"{100 * r['last3_success']:.0f} % | {r['final_val_mse']:.4f} | {r['episodes']} |")
+    m = {k: f"**{100 * results[f'mean_{k}_success']:.1f} %**" for k in ("best", "final", "selected", "last3")}
+    lines.append(f"| **mean** | {m['best']} | | | {m['final']} | | | {m['selected']} | | | {m['last3']} | | |")
     return "\n".join(lines)
 
 
@@ -99,16 +154,19 @@ def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str
     with open(run_dir / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["task", "best_success", "best_ci_low", "best_ci_high", "best_epoch", "final_success",
-                    "final_ci_low", "final_ci_high", "final_val_mse", "episodes", "seed"])
+                    "final_ci_low", "final_ci_high", "selected_success", "selected_ci_low", "selected_ci_high",
+                    "selected_epoch", "last3_success", "final_val_mse", "episodes", "seed", "protocol", "select"])
         for t, r in results["tasks"].items():
             w.writerow([t, r["best_success"], *r["best_ci95"], r["best_epoch"], r["final_success"], *r["final_ci95"],
-                        r["final_val_mse"], r["episodes"], results["seed"]])
+                        r["selected_success"], *r["selected_ci95"], r["selected_epoch"], r["last3_success"],
+                        r["final_val_mse"], r["episodes"], results["seed"], results["protocol"], results["select"]])
     with open(run_dir / "history.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["epoch", "task", "success_rate", "successes", "n", "val_mse", "train_loss"])
+        w.writerow(["epoch", "task", "success_rate", "successes", "n", "val_mse", "train_loss", "val_successes", "val_n"])
         for h in history:
             for t, r in h["tasks"].items():
-                w.writerow([h["epoch"], t, r["success_rate"], r["successes"], r["n"], r["val_mse"], h["train_loss"]])
+                w.writerow([h["epoch"], t, r["success_rate"], r["successes"], r["n"], r["val_mse"], h["train_loss"],
+                            r.get("val_successes", ""), r.get("val_n", "")])
     cfg = results["config"]
     enc = cfg["encoder"]
     frozen = EncoderConfig.from_stored(enc).is_frozen
@@ -117,6 +175,8 @@ def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str
           f"{', ' + str(enc['checkpoint']) if enc['kind'] == 'clar' else ''}); {cfg['num_train']} train + {cfg['num_val']} val "
           f"demos; {cfg['epochs']} epochs, batch {cfg['batch_size']}, Adam {cfg['lr']}; evaluation every "
           f"{cfg['eval_every']} epochs, {cfg['eval_episodes']} rollouts, success at any step, "
+          f"protocol {results['protocol']} ({', '.join(f'{k}={v}' for k, v in results['protocol_settings'].items())}), "
+          f"selected by {results['select']}, "
           f"{results.get('eval_backend', 'cpu')} physics, cameras "
           f"{' then '.join('+'.join(c) for c in results.get('eval_cameras') or []) or '-'}; seed {results['seed']}; "
           f"{results['interval']}.", "", results_table(results), "",

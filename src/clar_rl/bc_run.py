@@ -26,6 +26,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from clar_rl.bc_config import IDENTITY_LEGACY
 from clar_rl.checkpoint import CheckpointError, latest_checkpoint
 from clar_rl.data.demos import DEMO_KIND, MissingDemos, demo_digest, load_demo_task, read_identity
 from clar_rl.manifest import MANIFEST_NAME, read_manifest, write_manifest
@@ -53,7 +54,7 @@ RUN_KIND = "clar_rl.bc.run"
 RUN_RECORD = "run.json"
 RUN_FORMAT_VERSION = 1
 #: what a run writes at its top level (recipes/eval.py adds eval_<which>/; Hydra .hydra_run/)
-RUN_ENTRIES = ("run.json", "config.json", "checkpoints", "best", "history.csv", "results.json", "results.csv",
+RUN_ENTRIES = ("run.json", "config.json", "checkpoints", "best", "selected", "history.csv", "results.json", "results.csv",
                "results.md", "success.png", "eval_rollouts", "eval_*", ".hydra_run")
 #: manifest kinds found inside a run (its checkpoints)
 RUN_MANIFEST_KINDS = ("clar_rl.checkpoint",)
@@ -205,6 +206,7 @@ def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoin
     return check_identity(
         stored, requested, what=f"cannot resume from checkpoint {checkpoint}: this run differs from the one it "
         "continues", line="{field}: checkpoint {stored!r}, config {requested!r}", ignore=ignore, allow=allow,
+        legacy=IDENTITY_LEGACY,  # runs made before the protocol was recorded ran the paper's
         never=NEVER_CHANGED, head=":\n  ", join="\n  ", tail="\n",
         fix="Resume with the run's own settings, use another run_dir, or accept the change on purpose with "
             "resume_allow_changes=[{fields}].",

@@ -33,8 +33,10 @@ Design:
   see :mod:`clar_rl.envs.metaworld_warp`; ``exact_reset=True`` removes that difference).
 - Success counts at ANY step (Lift3D's protocol: ``info["success"]`` at any step within 200 steps).
 
-Seeds: demonstrations and evaluations draw from disjoint ranges, defined here only
-(:data:`DEMO_SEED_RANGE`, :data:`EVAL_SEED_RANGE`, :func:`demo_seeds`, :func:`eval_seeds`).
+Seeds: demonstrations, evaluations and validation rollouts (behaviour cloning's checkpoint
+selection) draw from disjoint ranges, defined here only (:data:`DEMO_SEED_RANGE`,
+:data:`EVAL_SEED_RANGE`, :data:`VAL_SEED_RANGE`, :func:`demo_seeds`, :func:`eval_seeds`,
+:func:`val_seeds`).
 """
 
 from __future__ import annotations
@@ -59,9 +61,11 @@ from clar_rl.envs.tasks import ALL_TASKS
 __all__ = [
     "DEMO_SEED_RANGE",
     "EVAL_SEED_RANGE",
+    "VAL_SEED_RANGE",
     "SEEDS_PER_TASK",
     "demo_seeds",
     "eval_seeds",
+    "val_seeds",
     "SeededMetaWorldEnv",
     "PadRenderState",
     "TaskPool",
@@ -72,12 +76,15 @@ __all__ = [
 
 # ----------------------------------------------------------------------------------------------
 # Seeds: ONE place. Task t's demo seeds are DEMO_SEED_RANGE.start + t*SEEDS_PER_TASK + i, its
-# evaluation seeds EVAL_SEED_RANGE.start + t*SEEDS_PER_TASK + i, with t the task's index in
-# ALL_TASKS. The two ranges do not overlap, so no evaluation episode starts from a demo's seed.
+# evaluation seeds EVAL_SEED_RANGE.start + t*SEEDS_PER_TASK + i, its validation seeds (the rollouts
+# that choose a checkpoint without the evaluation's) VAL_SEED_RANGE.start + t*SEEDS_PER_TASK + i,
+# with t the task's index in ALL_TASKS. The ranges do not overlap, so no evaluation episode starts
+# from a demo's or a validation rollout's seed.
 # ----------------------------------------------------------------------------------------------
 SEEDS_PER_TASK = 10_000
 DEMO_SEED_RANGE = range(0, len(ALL_TASKS) * SEEDS_PER_TASK)
 EVAL_SEED_RANGE = range(10_000_000, 10_000_000 + len(ALL_TASKS) * SEEDS_PER_TASK)
+VAL_SEED_RANGE = range(20_000_000, 20_000_000 + len(ALL_TASKS) * SEEDS_PER_TASK)
 
 
 def _task_seeds(base: range, task: str, n: int, offset: int) -> list[int]:
@@ -95,6 +102,11 @@ def demo_seeds(task: str, n: int, offset: int = 0) -> list[int]:
 def eval_seeds(task: str, n: int, offset: int = 0) -> list[int]:
     """Seeds of evaluation episodes ``offset .. offset+n-1`` of ``task`` (in EVAL_SEED_RANGE)."""
     return _task_seeds(EVAL_SEED_RANGE, task, n, offset)
+
+
+def val_seeds(task: str, n: int, offset: int = 0) -> list[int]:
+    """Seeds of validation rollouts ``offset .. offset+n-1`` of ``task`` (in VAL_SEED_RANGE)."""
+    return _task_seeds(VAL_SEED_RANGE, task, n, offset)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -225,7 +237,7 @@ class CpuPhysics:
         return {"list_of_kwargs": [{"list_of_kwargs": per_env[w * k:(w + 1) * k]} for w in range(len(per_env) // k)]}
 
     def _split(self, raw: TensorDictBase) -> dict[str, TensorDictBase]:
-        raw = raw.reshape(-1)[: self.num_slots]
+        raw = raw[: self.num_slots]
         out = {}
         for task, idx in self.groups.items():
             sub = raw[idx].select(*_RAW_KEYS)
@@ -237,15 +249,38 @@ class CpuPhysics:
         return out
 
     def reset(self, seeds: Sequence[int]) -> dict[str, TensorDictBase]:
-        return self._split(self.env.reset(**self._reset_kwargs(seeds)))
+        self._last = self.env.reset(**self._reset_kwargs(seeds)).reshape(-1).select(*_RAW_KEYS)
+        return self._split(self._last)
 
-    def step(self, action: torch.Tensor) -> dict[str, TensorDictBase]:
+    def _step_mask(self, active: torch.Tensor) -> torch.Tensor | None:
+        """The env-batch ``_step`` mask (torchrl's partial steps) of the slots ``active`` (E,):
+        in-process, one env each; with worker processes, whole workers (every env of a worker that has
+        an active slot steps). ``None``: everything steps."""
+        on = torch.cat([active.reshape(-1).cpu().bool(), torch.zeros(self._total - self.num_slots, dtype=torch.bool)])
+        if self._nested:
+            on = on.reshape(*self.env.batch_size).any(1, keepdim=True).expand(*self.env.batch_size)
+        on = on.reshape(*self.env.batch_size)
+        return None if bool(on.all()) else on
+
+    def step(self, action: torch.Tensor, active: torch.Tensor | None = None) -> dict[str, TensorDictBase]:
+        """``active``: (E,) bool, the slots to step (``None``: all); the others keep their last
+        observation (their envs are not stepped where the batching allows: see :meth:`_step_mask`)."""
         a = action.detach().to("cpu", torch.float32)
         if a.shape[0] < self._total:
             a = torch.cat([a, a.new_zeros(self._total - a.shape[0], *a.shape[1:])])
         a = a.reshape(*self.env.batch_size, *a.shape[1:])
-        out = self.env.step(TensorDict({"action": a}, batch_size=self.env.batch_size))
-        return self._split(out.get("next"))
+        td = TensorDict({"action": a}, batch_size=self.env.batch_size)
+        mask = None if active is None else self._step_mask(active)
+        if mask is not None and not bool(mask.any()):
+            return self._split(self._last)  # nothing to step
+        if mask is not None:
+            td.set("_step", mask)
+        raw = self.env.step(td).get("next").reshape(-1).select(*_RAW_KEYS)
+        if mask is not None:
+            kept = ~mask.reshape(-1)
+            raw[kept] = self._last[kept]
+        self._last = raw
+        return self._split(raw)
 
     def close(self) -> None:
         if not self.env.is_closed:
@@ -304,7 +339,9 @@ class WarpPhysics:
             out[task] = env.reset().select(*_RAW_KEYS, strict=False)
         return out
 
-    def step(self, action: torch.Tensor) -> dict[str, TensorDictBase]:
+    def step(self, action: torch.Tensor, active: torch.Tensor | None = None) -> dict[str, TensorDictBase]:
+        """``active`` is accepted for :class:`CpuPhysics`' interface; every world steps (one batched
+        call per task: stepping fewer saves nothing)."""
         a = action.detach().to(self.device, torch.float32)
         out = {}
         for task, env in self.envs.items():
@@ -390,6 +427,9 @@ class TaskPool:
             where it lies (``RenderRGBD.bind_env``; the envs then write no ``render_state``) instead
             of a ``render_state`` copy. ``None``: when the envs run on a GPU (on Warp's CPU device
             the ``render_state`` path renders faster, split over threads). Same images either way.
+        render: ``False``: no point-cloud chain is built and nothing is rendered; observations hold
+            ``state``, ``robot_state``, ``success`` and ``task_id`` only (a policy of the simulator
+            state, demonstrations without clouds). Physics and seeds are the same either way.
         Moved cameras (``cloud.camera_poses``, ``{camera: (xpos, xmat, fovy)}``, see
         :func:`~clar_rl.transforms.point_cloud_transforms`) are drawn from ``render_state``, so a
         warp pool then renders from a copy of its poses (``render_in_place=None`` picks that;
@@ -423,6 +463,7 @@ class TaskPool:
         render_in_place: bool | None = None,
         sitegroup: Sequence[int] | None = None,
         camera_poses: Mapping[str, tuple] | None = None,
+        render: bool = True,
     ) -> None:
         from clar_rl.transforms import point_cloud_transforms
 
@@ -442,10 +483,14 @@ class TaskPool:
                                        camera_poses=camera_poses)
         self.task_index = torch.tensor([self.task_names.index(t) for t in self.tasks])
         self.groups = {t: torch.tensor([i for i, s in enumerate(self.tasks) if s == t]) for t in self.task_names}
+        #: whether observations carry point clouds (``render=False``: the simulator state only)
+        self.render = bool(render)
+        if not self.render and (keep_images or self.cloud.camera_poses):
+            raise ValueError("render=False renders nothing: keep_images and camera_poses need rendered cameras")
         self.chains = {
             t: point_cloud_transforms(t, cloud=self.cloud, keep_images=keep_images, device=device, fps_backend=fps_backend)
             for t in self.task_names
-        }
+        } if self.render else {}
         self.camera_poses = dict(self.cloud.camera_poses or {})
         self.keep_images = keep_images
         if self.backend == "warp":
@@ -455,18 +500,18 @@ class TaskPool:
             # without, Warp CPU device here). Only large pools use them.
             big = max(len(idx) for idx in self.groups.values()) >= WARP_RESET_WORKERS_FROM
             workers = int(num_workers) // len(self.task_names) if big and int(num_workers) > 1 else 0
-            first = _renderer(next(iter(self.chains.values())))
             if render_in_place and self.camera_poses:
                 raise ValueError(
                     "render_in_place=True reads the warp envs' own camera poses, so camera_poses would be ignored: "
                     "pass render_in_place=None or False (moved cameras render from render_state)"
                 )
             if render_in_place is None:
-                render_in_place = first.scene.device.type == "cuda" and not self.camera_poses
-            self.render_in_place = bool(render_in_place)
+                render_in_place = self.render and not self.camera_poses and \
+                    _renderer(next(iter(self.chains.values()))).scene.device.type == "cuda"
+            self.render_in_place = bool(render_in_place) and self.render
             self.physics: CpuPhysics | WarpPhysics = WarpPhysics(
                 self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device,
-                render_state=not self.render_in_place,
+                render_state=self.render and not self.render_in_place,
                 check_actions=False,  # step() checks the whole batch once, naming slot, task and seed
             )
             if self.render_in_place:
@@ -499,11 +544,15 @@ class TaskPool:
         """
         parts: dict[str, TensorDictBase] = {}
         for task, sub in raw.items():
+            obs = sub.select(keys.STATE, keys.ROBOT_STATE, keys.SUCCESS).clear_device_()
+            if not self.render:
+                parts[task] = obs
+                continue
             # no device on the chain's input: its outputs stay where it renders (the GPU), instead of
             # being copied to the physics' device; render_state is read where the physics wrote it
             cloud = self.chains[task](sub.select(keys.RENDER_STATE, strict=False).clear_device_()).exclude(keys.RENDER_STATE)
-            parts[task] = cloud.update(sub.select(keys.STATE, keys.ROBOT_STATE, keys.SUCCESS).clear_device_())
-        device = next(iter(parts.values())).get(keys.POINT_CLOUD).device
+            parts[task] = cloud.update(obs)
+        device = next(iter(parts.values())).get(keys.POINT_CLOUD if self.render else keys.STATE).device
         out = TensorDict({keys.TASK_ID: self.task_index.to(device)}, batch_size=[self.num_slots], device=device)
         for task, part in parts.items():
             idx = self.groups[task].to(device)
@@ -536,15 +585,18 @@ class TaskPool:
         self._seeds, self._t = [int(s) for s in seeds], 0
         return self.observe(self.physics.reset(self._seeds))
 
-    def step(self, action: torch.Tensor) -> TensorDict:
+    def step(self, action: torch.Tensor, active: torch.Tensor | None = None) -> TensorDict:
         """Step every slot with ``action`` (E, 4), on any device; returns :meth:`observe` of the next state.
+        ``active`` (E,) bool: only these slots need stepping (the others' outcome is settled); the
+        C MuJoCo backend skips the others' envs where its batching allows and returns their last
+        observation again (the active slots' episodes are the same either way).
 
         A wrong shape or a non-finite value is refused here, in this process, naming the slot, its
         task and seed and the step (the envs refuse it too: :func:`clar_rl.envs.actions.check_action`)."""
         check_action(action.detach(), (self.num_slots, 4), env=f"TaskPool ({self.backend} physics)", steps=self._t,
                      label=lambda i: f"{self.tasks[i]}, seed {self._seeds[i]}", unit="slot")
         self._t += 1
-        return self.observe(self.physics.step(action))
+        return self.observe(self.physics.step(action, active))
 
     # ------------------------------------------------------------------ rollout
     @torch.no_grad()
@@ -569,7 +621,9 @@ class TaskPool:
                 ``CLAREncode``: one encoder call per step for the whole batch).
             record: keys to keep per step (observation + ``action``), returned on the CPU.
             stop_when_all_succeeded: stop once every slot has succeeded (the outcome cannot
-                change any more); for evaluations, not for demonstrations.
+                change any more), and stop stepping each slot once it has succeeded (on C MuJoCo
+                physics: see :meth:`step`); for evaluations, not for demonstrations. Success,
+                first success and the unfinished slots' episodes are the same either way.
             on_step: ``on_step(t, td)`` after the policy acted at step t (e.g. a rerun logger).
             progress: a tqdm-like object whose ``update(1)`` is called per step.
         """
@@ -590,7 +644,7 @@ class TaskPool:
                 recs[k].append(obs.get(k).detach().cpu())
             if on_step is not None:
                 on_step(t, obs)
-            obs = self.step(obs.get("action"))
+            obs = self.step(obs.get("action"), ~success if stop_when_all_succeeded else None)
             s = obs.get(keys.SUCCESS).reshape(self.num_slots).cpu()
             first[(s & ~success)] = t
             success |= s

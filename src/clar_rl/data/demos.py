@@ -4,11 +4,13 @@ Layout of a demo set (``out_dir``)::
 
     manifest.json                  what every episode was made with: cameras (and their randomisation), image size, points,
                                    crop, colors, steps, expert, physics backend (cpu: C MuJoCo,
-                                   warp: mujoco-warp); code version (informative)
+                                   warp: mujoco-warp), clouds (false: nothing rendered, no
+                                   point_cloud stored); code version (informative)
     <task>/shard_00000/            memory-mapped TensorDict (TensorDict.memmap) of the episodes kept
                                    in round 0, batch (e, T):
-        point_cloud       (e, T, N, 3|6) float32 world metres (observation the action was taken on)
-        point_cloud_num_valid (e, T) int64
+        point_cloud       (e, T, N, 3|6) float32 world metres (observation the action was taken on;
+                                         absent in a set collected with clouds=false)
+        point_cloud_num_valid (e, T) int64 (absent with clouds=false)
         robot_state       (e, T, 4)  float32 hand xyz + normalised finger opening
         state             (e, T, 39) float32 MetaWorld observation
         action            (e, T, 4)  float32 the expert's action, in [-1, 1]
@@ -85,16 +87,18 @@ __all__ = [
     "collect_command",
     "demo_task_status",
     "stored_cloud",
+    "has_clouds",
+    "CLOUD_FIELDS",
 ]
 
 DEMO_FORMAT_VERSION = 1
 EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to [-1, 1]"
 #: the fields of a demo set that must match a request for it to be reused
 MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version",
-                "backend", "sitegroup", "camera_randomization")
+                "backend", "sitegroup", "camera_randomization", "clouds")
 #: the value of a field for demo sets written before it was recorded (they all ran C MuJoCo, drew
-#: no sites (:data:`clar_rl.cloud_spec.CLOUD_LEGACY`) and rendered the named cameras)
-LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": CLOUD_LEGACY["sitegroup"], "camera_randomization": None}
+#: no sites (:data:`clar_rl.cloud_spec.CLOUD_LEGACY`), rendered the named cameras and stored clouds)
+LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": CLOUD_LEGACY["sitegroup"], "camera_randomization": None, "clouds": True}
 
 
 class MissingDemos(FileNotFoundError):
@@ -109,6 +113,14 @@ class DemoSetMismatch(ArtifactMismatch):
 SHARD_FIELDS = {keys.POINT_CLOUD: (None, None), keys.POINT_CLOUD_NUM_VALID: (), keys.ROBOT_STATE: (4,),
                 keys.STATE: (39,), "action": (4,), keys.SUCCESS: (), "step": (), "episode": (), "seed": (),
                 keys.TASK_ID: ()}
+#: the fields a set collected with ``clouds=false`` does not store
+CLOUD_FIELDS = (keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID)
+
+
+def has_clouds(identity: dict[str, Any]) -> bool:
+    """Whether a demo set (its stored ``identity``) holds point clouds (sets made before the
+    ``clouds`` field all do)."""
+    return bool(identity.get("clouds", LEGACY_IDENTITY["clouds"]))
 
 
 def check_tasks(tasks: Any, name: str = "tasks") -> list[str]:
@@ -157,6 +169,9 @@ class DemoConfig:
     sitegroup: list[int] = field(default_factory=lambda: list(MUJOCO_SITEGROUP))  # sites drawn (MuJoCo's)
     # cameras orbited by drawn offsets, per episode or per step (clar_rl.data.demo_cameras); None: as named
     camera_randomization: CameraRandomization | None = None
+    # false: render nothing and store no point cloud (the state row, encoder.kind=state, reads only the
+    # simulator state: collection runs at physics speed); the cloud fields above are then only recorded
+    clouds: bool = True
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
@@ -172,6 +187,11 @@ class DemoConfig:
         self.envs_per_task = check_int("envs_per_task", self.envs_per_task, low=0)
         self.max_attempts = check_int("max_attempts", self.max_attempts, low=0)
         self.num_workers = check_int("num_workers", self.num_workers, low=1)
+        if not isinstance(self.clouds, bool):
+            raise ValueError(f"clouds must be true or false, got {self.clouds!r}")
+        if not self.clouds and self.camera_randomization is not None:
+            raise ValueError("camera_randomization moves the cameras of rendered clouds, but clouds=false renders "
+                             "none: drop one of them")
         cloud = CloudSpec.from_fields(self).check_tasks(self.tasks)
         # the flat fields as the spec normalised them (lists: what Hydra and the manifest hold)
         for name, value in cloud.to_dict().items():
@@ -194,6 +214,7 @@ class DemoConfig:
             **self.cloud.to_dict(), "steps": int(self.steps), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION,
             "backend": str(self.physics_backend()),
             "camera_randomization": self.camera_randomization and self.camera_randomization.to_dict(),
+            "clouds": self.clouds,
         }
 
 
@@ -202,7 +223,9 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
     parts = ["python recipes/collect.py", f"out_dir={out_dir}", "tasks=[" + ",".join(tasks) + "]"]
     if episodes is not None:
         parts.append(f"episodes={episodes}")
-    for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "sitegroup"):
+    for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "sitegroup", "clouds"):
+        if k == "clouds" and identity.get(k) is not False:
+            continue  # the default: said only when a set has none
         if k in identity and identity[k] is not None:
             v = identity[k]
             parts.append(f"{k}=[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
@@ -424,9 +447,9 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
         pool = TaskPool(
             slots, cloud=cfg.cloud if cams is None else cfg.cloud.replace(camera_poses=cams.pool_poses),
             fps_backend=cfg.fps_backend, num_workers=cfg.num_workers,
-            max_steps=cfg.steps, device=cfg.device, backend=identity["backend"],
+            max_steps=cfg.steps, device=cfg.device, backend=identity["backend"], render=cfg.clouds,
         )
-        rec = [keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID, keys.ROBOT_STATE, keys.STATE, "action"]
+        rec = [*(CLOUD_FIELDS if cfg.clouds else ()), keys.ROBOT_STATE, keys.STATE, "action"]
         try:
             # on the warp backend the experts' torch port runs where the states are (same actions)
             expert = TaskExperts(pool.task_names, batched=pool.backend == "warp")
@@ -510,7 +533,7 @@ class DemoTask:
 
 def _redo_hint(root: Path, task: str, identity: dict[str, Any], episodes: int | None) -> str:
     fields = {k: identity.get(k) for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop",
-                                           "camera_randomization")}
+                                           "camera_randomization", "clouds")}
     return (f"Recollect the task: delete {root / task} and run\n  "
             + collect_command(root, [task], episodes, **{**LEGACY_IDENTITY, **fields}))
 
@@ -569,10 +592,11 @@ def _check_shard(shard: Path, td: TensorDict, m: dict[str, Any], identity: dict[
     if td.batch_size[0] != e or (steps is not None and td.batch_size[1] != steps):
         raise CorruptArtifact(f"{shard}: holds episodes of batch {tuple(td.batch_size)}, its manifest and set say "
                               f"({e}, {steps}). {redo}", shard)
-    missing = sorted(set(SHARD_FIELDS) - set(td.keys()))
+    fields = {k: v for k, v in SHARD_FIELDS.items() if has_clouds(identity) or k not in CLOUD_FIELDS}
+    missing = sorted(set(fields) - set(td.keys()))
     if missing:
         raise CorruptArtifact(f"{shard}: lacks {missing}. {redo}", shard)
-    for k, tail in SHARD_FIELDS.items():
+    for k, tail in fields.items():
         t = td.get(k)
         if k == keys.POINT_CLOUD:
             n = identity.get("num_points")
@@ -614,7 +638,8 @@ def load_demo_task(
     root = Path(root)
     task = normalize_task(task)
     stored = read_identity(root) if (root / MANIFEST_NAME).exists() else {}
-    fields = {k: stored[k] for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop")
+    fields = {k: stored[k] for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop",
+                                     "clouds")
               if k in stored}
     cmd = collect_command(root, [task], num_episodes, **{**fields, **(expect or {}), **(collect_hint or {})})
     if not stored or not (root / task / MANIFEST_NAME).exists():
