@@ -58,7 +58,7 @@ def test_main_table_two_tasks_parallel_workers(tiny):
     res = tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["dp3"])
     md = (out / "main_table.md").read_text()
     assert "paper CLAR" in md and "82.6" in md and "DP3 encoder, trained end to end" in md
-    assert "expert (same evaluation seeds)" in md and "Mean of the last 3 evaluations" in md
+    assert "expert (same evaluation seeds)" in md and "Mean of the last 3 evaluations" in md and "Selected (" in md
     assert [(r["row"], r["group"]) for r in res["rows"]] == [("dp3", "easy"), ("dp3", "medium"), ("dp3", "mean")]
     assert res["rows"][-1]["rollouts"] == 4  # 2 tasks x 2 rollouts, pooled
     assert [e["rollouts"] for e in res["expert"]] == [2, 2, 4]
@@ -93,7 +93,7 @@ def test_main_table_every_row(tiny, tiny_checkpoint):
     assert [r["row"] for r in res["rows"] if r["group"] == "mean"] == rows
     md = (out / "main_table.md").read_text()
     for row, (label, _, _) in tables.MAIN_ROWS.items():
-        assert md.count(f"| {label} |") == 3, row  # best, final, last-3 blocks
+        assert md.count(f"| {label} |") == 4, row  # best, final, last-3, selected blocks
         enc = json.loads((out / f"{row}_seed0" / "results.json").read_text())["config"]["encoder"]
         want = tables.row_encoder(row, bc.encoder, checkpoint=str(tiny_checkpoint), preset="tiny",
                                   finetune_lr=d["finetune_lr"])
@@ -102,15 +102,39 @@ def test_main_table_every_row(tiny, tiny_checkpoint):
     for r in res["rows"]:
         assert 0 <= r["best"] <= 1 and 0 <= r["last3"] <= 1 and r["final"] <= r["best"] and r["rollouts"] == (
             4 if r["group"] == "mean" else 2)
-    # last-3 mean = the mean of the run's last (here: both) evaluations, from its history
+        assert r["selected"] <= r["best"]  # chosen on the validation demos, then evaluated: never above the maximum
+    # last-3 mean = the mean of the run's last (here: both) evaluations, from its history; selected = the
+    # evaluation at the epoch of the lowest validation MSE
     hist = list(csv.DictReader(open(out / "state_seed0" / "history.csv")))
-    rates = [float(h["success_rate"]) for h in hist if h["task"] == "handle-press"]
+    rows = [h for h in hist if h["task"] == "handle-press"]
+    rates = [float(h["success_rate"]) for h in rows]
     easy = next(r for r in res["rows"] if r["row"] == "state" and r["group"] == "easy")
     assert len(rates) == 2 and easy["last3"] == pytest.approx(sum(rates) / 2)
+    assert easy["selected"] == float(min(rows, key=lambda h: float(h["val_mse"]))["success_rate"])
     # the expert on the same seeds, over the demos' full episode: it solves handle-press
     full = dataclasses.replace(bc, tasks=["handle-press"], demos=demo.out_dir, eval_steps=None)
     expert = tables.expert_success(full, ["handle-press"], out / "expert_full.json")
     assert expert["handle-press"]["n"] == 2 and expert["handle-press"]["success_rate"] == 1.0
+
+
+def test_main_table_state_row_both_protocols_without_clouds(tiny, tmp_path):
+    """The state row's table on demos collected without rendering, under both protocols: the paper's
+    runs keep their names, ours is its own run; every measure is printed for both."""
+    from clar_rl.experiments import tables
+
+    (demo, bc, d), out = tiny("main", "state_protocols", **{"demo.clouds": "false", "demo.out_dir": tmp_path / "demos",
+                                                            "demo.num_workers": 1, "bc.num_workers": 1,
+                                                            "main_rows": "[state]", "protocols": "[paper,ours]"})
+    res = tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=d["main_rows"], protocols=d["protocols"])
+    assert [(r["row"], r["protocol"]) for r in res["rows"] if r["group"] == "mean"] == [("state", "paper"), ("state", "ours")]
+    paper, ours = (json.loads((out / f"{n}_seed0" / "results.json").read_text()) for n in ("state", "state_ours"))
+    assert paper["protocol"] == "paper" and ours["protocol"] == "ours" and ours["protocol_settings"]["ema"] > 0
+    md = (out / "main_table.md").read_text()
+    assert md.count("| state (hand, gripper, object poses, goal), ours protocol |") == 4 and "protocol `ours`" in md
+    with pytest.raises(ValueError, match=r"demo.clouds=false collects no point clouds, but rows \['dp3'\] read them"):
+        tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["dp3"])
+    with pytest.raises(ValueError, match="protocols must be distinct names"):
+        tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["state"], protocols=["mine"])
 
 
 @pytest.mark.slow
@@ -145,6 +169,8 @@ def test_baselines_and_perspective_tables(tiny):
     res = tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"])
     assert [(r["train"], r["test"]) for r in res["rows"]] == [("corner", "corner2"), ("corner2", "corner")]
     assert "corner -> corner2" in (out / "perspective_table.md").read_text()
+    assert all(r["cross_selected"] is not None and r["same_selected"] is not None for r in res["rows"])
+    assert (out / "train_corner_seed0" / "eval_selected_corner2" / "eval.json").exists()
     # one direction at a time (e.g. two processes), then both: the cross evaluations are read back
     one = tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"], directions=["reverse"])
     assert [(r["train"], r["test"]) for r in one["rows"]] == [("corner2", "corner")]

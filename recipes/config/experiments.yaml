@@ -11,6 +11,9 @@ groups: null              # main table: null = the paper's easy / medium / hard 
 # pointnet | dp3 | state (simulator state instead of a cloud) | pointnet_lift3d | dp3_lift3d (Lift3D's
 # per-cloud centring + unit-radius scaling)
 main_rows: [clar_frozen, clar_finetuned, clar_scratch, pointnet, dp3, state, pointnet_lift3d, dp3_lift3d]
+# the training protocols every main-table row runs under (clar_rl.bc_config.PROTOCOLS): paper (Lift3D's, so the
+# comparison with the paper stays exact) | ours; null = [bc.protocol]. E.g. main_rows=[state] protocols=[paper,ours]
+protocols: null
 clar_checkpoint: assets/checkpoints/clar_small_metaworld35/step_001002   # the clar rows' pre-training checkpoint
 scratch_preset: small     # the clar_scratch row's size (the shipped checkpoint's)
 finetune_lr: 1.0e-4       # the clar_finetuned row's encoder learning rate (the head's: bc.lr)
@@ -45,6 +48,7 @@ demo:                     # clar_rl.data.demos.DemoConfig
   fps_backend: auto
   backend: auto          # physics: cpu | warp | auto (warp on a GPU)
   sitegroup: [1, 1, 1, 0, 0, 0]  # sites drawn into the clouds, as MuJoCo's renderer draws them; [0,0,0,0,0,0]: none
+  clouds: true           # false: render nothing, store no clouds (only for main_rows=[state]: collection at physics speed)
   # demo clouds from randomised cameras (clar_rl.ops.CameraRandomization), e.g.
   # 'demo.camera_randomization={azimuth_deg:[-30,30],elevation_deg:[-10,10],distance_scale:[0.9,1.1],per:episode,seed:0}'
   # (per: episode | step); null: the named cameras. Evaluation always renders the named cameras.
@@ -76,6 +80,14 @@ bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed 
   feature_batch: 512
   stop_when_all_succeeded: true
   progress: true
+  protocol: paper           # paper (Lift3D's: the tables' default) | ours; the five settings below: null = the protocol's
+  ema: null
+  lr_schedule: null
+  weight_decay: null
+  grad_clip: null
+  obs_noise: null
+  select: val_mse           # the `selected` checkpoint: val_mse | val_rollouts (val_episodes per task, validation seeds)
+  val_episodes: 25
   augment:                  # training-batch cloud augmentation (clar_rl.ops.CloudAugment); all 0: off (the default)
     jitter_rot_deg: 0.0     # largest rotation of a cloud about its centroid, degrees
     jitter_trans_m: 0.0     # largest translation per axis, metres

@@ -234,20 +234,22 @@ class _SlotFeatures:
 
 
 def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *, keep_images: bool = False,
-                   camera_poses: dict | None = None, episodes: int | None = None) -> TaskPool:
+                   camera_poses: dict | None = None, episodes: int | None = None, render: bool | None = None) -> TaskPool:
     """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings
     (:func:`~clar_rl.data.demos.stored_cloud` of ``identity``: the policy sees what its demos
     showed, sites included), the run's evaluation cameras, on the physics of ``cfg.backend`` (the
     pool's ``backend`` says which one ``"auto"`` picked); ``camera_poses``: moved cameras
     (:class:`~clar_rl.rollout.TaskPool`); ``episodes``: slots per task (``None``:
-    ``cfg.eval_episodes``). A policy that reads no cloud (``encoder.kind=state``)
-    is evaluated without rendering (the same episodes: rendering never touches the physics),
-    unless images are kept for rerun logs."""
+    ``cfg.eval_episodes``). ``render``: ``None``, as the policy needs: one that reads no cloud
+    (``encoder.kind=state``) is evaluated without rendering (the same episodes: rendering never
+    touches the physics), unless images are kept for rerun logs; ``False``: never (the scripted
+    expert reads the state)."""
     steps = cfg.eval_steps or identity["steps"]
     cloud = stored_cloud(identity)
     if cfg.eval_cameras or camera_poses:
         cloud = cloud.replace(cameras=cfg.eval_cameras or cloud.cameras, camera_poses=camera_poses)
-    render = cfg.encoder.reads_clouds or keep_images
+    if render is None:
+        render = cfg.encoder.reads_clouds or keep_images
     return TaskPool(
         [t for t in tasks for _ in range(episodes or cfg.eval_episodes)],
         cloud=cloud if render else cloud.replace(camera_poses=None),

@@ -186,7 +186,7 @@ class BCConfig:
                 setattr(self, name, preset[name])
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
-        for name, high in (("ema", 1.0), ("weight_decay", math.inf), ("grad_clip", math.inf), ("obs_noise", math.inf)):
+        for name, high in (("ema", 1), ("weight_decay", math.inf), ("grad_clip", math.inf), ("obs_noise", math.inf)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < high:
                 raise ValueError(f"{name} must be a number in [0, {high}) (0: off), got {v!r}")

@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, train_bc, wilson_interval
+from clar_rl.bc_config import PROTOCOL_FIELDS, PROTOCOLS
+from clar_rl.bc_results import MEASURES
 from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
 
@@ -49,7 +51,8 @@ SETTING_NOTE = (
     "RLBench), with a jointly trained image tower and MiniLM text features (no pretrained CLIP teacher); the "
     "shipped encoder had a small budget (1,002 steps on 2,100 samples, `small` preset: 192-d, 6 blocks); "
     "clouds from clar_rl's calibrated cameras in the world frame (Lift3D/DP3 use hand-tuned matrices); "
-    "best = best of the periodic evaluations (optimistic, as in the paper), final = the last one."
+    "best = best of the periodic evaluations (optimistic, as in the paper), final = the last one, selected = each "
+    "task's checkpoint chosen without the evaluation rollouts."
 )
 
 DEFAULT_CHECKPOINT = "assets/checkpoints/clar_small_metaworld35/step_001002"
@@ -87,8 +90,18 @@ def _paper(x: float | None) -> str:
     return "-" if x is None else f"{x:.0f}"
 
 
+#: the measures of a run every table prints (:data:`clar_rl.bc_results.MEASURES` says what each is)
+TABLE_MEASURES = ("best", "final", "last3", "selected")
+
+
+def _has(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> bool:
+    """Whether every run records ``which`` for every task (runs written before ``selected`` and
+    ``last3`` were recorded lack them: printed as not measured)."""
+    return all(f"{which}_success" in r["tasks"][t] for r in results for t in (r["tasks"] if tasks is None else tasks))
+
+
 def _pooled(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> tuple[float, int, int]:
-    """(mean success, successes, rollouts) over seeds and tasks of ``which`` (best|final);
+    """(mean success, successes, rollouts) over seeds and tasks of ``which`` (best|final|last3|selected);
     ``tasks=None``: every task of each run (e.g. one run per task)."""
     succ = n = 0
     rates = []
@@ -102,19 +115,40 @@ def _pooled(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: s
     return (sum(rates) / max(1, len(rates)), succ, n)
 
 
+def _measures(results: list[dict[str, Any]], tasks: Sequence[str] | None) -> dict[str, Any]:
+    """``{m: mean, m_ci: interval}`` of every :data:`TABLE_MEASURES` ``m`` the results record
+    (``None`` and ``""`` for one they lack), and ``rollouts``: one evaluation's pooled rollouts."""
+    out: dict[str, Any] = {}
+    for m in TABLE_MEASURES:
+        if _has(results, tasks, m):
+            v, succ, n = _pooled(results, tasks, m)
+            out.update({m: v, f"{m}_ci": _ci(succ, n), "rollouts": n})
+        else:
+            out.update({m: None, f"{m}_ci": ""})
+    return out
+
+
 def group_rows(results: list[dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
-    """Per group of tasks: best and final (and, where the results carry it, the last-3 mean)
-    success, each the mean over tasks and seeds with a 95 % Wilson interval over the pooled rollouts."""
-    rows = []
-    for g, tasks in groups.items():
-        b, bs, bn = _pooled(results, tasks, "best")
-        f, fs, fn = _pooled(results, tasks, "final")
-        row = {"group": g, "best": b, "best_ci": _ci(bs, bn), "final": f, "final_ci": _ci(fs, fn), "rollouts": bn}
-        if all("last3_success" in r["tasks"][t] for r in results for t in tasks):
-            m, ms, mn = _pooled(results, tasks, "last3")
-            row.update(last3=m, last3_ci=_ci(ms, mn))
-        rows.append(row)
-    return rows
+    """Per group of tasks: best, final, the last-3 mean and selected success (see
+    :data:`clar_rl.bc_results.MEASURES`; a measure the runs do not record is ``None``), each the
+    mean over tasks and seeds with a 95 % Wilson interval over the pooled rollouts."""
+    return [{"group": g, **_measures(results, tasks)} for g, tasks in groups.items()]
+
+
+def _measure_notes() -> list[str]:
+    return [f"- {m}: {MEASURES[m]}." for m in TABLE_MEASURES]
+
+
+_MEASURE_NAMES = {"best": "best", "final": "final", "last3": "last-3 mean", "selected": "selected"}
+
+
+def _measure_head() -> str:
+    """Markdown header cells of :data:`TABLE_MEASURES` (value, interval each)."""
+    return " | ".join(f"ours {_MEASURE_NAMES[m]} | (95 % CI)" for m in TABLE_MEASURES)
+
+
+def _measure_cells(row: dict[str, Any]) -> str:
+    return " | ".join(f"{_pct(row[m])} | {row[m + '_ci']}" for m in TABLE_MEASURES)
 
 
 def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> Path:
@@ -167,19 +201,6 @@ def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None,
     )
 
 
-def _with_last3(result: dict[str, Any], k: int = 3) -> dict[str, Any]:
-    """``result`` with ``tasks[t]["last3_success"]``: the mean success of the run's last ``k``
-    evaluations (read from its history.csv; fewer if it has fewer)."""
-    rows: dict[str, list[tuple[int, float]]] = {}
-    with open(Path(result["config"]["run_dir"]) / "history.csv", newline="") as f:
-        for r in csv.DictReader(f):
-            rows.setdefault(r["task"], []).append((int(r["epoch"]), float(r["success_rate"])))
-    for t, tr in result["tasks"].items():
-        last = [v for _, v in sorted(rows.get(t, []))[-k:]]
-        tr["last3_success"] = sum(last) / len(last) if last else tr["final_success"]
-    return result
-
-
 def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[str, dict[str, Any]]:
     """The scripted expert's own success on the evaluation seeds and steps of ``base`` (the same
     slots, seeds and physics as a policy's evaluation): task -> {n, successes, success_rate}.
@@ -197,7 +218,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
         done = json.loads(cache.read_text())
         if done.get("key") == key:
             return done["tasks"]
-    with make_eval_pool(base, identity, list(tasks)) as pool:
+    with make_eval_pool(base, identity, list(tasks), render=False) as pool:  # the expert reads the state
         seeds = [0] * pool.num_slots  # slot i of task t starts from eval_seeds(t, n)[i], as in evaluate_policy
         for t in pool.task_names:
             for i, s in zip(pool.groups[t].tolist(), eval_seeds(t, len(pool.groups[t]))):
@@ -234,18 +255,36 @@ def _expert_rows(expert: dict[str, dict[str, Any]], groups: dict[str, Sequence[s
     return rows
 
 
+def _protocol_config(base: BCConfig, protocol: str) -> BCConfig:
+    """``base`` under ``protocol``: as it is for its own protocol (settings given with it kept), else
+    with the protocol's own settings (:data:`clar_rl.bc_config.PROTOCOLS`)."""
+    if protocol == base.protocol:
+        return base
+    return dataclasses.replace(base, protocol=protocol, **{k: None for k in PROTOCOL_FIELDS})
+
+
+def _protocol_note(cfg: BCConfig) -> str:
+    settings = ", ".join(f"{k}={v}" for k, v in cfg.protocol_settings().items())
+    return f"protocol `{cfg.protocol}` (Adam lr {cfg.lr}, batch {cfg.batch_size}, {settings}), selected by `{cfg.select}`"
+
+
 def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
                groups: dict[str, Sequence[str]] | None = None, rows: Sequence[str] | None = None, *,
-               checkpoint: str | None = None, preset: str | None = None, finetune_lr: float = 1e-4) -> dict[str, Any]:
-    """Collect -> per row and seed one run of every task at once (frozen features cached, or one
-    trained encoder per task stacked; grouping cached) -> batched evaluations -> the table.
+               checkpoint: str | None = None, preset: str | None = None, finetune_lr: float = 1e-4,
+               protocols: Sequence[str] | None = None) -> dict[str, Any]:
+    """Collect -> per row, protocol and seed one run of every task at once (frozen features cached,
+    or one trained encoder per task stacked; grouping cached) -> batched evaluations -> the table.
 
     ``rows``: names of :data:`MAIN_ROWS` (default all); ``checkpoint``: the CLAR rows' pre-training
     checkpoint (default ``base.encoder.checkpoint``); ``preset``: the scratch row's size (default
-    ``base.encoder.preset``); ``finetune_lr``: the fine-tuned row's encoder learning rate. Every row
-    prints best (the plain maximum over evaluations, as the paper and Lift3D report), final and the
-    mean of the last 3 evaluations, pooled over tasks and seeds with 95 % Wilson intervals, and the
-    expert's own success on the same evaluation seeds. Each run and the expert's evaluation resume.
+    ``base.encoder.preset``); ``finetune_lr``: the fine-tuned row's encoder learning rate;
+    ``protocols``: the training protocols each row runs under (:data:`clar_rl.bc_config.PROTOCOLS`;
+    default ``[base.protocol]``; runs of ``paper`` are ``<row>_seed<s>``, of another ``P``
+    ``<row>_P_seed<s>``). Every row prints best (the plain maximum over evaluations, as the paper and
+    Lift3D report), final, the mean of the last 3 evaluations and selected (chosen without the
+    evaluation rollouts), pooled over tasks and seeds with 95 % Wilson intervals, and the expert's
+    own success on the same evaluation seeds. Each run and the expert's evaluation resume. A demo
+    set collected without clouds (``demo.clouds=false``) serves the state row only.
     """
     groups = dict(groups or EVAL_TASKS_BY_DIFFICULTY)
     tasks = [t for g in groups.values() for t in g]
@@ -253,6 +292,14 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     unknown = sorted(set(rows) - set(MAIN_ROWS))
     if unknown or not rows:
         raise ValueError(f"main-table rows must be a non-empty list of {list(MAIN_ROWS)}; unknown: {unknown}")
+    protocols = list(protocols or [base.protocol])
+    bad = sorted(set(protocols) - set(PROTOCOLS))
+    if bad or len(set(protocols)) != len(protocols):
+        raise ValueError(f"main-table protocols must be distinct names of {list(PROTOCOLS)}; got {protocols}")
+    clouds = [r for r in rows if row_encoder(r, base.encoder, checkpoint=checkpoint, preset=preset).reads_clouds]
+    if not demo.clouds and clouds:
+        raise ValueError(f"demo.clouds=false collects no point clouds, but rows {clouds} read them: keep demo.clouds=true, "
+                         "or run main_rows=[state] only")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     _collect(dataclasses.replace(demo, tasks=tasks), timings)
@@ -260,18 +307,21 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     t = time.perf_counter()
     expert = expert_success(base, tasks, out / "expert.json")
     timings["expert_eval_s"] = time.perf_counter() - t
+    configs = {p: _protocol_config(base, p) for p in protocols}
+    entries = [(row, p, row if p == "paper" else f"{row}_{p}") for row in rows for p in protocols]
     results: dict[str, list[dict[str, Any]]] = {}
     encoders: dict[str, EncoderConfig] = {}
-    for row in rows:
+    for row, p, key in entries:
         encoders[row] = row_encoder(row, base.encoder, checkpoint=checkpoint, preset=preset, finetune_lr=finetune_lr)
-        runs = _runs_by_seed(dataclasses.replace(base, encoder=encoders[row]), seeds, out, row, timings)
-        results[row] = [_with_last3(r) for r in runs]
+        results[key] = _runs_by_seed(dataclasses.replace(configs[p], encoder=encoders[row]), seeds, out, key, timings)
     timings["total_s"] = time.perf_counter() - t0
     all_groups = {**groups, "mean": tasks}
+    labels = {key: MAIN_ROWS[row][0] + (f", {p} protocol" if len(protocols) > 1 or p != "paper" else "")
+              for row, p, key in entries}
     table = []
-    for row in rows:
-        for r in group_rows(results[row], all_groups):
-            table.append({"row": row, "label": MAIN_ROWS[row][0], **r, "seeds": len(results[row])})
+    for row, p, key in entries:
+        for r in group_rows(results[key], all_groups):
+            table.append({"row": row, "protocol": p, "run": key, "label": labels[key], **r, "seeds": len(results[key])})
     expert_rows = _expert_rows(expert, all_groups)
     cols = list(all_groups)
     head = ["| row | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
@@ -284,9 +334,9 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
                 lines.append(f"| paper {p} | " + " | ".join(f"{PAPER['main'][p][g]:.1f}" if g in PAPER["main"][p] else "-"
                                                          for g in cols) + " |")
         lines.append(expert_line)
-        for row in rows:
-            cells = [r for r in table if r["row"] == row]
-            lines.append(f"| {MAIN_ROWS[row][0]} | " + " | ".join(f"{_pct(c[which])} ({c[which + '_ci']})" for c in cells) + " |")
+        for _, p, key in entries:
+            cells = [r for r in table if r["run"] == key]
+            lines.append(f"| {labels[key]} | " + " | ".join(f"{_pct(c[which])} ({c[which + '_ci']})" for c in cells) + " |")
         return lines
 
     enc_lines = [f"- {MAIN_ROWS[row][0]} (`{row}`): {_encoder_note(encoders[row], base.lr)}" for row in rows]
@@ -298,26 +348,32 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
           "Best (the plain maximum over evaluations, as the paper and Lift3D report):", "", *block("best"), "",
           "Final (the last evaluation):", "", *block("final"), "",
           "Mean of the last 3 evaluations:", "", *block("last3"), "",
+          "Selected (each task's checkpoint chosen without the evaluation rollouts, then evaluated on them):", "",
+          *block("selected"), "",
+          "Measures:", "", *_measure_notes(), "",
+          "Protocols:", "", *[f"- {_protocol_note(c)}" for c in configs.values()], "",
           "Rows:", "", *enc_lines, "",
           "The paper's CLAR w/o pre-training row (its ablation, a 4-task mean) is "
           f"{PAPER['ablation']['no_pretraining']:.0f} %.", "",
-          "Per task (best / final, mean over seeds):", "",
-          "| group | task | expert | " + " | ".join(rows) + " |", "|---|---|---|" + "---|" * len(rows)]
+          "Per task (best / final / selected, mean over seeds):", "",
+          "| group | task | expert | " + " | ".join(key for _, _, key in entries) + " |",
+          "|---|---|---|" + "---|" * len(entries)]
     task_rows = []
     for g, ts in groups.items():
         for t in ts:
             cells, rec = [], {"group": g, "task": t, "expert": expert[t]["success_rate"]}
-            for row in rows:
-                rs = results[row]
-                b = sum(r["tasks"][t]["best_success"] for r in rs) / len(rs)
-                f = sum(r["tasks"][t]["final_success"] for r in rs) / len(rs)
-                cells.append(f"{_pct(b)} / {_pct(f)}")
-                rec[row] = {"best": b, "final": f, "val_mse": sum(r["tasks"][t]["final_val_mse"] for r in rs) / len(rs)}
+            for _, _, key in entries:
+                rs = results[key]
+                m = {w: sum(r["tasks"][t][f"{w}_success"] for r in rs) / len(rs) if _has(rs, [t], w) else None
+                     for w in TABLE_MEASURES}
+                cells.append(" / ".join(_pct(m[w]) for w in ("best", "final", "selected")))
+                rec[key] = {**m, "val_mse": sum(r["tasks"][t]["final_val_mse"] for r in rs) / len(rs)}
             md.append(f"| {g} | {t} | {_pct(expert[t]['success_rate'])} | " + " | ".join(cells) + " |")
             task_rows.append(rec)
     md += ["", "Wall clock per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
     _write(out, "main_table", md, table, {"expert": expert_rows, "tasks": task_rows, "timings": timings,
-                                          "seeds": list(seeds), "paper": PAPER["main"]})
+                                          "seeds": list(seeds), "paper": PAPER["main"],
+                                          "protocols": {p: c.protocol_settings() for p, c in configs.items()}})
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
     return {"rows": table, "expert": expert_rows, "tasks": task_rows, "timings": timings}
 
@@ -325,20 +381,23 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
 # ----------------------------------------------------------------------------------------------
 # perspective change: train on one camera, evaluate on another (and the reverse)
 # ----------------------------------------------------------------------------------------------
-def _cross_eval(run: Path, test_cam: str, base: BCConfig) -> tuple[dict[str, Any], float]:
-    """The best checkpoint of ``run`` evaluated on ``test_cam``; a finished evaluation of the same
-    checkpoint, camera, rollout count and physics backend (any, for ``auto``) is read back, not
-    repeated (seconds spent: 0)."""
-    out_dir = run / f"eval_best_{test_cam}"
+def _cross_eval(run: Path, test_cam: str, base: BCConfig, which: str = "best") -> tuple[dict[str, Any] | None, float]:
+    """The ``which`` checkpoint (best | selected) of ``run`` evaluated on ``test_cam``; a finished
+    evaluation of the same checkpoint, camera, rollout count and physics backend (any, for ``auto``)
+    is read back, not repeated (seconds spent: 0). ``None`` for a run that has no such checkpoint
+    (runs made before ``selected`` was)."""
+    if not (run / which).is_dir():
+        return None, 0.0
+    out_dir = run / f"eval_{which}_{test_cam}"
     done = out_dir / "eval.json"
-    best = [p.stat().st_mtime for p in (run / "best").rglob("*") if p.is_file()]
-    if done.exists() and best and done.stat().st_mtime > max(best):  # evaluated after the best was saved
+    best = [p.stat().st_mtime for p in (run / which).rglob("*") if p.is_file()]
+    if done.exists() and best and done.stat().st_mtime > max(best):  # evaluated after the checkpoint was saved
         ev = json.loads(done.read_text())
         same_physics = base.backend == "auto" or ev.get("backend", "cpu") == base.backend
         if ev.get("cameras") == [test_cam] and same_physics and all(r["n"] == base.eval_episodes for r in ev["tasks"].values()):
             return ev, 0.0
     t = time.perf_counter()
-    ev = evaluate_run(run, which="best", cameras=[test_cam], num_workers=base.num_workers, out_dir=out_dir,
+    ev = evaluate_run(run, which=which, cameras=[test_cam], num_workers=base.num_workers, out_dir=out_dir,
                       render_device=base.render_device, device=base.device, backend=base.backend,
                       progress=base.progress)
     return ev, time.perf_counter() - t
@@ -348,7 +407,7 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
                       tasks: Sequence[str] = ("button-press", "reach", "box-close"),
                       cameras: tuple[str, str] = ("corner", "corner2"),
                       directions: Sequence[str] = ("forward", "reverse")) -> dict[str, Any]:
-    """Train on one camera, evaluate the best checkpoint on the other. ``directions``: ``forward``
+    """Train on one camera, evaluate the best and the selected checkpoints on the other. ``directions``: ``forward``
     (``cameras[0] -> cameras[1]``) and/or ``reverse``; each direction resumes on its own, so the two
     can run in separate processes and a last call with both writes the whole table from their results."""
     unknown = sorted(set(directions) - {"forward", "reverse"})
@@ -363,31 +422,48 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
         b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir)
         results = _runs_by_seed(b, seeds, out, f"train_{train_cam}", timings)
         for r in results:
-            r["cross"], dt = _cross_eval(Path(r["config"]["run_dir"]), test_cam, base)
-            timings["cross_eval_s"] = timings.get("cross_eval_s", 0.0) + dt
+            for which, key in (("best", "cross"), ("selected", "cross_selected")):
+                r[key], dt = _cross_eval(Path(r["config"]["run_dir"]), test_cam, base, which)
+                timings["cross_eval_s"] = timings.get("cross_eval_s", 0.0) + dt
         for t in tasks:
-            same = sum(r["tasks"][t]["best_success"] for r in results) / len(results)
-            cross = sum(r["cross"]["tasks"][t]["success_rate"] for r in results) / len(results)
-            n = sum(r["cross"]["tasks"][t]["n"] for r in results)
-            s = sum(r["cross"]["tasks"][t]["successes"] for r in results)
-            rows.append({"train": train_cam, "test": test_cam, "task": t, "cross": cross, "cross_ci": _ci(s, n), "same_best": same})
+            row = {"train": train_cam, "test": test_cam, "task": t}
+            for key in ("cross", "cross_selected"):
+                if all(r[key] is not None for r in results):
+                    n = sum(r[key]["tasks"][t]["n"] for r in results)
+                    s = sum(r[key]["tasks"][t]["successes"] for r in results)
+                    row.update({key: sum(r[key]["tasks"][t]["success_rate"] for r in results) / len(results),
+                                f"{key}_ci": _ci(s, n)})
+                else:
+                    row.update({key: None, f"{key}_ci": ""})
+            for which in ("best", "selected"):
+                row[f"same_{which}"] = (sum(r["tasks"][t][f"{which}_success"] for r in results) / len(results)
+                                        if _has(results, [t], which) else None)
+            rows.append(row)
     paper = PAPER["perspective"]["CLAR"]
-    md = ["# Perspective change (best checkpoint of the same-camera run, evaluated on the other camera)", "",
-          "| train -> test | task | ours cross | (95 % CI) | ours same camera (best) | paper cross (same), corner -> corner2 |",
-          "|---|---|---|---|---|---|"]
+    md = ["# Perspective change (the best and the selected checkpoint of the same-camera run, evaluated on the other camera)",
+          "", "| train -> test | task | ours cross (best) | (95 % CI) | ours cross (selected) | (95 % CI) | "
+          "ours same camera (best) | ours same camera (selected) | paper cross (same), corner -> corner2 |",
+          "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         p = paper.get(r["task"])
         ptxt = f"{p[0]:.0f} ({p[1]:.0f})" if p and r["train"] == cameras[0] else "-"
-        md.append(f"| {r['train']} -> {r['test']} | {r['task']} | {_pct(r['cross'])} | {r['cross_ci']} | {_pct(r['same_best'])} | {ptxt} |")
+        md.append(f"| {r['train']} -> {r['test']} | {r['task']} | {_pct(r['cross'])} | {r['cross_ci']} | "
+                  f"{_pct(r['cross_selected'])} | {r['cross_selected_ci']} | {_pct(r['same_best'])} | "
+                  f"{_pct(r['same_selected'])} | {ptxt} |")
+
+    def mean(rs: list[dict[str, Any]], key: str) -> float | None:
+        return None if any(r[key] is None for r in rs) else sum(r[key] for r in rs) / len(rs)
+
     for train_cam, _ in pairs:
         rs = [r for r in rows if r["train"] == train_cam]
-        md.append(f"| {train_cam} -> other | **mean** | {_pct(sum(r['cross'] for r in rs) / len(rs))} | | "
-                  f"{_pct(sum(r['same_best'] for r in rs) / len(rs))} | "
+        md.append(f"| {train_cam} -> other | **mean** | {_pct(mean(rs, 'cross'))} | | {_pct(mean(rs, 'cross_selected'))} | | "
+                  f"{_pct(mean(rs, 'same_best'))} | {_pct(mean(rs, 'same_selected'))} | "
                   f"{'84 (94.6)' if train_cam == cameras[0] else '-'} |")
     rand = demo.camera_randomization
     robust = {"augment": base.augment.to_dict() if base.augment.enabled else None,
               "camera_randomization": rand.to_dict() if rand else None}
-    md += ["", f"Training clouds: augmentation {robust['augment'] or 'off'}; demo cameras "
+    md += ["", f"Selected: {MEASURES['selected']}; {_protocol_note(base)}.", "",
+           f"Training clouds: augmentation {robust['augment'] or 'off'}; demo cameras "
            f"{'randomised ' + str(robust['camera_randomization']) if rand else 'as named'} (evaluation: the named camera).",
            "", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
     _write(out, "perspective_table", md, rows, {"timings": timings, "training": robust})
@@ -410,14 +486,12 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
     rows = []
     for t in list(tasks) + ["mean"]:
         ts = list(tasks) if t == "mean" else [t]
-        bm, bs, bn = _pooled(results, ts, "best")
-        fm, fs, fn = _pooled(results, ts, "final")
-        rows.append({"task": t, "best": bm, "best_ci": _ci(bs, bn), "final": fm, "final_ci": _ci(fs, fn), "paper": paper.get(t)})
+        rows.append({"task": t, **_measures(results, ts), "paper": paper.get(t)})
     k = {t: len(task_instructions(t)) for t in tasks}
     md = ["# Multi-task with language (one policy, per-task success)", "",
-          "| task | ours best | (95 % CI) | ours final | (95 % CI) | paper CLAR |", "|---|---|---|---|---|---|"]
-    md += [f"| {r['task']} | {_pct(r['best'])} | {r['best_ci']} | {_pct(r['final'])} | {r['final_ci']} | {r['paper']} |" for r in rows]
-    md += ["", f"Instructions per task: {k} (the paper uses 6; `clar_rl.envs.task_instructions`), text features "
+          f"| task | {_measure_head()} | paper CLAR |", "|---|" + "---|" * (2 * len(TABLE_MEASURES) + 1)]
+    md += [f"| {r['task']} | {_measure_cells(r)} | {r['paper']} |" for r in rows]
+    md += ["", *_measure_notes(), f"- {_protocol_note(b)}.", "", f"Instructions per task: {k} (the paper uses 6; `clar_rl.envs.task_instructions`), text features "
            "from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), "
            "projected to the visual width. " f"Seeds {list(seeds)}. Wall clock (s): "
            + ", ".join(f"{k_} {v:.1f}" for k_, v in timings.items()), "", SETTING_NOTE]
@@ -454,7 +528,7 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
     table = []
 
     def not_run(row: str, why: str) -> dict[str, Any]:
-        return {"row": row, "best": None, "best_ci": "", "final": None, "final_ci": "", "rollouts": 0,
+        return {"row": row, **{k: v for m in TABLE_MEASURES for k, v in ((m, None), (f"{m}_ci", ""))}, "rollouts": 0,
                 "paper": PAPER["ablation"].get(row), "note": why}
 
     for row in ABLATION_ROWS:
@@ -474,16 +548,12 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
         # every task's head (and trained encoder, stacked) in one run
         per_task = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc),
                                  seeds, out / row, "all", timings)
-        b_m, b_s, b_n = _pooled(per_task, None, "best")
-        f_m, f_s, f_n = _pooled(per_task, None, "final")
         note = enc.checkpoint or ("random init, frozen" if enc.is_frozen else "random init, trained with the head")
-        table.append({"row": row, "best": b_m, "best_ci": _ci(b_s, b_n), "final": f_m, "final_ci": _ci(f_s, f_n),
-                      "rollouts": b_n, "paper": PAPER["ablation"].get(row), "note": note})
+        table.append({"row": row, **_measures(per_task, None), "paper": PAPER["ablation"].get(row), "note": note})
     md = [f"# Ablation (mean over {', '.join(tasks)})", "",
-          "| row | ours best | (95 % CI) | ours final | (95 % CI) | paper | encoder |", "|---|---|---|---|---|---|---|"]
-    md += [f"| {r['row']} | {_pct(r['best'])} | {r['best_ci']} | {_pct(r['final'])} | {r['final_ci']} | "
-           f"{_paper(r['paper'])} | {r['note']} |" for r in table]
-    md += ["", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+          f"| row | {_measure_head()} | paper | encoder |", "|---|" + "---|" * (2 * len(TABLE_MEASURES) + 2)]
+    md += [f"| {r['row']} | {_measure_cells(r)} | {_paper(r['paper'])} | {r['note']} |" for r in table]
+    md += ["", *_measure_notes(), f"- {_protocol_note(base)}.", "", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
     _write(out, "ablation_table", md, table, {"timings": timings})
     return {"rows": table, "timings": timings}
 
@@ -504,15 +574,13 @@ def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
         enc = dataclasses.replace(base.encoder, kind=kind, frozen=None, normalize="none")
         results = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc), seeds,
                                 out / kind, "all", timings)
-        best = sum(r["mean_best_success"] for r in results) / len(results)
-        final = sum(r["mean_final_success"] for r in results) / len(results)
         p = paper_name[kind]
-        rows.append({"encoder": kind, "best": best, "final": final,
+        rows.append({"encoder": kind, **_measures(results, None),
                      "paper_mean_15_tasks": PAPER["main"][p]["mean"] if p else None})
     md = [f"# Baselines in the same harness ({', '.join(tasks)})", "",
-          "| encoder | ours best | ours final | paper (15-task mean) |", "|---|---|---|---|"]
-    md += [f"| {r['encoder']} | {_pct(r['best'])} | {_pct(r['final'])} | {r['paper_mean_15_tasks'] or '-'} |" for r in rows]
-    md += ["", "clar = frozen pre-trained CLAR; clar_scratch = the same architecture randomly initialised and trained "
+          f"| encoder | {_measure_head()} | paper (15-task mean) |", "|---|" + "---|" * (2 * len(TABLE_MEASURES) + 1)]
+    md += [f"| {r['encoder']} | {_measure_cells(r)} | {r['paper_mean_15_tasks'] or '-'} |" for r in rows]
+    md += ["", *_measure_notes(), f"- {_protocol_note(base)}.", "", "clar = frozen pre-trained CLAR; clar_scratch = the same architecture randomly initialised and trained "
            "with the head (the paper's 'w/o Pre.'); pointnet / dp3 trained with the head. Paper numbers are 15-task "
            f"means, ours are over the tasks listed. Seeds {list(seeds)}. Wall clock (s): "
            + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
@@ -542,6 +610,7 @@ class TablesConfig:
     collect_only: bool = False
     groups: dict[str, list[str]] | None = None      # main table; None: the paper's easy / medium / hard split
     main_rows: list[str] = dataclasses.field(default_factory=lambda: list(DEFAULT_MAIN_ROWS))
+    protocols: list[str] | None = None              # main table; None: [bc.protocol]
     clar_checkpoint: str | None = DEFAULT_CHECKPOINT
     scratch_preset: str | None = "small"
     finetune_lr: float = 1e-4
@@ -593,7 +662,7 @@ def run(cfg: TablesConfig) -> dict[str, Any]:
         return collect_demos(dataclasses.replace(demo, tasks=cfg.collect_tasks()))
     if cfg.table == "main":
         return main_table(demo, bc, seeds, out, groups=cfg.groups, rows=cfg.main_rows, checkpoint=cfg.clar_checkpoint,
-                          preset=cfg.scratch_preset, finetune_lr=float(cfg.finetune_lr or 1e-4))
+                          preset=cfg.scratch_preset, finetune_lr=float(cfg.finetune_lr or 1e-4), protocols=cfg.protocols)
     if cfg.table == "perspective":
         return perspective_table(demo, bc, seeds, out, tasks=cfg.perspective_tasks,
                                  directions=cfg.perspective_directions or ("forward", "reverse"))

@@ -1,0 +1,269 @@
+"""Behaviour cloning that keeps its best (issue 34): the weight average, the learning-rate schedule,
+per-task gradient clipping and input noise as values; the `selected` checkpoint (chosen without the
+evaluation rollouts) and its rules; the protocol switch; demos and evaluations without rendering;
+a resumed run that selects and averages exactly as the uninterrupted one."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import pytest
+import torch
+
+from clar_rl import bc as bc_mod
+from clar_rl import keys
+from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, load_policy, train_bc
+from clar_rl.bc_results import selected_epochs
+from clar_rl.data.demos import DemoConfig, DemoSetMismatch, collect_demos, load_demos
+from clar_rl.policies import BCPolicy, StackedHead
+
+TASKS = ["handle-press", "coffee-button"]
+
+
+@pytest.fixture(scope="module")
+def state_demos(tmp_path_factory):
+    """handle-press and coffee-button without clouds (nothing rendered)."""
+    out = tmp_path_factory.mktemp("bcp") / "demos"
+    collect_demos(DemoConfig(tasks=TASKS, out_dir=str(out), episodes=3, steps=60, envs_per_task=4,
+                             device="cpu", backend="cpu", clouds=False), progress=False)
+    return out
+
+
+def state_cfg(demos, run_dir, **kw) -> BCConfig:
+    base = dict(tasks=TASKS, demos=str(demos), num_train=2, num_val=1,
+                encoder=EncoderConfig(kind="state"), hidden=[16, 16], epochs=4, eval_every=1, eval_episodes=2,
+                eval_steps=30, run_dir=str(run_dir), progress=False, device="cpu", render_device="cpu", backend="cpu",
+                protocol="ours", select="val_rollouts", val_episodes=1,
+                # a large constant lr and a short average: the two heads pick different epochs here
+                lr=0.05, lr_schedule="constant", ema=0.5)
+    base.update(kw)
+    return BCConfig(**base)
+
+
+# ---------------------------------------------------------------------------------------------- values
+def test_weight_average_follows_its_formula_and_copies_integer_buffers():
+    torch.manual_seed(0)
+    policy = BCPolicy(None, StackedHead(2, 5, (3,)), feature_dim=1)
+    avg = bc_mod.WeightAverage(policy, 0.9)
+    w0 = policy.head.weights[0].detach().clone()
+    expect = w0.clone()
+    for n, c in enumerate([1.0, -2.0, 3.0, 0.5]):
+        with torch.no_grad():
+            policy.head.weights[0].fill_(c)
+            policy.head.num_batches_tracked.fill_(n + 7)
+        avg.update(n)
+        d = min(0.9, (1 + n) / (10 + n))  # warm-up: 0.1, 0.18..., then 0.9 caps it
+        expect = d * expect + (1 - d) * c
+        torch.testing.assert_close(avg.model.head.weights[0], expect)
+    assert avg.rate(0) == pytest.approx(0.1) and avg.rate(1000) == 0.9
+    assert int(avg.model.head.num_batches_tracked) == 10
+    assert not torch.equal(avg.model.head.weights[0], policy.head.weights[0])  # a copy, not the live tensors
+
+
+def test_cosine_schedule_and_per_task_gradient_clipping():
+    cfg = BCConfig(protocol="ours", run_dir="x")
+    assert [bc_mod._lr_factor(cfg, s, 100) for s in (0, 50, 100)] == pytest.approx([1.0, 0.5, 0.0])
+    assert bc_mod._lr_factor(BCConfig(run_dir="x"), 50, 100) == 1.0  # the paper's: constant
+    # two heads: head 0's gradient of norm 5 is scaled to 1, head 1's (norm 0.5) is left as it is
+    w = torch.nn.Parameter(torch.zeros(2, 2))
+    w.grad = torch.tensor([[3.0, 4.0], [0.3, 0.4]])
+    opt = torch.optim.SGD([w], lr=1.0)
+    norms = bc_mod._clip_per_head(opt, 2, 1.0)
+    torch.testing.assert_close(norms, torch.tensor([5.0, 0.5]))
+    torch.testing.assert_close(w.grad, torch.tensor([[0.6, 0.8], [0.3, 0.4]]), atol=1e-6, rtol=0)
+    # one head: torch's own clip_grad_norm_ over every tensor
+    a, b = torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(2, 2))
+    a.grad, b.grad = torch.tensor([1.0, 2.0, 2.0]), torch.full((2, 2), 2.0)
+    ra, rb = torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(2, 2))
+    ra.grad, rb.grad = a.grad.clone(), b.grad.clone()
+    torch.nn.utils.clip_grad_norm_([ra, rb], 1.0)
+    norms = bc_mod._clip_per_head(torch.optim.SGD([a, b], lr=1.0), 1, 1.0)
+    torch.testing.assert_close(norms, torch.tensor([math.sqrt(9 + 16)]))
+    torch.testing.assert_close(a.grad, ra.grad)
+    torch.testing.assert_close(b.grad, rb.grad)
+
+
+def test_input_noise_is_scaled_per_column_and_drawn_from_seed_and_epoch():
+    cfg = BCConfig(protocol="ours", obs_noise=0.5, run_dir="x", seed=3)
+    seen = []
+
+    class Spy(torch.nn.Module):
+        num_heads = 1
+
+        def forward(self, x):
+            seen.append(x.detach().clone())
+            return x[..., :4] * self.w
+
+    spy = Spy()
+    spy.w = torch.nn.Parameter(torch.ones(()))
+    policy = type("P", (), {"head": spy})()
+    x = torch.stack([torch.linspace(-1, 1, 64), torch.full((64,), 2.0), torch.zeros(64), torch.zeros(64)], -1)[None]
+    opt = torch.optim.SGD(spy.parameters(), lr=0.0)
+    for _ in range(2):
+        bc_mod._fit(policy, opt, x, torch.zeros(1, 64, 4), noise=(0.5, bc_mod._noise_generator(cfg, 7, torch.device("cpu"))))
+    assert torch.equal(seen[0], seen[1])  # the same (seed, epoch): the same draws (a resumed epoch repeats them)
+    delta = seen[0] - x
+    assert torch.all(delta[..., 1:] == 0)  # constant columns: no noise (their batch std is 0)
+    assert 0.3 < float(delta[..., 0].std() / x[..., 0].std()) < 0.7  # about 0.5 of the column's std
+    assert bc_mod._noise_generator(BCConfig(run_dir="x"), 7, torch.device("cpu")) is None
+
+
+def test_selection_rules_on_a_history():
+    def row(epoch, **tasks):
+        return {"epoch": epoch, "tasks": {t: {"val_mse": m, "val_successes": s, "success_rate": 0.0, "successes": 0,
+                                              "n": 4} for t, (m, s) in tasks.items()}}
+
+    h = [row(10, a=(0.5, 1), b=(0.3, 4)), row(20, a=(0.2, 3), b=(0.3, 4)), row(30, a=(0.4, 3), b=(0.1, 2))]
+    assert selected_epochs(h, ["a", "b"], "val_mse") == {"a": 20, "b": 30}
+    # most validation successes; a tie (a: 3 at 20 and 30) goes to the lower MSE, b's tie at 10/20 to the earlier
+    assert selected_epochs(h, ["a", "b"], "val_rollouts") == {"a": 20, "b": 10}
+    # one head over both tasks: mean MSE (0.4, 0.25, 0.25: the earlier of the tie), summed successes (5, 7, 5)
+    assert selected_epochs(h, ["a", "b"], "val_mse", multitask=True) == {"a": 20, "b": 20}
+    assert selected_epochs(h, ["a", "b"], "val_rollouts", multitask=True) == {"a": 20, "b": 20}
+    # no validation demos: the last evaluation
+    nan = [row(10, a=(float("nan"), 0)), row(20, a=(float("nan"), 0))]
+    assert selected_epochs(nan, ["a"], "val_mse") == {"a": 20}
+    # over every prefix the choice is the prefix's own or its new last row (a run updates it as it goes)
+    for k in range(1, len(h)):
+        for rule in ("val_mse", "val_rollouts"):
+            before, now = selected_epochs(h[:k], ["a", "b"], rule), selected_epochs(h[:k + 1], ["a", "b"], rule)
+            assert all(now[t] in (before[t], h[k]["epoch"]) for t in now)
+
+
+def test_protocol_switch_is_checked_and_recorded():
+    paper = BCConfig(run_dir="x")
+    assert paper.protocol_settings() == {"ema": 0.0, "lr_schedule": "constant", "weight_decay": 0.0, "grad_clip": 0.0,
+                                         "obs_noise": 0.0}
+    assert paper.identity()["protocol"] == "paper" and "epochs" not in paper.identity()
+    ours = BCConfig(run_dir="x", protocol="ours")
+    assert ours.identity()["protocol"] == "ours" and ours.identity()["ema"] == ours.ema > 0
+    assert ours.identity()["epochs"] == 150  # the schedule spans the run: its length is part of the weights
+    assert BCConfig.from_dict(ours.to_dict()).identity() == ours.identity()
+    with pytest.raises(ValueError, match=r"protocol=paper is Lift3D's protocol exactly .* no other ema=0.99"):
+        BCConfig(run_dir="x", ema=0.99)
+    with pytest.raises(ValueError, match="protocol must be one of paper, ours"):
+        BCConfig(run_dir="x", protocol="mine")
+    with pytest.raises(ValueError, match=r"ema must be a number in \[0, 1\)"):
+        BCConfig(run_dir="x", protocol="ours", ema=1.0)
+    with pytest.raises(ValueError, match="lr_schedule must be one of constant, cosine"):
+        BCConfig(run_dir="x", protocol="ours", lr_schedule="step")
+    with pytest.raises(ValueError, match="select must be one of val_mse, val_rollouts"):
+        BCConfig(run_dir="x", select="best")
+    # a run recorded before the protocol existed is the paper's: it resumes under it, not under ours
+    from clar_rl.bc_run import ConfigMismatch, check_resume
+
+    old = {k: v for k, v in paper.identity().items() if k not in ("protocol", *paper.protocol_settings(), "select")}
+    assert check_resume(old, paper.identity(), checkpoint="c", legacy=False) == []
+    with pytest.raises(ConfigMismatch, match=r"protocol: checkpoint 'paper', config 'ours'"):
+        check_resume(old, {**ours.identity(), "epochs": 150}, checkpoint="c", legacy=False)
+
+
+# ---------------------------------------------------------------------------------------------- demos, rendering
+def test_demos_without_clouds_serve_only_the_state(state_demos, tmp_path):
+    d = load_demos(state_demos, "handle-press")
+    assert keys.POINT_CLOUD not in d.keys() and d.get(keys.STATE).shape == (3, 60, 39)
+    assert json.loads((state_demos / "manifest.json").read_text())["identity"]["clouds"] is False
+    with pytest.raises(DemoSetMismatch, match="clouds: requested True, stored False"):
+        collect_demos(DemoConfig(tasks=["handle-press"], out_dir=str(state_demos), episodes=3, steps=60, envs_per_task=4,
+                                 device="cpu", backend="cpu"), progress=False)
+    with pytest.raises(DemoSetMismatch, match="collected with clouds=false .* encoder.kind=dp3 reads them"):
+        train_bc(state_cfg(state_demos, tmp_path / "dp3", encoder=EncoderConfig(kind="dp3")))
+
+
+def test_a_state_policy_is_evaluated_without_rendering_and_succeeded_slots_stop_stepping(state_demos, tmp_path,
+                                                                                          monkeypatch):
+    """An evaluation stops stepping the slots that succeeded without changing any outcome, and the
+    evaluation pool of a state run renders nothing."""
+    from clar_rl.data.demos import TaskExperts
+    from clar_rl.rollout import TaskPool, eval_seeds
+
+    tasks = ["reach", "handle-press", "handle-press"]
+    seeds = eval_seeds("reach", 1) + eval_seeds("handle-press", 2)
+    out = {}
+    for stop in (False, True):
+        with TaskPool(tasks, device="cpu", backend="cpu", max_steps=70, render=False) as pool:
+            out[stop] = pool.rollout(TaskExperts(pool.task_names), seeds, 70, record=[keys.STATE],
+                                     stop_when_all_succeeded=stop)
+            assert keys.POINT_CLOUD not in pool.reset(seeds).keys()
+    full, early = out[False], out[True]
+    assert full.success.tolist() == early.success.tolist() == [True, True, True]
+    assert early.first_success.tolist() == full.first_success.tolist() and early.steps <= full.steps
+    for i, f in enumerate(early.first_success.tolist()):  # until its success a slot steps as before, then not at all
+        last = min(f + 1, early.steps - 1)
+        assert torch.equal(early.records[keys.STATE][: last + 1, i], full.records[keys.STATE][: last + 1, i])
+        assert bool((early.records[keys.STATE][last:, i] == early.records[keys.STATE][last, i]).all())
+    # the evaluation pool of a state run renders nothing
+    built = []
+    real = bc_mod.TaskPool
+
+    def spy(*a, **k):
+        built.append(k["render"])
+        return real(*a, **k)
+
+    monkeypatch.setattr(bc_mod, "TaskPool", spy)
+    bc_mod.make_eval_pool(state_cfg(state_demos, tmp_path / "r"), json.loads((state_demos / "manifest.json").read_text())
+                          ["identity"], ["handle-press"]).close()
+    assert built == [False]
+
+
+# ---------------------------------------------------------------------------------------------- runs
+def test_selected_checkpoint_is_deployable_and_a_resumed_run_selects_the_same(state_demos, tmp_path, monkeypatch):
+    evaluated = {}  # epoch -> the weights evaluated (and saved as the last checkpoint) at that epoch
+    real_save = bc_mod._save
+
+    def spy(run_dir, sub, policy, *a, **k):
+        if sub == "checkpoints":
+            evaluated[a[1]] = {n: v.clone() for n, v in policy.state_dict().items()}
+        return real_save(run_dir, sub, policy, *a, **k)
+
+    monkeypatch.setattr(bc_mod, "_save", spy)
+    full = train_bc(state_cfg(state_demos, tmp_path / "full"))
+    monkeypatch.setattr(bc_mod, "_save", real_save)
+    last = sorted((tmp_path / "full" / "checkpoints").glob("step_*"))[-1]
+    hist = json.loads(json.loads((last / "state.json").read_text())["extra"]["history"])
+    picked = selected_epochs(hist, TASKS, "val_rollouts")
+    assert sorted(full["tasks"][t]["selected_epoch"] for t in TASKS) == [2, 4]  # each head its own epoch
+    # selected/ holds task t's head as it was evaluated at t's selected epoch
+    chosen, _ = load_policy(tmp_path / "full", which="selected")
+    for h, t in enumerate(TASKS):
+        for n, v in chosen.state_dict().items():
+            if n.startswith("head.") and v.dim() and v.shape[0] == len(TASKS):
+                torch.testing.assert_close(v[h], evaluated[picked[t]][n][h], rtol=0, atol=0, msg=f"{t}: {n}")
+    by_epoch = {h["epoch"]: h for h in hist}
+    for t, r in full["tasks"].items():
+        assert r["selected_epoch"] == picked[t]
+        assert r["selected_success"] == by_epoch[picked[t]]["tasks"][t]["success_rate"]  # its evaluation, never a choice by it
+        assert r["last3_success"] == pytest.approx(sum(h["tasks"][t]["success_rate"] for h in hist[-3:]) / 3)
+        assert all("val_successes" in h["tasks"][t] for h in hist)
+    assert full["protocol"] == "ours" and full["select"] == "val_rollouts"
+    assert "selected success" in (tmp_path / "full" / "results.md").read_text()
+    # the selected checkpoint holds each task's head of its own epoch: evaluated again, it gives those evaluations
+    ev = evaluate_run(tmp_path / "full", which="selected", device="cpu", render_device="cpu", progress=False)
+    assert {t: r["success_rate"] for t, r in ev["tasks"].items()} == {t: r["selected_success"] for t, r in full["tasks"].items()}
+    # the evaluated and saved weights are the average, not the live ones (kept for the resume)
+    live = bc_mod.load_checkpoint(last, bc_mod.build_policy(state_cfg(state_demos, tmp_path / "x")),
+                                  restore_rng=False).extra["train_state"]
+    avg, _ = load_policy(tmp_path / "full", which="last")
+    assert not torch.equal(avg.state_dict()["head.weights.0"], live["head.weights.0"])
+
+    # interrupted after epoch 2 (its checkpoints written), then resumed: the same selection, weights and results
+    real = bc_mod.train_epoch
+
+    def killed(policy, opt, data, cfg, epoch, device, **kw):
+        if epoch == 2:
+            raise KeyboardInterrupt
+        return real(policy, opt, data, cfg, epoch, device, **kw)
+
+    monkeypatch.setattr(bc_mod, "train_epoch", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_bc(state_cfg(state_demos, tmp_path / "cut"))
+    monkeypatch.setattr(bc_mod, "train_epoch", real)
+    resumed = train_bc(state_cfg(state_demos, tmp_path / "cut", resume=True))
+    assert resumed["tasks"] == full["tasks"]
+    for which in ("selected", "last", "best"):
+        a, _ = load_policy(tmp_path / "full", which=which)
+        b, _ = load_policy(tmp_path / "cut", which=which)
+        for (n, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+            torch.testing.assert_close(x, y, msg=f"{which}: {n}", rtol=0, atol=0)
