@@ -32,6 +32,13 @@ def test_quickstart_and_bc_configs():
     assert (full.num_train, full.num_val, full.epochs, full.lr, full.batch_size, full.eval_every, full.eval_episodes) == (
         25, 5, 150, 1e-3, 16, 10, 25)
     assert full.hidden == [256, 256, 256]
+    # the paper's protocol by default; ours is one switch, its settings overridable one by one
+    from clar_rl.bc_config import PROTOCOLS
+
+    assert full.protocol == "paper" and full.protocol_settings() == PROTOCOLS["paper"] and full.select == "val_mse"
+    ours = bc_recipe.config(_compose("bc", ["protocol=ours"])).bc
+    assert ours.protocol_settings() == PROTOCOLS["ours"]
+    assert bc_recipe.config(_compose("bc", ["protocol=ours", "ema=0.99"])).bc.ema == 0.99
     main = bc_recipe.config(_compose("bc", ["tasks=main"])).bc
     assert len(main.tasks) == 15
 
@@ -140,7 +147,7 @@ def test_eval_config_has_the_yaml_fields_and_defaults():
 
 
 @pytest.mark.parametrize("override, message", [
-    ("which=middle", "which must be 'best' or 'last', got 'middle'"),
+    ("which=middle", "which must be one of last, best, selected, got 'middle'"),
     ("episodes=0", r"episodes must be an integer >= 1, or null for the run's eval_episodes; got 0"),
     ("steps=501", r"steps must be an integer in \[1, 500\], or null for the run's eval_steps; got 501"),
     ("num_workers=0", "num_workers must be an integer >= 1"),

@@ -3,7 +3,7 @@
 #   python recipes/experiments/camera_sweep.py run_dir=runs/bc/clar_seed0
 #   python recipes/experiments/camera_sweep.py run_dir=runs/bc/clar_seed0 grid=product azimuth_deg=[-30,0,30] elevation_deg=[0,15]
 run_dir: ???              # a recipes/bc.py run directory (unused with compare)
-which: best               # best | last checkpoint
+which: best               # best | last | selected checkpoint
 camera: null              # the camera moved; null: the run's evaluation camera (must be one)
 target: null              # orbit centre [x, y, z] world metres; null: the workspace centre on the table, (0, 0.6, 0)
 azimuth_deg: [-90, -60, -30, -15, 0, 15, 30, 60, 90]   # about the vertical through the target

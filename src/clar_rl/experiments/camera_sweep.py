@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from clar_rl.bc_config import CHECKPOINT_KINDS
 from clar_rl.bc_results import wilson_interval
 from clar_rl.data.demo_cameras import default_target
 from clar_rl.ops.camera import CameraOffset, orbit_camera
@@ -84,8 +85,8 @@ class CameraSweepConfig:
             self.extra = {}
         if not isinstance(self.extra, dict):
             raise ValueError(f"extra must be a mapping recorded with every point (e.g. extra={{encoder: clar_frozen}}), got {self.extra!r}")
-        if self.which not in ("best", "last"):
-            raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
+        if self.which not in CHECKPOINT_KINDS:
+            raise ValueError(f"which must be one of {', '.join(CHECKPOINT_KINDS)}, got {self.which!r}")
         if self.grid not in GRIDS:
             raise ValueError(f"grid must be one of {GRIDS}, got {self.grid!r}")
         if self.target is not None and len(self.target) != 3:
