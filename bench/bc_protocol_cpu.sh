@@ -6,7 +6,9 @@
 #   CONFIGS="paper ema cosine ours" SEEDS="0 1" bash bench/bc_protocol_cpu.sh          (the proxy: 4 tasks)
 #   TASKS=main CONFIGS="paper ours" SEEDS="0 1 2" O=outputs/bc_protocol_main bash bench/bc_protocol_cpu.sh
 #   JOBS: runs side by side (default 2); SELECT: val_rollouts (default; history keeps the val MSE too,
-#   so the table also shows what val_mse would have selected) or val_mse; EPOCHS, EVERY, EPISODES.
+#   so the table also shows what val_mse would have selected) or val_mse; EPOCHS, EVERY, EPISODES;
+#   SLOTS: eval_slots, the evaluation pool's slots per task (default null: one per episode; a C MuJoCo env
+#   holds ~32 MB, so 15 tasks x 25 episodes need 12 GB at once: SLOTS=5 runs them in 5 rounds, 2.4 GB).
 # The table: python bench/bc_protocol_table.py $O  (writes $O/bc_protocol.md)
 set -euo pipefail
 O=${O:-outputs/bc_protocol}
@@ -18,6 +20,7 @@ EPOCHS=${EPOCHS:-150}
 EVERY=${EVERY:-10}
 EPISODES=${EPISODES:-25}
 SELECT=${SELECT:-val_rollouts}
+SLOTS=${SLOTS:-null}
 JOBS=${JOBS:-2}
 off="ema=0 lr_schedule=constant weight_decay=0 grad_clip=0 obs_noise=0"
 declare -A ARGS=(
@@ -41,7 +44,7 @@ run() {  # run NAME SEED
   local d=$O/$1_seed$2
   [ -f $d/results.json ] && [ -f $d/.done ] && return 0
   python recipes/bc.py "tasks=$list" demos=$DEMOS encoder.kind=state epochs=$EPOCHS eval_every=$EVERY \
-    eval_episodes=$EPISODES val_episodes=$EPISODES select=$SELECT seed=$2 device=cpu render_device=cpu backend=cpu \
+    eval_episodes=$EPISODES val_episodes=$EPISODES eval_slots=$SLOTS select=$SELECT seed=$2 device=cpu render_device=cpu backend=cpu \
     num_workers=1 progress=false run_dir=$d resume=auto ${ARGS[$1]} > $d.log 2>&1 && touch $d/.done
 }
 for s in $SEEDS; do

@@ -189,6 +189,13 @@ def test_a_state_policy_is_evaluated_without_rendering_and_succeeded_slots_stop_
             assert keys.POINT_CLOUD not in pool.reset(seeds).keys()
     full, early = out[False], out[True]
     assert full.success.tolist() == early.success.tolist() == [True, True, True]
+    # fewer slots than episodes (eval_slots): the same episodes in rounds, in the same order
+    by_pool = []
+    for slots in (3, 2, 1):
+        with TaskPool(["reach"] * slots, device="cpu", backend="cpu", max_steps=45, render=False) as pool:
+            by_pool.append(bc_mod.rollout_episodes(pool, TaskExperts(pool.task_names), {"reach": eval_seeds("reach", 3)},
+                                                   45)["reach"])
+    assert by_pool[0] == by_pool[1] == by_pool[2] == [True, True, False]  # first successes at steps 44, 37 and 50
     assert early.first_success.tolist() == full.first_success.tolist() and early.steps <= full.steps
     for i, f in enumerate(early.first_success.tolist()):  # until its success a slot steps as before, then not at all
         last = min(f + 1, early.steps - 1)

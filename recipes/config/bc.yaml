@@ -21,6 +21,8 @@ lr: 1.0e-3
 batch_size: 16
 eval_every: 10
 eval_episodes: 25
+eval_slots: null          # slots per task of the evaluation pool; null: one per episode. Fewer: rounds of the same
+                          # episodes (a C MuJoCo env holds ~32 MB: 15 tasks x 25 episodes at once need 12 GB)
 eval_steps: null          # null: the demos' episode length
 eval_cameras: null        # null: the demos' cameras; e.g. [corner2] for a perspective change
 seed: 0

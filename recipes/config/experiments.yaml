@@ -70,6 +70,7 @@ bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed 
   batch_size: 16
   eval_every: 10
   eval_episodes: 25
+  eval_slots: null         # slots per task of the evaluation pools; null: one per episode (fewer: rounds, less memory)
   eval_steps: null
   device: auto
   render_device: null

@@ -3,7 +3,15 @@
 The protocol of the closest public code (Lift3D; ``shared/REFERENCE.md``): per task 25 train +
 5 validation expert episodes of 200 steps, Lift3D's MLP head on [visual feature, robot state],
 MSE, Adam 1e-3, batch 16, 150 epochs; every 10 epochs 25 rollouts of 200 steps from seeds disjoint
-from the demos' (:func:`clar_rl.rollout.eval_seeds`), success at ANY step; best AND final success.
+from the demos' (:func:`clar_rl.rollout.eval_seeds`), success at ANY step; best, final, the mean of
+the last 3 evaluations and ``selected``: each task's checkpoint chosen without the evaluation
+rollouts (``select``: the lowest MSE on the validation demos, or the most successes in validation
+rollouts from seeds of their own, :func:`clar_rl.rollout.val_seeds`), evaluated on them.
+``protocol=paper`` is that protocol exactly (the tables' default); ``protocol=ours`` trains with
+the settings that keep the final checkpoint near the best (:data:`clar_rl.bc_config.PROTOCOLS`:
+a moving average of the weights, which is what is evaluated and saved, and a cosine learning
+rate; weight decay, per-task gradient clipping and input noise are options too), all in this one
+training loop (:func:`train_epoch`).
 
 Several tasks train CONCURRENTLY: their heads live in one :class:`~clar_rl.policies.StackedHead`
 (each head sees only its own task's batches; the loss is the sum of per-head means, so every head
@@ -26,10 +34,15 @@ Run directory (:mod:`clar_rl.bc_run`: what a run's identity is, which folders a 
 
     run.json               the run's marker: identity (config, demo data, cameras, backend), paths
     config.json            the resolved config
-    checkpoints/step_*/    last checkpoints (safetensors, clar_rl.checkpoint), one per evaluation
+    checkpoints/step_*/    last checkpoints (safetensors, clar_rl.checkpoint), one per evaluation: the
+                           evaluated weights (with ema: the average; the live ones and the selection
+                           so far ride along, so a resume continues exactly)
     best/step_*/           the checkpoint of the best mean success so far
+    selected/step_*/       every task's head (and trained encoder) of its selected epoch (deployable)
     history.csv            one row per (evaluation, task): epoch, success, val MSE, train loss
-    results.json / .csv / .md   best and final success per task, seeds, 95 % Wilson intervals
+                           (and validation-rollout successes with select=val_rollouts)
+    results.json / .csv / .md   best, final, last-3 and selected success per task, the protocol,
+                           seeds, 95 % Wilson intervals
     success.png            success against epoch
     eval_rollouts/*.rrd    rerun logs of some evaluation rollouts (rerun_episodes > 0)
     .lock                  held by the process training the run (one at a time)
@@ -239,8 +252,8 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *,
     (:func:`~clar_rl.data.demos.stored_cloud` of ``identity``: the policy sees what its demos
     showed, sites included), the run's evaluation cameras, on the physics of ``cfg.backend`` (the
     pool's ``backend`` says which one ``"auto"`` picked); ``camera_poses``: moved cameras
-    (:class:`~clar_rl.rollout.TaskPool`); ``episodes``: slots per task (``None``:
-    ``cfg.eval_episodes``). ``render``: ``None``, as the policy needs: one that reads no cloud
+    (:class:`~clar_rl.rollout.TaskPool`); ``episodes``: the episodes per task it serves (``None``:
+    ``cfg.eval_episodes``): one slot each, at most ``cfg.eval_slots`` (then they run in rounds). ``render``: ``None``, as the policy needs: one that reads no cloud
     (``encoder.kind=state``) is evaluated without rendering (the same episodes: rendering never
     touches the physics), unless images are kept for rerun logs; ``False``: never (the scripted
     expert reads the state)."""
@@ -251,11 +264,47 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *,
     if render is None:
         render = cfg.encoder.reads_clouds or keep_images
     return TaskPool(
-        [t for t in tasks for _ in range(episodes or cfg.eval_episodes)],
+        [t for t in tasks for _ in range(min(episodes or cfg.eval_episodes, cfg.eval_slots or math.inf))],
         cloud=cloud if render else cloud.replace(camera_poses=None),
         num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
         backend=cfg.backend, render=render,
     )
+
+
+@torch.no_grad()
+def rollout_episodes(pool: TaskPool, policy: Any, seeds: dict[str, list[int]], steps: int, *,
+                     extra: Any = None, stop_when_all_succeeded: bool = True, on_step: Any = None,
+                     progress: bool = False, desc: str = "rollout") -> dict[str, list[bool]]:
+    """task -> success of each episode ``seeds[task]`` (in that order), rolled out on ``pool`` in
+    rounds of one batch of every slot (fewer slots per task than episodes: several rounds; the
+    same episodes either way, each starts from its own seed). Slot j of a task runs its episode
+    ``r * slots + j`` in round r; a slot past the task's episodes repeats its last one, uncounted.
+    ``extra(episode)``: the per-slot entries (e.g. instruction features) of a round, given each
+    slot's episode index; ``on_step``: only in the first round."""
+    from tqdm import tqdm
+
+    slots = {t: pool.groups[t].tolist() for t in pool.task_names}
+    rounds = max(math.ceil(len(seeds[t]) / len(slots[t])) for t in slots)
+    success: dict[str, list[bool]] = {t: [] for t in slots}
+    for r in range(rounds):
+        episode = [0] * pool.num_slots
+        for t, idx in slots.items():
+            for j, i in enumerate(idx):
+                episode[i] = min(r * len(idx) + j, len(seeds[t]) - 1)
+        values = extra(episode) if extra is not None else None
+        bar = tqdm(total=steps, desc=desc if rounds == 1 else f"{desc} ({r + 1}/{rounds})", unit="step", leave=False,
+                   disable=not progress)
+        try:
+            result = pool.rollout(
+                policy, [seeds[pool.tasks[i]][e] for i, e in enumerate(episode)], steps,
+                transform=_SlotFeatures(values) if values else None,
+                stop_when_all_succeeded=stop_when_all_succeeded, on_step=on_step if r == 0 else None, progress=bar,
+            )
+        finally:
+            bar.close()
+        for t, idx in slots.items():
+            success[t] += [bool(result.success[i]) for j, i in enumerate(idx) if r * len(idx) + j < len(seeds[t])]
+    return success
 
 
 @torch.no_grad()
@@ -269,37 +318,34 @@ def evaluate_policy(
     rerun_episodes: int = 0,
     desc: str = "eval",
     seeds_of: Any = eval_seeds,
+    episodes: int | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Roll ``policy`` out once in every slot of ``pool`` (one batch), from the tasks' eval seeds.
+    """Roll ``policy`` out for ``episodes`` episodes per task (``None``: one per slot of ``pool``),
+    in rounds when the pool has fewer slots per task (:attr:`BCConfig.eval_slots`,
+    :func:`rollout_episodes`).
 
     Returns task -> {n, successes, success_rate, seeds, success, ci95}. Episode i of a task starts
     from ``seeds_of(task, n)[i]`` (:func:`~clar_rl.rollout.eval_seeds`; the validation rollouts
-    that choose a checkpoint: :func:`~clar_rl.rollout.val_seeds`).
+    that choose a checkpoint: :func:`~clar_rl.rollout.val_seeds`) and, with language, gets
+    instruction ``i % k``: an episode is the same whichever round and slot runs it.
     """
-    from tqdm import tqdm
-
     policy.eval()
     tasks = pool.task_names
-    seeds: list[int] = []
-    for t in tasks:
-        seeds += seeds_of(t, len(pool.groups[t]))
-    # slots are grouped by task in pool order: map seeds to slots
-    slot_seeds = [0] * pool.num_slots
-    k = 0
-    for t in tasks:
-        for i in pool.groups[t].tolist():
-            slot_seeds[i] = seeds[k]
-            k += 1
-    extra = {}
-    if policy.lang_dim:
-        feats = torch.zeros(pool.num_slots, policy.lang_dim)
-        for t in tasks:
-            idx = pool.groups[t]
-            feats[idx] = instruction_features(t, len(idx), text_table)
-        extra[keys.TEXT_FEATURE] = feats
-    if policy.head.num_heads > 1:
-        # head index of each slot = position of its task in cfg.tasks
-        extra[keys.TASK_ID] = torch.tensor([cfg.tasks.index(t) for t in pool.tasks])
+    seeds = {t: seeds_of(t, episodes or len(pool.groups[t])) for t in tasks}
+
+    def extra(episode: list[int]) -> dict[str, torch.Tensor]:
+        values = {}
+        if policy.lang_dim:
+            feats = torch.zeros(pool.num_slots, policy.lang_dim)
+            for t in tasks:
+                idx = pool.groups[t].tolist()
+                feats[idx] = instruction_features(t, len(seeds[t]), text_table)[[episode[i] for i in idx]]
+            values[keys.TEXT_FEATURE] = feats
+        if policy.head.num_heads > 1:
+            # head index of each slot = position of its task in cfg.tasks
+            values[keys.TASK_ID] = torch.tensor([cfg.tasks.index(t) for t in pool.tasks])
+        return values
+
     loggers = []
     if rerun_dir is not None and rerun_episodes > 0:
         from clar_rl.transforms import RerunLogger
@@ -320,21 +366,18 @@ def evaluate_policy(
             except Exception:  # noqa: BLE001 - action plots are a nicety of newer rerun versions
                 pass
 
-    steps = cfg.eval_steps or pool.max_steps
-    bar = tqdm(total=steps, desc=desc, unit="step", leave=False, disable=not cfg.progress)
     try:
-        result = pool.rollout(
-            policy, slot_seeds, steps, transform=_SlotFeatures(extra) if extra else None,
-            stop_when_all_succeeded=cfg.stop_when_all_succeeded and not loggers,
-            on_step=on_step if loggers else None, progress=bar,
-        )
+        success = rollout_episodes(pool, policy, seeds, cfg.eval_steps or pool.max_steps, extra=extra,
+                                   stop_when_all_succeeded=cfg.stop_when_all_succeeded and not loggers,
+                                   on_step=on_step if loggers else None, progress=cfg.progress, desc=desc)
     finally:
-        bar.close()
         for _, lg in loggers:
             lg.close()
-    out = result.per_task()
-    for t, r in out.items():
-        r["ci95"] = wilson_interval(r["successes"], r["n"])
+    out = {}
+    for t in tasks:
+        k = sum(success[t])
+        out[t] = {"n": len(seeds[t]), "successes": k, "success_rate": k / len(seeds[t]), "seeds": seeds[t],
+                  "success": success[t], "ci95": wilson_interval(k, len(seeds[t]))}
     return out
 
 
@@ -644,21 +687,25 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
         history = json.loads(ck.extra["history"])
         start = int(ck.extra["epoch"])
         before = json.loads(ck.extra.get("timings") or "{}")  # the interrupted part's training / evaluation time
-        if average is not None:
-            _load_saved_state(policy, ck.extra["train_state"], cfg, f"{last}'s train_state")
+        if average is not None:  # the live weights (a checkpoint written without the average: its weights)
+            _load_saved_state(policy, ck.extra.get("train_state") or _saved_state(evaluated, cfg), cfg,
+                              f"{last}'s train_state")
         if "selected_state" in ck.extra:
             _load_saved_state(chosen, ck.extra["selected_state"], cfg, f"{last}'s selected_state")
+        else:
+            chosen = copy.deepcopy(evaluated)
+            if history:
+                warnings.warn(f"{last} was written before runs kept their selection: selected/ holds, for a task "
+                              f"selected at epoch {start} or before, the weights of epoch {start}", stacklevel=2)
     # wall clock of the earlier part(s) (runs saved before total_s was: at least their training and evaluation)
     before_total = float(before.get("total_s", before.get("train_s", 0.0) + before.get("eval_s", 0.0)))
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     ts = time.perf_counter()
-    pool = val_pool = None
+    pool = None
     val_rollouts = cfg.select == "val_rollouts"
-    if start < cfg.epochs:
-        pool = make_eval_pool(cfg, demo_identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0)
-        if val_rollouts:
-            val_pool = pool if cfg.val_episodes == cfg.eval_episodes else \
-                make_eval_pool(cfg, demo_identity, cfg.tasks, episodes=cfg.val_episodes)
+    if start < cfg.epochs:  # one pool serves both rollouts (in rounds where it has fewer slots)
+        pool = make_eval_pool(cfg, demo_identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0,
+                              episodes=max(cfg.eval_episodes, cfg.val_episodes if val_rollouts else 0))
     timings["pool_start_s"] = time.perf_counter() - ts
     for k in ("train_s", "eval_s") + (("val_eval_s",) if val_rollouts else ()):
         timings[k] = float(before.get(k, 0.0))
@@ -682,14 +729,14 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
                 ts = time.perf_counter()
                 val = _val_mse(evaluated, data, device)
                 vres = None
-                if val_pool is not None:
-                    vres = evaluate_policy(evaluated, val_pool, cfg, text_table=text_table, seeds_of=val_seeds,
-                                           desc=f"validation rollouts epoch {done}")
+                if val_rollouts:
+                    vres = evaluate_policy(evaluated, pool, cfg, text_table=text_table, seeds_of=val_seeds,
+                                           episodes=cfg.val_episodes, desc=f"validation rollouts epoch {done}")
                     timings["val_eval_s"] += time.perf_counter() - ts
                     ts = time.perf_counter()
                 final = done == cfg.epochs
                 res = evaluate_policy(
-                    evaluated, pool, cfg, text_table=text_table,
+                    evaluated, pool, cfg, text_table=text_table, episodes=cfg.eval_episodes,
                     rerun_dir=run_dir / "eval_rollouts" if final else None,
                     rerun_episodes=cfg.rerun_episodes if final else 0, desc=f"eval epoch {done}",
                 )
@@ -723,8 +770,6 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     finally:
         if pool is not None:
             pool.close()
-        if val_pool is not None and val_pool is not pool:
-            val_pool.close()
     timings["total_s"] = before_total + time.perf_counter() - t0
     results = summarize(cfg, history, demo_identity, timings)
     write_results(run_dir, results, history)
@@ -829,7 +874,7 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
     t0 = time.perf_counter()
     with make_eval_pool(bc, identity, bc.tasks, keep_images=rerun_episodes > 0, camera_poses=camera_poses) as pool:
         res = evaluate_policy(policy, pool, bc, text_table=text_table, rerun_dir=out_dir / "rollouts",
-                              rerun_episodes=rerun_episodes, desc=f"eval {which}")
+                              rerun_episodes=rerun_episodes, desc=f"eval {which}", episodes=bc.eval_episodes)
         physics = pool.backend
     out = {"run_dir": str(run_dir), "which": which, "backend": physics,
            "cameras": bc.eval_cameras or identity["cameras"],

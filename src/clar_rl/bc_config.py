@@ -100,6 +100,10 @@ class BCConfig:
     batch_size: int = 16
     eval_every: int = 10
     eval_episodes: int = 25
+    # slots per task of the evaluation pool (None: one per episode, one batch); fewer: the episodes run in rounds
+    # (the same episodes: each starts from its own seed), for a machine short of memory for every env at once
+    # (a C MuJoCo MetaWorld env holds ~32 MB: 15 tasks x 25 episodes, 12 GB)
+    eval_slots: int | None = None
     eval_steps: int | None = None           # None: the demos' episode length (200)
     eval_cameras: list[str] | None = None   # None: the demos' cameras (else: perspective change)
     seed: int = 0
@@ -156,6 +160,7 @@ class BCConfig:
             setattr(self, name, check_int(name, getattr(self, name), low=low))
         self.eval_steps = check_int("eval_steps", self.eval_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
                                     none="the demos' episode length")
+        self.eval_slots = check_int("eval_slots", self.eval_slots, low=1, none="one slot per episode")
         if self.rerun_episodes > self.eval_episodes:
             raise ValueError(f"rerun_episodes must be in [0, eval_episodes={self.eval_episodes}], got {self.rerun_episodes}")
         for name, lr in (("lr", self.lr), ("encoder.lr", self.encoder.lr)):

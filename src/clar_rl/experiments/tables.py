@@ -206,7 +206,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
     slots, seeds and physics as a policy's evaluation): task -> {n, successes, success_rate}.
     Written to ``cache`` and read back by a later call with the same tasks, rollouts, steps,
     physics setting and demo set."""
-    from clar_rl.bc import make_eval_pool
+    from clar_rl.bc import make_eval_pool, rollout_episodes
     from clar_rl.data.demos import TaskExperts, read_identity
     from clar_rl.rollout import eval_seeds
 
@@ -219,14 +219,12 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
         if done.get("key") == key:
             return done["tasks"]
     with make_eval_pool(base, identity, list(tasks), render=False) as pool:  # the expert reads the state
-        seeds = [0] * pool.num_slots  # slot i of task t starts from eval_seeds(t, n)[i], as in evaluate_policy
-        for t in pool.task_names:
-            for i, s in zip(pool.groups[t].tolist(), eval_seeds(t, len(pool.groups[t]))):
-                seeds[i] = s
         expert = TaskExperts(pool.task_names, batched=pool.backend == "warp")
-        res = pool.rollout(expert, seeds, steps, stop_when_all_succeeded=True).per_task()
+        # episode i of task t starts from eval_seeds(t, n)[i], as in evaluate_policy (rounds with eval_slots)
+        success = rollout_episodes(pool, expert, {t: eval_seeds(t, base.eval_episodes) for t in pool.task_names}, steps)
         physics = pool.backend
-    out = {t: {k: res[t][k] for k in ("n", "successes", "success_rate")} for t in tasks}
+    out = {t: {"n": len(success[t]), "successes": sum(success[t]), "success_rate": sum(success[t]) / len(success[t])}
+           for t in tasks}
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps({"key": key, "physics": physics, "tasks": out}, indent=2))
     return out
