@@ -47,19 +47,23 @@ else:
 steps = mode != "multitask"  # a steps column: the tasks' runs may differ in episode length
 pct = lambda x: f"{100 * x:.0f} %"
 ci = lambda c: f"{100 * c[0]:.0f}-{100 * c[1]:.0f}"
+# selected (issue 34: chosen without the evaluation rollouts); runs made before it was recorded: "-"
+sel = lambda r: f"{pct(r['selected_success'])} ({ci(r['selected_ci95'])})" if "selected_success" in r else "-"
 signed = lambda x: f"{round(x, 1) + 0.0:+.1f}"  # + 0.0: no "-0.0"
-cols = ["task"] + (["steps"] if steps else []) + ["best on", "best off", "final on", "final off", "Δ best", "Δ final"]
+cols = ["task"] + (["steps"] if steps else []) + ["best on", "best off", "final on", "final off", "selected on",
+                                                   "selected off", "Δ best", "Δ final"]
 lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
 for task, n_steps, a, b in rows:
     lines.append(f"| {task} | " + (f"{n_steps} | " if steps else "") + f"{pct(a['best_success'])} ({ci(a['best_ci95'])}) "
                  f"| {pct(b['best_success'])} ({ci(b['best_ci95'])}) | {pct(a['final_success'])} ({ci(a['final_ci95'])}) "
-                 f"| {pct(b['final_success'])} ({ci(b['final_ci95'])}) "
+                 f"| {pct(b['final_success'])} ({ci(b['final_ci95'])}) | {sel(a)} | {sel(b)} "
                  f"| {100 * (a['best_success'] - b['best_success']):+.0f} | {100 * (a['final_success'] - b['final_success']):+.0f} |")
 if rows:
     m = lambda i, k: 100 * sum(r[i][k] for r in rows) / len(rows)
+    ms = lambda i: f"{m(i, 'selected_success'):.1f} %" if all("selected_success" in r[i] for r in rows) else "-"
     label = f"mean ({len(rows)} tasks) |" if steps else "mean"
     lines.append(f"| {label} | {m(2, 'best_success'):.1f} % | {m(3, 'best_success'):.1f} % | {m(2, 'final_success'):.1f} % "
-                 f"| {m(3, 'final_success'):.1f} % | {signed(m(2, 'best_success') - m(3, 'best_success'))} "
+                 f"| {m(3, 'final_success'):.1f} % | {ms(2)} | {ms(3)} | {signed(m(2, 'best_success') - m(3, 'best_success'))} "
                  f"| {signed(m(2, 'final_success') - m(3, 'final_success'))} |")
 text = "\n".join(lines) + "\n"
 out.write_text(text)

@@ -225,9 +225,19 @@ def test_selected_checkpoint_is_deployable_and_a_resumed_run_selects_the_same(st
             evaluated[a[1]] = {n: v.clone() for n, v in policy.state_dict().items()}
         return real_save(run_dir, sub, policy, *a, **k)
 
+    steps = []  # the optimizer steps the average was updated at (its warm-up counts over the whole run)
+    real_update = bc_mod.WeightAverage.update
+
+    def update(self, step):
+        steps.append(step)
+        return real_update(self, step)
+
+    monkeypatch.setattr(bc_mod.WeightAverage, "update", update)
     monkeypatch.setattr(bc_mod, "_save", spy)
     full = train_bc(state_cfg(state_demos, tmp_path / "full"))
     monkeypatch.setattr(bc_mod, "_save", real_save)
+    full_steps, steps[:] = list(steps), []
+    assert full_steps == list(range(len(full_steps))) and len(full_steps) == 4 * 7  # 4 epochs of 7 batches (120 rows / 16)
     last = sorted((tmp_path / "full" / "checkpoints").glob("step_*"))[-1]
     hist = json.loads(json.loads((last / "state.json").read_text())["extra"]["history"])
     picked = selected_epochs(hist, TASKS, "val_rollouts")
@@ -255,22 +265,28 @@ def test_selected_checkpoint_is_deployable_and_a_resumed_run_selects_the_same(st
     avg, _ = load_policy(tmp_path / "full", which="last")
     assert not torch.equal(avg.state_dict()["head.weights.0"], live["head.weights.0"])
 
-    # interrupted after epoch 2 (its checkpoints written), then resumed: the same selection, weights and results
+    # interrupted in epoch 3 (after the checkpoint of epoch 2: the resume starts from the epoch one
+    # task selected, so its head is the same live or restored) and in epoch 4 (after the checkpoint of
+    # epoch 3: the head selected at epoch 2 exists only in the checkpoint's selected_state), then resumed:
+    # the same selection, average, weights and results as the uninterrupted run
+    assert min(r["selected_epoch"] for r in full["tasks"].values()) == 2
     real = bc_mod.train_epoch
+    for cut in (2, 3):  # 0-based epoch index the run is killed in
+        def killed(policy, opt, data, cfg, epoch, device, **kw):
+            if epoch == cut:
+                raise KeyboardInterrupt
+            return real(policy, opt, data, cfg, epoch, device, **kw)
 
-    def killed(policy, opt, data, cfg, epoch, device, **kw):
-        if epoch == 2:
-            raise KeyboardInterrupt
-        return real(policy, opt, data, cfg, epoch, device, **kw)
-
-    monkeypatch.setattr(bc_mod, "train_epoch", killed)
-    with pytest.raises(KeyboardInterrupt):
-        train_bc(state_cfg(state_demos, tmp_path / "cut"))
-    monkeypatch.setattr(bc_mod, "train_epoch", real)
-    resumed = train_bc(state_cfg(state_demos, tmp_path / "cut", resume=True))
-    assert resumed["tasks"] == full["tasks"]
-    for which in ("selected", "last", "best"):
-        a, _ = load_policy(tmp_path / "full", which=which)
-        b, _ = load_policy(tmp_path / "cut", which=which)
-        for (n, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
-            torch.testing.assert_close(x, y, msg=f"{which}: {n}", rtol=0, atol=0)
+        monkeypatch.setattr(bc_mod, "train_epoch", killed)
+        with pytest.raises(KeyboardInterrupt):
+            train_bc(state_cfg(state_demos, tmp_path / f"cut{cut}"))
+        monkeypatch.setattr(bc_mod, "train_epoch", real)
+        resumed = train_bc(state_cfg(state_demos, tmp_path / f"cut{cut}", resume=True))
+        assert resumed["tasks"] == full["tasks"], cut
+        assert steps == full_steps, cut  # the resumed part goes on counting where the interrupted one stopped
+        steps.clear()
+        for which in ("selected", "last", "best"):
+            a, _ = load_policy(tmp_path / "full", which=which)
+            b, _ = load_policy(tmp_path / f"cut{cut}", which=which)
+            for (n, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+                torch.testing.assert_close(x, y, msg=f"cut in epoch {cut + 1}, {which}: {n}", rtol=0, atol=0)

@@ -99,6 +99,16 @@ def test_sweep_end_to_end_writes_tables_and_plot_and_resumes(run, tmp_path, monk
     assert json.loads((out / "points" / "az+30_el+0_d1_fov+0.json").read_text()) == moved
 
 
+def test_a_sweep_of_the_selected_checkpoint(run, tmp_path):
+    """which=selected sweeps the checkpoint chosen without the evaluation rollouts (issue 34)."""
+    res = run_camera_sweep(_cfg(run, tmp_path / "sel", which="selected", azimuth_deg=[0], elevation_deg=[0]))
+    (point,) = res["points"]
+    plain = evaluate_run(run, which="selected", episodes=2, steps=10, device="cpu", render_device="cpu",
+                         progress=False, out_dir=tmp_path / "plain")
+    assert point["tasks"]["reach"]["success"] == plain["tasks"]["reach"]["success"]
+    assert json.loads(next((tmp_path / "sel" / "points").glob("*.json")).read_text())["sweep"]["which"] == "selected"
+
+
 def test_recipe_builds_the_config_from_hydra(run, tmp_path):
     from hydra import compose, initialize_config_dir
 

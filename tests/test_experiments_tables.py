@@ -145,6 +145,8 @@ def test_multitask_and_ablation_tables(tiny):
     res = tables.multitask_table(demo, bc, d["seeds"], out, tasks=d["multitask_tasks"])
     assert [r["task"] for r in res["rows"]] == ["handle-press", "coffee-button", "mean"]
     assert "Instructions per task" in (out / "multitask_table.md").read_text()
+    assert "| ours selected | (95 % CI) |" in (out / "multitask_table.md").read_text()  # issue 34: in every table
+    assert all(r["selected"] is not None for r in res["rows"])
     (demo, bc, d), out = tiny("ablation", **{"bc.encoder.preset": "tiny"})
     res = tables.ablation_table(demo, bc, d["seeds"], out, {"full": None}, tasks=d["ablation_tasks"])
     rows = {r["row"]: r for r in res["rows"]}
@@ -153,6 +155,8 @@ def test_multitask_and_ablation_tables(tiny):
     assert rows["no_pretraining_frozen"]["best"] is not None and rows["no_pretraining_frozen"]["note"] == "random init, frozen"
     assert rows["no_pretraining_frozen"]["rollouts"] == 2 and rows["no_pretraining_frozen"]["paper"] is None
     assert "not run" in (out / "ablation_table.md").read_text()
+    assert "| ours selected | (95 % CI) |" in (out / "ablation_table.md").read_text()
+    assert rows["no_pretraining"]["selected"] is not None and rows["full"]["selected"] is None
     assert (out / "ablation_table.csv").read_text().count("\n") == 1 + len(tables.ABLATION_ROWS)
     with pytest.raises(ValueError, match=r"unknown ablation rows \['no_teacher'\]; choices: \['full'"):
         tables.ablation_table(demo, bc, d["seeds"], out, {}, tasks=d["ablation_tasks"], rows=["full", "no_teacher"])
@@ -165,6 +169,8 @@ def test_baselines_and_perspective_tables(tiny):
     (demo, bc, d), out = tiny("baselines")
     res = tables.baselines_table(demo, bc, d["seeds"], out, tasks=d["baseline_tasks"], kinds=("pointnet", "dp3"))
     assert [r["encoder"] for r in res["rows"]] == ["pointnet", "dp3"]
+    assert "| ours selected | (95 % CI) |" in (out / "baselines_table.md").read_text()
+    assert all(r["selected"] is not None for r in res["rows"])
     (demo, bc, d), out = tiny("perspective")
     res = tables.perspective_table(demo, bc, d["seeds"], out, tasks=d["perspective_tasks"])
     assert [(r["train"], r["test"]) for r in res["rows"]] == [("corner", "corner2"), ("corner2", "corner")]

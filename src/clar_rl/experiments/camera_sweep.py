@@ -49,7 +49,7 @@ class CameraSweepConfig:
     """What to sweep (``recipes/config/camera_sweep.yaml``).
 
     Attributes:
-        run_dir: a ``recipes/bc.py`` run. which: ``best`` | ``last`` checkpoint.
+        run_dir: a ``recipes/bc.py`` run. which: ``best`` | ``last`` | ``selected`` checkpoint.
         camera: the camera moved (``None``: the run's evaluation camera, which must be one camera).
         target: orbit centre, world metres (``None``: the default workspace box's centre in x, y on
             the table top z = 0, i.e. (0, 0.6, 0)).
@@ -166,7 +166,7 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     points_dir.mkdir(parents=True, exist_ok=True)
     from clar_rl.checkpoint import latest_checkpoint
 
-    checkpoint = latest_checkpoint(run_dir / {"best": "best", "last": "checkpoints"}[cfg.which])
+    checkpoint = latest_checkpoint(run_dir / CHECKPOINT_KINDS[cfg.which])
     # a point evaluated from another checkpoint (the run trained on since) is not this sweep's
     sweep_id = {"run_dir": str(run_dir.resolve()), "which": cfg.which, "checkpoint": checkpoint.name, "camera": camera,
                 "target": target.tolist(), "episodes": cfg.episodes, "steps": cfg.steps, "backend": cfg.backend}
