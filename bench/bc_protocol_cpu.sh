@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 34 at CPU scale: which training settings keep behaviour cloning's final checkpoint near its
 # best, measured on the state row (encoder.kind=state: no encoder, demos collected without rendering,
-# evaluations without rendering). Every config names all five protocol settings (clar_rl.bc_config.PROTOCOLS)
+# evaluations without rendering). Every config names all five protocol settings (clar_rl.stages.bc.PROTOCOLS)
 # so that it means the same whatever `ours` becomes. Resumable: rerun to finish; a finished run is read back.
 #   CONFIGS="paper ema cosine ours" SEEDS="0 1" bash bench/bc_protocol_cpu.sh          (the proxy: 4 tasks)
 #   TASKS=main CONFIGS="paper ours" SEEDS="0 1 2" O=outputs/bc_protocol_main bash bench/bc_protocol_cpu.sh

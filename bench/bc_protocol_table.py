@@ -13,7 +13,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from clar_rl.bc_results import selected_epochs, wilson_interval
+from clar_rl.stages.bc import selected_epochs, wilson_interval
 
 
 def history(run: Path) -> list[dict]:

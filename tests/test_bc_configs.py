@@ -33,7 +33,7 @@ def test_quickstart_and_bc_configs():
         25, 5, 150, 1e-3, 16, 10, 25)
     assert full.hidden == [256, 256, 256]
     # the paper's protocol by default; ours is one switch, its settings overridable one by one
-    from clar_rl.bc_config import PROTOCOLS
+    from clar_rl.stages.bc import PROTOCOLS
 
     assert full.protocol == "paper" and full.protocol_settings() == PROTOCOLS["paper"] and full.select == "val_mse"
     ours = bc_recipe.config(_compose("bc", ["protocol=ours"])).bc
@@ -81,8 +81,8 @@ def test_collect_eval_and_experiment_configs():
 
 
 def test_backend_is_validated():
-    from clar_rl.bc import BCConfig
     from clar_rl.data.demos import DemoConfig
+    from clar_rl.stages.bc import BCConfig
 
     full = _bc_recipe().config(_compose("bc", ["backend=warp"])).bc
     assert full.backend == "warp"
@@ -135,7 +135,7 @@ def _container(name, overrides=()):
 def test_eval_config_has_the_yaml_fields_and_defaults():
     import dataclasses
 
-    from clar_rl.bc import EvalConfig
+    from clar_rl.stages.bc import EvalConfig
 
     e = _container("eval", ["run_dir=runs/x"])
     assert sorted(e) == sorted(f.name for f in dataclasses.fields(EvalConfig))  # no field only on one side
@@ -160,7 +160,8 @@ def test_eval_config_has_the_yaml_fields_and_defaults():
     ("+whch=last", r"unknown eval config fields \['whch'\]; valid: \['run_dir', 'which'"),
 ])
 def test_eval_config_refuses_bad_fields_naming_them(override, message):
-    from clar_rl.bc import EvalConfig, evaluate_run
+    from clar_rl.stages.bc import EvalConfig
+    from clar_rl.stages.bc._training import evaluate_run
 
     with pytest.raises(ValueError, match=message):
         EvalConfig.from_dict(_container("eval", ["run_dir=r", override]))
@@ -173,9 +174,9 @@ def test_eval_config_refuses_bad_fields_naming_them(override, message):
 
 
 def test_tasks_main_is_expanded_in_one_place():
-    from clar_rl.bc import BCConfig
     from clar_rl.data.demos import DemoConfig, check_tasks
     from clar_rl.envs import EVAL_TASKS
+    from clar_rl.stages.bc import BCConfig
 
     assert len(EVAL_TASKS) == 15 and check_tasks("main") == list(EVAL_TASKS)
     assert DemoConfig(tasks="main").tasks == BCConfig(tasks="main").tasks == list(EVAL_TASKS)
@@ -187,7 +188,7 @@ def test_tasks_main_is_expanded_in_one_place():
 
 
 def test_bc_stage_config_holds_the_collection():
-    from clar_rl.bc_stage import BCStageConfig
+    from clar_rl.stages.bc import BCStageConfig
 
     qs = _bc_recipe().config(_compose("quickstart"))
     demo = qs.demo_config()

@@ -12,12 +12,11 @@ import math
 import pytest
 import torch
 
-from clar_rl import bc as bc_mod
-from clar_rl import keys
-from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, load_policy, train_bc
-from clar_rl.bc_results import selected_epochs
+from clar_rl.core import keys
 from clar_rl.data.demos import DemoConfig, DemoSetMismatch, collect_demos, load_demos
 from clar_rl.policies import BCPolicy, StackedHead
+from clar_rl.stages.bc import _training as bc_mod
+from clar_rl.stages.bc import BCConfig, EncoderConfig, evaluate_run, load_policy, selected_epochs, train_bc
 
 TASKS = ["handle-press", "coffee-button"]
 
@@ -152,7 +151,7 @@ def test_protocol_switch_is_checked_and_recorded():
     with pytest.raises(ValueError, match="select must be one of val_mse, val_rollouts"):
         BCConfig(run_dir="x", select="best")
     # a run recorded before the protocol existed is the paper's: it resumes under it, not under ours
-    from clar_rl.bc_run import ConfigMismatch, check_resume
+    from clar_rl.stages.bc import ConfigMismatch, check_resume
 
     old = {k: v for k, v in paper.identity().items() if k not in ("protocol", *paper.protocol_settings(), "select")}
     assert check_resume(old, paper.identity(), checkpoint="c", legacy=False) == []

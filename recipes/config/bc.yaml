@@ -38,7 +38,7 @@ text_features: assets/minilm_task_descriptions.pt
 feature_batch: 256
 stop_when_all_succeeded: true
 progress: true
-# the training protocol (clar_rl.bc_config.PROTOCOLS): paper = Lift3D's (Adam 1e-3 constant, nothing else: the
+# the training protocol (clar_rl.stages.bc.PROTOCOLS): paper = Lift3D's (Adam 1e-3 constant, nothing else: the
 # tables' default) | ours (the settings that keep the final checkpoint near the best; README). The five settings
 # below are null = the protocol's; protocol=paper takes no other value
 protocol: paper

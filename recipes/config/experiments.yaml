@@ -11,7 +11,7 @@ groups: null              # main table: null = the paper's easy / medium / hard 
 # pointnet | dp3 | state (simulator state instead of a cloud) | pointnet_lift3d | dp3_lift3d (Lift3D's
 # per-cloud centring + unit-radius scaling)
 main_rows: [clar_frozen, clar_finetuned, clar_scratch, pointnet, dp3, state, pointnet_lift3d, dp3_lift3d]
-# the training protocols every main-table row runs under (clar_rl.bc_config.PROTOCOLS): paper (Lift3D's, so the
+# the training protocols every main-table row runs under (clar_rl.stages.bc.PROTOCOLS): paper (Lift3D's, so the
 # comparison with the paper stays exact) | ours; null = [bc.protocol]. E.g. main_rows=[state] protocols=[paper,ours]
 protocols: null
 clar_checkpoint: assets/checkpoints/clar_small_metaworld35/step_001002   # the clar rows' pre-training checkpoint
@@ -54,7 +54,7 @@ demo:                     # clar_rl.data.demos.DemoConfig
   # (per: episode | step); null: the named cameras. Evaluation always renders the named cameras.
   # A changed setting needs another demo.out_dir and out_dir (the sets and runs refuse to mix, naming the field).
   camera_randomization: null
-bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed are set per table)
+bc:                       # clar_rl.stages.bc.BCConfig (tasks / demos / run_dir / seed are set per table)
   num_train: 25
   num_val: 5
   encoder:

@@ -18,15 +18,24 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, train_bc, wilson_interval
-from clar_rl.bc_config import MAX_SEED, PROTOCOL_FIELDS, PROTOCOLS
-from clar_rl.bc_results import MEASURES
-from clar_rl.bc_run import RUN_FILES, RUN_MANIFEST_KINDS
-from clar_rl.cloud_spec import check_bool, check_fields, check_int
 from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
-from clar_rl.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
-from clar_rl.store import owned_dir
+from clar_rl.stages.bc import (
+    MAX_SEED,
+    MEASURES,
+    PROTOCOL_FIELDS,
+    PROTOCOLS,
+    RUN_FILES,
+    RUN_MANIFEST_KINDS,
+    BCConfig,
+    EncoderConfig,
+    evaluate_run,
+    train_bc,
+    wilson_interval,
+)
+from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
+from clar_rl.storage.store import owned_dir
+from clar_rl.transforms.cloud_spec import check_bool, check_fields, check_int
 
 __all__ = ["PAPER", "SETTING_NOTE", "MAIN_ROWS", "DEFAULT_MAIN_ROWS", "main_table", "perspective_table",
            "multitask_table", "ablation_table", "baselines_table", "group_rows", "row_encoder", "expert_success",
@@ -94,7 +103,7 @@ def _paper(x: float | None) -> str:
     return "-" if x is None else f"{x:.0f}"
 
 
-#: the measures of a run every table prints (:data:`clar_rl.bc_results.MEASURES` says what each is)
+#: the measures of a run every table prints (:data:`clar_rl.stages.bc.MEASURES` says what each is)
 TABLE_MEASURES = ("best", "final", "last3", "selected")
 
 
@@ -134,7 +143,7 @@ def _measures(results: list[dict[str, Any]], tasks: Sequence[str] | None) -> dic
 
 def group_rows(results: list[dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
     """Per group of tasks: best, final, the last-3 mean and selected success (see
-    :data:`clar_rl.bc_results.MEASURES`; a measure the runs do not record is ``None``), each the
+    :data:`clar_rl.stages.bc.MEASURES`; a measure the runs do not record is ``None``), each the
     mean over tasks and seeds with a 95 % Wilson interval over the pooled rollouts."""
     return [{"group": g, **_measures(results, tasks)} for g, tasks in groups.items()]
 
@@ -210,9 +219,10 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
     slots, seeds and physics as a policy's evaluation): task -> {n, successes, success_rate}.
     Written to ``cache`` and read back by a later call with the same tasks, rollouts, steps,
     physics setting and demo set."""
-    from clar_rl.bc import make_eval_pool, rollout_episodes
     from clar_rl.data.demos import TaskExperts, read_identity
     from clar_rl.rollout import eval_seeds
+    from clar_rl.stages.bc import rollout_episodes
+    from clar_rl.stages.bc._training import make_eval_pool
 
     identity = read_identity(base.demos)
     steps = base.eval_steps or identity["steps"]
@@ -259,7 +269,7 @@ def _expert_rows(expert: dict[str, dict[str, Any]], groups: dict[str, Sequence[s
 
 def _protocol_config(base: BCConfig, protocol: str) -> BCConfig:
     """``base`` under ``protocol``: as it is for its own protocol (settings given with it kept), else
-    with the protocol's own settings (:data:`clar_rl.bc_config.PROTOCOLS`)."""
+    with the protocol's own settings (:data:`clar_rl.stages.bc.PROTOCOLS`)."""
     if protocol == base.protocol:
         return base
     return dataclasses.replace(base, protocol=protocol, **{k: None for k in PROTOCOL_FIELDS})
@@ -280,7 +290,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     ``rows``: names of :data:`MAIN_ROWS` (default all); ``checkpoint``: the CLAR rows' pre-training
     checkpoint (default ``base.encoder.checkpoint``); ``preset``: the scratch row's size (default
     ``base.encoder.preset``); ``finetune_lr``: the fine-tuned row's encoder learning rate;
-    ``protocols``: the training protocols each row runs under (:data:`clar_rl.bc_config.PROTOCOLS`;
+    ``protocols``: the training protocols each row runs under (:data:`clar_rl.stages.bc.PROTOCOLS`;
     default ``[base.protocol]``; runs of ``paper`` are ``<row>_seed<s>``, of another ``P``
     ``<row>_P_seed<s>``). Every row prints best (the plain maximum over evaluations, as the paper and
     Lift3D report), final, the mean of the last 3 evaluations and selected (chosen without the
