@@ -39,7 +39,7 @@ feature_batch: 256
 stop_when_all_succeeded: true
 progress: true
 # the training protocol (clar_rl.stages.bc.PROTOCOLS): paper = Lift3D's (Adam 1e-3 constant, nothing else: the
-# tables' default) | ours (the settings that keep the final checkpoint near the best; README). The five settings
+# tables' default) | ours (the settings that keep the final checkpoint near the best; docs/BEHAVIOUR_CLONING.md). The five settings
 # below are null = the protocol's; protocol=paper takes no other value
 protocol: paper
 ema: null                 # decay per step of a moving average of the weights, which is evaluated and saved; 0: off

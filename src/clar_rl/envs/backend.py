@@ -1,7 +1,6 @@
 """Which physics a batch of tasks runs: :class:`Backend` (``"cpu"``: C MuJoCo, ``"warp"``: mujoco-warp).
 
-Checked once where a backend enters (a config, a caller's argument) and then passed whole;
-:mod:`clar_rl.transforms.cloud_spec` re-exports it beside :class:`~clar_rl.transforms.cloud_spec.CloudSpec`.
+Checked once where a backend enters (a config, a caller's argument) and then passed whole.
 """
 
 from __future__ import annotations

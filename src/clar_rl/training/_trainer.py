@@ -1,7 +1,7 @@
 """Generic, model-agnostic training loop used by the CLAR recipes: :class:`Trainer`.
 
-The loop's pieces live one idea per module (all re-exported here, so ``from clar_rl.training import
-...`` keeps working):
+The loop's pieces live one idea per private module of :mod:`clar_rl.training`, whose ``__init__``
+exports their public names:
 
 - :mod:`clar_rl.training._optim`: :func:`build_optimizer` / :func:`cosine_with_warmup`: AdamW without
   weight decay on biases, norms, positional embeddings, tokens and the contrastive

@@ -17,7 +17,7 @@ Modules (private: import the names from here):
 """
 
 from clar_rl.stages.bc._config import (
-    MAX_SEED, MAX_HIDDEN, PROTOCOL_FIELDS, PROTOCOLS, SELECT_MODES, IDENTITY_LEGACY,
+    MAX_SEED, MAX_HIDDEN, PROTOCOL_FIELDS, PROTOCOLS, SELECT_MODES,
     CHECKPOINT_KINDS, EncoderConfig, BCConfig, EvalConfig,
 )
 from clar_rl.stages.bc._data import (
@@ -41,7 +41,7 @@ from clar_rl.stages.bc._training import (
 )
 
 __all__ = [
-    "MAX_SEED", "MAX_HIDDEN", "PROTOCOL_FIELDS", "PROTOCOLS", "SELECT_MODES", "IDENTITY_LEGACY",
+    "MAX_SEED", "MAX_HIDDEN", "PROTOCOL_FIELDS", "PROTOCOLS", "SELECT_MODES",
     "CHECKPOINT_KINDS", "EncoderConfig", "BCConfig", "EvalConfig", "load_text_features",
     "instruction_features", "compute_features", "cached_features", "TaskData", "prepare_data",
     "wilson_interval", "eval_backend", "eval_cameras", "MEASURES", "selected_epochs", "summarize",

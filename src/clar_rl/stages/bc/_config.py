@@ -3,8 +3,7 @@ and of the evaluation of a saved run, :class:`EvalConfig`.
 
 Every field is checked when the config is made, before anything is written (errors name the
 field and the valid choices). :meth:`BCConfig.identity` is what a checkpoint must share with a
-config to be resumed or evaluated under it. Training and evaluation: :mod:`clar_rl.stages.bc` (which
-re-exports both classes).
+config to be resumed or evaluated under it. Training and evaluation: :mod:`clar_rl.stages.bc._training`.
 """
 
 from __future__ import annotations
@@ -23,7 +22,7 @@ from clar_rl.ops.augment import CloudAugment
 from clar_rl.policies import ENCODER_KINDS
 from clar_rl.transforms.cloud_spec import check_bool, check_cameras, check_device, check_fields, check_int, check_number
 
-__all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "PROTOCOLS", "PROTOCOL_FIELDS", "IDENTITY_LEGACY", "SELECT_MODES",
+__all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "PROTOCOLS", "PROTOCOL_FIELDS", "SELECT_MODES",
            "CHECKPOINT_KINDS", "MAX_SEED", "MAX_HIDDEN"]
 
 #: the largest seed (numpy's and MuJoCo's seeds are 32-bit; the epoch streams derive from it)
@@ -34,15 +33,13 @@ MAX_HIDDEN = 8192
 PROTOCOL_FIELDS = ("ema", "lr_schedule", "weight_decay", "grad_clip", "obs_noise")
 #: ``paper``: Lift3D's protocol (Adam 1e-3 constant, nothing else: the tables' default, so the
 #: comparison with the paper stays exact); ``ours``: the settings that keep the final checkpoint
-#: near the best (README, "Behaviour cloning that keeps its best": what was tried, with figures)
+#: near the best (docs/BEHAVIOUR_CLONING.md, "Behaviour cloning that keeps its best": what was tried, with figures)
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": {"ema": 0.0, "lr_schedule": "constant", "weight_decay": 0.0, "grad_clip": 0.0, "obs_noise": 0.0},
     "ours": {"ema": 0.999, "lr_schedule": "cosine", "weight_decay": 0.0, "grad_clip": 0.0, "obs_noise": 0.0},
 }
 LR_SCHEDULES = ("constant", "cosine")
 SELECT_MODES = ("val_mse", "val_rollouts")
-#: identity values of runs made before the field was recorded (they all ran the paper's protocol)
-IDENTITY_LEGACY: dict[str, Any] = {"protocol": "paper", **PROTOCOLS["paper"], "select": "val_mse"}
 #: a run's checkpoints (``load_policy(which=...)``) and their folders: the last evaluated, the best
 #: mean success on the evaluation rollouts, the per-task choice made without them (``select``)
 CHECKPOINT_KINDS = {"last": "checkpoints", "best": "best", "selected": "selected"}
@@ -261,7 +258,7 @@ class BCConfig:
             "encoder.normalize": self.encoder.normalize, "hidden": list(self.hidden),
             "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
             "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
-            # recorded only when on, so runs made before the option keep their identity
+            # recorded only when they apply (augment: when on; state_goal: for the state encoder)
             **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
             **({"encoder.state_goal": self.encoder.state_goal} if self.encoder.kind == "state" else {}),
             "protocol": self.protocol, **self.protocol_settings(), "select": self.select,
