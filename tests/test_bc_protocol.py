@@ -150,13 +150,43 @@ def test_protocol_switch_is_checked_and_recorded():
         BCConfig(run_dir="x", protocol="ours", lr_schedule="step")
     with pytest.raises(ValueError, match="select must be one of val_mse, val_rollouts"):
         BCConfig(run_dir="x", select="best")
-    # a run recorded before the protocol existed is the paper's: it resumes under it, not under ours
+    # the protocol is part of what a run is: a paper run does not resume under ours
     from clar_rl.stages.bc import ConfigMismatch, check_resume
 
-    old = {k: v for k, v in paper.identity().items() if k not in ("protocol", *paper.protocol_settings(), "select")}
-    assert check_resume(old, paper.identity(), checkpoint="c", legacy=False) == []
+    assert check_resume(paper.identity(), paper.identity(), checkpoint="c") == []
     with pytest.raises(ConfigMismatch, match=r"protocol: checkpoint 'paper', config 'ours'"):
-        check_resume(old, {**ours.identity(), "epochs": 150}, checkpoint="c", legacy=False)
+        check_resume(paper.identity(), ours.identity(), checkpoint="c")
+
+
+def test_a_run_without_the_protocol_or_its_selection_is_an_older_artifact(state_demos, tmp_path):
+    """A checkpoint whose identity lacks the protocol (written before it was recorded), or without
+    the selection so far, is refused like any older artifact: no default stands in for it."""
+    from clar_rl.storage.store import OlderArtifact
+
+    run = tmp_path / "run"
+    train_bc(state_cfg(state_demos, run, epochs=1, select="val_mse"))
+    (step,) = sorted((run / "checkpoints").glob("step_*"))
+    original = (step / "state.json").read_text()
+    state = json.loads(original)
+    identity = json.loads(state["extra"]["run_identity"])
+    del identity["protocol"]
+    state["extra"]["run_identity"] = json.dumps(identity)
+    (step / "state.json").write_text(json.dumps(state))
+    older = r"written by an older clar_rl \(it records no identity protocol\); not read"
+    with pytest.raises(OlderArtifact, match=older):
+        train_bc(state_cfg(state_demos, run, epochs=2, select="val_mse", resume=True))
+    with pytest.raises(OlderArtifact, match=older):
+        evaluate_run(run, which="last", render_device="cpu", device="cpu", progress=False)
+    state = json.loads(original)
+    del state["extra"]["selected_state"]
+    (step / "state.json").write_text(json.dumps(state))
+    from clar_rl.storage.manifest import sha256_file
+
+    manifest = json.loads((step / "manifest.json").read_text())  # the checksum of the edited file (not damaged)
+    manifest["checksums"]["state.json"] = sha256_file(step / "state.json")
+    (step / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(OlderArtifact, match=r"it records no selected_state"):
+        train_bc(state_cfg(state_demos, run, epochs=2, select="val_mse", resume=True))
 
 
 # ---------------------------------------------------------------------------------------------- demos, rendering
