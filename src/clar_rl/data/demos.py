@@ -4,11 +4,13 @@ Layout of a demo set (``out_dir``)::
 
     manifest.json                  what every episode was made with: cameras (and their randomisation), image size, points,
                                    crop, colors, steps, expert, physics backend (cpu: C MuJoCo,
-                                   warp: mujoco-warp); code version (informative)
+                                   warp: mujoco-warp), clouds (false: nothing rendered, no
+                                   point_cloud stored); code version (informative)
     <task>/shard_00000/            memory-mapped TensorDict (TensorDict.memmap) of the episodes kept
                                    in round 0, batch (e, T):
-        point_cloud       (e, T, N, 3|6) float32 world metres (observation the action was taken on)
-        point_cloud_num_valid (e, T) int64
+        point_cloud       (e, T, N, 3|6) float32 world metres (observation the action was taken on;
+                                         absent in a set collected with clouds=false)
+        point_cloud_num_valid (e, T) int64 (absent with clouds=false)
         robot_state       (e, T, 4)  float32 hand xyz + normalised finger opening
         state             (e, T, 39) float32 MetaWorld observation
         action            (e, T, 4)  float32 the expert's action, in [-1, 1]
@@ -97,13 +99,15 @@ __all__ = [
     "collect_command",
     "demo_task_status",
     "stored_cloud",
+    "has_clouds",
+    "CLOUD_FIELDS",
 ]
 
 DEMO_FORMAT_VERSION = 1
 EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to [-1, 1]"
 #: the fields of a demo set that must match a request for it to be reused
 MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version",
-                "backend", "sitegroup", "camera_randomization")
+                "backend", "sitegroup", "camera_randomization", "clouds")
 #: what a shard's manifest records besides its counts (written by :func:`_write_shard`)
 SHARD_RECORDS = ("checksums", "bytes", "episode_sha256")
 
@@ -137,6 +141,13 @@ class NotEnoughDemos(RuntimeError):
 SHARD_FIELDS = {keys.POINT_CLOUD: (None, None), keys.POINT_CLOUD_NUM_VALID: (), keys.ROBOT_STATE: (4,),
                 keys.STATE: (39,), "action": (4,), keys.SUCCESS: (), "step": (), "episode": (), "seed": (),
                 keys.TASK_ID: ()}
+#: the fields a set collected with ``clouds=false`` does not store
+CLOUD_FIELDS = (keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID)
+
+
+def has_clouds(identity: dict[str, Any]) -> bool:
+    """Whether a demo set (its stored ``identity``, which records ``clouds``) holds point clouds."""
+    return bool(identity["clouds"])
 
 
 def check_tasks(tasks: Any, name: str = "tasks") -> list[str]:
@@ -189,6 +200,9 @@ class DemoConfig(Config):
     # cameras orbited by drawn offsets, per episode or per step (clar_rl.data.demo_cameras); None: as named
     camera_randomization: CameraRandomization | None = setting(
         None, identity=lambda c: c.camera_randomization and c.camera_randomization.to_dict())
+    # false: render nothing and store no point cloud (the state row, encoder.kind=state, reads only the
+    # simulator state: collection runs at physics speed); the cloud fields above are then only recorded
+    clouds: bool = setting(True, identity=True)
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
@@ -204,6 +218,11 @@ class DemoConfig(Config):
         self.envs_per_task = check_int("envs_per_task", self.envs_per_task, low=0)
         self.max_attempts = check_int("max_attempts", self.max_attempts, low=0)
         self.num_workers = check_int("num_workers", self.num_workers, low=1)
+        if not isinstance(self.clouds, bool):
+            raise ValueError(f"clouds must be true or false, got {self.clouds!r}")
+        if not self.clouds and self.camera_randomization is not None:
+            raise ValueError("camera_randomization moves the cameras of rendered clouds, but clouds=false renders "
+                             "none: drop one of them")
         cloud = CloudSpec.from_fields(self).check_tasks(self.tasks)
         # the flat fields as the spec normalised them (lists: what Hydra and the manifest hold)
         for name, value in cloud.to_dict().items():
@@ -241,7 +260,9 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
     parts = [f"out_dir={_hydra_value(out_dir)}", "tasks=[" + ",".join(tasks) + "]"]
     if episodes is not None:
         parts.append(f"episodes={episodes}")
-    for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "sitegroup"):
+    for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "sitegroup", "clouds"):
+        if k == "clouds" and identity.get(k) is not False:
+            continue  # the default: said only when a set has none
         if k in identity and identity[k] is not None:
             v = identity[k]
             parts.append(f"{k}=[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
@@ -494,9 +515,9 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
         pool = TaskPool(
             slots, cloud=cfg.cloud if cams is None else cfg.cloud.replace(camera_poses=cams.pool_poses),
             fps_backend=cfg.fps_backend, num_workers=cfg.num_workers,
-            max_steps=cfg.steps, device=cfg.device, backend=identity["backend"],
+            max_steps=cfg.steps, device=cfg.device, backend=identity["backend"], render=cfg.clouds,
         )
-        rec = [keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID, keys.ROBOT_STATE, keys.STATE, "action"]
+        rec = [*(CLOUD_FIELDS if cfg.clouds else ()), keys.ROBOT_STATE, keys.STATE, "action"]
         try:
             # on the warp backend the experts' torch port runs where the states are (same actions)
             expert = TaskExperts(pool.task_names, batched=pool.backend == "warp")
@@ -581,7 +602,7 @@ class DemoTask:
 
 #: the identity fields a collection command carries (what a set's own command must repeat)
 COMMAND_FIELDS = ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop", "sitegroup",
-                  "camera_randomization")
+                  "camera_randomization", "clouds")
 
 
 def _command_fields(stored: dict[str, Any]) -> dict[str, Any]:
@@ -654,10 +675,11 @@ def _check_shard(shard: Path, td: TensorDict, m: dict[str, Any], identity: dict[
     if td.batch_size[0] != e or (steps is not None and td.batch_size[1] != steps):
         raise CorruptArtifact(f"{shard}: holds episodes of batch {tuple(td.batch_size)}, its manifest and set say "
                               f"({e}, {steps}). {redo}", shard)
-    missing = sorted(set(SHARD_FIELDS) - set(td.keys()))
+    fields = {k: v for k, v in SHARD_FIELDS.items() if has_clouds(identity) or k not in CLOUD_FIELDS}
+    missing = sorted(set(fields) - set(td.keys()))
     if missing:
         raise CorruptArtifact(f"{shard}: lacks {missing}. {redo}", shard)
-    for k, tail in SHARD_FIELDS.items():
+    for k, tail in fields.items():
         t = td.get(k)
         if k == keys.POINT_CLOUD:
             n = identity.get("num_points")

@@ -28,7 +28,7 @@ import torch
 
 from clar_rl.data.demo_cameras import default_target
 from clar_rl.ops.camera import CameraOffset, orbit_camera
-from clar_rl.stages.bc import wilson_interval
+from clar_rl.stages.bc import CHECKPOINT_KINDS, wilson_interval
 
 __all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep", "read_sweep",
            "compare_sweeps"]
@@ -48,7 +48,7 @@ class CameraSweepConfig:
     """What to sweep (``recipes/config/camera_sweep.yaml``).
 
     Attributes:
-        run_dir: a ``recipes/bc.py`` run. which: ``best`` | ``last`` checkpoint.
+        run_dir: a ``recipes/bc.py`` run. which: ``best`` | ``last`` | ``selected`` checkpoint.
         camera: the camera moved (``None``: the run's evaluation camera, which must be one camera).
         target: orbit centre, world metres (``None``: the default workspace box's centre in x, y on
             the table top z = 0, i.e. (0, 0.6, 0)).
@@ -84,8 +84,8 @@ class CameraSweepConfig:
             self.extra = {}
         if not isinstance(self.extra, dict):
             raise ValueError(f"extra must be a mapping recorded with every point (e.g. extra={{encoder: clar_frozen}}), got {self.extra!r}")
-        if self.which not in ("best", "last"):
-            raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
+        if self.which not in CHECKPOINT_KINDS:
+            raise ValueError(f"which must be one of {', '.join(CHECKPOINT_KINDS)}, got {self.which!r}")
         from clar_rl.core.config import check_bool
 
         self.progress = check_bool("progress", self.progress)
@@ -168,7 +168,7 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     points_dir.mkdir(parents=True, exist_ok=True)
     from clar_rl.storage.checkpoint import latest_checkpoint
 
-    checkpoint = latest_checkpoint(run_dir / {"best": "best", "last": "checkpoints"}[cfg.which])
+    checkpoint = latest_checkpoint(run_dir / CHECKPOINT_KINDS[cfg.which])
     # a point evaluated from another checkpoint (the run trained on since) is not this sweep's
     sweep_id = {"run_dir": str(run_dir.resolve()), "which": cfg.which, "checkpoint": checkpoint.name, "camera": camera,
                 "target": target.tolist(), "episodes": cfg.episodes, "steps": cfg.steps, "backend": cfg.backend}

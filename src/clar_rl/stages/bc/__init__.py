@@ -16,14 +16,17 @@ Modules (private: import the names from here):
 - ``_training``: Behaviour cloning on point-cloud features: training, batched evaluation, results.
 """
 
-from clar_rl.stages.bc._config import MAX_SEED, MAX_HIDDEN, EncoderConfig, BCConfig, EvalConfig
+from clar_rl.stages.bc._config import (
+    MAX_SEED, MAX_HIDDEN, PROTOCOL_FIELDS, PROTOCOLS, SELECT_MODES,
+    CHECKPOINT_KINDS, EncoderConfig, BCConfig, EvalConfig,
+)
 from clar_rl.stages.bc._data import (
     load_text_features, instruction_features, compute_features, cached_features, TaskData,
     prepare_data,
 )
 from clar_rl.stages.bc._results import (
-    wilson_interval, eval_backend, eval_cameras, summarize, results_table, write_results,
-    plot_history,
+    wilson_interval, eval_backend, eval_cameras, MEASURES, selected_epochs, summarize,
+    results_table, write_results, plot_history,
 )
 from clar_rl.stages.bc._run import (
     RUN_KIND, RUN_RECORD, EVAL_KIND, EVAL_FILES, RUN_FILES, RUN_MANIFEST_KINDS, NEVER_CHANGED,
@@ -33,18 +36,20 @@ from clar_rl.stages.bc._run import (
 )
 from clar_rl.stages.bc._stage import BCStageConfig, run
 from clar_rl.stages.bc._training import (
-    NonFiniteLoss, build_policy, make_eval_pool, evaluate_policy, train_step, train_bc, load_policy,
-    evaluate_run, evaluate,
+    NonFiniteLoss, build_policy, make_eval_pool, rollout_episodes, evaluate_policy, train_step,
+    train_bc, load_policy, evaluate_run, evaluate,
 )
 
 __all__ = [
-    "MAX_SEED", "MAX_HIDDEN", "EncoderConfig", "BCConfig", "EvalConfig", "load_text_features",
+    "MAX_SEED", "MAX_HIDDEN", "PROTOCOL_FIELDS", "PROTOCOLS", "SELECT_MODES",
+    "CHECKPOINT_KINDS", "EncoderConfig", "BCConfig", "EvalConfig", "load_text_features",
     "instruction_features", "compute_features", "cached_features", "TaskData", "prepare_data",
-    "wilson_interval", "eval_backend", "eval_cameras", "summarize", "results_table",
-    "write_results", "plot_history", "RUN_KIND", "RUN_RECORD", "EVAL_KIND", "EVAL_FILES",
-    "RUN_FILES", "RUN_MANIFEST_KINDS", "NEVER_CHANGED", "ConfigMismatch", "NothingToResume",
-    "check_run_dir", "clear_run_dir", "data_identity", "run_identity", "check_inputs",
-    "stored_identity", "check_resume", "expect_check", "recorded_paths", "find_recorded_path",
-    "write_run_record", "BCStageConfig", "run", "NonFiniteLoss", "build_policy", "make_eval_pool",
-    "evaluate_policy", "train_step", "train_bc", "load_policy", "evaluate_run", "evaluate",
+    "wilson_interval", "eval_backend", "eval_cameras", "MEASURES", "selected_epochs", "summarize",
+    "results_table", "write_results", "plot_history", "RUN_KIND", "RUN_RECORD", "EVAL_KIND",
+    "EVAL_FILES", "RUN_FILES", "RUN_MANIFEST_KINDS", "NEVER_CHANGED", "ConfigMismatch",
+    "NothingToResume", "check_run_dir", "clear_run_dir", "data_identity", "run_identity",
+    "check_inputs", "stored_identity", "check_resume", "expect_check", "recorded_paths",
+    "find_recorded_path", "write_run_record", "BCStageConfig", "run", "NonFiniteLoss",
+    "build_policy", "make_eval_pool", "rollout_episodes", "evaluate_policy", "train_step",
+    "train_bc", "load_policy", "evaluate_run", "evaluate",
 ]

@@ -9,6 +9,7 @@ config to be resumed or evaluated under it, read from the fields' metadata (``id
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -22,12 +23,31 @@ from clar_rl.ops.augment import CloudAugment
 from clar_rl.policies import ENCODER_KINDS
 from clar_rl.transforms.cloud_spec import check_cameras, check_device
 
-__all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "MAX_SEED", "MAX_HIDDEN"]
+__all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "PROTOCOLS", "PROTOCOL_FIELDS", "SELECT_MODES",
+           "CHECKPOINT_KINDS", "MAX_SEED", "MAX_HIDDEN"]
 
 #: the largest seed (numpy's and MuJoCo's seeds are 32-bit; the epoch streams derive from it)
 MAX_SEED = 2**32 - 1
 #: the widest head layer (a wider one is a typo: its weights would not fit in memory)
 MAX_HIDDEN = 8192
+#: the training settings a protocol fixes
+PROTOCOL_FIELDS = ("ema", "lr_schedule", "weight_decay", "grad_clip", "obs_noise")
+#: ``paper``: Lift3D's protocol (Adam 1e-3 constant, nothing else: the tables' default, so the
+#: comparison with the paper stays exact); ``ours``: the settings that keep the final checkpoint
+#: near the best (docs/BEHAVIOUR_CLONING.md, "Behaviour cloning that keeps its best": what was tried, with figures)
+PROTOCOLS: dict[str, dict[str, Any]] = {
+    "paper": {"ema": 0.0, "lr_schedule": "constant", "weight_decay": 0.0, "grad_clip": 0.0, "obs_noise": 0.0},
+    "ours": {"ema": 0.999, "lr_schedule": "cosine", "weight_decay": 0.0, "grad_clip": 0.0, "obs_noise": 0.0},
+}
+LR_SCHEDULES = ("constant", "cosine")
+SELECT_MODES = ("val_mse", "val_rollouts")
+#: a run's checkpoints (``load_policy(which=...)``) and their folders: the last evaluated, the best
+#: mean success on the evaluation rollouts, the per-task choice made without them (``select``)
+CHECKPOINT_KINDS = {"last": "checkpoints", "best": "best", "selected": "selected"}
+
+
+def _describe(settings: dict[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in settings.items())
 
 
 @dataclass
@@ -74,6 +94,12 @@ class EncoderConfig(Config):
         return cls(**{k: v for k, v in d.items() if k in cls.field_names()})
 
     @property
+    def reads_clouds(self) -> bool:
+        """Whether the encoder reads point clouds (every kind but ``state``): its demos and
+        evaluations need rendered clouds."""
+        return self.kind != "state"
+
+    @property
     def is_frozen(self) -> bool:
         return (self.kind in ("clar", "state")) if self.frozen is None else bool(self.frozen)
 
@@ -89,11 +115,15 @@ class BCConfig(Config):
     num_val: int = setting(5, identity=True)
     encoder: EncoderConfig = setting(factory=EncoderConfig, identity=True)
     hidden: list[int] = setting(factory=lambda: [256, 256, 256], identity=True, never=True)
-    epochs: int = 150
+    epochs: int = setting(150, identity=lambda c: c.epochs if c.lr_schedule != "constant" else OMIT)  # in the identity under a schedule over the run
     lr: float = setting(1e-3, identity=True)
     batch_size: int = setting(16, identity=True)
     eval_every: int = setting(10, identity=True)
     eval_episodes: int = setting(25, identity=True)
+    # slots per task of the evaluation pool (None: one per episode, one batch); fewer: the episodes run in rounds
+    # (the same episodes: each starts from its own seed), for a machine short of memory for every env at once
+    # (a C MuJoCo MetaWorld env holds ~32 MB: 15 tasks x 25 episodes, 12 GB)
+    eval_slots: int | None = None
     eval_steps: int | None = setting(None, identity=True)  # None: the demos' episode length (200)
     eval_cameras: list[str] | None = None   # None: the demos' cameras (else: perspective change)
     seed: int = setting(0, identity=True)
@@ -114,6 +144,24 @@ class BCConfig(Config):
     # clouds. Recorded in the identity when on.
     augment: CloudAugment = setting(factory=CloudAugment,
                                     identity=lambda c: c.augment.to_dict() if c.augment.enabled else OMIT)
+    # the training protocol (PROTOCOLS): paper (Lift3D's: Adam 1e-3 constant, nothing else) | ours. The
+    # five settings below default (null) to the protocol's values; protocol=paper takes no others
+    protocol: str = setting("paper", identity=True)
+    # decay per step of an exponential moving average of the weights, which is what is evaluated and saved (0: off)
+    ema: float | None = setting(None, identity=True)
+    lr_schedule: str | None = setting(None, identity=True)    # constant | cosine (to 0 at the last step)
+    weight_decay: float | None = setting(None, identity=True)  # decoupled (AdamW) weight decay (0: Adam)
+    # largest gradient norm of each task's head (and encoder) (0: off)
+    grad_clip: float | None = setting(None, identity=True)
+    # training-batch Gaussian noise on the head's input, in units of each input column's batch standard
+    # deviation (0: off)
+    obs_noise: float | None = setting(None, identity=True)
+    # `selected`: the checkpoint chosen without the evaluation rollouts, per task: val_mse (lowest MSE on the
+    # validation demos) | val_rollouts (most successes in val_episodes rollouts per task from validation
+    # seeds, disjoint from the demos' and the evaluation's; ties: lowest MSE). Without validation demos
+    # (num_val=0) val_mse selects the last evaluation
+    select: str = setting("val_mse", identity=True)
+    val_episodes: int = setting(25, identity=lambda c: c.val_episodes if c.select == "val_rollouts" else OMIT)
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
@@ -147,6 +195,7 @@ class BCConfig(Config):
             setattr(self, name, value)
         self.eval_steps = check_int("eval_steps", self.eval_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
                                     none="the demos' episode length")
+        self.eval_slots = check_int("eval_slots", self.eval_slots, low=1, none="one slot per episode")
         if self.rerun_episodes > self.eval_episodes:
             raise ValueError(f"rerun_episodes must be in [0, eval_episodes={self.eval_episodes}], got {self.rerun_episodes}")
         self.lr = check_number("lr", self.lr, low=0.0, low_open=True)
@@ -158,9 +207,39 @@ class BCConfig(Config):
                              f"one), got {self.resume!r}")
         self.resume_allow_changes = [self.resume_allow_changes] if isinstance(self.resume_allow_changes, str) \
             else list(self.resume_allow_changes or [])
+        self._resolve_protocol()
+        if self.select not in SELECT_MODES:
+            raise ValueError(f"select must be one of {', '.join(SELECT_MODES)}, got {self.select!r}")
+        self.val_episodes = check_int("val_episodes", self.val_episodes, low=1)
         if os.path.realpath(self.run_dir) == os.path.realpath(self.demos):
             raise ValueError(f"run_dir and demos are the same folder ({self.run_dir}): a run never writes into its "
                              "demo set; choose another run_dir")
+
+    def _resolve_protocol(self) -> None:
+        """The protocol's settings for the unset ones, each checked; ``paper`` refuses any other."""
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {self.protocol!r}")
+        preset = PROTOCOLS[self.protocol]
+        for name in PROTOCOL_FIELDS:
+            if getattr(self, name) is None:
+                setattr(self, name, preset[name])
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        for name, high in (("ema", 1), ("weight_decay", math.inf), ("grad_clip", math.inf), ("obs_noise", math.inf)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < high:
+                raise ValueError(f"{name} must be a number in [0, {high}) (0: off), got {v!r}")
+            setattr(self, name, float(v))
+        if self.protocol == "paper":
+            other = {n: getattr(self, n) for n in PROTOCOL_FIELDS if getattr(self, n) != preset[n]}
+            if other:
+                raise ValueError(f"protocol=paper is Lift3D's protocol exactly ({_describe(preset)}), so it takes no "
+                                 f"other {', '.join(f'{k}={v}' for k, v in other.items())}: use protocol=ours "
+                                 f"({_describe(PROTOCOLS['ours'])}) and set them there")
+
+    def protocol_settings(self) -> dict[str, Any]:
+        """The training settings of the run's protocol (resolved): ``ema``, ``lr_schedule``, ..."""
+        return {n: getattr(self, n) for n in PROTOCOL_FIELDS}
 
 
 @dataclass
@@ -176,7 +255,7 @@ class EvalConfig(Config):
     """
 
     run_dir: str = setting(missing="name a recipes/bc.py run directory, e.g. run_dir=runs/bc/clar_seed0")
-    which: str = "best"                     # best | last
+    which: str = "best"                     # last | best | selected (CHECKPOINT_KINDS)
     episodes: int | None = None
     cameras: list[str] | None = None
     steps: int | None = None
@@ -196,8 +275,8 @@ class EvalConfig(Config):
         if not isinstance(self.run_dir, (str, os.PathLike)) or not str(self.run_dir):
             raise ValueError(f"run_dir must be a recipes/bc.py run directory, got {self.run_dir!r}")
         self.run_dir = os.fspath(self.run_dir)
-        if self.which not in ("best", "last"):
-            raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
+        if self.which not in CHECKPOINT_KINDS:
+            raise ValueError(f"which must be one of {', '.join(CHECKPOINT_KINDS)}, got {self.which!r}")
         self.episodes = check_int("episodes", self.episodes, low=1, none="the run's eval_episodes")
         self.steps = check_int("steps", self.steps, low=1, high=METAWORLD_MAX_PATH_LENGTH, none="the run's eval_steps")
         self.rerun_episodes = check_int("rerun_episodes", self.rerun_episodes, low=0)

@@ -85,7 +85,7 @@ EVAL_FILES = ("manifest.json", "eval.json", "eval.md", "rollouts/*.rrd")
 #: (clar_rl.experiments.camera_sweep, camera_sweep_<which>_<camera>/: tables, points, their evaluations),
 #: Hydra's log (.hydra_run/)
 RUN_FILES = ("run.json", "config.json", "history.csv", "results.json", "results.csv", "results.md", "success.png",
-             *(f"{sub}/{f}" for sub in ("checkpoints", "best") for f in CHECKPOINT_FILES), "eval_rollouts/*.rrd",
+             *(f"{sub}/{f}" for sub in ("checkpoints", "best", "selected") for f in CHECKPOINT_FILES), "eval_rollouts/*.rrd",
              *(f"eval_*/{f}" for f in EVAL_FILES), *(f"camera_sweep_*/camera_sweep.{x}" for x in ("csv", "md", "png")),
              "camera_sweep_*/points/*.json", *(f"camera_sweep_*/points/*/{f}" for f in EVAL_FILES), ".hydra_run/*")
 #: manifest kinds found inside a run (its checkpoints, its evaluations)
