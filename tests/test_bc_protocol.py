@@ -155,7 +155,7 @@ def test_protocol_switch_is_checked_and_recorded():
     from clar_rl.stages.bc import ConfigMismatch, check_resume
 
     assert check_resume(paper.identity(), paper.identity(), checkpoint="c") == []
-    with pytest.raises(ConfigMismatch, match=r"protocol: checkpoint 'paper', config 'ours'"):
+    with pytest.raises(ConfigMismatch, match=r"protocol: stored 'paper', requested 'ours'"):
         check_resume(paper.identity(), ours.identity(), checkpoint="c")
 
 
@@ -195,7 +195,7 @@ def test_demos_without_clouds_serve_only_the_state(state_demos, tmp_path):
     d = load_demos(state_demos, "handle-press")
     assert keys.POINT_CLOUD not in d.keys() and d.get(keys.STATE).shape == (3, 60, 39)
     assert json.loads((state_demos / "manifest.json").read_text())["identity"]["clouds"] is False
-    with pytest.raises(DemoSetMismatch, match="clouds: requested True, stored False"):
+    with pytest.raises(DemoSetMismatch, match="clouds: stored False, requested True"):
         collect_demos(DemoConfig(tasks=["handle-press"], out_dir=str(state_demos), episodes=3, steps=60, envs_per_task=4,
                                  device="cpu", backend="cpu"), progress=False)
     with pytest.raises(DemoSetMismatch, match="collected with clouds=false .* encoder.kind=dp3 reads them"):

@@ -102,6 +102,7 @@ def test_demo_config_cloud_and_identity():
         "cameras": ["corner", "corner2"], "height": 48, "width": 40, "num_points": 128,
         "crop": {"low": [-1, 0, 0], "high": [1, 1, 1]}, "colors": True, "sitegroup": [1, 1, 1, 0, 0, 0], "camera_randomization": None,
         "steps": 60, "expert": EXPERT, "format_version": 1, "backend": "cpu",  # auto on the CPU
+        "clouds": True,
     }
     backend = cfg.identity()["backend"]  # resolved once; the manifest (JSON) holds the plain name
     assert isinstance(backend, Backend) and json.loads(json.dumps(cfg.identity()))["backend"] == "cpu"

@@ -243,12 +243,26 @@ def rerun_hook(cfg: PretrainRunConfig, run_dir: Path) -> Callable[..., None]:
     return hook
 
 
+def _is_run(run_dir: Path) -> bool:
+    """``run_dir`` holds a pre-training run: its ``run.json``, or only ``checkpoints/`` with a
+    pre-training checkpoint (a travel checkpoint copied there on a fresh machine to resume it)."""
+    from clar_rl.storage.checkpoint import latest_checkpoint
+    from clar_rl.storage.manifest import read_manifest
+
+    if (run_dir / RUN_RECORD).is_file():
+        try:
+            return read_manifest(run_dir, RUN_RECORD).get("kind") == PRETRAIN_RUN_KIND
+        except (OSError, ValueError):
+            return False
+    return latest_checkpoint(run_dir / "checkpoints") is not None if (run_dir / "checkpoints").is_dir() else False
+
+
 def check_run_dir(run_dir: Path) -> None:
-    """Before a run writes ``run_dir``: absent, empty or a pre-training run's (its ``run.json``),
-    holding nothing else at any depth (:data:`PRETRAIN_RUN_FILES`), else
-    :class:`~clar_rl.storage.store.ForeignFolder` naming what."""
+    """Before a run writes ``run_dir``: absent, empty or a pre-training run's (its ``run.json``, or a
+    carried travel checkpoint under ``checkpoints/``), holding nothing else at any depth
+    (:data:`PRETRAIN_RUN_FILES`), else :class:`~clar_rl.storage.store.ForeignFolder` naming what."""
     check_owned_dir(run_dir, files=PRETRAIN_RUN_FILES, kinds=[CHECKPOINT_KIND, PRETRAIN_RUN_KIND],
-                    what="pre-training run", marker=RUN_RECORD, doing="write a pre-training run into it")
+                    what="pre-training run", marker=_is_run, doing="write a pre-training run into it")
 
 
 def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: Mapping[str, Any]) -> tuple[Path | None, list]:
