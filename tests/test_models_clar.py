@@ -9,8 +9,8 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
+from clar_rl.core.keys import IMAGE_FEATURE_MAP
 from clar_rl.models import (
-    IMAGE_FEATURE_MAP,
     CLAREncoder,
     CLAREncoderConfig,
     CLARPretrainConfig,
@@ -601,8 +601,8 @@ def test_models_split_encoder_from_pretraining_objective_without_an_import_circl
     assert not _module_imports(pkg / "encoder.py") & model_modules
     assert not _module_imports(pkg / "teachers/_teachers.py") & model_modules
     for name in ("CLAREncoder", "CLAREncoderConfig", "CLARPretrainer", "CLARPretrainConfig", "MAEDecoder", "DeformableSampler",
-                 "info_nce", "build_pretrainer", "TeacherFeatureCache", "IMAGE_FEATURE_MAP", "IMAGE_UV_SCALE", "check_points"):
+                 "info_nce", "build_pretrainer", "TeacherFeatureCache", "check_points"):
         assert hasattr(models, name), name
     assert models.CLAREncoder is encoder.CLAREncoder
     assert models.CLARPretrainer is pretrain_objective.CLARPretrainer
-    assert models.IMAGE_FEATURE_MAP == keys.IMAGE_FEATURE_MAP and models.IMAGE_UV_SCALE == keys.IMAGE_UV_SCALE
+    assert not hasattr(models, "IMAGE_FEATURE_MAP")  # key names live in clar_rl.core.keys only

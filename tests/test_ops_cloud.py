@@ -218,7 +218,7 @@ def test_4x4_or_3x4_intrinsics_are_refused():
 
 def test_workspace_lives_with_the_task_tables_and_old_imports_still_work():
     from clar_rl.envs import tasks
-    from clar_rl.transforms import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
+    from clar_rl.envs.tasks import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
     from clar_rl.ops.cloud import compact_valid
     from clar_rl.envs.tasks import workspace_for_task as wft2
 

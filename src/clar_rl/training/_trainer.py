@@ -34,7 +34,6 @@ sampler and RNG but not the optimizer's moments, so it is not bit-identical by d
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import os

@@ -16,7 +16,6 @@ from clar_rl.core import keys
 from clar_rl.transforms.cloud_spec import CloudSpec
 from clar_rl.transforms._base import DropKeys, TensorDictTransform
 from clar_rl.transforms.camera import OverrideCameraPose, model_camera_pose, model_with_fovy
-from clar_rl.envs.tasks import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
 from clar_rl.transforms.pointcloud import CropWorkspace, DepthToPointCloud, FarthestPointSample, FusePointClouds
 from clar_rl.transforms.render import RenderRGBD
 
@@ -35,9 +34,6 @@ __all__ = [
     "PatchGroup",
     "CLAREncode",
     "point_cloud_transforms",
-    "workspace_for_task",
-    "WORKSPACE_DEFAULT",
-    "TASK_WORKSPACES",
 ]
 
 

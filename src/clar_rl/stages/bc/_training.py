@@ -80,7 +80,7 @@ from clar_rl.rollout import TaskPool, eval_seeds, val_seeds
 from clar_rl.stages.bc import _run as bc_run
 from clar_rl.stages.bc._config import CHECKPOINT_KINDS, BCConfig, EvalConfig
 from clar_rl.stages.bc._data import TaskData, instruction_features, load_text_features, prepare_data
-from clar_rl.stages.bc._results import eval_cameras, selected_epochs, summarize, wilson_interval, write_results
+from clar_rl.stages.bc._results import selected_epochs, summarize, wilson_interval, write_results
 from clar_rl.stages.bc._run import ConfigMismatch, NothingToResume
 from clar_rl.storage.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from clar_rl.storage.store import FolderLock, OlderArtifact, check_identity
