@@ -67,13 +67,18 @@ row \$first &
 until [ -f $E/row_\$first/expert.json ] || [ -f $L/row_\$first.rc ]; do sleep 5; done
 for r in $ROWS; do
   [ "\$r" = "\$first" ] && continue
-  mkdir -p $E/row_\$r && cp $E/row_\$first/expert.json $E/row_\$r/ 2>/dev/null
+  # a copy of the first row's tables folder (its record and the expert's evaluation): a folder the tables own
+  [ -f $E/row_\$r/manifest.json ] || { mkdir -p $E/row_\$r && cp $E/row_\$first/manifest.json $E/row_\$first/expert.json $E/row_\$r/; }
   row \$r &
 done
 wait
-mkdir -p $E/merged && cp $E/row_\$first/expert.json $E/merged/ 2>/dev/null
+# one tables folder holding every row's run (moved, not linked: a tables folder holds its own runs)
+[ -f $E/merged/manifest.json ] || { mkdir -p $E/merged && cp $E/row_\$first/manifest.json $E/row_\$first/expert.json $E/merged/; }
 rows=""
-for r in $ROWS; do ln -sfn $E/row_\$r/\${r}_seed$SEED $E/merged/\${r}_seed$SEED; rows="\$rows,\$r"; done
+for r in $ROWS; do
+  [ -d $E/row_\$r/\${r}_seed$SEED ] && [ ! -e $E/merged/\${r}_seed$SEED ] && mv $E/row_\$r/\${r}_seed$SEED $E/merged/
+  rows="\$rows,\$r"
+done
 stage merge $TAB main_rows=[\${rows#,}] out_dir=$E/merged
 EOF
   [ "${PIPELINE:-1}" = 1 ] && setsid nohup bash /tmp/mt_pipeline.sh > $L/pipeline.log 2>&1 < /dev/null &
