@@ -15,7 +15,8 @@
 # A fresh machine starts again from the staging; the archives that came back hold every finished row.
 #
 # PIPELINE=0: the stacked-encoder check alone (a short window; CHECK_ARGS: its arguments, CHECK_S: its limit). ROWS: the rows (default all six); EVAL_EVERY (10), EPOCHS (150); PHYSICS: the evaluation physics
-# (warp: on the GPU, default; cpu: C MuJoCo workers, which 6 concurrent rows share); BC_WORKERS (cpu only).
+# (warp: on the GPU, default; cpu: C MuJoCo workers, which 6 concurrent rows share); BC_WORKERS (cpu only);
+# EXTRA: more tables.py overrides (a short window: EXTRA="'groups={weak:[reach,handle-pull,assembly]}'").
 set -uo pipefail
 T0=$(date +%s)
 CALL_S=${CALL_S:-570}
@@ -45,6 +46,7 @@ L=/tmp/mt_logs; E=/tmp/mt_exp; D=/tmp/demos_main; mkdir -p $L $E
 TAB="recipes/experiments/tables.py table=main seeds=[$SEED] bc.progress=false bc.epochs=$EPOCHS"
 TAB="$TAB bc.eval_every=$EVAL_EVERY demo.out_dir=$D demo.backend=cpu demo.num_workers=16 bc.backend=$PHYSICS"
 [ "$PHYSICS" = cpu ] && TAB="$TAB bc.num_workers=$BC_WORKERS"
+TAB="$TAB ${EXTRA:-}"   # more overrides, quoted for the pipeline's shell (see the header)
 
 if [ "$PHASE" = launch ] && [ ! -f $L/pipeline.started ]; then
   touch $L/pipeline.started
