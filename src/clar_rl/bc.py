@@ -124,7 +124,7 @@ def build_policy(cfg: BCConfig, lang_dim: int | None = None) -> BCPolicy:
     the seeded initialisation per task (what each task would start from alone)."""
     torch.manual_seed(cfg.seed)
     enc = build_encoder(cfg.encoder.kind, checkpoint=cfg.encoder.checkpoint, preset=cfg.encoder.preset,
-                        normalize=cfg.encoder.normalize, state_goal=cfg.encoder.state_goal)
+                        normalize=cfg.encoder.normalize, state_goal=cfg.encoder.state_goal, readout=cfg.encoder.readout)
     frozen = cfg.encoder.is_frozen
     if not frozen:
         enc.requires_grad_(True)

@@ -33,14 +33,20 @@ class EncoderConfig:
     lr: float | None = None                 # encoder learning rate when trained (None: the head's lr)
     normalize: str = "none"                 # none | lift3d (per-cloud centring + unit radius, Lift3D's)
     state_goal: bool = True                 # kind=state: the goal xyz too (the clouds show it as the goal site)
+    readout: str = "head"                   # clar / clar_scratch: what the policy reads from the tokens (CLAR_READOUTS)
 
     def __post_init__(self) -> None:
-        from clar_rl.policies.encoders import ENCODER_KINDS, NORMALIZE_MODES
+        from clar_rl.policies.encoders import CLAR_READOUTS, ENCODER_KINDS, NORMALIZE_MODES
 
         if self.kind not in ENCODER_KINDS:
             raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
         if self.normalize not in NORMALIZE_MODES:
             raise ValueError(f"unknown encoder.normalize {self.normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
+        if self.readout not in CLAR_READOUTS:
+            raise ValueError(f"unknown encoder.readout {self.readout!r}; choices: {', '.join(CLAR_READOUTS)}")
+        if self.readout != "head" and self.kind not in ("clar", "clar_scratch"):
+            raise ValueError(f"encoder.readout={self.readout!r} reads CLAR tokens: it needs encoder.kind clar or "
+                             f"clar_scratch, got {self.kind!r}")
         if not isinstance(self.state_goal, bool):
             raise ValueError(f"encoder.state_goal must be true or false, got {self.state_goal!r}")
         if self.kind == "state" and (self.frozen is False or self.normalize != "none"):
@@ -154,6 +160,7 @@ class BCConfig:
             # recorded only when on, so runs made before the option keep their identity
             **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
             **({"encoder.state_goal": self.encoder.state_goal} if self.encoder.kind == "state" else {}),
+            **({"encoder.readout": self.encoder.readout} if self.encoder.readout != "head" else {}),
         }
 
 

@@ -128,6 +128,8 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
         extra = {"task": task, "episodes": n_ep, "identity": ident, "data": loaded.digest}
         if cfg.encoder.normalize != "none":  # (keeps the keys of the caches made before the option)
             extra["normalize"] = cfg.encoder.normalize
+        if cfg.encoder.readout != "head":
+            extra["readout"] = cfg.encoder.readout
         if cfg.encoder.is_frozen and getattr(encoder, "in_key", keys.POINT_CLOUD) != keys.POINT_CLOUD:  # the state: no weights, nothing to cache
             rows[keys.FEATURE] = encoder(demos.get(encoder.in_key).float())
         elif cfg.encoder.is_frozen and not cfg.augment.enabled:

@@ -1,18 +1,22 @@
-"""A linear probe of frozen point-cloud features: how linearly a cloud's feature tells where the hand
-and the task's object are.
+"""A linear probe of frozen point-cloud features: how linearly a cloud's feature tells where the hand,
+the task's object and its goal are, and how the object is turned.
 
 Per task: every demo frame's cloud -> a frozen encoder's feature ``(M, D)``; the frame's MetaWorld
 ``state`` gives the targets (``hand`` = ``state[0:3]``, ``object`` = ``state[4:7]``, the first
-object's xyz: :mod:`clar_rl.policies.state`; world-frame metres). Episodes, never frames, are split
-into train / validation / test (consecutive frames of one episode are nearly the same cloud, so a
-frame split would let the probe memorise). A ridge regression (closed form, bias unpenalised) is
-fitted on the train episodes for every ``alpha`` of a small grid, the alpha with the lowest
-validation RMSE is kept, and the RMSE on the test episodes is reported. The same is done for a
-randomly initialised encoder of the checkpoint's own architecture and for the trivial baseline (the
-train episodes' mean position).
+object's xyz, ``goal`` = ``state[36:39]``, world-frame metres; ``object_rot`` = ``state[7:11]``, the
+first object's quaternion: :mod:`clar_rl.policies.state`). Episodes, never frames, are split into
+train / validation / test (consecutive frames of one episode are nearly the same cloud, so a frame
+split would let the probe memorise). A ridge regression (closed form, bias unpenalised) is fitted
+on the train episodes for every ``alpha`` of a small grid, the alpha with the lowest validation
+error is kept, and the error on the test episodes is reported. The same is done for a randomly
+initialised encoder of the checkpoint's own architecture and for the trivial baseline (the train
+episodes' mean).
 
-RMSE here is the root mean square of the 3-D position error, ``sqrt(mean_i ||p_i - t_i||^2)``,
-metres ("overall": over both targets, ``sqrt((mse_hand + mse_object) / 2)``).
+Errors: for a position, the root mean square of the 3-D error, ``sqrt(mean_i ||p_i - t_i||^2)``,
+metres ("overall": over the positions together, ``sqrt(mean of their mse)``); for the orientation,
+the root mean square of the rotation angle between the predicted and the true quaternion,
+``2 acos(|<q_hat / |q_hat|, q>|)``, degrees. The quaternion is regressed as 4 numbers after its sign
+is chosen to agree with the train episodes' mean quaternion (q and -q are the same rotation).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from clar_rl.policies.state import STATE_DIM
 
 __all__ = [
     "PROBE_TARGETS",
+    "POSITION_TARGETS",
     "DEFAULT_ALPHAS",
     "RidgeFit",
     "ProbeConfig",
@@ -41,6 +46,7 @@ __all__ = [
     "episode_split",
     "fit_ridge",
     "position_rmse",
+    "rotation_rms_deg",
     "linear_probe",
     "probe_encoders",
     "probe_task",
@@ -48,8 +54,12 @@ __all__ = [
     "probe_table",
 ]
 
-#: target name -> the columns of MetaWorld's 39-D ``state`` that hold it (world-frame xyz, metres)
-PROBE_TARGETS: dict[str, slice] = {"hand": slice(0, 3), "object": slice(4, 7)}
+#: target name -> the columns of MetaWorld's 39-D ``state`` that hold it (positions: world-frame xyz,
+#: metres; ``object_rot``: the first object's quaternion (w, x, y, z))
+PROBE_TARGETS: dict[str, slice] = {"hand": slice(0, 3), "object": slice(4, 7), "goal": slice(36, 39),
+                                   "object_rot": slice(7, 11)}
+#: the targets scored as positions (cm in the table); the others are orientations (degrees)
+POSITION_TARGETS = ("hand", "object", "goal")
 #: ridge strengths tried (per-row penalty: mean squared error + alpha ||W||^2 on standardised features)
 DEFAULT_ALPHAS: tuple[float, ...] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
 #: the encoders a probe compares; "mean" is the feature-free baseline
@@ -57,11 +67,16 @@ ENCODER_ROWS = ("checkpoint", "random")
 
 
 def probe_targets(state: torch.Tensor) -> dict[str, torch.Tensor]:
-    """``state (..., 39)`` MetaWorld observation -> ``{"hand": (..., 3), "object": (..., 3)}``
-    world-frame metres (float64)."""
+    """``state (..., 39)`` MetaWorld observation -> ``{"hand", "object", "goal": (..., 3)}`` world-frame
+    metres and ``{"object_rot": (..., 4)}`` quaternion (float64; left out unless every row is a unit
+    quaternion: some tasks' state holds zeros there)."""
     if state.shape[-1] != STATE_DIM:
         raise ValueError(f"probe targets are read from MetaWorld's {STATE_DIM}-D {keys.STATE!r}; got shape {tuple(state.shape)}")
-    return {name: state[..., cols].double() for name, cols in PROBE_TARGETS.items()}
+    out = {name: state[..., cols].double() for name, cols in PROBE_TARGETS.items()}
+    q = out["object_rot"]
+    if q.numel() == 0 or not bool(((q.norm(dim=-1) - 1).abs() < 1e-3).all()):
+        del out["object_rot"]  # MetaWorld gives zeros where the task's object has no orientation (handle-pull)
+    return out
 
 
 def episode_split(episode: torch.Tensor, num_val: int, num_test: int) -> dict[str, torch.Tensor]:
@@ -134,13 +149,34 @@ def position_rmse(pred: torch.Tensor, target: torch.Tensor) -> float:
     return float(((pred.double() - target.double()) ** 2).sum(-1).mean().sqrt())
 
 
+def rotation_rms_deg(pred: torch.Tensor, target: torch.Tensor) -> float:
+    """RMS, in degrees, of the angle of the rotation between ``pred (n, 4)`` (any non-zero length:
+    normalised here) and unit quaternions ``target (n, 4)``: ``2 acos(|<pred / |pred|, target>|)``."""
+    pred = pred.double() / pred.double().norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    cos = (pred * target.double()).sum(-1).abs().clamp(max=1.0)
+    return float(torch.rad2deg(2 * torch.acos(cos)).pow(2).mean().sqrt())
+
+
+def _error(name: str, pred: torch.Tensor, target: torch.Tensor) -> float:
+    return position_rmse(pred, target) if name in POSITION_TARGETS else rotation_rms_deg(pred, target)
+
+
+def _align_quaternions(q: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """``q (n, 4)`` with each row's sign chosen so that it agrees with ``reference (4,)``."""
+    sign = torch.where((q @ reference) < 0, -1.0, 1.0).to(q)
+    return q * sign[:, None]
+
+
 def _check_rows(features: torch.Tensor, targets: Mapping[str, torch.Tensor], episode: torch.Tensor) -> None:
     if features.dim() != 2:
         raise ValueError(f"features must be (M, D), got shape {tuple(features.shape)}")
     m = features.shape[0]
     for name, t in targets.items():
-        if t.dim() != 2 or t.shape != (m, 3):
-            raise ValueError(f"target {name!r} has shape {tuple(t.shape)}; (M, 3) with M = {m} (one row per feature row) expected")
+        k = 3 if name in POSITION_TARGETS else 4
+        if name not in PROBE_TARGETS:
+            raise ValueError(f"unknown probe target {name!r}; known: {list(PROBE_TARGETS)}")
+        if t.dim() != 2 or t.shape != (m, k):
+            raise ValueError(f"target {name!r} has shape {tuple(t.shape)}; (M, {k}) with M = {m} (one row per feature row) expected")
     if episode.shape != (m,):
         raise ValueError(f"episode has shape {tuple(episode.shape)}; ({m},) expected (one episode id per feature row)")
     if not bool(torch.isfinite(features).all()):
@@ -156,14 +192,17 @@ def linear_probe(
     num_test: int,
     alphas: Sequence[float] = DEFAULT_ALPHAS,
 ) -> dict[str, Any]:
-    """Fit a ridge probe of ``features (M, D)`` -> each target ``(M, 3)`` and score it on held-out episodes.
+    """Fit a ridge probe of ``features (M, D)`` -> each target and score it on held-out episodes.
 
-    Features are standardised with the train episodes' mean and standard deviation; one alpha per
-    target is chosen on the validation episodes (lowest RMSE), then the train fit with it is scored
-    on the test episodes. ``features=None`` scores the train mean instead (the trivial baseline).
+    ``targets``: name (of :data:`PROBE_TARGETS`) -> ``(M, 3)`` positions or ``(M, 4)`` unit
+    quaternions. Features are standardised with the train episodes' mean and standard deviation;
+    one alpha per target is chosen on the validation episodes (lowest error), then the train fit
+    with it is scored on the test episodes. ``features=None`` scores the train mean instead (the
+    trivial baseline; for a quaternion, the normalised mean of the sign-aligned train quaternions).
 
-    Returns ``{"test": {target: rmse, "overall": rmse}, "mse": {target: mse}, "alpha": {target: a},
-    "val": {target: rmse}, "frames": {split: count}, "episodes": {split: count}}`` (metres).
+    Returns ``{"test": {target: error, "overall": rmse of the positions}, "mse": {target: error^2},
+    "alpha": {target: a}, "val": {target: error}, "frames": {split: count}, "episodes": {split:
+    count}}`` (metres; degrees for an orientation).
     """
     episode = torch.as_tensor(episode)
     if features is not None:
@@ -181,37 +220,42 @@ def linear_probe(
         x = (x - mu) / torch.where(sd > 1e-12, sd, torch.ones_like(sd))  # constant features stay 0
     for name, y in targets.items():
         y = y.double()
+        if name not in POSITION_TARGETS:  # a quaternion: every row's sign agrees with the train mean's
+            y = _align_quaternions(y, _align_quaternions(y[tr], y[tr][0]).mean(0))
         if features is None:
-            pred_te = y[tr].mean(0).expand(te.numel(), 3)
+            mean = y[tr].mean(0)
+            pred_te, pred_va = mean.expand(te.numel(), -1), mean.expand(va.numel(), -1)
             out["alpha"][name] = None
-            out["val"][name] = position_rmse(y[tr].mean(0).expand(va.numel(), 3), y[va])
+            out["val"][name] = _error(name, pred_va, y[va])
         else:
             fits = fit_ridge(x[tr], y[tr], list(alphas))
-            val = [position_rmse(f.predict(x[va]), y[va]) for f in fits]
+            val = [_error(name, f.predict(x[va]), y[va]) for f in fits]
             best = min(range(len(fits)), key=lambda i: (val[i], -fits[i].alpha))  # ties: the stronger penalty
             pred_te = fits[best].predict(x[te])
             out["alpha"][name] = fits[best].alpha
             out["val"][name] = val[best]
-        out["test"][name] = position_rmse(pred_te, y[te])
+        out["test"][name] = _error(name, pred_te, y[te])
         out["mse"][name] = out["test"][name] ** 2
-    out["test"]["overall"] = math.sqrt(sum(out["mse"].values()) / len(out["mse"]))
+    positions = [out["mse"][t] for t in targets if t in POSITION_TARGETS]
+    if positions:
+        out["test"]["overall"] = math.sqrt(sum(positions) / len(positions))
     return out
 
 
 # ----------------------------------------------------------------------------------------------
 # encoders, demo sets, the table
 # ----------------------------------------------------------------------------------------------
-def probe_encoders(checkpoint: str, seed: int = 0) -> dict[str, nn.Module]:
+def probe_encoders(checkpoint: str, seed: int = 0, readout: str = "head") -> dict[str, nn.Module]:
     """``{"checkpoint": the frozen CLAR encoder of checkpoint, "random": the same architecture
     (the checkpoint's recorded encoder config) randomly initialised from ``seed``}``, both
-    ``(B, N, 3) -> (B, D)`` (:class:`~clar_rl.policies.CLARFeature`)."""
+    ``(B, N, 3) -> (B, F)`` through the same ``readout`` (:class:`~clar_rl.policies.CLARFeature`)."""
     from clar_rl.models import CLAREncoder
     from clar_rl.policies import CLARFeature, build_encoder
 
-    trained = build_encoder("clar", checkpoint=checkpoint)
+    trained = build_encoder("clar", checkpoint=checkpoint, readout=readout)
     with torch.random.fork_rng(devices=[]):  # the caller's RNG stream is not consumed
         torch.manual_seed(seed)
-        random = CLARFeature(CLAREncoder(copy.deepcopy(trained.encoder.config)))
+        random = CLARFeature(CLAREncoder(copy.deepcopy(trained.encoder.config)), readout=readout)
     return {"checkpoint": trained, "random": random}
 
 
@@ -223,6 +267,7 @@ class ProbeConfig:
     demos: str = "data/demos"
     checkpoint: str = "assets/checkpoints/clar_small_metaworld35/step_001002"
     random_seed: int = 0
+    readout: str = "head"        # what the features are (clar_rl.policies.CLAR_READOUTS)
     episodes: int | None = None  # the first this many episodes per task; None: all stored
     num_val: int = 5
     num_test: int = 5
@@ -245,6 +290,9 @@ class ProbeConfig:
         self.feature_batch = check_int("feature_batch", self.feature_batch, low=1)
         self.random_seed = check_int("random_seed", self.random_seed, low=0)
         self.alphas = _check_alphas(self.alphas)
+        from clar_rl.policies.encoders import check_readout
+
+        check_readout(self.readout)
         if not self.checkpoint or not Path(self.checkpoint).exists():
             raise FileNotFoundError(f"checkpoint: no CLAR checkpoint at {self.checkpoint!r} (a recipes/pretrain.py step dir or run dir)")
 
@@ -266,6 +314,8 @@ def probe_task(cfg: ProbeConfig, task: str, encoders: Mapping[str, nn.Module], d
     extra = {"task": task, "episodes": E, "identity": loaded.identity, "data": loaded.digest}
     if cfg.frame_stride != 1:
         extra["frame_stride"] = cfg.frame_stride
+    if cfg.readout != "head":  # (keeps the keys of the caches made before the option)
+        extra["readout"] = cfg.readout
     out = {"mean": linear_probe(None, targets, episode, num_val=cfg.num_val, num_test=cfg.num_test)}
     for name, enc in encoders.items():
         feat = cached_features(enc, flat.get(keys.POINT_CLOUD), Path(cfg.demos) / task / "features", extra, device,
@@ -275,44 +325,60 @@ def probe_task(cfg: ProbeConfig, task: str, encoders: Mapping[str, nn.Module], d
 
 
 def _pooled(results: Mapping[str, Mapping[str, Any]], row: str, target: str) -> float:
-    """RMSE over the test frames of every task together."""
-    n = [r[row]["frames"]["test"] for r in results.values()]
+    """RMS error over the test frames of every task together (of the tasks that have the target;
+    NaN when none has it)."""
+    have = [r[row] for r in results.values() if target == "overall" or target in r[row]["mse"]]
+    if not have:
+        return float("nan")
+    n = [r["frames"]["test"] for r in have]
     if target == "overall":
-        mse = [sum(r[row]["mse"].values()) / len(r[row]["mse"]) for r in results.values()]
+        mse = [sum(r["mse"][t] for t in POSITION_TARGETS) / len(POSITION_TARGETS) for r in have]
     else:
-        mse = [r[row]["mse"][target] for r in results.values()]
+        mse = [r["mse"][target] for r in have]
     return math.sqrt(sum(a * b for a, b in zip(n, mse)) / sum(n))
 
 
 def _rows(results: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """One flat row per task and one for all tasks pooled: RMSE (m) per target and row, ratios."""
+    """One flat row per task and one for all tasks pooled: error (m; degrees for an orientation)
+    per target and row, ratios."""
     rows = []
     names = list(results) + (["all"] if len(results) > 1 else [])
     for task in names:
         row: dict[str, Any] = {"task": task}
         for enc in (*ENCODER_ROWS, "mean"):
             for tgt in (*PROBE_TARGETS, "overall"):
-                row[f"{tgt}_{enc}"] = (_pooled(results, enc, tgt) if task == "all" else results[task][enc]["test"][tgt])
+                row[f"{tgt}_{enc}"] = (_pooled(results, enc, tgt) if task == "all"
+                                       else results[task][enc]["test"].get(tgt, float("nan")))
         for tgt in (*PROBE_TARGETS, "overall"):
             row[f"{tgt}_ratio"] = row[f"{tgt}_checkpoint"] / row[f"{tgt}_random"] if row[f"{tgt}_random"] > 0 else float("nan")
         rows.append(row)
     return rows
 
 
+def _cell(target: str, value: float) -> str:
+    """cm for a position, degrees for an orientation; '-' where the task has no such target."""
+    if math.isnan(value):
+        return "-"
+    return f"{100 * value:.2f}" if target in POSITION_TARGETS else f"{value:.2f}"
+
+
 def probe_table(results: Mapping[str, Mapping[str, Any]], cfg: ProbeConfig | None = None) -> str:
-    """The Markdown table: RMSE in cm of hand and object, per encoder row, and checkpoint / random."""
-    lines = ["| task | hand: checkpoint | random | mean | object: checkpoint | random | mean | "
-             "ratio hand | ratio object | ratio overall |", "|---|---|---|---|---|---|---|---|---|---|"]
+    """The Markdown table: RMS error per target (cm; degrees for the orientation) per encoder row, and
+    checkpoint / random."""
+    cols = [f"{t}: checkpoint | random | mean" for t in PROBE_TARGETS] + [f"ratio {t}" for t in (*PROBE_TARGETS, "overall")]
+    n = 1 + 3 * len(PROBE_TARGETS) + len(PROBE_TARGETS) + 1
+    lines = ["| task | " + " | ".join(cols) + " |", "|" + "---|" * n]
     for r in _rows(results):
-        cells = [f"{100 * r[f'{t}_{e}']:.2f}" for t in PROBE_TARGETS for e in (*ENCODER_ROWS, "mean")]
-        ratios = [f"{r[f'{t}_ratio']:.2f}" for t in (*PROBE_TARGETS, "overall")]
+        cells = [_cell(t, r[f"{t}_{e}"]) for t in PROBE_TARGETS for e in (*ENCODER_ROWS, "mean")]
+        ratios = ["-" if math.isnan(r[f"{t}_ratio"]) else f"{r[f'{t}_ratio']:.2f}" for t in (*PROBE_TARGETS, "overall")]
         name = "**all tasks (pooled)**" if r["task"] == "all" else r["task"]
         lines.append(f"| {name} | " + " | ".join(cells + ratios) + " |")
-    head = ["RMS 3-D position error on held-out episodes, cm (ridge probe of frozen features; "
-            "ratio = checkpoint / random-init, target <= 0.5)."]
+    head = ["RMS error on held-out episodes: 3-D position, cm; the object's orientation (`object_rot`), degrees "
+            "(ridge probe of frozen features; ratio = checkpoint / random-init, target <= 0.5; overall: the positions)."]
     if cfg is not None:
         any_r = next(iter(results.values()))["checkpoint"]
         head.append(f"checkpoint `{cfg.checkpoint}`; random init: the same architecture, seed {cfg.random_seed}; "
+                    f"readout `{cfg.readout}`; "
                     f"episodes per task train/val/test {any_r['episodes']['train']}/{any_r['episodes']['val']}/"
                     f"{any_r['episodes']['test']}, frame stride {cfg.frame_stride}; alphas {cfg.alphas}.")
     return "\n".join(head) + "\n\n" + "\n".join(lines) + "\n"
@@ -325,7 +391,7 @@ def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
     from clar_rl.distributed import resolve_device
 
     device = resolve_device(cfg.device)
-    encoders = probe_encoders(cfg.checkpoint, cfg.random_seed)
+    encoders = probe_encoders(cfg.checkpoint, cfg.random_seed, cfg.readout)
     for e in encoders.values():
         e.to(device)
     results = {t: probe_task(cfg, t, encoders, device) for t in cfg.tasks}

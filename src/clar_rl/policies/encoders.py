@@ -25,11 +25,51 @@ from torch import nn
 from clar_rl import keys
 from clar_rl.policies.state import StateEncoder
 
-__all__ = ["ENCODER_KINDS", "NORMALIZE_MODES", "PointEncoder", "CLARFeature", "PointNetEncoder", "DP3Encoder",
-           "StateEncoder", "build_encoder", "normalize_cloud"]
+__all__ = ["ENCODER_KINDS", "NORMALIZE_MODES", "CLAR_READOUTS", "PointEncoder", "CLARFeature", "PointNetEncoder",
+           "DP3Encoder", "StateEncoder", "build_encoder", "normalize_cloud", "clar_readout"]
 
 ENCODER_KINDS = ("clar", "clar_scratch", "pointnet", "dp3", "state")
 NORMALIZE_MODES = ("none", "lift3d")
+#: what a downstream policy reads from CLAR's final tokens (:func:`clar_readout`)
+CLAR_READOUTS = ("head", "maxmean", "max", "mean", "moments")
+
+
+def check_readout(readout: str) -> str:
+    if readout not in CLAR_READOUTS:
+        raise ValueError(f"unknown CLAR readout {readout!r}; choices: {', '.join(CLAR_READOUTS)}")
+    return readout
+
+
+def clar_readout(encoder: nn.Module, tokens: torch.Tensor, net_centers: torch.Tensor, readout: str) -> torch.Tensor:
+    """The feature a policy reads from a CLAR encoder's final tokens ``(B, G, D)`` (patch centres
+    ``net_centers (B, G, 3)`` in network units):
+
+    - ``head``: ``encoder.pool`` = ``Linear(2D, F)(concat(max, mean))``, the vector pre-training's
+      contrastive heads align (F);
+    - ``maxmean``: ``concat(max_g, mean_g)`` of the tokens, before that linear layer (2D);
+    - ``max`` / ``mean``: one of the two (D);
+    - ``moments``: ``concat(mean_g t_g, mean_g t_g c_g^T)``: the tokens and their first moments
+      about the patch centres, i.e. for each channel the token-weighted mean position of the
+      patches (D + 3D): a channel that marks an object's patches carries where that object is.
+    """
+    if readout == "head":
+        return encoder.pool(tokens)
+    if readout == "maxmean":
+        return torch.cat([tokens.max(dim=1).values, tokens.mean(dim=1)], dim=-1)
+    if readout == "max":
+        return tokens.max(dim=1).values
+    if readout == "mean":
+        return tokens.mean(dim=1)
+    if readout == "moments":
+        B, G, D = tokens.shape
+        first = torch.einsum("bgd,bgk->bdk", tokens, net_centers.to(tokens.dtype)) / G
+        return torch.cat([tokens.mean(dim=1), first.reshape(B, 3 * D)], dim=-1)
+    raise ValueError(f"unknown CLAR readout {readout!r}; choices: {', '.join(CLAR_READOUTS)}")
+
+
+def readout_dim(encoder: nn.Module, readout: str) -> int:
+    D = encoder.config.trans_dim
+    return {"head": int(encoder.out_dim), "maxmean": 2 * D, "max": D, "mean": D, "moments": 4 * D}[check_readout(readout)]
 
 
 def normalize_cloud(points: torch.Tensor, mode: str = "none") -> torch.Tensor:
@@ -85,7 +125,8 @@ class PointEncoder(nn.Module):
 
 
 class CLARFeature(PointEncoder):
-    """A ``clar_rl.models.CLAREncoder`` as ``(B, N, 3) -> (B, D)`` (its pooled global feature).
+    """A ``clar_rl.models.CLAREncoder`` as ``(B, N, 3) -> (B, F)``: the ``readout`` of its final
+    tokens (:func:`clar_readout`; ``"head"``, the default: its pooled global feature).
 
     ``prepare`` is the FPS + KNN grouping (``CLAREncoder.group``), ``forward_prepared(patches,
     net_centers)`` the patch embedding, transformer and pooling. :meth:`group_index` returns the
@@ -93,10 +134,11 @@ class CLARFeature(PointEncoder):
     them gives the same tensors, bit for bit, without FPS or KNN.
     """
 
-    def __init__(self, encoder: nn.Module, normalize: str = "none") -> None:
+    def __init__(self, encoder: nn.Module, normalize: str = "none", readout: str = "head") -> None:
         super().__init__(normalize)
         self.encoder = encoder
-        self.out_dim = int(encoder.out_dim)
+        self.readout = check_readout(readout)
+        self.out_dim = readout_dim(encoder, readout)
 
     def _cloud(self, points: torch.Tensor) -> torch.Tensor:
         return normalize_cloud(points[..., :3].contiguous(), self.normalize)
@@ -116,7 +158,10 @@ class CLARFeature(PointEncoder):
 
     def forward_prepared(self, patches: torch.Tensor, net_centers: torch.Tensor) -> torch.Tensor:
         enc = self.encoder
-        return enc.pool(enc.encode(enc.embed(patches), net_centers))
+        return clar_readout(enc, enc.encode(enc.embed(patches), net_centers), net_centers, self.readout)
+
+    def extra_repr(self) -> str:
+        return ", ".join(x for x in (super().extra_repr(), f"readout={self.readout!r}" if self.readout != "head" else "") if x)
 
 
 class PointNetEncoder(PointEncoder):
@@ -157,13 +202,14 @@ class DP3Encoder(PointEncoder):
 
 
 def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "small", normalize: str = "none",
-                  state_goal: bool = True) -> nn.Module:
+                  state_goal: bool = True, readout: str = "head") -> nn.Module:
     """An encoder by name.
 
     ``clar``: CLAR from ``checkpoint`` (a ``recipes/pretrain.py`` step dir / run dir);
     ``clar_scratch``: CLAR of ``preset`` randomly initialised (the no-pre-training row);
     ``pointnet``, ``dp3``: trained from scratch; ``state``: the simulator's state instead of a cloud
     (:class:`StateEncoder`, no weights; ``state_goal``: with the goal xyz). ``normalize``: see :func:`normalize_cloud` (point encoders).
+    ``readout``: what the two CLAR kinds give from their tokens (:func:`clar_readout`); the other kinds take only ``"head"``.
     """
     from clar_rl.transforms import CLAREncode
 
@@ -171,6 +217,9 @@ def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "sm
         raise ValueError(f"unknown encoder kind {kind!r}; choices: {', '.join(ENCODER_KINDS)}")
     if normalize not in NORMALIZE_MODES:
         raise ValueError(f"unknown cloud normalisation {normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
+    check_readout(readout)
+    if readout != "head" and kind not in ("clar", "clar_scratch"):
+        raise ValueError(f"readout {readout!r} is a CLAR option; encoder kind {kind!r} takes only 'head'")
     if kind == "state":
         if normalize != "none":
             raise ValueError(f"encoder kind 'state' reads no cloud: normalize must be 'none', got {normalize!r}")
@@ -180,9 +229,9 @@ def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "sm
             raise ValueError("encoder kind 'clar' needs encoder.checkpoint (a pre-training checkpoint dir)")
         if not Path(checkpoint).exists():
             raise FileNotFoundError(f"no CLAR checkpoint at {checkpoint}")
-        return CLARFeature(CLAREncode.from_checkpoint(checkpoint).encoder, normalize)
+        return CLARFeature(CLAREncode.from_checkpoint(checkpoint).encoder, normalize, readout)
     if kind == "clar_scratch":
-        return CLARFeature(CLAREncode(preset=preset).encoder, normalize)
+        return CLARFeature(CLAREncode(preset=preset).encoder, normalize, readout)
     if kind == "pointnet":
         return PointNetEncoder(normalize=normalize)
     return DP3Encoder(normalize=normalize)

@@ -1,0 +1,351 @@
+"""Does pre-training pay? A CPU proxy in one call: :func:`run_proxy` (``recipes/experiments/pretrain_proxy.py``).
+
+1. **Pre-training at CPU scale** (skipped when ``checkpoint`` is given, so the shipped checkpoint or
+   a GPU run's is scored the same way): the disk builder's data set (:func:`clar_rl.data.pretrain.run`,
+   built once under ``out_dir``) and :func:`clar_rl.pretrain_run.run` with the ``pretrain`` overrides
+   (resumed where it stopped).
+2. **The linear probe** (:mod:`clar_rl.probe`) on held-out episodes of the proxy's demo set: hand,
+   object and goal xyz and the object's orientation, the checkpoint against a random-init encoder of
+   its own architecture and the train mean.
+3. **Behaviour cloning at CPU scale** on the same demos (one head per task, the tasks together in
+   one run, one seed, the same evaluation seeds for every row): the frozen checkpoint, the frozen
+   random-init encoder (the probe's, written once as a checkpoint, so both stages score the same
+   weights) and the ``state`` row, the ceiling of the setting.
+
+Everything is resumable and shared where it can be: the demo set, the pre-training data set, the
+random-init rows (one per architecture, readout and seed) and the state row are made once under
+``out_dir`` and reused by every variant; a variant's own outputs (its pre-training run, probe, BC
+run, ``proxy.md`` / ``proxy.json``) go to ``out_dir/variants/<name>/``. A variant's record
+(``variant.json``) fixes what the name stands for: scoring another checkpoint or readout under the
+same name is refused, naming the fields.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["ProxyConfig", "BC_ROWS", "run_proxy", "proxy_table", "write_random_init", "bc_rows_summary"]
+
+#: the behaviour-cloning rows of the proxy, in table order
+BC_ROWS = ("pretrained", "random", "state")
+
+
+def _check_mapping(name: str, value: Any) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ValueError(f"{name} must be a mapping of fields, got {value!r}")
+    return dict(value)
+
+
+@dataclass
+class ProxyConfig:
+    """The proxy's settings (``recipes/config/pretrain_proxy.yaml`` holds the same fields).
+
+    ``checkpoint``: a CLAR checkpoint to score (no pre-training); ``None``: pre-train one with
+    ``pretrain`` (:class:`~clar_rl.pretrain_config.PretrainRunConfig` fields over its defaults; its
+    ``data.path`` is the proxy's data set, built from ``data``: ``recipes/build_pretrain_data.py``
+    fields). ``demo``: :class:`~clar_rl.data.demos.DemoConfig` fields of the demo set (the probe and
+    behaviour cloning share it). ``probe``: ``num_val`` / ``num_test`` episodes and ``frame_stride``;
+    ``bc``: :class:`~clar_rl.bc.BCConfig` fields shared by every row (``rows``: which of
+    :data:`BC_ROWS` to run).
+    """
+
+    name: str = "default"
+    out_dir: str = "outputs/proxy"
+    checkpoint: str | None = None
+    readout: str = "head"
+    random_seed: int = 0
+    tasks: list[str] = field(default_factory=lambda: ["handle-pull", "hand-insert", "assembly"])
+    device: str = "cpu"
+    demo: dict[str, Any] = field(default_factory=dict)
+    data: dict[str, Any] = field(default_factory=dict)
+    pretrain: dict[str, Any] = field(default_factory=dict)
+    probe: dict[str, Any] = field(default_factory=dict)
+    bc: dict[str, Any] = field(default_factory=dict)
+    rows: list[str] = field(default_factory=lambda: list(BC_ROWS))
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        from clar_rl.data.demos import check_tasks
+        from clar_rl.policies.encoders import check_readout
+
+        if not isinstance(self.name, str) or not self.name or "/" in self.name or self.name.startswith("."):
+            raise ValueError(f"name must be a plain folder name (the variant's), got {self.name!r}")
+        self.tasks = check_tasks(self.tasks)
+        check_readout(self.readout)
+        if isinstance(self.random_seed, bool) or not isinstance(self.random_seed, int) or self.random_seed < 0:
+            raise ValueError(f"random_seed must be an integer >= 0, got {self.random_seed!r}")
+        for name in ("demo", "data", "pretrain", "probe", "bc"):
+            setattr(self, name, _check_mapping(name, getattr(self, name)))
+        unknown = sorted(set(self.probe) - {"num_val", "num_test", "frame_stride", "alphas", "feature_batch"})
+        if unknown:
+            raise ValueError(f"unknown probe fields {unknown}; valid: num_val, num_test, frame_stride, alphas, feature_batch")
+        for k in ("tasks", "demos", "run_dir", "encoder", "resume"):
+            if k in self.bc:
+                raise ValueError(f"bc.{k} is set by the proxy (tasks, demos, run dirs, encoders of each row); drop it")
+        bad = sorted(set(self.rows) - set(BC_ROWS))
+        if bad or not self.rows:
+            raise ValueError(f"rows must be a non-empty list of {list(BC_ROWS)}, got {self.rows!r}")
+        if self.checkpoint is not None:
+            if not Path(self.checkpoint).exists():
+                raise FileNotFoundError(f"checkpoint: no CLAR checkpoint at {self.checkpoint!r} (a step dir or run dir)")
+            if self.pretrain or self.data:
+                raise ValueError("checkpoint is given, so nothing is pre-trained: drop the pretrain / data overrides "
+                                 f"(got pretrain={self.pretrain}, data={self.data})")
+        # every sub-config is checked now, before anything is written
+        self.demo_config()
+        self.bc_config("state", None)
+        if self.checkpoint is None:
+            self.build_config()
+            self.pretrain_config()
+
+    # -- the sub-configs ------------------------------------------------------------------------
+    @property
+    def root(self) -> Path:
+        return Path(self.out_dir)
+
+    @property
+    def variant_dir(self) -> Path:
+        return self.root / "variants" / self.name
+
+    def demo_config(self):
+        from clar_rl.data.demos import DemoConfig
+
+        d = {"device": self.device, "backend": "cpu", **self.demo}
+        return DemoConfig(tasks=list(self.tasks), out_dir=str(self.root / "demos"), **d)
+
+    def build_config(self):
+        from clar_rl.data.pretrain_config import PretrainBuildConfig
+
+        d = {"out_dir": str(self.root / "pretrain_data"), "device": self.device, "backend": "cpu",
+             "num_threads": None, "progress": self.progress, **self.data}
+        return PretrainBuildConfig.from_dict(d)
+
+    def pretrain_config(self):
+        from clar_rl.pretrain_config import PretrainRunConfig
+
+        d = json.loads(json.dumps(self.pretrain))  # a deep copy
+        for k in ("run_dir", "resume", "device"):
+            if k in d:
+                raise ValueError(f"pretrain.{k} is set by the proxy; drop it")
+        data = d.setdefault("data", {})
+        if data.get("source", "disk") != "disk" or data.get("path") is not None:
+            raise ValueError("pretrain.data: the proxy pre-trains on its own disk data set (data.source=disk, "
+                             f"data.path set by the proxy); got {data}")
+        data["path"] = self.build_config().out_dir
+        d.update(run_dir=str(self.variant_dir / "pretrain"), device=self.device, progress=self.progress)
+        return PretrainRunConfig.from_dict(d)
+
+    def bc_config(self, row: str, checkpoint: str | None):
+        from clar_rl.bc import BCConfig, EncoderConfig
+
+        if row == "state":
+            enc = EncoderConfig(kind="state", checkpoint=None)
+        else:
+            enc = EncoderConfig(kind="clar", checkpoint=checkpoint, readout=self.readout)
+        d = {"device": self.device, "render_device": self.device, "backend": "cpu", "progress": self.progress,
+             "rerun_episodes": 0, **self.bc}
+        return BCConfig(tasks=list(self.tasks), demos=str(self.root / "demos"), encoder=enc, resume="auto",
+                        run_dir=str(self.bc_dir(row, checkpoint)), **d)
+
+    def bc_dir(self, row: str, checkpoint: str | None) -> Path:
+        if row == "pretrained":
+            return self.variant_dir / "bc"
+        if row == "state":
+            return self.root / "bc" / "state"
+        # random: shared by every variant of the same architecture, readout and seed
+        return self.root / "bc" / Path(checkpoint).name / self.readout
+
+    def identity(self) -> dict[str, Any]:
+        """What a variant's name stands for (``variant.json``)."""
+        return {"checkpoint": self.checkpoint, "readout": self.readout, "random_seed": self.random_seed,
+                "tasks": list(self.tasks), "pretrain": self.pretrain, "data": self.data}
+
+
+# ----------------------------------------------------------------------------------------------
+# the random-init encoder, as a checkpoint
+# ----------------------------------------------------------------------------------------------
+def _config_digest(config: Any) -> str:
+    return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
+
+
+def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
+    """The probe's random-init encoder of ``checkpoint``'s architecture (:func:`clar_rl.probe.probe_encoders`,
+    ``seed``) written once as a checkpoint under ``root/random_<config digest>_seed<seed>/``, so that
+    behaviour cloning loads exactly the weights the probe scored. Returns that folder (a checkpoint
+    root: loaders read its latest step)."""
+    from clar_rl.checkpoint import latest_checkpoint, save_checkpoint
+    from clar_rl.models import encoder_record
+    from clar_rl.probe import probe_encoders
+
+    random = probe_encoders(checkpoint, seed)["random"].encoder
+    out = Path(root) / f"random_{_config_digest(random.config)}_seed{seed}"
+    if latest_checkpoint(out) is not None:
+        return out
+
+    class _Holder(torch.nn.Module):  # state keys "encoder.*", as a pre-training checkpoint has them
+        def __init__(self, encoder: torch.nn.Module):
+            super().__init__()
+            self.encoder = encoder
+
+    save_checkpoint(out, model=_Holder(random), step=0, seed=seed,
+                    config={"random_init": {"seed": seed, "architecture_of": str(checkpoint)}},
+                    manifest_extra={"encoder": encoder_record(random.config)})
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the stages
+# ----------------------------------------------------------------------------------------------
+def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
+    """Build the data set (resumed) and pre-train (resumed); returns the latest checkpoint."""
+    from clar_rl.checkpoint import latest_checkpoint
+    from clar_rl.data.pretrain import run as build
+    from clar_rl.manifest import read_manifest
+    from clar_rl.pretrain_run import run as pretrain
+
+    t = time.perf_counter()
+    build(cfg.build_config())
+    timings["pretrain_data_s"] = time.perf_counter() - t
+    pcfg = cfg.pretrain_config()
+    run_dir = Path(pcfg.run_dir)
+    last = latest_checkpoint(run_dir)
+    t = time.perf_counter()
+    total = pcfg.with_device_sizes(torch.device(cfg.device))[0].optim
+    target = total.stop_at_step or total.total_steps
+    if last is None or read_manifest(last)["counts"]["step"] < target:
+        result = pretrain(dataclasses.replace(pcfg, resume=last is not None))
+        if result.interrupted:
+            raise KeyboardInterrupt(f"pre-training was interrupted at step {result.step} ({run_dir}); rerun to resume")
+        last = latest_checkpoint(run_dir)
+    timings["pretrain_s"] = time.perf_counter() - t
+    return str(last)
+
+
+def bc_rows_summary(results: dict[str, Any], tasks: list[str]) -> dict[str, Any]:
+    """Per task and pooled over the tasks: best / final success with 95 % Wilson intervals."""
+    from clar_rl.experiments.tables import _ci, _pooled
+
+    out: dict[str, Any] = {"tasks": {}}
+    for t in tasks:
+        r = results["tasks"][t]
+        out["tasks"][t] = {k: r[k] for k in ("best_success", "best_ci95", "final_success", "final_ci95", "episodes")}
+    for which in ("best", "final"):
+        m, s, n = _pooled([results], tasks, which)
+        out[which] = {"success": m, "successes": s, "rollouts": n, "ci": _ci(s, n)}
+    return out
+
+
+def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
+    """Pre-train (unless ``cfg.checkpoint``), probe and behaviour-clone; writes ``proxy.md`` /
+    ``proxy.json`` under the variant's folder. Returns ``{"table", "probe", "bc", "timings", ...}``."""
+    from clar_rl.bc import train_bc
+    from clar_rl.data.demos import collect_demos
+    from clar_rl.probe import ProbeConfig, run_probe
+    from clar_rl.store import atomic_file
+
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    vdir = cfg.variant_dir
+    record = vdir / "variant.json"
+    if record.exists():
+        stored = json.loads(record.read_text())
+        diff = sorted(k for k in set(stored) | set(cfg.identity()) if stored.get(k) != cfg.identity().get(k))
+        if diff:
+            raise ValueError(f"variant {cfg.name!r} ({vdir}) was made with other {', '.join(diff)}: "
+                             + "; ".join(f"{k}: {stored.get(k)!r} there, {cfg.identity().get(k)!r} now" for k in diff)
+                             + ". Choose another name")
+    else:
+        vdir.mkdir(parents=True, exist_ok=True)
+        with atomic_file(record) as tmp:
+            tmp.write_text(json.dumps(cfg.identity(), indent=1))
+
+    checkpoint = cfg.checkpoint or _pretrain(cfg, timings)
+    t = time.perf_counter()
+    collect_demos(cfg.demo_config(), progress=cfg.progress)
+    timings["demos_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    probe_cfg = ProbeConfig(tasks=list(cfg.tasks), demos=str(cfg.root / "demos"), checkpoint=checkpoint,
+                            random_seed=cfg.random_seed, readout=cfg.readout, device=cfg.device,
+                            out_dir=str(vdir / "probe"), progress=cfg.progress, **cfg.probe)
+    probe = run_probe(probe_cfg)
+    timings["probe_s"] = time.perf_counter() - t
+
+    random_ckpt = str(write_random_init(checkpoint, cfg.random_seed, cfg.root / "random_init"))
+    bc: dict[str, Any] = {}
+    for row in BC_ROWS:
+        if row not in cfg.rows:
+            continue
+        t = time.perf_counter()
+        ck = {"pretrained": checkpoint, "random": random_ckpt, "state": None}[row]
+        bc[row] = bc_rows_summary(train_bc(cfg.bc_config(row, ck)), list(cfg.tasks))
+        timings[f"bc_{row}_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    out = {"name": cfg.name, "checkpoint": checkpoint, "random_checkpoint": random_ckpt, "readout": cfg.readout,
+           "probe": probe["results"], "bc": bc, "timings": timings, "config": dataclasses.asdict(cfg)}
+    out["table"] = proxy_table(out, list(cfg.tasks))
+    with atomic_file(vdir / "proxy.json") as tmp:
+        tmp.write_text(json.dumps({k: v for k, v in out.items() if k != "table"}, indent=1, default=str))
+    with atomic_file(vdir / "proxy.md") as tmp:
+        tmp.write_text(out["table"])
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the table
+# ----------------------------------------------------------------------------------------------
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else float("nan")
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f}"
+
+
+def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
+    """One Markdown table: per row the pooled probe errors and the BC success per task and pooled."""
+    from clar_rl.probe import POSITION_TARGETS, PROBE_TARGETS, _pooled as probe_pooled
+
+    probe, bc = out["probe"], out["bc"]
+    targets = [t for t in PROBE_TARGETS if any(t in r["checkpoint"]["mse"] for r in probe.values())]
+    head = ["row", *[f"{t} {'cm' if t in POSITION_TARGETS else 'deg'}" for t in targets],
+            *[f"{t} best / final %" for t in tasks], "mean best % (95 % CI)", "mean final % (95 % CI)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    names = {"pretrained": "pre-trained (frozen)", "random": "random init (frozen)", "mean": "train mean", "state": "state (ceiling)"}
+    for row, probe_row in (("pretrained", "checkpoint"), ("random", "random"), ("mean", "mean"), ("state", None)):
+        cells = [names[row]]
+        for t in targets:
+            if probe_row is None:
+                cells.append("-")
+                continue
+            v = probe_pooled(probe, probe_row, t)
+            cells.append(f"{100 * v:.2f}" if t in POSITION_TARGETS else f"{v:.2f}")
+        b = bc.get(row)
+        for t in tasks:
+            cells.append(f"{_pct(b['tasks'][t]['best_success'])} / {_pct(b['tasks'][t]['final_success'])}" if b else "-")
+        for which in ("best", "final"):
+            cells.append(f"{100 * b[which]['success']:.1f} ({b[which]['ci']})" if b else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    ratios = {t: _ratio(probe_pooled(probe, "checkpoint", t), probe_pooled(probe, "random", t)) for t in targets}
+    notes = [f"Variant `{out['name']}`: checkpoint `{out['checkpoint']}`, readout `{out['readout']}`; random init: "
+             f"`{out['random_checkpoint']}`.",
+             "Probe: RMS error on held-out episodes, pooled over the tasks (ridge probe of frozen features); ratio "
+             "pre-trained / random: " + ", ".join(f"{t} {r:.2f}" for t, r in ratios.items()) + " (target <= 0.5 for object and goal)."]
+    if "pretrained" in bc and "random" in bc:
+        p, r = bc["pretrained"], bc["random"]
+        for which in ("best", "final"):
+            gap = 100 * (p[which]["success"] - r[which]["success"])
+            notes.append(f"BC {which}: pre-trained - random = {gap:+.1f} points (target >= +15 with intervals apart: "
+                         f"{p[which]['ci']} vs {r[which]['ci']}).")
+    notes.append("Wall clock (s): " + ", ".join(f"{k} {v:.0f}" for k, v in out["timings"].items()))
+    return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"

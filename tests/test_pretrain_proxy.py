@@ -1,0 +1,145 @@
+"""The pre-training proxy (clar_rl.experiments.pretrain_proxy): end to end at tiny size (pre-training,
+probe, three BC rows), resumed from its outputs, a given checkpoint scored without pre-training,
+the random-init checkpoint equal to the probe's encoder, the readouts, and configs refused naming
+the field."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "assets" / "checkpoints" / "clar_small_metaworld35" / "step_001002"
+
+
+def _cfg(out: Path, *overrides: str):
+    from hydra import compose, initialize_config_dir
+
+    sys.path.insert(0, str(REPO / "recipes" / "experiments"))
+    import pretrain_proxy as recipe  # recipes/experiments/pretrain_proxy.py
+
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
+        cfg = compose("pretrain_proxy_tiny", overrides=[f"out_dir={out}", *overrides])
+    return recipe, cfg
+
+
+def test_proxy_end_to_end_then_resumed_and_a_given_checkpoint(tmp_path, monkeypatch):
+    from clar_rl.models import CLAREncoder
+    from clar_rl.probe import probe_encoders
+
+    out = tmp_path / "proxy"
+    recipe, cfg = _cfg(out)
+    res = recipe.main(cfg)
+    vdir = out / "variants" / "default"
+    # pre-trained at the configured size, on the proxy's own data set
+    assert Path(res["checkpoint"]).name == "step_000003"
+    assert (out / "pretrain_data" / "manifest.json").exists()
+    # the table: the four rows, probe errors of every position target, BC per task and pooled
+    md = (vdir / "proxy.md").read_text()
+    assert md == res["table"]
+    for row in ("pre-trained (frozen)", "random init (frozen)", "train mean", "state (ceiling)"):
+        assert f"| {row} |" in md
+    for col in ("hand cm", "object cm", "goal cm", "reach best / final %", "handle-press best / final %"):
+        assert col in md
+    saved = json.loads((vdir / "proxy.json").read_text())
+    assert set(saved["bc"]) == {"pretrained", "random", "state"}
+    for row in saved["bc"].values():  # every row evaluated on the same number of rollouts
+        assert row["best"]["rollouts"] == row["final"]["rollouts"] == 2 * 2
+    for target in ("hand", "object", "goal"):
+        for row in ("checkpoint", "random", "mean"):
+            assert saved["probe"]["reach"][row]["test"][target] > 0
+    # BC's random row loads exactly the probe's random-init encoder
+    random = CLAREncoder.from_checkpoint(res["random_checkpoint"])
+    ref = probe_encoders(res["checkpoint"], seed=0)["random"].encoder
+    assert all(torch.equal(a, b) for a, b in zip(random.state_dict().values(), ref.state_dict().values()))
+    bc_random = json.loads((out / "bc" / Path(res["random_checkpoint"]).name / "head" / "run.json").read_text())
+    assert bc_random["identity"]["encoder.checkpoint"] == res["random_checkpoint"]
+    # every BC row used the same evaluation seeds
+    seeds = {r: json.loads(Path(p, "results.json").read_text())["tasks"]["reach"]["eval_seeds"]
+             for r, p in (("pre", vdir / "bc"), ("state", out / "bc" / "state"))}
+    assert seeds["pre"] == seeds["state"]
+
+    # a rerun trains nothing: pre-training, features and BC runs are read back
+    import clar_rl.bc as bc
+    import clar_rl.pretrain_run as pretrain_run
+
+    def boom(*a, **k):
+        raise AssertionError("recomputed although complete")
+
+    monkeypatch.setattr(pretrain_run, "run", boom)
+    monkeypatch.setattr(bc, "_train", boom)
+    again = recipe.main(cfg)
+    assert json.loads(json.dumps(again["bc"])) == json.loads(json.dumps(res["bc"]))
+    assert again["probe"] == res["probe"]
+    monkeypatch.undo()
+
+    # a given checkpoint is scored without pre-training; the shared rows (state, demos) are reused
+    _, cfg2 = _cfg(out, "name=shipped", f"checkpoint={SHIPPED}", "~data", "~pretrain", "rows=[pretrained]")
+    monkeypatch.setattr(pretrain_run, "run", boom)
+    res2 = recipe.main(cfg2)
+    assert res2["checkpoint"] == str(SHIPPED) and set(res2["bc"]) == {"pretrained"}
+    assert "pretrain_s" not in res2["timings"]
+    # the same name for another checkpoint is refused, naming the field
+    _, cfg3 = _cfg(out, "name=shipped", f"checkpoint={res['checkpoint']}", "~data", "~pretrain", "rows=[pretrained]")
+    with pytest.raises(ValueError, match=r"variant 'shipped' .* other checkpoint"):
+        recipe.main(cfg3)
+
+
+def test_readouts_shapes_and_values():
+    from clar_rl.models import CLAREncoder, CLAREncoderConfig
+    from clar_rl.policies import CLARFeature, build_encoder
+    from clar_rl.policies.encoders import clar_readout
+
+    torch.manual_seed(0)
+    enc = CLAREncoder(CLAREncoderConfig.preset("tiny")).eval()
+    D = enc.config.trans_dim
+    tokens, centers = torch.randn(2, 16, D), torch.randn(2, 16, 3)
+    assert torch.equal(clar_readout(enc, tokens, centers, "head"), enc.pool(tokens))
+    mm = clar_readout(enc, tokens, centers, "maxmean")
+    assert torch.equal(mm, torch.cat([tokens.amax(1), tokens.mean(1)], -1))
+    m = clar_readout(enc, tokens, centers, "moments")
+    assert m.shape == (2, 4 * D)
+    # the first moments: channel d's token-weighted mean of the patch centres, (d, xyz) row-major
+    d = 5
+    ref = (tokens[0, :, d, None] * centers[0]).mean(0)
+    assert torch.allclose(m[0, D + 3 * d: D + 3 * d + 3], ref, atol=1e-6)
+    points = torch.rand(3, 64, 3)
+    for readout, dim in (("head", enc.out_dim), ("maxmean", 2 * D), ("max", D), ("mean", D), ("moments", 4 * D)):
+        f = CLARFeature(enc, readout=readout)
+        assert f.out_dim == dim and f(points).shape == (3, dim)
+    with pytest.raises(ValueError, match=r"unknown CLAR readout 'cls'; choices: head, maxmean"):
+        CLARFeature(enc, readout="cls")
+    with pytest.raises(ValueError, match=r"readout 'mean' is a CLAR option; encoder kind 'pointnet'"):
+        build_encoder("pointnet", readout="mean")
+
+
+def test_bc_config_readout_is_checked_and_part_of_the_identity():
+    from clar_rl.bc import BCConfig
+
+    with pytest.raises(ValueError, match=r"unknown encoder.readout 'cls'; choices: head, maxmean, max, mean, moments"):
+        BCConfig(encoder={"kind": "clar", "readout": "cls"})
+    with pytest.raises(ValueError, match=r"encoder.readout='mean' reads CLAR tokens: it needs encoder.kind clar"):
+        BCConfig(encoder={"kind": "state", "checkpoint": None, "readout": "mean"})
+    assert "encoder.readout" not in BCConfig().identity()  # runs made before the option keep their identity
+    assert BCConfig(encoder={"kind": "clar", "readout": "moments"}).identity()["encoder.readout"] == "moments"
+
+
+def test_proxy_config_names_the_bad_field(tmp_path):
+    from clar_rl.experiments.pretrain_proxy import ProxyConfig
+
+    with pytest.raises(ValueError, match=r"rows must be a non-empty list of \['pretrained', 'random', 'state'\]"):
+        ProxyConfig(out_dir=str(tmp_path), rows=["best"])
+    with pytest.raises(ValueError, match=r"bc.encoder is set by the proxy"):
+        ProxyConfig(out_dir=str(tmp_path), bc={"encoder": {"kind": "dp3"}})
+    with pytest.raises(ValueError, match=r"checkpoint is given, so nothing is pre-trained: drop the pretrain"):
+        ProxyConfig(out_dir=str(tmp_path), checkpoint=str(SHIPPED), pretrain={"optim": {"total_steps": 5}})
+    with pytest.raises(ValueError, match=r"unknown pre-training config field optim.steps"):
+        ProxyConfig(out_dir=str(tmp_path), pretrain={"optim": {"steps": 5}})
+    with pytest.raises(FileNotFoundError, match=r"checkpoint: no CLAR checkpoint"):
+        ProxyConfig(out_dir=str(tmp_path), checkpoint=str(tmp_path / "none"))
+    with pytest.raises(ValueError, match=r"unknown probe fields \['stride'\]"):
+        ProxyConfig(out_dir=str(tmp_path), checkpoint=str(SHIPPED), probe={"stride": 2})
