@@ -131,7 +131,7 @@ def test_bc_config_readout_is_checked_and_part_of_the_identity():
 def test_proxy_config_names_the_bad_field(tmp_path):
     from clar_rl.experiments.pretrain_proxy import ProxyConfig
 
-    with pytest.raises(ValueError, match=r"rows must be a non-empty list of \['pretrained', 'random', 'state'\]"):
+    with pytest.raises(ValueError, match=r"rows must be a list of \['pretrained', 'random', 'state'\] \(empty: the probe only\)"):
         ProxyConfig(out_dir=str(tmp_path), rows=["best"])
     with pytest.raises(ValueError, match=r"bc.encoder is set by the proxy"):
         ProxyConfig(out_dir=str(tmp_path), bc={"encoder": {"kind": "dp3"}})
@@ -143,3 +143,39 @@ def test_proxy_config_names_the_bad_field(tmp_path):
         ProxyConfig(out_dir=str(tmp_path), checkpoint=str(tmp_path / "none"))
     with pytest.raises(ValueError, match=r"unknown probe fields \['stride'\]"):
         ProxyConfig(out_dir=str(tmp_path), checkpoint=str(SHIPPED), probe={"stride": 2})
+
+
+def test_layout_loss_is_the_chamfer_of_the_global_features_decoding_and_reaches_the_pooled_feature():
+    from tensordict import TensorDict
+
+    from clar_rl import keys
+    from clar_rl.models import CLARPretrainConfig, CLARPretrainer, CLAREncoderConfig
+    from clar_rl.ops.chamfer import chamfer_l2
+
+    torch.manual_seed(0)
+    cfg = CLARPretrainConfig(use_global=False, use_local=False, layout_weight=2.0, layout_points=8)
+    pre = CLARPretrainer(cfg, CLAREncoderConfig.preset("tiny")).train()
+    g = torch.Generator().manual_seed(0)
+    batch = TensorDict({keys.POINT_CLOUD: torch.rand(3, 128, 3, generator=g)}, [3])
+    out = pre(batch, generator=torch.Generator().manual_seed(1))
+    # the loss is the Chamfer distance of the head's points to the cloud's patch centres
+    enc = pre.encoder.eval()
+    pre.eval()
+    out_eval = pre(batch, generator=torch.Generator().manual_seed(1))
+    centers, patches, net = enc.group(batch[keys.POINT_CLOUD])
+    pred = pre.layout_head(enc.pool(enc.encode(enc.embed(patches), net)))
+    assert pred.shape == (3, 8, 3)
+    torch.testing.assert_close(out_eval["loss_layout"], chamfer_l2(pred, net).mean())
+    torch.testing.assert_close(out_eval["loss"], 1.5 * out_eval["loss_mae"] + 2.0 * out_eval["loss_layout"])
+    # it trains the pooled feature's linear layer, which the MAE loss alone never reaches
+    pre.train()
+    out["loss_layout"].backward()
+    assert pre.encoder.head.weight.grad is not None and (pre.encoder.head.weight.grad != 0).any()
+    pre.zero_grad(set_to_none=True)
+    pre(batch, generator=torch.Generator().manual_seed(1))["loss_mae"].backward()
+    assert pre.encoder.head.weight.grad is None
+    # off by default: no head, no loss key (earlier checkpoints and loss logs unchanged)
+    plain = CLARPretrainer(CLARPretrainConfig(use_global=False, use_local=False), CLAREncoderConfig.preset("tiny"))
+    assert plain.layout_head is None and "loss_layout" not in plain(batch).keys()
+    with pytest.raises(ValueError, match=r"layout_weight must be a finite number >= 0"):
+        CLARPretrainConfig(layout_weight=-1.0)

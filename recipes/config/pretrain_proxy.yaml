@@ -34,8 +34,8 @@ data:                       # recipes/build_pretrain_data.py fields (out_dir: ${
 pretrain:                   # recipes/config/pretrain.yaml's tree over its defaults (data.path, run_dir, device: the proxy's)
   model: {preset: small}
   teacher: {image: scratch, text: precomputed, text_checkpoint: assets/minilm_task_descriptions.pt}
-  optim: {total_steps: 600, warmup_steps: 30, batch_size: 32}
-  checkpoint: {every_n_steps: 100, keep_last: 2}
+  optim: {total_steps: 300, warmup_steps: 15, batch_size: 32}   # ~8.4 CPU-s a step (small, full objective)
+  checkpoint: {every_n_steps: 50, keep_last: 2}
   log_every_n_steps: 25
 
 probe:                      # clar_rl.probe.ProbeConfig fields

@@ -56,7 +56,7 @@ class ProxyConfig:
     fields). ``demo``: :class:`~clar_rl.data.demos.DemoConfig` fields of the demo set (the probe and
     behaviour cloning share it). ``probe``: ``num_val`` / ``num_test`` episodes and ``frame_stride``;
     ``bc``: :class:`~clar_rl.bc.BCConfig` fields shared by every row (``rows``: which of
-    :data:`BC_ROWS` to run).
+    :data:`BC_ROWS` to run; empty: the probe only, a quick screen).
     """
 
     name: str = "default"
@@ -93,8 +93,8 @@ class ProxyConfig:
             if k in self.bc:
                 raise ValueError(f"bc.{k} is set by the proxy (tasks, demos, run dirs, encoders of each row); drop it")
         bad = sorted(set(self.rows) - set(BC_ROWS))
-        if bad or not self.rows:
-            raise ValueError(f"rows must be a non-empty list of {list(BC_ROWS)}, got {self.rows!r}")
+        if bad or isinstance(self.rows, str):
+            raise ValueError(f"rows must be a list of {list(BC_ROWS)} (empty: the probe only), got {self.rows!r}")
         if self.checkpoint is not None:
             if not Path(self.checkpoint).exists():
                 raise FileNotFoundError(f"checkpoint: no CLAR checkpoint at {self.checkpoint!r} (a step dir or run dir)")
@@ -281,7 +281,7 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
     probe = run_probe(probe_cfg)
     timings["probe_s"] = time.perf_counter() - t
 
-    random_ckpt = str(write_random_init(checkpoint, cfg.random_seed, cfg.root / "random_init"))
+    random_ckpt = str(write_random_init(checkpoint, cfg.random_seed, cfg.root / "random_init")) if "random" in cfg.rows else None
     bc: dict[str, Any] = {}
     for row in BC_ROWS:
         if row not in cfg.rows:
@@ -338,7 +338,8 @@ def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     ratios = {t: _ratio(probe_pooled(probe, "checkpoint", t), probe_pooled(probe, "random", t)) for t in targets}
     notes = [f"Variant `{out['name']}`: checkpoint `{out['checkpoint']}`, readout `{out['readout']}`; random init: "
-             f"`{out['random_checkpoint']}`.",
+             f"the same architecture, seed {out['config']['random_seed']}"
+             + (f" (`{out['random_checkpoint']}`)." if out["random_checkpoint"] else "."),
              "Probe: RMS error on held-out episodes, pooled over the tasks (ridge probe of frozen features); ratio "
              "pre-trained / random: " + ", ".join(f"{t} {r:.2f}" for t, r in ratios.items()) + " (target <= 0.5 for object and goal)."]
     if "pretrained" in bc and "random" in bc:

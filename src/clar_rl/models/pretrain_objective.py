@@ -11,7 +11,9 @@ frozen 2D image / text teachers, and local (patch-to-pixel) alignment through de
 3. ``DeformableSampler`` + ``patch_view_validity``: the local alignment of the paper
    (Sec. "Adaptive Fine-Grained Cross-Modal Alignment"; in ``clar_rl.models.local_alignment``).
 4. ``CLARPretrainer``: ``L = alpha L_mae + beta L_PI + gamma L_PT + theta L_local``
-   (alpha=1.5, beta=gamma=theta=0.5 as in the paper), with ablation switches.
+   (alpha=1.5, beta=gamma=theta=0.5 as in the paper), with ablation switches; optionally
+   ``+ layout_weight L_layout`` (not in the paper, off by default): the global feature (the vector a
+   policy reads) decodes the cloud's coarse layout, its patch centres (``LayoutHead``).
 
 Shapes: B batch, N points, G groups (patches), K points per group, D width, V views.
 Units: world metres (the cloud is in the robot/world frame, see ``docs/CONTRACTS.md``).
@@ -130,6 +132,18 @@ class MAEDecoder(nn.Module):
         return self.head(x).reshape(B * M, self.group_size, 3)
 
 
+class LayoutHead(nn.Module):
+    """Global feature (B, F) -> (B, P, 3) points: Linear-GELU-Linear (the coarse layout of the cloud)."""
+
+    def __init__(self, in_dim: int, num_points: int, hidden: int = 512):
+        super().__init__()
+        self.num_points = num_points
+        self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, 3 * num_points))
+
+    def forward(self, feature: torch.Tensor) -> torch.Tensor:
+        return self.mlp(feature).view(feature.shape[0], self.num_points, 3)
+
+
 # --------------------------------------------------------------------------------------------------
 # Pre-trainer
 # --------------------------------------------------------------------------------------------------
@@ -157,6 +171,12 @@ class CLARPretrainConfig:
         its scene's other parts, which is the fine-grained signal the loss is for). The paper does
         not say which; "batch" is the default (the earlier checkpoints' objective).
     logit_scale_init: log(1/tau) at init; shared_logit_scale: one scale for all three losses.
+    layout_weight: weight of L_layout (0: off, the paper's objective): an MLP from the global
+        feature of the full pass predicts ``layout_points`` points (None: the encoder's
+        ``num_groups``), scored by the L2 Chamfer distance to the cloud's patch centres (network
+        units). Not in the paper: MAE reconstructs centre-relative patches whose centres the decoder
+        is given, so it never asks the global feature where anything is; this term does.
+    layout_hidden: the layout MLP's hidden width.
     """
 
     mask_ratio: float = 0.6
@@ -181,6 +201,9 @@ class CLARPretrainConfig:
     local_negatives: str = "batch"
     logit_scale_init: float = LOGIT_SCALE_INIT
     shared_logit_scale: bool = True
+    layout_weight: float = 0.0
+    layout_points: int | None = None
+    layout_hidden: int = 512
 
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None) -> CLARPretrainConfig:
@@ -194,6 +217,12 @@ class CLARPretrainConfig:
     def __post_init__(self) -> None:
         if self.local_negatives not in LOCAL_NEGATIVES:
             raise ValueError(f"local_negatives must be one of {list(LOCAL_NEGATIVES)}, got {self.local_negatives!r}")
+        if isinstance(self.layout_weight, bool) or not isinstance(self.layout_weight, (int, float)) \
+                or not 0 <= self.layout_weight < math.inf:
+            raise ValueError(f"layout_weight must be a finite number >= 0 (0: off), got {self.layout_weight!r}")
+        for name, v in (("layout_points", self.layout_points), ("layout_hidden", self.layout_hidden)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"{name} must be an integer >= 1{' or null' if name == 'layout_points' else ''}, got {v!r}")
 
 
 LOCAL_NEGATIVES = ("batch", "sample")
@@ -275,9 +304,11 @@ class CLARPretrainer(nn.Module):
             self.local_head = nn.Linear(ecfg.trans_dim, config.local_dim or self.local_sampler.embed_dim)
         else:
             self.local_sampler = self.local_head = None
-        for m in (self.image_head, self.text_head, self.local_head):
+        self.layout_head = (LayoutHead(F_, config.layout_points or ecfg.num_groups, config.layout_hidden)
+                            if config.layout_weight > 0 else None)
+        for m in (self.image_head, self.text_head, self.local_head, self.layout_head):
             if m is not None:
-                _init_weights(m)
+                m.apply(_init_weights)
         n_scales = 1 if config.shared_logit_scale else 3
         self.logit_scales = nn.ModuleList([LogitScale(config.logit_scale_init) for _ in range(n_scales)])
         self.register_buffer("task_text_features", None)
@@ -513,8 +544,14 @@ class CLARPretrainer(nn.Module):
             out["loss_mae"] = self.mae_loss(visible, patches, net_centers, mask)["loss"]
 
         use_pt = c.use_global and self.text_head is not None
-        if c.use_global or c.use_local:
+        if self.layout_head is not None:
             full = enc.encode(tokens, net_centers)
+            pred = self.layout_head(enc.pool(full))
+            with _no_autocast(pred.device):
+                out["loss_layout"] = ops_chamfer.chamfer_l2(pred.float(), net_centers.float()).mean()
+        if c.use_global or c.use_local:
+            if self.layout_head is None:
+                full = enc.encode(tokens, net_centers)
             V = batch.get((keys.VIEWS, keys.INTRINSICS)).shape[1]
             view = self.choose_views(B, V, points.device, generator)
             glob_i, fmap, uv_scale = self.image_outputs(batch, view)
@@ -556,6 +593,7 @@ class CLARPretrainer(nn.Module):
             + (c.beta * out["loss_pi"] if c.use_global else zero)
             + (c.gamma * out["loss_pt"] if use_pt else zero)
             + (c.theta * out["loss_local"] if c.use_local else zero)
+            + (c.layout_weight * out["loss_layout"] if self.layout_head is not None else zero)
         )
         out["logit_scale"] = self.logit_scale(0).detach()
         return TensorDict(out, batch_size=[])
@@ -611,6 +649,7 @@ __all__ = [
     "CLARPretrainConfig",
     "CLARPretrainer",
     "DeformableSampler",
+    "LayoutHead",
     "LogitScale",
     "MAEDecoder",
     "build_pretrainer",
