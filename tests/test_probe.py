@@ -115,11 +115,41 @@ def test_probe_config_names_the_bad_field(tmp_path):
         ProbeConfig(tasks=[], checkpoint=str(CHECKPOINT))
 
 
-def test_targets_are_the_hand_and_first_object_columns_of_the_state():
+def test_targets_are_the_hand_object_goal_and_object_quaternion_columns_of_the_state():
     state = torch.arange(2 * 39, dtype=torch.float32).reshape(2, 39)
     t = probe_targets(state)
     assert t["hand"].tolist() == [[0, 1, 2], [39, 40, 41]]
     assert t["object"].tolist() == [[4, 5, 6], [43, 44, 45]]
+    assert t["goal"].tolist() == [[36, 37, 38], [75, 76, 77]]
+    assert "object_rot" not in t  # columns 7:11 are not unit quaternions here (MetaWorld writes zeros for some tasks)
+    state[:, 7:11] = torch.tensor([0.0, 0.6, 0.0, 0.8])
+    torch.testing.assert_close(probe_targets(state)["object_rot"], torch.tensor([[0.0, 0.6, 0.0, 0.8]] * 2, dtype=torch.float64))
+
+
+def test_rotation_error_is_the_angle_between_quaternions_whatever_their_sign_and_length():
+    from clar_rl.probe import rotation_rms_deg
+
+    half = math.radians(10.0) / 2
+    q = torch.tensor([[math.cos(half), 0.0, 0.0, math.sin(half)]], dtype=torch.float64)  # 10 degrees about z
+    ident = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    assert rotation_rms_deg(ident, q) == pytest.approx(10.0)
+    assert rotation_rms_deg(-3.0 * ident, q) == pytest.approx(10.0)  # -q is the same rotation; length is ignored
+    assert rotation_rms_deg(torch.cat([q, ident]), torch.cat([ident, ident])) == pytest.approx(math.sqrt(50.0))
+
+
+def test_probe_scores_an_orientation_in_degrees_and_keeps_it_out_of_the_overall_position_error():
+    g = torch.Generator().manual_seed(3)
+    episode = _episodes(8, 20)
+    angle = torch.rand(episode.numel(), generator=g, dtype=torch.float64) * 0.6
+    quat = torch.stack([torch.cos(angle / 2), 0 * angle, 0 * angle, torch.sin(angle / 2)], -1)
+    quat[::2] *= -1  # mixed signs: the probe aligns them to the train mean first
+    feats = torch.stack([torch.cos(angle / 2), torch.sin(angle / 2)], -1).float()
+    hand = torch.randn(episode.numel(), 3, generator=g, dtype=torch.float64)
+    r = linear_probe(feats, {"hand": hand, "object_rot": quat}, episode, num_val=2, num_test=2, alphas=[1e-10])
+    assert r["test"]["object_rot"] < 1e-2  # degrees: an exact linear map of the aligned quaternion
+    assert r["test"]["overall"] == pytest.approx(r["test"]["hand"])
+    mean = linear_probe(None, {"hand": hand, "object_rot": quat}, episode, num_val=2, num_test=2)
+    assert 5.0 < mean["test"]["object_rot"] < 20.0  # angles spread over 0-34 degrees around the mean
 
 
 def test_random_encoder_has_the_checkpoints_architecture_and_not_its_weights():
