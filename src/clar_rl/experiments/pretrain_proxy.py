@@ -26,6 +26,7 @@ import dataclasses
 import hashlib
 import json
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -213,22 +214,31 @@ def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
     from clar_rl.manifest import read_manifest
     from clar_rl.pretrain_run import run as pretrain
 
-    t = time.perf_counter()
-    build(cfg.build_config())
-    timings["pretrain_data_s"] = time.perf_counter() - t
+    with _timed(timings, "pretrain_data"):
+        build(cfg.build_config())
     pcfg = cfg.pretrain_config()
     run_dir = Path(pcfg.run_dir)
     last = latest_checkpoint(run_dir)
-    t = time.perf_counter()
     total = pcfg.with_device_sizes(torch.device(cfg.device))[0].optim
     target = total.stop_at_step or total.total_steps
     if last is None or read_manifest(last)["counts"]["step"] < target:
-        result = pretrain(dataclasses.replace(pcfg, resume=last is not None))
+        with _timed(timings, "pretrain"):
+            result = pretrain(dataclasses.replace(pcfg, resume=last is not None))
         if result.interrupted:
             raise KeyboardInterrupt(f"pre-training was interrupted at step {result.step} ({run_dir}); rerun to resume")
         last = latest_checkpoint(run_dir)
-    timings["pretrain_s"] = time.perf_counter() - t
     return str(last)
+
+
+@contextmanager
+def _timed(timings: dict[str, float], stage: str):
+    """``timings[stage_s]``: wall clock; ``timings[stage_cpu_s]``: this process's CPU time (user +
+    system, all its threads), which a busy machine inflates far less than the wall clock."""
+    t, c = time.perf_counter(), time.process_time()
+    try:
+        yield
+    finally:
+        timings[f"{stage}_s"], timings[f"{stage}_cpu_s"] = time.perf_counter() - t, time.process_time() - c
 
 
 def bc_rows_summary(results: dict[str, Any], tasks: list[str]) -> dict[str, Any]:
@@ -253,7 +263,7 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
     from clar_rl.probe import ProbeConfig, run_probe
     from clar_rl.store import atomic_file
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
     vdir = cfg.variant_dir
     record = vdir / "variant.json"
@@ -270,27 +280,24 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
             tmp.write_text(json.dumps(cfg.identity(), indent=1))
 
     checkpoint = cfg.checkpoint or _pretrain(cfg, timings)
-    t = time.perf_counter()
-    collect_demos(cfg.demo_config(), progress=cfg.progress)
-    timings["demos_s"] = time.perf_counter() - t
+    with _timed(timings, "demos"):
+        collect_demos(cfg.demo_config(), progress=cfg.progress)
 
-    t = time.perf_counter()
     probe_cfg = ProbeConfig(tasks=list(cfg.tasks), demos=str(cfg.root / "demos"), checkpoint=checkpoint,
                             random_seed=cfg.random_seed, readout=cfg.readout, device=cfg.device,
                             out_dir=str(vdir / "probe"), progress=cfg.progress, **cfg.probe)
-    probe = run_probe(probe_cfg)
-    timings["probe_s"] = time.perf_counter() - t
+    with _timed(timings, "probe"):
+        probe = run_probe(probe_cfg)
 
     random_ckpt = str(write_random_init(checkpoint, cfg.random_seed, cfg.root / "random_init")) if "random" in cfg.rows else None
     bc: dict[str, Any] = {}
     for row in BC_ROWS:
         if row not in cfg.rows:
             continue
-        t = time.perf_counter()
         ck = {"pretrained": checkpoint, "random": random_ckpt, "state": None}[row]
-        bc[row] = bc_rows_summary(train_bc(cfg.bc_config(row, ck)), list(cfg.tasks))
-        timings[f"bc_{row}_s"] = time.perf_counter() - t
-    timings["total_s"] = time.perf_counter() - t0
+        with _timed(timings, f"bc_{row}"):
+            bc[row] = bc_rows_summary(train_bc(cfg.bc_config(row, ck)), list(cfg.tasks))
+    timings["total_s"], timings["total_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
     out = {"name": cfg.name, "checkpoint": checkpoint, "random_checkpoint": random_ckpt, "readout": cfg.readout,
            "probe": probe["results"], "bc": bc, "timings": timings, "config": dataclasses.asdict(cfg)}
     out["table"] = proxy_table(out, list(cfg.tasks))
@@ -348,5 +355,5 @@ def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
             gap = 100 * (p[which]["success"] - r[which]["success"])
             notes.append(f"BC {which}: pre-trained - random = {gap:+.1f} points (target >= +15 with intervals apart: "
                          f"{p[which]['ci']} vs {r[which]['ci']}).")
-    notes.append("Wall clock (s): " + ", ".join(f"{k} {v:.0f}" for k, v in out["timings"].items()))
+    notes.append("Seconds (`_s` wall clock, `_cpu_s` this process's CPU time): " + ", ".join(f"{k} {v:.0f}" for k, v in out["timings"].items()))
     return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
