@@ -62,6 +62,14 @@ def test_proxy_end_to_end_then_resumed_and_a_given_checkpoint(tmp_path, monkeypa
     seeds = {r: json.loads(Path(p, "results.json").read_text())["tasks"]["reach"]["eval_seeds"]
              for r, p in (("pre", vdir / "bc"), ("state", out / "bc" / "state"))}
     assert seeds["pre"] == seeds["state"]
+    # the evaluation horizons come from the demos' slowest expert, are recorded in each run and printed
+    assert set(res["eval_task_steps"]) == {"reach", "handle-press"}
+    for t, h in res["eval_task_steps"].items():
+        e = res["expert_steps"][t]
+        assert h == (10 if e["never"] or e["max"] < 0 else min(10, -(-3 * (e["max"] + 1) // 2)))
+        assert bc_random["identity"]["eval_task_steps"][t] == h
+    assert bc_random["identity"]["frame_stride"] == 2 and bc_random["identity"]["frames_after_success"] == 10
+    assert "evaluation horizon per task" in md and "BC stage seconds" in md and "eval_s" in md
 
     # a rerun trains nothing: pre-training, features and BC runs are read back
     import clar_rl.bc as bc
@@ -179,3 +187,63 @@ def test_layout_loss_is_the_chamfer_of_the_global_features_decoding_and_reaches_
     assert plain.layout_head is None and "loss_layout" not in plain(batch).keys()
     with pytest.raises(ValueError, match=r"layout_weight must be a finite number >= 0"):
         CLARPretrainConfig(layout_weight=-1.0)
+
+
+def test_frame_mask_keeps_every_kth_frame_up_to_the_first_success_plus_margin():
+    from clar_rl.bc_data import frame_mask
+
+    success = torch.zeros(3, 10, dtype=torch.bool)
+    success[0, 4:] = True  # first success at 4
+    success[1, 8] = True   # at 8
+    keep = frame_mask(success, stride=2, after_success=2)
+    assert keep[0].nonzero().squeeze(1).tolist() == [0, 2, 4, 6]
+    assert keep[1].nonzero().squeeze(1).tolist() == [0, 2, 4, 6, 8]
+    assert keep[2].nonzero().squeeze(1).tolist() == [0, 2, 4, 6, 8]  # never succeeds: every 2nd frame
+    assert frame_mask(success) is None
+    assert frame_mask(success, after_success=0)[0].tolist() == [True] * 5 + [False] * 5
+
+
+def test_rollout_skipping_finished_slots_gives_the_full_batchs_outcome_and_a_state_pool_renders_nothing():
+    from clar_rl import keys
+    from clar_rl.rollout import TaskPool, eval_seeds
+
+    def policy(td):  # reads the cloud and the state, row by row: to the goal, nudged by the cloud
+        st, rs, pc = td.get(keys.STATE), td.get(keys.ROBOT_STATE), td.get(keys.POINT_CLOUD)
+        a = torch.tanh((st[:, 36:39] - rs[:, :3]) * 10) + 0.05 * torch.tanh(pc.mean(1) * 10)
+        td.set("action", torch.cat([a, torch.ones(len(rs), 1)], -1).clamp(-1, 1).float())
+        return td
+
+    tasks = ["reach"] * 3 + ["handle-press"] * 2
+    seeds = eval_seeds("reach", 3) + eval_seeds("handle-press", 2)
+    with TaskPool(tasks, height=32, width=32, num_points=128, max_steps=40, device="cpu", backend="cpu") as pool:
+        runs = [pool.rollout(policy, seeds, 40, slot_steps=[40, 40, 40, 20, 20], skip_finished=skip,
+                             stop_when_all_succeeded=True) for skip in (False, True)]
+        with pytest.raises(ValueError, match=r"slot_steps must give every slot \(5\) a horizon in \[1, 40\]"):
+            pool.rollout(policy, seeds, 40, slot_steps=[41] * 5)
+        with pytest.raises(ValueError, match=r"skip_finished .* takes neither record nor on_step"):
+            pool.rollout(policy, seeds, 40, skip_finished=True, record=["action"])
+    assert runs[0].success.any()  # the check means something: some slots succeed, some do not
+    assert torch.equal(runs[0].success, runs[1].success) and torch.equal(runs[0].first_success, runs[1].first_success)
+    assert bool((runs[0].first_success[3:] < 20).all() | (runs[0].first_success[3:] == -1).all())
+    with TaskPool(["reach"], height=32, width=32, num_points=128, max_steps=5, device="cpu", backend="cpu",
+                  render=False) as pool:
+        obs = pool.reset(eval_seeds("reach", 1))
+        assert keys.POINT_CLOUD not in obs.keys() and obs.get(keys.STATE).shape == (1, 39)
+
+
+def test_bc_config_frames_and_horizons_are_checked_and_part_of_the_identity():
+    from clar_rl.bc import BCConfig
+
+    base = BCConfig(tasks=["reach", "handle-press"])
+    for k in ("eval_task_steps", "frame_stride", "frames_after_success"):
+        assert k not in base.identity()  # runs made before the options keep their identity
+    c = BCConfig(tasks=["reach", "handle-press"], eval_task_steps={"reach": 50}, frame_stride=2, frames_after_success=0,
+                 eval_skip_finished=True)
+    assert c.identity()["eval_task_steps"] == {"reach": 50} and c.identity()["frame_stride"] == 2
+    assert c.identity()["frames_after_success"] == 0 and "eval_skip_finished" not in c.identity()  # speed only
+    with pytest.raises(ValueError, match=r"eval_task_steps names tasks \['assembly'\]"):
+        BCConfig(tasks=["reach"], eval_task_steps={"assembly": 50})
+    with pytest.raises(ValueError, match=r"eval_task_steps.reach must be an integer in \[1, 100\]"):
+        BCConfig(tasks=["reach"], eval_steps=100, eval_task_steps={"reach": 150})
+    with pytest.raises(ValueError, match=r"frame_stride must be an integer >= 1"):
+        BCConfig(frame_stride=0)

@@ -13,6 +13,7 @@ random_seed: 0              # the random-init encoder of the checkpoint's archit
 tasks: [handle-pull, hand-insert, assembly]
 device: cpu
 rows: [pretrained, random, state]
+eval_horizon: 1.5           # a task's rollouts end at 1.5 x its slowest expert demo's first success (<= bc.eval_steps)
 
 demo:                       # DemoConfig fields (recipes/config/collect.yaml): one set for the probe and BC
   episodes: 30
@@ -46,10 +47,13 @@ probe:                      # clar_rl.probe.ProbeConfig fields
 bc:                         # clar_rl.bc.BCConfig fields shared by every row
   num_train: 25
   num_val: 5
-  epochs: 30
-  eval_every: 30            # one evaluation, at the end (best = final)
+  epochs: 80                # (the kept frames are about a third of all: about as many steps as 30 epochs of every frame)
+  eval_every: 80            # one evaluation, at the end (best = final)
   eval_episodes: 25
   eval_steps: 200
+  eval_skip_finished: true  # a rollout that succeeded or ended is no longer rendered or encoded (speed only)
+  frame_stride: 2           # BC trains on every 2nd demo frame ...
+  frames_after_success: 10  # ... up to 10 frames after the expert's first success
   seed: 0
   num_workers: 1
 

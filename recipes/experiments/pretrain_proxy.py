@@ -3,6 +3,7 @@
     python recipes/experiments/pretrain_proxy.py                                   # pre-train at CPU scale, then score
     python recipes/experiments/pretrain_proxy.py name=shipped \
         checkpoint=assets/checkpoints/clar_small_metaworld35/step_001002          # score a checkpoint as it is
+                                                                                   # (the data / pretrain trees are then unused)
     python recipes/experiments/pretrain_proxy.py name=mae_only pretrain.ablation.use_global=false \
         pretrain.ablation.use_local=false                                          # a pre-training variant
     python recipes/experiments/pretrain_proxy.py --config-name pretrain_proxy_tiny # the test's size, about a minute
@@ -26,6 +27,9 @@ from clar_rl.experiments.pretrain_proxy import ProxyConfig, run_proxy
 def build(cfg: DictConfig) -> ProxyConfig:
     d = OmegaConf.to_container(cfg, resolve=True)
     d.pop("hydra", None)
+    if d.get("checkpoint") is not None:  # nothing is pre-trained: the config file's pre-training trees do not apply
+        d.pop("data", None)
+        d.pop("pretrain", None)
     return ProxyConfig(**d)
 
 

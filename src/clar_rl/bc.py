@@ -148,13 +148,16 @@ def _param_groups(cfg: BCConfig, policy: BCPolicy) -> list[dict[str, Any]]:
 # evaluation
 # ----------------------------------------------------------------------------------------------
 class _SlotFeatures:
-    """Adds per-slot constant entries (e.g. the instruction's text feature) to observations."""
+    """Adds per-slot constant entries (e.g. the instruction's text feature) to observations (of
+    every slot, or of the slots ``td["slot"]`` names: :meth:`TaskPool.rollout`'s ``skip_finished``)."""
 
     def __init__(self, values: dict[str, torch.Tensor]):
         self.values = values
 
     def __call__(self, td):
+        slot = td.get("slot", None)
         for k, v in self.values.items():
+            v = v if slot is None else v[slot.to(v.device)]
             td.set(k, v.to(td.device) if td.device is not None else v)
         return td
 
@@ -170,10 +173,12 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *,
     cloud = stored_cloud(identity)
     if cfg.eval_cameras or camera_poses:
         cloud = cloud.replace(cameras=cfg.eval_cameras or cloud.cameras, camera_poses=camera_poses)
+    # the state row reads no cloud: nothing is rendered (unless images are kept for rerun logs)
+    render = cfg.encoder.kind != "state" or keep_images or bool(camera_poses)
     return TaskPool(
         [t for t in tasks for _ in range(cfg.eval_episodes)], cloud=cloud,
         num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
-        backend=cfg.backend,
+        backend=cfg.backend, render=render,
     )
 
 
@@ -238,12 +243,14 @@ def evaluate_policy(
                 pass
 
     steps = cfg.eval_steps or pool.max_steps
+    slot_steps = [min(steps, cfg.eval_task_steps.get(t, steps)) for t in pool.tasks] if cfg.eval_task_steps else None
     bar = tqdm(total=steps, desc=desc, unit="step", leave=False, disable=not cfg.progress)
     try:
         result = pool.rollout(
             policy, slot_seeds, steps, transform=_SlotFeatures(extra) if extra else None,
             stop_when_all_succeeded=cfg.stop_when_all_succeeded and not loggers,
-            on_step=on_step if loggers else None, progress=bar,
+            on_step=on_step if loggers else None, progress=bar, slot_steps=slot_steps,
+            skip_finished=cfg.eval_skip_finished and not loggers,
         )
     finally:
         bar.close()

@@ -79,6 +79,10 @@ class BCConfig:
     eval_every: int = 10
     eval_episodes: int = 25
     eval_steps: int | None = None           # None: the demos' episode length (200)
+    eval_task_steps: dict[str, int] | None = None  # a task's own horizon (<= eval_steps), e.g. where its expert succeeds early
+    eval_skip_finished: bool = False        # rollouts that succeeded / ended are no longer rendered or encoded (speed only)
+    frame_stride: int = 1                   # train / validate on every k-th demo frame
+    frames_after_success: int | None = None  # keep a demo's frames up to its first success + this many (None: all)
     eval_cameras: list[str] | None = None   # None: the demos' cameras (else: perspective change)
     seed: int = 0
     device: str = "auto"                    # training / encoder device
@@ -118,6 +122,22 @@ class BCConfig:
             setattr(self, name, check_int(name, getattr(self, name), low=low))
         self.eval_steps = check_int("eval_steps", self.eval_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
                                     none="the demos' episode length")
+        if self.eval_task_steps is not None:
+            if not isinstance(self.eval_task_steps, dict):
+                raise ValueError(f"eval_task_steps must map tasks to horizons, e.g. {{reach: 100}}, got {self.eval_task_steps!r}")
+            from clar_rl.envs import normalize_task
+
+            steps = {normalize_task(t): check_int(f"eval_task_steps.{t}", h, low=1, high=self.eval_steps or METAWORLD_MAX_PATH_LENGTH)
+                     for t, h in self.eval_task_steps.items()}
+            extra = sorted(set(steps) - set(self.tasks))
+            if extra:
+                raise ValueError(f"eval_task_steps names tasks {extra} that are not in tasks {self.tasks}")
+            self.eval_task_steps = steps or None
+        if not isinstance(self.eval_skip_finished, bool):
+            raise ValueError(f"eval_skip_finished must be true or false, got {self.eval_skip_finished!r}")
+        self.frame_stride = check_int("frame_stride", self.frame_stride, low=1)
+        self.frames_after_success = check_int("frames_after_success", self.frames_after_success, low=0,
+                                              none="every frame of a demo")
         if self.rerun_episodes > self.eval_episodes:
             raise ValueError(f"rerun_episodes must be in [0, eval_episodes={self.eval_episodes}], got {self.rerun_episodes}")
         for name, lr in (("lr", self.lr), ("encoder.lr", self.encoder.lr)):
@@ -161,6 +181,9 @@ class BCConfig:
             **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
             **({"encoder.state_goal": self.encoder.state_goal} if self.encoder.kind == "state" else {}),
             **({"encoder.readout": self.encoder.readout} if self.encoder.readout != "head" else {}),
+            **({"eval_task_steps": dict(self.eval_task_steps)} if self.eval_task_steps else {}),
+            **({"frame_stride": self.frame_stride} if self.frame_stride != 1 else {}),
+            **({"frames_after_success": self.frames_after_success} if self.frames_after_success is not None else {}),
         }
 
 

@@ -26,7 +26,7 @@ from clar_rl.envs import task_instructions
 from clar_rl.policies.grouping import cached_group_index
 from clar_rl.store import CorruptArtifact, FeatureCache
 
-__all__ = ["TaskData", "cached_features", "compute_features", "instruction_features", "load_text_features", "prepare_data"]
+__all__ = ["TaskData", "cached_features", "compute_features", "frame_mask", "instruction_features", "load_text_features", "prepare_data"]
 
 
 def load_text_features(path: str | Path) -> dict[str, torch.Tensor]:
@@ -109,8 +109,26 @@ class TaskData:
     val: TensorDict
 
 
+def frame_mask(success: torch.Tensor, stride: int = 1, after_success: int | None = None) -> torch.Tensor | None:
+    """(E, T) bool: the demo frames a run trains and validates on, from the demos' ``success (E, T)``:
+    every ``stride``-th frame, up to each episode's first success + ``after_success`` frames (an
+    episode that never succeeds keeps every frame); ``None`` when that is every frame."""
+    if stride == 1 and after_success is None:
+        return None
+    E, T = success.shape[:2]
+    t = torch.arange(T)
+    keep = (t % stride == 0).expand(E, T).clone()
+    if after_success is not None:
+        s = success.reshape(E, T).bool()
+        first = torch.where(s.any(dim=1), s.float().argmax(dim=1), torch.full((E,), T - 1))
+        keep &= t[None, :] <= first[:, None] + after_success
+    return keep
+
+
 def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) -> tuple[list[TaskData], dict[str, Any]]:
-    """Train / val rows of every task (demos verified on load) and the demo set's identity."""
+    """Train / val rows of every task (demos verified on load) and the demo set's identity; with
+    ``frame_stride`` / ``frames_after_success`` only those frames (:func:`frame_mask`) are encoded
+    and kept."""
     identity = None
     out = []
     text_table = load_text_features(cfg.text_features) if cfg.multitask else None
@@ -121,6 +139,18 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
         identity = identity or ident
         E, T = demos.batch_size
         pts = demos.get(keys.POINT_CLOUD)
+        keep = frame_mask(demos.get(keys.SUCCESS), cfg.frame_stride, cfg.frames_after_success)
+
+        def frames(x: torch.Tensor) -> torch.Tensor:  # (E, T, ...) -> the kept frames (M, ...)
+            return x.reshape(E * T, *x.shape[2:]) if keep is None else x[keep]
+
+        def scatter(v: torch.Tensor) -> torch.Tensor:  # (M, ...) -> (E, T, ...), zeros where not kept
+            if keep is None:
+                return v.reshape(E, T, *v.shape[1:])
+            out = v.new_zeros((E, T, *v.shape[1:]))
+            out[keep] = v
+            return out
+
         rows: dict[str, torch.Tensor] = {
             keys.ROBOT_STATE: demos.get(keys.ROBOT_STATE).float(),
             "action": demos.get("action").float(),
@@ -130,25 +160,28 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
             extra["normalize"] = cfg.encoder.normalize
         if cfg.encoder.readout != "head":
             extra["readout"] = cfg.encoder.readout
+        if keep is not None:  # (keeps the keys of the caches made before the option)
+            extra["frames"] = {"stride": cfg.frame_stride, "after_success": cfg.frames_after_success}
         if cfg.encoder.is_frozen and getattr(encoder, "in_key", keys.POINT_CLOUD) != keys.POINT_CLOUD:  # the state: no weights, nothing to cache
             rows[keys.FEATURE] = encoder(demos.get(encoder.in_key).float())
         elif cfg.encoder.is_frozen and not cfg.augment.enabled:
-            flat = pts.reshape(E * T, *pts.shape[2:])
-            feat = cached_features(encoder, flat, Path(cfg.demos) / task / "features", extra, device,
+            feat = cached_features(encoder, frames(pts), Path(cfg.demos) / task / "features", extra, device,
                                    cfg.feature_batch, cfg.progress)
-            rows[keys.FEATURE] = feat.reshape(E, T, -1)
+            rows[keys.FEATURE] = scatter(feat)
         else:  # a trained encoder, or a frozen one on augmented clouds: the clouds, encoded per batch
             rows[keys.POINT_CLOUD] = pts[..., :3].float()
             if not cfg.augment.enabled:  # augmented clouds are grouped on the fly (the cache holds the stored ones')
-                flat = pts.reshape(E * T, *pts.shape[2:])
-                index = cached_group_index(encoder, flat, Path(cfg.demos) / task / "patches", extra, device,
+                index = cached_group_index(encoder, frames(pts), Path(cfg.demos) / task / "patches", extra, device,
                                            cfg.feature_batch, cfg.progress)
                 for k, v in (index or {}).items():  # weight-free FPS + KNN of every frame, once
-                    rows[k] = v.reshape(E, T, *v.shape[1:])
+                    rows[k] = scatter(v)
         if text_table is not None:
             rows[keys.TEXT_FEATURE] = instruction_features(task, E, text_table).unsqueeze(1).expand(E, T, -1).clone()
         td = TensorDict(rows, batch_size=[E, T])
-        train = td[: cfg.num_train].reshape(-1)
+        if keep is None:
+            train, val = td[: cfg.num_train].reshape(-1), td[cfg.num_train:].reshape(-1)
+        else:
+            train, val = td[: cfg.num_train][keep[: cfg.num_train]], td[cfg.num_train:][keep[cfg.num_train:]]
         per_batch = keys.FEATURE not in rows  # the train rows are read every step: kept on the device
-        out.append(TaskData(task, train.to(device) if per_batch else train, td[cfg.num_train:].reshape(-1)))
+        out.append(TaskData(task, train.to(device) if per_batch else train, val))
     return out, identity

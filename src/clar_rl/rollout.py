@@ -386,6 +386,8 @@ class TaskPool:
         keep_images: keep per-camera images in the observations (for rerun logging).
         exact_reset: warp backend only: MetaWorld's full reset (hand homing simulated, ~27 ms
             per world) instead of the cached one; the cpu backend always runs MetaWorld's reset.
+        render: False: no point-cloud chain at all (observations hold the state, robot state and
+            success only: for a policy that reads no cloud, e.g. the ``state`` row).
         render_in_place: warp backend only: each task's renderer reads its env's mujoco-warp data
             where it lies (``RenderRGBD.bind_env``; the envs then write no ``render_state``) instead
             of a ``render_state`` copy. ``None``: when the envs run on a GPU (on Warp's CPU device
@@ -423,6 +425,7 @@ class TaskPool:
         render_in_place: bool | None = None,
         sitegroup: Sequence[int] | None = None,
         camera_poses: Mapping[str, tuple] | None = None,
+        render: bool = True,
     ) -> None:
         from clar_rl.transforms import point_cloud_transforms
 
@@ -442,10 +445,14 @@ class TaskPool:
                                        camera_poses=camera_poses)
         self.task_index = torch.tensor([self.task_names.index(t) for t in self.tasks])
         self.groups = {t: torch.tensor([i for i, s in enumerate(self.tasks) if s == t]) for t in self.task_names}
+        self.render = bool(render)
         self.chains = {
             t: point_cloud_transforms(t, cloud=self.cloud, keep_images=keep_images, device=device, fps_backend=fps_backend)
             for t in self.task_names
-        }
+        } if self.render else {}
+        if not self.render and (keep_images or camera_poses or render_in_place):
+            raise ValueError("render=False builds no point-cloud chain: keep_images, camera_poses and "
+                             "render_in_place need one")
         self.camera_poses = dict(self.cloud.camera_poses or {})
         self.keep_images = keep_images
         if self.backend == "warp":
@@ -455,18 +462,18 @@ class TaskPool:
             # without, Warp CPU device here). Only large pools use them.
             big = max(len(idx) for idx in self.groups.values()) >= WARP_RESET_WORKERS_FROM
             workers = int(num_workers) // len(self.task_names) if big and int(num_workers) > 1 else 0
-            first = _renderer(next(iter(self.chains.values())))
+            first = _renderer(next(iter(self.chains.values()))) if self.render else None
             if render_in_place and self.camera_poses:
                 raise ValueError(
                     "render_in_place=True reads the warp envs' own camera poses, so camera_poses would be ignored: "
                     "pass render_in_place=None or False (moved cameras render from render_state)"
                 )
             if render_in_place is None:
-                render_in_place = first.scene.device.type == "cuda" and not self.camera_poses
+                render_in_place = first is not None and first.scene.device.type == "cuda" and not self.camera_poses
             self.render_in_place = bool(render_in_place)
             self.physics: CpuPhysics | WarpPhysics = WarpPhysics(
                 self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device,
-                render_state=not self.render_in_place,
+                render_state=self.render and not self.render_in_place,
                 check_actions=False,  # step() checks the whole batch once, naming slot, task and seed
             )
             if self.render_in_place:
@@ -487,7 +494,7 @@ class TaskPool:
     def close(self) -> None:
         self.physics.close()
 
-    def observe(self, raw: Mapping[str, TensorDictBase]) -> TensorDict:
+    def observe(self, raw: Mapping[str, TensorDictBase], active: torch.Tensor | None = None) -> TensorDict:
         """Raw physics outputs ``{task: (n_task,) tensordict}`` -> observation of the E slots.
 
         ``raw[task]`` holds the slots ``groups[task]`` in that order, with ``state``,
@@ -495,18 +502,33 @@ class TaskPool:
         (the physics backend's). Returns ``point_cloud`` (E, N, 3|6), ``point_cloud_num_valid``,
         ``robot_state`` (E, 4), ``state`` (E, 39), ``success`` (E, 1), ``task_id`` (E,) int64
         (index into :attr:`task_names`) and, with ``keep_images``, ``cameras``. All on the render
-        device, in slot order.
+        device, in slot order. A pool built with ``render=False`` gives no cloud. ``active`` (E,)
+        bool: only those slots' clouds are rendered (the other rows of the cloud entries are zeros;
+        every slot's state, robot state and success are filled); a pool rendering in place
+        (``render_in_place``) renders every slot regardless.
         """
-        parts: dict[str, TensorDictBase] = {}
+        pending: list[tuple[torch.Tensor, TensorDictBase]] = []
         for task, sub in raw.items():
+            idx = self.groups[task]
+            pending.append((idx, sub.select(keys.STATE, keys.ROBOT_STATE, keys.SUCCESS).clear_device_()))
+            if not self.render:
+                continue
             # no device on the chain's input: its outputs stay where it renders (the GPU), instead of
             # being copied to the physics' device; render_state is read where the physics wrote it
-            cloud = self.chains[task](sub.select(keys.RENDER_STATE, strict=False).clear_device_()).exclude(keys.RENDER_STATE)
-            parts[task] = cloud.update(sub.select(keys.STATE, keys.ROBOT_STATE, keys.SUCCESS).clear_device_())
-        device = next(iter(parts.values())).get(keys.POINT_CLOUD).device
+            state = sub.select(keys.RENDER_STATE, strict=False).clear_device_()
+            if active is not None and not self.render_in_place:
+                sel = active[idx].to(torch.bool).cpu()
+                if not bool(sel.any()):
+                    continue
+                if not bool(sel.all()):
+                    leaf = next(iter(state.values(True, True)), None)
+                    state, idx = state[sel.to(leaf.device) if leaf is not None else sel], idx[sel]
+            pending.append((idx, self.chains[task](state).exclude(keys.RENDER_STATE)))
+        clouds = [part for _, part in pending if keys.POINT_CLOUD in part.keys()]
+        device = (clouds[0].get(keys.POINT_CLOUD) if clouds else pending[0][1].get(keys.STATE)).device
         out = TensorDict({keys.TASK_ID: self.task_index.to(device)}, batch_size=[self.num_slots], device=device)
-        for task, part in parts.items():
-            idx = self.groups[task].to(device)
+        for idx, part in pending:
+            idx = idx.to(device)
             for key in part.keys(True, True):
                 v = part.get(key).to(device)
                 if key not in out.keys(True, True):
@@ -541,10 +563,13 @@ class TaskPool:
 
         A wrong shape or a non-finite value is refused here, in this process, naming the slot, its
         task and seed and the step (the envs refuse it too: :func:`clar_rl.envs.actions.check_action`)."""
+        return self.observe(self.physics.step(self._checked(action)))
+
+    def _checked(self, action: torch.Tensor) -> torch.Tensor:
         check_action(action.detach(), (self.num_slots, 4), env=f"TaskPool ({self.backend} physics)", steps=self._t,
                      label=lambda i: f"{self.tasks[i]}, seed {self._seeds[i]}", unit="slot")
         self._t += 1
-        return self.observe(self.physics.step(action))
+        return action
 
     # ------------------------------------------------------------------ rollout
     @torch.no_grad()
@@ -559,6 +584,8 @@ class TaskPool:
         stop_when_all_succeeded: bool = False,
         on_step: Callable[[int, TensorDictBase], None] | None = None,
         progress: Any = None,
+        slot_steps: Sequence[int] | None = None,
+        skip_finished: bool = False,
     ) -> RolloutResult:
         """Run ``policy`` from ``seeds`` for ``steps`` steps (default: ``max_steps``).
 
@@ -569,35 +596,74 @@ class TaskPool:
                 ``CLAREncode``: one encoder call per step for the whole batch).
             record: keys to keep per step (observation + ``action``), returned on the CPU.
             stop_when_all_succeeded: stop once every slot has succeeded (the outcome cannot
-                change any more); for evaluations, not for demonstrations.
+                change any more; with ``slot_steps``: once every slot succeeded or reached its
+                horizon); for evaluations, not for demonstrations.
             on_step: ``on_step(t, td)`` after the policy acted at step t (e.g. a rerun logger).
             progress: a tqdm-like object whose ``update(1)`` is called per step.
+            slot_steps: (E,) each slot's horizon (at most ``steps``): a success at a step ``t >=
+                slot_steps[i]`` does not count (slot i's episode has ended); ``None``: ``steps`` for all.
+            skip_finished: a slot that has succeeded or reached its horizon (its outcome is fixed)
+                is no longer rendered nor given to ``transform`` / ``policy``: those see only the
+                rows of the running slots, with ``"slot"`` (their slot indices) added, and the
+                finished slots step with a zero action. The outcome is that of the full batch for
+                a policy whose rows do not interact (any evaluation policy), up to the float
+                rounding of another batch size. Not with ``record`` or ``on_step`` (they see every slot).
         """
         steps = self.max_steps if steps is None else int(steps)
         if not 1 <= steps <= self.max_steps:
             raise ValueError(f"steps must be in [1, {self.max_steps}] (the envs' max_steps), got {steps}")
         seeds = [int(s) for s in seeds]
+        if slot_steps is None:
+            horizon = torch.full((self.num_slots,), steps, dtype=torch.int64)
+        else:
+            horizon = torch.as_tensor([int(h) for h in slot_steps], dtype=torch.int64)
+            if horizon.shape != (self.num_slots,) or bool((horizon < 1).any()) or bool((horizon > steps).any()):
+                raise ValueError(f"slot_steps must give every slot ({self.num_slots}) a horizon in [1, {steps}], "
+                                 f"got {list(slot_steps)}")
+        if skip_finished and (record or on_step is not None):
+            raise ValueError("skip_finished leaves finished slots out of the policy's batch: it takes neither "
+                             "record nor on_step (they see every slot)")
         obs = self.reset(seeds)
         success = torch.zeros(self.num_slots, dtype=torch.bool)
         first = torch.full((self.num_slots,), -1, dtype=torch.int64)
         recs: dict[Any, list[torch.Tensor]] = {k: [] for k in record}
         done_steps = 0
         for t in range(steps):
-            if transform is not None:
-                obs = transform(obs)
-            obs = policy(obs)
-            for k in record:
-                recs[k].append(obs.get(k).detach().cpu())
-            if on_step is not None:
-                on_step(t, obs)
-            obs = self.step(obs.get("action"))
-            s = obs.get(keys.SUCCESS).reshape(self.num_slots).cpu()
+            running = ~success & (horizon > t)
+            if skip_finished and not bool(running.any()):
+                break  # every outcome is fixed
+            if skip_finished:
+                idx = running.nonzero().squeeze(1)
+                sub = obs[idx.to(obs.device)] if obs.device is not None else obs[idx]
+                sub.set("slot", idx.to(sub.device) if sub.device is not None else idx)
+                if transform is not None:
+                    sub = transform(sub)
+                sub = policy(sub)
+                a = sub.get("action")
+                action = a.new_zeros((self.num_slots, *a.shape[1:]))
+                action[idx.to(a.device)] = a
+            else:
+                if transform is not None:
+                    obs = transform(obs)
+                obs = policy(obs)
+                for k in record:
+                    recs[k].append(obs.get(k).detach().cpu())
+                if on_step is not None:
+                    on_step(t, obs)
+                action = obs.get("action")
+            if skip_finished:
+                raw = self.physics.step(self._checked(action))
+                still = ~success & (horizon > t + 1)  # the slots the next observation is for
+                obs = self.observe(raw, active=still)
+            else:
+                obs = self.step(action)
+            s = obs.get(keys.SUCCESS).reshape(self.num_slots).cpu() & (horizon > t)
             first[(s & ~success)] = t
             success |= s
             done_steps = t + 1
             if progress is not None:
                 progress.update(1)
-            if stop_when_all_succeeded and bool(success.all()):
+            if stop_when_all_succeeded and bool((success | (horizon <= t + 1)).all()):
                 break
         return RolloutResult(
             tasks=list(self.tasks), seeds=seeds, success=success, first_success=first, steps=done_steps,

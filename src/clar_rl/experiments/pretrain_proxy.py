@@ -57,7 +57,10 @@ class ProxyConfig:
     fields). ``demo``: :class:`~clar_rl.data.demos.DemoConfig` fields of the demo set (the probe and
     behaviour cloning share it). ``probe``: ``num_val`` / ``num_test`` episodes and ``frame_stride``;
     ``bc``: :class:`~clar_rl.bc.BCConfig` fields shared by every row (``rows``: which of
-    :data:`BC_ROWS` to run; empty: the probe only, a quick screen).
+    :data:`BC_ROWS` to run; empty: the probe only, a quick screen). ``eval_horizon``: each task's
+    evaluation horizon is this factor times the step at which its slowest expert demo (of the BC
+    episodes) first succeeds, at most ``bc.eval_steps`` (``bc.eval_task_steps``; ``None``: every task
+    runs ``bc.eval_steps``).
     """
 
     name: str = "default"
@@ -73,6 +76,7 @@ class ProxyConfig:
     probe: dict[str, Any] = field(default_factory=dict)
     bc: dict[str, Any] = field(default_factory=dict)
     rows: list[str] = field(default_factory=lambda: list(BC_ROWS))
+    eval_horizon: float | None = 1.5
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -93,6 +97,12 @@ class ProxyConfig:
         for k in ("tasks", "demos", "run_dir", "encoder", "resume"):
             if k in self.bc:
                 raise ValueError(f"bc.{k} is set by the proxy (tasks, demos, run dirs, encoders of each row); drop it")
+        if "eval_task_steps" in self.bc and self.eval_horizon is not None:
+            raise ValueError("bc.eval_task_steps is set by the proxy from eval_horizon; drop it or pass eval_horizon=null")
+        if self.eval_horizon is not None and (isinstance(self.eval_horizon, bool) or not isinstance(self.eval_horizon, (int, float))
+                                              or not self.eval_horizon >= 1):
+            raise ValueError(f"eval_horizon must be a number >= 1 (times the slowest expert's first success) or null, "
+                             f"got {self.eval_horizon!r}")
         bad = sorted(set(self.rows) - set(BC_ROWS))
         if bad or isinstance(self.rows, str):
             raise ValueError(f"rows must be a list of {list(BC_ROWS)} (empty: the probe only), got {self.rows!r}")
@@ -146,7 +156,7 @@ class ProxyConfig:
         d.update(run_dir=str(self.variant_dir / "pretrain"), device=self.device, progress=self.progress)
         return PretrainRunConfig.from_dict(d)
 
-    def bc_config(self, row: str, checkpoint: str | None):
+    def bc_config(self, row: str, checkpoint: str | None, horizons: dict[str, int] | None = None):
         from clar_rl.bc import BCConfig, EncoderConfig
 
         if row == "state":
@@ -155,6 +165,8 @@ class ProxyConfig:
             enc = EncoderConfig(kind="clar", checkpoint=checkpoint, readout=self.readout)
         d = {"device": self.device, "render_device": self.device, "backend": "cpu", "progress": self.progress,
              "rerun_episodes": 0, **self.bc}
+        if horizons:
+            d["eval_task_steps"] = dict(horizons)
         return BCConfig(tasks=list(self.tasks), demos=str(self.root / "demos"), encoder=enc, resume="auto",
                         run_dir=str(self.bc_dir(row, checkpoint)), **d)
 
@@ -170,6 +182,35 @@ class ProxyConfig:
         """What a variant's name stands for (``variant.json``)."""
         return {"checkpoint": self.checkpoint, "readout": self.readout, "random_seed": self.random_seed,
                 "tasks": list(self.tasks), "pretrain": self.pretrain, "data": self.data}
+
+    def expert_steps(self) -> dict[str, dict[str, int]]:
+        """Per task, over the BC episodes of the demo set: the first-success step of the fastest,
+        median and slowest expert demo (-1 where a demo never succeeds)."""
+        from clar_rl import keys
+        from clar_rl.data.demos import load_demo_task
+
+        b = self.bc_config("state", None)
+        out = {}
+        for task in self.tasks:
+            s = load_demo_task(str(self.root / "demos"), task, num_episodes=b.num_train + b.num_val).data.get(keys.SUCCESS)
+            s = s.reshape(s.shape[0], -1).bool()
+            first = torch.where(s.any(1), s.float().argmax(1), torch.full((s.shape[0],), -1))
+            ok = first[first >= 0]
+            out[task] = {"min": int(ok.min()) if len(ok) else -1, "median": int(ok.median()) if len(ok) else -1,
+                         "max": int(ok.max()) if len(ok) else -1, "never": int((first < 0).sum())}
+        return out
+
+    def horizons(self, expert: dict[str, dict[str, int]]) -> dict[str, int] | None:
+        """``bc.eval_task_steps`` from ``eval_horizon`` and :meth:`expert_steps` (step indices are
+        0-based: a first success at index i took i + 1 steps)."""
+        if self.eval_horizon is None:
+            return None
+        import math
+
+        cap = self.bc_config("state", None).eval_steps or int(self.demo_config().steps)
+        return {t: cap if e["max"] < 0 or e["never"] else min(cap, math.ceil(self.eval_horizon * (e["max"] + 1)))
+                for t, e in expert.items()}
+
 
 
 # ----------------------------------------------------------------------------------------------
@@ -290,16 +331,21 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
         probe = run_probe(probe_cfg)
 
     random_ckpt = str(write_random_init(checkpoint, cfg.random_seed, cfg.root / "random_init")) if "random" in cfg.rows else None
+    expert = cfg.expert_steps()
+    horizons = cfg.horizons(expert)
     bc: dict[str, Any] = {}
     for row in BC_ROWS:
         if row not in cfg.rows:
             continue
         ck = {"pretrained": checkpoint, "random": random_ckpt, "state": None}[row]
         with _timed(timings, f"bc_{row}"):
-            bc[row] = bc_rows_summary(train_bc(cfg.bc_config(row, ck)), list(cfg.tasks))
+            res = train_bc(cfg.bc_config(row, ck, horizons))
+        bc[row] = bc_rows_summary(res, list(cfg.tasks))
+        bc[row]["timings"] = {k: float(v) for k, v in (res.get("timings") or {}).items()}
     timings["total_s"], timings["total_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
     out = {"name": cfg.name, "checkpoint": checkpoint, "random_checkpoint": random_ckpt, "readout": cfg.readout,
-           "probe": probe["results"], "bc": bc, "timings": timings, "config": dataclasses.asdict(cfg)}
+           "probe": probe["results"], "bc": bc, "timings": timings, "config": dataclasses.asdict(cfg),
+           "expert_steps": expert, "eval_task_steps": horizons}
     out["table"] = proxy_table(out, list(cfg.tasks))
     with atomic_file(vdir / "proxy.json") as tmp:
         tmp.write_text(json.dumps({k: v for k, v in out.items() if k != "table"}, indent=1, default=str))
@@ -355,5 +401,16 @@ def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
             gap = 100 * (p[which]["success"] - r[which]["success"])
             notes.append(f"BC {which}: pre-trained - random = {gap:+.1f} points (target >= +15 with intervals apart: "
                          f"{p[which]['ci']} vs {r[which]['ci']}).")
+    if bc:
+        b = out["config"]["bc"]
+        notes.append("BC: " + ", ".join(f"{k} {b[k]}" for k in ("num_train", "num_val", "epochs", "eval_episodes", "frame_stride",
+                                                                 "frames_after_success") if k in b)
+                     + "; expert demos' first success (step index, min / median / max): "
+                     + ", ".join(f"{t} {e['min']} / {e['median']} / {e['max']}" for t, e in out.get("expert_steps", {}).items())
+                     + ("; evaluation horizon per task: " + ", ".join(f"{t} {h}" for t, h in out["eval_task_steps"].items())
+                        if out.get("eval_task_steps") else "") + ".")
+        notes.append("BC stage seconds (this call; a row read back from its run shows its recorded run): " + "; ".join(
+            f"{r}: " + ", ".join(f"{k} {v:.0f}" for k, v in bc[r].get("timings", {}).items() if k in ("features_s", "train_s", "eval_s", "total_s"))
+            for r in bc))
     notes.append("Seconds (`_s` wall clock, `_cpu_s` this process's CPU time): " + ", ".join(f"{k} {v:.0f}" for k, v in out["timings"].items()))
     return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
