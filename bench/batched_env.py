@@ -5,7 +5,7 @@ section, so a run cut short keeps what it measured).
 
 Measured:
 
-* ``warp``: :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` with N worlds driven by the
+* ``warp``: :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` with N worlds driven by the
   batched scripted expert through ``step_and_maybe_reset`` (actions, physics, observations,
   success, and the reset of every world at step ``max_steps`` = 200 inside the timed window), with
   and without ``render_state``.
@@ -33,8 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pointcloud as pc  # noqa: E402  (sets MUJOCO_GL before MuJoCo is imported)
 import torch  # noqa: E402
 
-from clar_rl.envs.batched_experts import BatchedScriptedExpert  # noqa: E402
-from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, shutdown_reset_workers  # noqa: E402
+from clar_rl.envs.experts import BatchedScriptedExpert  # noqa: E402
+from clar_rl.envs.warp import MetaWorldWarpEnv, shutdown_reset_workers  # noqa: E402
 
 
 def _ratio_to(cloud_rows, cameras, column, reference):

@@ -1,7 +1,7 @@
 """Benchmark: one behaviour-cloning evaluation (E rollouts x 200 steps per task) on each physics backend.
 
-A benchmark, not a test. It runs the library's own evaluation, :func:`clar_rl.bc.evaluate_policy`
-over :func:`clar_rl.bc.make_eval_pool`, with a frozen CLAR policy: the shipped checkpoint's encoder
+A benchmark, not a test. It runs the library's own evaluation, :func:`clar_rl.stages.bc.evaluate_policy`
+over :func:`clar_rl.stages.bc.make_eval_pool`, with a frozen CLAR policy: the shipped checkpoint's encoder
 and a fresh multi-head MLP. The weights don't change the cost, and an untrained policy never
 succeeds, so no rollout stops early. It prints Markdown tables and writes MD/CSV under ``--out``
 after every section.
@@ -35,8 +35,8 @@ from pathlib import Path
 
 import torch
 
-from clar_rl.bc import BCConfig, EncoderConfig, build_policy, evaluate_policy, make_eval_pool
 from clar_rl.envs import EVAL_TASKS
+from clar_rl.stages.bc import BCConfig, EncoderConfig, build_policy, evaluate_policy, make_eval_pool
 
 CHECKPOINT = str(Path(__file__).resolve().parents[1] / "assets/checkpoints/clar_small_metaworld35/step_001002")
 

@@ -4,7 +4,7 @@ For each task, ``--episodes`` episodes of ``--max-steps`` steps with seeds ``see
 
 * C MuJoCo: :class:`~clar_rl.envs.MetaWorldEnv` + MetaWorld's expert (:class:`~clar_rl.envs.ScriptedExpert`),
   one episode per seed, spread over ``--procs`` processes;
-* warp: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` of E worlds (world i seeded
+* warp: one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` of E worlds (world i seeded
   ``seed + i``, so the same initial states) + the batched expert.
 
 An episode succeeds if ``success`` is True at any step (the paper's protocol). Writes a per-task
@@ -32,7 +32,7 @@ import torch
 def cpu_episodes(task: str, seeds: list[int], max_steps: int) -> list[bool]:
     """Success of MetaWorld's expert on C MuJoCo, one episode per seed."""
     torch.set_num_threads(1)
-    from clar_rl import keys
+    from clar_rl.core import keys
     from clar_rl.envs import ScriptedExpert, make_metaworld_env
 
     expert = ScriptedExpert(task)
@@ -50,9 +50,9 @@ def cpu_episodes(task: str, seeds: list[int], max_steps: int) -> list[bool]:
 
 
 def warp_episodes(task: str, n: int, seed: int, max_steps: int, device: str) -> tuple[list[bool], float]:
-    from clar_rl import keys
-    from clar_rl.envs.batched_experts import BatchedScriptedExpert
-    from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+    from clar_rl.core import keys
+    from clar_rl.envs.experts import BatchedScriptedExpert
+    from clar_rl.envs.warp import MetaWorldWarpEnv
 
     t0 = time.perf_counter()
     env = MetaWorldWarpEnv(task, n, device=device, seed=seed, max_steps=max_steps, render_state=False,

@@ -24,7 +24,7 @@ import torchvision  # noqa: E402
 from torchvision.models import MobileNet_V2_Weights, mobilenet_v2  # noqa: E402
 
 import test_teacher_mobilenet as T  # noqa: E402
-from clar_rl.models.teacher_mobilenet import MobileNetV2ImageTeacher, mobilenet_v2_weights_path  # noqa: E402
+from clar_rl.models.teachers import MobileNetV2ImageTeacher, mobilenet_v2_weights_path  # noqa: E402
 
 print("torchvision", torchvision.__version__, "torch", torch.__version__)
 ref = mobilenet_v2()

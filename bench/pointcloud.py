@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs import ScriptedExpert, make_metaworld_env, render_state_from_data, task_model
 from clar_rl.ops.fps import farthest_point_sample
 from clar_rl.transforms import point_cloud_transforms, workspace_for_task

@@ -9,7 +9,7 @@ backward, AdamW) of the same model and batch:
   ``torch.compile`` modes with ``--compile-modes default,max-autotune,reduce-overhead`` (CUDA graphs);
 * every bf16 variant at each batch of ``--batch 256,512`` (eager fp32 at the first only).
 
-Every configuration uses the recipe's optimizer (``clar_rl.train.build_optimizer``: fused AdamW on
+Every configuration uses the recipe's optimizer (``clar_rl.training.build_optimizer``: fused AdamW on
 CUDA). ``--group outside`` (default) computes the patch grouping (FPS + KNN, which sync with the host)
 eagerly inside each timed step, then runs the (compiled) forward on the batch's precomputed indices,
 as the pre-training driver does (``CLARPretrainer.add_group_indices``); ``--group inside`` leaves
@@ -39,11 +39,11 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.models import build_pretrainer
 from clar_rl.models.pretrain_objective import LOCAL_NEGATIVES
-from clar_rl.train import COMPILE_MODES, build_optimizer
 from clar_rl.ops.camera import fovy_intrinsics
+from clar_rl.training import COMPILE_MODES, build_optimizer
 
 
 def synthetic_batch(b: int, n: int, views: int, size: int, num_tasks: int, device: str, seed: int = 0) -> TensorDict:

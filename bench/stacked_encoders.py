@@ -22,9 +22,10 @@ import time
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
-from clar_rl.bc import BCConfig, EncoderConfig, _param_groups, build_policy, train_step
+from clar_rl.core import keys
 from clar_rl.envs.tasks import ALL_TASKS
+from clar_rl.stages.bc import BCConfig, EncoderConfig, build_policy, train_step
+from clar_rl.stages.bc._training import _param_groups
 
 CHECKPOINT = "assets/checkpoints/clar_small_metaworld35/step_001002"
 

@@ -31,7 +31,8 @@ from pathlib import Path
 
 import torch
 
-from clar_rl.data.stream import StreamConfig, StreamData, StreamingPretrainSource
+from clar_rl.data.pretrain_config import StreamConfig
+from clar_rl.data.stream import StreamData, StreamingPretrainSource
 from clar_rl.envs.tasks import PRETRAIN_TASKS
 
 

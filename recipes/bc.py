@@ -8,7 +8,7 @@
 Writes ``run_dir``: run.json, results.{json,csv,md}, history.csv, success.png, checkpoints/, best/
 and, with ``rerun_episodes``, eval_rollouts/*.rrd. Prints the success table. With ``collect=true``
 and no ``resume``, an existing ``run_dir`` is replaced only if it holds a run and nothing else
-(never a demo set or any other data). The stage is ``clar_rl.bc_stage`` (``BCStageConfig`` + ``run``).
+(never a demo set or any other data). The stage is ``clar_rl.stages.bc._stage`` (``BCStageConfig`` + ``run``).
 """
 
 from __future__ import annotations
@@ -16,9 +16,8 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl import bc_stage
-from clar_rl.bc import results_table
-from clar_rl.bc_stage import BCStageConfig
+from clar_rl.stages import bc as bc_stage
+from clar_rl.stages.bc import BCStageConfig, results_table
 
 
 def config(cfg: DictConfig) -> BCStageConfig:
@@ -27,7 +26,7 @@ def config(cfg: DictConfig) -> BCStageConfig:
 
 
 def run(cfg: DictConfig) -> dict:
-    """Collect (``collect=true``), train and evaluate (``clar_rl.bc_stage.run``); returns the results."""
+    """Collect (``collect=true``), train and evaluate (``clar_rl.stages.bc.run``); returns the results."""
     return bc_stage.run(config(cfg))
 
 

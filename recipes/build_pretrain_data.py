@@ -21,7 +21,8 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl.data.pretrain import PretrainBuildConfig, run
+from clar_rl.data.pretrain_config import PretrainBuildConfig
+from clar_rl.data.pretrain import run
 
 
 @hydra.main(config_path="config", config_name="build_pretrain_data", version_base=None)

@@ -1,5 +1,5 @@
 """Demo recipe: a MetaWorld task, its scripted expert, fused world-frame clouds -> .rrd + PNG
-(Hydra; see config/demo.yaml): ``clar_rl.demo_run.run`` on the config, checked into a
+(Hydra; see config/demo.yaml): ``clar_rl.stages.demo.run`` on the config, checked into a
 ``DemoRunConfig``.
 
     python recipes/demo.py                          # embedded defaults (assembly, 3 cameras)
@@ -15,7 +15,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl.demo_run import DemoRunConfig, run
+from clar_rl.stages.demo import DemoRunConfig, run
 
 
 @hydra.main(config_path="config", config_name="demo", version_base=None)

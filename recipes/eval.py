@@ -3,10 +3,10 @@
     python recipes/eval.py run_dir=runs/bc/clar_seed0                      # best checkpoint
     python recipes/eval.py run_dir=runs/bc/clar_seed0 which=last cameras=[corner2]   # perspective change
 
-Same batched evaluation as training (clar_rl.bc.evaluate_policy): every rollout in one batch, from
+Same batched evaluation as training (clar_rl.stages.bc.evaluate_policy): every rollout in one batch, from
 evaluation seeds disjoint from the demos'. The clouds are made as the run recorded (its demo set's
 cameras, size, points, crop), not from the demo folder as it is now; the run's frozen encoder is
-found from any working directory. The config is checked once into a ``clar_rl.bc.EvalConfig`` (an
+found from any working directory. The config is checked once into a ``clar_rl.stages.bc.EvalConfig`` (an
 unknown or bad field is an error naming it). Writes eval.json / eval.md and prints the table.
 """
 
@@ -15,7 +15,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl.bc import EvalConfig, evaluate
+from clar_rl.stages.bc import EvalConfig, evaluate
 
 
 @hydra.main(config_path="config", config_name="eval", version_base=None)

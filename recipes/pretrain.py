@@ -1,5 +1,5 @@
-"""CLAR pre-training (Hydra; see config/pretrain.yaml): ``clar_rl.pretrain_run.run`` on the
-config, checked once into a ``clar_rl.pretrain_config.PretrainRunConfig``.
+"""CLAR pre-training (Hydra; see config/pretrain.yaml): ``clar_rl.stages.pretrain.run`` on the
+config, checked once into a ``clar_rl.stages.pretrain.PretrainRunConfig``.
 
     python recipes/pretrain.py data.path=data/pretrain model=tiny optim.total_steps=2000
     python recipes/pretrain.py data.path=data/pretrain ablation=no_local run_dir=runs/pretrain/no_local
@@ -28,7 +28,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from clar_rl.pretrain_run import run
+from clar_rl.stages.pretrain import run
 
 
 @hydra.main(config_path="config", config_name="pretrain", version_base=None)

@@ -10,11 +10,19 @@ import pytest
 import torch
 from torch import nn
 
-from clar_rl import bc as bc_mod
-from clar_rl import keys
-from clar_rl.bc import BCConfig, ConfigMismatch, EncoderConfig, evaluate_run, load_policy, train_bc, wilson_interval
+from clar_rl.core import keys
 from clar_rl.data.demos import DemoConfig, MissingDemos, collect_demos
 from clar_rl.policies import BCPolicy, DP3Encoder, PointNetEncoder, StackedHead
+from clar_rl.stages.bc import _training as bc_mod
+from clar_rl.stages.bc import (
+    BCConfig,
+    ConfigMismatch,
+    EncoderConfig,
+    evaluate_run,
+    load_policy,
+    train_bc,
+    wilson_interval,
+)
 
 DEMO = dict(steps=60, cameras=["corner"], height=48, width=48, num_points=128, envs_per_task=4, device="cpu")
 

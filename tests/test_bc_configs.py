@@ -74,8 +74,8 @@ def test_collect_eval_and_experiment_configs():
 
 
 def test_backend_is_validated():
-    from clar_rl.bc import BCConfig
     from clar_rl.data.demos import DemoConfig
+    from clar_rl.stages.bc import BCConfig
 
     full = _bc_recipe().config(_compose("bc", ["backend=warp"])).bc
     assert full.backend == "warp"
@@ -128,7 +128,7 @@ def _container(name, overrides=()):
 def test_eval_config_has_the_yaml_fields_and_defaults():
     import dataclasses
 
-    from clar_rl.bc import EvalConfig
+    from clar_rl.stages.bc import EvalConfig
 
     e = _container("eval", ["run_dir=runs/x"])
     assert sorted(e) == sorted(f.name for f in dataclasses.fields(EvalConfig))  # no field only on one side
@@ -153,7 +153,8 @@ def test_eval_config_has_the_yaml_fields_and_defaults():
     ("+whch=last", r"unknown eval config fields \['whch'\]; valid: \['run_dir', 'which'"),
 ])
 def test_eval_config_refuses_bad_fields_naming_them(override, message):
-    from clar_rl.bc import EvalConfig, evaluate_run
+    from clar_rl.stages.bc import EvalConfig
+    from clar_rl.stages.bc._training import evaluate_run
 
     with pytest.raises(ValueError, match=message):
         EvalConfig.from_dict(_container("eval", ["run_dir=r", override]))
@@ -166,9 +167,9 @@ def test_eval_config_refuses_bad_fields_naming_them(override, message):
 
 
 def test_tasks_main_is_expanded_in_one_place():
-    from clar_rl.bc import BCConfig
     from clar_rl.data.demos import DemoConfig, check_tasks
     from clar_rl.envs import EVAL_TASKS
+    from clar_rl.stages.bc import BCConfig
 
     assert len(EVAL_TASKS) == 15 and check_tasks("main") == list(EVAL_TASKS)
     assert DemoConfig(tasks="main").tasks == BCConfig(tasks="main").tasks == list(EVAL_TASKS)
@@ -180,7 +181,7 @@ def test_tasks_main_is_expanded_in_one_place():
 
 
 def test_bc_stage_config_holds_the_collection():
-    from clar_rl.bc_stage import BCStageConfig
+    from clar_rl.stages.bc import BCStageConfig
 
     qs = _bc_recipe().config(_compose("quickstart"))
     demo = qs.demo_config()

@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 import torch
 
-from clar_rl import bc as bc_mod
-from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, train_bc
 from clar_rl.data.demos import DemoConfig, MissingDemos, collect_demos, load_demos
+from clar_rl.stages.bc import _training as bc_mod
+from clar_rl.stages.bc import BCConfig, EncoderConfig, evaluate_run, train_bc
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO / "tests" / "fixtures" / "legacy_3d0d454"  # written by 3d0d454 (make_legacy_3d0d454.py)

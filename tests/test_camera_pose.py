@@ -34,7 +34,7 @@ def rot_z(deg: float) -> torch.Tensor:
 
 def test_look_at_reexported_from_the_pretrain_builder_is_the_same_function():
     from clar_rl.data import look_at as data_look_at
-    from clar_rl.data.pretrain import look_at as pretrain_look_at
+    from clar_rl.ops.camera import look_at as pretrain_look_at
 
     assert data_look_at is look_at and pretrain_look_at is look_at
 
@@ -124,7 +124,7 @@ def _render_state(model):
 
 
 def test_override_with_the_models_own_pose_gives_bit_identical_clouds(mj_cameras):
-    from clar_rl import keys
+    from clar_rl.core import keys
     from clar_rl.envs import task_model
     from clar_rl.transforms import OverrideCameraPose, RenderRGBD, point_cloud_transforms
 
@@ -146,7 +146,7 @@ def test_override_with_the_models_own_pose_gives_bit_identical_clouds(mj_cameras
 def test_moved_camera_renders_as_a_model_whose_camera_sits_at_that_pose(mj_cameras, offset):
     """Reference: a copy of the model with the camera itself moved there (cam_pos/cam_quat/fovy),
     rendered without any override; MuJoCo computes that camera's pose in mj_forward."""
-    from clar_rl import keys
+    from clar_rl.core import keys
     from clar_rl.envs import task_model
     from clar_rl.transforms import model_with_fovy, point_cloud_transforms
 
@@ -272,7 +272,7 @@ def test_camera_randomization_from_a_config():
 
 def test_per_sample_poses_move_each_row_to_its_own_camera(mj_cameras):
     """``set_rows``: row i rendered as a chain with row i's pose as its fixed pose; bad rows refused."""
-    from clar_rl import keys
+    from clar_rl.core import keys
     from clar_rl.envs import task_model
     from clar_rl.transforms import point_cloud_transforms
 

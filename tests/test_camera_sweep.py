@@ -10,12 +10,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from clar_rl import bc as bc_mod
-from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, train_bc
-from clar_rl.bc_results import wilson_interval
 from clar_rl.data.demos import DemoConfig, collect_demos
 from clar_rl.experiments.camera_sweep import CameraSweepConfig, run_camera_sweep, sweep_offsets
 from clar_rl.ops import CameraOffset
+from clar_rl.stages.bc import _training as bc_mod
+from clar_rl.stages.bc import BCConfig, EncoderConfig, evaluate_run, train_bc, wilson_interval
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = dict(steps=60, cameras=["corner"], height=32, width=32, num_points=64, envs_per_task=2, device="cpu")

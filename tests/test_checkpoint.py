@@ -1,4 +1,4 @@
-"""clar_rl.checkpoint: shard limits, exact round trips, corruption, interrupted writes, pruning,
+"""clar_rl.storage.checkpoint: shard limits, exact round trips, corruption, interrupted writes, pruning,
 encoder-only loading. Small CPU models only (a few hundred kB)."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import pytest
 import torch
 from torch import nn
 
-import clar_rl.checkpoint as ckpt_mod
-from clar_rl.checkpoint import (
+import clar_rl.storage.checkpoint as ckpt_mod
+from clar_rl.storage.checkpoint import (
     CheckpointError,
     latest_checkpoint,
     list_checkpoints,
@@ -21,7 +21,7 @@ from clar_rl.checkpoint import (
     load_encoder_weights,
     save_checkpoint,
 )
-from clar_rl.manifest import read_manifest
+from clar_rl.storage.manifest import read_manifest
 
 
 class Encoder(nn.Module):

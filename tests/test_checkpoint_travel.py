@@ -1,4 +1,4 @@
-"""clar_rl.checkpoint_travel: the travel form of a checkpoint (trained weights in bf16, no optimizer
+"""clar_rl.storage.checkpoint_travel: the travel form of a checkpoint (trained weights in bf16, no optimizer
 state) and the trainer's resume from it (fresh AdamW, step / schedule / sampler / RNG continue, LR
 re-warmed over ``rewarmup_steps``), on a tiny stand-in model; the pre-training driver end to end
 on the tiny disk data set of tests/test_train.py."""
@@ -17,9 +17,9 @@ from safetensors.torch import load_file
 from tensordict import TensorDict
 from torch import nn
 
-from clar_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, load_encoder_weights
-from clar_rl.checkpoint_travel import export_travel_checkpoint, main, travel_record
-from clar_rl.train import LossHistory, Trainer, build_optimizer, cosine_warmup_factor, cosine_with_warmup
+from clar_rl.storage.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, load_encoder_weights
+from clar_rl.storage.checkpoint_travel import export_travel_checkpoint, main, travel_record
+from clar_rl.training import LossHistory, Trainer, build_optimizer, cosine_warmup_factor, cosine_with_warmup
 
 TOTAL, CUT, WARMUP, LR, MIN_LR = 20, 10, 3, 1e-2, 0.1
 
@@ -186,7 +186,7 @@ def test_travel_resume_continues_the_run_with_fresh_adam_and_a_ramped_lr(runs, t
     _seed_run_dir(run_dir, runs["travel"])
     batches: dict[int, torch.Tensor] = {}
     t = _trainer(run_dir, model_seed=7, batches=batches, rewarmup_steps=4)  # other init: the weights must come from the file
-    with caplog.at_level(logging.WARNING, logger="clar_rl.train"):
+    with caplog.at_level(logging.WARNING, logger="clar_rl.training._trainer"):
         assert t.restore() == CUT
     assert "optimizer state was dropped" in caplog.text and "re-warmed linearly over 4 steps" in caplog.text
     assert len(t.optimizer.state) == 0
@@ -259,8 +259,8 @@ def test_pretraining_resumes_from_a_carried_travel_checkpoint(tmp_path, capsys):
     """model=tiny on the tiny disk data set: stop at step 2, export with the CLI, seed a new run
     dir with it (as a GPU script does), resume=true (optim.rewarmup_steps may differ) and finish."""
     pytest.importorskip("clar_rl.models")
-    from clar_rl import pretrain_run
-    from clar_rl.pretrain_config import PretrainRunConfig
+    from clar_rl.stages.pretrain import _run as pretrain_run
+    from clar_rl.stages.pretrain import PretrainRunConfig
     from test_train import _compose, _write_dataset
 
     ds = _write_dataset(tmp_path / "data")

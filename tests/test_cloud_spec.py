@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from clar_rl.cloud_spec import BACKEND_CHOICES, DEFAULT_BACKEND, Backend, CloudSpec
+from clar_rl.envs.backend import BACKEND_CHOICES, DEFAULT_BACKEND, Backend
+from clar_rl.transforms.cloud_spec import CloudSpec
 
 FIXTURE = Path(__file__).parent / "fixtures" / "legacy_3d0d454"
 EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to [-1, 1]"
@@ -50,7 +51,7 @@ def test_every_field_is_checked_naming_it_and_the_valid_values(changes, match):
 
 
 def test_cameras_are_checked_against_every_task_model():
-    from clar_rl.cloud_spec import check_cameras
+    from clar_rl.transforms.cloud_spec import check_cameras
 
     assert CloudSpec(cameras=["corner", "topview"]).check_tasks(["reach", "hammer"]).cameras == ("corner", "topview")
     with pytest.raises(ValueError, match=r"cameras=\['nocam'\]: unknown camera 'nocam'; valid cameras of this model: .*corner"):
@@ -155,8 +156,9 @@ def test_point_cloud_transforms_takes_the_spec_whole():
 
 
 def test_task_pool_and_eval_pool_carry_the_spec(tmp_path):
-    from clar_rl.bc import BCConfig, make_eval_pool
     from clar_rl.rollout import TaskPool, _renderer
+    from clar_rl.stages.bc import BCConfig
+    from clar_rl.stages.bc._training import make_eval_pool
 
     spec = CloudSpec(height=24, width=24, num_points=32)
     with TaskPool(["reach"], cloud=spec, max_steps=2, device="cpu") as pool:
@@ -172,7 +174,7 @@ def test_task_pool_and_eval_pool_carry_the_spec(tmp_path):
 
 # -- Backend -----------------------------------------------------------------------------------
 def test_backend_is_checked_once_and_resolved_once(monkeypatch):
-    import clar_rl.envs.metaworld_warp as mw
+    import clar_rl.envs.warp._env as mw
 
     assert BACKEND_CHOICES == ("cpu", "warp", "auto") and DEFAULT_BACKEND in BACKEND_CHOICES
     with pytest.raises(ValueError, match=r"backend must be one of \('cpu', 'warp', 'auto'\), got 'gpu'"):
@@ -193,7 +195,7 @@ def test_backend_is_checked_once_and_resolved_once(monkeypatch):
 
 
 def test_backend_refuses_warp_for_unported_tasks(monkeypatch):
-    import clar_rl.envs.warp_tasks as wt
+    import clar_rl.envs.warp._tasks as wt
 
     monkeypatch.delitem(wt.WARP_TASKS, "hammer")
     with pytest.raises(ValueError, match=r"backend='warp': task\(s\) \['hammer'\] are not ported.*ported: reach"):
@@ -204,9 +206,9 @@ def test_backend_refuses_warp_for_unported_tasks(monkeypatch):
 
 
 def test_configs_check_the_backend_where_it_enters():
-    from clar_rl.bc import BCConfig
     from clar_rl.data.demos import DemoConfig
     from clar_rl.data.pretrain_config import PretrainDataConfig
+    from clar_rl.stages.bc import BCConfig
 
     for make in (lambda b: DemoConfig(tasks=["reach"], backend=b), lambda b: BCConfig(backend=b),
                  lambda b: PretrainDataConfig(tasks=("reach",), backend=b)):

@@ -13,7 +13,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.data import (
     CameraRandomization,
     PretrainBuildConfig,
@@ -22,12 +22,12 @@ from clar_rl.data import (
     build_pretrain_dataset,
     fuse_views,
     look_at,
+    rh20t,
     sample_cameras,
 )
-from clar_rl.data import rh20t
-from clar_rl.manifest import read_manifest
-from clar_rl.ops.camera import project_points
 from clar_rl.envs.tasks import workspace_for_task
+from clar_rl.ops.camera import project_points
+from clar_rl.storage.manifest import read_manifest
 
 TASKS = ("door-open", "pick-place")
 # 2 tasks x 2 episodes x 3 frames = 12 samples in shards of 5, 5, 2: shard 1 spans both tasks and
@@ -217,7 +217,7 @@ def test_different_config_raises(built):
 
 
 def test_not_a_dataset_dir_raises(tmp_path):
-    from clar_rl.store import ForeignFolder
+    from clar_rl.storage.store import ForeignFolder
 
     (tmp_path / "something.txt").write_text("x")
     with pytest.raises(ForeignFolder, match=r"not empty \(something\.txt\)"):

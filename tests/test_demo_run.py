@@ -1,4 +1,4 @@
-"""clar_rl.demo_run (recipes/demo.py): the config has the YAML's defaults and refuses bad fields
+"""clar_rl.stages.demo (recipes/demo.py): the config has the YAML's defaults and refuses bad fields
 by name; a tiny CPU run writes the recording, picture, summary and manifest."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from clar_rl.demo_run import DemoRunConfig, run
+from clar_rl.stages.demo import DemoRunConfig, run
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.data import demos as demos_mod
 from clar_rl.data.demos import DemoConfig, DemoSetMismatch, MissingDemos, collect_demos, load_demos
-from clar_rl.manifest import read_manifest
 from clar_rl.rollout import demo_seeds
+from clar_rl.storage.manifest import read_manifest
 
 SMALL = dict(tasks=["reach"], steps=60, cameras=["corner"], height=48, width=48, num_points=128,
              envs_per_task=1, device="cpu")
@@ -119,7 +119,8 @@ def test_manifest_records_the_sites_drawn(tmp_path):
     with pytest.raises(ValueError, match="sitegroup must be 6 flags"):
         DemoConfig(tasks=["reach"], sitegroup=[1, 1])
     # evaluation pools render the demo set's sites
-    from clar_rl.bc import BCConfig, make_eval_pool
+    from clar_rl.stages.bc import BCConfig
+    from clar_rl.stages.bc._training import make_eval_pool
 
     for stored, drawn in (({"sitegroup": [1, 1, 1, 0, 0, 0]}, True), ({}, False)):
         ident = {"cameras": ["corner"], "height": 32, "width": 32, "num_points": 64, "steps": 5, **stored}
@@ -188,7 +189,8 @@ def test_demo_cameras_drawn_per_episode_render_the_drawn_poses(tmp_path):
     with pytest.raises(DemoSetMismatch, match=r"camera_randomization.azimuth_deg: requested \[-40.0, 40.0\], stored"):
         collect_demos(DemoConfig(out_dir=str(named), episodes=2, camera_randomization=rand, **RAND_SMALL), progress=False)
     # evaluation renders the named camera: the randomisation is not carried over
-    from clar_rl.bc import BCConfig, make_eval_pool
+    from clar_rl.stages.bc import BCConfig
+    from clar_rl.stages.bc._training import make_eval_pool
     from clar_rl.transforms import OverrideCameraPose
 
     pool = make_eval_pool(BCConfig(tasks=["reach"], eval_episodes=1, render_device="cpu", backend="cpu"), identity, ["reach"])
@@ -225,8 +227,9 @@ def _distinct(cloud, n_valid):
 def test_two_cameras_fuse_in_the_demos_and_in_evaluation(tmp_path):
     """With more cloud points than pixels, a fused cloud holds exactly the union of each camera's points
     (reference: one pool per camera, same seed), in the stored demos and in a BC evaluation pool."""
-    from clar_rl.bc import BCConfig, make_eval_pool
     from clar_rl.rollout import TaskPool, eval_seeds
+    from clar_rl.stages.bc import BCConfig
+    from clar_rl.stages.bc._training import make_eval_pool
 
     small = {**SMALL, "steps": 50, "height": 16, "width": 16, "num_points": 1024, "cameras": ["corner", "corner2"]}
     out = tmp_path / "pair"
@@ -265,14 +268,14 @@ def test_readers_share_a_finished_set_while_another_process_holds_its_lock(tmp_p
     import sys
     import textwrap
 
-    from clar_rl.store import FolderLocked
+    from clar_rl.storage.store import FolderLocked
 
     out = tmp_path / "demos"
     cfg = DemoConfig(out_dir=str(out), episodes=1, **SMALL)
     first = collect_demos(cfg, progress=False)
     holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import sys, time
-        from clar_rl.store import FolderLock
+        from clar_rl.storage.store import FolderLock
         with FolderLock({str(out)!r}):
             print("held", flush=True)
             sys.stdin.readline()

@@ -16,7 +16,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs import (
     ALL_TASKS,
     EVAL_TASKS,
@@ -25,11 +25,11 @@ from clar_rl.envs import (
     TASK_DESCRIPTIONS,
     MetaWorldEnv,
     ScriptedExpert,
+    compat,
     make_metaworld_env,
     normalize_task,
     task_model,
 )
-from clar_rl.envs import compat
 
 RENDER_FIELDS = {
     keys.GEOM_XPOS: ("geom_xpos", "ngeom", (3,)),

@@ -38,8 +38,8 @@ def tiny_checkpoint(tmp_path_factory):
     """A CLAR pre-training checkpoint of the tiny preset (what recipes/pretrain.py writes for the encoder)."""
     from torch import nn
 
-    from clar_rl.checkpoint import save_checkpoint
     from clar_rl.models import CLAREncoder, CLAREncoderConfig, encoder_record
+    from clar_rl.storage.checkpoint import save_checkpoint
 
     cfg = CLAREncoderConfig.preset("tiny")
     model = nn.Module()
@@ -51,8 +51,8 @@ def tiny_checkpoint(tmp_path_factory):
 def test_main_table_two_tasks_parallel_workers(tiny):
     """A trained encoder per task (stacked) over two tasks, evaluations in ParallelEnv workers; the
     run resumes, and its saved policy re-evaluates to the run's own final evaluation."""
-    from clar_rl.bc import evaluate_run
     from clar_rl.experiments import tables
+    from clar_rl.stages.bc._training import evaluate_run
 
     (demo, bc, d), out = tiny("main")
     res = tables.main_table(demo, bc, d["seeds"], out, groups=d["groups"], rows=["dp3"])
@@ -159,7 +159,7 @@ def test_tables_config_has_the_yaml_defaults_and_refuses_bad_tables():
     from omegaconf import OmegaConf
 
     from clar_rl.experiments.tables import TablesConfig
-    from clar_rl.store import differences
+    from clar_rl.storage.store import differences
 
     with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
         raw = OmegaConf.to_container(compose("experiments", overrides=["table=ablation"]), resolve=True)
@@ -191,7 +191,7 @@ def test_run_with_collect_only_collects_the_tables_demos_and_nothing_else(tiny):
 def test_perspective_table_with_augmentation_and_randomised_demo_cameras(tiny, tmp_path):
     """The robustness options flow from the table's config into its demos, runs and table."""
     from clar_rl.experiments import tables
-    from clar_rl.manifest import read_manifest
+    from clar_rl.storage.manifest import read_manifest
 
     # its own folders: the plain perspective test's runs in "perspective" would be resumed (and refused)
     (demo, bc, d), out = tiny("perspective", "perspective_robust", **{"bc.augment.dropout": 0.1,

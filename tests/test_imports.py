@@ -16,22 +16,13 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGE = SRC / "clar_rl"
 
-#: Layer of each top-level module or package of clar_rl (lower never imports higher; a layer may
-#: import within itself). A new module must be placed here.
-LAYERS = {
-    # base: key names, artifact store, RNG, checkpoints and the model-agnostic training loop
-    **dict.fromkeys(["keys", "manifest", "store", "rng", "distributed", "plotting", "checkpoint", "checkpoint_travel", "train",
-                     "train_log", "train_optim", "train_resume", "train_sampling"], 0),
-    "ops": 1,
-    "envs": 2,
-    "models": 3, "cloud_spec": 3,
-    "transforms": 4,
-    "policies": 5, "rollout": 5,
-    "data": 6,
-    **dict.fromkeys(["bc", "bc_config", "bc_data", "bc_run", "bc_results", "bc_stage", "pretrain_config",
-                     "pretrain_run", "demo_run", "probe"], 7),
-    "experiments": 8,
-}
+#: The layers, lowest first: the top-level subpackages (and modules) of clar_rl in the order the data
+#: flows. A layer never imports a higher one (a layer may import within itself); a new top-level
+#: package or module must be placed here (test_every_top_level_entry_has_a_layer).
+LAYERS = [
+    "core", "storage", "ops", "envs", "models", "transforms", "policies", "rollout", "training",
+    "data", "stages", "experiments",
+]
 
 
 def _name(path: Path) -> str:
@@ -87,16 +78,16 @@ def _layer(module: str) -> int:
     top = module.split(".")[1]
     if top not in LAYERS:
         raise AssertionError(f"clar_rl.{top} has no layer: add it to LAYERS in {Path(__file__).name}")
-    return LAYERS[top]
+    return LAYERS.index(top)
 
 
 def test_the_graph_reader_sees_known_imports():
     """The reader is not vacuous: known module-level and lazy imports are found."""
-    assert "clar_rl.train" in _imports("clar_rl.pretrain_run", top_level_only=True)
-    assert "clar_rl.models" in _imports("clar_rl.pretrain_run", top_level_only=False)  # inside build_model
-    assert "clar_rl.models" not in _imports("clar_rl.pretrain_run", top_level_only=True)
+    assert "clar_rl.training" in _imports("clar_rl.stages.pretrain._run", top_level_only=True)
+    assert "clar_rl.models" in _imports("clar_rl.stages.pretrain._run", top_level_only=False)  # inside build_model
+    assert "clar_rl.models" not in _imports("clar_rl.stages.pretrain._run", top_level_only=True)
     assert "clar_rl.models.teachers" in _imports("clar_rl.models.pretrain_objective", top_level_only=True)
-    assert "clar_rl.envs" in _imports("clar_rl.envs.warp_resets", top_level_only=False)
+    assert "clar_rl.envs" in _imports("clar_rl.envs.warp._resets", top_level_only=False)
 
 
 def test_no_import_cycle_at_module_level():
@@ -141,3 +132,13 @@ def test_experiment_code_lives_in_clar_rl_experiments(module):
     """The paper's tables and the camera sweep moved to clar_rl.experiments (no alias beside the core)."""
     assert module not in MODULES
     assert f"clar_rl.experiments.{module.rsplit('.', 1)[1].removeprefix('bc_')}" in MODULES
+
+
+def test_every_top_level_entry_has_a_layer():
+    """The folders are the layers: every top-level package or module of clar_rl is in LAYERS (and
+    nothing else is), and at most two modules sit directly under src/clar_rl besides __init__.py."""
+    top = {p.stem for p in PACKAGE.iterdir() if (p.is_dir() and (p / "__init__.py").exists())
+           or (p.suffix == ".py" and p.name != "__init__.py")}
+    assert top == set(LAYERS), f"not in LAYERS: {sorted(top - set(LAYERS))}; no such folder: {sorted(set(LAYERS) - top)}"
+    modules = sorted(p.name for p in PACKAGE.glob("*.py") if p.name != "__init__.py")
+    assert len(modules) <= 2, modules

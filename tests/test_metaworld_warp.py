@@ -10,12 +10,17 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs import ScriptedExpert, make_metaworld_env
-from clar_rl.envs.batched_experts import BatchedScriptedExpert, batched_expert_action
-from clar_rl.envs.metaworld_warp import _TOUCHING_KINDS, MetaWorldWarpEnv, matrix_to_quat_scipy, shutdown_reset_workers
+from clar_rl.envs.experts import BatchedScriptedExpert, batched_expert_action
 from clar_rl.envs.tasks import EVAL_TASKS
-from clar_rl.envs.warp_tasks import WARP_TASKS
+from clar_rl.envs.warp import (
+    TOUCHING_KINDS as _TOUCHING_KINDS,
+    WARP_TASKS,
+    MetaWorldWarpEnv,
+    matrix_to_quat_scipy,
+    shutdown_reset_workers,
+)
 
 # Largest |warp - C| of hand and object positions (metres) over 50 expert steps from the same
 # initial state, measured here on seeds 0 and 1, with about 2x margin. Free-space reaching tracks to

@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.models import (
     IMAGE_FEATURE_MAP,
     CLAREncoder,
@@ -541,7 +541,7 @@ def test_teacher_cache_is_keyed_on_content_not_sample_count(tmp_path):
 
 
 def test_damaged_teacher_cache_is_recomputed_with_a_warning(tmp_path):
-    """The teacher cache is a clar_rl.store.FeatureCache entry: checksummed files under data/; a
+    """The teacher cache is a clar_rl.storage.store.FeatureCache entry: checksummed files under data/; a
     changed byte is found at load and the entry is recomputed (the old cache trusted any file)."""
     teacher = RandomFrozenImageTower(32, 16, seed=0)
     cache = TeacherFeatureCache(tmp_path, teacher, dtype=torch.float32, batch_size=2)
@@ -589,18 +589,18 @@ def _module_imports(path):
 def test_models_split_encoder_from_pretraining_objective_without_an_import_circle():
     """The encoder module (what an agent loads) imports neither the pre-training objective nor the
     teachers; the teachers do not import the model (the circle clar.py <-> teachers.py is gone);
-    the old public names still import from clar_rl.models and clar_rl.models.clar."""
+    the old public names still import from clar_rl.models and clar_rl.models."""
     from pathlib import Path
 
     import clar_rl.models as models
-    from clar_rl.models import clar as old_path
+    import clar_rl.models as old_path
     from clar_rl.models import encoder, pretrain_objective
 
     pkg = Path(models.__file__).parent
-    model_modules = {"clar_rl.models", "clar_rl.models.clar", "clar_rl.models.pretrain_objective",
+    model_modules = {"clar_rl.models", "clar_rl.models", "clar_rl.models.pretrain_objective",
                      "clar_rl.models.teachers", "clar_rl.models.encoder"}
     assert not _module_imports(pkg / "encoder.py") & model_modules
-    assert not _module_imports(pkg / "teachers.py") & model_modules
+    assert not _module_imports(pkg / "teachers/_teachers.py") & model_modules
     for name in ("CLAREncoder", "CLAREncoderConfig", "CLARPretrainer", "CLARPretrainConfig", "MAEDecoder", "DeformableSampler",
                  "info_nce", "build_pretrainer", "TeacherFeatureCache", "IMAGE_FEATURE_MAP", "IMAGE_UV_SCALE", "check_points"):
         assert hasattr(models, name), name

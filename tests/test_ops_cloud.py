@@ -12,7 +12,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.ops import cloud as ops_cloud
 from clar_rl.ops.camera import depth_to_points, project_points
 from clar_rl.transforms import (
@@ -31,15 +31,8 @@ SIZE, POINTS = 32, 128
 def builder_batch():
     """Two worlds of the pre-training builder at one frame: its posed render_state, its views and
     its cloud, made by the builder's own functions."""
-    from clar_rl.data.pretrain import (
-        PretrainDataConfig,
-        _fuse_samples,
-        _render_views,
-        _rng,
-        _STREAM_CAMERAS,
-        _TaskWorkers,
-        sample_cameras,
-    )
+    from clar_rl.data.pretrain_config import PretrainDataConfig
+    from clar_rl.data.pretrain import _fuse_samples, _render_views, _rng, _STREAM_CAMERAS, _TaskWorkers, sample_cameras
 
     cfg = PretrainDataConfig(tasks=(TASK,), num_views=2, image_size=SIZE, num_points=POINTS, seed=5)
     workers = _TaskWorkers(cfg, "cpu", 2)
@@ -226,7 +219,8 @@ def test_4x4_or_3x4_intrinsics_are_refused():
 def test_workspace_lives_with_the_task_tables_and_old_imports_still_work():
     from clar_rl.envs import tasks
     from clar_rl.transforms import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
-    from clar_rl.transforms.pointcloud import compact_valid, workspace_for_task as wft2
+    from clar_rl.ops.cloud import compact_valid
+    from clar_rl.envs.tasks import workspace_for_task as wft2
 
     assert workspace_for_task is tasks.workspace_for_task is wft2
     assert WORKSPACE_DEFAULT is tasks.WORKSPACE_DEFAULT and TASK_WORKSPACES is tasks.TASK_WORKSPACES

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs.compat import apply_metaworld_patch
 from clar_rl.envs.scene import WarpScene, render_state_from_data
 from clar_rl.envs.sites import NO_SITES  # these tests check geoms against mj_ray, which never hits a site

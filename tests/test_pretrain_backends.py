@@ -21,9 +21,9 @@ import torch
 from tensordict import TensorDict
 
 import clar_rl.data.pretrain as pretrain
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.data import PretrainDataConfig, PretrainDataset, build_pretrain_dataset
-from clar_rl.manifest import MANIFEST_NAME, read_manifest
+from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest
 
 RUNTIME = dict(device="cpu", num_envs=2, num_threads=1, progress=False)
 
@@ -231,7 +231,7 @@ def test_warp_samples_do_not_depend_on_the_shard_layout(builds, tmp_path):
 def test_warp_episode_does_not_depend_on_the_previous_one_or_its_world():
     """MetaWorldWarpEnv: the same seeds and actions give the same states bit for bit, whatever the
     worlds ran before (cvel/cdof_dot are reset with each world) and whichever world index runs them."""
-    from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+    from clar_rl.envs.warp import MetaWorldWarpEnv
 
     env = MetaWorldWarpEnv("reach", 2, device="cpu", reset_workers=0)
     actions = {s: torch.rand(6, 4, generator=torch.Generator().manual_seed(s)) * 2 - 1 for s in (7, 8, 9)}
@@ -276,7 +276,7 @@ def test_auto_picks_cpu_on_a_cpu_render_device(builds, tmp_path):
 
 
 def test_warp_with_an_unported_task_names_it(monkeypatch, tmp_path):
-    import clar_rl.envs.warp_tasks as wt
+    import clar_rl.envs.warp._tasks as wt
 
     monkeypatch.delitem(wt.WARP_TASKS, "lever-pull")  # as if lever-pull were not ported
     with pytest.raises(ValueError, match="lever-pull.*not ported.*ported: reach"):
@@ -316,7 +316,7 @@ def test_builds_from_before_the_backend_field_resume_on_cpu_only(builds, tmp_pat
 
 def _warp_sees_a_gpu() -> bool:
     try:
-        from clar_rl.envs.metaworld_warp import default_warp_device
+        from clar_rl.envs.warp._env import default_warp_device
 
         return default_warp_device().startswith("cuda")
     except Exception:  # noqa: BLE001 - no Warp / no driver: no GPU

@@ -1,4 +1,4 @@
-"""clar_rl.pretrain_config.PretrainRunConfig: the recipe's YAML and the dataclass agree, configs
+"""clar_rl.stages.pretrain.PretrainRunConfig: the recipe's YAML and the dataclass agree, configs
 stored by earlier runs still resume under it, and bad values are refused naming the field."""
 
 from __future__ import annotations
@@ -8,11 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from clar_rl.pretrain_config import legacy_run_config
-from clar_rl.pretrain_config import PretrainRunConfig
-from clar_rl.pretrain_run import RESUME_IGNORED, RESUME_NEVER_ALLOWED
-from clar_rl.store import differences
-from clar_rl.train import ConfigMismatchError, check_resume_config
+from clar_rl.stages.pretrain import RESUME_IGNORED, RESUME_NEVER_ALLOWED, PretrainRunConfig, legacy_run_config
+from clar_rl.storage.store import differences
+from clar_rl.training import ConfigMismatchError, check_resume_config
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "assets" / "checkpoints" / "clar_small_metaworld35" / "step_001002" / "manifest.json"

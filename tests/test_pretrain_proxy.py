@@ -29,7 +29,7 @@ def _cfg(out: Path, *overrides: str):
 
 def test_proxy_end_to_end_then_resumed_and_a_given_checkpoint(tmp_path, monkeypatch):
     from clar_rl.models import CLAREncoder
-    from clar_rl.probe import probe_encoders
+    from clar_rl.stages.probe import probe_encoders
 
     out = tmp_path / "proxy"
     recipe, cfg = _cfg(out)
@@ -72,8 +72,8 @@ def test_proxy_end_to_end_then_resumed_and_a_given_checkpoint(tmp_path, monkeypa
     assert "evaluation horizon per task" in md and "BC stage seconds" in md and "eval_s" in md
 
     # a rerun trains nothing: pre-training, features and BC runs are read back
-    import clar_rl.bc as bc
-    import clar_rl.pretrain_run as pretrain_run
+    import clar_rl.stages.bc._training as bc
+    import clar_rl.stages.pretrain._run as pretrain_run
 
     def boom(*a, **k):
         raise AssertionError("recomputed although complete")
@@ -126,7 +126,7 @@ def test_readouts_shapes_and_values():
 
 
 def test_bc_config_readout_is_checked_and_part_of_the_identity():
-    from clar_rl.bc import BCConfig
+    from clar_rl.stages.bc import BCConfig
 
     with pytest.raises(ValueError, match=r"unknown encoder.readout 'cls'; choices: head, maxmean, max, mean, moments"):
         BCConfig(encoder={"kind": "clar", "readout": "cls"})
@@ -156,7 +156,7 @@ def test_proxy_config_names_the_bad_field(tmp_path):
 def test_layout_loss_is_the_chamfer_of_the_global_features_decoding_and_reaches_the_pooled_feature():
     from tensordict import TensorDict
 
-    from clar_rl import keys
+    from clar_rl.core import keys
     from clar_rl.models import CLARPretrainConfig, CLARPretrainer, CLAREncoderConfig
     from clar_rl.ops.chamfer import chamfer_l2
 
@@ -190,7 +190,7 @@ def test_layout_loss_is_the_chamfer_of_the_global_features_decoding_and_reaches_
 
 
 def test_frame_mask_keeps_every_kth_frame_up_to_the_first_success_plus_margin():
-    from clar_rl.bc_data import frame_mask
+    from clar_rl.stages.bc import frame_mask
 
     success = torch.zeros(3, 10, dtype=torch.bool)
     success[0, 4:] = True  # first success at 4
@@ -204,7 +204,7 @@ def test_frame_mask_keeps_every_kth_frame_up_to_the_first_success_plus_margin():
 
 
 def test_rollout_skipping_finished_slots_gives_the_full_batchs_outcome_and_a_state_pool_renders_nothing():
-    from clar_rl import keys
+    from clar_rl.core import keys
     from clar_rl.rollout import TaskPool, eval_seeds
 
     def policy(td):  # reads the cloud and the state, row by row: to the goal, nudged by the cloud
@@ -232,7 +232,7 @@ def test_rollout_skipping_finished_slots_gives_the_full_batchs_outcome_and_a_sta
 
 
 def test_bc_config_frames_and_horizons_are_checked_and_part_of_the_identity():
-    from clar_rl.bc import BCConfig
+    from clar_rl.stages.bc import BCConfig
 
     base = BCConfig(tasks=["reach", "handle-press"])
     for k in ("eval_task_steps", "frame_stride", "frames_after_success"):

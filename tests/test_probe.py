@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from clar_rl.probe import episode_split, fit_ridge, linear_probe, position_rmse, probe_encoders, probe_targets
+from clar_rl.stages.probe import episode_split, fit_ridge, linear_probe, position_rmse, probe_encoders, probe_targets
 
 REPO = Path(__file__).resolve().parents[1]
 CHECKPOINT = REPO / "assets" / "checkpoints" / "clar_small_metaworld35" / "step_001002"
@@ -103,7 +103,7 @@ def test_bad_input_is_refused_naming_the_problem():
 
 
 def test_probe_config_names_the_bad_field(tmp_path):
-    from clar_rl.probe import ProbeConfig
+    from clar_rl.stages.probe import ProbeConfig
 
     with pytest.raises(ValueError, match=r"num_test must be an integer >= 1"):
         ProbeConfig(tasks=["reach"], checkpoint=str(CHECKPOINT), num_test=0)
@@ -127,7 +127,7 @@ def test_targets_are_the_hand_object_goal_and_object_quaternion_columns_of_the_s
 
 
 def test_rotation_error_is_the_angle_between_quaternions_whatever_their_sign_and_length():
-    from clar_rl.probe import rotation_rms_deg
+    from clar_rl.stages.probe import rotation_rms_deg
 
     half = math.radians(10.0) / 2
     q = torch.tensor([[math.cos(half), 0.0, 0.0, math.sin(half)]], dtype=torch.float64)  # 10 degrees about z
@@ -192,8 +192,8 @@ def test_recipe_end_to_end_on_tiny_demos(tmp_path, monkeypatch):
     ref = position_rmse(hand[:3].reshape(-1, 3).mean(0).expand(hand.shape[1], 3), hand[4])
     assert res["results"]["reach"]["mean"]["test"]["hand"] == pytest.approx(ref, rel=1e-9)
     # features were cached beside the demos, and a rerun reads them back (no encoder call) to the same table
-    assert len(list((demos / "reach" / "features").glob("*/manifest.json"))) == 2  # two clar_rl.store.FeatureCache entries
-    import clar_rl.bc_data as bc_data
+    assert len(list((demos / "reach" / "features").glob("*/manifest.json"))) == 2  # two clar_rl.storage.store.FeatureCache entries
+    import clar_rl.stages.bc._data as bc_data
 
     def no_encoder_call(*a, **k):
         raise AssertionError("features recomputed although cached")

@@ -21,10 +21,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from clar_rl.bc import BCConfig, EncoderConfig, train_bc
 from clar_rl.data.demos import DemoConfig, MissingDemos, collect_demos, load_demo_task, load_demos
-from clar_rl.manifest import read_manifest, write_manifest
-from clar_rl.store import CorruptArtifact, FolderLocked, ForeignFolder
+from clar_rl.stages.bc import BCConfig, EncoderConfig, train_bc
+from clar_rl.storage.manifest import read_manifest, write_manifest
+from clar_rl.storage.store import CorruptArtifact, FolderLocked, ForeignFolder
 
 REPO = Path(__file__).resolve().parents[1]
 CLAR = REPO / "assets" / "checkpoints" / "clar_small_metaworld35" / "step_001002"
@@ -78,7 +78,7 @@ def _copy(src: Path, dst: Path) -> Path:
 
 def _fake_run(run_dir: Path) -> Path:
     """A folder holding what a run writes at its top (its marker and results), nothing trained."""
-    from clar_rl.bc_run import write_run_record
+    from clar_rl.stages.bc import write_run_record
 
     run_dir.mkdir(parents=True, exist_ok=True)
     write_run_record(run_dir, {"tasks": ["reach"]}, {"seed": 0})
@@ -105,7 +105,7 @@ def _recipe(name):
 
 class _LockHolder:
     """Another process holding ``folder``'s lock (``flock`` on ``<folder>/.lock``, as
-    :class:`clar_rl.store.FolderLock` takes it) until closed: a second job."""
+    :class:`clar_rl.storage.store.FolderLock` takes it) until closed: a second job."""
 
     def __init__(self, folder: Path):
         folder.mkdir(parents=True, exist_ok=True)
@@ -143,7 +143,7 @@ def test_quickstart_holds_the_runs_lock_before_it_collects_or_clears(tmp_path):
 def test_quickstart_never_deletes_user_files_at_any_depth(demos, tmp_path):
     """Item 2: only top-level names were checked: a user file under checkpoints/ or a user folder
     eval_last/ was deleted without a word."""
-    from clar_rl.bc_run import clear_run_dir
+    from clar_rl.stages.bc import clear_run_dir
 
     run = _fake_run(tmp_path / "run")
     (run / "checkpoints").mkdir()
@@ -165,7 +165,7 @@ def test_quickstart_never_deletes_user_files_at_any_depth(demos, tmp_path):
 def test_demo_recipe_refuses_a_folder_holding_another_artifact(tmp_path):
     """Item 3: recipes/demo.py out_dir=X overwrote X's manifest.json (a demo set, a pre-training
     set, a run)."""
-    from clar_rl.demo_run import DemoRunConfig, run
+    from clar_rl.stages.demo import DemoRunConfig, run
 
     targets = {}
     for name, kind in (("demo_set", "clar_rl.demos"), ("pretrain_set", "clar_pretrain_dataset")):
@@ -187,7 +187,7 @@ def test_demo_recipe_refuses_a_folder_holding_another_artifact(tmp_path):
 def _pretrain(run_dir, **over):
     from tensordict import TensorDict
 
-    from clar_rl import pretrain_run
+    from clar_rl.stages.pretrain import _run as pretrain_run
 
     sys.path.insert(0, str(REPO / "tests"))
     from test_train import StandIn
@@ -235,7 +235,7 @@ def test_build_pretrain_data_and_tables_write_only_into_their_own_folders(tmp_pa
     """Items 1-5 (every writer): the tables runner wrote into a folder of user files; the data set
     builder checked visible top-level names only and took no lock."""
     from clar_rl.data import pretrain
-    from clar_rl.data.pretrain import PretrainBuildConfig
+    from clar_rl.data.pretrain_config import PretrainBuildConfig
     from clar_rl.experiments import tables
 
     def boom(*args, **kw):
@@ -264,7 +264,7 @@ def test_build_pretrain_data_and_tables_write_only_into_their_own_folders(tmp_pa
 
 
 def _checkpoint(root: Path, seed: int, step: int = 5) -> Path:
-    from clar_rl.checkpoint import save_checkpoint
+    from clar_rl.storage.checkpoint import save_checkpoint
 
     torch.manual_seed(seed)
     model = torch.nn.Linear(4, 3)
@@ -274,8 +274,8 @@ def _checkpoint(root: Path, seed: int, step: int = 5) -> Path:
 
 def test_travel_export_never_replaces_another_runs_checkpoint(tmp_path, capsys):
     """Item 6: checkpoint_travel SRC DST replaced DST's checkpoint of the same step of another run."""
-    from clar_rl.checkpoint import CheckpointError, load_checkpoint
-    from clar_rl.checkpoint_travel import export_travel_checkpoint, main
+    from clar_rl.storage.checkpoint import CheckpointError, load_checkpoint
+    from clar_rl.storage.checkpoint_travel import export_travel_checkpoint, main
 
     a, b = _checkpoint(tmp_path / "a", seed=0), _checkpoint(tmp_path / "b", seed=1)
     dst = tmp_path / "dst"
@@ -299,7 +299,7 @@ def test_travel_export_never_replaces_another_runs_checkpoint(tmp_path, capsys):
 def test_a_runs_identity_holds_its_encoders_content(tmp_path):
     """Item 7: the identity recorded the encoder checkpoint's path only: other weights at that
     path, or a pre-training run whose latest moved on, resumed with `changes: []`."""
-    from clar_rl.bc_run import ConfigMismatch, check_resume, run_identity
+    from clar_rl.stages.bc import ConfigMismatch, check_resume, run_identity
 
     enc = tmp_path / "pretrain_run" / "checkpoints"
     shutil.copytree(CLAR, enc / CLAR.name)
@@ -357,7 +357,7 @@ def test_tables_refuse_a_seed_given_twice():
 
 def test_eval_writes_only_into_an_empty_folder_or_its_own(run2, demos, tmp_path):
     """Item 10: recipes/eval.py out_dir= wrote into a demo set and over a user's eval.json."""
-    from clar_rl.bc import evaluate_run
+    from clar_rl.stages.bc._training import evaluate_run
 
     d = _copy(demos, tmp_path / "demos")
     mine = tmp_path / "mine"
@@ -402,7 +402,7 @@ def test_values_are_checked_before_the_run_folder_exists(demos, tmp_path, kw, fi
 
 def test_the_default_encoder_is_found_from_another_directory(tmp_path, monkeypatch):
     """Item 12: from another directory training did not find the default (relative) checkpoint."""
-    from clar_rl.bc import build_policy
+    from clar_rl.stages.bc import build_policy
 
     monkeypatch.chdir(tmp_path)
     policy = build_policy(BCConfig(tasks=["reach"]))  # encoder.checkpoint: assets/... (relative to the checkout)
@@ -445,7 +445,7 @@ def test_a_failed_first_collection_leaves_nothing_that_refuses_the_corrected_one
 def test_pretraining_data_values_are_finite_before_anything_is_written(tmp_path, field, value, match):
     """Item 15: NaN (and max_depth=-1) passed the checks, failed part way and left a manifest that
     refused the corrected command and the identical one (NaN != NaN)."""
-    from clar_rl.data.pretrain import PretrainBuildConfig
+    from clar_rl.data.pretrain_config import PretrainBuildConfig
 
     with pytest.raises(ValueError, match=match):
         PretrainBuildConfig.from_dict({"out_dir": str(tmp_path / "set"), field: value})
@@ -455,7 +455,8 @@ def test_pretraining_data_values_are_finite_before_anything_is_written(tmp_path,
 def test_a_failed_first_build_leaves_nothing_that_refuses_the_corrected_one(tmp_path, monkeypatch):
     """Item 15: a build that failed before its first shard left a manifest refusing the next config."""
     from clar_rl.data import pretrain
-    from clar_rl.data.pretrain import PretrainBuildConfig, run
+    from clar_rl.data.pretrain_config import PretrainBuildConfig
+    from clar_rl.data.pretrain import run
 
     class Boom(RuntimeError):
         pass
@@ -476,9 +477,9 @@ def test_a_failed_first_build_leaves_nothing_that_refuses_the_corrected_one(tmp_
 def test_crop_seeds_eval_device_and_pool_workers_are_checked(tmp_path):
     """Item 16: crop={table_z:abc} failed inside collection, seeds=[-1] after collecting;
     EvalConfig(device='banana') and TaskPool(num_workers=0) were accepted."""
-    from clar_rl.bc import EvalConfig
     from clar_rl.experiments.tables import TablesConfig
     from clar_rl.rollout import TaskPool
+    from clar_rl.stages.bc import EvalConfig
 
     with pytest.raises(ValueError, match=r"crop\.table_z must be a finite number.*got 'abc'"):
         DemoConfig(tasks=["reach"], out_dir=str(tmp_path / "d"), crop={"table_z": "abc"})
@@ -497,8 +498,8 @@ def test_crop_seeds_eval_device_and_pool_workers_are_checked(tmp_path):
 def test_a_broken_manifest_names_its_file(demos, tmp_path):
     """Item 17: a broken manifest.json (demo set, task, checkpoint, pre-training set) raised a bare
     JSONDecodeError naming no file."""
-    from clar_rl.checkpoint import load_checkpoint
     from clar_rl.data.shards import PretrainDataset
+    from clar_rl.storage.checkpoint import load_checkpoint
 
     for rel in ("manifest.json", "reach/manifest.json"):
         d = _copy(demos, tmp_path / rel.replace("/", "_"))
@@ -567,7 +568,7 @@ def test_missing_demos_command_repeats_every_setting_and_quotes_paths(tmp_path):
 
 def test_a_quickstart_run_dir_that_is_a_link_is_emptied_through_it(demos, tmp_path):
     """Item 20: a quickstart run_dir that is a symlink: a bare OSError after collecting."""
-    from clar_rl.bc_run import clear_run_dir
+    from clar_rl.stages.bc import clear_run_dir
 
     real = _fake_run(tmp_path / "real")
     link = tmp_path / "link"
@@ -579,7 +580,7 @@ def test_a_quickstart_run_dir_that_is_a_link_is_emptied_through_it(demos, tmp_pa
 def test_the_same_episodes_collected_in_other_rounds_are_the_same_data(demos, demos_by_one):
     """Item 21: bit-identical episodes recollected with another envs_per_task were refused on
     resume, naming only hashes; envs_per_task was recorded nowhere."""
-    from clar_rl.bc_run import data_identity
+    from clar_rl.stages.bc import data_identity
 
     assert torch.equal(load_demos(demos, "reach").get("action"), load_demos(demos_by_one, "reach").get("action"))
     assert data_identity(demos, ["reach"], 3)["episodes"] == data_identity(demos_by_one, ["reach"], 3)["episodes"]
@@ -603,7 +604,7 @@ def test_a_shard_manifest_without_checksums_warns(demos, tmp_path):
 def test_latest_and_listed_files_never_lead_outside_the_checkpoint(tmp_path):
     """Item 23: a checkpoint's `latest` pointing outside its run, and a manifest listing
     ../../x.safetensors, were followed."""
-    from clar_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+    from clar_rl.storage.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 
     own = _checkpoint(tmp_path / "run" / "checkpoints", seed=0, step=1)
     _checkpoint(tmp_path / "elsewhere", seed=1, step=9)
@@ -621,9 +622,9 @@ def test_latest_and_listed_files_never_lead_outside_the_checkpoint(tmp_path):
 def test_feature_cache_key_holds_the_encoders_settings(tmp_path):
     """Item 24: the feature-cache key ignored the encoder's non-weight config (num_groups 8 was
     served the 16 one's features)."""
-    from clar_rl.bc_data import cached_features
     from clar_rl.models.encoder import CLAREncoder, CLAREncoderConfig
     from clar_rl.policies.encoders import CLARFeature
+    from clar_rl.stages.bc import cached_features
 
     torch.manual_seed(0)
     a = CLARFeature(CLAREncoder(CLAREncoderConfig.preset("tiny", num_groups=16))).eval()
@@ -639,7 +640,7 @@ def test_feature_cache_key_holds_the_encoders_settings(tmp_path):
 
 def test_a_complete_run_asked_for_fewer_epochs_is_refused(run2, demos, tmp_path):
     """Item 25: a complete run asked for fewer epochs returned the longer run's results."""
-    from clar_rl.bc_run import ConfigMismatch
+    from clar_rl.stages.bc import ConfigMismatch
 
     run = _copy(run2, tmp_path / "run")
     with pytest.raises(ConfigMismatch, match=r"the run has trained 2 epochs and epochs=1 asks for fewer"):

@@ -6,10 +6,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
+from clar_rl.core import keys
+from clar_rl.data.demos import TaskExperts
 from clar_rl.envs import ALL_TASKS, EVAL_TASKS
 from clar_rl.rollout import DEMO_SEED_RANGE, EVAL_SEED_RANGE, SEEDS_PER_TASK, TaskPool, demo_seeds, eval_seeds
-from clar_rl.data.demos import TaskExperts
 
 SMALL = dict(cameras=["corner"], height=48, width=48, num_points=128, device="cpu")
 

@@ -9,11 +9,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.data.demos import TaskExperts
 from clar_rl.envs import make_metaworld_env
 from clar_rl.envs.batched import resolve_backend
-from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv, shutdown_reset_workers
+from clar_rl.envs.warp import MetaWorldWarpEnv, shutdown_reset_workers
 from clar_rl.rollout import TaskPool, eval_seeds
 
 SMALL = dict(cameras=["corner"], height=48, width=48, num_points=128, device="cpu")
@@ -109,7 +109,7 @@ def test_set_world_seeds_gives_metaworld_initial_states_and_drops_prefetch():
 
 
 def test_backend_choice_and_errors(monkeypatch):
-    import clar_rl.envs.warp_tasks as wt
+    import clar_rl.envs.warp._tasks as wt
 
     monkeypatch.delitem(wt.WARP_TASKS, "hammer")  # as if hammer were not ported
     with pytest.raises(ValueError, match="'cpu', 'warp', 'auto'.*bogus"):
@@ -148,7 +148,7 @@ def test_small_warp_pools_reset_in_process_large_ones_use_workers(monkeypatch):
 
 def test_demo_collection_on_warp_records_the_backend(tmp_path):
     from clar_rl.data.demos import DemoConfig, collect_demos, load_demos
-    from clar_rl.manifest import read_manifest
+    from clar_rl.storage.manifest import read_manifest
 
     out = tmp_path / "demos"
     cfg = DemoConfig(tasks=["reach"], out_dir=str(out), episodes=1, steps=60, envs_per_task=2, backend="warp",

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs import task_model
 from clar_rl.envs.scene import WarpScene, render_state_from_data
 

@@ -16,7 +16,7 @@ import pytest
 import torch
 from geometry_refs import box_distance, capsule_distance, sphere_distance
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs import WarpScene, make_metaworld_env, task_model
 from clar_rl.envs.scene import render_state_from_data
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup, drawn_site_ids, site_geoms

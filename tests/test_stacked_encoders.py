@@ -17,8 +17,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
-from clar_rl.bc import BCConfig, EncoderConfig, _param_groups, build_policy, train_step
+from clar_rl.core import keys
 from clar_rl.models.encoder import DropPath
 from clar_rl.ops.patches import group_patches
 from clar_rl.policies import (
@@ -33,6 +32,8 @@ from clar_rl.policies import (
     cached_group_index,
     normalize_cloud,
 )
+from clar_rl.stages.bc import BCConfig, EncoderConfig, build_policy, train_step
+from clar_rl.stages.bc._training import _param_groups
 
 TASKS = ["reach", "lever-pull", "hammer"]
 #: clar: the shipped checkpoint fine-tuned with its own encoder lr; the others trained from scratch
@@ -174,7 +175,7 @@ def test_grouping_cache_gives_the_features_of_grouping_on_the_fly(tmp_path, norm
     pts = torch.rand(6, 128, 3) - 0.5
     index = cached_group_index(enc, pts, tmp_path, {"task": "x"}, torch.device("cpu"), batch=4)
     assert {v.dtype for v in index.values()} == {torch.int16}  # 128 points: a quarter of a float32 cloud
-    assert len(list(tmp_path.glob("*/manifest.json"))) == 1  # one clar_rl.store.FeatureCache entry
+    assert len(list(tmp_path.glob("*/manifest.json"))) == 1  # one clar_rl.storage.store.FeatureCache entry
     again = cached_group_index(enc, pts, tmp_path, {"task": "x"}, torch.device("cpu"))  # read from the file
     assert all(torch.equal(index[k], again[k]) for k in index)
     with torch.no_grad():

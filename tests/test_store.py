@@ -1,4 +1,4 @@
-"""clar_rl.store: atomic writes, verified reads, the one identity check, folder locks, owned folders."""
+"""clar_rl.storage.store: atomic writes, verified reads, the one identity check, folder locks, owned folders."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from clar_rl import store
-from clar_rl.store import (
+from clar_rl.storage import store
+from clar_rl.storage.store import (
     ArtifactMismatch,
     CorruptArtifact,
     FolderLock,
@@ -155,10 +155,10 @@ def test_a_legacy_default_never_shadows_a_stored_mapping():
 
 
 def test_old_exception_names_are_the_one_type():
-    from clar_rl.bc import ConfigMismatch
-    from clar_rl.checkpoint import CheckpointError
     from clar_rl.data.demos import DemoSetMismatch
-    from clar_rl.train import ConfigMismatchError
+    from clar_rl.stages.bc import ConfigMismatch
+    from clar_rl.storage.checkpoint import CheckpointError
+    from clar_rl.training import ConfigMismatchError
 
     for cls in (DemoSetMismatch, ConfigMismatch, ConfigMismatchError):
         assert issubclass(cls, ArtifactMismatch) and issubclass(cls, ValueError)
@@ -171,7 +171,7 @@ def _hold_lock_in_child(folder: Path, ready: Path) -> subprocess.Popen:
         import sys, time
         sys.path.insert(0, {SRC!r})
         from pathlib import Path
-        from clar_rl.store import FolderLock
+        from clar_rl.storage.store import FolderLock
         with FolderLock({str(folder)!r}):
             Path({str(ready)!r}).write_text("x")
             time.sleep(60)
@@ -252,7 +252,7 @@ class _Counted:
 def test_feature_cache_computes_once_per_identity_and_records_it(tmp_path):
     import json
 
-    from clar_rl.store import FeatureCache
+    from clar_rl.storage.store import FeatureCache
 
     cache = FeatureCache(tmp_path / "c", kind="test.features", prefix="data-")
     ident = {"encoder": "abc", "data": "sha-1", "task": "reach"}
@@ -288,7 +288,7 @@ def test_feature_cache_computes_once_per_identity_and_records_it(tmp_path):
 def test_feature_cache_recomputes_a_damaged_entry_with_a_warning(tmp_path, damage, match):
     import json
 
-    from clar_rl.store import FeatureCache
+    from clar_rl.storage.store import FeatureCache
 
     cache = FeatureCache(tmp_path, kind="test.features")
     ident = {"data": "x"}
@@ -322,7 +322,7 @@ def test_feature_cache_recomputes_a_damaged_entry_with_a_warning(tmp_path, damag
 
 
 def test_feature_cache_failed_compute_leaves_nothing_and_a_read_only_root_computes_every_time(tmp_path, monkeypatch):
-    from clar_rl.store import FeatureCache
+    from clar_rl.storage.store import FeatureCache
 
     cache = FeatureCache(tmp_path / "c", kind="test.features")
 

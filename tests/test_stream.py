@@ -22,17 +22,13 @@ import torch
 from tensordict import TensorDict
 
 import clar_rl.data.pretrain as pretrain
-from clar_rl import keys, pretrain_run
+from clar_rl.core import keys
 from clar_rl.data import PretrainDataset, build_pretrain_dataset
-from clar_rl.data.stream import (
-    PrefetchQueue,
-    StreamConfig,
-    StreamData,
-    StreamingPretrainSource,
-    stream_training_data,
-)
+from clar_rl.data.pretrain_config import StreamConfig
+from clar_rl.data.stream import PrefetchQueue, StreamData, StreamingPretrainSource, stream_training_data
 from clar_rl.envs.tasks import workspace_for_task
-from clar_rl.pretrain_config import PretrainRunConfig
+from clar_rl.stages.pretrain import _run as pretrain_run
+from clar_rl.stages.pretrain import PretrainRunConfig
 
 TINY = dict(tasks=("reach", "lever-pull"), worlds=4, steps_per_episode=4, frame_stride=2, num_views=2,
             image_size=32, num_points=64, action_noise=0.3, perturb_prob=0.0, random_action_frac=0.5,
@@ -398,7 +394,7 @@ def test_prefetch_close_stops_an_endless_producer():
 
 
 # ------------------------------------------------------------------------------------------------
-# The pre-training run (clar_rl.pretrain_run, recipes/pretrain.py) on a stream
+# The pre-training run (clar_rl.stages.pretrain._run, recipes/pretrain.py) on a stream
 # ------------------------------------------------------------------------------------------------
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
@@ -471,7 +467,7 @@ def test_runs_from_before_data_source_resume_on_disk_only(tmp_path):
     resuming it on a stream is refused, naming ``data.source``."""
     from tensordict import TensorDict
 
-    from clar_rl.checkpoint import latest_checkpoint
+    from clar_rl.storage.checkpoint import latest_checkpoint
 
     class Tiny(torch.nn.Module):
         def __init__(self):

@@ -1,6 +1,6 @@
-"""clar_rl.train: schedule, weight-decay groups, sampler, autocast, loss history, exact resume
+"""clar_rl.training: schedule, weight-decay groups, sampler, autocast, loss history, exact resume
 (after a crash and after SIGINT), DDP (2 gloo processes via torchrun) and the pre-training run's
-config / wiring (clar_rl.pretrain_run; recipes/pretrain.py end to end). Uses a small stand-in for
+config / wiring (clar_rl.stages.pretrain._run; recipes/pretrain.py end to end). Uses a small stand-in for
 ``CLARPretrainer`` (same forward contract)."""
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from clar_rl import pretrain_run
-from clar_rl.checkpoint import latest_checkpoint
-from clar_rl.pretrain_config import PretrainRunConfig
-from clar_rl.train import (
+from clar_rl.stages.pretrain import _run as pretrain_run
+from clar_rl.stages.pretrain import PretrainRunConfig
+from clar_rl.storage.checkpoint import latest_checkpoint
+from clar_rl.training import (
     LossHistory,
     ResumableSampler,
     Trainer,
@@ -277,7 +277,7 @@ DDP_SCRIPT = textwrap.dedent(
     """
     import json, sys
     import torch, torch.nn as nn, torch.nn.functional as F
-    from clar_rl.train import Trainer, build_optimizer, cosine_with_warmup, init_distributed, cleanup_distributed
+    from clar_rl.training import Trainer, build_optimizer, cosine_with_warmup, init_distributed, cleanup_distributed
 
     class Reg(nn.Module):  # no dropout / batchnorm / batch-coupled loss: DDP == big batch
         def __init__(self):
@@ -387,7 +387,7 @@ def test_compiled_pretraining_step_groups_outside_the_graph(tmp_path, monkeypatc
     compiled forward + backward of the real tiny pre-trainer is one graph: ``fullgraph=True`` turns
     any graph break into an error. ``aot_eager`` traces forward and backward like inductor does,
     without generating code (slow on a small CPU); its losses match the eager run's."""
-    from clar_rl import keys
+    from clar_rl.core import keys
 
     real_compile = torch.compile
     monkeypatch.setattr(torch, "compile", lambda module, mode=None, dynamic=None: real_compile(
@@ -601,7 +601,7 @@ DDP_PRETRAIN_SCRIPT = textwrap.dedent(
     import torch
     from hydra import compose, initialize_config_dir
 
-    from clar_rl import pretrain_run
+    from clar_rl.stages.pretrain import _run as pretrain_run
 
     recipes, out, overrides = sys.argv[1], sys.argv[2], sys.argv[3:]
     with initialize_config_dir(config_dir=recipes + "/config", version_base=None):

@@ -14,7 +14,7 @@ from tensordict import TensorDict
 from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs import ScriptedExpert, make_metaworld_env, render_state_from_data
 from clar_rl.envs.scene import WarpScene
 from clar_rl.transforms import (

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs import make_metaworld_env
 from clar_rl.models import CLAREncoder, CLAREncoderConfig
 from clar_rl.transforms import point_cloud_transforms
@@ -65,7 +65,7 @@ def test_clar_encode_matches_the_encoder_and_trains_when_not_frozen():
 
 
 def test_clar_encode_from_checkpoint_restores_the_pretrained_encoder(tmp_path):
-    from clar_rl.checkpoint import save_checkpoint
+    from clar_rl.storage.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     model = torch.nn.Module()
@@ -149,8 +149,8 @@ def test_clar_encode_names_its_missing_input_key():
 def test_checkpoint_carries_the_encoder_config_and_loads_without_the_recipe_config(tmp_path):
     """A checkpoint written with the encoder record needs no run config at all; its weights and
     config (including non-preset fields) come back."""
-    from clar_rl.checkpoint import save_checkpoint
     from clar_rl.models import encoder_record
+    from clar_rl.storage.checkpoint import save_checkpoint
 
     cfg = CLAREncoderConfig.preset("tiny", feature_dim=24, input_center=(0.0, 0.6, 0.0), input_scale=2.0)
     torch.manual_seed(1)
@@ -168,7 +168,7 @@ def test_checkpoint_carries_the_encoder_config_and_loads_without_the_recipe_conf
 
 
 def test_checkpoint_without_manifest_says_so(tmp_path):
-    from clar_rl.checkpoint import save_checkpoint
+    from clar_rl.storage.checkpoint import save_checkpoint
 
     model = torch.nn.Module()
     model.encoder = CLAREncoder(CLAREncoderConfig.preset("tiny"))

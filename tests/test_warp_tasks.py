@@ -1,4 +1,4 @@
-"""The batched env's task table (clar_rl.envs.warp_tasks) and its interpreter's checks.
+"""The batched env's task table (clar_rl.envs.warp._tasks) and its interpreter's checks.
 
 Fast: no MetaWorld env and no Warp; the table's behaviour against MetaWorld is
 tests/test_metaworld_warp.py's.
@@ -12,9 +12,9 @@ import mujoco
 import pytest
 import torch
 
-import clar_rl.envs.warp_tasks as wt
+import clar_rl.envs.warp._tasks as wt
 from clar_rl.envs import ALL_TASKS
-from clar_rl.envs.warp_task_kinds import CompiledTask, compile_task, object_poses, success_test
+from clar_rl.envs.warp import CompiledTask, compile_task, object_poses, success_test
 
 
 def test_every_row_is_built_from_the_table_types():

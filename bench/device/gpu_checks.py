@@ -11,7 +11,7 @@ import sys
 
 import torch
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.rollout import TaskPool, eval_seeds
 
 TASKS = ["reach", "lever-pull", "stick-push", "reach"]

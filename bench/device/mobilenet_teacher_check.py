@@ -21,7 +21,7 @@ sys.path.insert(0, "tests")
 from test_teacher_mobilenet import analytic_image, grace_hopper_224  # noqa: E402
 
 from clar_rl.models import build_pretrainer  # noqa: E402
-from clar_rl.models.teacher_mobilenet import MobileNetV2ImageTeacher, mobilenet_v2_weights_path  # noqa: E402
+from clar_rl.models.teachers import MobileNetV2ImageTeacher, mobilenet_v2_weights_path  # noqa: E402
 
 
 def main(out: str) -> None:

@@ -13,12 +13,12 @@ PART_MB=${PART_MB:-44}
 TRAVEL=${1:-}
 if [ -n "$TRAVEL" ]; then  # checked before anything is removed
   [ -f "$TRAVEL/latest" ] || { echo "error: $TRAVEL is not a checkpoint root (no 'latest' file)" >&2; exit 2; }
-  python -c "import sys; from clar_rl.checkpoint_travel import travel_record as t; from clar_rl.checkpoint import latest_checkpoint as l; \
-r = t(l(sys.argv[1])); sys.exit(0 if r else 'error: ' + sys.argv[1] + ' holds no travel checkpoint (python -m clar_rl.checkpoint_travel makes one)')" "$TRAVEL"
+  python -c "import sys; from clar_rl.storage.checkpoint_travel import travel_record as t; from clar_rl.storage.checkpoint import latest_checkpoint as l; \
+r = t(l(sys.argv[1])); sys.exit(0 if r else 'error: ' + sys.argv[1] + ' holds no travel checkpoint (python -m clar_rl.storage.checkpoint_travel makes one)')" "$TRAVEL"
 fi
 rm -rf /tmp/pack_xtra .devdeps/xtra-* && mkdir -p /tmp/pack_xtra .devdeps
 grep -qxF "/.devdeps/" .git/info/exclude 2>/dev/null || echo "/.devdeps/" >> .git/info/exclude
-W=$(python -c "from clar_rl.models.teacher_mobilenet import mobilenet_v2_weights_path as p; print(p())")
+W=$(python -c "from clar_rl.models.teachers import mobilenet_v2_weights_path as p; print(p())")
 cp "$W" /tmp/pack_xtra/
 if [ -n "$TRAVEL" ]; then
   mkdir -p /tmp/pack_xtra/travel && cp -r "$TRAVEL"/. /tmp/pack_xtra/travel/

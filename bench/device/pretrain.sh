@@ -20,7 +20,7 @@ out = Path(os.environ["OUT"]); run = Path("/tmp/run")
 for f in ["losses.csv", "loss_curves.png", "summary.json"]:
     if (run / f).exists():
         shutil.copy(run / f, out / f)
-from clar_rl.checkpoint import latest_checkpoint
+from clar_rl.storage.checkpoint import latest_checkpoint
 ck = latest_checkpoint(run)
 print("latest checkpoint", ck)
 with tarfile.open(out / "checkpoint.tar", "w") as tar:

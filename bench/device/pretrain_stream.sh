@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU host, issue 16: CLAR pre-training of model=base on samples streamed from MetaWorldWarpEnv
 # (data.source=stream), as a detached job that outlives each call and resumes across GPU sessions
-# through a travel checkpoint (clar_rl.checkpoint_travel: bf16 weights, no AdamW state).
+# through a travel checkpoint (clar_rl.storage.checkpoint_travel: bf16 weights, no AdamW state).
 #
 # Here, before the session: bash bench/device/pack_extras.sh [RUN_DIR]   (the MobileNetV2 weights
 # and, to resume, the travel checkpoint that came back, as .devdeps/xtra-NN parts of <= 44 MiB).
@@ -72,7 +72,7 @@ grep -v "^Module \|Warp\|^   " $L/pretrain.log | tail -${LOG_LINES:-12}
 nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
 if ! running; then
   echo "job rc=$(cat $L/pretrain.rc)"
-  rm -rf /tmp/travel && python -m clar_rl.checkpoint_travel $R /tmp/travel --max-shard-mb 15 | tail -3
+  rm -rf /tmp/travel && python -m clar_rl.storage.checkpoint_travel $R /tmp/travel --max-shard-mb 15 | tail -3
   # back: the travel checkpoint as one tar in 15 MB parts, and the run's record (at most 8 files)
   [ -d /tmp/travel ] && tar -C /tmp -cf - travel | split -b 15M -d - "$OUT/travel.tar."
   (cd $R && tar czf "$OUT/run_record.tar.gz" losses.csv loss_curves.png summary.json pretrain.log .hydra \

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs import WarpScene, make_metaworld_env, task_model
 from clar_rl.envs.sites import NO_SITES
 

@@ -51,7 +51,8 @@ def exercise(tasks: list[str], physics: str, steps: int) -> None:
 
 def exercise_stream(num_tasks: int, image_size: int, num_points: int) -> None:
     """One chunk per task of the streaming pre-training source (warp physics, moved cameras)."""
-    from clar_rl.data.stream import StreamConfig, StreamingPretrainSource
+    from clar_rl.data.pretrain_config import StreamConfig
+    from clar_rl.data.stream import StreamingPretrainSource
     from clar_rl.envs.tasks import PRETRAIN_TASKS
 
     cfg = StreamConfig(tasks=PRETRAIN_TASKS[:num_tasks], worlds=2, steps_per_episode=8, frame_stride=4,

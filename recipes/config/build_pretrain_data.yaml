@@ -7,7 +7,7 @@
 # image_size 96 (library 128), shard_size 256 (512), num_threads 1 (null: torch's setting left alone).
 #
 # Physics: backend=auto (the default) steps the batched mujoco-warp env on the GPU when the render
-# device is one and every task of the build is ported (clar_rl.envs.warp_tasks.WARP_TASKS), else
+# device is one and every task of the build is ported (clar_rl.envs.warp.WARP_TASKS), else
 # MuJoCo's C engine on the CPU; backend=cpu / backend=warp force one (warp with an unported task is
 # an error naming it). The two give slightly different trajectories (float32 vs float64 physics),
 # so the backend that ran is stored in the data set's config: a build is never resumed on the other.

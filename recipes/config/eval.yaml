@@ -1,5 +1,5 @@
 # Evaluate a behaviour-cloning run (recipes/eval.py): the run's policy, one batched evaluation.
-# Checked into clar_rl.bc.EvalConfig (same fields and defaults) and run by clar_rl.bc.evaluate.
+# Checked into clar_rl.stages.bc.EvalConfig (same fields and defaults) and run by clar_rl.stages.bc.evaluate.
 run_dir: ???              # a recipes/bc.py run directory
 which: best               # best | last
 episodes: null            # null: the run's eval_episodes

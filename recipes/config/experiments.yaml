@@ -50,7 +50,7 @@ demo:                     # clar_rl.data.demos.DemoConfig
   # (per: episode | step); null: the named cameras. Evaluation always renders the named cameras.
   # A changed setting needs another demo.out_dir and out_dir (the sets and runs refuse to mix, naming the field).
   camera_randomization: null
-bc:                       # clar_rl.bc.BCConfig (tasks / demos / run_dir / seed are set per table)
+bc:                       # clar_rl.stages.bc.BCConfig (tasks / demos / run_dir / seed are set per table)
   num_train: 25
   num_val: 5
   encoder:

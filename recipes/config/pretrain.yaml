@@ -71,7 +71,7 @@ optim:
   min_lr_ratio: 0.01
   batch_size: null          # per process (DDP: global batch = batch_size * world size); null: GPU 128, CPU 8
   grad_clip: 10.0           # Point-MAE's grad_norm_clip; null disables
-  rewarmup_steps: 100       # after resuming a travel checkpoint (python -m clar_rl.checkpoint_travel: no optimizer
+  rewarmup_steps: 100       # after resuming a travel checkpoint (python -m clar_rl.storage.checkpoint_travel: no optimizer
                             #   state), the LR is ramped back linearly over this many steps; 0: none
 
 checkpoint:

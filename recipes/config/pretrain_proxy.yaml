@@ -39,12 +39,12 @@ pretrain:                   # recipes/config/pretrain.yaml's tree over its defau
   checkpoint: {every_n_steps: 50, keep_last: 2}
   log_every_n_steps: 25
 
-probe:                      # clar_rl.probe.ProbeConfig fields
+probe:                      # clar_rl.stages.probe.ProbeConfig fields
   num_val: 4
   num_test: 6
   frame_stride: 4
 
-bc:                         # clar_rl.bc.BCConfig fields shared by every row
+bc:                         # clar_rl.stages.bc.BCConfig fields shared by every row
   num_train: 25
   num_val: 5
   epochs: 80                # (the kept frames are about a third of all: about as many steps as 30 epochs of every frame)

@@ -6,7 +6,7 @@
 Per task, every demo frame's cloud goes through the frozen checkpoint encoder and a random-init
 encoder of the same architecture; a ridge regression (bias unpenalised, alpha chosen on validation
 episodes) maps the feature to the hand's and the object's xyz (read from the frame's MetaWorld
-state), scored on held-out episodes against the train-mean baseline (clar_rl.probe). Writes
+state), scored on held-out episodes against the train-mean baseline (clar_rl.stages.probe). Writes
 probe.md / probe.csv / probe.json to out_dir. With collect=true the demo set is collected (or
 resumed) first with the settings under demo; else it is read as it is.
 """
@@ -17,7 +17,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from clar_rl.data.demos import DemoConfig, check_tasks, collect_demos, summary_table
-from clar_rl.probe import ProbeConfig, run_probe
+from clar_rl.stages.probe import ProbeConfig, run_probe
 
 
 def build(cfg: DictConfig) -> tuple[ProbeConfig, DemoConfig | None]:

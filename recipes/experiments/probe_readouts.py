@@ -2,7 +2,7 @@
 
     python recipes/experiments/probe_readouts.py CHECKPOINT [--demos outputs/proxy/demos] [--normalize none lift3d]
 
-The proxy's probe (clar_rl.probe: ridge probe of frozen features on held-out episodes, hand / object /
+The proxy's probe (clar_rl.stages.probe: ridge probe of frozen features on held-out episodes, hand / object /
 goal xyz and the object's orientation) for the readouts of clar_rl.policies.CLAR_READOUTS at once: the
 final tokens of every demo frame (every ``--stride``-th) are computed once per encoder (the checkpoint
 and a random-init encoder of its architecture, seed 0, the proxy's) and normalisation, and every
@@ -20,10 +20,10 @@ from pathlib import Path
 
 import torch
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.data.demos import load_demo_task
 from clar_rl.policies.encoders import CLAR_READOUTS, CLARFeature, clar_readout
-from clar_rl.probe import POSITION_TARGETS, PROBE_TARGETS, _pooled, linear_probe, probe_encoders, probe_targets
+from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, _pooled, linear_probe, probe_encoders, probe_targets
 
 
 @torch.no_grad()
@@ -41,7 +41,7 @@ def readout_features(feature: CLARFeature, points: torch.Tensor, batch: int = 12
 
 def screen(checkpoint: str, demos: str, tasks: list[str], normalize: list[str], stride: int, num_val: int,
            num_test: int, out_dir: Path, name: str) -> dict:
-    from clar_rl.bc_data import encoder_digest
+    from clar_rl.stages.bc import encoder_digest
 
     encoders = probe_encoders(checkpoint, seed=0)
     random_key = encoder_digest(encoders["random"])[:12]

@@ -1,17 +1,17 @@
 """Batched rollouts of any tensordict policy over MetaWorld envs with the point-cloud chain.
 
 One implementation serves demonstration collection (``clar_rl.data.demos``), behaviour-cloning
-evaluation (``clar_rl.bc``) and ``recipes/demo.py``::
+evaluation (``clar_rl.stages.bc``) and ``recipes/demo.py``::
 
     pool = TaskPool(["reach"] * 25, cloud=CloudSpec(cameras=("corner",)), num_workers=8)
     result = pool.rollout(policy, seeds=eval_seeds("reach", 25), steps=200)
     result.success          # (25,) bool: success at ANY step of the episode
 
 Design:
-- Physics has two backends behind one pool (``backend=``, :class:`clar_rl.cloud_spec.Backend`):
+- Physics has two backends behind one pool (``backend=``, :class:`clar_rl.envs.backend.Backend`):
   ``"cpu"``: MetaWorld on C MuJoCo in ``ParallelEnv`` workers (a ``SerialEnv`` of several envs
   each; everything in-process through one ``SerialEnv`` when ``num_workers <= 1``);
-  ``"warp"``: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` per distinct task (its
+  ``"warp"``: one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` per distinct task (its
   slots are that env's worlds), stepped on the device. Either returns, per task, the raw
   ``state``/``robot_state``/``success``/``render_state`` of that task's slots; one
   :meth:`TaskPool.observe` turns them into observations and one :meth:`TaskPool.rollout` loop
@@ -30,7 +30,7 @@ Design:
   episodes as the seeds one by one. On the cpu backend ``reset(episode_seed=s)`` re-seeds the
   slot's env first; on the warp backend ``set_world_seeds`` seeds each world from its slot's seed,
   so slot i starts from the same state on both backends (up to the warp env's fast hand reset,
-  see :mod:`clar_rl.envs.metaworld_warp`; ``exact_reset=True`` removes that difference).
+  see :mod:`clar_rl.envs.warp`; ``exact_reset=True`` removes that difference).
 - Success counts at ANY step (Lift3D's protocol: ``info["success"]`` at any step within 200 steps).
 
 Seeds: demonstrations and evaluations draw from disjoint ranges, defined here only
@@ -50,11 +50,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import ParallelEnv, SerialEnv, Transform, TransformedEnv
 
-from clar_rl import keys
-from clar_rl.cloud_spec import DEFAULT_BACKEND, Backend, CloudSpec, check_int
+from clar_rl.core import keys
 from clar_rl.envs import EVAL_TASKS, MetaWorldEnv, normalize_task, task_model
 from clar_rl.envs.actions import check_action
+from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
 from clar_rl.envs.tasks import ALL_TASKS
+from clar_rl.transforms.cloud_spec import CloudSpec, check_int
 
 __all__ = [
     "DEMO_SEED_RANGE",
@@ -257,7 +258,7 @@ WARP_RESET_WORKERS_FROM = 1024
 
 
 class WarpPhysics:
-    """mujoco-warp physics: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` per task.
+    """mujoco-warp physics: one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` per task.
 
     The env of task ``t`` has ``len(groups[t])`` worlds; world ``j`` is slot ``groups[t][j]``.
     ``reset(seeds)`` seeds world ``j`` with ``seeds[groups[t][j]]`` (``set_world_seeds``) and
@@ -280,7 +281,7 @@ class WarpPhysics:
 
     def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, *, reset_workers: int, exact_reset: bool,
                  device: str | None, render_state: bool = True, check_actions: bool = True) -> None:
-        from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+        from clar_rl.envs.warp import MetaWorldWarpEnv
 
         self.groups = groups
         self.envs: dict[str, MetaWorldWarpEnv] = {}
@@ -362,13 +363,13 @@ class TaskPool:
 
     Args:
         tasks: one task name per slot (E slots), any mix of MetaWorld tasks.
-        cloud: the point-cloud settings (:class:`~clar_rl.cloud_spec.CloudSpec`) of the chains
+        cloud: the point-cloud settings (:class:`~clar_rl.transforms.cloud_spec.CloudSpec`) of the chains
             (:func:`~clar_rl.transforms.point_cloud_transforms`, one per distinct task); or,
             instead, ``cameras``, ``height``, ``width``, ``num_points``, ``crop``, ``colors``,
             ``sitegroup``, ``camera_poses`` one by one (unset: the spec's defaults). Kept as
             :attr:`cloud`.
         fps_backend: the chains' FPS backend.
-        backend: physics (a choice, or a :class:`~clar_rl.cloud_spec.Backend` resolved already),
+        backend: physics (a choice, or a :class:`~clar_rl.envs.backend.Backend` resolved already),
             ``"cpu"`` (C MuJoCo in ``ParallelEnv`` workers), ``"warp"`` (one
             ``MetaWorldWarpEnv`` per distinct task, on ``device``) or ``"auto"`` (the default:
             warp when ``device`` is a GPU, or ``None`` and Warp sees one, and EVERY task of the
@@ -439,7 +440,7 @@ class TaskPool:
         self.num_slots = len(self.tasks)
         self.max_steps = int(max_steps)
         self.task_names = list(dict.fromkeys(self.tasks))
-        #: the resolved physics (a :class:`~clar_rl.cloud_spec.Backend`: ``"cpu"`` or ``"warp"``)
+        #: the resolved physics (a :class:`~clar_rl.envs.backend.Backend`: ``"cpu"`` or ``"warp"``)
         self.backend = Backend.parse(backend, self.task_names, device)
         #: the cloud settings of every task's chain
         self.cloud = CloudSpec.resolve(cloud, "TaskPool", cameras=cameras, height=height, width=width,

@@ -10,20 +10,10 @@
 The sample format is ``docs/CONTRACTS.md`` "Pre-training samples" (see :mod:`clar_rl.data.pretrain`).
 """
 
-from clar_rl.data.pretrain import (
-    DATASET_KIND,
-    FORMAT_VERSION,
-    BuildSummary,
-    CameraRandomization,
-    PretrainBuildConfig,
-    PretrainDataConfig,
-    PretrainDataset,
-    ShardedDatasetWriter,
-    build_pretrain_dataset,
-    fuse_views,
-    look_at,
-    sample_cameras,
-)
+from clar_rl.data.shards import DATASET_KIND, FORMAT_VERSION, PretrainDataset, ShardedDatasetWriter
+from clar_rl.data.pretrain_config import BuildSummary, CameraRandomization, PretrainBuildConfig, PretrainDataConfig
+from clar_rl.data.pretrain import build_pretrain_dataset, fuse_views, sample_cameras
+from clar_rl.ops.camera import look_at
 from clar_rl.data.pretrain_config import StreamConfig
 from clar_rl.data.stream import StreamData, StreamingPretrainSource
 

@@ -25,7 +25,7 @@ Layout of a demo set (``out_dir``)::
     .lock                          held by the collection writing the set (one writer at a time)
 
 A shard is written under ``.tmp-shard_NNNNN-<pid>`` and renamed when complete
-(:func:`clar_rl.store.atomic_dir`). Shards written before checksums were recorded (legacy: no
+(:func:`clar_rl.storage.store.atomic_dir`). Shards written before checksums were recorded (legacy: no
 ``checksums`` in their manifest) are still read: their sizes are checked against ``meta.json``
 and their values must be finite, but a changed byte cannot be detected.
 
@@ -58,16 +58,16 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from clar_rl import keys
-from clar_rl.cloud_spec import CLOUD_LEGACY, DEFAULT_BACKEND, Backend, CloudSpec, check_cameras, check_int
+from clar_rl.core import keys
 from clar_rl.envs import ALL_TASKS, EVAL_TASKS, BatchedScriptedExpert, ScriptedExpert, batched_expert, normalize_task
-from clar_rl.envs.batched_experts import batched_expert_action
-from clar_rl.envs.sites import MUJOCO_SITEGROUP
+from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
+from clar_rl.envs.experts import batched_expert_action
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
-from clar_rl.manifest import MANIFEST_NAME, read_manifest, write_manifest
+from clar_rl.envs.sites import MUJOCO_SITEGROUP
 from clar_rl.ops.camera import CameraRandomization
 from clar_rl.policies.grouping import GROUPING_CACHE_KIND
-from clar_rl.store import (
+from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, write_manifest
+from clar_rl.storage.store import (
     ArtifactMismatch,
     CorruptArtifact,
     FolderLock,
@@ -80,6 +80,7 @@ from clar_rl.store import (
     remove_stale_tmp,
     write_memmap,
 )
+from clar_rl.transforms.cloud_spec import CLOUD_LEGACY, CloudSpec, check_int
 
 __all__ = [
     "DEMO_FORMAT_VERSION",
@@ -93,8 +94,6 @@ __all__ = [
     "load_demos",
     "load_demo_task",
     "demo_digest",
-    "check_cameras",
-    "check_int",
     "collect_command",
     "demo_task_status",
     "stored_cloud",
@@ -106,7 +105,7 @@ EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to 
 MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version",
                 "backend", "sitegroup", "camera_randomization")
 #: the value of a field for demo sets written before it was recorded (they all ran C MuJoCo, drew
-#: no sites (:data:`clar_rl.cloud_spec.CLOUD_LEGACY`) and rendered the named cameras)
+#: no sites (:data:`clar_rl.transforms.cloud_spec.CLOUD_LEGACY`) and rendered the named cameras)
 LEGACY_IDENTITY = {"backend": "cpu", "sitegroup": CLOUD_LEGACY["sitegroup"], "camera_randomization": None}
 
 DEMO_KIND = "clar_rl.demos"
@@ -115,7 +114,7 @@ DEMO_SHARD_KIND = "clar_rl.demos.shard"
 #: the caches a behaviour-cloning run keeps beside a demo set: a frozen encoder's features
 #: (``<task>/features/``) and a trained encoder's grouping (``<task>/patches/``, :data:`GROUPING_CACHE_KIND`)
 FEATURE_CACHE_KIND = "clar_rl.bc.features"
-#: every path of a demo set (``clar_rl.store.check_owned_dir`` patterns): its manifest, and per task
+#: every path of a demo set (``clar_rl.storage.store.check_owned_dir`` patterns): its manifest, and per task
 #: folder (named after its task) the task's manifest, its shards and the caches kept beside them
 DEMO_FILES = ("manifest.json", ".hydra_run/*",
               *(f"{t}/{rel}" for t in ALL_TASKS for rel in ("manifest.json", "shard_*/manifest.json", "shard_*/data/*",
@@ -164,7 +163,7 @@ class DemoConfig:
     """What to collect (see ``recipes/config/collect.yaml``).
 
     The cloud settings are flat fields (Hydra overrides: ``cameras=[corner] num_points=512``);
-    :attr:`cloud` is them as one checked :class:`~clar_rl.cloud_spec.CloudSpec` (every field of
+    :attr:`cloud` is them as one checked :class:`~clar_rl.transforms.cloud_spec.CloudSpec` (every field of
     the spec that the config has, by name), which is what the collection passes on.
     """
 
@@ -211,14 +210,14 @@ class DemoConfig:
     def from_dict(cls, d: Any, where: str = "") -> "DemoConfig":
         """From the mapping of ``collect.yaml`` (``hydra`` ignored; ``where``: the group's name in a
         larger config, e.g. ``demo`` in the tables'); an unknown field is an error naming it."""
-        from clar_rl.cloud_spec import check_fields
+        from clar_rl.transforms.cloud_spec import check_fields
 
         d = {k: v for k, v in dict(d).items() if k != "hydra"}
         return cls(**check_fields(where, d, [f.name for f in dataclasses.fields(cls)], "collect"))
 
     @property
     def cloud(self) -> CloudSpec:
-        """The cloud settings as one :class:`~clar_rl.cloud_spec.CloudSpec`."""
+        """The cloud settings as one :class:`~clar_rl.transforms.cloud_spec.CloudSpec`."""
         return CloudSpec.from_fields(self)
 
     def physics_backend(self) -> Backend:
@@ -266,7 +265,7 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
 
 def stored_cloud(identity: dict[str, Any]) -> CloudSpec:
     """The cloud settings a demo set was made with (``identity`` as stored; fields older sets lack
-    take their :data:`~clar_rl.cloud_spec.CLOUD_LEGACY` values: no sites drawn)."""
+    take their :data:`~clar_rl.transforms.cloud_spec.CLOUD_LEGACY` values: no sites drawn)."""
     return CloudSpec.from_dict(identity)
 
 
@@ -276,7 +275,7 @@ def stored_sitegroup(identity: dict[str, Any]) -> list[int]:
 
 
 def _check_identity(root: Path, stored: dict[str, Any], requested: dict[str, Any], fields: Sequence[str], fix: str) -> None:
-    """The one identity check (:func:`clar_rl.store.check_identity`); sets older than a field get
+    """The one identity check (:func:`clar_rl.storage.store.check_identity`); sets older than a field get
     its :data:`LEGACY_IDENTITY` value."""
     check_identity(stored, requested, what=f"demo set {root} was made with different settings", fields=fields,
                    legacy=LEGACY_IDENTITY, line="{field}: requested {requested!r}, stored {stored!r}", fix=fix,
@@ -346,7 +345,7 @@ class TaskExperts(TensorDictModuleBase):
 # status of a task on disk
 # ----------------------------------------------------------------------------------------------
 def _shards(task_dir: Path) -> list[Path]:
-    # ``shard_NNNNN.tmp``: the temp name of shards before clar_rl.store (legacy; never complete)
+    # ``shard_NNNNN.tmp``: the temp name of shards before clar_rl.storage.store (legacy; never complete)
     return sorted(p for p in task_dir.glob("shard_*") if p.is_dir() and not p.name.endswith(".tmp"))
 
 
@@ -371,7 +370,7 @@ def _damaged_shard(root: Path, task: str, shard: Path) -> CorruptArtifact:
 
 def demo_task_status(root: str | Path, task: str) -> dict[str, Any]:
     """Attempts and kept episodes so far for ``task`` (complete shards; a damaged one raises
-    :class:`~clar_rl.store.CorruptArtifact` with the command that recollects the task)."""
+    :class:`~clar_rl.storage.store.CorruptArtifact` with the command that recollects the task)."""
     task = normalize_task(task)
     task_dir = Path(root) / task
     attempts = kept = succeeded = 0
@@ -429,7 +428,7 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
     ``"auto"`` is stored as what it resolved to); a task is complete once it has ``episodes`` kept
     episodes or ``max_attempts`` tries. Returns task -> {attempts, kept, acceptance, complete, seconds}.
 
-    One collection at a time writes ``out_dir`` (:class:`~clar_rl.store.FolderLock`); a set that is
+    One collection at a time writes ``out_dir`` (:class:`~clar_rl.storage.store.FolderLock`); a set that is
     already complete is only read, without the lock, so any number of jobs share a finished set.
 
     Raises:
@@ -674,7 +673,7 @@ def demo_digest(root: str | Path, task: str, num_episodes: int | None = None) ->
     for shard, m in used:
         files = m.get("checksums") or {}
         if not files:  # legacy shard: hash what is there (a broken one fails at load, naming the file)
-            from clar_rl.manifest import sha256_file
+            from clar_rl.storage.manifest import sha256_file
 
             files = {p.relative_to(shard).as_posix(): sha256_file(p) for p in sorted((shard / "data").glob("*")) if p.is_file()}
         digests.update({f"{shard.name}/{f}": d for f, d in files.items()})

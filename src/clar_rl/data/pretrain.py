@@ -24,15 +24,15 @@ before it in its world and whichever world of the env runs it (tested on Warp's 
 CUDA it holds as far as mujoco-warp's kernels are deterministic there (its contact and constraint
 rows are allocated with atomics), which the tests here cannot check.
 
-Physics (``backend``, :class:`clar_rl.cloud_spec.Backend`) runs on one of the two backends of
+Physics (``backend``, :class:`clar_rl.envs.backend.Backend`) runs on one of the two backends of
 :mod:`clar_rl.rollout`, the library's one way to step MetaWorld: ``"cpu"``, MuJoCo's C engine (one
 :class:`~clar_rl.rollout.SeededMetaWorldEnv` per world in a ``SerialEnv``, MetaWorld's scripted
 expert in numpy); ``"warp"``, the batched mujoco-warp env
-(:class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`, all episodes of a chunk as its worlds, on
+(:class:`~clar_rl.envs.warp.MetaWorldWarpEnv`, all episodes of a chunk as its worlds, on
 the render device), the expert's torch port acting on the device states
-(:class:`~clar_rl.envs.batched_experts.BatchedScriptedExpert`, the same actions as MetaWorld's
+(:class:`~clar_rl.envs.experts.BatchedScriptedExpert`, the same actions as MetaWorld's
 policies); ``"auto"``, warp when the render device is a GPU and every task of the build is ported
-(:data:`clar_rl.envs.warp_tasks.WARP_TASKS`), else cpu. World ``i`` of a chunk is seeded with the
+(:data:`clar_rl.envs.warp.WARP_TASKS`), else cpu. World ``i`` of a chunk is seeded with the
 same per-episode seed on both backends (``set_world_seeds``), so both start the same episodes (up to
 the warp env's fast hand reset); the trajectories then drift apart (float32 mujoco-warp vs float64 C
 MuJoCo), so the backend that ran is part of the config: a build is never resumed on the other one.
@@ -62,7 +62,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.data.pretrain_config import (
     LEGACY_CONFIG,
     BuildSummary,
@@ -70,37 +70,18 @@ from clar_rl.data.pretrain_config import (
     PretrainBuildConfig,
     PretrainDataConfig,
 )
-from clar_rl.data.shards import (
-    DATASET_KIND,
-    FORMAT_VERSION,
-    SHARD_KIND,
-    PretrainDataset,
-    ShardedDatasetWriter,
-    _dir_bytes,
-    shard_name,
-)
+from clar_rl.data.shards import DATASET_KIND, SHARD_KIND, ShardedDatasetWriter, _dir_bytes
 from clar_rl.ops.camera import look_at  # re-exported: the random views' cameras are look-at cameras
-from clar_rl.store import ArtifactMismatch, owned_dir
+from clar_rl.storage.store import ArtifactMismatch, owned_dir
 
 __all__ = [
-    "FORMAT_VERSION",
-    "DATASET_KIND",
-    "SHARD_KIND",
-    "CameraRandomization",
-    "PretrainDataConfig",
-    "PretrainBuildConfig",
-    "BuildSummary",
     "EpisodePlan",
-    "PretrainDataset",
-    "ShardedDatasetWriter",
     "build_pretrain_dataset",
     "fuse_views",
-    "look_at",
     "rollout_episodes",
     "run",
     "sample_batch",
     "sample_cameras",
-    "shard_name",
 ]
 
 # Streams of the per-sample random generators (SeedSequence entropy words).
@@ -237,7 +218,7 @@ class _TaskWorkers:
     * ``"cpu"``: a ``CpuPhysics`` of exactly ``n`` :class:`~clar_rl.rollout.SeededMetaWorldEnv`
       in one in-process ``SerialEnv`` per chunk size ``n``, kept while the task lasts (no padding
       world is ever stepped on the CPU); MetaWorld's numpy expert on the host states.
-    * ``"warp"``: one ``WarpPhysics`` (one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`)
+    * ``"warp"``: one ``WarpPhysics`` (one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv`)
       of ``min(max_envs, episodes_per_task)`` worlds per task, on the render device; a chunk of
       ``n`` episodes runs in worlds ``0..n-1`` and the other worlds shadow world ``n-1`` (same
       seed, same actions), their rows dropped. The expert's torch port acts on the device states
@@ -312,7 +293,7 @@ class _TaskWorkers:
 
     def expert_actions(self, state: torch.Tensor) -> np.ndarray:
         """The expert's actions (n, 4) float32 numpy of ``state`` (n, 39), on its device."""
-        from clar_rl.envs.batched_experts import BatchedScriptedExpert, batched_expert_action
+        from clar_rl.envs.experts import BatchedScriptedExpert, batched_expert_action
 
         if isinstance(self.expert, BatchedScriptedExpert):
             return batched_expert_action(self.task, state).cpu().numpy()
@@ -547,14 +528,14 @@ def run(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Path], None] | Non
     Returns:
         :class:`BuildSummary`.
     """
-    from clar_rl.manifest import MANIFEST_NAME
+    from clar_rl.storage.manifest import MANIFEST_NAME
 
     with owned_dir(cfg.out_dir, files=PRETRAIN_SET_FILES, kinds=[DATASET_KIND, SHARD_KIND], what="pre-training data set",
                    marker=MANIFEST_NAME, doing="build a data set into it", purpose="building a pre-training data set in"):
         return _run(cfg, on_shard)
 
 
-#: every path of a pre-training data set (``clar_rl.store.check_owned_dir`` patterns), its
+#: every path of a pre-training data set (``clar_rl.storage.store.check_owned_dir`` patterns), its
 #: interrupted shards (``.shard_*.tmp/``) and Hydra's log included
 PRETRAIN_SET_FILES = ("manifest.json", "shard_*/*", ".shard_*.tmp/*", ".hydra_run/*")
 

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from clar_rl.cloud_spec import DEFAULT_BACKEND
+from clar_rl.envs.backend import DEFAULT_BACKEND
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
 
 __all__ = ["CameraRandomization", "PretrainDataConfig", "PretrainBuildConfig", "StreamConfig", "BuildSummary",
@@ -57,7 +57,7 @@ class CameraRandomization:
     fovy_deg: float | None = None
 
     def validate(self) -> None:
-        from clar_rl.cloud_spec import check_number
+        from clar_rl.transforms.cloud_spec import check_number
 
         for name in ("azimuth_deg", "elevation_deg", "radius"):
             value = getattr(self, name)
@@ -188,7 +188,7 @@ class PretrainDataConfig(SampleFields):
                 raise ValueError(f"{name} must be >= 1, got {value}")
         if not 1 <= self.steps_per_episode <= 200:
             raise ValueError(f"steps_per_episode must be in [1, 200] (the paper's episodes), got {self.steps_per_episode}")
-        from clar_rl.cloud_spec import check_int, check_number
+        from clar_rl.transforms.cloud_spec import check_int, check_number
 
         check_number("action_noise", self.action_noise, low=0.0)
         check_number("perturb_prob", self.perturb_prob, low=0.0, high=1.0)
@@ -197,19 +197,19 @@ class PretrainDataConfig(SampleFields):
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         check_number("max_depth", self.max_depth, low=0.0, low_open=True, none="no far limit")
         self.camera.validate()
-        from clar_rl.cloud_spec import Backend
+        from clar_rl.envs.backend import Backend
 
         Backend.check(self.backend)
 
     def resolved(self, device: str | None = None) -> PretrainDataConfig:
         """This config with ``backend`` resolved for ``device`` (the render device; ``None``: GPU if
         Warp sees one) and every task: ``"cpu"`` or ``"warp"``
-        (:meth:`clar_rl.cloud_spec.Backend.parse`).
+        (:meth:`clar_rl.envs.backend.Backend.parse`).
 
         Raises:
             ValueError: ``backend="warp"`` with a task that is not ported (names it).
         """
-        from clar_rl.cloud_spec import Backend
+        from clar_rl.envs.backend import Backend
 
         return dataclasses.replace(self, backend=str(Backend.parse(self.backend, self.tasks, device)))
 
@@ -273,7 +273,7 @@ class PretrainBuildConfig:
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
-        from clar_rl.cloud_spec import check_bool, check_int
+        from clar_rl.transforms.cloud_spec import check_bool, check_int
 
         if not isinstance(self.out_dir, (str, Path)) or not str(self.out_dir):
             raise ValueError(f"out_dir must be a folder path, got {self.out_dir!r}")
@@ -362,7 +362,7 @@ class StreamConfig(SampleFields):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        from clar_rl.cloud_spec import check_number
+        from clar_rl.transforms.cloud_spec import check_number
 
         check_number("random_action_frac", self.random_action_frac, low=0.0, high=1.0)
         object.__setattr__(self, "tasks", self.data_config().tasks)  # normalised, and every other field checked

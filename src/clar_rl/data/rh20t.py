@@ -80,7 +80,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from clar_rl import keys
+from clar_rl.core import keys
 
 __all__ = [
     "RH20TCalibration",
@@ -591,7 +591,7 @@ def convert_rh20t(
     :class:`RH20TScene` (RH20T's calibration files are pickled dicts: needed for real data).
 
     Returns:
-        :class:`~clar_rl.data.pretrain.BuildSummary`.
+        :class:`~clar_rl.data.pretrain_config.BuildSummary`.
     """
     import time
 

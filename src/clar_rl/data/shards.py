@@ -46,10 +46,10 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.data.pretrain_config import PretrainDataConfig
-from clar_rl.manifest import MANIFEST_NAME, read_manifest, sha256_file, verify_checksums, write_manifest
-from clar_rl.store import TMP_PREFIX, check_identity, write_memmap
+from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, sha256_file, verify_checksums, write_manifest
+from clar_rl.storage.store import TMP_PREFIX, check_identity, write_memmap
 
 __all__ = [
     "FORMAT_VERSION",
@@ -416,7 +416,7 @@ class PretrainDataset:
         return self[list(indices)]
 
     def get_batch(self, idx: torch.Tensor) -> TensorDict:
-        """``self[idx]`` (the hook ``clar_rl.train.fetch_batch`` looks for)."""
+        """``self[idx]`` (the hook ``clar_rl.training.fetch_batch`` looks for)."""
         return self[idx]
 
     @staticmethod

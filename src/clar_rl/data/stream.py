@@ -60,7 +60,6 @@ from clar_rl.data.pretrain_config import StreamConfig
 
 __all__ = [
     "DATA_SOURCES",
-    "StreamConfig",
     "StreamingPretrainSource",
     "PrefetchQueue",
     "StreamData",
@@ -376,7 +375,7 @@ class _Failure:
 
 
 class StreamData:
-    """A streaming source as the trainer's data (``clar_rl.train.Trainer`` calls ``get_batch``).
+    """A streaming source as the trainer's data (``clar_rl.training.Trainer`` calls ``get_batch``).
 
     ``get_batch(idx)`` returns the next streamed batch; the indices the trainer's sampler draws
     only fix its size (they index no stored sample). ``len()`` is a nominal epoch of
@@ -468,7 +467,7 @@ def _torch_device(device: str) -> torch.device:
 
 def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[str, Any]]]:
     """The pre-training recipe's data for ``data.source=stream``: ``(StreamData, task records)``.
-    ``cfg``: the run config as plain data (:meth:`clar_rl.pretrain_config.PretrainRunConfig.to_dict`,
+    ``cfg``: the run config as plain data (:meth:`clar_rl.stages.pretrain.PretrainRunConfig.to_dict`,
     which has checked ``data.source``).
 
     Reads ``cfg.data.stream`` (:class:`StreamConfig` fields, plus the runtime entries ``device``
@@ -482,7 +481,7 @@ def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[
     """
     import os
 
-    from clar_rl.distributed import get_rank, get_world_size
+    from clar_rl.training import get_rank, get_world_size
 
     data = cfg["data"]
     teacher = cfg.get("teacher") or {}

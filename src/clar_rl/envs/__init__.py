@@ -8,17 +8,17 @@ from clar_rl.envs.compat import apply_metaworld_patch
 apply_metaworld_patch()
 
 from clar_rl.envs.batched import batched_expert, make_batched_env  # noqa: E402
-from clar_rl.envs.batched_experts import BatchedScriptedExpert  # noqa: E402
-from clar_rl.envs.expert import ScriptedExpert  # noqa: E402
+from clar_rl.envs.experts import BatchedScriptedExpert  # noqa: E402
+from clar_rl.envs.experts import ScriptedExpert  # noqa: E402
 from clar_rl.envs.metaworld_env import (  # noqa: E402
     METAWORLD_MAX_PATH_LENGTH,
     MetaWorldEnv,
     make_metaworld_env,
     task_model,
 )
-from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv  # noqa: E402
+from clar_rl.envs.warp import MetaWorldWarpEnv  # noqa: E402
 from clar_rl.envs.scene import WarpScene, default_render_device, render_state_from_data  # noqa: E402
-from clar_rl.envs.warp_tasks import WARP_TASKS  # noqa: E402
+from clar_rl.envs.warp import WARP_TASKS  # noqa: E402
 from clar_rl.envs.tasks import (  # noqa: E402
     ALL_TASKS,
     EVAL_TASKS,

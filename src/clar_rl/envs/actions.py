@@ -55,7 +55,7 @@ _KERNELS: dict[str, Any] = {}
 
 def apply_action_kernel():
     """Warp kernel: MetaWorld's ``set_xyz_action`` + ``do_simulation`` ctrl for every world of the
-    batched warp env (:class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`): ``mocap_pos +=
+    batched warp env (:class:`~clar_rl.envs.warp.MetaWorldWarpEnv`): ``mocap_pos +=
     clip(a[:3], -1, 1) * scale`` clipped to ``[low, high]``, ``ctrl = [g, -g]`` with ``g = clip(a[3], -1, 1)``."""
     if "apply" in _KERNELS:
         return _KERNELS["apply"]

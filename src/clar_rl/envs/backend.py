@@ -1,7 +1,7 @@
 """Which physics a batch of tasks runs: :class:`Backend` (``"cpu"``: C MuJoCo, ``"warp"``: mujoco-warp).
 
 Checked once where a backend enters (a config, a caller's argument) and then passed whole;
-:mod:`clar_rl.cloud_spec` re-exports it beside :class:`~clar_rl.cloud_spec.CloudSpec`.
+:mod:`clar_rl.transforms.cloud_spec` re-exports it beside :class:`~clar_rl.transforms.cloud_spec.CloudSpec`.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ class Backend(str):
     plain name), with :attr:`requested` the choice it came from (``"cpu"``, ``"warp"`` or ``"auto"``).
 
     ``"auto"`` picks ``"warp"`` when the device is a GPU (``device=None``: Warp sees one) and every
-    task is ported (:data:`clar_rl.envs.warp_tasks.WARP_TASKS`), else ``"cpu"``: one backend for
+    task is ported (:data:`clar_rl.envs.warp.WARP_TASKS`), else ``"cpu"``: one backend for
     the whole batch.
     """
 
@@ -59,7 +59,7 @@ class Backend(str):
                 ported (both messages list the valid choices).
         """
         from clar_rl.envs.tasks import normalize_task
-        from clar_rl.envs.warp_tasks import WARP_TASKS
+        from clar_rl.envs.warp import WARP_TASKS
 
         requested = cls.check(value, name)
         tasks = [normalize_task(t) for t in ([tasks] if isinstance(tasks, str) else tasks)]
@@ -74,7 +74,7 @@ class Backend(str):
             return cls(requested)
         if unported:
             return cls("cpu", "auto")
-        from clar_rl.envs.metaworld_warp import default_warp_device
+        from clar_rl.envs.warp._env import default_warp_device
 
         gpu = str(device if device is not None else default_warp_device()).startswith("cuda")
         return cls("warp" if gpu else "cpu", "auto")

@@ -5,7 +5,7 @@
 
 * ``backend="cpu"``: ``SerialEnv`` (``workers=0``) or ``ParallelEnv`` of CPU
   :class:`~clar_rl.envs.MetaWorldEnv` (MuJoCo's C physics), env ``i`` seeded ``seed + i``;
-* ``backend="warp"``: one :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv` (physics of all
+* ``backend="warp"``: one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` (physics of all
   worlds batched on the device), world ``i`` seeded ``seed + i``: the same initial states as the
   CPU backend's env ``i`` (up to the fast hand reset, see that module);
 * ``backend="auto"``: ``"warp"`` when the device is a GPU (``device=None``: Warp sees one) and the
@@ -62,7 +62,7 @@ def make_batched_env(
         seed: env ``i`` is seeded ``seed + i`` on both backends.
         workers: cpu backend only: 0 steps the envs in this process (``SerialEnv``), k > 0 in k
             ``ParallelEnv`` processes (``num_envs`` must then be a multiple of k).
-        warp_kwargs: passed to :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`.
+        warp_kwargs: passed to :class:`~clar_rl.envs.warp.MetaWorldWarpEnv`.
     """
     from torchrl.envs import ParallelEnv, SerialEnv
 
@@ -70,7 +70,7 @@ def make_batched_env(
 
     backend = resolve_backend(DEFAULT_BACKEND if backend is None else backend, task, device)
     if backend == "warp":
-        from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+        from clar_rl.envs.warp import MetaWorldWarpEnv
 
         return MetaWorldWarpEnv(task, num_envs, device=device, seed=seed, max_steps=max_steps, **warp_kwargs)
     if warp_kwargs:
@@ -88,8 +88,8 @@ def make_batched_env(
 
 def batched_expert(task: str):
     """The scripted expert of ``task`` for a batched env: the torch port
-    (:class:`~clar_rl.envs.batched_experts.BatchedScriptedExpert`, every task has one; the same
+    (:class:`~clar_rl.envs.experts.BatchedScriptedExpert`, every task has one; the same
     actions as MetaWorld's numpy policies, computed on the env's device)."""
-    from clar_rl.envs.batched_experts import BatchedScriptedExpert
+    from clar_rl.envs.experts import BatchedScriptedExpert
 
     return BatchedScriptedExpert(task)

@@ -53,7 +53,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs.actions import check_action
 from clar_rl.envs.compat import apply_metaworld_patch, fix_weld_eq_data
 from clar_rl.envs.sites import register_model_source

@@ -1,7 +1,7 @@
 """A batched mujoco-warp render scene for one MuJoCo model.
 
 Physics of the CPU envs stays on MuJoCo's C engine; only rendering runs here. Each env writes the
-world-frame poses of its geoms, cameras and lights (``render_state``, see ``clar_rl.keys``) into its
+world-frame poses of its geoms, cameras and lights (``render_state``, see ``clar_rl.core.keys``) into its
 tensordict; :meth:`WarpScene.render` copies a whole batch of those poses into the worlds of ONE
 mujoco-warp ``Data`` and ray-traces every camera of every world in one launch. Kinematics are never
 run on the device, so whatever MetaWorld edited in its model at reset (``body_pos`` of fixtures,
@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs.sites import check_sitegroup, site_geoms
 from clar_rl.ops.camera import camera_extrinsics, fovy_intrinsics
 
@@ -138,7 +138,7 @@ class WarpScene:
             for a camera that sits inside a mesh and must see out (MetaWorld's ``behindGripper``
             starts inside the arm's first link at reset).
 
-    Images follow ``clar_rl.keys``: rgb ``(B, H, W, 3) uint8``, depth ``(B, H, W)`` metres along the
+    Images follow ``clar_rl.core.keys``: rgb ``(B, H, W, 3) uint8``, depth ``(B, H, W)`` metres along the
     camera axis with 0 for a miss, segmentation ``(B, H, W) int32``: geom id in ``[0, ngeom)``,
     ``ngeom + site id`` for a site (:attr:`site_label_offset`), -1 for a miss.
     """

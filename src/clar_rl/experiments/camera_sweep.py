@@ -3,7 +3,7 @@
 The camera is orbited about a target (default: the workspace centre on the table) from the run's
 own evaluation camera (:func:`clar_rl.ops.camera.orbit_camera`): azimuth about the vertical,
 elevation, distance (a multiple of the base camera's) and field of view. Every grid point runs the
-same evaluation seeds (:func:`clar_rl.bc.evaluate_run` with ``camera_poses``), so points differ
+same evaluation seeds (:func:`clar_rl.stages.bc.evaluate_run` with ``camera_poses``), so points differ
 only by the camera. Results (``recipes/experiments/camera_sweep.py``), under ``out_dir``:
 
 * ``points/<label>.json``: one grid point's evaluation (kept; a rerun reads it back instead of
@@ -26,9 +26,9 @@ from typing import Any
 
 import torch
 
-from clar_rl.bc_results import wilson_interval
 from clar_rl.data.demo_cameras import default_target
 from clar_rl.ops.camera import CameraOffset, orbit_camera
+from clar_rl.stages.bc import wilson_interval
 
 __all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep", "read_sweep",
            "compare_sweeps"]
@@ -56,7 +56,7 @@ class CameraSweepConfig:
             base camera; ``distance_scale`` a multiple of its distance).
         grid: ``axes`` (each axis varied alone, the others at the base camera) or ``product``.
         episodes, steps, backend, num_workers, render_device, device, progress: as
-            :func:`clar_rl.bc.evaluate_run` (``None``: the run's).
+            :func:`clar_rl.stages.bc.evaluate_run` (``None``: the run's).
         out_dir: results folder (``None``: ``<run_dir>/camera_sweep_<which>_<camera>``).
     """
 
@@ -86,7 +86,7 @@ class CameraSweepConfig:
             raise ValueError(f"extra must be a mapping recorded with every point (e.g. extra={{encoder: clar_frozen}}), got {self.extra!r}")
         if self.which not in ("best", "last"):
             raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
-        from clar_rl.cloud_spec import check_bool
+        from clar_rl.transforms.cloud_spec import check_bool
 
         self.progress = check_bool("progress", self.progress)
         if self.grid not in GRIDS:
@@ -148,7 +148,7 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
         ValueError: the run evaluates on several cameras and ``camera`` is unset; ``out_dir`` holds
             points of another sweep (names the differing fields); an offset leaves the valid range.
     """
-    from clar_rl import bc
+    from clar_rl.stages.bc import _training as bc
 
     run_dir = Path(cfg.run_dir)
     _, run_cfg, identity = bc._load_run_policy(run_dir, which=cfg.which, cfg=None, device="cpu")
@@ -166,7 +166,7 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     out_dir = Path(cfg.out_dir or run_dir / f"camera_sweep_{cfg.which}_{camera}")
     points_dir = out_dir / "points"
     points_dir.mkdir(parents=True, exist_ok=True)
-    from clar_rl.checkpoint import latest_checkpoint
+    from clar_rl.storage.checkpoint import latest_checkpoint
 
     checkpoint = latest_checkpoint(run_dir / {"best": "best", "last": "checkpoints"}[cfg.which])
     # a point evaluated from another checkpoint (the run trained on since) is not this sweep's

@@ -2,9 +2,9 @@
 
 1. **Pre-training at CPU scale** (skipped when ``checkpoint`` is given, so the shipped checkpoint or
    a GPU run's is scored the same way): the disk builder's data set (:func:`clar_rl.data.pretrain.run`,
-   built once under ``out_dir``) and :func:`clar_rl.pretrain_run.run` with the ``pretrain`` overrides
+   built once under ``out_dir``) and :func:`clar_rl.stages.pretrain.run` with the ``pretrain`` overrides
    (resumed where it stopped).
-2. **The linear probe** (:mod:`clar_rl.probe`) on held-out episodes of the proxy's demo set: hand,
+2. **The linear probe** (:mod:`clar_rl.stages.probe`) on held-out episodes of the proxy's demo set: hand,
    object and goal xyz and the object's orientation, the checkpoint against a random-init encoder of
    its own architecture and the train mean.
 3. **Behaviour cloning at CPU scale** on the same demos (one head per task, the tasks together in
@@ -52,11 +52,11 @@ class ProxyConfig:
     """The proxy's settings (``recipes/config/pretrain_proxy.yaml`` holds the same fields).
 
     ``checkpoint``: a CLAR checkpoint to score (no pre-training); ``None``: pre-train one with
-    ``pretrain`` (:class:`~clar_rl.pretrain_config.PretrainRunConfig` fields over its defaults; its
+    ``pretrain`` (:class:`~clar_rl.stages.pretrain.PretrainRunConfig` fields over its defaults; its
     ``data.path`` is the proxy's data set, built from ``data``: ``recipes/build_pretrain_data.py``
     fields). ``demo``: :class:`~clar_rl.data.demos.DemoConfig` fields of the demo set (the probe and
     behaviour cloning share it). ``probe``: ``num_val`` / ``num_test`` episodes and ``frame_stride``;
-    ``bc``: :class:`~clar_rl.bc.BCConfig` fields shared by every row (``rows``: which of
+    ``bc``: :class:`~clar_rl.stages.bc.BCConfig` fields shared by every row (``rows``: which of
     :data:`BC_ROWS` to run; empty: the probe only, a quick screen). ``eval_horizon``: each task's
     evaluation horizon is this factor times the step at which its slowest expert demo (of the BC
     episodes) first succeeds, at most ``bc.eval_steps`` (``bc.eval_task_steps``; ``None``: every task
@@ -142,7 +142,7 @@ class ProxyConfig:
         return PretrainBuildConfig.from_dict(d)
 
     def pretrain_config(self):
-        from clar_rl.pretrain_config import PretrainRunConfig
+        from clar_rl.stages.pretrain import PretrainRunConfig
 
         d = json.loads(json.dumps(self.pretrain))  # a deep copy
         for k in ("run_dir", "resume", "device"):
@@ -157,7 +157,7 @@ class ProxyConfig:
         return PretrainRunConfig.from_dict(d)
 
     def bc_config(self, row: str, checkpoint: str | None, horizons: dict[str, int] | None = None):
-        from clar_rl.bc import BCConfig, EncoderConfig
+        from clar_rl.stages.bc import BCConfig, EncoderConfig
 
         if row == "state":
             enc = EncoderConfig(kind="state", checkpoint=None)
@@ -186,7 +186,7 @@ class ProxyConfig:
     def expert_steps(self) -> dict[str, dict[str, int]]:
         """Per task, over the BC episodes of the demo set: the first-success step of the fastest,
         median and slowest expert demo (-1 where a demo never succeeds)."""
-        from clar_rl import keys
+        from clar_rl.core import keys
         from clar_rl.data.demos import load_demo_task
 
         b = self.bc_config("state", None)
@@ -221,13 +221,13 @@ def _config_digest(config: Any) -> str:
 
 
 def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
-    """The probe's random-init encoder of ``checkpoint``'s architecture (:func:`clar_rl.probe.probe_encoders`,
+    """The probe's random-init encoder of ``checkpoint``'s architecture (:func:`clar_rl.stages.probe.probe_encoders`,
     ``seed``) written once as a checkpoint under ``root/random_<config digest>_seed<seed>/``, so that
     behaviour cloning loads exactly the weights the probe scored. Returns that folder (a checkpoint
     root: loaders read its latest step)."""
-    from clar_rl.checkpoint import latest_checkpoint, save_checkpoint
     from clar_rl.models import encoder_record
-    from clar_rl.probe import probe_encoders
+    from clar_rl.stages.probe import probe_encoders
+    from clar_rl.storage.checkpoint import latest_checkpoint, save_checkpoint
 
     random = probe_encoders(checkpoint, seed)["random"].encoder
     out = Path(root) / f"random_{_config_digest(random.config)}_seed{seed}"
@@ -250,10 +250,10 @@ def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
 # ----------------------------------------------------------------------------------------------
 def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
     """Build the data set (resumed) and pre-train (resumed); returns the latest checkpoint."""
-    from clar_rl.checkpoint import latest_checkpoint
     from clar_rl.data.pretrain import run as build
-    from clar_rl.manifest import read_manifest
-    from clar_rl.pretrain_run import run as pretrain
+    from clar_rl.stages.pretrain._run import run as pretrain
+    from clar_rl.storage.checkpoint import latest_checkpoint
+    from clar_rl.storage.manifest import read_manifest
 
     with _timed(timings, "pretrain_data"):
         build(cfg.build_config())
@@ -299,10 +299,10 @@ def bc_rows_summary(results: dict[str, Any], tasks: list[str]) -> dict[str, Any]
 def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
     """Pre-train (unless ``cfg.checkpoint``), probe and behaviour-clone; writes ``proxy.md`` /
     ``proxy.json`` under the variant's folder. Returns ``{"table", "probe", "bc", "timings", ...}``."""
-    from clar_rl.bc import train_bc
     from clar_rl.data.demos import collect_demos
-    from clar_rl.probe import ProbeConfig, run_probe
-    from clar_rl.store import atomic_file
+    from clar_rl.stages.bc import train_bc
+    from clar_rl.stages.probe import ProbeConfig, run_probe
+    from clar_rl.storage.store import atomic_file
 
     t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
@@ -367,7 +367,7 @@ def _pct(x: float) -> str:
 
 def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
     """One Markdown table: per row the pooled probe errors and the BC success per task and pooled."""
-    from clar_rl.probe import POSITION_TARGETS, PROBE_TARGETS, _pooled as probe_pooled
+    from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, _pooled as probe_pooled
 
     probe, bc = out["probe"], out["bc"]
     targets = [t for t in PROBE_TARGETS if any(t in r["checkpoint"]["mse"] for r in probe.values())]

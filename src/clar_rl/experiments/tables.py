@@ -18,14 +18,21 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from clar_rl.bc import BCConfig, EncoderConfig, evaluate_run, train_bc, wilson_interval
-from clar_rl.bc_config import MAX_SEED
-from clar_rl.bc_run import RUN_FILES, RUN_MANIFEST_KINDS
-from clar_rl.cloud_spec import check_bool, check_fields, check_int
 from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
-from clar_rl.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
-from clar_rl.store import owned_dir
+from clar_rl.stages.bc import (
+    MAX_SEED,
+    RUN_FILES,
+    RUN_MANIFEST_KINDS,
+    BCConfig,
+    EncoderConfig,
+    evaluate_run,
+    train_bc,
+    wilson_interval,
+)
+from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
+from clar_rl.storage.store import owned_dir
+from clar_rl.transforms.cloud_spec import check_bool, check_fields, check_int
 
 __all__ = ["PAPER", "SETTING_NOTE", "MAIN_ROWS", "DEFAULT_MAIN_ROWS", "main_table", "perspective_table",
            "multitask_table", "ablation_table", "baselines_table", "group_rows", "row_encoder", "expert_success",
@@ -190,9 +197,9 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
     slots, seeds and physics as a policy's evaluation): task -> {n, successes, success_rate}.
     Written to ``cache`` and read back by a later call with the same tasks, rollouts, steps,
     physics setting and demo set."""
-    from clar_rl.bc import make_eval_pool
     from clar_rl.data.demos import TaskExperts, read_identity
     from clar_rl.rollout import eval_seeds
+    from clar_rl.stages.bc._training import make_eval_pool
 
     identity = read_identity(base.demos)
     steps = base.eval_steps or identity["steps"]

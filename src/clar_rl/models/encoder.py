@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.ops import patches as ops_patches
 
 #: Version of the ``manifest["encoder"]`` record written with every pre-training checkpoint.
@@ -343,7 +343,7 @@ class CLAREncoder(nn.Module):
     def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True) -> CLAREncoder:
         """Config and weights of the encoder of a ``recipes/pretrain.py`` checkpoint (a step dir, a
         checkpoint root or a run dir: its latest checkpoint). Only the encoder's shards are read."""
-        from clar_rl.checkpoint import load_encoder_weights
+        from clar_rl.storage.checkpoint import load_encoder_weights
 
         step_dir = _step_dir(path)
         encoder = cls(encoder_config_from_checkpoint(step_dir))
@@ -484,7 +484,7 @@ def encoder_config_from_checkpoint(step_dir: str | os.PathLike) -> CLAREncoderCo
 
 def _step_dir(path: str | os.PathLike) -> Path:
     """A step dir (holds index.json), or the latest complete checkpoint of a root / run dir."""
-    from clar_rl.checkpoint import latest_checkpoint
+    from clar_rl.storage.checkpoint import latest_checkpoint
 
     path = Path(path)
     if not path.exists():

@@ -48,9 +48,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from clar_rl import keys
-from clar_rl.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
-from clar_rl.models import teachers
+from clar_rl.core import keys
+from clar_rl.core.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
+from clar_rl.models.contrastive import LOGIT_SCALE_INIT, LogitScale, info_nce
 from clar_rl.models.encoder import (
     CLAREncoder,
     CLAREncoderConfig,
@@ -61,8 +61,8 @@ from clar_rl.models.encoder import (
     check_points,
     mask_indices,
 )
-from clar_rl.models.contrastive import LOGIT_SCALE_INIT, LOGIT_SCALE_MAX, LogitScale, info_nce  # noqa: F401 (re-exported)
 from clar_rl.models.local_alignment import DeformableSampler, patch_view_validity
+from clar_rl.models.teachers import _teachers as teachers
 from clar_rl.ops import chamfer as ops_chamfer
 
 
@@ -648,13 +648,9 @@ def _to_plain(cfg: Any) -> dict[str, Any]:
 __all__ = [
     "CLARPretrainConfig",
     "CLARPretrainer",
-    "DeformableSampler",
     "LayoutHead",
-    "LogitScale",
     "MAEDecoder",
     "build_pretrainer",
-    "info_nce",
     "num_masked",
-    "patch_view_validity",
     "random_mask",
 ]

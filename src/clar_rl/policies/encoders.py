@@ -22,11 +22,21 @@ from typing import Any
 import torch
 from torch import nn
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.policies.state import StateEncoder
 
-__all__ = ["ENCODER_KINDS", "NORMALIZE_MODES", "CLAR_READOUTS", "PointEncoder", "CLARFeature", "PointNetEncoder",
-           "DP3Encoder", "StateEncoder", "build_encoder", "normalize_cloud", "clar_readout"]
+__all__ = [
+"ENCODER_KINDS",
+"NORMALIZE_MODES",
+"CLAR_READOUTS",
+"PointEncoder",
+"CLARFeature",
+"PointNetEncoder",
+"DP3Encoder",
+"build_encoder",
+"normalize_cloud",
+"clar_readout",
+]
 
 ENCODER_KINDS = ("clar", "clar_scratch", "pointnet", "dp3", "state")
 NORMALIZE_MODES = ("none", "lift3d")

@@ -45,12 +45,12 @@ def compute_group_index(encoder: nn.Module, points: torch.Tensor, device: torch.
 def cached_group_index(encoder: nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
                        device: torch.device, batch: int = 1024, progress: bool = False) -> dict[str, torch.Tensor] | None:
     """:func:`compute_group_index`, cached under ``cache_dir`` by (grouping settings, ``key_extra``:
-    e.g. task, episodes, the demo set's identity) in a :class:`clar_rl.store.FeatureCache`
+    e.g. task, episodes, the demo set's identity) in a :class:`clar_rl.storage.store.FeatureCache`
     (checksummed; a damaged entry is grouped again with a warning); a read-only demo set is
     grouped every run."""
     from tensordict import TensorDict
 
-    from clar_rl.store import FeatureCache
+    from clar_rl.storage.store import FeatureCache
 
     spec = encoder.grouping_key()
     if spec is None:

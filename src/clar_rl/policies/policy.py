@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.policies.heads import StackedHead
 from clar_rl.policies.stacked import StackedEncoder
 

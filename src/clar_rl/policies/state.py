@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from clar_rl import keys
+from clar_rl.core import keys
 
 __all__ = ["STATE_DIM", "STATE_FEATURE_DIM", "STATE_GOAL", "StateEncoder"]
 

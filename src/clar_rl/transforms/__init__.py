@@ -14,19 +14,12 @@ from collections.abc import Mapping, Sequence
 import mujoco
 from torchrl.envs.transforms import Compose
 
-from clar_rl import keys
-from clar_rl.cloud_spec import CloudSpec
+from clar_rl.core import keys
+from clar_rl.transforms.cloud_spec import CloudSpec
 from clar_rl.transforms._base import DropKeys, TensorDictTransform
 from clar_rl.transforms.camera import OverrideCameraPose, model_camera_pose, model_with_fovy
-from clar_rl.transforms.pointcloud import (
-    TASK_WORKSPACES,
-    WORKSPACE_DEFAULT,
-    CropWorkspace,
-    DepthToPointCloud,
-    FarthestPointSample,
-    FusePointClouds,
-    workspace_for_task,
-)
+from clar_rl.envs.tasks import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
+from clar_rl.transforms.pointcloud import CropWorkspace, DepthToPointCloud, FarthestPointSample, FusePointClouds
 from clar_rl.transforms.render import RenderRGBD
 
 __all__ = [
@@ -82,7 +75,7 @@ def point_cloud_transforms(
 
     Args:
         task: MetaWorld task name (its model and default crop box are used) or a ``MjModel``.
-        cloud: the cloud settings as one :class:`~clar_rl.cloud_spec.CloudSpec` (cameras, size,
+        cloud: the cloud settings as one :class:`~clar_rl.transforms.cloud_spec.CloudSpec` (cameras, size,
             points, crop, colours, sites, moved cameras). Or, instead, the settings one by one:
             ``cameras``, ``height``, ``width``, ``num_points``, ``colors``, ``crop``, ``sitegroup``,
             ``camera_poses`` (unset: the spec's defaults: ``("corner",)``, 128 x 128 px, 1024

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.envs.scene import resolve_cameras
 from clar_rl.transforms._base import TensorDictTransform
 

@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.ops.patches import group_patches
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 

@@ -14,11 +14,10 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
-from clar_rl import keys
-from clar_rl.cloud_spec import normalize_cameras
-from clar_rl.envs.tasks import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
+from clar_rl.core import keys
+from clar_rl.envs.scene import normalize_cameras
+from clar_rl.envs.tasks import workspace_for_task
 from clar_rl.ops import cloud as ops_cloud
-from clar_rl.ops.cloud import compact_valid
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
 __all__ = [
@@ -26,10 +25,6 @@ __all__ = [
     "FusePointClouds",
     "CropWorkspace",
     "FarthestPointSample",
-    "WORKSPACE_DEFAULT",
-    "TASK_WORKSPACES",
-    "workspace_for_task",
-    "compact_valid",
 ]
 
 

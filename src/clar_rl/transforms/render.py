@@ -9,9 +9,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
-from clar_rl import keys
-from clar_rl.cloud_spec import normalize_cameras
-from clar_rl.envs.scene import WarpScene, resolve_cameras
+from clar_rl.core import keys
+from clar_rl.envs.scene import WarpScene, normalize_cameras, resolve_cameras
 from clar_rl.envs.sites import check_sitegroup, site_geoms
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
@@ -44,7 +43,7 @@ class RenderRGBD(TensorDictTransform):
             spheres are drawn; ``(0,) * 6`` draws geoms only). See :mod:`clar_rl.envs.sites`.
         source: where the scene's poses come from. ``"render_state"``: the ``in_key`` entry of the
             tensordict (any env, stored samples). ``"env"``: the mujoco-warp ``Data`` of a
-            :class:`~clar_rl.envs.metaworld_warp.MetaWorldWarpEnv`, read in place on the device (no
+            :class:`~clar_rl.envs.warp.MetaWorldWarpEnv`, read in place on the device (no
             copy of poses): the env this transform is appended to (``TransformedEnv(warp_env, ...)``)
             or the one given to :meth:`bind_env`; it then needs no ``render_state`` (build the env
             with ``render_state=False``). ``"auto"`` (default): ``"env"`` when there is such an env on
@@ -119,7 +118,7 @@ class RenderRGBD(TensorDictTransform):
         """Render from ``env``'s mujoco-warp data (a ``MetaWorldWarpEnv`` of this transform's task),
         for a transform used as a module next to the env rather than appended to it; ``None`` unbinds."""
         if env is not None:
-            from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+            from clar_rl.envs.warp import MetaWorldWarpEnv
 
             if not isinstance(env, MetaWorldWarpEnv):
                 raise TypeError(f"bind_env needs a MetaWorldWarpEnv, got {type(env).__name__}")
@@ -134,7 +133,7 @@ class RenderRGBD(TensorDictTransform):
         if env is None:
             parent = self.parent
             base = getattr(parent, "base_env", None) if parent is not None else None
-            from clar_rl.envs.metaworld_warp import MetaWorldWarpEnv
+            from clar_rl.envs.warp import MetaWorldWarpEnv
 
             env = base if isinstance(base, MetaWorldWarpEnv) else None
         if env is None:

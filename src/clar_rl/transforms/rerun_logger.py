@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from clar_rl import keys
+from clar_rl.core import keys
 from clar_rl.transforms._base import TensorDictTransform
 
 __all__ = ["RerunLogger", "import_rerun"]

@@ -1,0 +1,70 @@
+"""MetaWorld's scripted experts as torch code over a batch (any device), for all 50 MetaWorld v3 tasks.
+
+:class:`BatchedScriptedExpert` computes, for a whole batch at once and without leaving the device,
+the same actions as MetaWorld's per-env policies (``metaworld.policies.ENV_POLICY_MAP``) wrapped by
+:class:`~clar_rl.envs.ScriptedExpert`: each policy's ``if / elif`` cascade becomes a ``torch.where``
+cascade (first true branch wins), in float64 like the numpy originals, and the result is cast to
+float32 and clipped to [-1, 1] (MetaWorld's ``Action`` array is float32; ``ScriptedExpert`` clips).
+Quirks are kept, e.g. handle-pull's second branch returns a scalar target height, so numpy
+broadcasts it to all three axes. The policies themselves are :mod:`clar_rl.envs.experts._policies`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from clar_rl.core import keys
+from clar_rl.envs.experts._policies import POLICIES as _POLICIES
+from clar_rl.envs.tasks import ALL_TASKS, normalize_task
+
+__all__ = ["BATCHED_EXPERT_TASKS", "BatchedScriptedExpert", "batched_expert_action"]
+
+
+#: Tasks with a batched expert: every MetaWorld v3 task.
+BATCHED_EXPERT_TASKS: tuple[str, ...] = tuple(_POLICIES)
+assert set(_POLICIES) == set(ALL_TASKS)
+
+
+def _policy(task: str) -> Callable:
+    """An unknown name raises ``normalize_task``'s ``ValueError`` listing the valid ones."""
+    return _POLICIES[normalize_task(task)]
+
+
+def batched_expert_action(task: str, state: torch.Tensor) -> torch.Tensor:
+    """Expert actions of ``task``: ``state`` (*B, 39) -> (*B, 4) float32 in [-1, 1], same device."""
+    if state.shape[-1:] != (39,):
+        raise ValueError(f"expected state of shape (*B, 39), got {tuple(state.shape)}")
+    flat = state.reshape(-1, 39).to(torch.float64)
+    target, p, grab = _policy(task)(flat)
+    delta = p * (target - flat[:, :3])
+    action = torch.cat([delta, grab[:, None]], -1).to(torch.float32).clamp(-1.0, 1.0)
+    return action.reshape(*state.shape[:-1], 4)
+
+
+class BatchedScriptedExpert(TensorDictModuleBase):
+    """Batched torch port of MetaWorld's expert of ``task``: reads ``state``, writes ``action``.
+
+    Shapes: in ``state`` (*B, 39) (goal observable); out ``action`` (*B, 4) float32 in [-1, 1]
+    on the input's device. Same actions as :class:`~clar_rl.envs.ScriptedExpert`.
+
+    Raises:
+        ValueError: unknown task (the message lists the valid ones).
+    """
+
+    def __init__(self, task: str) -> None:
+        super().__init__()
+        _policy(task)
+        self.task = normalize_task(task)
+        self.in_keys = [keys.STATE]
+        self.out_keys = ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("action", batched_expert_action(self.task, tensordict.get(keys.STATE)))
+        return tensordict
+
+    def extra_repr(self) -> str:
+        return f"task={self.task!r}"

@@ -1,0 +1,39 @@
+"""clar_rl.envs.warp: MetaWorld on mujoco-warp, N worlds of one task behind one TorchRL env.
+
+Modules (private: import the names from here):
+
+- ``_env``: MetaWorld v3 physics batched on mujoco-warp: N worlds of one task behind one TorchRL
+  env.
+- ``_resets``: MetaWorld's own resets for the batched warp env
+  (:class:`~clar_rl.envs.warp.MetaWorldWarpEnv`).
+- ``_task_kinds``: The interpreter of the batched MetaWorld env's task table
+  (:data:`clar_rl.envs.warp.WARP_TASKS`).
+- ``_tasks``: Per-task tables of the batched MetaWorld env: observation sources, success tests,
+  buffer sizes.
+"""
+
+from clar_rl.envs.warp._env import BOX_BOX_COLLIDERS, default_warp_device, MetaWorldWarpEnv
+from clar_rl.envs.warp._resets import install_fast_hand_reset, metaworld_reset_records, shutdown_reset_workers
+from clar_rl.envs.warp._task_kinds import (
+    TOUCHING_KINDS, matrix_to_quat_scipy, CompiledTask, compile_task, object_poses, success_test,
+    touching_main_object,
+)
+from clar_rl.envs.warp._tasks import (
+    BodyRef, SiteRef, GeomRef, DialRef, BodyQuat, GeomMatQuat, SiteMatQuat, BodyMatQuat, ZeroQuat,
+    ConstQuat, ObjDist, ObjDistXY, ObjAxisDist, ObjOffsetDist, TcpDist, JointNegNear, JointAbove,
+    NutOverPeg, ObjAboveTarget, ObjDistScaled, SiteDistScaled, Obj2Inserted, Obj2Grasped,
+    POSITION_SOURCES, QUAT_SOURCES, SUCCESS_TESTS, SuccessTest, WarpTaskSpec, check_task_table,
+    WARP_TASKS, warp_task_spec,
+)
+
+__all__ = [
+    "BOX_BOX_COLLIDERS", "default_warp_device", "MetaWorldWarpEnv", "install_fast_hand_reset",
+    "metaworld_reset_records", "shutdown_reset_workers", "TOUCHING_KINDS", "matrix_to_quat_scipy",
+    "CompiledTask", "compile_task", "object_poses", "success_test", "touching_main_object",
+    "BodyRef", "SiteRef", "GeomRef", "DialRef", "BodyQuat", "GeomMatQuat", "SiteMatQuat",
+    "BodyMatQuat", "ZeroQuat", "ConstQuat", "ObjDist", "ObjDistXY", "ObjAxisDist", "ObjOffsetDist",
+    "TcpDist", "JointNegNear", "JointAbove", "NutOverPeg", "ObjAboveTarget", "ObjDistScaled",
+    "SiteDistScaled", "Obj2Inserted", "Obj2Grasped", "POSITION_SOURCES", "QUAT_SOURCES",
+    "SUCCESS_TESTS", "SuccessTest", "WarpTaskSpec", "check_task_table", "WARP_TASKS",
+    "warp_task_spec",
+]

@@ -1,0 +1,681 @@
+"""MetaWorld v3 physics batched on mujoco-warp: N worlds of one task behind one TorchRL env.
+
+:class:`MetaWorldWarpEnv` (``batch_size=[N]``) writes the same keys and specs as
+:class:`~clar_rl.envs.MetaWorldEnv`, batched (``state (N, 39)``, ``robot_state (N, 4)``,
+``success (N, 1)``, ``reward``, ``done/terminated/truncated (N, 1)``, ``render_state/* (N, ...)``),
+as torch tensors on the env's device. Per step, everything stays on the device:
+
+1. MetaWorld's action semantics, in one Warp kernel: ``mocap_pos += clip(a[:3], -1, 1) *
+   action_scale``, clipped to the task's ``mocap_low/high``; ``ctrl = [a[3], -a[3]]`` (``a[3]``
+   clipped to [-1, 1], as the CPU env clips the whole action);
+2. ``frame_skip`` (5) ``mujoco_warp.step`` substeps, then kinematics + camera poses (MetaWorld's
+   ``mj_forward`` after the step only refreshes positions for the observation; it does not change
+   the dynamics);
+3. the 39-D observation (hand, gripper opening, object poses padded to 14, previous frame, goal),
+   clipped to MetaWorld's observation box like MetaWorld's ``step``, and MetaWorld's ``success``
+   test of the task, in torch, from the device data (a per-task table:
+   :mod:`clar_rl.envs.warp._tasks`).
+
+On CUDA, 1-2 run as one captured CUDA graph (``graph=True``); if capture fails the env warns once
+and launches the same kernels uncaptured.
+
+Resets (every ``max_steps`` steps, or masked worlds through ``_reset``) run MetaWorld's own
+``reset`` on one CPU MetaWorld instance, once per world being reset, with that world's own RNG, and
+upload the result: ``qpos``, ``qvel``, ``mocap_pos/quat``, ``ctrl``, ``qacc_warmstart`` and the
+reset-time model edits ``body_pos``/``site_pos`` (per-world model rows: ``put_model(batch_sizes=...)``).
+The reset observation is MetaWorld's own (as in the CPU env). World ``i`` of an env seeded with
+``s`` draws the same initial states as ``MetaWorldEnv(task, seed=s + i)``;
+``set_world_seeds([s0, s1, ...])`` seeds every world on its own (world ``i`` then draws what
+``MetaWorldEnv(task, seed=s_i)`` draws: per-episode seeds, as :class:`clar_rl.rollout.TaskPool`
+uses them). With ``reset_workers``
+(default on CUDA), worker processes compute every world's next reset while the device steps the
+current episode (a world's next reset is the next draw of its own RNG), so a reset costs an upload.
+
+Fast hand reset (``exact_reset=False``, the default): MetaWorld's 50-step homing of the hand is
+replayed from one simulation instead of run per reset; what that changes, and where, is written
+in :mod:`clar_rl.envs.warp._resets`.
+
+Not faithful to MetaWorld (documented limits):
+
+* ``reward`` is 0 (MetaWorld's dense v2 rewards are not ported; ``success`` is);
+* physics is mujoco-warp's float32 engine, not C MuJoCo's float64: trajectories from the same
+  state and actions drift apart (bounded per task by the parity tests);
+* MetaWorld's unstable-simulation fallback (``_did_see_sim_exception``) is not reproduced.
+
+Every MetaWorld v3 task is ported: :data:`clar_rl.envs.warp.WARP_TASKS` has a row for each.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import secrets
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from clar_rl.core import keys
+from clar_rl.envs.actions import apply_action_kernel, check_action
+from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metaworld_env
+from clar_rl.envs.tasks import normalize_task
+from clar_rl.envs.warp._resets import (
+    _RESET_FIELDS,
+    _reset_pool,
+    _worker_reset,
+    install_fast_hand_reset,
+    metaworld_reset_records,
+)
+from clar_rl.envs.warp._task_kinds import compile_task, object_poses, success_test, touching_main_object
+from clar_rl.envs.warp._tasks import WarpTaskSpec, warp_task_spec
+
+__all__ = ["BOX_BOX_COLLIDERS", "MetaWorldWarpEnv", "default_warp_device"]
+
+#: Colliders of box-box geom pairs (``MetaWorldWarpEnv(box_box=...)``).
+BOX_BOX_COLLIDERS = ("primitive", "convex")
+_STATE_DIM = 39
+_ACTION_DIM = 4
+_HAND_LOW = (-0.525, 0.348, -0.0525)  # SawyerXYZEnv._HAND_SPACE
+_HAND_HIGH = (0.525, 1.025, 0.7)
+_FLUSH_MARGIN = 1e-6  # metres: margin removed from spec_row.flush_geoms, above float32 distance noise
+
+
+def _warp():
+    import warp as wp
+
+    wp.config.quiet = True
+    return wp
+
+
+def default_warp_device() -> str:
+    """``"cuda:0"`` when Warp sees a GPU, else ``"cpu"``."""
+    return "cuda:0" if _warp().is_cuda_available() else "cpu"
+
+
+def _bool_spec(n: int) -> Categorical:
+    return Categorical(n=2, shape=(n, 1), dtype=torch.bool)
+
+
+class MetaWorldWarpEnv(EnvBase):
+    """``num_worlds`` worlds of one MetaWorld v3 task stepped together on mujoco-warp.
+
+    Args:
+        task: a MetaWorld v3 task (:data:`clar_rl.envs.warp.WARP_TASKS`), with or
+            without ``-v3``.
+        num_worlds: N, the batch size.
+        device: ``"cuda"``, ``"cuda:N"``, ``"cpu"`` (Warp's CPU device) or ``None`` (GPU if Warp
+            sees one). Outputs are torch tensors on it.
+        seed: world ``i`` is seeded with ``seed + i`` (``None``: drawn from OS entropy).
+        max_steps: ``truncated`` becomes True after this many steps (1..500).
+        render_state: write ``render_state`` (world poses for the point-cloud transforms); off
+            saves one device copy of every geom pose per step.
+        nconmax, njmax: per-world contact / constraint budgets (default: the task table's).
+        graph: capture the physics step as a CUDA graph (CUDA only; falls back with a warning).
+        exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: 100 C
+            physics steps per world); default replays the cached hand homing (see
+            :mod:`clar_rl.envs.warp._resets`).
+        terminate_on_success: ``terminated`` (and ``done``) at the first successful step.
+        box_box: collider of box-box geom pairs: ``"primitive"`` (default; C MuJoCo's box-box
+            routine, which the CPU env uses: the same contact points) or ``"convex"``
+            (mujoco-warp's default GJK/EPA multi-contact path; shelf-place's expert then never
+            drops the block and succeeds more often than on C MuJoCo:
+            bench/results/expert_parity_h200.md).
+        reset_workers: processes that compute MetaWorld resets (each with its own CPU MetaWorld
+            instance), prefetching every world's next reset while the device steps. ``None``: 0
+            on the CPU device, ``min(16, cores - 1)`` on CUDA. 0: resets run in this process.
+        check_actions: refuse a non-finite action naming the world and step
+            (:func:`clar_rl.envs.actions.check_action`; one host sync per step on a GPU). Turn it
+            off only where the caller has already checked the batch (``TaskPool`` does, once for
+            all its tasks); the shape is always checked.
+
+    Raises:
+        ValueError: unknown task (the message lists the valid ones), bad sizes.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        num_worlds: int,
+        device: str | torch.device | None = None,
+        seed: int | None = None,
+        max_steps: int = 200,
+        *,
+        render_state: bool = True,
+        nconmax: int | None = None,
+        njmax: int | None = None,
+        graph: bool = True,
+        exact_reset: bool = False,
+        terminate_on_success: bool = False,
+        reset_workers: int | None = None,
+        box_box: str = "primitive",
+        check_actions: bool = True,
+    ) -> None:
+        wp = _warp()
+        import mujoco_warp as mjw
+
+        task = normalize_task(task)
+        self.spec_row: WarpTaskSpec = warp_task_spec(task)
+        num_worlds = int(num_worlds)
+        if num_worlds < 1:
+            raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+        max_steps = int(max_steps)
+        if not 1 <= max_steps <= METAWORLD_MAX_PATH_LENGTH:
+            raise ValueError(f"max_steps must be in [1, {METAWORLD_MAX_PATH_LENGTH}], got {max_steps}")
+        wp_device = wp.get_device(str(device) if device is not None else default_warp_device())
+        torch_device = torch.device("cuda", wp_device.ordinal) if wp_device.is_cuda else torch.device("cpu")
+        super().__init__(device=torch_device, batch_size=torch.Size([num_worlds]))
+        self.task = task
+        self.num_worlds = num_worlds
+        self.max_steps = max_steps
+        self.write_render_state = bool(render_state)
+        self.exact_reset = bool(exact_reset)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.check_actions = bool(check_actions)
+        self._wp_device = wp_device
+
+        # One CPU MetaWorld instance does every reset (MetaWorld's own randomisation code).
+        self._mw = _build_metaworld_env(task)
+        mw = self._mw
+        mjm = mw.model
+        self.mj_model = mjm
+        self.substeps = int(mw.frame_skip)
+        self.camera_names = tuple(mjm.camera(i).name for i in range(mjm.ncam))
+        if not self.exact_reset:
+            install_fast_hand_reset(mw, self.spec_row.contact_free_homing)
+
+        self.nconmax = int(nconmax or self.spec_row.nconmax)
+        self.njmax = int(njmax or self.spec_row.njmax)
+        if box_box not in BOX_BOX_COLLIDERS:
+            raise ValueError(f"box_box must be one of {BOX_BOX_COLLIDERS}, got {box_box!r}")
+        self.box_box = box_box
+        with wp.ScopedDevice(wp_device):
+            self._m = mjw.put_model(mjm, batch_sizes={"body_pos": num_worlds, "site_pos": num_worlds})
+            if box_box == "primitive":
+                # C MuJoCo collides box pairs with its dedicated box-box routine (up to 8 contacts);
+                # mujoco-warp's default sends them through its convex GJK/EPA path, whose contact
+                # manifold differs (2 instead of 4 points per gripper-pad/block pair in
+                # shelf-place's grasp) and makes grasps hold where C MuJoCo's slip. mujoco-warp's
+                # NATIVECCD disable bit does one thing only: it selects the primitive box-box path.
+                self._m.opt.disableflags = int(self._m.opt.disableflags) | int(mjw.DisableBit.NATIVECCD)
+            if self.spec_row.flush_geoms:
+                # float32 puts geoms flush in C (distance 0.0) a hair inside: keep that contact off
+                # (see clar_rl.envs.warp._tasks, "Flush geoms")
+                margin = self._m.geom_margin.numpy()
+                for name in self.spec_row.flush_geoms:
+                    margin[:, mjm.geom(name).id] -= _FLUSH_MARGIN
+                self._m.geom_margin = wp.array(margin, dtype=self._m.geom_margin.dtype)
+            self._d = mjw.make_data(mjm, nworld=num_worlds, nconmax=self.nconmax, njmax=self.njmax)
+            self._action_wp = wp.zeros((num_worlds, _ACTION_DIM), dtype=wp.float32)
+        t = wp.to_torch
+        d, m = self._d, self._m
+        self._v = {
+            name: t(getattr(d, name))
+            for name in ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "xpos", "xquat",
+                         "site_xpos", "site_xmat", "geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat", "light_xpos",
+                         "light_xdir", "nefc", "xmat")
+        }
+        self._v["body_pos"] = t(m.body_pos)
+        self._v["site_pos"] = t(m.site_pos)
+        # velocity terms reset with each world (see _reset_worlds)
+        self._v["cvel"] = t(d.cvel)
+        self._v["cdof_dot"] = t(d.cdof_dot)
+        self._action_t = t(self._action_wp)
+
+        self._build_tables()
+        n, dev = num_worlds, self.device
+        self._target = torch.zeros(n, 3, device=dev)
+        self._reset_attrs: dict[str, torch.Tensor] = {}  # spec_row.reset_attrs, (N, k) per name
+        self._prev = torch.zeros(n, 18, device=dev)
+        self._state = torch.zeros(n, _STATE_DIM, device=dev)
+        self._success = torch.zeros(n, 1, dtype=torch.bool, device=dev)
+        self._steps = torch.zeros(n, dtype=torch.int64, device=dev)
+        self._rngs: list[np.random.Generator] = []
+        self._seeds: list[int] = []
+        self._make_specs()
+        self._ready: dict[int, tuple[dict[str, np.ndarray], dict]] = {}
+        self._future_of: dict[int, Any] = {}
+        if reset_workers is None:
+            reset_workers = min(16, (os.cpu_count() or 1) - 1) if wp_device.is_cuda else 0
+        self._reset_workers = max(0, int(reset_workers))
+        self._pool = _reset_pool(task, self.exact_reset, self._reset_workers) if self._reset_workers else None
+        self._graph = None
+        self._graph_tried = not (graph and wp_device.is_cuda)
+        self._sync_mode: str | None = None
+        self.graph_error: str | None = None
+        self.set_seed(seed)
+
+    # ------------------------------------------------------------------ setup
+    def _build_tables(self) -> None:
+        m, mw, dev = self.mj_model, self._mw, self.device
+        body = lambda name: m.body(name).id  # noqa: E731
+        self._hand_id = body("hand")
+        self._rclaw_id = body("rightclaw")
+        self._lclaw_id = body("leftclaw")
+        self._tcp_sites = [m.site("rightEndEffector").id, m.site("leftEndEffector").id]
+        # the task table's sources and success test, resolved to this model (warp_task_kinds)
+        self._task = compile_task(m, self.spec_row, dev)
+        # MetaWorld's touching_main_object reads contact forces after its post-step mj_forward
+        self._needs_touching = self._task.needs_touching
+        if self._needs_touching:
+            self._touch_geoms = (m.geom("leftpad_geom").id, m.geom("rightpad_geom").id, m.geom("objGeom").id)
+            t, d = _warp().to_torch, self._d
+            self._contact_v = {"geom": t(d.contact.geom), "efc_address": t(d.contact.efc_address),
+                               "worldid": t(d.contact.worldid), "nacon": t(d.nacon), "efc_force": t(d.efc.force)}
+        goal_low, goal_high = mw.goal_space.low, mw.goal_space.high
+        inf = math.inf
+        low = list(_HAND_LOW) + [-1.0] + [-inf] * 14 + list(_HAND_LOW) + [-1.0] + [-inf] * 14 + list(goal_low)
+        high = list(_HAND_HIGH) + [1.0] + [inf] * 14 + list(_HAND_HIGH) + [1.0] + [inf] * 14 + list(goal_high)
+        self._obs_low = torch.tensor(low, dtype=torch.float32, device=dev)
+        self._obs_high = torch.tensor(high, dtype=torch.float32, device=dev)
+        wp = _warp()
+        self._mocap_low = wp.vec3(*[float(x) for x in mw.mocap_low])
+        self._mocap_high = wp.vec3(*[float(x) for x in mw.mocap_high])
+        self._action_scale = float(mw.action_scale)
+
+    def _make_specs(self) -> None:
+        m, n, f32 = self.mj_model, self.num_worlds, torch.float32
+        render = Composite(
+            {
+                keys.GEOM_XPOS: Unbounded((n, m.ngeom, 3), dtype=f32),
+                keys.GEOM_XMAT: Unbounded((n, m.ngeom, 3, 3), dtype=f32),
+                keys.CAM_XPOS: Unbounded((n, m.ncam, 3), dtype=f32),
+                keys.CAM_XMAT: Unbounded((n, m.ncam, 3, 3), dtype=f32),
+                keys.LIGHT_XPOS: Unbounded((n, m.nlight, 3), dtype=f32),
+                keys.LIGHT_XDIR: Unbounded((n, m.nlight, 3), dtype=f32),
+                keys.SITE_XPOS: Unbounded((n, m.nsite, 3), dtype=f32),
+                keys.SITE_XMAT: Unbounded((n, m.nsite, 3, 3), dtype=f32),
+            },
+            shape=(n,),
+        )
+        obs = {
+            keys.STATE: Unbounded((n, _STATE_DIM), dtype=f32),
+            keys.ROBOT_STATE: Unbounded((n, 4), dtype=f32),
+            keys.SUCCESS: _bool_spec(n),
+        }
+        if self.write_render_state:
+            obs[keys.RENDER_STATE] = render
+        self.observation_spec = Composite(obs, shape=(n,))
+        self.action_spec = Bounded(-1.0, 1.0, shape=(n, _ACTION_DIM), dtype=f32)
+        self.reward_spec = Unbounded((n, 1), dtype=f32)
+        self.done_spec = Composite(done=_bool_spec(n), terminated=_bool_spec(n), truncated=_bool_spec(n), shape=(n,))
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def warp_model(self):
+        """The mujoco-warp ``Model`` (``body_pos``/``site_pos`` batched per world)."""
+        return self._m
+
+    @property
+    def warp_data(self):
+        """The mujoco-warp ``Data`` of all worlds."""
+        return self._d
+
+    @property
+    def metaworld_env(self) -> Any:
+        """The CPU MetaWorld instance that performs resets."""
+        return self._mw
+
+    @property
+    def seeds(self) -> list[int]:
+        """Per-world seeds given by the last :meth:`set_seed` or :meth:`set_world_seeds`."""
+        return list(self._seeds)
+
+    @property
+    def step_count(self) -> torch.Tensor:
+        """(N,) int64: steps since each world's last reset."""
+        return self._steps
+
+    @property
+    def target_pos(self) -> torch.Tensor:
+        """(N, 3): MetaWorld's ``_target_pos`` of each world's episode."""
+        return self._target
+
+    def render_in_place(self, scene) -> TensorDict:
+        """Images of every world rendered by ``scene`` (a :class:`~clar_rl.envs.WarpScene` of this
+        task's model on this env's device) from this env's mujoco-warp data, read where it lies:
+        no copy of poses, ordered after the last step on the device. Returns ``(N,)`` images as
+        :meth:`WarpScene.render <clar_rl.envs.WarpScene.render>` does."""
+        return scene.render_data(self._m, self._d, self.num_worlds, run=self._run)
+
+    # ------------------------------------------------------------------ physics
+    def _physics(self) -> None:
+        wp = _warp()
+        import mujoco_warp as mjw
+
+        wp.launch(
+            apply_action_kernel(),
+            dim=self.num_worlds,
+            inputs=[self._action_wp, self._action_scale, self._mocap_low, self._mocap_high,
+                    self._d.mocap_pos, self._d.ctrl],
+        )
+        for _ in range(self.substeps):
+            mjw.step(self._m, self._d)
+        self._after_step()
+
+    def _after_step(self) -> None:
+        """Kinematics and camera poses, or, where success reads contact forces, a full forward:
+        contacts and constraint forces at the step's final state, as after MetaWorld's
+        ``mj_forward`` (it leaves ``qacc_warmstart`` alone, so the next step is the same)."""
+        import mujoco_warp as mjw
+
+        if self._needs_touching:
+            mjw.forward(self._m, self._d)
+        else:
+            self._kinematics()
+
+    def _kinematics(self) -> None:
+        import mujoco_warp as mjw
+
+        mjw.kinematics(self._m, self._d)
+        mjw.com_pos(self._m, self._d)
+        mjw.camlight(self._m, self._d)
+
+    def _run(self, fn) -> None:
+        """Run warp work on the env's device, ordered after and before torch's current stream.
+
+        On CUDA, Warp launches on its own stream of the device (where the graph is captured);
+        torch's current stream and that stream wait for each other around ``fn`` (stream waits,
+        no host sync). If that fails, the env falls back to full device synchronisation.
+        """
+        wp = _warp()
+        with wp.ScopedDevice(self._wp_device):
+            if not self._wp_device.is_cuda:
+                fn(None)
+                return
+            if self._sync_mode is None:
+                try:
+                    self._wp_stream = wp.get_stream(self._wp_device)
+                    self._wp_stream_t = wp.stream_to_torch(self._wp_stream)
+                    self._sync_mode = "streams"
+                except Exception as err:  # noqa: BLE001
+                    warnings.warn(f"MetaWorldWarpEnv: stream interop unavailable ({err}); synchronising",
+                                  RuntimeWarning, stacklevel=3)
+                    self._sync_mode = "sync"
+            if self._sync_mode == "streams":
+                current = torch.cuda.current_stream(self.device)
+                self._wp_stream_t.wait_stream(current)
+                fn(self._wp_stream)
+                current.wait_stream(self._wp_stream_t)
+            else:
+                torch.cuda.synchronize(self.device)
+                fn(None)
+                wp.synchronize_device(self._wp_device)
+
+    def _try_capture(self) -> None:
+        """Capture ``_physics`` as a CUDA graph once (after one uncaptured warm-up step)."""
+        wp = _warp()
+        self._graph_tried = True
+        try:
+            with wp.ScopedDevice(self._wp_device):
+                torch.cuda.synchronize(self.device)
+                with wp.ScopedCapture(device=self._wp_device) as capture:
+                    self._physics()
+                self._graph = capture.graph
+        except Exception as err:  # noqa: BLE001 - any capture failure falls back to plain launches
+            self._graph = None
+            self.graph_error = f"{type(err).__name__}: {err}"
+            warnings.warn(
+                f"MetaWorldWarpEnv: CUDA graph capture failed ({self.graph_error}); stepping uncaptured",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+
+    def _step_physics(self) -> None:
+        wp = _warp()
+        if self._graph is not None:
+            self._run(lambda stream: wp.capture_launch(self._graph, stream=stream))
+            return
+        self._run(lambda stream: self._physics())
+        if not self._graph_tried:
+            # the state after this (warm-up) step is the real next state; capture for later steps
+            # re-runs nothing: capture only records, it does not execute.
+            state = {k: self._v[k].clone() for k in ("qpos", "qvel", "mocap_pos", "ctrl", "qacc_warmstart")}
+            self._try_capture()
+            for k, v in state.items():
+                self._v[k].copy_(v)
+            self._run(lambda stream: self._after_step())
+
+    # ------------------------------------------------------------------ observation / success
+    def _current_obs(self) -> torch.Tensor:
+        """(N, 18): hand xyz, gripper opening, 14 padded object slots (MetaWorld's current frame)."""
+        v = self._v
+        xpos = v["xpos"]
+        hand = xpos[:, self._hand_id]
+        gap = (xpos[:, self._rclaw_id] - xpos[:, self._lclaw_id]).norm(dim=-1, keepdim=True)
+        parts = [hand, (gap / 0.1).clamp(0.0, 1.0)]
+        parts += object_poses(self._task, v, self.num_worlds, self.device)
+        cur = torch.cat(parts, -1)
+        pad = 18 - cur.shape[-1]
+        if pad:
+            cur = torch.cat([cur, cur.new_zeros(self.num_worlds, pad)], -1)
+        return cur
+
+    def success_from(self, state: torch.Tensor, target: torch.Tensor, extra: dict[str, torch.Tensor]) -> torch.Tensor:
+        """MetaWorld's ``info["success"]`` of the task. ``state`` (N, 39) clipped observation,
+        ``target`` (N, 3) ``_target_pos``, ``extra``: ``tcp`` (N, 3), ``qpos`` (N, nq),
+        ``site_xpos`` (N, nsite, 3), ``reset_attrs`` ({name: (N, k)}, the task's
+        ``spec_row.reset_attrs``), ``touching`` ((N,) bool, MetaWorld's ``touching_main_object``)
+        as needed by the task. Returns (N,) bool."""
+        return success_test(self._task, state, target, extra)
+
+    def _success_now(self, state: torch.Tensor) -> torch.Tensor:
+        v = self._v
+        tcp = v["site_xpos"][:, self._tcp_sites].mean(dim=1)
+        extra = {"tcp": tcp, "qpos": v["qpos"], "site_xpos": v["site_xpos"], "reset_attrs": self._reset_attrs}
+        if self._needs_touching:
+            extra["touching"] = self._touching()
+        return self.success_from(state, self._target, extra)
+
+    def _touching(self) -> torch.Tensor:
+        """(N,) bool: MetaWorld's ``touching_main_object`` (:func:`~clar_rl.envs.warp.touching_main_object`)."""
+        return touching_main_object(self._contact_v, self._touch_geoms, self.num_worlds, self.device)
+
+    def _render_state(self) -> TensorDict:
+        v, n = self._v, self.num_worlds
+        return TensorDict(
+            {
+                keys.GEOM_XPOS: v["geom_xpos"].clone(),
+                keys.GEOM_XMAT: v["geom_xmat"].clone(),
+                keys.CAM_XPOS: v["cam_xpos"].clone(),
+                keys.CAM_XMAT: v["cam_xmat"].clone(),
+                keys.LIGHT_XPOS: v["light_xpos"].clone(),
+                keys.LIGHT_XDIR: v["light_xdir"].clone(),
+                keys.SITE_XPOS: v["site_xpos"].clone(),
+                keys.SITE_XMAT: v["site_xmat"].clone(),
+            },
+            batch_size=[n],
+            device=self.device,
+        )
+
+    def _output(self, reward: torch.Tensor | None, done_flags: tuple[torch.Tensor, torch.Tensor]) -> TensorDict:
+        terminated, truncated = done_flags
+        out = {
+            keys.STATE: self._state.clone(),
+            keys.ROBOT_STATE: self._robot_state(),
+            keys.SUCCESS: self._success.clone(),
+            "done": terminated | truncated,
+            "terminated": terminated,
+            "truncated": truncated,
+        }
+        if reward is not None:
+            out["reward"] = reward
+        if self.write_render_state:
+            out[keys.RENDER_STATE] = self._render_state()
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _robot_state(self) -> torch.Tensor:
+        """(N, 4): hand body xpos + clip(finger gap / 0.1, 0, 1), unclipped to the observation box."""
+        xpos = self._v["xpos"]
+        gap = (xpos[:, self._rclaw_id] - xpos[:, self._lclaw_id]).norm(dim=-1, keepdim=True)
+        return torch.cat([xpos[:, self._hand_id], (gap / 0.1).clamp(0.0, 1.0)], -1)
+
+    # ------------------------------------------------------------------ resets
+    def _reset_worlds(self, idx: list[int]) -> None:
+        """MetaWorld's reset for the worlds ``idx`` (host), then one upload of their states."""
+        if not idx:
+            return
+        if self._pool is None:
+            rec = metaworld_reset_records(self._mw, [self._rngs[i] for i in idx], self.spec_row.reset_attrs)
+        else:
+            rec = self._gather(idx)
+        ids = torch.as_tensor(idx, dtype=torch.long, device=self.device)
+        up = {k: torch.from_numpy(v).to(self.device) for k, v in rec.items()}
+        for k in _RESET_FIELDS + ("body_pos", "site_pos"):
+            dst = self._v[k]
+            dst[ids] = up[k].reshape(dst[ids].shape)
+        self._target[ids] = up["target"]
+        for name in self.spec_row.reset_attrs:
+            vals = up[f"attr/{name}"]
+            if name not in self._reset_attrs:
+                self._reset_attrs[name] = torch.zeros(self.num_worlds, vals.shape[1], device=self.device)
+            self._reset_attrs[name][ids] = vals
+        self._state[ids] = up["obs"]
+        self._prev[ids] = up["obs"][:, :18]
+        self._success[ids] = False
+        self._steps[ids] = 0
+        # mujoco-warp's equality constraints (the mocap weld) read cvel/cdof_dot before a step
+        # recomputes them: left from the world's previous episode, they made an episode depend on
+        # the one before (1e-5 after one step). Zero, as in a fresh env: an episode is a function of
+        # its seed and actions alone, whatever ran before it or beside it.
+        self._v["cvel"][ids] = 0.0
+        self._v["cdof_dot"][ids] = 0.0
+        self._run(lambda stream: self._kinematics())
+        if self._pool is not None:
+            self._submit(idx)  # prefetch these worlds' next resets while the device steps
+
+    # -- reset workers: each world's next reset is the next draw of its own RNG, so it can be
+    # computed ahead, in worker processes, while the device steps the current episode.
+    def _submit(self, idx: list[int]) -> None:
+        k = max(1, min(self._reset_workers, len(idx)))
+        bounds = [round(j * len(idx) / k) for j in range(k + 1)]
+        for j in range(k):
+            chunk = idx[bounds[j] : bounds[j + 1]]
+            fut = self._pool.submit(_worker_reset, chunk, [self._rngs[i].bit_generator.state for i in chunk])
+            for i in chunk:
+                self._future_of[i] = fut
+
+    def _gather(self, idx: list[int]) -> dict[str, np.ndarray]:
+        missing = [i for i in idx if i not in self._ready and i not in self._future_of]
+        if missing:
+            self._submit(missing)
+        for fut in {id(self._future_of[i]): self._future_of[i] for i in idx if i in self._future_of}.values():
+            ids, rec, states = fut.result()
+            for j, i in enumerate(ids):
+                if self._future_of.get(i) is fut:
+                    del self._future_of[i]
+                    self._ready[i] = ({k: v[j] for k, v in rec.items()}, states[j])
+        rows = [self._ready.pop(i) for i in idx]
+        for i, (_, state) in zip(idx, rows):
+            self._rngs[i].bit_generator.state = state
+        return {k: np.stack([r[k] for r, _ in rows]) for k in rows[0][0]}
+
+    def _check_overflow(self) -> None:
+        """Warn when the contact or constraint budget was used up (host sync: at resets only)."""
+        nefc = int(self._v["nefc"].max())
+        nacon = int(self._d.nacon.numpy()[0])
+        if nefc >= self.njmax or nacon >= self._d.naconmax:
+            warnings.warn(
+                f"MetaWorldWarpEnv({self.task!r}): constraint rows {nefc}/{self.njmax} per world, contacts "
+                f"{nacon}/{self._d.naconmax} in all; pass larger njmax/nconmax (the excess is dropped)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDict:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None:
+            idx = list(range(self.num_worlds))
+        else:
+            mask = mask.reshape(self.num_worlds, -1).any(-1)
+            idx = mask.nonzero().flatten().tolist()
+        if self._steps.max().item() > 0:
+            self._check_overflow()
+        self._reset_worlds(idx)
+        false = torch.zeros(self.num_worlds, 1, dtype=torch.bool, device=self.device)
+        return self._output(None, (false, false.clone()))
+
+    # ------------------------------------------------------------------ step
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        action = tensordict.get("action").detach()
+        shape = (self.num_worlds, _ACTION_DIM)
+        if self.check_actions:
+            action = check_action(action, shape, env=f"MetaWorldWarpEnv({self.task!r})", steps=self._steps,
+                                  label=lambda w: f"seed {self._seeds[w]}" if self._seeds else None)
+        elif tuple(action.shape) != shape:
+            raise ValueError(f"MetaWorldWarpEnv({self.task!r}): action must have shape {shape}, got "
+                             f"{tuple(action.shape)}; actions are never reshaped")
+        self._action_t.copy_(action.to(torch.float32))
+        self._step_physics()
+        cur = self._current_obs()
+        obs = torch.cat([cur, self._prev, self._target], -1)
+        self._prev = cur
+        self._state = torch.maximum(torch.minimum(obs, self._obs_high), self._obs_low)
+        self._success = self._success_now(self._state)[:, None]
+        self._steps += 1
+        truncated = (self._steps >= self.max_steps)[:, None]
+        terminated = self._success.clone() if self.terminate_on_success else torch.zeros_like(truncated)
+        reward = torch.zeros(self.num_worlds, 1, device=self.device)
+        return self._output(reward, (terminated, truncated))
+
+    def _set_seed(self, seed: int | None) -> None:
+        """World ``i`` gets ``seed + i`` (MetaWorld's ``env.seed``: gymnasium's ``np_random``)."""
+        if seed is None:
+            seed = secrets.randbits(31)
+        seed = int(seed)
+        if seed < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
+        self.set_world_seeds([seed + i for i in range(self.num_worlds)])
+
+    def set_world_seeds(self, seeds: Sequence[int]) -> None:
+        """Seed every world's RNG with its own seed: world ``i`` gets ``seeds[i]``.
+
+        The next reset of world ``i`` (and every later one) draws what ``MetaWorldEnv(task,
+        seed=seeds[i])`` draws (MetaWorld's ``env.seed``: gymnasium's ``np_random``), whatever the
+        world drew before; ``set_seed(s)`` is ``set_world_seeds([s, s + 1, ...])``. Resets already
+        prefetched by the reset workers came from the old RNG states: they are dropped (and
+        cancelled where they have not started), so the next reset computes the new seeds' states.
+
+        Args:
+            seeds: ``num_worlds`` integers ``>= 0``.
+
+        Raises:
+            ValueError: not one seed per world, or a negative seed.
+        """
+        from gymnasium.utils import seeding
+
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != self.num_worlds:
+            raise ValueError(f"set_world_seeds needs one seed per world ({self.num_worlds}), got {len(seeds)}")
+        negative = [s for s in seeds if s < 0]
+        if negative:
+            raise ValueError(f"seeds must be >= 0, got {negative}")
+        self._drop_prefetched()
+        self._seeds = seeds
+        self._rngs = [seeding.np_random(s)[0] for s in seeds]
+
+    def _drop_prefetched(self) -> None:
+        """Forget (and cancel, where not started) every prefetched reset: they drew from old RNG states."""
+        for fut in set(self.__dict__.get("_future_of", {}).values()):
+            fut.cancel()  # the pool itself is shared by every env of the task (shutdown_reset_workers)
+        self._ready, self._future_of = {}, {}
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self.is_closed = True
+        self._drop_prefetched()
+        self._pool = None
+        mw = self.__dict__.get("_mw")
+        if mw is not None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                mw.close()
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(task={self.task!r}, num_worlds={self.num_worlds}, "
+            f"max_steps={self.max_steps}, device={self.device}, graph={self._graph is not None})"
+        )

@@ -1,0 +1,35 @@
+"""clar_rl.models.teachers: 2D image / text teachers for CLAR pre-training, and a cache of their
+frozen outputs.
+
+Modules (private: import the names from here):
+
+- ``_base``: Base classes of the teachers (moved out of :mod:`clar_rl.models.teachers._teachers` so
+  that the modules built on them import them without an import circle).
+- ``_mobilenet``: MobileNetV2 with torchvision's ImageNet weights (IMAGENET1K_V1) as a frozen CLAR
+  image teacher.
+- ``_teachers``: 2D image / text teachers for CLAR pre-training, and a cache of their frozen
+  outputs.
+"""
+
+from clar_rl.models.teachers._base import ImageTeacherOutput, to_float_images, ImageTeacher
+from clar_rl.models.teachers._mobilenet import (
+    WEIGHTS_SHA256, INSTALL_COMMAND, mobilenet_v2_weights_path, load_mobilenet_v2_state_dict,
+    MobileNetV2, MobileNetV2ImageTeacher,
+)
+from clar_rl.models.teachers._teachers import (
+    IMAGE_KINDS, TEXT_KINDS, description_hash, TextTeacher, encode_task_descriptions,
+    ScratchImageTower, RandomFrozenImageTower, OpenCLIPImageTeacher, OpenCLIPTextTeacher,
+    HFCLIPImageTeacher, HFCLIPTextTeacher, minilm_model_dir, MiniLMTextTeacher,
+    PrecomputedTextTeacher, export_text_features, build_image_teacher, build_text_teacher,
+    dataset_fingerprint, TeacherFeatureCache,
+)
+
+__all__ = [
+    "ImageTeacherOutput", "to_float_images", "ImageTeacher", "WEIGHTS_SHA256", "INSTALL_COMMAND",
+    "mobilenet_v2_weights_path", "load_mobilenet_v2_state_dict", "MobileNetV2",
+    "MobileNetV2ImageTeacher", "IMAGE_KINDS", "TEXT_KINDS", "description_hash", "TextTeacher",
+    "encode_task_descriptions", "ScratchImageTower", "RandomFrozenImageTower",
+    "OpenCLIPImageTeacher", "OpenCLIPTextTeacher", "HFCLIPImageTeacher", "HFCLIPTextTeacher",
+    "minilm_model_dir", "MiniLMTextTeacher", "PrecomputedTextTeacher", "export_text_features",
+    "build_image_teacher", "build_text_teacher", "dataset_fingerprint", "TeacherFeatureCache",
+]

@@ -1,0 +1,282 @@
+"""The configuration of a behaviour-cloning run: :class:`BCConfig` and its :class:`EncoderConfig`;
+and of the evaluation of a saved run, :class:`EvalConfig`.
+
+Every field is checked when the config is made, before anything is written (errors name the
+field and the valid choices). :meth:`BCConfig.identity` is what a checkpoint must share with a
+config to be resumed or evaluated under it. Training and evaluation: :mod:`clar_rl.stages.bc` (which
+re-exports both classes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+from clar_rl.data.demos import check_tasks
+from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
+from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.envs.scene import normalize_cameras
+from clar_rl.ops.augment import CloudAugment
+from clar_rl.policies import ENCODER_KINDS
+from clar_rl.transforms.cloud_spec import check_bool, check_cameras, check_device, check_fields, check_int, check_number
+
+__all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "MAX_SEED", "MAX_HIDDEN"]
+
+#: the largest seed (numpy's and MuJoCo's seeds are 32-bit; the epoch streams derive from it)
+MAX_SEED = 2**32 - 1
+#: the widest head layer (a wider one is a typo: its weights would not fit in memory)
+MAX_HIDDEN = 8192
+
+
+@dataclass
+class EncoderConfig:
+    kind: str = "clar"                      # clar | clar_scratch | pointnet | dp3 | state
+    checkpoint: str | None = "assets/checkpoints/clar_small_metaworld35/step_001002"
+    preset: str = "small"                   # clar_scratch's size
+    frozen: bool | None = None              # None: frozen for clar (and state), trained for the others
+    lr: float | None = None                 # encoder learning rate when trained (None: the head's lr)
+    normalize: str = "none"                 # none | lift3d (per-cloud centring + unit radius, Lift3D's)
+    state_goal: bool = True                 # kind=state: the goal xyz too (the clouds show it as the goal site)
+    readout: str = "head"                   # clar / clar_scratch: what the policy reads from the tokens (CLAR_READOUTS)
+
+    def __post_init__(self) -> None:
+        from clar_rl.models.encoder import CLAREncoderConfig
+        from clar_rl.policies.encoders import CLAR_READOUTS, ENCODER_KINDS, NORMALIZE_MODES
+
+        if self.kind not in ENCODER_KINDS:
+            raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
+        if self.normalize not in NORMALIZE_MODES:
+            raise ValueError(f"unknown encoder.normalize {self.normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
+        if self.readout not in CLAR_READOUTS:
+            raise ValueError(f"unknown encoder.readout {self.readout!r}; choices: {', '.join(CLAR_READOUTS)}")
+        if self.readout != "head" and self.kind not in ("clar", "clar_scratch"):
+            raise ValueError(f"encoder.readout={self.readout!r} reads CLAR tokens: it needs encoder.kind clar or "
+                             f"clar_scratch, got {self.kind!r}")
+        if self.preset not in CLAREncoderConfig.PRESETS:
+            raise ValueError(f"unknown encoder.preset {self.preset!r}; choices: {', '.join(CLAREncoderConfig.PRESETS)}")
+        if self.checkpoint is not None and (not isinstance(self.checkpoint, str) or not self.checkpoint):
+            raise ValueError(f"encoder.checkpoint must be a pre-training checkpoint (a path) or null; got {self.checkpoint!r}")
+        if self.kind == "clar" and not self.checkpoint:
+            raise ValueError("encoder.kind=clar needs encoder.checkpoint (a recipes/pretrain.py checkpoint or run "
+                             "directory); for CLAR without pre-training use encoder.kind=clar_scratch")
+        self.frozen = check_bool("encoder.frozen", self.frozen, none="frozen for clar and state, trained for the others")
+        self.state_goal = check_bool("encoder.state_goal", self.state_goal)
+        if self.kind == "state" and (self.frozen is False or self.normalize != "none"):
+            raise ValueError("encoder.kind=state has no weights and reads no cloud: it takes neither "
+                             f"encoder.frozen=false nor encoder.normalize (got frozen={self.frozen}, normalize={self.normalize!r})")
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str = "encoder") -> "EncoderConfig":
+        """From the mapping of ``bc.yaml``'s ``encoder`` group (an unknown field is an error naming
+        ``<where>.<field>`` and the valid ones)."""
+        return cls(**check_fields(where, d, [f.name for f in dataclasses.fields(cls)], "BC"))
+
+    @classmethod
+    def from_stored(cls, d: dict[str, Any]) -> "EncoderConfig":
+        """From a recorded encoder config (fields it does not know, from other versions, ignored)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    @property
+    def is_frozen(self) -> bool:
+        return (self.kind in ("clar", "state")) if self.frozen is None else bool(self.frozen)
+
+
+@dataclass
+class BCConfig:
+    tasks: list[str] = field(default_factory=lambda: ["reach"])
+    multitask: bool = False                 # one head over all tasks with a language feature
+    demos: str = "data/demos"
+    num_train: int = 25
+    num_val: int = 5
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    hidden: list[int] = field(default_factory=lambda: [256, 256, 256])
+    epochs: int = 150
+    lr: float = 1e-3
+    batch_size: int = 16
+    eval_every: int = 10
+    eval_episodes: int = 25
+    eval_steps: int | None = None           # None: the demos' episode length (200)
+    eval_task_steps: dict[str, int] | None = None  # a task's own horizon (<= eval_steps), e.g. where its expert succeeds early
+    eval_skip_finished: bool = False        # rollouts that succeeded / ended are no longer rendered or encoded (speed only)
+    frame_stride: int = 1                   # train / validate on every k-th demo frame
+    frames_after_success: int | None = None  # keep a demo's frames up to its first success + this many (None: all)
+    eval_cameras: list[str] | None = None   # None: the demos' cameras (else: perspective change)
+    seed: int = 0
+    device: str = "auto"                    # training / encoder device
+    render_device: str | None = None        # None: cuda if Warp sees a GPU
+    num_workers: int = 1                    # ParallelEnv workers for evaluation rollouts
+    backend: str = DEFAULT_BACKEND          # evaluation physics: cpu (C MuJoCo) | warp (mujoco-warp) | auto
+    run_dir: str = "runs/bc/default"
+    resume: bool | str = False              # true: continue run_dir (error if it holds no run); "auto": continue or start
+    resume_allow_changes: list[str] = field(default_factory=list)  # identity fields a resume may change on purpose
+    rerun_episodes: int = 0                 # rerun logs of this many rollouts of the final evaluation
+    text_features: str = "assets/minilm_task_descriptions.pt"
+    feature_batch: int = 256
+    stop_when_all_succeeded: bool = True    # end a rollout batch early once every episode succeeded
+    progress: bool = True
+    # training-batch cloud augmentation (rigid jitter, point dropout, cut-outs); all zero: off. With a
+    # frozen encoder it turns the feature cache off: features are computed per batch from the augmented clouds
+    augment: CloudAugment = field(default_factory=CloudAugment)
+
+    def __post_init__(self) -> None:
+        """Every field is checked here, before anything is written (errors name the field)."""
+        if not isinstance(self.encoder, EncoderConfig):
+            self.encoder = EncoderConfig.from_dict(self.encoder)
+        self.augment = CloudAugment.from_any(self.augment)
+        if self.augment.enabled and self.encoder.kind == "state":
+            raise ValueError("augment changes point clouds, but encoder.kind=state reads no cloud: drop augment "
+                             "(augment=null) or choose a point-cloud encoder (clar, clar_scratch, pointnet, dp3)")
+        self.tasks = check_tasks(self.tasks)
+        if self.encoder.kind not in ENCODER_KINDS:
+            raise ValueError(f"encoder.kind must be one of {', '.join(ENCODER_KINDS)}, got {self.encoder.kind!r}")
+        if not self.hidden:
+            raise ValueError("hidden is empty: give the head's layer widths, e.g. hidden=[256,256,256]")
+        self.hidden = [check_int("hidden", h, low=1, high=MAX_HIDDEN) for h in self.hidden]
+        self.backend = Backend.check(self.backend)
+        for name, low in (("num_train", 1), ("num_val", 0), ("epochs", 1), ("eval_every", 1), ("batch_size", 1),
+                          ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0)):
+            setattr(self, name, check_int(name, getattr(self, name), low=low))
+        self.seed = check_int("seed", self.seed, low=0, high=MAX_SEED)
+        for name in ("multitask", "stop_when_all_succeeded", "progress"):
+            setattr(self, name, check_bool(name, getattr(self, name)))
+        self.device = check_device("device", self.device)
+        self.render_device = check_device("render_device", self.render_device, auto=False,
+                                          none="cuda if Warp sees a GPU, else cpu")
+        for name in ("demos", "run_dir", "text_features"):
+            value = getattr(self, name)
+            if isinstance(value, os.PathLike):
+                value = os.fspath(value)
+            if not isinstance(value, str) or not value.strip():
+                raise ValueError(f"{name} must be a path; got {value!r}")
+            setattr(self, name, value)
+        self.eval_steps = check_int("eval_steps", self.eval_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
+                                    none="the demos' episode length")
+        if self.eval_task_steps is not None:
+            if not isinstance(self.eval_task_steps, dict):
+                raise ValueError(f"eval_task_steps must map tasks to horizons, e.g. {{reach: 100}}, got {self.eval_task_steps!r}")
+            from clar_rl.envs import normalize_task
+
+            steps = {normalize_task(t): check_int(f"eval_task_steps.{t}", h, low=1, high=self.eval_steps or METAWORLD_MAX_PATH_LENGTH)
+                     for t, h in self.eval_task_steps.items()}
+            extra = sorted(set(steps) - set(self.tasks))
+            if extra:
+                raise ValueError(f"eval_task_steps names tasks {extra} that are not in tasks {self.tasks}")
+            self.eval_task_steps = steps or None
+        self.eval_skip_finished = check_bool("eval_skip_finished", self.eval_skip_finished)
+        self.frame_stride = check_int("frame_stride", self.frame_stride, low=1)
+        self.frames_after_success = check_int("frames_after_success", self.frames_after_success, low=0,
+                                              none="every frame of a demo")
+        if self.rerun_episodes > self.eval_episodes:
+            raise ValueError(f"rerun_episodes must be in [0, eval_episodes={self.eval_episodes}], got {self.rerun_episodes}")
+        self.lr = check_number("lr", self.lr, low=0.0, low_open=True)
+        self.encoder.lr = check_number("encoder.lr", self.encoder.lr, low=0.0, low_open=True, none="the head's lr")
+        if self.eval_cameras is not None:
+            self.eval_cameras = check_cameras(self.eval_cameras, self.tasks, "eval_cameras")
+        if self.resume not in (True, False, "auto"):
+            raise ValueError(f"resume must be true, false or auto (continue run_dir if it holds a run, else start "
+                             f"one), got {self.resume!r}")
+        self.resume_allow_changes = [self.resume_allow_changes] if isinstance(self.resume_allow_changes, str) \
+            else list(self.resume_allow_changes or [])
+        if os.path.realpath(self.run_dir) == os.path.realpath(self.demos):
+            raise ValueError(f"run_dir and demos are the same folder ({self.run_dir}): a run never writes into its "
+                             "demo set; choose another run_dir")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "") -> "BCConfig":
+        """From a mapping of the fields (``where``: the group's dotted name in a larger config, e.g.
+        ``bc`` in the tables'); an unknown field is an error naming it and the valid ones."""
+        d = check_fields(where, d, [f.name for f in dataclasses.fields(cls)], "BC")
+        if isinstance(d.get("encoder"), dict):
+            d["encoder"] = EncoderConfig.from_dict(d["encoder"], f"{where}.encoder" if where else "encoder")
+        return cls(**d)
+
+    def identity(self) -> dict[str, Any]:
+        """The fields a checkpoint must share with the config to be resumed / evaluated under it."""
+        return {
+            "tasks": list(self.tasks), "multitask": self.multitask, "num_train": self.num_train,
+            "num_val": self.num_val, "encoder.kind": self.encoder.kind,
+            "encoder.checkpoint": self.encoder.checkpoint if self.encoder.kind == "clar" else None,
+            "encoder.preset": self.encoder.preset if self.encoder.kind == "clar_scratch" else None,
+            "encoder.frozen": self.encoder.is_frozen, "encoder.lr": self.encoder.lr,
+            "encoder.normalize": self.encoder.normalize, "hidden": list(self.hidden),
+            "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
+            "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
+            # recorded only when on, so runs made before the option keep their identity
+            **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
+            **({"encoder.state_goal": self.encoder.state_goal} if self.encoder.kind == "state" else {}),
+            **({"encoder.readout": self.encoder.readout} if self.encoder.readout != "head" else {}),
+            **({"eval_task_steps": dict(self.eval_task_steps)} if self.eval_task_steps else {}),
+            **({"frame_stride": self.frame_stride} if self.frame_stride != 1 else {}),
+            **({"frames_after_success": self.frames_after_success} if self.frames_after_success is not None else {}),
+        }
+
+
+@dataclass
+class EvalConfig:
+    """The evaluation of a saved run (``recipes/config/eval.yaml`` holds the same fields and
+    defaults): :func:`clar_rl.stages.bc.evaluate`. ``None`` for ``episodes`` / ``cameras`` / ``steps`` /
+    ``backend``: the run's own (its ``eval_episodes``, evaluation cameras, ``eval_steps``, recorded
+    physics). Cameras are checked against the run's tasks when the run is read.
+
+    ``expect``: identity fields the run must have (:mod:`clar_rl.stages.bc._run` names, nested or dotted,
+    e.g. ``{"encoder": {"kind": "clar"}}``, ``{"data": {"demos": {"num_points": 1024}}}``).
+    ``out_dir``: where eval.json / eval.md go (``None``: ``<run_dir>/eval_<which>``).
+    """
+
+    run_dir: str
+    which: str = "best"                     # best | last
+    episodes: int | None = None
+    cameras: list[str] | None = None
+    steps: int | None = None
+    num_workers: int = 1
+    render_device: str | None = None        # None: cuda if Warp sees a GPU
+    device: str = "auto"                    # policy device: auto | cpu | cuda[:i]
+    backend: str | None = DEFAULT_BACKEND   # physics: cpu | warp | auto; None: the run's recorded one
+    rerun_episodes: int = 0                 # rerun logs of this many rollouts per task
+    out_dir: str | None = None
+    expect: dict[str, Any] | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        """Every field is checked here, before the run is read (errors name the field)."""
+        if not isinstance(self.run_dir, (str, os.PathLike)) or not str(self.run_dir):
+            raise ValueError(f"run_dir must be a recipes/bc.py run directory, got {self.run_dir!r}")
+        self.run_dir = os.fspath(self.run_dir)
+        if self.which not in ("best", "last"):
+            raise ValueError(f"which must be 'best' or 'last', got {self.which!r}")
+        self.episodes = check_int("episodes", self.episodes, low=1, none="the run's eval_episodes")
+        self.steps = check_int("steps", self.steps, low=1, high=METAWORLD_MAX_PATH_LENGTH, none="the run's eval_steps")
+        self.rerun_episodes = check_int("rerun_episodes", self.rerun_episodes, low=0)
+        self.num_workers = check_int("num_workers", self.num_workers, low=1)
+        if self.cameras is not None:
+            self.cameras = list(normalize_cameras(self.cameras, "cameras"))
+        if self.backend is not None:
+            self.backend = Backend.check(self.backend)
+        self.device = check_device("device", self.device)
+        self.render_device = check_device("render_device", self.render_device, auto=False,
+                                          none="cuda if Warp sees a GPU, else cpu")
+        if self.out_dir is not None:
+            self.out_dir = os.fspath(self.out_dir)
+            if not self.out_dir.strip():
+                raise ValueError("out_dir is empty: name the folder of eval.json / eval.md, or null for "
+                                 "<run_dir>/eval_<which>")
+        if self.expect is not None and not isinstance(self.expect, dict):
+            raise ValueError(f"expect must be a mapping of identity fields, e.g. expect={{tasks: [reach]}}, "
+                             f"got {self.expect!r}")
+        self.progress = check_bool("progress", self.progress)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "EvalConfig":
+        """From the plain mapping of ``eval.yaml`` (``hydra`` ignored); an unknown name is an error
+        listing the valid ones."""
+        d = check_fields("", {k: v for k, v in dict(d).items() if k != "hydra"}, [f.name for f in dataclasses.fields(cls)],
+                         "eval")
+        if "run_dir" not in d:
+            raise ValueError("run_dir is missing: name a recipes/bc.py run directory, e.g. run_dir=runs/bc/clar_seed0")
+        return cls(**d)

@@ -1,0 +1,356 @@
+"""A behaviour-cloning run directory: what a run is, who owns the folder, when it may be resumed.
+
+A run's **identity** is what its checkpoints only make sense with (compared on resume and, through
+``expect``, by ``recipes/eval.py``)::
+
+    BCConfig.identity()      tasks, multitask, demo counts, encoder, head, optimiser, evaluation
+                             settings, seed
+    encoder.checkpoint_sha256  (encoder.kind=clar) the frozen encoder's checkpoint by content: sha256
+                             over its files' checksums, of the step its path resolved to (other
+                             weights copied to the same path, or a run whose ``latest`` moved on,
+                             are another encoder)
+    eval_cameras             the cameras the evaluations render (``None`` in the config resolved
+                             to the demos' cameras)
+    backend                  the evaluation physics (``auto`` resolved: cpu | warp)
+    data.demos               the demo set's identity (its manifest: cameras, size, points, ...)
+    data.episodes.<task>     sha256 of the episodes the run trains on (their content: the same
+                             episodes collected in other rounds give the same digest)
+
+It is recorded in every checkpoint (``extra.run_identity``) and in ``run.json`` (the run's marker:
+a folder holding one, and nothing but what a run writes, is the only kind ``recipes/bc.py`` ever
+deletes). Runs written before identities were recorded (legacy) are compared on their config and
+history alone; their data cannot be verified (a warning says so).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from clar_rl.data.demos import DEMO_KIND, MissingDemos, demo_digest, load_demo_task, read_identity
+from clar_rl.storage.checkpoint import (
+    CHECKPOINT_FILES,
+    CHECKPOINT_KIND,
+    CheckpointError,
+    checkpoint_digest,
+    latest_checkpoint,
+)
+from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, write_manifest
+from clar_rl.storage.store import (
+    ArtifactMismatch,
+    ForeignFolder,
+    check_identity,
+    check_owned_dir,
+    clear_owned_dir,
+    differences,
+    flatten,
+)
+
+__all__ = [
+    "RUN_KIND",
+    "RUN_RECORD",
+    "RUN_FILES",
+    "EVAL_KIND",
+    "EVAL_FILES",
+    "NEVER_CHANGED",
+    "ConfigMismatch",
+    "NothingToResume",
+    "check_run_dir",
+    "clear_run_dir",
+    "data_identity",
+    "run_identity",
+    "stored_identity",
+    "check_resume",
+    "check_inputs",
+    "recorded_paths",
+    "find_recorded_path",
+    "write_run_record",
+    "expect_check",
+]
+
+RUN_KIND = "clar_rl.bc.run"
+RUN_RECORD = "run.json"
+RUN_FORMAT_VERSION = 1
+#: what ``recipes/eval.py`` writes into its ``out_dir`` (``manifest.json``, of :data:`EVAL_KIND`, first)
+EVAL_KIND = "clar_rl.bc.eval"
+EVAL_FILES = ("manifest.json", "eval.json", "eval.md", "rollouts/*.rrd")
+#: every path a run writes (``clar_rl.storage.store.check_owned_dir`` patterns): its record, results, checkpoints,
+#: rerun logs, the evaluations recipes/eval.py adds (eval_<which>/), the camera sweeps
+#: (clar_rl.experiments.camera_sweep, camera_sweep_<which>_<camera>/: tables, points, their evaluations),
+#: Hydra's log (.hydra_run/)
+RUN_FILES = ("run.json", "config.json", "history.csv", "results.json", "results.csv", "results.md", "success.png",
+             *(f"{sub}/{f}" for sub in ("checkpoints", "best") for f in CHECKPOINT_FILES), "eval_rollouts/*.rrd",
+             *(f"eval_*/{f}" for f in EVAL_FILES), *(f"camera_sweep_*/camera_sweep.{x}" for x in ("csv", "md", "png")),
+             "camera_sweep_*/points/*.json", *(f"camera_sweep_*/points/*/{f}" for f in EVAL_FILES), ".hydra_run/*")
+#: manifest kinds found inside a run (its checkpoints, its evaluations)
+RUN_MANIFEST_KINDS = (CHECKPOINT_KIND, EVAL_KIND)
+#: identity fields a resume can never change: the checkpoint's weights (or the features its head
+#: learnt on) would not fit
+NEVER_CHANGED = ("tasks", "multitask", "encoder.kind", "encoder.checkpoint", "encoder.checkpoint_sha256", "encoder.preset",
+                 "encoder.frozen", "hidden")
+#: the identity field of the frozen encoder's content
+ENCODER_DIGEST = "encoder.checkpoint_sha256"
+
+
+class ConfigMismatch(ArtifactMismatch, CheckpointError):
+    """A checkpoint was written with a config (or data) that differs from the one asked for."""
+
+
+class NothingToResume(FileNotFoundError):
+    """``resume=true`` for a run directory that holds no checkpoint."""
+
+
+# ----------------------------------------------------------------------------------------------
+# the folder
+# ----------------------------------------------------------------------------------------------
+def _is_run_marker(run_dir: Path) -> bool:
+    if (run_dir / RUN_RECORD).is_file():
+        try:
+            return read_manifest(run_dir, RUN_RECORD).get("kind") == RUN_KIND
+        except (OSError, ValueError):
+            return False
+    # legacy runs (before run.json): their config.json is a BC config
+    try:
+        cfg = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(cfg, dict) and {"tasks", "encoder", "demos", "run_dir"} <= set(cfg)
+
+
+def check_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike) -> Path | None:
+    """Before a run writes ``run_dir``: its latest checkpoint (``None``: a fresh run may start).
+
+    Raises :class:`~clar_rl.storage.store.ForeignFolder` when ``run_dir`` is or contains a data set (a demo
+    set, the ``demos`` folder, a pre-training set), or holds, at any depth, files a run does not
+    write (:data:`RUN_FILES`; a folder with files needs the run's marker, ``run.json``)."""
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        return None
+    if not run_dir.is_dir():
+        raise ForeignFolder(f"run_dir {run_dir} is a file, not a folder")
+
+    def data_set(what: str) -> ForeignFolder:
+        return ForeignFolder(f"run_dir {run_dir} is or contains a data set ({what}): a run never writes into one. "
+                             "Choose another run_dir.")
+
+    if _contains(run_dir, demos):
+        raise data_set(f"the demos, {demos}")
+    if (run_dir / MANIFEST_NAME).exists():
+        raise data_set(f"{run_dir / MANIFEST_NAME}")
+    check_owned_dir(run_dir, files=RUN_FILES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run",
+                    marker=_is_run_marker, doing="write a behaviour-cloning run into it")
+    return latest_checkpoint(run_dir / "checkpoints") if (run_dir / "checkpoints").exists() else None
+
+
+def _contains(folder: Path, path: str | os.PathLike) -> bool:
+    a, b = Path(os.path.realpath(folder)), Path(os.path.realpath(path))
+    return a == b or a in b.parents
+
+
+def clear_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike, *, dry_run: bool = False) -> None:
+    """Empty a run directory (the quick start starts afresh; call it holding the run's lock), only
+    if it holds a run and nothing else, at any depth: never a data set, never the ``demos``
+    folder, never a file a run does not write. ``dry_run``: only check (raises the same
+    :class:`~clar_rl.storage.store.ForeignFolder`)."""
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        return
+    check_run_dir(run_dir, demos)
+    if not dry_run:
+        clear_owned_dir(run_dir, files=RUN_FILES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run",
+                        marker=_is_run_marker, keep=[demos], spare=[".hydra_run"])
+
+
+# ----------------------------------------------------------------------------------------------
+# identity
+# ----------------------------------------------------------------------------------------------
+def data_identity(demos: str | os.PathLike, tasks: Sequence[str], episodes: int) -> dict[str, Any]:
+    """``{"demos": set identity, "episodes": {task: digest}}`` from the demo manifests (cheap; the
+    loader verifies the files against the same checksums). Raises :class:`MissingDemos` (with the
+    command that collects what is missing) before anything is written."""
+    root = Path(demos)
+    for t in tasks:
+        try:
+            enough = read_manifest(root / t)["counts"]["kept"] >= episodes and (root / MANIFEST_NAME).exists()
+        except (OSError, ValueError, KeyError, TypeError):
+            enough = False
+        if not enough:
+            load_demo_task(root, t, num_episodes=episodes)  # raises MissingDemos naming the command
+    if read_manifest(root).get("kind") not in (None, DEMO_KIND):
+        raise MissingDemos(f"{root} is not a demo set")
+    return {"demos": read_identity(root), "episodes": {t: demo_digest(root, t, episodes) for t in tasks}}
+
+
+def run_identity(cfg: Any, data: dict[str, Any], backend: str, inputs: dict[str, str] | None = None) -> dict[str, Any]:
+    """The run identity of ``cfg`` (a :class:`~clar_rl.stages.bc.BCConfig`) on ``data`` and ``backend``;
+    ``inputs``: :func:`check_inputs` of ``cfg`` (the frozen encoder's checkpoint, by content)."""
+    digest = {}
+    if cfg.encoder.kind == "clar":
+        digest[ENCODER_DIGEST] = checkpoint_digest((inputs or check_inputs(cfg))["encoder.checkpoint"])
+    return {**cfg.identity(), **digest, "eval_cameras": list(cfg.eval_cameras or data["demos"]["cameras"]),
+            "backend": backend, "data": data}
+
+
+def check_inputs(cfg: Any) -> dict[str, str]:
+    """The files ``cfg`` reads besides its demos, found (:func:`find_recorded_path`: as given, else
+    in the package's checkout, so the shipped default works from any directory) and checked before
+    anything is written: ``{"encoder.checkpoint": the step dir it resolves to}`` (kind clar) and
+    ``{"text_features": path}`` (multitask). Raises ``FileNotFoundError`` naming the field."""
+    from clar_rl.storage.checkpoint import CheckpointError, _resolve
+
+    out = {}
+    if cfg.encoder.kind == "clar":
+        found = find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint")
+        try:
+            out["encoder.checkpoint"] = str(found if Path(found).is_file() else _resolve(found))
+        except (CheckpointError, OSError) as err:
+            raise FileNotFoundError(f"encoder.checkpoint={cfg.encoder.checkpoint}: no pre-training checkpoint there "
+                                    f"({err}). Give a recipes/pretrain.py step dir, checkpoint root or run dir, e.g. "
+                                    "encoder.checkpoint=assets/checkpoints/clar_small_metaworld35/step_001002") from None
+    if cfg.multitask:
+        found = find_recorded_path(cfg.text_features, "text_features")
+        if not Path(found).is_file():
+            raise FileNotFoundError(f"text_features={cfg.text_features}: no such file (multitask=true reads the "
+                                    "instructions' text features; export them with recipes/export_text_features.py)")
+        out["text_features"] = str(found)
+    return out
+
+
+def stored_identity(checkpoint: Path, cfg_type: Any) -> tuple[dict[str, Any], bool]:
+    """(identity, legacy) of a checkpoint. Legacy checkpoints (no ``run_identity``) get theirs from
+    their config (``cfg_type.from_dict``) and history: ``data`` is then unknown (absent)."""
+    m = read_manifest(checkpoint)
+    state = json.loads((checkpoint / "state.json").read_text())
+    extra = state.get("extra") or {}
+    if extra.get("run_identity"):
+        return legacy_state_goal(json.loads(extra["run_identity"]), prefix="encoder."), False
+    stored = dict(m.get("config") or {})
+    if isinstance(stored.get("encoder"), dict):
+        stored["encoder"] = legacy_state_goal(dict(stored["encoder"]))
+    try:
+        cfg = cfg_type.from_dict(stored)
+    except (TypeError, ValueError) as err:
+        raise ConfigMismatch(f"checkpoint {checkpoint} carries no readable BC config ({err})") from err
+    history = json.loads(extra.get("history") or "[]")
+    ident = {**cfg.identity(), "backend": history[-1].get("backend", "cpu") if history else None}
+    if cfg.eval_cameras is not None:
+        ident["eval_cameras"] = list(cfg.eval_cameras)
+    return ident, True
+
+
+def legacy_state_goal(record: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A state run made before ``state_goal`` existed had no goal: ``record`` (a stored encoder
+    config, or with ``prefix="encoder."`` a run identity) gets ``state_goal=False`` when it lacks
+    the field. Filled in place; returned."""
+    if record.get(prefix + "kind") == "state":
+        record.setdefault(prefix + "state_goal", False)
+    return record
+
+
+def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoint: Path, legacy: bool,
+                 allow: Iterable[str] = ()) -> list[Any]:
+    """Refuse to resume ``checkpoint`` under a differing identity (:class:`ConfigMismatch` naming
+    every field and ``resume_allow_changes``); returns the accepted differences."""
+    ignore: list[str] = []
+    if legacy:  # what a legacy checkpoint does not record cannot be compared
+        ignore = ["data"] + [k for k in ("eval_cameras", "backend") if stored.get(k) is None]
+        unknown = " and ".join(["its demo data"] + ignore[1:])
+        warnings.warn(f"{checkpoint} was written before runs recorded their identity (a legacy run): "
+                      f"{unknown} cannot be verified", stacklevel=3)
+    if ENCODER_DIGEST in requested and ENCODER_DIGEST not in stored:
+        ignore.append(ENCODER_DIGEST)
+        warnings.warn(f"{checkpoint} was written before runs recorded their encoder's content: its encoder "
+                      f"({requested.get('encoder.checkpoint')}) is verified by path only", stacklevel=3)
+    hints = []
+    if any(f.startswith("data.episodes.") for f in (d.field for d in differences(stored, requested, ignore=ignore))):
+        hints.append("data.episodes.<task> is a digest of the episodes' content: the demos differ from the ones the "
+                     "run trained on (recollected with other settings, or replaced).")
+    if any(d.field == ENCODER_DIGEST for d in differences(stored, requested, ignore=ignore)):
+        hints.append("encoder.checkpoint_sha256 is the frozen encoder's content: the checkpoint at encoder.checkpoint "
+                     "holds other weights than the run trained on (replaced, or a run whose latest moved on).")
+    return check_identity(
+        stored, requested, what=f"cannot resume from checkpoint {checkpoint}: this run differs from the one it "
+        "continues", line="{field}: checkpoint {stored!r}, config {requested!r}", ignore=ignore, allow=allow,
+        never=NEVER_CHANGED, head=":\n  ", join="\n  ", tail="\n", hints=hints,
+        fix="Resume with the run's own settings, use another run_dir, or accept the change on purpose with "
+            "resume_allow_changes=[{fields}].",
+        never_fix="Fields {never} cannot be changed on resume (the checkpoint's head would not fit).",
+        error=ConfigMismatch,
+    )
+
+
+def expect_check(identity: dict[str, Any], expect: dict[str, Any], where: str) -> None:
+    """``recipes/eval.py expect=...``: the run must have these identity fields (dotted names)."""
+    have, want = flatten(identity), flatten(expect)
+    unknown = sorted(k for k in want if not any(h == k or h.startswith(k + ".") for h in have))
+    if unknown:
+        raise ValueError(f"unknown expect fields {unknown}; valid: {sorted(have)}")
+    check_identity(identity, expect, what=f"run {where} does not match", fields=list(want),
+                   line="{field}: expected {requested!r}, checkpoint {stored!r}", error=ConfigMismatch)
+
+
+# ----------------------------------------------------------------------------------------------
+# paths a run reads later (the frozen encoder, text features): found from any directory
+# ----------------------------------------------------------------------------------------------
+PATH_FIELDS = ("encoder.checkpoint", "text_features")
+
+
+def recorded_paths(cfg_dict: dict[str, Any], run_dir: Path) -> dict[str, dict[str, str]]:
+    """``{field: {"absolute", "from_run"}}`` of the config's paths, as found now (:func:`find_recorded_path`)."""
+    flat = flatten(cfg_dict)
+    out = {}
+    for f in PATH_FIELDS:
+        v = flat.get(f)
+        found = find_recorded_path(v, f) if isinstance(v, str) and v else None
+        if found and Path(found).exists():
+            a = os.path.abspath(found)
+            out[f] = {"absolute": a, "from_run": os.path.relpath(a, os.path.abspath(run_dir))}
+    return out
+
+
+def find_recorded_path(value: str | None, field: str, run_dir: Path | None = None,
+                       paths: dict[str, Any] | None = None) -> str | None:
+    """Where ``value`` (a path of the run's config) is now: as given (absolute, or relative to
+    the current directory), else relative to the run directory as recorded, else the recorded
+    absolute path, else relative to the package's checkout (the shipped ``assets/``); else
+    ``value`` as it is (for the caller's error)."""
+    if not value or Path(value).exists():
+        return value
+    rec = (paths or {}).get(field, {})
+    candidates = []
+    if rec.get("from_run") and run_dir is not None:
+        candidates.append(Path(run_dir) / rec["from_run"])
+    if rec.get("absolute"):
+        candidates.append(Path(rec["absolute"]))
+    if not Path(value).is_absolute():
+        import clar_rl
+
+        candidates.append(Path(clar_rl.__file__).resolve().parents[2] / value)
+    for c in candidates:
+        if c.exists():
+            return str(c)
+    return value
+
+
+# ----------------------------------------------------------------------------------------------
+# the record
+# ----------------------------------------------------------------------------------------------
+def write_run_record(run_dir: Path, identity: dict[str, Any], config: dict[str, Any],
+                     accepted: Sequence[Any] = (), *, fresh: bool = False) -> None:
+    """``run.json``: the run's marker, identity, config and paths; accepted changes are appended
+    to its ``changes`` (what a resume was allowed to change, from and to)."""
+    changes = []
+    if (run_dir / RUN_RECORD).exists() and not fresh:
+        try:
+            changes = read_manifest(run_dir, RUN_RECORD).get("changes", [])
+        except (OSError, ValueError):
+            changes = []
+    changes += [{"field": d.field, "from": d.stored, "to": d.requested} for d in accepted]
+    write_manifest(run_dir, kind=RUN_KIND, format_version=RUN_FORMAT_VERSION, config=config, seed=config.get("seed"),
+                   name=RUN_RECORD, extra={"identity": identity, "paths": recorded_paths(config, run_dir),
+                                           "changes": changes})
+

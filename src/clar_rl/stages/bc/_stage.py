@@ -1,0 +1,96 @@
+"""The behaviour-cloning stage as ``recipes/bc.py`` runs it: :class:`BCStageConfig` and :func:`run`.
+
+A stage is a :class:`~clar_rl.stages.bc.BCConfig` (train and evaluate, :func:`clar_rl.stages.bc.train_bc`)
+plus, for the quick start, an optional collection of the demos first (``collect=true``: the
+missing demos of ``bc.tasks`` are collected into ``bc.demos`` with :func:`clar_rl.data.demos.collect_demos`,
+``bc.num_train + bc.num_val`` episodes of ``collect_steps`` steps each; a complete set is only
+verified). A collecting stage holds the run's lock from before it collects until the run is
+trained, so two of them on one ``run_dir`` never mix; one that does not resume starts afresh: an
+existing ``bc.run_dir`` is emptied, and only if it holds a run and nothing else, at any depth
+(:func:`clar_rl.stages.bc.clear_run_dir`, checked before anything is collected).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from clar_rl.data.demos import DemoConfig
+from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.stages.bc._config import BCConfig
+from clar_rl.transforms.cloud_spec import check_bool, check_fields, check_int
+
+__all__ = ["BCStageConfig", "run"]
+
+#: steps per collected episode when ``collect_steps`` is null: the evaluation episodes' length
+DEFAULT_COLLECT_STEPS = 200
+
+
+@dataclass
+class BCStageConfig:
+    """``recipes/config/bc.yaml`` / ``quickstart.yaml`` checked (:meth:`from_dict`: the flat
+    mapping; every field but ``collect`` / ``collect_steps`` is :class:`BCConfig`'s).
+
+    Args:
+        bc: the run (a mapping of its fields is converted).
+        collect: collect the missing demos of ``bc.tasks`` into ``bc.demos`` first.
+        collect_steps: steps per collected episode (``None``: 200).
+    """
+
+    bc: BCConfig
+    collect: bool = False
+    collect_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        """Every field is checked here, the collection's included, before anything is written."""
+        if isinstance(self.bc, dict):
+            self.bc = BCConfig.from_dict(self.bc)
+        self.collect = check_bool("collect", self.collect)
+        self.collect_steps = check_int("collect_steps", self.collect_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
+                                       none=f"{DEFAULT_COLLECT_STEPS} steps")
+        self.demo_config()  # the collection's own checks, now
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> BCStageConfig:
+        """From the flat mapping of ``bc.yaml`` (``hydra`` ignored; an unknown name is an error listing
+        the valid ones)."""
+        names = [f.name for f in dataclasses.fields(BCConfig)] + ["collect", "collect_steps"]
+        d = check_fields("", {k: v for k, v in dict(d).items() if k != "hydra"}, names, "BC")
+        stage = {f.name: d.pop(f.name) for f in dataclasses.fields(cls) if f.name != "bc" and f.name in d}
+        return cls(bc=BCConfig.from_dict(d), **stage)
+
+    def demo_config(self) -> DemoConfig | None:
+        """The collection run first (``None`` without ``collect``): the run's tasks, demo folder,
+        episode count, workers, render device and physics; cameras and cloud settings are
+        :class:`DemoConfig`'s defaults."""
+        if not self.collect:
+            return None
+        bc = self.bc
+        return DemoConfig(tasks=bc.tasks, out_dir=bc.demos, episodes=bc.num_train + bc.num_val,
+                          steps=self.collect_steps or DEFAULT_COLLECT_STEPS, num_workers=bc.num_workers,
+                          device=bc.render_device, backend=bc.backend)
+
+
+def run(cfg: BCStageConfig) -> dict[str, Any]:
+    """Collect (``cfg.collect``), train and evaluate; returns :func:`clar_rl.stages.bc.train_bc`'s results."""
+    from clar_rl.data.demos import collect_demos, summary_table
+    from clar_rl.stages.bc._run import check_inputs, check_run_dir, clear_run_dir
+    from clar_rl.stages.bc._training import train_bc
+    from clar_rl.storage.store import FolderLock
+
+    bc, demo = cfg.bc, cfg.demo_config()
+    if demo is None:
+        return train_bc(bc)
+    check_inputs(bc)  # the encoder and text features exist: checked before anything is collected or created
+    check_run_dir(bc.run_dir, bc.demos)
+    # the run's lock from here to the end (train_bc takes it again, re-entrantly): a second stage on
+    # this run_dir is refused before it collects, clears or writes anything
+    with FolderLock(bc.run_dir, purpose="training a behaviour-cloning run in"):
+        fresh = not bc.resume
+        if fresh:  # only ever empties a run: checked before collecting, so a refusal costs nothing
+            clear_run_dir(bc.run_dir, bc.demos, dry_run=True)
+        print(summary_table(collect_demos(demo, progress=bc.progress)))
+        if fresh:
+            clear_run_dir(bc.run_dir, bc.demos)
+        return train_bc(bc)

@@ -1,0 +1,666 @@
+"""Behaviour cloning on point-cloud features: training, batched evaluation, results.
+
+The protocol of the closest public code (Lift3D; ``shared/REFERENCE.md``): per task 25 train +
+5 validation expert episodes of 200 steps, Lift3D's MLP head on [visual feature, robot state],
+MSE, Adam 1e-3, batch 16, 150 epochs; every 10 epochs 25 rollouts of 200 steps from seeds disjoint
+from the demos' (:func:`clar_rl.rollout.eval_seeds`), success at ANY step; best AND final success.
+
+Several tasks train CONCURRENTLY: their heads live in one :class:`~clar_rl.policies.StackedHead`
+(each head sees only its own task's batches; the loss is the sum of per-head means, so every head
+gets exactly the gradient it would get alone, and Adam is per parameter element) and one
+evaluation rolls out every task's episodes as one batch (:class:`~clar_rl.rollout.TaskPool`), on
+C MuJoCo or mujoco-warp physics (``backend``; results.json's ``eval_backend`` records which).
+``multitask=True`` instead trains ONE head on all tasks with a language feature.
+
+A frozen encoder's features are computed once per demo set and cached beside it
+(``<demos>/<task>/features/<key>.safetensors``); trainable encoders (PointNet, DP3, CLAR without
+pre-training, fine-tuned CLAR) see the clouds every step, every task's encoder in one
+:class:`~clar_rl.policies.StackedEncoder` (stacked parameters, ``vmap``: each task's encoder and
+head get exactly the gradients of a one-task run), with CLAR's FPS + KNN grouping computed once
+per demo frame and cached (``<demos>/<task>/patches/<key>.safetensors``). ``augment``
+(:class:`~clar_rl.ops.CloudAugment`: rigid jitter, point dropout, cut-outs) changes every training
+batch's clouds, drawn from (seed, epoch); no cache is then used: a frozen encoder encodes each
+augmented batch (validation and evaluation clouds are never augmented).
+
+Run directory (:mod:`clar_rl.stages.bc._run`: what a run's identity is, which folders a run may write)::
+
+    run.json               the run's marker: identity (config, demo data, cameras, backend), paths
+    config.json            the resolved config
+    checkpoints/step_*/    last checkpoints (safetensors, clar_rl.storage.checkpoint), one per evaluation
+    best/step_*/           the checkpoint of the best mean success so far
+    history.csv            one row per (evaluation, task): epoch, success, val MSE, train loss
+    results.json / .csv / .md   best and final success per task, seeds, 95 % Wilson intervals
+    success.png            success against epoch
+    eval_rollouts/*.rrd    rerun logs of some evaluation rollouts (rerun_episodes > 0)
+    .lock                  held by the process training the run (one at a time)
+
+Guarantees: every config field is checked before anything is written; a resume (or ``expect``)
+under another identity (the frozen encoder's checkpoint by content included) is refused naming each field (``resume_allow_changes`` accepts some on
+purpose, recorded in run.json); demo shards and feature caches are verified by checksum when read
+(a bad cache is recomputed); a non-finite loss stops training naming the epoch and batch.
+
+Modules: the config is :mod:`clar_rl.stages.bc._config`, the training rows and feature caches
+:mod:`clar_rl.stages.bc._data`, the run folder :mod:`clar_rl.stages.bc._run`, results :mod:`clar_rl.stages.bc._results`;
+this module trains and evaluates, and re-exports their public names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from clar_rl.core import keys
+from clar_rl.data.demos import read_identity, stored_cloud
+from clar_rl.envs.backend import Backend
+from clar_rl.policies import BCPolicy, StackedEncoder, StackedHead, build_encoder
+from clar_rl.rollout import TaskPool, eval_seeds
+from clar_rl.stages.bc import _run as bc_run
+from clar_rl.stages.bc._config import BCConfig, EvalConfig
+from clar_rl.stages.bc._data import TaskData, instruction_features, load_text_features, prepare_data
+from clar_rl.stages.bc._results import eval_cameras, summarize, wilson_interval, write_results
+from clar_rl.stages.bc._run import ConfigMismatch, NothingToResume
+from clar_rl.storage.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from clar_rl.storage.store import FolderLock, check_identity
+from clar_rl.transforms.cloud_spec import check_cameras
+
+__all__ = [
+    "NonFiniteLoss",
+    "train_bc",
+    "evaluate",
+    "evaluate_run",
+    "evaluate_policy",
+    "load_policy",
+]
+
+BC_FORMAT_VERSION = 1
+
+
+class NonFiniteLoss(FloatingPointError):
+    """Training produced a non-finite loss (the message names the epoch, batch and task)."""
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+# ----------------------------------------------------------------------------------------------
+# model
+# ----------------------------------------------------------------------------------------------
+def build_policy(cfg: BCConfig, lang_dim: int | None = None, *, checkpoint: str | None = None) -> BCPolicy:
+    """The policy of ``cfg``: encoder (+ language projection) and one head per task (one for
+    multitask). A trained encoder over several tasks is a :class:`StackedEncoder` of one copy of
+    the seeded initialisation per task (what each task would start from alone). ``checkpoint``:
+    where the frozen encoder's weights are read (default ``cfg.encoder.checkpoint``, found from any
+    directory: :func:`clar_rl.stages.bc.find_recorded_path`)."""
+    torch.manual_seed(cfg.seed)
+    if cfg.encoder.kind == "clar" and checkpoint is None:
+        checkpoint = bc_run.find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint")
+    enc = build_encoder(cfg.encoder.kind, checkpoint=checkpoint, preset=cfg.encoder.preset,
+                        normalize=cfg.encoder.normalize, state_goal=cfg.encoder.state_goal,
+                        readout=cfg.encoder.readout)
+    frozen = cfg.encoder.is_frozen
+    if not frozen:
+        enc.requires_grad_(True)
+    d = enc.out_dim
+    heads = 1 if cfg.multitask else len(cfg.tasks)
+    if not frozen and heads > 1:
+        enc = StackedEncoder([enc] * heads)
+    in_dim = d * (2 if lang_dim else 1) + 4
+    head = StackedHead(heads, in_dim, cfg.hidden)
+    return BCPolicy(enc, head, lang_dim=lang_dim, frozen_encoder=frozen)
+
+
+def _param_groups(cfg: BCConfig, policy: BCPolicy) -> list[dict[str, Any]]:
+    groups = [{"params": [p for n, p in policy.named_parameters() if not n.startswith("encoder.")], "lr": cfg.lr}]
+    if not cfg.encoder.is_frozen:
+        groups.append({"params": list(policy.encoder.parameters()), "lr": cfg.encoder.lr or cfg.lr})
+    return groups
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation
+# ----------------------------------------------------------------------------------------------
+class _SlotFeatures:
+    """Adds per-slot constant entries (e.g. the instruction's text feature) to observations (of
+    every slot, or of the slots ``td["slot"]`` names: :meth:`TaskPool.rollout`'s ``skip_finished``)."""
+
+    def __init__(self, values: dict[str, torch.Tensor]):
+        self.values = values
+
+    def __call__(self, td):
+        slot = td.get("slot", None)
+        for k, v in self.values.items():
+            v = v if slot is None else v[slot.to(v.device)]
+            td.set(k, v.to(td.device) if td.device is not None else v)
+        return td
+
+
+def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], *, keep_images: bool = False,
+                   camera_poses: dict | None = None) -> TaskPool:
+    """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings
+    (:func:`~clar_rl.data.demos.stored_cloud` of ``identity``: the policy sees what its demos
+    showed, sites included), the run's evaluation cameras, on the physics of ``cfg.backend`` (the
+    pool's ``backend`` says which one ``"auto"`` picked); ``camera_poses``: moved cameras
+    (:class:`~clar_rl.rollout.TaskPool`)."""
+    steps = cfg.eval_steps or identity["steps"]
+    cloud = stored_cloud(identity)
+    if cfg.eval_cameras or camera_poses:
+        cloud = cloud.replace(cameras=cfg.eval_cameras or cloud.cameras, camera_poses=camera_poses)
+    # the state row reads no cloud: nothing is rendered (unless images are kept for rerun logs)
+    render = cfg.encoder.kind != "state" or keep_images or bool(camera_poses)
+    return TaskPool(
+        [t for t in tasks for _ in range(cfg.eval_episodes)], cloud=cloud,
+        num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
+        backend=cfg.backend, render=render,
+    )
+
+
+@torch.no_grad()
+def evaluate_policy(
+    policy: BCPolicy,
+    pool: TaskPool,
+    cfg: BCConfig,
+    *,
+    text_table: dict[str, torch.Tensor] | None = None,
+    rerun_dir: Path | None = None,
+    rerun_episodes: int = 0,
+    desc: str = "eval",
+) -> dict[str, dict[str, Any]]:
+    """Roll ``policy`` out once in every slot of ``pool`` (one batch), from the tasks' eval seeds.
+
+    Returns task -> {n, successes, success_rate, seeds, success, ci95}. Episode i of a task starts
+    from ``eval_seeds(task, n)[i]``.
+    """
+    from tqdm import tqdm
+
+    policy.eval()
+    tasks = pool.task_names
+    seeds: list[int] = []
+    for t in tasks:
+        seeds += eval_seeds(t, len(pool.groups[t]))
+    # slots are grouped by task in pool order: map seeds to slots
+    slot_seeds = [0] * pool.num_slots
+    k = 0
+    for t in tasks:
+        for i in pool.groups[t].tolist():
+            slot_seeds[i] = seeds[k]
+            k += 1
+    extra = {}
+    if policy.lang_dim:
+        feats = torch.zeros(pool.num_slots, policy.lang_dim)
+        for t in tasks:
+            idx = pool.groups[t]
+            feats[idx] = instruction_features(t, len(idx), text_table)
+        extra[keys.TEXT_FEATURE] = feats
+    if policy.head.num_heads > 1:
+        # head index of each slot = position of its task in cfg.tasks
+        extra[keys.TASK_ID] = torch.tensor([cfg.tasks.index(t) for t in pool.tasks])
+    loggers = []
+    if rerun_dir is not None and rerun_episodes > 0:
+        from clar_rl.transforms import RerunLogger
+
+        rerun_dir.mkdir(parents=True, exist_ok=True)
+        for t in tasks:
+            for j, i in enumerate(pool.groups[t].tolist()[:rerun_episodes]):
+                loggers.append((i, RerunLogger(rerun_dir / f"{t}_ep{j}.rrd", env_index=i)))
+
+    def on_step(step, td):
+        for i, lg in loggers:
+            lg.log(td, step=step)
+            try:
+                import rerun as rr
+
+                for d, v in enumerate(td.get("action")[i].tolist()):
+                    lg.rec.log(f"action/{d}", rr.Scalars([v]))
+            except Exception:  # noqa: BLE001 - action plots are a nicety of newer rerun versions
+                pass
+
+    steps = cfg.eval_steps or pool.max_steps
+    slot_steps = [min(steps, cfg.eval_task_steps.get(t, steps)) for t in pool.tasks] if cfg.eval_task_steps else None
+    bar = tqdm(total=steps, desc=desc, unit="step", leave=False, disable=not cfg.progress)
+    try:
+        result = pool.rollout(
+            policy, slot_seeds, steps, transform=_SlotFeatures(extra) if extra else None,
+            stop_when_all_succeeded=cfg.stop_when_all_succeeded and not loggers,
+            on_step=on_step if loggers else None, progress=bar, slot_steps=slot_steps,
+            skip_finished=cfg.eval_skip_finished and not loggers,
+        )
+    finally:
+        bar.close()
+        for _, lg in loggers:
+            lg.close()
+    out = result.per_task()
+    for t, r in out.items():
+        r["ci95"] = wilson_interval(r["successes"], r["n"])
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# training
+# ----------------------------------------------------------------------------------------------
+def _val_mse(policy: BCPolicy, data: list[TaskData], device: torch.device) -> list[float]:
+    policy.eval()
+    out = []
+    with torch.no_grad():
+        for h, d in enumerate(data):
+            if d.val.batch_size[0] == 0:
+                out.append(float("nan"))
+                continue
+            pred = _predict(policy, d.val, device, head=0 if policy.head.num_heads == 1 else h)
+            out.append(float(((pred - d.val.get("action").to(device)) ** 2).mean()))
+    return out
+
+
+def _predict(policy: BCPolicy, rows: TensorDict, device: torch.device, head: int, chunk: int = 1024) -> torch.Tensor:
+    preds = []
+    index_keys = (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX)
+    for i in range(0, rows.batch_size[0], chunk):
+        r = rows[i:i + chunk].to(device)
+        if policy.encoder is None or keys.FEATURE in r.keys():
+            feat = r.get(keys.FEATURE)
+        else:
+            index = {k: r.get(k) for k in index_keys if k in r.keys()} or None
+            tid = torch.full((r.batch_size[0],), head, dtype=torch.long, device=device) if policy.stacked else None
+            feat = policy.encode(r.get(policy.encoder_key), tid, index)
+        x = policy.head_input(feat, r.get(keys.ROBOT_STATE), r.get(keys.TEXT_FEATURE, None))
+        xs = x.unsqueeze(0).expand(policy.head.num_heads, -1, -1)
+        preds.append(policy.head(xs)[head])
+    return torch.cat(preds)
+
+
+def _epoch_order(cfg: BCConfig, epoch: int, n: int, streams: int) -> torch.Tensor:
+    """(streams, n) sample permutations of ``epoch``: a function of (seed, epoch) only (resumable)."""
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+    return torch.stack([torch.randperm(n, generator=g) for _ in range(streams)])
+
+
+def _augment_generator(cfg: BCConfig, epoch: int, device: torch.device) -> torch.Generator | None:
+    """The augmentation draws of ``epoch``: a function of (seed, epoch) only, like the sample order
+    (a resumed run augments exactly as the uninterrupted one); ``None`` with augmentation off."""
+    if not cfg.augment.enabled:
+        return None
+    return torch.Generator(device=device).manual_seed(2**40 + cfg.seed * 1_000_003 + epoch)
+
+
+def _augmented(batch: TensorDict, cfg: BCConfig, generator: torch.Generator) -> TensorDict:
+    """``batch (T, B)`` with its clouds ``(T, B, N, 3)`` replaced by ``cfg.augment`` of them (independent
+    draws per cloud)."""
+    pc = batch.get(keys.POINT_CLOUD)
+    batch.set(keys.POINT_CLOUD, cfg.augment(pc.reshape(-1, *pc.shape[2:]), generator=generator).reshape(pc.shape))
+    return batch
+
+
+def train_step(policy: BCPolicy, opt: torch.optim.Optimizer, batch: TensorDict) -> torch.Tensor:
+    """One optimizer step on ``batch (T, B)``: row block t is task t's batch (T = the heads; T = 1
+    for one task or multitask). The loss is the sum over tasks of each task's mean squared error,
+    so every head, and with a stacked encoder every task's encoder, gets exactly the gradient of
+    its own task's loss (what a one-task run would get from the same batch). Returns the (T,)
+    per-task losses."""
+    return _fit(policy, opt, policy.head_inputs(batch), batch.get("action"))
+
+
+def _fit(policy: BCPolicy, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Step on the heads' input ``x (T, B, in_dim)`` and targets ``y (T, B, 4)``; (T,) losses."""
+    per_head = ((policy.head(x) - y) ** 2).mean(dim=(1, 2))
+    opt.zero_grad(set_to_none=True)
+    per_head.sum().backward()
+    opt.step()
+    return per_head.detach()
+
+
+def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskData], cfg: BCConfig, epoch: int,
+                device: torch.device) -> float:
+    """One epoch over the train rows; every head (and trained encoder) steps on a batch of its own task at once."""
+    policy.train()
+    if cfg.multitask:
+        streams = [TensorDict.cat([d.train for d in data])] if len(data) > 1 else [data[0].train]
+    else:
+        streams = [d.train for d in data]
+    n = min(s.batch_size[0] for s in streams)
+    bs = cfg.batch_size
+    steps = n // bs if n >= bs else 1
+    order = _epoch_order(cfg, epoch, n, len(streams)).to(device)
+    generator = _augment_generator(cfg, epoch, device)
+    step_losses = torch.zeros(steps, len(streams), device=device)  # checked once per epoch: no per-batch sync
+    fast = all(keys.FEATURE in s.keys() for s in streams) and policy.lang_proj is None
+    rows = torch.arange(len(streams), device=device).unsqueeze(1)
+    if fast:
+        # frozen features, no language: the head inputs are fixed, so stack them once per epoch
+        # and gather each step's (T, B, D) batch with one indexing op (launch-bound otherwise)
+        X = torch.stack([torch.cat([s.get(keys.FEATURE)[:n], s.get(keys.ROBOT_STATE)[:n]], -1) for s in streams]).to(device)
+        Y = torch.stack([s.get("action")[:n] for s in streams]).to(device)
+    else:
+        # (T, n) rows on the device (a trained encoder's rows already are); one gather per step
+        S = torch.stack([s[:n].to(device) for s in streams])
+    for i in range(steps):
+        idx = order[:, i * bs:(i + 1) * bs]
+        if fast:
+            per_head = _fit(policy, opt, X[rows, idx], Y[rows, idx])
+        else:
+            batch = TensorDict({k: v[rows, idx] for k, v in S.items(True, True)}, batch_size=idx.shape, device=S.device)
+            if generator is not None:
+                batch = _augmented(batch, cfg, generator)
+            per_head = train_step(policy, opt, batch)
+        step_losses[i] = per_head
+    _check_finite_losses(step_losses, epoch, cfg)
+    return float(step_losses.mean(1).sum()) / steps
+
+
+def _check_finite_losses(step_losses: torch.Tensor, epoch: int, cfg: BCConfig) -> None:
+    """(steps, heads) losses of one epoch: raise :class:`NonFiniteLoss` at the first non-finite one
+    (before the epoch is checkpointed or evaluated, so no result is written from it)."""
+    bad = ~torch.isfinite(step_losses)
+    if not bool(bad.any()):
+        return
+    batch, head = (int(v) for v in bad.nonzero()[0])
+    task = "all tasks (multitask)" if cfg.multitask else cfg.tasks[head]
+    raise NonFiniteLoss(
+        f"training stopped: the loss is {float(step_losses[batch, head])} at epoch {epoch + 1} of {cfg.epochs}, "
+        f"batch {batch + 1} of {step_losses.shape[0]} (task {task}). Nothing of this epoch was saved; the run "
+        f"resumes from its last checkpoint. Check the demos (values far outside the actions' [-1, 1]) or lower lr "
+        f"(now {cfg.lr})."
+    )
+
+
+def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int,
+          timings: dict[str, float] | None = None, identity: dict[str, Any] | None = None) -> Path:
+    exclude = ("encoder.",) if cfg.encoder.is_frozen else ()
+    return save_checkpoint(
+        run_dir / sub, model=policy, optimizer=opt, step=epoch, config=cfg.to_dict(),
+        extra={"history": json.dumps(history), "identity": json.dumps(cfg.identity()), "epoch": epoch,
+               "run_identity": json.dumps(identity or {}), "paths": json.dumps(bc_run.recorded_paths(cfg.to_dict(), run_dir)),
+               "format_version": BC_FORMAT_VERSION, "timings": json.dumps(timings or {})},
+        keep_last=keep, exclude_prefixes=exclude, seed=cfg.seed,
+    )
+
+
+def check_checkpoint_config(path: Path, cfg: BCConfig) -> dict[str, Any]:
+    """The checkpoint's config, after checking it was made under ``cfg`` (else ConfigMismatch)."""
+    from clar_rl.storage.manifest import read_manifest
+
+    stored = read_manifest(path).get("config") or {}
+    try:
+        have = BCConfig.from_dict(stored).identity()
+    except (TypeError, ValueError) as err:
+        raise ConfigMismatch(f"checkpoint {path} carries no readable BC config ({err})") from err
+    check_identity(have, cfg.identity(), what=f"checkpoint {path} does not match the config",
+                   line="{field}: config {requested!r}, checkpoint {stored!r}", error=ConfigMismatch)
+    return stored
+
+
+def train_bc(cfg: BCConfig) -> dict[str, Any]:
+    """Train (or resume) and evaluate; writes the run directory; returns the results dict.
+
+    Before anything is written: the frozen encoder's checkpoint and (multitask) the text features
+    must exist (``FileNotFoundError`` naming the field; found from any directory); ``run_dir`` must
+    be empty, absent or a run holding nothing else at any depth (never a data set:
+    :class:`~clar_rl.storage.store.ForeignFolder`); a complete run asked for fewer epochs than it trained is
+    refused (:class:`ConfigMismatch`); ``resume=true`` needs a checkpoint
+    (:class:`NothingToResume`); a resumed run's identity (config, demo data, evaluation cameras,
+    backend) must match the checkpoint's (:class:`ConfigMismatch` naming each field; allow a
+    deliberate change with ``resume_allow_changes``); the demos must exist (:class:`MissingDemos`
+    with the command that collects them). One process trains a run at a time (the run's lock).
+    """
+    from clar_rl.storage.manifest import read_manifest
+
+    t0 = time.perf_counter()
+    run_dir = Path(cfg.run_dir)
+    inputs = bc_run.check_inputs(cfg)  # the frozen encoder and the text features exist (nothing written yet)
+    last = bc_run.check_run_dir(run_dir, cfg.demos)
+    if last is None and cfg.resume is True:
+        raise NothingToResume(f"resume=true, but {run_dir} holds no checkpoint to resume. Drop resume=true to start "
+                              "the run, or pass resume=auto (continue a run if there is one, else start it)")
+    if last is not None and not cfg.resume:
+        raise FileExistsError(f"{run_dir} already holds a run (checkpoint {last.name}): pass resume=true to continue "
+                              "it, or choose another run_dir")
+    stored = legacy = None
+    if last is not None:
+        stored, legacy = bc_run.stored_identity(last, BCConfig)
+        # the config first (cheap, before a demo is read)
+        bc_run.check_resume({k: v for k, v in stored.items() if k in cfg.identity()}, cfg.identity(), checkpoint=last,
+                            legacy=False, allow=cfg.resume_allow_changes)
+        done = int(read_manifest(last)["counts"]["step"])
+        if done > cfg.epochs:
+            from clar_rl.storage.store import Difference
+
+            raise ConfigMismatch(f"cannot resume from checkpoint {last}: the run has trained {done} epochs and epochs="
+                                 f"{cfg.epochs} asks for fewer (its results are those of {done} epochs). Pass epochs="
+                                 f"{done} or more, or use another run_dir.", [Difference("epochs", done, cfg.epochs)])
+        complete = done >= cfg.epochs and (run_dir / "results.json").exists()
+        if complete and not (Path(cfg.demos) / "manifest.json").exists():
+            warnings.warn(f"{cfg.demos} holds no demo set: returning the recorded results of the complete run "
+                          f"{run_dir} without checking its data", stacklevel=2)
+            return json.loads((run_dir / "results.json").read_text())
+    backend = str(Backend.parse(cfg.backend, cfg.tasks, cfg.render_device))
+    data_id = bc_run.data_identity(cfg.demos, cfg.tasks, cfg.num_train + cfg.num_val)
+    identity = bc_run.run_identity(cfg, data_id, backend, inputs)
+    accepted = []
+    if last is not None:
+        accepted = bc_run.check_resume(stored, identity, checkpoint=last, legacy=legacy, allow=cfg.resume_allow_changes)
+        if read_manifest(last)["counts"]["step"] >= cfg.epochs and (run_dir / "results.json").exists():
+            # complete: its results as recorded, without loading demos, features or the policy
+            return json.loads((run_dir / "results.json").read_text())
+    with FolderLock(run_dir, purpose="training a behaviour-cloning run in"):
+        if bc_run.check_run_dir(run_dir, cfg.demos) != last:
+            raise RuntimeError(f"{run_dir} changed while this run was starting (another process wrote a checkpoint)")
+        bc_run.write_run_record(run_dir, identity, cfg.to_dict(), accepted, fresh=last is None)
+        return _train(cfg, run_dir, last, identity, t0, inputs)
+
+
+def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, Any], t0: float,
+           inputs: dict[str, str]) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    timings: dict[str, float] = {}
+    device = _device(cfg.device)
+    lang_dim = None
+    text_table = None
+    if cfg.multitask:
+        text_table = load_text_features(inputs["text_features"])
+        lang_dim = next(iter(text_table.values())).shape[-1]
+    # the encoder whose content the identity records (the step its path resolved to when checked)
+    policy = build_policy(cfg, lang_dim, checkpoint=inputs.get("encoder.checkpoint")).to(device)
+    # demos and (cached) features
+    ts = time.perf_counter()
+    data, demo_identity = prepare_data(cfg, policy.encoder, device)
+    timings["features_s"] = time.perf_counter() - ts
+    opt = torch.optim.Adam(_param_groups(cfg, policy))
+    history: list[dict[str, Any]] = []
+    start = 0
+    before: dict[str, float] = {}
+    if last is not None:
+        ck = load_checkpoint(last, policy, opt, map_location=device, restore_rng=True, strict=True)
+        history = json.loads(ck.extra["history"])
+        start = int(ck.extra["epoch"])
+        before = json.loads(ck.extra.get("timings") or "{}")  # the interrupted part's training / evaluation time
+    # wall clock of the earlier part(s) (runs saved before total_s was: at least their training and evaluation)
+    before_total = float(before.get("total_s", before.get("train_s", 0.0) + before.get("eval_s", 0.0)))
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
+    ts = time.perf_counter()
+    pool = make_eval_pool(cfg, demo_identity, cfg.tasks, keep_images=cfg.rerun_episodes > 0) if start < cfg.epochs else None
+    timings["pool_start_s"] = time.perf_counter() - ts
+    timings["train_s"] = float(before.get("train_s", 0.0))
+    timings["eval_s"] = float(before.get("eval_s", 0.0))
+    best_mean = max((h["mean_success"] for h in history if "mean_success" in h), default=-1.0)
+    bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"bc {'+'.join(cfg.tasks)}",
+               unit="epoch", disable=not cfg.progress)
+    loss = float("nan")
+    try:
+        for epoch in bar:
+            ts = time.perf_counter()
+            threads = torch.get_num_threads()
+            if device.type == "cpu" and cfg.encoder.is_frozen and not cfg.augment.enabled:
+                torch.set_num_threads(1)  # a batch-16 MLP gains nothing from threads; on shared cores contention slows it
+            try:
+                loss = train_epoch(policy, opt, data, cfg, epoch, device)
+            finally:
+                torch.set_num_threads(threads)
+            timings["train_s"] += time.perf_counter() - ts
+            done = epoch + 1
+            if done % cfg.eval_every == 0 or done == cfg.epochs:
+                ts = time.perf_counter()
+                val = _val_mse(policy, data, device)
+                final = done == cfg.epochs
+                res = evaluate_policy(
+                    policy, pool, cfg, text_table=text_table,
+                    rerun_dir=run_dir / "eval_rollouts" if final else None,
+                    rerun_episodes=cfg.rerun_episodes if final else 0, desc=f"eval epoch {done}",
+                )
+                timings["eval_s"] += time.perf_counter() - ts
+                mean = sum(r["success_rate"] for r in res.values()) / len(res)
+                row = {"epoch": done, "train_loss": loss, "mean_success": mean, "backend": pool.backend,
+                       "cameras": list(identity["eval_cameras"]),
+                       "tasks": {t: {"success_rate": r["success_rate"], "successes": r["successes"], "n": r["n"],
+                                     "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)]} for t, r in res.items()}}
+                history.append(row)
+                bar.set_postfix(loss=f"{loss:.4f}", success=f"{mean:.2f}")
+                timings["total_s"] = before_total + time.perf_counter() - t0
+                _save(run_dir, "checkpoints", policy, opt, done, cfg, history, keep=2, timings=timings, identity=identity)
+                if mean > best_mean:
+                    best_mean = mean
+                    _save(run_dir, "best", policy, opt, done, cfg, history, keep=1, timings=timings, identity=identity)
+    finally:
+        if pool is not None:
+            pool.close()
+    timings["total_s"] = before_total + time.perf_counter() - t0
+    return write_results(run_dir, summarize(cfg, history, demo_identity, timings), history)
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation of a saved run
+# ----------------------------------------------------------------------------------------------
+def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | None = None,
+                device: str | torch.device = "cpu") -> tuple[BCPolicy, BCConfig]:
+    """The policy of a run (``which``: ``best`` or ``last``) and its config.
+
+    With ``cfg``, the checkpoint must have been made under it (else :class:`ConfigMismatch`
+    naming the differing fields). The frozen encoder's checkpoint (and the text features) are
+    found from any directory (:func:`clar_rl.stages.bc.find_recorded_path`).
+    """
+    policy, run_cfg, _ = _load_run_policy(run_dir, which=which, cfg=cfg, device=device)
+    return policy, run_cfg
+
+
+def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
+                     device: str | torch.device) -> tuple[BCPolicy, BCConfig, dict[str, Any]]:
+    """(policy, config, recorded identity) of a run's checkpoint."""
+    from clar_rl.storage.manifest import read_manifest
+
+    run_dir = Path(run_dir)
+    sub = {"best": "best", "last": "checkpoints"}.get(which)
+    if sub is None:
+        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
+    path = latest_checkpoint(run_dir / sub) if (run_dir / sub).exists() else None
+    if path is None:
+        raise FileNotFoundError(f"no {which} checkpoint under {run_dir} (expected {run_dir / sub}/step_*)")
+    stored = check_checkpoint_config(path, cfg) if cfg is not None else read_manifest(path)["config"]
+    extra = json.loads((path / "state.json").read_text()).get("extra") or {}
+    paths = json.loads(extra.get("paths") or "{}")
+    stored = json.loads(json.dumps(stored))
+    bc_run.legacy_state_goal(stored["encoder"])
+    stored["encoder"]["checkpoint"] = bc_run.find_recorded_path(stored["encoder"].get("checkpoint"),
+                                                                "encoder.checkpoint", run_dir, paths)
+    stored["text_features"] = bc_run.find_recorded_path(stored.get("text_features"), "text_features", run_dir, paths)
+    run_cfg = BCConfig.from_dict(stored)
+    identity, _ = bc_run.stored_identity(path, BCConfig)
+    lang_dim = None
+    if run_cfg.multitask:
+        lang_dim = next(iter(load_text_features(run_cfg.text_features).values())).shape[-1]
+    policy = build_policy(run_cfg, lang_dim)
+    load_checkpoint(path, policy, map_location="cpu", restore_rng=False, strict=True)
+    return policy.to(device).eval(), run_cfg, identity
+
+
+def _recorded_demos(run_dir: Path, run_cfg: BCConfig, identity: dict[str, Any]) -> dict[str, Any]:
+    """The demo set identity the run trained on: as recorded in its checkpoint; legacy runs: their
+    results.json, else the demo folder as it is now (with a warning: it may have changed)."""
+    if identity.get("data", {}).get("demos"):
+        return identity["data"]["demos"]
+    if (run_dir / "results.json").exists():
+        return json.loads((run_dir / "results.json").read_text())["demos"]
+    warnings.warn(f"{run_dir} records no demo identity (a legacy run): using {run_cfg.demos} as it is now",
+                  stacklevel=3)
+    return read_identity(run_cfg.demos)
+
+
+def evaluate_run(run_dir: str | Path, *, camera_poses: dict | None = None, **options: Any) -> dict[str, Any]:
+    """The keyword form of :func:`evaluate`: ``evaluate(EvalConfig(run_dir=run_dir, **options))``
+    (``options``: :class:`EvalConfig`'s fields, with its defaults)."""
+    return evaluate(EvalConfig(run_dir=os.fspath(run_dir), **options), camera_poses=camera_poses)
+
+
+def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, Any]:
+    """Evaluate a saved run's policy (``recipes/eval.py``): one batched evaluation of its tasks.
+
+    Uses what the run recorded (its demo set's clouds settings, evaluation cameras and backend),
+    not the demo folder as it is now; works from any directory. The episodes, cameras, steps and
+    backend used are returned and written (see :class:`EvalConfig`). A run without the identity
+    fields ``cfg.expect`` names raises :class:`ConfigMismatch` naming them.
+    ``camera_poses``: moved evaluation cameras ``{camera: (xpos, xmat, fovy)}`` (the camera
+    sweep, :mod:`clar_rl.experiments.camera_sweep`); ``None``: the cameras as the model has them.
+    Writes ``eval.json`` / ``eval.md`` to ``cfg.out_dir`` (default ``<run_dir>/eval_<which>``).
+    """
+    from clar_rl.storage.manifest import MANIFEST_NAME, to_json, write_manifest
+    from clar_rl.storage.store import check_owned_dir, owned_dir
+
+    run_dir, which, episodes, cameras = Path(cfg.run_dir), cfg.which, cfg.episodes, cfg.cameras
+    out_dir = Path(cfg.out_dir or run_dir / f"eval_{which}")
+    # an evaluation writes only into an empty folder or one of its own (never a data set, a run, or a
+    # user's eval.json): checked before the run is read, and again under the folder's lock
+    own = dict(files=bc_run.EVAL_FILES, kinds=[bc_run.EVAL_KIND], what="evaluation", marker=MANIFEST_NAME,
+               doing="write an evaluation into it")
+    check_owned_dir(out_dir, **own)
+    rerun_episodes = cfg.rerun_episodes
+    dev = _device(cfg.device)
+    policy, run_cfg, identity = _load_run_policy(run_dir, which=which, cfg=None, device=dev)
+    if cfg.expect:
+        bc_run.expect_check(identity, cfg.expect, f"{run_dir} ({which})")
+    if cameras is not None:
+        cameras = check_cameras(cameras, run_cfg.tasks, "cameras")
+    demos = _recorded_demos(run_dir, run_cfg, identity)
+    bc = dataclasses.replace(  # the run's config, as this evaluation runs it
+        run_cfg, eval_episodes=episodes or run_cfg.eval_episodes,
+        eval_cameras=cameras or identity.get("eval_cameras") or run_cfg.eval_cameras,
+        eval_steps=cfg.steps or run_cfg.eval_steps, num_workers=cfg.num_workers, render_device=cfg.render_device,
+        progress=cfg.progress, device=str(dev), backend=cfg.backend or identity.get("backend") or run_cfg.backend,
+        rerun_episodes=min(rerun_episodes, episodes or run_cfg.eval_episodes),
+    )
+    identity = demos
+    text_table = load_text_features(bc.text_features) if bc.multitask else None
+    config = dataclasses.asdict(cfg)
+    with owned_dir(out_dir, purpose="writing an evaluation into", **own):
+        # the folder's marker first: an interrupted evaluation leaves a folder the next one may write
+        write_manifest(out_dir, kind=bc_run.EVAL_KIND, format_version=1, config=config)
+        t0 = time.perf_counter()
+        with make_eval_pool(bc, identity, bc.tasks, keep_images=rerun_episodes > 0, camera_poses=camera_poses) as pool:
+            res = evaluate_policy(policy, pool, bc, text_table=text_table, rerun_dir=out_dir / "rollouts",
+                                  rerun_episodes=rerun_episodes, desc=f"eval {which}")
+            physics = pool.backend
+        out = {"run_dir": str(run_dir), "which": which, "backend": physics,
+               "cameras": bc.eval_cameras or identity["cameras"],
+               "train_cameras": identity["cameras"], "seconds": time.perf_counter() - t0, "tasks": res,
+               "mean_success": sum(r["success_rate"] for r in res.values()) / len(res),
+               "interval": "95 % Wilson score interval"}
+        (out_dir / "eval.json").write_text(to_json(out, indent=2))
+        lines = [f"# evaluation of {run_dir} ({which}), cameras {out['cameras']} (trained on {out['train_cameras']}), "
+                 f"{physics} physics", "",
+                 "| task | success | (95 % CI) | episodes |", "|---|---|---|---|"]
+        for t, r in res.items():
+            lines.append(f"| {t} | {100 * r['success_rate']:.0f} % | {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f} | {r['n']} |")
+        lines.append(f"| **mean** | **{100 * out['mean_success']:.1f} %** | | |")
+        (out_dir / "eval.md").write_text("\n".join(lines) + "\n")
+        write_manifest(out_dir, kind=bc_run.EVAL_KIND, format_version=1, config=config,
+                       counts={"tasks": len(res), "episodes": sum(r["n"] for r in res.values())},
+                       files=["eval.json", "eval.md"])
+    out["table"] = "\n".join(lines)
+    return out

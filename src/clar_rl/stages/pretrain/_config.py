@@ -1,0 +1,348 @@
+"""The configuration of a CLAR pre-training run: :class:`PretrainRunConfig`.
+
+The same tree as ``recipes/config/pretrain.yaml`` (one dataclass per group), checked once when it
+is made, before anything is written: an unknown field, a wrong type or a value out of range is a
+``ValueError`` naming the dotted field and the valid choices. :meth:`PretrainRunConfig.to_dict`
+is exactly the mapping the recipe stored in every checkpoint manifest, so runs written before this
+class existed resume under it (:meth:`PretrainRunConfig.from_dict` fills fields a stored config
+predates with their defaults). The run itself: :func:`clar_rl.stages.pretrain.run`.
+
+The data set's own config (cameras, tasks, shards) is :class:`clar_rl.data.PretrainDataConfig`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import torch
+
+from clar_rl.training import COMPILE_MODES
+from clar_rl.transforms.cloud_spec import check_bool, check_device, check_int, check_number
+
+__all__ = [
+    "LossWeights", "TeacherSettings", "DataSettings", "OptimSettings", "CheckpointSettings", "DDPSettings",
+    "DeviceSizes", "DeviceDefaults", "RerunSettings", "AblationSettings", "PretrainRunConfig", "DEVICE_SIZED",
+    "MODEL_SIZE_FIELDS", "legacy_run_config",
+]
+
+#: Config fields filled from ``device_defaults`` when left null: name in the table -> (group, field).
+DEVICE_SIZED = {"total_steps": ("optim", "total_steps"), "warmup_steps": ("optim", "warmup_steps"),
+                "batch_size": ("optim", "batch_size"), "checkpoint_every": ("checkpoint", "every_n_steps")}
+
+
+@dataclass
+class LossWeights:
+    """total = mae * L_mae + pi * L_PI + pt * L_PT + local * L_local (paper: 1.5, 0.5, 0.5, 0.5)."""
+
+    mae: float = 1.5
+    pi: float = 0.5
+    pt: float = 0.5
+    local: float = 0.5
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            check_number(f"loss_weights.{f.name}", getattr(self, f.name), low=0.0)
+
+
+@dataclass
+class TeacherSettings:
+    """2D teachers (kinds are checked by ``clar_rl.models.teachers`` when the model is built)."""
+
+    image: str = "scratch"                  # scratch | random_frozen | mobilenet_v2 | open_clip | hf_clip
+    image_checkpoint: str | None = None     # local weights (no model hub here)
+    image_options: dict[str, Any] = field(default_factory=dict)
+    text: str = "minilm"                    # minilm | precomputed | open_clip | hf_clip | none
+    text_checkpoint: str | None = None
+    text_options: dict[str, Any] = field(default_factory=dict)
+    cache_dir: str | None = None            # frozen image teacher: its outputs computed once into this folder
+
+
+def _stream_fields() -> dict[str, Any]:
+    """``data.stream`` as the YAML has it: every :class:`clar_rl.data.StreamConfig` field, plus the
+    runtime entries ``device`` and ``prefetch``, None (the stream's default)."""
+    from clar_rl.data.pretrain_config import StreamConfig
+
+    return {**{f.name: None for f in dataclasses.fields(StreamConfig)}, "device": None, "prefetch": None}
+
+
+@dataclass
+class DataSettings:
+    """Where samples come from: a data set on disk, or a stream rendered while training."""
+
+    source: str = "disk"                    # disk (path) | stream (clar_rl.data.stream)
+    path: str | None = None                 # source=disk: a data set built by recipes/build_pretrain_data.py
+    num_points: int = 1024                  # a random subset per sample when the data stores more
+    # source=stream: StreamConfig fields + device, prefetch (checked by clar_rl.data.stream when it starts)
+    stream: dict[str, Any] = field(default_factory=_stream_fields)
+
+    def __post_init__(self) -> None:
+        from clar_rl.data.stream import DATA_SOURCES
+
+        if self.source not in DATA_SOURCES:
+            raise ValueError(f"data.source must be one of {', '.join(DATA_SOURCES)}; got {self.source!r}")
+        check_int("data.num_points", self.num_points, low=1)
+        if not isinstance(self.stream, Mapping):
+            raise ValueError(f"data.stream must be a mapping of StreamConfig fields; got {self.stream!r}")
+        # every field present (None: the default), so a config from Python and the recipe's compare equal
+        self.stream = {**_stream_fields(), **self.stream}
+
+
+@dataclass
+class OptimSettings:
+    """Point-MAE's AdamW + cosine with warm-up; null sizes come from ``device_defaults``."""
+
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    warmup_steps: int | None = None
+    total_steps: int | None = None
+    stop_at_step: int | None = None         # end the run here (checkpointed); the schedule still spans total_steps
+    min_lr_ratio: float = 0.01
+    batch_size: int | None = None           # per process (DDP: global batch = batch_size * world size)
+    grad_clip: float | None = 10.0
+    # after a resume from a travel checkpoint (no AdamW moments): LR ramped back linearly over this
+    # many steps (0: none). Fresh moments make the first updates ~lr per element whatever the gradient.
+    rewarmup_steps: int = 100
+
+    def __post_init__(self) -> None:
+        check_number("optim.lr", self.lr, low=0.0, low_open=True)
+        check_number("optim.weight_decay", self.weight_decay, low=0.0)
+        self.betas = list(self.betas)
+        if len(self.betas) != 2:
+            raise ValueError(f"optim.betas must be two numbers in [0, 1), e.g. [0.9, 0.999]; got {self.betas!r}")
+        for b in self.betas:
+            check_number("optim.betas", b, low=0.0, high=1.0)
+        check_int("optim.warmup_steps", self.warmup_steps, low=0, none="device_defaults")
+        check_int("optim.total_steps", self.total_steps, low=1, none="device_defaults")
+        check_int("optim.stop_at_step", self.stop_at_step, low=1, none="total_steps")
+        check_number("optim.min_lr_ratio", self.min_lr_ratio, low=0.0, high=1.0)
+        check_int("optim.batch_size", self.batch_size, low=1, none="device_defaults")
+        check_number("optim.grad_clip", self.grad_clip, low=0.0, low_open=True, none="no clipping")
+        check_int("optim.rewarmup_steps", self.rewarmup_steps, low=0)
+
+
+@dataclass
+class CheckpointSettings:
+    every_n_steps: int | None = None
+    max_shard_mb: float = 15                # each safetensors shard <= this (a bigger single tensor gets its own)
+    keep_last: int = 3
+    exclude_prefixes: list[str] = field(default_factory=list)  # model state prefixes not saved
+
+    def __post_init__(self) -> None:
+        check_int("checkpoint.every_n_steps", self.every_n_steps, low=1, none="device_defaults")
+        check_number("checkpoint.max_shard_mb", self.max_shard_mb, low=0.0, low_open=True)
+        check_int("checkpoint.keep_last", self.keep_last, low=1)
+        self.exclude_prefixes = list(self.exclude_prefixes)
+
+
+@dataclass
+class DDPSettings:
+    # CLAR's losses can leave modules without gradient on a step, which plain DDP treats as an error.
+    find_unused_parameters: bool = True
+
+    def __post_init__(self) -> None:
+        check_bool("ddp.find_unused_parameters", self.find_unused_parameters)
+
+
+@dataclass
+class DeviceSizes:
+    total_steps: int
+    warmup_steps: int
+    batch_size: int
+    checkpoint_every: int
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            check_int(f"device_defaults.{f.name}", getattr(self, f.name), low=0 if f.name == "warmup_steps" else 1)
+
+
+@dataclass
+class DeviceDefaults:
+    """Sizes for the null fields of ``DEVICE_SIZED``: the paper-scale GPU run, or minutes on a CPU."""
+
+    cuda: DeviceSizes = field(default_factory=lambda: DeviceSizes(30000, 1000, 128, 1000))
+    cpu: DeviceSizes = field(default_factory=lambda: DeviceSizes(60, 6, 8, 30))
+
+
+@dataclass
+class RerunSettings:
+    enabled: bool = False
+    path: str | None = None                 # None: <run_dir>/pretrain.rrd
+    every_n_steps: int = 200
+
+    def __post_init__(self) -> None:
+        check_bool("rerun.enabled", self.enabled)
+        check_int("rerun.every_n_steps", self.every_n_steps, low=1)
+
+
+@dataclass
+class AblationSettings:
+    """The paper's ablations (``recipes/config/ablation/*.yaml``): which losses are on."""
+
+    name: str = "full"
+    use_mae: bool = True
+    use_global: bool = True
+    use_local: bool = True
+
+    def __post_init__(self) -> None:
+        for f in ("use_mae", "use_global", "use_local"):
+            check_bool(f"ablation.{f}", getattr(self, f))
+
+
+#: Groups of :class:`PretrainRunConfig` that are dataclasses (built from mappings by ``from_dict``).
+_GROUPS = {"loss_weights": LossWeights, "teacher": TeacherSettings, "data": DataSettings, "optim": OptimSettings,
+           "checkpoint": CheckpointSettings, "ddp": DDPSettings, "device_defaults": DeviceDefaults,
+           "rerun": RerunSettings, "ablation": AblationSettings}
+
+
+@dataclass
+class PretrainRunConfig:
+    """One pre-training run (``recipes/config/pretrain.yaml`` holds the same defaults).
+
+    ``model``: ``{preset: tiny|small|base, <CLAREncoderConfig field>: value or null}`` (a non-null
+    field overrides the preset). ``pretrain_options``: extra ``CLARPretrainConfig`` fields.
+    ``resume``: continue the latest checkpoint in ``run_dir``, refusing a config that differs from
+    the checkpoint's except fields in ``resume_allow_changes`` (never ``model.*``)."""
+
+    model: dict[str, Any] = field(default_factory=lambda: {"preset": "small"})
+    ablation: AblationSettings = field(default_factory=AblationSettings)
+    seed: int = 0
+    mask_ratio: float = 0.6
+    loss_weights: LossWeights = field(default_factory=LossWeights)
+    pretrain_options: dict[str, Any] = field(default_factory=dict)
+    teacher: TeacherSettings = field(default_factory=TeacherSettings)
+    data: DataSettings = field(default_factory=DataSettings)
+    optim: OptimSettings = field(default_factory=OptimSettings)
+    checkpoint: CheckpointSettings = field(default_factory=CheckpointSettings)
+    ddp: DDPSettings = field(default_factory=DDPSettings)
+    device_defaults: DeviceDefaults = field(default_factory=DeviceDefaults)
+    run_dir: str = "runs/pretrain/default"
+    resume: bool = False
+    resume_allow_changes: list[str] = field(default_factory=list)
+    device: str = "auto"                    # auto = cuda if available else cpu
+    bf16: bool | None = None                # None: on for cuda, off for cpu
+    compile: bool | str = False             # true | a torch.compile mode (COMPILE_MODES), e.g. reduce-overhead
+    log_every_n_steps: int = 10
+    progress: bool = True
+    rerun: RerunSettings = field(default_factory=RerunSettings)
+
+    def __post_init__(self) -> None:
+        """Every field is checked here, before anything is written (errors name the field)."""
+        for name, cls in _GROUPS.items():
+            value = getattr(self, name)
+            if isinstance(value, Mapping):
+                setattr(self, name, _build(cls, value, name))
+            elif not isinstance(value, cls):
+                raise ValueError(f"{name} must be a {cls.__name__} or a mapping of its fields; got {value!r}")
+        self.model = _check_model(self.model)
+        check_int("seed", self.seed, low=0)
+        check_number("mask_ratio", self.mask_ratio, low=0.0, high=1.0, low_open=True)
+        if self.mask_ratio >= 1.0:
+            raise ValueError(f"mask_ratio must be in (0, 1): some patches must stay visible; got {self.mask_ratio}")
+        self.pretrain_options = dict(self.pretrain_options or {})
+        if isinstance(self.run_dir, os.PathLike):
+            self.run_dir = os.fspath(self.run_dir)
+        if not isinstance(self.run_dir, str) or not self.run_dir.strip():
+            raise ValueError(f"run_dir must name the run's folder, e.g. run_dir=runs/pretrain/tiny; got {self.run_dir!r} "
+                             "(an empty run_dir would write into the current directory)")
+        check_bool("resume", self.resume)
+        allow = self.resume_allow_changes
+        self.resume_allow_changes = [allow] if isinstance(allow, str) else list(allow or [])
+        self.device = check_device("device", self.device)
+        check_bool("bf16", self.bf16, none="on for cuda, off for cpu")
+        if not (isinstance(self.compile, bool) or self.compile in COMPILE_MODES):
+            raise ValueError(f"compile must be true, false or a torch.compile mode {list(COMPILE_MODES)}; got {self.compile!r}")
+        check_int("log_every_n_steps", self.log_every_n_steps, low=1)
+        check_bool("progress", self.progress)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, JSON-ready: the layout every checkpoint manifest stores (and resume compares)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "PretrainRunConfig":
+        """From a plain mapping or a composed Hydra config; fields it lacks take their defaults
+        (a config stored before a field existed), an unknown field is an error naming the valid ones."""
+        try:
+            from omegaconf import DictConfig, OmegaConf
+
+            if isinstance(d, DictConfig):
+                d = OmegaConf.to_container(d, resolve=True)  # type: ignore[assignment]
+        except ImportError:  # pragma: no cover - omegaconf comes with hydra, a dependency
+            pass
+        d = dict(d)
+        d.pop("hydra", None)  # a config composed with return_hydra_config=True
+        return _build(cls, d, "")
+
+    def with_device_sizes(self, device: torch.device | str) -> tuple["PretrainRunConfig", dict[str, Any]]:
+        """A copy with the null sizes of ``DEVICE_SIZED`` filled from ``device_defaults[cuda|cpu]``,
+        and ``{dotted field: value}`` of what was filled (this config is left as it is)."""
+        table = self.device_defaults.cuda if torch.device(device).type == "cuda" else self.device_defaults.cpu
+        groups = {"optim": {}, "checkpoint": {}}
+        filled = {}
+        for name, (group, attr) in DEVICE_SIZED.items():
+            if getattr(getattr(self, group), attr) is None:
+                groups[group][attr] = filled[f"{group}.{attr}"] = getattr(table, name)
+        out = dataclasses.replace(self, optim=dataclasses.replace(self.optim, **groups["optim"]),
+                                  checkpoint=dataclasses.replace(self.checkpoint, **groups["checkpoint"]))
+        return out, filled
+
+
+def _build(cls: type, d: Mapping[str, Any], where: str) -> Any:
+    """``cls(**d)`` with nested dataclass fields built from mappings; unknown keys name the valid ones."""
+    prefix = f"{where}." if where else ""
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{where} must be a mapping of {cls.__name__} fields; got {d!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown pre-training config field{'s' if len(unknown) > 1 else ''} "
+                         f"{', '.join(prefix + k for k in unknown)}; valid {where or 'top-level'} fields: "
+                         f"{', '.join(fields)}")
+    kwargs = {}
+    for name, value in d.items():
+        sub = {"cuda": DeviceSizes, "cpu": DeviceSizes}.get(name) if cls is DeviceDefaults else _GROUPS.get(name)
+        if sub is not None and cls is not DeviceSizes and isinstance(value, Mapping):
+            value = _build(sub, value, prefix + name)
+        kwargs[name] = value
+    if cls is DeviceSizes:
+        missing = sorted(set(fields) - set(d))
+        if missing:
+            raise ValueError(f"{where} lacks {', '.join(missing)}; give all of {', '.join(fields)}")
+    return cls(**kwargs)
+
+
+#: The model fields of ``recipes/config/model/*.yaml`` (None: the preset's value); always present in
+#: :meth:`PretrainRunConfig.to_dict`, so a run made from Python and one made by the recipe compare equal.
+MODEL_SIZE_FIELDS = ("num_groups", "group_size", "trans_dim", "depth", "num_heads", "drop_path_rate", "feature_dim",
+                     "decoder_depth", "decoder_num_heads")
+
+
+def _check_model(model: Any) -> dict[str, Any]:
+    """``{preset, <CLAREncoderConfig field>: value or None}``: preset a known one, fields real ones,
+    the fields of :data:`MODEL_SIZE_FIELDS` filled with None where absent."""
+    from clar_rl.models.encoder import CLAREncoderConfig
+
+    if not isinstance(model, Mapping):
+        raise ValueError(f"model must be a mapping such as {{preset: small, trans_dim: null}}; got {model!r}")
+    model = dict(model)
+    presets = list(CLAREncoderConfig.PRESETS)
+    if model.get("preset") not in presets:
+        raise ValueError(f"model.preset must be one of {', '.join(presets)}; got {model.get('preset')!r}")
+    sizes = [f.name for f in dataclasses.fields(CLAREncoderConfig)]
+    unknown = sorted(set(model) - {"preset", "name"} - set(sizes))
+    if unknown:
+        raise ValueError(f"unknown model field{'s' if len(unknown) > 1 else ''} {', '.join('model.' + k for k in unknown)}; "
+                         f"valid: preset, {', '.join(sizes)}")
+    return {"preset": model["preset"], **{k: None for k in MODEL_SIZE_FIELDS}, **model}
+
+
+def legacy_run_config(current: Mapping[str, Any]) -> dict[str, Any]:
+    """What a pre-training run config written before ``data.source`` existed stands for, for the
+    resume check: ``data.source=disk`` (the only source then), and the stream fields (unused on
+    disk) as ``current`` has them. So such a run resumes on disk and is refused on a stream."""
+    data = current.get("data") or {}
+    return {"data": {"source": "disk", "stream": data.get("stream")}}

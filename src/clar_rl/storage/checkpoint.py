@@ -1,0 +1,704 @@
+"""Sharded, checksummed, atomically written training checkpoints.
+
+Layout of one checkpoint root (the trainer uses ``<run_dir>/checkpoints``)::
+
+    checkpoints/
+      latest                          text file: "step_000200" (written last, atomically)
+      step_000100/
+        model-00001-of-00003.safetensors ...     model state dict, split by tensors
+        optimizer-00001-of-00002.safetensors ... optimizer state tensors (exp_avg, ...)
+        state-00001-of-00001.safetensors         tensors of the RNG / scheduler / extra state
+        index.json                     tensor name -> shard file, per group; oversize tensors
+        state.json                     step + the non-tensor skeletons (optimizer param groups,
+                                       scheduler, RNG, sampler, extra) with tensor placeholders
+        manifest.json                  clar_rl.storage.manifest: config, seed, counts, sha256 of every file
+      step_000200/ ...
+
+Why this shape:
+
+- Shards are capped (``max_shard_bytes``, 15 MB by default) because checkpoints travel through
+  channels with per-file limits; a tensor bigger than the cap cannot be split without inventing a
+  format, so it gets a shard of its own and is listed under ``index.json["oversize"]``.
+- safetensors (not pickle) so that loading a checkpoint never executes code, and so that
+  :func:`load_encoder_weights` can read just the ``encoder.*`` tensors of a large checkpoint.
+- Everything is written into ``.tmp-step_XXXXXX-<pid>`` and renamed into place only when complete
+  (the manifest is the last file written inside it); the ``latest`` pointer is replaced after the
+  rename. An exception or a kill at any point leaves the previous checkpoint and pointer intact.
+- Every file is checksummed in the manifest and verified on load, so a truncated copy or a flipped
+  bit fails loudly, naming the file, instead of silently training from garbage.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import torch
+
+from clar_rl.core.rng import capture_rng_state, restore_rng_state
+from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, sha256_file, write_manifest
+from clar_rl.storage.store import CorruptArtifact, confined, fsync_dir as _fsync_dir
+
+__all__ = [
+    "CHECKPOINT_FORMAT_VERSION",
+    "CHECKPOINT_KIND",
+    "CHECKPOINT_FILES",
+    "CheckpointError",
+    "LoadedCheckpoint",
+    "unwrap_model",
+    "save_checkpoint",
+    "load_checkpoint",
+    "latest_checkpoint",
+    "list_checkpoints",
+    "checkpoint_digest",
+    "load_encoder_weights",
+    "plan_shards",
+]
+
+CHECKPOINT_FORMAT_VERSION = 1
+CHECKPOINT_KIND = "clar_rl.checkpoint"
+INDEX_NAME = "index.json"
+STATE_NAME = "state.json"
+LATEST_NAME = "latest"
+CHECKPOINTS_SUBDIR = "checkpoints"
+STEP_PREFIX = "step_"
+TMP_PREFIX = ".tmp-"
+#: every path a checkpoint root holds (``clar_rl.storage.store.check_owned_dir`` patterns)
+CHECKPOINT_FILES = (LATEST_NAME, f"{LATEST_NAME}.tmp", f"{STEP_PREFIX}*/*.safetensors", f"{STEP_PREFIX}*/{INDEX_NAME}",
+                    f"{STEP_PREFIX}*/{STATE_NAME}", f"{STEP_PREFIX}*/{MANIFEST_NAME}")
+_SAFETENSORS_META = {"format": "pt"}
+_WARNED_OVERSIZE: set[tuple[str, str]] = set()
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, incomplete, corrupted or does not match the objects it is loaded into."""
+
+
+@dataclass
+class LoadedCheckpoint:
+    """What :func:`load_checkpoint` restored, plus the parts the caller restores itself."""
+
+    path: Path
+    step: int
+    config: Any
+    extra: Any
+    rng_state: Any
+    manifest: dict[str, Any] = field(repr=False)
+    missing_keys: list[str] = field(default_factory=list)
+    unexpected_keys: list[str] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------------------------
+# JSON skeletons with tensor placeholders (optimizer / scheduler / RNG / extra state)
+# ----------------------------------------------------------------------------------------------
+
+
+def _encode(obj: Any, tensors: dict[str, torch.Tensor], path: str) -> Any:
+    """Turn a nested state object into JSON, moving tensors into ``tensors`` under their path.
+
+    Tuples, non-string dict keys and numpy arrays are tagged so that :func:`_decode` gives back
+    exactly the original types (``optimizer.load_state_dict`` keys its state by int, and
+    ``random.setstate`` insists on tuples)."""
+    if isinstance(obj, torch.Tensor):
+        tensors[path] = obj
+        return {"__tensor__": path}
+    if isinstance(obj, np.ndarray):
+        return {"__ndarray__": obj.tolist(), "dtype": str(obj.dtype), "shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Mapping):
+        plain = all(isinstance(k, str) and not k.startswith("__") for k in obj)
+        if plain:
+            return {k: _encode(v, tensors, f"{path}/{k}") for k, v in obj.items()}
+        return {"__dict__": [[_encode(k, {}, path), _encode(v, tensors, f"{path}/{k}")] for k, v in obj.items()]}
+    if isinstance(obj, tuple):
+        return {"__tuple__": [_encode(v, tensors, f"{path}/{i}") for i, v in enumerate(obj)]}
+    if isinstance(obj, list):
+        return [_encode(v, tensors, f"{path}/{i}") for i, v in enumerate(obj)]
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    if isinstance(obj, (torch.dtype, torch.device)):
+        return {"__torch__": str(obj)}
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot store {type(obj).__name__} at {path!r} in a checkpoint (not tensor/JSON data)")
+
+
+def _decode(obj: Any, tensors: Mapping[str, torch.Tensor]) -> Any:
+    if isinstance(obj, list):
+        return [_decode(v, tensors) for v in obj]
+    if not isinstance(obj, dict):
+        return obj
+    if "__tensor__" in obj:
+        return tensors[obj["__tensor__"]]
+    if "__ndarray__" in obj:
+        return np.asarray(obj["__ndarray__"], dtype=obj["dtype"]).reshape(obj["shape"])
+    if "__tuple__" in obj:
+        return tuple(_decode(v, tensors) for v in obj["__tuple__"])
+    if "__dict__" in obj:
+        return {_decode(k, tensors): _decode(v, tensors) for k, v in obj["__dict__"]}
+    if "__torch__" in obj:
+        s = obj["__torch__"]
+        return getattr(torch, s.removeprefix("torch.")) if s.startswith("torch.") else torch.device(s)
+    return {k: _decode(v, tensors) for k, v in obj.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# Sharding
+# ----------------------------------------------------------------------------------------------
+
+
+def _tensor_bytes(t: torch.Tensor) -> int:
+    return t.numel() * t.element_size()
+
+
+def _header_entry_bound(name: str, t: torch.Tensor) -> int:
+    """Upper bound of this tensor's entry in a safetensors JSON header (compact JSON, widest dtype
+    tag, 16-digit offsets), so a planned shard provably fits its byte budget."""
+    entry = {name: {"dtype": "BF16", "shape": list(t.shape), "data_offsets": [10**15, 10**15]}}
+    return len(json.dumps(entry, separators=(",", ":"))) + 1
+
+
+_HEADER_BASE = 8 + len(json.dumps({"__metadata__": _SAFETENSORS_META}, separators=(",", ":"))) + 8
+
+
+def plan_shards(tensors: Mapping[str, torch.Tensor], max_shard_bytes: int) -> list[list[str]]:
+    """Greedy split of ``tensors`` (in their order) into shards whose safetensors *file* size,
+    header included, is at most ``max_shard_bytes``. A tensor that alone exceeds the budget is put
+    in a shard of its own (the only case where a shard exceeds the limit)."""
+    if max_shard_bytes <= _HEADER_BASE:
+        raise ValueError(f"max_shard_bytes={max_shard_bytes} is too small for a safetensors header")
+    shards: list[list[str]] = []
+    current: list[str] = []
+    size = _HEADER_BASE
+    for name, t in tensors.items():
+        cost = _tensor_bytes(t) + _header_entry_bound(name, t)
+        if current and size + cost > max_shard_bytes:
+            shards.append(current)
+            current, size = [], _HEADER_BASE
+        current.append(name)
+        size += cost
+        if size > max_shard_bytes:  # oversize tensor: close its shard right away
+            shards.append(current)
+            current, size = [], _HEADER_BASE
+    if current:
+        shards.append(current)
+    return shards
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _write_shard(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+    """One safetensors file. Kept as a separate function so tests can make it fail mid-save."""
+    from safetensors.torch import save_file
+
+    save_file(tensors, str(path), metadata=dict(_SAFETENSORS_META))
+    _fsync_file(path)
+
+
+def _write_group(
+    directory: Path,
+    group: str,
+    tensors: Mapping[str, torch.Tensor],
+    max_shard_bytes: int,
+    seen_storage: dict[int, str],
+) -> tuple[dict[str, Any], list[str], list[dict[str, Any]]]:
+    """Write one named group of tensors as shards. Returns (index entry, files, oversize notes).
+
+    Tied tensors (same storage, shape and strides) are written once and recorded as aliases,
+    because safetensors refuses to save tensors that share memory; partial overlaps are cloned."""
+    unique: dict[str, torch.Tensor] = {}
+    aliases: dict[str, str] = {}
+    ident: dict[tuple, str] = {}
+    for name, t in tensors.items():
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"{group} entry {name!r} is a {type(t).__name__}, not a tensor")
+        t = t.detach()
+        key = (t.device, t.untyped_storage().data_ptr(), t.storage_offset(), tuple(t.shape), t.stride(), t.dtype)
+        if t.numel() > 0 and key in ident:
+            aliases[name] = ident[key]
+            continue
+        if t.numel() > 0:
+            ident[key] = name
+        unique[name] = t
+    plan = plan_shards(unique, max_shard_bytes)
+    weight_map: dict[str, str] = {}
+    files: list[str] = []
+    oversize: list[dict[str, Any]] = []
+    for i, names in enumerate(plan):
+        fname = f"{group}-{i + 1:05d}-of-{len(plan):05d}.safetensors"
+        shard: dict[str, torch.Tensor] = {}
+        for name in names:
+            t = unique[name].to("cpu").contiguous()
+            ptr = t.untyped_storage().data_ptr()
+            if t.numel() > 0 and ptr in seen_storage and seen_storage[ptr] != name:
+                t = t.clone()
+            elif t.numel() > 0:
+                seen_storage[ptr] = name
+            shard[name] = t
+            weight_map[name] = fname
+        _write_shard(directory / fname, shard)
+        files.append(fname)
+        nbytes = (directory / fname).stat().st_size
+        if nbytes > max_shard_bytes:
+            if len(names) != 1:  # plan_shards guarantees this cannot happen; say so loudly if it does
+                raise CheckpointError(f"{fname}: {nbytes} bytes > max_shard_bytes={max_shard_bytes} with {len(names)} tensors")
+            oversize.append({"tensor": names[0], "file": fname, "bytes": nbytes})
+            if (group, names[0]) in _WARNED_OVERSIZE:  # once per tensor per process, not every checkpoint
+                continue
+            _WARNED_OVERSIZE.add((group, names[0]))
+            warnings.warn(
+                f"tensor {names[0]!r} ({nbytes} bytes) exceeds max_shard_bytes={max_shard_bytes}: written alone to {fname}",
+                stacklevel=3,
+            )
+    return {"weight_map": weight_map, "aliases": aliases}, files, oversize
+
+
+def _read_group(directory: Path, entry: Mapping[str, Any], map_location: Any, names: Iterable[str] | None = None) -> dict[str, torch.Tensor]:
+    """Read a group's tensors (all, or only ``names``), touching only the shards that hold them."""
+    from safetensors import safe_open
+
+    weight_map: Mapping[str, str] = entry["weight_map"]
+    aliases: Mapping[str, str] = entry.get("aliases", {})
+    wanted = list(weight_map) + list(aliases) if names is None else list(names)
+    by_file: dict[str, list[str]] = {}
+    for name in wanted:
+        src = aliases.get(name, name)
+        by_file.setdefault(weight_map[src], []).append(src)
+    device = str(map_location) if map_location is not None else "cpu"
+    out: dict[str, torch.Tensor] = {}
+    for fname, srcs in by_file.items():
+        with safe_open(str(_inside(directory, fname)), framework="pt", device=device) as f:
+            for src in dict.fromkeys(srcs):
+                out[src] = f.get_tensor(src)
+    return {name: out[aliases.get(name, name)] for name in wanted}
+
+
+# ----------------------------------------------------------------------------------------------
+# Paths
+# ----------------------------------------------------------------------------------------------
+
+
+def _step_dirname(step: int) -> str:
+    return f"{STEP_PREFIX}{step:06d}"
+
+
+def _step_of(path: Path) -> int | None:
+    name = path.name
+    if not name.startswith(STEP_PREFIX):
+        return None
+    try:
+        return int(name[len(STEP_PREFIX):])
+    except ValueError:
+        return None
+
+
+def _is_complete(path: Path) -> bool:
+    return (path / MANIFEST_NAME).is_file() and (path / INDEX_NAME).is_file() and (path / STATE_NAME).is_file()
+
+
+def _is_usable(path: Path) -> bool:
+    """Complete, with a readable checkpoint manifest (a damaged one is passed over for the previous
+    checkpoint by :func:`latest_checkpoint`)."""
+    if not _is_complete(path):
+        return False
+    try:
+        return read_manifest(path).get("kind") == CHECKPOINT_KIND
+    except (OSError, ValueError):
+        return False
+
+
+def _inside(path: Path, fname: str) -> Path:
+    """``path / fname`` for a file name a checkpoint records, refused when it leads outside ``path``."""
+    try:
+        return confined(path, fname, what="the recorded file")
+    except CorruptArtifact as err:
+        raise CheckpointError(f"corrupted checkpoint {path}: {err}") from None
+
+
+def _checkpoint_roots(run_dir: Path) -> list[Path]:
+    return [run_dir, run_dir / CHECKPOINTS_SUBDIR]
+
+
+def list_checkpoints(root: str | os.PathLike) -> list[Path]:
+    """Complete checkpoints under ``root`` (a checkpoint root or a run dir), oldest step first."""
+    found: list[Path] = []
+    for r in _checkpoint_roots(Path(root)):
+        if r.is_dir():
+            found += [p for p in r.iterdir() if p.is_dir() and not p.is_symlink() and _step_of(p) is not None
+                      and _is_usable(p)]
+    return sorted(found, key=lambda p: (_step_of(p), p.stat().st_mtime_ns))
+
+
+def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
+    """The checkpoint named by the ``latest`` pointer under ``run_dir`` or ``run_dir/checkpoints``;
+    if the pointer is missing, names an incomplete or damaged directory (an unreadable manifest),
+    or names anything but a step directory beside it (``../x`` is never followed), the highest
+    complete step directory (with a warning). ``None`` when there is no checkpoint at all."""
+    run_dir = Path(run_dir)
+    for r in _checkpoint_roots(run_dir):
+        pointer = r / LATEST_NAME
+        if pointer.is_file():
+            name = pointer.read_text().strip()
+            target = r / name
+            if "/" in name or os.sep in name or _step_of(target) is None or target.is_symlink():
+                warnings.warn(f"{pointer} names {name!r}, not a step directory of {r}; using the newest complete step",
+                              stacklevel=2)
+            elif _is_usable(target):
+                return target
+            else:
+                warnings.warn(f"{pointer} names {target.name}, which is missing, incomplete or damaged; using the newest "
+                              "complete step", stacklevel=2)
+    found = list_checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+def _resolve(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    if _is_complete(path):
+        return path
+    if path.is_dir():
+        latest = latest_checkpoint(path)
+        if latest is not None:
+            return latest
+        if (path / MANIFEST_NAME).exists() or _step_of(path) is not None:
+            raise CheckpointError(f"{path} is an incomplete checkpoint (missing {MANIFEST_NAME}/{INDEX_NAME}/{STATE_NAME})")
+        raise CheckpointError(f"no checkpoint found in {path} (looked for {LATEST_NAME} and {STEP_PREFIX}* directories)")
+    raise CheckpointError(f"checkpoint path {path} does not exist")
+
+
+def checkpoint_digest(path: str | os.PathLike) -> str:
+    """What a checkpoint holds, by content: sha256 over the sha256 of its files as its manifest
+    records them (verified whenever it is loaded), so no weight is read. ``path``: a step dir, a
+    checkpoint root or run dir (its latest step), or a bare ``.safetensors`` file (its sha256)."""
+    import hashlib
+
+    path = Path(path)
+    if path.is_file():
+        return sha256_file(path)
+    files = read_manifest(_resolve(path)).get("checksums") or {}
+    return hashlib.sha256(json.dumps(sorted(files.items())).encode()).hexdigest()
+
+
+def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
+    """The module whose ``state_dict`` is saved: strips DistributedDataParallel / DataParallel
+    (``module.``) and torch.compile (``_orig_mod.``) wrappers, so checkpoints do not depend on how
+    the model was run."""
+    while True:
+        if isinstance(model, (torch.nn.parallel.DistributedDataParallel, torch.nn.DataParallel)):
+            model = model.module
+        elif hasattr(model, "_orig_mod") and isinstance(getattr(model, "_orig_mod"), torch.nn.Module):
+            model = model._orig_mod
+        else:
+            return model
+
+
+# ----------------------------------------------------------------------------------------------
+# Save
+# ----------------------------------------------------------------------------------------------
+
+
+_RESERVED_MANIFEST_KEYS = frozenset(
+    {"kind", "format_version", "code_version", "created", "host", "seed", "counts", "config", "checksums", "step"}
+)
+
+
+def save_checkpoint(
+    dir: str | os.PathLike,  # noqa: A002 - the public keyword name
+    *,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    step: int,
+    rng_state: Any = None,
+    config: Any = None,
+    extra: Any = None,
+    max_shard_bytes: int = 15_000_000,
+    keep_last: int | None = 3,
+    exclude_prefixes: Iterable[str] = (),
+    seed: int | None = None,
+    manifest_extra: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write ``dir/step_{step:06d}/`` atomically, point ``dir/latest`` at it, prune old ones.
+
+    Args:
+        dir: checkpoint root (the trainer passes ``<run_dir>/checkpoints``).
+        model: its (unwrapped) ``state_dict`` goes to ``model-*.safetensors``.
+        optimizer: state tensors to ``optimizer-*.safetensors``; param groups etc. to ``state.json``.
+        scheduler: any object with ``state_dict()`` (e.g. ``LambdaLR``), stored as JSON.
+        step: optimizer steps done; names the directory.
+        rng_state: anything JSON/tensor-like; default ``{"per_rank": [capture_rng_state()]}``.
+            The trainer stores every rank's RNG and the sampler position here.
+        config: run config (dict or OmegaConf), recorded in the manifest.
+        extra: anything JSON/tensor-like the caller wants back from :func:`load_checkpoint`.
+        max_shard_bytes: cap on each shard file's size (header included).
+        keep_last: keep this many most recently written checkpoints (``None`` or 0 keeps all).
+        exclude_prefixes: model state keys to leave out (e.g. a frozen teacher that is rebuilt from
+            its own weights); loading tolerates their absence.
+        seed: recorded in the manifest (default: ``config["seed"]`` when present).
+        manifest_extra: more top-level manifest entries (JSON), e.g. the pre-training recipe's
+            ``"encoder"`` record (``clar_rl.models.encoder_record``) that lets an agent rebuild the
+            encoder from the checkpoint alone.
+
+    Returns the path of the new checkpoint directory.
+    """
+    root = Path(dir)
+    root.mkdir(parents=True, exist_ok=True)
+    step = int(step)
+    name = _step_dirname(step)
+    final = root / name
+    # Leftovers of a save that was killed (not just interrupted by an exception) are dead weight.
+    for stale in root.glob(f"{TMP_PREFIX}*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = root / f"{TMP_PREFIX}{name}-{os.getpid()}"
+    tmp.mkdir()
+    try:
+        exclude = tuple(exclude_prefixes)
+        model_sd = {k: v for k, v in unwrap_model(model).state_dict().items() if not k.startswith(exclude)}
+        seen: dict[int, str] = {}
+        files: list[str] = []
+        oversize: list[dict[str, Any]] = []
+        groups: dict[str, Any] = {}
+
+        entry, f, o = _write_group(tmp, "model", model_sd, max_shard_bytes, seen)
+        entry["excluded_prefixes"] = list(exclude)
+        groups["model"], files, oversize = entry, files + f, oversize + o
+
+        opt_tensors: dict[str, torch.Tensor] = {}
+        opt_skeleton = _encode(optimizer.state_dict(), opt_tensors, "optimizer") if optimizer is not None else None
+        if opt_tensors:
+            entry, f, o = _write_group(tmp, "optimizer", opt_tensors, max_shard_bytes, seen)
+            groups["optimizer"], files, oversize = entry, files + f, oversize + o
+
+        if rng_state is None:
+            rng_state = {"per_rank": [capture_rng_state()]}
+        state_tensors: dict[str, torch.Tensor] = {}
+        skeleton = {
+            "step": step,
+            "optimizer": opt_skeleton,
+            "scheduler": _encode(scheduler.state_dict(), state_tensors, "scheduler") if scheduler is not None else None,
+            "rng": _encode(rng_state, state_tensors, "rng"),
+            "extra": _encode(extra, state_tensors, "extra"),
+        }
+        if state_tensors:
+            entry, f, o = _write_group(tmp, "state", state_tensors, max_shard_bytes, seen)
+            groups["state"], files, oversize = entry, files + f, oversize + o
+
+        (tmp / STATE_NAME).write_text(json.dumps(skeleton))
+        index = {
+            "format_version": CHECKPOINT_FORMAT_VERSION,
+            "max_shard_bytes": max_shard_bytes,
+            "groups": groups,
+            "oversize": oversize,
+        }
+        (tmp / INDEX_NAME).write_text(json.dumps(index, indent=1))
+        for fname in (STATE_NAME, INDEX_NAME):
+            _fsync_file(tmp / fname)
+        files += [STATE_NAME, INDEX_NAME]
+        if seed is None and isinstance(config, Mapping) and isinstance(config.get("seed"), int):
+            seed = config["seed"]
+        reserved = sorted(set(manifest_extra or {}) & _RESERVED_MANIFEST_KEYS)
+        if reserved:
+            raise ValueError(f"manifest_extra may not set the manifest's own entries {reserved}")
+        write_manifest(
+            tmp,
+            kind=CHECKPOINT_KIND,
+            format_version=CHECKPOINT_FORMAT_VERSION,
+            config=config,
+            seed=seed,
+            counts={
+                "step": step,
+                "model_tensors": len(model_sd),
+                "shards": sum(f.endswith(".safetensors") for f in files),
+                "bytes": sum((tmp / f).stat().st_size for f in files),
+            },
+            files=files,
+            extra={**dict(manifest_extra or {}), "step": step},
+        )
+        _fsync_file(tmp / MANIFEST_NAME)
+        _fsync_dir(tmp)
+        if final.exists():  # re-saving the same step (e.g. a signal right after a periodic save)
+            old = root / f"{TMP_PREFIX}old-{name}-{os.getpid()}"
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    pointer_tmp = root / f"{LATEST_NAME}.tmp"
+    pointer_tmp.write_text(name + "\n")
+    os.replace(pointer_tmp, root / LATEST_NAME)
+    _fsync_dir(root)
+    if keep_last:
+        _prune(root, keep_last, protect=final)
+    return final
+
+
+def _prune(root: Path, keep_last: int, protect: Path) -> None:
+    """Keep the ``keep_last`` most recently *written* checkpoints (not the highest steps: after a
+    resume from an older checkpoint, the new ones are the ones that matter)."""
+    ckpts = [p for p in root.iterdir() if p.is_dir() and _step_of(p) is not None and _is_complete(p)]
+    ckpts.sort(key=lambda p: ((p / MANIFEST_NAME).stat().st_mtime_ns, _step_of(p)))
+    others = [p for p in ckpts if p != protect]
+    for p in others[: max(0, len(ckpts) - keep_last)]:
+        shutil.rmtree(p, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# Load
+# ----------------------------------------------------------------------------------------------
+
+
+def _verify(path: Path, manifest: Mapping[str, Any], only: Iterable[str] | None = None) -> None:
+    checksums: Mapping[str, str] = manifest.get("checksums", {})
+    names = list(checksums) if only is None else [f for f in only]
+    bad: list[str] = []
+    for fname in names:
+        fpath = _inside(path, fname)
+        if fname not in checksums:
+            bad.append(f"{fpath} (not listed in the manifest)")
+        elif not fpath.is_file():
+            bad.append(f"{fpath} (missing)")
+        elif sha256_file(fpath) != checksums[fname]:
+            bad.append(f"{fpath} (sha256 mismatch)")
+    if bad:
+        raise CheckpointError(f"corrupted checkpoint {path}: " + "; ".join(bad))
+
+
+def _read_meta(path: Path, verify: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+    manifest = read_manifest(path)
+    if manifest.get("kind") != CHECKPOINT_KIND:
+        raise CheckpointError(f"{path / MANIFEST_NAME} is a {manifest.get('kind')!r} manifest, not a checkpoint")
+    if int(manifest.get("format_version", -1)) > CHECKPOINT_FORMAT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint format {manifest['format_version']}, newer than this code ({CHECKPOINT_FORMAT_VERSION})")
+    if verify:
+        _verify(path, manifest, only=[INDEX_NAME])
+    index = json.loads((path / INDEX_NAME).read_text())
+    return manifest, index
+
+
+def load_checkpoint(
+    dir_or_run_dir: str | os.PathLike,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    map_location: Any = "cpu",
+    *,
+    sampler: Any = None,
+    restore_rng: bool = True,
+    rank: int = 0,
+    strict: bool = True,
+    verify: bool = True,
+) -> LoadedCheckpoint:
+    """Verify and restore a checkpoint written by :func:`save_checkpoint`.
+
+    ``dir_or_run_dir`` is a ``step_*`` directory, a checkpoint root, or a run dir (then the
+    ``latest`` one). Every file's sha256 is checked first (``verify``); a mismatch raises
+    :class:`CheckpointError` naming the file. Restores the model (``strict`` as in
+    ``load_state_dict``, tolerating keys saved with ``exclude_prefixes``), the optimizer and
+    scheduler when given, the sampler position when given and stored, and (``restore_rng``) the
+    global RNG states of ``rank`` (a run saved with more ranks than it resumes with reuses
+    ``rank % saved_ranks``, with a warning). Tensors are read onto ``map_location``; the
+    optimizer moves its state next to its parameters itself.
+    """
+    path = _resolve(dir_or_run_dir)
+    manifest, index = _read_meta(path, verify)
+    if verify:
+        _verify(path, manifest)
+    skeleton = json.loads((path / STATE_NAME).read_text())
+    groups = index["groups"]
+
+    model_entry = groups["model"]
+    state_dict = _read_group(path, model_entry, map_location)
+    target = unwrap_model(model)
+    result = target.load_state_dict(state_dict, strict=False)
+    excluded = tuple(model_entry.get("excluded_prefixes", []))
+    missing = [k for k in result.missing_keys if not (excluded and k.startswith(excluded))]
+    unexpected = list(result.unexpected_keys)
+    if strict and (missing or unexpected):
+        raise CheckpointError(f"{path}: model does not match the checkpoint: missing {missing[:10]}, unexpected {unexpected[:10]}")
+
+    if optimizer is not None:
+        if skeleton.get("optimizer") is None:
+            raise CheckpointError(f"{path} holds no optimizer state")
+        opt_tensors = _read_group(path, groups["optimizer"], map_location) if "optimizer" in groups else {}
+        optimizer.load_state_dict(_decode(skeleton["optimizer"], opt_tensors))
+    state_tensors = _read_group(path, groups["state"], "cpu") if "state" in groups else {}
+    if scheduler is not None:
+        if skeleton.get("scheduler") is None:
+            raise CheckpointError(f"{path} holds no scheduler state")
+        scheduler.load_state_dict(_decode(skeleton["scheduler"], state_tensors))
+    rng_state = _decode(skeleton.get("rng"), state_tensors)
+    if sampler is not None and isinstance(rng_state, Mapping) and rng_state.get("sampler") is not None:
+        sampler.load_state_dict(rng_state["sampler"])
+    if restore_rng and isinstance(rng_state, Mapping) and rng_state.get("per_rank"):
+        per_rank = rng_state["per_rank"]
+        if rank >= len(per_rank):
+            warnings.warn(f"checkpoint has RNG states for {len(per_rank)} ranks; rank {rank} reuses rank {rank % len(per_rank)}'s", stacklevel=2)
+        restore_rng_state(per_rank[rank % len(per_rank)])
+    return LoadedCheckpoint(
+        path=path,
+        step=int(skeleton["step"]),
+        config=manifest.get("config"),
+        extra=_decode(skeleton.get("extra"), state_tensors),
+        rng_state=rng_state,
+        manifest=manifest,
+        missing_keys=missing,
+        unexpected_keys=unexpected,
+    )
+
+
+def load_encoder_weights(
+    path: str | os.PathLike,
+    encoder: torch.nn.Module,
+    *,
+    prefix: str = "encoder.",
+    strict: bool = True,
+    map_location: Any = "cpu",
+    verify: bool = True,
+) -> list[str]:
+    """Load only the ``prefix``-ed model weights (prefix stripped) into ``encoder``.
+
+    ``path``: a checkpoint directory, checkpoint root or run dir (its latest checkpoint), or a
+    bare ``.safetensors`` file. Only the shards holding those tensors are read (and checksummed),
+    so downstream recipes do not pay for the decoder, teachers or optimizer state.
+    Returns the encoder keys that were loaded.
+    """
+    path = Path(path)
+    if path.is_file() and path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        all_tensors = load_file(str(path), device=str(map_location))
+        tensors = {k[len(prefix):]: v for k, v in all_tensors.items() if k.startswith(prefix)}
+        if not tensors:
+            raise CheckpointError(f"{path} has no tensors starting with {prefix!r}")
+    else:
+        ckpt = _resolve(path)
+        manifest, index = _read_meta(ckpt, verify)
+        entry = index["groups"]["model"]
+        names = [k for k in list(entry["weight_map"]) + list(entry.get("aliases", {})) if k.startswith(prefix)]
+        if not names:
+            tops = sorted({k.split(".", 1)[0] + "." for k in entry["weight_map"]})
+            raise CheckpointError(f"{ckpt} has no model tensors starting with {prefix!r} (top-level prefixes: {tops})")
+        if verify:
+            aliases = entry.get("aliases", {})
+            _verify(ckpt, manifest, only=sorted({entry["weight_map"][aliases.get(n, n)] for n in names}))
+        tensors = {k[len(prefix):]: v for k, v in _read_group(ckpt, entry, map_location, names).items()}
+    result = encoder.load_state_dict(tensors, strict=False)
+    if strict and (result.missing_keys or result.unexpected_keys):
+        raise CheckpointError(
+            f"encoder does not match the {prefix!r} weights of {path}: missing {result.missing_keys[:10]}, "
+            f"unexpected {result.unexpected_keys[:10]}"
+        )
+    return sorted(tensors)

@@ -1,0 +1,264 @@
+"""Travel checkpoints: a small copy of a checkpoint that a run can resume from.
+
+A full checkpoint of ``model=base`` (fp32 weights + AdamW's two moments, ~360 MB) does not fit
+through the file channels between GPU sessions (8 files of <= 16 MiB coming back). A *travel*
+checkpoint keeps what a resume cannot rebuild and drops what it can:
+
+- the trained weights in ``dtype`` (bf16 by default: 2 bytes a parameter, base ~60 MB; the rounding,
+  at most 2^-8 relative, is below one AdamW step of lr 1e-3 on weights of ~0.02);
+- every other model tensor (buffers such as BatchNorm statistics or a stored text-feature table,
+  integer counters) unchanged: training does not correct them, so they are not perturbed;
+- the scheduler, the RNG / sampler state and ``extra``, exactly;
+- no optimizer state (AdamW's moments are 2/3 of a full checkpoint).
+
+It is written by :func:`clar_rl.storage.checkpoint.save_checkpoint` itself, so it is the same on-disk format
+(sharded, checksummed, ``latest`` pointer): ``latest_checkpoint``, ``load_encoder_weights``,
+``CLAREncode.from_checkpoint`` and verification work on it unchanged. Its manifest adds::
+
+    "travel": {"dtype": "bfloat16", "source_step": N, "optimizer": "dropped", "cast": <count>,
+               "kept": [model tensors kept at their own dtype], "source_code_version": ...,
+               "source_sha256": <the source checkpoint's content digest>}
+
+The destination is a checkpoint root: absent, empty or holding checkpoints only (anything else
+is refused, ``ForeignFolder``); one export writes it at a time (its lock); a step directory there
+is replaced only by the export of the same source checkpoint, never another run's.
+
+:meth:`clar_rl.training.Trainer.restore` (and so ``fit(resume=True)`` and ``recipes/pretrain.py
+resume=true``) accepts it: the weights are cast back to the parameters' dtype, AdamW starts from
+zero moments, the step, schedule, sampler and RNG continue, and the learning rate is ramped back
+linearly over ``rewarmup_steps`` steps (``optim.rewarmup_steps``).
+
+Which tensors are "trained" comes from the source optimizer's param groups (``param_names``, which
+:func:`clar_rl.training.build_optimizer` records); without them every floating tensor is cast.
+
+Command line (the GPU scripts')::
+
+    python -m clar_rl.storage.checkpoint_travel RUN_OR_CKPT DST [--dtype bfloat16] [--max-shard-mb 15]
+
+writes ``DST/step_XXXXXX/`` and ``DST/latest`` and prints each file with its size. Copy ``DST``'s
+contents to ``<run_dir>/checkpoints/`` and ``recipes/pretrain.py run_dir=<run_dir> resume=true``
+continues the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import warnings
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import torch
+
+from clar_rl.storage.checkpoint import (
+    _RESERVED_MANIFEST_KEYS,
+    CHECKPOINT_FILES,
+    CHECKPOINT_KIND,
+    STATE_NAME,
+    CheckpointError,
+    _decode,
+    _read_group,
+    _read_meta,
+    _resolve,
+    _step_dirname,
+    _verify,
+    checkpoint_digest,
+    list_checkpoints,
+    save_checkpoint,
+)
+from clar_rl.storage.manifest import read_manifest
+from clar_rl.storage.store import ForeignFolder, owned_dir
+
+__all__ = ["TRAVEL_KEY", "TRAVEL_DTYPES", "export_travel_checkpoint", "travel_record", "main"]
+
+#: The manifest entry that marks a travel checkpoint.
+TRAVEL_KEY = "travel"
+#: dtypes a travel checkpoint may store its trained weights in (by name, as ``--dtype`` takes them).
+TRAVEL_DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
+
+
+class _Weights(torch.nn.Module):
+    """A ready state dict dressed as a module: :func:`save_checkpoint` saves modules' state dicts,
+    and the exporter has tensors, not the model they came from."""
+
+    def __init__(self, state: Mapping[str, torch.Tensor]):
+        super().__init__()
+        self._weights = dict(state)
+
+    def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, torch.Tensor]:  # noqa: ARG002
+        return dict(self._weights)
+
+
+class _Stateful:
+    """A stored ``state_dict`` handed back to :func:`save_checkpoint` (scheduler state)."""
+
+    def __init__(self, state: Any):
+        self._state = state
+
+    def state_dict(self) -> Any:
+        return self._state
+
+
+def travel_record(path: str | os.PathLike) -> dict[str, Any] | None:
+    """The ``"travel"`` manifest entry of the checkpoint at ``path`` (a step dir, a checkpoint root
+    or a run dir, as :func:`clar_rl.storage.checkpoint.load_checkpoint` takes), or ``None`` for a full one."""
+    record = read_manifest(_resolve(path)).get(TRAVEL_KEY)
+    return dict(record) if isinstance(record, Mapping) else None
+
+
+def _dtype(dtype: torch.dtype | str) -> torch.dtype:
+    if isinstance(dtype, str) and dtype in TRAVEL_DTYPES:
+        return TRAVEL_DTYPES[dtype]
+    if isinstance(dtype, torch.dtype) and dtype in TRAVEL_DTYPES.values():
+        return dtype
+    raise ValueError(f"dtype must be one of {', '.join(TRAVEL_DTYPES)} (a name or the torch dtype); got {dtype!r}")
+
+
+def _trained_names(skeleton: Mapping[str, Any], source_travel: Mapping[str, Any] | None, names: Sequence[str]) -> set[str]:
+    """Model tensors the source optimizer trains (cast); the rest keep their dtype."""
+    if source_travel is not None:  # a travel checkpoint again: keep what it kept
+        kept = set(source_travel.get("kept", []))
+        return {n for n in names if n not in kept}
+    opt = skeleton.get("optimizer") or {}
+    listed = {n for g in opt.get("param_groups", []) if isinstance(g, Mapping) for n in g.get("param_names", []) or []}
+    trained = listed & set(names)
+    return trained if trained else set(names)  # an optimizer without param_names: cast every floating tensor
+
+
+def export_travel_checkpoint(
+    src: str | os.PathLike,
+    dst_root: str | os.PathLike,
+    *,
+    dtype: torch.dtype | str = torch.bfloat16,
+    max_shard_bytes: int = 15_000_000,
+) -> Path:
+    """Write the travel form of the checkpoint at ``src`` into the checkpoint root ``dst_root``.
+
+    Args:
+        src: a checkpoint written by :func:`save_checkpoint`: a ``step_*`` dir, a checkpoint root
+            or a run dir (its latest checkpoint). Every file's sha256 is verified first.
+        dst_root: checkpoint root that gets ``step_XXXXXX/`` (same step as the source) and
+            ``latest``; nothing else in it is touched. It may not be where the source lives.
+        dtype: what the trained weights are stored in (``torch.bfloat16``, ``float16``,
+            ``float32`` or their names). Floating tensors the optimizer does not train and integer
+            tensors keep their dtype.
+        max_shard_bytes: cap on each shard file (header included), as in :func:`save_checkpoint`.
+
+    Returns the new step directory. Raises :class:`CheckpointError` naming ``src`` when it is not
+    a (complete, intact) checkpoint, or when ``dst_root`` holds another checkpoint of the same step;
+    :class:`~clar_rl.storage.store.ForeignFolder` when ``dst_root`` holds anything but checkpoints.
+    """
+    dtype = _dtype(dtype)
+    path = _resolve(src)
+    manifest, index = _read_meta(path, verify=True)
+    _verify(path, manifest)
+    skeleton = json.loads((path / STATE_NAME).read_text())
+    step = int(skeleton["step"])
+    dst_root = Path(dst_root)
+    if (dst_root / _step_dirname(step)).resolve() == path.resolve():
+        raise CheckpointError(f"cannot export {path} into {dst_root}: the travel checkpoint would replace its source; "
+                              "choose another destination folder")
+    source = checkpoint_digest(path)
+    with owned_dir(dst_root, files=CHECKPOINT_FILES, kinds=[CHECKPOINT_KIND], what="checkpoint root",
+                   doing="write a travel checkpoint into it", purpose="writing a travel checkpoint into"):
+        existing = dst_root / _step_dirname(step)
+        if existing.exists():
+            try:
+                mine = (read_manifest(existing).get(TRAVEL_KEY) or {}).get("source_sha256") == source
+            except (OSError, ValueError, AttributeError):
+                mine = False
+            if not mine:
+                raise CheckpointError(f"{existing} holds another checkpoint of step {step} (not the export of {path}): "
+                                      "refusing to replace it. Export into another folder, or move it away yourself.")
+        return _export(path, manifest, index, skeleton, step, dst_root, dtype, max_shard_bytes, source)
+
+
+def _export(path: Path, manifest: Mapping[str, Any], index: Mapping[str, Any], skeleton: Mapping[str, Any], step: int,
+            dst_root: Path, dtype: torch.dtype, max_shard_bytes: int, source: str) -> Path:
+    others = [p.name for p in list_checkpoints(dst_root) if p.name != _step_dirname(step)]
+    if others:
+        warnings.warn(f"{dst_root} also holds checkpoints {others}: copy only {_step_dirname(step)} and latest if the "
+                      "channel is small", stacklevel=2)
+
+    groups = index["groups"]
+    model_entry = groups["model"]
+    state = _read_group(path, model_entry, "cpu")
+    source_travel = manifest.get(TRAVEL_KEY) if isinstance(manifest.get(TRAVEL_KEY), Mapping) else None
+    trained = _trained_names(skeleton, source_travel, list(state))
+    # Tied names share one tensor object (_read_group): cast each object once, so they stay tied.
+    cast_ids = {id(t) for n, t in state.items() if n in trained and t.is_floating_point()}
+    cast_cache: dict[int, torch.Tensor] = {}
+    out: dict[str, torch.Tensor] = {}
+    for name, t in state.items():
+        if id(t) in cast_ids:
+            out[name] = cast_cache.setdefault(id(t), t.to(dtype))
+        else:
+            out[name] = t
+    kept = sorted(n for n, t in state.items() if t.is_floating_point() and id(t) not in cast_ids)
+
+    state_tensors = _read_group(path, groups["state"], "cpu") if "state" in groups else {}
+    scheduler = skeleton.get("scheduler")
+    rng = _decode(skeleton.get("rng"), state_tensors)
+    record = {
+        "dtype": str(dtype).removeprefix("torch."),
+        "source_step": step,
+        "optimizer": "dropped",
+        "cast": sum(1 for n in out if id(state[n]) in cast_ids),
+        "kept": kept,
+        "source_code_version": manifest.get("code_version"),
+        "source_sha256": source,
+    }
+    carried = {k: v for k, v in manifest.items() if k not in _RESERVED_MANIFEST_KEYS and k != TRAVEL_KEY}
+    return save_checkpoint(
+        dst_root,
+        model=_Weights(out),
+        optimizer=None,
+        scheduler=_Stateful(_decode(scheduler, state_tensors)) if scheduler is not None else None,
+        step=step,
+        rng_state=rng if rng is not None else {},  # None would make save_checkpoint store the exporter's RNG
+        config=manifest.get("config"),
+        extra=_decode(skeleton.get("extra"), state_tensors),
+        max_shard_bytes=max_shard_bytes,
+        keep_last=None,  # never prune a destination folder the caller owns
+        exclude_prefixes=model_entry.get("excluded_prefixes", []),
+        seed=manifest.get("seed"),
+        manifest_extra={**carried, TRAVEL_KEY: record},
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m clar_rl.storage.checkpoint_travel",
+        description="Write the travel form of a checkpoint: trained weights in a small dtype, no optimizer state. "
+                    "Copy DST's contents to <run_dir>/checkpoints/ and resume=true continues the run "
+                    "(the LR is re-warmed over optim.rewarmup_steps).",
+    )
+    parser.add_argument("src", help="checkpoint step dir, checkpoint root or run dir (its latest checkpoint)")
+    parser.add_argument("dst", help="checkpoint root to write step_XXXXXX/ and latest into")
+    parser.add_argument("--dtype", default="bfloat16", choices=list(TRAVEL_DTYPES), help="dtype of the trained weights")
+    parser.add_argument("--max-shard-mb", type=float, default=15.0, help="cap on each shard file, in MB (10^6 bytes)")
+    args = parser.parse_args(argv)
+    if not args.max_shard_mb > 0:
+        parser.error(f"--max-shard-mb must be > 0; got {args.max_shard_mb}")
+    try:
+        out = export_travel_checkpoint(args.src, args.dst, dtype=args.dtype, max_shard_bytes=int(args.max_shard_mb * 1e6))
+    except (CheckpointError, ValueError, FileNotFoundError, ForeignFolder) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    files = sorted(p for p in out.iterdir() if p.is_file())
+    pointer = out.parent / "latest"
+    total = 0
+    for p in files + [pointer]:
+        size = p.stat().st_size
+        total += size
+        print(f"{size:>12,d}  {p}")
+    mf = travel_record(out)
+    print(f"{len(files) + 1} files, {total / 2**20:.1f} MiB ({total:,d} bytes); weights in {mf['dtype']}, "
+          f"step {mf['source_step']}, optimizer state dropped")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

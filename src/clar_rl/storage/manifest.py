@@ -1,0 +1,134 @@
+"""Small manifests that every artifact carries: format version, config, code version, seed, counts,
+checksums. Written as ``manifest.json`` beside (or inside) the artifact, as strict JSON
+(:func:`to_json`: no NaN or Infinity; every JSON record clar_rl writes goes through it)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import clar_rl
+
+MANIFEST_NAME = "manifest.json"
+
+
+def strict(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, +-Infinity, which strict JSON has no words for)
+    replaced by ``None``; mappings, lists and tuples walked."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict(v) for v in obj]
+    return obj
+
+
+def to_json(obj: Any, **kwargs: Any) -> str:
+    """``obj`` as strict JSON text (non-finite floats as ``null``; other objects by ``str``)."""
+    return json.dumps(strict(obj), allow_nan=False, default=str, **kwargs)
+
+
+def code_version() -> str:
+    """Package version plus the git commit of the checkout, when there is one."""
+    version = clar_rl.__version__
+    try:
+        here = Path(__file__).resolve().parent
+        sha = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+        if sha:
+            version += f"+g{sha}" + (".dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return version
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_manifest(
+    directory: str | os.PathLike,
+    *,
+    kind: str,
+    format_version: int,
+    config: Any = None,
+    seed: int | None = None,
+    counts: dict[str, int] | None = None,
+    files: list[str] | None = None,
+    extra: dict[str, Any] | None = None,
+    name: str = MANIFEST_NAME,
+) -> Path:
+    """Write ``directory/name`` atomically (tmp file + rename) so an interrupted write never leaves a
+    half manifest. ``files`` are paths relative to ``directory`` whose sha256 is recorded."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    if config is not None and not isinstance(config, (dict, list, str, int, float, bool)):
+        try:  # omegaconf DictConfig
+            from omegaconf import OmegaConf
+
+            config = OmegaConf.to_container(config, resolve=True)
+        except Exception:  # noqa: BLE001 - fall back to repr for anything else
+            config = repr(config)
+    data = {
+        "kind": kind,
+        "format_version": format_version,
+        "code_version": code_version(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "host": platform.node(),
+        "seed": seed,
+        "counts": counts or {},
+        "config": config,
+        "checksums": {f: sha256_file(directory / f) for f in (files or [])},
+    }
+    if extra:
+        data.update(extra)
+    tmp = directory / f".tmp-{name}-{os.getpid()}"  # clar_rl.storage.store's temp convention
+    tmp.write_text(to_json(data, indent=2, sort_keys=True))
+    os.replace(tmp, directory / name)
+    return directory / name
+
+
+def read_manifest(directory: str | os.PathLike, name: str = MANIFEST_NAME) -> dict[str, Any]:
+    """The manifest ``directory/name``. Raises ``FileNotFoundError`` when there is none, and
+    :class:`clar_rl.storage.store.CorruptArtifact` (a ``ValueError``) naming the file when it is not a
+    JSON object (truncated, edited, not a manifest)."""
+    from clar_rl.storage.store import CorruptArtifact
+
+    path = Path(directory) / name
+    if not path.exists():
+        raise FileNotFoundError(f"no manifest at {path}")
+    try:
+        data = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise CorruptArtifact(f"{path}: not a readable manifest ({err}); it was damaged after it was written. "
+                              "Rewrite the artifact it describes (rerun the command that made it).", path) from None
+    if not isinstance(data, dict):
+        raise CorruptArtifact(f"{path}: not a manifest (a JSON {type(data).__name__}, not an object)", path)
+    return data
+
+
+def verify_checksums(directory: str | os.PathLike, manifest: dict[str, Any] | None = None) -> list[str]:
+    """Return the files whose sha256 no longer matches the manifest (empty list = all good); a
+    listed name that leads outside ``directory`` raises :class:`clar_rl.storage.store.CorruptArtifact`."""
+    from clar_rl.storage.store import confined
+
+    directory = Path(directory)
+    manifest = manifest or read_manifest(directory)
+    return [f for f, digest in manifest.get("checksums", {}).items()
+            if sha256_file(confined(directory, f, what="the listed file")) != digest]

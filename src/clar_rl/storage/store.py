@@ -1,0 +1,779 @@
+"""The artifact store: how clar_rl writes, checks and reads what it keeps on disk.
+
+One implementation of each idea, shared by demo sets, feature caches and behaviour-cloning runs
+(the layer below everything that writes artifacts: it imports only :mod:`clar_rl.storage.manifest`):
+
+- **atomic writes**: a directory (or file) is written under ``.tmp-<name>-<pid>`` beside its final
+  name and renamed into place when complete (:func:`atomic_dir`, :func:`atomic_file`), so a kill at
+  any point leaves either the old artifact or nothing, never half of one; memory-mapped data is
+  written only into space reserved first (:func:`write_memmap`: a full disk is an error, not a
+  SIGBUS). Checkpoints
+  (:mod:`clar_rl.storage.checkpoint`) use the same ``.tmp-`` convention.
+- **checksums**: sha256 and size of every file, recorded when written and verified when read
+  (:func:`read_verified`, :func:`read_memmap_dir`): the size is checked before a byte is read, files
+  are opened read-only, and a loader never grows, truncates or rewrites a file. A mismatch raises
+  :class:`CorruptArtifact` naming the file and the command that redoes it.
+- **identity**: :func:`check_identity` compares what an artifact was made with against what is
+  asked for and raises ONE exception type, :class:`ArtifactMismatch` (the older names
+  ``DemoSetMismatch``, ``bc.ConfigMismatch`` and ``train.ConfigMismatchError`` are subclasses), naming
+  every differing field and the fix.
+- **one writer per folder**: :class:`FolderLock` (``fcntl.flock`` on ``<folder>/.lock``); a second
+  writer gets :class:`FolderLocked` naming the folder and the process that holds it. The lock dies
+  with its process (kill -9 included), so it never needs cleaning up.
+- **owned folders**: every writer writes only into an absent or empty folder, or one that holds
+  nothing (at any depth) but what it writes (:func:`check_owned_dir`, :func:`owned_dir`: checked,
+  locked, checked again), and :func:`clear_owned_dir` empties a folder only then; names recorded in
+  an artifact never lead outside it (:func:`confined`).
+- **one feature cache**: :class:`FeatureCache`, values computed once and kept keyed on everything
+  they depend on (a frozen encoder's features beside a demo set, a frozen teacher's outputs of a
+  pre-training set, a trained encoder's patch grouping); a damaged entry is recomputed with a
+  warning.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import fnmatch
+import hashlib
+import json
+import math
+import os
+import re
+import shutil
+import sys
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from clar_rl.storage.manifest import MANIFEST_NAME
+
+__all__ = [
+    "TMP_PREFIX",
+    "LOCK_NAME",
+    "ABSENT",
+    "ArtifactMismatch",
+    "CorruptArtifact",
+    "FolderLocked",
+    "ForeignFolder",
+    "Difference",
+    "tmp_path",
+    "is_tmp",
+    "remove_stale_tmp",
+    "atomic_dir",
+    "atomic_file",
+    "write_memmap",
+    "reserve_space",
+    "fsync_dir",
+    "file_record",
+    "file_records",
+    "read_verified",
+    "read_memmap_dir",
+    "flatten",
+    "differences",
+    "check_identity",
+    "FolderLock",
+    "confined",
+    "check_owned_dir",
+    "clear_owned_dir",
+    "owned_dir",
+    "identity_key",
+    "FeatureCache",
+]
+
+TMP_PREFIX = ".tmp-"
+LOCK_NAME = ".lock"
+#: how a field that one side lacks is shown
+ABSENT = "<absent>"
+
+
+# ----------------------------------------------------------------------------------------------
+# errors
+# ----------------------------------------------------------------------------------------------
+class ArtifactMismatch(ValueError):
+    """What is stored was made with other settings than what is asked for.
+
+    ``differences``: the :class:`Difference` of every field that is refused.
+    """
+
+    def __init__(self, message: str, differences: Sequence["Difference"] = ()):
+        super().__init__(message)
+        self.differences = list(differences)
+
+
+class CorruptArtifact(ValueError):
+    """A stored file is missing, truncated or changed since it was written (``path`` names it)."""
+
+    def __init__(self, message: str, path: str | os.PathLike | None = None):
+        super().__init__(message)
+        self.path = None if path is None else Path(path)
+
+
+class FolderLocked(RuntimeError):
+    """Another process is writing the folder (it holds the folder's lock)."""
+
+
+class ForeignFolder(FileExistsError):
+    """A folder holds things its would-be writer did not write (e.g. a data set): it is left alone."""
+
+
+# ----------------------------------------------------------------------------------------------
+# atomic writes: one temp convention
+# ----------------------------------------------------------------------------------------------
+def tmp_path(final: str | os.PathLike) -> Path:
+    """Where ``final`` is written before it is renamed into place: ``.tmp-<name>-<pid>`` beside it
+    (hidden, and unique per process, so two writers never share a temp)."""
+    final = Path(final)
+    return final.parent / f"{TMP_PREFIX}{final.name}-{os.getpid()}"
+
+
+def is_tmp(path: str | os.PathLike) -> bool:
+    return Path(path).name.startswith(TMP_PREFIX)
+
+
+def remove_stale_tmp(parent: str | os.PathLike, pattern: str = "*") -> list[Path]:
+    """Remove the temps under ``parent`` of final names matching ``pattern`` (interrupted writes).
+
+    Only call it while holding ``parent``'s :class:`FolderLock` (or its artifact's): a temp of a
+    live writer would be removed too."""
+    parent = Path(parent)
+    removed = []
+    if not parent.is_dir():
+        return removed
+    for p in parent.glob(f"{TMP_PREFIX}{pattern}"):
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Make a rename inside ``path`` durable (a no-op where the platform cannot fsync a folder)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def atomic_dir(final: str | os.PathLike) -> Iterator[Path]:
+    """Write a directory atomically: yields an empty temp directory; when the block ends without
+    an exception it is renamed to ``final`` (which must not exist: an artifact is never silently
+    replaced), else removed.
+
+    >>> with atomic_dir(root / "shard_00003") as tmp:   # doctest: +SKIP
+    ...     write_files(tmp)
+    """
+    final = Path(final)
+    if final.exists():
+        raise FileExistsError(f"{final} already exists: refusing to replace it")
+    tmp = tmp_path(final)
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        fsync_dir(tmp)
+        os.rename(tmp, final)  # fails (rather than replacing) if a writer made ``final`` meanwhile
+        fsync_dir(final.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+@contextmanager
+def atomic_file(final: str | os.PathLike) -> Iterator[Path]:
+    """Write a file atomically: yields a temp path to write; renamed over ``final`` on success."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path(final)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_memmap(td: Any, folder: str | os.PathLike) -> None:
+    """``td.memmap_(folder)`` (the same files), with the disk space of every file reserved before a
+    byte is written through the memory map: a full disk is then an ``OSError`` (ENOSPC) naming the
+    file, never a SIGBUS that kills the process without a word."""
+    folder = Path(folder)
+    mm = td.memmap_like(folder)  # meta.json and files of the right sizes (sparse)
+    for path in sorted(folder.rglob("*.memmap")):
+        reserve_space(path)
+    mm.update_(td)
+
+
+def reserve_space(path: str | os.PathLike) -> None:
+    """Allocate the blocks of ``path`` for its whole size (``posix_fallocate``); raises ``OSError``
+    (ENOSPC) naming the file and what it needs when the disk cannot hold it."""
+    size = os.path.getsize(path)
+    if size == 0:
+        return
+    fd = os.open(path, os.O_RDWR)
+    try:
+        os.posix_fallocate(fd, 0, size)
+    except OSError as err:
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise OSError(err.errno, f"no space left on the device for {path} ({size} bytes): free some space and run "
+                                     "the same command again (it resumes where it stopped)") from None
+        if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):  # a file system without fallocate: written as before
+            raise
+    finally:
+        os.close(fd)
+
+
+# ----------------------------------------------------------------------------------------------
+# checksums
+# ----------------------------------------------------------------------------------------------
+def file_record(path: str | os.PathLike, chunk: int = 1 << 20) -> dict[str, Any]:
+    """``{"sha256": hex, "bytes": size}`` of one file."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+            size += len(block)
+    return {"sha256": h.hexdigest(), "bytes": size}
+
+
+def file_records(directory: str | os.PathLike, files: Iterable[str]) -> dict[str, dict[str, Any]]:
+    """:func:`file_record` of ``files`` (paths relative to ``directory``), by relative path."""
+    directory = Path(directory)
+    return {f: file_record(directory / f) for f in sorted(files)}
+
+
+def _corrupt(path: Path, problem: str, redo: str) -> CorruptArtifact:
+    return CorruptArtifact(f"{path}: {problem}. {redo}".rstrip(), path)
+
+
+def read_verified(path: str | os.PathLike, *, size: int | None = None, sha256: str | None = None,
+                  redo: str = "") -> bytearray:
+    """The bytes of ``path``, after checking its size (before reading) and its sha256 (when given).
+
+    Opened read-only; raises :class:`CorruptArtifact` (message: the file, what is wrong, ``redo``)."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise _corrupt(path, "the file is missing", redo) from None
+    if size is not None and st.st_size != size:
+        what = "truncated" if st.st_size < size else "longer than written"
+        raise _corrupt(path, f"{what}: {st.st_size} bytes on disk, {size} expected", redo)
+    buf = bytearray(st.st_size)
+    with open(path, "rb") as f:
+        n = f.readinto(buf)
+    if n != st.st_size:
+        raise _corrupt(path, f"read {n} of {st.st_size} bytes", redo)
+    if sha256 is not None and hashlib.sha256(buf).hexdigest() != sha256:
+        raise _corrupt(path, "its sha256 differs from the one recorded when it was written (changed on disk)", redo)
+    return buf
+
+
+def _torch_dtype(name: str) -> torch.dtype:
+    dtype = getattr(torch, str(name).removeprefix("torch."), None)
+    if not isinstance(dtype, torch.dtype):
+        raise ValueError(f"unknown dtype {name!r}")
+    return dtype
+
+
+def read_memmap_dir(directory: str | os.PathLike, *, records: Mapping[str, Mapping[str, Any]] | None = None,
+                    prefix: str = "", redo: str = "") -> tuple[Any, dict[str, str]]:
+    """Read a ``TensorDict.memmap_`` directory (``meta.json`` + ``<key>.memmap`` per tensor) into memory.
+
+    Unlike ``TensorDict.load_memmap`` (which maps files read-write and, for a short file, grows it
+    back with zeros), every file is opened read-only and checked before it is used: its size against
+    the shape and dtype in ``meta.json`` (and ``records``), its sha256 against ``records`` when given
+    (``{relative path: {"sha256", "bytes"}}``, paths as ``prefix + name``).
+
+    Returns ``(tensordict, {relative path: sha256})`` of the files read. Raises
+    :class:`CorruptArtifact` (names the file and ``redo``).
+    """
+    from tensordict import TensorDict
+
+    directory = Path(directory)
+    records = records or {}
+    digests: dict[str, str] = {}
+
+    def rec(name: str) -> Mapping[str, Any]:
+        return records.get(prefix + name, {})
+
+    meta_path = directory / "meta.json"
+    raw = read_verified(meta_path, size=rec("meta.json").get("bytes"), sha256=rec("meta.json").get("sha256"), redo=redo)
+    digests[prefix + "meta.json"] = hashlib.sha256(raw).hexdigest()
+    try:
+        meta = json.loads(bytes(raw).decode())
+        batch = [int(s) for s in meta["shape"]]
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as err:
+        raise _corrupt(meta_path, f"not a readable tensordict memmap description ({err})", redo) from None
+    tensors = {}
+    for key, leaf in meta.items():
+        if not isinstance(leaf, dict) or "dtype" not in leaf:
+            continue
+        path = directory / f"{key}.memmap"
+        try:
+            dtype = _torch_dtype(leaf["dtype"])
+            shape = [int(s) for s in leaf["shape"]]
+        except (ValueError, KeyError, TypeError) as err:
+            raise _corrupt(meta_path, f"entry {key!r} is not readable ({err})", redo) from None
+        expected = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+        r = rec(path.name)
+        if r.get("bytes") not in (None, expected):
+            raise _corrupt(meta_path, f"entry {key!r} describes {expected} bytes, {r['bytes']} were written", redo)
+        buf = read_verified(path, size=expected, sha256=r.get("sha256"), redo=redo)
+        digests[prefix + path.name] = r.get("sha256") or hashlib.sha256(buf).hexdigest()
+        t = torch.frombuffer(buf, dtype=dtype) if expected else torch.empty(0, dtype=dtype)
+        tensors[key] = t.reshape(shape)
+    missing = sorted(set(records) - set(digests) - {prefix + MANIFEST_NAME})
+    missing = [m for m in missing if m.startswith(prefix) and "/" not in m[len(prefix):]]
+    if missing:
+        raise _corrupt(directory, f"files recorded when it was written are not described by meta.json: {missing}", redo)
+    try:
+        td = TensorDict(tensors, batch_size=batch)
+    except RuntimeError as err:
+        raise _corrupt(meta_path, f"shapes do not fit the batch {batch} ({err})", redo) from None
+    return td, digests
+
+
+# ----------------------------------------------------------------------------------------------
+# identity: one check
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Difference:
+    """One field that differs: its dotted name and both values (:data:`ABSENT` where missing)."""
+
+    field: str
+    stored: Any
+    requested: Any
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}, "c": (2,)} -> {"a.b": 1, "c": [2]}`` (an empty nested mapping stays a leaf)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, Mapping) and v:
+            out.update(flatten(v, name + "."))
+        else:
+            out[name] = list(v) if isinstance(v, tuple) else (dict(v) if isinstance(v, Mapping) else v)
+    return out
+
+
+def _under(name: str, prefixes: Iterable[str]) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+def differences(stored: Mapping[str, Any], requested: Mapping[str, Any], *, fields: Iterable[str] | None = None,
+                ignore: Iterable[str] = (), legacy: Mapping[str, Any] | None = None) -> list[Difference]:
+    """Every leaf (dotted names) that differs between ``stored`` and ``requested``.
+
+    Args:
+        fields: compare only these (dotted names or prefixes); default every field of either side.
+        ignore: skip fields equal to or under these.
+        legacy: the value a stored artifact older than a field has for it (e.g. ``{"backend": "cpu"}``).
+    """
+    a = flatten(stored)
+    # a legacy value stands in for a field the stored side lacks entirely: not for one it stores as
+    # a mapping (whose leaves flatten to ``field.sub``), else the legacy leaf would shadow them
+    a.update({k: v for k, v in flatten(dict(legacy or {})).items()
+              if k not in a and not any(name.startswith(k + ".") for name in a)})
+    b = flatten(requested)
+    ignore = tuple(ignore)
+    names = sorted(set(a) | set(b))
+    if fields is not None:
+        fields = tuple(fields)
+        names = [n for n in names if _under(n, fields)]
+    out = []
+    for name in names:
+        if _under(name, ignore):
+            continue
+        va, vb = a.get(name, ABSENT), b.get(name, ABSENT)
+        if va != vb:
+            out.append(Difference(name, va, vb))
+    return out
+
+
+def check_identity(
+    stored: Mapping[str, Any],
+    requested: Mapping[str, Any],
+    *,
+    what: str,
+    fix: str = "",
+    allow: Iterable[str] = (),
+    never: Iterable[str] = (),
+    never_fix: str = "Fields under {never} cannot be changed.",
+    fields: Iterable[str] | None = None,
+    ignore: Iterable[str] = (),
+    legacy: Mapping[str, Any] | None = None,
+    line: str = "{field}: stored {stored!r}, requested {requested!r}",
+    head: str = ": ",
+    join: str = "; ",
+    tail: str = ". ",
+    hints: Sequence[str] = (),
+    error: type[ArtifactMismatch] = ArtifactMismatch,
+) -> list[Difference]:
+    """Refuse ``requested`` when it differs from ``stored``, naming every field and the fix.
+
+    A differing field is accepted when it is equal to or under an entry of ``allow`` (a deliberate,
+    recorded change, e.g. ``resume_allow_changes=[epochs]``), unless it is under ``never`` (e.g. the
+    model's shape: the stored weights would not fit). Returns the accepted differences; raises
+    ``error`` (an :class:`ArtifactMismatch`) for the others, with the message
+    ``what + head + join(lines) + tail + hints + fix`` where ``fix`` may name the refused fields
+    that could be allowed as ``{fields}`` (comma-separated) and ``never_fix`` the ``{never}`` list.
+    """
+    allow, never = tuple(allow), tuple(never)
+    diffs = differences(stored, requested, fields=fields, ignore=ignore, legacy=legacy)
+    refused = [d for d in diffs if not _under(d.field, allow) or _under(d.field, never)]
+    if not refused:
+        return diffs
+    lines = join.join(line.format(field=d.field, stored=d.stored, requested=d.requested) for d in refused)
+    advice = list(hints)
+    allowable = [d.field for d in refused if not _under(d.field, never)]
+    if allowable and fix:
+        advice.append(fix.format(fields=",".join(allowable)))
+    if len(allowable) < len(refused) and never_fix:
+        advice.append(never_fix.format(never=list(never)))
+    raise error(f"{what}{head}{lines}{tail}{' '.join(advice)}".rstrip(), refused)
+
+
+# ----------------------------------------------------------------------------------------------
+# one writer per folder
+# ----------------------------------------------------------------------------------------------
+_HELD: dict[str, list[Any]] = {}  # realpath -> [fd, depth]: re-entrant within a process
+
+
+class FolderLock:
+    """Exclusive lock of an output folder for the life of a ``with`` block (``fcntl.flock`` on
+    ``<folder>/.lock``; the folder is created). Re-entrant within one process; a second process
+    gets :class:`FolderLocked` at once (no waiting) naming the folder and the holder.
+
+    The kernel releases the lock when its process dies, so a killed writer never leaves the folder
+    locked; the lock file itself stays (removing it would race with a new writer)."""
+
+    def __init__(self, folder: str | os.PathLike, *, purpose: str = "writing"):
+        self.folder = Path(folder)
+        self.purpose = purpose
+        self._key: str | None = None
+
+    def __enter__(self) -> "FolderLock":
+        self.folder.mkdir(parents=True, exist_ok=True)
+        key = os.path.realpath(self.folder)
+        if key in _HELD:
+            _HELD[key][1] += 1
+            self._key = key
+            return self
+        path = self.folder / LOCK_NAME
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            holder = ""
+            try:
+                holder = os.pread(fd, 4096, 0).decode(errors="replace").strip()
+            except OSError:
+                pass
+            os.close(fd)
+            if err.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise
+            raise FolderLocked(
+                f"{self.folder} is locked by another process ({holder or 'holder unknown'}; lock file {path}): "
+                f"only one process may be {self.purpose} it at a time. Wait for that process to finish, or use "
+                "another folder."
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()}: {' '.join(sys.argv)[:300]}\n".encode(), 0)
+        _HELD[key] = [fd, 1]
+        self._key = key
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        entry = _HELD.get(self._key or "")
+        if entry is None:
+            return
+        entry[1] -= 1
+        if entry[1] == 0:
+            del _HELD[self._key]
+            fcntl.flock(entry[0], fcntl.LOCK_UN)
+            os.close(entry[0])
+        self._key = None
+
+
+# ----------------------------------------------------------------------------------------------
+# owned folders
+# ----------------------------------------------------------------------------------------------
+def confined(base: str | os.PathLike, rel: str, *, what: str = "a file") -> Path:
+    """``base / rel`` when ``rel`` (a name read from a manifest, index or pointer) is a relative
+    path that stays inside ``base``; else :class:`CorruptArtifact` naming it. The one check that
+    what an artifact lists never reaches outside it (``../x``, ``/etc/x``, a link out)."""
+    base = Path(base)
+    p = Path(str(rel))
+    inside = bool(str(rel)) and not p.is_absolute() and ".." not in p.parts
+    if inside:
+        real_base = os.path.realpath(base)
+        real = os.path.realpath(base / p)
+        inside = real == real_base or real.startswith(real_base.rstrip(os.sep) + os.sep)
+    if not inside:
+        raise CorruptArtifact(f"{base}: {what} {str(rel)!r} lies outside it (a name recorded in an artifact must be "
+                              "a path inside it): refusing to follow it", base)
+    return base / p
+
+
+def _kind_of(path: Path) -> str:
+    try:
+        return str(json.loads(path.read_text()).get("kind"))
+    except (OSError, ValueError, AttributeError):
+        return "<unreadable>"
+
+
+def _walk_files(folder: Path) -> Iterator[Path]:
+    """Every file (and link) in or under ``folder``, temps of interrupted writes and its lock left
+    out; links to folders are yielded, never followed."""
+    for root, dirs, files in os.walk(folder):
+        here = Path(root)
+        for d in list(dirs):
+            if d.startswith(TMP_PREFIX):
+                dirs.remove(d)
+            elif (here / d).is_symlink():
+                dirs.remove(d)
+                yield here / d
+        for f in files:
+            if f.startswith(TMP_PREFIX) or f == LOCK_NAME:  # temps, and the locks of writers inside (an evaluation)
+                continue
+            yield here / f
+
+
+def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: Iterable[str], what: str,
+                    marker: str | Any = None, keep: Iterable[str | os.PathLike] = (),
+                    doing: str = "write into it") -> bool:
+    """Whether ``folder`` holds any file (its lock and temps aside), after checking that all it
+    holds, at any depth, is what a ``what`` writes; else :class:`ForeignFolder` naming what is not.
+
+    The one ownership check of every writer (runs, evaluations, demo and pre-training sets, travel
+    checkpoints): a writer writes only into an absent or empty folder or one it owns, and replaces
+    only what it wrote.
+
+    Args:
+        files: glob patterns (``fnmatch``: ``*`` also matches ``/``) of the paths relative to
+            ``folder`` that the writer makes, e.g. ``checkpoints/step_*/index.json``.
+        kinds: the ``manifest.json`` kinds it writes; a readable manifest of another kind anywhere
+            inside (a data set) makes the folder foreign. An unreadable one at a path the writer
+            makes is its own damaged file (its reader says so), not another artifact.
+        marker: what a folder of the writer holds: a file name (a manifest of one of ``kinds``)
+            or ``marker(folder) -> bool``; a folder holding visible files but not the marker is
+            foreign (a user's ``eval.json`` is never taken for the evaluation's; hidden files, e.g.
+            a recipe's ``.hydra_run/`` log, need no marker). ``None``: the files decide.
+        keep: paths that must survive (e.g. a demo folder): ``folder`` being or containing one of
+            them is foreign.
+        doing: for the message (``refusing to <doing>``).
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        return False
+    if not folder.is_dir():
+        raise ForeignFolder(f"{folder} is a file, not a folder: refusing to {doing}. Choose another folder.")
+    patterns = list(files)
+    kinds = set(kinds)
+    real = Path(os.path.realpath(folder))
+    inside = [Path(k) for k in keep if Path(os.path.realpath(k)) == real or real in Path(os.path.realpath(k)).parents]
+    held = sorted(p.relative_to(folder).as_posix() for p in _walk_files(folder))
+    if not held and not inside:
+        return False  # nothing but empty folders
+    links = {h for h in held if (folder / h).is_symlink()}
+    owned = re.compile("|".join(f"(?:{fnmatch.translate(pat)})" for pat in patterns) or "(?!)")
+    foreign = [h for h in held if h in links or not owned.match(h)]
+    data = {h: k for h in held if h not in links and (folder / h).name == MANIFEST_NAME
+            and (k := _kind_of(folder / h)) not in kinds and k != "<unreadable>"}
+    unmarked = False
+    if marker is not None and any(not h.startswith(".") for h in held):  # hidden ones (a recipe's log) need no marker
+        if callable(marker):
+            unmarked = not marker(folder)
+        else:
+            unmarked = not ((folder / marker).is_file() and _kind_of(folder / marker) in kinds)
+    if not (inside or foreign or data or unmarked):
+        return True
+    parts = []
+    if inside:
+        parts.append(f"it is or contains {', '.join(map(str, inside))}")
+    if data:
+        parts.append("it holds other artifacts, e.g. a data set (" + ", ".join(f"{p}: {k}" for p, k in sorted(data.items())[:4])
+                     + ")")
+    if unmarked:
+        top = sorted({h.split("/", 1)[0] for h in held})
+        name = marker if isinstance(marker, str) else "its record"
+        parts.append(f"it is not empty ({', '.join(top[:5])}{', ...' if len(top) > 5 else ''}) and holds no {what} "
+                     f"({name})")
+    foreign = [f for f in foreign if f not in data]
+    if foreign and not unmarked:
+        parts.append(f"it holds files a {what} does not write ({', '.join(foreign[:6])}"
+                     f"{', ...' if len(foreign) > 6 else ''})")
+    raise ForeignFolder(f"{folder}: refusing to {doing}: " + "; ".join(parts) + ". Choose another folder, or move "
+                        "those files away yourself.")
+
+
+def clear_owned_dir(folder: str | os.PathLike, *, spare: Iterable[str] = (), **check: Any) -> None:
+    """Empty ``folder`` (a writer starting afresh) only if all it holds is what its writer writes
+    (:func:`check_owned_dir`, same arguments), else :class:`ForeignFolder` and nothing is deleted.
+    The folder itself and its lock stay (a link stays a link: what it points at is emptied), so
+    the writer holding the lock keeps holding it; call it with the lock held. ``spare``: top-level
+    names left as they are (e.g. the running recipe's own log folder)."""
+    folder = Path(folder)
+    if not check_owned_dir(folder, **{"doing": "delete it", **check}):
+        return
+    spare = {LOCK_NAME, *spare}
+    for p in folder.iterdir():
+        if p.name in spare:
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+@contextmanager
+def owned_dir(folder: str | os.PathLike, *, purpose: str, **check: Any) -> Iterator[Path]:
+    """The folder a writer writes, for the life of a ``with`` block: checked
+    (:func:`check_owned_dir`, same arguments) before anything is created, then locked
+    (:class:`FolderLock`: one writer at a time) and checked again under the lock."""
+    folder = Path(folder)
+    check_owned_dir(folder, **check)
+    with FolderLock(folder, purpose=purpose):
+        check_owned_dir(folder, **check)
+        yield folder
+
+
+# ----------------------------------------------------------------------------------------------
+# one feature cache
+# ----------------------------------------------------------------------------------------------
+def identity_key(identity: Mapping[str, Any]) -> str:
+    """Short stable hash (16 hex digits) of an identity dict (keys sorted, JSON)."""
+    return hashlib.sha256(json.dumps(dict(identity), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class FeatureCache:
+    """Values computed once from their inputs and kept on disk, keyed on everything they depend on.
+
+    Entry ``<root>/<prefix><key>/`` (``key = identity_key(identity)``): ``data/``, a
+    ``TensorDict.memmap_`` directory, and ``manifest.json`` (kind, the identity, sha256 and size of
+    every file). An entry is written under a temp name and renamed when complete
+    (:func:`atomic_dir`), so a half-written one never exists; it is verified whenever it is read
+    (sizes, then sha256; read-only), and an entry that does not verify, or that ``check`` refuses,
+    is recomputed with a ``RuntimeWarning`` naming it (never trusted, never an error). Where the
+    root cannot be written (a read-only data set) the values are computed every time.
+
+    Args:
+        root: the folder of the entries.
+        kind: the manifests' ``kind`` (what the values are).
+        prefix: of the entry names.
+        format_version: stored in the manifests; part of the key.
+
+    Usage::
+
+        cache = FeatureCache(demos / "reach" / "features", kind="clar_rl.bc_features")
+        td = cache.get(identity, lambda d: TensorDict({"feature": f()}, [M]).memmap_(d))
+    """
+
+    def __init__(self, root: str | os.PathLike, *, kind: str, prefix: str = "", format_version: int = 1):
+        self.root, self.kind, self.prefix, self.format_version = Path(root), kind, prefix, int(format_version)
+
+    def key(self, identity: Mapping[str, Any]) -> str:
+        return identity_key({**identity, "format_version": self.format_version})
+
+    def entry(self, identity: Mapping[str, Any]) -> Path:
+        """The entry folder of ``identity`` (whether or not it exists)."""
+        return self.root / f"{self.prefix}{self.key(identity)}"
+
+    def load(self, identity: Mapping[str, Any], *, check: Any = None, mmap: bool = False) -> Any:
+        """The stored values of ``identity`` (a TensorDict), or ``None`` when there are none, or
+        (with a warning) when they do not verify or ``check(values)`` raises.
+
+        ``mmap``: memory-map the verified files (large values) instead of reading them into memory."""
+        entry = self.entry(identity)
+        if not (entry / MANIFEST_NAME).exists():
+            return None
+        try:
+            from clar_rl.storage.manifest import read_manifest
+
+            m = read_manifest(entry)
+            if m.get("kind") != self.kind or m.get("key") != self.key(identity):
+                raise CorruptArtifact(f"{entry}: holds {m.get('kind')!r} key {m.get('key')!r}, not this entry", entry)
+            sizes = m.get("bytes", {})
+            records = {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in m.get("checksums", {}).items()}
+            if mmap:
+                from tensordict import TensorDict
+
+                for f, r in records.items():  # streamed: never the whole of a large file in memory
+                    if file_record(entry / f) != r:
+                        raise _corrupt(entry / f, "its size or sha256 differs from the ones recorded when it was written", "")
+                values = TensorDict.load_memmap(entry / "data")
+            else:
+                values, _ = read_memmap_dir(entry / "data", records=records, prefix="data/")
+            if check is not None:
+                check(values)
+            return values
+        except Exception as err:  # noqa: BLE001 - a bad cache of any kind is recomputed, never trusted
+            import warnings
+
+            warnings.warn(f"feature cache {entry} is unusable ({type(err).__name__}: {err}); recomputing it",
+                          RuntimeWarning, stacklevel=3)
+            return None
+
+    def get(self, identity: Mapping[str, Any], compute: Any, *, check: Any = None, mmap: bool = False,
+            config: Any = None, force: bool = False) -> Any:
+        """The values of ``identity``: loaded (:meth:`load`) or computed and stored.
+
+        ``compute(folder)`` writes them into the empty ``folder`` as a tensordict memmap
+        (``td.memmap_(folder)``, or ``make_memmap`` piece by piece for values larger than memory)
+        and may return counts for the manifest. ``config``: recorded in the manifest as it is.
+        ``force``: recompute even when a valid entry exists."""
+        if not force and (found := self.load(identity, check=check, mmap=mmap)) is not None:
+            return found
+        entry = self.entry(identity)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            writable = os.access(self.root, os.W_OK)
+        except OSError:
+            writable = False
+        if not writable:  # a read-only data set: compute into a temp folder, every time
+            import tempfile
+
+            with tempfile.TemporaryDirectory() as d:
+                compute(Path(d) / "data")
+                return read_memmap_dir(Path(d) / "data")[0]
+        if entry.exists():  # unusable (warned) or forced: replaced whole
+            shutil.rmtree(entry)
+        try:
+            with atomic_dir(entry) as tmp:
+                counts = compute(tmp / "data")
+                files = sorted(p.relative_to(tmp).as_posix() for p in (tmp / "data").rglob("*") if p.is_file())
+                recs = file_records(tmp, files)
+                from clar_rl.storage.manifest import write_manifest
+
+                write_manifest(tmp, kind=self.kind, format_version=self.format_version, config=config,
+                               counts=dict(counts or {}),
+                               extra={"key": self.key(identity), "identity": dict(identity),
+                                      "checksums": {f: r["sha256"] for f, r in recs.items()},
+                                      "bytes": {f: r["bytes"] for f, r in recs.items()}})
+        except OSError:
+            if not (entry / MANIFEST_NAME).exists():
+                raise
+            # another process stored the same entry meanwhile (the rename found it): read theirs
+        values = self.load(identity, check=check, mmap=mmap)
+        if values is None:
+            raise CorruptArtifact(f"{entry}: the feature cache just written does not read back", entry)
+        return values

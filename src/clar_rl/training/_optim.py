@@ -1,0 +1,133 @@
+"""The optimizer and learning-rate schedule of the training loop (:mod:`clar_rl.training`).
+
+AdamW without weight decay on biases, norms, positional embeddings, tokens and the contrastive
+``logit_scale``; linear warm-up then cosine decay, stepped once per optimizer step (Point-MAE's
+recipe, per step instead of per epoch).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import nn
+
+__all__ = [
+    "NO_DECAY_PATTERNS", "split_weight_decay_params", "build_optimizer", "cosine_warmup_factor",
+    "cosine_with_warmup"
+]
+
+
+#: A parameter whose dotted name has a component containing one of these is not weight-decayed.
+#: Positional embeddings include the weights of Point-MAE's pos-embedding MLP (a module called
+#: ``pos_embed``): decaying them pulls the centre encoding towards zero, which only hurts.
+NO_DECAY_PATTERNS: tuple[str, ...] = (
+    "pos_embed",
+    "pos_emb",
+    "positional_embedding",
+    "cls_pos",
+    "cls_token",
+    "mask_token",
+    "logit_scale",
+)
+
+_NORM_TYPES: tuple[type, ...] = (
+    nn.modules.batchnorm._NormBase,
+    nn.LayerNorm,
+    nn.GroupNorm,
+    nn.LocalResponseNorm,
+    nn.RMSNorm,
+)
+
+
+def split_weight_decay_params(
+    model: nn.Module, no_decay_patterns: Sequence[str] = NO_DECAY_PATTERNS
+) -> tuple[list[tuple[str, nn.Parameter]], list[tuple[str, nn.Parameter]]]:
+    """(decay, no_decay) lists of ``(name, parameter)`` over the trainable parameters.
+
+    No decay: parameters of normalisation modules, biases, anything with fewer than 2 dimensions
+    (norm gains, scalars such as ``logit_scale``), and names matching ``no_decay_patterns``.
+    Frozen parameters (``requires_grad=False``, e.g. a frozen teacher) are left out entirely."""
+    norm_params = {
+        id(p) for m in model.modules() if isinstance(m, _NORM_TYPES) for p in m.parameters(recurse=False)
+    }
+    decay: list[tuple[str, nn.Parameter]] = []
+    no_decay: list[tuple[str, nn.Parameter]] = []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        parts = name.split(".")
+        skip = (
+            id(p) in norm_params
+            or parts[-1] == "bias"
+            or p.ndim < 2
+            or any(pat in part for part in parts for pat in no_decay_patterns)
+        )
+        (no_decay if skip else decay).append((name, p))
+    return decay, no_decay
+
+
+def build_optimizer(
+    model: nn.Module,
+    lr: float,
+    weight_decay: float,
+    betas: Sequence[float] = (0.9, 0.999),
+    *,
+    eps: float = 1e-8,
+    no_decay_patterns: Sequence[str] = NO_DECAY_PATTERNS,
+    fused: bool | None = None,
+) -> torch.optim.AdamW:
+    """AdamW with two param groups, ``"decay"`` (``weight_decay``) and ``"no_decay"`` (0), see
+    :func:`split_weight_decay_params`. Groups carry ``group_name`` and ``param_names`` so a
+    checkpoint says which tensor each optimizer slot belongs to.
+
+    ``fused``: None picks the fused CUDA kernel when every parameter is on CUDA (one launch per
+    step instead of torch's default multi-tensor "foreach" path: the pre-training step is launch
+    bound there, ``bench/pretrain.py``) and torch's own default otherwise (CPU unchanged)."""
+    decay, no_decay = split_weight_decay_params(model, no_decay_patterns)
+    groups = []
+    for group_name, items, wd in (("decay", decay, weight_decay), ("no_decay", no_decay, 0.0)):
+        if items:
+            groups.append(
+                {
+                    "params": [p for _, p in items],
+                    "param_names": [n for n, _ in items],
+                    "weight_decay": wd,
+                    "group_name": group_name,
+                }
+            )
+    if not groups:
+        raise ValueError("model has no trainable parameters")
+    if fused is None and all(p.is_cuda for _, p in decay + no_decay):
+        fused = True
+    return torch.optim.AdamW(groups, lr=lr, betas=tuple(betas), eps=eps, fused=fused)
+
+
+def cosine_warmup_factor(step: int, warmup_steps: int, total_steps: int, min_lr_ratio: float = 0.0) -> float:
+    """LR multiplier used for optimizer step ``step`` (0-based):
+
+    - ``step < warmup_steps``: ``(step + 1) / warmup_steps`` (never 0, so the first step learns);
+    - ``warmup_steps <= step <= total_steps``:
+      ``min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + cos(pi * (step - warmup_steps) / max(1, total_steps - warmup_steps)))``;
+    - afterwards: ``min_lr_ratio``.
+    """
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+    return min_lr_ratio + (1.0 - min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def cosine_with_warmup(
+    optimizer: torch.optim.Optimizer, warmup_steps: int, total_steps: int, min_lr_ratio: float = 0.0
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """``LambdaLR`` over :func:`cosine_warmup_factor`. The lambda is a plain closure on purpose:
+    ``LambdaLR.state_dict`` does not store plain functions, so a resumed run keeps the schedule
+    of its own config (only ``last_epoch`` comes from the checkpoint)."""
+    if warmup_steps < 0 or total_steps < 1:
+        raise ValueError(f"need warmup_steps >= 0 and total_steps >= 1, got {warmup_steps}, {total_steps}")
+
+    def factor(step: int) -> float:
+        return cosine_warmup_factor(step, warmup_steps, total_steps, min_lr_ratio)
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)

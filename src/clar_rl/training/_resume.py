@@ -1,0 +1,58 @@
+"""Resuming a training run: the run's config against the one its checkpoint was trained with
+(:func:`check_resume_config`, on the one identity check :func:`clar_rl.storage.store.check_identity`).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Iterable, Mapping
+
+from clar_rl.storage.store import ArtifactMismatch, check_identity, differences
+
+__all__ = ["ConfigMismatchError", "config_differences", "check_resume_config"]
+
+
+class ConfigMismatchError(ArtifactMismatch):
+    """A resumed run's config differs from the config its checkpoint was trained with."""
+
+
+def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any], *, ignore: Iterable[str] = ()) -> list[tuple[str, Any, Any]]:
+    """``[(dotted field, saved value, current value)]`` for every leaf that differs (a field only
+    one side has shows ``"<absent>"`` on the other), skipping fields equal to or under ``ignore``
+    (:func:`clar_rl.storage.store.differences`)."""
+    return [(d.field, d.stored, d.requested) for d in differences(saved, current, ignore=ignore)]
+
+
+def check_resume_config(
+    saved: Mapping[str, Any] | None,
+    current: Mapping[str, Any],
+    *,
+    allow: Iterable[str] = (),
+    ignore: Iterable[str] = (),
+    never_allow: Iterable[str] = (),
+    checkpoint: str | os.PathLike | None = None,
+    allow_option: str = "resume_allow_changes",
+    legacy: Mapping[str, Any] | None = None,
+) -> list[tuple[str, Any, Any]]:
+    """Refuse to resume when ``current`` differs from ``saved`` (the checkpoint's config).
+
+    Raises :class:`ConfigMismatchError` naming every differing field with both values, unless the
+    field is equal to or under an entry of ``allow`` (an explicit, recorded choice: e.g. a longer
+    ``optim.total_steps``). Fields under ``never_allow`` (e.g. ``model``: the weights would not
+    fit) are refused even when allowed. ``legacy``: the values a checkpoint's config written
+    before a field existed stands for (nested like the config). Returns the allowed differences. The one identity check:
+    :func:`clar_rl.storage.store.check_identity`."""
+    where = f" {checkpoint}" if checkpoint else ""
+    if saved is None:
+        raise ConfigMismatchError(f"cannot resume from checkpoint{where}: it records no run config to compare with")
+    preset = [d for d in differences(saved, current, ignore=ignore, legacy=legacy) if d.field == "model.preset"]
+    hints = [f"The checkpoint was trained with model preset {preset[0].stored!r}: resume with model={preset[0].stored}."] if preset else []
+    accepted = check_identity(
+        saved, current, ignore=ignore, allow=allow, never=never_allow, hints=hints, error=ConfigMismatchError, legacy=legacy,
+        what=f"cannot resume from checkpoint{where}: this run's config differs from the one it was trained with",
+        line="  {field}: checkpoint has {stored!r}, this run has {requested!r}", head=":\n", join="\n", tail="\n",
+        fix="Resume with the checkpoint's values (the same overrides as the first run), use a new run_dir, or "
+            f"accept the change on purpose with {allow_option}=[{{fields}}].",
+        never_fix="Fields under {never} cannot be changed on resume (the checkpoint's weights would not fit).",
+    )
+    return [(d.field, d.stored, d.requested) for d in accepted]

@@ -1,0 +1,146 @@
+"""Batches for the training loop (:mod:`clar_rl.training`): a resumable, rank-sharded sampler and
+the reading and moving of batches.
+
+:class:`ResumableSampler` draws epoch-seeded permutations sharded by DDP rank with state
+``(epoch, position)``, so a resumed run draws exactly the batches the uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+__all__ = ["ResumableSampler", "fetch_batch", "to_device"]
+
+
+class ResumableSampler:
+    """Infinite stream of index batches: one seeded permutation per epoch, sharded by rank.
+
+    Epoch ``e`` uses ``randperm(num_samples)`` from a generator seeded by ``(seed, e)`` (identical
+    on every rank, independent of the global RNG); it is cut to a multiple of ``world_size`` and
+    rank ``r`` takes ``perm[r::world_size]`` (as ``DistributedSampler`` does). Batches are
+    consecutive slices of the rank's shard; the incomplete tail of an epoch is dropped, so every
+    step sees ``batch_size`` samples. With this layout, ``world_size`` ranks with batch ``b`` see
+    together exactly the samples of one process with batch ``world_size * b``.
+
+    State: ``(epoch, position)`` with position = samples of the shard already consumed.
+    """
+
+    def __init__(
+        self,
+        num_samples: int,
+        batch_size: int,
+        *,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        shuffle: bool = True,
+    ):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world_size {world_size}")
+        self.num_samples = int(num_samples)
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+        self.rank = rank
+        self.world_size = world_size
+        self.shuffle = shuffle
+        self.per_rank = self.num_samples // world_size
+        if self.per_rank < self.batch_size:
+            raise ValueError(
+                f"{num_samples} samples over {world_size} ranks give {self.per_rank} per rank, fewer than batch_size {batch_size}"
+            )
+        self.epoch = 0
+        self.position = 0
+        self._shard: torch.Tensor | None = None
+        self._shard_epoch = -1
+
+    @property
+    def batches_per_epoch(self) -> int:
+        return self.per_rank // self.batch_size
+
+    def _epoch_shard(self, epoch: int) -> torch.Tensor:
+        if self._shard_epoch != epoch:
+            if self.shuffle:
+                # SeedSequence mixes (seed, epoch) so that (seed=0, epoch=1) and (seed=1, epoch=0) differ.
+                mixed = int(np.random.SeedSequence([self.seed, epoch]).generate_state(1, np.uint64)[0] >> 1)
+                perm = torch.randperm(self.num_samples, generator=torch.Generator().manual_seed(mixed))
+            else:
+                perm = torch.arange(self.num_samples)
+            self._shard = perm[: self.per_rank * self.world_size][self.rank :: self.world_size].clone()
+            self._shard_epoch = epoch
+        assert self._shard is not None
+        return self._shard
+
+    def next_batch(self) -> torch.Tensor:
+        """Indices ``(batch_size,)`` int64 of the next batch of this rank."""
+        if self.position + self.batch_size > self.per_rank:
+            self.epoch += 1
+            self.position = 0
+        idx = self._epoch_shard(self.epoch)[self.position : self.position + self.batch_size]
+        self.position += self.batch_size
+        return idx
+
+    def __iter__(self):
+        while True:
+            yield self.next_batch()
+
+    def state_dict(self) -> dict[str, int]:
+        return {
+            "epoch": self.epoch,
+            "position": self.position,
+            "seed": self.seed,
+            "num_samples": self.num_samples,
+            "batch_size": self.batch_size,
+            "world_size": self.world_size,
+        }
+
+    def load_state_dict(self, state: Mapping[str, int]) -> None:
+        if int(state["num_samples"]) != self.num_samples:
+            raise ValueError(f"sampler state is for {state['num_samples']} samples, the data has {self.num_samples}")
+        if int(state.get("seed", self.seed)) != self.seed:
+            warnings.warn(f"sampler seed changed from {state['seed']} to {self.seed}: the sample order will differ", stacklevel=2)
+        self.epoch = int(state["epoch"])
+        position = int(state["position"])
+        old_ws = int(state.get("world_size", self.world_size))
+        if old_ws != self.world_size:
+            # Same global progress through the epoch, but the shards differ: not bit-exact.
+            position = position * old_ws // self.world_size
+            warnings.warn(f"resuming with world_size {self.world_size} instead of {old_ws}: sample order is not identical", stacklevel=2)
+        self.position = min(position, self.per_rank)
+
+
+def fetch_batch(data: Any, idx: torch.Tensor) -> Any:
+    """``data.get_batch(idx)`` when the data set defines it (e.g. samples joined with cached
+    teacher features); ``data[idx]`` for a TensorDict (memory-mapped ones read just those rows) or a
+    tensor; dict of those -> dict; a map-style dataset -> its items stacked (TensorDicts) or
+    default-collated."""
+    if hasattr(data, "get_batch"):
+        return data.get_batch(idx)
+    if isinstance(data, torch.Tensor) or hasattr(data, "batch_size"):
+        return data[idx]
+    if isinstance(data, Mapping):
+        return {k: fetch_batch(v, idx) for k, v in data.items()}
+    items = data.__getitems__(idx.tolist()) if hasattr(data, "__getitems__") else [data[i] for i in idx.tolist()]
+    if items and hasattr(items[0], "batch_size"):
+        return torch.stack(items)
+    return torch.utils.data.default_collate(items)
+
+
+def _num_samples(data: Any) -> int:
+    if isinstance(data, Mapping) and not hasattr(data, "batch_size"):
+        return len(next(iter(data.values())))
+    return len(data)
+
+
+def to_device(batch: Any, device: torch.device | str, non_blocking: bool = True) -> Any:
+    """Move a TensorDict / tensor / (nested) dict / list of tensors to ``device``."""
+    if isinstance(batch, torch.Tensor) or hasattr(batch, "batch_size"):
+        return batch.to(device, non_blocking=non_blocking)
+    if isinstance(batch, Mapping):
+        return {k: to_device(v, device, non_blocking) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(to_device(v, device, non_blocking) for v in batch)
+    return batch

@@ -1,0 +1,631 @@
+"""Generic, model-agnostic training loop used by the CLAR recipes: :class:`Trainer`.
+
+The loop's pieces live one idea per module (all re-exported here, so ``from clar_rl.training import
+...`` keeps working):
+
+- :mod:`clar_rl.training._optim`: :func:`build_optimizer` / :func:`cosine_with_warmup`: AdamW without
+  weight decay on biases, norms, positional embeddings, tokens and the contrastive
+  ``logit_scale``; linear warm-up then cosine decay, stepped once per optimizer step (Point-MAE's
+  recipe, per step instead of per epoch).
+- :mod:`clar_rl.training._sampling`: :class:`ResumableSampler`: epoch-seeded permutations sharded by
+  DDP rank with state ``(epoch, position)``, so a resumed run draws exactly the batches the
+  uninterrupted run would; :func:`fetch_batch`, :func:`to_device`.
+- :mod:`clar_rl.training._log`: :class:`LossHistory`: per-step losses in a CSV (truncated on resume)
+  and a PNG of the curves.
+- :mod:`clar_rl.training._distributed`: :func:`init_distributed` and friends: torchrun env vars, nccl on
+  CUDA else gloo; :func:`resolve_device`.
+- :mod:`clar_rl.training._resume`: :func:`check_resume_config`: a resumed run's config against its
+  checkpoint's.
+- :mod:`clar_rl.core.rng`: :func:`seed_everything` and the RNG state a checkpoint stores.
+- here: :func:`autocast_context` (bf16 autocast on CUDA, a no-op on CPU unless asked for),
+  :class:`Trainer` (the loop: progress bar on rank 0, periodic + final
+  checkpoints, resume, graceful SIGINT/SIGTERM, optional ``torch.compile``) and
+  :func:`write_summary`.
+
+The model contract is the one of ``clar_rl.models.CLARPretrainer``: ``model(batch)`` returns a
+TensorDict (or dict) with a scalar ``loss`` and any other scalar entries worth logging.
+Determinism: on CPU, a run resumed from a checkpoint reproduces the uninterrupted run's losses
+bit for bit (same seed, same thread count), because the model, optimizer, scheduler, sampler and
+every global RNG are restored exactly. A resume from a travel checkpoint
+(:mod:`clar_rl.storage.checkpoint_travel`: bf16 weights, no optimizer state) continues the step, schedule,
+sampler and RNG but not the optimizer's moments, so it is not bit-identical by design.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tensordict import TensorDictBase
+from torch import nn
+
+from clar_rl.core.rng import capture_rng_state, seed_everything
+from clar_rl.storage.checkpoint import (
+    CHECKPOINTS_SUBDIR,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+    unwrap_model,
+)
+from clar_rl.storage.manifest import to_json
+from clar_rl.training._distributed import (
+    DistInfo,
+    _collective_device,
+    all_gather_objects,
+    all_reduce_mean,
+    barrier,
+    get_rank,
+    get_world_size,
+    is_distributed,
+    resolve_device,
+)
+from clar_rl.training._log import LossHistory
+from clar_rl.training._sampling import ResumableSampler, _num_samples, fetch_batch, to_device
+
+#: ``torch.compile`` modes a run may name (``compile=<mode>``; ``True`` is ``"default"``)
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "autocast_context",
+    "TrainResult",
+    "Trainer",
+    "write_summary",
+]
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Precision
+# ----------------------------------------------------------------------------------------------
+
+
+def autocast_context(device: str | torch.device, enabled: bool | None = None, dtype: torch.dtype = torch.bfloat16):
+    """bf16 autocast on CUDA (default on; ``enabled=False`` turns it off); on CPU a no-op unless
+    ``enabled=True`` (CPU bf16 autocast is slow and changes numerics, so never implicit)."""
+    dev = torch.device(device)
+    on = (dev.type == "cuda") if enabled is None else bool(enabled)
+    if not on:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=dev.type, dtype=dtype)
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Trainer
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    step: int
+    total_steps: int
+    interrupted: bool
+    signal: int | None
+    last: dict[str, float]
+    checkpoint: Path | None
+    run_dir: Path
+    wall_time_s: float
+    resumed_from: int | None
+
+
+Hook = Callable[["Trainer", int, Any, Any], None]
+
+
+class _PlainOutput(nn.Module):
+    """Returns the wrapped model's TensorDict output as a plain ``dict`` of its entries.
+
+    DDP with ``find_unused_parameters=True`` walks the forward's output for tensors to trace the
+    graph from (``torch.nn.parallel.distributed._find_tensors``: tensors, lists, tuples, dicts,
+    dataclasses). A ``TensorDict`` is none of those, so DDP found no output tensor, marked every
+    parameter unused (ready) before the backward, and the backward's gradient hooks then marked
+    them ready a second time: "Expected to mark a variable ready only once" at step 1. Holding
+    the model as a child keeps the parameter order, so DDP's buckets and broadcasts are unchanged."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        out = self.model(*args, **kwargs)
+        if isinstance(out, TensorDictBase):
+            return dict(out.items())
+        return out
+
+
+class Trainer:
+    """Step-based training loop over an indexable data set.
+
+    Args:
+        model: ``model(batch)`` -> TensorDict/dict with a scalar ``loss_key`` entry; every other
+            0-dim floating entry is logged as well.
+        optimizer, scheduler: the scheduler is stepped once per optimizer step.
+        data: TensorDict (memory-mapped is fine), tensor, dict of tensors or map-style dataset;
+            batches are ``fetch_batch(data, sampler.next_batch())``.
+        run_dir: gets ``losses.csv``, ``loss_curves.png`` and ``checkpoints/``.
+        total_steps: optimizer steps of the whole run (resumes count from the checkpoint's step).
+        batch_size: per rank.
+        stop_at_step: end this run after this step (checkpointed; ``resume`` continues it) while
+            the learning-rate schedule still spans ``total_steps``: a fixed budget cut from a
+            longer schedule, e.g. to match another run stopped there. ``None``: ``total_steps``.
+        seed: sampler seed and (fresh runs) the global RNG seed of rank ``r`` is ``seed + r``.
+        device: where the model and batches live (``"auto"``: cuda if available).
+        bf16: autocast in bf16 (None: on for CUDA, off on CPU).
+        compile: wrap the forward in ``torch.compile`` (``True``: its default mode; or a mode of
+            :data:`COMPILE_MODES`: ``"reduce-overhead"`` replays the step as CUDA graphs, the fastest
+            on an H100 in ``bench/pretrain.py``). Static shapes: a new batch size is a new graph.
+        grad_clip: max global grad norm (None/0: no clipping, no ``grad_norm`` column).
+        checkpoint_every: steps between checkpoints (0: only at the end / on a signal).
+        keep_last, max_shard_bytes, checkpoint_exclude: passed to :func:`save_checkpoint`.
+        rewarmup_steps: after a resume from a travel checkpoint (no optimizer state,
+            :mod:`clar_rl.storage.checkpoint_travel`), the scheduled LR is multiplied by ``(k + 1) /
+            rewarmup_steps`` on the k-th step after the resume (k < rewarmup_steps): AdamW restarts
+            from zero moments, whose first updates are ~``lr`` per element whatever the gradient's
+            size. 0: no ramp. The ramp (start step, length) is saved in every checkpoint's ``extra``,
+            so a normal resume inside it continues it; a normal resume without one is unchanged.
+        log_every: steps between flushes of the buffered losses to the CSV and progress bar. In a
+            multi-process run this is also where ranks agree on a pending stop signal, so it
+            bounds how many steps a SIGTERM takes to be honoured.
+        prepare_batch: ``batch -> batch`` on the device (default: :func:`to_device`).
+        plot_at_checkpoints: redraw ``loss_curves.png`` at every checkpoint (always at the end).
+        hooks: ``hook(trainer, step, batch, output)`` after every step, on rank 0 only.
+        after_optimizer_step: called (no arguments) right after every ``optimizer.step()`` on every
+            rank, e.g. ``CLARPretrainer.clamp_parameters_`` to keep the logit scale in range.
+        dist_info: from :func:`init_distributed` (default: current process group, if any).
+        find_unused_parameters: passed to DDP (needed when an ablation leaves modules unused).
+        handle_signals: on SIGINT/SIGTERM, finish the step, checkpoint, return ``interrupted``.
+        config: recorded in every checkpoint's manifest.
+        manifest_extra: more top-level entries of every checkpoint's manifest (e.g. the encoder's
+            own config, so an agent can rebuild it without the recipe's config).
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        optimizer: torch.optim.Optimizer,
+        scheduler: Any,
+        data: Any,
+        *,
+        run_dir: str | os.PathLike,
+        total_steps: int,
+        batch_size: int,
+        stop_at_step: int | None = None,
+        seed: int = 0,
+        device: str | torch.device | None = "auto",
+        bf16: bool | None = None,
+        compile: bool | str = False,  # noqa: A002 - mirrors the config field
+        grad_clip: float | None = None,
+        checkpoint_every: int = 1000,
+        keep_last: int | None = 3,
+        max_shard_bytes: int = 15_000_000,
+        checkpoint_exclude: Sequence[str] = (),
+        log_every: int = 10,
+        progress: bool = True,
+        plot_at_checkpoints: bool = True,
+        prepare_batch: Callable[[Any], Any] | None = None,
+        hooks: Sequence[Hook] = (),
+        after_optimizer_step: Callable[[], Any] | None = None,
+        dist_info: DistInfo | None = None,
+        find_unused_parameters: bool = False,
+        handle_signals: bool = True,
+        config: Any = None,
+        loss_key: str = "loss",
+        stop_on_nonfinite: bool = True,
+        sampler: ResumableSampler | None = None,
+        manifest_extra: Mapping[str, Any] | None = None,
+        rewarmup_steps: int = 100,
+    ):
+        if dist_info is None:
+            dist_info = DistInfo(get_rank(), int(os.environ.get("LOCAL_RANK", "0")), get_world_size(),
+                                 dist.get_backend() if is_distributed() else None, resolve_device(device))
+        self.dist = dist_info
+        self.device = resolve_device(device, dist_info.local_rank)
+        self.model = unwrap_model(model).to(self.device)
+        self.optimizer = optimizer
+        self.scheduler = scheduler
+        self.data = data
+        self.run_dir = Path(run_dir)
+        self.checkpoint_root = self.run_dir / CHECKPOINTS_SUBDIR
+        self.total_steps = int(total_steps)
+        if stop_at_step is not None and not 1 <= int(stop_at_step) <= self.total_steps:
+            raise ValueError(f"stop_at_step must be in [1, total_steps={self.total_steps}], got {stop_at_step}")
+        self.stop_at_step = self.total_steps if stop_at_step is None else int(stop_at_step)
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+        self.bf16 = bf16
+        self.grad_clip = grad_clip or None
+        self.checkpoint_every = int(checkpoint_every or 0)
+        self.keep_last = keep_last
+        self.max_shard_bytes = int(max_shard_bytes)
+        self.checkpoint_exclude = tuple(checkpoint_exclude)
+        self.log_every = max(1, int(log_every))
+        self.progress = progress
+        self.plot_at_checkpoints = plot_at_checkpoints
+        self.prepare_batch = prepare_batch or (lambda b: to_device(b, self.device))
+        self.hooks = list(hooks)
+        self.after_optimizer_step = after_optimizer_step
+        self.handle_signals = handle_signals
+        self.config = config
+        self.loss_key = loss_key
+        self.stop_on_nonfinite = stop_on_nonfinite
+        self.manifest_extra = dict(manifest_extra or {})
+        if isinstance(rewarmup_steps, bool) or not isinstance(rewarmup_steps, int) or rewarmup_steps < 0:
+            raise ValueError(f"rewarmup_steps must be an integer >= 0 (0: no ramp after a travel resume); got {rewarmup_steps!r}")
+        self.rewarmup_steps = rewarmup_steps
+        #: (first step, length) of the LR ramp after a travel resume; None: no ramp
+        self.rewarmup: tuple[int, int] | None = None
+        self.sampler = sampler or ResumableSampler(
+            _num_samples(data), self.batch_size, seed=self.seed, rank=dist_info.rank, world_size=dist_info.world_size
+        )
+        self.history = LossHistory(self.run_dir / "losses.csv")
+        self.step = 0
+        self._log_keys: list[str] | None = None
+        self._pending: list[tuple[int, torch.Tensor, float]] = []
+        self._last_row: dict[str, float] = {}
+        self._stop_signal: int | None = None
+        self._last_saved_step: int | None = None
+        self._elapsed_before = 0.0
+
+        module: nn.Module = self.model
+        if dist_info.distributed:
+            module = nn.parallel.DistributedDataParallel(
+                _PlainOutput(module),
+                device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=find_unused_parameters,
+            )
+        self.ddp_model = module
+        if not (isinstance(compile, bool) or compile in COMPILE_MODES):
+            raise ValueError(f"compile must be True, False or one of {list(COMPILE_MODES)}; got {compile!r}")
+        self.forward_model: Callable[[Any], Any] = (
+            torch.compile(module, mode=None if compile is True else compile, dynamic=False) if compile else module)
+
+    # -- checkpoints -------------------------------------------------------------------------
+
+    def save(self) -> Path | None:
+        """Checkpoint the current step (collective in a multi-process run: every rank's RNG state
+        is gathered; rank 0 writes)."""
+        self._flush()
+        rng = {
+            "per_rank": all_gather_objects(capture_rng_state()),
+            "sampler": self.sampler.state_dict(),
+            "world_size": self.dist.world_size,
+        }
+        path = None
+        if self.dist.is_main:
+            path = save_checkpoint(
+                self.checkpoint_root,
+                model=self.model,
+                optimizer=self.optimizer,
+                scheduler=self.scheduler,
+                step=self.step,
+                rng_state=rng,
+                config=self.config,
+                extra=self._extra_state(),
+                max_shard_bytes=self.max_shard_bytes,
+                keep_last=self.keep_last,
+                exclude_prefixes=self.checkpoint_exclude,
+                seed=self.seed,
+                manifest_extra=self.manifest_extra,
+            )
+            if self.plot_at_checkpoints:
+                self.plot()
+        self._last_saved_step = self.step
+        return path
+
+    def _extra_state(self) -> dict[str, Any]:
+        extra: dict[str, Any] = {"elapsed_s": self._elapsed(), "total_steps": self.total_steps}
+        if self.rewarmup is not None:  # only after a travel resume: a plain run's extra is as it always was
+            extra["rewarmup"] = {"start": self.rewarmup[0], "steps": self.rewarmup[1]}
+        return extra
+
+    def restore(self, path: str | os.PathLike | None = None) -> int:
+        """Load ``path`` (default: the latest checkpoint of the run dir) into model, optimizer,
+        scheduler, sampler and this rank's RNG; truncate the loss CSV to the restored step.
+
+        A travel checkpoint (:mod:`clar_rl.storage.checkpoint_travel`: no optimizer state) is accepted:
+        its weights are cast to the parameters' dtype, the optimizer starts from empty state at the
+        schedule's LR, step / scheduler / sampler / RNG continue, and the LR is ramped back over
+        ``rewarmup_steps`` steps (logged as a warning)."""
+        from clar_rl.storage.checkpoint_travel import travel_record
+
+        target = path or latest_checkpoint(self.run_dir)
+        if target is None:
+            raise FileNotFoundError(f"no checkpoint in {self.run_dir}")
+        travel = travel_record(target)
+        info = load_checkpoint(
+            target,
+            self.model,
+            None if travel is not None else self.optimizer,
+            self.scheduler,
+            map_location="cpu",
+            sampler=self.sampler,
+            restore_rng=True,
+            rank=self.dist.rank,
+        )
+        self.step = info.step
+        self._last_saved_step = info.step
+        self.rewarmup = None
+        if isinstance(info.extra, Mapping):
+            self._elapsed_before = float(info.extra.get("elapsed_s", 0.0))
+            ramp = info.extra.get("rewarmup")
+            if isinstance(ramp, Mapping):
+                self.rewarmup = (int(ramp["start"]), int(ramp["steps"]))
+        if travel is not None:
+            self._start_fresh_optimizer(info.path, travel)
+        if self.dist.is_main:
+            self.history.truncate(self.step)
+        return self.step
+
+    def _start_fresh_optimizer(self, path: Path, travel: Mapping[str, Any]) -> None:
+        """After a travel checkpoint: empty optimizer state, the groups' LR where the restored
+        schedule is (a full checkpoint's param groups would carry it), and a new LR ramp."""
+        self.optimizer.state.clear()
+        last_lr = getattr(self.scheduler, "get_last_lr", None)
+        if last_lr is not None:
+            for group, lr in zip(self.optimizer.param_groups, last_lr()):
+                group["lr"] = lr
+        n = self.rewarmup_steps
+        self.rewarmup = (self.step, n) if n > 0 else None
+        if self.dist.is_main:
+            ramp = (f"the LR is re-warmed linearly over {n} steps (steps {self.step + 1}-{self.step + n}, "
+                    "optim.rewarmup_steps)") if n else "no LR re-warm-up (rewarmup_steps=0)"
+            log.warning("resuming from travel checkpoint %s (weights stored in %s): the optimizer state was dropped, "
+                        "AdamW restarts from zero moments; %s", path, travel.get("dtype", "?"), ramp)
+
+    def rewarmup_factor(self, step: int) -> float | None:
+        """LR multiplier of 0-based optimizer step ``step``: ``(step - start + 1) / steps`` inside
+        the ramp, ``None`` outside it (the scheduled LR unchanged)."""
+        if self.rewarmup is None:
+            return None
+        start, n = self.rewarmup
+        k = step - start
+        return (k + 1) / n if 0 <= k < n else None
+
+    # -- logging -----------------------------------------------------------------------------
+
+    def _scalars(self, out: Any) -> tuple[torch.Tensor, list[str]]:
+        if self._log_keys is None:
+            # Every 0-dim entry is logged, counters included (CLAR reports e.g. local_num_valid).
+            keys = [k for k, v in out.items() if isinstance(k, str) and isinstance(v, torch.Tensor) and v.numel() == 1]
+            if self.loss_key not in keys:
+                raise KeyError(f"model output has no scalar {self.loss_key!r} (got {list(out.keys())})")
+            self._log_keys = [self.loss_key] + sorted(k for k in keys if k != self.loss_key)
+        # .to(device): a model may return some scalars on the CPU (counters, constants).
+        vals = [out[k].detach().reshape(()).to(self.device, torch.float32, non_blocking=True) for k in self._log_keys]
+        return torch.stack(vals), self._log_keys
+
+    def _flush(self) -> None:
+        """Hand the buffered per-step scalars to the CSV (rank 0), averaged over ranks with a
+        single collective. Buffering keeps ``.item()`` syncs off the hot path on GPU."""
+        if not self._pending or self._log_keys is None:
+            return
+        steps = [s for s, _, _ in self._pending]
+        lrs = [lr for _, _, lr in self._pending]
+        vals = torch.stack([v for _, v, _ in self._pending])
+        self._pending = []
+        vals = all_reduce_mean(vals)
+        cols = list(self._log_keys) + (["grad_norm"] if self.grad_clip else [])
+        rows = [{"step": s, **dict(zip(cols, r)), "lr": lr} for s, r, lr in zip(steps, vals.cpu().tolist(), lrs)]
+        if self.dist.is_main:
+            self.history.extend(rows)
+            self._log_progress(rows[-1])
+        self._last_row = rows[-1]
+        if self.stop_on_nonfinite:
+            bad = [r["step"] for r in rows if not math.isfinite(r[self.loss_key])]
+            if bad:
+                raise FloatingPointError(f"non-finite {self.loss_key} at step(s) {bad[:5]}; last good checkpoint is kept")
+
+    def _log_progress(self, row: Mapping[str, Any]) -> None:
+        """One line per flush (every ``log_every`` steps) to the ``clar_rl.training`` logger: the
+        recipe's Hydra job logging puts it on the console and into ``<run_dir>/pretrain.log``."""
+        step = int(row["step"])
+        done = step - getattr(self, "_start_step", 0)
+        spent = time.monotonic() - self._t0 if hasattr(self, "_t0") else 0.0
+        per_step = spent / done if done > 0 else float("nan")
+        eta = per_step * (self.total_steps - step)
+        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) and eta < 86400 * 30 else "?"
+        others = "  ".join(f"{k} {row[k]:.4g}" for k in (self._log_keys or [])[1:] if k.startswith("loss_") and k in row)
+        log.info("step %d/%d  %s %.4g  %s  lr %.3g  %.3g s/step  ETA %s",
+                 step, self.total_steps, self.loss_key, row[self.loss_key], others, row["lr"], per_step, eta_s)
+
+    def plot(self) -> Path | None:
+        if not self.dist.is_main:
+            return None
+        return self.history.plot(self.run_dir / "loss_curves.png", title=str(self.run_dir.name))
+
+    def _elapsed(self) -> float:
+        return self._elapsed_before + (time.monotonic() - self._t0 if hasattr(self, "_t0") else 0.0)
+
+    # -- signals -----------------------------------------------------------------------------
+
+    def _install_signals(self) -> dict[int, Any]:
+        if not self.handle_signals or threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def handler(signum, frame):  # noqa: ARG001
+            if self._stop_signal is not None:  # second signal: stop now, without a checkpoint
+                raise KeyboardInterrupt
+            self._stop_signal = signum
+
+        old = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, handler)
+        return old
+
+    def _stop_agreed(self) -> bool:
+        if not self.dist.distributed:
+            return self._stop_signal is not None
+        flag = torch.tensor([1.0 if self._stop_signal is not None else 0.0], device=_collective_device())
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item() > 0)
+
+    # -- loop --------------------------------------------------------------------------------
+
+    def train_step(self, batch: Any) -> Any:
+        """One optimizer step; returns the model output. Split out so subclasses can change it
+        (gradient accumulation, extra losses) without rewriting the loop."""
+        with autocast_context(self.device, self.bf16):
+            out = self.forward_model(batch)
+        loss = out[self.loss_key]
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = None
+        if self.grad_clip:
+            grad_norm = torch.nn.utils.clip_grad_norm_(
+                [p for g in self.optimizer.param_groups for p in g["params"]], self.grad_clip
+            )
+        ramp = self.rewarmup_factor(self.step)
+        if ramp is None:
+            lr = float(self.optimizer.param_groups[0]["lr"])
+            self.optimizer.step()
+        else:
+            # Scale for this step only: the groups keep the schedule's LR (checkpoints store it).
+            scheduled = [g["lr"] for g in self.optimizer.param_groups]
+            for g in self.optimizer.param_groups:
+                g["lr"] = g["lr"] * ramp
+            lr = float(self.optimizer.param_groups[0]["lr"])
+            try:
+                self.optimizer.step()
+            finally:
+                for g, v in zip(self.optimizer.param_groups, scheduled):
+                    g["lr"] = v
+        if self.after_optimizer_step is not None:
+            self.after_optimizer_step()
+        if self.scheduler is not None:
+            self.scheduler.step()
+        self.step += 1
+        vals, _ = self._scalars(out)
+        if grad_norm is not None:
+            vals = torch.cat([vals, grad_norm.detach().float().reshape(1).to(vals.device)])
+        self._pending.append((self.step, vals, lr))
+        return out
+
+    def fit(self, resume: bool = False) -> TrainResult:
+        """Train until ``stop_at_step`` (default ``total_steps``) or a signal. ``resume``: continue from the latest
+        checkpoint of the run dir (a fresh start if there is none). Without ``resume`` a run dir
+        that already holds checkpoints is refused rather than silently overwritten."""
+        self._t0 = time.monotonic()
+        resumed_from = None
+        existing = latest_checkpoint(self.run_dir)
+        if resume and existing is not None:
+            resumed_from = self.restore(existing)
+        elif existing is not None:
+            raise FileExistsError(f"{self.run_dir} already holds checkpoints ({existing.name}); resume or use another run_dir")
+        else:
+            if self.dist.is_main:
+                self.run_dir.mkdir(parents=True, exist_ok=True)
+                self.history.reset()
+            seed_everything(self.seed + self.dist.rank)
+        barrier()
+        # A stream (clar_rl.data.StreamData) renders new episodes after a resume, not those seen.
+        resume_at = getattr(self.data, "resume_at", None)
+        if callable(resume_at):
+            first = resume_at(self.step)
+            if first and self.dist.is_main:
+                log.info("stream resumed at step %d: training episodes from %d on", self.step, first)
+
+        from tqdm.auto import tqdm
+
+        self._start_step = self.step
+        if self.dist.is_main:
+            if resumed_from is not None:
+                log.info("resumed %s at step %d of %d", self.run_dir, self.step, self.total_steps)
+            else:
+                log.info("training %s: %d steps, batch %d per rank x %d rank(s), device %s",
+                         self.run_dir, self.total_steps, self.batch_size, self.dist.world_size, self.device)
+        pbar = tqdm(total=self.total_steps, initial=self.step, disable=not (self.progress and self.dist.is_main),
+                    dynamic_ncols=True, desc="train")
+        old_handlers = self._install_signals()
+        self.ddp_model.train()
+        interrupted = False
+        try:
+            while self.step < self.stop_at_step:
+                batch = self.prepare_batch(fetch_batch(self.data, self.sampler.next_batch()))
+                out = self.train_step(batch)
+                step = self.step
+                if self.dist.is_main:
+                    for hook in self.hooks:
+                        hook(self, step, batch, out)
+                boundary = step % self.log_every == 0 or step in (self.total_steps, self.stop_at_step)
+                ckpt_due = self.checkpoint_every > 0 and step % self.checkpoint_every == 0
+                if boundary or ckpt_due or not self.dist.distributed and self._stop_signal is not None:
+                    self._flush()
+                    if self._last_row:
+                        pbar.set_postfix({k: f"{v:.4g}" for k, v in self._last_row.items() if k in (self.loss_key, "lr")})
+                pbar.update(1)
+                if ckpt_due:
+                    self.save()
+                # Ranks agree on a stop only where they all are (log/checkpoint boundaries), so
+                # every rank leaves the loop after the same step and the checkpoint is collective.
+                if (boundary or ckpt_due or not self.dist.distributed) and self._stop_agreed():
+                    interrupted = True
+                    break
+            if self._last_saved_step != self.step:
+                self.save()
+            else:
+                self._flush()
+            if not self.plot_at_checkpoints:  # otherwise the final checkpoint drew it
+                self.plot()
+            barrier()
+        finally:
+            pbar.close()
+            for sig, h in old_handlers.items():
+                signal.signal(sig, h)
+        ckpt = latest_checkpoint(self.run_dir) if self.dist.is_main else None
+        return TrainResult(
+            step=self.step,
+            total_steps=self.total_steps,
+            interrupted=interrupted,
+            signal=self._stop_signal if interrupted else None,
+            last=dict(self._last_row),
+            checkpoint=ckpt,
+            run_dir=self.run_dir,
+            wall_time_s=self._elapsed(),
+            resumed_from=resumed_from,
+        )
+
+
+
+def write_summary(run_dir: str | os.PathLike, result: TrainResult, *, tail: int = 50, extra: Mapping[str, Any] | None = None) -> Path:
+    """``summary.json``: final logged values, their mean over the last ``tail`` logged steps (less
+    noisy for comparing ablations), step counts, interruption, checkpoint and wall time.
+    Non-finite values (e.g. ``local_valid_fraction`` with L_local off) are written as null, so the
+    file stays strict JSON."""
+    run_dir = Path(run_dir)
+    rows = LossHistory(run_dir / "losses.csv").read()
+    last_rows = rows[-tail:]
+    final = dict(result.last) or (dict(rows[-1]) if rows else {})
+    keys = [k for k in (rows[-1] if rows else {}) if k != "step"]
+    tail_mean = {k: float(np.mean([r[k] for r in last_rows if k in r])) for k in keys}
+    summary = {
+        "final": final,
+        "tail_mean": tail_mean,
+        "tail_steps": len(last_rows),
+        "step": result.step,
+        "total_steps": result.total_steps,
+        "completed": result.step >= result.total_steps,
+        "interrupted": result.interrupted,
+        "signal": result.signal,
+        "resumed_from": result.resumed_from,
+        "checkpoint": str(result.checkpoint) if result.checkpoint else None,
+        "wall_time_s": result.wall_time_s,
+        **(dict(extra) if extra else {}),
+    }
+    path = run_dir / "summary.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(to_json(summary, indent=2))
+    os.replace(tmp, path)
+    return path

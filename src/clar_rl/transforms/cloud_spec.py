@@ -1,0 +1,300 @@
+"""What a point cloud is made with (:class:`CloudSpec`) and which physics runs (:class:`Backend`).
+
+Both are validated once, where they enter (a config, a manifest, a caller's keyword arguments),
+and then passed whole: demo collection, the evaluation pool, :class:`~clar_rl.rollout.TaskPool`
+and :func:`~clar_rl.transforms.point_cloud_transforms` take a ``CloudSpec``, never seven loose
+settings that each layer would re-check and re-normalise.
+
+:meth:`CloudSpec.to_dict` gives the fields of a demo set's identity (``cameras`` as a list,
+``sitegroup`` as a list: the manifests' JSON) and :meth:`CloudSpec.from_dict` reads them back, with
+the value of a field for manifests written before it existed (:data:`CLOUD_LEGACY`: no sites drawn,
+no colours, no crop override).
+
+Adding a cloud setting: give :class:`CloudSpec` the field (with its default and its check in
+``__post_init__``), add its pre-existence value to :data:`CLOUD_LEGACY` if old manifests lack it,
+and give a config the flat field of the same name: :meth:`CloudSpec.from_fields` picks it up
+(``DemoConfig.cloud``, the identity, the pool and the chain then carry it).
+
+This module sits just above :mod:`clar_rl.envs` (it imports no models, data, rollout or bc
+module). :class:`Backend` and :func:`normalize_cameras` live in :mod:`clar_rl.envs.backend` and
+:mod:`clar_rl.envs.scene` (the envs use them) and are re-exported here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import operator
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from clar_rl.envs.scene import normalize_cameras
+from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup
+
+__all__ = [
+    "CLOUD_LEGACY",
+    "CloudSpec",
+    "check_bool",
+    "check_cameras",
+    "check_device",
+    "check_fields",
+    "check_int",
+    "check_number",
+]
+
+#: the value of a cloud field for manifests written before the field was recorded
+CLOUD_LEGACY: dict[str, Any] = {"sitegroup": list(NO_SITES), "colors": False, "crop": None}
+
+
+def check_int(name: str, value: Any, *, low: int | None = None, high: int | None = None, none: str | None = None) -> int | None:
+    """``value`` as an int within ``[low, high]``, else ``ValueError`` naming the field and the valid
+    values (bools and non-integers such as 2.5 are refused, never rounded). ``none``: what ``None``
+    means (then ``None`` is valid and returned as is)."""
+    if value is None and none is not None:
+        return None
+    valid = (f">= {low}" if high is None else f"in [{low}, {high}]") if low is not None else f"<= {high}"
+    alt = f", or null for {none}" if none is not None else ""
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        v = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an integer {valid}{alt}; got {value!r}") from None
+    if (low is not None and v < low) or (high is not None and v > high):
+        raise ValueError(f"{name} must be an integer {valid}{alt}; got {v}")
+    return int(v)
+
+
+def check_number(name: str, value: Any, *, low: float = -math.inf, high: float = math.inf, none: str | None = None,
+                 low_open: bool = False) -> float | None:
+    """``value`` as a finite float within ``[low, high]`` (``(low, high]`` with ``low_open``), else
+    ``ValueError`` naming the field and the valid values (NaN, infinities, bools and strings are
+    refused). ``none``: what ``None`` means (then ``None`` is valid and returned)."""
+    if value is None and none is not None:
+        return None
+    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and \
+        (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        if high < math.inf and low > -math.inf:
+            rng = f" in {'(' if low_open else '['}{low}, {high}]"
+        elif low > -math.inf:
+            rng = f" {'>' if low_open else '>='} {low}"
+        else:
+            rng = f" <= {high}" if high < math.inf else ""
+        alt = f", or null for {none}" if none else ""
+        raise ValueError(f"{name} must be a finite number{rng}{alt}; got {value!r}")
+    return float(value)
+
+
+def check_bool(name: str, value: Any, *, none: str | None = None) -> bool | None:
+    """``value`` when it is ``True`` or ``False``, else ``ValueError`` naming the field: the one
+    place a config flag is read. Strings are refused, never parsed (Hydra hands ``multitask=no``
+    over as the string ``'no'``, which plain Python takes for true). ``none``: what ``None`` means
+    (then ``None`` is valid)."""
+    if value is None and none is not None:
+        return None
+    if not isinstance(value, bool):
+        alt = f", or null for {none}" if none else ""
+        hint = " (write true or false: yes/no/on/off are not read as flags)" if isinstance(value, str) else ""
+        raise ValueError(f"{name} must be true or false{alt}, got {value!r}{hint}")
+    return value
+
+
+def check_device(name: str, value: Any, *, auto: bool = True, none: str | None = None) -> str | None:
+    """A torch device name (``cpu``, ``cuda``, ``cuda:1``; ``auto`` when allowed), else
+    ``ValueError`` naming the field and the valid values. ``none``: what ``None`` means."""
+    import torch
+
+    if value is None and none is not None:
+        return None
+    valid = ("auto, " if auto else "") + "cpu, cuda or cuda:N" + (f", or null for {none}" if none else "")
+    if isinstance(value, str) and (value == "auto" and auto):
+        return value
+    try:
+        if not isinstance(value, (str, torch.device)) or not str(value):
+            raise TypeError
+        dev = torch.device(value)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"{name} must be {valid}; got {value!r}") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name} must be {valid}; got {value!r}")
+    return str(value)
+
+
+def check_fields(where: str, d: Any, valid: Sequence[str], what: str) -> dict[str, Any]:
+    """``d`` as a dict whose keys are all in ``valid``, else ``ValueError`` naming every unknown
+    field by its dotted name (``<where>.<name>``) and the valid ones: the check of a config group's
+    names (a bare ``TypeError`` from a constructor never reaches the user). ``what``: the config's
+    name in the message (``unknown BC config fields ['encoder.foo']; valid: [...]``)."""
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{where or what} must be a mapping of its fields {list(valid)}; got {d!r}")
+    unknown = sorted(set(d) - set(valid), key=str)
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise ValueError(f"unknown {what} config fields {[prefix + str(k) for k in unknown]}; valid: {list(valid)}")
+    return dict(d)
+
+
+def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> list[str]:
+    """``cameras`` as a list of distinct camera names that every task's model has, else
+    ``ValueError`` naming the field and the valid cameras."""
+    from clar_rl.envs.metaworld_env import task_model
+    from clar_rl.envs.scene import resolve_cameras
+
+    cams = list(normalize_cameras(cameras, name))
+    for task in tasks:
+        try:
+            resolve_cameras(task_model(task), cams)
+        except ValueError as err:
+            raise ValueError(f"{name}={cams}: {err}") from None
+    return cams
+
+
+def _check_crop(crop: Any) -> dict | None:
+    from clar_rl.ops.cloud import check_box
+
+    if crop is None:
+        return None
+    if not isinstance(crop, Mapping):
+        raise ValueError(f"crop must be a mapping with keys low, high, table_z (or crop=null), got {crop!r}")
+    crop = dict(crop)
+    unknown = sorted(set(crop) - {"low", "high", "table_z"})
+    if unknown:
+        raise ValueError(f"crop has unknown keys {unknown}; valid: low, high, table_z (or crop=null)")
+    for key in ("low", "high"):
+        bound = crop.get(key)
+        if bound is not None:
+            if not isinstance(bound, (list, tuple)) or len(bound) != 3:
+                raise ValueError(f"crop.{key} must be (x, y, z) in world metres, or absent; got {bound!r}")
+            crop[key] = [check_number(f"crop.{key}[{i}]", v) for i, v in enumerate(bound)]
+    if "table_z" in crop:
+        crop["table_z"] = check_number("crop.table_z", crop["table_z"], none="no table cut")
+    try:
+        check_box(crop.get("low"), crop.get("high"))
+    except ValueError as err:
+        raise ValueError(f"crop: {err}") from None
+    return crop
+
+
+@dataclass(frozen=True)
+class CloudSpec:
+    """How observations become a world-frame cloud: ``(*B, num_points, 3|6)`` float32 metres.
+
+    Args:
+        cameras: cameras fused into the cloud (a name or distinct names; stored as a tuple).
+        height, width: render size, pixels.
+        num_points: FPS output size.
+        crop: overrides of the task's workspace box (``low``, ``high`` ``(x, y, z)`` metres,
+            ``table_z``); ``None``: the task's default box.
+        colors: append rgb in [0, 1] to each point (``(*B, N, 6)``).
+        sitegroup: site groups drawn (MuJoCo's ``mjvOption.sitegroup``, 6 flags of 0/1; ``None``:
+            MuJoCo's default ``(1, 1, 1, 0, 0, 0)``).
+        camera_poses: moved cameras ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``
+            (checked against the model where the chain is built); ``None``: the model's poses.
+            Not compared by ``==`` (arrays); :meth:`to_dict` records them.
+
+    Every field is checked here (``ValueError`` naming the field and the valid values); nothing
+    downstream re-checks or re-normalises it. ``dataclasses.replace(spec, cameras=...)`` makes a
+    variant (checked again).
+    """
+
+    cameras: tuple[str, ...] = ("corner",)
+    height: int = 128
+    width: int = 128
+    num_points: int = 1024
+    crop: dict | None = None
+    colors: bool = False
+    sitegroup: tuple[int, ...] = MUJOCO_SITEGROUP
+    camera_poses: Mapping[str, tuple] | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        from clar_rl.ops.cloud import check_num_points
+
+        cams = normalize_cameras(self.cameras, "cameras")
+        set_ = object.__setattr__
+        set_(self, "cameras", cams)
+        set_(self, "height", check_int("height", self.height, low=1))
+        set_(self, "width", check_int("width", self.width, low=1))
+        set_(self, "num_points", check_num_points(self.num_points))
+        set_(self, "crop", _check_crop(self.crop))
+        set_(self, "colors", check_bool("colors", self.colors))
+        set_(self, "sitegroup", check_sitegroup(self.sitegroup))
+        if self.camera_poses:
+            poses = dict(self.camera_poses)
+            unused = [name for name in poses if name not in cams]
+            if unused:
+                raise ValueError(f"camera_poses moves {unused}, which this chain does not render (cameras={list(cams)})")
+            set_(self, "camera_poses", poses)
+        else:
+            set_(self, "camera_poses", None)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_fields(cls, obj: Any) -> "CloudSpec":
+        """The spec of a config with flat fields of the same names (e.g. ``DemoConfig``); fields
+        the object lacks keep their defaults."""
+        return cls(**{n: getattr(obj, n) for n in cls.field_names() if hasattr(obj, n)})
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "CloudSpec":
+        """The spec recorded in an identity or manifest dict (other keys are ignored). A field the
+        dict lacks (a manifest written before it was recorded) takes its :data:`CLOUD_LEGACY`
+        value (``sitegroup``: no sites), else the default."""
+        values = {**CLOUD_LEGACY, **{n: d[n] for n in cls.field_names() if n in d}}
+        return cls(**values)
+
+    @classmethod
+    def resolve(cls, cloud: "CloudSpec | None", where: str, **kwargs: Any) -> "CloudSpec":
+        """``cloud``, or a spec of the loose keyword arguments given (``None``: not given).
+
+        For the functions that still take the settings one by one (``point_cloud_transforms``,
+        ``TaskPool``): passing both ``cloud`` and a setting is an error naming them."""
+        given = {k: v for k, v in kwargs.items() if v is not None}
+        unknown = sorted(set(given) - set(cls.field_names()))
+        if unknown:
+            raise TypeError(f"{where}: unknown cloud settings {unknown}; valid: {', '.join(cls.field_names())}")
+        if cloud is None:
+            return cls(**given)
+        if not isinstance(cloud, CloudSpec):
+            raise TypeError(f"{where}: cloud must be a CloudSpec, got {type(cloud).__name__}")
+        if given:
+            raise ValueError(f"{where}: pass the cloud settings either as cloud=CloudSpec(...) or one by one, not "
+                             f"both (got cloud and {sorted(given)}); use dataclasses.replace(cloud, ...) for a variant")
+        return cloud
+
+    def replace(self, **changes: Any) -> "CloudSpec":
+        """A checked copy with ``changes`` (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    # ------------------------------------------------------------------ checks and views
+    def check_tasks(self, tasks: Sequence[str]) -> "CloudSpec":
+        """``self`` when every task's model has :attr:`cameras`, else ``ValueError`` naming the
+        valid cameras (the check that needs the models, done once where the tasks are known)."""
+        check_cameras(self.cameras, tasks)
+        return self
+
+    @property
+    def channels(self) -> int:
+        """3 (xyz) or 6 (xyz + rgb)."""
+        return 6 if self.colors else 3
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form recorded in identities and manifests: ``cameras``, ``height``, ``width``,
+        ``num_points``, ``crop``, ``colors``, ``sitegroup`` (lists, not tuples), and ``camera_poses``
+        (as nested lists) only when cameras are moved."""
+        out = {"cameras": list(self.cameras), "height": self.height, "width": self.width,
+               "num_points": self.num_points, "crop": None if self.crop is None else dict(self.crop),
+               "colors": self.colors, "sitegroup": list(self.sitegroup)}
+        if self.camera_poses:
+            out["camera_poses"] = {name: [_plain(v) for v in pose] for name, pose in self.camera_poses.items()}
+        return out
+
+
+def _plain(v: Any) -> Any:
+    """Arrays and tensors as nested lists (JSON), numbers and None as they are."""
+    return v.tolist() if hasattr(v, "tolist") else v
