@@ -32,13 +32,6 @@ def rot_z(deg: float) -> torch.Tensor:
     return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=F64)
 
 
-def test_look_at_reexported_from_the_pretrain_builder_is_the_same_function():
-    from clar_rl.data import look_at as data_look_at
-    from clar_rl.ops.camera import look_at as pretrain_look_at
-
-    assert data_look_at is look_at and pretrain_look_at is look_at
-
-
 def test_look_at_reproduces_mujocos_corner_camera_which_is_upside_down(mj_cameras):
     xpos, xmat, _ = mj_cameras["corner"]
     # any point on the optical axis (-z) is a target it looks at; corner's x axis is horizontal and

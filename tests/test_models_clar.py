@@ -588,22 +588,21 @@ def _module_imports(path):
 
 def test_models_split_encoder_from_pretraining_objective_without_an_import_circle():
     """The encoder module (what an agent loads) imports neither the pre-training objective nor the
-    teachers; the teachers do not import the model (the circle clar.py <-> teachers.py is gone);
-    the old public names still import from clar_rl.models and clar_rl.models."""
+    teachers; the teachers do not import the model;
+    the public names import from clar_rl.models."""
     from pathlib import Path
 
     import clar_rl.models as models
-    import clar_rl.models as old_path
     from clar_rl.models import encoder, pretrain_objective
 
     pkg = Path(models.__file__).parent
-    model_modules = {"clar_rl.models", "clar_rl.models", "clar_rl.models.pretrain_objective",
+    model_modules = {"clar_rl.models", "clar_rl.models.pretrain_objective",
                      "clar_rl.models.teachers", "clar_rl.models.encoder"}
     assert not _module_imports(pkg / "encoder.py") & model_modules
     assert not _module_imports(pkg / "teachers/_teachers.py") & model_modules
     for name in ("CLAREncoder", "CLAREncoderConfig", "CLARPretrainer", "CLARPretrainConfig", "MAEDecoder", "DeformableSampler",
                  "info_nce", "build_pretrainer", "TeacherFeatureCache", "IMAGE_FEATURE_MAP", "IMAGE_UV_SCALE", "check_points"):
         assert hasattr(models, name), name
-    assert old_path.CLAREncoder is models.CLAREncoder is encoder.CLAREncoder
-    assert old_path.CLARPretrainer is models.CLARPretrainer is pretrain_objective.CLARPretrainer
+    assert models.CLAREncoder is encoder.CLAREncoder
+    assert models.CLARPretrainer is pretrain_objective.CLARPretrainer
     assert models.IMAGE_FEATURE_MAP == keys.IMAGE_FEATURE_MAP and models.IMAGE_UV_SCALE == keys.IMAGE_UV_SCALE

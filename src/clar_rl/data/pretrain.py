@@ -1,4 +1,4 @@
-"""Multi-view pre-training data from MetaWorld: the builder (config, format and reader re-exported).
+"""Multi-view pre-training data from MetaWorld: the builder.
 
 The paper pre-trains on RH20T + RLBench ("Pre-training Dataset"); neither is reachable here, so the
 builder makes the same kind of data from MetaWorld: calibrated multi-view RGB-D of robot
@@ -7,7 +7,7 @@ RH20T scenes to the very same format, so a run can mix or swap sources.
 
 Sample format and on-disk layout: :mod:`clar_rl.data.shards` (``docs/CONTRACTS.md``,
 "Pre-training samples"); the config: :mod:`clar_rl.data.pretrain_config`. This module is the
-builder and re-exports both, so ``from clar_rl.data.pretrain import ...`` keeps working.
+builder.
 
 Builder (MetaWorld): sample ``g`` is frame ``f`` of episode ``e`` of task ``t``, task-major::
 
@@ -64,14 +64,13 @@ from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
 from clar_rl.data.pretrain_config import (
-    LEGACY_CONFIG,
     BuildSummary,
     CameraRandomization,
     PretrainBuildConfig,
     PretrainDataConfig,
 )
 from clar_rl.data.shards import DATASET_KIND, SHARD_KIND, ShardedDatasetWriter, _dir_bytes
-from clar_rl.ops.camera import look_at  # re-exported: the random views' cameras are look-at cameras
+from clar_rl.ops.camera import look_at  # the random views' cameras are look-at cameras
 from clar_rl.storage.store import ArtifactMismatch, owned_dir
 
 __all__ = [
@@ -554,7 +553,6 @@ def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None)
     writer = ShardedDatasetWriter(
         out_dir,
         config=cfg.to_dict(),
-        legacy_config=LEGACY_CONFIG,
         seed=cfg.seed,
         tasks=[{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in cfg.tasks],
         num_samples=cfg.num_samples,

@@ -317,7 +317,7 @@ def probe_task(cfg: ProbeConfig, task: str, encoders: Mapping[str, nn.Module], d
     extra = {"task": task, "episodes": E, "identity": loaded.identity, "data": loaded.digest}
     if cfg.frame_stride != 1:
         extra["frame_stride"] = cfg.frame_stride
-    if cfg.readout != "head":  # (keeps the keys of the caches made before the option)
+    if cfg.readout != "head":  # part of the cache key only when it is not the default
         extra["readout"] = cfg.readout
     out = {"mean": linear_probe(None, targets, episode, num_val=cfg.num_val, num_test=cfg.num_test)}
     for name, enc in encoders.items():

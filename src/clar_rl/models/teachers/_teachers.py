@@ -16,7 +16,7 @@ kind               image teacher                                text teacher
 ``random_frozen``  ``RandomFrozenImageTower``: the same CNN,    -
                    seeded random init, frozen
 ``mobilenet_v2``   ``MobileNetV2ImageTeacher`` (ImageNet,       -
-                   ``teacher_mobilenet.py``; weights package)
+                   ``_mobilenet.py``; weights package)
 ``minilm``         -                                            ``MiniLMTextTeacher``
                                                                 (extra ``clar_rl[text]``)
 ``none``           -                                            no text loss

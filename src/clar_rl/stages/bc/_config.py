@@ -3,8 +3,7 @@ and of the evaluation of a saved run, :class:`EvalConfig`.
 
 Every field is checked when the config is made, before anything is written (errors name the
 field and the valid choices). :meth:`BCConfig.identity` is what a checkpoint must share with a
-config to be resumed or evaluated under it. Training and evaluation: :mod:`clar_rl.stages.bc` (which
-re-exports both classes).
+config to be resumed or evaluated under it. Training and evaluation: :mod:`clar_rl.stages.bc._training`.
 """
 
 from __future__ import annotations
@@ -207,7 +206,7 @@ class BCConfig:
             "encoder.normalize": self.encoder.normalize, "hidden": list(self.hidden),
             "lr": self.lr, "batch_size": self.batch_size, "eval_every": self.eval_every,
             "eval_episodes": self.eval_episodes, "eval_steps": self.eval_steps, "seed": self.seed,
-            # recorded only when on, so runs made before the option keep their identity
+            # recorded only when they apply (augment: when on; state_goal: for the state encoder)
             **({"augment": self.augment.to_dict()} if self.augment.enabled else {}),
             **({"encoder.state_goal": self.encoder.state_goal} if self.encoder.kind == "state" else {}),
             **({"encoder.readout": self.encoder.readout} if self.encoder.readout != "head" else {}),

@@ -5,8 +5,7 @@ A frozen encoder's features are computed once per demo set and cached beside it,
 KNN grouping is cached once per demo frame (:func:`clar_rl.policies.grouping.cached_group_index`);
 multitask runs add each episode's instruction feature. With ``augment`` on, neither cache is used:
 the clouds themselves are kept and every batch is augmented, grouped and (frozen or not) encoded
-on the fly. Used by :mod:`clar_rl.stages.bc` (which
-re-exports these names).
+on the fly. Used by :mod:`clar_rl.stages.bc._training`.
 """
 
 from __future__ import annotations
@@ -167,11 +166,11 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
             "action": demos.get("action").float(),
         }
         extra = {"task": task, "episodes": n_ep, "identity": ident, "data": loaded.digest}
-        if cfg.encoder.normalize != "none":  # (keeps the keys of the caches made before the option)
+        if cfg.encoder.normalize != "none":  # part of the cache key only when it changes the clouds
             extra["normalize"] = cfg.encoder.normalize
         if cfg.encoder.readout != "head":
             extra["readout"] = cfg.encoder.readout
-        if keep is not None:  # (keeps the keys of the caches made before the option)
+        if keep is not None:  # part of the cache key only when frames are dropped
             extra["frames"] = {"stride": cfg.frame_stride, "after_success": cfg.frames_after_success}
         if cfg.encoder.is_frozen and getattr(encoder, "in_key", keys.POINT_CLOUD) != keys.POINT_CLOUD:  # the state: no weights, nothing to cache
             rows[keys.FEATURE] = encoder(demos.get(encoder.in_key).float())
