@@ -280,7 +280,7 @@ class ProbeConfig:
 
     def __post_init__(self) -> None:
         from clar_rl.data.demos import check_tasks
-        from clar_rl.transforms.cloud_spec import check_int
+        from clar_rl.core.config import check_int
 
         self.tasks = check_tasks(self.tasks)
         self.num_val = check_int("num_val", self.num_val, low=1)
@@ -291,8 +291,8 @@ class ProbeConfig:
         self.feature_batch = check_int("feature_batch", self.feature_batch, low=1)
         self.random_seed = check_int("random_seed", self.random_seed, low=0)
         self.alphas = _check_alphas(self.alphas)
+        from clar_rl.core.config import check_bool
         from clar_rl.policies.encoders import check_readout
-        from clar_rl.transforms.cloud_spec import check_bool
 
         check_readout(self.readout)
         self.progress = check_bool("progress", self.progress)
