@@ -145,11 +145,11 @@ def test_proxy_config_names_the_bad_field(tmp_path):
         ProxyConfig(out_dir=str(tmp_path), bc={"encoder": {"kind": "dp3"}})
     with pytest.raises(ValueError, match=r"checkpoint is given, so nothing is pre-trained: drop the pretrain"):
         ProxyConfig(out_dir=str(tmp_path), checkpoint=str(SHIPPED), pretrain={"optim": {"total_steps": 5}})
-    with pytest.raises(ValueError, match=r"unknown pre-training config field optim.steps"):
+    with pytest.raises(ValueError, match=r"unknown pre-training config fields \['optim.steps'\]"):
         ProxyConfig(out_dir=str(tmp_path), pretrain={"optim": {"steps": 5}})
     with pytest.raises(FileNotFoundError, match=r"checkpoint: no CLAR checkpoint"):
         ProxyConfig(out_dir=str(tmp_path), checkpoint=str(tmp_path / "none"))
-    with pytest.raises(ValueError, match=r"unknown probe fields \['stride'\]"):
+    with pytest.raises(ValueError, match=r"unknown proxy config fields \['probe.stride'\]"):
         ProxyConfig(out_dir=str(tmp_path), checkpoint=str(SHIPPED), probe={"stride": 2})
 
 

@@ -33,6 +33,8 @@ from typing import Any
 
 import torch
 
+from clar_rl.core.config import check_fields, check_int
+
 __all__ = ["ProxyConfig", "BC_ROWS", "run_proxy", "proxy_table", "write_random_init", "bc_rows_summary"]
 
 #: the behaviour-cloning rows of the proxy, in table order
@@ -87,13 +89,10 @@ class ProxyConfig:
             raise ValueError(f"name must be a plain folder name (the variant's), got {self.name!r}")
         self.tasks = check_tasks(self.tasks)
         check_readout(self.readout)
-        if isinstance(self.random_seed, bool) or not isinstance(self.random_seed, int) or self.random_seed < 0:
-            raise ValueError(f"random_seed must be an integer >= 0, got {self.random_seed!r}")
+        self.random_seed = check_int("random_seed", self.random_seed, low=0)
         for name in ("demo", "data", "pretrain", "probe", "bc"):
             setattr(self, name, _check_mapping(name, getattr(self, name)))
-        unknown = sorted(set(self.probe) - {"num_val", "num_test", "frame_stride", "alphas", "feature_batch"})
-        if unknown:
-            raise ValueError(f"unknown probe fields {unknown}; valid: num_val, num_test, frame_stride, alphas, feature_batch")
+        check_fields("probe", self.probe, ["num_val", "num_test", "frame_stride", "alphas", "feature_batch"], "proxy")
         for k in ("tasks", "demos", "run_dir", "encoder", "resume"):
             if k in self.bc:
                 raise ValueError(f"bc.{k} is set by the proxy (tasks, demos, run dirs, encoders of each row); drop it")
