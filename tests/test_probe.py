@@ -179,7 +179,11 @@ def test_recipe_end_to_end_on_tiny_demos(tmp_path, monkeypatch):
     assert [r["task"] for r in rows] == ["reach", "handle-press", "all"]
     for r in rows:
         for k, v in r.items():
-            if k != "task":
+            if k == "task":
+                continue
+            if k.startswith("object_rot") and r["task"] == "handle-press":  # its state holds no orientation
+                assert math.isnan(float(v)), (k, v)
+            else:
                 assert math.isfinite(float(v)), (k, v)
         assert float(r["hand_ratio"]) == pytest.approx(float(r["hand_checkpoint"]) / float(r["hand_random"]))
     md = (out / "probe.md").read_text()
