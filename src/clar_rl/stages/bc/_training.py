@@ -120,7 +120,8 @@ def build_policy(cfg: BCConfig, lang_dim: int | None = None, *, checkpoint: str 
     if cfg.encoder.kind == "clar" and checkpoint is None:
         checkpoint = bc_run.find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint")
     enc = build_encoder(cfg.encoder.kind, checkpoint=checkpoint, preset=cfg.encoder.preset,
-                        normalize=cfg.encoder.normalize, state_goal=cfg.encoder.state_goal)
+                        normalize=cfg.encoder.normalize, state_goal=cfg.encoder.state_goal,
+                        readout=cfg.encoder.readout)
     frozen = cfg.encoder.is_frozen
     if not frozen:
         enc.requires_grad_(True)
@@ -215,13 +216,16 @@ class WeightAverage:
 # evaluation
 # ----------------------------------------------------------------------------------------------
 class _SlotFeatures:
-    """Adds per-slot constant entries (e.g. the instruction's text feature) to observations."""
+    """Adds per-slot constant entries (e.g. the instruction's text feature) to observations (of
+    every slot, or of the slots ``td["slot"]`` names: :meth:`TaskPool.rollout`'s ``skip_finished``)."""
 
     def __init__(self, values: dict[str, torch.Tensor]):
         self.values = values
 
     def __call__(self, td):
+        slot = td.get("slot", None)
         for k, v in self.values.items():
+            v = v if slot is None else v[slot.to(v.device)]
             td.set(k, v.to(td.device) if td.device is not None else v)
         return td
 
@@ -256,16 +260,19 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], ba
 @torch.no_grad()
 def rollout_episodes(pool: TaskPool, policy: Any, seeds: dict[str, list[int]], steps: int, *,
                      extra: Any = None, stop_when_all_succeeded: bool = True, on_step: Any = None,
-                     progress: bool = False, desc: str = "rollout") -> dict[str, list[bool]]:
+                     progress: bool = False, desc: str = "rollout", task_steps: dict[str, int] | None = None,
+                     skip_finished: bool = False) -> dict[str, list[bool]]:
     """task -> success of each episode ``seeds[task]`` (in that order), rolled out on ``pool`` in
     rounds of one batch of every slot (fewer slots per task than episodes: several rounds; the
     same episodes either way, each starts from its own seed). Slot j of a task runs its episode
     ``r * slots + j`` in round r; a slot past the task's episodes repeats its last one, uncounted.
     ``extra(episode)``: the per-slot entries (e.g. instruction features) of a round, given each
-    slot's episode index; ``on_step``: only in the first round."""
+    slot's episode index; ``on_step``: only in the first round. ``task_steps``: a task's own
+    horizon (at most ``steps``); ``skip_finished``: :meth:`TaskPool.rollout`'s."""
     from tqdm import tqdm
 
     slots = {t: pool.groups[t].tolist() for t in pool.task_names}
+    slot_steps = [min(steps, task_steps.get(t, steps)) for t in pool.tasks] if task_steps else None
     rounds = max(math.ceil(len(seeds[t]) / len(slots[t])) for t in slots)
     success: dict[str, list[bool]] = {t: [] for t in slots}
     for r in range(rounds):
@@ -281,6 +288,7 @@ def rollout_episodes(pool: TaskPool, policy: Any, seeds: dict[str, list[int]], s
                 policy, [seeds[pool.tasks[i]][e] for i, e in enumerate(episode)], steps,
                 transform=_SlotFeatures(values) if values else None,
                 stop_when_all_succeeded=stop_when_all_succeeded, on_step=on_step if r == 0 else None, progress=bar,
+                slot_steps=slot_steps, skip_finished=skip_finished,
             )
         finally:
             bar.close()
@@ -351,6 +359,7 @@ def evaluate_policy(
     try:
         success = rollout_episodes(pool, policy, seeds, cfg.eval_steps or pool.max_steps, extra=extra,
                                    stop_when_all_succeeded=cfg.stop_when_all_succeeded and not loggers,
+                                   task_steps=cfg.eval_task_steps, skip_finished=cfg.eval_skip_finished and not loggers,
                                    on_step=on_step if loggers else None, progress=cfg.progress, desc=desc)
     finally:
         for _, lg in loggers:
