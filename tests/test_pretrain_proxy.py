@@ -115,8 +115,18 @@ def test_readouts_shapes_and_values():
     d = 5
     ref = (tokens[0, :, d, None] * centers[0]).mean(0)
     assert torch.allclose(m[0, D + 3 * d: D + 3 * d + 3], ref, atol=1e-6)
+    # the keypoints: channel d's softmax over the patches, the centres averaged with it; a channel
+    # firing at one patch only points at that patch's centre
+    k = clar_readout(enc, tokens, centers, "keypoints")
+    ref = (torch.softmax(tokens[1, :, d], 0)[:, None] * centers[1]).sum(0)
+    assert k.shape == (2, 4 * D) and torch.allclose(k[1, D + 3 * d: D + 3 * d + 3], ref, atol=1e-6)
+    peaked = torch.zeros(1, 16, D)
+    peaked[0, 7, d] = 50.0
+    assert torch.allclose(clar_readout(enc, peaked, centers[:1], "keypoints")[0, D + 3 * d: D + 3 * d + 3], centers[0, 7],
+                          atol=1e-4)
     points = torch.rand(3, 64, 3)
-    for readout, dim in (("head", enc.out_dim), ("maxmean", 2 * D), ("max", D), ("mean", D), ("moments", 4 * D)):
+    for readout, dim in (("head", enc.out_dim), ("maxmean", 2 * D), ("max", D), ("mean", D), ("moments", 4 * D),
+                         ("keypoints", 4 * D)):
         f = CLARFeature(enc, readout=readout)
         assert f.out_dim == dim and f(points).shape == (3, dim)
     with pytest.raises(ValueError, match=r"unknown CLAR readout 'cls'; choices: head, maxmean"):

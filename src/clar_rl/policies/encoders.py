@@ -41,7 +41,7 @@ __all__ = [
 ENCODER_KINDS = ("clar", "clar_scratch", "pointnet", "dp3", "state")
 NORMALIZE_MODES = ("none", "lift3d")
 #: what a downstream policy reads from CLAR's final tokens (:func:`clar_readout`)
-CLAR_READOUTS = ("head", "maxmean", "max", "mean", "moments")
+CLAR_READOUTS = ("head", "maxmean", "max", "mean", "moments", "keypoints")
 
 
 def check_readout(readout: str) -> str:
@@ -61,6 +61,9 @@ def clar_readout(encoder: nn.Module, tokens: torch.Tensor, net_centers: torch.Te
     - ``moments``: ``concat(mean_g t_g, mean_g t_g c_g^T)``: the tokens and their first moments
       about the patch centres, i.e. for each channel the token-weighted mean position of the
       patches (D + 3D): a channel that marks an object's patches carries where that object is.
+    - ``keypoints``: ``concat(mean_g t_g, sum_g softmax_g(t_g) c_g^T)``: per channel the patch
+      centre its largest activations sit at, a spatial soft-argmax (Levine et al. 2016's keypoints,
+      over patches instead of pixels) (D + 3D): selective where ``moments`` is linear.
     """
     if readout == "head":
         return encoder.pool(tokens)
@@ -74,12 +77,17 @@ def clar_readout(encoder: nn.Module, tokens: torch.Tensor, net_centers: torch.Te
         B, G, D = tokens.shape
         first = torch.einsum("bgd,bgk->bdk", tokens, net_centers.to(tokens.dtype)) / G
         return torch.cat([tokens.mean(dim=1), first.reshape(B, 3 * D)], dim=-1)
+    if readout == "keypoints":
+        B, G, D = tokens.shape
+        weight = torch.softmax(tokens.float(), dim=1)  # (B, G, D): over the patches, per channel
+        points = torch.einsum("bgd,bgk->bdk", weight, net_centers.float()).to(tokens.dtype)
+        return torch.cat([tokens.mean(dim=1), points.reshape(B, 3 * D)], dim=-1)
     raise ValueError(f"unknown CLAR readout {readout!r}; choices: {', '.join(CLAR_READOUTS)}")
 
 
 def readout_dim(encoder: nn.Module, readout: str) -> int:
     D = encoder.config.trans_dim
-    return {"head": int(encoder.out_dim), "maxmean": 2 * D, "max": D, "mean": D, "moments": 4 * D}[check_readout(readout)]
+    return {"head": int(encoder.out_dim), "maxmean": 2 * D, "max": D, "mean": D, "moments": 4 * D, "keypoints": 4 * D}[check_readout(readout)]
 
 
 def normalize_cloud(points: torch.Tensor, mode: str = "none") -> torch.Tensor:
