@@ -45,7 +45,7 @@ class _StubPool(TaskPool):
         self.t = 0
         return self._obs(False)
 
-    def step(self, action, active=None):
+    def step(self, action, active=None, render_slots=None):
         self.t += 1
         return self._obs(self.t == self.success_step + 1)  # outcome of step index success_step
 

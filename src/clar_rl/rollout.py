@@ -423,6 +423,8 @@ class TaskPool:
         keep_images: keep per-camera images in the observations (for rerun logging).
         exact_reset: warp backend only: MetaWorld's full reset (hand homing simulated, ~27 ms
             per world) instead of the cached one; the cpu backend always runs MetaWorld's reset.
+        render: False: no point-cloud chain at all (observations hold the state, robot state and
+            success only: for a policy that reads no cloud, e.g. the ``state`` row).
         render_in_place: warp backend only: each task's renderer reads its env's mujoco-warp data
             where it lies (``RenderRGBD.bind_env``; the envs then write no ``render_state``) instead
             of a ``render_state`` copy. ``None``: when the envs run on a GPU (on Warp's CPU device
@@ -527,7 +529,7 @@ class TaskPool:
     def close(self) -> None:
         self.physics.close()
 
-    def observe(self, raw: Mapping[str, TensorDictBase]) -> TensorDict:
+    def observe(self, raw: Mapping[str, TensorDictBase], active: torch.Tensor | None = None) -> TensorDict:
         """Raw physics outputs ``{task: (n_task,) tensordict}`` -> observation of the E slots.
 
         ``raw[task]`` holds the slots ``groups[task]`` in that order, with ``state``,
@@ -535,22 +537,33 @@ class TaskPool:
         (the physics backend's). Returns ``point_cloud`` (E, N, 3|6), ``point_cloud_num_valid``,
         ``robot_state`` (E, 4), ``state`` (E, 39), ``success`` (E, 1), ``task_id`` (E,) int64
         (index into :attr:`task_names`) and, with ``keep_images``, ``cameras``. All on the render
-        device, in slot order.
+        device, in slot order. A pool built with ``render=False`` gives no cloud. ``active`` (E,)
+        bool: only those slots' clouds are rendered (the other rows of the cloud entries are zeros;
+        every slot's state, robot state and success are filled); a pool rendering in place
+        (``render_in_place``) renders every slot regardless.
         """
-        parts: dict[str, TensorDictBase] = {}
+        pending: list[tuple[torch.Tensor, TensorDictBase]] = []
         for task, sub in raw.items():
-            obs = sub.select(keys.STATE, keys.ROBOT_STATE, keys.SUCCESS).clear_device_()
+            idx = self.groups[task]
+            pending.append((idx, sub.select(keys.STATE, keys.ROBOT_STATE, keys.SUCCESS).clear_device_()))
             if not self.render:
-                parts[task] = obs
                 continue
             # no device on the chain's input: its outputs stay where it renders (the GPU), instead of
             # being copied to the physics' device; render_state is read where the physics wrote it
-            cloud = self.chains[task](sub.select(keys.RENDER_STATE, strict=False).clear_device_()).exclude(keys.RENDER_STATE)
-            parts[task] = cloud.update(obs)
-        device = next(iter(parts.values())).get(keys.POINT_CLOUD if self.render else keys.STATE).device
+            state = sub.select(keys.RENDER_STATE, strict=False).clear_device_()
+            if active is not None and not self.render_in_place:
+                sel = active[idx].to(torch.bool).cpu()
+                if not bool(sel.any()):
+                    continue
+                if not bool(sel.all()):
+                    leaf = next(iter(state.values(True, True)), None)
+                    state, idx = state[sel.to(leaf.device) if leaf is not None else sel], idx[sel]
+            pending.append((idx, self.chains[task](state).exclude(keys.RENDER_STATE)))
+        clouds = [part for _, part in pending if keys.POINT_CLOUD in part.keys()]
+        device = (clouds[0].get(keys.POINT_CLOUD) if clouds else pending[0][1].get(keys.STATE)).device
         out = TensorDict({keys.TASK_ID: self.task_index.to(device)}, batch_size=[self.num_slots], device=device)
-        for task, part in parts.items():
-            idx = self.groups[task].to(device)
+        for idx, part in pending:
+            idx = idx.to(device)
             for key in part.keys(True, True):
                 v = part.get(key).to(device)
                 if key not in out.keys(True, True):
@@ -580,18 +593,20 @@ class TaskPool:
         self._seeds, self._t = [int(s) for s in seeds], 0
         return self.observe(self.physics.reset(self._seeds))
 
-    def step(self, action: torch.Tensor, active: torch.Tensor | None = None) -> TensorDict:
+    def step(self, action: torch.Tensor, active: torch.Tensor | None = None,
+             render_slots: torch.Tensor | None = None) -> TensorDict:
         """Step every slot with ``action`` (E, 4), on any device; returns :meth:`observe` of the next state.
         ``active`` (E,) bool: only these slots need stepping (the others' outcome is settled); the
         C MuJoCo backend skips the others' envs where its batching allows and returns their last
-        observation again (the active slots' episodes are the same either way).
+        observation again (the active slots' episodes are the same either way). ``render_slots``
+        (E,) bool: only these slots' clouds are rendered (:meth:`observe`'s ``active``).
 
         A wrong shape or a non-finite value is refused here, in this process, naming the slot, its
         task and seed and the step (the envs refuse it too: :func:`clar_rl.envs.actions.check_action`)."""
         check_action(action.detach(), (self.num_slots, 4), env=f"TaskPool ({self.backend} physics)", steps=self._t,
                      label=lambda i: f"{self.tasks[i]}, seed {self._seeds[i]}", unit="slot")
         self._t += 1
-        return self.observe(self.physics.step(action, active))
+        return self.observe(self.physics.step(action, active), active=render_slots)
 
     # ------------------------------------------------------------------ rollout
     @torch.no_grad()
@@ -606,6 +621,8 @@ class TaskPool:
         stop_when_all_succeeded: bool = False,
         on_step: Callable[[int, TensorDictBase], None] | None = None,
         progress: Any = None,
+        slot_steps: Sequence[int] | None = None,
+        skip_finished: bool = False,
     ) -> RolloutResult:
         """Run ``policy`` from ``seeds`` for ``steps`` steps (default: ``max_steps``).
 
@@ -615,39 +632,73 @@ class TaskPool:
             transform: applied to every observation before the policy (e.g. a frozen
                 ``CLAREncode``: one encoder call per step for the whole batch).
             record: keys to keep per step (observation + ``action``), returned on the CPU.
-            stop_when_all_succeeded: stop once every slot has succeeded (the outcome cannot
-                change any more), and stop stepping each slot once it has succeeded (on C MuJoCo
-                physics: see :meth:`step`); for evaluations, not for demonstrations. Success,
+            stop_when_all_succeeded: stop once every slot's outcome is fixed (it succeeded or,
+                with ``slot_steps``, reached its horizon), and stop stepping each such slot (on C
+                MuJoCo physics: see :meth:`step`); for evaluations, not for demonstrations. Success,
                 first success and the unfinished slots' episodes are the same either way.
             on_step: ``on_step(t, td)`` after the policy acted at step t (e.g. a rerun logger).
             progress: a tqdm-like object whose ``update(1)`` is called per step.
+            slot_steps: (E,) each slot's horizon (at most ``steps``): a success at a step ``t >=
+                slot_steps[i]`` does not count (slot i's episode has ended); ``None``: ``steps`` for all.
+            skip_finished: ``stop_when_all_succeeded``, and a slot whose outcome is fixed is
+                also no longer rendered nor given to ``transform`` / ``policy``: those see only the
+                rows of the running slots, with ``"slot"`` (their slot indices) added, and the
+                finished slots step with a zero action. The outcome is that of the full batch for
+                a policy whose rows do not interact (any evaluation policy), up to the float
+                rounding of another batch size. Not with ``record`` or ``on_step`` (they see every slot).
         """
         steps = self.max_steps if steps is None else int(steps)
         if not 1 <= steps <= self.max_steps:
             raise ValueError(f"steps must be in [1, {self.max_steps}] (the envs' max_steps), got {steps}")
         seeds = [int(s) for s in seeds]
+        if slot_steps is None:
+            horizon = torch.full((self.num_slots,), steps, dtype=torch.int64)
+        else:
+            horizon = torch.as_tensor([int(h) for h in slot_steps], dtype=torch.int64)
+            if horizon.shape != (self.num_slots,) or bool((horizon < 1).any()) or bool((horizon > steps).any()):
+                raise ValueError(f"slot_steps must give every slot ({self.num_slots}) a horizon in [1, {steps}], "
+                                 f"got {list(slot_steps)}")
+        if skip_finished and (record or on_step is not None):
+            raise ValueError("skip_finished leaves finished slots out of the policy's batch: it takes neither "
+                             "record nor on_step (they see every slot)")
         obs = self.reset(seeds)
         success = torch.zeros(self.num_slots, dtype=torch.bool)
         first = torch.full((self.num_slots,), -1, dtype=torch.int64)
         recs: dict[Any, list[torch.Tensor]] = {k: [] for k in record}
         done_steps = 0
+        settle = stop_when_all_succeeded or skip_finished
         for t in range(steps):
-            if transform is not None:
-                obs = transform(obs)
-            obs = policy(obs)
-            for k in record:
-                recs[k].append(obs.get(k).detach().cpu())
-            if on_step is not None:
-                on_step(t, obs)
-            obs = self.step(obs.get("action"), ~success if stop_when_all_succeeded else None)
-            s = obs.get(keys.SUCCESS).reshape(self.num_slots).cpu()
+            running = ~success & (horizon > t)  # the slots whose outcome can still change
+            if settle and not bool(running.any()):
+                break
+            if skip_finished:
+                idx = running.nonzero().squeeze(1)
+                sub = obs[idx.to(obs.device)] if obs.device is not None else obs[idx]
+                sub.set("slot", idx.to(sub.device) if sub.device is not None else idx)
+                if transform is not None:
+                    sub = transform(sub)
+                sub = policy(sub)
+                a = sub.get("action")
+                action = a.new_zeros((self.num_slots, *a.shape[1:]))
+                action[idx.to(a.device)] = a
+            else:
+                if transform is not None:
+                    obs = transform(obs)
+                obs = policy(obs)
+                for k in record:
+                    recs[k].append(obs.get(k).detach().cpu())
+                if on_step is not None:
+                    on_step(t, obs)
+                action = obs.get("action")
+            # with skip_finished, only the slots the next observation is for are rendered
+            obs = self.step(action, running if settle else None,
+                            render_slots=~success & (horizon > t + 1) if skip_finished else None)
+            s = obs.get(keys.SUCCESS).reshape(self.num_slots).cpu() & (horizon > t)
             first[(s & ~success)] = t
             success |= s
             done_steps = t + 1
             if progress is not None:
                 progress.update(1)
-            if stop_when_all_succeeded and bool(success.all()):
-                break
         return RolloutResult(
             tasks=list(self.tasks), seeds=seeds, success=success, first_success=first, steps=done_steps,
             records={k: torch.stack(v) for k, v in recs.items()},

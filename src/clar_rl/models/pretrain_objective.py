@@ -11,7 +11,9 @@ frozen 2D image / text teachers, and local (patch-to-pixel) alignment through de
 3. ``DeformableSampler`` + ``patch_view_validity``: the local alignment of the paper
    (Sec. "Adaptive Fine-Grained Cross-Modal Alignment"; in ``clar_rl.models.local_alignment``).
 4. ``CLARPretrainer``: ``L = alpha L_mae + beta L_PI + gamma L_PT + theta L_local``
-   (alpha=1.5, beta=gamma=theta=0.5 as in the paper), with ablation switches.
+   (alpha=1.5, beta=gamma=theta=0.5 as in the paper), with ablation switches; optionally
+   ``+ layout_weight L_layout`` (not in the paper, off by default): the global feature (the vector a
+   policy reads) decodes the cloud's coarse layout, its patch centres (``LayoutHead``).
 
 Shapes: B batch, N points, G groups (patches), K points per group, D width, V views.
 Units: world metres (the cloud is in the robot/world frame, see ``docs/CONTRACTS.md``).
@@ -46,7 +48,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from clar_rl.core import keys
-from clar_rl.core.config import Config
+from clar_rl.core.config import Config, check_int, check_number
 from clar_rl.core.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
 from clar_rl.models.contrastive import LOGIT_SCALE_INIT, LogitScale, info_nce
 from clar_rl.models.encoder import (
@@ -130,6 +132,18 @@ class MAEDecoder(nn.Module):
         return self.head(x).reshape(B * M, self.group_size, 3)
 
 
+class LayoutHead(nn.Module):
+    """Global feature (B, F) -> (B, P, 3) points: Linear-GELU-Linear (the coarse layout of the cloud)."""
+
+    def __init__(self, in_dim: int, num_points: int, hidden: int = 512):
+        super().__init__()
+        self.num_points = num_points
+        self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, 3 * num_points))
+
+    def forward(self, feature: torch.Tensor) -> torch.Tensor:
+        return self.mlp(feature).view(feature.shape[0], self.num_points, 3)
+
+
 # --------------------------------------------------------------------------------------------------
 # Pre-trainer
 # --------------------------------------------------------------------------------------------------
@@ -157,6 +171,12 @@ class CLARPretrainConfig(Config):
         its scene's other parts, which is the fine-grained signal the loss is for). The paper does
         not say which; "batch" is the default (the earlier checkpoints' objective).
     logit_scale_init: log(1/tau) at init; shared_logit_scale: one scale for all three losses.
+    layout_weight: weight of L_layout (0: off, the paper's objective): an MLP from the global
+        feature of the full pass predicts ``layout_points`` points (None: the encoder's
+        ``num_groups``), scored by the L2 Chamfer distance to the cloud's patch centres (network
+        units). Not in the paper: MAE reconstructs centre-relative patches whose centres the decoder
+        is given, so it never asks the global feature where anything is; this term does.
+    layout_hidden: the layout MLP's hidden width.
     """
 
     mask_ratio: float = 0.6
@@ -181,13 +201,18 @@ class CLARPretrainConfig(Config):
     local_negatives: str = "batch"
     logit_scale_init: float = LOGIT_SCALE_INIT
     shared_logit_scale: bool = True
+    layout_weight: float = 0.0
+    layout_points: int | None = None
+    layout_hidden: int = 512
 
     NAME = "pre-training options"
 
     def __post_init__(self) -> None:
         if self.local_negatives not in LOCAL_NEGATIVES:
             raise ValueError(f"local_negatives must be one of {list(LOCAL_NEGATIVES)}, got {self.local_negatives!r}")
-
+        self.layout_weight = check_number("layout_weight", self.layout_weight, low=0.0)
+        self.layout_points = check_int("layout_points", self.layout_points, low=1, none="the encoder's num_groups")
+        self.layout_hidden = check_int("layout_hidden", self.layout_hidden, low=1)
 
 LOCAL_NEGATIVES = ("batch", "sample")
 
@@ -268,9 +293,11 @@ class CLARPretrainer(nn.Module):
             self.local_head = nn.Linear(ecfg.trans_dim, config.local_dim or self.local_sampler.embed_dim)
         else:
             self.local_sampler = self.local_head = None
-        for m in (self.image_head, self.text_head, self.local_head):
+        self.layout_head = (LayoutHead(F_, config.layout_points or ecfg.num_groups, config.layout_hidden)
+                            if config.layout_weight > 0 else None)
+        for m in (self.image_head, self.text_head, self.local_head, self.layout_head):
             if m is not None:
-                _init_weights(m)
+                m.apply(_init_weights)
         n_scales = 1 if config.shared_logit_scale else 3
         self.logit_scales = nn.ModuleList([LogitScale(config.logit_scale_init) for _ in range(n_scales)])
         self.register_buffer("task_text_features", None)
@@ -506,8 +533,14 @@ class CLARPretrainer(nn.Module):
             out["loss_mae"] = self.mae_loss(visible, patches, net_centers, mask)["loss"]
 
         use_pt = c.use_global and self.text_head is not None
-        if c.use_global or c.use_local:
+        if self.layout_head is not None:
             full = enc.encode(tokens, net_centers)
+            pred = self.layout_head(enc.pool(full))
+            with _no_autocast(pred.device):
+                out["loss_layout"] = ops_chamfer.chamfer_l2(pred.float(), net_centers.float()).mean()
+        if c.use_global or c.use_local:
+            if self.layout_head is None:
+                full = enc.encode(tokens, net_centers)
             V = batch.get((keys.VIEWS, keys.INTRINSICS)).shape[1]
             view = self.choose_views(B, V, points.device, generator)
             glob_i, fmap, uv_scale = self.image_outputs(batch, view)
@@ -549,6 +582,7 @@ class CLARPretrainer(nn.Module):
             + (c.beta * out["loss_pi"] if c.use_global else zero)
             + (c.gamma * out["loss_pt"] if use_pt else zero)
             + (c.theta * out["loss_local"] if c.use_local else zero)
+            + (c.layout_weight * out["loss_layout"] if self.layout_head is not None else zero)
         )
         out["logit_scale"] = self.logit_scale(0).detach()
         return TensorDict(out, batch_size=[])
@@ -604,6 +638,7 @@ def _to_plain(cfg: Any) -> dict[str, Any]:
 __all__ = [
     "CLARPretrainConfig",
     "CLARPretrainer",
+    "LayoutHead",
     "MAEDecoder",
     "build_pretrainer",
     "num_masked",

@@ -21,8 +21,8 @@ from clar_rl.stages.bc._config import (
     CHECKPOINT_KINDS, EncoderConfig, BCConfig, EvalConfig,
 )
 from clar_rl.stages.bc._data import (
-    load_text_features, instruction_features, compute_features, cached_features, TaskData,
-    prepare_data,
+    load_text_features, instruction_features, encoder_digest, compute_features, cached_features,
+    TaskData, frame_mask, prepare_data,
 )
 from clar_rl.stages.bc._results import (
     wilson_interval, eval_backend, eval_cameras, MEASURES, selected_epochs, summarize,
@@ -43,8 +43,9 @@ from clar_rl.stages.bc._training import (
 __all__ = [
     "MAX_SEED", "MAX_HIDDEN", "PROTOCOL_FIELDS", "PROTOCOLS", "SELECT_MODES",
     "CHECKPOINT_KINDS", "EncoderConfig", "BCConfig", "EvalConfig", "load_text_features",
-    "instruction_features", "compute_features", "cached_features", "TaskData", "prepare_data",
-    "wilson_interval", "eval_backend", "eval_cameras", "MEASURES", "selected_epochs", "summarize",
+    "instruction_features", "encoder_digest", "compute_features", "cached_features", "TaskData",
+    "frame_mask", "prepare_data", "wilson_interval", "eval_backend", "eval_cameras", "MEASURES",
+    "selected_epochs", "summarize",
     "results_table", "write_results", "plot_history", "RUN_KIND", "RUN_RECORD", "EVAL_KIND",
     "EVAL_FILES", "RUN_FILES", "RUN_MANIFEST_KINDS", "NEVER_CHANGED", "ConfigMismatch",
     "NothingToResume", "check_run_dir", "clear_run_dir", "data_identity", "run_identity",

@@ -66,15 +66,22 @@ class EncoderConfig(Config):
     normalize: str = setting("none", identity=True)  # none | lift3d (per-cloud centring + unit radius, Lift3D's)
     # kind=state: the goal xyz too (the clouds show it as the goal site); recorded for kind=state only
     state_goal: bool = setting(True, identity=lambda e: e.state_goal if e.kind == "state" else OMIT)
+    # clar / clar_scratch: what the policy reads from the tokens (CLAR_READOUTS); recorded unless "head"
+    readout: str = setting("head", never=True, identity=lambda e: e.readout if e.readout != "head" else OMIT)
 
     def __post_init__(self) -> None:
         from clar_rl.models.encoder import CLAREncoderConfig
-        from clar_rl.policies.encoders import ENCODER_KINDS, NORMALIZE_MODES
+        from clar_rl.policies.encoders import CLAR_READOUTS, ENCODER_KINDS, NORMALIZE_MODES
 
         if self.kind not in ENCODER_KINDS:
             raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
         if self.normalize not in NORMALIZE_MODES:
             raise ValueError(f"unknown encoder.normalize {self.normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
+        if self.readout not in CLAR_READOUTS:
+            raise ValueError(f"unknown encoder.readout {self.readout!r}; choices: {', '.join(CLAR_READOUTS)}")
+        if self.readout != "head" and self.kind not in ("clar", "clar_scratch"):
+            raise ValueError(f"encoder.readout={self.readout!r} reads CLAR tokens: it needs encoder.kind clar or "
+                             f"clar_scratch, got {self.kind!r}")
         if self.preset not in CLAREncoderConfig.PRESETS:
             raise ValueError(f"unknown encoder.preset {self.preset!r}; choices: {', '.join(CLAREncoderConfig.PRESETS)}")
         if self.checkpoint is not None and (not isinstance(self.checkpoint, str) or not self.checkpoint):
@@ -125,6 +132,15 @@ class BCConfig(Config):
     # (a C MuJoCo MetaWorld env holds ~32 MB: 15 tasks x 25 episodes, 12 GB)
     eval_slots: int | None = None
     eval_steps: int | None = setting(None, identity=True)  # None: the demos' episode length (200)
+    # a task's own horizon (<= eval_steps), e.g. where its expert succeeds early; recorded when set
+    eval_task_steps: dict[str, int] | None = setting(
+        None, identity=lambda c: dict(c.eval_task_steps) if c.eval_task_steps else OMIT)
+    eval_skip_finished: bool = False        # rollouts that succeeded / ended are no longer rendered or encoded (speed only)
+    # train / validate on every k-th demo frame; recorded unless 1
+    frame_stride: int = setting(1, identity=lambda c: c.frame_stride if c.frame_stride != 1 else OMIT)
+    # keep a demo's frames up to its first success + this many (None: all); recorded when set
+    frames_after_success: int | None = setting(
+        None, identity=lambda c: c.frames_after_success if c.frames_after_success is not None else OMIT)
     eval_cameras: list[str] | None = None   # None: the demos' cameras (else: perspective change)
     seed: int = setting(0, identity=True)
     device: str = "auto"                    # training / encoder device
@@ -196,6 +212,21 @@ class BCConfig(Config):
         self.eval_steps = check_int("eval_steps", self.eval_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
                                     none="the demos' episode length")
         self.eval_slots = check_int("eval_slots", self.eval_slots, low=1, none="one slot per episode")
+        if self.eval_task_steps is not None:
+            if not isinstance(self.eval_task_steps, dict):
+                raise ValueError(f"eval_task_steps must map tasks to horizons, e.g. {{reach: 100}}, got {self.eval_task_steps!r}")
+            from clar_rl.envs import normalize_task
+
+            steps = {normalize_task(t): check_int(f"eval_task_steps.{t}", h, low=1, high=self.eval_steps or METAWORLD_MAX_PATH_LENGTH)
+                     for t, h in self.eval_task_steps.items()}
+            extra = sorted(set(steps) - set(self.tasks))
+            if extra:
+                raise ValueError(f"eval_task_steps names tasks {extra} that are not in tasks {self.tasks}")
+            self.eval_task_steps = steps or None
+        self.eval_skip_finished = check_bool("eval_skip_finished", self.eval_skip_finished)
+        self.frame_stride = check_int("frame_stride", self.frame_stride, low=1)
+        self.frames_after_success = check_int("frames_after_success", self.frames_after_success, low=0,
+                                              none="every frame of a demo")
         if self.rerun_episodes > self.eval_episodes:
             raise ValueError(f"rerun_episodes must be in [0, eval_episodes={self.eval_episodes}], got {self.rerun_episodes}")
         self.lr = check_number("lr", self.lr, low=0.0, low_open=True)
