@@ -68,8 +68,8 @@ def built(tmp_path_factory):
     b = root / "b"
     first = build_pretrain_dataset(b, **SMALL, **RUNTIME, max_shards=1)
     # a build killed while writing shard 1 leaves its hidden tmp directory behind
-    (b / ".shard_00001.tmp" / "views").mkdir(parents=True)
-    (b / ".shard_00001.tmp" / "views" / "rgb.memmap").write_bytes(b"partial")
+    (b / ".tmp-shard_00001-99999" / "views").mkdir(parents=True)
+    (b / ".tmp-shard_00001-99999" / "views" / "rgb.memmap").write_bytes(b"partial")
     return {"a": a, "b": b, "summary": summary, "first": first}
 
 
@@ -185,7 +185,7 @@ def test_extrinsics_are_random_look_at_rotations(built):
 def test_resume_equals_uninterrupted(built):
     b = build_pretrain_dataset(built["b"], **SMALL, **RUNTIME)
     assert (b.shards_built, b.shards_skipped, b.complete) == (2, 1, True)
-    assert not list(built["b"].glob(".shard_*"))
+    assert not list(built["b"].glob(".tmp-*"))
     _assert_same_data(PretrainDataset(built["a"]), PretrainDataset(built["b"]))
     ma, mb = read_manifest(built["a"]), read_manifest(built["b"])
     assert [r["content_sha256"] for r in ma["shards"]] == [r["content_sha256"] for r in mb["shards"]]

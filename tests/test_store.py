@@ -64,6 +64,75 @@ def test_atomic_file_replaces_only_when_complete(tmp_path):
     assert path.read_text() == "new"
 
 
+def test_atomic_dir_replace_swaps_only_when_complete(tmp_path):
+    final = tmp_path / "step_000100"
+    final.mkdir()
+    (final / "a").write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_dir(final, replace=True) as tmp:
+            (tmp / "a").write_text("new, half")
+            raise RuntimeError
+    assert (final / "a").read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["step_000100"]
+    with atomic_dir(final, replace=True) as tmp:
+        (tmp / "a").write_text("new")
+    assert (final / "a").read_text() == "new" and [p.name for p in tmp_path.iterdir()] == ["step_000100"]
+
+
+def _raise(*_args, **_kwargs):
+    raise KeyboardInterrupt("killed mid-write")
+
+
+def test_every_writer_killed_mid_write_leaves_no_temp(tmp_path, monkeypatch):
+    """The writers on the one atomic helper (a manifest, a pre-training shard, new or replaced, a
+    checkpoint, new or re-saved, the loss log): an exception inside the atomic block leaves the
+    folder as it was, with no temp in its listing."""
+    from clar_rl.data import shards
+    from clar_rl.storage import checkpoint, manifest
+    from clar_rl.training import _log
+
+    def listing(d: Path) -> list[str]:
+        return sorted(p.relative_to(d).as_posix() for p in d.rglob("*"))
+
+    def killed(write, target: tuple, folder: Path):
+        before = listing(folder)
+        with monkeypatch.context() as m:
+            m.setattr(*target, _raise)
+            with pytest.raises(KeyboardInterrupt):
+                write()
+        assert listing(folder) == before and not [n for n in listing(folder) if ".tmp" in n]
+
+    d = tmp_path / "m"
+    manifest.write_manifest(d, kind="k", format_version=1)
+    killed(lambda: manifest.write_manifest(d, kind="k", format_version=2), (os, "replace"), d)  # the temp is complete
+    assert manifest.read_manifest(d)["format_version"] == 1
+
+    sets = tmp_path / "set"
+    w = shards.ShardedDatasetWriter(sets, config={"x": 1}, seed=0, tasks=[{"name": "reach"}], num_samples=4,
+                                    shard_size=2)
+    w.open()
+    w.write_shard(0, TensorDict({"task_id": torch.zeros(2, dtype=torch.int64)}, [2]))
+    killed(lambda: w.write_shard(1, TensorDict({"task_id": torch.ones(2, dtype=torch.int64)}, [2])),
+           (shards, "write_manifest"), sets)
+    killed(lambda: w.write_shard(0, TensorDict({"task_id": torch.ones(2, dtype=torch.int64)}, [2])),
+           (shards, "write_manifest"), sets)  # a replaced shard stays whole
+    again = shards.ShardedDatasetWriter(sets, config={"x": 1}, seed=0, tasks=[{"name": "reach"}], num_samples=4,
+                                        shard_size=2)
+    again.open()
+    assert again.missing() == [1]  # shard 0 verifies: the killed replacement left it whole
+
+    ck = tmp_path / "ck"
+    net = torch.nn.Linear(2, 2)
+    checkpoint.save_checkpoint(ck, model=net, step=1)
+    killed(lambda: checkpoint.save_checkpoint(ck, model=net, step=2), (checkpoint, "write_manifest"), ck)
+    killed(lambda: checkpoint.save_checkpoint(ck, model=net, step=1), (checkpoint, "write_manifest"), ck)
+    assert (ck / "latest").read_text() == "step_000001\n"
+
+    log = _log.LossHistory(tmp_path / "log" / "losses.csv")
+    log.append(0, {"loss": 1.0})
+    killed(lambda: log.truncate(0), (_log, "_fmt"), tmp_path / "log")
+    assert log.read() == [{"step": 0, "loss": 1.0}]
+
+
 # ---------------------------------------------------------------------------------------------- verified reads
 def _memmap_dir(root: Path) -> tuple[Path, dict]:
     td = TensorDict({"action": torch.arange(24, dtype=torch.float32).reshape(2, 3, 4),
@@ -230,6 +299,32 @@ def test_clear_owned_dir_deletes_only_what_its_writer_wrote(tmp_path):
         clear_owned_dir(run, **kw)  # emptied; the folder and the lock it holds stay
         assert [p.name for p in run.iterdir()] == [".lock"]
     assert not check_owned_dir(run, **kw)  # nothing left: anyone's
+
+
+def test_a_leftover_temp_of_its_writer_is_not_foreign(tmp_path):
+    """A writer killed mid-write leaves ``.tmp-<name>-<pid>`` behind (a file or a folder): the
+    ownership check ignores it, so no writer's list of files names temps, while any other name the
+    writer does not make (the old ``<name>.tmp``) is foreign."""
+    from clar_rl.data.pretrain import PRETRAIN_SET_FILES
+    from clar_rl.stages.pretrain import PRETRAIN_RUN_FILES
+    from clar_rl.storage.checkpoint import CHECKPOINT_FILES
+
+    for files, name in ((PRETRAIN_RUN_FILES, "losses.csv"), (PRETRAIN_SET_FILES, "shard_00001"),
+                        (CHECKPOINT_FILES, "latest")):
+        assert not [f for f in files if "tmp" in f]
+        kw = dict(files=files, kinds=["k"], what="writer", marker="manifest.json")
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / f".tmp-{name}-123").write_text("half")
+        (folder / ".tmp-x-123" / "data").mkdir(parents=True)
+        (folder / ".tmp-x-123" / "data" / "a.memmap").write_bytes(b"half")
+        assert check_owned_dir(folder, **kw) is False  # nothing but temps: holds no file, refused by none
+        with FolderLock(folder):
+            clear_owned_dir(folder, **kw)
+            assert set(store.remove_stale_tmp(folder)) == {folder / ".tmp-x-123", folder / f".tmp-{name}-123"}
+        (folder / f"{name}.tmp").write_text("half")
+        with pytest.raises(ForeignFolder, match=rf"{name}\.tmp"):
+            check_owned_dir(folder, **kw)
 
 
 # -- the one feature cache -------------------------------------------------------------------------

@@ -532,9 +532,8 @@ def run(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Path], None] | Non
         return _run(cfg, on_shard)
 
 
-#: every path of a pre-training data set (``clar_rl.storage.store.check_owned_dir`` patterns), its
-#: interrupted shards (``.shard_*.tmp/``) and Hydra's log included
-PRETRAIN_SET_FILES = ("manifest.json", "shard_*/*", ".shard_*.tmp/*", ".hydra_run/*")
+#: every path of a pre-training data set (``clar_rl.storage.store.check_owned_dir`` patterns), Hydra's log included
+PRETRAIN_SET_FILES = ("manifest.json", "shard_*/*", ".hydra_run/*")
 
 
 def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None) -> BuildSummary:

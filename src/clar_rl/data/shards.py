@@ -27,14 +27,14 @@ On disk::
       shard_00001/         (sha256 of every file of the shard)
       ...
 
-A shard is written under a hidden tmp name and renamed when complete, so a directory named
-``shard_*`` is either complete or was damaged afterwards (which its manifest detects).
+A shard is written under ``.tmp-shard_NNNNN-<pid>`` and renamed when complete
+(:func:`clar_rl.storage.store.atomic_dir`), so a directory named ``shard_*`` is either complete or
+was damaged afterwards (which its manifest detects).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -49,8 +49,10 @@ from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
 from clar_rl.data.pretrain_config import PretrainDataConfig
-from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, sha256_file, verify_checksums, write_manifest
-from clar_rl.storage.store import TMP_PREFIX, OlderArtifact, absent_fields, check_identity, write_memmap
+from clar_rl.storage.manifest import (MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, verify_checksums,
+                                     write_manifest)
+from clar_rl.storage.store import (OlderArtifact, absent_fields, atomic_dir, check_identity, is_tmp, remove_stale_tmp,
+                                   write_memmap)
 
 __all__ = [
     "FORMAT_VERSION",
@@ -74,24 +76,15 @@ def shard_name(index: int) -> str:
     return f"{_SHARD_PREFIX}{index:05d}"
 
 
-def _tmp_shard_name(index: int) -> str:
-    return f".{shard_name(index)}.tmp"
-
-
 def _shard_files(directory: Path) -> list[str]:
     """Relative paths of every file under ``directory`` except its manifest, sorted."""
     out = []
     for root, _, files in os.walk(directory):
         for f in files:
             rel = os.path.relpath(os.path.join(root, f), directory)
-            if rel != MANIFEST_NAME and not Path(rel).name.startswith(TMP_PREFIX):
+            if rel != MANIFEST_NAME and not is_tmp(rel):
                 out.append(rel.replace(os.sep, "/"))
     return sorted(out)
-
-
-def _content_sha256(checksums: Mapping[str, str]) -> str:
-    """Digest of a shard's content: its files' names and sha256, independent of when it was written."""
-    return hashlib.sha256(json.dumps(sorted(checksums.items())).encode()).hexdigest()
 
 
 def _dir_bytes(directory: Path) -> int:
@@ -175,9 +168,7 @@ class ShardedDatasetWriter:
                     f"{self.out_dir} is not empty ({sorted(visible)[:5]}) and holds no {MANIFEST_NAME}: "
                     "refusing to write a data set into it"
                 )
-        # A tmp shard is a shard whose writing was interrupted: discard it.
-        for p in self.out_dir.glob(f".{_SHARD_PREFIX}*.tmp"):
-            shutil.rmtree(p, ignore_errors=True)
+        remove_stale_tmp(self.out_dir)  # shards (and manifests) whose writing was interrupted
         self._records = {}
         for index in range(self.num_shards):
             directory = self.out_dir / shard_name(index)
@@ -223,27 +214,17 @@ class ShardedDatasetWriter:
 
     # ------------------------------------------------------------------ writing
     def write_shard(self, index: int, samples: TensorDictBase, extra: Mapping[str, Any] | None = None) -> Path:
-        """Write ``samples`` (batch ``[n]``, CPU) as shard ``index``: memmap to a tmp dir, manifest, rename."""
+        """Write ``samples`` (batch ``[n]``, CPU) as shard ``index``: memmap to a temp dir, manifest, rename
+        (over a shard of that index, if any)."""
         start, stop = self.shard_range(index)
         if samples.batch_size != torch.Size([stop - start]):
             raise ValueError(f"shard {index} needs {stop - start} samples, got batch {tuple(samples.batch_size)}")
         final = self.out_dir / shard_name(index)
-        tmp = self.out_dir / _tmp_shard_name(index)
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        write_memmap(samples, tmp)  # space reserved first: a full disk is an error naming the file
-        write_manifest(
-            tmp,
-            kind=SHARD_KIND,
-            format_version=FORMAT_VERSION,
-            seed=self.seed,
-            counts={"samples": stop - start},
-            files=_shard_files(tmp),
-            extra={"shard_index": index, "first_sample": start, **dict(extra or {})},
-        )
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        with atomic_dir(final, replace=True) as tmp:
+            write_memmap(samples, tmp)  # space reserved first: a full disk is an error naming the file
+            write_manifest(tmp, kind=SHARD_KIND, format_version=FORMAT_VERSION, seed=self.seed,
+                           counts={"samples": stop - start}, files=_shard_files(tmp),
+                           extra={"shard_index": index, "first_sample": start, **dict(extra or {})})
         self._records[index] = self._record(index, final, read_manifest(final))
         self._write_top(complete=self.all_complete())
         return final
@@ -256,7 +237,7 @@ class ShardedDatasetWriter:
             "samples": stop - start,
             "first_sample": start,
             "manifest_sha256": sha256_file(directory / MANIFEST_NAME),
-            "content_sha256": _content_sha256(manifest.get("checksums", {})),
+            "content_sha256": checksums_digest(manifest.get("checksums", {})),
         }
 
     def _write_top(self, *, complete: bool) -> None:

@@ -29,6 +29,7 @@ import torch
 from clar_rl.data.demo_cameras import default_target
 from clar_rl.ops.camera import CameraOffset, orbit_camera
 from clar_rl.stages.bc import CHECKPOINT_KINDS, wilson_interval
+from clar_rl.storage.store import atomic_file
 
 __all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep", "read_sweep",
            "compare_sweeps"]
@@ -132,9 +133,8 @@ def base_camera_pose(tasks: Sequence[str], camera: str) -> tuple[torch.Tensor, t
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str))
-    os.replace(tmp, path)  # a point is either absent or whole
+    with atomic_file(path) as tmp:  # a point is either absent or whole
+        tmp.write_text(json.dumps(obj, indent=2, default=str))
 
 
 def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:

@@ -23,7 +23,8 @@ Why this shape:
   :func:`load_encoder_weights` can read just the ``encoder.*`` tensors of a large checkpoint.
 - Everything is written into ``.tmp-step_XXXXXX-<pid>`` and renamed into place only when complete
   (the manifest is the last file written inside it); the ``latest`` pointer is replaced after the
-  rename. An exception or a kill at any point leaves the previous checkpoint and pointer intact.
+  rename (:func:`clar_rl.storage.store.atomic_dir`, :func:`~clar_rl.storage.store.atomic_file`: the
+  one temp convention). An exception or a kill at any point leaves the previous checkpoint and pointer intact.
 - Every file is checksummed in the manifest and verified on load, so a truncated copy or a flipped
   bit fails loudly, naming the file, instead of silently training from garbage.
 """
@@ -42,8 +43,8 @@ import numpy as np
 import torch
 
 from clar_rl.core.rng import capture_rng_state, restore_rng_state
-from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, sha256_file, write_manifest
-from clar_rl.storage.store import CorruptArtifact, confined, fsync_dir as _fsync_dir
+from clar_rl.storage.manifest import MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, write_manifest
+from clar_rl.storage.store import CorruptArtifact, atomic_dir, atomic_file, confined, remove_stale_tmp
 
 __all__ = [
     "CHECKPOINT_FORMAT_VERSION",
@@ -68,9 +69,8 @@ STATE_NAME = "state.json"
 LATEST_NAME = "latest"
 CHECKPOINTS_SUBDIR = "checkpoints"
 STEP_PREFIX = "step_"
-TMP_PREFIX = ".tmp-"
-#: every path a checkpoint root holds (``clar_rl.storage.store.check_owned_dir`` patterns)
-CHECKPOINT_FILES = (LATEST_NAME, f"{LATEST_NAME}.tmp", f"{STEP_PREFIX}*/*.safetensors", f"{STEP_PREFIX}*/{INDEX_NAME}",
+#: every path a checkpoint root holds (``clar_rl.storage.store.check_owned_dir`` patterns; it ignores temps)
+CHECKPOINT_FILES = (LATEST_NAME, f"{STEP_PREFIX}*/*.safetensors", f"{STEP_PREFIX}*/{INDEX_NAME}",
                     f"{STEP_PREFIX}*/{STATE_NAME}", f"{STEP_PREFIX}*/{MANIFEST_NAME}")
 _SAFETENSORS_META = {"format": "pt"}
 _WARNED_OVERSIZE: set[tuple[str, str]] = set()
@@ -380,13 +380,10 @@ def checkpoint_digest(path: str | os.PathLike) -> str:
     """What a checkpoint holds, by content: sha256 over the sha256 of its files as its manifest
     records them (verified whenever it is loaded), so no weight is read. ``path``: a step dir, a
     checkpoint root or run dir (its latest step), or a bare ``.safetensors`` file (its sha256)."""
-    import hashlib
-
     path = Path(path)
     if path.is_file():
         return sha256_file(path)
-    files = read_manifest(_resolve(path)).get("checksums") or {}
-    return hashlib.sha256(json.dumps(sorted(files.items())).encode()).hexdigest()
+    return checksums_digest(read_manifest(_resolve(path)).get("checksums") or {})
 
 
 def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
@@ -456,12 +453,9 @@ def save_checkpoint(
     step = int(step)
     name = _step_dirname(step)
     final = root / name
-    # Leftovers of a save that was killed (not just interrupted by an exception) are dead weight.
-    for stale in root.glob(f"{TMP_PREFIX}*"):
-        shutil.rmtree(stale, ignore_errors=True)
-    tmp = root / f"{TMP_PREFIX}{name}-{os.getpid()}"
-    tmp.mkdir()
-    try:
+    remove_stale_tmp(root)  # leftovers of a save that was killed (not just interrupted by an exception)
+    # re-saving the same step (e.g. a signal right after a periodic save) replaces it
+    with atomic_dir(final, replace=True) as tmp:
         exclude = tuple(exclude_prefixes)
         model_sd = {k: v for k, v in unwrap_model(model).state_dict().items() if not k.startswith(exclude)}
         seen: dict[int, str] = {}
@@ -524,22 +518,8 @@ def save_checkpoint(
             files=files,
             extra={**dict(manifest_extra or {}), "step": step},
         )
-        _fsync_file(tmp / MANIFEST_NAME)
-        _fsync_dir(tmp)
-        if final.exists():  # re-saving the same step (e.g. a signal right after a periodic save)
-            old = root / f"{TMP_PREFIX}old-{name}-{os.getpid()}"
-            os.replace(final, old)
-            os.replace(tmp, final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    pointer_tmp = root / f"{LATEST_NAME}.tmp"
-    pointer_tmp.write_text(name + "\n")
-    os.replace(pointer_tmp, root / LATEST_NAME)
-    _fsync_dir(root)
+    with atomic_file(root / LATEST_NAME) as pointer:
+        pointer.write_text(name + "\n")
     if keep_last:
         _prune(root, keep_last, protect=final)
     return final

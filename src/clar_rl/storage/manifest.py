@@ -1,6 +1,10 @@
 """Small manifests that every artifact carries: format version, config, code version, seed, counts,
 checksums. Written as ``manifest.json`` beside (or inside) the artifact, as strict JSON
-(:func:`to_json`: no NaN or Infinity; every JSON record clar_rl writes goes through it)."""
+(:func:`to_json`: no NaN or Infinity; every JSON record clar_rl writes goes through it).
+
+Also the primitives below :mod:`clar_rl.storage.store` (which exports them): the one file checksum
+(:func:`sha256_file`) and the one temp convention, ``.tmp-<name>-<pid>`` beside the final path
+(:func:`tmp_path`), with the atomic file write every writer uses (:func:`atomic_file`)."""
 
 from __future__ import annotations
 
@@ -11,12 +15,54 @@ import os
 import platform
 import subprocess
 import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import clar_rl
 
 MANIFEST_NAME = "manifest.json"
+TMP_PREFIX = ".tmp-"
+
+
+def tmp_path(final: str | os.PathLike) -> Path:
+    """Where ``final`` is written before it is renamed into place: ``.tmp-<name>-<pid>`` beside it
+    (hidden, and unique per process, so two writers never share a temp)."""
+    final = Path(final)
+    return final.parent / f"{TMP_PREFIX}{final.name}-{os.getpid()}"
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Make a rename inside ``path`` durable (a no-op where the platform cannot fsync a folder)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def atomic_file(final: str | os.PathLike) -> Iterator[Path]:
+    """Write a file atomically: yields its temp path (:func:`tmp_path`) to write; when the block ends
+    without an exception it is synced and renamed over ``final``, else removed."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path(final)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+        fsync_dir(final.parent)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def strict(obj: Any) -> Any:
@@ -55,11 +101,18 @@ def code_version() -> str:
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """sha256 (hex) of a file's bytes, read in chunks: the one file checksum."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def checksums_digest(checksums: Mapping[str, str]) -> str:
+    """sha256 of an artifact's content as its manifest records it (file names and their sha256),
+    independent of when it was written."""
+    return hashlib.sha256(json.dumps(sorted(checksums.items())).encode()).hexdigest()
 
 
 def write_manifest(
@@ -74,7 +127,7 @@ def write_manifest(
     extra: dict[str, Any] | None = None,
     name: str = MANIFEST_NAME,
 ) -> Path:
-    """Write ``directory/name`` atomically (tmp file + rename) so an interrupted write never leaves a
+    """Write ``directory/name`` atomically (:func:`atomic_file`) so an interrupted write never leaves a
     half manifest. ``files`` are paths relative to ``directory`` whose sha256 is recorded."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -98,9 +151,8 @@ def write_manifest(
     }
     if extra:
         data.update(extra)
-    tmp = directory / f".tmp-{name}-{os.getpid()}"  # clar_rl.storage.store's temp convention
-    tmp.write_text(to_json(data, indent=2, sort_keys=True))
-    os.replace(tmp, directory / name)
+    with atomic_file(directory / name) as tmp:
+        tmp.write_text(to_json(data, indent=2, sort_keys=True))
     return directory / name
 
 

@@ -7,8 +7,10 @@ One implementation of each idea, shared by demo sets, feature caches and behavio
   name and renamed into place when complete (:func:`atomic_dir`, :func:`atomic_file`), so a kill at
   any point leaves either the old artifact or nothing, never half of one; memory-mapped data is
   written only into space reserved first (:func:`write_memmap`: a full disk is an error, not a
-  SIGBUS). Checkpoints
-  (:mod:`clar_rl.storage.checkpoint`) use the same ``.tmp-`` convention.
+  SIGBUS). Every writer (checkpoints, manifests, logs included) writes through these two, so
+  ``.tmp-`` is the one temp convention (:func:`tmp_path` and :func:`atomic_file` live in
+  :mod:`~clar_rl.storage.manifest`, which writes manifests with them); :func:`check_owned_dir`
+  ignores temps.
 - **checksums**: sha256 and size of every file, recorded when written and verified when read
   (:func:`read_verified`, :func:`read_memmap_dir`): the size is checked before a byte is read, files
   are opened read-only, and a loader never grows, truncates or rewrites a file. A mismatch raises
@@ -54,7 +56,7 @@ from typing import Any
 
 import torch
 
-from clar_rl.storage.manifest import MANIFEST_NAME
+from clar_rl.storage.manifest import MANIFEST_NAME, TMP_PREFIX, atomic_file, fsync_dir, sha256_file, tmp_path
 
 __all__ = [
     "TMP_PREFIX",
@@ -91,7 +93,6 @@ __all__ = [
     "FeatureCache",
 ]
 
-TMP_PREFIX = ".tmp-"
 LOCK_NAME = ".lock"
 #: how a field that one side lacks is shown
 ABSENT = "<absent>"
@@ -139,13 +140,6 @@ class ForeignFolder(FileExistsError):
 # ----------------------------------------------------------------------------------------------
 # atomic writes: one temp convention
 # ----------------------------------------------------------------------------------------------
-def tmp_path(final: str | os.PathLike) -> Path:
-    """Where ``final`` is written before it is renamed into place: ``.tmp-<name>-<pid>`` beside it
-    (hidden, and unique per process, so two writers never share a temp)."""
-    final = Path(final)
-    return final.parent / f"{TMP_PREFIX}{final.name}-{os.getpid()}"
-
-
 def is_tmp(path: str | os.PathLike) -> bool:
     return Path(path).name.startswith(TMP_PREFIX)
 
@@ -168,60 +162,34 @@ def remove_stale_tmp(parent: str | os.PathLike, pattern: str = "*") -> list[Path
     return removed
 
 
-def fsync_dir(path: str | os.PathLike) -> None:
-    """Make a rename inside ``path`` durable (a no-op where the platform cannot fsync a folder)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 @contextmanager
-def atomic_dir(final: str | os.PathLike) -> Iterator[Path]:
-    """Write a directory atomically: yields an empty temp directory; when the block ends without
-    an exception it is renamed to ``final`` (which must not exist: an artifact is never silently
-    replaced), else removed.
+def atomic_dir(final: str | os.PathLike, *, replace: bool = False) -> Iterator[Path]:
+    """Write a directory atomically: yields an empty temp directory (:func:`tmp_path`); when the block
+    ends without an exception it is renamed to ``final``, else removed. ``final`` must not exist (an
+    artifact is never silently replaced) unless ``replace``: the old one is then renamed aside (to a
+    temp) just before the new one takes its name, and deleted after.
 
     >>> with atomic_dir(root / "shard_00003") as tmp:   # doctest: +SKIP
     ...     write_files(tmp)
     """
     final = Path(final)
-    if final.exists():
+    if final.exists() and not replace:
         raise FileExistsError(f"{final} already exists: refusing to replace it")
-    tmp = tmp_path(final)
+    tmp, old = tmp_path(final), tmp_path(final.parent / f"old-{final.name}")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
         yield tmp
         fsync_dir(tmp)
+        if replace and final.exists():
+            os.rename(final, old)
         os.rename(tmp, final)  # fails (rather than replacing) if a writer made ``final`` meanwhile
         fsync_dir(final.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-
-
-@contextmanager
-def atomic_file(final: str | os.PathLike) -> Iterator[Path]:
-    """Write a file atomically: yields a temp path to write; renamed over ``final`` on success."""
-    final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_path(final)
-    try:
-        yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def write_memmap(td: Any, folder: str | os.PathLike) -> None:
@@ -257,15 +225,9 @@ def reserve_space(path: str | os.PathLike) -> None:
 # ----------------------------------------------------------------------------------------------
 # checksums
 # ----------------------------------------------------------------------------------------------
-def file_record(path: str | os.PathLike, chunk: int = 1 << 20) -> dict[str, Any]:
-    """``{"sha256": hex, "bytes": size}`` of one file."""
-    h = hashlib.sha256()
-    size = 0
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-            size += len(block)
-    return {"sha256": h.hexdigest(), "bytes": size}
+def file_record(path: str | os.PathLike) -> dict[str, Any]:
+    """``{"sha256": hex, "bytes": size}`` of one file (:func:`~clar_rl.storage.manifest.sha256_file`)."""
+    return {"sha256": sha256_file(path), "bytes": os.path.getsize(path)}
 
 
 def file_records(directory: str | os.PathLike, files: Iterable[str]) -> dict[str, dict[str, Any]]:

@@ -10,6 +10,8 @@ import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from clar_rl.storage.store import atomic_file
+
 __all__ = ["LossHistory"]
 
 
@@ -48,14 +50,11 @@ class LossHistory:
         return rows
 
     def _write_all(self, fields: list[str], rows: list[Mapping[str, Any]]) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", newline="") as f:
+        with atomic_file(self.path) as tmp, open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(fields)
             for r in rows:
                 w.writerow([_fmt(r.get(k)) for k in fields])
-        os.replace(tmp, self.path)
         self._fields = fields
 
     def extend(self, rows: Iterable[Mapping[str, Any]]) -> None:
@@ -126,11 +125,9 @@ class LossHistory:
             ax.grid(alpha=0.3)
         if title:
             fig.suptitle(title)
-        out = Path(png_path)
-        tmp = out.with_name(out.name + ".tmp")
-        fig.savefig(tmp, dpi=100, format="png")
-        os.replace(tmp, out)
-        return out
+        with atomic_file(png_path) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
+        return Path(png_path)
 
 
 def _fmt(v: Any) -> str:

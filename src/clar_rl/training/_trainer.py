@@ -58,7 +58,7 @@ from clar_rl.storage.checkpoint import (
     save_checkpoint,
     unwrap_model,
 )
-from clar_rl.storage.manifest import to_json
+from clar_rl.storage.manifest import atomic_file, to_json
 from clar_rl.training._distributed import (
     DistInfo,
     _collective_device,
@@ -623,8 +623,6 @@ def write_summary(run_dir: str | os.PathLike, result: TrainResult, *, tail: int 
         "wall_time_s": result.wall_time_s,
         **(dict(extra) if extra else {}),
     }
-    path = run_dir / "summary.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(to_json(summary, indent=2))
-    os.replace(tmp, path)
-    return path
+    with atomic_file(run_dir / "summary.json") as tmp:
+        tmp.write_text(to_json(summary, indent=2))
+    return run_dir / "summary.json"

@@ -48,6 +48,7 @@ from torch import nn
 from clar_rl.core import keys
 from clar_rl.core.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
 from clar_rl.models.teachers._base import ImageTeacher
+from clar_rl.storage.store import identity_key
 
 IMAGE_KINDS = ("open_clip", "hf_clip", "scratch", "random_frozen", "mobilenet_v2")
 TEXT_KINDS = ("minilm", "open_clip", "hf_clip", "precomputed", "none")
@@ -83,8 +84,8 @@ def _require_path(path: Any, kind: str, role: str, *, directory: bool = False) -
 
 
 def description_hash(description: Mapping[str, Any]) -> str:
-    """Short stable hash of a teacher description (keys sorted)."""
-    return hashlib.sha256(json.dumps(dict(description), sort_keys=True, default=str).encode()).hexdigest()[:16]
+    """Short stable hash of a teacher description (keys sorted): :func:`clar_rl.storage.store.identity_key`."""
+    return identity_key(description)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -81,9 +81,8 @@ RESUME_NEVER_ALLOWED = PretrainRunConfig.never_changed()
 #: the marker of a pre-training run dir (``run.json``) and every path a run writes there
 PRETRAIN_RUN_KIND = "clar_rl.pretrain.run"
 RUN_RECORD = "run.json"
-PRETRAIN_RUN_FILES = (RUN_RECORD, "losses.csv", "losses.csv.tmp", "loss_curves.png", "loss_curves.png.tmp",
-                      "summary.json", "summary.json.tmp", "pretrain.log", "pretrain.rrd", ".hydra/*",
-                      *(f"checkpoints/{f}" for f in CHECKPOINT_FILES))
+PRETRAIN_RUN_FILES = (RUN_RECORD, "losses.csv", "loss_curves.png", "summary.json", "pretrain.log", "pretrain.rrd",
+                      ".hydra/*", *(f"checkpoints/{f}" for f in CHECKPOINT_FILES))
 
 ModelBuilder = Callable[[PretrainRunConfig, list], torch.nn.Module]
 DataBuilder = Callable[[PretrainRunConfig], "tuple[Any, list]"]
