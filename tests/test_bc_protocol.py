@@ -206,7 +206,7 @@ def test_a_state_policy_is_evaluated_without_rendering_and_succeeded_slots_stop_
                                                                                           monkeypatch):
     """An evaluation stops stepping the slots that succeeded without changing any outcome, and the
     evaluation pool of a state run renders nothing."""
-    from clar_rl.data.demos import TaskExperts
+    from clar_rl.envs.experts import TaskExperts
     from clar_rl.rollout import TaskPool, eval_seeds
 
     tasks = ["reach", "handle-press", "handle-press"]

@@ -155,7 +155,7 @@ RAND_SMALL = {**SMALL, "steps": 50, "height": 32, "width": 32, "num_points": 64,
 def _reference_clouds(task, seed, pose, steps):
     """(steps, N, 3): the expert's episode from ``seed`` seen by a fixed ``corner`` at ``pose`` (an
     independent render: a pool built with that pose, no per-slot override)."""
-    from clar_rl.data.demos import TaskExperts
+    from clar_rl.envs.experts import TaskExperts
     from clar_rl.rollout import TaskPool
 
     with TaskPool([task], cloud=CloudSpec(cameras=("corner",), height=32, width=32, num_points=64, camera_poses={"corner": pose}), max_steps=steps, device="cpu", backend=Backend("cpu")) as pool:

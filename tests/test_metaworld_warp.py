@@ -409,26 +409,13 @@ def test_reset_workers_give_the_same_resets():
         shutdown_reset_workers()
 
 
-def test_backend_switch_gives_the_same_initial_states():
+def test_auto_backend_without_a_gpu_is_cpu():
     from clar_rl.envs.backend import Backend
-    from clar_rl.envs.batched import batched_expert, make_batched_env
 
     assert Backend.parse("auto", "reach") == "cpu"  # no GPU here
     assert Backend.parse("auto", "door-open") == "cpu"
     with pytest.raises(ValueError, match="backend must be one of"):
         Backend.parse("gpu", "reach")
-    with pytest.raises(TypeError, match=r"backend must be a Backend.*Backend.parse\('cpu', task, device\)"):
-        make_batched_env("reach", 2, backend="cpu")
-    cpu = make_batched_env("reach", 2, backend=Backend("cpu"), seed=4)
-    warp = make_batched_env("reach", 2, backend=Backend("warp"), device="cpu", seed=4)
-    a, b = cpu.reset(), warp.reset()
-    torch.testing.assert_close(a[keys.STATE], b[keys.STATE], rtol=0, atol=1e-6)
-    assert set(a.keys(True, True)) == set(b.keys(True, True))
-    assert isinstance(batched_expert("reach"), BatchedScriptedExpert)
-    b = warp.step(batched_expert("reach")(b))["next"]
-    assert b[keys.STATE].shape == (2, 39)
-    cpu.close()
-    warp.close()
 
 
 def test_constraint_budget_overflow_warns():

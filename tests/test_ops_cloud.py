@@ -33,20 +33,21 @@ def builder_batch():
     """Two worlds of the pre-training builder at one frame: its posed render_state, its views and
     its cloud, made by the builder's own functions."""
     from clar_rl.data.pretrain_config import PretrainDataConfig
-    from clar_rl.data.pretrain import _fuse_samples, _render_views, _rng, _STREAM_CAMERAS, _TaskWorkers, sample_cameras
+    from clar_rl.data.pretrain import _fuse_samples, _render_views, _rng, _STREAM_CAMERAS, _TaskRollouts, sample_cameras
 
-    cfg = PretrainDataConfig(tasks=(TASK,), num_views=2, image_size=SIZE, num_points=POINTS, seed=5)
-    workers = _TaskWorkers(cfg, "cpu", 2)
-    workers.use(TASK, 2)
-    rs = workers.reset([10, 11]).get(keys.RENDER_STATE)
+    cfg = PretrainDataConfig(tasks=(TASK,), num_views=2, image_size=SIZE, num_points=POINTS, seed=5).resolved("cpu")
+    rollouts = _TaskRollouts(cfg, "cpu", 2)
+    pool = rollouts.use(TASK, 2)
+    pool.reset([10, 11])
+    rs = pool.raw[TASK].get(keys.RENDER_STATE)
     pos, mat = zip(*(sample_cameras(_rng(cfg.seed, TASK, e, 0, _STREAM_CAMERAS), cfg.num_views, cfg.camera) for e in range(2)))
-    rs[keys.CAM_XPOS][:, workers.slots] = torch.stack(pos)
-    rs[keys.CAM_XMAT][:, workers.slots] = torch.stack(mat)
-    views = _render_views(workers, rs)
-    pts, cols, nvalid = _fuse_samples(cfg, workers, views)
-    out = {"cfg": cfg, "model": workers.scene.mj_model, "cameras": list(workers.scene.cameras), "render_state": rs,
-           "views": views, "points": pts, "colors": cols, "num_valid": nvalid, "workspace": dict(workers.workspace)}
-    workers.close()
+    rs[keys.CAM_XPOS][:, rollouts.slots] = torch.stack(pos)
+    rs[keys.CAM_XMAT][:, rollouts.slots] = torch.stack(mat)
+    views = _render_views(rollouts, rs)
+    pts, cols, nvalid = _fuse_samples(cfg, rollouts, views)
+    out = {"cfg": cfg, "model": rollouts.scene.mj_model, "cameras": list(rollouts.scene.cameras), "render_state": rs,
+           "views": views, "points": pts, "colors": cols, "num_valid": nvalid, "workspace": dict(rollouts.workspace)}
+    rollouts.close()
     return out
 
 

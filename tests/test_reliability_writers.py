@@ -242,7 +242,7 @@ def test_build_pretrain_data_and_tables_write_only_into_their_own_folders(tmp_pa
     def boom(*args, **kw):
         raise RuntimeError("the build started")
 
-    monkeypatch.setattr(pretrain, "_TaskWorkers", boom)
+    monkeypatch.setattr(pretrain, "_TaskRollouts", boom)
     user = tmp_path / "user"
     (user / "sub").mkdir(parents=True)
     (user / "sub" / "notes.txt").write_text("mine")
@@ -465,7 +465,7 @@ def test_a_failed_first_build_leaves_nothing_that_refuses_the_corrected_one(tmp_
     def boom(*args, **kw):
         raise Boom("no shard")
 
-    monkeypatch.setattr(pretrain, "_TaskWorkers", lambda *a, **kw: type("W", (), {"close": lambda self: None})())
+    monkeypatch.setattr(pretrain, "_TaskRollouts", lambda *a, **kw: type("W", (), {"close": lambda self: None})())
     monkeypatch.setattr(pretrain, "_generate_shard", boom)
     base = {"out_dir": str(tmp_path / "set"), "tasks": ["reach"], "steps_per_episode": 2, "image_size": 16,
             "num_points": 32, "device": "cpu", "backend": "cpu", "progress": False}

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.data.demos import TaskExperts
+from clar_rl.envs.experts import TaskExperts
 from clar_rl.envs import ALL_TASKS, EVAL_TASKS
 from clar_rl.envs.backend import Backend
 from clar_rl.rollout import (DEMO_SEED_RANGE, EVAL_SEED_RANGE, SEEDS_PER_TASK, VAL_SEED_RANGE, TaskPool, demo_seeds,

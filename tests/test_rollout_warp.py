@@ -10,11 +10,11 @@ import pytest
 import torch
 
 from clar_rl.core import keys
-from clar_rl.data.demos import TaskExperts
+from clar_rl.envs.experts import TaskExperts
 from clar_rl.envs import make_metaworld_env
 from clar_rl.envs.backend import Backend
 from clar_rl.envs.warp import MetaWorldWarpEnv, shutdown_reset_workers
-from clar_rl.rollout import TaskPool, eval_seeds
+from clar_rl.rollout import TaskPool, WarpPhysics, eval_seeds
 from clar_rl.transforms.cloud_spec import CloudSpec
 
 SMALL = dict(cloud=CloudSpec(cameras=("corner",), height=48, width=48, num_points=128), device="cpu")
@@ -53,16 +53,24 @@ def test_warp_pool_reset_equals_cpu_pool(pools):
     # order, well within a millimetre (a wrong slot or world moves them by centimetres)
     assert torch.equal(b[keys.POINT_CLOUD_NUM_VALID], a[keys.POINT_CLOUD_NUM_VALID])
     assert (b[keys.POINT_CLOUD] - a[keys.POINT_CLOUD]).abs().max().item() < 1e-3
-    with TaskPool(TASKS, max_steps=2, backend=Backend("warp"), exact_reset=True, **SMALL) as exact:
-        torch.testing.assert_close(exact.reset(SEEDS)[keys.STATE], a[keys.STATE], rtol=0, atol=1e-6)
+    exact = WarpPhysics(warp.groups, 2, reset_workers=0, exact_reset=True, device="cpu")
+    try:
+        raw = exact.reset(SEEDS)
+        for task, idx in warp.groups.items():
+            torch.testing.assert_close(raw[task][keys.STATE], a[keys.STATE][idx], rtol=0, atol=1e-6)
+    finally:
+        exact.close()
 
 
 def test_warp_pool_expert_rollout_keeps_slot_order(pools):
     cpu, warp = pools
     steps_seen, bar = [], _Counter()
-    ref = cpu.rollout(TaskExperts(cpu.task_names), SEEDS, STEPS, record=[keys.STATE, "action"])
+    # the pool's expert: MetaWorld's numpy policies on cpu, their torch port on warp
+    assert [type(e).__name__ for e in cpu.expert().experts + warp.expert().experts] == \
+        ["ScriptedExpert"] * 2 + ["BatchedScriptedExpert"] * 2
+    ref = cpu.rollout(cpu.expert(), SEEDS, STEPS, record=[keys.STATE, "action"])
     res = warp.rollout(
-        TaskExperts(warp.task_names, batched=True), SEEDS, STEPS, record=[keys.STATE, "action"],
+        warp.expert(), SEEDS, STEPS, record=[keys.STATE, "action"],
         on_step=lambda t, td: steps_seen.append((t, td.get("action").shape)), progress=bar,
     )
     assert res.tasks == TASKS and res.seeds == SEEDS and res.steps == STEPS

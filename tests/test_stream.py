@@ -152,21 +152,23 @@ def _recorded_rollout(source, monkeypatch, random_episode: bool):
     """Roll out training episode 5 of reach forced (not) random; returns the experts' actions and
     the actions stepped, per step (1, 4) each."""
     monkeypatch.setattr(source, "is_random_episode", lambda task, k, held_out=False: random_episode)
-    workers = source._workers_of("reach")
-    experts, stepped = [], []
-    expert_actions, step = workers.expert_actions, workers.step
+    from clar_rl.envs.experts import TaskExperts
+    from clar_rl.rollout import TaskPool
 
-    def record_expert(state):
-        out = expert_actions(state)
-        experts.append(out.copy())
+    experts, stepped = [], []
+    expert_forward, step = TaskExperts.forward, TaskPool.step
+
+    def record_expert(self, td):
+        out = expert_forward(self, td)
+        experts.append(out.get("action").cpu().numpy().copy())
         return out
 
-    def record_step(action):
-        stepped.append(action.clone())
-        return step(action)
+    def record_step(self, action, *args, **kwargs):
+        stepped.append(action[:1].clone())  # episode 5 is world 0; the others shadow it
+        return step(self, action, *args, **kwargs)
 
-    monkeypatch.setattr(workers, "expert_actions", record_expert)
-    monkeypatch.setattr(workers, "step", record_step)
+    monkeypatch.setattr(TaskExperts, "forward", record_expert)
+    monkeypatch.setattr(TaskPool, "step", record_step)
     source.rollout(0, [5])
     return np.concatenate(experts), torch.cat(stepped).numpy()
 
@@ -214,12 +216,12 @@ def test_batches_shuffle_a_pool_of_both_tasks_without_repeats(source):
     """The first pool (2 chunks: reach then lever-pull episodes 0-3) cut into batches of 6: two
     batches, 12 distinct samples of that pool, both tasks mixed into them."""
     fresh = StreamingPretrainSource(StreamConfig(**TINY), device="cpu")
-    fresh._workers = source._workers  # share the built physics (episodes do not depend on their world)
+    fresh._rollouts = source._rollouts  # share the built physics (episodes do not depend on their world)
     try:
         it = fresh.batches(6)
         got = torch.cat([next(it), next(it)])
     finally:
-        fresh._workers = {}
+        fresh._rollouts = {}
     pool = torch.cat([source.rollout(0, [0, 1, 2, 3]), source.rollout(1, [0, 1, 2, 3])])
     match = (got[keys.POINT_CLOUD][:, None] == pool[keys.POINT_CLOUD][None]).flatten(2).all(-1)  # (12, 16)
     assert bool((match.sum(1) == 1).all())  # every batch row is one pool sample

@@ -1,7 +1,9 @@
 """Batched rollouts of any tensordict policy over MetaWorld envs with the point-cloud chain.
 
-One implementation serves demonstration collection (``clar_rl.data.demos``), behaviour-cloning
-evaluation (``clar_rl.stages.bc``) and ``recipes/demo.py``::
+The library's one rollout engine: demonstration collection (``clar_rl.data.demos``), behaviour-cloning
+evaluation (``clar_rl.stages.bc``), ``recipes/demo.py`` and the pre-training builder and stream
+(``clar_rl.data.pretrain``, ``clar_rl.data.stream``: ``render=False``, their own random views rendered
+from :attr:`TaskPool.raw`) all run :class:`TaskPool`, with :meth:`TaskPool.expert` as the scripted expert::
 
     pool = TaskPool(["reach"] * 25, cloud=CloudSpec(cameras=("corner",)), backend=Backend.parse("auto", ["reach"]),
                     num_workers=8)
@@ -31,7 +33,7 @@ Design:
   episodes as the seeds one by one. On the cpu backend ``reset(episode_seed=s)`` re-seeds the
   slot's env first; on the warp backend ``set_world_seeds`` seeds each world from its slot's seed,
   so slot i starts from the same state on both backends (up to the warp env's fast hand reset,
-  see :mod:`clar_rl.envs.warp`; ``exact_reset=True`` removes that difference).
+  see :mod:`clar_rl.envs.warp`).
 - Success counts at ANY step (Lift3D's protocol: ``info["success"]`` at any step within 200 steps).
 
 Seeds: demonstrations, evaluations and validation rollouts (behaviour cloning's checkpoint
@@ -57,6 +59,7 @@ from clar_rl.core import keys
 from clar_rl.envs import EVAL_TASKS, MetaWorldEnv, normalize_task, task_model
 from clar_rl.envs.actions import check_action
 from clar_rl.envs.backend import Backend
+from clar_rl.envs.experts import TaskExperts
 from clar_rl.envs.tasks import ALL_TASKS
 from clar_rl.transforms.cloud_spec import CloudSpec
 from clar_rl.core.config import check_int
@@ -316,8 +319,8 @@ class WarpPhysics:
 
     backend = "warp"
 
-    def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, *, reset_workers: int, exact_reset: bool,
-                 device: str | None, render_state: bool = True, check_actions: bool = True) -> None:
+    def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, *, reset_workers: int, device: str | None,
+                 exact_reset: bool = False, render_state: bool = True, check_actions: bool = True) -> None:
         from clar_rl.envs.warp import MetaWorldWarpEnv
 
         self.groups = groups
@@ -421,14 +424,12 @@ class TaskPool:
         device: render device (``None``: GPU if Warp sees one); clouds come out there. The warp
             backend steps its physics on the same device.
         keep_images: keep per-camera images in the observations (for rerun logging).
-        exact_reset: warp backend only: MetaWorld's full reset (hand homing simulated, ~27 ms
-            per world) instead of the cached one; the cpu backend always runs MetaWorld's reset.
-        render: False: no point-cloud chain at all (observations hold the state, robot state and
-            success only: for a policy that reads no cloud, e.g. the ``state`` row).
         render_in_place: warp backend only: each task's renderer reads its env's mujoco-warp data
             where it lies (``RenderRGBD.bind_env``; the envs then write no ``render_state``) instead
             of a ``render_state`` copy. ``None``: when the envs run on a GPU (on Warp's CPU device
-            the ``render_state`` path renders faster, split over threads). Same images either way.
+            the ``render_state`` path renders faster, split over threads); without a chain, no
+            ``render_state`` at all. ``False``: the envs always write ``render_state``, with
+            ``render=False`` for the caller's own renderer (:attr:`raw`). Same images either way.
         render: ``False``: no point-cloud chain is built and nothing is rendered; observations hold
             ``state``, ``robot_state``, ``success`` and ``task_id`` only (a policy of the simulator
             state, demonstrations without clouds). Physics and seeds are the same either way.
@@ -455,7 +456,6 @@ class TaskPool:
         device: str | None = None,
         fps_backend: str = "auto",
         keep_images: bool = False,
-        exact_reset: bool = False,
         render_in_place: bool | None = None,
         render: bool = True,
     ) -> None:
@@ -468,6 +468,9 @@ class TaskPool:
         max_steps = check_int("max_steps", max_steps, low=1)
         self._seeds: list[int] = []  # of the last reset, and the steps since (named by step's errors)
         self._t = 0
+        #: the physics' outputs of the last reset or step, ``{task: (n_task,) tensordict}`` of the
+        #: slots ``groups[task]`` (``state``, ``robot_state``, ``success``, ``render_state`` where written)
+        self.raw: dict[str, TensorDictBase] = {}
         self.num_slots = len(self.tasks)
         self.max_steps = int(max_steps)
         self.task_names = list(dict.fromkeys(self.tasks))
@@ -502,13 +505,14 @@ class TaskPool:
                     "render_in_place=True reads the warp envs' own camera poses, so camera_poses would be ignored: "
                     "pass render_in_place=None or False (moved cameras render from render_state)"
                 )
+            write_state = render_in_place is False  # asked for, with or without a chain
             if render_in_place is None:
                 render_in_place = self.render and not self.camera_poses and \
                     _renderer(next(iter(self.chains.values()))).scene.device.type == "cuda"
             self.render_in_place = bool(render_in_place) and self.render
             self.physics: CpuPhysics | WarpPhysics = WarpPhysics(
-                self.groups, self.max_steps, reset_workers=workers, exact_reset=exact_reset, device=device,
-                render_state=self.render and not self.render_in_place,
+                self.groups, self.max_steps, reset_workers=workers, device=device,
+                render_state=write_state or (self.render and not self.render_in_place),
                 check_actions=False,  # step() checks the whole batch once, naming slot, task and seed
             )
             if self.render_in_place:
@@ -591,7 +595,8 @@ class TaskPool:
         if len(seeds) != self.num_slots:
             raise ValueError(f"need one seed per slot ({self.num_slots}), got {len(seeds)}")
         self._seeds, self._t = [int(s) for s in seeds], 0
-        return self.observe(self.physics.reset(self._seeds))
+        self.raw = self.physics.reset(self._seeds)
+        return self.observe(self.raw)
 
     def step(self, action: torch.Tensor, active: torch.Tensor | None = None,
              render_slots: torch.Tensor | None = None) -> TensorDict:
@@ -606,7 +611,14 @@ class TaskPool:
         check_action(action.detach(), (self.num_slots, 4), env=f"TaskPool ({self.backend} physics)", steps=self._t,
                      label=lambda i: f"{self.tasks[i]}, seed {self._seeds[i]}", unit="slot")
         self._t += 1
-        return self.observe(self.physics.step(action, active), active=render_slots)
+        self.raw = self.physics.step(action, active)
+        return self.observe(self.raw, active=render_slots)
+
+    def expert(self) -> TaskExperts:
+        """MetaWorld's scripted experts of the pool's slots (:class:`~clar_rl.envs.experts.TaskExperts`
+        over :attr:`task_names`): the one choice of expert, where the states are: the torch port
+        on the warp backend (on the device; the same actions), the numpy policies on the cpu one."""
+        return TaskExperts(self.task_names, batched=self.backend == "warp")
 
     # ------------------------------------------------------------------ rollout
     @torch.no_grad()

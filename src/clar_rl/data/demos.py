@@ -55,14 +55,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDict
 
 from clar_rl.core import keys
 from clar_rl.core.config import Config, check_int, setting
-from clar_rl.envs import ALL_TASKS, EVAL_TASKS, BatchedScriptedExpert, ScriptedExpert, batched_expert, normalize_task
+from clar_rl.envs import ALL_TASKS, EVAL_TASKS, normalize_task
 from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
-from clar_rl.envs.experts import batched_expert_action
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.envs.sites import MUJOCO_SITEGROUP
 from clar_rl.ops.camera import CameraRandomization
@@ -91,7 +89,6 @@ __all__ = [
     "MissingDemos",
     "DemoTask",
     "NotEnoughDemos",
-    "TaskExperts",
     "collect_demos",
     "load_demos",
     "load_demo_task",
@@ -309,46 +306,6 @@ def _ensure_root(root: Path, identity: dict[str, Any]) -> None:
         write_manifest(root, kind=DEMO_KIND, format_version=DEMO_FORMAT_VERSION, extra={"identity": identity})
 
 
-class TaskExperts(TensorDictModuleBase):
-    """Scripted experts of several tasks over one batch: row i uses the expert of ``task_id[i]``.
-
-    in: ``state`` (E, 39), ``task_id`` (E,) index into ``tasks``; out: ``action`` (E, 4) float32 on
-    ``state``'s device.
-
-    Args:
-        tasks: the tasks ``task_id`` indexes.
-        batched: use the torch port of a task's expert where it has one
-            (:func:`clar_rl.envs.batched.batched_expert`: computed on ``state``'s device, the same
-            actions as MetaWorld's policies), MetaWorld's numpy policies for the others. ``False``:
-            MetaWorld's numpy policies for every task (rows computed on the host).
-    """
-
-    def __init__(self, tasks: Sequence[str], *, batched: bool = False):
-        super().__init__()
-        self.experts = [batched_expert(t) if batched else ScriptedExpert(t) for t in tasks]
-        self.in_keys = [keys.STATE, keys.TASK_ID]
-        self.out_keys = ["action"]
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        state = td.get(keys.STATE).detach()
-        tid = td.get(keys.TASK_ID).cpu()
-        action = torch.zeros(state.shape[0], 4, device=state.device)
-        host_state = None
-        for i, expert in enumerate(self.experts):
-            rows = (tid == i).nonzero().flatten()
-            if not rows.numel():
-                continue
-            if isinstance(expert, BatchedScriptedExpert):
-                r = rows.to(state.device)
-                action[r] = batched_expert_action(expert.task, state[r])
-            else:
-                if host_state is None:
-                    host_state = state.cpu().double().numpy()
-                action[rows.to(state.device)] = torch.from_numpy(expert.act(host_state[rows.numpy()])).to(state.device)
-        td.set("action", action)
-        return td
-
-
 # ----------------------------------------------------------------------------------------------
 # status of a task on disk
 # ----------------------------------------------------------------------------------------------
@@ -519,8 +476,7 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
         )
         rec = [*(CLOUD_FIELDS if cfg.clouds else ()), keys.ROBOT_STATE, keys.STATE, "action"]
         try:
-            # on the warp backend the experts' torch port runs where the states are (same actions)
-            expert = TaskExperts(pool.task_names, batched=pool.backend == "warp")
+            expert = pool.expert()  # on the warp backend the torch port, where the states are
             bar = tqdm(total=cfg.steps, desc=f"collect {len(todo)} task(s) x {per_round}", unit="step", disable=not progress)
             if cams is not None:  # every slot's drawn cameras, from its seed (per step: redrawn after each step)
                 cams.start(pool)

@@ -24,25 +24,24 @@ before it in its world and whichever world of the env runs it (tested on Warp's 
 CUDA it holds as far as mujoco-warp's kernels are deterministic there (its contact and constraint
 rows are allocated with atomics), which the tests here cannot check.
 
-Physics (``backend``, :class:`clar_rl.envs.backend.Backend`) runs on one of the two backends of
-:mod:`clar_rl.rollout`, the library's one way to step MetaWorld: ``"cpu"``, MuJoCo's C engine (one
-:class:`~clar_rl.rollout.SeededMetaWorldEnv` per world in a ``SerialEnv``, MetaWorld's scripted
-expert in numpy); ``"warp"``, the batched mujoco-warp env
-(:class:`~clar_rl.envs.warp.MetaWorldWarpEnv`, all episodes of a chunk as its worlds, on
-the render device), the expert's torch port acting on the device states
-(:class:`~clar_rl.envs.experts.BatchedScriptedExpert`, the same actions as MetaWorld's
-policies); ``"auto"``, warp when the render device is a GPU and every task of the build is ported
+Episodes run in :class:`clar_rl.rollout.TaskPool`, the library's one rollout engine
+(``render=False``; :func:`render_episodes`), its expert (:meth:`~clar_rl.rollout.TaskPool.expert`)
+acting and its physics ``backend`` (:class:`clar_rl.envs.backend.Backend`): ``"cpu"``, MuJoCo's C
+engine with MetaWorld's numpy expert; ``"warp"``, the batched mujoco-warp env (all episodes of a
+chunk as its worlds, on the render device) with the expert's torch port on the device states;
+``"auto"``, warp when the render device is a GPU and every task of the build is ported
 (:data:`clar_rl.envs.warp.WARP_TASKS`), else cpu. World ``i`` of a chunk is seeded with the
 same per-episode seed on both backends (``set_world_seeds``), so both start the same episodes (up to
 the warp env's fast hand reset); the trajectories then drift apart (float32 mujoco-warp vs float64 C
 MuJoCo), so the backend that ran is part of the config: a build is never resumed on the other one.
 The expert's action is perturbed on the host with the same per-episode generators on both. The
 views of all worlds of a batch are rendered by ONE :class:`~clar_rl.envs.WarpScene` call per kept
-step from the physics' ``render_state`` (on the warp backend: where the physics wrote it, no host
-round trip), with the camera slots' poses overwritten by randomised look-at cameras.
+step from the pool's ``render_state`` (:attr:`~clar_rl.rollout.TaskPool.raw`; on the warp backend:
+where the physics wrote it, no host round trip), with the camera slots' poses overwritten by
+randomised look-at cameras.
 
 The streaming source (:mod:`clar_rl.data.stream`) renders the same samples without a disk: it runs
-this module's pieces (``_TaskWorkers``, :func:`sample_cameras`, :func:`rollout_episodes` over
+this module's pieces (``_TaskRollouts``, :func:`sample_cameras`, :func:`render_episodes` over
 :class:`EpisodePlan` s, :func:`sample_batch`), so the two cannot drift apart.
 """
 
@@ -56,7 +55,7 @@ import zlib
 from collections.abc import Callable, Container, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -73,11 +72,14 @@ from clar_rl.data.shards import DATASET_KIND, SHARD_KIND, ShardedDatasetWriter, 
 from clar_rl.ops.camera import look_at  # the random views' cameras are look-at cameras
 from clar_rl.storage.store import ArtifactMismatch, owned_dir
 
+if TYPE_CHECKING:
+    from clar_rl.rollout import TaskPool
+
 __all__ = [
     "EpisodePlan",
     "build_pretrain_dataset",
     "fuse_views",
-    "rollout_episodes",
+    "render_episodes",
     "run",
     "sample_batch",
     "sample_cameras",
@@ -208,98 +210,46 @@ def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: s
     return scene, slots, fovy
 
 
-class _TaskWorkers:
-    """The physics, expert and render scene of the task being rolled out (rebuilt when the task changes).
+class _TaskRollouts:
+    """The pools and random-view scene of the task being rolled out (rebuilt when the task changes).
 
-    Physics is one of :mod:`clar_rl.rollout`'s two backends (``cfg.backend``, resolved already for
-    ``device``: :meth:`~clar_rl.data.pretrain_config.PretrainDataConfig.resolved`):
-
-    * ``"cpu"``: a ``CpuPhysics`` of exactly ``n`` :class:`~clar_rl.rollout.SeededMetaWorldEnv`
-      in one in-process ``SerialEnv`` per chunk size ``n``, kept while the task lasts (no padding
-      world is ever stepped on the CPU); MetaWorld's numpy expert on the host states.
-    * ``"warp"``: one ``WarpPhysics`` (one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv`)
-      of ``min(max_envs, episodes_per_task)`` worlds per task, on the render device; a chunk of
-      ``n`` episodes runs in worlds ``0..n-1`` and the other worlds shadow world ``n-1`` (same
-      seed, same actions), their rows dropped. The expert's torch port acts on the device states
-      (:func:`clar_rl.envs.batched.batched_expert`; every task has one).
-
-    :meth:`reset`, :meth:`step` and :meth:`expert_actions` work on the ``n`` episodes of the
-    current chunk; raw outputs hold ``state``, ``robot_state``, ``success`` and ``render_state``
-    on the physics' device.
+    Episodes run in :class:`~clar_rl.rollout.TaskPool` s of the task (``render=False``: no chain;
+    their physics' ``render_state`` is rendered here, from the random views), one per number of
+    worlds, kept while the task lasts; the expert is the pool's (:meth:`~clar_rl.rollout.TaskPool.expert`).
+    On the cpu backend a chunk of ``n`` episodes runs in a pool of exactly ``n`` slots (one
+    in-process ``SerialEnv``: no padding world is ever stepped on the CPU); on the warp backend in
+    a pool of ``max(n, min(max_envs, episodes_per_task))`` worlds (one per task, on the render
+    device), where the worlds past ``n`` shadow world ``n-1`` (same seed, same actions), their rows
+    dropped.
     """
 
     def __init__(self, cfg: PretrainDataConfig, device: str, max_envs: int) -> None:
         self.cfg, self.device, self.max_envs = cfg, device, max_envs
-        self.backend = cfg.backend
         self.task: str | None = None
-        self.physics: dict[int, Any] = {}  # number of worlds -> physics of self.task
-        self.expert = None
-        self.scene = None
-        self.workspace: dict = {}
-        self.n = 0
-        self._current = None
+        self.pools: dict[int, TaskPool] = {}  # number of worlds -> pool of self.task
+        self.scene, self.slots, self.workspace = None, [], {}
 
-    def use(self, task: str, n: int) -> None:
-        """Make ``task`` current with ``n`` episodes per chunk (physics, expert, scene)."""
-        from clar_rl.envs import ScriptedExpert
-        from clar_rl.envs.batched import batched_expert
+    def use(self, task: str, n: int) -> TaskPool:
+        """The pool of ``task`` for a chunk of ``n`` episodes (``task`` made current: pools, scene)."""
         from clar_rl.envs.tasks import workspace_for_task
+        from clar_rl.rollout import TaskPool
 
         if task != self.task:
             self.close()
-            self.task = task
-            self.expert = batched_expert(task) if self.backend == "warp" else ScriptedExpert(task)
-            self.workspace = workspace_for_task(task)
-            self.scene, self.slots, self.fovy = random_view_scene(self.cfg, task, min(n, self.max_envs), self.device)
-        self.n = n
-        worlds = n if self.backend == "cpu" else max(n, min(self.max_envs, self.cfg.episodes_per_task))
-        if worlds not in self.physics:
-            from clar_rl.rollout import CpuPhysics, WarpPhysics
-
-            groups = {task: torch.arange(worlds)}
-            # max_steps=200: one env serves many episodes of any length <= 200
-            if self.backend == "cpu":
-                self.physics[worlds] = CpuPhysics([task] * worlds, groups, 200, num_workers=1)
-            else:
-                # every chunk re-seeds its worlds (dropping prefetched resets): no reset workers
-                self.physics[worlds] = WarpPhysics(groups, 200, reset_workers=0, exact_reset=False, device=self.device)
-        self._current = self.physics[worlds]
-
-    def _rows(self, raw: Mapping[str, TensorDictBase]) -> TensorDictBase:
-        out = raw[self.task]
-        return out if out.batch_size[0] == self.n else out[: self.n]
-
-    def _pad(self, rows: Sequence[Any] | torch.Tensor, worlds: int):
-        """``rows`` (n first) extended to ``worlds`` by repeating the last one (shadow worlds)."""
-        extra = worlds - self.n
-        if not extra:
-            return rows
-        if isinstance(rows, torch.Tensor):
-            return torch.cat([rows, rows[-1:].expand(extra, *rows.shape[1:])])
-        return list(rows) + [rows[-1]] * extra
-
-    def reset(self, seeds: Sequence[int]) -> TensorDictBase:
-        """Start the chunk's episodes, episode ``i`` from ``seeds[i]``; raw outputs of batch ``(n,)``."""
-        worlds = self._current.groups[self.task].numel()
-        return self._rows(self._current.reset(self._pad([int(s) for s in seeds], worlds)))
-
-    def step(self, action: torch.Tensor) -> TensorDictBase:
-        """Step the chunk's episodes with ``action`` (n, 4); raw outputs of batch ``(n,)``."""
-        worlds = self._current.groups[self.task].numel()
-        return self._rows(self._current.step(self._pad(action, worlds)))
-
-    def expert_actions(self, state: torch.Tensor) -> np.ndarray:
-        """The expert's actions (n, 4) float32 numpy of ``state`` (n, 39), on its device."""
-        from clar_rl.envs.experts import BatchedScriptedExpert, batched_expert_action
-
-        if isinstance(self.expert, BatchedScriptedExpert):
-            return batched_expert_action(self.task, state).cpu().numpy()
-        return self.expert.act(state.cpu().numpy())
+            self.task, self.workspace = task, workspace_for_task(task)
+            self.scene, self.slots, _ = random_view_scene(self.cfg, task, min(n, self.max_envs), self.device)
+        worlds = n if self.cfg.backend == "cpu" else max(n, min(self.max_envs, self.cfg.episodes_per_task))
+        if worlds not in self.pools:
+            # max_steps=200: one pool serves many episodes of any length <= 200; render_in_place=False:
+            # the warp envs write the render_state rendered here
+            self.pools[worlds] = TaskPool([task] * worlds, backend=self.cfg.backend, max_steps=200, device=self.device,
+                                          render=False, render_in_place=False)
+        return self.pools[worlds]
 
     def close(self) -> None:
-        for physics in self.physics.values():
-            physics.close()
-        self.physics, self._current, self.scene, self.expert, self.task = {}, None, None, None, None
+        for pool in self.pools.values():
+            pool.close()
+        self.pools, self.scene, self.task = {}, None, None
 
 
 def _alloc_shard(cfg: PretrainDataConfig, n: int) -> TensorDict:
@@ -345,7 +295,7 @@ def _perturbed_actions(
     return np.clip(out, -1.0, 1.0).astype(np.float32)
 
 
-def _generate_shard(cfg: PretrainDataConfig, index: int, workers: _TaskWorkers, max_envs: int, pbar=None) -> TensorDict:
+def _generate_shard(cfg: PretrainDataConfig, index: int, rollouts: _TaskRollouts, max_envs: int, pbar=None) -> TensorDict:
     """The samples of shard ``index`` (CPU tensordict), from fresh rollouts of the episodes it touches."""
     start = index * cfg.shard_size
     stop = min(start + cfg.shard_size, cfg.num_samples)
@@ -361,22 +311,22 @@ def _generate_shard(cfg: PretrainDataConfig, index: int, workers: _TaskWorkers, 
     for t, episodes in by_task.items():
         task = cfg.tasks[t]
         for c in range(0, len(episodes), max_envs):
-            _rollout_chunk(cfg, t, task, episodes[c : c + max_envs], workers, buf, pbar)
+            _rollout_chunk(cfg, t, task, episodes[c : c + max_envs], rollouts, buf, pbar)
     return buf
 
 
-def _render_views(workers: _TaskWorkers, render_state: TensorDictBase) -> dict[str, torch.Tensor]:
+def _render_views(rollouts: _TaskRollouts, render_state: TensorDictBase) -> dict[str, torch.Tensor]:
     """The views of a batch of ``render_state`` (camera slots already posed): ``{rgb, depth,
     intrinsics, extrinsics}``, each (B, V, ...), one batched render."""
-    out = workers.scene.render(render_state)
-    cams = workers.scene.cameras
+    out = rollouts.scene.render(render_state)
+    cams = rollouts.scene.cameras
     return {k: torch.stack([out[c, k] for c in cams], dim=1) for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)}
 
 
-def _fuse_samples(cfg: PretrainDataConfig, workers: _TaskWorkers, views: Mapping[str, torch.Tensor]):
+def _fuse_samples(cfg: PretrainDataConfig, rollouts: _TaskRollouts, views: Mapping[str, torch.Tensor]):
     """The cloud of each sample: points (B, N, 3), colors (B, N, 3), num_valid (B,), by
     :func:`fuse_views` (the ops behind the point-cloud transforms) with the task's workspace box."""
-    ws = workers.workspace
+    ws = rollouts.workspace
     return fuse_views(
         views[keys.DEPTH], views[keys.RGB], views[keys.INTRINSICS], views[keys.EXTRINSICS],
         num_points=cfg.num_points, low=ws["low"], high=ws["high"], table_z=ws["table_z"], max_depth=cfg.max_depth,
@@ -429,9 +379,11 @@ class EpisodePlan:
 
 
 @torch.no_grad()
-def rollout_episodes(cfg: PretrainDataConfig, task: str, plans: Sequence[EpisodePlan], workers: _TaskWorkers,
-                     on_frame: Callable[[int, list[int], int, dict, tuple], None], last_frame: int) -> None:
-    """Roll out ``plans`` together (one chunk of ``task`` on ``workers``) up to ``last_frame``.
+def render_episodes(cfg: PretrainDataConfig, task: str, plans: Sequence[EpisodePlan], rollouts: _TaskRollouts,
+                    on_frame: Callable[[int, list[int], int, dict, tuple], None], last_frame: int) -> None:
+    """Roll out ``plans`` together (one chunk of ``task``) up to ``last_frame``: :meth:`TaskPool.rollout
+    <clar_rl.rollout.TaskPool.rollout>` in the pool of ``rollouts``, the pool's expert acting, its
+    actions perturbed per episode (:func:`_perturbed_actions`).
 
     At every kept frame ``f`` and for every camera set ``j`` the worlds are rendered in ONE batched
     call with the camera slots posed, and ``on_frame(f, rows, j, views, (points, colors, num_valid))``
@@ -439,31 +391,39 @@ def rollout_episodes(cfg: PretrainDataConfig, task: str, plans: Sequence[Episode
     render device) and fused clouds (:func:`fuse_views`, the task's workspace box).
     """
     n = len(plans)
-    workers.use(task, n)
-    raw = workers.reset([p.seed for p in plans])
-    action_rngs = [p.actions for p in plans]
-    randoms = [p.random_actions for p in plans]
-    bursts = [0] * n
+    pool = rollouts.use(task, n)
+    expert, shadow = pool.expert(), pool.num_slots - n  # the shadow worlds repeat episode n-1
+    rngs, randoms, bursts = [p.actions for p in plans], [p.random_actions for p in plans], [0] * n
+
+    def render(step: int) -> None:  # the frame of env step ``step``, where one is kept
+        f = step // cfg.frame_stride
+        rows = [i for i, p in enumerate(plans) if f in p.frames]
+        if step % cfg.frame_stride or not rows:
+            return
+        raw = pool.raw[task][:n]
+        sets = [p.cameras(f) for p in plans]
+        for j in range(len(sets[0])):
+            rs = raw.get(keys.RENDER_STATE).clone()  # on the physics' device (warp: no host copy)
+            dev = rs.get(keys.CAM_XPOS).device
+            rs[keys.CAM_XPOS][:, rollouts.slots] = torch.stack([s[j][0] for s in sets]).to(dev)
+            rs[keys.CAM_XMAT][:, rollouts.slots] = torch.stack([s[j][1] for s in sets]).to(dev)
+            views = _render_views(rollouts, rs)
+            which = torch.tensor(rows, device=views[keys.DEPTH].device)
+            views = {k: v[which] for k, v in views.items()}
+            on_frame(f, rows, j, views, _fuse_samples(cfg, rollouts, views))
+
+    def act(obs: TensorDictBase) -> TensorDictBase:
+        a = expert(obs[:n]).get("action").cpu().numpy()
+        a = torch.from_numpy(_perturbed_actions(cfg, a, rngs, bursts, randoms))
+        return obs.set("action", torch.cat([a, a[-1:].expand(shadow, 4)]))
+
+    seeds = [p.seed for p in plans] + [plans[-1].seed] * shadow
     t_max = last_frame * cfg.frame_stride
-    for step in range(t_max + 1):
-        if step % cfg.frame_stride == 0:
-            f = step // cfg.frame_stride
-            rows = [i for i, p in enumerate(plans) if f in p.frames]
-            if rows:
-                sets = [p.cameras(f) for p in plans]
-                for j in range(len(sets[0])):
-                    rs = raw.get(keys.RENDER_STATE).clone()  # on the physics' device (warp: no host copy)
-                    dev = rs.get(keys.CAM_XPOS).device
-                    rs[keys.CAM_XPOS][:, workers.slots] = torch.stack([s[j][0] for s in sets]).to(dev)
-                    rs[keys.CAM_XMAT][:, workers.slots] = torch.stack([s[j][1] for s in sets]).to(dev)
-                    views = _render_views(workers, rs)
-                    which = torch.tensor(rows, device=views[keys.DEPTH].device)
-                    views = {k: v[which] for k, v in views.items()}
-                    on_frame(f, rows, j, views, _fuse_samples(cfg, workers, views))
-        if step == t_max:
-            break
-        actions = _perturbed_actions(cfg, workers.expert_actions(raw.get(keys.STATE)), action_rngs, bursts, randoms)
-        raw = workers.step(torch.from_numpy(actions))
+    if t_max:
+        pool.rollout(act, seeds, t_max, on_step=lambda step, _: render(step))
+    else:
+        pool.reset(seeds)
+    render(t_max)
 
 
 def _frame_cameras(cfg: PretrainDataConfig, task: str, episode: int, frame: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -471,7 +431,7 @@ def _frame_cameras(cfg: PretrainDataConfig, task: str, episode: int, frame: int)
     return [sample_cameras(_rng(cfg.seed, task, episode, frame, _STREAM_CAMERAS), cfg.num_views, cfg.camera)]
 
 
-def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf: TensorDict, pbar) -> None:
+def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, buf: TensorDict, pbar) -> None:
     """The builder's chunk: ``episodes`` = ``[(episode, {frame: row of buf})]`` rolled out into ``buf``."""
     plans = [
         EpisodePlan(_episode_seed(cfg, task, e), _rng(cfg.seed, task, e, _STREAM_ACTIONS),
@@ -485,7 +445,7 @@ def _rollout_chunk(cfg, t: int, task: str, episodes, workers: _TaskWorkers, buf:
         if pbar is not None:
             pbar.update(len(rows))
 
-    rollout_episodes(cfg, task, plans, workers, write, max(max(frames) for _, frames in episodes))
+    render_episodes(cfg, task, plans, rollouts, write, max(max(frames) for _, frames in episodes))
 
 
 def build_pretrain_dataset(
@@ -579,18 +539,18 @@ def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None)
     old_threads = torch.get_num_threads()
     if num_threads is not None:
         torch.set_num_threads(num_threads)
-    workers = _TaskWorkers(cfg, device, num_envs)
+    rollouts = _TaskRollouts(cfg, device, num_envs)
     built_samples = 0
     try:
         with tqdm(total=cfg.num_samples, initial=done_samples, disable=not progress, unit="sample", desc="pretrain data") as pbar:
             for index in todo:
-                samples = _generate_shard(cfg, index, workers, num_envs, pbar)
+                samples = _generate_shard(cfg, index, rollouts, num_envs, pbar)
                 path = writer.write_shard(index, samples, extra={"render_device": str(device), "num_envs": num_envs})
                 built_samples += samples.batch_size[0]
                 if on_shard is not None:
                     on_shard(index, path)
     finally:
-        workers.close()
+        rollouts.close()
         if num_threads is not None:
             torch.set_num_threads(old_threads)
     complete = writer.finalize()

@@ -2,10 +2,11 @@
 
 The disk builder (:mod:`clar_rl.data.pretrain`) stays the way to make CPU-reproducible data sets;
 this source removes its disk ceiling. It runs the builder's own pieces, not copies of them: the
-physics and render scene of a task (``_TaskWorkers``: C MuJoCo or batched mujoco-warp, the expert's
-torch port on the device), the random look-at views (:func:`~clar_rl.data.pretrain.sample_cameras`),
-the rollout of episode plans (:func:`~clar_rl.data.pretrain.rollout_episodes`: one batched render
-per kept frame, clouds by :func:`~clar_rl.data.pretrain.fuse_views`) and the sample assembler
+pools and render scene of a task (``_TaskRollouts``: :class:`~clar_rl.rollout.TaskPool` on C MuJoCo
+or batched mujoco-warp, the pool's expert), the random look-at views
+(:func:`~clar_rl.data.pretrain.sample_cameras`), the rollout of episode plans
+(:func:`~clar_rl.data.pretrain.render_episodes`: one batched render per kept frame, clouds by
+:func:`~clar_rl.data.pretrain.fuse_views`) and the sample assembler
 (:func:`~clar_rl.data.pretrain.sample_batch`). So a streamed batch has exactly the keys, shapes and
 dtypes of ``PretrainDataset(...)[idx]`` (:mod:`clar_rl.data.shards`), on the render device.
 
@@ -51,8 +52,8 @@ from clar_rl.data.pretrain import (
     _STREAM_CAMERAS,
     _STREAM_ENV,
     EpisodePlan,
-    _TaskWorkers,
-    rollout_episodes,
+    _TaskRollouts,
+    render_episodes,
     sample_batch,
     sample_cameras,
 )
@@ -112,7 +113,7 @@ class StreamingPretrainSource:
         self.device = device or default_render_device()
         self.data_cfg = self.cfg.data_config().resolved(self.device)
         self.rank, self.world_size = int(rank), int(world_size)
-        self._workers: dict[str, _TaskWorkers] = {}
+        self._rollouts: dict[str, _TaskRollouts] = {}
         self._next_episode = [self.rank] * len(self.tasks)  # next training episode per task
         self._next_task = 0
         self._started = False  # a chunk was rolled out: the episode numbering is fixed
@@ -161,11 +162,11 @@ class StreamingPretrainSource:
         return EpisodePlan(seed, _rng(self.cfg.seed, task, k, split, _STREAM_ACTIONS), lambda f: sets,
                            range(self.cfg.frames_per_episode), self.is_random_episode(task, k, held_out))
 
-    def _workers_of(self, task: str) -> _TaskWorkers:
-        if task not in self._workers:
+    def _rollouts_of(self, task: str) -> _TaskRollouts:
+        if task not in self._rollouts:
             # one per task, kept: a warp env's set-up (model upload, graph capture) is paid once
-            self._workers[task] = _TaskWorkers(self.data_cfg, self.device, self.cfg.worlds)
-        return self._workers[task]
+            self._rollouts[task] = _TaskRollouts(self.data_cfg, self.device, self.cfg.worlds)
+        return self._rollouts[task]
 
     def rollout(self, task_id: int, episodes: list[int], held_out: bool = False) -> TensorDict:
         """The samples of ``episodes`` (at most ``worlds``) of task ``task_id``, episode-major
@@ -182,7 +183,7 @@ class StreamingPretrainSource:
             order.extend(i * cfg.samples_per_episode + f * S + j for i in rows)
 
         with self._lock:
-            rollout_episodes(self.data_cfg, task, plans, self._workers_of(task), keep, cfg.frames_per_episode - 1)
+            render_episodes(self.data_cfg, task, plans, self._rollouts_of(task), keep, cfg.frames_per_episode - 1)
         out = torch.cat(parts)
         return out[torch.as_tensor(np.argsort(order), device=out.device)]
 
@@ -250,9 +251,9 @@ class StreamingPretrainSource:
         return self._held_out[:n].clone()
 
     def close(self) -> None:
-        for w in self._workers.values():
-            w.close()
-        self._workers = {}
+        for r in self._rollouts.values():
+            r.close()
+        self._rollouts = {}
 
 
 class PrefetchQueue:

@@ -7,9 +7,7 @@ from clar_rl.envs.compat import apply_metaworld_patch
 
 apply_metaworld_patch()
 
-from clar_rl.envs.batched import batched_expert, make_batched_env  # noqa: E402
-from clar_rl.envs.experts import BatchedScriptedExpert  # noqa: E402
-from clar_rl.envs.experts import ScriptedExpert  # noqa: E402
+from clar_rl.envs.experts import BatchedScriptedExpert, ScriptedExpert, TaskExperts  # noqa: E402
 from clar_rl.envs.metaworld_env import (  # noqa: E402
     METAWORLD_MAX_PATH_LENGTH,
     MetaWorldEnv,
@@ -35,8 +33,6 @@ __all__ = [
     "BatchedScriptedExpert",
     "MetaWorldWarpEnv",
     "WARP_TASKS",
-    "batched_expert",
-    "make_batched_env",
     "ALL_TASKS",
     "EVAL_TASKS",
     "EVAL_TASKS_BY_DIFFICULTY",
@@ -44,6 +40,7 @@ __all__ = [
     "MetaWorldEnv",
     "PRETRAIN_TASKS",
     "ScriptedExpert",
+    "TaskExperts",
     "TASK_DESCRIPTIONS",
     "EXTRA_INSTRUCTIONS",
     "task_instructions",

@@ -219,7 +219,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
     slots, seeds and physics as a policy's evaluation): task -> {n, successes, success_rate}.
     Written to ``cache`` and read back by a later call with the same tasks, rollouts, steps,
     physics setting and demo set."""
-    from clar_rl.data.demos import TaskExperts, read_identity
+    from clar_rl.data.demos import read_identity
     from clar_rl.envs.backend import Backend
     from clar_rl.rollout import eval_seeds
     from clar_rl.stages.bc import rollout_episodes
@@ -235,7 +235,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
             return done["tasks"]
     with make_eval_pool(base, identity, list(tasks), Backend.parse(base.backend, list(tasks), base.render_device),
                         render=False) as pool:  # the expert reads the state
-        expert = TaskExperts(pool.task_names, batched=pool.backend == "warp")
+        expert = pool.expert()
         # episode i of task t starts from eval_seeds(t, n)[i], as in evaluate_policy (rounds with eval_slots)
         success = rollout_episodes(pool, expert, {t: eval_seeds(t, base.eval_episodes) for t in pool.task_names}, steps)
         physics = pool.backend

@@ -26,7 +26,7 @@ import torch
 from clar_rl.core import keys
 from clar_rl.core.config import Config, check_bool, check_int
 from clar_rl.core.plotting import save_cloud_png
-from clar_rl.data.demos import TaskExperts, check_tasks
+from clar_rl.data.demos import check_tasks
 from clar_rl.envs.backend import Backend
 from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.storage.manifest import MANIFEST_NAME, write_manifest
@@ -120,7 +120,7 @@ def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     bar = tqdm(total=cfg.steps, desc=f"{cfg.task} expert", unit="step")
     try:
-        result = pool.rollout(TaskExperts(pool.task_names), [cfg.seed + i for i in range(cfg.num_envs)], cfg.steps,
+        result = pool.rollout(pool.expert(), [cfg.seed + i for i in range(cfg.num_envs)], cfg.steps,
                               on_step=on_step, progress=bar)
     finally:
         bar.close()

@@ -11,17 +11,18 @@ broadcasts it to all three axes. The policies themselves are :mod:`clar_rl.envs.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from clar_rl.core import keys
+from clar_rl.envs.experts._expert import ScriptedExpert
 from clar_rl.envs.experts._policies import POLICIES as _POLICIES
 from clar_rl.envs.tasks import ALL_TASKS, normalize_task
 
-__all__ = ["BATCHED_EXPERT_TASKS", "BatchedScriptedExpert", "batched_expert_action"]
+__all__ = ["BATCHED_EXPERT_TASKS", "BatchedScriptedExpert", "TaskExperts", "batched_expert_action"]
 
 
 #: Tasks with a batched expert: every MetaWorld v3 task.
@@ -68,3 +69,43 @@ class BatchedScriptedExpert(TensorDictModuleBase):
 
     def extra_repr(self) -> str:
         return f"task={self.task!r}"
+
+
+class TaskExperts(TensorDictModuleBase):
+    """Scripted experts of several tasks over one batch: row i uses the expert of ``task_id[i]``
+    (:meth:`clar_rl.rollout.TaskPool.expert` picks ``batched`` for the pool's physics).
+
+    in: ``state`` (E, 39), ``task_id`` (E,) index into ``tasks``; out: ``action`` (E, 4) float32 on
+    ``state``'s device.
+
+    Args:
+        tasks: the tasks ``task_id`` indexes.
+        batched: the torch port (:class:`BatchedScriptedExpert`: computed on ``state``'s device,
+            the same actions as MetaWorld's policies); ``False``: MetaWorld's numpy policies
+            (:class:`~clar_rl.envs.ScriptedExpert`, rows computed on the host).
+    """
+
+    def __init__(self, tasks: Sequence[str], *, batched: bool = False):
+        super().__init__()
+        self.experts = [BatchedScriptedExpert(t) if batched else ScriptedExpert(t) for t in tasks]
+        self.in_keys = [keys.STATE, keys.TASK_ID]
+        self.out_keys = ["action"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        state = td.get(keys.STATE).detach()
+        tid = td.get(keys.TASK_ID).cpu()
+        action = torch.zeros(state.shape[0], 4, device=state.device)
+        host_state = None
+        for i, expert in enumerate(self.experts):
+            rows = (tid == i).nonzero().flatten()
+            if not rows.numel():
+                continue
+            if isinstance(expert, BatchedScriptedExpert):
+                r = rows.to(state.device)
+                action[r] = batched_expert_action(expert.task, state[r])
+            else:
+                if host_state is None:
+                    host_state = state.cpu().double().numpy()
+                action[rows.to(state.device)] = torch.from_numpy(expert.act(host_state[rows.numpy()])).to(state.device)
+        td.set("action", action)
+        return td
