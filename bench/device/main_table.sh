@@ -16,7 +16,7 @@
 #
 # PIPELINE=0: the stacked-encoder check alone (a short window; CHECK_ARGS: its arguments, CHECK_S: its limit). ROWS: the rows (default all six); EVAL_EVERY (10), EPOCHS (150); PHYSICS: the evaluation physics
 # (warp: on the GPU, default; cpu: C MuJoCo workers, which 6 concurrent rows share); BC_WORKERS (cpu only);
-# EXTRA: more tables.py overrides (a short window: EXTRA="'groups={weak:[reach,handle-pull,assembly]}'").
+# CHECK=0: no stacked-encoder check (it ran on this card already). EXTRA: more tables.py overrides (a short window: EXTRA="'groups={weak:[reach,handle-pull,assembly]}'").
 set -uo pipefail
 T0=$(date +%s)
 CALL_S=${CALL_S:-570}
@@ -54,8 +54,8 @@ if [ "$PHASE" = launch ] && [ ! -f $L/pipeline.started ]; then
   # utilisation every 10 s, for the whole window
   setsid nohup bash -c "while true; do echo \"\$(date +%s) \$(nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader)\"; sleep 10; done > $L/gpu_util.log" \
     > /dev/null 2>&1 < /dev/null &
-  # the check first: it shares the GPU only with the collection (CPU physics)
-  setsid nohup bash -c "t=\$(date +%s); timeout ${CHECK_S:-400} python bench/device/stacked_check.py ${CHECK_ARGS:-} > $L/stacked_check.md 2> $L/stacked_check.err; \
+  # the check first: it shares the GPU only with the collection (CPU physics); CHECK=0 skips it
+  [ "${CHECK:-1}" = 1 ] && setsid nohup bash -c "t=\$(date +%s); timeout ${CHECK_S:-400} python bench/device/stacked_check.py ${CHECK_ARGS:-} > $L/stacked_check.md 2> $L/stacked_check.err; \
     echo \$? > $L/stacked_check.rc; echo \"stacked_check \$(( \$(date +%s) - t )) s\" >> $L/stages.txt" > /dev/null 2>&1 < /dev/null &
   [ "${PIPELINE:-1}" = 1 ] && cat > /tmp/mt_pipeline.sh <<EOF
 set -uf
