@@ -8,14 +8,17 @@ cost of the FPS + KNN grouping that the demo cache saves:
 
     python bench/stacked_encoders.py                       # CPU, small sizes
     python bench/stacked_encoders.py --device cuda --tasks 15 --kinds clar,clar_scratch,pointnet,dp3
+    python bench/stacked_encoders.py --device cuda --tasks 15 --bf16      # the timed steps under bf16 autocast
 
 Prints a Markdown table: ms per step (stacked, loop of one-task steps), the ratio, and the grouping
-time per 1,000 clouds.
+time per 1,000 clouds, and what the stacked step makes of one main-table row's training (150 epochs
+of 25 demos x 200 frames per task at this batch size; evaluations not included).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
 
@@ -81,14 +84,17 @@ def bench_kind(kind: str, args, device: torch.device) -> dict:
         ref = torch.cat([p.grad.flatten() for _, p in one.encoder.named_parameters()])
         worst = max(worst, float(diff.norm() / ref.norm().clamp_min(1e-30)))
     times_s, times_a = [], []
+    autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if args.bf16 else contextlib.nullcontext
     for i in range(1, args.steps + 2):
         _sync(device)
         t0 = time.perf_counter()
-        train_step(stacked, opt, batches[i])
+        with autocast():
+            train_step(stacked, opt, batches[i])
         _sync(device)
         t1 = time.perf_counter()
         for t, one in enumerate(alone):
-            train_step(one, opts[t], batches[i][t:t + 1])
+            with autocast():
+                train_step(one, opts[t], batches[i][t:t + 1])
         _sync(device)
         t2 = time.perf_counter()
         if i > 1:  # the first is a warm-up
@@ -123,16 +129,22 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--preset", default="small", help="clar_scratch's size")
     ap.add_argument("--kinds", default="clar,clar_scratch,pointnet,dp3")
+    ap.add_argument("--bf16", action="store_true", help="time the steps under bf16 autocast (the gradient check stays float32)")
     args = ap.parse_args()
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
-    print(f"# stacked trained encoders: {args.tasks} tasks, batch {args.batch}, {args.points} points, {name}, torch {torch.__version__}\n")
-    print("| encoder | stacked step (ms) | one-task steps in a loop (ms) | loop / stacked | gradient error (relative, whole encoder) | grouping (ms / 1,000 clouds) |")
-    print("|---|---|---|---|---|---|")
+    precision = "bf16 autocast" if args.bf16 else "float32"
+    print(f"# stacked trained encoders: {args.tasks} tasks, batch {args.batch}, {args.points} points, {precision}, {name}, "
+          f"torch {torch.__version__}\n")
+    print("| encoder | stacked step (ms) | one-task steps in a loop (ms) | loop / stacked | gradient error (relative, whole encoder) "
+          "| grouping (ms / 1,000 clouds) | one row's training, stacked (min) |")
+    print("|---|---|---|---|---|---|---|")
+    steps_per_row = 150 * -(-25 * 200 // args.batch)  # 150 epochs over 25 demos x 200 frames per task
     for kind in args.kinds.split(","):
         r = bench_kind(kind, args, device)
         gm = "-" if r["group_ms_per_1000"] is None else f"{r['group_ms_per_1000']:.1f}"
-        print(f"| {kind} | {r['stacked_ms']:.1f} | {r['alone_ms']:.1f} | {r['ratio']:.2f}x | {r['grad_rel_err']:.1e} | {gm} |", flush=True)
+        print(f"| {kind} | {r['stacked_ms']:.1f} | {r['alone_ms']:.1f} | {r['ratio']:.2f}x | {r['grad_rel_err']:.1e} | {gm} "
+              f"| {r['stacked_ms'] * steps_per_row / 60000:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,10 @@ mkdir -p /tmp/models_site
 [ -d /tmp/models_site/torchrl ] || tar -C /tmp/models_site -xJf .devdeps/models.tar.xz
 export PYTHONPATH=/tmp/models_site:$PWD/.devdeps/models_x:$PWD/src
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
-timeout ${CHECK_S:-420} python -W ignore bench/device/stacked_check.py ${CHECK_ARGS:-} | tee "$OUT/stacked_check.md"
+# CHECK=0: no check (it ran on this card already)
+[ "${CHECK:-1}" = 1 ] && timeout ${CHECK_S:-420} python -W ignore bench/device/stacked_check.py ${CHECK_ARGS:-} | tee "$OUT/stacked_check.md"
 timeout ${SPEED_S:-150} python -W ignore bench/stacked_encoders.py --device cuda --tasks 15 --batch 16 --points 1024 \
   --steps 10 | tee "$OUT/stacked_speed.md"
+# the same steps under bf16 autocast (BF16=1): what a row's training would take with it
+[ "${BF16:-0}" = 1 ] && timeout ${SPEED_S:-150} python -W ignore bench/stacked_encoders.py --device cuda --tasks 15 --batch 16 \
+  --points 1024 --steps 10 --bf16 | tee "$OUT/stacked_speed_bf16.md"
