@@ -61,6 +61,8 @@ def bench_kind(kind: str, args, device: torch.device) -> dict:
     enc = _encoder(kind, args.preset)
     cfg = BCConfig(tasks=tasks, encoder=enc, batch_size=args.batch)
     stacked = build_policy(cfg).to(device).train()
+    if args.compile:  # the stacked encoder's vmap call compiled (the grouping stays outside it)
+        stacked.encoder._run = torch.compile(stacked.encoder._run, mode=None if args.compile == "default" else args.compile)
     alone = [build_policy(_one_task(cfg)).to(device).train() for _ in range(args.tasks)]
     for t, one in enumerate(alone):
         one.head.load_state_dict({k: v[t:t + 1] if v.ndim else v for k, v in stacked.head.state_dict().items()})
@@ -129,11 +131,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--preset", default="small", help="clar_scratch's size")
     ap.add_argument("--kinds", default="clar,clar_scratch,pointnet,dp3")
+    ap.add_argument("--compile", default=None, help="torch.compile the stacked encoder: default | reduce-overhead | max-autotune")
     ap.add_argument("--bf16", action="store_true", help="time the steps under bf16 autocast (the gradient check stays float32)")
     args = ap.parse_args()
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({torch.get_num_threads()} threads)"
-    precision = "bf16 autocast" if args.bf16 else "float32"
+    precision = ("bf16 autocast" if args.bf16 else "float32") + (f", compiled ({args.compile})" if args.compile else "")
     print(f"# stacked trained encoders: {args.tasks} tasks, batch {args.batch}, {args.points} points, {precision}, {name}, "
           f"torch {torch.__version__}\n")
     print("| encoder | stacked step (ms) | one-task steps in a loop (ms) | loop / stacked | gradient error (relative, whole encoder) "

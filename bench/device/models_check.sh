@@ -14,3 +14,8 @@ timeout ${SPEED_S:-150} python -W ignore bench/stacked_encoders.py --device cuda
 # the same steps under bf16 autocast (BF16=1): what a row's training would take with it
 [ "${BF16:-0}" = 1 ] && timeout ${SPEED_S:-150} python -W ignore bench/stacked_encoders.py --device cuda --tasks 15 --batch 16 \
   --points 1024 --steps 10 --bf16 | tee "$OUT/stacked_speed_bf16.md"
+# compiled (COMPILE="default reduce-overhead": each mode; KINDS: which encoders, default clar), with BF16=1 under autocast
+for mode in ${COMPILE:-}; do
+  timeout ${SPEED_S:-150} python -W ignore bench/stacked_encoders.py --device cuda --tasks 15 --batch 16 --points 1024 \
+    --steps 10 --kinds ${KINDS:-clar} --compile $mode $([ "${BF16:-0}" = 1 ] && echo --bf16) | tee "$OUT/stacked_speed_compile_$mode.md"
+done
