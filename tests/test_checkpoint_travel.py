@@ -19,7 +19,8 @@ from torch import nn
 
 from clar_rl.storage.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, load_encoder_weights
 from clar_rl.storage.checkpoint_travel import export_travel_checkpoint, main, travel_record
-from clar_rl.training import LossHistory, Trainer, build_optimizer, cosine_warmup_factor, cosine_with_warmup
+from clar_rl.training import (Callbacks, Checkpointing, LossHistory, Runtime, Trainer, TrainSteps, build_optimizer,
+                              cosine_warmup_factor, cosine_with_warmup)
 
 TOTAL, CUT, WARMUP, LR, MIN_LR = 20, 10, 3, 1e-2, 0.1
 
@@ -47,7 +48,8 @@ def _data(n: int = 64) -> TensorDict:
     return TensorDict(x=torch.randn(n, 6, generator=g), y=torch.randn(n, 1, generator=g), batch_size=[n])
 
 
-def _trainer(run_dir, *, model_seed=0, batches=None, crash_at=None, **kw) -> Trainer:
+def _trainer(run_dir, *, model_seed=0, batches=None, crash_at=None, stop_at_step=None, checkpoint_every=CUT,
+             rewarmup_steps=100) -> Trainer:
     torch.manual_seed(model_seed)
     model = Net()
     opt = build_optimizer(model, lr=LR, weight_decay=0.05)
@@ -59,11 +61,10 @@ def _trainer(run_dir, *, model_seed=0, batches=None, crash_at=None, **kw) -> Tra
         if step == crash_at:
             raise RuntimeError("simulated crash")
 
-    args = dict(run_dir=run_dir, total_steps=TOTAL, batch_size=8, seed=3, device="cpu", checkpoint_every=CUT,
-                log_every=1, progress=False, max_shard_bytes=20_000, grad_clip=1.0, hooks=[hook],
-                plot_at_checkpoints=False)
-    args.update(kw)
-    return Trainer(model, opt, sched, _data(), **args)
+    steps = TrainSteps(TOTAL, 8, stop_at_step=stop_at_step, seed=3, grad_clip=1.0, rewarmup_steps=rewarmup_steps)
+    return Trainer(model, opt, sched, _data(), run_dir, steps,
+                   Checkpointing(every=checkpoint_every, max_shard_bytes=20_000, plot=False),
+                   Runtime(device="cpu", log_every=1, progress=False), Callbacks(hooks=[hook]))
 
 
 def _schedule_lr(step: int) -> float:

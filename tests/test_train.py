@@ -25,9 +25,13 @@ from clar_rl.stages.pretrain import _run as pretrain_run
 from clar_rl.stages.pretrain import PretrainRunConfig
 from clar_rl.storage.checkpoint import latest_checkpoint
 from clar_rl.training import (
+    Callbacks,
+    Checkpointing,
     LossHistory,
     ResumableSampler,
+    Runtime,
     Trainer,
+    TrainSteps,
     autocast_context,
     build_optimizer,
     cosine_warmup_factor,
@@ -73,16 +77,16 @@ def _data(n: int = 64) -> TensorDict:
 TOTAL = 20
 
 
-def _trainer(run_dir, *, model_seed=0, hooks=(), total=TOTAL, **kw) -> Trainer:
+def _trainer(run_dir, *, model_seed=0, hooks=(), total=TOTAL, stop_at_step=None, checkpoint_every=10,
+             compile=False) -> Trainer:
     torch.manual_seed(model_seed)
     model = StandIn()
     opt = build_optimizer(model, lr=1e-2, weight_decay=0.05)
     sched = cosine_with_warmup(opt, warmup_steps=3, total_steps=total, min_lr_ratio=0.1)
-    args = dict(run_dir=run_dir, total_steps=total, batch_size=8, seed=3, device="cpu", checkpoint_every=10,
-                log_every=1, progress=False, max_shard_bytes=20_000, grad_clip=1.0, hooks=hooks,
-                plot_at_checkpoints=False)
-    args.update(kw)
-    return Trainer(model, opt, sched, _data(), **args)
+    return Trainer(model, opt, sched, _data(), run_dir,
+                   TrainSteps(total, 8, stop_at_step=stop_at_step, seed=3, grad_clip=1.0),
+                   Checkpointing(every=checkpoint_every, max_shard_bytes=20_000, plot=False),
+                   Runtime(device="cpu", compile=compile, log_every=1, progress=False), Callbacks(hooks=hooks))
 
 
 @pytest.fixture(scope="module")
@@ -277,7 +281,8 @@ DDP_SCRIPT = textwrap.dedent(
     """
     import json, sys
     import torch, torch.nn as nn, torch.nn.functional as F
-    from clar_rl.training import Trainer, build_optimizer, cosine_with_warmup, init_distributed, cleanup_distributed
+    from clar_rl.training import (Checkpointing, Runtime, Trainer, TrainSteps, build_optimizer, cosine_with_warmup,
+                                  init_distributed, cleanup_distributed)
 
     class Reg(nn.Module):  # no dropout / batchnorm / batch-coupled loss: DDP == big batch
         def __init__(self):
@@ -294,9 +299,8 @@ DDP_SCRIPT = textwrap.dedent(
         data = {"x": torch.randn(64, 6, generator=g), "y": torch.randn(64, 1, generator=g)}
         opt = build_optimizer(model, 1e-2, 0.05)
         sched = cosine_with_warmup(opt, 2, 6)
-        t = Trainer(model, opt, sched, data, run_dir=out_dir + "/run", total_steps=6, batch_size=batch, seed=0,
-                    device="cpu", checkpoint_every=3, log_every=2, progress=False, dist_info=info,
-                    plot_at_checkpoints=False)
+        t = Trainer(model, opt, sched, data, out_dir + "/run", TrainSteps(6, batch, seed=0),
+                    Checkpointing(every=3, plot=False), Runtime(device="cpu", dist=info, log_every=2, progress=False))
         res = t.fit()
         torch.save(model.state_dict(), f"{out_dir}/rank{info.rank}.pt")
         json.dump({"rank": info.rank, "world_size": info.world_size, "backend": info.backend, "step": res.step},
@@ -399,10 +403,10 @@ def test_compiled_pretraining_step_groups_outside_the_graph(tmp_path, monkeypatc
         model = pretrain_run.build_model(cfg, [])
         opt = build_optimizer(model, lr=1e-3, weight_decay=0.05)
         hook = lambda trainer, step, batch, out: seen.append(batch)  # noqa: E731
-        trainer = Trainer(model, opt, None, _contract_samples(), run_dir=tmp_path / str(compile_), total_steps=2,
-                          batch_size=4, seed=1, device="cpu", compile=compile_, checkpoint_every=0, log_every=1,
-                          progress=False, plot_at_checkpoints=False, hooks=[hook],
-                          prepare_batch=pretrain_run.make_prepare_batch(cfg, torch.device("cpu"), model))
+        trainer = Trainer(model, opt, None, _contract_samples(), tmp_path / str(compile_), TrainSteps(2, 4, seed=1),
+                          Checkpointing(every=0, plot=False),
+                          Runtime(device="cpu", compile=compile_, log_every=1, progress=False),
+                          Callbacks(pretrain_run.make_prepare_batch(cfg, torch.device("cpu"), model), hooks=[hook]))
         assert trainer.fit().step == 2
         rows.append(LossHistory(tmp_path / str(compile_) / "losses.csv").read())
     torch._dynamo.reset()

@@ -1,15 +1,52 @@
-"""Resuming a training run: the run's config against the one its checkpoint was trained with
-(:func:`check_resume_config`, on the one identity check :func:`clar_rl.storage.store.check_identity`).
+"""Resuming a training run (pre-training's :class:`~clar_rl.training.Trainer` and behaviour cloning
+alike): whether it starts afresh or continues (:func:`resume_point`), its config against the one its
+checkpoint was trained with (:func:`check_resume_config`, on the one identity check
+:func:`clar_rl.storage.store.check_identity`), and its wall clock over all its parts (:class:`RunClock`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
-from typing import Any, Iterable, Mapping
+import time
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping
 
 from clar_rl.storage.store import ArtifactMismatch, OlderArtifact, absent_fields, check_identity, differences
 
-__all__ = ["ConfigMismatchError", "config_differences", "check_resume_config"]
+__all__ = ["ConfigMismatchError", "config_differences", "check_resume_config", "resume_point", "RunClock"]
+
+
+def resume_point(run_dir: str | os.PathLike, checkpoint: Path | None, resume: bool) -> Path | None:
+    """The checkpoint a run continues from (``checkpoint``, the latest of ``run_dir``, when
+    ``resume``), or None: a fresh start. A fresh start over a checkpoint is refused, never
+    overwritten (``FileExistsError`` naming it)."""
+    if checkpoint is not None and not resume:
+        raise FileExistsError(f"{run_dir} already holds checkpoints ({checkpoint.name}): pass resume=true to continue "
+                              "that run, or choose another run_dir")
+    return checkpoint if resume else None
+
+
+class RunClock:
+    """Wall-clock seconds of a run over all its parts: :meth:`total` is the seconds since ``start``
+    plus ``before`` (what the checkpoint a resume continues from recorded); :meth:`section` adds a
+    block's seconds to ``seconds[name]`` (a resume sets the carried ones)."""
+
+    def __init__(self, start: float | None = None) -> None:
+        self.start = time.perf_counter() if start is None else start
+        self.before = 0.0
+        self.seconds: dict[str, float] = {}
+
+    def total(self) -> float:
+        return self.before + time.perf_counter() - self.start
+
+    @contextlib.contextmanager
+    def section(self, name: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t
 
 
 class ConfigMismatchError(ArtifactMismatch):

@@ -1,26 +1,12 @@
 """Generic, model-agnostic training loop used by the CLAR recipes: :class:`Trainer`.
 
-The loop's pieces live one idea per private module of :mod:`clar_rl.training`, whose ``__init__``
-exports their public names:
-
-- :mod:`clar_rl.training._optim`: :func:`build_optimizer` / :func:`cosine_with_warmup`: AdamW without
-  weight decay on biases, norms, positional embeddings, tokens and the contrastive
-  ``logit_scale``; linear warm-up then cosine decay, stepped once per optimizer step (Point-MAE's
-  recipe, per step instead of per epoch).
-- :mod:`clar_rl.training._sampling`: :class:`ResumableSampler`: epoch-seeded permutations sharded by
-  DDP rank with state ``(epoch, position)``, so a resumed run draws exactly the batches the
-  uninterrupted run would; :func:`fetch_batch`, :func:`to_device`.
-- :mod:`clar_rl.training._log`: :class:`LossHistory`: per-step losses in a CSV (truncated on resume)
-  and a PNG of the curves.
-- :mod:`clar_rl.training._distributed`: :func:`init_distributed` and friends: torchrun env vars, nccl on
-  CUDA else gloo; :func:`resolve_device`.
-- :mod:`clar_rl.training._resume`: :func:`check_resume_config`: a resumed run's config against its
-  checkpoint's.
-- :mod:`clar_rl.core.rng`: :func:`seed_everything` and the RNG state a checkpoint stores.
-- here: :func:`autocast_context` (bf16 autocast on CUDA, a no-op on CPU unless asked for),
-  :class:`Trainer` (the loop: progress bar on rank 0, periodic + final
-  checkpoints, resume, graceful SIGINT/SIGTERM, optional ``torch.compile``) and
-  :func:`write_summary`.
+Its pieces live one idea per private module of :mod:`clar_rl.training` (listed in its
+``__init__``): the optimizer and schedule, the resumable rank-sharded sampler, the loss CSV, the
+torchrun helpers and the resume rules (:func:`resume_point`, :class:`RunClock`; behaviour cloning's
+loop uses them too). Here: :func:`autocast_context`, :class:`Trainer` (progress on rank 0, periodic
+and final checkpoints, exact resume, graceful SIGINT/SIGTERM, optional ``torch.compile``) with its
+settings :class:`TrainSteps`, :class:`Checkpointing`, :class:`Runtime`, :class:`Callbacks`, and
+:func:`write_summary`.
 
 The model contract is the one of ``clar_rl.models.CLARPretrainer``: ``model(batch)`` returns a
 TensorDict (or dict) with a scalar ``loss`` and any other scalar entries worth logging.
@@ -71,6 +57,7 @@ from clar_rl.training._distributed import (
     resolve_device,
 )
 from clar_rl.training._log import LossHistory
+from clar_rl.training._resume import RunClock, resume_point
 from clar_rl.training._sampling import ResumableSampler, _num_samples, fetch_batch, to_device
 
 #: ``torch.compile`` modes a run may name (``compile=<mode>``; ``True`` is ``"default"``)
@@ -78,12 +65,8 @@ COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-
 
 log = logging.getLogger(__name__)
 
-__all__ = [
-    "autocast_context",
-    "TrainResult",
-    "Trainer",
-    "write_summary",
-]
+__all__ = ["autocast_context", "NonFiniteLoss", "TrainSteps", "Checkpointing", "Runtime", "Callbacks", "TrainResult",
+           "Trainer", "write_summary"]
 
 
 
@@ -124,6 +107,87 @@ class TrainResult:
 Hook = Callable[["Trainer", int, Any, Any], None]
 
 
+class NonFiniteLoss(FloatingPointError):
+    """Training produced a non-finite loss (the message names where); the last checkpoint is kept."""
+
+
+@dataclass(frozen=True)
+class TrainSteps:
+    """``total_steps`` optimizer steps (the schedule's length; a resume counts from the checkpoint's
+    step) of ``batch_size`` samples per rank. ``stop_at_step``: end this run there (checkpointed; a
+    resume continues it) while the schedule still spans ``total_steps`` (None: ``total_steps``).
+    ``seed``: the sampler's; a fresh run seeds rank r's global RNG with ``seed + r``. ``grad_clip``:
+    max global grad norm (None/0: none, no ``grad_norm`` column). ``rewarmup_steps``: after a resume
+    from a travel checkpoint (:mod:`clar_rl.storage.checkpoint_travel`: no optimizer state, AdamW
+    restarts from zero moments) the LR is scaled by ``(k + 1) / rewarmup_steps`` on the k-th step
+    (0: no ramp); the ramp is saved in every checkpoint's ``extra``, so a resume inside it continues it."""
+
+    total_steps: int
+    batch_size: int
+    stop_at_step: int | None = None
+    seed: int = 0
+    grad_clip: float | None = None
+    rewarmup_steps: int = 100
+
+    def __post_init__(self) -> None:
+        if self.stop_at_step is not None and not 1 <= self.stop_at_step <= self.total_steps:
+            raise ValueError(f"stop_at_step must be in [1, total_steps={self.total_steps}], got {self.stop_at_step}")
+        r = self.rewarmup_steps
+        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+            raise ValueError(f"rewarmup_steps must be an integer >= 0 (0: no ramp after a travel resume); got {r!r}")
+
+
+@dataclass(frozen=True)
+class Checkpointing:
+    """``run_dir/checkpoints/`` every ``every`` steps (0: only at the end or on a signal);
+    ``keep_last``, ``max_shard_bytes``, ``exclude`` (state prefixes not saved): :func:`save_checkpoint`'s;
+    ``config`` and ``manifest_extra`` (e.g. the encoder's own config) go into every manifest;
+    ``plot``: redraw ``loss_curves.png`` at every checkpoint (always at the end)."""
+
+    every: int = 1000
+    keep_last: int | None = 3
+    max_shard_bytes: int = 15_000_000
+    exclude: tuple[str, ...] = ()
+    config: Any = None
+    manifest_extra: Mapping[str, Any] | None = None
+    plot: bool = True
+
+
+@dataclass(frozen=True)
+class Runtime:
+    """``device`` (``"auto"``: cuda if available); ``bf16`` autocast (None: on for CUDA, off on CPU);
+    ``compile``: ``torch.compile`` the forward (True: its default mode, or one of :data:`COMPILE_MODES`;
+    ``"reduce-overhead"`` replays the step as CUDA graphs, the fastest on an H100; static shapes);
+    ``dist``: from :func:`init_distributed` (None: the current process group, if any);
+    ``find_unused_parameters``: DDP's (an ablation may leave modules unused); ``log_every``: steps
+    between flushes of the losses to the CSV and log, where ranks also agree on a pending stop signal
+    (it bounds how many steps a SIGTERM takes); ``progress``: a progress bar on rank 0."""
+
+    device: str | torch.device | None = "auto"
+    bf16: bool | None = None
+    compile: bool | str = False  # noqa: A003 - mirrors the config field
+    dist: DistInfo | None = None
+    find_unused_parameters: bool = False
+    log_every: int = 10
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.compile, bool) or self.compile in COMPILE_MODES):
+            raise ValueError(f"compile must be True, False or one of {list(COMPILE_MODES)}; got {self.compile!r}")
+
+
+@dataclass(frozen=True)
+class Callbacks:
+    """``prepare_batch``: ``batch -> batch`` on the device (None: :func:`to_device`); ``hooks``:
+    ``hook(trainer, step, batch, output)`` after every step, on rank 0 only; ``after_optimizer_step``:
+    called (no arguments) right after every ``optimizer.step()`` on every rank, e.g.
+    ``CLARPretrainer.clamp_parameters_`` to keep the logit scale in range."""
+
+    prepare_batch: Callable[[Any], Any] | None = None
+    hooks: Sequence[Hook] = ()
+    after_optimizer_step: Callable[[], Any] | None = None
+
+
 class _PlainOutput(nn.Module):
     """Returns the wrapped model's TensorDict output as a plain ``dict`` of its entries.
 
@@ -148,48 +212,16 @@ class _PlainOutput(nn.Module):
 class Trainer:
     """Step-based training loop over an indexable data set.
 
-    Args:
-        model: ``model(batch)`` -> TensorDict/dict with a scalar ``loss_key`` entry; every other
-            0-dim floating entry is logged as well.
-        optimizer, scheduler: the scheduler is stepped once per optimizer step.
-        data: TensorDict (memory-mapped is fine), tensor, dict of tensors or map-style dataset;
-            batches are ``fetch_batch(data, sampler.next_batch())``.
-        run_dir: gets ``losses.csv``, ``loss_curves.png`` and ``checkpoints/``.
-        total_steps: optimizer steps of the whole run (resumes count from the checkpoint's step).
-        batch_size: per rank.
-        stop_at_step: end this run after this step (checkpointed; ``resume`` continues it) while
-            the learning-rate schedule still spans ``total_steps``: a fixed budget cut from a
-            longer schedule, e.g. to match another run stopped there. ``None``: ``total_steps``.
-        seed: sampler seed and (fresh runs) the global RNG seed of rank ``r`` is ``seed + r``.
-        device: where the model and batches live (``"auto"``: cuda if available).
-        bf16: autocast in bf16 (None: on for CUDA, off on CPU).
-        compile: wrap the forward in ``torch.compile`` (``True``: its default mode; or a mode of
-            :data:`COMPILE_MODES`: ``"reduce-overhead"`` replays the step as CUDA graphs, the fastest
-            on an H100 in ``bench/pretrain.py``). Static shapes: a new batch size is a new graph.
-        grad_clip: max global grad norm (None/0: no clipping, no ``grad_norm`` column).
-        checkpoint_every: steps between checkpoints (0: only at the end / on a signal).
-        keep_last, max_shard_bytes, checkpoint_exclude: passed to :func:`save_checkpoint`.
-        rewarmup_steps: after a resume from a travel checkpoint (no optimizer state,
-            :mod:`clar_rl.storage.checkpoint_travel`), the scheduled LR is multiplied by ``(k + 1) /
-            rewarmup_steps`` on the k-th step after the resume (k < rewarmup_steps): AdamW restarts
-            from zero moments, whose first updates are ~``lr`` per element whatever the gradient's
-            size. 0: no ramp. The ramp (start step, length) is saved in every checkpoint's ``extra``,
-            so a normal resume inside it continues it; a normal resume without one is unchanged.
-        log_every: steps between flushes of the buffered losses to the CSV and progress bar. In a
-            multi-process run this is also where ranks agree on a pending stop signal, so it
-            bounds how many steps a SIGTERM takes to be honoured.
-        prepare_batch: ``batch -> batch`` on the device (default: :func:`to_device`).
-        plot_at_checkpoints: redraw ``loss_curves.png`` at every checkpoint (always at the end).
-        hooks: ``hook(trainer, step, batch, output)`` after every step, on rank 0 only.
-        after_optimizer_step: called (no arguments) right after every ``optimizer.step()`` on every
-            rank, e.g. ``CLARPretrainer.clamp_parameters_`` to keep the logit scale in range.
-        dist_info: from :func:`init_distributed` (default: current process group, if any).
-        find_unused_parameters: passed to DDP (needed when an ablation leaves modules unused).
-        handle_signals: on SIGINT/SIGTERM, finish the step, checkpoint, return ``interrupted``.
-        config: recorded in every checkpoint's manifest.
-        manifest_extra: more top-level entries of every checkpoint's manifest (e.g. the encoder's
-            own config, so an agent can rebuild it without the recipe's config).
+    ``model(batch)`` returns a TensorDict/dict with a scalar ``loss`` entry; every other 0-dim
+    entry is logged as well. The scheduler (or None) is stepped once per optimizer step. ``data``:
+    a TensorDict (memory-mapped is fine), tensor, dict of tensors or map-style dataset; batches are
+    ``fetch_batch(data, sampler.next_batch())``. ``run_dir`` gets ``losses.csv``,
+    ``loss_curves.png`` and ``checkpoints/``. The settings: :class:`TrainSteps`,
+    :class:`Checkpointing`, :class:`Runtime`, :class:`Callbacks`. On SIGINT/SIGTERM the step is
+    finished, checkpointed and :meth:`fit` returns ``interrupted`` (a second signal stops at once).
     """
+
+    loss_key = "loss"
 
     def __init__(
         self,
@@ -197,99 +229,48 @@ class Trainer:
         optimizer: torch.optim.Optimizer,
         scheduler: Any,
         data: Any,
-        *,
         run_dir: str | os.PathLike,
-        total_steps: int,
-        batch_size: int,
-        stop_at_step: int | None = None,
-        seed: int = 0,
-        device: str | torch.device | None = "auto",
-        bf16: bool | None = None,
-        compile: bool | str = False,  # noqa: A002 - mirrors the config field
-        grad_clip: float | None = None,
-        checkpoint_every: int = 1000,
-        keep_last: int | None = 3,
-        max_shard_bytes: int = 15_000_000,
-        checkpoint_exclude: Sequence[str] = (),
-        log_every: int = 10,
-        progress: bool = True,
-        plot_at_checkpoints: bool = True,
-        prepare_batch: Callable[[Any], Any] | None = None,
-        hooks: Sequence[Hook] = (),
-        after_optimizer_step: Callable[[], Any] | None = None,
-        dist_info: DistInfo | None = None,
-        find_unused_parameters: bool = False,
-        handle_signals: bool = True,
-        config: Any = None,
-        loss_key: str = "loss",
-        stop_on_nonfinite: bool = True,
-        sampler: ResumableSampler | None = None,
-        manifest_extra: Mapping[str, Any] | None = None,
-        rewarmup_steps: int = 100,
+        steps: TrainSteps,
+        checkpoints: Checkpointing = Checkpointing(),
+        runtime: Runtime = Runtime(),
+        callbacks: Callbacks = Callbacks(),
     ):
-        if dist_info is None:
-            dist_info = DistInfo(get_rank(), int(os.environ.get("LOCAL_RANK", "0")), get_world_size(),
-                                 dist.get_backend() if is_distributed() else None, resolve_device(device))
-        self.dist = dist_info
-        self.device = resolve_device(device, dist_info.local_rank)
+        info = runtime.dist or DistInfo(get_rank(), int(os.environ.get("LOCAL_RANK", "0")), get_world_size(),
+                                        dist.get_backend() if is_distributed() else None, resolve_device(runtime.device))
+        self.dist, self.steps, self.checkpoints, self.runtime, self.callbacks = info, steps, checkpoints, runtime, callbacks
+        self.device = resolve_device(runtime.device, info.local_rank)
         self.model = unwrap_model(model).to(self.device)
         self.optimizer = optimizer
         self.scheduler = scheduler
         self.data = data
         self.run_dir = Path(run_dir)
-        self.checkpoint_root = self.run_dir / CHECKPOINTS_SUBDIR
-        self.total_steps = int(total_steps)
-        if stop_at_step is not None and not 1 <= int(stop_at_step) <= self.total_steps:
-            raise ValueError(f"stop_at_step must be in [1, total_steps={self.total_steps}], got {stop_at_step}")
-        self.stop_at_step = self.total_steps if stop_at_step is None else int(stop_at_step)
-        self.batch_size = int(batch_size)
-        self.seed = int(seed)
-        self.bf16 = bf16
-        self.grad_clip = grad_clip or None
-        self.checkpoint_every = int(checkpoint_every or 0)
-        self.keep_last = keep_last
-        self.max_shard_bytes = int(max_shard_bytes)
-        self.checkpoint_exclude = tuple(checkpoint_exclude)
-        self.log_every = max(1, int(log_every))
-        self.progress = progress
-        self.plot_at_checkpoints = plot_at_checkpoints
-        self.prepare_batch = prepare_batch or (lambda b: to_device(b, self.device))
-        self.hooks = list(hooks)
-        self.after_optimizer_step = after_optimizer_step
-        self.handle_signals = handle_signals
-        self.config = config
-        self.loss_key = loss_key
-        self.stop_on_nonfinite = stop_on_nonfinite
-        self.manifest_extra = dict(manifest_extra or {})
-        if isinstance(rewarmup_steps, bool) or not isinstance(rewarmup_steps, int) or rewarmup_steps < 0:
-            raise ValueError(f"rewarmup_steps must be an integer >= 0 (0: no ramp after a travel resume); got {rewarmup_steps!r}")
-        self.rewarmup_steps = rewarmup_steps
+        self.total_steps = steps.total_steps
+        self.stop_at_step = steps.stop_at_step or steps.total_steps
+        self.log_every = max(1, runtime.log_every)
+        self.prepare_batch = callbacks.prepare_batch or (lambda b: to_device(b, self.device))
         #: (first step, length) of the LR ramp after a travel resume; None: no ramp
         self.rewarmup: tuple[int, int] | None = None
-        self.sampler = sampler or ResumableSampler(
-            _num_samples(data), self.batch_size, seed=self.seed, rank=dist_info.rank, world_size=dist_info.world_size
-        )
+        self.sampler = ResumableSampler(_num_samples(data), steps.batch_size, seed=steps.seed, rank=info.rank,
+                                        world_size=info.world_size)
         self.history = LossHistory(self.run_dir / "losses.csv")
+        self.clock = RunClock()
         self.step = 0
         self._log_keys: list[str] | None = None
         self._pending: list[tuple[int, torch.Tensor, float]] = []
         self._last_row: dict[str, float] = {}
         self._stop_signal: int | None = None
         self._last_saved_step: int | None = None
-        self._elapsed_before = 0.0
+        self._start_step = 0
 
         module: nn.Module = self.model
-        if dist_info.distributed:
+        if info.distributed:
             module = nn.parallel.DistributedDataParallel(
-                _PlainOutput(module),
-                device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                find_unused_parameters=find_unused_parameters,
-            )
+                _PlainOutput(module), device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=runtime.find_unused_parameters)
         self.ddp_model = module
-        if not (isinstance(compile, bool) or compile in COMPILE_MODES):
-            raise ValueError(f"compile must be True, False or one of {list(COMPILE_MODES)}; got {compile!r}")
+        compile_ = runtime.compile
         self.forward_model: Callable[[Any], Any] = (
-            torch.compile(module, mode=None if compile is True else compile, dynamic=False) if compile else module)
+            torch.compile(module, mode=None if compile_ is True else compile_, dynamic=False) if compile_ else module)
 
     # -- checkpoints -------------------------------------------------------------------------
 
@@ -297,35 +278,23 @@ class Trainer:
         """Checkpoint the current step (collective in a multi-process run: every rank's RNG state
         is gathered; rank 0 writes)."""
         self._flush()
-        rng = {
-            "per_rank": all_gather_objects(capture_rng_state()),
-            "sampler": self.sampler.state_dict(),
-            "world_size": self.dist.world_size,
-        }
-        path = None
+        rng = {"per_rank": all_gather_objects(capture_rng_state()), "sampler": self.sampler.state_dict(),
+               "world_size": self.dist.world_size}
+        path, c = None, self.checkpoints
         if self.dist.is_main:
             path = save_checkpoint(
-                self.checkpoint_root,
-                model=self.model,
-                optimizer=self.optimizer,
-                scheduler=self.scheduler,
-                step=self.step,
-                rng_state=rng,
-                config=self.config,
-                extra=self._extra_state(),
-                max_shard_bytes=self.max_shard_bytes,
-                keep_last=self.keep_last,
-                exclude_prefixes=self.checkpoint_exclude,
-                seed=self.seed,
-                manifest_extra=self.manifest_extra,
+                self.run_dir / CHECKPOINTS_SUBDIR, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
+                step=self.step, rng_state=rng, config=c.config, extra=self._extra_state(), max_shard_bytes=c.max_shard_bytes,
+                keep_last=c.keep_last, exclude_prefixes=c.exclude, seed=self.steps.seed,
+                manifest_extra=dict(c.manifest_extra or {}),
             )
-            if self.plot_at_checkpoints:
+            if c.plot:
                 self.plot()
         self._last_saved_step = self.step
         return path
 
     def _extra_state(self) -> dict[str, Any]:
-        extra: dict[str, Any] = {"elapsed_s": self._elapsed(), "total_steps": self.total_steps}
+        extra: dict[str, Any] = {"elapsed_s": self.clock.total(), "total_steps": self.total_steps}
         if self.rewarmup is not None:  # only after a travel resume: a plain run's extra is as it always was
             extra["rewarmup"] = {"start": self.rewarmup[0], "steps": self.rewarmup[1]}
         return extra
@@ -344,21 +313,13 @@ class Trainer:
         if target is None:
             raise FileNotFoundError(f"no checkpoint in {self.run_dir}")
         travel = travel_record(target)
-        info = load_checkpoint(
-            target,
-            self.model,
-            None if travel is not None else self.optimizer,
-            self.scheduler,
-            map_location="cpu",
-            sampler=self.sampler,
-            restore_rng=True,
-            rank=self.dist.rank,
-        )
+        info = load_checkpoint(target, self.model, None if travel is not None else self.optimizer, self.scheduler,
+                               map_location="cpu", sampler=self.sampler, restore_rng=True, rank=self.dist.rank)
         self.step = info.step
         self._last_saved_step = info.step
         self.rewarmup = None
         if isinstance(info.extra, Mapping):
-            self._elapsed_before = float(info.extra.get("elapsed_s", 0.0))
+            self.clock.before = float(info.extra.get("elapsed_s", 0.0))
             ramp = info.extra.get("rewarmup")
             if isinstance(ramp, Mapping):
                 self.rewarmup = (int(ramp["start"]), int(ramp["steps"]))
@@ -376,7 +337,7 @@ class Trainer:
         if last_lr is not None:
             for group, lr in zip(self.optimizer.param_groups, last_lr()):
                 group["lr"] = lr
-        n = self.rewarmup_steps
+        n = self.steps.rewarmup_steps
         self.rewarmup = (self.step, n) if n > 0 else None
         if self.dist.is_main:
             ramp = (f"the LR is re-warmed linearly over {n} steps (steps {self.step + 1}-{self.step + n}, "
@@ -416,23 +377,22 @@ class Trainer:
         vals = torch.stack([v for _, v, _ in self._pending])
         self._pending = []
         vals = all_reduce_mean(vals)
-        cols = list(self._log_keys) + (["grad_norm"] if self.grad_clip else [])
+        cols = list(self._log_keys) + (["grad_norm"] if self.steps.grad_clip else [])
         rows = [{"step": s, **dict(zip(cols, r)), "lr": lr} for s, r, lr in zip(steps, vals.cpu().tolist(), lrs)]
         if self.dist.is_main:
             self.history.extend(rows)
             self._log_progress(rows[-1])
         self._last_row = rows[-1]
-        if self.stop_on_nonfinite:
-            bad = [r["step"] for r in rows if not math.isfinite(r[self.loss_key])]
-            if bad:
-                raise FloatingPointError(f"non-finite {self.loss_key} at step(s) {bad[:5]}; last good checkpoint is kept")
+        bad = [r["step"] for r in rows if not math.isfinite(r[self.loss_key])]
+        if bad:
+            raise NonFiniteLoss(f"non-finite {self.loss_key} at step(s) {bad[:5]}; last good checkpoint is kept")
 
     def _log_progress(self, row: Mapping[str, Any]) -> None:
         """One line per flush (every ``log_every`` steps) to the ``clar_rl.training`` logger: the
         recipe's Hydra job logging puts it on the console and into ``<run_dir>/pretrain.log``."""
         step = int(row["step"])
-        done = step - getattr(self, "_start_step", 0)
-        spent = time.monotonic() - self._t0 if hasattr(self, "_t0") else 0.0
+        done = step - self._start_step
+        spent = time.perf_counter() - self.clock.start
         per_step = spent / done if done > 0 else float("nan")
         eta = per_step * (self.total_steps - step)
         eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) and eta < 86400 * 30 else "?"
@@ -445,13 +405,10 @@ class Trainer:
             return None
         return self.history.plot(self.run_dir / "loss_curves.png", title=str(self.run_dir.name))
 
-    def _elapsed(self) -> float:
-        return self._elapsed_before + (time.monotonic() - self._t0 if hasattr(self, "_t0") else 0.0)
-
     # -- signals -----------------------------------------------------------------------------
 
     def _install_signals(self) -> dict[int, Any]:
-        if not self.handle_signals or threading.current_thread() is not threading.main_thread():
+        if threading.current_thread() is not threading.main_thread():
             return {}
 
         def handler(signum, frame):  # noqa: ARG001
@@ -476,33 +433,29 @@ class Trainer:
     def train_step(self, batch: Any) -> Any:
         """One optimizer step; returns the model output. Split out so subclasses can change it
         (gradient accumulation, extra losses) without rewriting the loop."""
-        with autocast_context(self.device, self.bf16):
+        with autocast_context(self.device, self.runtime.bf16):
             out = self.forward_model(batch)
         loss = out[self.loss_key]
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = None
-        if self.grad_clip:
+        if self.steps.grad_clip:
             grad_norm = torch.nn.utils.clip_grad_norm_(
-                [p for g in self.optimizer.param_groups for p in g["params"]], self.grad_clip
+                [p for g in self.optimizer.param_groups for p in g["params"]], self.steps.grad_clip
             )
         ramp = self.rewarmup_factor(self.step)
-        if ramp is None:
-            lr = float(self.optimizer.param_groups[0]["lr"])
-            self.optimizer.step()
-        else:
-            # Scale for this step only: the groups keep the schedule's LR (checkpoints store it).
-            scheduled = [g["lr"] for g in self.optimizer.param_groups]
+        scheduled = [g["lr"] for g in self.optimizer.param_groups]
+        if ramp is not None:  # for this step only: the groups keep the schedule's LR (checkpoints store it)
             for g in self.optimizer.param_groups:
                 g["lr"] = g["lr"] * ramp
-            lr = float(self.optimizer.param_groups[0]["lr"])
-            try:
-                self.optimizer.step()
-            finally:
-                for g, v in zip(self.optimizer.param_groups, scheduled):
-                    g["lr"] = v
-        if self.after_optimizer_step is not None:
-            self.after_optimizer_step()
+        lr = float(self.optimizer.param_groups[0]["lr"])
+        try:
+            self.optimizer.step()
+        finally:
+            for g, v in zip(self.optimizer.param_groups, scheduled):
+                g["lr"] = v
+        if self.callbacks.after_optimizer_step is not None:
+            self.callbacks.after_optimizer_step()
         if self.scheduler is not None:
             self.scheduler.step()
         self.step += 1
@@ -516,18 +469,14 @@ class Trainer:
         """Train until ``stop_at_step`` (default ``total_steps``) or a signal. ``resume``: continue from the latest
         checkpoint of the run dir (a fresh start if there is none). Without ``resume`` a run dir
         that already holds checkpoints is refused rather than silently overwritten."""
-        self._t0 = time.monotonic()
-        resumed_from = None
-        existing = latest_checkpoint(self.run_dir)
-        if resume and existing is not None:
-            resumed_from = self.restore(existing)
-        elif existing is not None:
-            raise FileExistsError(f"{self.run_dir} already holds checkpoints ({existing.name}); resume or use another run_dir")
-        else:
+        self.clock = RunClock()
+        checkpoint = resume_point(self.run_dir, latest_checkpoint(self.run_dir), resume)
+        resumed_from = self.restore(checkpoint) if checkpoint is not None else None
+        if checkpoint is None:
             if self.dist.is_main:
                 self.run_dir.mkdir(parents=True, exist_ok=True)
                 self.history.reset()
-            seed_everything(self.seed + self.dist.rank)
+            seed_everything(self.steps.seed + self.dist.rank)
         barrier()
         # A stream (clar_rl.data.StreamData) renders new episodes after a resume, not those seen.
         resume_at = getattr(self.data, "resume_at", None)
@@ -544,8 +493,8 @@ class Trainer:
                 log.info("resumed %s at step %d of %d", self.run_dir, self.step, self.total_steps)
             else:
                 log.info("training %s: %d steps, batch %d per rank x %d rank(s), device %s",
-                         self.run_dir, self.total_steps, self.batch_size, self.dist.world_size, self.device)
-        pbar = tqdm(total=self.total_steps, initial=self.step, disable=not (self.progress and self.dist.is_main),
+                         self.run_dir, self.total_steps, self.steps.batch_size, self.dist.world_size, self.device)
+        pbar = tqdm(total=self.total_steps, initial=self.step, disable=not (self.runtime.progress and self.dist.is_main),
                     dynamic_ncols=True, desc="train")
         old_handlers = self._install_signals()
         self.ddp_model.train()
@@ -556,10 +505,10 @@ class Trainer:
                 out = self.train_step(batch)
                 step = self.step
                 if self.dist.is_main:
-                    for hook in self.hooks:
+                    for hook in self.callbacks.hooks:
                         hook(self, step, batch, out)
                 boundary = step % self.log_every == 0 or step in (self.total_steps, self.stop_at_step)
-                ckpt_due = self.checkpoint_every > 0 and step % self.checkpoint_every == 0
+                ckpt_due = self.checkpoints.every > 0 and step % self.checkpoints.every == 0
                 if boundary or ckpt_due or not self.dist.distributed and self._stop_signal is not None:
                     self._flush()
                     if self._last_row:
@@ -576,7 +525,7 @@ class Trainer:
                 self.save()
             else:
                 self._flush()
-            if not self.plot_at_checkpoints:  # otherwise the final checkpoint drew it
+            if not self.checkpoints.plot:  # otherwise the final checkpoint drew it
                 self.plot()
             barrier()
         finally:
@@ -584,17 +533,9 @@ class Trainer:
             for sig, h in old_handlers.items():
                 signal.signal(sig, h)
         ckpt = latest_checkpoint(self.run_dir) if self.dist.is_main else None
-        return TrainResult(
-            step=self.step,
-            total_steps=self.total_steps,
-            interrupted=interrupted,
-            signal=self._stop_signal if interrupted else None,
-            last=dict(self._last_row),
-            checkpoint=ckpt,
-            run_dir=self.run_dir,
-            wall_time_s=self._elapsed(),
-            resumed_from=resumed_from,
-        )
+        return TrainResult(step=self.step, total_steps=self.total_steps, interrupted=interrupted,
+                           signal=self._stop_signal if interrupted else None, last=dict(self._last_row), checkpoint=ckpt,
+                           run_dir=self.run_dir, wall_time_s=self.clock.total(), resumed_from=resumed_from)
 
 
 

@@ -36,7 +36,7 @@ from clar_rl.stages.bc._run import (
 )
 from clar_rl.stages.bc._stage import BCStageConfig, run
 from clar_rl.stages.bc._training import (
-    NonFiniteLoss, build_policy, make_eval_pool, rollout_episodes, evaluate_policy, train_step,
+    build_policy, make_eval_pool, rollout_episodes, evaluate_policy, train_step,
     train_bc, load_policy, evaluate_run, evaluate,
 )
 
@@ -50,7 +50,7 @@ __all__ = [
     "EVAL_FILES", "RUN_FILES", "RUN_MANIFEST_KINDS", "NEVER_CHANGED", "ConfigMismatch",
     "NothingToResume", "check_run_dir", "clear_run_dir", "data_identity", "run_identity",
     "check_inputs", "stored_identity", "check_resume", "expect_check", "recorded_paths",
-    "find_recorded_path", "write_run_record", "BCStageConfig", "run", "NonFiniteLoss",
+    "find_recorded_path", "write_run_record", "BCStageConfig", "run",
     "build_policy", "make_eval_pool", "rollout_episodes", "evaluate_policy", "train_step",
     "train_bc", "load_policy", "evaluate_run", "evaluate",
 ]

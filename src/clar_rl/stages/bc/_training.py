@@ -84,9 +84,9 @@ from clar_rl.stages.bc._results import selected_epochs, summarize, wilson_interv
 from clar_rl.stages.bc._run import ConfigMismatch, NothingToResume
 from clar_rl.storage.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from clar_rl.storage.store import FolderLock, OlderArtifact, check_identity
+from clar_rl.training import NonFiniteLoss, RunClock, resolve_device, resume_point
 
 __all__ = [
-    "NonFiniteLoss",
     "train_bc",
     "evaluate",
     "evaluate_run",
@@ -95,16 +95,6 @@ __all__ = [
 ]
 
 BC_FORMAT_VERSION = 1
-
-
-class NonFiniteLoss(FloatingPointError):
-    """Training produced a non-finite loss (the message names the epoch, batch and task)."""
-
-
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -612,16 +602,13 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     """
     from clar_rl.storage.manifest import read_manifest
 
-    t0 = time.perf_counter()
+    clock = RunClock()
     run_dir = Path(cfg.run_dir)
     inputs = bc_run.check_inputs(cfg)  # the frozen encoder and the text features exist (nothing written yet)
-    last = bc_run.check_run_dir(run_dir, cfg.demos)
+    last = resume_point(run_dir, bc_run.check_run_dir(run_dir, cfg.demos), bool(cfg.resume))
     if last is None and cfg.resume is True:
         raise NothingToResume(f"resume=true, but {run_dir} holds no checkpoint to resume. Drop resume=true to start "
                               "the run, or pass resume=auto (continue a run if there is one, else start it)")
-    if last is not None and not cfg.resume:
-        raise FileExistsError(f"{run_dir} already holds a run (checkpoint {last.name}): pass resume=true to continue "
-                              "it, or choose another run_dir")
     stored = None
     if last is not None:
         stored = bc_run.stored_identity(last, BCConfig)  # an older run's checkpoint: OlderArtifact
@@ -653,10 +640,10 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
         if bc_run.check_run_dir(run_dir, cfg.demos) != last:
             raise RuntimeError(f"{run_dir} changed while this run was starting (another process wrote a checkpoint)")
         bc_run.write_run_record(run_dir, identity, cfg.to_dict(), accepted, fresh=last is None)
-        return _train(cfg, run_dir, last, identity, t0, inputs)
+        return _train(cfg, run_dir, last, identity, clock, inputs)
 
 
-def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, Any], t0: float,
+def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, Any], clock: RunClock,
            inputs: dict[str, str]) -> dict[str, Any]:
     """The one training loop: epochs, then every ``eval_every`` the evaluated weights (the live ones,
     or their average with ``cfg.ema``) are scored on the validation demos (MSE) and, with
@@ -666,8 +653,7 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     (``checkpoints/``, with what a resume needs to continue exactly)."""
     from tqdm import tqdm
 
-    timings: dict[str, float] = {}
-    device = _device(cfg.device)
+    device = resolve_device(cfg.device)
     lang_dim = None
     text_table = None
     if cfg.multitask:
@@ -676,21 +662,20 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     # the encoder whose content the identity records (the step its path resolved to when checked)
     policy = build_policy(cfg, lang_dim, checkpoint=inputs.get("encoder.checkpoint")).to(device)
     # demos and (cached) features
-    ts = time.perf_counter()
-    data, demo_identity = prepare_data(cfg, policy.encoder, device)
-    timings["features_s"] = time.perf_counter() - ts
+    with clock.section("features_s"):
+        data, demo_identity = prepare_data(cfg, policy.encoder, device)
     opt = make_optimizer(cfg, policy)
     average = WeightAverage(policy, cfg.ema, _saved_prefixes(cfg)) if cfg.ema else None
     evaluated = average.model if average is not None else policy  # what is evaluated and saved
     chosen = copy.deepcopy(evaluated)  # every task's selected head so far
     history: list[dict[str, Any]] = []
     start = 0
-    before: dict[str, float] = {}
+    before: dict[str, float] = {}  # the interrupted part's seconds
     if last is not None:
         ck = load_checkpoint(last, evaluated, opt, map_location=device, restore_rng=True, strict=True)
         history = json.loads(ck.extra["history"])
         start = int(ck.extra["epoch"])
-        before = json.loads(ck.extra.get("timings") or "{}")  # the interrupted part's training / evaluation time
+        before = json.loads(ck.extra.get("timings") or "{}")
         if average is not None:  # the live weights (a checkpoint written without the average: its weights)
             _load_saved_state(policy, ck.extra.get("train_state") or _saved_state(evaluated, cfg), cfg,
                               f"{last}'s train_state")
@@ -698,50 +683,46 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
             raise OlderArtifact(last, "it records no selected_state (the selection so far)",
                                 "a fresh run: python recipes/bc.py run_dir=<a new dir> (the same settings)")
         _load_saved_state(chosen, ck.extra["selected_state"], cfg, f"{last}'s selected_state")
-    # wall clock of the earlier part(s) (runs saved before total_s was: at least their training and evaluation)
-    before_total = float(before.get("total_s", before.get("train_s", 0.0) + before.get("eval_s", 0.0)))
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
-    ts = time.perf_counter()
     pool = None
     val_rollouts = cfg.select == "val_rollouts"
-    if start < cfg.epochs:  # one pool serves both rollouts (in rounds where it has fewer slots)
-        pool = make_eval_pool(cfg, demo_identity, cfg.tasks, identity["backend"], keep_images=cfg.rerun_episodes > 0,
-                              episodes=max(cfg.eval_episodes, cfg.val_episodes if val_rollouts else 0))
-    timings["pool_start_s"] = time.perf_counter() - ts
+    with clock.section("pool_start_s"):
+        if start < cfg.epochs:  # one pool serves both rollouts (in rounds where it has fewer slots)
+            pool = make_eval_pool(cfg, demo_identity, cfg.tasks, identity["backend"], keep_images=cfg.rerun_episodes > 0,
+                                  episodes=max(cfg.eval_episodes, cfg.val_episodes if val_rollouts else 0))
+    # the earlier part(s)' wall clock (runs saved before total_s was: at least their training and evaluation)
+    clock.before = float(before.get("total_s", before.get("train_s", 0.0) + before.get("eval_s", 0.0)))
     for k in ("train_s", "eval_s") + (("val_eval_s",) if val_rollouts else ()):
-        timings[k] = float(before.get(k, 0.0))
+        clock.seconds[k] = float(before.get(k, 0.0))
     best_mean = max((h["mean_success"] for h in history if "mean_success" in h), default=-1.0)
     bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"bc {'+'.join(cfg.tasks)}",
                unit="epoch", disable=not cfg.progress)
     loss = float("nan")
     try:
         for epoch in bar:
-            ts = time.perf_counter()
             threads = torch.get_num_threads()
             if device.type == "cpu" and cfg.encoder.is_frozen and not cfg.augment.enabled:
                 torch.set_num_threads(1)  # a batch-16 MLP gains nothing from threads; on shared cores contention slows it
             try:
-                loss = train_epoch(policy, opt, data, cfg, epoch, device, average=average)
+                with clock.section("train_s"):
+                    loss = train_epoch(policy, opt, data, cfg, epoch, device, average=average)
             finally:
                 torch.set_num_threads(threads)
-            timings["train_s"] += time.perf_counter() - ts
             done = epoch + 1
             if done % cfg.eval_every == 0 or done == cfg.epochs:
-                ts = time.perf_counter()
-                val = _val_mse(evaluated, data, device)
-                vres = None
-                if val_rollouts:
-                    vres = evaluate_policy(evaluated, pool, cfg, text_table=text_table, seeds_of=val_seeds,
-                                           episodes=cfg.val_episodes, desc=f"validation rollouts epoch {done}")
-                    timings["val_eval_s"] += time.perf_counter() - ts
-                    ts = time.perf_counter()
+                with clock.section("val_eval_s" if val_rollouts else "eval_s"):
+                    val = _val_mse(evaluated, data, device)
+                    vres = None
+                    if val_rollouts:
+                        vres = evaluate_policy(evaluated, pool, cfg, text_table=text_table, seeds_of=val_seeds,
+                                               episodes=cfg.val_episodes, desc=f"validation rollouts epoch {done}")
                 final = done == cfg.epochs
-                res = evaluate_policy(
-                    evaluated, pool, cfg, text_table=text_table, episodes=cfg.eval_episodes,
-                    rerun_dir=run_dir / "eval_rollouts" if final else None,
-                    rerun_episodes=cfg.rerun_episodes if final else 0, desc=f"eval epoch {done}",
-                )
-                timings["eval_s"] += time.perf_counter() - ts
+                with clock.section("eval_s"):
+                    res = evaluate_policy(
+                        evaluated, pool, cfg, text_table=text_table, episodes=cfg.eval_episodes,
+                        rerun_dir=run_dir / "eval_rollouts" if final else None,
+                        rerun_episodes=cfg.rerun_episodes if final else 0, desc=f"eval epoch {done}",
+                    )
                 mean = sum(r["success_rate"] for r in res.values()) / len(res)
                 tasks = {}
                 for t, r in res.items():
@@ -753,7 +734,7 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
                        "cameras": list(identity["eval_cameras"]), "tasks": tasks}
                 history.append(row)
                 bar.set_postfix(loss=f"{loss:.4f}", success=f"{mean:.2f}")
-                timings["total_s"] = before_total + time.perf_counter() - t0
+                timings = {**clock.seconds, "total_s": clock.total()}
                 picked = selected_epochs(history, cfg.tasks, cfg.select, multitask=cfg.multitask)
                 heads = sorted({0 if cfg.multitask else cfg.tasks.index(t) for t, e in picked.items() if e == done})
                 if heads:
@@ -771,7 +752,7 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     finally:
         if pool is not None:
             pool.close()
-    timings["total_s"] = before_total + time.perf_counter() - t0
+    timings = {**clock.seconds, "total_s": clock.total()}
     return write_results(run_dir, summarize(cfg, history, demo_identity, timings), history)
 
 
@@ -849,7 +830,7 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
                doing="write an evaluation into it")
     check_owned_dir(out_dir, **own)
     rerun_episodes = cfg.rerun_episodes
-    dev = _device(cfg.device)
+    dev = resolve_device(cfg.device)
     policy, run_cfg, identity = _load_run_policy(run_dir, which=which, cfg=None, device=dev)
     if cfg.expect:
         bc_run.expect_check(identity, cfg.expect, f"{run_dir} ({which})")

@@ -46,8 +46,12 @@ from clar_rl.stages.pretrain._config import PretrainRunConfig
 from clar_rl.storage.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND
 from clar_rl.storage.store import FolderLock, FolderLocked, atomic_file, check_owned_dir
 from clar_rl.training import (
+    Callbacks,
+    Checkpointing,
+    Runtime,
     Trainer,
     TrainResult,
+    TrainSteps,
     barrier,
     broadcast_object,
     build_optimizer,
@@ -270,16 +274,11 @@ def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: M
     Returns (checkpoint resumed from or None, the allowed differences)."""
     from clar_rl.storage.checkpoint import latest_checkpoint
     from clar_rl.storage.manifest import read_manifest
-    from clar_rl.training import check_resume_config
+    from clar_rl.training import check_resume_config, resume_point
 
-    ckpt = latest_checkpoint(run_dir)
+    ckpt = resume_point(run_dir, latest_checkpoint(run_dir), cfg.resume)
     if ckpt is None:
         return None, []
-    if not cfg.resume:
-        raise FileExistsError(
-            f"{run_dir} already holds checkpoints ({ckpt.name}): pass resume=true to continue that run, "
-            "or choose another run_dir"
-        )
     saved = read_manifest(ckpt).get("config")
     allowed = check_resume_config(
         saved, plain_cfg, allow=cfg.resume_allow_changes, ignore=RESUME_IGNORED,
@@ -424,13 +423,14 @@ def _fit(cfg: PretrainRunConfig, plain_cfg: dict[str, Any], run_dir: Path, info:
 
         manifest_extra["encoder"] = encoder_record(encoder.config)
     trainer = Trainer(
-        model, optimizer, scheduler, data, run_dir=run_dir, total_steps=o.total_steps, batch_size=o.batch_size,
-        stop_at_step=o.stop_at_step, seed=cfg.seed, device=info.device, bf16=cfg.bf16, compile=cfg.compile,
-        grad_clip=o.grad_clip, checkpoint_every=c.every_n_steps, keep_last=c.keep_last,
-        max_shard_bytes=int(c.max_shard_mb * 1_000_000), checkpoint_exclude=tuple(c.exclude_prefixes),
-        log_every=cfg.log_every_n_steps, progress=cfg.progress, prepare_batch=make_prepare_batch(cfg, info.device, model),
-        hooks=hooks, after_optimizer_step=getattr(model, "clamp_parameters_", None), dist_info=info,
-        find_unused_parameters=cfg.ddp.find_unused_parameters, config=plain_cfg, manifest_extra=manifest_extra,
-        rewarmup_steps=o.rewarmup_steps,
+        model, optimizer, scheduler, data, run_dir,
+        TrainSteps(o.total_steps, o.batch_size, stop_at_step=o.stop_at_step, seed=cfg.seed, grad_clip=o.grad_clip,
+                   rewarmup_steps=o.rewarmup_steps),
+        Checkpointing(every=c.every_n_steps, keep_last=c.keep_last, max_shard_bytes=int(c.max_shard_mb * 1_000_000),
+                      exclude=tuple(c.exclude_prefixes), config=plain_cfg, manifest_extra=manifest_extra),
+        Runtime(device=info.device, bf16=cfg.bf16, compile=cfg.compile, dist=info, log_every=cfg.log_every_n_steps,
+                find_unused_parameters=cfg.ddp.find_unused_parameters, progress=cfg.progress),
+        Callbacks(prepare_batch=make_prepare_batch(cfg, info.device, model), hooks=hooks,
+                  after_optimizer_step=getattr(model, "clamp_parameters_", None)),
     )
     return trainer.fit(resume=resumed is not None)
