@@ -28,12 +28,12 @@ def resume_point(run_dir: str | os.PathLike, checkpoint: Path | None, resume: bo
 
 
 class RunClock:
-    """Wall-clock seconds of a run over all its parts: :meth:`total` is the seconds since ``start``
-    plus ``before`` (what the checkpoint a resume continues from recorded); :meth:`section` adds a
-    block's seconds to ``seconds[name]`` (a resume sets the carried ones)."""
+    """Wall-clock seconds of a run over all its parts: :meth:`total` is the seconds since the clock
+    was made plus ``before`` (what the checkpoint a resume continues from recorded); :meth:`section`
+    adds a block's seconds to ``seconds[name]`` (a resume sets the carried ones)."""
 
-    def __init__(self, start: float | None = None) -> None:
-        self.start = time.perf_counter() if start is None else start
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
         self.before = 0.0
         self.seconds: dict[str, float] = {}
 
