@@ -320,3 +320,35 @@ def test_selected_checkpoint_is_deployable_and_a_resumed_run_selects_the_same(st
             b, _ = load_policy(tmp_path / f"cut{cut}", which=which)
             for (n, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
                 torch.testing.assert_close(x, y, msg=f"cut in epoch {cut + 1}, {which}: {n}", rtol=0, atol=0)
+
+
+def test_bf16_autocasts_a_trained_encoders_forward_and_is_recorded_only_where_it_acts():
+    from clar_rl.stages.bc import build_policy, train_step
+    from tensordict import TensorDict
+
+    trained = dict(tasks=TASKS, encoder=EncoderConfig(kind="pointnet", checkpoint=None), run_dir="x")
+    assert BCConfig(**trained, bf16=True).identity()["bf16"] is True
+    assert "bf16" not in BCConfig(**trained).identity()  # runs made before the option keep their identity
+    assert "bf16" not in BCConfig(tasks=TASKS, run_dir="x", bf16=True).identity()  # frozen clar: float32 features
+    with pytest.raises(ValueError, match="bf16"):
+        BCConfig(**trained, bf16="yes")
+    # one task: the encoder runs outside vmap (on the CPU, autocast does not reach into a stacked vmap call)
+    cfg = BCConfig(**{**trained, "tasks": TASKS[:1]})
+    g = torch.Generator().manual_seed(0)
+    batch = TensorDict({keys.POINT_CLOUD: torch.rand(1, 4, 64, 3, generator=g), keys.ROBOT_STATE: torch.rand(1, 4, 4, generator=g),
+                        "action": torch.rand(1, 4, 4, generator=g) * 2 - 1}, batch_size=[1, 4])
+    losses, dtypes = {}, {}
+    for bf16 in (False, True):
+        torch.manual_seed(0)
+        policy = build_policy(cfg).train()
+        seen = []
+        handles = [m.register_forward_hook(lambda m, i, o: seen.append(o.dtype)) for m in policy.modules()
+                   if isinstance(m, (torch.nn.Linear, torch.nn.Conv1d, torch.nn.Conv2d))]
+        losses[bf16] = train_step(policy, torch.optim.Adam(policy.parameters(), 1e-3), batch, bf16=bf16)
+        for h in handles:
+            h.remove()
+        dtypes[bf16] = set(seen)
+        assert all(p.dtype == torch.float32 for p in policy.parameters())
+    assert dtypes[False] == {torch.float32} and torch.bfloat16 in dtypes[True]
+    assert losses[True].dtype == torch.float32
+    torch.testing.assert_close(losses[True], losses[False], rtol=0.05, atol=1e-3)  # bf16 rounding only

@@ -177,6 +177,9 @@ class BCConfig(Config):
     # seeds, disjoint from the demos' and the evaluation's; ties: lowest MSE). Without validation demos
     # (num_val=0) val_mse selects the last evaluation
     select: str = setting("val_mse", identity=True)
+    # a trained encoder's forward passes under bf16 autocast (CUDA: 39.5 -> 30.5 min of a clar row's
+    # training on an H200, bench/results/stacked_speed_h200.md); frozen features stay float32. Recorded when it acts
+    bf16: bool = setting(False, identity=lambda c: True if c.bf16 and not c.encoder.is_frozen else OMIT)
     val_episodes: int = setting(25, identity=lambda c: c.val_episodes if c.select == "val_rollouts" else OMIT)
 
     def __post_init__(self) -> None:
@@ -197,7 +200,7 @@ class BCConfig(Config):
                           ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0)):
             setattr(self, name, check_int(name, getattr(self, name), low=low))
         self.seed = check_int("seed", self.seed, low=0, high=MAX_SEED)
-        for name in ("multitask", "stop_when_all_succeeded", "progress"):
+        for name in ("multitask", "stop_when_all_succeeded", "progress", "bf16"):
             setattr(self, name, check_bool(name, getattr(self, name)))
         self.device = check_device("device", self.device)
         self.render_device = check_device("render_device", self.render_device, auto=False,

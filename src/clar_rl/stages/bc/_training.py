@@ -418,17 +418,20 @@ def _augmented(batch: TensorDict, cfg: BCConfig, generator: torch.Generator) -> 
 
 
 def train_step(policy: BCPolicy, opt: torch.optim.Optimizer, batch: TensorDict, *,
-               noise: tuple[float, torch.Generator] | None = None, clip: float = 0.0) -> torch.Tensor:
+               noise: tuple[float, torch.Generator] | None = None, clip: float = 0.0, bf16: bool = False) -> torch.Tensor:
     """One optimizer step on ``batch (T, B)``: row block t is task t's batch (T = the heads; T = 1
     for one task or multitask). The loss is the sum over tasks of each task's mean squared error,
     so every head, and with a stacked encoder every task's encoder, gets exactly the gradient of
     its own task's loss (what a one-task run would get from the same batch). ``noise`` and
-    ``clip``: :func:`_fit`'s. Returns the (T,) per-task losses."""
-    return _fit(policy, opt, policy.head_inputs(batch), batch.get("action"), noise=noise, clip=clip)
+    ``clip``: :func:`_fit`'s; ``bf16``: the forward passes (encoder, head) under bf16 autocast, the
+    loss and the optimizer step in float32. Returns the (T,) per-task losses."""
+    with torch.autocast(batch.device.type if batch.device is not None else "cpu", dtype=torch.bfloat16, enabled=bf16):
+        x = policy.head_inputs(batch)
+    return _fit(policy, opt, x, batch.get("action"), noise=noise, clip=clip, bf16=bf16)
 
 
 def _fit(policy: BCPolicy, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch.Tensor, *,
-         noise: tuple[float, torch.Generator] | None = None, clip: float = 0.0) -> torch.Tensor:
+         noise: tuple[float, torch.Generator] | None = None, clip: float = 0.0, bf16: bool = False) -> torch.Tensor:
     """Step on the heads' input ``x (T, B, in_dim)`` and targets ``y (T, B, 4)``; (T,) losses.
 
     ``noise = (scale, generator)``: Gaussian noise of ``scale`` times each input column's standard
@@ -439,7 +442,9 @@ def _fit(policy: BCPolicy, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch
         scale, generator = noise
         std = x.detach().std(1, correction=0, keepdim=True)
         x = x + scale * std * torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-    per_head = ((policy.head(x) - y) ** 2).mean(dim=(1, 2))
+    with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=bf16):
+        out = policy.head(x)
+    per_head = ((out.float() - y) ** 2).mean(dim=(1, 2))
     opt.zero_grad(set_to_none=True)
     per_head.sum().backward()
     if clip:
@@ -516,7 +521,8 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
             batch = TensorDict({k: v[rows, idx] for k, v in S.items(True, True)}, batch_size=idx.shape, device=S.device)
             if generator is not None:
                 batch = _augmented(batch, cfg, generator)
-            per_head = train_step(policy, opt, batch, noise=noise, clip=cfg.grad_clip)
+            per_head = train_step(policy, opt, batch, noise=noise, clip=cfg.grad_clip,
+                                  bf16=cfg.bf16 and not cfg.encoder.is_frozen)
         if average is not None:
             average.update(step)
         step_losses[i] = per_head
