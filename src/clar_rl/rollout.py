@@ -56,7 +56,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import ParallelEnv, SerialEnv, Transform, TransformedEnv
 
 from clar_rl.core import keys
-from clar_rl.envs import EVAL_TASKS, MetaWorldEnv, normalize_task, task_model
+from clar_rl.envs import MetaWorldEnv, normalize_task, task_model
 from clar_rl.envs.actions import check_action
 from clar_rl.envs.backend import Backend
 from clar_rl.envs.experts import TaskExperts
@@ -715,8 +715,3 @@ class TaskPool:
             tasks=list(self.tasks), seeds=seeds, success=success, first_success=first, steps=done_steps,
             records={k: torch.stack(v) for k, v in recs.items()},
         )
-
-
-def default_eval_tasks() -> tuple[str, ...]:
-    """The paper's 15 evaluation tasks (``clar_rl.envs.EVAL_TASKS``)."""
-    return tuple(EVAL_TASKS)

@@ -50,7 +50,7 @@ import json
 import shlex
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -750,7 +750,3 @@ def summary_table(stats: dict[str, dict[str, Any]]) -> str:
             continue
         lines.append(f"| {t} | {s['attempts']} | {s['kept']} | {100 * s['acceptance']:.0f} % |")
     return "\n".join(lines)
-
-
-def config_dict(cfg: DemoConfig) -> dict[str, Any]:
-    return json.loads(json.dumps(asdict(cfg), default=str))

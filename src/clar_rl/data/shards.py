@@ -102,8 +102,8 @@ class ShardedDatasetWriter:
         num_samples, shard_size: layout; shard ``k`` holds samples ``[k * shard_size, ...)``.
         layout: extra JSON-ready description of how samples map to the source (stored as is).
 
-    Use :meth:`open` first (checks / cleans the directory), then :meth:`is_complete` and
-    :meth:`write_shard` per shard, then :meth:`finalize`.
+    Use :meth:`open` first (checks / cleans the directory), then :meth:`write_shard` for each of
+    :meth:`missing`, then :meth:`finalize`.
     """
 
     def __init__(
@@ -200,10 +200,6 @@ class ShardedDatasetWriter:
         if verify_checksums(directory, manifest):
             return None
         return manifest
-
-    def is_complete(self, index: int) -> bool:
-        """True when shard ``index`` verified in :meth:`open` or was written since."""
-        return index in self._records
 
     def missing(self) -> list[int]:
         """Indices of the shards still to write."""
