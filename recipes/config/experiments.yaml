@@ -81,6 +81,7 @@ bc:                       # clar_rl.stages.bc.BCConfig (tasks / demos / run_dir 
   feature_batch: 512
   stop_when_all_succeeded: true
   progress: true
+  bf16: false               # trained encoders' forward passes under bf16 autocast (GPU speed; recorded when on)
   protocol: paper           # paper (Lift3D's: the tables' default) | ours; the five settings below: null = the protocol's
   ema: null
   lr_schedule: null
