@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.storage import store
+from clar_rl.storage.manifest import atomic_file
 from clar_rl.storage.store import (
     ArtifactMismatch,
     CorruptArtifact,
@@ -20,7 +21,6 @@ from clar_rl.storage.store import (
     FolderLocked,
     ForeignFolder,
     atomic_dir,
-    atomic_file,
     check_identity,
     check_owned_dir,
     clear_owned_dir,

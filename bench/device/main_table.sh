@@ -65,17 +65,18 @@ stage() { local n=\$1; shift; local t=\$(date +%s); touch $L/\$n.started
 stage collect $TAB collect_only=true || exit 1
 row() { stage row_\$1 $TAB main_rows=[\$1] out_dir=$E/row_\$1; }
 first=\$(echo $ROWS | cut -d' ' -f1)
+# a copy of the first row's tables folder (its record and the expert's evaluation): a folder the tables own
+tables_copy() { [ -f \$1/manifest.json ] || { mkdir -p \$1 && cp $E/row_\$first/manifest.json $E/row_\$first/expert.json \$1/; }; }
 row \$first &
 until [ -f $E/row_\$first/expert.json ] || [ -f $L/row_\$first.rc ]; do sleep 5; done
 for r in $ROWS; do
   [ "\$r" = "\$first" ] && continue
-  # a copy of the first row's tables folder (its record and the expert's evaluation): a folder the tables own
-  [ -f $E/row_\$r/manifest.json ] || { mkdir -p $E/row_\$r && cp $E/row_\$first/manifest.json $E/row_\$first/expert.json $E/row_\$r/; }
+  tables_copy $E/row_\$r
   row \$r &
 done
 wait
 # one tables folder holding every row's run (moved, not linked: a tables folder holds its own runs)
-[ -f $E/merged/manifest.json ] || { mkdir -p $E/merged && cp $E/row_\$first/manifest.json $E/row_\$first/expert.json $E/merged/; }
+tables_copy $E/merged
 rows=""
 for r in $ROWS; do
   [ -d $E/row_\$r/\${r}_seed$SEED ] && [ ! -e $E/merged/\${r}_seed$SEED ] && mv $E/row_\$r/\${r}_seed$SEED $E/merged/

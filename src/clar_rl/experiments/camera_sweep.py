@@ -29,7 +29,7 @@ import torch
 from clar_rl.data.demo_cameras import default_target
 from clar_rl.ops.camera import CameraOffset, orbit_camera
 from clar_rl.stages.bc import CHECKPOINT_KINDS, wilson_interval
-from clar_rl.storage.store import atomic_file
+from clar_rl.storage.manifest import atomic_file
 
 __all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep", "read_sweep",
            "compare_sweeps"]

@@ -301,7 +301,7 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
     from clar_rl.data.demos import collect_demos
     from clar_rl.stages.bc import train_bc
     from clar_rl.stages.probe import ProbeConfig, run_probe
-    from clar_rl.storage.store import atomic_file
+    from clar_rl.storage.manifest import atomic_file
 
     t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}

@@ -402,7 +402,7 @@ def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     table = probe_table(results, cfg)
     rows = _rows(results)
-    from clar_rl.storage.store import atomic_file
+    from clar_rl.storage.manifest import atomic_file
 
     with atomic_file(out / "probe.md") as tmp:
         tmp.write_text(table)

@@ -23,7 +23,7 @@ Why this shape:
   :func:`load_encoder_weights` can read just the ``encoder.*`` tensors of a large checkpoint.
 - Everything is written into ``.tmp-step_XXXXXX-<pid>`` and renamed into place only when complete
   (the manifest is the last file written inside it); the ``latest`` pointer is replaced after the
-  rename (:func:`clar_rl.storage.store.atomic_dir`, :func:`~clar_rl.storage.store.atomic_file`: the
+  rename (:func:`clar_rl.storage.store.atomic_dir`, :func:`~clar_rl.storage.manifest.atomic_file`: the
   one temp convention). An exception or a kill at any point leaves the previous checkpoint and pointer intact.
 - Every file is checksummed in the manifest and verified on load, so a truncated copy or a flipped
   bit fails loudly, naming the file, instead of silently training from garbage.
@@ -43,8 +43,8 @@ import numpy as np
 import torch
 
 from clar_rl.core.rng import capture_rng_state, restore_rng_state
-from clar_rl.storage.manifest import MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, write_manifest
-from clar_rl.storage.store import CorruptArtifact, atomic_dir, atomic_file, confined, remove_stale_tmp
+from clar_rl.storage.manifest import MANIFEST_NAME, atomic_file, checksums_digest, read_manifest, sha256_file, write_manifest
+from clar_rl.storage.store import CorruptArtifact, atomic_dir, confined, remove_stale_tmp
 
 __all__ = [
     "CHECKPOINT_FORMAT_VERSION",

@@ -56,10 +56,9 @@ from typing import Any
 
 import torch
 
-from clar_rl.storage.manifest import MANIFEST_NAME, TMP_PREFIX, atomic_file, fsync_dir, sha256_file, tmp_path
+from clar_rl.storage.manifest import MANIFEST_NAME, TMP_PREFIX, fsync_dir, sha256_file, tmp_path
 
 __all__ = [
-    "TMP_PREFIX",
     "LOCK_NAME",
     "ABSENT",
     "ArtifactMismatch",
@@ -68,14 +67,11 @@ __all__ = [
     "FolderLocked",
     "ForeignFolder",
     "Difference",
-    "tmp_path",
     "is_tmp",
     "remove_stale_tmp",
     "atomic_dir",
-    "atomic_file",
     "write_memmap",
     "reserve_space",
-    "fsync_dir",
     "file_record",
     "file_records",
     "read_verified",

@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from clar_rl.storage.store import atomic_file
+from clar_rl.storage.manifest import atomic_file
 
 __all__ = ["LossHistory"]
 

@@ -44,7 +44,8 @@ from clar_rl.core import keys
 from clar_rl.core.rng import seed_everything
 from clar_rl.stages.pretrain._config import PretrainRunConfig
 from clar_rl.storage.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND
-from clar_rl.storage.store import FolderLock, FolderLocked, atomic_file, check_owned_dir
+from clar_rl.storage.manifest import atomic_file
+from clar_rl.storage.store import FolderLock, FolderLocked, check_owned_dir
 from clar_rl.training import (
     Callbacks,
     Checkpointing,
