@@ -78,7 +78,7 @@ def bench_warp_clouds(task, n, cams, size, device, num_points, fps_backend, step
     from torchrl.envs import TransformedEnv
 
     from clar_rl.transforms import point_cloud_transforms
-    from clar_rl.transforms.cloud_spec import CloudSpec
+    from clar_rl.transforms import CloudSpec
 
     base = MetaWorldWarpEnv(task, n, device=device, seed=0)
     env = TransformedEnv(base, point_cloud_transforms(task, CloudSpec(cameras=cams, height=size, width=size, num_points=num_points),

@@ -40,8 +40,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))  # run from a checkout too
 
-from clar_rl.ops import fps as fps_mod  # noqa: E402
-from clar_rl.ops.fps import farthest_point_sample  # noqa: E402
+from clar_rl.ops import _fps as fps_mod  # noqa: E402
+from clar_rl.ops import farthest_point_sample  # noqa: E402
 
 Fn = Callable[[torch.Tensor, int], torch.Tensor]  # (points (B, M, 3), N) -> idx (B, N)
 

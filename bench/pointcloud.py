@@ -44,10 +44,10 @@ from tensordict import TensorDict
 
 from clar_rl.core import keys
 from clar_rl.envs import ScriptedExpert, make_metaworld_env, render_state_from_data, task_model
-from clar_rl.ops.fps import farthest_point_sample
-from clar_rl.envs.tasks import workspace_for_task
+from clar_rl.ops import farthest_point_sample
+from clar_rl.envs import workspace_for_task
 from clar_rl.transforms import point_cloud_transforms
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 CAMERA_SETS = {1: ["corner"], 3: ["corner", "corner2", "corner3"]}
 

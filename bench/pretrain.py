@@ -41,8 +41,8 @@ from tensordict import TensorDict
 
 from clar_rl.core import keys
 from clar_rl.models import build_pretrainer
-from clar_rl.models.pretrain_objective import LOCAL_NEGATIVES
-from clar_rl.ops.camera import fovy_intrinsics
+from clar_rl.models import LOCAL_NEGATIVES
+from clar_rl.ops import fovy_intrinsics
 from clar_rl.training import COMPILE_MODES, build_optimizer
 
 

@@ -26,7 +26,7 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.envs.tasks import ALL_TASKS
+from clar_rl.envs import ALL_TASKS
 from clar_rl.stages.bc import BCConfig, EncoderConfig, build_policy, train_step
 from clar_rl.stages.bc._training import _param_groups
 

@@ -31,9 +31,9 @@ from pathlib import Path
 
 import torch
 
-from clar_rl.data.pretrain_config import StreamConfig
-from clar_rl.data.stream import StreamData, StreamingPretrainSource
-from clar_rl.envs.tasks import PRETRAIN_TASKS
+from clar_rl.data import StreamConfig
+from clar_rl.data import StreamData, StreamingPretrainSource
+from clar_rl.envs import PRETRAIN_TASKS
 
 
 def _bench_pretrain():

@@ -11,9 +11,9 @@ refused)::
 
     python recipes/build_pretrain_data.py backend=cpu                       # C MuJoCo whatever the device
 
-See ``recipes/config/build_pretrain_data.yaml`` for every setting and ``clar_rl.data.pretrain`` for
+See ``recipes/config/build_pretrain_data.yaml`` for every setting and ``clar_rl.data._pretrain`` for
 the format. The config is checked once into a ``clar_rl.data.PretrainBuildConfig`` (an unknown or
-bad field is an error naming it) and built by ``clar_rl.data.pretrain.run``. Prints a summary table (physics backend, samples, shards, bytes, seconds) at the end.
+bad field is an error naming it) and built by ``clar_rl.data._pretrain.run``. Prints a summary table (physics backend, samples, shards, bytes, seconds) at the end.
 """
 
 from __future__ import annotations
@@ -21,13 +21,12 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from clar_rl.data.pretrain_config import PretrainBuildConfig
-from clar_rl.data.pretrain import run
+from clar_rl.data import PretrainBuildConfig, run_pretrain_build
 
 
 @hydra.main(config_path="config", config_name="build_pretrain_data", version_base=None)
 def main(cfg: DictConfig) -> None:
-    summary = run(PretrainBuildConfig.from_dict(OmegaConf.to_container(cfg, resolve=True)))
+    summary = run_pretrain_build(PretrainBuildConfig.from_dict(OmegaConf.to_container(cfg, resolve=True)))
     print(summary.table())
 
 

@@ -23,7 +23,7 @@ from clar_rl.stages.bc import (
     train_bc,
     wilson_interval,
 )
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 DEMO = dict(steps=60, cameras=["corner"], height=48, width=48, num_points=128, envs_per_task=4, device="cpu")
 

@@ -25,7 +25,7 @@ from clar_rl.data.demos import DemoConfig, MissingDemos, collect_demos, load_dem
 from clar_rl.envs.backend import Backend
 from clar_rl.stages.bc import _training as bc_mod
 from clar_rl.stages.bc import BCConfig, EncoderConfig, evaluate_run, train_bc
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 REPO = Path(__file__).resolve().parents[1]
 CLAR = "assets/checkpoints/clar_small_metaworld35/step_001002"

@@ -1,4 +1,4 @@
-"""Cameras from a pose (clar_rl.ops.camera.look_at / orbit_camera) against MuJoCo's own camera poses
+"""Cameras from a pose (clar_rl.ops._camera.look_at / orbit_camera) against MuJoCo's own camera poses
 and closed forms; moved cameras rendered through point_cloud_transforms(CloudSpec(camera_poses=...))."""
 
 import math
@@ -11,7 +11,7 @@ from tensordict import TensorDict
 
 from clar_rl.envs.backend import Backend
 from clar_rl.ops import CameraOffset, camera_extrinsics, fovy_intrinsics, look_at, orbit_camera, project_points
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 F64 = torch.float64
 TARGET = torch.tensor([0.0, 0.6, 0.0], dtype=F64)

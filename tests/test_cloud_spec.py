@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from clar_rl.envs.backend import BACKEND_CHOICES, DEFAULT_BACKEND, Backend
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to [-1, 1]"
 
@@ -49,7 +49,7 @@ def test_every_field_is_checked_naming_it_and_the_valid_values(changes, match):
 
 
 def test_cameras_are_checked_against_every_task_model():
-    from clar_rl.transforms.cloud_spec import check_cameras
+    from clar_rl.transforms import check_cameras
 
     assert CloudSpec(cameras=["corner", "topview"]).check_tasks(["reach", "hammer"]).cameras == ("corner", "topview")
     with pytest.raises(ValueError, match=r"cameras=\['nocam'\]: unknown camera 'nocam'; valid cameras of this model: .*corner"):
@@ -124,7 +124,7 @@ def _settings(chain):
 
 
 def test_point_cloud_transforms_takes_the_spec_whole():
-    from clar_rl.envs.tasks import workspace_for_task
+    from clar_rl.envs import workspace_for_task
     from clar_rl.transforms import point_cloud_transforms
 
     spec = CloudSpec(cameras=["corner2"], height=24, width=32, num_points=48, crop={"low": [-0.4, 0.3, 0.0]},
@@ -195,7 +195,7 @@ def test_backend_refuses_warp_for_unported_tasks(monkeypatch):
 
 def test_configs_check_the_backend_where_it_enters():
     from clar_rl.data.demos import DemoConfig
-    from clar_rl.data.pretrain_config import PretrainDataConfig
+    from clar_rl.data import PretrainDataConfig
     from clar_rl.stages.bc import BCConfig
 
     for make in (lambda b: DemoConfig(tasks=["reach"], backend=b), lambda b: BCConfig(backend=b),

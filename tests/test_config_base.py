@@ -1,4 +1,4 @@
-"""The one config base (:class:`clar_rl.core.config.Config`) on a tiny config: unknown fields named
+"""The one config base (:class:`clar_rl.core._config.Config`) on a tiny config: unknown fields named
 by their dotted path with the valid ones, strict booleans, checked numbers, the to_dict/from_dict
 round trip, and the identity read from the fields' metadata."""
 
@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import pytest
 
 from clar_rl.core import OMIT, Config, setting
-from clar_rl.core.config import check_bool, check_int, check_number
+from clar_rl.core import check_bool, check_int, check_number
 
 
 @dataclass

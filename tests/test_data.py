@@ -24,8 +24,8 @@ from clar_rl.data import (
     rh20t,
     sample_cameras,
 )
-from clar_rl.envs.tasks import workspace_for_task
-from clar_rl.ops.camera import look_at, project_points
+from clar_rl.envs import workspace_for_task
+from clar_rl.ops import look_at, project_points
 from clar_rl.storage.manifest import read_manifest
 
 TASKS = ("door-open", "pick-place")
@@ -288,7 +288,7 @@ def _build_yaml(overrides=()) -> dict:
 
 
 def test_build_config_reads_the_recipe_yaml():
-    from clar_rl.envs.tasks import PRETRAIN_TASKS
+    from clar_rl.envs import PRETRAIN_TASKS
 
     y = _build_yaml()
     cfg = PretrainBuildConfig.from_dict(y)
@@ -330,7 +330,7 @@ def test_build_config_refuses_bad_fields_before_writing(override, message, tmp_p
 
 
 def test_run_on_a_config_equals_the_keyword_build(built, tmp_path):
-    from clar_rl.data.pretrain import run
+    from clar_rl.data._pretrain import run
 
     s = run(PretrainBuildConfig(out_dir=str(tmp_path / "c"), data=PretrainDataConfig(**SMALL), **RUNTIME))
     assert (s.samples, s.shards, s.complete, s.backend) == (12, 3, True, "cpu")

@@ -11,7 +11,7 @@ from clar_rl.data.demos import DemoConfig, DemoSetMismatch, MissingDemos, collec
 from clar_rl.envs.backend import Backend
 from clar_rl.rollout import demo_seeds
 from clar_rl.storage.manifest import read_manifest
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 SMALL = dict(tasks=["reach"], steps=60, cameras=["corner"], height=48, width=48, num_points=128,
              envs_per_task=1, device="cpu")

@@ -17,6 +17,7 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from clar_rl.core import keys
+from clar_rl.envs import _compat as compat
 from clar_rl.envs import (
     ALL_TASKS,
     EVAL_TASKS,
@@ -25,7 +26,6 @@ from clar_rl.envs import (
     TASK_DESCRIPTIONS,
     MetaWorldEnv,
     ScriptedExpert,
-    compat,
     make_metaworld_env,
     normalize_task,
     task_model,

@@ -86,7 +86,7 @@ def test_the_graph_reader_sees_known_imports():
     assert "clar_rl.training" in _imports("clar_rl.stages.pretrain._run", top_level_only=True)
     assert "clar_rl.models" in _imports("clar_rl.stages.pretrain._run", top_level_only=False)  # inside build_model
     assert "clar_rl.models" not in _imports("clar_rl.stages.pretrain._run", top_level_only=True)
-    assert "clar_rl.models.teachers" in _imports("clar_rl.models.pretrain_objective", top_level_only=True)
+    assert "clar_rl.models.teachers" in _imports("clar_rl.models._pretrain_objective", top_level_only=True)
     assert "clar_rl.envs" in _imports("clar_rl.envs.warp._resets", top_level_only=False)
 
 
@@ -142,3 +142,34 @@ def test_every_top_level_entry_has_a_layer():
     assert top == set(LAYERS), f"not in LAYERS: {sorted(top - set(LAYERS))}; no such folder: {sorted(set(LAYERS) - top)}"
     modules = sorted(p.name for p in PACKAGE.glob("*.py") if p.name != "__init__.py")
     assert len(modules) <= 2, modules
+
+
+
+def _public_sibling_imports(module: str, path: Path, source: str) -> list[str]:
+    """The ``from <module>.<public sibling> import ...`` statements of the package ``__init__`` at
+    ``path`` (a private ``_x`` module or a subpackage is fine)."""
+    out = []
+    for node in ast.parse(source).body:
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith(module + "."):
+            first = node.module[len(module) + 1:].split(".")[0]
+            if not first.startswith("_") and not (path.parent / first / "__init__.py").exists():
+                out.append(f"{module}: from {node.module} import ...")
+    return out
+
+
+def test_a_package_init_exports_from_private_modules_only():
+    """One import path per name: a package's ``__init__`` imports names from its private ``_x``
+    modules and subpackages only, never from a public sibling module (which would be a second path
+    to the same names: a re-export facade)."""
+    offenders = [line for module, path in MODULES.items() if path.name == "__init__.py"
+                 for line in _public_sibling_imports(module, path, path.read_text())]
+    assert not offenders, offenders
+
+
+def test_the_facade_check_sees_a_public_sibling():
+    init = PACKAGE / "envs" / "__init__.py"
+    source = init.read_text()
+    assert _public_sibling_imports("clar_rl.envs", init, source) == []
+    assert _public_sibling_imports("clar_rl.envs", init, source + "\nfrom clar_rl.envs.sites import x\n") == [
+        "clar_rl.envs: from clar_rl.envs.sites import ..."]
+    assert _public_sibling_imports("clar_rl.envs", init, source + "\nfrom clar_rl.envs.warp import x\n") == []

@@ -593,12 +593,12 @@ def test_models_split_encoder_from_pretraining_objective_without_an_import_circl
     from pathlib import Path
 
     import clar_rl.models as models
-    from clar_rl.models import encoder, pretrain_objective
+    from clar_rl.models import _encoder as encoder, _pretrain_objective as pretrain_objective
 
     pkg = Path(models.__file__).parent
-    model_modules = {"clar_rl.models", "clar_rl.models.pretrain_objective",
-                     "clar_rl.models.teachers", "clar_rl.models.encoder"}
-    assert not _module_imports(pkg / "encoder.py") & model_modules
+    model_modules = {"clar_rl.models", "clar_rl.models._pretrain_objective",
+                     "clar_rl.models.teachers", "clar_rl.models._encoder"}
+    assert not _module_imports(pkg / "_encoder.py") & model_modules
     assert not _module_imports(pkg / "teachers/_teachers.py") & model_modules
     for name in ("CLAREncoder", "CLAREncoderConfig", "CLARPretrainer", "CLARPretrainConfig", "MAEDecoder", "DeformableSampler",
                  "info_nce", "build_pretrainer", "TeacherFeatureCache", "check_points"):

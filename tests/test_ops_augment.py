@@ -1,11 +1,11 @@
-"""clar_rl.ops.augment against brute-force references: rigidity, membership, exact hole shapes."""
+"""clar_rl.ops._augment against brute-force references: rigidity, membership, exact hole shapes."""
 
 import math
 
 import pytest
 import torch
 
-from clar_rl.ops.augment import CloudAugment, cutout, point_dropout, refill, rigid_jitter
+from clar_rl.ops._augment import CloudAugment, cutout, point_dropout, refill, rigid_jitter
 
 
 def _cloud(B=3, N=200, C=6, seed=0):

@@ -1,4 +1,4 @@
-"""clar_rl.ops.camera against closed forms and round trips (float64 where exactness matters)."""
+"""clar_rl.ops._camera against closed forms and round trips (float64 where exactness matters)."""
 
 import math
 

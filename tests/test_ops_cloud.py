@@ -1,4 +1,4 @@
-"""One cloud path: ``clar_rl.ops.cloud`` behind the transforms, the pre-training builder and RH20T.
+"""One cloud path: ``clar_rl.ops._cloud`` behind the transforms, the pre-training builder and RH20T.
 
 The builder's cloud and the transform chain's cloud of the same ``render_state`` are compared on a
 real MetaWorld scene; the stages are checked against direct computations; bad inputs (a float point
@@ -13,8 +13,8 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.ops import cloud as ops_cloud
-from clar_rl.ops.camera import depth_to_points, project_points
+from clar_rl.ops import _cloud as ops_cloud
+from clar_rl.ops import depth_to_points, project_points
 from clar_rl.transforms import (
     CropWorkspace,
     DepthToPointCloud,
@@ -22,7 +22,7 @@ from clar_rl.transforms import (
     FusePointClouds,
     point_cloud_transforms,
 )
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 TASK = "pick-place"
 SIZE, POINTS = 32, 128
@@ -32,8 +32,8 @@ SIZE, POINTS = 32, 128
 def builder_batch():
     """Two worlds of the pre-training builder at one frame: its posed render_state, its views and
     its cloud, made by the builder's own functions."""
-    from clar_rl.data.pretrain_config import PretrainDataConfig
-    from clar_rl.data.pretrain import _fuse_samples, _render_views, _rng, _STREAM_CAMERAS, _TaskRollouts, sample_cameras
+    from clar_rl.data import PretrainDataConfig
+    from clar_rl.data._pretrain import _fuse_samples, _render_views, _rng, _STREAM_CAMERAS, _TaskRollouts, sample_cameras
 
     cfg = PretrainDataConfig(tasks=(TASK,), num_views=2, image_size=SIZE, num_points=POINTS, seed=5).resolved("cpu")
     rollouts = _TaskRollouts(cfg, "cpu", 2)
@@ -89,7 +89,7 @@ def test_builder_cloud_equals_transform_chain_for_the_same_render_state(builder_
     """The public chain (``point_cloud_transforms`` with the builder's model, cameras and the task's
     box) on the builder's render_state renders the builder's images and gives its cloud, bit for
     bit (same renderer, same ops)."""
-    from clar_rl.envs.tasks import workspace_for_task
+    from clar_rl.envs import workspace_for_task
 
     b = builder_batch
     chain = point_cloud_transforms(b["model"], CloudSpec(cameras=b["cameras"], height=SIZE, width=SIZE, num_points=POINTS, colors=True, crop=workspace_for_task(TASK)), keep_images=True, device="cpu")
@@ -157,7 +157,7 @@ def test_non_integer_point_counts_are_refused(bad):
         ops_cloud.depth_to_cloud(torch.ones(1, 1, 2, 2), torch.eye(3).expand(1, 1, 3, 3), torch.eye(4).expand(1, 1, 4, 4),
                                  num_points=bad)
     with pytest.raises(ValueError, match="num_samples must be"):
-        from clar_rl.ops.fps import farthest_point_sample
+        from clar_rl.ops import farthest_point_sample
 
         farthest_point_sample(torch.rand(1, 5, 3), bad)
 
@@ -218,10 +218,10 @@ def test_4x4_or_3x4_intrinsics_are_refused():
 
 
 def test_workspace_lives_with_the_task_tables_and_old_imports_still_work():
-    from clar_rl.envs import tasks
-    from clar_rl.envs.tasks import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
-    from clar_rl.ops.cloud import compact_valid
-    from clar_rl.envs.tasks import workspace_for_task as wft2
+    from clar_rl.envs import _tasks as tasks
+    from clar_rl.envs._tasks import TASK_WORKSPACES, WORKSPACE_DEFAULT, workspace_for_task
+    from clar_rl.ops import compact_valid
+    from clar_rl.envs import workspace_for_task as wft2
 
     assert workspace_for_task is tasks.workspace_for_task is wft2
     assert WORKSPACE_DEFAULT is tasks.WORKSPACE_DEFAULT and TASK_WORKSPACES is tasks.TASK_WORKSPACES

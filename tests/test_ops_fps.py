@@ -1,4 +1,4 @@
-"""clar_rl.ops.fps against a brute-force pure-python FPS, plus the contract's edge cases."""
+"""clar_rl.ops._fps against a brute-force pure-python FPS, plus the contract's edge cases."""
 
 import math
 import os
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from clar_rl.ops import farthest_point_sample, fpsample_available, triton_available
-from clar_rl.ops.fps import fps_torch
+from clar_rl.ops._fps import fps_torch
 
 F64 = torch.float64
 needs_fpsample = pytest.mark.skipif(not fpsample_available(), reason="fpsample not installed")
@@ -245,7 +245,7 @@ def test_triton_stream_kernel_equals_torch(M, monkeypatch):
 
 
 def test_auto_backend_choice():
-    from clar_rl.ops import fps
+    from clar_rl.ops import _fps as fps
 
     pts = torch.rand(8, 100, 3)
     assert fps._auto_backend(pts) == ("fpsample" if fpsample_available() else "warp")

@@ -65,7 +65,7 @@ def test_knn_with_mask_never_picks_invalid():
 
 
 def test_knn_chunked_equals_unchunked(monkeypatch):
-    from clar_rl.ops import knn
+    from clar_rl.ops import _knn as knn
 
     gen = torch.Generator().manual_seed(2)
     q = torch.rand(2, 37, 3, generator=gen)

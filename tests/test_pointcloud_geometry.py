@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from clar_rl.core import keys
-from clar_rl.envs.compat import apply_metaworld_patch
-from clar_rl.envs.scene import WarpScene, render_state_from_data
+from clar_rl.envs import apply_metaworld_patch
+from clar_rl.envs import WarpScene, render_state_from_data
 from clar_rl.envs.sites import NO_SITES  # these tests check geoms against mj_ray, which never hits a site
-from clar_rl.ops.camera import depth_to_points, project_points
+from clar_rl.ops import depth_to_points, project_points
 
 from geometry_refs import (
     PRIMITIVES_XML,

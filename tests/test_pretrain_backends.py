@@ -18,7 +18,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import clar_rl.data.pretrain as pretrain
+import clar_rl.data._pretrain as pretrain
 from clar_rl.core import keys
 from clar_rl.data import PretrainDataConfig, PretrainDataset, build_pretrain_dataset
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest
@@ -69,7 +69,7 @@ class _OldTaskWorkers:
     def use(self, task: str, n: int):
         # the scene set-up is unchanged by the switch: the builder's own function
         from clar_rl.envs import ScriptedExpert, make_metaworld_env
-        from clar_rl.envs.tasks import workspace_for_task
+        from clar_rl.envs import workspace_for_task
 
         if task != self.task:
             self.close()
@@ -92,7 +92,7 @@ class _OldTaskWorkers:
 
 @torch.no_grad()
 def _old_rollout_chunk(cfg, t, task, episodes, workers, buf, pbar) -> None:
-    from clar_rl.data.pretrain import (
+    from clar_rl.data._pretrain import (
         _STREAM_ACTIONS, _STREAM_CAMERAS, _STREAM_ENV, _fuse_samples, _perturbed_actions, _render_views, _rng,
         _task_word, sample_cameras,
     )

@@ -100,7 +100,7 @@ def test_proxy_end_to_end_then_resumed_and_a_given_checkpoint(tmp_path, monkeypa
 def test_readouts_shapes_and_values():
     from clar_rl.models import CLAREncoder, CLAREncoderConfig
     from clar_rl.policies import CLARFeature, build_encoder
-    from clar_rl.policies.encoders import clar_readout
+    from clar_rl.policies import clar_readout
 
     torch.manual_seed(0)
     enc = CLAREncoder(CLAREncoderConfig.preset("tiny")).eval()
@@ -168,7 +168,7 @@ def test_layout_loss_is_the_chamfer_of_the_global_features_decoding_and_reaches_
 
     from clar_rl.core import keys
     from clar_rl.models import CLARPretrainConfig, CLARPretrainer, CLAREncoderConfig
-    from clar_rl.ops.chamfer import chamfer_l2
+    from clar_rl.ops import chamfer_l2
 
     torch.manual_seed(0)
     cfg = CLARPretrainConfig(use_global=False, use_local=False, layout_weight=2.0, layout_points=8)
@@ -217,7 +217,7 @@ def test_rollout_skipping_finished_slots_gives_the_full_batchs_outcome_and_a_sta
     from clar_rl.core import keys
     from clar_rl.envs.backend import Backend
     from clar_rl.rollout import TaskPool, eval_seeds
-    from clar_rl.transforms.cloud_spec import CloudSpec
+    from clar_rl.transforms import CloudSpec
 
     def policy(td):  # reads the cloud and the state, row by row: to the goal, nudged by the cloud
         st, rs, pc = td.get(keys.STATE), td.get(keys.ROBOT_STATE), td.get(keys.POINT_CLOUD)

@@ -235,8 +235,8 @@ def test_two_pretrainings_never_share_a_run_dir(tmp_path):
 def test_build_pretrain_data_and_tables_write_only_into_their_own_folders(tmp_path, monkeypatch):
     """Items 1-5 (every writer): the tables runner wrote into a folder of user files; the data set
     builder checked visible top-level names only and took no lock."""
-    from clar_rl.data import pretrain
-    from clar_rl.data.pretrain_config import PretrainBuildConfig
+    from clar_rl.data import _pretrain as pretrain
+    from clar_rl.data import PretrainBuildConfig
     from clar_rl.experiments import tables
 
     def boom(*args, **kw):
@@ -446,7 +446,7 @@ def test_a_failed_first_collection_leaves_nothing_that_refuses_the_corrected_one
 def test_pretraining_data_values_are_finite_before_anything_is_written(tmp_path, field, value, match):
     """Item 15: NaN (and max_depth=-1) passed the checks, failed part way and left a manifest that
     refused the corrected command and the identical one (NaN != NaN)."""
-    from clar_rl.data.pretrain_config import PretrainBuildConfig
+    from clar_rl.data import PretrainBuildConfig
 
     with pytest.raises(ValueError, match=match):
         PretrainBuildConfig.from_dict({"out_dir": str(tmp_path / "set"), field: value})
@@ -455,9 +455,9 @@ def test_pretraining_data_values_are_finite_before_anything_is_written(tmp_path,
 
 def test_a_failed_first_build_leaves_nothing_that_refuses_the_corrected_one(tmp_path, monkeypatch):
     """Item 15: a build that failed before its first shard left a manifest refusing the next config."""
-    from clar_rl.data import pretrain
-    from clar_rl.data.pretrain_config import PretrainBuildConfig
-    from clar_rl.data.pretrain import run
+    from clar_rl.data import _pretrain as pretrain
+    from clar_rl.data import PretrainBuildConfig
+    from clar_rl.data._pretrain import run
 
     class Boom(RuntimeError):
         pass
@@ -499,7 +499,7 @@ def test_crop_seeds_eval_device_and_pool_workers_are_checked(tmp_path):
 def test_a_broken_manifest_names_its_file(demos, tmp_path):
     """Item 17: a broken manifest.json (demo set, task, checkpoint, pre-training set) raised a bare
     JSONDecodeError naming no file."""
-    from clar_rl.data.shards import PretrainDataset
+    from clar_rl.data import PretrainDataset
     from clar_rl.storage.checkpoint import load_checkpoint
 
     for rel in ("manifest.json", "reach/manifest.json"):
@@ -612,8 +612,8 @@ def test_a_pretraining_set_written_by_an_older_clar_rl_is_neither_read_nor_exten
     manifest, what it lacks and the command that rebuilds it."""
     from tensordict import TensorDict
 
-    from clar_rl.data.pretrain_config import PretrainDataConfig
-    from clar_rl.data.shards import PretrainDataset, ShardedDatasetWriter
+    from clar_rl.data import PretrainDataConfig
+    from clar_rl.data import PretrainDataset, ShardedDatasetWriter
     from clar_rl.storage.store import OlderArtifact
 
     config = PretrainDataConfig(tasks=["reach"], backend="cpu").to_dict()
@@ -658,8 +658,8 @@ def test_latest_and_listed_files_never_lead_outside_the_checkpoint(tmp_path):
 def test_feature_cache_key_holds_the_encoders_settings(tmp_path):
     """Item 24: the feature-cache key ignored the encoder's non-weight config (num_groups 8 was
     served the 16 one's features)."""
-    from clar_rl.models.encoder import CLAREncoder, CLAREncoderConfig
-    from clar_rl.policies.encoders import CLARFeature
+    from clar_rl.models import CLAREncoder, CLAREncoderConfig
+    from clar_rl.policies import CLARFeature
     from clar_rl.stages.bc import cached_features
 
     torch.manual_seed(0)

@@ -12,7 +12,7 @@ from clar_rl.envs import ALL_TASKS, EVAL_TASKS
 from clar_rl.envs.backend import Backend
 from clar_rl.rollout import (DEMO_SEED_RANGE, EVAL_SEED_RANGE, SEEDS_PER_TASK, VAL_SEED_RANGE, TaskPool, demo_seeds,
                              eval_seeds, val_seeds)
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 SMALL = dict(cloud=CloudSpec(cameras=("corner",), height=48, width=48, num_points=128), device="cpu")
 

@@ -15,7 +15,7 @@ from clar_rl.envs import make_metaworld_env
 from clar_rl.envs.backend import Backend
 from clar_rl.envs.warp import MetaWorldWarpEnv, shutdown_reset_workers
 from clar_rl.rollout import TaskPool, WarpPhysics, eval_seeds
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 SMALL = dict(cloud=CloudSpec(cameras=("corner",), height=48, width=48, num_points=128), device="cpu")
 # two tasks interleaved, the two reach slots with different seeds (slot order is visible)

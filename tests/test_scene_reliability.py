@@ -14,7 +14,7 @@ import torch
 
 from clar_rl.core import keys
 from clar_rl.envs import task_model
-from clar_rl.envs.scene import WarpScene, render_state_from_data
+from clar_rl.envs import WarpScene, render_state_from_data
 
 CAMERAS = ["corner", "corner2", "corner3", "topview"]
 

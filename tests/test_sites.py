@@ -18,9 +18,9 @@ from geometry_refs import box_distance, capsule_distance, sphere_distance
 
 from clar_rl.core import keys
 from clar_rl.envs import WarpScene, make_metaworld_env, task_model
-from clar_rl.envs.scene import render_state_from_data
+from clar_rl.envs import render_state_from_data
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup, drawn_site_ids, site_geoms
-from clar_rl.ops.camera import depth_to_points
+from clar_rl.ops import depth_to_points
 
 # One site of each type MuJoCo draws, plus sites it does not draw (group 3, alpha 0).
 SITES_XML = """

@@ -18,8 +18,8 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.models.encoder import DropPath
-from clar_rl.ops.patches import group_patches
+from clar_rl.models._encoder import DropPath
+from clar_rl.ops import group_patches
 from clar_rl.policies import (
     BCPolicy,
     CLARFeature,
@@ -234,7 +234,7 @@ def test_stacked_attention_is_batched_by_vmap_and_matches_the_fused_kernel():
     warning); the same maths as the fused kernel, and an unstacked encoder is fused again."""
     import warnings
 
-    from clar_rl.models.encoder import Attention
+    from clar_rl.models import Attention
 
     torch.manual_seed(0)
     encs = [build_encoder("clar_scratch", preset="tiny") for _ in range(2)]

@@ -86,7 +86,7 @@ def test_every_writer_killed_mid_write_leaves_no_temp(tmp_path, monkeypatch):
     """The writers on the one atomic helper (a manifest, a pre-training shard, new or replaced, a
     checkpoint, new or re-saved, the loss log): an exception inside the atomic block leaves the
     folder as it was, with no temp in its listing."""
-    from clar_rl.data import shards
+    from clar_rl.data import _shards as shards
     from clar_rl.storage import checkpoint, manifest
     from clar_rl.training import _log
 
@@ -305,7 +305,7 @@ def test_a_leftover_temp_of_its_writer_is_not_foreign(tmp_path):
     """A writer killed mid-write leaves ``.tmp-<name>-<pid>`` behind (a file or a folder): the
     ownership check ignores it, so no writer's list of files names temps, while any other name the
     writer does not make (the old ``<name>.tmp``) is foreign."""
-    from clar_rl.data.pretrain import PRETRAIN_SET_FILES
+    from clar_rl.data._pretrain import PRETRAIN_SET_FILES
     from clar_rl.stages.pretrain import PRETRAIN_RUN_FILES
     from clar_rl.storage.checkpoint import CHECKPOINT_FILES
 

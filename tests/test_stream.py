@@ -1,4 +1,4 @@
-"""The streaming pre-training source (``clar_rl.data.stream``).
+"""The streaming pre-training source (``clar_rl.data._stream``).
 
 One source on Warp's CPU device (warp physics, 2 ported tasks, 4 worlds, 32 px, 64 points, episodes
 of 2 kept frames) serves the module. Its batches are checked against the disk builder's samples
@@ -20,12 +20,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import clar_rl.data.pretrain as pretrain
+import clar_rl.data._pretrain as pretrain
 from clar_rl.core import keys
 from clar_rl.data import PretrainDataset, build_pretrain_dataset
-from clar_rl.data.pretrain_config import StreamConfig
-from clar_rl.data.stream import PrefetchQueue, StreamData, StreamingPretrainSource, stream_training_data
-from clar_rl.envs.tasks import workspace_for_task
+from clar_rl.data import StreamConfig
+from clar_rl.data._stream import PrefetchQueue, StreamData, StreamingPretrainSource, stream_training_data
+from clar_rl.envs import workspace_for_task
 from clar_rl.stages.pretrain import _run as pretrain_run
 from clar_rl.stages.pretrain import PretrainRunConfig
 
@@ -291,7 +291,7 @@ def test_held_out_while_the_producer_runs(source):
 def test_stream_groups_each_batch_in_the_producer_thread(source):
     """``StreamData(group=...)``: the grouping runs where the batch is made (the producer thread),
     and its indices are those of the batch's own cloud."""
-    from clar_rl.ops.patches import patch_indices
+    from clar_rl.ops import patch_indices
 
     threads = []
 

@@ -494,7 +494,7 @@ def test_pretrain_run_with_stand_in(tmp_path):
 
 def _contract_samples(n: int = 12, num_points: int = 160, views: int = 2, hw: int = 32) -> TensorDict:
     """Random pre-training samples in the docs/CONTRACTS.md layout, seen by cameras 1.5 m above."""
-    from clar_rl.ops.camera import fovy_intrinsics
+    from clar_rl.ops import fovy_intrinsics
 
     g = torch.Generator().manual_seed(0)
     intr = fovy_intrinsics(45.0, hw, hw).expand(n, views, 3, 3).clone()
@@ -551,7 +551,7 @@ def test_pretrain_recipe_end_to_end_with_clar_pretrainer(tmp_path, monkeypatch):
     assert "clar_rl pre-training" in log_text and "step 4/4" in log_text and "done: step 4/4" in log_text
     manifest = json.loads((latest_checkpoint(tmp_path / "a") / "manifest.json").read_text())
     assert manifest["encoder"]["config"]["trans_dim"] == 64 and manifest["encoder"]["state_prefix"] == "encoder."
-    from clar_rl.transforms.clar import CLAREncode
+    from clar_rl.transforms import CLAREncode
 
     assert CLAREncode.from_checkpoint(tmp_path / "a").encoder.config.trans_dim == 64  # from the run dir alone
     rows = LossHistory(tmp_path / "a" / "losses.csv").read()

@@ -16,7 +16,7 @@ from torchrl.envs.utils import check_env_specs
 
 from clar_rl.core import keys
 from clar_rl.envs import ScriptedExpert, make_metaworld_env, render_state_from_data
-from clar_rl.envs.scene import WarpScene
+from clar_rl.envs import WarpScene
 from clar_rl.transforms import (
     CropWorkspace,
     DepthToPointCloud,
@@ -25,7 +25,7 @@ from clar_rl.transforms import (
     RenderRGBD,
     point_cloud_transforms,
 )
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 SMALL = dict(height=48, width=48, num_points=128)
 

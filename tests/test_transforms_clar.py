@@ -12,8 +12,8 @@ from clar_rl.core import keys
 from clar_rl.envs import make_metaworld_env
 from clar_rl.models import CLAREncoder, CLAREncoderConfig
 from clar_rl.transforms import point_cloud_transforms
-from clar_rl.transforms.clar import CLAREncode, PatchGroup
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CLAREncode, PatchGroup
+from clar_rl.transforms import CloudSpec
 
 
 def _cloud(b=2, n=256, seed=0):

@@ -14,7 +14,7 @@ import torch
 from clar_rl.core import keys
 from clar_rl.envs.backend import Backend
 from clar_rl.rollout import TaskPool, eval_seeds
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 TASKS = ["reach", "lever-pull", "stick-push", "reach"]
 SEEDS = eval_seeds("reach", 2) + eval_seeds("lever-pull", 1) + eval_seeds("stick-push", 1)

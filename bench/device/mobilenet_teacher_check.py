@@ -65,7 +65,7 @@ def main(out: str) -> None:
     # one pre-training step with the teacher live on CUDA under bf16 autocast
     from tensordict import TensorDict
 
-    from clar_rl.ops.camera import fovy_intrinsics
+    from clar_rl.ops import fovy_intrinsics
 
     n, V, hw = 64, 2, 128
     g = torch.Generator().manual_seed(0)

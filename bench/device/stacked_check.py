@@ -33,7 +33,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/ on the path
 from stacked_encoders import _batch, _encoder, _sync  # noqa: E402  (the benchmark's batches and configs)
 
-from clar_rl.envs.tasks import ALL_TASKS  # noqa: E402
+from clar_rl.envs import ALL_TASKS  # noqa: E402
 from clar_rl.stages.bc import BCConfig, build_policy, train_step  # noqa: E402
 from clar_rl.stages.bc._training import _param_groups  # noqa: E402
 

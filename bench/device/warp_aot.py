@@ -52,9 +52,9 @@ def exercise(tasks: list[str], physics: str, steps: int) -> None:
 
 def exercise_stream(num_tasks: int, image_size: int, num_points: int) -> None:
     """One chunk per task of the streaming pre-training source (warp physics, moved cameras)."""
-    from clar_rl.data.pretrain_config import StreamConfig
-    from clar_rl.data.stream import StreamingPretrainSource
-    from clar_rl.envs.tasks import PRETRAIN_TASKS
+    from clar_rl.data import StreamConfig
+    from clar_rl.data import StreamingPretrainSource
+    from clar_rl.envs import PRETRAIN_TASKS
 
     cfg = StreamConfig(tasks=PRETRAIN_TASKS[:num_tasks], worlds=2, steps_per_episode=8, frame_stride=4,
                        image_size=image_size, num_points=num_points, backend="warp")

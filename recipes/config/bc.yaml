@@ -16,7 +16,7 @@ encoder:
   normalize: none         # none | lift3d: Lift3D's per-cloud centring + unit-radius scaling
   state_goal: true        # kind=state: the goal xyz too (the clouds show it as the goal site); false: without
   readout: head           # clar / clar_scratch: head (the pooled feature pre-training aligns) | maxmean | max | mean |
-                          #   moments (clar_rl.policies.encoders.clar_readout)
+                          #   moments (clar_rl.policies.clar_readout)
 hidden: [256, 256, 256]
 epochs: 150
 lr: 1.0e-3

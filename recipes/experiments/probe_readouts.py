@@ -22,7 +22,7 @@ import torch
 
 from clar_rl.core import keys
 from clar_rl.data.demos import load_demo_task
-from clar_rl.policies.encoders import CLAR_READOUTS, CLARFeature, clar_readout
+from clar_rl.policies import CLAR_READOUTS, CLARFeature, clar_readout
 from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, _pooled, linear_probe, probe_encoders, probe_targets
 
 

@@ -2,7 +2,7 @@
 
 The library's one rollout engine: demonstration collection (``clar_rl.data.demos``), behaviour-cloning
 evaluation (``clar_rl.stages.bc``), ``recipes/demo.py`` and the pre-training builder and stream
-(``clar_rl.data.pretrain``, ``clar_rl.data.stream``: ``render=False``, their own random views rendered
+(``clar_rl.data._pretrain``, ``clar_rl.data._stream``: ``render=False``, their own random views rendered
 from :attr:`TaskPool.raw`) all run :class:`TaskPool`, with :meth:`TaskPool.expert` as the scripted expert::
 
     pool = TaskPool(["reach"] * 25, cloud=CloudSpec(cameras=("corner",)), backend=Backend.parse("auto", ["reach"]),
@@ -60,9 +60,9 @@ from clar_rl.envs import MetaWorldEnv, normalize_task, task_model
 from clar_rl.envs.actions import check_action
 from clar_rl.envs.backend import Backend
 from clar_rl.envs.experts import TaskExperts
-from clar_rl.envs.tasks import ALL_TASKS
-from clar_rl.transforms.cloud_spec import CloudSpec
-from clar_rl.core.config import check_int
+from clar_rl.envs import ALL_TASKS
+from clar_rl.transforms import CloudSpec
+from clar_rl.core import check_int
 
 __all__ = [
     "DEMO_SEED_RANGE",
@@ -406,7 +406,7 @@ class TaskPool:
     Args:
         tasks: one task name per slot (E slots), any mix of MetaWorld tasks.
         cloud: the point-cloud settings of every task's chain, checked already
-            (:class:`~clar_rl.transforms.cloud_spec.CloudSpec`; :func:`~clar_rl.transforms.point_cloud_transforms`,
+            (:class:`~clar_rl.transforms._cloud_spec.CloudSpec`; :func:`~clar_rl.transforms.point_cloud_transforms`,
             one chain per distinct task; ``None``: ``CloudSpec()``). Kept as :attr:`cloud`.
         backend: the physics, resolved already for these tasks and ``device``
             (:class:`~clar_rl.envs.backend.Backend`, e.g. ``Backend.parse("auto", tasks, device)``):

@@ -10,6 +10,14 @@ Modules:
 - ``rng``: The process's global random generators: seed them, capture them, restore them.
 """
 
-from clar_rl.core.config import OMIT, Config, setting
+from clar_rl.core._config import OMIT, Config, check_bool, check_fields, check_int, check_number, setting
 
-__all__ = ["Config", "OMIT", "setting"]
+__all__ = [
+    "check_bool",
+    "check_fields",
+    "check_int",
+    "check_number",
+    "Config",
+    "OMIT",
+    "setting",
+]

@@ -2,7 +2,7 @@
 
 Every camera of a demo set is orbited about the workspace centre on the table, (0, 0.6, 0)
 (:func:`default_target`, also the camera sweep's centre), by offsets that
-:meth:`clar_rl.ops.camera.CameraRandomization.draw` draws from the episode's own seed: one camera
+:meth:`clar_rl.ops._camera.CameraRandomization.draw` draws from the episode's own seed: one camera
 per episode, or a new one every step. An episode's cameras are therefore reproducible from the set's
 identity and its ``seed`` field alone (:func:`episode_camera_poses`), whatever ran beside it.
 Evaluation never reads this: a policy is evaluated from the named cameras unless asked otherwise
@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from clar_rl.ops.camera import CameraRandomization, orbit_poses
+from clar_rl.ops import CameraRandomization, orbit_poses
 
 __all__ = ["CameraSchedule", "episode_camera_poses", "default_target"]
 
@@ -23,7 +23,7 @@ __all__ = ["CameraSchedule", "episode_camera_poses", "default_target"]
 def default_target() -> tuple[float, float, float]:
     """Centre of the default workspace box in x, y, on the table top (z = 0): the point moved
     cameras orbit (here and in :mod:`clar_rl.experiments.camera_sweep`)."""
-    from clar_rl.envs.tasks import WORKSPACE_DEFAULT
+    from clar_rl.envs import WORKSPACE_DEFAULT
 
     low, high = WORKSPACE_DEFAULT["low"], WORKSPACE_DEFAULT["high"]
     return ((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, 0.0)
@@ -31,7 +31,7 @@ def default_target() -> tuple[float, float, float]:
 
 def _base_poses(task: str, cameras: Sequence[str]) -> list[tuple[torch.Tensor, torch.Tensor]]:
     from clar_rl.envs import task_model
-    from clar_rl.transforms.camera import model_camera_pose
+    from clar_rl.transforms import model_camera_pose
 
     model = task_model(task)
     return [model_camera_pose(model, c)[:2] for c in cameras]

@@ -58,13 +58,13 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.core.config import Config, check_int, setting
+from clar_rl.core import Config, check_int, setting
 from clar_rl.envs import ALL_TASKS, EVAL_TASKS, normalize_task
 from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
-from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.envs.sites import MUJOCO_SITEGROUP
-from clar_rl.ops.camera import CameraRandomization
-from clar_rl.policies.grouping import GROUPING_CACHE_KIND
+from clar_rl.ops import CameraRandomization
+from clar_rl.policies import GROUPING_CACHE_KIND
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, write_manifest
 from clar_rl.storage.store import (
     ArtifactMismatch,
@@ -80,7 +80,7 @@ from clar_rl.storage.store import (
     remove_stale_tmp,
     write_memmap,
 )
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms import CloudSpec
 
 __all__ = [
     "DEMO_FORMAT_VERSION",
@@ -170,7 +170,7 @@ class DemoConfig(Config):
     """What to collect (see ``recipes/config/collect.yaml``).
 
     The cloud settings are flat fields (Hydra overrides: ``cameras=[corner] num_points=512``);
-    :attr:`cloud` is them as one checked :class:`~clar_rl.transforms.cloud_spec.CloudSpec` (every field of
+    :attr:`cloud` is them as one checked :class:`~clar_rl.transforms._cloud_spec.CloudSpec` (every field of
     the spec that the config has, by name), which is what the collection passes on.
     """
 
@@ -203,7 +203,7 @@ class DemoConfig(Config):
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
-        from clar_rl.ops.fps import BACKENDS as FPS_BACKENDS
+        from clar_rl.ops import FPS_BACKENDS
 
         self.tasks = check_tasks(self.tasks)
         self.camera_randomization = CameraRandomization.from_any(self.camera_randomization)
@@ -227,7 +227,7 @@ class DemoConfig(Config):
 
     @property
     def cloud(self) -> CloudSpec:
-        """The cloud settings as one :class:`~clar_rl.transforms.cloud_spec.CloudSpec`."""
+        """The cloud settings as one :class:`~clar_rl.transforms._cloud_spec.CloudSpec`."""
         return CloudSpec.from_fields(self)
 
     def physics_backend(self) -> Backend:

@@ -59,7 +59,7 @@ Assumptions (not stated by the sources; made explicit here):
   "world"; ``frame="base"`` in the robot base frame aligned across configurations, which needs the
   configuration entry and the calibration TCP pose (exactly the chain of ``extrinsics_base_aligned``).
 
-Output: the sample format of :mod:`clar_rl.data.pretrain` (``docs/CONTRACTS.md``), extrinsics as
+Output: the sample format of :mod:`clar_rl.data._pretrain` (``docs/CONTRACTS.md``), extrinsics as
 camera-to-world in MuJoCo's camera frame (-z forward, +x right, +y up), so the same code consumes
 simulated and real data.
 """
@@ -528,7 +528,7 @@ class RH20TScene:
         ``low``/``high``/``table_z`` crop in the output frame (metres); ``min_depth``/``max_depth``
         drop depth outside that range first (RH20T's visualiser uses 0.3 .. 0.8 m).
         """
-        from clar_rl.ops.cloud import depth_to_cloud
+        from clar_rl.ops import depth_to_cloud
 
         v = self.views(t, image_size=image_size, serials=serials)
         depth = v[keys.DEPTH]
@@ -591,14 +591,14 @@ def convert_rh20t(
     :class:`RH20TScene` (RH20T's calibration files are pickled dicts: needed for real data).
 
     Returns:
-        :class:`~clar_rl.data.pretrain_config.BuildSummary`.
+        :class:`~clar_rl.data._pretrain_config.BuildSummary`.
     """
     import time
 
     from tqdm.auto import tqdm
 
-    from clar_rl.data.pretrain_config import BuildSummary
-    from clar_rl.data.shards import ShardedDatasetWriter, _dir_bytes
+    from clar_rl.data._pretrain_config import BuildSummary
+    from clar_rl.data._shards import ShardedDatasetWriter, _dir_bytes
 
     confs = load_configurations(configurations) if configurations is not None else None
     scenes = [

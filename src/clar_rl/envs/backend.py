@@ -57,7 +57,7 @@ class Backend(str):
             ValueError: ``value`` not in :data:`BACKEND_CHOICES`, or warp for a task that is not
                 ported (both messages list the valid choices).
         """
-        from clar_rl.envs.tasks import normalize_task
+        from clar_rl.envs._tasks import normalize_task
         from clar_rl.envs.warp import WARP_TASKS
 
         requested = cls.check(value, name)

@@ -5,7 +5,7 @@ MuJoCo's OpenGL renderer, with its default visual options (``mjvOption.sitegroup
 writes depth. In MetaWorld that is the task's goal marker (an opaque 1-2 cm sphere in reach,
 lever-pull, shelf-place, ...) and small spheres on the arm and fingers, so the clouds of every
 published MetaWorld point-cloud result (Lift3D, DP3, CLAR) contain them. mujoco-warp's ray tracer
-draws geoms only; :class:`~clar_rl.envs.scene.WarpScene` therefore renders a *render model*: the
+draws geoms only; :class:`~clar_rl.envs._scene.WarpScene` therefore renders a *render model*: the
 physics model plus one geom per drawn site, appended after the model's own geoms (same type, size,
 colour and material as the site; ``contype = conaffinity = 0``). Its poses are copied from the
 simulation every render (``geom_xpos/geom_xmat`` of the physics geoms, ``site_xpos/site_xmat`` of the
@@ -118,7 +118,7 @@ def register_model_source(model: mujoco.MjModel, xml_path: str) -> None:
     """Record the XML file ``model`` was compiled from, so a scene can rebuild it with site geoms.
 
     Every MetaWorld model clar_rl builds is registered (``task_model``, the envs' own models); call
-    this for a model of your own (or pass ``spec=`` to :class:`~clar_rl.envs.scene.WarpScene`). The
+    this for a model of your own (or pass ``spec=`` to :class:`~clar_rl.envs._scene.WarpScene`). The
     model is held weakly. A model edited after compilation is fine: what a renderer reads of its
     geoms, cameras, lights and materials is copied from it (:func:`site_geoms`).
     """

@@ -1,7 +1,7 @@
 """Camera-robustness sweep: a trained BC run evaluated with its camera moved along a grid.
 
 The camera is orbited about a target (default: the workspace centre on the table) from the run's
-own evaluation camera (:func:`clar_rl.ops.camera.orbit_camera`): azimuth about the vertical,
+own evaluation camera (:func:`clar_rl.ops._camera.orbit_camera`): azimuth about the vertical,
 elevation, distance (a multiple of the base camera's) and field of view. Every grid point runs the
 same evaluation seeds (:func:`clar_rl.stages.bc.evaluate_run` with ``camera_poses``), so points differ
 only by the camera. Results (``recipes/experiments/camera_sweep.py``), under ``out_dir``:
@@ -27,7 +27,7 @@ from typing import Any
 import torch
 
 from clar_rl.data.demo_cameras import default_target
-from clar_rl.ops.camera import CameraOffset, orbit_camera
+from clar_rl.ops import CameraOffset, orbit_camera
 from clar_rl.stages.bc import CHECKPOINT_KINDS, wilson_interval
 from clar_rl.storage.manifest import atomic_file
 
@@ -87,7 +87,7 @@ class CameraSweepConfig:
             raise ValueError(f"extra must be a mapping recorded with every point (e.g. extra={{encoder: clar_frozen}}), got {self.extra!r}")
         if self.which not in CHECKPOINT_KINDS:
             raise ValueError(f"which must be one of {', '.join(CHECKPOINT_KINDS)}, got {self.which!r}")
-        from clar_rl.core.config import check_bool
+        from clar_rl.core import check_bool
 
         self.progress = check_bool("progress", self.progress)
         if self.grid not in GRIDS:
@@ -122,7 +122,7 @@ def base_camera_pose(tasks: Sequence[str], camera: str) -> tuple[torch.Tensor, t
     offset for all of them: sweep such tasks one at a time).
     """
     from clar_rl.envs import task_model
-    from clar_rl.transforms.camera import model_camera_pose
+    from clar_rl.transforms import model_camera_pose
 
     poses = {t: model_camera_pose(task_model(t), camera) for t in tasks}
     first_task, (xpos, xmat, fovy) = next(iter(poses.items()))

@@ -1,7 +1,7 @@
 """Does pre-training pay? A CPU proxy in one call: :func:`run_proxy` (``recipes/experiments/pretrain_proxy.py``).
 
 1. **Pre-training at CPU scale** (skipped when ``checkpoint`` is given, so the shipped checkpoint or
-   a GPU run's is scored the same way): the disk builder's data set (:func:`clar_rl.data.pretrain.run`,
+   a GPU run's is scored the same way): the disk builder's data set (:func:`clar_rl.data._pretrain.run`,
    built once under ``out_dir``) and :func:`clar_rl.stages.pretrain.run` with the ``pretrain`` overrides
    (resumed where it stopped).
 2. **The linear probe** (:mod:`clar_rl.stages.probe`) on held-out episodes of the proxy's demo set: hand,
@@ -33,7 +33,7 @@ from typing import Any
 
 import torch
 
-from clar_rl.core.config import check_fields, check_int
+from clar_rl.core import check_fields, check_int
 
 __all__ = ["ProxyConfig", "BC_ROWS", "run_proxy", "proxy_table", "write_random_init", "bc_rows_summary"]
 
@@ -83,7 +83,7 @@ class ProxyConfig:
 
     def __post_init__(self) -> None:
         from clar_rl.data.demos import check_tasks
-        from clar_rl.policies.encoders import check_readout
+        from clar_rl.policies import check_readout
 
         if not isinstance(self.name, str) or not self.name or "/" in self.name or self.name.startswith("."):
             raise ValueError(f"name must be a plain folder name (the variant's), got {self.name!r}")
@@ -134,7 +134,7 @@ class ProxyConfig:
         return DemoConfig(tasks=list(self.tasks), out_dir=str(self.root / "demos"), **d)
 
     def build_config(self):
-        from clar_rl.data.pretrain_config import PretrainBuildConfig
+        from clar_rl.data import PretrainBuildConfig
 
         d = {"out_dir": str(self.root / "pretrain_data"), "device": self.device, "backend": "cpu",
              "num_threads": None, "progress": self.progress, **self.data}
@@ -249,7 +249,7 @@ def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
 # ----------------------------------------------------------------------------------------------
 def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
     """Build the data set (resumed) and pre-train (resumed); returns the latest checkpoint."""
-    from clar_rl.data.pretrain import run as build
+    from clar_rl.data import run_pretrain_build as build
     from clar_rl.stages.pretrain._run import run as pretrain
     from clar_rl.storage.checkpoint import latest_checkpoint
     from clar_rl.storage.manifest import read_manifest

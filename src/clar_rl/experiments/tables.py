@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from clar_rl.core.config import Config, check_bool, check_int
+from clar_rl.core import Config, check_bool, check_int
 from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
 from clar_rl.stages.bc import (

@@ -5,8 +5,8 @@ No TorchRL and no MuJoCo here: every function takes and returns torch tensors, k
 and is tested against brute-force references (``tests/test_ops_*.py``).
 """
 
-from clar_rl.ops.augment import CloudAugment, cutout, point_dropout, rigid_jitter
-from clar_rl.ops.camera import (
+from clar_rl.ops._augment import CloudAugment, cutout, point_dropout, rigid_jitter
+from clar_rl.ops._camera import (
     CameraOffset,
     CameraRandomization,
     camera_extrinsics,
@@ -22,37 +22,40 @@ from clar_rl.ops.camera import (
     spherical_about,
     world_to_camera,
 )
-from clar_rl.ops.chamfer import chamfer_l2
-from clar_rl.ops.cloud import Cloud, check_num_points, compact_valid, depth_to_cloud
-from clar_rl.ops.fps import farthest_point_sample, fpsample_available, triton_available
-from clar_rl.ops.knn import knn_indices, pairwise_sq_dist
-from clar_rl.ops.patches import gather_points, group_patches, patch_indices, patches_from_indices
-from clar_rl.ops.sampling import bilinear_sample, pixels_to_grid
+from clar_rl.ops._chamfer import chamfer_l2
+from clar_rl.ops._cloud import Cloud, check_box, check_num_points, compact_valid, depth_to_cloud
+from clar_rl.ops._fps import BACKENDS as FPS_BACKENDS
+from clar_rl.ops._fps import farthest_point_sample, fpsample_available, triton_available
+from clar_rl.ops._knn import knn_indices, pairwise_sq_dist
+from clar_rl.ops._patches import gather_points, group_patches, patch_indices, patches_from_indices
+from clar_rl.ops._sampling import bilinear_sample, pixels_to_grid
 
 __all__ = [
-    "CameraOffset",
-    "CameraRandomization",
-    "Cloud",
     "bilinear_sample",
     "camera_extrinsics",
     "camera_to_world",
+    "CameraOffset",
+    "CameraRandomization",
     "chamfer_l2",
+    "check_box",
     "check_camera_inputs",
     "check_num_points",
-    "compact_valid",
+    "Cloud",
     "CloudAugment",
+    "compact_valid",
     "cutout",
     "depth_to_cloud",
     "depth_to_points",
     "farthest_point_sample",
     "fovy_intrinsics",
+    "FPS_BACKENDS",
     "fpsample_available",
-    "look_at",
-    "orbit_camera",
-    "orbit_poses",
     "gather_points",
     "group_patches",
     "knn_indices",
+    "look_at",
+    "orbit_camera",
+    "orbit_poses",
     "pairwise_sq_dist",
     "patch_indices",
     "patches_from_indices",

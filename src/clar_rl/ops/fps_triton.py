@@ -1,6 +1,6 @@
 """Optional Triton FPS kernel: one program per cloud, all iterations inside the kernel.
 
-Imported lazily by ``clar_rl.ops.fps``; ``AVAILABLE`` is False when ``triton`` cannot be imported,
+Imported lazily by ``clar_rl.ops._fps``; ``AVAILABLE`` is False when ``triton`` cannot be imported,
 and nothing else here is defined then.
 
 Why it is fast: the torch backend launches ~12 kernels per FPS step and streams every (B, M) plane
@@ -136,7 +136,7 @@ def fps_triton(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
         valid: (B, M) bool, every row with at least one True.
 
     Returns:
-        (B, S) int64, same contract as ``clar_rl.ops.fps.fps_torch``.
+        (B, S) int64, same contract as ``clar_rl.ops._fps.fps_torch``.
     """
     if not AVAILABLE:
         raise ImportError("the Triton FPS backend needs the `triton` package")

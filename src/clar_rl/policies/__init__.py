@@ -1,7 +1,8 @@
 """Behaviour-cloning policies: Lift3D's MLP head (stacked for many tasks) over point encoders (one
 per task, stacked, when trained) or the simulator's state."""
 
-from clar_rl.policies.encoders import (
+from clar_rl.policies._encoders import (
+    CLAR_READOUTS,
     ENCODER_KINDS,
     NORMALIZE_MODES,
     CLARFeature,
@@ -9,29 +10,36 @@ from clar_rl.policies.encoders import (
     PointEncoder,
     PointNetEncoder,
     build_encoder,
+    check_readout,
+    clar_readout,
     normalize_cloud,
 )
-from clar_rl.policies.grouping import cached_group_index, compute_group_index
-from clar_rl.policies.heads import StackedHead
-from clar_rl.policies.policy import ROBOT_STATE_DIM, BCPolicy
-from clar_rl.policies.stacked import StackedEncoder
-from clar_rl.policies.state import STATE_FEATURE_DIM, StateEncoder
+from clar_rl.policies._grouping import GROUPING_CACHE_KIND, cached_group_index, compute_group_index
+from clar_rl.policies._heads import StackedHead
+from clar_rl.policies._policy import ROBOT_STATE_DIM, BCPolicy
+from clar_rl.policies._stacked import StackedEncoder
+from clar_rl.policies._state import STATE_DIM, STATE_FEATURE_DIM, StateEncoder
 
 __all__ = [
     "BCPolicy",
+    "build_encoder",
+    "cached_group_index",
+    "check_readout",
+    "clar_readout",
+    "CLAR_READOUTS",
     "CLARFeature",
+    "compute_group_index",
     "DP3Encoder",
     "ENCODER_KINDS",
+    "GROUPING_CACHE_KIND",
+    "normalize_cloud",
     "NORMALIZE_MODES",
     "PointEncoder",
     "PointNetEncoder",
     "ROBOT_STATE_DIM",
-    "STATE_FEATURE_DIM",
     "StackedEncoder",
     "StackedHead",
+    "STATE_DIM",
+    "STATE_FEATURE_DIM",
     "StateEncoder",
-    "build_encoder",
-    "cached_group_index",
-    "compute_group_index",
-    "normalize_cloud",
 ]

@@ -24,13 +24,13 @@ from typing import Any
 import torch
 
 from clar_rl.core import keys
-from clar_rl.core.config import Config, check_bool, check_int
+from clar_rl.core import Config, check_bool, check_int
 from clar_rl.core.plotting import save_cloud_png
 from clar_rl.data.demos import check_tasks
 from clar_rl.envs.backend import Backend
-from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.storage.manifest import MANIFEST_NAME, write_manifest
-from clar_rl.transforms.cloud_spec import CloudSpec, check_device
+from clar_rl.transforms import CloudSpec, check_device
 
 __all__ = ["DemoRunConfig", "run", "DEMO_RUN_KIND", "DEMO_RUN_FILES"]
 

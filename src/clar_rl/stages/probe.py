@@ -4,7 +4,7 @@ the task's object and its goal are, and how the object is turned.
 Per task: every demo frame's cloud -> a frozen encoder's feature ``(M, D)``; the frame's MetaWorld
 ``state`` gives the targets (``hand`` = ``state[0:3]``, ``object`` = ``state[4:7]``, the first
 object's xyz, ``goal`` = ``state[36:39]``, world-frame metres; ``object_rot`` = ``state[7:11]``, the
-first object's quaternion: :mod:`clar_rl.policies.state`). Episodes, never frames, are split into
+first object's quaternion: :mod:`clar_rl.policies._state`). Episodes, never frames, are split into
 train / validation / test (consecutive frames of one episode are nearly the same cloud, so a frame
 split would let the probe memorise). A ridge regression (closed form, bias unpenalised) is fitted
 on the train episodes for every ``alpha`` of a small grid, the alpha with the lowest validation
@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from clar_rl.core import keys
-from clar_rl.policies.state import STATE_DIM
+from clar_rl.policies import STATE_DIM
 
 __all__ = [
     "PROBE_TARGETS",
@@ -280,7 +280,7 @@ class ProbeConfig:
 
     def __post_init__(self) -> None:
         from clar_rl.data.demos import check_tasks
-        from clar_rl.core.config import check_int
+        from clar_rl.core import check_int
 
         self.tasks = check_tasks(self.tasks)
         self.num_val = check_int("num_val", self.num_val, low=1)
@@ -291,8 +291,8 @@ class ProbeConfig:
         self.feature_batch = check_int("feature_batch", self.feature_batch, low=1)
         self.random_seed = check_int("random_seed", self.random_seed, low=0)
         self.alphas = _check_alphas(self.alphas)
-        from clar_rl.core.config import check_bool
-        from clar_rl.policies.encoders import check_readout
+        from clar_rl.core import check_bool
+        from clar_rl.policies import check_readout
 
         check_readout(self.readout)
         self.progress = check_bool("progress", self.progress)

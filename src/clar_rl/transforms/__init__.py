@@ -13,27 +13,30 @@ import mujoco
 from torchrl.envs.transforms import Compose
 
 from clar_rl.core import keys
-from clar_rl.transforms.cloud_spec import CloudSpec
+from clar_rl.transforms._cloud_spec import CloudSpec, check_cameras, check_device
 from clar_rl.transforms._base import DropKeys, TensorDictTransform
-from clar_rl.transforms.camera import OverrideCameraPose, model_camera_pose, model_with_fovy
-from clar_rl.transforms.pointcloud import CropWorkspace, DepthToPointCloud, FarthestPointSample, FusePointClouds
-from clar_rl.transforms.render import RenderRGBD
+from clar_rl.transforms._camera import OverrideCameraPose, model_camera_pose, model_with_fovy
+from clar_rl.transforms._pointcloud import CropWorkspace, DepthToPointCloud, FarthestPointSample, FusePointClouds
+from clar_rl.transforms._render import RenderRGBD
 
 __all__ = [
-    "RenderRGBD",
-    "OverrideCameraPose",
+    "check_cameras",
+    "check_device",
+    "CLAREncode",
+    "CloudSpec",
+    "CropWorkspace",
+    "DepthToPointCloud",
+    "DropKeys",
+    "FarthestPointSample",
+    "FusePointClouds",
     "model_camera_pose",
     "model_with_fovy",
-    "DropKeys",
-    "TensorDictTransform",
-    "DepthToPointCloud",
-    "FusePointClouds",
-    "CropWorkspace",
-    "FarthestPointSample",
-    "RerunLogger",
+    "OverrideCameraPose",
     "PatchGroup",
-    "CLAREncode",
     "point_cloud_transforms",
+    "RenderRGBD",
+    "RerunLogger",
+    "TensorDictTransform",
 ]
 
 
@@ -46,7 +49,7 @@ def __getattr__(name):
     raise AttributeError(name)
 
 
-from clar_rl.transforms.clar import CLAREncode, PatchGroup  # noqa: E402
+from clar_rl.transforms._clar import CLAREncode, PatchGroup  # noqa: E402
 
 
 def point_cloud_transforms(
@@ -61,17 +64,17 @@ def point_cloud_transforms(
 
     Args:
         task: MetaWorld task name (its model and default crop box are used) or a ``MjModel``.
-        spec: the cloud settings, checked already (:class:`~clar_rl.transforms.cloud_spec.CloudSpec`:
+        spec: the cloud settings, checked already (:class:`~clar_rl.transforms._cloud_spec.CloudSpec`:
             cameras, render size in pixels, points, crop box, colours, sites, moved cameras;
             ``CloudSpec()``: ``("corner",)``, 128 x 128 px, 1024 points, no colours, the task's crop
             box, MuJoCo's site groups ``(1, 1, 1, 0, 0, 0)``).
         keep_images: keep the per-camera images and points in the output (large); by default only
             the cloud (and ``render_state``) stay.
         device: render device (``None``: GPU if Warp sees one).
-        fps_backend: backend of :func:`clar_rl.ops.fps.farthest_point_sample`.
+        fps_backend: backend of :func:`clar_rl.ops._fps.farthest_point_sample`.
 
     Moved cameras (``spec.camera_poses``, ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``,
-    e.g. from :func:`clar_rl.ops.camera.orbit_camera`): an :class:`OverrideCameraPose` before the
+    e.g. from :func:`clar_rl.ops._camera.orbit_camera`): an :class:`OverrideCameraPose` before the
     renderer writes the pose into every ``render_state``, and the renderer draws a model copy with
     that fovy. The renderer then reads ``render_state`` only (``source="render_state"``), never a
     warp env's data in place.

@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from clar_rl.core import keys
 from clar_rl.envs.experts._expert import ScriptedExpert
 from clar_rl.envs.experts._policies import POLICIES as _POLICIES
-from clar_rl.envs.tasks import ALL_TASKS, normalize_task
+from clar_rl.envs._tasks import ALL_TASKS, normalize_task
 
 __all__ = ["BATCHED_EXPERT_TASKS", "BatchedScriptedExpert", "TaskExperts", "batched_expert_action"]
 

@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from clar_rl.core import keys
-from clar_rl.envs.tasks import metaworld_name, normalize_task
+from clar_rl.envs._tasks import metaworld_name, normalize_task
 
 __all__ = ["ScriptedExpert"]
 

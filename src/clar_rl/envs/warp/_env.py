@@ -62,8 +62,8 @@ from torchrl.envs import EnvBase
 
 from clar_rl.core import keys
 from clar_rl.envs.actions import apply_action_kernel, check_action
-from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metaworld_env
-from clar_rl.envs.tasks import normalize_task
+from clar_rl.envs._metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metaworld_env
+from clar_rl.envs._tasks import normalize_task
 from clar_rl.envs.warp._resets import (
     _RESET_FIELDS,
     _reset_pool,

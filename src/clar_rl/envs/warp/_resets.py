@@ -31,7 +31,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from clar_rl.envs.metaworld_env import _build_metaworld_env
+from clar_rl.envs._metaworld_env import _build_metaworld_env
 from clar_rl.envs.warp._tasks import warp_task_spec
 
 __all__ = ["install_fast_hand_reset", "metaworld_reset_records", "shutdown_reset_workers"]

@@ -90,7 +90,7 @@ from dataclasses import dataclass
 from numbers import Real
 from typing import Union
 
-from clar_rl.envs.tasks import ALL_TASKS, normalize_task
+from clar_rl.envs._tasks import ALL_TASKS, normalize_task
 
 __all__ = [
     "POSITION_SOURCES", "QUAT_SOURCES", "SUCCESS_TESTS", "WARP_TASKS", "BodyMatQuat", "BodyQuat", "BodyRef",

@@ -4,7 +4,7 @@ and of the evaluation of a saved run, :class:`EvalConfig`.
 Every field is checked when the config is made, before anything is written (errors name the
 field and the valid choices). :meth:`BCConfig.identity` is what a checkpoint must share with a
 config to be resumed or evaluated under it, read from the fields' metadata (``identity``, ``never``:
-:func:`clar_rl.core.config.setting`). Training and evaluation: :mod:`clar_rl.stages.bc._training`.
+:func:`clar_rl.core._config.setting`). Training and evaluation: :mod:`clar_rl.stages.bc._training`.
 """
 
 from __future__ import annotations
@@ -14,14 +14,14 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from clar_rl.core.config import OMIT, Config, check_bool, check_int, check_number, setting
+from clar_rl.core import OMIT, Config, check_bool, check_int, check_number, setting
 from clar_rl.data.demos import check_tasks
 from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
-from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
-from clar_rl.envs.scene import normalize_cameras
-from clar_rl.ops.augment import CloudAugment
+from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.envs import normalize_cameras
+from clar_rl.ops import CloudAugment
 from clar_rl.policies import ENCODER_KINDS
-from clar_rl.transforms.cloud_spec import check_cameras, check_device
+from clar_rl.transforms import check_cameras, check_device
 
 __all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "PROTOCOLS", "PROTOCOL_FIELDS", "SELECT_MODES",
            "CHECKPOINT_KINDS", "MAX_SEED", "MAX_HIDDEN"]
@@ -70,8 +70,8 @@ class EncoderConfig(Config):
     readout: str = setting("head", never=True, identity=lambda e: e.readout if e.readout != "head" else OMIT)
 
     def __post_init__(self) -> None:
-        from clar_rl.models.encoder import CLAREncoderConfig
-        from clar_rl.policies.encoders import CLAR_READOUTS, ENCODER_KINDS, NORMALIZE_MODES
+        from clar_rl.models import CLAREncoderConfig
+        from clar_rl.policies import CLAR_READOUTS, ENCODER_KINDS, NORMALIZE_MODES
 
         if self.kind not in ENCODER_KINDS:
             raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")

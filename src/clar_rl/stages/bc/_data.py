@@ -2,7 +2,7 @@
 
 A frozen encoder's features are computed once per demo set and cached beside it, checksummed
 (``<demos>/<task>/features/<key>/``, a :class:`clar_rl.storage.store.FeatureCache` entry); a trained CLAR encoder's FPS +
-KNN grouping is cached once per demo frame (:func:`clar_rl.policies.grouping.cached_group_index`);
+KNN grouping is cached once per demo frame (:func:`clar_rl.policies._grouping.cached_group_index`);
 multitask runs add each episode's instruction feature. With ``augment`` on, neither cache is used:
 the clouds themselves are kept and every batch is augmented, grouped and (frozen or not) encoded
 on the fly. Used by :mod:`clar_rl.stages.bc._training`.
@@ -21,7 +21,7 @@ from tensordict import TensorDict
 from clar_rl.core import keys
 from clar_rl.data.demos import FEATURE_CACHE_KIND, DemoSetMismatch, load_demo_task
 from clar_rl.envs import task_instructions
-from clar_rl.policies.grouping import cached_group_index
+from clar_rl.policies import cached_group_index
 from clar_rl.stages.bc._config import BCConfig
 from clar_rl.storage.store import CorruptArtifact, FeatureCache
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from clar_rl.core.config import Config, check_bool, check_int, setting
+from clar_rl.core import Config, check_bool, check_int, setting
 from clar_rl.data.demos import DemoConfig
-from clar_rl.envs.metaworld_env import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.stages.bc._config import BCConfig
 
 __all__ = ["BCStageConfig", "run"]

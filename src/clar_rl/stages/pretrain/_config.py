@@ -19,9 +19,9 @@ from typing import Any, Mapping
 
 import torch
 
-from clar_rl.core.config import Config, check_bool, check_int, check_number, setting
+from clar_rl.core import Config, check_bool, check_int, check_number, setting
 from clar_rl.training import COMPILE_MODES
-from clar_rl.transforms.cloud_spec import check_device
+from clar_rl.transforms import check_device
 
 __all__ = [
     "LossWeights", "TeacherSettings", "DataSettings", "OptimSettings", "CheckpointSettings", "DDPSettings",
@@ -72,7 +72,7 @@ class TeacherSettings(_Settings):
 def _stream_fields() -> dict[str, Any]:
     """``data.stream`` as the YAML has it: every :class:`clar_rl.data.StreamConfig` field, plus the
     runtime entries ``device`` and ``prefetch``, None (the stream's default)."""
-    from clar_rl.data.pretrain_config import StreamConfig
+    from clar_rl.data import StreamConfig
 
     return {**{f.name: None for f in dataclasses.fields(StreamConfig)}, "device": None, "prefetch": None}
 
@@ -81,14 +81,14 @@ def _stream_fields() -> dict[str, Any]:
 class DataSettings(_Settings):
     """Where samples come from: a data set on disk, or a stream rendered while training."""
 
-    source: str = "disk"                    # disk (path) | stream (clar_rl.data.stream)
+    source: str = "disk"                    # disk (path) | stream (clar_rl.data._stream)
     path: str | None = None                 # source=disk: a data set built by recipes/build_pretrain_data.py
     num_points: int = 1024                  # a random subset per sample when the data stores more
-    # source=stream: StreamConfig fields + device, prefetch (checked by clar_rl.data.stream when it starts)
+    # source=stream: StreamConfig fields + device, prefetch (checked by clar_rl.data._stream when it starts)
     stream: dict[str, Any] = field(default_factory=_stream_fields)
 
     def __post_init__(self) -> None:
-        from clar_rl.data.stream import DATA_SOURCES
+        from clar_rl.data import DATA_SOURCES
 
         if self.source not in DATA_SOURCES:
             raise ValueError(f"data.source must be one of {', '.join(DATA_SOURCES)}; got {self.source!r}")
@@ -282,7 +282,7 @@ MODEL_SIZE_FIELDS = ("num_groups", "group_size", "trans_dim", "depth", "num_head
 def _check_model(model: Any) -> dict[str, Any]:
     """``{preset, <CLAREncoderConfig field>: value or None}``: preset a known one, fields real ones,
     the fields of :data:`MODEL_SIZE_FIELDS` filled with None where absent."""
-    from clar_rl.models.encoder import CLAREncoderConfig
+    from clar_rl.models import CLAREncoderConfig
 
     if not isinstance(model, Mapping):
         raise ValueError(f"model must be a mapping such as {{preset: small, trans_dim: null}}; got {model!r}")

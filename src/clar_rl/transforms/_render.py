@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl.core import keys
-from clar_rl.envs.scene import WarpScene, resolve_cameras
+from clar_rl.envs import WarpScene, resolve_cameras
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
@@ -34,10 +34,10 @@ class RenderRGBD(TensorDictTransform):
         height, width: image size in pixels.
         rgb, depth, segmentation: outputs to produce.
         device: render device (``None``: ``cuda`` when Warp sees one, else ``cpu``).
-        threads: CPU render threads (see :class:`~clar_rl.envs.scene.WarpScene`; ``None``: all cores).
+        threads: CPU render threads (see :class:`~clar_rl.envs._scene.WarpScene`; ``None``: all cores).
         backface_culling: drop back-facing triangles like MuJoCo's OpenGL renderer (default off: the
             Sawyer's open mesh shells are then solid to every camera; see
-            :class:`~clar_rl.envs.scene.WarpScene`).
+            :class:`~clar_rl.envs._scene.WarpScene`).
         sitegroup: site groups to draw, MuJoCo's ``mjvOption.sitegroup`` (6 flags; default
             ``(1, 1, 1, 0, 0, 0)``, MuJoCo's renderer's: MetaWorld's goal markers and arm/finger
             spheres are drawn; ``(0,) * 6`` draws geoms only). See :mod:`clar_rl.envs.sites`.
@@ -55,7 +55,7 @@ class RenderRGBD(TensorDictTransform):
     float32 metres along the camera axis (0 = miss), ``segmentation (*B, H, W) int32`` geom id (``ngeom +
     site id`` for a site, -1 = miss),
     ``intrinsics (*B, 3, 3)`` and ``extrinsics (*B, 4, 4)`` camera-to-world. A render whose depth and
-    segmentation disagree raises ``RuntimeError`` (see :class:`~clar_rl.envs.scene.WarpScene`).
+    segmentation disagree raises ``RuntimeError`` (see :class:`~clar_rl.envs._scene.WarpScene`).
     """
 
     def __init__(

@@ -10,10 +10,10 @@ encoder as it would step it alone (``tests/test_stacked_encoders.py``: parameter
 steps equal one-task runs). Stochastic layers (CLAR's drop-path) draw independently per task
 (``randomness="different"``).
 
-The weight-free part of an encoder (:meth:`~clar_rl.policies.encoders.PointEncoder.prepare`:
+The weight-free part of an encoder (:meth:`~clar_rl.policies._encoders.PointEncoder.prepare`:
 normalisation, CLAR's FPS + KNN grouping) runs once for all rows outside ``vmap``
 (:meth:`StackedEncoder.prepare`); its indices can be cached per demo frame
-(:func:`clar_rl.policies.grouping.cached_group_index`).
+(:func:`clar_rl.policies._grouping.cached_group_index`).
 
 Evaluation (:meth:`StackedEncoder.forward_rows`): rows of any tasks in one batch (the rollout of
 every task's episodes) are grouped by task, padded to the largest group and encoded in one
@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from torch.func import functional_call, vmap
 
-from clar_rl.models.encoder import Attention
+from clar_rl.models import Attention
 
 __all__ = ["StackedEncoder"]
 
@@ -47,7 +47,7 @@ def _replace(module: nn.Module, name: str, value: torch.Tensor) -> None:
 
 
 def _set_fused_attention(module: nn.Module, fused: bool) -> None:
-    """Switch every :class:`~clar_rl.models.encoder.Attention` in ``module`` between the fused
+    """Switch every :class:`~clar_rl.models._encoder.Attention` in ``module`` between the fused
     kernel and plain matmuls (the fused CUDA kernels fail under ``vmap``; see ``Attention``)."""
     for m in module.modules():
         if isinstance(m, Attention):
@@ -69,7 +69,7 @@ class StackedEncoder(nn.Module):
     """T encoders of one architecture: ``forward(*prepared (T, B, ...)) -> (T, B, D)``.
 
     Args:
-        encoders: T :class:`~clar_rl.policies.encoders.PointEncoder` of the same architecture
+        encoders: T :class:`~clar_rl.policies._encoders.PointEncoder` of the same architecture
             (e.g. ``[enc] * T``: T copies of one initialisation, what each task would start from
             alone with the same seed).
         randomness: ``vmap``'s randomness (``"different"``: independent drop-path per task).

@@ -20,8 +20,8 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from clar_rl.core import keys
-from clar_rl.policies.heads import StackedHead
-from clar_rl.policies.stacked import StackedEncoder
+from clar_rl.policies._heads import StackedHead
+from clar_rl.policies._stacked import StackedEncoder
 
 __all__ = ["BCPolicy", "ROBOT_STATE_DIM"]
 

@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDictBase
 
 from clar_rl.core import keys
-from clar_rl.envs.scene import resolve_cameras
+from clar_rl.envs import resolve_cameras
 from clar_rl.transforms._base import TensorDictTransform
 
 __all__ = ["OverrideCameraPose", "check_camera_poses", "model_camera_pose", "model_with_fovy"]
@@ -91,7 +91,7 @@ class OverrideCameraPose(TensorDictTransform):
     Args:
         model: the task's model (camera names -> ids).
         poses: ``{camera: (xpos (3,), xmat (3, 3) or (9,))}`` world metres / world-from-camera
-            rotation in MuJoCo's convention (``clar_rl.ops.camera.look_at``, ``orbit_camera``);
+            rotation in MuJoCo's convention (``clar_rl.ops._camera.look_at``, ``orbit_camera``);
             a third element (fovy) is accepted and ignored here: fovy lives in the renderer's model
             (:func:`model_with_fovy`).
         in_key: the poses' entry (``"render_state"``).

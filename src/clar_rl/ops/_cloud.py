@@ -25,8 +25,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from clar_rl.ops.camera import check_camera_inputs, depth_to_points
-from clar_rl.ops.fps import farthest_point_sample
+from clar_rl.ops._camera import check_camera_inputs, depth_to_points
+from clar_rl.ops._fps import farthest_point_sample
 
 __all__ = [
     "Cloud",
@@ -80,7 +80,7 @@ def back_project(
     rgb: Tensor | None = None,
     max_depth: float | None = None,
 ) -> tuple[Tensor, Tensor, Tensor | None]:
-    """One view's world-frame points (``clar_rl.ops.camera.depth_to_points``) and colours.
+    """One view's world-frame points (``clar_rl.ops._camera.depth_to_points``) and colours.
 
     Args:
         depth: (*B, H, W) float metres along the camera axis, 0 = miss.
@@ -210,7 +210,7 @@ def compact_valid(points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def sample(points: Tensor, valid: Tensor | None, num_points: int, *, backend: str = "auto") -> tuple[Tensor, Tensor]:
-    """A fixed-size cloud by farthest point sampling of the valid points (``clar_rl.ops.fps``).
+    """A fixed-size cloud by farthest point sampling of the valid points (``clar_rl.ops._fps``).
 
     Start: the first valid point; fewer valid points than ``num_points``: the distinct picks, then
     repeated cyclically.
@@ -251,7 +251,7 @@ def depth_to_cloud(
     """One fixed-size world-frame cloud per sample from all of its views.
 
     Back-projects each view, fuses the views, crops to ``low <= xyz <= high`` and ``z > table_z``
-    (each bound optional; per-task boxes: :func:`clar_rl.envs.tasks.workspace_for_task`) and
+    (each bound optional; per-task boxes: :func:`clar_rl.envs._tasks.workspace_for_task`) and
     samples ``num_points`` by FPS. Exactly the transform chain's steps.
 
     Args:
@@ -261,7 +261,7 @@ def depth_to_cloud(
         num_points: N, a positive int.
         rgb: optional (*B, V, H, W, 3) uint8: the cloud's colours.
         max_depth: optional far limit, metres.
-        backend: FPS backend (``clar_rl.ops.fps``).
+        backend: FPS backend (``clar_rl.ops._fps``).
         cameras: view names, used in error messages only.
 
     Returns:

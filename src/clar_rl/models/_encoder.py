@@ -4,7 +4,7 @@
 1. ``PatchEmbed``: shared mini-PointNet over every centre-relative patch (per-point MLP
    3-128-256, max-pool, concat [global, local], 512-512-D, max-pool) -> one token; Point-MAE's
    Conv1d(kernel 1) layers written as the equivalent Linear layers on channel-last points.
-2. ``CLAREncoder``: FPS + KNN grouping (``clar_rl.ops.patches.group_patches``), patch tokens plus an
+2. ``CLAREncoder``: FPS + KNN grouping (``clar_rl.ops._patches.group_patches``), patch tokens plus an
    MLP(3-128-D) position embedding of the centres added before *every* block, pre-LN transformer
    blocks (``torch.nn.functional.scaled_dot_product_attention``: fused flash / memory-efficient
    kernels on GPU), stochastic depth, final LayerNorm.
@@ -15,7 +15,7 @@
    checkpoint's manifest carries this encoder's own config (``manifest["encoder"]``).
 
 What only pre-training needs (MAE decoder, losses, local alignment, ``CLARPretrainer``) is in
-``clar_rl.models.pretrain_objective``.
+``clar_rl.models._pretrain_objective``.
 
 Shapes: B batch, N points, G groups (patches), K points per group, D width.
 Units: world metres (the cloud is in the robot/world frame, see ``docs/CONTRACTS.md``).
@@ -37,7 +37,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from clar_rl.core import keys
-from clar_rl.ops import patches as ops_patches
+from clar_rl.ops import patch_indices, patches_from_indices
 
 #: Version of the ``manifest["encoder"]`` record written with every pre-training checkpoint.
 ENCODER_RECORD_VERSION = 1
@@ -347,7 +347,7 @@ class CLAREncoder(nn.Module):
     # -- steps ---------------------------------------------------------------------------------
     def group_indices(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The weight-free part of :meth:`group`: points (B, N, 3) -> FPS centre indices (B, G) and
-        KNN patch indices (B, G, K) into N (:func:`clar_rl.ops.patches.patch_indices`). A caller that
+        KNN patch indices (B, G, K) into N (:func:`clar_rl.ops._patches.patch_indices`). A caller that
         sees the same cloud many times (behaviour-cloning epochs) computes these once and passes them
         to :meth:`group`."""
         check_points(points)
@@ -358,7 +358,7 @@ class CLAREncoder(nn.Module):
                 f"group_size={c.group_size})"
             )
         with _no_autocast(points.device):
-            return ops_patches.patch_indices(points.float(), c.num_groups, c.group_size)
+            return patch_indices(points.float(), c.num_groups, c.group_size)
 
     def group(
         self, points: torch.Tensor, indices: tuple[torch.Tensor, torch.Tensor] | None = None
@@ -373,7 +373,7 @@ class CLAREncoder(nn.Module):
             check_points(points)
         with _no_autocast(points.device):
             # at least float32 (a bf16 cloud is upcast; a float64 one stays float64)
-            centers, patches = ops_patches.patches_from_indices(points.to(torch.promote_types(points.dtype, torch.float32)), *indices)
+            centers, patches = patches_from_indices(points.to(torch.promote_types(points.dtype, torch.float32)), *indices)
         net_centers = (centers - self.input_center.to(centers)) * c.input_scale
         return centers, patches * c.input_scale, net_centers
 

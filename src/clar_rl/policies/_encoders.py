@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from clar_rl.core import keys
-from clar_rl.policies.state import StateEncoder
+from clar_rl.policies._state import StateEncoder
 
 __all__ = [
 "ENCODER_KINDS",

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from clar_rl.ops.fps import Backend, farthest_point_sample
-from clar_rl.ops.knn import knn_indices
+from clar_rl.ops._fps import Backend, farthest_point_sample
+from clar_rl.ops._knn import knn_indices
 
 
 def gather_points(points: Tensor, idx: Tensor) -> Tensor:

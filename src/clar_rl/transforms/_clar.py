@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 
 from clar_rl.core import keys
-from clar_rl.ops.patches import group_patches
+from clar_rl.ops import group_patches
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
 __all__ = ["PatchGroup", "CLAREncode"]

@@ -3,7 +3,7 @@
 The paper's Sec. "Adaptive Fine-Grained Cross-Modal Alignment": :func:`patch_view_validity` (a
 patch counts only if its centre projects inside the chosen view and is not occluded there) and
 :class:`DeformableSampler` (deformable attention of each patch over the view's feature map).
-Used by :class:`~clar_rl.models.pretrain_objective.CLARPretrainer`.
+Used by :class:`~clar_rl.models._pretrain_objective.CLARPretrainer`.
 """
 
 from __future__ import annotations
@@ -13,9 +13,8 @@ import math
 import torch
 from torch import nn
 
-from clar_rl.models.encoder import _no_autocast
-from clar_rl.ops import camera as ops_camera
-from clar_rl.ops import sampling as ops_sampling
+from clar_rl.models._encoder import _no_autocast
+from clar_rl.ops import bilinear_sample, project_points
 
 __all__ = ["DeformableSampler", "patch_view_validity"]
 
@@ -44,7 +43,7 @@ def patch_view_validity(
     """
     H, W = image_size
     with _no_autocast(centers.device):
-        uv, cam_depth = ops_camera.project_points(centers.float(), intrinsics.float(), extrinsics.float())
+        uv, cam_depth = project_points(centers.float(), intrinsics.float(), extrinsics.float())
     u, v = uv[..., 0], uv[..., 1]
     inside = (cam_depth > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H) & torch.isfinite(uv).all(-1)
     out_of_image = ~inside
@@ -68,7 +67,7 @@ class DeformableSampler(nn.Module):
 
     For query q with reference point p_q (map pixels): per head h, offsets dp_hk and softmax
     weights A_hk (over the ``num_points`` k) are predicted from q; the head's channel slice of the
-    value map is sampled bilinearly (``clar_rl.ops.sampling.bilinear_sample``) at p_q + dp_hk, the
+    value map is sampled bilinearly (``clar_rl.ops._sampling.bilinear_sample``) at p_q + dp_hk, the
     samples are summed with A_hk, heads are concatenated and ``output_proj`` maps them to
     ``out_dim``. Offsets are in feature-map pixels.
 
@@ -135,7 +134,7 @@ class DeformableSampler(nn.Module):
         h, w = value.shape[-2:]
         value = value.reshape(B * Hh, E // Hh, h, w)  # head-major channel split
         loc = (ref_uv[:, :, None, None, :] + offsets).permute(0, 2, 1, 3, 4).reshape(B * Hh, Q, P, 2)
-        sampled = ops_sampling.bilinear_sample(value, loc)  # (B * Hh, Q, P, E / Hh)
+        sampled = bilinear_sample(value, loc)  # (B * Hh, Q, P, E / Hh)
         sampled = sampled.view(B, Hh, Q, P, E // Hh).permute(0, 2, 1, 3, 4)  # (B, Q, Hh, P, c)
         return (weights[..., None] * sampled).sum(3).reshape(B, Q, E)
 

@@ -55,9 +55,9 @@ from torchrl.envs import EnvBase
 
 from clar_rl.core import keys
 from clar_rl.envs.actions import check_action
-from clar_rl.envs.compat import apply_metaworld_patch, fix_weld_eq_data
+from clar_rl.envs._compat import apply_metaworld_patch, fix_weld_eq_data
 from clar_rl.envs.sites import register_model_source
-from clar_rl.envs.tasks import metaworld_name, normalize_task
+from clar_rl.envs._tasks import metaworld_name, normalize_task
 
 __all__ = ["METAWORLD_MAX_PATH_LENGTH", "MetaWorldEnv", "make_metaworld_env", "task_model"]
 
@@ -105,7 +105,7 @@ def task_model(task: str) -> mujoco.MjModel:
     """The task's ``MjModel``, compiled once per process (cached; treat it as read-only).
 
     For a renderer in a process that holds no env (e.g. the parent of a ``ParallelEnv``). It is
-    the model as compiled from MetaWorld's XML (with the weld fix of :mod:`clar_rl.envs.compat`),
+    the model as compiled from MetaWorld's XML (with the weld fix of :mod:`clar_rl.envs._compat`),
     so it lacks MetaWorld's reset-time ``body_pos``/``site_pos`` edits: render it from the
     ``render_state`` poses the env writes (which include those edits), never from ``qpos`` alone.
 
@@ -182,7 +182,7 @@ class MetaWorldEnv(EnvBase):
         model = self._env.model
         self.camera_names: tuple[str, ...] = tuple(model.camera(i).name for i in range(model.ncam))
         if cameras is not None:
-            from clar_rl.envs.scene import normalize_cameras
+            from clar_rl.envs._scene import normalize_cameras
 
             cameras = normalize_cameras(cameras)
             unknown = [c for c in cameras if c not in self.camera_names]
@@ -270,7 +270,7 @@ class MetaWorldEnv(EnvBase):
         return np.concatenate([d.xpos[self._hand_id], [np.clip(gap / 0.1, 0.0, 1.0)]])
 
     def _render_state(self) -> dict[str, torch.Tensor]:
-        from clar_rl.envs.scene import render_state_dict
+        from clar_rl.envs._scene import render_state_dict
 
         return render_state_dict(self._env.data)
 

@@ -1,16 +1,16 @@
 """Streaming pre-training source: samples rendered from MetaWorld while the model trains.
 
-The disk builder (:mod:`clar_rl.data.pretrain`) stays the way to make CPU-reproducible data sets;
+The disk builder (:mod:`clar_rl.data._pretrain`) stays the way to make CPU-reproducible data sets;
 this source removes its disk ceiling. It runs the builder's own pieces, not copies of them: the
 pools and render scene of a task (``_TaskRollouts``: :class:`~clar_rl.rollout.TaskPool` on C MuJoCo
 or batched mujoco-warp, the pool's expert), the random look-at views
-(:func:`~clar_rl.data.pretrain.sample_cameras`), the rollout of episode plans
-(:func:`~clar_rl.data.pretrain.render_episodes`: one batched render per kept frame, clouds by
-:func:`~clar_rl.data.pretrain.fuse_views`) and the sample assembler
-(:func:`~clar_rl.data.pretrain.sample_batch`). So a streamed batch has exactly the keys, shapes and
-dtypes of ``PretrainDataset(...)[idx]`` (:mod:`clar_rl.data.shards`), on the render device.
+(:func:`~clar_rl.data._pretrain.sample_cameras`), the rollout of episode plans
+(:func:`~clar_rl.data._pretrain.render_episodes`: one batched render per kept frame, clouds by
+:func:`~clar_rl.data._pretrain.fuse_views`) and the sample assembler
+(:func:`~clar_rl.data._pretrain.sample_batch`). So a streamed batch has exactly the keys, shapes and
+dtypes of ``PretrainDataset(...)[idx]`` (:mod:`clar_rl.data._shards`), on the render device.
 
-What differs from the builder (:class:`~clar_rl.data.pretrain_config.StreamConfig`):
+What differs from the builder (:class:`~clar_rl.data._pretrain_config.StreamConfig`):
 
 * episodes without end: chunks of ``worlds`` episodes, one task after the other (the 35
   non-evaluation tasks by default), each task's physics and scene built once and kept;
@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from clar_rl.data.pretrain import (
+from clar_rl.data._pretrain import (
     _STREAM_ACTIONS,
     _STREAM_CAMERAS,
     _STREAM_ENV,
@@ -57,7 +57,7 @@ from clar_rl.data.pretrain import (
     sample_batch,
     sample_cameras,
 )
-from clar_rl.data.pretrain_config import StreamConfig
+from clar_rl.data._pretrain_config import StreamConfig
 
 __all__ = [
     "DATA_SOURCES",
@@ -135,7 +135,7 @@ class StreamingPretrainSource:
 
     def task_records(self) -> list[dict[str, Any]]:
         """``[{name, descriptions}]``, as a data set's manifest lists its tasks."""
-        from clar_rl.envs.tasks import TASK_DESCRIPTIONS
+        from clar_rl.envs import TASK_DESCRIPTIONS
 
         return [{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in self.tasks]
 

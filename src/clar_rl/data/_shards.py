@@ -1,6 +1,6 @@
 """The on-disk format of pre-training data sets: shard names, the resumable writer and the reader.
 
-Written by the MetaWorld builder (:mod:`clar_rl.data.pretrain`) and the RH20T converter
+Written by the MetaWorld builder (:mod:`clar_rl.data._pretrain`) and the RH20T converter
 (:mod:`clar_rl.data.rh20t`) alike.
 
 Sample format (``docs/CONTRACTS.md``, "Pre-training samples"), one row of a shard::
@@ -48,7 +48,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
-from clar_rl.data.pretrain_config import PretrainDataConfig
+from clar_rl.data._pretrain_config import PretrainDataConfig
 from clar_rl.storage.manifest import (MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, verify_checksums,
                                      write_manifest)
 from clar_rl.storage.store import (OlderArtifact, absent_fields, atomic_dir, check_identity, is_tmp, remove_stale_tmp,

@@ -17,7 +17,7 @@ guessed value.
 
 This module sits just above :mod:`clar_rl.envs` (it imports no models, data, rollout or bc
 module). :class:`Backend` and :func:`normalize_cameras` live in :mod:`clar_rl.envs.backend` and
-:mod:`clar_rl.envs.scene` (the envs use them).
+:mod:`clar_rl.envs._scene` (the envs use them).
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from clar_rl.core.config import check_bool, check_int, check_number
-from clar_rl.envs.scene import normalize_cameras
+from clar_rl.core import check_bool, check_int, check_number
+from clar_rl.envs import normalize_cameras
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 
 __all__ = [
@@ -62,8 +62,8 @@ def check_device(name: str, value: Any, *, auto: bool = True, none: str | None =
 def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> list[str]:
     """``cameras`` as a list of distinct camera names that every task's model has, else
     ``ValueError`` naming the field and the valid cameras."""
-    from clar_rl.envs.metaworld_env import task_model
-    from clar_rl.envs.scene import resolve_cameras
+    from clar_rl.envs import task_model
+    from clar_rl.envs import resolve_cameras
 
     cams = list(normalize_cameras(cameras, name))
     for task in tasks:
@@ -75,7 +75,7 @@ def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> 
 
 
 def _check_crop(crop: Any) -> dict | None:
-    from clar_rl.ops.cloud import check_box
+    from clar_rl.ops import check_box
 
     if crop is None:
         return None
@@ -135,7 +135,7 @@ class CloudSpec:
     RECORDED: ClassVar[tuple[str, ...]] = ("cameras", "height", "width", "num_points", "crop", "colors", "sitegroup")
 
     def __post_init__(self) -> None:
-        from clar_rl.ops.cloud import check_num_points
+        from clar_rl.ops import check_num_points
 
         cams = normalize_cameras(self.cameras, "cameras")
         set_ = object.__setattr__

@@ -4,7 +4,7 @@ The paper's symmetric InfoNCE (denominator over j != i) or CLIP's (all j), avera
 samples (the paper writes a sum; a sum makes the loss scale with the batch / number of valid
 patches, which would let ``L_local`` swamp the others). One learnable logit scale is shared by the
 three contrastive losses (ULIP), init ``log(1/0.07)``, clamped to ``[0, ln 100]``. Used by
-:class:`~clar_rl.models.pretrain_objective.CLARPretrainer`.
+:class:`~clar_rl.models._pretrain_objective.CLARPretrainer`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clar_rl.models.encoder import _no_autocast
+from clar_rl.models._encoder import _no_autocast
 
 __all__ = ["LOGIT_SCALE_INIT", "LOGIT_SCALE_MAX", "LogitScale", "info_nce"]
 

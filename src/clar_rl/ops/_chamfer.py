@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from clar_rl.ops.knn import pairwise_sq_dist
+from clar_rl.ops._knn import pairwise_sq_dist
 
 
 def chamfer_l2(a: Tensor, b: Tensor) -> Tensor:

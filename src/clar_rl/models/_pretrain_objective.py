@@ -1,15 +1,15 @@
 """The CLAR pre-training objective: what only pre-training needs. The encoder an agent loads is in
-``clar_rl.models.encoder``.
+``clar_rl.models._encoder``.
 
 CLAR pre-trains a Point-MAE encoder with MAE reconstruction, global contrastive alignment to
 frozen 2D image / text teachers, and local (patch-to-pixel) alignment through deformable attention:
 
 1. ``MAEDecoder``: mask tokens + full position embeddings, ``decoder_depth`` blocks, predicts only
-   the masked patches with ``Linear(D, 3 * K)``; the loss is ``clar_rl.ops.chamfer.chamfer_l2``.
+   the masked patches with ``Linear(D, 3 * K)``; the loss is ``clar_rl.ops._chamfer.chamfer_l2``.
 2. ``info_nce``: the paper's symmetric InfoNCE (denominator over j != i) or CLIP's (all j), and
-   its ``LogitScale`` (in ``clar_rl.models.contrastive``).
+   its ``LogitScale`` (in ``clar_rl.models._contrastive``).
 3. ``DeformableSampler`` + ``patch_view_validity``: the local alignment of the paper
-   (Sec. "Adaptive Fine-Grained Cross-Modal Alignment"; in ``clar_rl.models.local_alignment``).
+   (Sec. "Adaptive Fine-Grained Cross-Modal Alignment"; in ``clar_rl.models._local_alignment``).
 4. ``CLARPretrainer``: ``L = alpha L_mae + beta L_PI + gamma L_PT + theta L_local``
    (alpha=1.5, beta=gamma=theta=0.5 as in the paper), with ablation switches; optionally
    ``+ layout_weight L_layout`` (not in the paper, off by default): the global feature (the vector a
@@ -48,10 +48,10 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from clar_rl.core import keys
-from clar_rl.core.config import Config, check_int, check_number
+from clar_rl.core import Config, check_int, check_number
 from clar_rl.core.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
-from clar_rl.models.contrastive import LOGIT_SCALE_INIT, LogitScale, info_nce
-from clar_rl.models.encoder import (
+from clar_rl.models._contrastive import LOGIT_SCALE_INIT, LogitScale, info_nce
+from clar_rl.models._encoder import (
     CLAREncoder,
     CLAREncoderConfig,
     TransformerStack,
@@ -61,9 +61,9 @@ from clar_rl.models.encoder import (
     check_points,
     mask_indices,
 )
-from clar_rl.models.local_alignment import DeformableSampler, patch_view_validity
+from clar_rl.models._local_alignment import DeformableSampler, patch_view_validity
 from clar_rl.models.teachers import _teachers as teachers
-from clar_rl.ops import chamfer as ops_chamfer
+from clar_rl.ops import chamfer_l2
 
 
 def num_masked(num_groups: int, ratio: float) -> int:
@@ -332,7 +332,7 @@ class CLARPretrainer(nn.Module):
         _, mask_idx = mask_indices(mask, net_centers.shape[1] - visible.shape[1])
         target = _gather(patches, mask_idx).reshape(pred.shape)  # = patches[mask], without a sync
         with _no_autocast(pred.device):
-            loss = ops_chamfer.chamfer_l2(pred.float(), target.float()).mean()
+            loss = chamfer_l2(pred.float(), target.float()).mean()
         return dict(pred=pred, target=target, loss=loss)
 
     def choose_views(self, batch_size: int, num_views: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -537,7 +537,7 @@ class CLARPretrainer(nn.Module):
             full = enc.encode(tokens, net_centers)
             pred = self.layout_head(enc.pool(full))
             with _no_autocast(pred.device):
-                out["loss_layout"] = ops_chamfer.chamfer_l2(pred.float(), net_centers.float()).mean()
+                out["loss_layout"] = chamfer_l2(pred.float(), net_centers.float()).mean()
         if c.use_global or c.use_local:
             if self.layout_head is None:
                 full = enc.encode(tokens, net_centers)

@@ -4,9 +4,9 @@
 manifest, compared on resume); :class:`CameraRandomization` the random look-at cameras of its
 views; :class:`PretrainBuildConfig` one build call (output folder, data config and run options:
 what ``recipes/build_pretrain_data.py`` checks its flat YAML into); :class:`BuildSummary` what one
-build call did. The builder is :mod:`clar_rl.data.pretrain`,
-the on-disk format :mod:`clar_rl.data.shards`. :class:`StreamConfig` is the streaming source's
-(:mod:`clar_rl.data.stream`): the same data fields, episodes without end.
+build call did. The builder is :mod:`clar_rl.data._pretrain`,
+the on-disk format :mod:`clar_rl.data._shards`. :class:`StreamConfig` is the streaming source's
+(:mod:`clar_rl.data._stream`): the same data fields, episodes without end.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from clar_rl.core.config import Config, setting
+from clar_rl.core import Config, setting
 from clar_rl.envs.backend import DEFAULT_BACKEND
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 
@@ -57,7 +57,7 @@ class CameraRandomization(Config):
     NAME = "camera"
 
     def validate(self) -> None:
-        from clar_rl.core.config import check_number
+        from clar_rl.core import check_number
 
         for name in ("azimuth_deg", "elevation_deg", "radius"):
             value = getattr(self, name)
@@ -152,7 +152,7 @@ class PretrainDataConfig(SampleFields):
     NAME = "pre-training data"
 
     def __post_init__(self) -> None:
-        from clar_rl.envs.tasks import PRETRAIN_TASKS, normalize_task
+        from clar_rl.envs import PRETRAIN_TASKS, normalize_task
 
         tasks = tuple(normalize_task(t) for t in (self.tasks or PRETRAIN_TASKS))
         object.__setattr__(self, "tasks", tasks)
@@ -168,7 +168,7 @@ class PretrainDataConfig(SampleFields):
     def validate(self) -> None:
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks must be distinct, got {list(self.tasks)}")
-        from clar_rl.ops.cloud import check_num_points
+        from clar_rl.ops import check_num_points
 
         check_num_points(self.num_points)
         for name in ("episodes_per_task", "steps_per_episode", "frame_stride", "num_views", "image_size", "shard_size", "seed"):
@@ -179,7 +179,7 @@ class PretrainDataConfig(SampleFields):
                 raise ValueError(f"{name} must be >= 1, got {value}")
         if not 1 <= self.steps_per_episode <= 200:
             raise ValueError(f"steps_per_episode must be in [1, 200] (the paper's episodes), got {self.steps_per_episode}")
-        from clar_rl.core.config import check_int, check_number
+        from clar_rl.core import check_int, check_number
 
         check_number("action_noise", self.action_noise, low=0.0)
         check_number("perturb_prob", self.perturb_prob, low=0.0, high=1.0)
@@ -225,7 +225,7 @@ class PretrainDataConfig(SampleFields):
 
 @dataclass(frozen=True)
 class PretrainBuildConfig(Config):
-    """One build (or resume) of a MetaWorld pre-training data set: :func:`clar_rl.data.pretrain.run`.
+    """One build (or resume) of a MetaWorld pre-training data set: :func:`clar_rl.data._pretrain.run`.
 
     Flat as ``recipes/config/build_pretrain_data.yaml`` is (:meth:`from_dict`): ``data`` holds the
     fields that define the content (:class:`PretrainDataConfig`, stored in the manifest), the others
@@ -259,7 +259,7 @@ class PretrainBuildConfig(Config):
 
     def __post_init__(self) -> None:
         """Every field is checked here, before anything is written (errors name the field)."""
-        from clar_rl.core.config import check_bool, check_int
+        from clar_rl.core import check_bool, check_int
 
         if not isinstance(self.out_dir, (str, Path)) or not str(self.out_dir):
             raise ValueError(f"out_dir must be a folder path, got {self.out_dir!r}")
@@ -276,7 +276,7 @@ class PretrainBuildConfig(Config):
 
 @dataclass(frozen=True)
 class StreamConfig(SampleFields):
-    """What the streaming pre-training source (:class:`clar_rl.data.stream.StreamingPretrainSource`)
+    """What the streaming pre-training source (:class:`clar_rl.data._stream.StreamingPretrainSource`)
     renders: the builder's data fields (same meaning as :class:`PretrainDataConfig`'s) plus the
     stream's own. Runtime settings (device, DDP rank, prefetch depth) are not part of it.
 
@@ -313,7 +313,7 @@ class StreamConfig(SampleFields):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        from clar_rl.core.config import check_number
+        from clar_rl.core import check_number
 
         check_number("random_action_frac", self.random_action_frac, low=0.0, high=1.0)
         object.__setattr__(self, "tasks", self.data_config().tasks)  # normalised, and every other field checked

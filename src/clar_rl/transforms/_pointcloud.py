@@ -2,8 +2,8 @@
 
 ``DepthToPointCloud`` -> ``FusePointClouds`` -> ``CropWorkspace`` -> ``FarthestPointSample``.
 Each keeps the device and batch shape of its input and transforms its specs. The maths is
-:mod:`clar_rl.ops.cloud` (one stage per transform), the same code the pre-training data builder and
-the RH20T adapter run through :func:`clar_rl.ops.cloud.depth_to_cloud`.
+:mod:`clar_rl.ops._cloud` (one stage per transform), the same code the pre-training data builder and
+the RH20T adapter run through :func:`clar_rl.ops._cloud.depth_to_cloud`.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl.core import keys
-from clar_rl.envs.tasks import workspace_for_task
-from clar_rl.ops import cloud as ops_cloud
+from clar_rl.envs import workspace_for_task
+from clar_rl.ops import _cloud as ops_cloud
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
 __all__ = [

@@ -37,7 +37,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
-from clar_rl.ops.camera import camera_extrinsics, fovy_intrinsics
+from clar_rl.ops import camera_extrinsics, fovy_intrinsics
 
 __all__ = ["WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
 

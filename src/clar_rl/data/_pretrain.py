@@ -5,8 +5,8 @@ builder makes the same kind of data from MetaWorld: calibrated multi-view RGB-D 
 manipulation, fused into one world-frame cloud per sample. :mod:`clar_rl.data.rh20t` converts real
 RH20T scenes to the very same format, so a run can mix or swap sources.
 
-Sample format and on-disk layout: :mod:`clar_rl.data.shards` (``docs/CONTRACTS.md``,
-"Pre-training samples"); the config: :mod:`clar_rl.data.pretrain_config`. This module is the
+Sample format and on-disk layout: :mod:`clar_rl.data._shards` (``docs/CONTRACTS.md``,
+"Pre-training samples"); the config: :mod:`clar_rl.data._pretrain_config`. This module is the
 builder.
 
 Builder (MetaWorld): sample ``g`` is frame ``f`` of episode ``e`` of task ``t``, task-major::
@@ -40,7 +40,7 @@ step from the pool's ``render_state`` (:attr:`~clar_rl.rollout.TaskPool.raw`; on
 where the physics wrote it, no host round trip), with the camera slots' poses overwritten by
 randomised look-at cameras.
 
-The streaming source (:mod:`clar_rl.data.stream`) renders the same samples without a disk: it runs
+The streaming source (:mod:`clar_rl.data._stream`) renders the same samples without a disk: it runs
 this module's pieces (``_TaskRollouts``, :func:`sample_cameras`, :func:`render_episodes` over
 :class:`EpisodePlan` s, :func:`sample_batch`), so the two cannot drift apart.
 """
@@ -62,14 +62,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
-from clar_rl.data.pretrain_config import (
+from clar_rl.data._pretrain_config import (
     BuildSummary,
     CameraRandomization,
     PretrainBuildConfig,
     PretrainDataConfig,
 )
-from clar_rl.data.shards import DATASET_KIND, SHARD_KIND, ShardedDatasetWriter, _dir_bytes
-from clar_rl.ops.camera import look_at  # the random views' cameras are look-at cameras
+from clar_rl.data._shards import DATASET_KIND, SHARD_KIND, ShardedDatasetWriter, _dir_bytes
+from clar_rl.ops import look_at  # the random views' cameras are look-at cameras
 from clar_rl.storage.store import ArtifactMismatch, owned_dir
 
 if TYPE_CHECKING:
@@ -130,7 +130,7 @@ def fuse_views(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One fixed-size world-frame cloud per sample from all of its views, with its colours.
 
-    :func:`clar_rl.ops.cloud.depth_to_cloud`, the code behind the point-cloud transforms: each view
+    :func:`clar_rl.ops._cloud.depth_to_cloud`, the code behind the point-cloud transforms: each view
     back-projected, the views fused, the box ``low <= xyz <= high`` and ``z > table_z`` kept (each
     bound optional), ``num_points`` drawn by farthest point sampling (start: the first kept point;
     fewer kept points than ``num_points``: the FPS order repeated cyclically, ``docs/CONTRACTS.md``).
@@ -144,7 +144,7 @@ def fuse_views(
         low, high: optional (3,) crop box corners, world metres.
         table_z: optional: points with z <= table_z are removed.
         max_depth: optional far limit, metres.
-        backend: FPS backend (``clar_rl.ops.fps``).
+        backend: FPS backend (``clar_rl.ops._fps``).
 
     Returns:
         points (B, N, 3) float32 world metres, colors (B, N, 3) float32 in [0, 1], num_valid (B,)
@@ -153,7 +153,7 @@ def fuse_views(
     Raises:
         ValueError: a sample keeps no point (names the samples and the box).
     """
-    from clar_rl.ops.cloud import depth_to_cloud
+    from clar_rl.ops import depth_to_cloud
 
     cloud = depth_to_cloud(
         depth, intrinsics, extrinsics, num_points=num_points, rgb=rgb, low=low, high=high, table_z=table_z,
@@ -231,7 +231,7 @@ class _TaskRollouts:
 
     def use(self, task: str, n: int) -> TaskPool:
         """The pool of ``task`` for a chunk of ``n`` episodes (``task`` made current: pools, scene)."""
-        from clar_rl.envs.tasks import workspace_for_task
+        from clar_rl.envs import workspace_for_task
         from clar_rl.rollout import TaskPool
 
         if task != self.task:
@@ -335,7 +335,7 @@ def _fuse_samples(cfg: PretrainDataConfig, rollouts: _TaskRollouts, views: Mappi
 
 def sample_batch(task_id: int, views: Mapping[str, torch.Tensor], points: torch.Tensor, colors: torch.Tensor,
                  num_valid: torch.Tensor) -> TensorDict:
-    """The samples of one render in the sample format (:mod:`clar_rl.data.shards`), on the render
+    """The samples of one render in the sample format (:mod:`clar_rl.data._shards`), on the render
     device: the one place the builder and the streaming source assemble a sample.
 
     Args:
@@ -500,7 +500,7 @@ def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None)
     from tqdm.auto import tqdm
 
     from clar_rl.envs import default_render_device
-    from clar_rl.envs.tasks import TASK_DESCRIPTIONS
+    from clar_rl.envs import TASK_DESCRIPTIONS
 
     out_dir, num_envs, max_shards, num_threads = cfg.out_dir, cfg.num_envs, cfg.max_shards, cfg.num_threads
     progress = cfg.progress
