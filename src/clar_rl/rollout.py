@@ -1,45 +1,16 @@
 """Batched rollouts of any tensordict policy over MetaWorld envs with the point-cloud chain.
 
-The library's one rollout engine: demonstration collection (``clar_rl.data.demos``), behaviour-cloning
-evaluation (``clar_rl.stages.bc``), ``recipes/demo.py`` and the pre-training builder and stream
-(``clar_rl.data._pretrain``, ``clar_rl.data._stream``: ``render=False``, their own random views rendered
-from :attr:`TaskPool.raw`) all run :class:`TaskPool`, with :meth:`TaskPool.expert` as the scripted expert::
+The library's one rollout engine (demos, behaviour-cloning evaluation, ``recipes/demo.py``, the
+pre-training builder and stream)::
 
-    pool = TaskPool(["reach"] * 25, cloud=CloudSpec(cameras=("corner",)), backend=Backend.parse("auto", ["reach"]),
-                    num_workers=8)
+    pool = TaskPool(["reach"] * 25, cloud=CloudSpec(cameras=("corner",)), backend=Backend.parse("auto", ["reach"]))
     result = pool.rollout(policy, seeds=eval_seeds("reach", 25), steps=200)
-    result.success          # (25,) bool: success at ANY step of the episode
+    result.success          # (25,) bool: success at ANY step of the episode (Lift3D's protocol)
 
-Design:
-- Physics has two backends behind one pool (``backend=``, :class:`clar_rl.envs.backend.Backend`):
-  ``"cpu"``: MetaWorld on C MuJoCo in ``ParallelEnv`` workers (a ``SerialEnv`` of several envs
-  each; everything in-process through one ``SerialEnv`` when ``num_workers <= 1``);
-  ``"warp"``: one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` per distinct task (its
-  slots are that env's worlds), stepped on the device. Either returns, per task, the raw
-  ``state``/``robot_state``/``success``/``render_state`` of that task's slots; one
-  :meth:`TaskPool.observe` turns them into observations and one :meth:`TaskPool.rollout` loop
-  drives both.
-- The parent renders every env of a task with ONE batched call of that task's
-  :func:`~clar_rl.transforms.point_cloud_transforms` chain (used as a module, as it is). On the
-  cpu backend it renders from the ``render_state`` the workers wrote. On the warp backend on a GPU
-  the chain's ``RenderRGBD`` is bound to the task's env and reads its mujoco-warp data in place
-  (no ``render_state`` is written or copied; ``render_in_place``).
-- Several tasks can share one pool (an evaluation of 15 tasks x 25 rollouts is one batch). On the
-  cpu backend their ``render_state`` arrays differ in length (ngeom, ncam, nlight), so each worker
-  env pads them to the pool's maximum (:class:`PadRenderState`) and each task's rows are sliced
-  back before rendering.
-- Every episode is started from an explicit seed, so an episode's initial state depends on its
-  seed only, never on its slot in the batch or on earlier episodes: a batch of seeds gives the same
-  episodes as the seeds one by one. On the cpu backend ``reset(episode_seed=s)`` re-seeds the
-  slot's env first; on the warp backend ``set_world_seeds`` seeds each world from its slot's seed,
-  so slot i starts from the same state on both backends (up to the warp env's fast hand reset,
-  see :mod:`clar_rl.envs.warp`).
-- Success counts at ANY step (Lift3D's protocol: ``info["success"]`` at any step within 200 steps).
-
-Seeds: demonstrations, evaluations and validation rollouts (behaviour cloning's checkpoint
-selection) draw from disjoint ranges, defined here only (:data:`DEMO_SEED_RANGE`,
-:data:`EVAL_SEED_RANGE`, :data:`VAL_SEED_RANGE`, :func:`demo_seeds`, :func:`eval_seeds`,
-:func:`val_seeds`).
+Physics runs on C MuJoCo in ``ParallelEnv`` workers (:class:`CpuPhysics`) or on mujoco-warp, one env
+per task (:class:`WarpPhysics`); the parent renders each task's slots with ONE batched call of its
+:func:`~clar_rl.transforms.point_cloud_transforms` chain. Every episode starts from an explicit seed,
+so its initial state depends on its seed only, never on its slot or on earlier episodes.
 """
 
 from __future__ import annotations
@@ -80,13 +51,8 @@ __all__ = [
     "WarpPhysics",
 ]
 
-# ----------------------------------------------------------------------------------------------
-# Seeds: ONE place. Task t's demo seeds are DEMO_SEED_RANGE.start + t*SEEDS_PER_TASK + i, its
-# evaluation seeds EVAL_SEED_RANGE.start + t*SEEDS_PER_TASK + i, its validation seeds (the rollouts
-# that choose a checkpoint without the evaluation's) VAL_SEED_RANGE.start + t*SEEDS_PER_TASK + i,
-# with t the task's index in ALL_TASKS. The ranges do not overlap, so no evaluation episode starts
-# from a demo's or a validation rollout's seed.
-# ----------------------------------------------------------------------------------------------
+# Seeds, defined here only: task t's seed i of a range is range.start + t * SEEDS_PER_TASK + i (t: its
+# index in ALL_TASKS). The ranges are disjoint: no evaluation starts from a demo's or validation's seed.
 SEEDS_PER_TASK = 10_000
 DEMO_SEED_RANGE = range(0, len(ALL_TASKS) * SEEDS_PER_TASK)
 EVAL_SEED_RANGE = range(10_000_000, 10_000_000 + len(ALL_TASKS) * SEEDS_PER_TASK)
@@ -115,16 +81,9 @@ def val_seeds(task: str, n: int, offset: int = 0) -> list[int]:
     return _task_seeds(VAL_SEED_RANGE, task, n, offset)
 
 
-# ----------------------------------------------------------------------------------------------
-# Worker-side envs
-# ----------------------------------------------------------------------------------------------
 class SeededMetaWorldEnv(MetaWorldEnv):
-    """:class:`~clar_rl.envs.MetaWorldEnv` whose ``reset(episode_seed=s)`` re-seeds the env first.
-
-    The initial state of that episode is then a function of ``s`` alone (the env draws it from its
-    own RNG right after seeding). Batched envs pass per-env seeds as
-    ``reset(list_of_kwargs=[{"episode_seed": s0}, ...])``.
-    """
+    """A ``MetaWorldEnv`` whose ``reset(episode_seed=s)`` re-seeds the env first (batched envs:
+    ``reset(list_of_kwargs=[{"episode_seed": s0}, ...])``)."""
 
     def _reset(self, tensordict: TensorDictBase | None = None, episode_seed: int | None = None, **kwargs: Any):
         if episode_seed is not None:
@@ -147,12 +106,8 @@ def _leaf_kind(name: str) -> str:
 
 
 class PadRenderState(Transform):
-    """Zero-pad every ``render_state`` array along its element axis to fixed counts.
-
-    ``counts = {"geom": G, "cam": C, "light": L}``. Lets envs of different tasks (different ngeom)
-    share one batched env; the pool slices each task's rows back before rendering.
-    Operates on unbatched env outputs (``(n, ...)`` arrays, element axis first).
-    """
+    """Zero-pad every ``render_state`` array along its element axis to ``counts`` (``{"geom": G,
+    "cam": C, ...}``), so that envs of different tasks share one batched env."""
 
     def __init__(self, counts: dict[str, int]):
         super().__init__(in_keys=[], out_keys=[])
@@ -193,9 +148,6 @@ def _make_worker_env(task: str, max_steps: int, counts: dict[str, int] | None):
     return TransformedEnv(env, PadRenderState(counts))
 
 
-# ----------------------------------------------------------------------------------------------
-# Physics backends of a pool: both return, per task, the raw outputs of that task's slots
-# ----------------------------------------------------------------------------------------------
 #: what a physics backend hands to :meth:`TaskPool.observe` for each task
 _RAW_KEYS = (keys.STATE, keys.ROBOT_STATE, keys.SUCCESS, keys.RENDER_STATE)
 
@@ -203,10 +155,9 @@ _RAW_KEYS = (keys.STATE, keys.ROBOT_STATE, keys.SUCCESS, keys.RENDER_STATE)
 class CpuPhysics:
     """C MuJoCo physics: one :class:`SeededMetaWorldEnv` per slot, in ``ParallelEnv``/``SerialEnv``.
 
-    ``reset(seeds)`` / ``step(action (E, 4))`` return ``{task: raw}`` with ``raw`` of batch
-    ``(len(groups[task]),)`` in the order of ``groups[task]``: ``state (n, 39)``, ``robot_state
-    (n, 4)``, ``success (n, 1)`` and ``render_state`` with the task's own ngeom/ncam/nlight rows
-    (the padding of mixed-task pools removed), on the CPU.
+    ``reset(seeds)`` / ``step(action (E, 4))`` return ``{task: raw}``, ``raw`` the slots
+    ``groups[task]`` in order: ``state (n, 39)``, ``robot_state (n, 4)``, ``success (n, 1)`` and
+    ``render_state`` with the task's own rows (padding removed), on the CPU.
     """
 
     backend = "cpu"
@@ -259,9 +210,8 @@ class CpuPhysics:
         return self._split(self._last)
 
     def _step_mask(self, active: torch.Tensor) -> torch.Tensor | None:
-        """The env-batch ``_step`` mask (torchrl's partial steps) of the slots ``active`` (E,):
-        in-process, one env each; with worker processes, whole workers (every env of a worker that has
-        an active slot steps). ``None``: everything steps."""
+        """The ``_step`` mask (torchrl's partial steps) of the slots ``active`` (E,); with worker
+        processes a worker steps whole when one of its slots is active. ``None``: everything steps."""
         on = torch.cat([active.reshape(-1).cpu().bool(), torch.zeros(self._total - self.num_slots, dtype=torch.bool)])
         if self._nested:
             on = on.reshape(*self.env.batch_size).any(1, keepdim=True).expand(*self.env.batch_size)
@@ -269,8 +219,7 @@ class CpuPhysics:
         return None if bool(on.all()) else on
 
     def step(self, action: torch.Tensor, active: torch.Tensor | None = None) -> dict[str, TensorDictBase]:
-        """``active``: (E,) bool, the slots to step (``None``: all); the others keep their last
-        observation (their envs are not stepped where the batching allows: see :meth:`_step_mask`)."""
+        """``active`` (E,) bool: the slots to step (``None``: all); the others keep their last observation."""
         a = action.detach().to("cpu", torch.float32)
         if a.shape[0] < self._total:
             a = torch.cat([a, a.new_zeros(self._total - a.shape[0], *a.shape[1:])])
@@ -298,23 +247,17 @@ WARP_RESET_WORKERS_FROM = 1024
 
 
 class WarpPhysics:
-    """mujoco-warp physics: one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` per task.
-
-    The env of task ``t`` has ``len(groups[t])`` worlds; world ``j`` is slot ``groups[t][j]``.
-    ``reset(seeds)`` seeds world ``j`` with ``seeds[groups[t][j]]`` (``set_world_seeds``) and
-    resets every world; ``step(action (E, 4))`` moves the action to the env device (no copy when it
-    is already there) and steps each task's env with its slots' rows. Both return ``{task: raw}`` as
-    :class:`CpuPhysics` does, on the env device (``render_state`` included).
+    """mujoco-warp physics: one ``MetaWorldWarpEnv`` per task, world ``j`` of task ``t`` is slot
+    ``groups[t][j]`` (seeded with that slot's seed). Returns ``{task: raw}`` as :class:`CpuPhysics`,
+    on the env device.
 
     Args:
         reset_workers: reset worker processes per task (0: resets in this process).
         exact_reset: MetaWorld's full reset, hand homing simulated (see ``MetaWorldWarpEnv``).
         device: Warp device of the envs (``None``: GPU if Warp sees one).
-        render_state: write ``render_state`` (off when the renderer reads the envs' data in place:
-            ``raw`` then has no ``render_state``).
-        check_actions: each env refuses non-finite actions (``MetaWorldWarpEnv(check_actions=)``);
-            off where the caller checked the whole batch already (``TaskPool.step``: one host sync
-            per step instead of one per task).
+        render_state: write ``render_state`` (off when the renderer reads the envs' data in place).
+        check_actions: each env refuses non-finite actions; off where the caller checked the whole
+            batch (``TaskPool.step``: one host sync per step instead of one per task).
     """
 
     backend = "warp"
@@ -346,8 +289,7 @@ class WarpPhysics:
         return out
 
     def step(self, action: torch.Tensor, active: torch.Tensor | None = None) -> dict[str, TensorDictBase]:
-        """``active`` is accepted for :class:`CpuPhysics`' interface; every world steps (one batched
-        call per task: stepping fewer saves nothing)."""
+        """Every world steps (``active`` is :class:`CpuPhysics`' interface; stepping fewer saves nothing)."""
         a = action.detach().to(self.device, torch.float32)
         out = {}
         for task, env in self.envs.items():
@@ -361,16 +303,13 @@ class WarpPhysics:
                 env.close()
 
 
-# ----------------------------------------------------------------------------------------------
-# The pool
-# ----------------------------------------------------------------------------------------------
 @dataclass
 class RolloutResult:
     """Per-episode outcome of :meth:`TaskPool.rollout` (E episodes, in slot order).
 
-    success: (E,) bool, success at any step; first_success: (E,) int64 step index (0-based, of the
-    step whose outcome succeeded) or -1; steps: steps actually run; records: key -> (steps, E, ...)
-    CPU tensors of the observations/actions asked for (the observation the action was taken on).
+    success: (E,) bool, success at any step; first_success: (E,) int64 0-based step index or -1;
+    steps: steps actually run; records: key -> (steps, E, ...) CPU tensors (the observation the
+    action was taken on, and the action).
     """
 
     tasks: list[str]
@@ -394,7 +333,7 @@ class RolloutResult:
 
 
 def _renderer(chain):
-    """The ``RenderRGBD`` of a point-cloud chain (the first transform, or the one after a camera override)."""
+    """The ``RenderRGBD`` of a point-cloud chain."""
     from clar_rl.transforms import RenderRGBD
 
     return next(t for t in chain.transforms if isinstance(t, RenderRGBD))
@@ -405,42 +344,27 @@ class TaskPool:
 
     Args:
         tasks: one task name per slot (E slots), any mix of MetaWorld tasks.
-        cloud: the point-cloud settings of every task's chain, checked already
-            (:class:`~clar_rl.transforms._cloud_spec.CloudSpec`; :func:`~clar_rl.transforms.point_cloud_transforms`,
-            one chain per distinct task; ``None``: ``CloudSpec()``). Kept as :attr:`cloud`.
-        backend: the physics, resolved already for these tasks and ``device``
-            (:class:`~clar_rl.envs.backend.Backend`, e.g. ``Backend.parse("auto", tasks, device)``):
-            ``"cpu"`` (C MuJoCo in ``ParallelEnv`` workers) or ``"warp"`` (one ``MetaWorldWarpEnv``
-            per distinct task, on ``device``). One backend per pool: a pool is never split between
-            the two. Kept as :attr:`backend`.
+        cloud: the settings of every task's chain (a checked ``CloudSpec``; ``None``: ``CloudSpec()``).
+        backend: the physics, a ``Backend`` resolved for these tasks and ``device``
+            (``Backend.parse("auto", tasks, device)``): ``"cpu"`` or ``"warp"``, one per pool.
         fps_backend: the chains' FPS backend.
-        num_workers: cpu backend: ``ParallelEnv`` worker processes (each steps
-            ``ceil(E / num_workers)`` envs in a ``SerialEnv``); 1: every env in this
-            process (``SerialEnv``); at least 1. warp backend: reset worker processes, shared out among the
-            tasks (``num_workers // num_tasks`` each), used only when a task has at least
-            :data:`WARP_RESET_WORKERS_FROM` slots (smaller pools reset in this process, which is
-            faster: every rollout re-seeds, so prefetching never pays); 1: resets in this process.
+        num_workers: cpu backend: ``ParallelEnv`` worker processes (1: every env in this process).
+            warp backend: reset workers, ``num_workers // num_tasks`` per task, used only when a
+            task has at least :data:`WARP_RESET_WORKERS_FROM` slots.
         max_steps: episode length of the envs (rollouts run at most this many steps).
-        device: render device (``None``: GPU if Warp sees one); clouds come out there. The warp
-            backend steps its physics on the same device.
+        device: render device (``None``: GPU if Warp sees one); clouds come out there, and the warp
+            physics runs there.
         keep_images: keep per-camera images in the observations (for rerun logging).
-        render_in_place: warp backend only: each task's renderer reads its env's mujoco-warp data
-            where it lies (``RenderRGBD.bind_env``; the envs then write no ``render_state``) instead
-            of a ``render_state`` copy. ``None``: when the envs run on a GPU (on Warp's CPU device
-            the ``render_state`` path renders faster, split over threads); without a chain, no
-            ``render_state`` at all. ``False``: the envs always write ``render_state``, with
-            ``render=False`` for the caller's own renderer (:attr:`raw`). Same images either way.
-        render: ``False``: no point-cloud chain is built and nothing is rendered; observations hold
-            ``state``, ``robot_state``, ``success`` and ``task_id`` only (a policy of the simulator
-            state, demonstrations without clouds). Physics and seeds are the same either way.
-        Moved cameras (``cloud.camera_poses``, ``{camera: (xpos, xmat, fovy)}``, see
-        :func:`~clar_rl.transforms.point_cloud_transforms`) are drawn from ``render_state``, so a
-        warp pool then renders from a copy of its poses (``render_in_place=None`` picks that;
-        ``True`` raises).
+        render_in_place: warp backend only: each renderer reads its env's mujoco-warp data in place
+            (``RenderRGBD.bind_env``) instead of a ``render_state`` copy. ``None``: when the envs run
+            on a GPU and no camera is moved; ``False``: the envs always write ``render_state`` (with
+            ``render=False``: for the caller's own renderer, :attr:`raw`). Same images either way.
+        render: ``False``: no chain, nothing rendered; observations hold ``state``, ``robot_state``,
+            ``success`` and ``task_id`` only. Physics and seeds are the same either way.
 
     Raises:
-        ValueError: no slot. TypeError: ``backend`` not a
-            ``Backend`` (a choice such as ``"auto"`` is resolved by ``Backend.parse``, once).
+        ValueError: no slot; ``render_in_place=True`` with moved cameras (``cloud.camera_poses``,
+            drawn from ``render_state``). TypeError: ``backend`` not a ``Backend``.
 
     Call :meth:`close` (or use as a context manager) to stop the workers.
     """
@@ -468,8 +392,7 @@ class TaskPool:
         max_steps = check_int("max_steps", max_steps, low=1)
         self._seeds: list[int] = []  # of the last reset, and the steps since (named by step's errors)
         self._t = 0
-        #: the physics' outputs of the last reset or step, ``{task: (n_task,) tensordict}`` of the
-        #: slots ``groups[task]`` (``state``, ``robot_state``, ``success``, ``render_state`` where written)
+        #: the physics' outputs of the last reset or step, ``{task: (n_task,) tensordict}``
         self.raw: dict[str, TensorDictBase] = {}
         self.num_slots = len(self.tasks)
         self.max_steps = int(max_steps)
@@ -477,13 +400,10 @@ class TaskPool:
         if not isinstance(backend, Backend):
             raise TypeError(f"TaskPool: backend must be a Backend resolved for the tasks, e.g. "
                             f"Backend.parse({backend!r}, tasks, device); got {type(backend).__name__}")
-        #: the physics (a :class:`~clar_rl.envs.backend.Backend`: ``"cpu"`` or ``"warp"``)
         self.backend = backend
-        #: the cloud settings of every task's chain
         self.cloud = CloudSpec() if cloud is None else cloud
         self.task_index = torch.tensor([self.task_names.index(t) for t in self.tasks])
         self.groups = {t: torch.tensor([i for i, s in enumerate(self.tasks) if s == t]) for t in self.task_names}
-        #: whether observations carry point clouds (``render=False``: the simulator state only)
         self.render = bool(render)
         if not self.render and (keep_images or self.cloud.camera_poses):
             raise ValueError("render=False renders nothing: keep_images and camera_poses need rendered cameras")
@@ -494,10 +414,8 @@ class TaskPool:
         self.camera_poses = dict(self.cloud.camera_poses or {})
         self.keep_images = keep_images
         if self.backend == "warp":
-            # Every rollout re-seeds its worlds, which drops prefetched resets, so reset workers
-            # only parallelise the reset itself (~2.7 ms per world) and cost a spawn of seconds
-            # per worker (first reset of 4 tasks x 25 worlds: 19.4 s with 8 workers, 2.2 s
-            # without, Warp CPU device here). Only large pools use them.
+            # Every rollout re-seeds its worlds (no prefetched reset pays), and a reset worker costs
+            # seconds to spawn: only large pools use them.
             big = max(len(idx) for idx in self.groups.values()) >= WARP_RESET_WORKERS_FROM
             workers = int(num_workers) // len(self.task_names) if big and int(num_workers) > 1 else 0
             if render_in_place and self.camera_poses:
@@ -523,7 +441,6 @@ class TaskPool:
             self.render_in_place = False
             self.physics = CpuPhysics(self.tasks, self.groups, self.max_steps, num_workers)
 
-    # ------------------------------------------------------------------ plumbing
     def __enter__(self) -> "TaskPool":
         return self
 
@@ -536,15 +453,11 @@ class TaskPool:
     def observe(self, raw: Mapping[str, TensorDictBase], active: torch.Tensor | None = None) -> TensorDict:
         """Raw physics outputs ``{task: (n_task,) tensordict}`` -> observation of the E slots.
 
-        ``raw[task]`` holds the slots ``groups[task]`` in that order, with ``state``,
-        ``robot_state``, ``success`` and ``render_state`` (the task's own rows), on any device
-        (the physics backend's). Returns ``point_cloud`` (E, N, 3|6), ``point_cloud_num_valid``,
-        ``robot_state`` (E, 4), ``state`` (E, 39), ``success`` (E, 1), ``task_id`` (E,) int64
-        (index into :attr:`task_names`) and, with ``keep_images``, ``cameras``. All on the render
-        device, in slot order. A pool built with ``render=False`` gives no cloud. ``active`` (E,)
-        bool: only those slots' clouds are rendered (the other rows of the cloud entries are zeros;
-        every slot's state, robot state and success are filled); a pool rendering in place
-        (``render_in_place``) renders every slot regardless.
+        Returns, on the render device in slot order: ``point_cloud`` (E, N, 3|6),
+        ``point_cloud_num_valid``, ``robot_state`` (E, 4), ``state`` (E, 39), ``success`` (E, 1),
+        ``task_id`` (E,) int64 (index into :attr:`task_names`) and, with ``keep_images``,
+        ``cameras`` (no cloud with ``render=False``). ``active`` (E,) bool: only those slots' clouds
+        are rendered, the other cloud rows are zeros (a pool rendering in place renders every slot).
         """
         pending: list[tuple[torch.Tensor, TensorDictBase]] = []
         for task, sub in raw.items():
@@ -552,8 +465,7 @@ class TaskPool:
             pending.append((idx, sub.select(keys.STATE, keys.ROBOT_STATE, keys.SUCCESS).clear_device_()))
             if not self.render:
                 continue
-            # no device on the chain's input: its outputs stay where it renders (the GPU), instead of
-            # being copied to the physics' device; render_state is read where the physics wrote it
+            # no device on the chain's input: its outputs stay where it renders
             state = sub.select(keys.RENDER_STATE, strict=False).clear_device_()
             if active is not None and not self.render_in_place:
                 sel = active[idx].to(torch.bool).cpu()
@@ -576,10 +488,8 @@ class TaskPool:
         return out
 
     def set_slot_camera_poses(self, xpos: torch.Tensor | None, xmat: torch.Tensor | None = None) -> None:
-        """One pose per slot of the moved cameras for the observations that follow (cameras redrawn
-        per episode or per step: :mod:`clar_rl.data.demo_cameras`): ``xpos (E, C, 3)``, ``xmat
-        (E, C, 3, 3)``, C = the cameras of ``camera_poses`` in its order, slots in pool order;
-        ``None``: the fixed ``camera_poses`` again."""
+        """One pose per slot of the moved cameras for the observations that follow: ``xpos (E, C, 3)``,
+        ``xmat (E, C, 3, 3)``, C = the cameras of ``camera_poses`` in order; ``None``: the fixed poses."""
         from clar_rl.transforms import OverrideCameraPose
 
         if not self.camera_poses:
@@ -601,13 +511,11 @@ class TaskPool:
     def step(self, action: torch.Tensor, active: torch.Tensor | None = None,
              render_slots: torch.Tensor | None = None) -> TensorDict:
         """Step every slot with ``action`` (E, 4), on any device; returns :meth:`observe` of the next state.
-        ``active`` (E,) bool: only these slots need stepping (the others' outcome is settled); the
-        C MuJoCo backend skips the others' envs where its batching allows and returns their last
-        observation again (the active slots' episodes are the same either way). ``render_slots``
-        (E,) bool: only these slots' clouds are rendered (:meth:`observe`'s ``active``).
 
-        A wrong shape or a non-finite value is refused here, in this process, naming the slot, its
-        task and seed and the step (the envs refuse it too: :func:`clar_rl.envs.actions.check_action`)."""
+        ``active`` (E,) bool: only these slots need stepping (the C MuJoCo backend skips the others'
+        envs where it can and returns their last observation). ``render_slots`` (E,) bool: only these
+        slots' clouds are rendered. A wrong shape or a non-finite action raises ``ValueError`` naming
+        the slot, its task and seed and the step."""
         check_action(action.detach(), (self.num_slots, 4), env=f"TaskPool ({self.backend} physics)", steps=self._t,
                      label=lambda i: f"{self.tasks[i]}, seed {self._seeds[i]}", unit="slot")
         self._t += 1
@@ -615,12 +523,10 @@ class TaskPool:
         return self.observe(self.raw, active=render_slots)
 
     def expert(self) -> TaskExperts:
-        """MetaWorld's scripted experts of the pool's slots (:class:`~clar_rl.envs.experts.TaskExperts`
-        over :attr:`task_names`): the one choice of expert, where the states are: the torch port
-        on the warp backend (on the device; the same actions), the numpy policies on the cpu one."""
+        """MetaWorld's scripted experts of :attr:`task_names` (``TaskExperts``): the torch port on the
+        warp backend (on the device; the same actions), the numpy policies on the cpu one."""
         return TaskExperts(self.task_names, batched=self.backend == "warp")
 
-    # ------------------------------------------------------------------ rollout
     @torch.no_grad()
     def rollout(
         self,
@@ -644,20 +550,17 @@ class TaskPool:
             transform: applied to every observation before the policy (e.g. a frozen
                 ``CLAREncode``: one encoder call per step for the whole batch).
             record: keys to keep per step (observation + ``action``), returned on the CPU.
-            stop_when_all_succeeded: stop once every slot's outcome is fixed (it succeeded or,
-                with ``slot_steps``, reached its horizon), and stop stepping each such slot (on C
-                MuJoCo physics: see :meth:`step`); for evaluations, not for demonstrations. Success,
-                first success and the unfinished slots' episodes are the same either way.
+            stop_when_all_succeeded: stop once every slot's outcome is fixed (it succeeded or reached
+                its ``slot_steps`` horizon), and stop stepping each such slot (see :meth:`step`); the
+                outcome is the same either way.
             on_step: ``on_step(t, td)`` after the policy acted at step t (e.g. a rerun logger).
             progress: a tqdm-like object whose ``update(1)`` is called per step.
             slot_steps: (E,) each slot's horizon (at most ``steps``): a success at a step ``t >=
-                slot_steps[i]`` does not count (slot i's episode has ended); ``None``: ``steps`` for all.
-            skip_finished: ``stop_when_all_succeeded``, and a slot whose outcome is fixed is
-                also no longer rendered nor given to ``transform`` / ``policy``: those see only the
-                rows of the running slots, with ``"slot"`` (their slot indices) added, and the
-                finished slots step with a zero action. The outcome is that of the full batch for
-                a policy whose rows do not interact (any evaluation policy), up to the float
-                rounding of another batch size. Not with ``record`` or ``on_step`` (they see every slot).
+                slot_steps[i]`` does not count; ``None``: ``steps`` for all.
+            skip_finished: ``stop_when_all_succeeded``, and ``transform`` / ``policy`` see only the
+                running slots' rows (with ``"slot"``, their slot indices), the finished ones step with
+                a zero action and are not rendered. The same outcome for a policy whose rows do not
+                interact, up to float rounding. Not with ``record`` or ``on_step``.
         """
         steps = self.max_steps if steps is None else int(steps)
         if not 1 <= steps <= self.max_steps:

@@ -1,22 +1,10 @@
 """The one base of every stage's configuration: :class:`Config`, and the checks of its values.
 
-A config is a dataclass that inherits :class:`Config`. It gets:
-
-- :meth:`Config.from_dict`: the config of a plain mapping (a YAML file, a composed Hydra config, a
-  stored record). An unknown field is a ``ValueError`` naming it by its dotted name
-  (``encoder.foo``) and the valid ones; a field without a default that is absent names itself;
-  a nested group (a field typed as another :class:`Config`) is read from its mapping with its
-  dotted prefix, and an *inline* group (``setting(inline=True)``) from the same level (flat YAML);
-  a list given for a ``tuple`` field becomes a tuple (frozen configs).
-- :meth:`Config.to_dict`: the plain, JSON-ready mapping :meth:`from_dict` reads back (tuples as
-  lists; inline groups flat).
-- :meth:`Config.identity` / :meth:`Config.never_changed` / :meth:`Config.not_identity`: what a
-  stored artifact must share with the config, read from the fields' metadata (:func:`setting`),
-  never from a hand-written list: a new field marked ``identity=True`` is compared.
-
-The value checks (:func:`check_int`, :func:`check_number`, :func:`check_bool`,
-:func:`check_fields`) name the field and the valid values in one message format; a config's
-``__post_init__`` uses them. This module imports nothing of clar_rl (the lowest layer).
+A config is a dataclass that inherits :class:`Config`: :meth:`Config.from_dict` reads a plain mapping
+(unknown and missing fields named by their dotted names; a group typed as another ``Config`` read
+from its mapping, an inline group from the same level), :meth:`Config.to_dict` writes it back, and
+:meth:`Config.identity` says what a stored artifact must share with it, from the fields' metadata
+(:func:`setting`). The value checks name the field and the valid values in one message format.
 """
 
 from __future__ import annotations
@@ -39,8 +27,7 @@ OMIT = object()
 
 def check_int(name: str, value: Any, *, low: int | None = None, high: int | None = None, none: str | None = None) -> int | None:
     """``value`` as an int within ``[low, high]``, else ``ValueError`` naming the field and the valid
-    values (bools and non-integers such as 2.5 are refused, never rounded). ``none``: what ``None``
-    means (then ``None`` is valid and returned as is)."""
+    values (bools and 2.5 are refused, never rounded). ``none``: what ``None`` means (then valid)."""
     if value is None and none is not None:
         return None
     valid = (f">= {low}" if high is None else f"in [{low}, {high}]") if low is not None else f"<= {high}"
@@ -59,8 +46,7 @@ def check_int(name: str, value: Any, *, low: int | None = None, high: int | None
 def check_number(name: str, value: Any, *, low: float = -math.inf, high: float = math.inf, none: str | None = None,
                  low_open: bool = False) -> float | None:
     """``value`` as a finite float within ``[low, high]`` (``(low, high]`` with ``low_open``), else
-    ``ValueError`` naming the field and the valid values (NaN, infinities, bools and strings are
-    refused). ``none``: what ``None`` means (then ``None`` is valid and returned)."""
+    ``ValueError`` naming the field and the valid values. ``none``: what ``None`` means (then valid)."""
     if value is None and none is not None:
         return None
     ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and \
@@ -78,10 +64,8 @@ def check_number(name: str, value: Any, *, low: float = -math.inf, high: float =
 
 
 def check_bool(name: str, value: Any, *, none: str | None = None) -> bool | None:
-    """``value`` when it is ``True`` or ``False``, else ``ValueError`` naming the field: the one
-    place a config flag is read. Strings are refused, never parsed (Hydra hands ``multitask=no``
-    over as the string ``'no'``, which plain Python takes for true). ``none``: what ``None`` means
-    (then ``None`` is valid)."""
+    """``value`` when it is ``True`` or ``False``, else ``ValueError`` naming the field (strings such
+    as Hydra's ``'no'`` are refused, never parsed). ``none``: what ``None`` means (then valid)."""
     if value is None and none is not None:
         return None
     if not isinstance(value, bool):
@@ -92,10 +76,8 @@ def check_bool(name: str, value: Any, *, none: str | None = None) -> bool | None
 
 
 def check_fields(where: str, d: Any, valid: Sequence[str], what: str) -> dict[str, Any]:
-    """``d`` as a dict whose keys are all in ``valid``, else ``ValueError`` naming every unknown
-    field by its dotted name (``<where>.<name>``) and the valid ones: the one message of an unknown
-    config field (``unknown BC config fields ['encoder.foo']; valid: [...]``). ``what``: the
-    config's name in the message."""
+    """``d`` as a dict whose keys are all in ``valid``, else ``ValueError`` naming every unknown field
+    by its dotted name and the valid ones (``unknown BC config fields ['encoder.foo']; valid: [...]``)."""
     if not isinstance(d, Mapping):
         raise ValueError(f"{where or what} must be a mapping of its fields {list(valid)}; got {d!r}")
     unknown = sorted(set(d) - set(valid), key=str)
@@ -138,18 +120,14 @@ def _meta(f: dataclasses.Field, key: str, default: Any = None) -> Any:
 
 
 class Config:
-    """The base of every configuration dataclass (see the module docstring).
-
-    Class attributes a config may set: ``NAME`` (its name in the unknown-field message: ``unknown
-    BC config fields [...]``), ``SKIP`` (top-level keys ignored by :meth:`from_dict`: Hydra's own
-    group) and ``IDENTITY_BY_DEFAULT`` (whether a field without ``identity`` metadata is part of
-    :meth:`identity`)."""
+    """The base of every configuration dataclass: ``NAME`` (in the unknown-field message), ``SKIP``
+    (top-level keys :meth:`from_dict` ignores) and ``IDENTITY_BY_DEFAULT`` (whether a field without
+    ``identity`` metadata is part of :meth:`identity`)."""
 
     NAME: ClassVar[str] = "config"
     SKIP: ClassVar[tuple[str, ...]] = ("hydra",)
     IDENTITY_BY_DEFAULT: ClassVar[bool] = False
 
-    # ------------------------------------------------------------------ the fields
     @classmethod
     def _groups(cls) -> dict[str, type[Config]]:
         """``{field name: its Config class}`` of the fields typed as another config (``X | None`` too)."""
@@ -183,16 +161,13 @@ class Config:
             out += cls._groups()[f.name].field_names() if _meta(f, "inline") else [f.name]
         return out
 
-    # ------------------------------------------------------------------ mappings
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], where: str = "", *, complete: bool = False) -> Any:
-        """The config of mapping ``d`` (a composed Hydra ``DictConfig`` too; at the top level the keys
-        of ``SKIP`` are ignored). Fields it lacks take their defaults; ``where``: the group's dotted
-        name in a larger config. ``complete``: a stored record, which must hold every field (one
-        that lacks a field was written by an older clar_rl: ``ValueError`` naming them).
+        """The config of mapping ``d`` (a Hydra ``DictConfig`` too); absent fields take their defaults.
+        ``where``: the group's dotted name; ``complete``: a stored record, which must hold every field.
 
         Raises ``ValueError`` naming the dotted field: an unknown one (with the valid ones), a
-        missing one without a default, or (from the config's checks) a wrong value."""
+        missing one, or (from the config's checks) a wrong value."""
         if type(d).__name__ == "DictConfig":
             from omegaconf import OmegaConf
 
@@ -232,14 +207,13 @@ class Config:
 
     @classmethod
     def _fill(cls, d: dict[str, Any]) -> dict[str, Any]:
-        """``d`` (checked names) before it is read: where a config completes a group from its other
-        fields (the tables' placeholder tasks). The default: as it is."""
+        """``d`` (checked names) before it is read, for a config that completes a group from its other
+        fields. The default: as it is."""
         return d
 
     def groups_from_mappings(self) -> None:
-        """Each group field given as a mapping made its config, for ``__post_init__`` of a config
-        built from Python with plain dicts; a value of another type (``None`` where the field takes
-        none) is a ``ValueError`` naming the field."""
+        """For ``__post_init__``: each group field given as a mapping made its config; a value of
+        another type (``None`` where the field takes none) is a ``ValueError`` naming the field."""
         for f in dataclasses.fields(self):
             sub = self._groups().get(f.name)
             if sub is None:
@@ -264,16 +238,14 @@ class Config:
                 out[f.name] = value.to_dict() if isinstance(value, Config) else plain(value)
         return out
 
-    # ------------------------------------------------------------------ identity
     @classmethod
     def _is_identity(cls, f: dataclasses.Field) -> Any:
         spec = _meta(f, "identity")
         return cls.IDENTITY_BY_DEFAULT if spec is None else spec
 
     def identity(self) -> dict[str, Any]:
-        """``{dotted field: value}`` of the identity fields (``setting(identity=...)``; a group
-        marked identity contributes its own identity fields, dotted): what a stored artifact must
-        share with this config to be continued or read under it."""
+        """``{dotted field: value}`` of the identity fields (a group marked identity contributes its own,
+        dotted): what a stored artifact must share with this config."""
         out = {}
         for f in dataclasses.fields(self):
             spec = self._is_identity(f)

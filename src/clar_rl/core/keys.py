@@ -1,4 +1,4 @@
-"""Tensordict key names: the one module that defines them (others import from here).
+"""Tensordict key names: the one module that defines them.
 
 Per-camera data is nested under ``("cameras", <camera name>, <field>)``::
 

@@ -1,9 +1,5 @@
-"""The process's global random generators: seed them, capture them, restore them.
-
-torch (CPU and every CUDA device), numpy's legacy global RNG and Python's ``random``: dropout and
-masking draw from these, so a checkpoint (:mod:`clar_rl.storage.checkpoint`) stores
-:func:`capture_rng_state` and a resume restores it (:func:`restore_rng_state`).
-"""
+"""The process's global random generators (torch, numpy's legacy RNG, Python's ``random``): seed
+them, capture them into a checkpoint, restore them on resume."""
 
 from __future__ import annotations
 
@@ -26,9 +22,7 @@ def seed_everything(seed: int) -> None:
 
 def capture_rng_state() -> dict[str, Any]:
     """Global RNG states of this process: torch CPU, every CUDA device (only when CUDA is already
-    initialised: querying it would otherwise create a context), numpy's legacy global RNG and
-    Python's ``random``. Dropout and masking draw from these, so restoring them is what makes a
-    resumed run reproduce the uninterrupted one."""
+    initialised: querying it would create a context), numpy's legacy RNG and Python's ``random``."""
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
         "numpy": np.random.get_state(),

@@ -1,11 +1,4 @@
-"""CLAR's contrastive alignment loss: :func:`info_nce` and the learnable :class:`LogitScale`.
-
-The paper's symmetric InfoNCE (denominator over j != i) or CLIP's (all j), averaged over the
-samples (the paper writes a sum; a sum makes the loss scale with the batch / number of valid
-patches, which would let ``L_local`` swamp the others). One learnable logit scale is shared by the
-three contrastive losses (ULIP), init ``log(1/0.07)``, clamped to ``[0, ln 100]``. Used by
-:class:`~clar_rl.models._pretrain_objective.CLARPretrainer`.
-"""
+"""CLAR's contrastive alignment loss: :func:`info_nce` and the learnable :class:`LogitScale`."""
 
 from __future__ import annotations
 
@@ -41,17 +34,11 @@ def info_nce(
         S(V, U)_i = s_ii - log sum_{j in J(i)} exp(s_ji)
         loss      = -1/2 * reduce_i [S(U, V)_i + S(V, U)_i]
 
-    ``exclude_positive_from_denominator=True`` (default) is the paper's formula, J(i) = {j != i}
-    (needs M >= 2; the loss can go below 0). False is CLIP's cross-entropy, J(i) = all j.
-    ``reduction="mean"`` averages over i (the paper writes a sum; "sum" gives that).
-    ``normalize`` L2-normalises the rows first (ULIP / CLIP).
-    ``valid`` (..., M) bool keeps only those pairs (as ``info_nce(u[valid], v[valid])``) with static
-    shapes, i.e. without a host-device sync; too few valid pairs give 0 (with a zero gradient).
-
-    Leading dimensions are independent groups: the pairs of group b are contrasted only with each
-    other (e.g. the patches of one sample), at cost linear in the number of groups rather than
-    quadratic in all pairs; ``reduce_i`` then runs over every usable pair of every group (a group
-    with too few valid pairs adds nothing).
+    ``exclude_positive_from_denominator=True``: the paper's J(i) = {j != i} (needs M >= 2; the loss
+    can go below 0); False: CLIP's, J(i) = all j. ``reduction="mean"`` averages over i (a sum makes
+    the loss scale with the batch; the paper writes a sum: "sum"). ``normalize`` L2-normalises the
+    rows first. ``valid`` (..., M) bool keeps only those pairs, with static shapes (no host sync);
+    too few valid pairs give 0. Leading dimensions are independent groups, contrasted only within.
     """
     if u.dim() < 2 or u.shape != v.shape:
         raise ValueError(f"info_nce needs u, v of the same shape (..., M, D), got {tuple(u.shape)} and {tuple(v.shape)}")
@@ -76,8 +63,7 @@ def info_nce(
             pair_drop = invalid[..., :, None] | invalid[..., None, :]
             drop = pair_drop if drop is None else drop | pair_drop
         if drop is not None:
-            # A finite fill (exp underflows to exactly 0): an all-dropped row then stays finite and
-            # its zero upstream gradient cannot turn into NaN as it would through -inf.
+            # a finite fill: an all-dropped row stays finite, its zero gradient never NaN as through -inf
             logits = logits.masked_fill(drop, -1e9)
         s_uv = pos - torch.logsumexp(logits, dim=-1)
         s_vu = pos - torch.logsumexp(logits, dim=-2)
@@ -92,9 +78,7 @@ def info_nce(
 
 class LogitScale(nn.Module):
     """Learnable log(1/tau), init log(1/0.07); ``forward()`` returns exp(clamp(param, 0, ln 100)).
-
-    The clamp in forward keeps the used value in range; ``clamp_()`` (call after the optimiser
-    step, as OpenCLIP does) keeps the parameter itself there so its gradient does not die."""
+    ``clamp_()`` (after each optimiser step, as OpenCLIP) keeps the parameter itself in range."""
 
     def __init__(self, init: float = LOGIT_SCALE_INIT, max_log: float = LOGIT_SCALE_MAX):
         super().__init__()

@@ -1,24 +1,12 @@
-"""The CLAR point-cloud encoder: what an agent loads (Point-MAE's encoder, ``Pang-Yatian/Point-MAE``,
-``models/Point_MAE.py``), readable top to bottom:
+"""The CLAR point-cloud encoder, what an agent loads: Point-MAE's encoder (``Pang-Yatian/Point-MAE``).
 
-1. ``PatchEmbed``: shared mini-PointNet over every centre-relative patch (per-point MLP
-   3-128-256, max-pool, concat [global, local], 512-512-D, max-pool) -> one token; Point-MAE's
-   Conv1d(kernel 1) layers written as the equivalent Linear layers on channel-last points.
-2. ``CLAREncoder``: FPS + KNN grouping (``clar_rl.ops._patches.group_patches``), patch tokens plus an
-   MLP(3-128-D) position embedding of the centres added before *every* block, pre-LN transformer
-   blocks (``torch.nn.functional.scaled_dot_product_attention``: fused flash / memory-efficient
-   kernels on GPU), stochastic depth, final LayerNorm.
-   Global feature = ``Linear(2D, feature_dim)(concat(max_g tokens, mean_g tokens))``: the max keeps
-   Point-MAE's fine-tuning pooling, the mean adds a smooth summary that is less dominated by a
-   single patch; one linear layer maps the 2D concat to the feature the policy / heads consume.
-3. ``CLAREncoder.from_checkpoint``: config and weights from a pre-training checkpoint; the
-   checkpoint's manifest carries this encoder's own config (``manifest["encoder"]``).
+FPS + KNN patches (``clar_rl.ops.group_patches``) -> a shared mini-PointNet per patch
+(:class:`PatchEmbed`) -> pre-LN transformer blocks with the centres' position embedding added before
+*every* block -> final LayerNorm. Global feature = ``Linear(2D, F)(concat(max_g, mean_g))`` of the
+tokens. :meth:`CLAREncoder.from_checkpoint` rebuilds it from a pre-training checkpoint, whose manifest
+records its config (``manifest["encoder"]``).
 
-What only pre-training needs (MAE decoder, losses, local alignment, ``CLARPretrainer``) is in
-``clar_rl.models._pretrain_objective``.
-
-Shapes: B batch, N points, G groups (patches), K points per group, D width.
-Units: world metres (the cloud is in the robot/world frame, see ``docs/CONTRACTS.md``).
+Shapes: B batch, N points, G groups (patches), K points per group, D width; world metres.
 """
 
 from __future__ import annotations
@@ -44,10 +32,10 @@ ENCODER_RECORD_VERSION = 1
 #: Model-state prefix of the encoder inside a ``CLARPretrainer`` checkpoint.
 ENCODER_PREFIX = "encoder."
 
+
 def _no_autocast(device: torch.device) -> torch.autocast:
     """Geometry (FPS / KNN, projection) and the losses run in float32 even inside a bf16 autocast
-    region: bf16 keeps ~3 significant digits, i.e. ~0.5 px of projection error on a 100 px image
-    and a wrong neighbour order in KNN; logits scaled by up to 100 need the precision too."""
+    region (bf16's ~3 digits: ~0.5 px of projection error, a wrong KNN neighbour order)."""
     return torch.autocast(device_type=device.type, enabled=False)
 
 
@@ -61,12 +49,6 @@ def check_points(points: torch.Tensor, name: str = "points") -> None:
         raise ValueError(f"{name} must be a floating tensor, got dtype {points.dtype}")
 
 
-
-# --------------------------------------------------------------------------------------------------
-# Config
-# --------------------------------------------------------------------------------------------------
-
-
 @dataclass
 class CLAREncoderConfig:
     """Encoder + MAE decoder sizes. ``CLAREncoderConfig.preset("base")`` = Point-MAE's defaults.
@@ -74,15 +56,12 @@ class CLAREncoderConfig:
     Fields:
         num_groups (G), group_size (K): FPS centres and KNN neighbours per patch.
         trans_dim (D), depth, num_heads: transformer width / blocks / heads (D % num_heads == 0).
-        mlp_ratio, qkv_bias, drop_path_rate: block details (Point-MAE: 4, False, 0.1).
-        patch_embed_dims: mini-PointNet widths (c1, c2, c3): Conv1d 3-c1-c2, concat -> 2*c2,
-            Conv1d 2*c2-c3-D (Point-MAE: 128, 256, 512).
-        pos_embed_hidden: hidden width of the centre MLP (Point-MAE: 128).
+        patch_embed_dims: mini-PointNet widths (c1, c2, c3): 3-c1-c2, concat -> 2*c2, 2*c2-c3-D.
+        pos_embed_hidden: hidden width of the centre MLP.
         feature_dim: size of the global feature (None -> D).
         decoder_depth, decoder_num_heads, decoder_drop_path_rate: MAE decoder.
-        input_center, input_scale: the network sees ``(p - input_center) * input_scale`` (patches are
-            centre-relative, so only the scale reaches them); centres returned to the caller and
-            used for camera projection stay in world metres. MAE targets are in network units.
+        input_center, input_scale: the network sees ``(p - input_center) * input_scale``; centres
+            returned to the caller stay in world metres. MAE targets are in network units.
     """
 
     num_groups: int = 64
@@ -144,13 +123,6 @@ class CLAREncoderConfig:
         return dataclasses.asdict(self)
 
 
-
-
-# --------------------------------------------------------------------------------------------------
-# Building blocks (Point-MAE)
-# --------------------------------------------------------------------------------------------------
-
-
 def drop_path(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     """Stochastic depth: drop the whole residual branch of a sample with probability ``p``."""
     if p == 0.0 or not training:
@@ -175,11 +147,9 @@ class DropPath(nn.Module):
 class Attention(nn.Module):
     """Multi-head self-attention on (B, L, D).
 
-    ``fused=True`` (default): ``scaled_dot_product_attention`` (flash / memory-efficient kernels on
-    GPU). ``fused=False``: the same maths as two matmuls and a softmax, which every ``vmap`` batching
-    rule covers: :class:`~clar_rl.policies.StackedEncoder` switches its copy to it, because under
-    ``vmap`` the fused CUDA kernels fail in the backward (torch 2.11 + CUDA 13: "LSE is not correctly
-    aligned (strideH)") and CPU attention has no batching rule at all (a Python loop over tasks).
+    ``fused=True``: ``scaled_dot_product_attention``. ``fused=False``: the same maths as matmuls and a
+    softmax, for ``vmap`` (``StackedEncoder``): the fused CUDA kernels fail in its backward and CPU
+    attention has no batching rule.
     """
 
     def __init__(self, dim: int, num_heads: int, qkv_bias: bool = False):
@@ -195,7 +165,7 @@ class Attention(nn.Module):
         if self.fused:
             x = F.scaled_dot_product_attention(q, k, v)  # (B, heads, L, D/heads)
         else:
-            # L is the patch count (64 for the presets): the (B, heads, L, L) weights are small
+            # L is the patch count: the (B, heads, L, L) weights are small
             weights = (q @ k.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
             x = weights.softmax(dim=-1) @ v
         return self.proj(x.transpose(1, 2).reshape(B, L, D))
@@ -238,8 +208,7 @@ class TransformerStack(nn.Module):
 
 
 class _PointBatchNorm(nn.BatchNorm1d):
-    """BatchNorm1d over the channels of a channel-last (..., C) tensor (statistics over all
-    points of all patches, as Point-MAE's BatchNorm1d on (BG, C, K))."""
+    """BatchNorm1d over the channels of a channel-last (..., C) tensor (as Point-MAE's on (BG, C, K))."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return super().forward(x.reshape(-1, x.shape[-1])).view(x.shape)
@@ -248,11 +217,8 @@ class _PointBatchNorm(nn.BatchNorm1d):
 class PatchEmbed(nn.Module):
     """Point-MAE's shared mini-PointNet: (B, G, K, 3) centre-relative patches -> (B, G, D) tokens.
 
-    Point-MAE writes the per-point MLPs as Conv1d(kernel 1) on (BG, C, K); here they are the
-    same maps as Linear layers on channel-last (BG, K, C): identical maths, but plain matmuls
-    (the Conv1d weight-gradient kernels took a large share of a base training step on CUDA:
-    bench/results/pretrain_cuda.md). The
-    layers before BatchNorm have no bias: BatchNorm would subtract it again (zero gradient).
+    Point-MAE's Conv1d(kernel 1) layers as Linear layers on channel-last points: the same maths, but
+    plain matmuls (faster weight gradients on CUDA). No bias before BatchNorm (it would subtract it).
     """
 
     def __init__(self, out_dim: int, dims: tuple[int, int, int] = (128, 256, 512)):
@@ -285,12 +251,10 @@ def _init_weights(m: nn.Module) -> None:
         nn.init.zeros_(m.bias)
 
 
-
-
 def mask_indices(mask: torch.Tensor, num_mask: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, G) bool mask (True = masked, ``num_mask`` per row) -> (visible (B, G - M), masked (B, M))
-    long indices, each in ascending patch order. A stable sort instead of boolean indexing keeps
-    shapes static, so no host-device sync; ``num_mask`` None reads it from row 0 (one sync)."""
+    long indices in ascending patch order; a stable sort keeps shapes static (no host sync unless
+    ``num_mask`` is None: then read from row 0)."""
     M = int(mask[0].sum()) if num_mask is None else int(num_mask)
     order = torch.sort(mask.to(torch.uint8), dim=1, stable=True).indices  # visible first, then masked
     return order[:, : mask.shape[1] - M], order[:, mask.shape[1] - M :]
@@ -301,20 +265,12 @@ def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return x.gather(1, idx.view(*idx.shape, *([1] * (x.dim() - 2))).expand(*idx.shape, *x.shape[2:]))
 
 
-
-
-# --------------------------------------------------------------------------------------------------
-# Encoder
-# --------------------------------------------------------------------------------------------------
-
-
 class CLAREncoder(nn.Module):
     """Point-MAE encoder: ``forward(points (B, N, 3)) -> (feature (B, F), patch_tokens (B, G, D),
     centers (B, G, 3))`` with F = ``config.out_dim``; centres are in the input (world) frame.
 
-    ``feature`` = ``Linear(2D, F)(concat(max over patches, mean over patches))`` of the final,
-    LayerNorm-ed tokens. Lower-level steps (``group``, ``embed``, ``encode``, ``pool``) are public
-    so the pre-trainer can group once and run both the full and the masked pass.
+    The steps (``group``, ``embed``, ``encode``, ``pool``) are public so the pre-trainer can group
+    once and run both the full and the masked pass.
     """
 
     def __init__(self, config: CLAREncoderConfig | None = None):
@@ -335,8 +291,8 @@ class CLAREncoder(nn.Module):
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True) -> CLAREncoder:
-        """Config and weights of the encoder of a ``recipes/pretrain.py`` checkpoint (a step dir, a
-        checkpoint root or a run dir: its latest checkpoint). Only the encoder's shards are read."""
+        """The encoder of a ``recipes/pretrain.py`` checkpoint (a step dir, a checkpoint root or a run
+        dir: its latest checkpoint). Only the encoder's shards are read."""
         from clar_rl.storage.checkpoint import load_encoder_weights
 
         step_dir = _step_dir(path)
@@ -344,12 +300,9 @@ class CLAREncoder(nn.Module):
         load_encoder_weights(step_dir, encoder, prefix=ENCODER_PREFIX, verify=verify)
         return encoder
 
-    # -- steps ---------------------------------------------------------------------------------
     def group_indices(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The weight-free part of :meth:`group`: points (B, N, 3) -> FPS centre indices (B, G) and
-        KNN patch indices (B, G, K) into N (:func:`clar_rl.ops._patches.patch_indices`). A caller that
-        sees the same cloud many times (behaviour-cloning epochs) computes these once and passes them
-        to :meth:`group`."""
+        KNN patch indices (B, G, K) into N, to compute once for a cloud seen many times."""
         check_points(points)
         c = self.config
         if points.shape[1] < max(c.num_groups, c.group_size):
@@ -364,8 +317,7 @@ class CLAREncoder(nn.Module):
         self, points: torch.Tensor, indices: tuple[torch.Tensor, torch.Tensor] | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """points (B, N, 3) world -> centers (B, G, 3) world, patches (B, G, K, 3) and centres
-        (B, G, 3) in network units (see ``input_center`` / ``input_scale``). ``indices``: this
-        cloud's :meth:`group_indices` (computed earlier; the same output, bit for bit)."""
+        (B, G, 3) in network units. ``indices``: the cloud's :meth:`group_indices` (same output)."""
         c = self.config
         if indices is None:
             indices = self.group_indices(points)
@@ -384,9 +336,8 @@ class CLAREncoder(nn.Module):
     def encode(
         self, tokens: torch.Tensor, net_centers: torch.Tensor, mask: torch.Tensor | None = None, num_mask: int | None = None
     ) -> torch.Tensor:
-        """Transformer over the tokens; with ``mask`` (B, G) bool (True = masked, ``num_mask``
-        per row; None reads it from the mask) only the visible ones: (B, G - num_mask, D) in their
-        original order."""
+        """Transformer over the tokens; with ``mask`` (B, G) (True = masked, ``num_mask`` per row)
+        only the visible ones: (B, G - num_mask, D) in their original order."""
         if mask is not None:
             visible, _ = mask_indices(mask, num_mask)
             tokens, net_centers = _gather(tokens, visible), _gather(net_centers, visible)
@@ -396,7 +347,6 @@ class CLAREncoder(nn.Module):
         """(B, G, D) encoded tokens -> (B, F) global feature (max + mean, then one linear layer)."""
         return self.head(torch.cat([tokens.max(dim=1).values, tokens.mean(dim=1)], dim=-1))
 
-    # -- full passes ---------------------------------------------------------------------------
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         centers, patches, net_centers = self.group(points)
         tokens = self.encode(self.embed(patches), net_centers)
@@ -421,15 +371,8 @@ class CLAREncoder(nn.Module):
         return TensorDictModule(self, in_keys=[in_key], out_keys=out_keys)
 
 
-
-# --------------------------------------------------------------------------------------------------
-# Checkpoints: the encoder's own record
-# --------------------------------------------------------------------------------------------------
-
-
 def encoder_record(config: CLAREncoderConfig, prefix: str = ENCODER_PREFIX) -> dict[str, Any]:
-    """What a checkpoint's manifest carries under ``"encoder"`` so the encoder can be rebuilt
-    without the recipe's config: ``{"version", "class", "config" (all fields), "state_prefix"}``."""
+    """A checkpoint manifest's ``"encoder"`` record: ``{"version", "class", "config", "state_prefix"}``."""
     return {
         "version": ENCODER_RECORD_VERSION,
         "class": "clar_rl.models.CLAREncoder",

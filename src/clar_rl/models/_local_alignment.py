@@ -1,10 +1,5 @@
-"""CLAR's local (patch-to-pixel) alignment: which patches a view sees, and deformable attention.
-
-The paper's Sec. "Adaptive Fine-Grained Cross-Modal Alignment": :func:`patch_view_validity` (a
-patch counts only if its centre projects inside the chosen view and is not occluded there) and
-:class:`DeformableSampler` (deformable attention of each patch over the view's feature map).
-Used by :class:`~clar_rl.models._pretrain_objective.CLARPretrainer`.
-"""
+"""CLAR's local (patch-to-pixel) alignment (the paper's "Adaptive Fine-Grained Cross-Modal
+Alignment"): which patches a view sees, and deformable attention over its feature map."""
 
 from __future__ import annotations
 
@@ -38,8 +33,8 @@ def patch_view_validity(
         image_size: (H, W) of the view.
     Returns dict of (B, G) tensors: ``uv`` (B, G, 2) image pixels, ``cam_depth``, and bool masks
     ``valid``, ``out_of_image`` (behind the camera or outside [0, W) x [0, H)), ``occluded``
-    (in the image and cam_depth > view depth at the centre's pixel + tolerance), ``miss`` (in the
-    image, view depth there is 0 / not finite; valid iff ``miss_is_visible``).
+    (cam_depth > view depth at the centre's pixel + tolerance), ``miss`` (no view depth there;
+    valid iff ``miss_is_visible``).
     """
     H, W = image_size
     with _no_autocast(centers.device):
@@ -50,7 +45,7 @@ def patch_view_validity(
     occluded = torch.zeros_like(inside)
     miss = torch.zeros_like(inside)
     if depth is not None:
-        # Depth of the pixel that contains the centre (pixel (i, j) spans u in [j, j+1)).
+        # depth of the pixel that contains the centre (pixel (i, j) spans u in [j, j+1))
         j = u.floor().clamp(0, W - 1).long()
         i = v.floor().clamp(0, H - 1).long()
         b = torch.arange(centers.shape[0], device=centers.device)[:, None].expand_as(i)
@@ -65,17 +60,12 @@ def patch_view_validity(
 class DeformableSampler(nn.Module):
     """Single-scale deformable attention (Deformable DETR) with 3D patch queries on a 2D map.
 
-    For query q with reference point p_q (map pixels): per head h, offsets dp_hk and softmax
-    weights A_hk (over the ``num_points`` k) are predicted from q; the head's channel slice of the
-    value map is sampled bilinearly (``clar_rl.ops._sampling.bilinear_sample``) at p_q + dp_hk, the
-    samples are summed with A_hk, heads are concatenated and ``output_proj`` maps them to
-    ``out_dim``. Offsets are in feature-map pixels.
-
-    ``value_proj=False`` samples the teacher map itself (``value_dim % num_heads == 0`` needed), so
-    the sampled vector stays in the teacher's feature space, as in the paper's formula.
-    ``offset_init``: "grid" (default; Deformable DETR's ring: head h points along angle 2 pi h / H,
-    point k at ``offset_init_radius * (k + 1) / num_points`` pixels) or "zero" (every point at the
-    reference point at init; see the module docstring for why that is not the default).
+    Per head h, offsets dp_hk (feature-map pixels) and softmax weights A_hk are predicted from query
+    q; the head's channel slice of the map is sampled bilinearly at p_q + dp_hk and summed with
+    A_hk, heads are concatenated and ``output_proj`` maps them to ``out_dim``.
+    ``value_proj=False`` samples the teacher map itself (``value_dim % num_heads == 0``), as in the
+    paper. ``offset_init``: "grid" (Deformable DETR's ring, point k at ``offset_init_radius * (k + 1)
+    / num_points`` pixels) or "zero" (every point on the reference point).
     """
 
     def __init__(

@@ -1,39 +1,17 @@
-"""The CLAR pre-training objective: what only pre-training needs. The encoder an agent loads is in
-``clar_rl.models._encoder``.
+"""The CLAR pre-training objective: what only pre-training needs (the encoder is in ``_encoder``).
 
-CLAR pre-trains a Point-MAE encoder with MAE reconstruction, global contrastive alignment to
-frozen 2D image / text teachers, and local (patch-to-pixel) alignment through deformable attention:
+``CLARPretrainer``: ``L = alpha L_mae + beta L_PI + gamma L_PT + theta L_local`` (paper: alpha=1.5,
+beta=gamma=theta=0.5), with ablation switches, optionally ``+ layout_weight L_layout`` (not in the
+paper, off by default). MAE reconstructs the masked patches (``MAEDecoder``, Chamfer L2); L_PI / L_PT
+align the global feature to frozen 2D image / text teachers (``info_nce``); L_local aligns patches to
+pixels through deformable attention (``_local_alignment``).
 
-1. ``MAEDecoder``: mask tokens + full position embeddings, ``decoder_depth`` blocks, predicts only
-   the masked patches with ``Linear(D, 3 * K)``; the loss is ``clar_rl.ops._chamfer.chamfer_l2``.
-2. ``info_nce``: the paper's symmetric InfoNCE (denominator over j != i) or CLIP's (all j), and
-   its ``LogitScale`` (in ``clar_rl.models._contrastive``).
-3. ``DeformableSampler`` + ``patch_view_validity``: the local alignment of the paper
-   (Sec. "Adaptive Fine-Grained Cross-Modal Alignment"; in ``clar_rl.models._local_alignment``).
-4. ``CLARPretrainer``: ``L = alpha L_mae + beta L_PI + gamma L_PT + theta L_local``
-   (alpha=1.5, beta=gamma=theta=0.5 as in the paper), with ablation switches; optionally
-   ``+ layout_weight L_layout`` (not in the paper, off by default): the global feature (the vector a
-   policy reads) decodes the cloud's coarse layout, its patch centres (``LayoutHead``).
+Shapes: B batch, N points, G groups (patches), K points per group, D width, V views; world metres.
 
-Shapes: B batch, N points, G groups (patches), K points per group, D width, V views.
-Units: world metres (the cloud is in the robot/world frame, see ``docs/CONTRACTS.md``).
-
-Choices the paper leaves open, made here and documented where they are implemented:
-
-- mask count: ``num_mask = int(mask_ratio * G)`` (floor), the same for every row (``random_mask``).
-- InfoNCE reduction: mean over the samples (the paper writes a sum; a sum makes the loss scale with
-  the batch / number of valid patches, which would let ``L_local`` swamp the others).
-- one learnable logit scale shared by the three contrastive losses (ULIP), init ``log(1/0.07)``,
-  clamped to ``[0, ln 100]``.
-- local alignment: a patch counts only if its centre projects inside the chosen view and is not
-  occluded there (camera depth of the centre > view depth at that pixel + ``occlusion_tolerance``);
-  a depth miss (0) at that pixel counts as *visible* (``miss_is_visible=True``) because nothing was
-  measured in front of the centre, and silhouette pixels next to a patch centre are often misses.
-- deformable offsets: the offset predictor's weight is zero, so offsets do not depend on the query
-  at init (Deformable DETR); its bias is Deformable DETR's fixed ring pattern by default
-  (``offset_init="grid"``). ``offset_init="zero"`` samples exactly the reference point at init, but
-  then all points of a head coincide, get identical gradients and never separate, and the
-  attention-weight predictor gets an exactly zero gradient; so zero is an option, not the default.
+Choices the paper leaves open: ``num_mask = floor(mask_ratio * G)`` for every row; a depth miss at a
+patch centre's pixel counts as visible (``miss_is_visible``: nothing was measured in front of it);
+the deformable offsets start on Deformable DETR's ring (``offset_init="grid"``): with ``"zero"`` all
+points of a head coincide, get identical gradients and never separate.
 """
 
 from __future__ import annotations
@@ -67,11 +45,8 @@ from clar_rl.ops import chamfer_l2
 
 
 def num_masked(num_groups: int, ratio: float) -> int:
-    """floor(ratio * G), with a 1e-6 slack so float noise does not drop a patch
-    (0.29 * 100 = 28.999999999999996 in floats -> 29, where a bare ``int()`` gives 28)."""
+    """floor(ratio * G), with a 1e-6 slack so float noise does not drop a patch (0.29 * 100 -> 29)."""
     return int(math.floor(ratio * num_groups + 1e-6))
-
-
 
 
 def random_mask(
@@ -81,26 +56,15 @@ def random_mask(
     generator: torch.Generator | None = None,
     device: torch.device | str | None = None,
 ) -> torch.Tensor:
-    """Random patch mask (Point-MAE's ``_mask_center_rand``): (B, G) bool, True = masked.
-
-    Every row masks exactly ``num_mask = num_masked(G, ratio) = floor(ratio * G)`` patches (as
-    Point-MAE's ``int(mask_ratio * G)``; e.g. G=64, ratio 0.6 -> 38), so visible tokens reshape to a
-    dense (B, G - num_mask, D). ``generator`` (on ``device``) makes it reproducible.
-    """
+    """Random patch mask (Point-MAE's ``_mask_center_rand``): (B, G) bool, True = masked, exactly
+    :func:`num_masked` per row (so visible tokens reshape to a dense (B, G - num_mask, D))."""
     if not 0.0 <= ratio <= 1.0:
         raise ValueError(f"mask ratio must be in [0, 1], got {ratio}")
     num_mask = num_masked(num_groups, ratio)
-    # Draw on the generator's device (a CPU generator can seed a CUDA run), return on ``device``.
+    # draw on the generator's device (a CPU generator can seed a CUDA run)
     noise = torch.rand(batch_size, num_groups, generator=generator, device=generator.device if generator is not None else device)
     rank = noise.argsort(dim=1).argsort(dim=1)  # rank of each patch in its row's random order
     return (rank < num_mask).to(device if device is not None else noise.device)
-
-
-
-
-# --------------------------------------------------------------------------------------------------
-# MAE decoder
-# --------------------------------------------------------------------------------------------------
 
 
 class MAEDecoder(nn.Module):
@@ -144,39 +108,25 @@ class LayoutHead(nn.Module):
         return self.mlp(feature).view(feature.shape[0], self.num_points, 3)
 
 
-# --------------------------------------------------------------------------------------------------
-# Pre-trainer
-# --------------------------------------------------------------------------------------------------
-
-
 @dataclass
 class CLARPretrainConfig(Config):
     """Loss weights, switches and local-alignment settings.
 
-    mask_ratio: MAE mask ratio (paper 0.6-0.8; Point-MAE 0.6).
-    alpha, beta, gamma, theta: weights of L_mae, L_PI, L_PT, L_local (paper: 1.5, 0.5, 0.5, 0.5).
-    use_mae, use_global, use_local: ablations (use_global drives both L_PI and L_PT; L_PT is also
-        off when the pre-trainer has no text dimension).
-    view: which view is aligned: "random" (one per sample per step) or an int index.
-    local_heads, local_points, local_dim: deformable sampler heads / points per head / shared
-        space of the local InfoNCE (None -> the image map's channels).
-    local_value_proj: 1x1 conv on the teacher map before sampling (needed when the map channels do
-        not divide by local_heads).
-    offset_init, offset_init_radius: see ``DeformableSampler``.
+    mask_ratio: MAE mask ratio (Point-MAE 0.6).
+    alpha, beta, gamma, theta: weights of L_mae, L_PI, L_PT, L_local.
+    use_mae, use_global, use_local: ablations (use_global drives L_PI and L_PT; L_PT is also off
+        without a text dimension).
+    view: the view aligned: "random" (one per sample per step) or an int index.
+    local_heads, local_points, local_dim, local_value_proj, offset_init, offset_init_radius: the
+        ``DeformableSampler``'s (``local_dim`` None: the image map's channels).
     occlusion_tolerance (metres), miss_is_visible: see ``patch_view_validity``.
     exclude_positive_from_denominator, reduction: see ``info_nce``.
-    local_negatives: the local InfoNCE's negatives of a patch: "batch" (every valid patch of the
-        batch, a (B*G)^2 logit matrix: cost quadratic in the batch) or "sample" (the other patches
-        of its own sample, B matrices of G^2: linear in the batch; a patch must then be told from
-        its scene's other parts, which is the fine-grained signal the loss is for). The paper does
-        not say which; "batch" is the default (the earlier checkpoints' objective).
+    local_negatives: a patch's negatives in the local InfoNCE: "batch" (every valid patch of the
+        batch: cost quadratic in the batch) or "sample" (the other patches of its own sample).
     logit_scale_init: log(1/tau) at init; shared_logit_scale: one scale for all three losses.
-    layout_weight: weight of L_layout (0: off, the paper's objective): an MLP from the global
-        feature of the full pass predicts ``layout_points`` points (None: the encoder's
-        ``num_groups``), scored by the L2 Chamfer distance to the cloud's patch centres (network
-        units). Not in the paper: MAE reconstructs centre-relative patches whose centres the decoder
-        is given, so it never asks the global feature where anything is; this term does.
-    layout_hidden: the layout MLP's hidden width.
+    layout_weight: weight of L_layout (0: off): an MLP (``layout_hidden`` wide) from the global
+        feature predicts ``layout_points`` points (None: ``num_groups``), scored by the Chamfer L2
+        distance to the patch centres (network units), so the global feature must say where things are.
     """
 
     mask_ratio: float = 0.6
@@ -214,6 +164,7 @@ class CLARPretrainConfig(Config):
         self.layout_points = check_int("layout_points", self.layout_points, low=1, none="the encoder's num_groups")
         self.layout_hidden = check_int("layout_hidden", self.layout_hidden, low=1)
 
+
 LOCAL_NEGATIVES = ("batch", "sample")
 
 
@@ -226,30 +177,23 @@ class CLARPretrainer(nn.Module):
     """Encoder + MAE decoder + contrastive heads + local aligner; ``forward(batch) -> losses``.
 
     Args:
-        config: ``CLARPretrainConfig``; encoder_config: ``CLAREncoderConfig``.
-        image_teacher: an ``ImageTeacher`` (``clar_rl.models.teachers``). A trainable one (scratch
-            tower) is a submodule and trained with the encoder; a frozen one is kept outside the
-            module tree (not in ``state_dict``, moved to the batch's device on use) and used only
-            when the batch carries no cached teacher outputs.
-        image_dim, image_map_dim: teacher global / map channels (taken from ``image_teacher`` if
-            given; needed when only cached features are used).
-        text_dim: teacher text feature size; None -> no L_PT.
+        image_teacher: an ``ImageTeacher``. A trainable one is a submodule, trained with the encoder;
+            a frozen one is kept outside the module tree (not in ``state_dict``) and used only when
+            the batch carries no cached teacher outputs.
+        image_dim, image_map_dim: teacher global / map channels (default: ``image_teacher``'s).
+        text_dim: teacher text feature size; None: no L_PT.
 
-    Batch (``TensorDict`` with batch size [B], keys of ``docs/CONTRACTS.md`` "Pre-training samples"):
-        ``point_cloud`` (B, N, 3); for the image losses ``views/intrinsics`` (B, V, 3, 3),
-        ``views/extrinsics`` (B, V, 4, 4), ``views/depth`` (B, V, H, W) and either ``views/rgb``
-        (B, V, H, W, 3) uint8 (teacher run here) or cached teacher outputs ``views/image_feature``
-        (B, V, Di), ``views/image_feature_map`` (B, V, C, h, w), ``views/image_uv_scale`` (B, V, 2)
-        (+ ``views/rgb`` or ``views/depth`` for the image size); for L_PT either ``text_feature``
-        (B, Dt) or ``task_id`` (B,) with a table set by ``set_task_text_features``. Optional: the
-        cloud's grouping ``patch_center_index`` (B, G) and ``patch_index`` (B, G, K) from
-        :meth:`add_group_indices` (then no FPS / KNN runs inside ``forward``: a compiled step without
-        graph breaks); without them ``forward`` groups the cloud itself.
+    Batch (``TensorDict`` [B], ``docs/CONTRACTS.md`` "Pre-training samples"): ``point_cloud`` (B, N, 3);
+    for the image losses ``views/intrinsics`` (B, V, 3, 3), ``views/extrinsics`` (B, V, 4, 4),
+    ``views/depth`` (B, V, H, W) and either ``views/rgb`` (B, V, H, W, 3) uint8 or cached teacher
+    outputs ``views/image_feature`` (B, V, Di), ``views/image_feature_map`` (B, V, C, h, w),
+    ``views/image_uv_scale`` (B, V, 2); for L_PT ``text_feature`` (B, Dt) or ``task_id`` (B,) with
+    ``set_task_text_features``. Optional: the grouping of :meth:`add_group_indices`.
 
-    Returns a ``TensorDict`` (batch size []) of scalars: ``loss``, ``loss_mae``, ``loss_pi``,
-    ``loss_pt``, ``loss_local`` (disabled terms are 0 without a graph), ``local_valid_fraction``
-    (NaN when L_local is off), ``local_num_valid``, ``local_num_out_of_image``,
-    ``local_num_occluded``, ``local_num_miss``, ``logit_scale`` (1/tau in use).
+    Returns a ``TensorDict`` [] of scalars: ``loss``, ``loss_mae``, ``loss_pi``, ``loss_pt``,
+    ``loss_local`` (0 when disabled), ``local_valid_fraction`` (NaN when L_local is off),
+    ``local_num_valid``, ``local_num_out_of_image``, ``local_num_occluded``, ``local_num_miss``,
+    ``logit_scale`` (1/tau in use).
     """
 
     def __init__(
@@ -302,7 +246,6 @@ class CLARPretrainer(nn.Module):
         self.logit_scales = nn.ModuleList([LogitScale(config.logit_scale_init) for _ in range(n_scales)])
         self.register_buffer("task_text_features", None)
 
-    # -- helpers -------------------------------------------------------------------------------
     @property
     def frozen_image_teacher(self) -> nn.Module | None:
         return self._frozen_teacher[0] if self._frozen_teacher else None
@@ -348,7 +291,7 @@ class CLARPretrainer(nn.Module):
 
     def image_outputs(self, batch: TensorDictBase, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Teacher (global (B, Di), map (B, C, h, w), uv_scale (B, 2)) of the chosen view: from the
-        trainable tower, else from the batch's cache, else from the frozen teacher."""
+        trainable tower, else the batch's cache, else the frozen teacher."""
         cached = (keys.VIEWS, IMAGE_FEATURE_MAP) in batch.keys(include_nested=True)
         teacher = self.image_tower
         if teacher is None and not cached:
@@ -388,35 +331,28 @@ class CLARPretrainer(nn.Module):
         depth: torch.Tensor | None,
         image_size: tuple[int, int],
     ) -> dict[str, torch.Tensor]:
-        """Per-patch features for L_local. patch_tokens (B, G, D), centers (B, G, 3) world,
-        feature_map (B, C, h, w), uv_scale (B, 2) map px per image px, camera of the chosen view.
-        Returns ``point`` / ``image`` (B, G, E) for every patch (only ``valid`` ones enter the loss),
-        ``ref_uv`` (B, G, 2) map pixels, ``sampled`` (B, G, E) before ``output_proj`` and the masks of
-        ``patch_view_validity``."""
+        """Per-patch features for L_local: patch_tokens (B, G, D), centers (B, G, 3) world, feature_map
+        (B, C, h, w), uv_scale (B, 2) map px per image px, the chosen view's camera. Returns ``point``
+        / ``image`` (B, G, E), ``ref_uv`` (B, G, 2) map pixels, ``sampled`` (B, G, E) before
+        ``output_proj`` and the masks of ``patch_view_validity``."""
         c = self.config
         vis = patch_view_validity(
             centers, intrinsics, extrinsics, depth, image_size=image_size,
             occlusion_tolerance=c.occlusion_tolerance, miss_is_visible=c.miss_is_visible,
         )
         ref_uv = vis["uv"] * uv_scale[:, None, :]
-        # Invalid patches would sample garbage (or nothing, far outside): park them at the map's
-        # first pixel so the sampler stays finite; they are dropped below anyway.
+        # park invalid patches (dropped from the loss) on the map's first pixel: the sampler stays finite
         ref_uv = torch.where(vis["valid"][..., None], ref_uv, torch.full_like(ref_uv, 0.5))
         sampled = self.local_sampler.sample(patch_tokens, ref_uv, feature_map)
         image = self.local_sampler.output_proj(sampled)
         point = self.local_head(patch_tokens)
         return dict(vis, point=point, image=image, ref_uv=ref_uv, sampled=sampled)
 
-    # -- precomputed grouping --------------------------------------------------------------------
     @torch.no_grad()
     def add_group_indices(self, batch: TensorDictBase) -> TensorDictBase:
-        """Write this cloud's grouping into ``batch`` (in place; also returned): FPS centre indices
-        ``patch_center_index`` (B, G) and KNN indices ``patch_index`` (B, G, K), int64 into N.
-
-        FPS + KNN do not depend on the weights, and they sync with the host (their input checks);
-        run this eagerly, outside a ``torch.compile``'d ``forward``, so the compiled step holds no
-        grouping and no graph break. ``forward`` then gives the same losses, bit for bit. Call it
-        after anything that changes ``point_cloud`` (subsampling, augmentation)."""
+        """Write the cloud's grouping into ``batch`` (in place; also returned): ``patch_center_index``
+        (B, G) and ``patch_index`` (B, G, K), int64 into N. Run eagerly, outside a compiled
+        ``forward`` (FPS + KNN sync with the host); ``forward`` then gives the same losses, bit for bit."""
         points = batch.get(keys.POINT_CLOUD)
         check_points(points, keys.POINT_CLOUD)
         center_idx, idx = self.encoder.group_indices(points)
@@ -425,8 +361,8 @@ class CLARPretrainer(nn.Module):
         return batch
 
     def batch_group_indices(self, batch: TensorDictBase, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """The batch's precomputed grouping (:meth:`add_group_indices`) after a shape check, or None
-        when it carries none. Shapes only: checking the index values would sync with the host."""
+        """The batch's precomputed grouping (:meth:`add_group_indices`) after a shape check (values
+        are not checked: that would sync with the host), or None."""
         present = [k for k in (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX) if k in batch.keys()]
         if not present:
             return None
@@ -446,17 +382,14 @@ class CLARPretrainer(nn.Module):
                 )
         return center_idx, idx
 
-    # -- inspection ----------------------------------------------------------------------------
     @torch.no_grad()
     def attention_maps(self, batch: TensorDictBase, view: int = 0) -> dict[str, torch.Tensor]:
-        """What the model looks at, for logging (rerun) and debugging; batch as in ``forward``.
+        """What the model looks at, for logging (rerun); batch as in ``forward``.
 
-        Returns per sample (B leading):
-            ``centers`` (B, G, 3) world; ``patch_attention`` (B, G): attention each patch receives in
-            the encoder's last block (mean over heads and queries); ``valid`` (B, G) patches usable
-            for the local loss in ``view``; ``ref_uv`` (B, G, 2) and ``sample_uv`` (B, G, H, P, 2)
-            the projected centres and the deformable sampling points in IMAGE pixels;
-            ``sample_weight`` (B, G, H, P) their softmax weights.
+        Returns ``centers`` (B, G, 3) world; ``patch_attention`` (B, G): attention each patch
+        receives in the encoder's last block (mean over heads and queries); with local alignment
+        also ``valid`` (B, G) in ``view``, ``ref_uv`` (B, G, 2) and ``sample_uv`` (B, G, H, P, 2)
+        (the projected centres and sampling points in IMAGE pixels), ``sample_weight`` (B, G, H, P).
         """
         enc = self.encoder
         points = batch.get(keys.POINT_CLOUD)
@@ -502,7 +435,6 @@ class CLARPretrainer(nn.Module):
         )
         return out
 
-    # -- forward -------------------------------------------------------------------------------
     def forward(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> TensorDict:
         c = self.config
         points = batch.get(keys.POINT_CLOUD)
@@ -518,10 +450,8 @@ class CLARPretrainer(nn.Module):
         enc = self.encoder
         # FPS + KNN once for both passes (or the batch's precomputed indices: add_group_indices)
         centers, patches, net_centers = enc.group(points, self.batch_group_indices(batch, points))
-        # Embedded once for both passes: the masked pass then gathers its visible tokens. (Point-MAE
-        # embeds the visible patches only; the one difference is that the PatchEmbed BatchNorm
-        # statistics of this step also see the masked patches: batch-level moments, no per-patch
-        # information reaches the visible tokens.)
+        # Embedded once for both passes (Point-MAE embeds the visible patches only: here the
+        # PatchEmbed BatchNorm statistics also see the masked ones, no per-patch information)
         tokens = enc.embed(patches)
 
         if c.use_mae:
@@ -563,8 +493,7 @@ class CLARPretrainer(nn.Module):
                     depth, image_size,
                 )
                 n_valid = loc["valid"].sum()
-                # Over all valid patches of the batch; the mask (not boolean indexing) keeps shapes
-                # static: no host sync, and < 2 valid patches give 0.
+                # the mask (not boolean indexing) keeps shapes static: no host sync
                 E = loc["point"].shape[-1]
                 if c.local_negatives == "sample":  # (B, G, E): each sample's patches against each other
                     out["loss_local"] = self._nce(loc["point"], loc["image"], 2, loc["valid"])
@@ -588,11 +517,6 @@ class CLARPretrainer(nn.Module):
         return TensorDict(out, batch_size=[])
 
 
-# --------------------------------------------------------------------------------------------------
-# Building from a config dict (Hydra)
-# --------------------------------------------------------------------------------------------------
-
-
 def build_pretrainer(
     cfg: Mapping[str, Any],
     task_descriptions: Sequence[Sequence[str]] | None = None,
@@ -604,8 +528,7 @@ def build_pretrainer(
         image_teacher: {kind: scratch, global_dim: 256}     # teachers.build_image_teacher
         text_teacher: {kind: minilm}                        # teachers.build_text_teacher ("none": no L_PT)
 
-    With ``task_descriptions`` (one list of strings per task id) the text teacher encodes them
-    once into the pre-trainer's task table (``set_task_text_features``).
+    ``task_descriptions`` (one list of strings per task id): encoded once into the task table.
     """
     cfg = _to_plain(cfg)
     encoder = dict(cfg.get("encoder") or {})

@@ -1,9 +1,5 @@
-"""clar_rl.ops: pure tensor functions (camera maths, depth views to clouds, FPS, KNN, Chamfer, feature sampling,
-cloud augmentations).
-
-No TorchRL and no MuJoCo here: every function takes and returns torch tensors, keeps their device,
-and is tested against brute-force references (``tests/test_ops_*.py``).
-"""
+"""clar_rl.ops: pure tensor functions (camera maths, depth views to clouds, FPS, KNN, Chamfer,
+feature sampling, cloud augmentations); no TorchRL, no MuJoCo."""
 
 from clar_rl.ops._augment import CloudAugment, cutout, point_dropout, rigid_jitter
 from clar_rl.ops._camera import (

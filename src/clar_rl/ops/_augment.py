@@ -1,12 +1,8 @@
 """Cloud augmentations for camera robustness (pure torch): small rigid jitter, point dropout, cut-outs.
 
-Clouds are fixed-size ``(B, N, C)`` rows (``C >= 3``: xyz world metres first, then any features such
-as rgb, which move with their point). Dropout and cut-outs keep ``N``: a removed point is replaced by
-a copy of a kept point of the same row, drawn uniformly, the same way a cloud with fewer distinct
-points than ``N`` repeats points (``docs/CONTRACTS.md``), so an augmented cloud is a valid input of
-every encoder. Every function takes an optional ``torch.Generator`` (on the clouds' device) and is
-deterministic given it. :class:`CloudAugment` chains the three with one set of settings: behaviour
-cloning applies it to every training batch (``BCConfig.augment``).
+Clouds are ``(B, N, C)`` (xyz world metres first, then features that move with their point).
+Dropout and cut-outs keep ``N``: a removed point becomes a copy of a kept point of its row, as a
+cloud with fewer distinct points than ``N`` repeats points. Deterministic given ``generator``.
 """
 
 from __future__ import annotations
@@ -34,14 +30,8 @@ def _rand(shape, points: Tensor, generator: torch.Generator | None) -> Tensor:
 
 
 def refill(points: Tensor, keep: Tensor, generator: torch.Generator | None = None) -> Tensor:
-    """Replace the points where ``keep`` is False by copies of kept points of the same row.
-
-    Args:
-        points: (B, N, C). keep: (B, N) bool, at least one True per row.
-
-    Returns:
-        (B, N, C): kept points in place, each other one a uniformly drawn kept point of its row.
-    """
+    """Replace the points (B, N, C) where ``keep`` (B, N) is False by uniformly drawn kept points of
+    the same row (at least one per row)."""
     _check(points)
     if keep.shape != points.shape[:2] or keep.dtype != torch.bool:
         raise ValueError(f"keep must be a (B, N) bool mask, got {tuple(keep.shape)} {keep.dtype}")
@@ -73,18 +63,9 @@ def rigid_jitter(
     max_translation: float = 0.01,
     generator: torch.Generator | None = None,
 ) -> Tensor:
-    """One small random rigid motion per cloud, about the cloud's centroid.
-
-    The rotation has a uniformly random axis and an angle uniform in ``[0, max_rotation_deg]``; the
-    translation is uniform in the cube ``[-max_translation, max_translation]^3`` (metres). Features
-    after xyz are unchanged.
-
-    Args:
-        points: (B, N, C) xyz world metres first.
-
-    Returns:
-        (B, N, C), same dtype and device.
-    """
+    """One small random rigid motion per cloud (B, N, C) about its centroid: a uniformly random axis,
+    an angle uniform in ``[0, max_rotation_deg]``, a translation uniform in ``[-max_translation,
+    max_translation]^3`` metres. Features after xyz are unchanged."""
     _check(points)
     if max_rotation_deg < 0 or max_translation < 0:
         raise ValueError(f"max_rotation_deg and max_translation must be >= 0, got {max_rotation_deg}, {max_translation}")
@@ -101,14 +82,8 @@ def rigid_jitter(
 
 
 def point_dropout(points: Tensor, ratio: float = 0.1, *, generator: torch.Generator | None = None) -> Tensor:
-    """Drop ``round(ratio * N)`` random points of each cloud (at most ``N - 1``), refilled by :func:`refill`.
-
-    Args:
-        points: (B, N, C). ratio: in [0, 1).
-
-    Returns:
-        (B, N, C) whose points are all points of the input row.
-    """
+    """Drop ``round(ratio * N)`` random points of each cloud (at most ``N - 1``, ``ratio`` in [0, 1)),
+    refilled by :func:`refill`."""
     _check(points)
     if not 0.0 <= ratio < 1.0:
         raise ValueError(f"ratio must be in [0, 1), got {ratio}")
@@ -129,18 +104,9 @@ def cutout(
     min_keep: float = 0.5,
     generator: torch.Generator | None = None,
 ) -> Tensor:
-    """Occlusion-like holes: remove every point within ``radius`` of ``num_regions`` centres per cloud.
-
-    Centres are points of the cloud drawn uniformly (a hole is where there is surface). A row that
-    would keep fewer than ``ceil(min_keep * N)`` points is left whole (a cut-out must not erase
-    the scene). Removed points are refilled by :func:`refill`.
-
-    Args:
-        points: (B, N, C). num_regions: >= 0. radius: metres, >= 0. min_keep: in (0, 1].
-
-    Returns:
-        (B, N, C).
-    """
+    """Occlusion-like holes: remove every point within ``radius`` metres of ``num_regions`` centres
+    per cloud, drawn among its points, refilled by :func:`refill`. A row that would keep fewer than
+    ``ceil(min_keep * N)`` points is left whole."""
     _check(points)
     if num_regions < 0 or radius < 0 or not 0.0 < min_keep <= 1.0:
         raise ValueError(f"need num_regions >= 0, radius >= 0, min_keep in (0, 1]; got {num_regions}, {radius}, {min_keep}")
@@ -160,18 +126,10 @@ def cutout(
 
 @dataclass(frozen=True)
 class CloudAugment:
-    """Training-time augmentation of clouds: :func:`rigid_jitter`, then :func:`point_dropout`, then
-    :func:`cutout`, each skipped when its setting is zero. All zero (the default): off, and calling
-    it returns the clouds themselves (no copy, no random draw).
-
-    Attributes:
-        jitter_rot_deg: largest rotation of a cloud about its centroid (degrees, >= 0).
-        jitter_trans_m: largest translation per axis (metres, >= 0).
-        dropout: fraction of each cloud's points dropped and refilled, in [0, 1).
-        cutout_regions: occlusion-like holes per cloud (>= 0).
-        cutout_radius_m: radius of each hole (metres, > 0 when ``cutout_regions`` > 0).
-        cutout_min_keep: a cloud that would keep less than this fraction is left whole, in (0, 1].
-    """
+    """:func:`rigid_jitter` (``jitter_rot_deg`` degrees, ``jitter_trans_m`` metres), then
+    :func:`point_dropout` (``dropout``), then :func:`cutout` (``cutout_regions``, ``cutout_radius_m``
+    metres, ``cutout_min_keep``), each skipped when zero. All zero (the default): the clouds
+    themselves are returned (no copy, no random draw)."""
 
     jitter_rot_deg: float = 0.0
     jitter_trans_m: float = 0.0

@@ -7,8 +7,7 @@ Conventions (see ``docs/CONTRACTS.md``):
 * Depth = metric distance along the camera axis (positive in front), 0 = miss.
 * Extrinsics are camera-to-world 4x4 matrices: ``p_world = R @ p_cam + t``.
 
-All functions accept arbitrary leading batch dimensions ``(...)`` that broadcast against each
-other, and return tensors on the device of their inputs in the promoted dtype of their inputs.
+Leading batch dimensions ``(...)`` broadcast; outputs keep the inputs' device and promoted dtype.
 """
 
 from __future__ import annotations
@@ -21,8 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-# Points closer to the camera plane than this (metres) are projected with this depth instead, so
-# that uv stays finite; callers mask them through the returned depth.
+# nearer points (metres) are projected at this depth so that uv stays finite
 _MIN_PROJECTION_DEPTH = 1e-6
 
 
@@ -34,20 +32,11 @@ def fovy_intrinsics(
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> Tensor:
-    """Pinhole intrinsics of a MuJoCo camera from its vertical field of view.
-
-    Args:
-        fovy_deg: vertical field of view in degrees, float or tensor of shape (...,).
-        height, width: image size in pixels.
-        device: output device; defaults to the device of ``fovy_deg`` if it is a tensor, else CPU.
-        dtype: output dtype (default float32).
-
-    Returns:
-        K: (..., 3, 3) with fx = fy = (H/2) / tan(fovy/2), cx = W/2, cy = H/2 (pixels).
-    """
+    """Pinhole intrinsics of a MuJoCo camera: ``fovy_deg`` (...,) degrees, image size in pixels ->
+    K (..., 3, 3) with fx = fy = (H/2) / tan(fovy/2), cx = W/2, cy = H/2 (device: ``fovy_deg``'s)."""
     if device is None and isinstance(fovy_deg, Tensor):
         device = fovy_deg.device
-    # f is computed in float64 and rounded once, so float32 K matches MuJoCo's own float64 maths.
+    # f in float64, rounded once: float32 K matches MuJoCo's own float64 maths
     fovy = torch.as_tensor(fovy_deg, device=device).to(torch.float64)
     f = ((height / 2.0) / torch.tan(fovy * (math.pi / 360.0))).to(dtype)
     K = torch.zeros(*fovy.shape, 3, 3, device=device, dtype=dtype)
@@ -60,16 +49,8 @@ def fovy_intrinsics(
 
 
 def camera_extrinsics(cam_xpos: Tensor, cam_xmat: Tensor) -> Tensor:
-    """Camera-to-world transform from MuJoCo's ``cam_xpos`` and ``cam_xmat``.
-
-    Args:
-        cam_xpos: (..., 3) camera position, world metres.
-        cam_xmat: (..., 3, 3) or (..., 9) row-major rotation camera-to-world (its columns are the
-            camera's x, y, z axes in world coordinates, as MuJoCo stores them).
-
-    Returns:
-        T: (..., 4, 4) camera-to-world, ``p_world = T[:3, :3] @ p_cam + T[:3, 3]``.
-    """
+    """Camera-to-world (..., 4, 4) from MuJoCo's ``cam_xpos`` (..., 3) world metres and ``cam_xmat``
+    (..., 3, 3) or (..., 9) row-major (columns: the camera's axes in world coordinates)."""
     if cam_xmat.shape[-1] == 9:
         cam_xmat = cam_xmat.reshape(*cam_xmat.shape[:-1], 3, 3)
     if cam_xmat.shape[-2:] != (3, 3):
@@ -86,48 +67,24 @@ def camera_extrinsics(cam_xpos: Tensor, cam_xmat: Tensor) -> Tensor:
 
 
 def camera_to_world(points_cam: Tensor, extrinsics: Tensor) -> Tensor:
-    """Camera-frame points to world frame.
-
-    Args:
-        points_cam: (..., N, 3) camera frame metres (-z forward, +x right, +y up).
-        extrinsics: (..., 4, 4) camera-to-world.
-
-    Returns:
-        (..., N, 3) world metres.
-    """
+    """Camera-frame points (..., N, 3) metres -> world (..., N, 3); extrinsics (..., 4, 4) camera-to-world."""
     R = extrinsics[..., :3, :3]
     t = extrinsics[..., :3, 3]
-    # p @ R^T == (R @ p^T)^T, done as one batched matmul over the N points.
     return points_cam @ R.transpose(-1, -2) + t.unsqueeze(-2)
 
 
 def world_to_camera(points: Tensor, extrinsics: Tensor) -> Tensor:
-    """World points to the camera frame without a matrix inverse.
-
-    The rotation block of a camera-to-world transform is orthonormal, so its inverse is its
-    transpose: ``p_cam = R^T (p_world - t)``. (A non-rigid 4x4 would need a true inverse.)
-
-    Args:
-        points: (..., N, 3) world metres.
-        extrinsics: (..., 4, 4) camera-to-world.
-
-    Returns:
-        (..., N, 3) camera frame metres (-z forward, +x right, +y up).
-    """
+    """World points (..., N, 3) -> camera frame (..., N, 3) metres: ``p_cam = R^T (p_world - t)``
+    (the rotation of a rigid camera-to-world (..., 4, 4) is orthonormal)."""
     R = extrinsics[..., :3, :3]
     t = extrinsics[..., :3, 3]
-    # (p - t) @ R == (R^T (p - t)^T)^T
     return (points - t.unsqueeze(-2)) @ R
 
 
 def pixel_centers(
     height: int, width: int, *, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
 ) -> tuple[Tensor, Tensor]:
-    """Pixel-centre coordinates of an image, flattened row-major.
-
-    Returns:
-        u, v: each (H*W,) pixels; pixel (i, j) -> (j + 0.5, i + 0.5), index i * W + j.
-    """
+    """Pixel centres, flattened row-major: u, v each (H*W,); pixel (i, j) -> (j + 0.5, i + 0.5)."""
     v, u = torch.meshgrid(
         torch.arange(height, device=device, dtype=dtype) + 0.5,
         torch.arange(width, device=device, dtype=dtype) + 0.5,
@@ -137,13 +94,9 @@ def pixel_centers(
 
 
 def check_camera_inputs(depth: Tensor | None, intrinsics: Tensor, extrinsics: Tensor) -> None:
-    """Reject inputs that would give silently wrong points.
-
-    * ``depth`` must be floating-point metres: an integer depth image is almost always in sensor
-      units (millimetres for most RGB-D cameras) and would be read as metres.
-    * ``intrinsics`` must be (..., 3, 3) pinhole K, ``extrinsics`` (..., 4, 4) camera-to-world: a
-      4x4 or 3x4 "intrinsics" is a projection matrix whose entries do not sit where K's do.
-    """
+    """Reject inputs that would give silently wrong points: ``TypeError`` for an integer depth
+    (sensor units, not metres), ``ValueError`` unless intrinsics are (..., 3, 3) and extrinsics
+    (..., 4, 4) (a projection matrix's entries do not sit where K's do)."""
     if depth is not None and not torch.is_floating_point(depth):
         raise TypeError(
             f"depth must be floating-point metres along the camera axis, got dtype {depth.dtype}; an "
@@ -166,24 +119,19 @@ def depth_to_points(
     *,
     max_depth: float | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Back-project a depth image to world-frame points.
-
-    Camera point of pixel (u, v) with depth d: x = (u - cx) d / fx, y = -(v - cy) d / fy, z = -d.
-    Skew in the intrinsics (K[0, 1]) is ignored: MuJoCo cameras have none.
+    """Back-project a depth image to world-frame points: x = (u - cx) d / fx, y = -(v - cy) d / fy,
+    z = -d in the camera frame (skew ignored: MuJoCo cameras have none).
 
     Args:
         depth: (..., H, W) metres along the camera axis, 0 = miss.
-        intrinsics: (..., 3, 3) pinhole K in pixels.
-        extrinsics: (..., 4, 4) camera-to-world.
+        intrinsics: (..., 3, 3) pinhole K in pixels; extrinsics: (..., 4, 4) camera-to-world.
         max_depth: optional far limit in metres; deeper pixels are invalid.
 
     Returns:
         points: (..., H*W, 3) world metres, row-major pixel order; invalid pixels are exactly 0.
         valid: (..., H*W) bool, True where depth is finite, > 0 (and <= max_depth).
 
-    Raises:
-        TypeError: integer depth (sensor units, not metres); ValueError: intrinsics not (..., 3, 3)
-        or extrinsics not (..., 4, 4) (see :func:`check_camera_inputs`).
+    Raises: as :func:`check_camera_inputs`.
     """
     check_camera_inputs(depth, intrinsics, extrinsics)
     H, W = depth.shape[-2:]
@@ -192,8 +140,7 @@ def depth_to_points(
     valid = torch.isfinite(d) & (d > 0)
     if max_depth is not None:
         valid &= d <= max_depth
-    # Zero the depth of invalid pixels before any arithmetic so that NaN/inf never reach the
-    # output or the gradient.
+    # zero invalid depths first: NaN/inf never reach the output or the gradient
     d = torch.where(valid, d, torch.zeros((), device=d.device, dtype=dtype))
     u, v = pixel_centers(H, W, device=depth.device, dtype=dtype)
     K = intrinsics.to(dtype)
@@ -212,17 +159,12 @@ def depth_to_points(
 
 
 def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tuple[Tensor, Tensor]:
-    """Project world points into a camera image.
-
-    Args:
-        points: (..., N, 3) world metres.
-        intrinsics: (..., 3, 3) pinhole K in pixels.
-        extrinsics: (..., 4, 4) camera-to-world.
+    """Project world points (..., N, 3) metres into a camera (intrinsics (..., 3, 3), extrinsics
+    (..., 4, 4) camera-to-world).
 
     Returns:
-        uv: (..., N, 2) pixels (u right, v down; pixel (i, j) centre at (j + 0.5, i + 0.5)).
-            For points with depth <= 1e-6 m (behind or on the camera plane) uv is computed with depth
-            1e-6 so that it stays finite; mask such points with ``depth > 0``.
+        uv: (..., N, 2) pixels (u right, v down; pixel centres at +0.5), finite also for points
+            behind the camera (mask those with ``depth > 0``).
         depth: (..., N) metres along the camera axis, positive in front of the camera.
     """
     check_camera_inputs(None, intrinsics, extrinsics)
@@ -238,24 +180,10 @@ def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tu
     return torch.stack((u, v), dim=-1), depth
 
 
-# ------------------------------------------------------------------------------------------------
-# Cameras from a pose: look-at and orbits about a target
-# ------------------------------------------------------------------------------------------------
-
-
 def look_at(eye: Tensor, target: Tensor, up: Sequence[float] = (0.0, 0.0, 1.0)) -> Tensor:
-    """World-from-camera rotation of cameras at ``eye`` looking at ``target`` (MuJoCo convention).
-
-    Args:
-        eye: (..., 3) camera positions, world metres.
-        target: (..., 3) look-at points, world metres.
-        up: world direction that appears "up" in the image (default +z).
-
-    Returns:
-        xmat: (..., 3, 3) whose columns are the camera's x (right), y (up) and z (backward: the
-        camera looks along -z) axes in world coordinates, i.e. MuJoCo's ``cam_xmat``. Proper
-        rotation (det +1). Raises ValueError where the view direction is parallel to ``up``.
-    """
+    """World-from-camera rotation (MuJoCo's ``cam_xmat``, (..., 3, 3), det +1) of cameras at ``eye``
+    (..., 3) looking at ``target`` (..., 3), world metres, with world ``up`` up in the image.
+    Raises ValueError where the view direction is parallel to ``up``."""
     eye, target = torch.broadcast_tensors(eye, target)
     forward = target - eye
     forward = forward / forward.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -275,10 +203,9 @@ class CameraOffset:
     """A camera moved about a target relative to a base camera (all zero / one: the base camera).
 
     Attributes:
-        azimuth_deg: rotation of the camera about the vertical axis through the target (degrees,
-            counter-clockwise seen from above).
-        elevation_deg: change of the camera's elevation angle above the target's horizontal plane
-            (degrees; the result must stay strictly inside (-90, 90)).
+        azimuth_deg: rotation about the vertical axis through the target (degrees, counter-clockwise
+            seen from above).
+        elevation_deg: change of the elevation angle (degrees; the result inside (-90, 90)).
         distance_scale: camera-target distance as a multiple of the base camera's (> 0).
         fovy_deg: change of the vertical field of view (degrees; the result in (0, 180)).
     """
@@ -304,10 +231,8 @@ class CameraOffset:
 
 
 def spherical_about(eye: Tensor, target: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Azimuth, elevation (radians) and distance (metres) of ``eye`` (..., 3) about ``target`` (..., 3).
-
-    ``eye = target + r (cos el cos az, cos el sin az, sin el)``; each output is (...,).
-    """
+    """Azimuth, elevation (radians) and distance (metres), each (...,), of ``eye`` (..., 3) about
+    ``target``: ``eye = target + r (cos el cos az, cos el sin az, sin el)``."""
     d = eye - target
     r = d.norm(dim=-1)
     az = torch.atan2(d[..., 1], d[..., 0])
@@ -323,19 +248,8 @@ def orbit_poses(
     elevation_deg: Tensor,
     distance_scale: Tensor,
 ) -> tuple[Tensor, Tensor]:
-    """Cameras moved about ``target`` from a base camera, many at once (the maths of :func:`orbit_camera`).
-
-    Args:
-        base_xpos: (3,) base camera position, world metres. base_xmat: (3, 3) or (9,) its rotation.
-        target: (3,) orbit centre, world metres.
-        azimuth_deg, elevation_deg, distance_scale: (...,) offsets (as :class:`CameraOffset`'s fields).
-
-    Returns:
-        xpos (..., 3), xmat (..., 3, 3) in the promoted dtype of the inputs.
-
-    Raises:
-        ValueError: a moved elevation leaves (-90, 90) (the view would turn over the pole).
-    """
+    """:func:`orbit_camera` for many offsets (...,) at once (as :class:`CameraOffset`'s fields) ->
+    xpos (..., 3), xmat (..., 3, 3). Raises ValueError where a moved elevation leaves (-90, 90)."""
     base_xmat = base_xmat.reshape(3, 3)
     dtype = torch.promote_types(torch.promote_types(base_xpos.dtype, base_xmat.dtype), target.dtype)
     base_xpos, base_xmat, target = base_xpos.to(dtype), base_xmat.to(dtype), target.to(dtype)
@@ -369,28 +283,13 @@ def orbit_camera(
     offset: CameraOffset,
     base_fovy: float,
 ) -> tuple[Tensor, Tensor, float]:
-    """A camera moved by ``offset`` about ``target`` from a base camera, as MuJoCo poses.
+    """A camera moved by ``offset`` about ``target`` (3,) world metres from a base camera (``xpos``
+    (3,), ``xmat`` (3, 3) or (9,), fovy degrees), as MuJoCo poses.
 
-    The base camera's spherical coordinates about ``target`` (:func:`spherical_about`) are shifted
-    by the offset and the eye rebuilt; its rotation is :func:`look_at` of the new eye and the target
-    times the base camera's rotation relative to its own look-at frame, so a base camera that does
-    not aim exactly at the target, or has a roll, keeps that relative orientation, and the zero
-    offset returns the base pose itself (to rounding). Many offsets at once: :func:`orbit_poses`.
-
-    Args:
-        base_xpos: (3,) base camera position, world metres (MuJoCo ``cam_xpos``).
-        base_xmat: (3, 3) or (9,) base world-from-camera rotation (``cam_xmat``).
-        target: (3,) the orbit centre, world metres (e.g. the workspace centre).
-        offset: the move.
-        base_fovy: the base camera's vertical field of view, degrees.
-
-    Returns:
-        xpos (3,), xmat (3, 3) in the inputs' promoted dtype (compute in float64 for 1e-6 poses),
-        fovy (degrees).
-
-    Raises:
-        ValueError: the moved elevation leaves (-90, 90) (the view would turn over the pole), or
-        the fovy leaves (0, 180).
+    The base camera's spherical coordinates about the target are shifted and its rotation relative
+    to its own :func:`look_at` frame is kept (a roll or an off-target aim stays; the zero offset
+    gives the base pose). Returns xpos (3,), xmat (3, 3) in the inputs' promoted dtype, fovy
+    (degrees). Raises ValueError where the elevation leaves (-90, 90) or the fovy (0, 180).
     """
     fovy = float(base_fovy) + offset.fovy_deg
     xpos, xmat = orbit_poses(base_xpos, base_xmat, target, torch.tensor(float(offset.azimuth_deg)),
@@ -415,12 +314,9 @@ def _check_range(name: str, value, *, positive: bool = False) -> tuple[float, fl
 
 @dataclass(frozen=True)
 class CameraRandomization:
-    """Cameras orbited about a target by offsets drawn uniformly from ranges, per episode or per step.
-
-    The offsets are :class:`CameraOffset`'s (azimuth and elevation change in degrees, distance as a
-    multiple of the base camera's); the field of view is not drawn (a renderer draws one fovy per
-    camera for a whole batch). Every camera gets its own draw. Draws are a function of ``seed`` and
-    the episode's own seed only (:meth:`draw`), so they do not depend on which episodes ran together.
+    """Cameras orbited about a target by :class:`CameraOffset` offsets drawn uniformly from ranges,
+    per episode or per step, one draw per camera (no fovy: a renderer draws one per camera). Draws
+    depend on ``seed`` and the episode's seed only.
 
     Attributes:
         azimuth_deg, elevation_deg, distance_scale: ``(low, high)`` ranges (all zero / one: the base camera).
@@ -467,9 +363,7 @@ class CameraRandomization:
 
     def draw(self, episode_seed: int, steps: int, num_cameras: int) -> Tensor:
         """The offsets of one episode: ``(steps, num_cameras, 3)`` float64 columns (azimuth_deg,
-        elevation_deg, distance_scale), constant over the steps with ``per="episode"``.
-
-        A function of (``seed``, ``episode_seed``) only (its own generator)."""
+        elevation_deg, distance_scale), constant over the steps with ``per="episode"``."""
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + int(episode_seed))
         n = steps if self.per == "step" else 1
         u = torch.rand(n, num_cameras, 3, generator=g, dtype=torch.float64)

@@ -1,19 +1,8 @@
 """Calibrated depth views to one fixed-size world-frame point cloud (pure torch).
 
-The one implementation behind the point-cloud transforms (``DepthToPointCloud`` ->
-``FusePointClouds`` -> ``CropWorkspace`` -> ``FarthestPointSample``), the pre-training data builder
-and the RH20T adapter, so an encoder pre-trained on the builder's clouds sees the same clouds in an
-agent. Stages, each usable alone::
-
-    back_project  per view: depth (*B, H, W) -> world points (*B, H*W, 3), valid, colours
-    fuse          concatenate the views (already in one world frame)
-    crop          keep the points inside a world box and above the table plane
-    sample        compact the valid points to the front, farthest point sample N of them
-
-and :func:`depth_to_cloud` runs them in that order. The transforms call the stages on the same
-tensors in the same order, so for the same images they give bit-identical clouds.
-
-Conventions: ``docs/CONTRACTS.md`` (metres, MuJoCo camera frame, pixel centres at +0.5).
+The one implementation behind the point-cloud transforms, the pre-training data builder and the
+RH20T adapter: ``back_project`` (per view) -> ``fuse`` -> ``crop`` -> ``sample`` (FPS), run in that
+order by :func:`depth_to_cloud` and by the transforms, so both give bit-identical clouds.
 """
 
 from __future__ import annotations
@@ -42,14 +31,8 @@ __all__ = [
 
 
 class Cloud(NamedTuple):
-    """A fixed-size cloud.
-
-    Attributes:
-        points: (*B, N, 3) float world metres (``(*B, N, 6)`` xyz + rgb when asked for as one tensor).
-        colors: (*B, N, 3) float32 rgb in [0, 1], or None without rgb.
-        num_valid: (*B,) int64 distinct points in the cloud, ``min(kept points, N)``; below N the
-            cloud repeats its points cyclically.
-    """
+    """A fixed-size cloud: points (*B, N, 3) world metres, colors (*B, N, 3) float32 rgb in [0, 1]
+    or None, num_valid (*B,) int64 distinct points (below N the cloud repeats them cyclically)."""
 
     points: Tensor
     colors: Tensor | None
@@ -80,18 +63,9 @@ def back_project(
     rgb: Tensor | None = None,
     max_depth: float | None = None,
 ) -> tuple[Tensor, Tensor, Tensor | None]:
-    """One view's world-frame points (``clar_rl.ops._camera.depth_to_points``) and colours.
-
-    Args:
-        depth: (*B, H, W) float metres along the camera axis, 0 = miss.
-        intrinsics: (*B, 3, 3) pinhole K in pixels; extrinsics: (*B, 4, 4) camera-to-world.
-        rgb: optional (*B, H, W, 3) uint8.
-        max_depth: optional far limit, metres.
-
-    Returns:
-        points (*B, H*W, 3) world metres (0 where invalid), valid (*B, H*W) bool, colors
-        (*B, H*W, 3) float32 in [0, 1] or None.
-    """
+    """One view's world-frame points (:func:`~clar_rl.ops.depth_to_points`) and colours (``rgb``
+    (*B, H, W, 3) uint8) -> points (*B, H*W, 3) world metres (0 where invalid), valid (*B, H*W)
+    bool, colors (*B, H*W, 3) float32 in [0, 1] or None."""
     check_camera_inputs(depth, intrinsics, extrinsics)
     batch, (h, w) = depth.shape[:-2], depth.shape[-2:]
     if intrinsics.shape[:-2] != batch or extrinsics.shape[:-2] != batch:
@@ -113,15 +87,8 @@ def back_project(
 def fuse(
     points: Sequence[Tensor], valid: Sequence[Tensor], colors: Sequence[Tensor] | None = None
 ) -> tuple[Tensor, Tensor]:
-    """Concatenate views already in one world frame.
-
-    Args:
-        points: per view (*B, M_v, 3); valid: per view (*B, M_v) bool; colors: optional per view
-            (*B, M_v, 3), appended to each point as channels 3:6.
-
-    Returns:
-        points (*B, M, 3|6) with M = sum M_v, valid (*B, M); invalid points stay in place.
-    """
+    """Concatenate views already in one world frame: per view points (*B, M_v, 3), valid (*B, M_v),
+    optional colors (*B, M_v, 3) (channels 3:6) -> points (*B, M, 3|6), valid (*B, M)."""
     if colors is not None:
         points = [torch.cat([p, c], dim=-1) for p, c in zip(points, colors, strict=True)]
     return torch.cat(list(points), dim=-2), torch.cat(list(valid), dim=-1)
@@ -151,19 +118,10 @@ def crop(
     table_z: float | None = None,
     cameras: object = None,
 ) -> Tensor:
-    """``valid & low <= xyz <= high & z > table_z`` (each bound optional).
+    """``valid & low <= xyz <= high & z > table_z`` (each bound optional) of points (*B, M, C>=3)
+    world metres -> valid (*B, M). ``cameras``: named in the error only (a callable is called then).
 
-    Args:
-        points: (*B, M, C>=3) world metres; valid: (*B, M) bool.
-        low, high: (3,) box corners, world metres; table_z: points with ``z <= table_z`` are removed.
-        cameras: named in the error message only (a zero-argument callable is called only then).
-
-    Returns:
-        valid (*B, M) bool.
-
-    Raises:
-        ValueError: a batch row keeps no point (names the rows, the box and ``cameras``), rather
-        than an empty cloud going on; or ``low >= high`` on some axis.
+    Raises ValueError where a batch row keeps no point, or ``low >= high`` on some axis.
     """
     lo, hi = check_box(low, high)
     xyz = points[..., :3]
@@ -188,19 +146,9 @@ def crop(
 
 
 def compact_valid(points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
-    """Move each row's valid points to the front, keeping their order, and drop the columns past the
-    largest valid count.
-
-    A cropped camera cloud is mostly invalid (misses, table, outside the box); FPS cost grows with
-    the number of columns, so this pays for itself. The stable order keeps FPS's start point (first
-    valid point) and its lowest-index tie rule, so the sampled points are the same as without it.
-
-    Args:
-        points: (B, M, C); valid: (B, M) bool.
-    Returns:
-        points (B, M', C), valid (B, M') with M' = max_b valid[b].sum() (unchanged when that is at
-        least 3/4 of M).
-    """
+    """Move each row's valid points (B, M) to the front, keeping their order, and drop the columns
+    past the largest valid count M' (unchanged when M' >= 3/4 M): FPS gets cheaper, and the stable
+    order keeps its start point and tie rule, so it samples the same points."""
     m_keep = int(valid.sum(-1).max())
     if m_keep >= points.shape[1] * 0.75:
         return points, valid
@@ -210,18 +158,8 @@ def compact_valid(points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def sample(points: Tensor, valid: Tensor | None, num_points: int, *, backend: str = "auto") -> tuple[Tensor, Tensor]:
-    """A fixed-size cloud by farthest point sampling of the valid points (``clar_rl.ops._fps``).
-
-    Start: the first valid point; fewer valid points than ``num_points``: the distinct picks, then
-    repeated cyclically.
-
-    Args:
-        points: (*B, M, C) (C = 3 xyz, or more channels carried along); valid: (*B, M) bool or None
-            (every finite point).
-
-    Returns:
-        points (*B, N, C), num_valid (*B,) int64 = ``min(valid points, N)``, the distinct points.
-    """
+    """Farthest point sample ``num_points`` of the valid points (*B, M) (None: every finite point)
+    of ``points`` (*B, M, C) -> points (*B, N, C), num_valid (*B,) int64 = ``min(valid points, N)``."""
     n = num_points  # checked where it entered (CloudSpec, a config); FPS refuses a non-count
     batch, (m, c) = points.shape[:-2], points.shape[-2:]
     flat = points.reshape(-1, m, c)
@@ -248,25 +186,16 @@ def depth_to_cloud(
     backend: str = "auto",
     cameras: object = None,
 ) -> Cloud:
-    """One fixed-size world-frame cloud per sample from all of its views.
-
-    Back-projects each view, fuses the views, crops to ``low <= xyz <= high`` and ``z > table_z``
-    (each bound optional; per-task boxes: :func:`clar_rl.envs._tasks.workspace_for_task`) and
-    samples ``num_points`` by FPS. Exactly the transform chain's steps.
+    """One fixed-size world-frame :class:`Cloud` per sample from all of its views, by the transform
+    chain's steps.
 
     Args:
         depth: (*B, V, H, W) float metres along the camera axis, 0 = miss.
-        intrinsics: (*B, V, 3, 3) pinhole K in pixels (centres at +0.5).
-        extrinsics: (*B, V, 4, 4) camera-to-world (MuJoCo camera frame).
+        intrinsics: (*B, V, 3, 3) pinhole K in pixels; extrinsics: (*B, V, 4, 4) camera-to-world.
         num_points: N, a positive int.
         rgb: optional (*B, V, H, W, 3) uint8: the cloud's colours.
-        max_depth: optional far limit, metres.
-        backend: FPS backend (``clar_rl.ops._fps``).
+        low, high, table_z: the crop (each optional); max_depth: far limit, metres.
         cameras: view names, used in error messages only.
-
-    Returns:
-        :class:`Cloud`: points (*B, N, 3) world metres, colors (*B, N, 3) float32 in [0, 1] or
-        None, num_valid (*B,) int64.
     """
     n = num_points
     if depth.dim() < 3:

@@ -11,20 +11,10 @@ Contract (``docs/CONTRACTS.md``):
 * Invalid points (``valid=False`` or a non-finite coordinate) are never picked.
 * A row without any valid point raises ``ValueError`` naming the rows.
 
-Backends:
-
-* ``"torch"``: batched iterative FPS in pure torch (CPU and CUDA); the reference.
-* ``"fpsample"``: the ``fpsample`` package (CPU, vanilla FPS in float32, one row at a time,
-  single-threaded), made to return the reference's indices (see ``fps_fpsample``). Raw fpsample
-  differs: its vanilla FPS breaks exact distance ties towards the highest index (about 1 row in 16
-  of 16k-point float32 clouds has such a tie) and can re-pick a picked duplicate point. Its
-  bucket/QuickFPS variants are not used: in fpsample 1.0.2 they build the KD-tree by reordering
-  the points in place and then read ``start_idx`` in the reordered array, so they start from an
-  unrelated point (the rest of their sequence is exact FPS from that point).
-* ``"triton"``: one Triton program per cloud (CUDA only, optional; see ``fps_triton.py``).
-* ``"auto"``: the fastest backend that gives the reference's indices: ``"triton"`` on CUDA when
-  importable, else ``"torch"``; on CPU ``"fpsample"`` for float32 input when installed, else
-  ``"torch"`` (see ``_auto_backend`` for the measurements behind this).
+Backends, all returning the reference's indices: ``"torch"`` (the reference, CPU and CUDA),
+``"fpsample"`` (the ``fpsample`` package, CPU; its bucket/QuickFPS variants start from the wrong
+point in 1.0.2 and are not used), ``"triton"`` (CUDA, ``fps_triton.py``), ``"warp"`` (CPU,
+``fps_warp.py``) and ``"auto"`` (:func:`_auto_backend`).
 """
 
 from __future__ import annotations
@@ -52,20 +42,10 @@ def farthest_point_sample(
     valid: Tensor | None = None,
     backend: Backend = "auto",
 ) -> Tensor:
-    """Indices of a farthest point sample of each cloud.
+    """Indices (..., N) int64 of a farthest point sample of each cloud ``points`` (..., M, C >= 3,
+    xyz metres first); ``valid`` (..., M) bool: False (or non-finite) points are never picked.
 
-    Args:
-        points: (..., M, C) with C >= 3; the first 3 channels are positions (metres).
-        num_samples: N >= 1, number of indices per cloud.
-        valid: optional (..., M) bool; False points are never picked. Points with a non-finite
-            coordinate are treated as invalid too.
-        backend: "auto", "torch", "fpsample" (CPU only) or "triton" (CUDA only).
-
-    Returns:
-        idx: (..., N) int64 on the device of ``points``.
-
-    Raises:
-        ValueError: a row has no valid point (the message names the rows), or bad shapes/backend.
+    Raises ValueError where a row has no valid point (naming the rows), or on bad shapes / backend.
     """
     xyz, valid, lead = _flatten_inputs(points, valid, num_samples)
     n_valid = valid.sum(-1)
@@ -80,18 +60,8 @@ def farthest_point_sample(
 
 
 def pad_cyclic(picks: Tensor, n_valid: Tensor, num_samples: int) -> Tensor:
-    """Apply the padding rule ``idx[k] = picks[k mod n_valid]``.
-
-    Args:
-        picks: (B, S) int64, the first min(S, n_valid) columns of each row are its distinct picks.
-        n_valid: (B,) int64 >= 1, valid points per row.
-        num_samples: N, output length.
-
-    Returns:
-        (B, N) int64.
-    """
+    """The padding rule ``idx[k] = picks[k mod n_valid]``: picks (B, S), n_valid (B,) -> (B, N) int64."""
     k = torch.arange(num_samples, device=picks.device)
-    # For n_valid >= N this is k itself; S >= min(N, n_valid) keeps every gathered column in range.
     cols = k.unsqueeze(0) % n_valid.unsqueeze(1)
     return picks.gather(1, cols)
 
@@ -111,7 +81,6 @@ def _flatten_inputs(points: Tensor, valid: Tensor | None, num_samples: int) -> t
     lead, M = points.shape[:-2], points.shape[-2]
     xyz = points[..., :3].reshape(-1, M, 3)
     if xyz.dtype in (torch.float16, torch.bfloat16):
-        # Half precision squared distances lose too much: compare in float32.
         xyz = xyz.float()
     finite = torch.isfinite(xyz).all(-1)
     if valid is None:
@@ -120,8 +89,7 @@ def _flatten_inputs(points: Tensor, valid: Tensor | None, num_samples: int) -> t
         if valid.shape != points.shape[:-1]:
             raise ValueError(f"valid must be {tuple(points.shape[:-1])}, got {tuple(valid.shape)}")
         valid = valid.reshape(-1, M).to(torch.bool) & finite
-    # Zero invalid coordinates: a NaN would survive torch.minimum against the -inf sentinel and
-    # then win argmax.
+    # zero invalid coordinates: a NaN would survive torch.minimum against -inf and win argmax
     xyz = torch.where(valid.unsqueeze(-1), xyz, torch.zeros((), device=xyz.device, dtype=xyz.dtype))
     return xyz, valid, lead
 
@@ -153,21 +121,12 @@ def _resolve_backend(backend: str, xyz: Tensor) -> str:
 
 
 def _auto_backend(xyz: Tensor) -> str:
-    """The fastest backend that returns the reference's indices for this input.
-
-    CUDA: "triton" when importable (one kernel launch per batch instead of one launch per pick:
-    many times the torch backend), else "torch".
-    CPU: "fpsample" for float32 input when installed, else "warp" (the same arithmetic, compiled).
-    fpsample runs on one core and is faster per core than batched torch at every shape; torch's
-    dozen parallel ops per pick slow down sharply whenever another process holds a core, which
-    fpsample does not (bench/fps.py; figures in bench/results/code_comment_figures.md). fpsample
-    computes in float32, so float64 input always uses "torch".
-    """
+    """The fastest backend that returns the reference's indices: on CUDA "triton" when importable
+    (one launch per batch, not per pick), else "torch"; on CPU for float32 "fpsample" when installed
+    (faster per core than batched torch, bench/fps.py), else "warp"; "torch" otherwise."""
     if xyz.device.type == "cuda":
         return "triton" if triton_available() else "torch"
     if xyz.device.type == "cpu" and xyz.dtype == torch.float32:
-        # fpsample when installed (extra clar_rl[fps]); else the Warp kernel (same arithmetic,
-        # compiled, always installed with clar_rl): both exact, far from launch-bound for one cloud.
         return "fpsample" if fpsample_available() else "warp"
     return "torch"
 
@@ -188,24 +147,11 @@ def triton_available() -> bool:
     return fps_triton.AVAILABLE
 
 
-# ---------------------------------------------------------------------------------------------
-# torch backend (reference)
-
-
 def fps_torch(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
-    """Batched iterative FPS: the first ``n_steps`` picks of each row.
-
-    Args:
-        xyz: (B, M, 3) float positions.
-        n_steps: S >= 1 picks to make.
-        valid: (B, M) bool, every row with at least one True.
-
-    Returns:
-        (B, S) int64. Columns past a row's n_valid are arbitrary (picked points again).
-    """
+    """Batched iterative FPS: xyz (B, M, 3), valid (B, M) (a True per row) -> the first ``n_steps``
+    picks (B, S) int64 (columns past a row's n_valid are arbitrary)."""
     B, M, _ = xyz.shape
-    # Separate contiguous coordinate planes make every per-step op a dense (B, M) kernel instead
-    # of a strided reduction over a size-3 axis.
+    # contiguous coordinate planes: every per-step op is a dense (B, M) kernel
     x, y, z = (c.contiguous() for c in xyz.unbind(-1))
     dist = torch.full((B, M), float("inf"), device=xyz.device, dtype=xyz.dtype)
     dist.masked_fill_(~valid, _INVALID)
@@ -219,7 +165,7 @@ def fps_torch(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
             break
         _sq_dist_to(x, y, z, sel, d, tmp)
         torch.minimum(dist, d, out=dist)
-        # The picked point's own distance is 0; mark it so duplicates of it still win ties.
+        # mark the pick (its distance is 0) so that duplicates of it still win ties
         dist.scatter_(1, sel, _PICKED)
         sel = dist.argmax(1, keepdim=True)
     return out
@@ -237,25 +183,10 @@ def _sq_dist_to(x: Tensor, y: Tensor, z: Tensor, sel: Tensor, d: Tensor, tmp: Te
     d.add_(tmp)
 
 
-# ---------------------------------------------------------------------------------------------
-# fpsample backend (CPU)
-
-
 def fps_fpsample(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
-    """FPS of each row with ``fpsample.fps_sampling`` (vanilla, exact, float32), one row at a time.
-
-    Made to return the reference's indices for float32 input:
-
-    * only the row's valid points are passed, so invalid points cannot be picked;
-    * they are passed in REVERSED order with ``start_idx`` = last: fpsample breaks distance ties
-      towards the highest index, which after the reversal is the lowest original index, as
-      ``torch.argmax`` does; its per-point squared distances ((dx^2 + dy^2) + dz^2 in float32) are
-      bitwise those of ``fps_torch``;
-    * fpsample may re-pick an already picked point once only exact duplicates are left; such a row
-      (repeated indices among its distinct picks) is recomputed with ``fps_torch``.
-
-    Args / Returns: as ``fps_torch``.
-    """
+    """``fps_torch`` by ``fpsample.fps_sampling`` (float32, one row at a time): only the valid
+    points are passed, REVERSED with ``start_idx`` = last, since fpsample breaks ties towards the
+    highest index; a row where it re-picked a duplicate point is recomputed with ``fps_torch``."""
     fpsample = _import_fpsample()
     import numpy as np
 
@@ -309,7 +240,7 @@ def _fps_warp(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
     from clar_rl.ops.fps_warp import fps_warp
 
     if xyz.device.type != "cpu":
-        # one thread per cloud: right for a CPU, far too serial for a GPU (use "triton" there)
+        # one thread per cloud: far too serial for a GPU
         raise ValueError("FPS backend 'warp' runs on CPU tensors only; use 'triton' or 'torch' on CUDA")
     return fps_warp(xyz, n_steps, valid)
 

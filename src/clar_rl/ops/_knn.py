@@ -7,41 +7,21 @@ import math
 import torch
 from torch import Tensor
 
-# Upper bound on the (B, G_chunk, M) temporaries of one chunk, in elements (about 256 MB in float32
-# for the 3-channel difference): large clouds are processed in query chunks.
+# upper bound on the (B, G_chunk, M) temporaries of one query chunk, in elements
 _MAX_CHUNK_ELEMENTS = 1 << 24
 
 
 def pairwise_sq_dist(a: Tensor, b: Tensor) -> Tensor:
-    """Exact squared Euclidean distances by differences (not the |a|^2 + |b|^2 - 2ab expansion,
-    whose cancellation can reorder near neighbours).
-
-    Args:
-        a: (..., N, 3), b: (..., M, 3) same units (metres).
-
-    Returns:
-        (..., N, M) squared distances (metres^2).
-    """
+    """Exact squared distances (..., N, M) of a (..., N, 3) and b (..., M, 3), by differences (the
+    |a|^2 + |b|^2 - 2ab expansion's cancellation can reorder near neighbours)."""
     diff = a.unsqueeze(-2) - b.unsqueeze(-3)
     return diff.square().sum(-1)
 
 
 def knn_indices(query: Tensor, points: Tensor, k: int, *, valid: Tensor | None = None) -> Tensor:
-    """Indices of the k nearest points to each query, nearest first.
-
-    Args:
-        query: (..., G, 3) metres.
-        points: (..., M, 3) metres (leading dims broadcast with ``query``'s).
-        k: neighbours per query, 1 <= k <= number of valid points of every row.
-        valid: optional (..., M) bool; False points (and points with a non-finite coordinate) are
-            never chosen.
-
-    Returns:
-        idx: (..., G, k) int64 into the M axis; ties in distance are broken arbitrarily.
-
-    Raises:
-        ValueError: k < 1, or k larger than the valid points of some row.
-    """
+    """Indices (..., G, k) int64 into M of the k nearest ``points`` (..., M, 3) to each ``query``
+    (..., G, 3), nearest first (ties arbitrary); ``valid`` (..., M): False (or non-finite) points are
+    never chosen. Raises ValueError where k < 1 or k exceeds the valid points of a row."""
     M = points.shape[-2]
     if k < 1 or k > M:
         raise ValueError(f"k must be in [1, {M}], got {k}")
@@ -60,8 +40,7 @@ def knn_indices(query: Tensor, points: Tensor, k: int, *, valid: Tensor | None =
 
 
 def _knn_chunk(query: Tensor, points: Tensor, k: int, usable: Tensor) -> Tensor:
-    """KNN of a chunk of queries: (..., g, 3) -> (..., g, k)."""
+    """KNN of a chunk of queries (..., g, 3) -> (..., g, k)."""
     d2 = pairwise_sq_dist(query, points)
-    # +inf keeps unusable points (including NaN distances) behind every real distance.
     d2 = d2.masked_fill(~usable.unsqueeze(-2) | torch.isnan(d2), float("inf"))
     return d2.topk(k, dim=-1, largest=False, sorted=True).indices

@@ -10,15 +10,7 @@ from clar_rl.ops._knn import knn_indices
 
 
 def gather_points(points: Tensor, idx: Tensor) -> Tensor:
-    """Gather points along the point axis.
-
-    Args:
-        points: (B, N, C).
-        idx: (B, *S) int64 into N.
-
-    Returns:
-        (B, *S, C).
-    """
+    """points (B, N, C), idx (B, *S) int64 into N -> (B, *S, C)."""
     B, N, C = points.shape
     flat = idx.reshape(B, -1)
     out = points.gather(1, flat.unsqueeze(-1).expand(-1, -1, C))
@@ -33,16 +25,8 @@ def patch_indices(
     valid: Tensor | None = None,
     backend: Backend = "auto",
 ) -> tuple[Tensor, Tensor]:
-    """The weight-free half of patch grouping: FPS centres and their k nearest points, as indices.
-
-    Args:
-        points: (..., N, 3+) world metres (only xyz is read).
-        num_groups, group_size, valid, backend: as :func:`group_patches`.
-
-    Returns:
-        center_idx: (..., G) int64 into N (the FPS centres).
-        idx: (..., G, K) int64 into N (each centre's K nearest points, the centre itself first).
-    """
+    """The indices of :func:`group_patches` (only xyz read): center_idx (..., G) int64 into N, the FPS
+    centres, and idx (..., G, K) int64, each centre's K nearest points (the centre first)."""
     lead, N, C = points.shape[:-2], points.shape[-2], points.shape[-1]
     flat = points.reshape(-1, N, C)
     flat_valid = None if valid is None else valid.reshape(-1, N)
@@ -53,18 +37,8 @@ def patch_indices(
 
 
 def patches_from_indices(points: Tensor, center_idx: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
-    """Patches of ``points`` from :func:`patch_indices`' output (e.g. cached per frame): the same
-    tensors, bit for bit, as :func:`group_patches` on the same cloud.
-
-    Args:
-        points: (..., N, C) world metres (xyz first).
-        center_idx: (..., G) integer indices into N (any integer dtype).
-        idx: (..., G, K) integer indices into N.
-
-    Returns:
-        centers: (..., G, 3) world metres.
-        patches: (..., G, K, C), xyz relative to the patch centre (metres).
-    """
+    """Patches of ``points`` (..., N, C) from :func:`patch_indices`' output (any integer dtype): the
+    centers and patches of :func:`group_patches`, bit for bit."""
     lead, N, C = points.shape[:-2], points.shape[-2], points.shape[-1]
     G, K = idx.shape[-2], idx.shape[-1]
     flat = points.reshape(-1, N, C)
@@ -83,16 +57,8 @@ def group_patches(
     valid: Tensor | None = None,
     backend: Backend = "auto",
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Split each cloud into patches: FPS centres, their k nearest points, centre-relative
-    (:func:`patch_indices`, then :func:`patches_from_indices`).
-
-    Args:
-        points: (..., N, 3) world metres. (Extra channels (..., N, C>3) are grouped too; only the
-            first 3 are made centre-relative.)
-        num_groups: G, number of patches (FPS centres).
-        group_size: K, points per patch (KNN of each centre, the centre itself first).
-        valid: optional (..., N) bool; invalid points are neither centres nor patch members.
-        backend: FPS backend, see ``farthest_point_sample``.
+    """Split each cloud (..., N, C) world metres into ``num_groups`` patches: FPS centres and their
+    ``group_size`` nearest points (``valid`` (..., N): invalid points are neither).
 
     Returns:
         centers: (..., G, 3) world metres.

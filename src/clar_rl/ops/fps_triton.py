@@ -1,23 +1,9 @@
-"""Optional Triton FPS kernel: one program per cloud, all iterations inside the kernel.
+"""Optional Triton FPS kernel: one program per cloud, all iterations inside the kernel
+(``AVAILABLE`` is False without ``triton``). The points stay in registers (M <=
+``MAX_REGISTER_BLOCK``) or stream from a per-cloud scratch row.
 
-Imported lazily by ``clar_rl.ops._fps``; ``AVAILABLE`` is False when ``triton`` cannot be imported,
-and nothing else here is defined then.
-
-Why it is fast: the torch backend launches ~12 kernels per FPS step and streams every (B, M) plane
-through memory each time; here a cloud's coordinates and running min-distances stay in registers
-(M <= ``MAX_REGISTER_BLOCK``) or stream from a per-cloud scratch row (larger M, one chunk at a time),
-and the 1024 steps run without leaving the kernel.
-
-Why it is exact (bitwise the torch backend's indices for float32 and float64 input):
-
-* squared distances are formed as ((dx*dx) + dy*dy) + dz*dz with FMA contraction switched off
-  (``enable_fp_fusion=False``), exactly the rounding of torch's separate sub/mul/add kernels;
-* argmax breaks ties towards the lowest index (``tl.max(..., return_indices_tie_break_left=True)``,
-  and across chunks a later chunk must be strictly larger);
-* the same sentinels: invalid = -inf, picked = -1, unpicked valid >= 0.
-
-``TRITON_INTERPRET=1`` runs the kernels on CPU tensors (slowly), which is how it can be checked
-without a GPU.
+Bitwise the torch backend's indices: distances ((dx*dx) + dy*dy) + dz*dz without FMA contraction,
+ties to the lowest index, the same sentinels. ``TRITON_INTERPRET=1`` runs it on CPU tensors.
 """
 
 from __future__ import annotations
@@ -127,17 +113,8 @@ if AVAILABLE:
 
 
 def fps_triton(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
-    """FPS with the Triton kernels: the first ``n_steps`` picks of each row.
-
-    Args:
-        xyz: (B, M, 3) float32/float64 positions (CUDA, or CPU under TRITON_INTERPRET=1), invalid
-            points already zeroed.
-        n_steps: S >= 1 picks to make.
-        valid: (B, M) bool, every row with at least one True.
-
-    Returns:
-        (B, S) int64, same contract as ``clar_rl.ops._fps.fps_torch``.
-    """
+    """``clar_rl.ops._fps.fps_torch`` with the Triton kernels (xyz (B, M, 3) float32/float64, invalid
+    points zeroed, on CUDA or under TRITON_INTERPRET=1)."""
     if not AVAILABLE:
         raise ImportError("the Triton FPS backend needs the `triton` package")
     B, M, _ = xyz.shape
@@ -164,9 +141,8 @@ def fps_triton(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
 
 
 def _loop_bound(n: int):
-    """A runtime loop bound. Triton's interpreter wraps python ints into 1-element arrays, which
-    ``range`` cannot take under numpy >= 2.4; a numpy scalar is passed through unwrapped (and is
-    only ever used as a loop bound in the kernels)."""
+    """A runtime loop bound: a numpy scalar under the interpreter, which wraps python ints into
+    1-element arrays that ``range`` cannot take under numpy >= 2.4."""
     if interpreting():
         import numpy as np
 

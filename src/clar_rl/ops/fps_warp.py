@@ -1,10 +1,5 @@
-"""Farthest point sampling as one compiled Warp kernel: one thread per cloud.
-
-Same contract and the same float32 arithmetic as ``fps.fps_torch`` (the reference): squared
-distance summed as ``(dx*dx + dy*dy) + dz*dz``, running minimum, picked points marked -1, invalid
-points -inf, next pick = first index of the maximum. On the CPU this replaces ~7 torch launches per
-pick (launch-bound for one cloud) by one compiled loop; Warp compiles it on first use and caches it.
-"""
+"""Farthest point sampling as one compiled Warp kernel, one thread per cloud: the contract and the
+float32 arithmetic of ``fps_torch``, without its per-pick launches."""
 
 from __future__ import annotations
 
@@ -71,13 +66,7 @@ def _kernel():
 
 
 def fps_warp(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
-    """First ``n_steps`` FPS picks of each row (contract of ``fps.fps_torch``), on the device of ``xyz``.
-
-    Args:
-        xyz: (B, M, 3) float positions; valid: (B, M) bool, each row with a True.
-    Returns:
-        (B, n_steps) int64.
-    """
+    """``fps_torch`` (xyz (B, M, 3), valid (B, M) -> (B, n_steps) int64) on the device of ``xyz``."""
     import warp as wp
 
     wp.init()

@@ -1,5 +1,4 @@
-"""Behaviour-cloning policies: Lift3D's MLP head (stacked for many tasks) over point encoders (one
-per task, stacked, when trained) or the simulator's state."""
+"""Behaviour-cloning policies: Lift3D's MLP head over point encoders or the simulator's state."""
 
 from clar_rl.policies._encoders import (
     CLAR_READOUTS,

@@ -1,17 +1,9 @@
 """Encoders for behaviour cloning: CLAR (pre-trained or not), PointNet, DP3's encoder, the state.
 
-Every point encoder maps ``points (B, N, 3)`` world-frame metres to ``feature (B, out_dim)`` and has
-an ``out_dim`` attribute. By default clouds are NOT re-normalised per sample: the encoders see
-world-frame metres as CLAR saw them in pre-training (our workspace crop already bounds coordinates to
-about a metre). ``normalize="lift3d"`` applies Lift3D's per-cloud normalisation (centre on the
-points' mean, divide by the largest distance to it) inside the encoder, for the baselines measured
-both ways; it discards where the cloud is, which a policy may need.
-
-A point encoder's forward is split in two (:class:`PointEncoder`): ``prepare(points)``, the
-weight-free work (normalisation; CLAR's FPS + KNN patch grouping), and ``forward_prepared``, the
-part with weights. :class:`~clar_rl.policies.StackedEncoder` runs ``prepare`` once for every task
-outside ``vmap``, and a trainer caches the expensive part of it (:meth:`PointEncoder.group_index`)
-per demo frame.
+Every point encoder maps ``points (B, N, 3)`` world-frame metres to ``feature (B, out_dim)``, by
+default without per-cloud normalisation (``normalize="lift3d"``: Lift3D's, which discards where the
+cloud is). Its forward is ``forward_prepared(*prepare(points))``: ``prepare`` is the weight-free work
+(CLAR's FPS + KNN grouping), run outside ``vmap`` and cached per demo frame.
 """
 
 from __future__ import annotations
@@ -54,16 +46,12 @@ def clar_readout(encoder: nn.Module, tokens: torch.Tensor, net_centers: torch.Te
     """The feature a policy reads from a CLAR encoder's final tokens ``(B, G, D)`` (patch centres
     ``net_centers (B, G, 3)`` in network units):
 
-    - ``head``: ``encoder.pool`` = ``Linear(2D, F)(concat(max, mean))``, the vector pre-training's
-      contrastive heads align (F);
-    - ``maxmean``: ``concat(max_g, mean_g)`` of the tokens, before that linear layer (2D);
-    - ``max`` / ``mean``: one of the two (D);
-    - ``moments``: ``concat(mean_g t_g, mean_g t_g c_g^T)``: the tokens and their first moments
-      about the patch centres, i.e. for each channel the token-weighted mean position of the
-      patches (D + 3D): a channel that marks an object's patches carries where that object is.
-    - ``keypoints``: ``concat(mean_g t_g, sum_g softmax_g(t_g) c_g^T)``: per channel the patch
-      centre its largest activations sit at, a spatial soft-argmax (Levine et al. 2016's keypoints,
-      over patches instead of pixels) (D + 3D): selective where ``moments`` is linear.
+    - ``head``: ``encoder.pool``, the vector pre-training aligns (F);
+    - ``maxmean``: ``concat(max_g, mean_g)`` (2D); ``max`` / ``mean``: one of the two (D);
+    - ``moments``: ``concat(mean_g t_g, mean_g t_g c_g^T)``, per channel the token-weighted mean
+      position of the patches (4D);
+    - ``keypoints``: ``concat(mean_g t_g, sum_g softmax_g(t_g) c_g^T)``, a spatial soft-argmax over
+      the patches (Levine et al. 2016) (4D).
     """
     if readout == "head":
         return encoder.pool(tokens)
@@ -91,8 +79,8 @@ def readout_dim(encoder: nn.Module, readout: str) -> int:
 
 
 def normalize_cloud(points: torch.Tensor, mode: str = "none") -> torch.Tensor:
-    """``(..., N, 3)`` -> the same shape. ``"none"``: unchanged; ``"lift3d"``: Lift3D's (PointNet's
-    ``pc_normalize``) per-cloud centring on the mean point and scaling to unit largest radius."""
+    """``(..., N, 3)`` -> the same shape. ``"none"``: unchanged; ``"lift3d"``: centred on the mean
+    point and scaled to unit largest radius (PointNet's ``pc_normalize``)."""
     if mode == "none":
         return points
     if mode != "lift3d":
@@ -103,11 +91,8 @@ def normalize_cloud(points: torch.Tensor, mode: str = "none") -> torch.Tensor:
 
 
 class PointEncoder(nn.Module):
-    """Base of the point-cloud encoders: ``forward(points) = forward_prepared(*prepare(points))``.
-
-    Args:
-        normalize: ``"none"`` or ``"lift3d"`` (see :func:`normalize_cloud`), applied in ``prepare``.
-    """
+    """Base of the point-cloud encoders: ``forward(points) = forward_prepared(*prepare(points))``;
+    ``normalize`` (:func:`normalize_cloud`) is applied in ``prepare``."""
 
     in_key = keys.POINT_CLOUD
     out_dim: int
@@ -124,8 +109,8 @@ class PointEncoder(nn.Module):
         return None
 
     def group_index(self, points: torch.Tensor) -> dict[str, torch.Tensor] | None:
-        """The weight-free per-cloud work worth caching, as index tensors, for ``points (B, N, 3)``;
-        pass them back to :meth:`prepare` (``None``: nothing to cache)."""
+        """The weight-free per-cloud work worth caching for ``points (B, N, 3)``, as index tensors for
+        :meth:`prepare` (``None``: nothing to cache)."""
         return None
 
     def prepare(self, points: torch.Tensor, index: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
@@ -143,13 +128,9 @@ class PointEncoder(nn.Module):
 
 
 class CLARFeature(PointEncoder):
-    """A ``clar_rl.models.CLAREncoder`` as ``(B, N, 3) -> (B, F)``: the ``readout`` of its final
-    tokens (:func:`clar_readout`; ``"head"``, the default: its pooled global feature).
-
-    ``prepare`` is the FPS + KNN grouping (``CLAREncoder.group``), ``forward_prepared(patches,
-    net_centers)`` the patch embedding, transformer and pooling. :meth:`group_index` returns the
-    grouping's indices (``patch_center_index`` (B, G), ``patch_index`` (B, G, K)); ``prepare`` with
-    them gives the same tensors, bit for bit, without FPS or KNN.
+    """A ``CLAREncoder`` as ``(B, N, 3) -> (B, F)``: the ``readout`` of its final tokens
+    (:func:`clar_readout`). ``prepare`` is the grouping; with :meth:`group_index`'s indices it gives
+    the same tensors, bit for bit, without FPS or KNN.
     """
 
     def __init__(self, encoder: nn.Module, normalize: str = "none", readout: str = "head") -> None:
@@ -221,14 +202,9 @@ class DP3Encoder(PointEncoder):
 
 def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "small", normalize: str = "none",
                   state_goal: bool = True, readout: str = "head") -> nn.Module:
-    """An encoder by name.
-
-    ``clar``: CLAR from ``checkpoint`` (a ``recipes/pretrain.py`` step dir / run dir);
-    ``clar_scratch``: CLAR of ``preset`` randomly initialised (the no-pre-training row);
-    ``pointnet``, ``dp3``: trained from scratch; ``state``: the simulator's state instead of a cloud
-    (:class:`StateEncoder`, no weights; ``state_goal``: with the goal xyz). ``normalize``: see :func:`normalize_cloud` (point encoders).
-    ``readout``: what the two CLAR kinds give from their tokens (:func:`clar_readout`); the other kinds take only ``"head"``.
-    """
+    """An encoder by name: ``clar`` (from ``checkpoint``, a pre-training step dir / run dir),
+    ``clar_scratch`` (of ``preset``, randomly initialised), ``pointnet``, ``dp3``, ``state``
+    (:class:`StateEncoder`; ``state_goal``: with the goal xyz). ``readout``: CLAR kinds only."""
     from clar_rl.transforms import CLAREncode
 
     if kind not in ENCODER_KINDS:

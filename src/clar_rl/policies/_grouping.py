@@ -1,14 +1,6 @@
-"""The weight-free per-frame work of a trained encoder (CLAR's FPS + KNN patch grouping), computed
-once per demo frame and cached beside the demos.
-
-A trained CLAR encoder sees every demo frame once per epoch; its grouping depends only on the
-cloud (and the encoder's ``num_groups``, ``group_size``, ``normalize``), never on the weights, so
-150 epochs of grouping the same clouds would repeat the same FPS + KNN 150 times. Augmented
-clouds (``BCConfig.augment``) are not the stored ones, so a run with augmentation uses no cache and
-groups on the fly (``prepare(points)`` without an index). The indices are stored as int16 when the clouds have at most
-32,767 points (a quarter of a float32 cloud's size), and ``prepare(points, index)`` rebuilds the
-exact patches from them (``tests/test_stacked_encoders.py``).
-"""
+"""The weight-free per-frame work of a trained encoder (CLAR's FPS + KNN patch grouping, which
+depends on the cloud only, never on the weights), computed once per demo frame and cached beside
+the demos."""
 
 from __future__ import annotations
 
@@ -44,10 +36,8 @@ def compute_group_index(encoder: nn.Module, points: torch.Tensor, device: torch.
 
 def cached_group_index(encoder: nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
                        device: torch.device, batch: int = 1024, progress: bool = False) -> dict[str, torch.Tensor] | None:
-    """:func:`compute_group_index`, cached under ``cache_dir`` by (grouping settings, ``key_extra``:
-    e.g. task, episodes, the demo set's identity) in a :class:`clar_rl.storage.store.FeatureCache`
-    (checksummed; a damaged entry is grouped again with a warning); a read-only demo set is
-    grouped every run."""
+    """:func:`compute_group_index`, cached under ``cache_dir`` by (grouping settings, ``key_extra``) in
+    a checksummed ``FeatureCache``."""
     from tensordict import TensorDict
 
     from clar_rl.storage.store import FeatureCache

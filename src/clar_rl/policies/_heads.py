@@ -1,13 +1,6 @@
-"""The behaviour-cloning head, as T independent heads in stacked tensors (one or many tasks).
-
-Lift3D's head (its issue #7): BatchNorm1d on [visual feature, robot state] (+ a language feature
-projected to the visual width for multi-task), MLP 256-256-256 ReLU, last layer scaled by 0.01,
-MSE to the expert action. ``StackedHead(T, ...)`` holds T such heads with weights of shape
-``(T, ...)`` so that the heads of 15 tasks train in one batched matmul per layer (tiny MLPs with
-batch 16 are launch-bound on a GPU: one launch for all heads instead of 15). ``T = 1`` is the
-single-task head; per head it computes exactly ``nn.BatchNorm1d`` followed by ``nn.Linear`` layers
-(tested against them).
-"""
+"""The behaviour-cloning head (Lift3D's: BatchNorm1d on [visual feature, robot state], MLP
+256-256-256 ReLU, last layer scaled by 0.01), as T independent heads in stacked tensors that train
+in one batched matmul per layer."""
 
 from __future__ import annotations
 
@@ -21,20 +14,9 @@ __all__ = ["StackedHead"]
 
 
 class StackedHead(nn.Module):
-    """T heads ``x (T, B, in_dim) -> (T, B, out_dim)``: BatchNorm1d, Linear+ReLU x len(hidden), Linear.
-
-    Args:
-        num_heads: T.
-        in_dim: input width (visual feature + robot state [+ projected language]).
-        hidden: hidden widths (Lift3D: 256, 256, 256).
-        out_dim: action width (4).
-        last_scale: the last layer's initial weight and bias are multiplied by this (0.01), so the
-            initial policy outputs near-zero actions.
-        bn_momentum, bn_eps: as ``nn.BatchNorm1d``'s defaults.
-
-    BatchNorm statistics are per head (over that head's batch, dim 1) in training mode and the
-    running statistics in eval mode. Initialisation per head equals ``nn.Linear``'s default.
-    """
+    """T heads ``x (T, B, in_dim) -> (T, B, out_dim)``: BatchNorm1d, Linear+ReLU x len(hidden), Linear;
+    per head exactly ``nn.BatchNorm1d`` and ``nn.Linear`` (their init, statistics per head), the last
+    layer's initial weights scaled by ``last_scale`` (near-zero initial actions)."""
 
     def __init__(
         self,

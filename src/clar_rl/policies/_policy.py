@@ -1,15 +1,12 @@
-"""``BCPolicy``: point cloud (+ robot state, + language) -> action, as a tensordict module.
-
-Usable in ``env.rollout``, any TorchRL collector and :meth:`clar_rl.rollout.TaskPool.rollout`::
+"""``BCPolicy``: point cloud (+ robot state, + language) -> action, as a tensordict module::
 
     policy = BCPolicy(encoder, StackedHead(1, encoder.out_dim + 4))
     td = env.rollout(200, policy)          # env yields point_cloud + robot_state
 
-Reads the encoder's input (``point_cloud (*B, N, 3|6)``; ``state (*B, 39)`` for the state encoder;
-with ``encoder=None``, a precomputed ``feature (*B, D)``), ``robot_state (*B, 4)``, with several heads
-``task_id (*B,)`` (which head, and with a :class:`~clar_rl.policies.StackedEncoder` which encoder,
-acts on each row) and, with ``lang_dim``, ``text_feature (*B, L)``; writes ``action (*B, 4)``.
-Cached grouping indices (``patch_center_index``, ``patch_index``) are used where present.
+Reads the encoder's input (``point_cloud (*B, N, 3|6)``, ``state (*B, 39)``, or with
+``encoder=None`` a ``feature (*B, D)``), ``robot_state (*B, 4)``, with several heads ``task_id
+(*B,)`` (the row's head and encoder) and, with ``lang_dim``, ``text_feature (*B, L)``; writes
+``action (*B, 4)``.
 """
 
 from __future__ import annotations
@@ -32,12 +29,11 @@ class BCPolicy(TensorDictModuleBase):
     """Encoder + T stacked heads (+ a language projection).
 
     Args:
-        encoder: ``(B, N, 3) -> (B, D)`` module with ``out_dim`` (and ``in_key``, default
-            ``point_cloud``), a :class:`StackedEncoder` of one encoder per head, or ``None`` to
-            read ``feature``.
+        encoder: ``(B, N, 3) -> (B, D)`` module with ``out_dim`` (and ``in_key``), a
+            :class:`StackedEncoder` of one encoder per head, or ``None`` to read ``feature``.
         head: :class:`StackedHead` with ``in_dim = D + 4 (+ D with language)``.
         feature_dim: D when ``encoder`` is None.
-        lang_dim: width of the text feature (e.g. 384 for MiniLM); projected to D by a Linear.
+        lang_dim: width of the text feature, projected to D by a Linear.
         frozen_encoder: run the encoder without gradients in eval mode.
     """
 
@@ -86,8 +82,7 @@ class BCPolicy(TensorDictModuleBase):
 
     def encode(self, x: torch.Tensor, task_id: torch.Tensor | None = None,
                index: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
-        """Encoder input ``(B, ...)`` (e.g. a cloud (B, N, 3|6)) -> (B, D) (no gradients when the
-        encoder is frozen). A stacked encoder needs ``task_id (B,)``: row i is encoded by encoder
+        """Encoder input ``(B, ...)`` -> (B, D); a stacked encoder encodes row i with encoder
         ``task_id[i]`` (eval mode). ``index``: the clouds' cached grouping indices."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_encoder):
             if self.stacked:
@@ -99,8 +94,7 @@ class BCPolicy(TensorDictModuleBase):
             return self.encoder(x)
 
     def encode_tasks(self, batch: TensorDictBase) -> torch.Tensor:
-        """Training rows of T tasks ``batch (T, B)`` -> ``(T, B, D)``: the cached ``feature`` if present,
-        else slice t through task t's encoder (stacked) or every row through the one encoder."""
+        """Training rows of T tasks ``batch (T, B)`` -> ``(T, B, D)`` (the cached ``feature`` if present)."""
         if keys.FEATURE in batch.keys():
             return batch.get(keys.FEATURE)
         T, B = batch.batch_size[:2]

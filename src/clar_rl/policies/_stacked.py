@@ -1,24 +1,8 @@
 """T trained encoders of one architecture in one module: every task's encoder steps at once.
 
-``StackedEncoder([enc] * T)`` holds the parameters and buffers of T encoders as stacked tensors
-of shape ``(T, ...)`` (``torch.func.stack_module_state``'s layout) and runs them with
-``torch.func.vmap`` over ``torch.func.functional_call``: input ``(T, B, ...)``, output ``(T, B, D)``,
-slice t computed by encoder t on task t's rows only. So each slice gets exactly the gradient its
-task's loss gives it alone, BatchNorm statistics are per task (the stacked running buffers are
-updated in place under ``vmap``), and an optimizer that works per element (Adam) steps every
-encoder as it would step it alone (``tests/test_stacked_encoders.py``: parameters after several
-steps equal one-task runs). Stochastic layers (CLAR's drop-path) draw independently per task
-(``randomness="different"``).
-
-The weight-free part of an encoder (:meth:`~clar_rl.policies._encoders.PointEncoder.prepare`:
-normalisation, CLAR's FPS + KNN grouping) runs once for all rows outside ``vmap``
-(:meth:`StackedEncoder.prepare`); its indices can be cached per demo frame
-(:func:`clar_rl.policies._grouping.cached_group_index`).
-
-Evaluation (:meth:`StackedEncoder.forward_rows`): rows of any tasks in one batch (the rollout of
-every task's episodes) are grouped by task, padded to the largest group and encoded in one
-``vmap`` call, each row by its own task's encoder (eval mode: rows are independent, so padding
-changes nothing).
+``StackedEncoder`` holds T encoders' parameters and buffers as ``(T, ...)`` tensors and runs them
+with ``vmap`` over ``functional_call``: slice t is encoder t on task t's rows only, so it gets
+exactly the gradient (and BatchNorm statistics) it would get alone; Adam steps each as alone.
 """
 
 from __future__ import annotations
@@ -36,8 +20,7 @@ __all__ = ["StackedEncoder"]
 
 
 def _replace(module: nn.Module, name: str, value: torch.Tensor) -> None:
-    """Swap the parameter or buffer ``name`` (dotted) of ``module`` for ``value`` (keeps a buffer's
-    persistence)."""
+    """Swap the parameter or buffer ``name`` (dotted) of ``module`` for ``value``."""
     owner, _, leaf = name.rpartition(".")
     m = module.get_submodule(owner) if owner else module
     if leaf in m._parameters:
@@ -47,8 +30,7 @@ def _replace(module: nn.Module, name: str, value: torch.Tensor) -> None:
 
 
 def _set_fused_attention(module: nn.Module, fused: bool) -> None:
-    """Switch every :class:`~clar_rl.models._encoder.Attention` in ``module`` between the fused
-    kernel and plain matmuls (the fused CUDA kernels fail under ``vmap``; see ``Attention``)."""
+    """Switch every ``Attention`` in ``module`` between the fused kernel and plain matmuls."""
     for m in module.modules():
         if isinstance(m, Attention):
             m.fused = fused
@@ -69,13 +51,8 @@ class StackedEncoder(nn.Module):
     """T encoders of one architecture: ``forward(*prepared (T, B, ...)) -> (T, B, D)``.
 
     Args:
-        encoders: T :class:`~clar_rl.policies._encoders.PointEncoder` of the same architecture
-            (e.g. ``[enc] * T``: T copies of one initialisation, what each task would start from
-            alone with the same seed).
+        encoders: T ``PointEncoder`` of the same architecture (``[enc] * T``: T copies of one init).
         randomness: ``vmap``'s randomness (``"different"``: independent drop-path per task).
-
-    Attributes:
-        num_tasks (T), out_dim (D), in_key (what the encoders read, ``point_cloud``).
     """
 
     def __init__(self, encoders: Sequence[nn.Module], *, randomness: str = "different") -> None:
@@ -102,14 +79,12 @@ class StackedEncoder(nn.Module):
         for name, _ in first.named_buffers():
             _replace(net, name, torch.stack([dict(e.named_buffers())[name] for e in encoders]).clone())
         self.net = _Prepared(net)
-        # the weight-free steps (prepare, group_index) run on a copy without weights (meta tensors):
-        # they read only the config and config-derived buffers, never the parameters
+        # the weight-free steps (prepare, group_index) run on a copy with meta parameters
         template = copy.deepcopy(first)
         for name, p in first.named_parameters():
             _replace(template, name, nn.Parameter(torch.empty(p.shape, device="meta"), requires_grad=False))
         object.__setattr__(self, "_template", template)  # not a submodule: no state, never trained
 
-    # -- weight-free ---------------------------------------------------------------------------
     def grouping_key(self):
         return self._template.grouping_key()
 
@@ -117,14 +92,12 @@ class StackedEncoder(nn.Module):
         return self._template.group_index(points)
 
     def prepare(self, points: torch.Tensor, index: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
-        """``points (*L, N, 3)`` (any leading dims, e.g. (T, B)) -> the encoders' prepared inputs
-        with the same leading dims; ``index``: the clouds' cached :meth:`group_index`."""
+        """``points (*L, N, 3)`` (e.g. (T, B)) -> the prepared inputs with the same leading dims."""
         lead = points.shape[:-2]
         flat_index = None if index is None else {k: v.reshape(-1, *v.shape[len(lead):]) for k, v in index.items()}
         out = self._template.prepare(points.reshape(-1, *points.shape[-2:]), flat_index)
         return tuple(x.reshape(*lead, *x.shape[1:]) for x in out)
 
-    # -- with weights ----------------------------------------------------------------------------
     def _run(self, inputs: Sequence[torch.Tensor], tasks: torch.Tensor | None = None) -> torch.Tensor:
         params = dict(self.net.named_parameters())
         buffers = dict(self.net.named_buffers())
@@ -147,8 +120,7 @@ class StackedEncoder(nn.Module):
     def forward_rows(self, points: torch.Tensor, task_id: torch.Tensor,
                      index: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """Rows of mixed tasks: ``points (E, N, 3)``, ``task_id (E,)`` in [0, T) -> ``(E, D)``, row i
-        encoded by encoder ``task_id[i]`` (eval mode only: in training mode BatchNorm statistics
-        would mix the padding rows in)."""
+        encoded by encoder ``task_id[i]`` (rows grouped by task and padded: eval mode only)."""
         if self.training:
             raise RuntimeError("StackedEncoder.forward_rows runs in eval mode (rows grouped and padded per task); "
                                "train with forward((T, B, ...) inputs)")
@@ -179,7 +151,6 @@ class StackedEncoder(nn.Module):
         feature[order] = out[slot[tid_sorted], rank]
         return feature
 
-    # -- one task's encoder ----------------------------------------------------------------------
     def unstack(self, t: int) -> nn.Module:
         """Encoder ``t`` as a standalone module (a copy: e.g. a one-task policy, or a test's reference)."""
         enc = copy.deepcopy(self.net.m)  # the live module (its settings, e.g. a drop-path rate changed since)

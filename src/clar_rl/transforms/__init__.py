@@ -64,20 +64,14 @@ def point_cloud_transforms(
 
     Args:
         task: MetaWorld task name (its model and default crop box are used) or a ``MjModel``.
-        spec: the cloud settings, checked already (:class:`~clar_rl.transforms._cloud_spec.CloudSpec`:
-            cameras, render size in pixels, points, crop box, colours, sites, moved cameras;
-            ``CloudSpec()``: ``("corner",)``, 128 x 128 px, 1024 points, no colours, the task's crop
-            box, MuJoCo's site groups ``(1, 1, 1, 0, 0, 0)``).
-        keep_images: keep the per-camera images and points in the output (large); by default only
-            the cloud (and ``render_state``) stay.
+        spec: the cloud settings (a checked ``CloudSpec``).
+        keep_images: keep the per-camera images and points in the output (large).
         device: render device (``None``: GPU if Warp sees one).
-        fps_backend: backend of :func:`clar_rl.ops._fps.farthest_point_sample`.
+        fps_backend: backend of :func:`~clar_rl.ops.farthest_point_sample`.
 
-    Moved cameras (``spec.camera_poses``, ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``,
-    e.g. from :func:`clar_rl.ops._camera.orbit_camera`): an :class:`OverrideCameraPose` before the
-    renderer writes the pose into every ``render_state``, and the renderer draws a model copy with
-    that fovy. The renderer then reads ``render_state`` only (``source="render_state"``), never a
-    warp env's data in place.
+    Moved cameras (``spec.camera_poses``): an :class:`OverrideCameraPose` writes the poses into
+    ``render_state`` before the renderer, which draws a model copy with their fovy and reads
+    ``render_state`` only, never a warp env's data in place.
     """
     if not isinstance(spec, CloudSpec):
         raise TypeError(f"point_cloud_transforms takes the cloud settings as one CloudSpec, e.g. "
@@ -93,7 +87,7 @@ def point_cloud_transforms(
         pre = [OverrideCameraPose(model, cloud.camera_poses)]
         fovy = {name: pose[2] for name, pose in cloud.camera_poses.items() if len(pose) == 3 and pose[2] is not None}
         model = model_with_fovy(model, fovy) if fovy else model
-        source = "render_state"  # the override lives in render_state: an in-place render would miss it
+        source = "render_state"  # an in-place render would miss the override
     transforms = pre + [
         RenderRGBD(model, cameras, cloud.height, cloud.width, rgb=cloud.colors or keep_images, depth=True,
                    device=device, sitegroup=cloud.sitegroup, source=source),

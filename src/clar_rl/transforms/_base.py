@@ -7,12 +7,8 @@ from torchrl.envs.transforms import Transform
 
 
 class TensorDictTransform(Transform):
-    """A transform whose work reads and writes whole tensordicts (several keys at once).
-
-    Subclasses implement :meth:`_transform` once; it runs on ``env.step`` / ``env.reset`` outputs
-    and, through :meth:`forward`, on replay-buffer samples or any tensordict, so one code path serves
-    the env and the data set.
-    """
+    """A transform whose :meth:`_transform` reads and writes whole tensordicts, run on env outputs
+    and, through :meth:`forward`, on any tensordict (replay-buffer samples)."""
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -36,11 +32,8 @@ def leading_shape(spec_or_td) -> tuple[int, ...]:
 
 
 class DropKeys(TensorDictTransform):
-    """Remove whole entries (nested sub-tensordicts included) from the outputs and their specs.
-
-    ``torchrl``'s ``ExcludeTransform`` matches only leaf keys in the specs; this one drops a nested
-    node such as ``"cameras"`` with everything under it.
-    """
+    """Remove whole entries, nested nodes such as ``"cameras"`` included (``ExcludeTransform``
+    matches only leaf keys in the specs), from the outputs and their specs."""
 
     def __init__(self, *keys_to_drop):
         super().__init__(in_keys=[], out_keys=[])

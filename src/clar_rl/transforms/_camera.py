@@ -1,12 +1,5 @@
-"""``OverrideCameraPose``: render a moved camera (evaluation under a camera change).
-
-``RenderRGBD`` draws each camera at the pose its env wrote into ``render_state``
-(``cam_xpos``/``cam_xmat``) with the field of view of the model it was given. A moved camera is
-therefore two edits: the pose, written into ``render_state`` by :class:`OverrideCameraPose` placed
-before the renderer, and the fovy, set on a copy of the model the renderer draws
-(:func:`model_with_fovy`). :func:`clar_rl.transforms.point_cloud_transforms` does both from
-``camera_poses={name: (xpos, xmat, fovy)}``.
-"""
+"""Moved cameras: the pose written into ``render_state`` before the renderer
+(:class:`OverrideCameraPose`) and the fovy set on a copy of its model (:func:`model_with_fovy`)."""
 
 from __future__ import annotations
 
@@ -26,11 +19,8 @@ __all__ = ["OverrideCameraPose", "check_camera_poses", "model_camera_pose", "mod
 
 
 def model_camera_pose(model: mujoco.MjModel, camera: str) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """World pose of ``camera`` at the model's reference configuration: ``(xpos (3,), xmat (3, 3))``
-    float64 (MuJoCo's ``cam_xpos``/``cam_xmat`` after ``mj_forward``) and its fovy in degrees.
-
-    For a world-fixed camera (MetaWorld's ``corner``, ``corner2``, ...) this is its pose at every step.
-    """
+    """World pose of ``camera`` at the model's reference configuration (its pose at every step for a
+    world-fixed camera): ``xpos (3,)``, ``xmat (3, 3)`` float64 and its fovy in degrees."""
     (cid,) = resolve_cameras(model, [camera])
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -40,11 +30,8 @@ def model_camera_pose(model: mujoco.MjModel, camera: str) -> tuple[torch.Tensor,
 
 
 def model_with_fovy(model: mujoco.MjModel, fovy: Mapping[str, float]) -> mujoco.MjModel:
-    """A copy of ``model`` whose cameras ``fovy`` (name -> degrees) have that field of view.
-
-    The copy draws the original's sites (:func:`clar_rl.envs.sites.register_model_source`); the
-    original is untouched. An unknown camera name raises ``ValueError`` naming the valid ones.
-    """
+    """A copy of ``model`` (drawing the same sites) whose cameras ``fovy`` (name -> degrees) have that
+    field of view. An unknown camera name raises ``ValueError`` naming the valid ones."""
     from clar_rl.envs.sites import model_source, register_model_source
 
     ids = resolve_cameras(model, list(fovy))
@@ -58,11 +45,8 @@ def model_with_fovy(model: mujoco.MjModel, fovy: Mapping[str, float]) -> mujoco.
 
 
 def check_camera_poses(model: mujoco.MjModel, camera_poses: Mapping) -> dict[str, tuple]:
-    """Validate ``{name: (xpos (3,), xmat (3, 3) or (9,), fovy or None)}``; returns it with float64 tensors.
-
-    Raises ``ValueError`` naming the camera and what is wrong (unknown name, shapes, a rotation that
-    is not proper orthonormal to 1e-4, fovy outside (0, 180)).
-    """
+    """Validate ``{name: (xpos (3,), xmat (3, 3) or (9,), fovy or None)}``; returns it with float64
+    tensors. Raises ``ValueError`` naming the camera and what is wrong."""
     out = {}
     resolve_cameras(model, list(camera_poses))  # names the valid cameras
     for name, pose in camera_poses.items():
@@ -88,19 +72,10 @@ def check_camera_poses(model: mujoco.MjModel, camera_poses: Mapping) -> dict[str
 class OverrideCameraPose(TensorDictTransform):
     """Write fixed world poses of some cameras into ``render_state``, for the renderer after it.
 
-    Args:
-        model: the task's model (camera names -> ids).
-        poses: ``{camera: (xpos (3,), xmat (3, 3) or (9,))}`` world metres / world-from-camera
-            rotation in MuJoCo's convention (``clar_rl.ops._camera.look_at``, ``orbit_camera``);
-            a third element (fovy) is accepted and ignored here: fovy lives in the renderer's model
-            (:func:`model_with_fovy`).
-        in_key: the poses' entry (``"render_state"``).
-
-    Every sample of the batch gets the same pose, unless :meth:`set_rows` gave one pose per sample
-    (cameras redrawn per episode or per step); ``cam_xpos (*B, ncam, 3)`` and
-    ``cam_xmat (*B, ncam, 3, 3)`` are replaced by new tensors (the input's are never written, so a
-    physics backend's buffers stay as they were). Needs the ``render_state`` path: a renderer that
-    reads a warp env's data in place (``RenderRGBD(source="env")``) would not see the override.
+    ``poses``: ``{camera: (xpos (3,), xmat (3, 3) or (9,))}`` world metres / MuJoCo's world-from-camera
+    rotation (a third element, fovy, is ignored here). Every sample gets the same pose unless
+    :meth:`set_rows` gave one per sample; ``cam_xpos`` / ``cam_xmat`` are replaced by new tensors
+    (the input's are never written).
     """
 
     def __init__(self, model: mujoco.MjModel, poses: Mapping, *, in_key: str = keys.RENDER_STATE) -> None:
@@ -113,9 +88,8 @@ class OverrideCameraPose(TensorDictTransform):
         self._rows: tuple[torch.Tensor, torch.Tensor] | None = None  # per-sample poses (set_rows)
 
     def set_rows(self, xpos: torch.Tensor | None, xmat: torch.Tensor | None = None) -> None:
-        """One pose per sample for the calls that follow: ``xpos (B, C, 3)``, ``xmat (B, C, 3, 3)``
-        world metres / rotations, C = :attr:`cameras` in order, rows in the batch's order (a batch of
-        another size is refused). ``None``: the fixed poses again."""
+        """One pose per sample for the calls that follow: ``xpos (B, C, 3)``, ``xmat (B, C, 3, 3)``,
+        C = :attr:`cameras` in order (a batch of another size is refused). ``None``: the fixed poses."""
         if xpos is None:
             self._rows = None
             return

@@ -1,13 +1,4 @@
-"""``PatchGroup`` and ``CLAREncode``: point-cloud patches and CLAR features as TorchRL transforms.
-
-``CLAREncode`` is shaped like ``torchrl.envs.transforms.R3MTransform``: it holds the network, reads
-an observation key and writes a feature that any TorchRL agent consumes. It can be frozen (features
-computed under ``torch.no_grad`` in eval mode, the usual way to use a pre-trained representation) or
-trainable (gradients flow when it is applied to replay-buffer samples inside a loss).
-
-The encoder class lives one layer up (``clar_rl.models``); it is imported only when the transform
-builds one itself, so the transforms package stays importable without the model code.
-"""
+"""``PatchGroup`` and ``CLAREncode``: point-cloud patches and CLAR features as TorchRL transforms."""
 
 from __future__ import annotations
 
@@ -26,13 +17,8 @@ __all__ = ["PatchGroup", "CLAREncode"]
 
 
 class PatchGroup(TensorDictTransform):
-    """FPS ``num_groups`` centres + ``group_size`` nearest neighbours of each: Point-MAE patches.
-
-    Reads ``in_key`` ``(*B, N, 3|6)``; writes ``patches_key`` ``(*B, G, K, C)`` (xyz relative to the
-    patch centre, metres; extra channels kept) and ``centers_key`` ``(*B, G, 3)`` world metres.
-    The encoder groups its input itself; this transform is for agents and data sets that consume
-    patches directly (and for looking at them).
-    """
+    """Point-MAE patches of ``in_key`` ``(*B, N, 3|6)``: ``patches_key`` ``(*B, G, K, C)`` (xyz
+    relative to the patch centre, metres) and ``centers_key`` ``(*B, G, 3)`` world metres."""
 
     def __init__(
         self,
@@ -72,21 +58,15 @@ class PatchGroup(TensorDictTransform):
 
 
 class CLAREncode(TensorDictTransform):
-    """Encode ``in_key`` ``(*B, N, 3|6)`` world-frame clouds into ``out_key`` ``(*B, D)`` features.
+    """Encode ``in_key`` ``(*B, N, 3|6)`` world-frame clouds (xyz only) into ``out_key`` ``(*B, D)``,
+    like ``torchrl``'s ``R3MTransform``.
 
     Args:
-        encoder: a ``clar_rl.models.CLAREncoder`` (or any module mapping ``(B, N, 3)`` to
-            ``(feature (B, D), tokens (B, G, D'), centers (B, G, 3))``). Default: a new one of
-            ``preset``.
-        preset: encoder preset when ``encoder`` is not given (``"base"``, ``"small"``, ``"tiny"``).
-        frozen: eval mode and no gradients (default). ``False``: the encoder trains with whatever
-            loss consumes the feature (use it on replay-buffer samples).
-        patch_tokens_key: also write the patch tokens ``(*B, G, D')`` there (and centres under
-            ``patch_centers_key``).
-        device: where the encoder runs; ``None``: the input's device (the encoder follows it).
-
-    Only the first three channels (xyz) are encoded; colour channels are ignored.
-    Build from a pre-training run with :meth:`from_checkpoint`.
+        encoder: a ``CLAREncoder`` (or a module ``(B, N, 3) -> (feature (B, D), tokens (B, G, D'),
+            centers (B, G, 3))``); default: a new one of ``preset``.
+        frozen: eval mode and no gradients; ``False``: it trains with the loss that consumes it.
+        patch_tokens_key: also write the patch tokens ``(*B, G, D')`` (and the centres).
+        device: where the encoder runs; ``None``: the input's device.
     """
 
     def __init__(
@@ -117,18 +97,15 @@ class CLAREncode(TensorDictTransform):
 
     @frozen.setter
     def frozen(self, value: bool) -> None:
-        """Frozen: eval mode (no drop-path, BatchNorm uses its running statistics and never updates
-        them) and no gradients, whatever a parent's ``.train()`` does. Unfreezing (fine-tuning) is an
-        explicit choice: the encoder then gets gradients and follows its parent's ``.train()`` /
-        ``.eval()`` (its mode is left as it is until then)."""
+        """Frozen: eval mode and no gradients, whatever a parent's ``.train()`` does; unfrozen, the
+        encoder gets gradients and follows its parent's mode."""
         self._frozen = bool(value)
         self.encoder.requires_grad_(not self._frozen)
         if self._frozen:
             self.encoder.eval()
 
     def train(self, mode: bool = True) -> "CLAREncode":
-        # Every TorchRL trainer / loss module calls .train() on the whole transform chain; a frozen
-        # encoder must stay in eval mode through it.
+        # trainers call .train() on the whole chain: a frozen encoder stays in eval mode
         super().train(mode)
         if self._frozen:
             self.encoder.eval()
@@ -136,9 +113,8 @@ class CLAREncode(TensorDictTransform):
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs: Any) -> "CLAREncode":
-        """Encoder config and weights from a ``recipes/pretrain.py`` checkpoint (a step dir, a
-        checkpoint root or a run dir: its latest checkpoint); ``kwargs`` go to ``CLAREncode``
-        (``frozen``, ``in_key``, ``out_key``, ...). See ``clar_rl.models.CLAREncoder.from_checkpoint``."""
+        """The encoder of a pre-training checkpoint (``CLAREncoder.from_checkpoint``); ``kwargs`` go to
+        ``CLAREncode``."""
         from clar_rl.models import CLAREncoder
 
         return cls(CLAREncoder.from_checkpoint(path), **kwargs)

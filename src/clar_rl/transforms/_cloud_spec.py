@@ -1,23 +1,9 @@
-"""What a point cloud is made with (:class:`CloudSpec`) and which physics runs (:class:`Backend`).
+"""What a point cloud is made with (:class:`CloudSpec`), validated once where it enters and then
+passed whole (demo collection, the evaluation pool, ``TaskPool``, ``point_cloud_transforms``).
 
-Both are validated once, where they enter (a config, a manifest, a caller's constructor call),
-and then passed whole: demo collection, the evaluation pool, :class:`~clar_rl.rollout.TaskPool`
-and :func:`~clar_rl.transforms.point_cloud_transforms` take a ``CloudSpec``, never seven loose
-settings that each layer would re-check and re-normalise.
-
-:meth:`CloudSpec.to_dict` gives the fields of a demo set's identity (``cameras`` as a list,
-``sitegroup`` as a list: the manifests' JSON) and :meth:`CloudSpec.from_record` reads them back
-(every field is required: a record without one was written by an older clar_rl).
-
-Adding a cloud setting: give :class:`CloudSpec` the field (with its default and its check in
-``__post_init__``) and give a config the flat field of the same name: :meth:`CloudSpec.from_fields`
-picks it up (``DemoConfig.cloud``, the identity, the pool and the chain then carry it). Demo sets
-written before it are then refused (:class:`~clar_rl.storage.store.OlderArtifact`), never read with a
-guessed value.
-
-This module sits just above :mod:`clar_rl.envs` (it imports no models, data, rollout or bc
-module). :class:`Backend` and :func:`normalize_cameras` live in :mod:`clar_rl.envs.backend` and
-:mod:`clar_rl.envs._scene` (the envs use them).
+Adding a cloud setting: give :class:`CloudSpec` the field (its default, its check in
+``__post_init__``) and a config the flat field of the same name (:meth:`CloudSpec.from_fields`).
+Records written before it are then refused, never read with a guessed value.
 """
 
 from __future__ import annotations
@@ -114,12 +100,9 @@ class CloudSpec:
         sitegroup: site groups drawn (MuJoCo's ``mjvOption.sitegroup``, 6 flags of 0/1; ``None``:
             MuJoCo's default ``(1, 1, 1, 0, 0, 0)``).
         camera_poses: moved cameras ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``
-            (checked against the model where the chain is built); ``None``: the model's poses.
-            Not compared by ``==`` (arrays); :meth:`to_dict` records them.
+            (checked against the model where the chain is built); not compared by ``==``.
 
-    Every field is checked here (``ValueError`` naming the field and the valid values); nothing
-    downstream re-checks or re-normalises it. ``dataclasses.replace(spec, cameras=...)`` makes a
-    variant (checked again).
+    Every field is checked here (``ValueError`` naming the field and the valid values).
     """
 
     cameras: tuple[str, ...] = ("corner",)
@@ -168,9 +151,8 @@ class CloudSpec:
 
     @classmethod
     def from_record(cls, d: Mapping[str, Any]) -> "CloudSpec":
-        """The spec recorded in an identity or manifest dict (:meth:`to_dict`'s form; other keys
-        are ignored). Every field but ``camera_poses`` is required: ``ValueError`` naming the
-        missing ones (a record written by an older clar_rl)."""
+        """The spec of a :meth:`to_dict` record (other keys ignored); ``ValueError`` naming the missing
+        fields (all but ``camera_poses`` are required)."""
         missing = [n for n in cls.RECORDED if n not in d]
         if missing:
             raise ValueError(f"a recorded point-cloud spec lacks {', '.join(missing)}")
@@ -182,8 +164,7 @@ class CloudSpec:
 
     # ------------------------------------------------------------------ checks and views
     def check_tasks(self, tasks: Sequence[str]) -> "CloudSpec":
-        """``self`` when every task's model has :attr:`cameras`, else ``ValueError`` naming the
-        valid cameras (the check that needs the models, done once where the tasks are known)."""
+        """``self`` when every task's model has :attr:`cameras`, else ``ValueError`` naming the valid ones."""
         check_cameras(self.cameras, tasks)
         return self
 
@@ -193,9 +174,8 @@ class CloudSpec:
         return 6 if self.colors else 3
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON form recorded in identities and manifests: ``cameras``, ``height``, ``width``,
-        ``num_points``, ``crop``, ``colors``, ``sitegroup`` (lists, not tuples), and ``camera_poses``
-        (as nested lists) only when cameras are moved."""
+        """The JSON form recorded in identities and manifests (lists, not tuples; ``camera_poses``
+        only when cameras are moved)."""
         out = {"cameras": list(self.cameras), "height": self.height, "width": self.width,
                "num_points": self.num_points, "crop": None if self.crop is None else dict(self.crop),
                "colors": self.colors, "sitegroup": list(self.sitegroup)}

@@ -1,10 +1,6 @@
-"""Depth images to a fixed-size world-frame point cloud, as TorchRL transforms.
-
-``DepthToPointCloud`` -> ``FusePointClouds`` -> ``CropWorkspace`` -> ``FarthestPointSample``.
-Each keeps the device and batch shape of its input and transforms its specs. The maths is
-:mod:`clar_rl.ops._cloud` (one stage per transform), the same code the pre-training data builder and
-the RH20T adapter run through :func:`clar_rl.ops._cloud.depth_to_cloud`.
-"""
+"""Depth images to a fixed-size world-frame point cloud, as TorchRL transforms:
+``DepthToPointCloud`` -> ``FusePointClouds`` -> ``CropWorkspace`` -> ``FarthestPointSample``, one
+stage of :mod:`clar_rl.ops._cloud` each."""
 
 from __future__ import annotations
 
@@ -37,14 +33,9 @@ def _cams_spec(observation_spec: Composite, root: str, camera: str) -> Composite
 
 
 class DepthToPointCloud(TensorDictTransform):
-    """Back-project each camera's metric depth into world-frame points.
-
-    Reads ``(root, cam, depth|intrinsics|extrinsics[, rgb])`` and writes ``(root, cam, points)``
-    ``(*B, H*W, 3)`` float32 world metres, ``(root, cam, valid)`` ``(*B, H*W)`` bool and, with
-    ``colors=True``, ``(root, cam, colors)`` ``(*B, H*W, 3)`` float32 in [0, 1]. Misses (depth 0),
-    NaN, inf, negative depths and depths beyond ``max_depth`` are never points: ``valid`` is False
-    there and the point is zeroed.
-    """
+    """Back-project each camera's metric depth: writes ``(root, cam, points)`` ``(*B, H*W, 3)``
+    float32 world metres (0 where invalid), ``(root, cam, valid)`` ``(*B, H*W)`` bool and, with
+    ``colors=True``, ``(root, cam, colors)`` ``(*B, H*W, 3)`` float32 in [0, 1]."""
 
     def __init__(
         self,
@@ -94,12 +85,8 @@ class DepthToPointCloud(TensorDictTransform):
 
 
 class FusePointClouds(TensorDictTransform):
-    """Concatenate several cameras' world-frame points into one cloud.
-
-    Writes ``out_key`` ``(*B, M, 3)`` (``(*B, M, 6)`` xyz + rgb with ``colors=True``) and
-    ``valid_key`` ``(*B, M)`` with ``M = sum_c H_c * W_c``. All cameras are already in the world frame,
-    so fusion is concatenation; invalid points stay in place, marked by ``valid``.
-    """
+    """Concatenate the cameras' world-frame points: ``out_key`` ``(*B, M, 3|6)`` (xyz + rgb with
+    ``colors=True``) and ``valid_key`` ``(*B, M)``, ``M = sum_c H_c * W_c``."""
 
     def __init__(
         self,
@@ -143,17 +130,9 @@ class FusePointClouds(TensorDictTransform):
 
 
 class CropWorkspace(TensorDictTransform):
-    """Keep the points inside a world-frame box and above the table plane.
-
-    ``valid &= low <= xyz <= high and z > table_z``. A batch row left with no point raises a
-    ``ValueError`` that names the box and the cameras, rather than feeding an empty cloud on.
-
-    Args:
-        low, high: box corners ``(x, y, z)`` in world metres; default from :func:`workspace_for_task`.
-        table_z: points with ``z <= table_z`` are removed (``None``: no table cut).
-        task: MetaWorld task whose default box is used for the values not given.
-        cameras: names used only in error messages.
-    """
+    """``valid &= low <= xyz <= high and z > table_z`` (world metres; defaults: ``task``'s box, see
+    :func:`workspace_for_task`; ``table_z=None``: no table cut). A batch row left with no point
+    raises ``ValueError`` naming the box and the ``cameras``."""
 
     def __init__(
         self,
@@ -193,17 +172,9 @@ class CropWorkspace(TensorDictTransform):
 
 
 class FarthestPointSample(TensorDictTransform):
-    """A fixed-size cloud: ``num_points`` points by farthest point sampling of the valid points.
-
-    Reads ``in_key`` ``(*B, M, C)`` and ``valid_key`` ``(*B, M)``; writes ``out_key`` ``(*B, N, C)``
-    (C = 3 xyz or 6 xyz+rgb) and ``num_valid_key`` ``(*B,)`` int64, the number of distinct points in
-    the sample (``min(valid points, num_points)``); removes ``valid_key`` (it no longer matches the cloud).
-
-    Start: the first valid point (deterministic). When a row has fewer than ``num_points`` valid
-    points, the sample is all of them in FPS order, then that sequence repeated cyclically
-    (``idx[k] = idx[k mod n_valid]``): duplicates of real points, never padding with zeros or
-    invalid points. ``point_cloud_num_valid < num_points`` tells a consumer this happened.
-    """
+    """``num_points`` points by farthest point sampling of the valid points: writes ``out_key``
+    ``(*B, N, C)`` and ``num_valid_key`` ``(*B,)`` int64, ``min(valid points, num_points)`` (fewer
+    valid points repeat cyclically), and removes ``valid_key``."""
 
     def __init__(
         self,

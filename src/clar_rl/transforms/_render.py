@@ -21,41 +21,25 @@ RENDER_SOURCES = ("auto", "render_state", "env")
 
 
 class RenderRGBD(TensorDictTransform):
-    """Render per-camera rgb, metric depth, segmentation and camera parameters from ``render_state``.
-
-    One call renders the whole batch (every env of a ``SerialEnv``/``ParallelEnv``, every sample of a
-    replay-buffer batch) with ONE mujoco-warp launch on the scene's device, from the world-frame
-    poses each env wrote into its tensordict; no renderer lives in the worker processes.
+    """Render per-camera rgb, metric depth, segmentation and camera parameters of the whole batch
+    with ONE mujoco-warp launch, from the poses each env wrote into ``render_state``.
 
     Args:
-        model: the task's ``mujoco.MjModel``, or a MetaWorld task name (the model is then built once in
-            this process with :func:`clar_rl.envs.task_model`).
-        cameras: camera names, e.g. ``["corner", "corner2"]``; unknown names raise with the valid ones.
+        model: the task's ``mujoco.MjModel``, or a MetaWorld task name.
+        cameras: camera names; unknown names raise with the valid ones.
         height, width: image size in pixels.
-        rgb, depth, segmentation: outputs to produce.
         device: render device (``None``: ``cuda`` when Warp sees one, else ``cpu``).
-        threads: CPU render threads (see :class:`~clar_rl.envs._scene.WarpScene`; ``None``: all cores).
-        backface_culling: drop back-facing triangles like MuJoCo's OpenGL renderer (default off: the
-            Sawyer's open mesh shells are then solid to every camera; see
-            :class:`~clar_rl.envs._scene.WarpScene`).
-        sitegroup: site groups to draw, MuJoCo's ``mjvOption.sitegroup`` (6 flags; default
-            ``(1, 1, 1, 0, 0, 0)``, MuJoCo's renderer's: MetaWorld's goal markers and arm/finger
-            spheres are drawn; ``(0,) * 6`` draws geoms only). See :mod:`clar_rl.envs.sites`.
-        source: where the scene's poses come from. ``"render_state"``: the ``in_key`` entry of the
-            tensordict (any env, stored samples). ``"env"``: the mujoco-warp ``Data`` of a
-            :class:`~clar_rl.envs.warp.MetaWorldWarpEnv`, read in place on the device (no
-            copy of poses): the env this transform is appended to (``TransformedEnv(warp_env, ...)``)
-            or the one given to :meth:`bind_env`; it then needs no ``render_state`` (build the env
-            with ``render_state=False``). ``"auto"`` (default): ``"env"`` when there is such an env on
-            this transform's CUDA render device, else ``"render_state"``.
-        in_key: where the poses are read (``"render_state"``).
-        out_key: root of the per-camera outputs (``"cameras"``).
+        threads, backface_culling: see :class:`~clar_rl.envs._scene.WarpScene`.
+        sitegroup: site groups to draw, MuJoCo's ``mjvOption.sitegroup`` (``(0,) * 6``: geoms only).
+        source: where the poses come from: ``"render_state"`` (the ``in_key`` entry), ``"env"`` (a
+            ``MetaWorldWarpEnv``'s data read in place: the env this is appended to, or the one of
+            :meth:`bind_env`) or ``"auto"`` (``"env"`` when there is such an env on this CUDA
+            render device, else ``"render_state"``).
 
-    Writes ``(out_key, camera, field)`` for field in ``rgb (*B, H, W, 3) uint8``, ``depth (*B, H, W)``
-    float32 metres along the camera axis (0 = miss), ``segmentation (*B, H, W) int32`` geom id (``ngeom +
-    site id`` for a site, -1 = miss),
-    ``intrinsics (*B, 3, 3)`` and ``extrinsics (*B, 4, 4)`` camera-to-world. A render whose depth and
-    segmentation disagree raises ``RuntimeError`` (see :class:`~clar_rl.envs._scene.WarpScene`).
+    Writes ``(out_key, camera, field)``: ``rgb (*B, H, W, 3) uint8``, ``depth (*B, H, W)`` float32
+    metres along the camera axis (0 = miss), ``segmentation (*B, H, W) int32`` (geom id, ngeom + site
+    id, -1 = miss), ``intrinsics (*B, 3, 3)``, ``extrinsics (*B, 4, 4)`` camera-to-world. A render whose
+    depth and segmentation disagree raises ``RuntimeError``.
     """
 
     def __init__(
@@ -115,8 +99,8 @@ class RenderRGBD(TensorDictTransform):
         return state
 
     def bind_env(self, env) -> "RenderRGBD":
-        """Render from ``env``'s mujoco-warp data (a ``MetaWorldWarpEnv`` of this transform's task),
-        for a transform used as a module next to the env rather than appended to it; ``None`` unbinds."""
+        """Render from ``env``'s mujoco-warp data (a ``MetaWorldWarpEnv`` of this task), for a transform
+        used next to the env rather than appended to it; ``None`` unbinds."""
         if env is not None:
             from clar_rl.envs.warp import MetaWorldWarpEnv
 

@@ -31,17 +31,12 @@ def _np(x: torch.Tensor) -> np.ndarray:
 
 
 class RerunLogger(TensorDictTransform):
-    """Log what the model sees, one rerun time step per env step.
-
-    Logs under ``world/``: the fixed-size cloud (``point_cloud``, coloured by rgb when it has 6
-    channels, else by height), each camera as a pinhole frustum placed by its extrinsics with its rgb
-    and depth images, and ``robot_state`` hand position. With a batch of envs, env ``env_index`` is
-    logged (default 0).
+    """Log what the model sees under ``world/``, one rerun time step per env step: the cloud
+    (coloured by rgb, else by height), each camera's frustum with its rgb and depth, the hand.
 
     Args:
-        path: ``.rrd`` file to write (``None``: spawn/connect nothing, keep the recording in memory).
-        cameras: cameras whose images and frusta are logged (default: all found under ``"cameras"``).
-        application_id: rerun application id.
+        path: ``.rrd`` file to write (``None``: keep the recording in memory).
+        cameras: cameras logged (default: all found under ``"cameras"``).
         env_index: which env of a batch is logged.
         every: log one step in ``every``.
     """
@@ -142,15 +137,9 @@ def _attention_colors(values: np.ndarray) -> np.ndarray:
 
 
 def log_attention_maps(rec, model, batch: TensorDictBase, *, index: int = 0, view: int = 0, prefix: str = "attention") -> None:
-    """Log what a CLAR pre-trainer looks at for one sample of ``batch``.
-
-    ``model.attention_maps(batch, view)`` (``clar_rl.models.CLARPretrainer``) gives the patch
-    centres, the attention each patch receives in the encoder's last block, and the deformable
-    sampling points of the local alignment. Logged under ``prefix``:
-    ``cloud`` (the sample's points, grey), ``patches`` (centres coloured by received attention),
-    ``image`` (the view's rgb) with ``image/centers`` (projected centres of valid patches) and
-    ``image/samples`` (sampling points, radius ~ weight).
-    """
+    """Log ``model.attention_maps`` (``CLARPretrainer``) of one sample of ``batch`` under ``prefix``:
+    ``cloud``, ``patches`` (coloured by received attention), ``image`` with ``image/centers`` and
+    ``image/samples`` (the deformable sampling points, radius ~ weight)."""
     rr = import_rerun()
     maps = model.attention_maps(batch[index : index + 1], view=view)
     pts = _np(batch.get(keys.POINT_CLOUD)[index, :, :3]).astype(np.float32)

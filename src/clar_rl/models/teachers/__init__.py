@@ -1,15 +1,5 @@
 """clar_rl.models.teachers: 2D image / text teachers for CLAR pre-training, and a cache of their
-frozen outputs.
-
-Modules (private: import the names from here):
-
-- ``_base``: Base classes of the teachers (moved out of :mod:`clar_rl.models.teachers._teachers` so
-  that the modules built on them import them without an import circle).
-- ``_mobilenet``: MobileNetV2 with torchvision's ImageNet weights (IMAGENET1K_V1) as a frozen CLAR
-  image teacher.
-- ``_teachers``: 2D image / text teachers for CLAR pre-training, and a cache of their frozen
-  outputs.
-"""
+frozen outputs."""
 
 from clar_rl.models.teachers._base import ImageTeacherOutput, to_float_images, ImageTeacher
 from clar_rl.models.teachers._mobilenet import (

@@ -1,6 +1,4 @@
-"""Base classes of the teachers (moved out of :mod:`clar_rl.models.teachers._teachers` so that the
-modules built on them import them without an import circle).
-"""
+"""Base classes of the image teachers."""
 
 from __future__ import annotations
 
