@@ -96,11 +96,6 @@ def test_encoder_shapes(preset):
     # FPS centres are points of the cloud, in its (world) frame
     d = (centers[:, :, None] - pts[:, None]).norm(dim=-1).min(-1).values
     assert d.max() < 1e-6
-    mask = torch.zeros(2, cfg.num_groups, dtype=torch.bool)
-    mask[:, : cfg.num_groups // 2] = True
-    out = enc.forward_masked(pts, mask)
-    assert out["visible_tokens"].shape == (2, cfg.num_groups - cfg.num_groups // 2, cfg.trans_dim)
-    assert out["patches"].shape == (2, cfg.num_groups, cfg.group_size, 3)
 
 
 def test_presets_and_config_dict():
@@ -112,16 +107,6 @@ def test_presets_and_config_dict():
         CLAREncoderConfig.preset("huge")
     with pytest.raises(ValueError, match="unknown pre-training options"):
         CLARPretrainConfig.from_dict({"alpah": 1.0})
-
-
-def test_tensordict_module_wrapper():
-    enc = CLAREncoder(TINY).eval()
-    td = make_batch(B=2)
-    mod = enc.as_tensordict_module()
-    mod(td)
-    assert td[keys.FEATURE].shape == (2, TINY.out_dim)
-    assert td[keys.PATCH_TOKENS].shape == (2, TINY.num_groups, TINY.trans_dim)
-    assert td[keys.PATCH_CENTERS].shape == (2, TINY.num_groups, 3)
 
 
 @pytest.mark.parametrize("shape", [(2, 64), (64, 3), (2, 64, 6), (2, 64, 2), (1, 2, 64, 3)])

@@ -135,8 +135,6 @@ def test_stacked_eval_encodes_each_row_with_its_own_task_encoder(kind):
         every = torch.tensor([1, 0, 2, 1, 1])
         torch.testing.assert_close(stacked.forward_rows(pts[:5], every),
                                    torch.cat([encs[int(t)](pts[i:i + 1]) for i, t in enumerate(every)]), rtol=1e-5, atol=1e-6)
-        for t in range(3):
-            torch.testing.assert_close(stacked.unstack(t)(pts), encs[t](pts))
         # the policy: each row acts with its own task's encoder and head
         head = StackedHead(3, stacked.out_dim + 4, (8,)).eval()
         policy = BCPolicy(stacked, head, frozen_encoder=False).eval()
@@ -231,7 +229,7 @@ def test_state_encoder_reads_the_current_hand_gripper_and_object_poses():
 def test_stacked_attention_is_batched_by_vmap_and_matches_the_fused_kernel():
     """The stacked copy runs attention as plain matmuls (the fused kernels fail under vmap on CUDA
     and have no batching rule on the CPU, where torch fell back to a loop over tasks with a
-    warning); the same maths as the fused kernel, and an unstacked encoder is fused again."""
+    warning); the same maths as the fused kernel."""
     import warnings
 
     from clar_rl.models import Attention
@@ -246,8 +244,6 @@ def test_stacked_attention_is_batched_by_vmap_and_matches_the_fused_kernel():
         warnings.simplefilter("error")  # no "performance drop ... batching rule" fallback
         out = stacked(*stacked.prepare(pts))
     for t in range(2):
-        alone = stacked.unstack(t).eval()
-        assert all(m.fused for m in alone.modules() if isinstance(m, Attention))
         torch.testing.assert_close(out[t], encs[t].eval()(pts[t]), rtol=1e-5, atol=1e-5)
     attn = Attention(32, 4)
     x = torch.randn(5, 7, 32)

@@ -144,7 +144,7 @@ def test_the_photo_is_seen_as_clothing_also_through_the_teachers_global_feature(
                 667: "mortarboard", 834: "suit", 906: "Windsor tie"}
     with torch.no_grad():
         crop = teacher.net((grace_hopper_224() - teacher.mean) / teacher.std)[0]
-    whole = teacher.classify(grace_hopper()[None])[0]  # (H, W, 3) uint8 photo, 600 x 512
+        whole = teacher.net.classifier(teacher.encode(grace_hopper()[None]).global_feature)[0]  # 600 x 512 photo
     for logits in (crop, whole):
         assert set(logits.topk(3).indices.tolist()) <= set(clothing), logits.topk(5)
         assert logits.softmax(-1)[list(clothing)].sum() > 0.5  # 0.93 and 0.74 measured

@@ -17,10 +17,6 @@ import typing
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
-__all__ = [
-    "Config", "OMIT", "setting", "check_bool", "check_fields", "check_int", "check_number", "plain",
-]
-
 #: what an identity function returns for a field that does not apply (it is then not recorded)
 OMIT = object()
 

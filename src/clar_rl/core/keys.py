@@ -58,9 +58,7 @@ PATCH_INDEX = "patch_index"  # (*B, G, K) int16/int32/int64 KNN patch indices in
 
 # multi-view pre-training samples
 VIEWS = "views"  # nested: rgb (*B, V, H, W, 3) uint8, depth (*B, V, H, W), intrinsics (*B, V, 3, 3), extrinsics (*B, V, 4, 4)
-TEXT = "text"
 IMAGE_FEATURE = "image_feature"
 IMAGE_FEATURE_MAP = "image_feature_map"  # (*B, V, C, h, w) teacher feature map of each view
 IMAGE_UV_SCALE = "image_uv_scale"  # (*B, V, 2) teacher-map pixels per image pixel, (u, v) order
 TEXT_FEATURE = "text_feature"
-

@@ -10,8 +10,6 @@ from torch import nn
 
 from clar_rl.models._encoder import _no_autocast
 
-__all__ = ["LOGIT_SCALE_INIT", "LOGIT_SCALE_MAX", "LogitScale", "info_nce"]
-
 LOGIT_SCALE_INIT = math.log(1.0 / 0.07)
 LOGIT_SCALE_MAX = math.log(100.0)
 

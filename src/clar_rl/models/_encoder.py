@@ -14,17 +14,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
-from tensordict.nn import TensorDictModule
 from torch import nn
 
-from clar_rl.core import keys
 from clar_rl.ops import patch_indices, patches_from_indices
 
 #: Version of the ``manifest["encoder"]`` record written with every pre-training checkpoint.
@@ -352,24 +350,6 @@ class CLAREncoder(nn.Module):
         tokens = self.encode(self.embed(patches), net_centers)
         return self.pool(tokens), tokens, centers
 
-    def forward_masked(self, points: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Masked path for MAE: visible tokens (B, Gv, D) plus what the decoder needs:
-        ``patches`` / ``net_centers`` (network units), ``centers`` (world), ``mask``."""
-        centers, patches, net_centers = self.group(points)
-        visible = self.encode(self.embed(patches), net_centers, mask)
-        return dict(visible_tokens=visible, patches=patches, net_centers=net_centers, centers=centers, mask=mask)
-
-    def as_tensordict_module(
-        self,
-        in_key: Any = keys.POINT_CLOUD,
-        out_keys: Sequence[Any] = (keys.FEATURE, keys.PATCH_TOKENS, keys.PATCH_CENTERS),
-    ) -> TensorDictModule:
-        """Wrap as a ``TensorDictModule`` reading ``in_key`` (B, N, 3) and writing the 3 outputs."""
-        out_keys = list(out_keys)
-        if len(out_keys) != 3:
-            raise ValueError(f"out_keys needs 3 names (feature, patch tokens, centres), got {out_keys}")
-        return TensorDictModule(self, in_keys=[in_key], out_keys=out_keys)
-
 
 def encoder_record(config: CLAREncoderConfig, prefix: str = ENCODER_PREFIX) -> dict[str, Any]:
     """A checkpoint manifest's ``"encoder"`` record: ``{"version", "class", "config", "state_prefix"}``."""
@@ -419,15 +399,3 @@ def _step_dir(path: str | os.PathLike) -> Path:
             "recipes/pretrain.py into <run_dir>/checkpoints/)"
         )
     return step_dir
-
-
-__all__ = [
-    "CLAREncoder",
-    "CLAREncoderConfig",
-    "ENCODER_PREFIX",
-    "PatchEmbed",
-    "check_points",
-    "encoder_config_from_checkpoint",
-    "encoder_record",
-    "mask_indices",
-]

@@ -11,8 +11,6 @@ from torch import nn
 from clar_rl.models._encoder import _no_autocast
 from clar_rl.ops import bilinear_sample, project_points
 
-__all__ = ["DeformableSampler", "patch_view_validity"]
-
 
 def patch_view_validity(
     centers: torch.Tensor,

@@ -556,14 +556,3 @@ def _to_plain(cfg: Any) -> dict[str, Any]:
     except ImportError:
         pass
     return dict(cfg)
-
-
-__all__ = [
-    "CLARPretrainConfig",
-    "CLARPretrainer",
-    "LayoutHead",
-    "MAEDecoder",
-    "build_pretrainer",
-    "num_masked",
-    "random_mask",
-]

@@ -15,8 +15,6 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["CloudAugment", "rigid_jitter", "point_dropout", "cutout", "refill"]
-
 
 def _check(points: Tensor) -> None:
     if points.dim() != 3 or points.shape[-1] < 3:

@@ -17,18 +17,6 @@ from torch import Tensor
 from clar_rl.ops._camera import check_camera_inputs, depth_to_points
 from clar_rl.ops._fps import farthest_point_sample
 
-__all__ = [
-    "Cloud",
-    "back_project",
-    "check_box",
-    "check_num_points",
-    "compact_valid",
-    "crop",
-    "depth_to_cloud",
-    "fuse",
-    "sample",
-]
-
 
 class Cloud(NamedTuple):
     """A fixed-size cloud: points (*B, N, 3) world metres, colors (*B, N, 3) float32 rgb in [0, 1]

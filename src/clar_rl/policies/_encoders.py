@@ -17,19 +17,6 @@ from torch import nn
 from clar_rl.core import keys
 from clar_rl.policies._state import StateEncoder
 
-__all__ = [
-"ENCODER_KINDS",
-"NORMALIZE_MODES",
-"CLAR_READOUTS",
-"PointEncoder",
-"CLARFeature",
-"PointNetEncoder",
-"DP3Encoder",
-"build_encoder",
-"normalize_cloud",
-"clar_readout",
-]
-
 ENCODER_KINDS = ("clar", "clar_scratch", "pointnet", "dp3", "state")
 NORMALIZE_MODES = ("none", "lift3d")
 #: what a downstream policy reads from CLAR's final tokens (:func:`clar_readout`)

@@ -10,8 +10,6 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["GROUPING_CACHE_KIND", "cached_group_index", "compute_group_index"]
-
 #: the manifest kind of a grouping cache entry (beside a demo set: ``<demos>/<task>/patches/``)
 GROUPING_CACHE_KIND = "clar_rl.bc.grouping"
 

@@ -10,8 +10,6 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["StackedHead"]
-
 
 class StackedHead(nn.Module):
     """T heads ``x (T, B, in_dim) -> (T, B, out_dim)``: BatchNorm1d, Linear+ReLU x len(hidden), Linear;

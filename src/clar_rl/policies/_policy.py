@@ -20,8 +20,6 @@ from clar_rl.core import keys
 from clar_rl.policies._heads import StackedHead
 from clar_rl.policies._stacked import StackedEncoder
 
-__all__ = ["BCPolicy", "ROBOT_STATE_DIM"]
-
 ROBOT_STATE_DIM = 4
 
 

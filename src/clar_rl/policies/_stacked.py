@@ -16,8 +16,6 @@ from torch.func import functional_call, vmap
 
 from clar_rl.models import Attention
 
-__all__ = ["StackedEncoder"]
-
 
 def _replace(module: nn.Module, name: str, value: torch.Tensor) -> None:
     """Swap the parameter or buffer ``name`` (dotted) of ``module`` for ``value``."""
@@ -150,16 +148,6 @@ class StackedEncoder(nn.Module):
         feature = out.new_empty(E, out.shape[-1])
         feature[order] = out[slot[tid_sorted], rank]
         return feature
-
-    def unstack(self, t: int) -> nn.Module:
-        """Encoder ``t`` as a standalone module (a copy: e.g. a one-task policy, or a test's reference)."""
-        enc = copy.deepcopy(self.net.m)  # the live module (its settings, e.g. a drop-path rate changed since)
-        _set_fused_attention(enc, True)  # alone, it runs outside vmap again
-        for name, p in self.net.m.named_parameters():
-            _replace(enc, name, nn.Parameter(p[t].detach().clone(), requires_grad=p.requires_grad))
-        for name, b in self.net.m.named_buffers():
-            _replace(enc, name, b[t].clone())
-        return enc.train(self.training)
 
     def extra_repr(self) -> str:
         return f"num_tasks={self.num_tasks}, out_dim={self.out_dim}"

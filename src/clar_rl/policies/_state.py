@@ -11,8 +11,6 @@ from torch import nn
 
 from clar_rl.core import keys
 
-__all__ = ["STATE_DIM", "STATE_FEATURE_DIM", "STATE_GOAL", "StateEncoder"]
-
 STATE_DIM = 39
 STATE_FEATURE_DIM = 18           # the current step's hand, gripper and objects
 STATE_GOAL = slice(36, 39)       # the goal xyz in MetaWorld's observation

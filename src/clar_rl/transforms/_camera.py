@@ -15,8 +15,6 @@ from clar_rl.core import keys
 from clar_rl.envs import resolve_cameras
 from clar_rl.transforms._base import TensorDictTransform
 
-__all__ = ["OverrideCameraPose", "check_camera_poses", "model_camera_pose", "model_with_fovy"]
-
 
 def model_camera_pose(model: mujoco.MjModel, camera: str) -> tuple[torch.Tensor, torch.Tensor, float]:
     """World pose of ``camera`` at the model's reference configuration (its pose at every step for a

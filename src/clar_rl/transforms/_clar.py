@@ -13,8 +13,6 @@ from clar_rl.core import keys
 from clar_rl.ops import group_patches
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
-__all__ = ["PatchGroup", "CLAREncode"]
-
 
 class PatchGroup(TensorDictTransform):
     """Point-MAE patches of ``in_key`` ``(*B, N, 3|6)``: ``patches_key`` ``(*B, G, K, C)`` (xyz
@@ -162,4 +160,3 @@ class CLAREncode(TensorDictTransform):
             )
             observation_spec[self.out_keys[2]] = Unbounded(shape=(*batch, cfg.num_groups, 3), dtype=torch.float32, device=src.device)
         return observation_spec
-

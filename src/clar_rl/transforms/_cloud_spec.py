@@ -17,12 +17,6 @@ from clar_rl.core import check_bool, check_int, check_number
 from clar_rl.envs import normalize_cameras
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 
-__all__ = [
-    "CloudSpec",
-    "check_cameras",
-    "check_device",
-]
-
 
 def check_device(name: str, value: Any, *, auto: bool = True, none: str | None = None) -> str | None:
     """A torch device name (``cpu``, ``cuda``, ``cuda:1``; ``auto`` when allowed), else

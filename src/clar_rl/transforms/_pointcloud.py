@@ -15,13 +15,6 @@ from clar_rl.envs import workspace_for_task
 from clar_rl.ops import _cloud as ops_cloud
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
-__all__ = [
-    "DepthToPointCloud",
-    "FusePointClouds",
-    "CropWorkspace",
-    "FarthestPointSample",
-]
-
 
 def _cams_spec(observation_spec: Composite, root: str, camera: str) -> Composite:
     try:

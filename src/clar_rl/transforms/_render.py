@@ -14,8 +14,6 @@ from clar_rl.envs import WarpScene, resolve_cameras
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
-__all__ = ["RENDER_SOURCES", "RenderRGBD"]
-
 #: Where :class:`RenderRGBD` reads the poses it renders (``source=``).
 RENDER_SOURCES = ("auto", "render_state", "env")
 

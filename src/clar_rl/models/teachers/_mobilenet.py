@@ -211,24 +211,9 @@ class MobileNetV2ImageTeacher(ImageTeacher):
         n = self.input_size / self.map_stride
         return torch.tensor([n / W, n / H], dtype=torch.float32)
 
-    @torch.no_grad()
-    def classify(self, images: torch.Tensor) -> torch.Tensor:
-        """ImageNet logits (B, 1000) of the teacher's global feature (for checks; not used by CLAR)."""
-        return self.net.classifier(self.encode(images).global_feature)
-
     def describe(self) -> dict[str, Any]:
         return {
             **super().describe(), "weights": "torchvision MobileNet_V2_Weights.IMAGENET1K_V1", "sha256": self.sha256,
             "map_layer": self.map_layer, "map_stride": self.map_stride, "input_size": self.input_size,
             "preprocess": "imagenet-norm, bilinear stretch to input_size, half-stride placement",
         }
-
-
-__all__ = [
-    "INSTALL_COMMAND",
-    "MobileNetV2",
-    "MobileNetV2ImageTeacher",
-    "WEIGHTS_SHA256",
-    "load_mobilenet_v2_state_dict",
-    "mobilenet_v2_weights_path",
-]

@@ -502,11 +502,6 @@ class TeacherFeatureCache:
             "samples": len(dataset),
         }
 
-    def key(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> tuple[str, dict[str, Any]]:
-        """(cache key, what it hashes) for ``dataset`` read at ``rgb_key``."""
-        identity = self.identity(dataset, rgb_key)
-        return self._cache.key(identity), identity
-
     def directory_for(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> Path:
         return self._cache.entry(self.identity(dataset, rgb_key))
 
@@ -548,26 +543,3 @@ class TeacherFeatureCache:
 
         return self._cache.get(self.identity(dataset, rgb_key), compute, check=self._check(N), mmap=True,
                                config=self.description, force=force)
-
-
-__all__ = [
-    "HFCLIPImageTeacher",
-    "HFCLIPTextTeacher",
-    "IMAGE_KINDS",
-    "MiniLMTextTeacher",
-    "OpenCLIPImageTeacher",
-    "OpenCLIPTextTeacher",
-    "RandomFrozenImageTower",
-    "ScratchImageTower",
-    "TEXT_KINDS",
-    "PrecomputedTextTeacher",
-    "export_text_features",
-    "TeacherFeatureCache",
-    "TextTeacher",
-    "dataset_fingerprint",
-    "build_image_teacher",
-    "build_text_teacher",
-    "description_hash",
-    "encode_task_descriptions",
-    "minilm_model_dir",
-]
