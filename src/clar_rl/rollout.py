@@ -24,16 +24,13 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import ParallelEnv, SerialEnv, Transform, TransformedEnv
+from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 
-from clar_rl.core import keys
-from clar_rl.envs import MetaWorldEnv, normalize_task, task_model
+from clar_rl.core import check_int, keys
+from clar_rl.envs import ALL_TASKS, MetaWorldEnv, MetaWorldWarpEnv, TaskExperts, normalize_task, task_model
 from clar_rl.envs.actions import check_action
 from clar_rl.envs.backend import Backend
-from clar_rl.envs.experts import TaskExperts
-from clar_rl.envs import ALL_TASKS
-from clar_rl.transforms import CloudSpec
-from clar_rl.core import check_int
+from clar_rl.transforms import CloudSpec, OverrideCameraPose, RenderRGBD, TensorDictTransform, point_cloud_transforms
 
 __all__ = [
     "DEMO_SEED_RANGE",
@@ -105,7 +102,7 @@ def _leaf_kind(name: str) -> str:
     )
 
 
-class PadRenderState(Transform):
+class PadRenderState(TensorDictTransform):
     """Zero-pad every ``render_state`` array along its element axis to ``counts`` (``{"geom": G,
     "cam": C, ...}``), so that envs of different tasks share one batched env."""
 
@@ -113,7 +110,7 @@ class PadRenderState(Transform):
         super().__init__(in_keys=[], out_keys=[])
         self.counts = dict(counts)
 
-    def _pad(self, td: TensorDictBase) -> TensorDictBase:
+    def _transform(self, td: TensorDictBase) -> TensorDictBase:
         rs = td.get(keys.RENDER_STATE)
         nb = td.batch_dims
         for name, x in list(rs.items()):
@@ -123,12 +120,6 @@ class PadRenderState(Transform):
                 pad = x.new_zeros((*x.shape[:nb], n - have, *x.shape[nb + 1 :]))
                 rs.set(name, torch.cat([x, pad], dim=nb))
         return td
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._pad(next_tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._pad(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         rs = observation_spec[keys.RENDER_STATE]
@@ -143,9 +134,7 @@ class PadRenderState(Transform):
 
 def _make_worker_env(task: str, max_steps: int, counts: dict[str, int] | None):
     env = SeededMetaWorldEnv(task, max_steps=max_steps)
-    if counts is None:
-        return env
-    return TransformedEnv(env, PadRenderState(counts))
+    return env if counts is None else TransformedEnv(env, PadRenderState(counts))
 
 
 #: what a physics backend hands to :meth:`TaskPool.observe` for each task
@@ -175,15 +164,13 @@ class CpuPhysics:
         slots = tasks + [tasks[-1]] * (workers * per_worker - self.num_slots)
         self._total = len(slots)
         fns = [partial(_make_worker_env, t, max_steps, pad) for t in slots]
+        self._nested, self._per_worker = workers > 1, per_worker
         if workers == 1:
             self.env = SerialEnv(len(fns), fns)
-            self._nested = False
         else:
             self.env = ParallelEnv(
                 workers, [partial(SerialEnv, per_worker, fns[w * per_worker:(w + 1) * per_worker]) for w in range(workers)]
             )
-            self._nested = True
-        self._per_worker = per_worker
 
     def _reset_kwargs(self, seeds: Sequence[int]) -> dict[str, Any]:
         seeds = [int(s) for s in seeds] + [int(seeds[-1])] * (self._total - len(seeds))
@@ -264,8 +251,6 @@ class WarpPhysics:
 
     def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, *, reset_workers: int, device: str | None,
                  exact_reset: bool = False, render_state: bool = True, check_actions: bool = True) -> None:
-        from clar_rl.envs.warp import MetaWorldWarpEnv
-
         self.groups = groups
         self.envs: dict[str, MetaWorldWarpEnv] = {}
         try:
@@ -334,8 +319,6 @@ class RolloutResult:
 
 def _renderer(chain):
     """The ``RenderRGBD`` of a point-cloud chain."""
-    from clar_rl.transforms import RenderRGBD
-
     return next(t for t in chain.transforms if isinstance(t, RenderRGBD))
 
 
@@ -383,19 +366,16 @@ class TaskPool:
         render_in_place: bool | None = None,
         render: bool = True,
     ) -> None:
-        from clar_rl.transforms import point_cloud_transforms
-
         self.tasks = [normalize_task(t) for t in tasks]
         if not self.tasks:
             raise ValueError("TaskPool needs at least one slot")
         num_workers = check_int("num_workers", num_workers, low=1)
-        max_steps = check_int("max_steps", max_steps, low=1)
+        self.max_steps = check_int("max_steps", max_steps, low=1)
         self._seeds: list[int] = []  # of the last reset, and the steps since (named by step's errors)
         self._t = 0
         #: the physics' outputs of the last reset or step, ``{task: (n_task,) tensordict}``
         self.raw: dict[str, TensorDictBase] = {}
         self.num_slots = len(self.tasks)
-        self.max_steps = int(max_steps)
         self.task_names = list(dict.fromkeys(self.tasks))
         if not isinstance(backend, Backend):
             raise TypeError(f"TaskPool: backend must be a Backend resolved for the tasks, e.g. "
@@ -417,7 +397,7 @@ class TaskPool:
             # Every rollout re-seeds its worlds (no prefetched reset pays), and a reset worker costs
             # seconds to spawn: only large pools use them.
             big = max(len(idx) for idx in self.groups.values()) >= WARP_RESET_WORKERS_FROM
-            workers = int(num_workers) // len(self.task_names) if big and int(num_workers) > 1 else 0
+            workers = num_workers // len(self.task_names) if big and num_workers > 1 else 0
             if render_in_place and self.camera_poses:
                 raise ValueError(
                     "render_in_place=True reads the warp envs' own camera poses, so camera_poses would be ignored: "
@@ -490,8 +470,6 @@ class TaskPool:
     def set_slot_camera_poses(self, xpos: torch.Tensor | None, xmat: torch.Tensor | None = None) -> None:
         """One pose per slot of the moved cameras for the observations that follow: ``xpos (E, C, 3)``,
         ``xmat (E, C, 3, 3)``, C = the cameras of ``camera_poses`` in order; ``None``: the fixed poses."""
-        from clar_rl.transforms import OverrideCameraPose
-
         if not self.camera_poses:
             raise ValueError("set_slot_camera_poses moves the cameras of camera_poses, and this pool has none: "
                              "build it with camera_poses={camera: (xpos, xmat)} for every camera to move")

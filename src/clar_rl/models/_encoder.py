@@ -24,6 +24,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from clar_rl.ops import patch_indices, patches_from_indices
+from clar_rl.storage.checkpoint import latest_checkpoint, load_encoder_weights
+from clar_rl.storage.store import OlderArtifact
 
 #: Version of the ``manifest["encoder"]`` record written with every pre-training checkpoint.
 ENCODER_RECORD_VERSION = 1
@@ -121,22 +123,18 @@ class CLAREncoderConfig:
         return dataclasses.asdict(self)
 
 
-def drop_path(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
-    """Stochastic depth: drop the whole residual branch of a sample with probability ``p``."""
-    if p == 0.0 or not training:
-        return x
-    keep = 1.0 - p
-    mask = x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep)
-    return x * mask / keep
-
-
 class DropPath(nn.Module):
+    """Stochastic depth: drop the whole residual branch of a sample with probability ``p``."""
+
     def __init__(self, p: float = 0.0):
         super().__init__()
         self.p = float(p)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return drop_path(x, self.p, self.training)
+        if self.p == 0.0 or not self.training:
+            return x
+        keep = 1.0 - self.p
+        return x * x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep) / keep
 
     def extra_repr(self) -> str:
         return f"p={self.p}"
@@ -291,8 +289,6 @@ class CLAREncoder(nn.Module):
     def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True) -> CLAREncoder:
         """The encoder of a ``recipes/pretrain.py`` checkpoint (a step dir, a checkpoint root or a run
         dir: its latest checkpoint). Only the encoder's shards are read."""
-        from clar_rl.storage.checkpoint import load_encoder_weights
-
         step_dir = _step_dir(path)
         encoder = cls(encoder_config_from_checkpoint(step_dir))
         load_encoder_weights(step_dir, encoder, prefix=ENCODER_PREFIX, verify=verify)
@@ -378,15 +374,11 @@ def encoder_config_from_checkpoint(step_dir: str | os.PathLike) -> CLAREncoderCo
         if version > ENCODER_RECORD_VERSION:
             raise ValueError(f"{manifest_path}: encoder record version {version} is newer than this code ({ENCODER_RECORD_VERSION})")
         return CLAREncoderConfig(**dict(record["config"]))
-    from clar_rl.storage.store import OlderArtifact
-
     raise OlderArtifact(manifest_path, "it records no 'encoder' record", "python recipes/pretrain.py (a new run)")
 
 
 def _step_dir(path: str | os.PathLike) -> Path:
     """A step dir (holds index.json), or the latest complete checkpoint of a root / run dir."""
-    from clar_rl.storage.checkpoint import latest_checkpoint
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no CLAR checkpoint at {path}")

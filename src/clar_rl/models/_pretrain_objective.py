@@ -173,6 +173,15 @@ def _pick_view(x: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
     return x[torch.arange(x.shape[0], device=x.device), view.to(x.device)]
 
 
+def _view_camera(batch: TensorDictBase, view: torch.Tensor, like: torch.Tensor) -> tuple:
+    """The chosen view's (intrinsics (B, 3, 3), extrinsics (B, 4, 4), depth (B, H, W) or None, (H, W))."""
+    depth = batch.get((keys.VIEWS, keys.DEPTH), None)
+    depth = None if depth is None else _pick_view(depth, view)
+    size = tuple(depth.shape[-2:]) if depth is not None else tuple(batch.get((keys.VIEWS, keys.RGB)).shape[-3:-1])
+    K, E = (_pick_view(batch.get((keys.VIEWS, k)), view).to(like) for k in (keys.INTRINSICS, keys.EXTRINSICS))
+    return K, E, depth, size
+
+
 class CLARPretrainer(nn.Module):
     """Encoder + MAE decoder + contrastive heads + local aligner; ``forward(batch) -> losses``.
 
@@ -413,14 +422,7 @@ class CLARPretrainer(nn.Module):
         V = batch.get((keys.VIEWS, keys.INTRINSICS)).shape[1]
         vidx = torch.full((B,), int(view) % V, dtype=torch.long, device=points.device)
         _, fmap, uv_scale = self.image_outputs(batch, vidx)
-        depth = batch.get((keys.VIEWS, keys.DEPTH), None)
-        depth = None if depth is None else _pick_view(depth, vidx)
-        image_size = tuple(depth.shape[-2:]) if depth is not None else tuple(batch.get((keys.VIEWS, keys.RGB)).shape[-3:-1])
-        loc = self.local_features(
-            full, centers, fmap, uv_scale,
-            _pick_view(batch.get((keys.VIEWS, keys.INTRINSICS)), vidx).to(points),
-            _pick_view(batch.get((keys.VIEWS, keys.EXTRINSICS)), vidx).to(points), depth, image_size,
-        )
+        loc = self.local_features(full, centers, fmap, uv_scale, *_view_camera(batch, vidx, points))
         sampler = self.local_sampler
         Hh, P = sampler.num_heads, sampler.num_points
         offsets = sampler.sampling_offsets(full).view(B, G, Hh, P, 2)
@@ -480,18 +482,7 @@ class CLARPretrainer(nn.Module):
                 if use_pt:
                     out["loss_pt"] = self._nce(self.text_head(feature), self.text_outputs(batch).to(feature), 1)
             if c.use_local:
-                depth = batch.get((keys.VIEWS, keys.DEPTH), None)
-                if depth is not None:
-                    depth = _pick_view(depth, view)
-                    image_size = tuple(depth.shape[-2:])
-                else:
-                    image_size = tuple(batch.get((keys.VIEWS, keys.RGB)).shape[-3:-1])
-                loc = self.local_features(
-                    full, centers, fmap, uv_scale,
-                    _pick_view(batch.get((keys.VIEWS, keys.INTRINSICS)), view).to(points),
-                    _pick_view(batch.get((keys.VIEWS, keys.EXTRINSICS)), view).to(points),
-                    depth, image_size,
-                )
+                loc = self.local_features(full, centers, fmap, uv_scale, *_view_camera(batch, view, points))
                 n_valid = loc["valid"].sum()
                 # the mask (not boolean indexing) keeps shapes static: no host sync
                 E = loc["point"].shape[-1]

@@ -101,22 +101,20 @@ def crop(
     points: Tensor,
     valid: Tensor,
     *,
-    low: Sequence[float] | Tensor | None = None,
-    high: Sequence[float] | Tensor | None = None,
+    low: Tensor | None = None,
+    high: Tensor | None = None,
     table_z: float | None = None,
     cameras: object = None,
 ) -> Tensor:
     """``valid & low <= xyz <= high & z > table_z`` (each bound optional) of points (*B, M, C>=3)
-    world metres -> valid (*B, M). ``cameras``: named in the error only (a callable is called then).
-
-    Raises ValueError where a batch row keeps no point, or ``low >= high`` on some axis.
+    world metres -> valid (*B, M); ``low``, ``high``: :func:`check_box`'s. ``cameras``: named in the
+    error only (a callable is called then). Raises ValueError where a batch row keeps no point.
     """
-    lo, hi = check_box(low, high)
     xyz = points[..., :3]
-    if lo is not None:
-        valid = valid & (xyz >= lo.to(xyz.device, xyz.dtype)).all(-1)
-    if hi is not None:
-        valid = valid & (xyz <= hi.to(xyz.device, xyz.dtype)).all(-1)
+    if low is not None:
+        valid = valid & (xyz >= low.to(xyz.device, xyz.dtype)).all(-1)
+    if high is not None:
+        valid = valid & (xyz <= high.to(xyz.device, xyz.dtype)).all(-1)
     if table_z is not None:
         valid = valid & (xyz[..., 2] > table_z)
     empty = ~valid.any(-1)
@@ -126,7 +124,7 @@ def crop(
             cameras = cameras()
         raise ValueError(
             f"the crop left no point in batch rows {rows[:10]}{'...' if len(rows) > 10 else ''}: box "
-            f"low={None if lo is None else lo.tolist()} high={None if hi is None else hi.tolist()} "
+            f"low={None if low is None else low.tolist()} high={None if high is None else high.tolist()} "
             f"table_z={table_z}, cameras={cameras if cameras is not None else 'unknown'}; "
             "widen the box or check the cameras"
         )
@@ -148,16 +146,15 @@ def compact_valid(points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
 def sample(points: Tensor, valid: Tensor | None, num_points: int, *, backend: str = "auto") -> tuple[Tensor, Tensor]:
     """Farthest point sample ``num_points`` of the valid points (*B, M) (None: every finite point)
     of ``points`` (*B, M, C) -> points (*B, N, C), num_valid (*B,) int64 = ``min(valid points, N)``."""
-    n = num_points  # checked where it entered (CloudSpec, a config); FPS refuses a non-count
     batch, (m, c) = points.shape[:-2], points.shape[-2:]
     flat = points.reshape(-1, m, c)
     fvalid = None if valid is None else valid.reshape(-1, m)
     if fvalid is not None:
         flat, fvalid = compact_valid(flat, fvalid)
-    idx = farthest_point_sample(flat, n, valid=fvalid, backend=backend)
+    idx = farthest_point_sample(flat, num_points, valid=fvalid, backend=backend)
     out = torch.gather(flat, 1, idx.unsqueeze(-1).expand(-1, -1, c))
     nvalid = fvalid.sum(-1) if fvalid is not None else torch.full((flat.shape[0],), m, device=points.device)
-    return out.reshape(*batch, n, c), nvalid.clamp(max=n).reshape(batch).to(torch.int64)
+    return out.reshape(*batch, num_points, c), nvalid.clamp(max=num_points).reshape(batch).to(torch.int64)
 
 
 def depth_to_cloud(
@@ -185,10 +182,9 @@ def depth_to_cloud(
         low, high, table_z: the crop (each optional); max_depth: far limit, metres.
         cameras: view names, used in error messages only.
     """
-    n = num_points
     if depth.dim() < 3:
         raise ValueError(f"depth must be (*B, V, H, W) (V views), got {tuple(depth.shape)}")
-    check_camera_inputs(depth, intrinsics, extrinsics)
+    low, high = check_box(low, high)
     views = depth.shape[-3]
     pts, valid, cols = [], [], []
     for v in range(views):
@@ -201,7 +197,7 @@ def depth_to_cloud(
         cols.append(c)
     fused, ok = fuse(pts, valid, cols if rgb is not None else None)
     ok = crop(fused, ok, low=low, high=high, table_z=table_z, cameras=cameras if cameras is not None else f"{views} views")
-    out, nvalid = sample(fused, ok, n, backend=backend)
+    out, nvalid = sample(fused, ok, num_points, backend=backend)
     if rgb is None:
         return Cloud(out, None, nvalid)
     return Cloud(out[..., :3], out[..., 3:], nvalid)

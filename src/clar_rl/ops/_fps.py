@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import operator
+import os
 from typing import Callable, Literal
 
 import torch
@@ -115,7 +116,7 @@ def _resolve_backend(backend: str, xyz: Tensor) -> str:
         return _auto_backend(xyz)
     if backend == "fpsample" and device.type != "cpu":
         raise ValueError("FPS backend 'fpsample' runs on CPU tensors only")
-    if backend == "triton" and device.type != "cuda" and not _triton_interpreting():
+    if backend == "triton" and device.type != "cuda" and os.environ.get("TRITON_INTERPRET", "0") != "1":
         raise ValueError("FPS backend 'triton' runs on CUDA tensors only (or CPU under TRITON_INTERPRET=1)")
     return backend
 
@@ -129,12 +130,6 @@ def _auto_backend(xyz: Tensor) -> str:
     if xyz.device.type == "cpu" and xyz.dtype == torch.float32:
         return "fpsample" if fpsample_available() else "warp"
     return "torch"
-
-
-def _triton_interpreting() -> bool:
-    import os
-
-    return os.environ.get("TRITON_INTERPRET", "0") == "1"
 
 
 @functools.lru_cache(maxsize=None)

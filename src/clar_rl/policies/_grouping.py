@@ -8,7 +8,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDict
 from torch import nn
+from tqdm import tqdm
+
+from clar_rl.storage.store import FeatureCache
 
 #: the manifest kind of a grouping cache entry (beside a demo set: ``<demos>/<task>/patches/``)
 GROUPING_CACHE_KIND = "clar_rl.bc.grouping"
@@ -19,8 +23,6 @@ def compute_group_index(encoder: nn.Module, points: torch.Tensor, device: torch.
                         progress: bool = False, desc: str = "grouping") -> dict[str, torch.Tensor] | None:
     """``encoder.group_index`` of ``points (M, N, 3|6)``, ``batch`` clouds per call, on the CPU in the
     smallest integer dtype that holds N (``None``: the encoder has nothing to cache)."""
-    from tqdm import tqdm
-
     if encoder.grouping_key() is None:
         return None
     dtype = torch.int16 if points.shape[-2] <= torch.iinfo(torch.int16).max else torch.int32
@@ -36,10 +38,6 @@ def cached_group_index(encoder: nn.Module, points: torch.Tensor, cache_dir: Path
                        device: torch.device, batch: int = 1024, progress: bool = False) -> dict[str, torch.Tensor] | None:
     """:func:`compute_group_index`, cached under ``cache_dir`` by (grouping settings, ``key_extra``) in
     a checksummed ``FeatureCache``."""
-    from tensordict import TensorDict
-
-    from clar_rl.storage.store import FeatureCache
-
     spec = encoder.grouping_key()
     if spec is None:
         return None

@@ -13,6 +13,7 @@ import mujoco
 from torchrl.envs.transforms import Compose
 
 from clar_rl.core import keys
+from clar_rl.envs import task_model
 from clar_rl.transforms._cloud_spec import CloudSpec, check_cameras, check_device
 from clar_rl.transforms._base import DropKeys, TensorDictTransform
 from clar_rl.transforms._camera import OverrideCameraPose, model_camera_pose, model_with_fovy
@@ -76,25 +77,22 @@ def point_cloud_transforms(
     if not isinstance(spec, CloudSpec):
         raise TypeError(f"point_cloud_transforms takes the cloud settings as one CloudSpec, e.g. "
                         f"point_cloud_transforms(task, CloudSpec(cameras=('corner',))); got {type(spec).__name__}")
-    cloud = spec
-    cameras = list(cloud.cameras)
+    cameras = list(spec.cameras)
     task_name = task if isinstance(task, str) else None
     model, pre, source = task, [], "auto"
-    if cloud.camera_poses:
-        from clar_rl.envs import task_model
-
+    if spec.camera_poses:
         model = task_model(task) if isinstance(task, str) else task
-        pre = [OverrideCameraPose(model, cloud.camera_poses)]
-        fovy = {name: pose[2] for name, pose in cloud.camera_poses.items() if len(pose) == 3 and pose[2] is not None}
+        pre = [OverrideCameraPose(model, spec.camera_poses)]
+        fovy = {name: pose[2] for name, pose in spec.camera_poses.items() if len(pose) == 3 and pose[2] is not None}
         model = model_with_fovy(model, fovy) if fovy else model
         source = "render_state"  # an in-place render would miss the override
     transforms = pre + [
-        RenderRGBD(model, cameras, cloud.height, cloud.width, rgb=cloud.colors or keep_images, depth=True,
-                   device=device, sitegroup=cloud.sitegroup, source=source),
-        DepthToPointCloud(cameras, colors=cloud.colors),
-        FusePointClouds(cameras, colors=cloud.colors),
-        CropWorkspace(task=task_name, cameras=cameras, **(cloud.crop or {})),
-        FarthestPointSample(cloud.num_points, backend=fps_backend),
+        RenderRGBD(model, cameras, spec.height, spec.width, rgb=spec.colors or keep_images, depth=True,
+                   device=device, sitegroup=spec.sitegroup, source=source),
+        DepthToPointCloud(cameras, colors=spec.colors),
+        FusePointClouds(cameras, colors=spec.colors),
+        CropWorkspace(task=task_name, cameras=cameras, **(spec.crop or {})),
+        FarthestPointSample(spec.num_points, backend=fps_backend),
     ]
     if not keep_images:
         transforms.append(DropKeys(keys.CAMERAS))

@@ -13,6 +13,7 @@ from tensordict import TensorDictBase
 
 from clar_rl.core import keys
 from clar_rl.envs import resolve_cameras
+from clar_rl.envs.sites import model_source, register_model_source
 from clar_rl.transforms._base import TensorDictTransform
 
 
@@ -30,8 +31,6 @@ def model_camera_pose(model: mujoco.MjModel, camera: str) -> tuple[torch.Tensor,
 def model_with_fovy(model: mujoco.MjModel, fovy: Mapping[str, float]) -> mujoco.MjModel:
     """A copy of ``model`` (drawing the same sites) whose cameras ``fovy`` (name -> degrees) have that
     field of view. An unknown camera name raises ``ValueError`` naming the valid ones."""
-    from clar_rl.envs.sites import model_source, register_model_source
-
     ids = resolve_cameras(model, list(fovy))
     out = copy.deepcopy(model)
     source = model_source(model)

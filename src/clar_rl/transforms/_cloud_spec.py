@@ -13,16 +13,17 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+import torch
+
 from clar_rl.core import check_bool, check_int, check_number
-from clar_rl.envs import normalize_cameras
+from clar_rl.envs import normalize_cameras, resolve_cameras, task_model
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
+from clar_rl.ops import check_box, check_num_points
 
 
 def check_device(name: str, value: Any, *, auto: bool = True, none: str | None = None) -> str | None:
     """A torch device name (``cpu``, ``cuda``, ``cuda:1``; ``auto`` when allowed), else
     ``ValueError`` naming the field and the valid values. ``none``: what ``None`` means."""
-    import torch
-
     if value is None and none is not None:
         return None
     valid = ("auto, " if auto else "") + "cpu, cuda or cuda:N" + (f", or null for {none}" if none else "")
@@ -42,9 +43,6 @@ def check_device(name: str, value: Any, *, auto: bool = True, none: str | None =
 def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> list[str]:
     """``cameras`` as a list of distinct camera names that every task's model has, else
     ``ValueError`` naming the field and the valid cameras."""
-    from clar_rl.envs import task_model
-    from clar_rl.envs import resolve_cameras
-
     cams = list(normalize_cameras(cameras, name))
     for task in tasks:
         try:
@@ -55,8 +53,6 @@ def check_cameras(cameras: Any, tasks: Sequence[str], name: str = "cameras") -> 
 
 
 def _check_crop(crop: Any) -> dict | None:
-    from clar_rl.ops import check_box
-
     if crop is None:
         return None
     if not isinstance(crop, Mapping):
@@ -112,8 +108,6 @@ class CloudSpec:
     RECORDED: ClassVar[tuple[str, ...]] = ("cameras", "height", "width", "num_points", "crop", "colors", "sitegroup")
 
     def __post_init__(self) -> None:
-        from clar_rl.ops import check_num_points
-
         cams = normalize_cameras(self.cameras, "cameras")
         set_ = object.__setattr__
         set_(self, "cameras", cams)

@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl.core import keys
-from clar_rl.envs import WarpScene, resolve_cameras
+from clar_rl.envs import MetaWorldWarpEnv, WarpScene, resolve_cameras, task_model
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
@@ -64,8 +64,6 @@ class RenderRGBD(TensorDictTransform):
         self.source = source
         self._bound_env = None
         if isinstance(model, str):
-            from clar_rl.envs import task_model
-
             model = task_model(model)
         self.mj_model = model
         self.sitegroup = tuple(sitegroup)
@@ -99,11 +97,8 @@ class RenderRGBD(TensorDictTransform):
     def bind_env(self, env) -> "RenderRGBD":
         """Render from ``env``'s mujoco-warp data (a ``MetaWorldWarpEnv`` of this task), for a transform
         used next to the env rather than appended to it; ``None`` unbinds."""
-        if env is not None:
-            from clar_rl.envs.warp import MetaWorldWarpEnv
-
-            if not isinstance(env, MetaWorldWarpEnv):
-                raise TypeError(f"bind_env needs a MetaWorldWarpEnv, got {type(env).__name__}")
+        if env is not None and not isinstance(env, MetaWorldWarpEnv):
+            raise TypeError(f"bind_env needs a MetaWorldWarpEnv, got {type(env).__name__}")
         self._bound_env = env
         return self
 
@@ -113,10 +108,7 @@ class RenderRGBD(TensorDictTransform):
             return None
         env = self._bound_env
         if env is None:
-            parent = self.parent
-            base = getattr(parent, "base_env", None) if parent is not None else None
-            from clar_rl.envs.warp import MetaWorldWarpEnv
-
+            base = getattr(self.parent, "base_env", None)
             env = base if isinstance(base, MetaWorldWarpEnv) else None
         if env is None:
             if self.source == "env":

@@ -30,7 +30,7 @@ from torch import nn
 from clar_rl.core import keys
 from clar_rl.core.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
 from clar_rl.models.teachers._base import ImageTeacher
-from clar_rl.storage.store import identity_key
+from clar_rl.storage.store import FeatureCache, identity_key
 
 IMAGE_KINDS = ("open_clip", "hf_clip", "scratch", "random_frozen", "mobilenet_v2")
 TEXT_KINDS = ("minilm", "open_clip", "hf_clip", "precomputed", "none")
@@ -109,21 +109,26 @@ def _gn(c: int) -> nn.GroupNorm:
 
 class _ConvTower(ImageTeacher):
     """Stride-8 CNN -> map (2w, H/8, W/8), global = Linear(mean-pooled map). Its non-overlapping
-    strided convs make map pixel (i, j) cover image pixels [8i, 8i+8) x [8j, 8j+8): ``uv_scale = 1/8``."""
+    strided convs make map pixel (i, j) cover image pixels [8i, 8i+8) x [8j, 8j+8): ``uv_scale = 1/8``.
+    ``seed``: the init's (drawn from a forked RNG)."""
 
     stride = 8
 
-    def __init__(self, global_dim: int = 256, width: int = 32):
+    def __init__(self, global_dim: int = 256, width: int = 32, seed: int | None = None):
         super().__init__()
-        self.global_dim, self.map_dim, self.width = int(global_dim), 2 * int(width), int(width)
+        self.global_dim, self.map_dim, self.width, self.seed = int(global_dim), 2 * int(width), int(width), seed
         w = self.width
-        self.body = nn.Sequential(
-            nn.Conv2d(3, w, 4, stride=4), _gn(w), nn.GELU(),
-            nn.Conv2d(w, w, 3, padding=1), _gn(w), nn.GELU(),
-            nn.Conv2d(w, 2 * w, 2, stride=2), _gn(2 * w), nn.GELU(),
-            nn.Conv2d(2 * w, 2 * w, 3, padding=1),
-        )
-        self.global_head = nn.Sequential(_gn(2 * w), nn.GELU(), nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(2 * w, self.global_dim))
+        with torch.random.fork_rng(devices=[], enabled=seed is not None):
+            if seed is not None:
+                torch.manual_seed(seed)
+            self.body = nn.Sequential(
+                nn.Conv2d(3, w, 4, stride=4), _gn(w), nn.GELU(),
+                nn.Conv2d(w, w, 3, padding=1), _gn(w), nn.GELU(),
+                nn.Conv2d(w, 2 * w, 2, stride=2), _gn(2 * w), nn.GELU(),
+                nn.Conv2d(2 * w, 2 * w, 3, padding=1),
+            )
+            self.global_head = nn.Sequential(_gn(2 * w), nn.GELU(), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
+                                             nn.Linear(2 * w, self.global_dim))
 
     def _encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if x.shape[-1] < self.stride or x.shape[-2] < self.stride:
@@ -135,26 +140,14 @@ class _ConvTower(ImageTeacher):
         return torch.full((2,), 1.0 / self.stride)
 
     def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "width": self.width}
+        return {**super().describe(), "width": self.width, "seed": self.seed}
 
 
 class ScratchImageTower(_ConvTower):
-    """Trainable CNN image tower (CrossPoint-style), optimised with the point encoder; ``seed``: its init."""
+    """Trainable CNN image tower (CrossPoint-style), optimised with the point encoder."""
 
     kind = "scratch"
     frozen = False
-
-    def __init__(self, global_dim: int = 256, width: int = 32, seed: int | None = None):
-        if seed is None:
-            super().__init__(global_dim, width)
-        else:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)
-                super().__init__(global_dim, width)
-        self.seed = seed
-
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "seed": self.seed}
 
 
 class RandomFrozenImageTower(_ConvTower):
@@ -164,15 +157,9 @@ class RandomFrozenImageTower(_ConvTower):
     frozen = True
 
     def __init__(self, global_dim: int = 256, width: int = 32, seed: int = 0):
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            super().__init__(global_dim, width)
-        self.seed = seed
+        super().__init__(global_dim, width, seed)
         self.requires_grad_(False)
         self.eval()
-
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "seed": self.seed}
 
 
 def _file_size(p: Path) -> int | None:
@@ -408,9 +395,9 @@ def build_image_teacher(cfg: Mapping[str, Any] | str) -> ImageTeacher:
     cfg = _cfg(cfg)
     kind = cfg.pop("kind", None)
     if kind == "open_clip":
-        return OpenCLIPImageTeacher(_require_path(_path_of(cfg), kind, "image"), **cfg)
+        return OpenCLIPImageTeacher(_path_of(cfg), **cfg)
     if kind == "hf_clip":
-        return HFCLIPImageTeacher(_require_path(_path_of(cfg), kind, "image", directory=True), **cfg)
+        return HFCLIPImageTeacher(_path_of(cfg), **cfg)
     if kind == "scratch":
         return ScratchImageTower(**cfg)
     if kind == "random_frozen":
@@ -431,12 +418,11 @@ def build_text_teacher(cfg: Mapping[str, Any] | str | None) -> TextTeacher | Non
     if kind == "none":
         return None
     if kind == "minilm":
-        path = _path_of(cfg)
-        return MiniLMTextTeacher(_require_path(path, kind, "text", directory=True) if path else None, **cfg)
+        return MiniLMTextTeacher(_path_of(cfg) or None, **cfg)
     if kind == "open_clip":
-        return OpenCLIPTextTeacher(_require_path(_path_of(cfg), kind, "text"), **cfg)
+        return OpenCLIPTextTeacher(_path_of(cfg), **cfg)
     if kind == "hf_clip":
-        return HFCLIPTextTeacher(_require_path(_path_of(cfg), kind, "text", directory=True), **cfg)
+        return HFCLIPTextTeacher(_path_of(cfg), **cfg)
     if kind == "precomputed":
         return PrecomputedTextTeacher(_path_of(cfg), **cfg)
     raise ValueError(f"unknown text teacher kind {kind!r}; choices: {list(TEXT_KINDS)}; {OFFLINE_CHOICES}")
@@ -482,8 +468,6 @@ class TeacherFeatureCache:
     KIND = "teacher_feature_cache"
 
     def __init__(self, root: str | os.PathLike, teacher: ImageTeacher, *, dtype: torch.dtype = torch.float16, batch_size: int = 32):
-        from clar_rl.storage.store import FeatureCache
-
         if not teacher.frozen:
             raise ValueError(f"{teacher.kind} teacher is trainable: its outputs change every step and cannot be cached")
         self.teacher, self.dtype, self.batch_size = teacher, dtype, int(batch_size)
