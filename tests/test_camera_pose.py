@@ -99,7 +99,7 @@ def test_bad_offsets_are_refused_naming_the_problem(mj_cameras):
         orbit_camera(xpos0, xmat0, TARGET, CameraOffset(elevation_deg=80.0), fovy0)
     with pytest.raises(ValueError, match=r"fovy .* leaves \(0, 180\)"):
         orbit_camera(xpos0, xmat0, TARGET, CameraOffset(fovy_deg=-50.0), fovy0)
-    with pytest.raises(ValueError, match="distance_scale must be > 0"):
+    with pytest.raises(ValueError, match="distance_scale must be a finite number > 0"):
         CameraOffset(distance_scale=0.0)
     with pytest.raises(ValueError, match="azimuth_deg must be a finite number"):
         CameraOffset(azimuth_deg=float("nan"))

@@ -1,16 +1,12 @@
-"""Batched rollouts of any tensordict policy over MetaWorld envs with the point-cloud chain.
-
-The library's one rollout engine (demos, behaviour-cloning evaluation, ``recipes/demo.py``, the
-pre-training builder and stream)::
+"""Batched rollouts of any tensordict policy over MetaWorld envs with the point-cloud chain::
 
     pool = TaskPool(["reach"] * 25, cloud=CloudSpec(cameras=("corner",)), backend=Backend.parse("auto", ["reach"]))
     result = pool.rollout(policy, seeds=eval_seeds("reach", 25), steps=200)
     result.success          # (25,) bool: success at ANY step of the episode (Lift3D's protocol)
 
-Physics runs on C MuJoCo in ``ParallelEnv`` workers (:class:`CpuPhysics`) or on mujoco-warp, one env
-per task (:class:`WarpPhysics`); the parent renders each task's slots with ONE batched call of its
-:func:`~clar_rl.transforms.point_cloud_transforms` chain. Every episode starts from an explicit seed,
-so its initial state depends on its seed only, never on its slot or on earlier episodes.
+Physics runs on C MuJoCo workers (:class:`CpuPhysics`) or mujoco-warp (:class:`WarpPhysics`); the
+parent renders each task's slots with ONE batched call of its chain. An episode's initial state
+depends on its seed only, never on its slot or on earlier episodes.
 """
 
 from __future__ import annotations
@@ -323,33 +319,24 @@ def _renderer(chain):
 
 
 class TaskPool:
-    """A fixed batch of env slots (``tasks[i]`` is slot i's task) with the point-cloud chains.
+    """A fixed batch of env slots (``tasks[i]`` is slot i's task, any mix) with the point-cloud chains.
 
     Args:
-        tasks: one task name per slot (E slots), any mix of MetaWorld tasks.
         cloud: the settings of every task's chain (a checked ``CloudSpec``; ``None``: ``CloudSpec()``).
-        backend: the physics, a ``Backend`` resolved for these tasks and ``device``
-            (``Backend.parse("auto", tasks, device)``): ``"cpu"`` or ``"warp"``, one per pool.
-        fps_backend: the chains' FPS backend.
-        num_workers: cpu backend: ``ParallelEnv`` worker processes (1: every env in this process).
-            warp backend: reset workers, ``num_workers // num_tasks`` per task, used only when a
-            task has at least :data:`WARP_RESET_WORKERS_FROM` slots.
-        max_steps: episode length of the envs (rollouts run at most this many steps).
-        device: render device (``None``: GPU if Warp sees one); clouds come out there, and the warp
-            physics runs there.
-        keep_images: keep per-camera images in the observations (for rerun logging).
-        render_in_place: warp backend only: each renderer reads its env's mujoco-warp data in place
-            (``RenderRGBD.bind_env``) instead of a ``render_state`` copy. ``None``: when the envs run
-            on a GPU and no camera is moved; ``False``: the envs always write ``render_state`` (with
-            ``render=False``: for the caller's own renderer, :attr:`raw`). Same images either way.
-        render: ``False``: no chain, nothing rendered; observations hold ``state``, ``robot_state``,
-            ``success`` and ``task_id`` only. Physics and seeds are the same either way.
+        backend: the physics, a ``Backend`` resolved for these tasks and ``device``.
+        num_workers: cpu: ``ParallelEnv`` worker processes (1: all in this process); warp: reset
+            workers, shared among the tasks, only from :data:`WARP_RESET_WORKERS_FROM` slots a task.
+        max_steps: episode length of the envs.
+        device: render device (``None``: GPU if Warp sees one), also the warp physics'.
+        keep_images: keep per-camera images in the observations.
+        render_in_place: warp only: renderers read the envs' data in place, not a ``render_state``
+            copy (``None``: on a GPU without moved cameras; ``False``: the envs always write
+            ``render_state``, :attr:`raw`). Same images either way.
+        render: ``False``: no chain; observations hold ``state``, ``robot_state``, ``success`` and
+            ``task_id`` only.
 
-    Raises:
-        ValueError: no slot; ``render_in_place=True`` with moved cameras (``cloud.camera_poses``,
-            drawn from ``render_state``). TypeError: ``backend`` not a ``Backend``.
-
-    Call :meth:`close` (or use as a context manager) to stop the workers.
+    Raises ValueError for no slot or ``render_in_place=True`` with moved cameras, TypeError for a
+    ``backend`` that is not a ``Backend``. :meth:`close` (or a ``with``) stops the workers.
     """
 
     def __init__(
@@ -523,10 +510,8 @@ class TaskPool:
         """Run ``policy`` from ``seeds`` for ``steps`` steps (default: ``max_steps``).
 
         Args:
-            policy: tensordict module reading the observation (see :meth:`observe`, plus what
-                ``transform`` adds) and writing ``action`` (E, 4).
-            transform: applied to every observation before the policy (e.g. a frozen
-                ``CLAREncode``: one encoder call per step for the whole batch).
+            policy: tensordict module reading the observation and writing ``action`` (E, 4).
+            transform: applied to every observation before the policy (e.g. a frozen ``CLAREncode``).
             record: keys to keep per step (observation + ``action``), returned on the CPU.
             stop_when_all_succeeded: stop once every slot's outcome is fixed (it succeeded or reached
                 its ``slot_steps`` horizon), and stop stepping each such slot (see :meth:`step`); the

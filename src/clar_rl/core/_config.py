@@ -257,25 +257,23 @@ class Config:
         return out
 
     @classmethod
-    def never_changed(cls) -> tuple[str, ...]:
-        """The dotted fields marked ``never`` (a group's own, under its name)."""
+    def _dotted(cls, picked: Callable[[dataclasses.Field], Any], method: str) -> tuple[str, ...]:
+        """The fields ``picked`` and, of the other group fields, the group's own ``method()``, dotted."""
         out = []
         for f in dataclasses.fields(cls):
             sub = cls._groups().get(f.name)
-            if _meta(f, "never"):
+            if picked(f):
                 out.append(f.name)
             elif sub is not None:
-                out += [f"{f.name}.{n}" for n in sub.never_changed()]
+                out += [f"{f.name}.{n}" for n in getattr(sub, method)()]
         return tuple(out)
+
+    @classmethod
+    def never_changed(cls) -> tuple[str, ...]:
+        """The dotted fields marked ``never`` (a group's own, under its name)."""
+        return cls._dotted(lambda f: _meta(f, "never"), "never_changed")
 
     @classmethod
     def not_identity(cls) -> tuple[str, ...]:
         """The dotted fields that are not part of the identity (a comparison's ``ignore``)."""
-        out = []
-        for f in dataclasses.fields(cls):
-            sub = cls._groups().get(f.name)
-            if not cls._is_identity(f):
-                out.append(f.name)
-            elif sub is not None:
-                out += [f"{f.name}.{n}" for n in sub.not_identity()]
-        return tuple(out)
+        return cls._dotted(lambda f: not cls._is_identity(f), "not_identity")

@@ -8,7 +8,6 @@ from clar_rl.models._encoder import (
     CLAREncoderConfig,
     PatchEmbed,
     check_points,
-    encoder_config_from_checkpoint,
     encoder_record,
 )
 from clar_rl.models._local_alignment import DeformableSampler, patch_view_validity
@@ -53,7 +52,6 @@ __all__ = [
     "DeformableSampler",
     "description_hash",
     "encode_task_descriptions",
-    "encoder_config_from_checkpoint",
     "encoder_record",
     "HFCLIPImageTeacher",
     "HFCLIPTextTeacher",

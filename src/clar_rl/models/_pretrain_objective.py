@@ -110,23 +110,12 @@ class LayoutHead(nn.Module):
 
 @dataclass
 class CLARPretrainConfig(Config):
-    """Loss weights, switches and local-alignment settings.
-
-    mask_ratio: MAE mask ratio (Point-MAE 0.6).
-    alpha, beta, gamma, theta: weights of L_mae, L_PI, L_PT, L_local.
-    use_mae, use_global, use_local: ablations (use_global drives L_PI and L_PT; L_PT is also off
-        without a text dimension).
-    view: the view aligned: "random" (one per sample per step) or an int index.
-    local_heads, local_points, local_dim, local_value_proj, offset_init, offset_init_radius: the
-        ``DeformableSampler``'s (``local_dim`` None: the image map's channels).
-    occlusion_tolerance (metres), miss_is_visible: see ``patch_view_validity``.
-    exclude_positive_from_denominator, reduction: see ``info_nce``.
-    local_negatives: a patch's negatives in the local InfoNCE: "batch" (every valid patch of the
-        batch: cost quadratic in the batch) or "sample" (the other patches of its own sample).
-    logit_scale_init: log(1/tau) at init; shared_logit_scale: one scale for all three losses.
-    layout_weight: weight of L_layout (0: off): an MLP (``layout_hidden`` wide) from the global
-        feature predicts ``layout_points`` points (None: ``num_groups``), scored by the Chamfer L2
-        distance to the patch centres (network units), so the global feature must say where things are.
+    """Loss weights (alpha, beta, gamma, theta: L_mae, L_PI, L_PT, L_local), ablations (use_global:
+    L_PI and L_PT) and local-alignment settings (``DeformableSampler``'s, ``patch_view_validity``'s,
+    ``info_nce``'s). ``view``: "random" (one per sample per step) or an index. ``local_negatives``:
+    "batch" (every valid patch of the batch) or "sample" (its own sample's patches). ``layout_weight``
+    > 0: an MLP from the global feature predicts ``layout_points`` points (None: ``num_groups``),
+    scored by the Chamfer L2 distance to the patch centres (network units).
     """
 
     mask_ratio: float = 0.6
@@ -185,24 +174,17 @@ def _view_camera(batch: TensorDictBase, view: torch.Tensor, like: torch.Tensor) 
 class CLARPretrainer(nn.Module):
     """Encoder + MAE decoder + contrastive heads + local aligner; ``forward(batch) -> losses``.
 
-    Args:
-        image_teacher: an ``ImageTeacher``. A trainable one is a submodule, trained with the encoder;
-            a frozen one is kept outside the module tree (not in ``state_dict``) and used only when
-            the batch carries no cached teacher outputs.
-        image_dim, image_map_dim: teacher global / map channels (default: ``image_teacher``'s).
-        text_dim: teacher text feature size; None: no L_PT.
+    ``image_teacher``: trainable, a submodule trained with the encoder; frozen, kept outside the
+    module tree and used only without cached teacher outputs. ``text_dim`` None: no L_PT.
 
-    Batch (``TensorDict`` [B], ``docs/CONTRACTS.md`` "Pre-training samples"): ``point_cloud`` (B, N, 3);
-    for the image losses ``views/intrinsics`` (B, V, 3, 3), ``views/extrinsics`` (B, V, 4, 4),
-    ``views/depth`` (B, V, H, W) and either ``views/rgb`` (B, V, H, W, 3) uint8 or cached teacher
-    outputs ``views/image_feature`` (B, V, Di), ``views/image_feature_map`` (B, V, C, h, w),
-    ``views/image_uv_scale`` (B, V, 2); for L_PT ``text_feature`` (B, Dt) or ``task_id`` (B,) with
-    ``set_task_text_features``. Optional: the grouping of :meth:`add_group_indices`.
+    Batch (``docs/CONTRACTS.md`` "Pre-training samples"): ``point_cloud`` (B, N, 3); ``views/``
+    ``intrinsics`` (B, V, 3, 3), ``extrinsics`` (B, V, 4, 4), ``depth`` (B, V, H, W) and ``rgb``
+    (B, V, H, W, 3) uint8 or the cached ``image_feature`` (B, V, Di), ``image_feature_map`` (B, V,
+    C, h, w), ``image_uv_scale`` (B, V, 2); ``text_feature`` (B, Dt) or ``task_id`` (B,).
 
     Returns a ``TensorDict`` [] of scalars: ``loss``, ``loss_mae``, ``loss_pi``, ``loss_pt``,
-    ``loss_local`` (0 when disabled), ``local_valid_fraction`` (NaN when L_local is off),
-    ``local_num_valid``, ``local_num_out_of_image``, ``local_num_occluded``, ``local_num_miss``,
-    ``logit_scale`` (1/tau in use).
+    ``loss_local`` (0 when disabled), ``local_valid_fraction`` (NaN when L_local is off), the
+    ``local_num_*`` counts and ``logit_scale`` (1/tau in use).
     """
 
     def __init__(

@@ -13,9 +13,7 @@ from clar_rl.ops._camera import (
     look_at,
     orbit_camera,
     orbit_poses,
-    pixel_centers,
     project_points,
-    spherical_about,
     world_to_camera,
 )
 from clar_rl.ops._chamfer import chamfer_l2
@@ -23,7 +21,7 @@ from clar_rl.ops._cloud import Cloud, check_box, check_num_points, compact_valid
 from clar_rl.ops._fps import BACKENDS as FPS_BACKENDS
 from clar_rl.ops._fps import farthest_point_sample, fpsample_available, triton_available
 from clar_rl.ops._knn import knn_indices, pairwise_sq_dist
-from clar_rl.ops._patches import gather_points, group_patches, patch_indices, patches_from_indices
+from clar_rl.ops._patches import group_patches, patch_indices, patches_from_indices
 from clar_rl.ops._sampling import bilinear_sample, pixels_to_grid
 
 __all__ = [
@@ -46,7 +44,6 @@ __all__ = [
     "fovy_intrinsics",
     "FPS_BACKENDS",
     "fpsample_available",
-    "gather_points",
     "group_patches",
     "knn_indices",
     "look_at",
@@ -55,12 +52,10 @@ __all__ = [
     "pairwise_sq_dist",
     "patch_indices",
     "patches_from_indices",
-    "pixel_centers",
     "pixels_to_grid",
     "point_dropout",
     "project_points",
     "rigid_jitter",
-    "spherical_about",
     "triton_available",
     "world_to_camera",
 ]

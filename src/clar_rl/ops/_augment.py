@@ -15,6 +15,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from clar_rl.core import check_number
+
 
 def _check(points: Tensor) -> None:
     if points.dim() != 3 or points.shape[-1] < 3:
@@ -138,9 +140,7 @@ class CloudAugment:
 
     def __post_init__(self) -> None:
         for name in ("jitter_rot_deg", "jitter_trans_m", "dropout", "cutout_radius_m", "cutout_min_keep"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"augment.{name} must be a finite number >= 0, got {v!r}")
+            check_number(f"augment.{name}", getattr(self, name), low=0)
         if not self.dropout < 1.0:
             raise ValueError(f"augment.dropout must be in [0, 1) (the fraction of points dropped), got {self.dropout!r}")
         r = self.cutout_regions

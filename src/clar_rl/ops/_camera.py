@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from clar_rl.core import check_number
+
 # nearer points (metres) are projected at this depth so that uv stays finite
 _MIN_PROJECTION_DEPTH = 1e-6
 
@@ -216,12 +218,9 @@ class CameraOffset:
     fovy_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("azimuth_deg", "elevation_deg", "distance_scale", "fovy_deg"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"CameraOffset.{name} must be a finite number, got {v!r}")
-        if self.distance_scale <= 0:
-            raise ValueError(f"CameraOffset.distance_scale must be > 0, got {self.distance_scale}")
+        for name in ("azimuth_deg", "elevation_deg", "fovy_deg"):
+            check_number(f"CameraOffset.{name}", getattr(self, name))
+        check_number("CameraOffset.distance_scale", self.distance_scale, low=0, low_open=True)
 
     @property
     def label(self) -> str:

@@ -1,15 +1,6 @@
-"""Farthest point sampling (FPS) with a masked, deterministic, padded contract.
-
-Contract (``docs/CONTRACTS.md``):
-
-* Distances are squared Euclidean over the first 3 channels.
-* The start point of each row is its first valid point (deterministic, no RNG).
-* Each next pick is the valid, not yet picked point farthest from the picked set; ties go to the
-  lowest index (``torch.argmax`` semantics).
-* A row with fewer valid points than requested gets its ``n_valid`` distinct picks, then repeats
-  them cyclically: ``idx[k] = idx[k mod n_valid]``.
-* Invalid points (``valid=False`` or a non-finite coordinate) are never picked.
-* A row without any valid point raises ``ValueError`` naming the rows.
+"""Farthest point sampling (FPS), ``docs/CONTRACTS.md``: squared distances over xyz, start at the
+first valid point, ties to the lowest index, invalid (or non-finite) points never picked, a row
+with fewer valid points than requested repeats its picks cyclically (``idx[k] = idx[k mod n_valid]``).
 
 Backends, all returning the reference's indices: ``"torch"`` (the reference, CPU and CUDA),
 ``"fpsample"`` (the ``fpsample`` package, CPU; its bucket/QuickFPS variants start from the wrong

@@ -13,7 +13,7 @@ from clar_rl.policies._encoders import (
     clar_readout,
     normalize_cloud,
 )
-from clar_rl.policies._grouping import GROUPING_CACHE_KIND, cached_group_index, compute_group_index
+from clar_rl.policies._grouping import GROUPING_CACHE_KIND, cached_group_index
 from clar_rl.policies._heads import StackedHead
 from clar_rl.policies._policy import ROBOT_STATE_DIM, BCPolicy
 from clar_rl.policies._stacked import StackedEncoder
@@ -27,7 +27,6 @@ __all__ = [
     "clar_readout",
     "CLAR_READOUTS",
     "CLARFeature",
-    "compute_group_index",
     "DP3Encoder",
     "ENCODER_KINDS",
     "GROUPING_CACHE_KIND",

@@ -21,17 +21,7 @@ def _replace(module: nn.Module, name: str, value: torch.Tensor) -> None:
     """Swap the parameter or buffer ``name`` (dotted) of ``module`` for ``value``."""
     owner, _, leaf = name.rpartition(".")
     m = module.get_submodule(owner) if owner else module
-    if leaf in m._parameters:
-        m._parameters[leaf] = value if isinstance(value, nn.Parameter) else nn.Parameter(value, value.requires_grad)
-    else:
-        m._buffers[leaf] = value
-
-
-def _set_fused_attention(module: nn.Module, fused: bool) -> None:
-    """Switch every ``Attention`` in ``module`` between the fused kernel and plain matmuls."""
-    for m in module.modules():
-        if isinstance(m, Attention):
-            m.fused = fused
+    (m._parameters if leaf in m._parameters else m._buffers)[leaf] = value
 
 
 class _Prepared(nn.Module):
@@ -70,7 +60,9 @@ class StackedEncoder(nn.Module):
         self.in_key = first.in_key
         self.randomness = randomness
         net = copy.deepcopy(first)
-        _set_fused_attention(net, False)  # plain matmuls: vmap batches them on every device
+        for m in net.modules():
+            if isinstance(m, Attention):
+                m.fused = False  # plain matmuls: vmap batches them on every device
         for name, p in first.named_parameters():
             stacked = torch.stack([dict(e.named_parameters())[name].detach() for e in encoders]).clone()
             _replace(net, name, nn.Parameter(stacked, requires_grad=p.requires_grad))

@@ -26,9 +26,7 @@ class TensorDictTransform(Transform):
 def leading_shape(spec_or_td) -> tuple[int, ...]:
     """Batch shape of an observation spec (its ``shape``) or tensordict (its ``batch_size``)."""
     shape = getattr(spec_or_td, "batch_size", None)
-    if shape is None:
-        shape = spec_or_td.shape
-    return tuple(shape)
+    return tuple(spec_or_td.shape if shape is None else shape)
 
 
 class DropKeys(TensorDictTransform):

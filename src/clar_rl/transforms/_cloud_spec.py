@@ -82,13 +82,10 @@ class CloudSpec:
 
     Args:
         cameras: cameras fused into the cloud (a name or distinct names; stored as a tuple).
-        height, width: render size, pixels.
-        num_points: FPS output size.
-        crop: overrides of the task's workspace box (``low``, ``high`` ``(x, y, z)`` metres,
-            ``table_z``); ``None``: the task's default box.
+        height, width: render size, pixels; num_points: FPS output size.
+        crop: overrides of the task's box (``low``, ``high`` ``(x, y, z)`` metres, ``table_z``).
         colors: append rgb in [0, 1] to each point (``(*B, N, 6)``).
-        sitegroup: site groups drawn (MuJoCo's ``mjvOption.sitegroup``, 6 flags of 0/1; ``None``:
-            MuJoCo's default ``(1, 1, 1, 0, 0, 0)``).
+        sitegroup: site groups drawn (MuJoCo's ``mjvOption.sitegroup``, 6 flags of 0/1).
         camera_poses: moved cameras ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``
             (checked against the model where the chain is built); not compared by ``==``.
 

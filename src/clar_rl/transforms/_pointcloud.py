@@ -155,13 +155,8 @@ class CropWorkspace(TensorDictTransform):
         return tensordict
 
     def _parent_cameras(self):
-        parent = self.parent
-        if parent is None:
-            return "unknown"
-        for t in getattr(parent, "transform", []):
-            if isinstance(t, FusePointClouds):
-                return t.cameras
-        return "unknown"
+        return next((t.cameras for t in getattr(self.parent, "transform", []) if isinstance(t, FusePointClouds)),
+                    "unknown")
 
 
 class FarthestPointSample(TensorDictTransform):

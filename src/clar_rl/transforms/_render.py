@@ -20,19 +20,12 @@ RENDER_SOURCES = ("auto", "render_state", "env")
 
 class RenderRGBD(TensorDictTransform):
     """Render per-camera rgb, metric depth, segmentation and camera parameters of the whole batch
-    with ONE mujoco-warp launch, from the poses each env wrote into ``render_state``.
+    with ONE mujoco-warp launch (``model``: an ``MjModel`` or a task name; ``device`` None: cuda when
+    Warp sees one; ``threads``, ``backface_culling``: ``WarpScene``'s; ``sitegroup``: MuJoCo's).
 
-    Args:
-        model: the task's ``mujoco.MjModel``, or a MetaWorld task name.
-        cameras: camera names; unknown names raise with the valid ones.
-        height, width: image size in pixels.
-        device: render device (``None``: ``cuda`` when Warp sees one, else ``cpu``).
-        threads, backface_culling: see :class:`~clar_rl.envs._scene.WarpScene`.
-        sitegroup: site groups to draw, MuJoCo's ``mjvOption.sitegroup`` (``(0,) * 6``: geoms only).
-        source: where the poses come from: ``"render_state"`` (the ``in_key`` entry), ``"env"`` (a
-            ``MetaWorldWarpEnv``'s data read in place: the env this is appended to, or the one of
-            :meth:`bind_env`) or ``"auto"`` (``"env"`` when there is such an env on this CUDA
-            render device, else ``"render_state"``).
+    ``source`` of the poses: ``"render_state"`` (the ``in_key`` entry), ``"env"`` (a
+    ``MetaWorldWarpEnv``'s data in place: the env this is appended to, or :meth:`bind_env`'s) or
+    ``"auto"`` (``"env"`` when there is such an env on this CUDA device).
 
     Writes ``(out_key, camera, field)``: ``rgb (*B, H, W, 3) uint8``, ``depth (*B, H, W)`` float32
     metres along the camera axis (0 = miss), ``segmentation (*B, H, W) int32`` (geom id, ngeom + site
