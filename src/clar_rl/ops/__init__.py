@@ -16,11 +16,10 @@ from clar_rl.ops._camera import (
     project_points,
     world_to_camera,
 )
-from clar_rl.ops._chamfer import chamfer_l2
 from clar_rl.ops._cloud import Cloud, check_box, check_num_points, compact_valid, depth_to_cloud
 from clar_rl.ops._fps import BACKENDS as FPS_BACKENDS
 from clar_rl.ops._fps import farthest_point_sample, fpsample_available, triton_available
-from clar_rl.ops._knn import knn_indices, pairwise_sq_dist
+from clar_rl.ops._knn import chamfer_l2, knn_indices, pairwise_sq_dist
 from clar_rl.ops._patches import group_patches, patch_indices, patches_from_indices
 from clar_rl.ops._sampling import bilinear_sample, pixels_to_grid
 

@@ -1,4 +1,4 @@
-"""K nearest neighbours by exact squared distances (pure torch)."""
+"""K nearest neighbours and the Chamfer distance, by exact squared distances (pure torch)."""
 
 from __future__ import annotations
 
@@ -44,3 +44,10 @@ def _knn_chunk(query: Tensor, points: Tensor, k: int, usable: Tensor) -> Tensor:
     d2 = pairwise_sq_dist(query, points)
     d2 = d2.masked_fill(~usable.unsqueeze(-2) | torch.isnan(d2), float("inf"))
     return d2.topk(k, dim=-1, largest=False, sorted=True).indices
+
+
+def chamfer_l2(a: Tensor, b: Tensor) -> Tensor:
+    """Symmetric squared-L2 Chamfer distance (Point-MAE's ``ChamferDistanceL2``) of a (..., N, 3) and
+    b (..., M, 3) metres: ``mean_i min_j |a_i - b_j|^2 + mean_j min_i |a_i - b_j|^2``, (...,) m^2."""
+    d2 = pairwise_sq_dist(a, b)
+    return d2.min(dim=-1).values.mean(-1) + d2.min(dim=-2).values.mean(-1)
