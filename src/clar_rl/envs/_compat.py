@@ -1,30 +1,20 @@
 """The one place where MetaWorld 3.0.0 is made to run on MuJoCo 3.17.
 
 MetaWorld 3.0.0's ``SawyerMocapBase.reset_mocap_welds`` writes 11 numbers into each weld row of
-``model.eq_data``. Since MuJoCo grew ``mjNEQDATA`` to 12 (it is 12 in 3.17), the assignment raises
+``model.eq_data``, whose rows MuJoCo 3.17 made 12 long (``mjNEQDATA``): the assignment raises
 ``ValueError: could not broadcast input array from shape (11,) into shape (12,)`` while any
 MetaWorld env is constructed.
 
-Weld row layout in MuJoCo 3.17 (``eq_data[i]``, ``mjNEQDATA`` = 12 numbers)::
-
-    [0:3]   anchor (body2 frame)
-    [3:6]   relpose position
-    [6:10]  relpose quaternion (w, x, y, z)
-    [10]    torquescale
-    [11]    "relpose from qpos0" flag: the compiler writes 1 when ``relpose`` was omitted in the
-            MJCF, and ``mj_setConst`` then recomputes [3:10] from the pose at qpos0; 0 means the
-            stored relpose is used as is.
-
-(Checked here on mujoco 3.17.0: a weld without ``relpose`` compiles with ``eq_data[11] == 1`` and
-``mj_setConst`` overwrites the relpose from qpos0; with ``eq_data[11] == 0`` it leaves it alone.
-MetaWorld's XML welds give no relpose, so they compile with the flag at 1 and a qpos0 offset
-between mocap and hand; keeping the flag at 1 would let any later ``mj_setConst`` (or a model
-re-compile) silently undo MetaWorld's zero-offset weld.)
+Weld row layout in MuJoCo 3.17: ``[0:3]`` anchor (body2 frame), ``[3:6]`` relpose position,
+``[6:10]`` relpose quaternion (w, x, y, z), ``[10]`` torquescale, ``[11]`` "relpose from qpos0"
+flag: 1 (what the compiler writes when the MJCF gives no ``relpose``, as MetaWorld's welds don't)
+makes ``mj_setConst`` recompute [3:10] from the pose at qpos0; 0 keeps the stored relpose.
 
 MetaWorld means an explicit zero offset between mocap and hand (relpose pos 0, quaternion
 (-1, 0, 0, 0), i.e. identity, torquescale 5), so the 12th entry is padded with 0: the explicit
-relpose stays in force and is never recomputed. :func:`apply_metaworld_patch` replaces the
-method once (idempotent); ``import clar_rl.envs`` calls it before any env is built.
+relpose stays in force, and no later ``mj_setConst`` (or re-compile) silently undoes it.
+:func:`apply_metaworld_patch` replaces the method once (idempotent); ``import clar_rl.envs``
+calls it before any env is built.
 """
 
 from __future__ import annotations
@@ -57,15 +47,12 @@ def fix_weld_eq_data(model: mujoco.MjModel) -> None:
     (``mujoco.mjNEQDATA``), so the explicit relpose is kept (see the module docstring). Models
     without mocap bodies are left untouched, as in MetaWorld.
     """
-    if model.nmocap <= 0 or model.eq_data is None:
+    if model.nmocap <= 0:
         return
-    row_len = model.eq_data.shape[1]
-    row = np.zeros(row_len, dtype=np.float64)
-    n = min(row_len, METAWORLD_WELD_DATA.size)
+    row = np.zeros(model.eq_data.shape[1])
+    n = min(row.size, METAWORLD_WELD_DATA.size)
     row[:n] = METAWORLD_WELD_DATA[:n]
-    for i in range(model.eq_data.shape[0]):
-        if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-            model.eq_data[i] = row
+    model.eq_data[model.eq_type == mujoco.mjtEq.mjEQ_WELD] = row
 
 
 def _reset_mocap_welds(self: Any) -> None:

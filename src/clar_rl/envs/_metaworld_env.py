@@ -56,6 +56,7 @@ from torchrl.envs import EnvBase
 from clar_rl.core import keys
 from clar_rl.envs.actions import check_action
 from clar_rl.envs._compat import apply_metaworld_patch, fix_weld_eq_data
+from clar_rl.envs._scene import RENDER_KEYS, normalize_cameras, pose_shape, render_state_dict
 from clar_rl.envs.sites import register_model_source
 from clar_rl.envs._tasks import metaworld_name, normalize_task
 
@@ -115,8 +116,23 @@ def task_model(task: str) -> mujoco.MjModel:
     return _task_model_cached(normalize_task(task))
 
 
-def _bool_spec() -> Categorical:
-    return Categorical(n=2, shape=(1,), dtype=torch.bool)
+def _set_specs(env: EnvBase, m: mujoco.MjModel, batch: tuple[int, ...], render_state: bool = True) -> None:
+    """The specs of both MetaWorld envs (this one, ``batch=()``, and the batched warp env's)."""
+    f32 = torch.float32
+
+    def flag() -> Categorical:
+        return Categorical(n=2, shape=(*batch, 1), dtype=torch.bool)
+
+    obs = {keys.STATE: Unbounded((*batch, _STATE_DIM), dtype=f32),
+           keys.ROBOT_STATE: Unbounded((*batch, _ROBOT_STATE_DIM), dtype=f32), keys.SUCCESS: flag()}
+    if render_state:
+        obs[keys.RENDER_STATE] = Composite(
+            {k: Unbounded((*batch, getattr(m, "n" + k.split("_")[0]), *pose_shape(k)), dtype=f32) for k in RENDER_KEYS},
+            shape=batch)
+    env.observation_spec = Composite(obs, shape=batch)
+    env.action_spec = Bounded(-1.0, 1.0, shape=(*batch, _ACTION_DIM), dtype=f32)
+    env.reward_spec = Unbounded((*batch, 1), dtype=f32)
+    env.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=batch)
 
 
 class MetaWorldEnv(EnvBase):
@@ -171,10 +187,6 @@ class MetaWorldEnv(EnvBase):
         self.max_steps = max_steps
         self.terminate_on_success = bool(terminate_on_success)
         self._env = _build_metaworld_env(task)
-        if max_steps > self._env.max_path_length:
-            raise ValueError(
-                f"max_steps={max_steps} exceeds MetaWorld's limit {self._env.max_path_length}"
-            )
         if frame_skip is not None:
             if int(frame_skip) < 1:
                 raise ValueError(f"frame_skip must be >= 1, got {frame_skip}")
@@ -182,8 +194,6 @@ class MetaWorldEnv(EnvBase):
         model = self._env.model
         self.camera_names: tuple[str, ...] = tuple(model.camera(i).name for i in range(model.ncam))
         if cameras is not None:
-            from clar_rl.envs._scene import normalize_cameras
-
             cameras = normalize_cameras(cameras)
             unknown = [c for c in cameras if c not in self.camera_names]
             if unknown:
@@ -192,12 +202,10 @@ class MetaWorldEnv(EnvBase):
                     + ", ".join(self.camera_names)
                 )
         self.cameras: tuple[str, ...] | None = cameras
-        self._hand_id = model.body("hand").id
-        self._rclaw_id = model.body("rightclaw").id
-        self._lclaw_id = model.body("leftclaw").id
+        self._hand_id, self._rclaw_id, self._lclaw_id = (model.body(b).id for b in ("hand", "rightclaw", "leftclaw"))
         self._step_count = 0
         self._seed: int | None = None
-        self._make_specs()
+        _set_specs(self, model, ())
         self.set_seed(seed)
 
     # ------------------------------------------------------------------ properties
@@ -221,43 +229,6 @@ class MetaWorldEnv(EnvBase):
         """The seed last given to :meth:`set_seed` (after ``None`` was replaced by entropy)."""
         return self._seed
 
-    @property
-    def step_count(self) -> int:
-        """Steps taken since the last reset."""
-        return self._step_count
-
-    # ------------------------------------------------------------------ specs
-    def _make_specs(self) -> None:
-        m = self._env.model
-        f32 = torch.float32
-        render = Composite(
-            {
-                keys.GEOM_XPOS: Unbounded((m.ngeom, 3), dtype=f32),
-                keys.GEOM_XMAT: Unbounded((m.ngeom, 3, 3), dtype=f32),
-                keys.CAM_XPOS: Unbounded((m.ncam, 3), dtype=f32),
-                keys.CAM_XMAT: Unbounded((m.ncam, 3, 3), dtype=f32),
-                keys.LIGHT_XPOS: Unbounded((m.nlight, 3), dtype=f32),
-                keys.LIGHT_XDIR: Unbounded((m.nlight, 3), dtype=f32),
-                keys.SITE_XPOS: Unbounded((m.nsite, 3), dtype=f32),
-                keys.SITE_XMAT: Unbounded((m.nsite, 3, 3), dtype=f32),
-            },
-            shape=(),
-        )
-        self.observation_spec = Composite(
-            {
-                keys.STATE: Unbounded((_STATE_DIM,), dtype=f32),
-                keys.ROBOT_STATE: Unbounded((_ROBOT_STATE_DIM,), dtype=f32),
-                keys.SUCCESS: _bool_spec(),
-                keys.RENDER_STATE: render,
-            },
-            shape=(),
-        )
-        self.action_spec = Bounded(-1.0, 1.0, shape=(_ACTION_DIM,), dtype=f32)
-        self.reward_spec = Unbounded((1,), dtype=f32)
-        self.done_spec = Composite(
-            done=_bool_spec(), terminated=_bool_spec(), truncated=_bool_spec(), shape=()
-        )
-
     # ------------------------------------------------------------------ readers
     def _robot_state(self) -> np.ndarray:
         """(4,) float64: hand body xpos (world metres) + clip(|rightclaw - leftclaw| / 0.1, 0, 1).
@@ -268,11 +239,6 @@ class MetaWorldEnv(EnvBase):
         d = self._env.data
         gap = np.linalg.norm(d.xpos[self._rclaw_id] - d.xpos[self._lclaw_id])
         return np.concatenate([d.xpos[self._hand_id], [np.clip(gap / 0.1, 0.0, 1.0)]])
-
-    def _render_state(self) -> dict[str, torch.Tensor]:
-        from clar_rl.envs._scene import render_state_dict
-
-        return render_state_dict(self._env.data)
 
     def _output(
         self,
@@ -286,7 +252,7 @@ class MetaWorldEnv(EnvBase):
             keys.STATE: torch.from_numpy(np.asarray(obs, dtype=np.float32)),
             keys.ROBOT_STATE: torch.from_numpy(self._robot_state().astype(np.float32)),
             keys.SUCCESS: torch.tensor([success]),
-            keys.RENDER_STATE: self._render_state(),
+            keys.RENDER_STATE: render_state_dict(self._env.data),
             "done": torch.tensor([terminated or truncated]),
             "terminated": torch.tensor([terminated]),
             "truncated": torch.tensor([truncated]),
@@ -354,29 +320,12 @@ class MetaWorldEnv(EnvBase):
         )
 
 
-def make_metaworld_env(
-    task: str,
-    *,
-    seed: int | None = None,
-    max_steps: int = 200,
-    cameras: Sequence[str] | None = None,
-    device: torch.device | str = "cpu",
-    frame_skip: int | None = None,
-    terminate_on_success: bool = False,
-) -> MetaWorldEnv:
-    """Build a :class:`MetaWorldEnv` (see its arguments).
+def make_metaworld_env(task: str, **kwargs: Any) -> MetaWorldEnv:
+    """Build a :class:`MetaWorldEnv` (``kwargs``: its keyword arguments).
 
     Picklable as ``functools.partial(make_metaworld_env, task, ...)``, so ``ParallelEnv`` workers
     can build their own env::
 
         ParallelEnv(4, functools.partial(make_metaworld_env, "reach"))
     """
-    return MetaWorldEnv(
-        task,
-        seed=seed,
-        max_steps=max_steps,
-        cameras=cameras,
-        device=device,
-        frame_skip=frame_skip,
-        terminate_on_success=terminate_on_success,
-    )
+    return MetaWorldEnv(task, **kwargs)

@@ -41,6 +41,16 @@ from clar_rl.ops import camera_extrinsics, fovy_intrinsics
 
 __all__ = ["WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
 
+#: The ``render_state`` keys, each also the name of the ``MjData`` (and mujoco-warp ``Data``) field it
+#: holds: ``(n<geom|cam|light|site>, 3)`` positions / directions, ``(n..., 3, 3)`` rotations (``*_xmat``).
+RENDER_KEYS = (keys.GEOM_XPOS, keys.GEOM_XMAT, keys.CAM_XPOS, keys.CAM_XMAT, keys.LIGHT_XPOS, keys.LIGHT_XDIR,
+               keys.SITE_XPOS, keys.SITE_XMAT)
+
+
+def pose_shape(key: str) -> tuple[int, ...]:
+    """The trailing shape of one row of the ``render_state`` field ``key``: (3, 3) or (3,)."""
+    return (3, 3) if key.endswith("xmat") else (3,)
+
 
 # Held while a render context is created and while it renders for the first time. Warp's ``@wp.func``
 # decorator (warp 1.19) registers a new function in a module-wide dict under its qualified name and
@@ -330,13 +340,7 @@ class WarpScene:
         cached = self._data_views_cache
         if cached is not None and cached[0] is warp_data and cached[1] == nworld:
             return cached[2]
-        wp = _warp()
-        names = {
-            keys.GEOM_XPOS: "geom_xpos", keys.GEOM_XMAT: "geom_xmat", keys.CAM_XPOS: "cam_xpos",
-            keys.CAM_XMAT: "cam_xmat", keys.LIGHT_XPOS: "light_xpos", keys.LIGHT_XDIR: "light_xdir",
-            keys.SITE_XPOS: "site_xpos", keys.SITE_XMAT: "site_xmat",
-        }
-        views = TensorDict({k: wp.to_torch(getattr(warp_data, a))[:nworld] for k, a in names.items()},
+        views = TensorDict({k: _warp().to_torch(getattr(warp_data, k))[:nworld] for k in RENDER_KEYS},
                            batch_size=[nworld], device=self.device)
         self._data_views_cache = (warp_data, nworld, views)
         return views
@@ -523,22 +527,8 @@ class _RenderTarget:
 
 def render_state_dict(mj_data: mujoco.MjData, dtype=torch.float32) -> dict[str, torch.Tensor]:
     """World-frame poses of one ``MjData`` that a renderer needs, as a dict of tensors (copies)."""
-
-    def t(x: np.ndarray, shape) -> torch.Tensor:
-        return torch.as_tensor(np.array(x, dtype=np.float32).reshape(shape), dtype=dtype)
-
-    ngeom, ncam, nlight = mj_data.geom_xpos.shape[0], mj_data.cam_xpos.shape[0], mj_data.light_xpos.shape[0]
-    nsite = mj_data.site_xpos.shape[0]
-    return {
-        keys.GEOM_XPOS: t(mj_data.geom_xpos, (ngeom, 3)),
-        keys.GEOM_XMAT: t(mj_data.geom_xmat, (ngeom, 3, 3)),
-        keys.CAM_XPOS: t(mj_data.cam_xpos, (ncam, 3)),
-        keys.CAM_XMAT: t(mj_data.cam_xmat, (ncam, 3, 3)),
-        keys.LIGHT_XPOS: t(mj_data.light_xpos, (nlight, 3)),
-        keys.LIGHT_XDIR: t(mj_data.light_xdir, (nlight, 3)),
-        keys.SITE_XPOS: t(mj_data.site_xpos, (nsite, 3)),
-        keys.SITE_XMAT: t(mj_data.site_xmat, (nsite, 3, 3)),
-    }
+    return {k: torch.as_tensor(np.array(getattr(mj_data, k), dtype=np.float32).reshape(-1, *pose_shape(k)), dtype=dtype)
+            for k in RENDER_KEYS}
 
 
 def render_state_from_data(mj_data: mujoco.MjData, dtype=torch.float32) -> TensorDict:

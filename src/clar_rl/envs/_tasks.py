@@ -25,73 +25,6 @@ __all__ = [
     "workspace_for_task",
 ]
 
-#: The 50 MetaWorld v3 tasks (sorted, without the ``-v3`` suffix).
-ALL_TASKS: tuple[str, ...] = (
-    "assembly",
-    "basketball",
-    "bin-picking",
-    "box-close",
-    "button-press",
-    "button-press-topdown",
-    "button-press-topdown-wall",
-    "button-press-wall",
-    "coffee-button",
-    "coffee-pull",
-    "coffee-push",
-    "dial-turn",
-    "disassemble",
-    "door-close",
-    "door-lock",
-    "door-open",
-    "door-unlock",
-    "drawer-close",
-    "drawer-open",
-    "faucet-close",
-    "faucet-open",
-    "hammer",
-    "hand-insert",
-    "handle-press",
-    "handle-press-side",
-    "handle-pull",
-    "handle-pull-side",
-    "lever-pull",
-    "peg-insert-side",
-    "peg-unplug-side",
-    "pick-out-of-hole",
-    "pick-place",
-    "pick-place-wall",
-    "plate-slide",
-    "plate-slide-back",
-    "plate-slide-back-side",
-    "plate-slide-side",
-    "push",
-    "push-back",
-    "push-wall",
-    "reach",
-    "reach-wall",
-    "shelf-place",
-    "soccer",
-    "stick-pull",
-    "stick-push",
-    "sweep",
-    "sweep-into",
-    "window-close",
-    "window-open",
-)
-
-#: The paper's 15 evaluation tasks, by difficulty (CLAR main table).
-EVAL_TASKS_BY_DIFFICULTY: dict[str, tuple[str, ...]] = {
-    "easy": ("reach", "lever-pull", "handle-pull", "peg-unplug-side", "dial-turn"),
-    "medium": ("hammer", "sweep-into", "bin-picking", "push-wall", "box-close"),
-    "hard": ("assembly", "hand-insert", "shelf-place", "pick-place-wall", "disassemble"),
-}
-
-#: The paper's 15 evaluation tasks, easy -> medium -> hard, in the table's order.
-EVAL_TASKS: tuple[str, ...] = tuple(t for ts in EVAL_TASKS_BY_DIFFICULTY.values() for t in ts)
-
-#: The other 35 tasks (available e.g. for pre-training data), in :data:`ALL_TASKS` order.
-PRETRAIN_TASKS: tuple[str, ...] = tuple(t for t in ALL_TASKS if t not in EVAL_TASKS)
-
 #: Three short instructions per task (for language-conditioned policies and text teachers).
 TASK_DESCRIPTIONS: dict[str, list[str]] = {
     "assembly": [
@@ -347,6 +280,24 @@ TASK_DESCRIPTIONS: dict[str, list[str]] = {
 }
 
 
+#: The 50 MetaWorld v3 tasks (sorted, without the ``-v3`` suffix).
+ALL_TASKS: tuple[str, ...] = tuple(TASK_DESCRIPTIONS)
+
+#: The paper's 15 evaluation tasks, by difficulty (CLAR main table).
+EVAL_TASKS_BY_DIFFICULTY: dict[str, tuple[str, ...]] = {
+    "easy": ("reach", "lever-pull", "handle-pull", "peg-unplug-side", "dial-turn"),
+    "medium": ("hammer", "sweep-into", "bin-picking", "push-wall", "box-close"),
+    "hard": ("assembly", "hand-insert", "shelf-place", "pick-place-wall", "disassemble"),
+}
+
+#: The paper's 15 evaluation tasks, easy -> medium -> hard, in the table's order.
+EVAL_TASKS: tuple[str, ...] = tuple(t for ts in EVAL_TASKS_BY_DIFFICULTY.values() for t in ts)
+
+#: The other 35 tasks (available e.g. for pre-training data), in :data:`ALL_TASKS` order.
+PRETRAIN_TASKS: tuple[str, ...] = tuple(t for t in ALL_TASKS if t not in EVAL_TASKS)
+
+
+
 #: Three more instructions for the tasks of the paper's language experiments (the 15 evaluation
 #: tasks and button-press), so that a language-conditioned policy sees six per task as in the
 #: paper. Kept apart from :data:`TASK_DESCRIPTIONS` (the text teacher's targets in pre-training,
@@ -377,6 +328,7 @@ def task_instructions(task: str) -> list[str]:
     key = normalize_task(task)
     return list(TASK_DESCRIPTIONS[key]) + list(EXTRA_INSTRUCTIONS.get(key, []))
 
+
 _SUFFIX = "-v3"
 
 
@@ -398,10 +350,8 @@ def normalize_task(name: str) -> str:
         return key
     close = difflib.get_close_matches(key, ALL_TASKS, n=3, cutoff=0.6)
     hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-    raise ValueError(
-        f"Unknown MetaWorld task {name!r}.{hint} Valid tasks (with or without '-v3'): "
-        + ", ".join(ALL_TASKS)
-    )
+    raise ValueError(f"Unknown MetaWorld task {name!r}.{hint} Valid tasks (with or without '-v3'): "
+                     + ", ".join(ALL_TASKS))
 
 
 def metaworld_name(name: str) -> str:
@@ -409,14 +359,10 @@ def metaworld_name(name: str) -> str:
     return normalize_task(name) + _SUFFIX
 
 
-# ================================================================================================
-# Workspace crop boxes (world frame, metres)
-# ================================================================================================
-
-# MetaWorld's table top is the plane z = 0 of the world frame (table: x in [-0.7, 0.7], y in
-# [0.2, 1.0]); retaining walls 1 cm thick, 12 cm high, stand on its edges. The default box keeps
-# the table top inside the walls and the space above it where the arm and the objects move; points
-# at or below ``table_z`` (table top, floor) are removed.
+# Workspace crop boxes (world frame, metres). MetaWorld's table top is the plane z = 0 (table: x in
+# [-0.7, 0.7], y in [0.2, 1.0]); retaining walls 1 cm thick, 12 cm high, stand on its edges. The
+# default box keeps the table top inside the walls and the space above it where the arm and the
+# objects move; points at or below ``table_z`` (table top, floor) are removed.
 #: The crop box of every task without an override: ``low``/``high`` corners and the table plane.
 WORKSPACE_DEFAULT: dict[str, tuple[float, float, float] | float] = {
     "low": (-0.675, 0.225, -0.05),

@@ -20,8 +20,9 @@ __all__ = ["apply_action_kernel", "check_action"]
 
 
 def check_action(action: torch.Tensor, shape: tuple[int, ...], *, env: str, steps: int | Sequence[int] | torch.Tensor,
-                 label: Callable[[int], str | None] | None = None, unit: str = "world") -> torch.Tensor:
-    """``action`` if it has ``shape`` and finite values, else ``ValueError``.
+                 label: Callable[[int], str | None] | None = None, unit: str = "world", finite: bool = True
+                 ) -> torch.Tensor:
+    """``action`` if it has ``shape`` and (unless ``finite`` is off) finite values, else ``ValueError``.
 
     Args:
         env: what is stepped, for the message (e.g. ``"MetaWorldEnv('reach')"``).
@@ -34,7 +35,7 @@ def check_action(action: torch.Tensor, shape: tuple[int, ...], *, env: str, step
     if tuple(action.shape) != tuple(shape):
         raise ValueError(f"{env}: action must have shape {tuple(shape)} (the action spec), got {tuple(action.shape)}; "
                          "actions are never reshaped")
-    if not action.is_floating_point():
+    if not finite or not action.is_floating_point():
         return action
     finite = torch.isfinite(action)
     if bool(finite.all()):  # one host sync per step on a GPU; cheap next to the physics step

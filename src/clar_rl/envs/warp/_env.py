@@ -23,17 +23,10 @@ Resets (every ``max_steps`` steps, or masked worlds through ``_reset``) run Meta
 ``reset`` on one CPU MetaWorld instance, once per world being reset, with that world's own RNG, and
 upload the result: ``qpos``, ``qvel``, ``mocap_pos/quat``, ``ctrl``, ``qacc_warmstart`` and the
 reset-time model edits ``body_pos``/``site_pos`` (per-world model rows: ``put_model(batch_sizes=...)``).
-The reset observation is MetaWorld's own (as in the CPU env). World ``i`` of an env seeded with
-``s`` draws the same initial states as ``MetaWorldEnv(task, seed=s + i)``;
-``set_world_seeds([s0, s1, ...])`` seeds every world on its own (world ``i`` then draws what
-``MetaWorldEnv(task, seed=s_i)`` draws: per-episode seeds, as :class:`clar_rl.rollout.TaskPool`
-uses them). With ``reset_workers``
-(default on CUDA), worker processes compute every world's next reset while the device steps the
-current episode (a world's next reset is the next draw of its own RNG), so a reset costs an upload.
-
-Fast hand reset (``exact_reset=False``, the default): MetaWorld's 50-step homing of the hand is
-replayed from one simulation instead of run per reset; what that changes, and where, is written
-in :mod:`clar_rl.envs.warp._resets`.
+The reset observation is MetaWorld's own (as in the CPU env); seeding:
+:meth:`MetaWorldWarpEnv.set_world_seeds`. With ``reset_workers`` (default on CUDA), worker processes
+compute every world's next reset while the device steps the current episode, so a reset costs an
+upload. The fast hand reset (``exact_reset=False``) is described in :mod:`clar_rl.envs.warp._resets`.
 
 Not faithful to MetaWorld (documented limits):
 
@@ -57,12 +50,12 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from clar_rl.core import keys
 from clar_rl.envs.actions import apply_action_kernel, check_action
-from clar_rl.envs._metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metaworld_env
+from clar_rl.envs._metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metaworld_env, _set_specs
+from clar_rl.envs._scene import RENDER_KEYS, _torch_device, _warp
 from clar_rl.envs._tasks import normalize_task
 from clar_rl.envs.warp._resets import (
     _RESET_FIELDS,
@@ -85,20 +78,9 @@ _HAND_HIGH = (0.525, 1.025, 0.7)
 _FLUSH_MARGIN = 1e-6  # metres: margin removed from spec_row.flush_geoms, above float32 distance noise
 
 
-def _warp():
-    import warp as wp
-
-    wp.config.quiet = True
-    return wp
-
-
 def default_warp_device() -> str:
     """``"cuda:0"`` when Warp sees a GPU, else ``"cpu"``."""
     return "cuda:0" if _warp().is_cuda_available() else "cpu"
-
-
-def _bool_spec(n: int) -> Categorical:
-    return Categorical(n=2, shape=(n, 1), dtype=torch.bool)
 
 
 class MetaWorldWarpEnv(EnvBase):
@@ -167,8 +149,7 @@ class MetaWorldWarpEnv(EnvBase):
         if not 1 <= max_steps <= METAWORLD_MAX_PATH_LENGTH:
             raise ValueError(f"max_steps must be in [1, {METAWORLD_MAX_PATH_LENGTH}], got {max_steps}")
         wp_device = wp.get_device(str(device) if device is not None else default_warp_device())
-        torch_device = torch.device("cuda", wp_device.ordinal) if wp_device.is_cuda else torch.device("cpu")
-        super().__init__(device=torch_device, batch_size=torch.Size([num_worlds]))
+        super().__init__(device=_torch_device(wp_device), batch_size=torch.Size([num_worlds]))
         self.task = task
         self.num_worlds = num_worlds
         self.max_steps = max_steps
@@ -213,17 +194,11 @@ class MetaWorldWarpEnv(EnvBase):
             self._action_wp = wp.zeros((num_worlds, _ACTION_DIM), dtype=wp.float32)
         t = wp.to_torch
         d, m = self._d, self._m
-        self._v = {
-            name: t(getattr(d, name))
-            for name in ("qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "xpos", "xquat",
-                         "site_xpos", "site_xmat", "geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat", "light_xpos",
-                         "light_xdir", "nefc", "xmat")
-        }
-        self._v["body_pos"] = t(m.body_pos)
-        self._v["site_pos"] = t(m.site_pos)
-        # velocity terms reset with each world (see _reset_worlds)
-        self._v["cvel"] = t(d.cvel)
-        self._v["cdof_dot"] = t(d.cdof_dot)
+        # (cvel, cdof_dot: velocity terms reset with each world, see _reset_worlds)
+        self._v = {name: t(getattr(d, name)) for name in (
+            "qpos", "qvel", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "xpos", "xquat", "xmat", "nefc",
+            "cvel", "cdof_dot", *RENDER_KEYS)}
+        self._v.update(body_pos=t(m.body_pos), site_pos=t(m.site_pos))
         self._action_t = t(self._action_wp)
 
         self._build_tables()
@@ -236,7 +211,7 @@ class MetaWorldWarpEnv(EnvBase):
         self._steps = torch.zeros(n, dtype=torch.int64, device=dev)
         self._rngs: list[np.random.Generator] = []
         self._seeds: list[int] = []
-        self._make_specs()
+        _set_specs(self, mjm, (n,), self.write_render_state)
         self._ready: dict[int, tuple[dict[str, np.ndarray], dict]] = {}
         self._future_of: dict[int, Any] = {}
         if reset_workers is None:
@@ -252,10 +227,7 @@ class MetaWorldWarpEnv(EnvBase):
     # ------------------------------------------------------------------ setup
     def _build_tables(self) -> None:
         m, mw, dev = self.mj_model, self._mw, self.device
-        body = lambda name: m.body(name).id  # noqa: E731
-        self._hand_id = body("hand")
-        self._rclaw_id = body("rightclaw")
-        self._lclaw_id = body("leftclaw")
+        self._hand_id, self._rclaw_id, self._lclaw_id = (m.body(b).id for b in ("hand", "rightclaw", "leftclaw"))
         self._tcp_sites = [m.site("rightEndEffector").id, m.site("leftEndEffector").id]
         # the task table's sources and success test, resolved to this model (warp_task_kinds)
         self._task = compile_task(m, self.spec_row, dev)
@@ -276,33 +248,6 @@ class MetaWorldWarpEnv(EnvBase):
         self._mocap_low = wp.vec3(*[float(x) for x in mw.mocap_low])
         self._mocap_high = wp.vec3(*[float(x) for x in mw.mocap_high])
         self._action_scale = float(mw.action_scale)
-
-    def _make_specs(self) -> None:
-        m, n, f32 = self.mj_model, self.num_worlds, torch.float32
-        render = Composite(
-            {
-                keys.GEOM_XPOS: Unbounded((n, m.ngeom, 3), dtype=f32),
-                keys.GEOM_XMAT: Unbounded((n, m.ngeom, 3, 3), dtype=f32),
-                keys.CAM_XPOS: Unbounded((n, m.ncam, 3), dtype=f32),
-                keys.CAM_XMAT: Unbounded((n, m.ncam, 3, 3), dtype=f32),
-                keys.LIGHT_XPOS: Unbounded((n, m.nlight, 3), dtype=f32),
-                keys.LIGHT_XDIR: Unbounded((n, m.nlight, 3), dtype=f32),
-                keys.SITE_XPOS: Unbounded((n, m.nsite, 3), dtype=f32),
-                keys.SITE_XMAT: Unbounded((n, m.nsite, 3, 3), dtype=f32),
-            },
-            shape=(n,),
-        )
-        obs = {
-            keys.STATE: Unbounded((n, _STATE_DIM), dtype=f32),
-            keys.ROBOT_STATE: Unbounded((n, 4), dtype=f32),
-            keys.SUCCESS: _bool_spec(n),
-        }
-        if self.write_render_state:
-            obs[keys.RENDER_STATE] = render
-        self.observation_spec = Composite(obs, shape=(n,))
-        self.action_spec = Bounded(-1.0, 1.0, shape=(n, _ACTION_DIM), dtype=f32)
-        self.reward_spec = Unbounded((n, 1), dtype=f32)
-        self.done_spec = Composite(done=_bool_spec(n), terminated=_bool_spec(n), truncated=_bool_spec(n), shape=(n,))
 
     # ------------------------------------------------------------------ properties
     @property
@@ -329,11 +274,6 @@ class MetaWorldWarpEnv(EnvBase):
     def step_count(self) -> torch.Tensor:
         """(N,) int64: steps since each world's last reset."""
         return self._steps
-
-    @property
-    def target_pos(self) -> torch.Tensor:
-        """(N, 3): MetaWorld's ``_target_pos`` of each world's episode."""
-        return self._target
 
     def render_in_place(self, scene) -> TensorDict:
         """Images of every world rendered by ``scene`` (a :class:`~clar_rl.envs.WarpScene` of this
@@ -443,17 +383,8 @@ class MetaWorldWarpEnv(EnvBase):
     # ------------------------------------------------------------------ observation / success
     def _current_obs(self) -> torch.Tensor:
         """(N, 18): hand xyz, gripper opening, 14 padded object slots (MetaWorld's current frame)."""
-        v = self._v
-        xpos = v["xpos"]
-        hand = xpos[:, self._hand_id]
-        gap = (xpos[:, self._rclaw_id] - xpos[:, self._lclaw_id]).norm(dim=-1, keepdim=True)
-        parts = [hand, (gap / 0.1).clamp(0.0, 1.0)]
-        parts += object_poses(self._task, v, self.num_worlds, self.device)
-        cur = torch.cat(parts, -1)
-        pad = 18 - cur.shape[-1]
-        if pad:
-            cur = torch.cat([cur, cur.new_zeros(self.num_worlds, pad)], -1)
-        return cur
+        cur = torch.cat([self._robot_state(), *object_poses(self._task, self._v, self.num_worlds, self.device)], -1)
+        return torch.nn.functional.pad(cur, (0, 18 - cur.shape[-1]))
 
     def success_from(self, state: torch.Tensor, target: torch.Tensor, extra: dict[str, torch.Tensor]) -> torch.Tensor:
         """MetaWorld's ``info["success"]`` of the task. ``state`` (N, 39) clipped observation,
@@ -476,21 +407,8 @@ class MetaWorldWarpEnv(EnvBase):
         return touching_main_object(self._contact_v, self._touch_geoms, self.num_worlds, self.device)
 
     def _render_state(self) -> TensorDict:
-        v, n = self._v, self.num_worlds
-        return TensorDict(
-            {
-                keys.GEOM_XPOS: v["geom_xpos"].clone(),
-                keys.GEOM_XMAT: v["geom_xmat"].clone(),
-                keys.CAM_XPOS: v["cam_xpos"].clone(),
-                keys.CAM_XMAT: v["cam_xmat"].clone(),
-                keys.LIGHT_XPOS: v["light_xpos"].clone(),
-                keys.LIGHT_XDIR: v["light_xdir"].clone(),
-                keys.SITE_XPOS: v["site_xpos"].clone(),
-                keys.SITE_XMAT: v["site_xmat"].clone(),
-            },
-            batch_size=[n],
-            device=self.device,
-        )
+        return TensorDict({k: self._v[k].clone() for k in RENDER_KEYS}, batch_size=[self.num_worlds],
+                          device=self.device)
 
     def _output(self, reward: torch.Tensor | None, done_flags: tuple[torch.Tensor, torch.Tensor]) -> TensorDict:
         terminated, truncated = done_flags
@@ -602,13 +520,9 @@ class MetaWorldWarpEnv(EnvBase):
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         action = tensordict.get("action").detach()
-        shape = (self.num_worlds, _ACTION_DIM)
-        if self.check_actions:
-            action = check_action(action, shape, env=f"MetaWorldWarpEnv({self.task!r})", steps=self._steps,
-                                  label=lambda w: f"seed {self._seeds[w]}" if self._seeds else None)
-        elif tuple(action.shape) != shape:
-            raise ValueError(f"MetaWorldWarpEnv({self.task!r}): action must have shape {shape}, got "
-                             f"{tuple(action.shape)}; actions are never reshaped")
+        action = check_action(action, (self.num_worlds, _ACTION_DIM), env=f"MetaWorldWarpEnv({self.task!r})",
+                              steps=self._steps, label=lambda w: f"seed {self._seeds[w]}" if self._seeds else None,
+                              finite=self.check_actions)
         self._action_t.copy_(action.to(torch.float32))
         self._step_physics()
         cur = self._current_obs()

@@ -107,39 +107,38 @@ class CompiledTask:
 def compile_task(m: Any, spec_row: WarpTaskSpec, device: torch.device | str) -> CompiledTask:
     """Resolve ``spec_row`` against the MuJoCo model ``m``. Raises ValueError on a source or
     success test of a type this interpreter does not know."""
-    dev = device
-    positions: list[tuple] = []
+
+    def offset(value: tuple | None) -> torch.Tensor | None:
+        return None if value is None else torch.tensor(value, dtype=torch.float32, device=device)
+
+    positions: list[tuple] = []  # (device view, id, offset tensor or None) or ("dial", body id, qpos adr)
     for src in spec_row.positions:
         match src:
-            case BodyRef(name=name, offset=None):
-                positions.append(("body", m.body(name).id))
-            case SiteRef(name=name, offset=None):
-                positions.append(("site", m.site(name).id))
+            case BodyRef(name=name, offset=off):
+                positions.append(("xpos", m.body(name).id, offset(off)))
+            case SiteRef(name=name, offset=off):
+                positions.append(("site_xpos", m.site(name).id, offset(off)))
             case GeomRef(name=name):
-                positions.append(("geom", m.geom(name).id))
+                positions.append(("geom_xpos", m.geom(name).id, None))
             case DialRef(name=name, joint=joint):
                 positions.append(("dial", m.body(name).id, int(m.jnt_qposadr[m.joint(joint).id])))
-            case BodyRef(name=name, offset=offset):
-                positions.append(("body_offset", m.body(name).id, torch.tensor(offset, dtype=torch.float32, device=dev)))
-            case SiteRef(name=name, offset=offset):
-                positions.append(("site_offset", m.site(name).id, torch.tensor(offset, dtype=torch.float32, device=dev)))
             case _:
                 raise ValueError(f"unknown position source {src!r}; valid: {', '.join(t.__name__ for t in POSITION_SOURCES)}")
-    quats: list[tuple] = []
+    quats: list[tuple] = []  # ("xquat", id), (a rotation field, id), ("zeros",) or ("const", wxyz tensor)
     for src in spec_row.quats:
         match src:
             case BodyQuat(name=name):
-                quats.append(("body", m.body(name).id))
+                quats.append(("xquat", m.body(name).id))
             case GeomMatQuat(name=name):
-                quats.append(("geom_mat", m.geom(name).id))
+                quats.append(("geom_xmat", m.geom(name).id))
             case SiteMatQuat(name=name):
-                quats.append(("site_mat", m.site(name).id))
+                quats.append(("site_xmat", m.site(name).id))
             case BodyMatQuat(name=name):
-                quats.append(("body_mat", m.body(name).id))
+                quats.append(("xmat", m.body(name).id))
             case ZeroQuat():
                 quats.append(("zeros",))
             case ConstQuat(wxyz=wxyz):
-                quats.append(("const", torch.tensor(wxyz, device=dev)))
+                quats.append(("const", torch.tensor(wxyz, device=device)))
             case _:
                 raise ValueError(f"unknown quaternion source {src!r}; valid: {', '.join(t.__name__ for t in QUAT_SOURCES)}")
     s = spec_row.success
@@ -154,35 +153,21 @@ def object_poses(task: CompiledTask, v: dict[str, torch.Tensor], num_worlds: int
     """``[pos (N, 3), quat (N, 4)]`` per object slot of ``task`` from the device views ``v``
     (``xpos``, ``xquat``, ``xmat``, ``site_xpos``, ``site_xmat``, ``geom_xpos``, ``geom_xmat``,
     ``qpos``)."""
-    xpos = v["xpos"]
     parts: list[torch.Tensor] = []
-    for pos, quat in zip(task.positions, task.quats):
-        kind = pos[0]
-        if kind == "body":
-            p = xpos[:, pos[1]]
-        elif kind == "site":
-            p = v["site_xpos"][:, pos[1]]
-        elif kind == "geom":
-            p = v["geom_xpos"][:, pos[1]]
-        elif kind == "body_offset":
-            p = xpos[:, pos[1]] + pos[2]
-        elif kind == "site_offset":
-            p = v["site_xpos"][:, pos[1]] + pos[2]
-        else:  # dial: centre + 0.05 * (sin q, -cos q, 0)
-            q = v["qpos"][:, pos[2]]
-            p = xpos[:, pos[1]] + 0.05 * torch.stack([torch.sin(q), -torch.cos(q), torch.zeros_like(q)], -1)
-        if quat[0] == "body":
+    for (field, i, extra), quat in zip(task.positions, task.quats):
+        if field == "dial":  # centre + 0.05 * (sin q, -cos q, 0)
+            q = v["qpos"][:, extra]
+            p = v["xpos"][:, i] + 0.05 * torch.stack([torch.sin(q), -torch.cos(q), torch.zeros_like(q)], -1)
+        else:
+            p = v[field][:, i] if extra is None else v[field][:, i] + extra
+        if quat[0] == "xquat":
             r = v["xquat"][:, quat[1]]
-        elif quat[0] == "geom_mat":
-            r = matrix_to_quat_scipy(v["geom_xmat"][:, quat[1]])
-        elif quat[0] == "site_mat":
-            r = matrix_to_quat_scipy(v["site_xmat"][:, quat[1]])
         elif quat[0] == "const":
             r = quat[1].expand(num_worlds, 4)
-        elif quat[0] == "body_mat":
-            r = matrix_to_quat_scipy(v["xmat"][:, quat[1]])
-        else:
+        elif quat[0] == "zeros":
             r = torch.zeros(num_worlds, 4, device=device)
+        else:
+            r = matrix_to_quat_scipy(v[quat[0]][:, quat[1]])
         parts += [p, r]
     return parts
 

@@ -6,53 +6,10 @@ MetaWorld v3 tasks (:data:`clar_rl.envs.ALL_TASKS`) they reduce to a few pattern
 one small table (:data:`WARP_TASKS`) of small frozen dataclasses instead of 50 classes;
 :mod:`clar_rl.envs.warp._task_kinds` evaluates the table in torch over a batch of worlds.
 
-Object position sources (``WarpTaskSpec.positions``), each 3 numbers, world metres:
-
-    BodyRef(name)           data.body(name).xpos (MetaWorld's ``get_body_com``)
-    SiteRef(name)           data.site(name).xpos
-    GeomRef(name)           data.geom(name).xpos
-    DialRef(body, joint)    body xpos + 0.05 * (sin q, -cos q, 0), q the joint's angle (dial-turn)
-    BodyRef(name, offset=(dx, dy, dz))  body xpos + a constant offset (drawers; button-press*:
-                            MetaWorld adds a fixed 0.193 m to the button body's position)
-    SiteRef(name, offset=(dx, dy, dz))  site xpos + a constant offset (faucets, stick-push's thermos)
-
-Object quaternion sources (``WarpTaskSpec.quats``), each 4 numbers:
-
-    BodyQuat(name)          data.body(name).xquat, MuJoCo order (w, x, y, z)
-    GeomMatQuat(name)       scipy ``Rotation.from_matrix(geom xmat).as_quat()``, order (x, y, z, w)
-    SiteMatQuat(name)       the same from the site's xmat (peg-insert-side)
-    BodyMatQuat(name)       the same from the body's xmat
-    ZeroQuat()              four zeros
-    ConstQuat((w, x, y, z)) a constant quaternion (coffee-button: MetaWorld returns (1, 0, 0, 0))
-
-Success tests (``WarpTaskSpec.success``), with ``obj = obs[4:7]`` and ``target`` MetaWorld's
-``_target_pos`` of the episode:
-
-    ObjDist(threshold, strict=False)   |obj - target| <= threshold  (``<`` when strict)
-    ObjDistXY(threshold)               |obj.xy - target.xy| <= threshold  (sweep-into: target z := obj z)
-    ObjAxisDist(axis, threshold)       |obj[axis] - target[axis]| <= threshold, axis "x" (door-open,
-                                       door-unlock, windows), "y" (button-press: pushed in along y)
-                                       or "z" (handle-pull, door-lock)
-    ObjOffsetDist(offset, threshold)   |obj + offset - target| <= threshold  (faucet-open)
-    TcpDist(threshold)                 |tcp_center - target| <= threshold (reach; tcp = mean of the
-                                       finger sites)
-    JointNegNear(joint, value, threshold)  |-q - value| <= threshold   (lever-pull: lever straight up)
-    JointAbove(joint, value)           q > value              (hammer: nail driven in)
-    NutOverPeg(site)                   target - site: |xy| < 0.02 and z > 0 (assembly: the nut over
-                                       the peg)
-    ObjAboveTarget()                   obj.z > target.z            (disassemble)
-    ObjDistScaled(scale, threshold, z) |(obj - (target.x, target.y, z)) * scale| <= threshold
-                                       (basketball: the ball over the hoop, z weighted twice)
-    SiteDistScaled(site, scale, threshold)  |(site - target) * scale| <= threshold
-                                       (peg-insert-side: the peg's head in the hole, y and z weighted twice)
-    Obj2Inserted(site, threshold)      |obj2 - target| <= threshold, site.x >= obj2.x,
-                                       |site.y - obj2.y| <= 0.04 and |site.z - obj2.z| <= 0.06,
-                                       obj2 = obs[11:14] (stick-pull: the stick's end in the thermos
-                                       handle, the handle near the goal)
-    Obj2Grasped(threshold, lift, init_attr)  |obj2 - target| <= threshold and MetaWorld's grasp: both
-                                       pads push on the main object (``touching_main_object``),
-                                       obs[3] > 0 and obj.z - lift > init_attr[2] (stick-push:
-                                       init_attr ``"stick_init_pos"``)
+Each row (:class:`WarpTaskSpec`) names, per object slot, a position source (3 numbers, world
+metres: :data:`POSITION_SOURCES`) and a quaternion source (4 numbers: :data:`QUAT_SOURCES`), and one
+success test (:data:`SUCCESS_TESTS`); each type's docstring says what it computes, with ``obj =
+obs[4:7]``, ``obj2 = obs[11:14]`` and ``target`` MetaWorld's ``_target_pos`` of the episode.
 
 Success tests that read MetaWorld's ``touching_main_object`` (``Obj2Grasped``) get it as
 ``extra["touching"]`` (N,) bool: the summed ``efc_force`` of each gripper pad's contacts with the
@@ -175,7 +132,8 @@ class GeomRef(_Named):
 
 @dataclass(frozen=True)
 class DialRef(_Checked):
-    """dial-turn's knob tip: body ``name``'s xpos + 0.05 * (sin q, -cos q, 0), q = ``joint``'s angle."""
+    """dial-turn's knob tip: body ``name``'s xpos + 0.05 * (sin q, -cos q, 0), q = ``joint``'s angle
+    (MetaWorld's ``get_body_com`` is a body's xpos)."""
 
     name: str
     joint: str
@@ -187,7 +145,7 @@ class BodyQuat(_Named):
 
 
 class GeomMatQuat(_Named):
-    """scipy's quaternion of a geom's ``xmat``, order (x, y, z, w)."""
+    """scipy's ``Rotation.from_matrix(xmat).as_quat()`` of a geom, order (x, y, z, w)."""
 
 
 class SiteMatQuat(_Named):
@@ -220,7 +178,7 @@ class ObjDist(_Checked):
 
 
 class ObjDistXY(_Threshold):
-    """|obj.xy - target.xy| <= threshold."""
+    """|obj.xy - target.xy| <= threshold (sweep-into: target z := obj z)."""
 
 
 @dataclass(frozen=True)
@@ -297,7 +255,8 @@ class SiteDistScaled(_Checked):
 
 @dataclass(frozen=True)
 class Obj2Inserted(_Checked):
-    """stick-pull: |obj2 - target| <= threshold and ``site`` (the stick's end) inside obj2's handle."""
+    """stick-pull: |obj2 - target| <= threshold and ``site`` (the stick's end) inside obj2's handle:
+    site.x >= obj2.x, |site.y - obj2.y| <= 0.04 and |site.z - obj2.z| <= 0.06."""
 
     site: str
     threshold: float
@@ -305,8 +264,8 @@ class Obj2Inserted(_Checked):
 
 @dataclass(frozen=True)
 class Obj2Grasped(_Checked):
-    """stick-push: |obj2 - target| <= threshold, the main object grasped and lifted by more than
-    ``lift`` over the reset attribute ``init_attr``'s z."""
+    """stick-push: |obj2 - target| <= threshold and MetaWorld's grasp: both pads push on the main
+    object (``touching_main_object``), obs[3] > 0 and obj.z - lift > the reset attribute ``init_attr``'s z."""
 
     threshold: float
     lift: float
@@ -318,10 +277,9 @@ POSITION_SOURCES = (BodyRef, SiteRef, GeomRef, DialRef)
 QUAT_SOURCES = (BodyQuat, GeomMatQuat, SiteMatQuat, BodyMatQuat, ZeroQuat, ConstQuat)
 SUCCESS_TESTS = (ObjDist, ObjDistXY, ObjAxisDist, ObjOffsetDist, TcpDist, JointNegNear, JointAbove, NutOverPeg,
                  ObjAboveTarget, ObjDistScaled, SiteDistScaled, Obj2Inserted, Obj2Grasped)
-PositionSource = Union[BodyRef, SiteRef, GeomRef, DialRef]
-QuatSource = Union[BodyQuat, GeomMatQuat, SiteMatQuat, BodyMatQuat, ZeroQuat, ConstQuat]
-SuccessTest = Union[ObjDist, ObjDistXY, ObjAxisDist, ObjOffsetDist, TcpDist, JointNegNear, JointAbove, NutOverPeg,
-                    ObjAboveTarget, ObjDistScaled, SiteDistScaled, Obj2Inserted, Obj2Grasped]
+PositionSource = Union[POSITION_SOURCES]
+QuatSource = Union[QUAT_SOURCES]
+SuccessTest = Union[SUCCESS_TESTS]
 
 
 @dataclass(frozen=True)
@@ -489,20 +447,9 @@ WARP_TASKS.update({
     ),
     "sweep": WarpTaskSpec(_OBJ, _OBJ_QUAT, ObjDist(0.05)),
 })
-# (nconmax, njmax): C MuJoCo's maxima over 2 expert episodes x 200 steps (contacts, constraint
-# rows) were reach 4/24, lever-pull 8/42, handle-pull 4/26, peg-unplug-side 24/80, dial-turn 16/73,
-# hammer 25/88, sweep-into 36/152, bin-picking 19/83, push-wall 10/47, box-close 30/124,
-# assembly 16/70, hand-insert 38/159, shelf-place 23/100, pick-place-wall 8/39, disassemble 21/78,
-# door-close 10/41, door-lock 10/49, door-open 12/52, door-unlock 5/24, drawer-close 12/50,
-# drawer-open 4/25, faucet-close 16/72, faucet-open 11/52, window-close 7/31, window-open 10/43,
-# basketball 10/48, peg-insert-side 40/168, pick-out-of-hole 22/95, pick-place 8/39, plate-slide 12/41,
-# plate-slide-back 12/42, plate-slide-back-side 21/79, plate-slide-side 26/92,
-# button-press 50/169, button-press-topdown 58/219, button-press-topdown-wall 35/129,
-# button-press-wall 33/116, coffee-button 22/84, coffee-pull 20/82, coffee-push 12/51,
-# handle-press 12/58, handle-press-side 24/106, handle-pull-side 18/79,
-# push 7/35, push-back 16/71, reach-wall 4/24, soccer 14/61, stick-pull 40/167, stick-push 26/110,
-# sweep 16/71 (soccer: 33/131 over the 20 parity seeds 1000-1019, so its budget uses those);
-# budgets: max(32, 2 x contacts), max(128, 2 x rows + 32), rounded up.
+# (nconmax, njmax): max(32, 2 x contacts), max(128, 2 x constraint rows + 32), rounded up, of C
+# MuJoCo's maxima over 2 expert episodes x 200 steps (soccer: over the 20 parity seeds 1000-1019);
+# the maxima are listed in bench/results/code_comment_figures.md.
 _BUFFERS = {
     "reach": (32, 128), "lever-pull": (32, 128), "handle-pull": (32, 128), "peg-unplug-side": (48, 192),
     "dial-turn": (32, 192), "hammer": (64, 224), "sweep-into": (80, 352), "bin-picking": (48, 224),
