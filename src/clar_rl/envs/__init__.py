@@ -14,7 +14,7 @@ from clar_rl.envs._metaworld_env import (  # noqa: E402
     make_metaworld_env,
     task_model,
 )
-from clar_rl.envs.warp import MetaWorldWarpEnv  # noqa: E402
+from clar_rl.envs.warp import MetaWorldWarpEnv, WARP_TASKS  # noqa: E402
 from clar_rl.envs._scene import (  # noqa: E402
     WarpScene,
     default_render_device,
@@ -22,7 +22,6 @@ from clar_rl.envs._scene import (  # noqa: E402
     render_state_from_data,
     resolve_cameras,
 )
-from clar_rl.envs.warp import WARP_TASKS  # noqa: E402
 from clar_rl.envs._tasks import (  # noqa: E402
     ALL_TASKS,
     EVAL_TASKS,

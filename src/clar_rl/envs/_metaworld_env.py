@@ -56,7 +56,7 @@ from torchrl.envs import EnvBase
 from clar_rl.core import keys
 from clar_rl.envs.actions import check_action
 from clar_rl.envs._compat import apply_metaworld_patch, fix_weld_eq_data
-from clar_rl.envs._scene import RENDER_KEYS, normalize_cameras, pose_shape, render_state_dict
+from clar_rl.envs._scene import RENDER_KEYS, normalize_cameras, pose_shape, render_state_dict, resolve_cameras
 from clar_rl.envs.sites import register_model_source
 from clar_rl.envs._tasks import metaworld_name, normalize_task
 
@@ -90,6 +90,21 @@ def _build_metaworld_env(task: str) -> Any:
     env.seeded_rand_vec = True
     register_model_source(env.model, env.model_name)  # so a WarpScene of env.model can draw its sites
     return env
+
+
+def _check_max_steps(max_steps: int) -> int:
+    if not 1 <= int(max_steps) <= METAWORLD_MAX_PATH_LENGTH:
+        raise ValueError(f"max_steps must be in [1, {METAWORLD_MAX_PATH_LENGTH}] (MetaWorld raises past its "
+                         f"{METAWORLD_MAX_PATH_LENGTH}-step limit), got {max_steps}")
+    return int(max_steps)
+
+
+def _close_quietly(env: Any) -> None:
+    """Close a MetaWorld env (if built) without its warnings."""
+    if env is not None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env.close()
 
 
 @functools.lru_cache(maxsize=None)
@@ -154,10 +169,8 @@ class MetaWorldEnv(EnvBase):
 
     Attributes:
         task: canonical task name (no ``-v3``).
-        mj_model / mj_data: the live ``MjModel`` / ``MjData`` of this env (same process only).
         camera_names: names of the model's cameras, in MuJoCo id order (``render_state`` row
             order of ``cam_xpos``/``cam_xmat``).
-        metaworld_env: the wrapped MetaWorld env.
 
     Raises:
         ValueError: unknown task (the message lists the valid names), bad ``max_steps``,
@@ -176,12 +189,7 @@ class MetaWorldEnv(EnvBase):
         terminate_on_success: bool = False,
     ) -> None:
         task = normalize_task(task)
-        max_steps = int(max_steps)
-        if not 1 <= max_steps <= METAWORLD_MAX_PATH_LENGTH:
-            raise ValueError(
-                f"max_steps must be in [1, {METAWORLD_MAX_PATH_LENGTH}] (MetaWorld raises past its "
-                f"{METAWORLD_MAX_PATH_LENGTH}-step limit), got {max_steps}"
-            )
+        max_steps = _check_max_steps(max_steps)
         super().__init__(device=device, batch_size=torch.Size([]))
         self.task = task
         self.max_steps = max_steps
@@ -195,12 +203,7 @@ class MetaWorldEnv(EnvBase):
         self.camera_names: tuple[str, ...] = tuple(model.camera(i).name for i in range(model.ncam))
         if cameras is not None:
             cameras = normalize_cameras(cameras)
-            unknown = [c for c in cameras if c not in self.camera_names]
-            if unknown:
-                raise ValueError(
-                    f"unknown camera(s) {unknown} for task {task!r}; the model has "
-                    + ", ".join(self.camera_names)
-                )
+            resolve_cameras(model, cameras)  # an unknown name raises, listing the model's cameras
         self.cameras: tuple[str, ...] | None = cameras
         self._hand_id, self._rclaw_id, self._lclaw_id = (model.body(b).id for b in ("hand", "rightclaw", "leftclaw"))
         self._step_count = 0
@@ -216,7 +219,7 @@ class MetaWorldEnv(EnvBase):
 
     @property
     def mj_data(self) -> mujoco.MjData:
-        """The env's live ``MjData``."""
+        """The env's live ``MjData`` (same process only)."""
         return self._env.data
 
     @property
@@ -293,10 +296,7 @@ class MetaWorldEnv(EnvBase):
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        """Seed the env's own RNG; the next reset draws its initial state from it.
-
-        ``None`` draws a seed from OS entropy (the global numpy RNG is never used).
-        """
+        """Seed the env's own RNG (``None``: from OS entropy); the next reset draws from it."""
         if seed is None:
             seed = secrets.randbits(32)
         seed = int(seed)
@@ -307,11 +307,7 @@ class MetaWorldEnv(EnvBase):
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         self.is_closed = True
-        env = self.__dict__.get("_env")
-        if env is not None:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                env.close()
+        _close_quietly(self.__dict__.get("_env"))
 
     def __repr__(self) -> str:
         return (

@@ -91,20 +91,16 @@ def normalize_cameras(cameras: Any, name: str = "cameras") -> tuple[str, ...]:
 
 def resolve_cameras(mj_model: mujoco.MjModel, cameras: str | Sequence[str]) -> list[int]:
     """Camera ids for ``cameras``; an unknown name raises ``ValueError`` listing the valid names."""
-    if isinstance(cameras, str):
-        cameras = [cameras]
-    cameras = list(cameras)
-    if not cameras:
-        raise ValueError(f"at least one camera is needed; valid cameras: {camera_names(mj_model)}")
+    cameras = [cameras] if isinstance(cameras, str) else list(cameras)
     valid = camera_names(mj_model)
-    ids = []
+    if not cameras:
+        raise ValueError(f"at least one camera is needed; valid cameras: {valid}")
     for name in cameras:
         if name not in valid:
             raise ValueError(f"unknown camera {name!r}; valid cameras of this model: {valid}")
-        ids.append(valid.index(name))
-    if len(set(ids)) != len(ids):
+    if len(set(cameras)) != len(cameras):
         raise ValueError(f"cameras must be distinct, got {cameras}")
-    return ids
+    return [valid.index(name) for name in cameras]
 
 
 def default_render_device() -> str:
@@ -253,14 +249,9 @@ class WarpScene:
         ngeom = self.mj_model.ngeom
         geom_xpos, geom_xmat = to_t(self._d.geom_xpos), to_t(self._d.geom_xmat)
         # (destination view, render_state key, rows of the source to take: None = all)
-        self._copies = [
-            (geom_xpos[:, :ngeom], keys.GEOM_XPOS, None),
-            (geom_xmat[:, :ngeom], keys.GEOM_XMAT, None),
-            (to_t(self._d.cam_xpos), keys.CAM_XPOS, None),
-            (to_t(self._d.cam_xmat), keys.CAM_XMAT, None),
-            (to_t(self._d.light_xpos), keys.LIGHT_XPOS, None),
-            (to_t(self._d.light_xdir), keys.LIGHT_XDIR, None),
-        ]
+        self._copies = [(geom_xpos[:, :ngeom], keys.GEOM_XPOS, None), (geom_xmat[:, :ngeom], keys.GEOM_XMAT, None)]
+        self._copies += [(to_t(getattr(self._d, k)), k, None) for k in (keys.CAM_XPOS, keys.CAM_XMAT, keys.LIGHT_XPOS,
+                                                                         keys.LIGHT_XDIR)]
         if self.sites is not None:
             rows = torch.as_tensor(self.sites.site_ids, device=self.device)
             self._copies += [(geom_xpos[:, ngeom:], keys.SITE_XPOS, rows), (geom_xmat[:, ngeom:], keys.SITE_XMAT, rows)]
@@ -388,12 +379,9 @@ class WarpScene:
                     continue
                 needed = [k for _, k, _ in self._copies]
                 if key in (keys.SITE_XPOS, keys.SITE_XMAT):
-                    raise KeyError(
-                        f"render_state lacks {key!r}: this scene draws {len(self.site_ids)} site(s) "
-                        f"(sitegroup={list(self.sitegroup)}) and needs {needed}. It was written without site "
-                        f"poses (by an older clar_rl?): write it again, or render geoms only with "
-                        f"sitegroup=[0, 0, 0, 0, 0, 0]"
-                    )
+                    raise KeyError(f"render_state lacks {key!r}: this scene draws {len(self.site_ids)} site(s) "
+                                   f"(sitegroup={list(self.sitegroup)}) and needs {needed}; write it with site poses, "
+                                   f"or render geoms only with sitegroup=[0, 0, 0, 0, 0, 0]")
                 raise KeyError(f"render_state lacks {key!r}; it needs {needed}")
             if rows is not None:
                 # rows live on the scene's device; a CPU-physics render_state is indexed where it lies

@@ -11,8 +11,8 @@ included) to every world in one kernel.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import torch
 
@@ -51,18 +51,14 @@ def check_action(action: torch.Tensor, shape: tuple[int, ...], *, env: str, step
                      "must be finite (values outside [-1, 1] are clipped); check the policy that produced it.")
 
 
-_KERNELS: dict[str, Any] = {}
-
-
+@functools.cache
 def apply_action_kernel():
     """Warp kernel: MetaWorld's ``set_xyz_action`` + ``do_simulation`` ctrl for every world of the
     batched warp env (:class:`~clar_rl.envs.warp.MetaWorldWarpEnv`): ``mocap_pos +=
     clip(a[:3], -1, 1) * scale`` clipped to ``[low, high]``, ``ctrl = [g, -g]`` with ``g = clip(a[3], -1, 1)``."""
-    if "apply" in _KERNELS:
-        return _KERNELS["apply"]
-    import warp as wp
+    from clar_rl.envs._scene import _warp
 
-    wp.config.quiet = True
+    wp = _warp()
 
     @wp.kernel
     def apply_action(
@@ -87,5 +83,4 @@ def apply_action_kernel():
         ctrl[w, 0] = g
         ctrl[w, 1] = -g
 
-    _KERNELS["apply"] = apply_action
     return apply_action

@@ -64,7 +64,8 @@ class Backend(str):
         tasks = [normalize_task(t) for t in ([tasks] if isinstance(tasks, str) else tasks)]
         unported = [t for t in dict.fromkeys(tasks) if t not in WARP_TASKS]
         if requested == "warp" and unported:
-            raise ValueError(_unported(unported, WARP_TASKS, name))
+            raise ValueError(f"{name}='warp': task(s) {unported} are not ported to mujoco-warp; ported: "
+                             f"{', '.join(WARP_TASKS)} (or use {name}='cpu' / 'auto')")
         if requested != "auto":
             return cls(requested)
         if unported:
@@ -73,8 +74,3 @@ class Backend(str):
 
         gpu = str(device if device is not None else default_warp_device()).startswith("cuda")
         return cls("warp" if gpu else "cpu", "auto")
-
-
-def _unported(unported: list[str], ported: Any, name: str) -> str:
-    return (f"{name}='warp': task(s) {unported} are not ported to mujoco-warp; ported: {', '.join(ported)} "
-            f"(or use {name}='cpu' / 'auto')")

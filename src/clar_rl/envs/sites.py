@@ -43,7 +43,7 @@ __all__ = [
 
 #: MuJoCo's default ``mjvOption.sitegroup``: sites of groups 0, 1, 2 are drawn.
 MUJOCO_SITEGROUP: tuple[int, ...] = (1, 1, 1, 0, 0, 0)
-#: Draw no sites (geoms only, the renderer's behaviour before sites were drawn).
+#: Draw no sites (geoms only).
 NO_SITES: tuple[int, ...] = (0, 0, 0, 0, 0, 0)
 
 _NGROUP = mujoco.mjNGROUP  # 6
@@ -65,15 +65,13 @@ def check_sitegroup(sitegroup: Sequence[int] | None) -> tuple[int, ...]:
     """
     if sitegroup is None:
         return MUJOCO_SITEGROUP
-    if isinstance(sitegroup, (str, bytes)):
-        raise ValueError(f"sitegroup must be {_NGROUP} flags of 0/1 (MuJoCo's mjvOption.sitegroup), got {sitegroup!r}")
-    flags = list(sitegroup)
+    flags = [] if isinstance(sitegroup, (str, bytes)) else list(sitegroup)
     if len(flags) != _NGROUP or any(isinstance(f, float) and not float(f).is_integer() for f in flags) or any(
         int(f) not in (0, 1) for f in flags
     ):
         raise ValueError(
             f"sitegroup must be {_NGROUP} flags of 0/1, one per site group as in MuJoCo's mjvOption.sitegroup "
-            f"(default {list(MUJOCO_SITEGROUP)}: groups 0-2 drawn; {list(NO_SITES)}: no sites), got {flags!r}"
+            f"(default {list(MUJOCO_SITEGROUP)}: groups 0-2 drawn; {list(NO_SITES)}: no sites), got {sitegroup!r}"
         )
     return tuple(int(f) for f in flags)
 
@@ -81,8 +79,6 @@ def check_sitegroup(sitegroup: Sequence[int] | None) -> tuple[int, ...]:
 def drawn_site_ids(model: mujoco.MjModel, sitegroup: Sequence[int] = MUJOCO_SITEGROUP) -> np.ndarray:
     """Ids of the sites MuJoCo's renderer draws under ``sitegroup``: group on, alpha > 0. ``(S,) int``."""
     flags = np.asarray(sitegroup, dtype=bool)
-    if model.nsite == 0:
-        return np.zeros(0, dtype=np.int64)
     groups = np.clip(model.site_group, 0, _NGROUP - 1)
     on = flags[groups] & (model.site_group >= 0) & (model.site_group < _NGROUP) & (model.site_rgba[:, 3] > 0)
     return np.nonzero(on)[0].astype(np.int64)
@@ -135,11 +131,6 @@ def model_source(model: mujoco.MjModel) -> str | None:
     return entry[1] if entry is not None and entry[0]() is model else None
 
 
-def _spec_of(model: mujoco.MjModel) -> mujoco.MjSpec | None:
-    path = model_source(model)
-    return None if path is None else mujoco.MjSpec.from_file(path)
-
-
 def site_geoms(
     model: mujoco.MjModel,
     sitegroup: Sequence[int] = MUJOCO_SITEGROUP,
@@ -167,8 +158,8 @@ def site_geoms(
             cached = _BUILT.get((id(model), flags))
         if cached is not None and cached[0]() is model:
             return cached[1]
-        spec = _spec_of(model)
-        if spec is None:
+        path = model_source(model)
+        if path is None:
             names = [model.site(int(i)).name or f"#{int(i)}" for i in ids[:5]]
             raise ValueError(
                 f"this model has {ids.size} site(s) that MuJoCo's renderer draws under sitegroup={list(flags)} "
@@ -176,7 +167,7 @@ def site_geoms(
                 f"(or from_string), register the XML with clar_rl.envs.sites.register_model_source(model, path), "
                 f"or draw geoms only with sitegroup={list(NO_SITES)}"
             )
-        out = _build(model, spec, ids, flags)
+        out = _build(model, mujoco.MjSpec.from_file(path), ids, flags)
         with _LOCK:
             for key in [k for k, (ref, _) in _BUILT.items() if ref() is None]:
                 del _BUILT[key]

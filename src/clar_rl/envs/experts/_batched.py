@@ -11,7 +11,7 @@ broadcasts it to all three axes. The policies themselves are :mod:`clar_rl.envs.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -30,17 +30,12 @@ BATCHED_EXPERT_TASKS: tuple[str, ...] = tuple(_POLICIES)
 assert set(_POLICIES) == set(ALL_TASKS)
 
 
-def _policy(task: str) -> Callable:
-    """An unknown name raises ``normalize_task``'s ``ValueError`` listing the valid ones."""
-    return _POLICIES[normalize_task(task)]
-
-
 def batched_expert_action(task: str, state: torch.Tensor) -> torch.Tensor:
     """Expert actions of ``task``: ``state`` (*B, 39) -> (*B, 4) float32 in [-1, 1], same device."""
     if state.shape[-1:] != (39,):
         raise ValueError(f"expected state of shape (*B, 39), got {tuple(state.shape)}")
     flat = state.reshape(-1, 39).to(torch.float64)
-    target, p, grab = _policy(task)(flat)
+    target, p, grab = _POLICIES[normalize_task(task)](flat)
     delta = p * (target - flat[:, :3])
     action = torch.cat([delta, grab[:, None]], -1).to(torch.float32).clamp(-1.0, 1.0)
     return action.reshape(*state.shape[:-1], 4)
@@ -58,7 +53,6 @@ class BatchedScriptedExpert(TensorDictModuleBase):
 
     def __init__(self, task: str) -> None:
         super().__init__()
-        _policy(task)
         self.task = normalize_task(task)
         self.in_keys = [keys.STATE]
         self.out_keys = ["action"]

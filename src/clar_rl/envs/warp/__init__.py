@@ -1,15 +1,7 @@
 """clar_rl.envs.warp: MetaWorld on mujoco-warp, N worlds of one task behind one TorchRL env.
 
-Modules (private: import the names from here):
-
-- ``_env``: MetaWorld v3 physics batched on mujoco-warp: N worlds of one task behind one TorchRL
-  env.
-- ``_resets``: MetaWorld's own resets for the batched warp env
-  (:class:`~clar_rl.envs.warp.MetaWorldWarpEnv`).
-- ``_task_kinds``: The interpreter of the batched MetaWorld env's task table
-  (:data:`clar_rl.envs.warp.WARP_TASKS`).
-- ``_tasks``: Per-task tables of the batched MetaWorld env: observation sources, success tests,
-  buffer sizes.
+Modules (private: import the names from here): ``_env`` (the env), ``_resets`` (MetaWorld's own
+resets), ``_tasks`` (the per-task table :data:`WARP_TASKS`) and ``_task_kinds`` (its interpreter).
 """
 
 from clar_rl.envs.warp._env import BOX_BOX_COLLIDERS, default_warp_device, MetaWorldWarpEnv

@@ -54,7 +54,7 @@ from torchrl.envs import EnvBase
 
 from clar_rl.core import keys
 from clar_rl.envs.actions import apply_action_kernel, check_action
-from clar_rl.envs._metaworld_env import METAWORLD_MAX_PATH_LENGTH, _build_metaworld_env, _set_specs
+from clar_rl.envs._metaworld_env import _build_metaworld_env, _check_max_steps, _close_quietly, _set_specs
 from clar_rl.envs._scene import RENDER_KEYS, _torch_device, _warp
 from clar_rl.envs._tasks import normalize_task
 from clar_rl.envs.warp._resets import (
@@ -145,9 +145,7 @@ class MetaWorldWarpEnv(EnvBase):
         num_worlds = int(num_worlds)
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
-        max_steps = int(max_steps)
-        if not 1 <= max_steps <= METAWORLD_MAX_PATH_LENGTH:
-            raise ValueError(f"max_steps must be in [1, {METAWORLD_MAX_PATH_LENGTH}], got {max_steps}")
+        max_steps = _check_max_steps(max_steps)
         wp_device = wp.get_device(str(device) if device is not None else default_warp_device())
         super().__init__(device=_torch_device(wp_device), batch_size=torch.Size([num_worlds]))
         self.task = task
@@ -457,9 +455,7 @@ class MetaWorldWarpEnv(EnvBase):
         self._success[ids] = False
         self._steps[ids] = 0
         # mujoco-warp's equality constraints (the mocap weld) read cvel/cdof_dot before a step
-        # recomputes them: left from the world's previous episode, they made an episode depend on
-        # the one before (1e-5 after one step). Zero, as in a fresh env: an episode is a function of
-        # its seed and actions alone, whatever ran before it or beside it.
+        # recomputes them: zero them as in a fresh env, so an episode depends on its seed and actions only.
         self._v["cvel"][ids] = 0.0
         self._v["cdof_dot"][ids] = 0.0
         self._run(lambda stream: self._kinematics())
@@ -582,11 +578,7 @@ class MetaWorldWarpEnv(EnvBase):
         self.is_closed = True
         self._drop_prefetched()
         self._pool = None
-        mw = self.__dict__.get("_mw")
-        if mw is not None:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                mw.close()
+        _close_quietly(self.__dict__.get("_mw"))
 
     def __repr__(self) -> str:
         return (

@@ -184,8 +184,8 @@ def success_test(task: CompiledTask, state: torch.Tensor, target: torch.Tensor, 
             return dist < thr if strict else dist <= thr
         case ObjDistXY(threshold=thr):
             return (obj[:, :2] - target[:, :2]).norm(dim=-1) <= thr
-        case ObjAxisDist(threshold=thr) as s:
-            i = s.index
+        case ObjAxisDist(axis=axis, threshold=thr):
+            i = "xyz".index(axis)
             return (target[:, i] - obj[:, i]).abs() <= thr
         case ObjOffsetDist(offset=offset, threshold=thr):
             return (obj + obj.new_tensor(offset) - target).norm(dim=-1) <= thr

@@ -188,11 +188,6 @@ class ObjAxisDist(_Checked):
     axis: Axis
     threshold: float
 
-    @property
-    def index(self) -> int:
-        """The axis as an index into a position (x 0, y 1, z 2)."""
-        return _AXES.index(self.axis)
-
 
 @dataclass(frozen=True)
 class ObjOffsetDist(_Checked):
