@@ -56,7 +56,7 @@ from torchrl.envs import EnvBase
 from clar_rl.core import keys
 from clar_rl.envs.actions import check_action
 from clar_rl.envs._compat import apply_metaworld_patch, fix_weld_eq_data
-from clar_rl.envs._scene import RENDER_KEYS, normalize_cameras, pose_shape, render_state_dict, resolve_cameras
+from clar_rl.envs._scene import RENDER_KEYS, normalize_cameras, pose_shape, render_state_from_data, resolve_cameras
 from clar_rl.envs.sites import register_model_source
 from clar_rl.envs._tasks import metaworld_name, normalize_task
 
@@ -255,7 +255,7 @@ class MetaWorldEnv(EnvBase):
             keys.STATE: torch.from_numpy(np.asarray(obs, dtype=np.float32)),
             keys.ROBOT_STATE: torch.from_numpy(self._robot_state().astype(np.float32)),
             keys.SUCCESS: torch.tensor([success]),
-            keys.RENDER_STATE: render_state_dict(self._env.data),
+            keys.RENDER_STATE: render_state_from_data(self._env.data),
             "done": torch.tensor([terminated or truncated]),
             "terminated": torch.tensor([terminated]),
             "truncated": torch.tensor([truncated]),

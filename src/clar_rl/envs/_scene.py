@@ -39,7 +39,7 @@ from clar_rl.core import keys
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
 from clar_rl.ops import camera_extrinsics, fovy_intrinsics
 
-__all__ = ["WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
+__all__ = ["WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_from_data"]
 
 #: The ``render_state`` keys, each also the name of the ``MjData`` (and mujoco-warp ``Data``) field it
 #: holds: ``(n<geom|cam|light|site>, 3)`` positions / directions, ``(n..., 3, 3)`` rotations (``*_xmat``).
@@ -513,12 +513,8 @@ class _RenderTarget:
         return self._adr_cache[which]
 
 
-def render_state_dict(mj_data: mujoco.MjData, dtype=torch.float32) -> dict[str, torch.Tensor]:
-    """World-frame poses of one ``MjData`` that a renderer needs, as a dict of tensors (copies)."""
-    return {k: torch.as_tensor(np.array(getattr(mj_data, k), dtype=np.float32).reshape(-1, *pose_shape(k)), dtype=dtype)
-            for k in RENDER_KEYS}
-
-
 def render_state_from_data(mj_data: mujoco.MjData, dtype=torch.float32) -> TensorDict:
-    """World-frame poses of one ``MjData`` as a ``render_state`` tensordict (batch ``()``)."""
-    return TensorDict(render_state_dict(mj_data, dtype), batch_size=())
+    """World-frame poses of one ``MjData`` that a renderer needs, as a ``render_state`` tensordict
+    (batch ``()``, copies)."""
+    return TensorDict({k: torch.as_tensor(np.array(getattr(mj_data, k), dtype=np.float32).reshape(-1, *pose_shape(k)),
+                                          dtype=dtype) for k in RENDER_KEYS}, batch_size=())

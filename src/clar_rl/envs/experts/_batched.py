@@ -2,11 +2,9 @@
 
 :class:`BatchedScriptedExpert` computes, for a whole batch at once and without leaving the device,
 the same actions as MetaWorld's per-env policies (``metaworld.policies.ENV_POLICY_MAP``) wrapped by
-:class:`~clar_rl.envs.ScriptedExpert`: each policy's ``if / elif`` cascade becomes a ``torch.where``
-cascade (first true branch wins), in float64 like the numpy originals, and the result is cast to
-float32 and clipped to [-1, 1] (MetaWorld's ``Action`` array is float32; ``ScriptedExpert`` clips).
-Quirks are kept, e.g. handle-pull's second branch returns a scalar target height, so numpy
-broadcasts it to all three axes. The policies themselves are :mod:`clar_rl.envs.experts._policies`.
+:class:`~clar_rl.envs.ScriptedExpert`, from their torch ports (:mod:`clar_rl.envs.experts._policies`,
+quirks kept), cast to float32 and clipped to [-1, 1] (MetaWorld's ``Action`` array is float32;
+``ScriptedExpert`` clips).
 """
 
 from __future__ import annotations

@@ -65,6 +65,7 @@ def _lever_pull(o):
 def _handle_pull(o):
     hand = o[:, :3]
     handle = o[:, 4:7] + _v(o, 0.0, -0.04, 0.0)
+    # quirk kept: MetaWorld's second branch returns a scalar height, which numpy broadcasts to xyz
     target = _cascade(
         [(_xy(hand, handle) > 0.02, handle), (_dz(hand, handle) > 0.02, handle[:, 2:3].expand(-1, 3))],
         handle + _v(o, 0.0, 0.0, 0.1),
