@@ -39,7 +39,17 @@ from clar_rl.core import keys
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
 from clar_rl.ops import camera_extrinsics, fovy_intrinsics
 
-__all__ = ["WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_dict", "render_state_from_data"]
+__all__ = ["WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_from_data"]
+
+#: The ``render_state`` keys, each also the name of the ``MjData`` (and mujoco-warp ``Data``) field it
+#: holds: ``(n<geom|cam|light|site>, 3)`` positions / directions, ``(n..., 3, 3)`` rotations (``*_xmat``).
+RENDER_KEYS = (keys.GEOM_XPOS, keys.GEOM_XMAT, keys.CAM_XPOS, keys.CAM_XMAT, keys.LIGHT_XPOS, keys.LIGHT_XDIR,
+               keys.SITE_XPOS, keys.SITE_XMAT)
+
+
+def pose_shape(key: str) -> tuple[int, ...]:
+    """The trailing shape of one row of the ``render_state`` field ``key``: (3, 3) or (3,)."""
+    return (3, 3) if key.endswith("xmat") else (3,)
 
 
 # Held while a render context is created and while it renders for the first time. Warp's ``@wp.func``
@@ -81,20 +91,16 @@ def normalize_cameras(cameras: Any, name: str = "cameras") -> tuple[str, ...]:
 
 def resolve_cameras(mj_model: mujoco.MjModel, cameras: str | Sequence[str]) -> list[int]:
     """Camera ids for ``cameras``; an unknown name raises ``ValueError`` listing the valid names."""
-    if isinstance(cameras, str):
-        cameras = [cameras]
-    cameras = list(cameras)
-    if not cameras:
-        raise ValueError(f"at least one camera is needed; valid cameras: {camera_names(mj_model)}")
+    cameras = [cameras] if isinstance(cameras, str) else list(cameras)
     valid = camera_names(mj_model)
-    ids = []
+    if not cameras:
+        raise ValueError(f"at least one camera is needed; valid cameras: {valid}")
     for name in cameras:
         if name not in valid:
             raise ValueError(f"unknown camera {name!r}; valid cameras of this model: {valid}")
-        ids.append(valid.index(name))
-    if len(set(ids)) != len(ids):
+    if len(set(cameras)) != len(cameras):
         raise ValueError(f"cameras must be distinct, got {cameras}")
-    return ids
+    return [valid.index(name) for name in cameras]
 
 
 def default_render_device() -> str:
@@ -243,14 +249,9 @@ class WarpScene:
         ngeom = self.mj_model.ngeom
         geom_xpos, geom_xmat = to_t(self._d.geom_xpos), to_t(self._d.geom_xmat)
         # (destination view, render_state key, rows of the source to take: None = all)
-        self._copies = [
-            (geom_xpos[:, :ngeom], keys.GEOM_XPOS, None),
-            (geom_xmat[:, :ngeom], keys.GEOM_XMAT, None),
-            (to_t(self._d.cam_xpos), keys.CAM_XPOS, None),
-            (to_t(self._d.cam_xmat), keys.CAM_XMAT, None),
-            (to_t(self._d.light_xpos), keys.LIGHT_XPOS, None),
-            (to_t(self._d.light_xdir), keys.LIGHT_XDIR, None),
-        ]
+        self._copies = [(geom_xpos[:, :ngeom], keys.GEOM_XPOS, None), (geom_xmat[:, :ngeom], keys.GEOM_XMAT, None)]
+        self._copies += [(to_t(getattr(self._d, k)), k, None) for k in (keys.CAM_XPOS, keys.CAM_XMAT, keys.LIGHT_XPOS,
+                                                                         keys.LIGHT_XDIR)]
         if self.sites is not None:
             rows = torch.as_tensor(self.sites.site_ids, device=self.device)
             self._copies += [(geom_xpos[:, ngeom:], keys.SITE_XPOS, rows), (geom_xmat[:, ngeom:], keys.SITE_XMAT, rows)]
@@ -330,13 +331,7 @@ class WarpScene:
         cached = self._data_views_cache
         if cached is not None and cached[0] is warp_data and cached[1] == nworld:
             return cached[2]
-        wp = _warp()
-        names = {
-            keys.GEOM_XPOS: "geom_xpos", keys.GEOM_XMAT: "geom_xmat", keys.CAM_XPOS: "cam_xpos",
-            keys.CAM_XMAT: "cam_xmat", keys.LIGHT_XPOS: "light_xpos", keys.LIGHT_XDIR: "light_xdir",
-            keys.SITE_XPOS: "site_xpos", keys.SITE_XMAT: "site_xmat",
-        }
-        views = TensorDict({k: wp.to_torch(getattr(warp_data, a))[:nworld] for k, a in names.items()},
+        views = TensorDict({k: _warp().to_torch(getattr(warp_data, k))[:nworld] for k in RENDER_KEYS},
                            batch_size=[nworld], device=self.device)
         self._data_views_cache = (warp_data, nworld, views)
         return views
@@ -384,12 +379,9 @@ class WarpScene:
                     continue
                 needed = [k for _, k, _ in self._copies]
                 if key in (keys.SITE_XPOS, keys.SITE_XMAT):
-                    raise KeyError(
-                        f"render_state lacks {key!r}: this scene draws {len(self.site_ids)} site(s) "
-                        f"(sitegroup={list(self.sitegroup)}) and needs {needed}. It was written without site "
-                        f"poses (by an older clar_rl?): write it again, or render geoms only with "
-                        f"sitegroup=[0, 0, 0, 0, 0, 0]"
-                    )
+                    raise KeyError(f"render_state lacks {key!r}: this scene draws {len(self.site_ids)} site(s) "
+                                   f"(sitegroup={list(self.sitegroup)}) and needs {needed}; write it with site poses, "
+                                   f"or render geoms only with sitegroup=[0, 0, 0, 0, 0, 0]")
                 raise KeyError(f"render_state lacks {key!r}; it needs {needed}")
             if rows is not None:
                 # rows live on the scene's device; a CPU-physics render_state is indexed where it lies
@@ -521,26 +513,8 @@ class _RenderTarget:
         return self._adr_cache[which]
 
 
-def render_state_dict(mj_data: mujoco.MjData, dtype=torch.float32) -> dict[str, torch.Tensor]:
-    """World-frame poses of one ``MjData`` that a renderer needs, as a dict of tensors (copies)."""
-
-    def t(x: np.ndarray, shape) -> torch.Tensor:
-        return torch.as_tensor(np.array(x, dtype=np.float32).reshape(shape), dtype=dtype)
-
-    ngeom, ncam, nlight = mj_data.geom_xpos.shape[0], mj_data.cam_xpos.shape[0], mj_data.light_xpos.shape[0]
-    nsite = mj_data.site_xpos.shape[0]
-    return {
-        keys.GEOM_XPOS: t(mj_data.geom_xpos, (ngeom, 3)),
-        keys.GEOM_XMAT: t(mj_data.geom_xmat, (ngeom, 3, 3)),
-        keys.CAM_XPOS: t(mj_data.cam_xpos, (ncam, 3)),
-        keys.CAM_XMAT: t(mj_data.cam_xmat, (ncam, 3, 3)),
-        keys.LIGHT_XPOS: t(mj_data.light_xpos, (nlight, 3)),
-        keys.LIGHT_XDIR: t(mj_data.light_xdir, (nlight, 3)),
-        keys.SITE_XPOS: t(mj_data.site_xpos, (nsite, 3)),
-        keys.SITE_XMAT: t(mj_data.site_xmat, (nsite, 3, 3)),
-    }
-
-
 def render_state_from_data(mj_data: mujoco.MjData, dtype=torch.float32) -> TensorDict:
-    """World-frame poses of one ``MjData`` as a ``render_state`` tensordict (batch ``()``)."""
-    return TensorDict(render_state_dict(mj_data, dtype), batch_size=())
+    """World-frame poses of one ``MjData`` that a renderer needs, as a ``render_state`` tensordict
+    (batch ``()``, copies)."""
+    return TensorDict({k: torch.as_tensor(np.array(getattr(mj_data, k), dtype=np.float32).reshape(-1, *pose_shape(k)),
+                                          dtype=dtype) for k in RENDER_KEYS}, batch_size=())

@@ -11,8 +11,8 @@ included) to every world in one kernel.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import torch
 
@@ -20,8 +20,9 @@ __all__ = ["apply_action_kernel", "check_action"]
 
 
 def check_action(action: torch.Tensor, shape: tuple[int, ...], *, env: str, steps: int | Sequence[int] | torch.Tensor,
-                 label: Callable[[int], str | None] | None = None, unit: str = "world") -> torch.Tensor:
-    """``action`` if it has ``shape`` and finite values, else ``ValueError``.
+                 label: Callable[[int], str | None] | None = None, unit: str = "world", finite: bool = True
+                 ) -> torch.Tensor:
+    """``action`` if it has ``shape`` and (unless ``finite`` is off) finite values, else ``ValueError``.
 
     Args:
         env: what is stepped, for the message (e.g. ``"MetaWorldEnv('reach')"``).
@@ -34,7 +35,7 @@ def check_action(action: torch.Tensor, shape: tuple[int, ...], *, env: str, step
     if tuple(action.shape) != tuple(shape):
         raise ValueError(f"{env}: action must have shape {tuple(shape)} (the action spec), got {tuple(action.shape)}; "
                          "actions are never reshaped")
-    if not action.is_floating_point():
+    if not finite or not action.is_floating_point():
         return action
     finite = torch.isfinite(action)
     if bool(finite.all()):  # one host sync per step on a GPU; cheap next to the physics step
@@ -50,18 +51,14 @@ def check_action(action: torch.Tensor, shape: tuple[int, ...], *, env: str, step
                      "must be finite (values outside [-1, 1] are clipped); check the policy that produced it.")
 
 
-_KERNELS: dict[str, Any] = {}
-
-
+@functools.cache
 def apply_action_kernel():
     """Warp kernel: MetaWorld's ``set_xyz_action`` + ``do_simulation`` ctrl for every world of the
     batched warp env (:class:`~clar_rl.envs.warp.MetaWorldWarpEnv`): ``mocap_pos +=
     clip(a[:3], -1, 1) * scale`` clipped to ``[low, high]``, ``ctrl = [g, -g]`` with ``g = clip(a[3], -1, 1)``."""
-    if "apply" in _KERNELS:
-        return _KERNELS["apply"]
-    import warp as wp
+    from clar_rl.envs._scene import _warp
 
-    wp.config.quiet = True
+    wp = _warp()
 
     @wp.kernel
     def apply_action(
@@ -86,5 +83,4 @@ def apply_action_kernel():
         ctrl[w, 0] = g
         ctrl[w, 1] = -g
 
-    _KERNELS["apply"] = apply_action
     return apply_action
