@@ -102,12 +102,13 @@ def test_input_noise_is_scaled_per_column_and_drawn_from_seed_and_epoch():
     x = torch.stack([torch.linspace(-1, 1, 64), torch.full((64,), 2.0), torch.zeros(64), torch.zeros(64)], -1)[None]
     opt = torch.optim.SGD(spy.parameters(), lr=0.0)
     for _ in range(2):
-        bc_mod._fit(policy, opt, x, torch.zeros(1, 64, 4), noise=(0.5, bc_mod._noise_generator(cfg, 7, torch.device("cpu"))))
+        gen = bc_mod._epoch_generator(cfg, 7, torch.device("cpu"), "noise")
+        bc_mod._fit(policy, opt, x, torch.zeros(1, 64, 4), noise=(0.5, gen))
     assert torch.equal(seen[0], seen[1])  # the same (seed, epoch): the same draws (a resumed epoch repeats them)
     delta = seen[0] - x
     assert torch.all(delta[..., 1:] == 0)  # constant columns: no noise (their batch std is 0)
     assert 0.3 < float(delta[..., 0].std() / x[..., 0].std()) < 0.7  # about 0.5 of the column's std
-    assert bc_mod._noise_generator(BCConfig(run_dir="x"), 7, torch.device("cpu")) is None
+    assert bc_mod._epoch_generator(BCConfig(run_dir="x"), 7, torch.device("cpu"), "noise") is None
 
 
 def test_selection_rules_on_a_history():

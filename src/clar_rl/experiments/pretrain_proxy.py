@@ -212,9 +212,7 @@ class ProxyConfig:
 
 
 
-# ----------------------------------------------------------------------------------------------
-# the random-init encoder, as a checkpoint
-# ----------------------------------------------------------------------------------------------
+# -- the random-init encoder, as a checkpoint
 def _config_digest(config: Any) -> str:
     return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
 
@@ -244,9 +242,7 @@ def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
     return out
 
 
-# ----------------------------------------------------------------------------------------------
-# the stages
-# ----------------------------------------------------------------------------------------------
+# -- the stages
 def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
     """Build the data set (resumed) and pre-train (resumed); returns the latest checkpoint."""
     from clar_rl.data import run_pretrain_build as build
@@ -353,9 +349,7 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
     return out
 
 
-# ----------------------------------------------------------------------------------------------
-# the table
-# ----------------------------------------------------------------------------------------------
+# -- the table
 def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else float("nan")
 

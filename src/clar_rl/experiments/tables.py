@@ -177,9 +177,7 @@ def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extr
     return out / f"{name}.md"
 
 
-# ----------------------------------------------------------------------------------------------
-# main table: 15 tasks, one row per encoder, every task's head (and trained encoder) in one run
-# ----------------------------------------------------------------------------------------------
+# -- main table: 15 tasks, one row per encoder, every task's head (and trained encoder) in one run
 #: rows of the main table: name -> (label, encoder settings, the paper's row of PAPER["main"]).
 #: ``lr: "finetune"`` is the table's ``finetune_lr``; clar rows use the table's checkpoint, the
 #: scratch row its preset.
@@ -393,9 +391,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     return {"rows": table, "expert": expert_rows, "tasks": task_rows, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# perspective change: train on one camera, evaluate on another (and the reverse)
-# ----------------------------------------------------------------------------------------------
+# -- perspective change: train on one camera, evaluate on another (and the reverse)
 def _cross_eval(run: Path, test_cam: str, base: BCConfig, which: str = "best") -> tuple[dict[str, Any] | None, float]:
     """The ``which`` checkpoint (best | selected) of ``run`` evaluated on ``test_cam``; a finished
     evaluation of the same checkpoint, camera, rollout count and physics backend (any, for ``auto``)
@@ -485,9 +481,7 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
     return {"rows": rows, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# multi-task with language: one head, three tasks, instruction features
-# ----------------------------------------------------------------------------------------------
+# -- multi-task with language: one head, three tasks, instruction features
 def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
                     tasks: Sequence[str] = ("button-press", "reach", "lever-pull")) -> dict[str, Any]:
     from clar_rl.envs import task_instructions
@@ -514,9 +508,7 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
     return {"rows": rows, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# ablation: one row per pre-training checkpoint
-# ----------------------------------------------------------------------------------------------
+# -- ablation: one row per pre-training checkpoint
 ABLATION_ROWS = ("full", "no_mae", "no_local", "no_local_no_contrastive", "no_pretraining_frozen", "no_pretraining")
 
 
@@ -573,9 +565,7 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
     return {"rows": table, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# baselines in the same harness
-# ----------------------------------------------------------------------------------------------
+# -- baselines in the same harness
 def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, tasks: Sequence[str],
                     kinds: Sequence[str] = ("clar", "clar_scratch", "pointnet", "dp3")) -> dict[str, Any]:
     """One row per encoder kind (default settings: ``clar`` frozen, the others trained with the
@@ -603,9 +593,7 @@ def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
     return {"rows": rows, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# one config and one entry point (recipes/experiments/tables.py is its Hydra wrapper)
-# ----------------------------------------------------------------------------------------------
+# -- one config and one entry point (recipes/experiments/tables.py is its Hydra wrapper)
 TABLES = ("main", "perspective", "multitask", "ablation", "baselines")
 
 

@@ -242,9 +242,7 @@ def linear_probe(
     return out
 
 
-# ----------------------------------------------------------------------------------------------
-# encoders, demo sets, the table
-# ----------------------------------------------------------------------------------------------
+# -- encoders, demo sets, the table
 def probe_encoders(checkpoint: str, seed: int = 0, readout: str = "head") -> dict[str, nn.Module]:
     """``{"checkpoint": the frozen CLAR encoder of checkpoint, "random": the same architecture
     (the checkpoint's recorded encoder config) randomly initialised from ``seed``}``, both

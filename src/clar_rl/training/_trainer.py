@@ -70,9 +70,7 @@ __all__ = ["autocast_context", "NonFiniteLoss", "TrainSteps", "Checkpointing", "
 
 
 
-# ----------------------------------------------------------------------------------------------
-# Precision
-# ----------------------------------------------------------------------------------------------
+# -- Precision
 
 
 def autocast_context(device: str | torch.device, enabled: bool | None = None, dtype: torch.dtype = torch.bfloat16):
@@ -86,9 +84,7 @@ def autocast_context(device: str | torch.device, enabled: bool | None = None, dt
 
 
 
-# ----------------------------------------------------------------------------------------------
-# Trainer
-# ----------------------------------------------------------------------------------------------
+# -- Trainer
 
 
 @dataclass

@@ -20,11 +20,7 @@ from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
 from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.envs import normalize_cameras
 from clar_rl.ops import CloudAugment
-from clar_rl.policies import ENCODER_KINDS
 from clar_rl.transforms import check_cameras, check_device
-
-__all__ = ["EncoderConfig", "BCConfig", "EvalConfig", "PROTOCOLS", "PROTOCOL_FIELDS", "SELECT_MODES",
-           "CHECKPOINT_KINDS", "MAX_SEED", "MAX_HIDDEN"]
 
 #: the largest seed (numpy's and MuJoCo's seeds are 32-bit; the epoch streams derive from it)
 MAX_SEED = 2**32 - 1
@@ -127,9 +123,8 @@ class BCConfig(Config):
     batch_size: int = setting(16, identity=True)
     eval_every: int = setting(10, identity=True)
     eval_episodes: int = setting(25, identity=True)
-    # slots per task of the evaluation pool (None: one per episode, one batch); fewer: the episodes run in rounds
-    # (the same episodes: each starts from its own seed), for a machine short of memory for every env at once
-    # (a C MuJoCo MetaWorld env holds ~32 MB: 15 tasks x 25 episodes, 12 GB)
+    # slots per task of the evaluation pool (None: one per episode); fewer: the same episodes in rounds, for a
+    # machine short of memory (a C MuJoCo MetaWorld env holds ~32 MB: 15 tasks x 25 episodes, 12 GB)
     eval_slots: int | None = None
     eval_steps: int | None = setting(None, identity=True)  # None: the demos' episode length (200)
     # a task's own horizon (<= eval_steps), e.g. where its expert succeeds early; recorded when set
@@ -155,13 +150,11 @@ class BCConfig(Config):
     feature_batch: int = 256
     stop_when_all_succeeded: bool = True    # end a rollout batch early once every episode succeeded
     progress: bool = True
-    # training-batch cloud augmentation (rigid jitter, point dropout, cut-outs); all zero: off. With a
-    # frozen encoder it turns the feature cache off: features are computed per batch from the augmented
-    # clouds. Recorded in the identity when on.
+    # training-batch cloud augmentation (rigid jitter, point dropout, cut-outs; all zero: off); turns the
+    # feature cache off. Recorded when on
     augment: CloudAugment = setting(factory=CloudAugment,
                                     identity=lambda c: c.augment.to_dict() if c.augment.enabled else OMIT)
-    # the training protocol (PROTOCOLS): paper (Lift3D's: Adam 1e-3 constant, nothing else) | ours. The
-    # five settings below default (null) to the protocol's values; protocol=paper takes no others
+    # the training protocol (PROTOCOLS): paper | ours; the five settings below default (null) to its values
     protocol: str = setting("paper", identity=True)
     # decay per step of an exponential moving average of the weights, which is what is evaluated and saved (0: off)
     ema: float | None = setting(None, identity=True)
@@ -172,26 +165,21 @@ class BCConfig(Config):
     # training-batch Gaussian noise on the head's input, in units of each input column's batch standard
     # deviation (0: off)
     obs_noise: float | None = setting(None, identity=True)
-    # `selected`: the checkpoint chosen without the evaluation rollouts, per task: val_mse (lowest MSE on the
-    # validation demos) | val_rollouts (most successes in val_episodes rollouts per task from validation
-    # seeds, disjoint from the demos' and the evaluation's; ties: lowest MSE). Without validation demos
-    # (num_val=0) val_mse selects the last evaluation
+    # how each task's `selected` checkpoint is chosen without the evaluation rollouts: val_mse (lowest MSE on
+    # the validation demos; num_val=0: the last) | val_rollouts (most successes in val_episodes rollouts)
     select: str = setting("val_mse", identity=True)
-    # a trained encoder's forward passes under bf16 autocast (CUDA: 39.5 -> 30.5 min of a clar row's
-    # training on an H200, bench/results/stacked_speed_h200.md); frozen features stay float32. Recorded when it acts
+    # a trained encoder's forward passes under bf16 autocast (39.5 -> 30.5 min of a clar row on an H200,
+    # bench/results/stacked_speed_h200.md). Recorded when it acts
     bf16: bool = setting(False, identity=lambda c: True if c.bf16 and not c.encoder.is_frozen else OMIT)
     val_episodes: int = setting(25, identity=lambda c: c.val_episodes if c.select == "val_rollouts" else OMIT)
 
     def __post_init__(self) -> None:
-        """Every field is checked here, before anything is written (errors name the field)."""
         self.groups_from_mappings()
         self.augment = CloudAugment.from_any(self.augment)
         if self.augment.enabled and self.encoder.kind == "state":
             raise ValueError("augment changes point clouds, but encoder.kind=state reads no cloud: drop augment "
                              "(augment=null) or choose a point-cloud encoder (clar, clar_scratch, pointnet, dp3)")
         self.tasks = check_tasks(self.tasks)
-        if self.encoder.kind not in ENCODER_KINDS:
-            raise ValueError(f"encoder.kind must be one of {', '.join(ENCODER_KINDS)}, got {self.encoder.kind!r}")
         if not self.hidden:
             raise ValueError("hidden is empty: give the head's layer widths, e.g. hidden=[256,256,256]")
         self.hidden = [check_int("hidden", h, low=1, high=MAX_HIDDEN) for h in self.hidden]
@@ -278,15 +266,10 @@ class BCConfig(Config):
 
 @dataclass
 class EvalConfig(Config):
-    """The evaluation of a saved run (``recipes/config/eval.yaml`` holds the same fields and
-    defaults): :func:`clar_rl.stages.bc.evaluate`. ``None`` for ``episodes`` / ``cameras`` / ``steps`` /
-    ``backend``: the run's own (its ``eval_episodes``, evaluation cameras, ``eval_steps``, recorded
-    physics). Cameras are checked against the run's tasks when the run is read.
-
-    ``expect``: identity fields the run must have (:mod:`clar_rl.stages.bc._run` names, nested or dotted,
-    e.g. ``{"encoder": {"kind": "clar"}}``, ``{"data": {"demos": {"num_points": 1024}}}``).
-    ``out_dir``: where eval.json / eval.md go (``None``: ``<run_dir>/eval_<which>``).
-    """
+    """The evaluation of a saved run (``recipes/config/eval.yaml``): :func:`clar_rl.stages.bc.evaluate`.
+    ``None`` for ``episodes`` / ``cameras`` / ``steps`` / ``backend``: the run's own. ``expect``:
+    identity fields the run must have (nested or dotted, e.g. ``{"encoder": {"kind": "clar"}}``).
+    ``out_dir``: where eval.json / eval.md go (``None``: ``<run_dir>/eval_<which>``)."""
 
     run_dir: str = setting(missing="name a recipes/bc.py run directory, e.g. run_dir=runs/bc/clar_seed0")
     which: str = "best"                     # last | best | selected (CHECKPOINT_KINDS)
@@ -305,7 +288,6 @@ class EvalConfig(Config):
     NAME = "eval"
 
     def __post_init__(self) -> None:
-        """Every field is checked here, before the run is read (errors name the field)."""
         if not isinstance(self.run_dir, (str, os.PathLike)) or not str(self.run_dir):
             raise ValueError(f"run_dir must be a recipes/bc.py run directory, got {self.run_dir!r}")
         self.run_dir = os.fspath(self.run_dir)

@@ -1,11 +1,10 @@
 """The training rows of a behaviour-cloning run: demos -> per-task train / val rows.
 
-A frozen encoder's features are computed once per demo set and cached beside it, checksummed
-(``<demos>/<task>/features/<key>/``, a :class:`clar_rl.storage.store.FeatureCache` entry); a trained CLAR encoder's FPS +
-KNN grouping is cached once per demo frame (:func:`clar_rl.policies._grouping.cached_group_index`);
-multitask runs add each episode's instruction feature. With ``augment`` on, neither cache is used:
-the clouds themselves are kept and every batch is augmented, grouped and (frozen or not) encoded
-on the fly. Used by :mod:`clar_rl.stages.bc._training`.
+A frozen encoder's features are cached beside the demos, checksummed (``<demos>/<task>/features/``,
+a :class:`clar_rl.storage.store.FeatureCache`); a trained CLAR encoder's FPS + KNN grouping too
+(``<demos>/<task>/patches/``, :func:`clar_rl.policies.cached_group_index`); multitask runs add each
+episode's instruction feature. With ``augment`` on, neither cache is used: every batch is
+augmented, grouped and encoded on the fly.
 """
 
 from __future__ import annotations
@@ -23,15 +22,12 @@ from clar_rl.data.demos import FEATURE_CACHE_KIND, DemoSetMismatch, load_demo_ta
 from clar_rl.envs import task_instructions
 from clar_rl.policies import cached_group_index
 from clar_rl.stages.bc._config import BCConfig
+from clar_rl.stages.bc._run import find_recorded_path
 from clar_rl.storage.store import CorruptArtifact, FeatureCache
-
-__all__ = ["TaskData", "cached_features", "compute_features", "frame_mask", "instruction_features", "load_text_features", "prepare_data"]
 
 
 def load_text_features(path: str | Path) -> dict[str, torch.Tensor]:
     """text -> (L,) feature from a precomputed text-teacher file (``{"texts", "features"}``)."""
-    from clar_rl.stages.bc._run import find_recorded_path
-
     path = Path(find_recorded_path(str(path), "text_features"))
     if not path.exists():
         raise FileNotFoundError(f"no text features at {path} (the precomputed text teacher file)")
@@ -74,8 +70,7 @@ def compute_features(encoder: torch.nn.Module, points: torch.Tensor, device: tor
 
 def encoder_settings(encoder: torch.nn.Module) -> dict[str, Any]:
     """What an encoder's output depends on besides its weights: its class, cloud normalisation and,
-    for CLAR, its whole config (``num_groups``, ``group_size``, ...: equal weights with other
-    grouping give other features)."""
+    for CLAR, its whole config (other grouping, other features)."""
     out: dict[str, Any] = {"class": type(encoder).__name__, "normalize": getattr(encoder, "normalize", None)}
     inner = getattr(encoder, "encoder", None)
     config = getattr(inner, "config", None)
@@ -86,11 +81,9 @@ def encoder_settings(encoder: torch.nn.Module) -> dict[str, Any]:
 
 def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
                     device: torch.device, batch: int = 256, progress: bool = False) -> torch.Tensor:
-    """``(M, D)`` features of a frozen encoder for ``points (M, N, 3|6)``, computed once per
-    (encoder weights and settings (:func:`encoder_settings`), ``key_extra``: task, episodes, the demo
-    set's identity and episodes' digest)
-    and kept in ``cache_dir`` (:class:`clar_rl.storage.store.FeatureCache`, checksummed); a missing,
-    truncated or changed entry is recomputed (with a warning when it was damaged)."""
+    """``(M, D)`` features of a frozen encoder for ``points (M, N, 3|6)``, computed once per encoder
+    (weights and :func:`encoder_settings`) and ``key_extra`` and kept in ``cache_dir``; a missing or
+    damaged entry is recomputed."""
     rows = points.shape[0]
 
     def check(td) -> None:
@@ -110,9 +103,8 @@ def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: P
 
 @dataclass
 class TaskData:
-    """Flattened samples of one task: train / val rows of (points|feature, robot_state, action;
-    a trained CLAR encoder's cached grouping indices). Train rows of clouds (a trained encoder, or
-    augmentation) are on the training device (they are read every step)."""
+    """Flattened samples of one task: train / val rows of (points|feature, robot_state, action; cached
+    grouping indices). Train rows of clouds are on the training device (read every step)."""
 
     task: str
     train: TensorDict
@@ -136,9 +128,8 @@ def frame_mask(success: torch.Tensor, stride: int = 1, after_success: int | None
 
 
 def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) -> tuple[list[TaskData], dict[str, Any]]:
-    """Train / val rows of every task (demos verified on load) and the demo set's identity; with
-    ``frame_stride`` / ``frames_after_success`` only those frames (:func:`frame_mask`) are encoded
-    and kept."""
+    """Train / val rows of every task (demos verified on load; the frames of :func:`frame_mask`) and
+    the demo set's identity."""
     identity = None
     out = []
     text_table = load_text_features(cfg.text_features) if cfg.multitask else None  # found from any directory

@@ -1,8 +1,6 @@
 """Behaviour-cloning results: best / final success per task from a run's evaluation history, 95 %
-Wilson intervals, and the files a run writes (results.json / .csv / .md, history.csv, success.png).
-
-Pure functions of the history (no training, no envs): :mod:`clar_rl.stages.bc` calls them at the end of a
-run, the tables (:mod:`clar_rl.experiments.tables`) read what they wrote.
+Wilson intervals, and the files a run writes (results.json / .csv / .md, history.csv, success.png):
+pure functions of the history.
 """
 
 from __future__ import annotations
@@ -15,9 +13,6 @@ from typing import Any
 from clar_rl.rollout import eval_seeds
 from clar_rl.stages.bc._config import EncoderConfig
 from clar_rl.storage.manifest import strict, to_json
-
-__all__ = ["MEASURES", "wilson_interval", "eval_backend", "eval_cameras", "selected_epochs", "summarize", "results_table",
-           "write_results", "plot_history"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -40,11 +35,7 @@ def eval_backend(history: list[dict[str, Any]]) -> str:
 def eval_cameras(history: list[dict[str, Any]]) -> list[list[str]]:
     """The distinct camera sets the evaluations of ``history`` rendered, in order (more than one only
     for a run resumed with ``resume_allow_changes=[eval_cameras]``)."""
-    out: list[list[str]] = []
-    for h in history:
-        if h["cameras"] not in out:
-            out.append(list(h["cameras"]))
-    return out
+    return [list(c) for c in dict.fromkeys(tuple(h["cameras"]) for h in history)]
 
 
 #: what each reported checkpoint of a run is (the tables print these under their blocks)
@@ -61,13 +52,11 @@ MEASURES = {
 
 def selected_epochs(history: list[dict[str, Any]], tasks: list[str], select: str,
                     multitask: bool = False) -> dict[str, int]:
-    """task -> the epoch of its ``selected`` checkpoint among the evaluations of ``history``, chosen
-    without the evaluation rollouts: ``select="val_mse"``, the lowest MSE on the validation demos;
-    ``"val_rollouts"``, the most successes in the validation rollouts (ties: the lowest MSE).
-    Remaining ties: the earliest. ``multitask``: one head, so one epoch for every task (validation
-    MSEs averaged, successes summed). Without validation demos (a NaN MSE), ``val_mse`` selects
-    the last evaluation. The choice over a prefix of ``history`` is either the prefix's own or its
-    new last row, so a run can update its selection as it goes."""
+    """task -> the epoch of its ``selected`` checkpoint among the evaluations of ``history``:
+    ``select="val_mse"``, the lowest validation MSE (a NaN MSE, no validation demos: the last
+    evaluation); ``"val_rollouts"``, the most validation-rollout successes (ties: the lowest MSE);
+    then the earliest. ``multitask``: one epoch for every task (MSEs averaged, successes summed).
+    The choice over a prefix of ``history`` is the prefix's own or its last row: updatable."""
     if not history:
         return {}
     out: dict[str, int] = {}
@@ -146,13 +135,13 @@ def results_table(results: dict[str, Any]) -> str:
 
 
 def _mse(v: float | None) -> str:
-    """A validation MSE for the table: ``-`` where there is none (no validation demos: null in results.json)."""
+    """``-`` where there is no validation MSE (no validation demos: null in results.json)."""
     return "-" if v is None or not math.isfinite(v) else f"{v:.4f}"
 
 
 def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str, Any]]) -> dict[str, Any]:
     """results.json / .csv / .md, history.csv and success.png; returns the results as results.json
-    holds them (strict JSON: a validation MSE without validation demos is ``null``, not NaN)."""
+    holds them (strict JSON: NaN as ``null``)."""
     run_dir = Path(run_dir)
     results = strict(results)
     (run_dir / "results.json").write_text(to_json(results, indent=2))

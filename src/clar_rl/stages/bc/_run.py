@@ -1,25 +1,19 @@
 """A behaviour-cloning run directory: what a run is, who owns the folder, when it may be resumed.
 
-A run's **identity** is what its checkpoints only make sense with (compared on resume and, through
-``expect``, by ``recipes/eval.py``)::
+A run's **identity** is what its checkpoints only make sense with (compared on resume and by
+``recipes/eval.py expect=...``)::
 
-    BCConfig.identity()      tasks, multitask, demo counts, encoder, head, optimiser, evaluation
-                             settings, seed
-    encoder.checkpoint_sha256  (encoder.kind=clar) the frozen encoder's checkpoint by content: sha256
-                             over its files' checksums, of the step its path resolved to (other
-                             weights copied to the same path, or a run whose ``latest`` moved on,
-                             are another encoder)
-    eval_cameras             the cameras the evaluations render (``None`` in the config resolved
-                             to the demos' cameras)
-    backend                  the evaluation physics (``auto`` resolved: cpu | warp)
-    data.demos               the demo set's identity (its manifest: cameras, size, points, ...)
-    data.episodes.<task>     sha256 of the episodes the run trains on (their content: the same
-                             episodes collected in other rounds give the same digest)
+    BCConfig.identity()        tasks, demo counts, encoder, head, optimiser, evaluation settings, seed
+    encoder.checkpoint_sha256  (kind clar) the frozen encoder's checkpoint by content (the step its
+                               path resolved to)
+    eval_cameras               the cameras the evaluations render (resolved)
+    backend                    the evaluation physics (resolved: cpu | warp)
+    data.demos                 the demo set's identity (its manifest)
+    data.episodes.<task>       sha256 of the content of the episodes the run trains on
 
 It is recorded in every checkpoint (``extra.run_identity``) and in ``run.json`` (the run's marker:
-a folder holding one, and nothing but what a run writes, is the only kind ``recipes/bc.py`` ever
-deletes). A checkpoint whose config or identity lacks a field this code records was written by
-an older clar_rl: it is neither resumed nor evaluated (:class:`~clar_rl.storage.store.OlderArtifact`).
+the only kind of folder ``recipes/bc.py`` ever empties). A checkpoint lacking a field this code
+records is neither resumed nor evaluated (:class:`~clar_rl.storage.store.OlderArtifact`).
 """
 
 from __future__ import annotations
@@ -52,38 +46,14 @@ from clar_rl.storage.store import (
     flatten,
 )
 
-__all__ = [
-    "RUN_KIND",
-    "RUN_RECORD",
-    "RUN_FILES",
-    "EVAL_KIND",
-    "EVAL_FILES",
-    "NEVER_CHANGED",
-    "ConfigMismatch",
-    "NothingToResume",
-    "check_run_dir",
-    "clear_run_dir",
-    "data_identity",
-    "run_identity",
-    "stored_identity",
-    "check_resume",
-    "check_inputs",
-    "recorded_paths",
-    "find_recorded_path",
-    "write_run_record",
-    "expect_check",
-]
-
 RUN_KIND = "clar_rl.bc.run"
 RUN_RECORD = "run.json"
 RUN_FORMAT_VERSION = 1
 #: what ``recipes/eval.py`` writes into its ``out_dir`` (``manifest.json``, of :data:`EVAL_KIND`, first)
 EVAL_KIND = "clar_rl.bc.eval"
 EVAL_FILES = ("manifest.json", "eval.json", "eval.md", "rollouts/*.rrd")
-#: every path a run writes (``clar_rl.storage.store.check_owned_dir`` patterns): its record, results, checkpoints,
-#: rerun logs, the evaluations recipes/eval.py adds (eval_<which>/), the camera sweeps
-#: (clar_rl.experiments.camera_sweep, camera_sweep_<which>_<camera>/: tables, points, their evaluations),
-#: Hydra's log (.hydra_run/)
+#: every path a run writes (``check_owned_dir`` patterns), the evaluations (eval_<which>/) and camera
+#: sweeps (camera_sweep_<which>_<camera>/) added to it and Hydra's log included
 RUN_FILES = ("run.json", "config.json", "history.csv", "results.json", "results.csv", "results.md", "success.png",
              *(f"{sub}/{f}" for sub in ("checkpoints", "best", "selected") for f in CHECKPOINT_FILES), "eval_rollouts/*.rrd",
              *(f"eval_*/{f}" for f in EVAL_FILES), *(f"camera_sweep_*/camera_sweep.{x}" for x in ("csv", "md", "png")),
@@ -92,8 +62,7 @@ RUN_FILES = ("run.json", "config.json", "history.csv", "results.json", "results.
 RUN_MANIFEST_KINDS = (CHECKPOINT_KIND, EVAL_KIND)
 #: the identity field of the frozen encoder's content
 ENCODER_DIGEST = "encoder.checkpoint_sha256"
-#: identity fields a resume can never change: the checkpoint's weights (or the features its head
-#: learnt on) would not fit (the config's fields marked ``never``, and the encoder's content)
+#: identity fields a resume can never change (the weights would not fit): those marked ``never``
 NEVER_CHANGED = (*BCConfig.never_changed(), ENCODER_DIGEST)
 
 
@@ -105,11 +74,8 @@ class NothingToResume(FileNotFoundError):
     """``resume=true`` for a run directory that holds no checkpoint."""
 
 
-# ----------------------------------------------------------------------------------------------
-# the folder
-# ----------------------------------------------------------------------------------------------
+# -- the folder
 def _is_run_marker(run_dir: Path) -> bool:
-    """``run_dir`` holds a run's record (``run.json`` of :data:`RUN_KIND`)."""
     try:
         return read_manifest(run_dir, RUN_RECORD).get("kind") == RUN_KIND
     except (OSError, ValueError):
@@ -118,10 +84,8 @@ def _is_run_marker(run_dir: Path) -> bool:
 
 def check_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike) -> Path | None:
     """Before a run writes ``run_dir``: its latest checkpoint (``None``: a fresh run may start).
-
-    Raises :class:`~clar_rl.storage.store.ForeignFolder` when ``run_dir`` is or contains a data set (a demo
-    set, the ``demos`` folder, a pre-training set), or holds, at any depth, files a run does not
-    write (:data:`RUN_FILES`; a folder with files needs the run's marker, ``run.json``)."""
+    :class:`~clar_rl.storage.store.ForeignFolder` when it is or contains a data set (``demos``
+    included) or holds, at any depth, files a run does not write (:data:`RUN_FILES`)."""
     run_dir = Path(run_dir)
     if not run_dir.exists():
         return None
@@ -147,10 +111,8 @@ def _contains(folder: Path, path: str | os.PathLike) -> bool:
 
 
 def clear_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike, *, dry_run: bool = False) -> None:
-    """Empty a run directory (the quick start starts afresh; call it holding the run's lock), only
-    if it holds a run and nothing else, at any depth: never a data set, never the ``demos``
-    folder, never a file a run does not write. ``dry_run``: only check (raises the same
-    :class:`~clar_rl.storage.store.ForeignFolder`)."""
+    """Empty a run directory (holding the run's lock), only if it passes :func:`check_run_dir`;
+    ``dry_run``: only check."""
     run_dir = Path(run_dir)
     if not run_dir.exists():
         return
@@ -160,13 +122,10 @@ def clear_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike, *, dry_r
                         marker=_is_run_marker, keep=[demos], spare=[".hydra_run"])
 
 
-# ----------------------------------------------------------------------------------------------
-# identity
-# ----------------------------------------------------------------------------------------------
+# -- identity
 def data_identity(demos: str | os.PathLike, tasks: Sequence[str], episodes: int) -> dict[str, Any]:
-    """``{"demos": set identity, "episodes": {task: digest}}`` from the demo manifests (cheap; the
-    loader verifies the files against the same checksums). Raises :class:`MissingDemos` (with the
-    command that collects what is missing) before anything is written."""
+    """``{"demos": set identity, "episodes": {task: digest}}`` from the demo manifests; :class:`MissingDemos`
+    (with the command that collects them) before anything is written."""
     root = Path(demos)
     for t in tasks:
         try:
@@ -181,8 +140,7 @@ def data_identity(demos: str | os.PathLike, tasks: Sequence[str], episodes: int)
 
 
 def run_identity(cfg: Any, data: dict[str, Any], backend: str, inputs: dict[str, str] | None = None) -> dict[str, Any]:
-    """The run identity of ``cfg`` (a :class:`~clar_rl.stages.bc.BCConfig`) on ``data`` and ``backend``;
-    ``inputs``: :func:`check_inputs` of ``cfg`` (the frozen encoder's checkpoint, by content)."""
+    """The run identity of ``cfg`` on ``data`` and ``backend``; ``inputs``: :func:`check_inputs` of ``cfg``."""
     digest = {}
     if cfg.encoder.kind == "clar":
         digest[ENCODER_DIGEST] = checkpoint_digest((inputs or check_inputs(cfg))["encoder.checkpoint"])
@@ -191,10 +149,9 @@ def run_identity(cfg: Any, data: dict[str, Any], backend: str, inputs: dict[str,
 
 
 def check_inputs(cfg: Any) -> dict[str, str]:
-    """The files ``cfg`` reads besides its demos, found (:func:`find_recorded_path`: as given, else
-    in the package's checkout, so the shipped default works from any directory) and checked before
-    anything is written: ``{"encoder.checkpoint": the step dir it resolves to}`` (kind clar) and
-    ``{"text_features": path}`` (multitask). Raises ``FileNotFoundError`` naming the field."""
+    """The files ``cfg`` reads besides its demos, found (:func:`find_recorded_path`) and checked before
+    anything is written: ``{"encoder.checkpoint": the step dir it resolves to}`` (kind clar),
+    ``{"text_features": path}`` (multitask); ``FileNotFoundError`` naming the field."""
     from clar_rl.storage.checkpoint import CheckpointError, _resolve
 
     out = {}
@@ -216,9 +173,8 @@ def check_inputs(cfg: Any) -> dict[str, str]:
 
 
 def stored_identity(checkpoint: Path, cfg_type: Any) -> dict[str, Any]:
-    """The run identity a checkpoint records (``extra.run_identity``), after checking that its
-    config (``cfg_type``: the run's config class) and identity hold every field this code writes;
-    else :class:`~clar_rl.storage.store.OlderArtifact`."""
+    """The run identity a checkpoint records (``extra.run_identity``); :class:`OlderArtifact` where its
+    config (of ``cfg_type``) or identity lacks a field this code writes."""
     stored = dict(read_manifest(checkpoint).get("config") or {})
     extra = json.loads((checkpoint / "state.json").read_text()).get("extra") or {}
     try:
@@ -269,14 +225,12 @@ def expect_check(identity: dict[str, Any], expect: dict[str, Any], where: str) -
                    fields=list(want), error=ConfigMismatch)
 
 
-# ----------------------------------------------------------------------------------------------
-# paths a run reads later (the frozen encoder, text features): found from any directory
-# ----------------------------------------------------------------------------------------------
+# -- paths a run reads later (the frozen encoder, text features): found from any directory
 PATH_FIELDS = ("encoder.checkpoint", "text_features")
 
 
 def recorded_paths(cfg_dict: dict[str, Any], run_dir: Path) -> dict[str, dict[str, str]]:
-    """``{field: {"absolute", "from_run"}}`` of the config's paths, as found now (:func:`find_recorded_path`)."""
+    """``{field: {"absolute", "from_run"}}`` of the config's paths, as found now."""
     flat = flatten(cfg_dict)
     out = {}
     for f in PATH_FIELDS:
@@ -312,13 +266,11 @@ def find_recorded_path(value: str | None, field: str, run_dir: Path | None = Non
     return value
 
 
-# ----------------------------------------------------------------------------------------------
-# the record
-# ----------------------------------------------------------------------------------------------
+# -- the record
 def write_run_record(run_dir: Path, identity: dict[str, Any], config: dict[str, Any],
                      accepted: Sequence[Any] = (), *, fresh: bool = False) -> None:
-    """``run.json``: the run's marker, identity, config and paths; accepted changes are appended
-    to its ``changes`` (what a resume was allowed to change, from and to)."""
+    """``run.json``: the run's marker, identity, config and paths; ``changes``: what resumes were allowed
+    to change, from and to."""
     changes = []
     if (run_dir / RUN_RECORD).exists() and not fresh:
         try:

@@ -1,13 +1,10 @@
 """The behaviour-cloning stage as ``recipes/bc.py`` runs it: :class:`BCStageConfig` and :func:`run`.
 
-A stage is a :class:`~clar_rl.stages.bc.BCConfig` (train and evaluate, :func:`clar_rl.stages.bc.train_bc`)
-plus, for the quick start, an optional collection of the demos first (``collect=true``: the
-missing demos of ``bc.tasks`` are collected into ``bc.demos`` with :func:`clar_rl.data.demos.collect_demos`,
-``bc.num_train + bc.num_val`` episodes of ``collect_steps`` steps each; a complete set is only
-verified). A collecting stage holds the run's lock from before it collects until the run is
-trained, so two of them on one ``run_dir`` never mix; one that does not resume starts afresh: an
-existing ``bc.run_dir`` is emptied, and only if it holds a run and nothing else, at any depth
-(:func:`clar_rl.stages.bc.clear_run_dir`, checked before anything is collected).
+A stage is a :class:`~clar_rl.stages.bc.BCConfig` plus, for the quick start, an optional collection
+of the missing demos first (``collect=true``: ``bc.num_train + bc.num_val`` episodes of
+``collect_steps`` steps per task into ``bc.demos``). A collecting stage holds the run's lock from
+before it collects until the run is trained; one that does not resume empties ``bc.run_dir`` first
+(only a run's folder: :func:`clar_rl.stages.bc.clear_run_dir`, checked before anything is collected).
 """
 
 from __future__ import annotations
@@ -20,22 +17,14 @@ from clar_rl.data.demos import DemoConfig
 from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.stages.bc._config import BCConfig
 
-__all__ = ["BCStageConfig", "run"]
-
 #: steps per collected episode when ``collect_steps`` is null: the evaluation episodes' length
 DEFAULT_COLLECT_STEPS = 200
 
 
 @dataclass
 class BCStageConfig(Config):
-    """``recipes/config/bc.yaml`` / ``quickstart.yaml`` checked (:meth:`from_dict`: the flat
-    mapping; every field but ``collect`` / ``collect_steps`` is :class:`BCConfig`'s).
-
-    Args:
-        bc: the run (a mapping of its fields is converted).
-        collect: collect the missing demos of ``bc.tasks`` into ``bc.demos`` first.
-        collect_steps: steps per collected episode (``None``: 200).
-    """
+    """``recipes/config/bc.yaml`` / ``quickstart.yaml`` (:meth:`from_dict`: the flat mapping; every
+    field but ``collect`` / ``collect_steps``, steps per collected episode, is :class:`BCConfig`'s)."""
 
     NAME = "BC"
 
@@ -44,7 +33,6 @@ class BCStageConfig(Config):
     collect_steps: int | None = None
 
     def __post_init__(self) -> None:
-        """Every field is checked here, the collection's included, before anything is written."""
         self.groups_from_mappings()
         self.collect = check_bool("collect", self.collect)
         self.collect_steps = check_int("collect_steps", self.collect_steps, low=1, high=METAWORLD_MAX_PATH_LENGTH,
@@ -52,9 +40,8 @@ class BCStageConfig(Config):
         self.demo_config()  # the collection's own checks, now
 
     def demo_config(self) -> DemoConfig | None:
-        """The collection run first (``None`` without ``collect``): the run's tasks, demo folder,
-        episode count, workers, render device and physics; cameras and cloud settings are
-        :class:`DemoConfig`'s defaults."""
+        """The collection run first (``None`` without ``collect``), with :class:`DemoConfig`'s cameras
+        and cloud settings."""
         if not self.collect:
             return None
         bc = self.bc

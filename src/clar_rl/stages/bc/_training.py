@@ -1,60 +1,31 @@
 """Behaviour cloning on point-cloud features: training, batched evaluation, results.
 
-The protocol of the closest public code (Lift3D; ``shared/REFERENCE.md``): per task 25 train +
-5 validation expert episodes of 200 steps, Lift3D's MLP head on [visual feature, robot state],
-MSE, Adam 1e-3, batch 16, 150 epochs; every 10 epochs 25 rollouts of 200 steps from seeds disjoint
-from the demos' (:func:`clar_rl.rollout.eval_seeds`), success at ANY step; best, final, the mean of
-the last 3 evaluations and ``selected``: each task's checkpoint chosen without the evaluation
-rollouts (``select``: the lowest MSE on the validation demos, or the most successes in validation
-rollouts from seeds of their own, :func:`clar_rl.rollout.val_seeds`), evaluated on them.
-``protocol=paper`` is that protocol exactly (the tables' default); ``protocol=ours`` trains with
-the settings that keep the final checkpoint near the best (:data:`clar_rl.stages.bc.PROTOCOLS`:
-a moving average of the weights, which is what is evaluated and saved, and a cosine learning
-rate; weight decay, per-task gradient clipping and input noise are options too), all in this one
-training loop (:func:`train_epoch`).
+The protocol of Lift3D (``shared/REFERENCE.md``): per task 25 train + 5 validation expert episodes
+of 200 steps, an MLP head on [visual feature, robot state], MSE, Adam 1e-3, batch 16, 150 epochs;
+every 10 epochs 25 rollouts from seeds disjoint from the demos' (:func:`clar_rl.rollout.eval_seeds`),
+success at any step. ``protocol=ours`` adds the settings of :data:`clar_rl.stages.bc.PROTOCOLS` (a
+moving average of the weights, evaluated and saved; a cosine learning rate; ...), all in
+:func:`train_epoch`.
 
-Several tasks train CONCURRENTLY: their heads live in one :class:`~clar_rl.policies.StackedHead`
-(each head sees only its own task's batches; the loss is the sum of per-head means, so every head
-gets exactly the gradient it would get alone, and Adam is per parameter element) and one
-evaluation rolls out every task's episodes as one batch (:class:`~clar_rl.rollout.TaskPool`), on
-C MuJoCo or mujoco-warp physics (``backend``; results.json's ``eval_backend`` records which).
-``multitask=True`` instead trains ONE head on all tasks with a language feature.
+Several tasks train concurrently: their heads are one :class:`~clar_rl.policies.StackedHead` (the
+loss is the sum of per-head means, so every head gets the gradient it would get alone) and trained
+encoders one :class:`~clar_rl.policies.StackedEncoder`; one evaluation rolls out every task's
+episodes as one batch (:class:`~clar_rl.rollout.TaskPool`). ``multitask=True`` trains one head on
+all tasks with a language feature. A frozen encoder's features, and CLAR's grouping, are cached
+beside the demos (:mod:`clar_rl.stages.bc._data`); ``augment`` turns the caches off.
 
-A frozen encoder's features are computed once per demo set and cached beside it
-(``<demos>/<task>/features/<key>.safetensors``); trainable encoders (PointNet, DP3, CLAR without
-pre-training, fine-tuned CLAR) see the clouds every step, every task's encoder in one
-:class:`~clar_rl.policies.StackedEncoder` (stacked parameters, ``vmap``: each task's encoder and
-head get exactly the gradients of a one-task run), with CLAR's FPS + KNN grouping computed once
-per demo frame and cached (``<demos>/<task>/patches/<key>.safetensors``). ``augment``
-(:class:`~clar_rl.ops.CloudAugment`: rigid jitter, point dropout, cut-outs) changes every training
-batch's clouds, drawn from (seed, epoch); no cache is then used: a frozen encoder encodes each
-augmented batch (validation and evaluation clouds are never augmented).
-
-Run directory (:mod:`clar_rl.stages.bc._run`: what a run's identity is, which folders a run may write)::
+Run directory (:mod:`clar_rl.stages.bc._run`)::
 
     run.json               the run's marker: identity (config, demo data, cameras, backend), paths
     config.json            the resolved config
-    checkpoints/step_*/    last checkpoints (safetensors, clar_rl.storage.checkpoint), one per evaluation: the
-                           evaluated weights (with ema: the average; the live ones and the selection
-                           so far ride along, so a resume continues exactly)
+    checkpoints/step_*/    the last checkpoints, one per evaluation: the evaluated weights (with ema
+                           the average; the live ones and the selection so far ride along)
     best/step_*/           the checkpoint of the best mean success so far
-    selected/step_*/       every task's head (and trained encoder) of its selected epoch (deployable)
-    history.csv            one row per (evaluation, task): epoch, success, val MSE, train loss
-                           (and validation-rollout successes with select=val_rollouts)
-    results.json / .csv / .md   best, final, last-3 and selected success per task, the protocol,
-                           seeds, 95 % Wilson intervals
-    success.png            success against epoch
+    selected/step_*/       every task's head (and trained encoder) of its selected epoch
+    history.csv            one row per (evaluation, task)
+    results.json / .csv / .md, success.png   best, final, last-3 and selected success per task
     eval_rollouts/*.rrd    rerun logs of some evaluation rollouts (rerun_episodes > 0)
-    .lock                  held by the process training the run (one at a time)
-
-Guarantees: every config field is checked before anything is written; a resume (or ``expect``)
-under another identity (the frozen encoder's checkpoint by content included) is refused naming each field (``resume_allow_changes`` accepts some on
-purpose, recorded in run.json); demo shards and feature caches are verified by checksum when read
-(a bad cache is recomputed); a non-finite loss stops training naming the epoch and batch.
-
-Modules: the config is :mod:`clar_rl.stages.bc._config`, the training rows and feature caches
-:mod:`clar_rl.stages.bc._data`, the run folder :mod:`clar_rl.stages.bc._run`, results :mod:`clar_rl.stages.bc._results`;
-this module trains and evaluates; :mod:`clar_rl.stages.bc` exports the public names of all of them.
+    .lock                  held by the process training the run
 """
 
 from __future__ import annotations
@@ -83,29 +54,19 @@ from clar_rl.stages.bc._data import TaskData, instruction_features, load_text_fe
 from clar_rl.stages.bc._results import selected_epochs, summarize, wilson_interval, write_results
 from clar_rl.stages.bc._run import ConfigMismatch, NothingToResume
 from clar_rl.storage.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from clar_rl.storage.store import FolderLock, OlderArtifact, check_identity
+from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
+from clar_rl.storage.store import Difference, FolderLock, OlderArtifact, check_identity, check_owned_dir, owned_dir
 from clar_rl.training import NonFiniteLoss, RunClock, resolve_device, resume_point
-
-__all__ = [
-    "train_bc",
-    "evaluate",
-    "evaluate_run",
-    "evaluate_policy",
-    "load_policy",
-]
 
 BC_FORMAT_VERSION = 1
 
 
-# ----------------------------------------------------------------------------------------------
-# model
-# ----------------------------------------------------------------------------------------------
+# -- model
 def build_policy(cfg: BCConfig, lang_dim: int | None = None, *, checkpoint: str | None = None) -> BCPolicy:
     """The policy of ``cfg``: encoder (+ language projection) and one head per task (one for
-    multitask). A trained encoder over several tasks is a :class:`StackedEncoder` of one copy of
-    the seeded initialisation per task (what each task would start from alone). ``checkpoint``:
-    where the frozen encoder's weights are read (default ``cfg.encoder.checkpoint``, found from any
-    directory: :func:`clar_rl.stages.bc.find_recorded_path`)."""
+    multitask); a trained encoder over several tasks is a :class:`StackedEncoder` of copies of one
+    seeded initialisation. ``checkpoint``: the frozen encoder's (default ``cfg.encoder.checkpoint``,
+    :func:`clar_rl.stages.bc._run.find_recorded_path`)."""
     torch.manual_seed(cfg.seed)
     if cfg.encoder.kind == "clar" and checkpoint is None:
         checkpoint = bc_run.find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint")
@@ -115,13 +76,11 @@ def build_policy(cfg: BCConfig, lang_dim: int | None = None, *, checkpoint: str 
     frozen = cfg.encoder.is_frozen
     if not frozen:
         enc.requires_grad_(True)
-    d = enc.out_dim
+    in_dim = enc.out_dim * (2 if lang_dim else 1) + 4
     heads = 1 if cfg.multitask else len(cfg.tasks)
     if not frozen and heads > 1:
         enc = StackedEncoder([enc] * heads)
-    in_dim = d * (2 if lang_dim else 1) + 4
-    head = StackedHead(heads, in_dim, cfg.hidden)
-    return BCPolicy(enc, head, lang_dim=lang_dim, frozen_encoder=frozen)
+    return BCPolicy(enc, StackedHead(heads, in_dim, cfg.hidden), lang_dim=lang_dim, frozen_encoder=frozen)
 
 
 def _param_groups(cfg: BCConfig, policy: BCPolicy) -> list[dict[str, Any]]:
@@ -132,10 +91,8 @@ def _param_groups(cfg: BCConfig, policy: BCPolicy) -> list[dict[str, Any]]:
 
 
 def make_optimizer(cfg: BCConfig, policy: BCPolicy) -> torch.optim.Optimizer:
-    """Adam over the head (and a trained encoder, at its own lr): the paper's; AdamW (decoupled
-    weight decay) when ``cfg.weight_decay`` is on. The fused kernels where the parameters are on
-    the CPU or a GPU: the same update (to float rounding), with one kernel for all tensors (on
-    this 2-core CPU 20 ms against 39 ms a step for 4 heads, 33 against 92 for 15)."""
+    """Adam over the head (and a trained encoder, at its own lr); AdamW with ``cfg.weight_decay``.
+    Fused kernels on CPU / CUDA (on a 2-core CPU 20 ms against 39 ms a step for 4 heads)."""
     fused = {"fused": True} if all(p.device.type in ("cpu", "cuda") for p in policy.parameters()) else {}
     if cfg.weight_decay:
         return torch.optim.AdamW(_param_groups(cfg, policy), weight_decay=cfg.weight_decay, **fused)
@@ -143,8 +100,7 @@ def make_optimizer(cfg: BCConfig, policy: BCPolicy) -> torch.optim.Optimizer:
 
 
 def _lr_factor(cfg: BCConfig, step: int, total: int) -> float:
-    """The learning rate of optimizer step ``step`` of ``total``, as a fraction of the configured one
-    (a function of the step alone, so a resumed run follows the same schedule)."""
+    """Learning-rate multiplier of optimizer step ``step`` of ``total`` (of the step alone: resumable)."""
     if cfg.lr_schedule == "cosine":
         return 0.5 * (1.0 + math.cos(math.pi * step / max(1, total)))
     return 1.0
@@ -156,37 +112,28 @@ def _saved_prefixes(cfg: BCConfig) -> tuple[str, ...]:
 
 
 def _saved_state(model: torch.nn.Module, cfg: BCConfig) -> dict[str, torch.Tensor]:
-    """The tensors of ``model`` a checkpoint holds (a frozen encoder's left out), detached copies."""
-    skip = _saved_prefixes(cfg)
-    return {k: v.detach().clone() for k, v in model.state_dict().items() if not (skip and k.startswith(skip))}
+    """Detached copies of the tensors of ``model`` a checkpoint holds."""
+    return {k: v.detach().clone() for k, v in model.state_dict().items() if not k.startswith(_saved_prefixes(cfg))}
 
 
 def _load_saved_state(model: torch.nn.Module, state: dict[str, torch.Tensor], cfg: BCConfig, what: str) -> None:
     result = model.load_state_dict(state, strict=False)
-    skip = _saved_prefixes(cfg)
-    missing = [k for k in result.missing_keys if not (skip and k.startswith(skip))]
+    missing = [k for k in result.missing_keys if not k.startswith(_saved_prefixes(cfg))]
     if missing or result.unexpected_keys:
         raise ConfigMismatch(f"{what} does not fit the policy: missing {missing[:5]}, unexpected {result.unexpected_keys[:5]}")
 
 
 class WeightAverage:
-    """An exponential moving average of a policy's weights (``cfg.ema``): what is evaluated and saved.
-
-    :attr:`model` is a copy of the policy whose trained tensors (everything a checkpoint holds:
-    parameters and BatchNorm statistics) follow ``avg <- d * avg + (1 - d) * live`` after every
-    optimizer step ``n`` (0-based, counted over the whole run), ``d = min(decay, (1 + n) / (10 + n))``
-    (a short warm-up, so the first evaluations do not average the initialisation in); integer
-    buffers are copied. A function of the live weights and ``n`` alone, so a resumed run averages as
-    the uninterrupted one did.
-    """
+    """An exponential moving average of a policy's weights (``cfg.ema``, in (0, 1)): what is evaluated
+    and saved. :attr:`model`'s float tensors (those a checkpoint holds) follow ``avg <- d * avg +
+    (1 - d) * live`` after optimizer step ``n`` of the run, ``d = min(decay, (1 + n) / (10 + n))``;
+    integer buffers are copied. A function of the live weights and ``n`` alone: resumable."""
 
     def __init__(self, policy: BCPolicy, decay: float, skip: tuple[str, ...] = ()) -> None:
-        if not 0 < decay < 1:
-            raise ValueError(f"decay must be in (0, 1), got {decay}")
         self.decay = float(decay)
         self.model = copy.deepcopy(policy)
         live, avg = policy.state_dict(), self.model.state_dict()  # views of the modules' own tensors
-        names = [n for n in live if not (skip and n.startswith(skip))]
+        names = [n for n in live if not n.startswith(skip)]
         self._avg = [avg[n] for n in names if live[n].is_floating_point()]
         self._live = [live[n] for n in names if live[n].is_floating_point()]
         self._copied = [(avg[n], live[n]) for n in names if not live[n].is_floating_point()]
@@ -202,9 +149,7 @@ class WeightAverage:
             a.copy_(b)
 
 
-# ----------------------------------------------------------------------------------------------
-# evaluation
-# ----------------------------------------------------------------------------------------------
+# -- evaluation
 class _SlotFeatures:
     """Adds per-slot constant entries (e.g. the instruction's text feature) to observations (of
     every slot, or of the slots ``td["slot"]`` names: :meth:`TaskPool.rollout`'s ``skip_finished``)."""
@@ -223,16 +168,11 @@ class _SlotFeatures:
 def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], backend: Backend, *,
                    keep_images: bool = False, camera_poses: dict | None = None, episodes: int | None = None,
                    render: bool | None = None) -> TaskPool:
-    """One pool of ``eval_episodes`` slots per task with the demos' point-cloud settings
-    (:func:`~clar_rl.data.demos.stored_cloud` of ``identity``: the policy sees what its demos
-    showed, sites included), the run's evaluation cameras, on ``backend`` (``cfg.backend`` resolved
-    once by the caller: ``Backend.parse(cfg.backend, tasks, cfg.render_device)``); ``camera_poses``:
-    moved cameras (:class:`~clar_rl.rollout.TaskPool`); ``episodes``: the episodes per task it serves
-    (``None``: ``cfg.eval_episodes``): one slot each, at most ``cfg.eval_slots`` (then they run in
-    rounds). ``render``: ``None``, as the policy needs: one that reads no cloud
-    (``encoder.kind=state``) is evaluated without rendering (the same episodes: rendering never
-    touches the physics), unless images are kept for rerun logs; ``False``: never (the scripted
-    expert reads the state)."""
+    """A pool of one slot per episode and task (``episodes``, default ``cfg.eval_episodes``; at most
+    ``cfg.eval_slots``: then in rounds) with the demos' cloud settings (:func:`stored_cloud` of
+    ``identity``), the run's evaluation cameras (``camera_poses``: moved ones) on ``backend``.
+    ``render=None``: only for a policy that reads clouds or kept images (rendering never touches
+    the physics); ``False``: never (the scripted expert reads the state)."""
     steps = cfg.eval_steps or identity["steps"]
     cloud = stored_cloud(identity)
     if cfg.eval_cameras or camera_poses:
@@ -252,13 +192,10 @@ def rollout_episodes(pool: TaskPool, policy: Any, seeds: dict[str, list[int]], s
                      extra: Any = None, stop_when_all_succeeded: bool = True, on_step: Any = None,
                      progress: bool = False, desc: str = "rollout", task_steps: dict[str, int] | None = None,
                      skip_finished: bool = False) -> dict[str, list[bool]]:
-    """task -> success of each episode ``seeds[task]`` (in that order), rolled out on ``pool`` in
-    rounds of one batch of every slot (fewer slots per task than episodes: several rounds; the
-    same episodes either way, each starts from its own seed). Slot j of a task runs its episode
-    ``r * slots + j`` in round r; a slot past the task's episodes repeats its last one, uncounted.
-    ``extra(episode)``: the per-slot entries (e.g. instruction features) of a round, given each
-    slot's episode index; ``on_step``: only in the first round. ``task_steps``: a task's own
-    horizon (at most ``steps``); ``skip_finished``: :meth:`TaskPool.rollout`'s."""
+    """task -> success of each episode of ``seeds[task]``, in rounds of one batch of every slot: slot
+    j of a task runs episode ``r * slots + j`` in round r (past the last: repeats it, uncounted).
+    ``extra(episode)``: a round's per-slot entries from each slot's episode index; ``on_step``: the
+    first round only; ``task_steps``: a task's own horizon (at most ``steps``)."""
     from tqdm import tqdm
 
     slots = {t: pool.groups[t].tolist() for t in pool.task_names}
@@ -288,27 +225,14 @@ def rollout_episodes(pool: TaskPool, policy: Any, seeds: dict[str, list[int]], s
 
 
 @torch.no_grad()
-def evaluate_policy(
-    policy: BCPolicy,
-    pool: TaskPool,
-    cfg: BCConfig,
-    *,
-    text_table: dict[str, torch.Tensor] | None = None,
-    rerun_dir: Path | None = None,
-    rerun_episodes: int = 0,
-    desc: str = "eval",
-    seeds_of: Any = eval_seeds,
-    episodes: int | None = None,
-) -> dict[str, dict[str, Any]]:
-    """Roll ``policy`` out for ``episodes`` episodes per task (``None``: one per slot of ``pool``),
-    in rounds when the pool has fewer slots per task (:attr:`BCConfig.eval_slots`,
-    :func:`rollout_episodes`).
-
-    Returns task -> {n, successes, success_rate, seeds, success, ci95}. Episode i of a task starts
-    from ``seeds_of(task, n)[i]`` (:func:`~clar_rl.rollout.eval_seeds`; the validation rollouts
-    that choose a checkpoint: :func:`~clar_rl.rollout.val_seeds`) and, with language, gets
-    instruction ``i % k``: an episode is the same whichever round and slot runs it.
-    """
+def evaluate_policy(policy: BCPolicy, pool: TaskPool, cfg: BCConfig, *,
+                    text_table: dict[str, torch.Tensor] | None = None, rerun_dir: Path | None = None,
+                    rerun_episodes: int = 0, desc: str = "eval", seeds_of: Any = eval_seeds,
+                    episodes: int | None = None) -> dict[str, dict[str, Any]]:
+    """Roll ``policy`` out for ``episodes`` episodes per task (``None``: one per slot of ``pool``);
+    returns task -> {n, successes, success_rate, seeds, success, ci95}. Episode i of a task starts
+    from ``seeds_of(task, n)[i]`` (:func:`~clar_rl.rollout.val_seeds` for validation rollouts) and,
+    with language, gets instruction ``i % k``, whichever round and slot runs it."""
     policy.eval()
     tasks = pool.task_names
     seeds = {t: seeds_of(t, episodes or len(pool.groups[t])) for t in tasks}
@@ -362,19 +286,17 @@ def evaluate_policy(
     return out
 
 
-# ----------------------------------------------------------------------------------------------
-# training
-# ----------------------------------------------------------------------------------------------
+# -- training
+@torch.no_grad()
 def _val_mse(policy: BCPolicy, data: list[TaskData], device: torch.device) -> list[float]:
     policy.eval()
     out = []
-    with torch.no_grad():
-        for h, d in enumerate(data):
-            if d.val.batch_size[0] == 0:
-                out.append(float("nan"))
-                continue
-            pred = _predict(policy, d.val, device, head=0 if policy.head.num_heads == 1 else h)
-            out.append(float(((pred - d.val.get("action").to(device)) ** 2).mean()))
+    for h, d in enumerate(data):
+        if d.val.batch_size[0] == 0:
+            out.append(float("nan"))
+            continue
+        pred = _predict(policy, d.val, device, head=0 if policy.head.num_heads == 1 else h)
+        out.append(float(((pred - d.val.get("action").to(device)) ** 2).mean()))
     return out
 
 
@@ -401,30 +323,21 @@ def _epoch_order(cfg: BCConfig, epoch: int, n: int, streams: int) -> torch.Tenso
     return torch.stack([torch.randperm(n, generator=g) for _ in range(streams)])
 
 
-def _augment_generator(cfg: BCConfig, epoch: int, device: torch.device) -> torch.Generator | None:
-    """The augmentation draws of ``epoch``: a function of (seed, epoch) only, like the sample order
-    (a resumed run augments exactly as the uninterrupted one); ``None`` with augmentation off."""
-    if not cfg.augment.enabled:
+def _epoch_generator(cfg: BCConfig, epoch: int, device: torch.device, use: str) -> torch.Generator | None:
+    """The draws of ``epoch`` for ``use`` (``augment`` or ``noise``: ``cfg.obs_noise``), of (seed, epoch)
+    only like the sample order; ``None`` where that is off."""
+    if not (cfg.augment.enabled if use == "augment" else cfg.obs_noise):
         return None
-    return torch.Generator(device=device).manual_seed(2**40 + cfg.seed * 1_000_003 + epoch)
-
-
-def _augmented(batch: TensorDict, cfg: BCConfig, generator: torch.Generator) -> TensorDict:
-    """``batch (T, B)`` with its clouds ``(T, B, N, 3)`` replaced by ``cfg.augment`` of them (independent
-    draws per cloud)."""
-    pc = batch.get(keys.POINT_CLOUD)
-    batch.set(keys.POINT_CLOUD, cfg.augment(pc.reshape(-1, *pc.shape[2:]), generator=generator).reshape(pc.shape))
-    return batch
+    offset = 2**40 if use == "augment" else 2**41
+    return torch.Generator(device=device).manual_seed(offset + cfg.seed * 1_000_003 + epoch)
 
 
 def train_step(policy: BCPolicy, opt: torch.optim.Optimizer, batch: TensorDict, *,
                noise: tuple[float, torch.Generator] | None = None, clip: float = 0.0, bf16: bool = False) -> torch.Tensor:
-    """One optimizer step on ``batch (T, B)``: row block t is task t's batch (T = the heads; T = 1
-    for one task or multitask). The loss is the sum over tasks of each task's mean squared error,
-    so every head, and with a stacked encoder every task's encoder, gets exactly the gradient of
-    its own task's loss (what a one-task run would get from the same batch). ``noise`` and
-    ``clip``: :func:`_fit`'s; ``bf16``: the forward passes (encoder, head) under bf16 autocast, the
-    loss and the optimizer step in float32. Returns the (T,) per-task losses."""
+    """One optimizer step on ``batch (T, B)``, row block t task t's (T = the heads); returns the (T,)
+    per-task losses. The loss is the sum of the tasks' MSEs, so every head (and stacked encoder)
+    gets the gradient of its own task's loss. ``noise``, ``clip``: :func:`_fit`'s; ``bf16``: the
+    forward passes under bf16 autocast, the loss and step in float32."""
     with torch.autocast(batch.device.type if batch.device is not None else "cpu", dtype=torch.bfloat16, enabled=bf16):
         x = policy.head_inputs(batch)
     return _fit(policy, opt, x, batch.get("action"), noise=noise, clip=clip, bf16=bf16)
@@ -433,11 +346,8 @@ def train_step(policy: BCPolicy, opt: torch.optim.Optimizer, batch: TensorDict, 
 def _fit(policy: BCPolicy, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch.Tensor, *,
          noise: tuple[float, torch.Generator] | None = None, clip: float = 0.0, bf16: bool = False) -> torch.Tensor:
     """Step on the heads' input ``x (T, B, in_dim)`` and targets ``y (T, B, 4)``; (T,) losses.
-
     ``noise = (scale, generator)``: Gaussian noise of ``scale`` times each input column's standard
-    deviation over its head's batch is added to ``x`` first (``cfg.obs_noise``). ``clip``: each
-    head's gradient (with a stacked encoder, that task's encoder's too) is scaled to a norm of at
-    most ``clip`` (``cfg.grad_clip``), per task, so no task's clipping depends on another's batch."""
+    deviation over its head's batch added to ``x``. ``clip``: each task's gradient norm at most ``clip``."""
     if noise is not None:
         scale, generator = noise
         std = x.detach().std(1, correction=0, keepdim=True)
@@ -455,9 +365,8 @@ def _fit(policy: BCPolicy, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch
 
 @torch.no_grad()
 def _clip_per_head(opt: torch.optim.Optimizer, heads: int, max_norm: float) -> torch.Tensor:
-    """Scale the gradients of ``opt``'s parameters so that each head's norm is at most ``max_norm``
-    (``torch.nn.utils.clip_grad_norm_`` per task). With several heads every trained tensor is stacked
-    ``(heads, ...)``; returns the (heads,) norms before clipping."""
+    """``torch.nn.utils.clip_grad_norm_`` per head of ``opt``'s gradients (with several heads every
+    trained tensor is stacked ``(heads, ...)``); returns the (heads,) norms before clipping."""
     grads = [p.grad for g in opt.param_groups for p in g["params"] if p.grad is not None]
     if heads > 1 and any(g.dim() == 0 or g.shape[0] != heads for g in grads):
         raise RuntimeError(f"grad_clip per task needs every trained tensor stacked ({heads}, ...)")
@@ -469,21 +378,10 @@ def _clip_per_head(opt: torch.optim.Optimizer, heads: int, max_norm: float) -> t
     return norm
 
 
-def _noise_generator(cfg: BCConfig, epoch: int, device: torch.device) -> torch.Generator | None:
-    """The input-noise draws of ``epoch`` (``cfg.obs_noise``): a function of (seed, epoch) only, like
-    the sample order; ``None`` with the noise off."""
-    if not cfg.obs_noise:
-        return None
-    return torch.Generator(device=device).manual_seed(2**41 + cfg.seed * 1_000_003 + epoch)
-
-
 def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskData], cfg: BCConfig, epoch: int,
                 device: torch.device, average: WeightAverage | None = None) -> float:
-    """One epoch over the train rows; every head (and trained encoder) steps on a batch of its own task at once.
-
-    The protocol's settings (:data:`~clar_rl.stages.bc.PROTOCOLS`) act here: the learning rate of
-    each step (``lr_schedule``, over all ``cfg.epochs``), the input noise, per-task gradient
-    clipping, and ``average`` (``cfg.ema``) updated after every step."""
+    """One epoch over the train rows, every head stepping on a batch of its own task; the protocol's
+    settings act here (learning rate per step, input noise, clipping, ``average`` after every step)."""
     policy.train()
     if cfg.multitask:
         streams = [TensorDict.cat([d.train for d in data])] if len(data) > 1 else [data[0].train]
@@ -493,8 +391,8 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
     bs = cfg.batch_size
     steps = n // bs if n >= bs else 1
     order = _epoch_order(cfg, epoch, n, len(streams)).to(device)
-    generator = _augment_generator(cfg, epoch, device)
-    noise_gen = _noise_generator(cfg, epoch, device)
+    generator = _epoch_generator(cfg, epoch, device, "augment")
+    noise_gen = _epoch_generator(cfg, epoch, device, "noise")
     noise = (cfg.obs_noise, noise_gen) if noise_gen is not None else None
     base_lrs = [g["lr"] for g in _param_groups(cfg, policy)] if cfg.lr_schedule != "constant" else None
     step_losses = torch.zeros(steps, len(streams), device=device)  # checked once per epoch: no per-batch sync
@@ -519,8 +417,10 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
             per_head = _fit(policy, opt, X[rows, idx], Y[rows, idx], noise=noise, clip=cfg.grad_clip)
         else:
             batch = TensorDict({k: v[rows, idx] for k, v in S.items(True, True)}, batch_size=idx.shape, device=S.device)
-            if generator is not None:
-                batch = _augmented(batch, cfg, generator)
+            if generator is not None:  # independent draws per cloud (T, B, N, 3)
+                pc = batch.get(keys.POINT_CLOUD)
+                pc_aug = cfg.augment(pc.reshape(-1, *pc.shape[2:]), generator=generator)
+                batch.set(keys.POINT_CLOUD, pc_aug.reshape(pc.shape))
             per_head = train_step(policy, opt, batch, noise=noise, clip=cfg.grad_clip,
                                   bf16=cfg.bf16 and not cfg.encoder.is_frozen)
         if average is not None:
@@ -531,8 +431,8 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
 
 
 def _check_finite_losses(step_losses: torch.Tensor, epoch: int, cfg: BCConfig) -> None:
-    """(steps, heads) losses of one epoch: raise :class:`NonFiniteLoss` at the first non-finite one
-    (before the epoch is checkpointed or evaluated, so no result is written from it)."""
+    """(steps, heads) losses of one epoch: :class:`NonFiniteLoss` at the first non-finite one (before
+    the epoch is checkpointed or evaluated)."""
     bad = ~torch.isfinite(step_losses)
     if not bool(bad.any()):
         return
@@ -549,9 +449,8 @@ def _check_finite_losses(step_losses: torch.Tensor, epoch: int, cfg: BCConfig) -
 def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int,
           timings: dict[str, float] | None = None, identity: dict[str, Any] | None = None,
           tensors: dict[str, dict[str, torch.Tensor]] | None = None) -> Path:
-    """Checkpoint ``policy`` (the evaluated weights: the average with ``cfg.ema``) under ``run_dir/sub``;
-    ``tensors``: more state dicts kept in ``extra`` (``train_state``: the live weights when they
-    differ; ``selected_state``: the selection so far), what a resume needs to continue exactly."""
+    """Checkpoint ``policy`` (the evaluated weights) under ``run_dir/sub``; ``tensors``: more state dicts
+    in ``extra`` (``train_state``: the live weights under ema; ``selected_state``: the selection so far)."""
     return save_checkpoint(
         run_dir / sub, model=policy, optimizer=opt, step=epoch, config=cfg.to_dict(),
         extra={"history": json.dumps(history), "identity": json.dumps(cfg.identity()), "epoch": epoch,
@@ -563,15 +462,13 @@ def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCCon
 
 @torch.no_grad()
 def _take_heads(dst: BCPolicy, src: BCPolicy, heads: list[int], cfg: BCConfig) -> None:
-    """Copy heads ``heads`` of ``src`` into ``dst`` (with a stacked encoder, those tasks' encoders
-    too): every saved tensor stacked ``(T, ...)`` per head is copied for those rows; the others (one
-    head: the whole policy) are copied whole."""
+    """Copy heads ``heads`` of ``src`` into ``dst``: the rows of every saved tensor stacked ``(T, ...)``
+    per head (with a stacked encoder, those tasks' encoders too); the other tensors whole."""
     T = src.head.num_heads
     have = src.state_dict()
-    skip = _saved_prefixes(cfg)
     rows = torch.tensor(heads, dtype=torch.long)
     for k, v in dst.state_dict().items():
-        if skip and k.startswith(skip):
+        if k.startswith(_saved_prefixes(cfg)):
             continue
         if T > 1 and v.dim() >= 1 and v.shape[0] == T:
             v[rows.to(v.device)] = have[k][rows.to(v.device)]
@@ -579,35 +476,17 @@ def _take_heads(dst: BCPolicy, src: BCPolicy, heads: list[int], cfg: BCConfig) -
             v.copy_(have[k])
 
 
-def check_checkpoint_config(path: Path, cfg: BCConfig) -> dict[str, Any]:
-    """The checkpoint's config, after checking it was made under ``cfg`` (else ConfigMismatch)."""
-    from clar_rl.storage.manifest import read_manifest
-
-    stored = read_manifest(path).get("config") or {}
-    try:
-        have = BCConfig.from_dict(stored).identity()
-    except (TypeError, ValueError) as err:
-        raise ConfigMismatch(f"checkpoint {path} carries no readable BC config ({err})") from err
-    check_identity(have, cfg.identity(), what=f"checkpoint {path} (stored) does not match the config (requested)",
-                   error=ConfigMismatch)
-    return stored
-
-
 def train_bc(cfg: BCConfig) -> dict[str, Any]:
     """Train (or resume) and evaluate; writes the run directory; returns the results dict.
 
     Before anything is written: the frozen encoder's checkpoint and (multitask) the text features
-    must exist (``FileNotFoundError`` naming the field; found from any directory); ``run_dir`` must
-    be empty, absent or a run holding nothing else at any depth (never a data set:
-    :class:`~clar_rl.storage.store.ForeignFolder`); a complete run asked for fewer epochs than it trained is
-    refused (:class:`ConfigMismatch`); ``resume=true`` needs a checkpoint
-    (:class:`NothingToResume`); a resumed run's identity (config, demo data, evaluation cameras,
-    backend) must match the checkpoint's (:class:`ConfigMismatch` naming each field; allow a
-    deliberate change with ``resume_allow_changes``); the demos must exist (:class:`MissingDemos`
-    with the command that collects them). One process trains a run at a time (the run's lock).
+    must exist (``FileNotFoundError`` naming the field); ``run_dir`` must be absent, empty or a run
+    holding nothing else (:class:`~clar_rl.storage.store.ForeignFolder`); a run that trained more
+    epochs than asked, or a resume under another identity (config, demo data, evaluation cameras,
+    backend; ``resume_allow_changes`` aside), is :class:`ConfigMismatch` naming each field;
+    ``resume=true`` needs a checkpoint (:class:`NothingToResume`); missing demos are
+    :class:`MissingDemos`. One process trains a run at a time (the run's lock).
     """
-    from clar_rl.storage.manifest import read_manifest
-
     clock = RunClock()
     run_dir = Path(cfg.run_dir)
     inputs = bc_run.check_inputs(cfg)  # the frozen encoder and the text features exist (nothing written yet)
@@ -623,8 +502,6 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
                             allow=cfg.resume_allow_changes)
         done = int(read_manifest(last)["counts"]["step"])
         if done > cfg.epochs:
-            from clar_rl.storage.store import Difference
-
             raise ConfigMismatch(f"cannot resume from checkpoint {last}: the run has trained {done} epochs and epochs="
                                  f"{cfg.epochs} asks for fewer (its results are those of {done} epochs). Pass epochs="
                                  f"{done} or more, or use another run_dir.", [Difference("epochs", done, cfg.epochs)])
@@ -639,8 +516,7 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     accepted = []
     if last is not None:
         accepted = bc_run.check_resume(stored, identity, checkpoint=last, allow=cfg.resume_allow_changes)
-        if read_manifest(last)["counts"]["step"] >= cfg.epochs and (run_dir / "results.json").exists():
-            # complete: its results as recorded, without loading demos, features or the policy
+        if complete:  # its results as recorded, without loading demos, features or the policy
             return json.loads((run_dir / "results.json").read_text())
     with FolderLock(run_dir, purpose="training a behaviour-cloning run in"):
         if bc_run.check_run_dir(run_dir, cfg.demos) != last:
@@ -651,12 +527,9 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
 
 def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, Any], clock: RunClock,
            inputs: dict[str, str]) -> dict[str, Any]:
-    """The one training loop: epochs, then every ``eval_every`` the evaluated weights (the live ones,
-    or their average with ``cfg.ema``) are scored on the validation demos (MSE) and, with
-    ``select=val_rollouts``, on validation rollouts, then rolled out on the evaluation seeds; each
-    task's ``selected`` head is updated where the validation score improved (``selected/``), the
-    checkpoint of the best mean evaluation success kept (``best/``) and the last one written
-    (``checkpoints/``, with what a resume needs to continue exactly)."""
+    """The training loop: every ``eval_every`` epochs the evaluated weights are scored on the validation
+    demos (and rollouts with ``select=val_rollouts``) and the evaluation seeds; then ``selected/``
+    (the heads whose validation score improved), ``best/`` and ``checkpoints/`` are written."""
     from tqdm import tqdm
 
     device = resolve_device(cfg.device)
@@ -762,19 +635,12 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     return write_results(run_dir, summarize(cfg, history, demo_identity, timings), history)
 
 
-# ----------------------------------------------------------------------------------------------
-# evaluation of a saved run
-# ----------------------------------------------------------------------------------------------
+# -- evaluation of a saved run
 def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | None = None,
                 device: str | torch.device = "cpu") -> tuple[BCPolicy, BCConfig]:
-    """The policy of a run (``which``: ``last``, ``best`` or ``selected``, see
-    :data:`~clar_rl.stages.bc.CHECKPOINT_KINDS`; the evaluated weights, i.e. the average with
-    ``ema``) and its config.
-
-    With ``cfg``, the checkpoint must have been made under it (else :class:`ConfigMismatch`
-    naming the differing fields). The frozen encoder's checkpoint (and the text features) are
-    found from any directory (:func:`clar_rl.stages.bc.find_recorded_path`).
-    """
+    """The policy (the evaluated weights) of a run's ``which`` checkpoint (:data:`CHECKPOINT_KINDS`) and
+    its config. With ``cfg``, the checkpoint must have been made under it (else :class:`ConfigMismatch`
+    naming the fields). The encoder's checkpoint and text features are found from any directory."""
     policy, run_cfg, _ = _load_run_policy(run_dir, which=which, cfg=cfg, device=device)
     return policy, run_cfg
 
@@ -782,8 +648,6 @@ def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | Non
 def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
                      device: str | torch.device) -> tuple[BCPolicy, BCConfig, dict[str, Any]]:
     """(policy, config, recorded identity) of a run's checkpoint."""
-    from clar_rl.storage.manifest import read_manifest
-
     run_dir = Path(run_dir)
     sub = CHECKPOINT_KINDS.get(which)
     if sub is None:
@@ -792,7 +656,10 @@ def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
     if path is None:
         raise FileNotFoundError(f"no {which} checkpoint under {run_dir} (expected {run_dir / sub}/step_*)")
     identity = bc_run.stored_identity(path, BCConfig)  # an older run's checkpoint: OlderArtifact
-    stored = check_checkpoint_config(path, cfg) if cfg is not None else read_manifest(path)["config"]
+    stored = read_manifest(path)["config"]
+    if cfg is not None:
+        check_identity(BCConfig.from_dict(stored).identity(), cfg.identity(), error=ConfigMismatch,
+                       what=f"checkpoint {path} (stored) does not match the config (requested)")
     extra = json.loads((path / "state.json").read_text()).get("extra") or {}
     paths = json.loads(extra.get("paths") or "{}")
     stored = json.loads(json.dumps(stored))
@@ -815,40 +682,29 @@ def evaluate_run(run_dir: str | Path, *, camera_poses: dict | None = None, **opt
 
 
 def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, Any]:
-    """Evaluate a saved run's policy (``recipes/eval.py``): one batched evaluation of its tasks.
-
-    Uses what the run recorded (its demo set's clouds settings, evaluation cameras and backend),
-    not the demo folder as it is now; works from any directory. The episodes, cameras, steps and
-    backend used are returned and written (see :class:`EvalConfig`). A run without the identity
-    fields ``cfg.expect`` names raises :class:`ConfigMismatch` naming them.
-    ``camera_poses``: moved evaluation cameras ``{camera: (xpos, xmat, fovy)}`` (the camera
-    sweep, :mod:`clar_rl.experiments.camera_sweep`); ``None``: the cameras as the model has them.
-    Writes ``eval.json`` / ``eval.md`` to ``cfg.out_dir`` (default ``<run_dir>/eval_<which>``).
-    """
-    from clar_rl.storage.manifest import MANIFEST_NAME, to_json, write_manifest
-    from clar_rl.storage.store import check_owned_dir, owned_dir
-
-    run_dir, which, episodes, cameras = Path(cfg.run_dir), cfg.which, cfg.episodes, cfg.cameras
+    """Evaluate a saved run's policy (``recipes/eval.py``) in one batched evaluation of its tasks, with
+    what the run recorded (its demos' cloud settings, evaluation cameras, backend), from any
+    directory; writes ``eval.json`` / ``eval.md`` to ``cfg.out_dir`` and returns what they hold. A run
+    without the identity fields of ``cfg.expect`` is :class:`ConfigMismatch`. ``camera_poses``: moved
+    evaluation cameras ``{camera: (xpos, xmat, fovy)}`` (the camera sweep)."""
+    run_dir, which = Path(cfg.run_dir), cfg.which
     out_dir = Path(cfg.out_dir or run_dir / f"eval_{which}")
     # an evaluation writes only into an empty folder or one of its own (never a data set, a run, or a
     # user's eval.json): checked before the run is read, and again under the folder's lock
     own = dict(files=bc_run.EVAL_FILES, kinds=[bc_run.EVAL_KIND], what="evaluation", marker=MANIFEST_NAME,
                doing="write an evaluation into it")
     check_owned_dir(out_dir, **own)
-    rerun_episodes = cfg.rerun_episodes
     dev = resolve_device(cfg.device)
     policy, run_cfg, identity = _load_run_policy(run_dir, which=which, cfg=None, device=dev)
     if cfg.expect:
         bc_run.expect_check(identity, cfg.expect, f"{run_dir} ({which})")
-    demos = identity["data"]["demos"]  # as the run recorded it, not the demo folder as it is now
+    episodes = cfg.episodes or run_cfg.eval_episodes
     bc = dataclasses.replace(  # the run's config, as this evaluation runs it
-        run_cfg, eval_episodes=episodes or run_cfg.eval_episodes,
-        eval_cameras=cameras or identity["eval_cameras"],
+        run_cfg, eval_episodes=episodes, eval_cameras=cfg.cameras or identity["eval_cameras"],
         eval_steps=cfg.steps or run_cfg.eval_steps, num_workers=cfg.num_workers, render_device=cfg.render_device,
         progress=cfg.progress, device=str(dev), backend=cfg.backend or identity["backend"],
-        rerun_episodes=min(rerun_episodes, episodes or run_cfg.eval_episodes),
-    )
-    identity = demos
+        rerun_episodes=min(cfg.rerun_episodes, episodes))
+    demos = identity["data"]["demos"]  # as the run recorded it, not the demo folder as it is now
     backend = Backend.parse(bc.backend, bc.tasks, bc.render_device)  # resolved once, before anything is written
     text_table = load_text_features(bc.text_features) if bc.multitask else None
     config = dataclasses.asdict(cfg)
@@ -856,14 +712,14 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
         # the folder's marker first: an interrupted evaluation leaves a folder the next one may write
         write_manifest(out_dir, kind=bc_run.EVAL_KIND, format_version=1, config=config)
         t0 = time.perf_counter()
-        with make_eval_pool(bc, identity, bc.tasks, backend, keep_images=rerun_episodes > 0,
+        with make_eval_pool(bc, demos, bc.tasks, backend, keep_images=cfg.rerun_episodes > 0,
                             camera_poses=camera_poses) as pool:
             res = evaluate_policy(policy, pool, bc, text_table=text_table, rerun_dir=out_dir / "rollouts",
-                                  rerun_episodes=rerun_episodes, desc=f"eval {which}", episodes=bc.eval_episodes)
+                                  rerun_episodes=cfg.rerun_episodes, desc=f"eval {which}", episodes=bc.eval_episodes)
             physics = pool.backend
         out = {"run_dir": str(run_dir), "which": which, "backend": physics,
-               "cameras": bc.eval_cameras or identity["cameras"],
-               "train_cameras": identity["cameras"], "seconds": time.perf_counter() - t0, "tasks": res,
+               "cameras": bc.eval_cameras or demos["cameras"],
+               "train_cameras": demos["cameras"], "seconds": time.perf_counter() - t0, "tasks": res,
                "mean_success": sum(r["success_rate"] for r in res.values()) / len(res),
                "interval": "95 % Wilson score interval"}
         (out_dir / "eval.json").write_text(to_json(out, indent=2))
