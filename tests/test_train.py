@@ -162,7 +162,6 @@ def test_weight_decay_groups():
 
 def test_sampler_is_resumable_and_shards_by_rank():
     s = ResumableSampler(30, 4, seed=5)
-    assert s.batches_per_epoch == 7
     first = [s.next_batch() for _ in range(10)]  # crosses into epoch 1
     assert s.epoch == 1
     assert len(set(torch.cat(first[:7]).tolist())) == 28  # no repeats within an epoch

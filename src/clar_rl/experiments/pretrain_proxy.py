@@ -211,7 +211,6 @@ class ProxyConfig:
                 for t, e in expert.items()}
 
 
-
 # -- the random-init encoder, as a checkpoint
 def _config_digest(config: Any) -> str:
     return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()[:12]

@@ -80,12 +80,18 @@ def _ci(succ: int, n: int) -> str:
     return f"{100 * lo:.0f}-{100 * hi:.0f}"
 
 
-def _collect(demo: DemoConfig, timings: dict[str, float], key: str = "collect_s") -> dict[str, Any]:
+def _collect(demo: DemoConfig, timings: dict[str, float], **changes: Any) -> DemoConfig:
+    """Collect the demos of ``demo`` with ``changes``; returns that config."""
+    demo = dataclasses.replace(demo, **changes)
     t = time.perf_counter()
     stats = collect_demos(demo)
-    timings[key] = timings.get(key, 0.0) + time.perf_counter() - t
+    timings["collect_s"] = timings.get("collect_s", 0.0) + time.perf_counter() - t
     print(summary_table(stats))
-    return stats
+    return demo
+
+
+def _wall(timings: dict[str, float]) -> str:
+    return ", ".join(f"{k} {v:.1f}" for k, v in timings.items())
 
 
 def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, timings: dict[str, float]) -> list[dict[str, Any]]:
@@ -108,8 +114,7 @@ TABLE_MEASURES = ("best", "final", "last3", "selected")
 
 
 def _has(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> bool:
-    """Whether every run records ``which`` for every task (runs written before ``selected`` and
-    ``last3`` were recorded lack them: printed as not measured)."""
+    """Whether every run records ``which`` for every task (else printed as not measured)."""
     return all(f"{which}_success" in r["tasks"][t] for r in results for t in (r["tasks"] if tasks is None else tasks))
 
 
@@ -162,6 +167,17 @@ def _measure_head() -> str:
 
 def _measure_cells(row: dict[str, Any]) -> str:
     return " | ".join(f"{_pct(row[m])} | {row[m + '_ci']}" for m in TABLE_MEASURES)
+
+
+def _measure_md(title: str, first: str, extra: list[str], rows: list[tuple[str, dict[str, Any], list[str]]],
+                base: BCConfig, text: str, seeds: Sequence[int], timings: dict[str, float]) -> list[str]:
+    """A Markdown table of :data:`TABLE_MEASURES` per row (``rows``: first cell, measures, ``extra``
+    cells) and its notes (``text`` before the seeds and wall clock)."""
+    return [f"# {title}", "", f"| {first} | {_measure_head()} | {' | '.join(extra)} |",
+            "|---|" + "---|" * (2 * len(TABLE_MEASURES) + len(extra)),
+            *(f"| {name} | {_measure_cells(r)} | {' | '.join(cells)} |" for name, r, cells in rows),
+            "", *_measure_notes(), f"- {_protocol_note(base)}.", "",
+            f"{text}Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
 
 
 def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> Path:
@@ -314,7 +330,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
                          "or run main_rows=[state] only")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    _collect(dataclasses.replace(demo, tasks=tasks), timings)
+    _collect(demo, timings, tasks=tasks)
     base = dataclasses.replace(base, tasks=tasks, demos=demo.out_dir)
     t = time.perf_counter()
     expert = expert_success(base, tasks, out / "expert.json")
@@ -383,7 +399,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
                 rec[key] = {**m, "val_mse": sum(mse) / len(mse) if mse else None}
             md.append(f"| {g} | {t} | {_pct(expert[t]['success_rate'])} | " + " | ".join(cells) + " |")
             task_rows.append(rec)
-    md += ["", "Wall clock per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    md += ["", "Wall clock per stage (s): " + _wall(timings), "", SETTING_NOTE]
     _write(out, "main_table", md, table, {"expert": expert_rows, "tasks": task_rows, "timings": timings,
                                           "seeds": list(seeds), "paper": PAPER["main"],
                                           "protocols": {p: c.protocol_settings() for p, c in configs.items()}})
@@ -393,10 +409,9 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
 
 # -- perspective change: train on one camera, evaluate on another (and the reverse)
 def _cross_eval(run: Path, test_cam: str, base: BCConfig, which: str = "best") -> tuple[dict[str, Any] | None, float]:
-    """The ``which`` checkpoint (best | selected) of ``run`` evaluated on ``test_cam``; a finished
-    evaluation of the same checkpoint, camera, rollout count and physics backend (any, for ``auto``)
-    is read back, not repeated (seconds spent: 0). ``None`` for a run that has no such checkpoint
-    (runs made before ``selected`` was)."""
+    """The ``which`` checkpoint (best | selected) of ``run`` evaluated on ``test_cam`` (``None``: no such
+    checkpoint), and the seconds spent; a finished evaluation of the same checkpoint, camera, rollout
+    count and physics backend (any, for ``auto``) is read back."""
     if not (run / which).is_dir():
         return None, 0.0
     out_dir = run / f"eval_{which}_{test_cam}"
@@ -428,8 +443,7 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
     rows = []
     pairs = [p for p, name in ((tuple(cameras), "forward"), (tuple(cameras[::-1]), "reverse")) if name in directions]
     for train_cam, test_cam in pairs:
-        d = dataclasses.replace(demo, tasks=list(tasks), cameras=[train_cam], out_dir=f"{demo.out_dir}_{train_cam}")
-        _collect(d, timings)
+        d = _collect(demo, timings, tasks=list(tasks), cameras=[train_cam], out_dir=f"{demo.out_dir}_{train_cam}")
         b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir)
         results = _runs_by_seed(b, seeds, out, f"train_{train_cam}", timings)
         for r in results:
@@ -476,7 +490,7 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
     md += ["", f"Selected: {MEASURES['selected']}; {_protocol_note(base)}.", "",
            f"Training clouds: augmentation {robust['augment'] or 'off'}; demo cameras "
            f"{'randomised ' + str(robust['camera_randomization']) if rand else 'as named'} (evaluation: the named camera).",
-           "", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+           "", f"Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
     _write(out, "perspective_table", md, rows, {"timings": timings, "training": robust})
     return {"rows": rows, "timings": timings}
 
@@ -487,8 +501,7 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
     from clar_rl.envs import task_instructions
 
     timings: dict[str, float] = {}
-    d = dataclasses.replace(demo, tasks=list(tasks))
-    _collect(d, timings)
+    d = _collect(demo, timings, tasks=list(tasks))
     b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, multitask=True)
     results = _runs_by_seed(b, seeds, out, "multitask", timings)
     paper = PAPER["multitask"]["CLAR"]
@@ -497,13 +510,11 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
         ts = list(tasks) if t == "mean" else [t]
         rows.append({"task": t, **_measures(results, ts), "paper": paper.get(t)})
     k = {t: len(task_instructions(t)) for t in tasks}
-    md = ["# Multi-task with language (one policy, per-task success)", "",
-          f"| task | {_measure_head()} | paper CLAR |", "|---|" + "---|" * (2 * len(TABLE_MEASURES) + 1)]
-    md += [f"| {r['task']} | {_measure_cells(r)} | {r['paper']} |" for r in rows]
-    md += ["", *_measure_notes(), f"- {_protocol_note(b)}.", "", f"Instructions per task: {k} (the paper uses 6; `clar_rl.envs.task_instructions`), text features "
-           "from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), "
-           "projected to the visual width. " f"Seeds {list(seeds)}. Wall clock (s): "
-           + ", ".join(f"{k_} {v:.1f}" for k_, v in timings.items()), "", SETTING_NOTE]
+    md = _measure_md("Multi-task with language (one policy, per-task success)", "task", ["paper CLAR"],
+                     [(r["task"], r, [str(r["paper"])]) for r in rows], b,
+                     f"Instructions per task: {k} (the paper uses 6; `clar_rl.envs.task_instructions`), text features "
+                     "from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), projected to the "
+                     "visual width. ", seeds, timings)
     _write(out, "multitask_table", md, rows, {"timings": timings})
     return {"rows": rows, "timings": timings}
 
@@ -530,8 +541,7 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
     if unknown:
         raise ValueError(f"unknown ablation rows {unknown}; choices: {list(ABLATION_ROWS)}")
     timings: dict[str, float] = {}
-    d = dataclasses.replace(demo, tasks=list(tasks))
-    _collect(d, timings)
+    d = _collect(demo, timings, tasks=list(tasks))
     table = []
 
     def not_run(row: str, why: str) -> dict[str, Any]:
@@ -557,10 +567,8 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
                                  seeds, out / row, "all", timings)
         note = enc.checkpoint or ("random init, frozen" if enc.is_frozen else "random init, trained with the head")
         table.append({"row": row, **_measures(per_task, None), "paper": PAPER["ablation"].get(row), "note": note})
-    md = [f"# Ablation (mean over {', '.join(tasks)})", "",
-          f"| row | {_measure_head()} | paper | encoder |", "|---|" + "---|" * (2 * len(TABLE_MEASURES) + 2)]
-    md += [f"| {r['row']} | {_measure_cells(r)} | {_paper(r['paper'])} | {r['note']} |" for r in table]
-    md += ["", *_measure_notes(), f"- {_protocol_note(base)}.", "", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    md = _measure_md(f"Ablation (mean over {', '.join(tasks)})", "row", ["paper", "encoder"],
+                     [(r["row"], r, [_paper(r["paper"]), str(r["note"])]) for r in table], base, "", seeds, timings)
     _write(out, "ablation_table", md, table, {"timings": timings})
     return {"rows": table, "timings": timings}
 
@@ -571,8 +579,7 @@ def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
     """One row per encoder kind (default settings: ``clar`` frozen, the others trained with the
     head; ``state`` too), every task of a kind in one run."""
     timings: dict[str, float] = {}
-    d = dataclasses.replace(demo, tasks=list(tasks))
-    _collect(d, timings)
+    d = _collect(demo, timings, tasks=list(tasks))
     rows = []
     paper_name = {"clar": "CLAR", "pointnet": "PointNet", "dp3": "DP3", "clar_scratch": None, "state": None}
     for kind in kinds:
@@ -582,13 +589,11 @@ def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
         p = paper_name[kind]
         rows.append({"encoder": kind, **_measures(results, None),
                      "paper_mean_15_tasks": PAPER["main"][p]["mean"] if p else None})
-    md = [f"# Baselines in the same harness ({', '.join(tasks)})", "",
-          f"| encoder | {_measure_head()} | paper (15-task mean) |", "|---|" + "---|" * (2 * len(TABLE_MEASURES) + 1)]
-    md += [f"| {r['encoder']} | {_measure_cells(r)} | {r['paper_mean_15_tasks'] or '-'} |" for r in rows]
-    md += ["", *_measure_notes(), f"- {_protocol_note(base)}.", "", "clar = frozen pre-trained CLAR; clar_scratch = the same architecture randomly initialised and trained "
-           "with the head (the paper's 'w/o Pre.'); pointnet / dp3 trained with the head. Paper numbers are 15-task "
-           f"means, ours are over the tasks listed. Seeds {list(seeds)}. Wall clock (s): "
-           + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    md = _measure_md(f"Baselines in the same harness ({', '.join(tasks)})", "encoder", ["paper (15-task mean)"],
+                     [(r["encoder"], r, [str(r["paper_mean_15_tasks"] or "-")]) for r in rows], base,
+                     "clar = frozen pre-trained CLAR; clar_scratch = the same architecture randomly initialised and "
+                     "trained with the head (the paper's 'w/o Pre.'); pointnet / dp3 trained with the head. Paper "
+                     "numbers are 15-task means, ours are over the tasks listed. ", seeds, timings)
     _write(out, "baselines_table", md, rows, {"timings": timings})
     return {"rows": rows, "timings": timings}
 

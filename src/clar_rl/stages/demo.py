@@ -1,15 +1,12 @@
 """The demo stage: a MetaWorld task's scripted expert, fused world-frame clouds -> a rerun
 recording, a picture of one cloud and a summary table (``recipes/demo.py`` is its Hydra wrapper).
 
-:func:`run` rolls out ``num_envs`` envs of one task through :class:`clar_rl.rollout.TaskPool`
-(one batched render per step; env i starts from ``seed + i``) and writes to ``out_dir``:
-``demo.rrd`` (clouds, images, camera frusta per step; with ``rerun``), ``cloud.png`` (the cloud of
-env 0 at ``picture_step``, or at the last step if the episode is shorter), ``summary.md`` /
-``summary.csv`` (per env: success, fewest and mean valid points) and ``manifest.json`` (written
-first, the folder's marker). ``out_dir`` must be absent, empty or an earlier demo's (whose files
-are replaced): never a data set, a run or a folder of other files (``ForeignFolder``); one demo
-writes it at a time (its lock).
-Not to be confused with expert *demonstrations* for behaviour cloning (:mod:`clar_rl.data.demos`).
+:func:`run` rolls out ``num_envs`` envs of one task (env i from ``seed + i``) and writes to
+``out_dir``: ``demo.rrd`` (with ``rerun``), ``cloud.png`` (env 0 at ``picture_step``, or the last
+step), ``summary.md`` / ``summary.csv`` (per env: success, fewest and mean valid points) and
+``manifest.json`` (first: the folder's marker). ``out_dir`` must be absent, empty or an earlier
+demo's, whose files are replaced (else ``ForeignFolder``). Not the expert demonstrations of
+behaviour cloning (:mod:`clar_rl.data.demos`).
 """
 
 from __future__ import annotations
@@ -60,7 +57,6 @@ class DemoRunConfig(Config):
     picture_step: int = 60                  # which step's cloud is drawn to cloud.png
 
     def __post_init__(self) -> None:
-        """Every field is checked before anything is rendered or written (errors name the field)."""
         self.task = check_tasks([self.task], "task")[0]
         cloud = self.cloud.check_tasks([self.task])  # the cloud fields, checked once (CloudSpec)
         self.cameras = list(cloud.cameras)

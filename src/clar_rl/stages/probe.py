@@ -1,22 +1,16 @@
 """A linear probe of frozen point-cloud features: how linearly a cloud's feature tells where the hand,
 the task's object and its goal are, and how the object is turned.
 
-Per task: every demo frame's cloud -> a frozen encoder's feature ``(M, D)``; the frame's MetaWorld
-``state`` gives the targets (``hand`` = ``state[0:3]``, ``object`` = ``state[4:7]``, the first
-object's xyz, ``goal`` = ``state[36:39]``, world-frame metres; ``object_rot`` = ``state[7:11]``, the
-first object's quaternion: :mod:`clar_rl.policies._state`). Episodes, never frames, are split into
-train / validation / test (consecutive frames of one episode are nearly the same cloud, so a frame
-split would let the probe memorise). A ridge regression (closed form, bias unpenalised) is fitted
-on the train episodes for every ``alpha`` of a small grid, the alpha with the lowest validation
-error is kept, and the error on the test episodes is reported. The same is done for a randomly
-initialised encoder of the checkpoint's own architecture and for the trivial baseline (the train
-episodes' mean).
+Per task: every demo frame's cloud -> a frozen encoder's feature ``(M, D)``; the targets come from
+the frame's MetaWorld ``state`` (:data:`PROBE_TARGETS`). Episodes, never frames, are split into
+train / validation / test (consecutive frames are nearly the same cloud). A closed-form ridge
+regression is fitted on the train episodes for every alpha of a grid, the alpha with the lowest
+validation error kept and the test error reported; likewise for a random-init encoder of the
+checkpoint's architecture and for the train episodes' mean.
 
-Errors: for a position, the root mean square of the 3-D error, ``sqrt(mean_i ||p_i - t_i||^2)``,
-metres ("overall": over the positions together, ``sqrt(mean of their mse)``); for the orientation,
-the root mean square of the rotation angle between the predicted and the true quaternion,
-``2 acos(|<q_hat / |q_hat|, q>|)``, degrees. The quaternion is regressed as 4 numbers after its sign
-is chosen to agree with the train episodes' mean quaternion (q and -q are the same rotation).
+Errors: for a position the RMS of the 3-D error, metres ("overall": ``sqrt`` of the positions' mean
+MSE); for the orientation the RMS of the rotation angle ``2 acos(|<q_hat / |q_hat|, q>|)``, degrees,
+the quaternion regressed as 4 numbers after its sign is aligned with the train episodes' mean.
 """
 
 from __future__ import annotations
@@ -33,26 +27,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from clar_rl.core import keys
+from clar_rl.core import check_bool, check_int, keys
 from clar_rl.policies import STATE_DIM
 
-__all__ = [
-    "PROBE_TARGETS",
-    "POSITION_TARGETS",
-    "DEFAULT_ALPHAS",
-    "RidgeFit",
-    "ProbeConfig",
-    "probe_targets",
-    "episode_split",
-    "fit_ridge",
-    "position_rmse",
-    "rotation_rms_deg",
-    "linear_probe",
-    "probe_encoders",
-    "probe_task",
-    "run_probe",
-    "probe_table",
-]
+__all__ = ["PROBE_TARGETS", "POSITION_TARGETS", "DEFAULT_ALPHAS", "RidgeFit", "ProbeConfig", "probe_targets",
+           "episode_split", "fit_ridge", "position_rmse", "rotation_rms_deg", "linear_probe", "probe_encoders",
+           "probe_task", "run_probe", "probe_table"]
 
 #: target name -> the columns of MetaWorld's 39-D ``state`` that hold it (positions: world-frame xyz,
 #: metres; ``object_rot``: the first object's quaternion (w, x, y, z))
@@ -80,12 +60,9 @@ def probe_targets(state: torch.Tensor) -> dict[str, torch.Tensor]:
 
 
 def episode_split(episode: torch.Tensor, num_val: int, num_test: int) -> dict[str, torch.Tensor]:
-    """Frame indices of the train / val / test episodes, split by episode.
-
-    ``episode (M,)``: each frame's episode id. The distinct ids in ascending order: the last
-    ``num_test`` are test, the ``num_val`` before them validation, the rest train (at least one).
-    Returns ``{"train", "val", "test"}`` -> int64 frame indices (ascending); no episode is in two.
-    """
+    """``{"train", "val", "test"}`` -> int64 frame indices (ascending), split by the episode ids
+    ``episode (M,)``: of the distinct ids ascending, the last ``num_test`` test, the ``num_val`` before
+    them validation, the rest (at least one) train."""
     episode = torch.as_tensor(episode)
     if episode.dim() != 1 or episode.numel() == 0:
         raise ValueError(f"episode must be a non-empty (M,) tensor of per-frame episode ids, got shape {tuple(episode.shape)}")
@@ -121,12 +98,9 @@ def _check_alphas(alphas: Sequence[float]) -> list[float]:
 
 
 def fit_ridge(x: torch.Tensor, y: torch.Tensor, alphas: float | Sequence[float]) -> RidgeFit | list[RidgeFit]:
-    """Ridge regression with an unpenalised bias, in closed form (float64).
-
-    Minimises ``mean_i ||x_i W + b - y_i||^2 + alpha ||W||_F^2`` for ``x (n, D)``, ``y (n, k)``:
-    centring on the means removes the bias from the penalty, and one eigendecomposition of the
-    ``(D, D)`` covariance serves every alpha. A sequence of alphas returns one fit per alpha.
-    """
+    """Ridge regression with an unpenalised bias, in closed form (float64): minimises
+    ``mean_i ||x_i W + b - y_i||^2 + alpha ||W||_F^2`` for ``x (n, D)``, ``y (n, k)`` (one
+    eigendecomposition serves every alpha; a sequence of alphas returns one fit per alpha)."""
     single = not isinstance(alphas, Sequence)
     grid = _check_alphas([alphas] if single else alphas)
     x, y = x.double(), y.double()
@@ -192,23 +166,17 @@ def linear_probe(
     num_test: int,
     alphas: Sequence[float] = DEFAULT_ALPHAS,
 ) -> dict[str, Any]:
-    """Fit a ridge probe of ``features (M, D)`` -> each target and score it on held-out episodes.
-
-    ``targets``: name (of :data:`PROBE_TARGETS`) -> ``(M, 3)`` positions or ``(M, 4)`` unit
-    quaternions. Features are standardised with the train episodes' mean and standard deviation;
-    one alpha per target is chosen on the validation episodes (lowest error), then the train fit
-    with it is scored on the test episodes. ``features=None`` scores the train mean instead (the
-    trivial baseline; for a quaternion, the normalised mean of the sign-aligned train quaternions).
+    """Fit a ridge probe of ``features (M, D)`` (standardised on the train episodes) -> each target
+    (name of :data:`PROBE_TARGETS` -> ``(M, 3)`` positions or ``(M, 4)`` unit quaternions), one alpha
+    per target chosen on the validation episodes, and score it on the test episodes;
+    ``features=None`` scores the train mean instead.
 
     Returns ``{"test": {target: error, "overall": rmse of the positions}, "mse": {target: error^2},
     "alpha": {target: a}, "val": {target: error}, "frames": {split: count}, "episodes": {split:
     count}}`` (metres; degrees for an orientation).
     """
     episode = torch.as_tensor(episode)
-    if features is not None:
-        _check_rows(features, targets, episode)
-    else:
-        _check_rows(torch.zeros(episode.shape[0], 0), targets, episode)
+    _check_rows(features if features is not None else torch.zeros(episode.shape[0], 0), targets, episode)
     split = episode_split(episode, num_val, num_test)
     out: dict[str, Any] = {"test": {}, "mse": {}, "alpha": {}, "val": {},
                            "frames": {k: int(v.numel()) for k, v in split.items()},
@@ -278,7 +246,7 @@ class ProbeConfig:
 
     def __post_init__(self) -> None:
         from clar_rl.data.demos import check_tasks
-        from clar_rl.core import check_int
+        from clar_rl.policies import check_readout
 
         self.tasks = check_tasks(self.tasks)
         self.num_val = check_int("num_val", self.num_val, low=1)
@@ -289,9 +257,6 @@ class ProbeConfig:
         self.feature_batch = check_int("feature_batch", self.feature_batch, low=1)
         self.random_seed = check_int("random_seed", self.random_seed, low=0)
         self.alphas = _check_alphas(self.alphas)
-        from clar_rl.core import check_bool
-        from clar_rl.policies import check_readout
-
         check_readout(self.readout)
         self.progress = check_bool("progress", self.progress)
         if not self.checkpoint or not Path(self.checkpoint).exists():
@@ -299,10 +264,8 @@ class ProbeConfig:
 
 
 def probe_task(cfg: ProbeConfig, task: str, encoders: Mapping[str, nn.Module], device: torch.device) -> dict[str, Any]:
-    """The probe of one task: ``{"checkpoint": linear_probe(...), "random": ..., "mean": ...}``.
-
-    Clouds and targets come from the demo set (verified on load); features are cached beside the
-    demos like behaviour cloning's (:func:`clar_rl.stages.bc.cached_features`)."""
+    """The probe of one task: ``{"checkpoint": linear_probe(...), "random": ..., "mean": ...}``, the
+    features cached beside the demos (:func:`clar_rl.stages.bc.cached_features`)."""
     from clar_rl.data.demos import load_demo_task
     from clar_rl.stages.bc import cached_features
 
@@ -387,8 +350,8 @@ def probe_table(results: Mapping[str, Mapping[str, Any]], cfg: ProbeConfig | Non
 
 def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
     """Probe every task of ``cfg`` and write ``probe.md``, ``probe.csv`` (metres) and ``probe.json``
-    (every fit's alpha, validation RMSE and split sizes) to ``cfg.out_dir``.
-    Returns ``{"results", "table", "files"}``."""
+    to ``cfg.out_dir``; returns ``{"results", "table", "files"}``."""
+    from clar_rl.storage.manifest import atomic_file
     from clar_rl.training import resolve_device
 
     device = resolve_device(cfg.device)
@@ -400,8 +363,6 @@ def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     table = probe_table(results, cfg)
     rows = _rows(results)
-    from clar_rl.storage.manifest import atomic_file
-
     with atomic_file(out / "probe.md") as tmp:
         tmp.write_text(table)
     with atomic_file(out / "probe.csv") as tmp, open(tmp, "w", newline="") as f:

@@ -8,16 +8,10 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from datetime import timedelta
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.distributed as dist
-
-__all__ = [
-    "resolve_device", "DistInfo", "init_distributed", "cleanup_distributed", "is_distributed",
-    "get_rank", "get_world_size", "is_main_process", "barrier", "all_reduce_mean",
-    "all_gather_objects", "broadcast_object"
-]
 
 
 def resolve_device(device: str | torch.device | None = "auto", local_rank: int = 0) -> torch.device:
@@ -48,9 +42,8 @@ class DistInfo:
         return self.world_size > 1
 
 
-def init_distributed(
-    backend: str | None = None, device: str | torch.device | None = "auto", timeout_s: float = 1800.0
-) -> DistInfo:
+def init_distributed(backend: str | None = None, device: str | torch.device | None = "auto",
+                     timeout_s: float = 1800.0) -> DistInfo:
     """Join the process group described by torchrun's env vars (``RANK``, ``WORLD_SIZE``,
     ``LOCAL_RANK``, ``MASTER_ADDR``, ``MASTER_PORT``). Without them (or ``WORLD_SIZE=1``) it is a
     no-op returning rank 0 of 1. Backend: nccl when the device is CUDA, else gloo. The CUDA
@@ -66,9 +59,8 @@ def init_distributed(
     if world_size <= 1:
         return DistInfo(0, local_rank, 1, None, dev)
     backend = backend or ("nccl" if dev.type == "cuda" else "gloo")
-    dist.init_process_group(
-        backend=backend, init_method="env://", rank=rank, world_size=world_size, timeout=timedelta(seconds=timeout_s)
-    )
+    dist.init_process_group(backend=backend, init_method="env://", rank=rank, world_size=world_size,
+                            timeout=timedelta(seconds=timeout_s))
     return DistInfo(rank, local_rank, world_size, backend, dev)
 
 
@@ -89,10 +81,6 @@ def get_world_size() -> int:
     return dist.get_world_size() if is_distributed() else 1
 
 
-def is_main_process() -> bool:
-    return get_rank() == 0
-
-
 def barrier() -> None:
     if is_distributed():
         dist.barrier()
@@ -104,22 +92,13 @@ def _collective_device() -> torch.device:
     return torch.device("cpu")
 
 
-def all_reduce_mean(values: Mapping[str, float | torch.Tensor] | torch.Tensor) -> Any:
-    """Mean over ranks of a tensor or of a dict of scalars (returned as floats). Identity when not
-    distributed. One collective for the whole dict."""
-    if isinstance(values, torch.Tensor):
-        if not is_distributed():
-            return values
-        t = values.detach().to(_collective_device(), torch.float32).clone()
-        dist.all_reduce(t)
-        return (t / get_world_size()).to(values.device)
-    keys = list(values)
-    t = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64)
-    if is_distributed():
-        t = t.to(_collective_device())
-        dist.all_reduce(t)
-        t = t / get_world_size()
-    return dict(zip(keys, t.cpu().tolist()))
+def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
+    """Mean over ranks of a tensor (float32); the identity when not distributed."""
+    if not is_distributed():
+        return values
+    t = values.detach().to(_collective_device(), torch.float32).clone()
+    dist.all_reduce(t)
+    return (t / get_world_size()).to(values.device)
 
 
 def all_gather_objects(obj: Any) -> list[Any]:

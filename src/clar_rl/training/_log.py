@@ -5,6 +5,7 @@ PNG of the curves).
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import os
 from pathlib import Path
@@ -12,16 +13,11 @@ from typing import Any, Iterable, Mapping
 
 from clar_rl.storage.manifest import atomic_file
 
-__all__ = ["LossHistory"]
-
 
 class LossHistory:
-    """Per-step scalar log in ``path`` (CSV with a ``step`` column first).
-
-    Rows are appended and flushed at every :meth:`extend`, so a crash loses at most the rows not yet
-    handed over. Columns are fixed by the first rows; a new key later rewrites the file with the
-    extended header (rare: the model's outputs do not change during a run). Floats are written with
-    ``repr`` so values read back are bit-identical to what was logged."""
+    """Per-step scalar log in ``path`` (CSV, ``step`` first), appended and flushed at every :meth:`extend`.
+    A new key rewrites the file with the extended header. Floats are written with ``repr``: values
+    read back are bit-identical to those logged."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
@@ -39,15 +35,9 @@ class LossHistory:
         """All rows as ``{column: float}`` (``step`` as int; empty cells omitted)."""
         if not self.path.exists():
             return []
-        rows = []
         with open(self.path, newline="") as f:
-            for row in csv.DictReader(f):
-                out: dict[str, float] = {}
-                for k, v in row.items():
-                    if v not in (None, ""):
-                        out[k] = int(v) if k == "step" else float(v)
-                rows.append(out)
-        return rows
+            return [{k: int(v) if k == "step" else float(v) for k, v in row.items() if v not in (None, "")}
+                    for row in csv.DictReader(f)]
 
     def _write_all(self, fields: list[str], rows: list[Mapping[str, Any]]) -> None:
         with atomic_file(self.path) as tmp, open(tmp, "w", newline="") as f:
@@ -114,10 +104,7 @@ class LossHistory:
                 ax.set_title(col)
                 continue
             xs, ys = zip(*pts)
-            ema, smooth = ys[0], []
-            for y in ys:
-                ema = smoothing * ema + (1 - smoothing) * y
-                smooth.append(ema)
+            smooth = list(itertools.accumulate(ys, lambda e, y: smoothing * e + (1 - smoothing) * y, initial=ys[0]))[1:]
             ax.plot(xs, ys, lw=0.7, alpha=0.35, color="C0")
             ax.plot(xs, smooth, lw=1.5, color="C0")
             ax.set_title(col)

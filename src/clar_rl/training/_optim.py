@@ -13,32 +13,15 @@ from typing import Sequence
 import torch
 from torch import nn
 
-__all__ = [
-    "NO_DECAY_PATTERNS", "split_weight_decay_params", "build_optimizer", "cosine_warmup_factor",
-    "cosine_with_warmup"
-]
-
 
 #: A parameter whose dotted name has a component containing one of these is not weight-decayed.
 #: Positional embeddings include the weights of Point-MAE's pos-embedding MLP (a module called
 #: ``pos_embed``): decaying them pulls the centre encoding towards zero, which only hurts.
-NO_DECAY_PATTERNS: tuple[str, ...] = (
-    "pos_embed",
-    "pos_emb",
-    "positional_embedding",
-    "cls_pos",
-    "cls_token",
-    "mask_token",
-    "logit_scale",
-)
+NO_DECAY_PATTERNS: tuple[str, ...] = ("pos_embed", "pos_emb", "positional_embedding", "cls_pos", "cls_token",
+                                      "mask_token", "logit_scale")
 
-_NORM_TYPES: tuple[type, ...] = (
-    nn.modules.batchnorm._NormBase,
-    nn.LayerNorm,
-    nn.GroupNorm,
-    nn.LocalResponseNorm,
-    nn.RMSNorm,
-)
+_NORM_TYPES: tuple[type, ...] = (nn.modules.batchnorm._NormBase, nn.LayerNorm, nn.GroupNorm, nn.LocalResponseNorm,
+                                 nn.RMSNorm)
 
 
 def split_weight_decay_params(
@@ -49,35 +32,22 @@ def split_weight_decay_params(
     No decay: parameters of normalisation modules, biases, anything with fewer than 2 dimensions
     (norm gains, scalars such as ``logit_scale``), and names matching ``no_decay_patterns``.
     Frozen parameters (``requires_grad=False``, e.g. a frozen teacher) are left out entirely."""
-    norm_params = {
-        id(p) for m in model.modules() if isinstance(m, _NORM_TYPES) for p in m.parameters(recurse=False)
-    }
+    norm_params = {id(p) for m in model.modules() if isinstance(m, _NORM_TYPES) for p in m.parameters(recurse=False)}
     decay: list[tuple[str, nn.Parameter]] = []
     no_decay: list[tuple[str, nn.Parameter]] = []
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
         parts = name.split(".")
-        skip = (
-            id(p) in norm_params
-            or parts[-1] == "bias"
-            or p.ndim < 2
-            or any(pat in part for part in parts for pat in no_decay_patterns)
-        )
+        skip = (id(p) in norm_params or parts[-1] == "bias" or p.ndim < 2
+                or any(pat in part for part in parts for pat in no_decay_patterns))
         (no_decay if skip else decay).append((name, p))
     return decay, no_decay
 
 
-def build_optimizer(
-    model: nn.Module,
-    lr: float,
-    weight_decay: float,
-    betas: Sequence[float] = (0.9, 0.999),
-    *,
-    eps: float = 1e-8,
-    no_decay_patterns: Sequence[str] = NO_DECAY_PATTERNS,
-    fused: bool | None = None,
-) -> torch.optim.AdamW:
+def build_optimizer(model: nn.Module, lr: float, weight_decay: float, betas: Sequence[float] = (0.9, 0.999), *,
+                    eps: float = 1e-8, no_decay_patterns: Sequence[str] = NO_DECAY_PATTERNS,
+                    fused: bool | None = None) -> torch.optim.AdamW:
     """AdamW with two param groups, ``"decay"`` (``weight_decay``) and ``"no_decay"`` (0), see
     :func:`split_weight_decay_params`. Groups carry ``group_name`` and ``param_names`` so a
     checkpoint says which tensor each optimizer slot belongs to.
@@ -89,14 +59,8 @@ def build_optimizer(
     groups = []
     for group_name, items, wd in (("decay", decay, weight_decay), ("no_decay", no_decay, 0.0)):
         if items:
-            groups.append(
-                {
-                    "params": [p for _, p in items],
-                    "param_names": [n for n, _ in items],
-                    "weight_decay": wd,
-                    "group_name": group_name,
-                }
-            )
+            groups.append({"params": [p for _, p in items], "param_names": [n for n, _ in items], "weight_decay": wd,
+                           "group_name": group_name})
     if not groups:
         raise ValueError("model has no trainable parameters")
     if fused is None and all(p.is_cuda for _, p in decay + no_decay):
@@ -121,12 +85,8 @@ def cosine_warmup_factor(step: int, warmup_steps: int, total_steps: int, min_lr_
 def cosine_with_warmup(
     optimizer: torch.optim.Optimizer, warmup_steps: int, total_steps: int, min_lr_ratio: float = 0.0
 ) -> torch.optim.lr_scheduler.LambdaLR:
-    """``LambdaLR`` over :func:`cosine_warmup_factor`. The lambda is a plain closure on purpose:
-    ``LambdaLR.state_dict`` does not store plain functions, so a resumed run keeps the schedule
-    of its own config (only ``last_epoch`` comes from the checkpoint)."""
-    if warmup_steps < 0 or total_steps < 1:
-        raise ValueError(f"need warmup_steps >= 0 and total_steps >= 1, got {warmup_steps}, {total_steps}")
-
+    """``LambdaLR`` over :func:`cosine_warmup_factor`. A plain closure on purpose: ``LambdaLR.state_dict``
+    does not store it, so a resumed run keeps its own config's schedule (only ``last_epoch`` is restored)."""
     def factor(step: int) -> float:
         return cosine_warmup_factor(step, warmup_steps, total_steps, min_lr_ratio)
 

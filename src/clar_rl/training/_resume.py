@@ -1,7 +1,6 @@
-"""Resuming a training run (pre-training's :class:`~clar_rl.training.Trainer` and behaviour cloning
-alike): whether it starts afresh or continues (:func:`resume_point`), its config against the one its
-checkpoint was trained with (:func:`check_resume_config`, on the one identity check
-:func:`clar_rl.storage.store.check_identity`), and its wall clock over all its parts (:class:`RunClock`).
+"""Resuming a training run (the :class:`~clar_rl.training.Trainer` and behaviour cloning alike): fresh
+start or continue (:func:`resume_point`), the config against its checkpoint's
+(:func:`check_resume_config`), the wall clock over all its parts (:class:`RunClock`).
 """
 
 from __future__ import annotations
@@ -13,8 +12,6 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
 from clar_rl.storage.store import ArtifactMismatch, OlderArtifact, absent_fields, check_identity, differences
-
-__all__ = ["ConfigMismatchError", "config_differences", "check_resume_config", "resume_point", "RunClock"]
 
 
 def resume_point(run_dir: str | os.PathLike, checkpoint: Path | None, resume: bool) -> Path | None:
@@ -53,33 +50,15 @@ class ConfigMismatchError(ArtifactMismatch):
     """A resumed run's config differs from the config its checkpoint was trained with."""
 
 
-def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any], *, ignore: Iterable[str] = ()) -> list[tuple[str, Any, Any]]:
-    """``[(dotted field, saved value, current value)]`` for every leaf that differs (a field only
-    one side has shows ``"<absent>"`` on the other), skipping fields equal to or under ``ignore``
-    (:func:`clar_rl.storage.store.differences`)."""
-    return [(d.field, d.stored, d.requested) for d in differences(saved, current, ignore=ignore)]
-
-
-def check_resume_config(
-    saved: Mapping[str, Any] | None,
-    current: Mapping[str, Any],
-    *,
-    allow: Iterable[str] = (),
-    ignore: Iterable[str] = (),
-    never_allow: Iterable[str] = (),
-    checkpoint: str | os.PathLike | None = None,
-    allow_option: str = "resume_allow_changes",
-    redo: str = "a fresh run in a new run_dir",
-) -> list[tuple[str, Any, Any]]:
-    """Refuse to resume when ``current`` differs from ``saved`` (the checkpoint's config).
-
-    Raises :class:`ConfigMismatchError` naming every differing field with both values, unless the
-    field is equal to or under an entry of ``allow`` (an explicit, recorded choice: e.g. a longer
-    ``optim.total_steps``). Fields under ``never_allow`` (e.g. ``model``: the weights would not
-    fit) are refused even when allowed. A saved config that lacks a field of ``current`` (not
-    ignored) was written by an older clar_rl: :class:`~clar_rl.storage.store.OlderArtifact` (``redo``:
-    how to re-create it). Returns the allowed differences. The one identity check:
-    :func:`clar_rl.storage.store.check_identity`."""
+def check_resume_config(saved: Mapping[str, Any] | None, current: Mapping[str, Any], *, allow: Iterable[str] = (),
+                        ignore: Iterable[str] = (), never_allow: Iterable[str] = (),
+                        checkpoint: str | os.PathLike | None = None, allow_option: str = "resume_allow_changes",
+                        redo: str = "a fresh run in a new run_dir") -> list[tuple[str, Any, Any]]:
+    """Refuse to resume when ``current`` differs from ``saved`` (the checkpoint's config):
+    :class:`ConfigMismatchError` naming every differing field with both values, unless it is equal
+    to or under an entry of ``allow`` and of none of ``never_allow``. A saved config lacking a field
+    of ``current`` is :class:`~clar_rl.storage.store.OlderArtifact` (``redo``: how to re-create it).
+    Returns the allowed differences (:func:`clar_rl.storage.store.check_identity`)."""
     where = f" {checkpoint}" if checkpoint else ""
     if saved is None:
         raise ConfigMismatchError(f"cannot resume from checkpoint{where}: it records no run config to compare with")

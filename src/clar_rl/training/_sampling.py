@@ -13,8 +13,6 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-__all__ = ["ResumableSampler", "fetch_batch", "to_device"]
-
 
 class ResumableSampler:
     """Infinite stream of index batches: one seeded permutation per epoch, sharded by rank.
@@ -29,18 +27,8 @@ class ResumableSampler:
     State: ``(epoch, position)`` with position = samples of the shard already consumed.
     """
 
-    def __init__(
-        self,
-        num_samples: int,
-        batch_size: int,
-        *,
-        seed: int = 0,
-        rank: int = 0,
-        world_size: int = 1,
-        shuffle: bool = True,
-    ):
-        if not 0 <= rank < world_size:
-            raise ValueError(f"rank {rank} outside world_size {world_size}")
+    def __init__(self, num_samples: int, batch_size: int, *, seed: int = 0, rank: int = 0, world_size: int = 1,
+                 shuffle: bool = True):
         self.num_samples = int(num_samples)
         self.batch_size = int(batch_size)
         self.seed = int(seed)
@@ -56,10 +44,6 @@ class ResumableSampler:
         self.position = 0
         self._shard: torch.Tensor | None = None
         self._shard_epoch = -1
-
-    @property
-    def batches_per_epoch(self) -> int:
-        return self.per_rank // self.batch_size
 
     def _epoch_shard(self, epoch: int) -> torch.Tensor:
         if self._shard_epoch != epoch:
@@ -88,14 +72,8 @@ class ResumableSampler:
             yield self.next_batch()
 
     def state_dict(self) -> dict[str, int]:
-        return {
-            "epoch": self.epoch,
-            "position": self.position,
-            "seed": self.seed,
-            "num_samples": self.num_samples,
-            "batch_size": self.batch_size,
-            "world_size": self.world_size,
-        }
+        return {"epoch": self.epoch, "position": self.position, "seed": self.seed, "num_samples": self.num_samples,
+                "batch_size": self.batch_size, "world_size": self.world_size}
 
     def load_state_dict(self, state: Mapping[str, int]) -> None:
         if int(state["num_samples"]) != self.num_samples:

@@ -1,20 +1,14 @@
-"""Generic, model-agnostic training loop used by the CLAR recipes: :class:`Trainer`.
-
-Its pieces live one idea per private module of :mod:`clar_rl.training` (listed in its
-``__init__``): the optimizer and schedule, the resumable rank-sharded sampler, the loss CSV, the
-torchrun helpers and the resume rules (:func:`resume_point`, :class:`RunClock`; behaviour cloning's
-loop uses them too). Here: :func:`autocast_context`, :class:`Trainer` (progress on rank 0, periodic
-and final checkpoints, exact resume, graceful SIGINT/SIGTERM, optional ``torch.compile``) with its
-settings :class:`TrainSteps`, :class:`Checkpointing`, :class:`Runtime`, :class:`Callbacks`, and
+"""The model-agnostic training loop of the CLAR recipes: :class:`Trainer` (progress on rank 0,
+periodic and final checkpoints, exact resume, graceful SIGINT/SIGTERM, optional ``torch.compile``),
+its settings :class:`TrainSteps`, :class:`Checkpointing`, :class:`Runtime`, :class:`Callbacks`, and
 :func:`write_summary`.
 
-The model contract is the one of ``clar_rl.models.CLARPretrainer``: ``model(batch)`` returns a
-TensorDict (or dict) with a scalar ``loss`` and any other scalar entries worth logging.
-Determinism: on CPU, a run resumed from a checkpoint reproduces the uninterrupted run's losses
-bit for bit (same seed, same thread count), because the model, optimizer, scheduler, sampler and
-every global RNG are restored exactly. A resume from a travel checkpoint
-(:mod:`clar_rl.storage.checkpoint_travel`: bf16 weights, no optimizer state) continues the step, schedule,
-sampler and RNG but not the optimizer's moments, so it is not bit-identical by design.
+``model(batch)`` returns a TensorDict (or dict) with a scalar ``loss`` and any other scalar entries
+worth logging (``clar_rl.models.CLARPretrainer``). On CPU a resumed run reproduces the
+uninterrupted run's losses bit for bit (same seed and thread count): model, optimizer, scheduler,
+sampler and every global RNG are restored. A resume from a travel checkpoint
+(:mod:`clar_rl.storage.checkpoint_travel`: bf16 weights, no optimizer state) restarts the optimizer's
+moments, so it is not bit-identical by design.
 """
 
 from __future__ import annotations
@@ -38,23 +32,12 @@ from torch import nn
 
 from clar_rl.core.rng import capture_rng_state, seed_everything
 from clar_rl.storage.checkpoint import (
-    CHECKPOINTS_SUBDIR,
-    latest_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
-    unwrap_model,
+    CHECKPOINTS_SUBDIR, latest_checkpoint, load_checkpoint, save_checkpoint, unwrap_model,
 )
 from clar_rl.storage.manifest import atomic_file, to_json
 from clar_rl.training._distributed import (
-    DistInfo,
-    _collective_device,
-    all_gather_objects,
-    all_reduce_mean,
-    barrier,
-    get_rank,
-    get_world_size,
-    is_distributed,
-    resolve_device,
+    DistInfo, _collective_device, all_gather_objects, all_reduce_mean, barrier, get_rank, get_world_size,
+    is_distributed, resolve_device,
 )
 from clar_rl.training._log import LossHistory
 from clar_rl.training._resume import RunClock, resume_point
@@ -65,13 +48,6 @@ COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-
 
 log = logging.getLogger(__name__)
 
-__all__ = ["autocast_context", "NonFiniteLoss", "TrainSteps", "Checkpointing", "Runtime", "Callbacks", "TrainResult",
-           "Trainer", "write_summary"]
-
-
-
-# -- Precision
-
 
 def autocast_context(device: str | torch.device, enabled: bool | None = None, dtype: torch.dtype = torch.bfloat16):
     """bf16 autocast on CUDA (default on; ``enabled=False`` turns it off); on CPU a no-op unless
@@ -81,10 +57,6 @@ def autocast_context(device: str | torch.device, enabled: bool | None = None, dt
     if not on:
         return contextlib.nullcontext()
     return torch.autocast(device_type=dev.type, dtype=dtype)
-
-
-
-# -- Trainer
 
 
 @dataclass
@@ -109,14 +81,12 @@ class NonFiniteLoss(FloatingPointError):
 
 @dataclass(frozen=True)
 class TrainSteps:
-    """``total_steps`` optimizer steps (the schedule's length; a resume counts from the checkpoint's
-    step) of ``batch_size`` samples per rank. ``stop_at_step``: end this run there (checkpointed; a
-    resume continues it) while the schedule still spans ``total_steps`` (None: ``total_steps``).
-    ``seed``: the sampler's; a fresh run seeds rank r's global RNG with ``seed + r``. ``grad_clip``:
-    max global grad norm (None/0: none, no ``grad_norm`` column). ``rewarmup_steps``: after a resume
-    from a travel checkpoint (:mod:`clar_rl.storage.checkpoint_travel`: no optimizer state, AdamW
-    restarts from zero moments) the LR is scaled by ``(k + 1) / rewarmup_steps`` on the k-th step
-    (0: no ramp); the ramp is saved in every checkpoint's ``extra``, so a resume inside it continues it."""
+    """``total_steps`` optimizer steps (the schedule's length) of ``batch_size`` samples per rank.
+    ``stop_at_step``: end this run there (checkpointed; None: ``total_steps``). ``seed``: the
+    sampler's; a fresh run seeds rank r's global RNG with ``seed + r``. ``grad_clip``: max global grad
+    norm (None/0: none, no ``grad_norm`` column). ``rewarmup_steps``: after a resume from a travel
+    checkpoint the LR is scaled by ``(k + 1) / rewarmup_steps`` on the k-th step (0: no ramp; saved
+    in every checkpoint, so a resume inside it continues it)."""
 
     total_steps: int
     batch_size: int
@@ -152,12 +122,10 @@ class Checkpointing:
 @dataclass(frozen=True)
 class Runtime:
     """``device`` (``"auto"``: cuda if available); ``bf16`` autocast (None: on for CUDA, off on CPU);
-    ``compile``: ``torch.compile`` the forward (True: its default mode, or one of :data:`COMPILE_MODES`;
-    ``"reduce-overhead"`` replays the step as CUDA graphs, the fastest on an H100; static shapes);
+    ``compile``: ``torch.compile`` the forward (True, or one of :data:`COMPILE_MODES`; static shapes);
     ``dist``: from :func:`init_distributed` (None: the current process group, if any);
-    ``find_unused_parameters``: DDP's (an ablation may leave modules unused); ``log_every``: steps
-    between flushes of the losses to the CSV and log, where ranks also agree on a pending stop signal
-    (it bounds how many steps a SIGTERM takes); ``progress``: a progress bar on rank 0."""
+    ``find_unused_parameters``: DDP's; ``log_every``: steps between flushes of the losses, where ranks
+    also agree on a pending stop signal; ``progress``: a progress bar on rank 0."""
 
     device: str | torch.device | None = "auto"
     bf16: bool | None = None
@@ -185,14 +153,9 @@ class Callbacks:
 
 
 class _PlainOutput(nn.Module):
-    """Returns the wrapped model's TensorDict output as a plain ``dict`` of its entries.
-
-    DDP with ``find_unused_parameters=True`` walks the forward's output for tensors to trace the
-    graph from (``torch.nn.parallel.distributed._find_tensors``: tensors, lists, tuples, dicts,
-    dataclasses). A ``TensorDict`` is none of those, so DDP found no output tensor, marked every
-    parameter unused (ready) before the backward, and the backward's gradient hooks then marked
-    them ready a second time: "Expected to mark a variable ready only once" at step 1. Holding
-    the model as a child keeps the parameter order, so DDP's buckets and broadcasts are unchanged."""
+    """Returns the wrapped model's TensorDict output as a plain ``dict``: DDP with
+    ``find_unused_parameters=True`` finds no tensor in a TensorDict output and fails at step 1
+    ("Expected to mark a variable ready only once")."""
 
     def __init__(self, model: nn.Module):
         super().__init__()
@@ -206,16 +169,11 @@ class _PlainOutput(nn.Module):
 
 
 class Trainer:
-    """Step-based training loop over an indexable data set.
-
-    ``model(batch)`` returns a TensorDict/dict with a scalar ``loss`` entry; every other 0-dim
-    entry is logged as well. The scheduler (or None) is stepped once per optimizer step. ``data``:
-    a TensorDict (memory-mapped is fine), tensor, dict of tensors or map-style dataset; batches are
-    ``fetch_batch(data, sampler.next_batch())``. ``run_dir`` gets ``losses.csv``,
-    ``loss_curves.png`` and ``checkpoints/``. The settings: :class:`TrainSteps`,
-    :class:`Checkpointing`, :class:`Runtime`, :class:`Callbacks`. On SIGINT/SIGTERM the step is
-    finished, checkpointed and :meth:`fit` returns ``interrupted`` (a second signal stops at once).
-    """
+    """Step-based training loop over an indexable data set (a TensorDict, tensor, dict of tensors or
+    map-style dataset: :func:`fetch_batch`); every 0-dim entry of the model's output is logged, the
+    scheduler (or None) stepped once per optimizer step. ``run_dir`` gets ``losses.csv``,
+    ``loss_curves.png`` and ``checkpoints/``. On SIGINT/SIGTERM the step is finished, checkpointed and
+    :meth:`fit` returns ``interrupted`` (a second signal stops at once)."""
 
     loss_key = "loss"
 
@@ -271,8 +229,7 @@ class Trainer:
     # -- checkpoints -------------------------------------------------------------------------
 
     def save(self) -> Path | None:
-        """Checkpoint the current step (collective in a multi-process run: every rank's RNG state
-        is gathered; rank 0 writes)."""
+        """Checkpoint the current step (collective: every rank's RNG state is gathered; rank 0 writes)."""
         self._flush()
         rng = {"per_rank": all_gather_objects(capture_rng_state()), "sampler": self.sampler.state_dict(),
                "world_size": self.dist.world_size}
@@ -296,12 +253,9 @@ class Trainer:
         return extra
 
     def restore(self, path: str | os.PathLike | None = None) -> int:
-        """Load ``path`` (default: the latest checkpoint of the run dir) into model, optimizer,
-        scheduler, sampler and this rank's RNG; truncate the loss CSV to the restored step.
-
-        A travel checkpoint (:mod:`clar_rl.storage.checkpoint_travel`: no optimizer state) is accepted:
-        its weights are cast to the parameters' dtype, the optimizer starts from empty state at the
-        schedule's LR, step / scheduler / sampler / RNG continue, and the LR is ramped back over
+        """Load ``path`` (default: the run dir's latest checkpoint) into model, optimizer, scheduler,
+        sampler and this rank's RNG; truncate the loss CSV to the restored step. From a travel
+        checkpoint the optimizer starts empty at the schedule's LR, which is ramped back over
         ``rewarmup_steps`` steps (logged as a warning)."""
         from clar_rl.storage.checkpoint_travel import travel_record
 
@@ -326,8 +280,7 @@ class Trainer:
         return self.step
 
     def _start_fresh_optimizer(self, path: Path, travel: Mapping[str, Any]) -> None:
-        """After a travel checkpoint: empty optimizer state, the groups' LR where the restored
-        schedule is (a full checkpoint's param groups would carry it), and a new LR ramp."""
+        """After a travel checkpoint: empty optimizer state, the restored schedule's LR, a new LR ramp."""
         self.optimizer.state.clear()
         last_lr = getattr(self.scheduler, "get_last_lr", None)
         if last_lr is not None:
@@ -364,8 +317,8 @@ class Trainer:
         return torch.stack(vals), self._log_keys
 
     def _flush(self) -> None:
-        """Hand the buffered per-step scalars to the CSV (rank 0), averaged over ranks with a
-        single collective. Buffering keeps ``.item()`` syncs off the hot path on GPU."""
+        """The buffered per-step scalars to the CSV (rank 0), averaged over ranks in one collective
+        (buffered: no ``.item()`` sync per step on GPU)."""
         if not self._pending or self._log_keys is None:
             return
         steps = [s for s, _, _ in self._pending]
@@ -384,8 +337,7 @@ class Trainer:
             raise NonFiniteLoss(f"non-finite {self.loss_key} at step(s) {bad[:5]}; last good checkpoint is kept")
 
     def _log_progress(self, row: Mapping[str, Any]) -> None:
-        """One line per flush (every ``log_every`` steps) to the ``clar_rl.training`` logger: the
-        recipe's Hydra job logging puts it on the console and into ``<run_dir>/pretrain.log``."""
+        """One log line per flush (the recipe puts it on the console and into ``pretrain.log``)."""
         step = int(row["step"])
         done = step - self._start_step
         spent = time.perf_counter() - self.clock.start
@@ -427,8 +379,7 @@ class Trainer:
     # -- loop --------------------------------------------------------------------------------
 
     def train_step(self, batch: Any) -> Any:
-        """One optimizer step; returns the model output. Split out so subclasses can change it
-        (gradient accumulation, extra losses) without rewriting the loop."""
+        """One optimizer step; returns the model output."""
         with autocast_context(self.device, self.runtime.bf16):
             out = self.forward_model(batch)
         loss = out[self.loss_key]
@@ -462,9 +413,8 @@ class Trainer:
         return out
 
     def fit(self, resume: bool = False) -> TrainResult:
-        """Train until ``stop_at_step`` (default ``total_steps``) or a signal. ``resume``: continue from the latest
-        checkpoint of the run dir (a fresh start if there is none). Without ``resume`` a run dir
-        that already holds checkpoints is refused rather than silently overwritten."""
+        """Train until ``stop_at_step`` (default ``total_steps``) or a signal. ``resume``: continue from the
+        run dir's latest checkpoint, if any; without it a run dir holding checkpoints is refused."""
         self.clock = RunClock()
         checkpoint = resume_point(self.run_dir, latest_checkpoint(self.run_dir), resume)
         resumed_from = self.restore(checkpoint) if checkpoint is not None else None
@@ -534,12 +484,9 @@ class Trainer:
                            run_dir=self.run_dir, wall_time_s=self.clock.total(), resumed_from=resumed_from)
 
 
-
 def write_summary(run_dir: str | os.PathLike, result: TrainResult, *, tail: int = 50, extra: Mapping[str, Any] | None = None) -> Path:
-    """``summary.json``: final logged values, their mean over the last ``tail`` logged steps (less
-    noisy for comparing ablations), step counts, interruption, checkpoint and wall time.
-    Non-finite values (e.g. ``local_valid_fraction`` with L_local off) are written as null, so the
-    file stays strict JSON."""
+    """``summary.json``: final logged values, their mean over the last ``tail`` logged steps, step counts,
+    interruption, checkpoint and wall time (non-finite values as null: strict JSON)."""
     run_dir = Path(run_dir)
     rows = LossHistory(run_dir / "losses.csv").read()
     last_rows = rows[-tail:]

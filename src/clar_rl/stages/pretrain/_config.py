@@ -1,13 +1,8 @@
-"""The configuration of a CLAR pre-training run: :class:`PretrainRunConfig`.
-
-The same tree as ``recipes/config/pretrain.yaml`` (one dataclass per group), checked once when it
-is made, before anything is written: an unknown field, a wrong type or a value out of range is a
-``ValueError`` naming the dotted field and the valid choices. :meth:`PretrainRunConfig.to_dict`
-is exactly the mapping the recipe stores in every checkpoint manifest (and a resume compares: every
-field but those marked ``identity=False``; ``model`` is marked ``never``).
-The run itself: :func:`clar_rl.stages.pretrain.run`.
-
-The data set's own config (cameras, tasks, shards) is :class:`clar_rl.data.PretrainDataConfig`.
+"""The configuration of a CLAR pre-training run: :class:`PretrainRunConfig`, the tree of
+``recipes/config/pretrain.yaml`` (one dataclass per group), checked once when it is made (errors
+name the dotted field and the valid choices). :meth:`PretrainRunConfig.to_dict` is what every
+checkpoint manifest stores and a resume compares (every field but those marked ``identity=False``;
+``model`` is marked ``never``).
 """
 
 from __future__ import annotations
@@ -22,13 +17,6 @@ import torch
 from clar_rl.core import Config, check_bool, check_int, check_number, setting
 from clar_rl.training import COMPILE_MODES
 from clar_rl.transforms import check_device
-
-__all__ = [
-    "LossWeights", "TeacherSettings", "DataSettings", "OptimSettings", "CheckpointSettings", "DDPSettings",
-    "DeviceSizes", "DeviceDefaults", "RerunSettings", "AblationSettings", "PretrainRunConfig", "DEVICE_SIZED",
-    "MODEL_SIZE_FIELDS",
-]
-
 
 class _Settings(Config):
     """A group of the pre-training config: every field is part of the identity unless marked."""
@@ -112,8 +100,7 @@ class OptimSettings(_Settings):
     min_lr_ratio: float = 0.01
     batch_size: int | None = None           # per process (DDP: global batch = batch_size * world size)
     grad_clip: float | None = 10.0
-    # after a resume from a travel checkpoint (no AdamW moments): LR ramped back linearly over this
-    # many steps (0: none). Fresh moments make the first updates ~lr per element whatever the gradient.
+    # after a resume from a travel checkpoint (no AdamW moments): LR ramped back linearly over this many steps
     rewarmup_steps: int = setting(100, identity=False)
 
     def __post_init__(self) -> None:
@@ -206,12 +193,10 @@ class AblationSettings(_Settings):
 
 @dataclass
 class PretrainRunConfig(_Settings):
-    """One pre-training run (``recipes/config/pretrain.yaml`` holds the same defaults).
-
-    ``model``: ``{preset: tiny|small|base, <CLAREncoderConfig field>: value or null}`` (a non-null
-    field overrides the preset). ``pretrain_options``: extra ``CLARPretrainConfig`` fields.
-    ``resume``: continue the latest checkpoint in ``run_dir``, refusing a config that differs from
-    the checkpoint's except fields in ``resume_allow_changes`` (never ``model.*``)."""
+    """One pre-training run. ``model``: ``{preset: tiny|small|base, <CLAREncoderConfig field>: value or
+    null}`` (a non-null field overrides the preset). ``pretrain_options``: extra ``CLARPretrainConfig``
+    fields. ``resume``: continue the latest checkpoint in ``run_dir`` (its config, but for
+    ``resume_allow_changes``, never ``model.*``, must be this one)."""
 
     model: dict[str, Any] = setting(factory=lambda: {"preset": "small"}, never=True)
     ablation: AblationSettings = field(default_factory=AblationSettings)
@@ -236,7 +221,6 @@ class PretrainRunConfig(_Settings):
     rerun: RerunSettings = setting(factory=RerunSettings, identity=False)
 
     def __post_init__(self) -> None:
-        """Every field is checked here, before anything is written (errors name the field)."""
         self.groups_from_mappings()
         self.model = _check_model(self.model)
         check_int("seed", self.seed, low=0)

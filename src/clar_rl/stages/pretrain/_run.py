@@ -1,33 +1,16 @@
-"""A CLAR pre-training run: :func:`run` (``recipes/pretrain.py`` is its Hydra wrapper).
+"""A CLAR pre-training run: :func:`run` (``recipes/pretrain.py`` is its Hydra wrapper), wiring the data
+set (:class:`clar_rl.data.PretrainDataset`, or a stream), ``clar_rl.models.build_pretrainer`` and
+:class:`clar_rl.training.Trainer`, under torchrun or in one process.
 
-``run(cfg)`` wires the data set (:class:`clar_rl.data.PretrainDataset`),
-``clar_rl.models.build_pretrainer`` and :class:`clar_rl.training.Trainer` from a
-:class:`~clar_rl.stages.pretrain.PretrainRunConfig`, under torchrun or in one process.
-
-Writes into ``run_dir``: ``losses.csv`` (one row per step), ``loss_curves.png``, ``summary.json``
-(final and tail-mean losses), ``checkpoints/step_XXXXXX/`` (sharded safetensors + manifest, which
-also records the encoder's own config), ``pretrain.log`` (the run's log) and ``.hydra/config.yaml``
-(the run's config, sizes filled) and ``run.json`` (the run's marker). Nothing is written before the run
-is accepted: a missing data set, a run dir that holds anything but a pre-training run's files (a
-data set, a user's folder; at any depth), a run dir that already holds checkpoints (without
-``resume=True``) or a resume whose config differs from the checkpoint's is refused first, leaving the
-run dir (and its record) as it was. One process (rank 0 under torchrun) holds the run dir's lock
-for the whole run: a second run on it is refused (``FolderLocked``).
-SIGINT / SIGTERM: the current step finishes, a checkpoint is written and the result says
-``interrupted`` with the signal (the recipe exits with 128 + signal); ``resume=True`` continues.
-
-Resume compares this run's config with the checkpoint's and names every field that differs; a
-change made on purpose is accepted with ``resume_allow_changes=[optim.total_steps, ...]`` (never
-``model.*``), and the previous record is then kept as ``.hydra/config.before_step_XXXXXX.yaml``.
-A run dir whose ``checkpoints/`` holds a travel checkpoint (``python -m clar_rl.storage.checkpoint_travel
-RUN DST``: bf16 weights, no optimizer state, small enough for a GPU session's file channel) resumes
-from it the same way: AdamW restarts from zero moments and the LR is re-warmed over
-``optim.rewarmup_steps`` steps (:meth:`clar_rl.training.Trainer.restore`).
-Sizes left null (``optim.total_steps``, ``optim.warmup_steps``, ``optim.batch_size``,
-``checkpoint.every_n_steps``) come from ``device_defaults`` for the device the run uses.
-
-Model and data set modules are imported inside the functions that use them, so this module loads
-without building either (tests pass stand-in builders to :func:`run`).
+Writes into ``run_dir``: ``losses.csv``, ``loss_curves.png``, ``summary.json``, ``checkpoints/step_*/``
+(with the encoder's own config), ``pretrain.log``, ``.hydra/config.yaml`` (sizes filled) and
+``run.json`` (the run's marker). Nothing is written before the run is accepted: a missing data set,
+a run dir holding anything but a pre-training run's files, checkpoints without ``resume=True``, or a
+resume whose config differs from the checkpoint's (``resume_allow_changes`` aside, never
+``model.*``) is refused first. Rank 0 holds the run dir's lock for the whole run. SIGINT / SIGTERM:
+the step finishes, a checkpoint is written and the result says ``interrupted``. A travel checkpoint
+under ``checkpoints/`` resumes too (:meth:`clar_rl.training.Trainer.restore`). Sizes left null
+come from ``device_defaults`` for the run's device. Model and data modules are imported where used.
 """
 
 from __future__ import annotations
@@ -43,8 +26,8 @@ import torch
 from clar_rl.core import keys
 from clar_rl.core.rng import seed_everything
 from clar_rl.stages.pretrain._config import PretrainRunConfig
-from clar_rl.storage.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND
-from clar_rl.storage.manifest import atomic_file
+from clar_rl.storage.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND, latest_checkpoint, unwrap_model
+from clar_rl.storage.manifest import atomic_file, read_manifest, write_manifest
 from clar_rl.storage.store import FolderLock, FolderLocked, check_owned_dir
 from clar_rl.training import (
     Callbacks,
@@ -56,29 +39,22 @@ from clar_rl.training import (
     barrier,
     broadcast_object,
     build_optimizer,
+    check_resume_config,
     cleanup_distributed,
     cosine_with_warmup,
     init_distributed,
+    resume_point,
     to_device,
     write_summary,
 )
-
-__all__ = [
-    "run", "model_config", "build_model", "build_data", "data_path", "JoinedData", "check_fresh_or_resumable",
-    "RESUME_IGNORED", "RESUME_NEVER_ALLOWED", "BUILD_COMMAND", "LOG_FORMAT", "PRETRAIN_RUN_KIND", "PRETRAIN_RUN_FILES",
-    "check_run_dir",
-]
 
 log = logging.getLogger("clar_rl.pretrain")
 #: The format of Hydra's console handler (``recipes/config/hydra/job_logging/clar.yaml``).
 LOG_FORMAT = "[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"
 BUILD_COMMAND = "python recipes/build_pretrain_data.py out_dir=<dir>"
 
-#: Fields that do not change what is trained: they may differ on resume without a word.
-#: (``device_defaults`` only matters through the sizes it fills, which are compared as filled.)
-#: (``optim.rewarmup_steps`` acts only when a travel checkpoint is resumed; a ramp under way is
-#: stored in the checkpoint and continues as it started.)
-#: (The fields marked ``identity=False`` on :class:`PretrainRunConfig`.)
+#: Fields that may differ on resume without a word (marked ``identity=False``): they do not change what
+#: is trained (``device_defaults`` matters through the sizes it fills, compared as filled).
 RESUME_IGNORED = PretrainRunConfig.not_identity()
 #: Fields that can never change on resume (the checkpoint's weights would not fit): those marked ``never``.
 RESUME_NEVER_ALLOWED = PretrainRunConfig.never_changed()
@@ -181,11 +157,9 @@ def maybe_cache_teacher(cfg: PretrainRunConfig, model: torch.nn.Module, data: An
 
 
 def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device, model: Any = None) -> Callable[[Any], Any]:
-    """``batch -> batch`` on ``device``: moved, subsampled to ``data.num_points``, and (a model with
-    ``add_group_indices``, e.g. ``CLARPretrainer``) grouped: the FPS + KNN indices are computed here,
-    eagerly and outside the (maybe compiled) forward, whose graph then has no host-syncing grouping
-    in it; the losses are the same, bit for bit. A batch that arrives grouped (a stream groups in
-    its producer thread) keeps its indices unless the subsampling changed its cloud."""
+    """``batch -> batch`` on ``device``: moved, subsampled to ``data.num_points``, and grouped by a model
+    with ``add_group_indices`` (FPS + KNN outside the maybe compiled forward: no host sync in its
+    graph). A batch that arrives grouped keeps its indices unless the subsampling changed its cloud."""
     num_points = cfg.data.num_points
     add_group_indices = getattr(model, "add_group_indices", None)
 
@@ -196,9 +170,7 @@ def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device, model: Any 
         grouped = all(k in batch.keys() for k in (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX))
         if points.shape[-2] > num_points:
             grouped = False  # the indices were into the full cloud
-            # Random subset per sample, from the global RNG (restored on resume). The MetaWorld
-            # builder already stores its own num_points (FPS), so this only acts when data.num_points
-            # asks for fewer.
+            # a random subset per sample, from the global RNG (restored on resume)
             idx = torch.rand(points.shape[:-1], device=points.device).argsort(-1)[..., :num_points]
             batch.set(keys.POINT_CLOUD, points.gather(-2, idx[..., None].expand(*idx.shape, points.shape[-1])))
             ckey = keys.POINT_CLOUD_COLORS
@@ -219,7 +191,6 @@ def rerun_hook(cfg: PretrainRunConfig, run_dir: Path) -> Callable[..., None]:
         import rerun as rr
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError("rerun.enabled=true needs rerun-sdk: pip install 'clar_rl[rerun]'") from e
-    from clar_rl.storage.checkpoint import unwrap_model
     from clar_rl.transforms.rerun_logger import log_attention_maps
 
     rec = rr.RecordingStream("clar_rl_pretrain")
@@ -250,9 +221,6 @@ def rerun_hook(cfg: PretrainRunConfig, run_dir: Path) -> Callable[..., None]:
 def _is_run(run_dir: Path) -> bool:
     """``run_dir`` holds a pre-training run: its ``run.json``, or only ``checkpoints/`` with a
     pre-training checkpoint (a travel checkpoint copied there on a fresh machine to resume it)."""
-    from clar_rl.storage.checkpoint import latest_checkpoint
-    from clar_rl.storage.manifest import read_manifest
-
     if (run_dir / RUN_RECORD).is_file():
         try:
             return read_manifest(run_dir, RUN_RECORD).get("kind") == PRETRAIN_RUN_KIND
@@ -273,10 +241,6 @@ def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: M
     """Before anything is written: a fresh run must not find checkpoints in ``run_dir``; a resume
     must find the checkpoint's config equal to this run's (``resume_allow_changes`` aside).
     Returns (checkpoint resumed from or None, the allowed differences)."""
-    from clar_rl.storage.checkpoint import latest_checkpoint
-    from clar_rl.storage.manifest import read_manifest
-    from clar_rl.training import check_resume_config, resume_point
-
     ckpt = resume_point(run_dir, latest_checkpoint(run_dir), cfg.resume)
     if ckpt is None:
         return None, []
@@ -291,12 +255,10 @@ def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: M
 
 def write_run_record(plain_cfg: Mapping[str, Any], run_dir: Path, resumed: Path | None, allowed: list,
                      overrides: Sequence[str] | None) -> None:
-    """``run_dir/run.json`` (the run's marker) and ``run_dir/.hydra/config.yaml`` (+ ``overrides.yaml``
-    with the command line's overrides), written once the run is accepted. A resume with the same config leaves the record alone; one
-    with allowed changes keeps the previous record as ``config.before_<step dir>.yaml``."""
+    """``run_dir/run.json`` (the run's marker) and ``run_dir/.hydra/config.yaml`` (+ ``overrides.yaml``).
+    A resume with the same config leaves the record alone; one with allowed changes keeps the
+    previous record as ``config.before_<step dir>.yaml``."""
     from omegaconf import OmegaConf
-
-    from clar_rl.storage.manifest import write_manifest
 
     write_manifest(run_dir, kind=PRETRAIN_RUN_KIND, format_version=1, config=dict(plain_cfg), seed=plain_cfg.get("seed"),
                    name=RUN_RECORD)
@@ -340,13 +302,10 @@ def run(
     model_builder: ModelBuilder = build_model,
     data_builder: DataBuilder = build_data,
 ) -> TrainResult:
-    """Pre-train as ``cfg`` says (a :class:`PretrainRunConfig`, or a mapping / Hydra config of its
-    fields, checked first); returns the trainer's :class:`~clar_rl.training.TrainResult`.
-
-    ``overrides``: the command line's overrides, recorded in ``.hydra/overrides.yaml``.
-    ``model_builder(cfg, tasks)`` / ``data_builder(cfg) -> (data, tasks)`` replace the real model
-    and data set (tests pass stand-ins). ``cfg`` itself is never changed: the sizes that
-    ``device_defaults`` fills go into a copy, recorded in the checkpoints and ``summary.json``."""
+    """Pre-train as ``cfg`` says (a :class:`PretrainRunConfig`, or a mapping of its fields); returns the
+    trainer's :class:`~clar_rl.training.TrainResult`. ``overrides``: the command line's, recorded in
+    ``.hydra/overrides.yaml``. ``model_builder(cfg, tasks)`` / ``data_builder(cfg) -> (data, tasks)``
+    replace the real model and data set. The sizes ``device_defaults`` fills go into a copy of ``cfg``."""
     if not isinstance(cfg, PretrainRunConfig):
         cfg = PretrainRunConfig.from_dict(cfg)
     info = init_distributed(device=cfg.device)
