@@ -1,22 +1,18 @@
 """Camera-robustness sweep: a trained BC run evaluated with its camera moved along a grid.
 
-The camera is orbited about a target (default: the workspace centre on the table) from the run's
-own evaluation camera (:func:`clar_rl.ops._camera.orbit_camera`): azimuth about the vertical,
-elevation, distance (a multiple of the base camera's) and field of view. Every grid point runs the
-same evaluation seeds (:func:`clar_rl.stages.bc.evaluate_run` with ``camera_poses``), so points differ
-only by the camera. Results (``recipes/experiments/camera_sweep.py``), under ``out_dir``:
-
-* ``points/<label>.json``: one grid point's evaluation (kept; a rerun reads it back instead of
-  evaluating again, so an interrupted sweep resumes);
-* ``camera_sweep.md`` / ``camera_sweep.csv``: success against offset, per task and over all
-  episodes, with 95 % Wilson intervals;
-* ``camera_sweep.png``: one panel per varied axis.
+The run's evaluation camera is orbited about a target (:func:`clar_rl.ops.orbit_camera`): azimuth,
+elevation, distance (a multiple of the base camera's) and field of view; every grid point runs the
+same evaluation seeds (:func:`clar_rl.stages.bc.evaluate_run` with ``camera_poses``). Under
+``out_dir``: ``points/<label>.json`` (one point's evaluation, read back by a resumed sweep),
+``camera_sweep.md`` / ``.csv`` (success against offset, per task and over all episodes, 95 % Wilson
+intervals) and ``camera_sweep.png`` (one panel per varied axis).
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 import json
 import os
 from collections.abc import Sequence
@@ -26,15 +22,17 @@ from typing import Any
 
 import torch
 
+from clar_rl.core import check_bool
 from clar_rl.data.demo_cameras import default_target
 from clar_rl.ops import CameraOffset, orbit_camera
 from clar_rl.stages.bc import CHECKPOINT_KINDS, wilson_interval
+from clar_rl.storage.checkpoint import latest_checkpoint
 from clar_rl.storage.manifest import atomic_file
 
 __all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep", "read_sweep",
            "compare_sweeps"]
 
-#: The grid's axes: ``CameraOffset`` field -> (its base value, its unit in tables and plots).
+#: the grid's axes: ``CameraOffset`` field -> (its base value, its label in plots)
 AXES: dict[str, tuple[float, str]] = {
     "azimuth_deg": (0.0, "azimuth offset (deg)"),
     "elevation_deg": (0.0, "elevation offset (deg)"),
@@ -49,15 +47,13 @@ class CameraSweepConfig:
     """What to sweep (``recipes/config/camera_sweep.yaml``).
 
     Attributes:
-        run_dir: a ``recipes/bc.py`` run. which: ``best`` | ``last`` | ``selected`` checkpoint.
-        camera: the camera moved (``None``: the run's evaluation camera, which must be one camera).
-        target: orbit centre, world metres (``None``: the default workspace box's centre in x, y on
-            the table top z = 0, i.e. (0, 0.6, 0)).
+        run_dir, which: a ``recipes/bc.py`` run and its checkpoint (:data:`CHECKPOINT_KINDS`).
+        camera: the camera moved (``None``: the run's one evaluation camera).
+        target: orbit centre, world metres (``None``: the workspace centre on the table, (0, 0.6, 0)).
         azimuth_deg, elevation_deg, distance_scale, fovy_deg: each axis's values (offsets from the
             base camera; ``distance_scale`` a multiple of its distance).
-        grid: ``axes`` (each axis varied alone, the others at the base camera) or ``product``.
-        episodes, steps, backend, num_workers, render_device, device, progress: as
-            :func:`clar_rl.stages.bc.evaluate_run` (``None``: the run's).
+        grid: ``axes`` (each axis varied alone) or ``product``.
+        episodes, ..., progress: :func:`clar_rl.stages.bc.evaluate_run`'s (``None``: the run's).
         out_dir: results folder (``None``: ``<run_dir>/camera_sweep_<which>_<camera>``).
     """
 
@@ -87,8 +83,6 @@ class CameraSweepConfig:
             raise ValueError(f"extra must be a mapping recorded with every point (e.g. extra={{encoder: clar_frozen}}), got {self.extra!r}")
         if self.which not in CHECKPOINT_KINDS:
             raise ValueError(f"which must be one of {', '.join(CHECKPOINT_KINDS)}, got {self.which!r}")
-        from clar_rl.core import check_bool
-
         self.progress = check_bool("progress", self.progress)
         if self.grid not in GRIDS:
             raise ValueError(f"grid must be one of {GRIDS}, got {self.grid!r}")
@@ -102,25 +96,16 @@ class CameraSweepConfig:
 def sweep_offsets(cfg: CameraSweepConfig) -> list[CameraOffset]:
     """The grid's points, in a stable order, without repeats (the base camera at most once)."""
     values = {axis: [float(v) for v in getattr(cfg, axis)] for axis in AXES}
-    points: list[CameraOffset] = []
     if cfg.grid == "product":
-        import itertools
-
-        for combo in itertools.product(*values.values()):
-            points.append(CameraOffset(**dict(zip(AXES, combo))))
+        points = [CameraOffset(**dict(zip(AXES, combo))) for combo in itertools.product(*values.values())]
     else:
-        for axis, vals in values.items():
-            for v in vals:
-                points.append(CameraOffset(**{axis: v}))
+        points = [CameraOffset(**{axis: v}) for axis, vals in values.items() for v in vals]
     return list(dict.fromkeys(points))
 
 
 def base_camera_pose(tasks: Sequence[str], camera: str) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """``camera``'s pose ``(xpos (3,), xmat (3, 3) float64, fovy)`` in the tasks' models.
-
-    Raises ``ValueError`` when the tasks place it differently (one moved pose would then not be one
-    offset for all of them: sweep such tasks one at a time).
-    """
+    """``camera``'s pose ``(xpos (3,), xmat (3, 3) float64, fovy)`` in the tasks' models; ``ValueError``
+    when the tasks place it differently (sweep them one at a time)."""
     from clar_rl.envs import task_model
     from clar_rl.transforms import model_camera_pose
 
@@ -132,21 +117,13 @@ def base_camera_pose(tasks: Sequence[str], camera: str) -> tuple[torch.Tensor, t
     return xpos, xmat, fovy
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    with atomic_file(path) as tmp:  # a point is either absent or whole
-        tmp.write_text(json.dumps(obj, indent=2, default=str))
-
-
 def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     """Evaluate every grid point (reading back those already in ``out_dir``) and write the tables and plot.
 
     Returns ``{"points": [point record, ...], "table": markdown, "out_dir": str, "files": {...}}``;
     a point record holds ``offset``, ``pose`` (xpos, xmat, fovy), ``tasks`` (evaluate_run's per-task
-    results: n, successes, success_rate, seeds, ci95) and ``all`` (pooled over tasks).
-
-    Raises:
-        ValueError: the run evaluates on several cameras and ``camera`` is unset; ``out_dir`` holds
-            points of another sweep (names the differing fields); an offset leaves the valid range.
+    results) and ``all`` (pooled over tasks). ``ValueError``: the run evaluates on several cameras
+    and ``camera`` is unset; ``out_dir`` holds another sweep's points; an offset leaves the valid range.
     """
     from clar_rl.stages.bc import _training as bc
 
@@ -166,8 +143,6 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     out_dir = Path(cfg.out_dir or run_dir / f"camera_sweep_{cfg.which}_{camera}")
     points_dir = out_dir / "points"
     points_dir.mkdir(parents=True, exist_ok=True)
-    from clar_rl.storage.checkpoint import latest_checkpoint
-
     checkpoint = latest_checkpoint(run_dir / CHECKPOINT_KINDS[cfg.which])
     # a point evaluated from another checkpoint (the run trained on since) is not this sweep's
     sweep_id = {"run_dir": str(run_dir.resolve()), "which": cfg.which, "checkpoint": checkpoint.name, "camera": camera,
@@ -205,7 +180,8 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
             "extra": cfg.extra, "training": training,
         }
         rec = json.loads(json.dumps(rec, default=str))  # as it reads back: a resumed sweep returns the same
-        _write_json(path, rec)
+        with atomic_file(path) as tmp:  # a point is either absent or whole
+            tmp.write_text(json.dumps(rec, indent=2, default=str))
         records.append(rec)
     trained = "; ".join(f"{k} {v}" for k, v in training.items() if v)
     files = write_sweep_results(records, out_dir, title=f"{run_dir} ({cfg.which}, encoder {run_cfg.encoder.kind}), "
@@ -221,38 +197,43 @@ def _axis_of(offset: dict[str, float]) -> str:
     return moved[0] if len(moved) == 1 else ("base" if not moved else "grid")
 
 
+#: the CSV columns of a result (``{n, successes, success_rate}``), after the point's
+CSV_RESULT = ["n", "successes", "success_rate", "ci95_low", "ci95_high"]
+
+
+def _csv_result(r: dict[str, Any]) -> list[Any]:
+    lo, hi = wilson_interval(r["successes"], r["n"])
+    return [r["n"], r["successes"], f"{r['success_rate']:.4f}", f"{lo:.4f}", f"{hi:.4f}"]
+
+
+def _cell(r: dict[str, Any] | None) -> str:
+    """``60 % (31-83)``: success and its 95 % Wilson interval; ``""`` for none."""
+    if r is None:
+        return ""
+    lo, hi = wilson_interval(r["successes"], r["n"])
+    return f"{100 * r['success_rate']:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})"
+
+
 def write_sweep_results(records: list[dict[str, Any]], out_dir: Path, *, title: str) -> dict[str, str]:
     """``camera_sweep.md``, ``camera_sweep.csv`` and ``camera_sweep.png`` from the point records."""
     tasks = list(records[0]["tasks"])
     csv_path, md_path, png_path = out_dir / "camera_sweep.csv", out_dir / "camera_sweep.md", out_dir / "camera_sweep.png"
     with csv_path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["label", *AXES, "task", "n", "successes", "success_rate", "ci95_low", "ci95_high"])
+        w.writerow(["label", *AXES, "task", *CSV_RESULT])
         for rec in records:
-            rows = [(t, r) for t, r in rec["tasks"].items()] + [("all", rec["all"])]
-            for t, r in rows:
-                lo, hi = wilson_interval(r["successes"], r["n"])
-                w.writerow([rec["label"], *(rec["offset"][a] for a in AXES), t, r["n"], r["successes"],
-                            f"{r['success_rate']:.4f}", f"{lo:.4f}", f"{hi:.4f}"])
-
-    def cell(r):
-        lo, hi = wilson_interval(r["successes"], r["n"])
-        return f"{100 * r['success_rate']:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})"
-
+            for t, r in [*rec["tasks"].items(), ("all", rec["all"])]:
+                w.writerow([rec["label"], *(rec["offset"][a] for a in AXES), t, *_csv_result(r)])
     head = "| " + " | ".join([*AXES, *tasks, "all"]) + " |"
     lines = [f"# camera sweep: {title}", "",
              "success (95 % Wilson interval); the same evaluation seeds at every point", "",
              head, "|" + "---|" * (len(AXES) + len(tasks) + 1)]
     for rec in sorted(records, key=lambda r: tuple(r["offset"][a] for a in AXES)):
         lines.append("| " + " | ".join([*(f"{rec['offset'][a]:g}" for a in AXES),
-                                        *(cell(rec["tasks"][t]) for t in tasks), cell(rec["all"])]) + " |")
+                                        *(_cell(rec["tasks"][t]) for t in tasks), _cell(rec["all"])]) + " |")
     md_path.write_text("\n".join(lines) + "\n")
-    _plot(records, png_path)
+    _plot_many({"all tasks": records}, png_path, per_task=True)
     return {"md": str(md_path), "csv": str(csv_path), "png": str(png_path)}
-
-
-def _plot(records: list[dict[str, Any]], path: Path) -> None:
-    _plot_many({"all tasks": records}, path, per_task=True)
 
 
 def _plot_many(sweeps: dict[str, list[dict[str, Any]]], path: Path, *, per_task: bool = False) -> None:
@@ -302,46 +283,27 @@ def read_sweep(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
 
 
 def compare_sweeps(sweeps: dict[str, str | os.PathLike], out_dir: str | os.PathLike) -> dict[str, str]:
-    """One table and plot of several sweeps (e.g. one per encoder): pooled success per grid point.
-
-    Args:
-        sweeps: label (e.g. ``clar_frozen``) -> a sweep's ``out_dir``. Points present in only some
-            sweeps get an empty cell.
-        out_dir: where ``camera_sweep_compare.md`` / ``.csv`` / ``.png`` are written.
-
-    Returns the three paths.
-    """
+    """One table and plot of several sweeps (``sweeps``: label -> a sweep's ``out_dir``): pooled success
+    per grid point (empty where a sweep lacks the point), written as ``camera_sweep_compare.md`` /
+    ``.csv`` / ``.png`` to ``out_dir``; returns the three paths."""
     if not sweeps:
         raise ValueError("compare_sweeps needs at least one sweep: {label: out_dir}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     data = {label: {r["label"]: r for r in read_sweep(d)} for label, d in sweeps.items()}
-    offsets = {}
-    for recs in data.values():
-        for r in recs.values():
-            offsets[r["label"]] = r["offset"]
+    offsets = {r["label"]: r["offset"] for recs in data.values() for r in recs.values()}
     order = sorted(offsets, key=lambda k: tuple(offsets[k][a] for a in AXES))
-
-    def cell(rec):
-        if rec is None:
-            return ""
-        lo, hi = wilson_interval(rec["all"]["successes"], rec["all"]["n"])
-        return f"{100 * rec['all']['success_rate']:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})"
-
     lines = ["# camera sweep comparison: pooled success over the tasks (95 % Wilson interval)", "",
              "| " + " | ".join([*AXES, *data]) + " |", "|" + "---|" * (len(AXES) + len(data))]
     with (out / "camera_sweep_compare.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["sweep", "label", *AXES, "n", "successes", "success_rate", "ci95_low", "ci95_high"])
+        w.writerow(["sweep", "label", *AXES, *CSV_RESULT])
         for key in order:
-            lines.append("| " + " | ".join([*(f"{offsets[key][a]:g}" for a in AXES),
-                                            *(cell(recs.get(key)) for recs in data.values())]) + " |")
+            cells = [_cell(recs[key]["all"] if key in recs else None) for recs in data.values()]
+            lines.append("| " + " | ".join([*(f"{offsets[key][a]:g}" for a in AXES), *cells]) + " |")
             for label, recs in data.items():
                 if key in recs:
-                    a = recs[key]["all"]
-                    lo, hi = wilson_interval(a["successes"], a["n"])
-                    w.writerow([label, key, *(offsets[key][x] for x in AXES), a["n"], a["successes"],
-                                f"{a['success_rate']:.4f}", f"{lo:.4f}", f"{hi:.4f}"])
+                    w.writerow([label, key, *(offsets[key][x] for x in AXES), *_csv_result(recs[key]["all"])])
     (out / "camera_sweep_compare.md").write_text("\n".join(lines) + "\n")
     _plot_many({label: list(recs.values()) for label, recs in data.items()}, out / "camera_sweep_compare.png")
     return {"md": str(out / "camera_sweep_compare.md"), "csv": str(out / "camera_sweep_compare.csv"),

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -33,7 +34,18 @@ from typing import Any
 
 import torch
 
-from clar_rl.core import check_fields, check_int
+from clar_rl.core import check_fields, check_int, keys
+from clar_rl.data import PretrainBuildConfig, run_pretrain_build
+from clar_rl.data.demos import DemoConfig, check_tasks, collect_demos, load_demo_task
+from clar_rl.experiments.tables import _ci, _pooled
+from clar_rl.models import encoder_record
+from clar_rl.policies import check_readout
+from clar_rl.stages.bc import BCConfig, EncoderConfig, train_bc
+from clar_rl.stages.pretrain import PretrainRunConfig
+from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, ProbeConfig, probe_encoders, run_probe
+from clar_rl.stages.probe import _pooled as probe_pooled
+from clar_rl.storage.checkpoint import latest_checkpoint, save_checkpoint
+from clar_rl.storage.manifest import atomic_file, read_manifest
 
 __all__ = ["ProxyConfig", "BC_ROWS", "run_proxy", "proxy_table", "write_random_init", "bc_rows_summary"]
 
@@ -82,9 +94,6 @@ class ProxyConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        from clar_rl.data.demos import check_tasks
-        from clar_rl.policies import check_readout
-
         if not isinstance(self.name, str) or not self.name or "/" in self.name or self.name.startswith("."):
             raise ValueError(f"name must be a plain folder name (the variant's), got {self.name!r}")
         self.tasks = check_tasks(self.tasks)
@@ -128,21 +137,15 @@ class ProxyConfig:
         return self.root / "variants" / self.name
 
     def demo_config(self):
-        from clar_rl.data.demos import DemoConfig
-
         d = {"device": self.device, "backend": "cpu", **self.demo}
         return DemoConfig(tasks=list(self.tasks), out_dir=str(self.root / "demos"), **d)
 
     def build_config(self):
-        from clar_rl.data import PretrainBuildConfig
-
         d = {"out_dir": str(self.root / "pretrain_data"), "device": self.device, "backend": "cpu",
              "num_threads": None, "progress": self.progress, **self.data}
         return PretrainBuildConfig.from_dict(d)
 
     def pretrain_config(self):
-        from clar_rl.stages.pretrain import PretrainRunConfig
-
         d = json.loads(json.dumps(self.pretrain))  # a deep copy
         for k in ("run_dir", "resume", "device"):
             if k in d:
@@ -156,8 +159,6 @@ class ProxyConfig:
         return PretrainRunConfig.from_dict(d)
 
     def bc_config(self, row: str, checkpoint: str | None, horizons: dict[str, int] | None = None):
-        from clar_rl.stages.bc import BCConfig, EncoderConfig
-
         if row == "state":
             enc = EncoderConfig(kind="state", checkpoint=None)
         else:
@@ -185,9 +186,6 @@ class ProxyConfig:
     def expert_steps(self) -> dict[str, dict[str, int]]:
         """Per task, over the BC episodes of the demo set: the first-success step of the fastest,
         median and slowest expert demo (-1 where a demo never succeeds)."""
-        from clar_rl.core import keys
-        from clar_rl.data.demos import load_demo_task
-
         b = self.bc_config("state", None)
         out = {}
         for task in self.tasks:
@@ -204,8 +202,6 @@ class ProxyConfig:
         0-based: a first success at index i took i + 1 steps)."""
         if self.eval_horizon is None:
             return None
-        import math
-
         cap = self.bc_config("state", None).eval_steps or int(self.demo_config().steps)
         return {t: cap if e["max"] < 0 or e["never"] else min(cap, math.ceil(self.eval_horizon * (e["max"] + 1)))
                 for t, e in expert.items()}
@@ -221,10 +217,6 @@ def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
     ``seed``) written once as a checkpoint under ``root/random_<config digest>_seed<seed>/``, so that
     behaviour cloning loads exactly the weights the probe scored. Returns that folder (a checkpoint
     root: loaders read its latest step)."""
-    from clar_rl.models import encoder_record
-    from clar_rl.stages.probe import probe_encoders
-    from clar_rl.storage.checkpoint import latest_checkpoint, save_checkpoint
-
     random = probe_encoders(checkpoint, seed)["random"].encoder
     out = Path(root) / f"random_{_config_digest(random.config)}_seed{seed}"
     if latest_checkpoint(out) is not None:
@@ -244,13 +236,10 @@ def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
 # -- the stages
 def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
     """Build the data set (resumed) and pre-train (resumed); returns the latest checkpoint."""
-    from clar_rl.data import run_pretrain_build as build
-    from clar_rl.stages.pretrain._run import run as pretrain
-    from clar_rl.storage.checkpoint import latest_checkpoint
-    from clar_rl.storage.manifest import read_manifest
+    from clar_rl.stages.pretrain._run import run as run_pretrain  # looked up now (tests replace it)
 
     with _timed(timings, "pretrain_data"):
-        build(cfg.build_config())
+        run_pretrain_build(cfg.build_config())
     pcfg = cfg.pretrain_config()
     run_dir = Path(pcfg.run_dir)
     last = latest_checkpoint(run_dir)
@@ -258,7 +247,7 @@ def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
     target = total.stop_at_step or total.total_steps
     if last is None or read_manifest(last)["counts"]["step"] < target:
         with _timed(timings, "pretrain"):
-            result = pretrain(dataclasses.replace(pcfg, resume=last is not None))
+            result = run_pretrain(dataclasses.replace(pcfg, resume=last is not None))
         if result.interrupted:
             raise KeyboardInterrupt(f"pre-training was interrupted at step {result.step} ({run_dir}); rerun to resume")
         last = latest_checkpoint(run_dir)
@@ -278,8 +267,6 @@ def _timed(timings: dict[str, float], stage: str):
 
 def bc_rows_summary(results: dict[str, Any], tasks: list[str]) -> dict[str, Any]:
     """Per task and pooled over the tasks: best / final success with 95 % Wilson intervals."""
-    from clar_rl.experiments.tables import _ci, _pooled
-
     out: dict[str, Any] = {"tasks": {}}
     for t in tasks:
         r = results["tasks"][t]
@@ -293,11 +280,6 @@ def bc_rows_summary(results: dict[str, Any], tasks: list[str]) -> dict[str, Any]
 def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
     """Pre-train (unless ``cfg.checkpoint``), probe and behaviour-clone; writes ``proxy.md`` /
     ``proxy.json`` under the variant's folder. Returns ``{"table", "probe", "bc", "timings", ...}``."""
-    from clar_rl.data.demos import collect_demos
-    from clar_rl.stages.bc import train_bc
-    from clar_rl.stages.probe import ProbeConfig, run_probe
-    from clar_rl.storage.manifest import atomic_file
-
     t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
     vdir = cfg.variant_dir
@@ -359,8 +341,6 @@ def _pct(x: float) -> str:
 
 def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
     """One Markdown table: per row the pooled probe errors and the BC success per task and pooled."""
-    from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, _pooled as probe_pooled
-
     probe, bc = out["probe"], out["bc"]
     targets = [t for t in PROBE_TARGETS if any(t in r["checkpoint"]["mse"] for r in probe.values())]
     head = ["row", *[f"{t} {'cm' if t in POSITION_TARGETS else 'deg'}" for t in targets],

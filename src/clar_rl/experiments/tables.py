@@ -1,11 +1,9 @@
 """The paper's MetaWorld tables, measured with clar_rl's behaviour-cloning harness.
 
 Each function collects what is missing (resumable), trains, evaluates and writes a Markdown + CSV
-table laid out like the paper's, with the paper's numbers beside ours, best AND final success, the
-seeds, and 95 % Wilson intervals (pooled over every rollout of the cell). :class:`TablesConfig` +
-:func:`run` make one table from a config (``recipes/experiments/tables.py`` is their Hydra wrapper).
-
-How our setting differs from the paper (printed under every table):
+table laid out like the paper's, the paper's numbers beside ours, with 95 % Wilson intervals
+pooled over every rollout of a cell. :class:`TablesConfig` + :func:`run` make one table from a
+config (``recipes/experiments/tables.py`` is their Hydra wrapper).
 """
 
 from __future__ import annotations
@@ -19,20 +17,13 @@ from pathlib import Path
 from typing import Any
 
 from clar_rl.core import Config, check_bool, check_int
-from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
+from clar_rl.data.demos import DemoConfig, collect_demos, read_identity, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
+from clar_rl.envs.backend import Backend
+from clar_rl.rollout import eval_seeds
 from clar_rl.stages.bc import (
-    MAX_SEED,
-    MEASURES,
-    PROTOCOL_FIELDS,
-    PROTOCOLS,
-    RUN_FILES,
-    RUN_MANIFEST_KINDS,
-    BCConfig,
-    EncoderConfig,
-    evaluate_run,
-    train_bc,
-    wilson_interval,
+    MAX_SEED, MEASURES, PROTOCOL_FIELDS, PROTOCOLS, RUN_FILES, RUN_MANIFEST_KINDS, BCConfig, EncoderConfig,
+    evaluate_run, make_eval_pool, rollout_episodes, train_bc, wilson_interval,
 )
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
 from clar_rl.storage.store import owned_dir
@@ -121,16 +112,9 @@ def _has(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str)
 def _pooled(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> tuple[float, int, int]:
     """(mean success, successes, rollouts) over seeds and tasks of ``which`` (best|final|last3|selected);
     ``tasks=None``: every task of each run (e.g. one run per task)."""
-    succ = n = 0
-    rates = []
-    for r in results:
-        for t in (r["tasks"] if tasks is None else tasks):
-            tr = r["tasks"][t]
-            k = tr["episodes"]
-            s = round(tr[f"{which}_success"] * k)
-            succ, n = succ + s, n + k
-            rates.append(tr[f"{which}_success"])
-    return (sum(rates) / max(1, len(rates)), succ, n)
+    rows = [r["tasks"][t] for r in results for t in (r["tasks"] if tasks is None else tasks)]
+    succ = sum(round(tr[f"{which}_success"] * tr["episodes"]) for tr in rows)
+    return (sum(tr[f"{which}_success"] for tr in rows) / max(1, len(rows)), succ, sum(tr["episodes"] for tr in rows))
 
 
 def _measures(results: list[dict[str, Any]], tasks: Sequence[str] | None) -> dict[str, Any]:
@@ -147,9 +131,7 @@ def _measures(results: list[dict[str, Any]], tasks: Sequence[str] | None) -> dic
 
 
 def group_rows(results: list[dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
-    """Per group of tasks: best, final, the last-3 mean and selected success (see
-    :data:`clar_rl.stages.bc.MEASURES`; a measure the runs do not record is ``None``), each the
-    mean over tasks and seeds with a 95 % Wilson interval over the pooled rollouts."""
+    """Per group of tasks: :func:`_measures` (mean over tasks and seeds, Wilson interval of the pooled rollouts)."""
     return [{"group": g, **_measures(results, tasks)} for g, tasks in groups.items()]
 
 
@@ -194,9 +176,8 @@ def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extr
 
 
 # -- main table: 15 tasks, one row per encoder, every task's head (and trained encoder) in one run
-#: rows of the main table: name -> (label, encoder settings, the paper's row of PAPER["main"]).
-#: ``lr: "finetune"`` is the table's ``finetune_lr``; clar rows use the table's checkpoint, the
-#: scratch row its preset.
+#: rows of the main table: name -> (label, encoder settings, the paper's row of PAPER["main"]);
+#: ``lr: "finetune"`` is the table's ``finetune_lr``
 MAIN_ROWS: dict[str, tuple[str, dict[str, Any], str | None]] = {
     "clar_frozen": ("CLAR (ours), frozen", {"kind": "clar", "frozen": True}, "CLAR"),
     "clar_finetuned": ("CLAR (ours), fine-tuned", {"kind": "clar", "frozen": False, "lr": "finetune"}, "CLAR"),
@@ -229,16 +210,9 @@ def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None,
 
 
 def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[str, dict[str, Any]]:
-    """The scripted expert's own success on the evaluation seeds and steps of ``base`` (the same
-    slots, seeds and physics as a policy's evaluation): task -> {n, successes, success_rate}.
-    Written to ``cache`` and read back by a later call with the same tasks, rollouts, steps,
-    physics setting and demo set."""
-    from clar_rl.data.demos import read_identity
-    from clar_rl.envs.backend import Backend
-    from clar_rl.rollout import eval_seeds
-    from clar_rl.stages.bc import rollout_episodes
-    from clar_rl.stages.bc._training import make_eval_pool
-
+    """The scripted expert's own success on the evaluation seeds and steps of ``base`` (as a policy's
+    evaluation): task -> {n, successes, success_rate}, kept in ``cache`` for a later call with the
+    same tasks, rollouts, steps, physics setting and demo set."""
     identity = read_identity(base.demos)
     steps = base.eval_steps or identity["steps"]
     key = json.loads(json.dumps({"tasks": list(tasks), "episodes": base.eval_episodes, "steps": steps,
@@ -261,7 +235,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
 
 
 def _encoder_note(enc: EncoderConfig, head_lr: float) -> str:
-    """``kind=clar (checkpoint ...), fine-tuned at lr 0.0001, world-frame clouds``-style summary."""
+    """``kind=clar, checkpoint ..., trained at lr 0.0001, world-frame clouds``-style summary."""
     parts = [f"kind={enc.kind}"]
     if enc.kind == "clar":
         parts.append(f"checkpoint {enc.checkpoint}")
@@ -300,19 +274,15 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
                groups: dict[str, Sequence[str]] | None = None, rows: Sequence[str] | None = None, *,
                checkpoint: str | None = None, preset: str | None = None, finetune_lr: float = 1e-4,
                protocols: Sequence[str] | None = None) -> dict[str, Any]:
-    """Collect -> per row, protocol and seed one run of every task at once (frozen features cached,
-    or one trained encoder per task stacked; grouping cached) -> batched evaluations -> the table.
+    """Collect -> per row, protocol and seed one run of every task at once -> the table: every row's
+    :data:`TABLE_MEASURES` pooled over tasks and seeds (95 % Wilson intervals), beside the expert's
+    success on the same evaluation seeds. Everything resumes.
 
-    ``rows``: names of :data:`MAIN_ROWS` (default all); ``checkpoint``: the CLAR rows' pre-training
-    checkpoint (default ``base.encoder.checkpoint``); ``preset``: the scratch row's size (default
-    ``base.encoder.preset``); ``finetune_lr``: the fine-tuned row's encoder learning rate;
-    ``protocols``: the training protocols each row runs under (:data:`clar_rl.stages.bc.PROTOCOLS`;
-    default ``[base.protocol]``; runs of ``paper`` are ``<row>_seed<s>``, of another ``P``
-    ``<row>_P_seed<s>``). Every row prints best (the plain maximum over evaluations, as the paper and
-    Lift3D report), final, the mean of the last 3 evaluations and selected (chosen without the
-    evaluation rollouts), pooled over tasks and seeds with 95 % Wilson intervals, and the expert's
-    own success on the same evaluation seeds. Each run and the expert's evaluation resume. A demo
-    set collected without clouds (``demo.clouds=false``) serves the state row only.
+    ``rows``: names of :data:`MAIN_ROWS` (default all); ``checkpoint`` / ``preset``: the CLAR rows'
+    checkpoint and the scratch row's size (default ``base.encoder``'s); ``finetune_lr``: the
+    fine-tuned row's encoder lr; ``protocols``: those every row runs under (default
+    ``[base.protocol]``; runs ``<row>_seed<s>`` for ``paper``, else ``<row>_<protocol>_seed<s>``).
+    A demo set without clouds (``demo.clouds=false``) serves the state row only.
     """
     groups = dict(groups or EVAL_TASKS_BY_DIFFICULTY)
     tasks = [t for g in groups.values() for t in g]
@@ -433,9 +403,9 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
                       tasks: Sequence[str] = ("button-press", "reach", "box-close"),
                       cameras: tuple[str, str] = ("corner", "corner2"),
                       directions: Sequence[str] = ("forward", "reverse")) -> dict[str, Any]:
-    """Train on one camera, evaluate the best and the selected checkpoints on the other. ``directions``: ``forward``
-    (``cameras[0] -> cameras[1]``) and/or ``reverse``; each direction resumes on its own, so the two
-    can run in separate processes and a last call with both writes the whole table from their results."""
+    """Train on one camera, evaluate the best and the selected checkpoints on the other. ``directions``:
+    ``forward`` (``cameras[0] -> cameras[1]``) and/or ``reverse``, each resuming on its own (separate
+    processes; a last call with both writes the whole table)."""
     unknown = sorted(set(directions) - {"forward", "reverse"})
     if unknown or not directions:
         raise ValueError(f"perspective directions must be a non-empty subset of ['forward', 'reverse'], got {list(directions)}")
@@ -528,14 +498,11 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
                    rows: Sequence[str] = ABLATION_ROWS) -> dict[str, Any]:
     """One row per pre-training variant, each a frozen encoder under one head per task.
 
-    ``checkpoints``: row -> pre-training checkpoint path for the pre-trained rows (``full``,
-    ``no_mae``, ``no_local``, ``no_local_no_contrastive``); a row without one is printed as 'not
-    run'. The two rows without pre-training need none: ``no_pretraining_frozen`` is CLAR of
-    ``encoder.preset`` randomly initialised (seeded by the run's seed) and frozen (the same protocol as the pre-trained rows, so
-    it isolates what pre-training adds to the features); ``no_pretraining`` is that encoder
-    trained end to end with the head (the paper's 'w/o Pre.'; every task's encoder in one run,
-    stacked).
-    ``rows``: which rows to run (the others are printed as 'not run').
+    ``checkpoints``: row -> checkpoint of the pre-trained rows (``full``, ``no_mae``, ``no_local``,
+    ``no_local_no_contrastive``). ``no_pretraining_frozen``: CLAR of ``encoder.preset``, randomly
+    initialised and frozen (what pre-training adds to the features); ``no_pretraining``: that
+    encoder trained with the head (the paper's 'w/o Pre.'). ``rows``: which rows run; the others,
+    and a row without a checkpoint, are printed as 'not run'.
     """
     unknown = sorted(set(rows) - set(ABLATION_ROWS))
     if unknown:
@@ -604,11 +571,9 @@ TABLES = ("main", "perspective", "multitask", "ablation", "baselines")
 
 @dataclasses.dataclass
 class TablesConfig(Config):
-    """Which table to make and how (``recipes/config/experiments.yaml`` holds the defaults).
-
-    ``demo`` / ``bc``: the demo collection and the BC runs every cell shares; their tasks, demo
-    folder and run dirs are set per table. ``collect_only``: only collect the table's demos (every
-    stage resumes anyway; splits a table across calls with a time limit)."""
+    """Which table to make and how (``recipes/config/experiments.yaml``). ``demo`` / ``bc``: the demo
+    collection and BC runs every cell shares (tasks, folders and run dirs set per table).
+    ``collect_only``: only collect the table's demos."""
 
     NAME = "experiments"
 
@@ -634,7 +599,6 @@ class TablesConfig(Config):
     baseline_tasks: list[str] = dataclasses.field(default_factory=lambda: ["reach", "lever-pull", "hammer", "assembly"])
 
     def __post_init__(self) -> None:
-        """Every field is checked here, before anything is collected or written."""
         if self.table not in TABLES:
             raise ValueError(f"unknown table {self.table!r}; choices: {', '.join(TABLES)}")
         self.collect_only = check_bool("collect_only", self.collect_only)
@@ -678,7 +642,6 @@ TABLES_FILES = (MANIFEST_NAME, "*_table.md", "*_table.csv", "*_table.json", "exp
 
 
 def _is_tables(folder: Path) -> bool:
-    """``folder`` holds tables' outputs: their manifest (of :data:`TABLES_KIND`)."""
     try:
         return read_manifest(folder).get("kind") == TABLES_KIND
     except (OSError, ValueError):
@@ -687,8 +650,8 @@ def _is_tables(folder: Path) -> bool:
 
 def run(cfg: TablesConfig) -> dict[str, Any]:
     """Make ``cfg.table`` (every stage resumes); returns the table function's result, or the
-    collection's statistics with ``collect_only``. One process writes ``out_dir`` at a time (its
-    lock), and only an empty one or one holding tables' outputs alone (``ForeignFolder`` else)."""
+    collection's statistics with ``collect_only``. ``out_dir`` must be empty or hold tables' outputs
+    alone (``ForeignFolder`` else); one process writes it at a time."""
     demo, bc, seeds, out = cfg.demo, cfg.bc, list(cfg.seeds), Path(cfg.out_dir)
     if cfg.collect_only:
         return collect_demos(dataclasses.replace(demo, tasks=cfg.collect_tasks()))

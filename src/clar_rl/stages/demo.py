@@ -26,8 +26,10 @@ from clar_rl.core.plotting import save_cloud_png
 from clar_rl.data.demos import check_tasks
 from clar_rl.envs.backend import Backend
 from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.rollout import TaskPool
 from clar_rl.storage.manifest import MANIFEST_NAME, write_manifest
-from clar_rl.transforms import CloudSpec, check_device
+from clar_rl.storage.store import clear_owned_dir, owned_dir
+from clar_rl.transforms import CloudSpec, RerunLogger, check_device
 
 __all__ = ["DemoRunConfig", "run", "DEMO_RUN_KIND", "DEMO_RUN_FILES"]
 
@@ -77,8 +79,6 @@ class DemoRunConfig(Config):
 def run(cfg: DemoRunConfig) -> dict[str, Any]:
     """Render the expert episode as ``cfg`` says; returns ``{"rows": per-env summary, "table":
     the Markdown table, "files": names written, "seconds": rollout wall clock}``."""
-    from clar_rl.storage.store import clear_owned_dir, owned_dir
-
     own = dict(files=DEMO_RUN_FILES, kinds=[DEMO_RUN_KIND], what="demo", marker=MANIFEST_NAME, doing="write a demo into it")
     with owned_dir(cfg.out_dir, purpose="writing a demo into", **own) as out:
         clear_owned_dir(out, spare=[".hydra_run"], **own)  # an earlier demo's files: this one's replace them
@@ -89,8 +89,6 @@ def run(cfg: DemoRunConfig) -> dict[str, Any]:
 def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
     from tqdm import tqdm
 
-    from clar_rl.rollout import TaskPool
-
     # one implementation of batched rollouts: clar_rl.rollout (envs in-process, one batched render)
     pool = TaskPool(
         [cfg.task] * cfg.num_envs, cloud=cfg.cloud, backend=Backend.parse("auto", [cfg.task], cfg.device),
@@ -98,8 +96,6 @@ def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
     )
     logger = None
     if cfg.rerun:
-        from clar_rl.transforms import RerunLogger
-
         logger = RerunLogger(out / "demo.rrd", cameras=cfg.cameras)
     nvalid = []
     drawn = []  # whether this run drew cloud.png (a file from an earlier demo must not stand for it)

@@ -28,7 +28,12 @@ import torch
 from torch import nn
 
 from clar_rl.core import check_bool, check_int, keys
-from clar_rl.policies import STATE_DIM
+from clar_rl.data.demos import check_tasks, load_demo_task
+from clar_rl.models import CLAREncoder
+from clar_rl.policies import STATE_DIM, CLARFeature, build_encoder, check_readout
+from clar_rl.stages.bc import cached_features
+from clar_rl.storage.manifest import atomic_file
+from clar_rl.training import resolve_device
 
 __all__ = ["PROBE_TARGETS", "POSITION_TARGETS", "DEFAULT_ALPHAS", "RidgeFit", "ProbeConfig", "probe_targets",
            "episode_split", "fit_ridge", "position_rmse", "rotation_rms_deg", "linear_probe", "probe_encoders",
@@ -215,9 +220,6 @@ def probe_encoders(checkpoint: str, seed: int = 0, readout: str = "head") -> dic
     """``{"checkpoint": the frozen CLAR encoder of checkpoint, "random": the same architecture
     (the checkpoint's recorded encoder config) randomly initialised from ``seed``}``, both
     ``(B, N, 3) -> (B, F)`` through the same ``readout`` (:class:`~clar_rl.policies.CLARFeature`)."""
-    from clar_rl.models import CLAREncoder
-    from clar_rl.policies import CLARFeature, build_encoder
-
     trained = build_encoder("clar", checkpoint=checkpoint, readout=readout)
     with torch.random.fork_rng(devices=[]):  # the caller's RNG stream is not consumed
         torch.manual_seed(seed)
@@ -245,9 +247,6 @@ class ProbeConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        from clar_rl.data.demos import check_tasks
-        from clar_rl.policies import check_readout
-
         self.tasks = check_tasks(self.tasks)
         self.num_val = check_int("num_val", self.num_val, low=1)
         self.num_test = check_int("num_test", self.num_test, low=1)
@@ -266,9 +265,6 @@ class ProbeConfig:
 def probe_task(cfg: ProbeConfig, task: str, encoders: Mapping[str, nn.Module], device: torch.device) -> dict[str, Any]:
     """The probe of one task: ``{"checkpoint": linear_probe(...), "random": ..., "mean": ...}``, the
     features cached beside the demos (:func:`clar_rl.stages.bc.cached_features`)."""
-    from clar_rl.data.demos import load_demo_task
-    from clar_rl.stages.bc import cached_features
-
     loaded = load_demo_task(cfg.demos, task, num_episodes=cfg.episodes)
     demos = loaded.data[:, :: cfg.frame_stride]
     E, T = demos.batch_size
@@ -351,9 +347,6 @@ def probe_table(results: Mapping[str, Mapping[str, Any]], cfg: ProbeConfig | Non
 def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
     """Probe every task of ``cfg`` and write ``probe.md``, ``probe.csv`` (metres) and ``probe.json``
     to ``cfg.out_dir``; returns ``{"results", "table", "files"}``."""
-    from clar_rl.storage.manifest import atomic_file
-    from clar_rl.training import resolve_device
-
     device = resolve_device(cfg.device)
     encoders = probe_encoders(cfg.checkpoint, cfg.random_seed, cfg.readout)
     for e in encoders.values():

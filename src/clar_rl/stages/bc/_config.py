@@ -17,9 +17,10 @@ from typing import Any
 from clar_rl.core import OMIT, Config, check_bool, check_int, check_number, setting
 from clar_rl.data.demos import check_tasks
 from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
-from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
-from clar_rl.envs import normalize_cameras
+from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH, normalize_cameras, normalize_task
+from clar_rl.models import CLAREncoderConfig
 from clar_rl.ops import CloudAugment
+from clar_rl.policies import CLAR_READOUTS, ENCODER_KINDS, NORMALIZE_MODES
 from clar_rl.transforms import check_cameras, check_device
 
 #: the largest seed (numpy's and MuJoCo's seeds are 32-bit; the epoch streams derive from it)
@@ -66,9 +67,6 @@ class EncoderConfig(Config):
     readout: str = setting("head", never=True, identity=lambda e: e.readout if e.readout != "head" else OMIT)
 
     def __post_init__(self) -> None:
-        from clar_rl.models import CLAREncoderConfig
-        from clar_rl.policies import CLAR_READOUTS, ENCODER_KINDS, NORMALIZE_MODES
-
         if self.kind not in ENCODER_KINDS:
             raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
         if self.normalize not in NORMALIZE_MODES:
@@ -206,8 +204,6 @@ class BCConfig(Config):
         if self.eval_task_steps is not None:
             if not isinstance(self.eval_task_steps, dict):
                 raise ValueError(f"eval_task_steps must map tasks to horizons, e.g. {{reach: 100}}, got {self.eval_task_steps!r}")
-            from clar_rl.envs import normalize_task
-
             steps = {normalize_task(t): check_int(f"eval_task_steps.{t}", h, low=1, high=self.eval_steps or METAWORLD_MAX_PATH_LENGTH)
                      for t, h in self.eval_task_steps.items()}
             extra = sorted(set(steps) - set(self.tasks))

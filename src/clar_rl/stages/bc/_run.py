@@ -24,12 +24,14 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+import clar_rl
 from clar_rl.data.demos import DEMO_KIND, MissingDemos, demo_digest, load_demo_task, read_identity
 from clar_rl.stages.bc._config import BCConfig
 from clar_rl.storage.checkpoint import (
     CHECKPOINT_FILES,
     CHECKPOINT_KIND,
     CheckpointError,
+    _resolve,
     checkpoint_digest,
     latest_checkpoint,
 )
@@ -152,8 +154,6 @@ def check_inputs(cfg: Any) -> dict[str, str]:
     """The files ``cfg`` reads besides its demos, found (:func:`find_recorded_path`) and checked before
     anything is written: ``{"encoder.checkpoint": the step dir it resolves to}`` (kind clar),
     ``{"text_features": path}`` (multitask); ``FileNotFoundError`` naming the field."""
-    from clar_rl.storage.checkpoint import CheckpointError, _resolve
-
     out = {}
     if cfg.encoder.kind == "clar":
         found = find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint")
@@ -257,8 +257,6 @@ def find_recorded_path(value: str | None, field: str, run_dir: Path | None = Non
     if rec.get("absolute"):
         candidates.append(Path(rec["absolute"]))
     if not Path(value).is_absolute():
-        import clar_rl
-
         candidates.append(Path(clar_rl.__file__).resolve().parents[2] / value)
     for c in candidates:
         if c.exists():

@@ -13,9 +13,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from clar_rl.core import Config, check_bool, check_int, setting
-from clar_rl.data.demos import DemoConfig
+from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
 from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.stages.bc._config import BCConfig
+from clar_rl.stages.bc._run import check_inputs, check_run_dir, clear_run_dir
+from clar_rl.stages.bc._training import train_bc
+from clar_rl.storage.store import FolderLock
 
 #: steps per collected episode when ``collect_steps`` is null: the evaluation episodes' length
 DEFAULT_COLLECT_STEPS = 200
@@ -52,11 +55,6 @@ class BCStageConfig(Config):
 
 def run(cfg: BCStageConfig) -> dict[str, Any]:
     """Collect (``cfg.collect``), train and evaluate; returns :func:`clar_rl.stages.bc.train_bc`'s results."""
-    from clar_rl.data.demos import collect_demos, summary_table
-    from clar_rl.stages.bc._run import check_inputs, check_run_dir, clear_run_dir
-    from clar_rl.stages.bc._training import train_bc
-    from clar_rl.storage.store import FolderLock
-
     bc, demo = cfg.bc, cfg.demo_config()
     if demo is None:
         return train_bc(bc)

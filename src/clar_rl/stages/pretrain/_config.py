@@ -15,6 +15,8 @@ from typing import Any, Mapping
 import torch
 
 from clar_rl.core import Config, check_bool, check_int, check_number, setting
+from clar_rl.data import DATA_SOURCES, StreamConfig
+from clar_rl.models import CLAREncoderConfig
 from clar_rl.training import COMPILE_MODES
 from clar_rl.transforms import check_device
 
@@ -60,8 +62,6 @@ class TeacherSettings(_Settings):
 def _stream_fields() -> dict[str, Any]:
     """``data.stream`` as the YAML has it: every :class:`clar_rl.data.StreamConfig` field, plus the
     runtime entries ``device`` and ``prefetch``, None (the stream's default)."""
-    from clar_rl.data import StreamConfig
-
     return {**{f.name: None for f in dataclasses.fields(StreamConfig)}, "device": None, "prefetch": None}
 
 
@@ -76,8 +76,6 @@ class DataSettings(_Settings):
     stream: dict[str, Any] = field(default_factory=_stream_fields)
 
     def __post_init__(self) -> None:
-        from clar_rl.data import DATA_SOURCES
-
         if self.source not in DATA_SOURCES:
             raise ValueError(f"data.source must be one of {', '.join(DATA_SOURCES)}; got {self.source!r}")
         check_int("data.num_points", self.num_points, low=1)
@@ -266,8 +264,6 @@ MODEL_SIZE_FIELDS = ("num_groups", "group_size", "trans_dim", "depth", "num_head
 def _check_model(model: Any) -> dict[str, Any]:
     """``{preset, <CLAREncoderConfig field>: value or None}``: preset a known one, fields real ones,
     the fields of :data:`MODEL_SIZE_FIELDS` filled with None where absent."""
-    from clar_rl.models import CLAREncoderConfig
-
     if not isinstance(model, Mapping):
         raise ValueError(f"model must be a mapping such as {{preset: small, trans_dim: null}}; got {model!r}")
     model = dict(model)
