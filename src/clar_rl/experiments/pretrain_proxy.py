@@ -1,23 +1,15 @@
-"""Does pre-training pay? A CPU proxy in one call: :func:`run_proxy` (``recipes/experiments/pretrain_proxy.py``).
+"""Does pre-training pay? A CPU proxy in one call: :func:`run_proxy` (``recipes/experiments/pretrain_proxy.py``):
 
-1. **Pre-training at CPU scale** (skipped when ``checkpoint`` is given, so the shipped checkpoint or
-   a GPU run's is scored the same way): the disk builder's data set (:func:`clar_rl.data._pretrain.run`,
-   built once under ``out_dir``) and :func:`clar_rl.stages.pretrain.run` with the ``pretrain`` overrides
-   (resumed where it stopped).
-2. **The linear probe** (:mod:`clar_rl.stages.probe`) on held-out episodes of the proxy's demo set: hand,
-   object and goal xyz and the object's orientation, the checkpoint against a random-init encoder of
-   its own architecture and the train mean.
-3. **Behaviour cloning at CPU scale** on the same demos (one head per task, the tasks together in
-   one run, one seed, the same evaluation seeds for every row): the frozen checkpoint, the frozen
-   random-init encoder (the probe's, written once as a checkpoint, so both stages score the same
-   weights) and the ``state`` row, the ceiling of the setting.
+1. pre-training at CPU scale (unless ``checkpoint`` is given): the disk builder's data set and
+   :func:`clar_rl.stages.pretrain.run` with the ``pretrain`` overrides;
+2. the linear probe (:mod:`clar_rl.stages.probe`) of the checkpoint, of a random-init encoder of its
+   architecture and of the train mean, on held-out episodes of the proxy's demo set;
+3. behaviour cloning at CPU scale on the same demos: the frozen checkpoint, the frozen random-init
+   encoder (the probe's, written once as a checkpoint) and the ``state`` row (the ceiling).
 
-Everything is resumable and shared where it can be: the demo set, the pre-training data set, the
-random-init rows (one per architecture, readout and seed) and the state row are made once under
-``out_dir`` and reused by every variant; a variant's own outputs (its pre-training run, probe, BC
-run, ``proxy.md`` / ``proxy.json``) go to ``out_dir/variants/<name>/``. A variant's record
-(``variant.json``) fixes what the name stands for: scoring another checkpoint or readout under the
-same name is refused, naming the fields.
+Everything resumes. The demo set, pre-training data set, random-init rows and state row are made
+once under ``out_dir``; a variant's own outputs go to ``out_dir/variants/<name>/``, whose
+``variant.json`` fixes what the name stands for (another checkpoint or readout under it is refused).
 """
 
 from __future__ import annotations
@@ -63,18 +55,14 @@ def _check_mapping(name: str, value: Any) -> dict[str, Any]:
 
 @dataclass
 class ProxyConfig:
-    """The proxy's settings (``recipes/config/pretrain_proxy.yaml`` holds the same fields).
+    """The proxy's settings (``recipes/config/pretrain_proxy.yaml``).
 
-    ``checkpoint``: a CLAR checkpoint to score (no pre-training); ``None``: pre-train one with
-    ``pretrain`` (:class:`~clar_rl.stages.pretrain.PretrainRunConfig` fields over its defaults; its
-    ``data.path`` is the proxy's data set, built from ``data``: ``recipes/build_pretrain_data.py``
-    fields). ``demo``: :class:`~clar_rl.data.demos.DemoConfig` fields of the demo set (the probe and
-    behaviour cloning share it). ``probe``: ``num_val`` / ``num_test`` episodes and ``frame_stride``;
-    ``bc``: :class:`~clar_rl.stages.bc.BCConfig` fields shared by every row (``rows``: which of
-    :data:`BC_ROWS` to run; empty: the probe only, a quick screen). ``eval_horizon``: each task's
-    evaluation horizon is this factor times the step at which its slowest expert demo (of the BC
-    episodes) first succeeds, at most ``bc.eval_steps`` (``bc.eval_task_steps``; ``None``: every task
-    runs ``bc.eval_steps``).
+    ``checkpoint``: a CLAR checkpoint to score; ``None``: pre-train one with ``pretrain``
+    (:class:`~clar_rl.stages.pretrain.PretrainRunConfig` fields) on a data set built from ``data``
+    (``recipes/build_pretrain_data.py`` fields). ``demo``, ``probe``, ``bc``: the fields of the demo
+    set, the probe and every BC row; ``rows``: which of :data:`BC_ROWS` run (empty: the probe only).
+    ``eval_horizon``: each task's evaluation horizon is this factor times the step its slowest
+    expert demo first succeeds at, at most ``bc.eval_steps`` (``None``: ``bc.eval_steps``).
     """
 
     name: str = "default"
@@ -213,10 +201,9 @@ def _config_digest(config: Any) -> str:
 
 
 def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
-    """The probe's random-init encoder of ``checkpoint``'s architecture (:func:`clar_rl.stages.probe.probe_encoders`,
-    ``seed``) written once as a checkpoint under ``root/random_<config digest>_seed<seed>/``, so that
-    behaviour cloning loads exactly the weights the probe scored. Returns that folder (a checkpoint
-    root: loaders read its latest step)."""
+    """The probe's random-init encoder of ``checkpoint``'s architecture (:func:`probe_encoders`, ``seed``),
+    written once as a checkpoint root ``root/random_<config digest>_seed<seed>/`` (returned), so that
+    behaviour cloning loads exactly the weights the probe scored."""
     random = probe_encoders(checkpoint, seed)["random"].encoder
     out = Path(root) / f"random_{_config_digest(random.config)}_seed{seed}"
     if latest_checkpoint(out) is not None:
@@ -256,8 +243,8 @@ def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
 
 @contextmanager
 def _timed(timings: dict[str, float], stage: str):
-    """``timings[stage_s]``: wall clock; ``timings[stage_cpu_s]``: this process's CPU time (user +
-    system, all its threads), which a busy machine inflates far less than the wall clock."""
+    """``timings[stage_s]``: wall clock; ``timings[stage_cpu_s]``: this process's CPU time (which a busy
+    machine inflates far less)."""
     t, c = time.perf_counter(), time.process_time()
     try:
         yield
@@ -278,8 +265,8 @@ def bc_rows_summary(results: dict[str, Any], tasks: list[str]) -> dict[str, Any]
 
 
 def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
-    """Pre-train (unless ``cfg.checkpoint``), probe and behaviour-clone; writes ``proxy.md`` /
-    ``proxy.json`` under the variant's folder. Returns ``{"table", "probe", "bc", "timings", ...}``."""
+    """Pre-train (unless ``cfg.checkpoint``), probe and behaviour-clone; writes ``proxy.md`` / ``proxy.json``
+    under the variant's folder and returns ``{"table", "probe", "bc", "timings", ...}``."""
     t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
     vdir = cfg.variant_dir

@@ -162,15 +162,8 @@ def _check_rows(features: torch.Tensor, targets: Mapping[str, torch.Tensor], epi
         raise ValueError("features hold non-finite values (NaN or inf): the encoder's output cannot be probed")
 
 
-def linear_probe(
-    features: torch.Tensor | None,
-    targets: Mapping[str, torch.Tensor],
-    episode: torch.Tensor,
-    *,
-    num_val: int,
-    num_test: int,
-    alphas: Sequence[float] = DEFAULT_ALPHAS,
-) -> dict[str, Any]:
+def linear_probe(features: torch.Tensor | None, targets: Mapping[str, torch.Tensor], episode: torch.Tensor, *,
+                 num_val: int, num_test: int, alphas: Sequence[float] = DEFAULT_ALPHAS) -> dict[str, Any]:
     """Fit a ridge probe of ``features (M, D)`` (standardised on the train episodes) -> each target
     (name of :data:`PROBE_TARGETS` -> ``(M, 3)`` positions or ``(M, 4)`` unit quaternions), one alpha
     per target chosen on the validation episodes, and score it on the test episodes;

@@ -177,18 +177,9 @@ class Trainer:
 
     loss_key = "loss"
 
-    def __init__(
-        self,
-        model: nn.Module,
-        optimizer: torch.optim.Optimizer,
-        scheduler: Any,
-        data: Any,
-        run_dir: str | os.PathLike,
-        steps: TrainSteps,
-        checkpoints: Checkpointing = Checkpointing(),
-        runtime: Runtime = Runtime(),
-        callbacks: Callbacks = Callbacks(),
-    ):
+    def __init__(self, model: nn.Module, optimizer: torch.optim.Optimizer, scheduler: Any, data: Any,
+                 run_dir: str | os.PathLike, steps: TrainSteps, checkpoints: Checkpointing = Checkpointing(),
+                 runtime: Runtime = Runtime(), callbacks: Callbacks = Callbacks()):
         info = runtime.dist or DistInfo(get_rank(), int(os.environ.get("LOCAL_RANK", "0")), get_world_size(),
                                         dist.get_backend() if is_distributed() else None, resolve_device(runtime.device))
         self.dist, self.steps, self.checkpoints, self.runtime, self.callbacks = info, steps, checkpoints, runtime, callbacks
@@ -364,10 +355,7 @@ class Trainer:
                 raise KeyboardInterrupt
             self._stop_signal = signum
 
-        old = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, handler)
-        return old
+        return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _stop_agreed(self) -> bool:
         if not self.dist.distributed:
@@ -387,9 +375,8 @@ class Trainer:
         loss.backward()
         grad_norm = None
         if self.steps.grad_clip:
-            grad_norm = torch.nn.utils.clip_grad_norm_(
-                [p for g in self.optimizer.param_groups for p in g["params"]], self.steps.grad_clip
-            )
+            grad_norm = torch.nn.utils.clip_grad_norm_([p for g in self.optimizer.param_groups for p in g["params"]],
+                                                       self.steps.grad_clip)
         ramp = self.rewarmup_factor(self.step)
         scheduled = [g["lr"] for g in self.optimizer.param_groups]
         if ramp is not None:  # for this step only: the groups keep the schedule's LR (checkpoints store it)

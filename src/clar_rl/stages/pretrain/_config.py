@@ -20,6 +20,7 @@ from clar_rl.models import CLAREncoderConfig
 from clar_rl.training import COMPILE_MODES
 from clar_rl.transforms import check_device
 
+
 class _Settings(Config):
     """A group of the pre-training config: every field is part of the identity unless marked."""
 

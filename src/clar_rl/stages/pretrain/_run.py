@@ -295,13 +295,8 @@ def _detach_log_file(handler: logging.Handler) -> None:
     handler.close()
 
 
-def run(
-    cfg: PretrainRunConfig | Mapping[str, Any],
-    *,
-    overrides: Sequence[str] | None = None,
-    model_builder: ModelBuilder = build_model,
-    data_builder: DataBuilder = build_data,
-) -> TrainResult:
+def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] | None = None,
+        model_builder: ModelBuilder = build_model, data_builder: DataBuilder = build_data) -> TrainResult:
     """Pre-train as ``cfg`` says (a :class:`PretrainRunConfig`, or a mapping of its fields); returns the
     trainer's :class:`~clar_rl.training.TrainResult`. ``overrides``: the command line's, recorded in
     ``.hydra/overrides.yaml``. ``model_builder(cfg, tasks)`` / ``data_builder(cfg) -> (data, tasks)``
