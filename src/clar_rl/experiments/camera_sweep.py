@@ -44,18 +44,12 @@ GRIDS = ("axes", "product")
 
 @dataclass
 class CameraSweepConfig:
-    """What to sweep (``recipes/config/camera_sweep.yaml``).
-
-    Attributes:
-        run_dir, which: a ``recipes/bc.py`` run and its checkpoint (:data:`CHECKPOINT_KINDS`).
-        camera: the camera moved (``None``: the run's one evaluation camera).
-        target: orbit centre, world metres (``None``: the workspace centre on the table, (0, 0.6, 0)).
-        azimuth_deg, elevation_deg, distance_scale, fovy_deg: each axis's values (offsets from the
-            base camera; ``distance_scale`` a multiple of its distance).
-        grid: ``axes`` (each axis varied alone) or ``product``.
-        episodes, ..., progress: :func:`clar_rl.stages.bc.evaluate_run`'s (``None``: the run's).
-        out_dir: results folder (``None``: ``<run_dir>/camera_sweep_<which>_<camera>``).
-    """
+    """What to sweep (``recipes/config/camera_sweep.yaml``): ``run_dir``'s ``which`` checkpoint with
+    ``camera`` (``None``: the run's one evaluation camera) orbited about ``target`` (world metres;
+    ``None``: the workspace centre on the table, (0, 0.6, 0)) by each axis's values (offsets from the
+    base camera; ``distance_scale`` a multiple of its distance), each axis alone (``grid=axes``) or
+    their ``product``. ``episodes`` ... ``progress``: :func:`clar_rl.stages.bc.evaluate_run`'s
+    (``None``: the run's). ``out_dir``: ``None``: ``<run_dir>/camera_sweep_<which>_<camera>``."""
 
     run_dir: str
     which: str = "best"

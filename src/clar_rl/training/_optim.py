@@ -1,8 +1,6 @@
-"""The optimizer and learning-rate schedule of the training loop (:mod:`clar_rl.training`).
-
-AdamW without weight decay on biases, norms, positional embeddings, tokens and the contrastive
-``logit_scale``; linear warm-up then cosine decay, stepped once per optimizer step (Point-MAE's
-recipe, per step instead of per epoch).
+"""The optimizer and learning-rate schedule of the training loop: AdamW without weight decay on
+biases, norms, positional embeddings, tokens and ``logit_scale``; linear warm-up then cosine decay
+per optimizer step (Point-MAE's recipe, per step instead of per epoch).
 """
 
 from __future__ import annotations
@@ -48,13 +46,9 @@ def split_weight_decay_params(
 def build_optimizer(model: nn.Module, lr: float, weight_decay: float, betas: Sequence[float] = (0.9, 0.999), *,
                     eps: float = 1e-8, no_decay_patterns: Sequence[str] = NO_DECAY_PATTERNS,
                     fused: bool | None = None) -> torch.optim.AdamW:
-    """AdamW with two param groups, ``"decay"`` (``weight_decay``) and ``"no_decay"`` (0), see
-    :func:`split_weight_decay_params`. Groups carry ``group_name`` and ``param_names`` so a
-    checkpoint says which tensor each optimizer slot belongs to.
-
-    ``fused``: None picks the fused CUDA kernel when every parameter is on CUDA (one launch per
-    step instead of torch's default multi-tensor "foreach" path: the pre-training step is launch
-    bound there, ``bench/pretrain.py``) and torch's own default otherwise (CPU unchanged)."""
+    """AdamW with param groups ``"decay"`` (``weight_decay``) and ``"no_decay"`` (0) of
+    :func:`split_weight_decay_params`, carrying ``group_name`` and ``param_names``. ``fused=None``: the
+    fused kernel when every parameter is on CUDA (the step is launch bound there, ``bench/pretrain.py``)."""
     decay, no_decay = split_weight_decay_params(model, no_decay_patterns)
     groups = []
     for group_name, items, wd in (("decay", decay, weight_decay), ("no_decay", no_decay, 0.0)):
@@ -69,13 +63,8 @@ def build_optimizer(model: nn.Module, lr: float, weight_decay: float, betas: Seq
 
 
 def cosine_warmup_factor(step: int, warmup_steps: int, total_steps: int, min_lr_ratio: float = 0.0) -> float:
-    """LR multiplier used for optimizer step ``step`` (0-based):
-
-    - ``step < warmup_steps``: ``(step + 1) / warmup_steps`` (never 0, so the first step learns);
-    - ``warmup_steps <= step <= total_steps``:
-      ``min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + cos(pi * (step - warmup_steps) / max(1, total_steps - warmup_steps)))``;
-    - afterwards: ``min_lr_ratio``.
-    """
+    """LR multiplier of 0-based optimizer step ``step``: ``(step + 1) / warmup_steps`` during the warm-up,
+    then a cosine from 1 to ``min_lr_ratio`` at ``total_steps``, ``min_lr_ratio`` after."""
     if step < warmup_steps:
         return (step + 1) / warmup_steps
     progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))

@@ -1,8 +1,5 @@
-"""Batches for the training loop (:mod:`clar_rl.training`): a resumable, rank-sharded sampler and
-the reading and moving of batches.
-
-:class:`ResumableSampler` draws epoch-seeded permutations sharded by DDP rank with state
-``(epoch, position)``, so a resumed run draws exactly the batches the uninterrupted run would.
+"""Batches for the training loop: a resumable, rank-sharded sampler (a resumed run draws exactly the
+batches the uninterrupted one would) and the reading and moving of batches.
 """
 
 from __future__ import annotations
@@ -15,17 +12,11 @@ import torch
 
 
 class ResumableSampler:
-    """Infinite stream of index batches: one seeded permutation per epoch, sharded by rank.
-
-    Epoch ``e`` uses ``randperm(num_samples)`` from a generator seeded by ``(seed, e)`` (identical
-    on every rank, independent of the global RNG); it is cut to a multiple of ``world_size`` and
-    rank ``r`` takes ``perm[r::world_size]`` (as ``DistributedSampler`` does). Batches are
-    consecutive slices of the rank's shard; the incomplete tail of an epoch is dropped, so every
-    step sees ``batch_size`` samples. With this layout, ``world_size`` ranks with batch ``b`` see
-    together exactly the samples of one process with batch ``world_size * b``.
-
-    State: ``(epoch, position)`` with position = samples of the shard already consumed.
-    """
+    """Infinite stream of index batches: epoch ``e`` is ``randperm(num_samples)`` seeded by ``(seed, e)``
+    (independent of the global RNG), cut to a multiple of ``world_size``; rank ``r`` takes
+    ``perm[r::world_size]`` in consecutive batches, dropping the epoch's incomplete tail (so
+    ``world_size`` ranks of batch ``b`` see the samples of one process of batch ``world_size * b``).
+    State: ``(epoch, position)``, position = samples of the shard already consumed."""
 
     def __init__(self, num_samples: int, batch_size: int, *, seed: int = 0, rank: int = 0, world_size: int = 1,
                  shuffle: bool = True):
@@ -91,10 +82,8 @@ class ResumableSampler:
 
 
 def fetch_batch(data: Any, idx: torch.Tensor) -> Any:
-    """``data.get_batch(idx)`` when the data set defines it (e.g. samples joined with cached
-    teacher features); ``data[idx]`` for a TensorDict (memory-mapped ones read just those rows) or a
-    tensor; dict of those -> dict; a map-style dataset -> its items stacked (TensorDicts) or
-    default-collated."""
+    """``data.get_batch(idx)`` when the data set defines it; ``data[idx]`` for a TensorDict or tensor;
+    dict of those -> dict; a map-style dataset -> its items stacked (TensorDicts) or default-collated."""
     if hasattr(data, "get_batch"):
         return data.get_batch(idx)
     if isinstance(data, torch.Tensor) or hasattr(data, "batch_size"):

@@ -477,16 +477,12 @@ def _take_heads(dst: BCPolicy, src: BCPolicy, heads: list[int], cfg: BCConfig) -
 
 
 def train_bc(cfg: BCConfig) -> dict[str, Any]:
-    """Train (or resume) and evaluate; writes the run directory; returns the results dict.
-
-    Before anything is written: the frozen encoder's checkpoint and (multitask) the text features
-    must exist (``FileNotFoundError`` naming the field); ``run_dir`` must be absent, empty or a run
-    holding nothing else (:class:`~clar_rl.storage.store.ForeignFolder`); a run that trained more
-    epochs than asked, or a resume under another identity (config, demo data, evaluation cameras,
-    backend; ``resume_allow_changes`` aside), is :class:`ConfigMismatch` naming each field;
-    ``resume=true`` needs a checkpoint (:class:`NothingToResume`); missing demos are
-    :class:`MissingDemos`. One process trains a run at a time (the run's lock).
-    """
+    """Train (or resume) and evaluate; writes the run directory; returns the results dict. Refused
+    before anything is written: a missing encoder checkpoint or text features (``FileNotFoundError``),
+    a ``run_dir`` holding anything but a run (``ForeignFolder``), a run that trained more epochs than
+    asked or a resume under another identity (:class:`ConfigMismatch` naming each field),
+    ``resume=true`` without a checkpoint (:class:`NothingToResume`), missing demos (``MissingDemos``).
+    One process trains a run at a time (the run's lock)."""
     clock = RunClock()
     run_dir = Path(cfg.run_dir)
     inputs = bc_run.check_inputs(cfg)  # the frozen encoder and the text features exist (nothing written yet)

@@ -304,8 +304,7 @@ def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] 
     if not isinstance(cfg, PretrainRunConfig):
         cfg = PretrainRunConfig.from_dict(cfg)
     info = init_distributed(device=cfg.device)
-    handler = None
-    held = ExitStack()
+    held = ExitStack()  # the run dir's lock, then the log file (closed first)
     try:
         # Every rank must use rank 0's run dir (a ${now:...} name can differ by a second across ranks).
         run_dir = Path(broadcast_object(cfg.run_dir))
@@ -334,7 +333,7 @@ def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] 
         if info.is_main:
             run_dir.mkdir(parents=True, exist_ok=True)
             write_run_record(plain_cfg, run_dir, resumed, allowed, overrides)
-            handler = attach_log_file(run_dir)
+            held.callback(_detach_log_file, attach_log_file(run_dir))
             log.info("clar_rl pre-training -> %s (%d samples from %s, world size %d, device %s)",
                      run_dir, len(data), cfg.data.path, info.world_size, info.device)
             if filled:
@@ -350,8 +349,6 @@ def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] 
         barrier()
         return result
     finally:
-        if handler is not None:
-            _detach_log_file(handler)
         held.close()
         cleanup_distributed()
 
