@@ -316,10 +316,8 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     all_groups = {**groups, "mean": tasks}
     labels = {key: MAIN_ROWS[row][0] + (f", {p} protocol" if len(protocols) > 1 or p != "paper" else "")
               for row, p, key in entries}
-    table = []
-    for row, p, key in entries:
-        for r in group_rows(results[key], all_groups):
-            table.append({"row": row, "protocol": p, "run": key, "label": labels[key], **r, "seeds": len(results[key])})
+    table = [{"row": row, "protocol": p, "run": key, "label": labels[key], **r, "seeds": len(results[key])}
+             for row, p, key in entries for r in group_rows(results[key], all_groups)]
     expert_rows = _expert_rows(expert, all_groups)
     cols = list(all_groups)
     head = ["| row | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]

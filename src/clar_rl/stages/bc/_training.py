@@ -529,11 +529,8 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     from tqdm import tqdm
 
     device = resolve_device(cfg.device)
-    lang_dim = None
-    text_table = None
-    if cfg.multitask:
-        text_table = load_text_features(inputs["text_features"])
-        lang_dim = next(iter(text_table.values())).shape[-1]
+    text_table = load_text_features(inputs["text_features"]) if cfg.multitask else None
+    lang_dim = next(iter(text_table.values())).shape[-1] if cfg.multitask else None
     # the encoder whose content the identity records (the step its path resolved to when checked)
     policy = build_policy(cfg, lang_dim, checkpoint=inputs.get("encoder.checkpoint")).to(device)
     # demos and (cached) features
@@ -663,9 +660,7 @@ def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
                                                                 "encoder.checkpoint", run_dir, paths)
     stored["text_features"] = bc_run.find_recorded_path(stored.get("text_features"), "text_features", run_dir, paths)
     run_cfg = BCConfig.from_dict(stored)
-    lang_dim = None
-    if run_cfg.multitask:
-        lang_dim = next(iter(load_text_features(run_cfg.text_features).values())).shape[-1]
+    lang_dim = next(iter(load_text_features(run_cfg.text_features).values())).shape[-1] if run_cfg.multitask else None
     policy = build_policy(run_cfg, lang_dim)
     load_checkpoint(path, policy, map_location="cpu", restore_rng=False, strict=True)
     return policy.to(device).eval(), run_cfg, identity
