@@ -1,23 +1,15 @@
-"""Does pre-training pay? A CPU proxy in one call: :func:`run_proxy` (``recipes/experiments/pretrain_proxy.py``).
+"""Does pre-training pay? A CPU proxy in one call: :func:`run_proxy` (``recipes/experiments/pretrain_proxy.py``):
 
-1. **Pre-training at CPU scale** (skipped when ``checkpoint`` is given, so the shipped checkpoint or
-   a GPU run's is scored the same way): the disk builder's data set (:func:`clar_rl.data._pretrain.run`,
-   built once under ``out_dir``) and :func:`clar_rl.stages.pretrain.run` with the ``pretrain`` overrides
-   (resumed where it stopped).
-2. **The linear probe** (:mod:`clar_rl.stages.probe`) on held-out episodes of the proxy's demo set: hand,
-   object and goal xyz and the object's orientation, the checkpoint against a random-init encoder of
-   its own architecture and the train mean.
-3. **Behaviour cloning at CPU scale** on the same demos (one head per task, the tasks together in
-   one run, one seed, the same evaluation seeds for every row): the frozen checkpoint, the frozen
-   random-init encoder (the probe's, written once as a checkpoint, so both stages score the same
-   weights) and the ``state`` row, the ceiling of the setting.
+1. pre-training at CPU scale (unless ``checkpoint`` is given): the disk builder's data set and
+   :func:`clar_rl.stages.pretrain.run` with the ``pretrain`` overrides;
+2. the linear probe (:mod:`clar_rl.stages.probe`) of the checkpoint, of a random-init encoder of its
+   architecture and of the train mean, on held-out episodes of the proxy's demo set;
+3. behaviour cloning at CPU scale on the same demos: the frozen checkpoint, the frozen random-init
+   encoder (the probe's, written once as a checkpoint) and the ``state`` row (the ceiling).
 
-Everything is resumable and shared where it can be: the demo set, the pre-training data set, the
-random-init rows (one per architecture, readout and seed) and the state row are made once under
-``out_dir`` and reused by every variant; a variant's own outputs (its pre-training run, probe, BC
-run, ``proxy.md`` / ``proxy.json``) go to ``out_dir/variants/<name>/``. A variant's record
-(``variant.json``) fixes what the name stands for: scoring another checkpoint or readout under the
-same name is refused, naming the fields.
+Everything resumes. The demo set, pre-training data set, random-init rows and state row are made
+once under ``out_dir``; a variant's own outputs go to ``out_dir/variants/<name>/``, whose
+``variant.json`` fixes what the name stands for (another checkpoint or readout under it is refused).
 """
 
 from __future__ import annotations
@@ -25,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -33,7 +26,18 @@ from typing import Any
 
 import torch
 
-from clar_rl.core import check_fields, check_int
+from clar_rl.core import check_fields, check_int, keys
+from clar_rl.data import PretrainBuildConfig, run_pretrain_build
+from clar_rl.data.demos import DemoConfig, check_tasks, collect_demos, load_demo_task
+from clar_rl.experiments.tables import _ci, _pooled
+from clar_rl.models import encoder_record
+from clar_rl.policies import check_readout
+from clar_rl.stages.bc import BCConfig, EncoderConfig, train_bc
+from clar_rl.stages.pretrain import PretrainRunConfig
+from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, ProbeConfig, probe_encoders, run_probe
+from clar_rl.stages.probe import _pooled as probe_pooled
+from clar_rl.storage.checkpoint import latest_checkpoint, save_checkpoint
+from clar_rl.storage.manifest import atomic_file, read_manifest
 
 __all__ = ["ProxyConfig", "BC_ROWS", "run_proxy", "proxy_table", "write_random_init", "bc_rows_summary"]
 
@@ -51,18 +55,14 @@ def _check_mapping(name: str, value: Any) -> dict[str, Any]:
 
 @dataclass
 class ProxyConfig:
-    """The proxy's settings (``recipes/config/pretrain_proxy.yaml`` holds the same fields).
+    """The proxy's settings (``recipes/config/pretrain_proxy.yaml``).
 
-    ``checkpoint``: a CLAR checkpoint to score (no pre-training); ``None``: pre-train one with
-    ``pretrain`` (:class:`~clar_rl.stages.pretrain.PretrainRunConfig` fields over its defaults; its
-    ``data.path`` is the proxy's data set, built from ``data``: ``recipes/build_pretrain_data.py``
-    fields). ``demo``: :class:`~clar_rl.data.demos.DemoConfig` fields of the demo set (the probe and
-    behaviour cloning share it). ``probe``: ``num_val`` / ``num_test`` episodes and ``frame_stride``;
-    ``bc``: :class:`~clar_rl.stages.bc.BCConfig` fields shared by every row (``rows``: which of
-    :data:`BC_ROWS` to run; empty: the probe only, a quick screen). ``eval_horizon``: each task's
-    evaluation horizon is this factor times the step at which its slowest expert demo (of the BC
-    episodes) first succeeds, at most ``bc.eval_steps`` (``bc.eval_task_steps``; ``None``: every task
-    runs ``bc.eval_steps``).
+    ``checkpoint``: a CLAR checkpoint to score; ``None``: pre-train one with ``pretrain``
+    (:class:`~clar_rl.stages.pretrain.PretrainRunConfig` fields) on a data set built from ``data``
+    (``recipes/build_pretrain_data.py`` fields). ``demo``, ``probe``, ``bc``: the fields of the demo
+    set, the probe and every BC row; ``rows``: which of :data:`BC_ROWS` run (empty: the probe only).
+    ``eval_horizon``: each task's evaluation horizon is this factor times the step its slowest
+    expert demo first succeeds at, at most ``bc.eval_steps`` (``None``: ``bc.eval_steps``).
     """
 
     name: str = "default"
@@ -82,9 +82,6 @@ class ProxyConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        from clar_rl.data.demos import check_tasks
-        from clar_rl.policies import check_readout
-
         if not isinstance(self.name, str) or not self.name or "/" in self.name or self.name.startswith("."):
             raise ValueError(f"name must be a plain folder name (the variant's), got {self.name!r}")
         self.tasks = check_tasks(self.tasks)
@@ -128,21 +125,15 @@ class ProxyConfig:
         return self.root / "variants" / self.name
 
     def demo_config(self):
-        from clar_rl.data.demos import DemoConfig
-
         d = {"device": self.device, "backend": "cpu", **self.demo}
         return DemoConfig(tasks=list(self.tasks), out_dir=str(self.root / "demos"), **d)
 
     def build_config(self):
-        from clar_rl.data import PretrainBuildConfig
-
         d = {"out_dir": str(self.root / "pretrain_data"), "device": self.device, "backend": "cpu",
              "num_threads": None, "progress": self.progress, **self.data}
         return PretrainBuildConfig.from_dict(d)
 
     def pretrain_config(self):
-        from clar_rl.stages.pretrain import PretrainRunConfig
-
         d = json.loads(json.dumps(self.pretrain))  # a deep copy
         for k in ("run_dir", "resume", "device"):
             if k in d:
@@ -156,8 +147,6 @@ class ProxyConfig:
         return PretrainRunConfig.from_dict(d)
 
     def bc_config(self, row: str, checkpoint: str | None, horizons: dict[str, int] | None = None):
-        from clar_rl.stages.bc import BCConfig, EncoderConfig
-
         if row == "state":
             enc = EncoderConfig(kind="state", checkpoint=None)
         else:
@@ -185,9 +174,6 @@ class ProxyConfig:
     def expert_steps(self) -> dict[str, dict[str, int]]:
         """Per task, over the BC episodes of the demo set: the first-success step of the fastest,
         median and slowest expert demo (-1 where a demo never succeeds)."""
-        from clar_rl.core import keys
-        from clar_rl.data.demos import load_demo_task
-
         b = self.bc_config("state", None)
         out = {}
         for task in self.tasks:
@@ -204,30 +190,20 @@ class ProxyConfig:
         0-based: a first success at index i took i + 1 steps)."""
         if self.eval_horizon is None:
             return None
-        import math
-
         cap = self.bc_config("state", None).eval_steps or int(self.demo_config().steps)
         return {t: cap if e["max"] < 0 or e["never"] else min(cap, math.ceil(self.eval_horizon * (e["max"] + 1)))
                 for t, e in expert.items()}
 
 
-
-# ----------------------------------------------------------------------------------------------
-# the random-init encoder, as a checkpoint
-# ----------------------------------------------------------------------------------------------
+# -- the random-init encoder, as a checkpoint
 def _config_digest(config: Any) -> str:
     return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
 
 
 def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
-    """The probe's random-init encoder of ``checkpoint``'s architecture (:func:`clar_rl.stages.probe.probe_encoders`,
-    ``seed``) written once as a checkpoint under ``root/random_<config digest>_seed<seed>/``, so that
-    behaviour cloning loads exactly the weights the probe scored. Returns that folder (a checkpoint
-    root: loaders read its latest step)."""
-    from clar_rl.models import encoder_record
-    from clar_rl.stages.probe import probe_encoders
-    from clar_rl.storage.checkpoint import latest_checkpoint, save_checkpoint
-
+    """The probe's random-init encoder of ``checkpoint``'s architecture (:func:`probe_encoders`, ``seed``),
+    written once as a checkpoint root ``root/random_<config digest>_seed<seed>/`` (returned), so that
+    behaviour cloning loads exactly the weights the probe scored."""
     random = probe_encoders(checkpoint, seed)["random"].encoder
     out = Path(root) / f"random_{_config_digest(random.config)}_seed{seed}"
     if latest_checkpoint(out) is not None:
@@ -244,18 +220,13 @@ def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
     return out
 
 
-# ----------------------------------------------------------------------------------------------
-# the stages
-# ----------------------------------------------------------------------------------------------
+# -- the stages
 def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
     """Build the data set (resumed) and pre-train (resumed); returns the latest checkpoint."""
-    from clar_rl.data import run_pretrain_build as build
-    from clar_rl.stages.pretrain._run import run as pretrain
-    from clar_rl.storage.checkpoint import latest_checkpoint
-    from clar_rl.storage.manifest import read_manifest
+    from clar_rl.stages.pretrain._run import run as run_pretrain  # looked up now (tests replace it)
 
     with _timed(timings, "pretrain_data"):
-        build(cfg.build_config())
+        run_pretrain_build(cfg.build_config())
     pcfg = cfg.pretrain_config()
     run_dir = Path(pcfg.run_dir)
     last = latest_checkpoint(run_dir)
@@ -263,7 +234,7 @@ def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
     target = total.stop_at_step or total.total_steps
     if last is None or read_manifest(last)["counts"]["step"] < target:
         with _timed(timings, "pretrain"):
-            result = pretrain(dataclasses.replace(pcfg, resume=last is not None))
+            result = run_pretrain(dataclasses.replace(pcfg, resume=last is not None))
         if result.interrupted:
             raise KeyboardInterrupt(f"pre-training was interrupted at step {result.step} ({run_dir}); rerun to resume")
         last = latest_checkpoint(run_dir)
@@ -272,8 +243,8 @@ def _pretrain(cfg: ProxyConfig, timings: dict[str, float]) -> str:
 
 @contextmanager
 def _timed(timings: dict[str, float], stage: str):
-    """``timings[stage_s]``: wall clock; ``timings[stage_cpu_s]``: this process's CPU time (user +
-    system, all its threads), which a busy machine inflates far less than the wall clock."""
+    """``timings[stage_s]``: wall clock; ``timings[stage_cpu_s]``: this process's CPU time (which a busy
+    machine inflates far less)."""
     t, c = time.perf_counter(), time.process_time()
     try:
         yield
@@ -283,8 +254,6 @@ def _timed(timings: dict[str, float], stage: str):
 
 def bc_rows_summary(results: dict[str, Any], tasks: list[str]) -> dict[str, Any]:
     """Per task and pooled over the tasks: best / final success with 95 % Wilson intervals."""
-    from clar_rl.experiments.tables import _ci, _pooled
-
     out: dict[str, Any] = {"tasks": {}}
     for t in tasks:
         r = results["tasks"][t]
@@ -296,13 +265,8 @@ def bc_rows_summary(results: dict[str, Any], tasks: list[str]) -> dict[str, Any]
 
 
 def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
-    """Pre-train (unless ``cfg.checkpoint``), probe and behaviour-clone; writes ``proxy.md`` /
-    ``proxy.json`` under the variant's folder. Returns ``{"table", "probe", "bc", "timings", ...}``."""
-    from clar_rl.data.demos import collect_demos
-    from clar_rl.stages.bc import train_bc
-    from clar_rl.stages.probe import ProbeConfig, run_probe
-    from clar_rl.storage.manifest import atomic_file
-
+    """Pre-train (unless ``cfg.checkpoint``), probe and behaviour-clone; writes ``proxy.md`` / ``proxy.json``
+    under the variant's folder and returns ``{"table", "probe", "bc", "timings", ...}``."""
     t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
     vdir = cfg.variant_dir
@@ -353,9 +317,7 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
     return out
 
 
-# ----------------------------------------------------------------------------------------------
-# the table
-# ----------------------------------------------------------------------------------------------
+# -- the table
 def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else float("nan")
 
@@ -366,8 +328,6 @@ def _pct(x: float) -> str:
 
 def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
     """One Markdown table: per row the pooled probe errors and the BC success per task and pooled."""
-    from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, _pooled as probe_pooled
-
     probe, bc = out["probe"], out["bc"]
     targets = [t for t in PROBE_TARGETS if any(t in r["checkpoint"]["mse"] for r in probe.values())]
     head = ["row", *[f"{t} {'cm' if t in POSITION_TARGETS else 'deg'}" for t in targets],

@@ -1,11 +1,9 @@
 """The paper's MetaWorld tables, measured with clar_rl's behaviour-cloning harness.
 
 Each function collects what is missing (resumable), trains, evaluates and writes a Markdown + CSV
-table laid out like the paper's, with the paper's numbers beside ours, best AND final success, the
-seeds, and 95 % Wilson intervals (pooled over every rollout of the cell). :class:`TablesConfig` +
-:func:`run` make one table from a config (``recipes/experiments/tables.py`` is their Hydra wrapper).
-
-How our setting differs from the paper (printed under every table):
+table laid out like the paper's, the paper's numbers beside ours, with 95 % Wilson intervals
+pooled over every rollout of a cell. :class:`TablesConfig` + :func:`run` make one table from a
+config (``recipes/experiments/tables.py`` is their Hydra wrapper).
 """
 
 from __future__ import annotations
@@ -19,20 +17,13 @@ from pathlib import Path
 from typing import Any
 
 from clar_rl.core import Config, check_bool, check_int
-from clar_rl.data.demos import DemoConfig, collect_demos, summary_table
+from clar_rl.data.demos import DemoConfig, collect_demos, read_identity, summary_table
 from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
+from clar_rl.envs.backend import Backend
+from clar_rl.rollout import eval_seeds
 from clar_rl.stages.bc import (
-    MAX_SEED,
-    MEASURES,
-    PROTOCOL_FIELDS,
-    PROTOCOLS,
-    RUN_FILES,
-    RUN_MANIFEST_KINDS,
-    BCConfig,
-    EncoderConfig,
-    evaluate_run,
-    train_bc,
-    wilson_interval,
+    MAX_SEED, MEASURES, PROTOCOL_FIELDS, PROTOCOLS, RUN_FILES, RUN_MANIFEST_KINDS, BCConfig, EncoderConfig,
+    evaluate_run, make_eval_pool, rollout_episodes, train_bc, wilson_interval,
 )
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
 from clar_rl.storage.store import owned_dir
@@ -80,12 +71,18 @@ def _ci(succ: int, n: int) -> str:
     return f"{100 * lo:.0f}-{100 * hi:.0f}"
 
 
-def _collect(demo: DemoConfig, timings: dict[str, float], key: str = "collect_s") -> dict[str, Any]:
+def _collect(demo: DemoConfig, timings: dict[str, float], **changes: Any) -> DemoConfig:
+    """Collect the demos of ``demo`` with ``changes``; returns that config."""
+    demo = dataclasses.replace(demo, **changes)
     t = time.perf_counter()
     stats = collect_demos(demo)
-    timings[key] = timings.get(key, 0.0) + time.perf_counter() - t
+    timings["collect_s"] = timings.get("collect_s", 0.0) + time.perf_counter() - t
     print(summary_table(stats))
-    return stats
+    return demo
+
+
+def _wall(timings: dict[str, float]) -> str:
+    return ", ".join(f"{k} {v:.1f}" for k, v in timings.items())
 
 
 def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, timings: dict[str, float]) -> list[dict[str, Any]]:
@@ -108,24 +105,16 @@ TABLE_MEASURES = ("best", "final", "last3", "selected")
 
 
 def _has(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> bool:
-    """Whether every run records ``which`` for every task (runs written before ``selected`` and
-    ``last3`` were recorded lack them: printed as not measured)."""
+    """Whether every run records ``which`` for every task (else printed as not measured)."""
     return all(f"{which}_success" in r["tasks"][t] for r in results for t in (r["tasks"] if tasks is None else tasks))
 
 
 def _pooled(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> tuple[float, int, int]:
     """(mean success, successes, rollouts) over seeds and tasks of ``which`` (best|final|last3|selected);
     ``tasks=None``: every task of each run (e.g. one run per task)."""
-    succ = n = 0
-    rates = []
-    for r in results:
-        for t in (r["tasks"] if tasks is None else tasks):
-            tr = r["tasks"][t]
-            k = tr["episodes"]
-            s = round(tr[f"{which}_success"] * k)
-            succ, n = succ + s, n + k
-            rates.append(tr[f"{which}_success"])
-    return (sum(rates) / max(1, len(rates)), succ, n)
+    rows = [r["tasks"][t] for r in results for t in (r["tasks"] if tasks is None else tasks)]
+    succ = sum(round(tr[f"{which}_success"] * tr["episodes"]) for tr in rows)
+    return (sum(tr[f"{which}_success"] for tr in rows) / max(1, len(rows)), succ, sum(tr["episodes"] for tr in rows))
 
 
 def _measures(results: list[dict[str, Any]], tasks: Sequence[str] | None) -> dict[str, Any]:
@@ -142,9 +131,7 @@ def _measures(results: list[dict[str, Any]], tasks: Sequence[str] | None) -> dic
 
 
 def group_rows(results: list[dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
-    """Per group of tasks: best, final, the last-3 mean and selected success (see
-    :data:`clar_rl.stages.bc.MEASURES`; a measure the runs do not record is ``None``), each the
-    mean over tasks and seeds with a 95 % Wilson interval over the pooled rollouts."""
+    """Per group of tasks: :func:`_measures` (mean over tasks and seeds, Wilson interval of the pooled rollouts)."""
     return [{"group": g, **_measures(results, tasks)} for g, tasks in groups.items()]
 
 
@@ -164,6 +151,17 @@ def _measure_cells(row: dict[str, Any]) -> str:
     return " | ".join(f"{_pct(row[m])} | {row[m + '_ci']}" for m in TABLE_MEASURES)
 
 
+def _measure_md(title: str, first: str, extra: list[str], rows: list[tuple[str, dict[str, Any], list[str]]],
+                base: BCConfig, text: str, seeds: Sequence[int], timings: dict[str, float]) -> list[str]:
+    """A Markdown table of :data:`TABLE_MEASURES` per row (``rows``: first cell, measures, ``extra``
+    cells) and its notes (``text`` before the seeds and wall clock)."""
+    return [f"# {title}", "", f"| {first} | {_measure_head()} | {' | '.join(extra)} |",
+            "|---|" + "---|" * (2 * len(TABLE_MEASURES) + len(extra)),
+            *(f"| {name} | {_measure_cells(r)} | {' | '.join(cells)} |" for name, r, cells in rows),
+            "", *_measure_notes(), f"- {_protocol_note(base)}.", "",
+            f"{text}Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
+
+
 def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.md").write_text("\n".join(md) + "\n")
@@ -177,12 +175,9 @@ def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extr
     return out / f"{name}.md"
 
 
-# ----------------------------------------------------------------------------------------------
-# main table: 15 tasks, one row per encoder, every task's head (and trained encoder) in one run
-# ----------------------------------------------------------------------------------------------
-#: rows of the main table: name -> (label, encoder settings, the paper's row of PAPER["main"]).
-#: ``lr: "finetune"`` is the table's ``finetune_lr``; clar rows use the table's checkpoint, the
-#: scratch row its preset.
+# -- main table: 15 tasks, one row per encoder, every task's head (and trained encoder) in one run
+#: rows of the main table: name -> (label, encoder settings, the paper's row of PAPER["main"]);
+#: ``lr: "finetune"`` is the table's ``finetune_lr``
 MAIN_ROWS: dict[str, tuple[str, dict[str, Any], str | None]] = {
     "clar_frozen": ("CLAR (ours), frozen", {"kind": "clar", "frozen": True}, "CLAR"),
     "clar_finetuned": ("CLAR (ours), fine-tuned", {"kind": "clar", "frozen": False, "lr": "finetune"}, "CLAR"),
@@ -215,16 +210,9 @@ def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None,
 
 
 def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[str, dict[str, Any]]:
-    """The scripted expert's own success on the evaluation seeds and steps of ``base`` (the same
-    slots, seeds and physics as a policy's evaluation): task -> {n, successes, success_rate}.
-    Written to ``cache`` and read back by a later call with the same tasks, rollouts, steps,
-    physics setting and demo set."""
-    from clar_rl.data.demos import read_identity
-    from clar_rl.envs.backend import Backend
-    from clar_rl.rollout import eval_seeds
-    from clar_rl.stages.bc import rollout_episodes
-    from clar_rl.stages.bc._training import make_eval_pool
-
+    """The scripted expert's own success on the evaluation seeds and steps of ``base`` (as a policy's
+    evaluation): task -> {n, successes, success_rate}, kept in ``cache`` for a later call with the
+    same tasks, rollouts, steps, physics setting and demo set."""
     identity = read_identity(base.demos)
     steps = base.eval_steps or identity["steps"]
     key = json.loads(json.dumps({"tasks": list(tasks), "episodes": base.eval_episodes, "steps": steps,
@@ -247,7 +235,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
 
 
 def _encoder_note(enc: EncoderConfig, head_lr: float) -> str:
-    """``kind=clar (checkpoint ...), fine-tuned at lr 0.0001, world-frame clouds``-style summary."""
+    """``kind=clar, checkpoint ..., trained at lr 0.0001, world-frame clouds``-style summary."""
     parts = [f"kind={enc.kind}"]
     if enc.kind == "clar":
         parts.append(f"checkpoint {enc.checkpoint}")
@@ -286,19 +274,15 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
                groups: dict[str, Sequence[str]] | None = None, rows: Sequence[str] | None = None, *,
                checkpoint: str | None = None, preset: str | None = None, finetune_lr: float = 1e-4,
                protocols: Sequence[str] | None = None) -> dict[str, Any]:
-    """Collect -> per row, protocol and seed one run of every task at once (frozen features cached,
-    or one trained encoder per task stacked; grouping cached) -> batched evaluations -> the table.
+    """Collect -> per row, protocol and seed one run of every task at once -> the table: every row's
+    :data:`TABLE_MEASURES` pooled over tasks and seeds (95 % Wilson intervals), beside the expert's
+    success on the same evaluation seeds. Everything resumes.
 
-    ``rows``: names of :data:`MAIN_ROWS` (default all); ``checkpoint``: the CLAR rows' pre-training
-    checkpoint (default ``base.encoder.checkpoint``); ``preset``: the scratch row's size (default
-    ``base.encoder.preset``); ``finetune_lr``: the fine-tuned row's encoder learning rate;
-    ``protocols``: the training protocols each row runs under (:data:`clar_rl.stages.bc.PROTOCOLS`;
-    default ``[base.protocol]``; runs of ``paper`` are ``<row>_seed<s>``, of another ``P``
-    ``<row>_P_seed<s>``). Every row prints best (the plain maximum over evaluations, as the paper and
-    Lift3D report), final, the mean of the last 3 evaluations and selected (chosen without the
-    evaluation rollouts), pooled over tasks and seeds with 95 % Wilson intervals, and the expert's
-    own success on the same evaluation seeds. Each run and the expert's evaluation resume. A demo
-    set collected without clouds (``demo.clouds=false``) serves the state row only.
+    ``rows``: names of :data:`MAIN_ROWS` (default all); ``checkpoint`` / ``preset``: the CLAR rows'
+    checkpoint and the scratch row's size (default ``base.encoder``'s); ``finetune_lr``: the
+    fine-tuned row's encoder lr; ``protocols``: those every row runs under (default
+    ``[base.protocol]``; runs ``<row>_seed<s>`` for ``paper``, else ``<row>_<protocol>_seed<s>``).
+    A demo set without clouds (``demo.clouds=false``) serves the state row only.
     """
     groups = dict(groups or EVAL_TASKS_BY_DIFFICULTY)
     tasks = [t for g in groups.values() for t in g]
@@ -316,7 +300,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
                          "or run main_rows=[state] only")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    _collect(dataclasses.replace(demo, tasks=tasks), timings)
+    _collect(demo, timings, tasks=tasks)
     base = dataclasses.replace(base, tasks=tasks, demos=demo.out_dir)
     t = time.perf_counter()
     expert = expert_success(base, tasks, out / "expert.json")
@@ -332,10 +316,8 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     all_groups = {**groups, "mean": tasks}
     labels = {key: MAIN_ROWS[row][0] + (f", {p} protocol" if len(protocols) > 1 or p != "paper" else "")
               for row, p, key in entries}
-    table = []
-    for row, p, key in entries:
-        for r in group_rows(results[key], all_groups):
-            table.append({"row": row, "protocol": p, "run": key, "label": labels[key], **r, "seeds": len(results[key])})
+    table = [{"row": row, "protocol": p, "run": key, "label": labels[key], **r, "seeds": len(results[key])}
+             for row, p, key in entries for r in group_rows(results[key], all_groups)]
     expert_rows = _expert_rows(expert, all_groups)
     cols = list(all_groups)
     head = ["| row | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
@@ -385,7 +367,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
                 rec[key] = {**m, "val_mse": sum(mse) / len(mse) if mse else None}
             md.append(f"| {g} | {t} | {_pct(expert[t]['success_rate'])} | " + " | ".join(cells) + " |")
             task_rows.append(rec)
-    md += ["", "Wall clock per stage (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    md += ["", "Wall clock per stage (s): " + _wall(timings), "", SETTING_NOTE]
     _write(out, "main_table", md, table, {"expert": expert_rows, "tasks": task_rows, "timings": timings,
                                           "seeds": list(seeds), "paper": PAPER["main"],
                                           "protocols": {p: c.protocol_settings() for p, c in configs.items()}})
@@ -393,14 +375,11 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     return {"rows": table, "expert": expert_rows, "tasks": task_rows, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# perspective change: train on one camera, evaluate on another (and the reverse)
-# ----------------------------------------------------------------------------------------------
+# -- perspective change: train on one camera, evaluate on another (and the reverse)
 def _cross_eval(run: Path, test_cam: str, base: BCConfig, which: str = "best") -> tuple[dict[str, Any] | None, float]:
-    """The ``which`` checkpoint (best | selected) of ``run`` evaluated on ``test_cam``; a finished
-    evaluation of the same checkpoint, camera, rollout count and physics backend (any, for ``auto``)
-    is read back, not repeated (seconds spent: 0). ``None`` for a run that has no such checkpoint
-    (runs made before ``selected`` was)."""
+    """The ``which`` checkpoint (best | selected) of ``run`` evaluated on ``test_cam`` (``None``: no such
+    checkpoint), and the seconds spent; a finished evaluation of the same checkpoint, camera, rollout
+    count and physics backend (any, for ``auto``) is read back."""
     if not (run / which).is_dir():
         return None, 0.0
     out_dir = run / f"eval_{which}_{test_cam}"
@@ -422,9 +401,9 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
                       tasks: Sequence[str] = ("button-press", "reach", "box-close"),
                       cameras: tuple[str, str] = ("corner", "corner2"),
                       directions: Sequence[str] = ("forward", "reverse")) -> dict[str, Any]:
-    """Train on one camera, evaluate the best and the selected checkpoints on the other. ``directions``: ``forward``
-    (``cameras[0] -> cameras[1]``) and/or ``reverse``; each direction resumes on its own, so the two
-    can run in separate processes and a last call with both writes the whole table from their results."""
+    """Train on one camera, evaluate the best and the selected checkpoints on the other. ``directions``:
+    ``forward`` (``cameras[0] -> cameras[1]``) and/or ``reverse``, each resuming on its own (separate
+    processes; a last call with both writes the whole table)."""
     unknown = sorted(set(directions) - {"forward", "reverse"})
     if unknown or not directions:
         raise ValueError(f"perspective directions must be a non-empty subset of ['forward', 'reverse'], got {list(directions)}")
@@ -432,8 +411,7 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
     rows = []
     pairs = [p for p, name in ((tuple(cameras), "forward"), (tuple(cameras[::-1]), "reverse")) if name in directions]
     for train_cam, test_cam in pairs:
-        d = dataclasses.replace(demo, tasks=list(tasks), cameras=[train_cam], out_dir=f"{demo.out_dir}_{train_cam}")
-        _collect(d, timings)
+        d = _collect(demo, timings, tasks=list(tasks), cameras=[train_cam], out_dir=f"{demo.out_dir}_{train_cam}")
         b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir)
         results = _runs_by_seed(b, seeds, out, f"train_{train_cam}", timings)
         for r in results:
@@ -480,21 +458,18 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
     md += ["", f"Selected: {MEASURES['selected']}; {_protocol_note(base)}.", "",
            f"Training clouds: augmentation {robust['augment'] or 'off'}; demo cameras "
            f"{'randomised ' + str(robust['camera_randomization']) if rand else 'as named'} (evaluation: the named camera).",
-           "", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+           "", f"Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
     _write(out, "perspective_table", md, rows, {"timings": timings, "training": robust})
     return {"rows": rows, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# multi-task with language: one head, three tasks, instruction features
-# ----------------------------------------------------------------------------------------------
+# -- multi-task with language: one head, three tasks, instruction features
 def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
                     tasks: Sequence[str] = ("button-press", "reach", "lever-pull")) -> dict[str, Any]:
     from clar_rl.envs import task_instructions
 
     timings: dict[str, float] = {}
-    d = dataclasses.replace(demo, tasks=list(tasks))
-    _collect(d, timings)
+    d = _collect(demo, timings, tasks=list(tasks))
     b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, multitask=True)
     results = _runs_by_seed(b, seeds, out, "multitask", timings)
     paper = PAPER["multitask"]["CLAR"]
@@ -503,20 +478,16 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
         ts = list(tasks) if t == "mean" else [t]
         rows.append({"task": t, **_measures(results, ts), "paper": paper.get(t)})
     k = {t: len(task_instructions(t)) for t in tasks}
-    md = ["# Multi-task with language (one policy, per-task success)", "",
-          f"| task | {_measure_head()} | paper CLAR |", "|---|" + "---|" * (2 * len(TABLE_MEASURES) + 1)]
-    md += [f"| {r['task']} | {_measure_cells(r)} | {r['paper']} |" for r in rows]
-    md += ["", *_measure_notes(), f"- {_protocol_note(b)}.", "", f"Instructions per task: {k} (the paper uses 6; `clar_rl.envs.task_instructions`), text features "
-           "from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), "
-           "projected to the visual width. " f"Seeds {list(seeds)}. Wall clock (s): "
-           + ", ".join(f"{k_} {v:.1f}" for k_, v in timings.items()), "", SETTING_NOTE]
+    md = _measure_md("Multi-task with language (one policy, per-task success)", "task", ["paper CLAR"],
+                     [(r["task"], r, [str(r["paper"])]) for r in rows], b,
+                     f"Instructions per task: {k} (the paper uses 6; `clar_rl.envs.task_instructions`), text features "
+                     "from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), projected to the "
+                     "visual width. ", seeds, timings)
     _write(out, "multitask_table", md, rows, {"timings": timings})
     return {"rows": rows, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# ablation: one row per pre-training checkpoint
-# ----------------------------------------------------------------------------------------------
+# -- ablation: one row per pre-training checkpoint
 ABLATION_ROWS = ("full", "no_mae", "no_local", "no_local_no_contrastive", "no_pretraining_frozen", "no_pretraining")
 
 
@@ -525,21 +496,17 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
                    rows: Sequence[str] = ABLATION_ROWS) -> dict[str, Any]:
     """One row per pre-training variant, each a frozen encoder under one head per task.
 
-    ``checkpoints``: row -> pre-training checkpoint path for the pre-trained rows (``full``,
-    ``no_mae``, ``no_local``, ``no_local_no_contrastive``); a row without one is printed as 'not
-    run'. The two rows without pre-training need none: ``no_pretraining_frozen`` is CLAR of
-    ``encoder.preset`` randomly initialised (seeded by the run's seed) and frozen (the same protocol as the pre-trained rows, so
-    it isolates what pre-training adds to the features); ``no_pretraining`` is that encoder
-    trained end to end with the head (the paper's 'w/o Pre.'; every task's encoder in one run,
-    stacked).
-    ``rows``: which rows to run (the others are printed as 'not run').
+    ``checkpoints``: row -> checkpoint of the pre-trained rows (``full``, ``no_mae``, ``no_local``,
+    ``no_local_no_contrastive``). ``no_pretraining_frozen``: CLAR of ``encoder.preset``, randomly
+    initialised and frozen (what pre-training adds to the features); ``no_pretraining``: that
+    encoder trained with the head (the paper's 'w/o Pre.'). ``rows``: which rows run; the others,
+    and a row without a checkpoint, are printed as 'not run'.
     """
     unknown = sorted(set(rows) - set(ABLATION_ROWS))
     if unknown:
         raise ValueError(f"unknown ablation rows {unknown}; choices: {list(ABLATION_ROWS)}")
     timings: dict[str, float] = {}
-    d = dataclasses.replace(demo, tasks=list(tasks))
-    _collect(d, timings)
+    d = _collect(demo, timings, tasks=list(tasks))
     table = []
 
     def not_run(row: str, why: str) -> dict[str, Any]:
@@ -565,24 +532,19 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
                                  seeds, out / row, "all", timings)
         note = enc.checkpoint or ("random init, frozen" if enc.is_frozen else "random init, trained with the head")
         table.append({"row": row, **_measures(per_task, None), "paper": PAPER["ablation"].get(row), "note": note})
-    md = [f"# Ablation (mean over {', '.join(tasks)})", "",
-          f"| row | {_measure_head()} | paper | encoder |", "|---|" + "---|" * (2 * len(TABLE_MEASURES) + 2)]
-    md += [f"| {r['row']} | {_measure_cells(r)} | {_paper(r['paper'])} | {r['note']} |" for r in table]
-    md += ["", *_measure_notes(), f"- {_protocol_note(base)}.", "", f"Seeds {list(seeds)}. Wall clock (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    md = _measure_md(f"Ablation (mean over {', '.join(tasks)})", "row", ["paper", "encoder"],
+                     [(r["row"], r, [_paper(r["paper"]), str(r["note"])]) for r in table], base, "", seeds, timings)
     _write(out, "ablation_table", md, table, {"timings": timings})
     return {"rows": table, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# baselines in the same harness
-# ----------------------------------------------------------------------------------------------
+# -- baselines in the same harness
 def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, tasks: Sequence[str],
                     kinds: Sequence[str] = ("clar", "clar_scratch", "pointnet", "dp3")) -> dict[str, Any]:
     """One row per encoder kind (default settings: ``clar`` frozen, the others trained with the
     head; ``state`` too), every task of a kind in one run."""
     timings: dict[str, float] = {}
-    d = dataclasses.replace(demo, tasks=list(tasks))
-    _collect(d, timings)
+    d = _collect(demo, timings, tasks=list(tasks))
     rows = []
     paper_name = {"clar": "CLAR", "pointnet": "PointNet", "dp3": "DP3", "clar_scratch": None, "state": None}
     for kind in kinds:
@@ -592,30 +554,24 @@ def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
         p = paper_name[kind]
         rows.append({"encoder": kind, **_measures(results, None),
                      "paper_mean_15_tasks": PAPER["main"][p]["mean"] if p else None})
-    md = [f"# Baselines in the same harness ({', '.join(tasks)})", "",
-          f"| encoder | {_measure_head()} | paper (15-task mean) |", "|---|" + "---|" * (2 * len(TABLE_MEASURES) + 1)]
-    md += [f"| {r['encoder']} | {_measure_cells(r)} | {r['paper_mean_15_tasks'] or '-'} |" for r in rows]
-    md += ["", *_measure_notes(), f"- {_protocol_note(base)}.", "", "clar = frozen pre-trained CLAR; clar_scratch = the same architecture randomly initialised and trained "
-           "with the head (the paper's 'w/o Pre.'); pointnet / dp3 trained with the head. Paper numbers are 15-task "
-           f"means, ours are over the tasks listed. Seeds {list(seeds)}. Wall clock (s): "
-           + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "", SETTING_NOTE]
+    md = _measure_md(f"Baselines in the same harness ({', '.join(tasks)})", "encoder", ["paper (15-task mean)"],
+                     [(r["encoder"], r, [str(r["paper_mean_15_tasks"] or "-")]) for r in rows], base,
+                     "clar = frozen pre-trained CLAR; clar_scratch = the same architecture randomly initialised and "
+                     "trained with the head (the paper's 'w/o Pre.'); pointnet / dp3 trained with the head. Paper "
+                     "numbers are 15-task means, ours are over the tasks listed. ", seeds, timings)
     _write(out, "baselines_table", md, rows, {"timings": timings})
     return {"rows": rows, "timings": timings}
 
 
-# ----------------------------------------------------------------------------------------------
-# one config and one entry point (recipes/experiments/tables.py is its Hydra wrapper)
-# ----------------------------------------------------------------------------------------------
+# -- one config and one entry point (recipes/experiments/tables.py is its Hydra wrapper)
 TABLES = ("main", "perspective", "multitask", "ablation", "baselines")
 
 
 @dataclasses.dataclass
 class TablesConfig(Config):
-    """Which table to make and how (``recipes/config/experiments.yaml`` holds the defaults).
-
-    ``demo`` / ``bc``: the demo collection and the BC runs every cell shares; their tasks, demo
-    folder and run dirs are set per table. ``collect_only``: only collect the table's demos (every
-    stage resumes anyway; splits a table across calls with a time limit)."""
+    """Which table to make and how (``recipes/config/experiments.yaml``). ``demo`` / ``bc``: the demo
+    collection and BC runs every cell shares (tasks, folders and run dirs set per table).
+    ``collect_only``: only collect the table's demos."""
 
     NAME = "experiments"
 
@@ -641,7 +597,6 @@ class TablesConfig(Config):
     baseline_tasks: list[str] = dataclasses.field(default_factory=lambda: ["reach", "lever-pull", "hammer", "assembly"])
 
     def __post_init__(self) -> None:
-        """Every field is checked here, before anything is collected or written."""
         if self.table not in TABLES:
             raise ValueError(f"unknown table {self.table!r}; choices: {', '.join(TABLES)}")
         self.collect_only = check_bool("collect_only", self.collect_only)
@@ -685,7 +640,6 @@ TABLES_FILES = (MANIFEST_NAME, "*_table.md", "*_table.csv", "*_table.json", "exp
 
 
 def _is_tables(folder: Path) -> bool:
-    """``folder`` holds tables' outputs: their manifest (of :data:`TABLES_KIND`)."""
     try:
         return read_manifest(folder).get("kind") == TABLES_KIND
     except (OSError, ValueError):
@@ -694,8 +648,8 @@ def _is_tables(folder: Path) -> bool:
 
 def run(cfg: TablesConfig) -> dict[str, Any]:
     """Make ``cfg.table`` (every stage resumes); returns the table function's result, or the
-    collection's statistics with ``collect_only``. One process writes ``out_dir`` at a time (its
-    lock), and only an empty one or one holding tables' outputs alone (``ForeignFolder`` else)."""
+    collection's statistics with ``collect_only``. ``out_dir`` must be empty or hold tables' outputs
+    alone (``ForeignFolder`` else); one process writes it at a time."""
     demo, bc, seeds, out = cfg.demo, cfg.bc, list(cfg.seeds), Path(cfg.out_dir)
     if cfg.collect_only:
         return collect_demos(dataclasses.replace(demo, tasks=cfg.collect_tasks()))

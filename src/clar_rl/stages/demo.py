@@ -1,15 +1,12 @@
 """The demo stage: a MetaWorld task's scripted expert, fused world-frame clouds -> a rerun
 recording, a picture of one cloud and a summary table (``recipes/demo.py`` is its Hydra wrapper).
 
-:func:`run` rolls out ``num_envs`` envs of one task through :class:`clar_rl.rollout.TaskPool`
-(one batched render per step; env i starts from ``seed + i``) and writes to ``out_dir``:
-``demo.rrd`` (clouds, images, camera frusta per step; with ``rerun``), ``cloud.png`` (the cloud of
-env 0 at ``picture_step``, or at the last step if the episode is shorter), ``summary.md`` /
-``summary.csv`` (per env: success, fewest and mean valid points) and ``manifest.json`` (written
-first, the folder's marker). ``out_dir`` must be absent, empty or an earlier demo's (whose files
-are replaced): never a data set, a run or a folder of other files (``ForeignFolder``); one demo
-writes it at a time (its lock).
-Not to be confused with expert *demonstrations* for behaviour cloning (:mod:`clar_rl.data.demos`).
+:func:`run` rolls out ``num_envs`` envs of one task (env i from ``seed + i``) and writes to
+``out_dir``: ``demo.rrd`` (with ``rerun``), ``cloud.png`` (env 0 at ``picture_step``, or the last
+step), ``summary.md`` / ``summary.csv`` (per env: success, fewest and mean valid points) and
+``manifest.json`` (first: the folder's marker). ``out_dir`` must be absent, empty or an earlier
+demo's, whose files are replaced (else ``ForeignFolder``). Not the expert demonstrations of
+behaviour cloning (:mod:`clar_rl.data.demos`).
 """
 
 from __future__ import annotations
@@ -29,8 +26,10 @@ from clar_rl.core.plotting import save_cloud_png
 from clar_rl.data.demos import check_tasks
 from clar_rl.envs.backend import Backend
 from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
+from clar_rl.rollout import TaskPool
 from clar_rl.storage.manifest import MANIFEST_NAME, write_manifest
-from clar_rl.transforms import CloudSpec, check_device
+from clar_rl.storage.store import clear_owned_dir, owned_dir
+from clar_rl.transforms import CloudSpec, RerunLogger, check_device
 
 __all__ = ["DemoRunConfig", "run", "DEMO_RUN_KIND", "DEMO_RUN_FILES"]
 
@@ -60,7 +59,6 @@ class DemoRunConfig(Config):
     picture_step: int = 60                  # which step's cloud is drawn to cloud.png
 
     def __post_init__(self) -> None:
-        """Every field is checked before anything is rendered or written (errors name the field)."""
         self.task = check_tasks([self.task], "task")[0]
         cloud = self.cloud.check_tasks([self.task])  # the cloud fields, checked once (CloudSpec)
         self.cameras = list(cloud.cameras)
@@ -81,8 +79,6 @@ class DemoRunConfig(Config):
 def run(cfg: DemoRunConfig) -> dict[str, Any]:
     """Render the expert episode as ``cfg`` says; returns ``{"rows": per-env summary, "table":
     the Markdown table, "files": names written, "seconds": rollout wall clock}``."""
-    from clar_rl.storage.store import clear_owned_dir, owned_dir
-
     own = dict(files=DEMO_RUN_FILES, kinds=[DEMO_RUN_KIND], what="demo", marker=MANIFEST_NAME, doing="write a demo into it")
     with owned_dir(cfg.out_dir, purpose="writing a demo into", **own) as out:
         clear_owned_dir(out, spare=[".hydra_run"], **own)  # an earlier demo's files: this one's replace them
@@ -93,8 +89,6 @@ def run(cfg: DemoRunConfig) -> dict[str, Any]:
 def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
     from tqdm import tqdm
 
-    from clar_rl.rollout import TaskPool
-
     # one implementation of batched rollouts: clar_rl.rollout (envs in-process, one batched render)
     pool = TaskPool(
         [cfg.task] * cfg.num_envs, cloud=cfg.cloud, backend=Backend.parse("auto", [cfg.task], cfg.device),
@@ -102,8 +96,6 @@ def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
     )
     logger = None
     if cfg.rerun:
-        from clar_rl.transforms import RerunLogger
-
         logger = RerunLogger(out / "demo.rrd", cameras=cfg.cameras)
     nvalid = []
     drawn = []  # whether this run drew cloud.png (a file from an earlier demo must not stand for it)

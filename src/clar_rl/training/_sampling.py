@@ -1,8 +1,5 @@
-"""Batches for the training loop (:mod:`clar_rl.training`): a resumable, rank-sharded sampler and
-the reading and moving of batches.
-
-:class:`ResumableSampler` draws epoch-seeded permutations sharded by DDP rank with state
-``(epoch, position)``, so a resumed run draws exactly the batches the uninterrupted run would.
+"""Batches for the training loop: a resumable, rank-sharded sampler (a resumed run draws exactly the
+batches the uninterrupted one would) and the reading and moving of batches.
 """
 
 from __future__ import annotations
@@ -13,34 +10,16 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-__all__ = ["ResumableSampler", "fetch_batch", "to_device"]
-
 
 class ResumableSampler:
-    """Infinite stream of index batches: one seeded permutation per epoch, sharded by rank.
+    """Infinite stream of index batches: epoch ``e`` is ``randperm(num_samples)`` seeded by ``(seed, e)``
+    (independent of the global RNG), cut to a multiple of ``world_size``; rank ``r`` takes
+    ``perm[r::world_size]`` in consecutive batches, dropping the epoch's incomplete tail (so
+    ``world_size`` ranks of batch ``b`` see the samples of one process of batch ``world_size * b``).
+    State: ``(epoch, position)``, position = samples of the shard already consumed."""
 
-    Epoch ``e`` uses ``randperm(num_samples)`` from a generator seeded by ``(seed, e)`` (identical
-    on every rank, independent of the global RNG); it is cut to a multiple of ``world_size`` and
-    rank ``r`` takes ``perm[r::world_size]`` (as ``DistributedSampler`` does). Batches are
-    consecutive slices of the rank's shard; the incomplete tail of an epoch is dropped, so every
-    step sees ``batch_size`` samples. With this layout, ``world_size`` ranks with batch ``b`` see
-    together exactly the samples of one process with batch ``world_size * b``.
-
-    State: ``(epoch, position)`` with position = samples of the shard already consumed.
-    """
-
-    def __init__(
-        self,
-        num_samples: int,
-        batch_size: int,
-        *,
-        seed: int = 0,
-        rank: int = 0,
-        world_size: int = 1,
-        shuffle: bool = True,
-    ):
-        if not 0 <= rank < world_size:
-            raise ValueError(f"rank {rank} outside world_size {world_size}")
+    def __init__(self, num_samples: int, batch_size: int, *, seed: int = 0, rank: int = 0, world_size: int = 1,
+                 shuffle: bool = True):
         self.num_samples = int(num_samples)
         self.batch_size = int(batch_size)
         self.seed = int(seed)
@@ -56,10 +35,6 @@ class ResumableSampler:
         self.position = 0
         self._shard: torch.Tensor | None = None
         self._shard_epoch = -1
-
-    @property
-    def batches_per_epoch(self) -> int:
-        return self.per_rank // self.batch_size
 
     def _epoch_shard(self, epoch: int) -> torch.Tensor:
         if self._shard_epoch != epoch:
@@ -88,14 +63,8 @@ class ResumableSampler:
             yield self.next_batch()
 
     def state_dict(self) -> dict[str, int]:
-        return {
-            "epoch": self.epoch,
-            "position": self.position,
-            "seed": self.seed,
-            "num_samples": self.num_samples,
-            "batch_size": self.batch_size,
-            "world_size": self.world_size,
-        }
+        return {"epoch": self.epoch, "position": self.position, "seed": self.seed, "num_samples": self.num_samples,
+                "batch_size": self.batch_size, "world_size": self.world_size}
 
     def load_state_dict(self, state: Mapping[str, int]) -> None:
         if int(state["num_samples"]) != self.num_samples:
@@ -113,10 +82,8 @@ class ResumableSampler:
 
 
 def fetch_batch(data: Any, idx: torch.Tensor) -> Any:
-    """``data.get_batch(idx)`` when the data set defines it (e.g. samples joined with cached
-    teacher features); ``data[idx]`` for a TensorDict (memory-mapped ones read just those rows) or a
-    tensor; dict of those -> dict; a map-style dataset -> its items stacked (TensorDicts) or
-    default-collated."""
+    """``data.get_batch(idx)`` when the data set defines it; ``data[idx]`` for a TensorDict or tensor;
+    dict of those -> dict; a map-style dataset -> its items stacked (TensorDicts) or default-collated."""
     if hasattr(data, "get_batch"):
         return data.get_batch(idx)
     if isinstance(data, torch.Tensor) or hasattr(data, "batch_size"):
