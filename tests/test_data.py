@@ -310,7 +310,7 @@ def test_build_config_reads_the_recipe_yaml():
     ("num_threads=1.5", "num_threads must be an integer >= 1"),
     ("progress=maybe", "progress must be true or false, got 'maybe'"),
     ("device=3", "device must be a torch device name"),
-    ("steps_per_episode=201", "steps_per_episode must be in \\[1, 200\\]"),
+    ("steps_per_episode=201", "steps_per_episode must be an integer in \\[1, 200\\]"),
     ("camera.elevation_deg=[20,90]", "camera.elevation_deg must lie in \\[-89, 89\\]"),
     ("backend=gpu", "backend must be one of"),
     ("+num_env=4", "unknown build_pretrain_data config fields \\['num_env'\\]; valid: \\['out_dir', 'tasks'"),

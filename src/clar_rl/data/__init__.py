@@ -1,13 +1,8 @@
-"""clar_rl.data: pre-training data sets (memory-mapped tensordict shards) and adapters.
-
-- :func:`build_pretrain_dataset`: multi-view MetaWorld rollouts -> fused world-frame clouds + views
-  (the keyword form of ``run_pretrain_build(PretrainBuildConfig(...))``).
-- :class:`PretrainDataset`: reader of such a data set (lazy memmaps, batched indexing).
-- :class:`StreamingPretrainSource` (:mod:`clar_rl.data._stream`): the same samples rendered while
-  training, without a disk ceiling (``data.source=stream`` in the pre-training recipe).
-- :mod:`clar_rl.data.rh20t`: RH20T scenes (real multi-view RGB-D) -> the same sample format.
-
-The sample format is ``docs/CONTRACTS.md`` "Pre-training samples" (see :mod:`clar_rl.data._pretrain`).
+"""clar_rl.data: pre-training data sets (memory-mapped tensordict shards) and adapters:
+:func:`build_pretrain_dataset` (MetaWorld rollouts -> fused world-frame clouds + views),
+:class:`PretrainDataset` (its reader), :class:`StreamingPretrainSource` (the same samples rendered
+while training), :mod:`clar_rl.data.rh20t` (real RH20T scenes -> the same format, ``docs/CONTRACTS.md``
+"Pre-training samples"); :mod:`clar_rl.data.demos`: expert demonstrations.
 """
 
 from clar_rl.data._pretrain import build_pretrain_dataset, fuse_views, sample_cameras

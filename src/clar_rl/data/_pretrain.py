@@ -1,48 +1,30 @@
 """Multi-view pre-training data from MetaWorld: the builder.
 
-The paper pre-trains on RH20T + RLBench ("Pre-training Dataset"); neither is reachable here, so the
-builder makes the same kind of data from MetaWorld: calibrated multi-view RGB-D of robot
-manipulation, fused into one world-frame cloud per sample. :mod:`clar_rl.data.rh20t` converts real
-RH20T scenes to the very same format, so a run can mix or swap sources.
+The paper pre-trains on RH20T + RLBench, neither reachable here, so the builder makes the same kind
+of data from MetaWorld: calibrated multi-view RGB-D of manipulation, fused into one world-frame cloud
+per sample (:mod:`clar_rl.data.rh20t` converts real RH20T scenes to the same format). Sample format
+and on-disk layout: :mod:`clar_rl.data._shards`; the config: :mod:`clar_rl.data._pretrain_config`.
 
-Sample format and on-disk layout: :mod:`clar_rl.data._shards` (``docs/CONTRACTS.md``,
-"Pre-training samples"); the config: :mod:`clar_rl.data._pretrain_config`. This module is the
-builder.
-
-Builder (MetaWorld): sample ``g`` is frame ``f`` of episode ``e`` of task ``t``, task-major::
+Sample ``g`` is frame ``f`` of episode ``e`` of task ``t``, task-major::
 
     g = (t * episodes_per_task + e) * frames_per_episode + f,  frame f = env step f * frame_stride
 
 and shard ``k`` holds samples ``[k * shard_size, (k + 1) * shard_size)``. Every random draw of a
-sample comes from a generator seeded by ``(seed, task name, episode[, frame])`` alone: initial
-state, action noise and random-action bursts per episode; camera poses per sample. So a shard's
-content depends only on the config and its index: a resumed build equals an uninterrupted one, and
-re-running a shard (or an episode split over two shards) reproduces it bit for bit on the same
-device. Different render devices (Warp CPU vs CUDA) may differ in the last bits of depth. On the
-warp backend this rests on an episode being a function of its seed and actions alone, whatever ran
-before it in its world and whichever world of the env runs it (tested on Warp's CPU device); on
-CUDA it holds as far as mujoco-warp's kernels are deterministic there (its contact and constraint
-rows are allocated with atomics), which the tests here cannot check.
+sample comes from a generator seeded by ``(seed, task name, episode[, frame])`` alone (initial state,
+action noise and random-action bursts per episode; camera poses per sample), so a shard depends only
+on the config and its index: a resumed build equals an uninterrupted one, bit for bit on the same
+device (render devices may differ in the last bits of depth; on CUDA mujoco-warp's kernels are not
+checked to be deterministic).
 
-Episodes run in :class:`clar_rl.rollout.TaskPool`, the library's one rollout engine
-(``render=False``; :func:`render_episodes`), its expert (:meth:`~clar_rl.rollout.TaskPool.expert`)
-acting and its physics ``backend`` (:class:`clar_rl.envs.backend.Backend`): ``"cpu"``, MuJoCo's C
-engine with MetaWorld's numpy expert; ``"warp"``, the batched mujoco-warp env (all episodes of a
-chunk as its worlds, on the render device) with the expert's torch port on the device states;
-``"auto"``, warp when the render device is a GPU and every task of the build is ported
-(:data:`clar_rl.envs.warp.WARP_TASKS`), else cpu. World ``i`` of a chunk is seeded with the
-same per-episode seed on both backends (``set_world_seeds``), so both start the same episodes (up to
-the warp env's fast hand reset); the trajectories then drift apart (float32 mujoco-warp vs float64 C
-MuJoCo), so the backend that ran is part of the config: a build is never resumed on the other one.
-The expert's action is perturbed on the host with the same per-episode generators on both. The
-views of all worlds of a batch are rendered by ONE :class:`~clar_rl.envs.WarpScene` call per kept
-step from the pool's ``render_state`` (:attr:`~clar_rl.rollout.TaskPool.raw`; on the warp backend:
-where the physics wrote it, no host round trip), with the camera slots' poses overwritten by
-randomised look-at cameras.
+Episodes run in :class:`clar_rl.rollout.TaskPool` (``render=False``), its expert acting, on the
+physics ``backend`` (``cpu``: C MuJoCo; ``warp``: batched mujoco-warp on the render device; ``auto``:
+warp on a GPU when every task is ported). Both backends start the same per-episode seeds but drift
+apart (float32 vs float64), so the backend that ran is part of the config. The views of all worlds
+of a batch are rendered by ONE :class:`~clar_rl.envs.WarpScene` call per kept step from the pool's
+``render_state``, its camera slots posed as randomised look-at cameras.
 
-The streaming source (:mod:`clar_rl.data._stream`) renders the same samples without a disk: it runs
-this module's pieces (``_TaskRollouts``, :func:`sample_cameras`, :func:`render_episodes` over
-:class:`EpisodePlan` s, :func:`sample_batch`), so the two cannot drift apart.
+The streaming source (:mod:`clar_rl.data._stream`) runs this module's pieces (``_TaskRollouts``,
+:func:`sample_cameras`, :func:`render_episodes`, :func:`sample_batch`), so the two cannot drift apart.
 """
 
 from __future__ import annotations
@@ -75,25 +57,10 @@ from clar_rl.storage.store import ArtifactMismatch, owned_dir
 if TYPE_CHECKING:
     from clar_rl.rollout import TaskPool
 
-__all__ = [
-    "EpisodePlan",
-    "build_pretrain_dataset",
-    "fuse_views",
-    "render_episodes",
-    "run",
-    "sample_batch",
-    "sample_cameras",
-]
-
 # Streams of the per-sample random generators (SeedSequence entropy words).
 _STREAM_ENV = 1
 _STREAM_ACTIONS = 2
 _STREAM_CAMERAS = 3
-
-
-# ================================================================================================
-# Geometry: randomised cameras and view fusion
-# ================================================================================================
 
 
 def sample_cameras(rng: np.random.Generator, num_views: int, camera: CameraRandomization) -> tuple[torch.Tensor, torch.Tensor]:
@@ -128,30 +95,18 @@ def fuse_views(
     max_depth: float | None = None,
     backend: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One fixed-size world-frame cloud per sample from all of its views, with its colours.
-
-    :func:`clar_rl.ops._cloud.depth_to_cloud`, the code behind the point-cloud transforms: each view
-    back-projected, the views fused, the box ``low <= xyz <= high`` and ``z > table_z`` kept (each
-    bound optional), ``num_points`` drawn by farthest point sampling (start: the first kept point;
-    fewer kept points than ``num_points``: the FPS order repeated cyclically, ``docs/CONTRACTS.md``).
+    """One fixed-size world-frame cloud per sample from all of its views, with its colours: the
+    point-cloud transforms' :func:`clar_rl.ops.depth_to_cloud` (crop box ``low <= xyz <= high``,
+    ``z > table_z``, each bound optional; FPS to ``num_points``).
 
     Args:
-        depth: (B, V, H, W) float metres along the camera axis, 0 = miss.
-        rgb: (B, V, H, W, 3) uint8.
+        depth: (B, V, H, W) float metres along the camera axis, 0 = miss; rgb: (B, V, H, W, 3) uint8.
         intrinsics: (B, V, 3, 3) pinhole K, pixel centres at +0.5.
         extrinsics: (B, V, 4, 4) camera-to-world (MuJoCo camera frame).
-        num_points: N.
-        low, high: optional (3,) crop box corners, world metres.
-        table_z: optional: points with z <= table_z are removed.
-        max_depth: optional far limit, metres.
-        backend: FPS backend (``clar_rl.ops._fps``).
 
     Returns:
         points (B, N, 3) float32 world metres, colors (B, N, 3) float32 in [0, 1], num_valid (B,)
-        int64 distinct points in the cloud (``min(kept points, N)``).
-
-    Raises:
-        ValueError: a sample keeps no point (names the samples and the box).
+        int64 (``min(kept points, N)``). Raises ``ValueError`` when a sample keeps no point.
     """
     from clar_rl.ops import depth_to_cloud
 
@@ -162,14 +117,8 @@ def fuse_views(
     return cloud.points, cloud.colors, cloud.num_valid
 
 
-# ================================================================================================
-# MetaWorld builder
-# ================================================================================================
-
-
 def _task_word(task: str) -> int:
-    # Seeds are keyed by the task NAME (not its index) so that a task's samples do not change
-    # when the task list does.
+    # seeds are keyed by the task NAME: a task's samples do not change with the task list
     return zlib.crc32(task.encode())
 
 
@@ -183,12 +132,9 @@ def _episode_seed(cfg: PretrainDataConfig, task: str, episode: int) -> int:
 
 
 def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: str | None):
-    """The render scene of ``task``'s random views: ``(scene, slots, fovy)``.
-
-    The first ``cfg.num_views`` camera slots of (a copy of) the task's model are re-used as the
-    random cameras: their poses are overwritten in every ``render_state``, their fovy here
-    (``WarpScene`` reads it from the model). ``slots`` are those camera ids.
-    """
+    """The render scene of ``task``'s random views: ``(scene, slots, fovy)``. The first
+    ``cfg.num_views`` camera slots (``slots``) of a copy of the task's model are the random cameras:
+    their poses are overwritten in every ``render_state``, their fovy here."""
     from clar_rl.envs import WarpScene, task_model
     from clar_rl.envs.sites import model_source, register_model_source
 
@@ -211,17 +157,10 @@ def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: s
 
 
 class _TaskRollouts:
-    """The pools and random-view scene of the task being rolled out (rebuilt when the task changes).
-
-    Episodes run in :class:`~clar_rl.rollout.TaskPool` s of the task (``render=False``: no chain;
-    their physics' ``render_state`` is rendered here, from the random views), one per number of
-    worlds, kept while the task lasts; the expert is the pool's (:meth:`~clar_rl.rollout.TaskPool.expert`).
-    On the cpu backend a chunk of ``n`` episodes runs in a pool of exactly ``n`` slots (one
-    in-process ``SerialEnv``: no padding world is ever stepped on the CPU); on the warp backend in
-    a pool of ``max(n, min(max_envs, episodes_per_task))`` worlds (one per task, on the render
-    device), where the worlds past ``n`` shadow world ``n-1`` (same seed, same actions), their rows
-    dropped.
-    """
+    """The pools (one per number of worlds, ``render=False``) and random-view scene of the task being
+    rolled out, rebuilt when the task changes. On cpu a chunk of ``n`` episodes runs in a pool of
+    exactly ``n`` slots; on warp in one of ``max(n, min(max_envs, episodes_per_task))`` worlds, those
+    past ``n`` shadowing world ``n-1`` (same seed and actions, rows dropped)."""
 
     def __init__(self, cfg: PretrainDataConfig, device: str, max_envs: int) -> None:
         self.cfg, self.device, self.max_envs = cfg, device, max_envs
@@ -278,7 +217,7 @@ def _perturbed_actions(
     cfg: PretrainDataConfig, expert_actions: np.ndarray, rngs: list, bursts: list[int], random_episode: Sequence[bool] | None = None
 ) -> np.ndarray:
     """Expert action + Gaussian noise, or a uniformly random action during a burst (per env, in place
-    on ``bursts``) or throughout a random-action episode (``random_episode[i]``, the streaming source's)."""
+    on ``bursts``) or throughout a random-action episode (``random_episode[i]``)."""
     out = np.empty_like(expert_actions)
     for i, rng in enumerate(rngs):
         # Draw the same numbers every step whatever the branch, so the stream stays aligned.
@@ -316,16 +255,14 @@ def _generate_shard(cfg: PretrainDataConfig, index: int, rollouts: _TaskRollouts
 
 
 def _render_views(rollouts: _TaskRollouts, render_state: TensorDictBase) -> dict[str, torch.Tensor]:
-    """The views of a batch of ``render_state`` (camera slots already posed): ``{rgb, depth,
-    intrinsics, extrinsics}``, each (B, V, ...), one batched render."""
+    """``{rgb, depth, intrinsics, extrinsics}`` (B, V, ...) of a batch of posed ``render_state``, one render."""
     out = rollouts.scene.render(render_state)
     cams = rollouts.scene.cameras
     return {k: torch.stack([out[c, k] for c in cams], dim=1) for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)}
 
 
 def _fuse_samples(cfg: PretrainDataConfig, rollouts: _TaskRollouts, views: Mapping[str, torch.Tensor]):
-    """The cloud of each sample: points (B, N, 3), colors (B, N, 3), num_valid (B,), by
-    :func:`fuse_views` (the ops behind the point-cloud transforms) with the task's workspace box."""
+    """:func:`fuse_views` of each sample with the task's workspace box."""
     ws = rollouts.workspace
     return fuse_views(
         views[keys.DEPTH], views[keys.RGB], views[keys.INTRINSICS], views[keys.EXTRINSICS],
@@ -336,14 +273,8 @@ def _fuse_samples(cfg: PretrainDataConfig, rollouts: _TaskRollouts, views: Mappi
 def sample_batch(task_id: int, views: Mapping[str, torch.Tensor], points: torch.Tensor, colors: torch.Tensor,
                  num_valid: torch.Tensor) -> TensorDict:
     """The samples of one render in the sample format (:mod:`clar_rl.data._shards`), on the render
-    device: the one place the builder and the streaming source assemble a sample.
-
-    Args:
-        task_id: index of the task in the task list.
-        views: ``{rgb (B, V, H, W, 3) uint8, depth (B, V, H, W), intrinsics (B, V, 3, 3),
-            extrinsics (B, V, 4, 4)}``.
-        points, colors: (B, N, 3) float32 (world metres; rgb in [0, 1]); num_valid: (B,) int64.
-    """
+    device: the one place the builder and the stream assemble a sample. ``views``: (B, V, ...) as
+    :func:`_render_views` gives them; ``points, colors, num_valid``: as :func:`fuse_views` does."""
     b, v = views[keys.DEPTH].shape[:2]
     return TensorDict(
         {
@@ -360,16 +291,10 @@ def sample_batch(task_id: int, views: Mapping[str, torch.Tensor], points: torch.
 
 @dataclass
 class EpisodePlan:
-    """One episode to roll out: where it starts, how its actions are perturbed, what is kept.
-
-    Attributes:
-        seed: env seed (its initial state; the same on both backends).
-        actions: its action-perturbation generator (:func:`_perturbed_actions`).
-        cameras: frame -> camera sets ``[(cam_xpos (V, 3), cam_xmat (V, 3, 3)), ...]`` to render
-            that frame from (the builder: one set drawn per frame; the stream: the episode's sets).
-        frames: the frames kept (frame ``f`` = the observation after env step ``f * frame_stride``).
-        random_actions: every action uniformly random (a random-action episode).
-    """
+    """One episode to roll out: ``seed`` (its initial state, the same on both backends), ``actions``
+    (its :func:`_perturbed_actions` generator), ``cameras`` (frame -> camera sets ``[(cam_xpos (V, 3),
+    cam_xmat (V, 3, 3)), ...]`` to render it from), the ``frames`` kept (frame ``f``: after env step
+    ``f * frame_stride``), ``random_actions`` (every action uniformly random)."""
 
     seed: int
     actions: np.random.Generator
@@ -381,14 +306,11 @@ class EpisodePlan:
 @torch.no_grad()
 def render_episodes(cfg: PretrainDataConfig, task: str, plans: Sequence[EpisodePlan], rollouts: _TaskRollouts,
                     on_frame: Callable[[int, list[int], int, dict, tuple], None], last_frame: int) -> None:
-    """Roll out ``plans`` together (one chunk of ``task``) up to ``last_frame``: :meth:`TaskPool.rollout
-    <clar_rl.rollout.TaskPool.rollout>` in the pool of ``rollouts``, the pool's expert acting, its
-    actions perturbed per episode (:func:`_perturbed_actions`).
-
-    At every kept frame ``f`` and for every camera set ``j`` the worlds are rendered in ONE batched
-    call with the camera slots posed, and ``on_frame(f, rows, j, views, (points, colors, num_valid))``
-    gets the episodes ``rows`` that keep ``f`` with their views (each ``(len(rows), V, ...)``, on the
-    render device) and fused clouds (:func:`fuse_views`, the task's workspace box).
+    """Roll out ``plans`` together (one chunk of ``task``) up to ``last_frame`` in the pool of
+    ``rollouts``, the pool's expert acting with perturbed actions. At every kept frame ``f`` and camera
+    set ``j`` the worlds are rendered in ONE call and ``on_frame(f, rows, j, views, (points, colors,
+    num_valid))`` gets the episodes ``rows`` that keep ``f`` with their views (``(len(rows), V, ...)``,
+    on the render device) and clouds (:func:`_fuse_samples`).
     """
     n = len(plans)
     pool = rollouts.use(task, n)
@@ -451,39 +373,26 @@ def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, bu
 def build_pretrain_dataset(
     out_dir: str | os.PathLike, *, on_shard: Callable[[int, Path], None] | None = None, **fields: Any
 ) -> BuildSummary:
-    """Build (or resume) a multi-view MetaWorld pre-training data set in ``out_dir``: the keyword
-    form of :func:`run`, ``run(PretrainBuildConfig.from_dict({"out_dir": out_dir, **fields}))``.
-
-    ``fields``: any of :class:`PretrainDataConfig`'s (``tasks=None``: the 35 ``PRETRAIN_TASKS``)
-    and the run options of :class:`PretrainBuildConfig` (``device``, ``num_envs``, ``max_shards``,
-    ``num_threads``, ``progress``), with their defaults; an unknown name is an error listing them.
-    """
+    """Build (or resume) a pre-training data set in ``out_dir``: ``run(PretrainBuildConfig.from_dict(
+    {"out_dir": out_dir, **fields}))``, ``fields`` any of :class:`PretrainBuildConfig`'s (the data's
+    and the run options; ``tasks=None``: the 35 ``PRETRAIN_TASKS``)."""
     return run(PretrainBuildConfig.from_dict({"out_dir": os.fspath(out_dir), **fields}), on_shard=on_shard)
 
 
 def run(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Path], None] | None = None) -> BuildSummary:
-    """Build (or resume) the data set ``cfg.data`` in ``cfg.out_dir`` (``recipes/build_pretrain_data.py``).
+    """Build (or resume) the data set ``cfg.data`` in ``cfg.out_dir`` (``recipes/build_pretrain_data.py``)
+    and return its :class:`BuildSummary`.
 
-    ``cfg.data.backend`` (``cpu | warp | auto``) is resolved for the render device and the tasks
-    first; the resolved one is stored in the data set's config (and :attr:`BuildSummary.backend`).
-    ``on_shard`` is called as ``on_shard(index, path)`` after each shard is written (an exception
-    raised there stops the build, leaving a resumable directory).
-
-    Resuming: complete shards (by their manifests' checksums) are kept, a partial tmp shard is
-    discarded, missing shards are built; a directory built with another config raises ValueError
-    (naming the differing fields, the backend included: a build never mixes the two physics).
-
-    One build writes ``out_dir`` at a time (its lock), and only an empty one or a data set of its
-    own (``ForeignFolder``: a folder holding anything else, at any depth).
+    ``cfg.data.backend`` is resolved for the render device and the tasks first, and stored so.
+    ``on_shard(index, path)`` is called after each shard is written (an exception there stops the
+    build, leaving it resumable). Resuming keeps the complete shards (by their checksums) and builds
+    the missing ones.
 
     Raises:
-        ValueError: ``backend="warp"`` with a task that is not ported (names it), or an
-            ``out_dir`` holding another data set (bad field values are refused by the config).
-        ForeignFolder: ``out_dir`` holds files a data set does not.
+        ValueError: ``backend="warp"`` with a task that is not ported, or an ``out_dir`` holding a
+            data set built with another config (:class:`ArtifactMismatch`, naming the fields).
+        ForeignFolder: ``out_dir`` holds files a data set does not (at any depth).
         FolderLocked: another build writes ``out_dir``.
-
-    Returns:
-        :class:`BuildSummary`.
     """
     from clar_rl.storage.manifest import MANIFEST_NAME
 
@@ -496,24 +405,17 @@ def run(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Path], None] | Non
 PRETRAIN_SET_FILES = ("manifest.json", "shard_*/*", ".hydra_run/*")
 
 
-def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None) -> BuildSummary:
+def _run(build: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None) -> BuildSummary:
     from tqdm.auto import tqdm
 
-    from clar_rl.envs import default_render_device
-    from clar_rl.envs import TASK_DESCRIPTIONS
+    from clar_rl.envs import TASK_DESCRIPTIONS, default_render_device
 
-    out_dir, num_envs, max_shards, num_threads = cfg.out_dir, cfg.num_envs, cfg.max_shards, cfg.num_threads
-    progress = cfg.progress
-    backend = cfg.data.backend
-    device = cfg.device or default_render_device()
-    cfg = cfg.data.resolved(device)  # from here on: the data set's config, as stored
+    num_envs, num_threads = build.num_envs, build.num_threads
+    device = build.device or default_render_device()
+    cfg = build.data.resolved(device)  # from here on: the data set's config, as stored
     writer = ShardedDatasetWriter(
-        out_dir,
-        config=cfg.to_dict(),
-        seed=cfg.seed,
+        build.out_dir, config=cfg.to_dict(), seed=cfg.seed, num_samples=cfg.num_samples, shard_size=cfg.shard_size,
         tasks=[{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in cfg.tasks],
-        num_samples=cfg.num_samples,
-        shard_size=cfg.shard_size,
         layout={
             "source": "metaworld",
             "order": "task-major: sample = (task * episodes_per_task + episode) * frames_per_episode + frame",
@@ -526,14 +428,13 @@ def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None)
     try:
         writer.open()
     except ArtifactMismatch as err:
-        if backend == "auto" and any(d.field == "backend" for d in err.differences):
+        if build.data.backend == "auto" and any(d.field == "backend" for d in err.differences):
             msg = f"{err}\n(backend='auto' resolved to {cfg.backend!r} on render device {device!r})"
             raise ArtifactMismatch(msg, err.differences) from None
         raise
     todo = writer.missing()
     skipped = writer.num_shards - len(todo)
-    if max_shards is not None:
-        todo = todo[:max_shards]
+    todo = todo[:build.max_shards] if build.max_shards is not None else todo
     done_samples = sum(writer.shard_range(i)[1] - writer.shard_range(i)[0] for i in range(writer.num_shards) if i not in todo)
     old_threads = torch.get_num_threads()
     if num_threads is not None:
@@ -541,7 +442,8 @@ def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None)
     rollouts = _TaskRollouts(cfg, device, num_envs)
     built_samples = 0
     try:
-        with tqdm(total=cfg.num_samples, initial=done_samples, disable=not progress, unit="sample", desc="pretrain data") as pbar:
+        with tqdm(total=cfg.num_samples, initial=done_samples, disable=not build.progress, unit="sample",
+                  desc="pretrain data") as pbar:
             for index in todo:
                 samples = _generate_shard(cfg, index, rollouts, num_envs, pbar)
                 path = writer.write_shard(index, samples, extra={"render_device": str(device), "num_envs": num_envs})
@@ -553,16 +455,7 @@ def _run(cfg: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None)
         if num_threads is not None:
             torch.set_num_threads(old_threads)
     complete = writer.finalize()
-    summary = BuildSummary(
-        out_dir=Path(out_dir),
-        samples=cfg.num_samples,
-        shards=writer.num_shards,
-        shards_built=len(todo),
-        shards_skipped=skipped,
-        bytes=_dir_bytes(Path(out_dir)),
-        seconds=time.perf_counter() - t0,
-        complete=complete,
-        built_samples=built_samples,
-        backend=cfg.backend,
-    )
-    return summary
+    return BuildSummary(out_dir=Path(build.out_dir), samples=cfg.num_samples, shards=writer.num_shards,
+                        shards_built=len(todo), shards_skipped=skipped, bytes=_dir_bytes(Path(build.out_dir)),
+                        seconds=time.perf_counter() - t0, complete=complete, built_samples=built_samples,
+                        backend=cfg.backend)

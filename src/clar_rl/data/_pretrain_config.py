@@ -1,12 +1,7 @@
-"""Configuration of a MetaWorld pre-training data set and the summary of a build.
-
-:class:`PretrainDataConfig` is everything that defines the content of a build (stored in its
-manifest, compared on resume); :class:`CameraRandomization` the random look-at cameras of its
-views; :class:`PretrainBuildConfig` one build call (output folder, data config and run options:
-what ``recipes/build_pretrain_data.py`` checks its flat YAML into); :class:`BuildSummary` what one
-build call did. The builder is :mod:`clar_rl.data._pretrain`,
-the on-disk format :mod:`clar_rl.data._shards`. :class:`StreamConfig` is the streaming source's
-(:mod:`clar_rl.data._stream`): the same data fields, episodes without end.
+"""Configuration of a MetaWorld pre-training data set (:class:`PretrainDataConfig`, stored in its
+manifest), of one build call (:class:`PretrainBuildConfig`) and of the streaming source
+(:class:`StreamConfig`: the same data fields, episodes without end); :class:`BuildSummary`: what a
+build did.
 """
 
 from __future__ import annotations
@@ -17,13 +12,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from clar_rl.core import Config, setting
 from clar_rl.envs.backend import DEFAULT_BACKEND
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
-
-__all__ = ["CameraRandomization", "PretrainDataConfig", "PretrainBuildConfig", "StreamConfig", "BuildSummary"]
 
 
 @dataclass(frozen=True)
@@ -35,10 +26,8 @@ class CameraRandomization(Config):
     world +z as "up" (no roll).
 
     Args:
-        azimuth_deg: range of the azimuth, degrees from the world +x axis in the table plane. The
-            default (-180, 0) is the half-circle on the robot's side of the table centre (y < 0.6),
-            where MetaWorld's own ``corner``/``corner2``/``corner3`` cameras sit (azimuths of about
-            -138, -32 and -34 degrees), so pre-training views bracket the evaluation views.
+        azimuth_deg: range of the azimuth, degrees from the world +x axis in the table plane; the
+            default is the robot's half-circle, where MetaWorld's ``corner*`` cameras sit.
         elevation_deg: range of the elevation above the table plane, degrees.
         radius: range of the distance to the look-at point, metres.
         target: look-at point before jitter, world metres (MetaWorld's table centre is (0, 0.6, 0)).
@@ -78,8 +67,6 @@ class CameraRandomization(Config):
             raise ValueError(f"camera.elevation_deg must lie in [-89, 89], got {(lo, hi)}")
         if self.radius[0] <= 0:
             raise ValueError(f"camera.radius must be positive, got {self.radius}")
-        if self.target_jitter < 0:
-            raise ValueError(f"camera.target_jitter must be >= 0, got {self.target_jitter}")
         if self.fovy_deg is not None and not 0 < self.fovy_deg < 180:
             raise ValueError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
 
@@ -111,39 +98,29 @@ class SampleFields(Config):
 
 @dataclass(frozen=True)
 class PretrainDataConfig(SampleFields):
-    """Everything that defines the content of a MetaWorld pre-training data set.
-
-    Two builds with equal configs write equal samples (same render device); the config is stored in
-    the manifest and a resume with a different one is refused. Runtime settings (output directory,
-    device, number of envs, progress bar, threads) are not part of it; the physics ``backend`` is.
+    """Everything that defines the content of a MetaWorld pre-training data set (stored in its
+    manifest; a resume with another is refused). Equal configs write equal samples (same render device).
 
     Args:
-        tasks: MetaWorld task names (without ``-v3``); the manifest's task list, in this order.
+        tasks: MetaWorld task names (without ``-v3``), the manifest's task list in this order.
         episodes_per_task: episodes rolled out per task.
         steps_per_episode: env steps of an episode (1..200, the paper's episode length).
-        frame_stride: keep the observation after every ``frame_stride``-th step (the reset
-            observation, step 0, is always kept): ``ceil(steps_per_episode / frame_stride)`` samples
-            per episode.
-        num_views: cameras per sample (at most the model's camera count, 6).
+        frame_stride: keep the observation after every ``frame_stride``-th step (and the reset's):
+            ``ceil(steps_per_episode / frame_stride)`` samples per episode.
+        num_views: cameras per sample (at most the model's 6).
         image_size: square image side, pixels.
         num_points: points per fused cloud (FPS).
-        action_noise: std of the Gaussian added to the expert's action (action units; actions are
-            clipped to [-1, 1] afterwards).
-        perturb_prob: per-step probability of starting a burst of uniformly random actions.
-        perturb_steps: length of such a burst, steps.
+        action_noise: std of the Gaussian added to the expert's action (then clipped to [-1, 1]).
+        perturb_prob, perturb_steps: per-step probability of a burst of uniformly random actions,
+            and its length in steps.
         camera: :class:`CameraRandomization`.
         shard_size: samples per shard (the last shard may be smaller).
         seed: root seed of every random draw.
-        max_depth: optional far limit of the depth images used for the cloud, metres (``None``:
-            none; the workspace crop removes the far background anyway).
-        backend: physics, ``"cpu"`` (C MuJoCo), ``"warp"`` (mujoco-warp on the render device) or
-            ``"auto"`` (warp when the render device is a GPU and every task is ported, else cpu;
-            see the module docstring). :func:`build_pretrain_dataset` resolves ``"auto"`` before
-            it compares or stores the config (:meth:`resolved`), so a manifest always names the
-            backend that ran.
-        sitegroup: site groups drawn into the views and clouds, MuJoCo's ``mjvOption.sitegroup``
-            (default ``(1, 1, 1, 0, 0, 0)``: goal markers and arm spheres, as MuJoCo's renderer
-            draws them; see :mod:`clar_rl.envs.sites`).
+        max_depth: optional far limit of the depth used for the cloud, metres.
+        backend: physics, ``cpu`` (C MuJoCo), ``warp`` (mujoco-warp on the render device) or
+            ``auto`` (warp on a GPU when every task is ported), resolved (:meth:`resolved`) before
+            it is compared or stored.
+        sitegroup: site groups drawn, MuJoCo's ``mjvOption.sitegroup`` (:mod:`clar_rl.envs.sites`).
     """
 
     episodes_per_task: int = 1
@@ -166,40 +143,28 @@ class PretrainDataConfig(SampleFields):
         return {k: v for k, v in d.items() if not (k == "camera" and v is None)}
 
     def validate(self) -> None:
-        if len(set(self.tasks)) != len(self.tasks):
-            raise ValueError(f"tasks must be distinct, got {list(self.tasks)}")
+        from clar_rl.core import check_int, check_number
+        from clar_rl.envs.backend import Backend
         from clar_rl.ops import check_num_points
 
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"tasks must be distinct, got {list(self.tasks)}")
         check_num_points(self.num_points)
-        for name in ("episodes_per_task", "steps_per_episode", "frame_stride", "num_views", "image_size", "shard_size", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-                raise ValueError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
-            if name != "seed" and value < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
-        if not 1 <= self.steps_per_episode <= 200:
-            raise ValueError(f"steps_per_episode must be in [1, 200] (the paper's episodes), got {self.steps_per_episode}")
-        from clar_rl.core import check_int, check_number
-
+        for name in ("episodes_per_task", "frame_stride", "num_views", "image_size", "shard_size"):
+            check_int(name, getattr(self, name), low=1)
+        check_int("steps_per_episode", self.steps_per_episode, low=1, high=200)  # the paper's episodes
+        check_int("seed", self.seed, low=0)
         check_number("action_noise", self.action_noise, low=0.0)
         check_number("perturb_prob", self.perturb_prob, low=0.0, high=1.0)
         check_int("perturb_steps", self.perturb_steps, low=0)
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
         check_number("max_depth", self.max_depth, low=0.0, low_open=True, none="no far limit")
         self.camera.validate()
-        from clar_rl.envs.backend import Backend
-
         Backend.check(self.backend)
 
     def resolved(self, device: str | None = None) -> PretrainDataConfig:
-        """This config with ``backend`` resolved for ``device`` (the render device; ``None``: GPU if
-        Warp sees one) and every task: ``"cpu"`` or ``"warp"``
-        (:meth:`clar_rl.envs.backend.Backend.parse`).
-
-        Raises:
-            ValueError: ``backend="warp"`` with a task that is not ported (names it).
-        """
+        """This config with ``backend`` resolved (``"cpu"`` or ``"warp"``) for the render ``device``
+        (``None``: GPU if Warp sees one) and every task; ``ValueError`` for ``backend="warp"`` with a
+        task that is not ported (names it)."""
         from clar_rl.envs.backend import Backend
 
         return dataclasses.replace(self, backend=Backend.parse(self.backend, self.tasks, device))
@@ -222,26 +187,19 @@ class PretrainDataConfig(SampleFields):
         return task, episode, frame
 
 
-
 @dataclass(frozen=True)
 class PretrainBuildConfig(Config):
-    """One build (or resume) of a MetaWorld pre-training data set: :func:`clar_rl.data._pretrain.run`.
-
-    Flat as ``recipes/config/build_pretrain_data.yaml`` is (:meth:`from_dict`): ``data`` holds the
-    fields that define the content (:class:`PretrainDataConfig`, stored in the manifest), the others
-    are run options, not part of the data set's config.
+    """One build (or resume) of a pre-training data set (:func:`clar_rl.data._pretrain.run`), flat
+    as ``recipes/config/build_pretrain_data.yaml``: ``data`` (inline) and run options.
 
     Args:
         out_dir: the data set's folder (created; an existing build there is resumed).
         data: :class:`PretrainDataConfig` (a mapping of its fields is converted).
-        device: render device (``None``: ``cuda`` when Warp sees a GPU, else ``cpu``); depth to
-            points and FPS run there too, and so does the physics on the warp backend.
-        num_envs: episodes stepped together (cpu: that many C MuJoCo envs; warp: the worlds of
-            one env) and rendered by one batched WarpScene call.
-        max_shards: build at most this many missing shards, then return (the data set stays
-            incomplete and a later call resumes); ``None``: all.
-        num_threads: torch intra-op threads during the build (restored afterwards); ``None`` keeps
-            the current setting. On a busy CPU, 1 avoids thread oversubscription in FPS.
+        device: render device (``None``: ``cuda`` when Warp sees a GPU, else ``cpu``); FPS, and the
+            physics on the warp backend, run there too.
+        num_envs: episodes stepped together and rendered by one batched WarpScene call.
+        max_shards: build at most this many missing shards, then return; ``None``: all.
+        num_threads: torch intra-op threads during the build (restored after); ``None``: unchanged.
         progress: tqdm bar over samples.
     """
 
@@ -258,7 +216,6 @@ class PretrainBuildConfig(Config):
     NAME = "build_pretrain_data"
 
     def __post_init__(self) -> None:
-        """Every field is checked here, before anything is written (errors name the field)."""
         from clar_rl.core import check_bool, check_int
 
         if not isinstance(self.out_dir, (str, Path)) or not str(self.out_dir):
@@ -276,27 +233,16 @@ class PretrainBuildConfig(Config):
 
 @dataclass(frozen=True)
 class StreamConfig(SampleFields):
-    """What the streaming pre-training source (:class:`clar_rl.data._stream.StreamingPretrainSource`)
-    renders: the builder's data fields (same meaning as :class:`PretrainDataConfig`'s) plus the
-    stream's own. Runtime settings (device, DDP rank, prefetch depth) are not part of it.
+    """What the streaming source (:class:`clar_rl.data._stream.StreamingPretrainSource`) renders: the
+    builder's data fields (as in :class:`PretrainDataConfig`; ``tasks=()``: the 35 ``PRETRAIN_TASKS``)
+    plus the stream's own.
 
     Args:
-        tasks: task names (``()``: the 35 ``PRETRAIN_TASKS``, the tasks the paper does not evaluate).
-        worlds: episodes of one task rolled out together (the worlds of its env, one batched render).
-        steps_per_episode, frame_stride, num_views, image_size, num_points, action_noise,
-            perturb_prob, perturb_steps, camera, max_depth, sitegroup: as in
-            :class:`PretrainDataConfig`.
-        views_per_episode: camera sets (of ``num_views`` random views each) drawn per episode, held
-            for the whole episode; every kept frame is rendered from each, so a kept frame gives
-            ``views_per_episode`` samples of one state.
-        random_action_frac: probability that an episode acts uniformly at random throughout
-            (states off the expert's path); the others are the expert's actions with noise and bursts.
-        mix_chunks: chunks (one task each, consecutive tasks) pooled and shuffled before they are
-            cut into batches, so a batch mixes tasks and episodes.
-        seed: root seed. Training episode ``k`` of a task starts and is perturbed exactly as the
-            builder's episode ``k`` of that task with the same seed; the held-out episodes come from
-            separate streams.
-        backend: physics, ``cpu | warp | auto`` (auto: warp on a GPU when every task is ported).
+        worlds: episodes of one task rolled out together (one batched render).
+        views_per_episode: camera sets (``num_views`` views each) drawn per episode and held for it;
+            every kept frame is rendered from each.
+        random_action_frac: probability that an episode acts uniformly at random throughout.
+        mix_chunks: chunks (one task each) pooled and shuffled before they are cut into batches.
     """
 
     steps_per_episode: int = 60
@@ -309,18 +255,15 @@ class StreamConfig(SampleFields):
 
     def __post_init__(self) -> None:
         self.groups_from_mappings()
-        for name in ("worlds", "views_per_episode", "mix_chunks"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        from clar_rl.core import check_number
+        from clar_rl.core import check_int, check_number
 
+        for name in ("worlds", "views_per_episode", "mix_chunks"):
+            check_int(name, getattr(self, name), low=1)
         check_number("random_action_frac", self.random_action_frac, low=0.0, high=1.0)
         object.__setattr__(self, "tasks", self.data_config().tasks)  # normalised, and every other field checked
 
     def data_config(self) -> PretrainDataConfig:
-        """The builder's config of the same data (``episodes_per_task`` = ``worlds``: one chunk per
-        task), the config the builder's shared functions read."""
+        """The builder's config of the same data (``episodes_per_task`` = ``worlds``)."""
         shared = {f.name: getattr(self, f.name) for f in dataclasses.fields(SampleFields)}
         return PretrainDataConfig(**{**shared, "tasks": tuple(self.tasks)}, episodes_per_task=self.worlds)
 
@@ -336,7 +279,7 @@ class StreamConfig(SampleFields):
 
 @dataclass
 class BuildSummary:
-    """What a build did: counts, bytes on disk, wall time (``seconds``: this call, verification included)."""
+    """What a build did: counts, bytes on disk, wall time of this call."""
 
     out_dir: Path
     samples: int
@@ -351,7 +294,7 @@ class BuildSummary:
 
     @property
     def samples_per_second(self) -> float:
-        """Samples built in this call per second of this call (0 if none were built)."""
+        """Samples built per second of this call (0 if none were built)."""
         return self.built_samples / self.seconds if self.built_samples and self.seconds > 0 else 0.0
 
     def table(self) -> str:

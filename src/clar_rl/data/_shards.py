@@ -264,11 +264,7 @@ class ShardedDatasetWriter:
         return complete
 
 
-# ================================================================================================
 # Reader
-# ================================================================================================
-
-
 class PretrainDataset:
     """Read a data set written by :func:`build_pretrain_dataset` or :mod:`clar_rl.data.rh20t`.
 

@@ -1,35 +1,21 @@
 """Streaming pre-training source: samples rendered from MetaWorld while the model trains.
 
 The disk builder (:mod:`clar_rl.data._pretrain`) stays the way to make CPU-reproducible data sets;
-this source removes its disk ceiling. It runs the builder's own pieces, not copies of them: the
-pools and render scene of a task (``_TaskRollouts``: :class:`~clar_rl.rollout.TaskPool` on C MuJoCo
-or batched mujoco-warp, the pool's expert), the random look-at views
-(:func:`~clar_rl.data._pretrain.sample_cameras`), the rollout of episode plans
-(:func:`~clar_rl.data._pretrain.render_episodes`: one batched render per kept frame, clouds by
-:func:`~clar_rl.data._pretrain.fuse_views`) and the sample assembler
-(:func:`~clar_rl.data._pretrain.sample_batch`). So a streamed batch has exactly the keys, shapes and
-dtypes of ``PretrainDataset(...)[idx]`` (:mod:`clar_rl.data._shards`), on the render device.
-
-What differs from the builder (:class:`~clar_rl.data._pretrain_config.StreamConfig`):
-
-* episodes without end: chunks of ``worlds`` episodes, one task after the other (the 35
-  non-evaluation tasks by default), each task's physics and scene built once and kept;
-* every episode holds its own random camera set(s) for its whole length (``views_per_episode``
-  sets; each kept frame is rendered from each), where the builder draws new views per sample;
-* a fraction of the episodes (``random_action_frac``) acts uniformly at random throughout;
-* ``mix_chunks`` chunks are pooled and shuffled before they are cut into batches.
+this source removes its disk ceiling. It runs the builder's own pieces (``_TaskRollouts``,
+:func:`~clar_rl.data._pretrain.sample_cameras`, :func:`~clar_rl.data._pretrain.render_episodes`,
+:func:`~clar_rl.data._pretrain.sample_batch`), so a streamed batch has exactly the keys, shapes and
+dtypes of ``PretrainDataset(...)[idx]``, on the render device. What differs
+(:class:`~clar_rl.data._pretrain_config.StreamConfig`): episodes without end, in chunks of ``worlds``
+episodes, one task after the other; every episode holds its camera set(s) for its whole length; a
+fraction of the episodes acts at random; ``mix_chunks`` chunks are pooled and shuffled.
 
 Seeds: training episode ``k`` of a task starts from, and is perturbed by, the builder's streams of
-its episode ``k`` (same ``seed``); DDP rank ``r`` of ``w`` runs episodes ``k = r, r + w, ...``, so
-ranks never repeat each other. Held-out episodes (:meth:`StreamingPretrainSource.held_out`) come
-from separate streams (an extra seed word), so they never appear in training; the set is a function
-of the config's data fields and ``n`` alone (not of ``worlds``, the rank or what ran before, on the
-same render device).
+its episode ``k``; DDP rank ``r`` of ``w`` runs episodes ``k = r, r + w, ...``. Held-out episodes
+(:meth:`StreamingPretrainSource.held_out`) come from separate streams, never seen in training, and
+depend on the config's data fields and ``n`` alone.
 
-:class:`PrefetchQueue` runs any batch iterator in a background thread with a bounded queue (on
-CUDA on its own stream, its batches recorded on the consumer's stream); :class:`StreamData` is
-what the trainer indexes (``get_batch``), and :func:`stream_training_data` the hook the
-pre-training recipe calls for ``data.source=stream``.
+:class:`PrefetchQueue` runs a batch iterator in a background thread; :class:`StreamData` is what the
+trainer indexes (``get_batch``); :func:`stream_training_data` is the recipe's ``data.source=stream`` hook.
 """
 
 from __future__ import annotations
@@ -39,7 +25,6 @@ import math
 import queue
 import threading
 import time
-import zlib
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
@@ -52,20 +37,14 @@ from clar_rl.data._pretrain import (
     _STREAM_CAMERAS,
     _STREAM_ENV,
     EpisodePlan,
+    _rng,
+    _task_word,
     _TaskRollouts,
     render_episodes,
     sample_batch,
     sample_cameras,
 )
 from clar_rl.data._pretrain_config import StreamConfig
-
-__all__ = [
-    "DATA_SOURCES",
-    "StreamingPretrainSource",
-    "PrefetchQueue",
-    "StreamData",
-    "stream_training_data",
-]
 
 #: ``data.source`` of the pre-training recipe.
 DATA_SOURCES = ("disk", "stream")
@@ -76,16 +55,9 @@ _STREAM_SHUFFLE = 5
 _HELD_OUT = 6  # inserted after the episode number: held-out episodes have streams of their own
 
 
-def _task_word(task: str) -> int:
-    return zlib.crc32(task.encode())  # as the builder: seeds keyed by the task NAME
-
-
-def _seq(seed: int, task: str, k: int, split: tuple[int, ...], stream: int) -> np.random.SeedSequence:
-    return np.random.SeedSequence([seed, _task_word(task), k, *split, stream])
-
-
-def _rng(seed: int, task: str, k: int, split: tuple[int, ...], stream: int) -> np.random.Generator:
-    return np.random.Generator(np.random.PCG64(_seq(seed, task, k, split, stream)))
+def _words(k: int, held_out: bool) -> tuple[int, ...]:
+    """The seed words of episode ``k`` after the task's."""
+    return (k, _HELD_OUT) if held_out else (k,)
 
 
 class StreamingPretrainSource:
@@ -97,10 +69,9 @@ class StreamingPretrainSource:
             there too on the warp backend; samples are produced there.
         rank, world_size: DDP rank of this source (ranks roll out disjoint episodes).
 
-    Use :meth:`batches` (an endless iterator of shuffled batches), :meth:`chunks` (the unshuffled
-    samples of each chunk), :meth:`held_out` (a fixed validation set); :meth:`start_at` moves the
-    first training episode (a resumed run); :meth:`close` frees the physics. Sample ``s`` of episode ``k``: frame ``s // views_per_episode`` (env step ``frame *
-    frame_stride``), camera set ``s % views_per_episode``.
+    Use :meth:`batches` (endless shuffled batches), :meth:`chunks` (unshuffled), :meth:`held_out` (a
+    fixed validation set), :meth:`start_at` (a resumed run), :meth:`close`. Sample ``s`` of an
+    episode: frame ``s // views_per_episode``, camera set ``s % views_per_episode``.
     """
 
     def __init__(self, cfg: StreamConfig | Mapping[str, Any] | None = None, *, device: str | None = None,
@@ -144,22 +115,22 @@ class StreamingPretrainSource:
         """The camera sets of episode ``k`` of ``task``: ``views_per_episode`` x ``(cam_xpos (V, 3),
         cam_xmat (V, 3, 3))`` float32, world metres, drawn by the builder's ``sample_cameras``."""
         cfg, V = self.cfg, self.cfg.num_views
-        split = (_HELD_OUT,) if held_out else ()
-        pos, mat = sample_cameras(_rng(cfg.seed, task, k, split, _STREAM_CAMERAS), V * cfg.views_per_episode, cfg.camera)
+        rng = _rng(cfg.seed, task, *_words(k, held_out), _STREAM_CAMERAS)
+        pos, mat = sample_cameras(rng, V * cfg.views_per_episode, cfg.camera)
         return [(pos[j * V:(j + 1) * V], mat[j * V:(j + 1) * V]) for j in range(cfg.views_per_episode)]
 
     def is_random_episode(self, task: str, k: int, held_out: bool = False) -> bool:
         """Whether episode ``k`` of ``task`` acts uniformly at random throughout."""
-        split = (_HELD_OUT,) if held_out else ()
-        return bool(_rng(self.cfg.seed, task, k, split, _STREAM_RANDOM_EPISODE).random() < self.cfg.random_action_frac)
+        rng = _rng(self.cfg.seed, task, *_words(k, held_out), _STREAM_RANDOM_EPISODE)
+        return bool(rng.random() < self.cfg.random_action_frac)
 
     def episode_plan(self, task: str, k: int, held_out: bool = False) -> EpisodePlan:
         """The plan of episode ``k`` of ``task``: every frame kept, from the episode's camera sets.
         A training episode's env seed and action stream are the builder's episode ``k``'s."""
-        split = (_HELD_OUT,) if held_out else ()
-        seed = int(_seq(self.cfg.seed, task, k, split, _STREAM_ENV).generate_state(1)[0])
+        words = [self.cfg.seed, _task_word(task), *_words(k, held_out)]
+        seed = int(np.random.SeedSequence([*words, _STREAM_ENV]).generate_state(1)[0])
         sets = self.episode_cameras(task, k, held_out)
-        return EpisodePlan(seed, _rng(self.cfg.seed, task, k, split, _STREAM_ACTIONS), lambda f: sets,
+        return EpisodePlan(seed, _rng(self.cfg.seed, task, *_words(k, held_out), _STREAM_ACTIONS), lambda f: sets,
                            range(self.cfg.frames_per_episode), self.is_random_episode(task, k, held_out))
 
     def _rollouts_of(self, task: str) -> _TaskRollouts:
@@ -188,11 +159,11 @@ class StreamingPretrainSource:
         return out[torch.as_tensor(np.argsort(order), device=out.device)]
 
     def start_at(self, episode: int) -> None:
-        """Number this rank's training episodes from ``episode`` (per task: ``episode + rank``,
-        then every ``world_size``-th) instead of from 0: a resumed run renders episodes the run
-        before it never did. Only before the first chunk."""
-        if isinstance(episode, bool) or not isinstance(episode, int) or episode < 0:
-            raise ValueError(f"episode must be an integer >= 0, got {episode!r}")
+        """Number this rank's training episodes from ``episode`` (per task: ``episode + rank``, then
+        every ``world_size``-th) instead of 0 (a resumed run); only before the first chunk."""
+        from clar_rl.core import check_int
+
+        check_int("episode", episode, low=0)
         if self._started:
             raise RuntimeError("start_at() must come before the first chunk is rolled out")
         self._next_episode = [episode + self.rank] * len(self.tasks)
@@ -228,11 +199,10 @@ class StreamingPretrainSource:
 
     # ------------------------------------------------------------------ validation
     def held_out(self, n: int) -> TensorDict:
-        """A fixed validation set of ``n`` samples, never seen in training: held-out episode ``j``
-        is episode ``j // T`` of task ``j % T`` (``T`` tasks) on the held-out streams, its samples
-        in order; the first ``n`` samples of as many episodes as needed. Identical across calls,
-        processes and ranks (a function of the data fields and ``n``); computed once, extended if
-        a later call asks for more. Returned on the render device (a copy)."""
+        """A fixed validation set of ``n`` samples (a copy, on the render device), never seen in
+        training: the samples, in order, of held-out episodes ``j = 0, 1, ...`` (episode ``j // T`` of
+        task ``j % T`` on the held-out streams). Identical across calls, processes and ranks;
+        computed once, extended when a later call asks for more."""
         if n < 1:
             raise ValueError(f"held_out needs n >= 1, got {n}")
         have = 0 if self._held_out is None else len(self._held_out)
@@ -257,17 +227,12 @@ class StreamingPretrainSource:
 
 
 class PrefetchQueue:
-    """Items of ``make_iter()`` produced in a background thread into a bounded queue.
+    """Items of ``make_iter()`` produced in a background thread, at most ``maxsize`` ahead. On a CUDA
+    ``device`` the producer works on a stream of its own and synchronises the device before it hands
+    an item over. An exception in the producer is raised by the consumer's next :meth:`get`.
 
-    The producer runs ahead by at most ``maxsize`` items (a full queue blocks it), so memory stays
-    bounded while the consumer (the training step) finds the next batch ready. On a CUDA
-    ``device`` the producer issues its work on a stream of its own and synchronises the device
-    before it hands an item over, so an item is complete when the consumer gets it. An exception in
-    the producer is raised, as it was, by the consumer's next :meth:`get`.
-
-    Counters (for benchmarks, never for tests' timings): ``produced``, ``consumed``,
-    ``consumer_wait_s`` (seconds :meth:`get` waited for an item), ``producer_blocked_s`` (seconds the
-    producer waited for room).
+    Counters (for benchmarks): ``produced``, ``consumed``, ``consumer_wait_s`` (seconds :meth:`get`
+    waited), ``producer_blocked_s`` (seconds the producer waited for room).
     """
 
     _DONE = object()
@@ -376,24 +341,16 @@ class _Failure:
 
 
 class StreamData:
-    """A streaming source as the trainer's data (``clar_rl.training.Trainer`` calls ``get_batch``).
-
-    ``get_batch(idx)`` returns the next streamed batch; the indices the trainer's sampler draws
-    only fix its size (they index no stored sample). ``len()`` is a nominal epoch of
-    ``epoch_batches`` batches, for the sampler's bookkeeping. The stream starts at the first batch
-    asked for; before that the trainer calls :meth:`resume_at` with the step it resumes at, so a
-    resumed run renders episodes the interrupted run never did (not the batches it would have seen
-    next: those were never stored).
+    """A streaming source as the trainer's data: ``get_batch(idx)`` returns the next streamed batch
+    (the indices only fix its size); ``len()`` is a nominal epoch of ``epoch_batches`` batches. The
+    stream starts at the first batch asked for (after :meth:`resume_at`).
 
     Args:
-        source: :class:`StreamingPretrainSource`.
         batch_size: samples per batch (the trainer's per-rank batch).
         prefetch: batches produced ahead in a background thread (0: produced in ``get_batch``).
-        epoch_batches: batches of the nominal epoch.
-        group: ``batch -> batch`` applied to every batch where it is produced (in the producer
-            thread when prefetching), e.g. ``CLARPretrainer.add_group_indices``: the FPS + KNN
-            grouping, which syncs with the host, then runs beside the training step instead of in
-            it. Also settable with :meth:`set_group` before the first batch.
+        group: ``batch -> batch`` applied where each batch is produced (the producer thread when
+            prefetching), e.g. ``CLARPretrainer.add_group_indices``; or :meth:`set_group` before
+            the first batch.
     """
 
     def __init__(self, source: StreamingPretrainSource, batch_size: int, *, prefetch: int = 2,
@@ -426,11 +383,9 @@ class StreamData:
         return self._iter
 
     def resume_at(self, step: int) -> int:
-        """Called by the trainer before the first batch with the step the run starts at (0: a
-        fresh run, nothing changes). Moves the source's first training episode past every episode
-        ``step`` steps can have rendered: ``step * batch`` consumed samples (each episode gives at
-        least one), plus the batches prefetched and the chunks pooled ahead, on every rank.
-        Returns that first episode."""
+        """Called by the trainer before the first batch with the step the run starts at: moves the
+        source's first training episode (returned) past every episode ``step`` steps can have
+        rendered (each gives at least one sample; prefetched batches and pooled chunks included)."""
         if self._iter is not None:
             raise RuntimeError("resume_at() must come before the first batch")
         if step == 0:
@@ -447,8 +402,7 @@ class StreamData:
         return next(self._iter if self._iter is not None else self._start())
 
     def held_out(self, n: int) -> TensorDict:
-        """:meth:`StreamingPretrainSource.held_out`, computed in the caller's thread (between the
-        producer's chunks: the source runs one rollout at a time)."""
+        """:meth:`StreamingPretrainSource.held_out`, in the caller's thread."""
         return self.source.held_out(n)
 
     @property
@@ -468,17 +422,12 @@ def _torch_device(device: str) -> torch.device:
 
 def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[str, Any]]]:
     """The pre-training recipe's data for ``data.source=stream``: ``(StreamData, task records)``.
-    ``cfg``: the run config as plain data (:meth:`clar_rl.stages.pretrain.PretrainRunConfig.to_dict`,
-    which has checked ``data.source``).
 
-    Reads ``cfg.data.stream`` (:class:`StreamConfig` fields, plus the runtime entries ``device``
-    and ``prefetch``), ``cfg.data.num_points`` when the stream's is unset, and
-    ``cfg.optim.batch_size``; this process's DDP rank seeds its episodes. On CUDA under torchrun,
-    rank ``r`` renders on ``cuda:<LOCAL_RANK>``.
-
-    Raises:
-        ValueError: ``teacher.cache_dir`` is set (a feature cache needs a fixed data set), or a bad
-            stream field (named, with the valid fields).
+    Reads, from the run config as plain data, ``data.stream`` (:class:`StreamConfig` fields plus
+    ``device`` and ``prefetch``), ``data.num_points`` when the stream's is unset, and
+    ``optim.batch_size``; under torchrun on CUDA, rank ``r`` renders on ``cuda:<LOCAL_RANK>``.
+    Raises ``ValueError`` when ``teacher.cache_dir`` is set (a cache needs a fixed data set) or a
+    stream field is bad.
     """
     import os
 

@@ -1,12 +1,8 @@
-"""Demo clouds rendered from randomised cameras (``DemoConfig.camera_randomization``).
-
-Every camera of a demo set is orbited about the workspace centre on the table, (0, 0.6, 0)
-(:func:`default_target`, also the camera sweep's centre), by offsets that
-:meth:`clar_rl.ops._camera.CameraRandomization.draw` draws from the episode's own seed: one camera
-per episode, or a new one every step. An episode's cameras are therefore reproducible from the set's
-identity and its ``seed`` field alone (:func:`episode_camera_poses`), whatever ran beside it.
-Evaluation never reads this: a policy is evaluated from the named cameras unless asked otherwise
-(``camera_poses``, the camera sweep).
+"""Demo clouds rendered from randomised cameras (``DemoConfig.camera_randomization``): every camera
+is orbited about the workspace centre on the table (:func:`default_target`) by offsets
+:meth:`clar_rl.ops.CameraRandomization.draw` draws from the episode's own seed, once per episode or
+every step, so an episode's cameras follow from the set's identity and its ``seed`` alone
+(:func:`episode_camera_poses`).
 """
 
 from __future__ import annotations
@@ -17,12 +13,10 @@ import torch
 
 from clar_rl.ops import CameraRandomization, orbit_poses
 
-__all__ = ["CameraSchedule", "episode_camera_poses", "default_target"]
-
 
 def default_target() -> tuple[float, float, float]:
     """Centre of the default workspace box in x, y, on the table top (z = 0): the point moved
-    cameras orbit (here and in :mod:`clar_rl.experiments.camera_sweep`)."""
+    cameras orbit (also in :mod:`clar_rl.experiments.camera_sweep`)."""
     from clar_rl.envs import WORKSPACE_DEFAULT
 
     low, high = WORKSPACE_DEFAULT["low"], WORKSPACE_DEFAULT["high"]
@@ -60,16 +54,10 @@ def episode_camera_poses(rand: CameraRandomization, task: str, seed: int, camera
 
 
 class CameraSchedule:
-    """The cameras of one collection round: every slot's poses at every step, set on a
-    :class:`~clar_rl.rollout.TaskPool` before each observation.
-
-    Args:
-        rand: the randomisation. tasks, seeds: each slot's task and episode seed (pool order).
-        cameras: the demo set's cameras (all of them move). steps: the episode length.
-
-    Use: build the pool with ``camera_poses=schedule.pool_poses`` (which inserts the pose override),
-    call :meth:`start` before the rollout and pass :meth:`on_step` as its ``on_step``.
-    """
+    """The cameras of one collection round: every slot's poses (``tasks``, ``seeds``: each slot's, in
+    pool order) at every step, set on a :class:`~clar_rl.rollout.TaskPool` before each observation.
+    Build the pool with ``camera_poses=schedule.pool_poses``, call :meth:`start` before the rollout
+    and pass :meth:`on_step` as its ``on_step``."""
 
     def __init__(self, rand: CameraRandomization, tasks: Sequence[str], seeds: Sequence[int],
                  cameras: Sequence[str], steps: int) -> None:

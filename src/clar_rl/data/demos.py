@@ -2,10 +2,9 @@
 
 Layout of a demo set (``out_dir``)::
 
-    manifest.json                  what every episode was made with: cameras (and their randomisation), image size, points,
-                                   crop, colors, steps, expert, physics backend (cpu: C MuJoCo,
-                                   warp: mujoco-warp), clouds (false: nothing rendered, no
-                                   point_cloud stored); code version (informative)
+    manifest.json                  the set's identity (:data:`MATCH_FIELDS`: cameras and their
+                                   randomisation, image size, points, crop, colors, steps, expert,
+                                   physics backend, clouds: false = no point_cloud stored)
     <task>/shard_00000/            memory-mapped TensorDict (TensorDict.memmap) of the episodes kept
                                    in round 0, batch (e, T):
         point_cloud       (e, T, N, 3|6) float32 world metres (observation the action was taken on;
@@ -26,21 +25,15 @@ Layout of a demo set (``out_dir``)::
     <task>/manifest.json           the task is complete: attempts, kept, acceptance rate
     .lock                          held by the collection writing the set (one writer at a time)
 
-A shard is written under ``.tmp-shard_NNNNN-<pid>`` and renamed when complete
-(:func:`clar_rl.storage.store.atomic_dir`). A set whose identity lacks a field of
-:data:`MATCH_FIELDS`, or a shard whose manifest records no checksums or episode digests, was
-written by an older clar_rl: it is refused (:class:`~clar_rl.storage.store.OlderArtifact`, with the
-command that recollects it), never read.
+A shard is written atomically (:func:`clar_rl.storage.store.atomic_dir`). A set or shard that lacks
+what this code records was written by an older clar_rl: refused
+(:class:`~clar_rl.storage.store.OlderArtifact`, with the command that recollects it), never read.
 
 Episodes are kept only if the expert succeeds at some step. Seeds are tried in order
-(``demo_seeds(task, n, offset)``), so the kept set does not depend on how many envs ran at once,
-and an interrupted collection resumes at the first incomplete round without redoing finished
-rounds or tasks. Every field of :class:`DemoConfig` is checked before anything is written, and the
-set's ``manifest.json`` is written with its first shard, so a refused request leaves no set behind
-that would refuse the corrected one; a first collection that fails before any task is complete
-leaves the folder empty. A folder holding anything a demo set does not (at any depth) is refused;
-a shard folder without its manifest is an error naming it and the command that recollects the
-task, never skipped.
+(``demo_seeds(task, n, offset)``), so the kept set does not depend on how many envs ran at once, and
+an interrupted collection resumes at the first incomplete round. The set's ``manifest.json`` is
+written with its first shard, so a refused request leaves no set behind that would refuse the
+corrected one.
 """
 
 from __future__ import annotations
@@ -58,7 +51,7 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.core import Config, check_int, setting
+from clar_rl.core import Config, check_bool, check_int, setting
 from clar_rl.envs import ALL_TASKS, EVAL_TASKS, normalize_task
 from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
 from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
@@ -81,24 +74,6 @@ from clar_rl.storage.store import (
     write_memmap,
 )
 from clar_rl.transforms import CloudSpec
-
-__all__ = [
-    "DEMO_FORMAT_VERSION",
-    "DemoConfig",
-    "DemoSetMismatch",
-    "MissingDemos",
-    "DemoTask",
-    "NotEnoughDemos",
-    "collect_demos",
-    "load_demos",
-    "load_demo_task",
-    "demo_digest",
-    "collect_command",
-    "demo_task_status",
-    "stored_cloud",
-    "has_clouds",
-    "CLOUD_FIELDS",
-]
 
 DEMO_FORMAT_VERSION = 1
 EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to [-1, 1]"
@@ -142,16 +117,9 @@ SHARD_FIELDS = {keys.POINT_CLOUD: (None, None), keys.POINT_CLOUD_NUM_VALID: (), 
 CLOUD_FIELDS = (keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID)
 
 
-def has_clouds(identity: dict[str, Any]) -> bool:
-    """Whether a demo set (its stored ``identity``, which records ``clouds``) holds point clouds."""
-    return bool(identity["clouds"])
-
-
 def check_tasks(tasks: Any, name: str = "tasks") -> list[str]:
-    """A non-empty list of distinct canonical task names (``ValueError`` naming the field otherwise).
-
-    ``"main"`` (the bare string, as ``tasks=main`` on a command line) is the paper's 15 evaluation
-    tasks, :data:`clar_rl.envs.EVAL_TASKS`: the one place that name is expanded."""
+    """A non-empty list of distinct canonical task names (``ValueError`` naming the field otherwise);
+    the bare string ``"main"`` is the paper's 15 :data:`clar_rl.envs.EVAL_TASKS` (expanded only here)."""
     if isinstance(tasks, str) and tasks == "main":
         tasks = list(EVAL_TASKS)
     tasks = [tasks] if isinstance(tasks, str) else list(tasks or [])
@@ -167,12 +135,8 @@ def check_tasks(tasks: Any, name: str = "tasks") -> list[str]:
 
 @dataclass
 class DemoConfig(Config):
-    """What to collect (see ``recipes/config/collect.yaml``).
-
-    The cloud settings are flat fields (Hydra overrides: ``cameras=[corner] num_points=512``);
-    :attr:`cloud` is them as one checked :class:`~clar_rl.transforms._cloud_spec.CloudSpec` (every field of
-    the spec that the config has, by name), which is what the collection passes on.
-    """
+    """What to collect (``recipes/config/collect.yaml``). The cloud settings are flat fields;
+    :attr:`cloud` is them as one checked :class:`~clar_rl.transforms.CloudSpec`."""
 
     NAME = "collect"
 
@@ -202,7 +166,6 @@ class DemoConfig(Config):
     clouds: bool = setting(True, identity=True)
 
     def __post_init__(self) -> None:
-        """Every field is checked here, before anything is written (errors name the field)."""
         from clar_rl.ops import FPS_BACKENDS
 
         self.tasks = check_tasks(self.tasks)
@@ -215,8 +178,7 @@ class DemoConfig(Config):
         self.envs_per_task = check_int("envs_per_task", self.envs_per_task, low=0)
         self.max_attempts = check_int("max_attempts", self.max_attempts, low=0)
         self.num_workers = check_int("num_workers", self.num_workers, low=1)
-        if not isinstance(self.clouds, bool):
-            raise ValueError(f"clouds must be true or false, got {self.clouds!r}")
+        self.clouds = check_bool("clouds", self.clouds)
         if not self.clouds and self.camera_randomization is not None:
             raise ValueError("camera_randomization moves the cameras of rendered clouds, but clouds=false renders "
                              "none: drop one of them")
@@ -227,7 +189,7 @@ class DemoConfig(Config):
 
     @property
     def cloud(self) -> CloudSpec:
-        """The cloud settings as one :class:`~clar_rl.transforms._cloud_spec.CloudSpec`."""
+        """The cloud settings as one :class:`~clar_rl.transforms.CloudSpec`."""
         return CloudSpec.from_fields(self)
 
     def physics_backend(self) -> Backend:
@@ -235,15 +197,13 @@ class DemoConfig(Config):
         return Backend.parse(self.backend, self.tasks, self.device)
 
     def identity(self) -> dict[str, Any]:
-        """The fields that define the data (compared on reuse; marked ``identity``): the cloud's, the
-        episodes', and ``backend``, the resolved one (C MuJoCo and mujoco-warp trajectories differ,
-        so a set is never extended with the other); with the expert and the format."""
+        """The fields that define the data (compared on reuse): those marked ``identity`` (``backend``
+        resolved: the two physics' trajectories differ), the expert and the format."""
         return {**super().identity(), "expert": EXPERT, "format_version": DEMO_FORMAT_VERSION}
 
 
 def _hydra_value(path: str | Path) -> str:
-    """A path as a Hydra override value: as it is when plain, else single-quoted (commas, brackets,
-    quotes and the like are Hydra grammar)."""
+    """A path as a Hydra override value: as it is when plain, else single-quoted."""
     text = str(path)
     if text and all(c.isalnum() or c in "/._-+~ " for c in text):
         return text
@@ -251,9 +211,8 @@ def _hydra_value(path: str | Path) -> str:
 
 
 def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | None = None, **identity: Any) -> str:
-    """The ``recipes/collect.py`` command line that makes this demo set: every identity field given
-    (sites and camera randomisation included), each argument quoted for the shell (paths with
-    spaces, Hydra's braces)."""
+    """The ``recipes/collect.py`` command line that makes this demo set (every identity field given),
+    each argument quoted for the shell."""
     parts = [f"out_dir={_hydra_value(out_dir)}", "tasks=[" + ",".join(tasks) + "]"]
     if episodes is not None:
         parts.append(f"episodes={episodes}")
@@ -272,25 +231,18 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
 
 
 def stored_cloud(identity: dict[str, Any]) -> CloudSpec:
-    """The cloud settings a demo set was made with (``identity`` as :func:`read_identity` returns it)."""
+    """The cloud settings a demo set was made with (its :func:`read_identity`)."""
     return CloudSpec.from_record(identity)
 
 
-def stored_sitegroup(identity: dict[str, Any]) -> list[int]:
-    """The sites a demo set's clouds show (``identity`` as :func:`read_identity` returns it)."""
-    return list(stored_cloud(identity).sitegroup)
-
-
 def _check_identity(root: Path, stored: dict[str, Any], requested: dict[str, Any], fields: Sequence[str], fix: str) -> None:
-    """The one identity check (:func:`clar_rl.storage.store.check_identity`)."""
     check_identity(stored, requested, what=f"demo set {root} was made with different settings", fields=fields,
                    fix=fix, error=DemoSetMismatch)
 
 
 def _check_root(root: Path, identity: dict[str, Any]) -> None:
-    """Refuse ``root`` if it holds a set made otherwise, or anything, at any depth, that a demo set
-    does not hold (another artifact, a user's files). Writes nothing (the manifest is written with
-    the first shard: :func:`_ensure_root`)."""
+    """Refuse ``root`` if it holds a set made otherwise, or anything (at any depth) a demo set does
+    not. Writes nothing."""
     if (root / MANIFEST_NAME).exists():
         m = read_manifest(root)
         if m.get("kind") != DEMO_KIND:
@@ -306,22 +258,20 @@ def _ensure_root(root: Path, identity: dict[str, Any]) -> None:
         write_manifest(root, kind=DEMO_KIND, format_version=DEMO_FORMAT_VERSION, extra={"identity": identity})
 
 
-# ----------------------------------------------------------------------------------------------
 # status of a task on disk
-# ----------------------------------------------------------------------------------------------
 def _shards(task_dir: Path) -> list[Path]:
     return sorted(p for p in task_dir.glob("shard_*") if p.is_dir())
 
 
 def _damaged_shard(root: Path, task: str, shard: Path) -> CorruptArtifact:
-    """A shard folder without its manifest: shards are renamed into place complete, so it was
-    damaged afterwards (never skipped: its episodes would be served under others' indices)."""
+    """A shard folder without its manifest: damaged after it was written (never skipped: its episodes
+    would be served under others' indices)."""
     return CorruptArtifact(f"{shard}: its {MANIFEST_NAME} is missing (the shard was damaged after it was written); "
                            f"its episodes cannot be verified. {_task_redo_hint(root, task)}", shard)
 
 
 def _task_redo_hint(root: Path, task: str, lead: str = "Recollect the task") -> str:
-    """:func:`_redo_hint` of ``task`` with the set's stored settings and kept count, as far as they read."""
+    """:func:`_redo_hint` with the set's stored settings and kept count, as far as they read."""
     stored = read_identity(root) if (root / MANIFEST_NAME).is_file() else {}
     try:
         kept = read_manifest(root / task)["counts"]["kept"]
@@ -335,23 +285,18 @@ def demo_task_status(root: str | Path, task: str) -> dict[str, Any]:
     :class:`~clar_rl.storage.store.CorruptArtifact` with the command that recollects the task)."""
     task = normalize_task(task)
     task_dir = Path(root) / task
-    attempts = kept = succeeded = 0
-    rounds = 0
+    ms = []
     for shard in _shards(task_dir):
         if not (shard / MANIFEST_NAME).exists():
             raise _damaged_shard(Path(root), task, shard)
-        m = read_manifest(shard)
-        attempts += len(m["seeds"])
-        kept += sum(m["kept"])
-        succeeded += sum(m["succeeded"])
-        rounds += 1
-    done = (task_dir / "manifest.json").exists()
-    return {"attempts": attempts, "kept": kept, "succeeded": succeeded, "rounds": rounds, "complete": done}
+        ms.append(read_manifest(shard))
+    return {"attempts": sum(len(m["seeds"]) for m in ms), "kept": sum(sum(m["kept"]) for m in ms),
+            "succeeded": sum(sum(m["succeeded"]) for m in ms), "rounds": len(ms),
+            "complete": (task_dir / MANIFEST_NAME).exists()}
 
 
 def episode_digests(episodes: TensorDict) -> list[str]:
-    """sha256 of each episode of ``(e, T)`` episodes: every field's bytes, by sorted key (what the
-    episode is, whichever shard or round holds it)."""
+    """sha256 of each episode of ``(e, T)`` episodes: every field's bytes, by sorted key."""
     out = []
     names = sorted(episodes.keys(include_nested=True, leaves_only=True), key=str)
     for i in range(episodes.batch_size[0]):
@@ -365,9 +310,8 @@ def episode_digests(episodes: TensorDict) -> list[str]:
 
 
 def _write_shard(task_dir: Path, index: int, episodes: TensorDict | None, meta: dict[str, Any]) -> None:
-    """Shard ``index``: the episodes memory-mapped into a temp dir (space reserved first: a full
-    disk is an error naming the file), sha256 + size of every file and each episode's digest in
-    its manifest (written last), renamed into place."""
+    """Shard ``index``, atomically: the episodes memory-mapped (:func:`write_memmap`), then its manifest
+    with the sha256 and size of every file and each episode's digest."""
     with atomic_dir(task_dir / f"shard_{index:05d}") as tmp:
         files, digests = [], []
         if episodes is not None and episodes.batch_size[0] > 0:
@@ -379,19 +323,15 @@ def _write_shard(task_dir: Path, index: int, episodes: TensorDict | None, meta: 
                        counts={"kept": int(sum(meta["kept"])), "tried": len(meta["seeds"])})
 
 
-# ----------------------------------------------------------------------------------------------
 # collection
-# ----------------------------------------------------------------------------------------------
 def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[str, Any]]:
-    """Collect ``cfg.episodes`` successful expert episodes of every task (resumable).
+    """Collect ``cfg.episodes`` successful expert episodes of every task (resumable); returns task ->
+    {attempts, kept, acceptance, complete, seconds}.
 
     Rounds run every unfinished task at once in one :class:`~clar_rl.rollout.TaskPool`
-    (``envs_per_task`` slots each) on the physics of ``cfg.backend`` (recorded in the manifest:
-    ``"auto"`` is stored as what it resolved to); a task is complete once it has ``episodes`` kept
-    episodes or ``max_attempts`` tries. Returns task -> {attempts, kept, acceptance, complete, seconds}.
-
-    One collection at a time writes ``out_dir`` (:class:`~clar_rl.storage.store.FolderLock`); a set that is
-    already complete is only read, without the lock, so any number of jobs share a finished set.
+    (``envs_per_task`` slots each); a task is complete once it has ``episodes`` kept episodes or
+    ``max_attempts`` tries. One collection at a time writes ``out_dir`` (its lock); a complete set
+    is only read, without the lock.
 
     Raises:
         DemoSetMismatch: ``out_dir`` holds a demo set made with other settings (names the fields).
@@ -426,7 +366,7 @@ def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[s
 
 def _complete_summary(cfg: DemoConfig, root: Path) -> dict[str, dict[str, Any]] | None:
     """task -> its finished manifest's counts when every task of ``cfg`` is complete with at least
-    ``cfg.episodes`` kept episodes (what :func:`_collect` would leave as is); else ``None``."""
+    ``cfg.episodes`` kept episodes, else ``None``."""
     out = {}
     for t in cfg.tasks:
         s = demo_task_status(root, t)
@@ -489,8 +429,7 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
         for t in todo:
             idx = [i for i, s in enumerate(slots) if s == t]
             s = status[t]
-            keep = [i for i in idx if bool(result.success[i])]
-            keep = keep[: max(0, cfg.episodes - s["kept"])] if s["kept"] < cfg.episodes else []
+            keep = [i for i in idx if bool(result.success[i])][: cfg.episodes - s["kept"]]  # s["kept"] < episodes
             # flags of seeds beyond the needed count are stored as not kept (deterministic set)
             kept_flags = [i in keep for i in idx]
             episodes = None
@@ -539,30 +478,24 @@ def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig,
     )
 
 
-# ----------------------------------------------------------------------------------------------
 # loading
-# ----------------------------------------------------------------------------------------------
 @dataclass
 class DemoTask:
-    """The kept episodes of one task as loaded and verified by :func:`load_demo_task`.
-
-    data: ``(E, T)`` episodes; identity: the set's identity (its ``manifest.json``); digest: sha256
-    over the recorded digests of the episodes (what a BC run records as its data: the same
-    episodes collected in other rounds give the same digest).
-    """
+    """The kept episodes of one task as :func:`load_demo_task` verified them: ``data`` ``(E, T)``, the
+    set's ``identity`` and ``digest`` (sha256 over the episodes' recorded digests: what a BC run
+    records as its data, the same for the same episodes collected in other rounds)."""
 
     data: TensorDict
     identity: dict[str, Any]
     digest: str
 
 
-#: the identity fields a collection command carries (what a set's own command must repeat)
+#: the identity fields a collection command carries
 COMMAND_FIELDS = ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop", "sitegroup",
                   "camera_randomization", "clouds")
 
 
 def _command_fields(stored: dict[str, Any]) -> dict[str, Any]:
-    """The collection settings of a stored set (those it records)."""
     return {k: stored[k] for k in COMMAND_FIELDS if k in stored}
 
 
@@ -573,9 +506,9 @@ def _redo_hint(root: Path, task: str, identity: dict[str, Any], episodes: int | 
 
 
 def _used_shards(task_dir: Path, num_episodes: int | None, redo: str) -> list[tuple[Path, dict[str, Any]]]:
-    """(shard, manifest) of the complete shards holding episodes, in order, up to ``num_episodes``
-    (a shard folder without its manifest is damaged: :class:`CorruptArtifact`; one whose manifest
-    lacks :data:`SHARD_RECORDS` was written by an older clar_rl: :class:`OlderArtifact`)."""
+    """(shard, manifest) of the shards holding episodes, in order, up to ``num_episodes``
+    (:class:`CorruptArtifact` for a damaged one, :class:`OlderArtifact` for one that lacks
+    :data:`SHARD_RECORDS`)."""
     out = []
     kept = 0
     for shard in _shards(task_dir):
@@ -608,17 +541,14 @@ def _records(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 def _episodes_digest(used: list[tuple[Path, dict[str, Any]]], num_episodes: int | None) -> str:
-    """sha256 over the recorded digests of the first ``num_episodes`` episodes (their content,
-    whichever shards hold them)."""
+    """sha256 over the recorded digests of the first ``num_episodes`` episodes."""
     eps = [str(x) for _, m in used for x in m["episode_sha256"]]
     return hashlib.sha256(json.dumps({"episodes": eps[:num_episodes]}).encode()).hexdigest()
 
 
 def demo_digest(root: str | Path, task: str, num_episodes: int | None = None) -> str:
-    """The :attr:`DemoTask.digest` of ``task``'s first ``num_episodes`` episodes: over each
-    episode's recorded digest (the same episodes collected in other rounds, e.g. with another
-    ``envs_per_task``, give the same digest). No data read; equal to what :func:`load_demo_task`
-    returns when the files verify."""
+    """The :attr:`DemoTask.digest` of ``task``'s first ``num_episodes`` episodes, without reading
+    their data (what :func:`load_demo_task` returns when the files verify)."""
     root = Path(root)
     task = normalize_task(task)
     return _episodes_digest(_used_shards(root / task, num_episodes, ""), num_episodes)
@@ -631,7 +561,7 @@ def _check_shard(shard: Path, td: TensorDict, m: dict[str, Any], identity: dict[
     if td.batch_size[0] != e or (steps is not None and td.batch_size[1] != steps):
         raise CorruptArtifact(f"{shard}: holds episodes of batch {tuple(td.batch_size)}, its manifest and set say "
                               f"({e}, {steps}). {redo}", shard)
-    fields = {k: v for k, v in SHARD_FIELDS.items() if has_clouds(identity) or k not in CLOUD_FIELDS}
+    fields = {k: v for k, v in SHARD_FIELDS.items() if identity["clouds"] or k not in CLOUD_FIELDS}
     missing = sorted(set(fields) - set(td.keys()))
     if missing:
         raise CorruptArtifact(f"{shard}: lacks {missing}. {redo}", shard)
@@ -657,23 +587,20 @@ def load_demo_task(
     expect: dict[str, Any] | None = None,
     collect_hint: dict[str, Any] | None = None,
 ) -> DemoTask:
-    """The kept episodes of ``task``, ``(E, T)`` in episode order, loaded into memory and verified.
-
-    Every file is opened read-only and checked before use (size, then sha256 against the shard's
-    manifest), shapes against the set's identity, float values finite.
+    """The kept episodes of ``task``, ``(E, T)`` in episode order, loaded into memory and verified:
+    every file read-only, size then sha256 against the shard's manifest; shapes against the set's
+    identity; float values finite.
 
     Args:
         num_episodes: the first this many episodes (error if fewer are stored).
-        expect: identity fields the caller needs (``cameras``, ``num_points``, ...); a stored set
-            made differently raises :class:`DemoSetMismatch` naming the fields.
+        expect: identity fields the caller needs; a set made otherwise raises :class:`DemoSetMismatch`.
         collect_hint: extra ``recipes/collect.py`` arguments for the error message.
 
     Raises:
-        MissingDemos: no demo set / task, or fewer episodes than asked; the message gives the
-            collection command (with the set's stored settings, so it extends this set).
-        CorruptArtifact: a shard file is missing, truncated, changed or malformed; names the file
-            and the command that recollects the task.
-        OlderArtifact: the set or a shard was written by an older clar_rl (names it and the command).
+        MissingDemos: no demo set / task, or fewer episodes than asked (with the collection command).
+        CorruptArtifact: a shard file is missing, truncated, changed or malformed (names the file
+            and the command that recollects the task).
+        OlderArtifact: the set or a shard was written by an older clar_rl.
     """
     root = Path(root)
     task = normalize_task(task)
@@ -744,9 +671,6 @@ def read_identity(root: str | Path) -> dict[str, Any]:
 
 
 def summary_table(stats: dict[str, dict[str, Any]]) -> str:
-    lines = ["| task | tried | kept | acceptance |", "|---|---|---|---|"]
-    for t, s in stats.items():
-        if t.startswith("_"):
-            continue
-        lines.append(f"| {t} | {s['attempts']} | {s['kept']} | {100 * s['acceptance']:.0f} % |")
-    return "\n".join(lines)
+    rows = [f"| {t} | {s['attempts']} | {s['kept']} | {100 * s['acceptance']:.0f} % |" for t, s in stats.items()
+            if not t.startswith("_")]
+    return "\n".join(["| task | tried | kept | acceptance |", "|---|---|---|---|", *rows])

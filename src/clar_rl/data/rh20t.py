@@ -1,40 +1,24 @@
 """RH20T adapter: real multi-view RGB-D scenes in RH20T's on-disk layout -> CLAR pre-training samples.
 
-The paper pre-trains on RH20T (plus RLBench). RH20T itself is not reachable here, so this module
-implements what the public RH20T tooling documents, and is tested on tiny scenes that the tests
-write in that layout.
+RH20T itself is not reachable here: this module implements what the public RH20T tooling
+(``rh20t/rh20t_api``) documents, and is tested on tiny scenes the tests write in that layout:
 
-Sources followed (public code of ``rh20t/rh20t_api``, read through the search tool):
-
-- ``rh20t_api/scene.py`` (``RH20TScene``): a scene's ``metadata.json`` names its calibration by
-  timestamp (``metadata["calib"]``, -1 = none); the calibration lives in
-  ``<parent of the scene folder>/calib/<timestamp>/`` (the grand-parent for scenes under an
-  ``action/`` folder) with ``intrinsics.npy`` and ``extrinsics.npy``, each a pickled dict keyed by
-  camera serial (``np.load(..., allow_pickle=True).item()``: pickle, so this adapter reads them only
-  with ``allow_pickle=True``, see :func:`load_npy`); every extrinsics value is indexed
-  ``[0]`` (stored ``(1, 4, 4)``); intrinsics are ``3 x 4``. ``extrinsics_base_aligned`` =
-  ``E[serial] @ inv(E[in_hand[0]]) @ tc_mat @ inv(T_tcp_calib) @ align_mat_base``. Camera folders are
-  ``cam_<serial>``; frame timestamps come from the ``color/`` file names (first 13 characters,
-  milliseconds) or, in the resized version, from ``cam_<serial>/timestamps.npy`` (dict with
-  ``"color"``/``"depth"`` lists); colour images are ``.jpg`` in the 20T version (``.png`` names
-  otherwise), depth ``.png``; the nearest frame of each camera is taken for a query time.
-- ``rh20t_api/convert.py``: ``cam_<serial>`` and ``<timestamp>.png`` name conversions.
-- ``utils/point_cloud.py``: depth PNGs are uint16 read unchanged and divided by 1000 (millimetres),
-  or by 4000 for L515 cameras, recognised by a serial starting with a letter
-  (``serial[0].isalpha()``); in-hand cameras are skipped when fusing; the calibrated intrinsics are
-  for 1280x720 and are halved for the 640x360 resized images (README note of the repository).
-- ``visualize.py``: the (base-aligned) extrinsics are passed to Open3D as its ``extrinsic``, i.e.
-  they map world (marker / robot base) coordinates to camera coordinates (OpenCV camera frame:
-  +x right, +y down, +z forward).
-- ``configs/configs.json`` + ``rh20t_api/configurations.py``: per robot configuration (``cfg_000N``
-  in the scene name) the in-hand serials (``in_hand``), ``tc_mat`` (TCP -> in-hand camera),
-  ``align_mat_base`` and the robot; the calibration-time TCP pose ``calib/<ts>/tcp.npy`` is a 7-D
-  ``[x, y, z, qw, qx, qy, qz]`` (flexiv, UR5) or 6-D ``[x, y, z, euler]`` pose (transforms3d
-  conventions: quaternion w first, Euler axes ``sxyz``), with robot-specific raw formats for franka
-  (rotation vector) and kuka (millimetres).
-- ``rh20t_api/extract.py``: the released data store RGB-D as ``color.mp4``/``depth.mp4`` per camera
-  (depth packed as two 8-bit halves); it converts them to the image layout above. This adapter reads
-  the image layout only: run that script first (mp4 decoding is not implemented here).
+- ``rh20t_api/scene.py`` (``RH20TScene``): ``metadata.json["calib"]`` names the calibration timestamp
+  (-1 = none), in ``<parent of the scene folder>/calib/<timestamp>/`` (the grand-parent for scenes
+  under ``action/``); ``intrinsics.npy`` (3 x 4) and ``extrinsics.npy`` (``(1, 4, 4)``, indexed
+  ``[0]``) are pickled dicts keyed by camera serial (read only with ``allow_pickle=True``,
+  :func:`load_npy`); ``extrinsics_base_aligned = E[serial] @ inv(E[in_hand[0]]) @ tc_mat @
+  inv(T_tcp_calib) @ align_mat_base``. Frame timestamps come from the ``color/`` file names (first 13
+  characters, ms) or ``cam_<serial>/timestamps.npy``; the nearest frame is taken for a query time.
+- ``utils/point_cloud.py``: depth PNGs are uint16 millimetres (0.25 mm for L515 cameras, whose serial
+  starts with a letter); in-hand cameras are skipped when fusing; the intrinsics are for 1280x720.
+- ``visualize.py``: the extrinsics map world (marker / robot base) to camera coordinates (OpenCV
+  camera frame: +x right, +y down, +z forward).
+- ``configs/configs.json`` + ``rh20t_api/configurations.py``: per configuration (``cfg_000N``) the
+  in-hand serials, ``tc_mat`` (TCP -> in-hand camera), ``align_mat_base`` and the robot; the
+  calibration-time TCP pose ``calib/<ts>/tcp.npy`` (:func:`calib_tcp_matrix`).
+- ``rh20t_api/extract.py`` converts the released ``color.mp4``/``depth.mp4`` to the image layout,
+  the only one read here (run it first).
 
 Layout read here (image version)::
 
@@ -44,24 +28,15 @@ Layout read here (image version)::
         cam_<serial>/color/<ts>.jpg|.png   uint8 RGB
         cam_<serial>/depth/<ts>.png        uint16: mm (D400), 0.25 mm (L515: serial starts with a letter)
         cam_<serial>/timestamps.npy        optional (resized version)
-        transformed/...                    TCP / force / joint streams: not used for clouds
 
-Assumptions (not stated by the sources; made explicit here):
+Assumptions (not stated by the sources): depth is z-depth registered to the colour image; lens
+distortion is ignored; the calibrated intrinsics use OpenCV's pixel convention (centres at integer
+coordinates) and are converted to this project's (centres at +0.5: ``(c + 0.5) * s``, ``f * s``);
+``frame="marker"`` (default) puts clouds in the calibration marker's frame (RH20T's "world"),
+``frame="base"`` in the robot base frame aligned across configurations.
 
-- Depth images are registered to the colour images (same pixel grid and intrinsics), as
-  ``utils/point_cloud.py`` uses one intrinsic matrix for both, and depth is z-depth (RealSense).
-- Lens distortion is ignored (the sources use pinhole intrinsics only).
-- OpenCV pixel convention (integer coordinates at pixel centres) for the calibrated intrinsics; they
-  are converted to this project's convention (centres at +0.5) by adding 0.5 to ``cx``, ``cy``, and
-  rescaled exactly to the image size (``f * s``, ``(c + 0.5) * s``; RH20T's own code uses ``c * s``,
-  a quarter-pixel difference at s = 1/2).
-- Frames: ``frame="marker"`` (default) puts clouds in the calibration marker's frame, RH20T's
-  "world"; ``frame="base"`` in the robot base frame aligned across configurations, which needs the
-  configuration entry and the calibration TCP pose (exactly the chain of ``extrinsics_base_aligned``).
-
-Output: the sample format of :mod:`clar_rl.data._pretrain` (``docs/CONTRACTS.md``), extrinsics as
-camera-to-world in MuJoCo's camera frame (-z forward, +x right, +y up), so the same code consumes
-simulated and real data.
+Output: the sample format of :mod:`clar_rl.data._shards`, extrinsics camera-to-world in MuJoCo's
+camera frame (-z forward, +x right, +y up), so the same code consumes simulated and real data.
 """
 
 from __future__ import annotations
@@ -81,21 +56,6 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-
-__all__ = [
-    "RH20TCalibration",
-    "RH20TScene",
-    "CV_TO_MUJOCO_CAMERA",
-    "calib_tcp_matrix",
-    "convert_rh20t",
-    "depth_unit",
-    "find_calib_dir",
-    "is_l515",
-    "load_calibration",
-    "load_npy",
-    "load_configurations",
-    "parse_scene_name",
-]
 
 #: Right-multiplying a camera-to-world matrix in the OpenCV camera frame (+y down, +z forward) by
 #: this gives it in MuJoCo's camera frame (+y up, -z forward): the y and z axes flip.
@@ -126,11 +86,7 @@ def depth_unit(serial: str) -> float:
     return 1.0 / 4000.0 if is_l515(serial) else 1.0 / 1000.0
 
 
-# ================================================================================================
 # Calibration
-# ================================================================================================
-
-
 @dataclass
 class RH20TCalibration:
     """One ``calib/<timestamp>/`` folder.
@@ -157,12 +113,9 @@ _PICKLE_OPT_IN = (
 
 
 def load_npy(path: str | os.PathLike, *, allow_pickle: bool = False) -> np.ndarray:
-    """``np.load`` of one ``.npy`` file, without pickle unless asked.
-
-    A numeric array loads as is. A pickled file (an object array such as the per-camera dicts RH20T
-    stores its calibration and frame timestamps in) can run any code it holds while it is read, so it
-    is refused by default with a ``ValueError`` that says how to opt in.
-    """
+    """``np.load`` of one ``.npy`` file, without pickle unless asked: a pickled file (RH20T's
+    per-camera dicts) can run any code it holds, so it is refused by default with a ``ValueError``
+    that says how to opt in."""
     try:
         return np.load(path, allow_pickle=allow_pickle)
     except ValueError as err:
@@ -184,17 +137,12 @@ def _load_dict_npy(path: Path, *, allow_pickle: bool) -> dict:
 
 
 def load_calibration(directory: str | os.PathLike, *, allow_pickle: bool = False) -> RH20TCalibration:
-    """Read ``intrinsics.npy`` (serial -> 3x4 or 3x3), ``extrinsics.npy`` (serial -> (1,4,4) or (4,4)), ``tcp.npy``.
-
-    RH20T stores the first two as pickled dicts, so they load only with ``allow_pickle=True``
-    (see :func:`load_npy`: pickle can run code from the file; opt in for data you trust).
-    ``tcp.npy`` is numeric and always read without pickle.
-    """
+    """Read ``intrinsics.npy`` (serial -> 3x4 or 3x3), ``extrinsics.npy`` (serial -> (1,4,4) or (4,4)),
+    ``tcp.npy``. The first two are pickled dicts: they load only with ``allow_pickle=True``."""
     directory = Path(directory)
     intr, extr = {}, {}
     for serial, K in _load_dict_npy(directory / "intrinsics.npy", allow_pickle=allow_pickle).items():
-        K = np.asarray(K, dtype=np.float64)
-        intr[str(serial)] = K[:3, :3]
+        intr[str(serial)] = np.asarray(K, dtype=np.float64)[:3, :3]
     for serial, E in _load_dict_npy(directory / "extrinsics.npy", allow_pickle=allow_pickle).items():
         E = np.asarray(E, dtype=np.float64)
         if E.ndim == 3:  # RH20TScene indexes [0]
@@ -230,9 +178,7 @@ def load_configurations(path_or_list: str | os.PathLike | Sequence[Mapping[str, 
     return {int(c["conf_num"]): dict(c) for c in path_or_list}
 
 
-# --- small rotation helpers (transforms3d conventions, so no extra dependency) -------------------
-
-
+# small rotation helpers (transforms3d conventions, so no extra dependency)
 def _quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
     return np.array(
@@ -292,11 +238,7 @@ def calib_tcp_matrix(tcp: np.ndarray, robot: str | None = None) -> np.ndarray:
     raise ValueError(f"calib tcp must be 6-D or 7-D, got shape {tcp.shape}")
 
 
-# ================================================================================================
 # Scene reader
-# ================================================================================================
-
-
 class RH20TScene:
     """One RH20T scene folder (image layout), its calibrated cameras and fused clouds.
 
@@ -305,18 +247,16 @@ class RH20TScene:
         calib_root: folder holding ``<calib ts>/`` (default: ``<parent>/calib``).
         frame: ``"marker"`` (calibration marker = RH20T's world) or ``"base"`` (robot base,
             aligned across configurations; needs ``configuration`` and the calibration ``tcp.npy``).
-        configuration: this scene's entry of RH20T's ``configs.json`` (keys ``in_hand``, ``tc_mat``,
-            ``align_mat_base``, ``robot``), or a ``{conf_num: entry}`` dict from
-            :func:`load_configurations` (picked by the scene's ``cfg_XXXX``). Without it no camera
-            is known to be in-hand, so all calibrated cameras with images are used.
-        serials: cameras to use (default: every calibrated camera with a ``cam_<serial>/color``
-            folder, in-hand ones excluded, sorted).
-        calib_size: (height, width) the intrinsics were calibrated for (RH20T: 720 x 1280).
-        allow_pickle: read RH20T's pickled ``.npy`` dicts (calibration; ``timestamps.npy`` when the
-            images are not there to name the frames). Pickle can run code stored in the file: the
-            default refuses such files with an error; pass True for data you trust.
+        configuration: this scene's entry of RH20T's ``configs.json`` (``in_hand``, ``tc_mat``,
+            ``align_mat_base``, ``robot``), or :func:`load_configurations`' ``{conf_num: entry}``;
+            without it no camera is known to be in-hand.
+        serials: cameras to use (default: every calibrated camera with images, in-hand ones
+            excluded, sorted).
+        calib_size: (height, width) the intrinsics were calibrated for.
+        allow_pickle: read RH20T's pickled ``.npy`` dicts (pickle can run code stored in the file:
+            refused by default; pass True for data you trust).
 
-    Frames of the outputs: see the module docstring. All matrices float64 numpy unless noted.
+    All matrices float64 numpy unless noted.
     """
 
     def __init__(
@@ -552,11 +492,7 @@ class RH20TScene:
         )
 
 
-# ================================================================================================
 # Conversion to a pre-training data set
-# ================================================================================================
-
-
 def convert_rh20t(
     scene_dirs: Sequence[str | os.PathLike],
     out_dir: str | os.PathLike,
@@ -578,20 +514,15 @@ def convert_rh20t(
     progress: bool = True,
     allow_pickle: bool = False,
 ):
-    """Convert RH20T scenes into a pre-training data set readable by :class:`~clar_rl.data.PretrainDataset`.
+    """Convert RH20T scenes into a pre-training data set (:class:`~clar_rl.data.PretrainDataset`) and
+    return its :class:`~clar_rl.data.BuildSummary`.
 
-    Samples: for every scene (in the given order), the times ``start, start + interval_ms, ...``
-    up to its last frame; each fuses the nearest frame of the first ``num_views`` cameras (sorted
-    serials, in-hand cameras excluded when ``configurations`` is given; default: the smallest camera
-    count over the scenes, so every sample has the same V). All views are resized to ``image_size``
-    ``(H, W)`` (default: the first view's size). Tasks are the scenes' ``task_XXXX`` names in order
-    of appearance, with ``task_descriptions[name]`` (default ``[]``). Shards, manifests and resuming
-    work as for :func:`~clar_rl.data.build_pretrain_dataset`; the shard manifests record each
-    sample's ``{scene, timestamp}`` (``PretrainDataset.provenance``). ``allow_pickle``: see
-    :class:`RH20TScene` (RH20T's calibration files are pickled dicts: needed for real data).
-
-    Returns:
-        :class:`~clar_rl.data._pretrain_config.BuildSummary`.
+    Samples: for every scene in order, the times ``start, start + interval_ms, ...`` up to its last
+    frame, each fusing the nearest frame of the first ``num_views`` cameras (default: the smallest
+    camera count over the scenes) resized to ``image_size`` ``(H, W)`` (default: the first view's).
+    Tasks are the scenes' ``task_XXXX`` names in order of appearance. Shards and resuming work as for
+    :func:`~clar_rl.data.build_pretrain_dataset`; the shard manifests record each sample's
+    ``{scene, timestamp}``. ``allow_pickle``: see :class:`RH20TScene` (needed for real data).
     """
     import time
 
@@ -614,15 +545,9 @@ def convert_rh20t(
         first = scenes[0]
         image_size = tuple(first.read(first.serials[0], first.start_timestamp)[1].shape)
     image_size = (int(image_size[0]), int(image_size[1]))
-    task_names: list[str] = []
-    for s in scenes:
-        if s.task not in task_names:
-            task_names.append(s.task)
-    plan = [
-        (si, t)
-        for si, s in enumerate(scenes)
-        for t in range(s.start_timestamp, s.end_timestamp + 1, int(interval_ms))
-    ]
+    task_names = list(dict.fromkeys(s.task for s in scenes))  # in order of appearance
+    plan = [(si, t) for si, s in enumerate(scenes)
+            for t in range(s.start_timestamp, s.end_timestamp + 1, int(interval_ms))]
     config = {
         "source": "rh20t",
         "scenes": [s.scene_dir.name for s in scenes],

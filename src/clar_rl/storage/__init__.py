@@ -1,12 +1,4 @@
-"""clar_rl.storage: what clar_rl keeps on disk: manifests, the artifact store (atomic writes, verified
-reads, identity, locks, caches) and checkpoints.
-
-Modules:
-
-- ``checkpoint``: Sharded, checksummed, atomically written training checkpoints.
-- ``checkpoint_travel``: Travel checkpoints: a small copy of a checkpoint that a run can resume
-  from.
-- ``manifest``: Small manifests that every artifact carries: format version, config, code version,
-  seed, counts, checksums.
-- ``store``: The artifact store: how clar_rl writes, checks and reads what it keeps on disk.
+"""clar_rl.storage: what clar_rl keeps on disk: ``manifest`` (the manifest every artifact carries),
+``store`` (atomic writes, verified reads, identity, locks, caches), ``checkpoint`` (sharded,
+checksummed training checkpoints) and ``checkpoint_travel`` (a small copy a run can resume from).
 """

@@ -14,23 +14,19 @@ Layout of one checkpoint root (the trainer uses ``<run_dir>/checkpoints``)::
         manifest.json                  clar_rl.storage.manifest: config, seed, counts, sha256 of every file
       step_000200/ ...
 
-Why this shape:
-
-- Shards are capped (``max_shard_bytes``, 15 MB by default) because checkpoints travel through
-  channels with per-file limits; a tensor bigger than the cap cannot be split without inventing a
-  format, so it gets a shard of its own and is listed under ``index.json["oversize"]``.
-- safetensors (not pickle) so that loading a checkpoint never executes code, and so that
-  :func:`load_encoder_weights` can read just the ``encoder.*`` tensors of a large checkpoint.
-- Everything is written into ``.tmp-step_XXXXXX-<pid>`` and renamed into place only when complete
-  (the manifest is the last file written inside it); the ``latest`` pointer is replaced after the
-  rename (:func:`clar_rl.storage.store.atomic_dir`, :func:`~clar_rl.storage.manifest.atomic_file`: the
-  one temp convention). An exception or a kill at any point leaves the previous checkpoint and pointer intact.
-- Every file is checksummed in the manifest and verified on load, so a truncated copy or a flipped
-  bit fails loudly, naming the file, instead of silently training from garbage.
+- Shards are capped (``max_shard_bytes``, 15 MB by default: checkpoints travel through channels
+  with per-file limits); a tensor bigger than the cap gets a shard of its own (``index.json["oversize"]``).
+- safetensors (not pickle): loading never executes code, and :func:`load_encoder_weights` reads
+  just the ``encoder.*`` tensors.
+- A step directory is written atomically (:func:`clar_rl.storage.store.atomic_dir`, the manifest
+  last), then the ``latest`` pointer (:func:`~clar_rl.storage.manifest.atomic_file`): a kill at any
+  point leaves the previous checkpoint and pointer intact.
+- Every file is checksummed in the manifest and verified on load (a mismatch names the file).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -45,22 +41,6 @@ import torch
 from clar_rl.core.rng import capture_rng_state, restore_rng_state
 from clar_rl.storage.manifest import MANIFEST_NAME, atomic_file, checksums_digest, read_manifest, sha256_file, write_manifest
 from clar_rl.storage.store import CorruptArtifact, atomic_dir, confined, remove_stale_tmp
-
-__all__ = [
-    "CHECKPOINT_FORMAT_VERSION",
-    "CHECKPOINT_KIND",
-    "CHECKPOINT_FILES",
-    "CheckpointError",
-    "LoadedCheckpoint",
-    "unwrap_model",
-    "save_checkpoint",
-    "load_checkpoint",
-    "latest_checkpoint",
-    "list_checkpoints",
-    "checkpoint_digest",
-    "load_encoder_weights",
-    "plan_shards",
-]
 
 CHECKPOINT_FORMAT_VERSION = 1
 CHECKPOINT_KIND = "clar_rl.checkpoint"
@@ -94,17 +74,11 @@ class LoadedCheckpoint:
     unexpected_keys: list[str] = field(default_factory=list)
 
 
-# ----------------------------------------------------------------------------------------------
 # JSON skeletons with tensor placeholders (optimizer / scheduler / RNG / extra state)
-# ----------------------------------------------------------------------------------------------
-
-
 def _encode(obj: Any, tensors: dict[str, torch.Tensor], path: str) -> Any:
-    """Turn a nested state object into JSON, moving tensors into ``tensors`` under their path.
-
-    Tuples, non-string dict keys and numpy arrays are tagged so that :func:`_decode` gives back
-    exactly the original types (``optimizer.load_state_dict`` keys its state by int, and
-    ``random.setstate`` insists on tuples)."""
+    """A nested state object as JSON, its tensors moved into ``tensors`` under their path. Tuples,
+    non-string keys and numpy arrays are tagged so that :func:`_decode` gives back the original types
+    (``optimizer.load_state_dict`` keys its state by int, ``random.setstate`` insists on tuples)."""
     if isinstance(obj, torch.Tensor):
         tensors[path] = obj
         return {"__tensor__": path}
@@ -149,11 +123,7 @@ def _decode(obj: Any, tensors: Mapping[str, torch.Tensor]) -> Any:
     return {k: _decode(v, tensors) for k, v in obj.items()}
 
 
-# ----------------------------------------------------------------------------------------------
 # Sharding
-# ----------------------------------------------------------------------------------------------
-
-
 def _tensor_bytes(t: torch.Tensor) -> int:
     return t.numel() * t.element_size()
 
@@ -169,9 +139,8 @@ _HEADER_BASE = 8 + len(json.dumps({"__metadata__": _SAFETENSORS_META}, separator
 
 
 def plan_shards(tensors: Mapping[str, torch.Tensor], max_shard_bytes: int) -> list[list[str]]:
-    """Greedy split of ``tensors`` (in their order) into shards whose safetensors *file* size,
-    header included, is at most ``max_shard_bytes``. A tensor that alone exceeds the budget is put
-    in a shard of its own (the only case where a shard exceeds the limit)."""
+    """Greedy split of ``tensors`` (in order) into shards whose safetensors file, header included, is
+    at most ``max_shard_bytes``; a tensor that alone exceeds it gets a shard of its own."""
     if max_shard_bytes <= _HEADER_BASE:
         raise ValueError(f"max_shard_bytes={max_shard_bytes} is too small for a safetensors header")
     shards: list[list[str]] = []
@@ -198,7 +167,7 @@ def _fsync_file(path: Path) -> None:
 
 
 def _write_shard(path: Path, tensors: dict[str, torch.Tensor]) -> None:
-    """One safetensors file. Kept as a separate function so tests can make it fail mid-save."""
+    """One safetensors file (a function of its own: tests make it fail mid-save)."""
     from safetensors.torch import save_file
 
     save_file(tensors, str(path), metadata=dict(_SAFETENSORS_META))
@@ -213,9 +182,8 @@ def _write_group(
     seen_storage: dict[int, str],
 ) -> tuple[dict[str, Any], list[str], list[dict[str, Any]]]:
     """Write one named group of tensors as shards. Returns (index entry, files, oversize notes).
-
-    Tied tensors (same storage, shape and strides) are written once and recorded as aliases,
-    because safetensors refuses to save tensors that share memory; partial overlaps are cloned."""
+    Tied tensors (same storage, shape and strides) are written once and recorded as aliases
+    (safetensors refuses shared memory); partial overlaps are cloned."""
     unique: dict[str, torch.Tensor] = {}
     aliases: dict[str, str] = {}
     ident: dict[tuple, str] = {}
@@ -249,9 +217,7 @@ def _write_group(
         _write_shard(directory / fname, shard)
         files.append(fname)
         nbytes = (directory / fname).stat().st_size
-        if nbytes > max_shard_bytes:
-            if len(names) != 1:  # plan_shards guarantees this cannot happen; say so loudly if it does
-                raise CheckpointError(f"{fname}: {nbytes} bytes > max_shard_bytes={max_shard_bytes} with {len(names)} tensors")
+        if nbytes > max_shard_bytes:  # a tensor alone (plan_shards)
             oversize.append({"tensor": names[0], "file": fname, "bytes": nbytes})
             if (group, names[0]) in _WARNED_OVERSIZE:  # once per tensor per process, not every checkpoint
                 continue
@@ -283,23 +249,16 @@ def _read_group(directory: Path, entry: Mapping[str, Any], map_location: Any, na
     return {name: out[aliases.get(name, name)] for name in wanted}
 
 
-# ----------------------------------------------------------------------------------------------
 # Paths
-# ----------------------------------------------------------------------------------------------
-
-
 def _step_dirname(step: int) -> str:
     return f"{STEP_PREFIX}{step:06d}"
 
 
 def _step_of(path: Path) -> int | None:
-    name = path.name
-    if not name.startswith(STEP_PREFIX):
-        return None
-    try:
-        return int(name[len(STEP_PREFIX):])
-    except ValueError:
-        return None
+    if path.name.startswith(STEP_PREFIX):
+        with contextlib.suppress(ValueError):
+            return int(path.name[len(STEP_PREFIX):])
+    return None
 
 
 def _is_complete(path: Path) -> bool:
@@ -307,8 +266,7 @@ def _is_complete(path: Path) -> bool:
 
 
 def _is_usable(path: Path) -> bool:
-    """Complete, with a readable checkpoint manifest (a damaged one is passed over for the previous
-    checkpoint by :func:`latest_checkpoint`)."""
+    """Complete, with a readable checkpoint manifest."""
     if not _is_complete(path):
         return False
     try:
@@ -377,9 +335,8 @@ def _resolve(path: str | os.PathLike) -> Path:
 
 
 def checkpoint_digest(path: str | os.PathLike) -> str:
-    """What a checkpoint holds, by content: sha256 over the sha256 of its files as its manifest
-    records them (verified whenever it is loaded), so no weight is read. ``path``: a step dir, a
-    checkpoint root or run dir (its latest step), or a bare ``.safetensors`` file (its sha256)."""
+    """What a checkpoint holds, by content, without reading a weight: sha256 over its manifest's
+    file sha256s. ``path``: a step dir, checkpoint root or run dir, or a ``.safetensors`` file (its sha256)."""
     path = Path(path)
     if path.is_file():
         return sha256_file(path)
@@ -387,9 +344,8 @@ def checkpoint_digest(path: str | os.PathLike) -> str:
 
 
 def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
-    """The module whose ``state_dict`` is saved: strips DistributedDataParallel / DataParallel
-    (``module.``) and torch.compile (``_orig_mod.``) wrappers, so checkpoints do not depend on how
-    the model was run."""
+    """The module whose ``state_dict`` is saved: DistributedDataParallel / DataParallel and
+    torch.compile wrappers stripped."""
     while True:
         if isinstance(model, (torch.nn.parallel.DistributedDataParallel, torch.nn.DataParallel)):
             model = model.module
@@ -399,11 +355,7 @@ def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
             return model
 
 
-# ----------------------------------------------------------------------------------------------
 # Save
-# ----------------------------------------------------------------------------------------------
-
-
 _RESERVED_MANIFEST_KEYS = frozenset(
     {"kind", "format_version", "code_version", "created", "host", "seed", "counts", "config", "checksums", "step"}
 )
@@ -535,14 +487,10 @@ def _prune(root: Path, keep_last: int, protect: Path) -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
-# ----------------------------------------------------------------------------------------------
 # Load
-# ----------------------------------------------------------------------------------------------
-
-
 def _verify(path: Path, manifest: Mapping[str, Any], only: Iterable[str] | None = None) -> None:
     checksums: Mapping[str, str] = manifest.get("checksums", {})
-    names = list(checksums) if only is None else [f for f in only]
+    names = list(checksums if only is None else only)
     bad: list[str] = []
     for fname in names:
         fpath = _inside(path, fname)

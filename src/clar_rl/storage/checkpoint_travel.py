@@ -1,43 +1,31 @@
 """Travel checkpoints: a small copy of a checkpoint that a run can resume from.
 
-A full checkpoint of ``model=base`` (fp32 weights + AdamW's two moments, ~360 MB) does not fit
-through the file channels between GPU sessions (8 files of <= 16 MiB coming back). A *travel*
-checkpoint keeps what a resume cannot rebuild and drops what it can:
+A full checkpoint of ``model=base`` (~360 MB) does not fit through the file channels between GPU
+sessions (8 files of <= 16 MiB). A *travel* checkpoint keeps what a resume cannot rebuild:
 
-- the trained weights in ``dtype`` (bf16 by default: 2 bytes a parameter, base ~60 MB; the rounding,
-  at most 2^-8 relative, is below one AdamW step of lr 1e-3 on weights of ~0.02);
-- every other model tensor (buffers such as BatchNorm statistics or a stored text-feature table,
-  integer counters) unchanged: training does not correct them, so they are not perturbed;
+- the trained weights in ``dtype`` (bf16 by default; the rounding, at most 2^-8 relative, is below
+  one AdamW step of lr 1e-3 on weights of ~0.02);
+- every other model tensor (buffers, integer counters) unchanged;
 - the scheduler, the RNG / sampler state and ``extra``, exactly;
 - no optimizer state (AdamW's moments are 2/3 of a full checkpoint).
 
-It is written by :func:`clar_rl.storage.checkpoint.save_checkpoint` itself, so it is the same on-disk format
-(sharded, checksummed, ``latest`` pointer): ``latest_checkpoint``, ``load_encoder_weights``,
-``CLAREncode.from_checkpoint`` and verification work on it unchanged. Its manifest adds::
+It is written by :func:`clar_rl.storage.checkpoint.save_checkpoint` itself (same on-disk format),
+its manifest adding::
 
     "travel": {"dtype": "bfloat16", "source_step": N, "optimizer": "dropped", "cast": <count>,
                "kept": [model tensors kept at their own dtype], "source_code_version": ...,
                "source_sha256": <the source checkpoint's content digest>}
 
-The destination is a checkpoint root: absent, empty or holding checkpoints only (anything else
-is refused, ``ForeignFolder``); one export writes it at a time (its lock); a step directory there
-is replaced only by the export of the same source checkpoint, never another run's.
-
-:meth:`clar_rl.training.Trainer.restore` (and so ``fit(resume=True)`` and ``recipes/pretrain.py
-resume=true``) accepts it: the weights are cast back to the parameters' dtype, AdamW starts from
-zero moments, the step, schedule, sampler and RNG continue, and the learning rate is ramped back
-linearly over ``rewarmup_steps`` steps (``optim.rewarmup_steps``).
-
-Which tensors are "trained" comes from the source optimizer's param groups (``param_names``, which
-:func:`clar_rl.training.build_optimizer` records); without them every floating tensor is cast.
-
-Command line (the GPU scripts')::
+The destination is a checkpoint root holding checkpoints only (else ``ForeignFolder``), written by
+one export at a time; a step directory there is replaced only by the export of the same source.
+:meth:`clar_rl.training.Trainer.restore` resumes from it: weights cast back, AdamW from zero
+moments, the learning rate re-warmed over ``optim.rewarmup_steps``. Which tensors are "trained"
+comes from the source optimizer's ``param_names``; without them every floating tensor is cast.
 
     python -m clar_rl.storage.checkpoint_travel RUN_OR_CKPT DST [--dtype bfloat16] [--max-shard-mb 15]
 
-writes ``DST/step_XXXXXX/`` and ``DST/latest`` and prints each file with its size. Copy ``DST``'s
-contents to ``<run_dir>/checkpoints/`` and ``recipes/pretrain.py run_dir=<run_dir> resume=true``
-continues the run.
+writes ``DST/step_XXXXXX/`` and ``DST/latest``; copy them to ``<run_dir>/checkpoints/`` and
+``recipes/pretrain.py run_dir=<run_dir> resume=true`` continues the run.
 """
 
 from __future__ import annotations
@@ -71,8 +59,6 @@ from clar_rl.storage.checkpoint import (
 from clar_rl.storage.manifest import read_manifest
 from clar_rl.storage.store import ForeignFolder, owned_dir
 
-__all__ = ["TRAVEL_KEY", "TRAVEL_DTYPES", "export_travel_checkpoint", "travel_record", "main"]
-
 #: The manifest entry that marks a travel checkpoint.
 TRAVEL_KEY = "travel"
 #: dtypes a travel checkpoint may store its trained weights in (by name, as ``--dtype`` takes them).
@@ -80,8 +66,7 @@ TRAVEL_DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32"
 
 
 class _Weights(torch.nn.Module):
-    """A ready state dict dressed as a module: :func:`save_checkpoint` saves modules' state dicts,
-    and the exporter has tensors, not the model they came from."""
+    """A ready state dict dressed as a module (what :func:`save_checkpoint` saves)."""
 
     def __init__(self, state: Mapping[str, torch.Tensor]):
         super().__init__()
@@ -102,8 +87,8 @@ class _Stateful:
 
 
 def travel_record(path: str | os.PathLike) -> dict[str, Any] | None:
-    """The ``"travel"`` manifest entry of the checkpoint at ``path`` (a step dir, a checkpoint root
-    or a run dir, as :func:`clar_rl.storage.checkpoint.load_checkpoint` takes), or ``None`` for a full one."""
+    """The ``"travel"`` manifest entry of the checkpoint at ``path`` (as ``load_checkpoint`` takes),
+    or ``None`` for a full one."""
     record = read_manifest(_resolve(path)).get(TRAVEL_KEY)
     return dict(record) if isinstance(record, Mapping) else None
 
@@ -137,14 +122,12 @@ def export_travel_checkpoint(
     """Write the travel form of the checkpoint at ``src`` into the checkpoint root ``dst_root``.
 
     Args:
-        src: a checkpoint written by :func:`save_checkpoint`: a ``step_*`` dir, a checkpoint root
-            or a run dir (its latest checkpoint). Every file's sha256 is verified first.
-        dst_root: checkpoint root that gets ``step_XXXXXX/`` (same step as the source) and
-            ``latest``; nothing else in it is touched. It may not be where the source lives.
-        dtype: what the trained weights are stored in (``torch.bfloat16``, ``float16``,
-            ``float32`` or their names). Floating tensors the optimizer does not train and integer
-            tensors keep their dtype.
-        max_shard_bytes: cap on each shard file (header included), as in :func:`save_checkpoint`.
+        src: a ``step_*`` dir, checkpoint root or run dir; every file's sha256 is verified first.
+        dst_root: gets ``step_XXXXXX/`` (the source's step) and ``latest``; nothing else in it is
+            touched. It may not be where the source lives.
+        dtype: of the trained weights (a :data:`TRAVEL_DTYPES` name or torch dtype); other tensors
+            keep theirs.
+        max_shard_bytes: as in :func:`save_checkpoint`.
 
     Returns the new step directory. Raises :class:`CheckpointError` naming ``src`` when it is not
     a (complete, intact) checkpoint, or when ``dst_root`` holds another checkpoint of the same step;
@@ -190,12 +173,7 @@ def _export(path: Path, manifest: Mapping[str, Any], index: Mapping[str, Any], s
     # Tied names share one tensor object (_read_group): cast each object once, so they stay tied.
     cast_ids = {id(t) for n, t in state.items() if n in trained and t.is_floating_point()}
     cast_cache: dict[int, torch.Tensor] = {}
-    out: dict[str, torch.Tensor] = {}
-    for name, t in state.items():
-        if id(t) in cast_ids:
-            out[name] = cast_cache.setdefault(id(t), t.to(dtype))
-        else:
-            out[name] = t
+    out = {name: cast_cache.setdefault(id(t), t.to(dtype)) if id(t) in cast_ids else t for name, t in state.items()}
     kept = sorted(n for n, t in state.items() if t.is_floating_point() and id(t) not in cast_ids)
 
     state_tensors = _read_group(path, groups["state"], "cpu") if "state" in groups else {}

@@ -1,10 +1,8 @@
-"""Small manifests that every artifact carries: format version, config, code version, seed, counts,
-checksums. Written as ``manifest.json`` beside (or inside) the artifact, as strict JSON
-(:func:`to_json`: no NaN or Infinity; every JSON record clar_rl writes goes through it).
-
-Also the primitives below :mod:`clar_rl.storage.store` (which exports them): the one file checksum
-(:func:`sha256_file`) and the one temp convention, ``.tmp-<name>-<pid>`` beside the final path
-(:func:`tmp_path`), with the atomic file write every writer uses (:func:`atomic_file`)."""
+"""The ``manifest.json`` every artifact carries (kind, format version, config, code version, seed,
+counts, checksums), as strict JSON (:func:`to_json`, which every JSON record clar_rl writes goes
+through); and the primitives below :mod:`clar_rl.storage.store`: the one file checksum
+(:func:`sha256_file`), the one temp convention (:func:`tmp_path`) and the atomic file write
+(:func:`atomic_file`)."""
 
 from __future__ import annotations
 
@@ -49,8 +47,8 @@ def fsync_dir(path: str | os.PathLike) -> None:
 
 @contextmanager
 def atomic_file(final: str | os.PathLike) -> Iterator[Path]:
-    """Write a file atomically: yields its temp path (:func:`tmp_path`) to write; when the block ends
-    without an exception it is synced and renamed over ``final``, else removed."""
+    """Write a file atomically: yields its temp path (:func:`tmp_path`), synced and renamed over
+    ``final`` when the block ends without an exception, else removed."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path(final)
@@ -66,8 +64,7 @@ def atomic_file(final: str | os.PathLike) -> Iterator[Path]:
 
 
 def strict(obj: Any) -> Any:
-    """``obj`` with every non-finite float (NaN, +-Infinity, which strict JSON has no words for)
-    replaced by ``None``; mappings, lists and tuples walked."""
+    """``obj`` with every non-finite float (which strict JSON cannot write) replaced by ``None``."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
@@ -110,8 +107,7 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 
 def checksums_digest(checksums: Mapping[str, str]) -> str:
-    """sha256 of an artifact's content as its manifest records it (file names and their sha256),
-    independent of when it was written."""
+    """sha256 of an artifact's content as its manifest records it (file names and their sha256)."""
     return hashlib.sha256(json.dumps(sorted(checksums.items())).encode()).hexdigest()
 
 
@@ -127,8 +123,8 @@ def write_manifest(
     extra: dict[str, Any] | None = None,
     name: str = MANIFEST_NAME,
 ) -> Path:
-    """Write ``directory/name`` atomically (:func:`atomic_file`) so an interrupted write never leaves a
-    half manifest. ``files`` are paths relative to ``directory`` whose sha256 is recorded."""
+    """Write ``directory/name`` atomically (:func:`atomic_file`); ``files``: paths relative to
+    ``directory`` whose sha256 is recorded."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     if config is not None and not isinstance(config, (dict, list, str, int, float, bool)):
@@ -157,9 +153,8 @@ def write_manifest(
 
 
 def read_manifest(directory: str | os.PathLike, name: str = MANIFEST_NAME) -> dict[str, Any]:
-    """The manifest ``directory/name``. Raises ``FileNotFoundError`` when there is none, and
-    :class:`clar_rl.storage.store.CorruptArtifact` (a ``ValueError``) naming the file when it is not a
-    JSON object (truncated, edited, not a manifest)."""
+    """The manifest ``directory/name``. Raises ``FileNotFoundError`` when there is none,
+    :class:`clar_rl.storage.store.CorruptArtifact` (a ``ValueError``) when it is not a JSON object."""
     from clar_rl.storage.store import CorruptArtifact
 
     path = Path(directory) / name
@@ -176,8 +171,8 @@ def read_manifest(directory: str | os.PathLike, name: str = MANIFEST_NAME) -> di
 
 
 def verify_checksums(directory: str | os.PathLike, manifest: dict[str, Any] | None = None) -> list[str]:
-    """Return the files whose sha256 no longer matches the manifest (empty list = all good); a
-    listed name that leads outside ``directory`` raises :class:`clar_rl.storage.store.CorruptArtifact`."""
+    """The files whose sha256 no longer matches the manifest; a listed name that leads outside
+    ``directory`` raises :class:`clar_rl.storage.store.CorruptArtifact`."""
     from clar_rl.storage.store import confined
 
     directory = Path(directory)

@@ -1,39 +1,22 @@
-"""The artifact store: how clar_rl writes, checks and reads what it keeps on disk.
+"""The artifact store: how clar_rl writes, checks and reads what it keeps on disk (it imports only
+:mod:`clar_rl.storage.manifest`).
 
-One implementation of each idea, shared by demo sets, feature caches and behaviour-cloning runs
-(the layer below everything that writes artifacts: it imports only :mod:`clar_rl.storage.manifest`):
-
-- **atomic writes**: a directory (or file) is written under ``.tmp-<name>-<pid>`` beside its final
-  name and renamed into place when complete (:func:`atomic_dir`, :func:`atomic_file`), so a kill at
-  any point leaves either the old artifact or nothing, never half of one; memory-mapped data is
-  written only into space reserved first (:func:`write_memmap`: a full disk is an error, not a
-  SIGBUS). Every writer (checkpoints, manifests, logs included) writes through these two, so
-  ``.tmp-`` is the one temp convention (:func:`tmp_path` and :func:`atomic_file` live in
-  :mod:`~clar_rl.storage.manifest`, which writes manifests with them); :func:`check_owned_dir`
-  ignores temps.
-- **checksums**: sha256 and size of every file, recorded when written and verified when read
-  (:func:`read_verified`, :func:`read_memmap_dir`): the size is checked before a byte is read, files
-  are opened read-only, and a loader never grows, truncates or rewrites a file. A mismatch raises
+- **atomic writes**: a directory or file is written under ``.tmp-<name>-<pid>`` beside its final name
+  and renamed into place when complete (:func:`atomic_dir`, :func:`~clar_rl.storage.manifest.atomic_file`,
+  the one temp convention), so a kill leaves the old artifact or nothing; memory-mapped data is written
+  into space reserved first (:func:`write_memmap`: a full disk is an error, not a SIGBUS).
+- **checksums**: sha256 and size of every file, recorded when written, verified (read-only, the size
+  before a byte is read) when read (:func:`read_verified`, :func:`read_memmap_dir`); a mismatch raises
   :class:`CorruptArtifact` naming the file and the command that redoes it.
-- **identity**: :func:`check_identity` compares what an artifact was made with against what is
-  asked for and raises ONE exception type, :class:`ArtifactMismatch` (the stage-specific
-  ``DemoSetMismatch``, ``bc.ConfigMismatch`` and ``training.ConfigMismatchError`` are subclasses),
+- **identity**: :func:`check_identity` raises :class:`ArtifactMismatch` (stage-specific subclasses)
   naming every differing field and the fix.
-- **one format**: an artifact written by an older clar_rl (it lacks what this code records:
-  checksums, an identity field, a run record) is never read, migrated or defaulted: the reader
-  raises :class:`OlderArtifact` (one message: the artifact, what it lacks, the command that
-  re-creates it).
-- **one writer per folder**: :class:`FolderLock` (``fcntl.flock`` on ``<folder>/.lock``); a second
-  writer gets :class:`FolderLocked` naming the folder and the process that holds it. The lock dies
-  with its process (kill -9 included), so it never needs cleaning up.
-- **owned folders**: every writer writes only into an absent or empty folder, or one that holds
-  nothing (at any depth) but what it writes (:func:`check_owned_dir`, :func:`owned_dir`: checked,
-  locked, checked again), and :func:`clear_owned_dir` empties a folder only then; names recorded in
-  an artifact never lead outside it (:func:`confined`).
-- **one feature cache**: :class:`FeatureCache`, values computed once and kept keyed on everything
-  they depend on (a frozen encoder's features beside a demo set, a frozen teacher's outputs of a
-  pre-training set, a trained encoder's patch grouping); a damaged entry is recomputed with a
-  warning.
+- **one format**: an artifact written by an older clar_rl is never read, migrated or defaulted:
+  :class:`OlderArtifact` names what it lacks and the command that re-creates it.
+- **one writer per folder**: :class:`FolderLock` (``fcntl.flock``, dies with its process).
+- **owned folders**: a writer writes only into an absent or empty folder or one holding nothing but
+  what it writes (:func:`check_owned_dir`, :func:`owned_dir`, :func:`clear_owned_dir`); names recorded
+  in an artifact never lead outside it (:func:`confined`).
+- **one feature cache**: :class:`FeatureCache`, values computed once, keyed on what they depend on.
 """
 
 from __future__ import annotations
@@ -58,50 +41,15 @@ import torch
 
 from clar_rl.storage.manifest import MANIFEST_NAME, TMP_PREFIX, fsync_dir, sha256_file, tmp_path
 
-__all__ = [
-    "LOCK_NAME",
-    "ABSENT",
-    "ArtifactMismatch",
-    "CorruptArtifact",
-    "OlderArtifact",
-    "FolderLocked",
-    "ForeignFolder",
-    "Difference",
-    "is_tmp",
-    "remove_stale_tmp",
-    "atomic_dir",
-    "write_memmap",
-    "reserve_space",
-    "file_record",
-    "file_records",
-    "read_verified",
-    "read_memmap_dir",
-    "flatten",
-    "differences",
-    "absent_fields",
-    "check_identity",
-    "FolderLock",
-    "confined",
-    "check_owned_dir",
-    "clear_owned_dir",
-    "owned_dir",
-    "identity_key",
-    "FeatureCache",
-]
-
 LOCK_NAME = ".lock"
 #: how a field that one side lacks is shown
 ABSENT = "<absent>"
 
 
-# ----------------------------------------------------------------------------------------------
 # errors
-# ----------------------------------------------------------------------------------------------
 class ArtifactMismatch(ValueError):
-    """What is stored was made with other settings than what is asked for.
-
-    ``differences``: the :class:`Difference` of every field that is refused.
-    """
+    """What is stored was made with other settings than what is asked for (``differences``: the
+    :class:`Difference` of every refused field)."""
 
     def __init__(self, message: str, differences: Sequence["Difference"] = ()):
         super().__init__(message)
@@ -117,8 +65,8 @@ class CorruptArtifact(ValueError):
 
 
 class OlderArtifact(ValueError):
-    """An artifact written by an older clar_rl, in a format this code does not read (no
-    compatibility path): ``path`` names it, ``problem`` what it lacks, ``redo`` how to re-create it."""
+    """An artifact written by an older clar_rl (never read): ``path``, ``problem`` (what it lacks),
+    ``redo`` (how to re-create it)."""
 
     def __init__(self, path: str | os.PathLike, problem: str, redo: str):
         super().__init__(f"{path}: written by an older clar_rl ({problem}); not read: re-create it with {redo}")
@@ -130,26 +78,19 @@ class FolderLocked(RuntimeError):
 
 
 class ForeignFolder(FileExistsError):
-    """A folder holds things its would-be writer did not write (e.g. a data set): it is left alone."""
+    """A folder holds things its would-be writer did not write: it is left alone."""
 
 
-# ----------------------------------------------------------------------------------------------
 # atomic writes: one temp convention
-# ----------------------------------------------------------------------------------------------
 def is_tmp(path: str | os.PathLike) -> bool:
     return Path(path).name.startswith(TMP_PREFIX)
 
 
 def remove_stale_tmp(parent: str | os.PathLike, pattern: str = "*") -> list[Path]:
-    """Remove the temps under ``parent`` of final names matching ``pattern`` (interrupted writes).
-
-    Only call it while holding ``parent``'s :class:`FolderLock` (or its artifact's): a temp of a
-    live writer would be removed too."""
-    parent = Path(parent)
+    """Remove (and return) the temps under ``parent`` of final names matching ``pattern``. Only with
+    ``parent``'s :class:`FolderLock` held: a live writer's temp would be removed too."""
     removed = []
-    if not parent.is_dir():
-        return removed
-    for p in parent.glob(f"{TMP_PREFIX}{pattern}"):
+    for p in Path(parent).glob(f"{TMP_PREFIX}{pattern}"):
         if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p, ignore_errors=True)
         else:
@@ -160,14 +101,9 @@ def remove_stale_tmp(parent: str | os.PathLike, pattern: str = "*") -> list[Path
 
 @contextmanager
 def atomic_dir(final: str | os.PathLike, *, replace: bool = False) -> Iterator[Path]:
-    """Write a directory atomically: yields an empty temp directory (:func:`tmp_path`); when the block
-    ends without an exception it is renamed to ``final``, else removed. ``final`` must not exist (an
-    artifact is never silently replaced) unless ``replace``: the old one is then renamed aside (to a
-    temp) just before the new one takes its name, and deleted after.
-
-    >>> with atomic_dir(root / "shard_00003") as tmp:   # doctest: +SKIP
-    ...     write_files(tmp)
-    """
+    """Write a directory atomically: yields an empty temp directory (:func:`tmp_path`), renamed to
+    ``final`` when the block ends without an exception, else removed. ``final`` must not exist unless
+    ``replace``: the old one is then renamed aside just before, and deleted after."""
     final = Path(final)
     if final.exists() and not replace:
         raise FileExistsError(f"{final} already exists: refusing to replace it")
@@ -189,9 +125,8 @@ def atomic_dir(final: str | os.PathLike, *, replace: bool = False) -> Iterator[P
 
 
 def write_memmap(td: Any, folder: str | os.PathLike) -> None:
-    """``td.memmap_(folder)`` (the same files), with the disk space of every file reserved before a
-    byte is written through the memory map: a full disk is then an ``OSError`` (ENOSPC) naming the
-    file, never a SIGBUS that kills the process without a word."""
+    """``td.memmap_(folder)`` (the same files), every file's disk space reserved first
+    (:func:`reserve_space`): a full disk is an ``OSError`` naming the file, never a SIGBUS."""
     folder = Path(folder)
     mm = td.memmap_like(folder)  # meta.json and files of the right sizes (sparse)
     for path in sorted(folder.rglob("*.memmap")):
@@ -218,11 +153,9 @@ def reserve_space(path: str | os.PathLike) -> None:
         os.close(fd)
 
 
-# ----------------------------------------------------------------------------------------------
 # checksums
-# ----------------------------------------------------------------------------------------------
 def file_record(path: str | os.PathLike) -> dict[str, Any]:
-    """``{"sha256": hex, "bytes": size}`` of one file (:func:`~clar_rl.storage.manifest.sha256_file`)."""
+    """``{"sha256": hex, "bytes": size}`` of one file."""
     return {"sha256": sha256_file(path), "bytes": os.path.getsize(path)}
 
 
@@ -238,9 +171,8 @@ def _corrupt(path: Path, problem: str, redo: str) -> CorruptArtifact:
 
 def read_verified(path: str | os.PathLike, *, size: int | None = None, sha256: str | None = None,
                   redo: str = "") -> bytearray:
-    """The bytes of ``path``, after checking its size (before reading) and its sha256 (when given).
-
-    Opened read-only; raises :class:`CorruptArtifact` (message: the file, what is wrong, ``redo``)."""
+    """The bytes of ``path`` (read-only), after checking its size (before reading) and its sha256
+    (when given); else :class:`CorruptArtifact` (the file, what is wrong, ``redo``)."""
     path = Path(path)
     try:
         st = path.stat()
@@ -268,14 +200,12 @@ def _torch_dtype(name: str) -> torch.dtype:
 
 def read_memmap_dir(directory: str | os.PathLike, *, records: Mapping[str, Mapping[str, Any]] | None = None,
                     prefix: str = "", redo: str = "") -> tuple[Any, dict[str, str]]:
-    """Read a ``TensorDict.memmap_`` directory (``meta.json`` + ``<key>.memmap`` per tensor) into memory.
+    """Read a ``TensorDict.memmap_`` directory into memory, every file read-only and checked first
+    (``TensorDict.load_memmap`` maps read-write and grows a short file with zeros): its size against
+    ``meta.json``'s shape and dtype (and ``records``), its sha256 against ``records`` when given
+    (``{prefix + name: {"sha256", "bytes"}}``).
 
-    Unlike ``TensorDict.load_memmap`` (which maps files read-write and, for a short file, grows it
-    back with zeros), every file is opened read-only and checked before it is used: its size against
-    the shape and dtype in ``meta.json`` (and ``records``), its sha256 against ``records`` when given
-    (``{relative path: {"sha256", "bytes"}}``, paths as ``prefix + name``).
-
-    Returns ``(tensordict, {relative path: sha256})`` of the files read. Raises
+    Returns ``(tensordict, {relative path: sha256})`` of the files read; raises
     :class:`CorruptArtifact` (names the file and ``redo``).
     """
     from tensordict import TensorDict
@@ -324,9 +254,7 @@ def read_memmap_dir(directory: str | os.PathLike, *, records: Mapping[str, Mappi
     return td, digests
 
 
-# ----------------------------------------------------------------------------------------------
 # identity: one check
-# ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Difference:
     """One field that differs: its dotted name and both values (:data:`ABSENT` where missing)."""
@@ -354,35 +282,19 @@ def _under(name: str, prefixes: Iterable[str]) -> bool:
 
 def differences(stored: Mapping[str, Any], requested: Mapping[str, Any], *, fields: Iterable[str] | None = None,
                 ignore: Iterable[str] = ()) -> list[Difference]:
-    """Every leaf (dotted names) that differs between ``stored`` and ``requested``.
-
-    Args:
-        fields: compare only these (dotted names or prefixes); default every field of either side.
-        ignore: skip fields equal to or under these.
-    """
-    a = flatten(stored)
-    b = flatten(requested)
-    ignore = tuple(ignore)
-    names = sorted(set(a) | set(b))
-    if fields is not None:
-        fields = tuple(fields)
-        names = [n for n in names if _under(n, fields)]
-    out = []
-    for name in names:
-        if _under(name, ignore):
-            continue
-        va, vb = a.get(name, ABSENT), b.get(name, ABSENT)
-        if va != vb:
-            out.append(Difference(name, va, vb))
-    return out
+    """Every leaf (dotted names) that differs between ``stored`` and ``requested``: only under
+    ``fields`` when given (dotted names or prefixes), none under ``ignore``."""
+    a, b = flatten(stored), flatten(requested)
+    fields, ignore = None if fields is None else tuple(fields), tuple(ignore)
+    names = [n for n in sorted(set(a) | set(b)) if (fields is None or _under(n, fields)) and not _under(n, ignore)]
+    return [Difference(n, a.get(n, ABSENT), b.get(n, ABSENT)) for n in names if a.get(n, ABSENT) != b.get(n, ABSENT)]
 
 
 def absent_fields(stored: Mapping[str, Any], requested: Mapping[str, Any], *, ignore: Iterable[str] = ()) -> list[str]:
-    """The fields of ``requested`` (dotted names, the shallowest absent one: ``data.stream``, not
-    each of its leaves) that ``stored`` lacks entirely: neither the field, nor a value above it (a
-    ``None`` where a mapping is asked for), nor leaves under it (``ignore``: skipped). A stored config
-    or identity that lacks a field this code writes was written by an older clar_rl
-    (:class:`OlderArtifact`)."""
+    """The fields of ``requested`` that ``stored`` lacks entirely (dotted names, the shallowest absent
+    one: ``data.stream``, not its leaves): neither the field, nor a value above it (a ``None`` where a
+    mapping is asked for), nor leaves under it; ``ignore``: skipped. Such a ``stored`` was written by
+    an older clar_rl (:class:`OlderArtifact`)."""
     have = flatten(stored)
     ignore = tuple(ignore)
 
@@ -414,19 +326,13 @@ def check_identity(
     hints: Sequence[str] = (),
     error: type[ArtifactMismatch] = ArtifactMismatch,
 ) -> list[Difference]:
-    """Refuse ``requested`` when it differs from ``stored``, naming every field and the fix.
+    """Refuse ``requested`` when it differs from ``stored`` (:func:`differences`), naming every field.
 
-    A differing field is accepted when it is equal to or under an entry of ``allow`` (a deliberate,
-    recorded change, e.g. ``resume_allow_changes=[epochs]``), unless it is under ``never`` (e.g. the
-    model's shape: the stored weights would not fit). Returns the accepted differences; raises
-    ``error`` (an :class:`ArtifactMismatch`) for the others, in the one message format::
-
-        <what>:
-          <field>: stored <value>, requested <value>
-        <hints> <fix> Fields under [<never>] cannot be changed (the stored weights would not fit).
-
-    where ``fix`` may name the refused fields that could be allowed as ``{fields}`` (comma-separated)
-    and the last sentence appears when a field under ``never`` is refused.
+    A differing field under ``allow`` (a deliberate change, e.g. ``resume_allow_changes=[epochs]``) is
+    accepted unless it is under ``never``. Returns the accepted differences; raises ``error`` for the
+    others, as ``<what>:`` then ``  <field>: stored <v>, requested <v>`` lines, then ``hints``, ``fix``
+    (its ``{fields}``: the refused fields that could be allowed) and, when a field under ``never`` is
+    refused, a sentence saying those cannot be changed.
     """
     allow, never = tuple(allow), tuple(never)
     diffs = differences(stored, requested, fields=fields, ignore=ignore)
@@ -443,19 +349,15 @@ def check_identity(
     raise error(f"{what}:{lines}\n{' '.join(advice)}".rstrip(), refused)
 
 
-# ----------------------------------------------------------------------------------------------
 # one writer per folder
-# ----------------------------------------------------------------------------------------------
 _HELD: dict[str, list[Any]] = {}  # realpath -> [fd, depth]: re-entrant within a process
 
 
 class FolderLock:
-    """Exclusive lock of an output folder for the life of a ``with`` block (``fcntl.flock`` on
-    ``<folder>/.lock``; the folder is created). Re-entrant within one process; a second process
-    gets :class:`FolderLocked` at once (no waiting) naming the folder and the holder.
-
-    The kernel releases the lock when its process dies, so a killed writer never leaves the folder
-    locked; the lock file itself stays (removing it would race with a new writer)."""
+    """Exclusive lock of a folder (created) for a ``with`` block: ``fcntl.flock`` on ``<folder>/.lock``.
+    Re-entrant within one process; a second process gets :class:`FolderLocked` at once, naming the
+    holder. The kernel releases it when its process dies; the lock file stays (removing it would
+    race with a new writer)."""
 
     def __init__(self, folder: str | os.PathLike, *, purpose: str = "writing"):
         self.folder = Path(folder)
@@ -464,21 +366,19 @@ class FolderLock:
 
     def __enter__(self) -> "FolderLock":
         self.folder.mkdir(parents=True, exist_ok=True)
-        key = os.path.realpath(self.folder)
+        self._key = key = os.path.realpath(self.folder)
         if key in _HELD:
             _HELD[key][1] += 1
-            self._key = key
             return self
         path = self.folder / LOCK_NAME
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
-            holder = ""
             try:
                 holder = os.pread(fd, 4096, 0).decode(errors="replace").strip()
             except OSError:
-                pass
+                holder = ""
             os.close(fd)
             if err.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 raise
@@ -490,7 +390,6 @@ class FolderLock:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"pid {os.getpid()}: {' '.join(sys.argv)[:300]}\n".encode(), 0)
         _HELD[key] = [fd, 1]
-        self._key = key
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -505,13 +404,10 @@ class FolderLock:
         self._key = None
 
 
-# ----------------------------------------------------------------------------------------------
 # owned folders
-# ----------------------------------------------------------------------------------------------
 def confined(base: str | os.PathLike, rel: str, *, what: str = "a file") -> Path:
-    """``base / rel`` when ``rel`` (a name read from a manifest, index or pointer) is a relative
-    path that stays inside ``base``; else :class:`CorruptArtifact` naming it. The one check that
-    what an artifact lists never reaches outside it (``../x``, ``/etc/x``, a link out)."""
+    """``base / rel`` when ``rel`` (a name an artifact records) is a relative path that stays inside
+    ``base``; else :class:`CorruptArtifact` naming it (``../x``, ``/etc/x``, a link out)."""
     base = Path(base)
     p = Path(str(rel))
     inside = bool(str(rel)) and not p.is_absolute() and ".." not in p.parts
@@ -533,8 +429,7 @@ def _kind_of(path: Path) -> str:
 
 
 def _walk_files(folder: Path) -> Iterator[Path]:
-    """Every file (and link) in or under ``folder``, temps of interrupted writes and its lock left
-    out; links to folders are yielded, never followed."""
+    """Every file (and link, never followed) under ``folder``, temps and locks left out."""
     for root, dirs, files in os.walk(folder):
         here = Path(root)
         for d in list(dirs):
@@ -554,23 +449,15 @@ def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: I
                     doing: str = "write into it") -> bool:
     """Whether ``folder`` holds any file (its lock and temps aside), after checking that all it
     holds, at any depth, is what a ``what`` writes; else :class:`ForeignFolder` naming what is not.
-
-    The one ownership check of every writer (runs, evaluations, demo and pre-training sets, travel
-    checkpoints): a writer writes only into an absent or empty folder or one it owns, and replaces
-    only what it wrote.
+    The one ownership check of every writer.
 
     Args:
-        files: glob patterns (``fnmatch``: ``*`` also matches ``/``) of the paths relative to
-            ``folder`` that the writer makes, e.g. ``checkpoints/step_*/index.json``.
+        files: ``fnmatch`` patterns (``*`` also matches ``/``) of the relative paths the writer makes.
         kinds: the ``manifest.json`` kinds it writes; a readable manifest of another kind anywhere
-            inside (a data set) makes the folder foreign. An unreadable one at a path the writer
-            makes is its own damaged file (its reader says so), not another artifact.
-        marker: what a folder of the writer holds: a file name (a manifest of one of ``kinds``)
-            or ``marker(folder) -> bool``; a folder holding visible files but not the marker is
-            foreign (a user's ``eval.json`` is never taken for the evaluation's; hidden files, e.g.
-            a recipe's ``.hydra_run/`` log, need no marker). ``None``: the files decide.
-        keep: paths that must survive (e.g. a demo folder): ``folder`` being or containing one of
-            them is foreign.
+            inside makes the folder foreign (an unreadable one is its own damaged file).
+        marker: a file name (a manifest of one of ``kinds``) or ``marker(folder) -> bool`` that a
+            folder holding visible files must have (hidden ones, e.g. ``.hydra_run/``, need none).
+        keep: paths that must survive: ``folder`` being or containing one is foreign.
         doing: for the message (``refusing to <doing>``).
     """
     folder = Path(folder)
@@ -618,11 +505,9 @@ def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: I
 
 
 def clear_owned_dir(folder: str | os.PathLike, *, spare: Iterable[str] = (), **check: Any) -> None:
-    """Empty ``folder`` (a writer starting afresh) only if all it holds is what its writer writes
-    (:func:`check_owned_dir`, same arguments), else :class:`ForeignFolder` and nothing is deleted.
-    The folder itself and its lock stay (a link stays a link: what it points at is emptied), so
-    the writer holding the lock keeps holding it; call it with the lock held. ``spare``: top-level
-    names left as they are (e.g. the running recipe's own log folder)."""
+    """Empty ``folder`` only if all it holds is its writer's (:func:`check_owned_dir`, same arguments),
+    else :class:`ForeignFolder` and nothing is deleted. The folder and its lock stay (call it with
+    the lock held); ``spare``: top-level names left as they are."""
     folder = Path(folder)
     if not check_owned_dir(folder, **{"doing": "delete it", **check}):
         return
@@ -638,9 +523,8 @@ def clear_owned_dir(folder: str | os.PathLike, *, spare: Iterable[str] = (), **c
 
 @contextmanager
 def owned_dir(folder: str | os.PathLike, *, purpose: str, **check: Any) -> Iterator[Path]:
-    """The folder a writer writes, for the life of a ``with`` block: checked
-    (:func:`check_owned_dir`, same arguments) before anything is created, then locked
-    (:class:`FolderLock`: one writer at a time) and checked again under the lock."""
+    """The folder a writer writes for a ``with`` block: checked (:func:`check_owned_dir`, same
+    arguments) before anything is created, locked (:class:`FolderLock`), checked again."""
     folder = Path(folder)
     check_owned_dir(folder, **check)
     with FolderLock(folder, purpose=purpose):
@@ -648,32 +532,20 @@ def owned_dir(folder: str | os.PathLike, *, purpose: str, **check: Any) -> Itera
         yield folder
 
 
-# ----------------------------------------------------------------------------------------------
 # one feature cache
-# ----------------------------------------------------------------------------------------------
 def identity_key(identity: Mapping[str, Any]) -> str:
     """Short stable hash (16 hex digits) of an identity dict (keys sorted, JSON)."""
     return hashlib.sha256(json.dumps(dict(identity), sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 class FeatureCache:
-    """Values computed once from their inputs and kept on disk, keyed on everything they depend on.
+    """Values computed once and kept on disk, keyed on everything they depend on.
 
-    Entry ``<root>/<prefix><key>/`` (``key = identity_key(identity)``): ``data/``, a
-    ``TensorDict.memmap_`` directory, and ``manifest.json`` (kind, the identity, sha256 and size of
-    every file). An entry is written under a temp name and renamed when complete
-    (:func:`atomic_dir`), so a half-written one never exists; it is verified whenever it is read
-    (sizes, then sha256; read-only), and an entry that does not verify, or that ``check`` refuses,
-    is recomputed with a ``RuntimeWarning`` naming it (never trusted, never an error). Where the
-    root cannot be written (a read-only data set) the values are computed every time.
-
-    Args:
-        root: the folder of the entries.
-        kind: the manifests' ``kind`` (what the values are).
-        prefix: of the entry names.
-        format_version: stored in the manifests; part of the key.
-
-    Usage::
+    Entry ``<root>/<prefix><key>/`` (``key``: :func:`identity_key` of the identity and
+    ``format_version``): ``data/``, a ``TensorDict.memmap_`` directory, and ``manifest.json`` (kind,
+    identity, sha256 and size of every file), written atomically (:func:`atomic_dir`) and verified
+    whenever read; an entry that does not verify, or that ``check`` refuses, is recomputed with a
+    ``RuntimeWarning``. Where ``root`` cannot be written the values are computed every time.
 
         cache = FeatureCache(demos / "reach" / "features", kind="clar_rl.bc_features")
         td = cache.get(identity, lambda d: TensorDict({"feature": f()}, [M]).memmap_(d))
@@ -690,10 +562,9 @@ class FeatureCache:
         return self.root / f"{self.prefix}{self.key(identity)}"
 
     def load(self, identity: Mapping[str, Any], *, check: Any = None, mmap: bool = False) -> Any:
-        """The stored values of ``identity`` (a TensorDict), or ``None`` when there are none, or
-        (with a warning) when they do not verify or ``check(values)`` raises.
-
-        ``mmap``: memory-map the verified files (large values) instead of reading them into memory."""
+        """The stored values of ``identity`` (a TensorDict); ``None`` when there are none, or (with a
+        warning) when they do not verify or ``check(values)`` raises. ``mmap``: memory-map the
+        verified files instead of reading them into memory."""
         entry = self.entry(identity)
         if not (entry / MANIFEST_NAME).exists():
             return None
@@ -728,10 +599,9 @@ class FeatureCache:
             config: Any = None, force: bool = False) -> Any:
         """The values of ``identity``: loaded (:meth:`load`) or computed and stored.
 
-        ``compute(folder)`` writes them into the empty ``folder`` as a tensordict memmap
-        (``td.memmap_(folder)``, or ``make_memmap`` piece by piece for values larger than memory)
-        and may return counts for the manifest. ``config``: recorded in the manifest as it is.
-        ``force``: recompute even when a valid entry exists."""
+        ``compute(folder)`` writes them into the empty ``folder`` as a tensordict memmap and may
+        return counts for the manifest; ``config``: recorded in the manifest; ``force``: recompute
+        even when a valid entry exists."""
         if not force and (found := self.load(identity, check=check, mmap=mmap)) is not None:
             return found
         entry = self.entry(identity)
