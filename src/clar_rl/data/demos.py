@@ -65,13 +65,13 @@ from clar_rl.storage.store import (
     FolderLock,
     ForeignFolder,
     OlderArtifact,
-    atomic_dir,
     check_identity,
     check_owned_dir,
     clear_owned_dir,
+    data_records,
     read_memmap_dir,
     remove_stale_tmp,
-    write_memmap,
+    write_data_shard,
 )
 from clar_rl.transforms import CloudSpec
 
@@ -310,17 +310,13 @@ def episode_digests(episodes: TensorDict) -> list[str]:
 
 
 def _write_shard(task_dir: Path, index: int, episodes: TensorDict | None, meta: dict[str, Any]) -> None:
-    """Shard ``index``, atomically: the episodes memory-mapped (:func:`write_memmap`), then its manifest
-    with the sha256 and size of every file and each episode's digest."""
-    with atomic_dir(task_dir / f"shard_{index:05d}") as tmp:
-        files, digests = [], []
-        if episodes is not None and episodes.batch_size[0] > 0:
-            write_memmap(episodes, tmp / "data")
-            files = sorted(p.relative_to(tmp).as_posix() for p in (tmp / "data").rglob("*") if p.is_file())
-            digests = episode_digests(episodes)
-        write_manifest(tmp, kind=DEMO_SHARD_KIND, format_version=DEMO_FORMAT_VERSION, files=files,
-                       extra={**meta, "bytes": {f: (tmp / f).stat().st_size for f in files}, "episode_sha256": digests},
-                       counts={"kept": int(sum(meta["kept"])), "tried": len(meta["seeds"])})
+    """Shard ``index`` (:func:`write_data_shard`), its manifest recording each episode's digest."""
+    if episodes is not None and episodes.batch_size[0] == 0:
+        episodes = None
+    write_data_shard(task_dir / f"shard_{index:05d}", episodes, kind=DEMO_SHARD_KIND,
+                     format_version=DEMO_FORMAT_VERSION,
+                     extra={**meta, "episode_sha256": [] if episodes is None else episode_digests(episodes)},
+                     counts={"kept": int(sum(meta["kept"])), "tried": len(meta["seeds"])})
 
 
 # collection
@@ -535,11 +531,6 @@ def _used_shards(task_dir: Path, num_episodes: int | None, redo: str) -> list[tu
     return out
 
 
-def _records(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    sizes = m.get("bytes", {})
-    return {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in m.get("checksums", {}).items()}
-
-
 def _episodes_digest(used: list[tuple[Path, dict[str, Any]]], num_episodes: int | None) -> str:
     """sha256 over the recorded digests of the first ``num_episodes`` episodes."""
     eps = [str(x) for _, m in used for x in m["episode_sha256"]]
@@ -622,10 +613,9 @@ def load_demo_task(
     parts = []
     used = _used_shards(root / task, num_episodes, redo)
     for shard, m in used:
-        records = _records(m)
         if not (shard / "data").is_dir():
             raise CorruptArtifact(f"{shard / 'data'}: missing (the shard records {m['counts']['kept']} episodes). {redo}", shard)
-        td, _ = read_memmap_dir(shard / "data", records=records, prefix="data/", redo=redo)
+        td, _ = read_memmap_dir(shard / "data", records=data_records(m), prefix="data/", redo=redo)
         _check_shard(shard, td, m, stored, redo)
         if episode_digests(td) != list(m["episode_sha256"]):
             raise CorruptArtifact(f"{shard}: its episodes differ from the digests recorded when it was written. {redo}",

@@ -5,9 +5,11 @@
   and renamed into place when complete (:func:`atomic_dir`, :func:`~clar_rl.storage.manifest.atomic_file`,
   the one temp convention), so a kill leaves the old artifact or nothing; memory-mapped data is written
   into space reserved first (:func:`write_memmap`: a full disk is an error, not a SIGBUS).
-- **checksums**: sha256 and size of every file, recorded when written, verified (read-only, the size
-  before a byte is read) when read (:func:`read_verified`, :func:`read_memmap_dir`); a mismatch raises
-  :class:`CorruptArtifact` naming the file and the command that redoes it.
+- **one shard format** (demo sets, pre-training sets, feature caches): ``data/``, a tensordict memmap,
+  and a ``manifest.json`` recording the sha256 and size of every file (:func:`write_data_shard`).
+- **checksums**: recorded when written, verified (read-only, the size before a byte is read) when
+  read (:func:`read_verified`, :func:`read_memmap_dir`); a mismatch raises :class:`CorruptArtifact`
+  naming the file and the command that redoes it.
 - **identity**: :func:`check_identity` raises :class:`ArtifactMismatch` (stage-specific subclasses)
   naming every differing field and the fix.
 - **one format**: an artifact written by an older clar_rl is never read, migrated or defaulted:
@@ -39,7 +41,8 @@ from typing import Any
 
 import torch
 
-from clar_rl.storage.manifest import MANIFEST_NAME, TMP_PREFIX, fsync_dir, sha256_file, tmp_path
+from clar_rl.storage.manifest import (MANIFEST_NAME, TMP_PREFIX, fsync_dir, read_manifest, sha256_file, tmp_path,
+                                     write_manifest)
 
 LOCK_NAME = ".lock"
 #: how a field that one side lacks is shown
@@ -153,16 +156,42 @@ def reserve_space(path: str | os.PathLike) -> None:
         os.close(fd)
 
 
-# checksums
+# one shard format, checksums
+def data_files(directory: str | os.PathLike) -> list[str]:
+    """Relative (posix) paths of every file under ``directory`` but its manifest and temps, sorted."""
+    directory = Path(directory)
+    return sorted(rel for p in directory.rglob("*") if p.is_file() and not is_tmp(p)
+                  and (rel := p.relative_to(directory).as_posix()) != MANIFEST_NAME)
+
+
+def write_data_manifest(directory: str | os.PathLike, *, extra: Mapping[str, Any] | None = None,
+                        **manifest: Any) -> Path:
+    """``directory``'s manifest (:func:`~clar_rl.storage.manifest.write_manifest`, ``manifest`` its
+    arguments) with the sha256 (``checksums``) and size (``bytes``) of every other file in it."""
+    files = data_files(directory)
+    sizes = {f: os.path.getsize(Path(directory) / f) for f in files}
+    return write_manifest(directory, files=files, extra={**(extra or {}), "bytes": sizes}, **manifest)
+
+
+def write_data_shard(final: str | os.PathLike, td: Any, *, replace: bool = False, **manifest: Any) -> Path:
+    """Write the shard ``final`` atomically (:func:`atomic_dir`): ``td`` memory-mapped into ``data/``
+    (:func:`write_memmap`; nothing for ``None``), then its manifest (:func:`write_data_manifest`)."""
+    with atomic_dir(final, replace=replace) as tmp:
+        if td is not None:
+            write_memmap(td, tmp / "data")
+        write_data_manifest(tmp, **manifest)
+    return Path(final)
+
+
+def data_records(manifest: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """``{file: {"sha256", "bytes"}}`` as :func:`write_data_manifest` recorded them."""
+    sizes = manifest.get("bytes", {})
+    return {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in manifest.get("checksums", {}).items()}
+
+
 def file_record(path: str | os.PathLike) -> dict[str, Any]:
     """``{"sha256": hex, "bytes": size}`` of one file."""
     return {"sha256": sha256_file(path), "bytes": os.path.getsize(path)}
-
-
-def file_records(directory: str | os.PathLike, files: Iterable[str]) -> dict[str, dict[str, Any]]:
-    """:func:`file_record` of ``files`` (paths relative to ``directory``), by relative path."""
-    directory = Path(directory)
-    return {f: file_record(directory / f) for f in sorted(files)}
 
 
 def _corrupt(path: Path, problem: str, redo: str) -> CorruptArtifact:
@@ -569,13 +598,10 @@ class FeatureCache:
         if not (entry / MANIFEST_NAME).exists():
             return None
         try:
-            from clar_rl.storage.manifest import read_manifest
-
             m = read_manifest(entry)
             if m.get("kind") != self.kind or m.get("key") != self.key(identity):
                 raise CorruptArtifact(f"{entry}: holds {m.get('kind')!r} key {m.get('key')!r}, not this entry", entry)
-            sizes = m.get("bytes", {})
-            records = {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in m.get("checksums", {}).items()}
+            records = data_records(m)
             if mmap:
                 from tensordict import TensorDict
 
@@ -621,15 +647,9 @@ class FeatureCache:
         try:
             with atomic_dir(entry) as tmp:
                 counts = compute(tmp / "data")
-                files = sorted(p.relative_to(tmp).as_posix() for p in (tmp / "data").rglob("*") if p.is_file())
-                recs = file_records(tmp, files)
-                from clar_rl.storage.manifest import write_manifest
-
-                write_manifest(tmp, kind=self.kind, format_version=self.format_version, config=config,
-                               counts=dict(counts or {}),
-                               extra={"key": self.key(identity), "identity": dict(identity),
-                                      "checksums": {f: r["sha256"] for f, r in recs.items()},
-                                      "bytes": {f: r["bytes"] for f, r in recs.items()}})
+                write_data_manifest(tmp, kind=self.kind, format_version=self.format_version, config=config,
+                                    counts=dict(counts or {}),
+                                    extra={"key": self.key(identity), "identity": dict(identity)})
         except OSError:
             if not (entry / MANIFEST_NAME).exists():
                 raise
