@@ -32,7 +32,6 @@ from __future__ import annotations
 import copy
 import functools
 import os
-import time
 import zlib
 from collections.abc import Callable, Container, Mapping, Sequence
 from dataclasses import dataclass
@@ -50,7 +49,7 @@ from clar_rl.data._pretrain_config import (
     PretrainBuildConfig,
     PretrainDataConfig,
 )
-from clar_rl.data._shards import DATASET_KIND, SHARD_KIND, ShardedDatasetWriter, _dir_bytes
+from clar_rl.data._shards import DATASET_KIND, SHARD_KIND, ShardedDatasetWriter
 from clar_rl.ops import look_at  # the random views' cameras are look-at cameras
 from clar_rl.storage.store import ArtifactMismatch, owned_dir
 
@@ -406,8 +405,6 @@ PRETRAIN_SET_FILES = ("manifest.json", "shard_*/*", ".hydra_run/*")
 
 
 def _run(build: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None) -> BuildSummary:
-    from tqdm.auto import tqdm
-
     from clar_rl.envs import TASK_DESCRIPTIONS, default_render_device
 
     num_envs, num_threads = build.num_envs, build.num_threads
@@ -424,7 +421,6 @@ def _run(build: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | Non
             "frame_stride": cfg.frame_stride,
         },
     )
-    t0 = time.perf_counter()
     try:
         writer.open()
     except ArtifactMismatch as err:
@@ -432,30 +428,16 @@ def _run(build: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | Non
             msg = f"{err}\n(backend='auto' resolved to {cfg.backend!r} on render device {device!r})"
             raise ArtifactMismatch(msg, err.differences) from None
         raise
-    todo = writer.missing()
-    skipped = writer.num_shards - len(todo)
-    todo = todo[:build.max_shards] if build.max_shards is not None else todo
-    done_samples = sum(writer.shard_range(i)[1] - writer.shard_range(i)[0] for i in range(writer.num_shards) if i not in todo)
     old_threads = torch.get_num_threads()
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     rollouts = _TaskRollouts(cfg, device, num_envs)
-    built_samples = 0
+    extra = {"render_device": str(device), "num_envs": num_envs}
     try:
-        with tqdm(total=cfg.num_samples, initial=done_samples, disable=not build.progress, unit="sample",
-                  desc="pretrain data") as pbar:
-            for index in todo:
-                samples = _generate_shard(cfg, index, rollouts, num_envs, pbar)
-                path = writer.write_shard(index, samples, extra={"render_device": str(device), "num_envs": num_envs})
-                built_samples += samples.batch_size[0]
-                if on_shard is not None:
-                    on_shard(index, path)
+        return writer.build(lambda index, pbar: (_generate_shard(cfg, index, rollouts, num_envs, pbar), extra),
+                            desc="pretrain data", progress=build.progress, max_shards=build.max_shards,
+                            on_shard=on_shard, backend=cfg.backend)
     finally:
         rollouts.close()
         if num_threads is not None:
             torch.set_num_threads(old_threads)
-    complete = writer.finalize()
-    return BuildSummary(out_dir=Path(build.out_dir), samples=cfg.num_samples, shards=writer.num_shards,
-                        shards_built=len(todo), shards_skipped=skipped, bytes=_dir_bytes(Path(build.out_dir)),
-                        seconds=time.perf_counter() - t0, complete=complete, built_samples=built_samples,
-                        backend=cfg.backend)

@@ -27,9 +27,8 @@ On disk::
       shard_00001/         (sha256 of every file of the shard)
       ...
 
-A shard is written under ``.tmp-shard_NNNNN-<pid>`` and renamed when complete
-(:func:`clar_rl.storage.store.atomic_dir`), so a directory named ``shard_*`` is either complete or
-was damaged afterwards (which its manifest detects).
+A shard is written atomically (:func:`clar_rl.storage.store.atomic_dir`): a ``shard_*`` directory is
+complete or was damaged afterwards (which its manifest detects).
 """
 
 from __future__ import annotations
@@ -39,7 +38,8 @@ import json
 import math
 import os
 import shutil
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,20 +48,11 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
-from clar_rl.data._pretrain_config import PretrainDataConfig
+from clar_rl.data._pretrain_config import BuildSummary, PretrainDataConfig
 from clar_rl.storage.manifest import (MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, verify_checksums,
                                      write_manifest)
 from clar_rl.storage.store import (OlderArtifact, absent_fields, atomic_dir, check_identity, is_tmp, remove_stale_tmp,
                                    write_memmap)
-
-__all__ = [
-    "FORMAT_VERSION",
-    "DATASET_KIND",
-    "SHARD_KIND",
-    "PretrainDataset",
-    "ShardedDatasetWriter",
-    "shard_name",
-]
 
 FORMAT_VERSION = 1
 DATASET_KIND = "clar_pretrain_dataset"
@@ -102,8 +93,8 @@ class ShardedDatasetWriter:
         num_samples, shard_size: layout; shard ``k`` holds samples ``[k * shard_size, ...)``.
         layout: extra JSON-ready description of how samples map to the source (stored as is).
 
-    Use :meth:`open` first (checks / cleans the directory), then :meth:`write_shard` for each of
-    :meth:`missing`, then :meth:`finalize`.
+    Use :meth:`open` (checks and cleans the directory), then :meth:`build`, or :meth:`write_shard` for
+    each of :meth:`missing` and :meth:`finalize`.
     """
 
     def __init__(
@@ -133,18 +124,17 @@ class ShardedDatasetWriter:
 
     # ------------------------------------------------------------------ open / resume
     def open(self) -> None:
-        """Check the directory: refuse another config, drop partial tmp shards and damaged shards.
-
-        Every existing ``shard_*`` is verified against its manifest (sha256 of all its files); the
-        top-level manifest is rewritten from what verified. A data set that holds no shard yet (a
-        first build that failed before its first shard was written) holds nothing to protect: its
-        config is replaced by this one, so it never refuses the corrected command.
+        """Check the directory (and start :meth:`build`'s clock): refuse another config, drop partial
+        tmp shards and shards that do not verify against their manifests; rewrite the top manifest.
+        A data set that holds no shard yet holds nothing to protect: its config is replaced by this
+        one, so it never refuses the corrected command.
         """
+        self._t0 = time.perf_counter()
         self.out_dir.mkdir(parents=True, exist_ok=True)
         manifest_path = self.out_dir / MANIFEST_NAME
         built = any(p.is_dir() for p in self.out_dir.glob(f"{_SHARD_PREFIX}*"))
-        if manifest_path.exists() and (built or read_manifest(self.out_dir).get("kind") != DATASET_KIND):
-            old = read_manifest(self.out_dir)
+        old = read_manifest(self.out_dir) if manifest_path.exists() else None
+        if old is not None and (built or old.get("kind") != DATASET_KIND):
             if old.get("kind") != DATASET_KIND:
                 raise ValueError(f"{self.out_dir} holds a {old.get('kind')!r} artifact, not a {DATASET_KIND!r}")
             if old.get("format_version") != FORMAT_VERSION:
@@ -161,7 +151,7 @@ class ShardedDatasetWriter:
                 what=f"{self.out_dir} already holds a data set built with another config (stored)",
                 fix="Use another out_dir, or delete this one to rebuild.",
             )
-        elif not manifest_path.exists():
+        elif old is None:
             visible = [p.name for p in self.out_dir.iterdir() if not p.name.startswith(".")]
             if visible:
                 raise ValueError(
@@ -191,15 +181,10 @@ class ShardedDatasetWriter:
         except (FileNotFoundError, ValueError):  # missing or unreadable: damaged
             return None
         start, stop = self.shard_range(index)
-        if manifest.get("kind") != SHARD_KIND or manifest.get("counts", {}).get("samples") != stop - start:
-            return None
-        if manifest.get("shard_index") != index or manifest.get("first_sample") != start:
-            return None
-        if sorted(manifest.get("checksums", {})) != _shard_files(directory):
-            return None
-        if verify_checksums(directory, manifest):
-            return None
-        return manifest
+        ok = (manifest.get("kind") == SHARD_KIND and manifest.get("counts", {}).get("samples") == stop - start
+              and manifest.get("shard_index") == index and manifest.get("first_sample") == start
+              and sorted(manifest.get("checksums", {})) == _shard_files(directory))
+        return manifest if ok and not verify_checksums(directory, manifest) else None
 
     def missing(self) -> list[int]:
         """Indices of the shards still to write."""
@@ -209,6 +194,32 @@ class ShardedDatasetWriter:
         return not self.missing()
 
     # ------------------------------------------------------------------ writing
+    def build(self, make: Callable[[int, Any], tuple[TensorDictBase, Mapping[str, Any]]], *, desc: str,
+              progress: bool = True, max_shards: int | None = None,
+              on_shard: Callable[[int, Path], None] | None = None, backend: str = "") -> BuildSummary:
+        """After :meth:`open`: write ``make(index, pbar) -> (samples, extra)`` as each missing shard (the
+        first ``max_shards`` of them), calling ``on_shard(index, path)`` after each, then
+        :meth:`finalize`; returns the :class:`BuildSummary` (``backend``: recorded in it)."""
+        from tqdm.auto import tqdm
+
+        todo = self.missing()
+        skipped = self.num_shards - len(todo)
+        todo = todo if max_shards is None else todo[:max_shards]
+        done = self.num_samples - sum(self.shard_range(i)[1] - self.shard_range(i)[0] for i in todo)
+        built = 0
+        with tqdm(total=self.num_samples, initial=done, disable=not progress, unit="sample", desc=desc) as pbar:
+            for index in todo:
+                samples, extra = make(index, pbar)
+                path = self.write_shard(index, samples, extra)
+                built += samples.batch_size[0]
+                if on_shard is not None:
+                    on_shard(index, path)
+        complete = self.finalize()
+        return BuildSummary(out_dir=self.out_dir, samples=self.num_samples, shards=self.num_shards,
+                            shards_built=len(todo), shards_skipped=skipped, bytes=_dir_bytes(self.out_dir),
+                            seconds=time.perf_counter() - self._t0, complete=complete, built_samples=built,
+                            backend=backend)
+
     def write_shard(self, index: int, samples: TensorDictBase, extra: Mapping[str, Any] | None = None) -> Path:
         """Write ``samples`` (batch ``[n]``, CPU) as shard ``index``: memmap to a temp dir, manifest, rename
         (over a shard of that index, if any)."""
@@ -264,26 +275,15 @@ class ShardedDatasetWriter:
         return complete
 
 
-# Reader
 class PretrainDataset:
-    """Read a data set written by :func:`build_pretrain_dataset` or :mod:`clar_rl.data.rh20t`.
+    """Read a data set written by :func:`build_pretrain_dataset` or :mod:`clar_rl.data.rh20t`, every
+    shard a memory-mapped tensordict (nothing is read until indexed). ``allow_incomplete``: open an
+    unfinished build (its complete shards); default raises.
 
-    All shards are opened as memory-mapped tensordicts (nothing is read until indexed).
-
-    Args:
-        root: the data set directory (holds ``manifest.json``).
-        allow_incomplete: open an unfinished build (only its complete shards); default raises.
-
-    Indexing:
-        ``ds[i]`` -> TensorDict with batch ``()``; ``ds[idx]`` for a 1-D tensor / list / slice of
-        indices -> TensorDict with batch ``(len(idx),)`` in that order (in RAM, copied from the
-        memmaps). Keys: see the module docstring. ``len(ds)``, ``ds.batch_size`` (``[len]``).
-
-    With a torch DataLoader (batched reads through ``__getitems__``)::
-
-        DataLoader(ds, batch_size=32, shuffle=True, collate_fn=PretrainDataset.collate)
-
-    With torchrl: :meth:`replay_buffer` copies the samples into a ``LazyMemmapStorage``.
+    ``ds[i]`` -> TensorDict with batch ``()``; ``ds[idx]`` (1-D tensor, list or slice) -> batch
+    ``(len(idx),)`` in that order, in RAM. With a DataLoader (batched reads, ``__getitems__``):
+    ``DataLoader(ds, batch_size=32, shuffle=True, collate_fn=PretrainDataset.collate)``; with
+    torchrl: :meth:`replay_buffer`.
     """
 
     def __init__(self, root: str | os.PathLike, *, allow_incomplete: bool = False) -> None:
@@ -336,8 +336,8 @@ class PretrainDataset:
         return int(self._shards[0][keys.VIEWS, keys.DEPTH].shape[1]) if self._shards else 0
 
     def provenance(self, index: int) -> dict[str, Any]:
-        """Where sample ``index`` came from: ``{task, episode, step}`` for MetaWorld builds,
-        ``{scene, timestamp}`` for RH20T conversions (when the layout records them)."""
+        """Where sample ``index`` came from: ``{task, episode, step}`` (MetaWorld) or ``{scene,
+        timestamp}`` (RH20T)."""
         layout = self.layout
         if layout.get("source") == "metaworld":
             cfg = PretrainDataConfig.from_dict(self.config, complete=True)
@@ -378,19 +378,13 @@ class PretrainDataset:
         idx = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
         shard, local = self._locate(idx)
         parts, positions = [], []
-        for s in torch.unique(shard).tolist():
+        for s in torch.unique(shard).tolist():  # one memmap gather per shard
             where = (shard == s).nonzero().flatten()
             parts.append(self._shards[s][local[where]].to_tensordict())
             positions.append(where)
-        if not parts:
-            return self._shards[0][torch.zeros(0, dtype=torch.int64)].to_tensordict()
-        out = torch.cat(parts) if len(parts) > 1 else parts[0]
-        order = torch.cat(positions)
-        if len(parts) > 1 or not bool((order == torch.arange(len(order))).all()):
-            inverse = torch.empty_like(order)
-            inverse[order] = torch.arange(len(order))
-            out = out[inverse]
-        return out
+        if len(parts) < 2:
+            return parts[0] if parts else self._shards[0][torch.zeros(0, dtype=torch.int64)].to_tensordict()
+        return torch.cat(parts)[torch.argsort(torch.cat(positions))]  # back in the order asked for
 
     def __getitems__(self, indices: Sequence[int]) -> TensorDict:
         """Batched read for ``torch.utils.data.DataLoader`` (one memmap gather per shard)."""
@@ -413,8 +407,8 @@ class PretrainDataset:
 
     # ------------------------------------------------------------------ integrity / export
     def verify(self) -> list[str]:
-        """Problems found (empty list = all good): every shard file against its manifest's sha256,
-        and every shard manifest against the sha256 the top-level manifest recorded for it."""
+        """Problems found (empty: all good): every shard file against its manifest's sha256, every shard
+        manifest against the sha256 the top-level manifest recorded for it."""
         problems = []
         for r in self._records:
             directory = self.root / r["name"]
@@ -437,12 +431,8 @@ class PretrainDataset:
         return problems
 
     def replay_buffer(self, batch_size: int, *, scratch_dir: str | os.PathLike | None = None, sampler=None, **kwargs):
-        """A torchrl ``TensorDictReplayBuffer`` over a ``LazyMemmapStorage`` holding every sample.
-
-        The samples are copied shard by shard into the storage (``scratch_dir``: where its memmap
-        lives; ``None`` = a temporary directory), so this doubles the disk use; prefer indexing the
-        data set directly (or a DataLoader) for large builds.
-        """
+        """A torchrl ``TensorDictReplayBuffer`` over a ``LazyMemmapStorage`` (in ``scratch_dir``;
+        ``None``: a temporary directory) holding a copy of every sample: twice the disk use."""
         from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
         rb = TensorDictReplayBuffer(

@@ -524,12 +524,7 @@ def convert_rh20t(
     :func:`~clar_rl.data.build_pretrain_dataset`; the shard manifests record each sample's
     ``{scene, timestamp}``. ``allow_pickle``: see :class:`RH20TScene` (needed for real data).
     """
-    import time
-
-    from tqdm.auto import tqdm
-
-    from clar_rl.data._pretrain_config import BuildSummary
-    from clar_rl.data._shards import ShardedDatasetWriter, _dir_bytes
+    from clar_rl.data._shards import ShardedDatasetWriter
 
     confs = load_configurations(configurations) if configurations is not None else None
     scenes = [
@@ -573,30 +568,18 @@ def convert_rh20t(
         shard_size=shard_size,
         layout={"source": "rh20t", "order": "scene-major, then time"},
     )
-    t0 = time.perf_counter()
+
+    def make(index: int, pbar: Any) -> tuple[TensorDict, dict[str, Any]]:
+        start, stop = writer.shard_range(index)
+        rows, prov = [], []
+        for si, t in plan[start:stop]:
+            s = scenes[si]
+            rows.append(s.sample(t, num_points=num_points, low=low, high=high, table_z=table_z, min_depth=min_depth,
+                                 max_depth=max_depth, image_size=image_size, serials=s.serials[:V],
+                                 task_id=task_names.index(s.task)))
+            prov.append({"scene": s.scene_dir.name, "timestamp": int(t)})
+            pbar.update(1)
+        return torch.stack(rows), {"samples": prov}
+
     writer.open()
-    todo = writer.missing()
-    built = 0
-    with tqdm(total=len(plan), initial=len(plan) - sum(writer.shard_range(i)[1] - writer.shard_range(i)[0] for i in todo),
-              disable=not progress, unit="sample", desc="rh20t") as pbar:
-        for index in todo:
-            start, stop = writer.shard_range(index)
-            rows, prov = [], []
-            for si, t in plan[start:stop]:
-                s = scenes[si]
-                rows.append(
-                    s.sample(t, num_points=num_points, low=low, high=high, table_z=table_z, min_depth=min_depth,
-                             max_depth=max_depth, image_size=image_size, serials=s.serials[:V],
-                             task_id=task_names.index(s.task))
-                )
-                prov.append({"scene": s.scene_dir.name, "timestamp": int(t)})
-                pbar.update(1)
-            writer.write_shard(index, torch.stack(rows), extra={"samples": prov})
-            built += len(rows)
-    complete = writer.finalize()
-    summary = BuildSummary(
-        out_dir=Path(out_dir), samples=len(plan), shards=writer.num_shards, shards_built=len(todo),
-        shards_skipped=writer.num_shards - len(todo), bytes=_dir_bytes(Path(out_dir)),
-        seconds=time.perf_counter() - t0, complete=complete, built_samples=built,
-    )
-    return summary
+    return writer.build(make, desc="rh20t", progress=progress)
