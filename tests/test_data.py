@@ -78,7 +78,7 @@ def test_summary_and_manifest(built):
     assert (s.samples, s.shards, s.shards_built, s.complete) == (12, 3, 3, True)
     assert "samples" in s.table()
     m = read_manifest(built["a"])
-    assert m["kind"] == "clar_pretrain_dataset" and m["format_version"] == 1 and m["complete"]
+    assert m["kind"] == "clar_pretrain_dataset" and m["format_version"] == 2 and m["complete"]
     assert m["seed"] == 3 and m["counts"]["samples"] == 12 and m["counts"]["shards"] == 3
     assert [t["name"] for t in m["tasks"]] == list(TASKS)
     assert all(t["descriptions"] for t in m["tasks"])
@@ -89,6 +89,23 @@ def test_summary_and_manifest(built):
     with pytest.raises(ValueError, match="incomplete"):
         PretrainDataset(built["b"])
     assert len(PretrainDataset(built["b"], allow_incomplete=True)) == 5
+
+
+def test_a_set_in_the_older_shard_format_is_not_read(built, tmp_path):
+    """Format 1 (the memmap beside each shard's manifest, not under data/) is refused by the reader
+    and by a resumed build, naming both versions."""
+    from clar_rl.data import DATASET_KIND, ShardedDatasetWriter
+    from clar_rl.storage.manifest import write_manifest
+
+    assert sorted(p.name for p in (built["a"] / "shard_00000").iterdir()) == ["data", "manifest.json"]
+    old = tmp_path / "old"
+    (old / "shard_00000").mkdir(parents=True)
+    write_manifest(old, kind=DATASET_KIND, format_version=1, config={}, extra={"complete": True, "shards": []})
+    with pytest.raises(ValueError, match="format_version 1 is not 2"):
+        PretrainDataset(old)
+    writer = ShardedDatasetWriter(old, config={}, seed=0, tasks=[], num_samples=1, shard_size=1)
+    with pytest.raises(ValueError, match="holds format_version 1, this code writes 2: use another out_dir"):
+        writer.open()
 
 
 def test_sample_format(built):
@@ -228,12 +245,12 @@ def test_verify_detects_corruption_and_resume_repairs_it(built, tmp_path):
     shutil.copytree(built["a"], c)
     ds = PretrainDataset(c)
     assert ds.verify() == []
-    target = c / "shard_00001" / "views" / "depth.memmap"
+    target = c / "shard_00001" / "data" / "views" / "depth.memmap"
     raw = bytearray(target.read_bytes())
     raw[100] ^= 0xFF
     target.write_bytes(bytes(raw))
     problems = PretrainDataset(c).verify()
-    assert problems == ["shard_00001/views/depth.memmap: sha256 mismatch"]
+    assert problems == ["shard_00001/data/views/depth.memmap: sha256 mismatch"]
     # a resume rebuilds exactly the damaged shard
     s = build_pretrain_dataset(c, **SMALL, **RUNTIME)
     assert (s.shards_built, s.shards_skipped) == (1, 2)

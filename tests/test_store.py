@@ -112,9 +112,9 @@ def test_every_writer_killed_mid_write_leaves_no_temp(tmp_path, monkeypatch):
     w.open()
     w.write_shard(0, TensorDict({"task_id": torch.zeros(2, dtype=torch.int64)}, [2]))
     killed(lambda: w.write_shard(1, TensorDict({"task_id": torch.ones(2, dtype=torch.int64)}, [2])),
-           (shards, "write_manifest"), sets)
+           (store, "write_manifest"), sets)
     killed(lambda: w.write_shard(0, TensorDict({"task_id": torch.ones(2, dtype=torch.int64)}, [2])),
-           (shards, "write_manifest"), sets)  # a replaced shard stays whole
+           (store, "write_manifest"), sets)  # a replaced shard stays whole
     again = shards.ShardedDatasetWriter(sets, config={"x": 1}, seed=0, tasks=[{"name": "reach"}], num_samples=4,
                                         shard_size=2)
     again.open()

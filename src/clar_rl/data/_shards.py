@@ -23,12 +23,14 @@ On disk::
       manifest.json        kind, format_version, config, code version, seed, counts, tasks
                            [{name, descriptions}], layout, shards [{name, samples, first_sample,
                            manifest_sha256, content_sha256}], complete
-      shard_00000/         a tensordict memmap (``TensorDict.load_memmap``) + its own manifest.json
-      shard_00001/         (sha256 of every file of the shard)
-      ...
+      shard_00000/         the store's one shard format, as demo shards have it:
+        data/              a tensordict memmap (``TensorDict.load_memmap``)
+        manifest.json      sha256 and size of every file
+      shard_00001/ ...
 
-A shard is written atomically (:func:`clar_rl.storage.store.atomic_dir`): a ``shard_*`` directory is
-complete or was damaged afterwards (which its manifest detects).
+A shard is written atomically (:func:`clar_rl.storage.store.write_data_shard`): a ``shard_*``
+directory is complete or was damaged afterwards (which its manifest detects). A set of an older
+``format_version`` (1: the memmap beside the shard's manifest) is refused, never read.
 """
 
 from __future__ import annotations
@@ -51,10 +53,10 @@ from clar_rl.core import keys
 from clar_rl.data._pretrain_config import BuildSummary, PretrainDataConfig
 from clar_rl.storage.manifest import (MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, verify_checksums,
                                      write_manifest)
-from clar_rl.storage.store import (OlderArtifact, absent_fields, atomic_dir, check_identity, is_tmp, remove_stale_tmp,
-                                   write_memmap)
+from clar_rl.storage.store import (OlderArtifact, absent_fields, check_identity, data_files, remove_stale_tmp,
+                                   write_data_shard)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 DATASET_KIND = "clar_pretrain_dataset"
 SHARD_KIND = "clar_pretrain_shard"
 _SHARD_PREFIX = "shard_"
@@ -65,17 +67,6 @@ _SHARD_RECORD = ("index", "name", "samples", "first_sample", "manifest_sha256", 
 def shard_name(index: int) -> str:
     """Directory name of shard ``index`` (``shard_00000``)."""
     return f"{_SHARD_PREFIX}{index:05d}"
-
-
-def _shard_files(directory: Path) -> list[str]:
-    """Relative paths of every file under ``directory`` except its manifest, sorted."""
-    out = []
-    for root, _, files in os.walk(directory):
-        for f in files:
-            rel = os.path.relpath(os.path.join(root, f), directory)
-            if rel != MANIFEST_NAME and not is_tmp(rel):
-                out.append(rel.replace(os.sep, "/"))
-    return sorted(out)
 
 
 def _dir_bytes(directory: Path) -> int:
@@ -183,7 +174,7 @@ class ShardedDatasetWriter:
         start, stop = self.shard_range(index)
         ok = (manifest.get("kind") == SHARD_KIND and manifest.get("counts", {}).get("samples") == stop - start
               and manifest.get("shard_index") == index and manifest.get("first_sample") == start
-              and sorted(manifest.get("checksums", {})) == _shard_files(directory))
+              and sorted(manifest.get("checksums", {})) == data_files(directory))
         return manifest if ok and not verify_checksums(directory, manifest) else None
 
     def missing(self) -> list[int]:
@@ -221,17 +212,15 @@ class ShardedDatasetWriter:
                             backend=backend)
 
     def write_shard(self, index: int, samples: TensorDictBase, extra: Mapping[str, Any] | None = None) -> Path:
-        """Write ``samples`` (batch ``[n]``, CPU) as shard ``index``: memmap to a temp dir, manifest, rename
-        (over a shard of that index, if any)."""
+        """Write ``samples`` (batch ``[n]``, CPU) as shard ``index`` (:func:`write_data_shard`, over a
+        shard of that index, if any)."""
         start, stop = self.shard_range(index)
         if samples.batch_size != torch.Size([stop - start]):
             raise ValueError(f"shard {index} needs {stop - start} samples, got batch {tuple(samples.batch_size)}")
         final = self.out_dir / shard_name(index)
-        with atomic_dir(final, replace=True) as tmp:
-            write_memmap(samples, tmp)  # space reserved first: a full disk is an error naming the file
-            write_manifest(tmp, kind=SHARD_KIND, format_version=FORMAT_VERSION, seed=self.seed,
-                           counts={"samples": stop - start}, files=_shard_files(tmp),
-                           extra={"shard_index": index, "first_sample": start, **dict(extra or {})})
+        write_data_shard(final, samples, replace=True, kind=SHARD_KIND, format_version=FORMAT_VERSION, seed=self.seed,
+                         counts={"samples": stop - start},
+                         extra={"shard_index": index, "first_sample": start, **dict(extra or {})})
         self._records[index] = self._record(index, final, read_manifest(final))
         self._write_top(complete=self.all_complete())
         return final
@@ -306,7 +295,7 @@ class PretrainDataset:
         if lacks:
             raise OlderArtifact(self.root / MANIFEST_NAME, f"its manifest lacks {', '.join(lacks)}",
                                 "python recipes/build_pretrain_data.py out_dir=<a new dir> (or delete this one)")
-        self._shards = [TensorDict.load_memmap(self.root / r["name"]) for r in self._records]
+        self._shards = [TensorDict.load_memmap(self.root / r["name"] / "data") for r in self._records]
         sizes = [s.batch_size[0] for s in self._shards]
         for r, n in zip(self._records, sizes):
             if n != r["samples"]:
@@ -420,7 +409,7 @@ class PretrainDataset:
             if sha256_file(directory / MANIFEST_NAME) != r.get("manifest_sha256"):
                 problems.append(f"{r['name']}/{MANIFEST_NAME}: sha256 differs from the top-level manifest")
             checksums = manifest.get("checksums", {})
-            present = set(_shard_files(directory))
+            present = set(data_files(directory))
             problems += [f"{r['name']}/{f}: missing" for f in sorted(set(checksums) - present)]
             problems += [f"{r['name']}/{f}: not in the shard manifest" for f in sorted(present - set(checksums))]
             problems += [
