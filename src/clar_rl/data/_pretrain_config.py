@@ -310,5 +310,4 @@ class BuildSummary:
         ]
         if self.backend:
             rows.insert(0, ("physics backend", self.backend))
-        lines = ["| field | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
-        return "\n".join(lines)
+        return "\n".join(["| field | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows])

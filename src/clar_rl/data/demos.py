@@ -5,8 +5,7 @@ Layout of a demo set (``out_dir``)::
     manifest.json                  the set's identity (:data:`MATCH_FIELDS`: cameras and their
                                    randomisation, image size, points, crop, colors, steps, expert,
                                    physics backend, clouds: false = no point_cloud stored)
-    <task>/shard_00000/            memory-mapped TensorDict (TensorDict.memmap) of the episodes kept
-                                   in round 0, batch (e, T):
+    <task>/shard_00000/data/       memory-mapped TensorDict of the episodes kept in round 0, (e, T):
         point_cloud       (e, T, N, 3|6) float32 world metres (observation the action was taken on;
                                          absent in a set collected with clouds=false)
         point_cloud_num_valid (e, T) int64 (absent with clouds=false)
@@ -18,22 +17,16 @@ Layout of a demo set (``out_dir``)::
         episode           (e, T)     int64   index of the episode among the task's kept episodes
         seed              (e, T)     int64   the episode's seed (clar_rl.rollout.demo_seeds)
         task_id           (e, T)     int64   index of the task in clar_rl.envs.ALL_TASKS
-      shard_00000/manifest.json    seeds tried in that round (``envs_per_task`` of them), which were
-                                   kept; sha256 and size of every file under data/ (verified on
-                                   load); each kept episode's sha256 (a run's data identity: the
-                                   same episodes in other rounds are the same data)
+      shard_00000/manifest.json    seeds tried in that round and which were kept; sha256 and size of
+                                   every file (:func:`~clar_rl.storage.store.write_data_shard`);
+                                   each kept episode's sha256
     <task>/manifest.json           the task is complete: attempts, kept, acceptance rate
-    .lock                          held by the collection writing the set (one writer at a time)
+    .lock                          held by the collection writing the set
 
-A shard is written atomically (:func:`clar_rl.storage.store.atomic_dir`). A set or shard that lacks
-what this code records was written by an older clar_rl: refused
-(:class:`~clar_rl.storage.store.OlderArtifact`, with the command that recollects it), never read.
-
-Episodes are kept only if the expert succeeds at some step. Seeds are tried in order
+A set or shard that lacks what this code records is refused (:class:`~clar_rl.storage.store.OlderArtifact`).
+Episodes are kept only if the expert succeeds at some step; seeds are tried in order
 (``demo_seeds(task, n, offset)``), so the kept set does not depend on how many envs ran at once, and
-an interrupted collection resumes at the first incomplete round. The set's ``manifest.json`` is
-written with its first shard, so a refused request leaves no set behind that would refuse the
-corrected one.
+an interrupted collection resumes at the first incomplete round.
 """
 
 from __future__ import annotations
@@ -217,12 +210,11 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
     if episodes is not None:
         parts.append(f"episodes={episodes}")
     for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "sitegroup", "clouds"):
-        if k == "clouds" and identity.get(k) is not False:
-            continue  # the default: said only when a set has none
-        if k in identity and identity[k] is not None:
-            v = identity[k]
-            parts.append(f"{k}=[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
-                         else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
+        v = identity.get(k)
+        if v is None or (k == "clouds" and v is not False):
+            continue  # clouds: the default, said only when a set has none
+        parts.append(f"{k}=[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
+                     else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
     for name in ("crop", "camera_randomization"):
         if identity.get(name):
             box = ",".join(f"{k}:{json.dumps(v)}" for k, v in identity[name].items()).replace(" ", "")
@@ -243,12 +235,11 @@ def _check_identity(root: Path, stored: dict[str, Any], requested: dict[str, Any
 def _check_root(root: Path, identity: dict[str, Any]) -> None:
     """Refuse ``root`` if it holds a set made otherwise, or anything (at any depth) a demo set does
     not. Writes nothing."""
-    if (root / MANIFEST_NAME).exists():
-        m = read_manifest(root)
-        if m.get("kind") != DEMO_KIND:
-            raise ForeignFolder(f"{root} holds a {m.get('kind')!r} artifact, not a demo set: use another out_dir")
+    m = read_manifest(root) if (root / MANIFEST_NAME).exists() else None
+    if m is not None and m.get("kind") != DEMO_KIND:
+        raise ForeignFolder(f"{root} holds a {m.get('kind')!r} artifact, not a demo set: use another out_dir")
     check_owned_dir(root, files=DEMO_FILES, kinds=DEMO_KINDS, what="demo set", doing="write demonstrations into it")
-    if (root / MANIFEST_NAME).exists():
+    if m is not None:
         _check_identity(root, read_identity(root), identity, MATCH_FIELDS,
                         "Use another out_dir, or delete it to recollect.")
 
@@ -310,9 +301,8 @@ def episode_digests(episodes: TensorDict) -> list[str]:
 
 
 def _write_shard(task_dir: Path, index: int, episodes: TensorDict | None, meta: dict[str, Any]) -> None:
-    """Shard ``index`` (:func:`write_data_shard`), its manifest recording each episode's digest."""
-    if episodes is not None and episodes.batch_size[0] == 0:
-        episodes = None
+    """Shard ``index`` (:func:`write_data_shard`), its manifest recording each episode's digest
+    (``episodes``: ``None`` when the round kept none)."""
     write_data_shard(task_dir / f"shard_{index:05d}", episodes, kind=DEMO_SHARD_KIND,
                      format_version=DEMO_FORMAT_VERSION,
                      extra={**meta, "episode_sha256": [] if episodes is None else episode_digests(episodes)},
@@ -453,10 +443,8 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
 
 def _success_per_step(result) -> torch.Tensor:
     """(T, E) bool: the episode has succeeded by the end of step t (from ``first_success``)."""
-    T = result.steps
-    t = torch.arange(T).unsqueeze(1)
     fs = result.first_success.unsqueeze(0)
-    return (fs >= 0) & (t >= fs)
+    return (fs >= 0) & (torch.arange(result.steps).unsqueeze(1) >= fs)
 
 
 def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig, per_round: int,

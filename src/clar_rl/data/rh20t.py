@@ -26,7 +26,7 @@ Layout read here (image version)::
     <cfg folder>/task_0001_user_0001_scene_0001_cfg_0001/
         metadata.json                      {"calib": <calib ts>, ...}
         cam_<serial>/color/<ts>.jpg|.png   uint8 RGB
-        cam_<serial>/depth/<ts>.png        uint16: mm (D400), 0.25 mm (L515: serial starts with a letter)
+        cam_<serial>/depth/<ts>.png        uint16: mm (D400), 0.25 mm (L515)
         cam_<serial>/timestamps.npy        optional (resized version)
 
 Assumptions (not stated by the sources): depth is z-depth registered to the colour image; lens
@@ -89,15 +89,10 @@ def depth_unit(serial: str) -> float:
 # Calibration
 @dataclass
 class RH20TCalibration:
-    """One ``calib/<timestamp>/`` folder.
-
-    Attributes:
-        intrinsics: serial -> (3, 3) float64 pinhole K in pixels of the calibration size (OpenCV
-            convention: integer coordinates at pixel centres).
-        extrinsics: serial -> (4, 4) float64 marker(world)-to-camera, OpenCV camera frame.
-        tcp: the calibration-time TCP pose as stored (``tcp.npy``) or None.
-        directory: the folder.
-    """
+    """One ``calib/<timestamp>/`` folder: ``intrinsics`` serial -> (3, 3) float64 pinhole K in pixels
+    of the calibration size (OpenCV convention), ``extrinsics`` serial -> (4, 4) float64
+    marker(world)-to-camera (OpenCV camera frame), ``tcp`` the calibration-time TCP pose as stored
+    (``tcp.npy``) or None."""
 
     intrinsics: dict[str, np.ndarray]
     extrinsics: dict[str, np.ndarray]

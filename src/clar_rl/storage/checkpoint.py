@@ -219,13 +219,10 @@ def _write_group(
         nbytes = (directory / fname).stat().st_size
         if nbytes > max_shard_bytes:  # a tensor alone (plan_shards)
             oversize.append({"tensor": names[0], "file": fname, "bytes": nbytes})
-            if (group, names[0]) in _WARNED_OVERSIZE:  # once per tensor per process, not every checkpoint
-                continue
-            _WARNED_OVERSIZE.add((group, names[0]))
-            warnings.warn(
-                f"tensor {names[0]!r} ({nbytes} bytes) exceeds max_shard_bytes={max_shard_bytes}: written alone to {fname}",
-                stacklevel=3,
-            )
+            if (group, names[0]) not in _WARNED_OVERSIZE:  # once per tensor per process, not every checkpoint
+                _WARNED_OVERSIZE.add((group, names[0]))
+                warnings.warn(f"tensor {names[0]!r} ({nbytes} bytes) exceeds max_shard_bytes={max_shard_bytes}: "
+                              f"written alone to {fname}", stacklevel=3)
     return {"weight_map": weight_map, "aliases": aliases}, files, oversize
 
 
@@ -267,10 +264,8 @@ def _is_complete(path: Path) -> bool:
 
 def _is_usable(path: Path) -> bool:
     """Complete, with a readable checkpoint manifest."""
-    if not _is_complete(path):
-        return False
     try:
-        return read_manifest(path).get("kind") == CHECKPOINT_KIND
+        return _is_complete(path) and read_manifest(path).get("kind") == CHECKPOINT_KIND
     except (OSError, ValueError):
         return False
 
@@ -349,7 +344,7 @@ def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
     while True:
         if isinstance(model, (torch.nn.parallel.DistributedDataParallel, torch.nn.DataParallel)):
             model = model.module
-        elif hasattr(model, "_orig_mod") and isinstance(getattr(model, "_orig_mod"), torch.nn.Module):
+        elif isinstance(getattr(model, "_orig_mod", None), torch.nn.Module):
             model = model._orig_mod
         else:
             return model
@@ -377,28 +372,22 @@ def save_checkpoint(
     seed: int | None = None,
     manifest_extra: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Write ``dir/step_{step:06d}/`` atomically, point ``dir/latest`` at it, prune old ones.
+    """Write ``dir/step_{step:06d}/`` atomically, point ``dir/latest`` at it, prune old ones; returns
+    the new directory (re-saving a step replaces it).
 
     Args:
-        dir: checkpoint root (the trainer passes ``<run_dir>/checkpoints``).
         model: its (unwrapped) ``state_dict`` goes to ``model-*.safetensors``.
         optimizer: state tensors to ``optimizer-*.safetensors``; param groups etc. to ``state.json``.
-        scheduler: any object with ``state_dict()`` (e.g. ``LambdaLR``), stored as JSON.
-        step: optimizer steps done; names the directory.
-        rng_state: anything JSON/tensor-like; default ``{"per_rank": [capture_rng_state()]}``.
-            The trainer stores every rank's RNG and the sampler position here.
+        scheduler: any object with ``state_dict()``, stored as JSON.
+        rng_state: anything JSON/tensor-like (the trainer: every rank's RNG and the sampler
+            position); default ``{"per_rank": [capture_rng_state()]}``.
         config: run config (dict or OmegaConf), recorded in the manifest.
         extra: anything JSON/tensor-like the caller wants back from :func:`load_checkpoint`.
         max_shard_bytes: cap on each shard file's size (header included).
         keep_last: keep this many most recently written checkpoints (``None`` or 0 keeps all).
-        exclude_prefixes: model state keys to leave out (e.g. a frozen teacher that is rebuilt from
-            its own weights); loading tolerates their absence.
+        exclude_prefixes: model state keys to leave out (loading tolerates their absence).
         seed: recorded in the manifest (default: ``config["seed"]`` when present).
-        manifest_extra: more top-level manifest entries (JSON), e.g. the pre-training recipe's
-            ``"encoder"`` record (``clar_rl.models.encoder_record``) that lets an agent rebuild the
-            encoder from the checkpoint alone.
-
-    Returns the path of the new checkpoint directory.
+        manifest_extra: more top-level manifest entries (JSON), e.g. the ``"encoder"`` record.
     """
     root = Path(dir)
     root.mkdir(parents=True, exist_ok=True)
@@ -406,7 +395,6 @@ def save_checkpoint(
     name = _step_dirname(step)
     final = root / name
     remove_stale_tmp(root)  # leftovers of a save that was killed (not just interrupted by an exception)
-    # re-saving the same step (e.g. a signal right after a periodic save) replaces it
     with atomic_dir(final, replace=True) as tmp:
         exclude = tuple(exclude_prefixes)
         model_sd = {k: v for k, v in unwrap_model(model).state_dict().items() if not k.startswith(exclude)}
@@ -490,9 +478,8 @@ def _prune(root: Path, keep_last: int, protect: Path) -> None:
 # Load
 def _verify(path: Path, manifest: Mapping[str, Any], only: Iterable[str] | None = None) -> None:
     checksums: Mapping[str, str] = manifest.get("checksums", {})
-    names = list(checksums if only is None else only)
     bad: list[str] = []
-    for fname in names:
+    for fname in list(checksums if only is None else only):
         fpath = _inside(path, fname)
         if fname not in checksums:
             bad.append(f"{fpath} (not listed in the manifest)")
@@ -529,16 +516,14 @@ def load_checkpoint(
     strict: bool = True,
     verify: bool = True,
 ) -> LoadedCheckpoint:
-    """Verify and restore a checkpoint written by :func:`save_checkpoint`.
+    """Verify and restore a checkpoint written by :func:`save_checkpoint` (``dir_or_run_dir``: a
+    ``step_*`` directory, a checkpoint root, or a run dir: its ``latest``).
 
-    ``dir_or_run_dir`` is a ``step_*`` directory, a checkpoint root, or a run dir (then the
-    ``latest`` one). Every file's sha256 is checked first (``verify``); a mismatch raises
-    :class:`CheckpointError` naming the file. Restores the model (``strict`` as in
-    ``load_state_dict``, tolerating keys saved with ``exclude_prefixes``), the optimizer and
-    scheduler when given, the sampler position when given and stored, and (``restore_rng``) the
-    global RNG states of ``rank`` (a run saved with more ranks than it resumes with reuses
-    ``rank % saved_ranks``, with a warning). Tensors are read onto ``map_location``; the
-    optimizer moves its state next to its parameters itself.
+    Every file's sha256 is checked first (``verify``; a mismatch raises :class:`CheckpointError`
+    naming the file). Restores the model (``strict`` as in ``load_state_dict``, tolerating the
+    ``exclude_prefixes`` keys), the optimizer, scheduler and sampler when given and stored, and
+    (``restore_rng``) the global RNG states of ``rank`` (``rank % saved_ranks``, with a warning, when
+    it saved fewer). Tensors are read onto ``map_location``.
     """
     path = _resolve(dir_or_run_dir)
     manifest, index = _read_meta(path, verify)
@@ -549,10 +534,9 @@ def load_checkpoint(
 
     model_entry = groups["model"]
     state_dict = _read_group(path, model_entry, map_location)
-    target = unwrap_model(model)
-    result = target.load_state_dict(state_dict, strict=False)
+    result = unwrap_model(model).load_state_dict(state_dict, strict=False)
     excluded = tuple(model_entry.get("excluded_prefixes", []))
-    missing = [k for k in result.missing_keys if not (excluded and k.startswith(excluded))]
+    missing = [k for k in result.missing_keys if not k.startswith(excluded)]
     unexpected = list(result.unexpected_keys)
     if strict and (missing or unexpected):
         raise CheckpointError(f"{path}: model does not match the checkpoint: missing {missing[:10]}, unexpected {unexpected[:10]}")

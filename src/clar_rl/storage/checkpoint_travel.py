@@ -9,23 +9,15 @@ sessions (8 files of <= 16 MiB). A *travel* checkpoint keeps what a resume canno
 - the scheduler, the RNG / sampler state and ``extra``, exactly;
 - no optimizer state (AdamW's moments are 2/3 of a full checkpoint).
 
-It is written by :func:`clar_rl.storage.checkpoint.save_checkpoint` itself (same on-disk format),
-its manifest adding::
-
-    "travel": {"dtype": "bfloat16", "source_step": N, "optimizer": "dropped", "cast": <count>,
-               "kept": [model tensors kept at their own dtype], "source_code_version": ...,
-               "source_sha256": <the source checkpoint's content digest>}
-
-The destination is a checkpoint root holding checkpoints only (else ``ForeignFolder``), written by
-one export at a time; a step directory there is replaced only by the export of the same source.
-:meth:`clar_rl.training.Trainer.restore` resumes from it: weights cast back, AdamW from zero
-moments, the learning rate re-warmed over ``optim.rewarmup_steps``. Which tensors are "trained"
-comes from the source optimizer's ``param_names``; without them every floating tensor is cast.
+It is written by :func:`clar_rl.storage.checkpoint.save_checkpoint` (same format), its manifest
+adding ``"travel": {dtype, source_step, optimizer: "dropped", cast, kept, source_code_version,
+source_sha256}``. :meth:`clar_rl.training.Trainer.restore` resumes from it: weights cast back, AdamW
+from zero moments, the learning rate re-warmed over ``optim.rewarmup_steps``. "Trained" tensors are
+those of the source optimizer's ``param_names`` (without them: every floating tensor).
 
     python -m clar_rl.storage.checkpoint_travel RUN_OR_CKPT DST [--dtype bfloat16] [--max-shard-mb 15]
 
-writes ``DST/step_XXXXXX/`` and ``DST/latest``; copy them to ``<run_dir>/checkpoints/`` and
-``recipes/pretrain.py run_dir=<run_dir> resume=true`` continues the run.
+writes ``DST/step_XXXXXX/`` and ``DST/latest`` (copy them to ``<run_dir>/checkpoints/`` to resume).
 """
 
 from __future__ import annotations
@@ -129,9 +121,9 @@ def export_travel_checkpoint(
             keep theirs.
         max_shard_bytes: as in :func:`save_checkpoint`.
 
-    Returns the new step directory. Raises :class:`CheckpointError` naming ``src`` when it is not
-    a (complete, intact) checkpoint, or when ``dst_root`` holds another checkpoint of the same step;
-    :class:`~clar_rl.storage.store.ForeignFolder` when ``dst_root`` holds anything but checkpoints.
+    Returns the new step directory. Raises :class:`CheckpointError` when ``src`` is not an intact
+    checkpoint or ``dst_root`` holds another checkpoint of its step (only the export of the same source
+    is replaced); :class:`~clar_rl.storage.store.ForeignFolder` when ``dst_root`` holds anything else.
     """
     dtype = _dtype(dtype)
     path = _resolve(src)

@@ -437,13 +437,9 @@ class FolderLock:
 def confined(base: str | os.PathLike, rel: str, *, what: str = "a file") -> Path:
     """``base / rel`` when ``rel`` (a name an artifact records) is a relative path that stays inside
     ``base``; else :class:`CorruptArtifact` naming it (``../x``, ``/etc/x``, a link out)."""
-    base = Path(base)
-    p = Path(str(rel))
-    inside = bool(str(rel)) and not p.is_absolute() and ".." not in p.parts
-    if inside:
-        real_base = os.path.realpath(base)
-        real = os.path.realpath(base / p)
-        inside = real == real_base or real.startswith(real_base.rstrip(os.sep) + os.sep)
+    base, p = Path(base), Path(str(rel))
+    inside = (bool(str(rel)) and not p.is_absolute() and ".." not in p.parts
+              and Path(os.path.realpath(base / p)).is_relative_to(os.path.realpath(base)))
     if not inside:
         raise CorruptArtifact(f"{base}: {what} {str(rel)!r} lies outside it (a name recorded in an artifact must be "
                               "a path inside it): refusing to follow it", base)
