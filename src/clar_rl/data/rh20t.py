@@ -463,6 +463,7 @@ class RH20TScene:
         ``low``/``high``/``table_z`` crop in the output frame (metres); ``min_depth``/``max_depth``
         drop depth outside that range first (RH20T's visualiser uses 0.3 .. 0.8 m).
         """
+        from clar_rl.data._pretrain import sample_batch
         from clar_rl.ops import depth_to_cloud
 
         v = self.views(t, image_size=image_size, serials=serials)
@@ -475,16 +476,8 @@ class RH20TScene:
             low=low, high=high, table_z=table_z, max_depth=max_depth, cameras=list(serials or self.serials),
         )
         v.set(keys.DEPTH, depth)
-        return TensorDict(
-            {
-                keys.POINT_CLOUD: cloud.points,
-                keys.POINT_CLOUD_COLORS: cloud.colors,
-                keys.POINT_CLOUD_NUM_VALID: cloud.num_valid,
-                keys.VIEWS: v,
-                keys.TASK_ID: torch.tensor(int(task_id), dtype=torch.int64),
-            },
-            batch_size=[],
-        )
+        views = {k: x[None] for k, x in v.items()}  # the builder's sample assembler, on a batch of one
+        return sample_batch(task_id, views, cloud.points[None], cloud.colors[None], cloud.num_valid[None])[0]
 
 
 # Conversion to a pre-training data set
