@@ -379,10 +379,6 @@ class PretrainDataset:
         """Batched read for ``torch.utils.data.DataLoader`` (one memmap gather per shard)."""
         return self[list(indices)]
 
-    def get_batch(self, idx: torch.Tensor) -> TensorDict:
-        """``self[idx]`` (the hook ``clar_rl.training.fetch_batch`` looks for)."""
-        return self[idx]
-
     @staticmethod
     def collate(batch: TensorDictBase | Sequence[TensorDictBase]) -> TensorDictBase:
         """DataLoader ``collate_fn``: a batched TensorDict passes through, a list of samples is stacked."""
