@@ -11,6 +11,8 @@ so whatever differs beyond it is a real difference.
 
 from __future__ import annotations
 
+import copy
+
 
 import numpy as np
 import pytest
@@ -250,3 +252,50 @@ def test_stacked_attention_is_batched_by_vmap_and_matches_the_fused_kernel():
     fused = attn(x)
     attn.fused = False
     torch.testing.assert_close(attn(x), fused, rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_stacked_step_equals_the_eager_one():
+    """``compile_forward`` (``bc.compile``) traces the vmapped training call (eager backend here: the
+    trace, not a code generator); outputs and gradients equal the eager step's, and the evaluation's
+    ``forward_rows`` stays eager."""
+    cfg = BCConfig(tasks=TASKS[:2], encoder=EncoderConfig(**KINDS["clar_scratch"]), run_dir="x")
+    grads, outs = {}, {}
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        policy = build_policy(cfg).double().train()
+        _no_drop_path(policy)
+        if compiled:
+            policy.encoder.compile_forward(backend="eager")
+        batch = _batch(policy, torch.Generator().manual_seed(1), T=2)
+        prepared = policy.encoder.prepare(batch[keys.POINT_CLOUD])
+        out = policy.encoder(*prepared)
+        out.square().sum().backward()
+        outs[compiled] = out.detach()
+        grads[compiled] = {n: p.grad.clone() for n, p in policy.encoder.named_parameters() if p.grad is not None}
+        assert (policy.encoder._compiled_run is not None) is compiled
+        if compiled:  # a deep copy (the EMA model, the selected heads) runs its own weights, compiled too
+            twin = copy.deepcopy(policy.encoder)
+            with torch.no_grad():
+                for p in twin.parameters():
+                    p.mul_(0.5)
+            assert not torch.allclose(twin(*prepared), out.detach())
+    torch.testing.assert_close(outs[True], outs[False], rtol=1e-10, atol=1e-12)
+    assert grads[True].keys() == grads[False].keys() and grads[True]
+    for n in grads[False]:
+        torch.testing.assert_close(grads[True][n], grads[False][n], rtol=1e-9, atol=1e-12, msg=n)
+
+
+def test_bc_compile_is_refused_where_it_cannot_act_and_is_not_recorded():
+    scratch = dict(tasks=TASKS[:2], encoder=EncoderConfig(**KINDS["clar_scratch"]), run_dir="x")
+    assert BCConfig(**scratch, compile=True).compile is True
+    assert "compile" not in BCConfig(**scratch, compile=True).identity()  # speed only
+    refused = {
+        "pointnet": dict(scratch, encoder=EncoderConfig(**KINDS["pointnet"])),
+        "frozen clar": dict(scratch, encoder=EncoderConfig(kind="clar")),
+        "one task": dict(scratch, tasks=TASKS[:1]),
+    }
+    for what, fields in refused.items():
+        with pytest.raises(ValueError, match=r"compile=true .*encoder.kind in \['clar', 'clar_scratch'\]"):
+            BCConfig(**fields, compile=True)
+    with pytest.raises(ValueError, match="compile"):
+        BCConfig(**scratch, compile="yes")

@@ -41,6 +41,7 @@ feature_batch: 256
 stop_when_all_succeeded: true
 progress: true
 bf16: false               # a trained encoder's forward passes under bf16 autocast (faster on a GPU; recorded when on)
+compile: false            # torch.compile the stacked step of trained clar / clar_scratch encoders (GPU speed; not recorded)
 # the training protocol (clar_rl.stages.bc.PROTOCOLS): paper = Lift3D's (Adam 1e-3 constant, nothing else: the
 # tables' default) | ours (the settings that keep the final checkpoint near the best; docs/BEHAVIOUR_CLONING.md). The five settings
 # below are null = the protocol's; protocol=paper takes no other value

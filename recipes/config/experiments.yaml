@@ -82,6 +82,7 @@ bc:                       # clar_rl.stages.bc.BCConfig (tasks / demos / run_dir 
   stop_when_all_succeeded: true
   progress: true
   bf16: false               # trained encoders' forward passes under bf16 autocast (GPU speed; recorded when on)
+  compile: false            # torch.compile trained clar / clar_scratch encoders' stacked step (GPU speed)
   protocol: paper           # paper (Lift3D's: the tables' default) | ours; the five settings below: null = the protocol's
   ema: null
   lr_schedule: null

@@ -74,6 +74,14 @@ class StackedEncoder(nn.Module):
         for name, p in first.named_parameters():
             _replace(template, name, nn.Parameter(torch.empty(p.shape, device="meta"), requires_grad=False))
         object.__setattr__(self, "_template", template)  # not a submodule: no state, never trained
+        self._compiled_run = None  # compile_forward's; a function of (self, inputs): a deep copy runs its own weights
+
+    def compile_forward(self, **compile_kwargs) -> StackedEncoder:
+        """``torch.compile`` the training call (:meth:`forward`, all T tasks at once); the evaluation's
+        :meth:`forward_rows`, whose row count changes every step, stays eager. A stacked CLAR step under
+        bf16 on an H100: 42.8 -> 30.0 ms (``bench/results/stacked_compile_h100.md``)."""
+        self._compiled_run = torch.compile(StackedEncoder._run, **compile_kwargs)
+        return self
 
     def grouping_key(self):
         return self._template.grouping_key()
@@ -105,7 +113,7 @@ class StackedEncoder(nn.Module):
         for x in prepared:
             if x.shape[0] != self.num_tasks:
                 raise ValueError(f"expected inputs of shape (T={self.num_tasks}, B, ...), got {tuple(x.shape)}")
-        return self._run(prepared)
+        return (self._compiled_run or StackedEncoder._run)(self, prepared)
 
     def forward_rows(self, points: torch.Tensor, task_id: torch.Tensor,
                      index: dict[str, torch.Tensor] | None = None) -> torch.Tensor:

@@ -38,6 +38,7 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
 }
 LR_SCHEDULES = ("constant", "cosine")
 SELECT_MODES = ("val_mse", "val_rollouts")
+COMPILED_KINDS = ("clar", "clar_scratch")  # encoders whose stacked step torch.compile traces (BCConfig.compile)
 #: a run's checkpoints (``load_policy(which=...)``) and their folders: the last evaluated, the best
 #: mean success on the evaluation rollouts, the per-task choice made without them (``select``)
 CHECKPOINT_KINDS = {"last": "checkpoints", "best": "best", "selected": "selected"}
@@ -169,6 +170,10 @@ class BCConfig(Config):
     # a trained encoder's forward passes under bf16 autocast (39.5 -> 30.5 min of a clar row on an H200,
     # bench/results/stacked_speed_h200.md). Recorded when it acts
     bf16: bool = setting(False, identity=lambda c: True if c.bf16 and not c.encoder.is_frozen else OMIT)
+    # torch.compile a trained clar / clar_scratch encoder's stacked training step (42.8 -> 30.0 ms a CLAR step
+    # under bf16 on an H100, bench/results/stacked_compile_h100.md; pointnet / dp3 do not trace under vmap).
+    # Speed only: not part of the run's identity
+    compile: bool = False
     val_episodes: int = setting(25, identity=lambda c: c.val_episodes if c.select == "val_rollouts" else OMIT)
 
     def __post_init__(self) -> None:
@@ -186,8 +191,15 @@ class BCConfig(Config):
                           ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0)):
             setattr(self, name, check_int(name, getattr(self, name), low=low))
         self.seed = check_int("seed", self.seed, low=0, high=MAX_SEED)
-        for name in ("multitask", "stop_when_all_succeeded", "progress", "bf16"):
+        for name in ("multitask", "stop_when_all_succeeded", "progress", "bf16", "compile"):
             setattr(self, name, check_bool(name, getattr(self, name)))
+        if self.compile and (self.encoder.is_frozen or self.encoder.kind not in COMPILED_KINDS
+                             or self.multitask or len(self.tasks) < 2):
+            raise ValueError(f"compile=true compiles the stacked step of several tasks' trained encoders: it needs "
+                             f"encoder.kind in {list(COMPILED_KINDS)}, encoder.frozen=false, 2+ tasks and "
+                             f"multitask=false (got kind={self.encoder.kind!r}, frozen={self.encoder.is_frozen}, "
+                             f"{len(self.tasks)} tasks, multitask={self.multitask}); pointnet / dp3 do not trace "
+                             f"under vmap")
         self.device = check_device("device", self.device)
         self.render_device = check_device("render_device", self.render_device, auto=False,
                                           none="cuda if Warp sees a GPU, else cpu")

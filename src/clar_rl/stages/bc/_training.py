@@ -533,6 +533,8 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     lang_dim = next(iter(text_table.values())).shape[-1] if cfg.multitask else None
     # the encoder whose content the identity records (the step its path resolved to when checked)
     policy = build_policy(cfg, lang_dim, checkpoint=inputs.get("encoder.checkpoint")).to(device)
+    if cfg.compile:  # BCConfig allows it only where the encoder is a StackedEncoder
+        policy.encoder.compile_forward()
     # demos and (cached) features
     with clock.section("features_s"):
         data, demo_identity = prepare_data(cfg, policy.encoder, device)
