@@ -11,9 +11,9 @@ refused)::
 
     python recipes/build_pretrain_data.py backend=cpu                       # C MuJoCo whatever the device
 
-See ``recipes/config/build_pretrain_data.yaml`` for every setting and ``clar_rl.data._pretrain`` for
+See ``recipes/config/build_pretrain_data.yaml`` for every setting and ``clar_rl.data.run_pretrain_build`` for
 the format. The config is checked once into a ``clar_rl.data.PretrainBuildConfig`` (an unknown or
-bad field is an error naming it) and built by ``clar_rl.data._pretrain.run``. Prints a summary table (physics backend, samples, shards, bytes, seconds) at the end.
+bad field is an error naming it) and built by ``clar_rl.data.run_pretrain_build``. Prints a summary table (physics backend, samples, shards, bytes, seconds) at the end.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ fi
 if [ "$PHASE" = parity2 ]; then
   # the 35 tasks ported after the first GPU run, then the pre-training builder on both backends
   timeout -k 5 -s INT 60 python bench/device/gpu_checks.py 2>&1 | grep -v "^Module " | tee /tmp/r9/gpu_checks.log | tail -4
-  T=$(python -c "from clar_rl.envs._tasks import PRETRAIN_TASKS; print(','.join(PRETRAIN_TASKS))" 2>/dev/null)
+  T=$(python -c "from clar_rl.envs import PRETRAIN_TASKS; print(','.join(PRETRAIN_TASKS))" 2>/dev/null)
   timeout -k 10 -s INT ${PARITY_S:-300} python bench/expert_parity.py --device cuda --out /tmp/r9/parity2 \
     --episodes 100 --procs 15 --tasks $T --time-budget $(( ${PARITY_S:-300} - 40 )) 2>&1 | tee /tmp/r9/parity2.log \
     | grep -v "^Module "

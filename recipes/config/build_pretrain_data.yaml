@@ -1,5 +1,5 @@
 # Build the MetaWorld multi-view pre-training data set (recipes/build_pretrain_data.py ->
-# clar_rl.data._pretrain.run on a clar_rl.data.PretrainBuildConfig). Every field can be overridden on the command line.
+# clar_rl.data.run_pretrain_build on a clar_rl.data.PretrainBuildConfig). Every field can be overridden on the command line.
 #
 # Defaults: a small CPU build (about 1-2 minutes on 2 cores): 35 tasks x 1 episode x 40 steps,
 # every 4th step kept -> 350 samples, 2 random views of 96 px, 1024 points (~55 MB). Three fields

@@ -36,7 +36,7 @@ teacher:
   cache_dir: null           # frozen image teacher: compute its outputs once into this directory
 
 data:
-  source: disk              # disk (data.path) | stream (rendered while training: clar_rl.data._stream)
+  source: disk              # disk (data.path) | stream (rendered while training: clar_rl.data.StreamingPretrainSource)
   path: null                # source=disk: a data set built by `python recipes/build_pretrain_data.py out_dir=<dir>`
   num_points: 1024
   stream:                   # source=stream: clar_rl.data.StreamConfig fields (null: its default)

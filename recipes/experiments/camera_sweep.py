@@ -4,7 +4,7 @@
     python recipes/experiments/camera_sweep.py run_dir=runs/bc/clar_seed0 azimuth_deg=[-30,0,30] \
         elevation_deg=[0] distance_scale=[1] fovy_deg=[0]                                 # azimuth only
 
-The run's evaluation camera is orbited about the workspace centre (clar_rl.ops._camera.orbit_camera)
+The run's evaluation camera is orbited about the workspace centre (clar_rl.ops.orbit_camera)
 and the policy evaluated at every grid point from the same seeds (clar_rl.experiments.camera_sweep). Each
 point's result is kept under <out_dir>/points and read back on a rerun (resumable); the table
 (camera_sweep.md / .csv, 95 % Wilson intervals) and the plot (camera_sweep.png) are rewritten.
