@@ -2,7 +2,7 @@
 
 For each task, ``--episodes`` episodes of ``--max-steps`` steps with seeds ``seed .. seed + E - 1``:
 
-* C MuJoCo: :class:`~clar_rl.envs.MetaWorldEnv` + MetaWorld's expert (:class:`~clar_rl.envs.ScriptedExpert`),
+* C MuJoCo: :class:`~clar_rl.envs.MetaWorldEnv` + MetaWorld's expert (:class:`~clar_rl.envs.experts.ScriptedExpert`),
   one episode per seed, spread over ``--procs`` processes;
 * warp: one :class:`~clar_rl.envs.warp.MetaWorldWarpEnv` of E worlds (world i seeded
   ``seed + i``, so the same initial states) + the batched expert.
@@ -33,7 +33,8 @@ def cpu_episodes(task: str, seeds: list[int], max_steps: int) -> list[bool]:
     """Success of MetaWorld's expert on C MuJoCo, one episode per seed."""
     torch.set_num_threads(1)
     from clar_rl.core import keys
-    from clar_rl.envs import ScriptedExpert, make_metaworld_env
+    from clar_rl.envs import make_metaworld_env
+    from clar_rl.envs.experts import ScriptedExpert
 
     expert = ScriptedExpert(task)
     out = []

@@ -43,7 +43,8 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.envs import ScriptedExpert, make_metaworld_env, render_state_from_data, task_model
+from clar_rl.envs import make_metaworld_env, render_state_from_data, task_model
+from clar_rl.envs.experts import ScriptedExpert
 from clar_rl.ops import farthest_point_sample
 from clar_rl.envs import workspace_for_task
 from clar_rl.transforms import point_cloud_transforms

@@ -343,7 +343,8 @@ def test_eval_refuses_bad_numbers_naming_the_field(tmp_path):
 
 
 def test_actions_of_the_wrong_shape_are_refused_not_reshaped():
-    from clar_rl.envs import MetaWorldWarpEnv, make_metaworld_env
+    from clar_rl.envs import make_metaworld_env
+    from clar_rl.envs.warp import MetaWorldWarpEnv
     from clar_rl.rollout import TaskPool
 
     env = make_metaworld_env("reach", seed=3)
@@ -367,7 +368,8 @@ def test_actions_of_the_wrong_shape_are_refused_not_reshaped():
 
 # ---------------------------------------------------------------------------------------------- NaN actions
 def test_nonfinite_actions_are_refused_on_both_backends_naming_world_and_step():
-    from clar_rl.envs import MetaWorldWarpEnv, make_metaworld_env
+    from clar_rl.envs import make_metaworld_env
+    from clar_rl.envs.warp import MetaWorldWarpEnv
     from clar_rl.rollout import TaskPool
 
     env = make_metaworld_env("reach", seed=3)

@@ -25,11 +25,11 @@ from clar_rl.envs import (
     PRETRAIN_TASKS,
     TASK_DESCRIPTIONS,
     MetaWorldEnv,
-    ScriptedExpert,
     make_metaworld_env,
     normalize_task,
     task_model,
 )
+from clar_rl.envs.experts import ScriptedExpert
 
 RENDER_FIELDS = {
     keys.GEOM_XPOS: ("geom_xpos", "ngeom", (3,)),

@@ -146,13 +146,13 @@ def test_every_top_level_entry_has_a_layer():
 
 
 def _public_sibling_imports(module: str, path: Path, source: str) -> list[str]:
-    """The ``from <module>.<public sibling> import ...`` statements of the package ``__init__`` at
-    ``path`` (a private ``_x`` module or a subpackage is fine)."""
+    """The ``from <module>.<public submodule or subpackage> import ...`` statements of the package
+    ``__init__`` at ``path`` (only its private ``_x`` modules are fine: a subpackage keeps its own names)."""
     out = []
     for node in ast.parse(source).body:
         if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith(module + "."):
             first = node.module[len(module) + 1:].split(".")[0]
-            if not first.startswith("_") and not (path.parent / first / "__init__.py").exists():
+            if not first.startswith("_"):
                 out.append(f"{module}: from {node.module} import ...")
     return out
 
@@ -172,4 +172,6 @@ def test_the_facade_check_sees_a_public_sibling():
     assert _public_sibling_imports("clar_rl.envs", init, source) == []
     assert _public_sibling_imports("clar_rl.envs", init, source + "\nfrom clar_rl.envs.sites import x\n") == [
         "clar_rl.envs: from clar_rl.envs.sites import ..."]
-    assert _public_sibling_imports("clar_rl.envs", init, source + "\nfrom clar_rl.envs.warp import x\n") == []
+    assert _public_sibling_imports("clar_rl.envs", init, source + "\nfrom clar_rl.envs.warp import x\n") == [
+        "clar_rl.envs: from clar_rl.envs.warp import ..."]
+    assert _public_sibling_imports("clar_rl.envs", init, source + "\nfrom clar_rl.envs._scene import x\n") == []

@@ -11,7 +11,8 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.envs import ScriptedExpert, make_metaworld_env
+from clar_rl.envs import make_metaworld_env
+from clar_rl.envs.experts import ScriptedExpert
 from clar_rl.envs.experts import BatchedScriptedExpert, batched_expert_action
 from clar_rl.envs import EVAL_TASKS
 from clar_rl.envs.warp import (

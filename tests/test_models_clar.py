@@ -10,20 +10,8 @@ from tensordict import TensorDict
 
 from clar_rl.core import keys
 from clar_rl.core.keys import IMAGE_FEATURE_MAP
-from clar_rl.models import (
-    CLAREncoder,
-    CLAREncoderConfig,
-    CLARPretrainConfig,
-    CLARPretrainer,
-    RandomFrozenImageTower,
-    ScratchImageTower,
-    TeacherFeatureCache,
-    TextTeacher,
-    build_image_teacher,
-    build_pretrainer,
-    build_text_teacher,
-    encode_task_descriptions,
-)
+from clar_rl.models import CLAREncoder, CLAREncoderConfig, CLARPretrainConfig, CLARPretrainer, build_pretrainer
+from clar_rl.models.teachers import RandomFrozenImageTower, ScratchImageTower, TeacherFeatureCache, TextTeacher, build_image_teacher, build_text_teacher, encode_task_descriptions
 from clar_rl.ops import camera_extrinsics, fovy_intrinsics
 
 TINY = CLAREncoderConfig.preset("tiny")
@@ -586,8 +574,10 @@ def test_models_split_encoder_from_pretraining_objective_without_an_import_circl
     assert not _module_imports(pkg / "_encoder.py") & model_modules
     assert not _module_imports(pkg / "teachers/_teachers.py") & model_modules
     for name in ("CLAREncoder", "CLAREncoderConfig", "CLARPretrainer", "CLARPretrainConfig", "MAEDecoder", "DeformableSampler",
-                 "info_nce", "build_pretrainer", "TeacherFeatureCache", "check_points"):
+                 "info_nce", "build_pretrainer", "check_points"):
         assert hasattr(models, name), name
+    from clar_rl.models import teachers
+    assert hasattr(teachers, "TeacherFeatureCache") and not hasattr(models, "TeacherFeatureCache")  # one path
     assert models.CLAREncoder is encoder.CLAREncoder
     assert models.CLARPretrainer is pretrain_objective.CLARPretrainer
     assert not hasattr(models, "IMAGE_FEATURE_MAP")  # key names live in clar_rl.core.keys only

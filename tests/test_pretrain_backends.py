@@ -68,7 +68,8 @@ class _OldTaskWorkers:
 
     def use(self, task: str, n: int):
         # the scene set-up is unchanged by the switch: the builder's own function
-        from clar_rl.envs import ScriptedExpert, make_metaworld_env
+        from clar_rl.envs import make_metaworld_env
+        from clar_rl.envs.experts import ScriptedExpert
         from clar_rl.envs import workspace_for_task
 
         if task != self.task:

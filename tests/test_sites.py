@@ -217,7 +217,7 @@ def test_physics_is_the_same_with_and_without_sites():
 
 def test_warp_env_site_poses_equal_the_c_envs():
     """MetaWorldWarpEnv's render_state carries each world's site poses, reset-time edits included."""
-    from clar_rl.envs import MetaWorldWarpEnv
+    from clar_rl.envs.warp import MetaWorldWarpEnv
 
     model = task_model("reach")
     sid = model.site("goal").id

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
-from clar_rl.models import TeacherFeatureCache, build_image_teacher
+from clar_rl.models.teachers import TeacherFeatureCache, build_image_teacher
 from clar_rl.models.teachers import _mobilenet as tm
 from clar_rl.models.teachers import INSTALL_COMMAND, MobileNetV2, MobileNetV2ImageTeacher
 

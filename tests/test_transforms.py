@@ -15,7 +15,8 @@ from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from clar_rl.core import keys
-from clar_rl.envs import ScriptedExpert, make_metaworld_env, render_state_from_data
+from clar_rl.envs import make_metaworld_env, render_state_from_data
+from clar_rl.envs.experts import ScriptedExpert
 from clar_rl.envs import WarpScene
 from clar_rl.transforms import (
     CropWorkspace,

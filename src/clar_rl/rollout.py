@@ -23,7 +23,9 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 
 from clar_rl.core import check_int, keys
-from clar_rl.envs import ALL_TASKS, MetaWorldEnv, MetaWorldWarpEnv, TaskExperts, normalize_task, task_model
+from clar_rl.envs import ALL_TASKS, MetaWorldEnv, normalize_task, task_model
+from clar_rl.envs.warp import MetaWorldWarpEnv
+from clar_rl.envs.experts import TaskExperts
 from clar_rl.envs.actions import check_action
 from clar_rl.envs.backend import Backend
 from clar_rl.transforms import CloudSpec, OverrideCameraPose, RenderRGBD, TensorDictTransform, point_cloud_transforms

@@ -7,14 +7,12 @@ from clar_rl.envs._compat import apply_metaworld_patch
 
 apply_metaworld_patch()
 
-from clar_rl.envs.experts import BatchedScriptedExpert, ScriptedExpert, TaskExperts  # noqa: E402
 from clar_rl.envs._metaworld_env import (  # noqa: E402
     METAWORLD_MAX_PATH_LENGTH,
     MetaWorldEnv,
     make_metaworld_env,
     task_model,
 )
-from clar_rl.envs.warp import MetaWorldWarpEnv, WARP_TASKS  # noqa: E402
 from clar_rl.envs._scene import (  # noqa: E402
     WarpScene,
     default_render_device,
@@ -39,7 +37,6 @@ from clar_rl.envs._tasks import (  # noqa: E402
 __all__ = [
     "ALL_TASKS",
     "apply_metaworld_patch",
-    "BatchedScriptedExpert",
     "default_render_device",
     "EVAL_TASKS",
     "EVAL_TASKS_BY_DIFFICULTY",
@@ -48,18 +45,14 @@ __all__ = [
     "METAWORLD_MAX_PATH_LENGTH",
     "metaworld_name",
     "MetaWorldEnv",
-    "MetaWorldWarpEnv",
     "normalize_cameras",
     "normalize_task",
     "PRETRAIN_TASKS",
     "render_state_from_data",
     "resolve_cameras",
-    "ScriptedExpert",
     "TASK_DESCRIPTIONS",
     "task_instructions",
     "task_model",
-    "TaskExperts",
-    "WARP_TASKS",
     "WarpScene",
     "WORKSPACE_DEFAULT",
     "workspace_for_task",

@@ -1,5 +1,5 @@
 """clar_rl.models: the CLAR point-cloud encoder (what an agent loads), its pre-training objective
-(``CLARPretrainer``, ``build_pretrainer``) and the 2D image / text teachers."""
+(``CLARPretrainer``, ``build_pretrainer``); the 2D image / text teachers are :mod:`clar_rl.models.teachers`."""
 
 from clar_rl.models._contrastive import LogitScale, info_nce
 from clar_rl.models._encoder import (
@@ -20,57 +20,23 @@ from clar_rl.models._pretrain_objective import (
     num_masked,
     random_mask,
 )
-from clar_rl.models.teachers import (
-    HFCLIPImageTeacher,
-    HFCLIPTextTeacher,
-    ImageTeacher,
-    ImageTeacherOutput,
-    MiniLMTextTeacher,
-    MobileNetV2ImageTeacher,
-    OpenCLIPImageTeacher,
-    OpenCLIPTextTeacher,
-    RandomFrozenImageTower,
-    ScratchImageTower,
-    TeacherFeatureCache,
-    TextTeacher,
-    build_image_teacher,
-    build_text_teacher,
-    description_hash,
-    encode_task_descriptions,
-)
 
 __all__ = [
     "Attention",
-    "build_image_teacher",
     "build_pretrainer",
-    "build_text_teacher",
     "check_points",
     "CLAREncoder",
     "CLAREncoderConfig",
     "CLARPretrainConfig",
     "CLARPretrainer",
     "DeformableSampler",
-    "description_hash",
-    "encode_task_descriptions",
     "encoder_record",
-    "HFCLIPImageTeacher",
-    "HFCLIPTextTeacher",
-    "ImageTeacher",
-    "ImageTeacherOutput",
     "info_nce",
     "LOCAL_NEGATIVES",
     "LogitScale",
     "MAEDecoder",
-    "MiniLMTextTeacher",
-    "MobileNetV2ImageTeacher",
     "num_masked",
-    "OpenCLIPImageTeacher",
-    "OpenCLIPTextTeacher",
     "patch_view_validity",
     "PatchEmbed",
     "random_mask",
-    "RandomFrozenImageTower",
-    "ScratchImageTower",
-    "TeacherFeatureCache",
-    "TextTeacher",
 ]

@@ -10,7 +10,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl.core import keys
-from clar_rl.envs import MetaWorldWarpEnv, WarpScene, resolve_cameras, task_model
+from clar_rl.envs import WarpScene, resolve_cameras, task_model
+from clar_rl.envs.warp import MetaWorldWarpEnv
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 

@@ -2,7 +2,7 @@
 
 :class:`BatchedScriptedExpert` computes, for a whole batch at once and without leaving the device,
 the same actions as MetaWorld's per-env policies (``metaworld.policies.ENV_POLICY_MAP``) wrapped by
-:class:`~clar_rl.envs.ScriptedExpert`, from their torch ports (:mod:`clar_rl.envs.experts._policies`,
+:class:`~clar_rl.envs.experts.ScriptedExpert`, from their torch ports (:mod:`clar_rl.envs.experts._policies`,
 quirks kept), cast to float32 and clipped to [-1, 1] (MetaWorld's ``Action`` array is float32;
 ``ScriptedExpert`` clips).
 """
@@ -43,7 +43,7 @@ class BatchedScriptedExpert(TensorDictModuleBase):
     """Batched torch port of MetaWorld's expert of ``task``: reads ``state``, writes ``action``.
 
     Shapes: in ``state`` (*B, 39) (goal observable); out ``action`` (*B, 4) float32 in [-1, 1]
-    on the input's device. Same actions as :class:`~clar_rl.envs.ScriptedExpert`.
+    on the input's device. Same actions as :class:`~clar_rl.envs.experts.ScriptedExpert`.
 
     Raises:
         ValueError: unknown task (the message lists the valid ones).
@@ -74,7 +74,7 @@ class TaskExperts(TensorDictModuleBase):
         tasks: the tasks ``task_id`` indexes.
         batched: the torch port (:class:`BatchedScriptedExpert`: computed on ``state``'s device,
             the same actions as MetaWorld's policies); ``False``: MetaWorld's numpy policies
-            (:class:`~clar_rl.envs.ScriptedExpert`, rows computed on the host).
+            (:class:`~clar_rl.envs.experts.ScriptedExpert`, rows computed on the host).
     """
 
     def __init__(self, tasks: Sequence[str], *, batched: bool = False):

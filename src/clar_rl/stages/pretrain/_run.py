@@ -142,7 +142,7 @@ def maybe_cache_teacher(cfg: PretrainRunConfig, model: torch.nn.Module, data: An
     teacher = getattr(model, "frozen_image_teacher", None)
     if not cfg.teacher.cache_dir or teacher is None:
         return data
-    from clar_rl.models import TeacherFeatureCache
+    from clar_rl.models.teachers import TeacherFeatureCache
 
     # Keyed on the data set's content (its shards' checksums), the teacher and the image key.
     cache = TeacherFeatureCache(cfg.teacher.cache_dir, teacher)
