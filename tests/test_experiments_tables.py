@@ -203,9 +203,28 @@ def test_tables_config_has_the_yaml_defaults_and_refuses_bad_tables():
     for bad, message in (({"table": "mian"}, r"unknown table 'mian'; choices: main, perspective, multitask"),
                          ({"table": "perspective", "collect_only": True}, r"collect_only supports tables main, multitask"),
                          ({"tabel": "main"}, r"unknown experiments config fields \['tabel'\]"),
-                         ({"seeds": []}, r"seeds is empty")):
+                         ({"seeds": []}, r"seeds is empty"),
+                         ({"bc": {**raw["bc"], "compile": True}}, r"bc.compile is chosen per row by the tables.*compile=true"),
+                         ({"compile": "yes"}, r"compile")):
         with pytest.raises(ValueError, match=message):
             TablesConfig.from_dict({**raw, **bad})
+
+
+def test_tables_compile_reaches_the_trained_clar_rows_only():
+    """``compile=true`` compiles the rows whose stacked step traces (trained clar / clar_scratch over
+    2+ tasks), and leaves the frozen, state, pointnet and dp3 rows (and one-task or multitask runs) eager."""
+    from clar_rl.experiments import tables
+    from clar_rl.stages.bc import BCConfig, EncoderConfig
+
+    base = BCConfig(tasks=["reach", "assembly"], demos="d", run_dir="r")
+    compiled = {row for row in tables.MAIN_ROWS
+                if tables.row_compiles(tables.row_encoder(row, EncoderConfig(), preset="tiny"), base)}
+    assert compiled == {"clar_finetuned", "clar_scratch"}
+    trained = tables.row_encoder("clar_finetuned", EncoderConfig())
+    assert not tables.row_compiles(trained, dataclasses.replace(base, tasks=["reach"]))
+    assert not tables.row_compiles(trained, dataclasses.replace(base, multitask=True))
+    # what the row's run gets is a valid BCConfig
+    BCConfig(tasks=base.tasks, demos="d", run_dir="r", encoder=trained, compile=True)
 
 
 def test_run_with_collect_only_collects_the_tables_demos_and_nothing_else(tiny):

@@ -16,7 +16,8 @@
 #
 # PIPELINE=0: the stacked-encoder check alone (a short window; CHECK_ARGS: its arguments, CHECK_S: its limit). ROWS: the rows (default all six); EVAL_EVERY (10), EPOCHS (150); PHYSICS: the evaluation physics
 # (warp: on the GPU, default; cpu: C MuJoCo workers, which 6 concurrent rows share); BC_WORKERS (cpu only);
-# CHECK=0: no stacked-encoder check (it ran on this card already). EXTRA: more tables.py overrides (a short window: EXTRA="'groups={weak:[reach,handle-pull,assembly]}'").
+# CHECK=0: no stacked-encoder check (it ran on this card already). EXTRA: more tables.py overrides (a short window: EXTRA="'groups={weak:[reach,handle-pull,assembly]}' compile=true"; compile=true compiles the trained clar rows only).
+# PHASE=launch and PHASE=wait return after CALL_S (570 s): give the device call a longer timeout, or its output is lost.
 set -uo pipefail
 T0=$(date +%s)
 CALL_S=${CALL_S:-570}

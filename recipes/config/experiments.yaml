@@ -5,6 +5,7 @@ table: main               # main | perspective | multitask | ablation | baseline
 out_dir: outputs/experiments/${table}
 seeds: [0, 1, 2]          # the paper's protocol: 3 seeds, intervals pooled over them
 collect_only: false       # true: only collect the table's demos (every stage resumes anyway)
+compile: false            # main table: torch.compile the stacked step of the trained clar / clar_scratch rows (GPU speed)
 groups: null              # main table: null = the paper's easy / medium / hard split of the 15 tasks
 # rows of the main table (clar_rl.experiments.tables.MAIN_ROWS), each one run per seed with every task at once:
 # clar_frozen | clar_finetuned (encoder lr finetune_lr) | clar_scratch (random init, trained end to end) |
@@ -82,7 +83,6 @@ bc:                       # clar_rl.stages.bc.BCConfig (tasks / demos / run_dir 
   stop_when_all_succeeded: true
   progress: true
   bf16: false               # trained encoders' forward passes under bf16 autocast (GPU speed; recorded when on)
-  compile: false            # torch.compile trained clar / clar_scratch encoders' stacked step (GPU speed)
   protocol: paper           # paper (Lift3D's: the tables' default) | ours; the five settings below: null = the protocol's
   ema: null
   lr_schedule: null

@@ -22,7 +22,7 @@ from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
 from clar_rl.envs.backend import Backend
 from clar_rl.rollout import eval_seeds
 from clar_rl.stages.bc import (
-    MAX_SEED, MEASURES, PROTOCOL_FIELDS, PROTOCOLS, RUN_FILES, RUN_MANIFEST_KINDS, BCConfig, EncoderConfig,
+    COMPILED_KINDS, MAX_SEED, MEASURES, PROTOCOL_FIELDS, PROTOCOLS, RUN_FILES, RUN_MANIFEST_KINDS, BCConfig, EncoderConfig,
     evaluate_run, make_eval_pool, rollout_episodes, train_bc, wilson_interval,
 )
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
@@ -209,6 +209,12 @@ def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None,
     )
 
 
+def row_compiles(enc: EncoderConfig, base: BCConfig) -> bool:
+    """Whether a row with encoder ``enc`` over ``base``'s tasks has a stacked step that
+    ``BCConfig.compile`` traces: a trained clar / clar_scratch encoder per task, 2+ tasks."""
+    return enc.kind in COMPILED_KINDS and not enc.is_frozen and len(base.tasks) > 1 and not base.multitask
+
+
 def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[str, dict[str, Any]]:
     """The scripted expert's own success on the evaluation seeds and steps of ``base`` (as a policy's
     evaluation): task -> {n, successes, success_rate}, kept in ``cache`` for a later call with the
@@ -273,7 +279,7 @@ def _protocol_note(cfg: BCConfig) -> str:
 def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
                groups: dict[str, Sequence[str]] | None = None, rows: Sequence[str] | None = None, *,
                checkpoint: str | None = None, preset: str | None = None, finetune_lr: float = 1e-4,
-               protocols: Sequence[str] | None = None) -> dict[str, Any]:
+               protocols: Sequence[str] | None = None, compile: bool = False) -> dict[str, Any]:
     """Collect -> per row, protocol and seed one run of every task at once -> the table: every row's
     :data:`TABLE_MEASURES` pooled over tasks and seeds (95 % Wilson intervals), beside the expert's
     success on the same evaluation seeds. Everything resumes.
@@ -281,7 +287,9 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     ``rows``: names of :data:`MAIN_ROWS` (default all); ``checkpoint`` / ``preset``: the CLAR rows'
     checkpoint and the scratch row's size (default ``base.encoder``'s); ``finetune_lr``: the
     fine-tuned row's encoder lr; ``protocols``: those every row runs under (default
-    ``[base.protocol]``; runs ``<row>_seed<s>`` for ``paper``, else ``<row>_<protocol>_seed<s>``).
+    ``[base.protocol]``; runs ``<row>_seed<s>`` for ``paper``, else ``<row>_<protocol>_seed<s>``);
+    ``compile``: ``BCConfig.compile`` for the rows whose stacked step compiles (trained clar /
+    clar_scratch over 2+ tasks, not multitask), the others eager.
     A demo set without clouds (``demo.clouds=false``) serves the state row only.
     """
     groups = dict(groups or EVAL_TASKS_BY_DIFFICULTY)
@@ -310,8 +318,9 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     results: dict[str, list[dict[str, Any]]] = {}
     encoders: dict[str, EncoderConfig] = {}
     for row, p, key in entries:
-        encoders[row] = row_encoder(row, base.encoder, checkpoint=checkpoint, preset=preset, finetune_lr=finetune_lr)
-        results[key] = _runs_by_seed(dataclasses.replace(configs[p], encoder=encoders[row]), seeds, out, key, timings)
+        encoders[row] = enc = row_encoder(row, base.encoder, checkpoint=checkpoint, preset=preset, finetune_lr=finetune_lr)
+        results[key] = _runs_by_seed(dataclasses.replace(configs[p], encoder=enc, compile=compile and row_compiles(enc, base)),
+                                     seeds, out, key, timings)
     timings["total_s"] = time.perf_counter() - t0
     all_groups = {**groups, "mean": tasks}
     labels = {key: MAIN_ROWS[row][0] + (f", {p} protocol" if len(protocols) > 1 or p != "paper" else "")
@@ -595,11 +604,15 @@ class TablesConfig(Config):
     ablation_checkpoints: dict[str, str | None] = dataclasses.field(default_factory=lambda: {
         "full": DEFAULT_CHECKPOINT, "no_mae": None, "no_local": None, "no_local_no_contrastive": None})
     baseline_tasks: list[str] = dataclasses.field(default_factory=lambda: ["reach", "lever-pull", "hammer", "assembly"])
+    # main table: torch.compile the stacked step of the rows that train a clar / clar_scratch encoder
+    # (BCConfig.compile); the frozen, state, pointnet and dp3 rows run eager
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.table not in TABLES:
             raise ValueError(f"unknown table {self.table!r}; choices: {', '.join(TABLES)}")
         self.collect_only = check_bool("collect_only", self.collect_only)
+        self.compile = check_bool("compile", self.compile)
         if isinstance(self.seeds, (str, int)) or not isinstance(self.seeds, (list, tuple)):
             raise ValueError(f"seeds must be a list of BC seeds, e.g. seeds=[0,1,2]; got {self.seeds!r}")
         self.seeds = [check_int("seeds", s, low=0, high=MAX_SEED) for s in self.seeds]
@@ -619,6 +632,10 @@ class TablesConfig(Config):
     def _fill(cls, d: dict[str, Any]) -> dict[str, Any]:
         """``demo`` / ``bc`` with placeholder tasks and folders: every table sets its own
         (``tasks=['reach']`` only makes them valid)."""
+        if (d.get("bc") or {}).get("compile") not in (None, False):
+            raise ValueError("bc.compile is chosen per row by the tables (frozen, state, pointnet and dp3 rows do not "
+                             "compile): set the tables' compile=true instead, which compiles the trained clar / "
+                             "clar_scratch rows")
         demo = {"tasks": ["reach"], **(d.get("demo") or {})}
         out = str(d.get("out_dir", "outputs/experiments/main"))
         bc = {"tasks": ["reach"], "demos": demo.get("out_dir", "data/demos"), "run_dir": str(Path(out) / "run"),
@@ -662,7 +679,8 @@ def run(cfg: TablesConfig) -> dict[str, Any]:
 def _run(cfg: TablesConfig, demo: DemoConfig, bc: BCConfig, seeds: list[int], out: Path) -> dict[str, Any]:
     if cfg.table == "main":
         return main_table(demo, bc, seeds, out, groups=cfg.groups, rows=cfg.main_rows, checkpoint=cfg.clar_checkpoint,
-                          preset=cfg.scratch_preset, finetune_lr=float(cfg.finetune_lr or 1e-4), protocols=cfg.protocols)
+                          preset=cfg.scratch_preset, finetune_lr=float(cfg.finetune_lr or 1e-4), protocols=cfg.protocols,
+                          compile=cfg.compile)
     if cfg.table == "perspective":
         return perspective_table(demo, bc, seeds, out, tasks=cfg.perspective_tasks,
                                  directions=cfg.perspective_directions or ("forward", "reverse"))
