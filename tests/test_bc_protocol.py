@@ -323,6 +323,110 @@ def test_selected_checkpoint_is_deployable_and_a_resumed_run_selects_the_same(st
                 torch.testing.assert_close(x, y, msg=f"cut in epoch {cut + 1}, {which}: {n}", rtol=0, atol=0)
 
 
+def test_a_run_resumes_from_its_travel_checkpoint_in_a_fresh_run_dir(state_demos, tmp_path, monkeypatch):
+    """A GPU window's end: the run is interrupted in epoch 3, its last checkpoint (epoch 2) goes out as a
+    travel checkpoint (bf16 weights, selection and live weights; no Adam), seeds a new run_dir's
+    checkpoints/ and resumes there: the same epochs, history and selection so far, Adam from zero
+    moments, recorded in the results; another config is refused."""
+    import shutil
+    from safetensors.torch import load_file
+
+    from clar_rl.stages.bc import ConfigMismatch
+    from clar_rl.storage.checkpoint_travel import export_travel_checkpoint, travel_record
+
+    real = bc_mod.train_epoch
+
+    def killed(policy, opt, data, cfg, epoch, device, **kw):
+        if epoch == 2:
+            raise KeyboardInterrupt
+        return real(policy, opt, data, cfg, epoch, device, **kw)
+
+    monkeypatch.setattr(bc_mod, "train_epoch", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_bc(state_cfg(state_demos, tmp_path / "cut"))
+    monkeypatch.setattr(bc_mod, "train_epoch", real)
+    source = sorted((tmp_path / "cut" / "checkpoints").glob("step_*"))[-1]
+    assert source.name == "step_000002"
+    policy = bc_mod.build_policy(state_cfg(state_demos, tmp_path / "x"))
+    src = bc_mod.load_checkpoint(source, policy, restore_rng=False)
+    src_model = {n: v.clone() for n, v in policy.state_dict().items()}
+    params = {n for n, _ in policy.named_parameters()}
+    assert params and set(src_model) - params  # BatchNorm buffers beside the trained tensors
+
+    travel = export_travel_checkpoint(tmp_path / "cut", tmp_path / "carried")
+    manifest = json.loads((travel / "manifest.json").read_text())
+    assert manifest["travel"]["dtype"] == "bfloat16" and manifest["travel"]["cast"] == len(params)
+    assert manifest["travel"]["cast_extra"] == ["selected_state", "train_state"]
+    assert sorted(manifest["travel"]["kept"]) == sorted(n for n, v in src_model.items() if n not in params
+                                                        and v.is_floating_point())
+    index = json.loads((travel / "index.json").read_text())
+    assert "optimizer" not in index["groups"] and not list(travel.glob("optimizer-*"))
+    assert json.loads((travel / "state.json").read_text())["optimizer"] is None
+    stored = {}
+    for f in travel.glob("*.safetensors"):
+        stored.update(load_file(str(f)))
+    payload = {"model": src_model, "selected_state": src.extra["selected_state"], "train_state": src.extra["train_state"]}
+    full_bytes = cast_bytes = 0
+    for group, state in payload.items():
+        for n, v in state.items():
+            t = stored[n if group == "model" else f"extra/{group}/{n}"]
+            want = v.to(torch.bfloat16) if n in params else v  # trained: rounded to bf16; buffers: exact
+            assert t.dtype == want.dtype and torch.equal(t, want), (group, n)
+            full_bytes += v.numel() * v.element_size()
+            cast_bytes += t.numel() * t.element_size()
+    kept_bytes = sum(v.numel() * v.element_size() for st in payload.values() for n, v in st.items() if n not in params)
+    assert cast_bytes - kept_bytes == (full_bytes - kept_bytes) // 2  # the weights in half the bytes
+    extra = json.loads((travel / "state.json").read_text())["extra"]
+    for k in ("history", "epoch", "identity", "run_identity", "timings"):  # the rest exactly
+        assert extra[k] == json.loads((source / "state.json").read_text())["extra"][k], k
+
+    def seeded(name):
+        shutil.copytree(travel.parent, tmp_path / name / "checkpoints")
+        return tmp_path / name
+
+    with pytest.raises(ConfigMismatch, match="hidden"):  # the identity is checked as for any checkpoint
+        train_bc(state_cfg(state_demos, seeded("other"), hidden=[8, 8], resume=True))
+
+    loaded, epochs = {}, []
+    real_load = bc_mod._load_saved_state
+
+    def load_spy(model, state, cfg, what):
+        real_load(model, state, cfg, what)
+        loaded[what.rsplit(" ", 1)[-1]] = {n: v.clone() for n, v in model.state_dict().items()}
+
+    def first_epoch(policy, opt, data, cfg, epoch, device, **kw):
+        if not epochs:
+            loaded["adam_state"] = len(opt.state)
+            loaded["evaluated"] = {n: v.clone() for n, v in kw["average"].model.state_dict().items()}
+        epochs.append(epoch)
+        return real(policy, opt, data, cfg, epoch, device, **kw)
+
+    monkeypatch.setattr(bc_mod, "_load_saved_state", load_spy)
+    monkeypatch.setattr(bc_mod, "train_epoch", first_epoch)
+    with pytest.warns(UserWarning, match=r"resumed at epoch 2 from a travel checkpoint \(bfloat16 weights, Adam "
+                                         r"moments reset\); not bit-identical"):
+        resumed = train_bc(state_cfg(state_demos, seeded("new"), resume=True))
+    assert epochs == [2, 3] and loaded["adam_state"] == 0
+    for which, want in (("evaluated", src_model), ("train_state", src.extra["train_state"]),
+                        ("selected_state", src.extra["selected_state"])):
+        for n, v in want.items():  # fp32 again, equal to the original's bf16-rounded weights
+            got = loaded[which][n]
+            assert got.dtype == v.dtype and torch.equal(got, v.to(torch.bfloat16).to(v.dtype) if n in params else v), \
+                (which, n)
+    note = {"epoch": 2, "dtype": "bfloat16", "optimizer": "Adam moments reset",
+            "source_sha256": manifest["travel"]["source_sha256"],
+            "note": "resumed at epoch 2 from a travel checkpoint (bfloat16 weights, Adam moments reset)"}
+    assert resumed["travel_resumes"] == [note]
+    assert all(r["final_epoch"] == 4 for r in resumed["tasks"].values())
+    assert "resumed at epoch 2 from a travel checkpoint" in (tmp_path / "new" / "results.md").read_text()
+    last = sorted((tmp_path / "new" / "checkpoints").glob("step_*"))[-1]
+    assert last.name == "step_000004" and travel_record(last) is None and list(last.glob("optimizer-*"))
+    done = json.loads((last / "state.json").read_text())["extra"]
+    assert json.loads(done["travel_resumes"]) == [note]  # carried on (and by its own travel form)
+    history = json.loads(done["history"])
+    assert [h["epoch"] for h in history] == [1, 2, 3, 4] and history[:2] == json.loads(extra["history"])
+
+
 def test_bf16_autocasts_a_trained_encoders_forward_and_is_recorded_only_where_it_acts():
     from clar_rl.stages.bc import build_policy, train_step
     from tensordict import TensorDict

@@ -4,16 +4,19 @@ A full checkpoint of ``model=base`` (~360 MB) does not fit through the file chan
 sessions (8 files of <= 16 MiB). A *travel* checkpoint keeps what a resume cannot rebuild:
 
 - the trained weights in ``dtype`` (bf16 by default; the rounding, at most 2^-8 relative, is below
-  one AdamW step of lr 1e-3 on weights of ~0.02);
+  one AdamW step of lr 1e-3 on weights of ~0.02), and so the same tensors of every state dict of the
+  model in ``extra`` (a behaviour-cloning run's ``selected_state`` and ``train_state``);
 - every other model tensor (buffers, integer counters) unchanged;
-- the scheduler, the RNG / sampler state and ``extra``, exactly;
+- the scheduler, the RNG / sampler state and the rest of ``extra`` (history, identity, timings), exactly;
 - no optimizer state (AdamW's moments are 2/3 of a full checkpoint).
 
 It is written by :func:`clar_rl.storage.checkpoint.save_checkpoint` (same format), its manifest
-adding ``"travel": {dtype, source_step, optimizer: "dropped", cast, kept, source_code_version,
-source_sha256}``. :meth:`clar_rl.training.Trainer.restore` resumes from it: weights cast back, AdamW
-from zero moments, the learning rate re-warmed over ``optim.rewarmup_steps``. "Trained" tensors are
-those of the source optimizer's ``param_names`` (without them: every floating tensor).
+adding ``"travel": {dtype, source_step, optimizer: "dropped", cast, kept, cast_extra,
+source_code_version, source_sha256}``. :meth:`clar_rl.training.Trainer.restore` resumes from it: weights
+cast back, AdamW from zero moments, the learning rate re-warmed over ``optim.rewarmup_steps``; so does a
+behaviour-cloning run (:mod:`clar_rl.stages.bc`: Adam from zero moments, recorded in its results).
+"Trained" tensors are those of the source optimizer's ``param_names`` (without them: every floating
+tensor); an ``extra`` state dict is one whose keys are all model tensor names.
 
     python -m clar_rl.storage.checkpoint_travel RUN_OR_CKPT DST [--dtype bfloat16] [--max-shard-mb 15]
 
@@ -104,6 +107,21 @@ def _trained_names(skeleton: Mapping[str, Any], source_travel: Mapping[str, Any]
     return trained if trained else set(names)  # an optimizer without param_names: cast every floating tensor
 
 
+def _cast(state: Mapping[str, torch.Tensor], trained: set[str],
+          dtype: torch.dtype) -> tuple[dict[str, torch.Tensor], set[str]]:
+    """(``state`` with its floating ``trained`` tensors in ``dtype``, the names cast). Tied names share
+    one tensor object (_read_group): each object is cast once, so they stay tied."""
+    cast = {n for n, t in state.items() if n in trained and t.is_floating_point()}
+    cache: dict[int, torch.Tensor] = {}
+    return {n: cache.setdefault(id(t), t.to(dtype)) if n in cast else t for n, t in state.items()}, cast
+
+
+def _is_model_state(value: Any, model: Mapping[str, torch.Tensor]) -> bool:
+    """Whether an ``extra`` entry is a state dict of the model (tensors under model tensor names)."""
+    return (isinstance(value, Mapping) and bool(value) and all(isinstance(v, torch.Tensor) for v in value.values())
+            and set(value) <= set(model))
+
+
 def export_travel_checkpoint(
     src: str | os.PathLike,
     dst_root: str | os.PathLike,
@@ -162,21 +180,23 @@ def _export(path: Path, manifest: Mapping[str, Any], index: Mapping[str, Any], s
     state = _read_group(path, model_entry, "cpu")
     source_travel = manifest.get(TRAVEL_KEY) if isinstance(manifest.get(TRAVEL_KEY), Mapping) else None
     trained = _trained_names(skeleton, source_travel, list(state))
-    # Tied names share one tensor object (_read_group): cast each object once, so they stay tied.
-    cast_ids = {id(t) for n, t in state.items() if n in trained and t.is_floating_point()}
-    cast_cache: dict[int, torch.Tensor] = {}
-    out = {name: cast_cache.setdefault(id(t), t.to(dtype)) if id(t) in cast_ids else t for name, t in state.items()}
-    kept = sorted(n for n, t in state.items() if t.is_floating_point() and id(t) not in cast_ids)
+    out, cast = _cast(state, trained, dtype)
+    kept = sorted(n for n, t in state.items() if t.is_floating_point() and n not in cast)
 
     state_tensors = _read_group(path, groups["state"], "cpu") if "state" in groups else {}
     scheduler = skeleton.get("scheduler")
     rng = _decode(skeleton.get("rng"), state_tensors)
+    extra = _decode(skeleton.get("extra"), state_tensors)
+    cast_extra = sorted(k for k, v in extra.items() if _is_model_state(v, state)) if isinstance(extra, Mapping) else []
+    if cast_extra:
+        extra = {k: _cast(v, trained, dtype)[0] if k in cast_extra else v for k, v in extra.items()}
     record = {
         "dtype": str(dtype).removeprefix("torch."),
         "source_step": step,
         "optimizer": "dropped",
-        "cast": sum(1 for n in out if id(state[n]) in cast_ids),
+        "cast": len(cast),
         "kept": kept,
+        "cast_extra": cast_extra,
         "source_code_version": manifest.get("code_version"),
         "source_sha256": source,
     }
@@ -189,7 +209,7 @@ def _export(path: Path, manifest: Mapping[str, Any], index: Mapping[str, Any], s
         step=step,
         rng_state=rng if rng is not None else {},  # None would make save_checkpoint store the exporter's RNG
         config=manifest.get("config"),
-        extra=_decode(skeleton.get("extra"), state_tensors),
+        extra=extra,
         max_shard_bytes=max_shard_bytes,
         keep_last=None,  # never prune a destination folder the caller owns
         exclude_prefixes=model_entry.get("excluded_prefixes", []),
@@ -201,9 +221,9 @@ def _export(path: Path, manifest: Mapping[str, Any], index: Mapping[str, Any], s
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m clar_rl.storage.checkpoint_travel",
-        description="Write the travel form of a checkpoint: trained weights in a small dtype, no optimizer state. "
-                    "Copy DST's contents to <run_dir>/checkpoints/ and resume=true continues the run "
-                    "(the LR is re-warmed over optim.rewarmup_steps).",
+        description="Write the travel form of a checkpoint (pre-training or behaviour cloning): trained weights "
+                    "in a small dtype, no optimizer state. Copy DST's contents to <run_dir>/checkpoints/ and "
+                    "resume=true continues the run (pre-training re-warms the LR over optim.rewarmup_steps).",
     )
     parser.add_argument("src", help="checkpoint step dir, checkpoint root or run dir (its latest checkpoint)")
     parser.add_argument("dst", help="checkpoint root to write step_XXXXXX/ and latest into")

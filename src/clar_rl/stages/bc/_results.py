@@ -175,6 +175,7 @@ def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str
           f"{' then '.join('+'.join(c) for c in results.get('eval_cameras') or []) or '-'}; seed {results['seed']}; "
           f"{results['interval']}.", "", results_table(results), "",
           "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in results["timings"].items())]
+    md += [f"\n{r['note']}: not bit-identical to an uninterrupted run." for r in results.get("travel_resumes", [])]
     (run_dir / "results.md").write_text("\n".join(md) + "\n")
     plot_history(history, run_dir / "success.png")
     return results

@@ -12,7 +12,8 @@ A run's **identity** is what its checkpoints only make sense with (compared on r
     data.episodes.<task>       sha256 of the content of the episodes the run trains on
 
 It is recorded in every checkpoint (``extra.run_identity``) and in ``run.json`` (the run's marker:
-the only kind of folder ``recipes/bc.py`` ever empties). A checkpoint lacking a field this code
+the only kind of folder ``recipes/bc.py`` ever empties; a folder holding only ``checkpoints/`` with a
+BC checkpoint, e.g. a carried travel checkpoint, is a run too). A checkpoint lacking a field this code
 records is neither resumed nor evaluated (:class:`~clar_rl.storage.store.OlderArtifact`).
 """
 
@@ -78,9 +79,17 @@ class NothingToResume(FileNotFoundError):
 
 # -- the folder
 def _is_run_marker(run_dir: Path) -> bool:
+    """``run_dir`` holds a run: its ``run.json``, or only ``checkpoints/`` with a behaviour-cloning
+    checkpoint (a travel checkpoint copied there on a fresh machine to resume the run)."""
+    if (run_dir / RUN_RECORD).exists():
+        try:
+            return read_manifest(run_dir, RUN_RECORD).get("kind") == RUN_KIND
+        except (OSError, ValueError):
+            return False
+    last = latest_checkpoint(run_dir / "checkpoints") if (run_dir / "checkpoints").is_dir() else None
     try:
-        return read_manifest(run_dir, RUN_RECORD).get("kind") == RUN_KIND
-    except (OSError, ValueError):
+        return last is not None and "run_identity" in (json.loads((last / "state.json").read_text()).get("extra") or {})
+    except (OSError, ValueError, AttributeError):
         return False
 
 

@@ -26,6 +26,11 @@ Run directory (:mod:`clar_rl.stages.bc._run`)::
     results.json / .csv / .md, success.png   best, final, last-3 and selected success per task
     eval_rollouts/*.rrd    rerun logs of some evaluation rollouts (rerun_episodes > 0)
     .lock                  held by the process training the run
+
+A run resumes from ``checkpoints/``; there a travel checkpoint (``python -m
+clar_rl.storage.checkpoint_travel RUN_DIR DST``: weights in bf16, no optimizer state; copied into
+``checkpoints/`` of a new ``run_dir``) resumes it with Adam from zero moments, the same history,
+selection and epoch, and says so in the results (``travel_resumes``): not bit-identical.
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ from clar_rl.stages.bc._data import TaskData, instruction_features, load_text_fe
 from clar_rl.stages.bc._results import selected_epochs, summarize, wilson_interval, write_results
 from clar_rl.stages.bc._run import ConfigMismatch, NothingToResume
 from clar_rl.storage.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from clar_rl.storage.checkpoint_travel import travel_record
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
 from clar_rl.storage.store import Difference, FolderLock, OlderArtifact, check_identity, check_owned_dir, owned_dir
 from clar_rl.training import NonFiniteLoss, RunClock, resolve_device, resume_point
@@ -84,9 +90,14 @@ def build_policy(cfg: BCConfig, lang_dim: int | None = None, *, checkpoint: str 
 
 
 def _param_groups(cfg: BCConfig, policy: BCPolicy) -> list[dict[str, Any]]:
-    groups = [{"params": [p for n, p in policy.named_parameters() if not n.startswith("encoder.")], "lr": cfg.lr}]
+    """The head's and a trained encoder's parameters, with their state-dict names (``param_names``: a
+    travel checkpoint casts these and keeps the buffers, :mod:`clar_rl.storage.checkpoint_travel`)."""
+    head = [(n, p) for n, p in policy.named_parameters() if not n.startswith("encoder.")]
+    groups = [{"params": [p for _, p in head], "param_names": [n for n, _ in head], "lr": cfg.lr}]
     if not cfg.encoder.is_frozen:
-        groups.append({"params": list(policy.encoder.parameters()), "lr": cfg.encoder.lr or cfg.lr})
+        enc = list(policy.encoder.named_parameters())
+        groups.append({"params": [p for _, p in enc], "param_names": [f"encoder.{n}" for n, _ in enc],
+                       "lr": cfg.encoder.lr or cfg.lr})
     return groups
 
 
@@ -448,14 +459,15 @@ def _check_finite_losses(step_losses: torch.Tensor, epoch: int, cfg: BCConfig) -
 
 def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int,
           timings: dict[str, float] | None = None, identity: dict[str, Any] | None = None,
-          tensors: dict[str, dict[str, torch.Tensor]] | None = None) -> Path:
-    """Checkpoint ``policy`` (the evaluated weights) under ``run_dir/sub``; ``tensors``: more state dicts
-    in ``extra`` (``train_state``: the live weights under ema; ``selected_state``: the selection so far)."""
+          extra: dict[str, Any] | None = None) -> Path:
+    """Checkpoint ``policy`` (the evaluated weights) under ``run_dir/sub``; ``extra``: more entries of
+    its ``extra`` (state dicts ``train_state``: the live weights under ema, ``selected_state``: the selection
+    so far; ``travel_resumes``: JSON of the resumes from travel checkpoints)."""
     return save_checkpoint(
         run_dir / sub, model=policy, optimizer=opt, step=epoch, config=cfg.to_dict(),
         extra={"history": json.dumps(history), "identity": json.dumps(cfg.identity()), "epoch": epoch,
                "run_identity": json.dumps(identity or {}), "paths": json.dumps(bc_run.recorded_paths(cfg.to_dict(), run_dir)),
-               "format_version": BC_FORMAT_VERSION, "timings": json.dumps(timings or {}), **(tensors or {})},
+               "format_version": BC_FORMAT_VERSION, "timings": json.dumps(timings or {}), **(extra or {})},
         keep_last=keep, exclude_prefixes=_saved_prefixes(cfg), seed=cfg.seed,
     )
 
@@ -545,11 +557,19 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     history: list[dict[str, Any]] = []
     start = 0
     before: dict[str, float] = {}  # the interrupted part's seconds
+    travels: list[dict[str, Any]] = []  # the resumes from travel checkpoints so far (results' travel_resumes)
     if last is not None:
-        ck = load_checkpoint(last, evaluated, opt, map_location=device, restore_rng=True, strict=True)
+        travel = travel_record(last)
+        # a travel checkpoint holds no optimizer state: Adam starts from zero moments (a fresh `opt`)
+        ck = load_checkpoint(last, evaluated, None if travel is not None else opt, map_location=device,
+                             restore_rng=True, strict=True)
         history = json.loads(ck.extra["history"])
         start = int(ck.extra["epoch"])
         before = json.loads(ck.extra.get("timings") or "{}")
+        travels = json.loads(ck.extra.get("travel_resumes") or "[]")
+        if travel is not None:
+            travels.append(_travel_note(start, travel))
+            warnings.warn(f"{last}: {travels[-1]['note']}; not bit-identical to an uninterrupted run", stacklevel=2)
         if average is not None:  # the live weights (a checkpoint written without the average: its weights)
             _load_saved_state(policy, ck.extra.get("train_state") or _saved_state(evaluated, cfg), cfg,
                               f"{last}'s train_state")
@@ -617,17 +637,29 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
                 if mean > best_mean:
                     best_mean = mean
                     _save(run_dir, "best", evaluated, opt, done, cfg, history, keep=1, timings=timings, identity=identity)
-                tensors = {"selected_state": _saved_state(chosen, cfg)}
+                extra = {"selected_state": _saved_state(chosen, cfg)}
                 if average is not None:
-                    tensors["train_state"] = _saved_state(policy, cfg)
+                    extra["train_state"] = _saved_state(policy, cfg)
+                if travels:  # carried on by every later checkpoint (and its travel form)
+                    extra["travel_resumes"] = json.dumps(travels)
                 # last: a resume continues from it, so the selection and best above are never behind it
                 _save(run_dir, "checkpoints", evaluated, opt, done, cfg, history, keep=2, timings=timings,
-                      identity=identity, tensors=tensors)
+                      identity=identity, extra=extra)
     finally:
         if pool is not None:
             pool.close()
     timings = {**clock.seconds, "total_s": clock.total()}
-    return write_results(run_dir, summarize(cfg, history, demo_identity, timings), history)
+    results = summarize(cfg, history, demo_identity, timings)
+    if travels:
+        results["travel_resumes"] = travels
+    return write_results(run_dir, results, history)
+
+
+def _travel_note(epoch: int, travel: dict[str, Any]) -> dict[str, Any]:
+    """What a resume from a travel checkpoint changed (``travel``: its manifest entry), for the results."""
+    dtype = travel.get("dtype", "?")
+    return {"epoch": epoch, "dtype": dtype, "optimizer": "Adam moments reset", "source_sha256": travel.get("source_sha256"),
+            "note": f"resumed at epoch {epoch} from a travel checkpoint ({dtype} weights, Adam moments reset)"}
 
 
 # -- evaluation of a saved run
