@@ -51,9 +51,8 @@ from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
 from clar_rl.data._pretrain_config import BuildSummary, PretrainDataConfig
-from clar_rl.storage.manifest import (MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, verify_checksums,
-                                     write_manifest)
-from clar_rl.storage.store import (OlderArtifact, absent_fields, check_identity, data_files, remove_stale_tmp,
+from clar_rl.storage.manifest import MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, write_manifest
+from clar_rl.storage.store import (OlderArtifact, absent_fields, check_identity, checksum_problems, remove_stale_tmp,
                                    write_data_shard)
 
 FORMAT_VERSION = 2
@@ -160,7 +159,7 @@ class ShardedDatasetWriter:
                 shutil.rmtree(directory)
             else:
                 self._records[index] = self._record(index, directory, manifest)
-        self._write_top(complete=self.all_complete())
+        self.finalize()
 
     def _verified_manifest(self, index: int) -> dict[str, Any] | None:
         """The shard's manifest if the shard is complete and matches its checksums, else None."""
@@ -173,9 +172,8 @@ class ShardedDatasetWriter:
             return None
         start, stop = self.shard_range(index)
         ok = (manifest.get("kind") == SHARD_KIND and manifest.get("counts", {}).get("samples") == stop - start
-              and manifest.get("shard_index") == index and manifest.get("first_sample") == start
-              and sorted(manifest.get("checksums", {})) == data_files(directory))
-        return manifest if ok and not verify_checksums(directory, manifest) else None
+              and manifest.get("shard_index") == index and manifest.get("first_sample") == start)
+        return manifest if ok and not checksum_problems(directory, manifest) else None
 
     def missing(self) -> list[int]:
         """Indices of the shards still to write."""
@@ -222,45 +220,25 @@ class ShardedDatasetWriter:
                          counts={"samples": stop - start},
                          extra={"shard_index": index, "first_sample": start, **dict(extra or {})})
         self._records[index] = self._record(index, final, read_manifest(final))
-        self._write_top(complete=self.all_complete())
+        self.finalize()
         return final
 
     def _record(self, index: int, directory: Path, manifest: Mapping[str, Any]) -> dict[str, Any]:
         start, stop = self.shard_range(index)
-        return {
-            "index": index,
-            "name": shard_name(index),
-            "samples": stop - start,
-            "first_sample": start,
-            "manifest_sha256": sha256_file(directory / MANIFEST_NAME),
-            "content_sha256": checksums_digest(manifest.get("checksums", {})),
-        }
-
-    def _write_top(self, *, complete: bool) -> None:
-        write_manifest(
-            self.out_dir,
-            kind=DATASET_KIND,
-            format_version=FORMAT_VERSION,
-            config=self.config,
-            seed=self.seed,
-            counts={
-                "samples": self.num_samples,
-                "shards": self.num_shards,
-                "tasks": len(self.tasks),
-                "shards_complete": len(self._records),
-            },
-            extra={
-                "complete": bool(complete),
-                "tasks": self.tasks,
-                "layout": {"shard_size": self.shard_size, **self.layout},
-                "shards": [self._records[i] for i in sorted(self._records)],
-            },
-        )
+        return {"index": index, "name": shard_name(index), "samples": stop - start, "first_sample": start,
+                "manifest_sha256": sha256_file(directory / MANIFEST_NAME),
+                "content_sha256": checksums_digest(manifest.get("checksums", {}))}
 
     def finalize(self) -> bool:
         """Rewrite the top manifest; return True when every shard is complete."""
         complete = self.all_complete()
-        self._write_top(complete=complete)
+        write_manifest(
+            self.out_dir, kind=DATASET_KIND, format_version=FORMAT_VERSION, config=self.config, seed=self.seed,
+            counts={"samples": self.num_samples, "shards": self.num_shards, "tasks": len(self.tasks),
+                    "shards_complete": len(self._records)},
+            extra={"complete": complete, "tasks": self.tasks, "layout": {"shard_size": self.shard_size, **self.layout},
+                   "shards": [self._records[i] for i in sorted(self._records)]},
+        )
         return complete
 
 
@@ -404,15 +382,7 @@ class PretrainDataset:
                 continue
             if sha256_file(directory / MANIFEST_NAME) != r.get("manifest_sha256"):
                 problems.append(f"{r['name']}/{MANIFEST_NAME}: sha256 differs from the top-level manifest")
-            checksums = manifest.get("checksums", {})
-            present = set(data_files(directory))
-            problems += [f"{r['name']}/{f}: missing" for f in sorted(set(checksums) - present)]
-            problems += [f"{r['name']}/{f}: not in the shard manifest" for f in sorted(present - set(checksums))]
-            problems += [
-                f"{r['name']}/{f}: sha256 mismatch"
-                for f, digest in sorted(checksums.items())
-                if f in present and sha256_file(directory / f) != digest
-            ]
+            problems += [f"{r['name']}/{p}" for p in checksum_problems(directory, manifest)]
         return problems
 
     def replay_buffer(self, batch_size: int, *, scratch_dir: str | os.PathLike | None = None, sampler=None, **kwargs):

@@ -73,6 +73,9 @@ EXPERT = "metaworld.policies.ENV_POLICY_MAP scripted expert, actions clipped to 
 #: the fields of a demo set that must match a request for it to be reused
 MATCH_FIELDS = ("cameras", "height", "width", "num_points", "crop", "colors", "steps", "expert", "format_version",
                 "backend", "sitegroup", "camera_randomization", "clouds")
+#: the identity fields a collection command carries, in its order
+COMMAND_FIELDS = ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "sitegroup", "clouds", "crop",
+                  "camera_randomization")
 #: what a shard's manifest records besides its counts (written by :func:`_write_shard`)
 SHARD_RECORDS = ("checksums", "bytes", "episode_sha256")
 
@@ -209,16 +212,14 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
     parts = [f"out_dir={_hydra_value(out_dir)}", "tasks=[" + ",".join(tasks) + "]"]
     if episodes is not None:
         parts.append(f"episodes={episodes}")
-    for k in ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "sitegroup", "clouds"):
+    for k in COMMAND_FIELDS:
         v = identity.get(k)
-        if v is None or (k == "clouds" and v is not False):
-            continue  # clouds: the default, said only when a set has none
-        parts.append(f"{k}=[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
-                     else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
-    for name in ("crop", "camera_randomization"):
-        if identity.get(name):
-            box = ",".join(f"{k}:{json.dumps(v)}" for k, v in identity[name].items()).replace(" ", "")
-            parts.append(f"{name}={{{box}}}")
+        if k in ("crop", "camera_randomization"):
+            if v:
+                parts.append(f"{k}={{" + ",".join(f"{a}:{json.dumps(b)}" for a, b in v.items()).replace(" ", "") + "}")
+        elif v is not None and (k != "clouds" or v is False):  # clouds: the default, said only when a set has none
+            parts.append(f"{k}=[{','.join(str(x) for x in v)}]" if isinstance(v, (list, tuple))
+                         else f"{k}={str(v).lower() if isinstance(v, bool) else v}")
     return "python recipes/collect.py " + " ".join(shlex.quote(p) for p in parts)
 
 
@@ -474,9 +475,6 @@ class DemoTask:
     digest: str
 
 
-#: the identity fields a collection command carries
-COMMAND_FIELDS = ("cameras", "height", "width", "num_points", "steps", "colors", "backend", "crop", "sitegroup",
-                  "camera_randomization", "clouds")
 
 
 def _command_fields(stored: dict[str, Any]) -> dict[str, Any]:

@@ -295,7 +295,7 @@ class RH20TScene:
             raise ValueError(f"{self.scene_dir.name}: no calibrated external camera with images")
         self.serials: list[str] = list(serials)
         self._world_from_marker = self._frame_transform()
-        self._timestamps: dict[str, list[int]] = {}
+        self._timestamps: dict[tuple[str, str], list[int]] = {}
 
     # ------------------------------------------------------------------ frames
     @property
@@ -337,34 +337,24 @@ class RH20TScene:
         return out
 
     # ------------------------------------------------------------------ frames on disk
-    def timestamps(self, serial: str) -> list[int]:
-        """Sorted frame timestamps (ms) of camera ``serial``: from the ``color/`` file names, else from
-        ``timestamps.npy`` (a pickled dict: needs ``allow_pickle=True``)."""
-        if serial not in self._timestamps:
+    def timestamps(self, serial: str, kind: str = "color") -> list[int]:
+        """Sorted timestamps (ms) of camera ``serial``'s ``kind`` (``color`` | ``depth``) frames: from
+        the image names, else from ``timestamps.npy`` (a pickled dict: needs ``allow_pickle=True``).
+        RH20T's loader assumes depth and colour frames share their times; this reader only needs the
+        nearest."""
+        if (serial, kind) not in self._timestamps:
             cam = self.scene_dir / f"cam_{serial}"
             # the image names carry the timestamps without pickle; timestamps.npy is a pickled dict
-            if (cam / "color").is_dir():
-                ts = sorted(int(p.name[:13]) for p in (cam / "color").iterdir() if p.suffix in (".jpg", ".png"))
-            else:
-                ts = sorted(int(t) for t in _load_dict_npy(cam / "timestamps.npy", allow_pickle=self.allow_pickle)["color"])
-            self._timestamps[serial] = ts
-        return self._timestamps[serial]
-
-    def depth_timestamps(self, serial: str) -> list[int]:
-        """Sorted depth-frame timestamps (ms) of ``serial`` (``timestamps.npy["depth"]`` or the
-        ``depth/`` file names; RH20T's loader assumes they equal the colour ones, this reader only
-        needs the nearest)."""
-        key = f"depth:{serial}"
-        if key not in self._timestamps:
-            cam = self.scene_dir / f"cam_{serial}"
-            if (cam / "depth").is_dir():
-                ts = sorted(int(p.name[:13]) for p in (cam / "depth").iterdir() if p.suffix == ".png")
-            elif (cam / "timestamps.npy").exists():
-                ts = sorted(int(t) for t in _load_dict_npy(cam / "timestamps.npy", allow_pickle=self.allow_pickle).get("depth", []))
+            if (cam / kind).is_dir():
+                suffixes = (".jpg", ".png") if kind == "color" else (".png",)
+                ts = sorted(int(p.name[:13]) for p in (cam / kind).iterdir() if p.suffix in suffixes)
+            elif kind == "color" or (cam / "timestamps.npy").exists():
+                stamps = _load_dict_npy(cam / "timestamps.npy", allow_pickle=self.allow_pickle)
+                ts = sorted(int(t) for t in (stamps["color"] if kind == "color" else stamps.get("depth", [])))
             else:
                 ts = []
-            self._timestamps[key] = ts
-        return self._timestamps[key]
+            self._timestamps[serial, kind] = ts
+        return self._timestamps[serial, kind]
 
     @staticmethod
     def _nearest(ts: list[int], t: int) -> int:
@@ -399,8 +389,8 @@ class RH20TScene:
         cam = self.scene_dir / f"cam_{serial}"
         color = next((p for p in (cam / "color" / f"{t}.jpg", cam / "color" / f"{t}.png") if p.exists()), None)
         depth = cam / "depth" / f"{t}.png"
-        if not depth.exists() and self.depth_timestamps(serial):
-            depth = cam / "depth" / f"{self._nearest(self.depth_timestamps(serial), t)}.png"
+        if not depth.exists() and self.timestamps(serial, "depth"):
+            depth = cam / "depth" / f"{self._nearest(self.timestamps(serial, 'depth'), t)}.png"
         if color is None or not depth.exists():
             if (cam / "color.mp4").exists():
                 raise NotImplementedError(
@@ -515,9 +505,8 @@ def convert_rh20t(
     from clar_rl.data._shards import ShardedDatasetWriter
 
     confs = load_configurations(configurations) if configurations is not None else None
-    scenes = [
-        RH20TScene(d, calib_root=calib_root, frame=frame, configuration=confs, allow_pickle=allow_pickle) for d in scene_dirs
-    ]
+    scenes = [RH20TScene(d, calib_root=calib_root, frame=frame, configuration=confs, allow_pickle=allow_pickle)
+              for d in scene_dirs]
     if not scenes:
         raise ValueError("no scenes given")
     V = num_views or min(len(s.serials) for s in scenes)
@@ -531,40 +520,23 @@ def convert_rh20t(
     task_names = list(dict.fromkeys(s.task for s in scenes))  # in order of appearance
     plan = [(si, t) for si, s in enumerate(scenes)
             for t in range(s.start_timestamp, s.end_timestamp + 1, int(interval_ms))]
-    config = {
-        "source": "rh20t",
-        "scenes": [s.scene_dir.name for s in scenes],
-        "interval_ms": int(interval_ms),
-        "num_views": V,
-        "image_size": list(image_size),
-        "num_points": int(num_points),
-        "low": list(low) if low is not None else None,
-        "high": list(high) if high is not None else None,
-        "table_z": table_z,
-        "min_depth": min_depth,
-        "max_depth": max_depth,
-        "frame": frame,
-        "shard_size": int(shard_size),
-    }
+    # what each sample is cut with (:meth:`RH20TScene.sample`), recorded as the data set's config
+    crop = {"num_points": int(num_points), "low": None if low is None else list(low),
+            "high": None if high is None else list(high), "table_z": table_z, "min_depth": min_depth,
+            "max_depth": max_depth, "image_size": image_size}
+    config = {"source": "rh20t", "scenes": [s.scene_dir.name for s in scenes], "interval_ms": int(interval_ms),
+              "num_views": V, "frame": frame, "shard_size": int(shard_size), **crop}
     descriptions = dict(task_descriptions or {})
-    writer = ShardedDatasetWriter(
-        out_dir,
-        config=config,
-        seed=None,
-        tasks=[{"name": n, "descriptions": list(descriptions.get(n, []))} for n in task_names],
-        num_samples=len(plan),
-        shard_size=shard_size,
-        layout={"source": "rh20t", "order": "scene-major, then time"},
-    )
+    writer = ShardedDatasetWriter(out_dir, config=config, seed=None, num_samples=len(plan), shard_size=shard_size,
+                                  tasks=[{"name": n, "descriptions": list(descriptions.get(n, []))} for n in task_names],
+                                  layout={"source": "rh20t", "order": "scene-major, then time"})
 
     def make(index: int, pbar: Any) -> tuple[TensorDict, dict[str, Any]]:
         start, stop = writer.shard_range(index)
         rows, prov = [], []
         for si, t in plan[start:stop]:
             s = scenes[si]
-            rows.append(s.sample(t, num_points=num_points, low=low, high=high, table_z=table_z, min_depth=min_depth,
-                                 max_depth=max_depth, image_size=image_size, serials=s.serials[:V],
-                                 task_id=task_names.index(s.task)))
+            rows.append(s.sample(t, **crop, serials=s.serials[:V], task_id=task_names.index(s.task)))
             prov.append({"scene": s.scene_dir.name, "timestamp": int(t)})
             pbar.update(1)
         return torch.stack(rows), {"samples": prov}

@@ -168,14 +168,3 @@ def read_manifest(directory: str | os.PathLike, name: str = MANIFEST_NAME) -> di
     if not isinstance(data, dict):
         raise CorruptArtifact(f"{path}: not a manifest (a JSON {type(data).__name__}, not an object)", path)
     return data
-
-
-def verify_checksums(directory: str | os.PathLike, manifest: dict[str, Any] | None = None) -> list[str]:
-    """The files whose sha256 no longer matches the manifest; a listed name that leads outside
-    ``directory`` raises :class:`clar_rl.storage.store.CorruptArtifact`."""
-    from clar_rl.storage.store import confined
-
-    directory = Path(directory)
-    manifest = manifest or read_manifest(directory)
-    return [f for f, digest in manifest.get("checksums", {}).items()
-            if sha256_file(confined(directory, f, what="the listed file")) != digest]

@@ -194,6 +194,19 @@ def file_record(path: str | os.PathLike) -> dict[str, Any]:
     return {"sha256": sha256_file(path), "bytes": os.path.getsize(path)}
 
 
+def checksum_problems(directory: str | os.PathLike, manifest: Mapping[str, Any]) -> list[str]:
+    """The one checksum check: how the files under ``directory`` differ from the sha256 its
+    ``manifest`` records (``<file>: missing``, ``: not in the shard manifest``, ``: sha256 mismatch``;
+    empty: they verify), every file streamed. A recorded name leading outside raises
+    :class:`CorruptArtifact`."""
+    directory, checksums = Path(directory), manifest.get("checksums", {})
+    present = set(data_files(directory))
+    return ([f"{f}: missing" for f in sorted(set(checksums) - present)]
+            + [f"{f}: not in the shard manifest" for f in sorted(present - set(checksums))]
+            + [f"{f}: sha256 mismatch" for f, digest in sorted(checksums.items())
+               if f in present and sha256_file(confined(directory, f, what="the listed file")) != digest])
+
+
 def _corrupt(path: Path, problem: str, redo: str) -> CorruptArtifact:
     return CorruptArtifact(f"{path}: {problem}. {redo}".rstrip(), path)
 
@@ -597,16 +610,14 @@ class FeatureCache:
             m = read_manifest(entry)
             if m.get("kind") != self.kind or m.get("key") != self.key(identity):
                 raise CorruptArtifact(f"{entry}: holds {m.get('kind')!r} key {m.get('key')!r}, not this entry", entry)
-            records = data_records(m)
             if mmap:
                 from tensordict import TensorDict
 
-                for f, r in records.items():  # streamed: never the whole of a large file in memory
-                    if file_record(entry / f) != r:
-                        raise _corrupt(entry / f, "its size or sha256 differs from the ones recorded when it was written", "")
+                if problems := checksum_problems(entry, m):
+                    raise _corrupt(entry, f"differs from the files recorded when it was written: {problems}", "")
                 values = TensorDict.load_memmap(entry / "data")
             else:
-                values, _ = read_memmap_dir(entry / "data", records=records, prefix="data/")
+                values, _ = read_memmap_dir(entry / "data", records=data_records(m), prefix="data/")
             if check is not None:
                 check(values)
             return values
