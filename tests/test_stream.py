@@ -205,7 +205,7 @@ def test_random_episode_fraction_and_builder_seeds(source):
         other = StreamingPretrainSource(StreamConfig(**{**TINY, "random_action_frac": frac}), device="cpu")
         assert {other.is_random_episode("reach", k) for k in range(50)} == {want}
     for k in range(3):
-        assert source.episode_plan("reach", k).seed == pretrain._episode_seed(source.data_cfg, "reach", k)
+        assert source.episode_plan("reach", k).seed == pretrain._episode_seed(source.data_cfg.seed, "reach", k)
         assert source.episode_plan("reach", k, held_out=True).seed != source.episode_plan("reach", k).seed
 
 

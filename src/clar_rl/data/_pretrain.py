@@ -125,9 +125,10 @@ def _rng(seed: int, task: str, *words: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, _task_word(task), *words])))
 
 
-def _episode_seed(cfg: PretrainDataConfig, task: str, episode: int) -> int:
-    """The env seed of ``episode`` of ``task`` (its initial state), the same on both backends."""
-    return int(np.random.SeedSequence([cfg.seed, _task_word(task), episode, _STREAM_ENV]).generate_state(1)[0])
+def _episode_seed(seed: int, task: str, *episode: int) -> int:
+    """The env seed of the episode of ``task`` that the words ``episode`` name (its initial state), the
+    same on both backends."""
+    return int(np.random.SeedSequence([seed, _task_word(task), *episode, _STREAM_ENV]).generate_state(1)[0])
 
 
 def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: str | None):
@@ -355,7 +356,7 @@ def _frame_cameras(cfg: PretrainDataConfig, task: str, episode: int, frame: int)
 def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, buf: TensorDict, pbar) -> None:
     """The builder's chunk: ``episodes`` = ``[(episode, {frame: row of buf})]`` rolled out into ``buf``."""
     plans = [
-        EpisodePlan(_episode_seed(cfg, task, e), _rng(cfg.seed, task, e, _STREAM_ACTIONS),
+        EpisodePlan(_episode_seed(cfg.seed, task, e), _rng(cfg.seed, task, e, _STREAM_ACTIONS),
                     functools.partial(_frame_cameras, cfg, task, e), frames)
         for e, frames in episodes
     ]

@@ -364,10 +364,6 @@ class PretrainDataset:
             return batch
         return torch.stack(list(batch))
 
-    def __iter__(self):
-        for i in range(len(self)):
-            yield self[i]
-
     # ------------------------------------------------------------------ integrity / export
     def verify(self) -> list[str]:
         """Problems found (empty: all good): every shard file against its manifest's sha256, every shard

@@ -35,10 +35,9 @@ from tensordict import TensorDict
 from clar_rl.data._pretrain import (
     _STREAM_ACTIONS,
     _STREAM_CAMERAS,
-    _STREAM_ENV,
     EpisodePlan,
+    _episode_seed,
     _rng,
-    _task_word,
     _TaskRollouts,
     render_episodes,
     sample_batch,
@@ -127,10 +126,8 @@ class StreamingPretrainSource:
     def episode_plan(self, task: str, k: int, held_out: bool = False) -> EpisodePlan:
         """The plan of episode ``k`` of ``task``: every frame kept, from the episode's camera sets.
         A training episode's env seed and action stream are the builder's episode ``k``'s."""
-        words = [self.cfg.seed, _task_word(task), *_words(k, held_out)]
-        seed = int(np.random.SeedSequence([*words, _STREAM_ENV]).generate_state(1)[0])
         sets = self.episode_cameras(task, k, held_out)
-        return EpisodePlan(seed, _rng(self.cfg.seed, task, *_words(k, held_out), _STREAM_ACTIONS), lambda f: sets,
+        return EpisodePlan(_episode_seed(self.cfg.seed, task, *_words(k, held_out)), _rng(self.cfg.seed, task, *_words(k, held_out), _STREAM_ACTIONS), lambda f: sets,
                            range(self.cfg.frames_per_episode), self.is_random_episode(task, k, held_out))
 
     def _rollouts_of(self, task: str) -> _TaskRollouts:

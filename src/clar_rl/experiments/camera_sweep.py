@@ -27,10 +27,7 @@ from clar_rl.data.demo_cameras import default_target
 from clar_rl.ops import CameraOffset, orbit_camera
 from clar_rl.stages.bc import CHECKPOINT_KINDS, wilson_interval
 from clar_rl.storage.checkpoint import latest_checkpoint
-from clar_rl.storage.manifest import atomic_file
-
-__all__ = ["AXES", "CameraSweepConfig", "sweep_offsets", "base_camera_pose", "run_camera_sweep", "read_sweep",
-           "compare_sweeps"]
+from clar_rl.storage.manifest import atomic_file, atomic_write_text
 
 #: the grid's axes: ``CameraOffset`` field -> (its base value, its label in plots)
 AXES: dict[str, tuple[float, str]] = {
@@ -174,8 +171,7 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
             "extra": cfg.extra, "training": training,
         }
         rec = json.loads(json.dumps(rec, default=str))  # as it reads back: a resumed sweep returns the same
-        with atomic_file(path) as tmp:  # a point is either absent or whole
-            tmp.write_text(json.dumps(rec, indent=2, default=str))
+        atomic_write_text(path, json.dumps(rec, indent=2, default=str))  # a point is either absent or whole
         records.append(rec)
     trained = "; ".join(f"{k} {v}" for k, v in training.items() if v)
     files = write_sweep_results(records, out_dir, title=f"{run_dir} ({cfg.which}, encoder {run_cfg.encoder.kind}), "
@@ -211,8 +207,8 @@ def _cell(r: dict[str, Any] | None) -> str:
 def write_sweep_results(records: list[dict[str, Any]], out_dir: Path, *, title: str) -> dict[str, str]:
     """``camera_sweep.md``, ``camera_sweep.csv`` and ``camera_sweep.png`` from the point records."""
     tasks = list(records[0]["tasks"])
-    csv_path, md_path, png_path = out_dir / "camera_sweep.csv", out_dir / "camera_sweep.md", out_dir / "camera_sweep.png"
-    with csv_path.open("w", newline="") as f:
+    files = {ext: out_dir / f"camera_sweep.{ext}" for ext in ("md", "csv", "png")}
+    with atomic_file(files["csv"]) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["label", *AXES, "task", *CSV_RESULT])
         for rec in records:
@@ -225,9 +221,9 @@ def write_sweep_results(records: list[dict[str, Any]], out_dir: Path, *, title: 
     for rec in sorted(records, key=lambda r: tuple(r["offset"][a] for a in AXES)):
         lines.append("| " + " | ".join([*(f"{rec['offset'][a]:g}" for a in AXES),
                                         *(_cell(rec["tasks"][t]) for t in tasks), _cell(rec["all"])]) + " |")
-    md_path.write_text("\n".join(lines) + "\n")
-    _plot_many({"all tasks": records}, png_path, per_task=True)
-    return {"md": str(md_path), "csv": str(csv_path), "png": str(png_path)}
+    atomic_write_text(files["md"], "\n".join(lines) + "\n")
+    _plot_many({"all tasks": records}, files["png"], per_task=True)
+    return {ext: str(p) for ext, p in files.items()}
 
 
 def _plot_many(sweeps: dict[str, list[dict[str, Any]]], path: Path, *, per_task: bool = False) -> None:
@@ -263,7 +259,8 @@ def _plot_many(sweeps: dict[str, list[dict[str, Any]]], path: Path, *, per_task:
             ax.legend(fontsize=6)
     panels[0][0].set_ylabel("success (%), 95 % Wilson")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
 
 
@@ -282,14 +279,13 @@ def compare_sweeps(sweeps: dict[str, str | os.PathLike], out_dir: str | os.PathL
     ``.csv`` / ``.png`` to ``out_dir``; returns the three paths."""
     if not sweeps:
         raise ValueError("compare_sweeps needs at least one sweep: {label: out_dir}")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    files = {ext: Path(out_dir) / f"camera_sweep_compare.{ext}" for ext in ("md", "csv", "png")}
     data = {label: {r["label"]: r for r in read_sweep(d)} for label, d in sweeps.items()}
     offsets = {r["label"]: r["offset"] for recs in data.values() for r in recs.values()}
     order = sorted(offsets, key=lambda k: tuple(offsets[k][a] for a in AXES))
     lines = ["# camera sweep comparison: pooled success over the tasks (95 % Wilson interval)", "",
              "| " + " | ".join([*AXES, *data]) + " |", "|" + "---|" * (len(AXES) + len(data))]
-    with (out / "camera_sweep_compare.csv").open("w", newline="") as f:
+    with atomic_file(files["csv"]) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["sweep", "label", *AXES, *CSV_RESULT])
         for key in order:
@@ -298,7 +294,6 @@ def compare_sweeps(sweeps: dict[str, str | os.PathLike], out_dir: str | os.PathL
             for label, recs in data.items():
                 if key in recs:
                     w.writerow([label, key, *(offsets[key][x] for x in AXES), *_csv_result(recs[key]["all"])])
-    (out / "camera_sweep_compare.md").write_text("\n".join(lines) + "\n")
-    _plot_many({label: list(recs.values()) for label, recs in data.items()}, out / "camera_sweep_compare.png")
-    return {"md": str(out / "camera_sweep_compare.md"), "csv": str(out / "camera_sweep_compare.csv"),
-            "png": str(out / "camera_sweep_compare.png")}
+    atomic_write_text(files["md"], "\n".join(lines) + "\n")
+    _plot_many({label: list(recs.values()) for label, recs in data.items()}, files["png"])
+    return {ext: str(p) for ext, p in files.items()}

@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from clar_rl.core import check_fields, check_int, keys
+from clar_rl.core import check_fields, check_int, check_number, keys
 from clar_rl.data import PretrainBuildConfig, run_pretrain_build
 from clar_rl.data.demos import DemoConfig, check_tasks, collect_demos, load_demo_task
 from clar_rl.experiments.tables import _ci, _pooled
@@ -37,9 +37,7 @@ from clar_rl.stages.pretrain import PretrainRunConfig
 from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, ProbeConfig, probe_encoders, run_probe
 from clar_rl.stages.probe import _pooled as probe_pooled
 from clar_rl.storage.checkpoint import latest_checkpoint, save_checkpoint
-from clar_rl.storage.manifest import atomic_file, read_manifest
-
-__all__ = ["ProxyConfig", "BC_ROWS", "run_proxy", "proxy_table", "write_random_init", "bc_rows_summary"]
+from clar_rl.storage.manifest import atomic_write_text, read_manifest
 
 #: the behaviour-cloning rows of the proxy, in table order
 BC_ROWS = ("pretrained", "random", "state")
@@ -95,10 +93,7 @@ class ProxyConfig:
                 raise ValueError(f"bc.{k} is set by the proxy (tasks, demos, run dirs, encoders of each row); drop it")
         if "eval_task_steps" in self.bc and self.eval_horizon is not None:
             raise ValueError("bc.eval_task_steps is set by the proxy from eval_horizon; drop it or pass eval_horizon=null")
-        if self.eval_horizon is not None and (isinstance(self.eval_horizon, bool) or not isinstance(self.eval_horizon, (int, float))
-                                              or not self.eval_horizon >= 1):
-            raise ValueError(f"eval_horizon must be a number >= 1 (times the slowest expert's first success) or null, "
-                             f"got {self.eval_horizon!r}")
+        check_number("eval_horizon", self.eval_horizon, low=1.0, none="bc.eval_steps")  # x the slowest first success
         bad = sorted(set(self.rows) - set(BC_ROWS))
         if bad or isinstance(self.rows, str):
             raise ValueError(f"rows must be a list of {list(BC_ROWS)} (empty: the probe only), got {self.rows!r}")
@@ -279,9 +274,7 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
                              + "; ".join(f"{k}: {stored.get(k)!r} there, {cfg.identity().get(k)!r} now" for k in diff)
                              + ". Choose another name")
     else:
-        vdir.mkdir(parents=True, exist_ok=True)
-        with atomic_file(record) as tmp:
-            tmp.write_text(json.dumps(cfg.identity(), indent=1))
+        atomic_write_text(record, json.dumps(cfg.identity(), indent=1))
 
     checkpoint = cfg.checkpoint or _pretrain(cfg, timings)
     with _timed(timings, "demos"):
@@ -310,10 +303,8 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
            "probe": probe["results"], "bc": bc, "timings": timings, "config": dataclasses.asdict(cfg),
            "expert_steps": expert, "eval_task_steps": horizons}
     out["table"] = proxy_table(out, list(cfg.tasks))
-    with atomic_file(vdir / "proxy.json") as tmp:
-        tmp.write_text(json.dumps({k: v for k, v in out.items() if k != "table"}, indent=1, default=str))
-    with atomic_file(vdir / "proxy.md") as tmp:
-        tmp.write_text(out["table"])
+    atomic_write_text(vdir / "proxy.json", json.dumps({k: v for k, v in out.items() if k != "table"}, indent=1, default=str))
+    atomic_write_text(vdir / "proxy.md", out["table"])
     return out
 
 

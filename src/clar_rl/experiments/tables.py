@@ -25,12 +25,8 @@ from clar_rl.stages.bc import (
     COMPILED_KINDS, MAX_SEED, MEASURES, PROTOCOL_FIELDS, PROTOCOLS, RUN_FILES, RUN_MANIFEST_KINDS, BCConfig, EncoderConfig,
     evaluate_run, make_eval_pool, rollout_episodes, train_bc, wilson_interval,
 )
-from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
+from clar_rl.storage.manifest import MANIFEST_NAME, atomic_file, atomic_write_text, read_manifest, to_json, write_manifest
 from clar_rl.storage.store import owned_dir
-
-__all__ = ["PAPER", "SETTING_NOTE", "MAIN_ROWS", "DEFAULT_MAIN_ROWS", "main_table", "perspective_table",
-           "multitask_table", "ablation_table", "baselines_table", "group_rows", "row_encoder", "expert_success",
-           "TABLES", "TablesConfig", "run"]
 
 #: numbers from shared/paper/clar.tex (EXPERIMENT section), success in %
 PAPER = {
@@ -96,10 +92,6 @@ def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, ti
     return results
 
 
-def _paper(x: float | None) -> str:
-    return "-" if x is None else f"{x:.0f}"
-
-
 #: the measures of a run every table prints (:data:`clar_rl.stages.bc.MEASURES` says what each is)
 TABLE_MEASURES = ("best", "final", "last3", "selected")
 
@@ -142,35 +134,27 @@ def _measure_notes() -> list[str]:
 _MEASURE_NAMES = {"best": "best", "final": "final", "last3": "last-3 mean", "selected": "selected"}
 
 
-def _measure_head() -> str:
-    """Markdown header cells of :data:`TABLE_MEASURES` (value, interval each)."""
-    return " | ".join(f"ours {_MEASURE_NAMES[m]} | (95 % CI)" for m in TABLE_MEASURES)
-
-
-def _measure_cells(row: dict[str, Any]) -> str:
-    return " | ".join(f"{_pct(row[m])} | {row[m + '_ci']}" for m in TABLE_MEASURES)
-
-
 def _measure_md(title: str, first: str, extra: list[str], rows: list[tuple[str, dict[str, Any], list[str]]],
                 base: BCConfig, text: str, seeds: Sequence[int], timings: dict[str, float]) -> list[str]:
     """A Markdown table of :data:`TABLE_MEASURES` per row (``rows``: first cell, measures, ``extra``
     cells) and its notes (``text`` before the seeds and wall clock)."""
-    return [f"# {title}", "", f"| {first} | {_measure_head()} | {' | '.join(extra)} |",
+    head = " | ".join(f"ours {_MEASURE_NAMES[m]} | (95 % CI)" for m in TABLE_MEASURES)
+    return [f"# {title}", "", f"| {first} | {head} | {' | '.join(extra)} |",
             "|---|" + "---|" * (2 * len(TABLE_MEASURES) + len(extra)),
-            *(f"| {name} | {_measure_cells(r)} | {' | '.join(cells)} |" for name, r, cells in rows),
+            *(f"| {name} | " + " | ".join(f"{_pct(r[m])} | {r[m + '_ci']}" for m in TABLE_MEASURES)
+              + f" | {' | '.join(cells)} |" for name, r, cells in rows),
             "", *_measure_notes(), f"- {_protocol_note(base)}.", "",
             f"{text}Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
 
 
 def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> Path:
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{name}.md").write_text("\n".join(md) + "\n")
+    atomic_write_text(out / f"{name}.md", "\n".join(md) + "\n")
     if rows:
-        with open(out / f"{name}.csv", "w", newline="") as f:
+        with atomic_file(out / f"{name}.csv") as tmp, open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-    (out / f"{name}.json").write_text(to_json({"rows": rows, **extra}, indent=2))
+    atomic_write_text(out / f"{name}.json", to_json({"rows": rows, **extra}, indent=2))
     print("\n".join(md))
     return out / f"{name}.md"
 
@@ -235,8 +219,7 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
         physics = pool.backend
     out = {t: {"n": len(success[t]), "successes": sum(success[t]), "success_rate": sum(success[t]) / len(success[t])}
            for t in tasks}
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_text(to_json({"key": key, "physics": physics, "tasks": out}, indent=2))
+    atomic_write_text(cache, to_json({"key": key, "physics": physics, "tasks": out}, indent=2))
     return out
 
 
@@ -380,7 +363,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     _write(out, "main_table", md, table, {"expert": expert_rows, "tasks": task_rows, "timings": timings,
                                           "seeds": list(seeds), "paper": PAPER["main"],
                                           "protocols": {p: c.protocol_settings() for p, c in configs.items()}})
-    (out / "timings.json").write_text(to_json(timings, indent=2))
+    atomic_write_text(out / "timings.json", to_json(timings, indent=2))
     return {"rows": table, "expert": expert_rows, "tasks": task_rows, "timings": timings}
 
 
@@ -527,10 +510,9 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
         if row not in rows:
             table.append(not_run(row, "not run"))
             continue
-        if row == "no_pretraining":
-            enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None, frozen=False)
-        elif row == "no_pretraining_frozen":
-            enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None, frozen=True)
+        if row in ("no_pretraining", "no_pretraining_frozen"):
+            enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None,
+                                frozen=row == "no_pretraining_frozen")
         elif ck:
             enc = dataclasses.replace(base.encoder, kind="clar", checkpoint=ck)
         else:
@@ -542,7 +524,7 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
         note = enc.checkpoint or ("random init, frozen" if enc.is_frozen else "random init, trained with the head")
         table.append({"row": row, **_measures(per_task, None), "paper": PAPER["ablation"].get(row), "note": note})
     md = _measure_md(f"Ablation (mean over {', '.join(tasks)})", "row", ["paper", "encoder"],
-                     [(r["row"], r, [_paper(r["paper"]), str(r["note"])]) for r in table], base, "", seeds, timings)
+                     [(r["row"], r, ["-" if r["paper"] is None else f"{r['paper']:.0f}", str(r["note"])]) for r in table], base, "", seeds, timings)
     _write(out, "ablation_table", md, table, {"timings": timings})
     return {"rows": table, "timings": timings}
 
@@ -673,20 +655,16 @@ def run(cfg: TablesConfig) -> dict[str, Any]:
     with owned_dir(out, files=TABLES_FILES, kinds=[TABLES_KIND, *RUN_MANIFEST_KINDS], what="tables' folder",
                    marker=_is_tables, doing="write tables into it", purpose="making tables in"):
         write_manifest(out, kind=TABLES_KIND, format_version=1, config={"table": cfg.table, "seeds": seeds})
-        return _run(cfg, demo, bc, seeds, out)
-
-
-def _run(cfg: TablesConfig, demo: DemoConfig, bc: BCConfig, seeds: list[int], out: Path) -> dict[str, Any]:
-    if cfg.table == "main":
-        return main_table(demo, bc, seeds, out, groups=cfg.groups, rows=cfg.main_rows, checkpoint=cfg.clar_checkpoint,
-                          preset=cfg.scratch_preset, finetune_lr=float(cfg.finetune_lr or 1e-4), protocols=cfg.protocols,
-                          compile=cfg.compile)
-    if cfg.table == "perspective":
-        return perspective_table(demo, bc, seeds, out, tasks=cfg.perspective_tasks,
-                                 directions=cfg.perspective_directions or ("forward", "reverse"))
-    if cfg.table == "multitask":
-        return multitask_table(demo, bc, seeds, out, tasks=cfg.multitask_tasks)
-    if cfg.table == "ablation":
-        return ablation_table(demo, bc, seeds, out, cfg.ablation_checkpoints, tasks=cfg.ablation_tasks,
-                              rows=cfg.ablation_rows or ABLATION_ROWS)
-    return baselines_table(demo, bc, seeds, out, tasks=cfg.baseline_tasks)
+        if cfg.table == "main":
+            return main_table(demo, bc, seeds, out, groups=cfg.groups, rows=cfg.main_rows, checkpoint=cfg.clar_checkpoint,
+                              preset=cfg.scratch_preset, finetune_lr=float(cfg.finetune_lr or 1e-4),
+                              protocols=cfg.protocols, compile=cfg.compile)
+        if cfg.table == "perspective":
+            return perspective_table(demo, bc, seeds, out, tasks=cfg.perspective_tasks,
+                                     directions=cfg.perspective_directions or ("forward", "reverse"))
+        if cfg.table == "multitask":
+            return multitask_table(demo, bc, seeds, out, tasks=cfg.multitask_tasks)
+        if cfg.table == "ablation":
+            return ablation_table(demo, bc, seeds, out, cfg.ablation_checkpoints, tasks=cfg.ablation_tasks,
+                                  rows=cfg.ablation_rows or ABLATION_ROWS)
+        return baselines_table(demo, bc, seeds, out, tasks=cfg.baseline_tasks)

@@ -2,7 +2,7 @@
 counts, checksums), as strict JSON (:func:`to_json`, which every JSON record clar_rl writes goes
 through); and the primitives below :mod:`clar_rl.storage.store`: the one file checksum
 (:func:`sha256_file`), the one temp convention (:func:`tmp_path`) and the atomic file write
-(:func:`atomic_file`)."""
+(:func:`atomic_file`, :func:`atomic_write_text`)."""
 
 from __future__ import annotations
 
@@ -61,6 +61,13 @@ def atomic_file(final: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(final: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``final`` atomically (:func:`atomic_file`); returns ``final``."""
+    with atomic_file(final) as tmp:
+        tmp.write_text(text)
+    return Path(final)
 
 
 def strict(obj: Any) -> Any:
@@ -147,9 +154,7 @@ def write_manifest(
     }
     if extra:
         data.update(extra)
-    with atomic_file(directory / name) as tmp:
-        tmp.write_text(to_json(data, indent=2, sort_keys=True))
-    return directory / name
+    return atomic_write_text(directory / name, to_json(data, indent=2, sort_keys=True))
 
 
 def read_manifest(directory: str | os.PathLike, name: str = MANIFEST_NAME) -> dict[str, Any]:
