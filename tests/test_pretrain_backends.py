@@ -53,7 +53,8 @@ def _assert_same(a: TensorDict, b: TensorDict) -> None:
 
 # ------------------------------------------------------------------------------------------------
 # Reference: the builder's rollout before the backend switch (commit 360b9be), verbatim but for
-# the scene set-up, which the switch left unchanged (pretrain.random_view_scene).
+# the scene set-up, which the switch left unchanged (pretrain.random_view_scene), and its output:
+# (shard rows, their samples), as _rollout_chunk returns them.
 # ------------------------------------------------------------------------------------------------
 class _OldTaskWorkers:
     """The envs, expert and render scene of the task being rolled out (rebuilt when the task changes)."""
@@ -92,7 +93,7 @@ class _OldTaskWorkers:
 
 
 @torch.no_grad()
-def _old_rollout_chunk(cfg, t, task, episodes, workers, buf, pbar) -> None:
+def _old_rollout_chunk(cfg, t, task, episodes, workers, pbar) -> list:
     from clar_rl.data._pretrain import (
         _STREAM_ACTIONS, _STREAM_CAMERAS, _STREAM_ENV, _fuse_samples, _perturbed_actions, _render_views, _rng,
         _task_word, sample_cameras,
@@ -105,7 +106,7 @@ def _old_rollout_chunk(cfg, t, task, episodes, workers, buf, pbar) -> None:
         env.set_seed(int(np.random.SeedSequence([cfg.seed, _task_word(task), e, _STREAM_ENV]).generate_state(1)[0]))
         tds.append(env.reset())
     action_rngs = [_rng(cfg.seed, task, e, _STREAM_ACTIONS) for e, _ in episodes]
-    bursts = [0] * n
+    bursts, out = [0] * n, []
     last_frame = max(max(frames) for _, frames in episodes)
     t_max = last_frame * cfg.frame_stride
     for step in range(t_max + 1):
@@ -121,15 +122,12 @@ def _old_rollout_chunk(cfg, t, task, episodes, workers, buf, pbar) -> None:
                 which = torch.tensor([i for i, _ in rows], device=views[keys.DEPTH].device)
                 views = {k: v[which] for k, v in views.items()}
                 pts, cols, nvalid = _fuse_samples(cfg, workers, views)
-                dst = torch.tensor([r for _, r in rows])
-                buf[keys.POINT_CLOUD][dst] = pts.cpu()
-                buf["point_cloud_colors"][dst] = cols.cpu()
-                buf[keys.POINT_CLOUD_NUM_VALID][dst] = nvalid.cpu()
-                buf[keys.TASK_ID][dst] = t
-                for k, v in views.items():
-                    buf[keys.VIEWS, k][dst] = v.cpu()
+                m = len(rows)
+                out.append(([r for _, r in rows], TensorDict({
+                    keys.POINT_CLOUD: pts.cpu(), "point_cloud_colors": cols.cpu(), keys.POINT_CLOUD_NUM_VALID: nvalid.cpu(),
+                    keys.TASK_ID: torch.full((m,), t), keys.VIEWS: TensorDict({k: v.cpu() for k, v in views.items()}, [m])}, [m])))
         if step == t_max:
-            break
+            return out
         states = np.stack([td[keys.STATE].numpy() for td in tds])
         actions = _perturbed_actions(cfg, workers.expert.act(states), action_rngs, bursts)
         for i, env in enumerate(envs):

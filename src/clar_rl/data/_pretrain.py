@@ -191,28 +191,6 @@ class _TaskRollouts:
         self.pools, self.scene, self.task = {}, None, None
 
 
-def _alloc_shard(cfg: PretrainDataConfig, n: int) -> TensorDict:
-    V, S, N = cfg.num_views, cfg.image_size, cfg.num_points
-    return TensorDict(
-        {
-            keys.POINT_CLOUD: torch.zeros(n, N, 3),
-            "point_cloud_colors": torch.zeros(n, N, 3),
-            keys.POINT_CLOUD_NUM_VALID: torch.zeros(n, dtype=torch.int64),
-            keys.VIEWS: TensorDict(
-                {
-                    keys.RGB: torch.zeros(n, V, S, S, 3, dtype=torch.uint8),
-                    keys.DEPTH: torch.zeros(n, V, S, S),
-                    keys.INTRINSICS: torch.zeros(n, V, 3, 3),
-                    keys.EXTRINSICS: torch.zeros(n, V, 4, 4),
-                },
-                batch_size=[n, V],
-            ),
-            keys.TASK_ID: torch.zeros(n, dtype=torch.int64),
-        },
-        batch_size=[n],
-    )
-
-
 def _perturbed_actions(
     cfg: PretrainDataConfig, expert_actions: np.ndarray, rngs: list, bursts: list[int], random_episode: Sequence[bool] | None = None
 ) -> np.ndarray:
@@ -237,21 +215,19 @@ def _perturbed_actions(
 def _generate_shard(cfg: PretrainDataConfig, index: int, rollouts: _TaskRollouts, max_envs: int, pbar=None) -> TensorDict:
     """The samples of shard ``index`` (CPU tensordict), from fresh rollouts of the episodes it touches."""
     start = index * cfg.shard_size
-    stop = min(start + cfg.shard_size, cfg.num_samples)
-    buf = _alloc_shard(cfg, stop - start)
-    # episodes -> {frame: row in this shard}, in sample order (task-major)
-    plan: dict[tuple[int, int], dict[int, int]] = {}
-    for g in range(start, stop):
+    # task -> episode -> {frame: row in this shard}, in sample order (task-major)
+    plan: dict[int, dict[int, dict[int, int]]] = {}
+    for g in range(start, min(start + cfg.shard_size, cfg.num_samples)):
         t, e, f = cfg.locate(g)
-        plan.setdefault((t, e), {})[f] = g - start
-    by_task: dict[int, list[tuple[int, dict[int, int]]]] = {}
-    for (t, e), frames in plan.items():
-        by_task.setdefault(t, []).append((e, frames))
-    for t, episodes in by_task.items():
-        task = cfg.tasks[t]
+        plan.setdefault(t, {}).setdefault(e, {})[f] = g - start
+    rows, parts = [], []
+    for t, by_episode in plan.items():
+        episodes = list(by_episode.items())
         for c in range(0, len(episodes), max_envs):
-            _rollout_chunk(cfg, t, task, episodes[c : c + max_envs], rollouts, buf, pbar)
-    return buf
+            for dst, samples in _rollout_chunk(cfg, t, cfg.tasks[t], episodes[c : c + max_envs], rollouts, pbar):
+                rows += dst
+                parts.append(samples)
+    return torch.cat(parts)[torch.as_tensor(np.argsort(rows))]
 
 
 def _render_views(rollouts: _TaskRollouts, render_state: TensorDictBase) -> dict[str, torch.Tensor]:
@@ -353,21 +329,24 @@ def _frame_cameras(cfg: PretrainDataConfig, task: str, episode: int, frame: int)
     return [sample_cameras(_rng(cfg.seed, task, episode, frame, _STREAM_CAMERAS), cfg.num_views, cfg.camera)]
 
 
-def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, buf: TensorDict, pbar) -> None:
-    """The builder's chunk: ``episodes`` = ``[(episode, {frame: row of buf})]`` rolled out into ``buf``."""
+def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, pbar) -> list[tuple[list[int], TensorDict]]:
+    """The builder's chunk: ``episodes`` = ``[(episode, {frame: row of the shard})]`` rolled out, as
+    ``[(shard rows, their samples on the CPU)]``."""
     plans = [
         EpisodePlan(_episode_seed(cfg.seed, task, e), _rng(cfg.seed, task, e, _STREAM_ACTIONS),
                     functools.partial(_frame_cameras, cfg, task, e), frames)
         for e, frames in episodes
     ]
 
-    def write(f: int, rows: list[int], _set: int, views: dict, cloud: tuple) -> None:
-        dst = torch.tensor([episodes[i][1][f] for i in rows])
-        buf[dst] = sample_batch(t, views, *cloud).cpu()
+    out = []
+
+    def keep(f: int, rows: list[int], _set: int, views: dict, cloud: tuple) -> None:
+        out.append(([episodes[i][1][f] for i in rows], sample_batch(t, views, *cloud).cpu()))
         if pbar is not None:
             pbar.update(len(rows))
 
-    render_episodes(cfg, task, plans, rollouts, write, max(max(frames) for _, frames in episodes))
+    render_episodes(cfg, task, plans, rollouts, keep, max(max(frames) for _, frames in episodes))
+    return out
 
 
 def build_pretrain_dataset(
