@@ -92,7 +92,7 @@ def step_fn(model, batch, opt, *, bf16: bool, device: str, group: str = "outside
     """One training step. ``group="outside"``: ``grouper`` (the uncompiled pre-trainer) writes the
     grouping into the batch eagerly first, so the step pays for it but ``model`` (maybe compiled)
     does not run it; ``"inside"``: ``model`` groups the cloud itself; ``"producer"``: the batch
-    arrives grouped (the stream's producer thread groups it, ``StreamData(group=...)``), so the
+    arrives grouped (the stream's producer thread groups it, ``StreamData.set_group``), so the
     step holds no grouping at all (the grouping is written here once, and timed on its own)."""
     grouper = grouper or model
     if group == "producer":

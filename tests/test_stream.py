@@ -289,7 +289,7 @@ def test_held_out_while_the_producer_runs(source):
 
 
 def test_stream_groups_each_batch_in_the_producer_thread(source):
-    """``StreamData(group=...)``: the grouping runs where the batch is made (the producer thread),
+    """``StreamData.set_group``: the grouping runs where the batch is made (the producer thread),
     and its indices are those of the batch's own cloud."""
     from clar_rl.ops import patch_indices
 
@@ -302,7 +302,8 @@ def test_stream_groups_each_batch_in_the_producer_thread(source):
         batch.set(keys.PATCH_INDEX, idx)
         return batch
 
-    data = StreamData(source, 4, prefetch=1, group=group)
+    data = StreamData(source, 4, prefetch=1)
+    data.set_group(group)
     try:
         batch = data.get_batch(torch.arange(4))
         with pytest.raises(RuntimeError, match="before the first batch"):

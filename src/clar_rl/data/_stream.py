@@ -345,21 +345,19 @@ class StreamData:
     Args:
         batch_size: samples per batch (the trainer's per-rank batch).
         prefetch: batches produced ahead in a background thread (0: produced in ``get_batch``).
-        group: ``batch -> batch`` applied where each batch is produced (the producer thread when
-            prefetching), e.g. ``CLARPretrainer.add_group_indices``; or :meth:`set_group` before
-            the first batch.
     """
 
     def __init__(self, source: StreamingPretrainSource, batch_size: int, *, prefetch: int = 2,
-                 epoch_batches: int = 1000, group: Callable[[TensorDict], TensorDict] | None = None) -> None:
+                 epoch_batches: int = 1000) -> None:
         self.source, self.batch_size = source, int(batch_size)
         self._len = self.batch_size * source.world_size * int(epoch_batches)
         self._prefetch = int(prefetch)
-        self._group = group
+        self._group: Callable[[TensorDict], TensorDict] | None = None
         self._iter: Any = None  # started by the first get_batch (after resume_at)
 
     def set_group(self, group: Callable[[TensorDict], TensorDict] | None) -> None:
-        """Set the per-batch ``group`` function (see the class); only before the first batch."""
+        """``batch -> batch`` applied where each batch is produced (the producer thread when
+        prefetching), e.g. ``CLARPretrainer.add_group_indices``; only before the first batch."""
         if self._iter is not None:
             raise RuntimeError("set_group() must come before the first batch")
         self._group = group

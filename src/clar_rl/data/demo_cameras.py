@@ -56,14 +56,13 @@ def episode_camera_poses(rand: CameraRandomization, task: str, seed: int, camera
 class CameraSchedule:
     """The cameras of one collection round: every slot's poses (``tasks``, ``seeds``: each slot's, in
     pool order) at every step, set on a :class:`~clar_rl.rollout.TaskPool` before each observation.
-    Build the pool with ``camera_poses=schedule.pool_poses``, call :meth:`start` before the rollout
-    and pass :meth:`on_step` as its ``on_step``."""
+    Build the pool with ``camera_poses=schedule.pool_poses``, call ``apply(pool, 0)`` before the
+    rollout and pass :meth:`on_step` as its ``on_step``."""
 
     def __init__(self, rand: CameraRandomization, tasks: Sequence[str], seeds: Sequence[int],
                  cameras: Sequence[str], steps: int) -> None:
         self.rand, self.cameras, self.steps = rand, list(cameras), int(steps)
         per_slot = [episode_camera_poses(rand, t, s, cameras, steps) for t, s in zip(tasks, seeds)]
-        self.offsets = torch.stack([p[0] for p in per_slot])  # (E, T, C, 3)
         self.xpos = torch.stack([p[1] for p in per_slot])  # (E, T, C, 3)
         self.xmat = torch.stack([p[2] for p in per_slot])  # (E, T, C, 3, 3)
         # any valid pose: it only makes the pool's chains carry an override (the rows replace it)
@@ -72,9 +71,6 @@ class CameraSchedule:
     def apply(self, pool, t: int) -> None:
         """Set every slot's cameras of step ``t`` on ``pool``."""
         pool.set_slot_camera_poses(self.xpos[:, t], self.xmat[:, t])
-
-    def start(self, pool) -> None:
-        self.apply(pool, 0)
 
     def on_step(self, pool) -> Callable[[int, object], None] | None:
         """``TaskPool.rollout``'s ``on_step`` (called after the policy acted at step t): the cameras of

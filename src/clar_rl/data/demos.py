@@ -406,7 +406,7 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
             expert = pool.expert()  # on the warp backend the torch port, where the states are
             bar = tqdm(total=cfg.steps, desc=f"collect {len(todo)} task(s) x {per_round}", unit="step", disable=not progress)
             if cams is not None:  # every slot's drawn cameras, from its seed (per step: redrawn after each step)
-                cams.start(pool)
+                cams.apply(pool, 0)
             result = pool.rollout(expert, seeds, cfg.steps, record=rec, progress=bar,
                                   on_step=cams and cams.on_step(pool))
             bar.close()
@@ -583,8 +583,7 @@ def load_demo_task(
     task = normalize_task(task)
     kind = read_manifest(root).get("kind") if (root / MANIFEST_NAME).exists() else None
     stored = read_identity(root) if kind == DEMO_KIND else {}
-    fields = _command_fields(stored)
-    settings = {**fields, **(expect or {}), **(collect_hint or {})}
+    settings = {**_command_fields(stored), **(expect or {}), **(collect_hint or {})}
     if kind not in (None, DEMO_KIND):  # another artifact: never suggest collecting into it
         other = root.parent / f"{root.name}_demos"
         raise MissingDemos(f"{root} holds a {kind!r} artifact, not a demo set: point demos at a demo set, or collect "

@@ -8,7 +8,7 @@
 - **one shard format** (demo sets, pre-training sets, feature caches): ``data/``, a tensordict memmap,
   and a ``manifest.json`` recording the sha256 and size of every file (:func:`write_data_shard`).
 - **checksums**: recorded when written, verified (read-only, the size before a byte is read) when
-  read (:func:`read_verified`, :func:`read_memmap_dir`); a mismatch raises :class:`CorruptArtifact`
+  read (:func:`read_verified`, :func:`read_memmap_dir`, :func:`checksum_problems`); a mismatch raises :class:`CorruptArtifact`
   naming the file and the command that redoes it.
 - **identity**: :func:`check_identity` raises :class:`ArtifactMismatch` (stage-specific subclasses)
   naming every differing field and the fix.
@@ -85,10 +85,6 @@ class ForeignFolder(FileExistsError):
 
 
 # atomic writes: one temp convention
-def is_tmp(path: str | os.PathLike) -> bool:
-    return Path(path).name.startswith(TMP_PREFIX)
-
-
 def remove_stale_tmp(parent: str | os.PathLike, pattern: str = "*") -> list[Path]:
     """Remove (and return) the temps under ``parent`` of final names matching ``pattern``. Only with
     ``parent``'s :class:`FolderLock` held: a live writer's temp would be removed too."""
@@ -160,7 +156,7 @@ def reserve_space(path: str | os.PathLike) -> None:
 def data_files(directory: str | os.PathLike) -> list[str]:
     """Relative (posix) paths of every file under ``directory`` but its manifest and temps, sorted."""
     directory = Path(directory)
-    return sorted(rel for p in directory.rglob("*") if p.is_file() and not is_tmp(p)
+    return sorted(rel for p in directory.rglob("*") if p.is_file() and not p.name.startswith(TMP_PREFIX)
                   and (rel := p.relative_to(directory).as_posix()) != MANIFEST_NAME)
 
 
@@ -515,12 +511,9 @@ def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: I
     foreign = [h for h in held if h in links or not owned.match(h)]
     data = {h: k for h in held if h not in links and (folder / h).name == MANIFEST_NAME
             and (k := _kind_of(folder / h)) not in kinds and k != "<unreadable>"}
-    unmarked = False
-    if marker is not None and any(not h.startswith(".") for h in held):  # hidden ones (a recipe's log) need no marker
-        if callable(marker):
-            unmarked = not marker(folder)
-        else:
-            unmarked = not ((folder / marker).is_file() and _kind_of(folder / marker) in kinds)
+    # hidden files (a recipe's log) need no marker
+    unmarked = marker is not None and any(not h.startswith(".") for h in held) and not (
+        marker(folder) if callable(marker) else (folder / marker).is_file() and _kind_of(folder / marker) in kinds)
     if not (inside or foreign or data or unmarked):
         return True
     parts = []
