@@ -292,19 +292,15 @@ class BuildSummary:
     built_samples: int = 0  # samples of the shards built in this call
     backend: str = ""  # physics the MetaWorld builder ran ("cpu" | "warp"; "" for other sources)
 
-    @property
-    def samples_per_second(self) -> float:
-        """Samples built per second of this call (0 if none were built)."""
-        return self.built_samples / self.seconds if self.built_samples and self.seconds > 0 else 0.0
-
     def table(self) -> str:
         """Markdown table of the summary."""
+        rate = self.built_samples / self.seconds if self.built_samples and self.seconds > 0 else 0.0
         rows = [
             ("samples", f"{self.samples}"),
             ("shards", f"{self.shards} ({self.shards_built} built, {self.shards_skipped} already complete)"),
             ("bytes", f"{self.bytes} ({self.bytes / 2**20:.1f} MiB)"),
             ("seconds", f"{self.seconds:.1f}"),
-            ("samples/s (this run)", f"{self.samples_per_second:.2f}"),
+            ("samples/s (this run)", f"{rate:.2f}"),
             ("complete", f"{self.complete}"),
             ("out_dir", f"{self.out_dir}"),
         ]

@@ -179,9 +179,6 @@ class ShardedDatasetWriter:
         """Indices of the shards still to write."""
         return [i for i in range(self.num_shards) if i not in self._records]
 
-    def all_complete(self) -> bool:
-        return not self.missing()
-
     # ------------------------------------------------------------------ writing
     def build(self, make: Callable[[int, Any], tuple[TensorDictBase, Mapping[str, Any]]], *, desc: str,
               progress: bool = True, max_shards: int | None = None,
@@ -231,7 +228,7 @@ class ShardedDatasetWriter:
 
     def finalize(self) -> bool:
         """Rewrite the top manifest; return True when every shard is complete."""
-        complete = self.all_complete()
+        complete = not self.missing()
         write_manifest(
             self.out_dir, kind=DATASET_KIND, format_version=FORMAT_VERSION, config=self.config, seed=self.seed,
             counts={"samples": self.num_samples, "shards": self.num_shards, "tasks": len(self.tasks),

@@ -100,13 +100,6 @@ class RH20TCalibration:
     directory: Path
 
 
-#: How to opt in, named in the error a pickled file raises.
-_PICKLE_OPT_IN = (
-    "allow_pickle=True (RH20TScene(..., allow_pickle=True), convert_rh20t(..., allow_pickle=True) or "
-    "load_calibration(directory, allow_pickle=True))"
-)
-
-
 def load_npy(path: str | os.PathLike, *, allow_pickle: bool = False) -> np.ndarray:
     """``np.load`` of one ``.npy`` file, without pickle unless asked: a pickled file (RH20T's
     per-camera dicts) can run any code it holds, so it is refused by default with a ``ValueError``
@@ -119,7 +112,8 @@ def load_npy(path: str | os.PathLike, *, allow_pickle: bool = False) -> np.ndarr
         raise ValueError(
             f"{path} is a pickled .npy (an object array, e.g. RH20T's dict of per-camera arrays); unpickling "
             f"it can run arbitrary code stored in the file, so it is not loaded by default. If you trust "
-            f"this data set, pass {_PICKLE_OPT_IN}"
+            "this data set, pass allow_pickle=True (RH20TScene(..., allow_pickle=True), convert_rh20t(..., "
+            "allow_pickle=True) or load_calibration(directory, allow_pickle=True))"
         ) from None
 
 
@@ -247,7 +241,6 @@ class RH20TScene:
             without it no camera is known to be in-hand.
         serials: cameras to use (default: every calibrated camera with images, in-hand ones
             excluded, sorted).
-        calib_size: (height, width) the intrinsics were calibrated for.
         allow_pickle: read RH20T's pickled ``.npy`` dicts (pickle can run code stored in the file:
             refused by default; pass True for data you trust).
 
@@ -262,7 +255,6 @@ class RH20TScene:
         frame: str = "marker",
         configuration: Mapping[str, Any] | Mapping[int, Mapping[str, Any]] | None = None,
         serials: Sequence[str] | None = None,
-        calib_size: tuple[int, int] = CALIB_SIZE,
         allow_pickle: bool = False,
     ) -> None:
         self.scene_dir = Path(scene_dir)
@@ -278,7 +270,6 @@ class RH20TScene:
                 raise KeyError(f"no configuration {self.info['cfg']} for {self.scene_dir.name} (have {sorted(by_num)})")
             configuration = by_num[int(self.info["cfg"])]
         self.configuration = dict(configuration) if configuration is not None else None
-        self.calib_size = (int(calib_size[0]), int(calib_size[1]))
         if frame not in ("marker", "base"):
             raise ValueError(f"frame must be 'marker' or 'base', got {frame!r}")
         self.frame = frame
@@ -330,7 +321,7 @@ class RH20TScene:
     def intrinsics(self, serial: str, height: int, width: int) -> np.ndarray:
         """(3, 3) K of ``serial`` for an image of ``height x width`` (pixel centres at +0.5)."""
         K = self.calib.intrinsics[serial].copy()
-        sy, sx = height / self.calib_size[0], width / self.calib_size[1]
+        sy, sx = height / CALIB_SIZE[0], width / CALIB_SIZE[1]
         out = np.eye(3)
         out[0, 0], out[0, 1], out[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx
         out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy
