@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.storage import store
-from clar_rl.storage.manifest import atomic_file
+from clar_rl.storage.manifest import atomic_file, sha256_file
 from clar_rl.storage.store import (
     ArtifactMismatch,
     CorruptArtifact,
@@ -24,7 +24,6 @@ from clar_rl.storage.store import (
     check_identity,
     check_owned_dir,
     clear_owned_dir,
-    file_record,
     read_memmap_dir,
     read_verified,
 )
@@ -138,7 +137,7 @@ def _memmap_dir(root: Path) -> tuple[Path, dict]:
     td = TensorDict({"action": torch.arange(24, dtype=torch.float32).reshape(2, 3, 4),
                      "step": torch.arange(6).reshape(2, 3), "success": torch.ones(2, 3, dtype=torch.bool)}, [2, 3])
     td.memmap_(prefix=root)
-    return root, {p.name: file_record(p) for p in sorted(root.iterdir())}
+    return root, {p.name: {"sha256": sha256_file(p), "bytes": p.stat().st_size} for p in sorted(root.iterdir())}
 
 
 def test_read_memmap_dir_round_trip_and_checksums(tmp_path):

@@ -185,11 +185,6 @@ def data_records(manifest: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     return {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in manifest.get("checksums", {}).items()}
 
 
-def file_record(path: str | os.PathLike) -> dict[str, Any]:
-    """``{"sha256": hex, "bytes": size}`` of one file."""
-    return {"sha256": sha256_file(path), "bytes": os.path.getsize(path)}
-
-
 def checksum_problems(directory: str | os.PathLike, manifest: Mapping[str, Any]) -> list[str]:
     """The one checksum check: how the files under ``directory`` differ from the sha256 its
     ``manifest`` records (``<file>: missing``, ``: not in the shard manifest``, ``: sha256 mismatch``;
