@@ -35,10 +35,9 @@ from tensordict import TensorDict
 from clar_rl.data._pretrain import (
     _STREAM_ACTIONS,
     _STREAM_CAMERAS,
-    _STREAM_ENV,
     EpisodePlan,
+    _episode_seed,
     _rng,
-    _task_word,
     _TaskRollouts,
     render_episodes,
     sample_batch,
@@ -127,10 +126,8 @@ class StreamingPretrainSource:
     def episode_plan(self, task: str, k: int, held_out: bool = False) -> EpisodePlan:
         """The plan of episode ``k`` of ``task``: every frame kept, from the episode's camera sets.
         A training episode's env seed and action stream are the builder's episode ``k``'s."""
-        words = [self.cfg.seed, _task_word(task), *_words(k, held_out)]
-        seed = int(np.random.SeedSequence([*words, _STREAM_ENV]).generate_state(1)[0])
         sets = self.episode_cameras(task, k, held_out)
-        return EpisodePlan(seed, _rng(self.cfg.seed, task, *_words(k, held_out), _STREAM_ACTIONS), lambda f: sets,
+        return EpisodePlan(_episode_seed(self.cfg.seed, task, *_words(k, held_out)), _rng(self.cfg.seed, task, *_words(k, held_out), _STREAM_ACTIONS), lambda f: sets,
                            range(self.cfg.frames_per_episode), self.is_random_episode(task, k, held_out))
 
     def _rollouts_of(self, task: str) -> _TaskRollouts:
@@ -348,21 +345,19 @@ class StreamData:
     Args:
         batch_size: samples per batch (the trainer's per-rank batch).
         prefetch: batches produced ahead in a background thread (0: produced in ``get_batch``).
-        group: ``batch -> batch`` applied where each batch is produced (the producer thread when
-            prefetching), e.g. ``CLARPretrainer.add_group_indices``; or :meth:`set_group` before
-            the first batch.
     """
 
     def __init__(self, source: StreamingPretrainSource, batch_size: int, *, prefetch: int = 2,
-                 epoch_batches: int = 1000, group: Callable[[TensorDict], TensorDict] | None = None) -> None:
+                 epoch_batches: int = 1000) -> None:
         self.source, self.batch_size = source, int(batch_size)
         self._len = self.batch_size * source.world_size * int(epoch_batches)
         self._prefetch = int(prefetch)
-        self._group = group
+        self._group: Callable[[TensorDict], TensorDict] | None = None
         self._iter: Any = None  # started by the first get_batch (after resume_at)
 
     def set_group(self, group: Callable[[TensorDict], TensorDict] | None) -> None:
-        """Set the per-batch ``group`` function (see the class); only before the first batch."""
+        """``batch -> batch`` applied where each batch is produced (the producer thread when
+        prefetching), e.g. ``CLARPretrainer.add_group_indices``; only before the first batch."""
         if self._iter is not None:
             raise RuntimeError("set_group() must come before the first batch")
         self._group = group

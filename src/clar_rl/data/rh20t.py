@@ -100,13 +100,6 @@ class RH20TCalibration:
     directory: Path
 
 
-#: How to opt in, named in the error a pickled file raises.
-_PICKLE_OPT_IN = (
-    "allow_pickle=True (RH20TScene(..., allow_pickle=True), convert_rh20t(..., allow_pickle=True) or "
-    "load_calibration(directory, allow_pickle=True))"
-)
-
-
 def load_npy(path: str | os.PathLike, *, allow_pickle: bool = False) -> np.ndarray:
     """``np.load`` of one ``.npy`` file, without pickle unless asked: a pickled file (RH20T's
     per-camera dicts) can run any code it holds, so it is refused by default with a ``ValueError``
@@ -119,7 +112,8 @@ def load_npy(path: str | os.PathLike, *, allow_pickle: bool = False) -> np.ndarr
         raise ValueError(
             f"{path} is a pickled .npy (an object array, e.g. RH20T's dict of per-camera arrays); unpickling "
             f"it can run arbitrary code stored in the file, so it is not loaded by default. If you trust "
-            f"this data set, pass {_PICKLE_OPT_IN}"
+            "this data set, pass allow_pickle=True (RH20TScene(..., allow_pickle=True), convert_rh20t(..., "
+            "allow_pickle=True) or load_calibration(directory, allow_pickle=True))"
         ) from None
 
 
@@ -247,7 +241,6 @@ class RH20TScene:
             without it no camera is known to be in-hand.
         serials: cameras to use (default: every calibrated camera with images, in-hand ones
             excluded, sorted).
-        calib_size: (height, width) the intrinsics were calibrated for.
         allow_pickle: read RH20T's pickled ``.npy`` dicts (pickle can run code stored in the file:
             refused by default; pass True for data you trust).
 
@@ -262,7 +255,6 @@ class RH20TScene:
         frame: str = "marker",
         configuration: Mapping[str, Any] | Mapping[int, Mapping[str, Any]] | None = None,
         serials: Sequence[str] | None = None,
-        calib_size: tuple[int, int] = CALIB_SIZE,
         allow_pickle: bool = False,
     ) -> None:
         self.scene_dir = Path(scene_dir)
@@ -278,7 +270,6 @@ class RH20TScene:
                 raise KeyError(f"no configuration {self.info['cfg']} for {self.scene_dir.name} (have {sorted(by_num)})")
             configuration = by_num[int(self.info["cfg"])]
         self.configuration = dict(configuration) if configuration is not None else None
-        self.calib_size = (int(calib_size[0]), int(calib_size[1]))
         if frame not in ("marker", "base"):
             raise ValueError(f"frame must be 'marker' or 'base', got {frame!r}")
         self.frame = frame
@@ -295,7 +286,7 @@ class RH20TScene:
             raise ValueError(f"{self.scene_dir.name}: no calibrated external camera with images")
         self.serials: list[str] = list(serials)
         self._world_from_marker = self._frame_transform()
-        self._timestamps: dict[str, list[int]] = {}
+        self._timestamps: dict[tuple[str, str], list[int]] = {}
 
     # ------------------------------------------------------------------ frames
     @property
@@ -330,41 +321,31 @@ class RH20TScene:
     def intrinsics(self, serial: str, height: int, width: int) -> np.ndarray:
         """(3, 3) K of ``serial`` for an image of ``height x width`` (pixel centres at +0.5)."""
         K = self.calib.intrinsics[serial].copy()
-        sy, sx = height / self.calib_size[0], width / self.calib_size[1]
+        sy, sx = height / CALIB_SIZE[0], width / CALIB_SIZE[1]
         out = np.eye(3)
         out[0, 0], out[0, 1], out[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx
         out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy
         return out
 
     # ------------------------------------------------------------------ frames on disk
-    def timestamps(self, serial: str) -> list[int]:
-        """Sorted frame timestamps (ms) of camera ``serial``: from the ``color/`` file names, else from
-        ``timestamps.npy`` (a pickled dict: needs ``allow_pickle=True``)."""
-        if serial not in self._timestamps:
+    def timestamps(self, serial: str, kind: str = "color") -> list[int]:
+        """Sorted timestamps (ms) of camera ``serial``'s ``kind`` (``color`` | ``depth``) frames: from
+        the image names, else from ``timestamps.npy`` (a pickled dict: needs ``allow_pickle=True``).
+        RH20T's loader assumes depth and colour frames share their times; this reader only needs the
+        nearest."""
+        if (serial, kind) not in self._timestamps:
             cam = self.scene_dir / f"cam_{serial}"
             # the image names carry the timestamps without pickle; timestamps.npy is a pickled dict
-            if (cam / "color").is_dir():
-                ts = sorted(int(p.name[:13]) for p in (cam / "color").iterdir() if p.suffix in (".jpg", ".png"))
-            else:
-                ts = sorted(int(t) for t in _load_dict_npy(cam / "timestamps.npy", allow_pickle=self.allow_pickle)["color"])
-            self._timestamps[serial] = ts
-        return self._timestamps[serial]
-
-    def depth_timestamps(self, serial: str) -> list[int]:
-        """Sorted depth-frame timestamps (ms) of ``serial`` (``timestamps.npy["depth"]`` or the
-        ``depth/`` file names; RH20T's loader assumes they equal the colour ones, this reader only
-        needs the nearest)."""
-        key = f"depth:{serial}"
-        if key not in self._timestamps:
-            cam = self.scene_dir / f"cam_{serial}"
-            if (cam / "depth").is_dir():
-                ts = sorted(int(p.name[:13]) for p in (cam / "depth").iterdir() if p.suffix == ".png")
-            elif (cam / "timestamps.npy").exists():
-                ts = sorted(int(t) for t in _load_dict_npy(cam / "timestamps.npy", allow_pickle=self.allow_pickle).get("depth", []))
+            if (cam / kind).is_dir():
+                suffixes = (".jpg", ".png") if kind == "color" else (".png",)
+                ts = sorted(int(p.name[:13]) for p in (cam / kind).iterdir() if p.suffix in suffixes)
+            elif kind == "color" or (cam / "timestamps.npy").exists():
+                stamps = _load_dict_npy(cam / "timestamps.npy", allow_pickle=self.allow_pickle)
+                ts = sorted(int(t) for t in (stamps["color"] if kind == "color" else stamps.get("depth", [])))
             else:
                 ts = []
-            self._timestamps[key] = ts
-        return self._timestamps[key]
+            self._timestamps[serial, kind] = ts
+        return self._timestamps[serial, kind]
 
     @staticmethod
     def _nearest(ts: list[int], t: int) -> int:
@@ -399,8 +380,8 @@ class RH20TScene:
         cam = self.scene_dir / f"cam_{serial}"
         color = next((p for p in (cam / "color" / f"{t}.jpg", cam / "color" / f"{t}.png") if p.exists()), None)
         depth = cam / "depth" / f"{t}.png"
-        if not depth.exists() and self.depth_timestamps(serial):
-            depth = cam / "depth" / f"{self._nearest(self.depth_timestamps(serial), t)}.png"
+        if not depth.exists() and self.timestamps(serial, "depth"):
+            depth = cam / "depth" / f"{self._nearest(self.timestamps(serial, 'depth'), t)}.png"
         if color is None or not depth.exists():
             if (cam / "color.mp4").exists():
                 raise NotImplementedError(
@@ -515,9 +496,8 @@ def convert_rh20t(
     from clar_rl.data._shards import ShardedDatasetWriter
 
     confs = load_configurations(configurations) if configurations is not None else None
-    scenes = [
-        RH20TScene(d, calib_root=calib_root, frame=frame, configuration=confs, allow_pickle=allow_pickle) for d in scene_dirs
-    ]
+    scenes = [RH20TScene(d, calib_root=calib_root, frame=frame, configuration=confs, allow_pickle=allow_pickle)
+              for d in scene_dirs]
     if not scenes:
         raise ValueError("no scenes given")
     V = num_views or min(len(s.serials) for s in scenes)
@@ -531,40 +511,23 @@ def convert_rh20t(
     task_names = list(dict.fromkeys(s.task for s in scenes))  # in order of appearance
     plan = [(si, t) for si, s in enumerate(scenes)
             for t in range(s.start_timestamp, s.end_timestamp + 1, int(interval_ms))]
-    config = {
-        "source": "rh20t",
-        "scenes": [s.scene_dir.name for s in scenes],
-        "interval_ms": int(interval_ms),
-        "num_views": V,
-        "image_size": list(image_size),
-        "num_points": int(num_points),
-        "low": list(low) if low is not None else None,
-        "high": list(high) if high is not None else None,
-        "table_z": table_z,
-        "min_depth": min_depth,
-        "max_depth": max_depth,
-        "frame": frame,
-        "shard_size": int(shard_size),
-    }
+    # what each sample is cut with (:meth:`RH20TScene.sample`), recorded as the data set's config
+    crop = {"num_points": int(num_points), "low": None if low is None else list(low),
+            "high": None if high is None else list(high), "table_z": table_z, "min_depth": min_depth,
+            "max_depth": max_depth, "image_size": image_size}
+    config = {"source": "rh20t", "scenes": [s.scene_dir.name for s in scenes], "interval_ms": int(interval_ms),
+              "num_views": V, "frame": frame, "shard_size": int(shard_size), **crop}
     descriptions = dict(task_descriptions or {})
-    writer = ShardedDatasetWriter(
-        out_dir,
-        config=config,
-        seed=None,
-        tasks=[{"name": n, "descriptions": list(descriptions.get(n, []))} for n in task_names],
-        num_samples=len(plan),
-        shard_size=shard_size,
-        layout={"source": "rh20t", "order": "scene-major, then time"},
-    )
+    writer = ShardedDatasetWriter(out_dir, config=config, seed=None, num_samples=len(plan), shard_size=shard_size,
+                                  tasks=[{"name": n, "descriptions": list(descriptions.get(n, []))} for n in task_names],
+                                  layout={"source": "rh20t", "order": "scene-major, then time"})
 
     def make(index: int, pbar: Any) -> tuple[TensorDict, dict[str, Any]]:
         start, stop = writer.shard_range(index)
         rows, prov = [], []
         for si, t in plan[start:stop]:
             s = scenes[si]
-            rows.append(s.sample(t, num_points=num_points, low=low, high=high, table_z=table_z, min_depth=min_depth,
-                                 max_depth=max_depth, image_size=image_size, serials=s.serials[:V],
-                                 task_id=task_names.index(s.task)))
+            rows.append(s.sample(t, **crop, serials=s.serials[:V], task_id=task_names.index(s.task)))
             prov.append({"scene": s.scene_dir.name, "timestamp": int(t)})
             pbar.update(1)
         return torch.stack(rows), {"samples": prov}

@@ -2,7 +2,7 @@
 counts, checksums), as strict JSON (:func:`to_json`, which every JSON record clar_rl writes goes
 through); and the primitives below :mod:`clar_rl.storage.store`: the one file checksum
 (:func:`sha256_file`), the one temp convention (:func:`tmp_path`) and the atomic file write
-(:func:`atomic_file`)."""
+(:func:`atomic_file`, :func:`atomic_write_text`)."""
 
 from __future__ import annotations
 
@@ -61,6 +61,13 @@ def atomic_file(final: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(final: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``final`` atomically (:func:`atomic_file`); returns ``final``."""
+    with atomic_file(final) as tmp:
+        tmp.write_text(text)
+    return Path(final)
 
 
 def strict(obj: Any) -> Any:
@@ -147,9 +154,7 @@ def write_manifest(
     }
     if extra:
         data.update(extra)
-    with atomic_file(directory / name) as tmp:
-        tmp.write_text(to_json(data, indent=2, sort_keys=True))
-    return directory / name
+    return atomic_write_text(directory / name, to_json(data, indent=2, sort_keys=True))
 
 
 def read_manifest(directory: str | os.PathLike, name: str = MANIFEST_NAME) -> dict[str, Any]:
@@ -168,14 +173,3 @@ def read_manifest(directory: str | os.PathLike, name: str = MANIFEST_NAME) -> di
     if not isinstance(data, dict):
         raise CorruptArtifact(f"{path}: not a manifest (a JSON {type(data).__name__}, not an object)", path)
     return data
-
-
-def verify_checksums(directory: str | os.PathLike, manifest: dict[str, Any] | None = None) -> list[str]:
-    """The files whose sha256 no longer matches the manifest; a listed name that leads outside
-    ``directory`` raises :class:`clar_rl.storage.store.CorruptArtifact`."""
-    from clar_rl.storage.store import confined
-
-    directory = Path(directory)
-    manifest = manifest or read_manifest(directory)
-    return [f for f, digest in manifest.get("checksums", {}).items()
-            if sha256_file(confined(directory, f, what="the listed file")) != digest]
