@@ -6,7 +6,6 @@ from clar_rl.models._encoder import (
     Attention,
     CLAREncoder,
     CLAREncoderConfig,
-    PatchEmbed,
     check_points,
     encoder_record,
 )
@@ -37,6 +36,5 @@ __all__ = [
     "MAEDecoder",
     "num_masked",
     "patch_view_validity",
-    "PatchEmbed",
     "random_mask",
 ]

@@ -25,9 +25,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from clar_rl.core import keys
-from clar_rl.core import Config, check_int, check_number
-from clar_rl.core.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
+from clar_rl.core import Config, check_int, check_number, keys
 from clar_rl.models._contrastive import LOGIT_SCALE_INIT, LogitScale, info_nce
 from clar_rl.models._encoder import (
     CLAREncoder,
@@ -271,10 +269,9 @@ class CLARPretrainer(nn.Module):
 
     def choose_views(self, batch_size: int, num_views: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
         view = self.config.view
-        if view == "random":
-            if generator is not None:
-                return torch.randint(num_views, (batch_size,), generator=generator, device=generator.device).to(device)
-            return torch.randint(num_views, (batch_size,), device=device)
+        if view == "random":  # drawn on the generator's device (a CPU generator can seed a CUDA run)
+            draw_on = generator.device if generator is not None else device
+            return torch.randint(num_views, (batch_size,), generator=generator, device=draw_on).to(device)
         view = int(view)
         if not 0 <= view < num_views:
             raise ValueError(f"view index {view} out of range for {num_views} views")
@@ -283,16 +280,16 @@ class CLARPretrainer(nn.Module):
     def image_outputs(self, batch: TensorDictBase, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Teacher (global (B, Di), map (B, C, h, w), uv_scale (B, 2)) of the chosen view: from the
         trainable tower, else the batch's cache, else the frozen teacher."""
-        cached = (keys.VIEWS, IMAGE_FEATURE_MAP) in batch.keys(include_nested=True)
+        cached = (keys.VIEWS, keys.IMAGE_FEATURE_MAP) in batch.keys(include_nested=True)
         teacher = self.image_tower
         if teacher is None and not cached:
             teacher = self.frozen_image_teacher
             if teacher is None:
-                raise KeyError(f"batch has no cached ('views', '{IMAGE_FEATURE_MAP}') and the pre-trainer has no image teacher")
+                raise KeyError(f"batch has no cached ('views', '{keys.IMAGE_FEATURE_MAP}') and the pre-trainer has no image teacher")
         if teacher is None:
             glob = _pick_view(batch.get((keys.VIEWS, keys.IMAGE_FEATURE)), view)
-            fmap = _pick_view(batch.get((keys.VIEWS, IMAGE_FEATURE_MAP)), view)
-            scale = _pick_view(batch.get((keys.VIEWS, IMAGE_UV_SCALE)), view)
+            fmap = _pick_view(batch.get((keys.VIEWS, keys.IMAGE_FEATURE_MAP)), view)
+            scale = _pick_view(batch.get((keys.VIEWS, keys.IMAGE_UV_SCALE)), view)
         else:
             rgb = _pick_view(batch.get((keys.VIEWS, keys.RGB)), view)
             p = next(teacher.parameters(), None)
@@ -503,7 +500,7 @@ def build_pretrainer(
 
     ``task_descriptions`` (one list of strings per task id): encoded once into the task table.
     """
-    cfg = _to_plain(cfg)
+    cfg = dict(cfg or {})
     encoder = dict(cfg.get("encoder") or {})
     image_teacher = teachers.build_image_teacher(cfg.get("image_teacher") or {"kind": "scratch"})
     text_teacher = teachers.build_text_teacher(cfg.get("text_teacher") or {"kind": "none"})
@@ -516,16 +513,3 @@ def build_pretrainer(
     if text_teacher is not None and task_descriptions is not None:
         model.set_task_text_features(teachers.encode_task_descriptions(text_teacher, task_descriptions))
     return model
-
-
-def _to_plain(cfg: Any) -> dict[str, Any]:
-    if cfg is None:
-        return {}
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-    except ImportError:
-        pass
-    return dict(cfg)

@@ -1,13 +1,11 @@
 """clar_rl.ops: pure tensor functions (camera maths, depth views to clouds, FPS, KNN, Chamfer,
 feature sampling, cloud augmentations); no TorchRL, no MuJoCo."""
 
-from clar_rl.ops._augment import CloudAugment, cutout, point_dropout, rigid_jitter
+from clar_rl.ops._augment import CloudAugment
 from clar_rl.ops._camera import (
     CameraOffset,
     CameraRandomization,
     camera_extrinsics,
-    camera_to_world,
-    check_camera_inputs,
     depth_to_points,
     fovy_intrinsics,
     look_at,
@@ -16,27 +14,23 @@ from clar_rl.ops._camera import (
     project_points,
     world_to_camera,
 )
-from clar_rl.ops._cloud import Cloud, check_box, check_num_points, compact_valid, depth_to_cloud
+from clar_rl.ops._cloud import check_box, check_num_points, compact_valid, depth_to_cloud
 from clar_rl.ops._fps import BACKENDS as FPS_BACKENDS
 from clar_rl.ops._fps import farthest_point_sample, fpsample_available, triton_available
-from clar_rl.ops._knn import chamfer_l2, knn_indices, pairwise_sq_dist
+from clar_rl.ops._knn import chamfer_l2, knn_indices
 from clar_rl.ops._patches import group_patches, patch_indices, patches_from_indices
 from clar_rl.ops._sampling import bilinear_sample, pixels_to_grid
 
 __all__ = [
     "bilinear_sample",
     "camera_extrinsics",
-    "camera_to_world",
     "CameraOffset",
     "CameraRandomization",
     "chamfer_l2",
     "check_box",
-    "check_camera_inputs",
     "check_num_points",
-    "Cloud",
     "CloudAugment",
     "compact_valid",
-    "cutout",
     "depth_to_cloud",
     "depth_to_points",
     "farthest_point_sample",
@@ -48,13 +42,10 @@ __all__ = [
     "look_at",
     "orbit_camera",
     "orbit_poses",
-    "pairwise_sq_dist",
     "patch_indices",
     "patches_from_indices",
     "pixels_to_grid",
-    "point_dropout",
     "project_points",
-    "rigid_jitter",
     "triton_available",
     "world_to_camera",
 ]

@@ -6,7 +6,6 @@ from clar_rl.policies._encoders import (
     NORMALIZE_MODES,
     CLARFeature,
     DP3Encoder,
-    PointEncoder,
     PointNetEncoder,
     build_encoder,
     check_readout,
@@ -15,9 +14,9 @@ from clar_rl.policies._encoders import (
 )
 from clar_rl.policies._grouping import GROUPING_CACHE_KIND, cached_group_index
 from clar_rl.policies._heads import StackedHead
-from clar_rl.policies._policy import ROBOT_STATE_DIM, BCPolicy
+from clar_rl.policies._policy import BCPolicy
 from clar_rl.policies._stacked import StackedEncoder
-from clar_rl.policies._state import STATE_DIM, STATE_FEATURE_DIM, StateEncoder
+from clar_rl.policies._state import STATE_DIM, StateEncoder
 
 __all__ = [
     "BCPolicy",
@@ -32,12 +31,9 @@ __all__ = [
     "GROUPING_CACHE_KIND",
     "normalize_cloud",
     "NORMALIZE_MODES",
-    "PointEncoder",
     "PointNetEncoder",
-    "ROBOT_STATE_DIM",
     "StackedEncoder",
     "StackedHead",
     "STATE_DIM",
-    "STATE_FEATURE_DIM",
     "StateEncoder",
 ]

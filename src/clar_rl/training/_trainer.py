@@ -1,14 +1,11 @@
-"""The model-agnostic training loop of the CLAR recipes: :class:`Trainer` (progress on rank 0,
-periodic and final checkpoints, exact resume, graceful SIGINT/SIGTERM, optional ``torch.compile``),
-its settings :class:`TrainSteps`, :class:`Checkpointing`, :class:`Runtime`, :class:`Callbacks`, and
-:func:`write_summary`.
+"""The model-agnostic training loop: :class:`Trainer`, its settings (:class:`TrainSteps`,
+:class:`Checkpointing`, :class:`Runtime`, :class:`Callbacks`) and :func:`write_summary`.
 
-``model(batch)`` returns a TensorDict (or dict) with a scalar ``loss`` and any other scalar entries
-worth logging (``clar_rl.models.CLARPretrainer``). On CPU a resumed run reproduces the
-uninterrupted run's losses bit for bit (same seed and thread count): model, optimizer, scheduler,
-sampler and every global RNG are restored. A resume from a travel checkpoint
-(:mod:`clar_rl.storage.checkpoint_travel`: bf16 weights, no optimizer state) restarts the optimizer's
-moments, so it is not bit-identical by design.
+``model(batch)`` returns a TensorDict (or dict) with a scalar ``loss`` and any other scalars worth
+logging. On CPU a resumed run reproduces the uninterrupted run's losses bit for bit (same seed and
+thread count): model, optimizer, scheduler, sampler and every global RNG are restored. A travel
+checkpoint (:mod:`clar_rl.storage.checkpoint_travel`: bf16 weights, no optimizer state) restarts the
+optimizer's moments, so its resume is not bit-identical by design.
 """
 
 from __future__ import annotations
@@ -30,6 +27,7 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from torch import nn
 
+from clar_rl.core import check_int
 from clar_rl.core.rng import capture_rng_state, seed_everything
 from clar_rl.storage.checkpoint import (
     CHECKPOINTS_SUBDIR, latest_checkpoint, load_checkpoint, save_checkpoint, unwrap_model,
@@ -49,14 +47,13 @@ COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-
 log = logging.getLogger(__name__)
 
 
-def autocast_context(device: str | torch.device, enabled: bool | None = None, dtype: torch.dtype = torch.bfloat16):
+def autocast_context(device: str | torch.device, enabled: bool | None = None):
     """bf16 autocast on CUDA (default on; ``enabled=False`` turns it off); on CPU a no-op unless
     ``enabled=True`` (CPU bf16 autocast is slow and changes numerics, so never implicit)."""
     dev = torch.device(device)
-    on = (dev.type == "cuda") if enabled is None else bool(enabled)
-    if not on:
+    if not ((dev.type == "cuda") if enabled is None else enabled):
         return contextlib.nullcontext()
-    return torch.autocast(device_type=dev.type, dtype=dtype)
+    return torch.autocast(device_type=dev.type, dtype=torch.bfloat16)
 
 
 @dataclass
@@ -98,9 +95,7 @@ class TrainSteps:
     def __post_init__(self) -> None:
         if self.stop_at_step is not None and not 1 <= self.stop_at_step <= self.total_steps:
             raise ValueError(f"stop_at_step must be in [1, total_steps={self.total_steps}], got {self.stop_at_step}")
-        r = self.rewarmup_steps
-        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
-            raise ValueError(f"rewarmup_steps must be an integer >= 0 (0: no ramp after a travel resume); got {r!r}")
+        check_int("rewarmup_steps", self.rewarmup_steps, low=0)
 
 
 @dataclass(frozen=True)
@@ -163,9 +158,7 @@ class _PlainOutput(nn.Module):
 
     def forward(self, *args: Any, **kwargs: Any) -> Any:
         out = self.model(*args, **kwargs)
-        if isinstance(out, TensorDictBase):
-            return dict(out.items())
-        return out
+        return dict(out.items()) if isinstance(out, TensorDictBase) else out
 
 
 class Trainer:
@@ -185,10 +178,7 @@ class Trainer:
         self.dist, self.steps, self.checkpoints, self.runtime, self.callbacks = info, steps, checkpoints, runtime, callbacks
         self.device = resolve_device(runtime.device, info.local_rank)
         self.model = unwrap_model(model).to(self.device)
-        self.optimizer = optimizer
-        self.scheduler = scheduler
-        self.data = data
-        self.run_dir = Path(run_dir)
+        self.optimizer, self.scheduler, self.data, self.run_dir = optimizer, scheduler, data, Path(run_dir)
         self.total_steps = steps.total_steps
         self.stop_at_step = steps.stop_at_step or steps.total_steps
         self.log_every = max(1, runtime.log_every)
@@ -225,10 +215,13 @@ class Trainer:
         rng = {"per_rank": all_gather_objects(capture_rng_state()), "sampler": self.sampler.state_dict(),
                "world_size": self.dist.world_size}
         path, c = None, self.checkpoints
+        extra: dict[str, Any] = {"elapsed_s": self.clock.total(), "total_steps": self.total_steps}
+        if self.rewarmup is not None:  # only after a travel resume: a plain run's extra is as it always was
+            extra["rewarmup"] = {"start": self.rewarmup[0], "steps": self.rewarmup[1]}
         if self.dist.is_main:
             path = save_checkpoint(
                 self.run_dir / CHECKPOINTS_SUBDIR, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
-                step=self.step, rng_state=rng, config=c.config, extra=self._extra_state(), max_shard_bytes=c.max_shard_bytes,
+                step=self.step, rng_state=rng, config=c.config, extra=extra, max_shard_bytes=c.max_shard_bytes,
                 keep_last=c.keep_last, exclude_prefixes=c.exclude, seed=self.steps.seed,
                 manifest_extra=dict(c.manifest_extra or {}),
             )
@@ -236,12 +229,6 @@ class Trainer:
                 self.plot()
         self._last_saved_step = self.step
         return path
-
-    def _extra_state(self) -> dict[str, Any]:
-        extra: dict[str, Any] = {"elapsed_s": self.clock.total(), "total_steps": self.total_steps}
-        if self.rewarmup is not None:  # only after a travel resume: a plain run's extra is as it always was
-            extra["rewarmup"] = {"start": self.rewarmup[0], "steps": self.rewarmup[1]}
-        return extra
 
     def restore(self, path: str | os.PathLike | None = None) -> int:
         """Load ``path`` (default: the run dir's latest checkpoint) into model, optimizer, scheduler,
@@ -285,18 +272,9 @@ class Trainer:
             log.warning("resuming from travel checkpoint %s (weights stored in %s): the optimizer state was dropped, "
                         "AdamW restarts from zero moments; %s", path, travel.get("dtype", "?"), ramp)
 
-    def rewarmup_factor(self, step: int) -> float | None:
-        """LR multiplier of 0-based optimizer step ``step``: ``(step - start + 1) / steps`` inside
-        the ramp, ``None`` outside it (the scheduled LR unchanged)."""
-        if self.rewarmup is None:
-            return None
-        start, n = self.rewarmup
-        k = step - start
-        return (k + 1) / n if 0 <= k < n else None
-
     # -- logging -----------------------------------------------------------------------------
 
-    def _scalars(self, out: Any) -> tuple[torch.Tensor, list[str]]:
+    def _scalars(self, out: Any) -> torch.Tensor:
         if self._log_keys is None:
             # Every 0-dim entry is logged, counters included (CLAR reports e.g. local_num_valid).
             keys = [k for k, v in out.items() if isinstance(k, str) and isinstance(v, torch.Tensor) and v.numel() == 1]
@@ -305,7 +283,7 @@ class Trainer:
             self._log_keys = [self.loss_key] + sorted(k for k in keys if k != self.loss_key)
         # .to(device): a model may return some scalars on the CPU (counters, constants).
         vals = [out[k].detach().reshape(()).to(self.device, torch.float32, non_blocking=True) for k in self._log_keys]
-        return torch.stack(vals), self._log_keys
+        return torch.stack(vals)
 
     def _flush(self) -> None:
         """The buffered per-step scalars to the CSV (rank 0), averaged over ranks in one collective
@@ -377,11 +355,12 @@ class Trainer:
         if self.steps.grad_clip:
             grad_norm = torch.nn.utils.clip_grad_norm_([p for g in self.optimizer.param_groups for p in g["params"]],
                                                        self.steps.grad_clip)
-        ramp = self.rewarmup_factor(self.step)
         scheduled = [g["lr"] for g in self.optimizer.param_groups]
-        if ramp is not None:  # for this step only: the groups keep the schedule's LR (checkpoints store it)
+        k = None if self.rewarmup is None else self.step - self.rewarmup[0]
+        if k is not None and 0 <= k < self.rewarmup[1]:
+            # LR * (k + 1) / ramp length for this step only: the groups keep the schedule's LR (checkpoints store it)
             for g in self.optimizer.param_groups:
-                g["lr"] = g["lr"] * ramp
+                g["lr"] = g["lr"] * ((k + 1) / self.rewarmup[1])
         lr = float(self.optimizer.param_groups[0]["lr"])
         try:
             self.optimizer.step()
@@ -393,7 +372,7 @@ class Trainer:
         if self.scheduler is not None:
             self.scheduler.step()
         self.step += 1
-        vals, _ = self._scalars(out)
+        vals = self._scalars(out)
         if grad_norm is not None:
             vals = torch.cat([vals, grad_norm.detach().float().reshape(1).to(vals.device)])
         self._pending.append((self.step, vals, lr))

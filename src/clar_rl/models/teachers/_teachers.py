@@ -28,7 +28,6 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from clar_rl.core import keys
-from clar_rl.core.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
 from clar_rl.models.teachers._base import ImageTeacher
 from clar_rl.storage.store import FeatureCache, identity_key
 
@@ -63,11 +62,6 @@ def _require_path(path: Any, kind: str, role: str, *, directory: bool = False) -
     if not p.exists() or (directory and not p.is_dir()):
         raise FileNotFoundError(f"{kind} {role} teacher checkpoint not found: {p} ; {OFFLINE_CHOICES}")
     return p
-
-
-def description_hash(description: Mapping[str, Any]) -> str:
-    """Short stable hash of a teacher description (keys sorted): :func:`clar_rl.storage.store.identity_key`."""
-    return identity_key(description)
 
 
 class TextTeacher(nn.Module):
@@ -369,21 +363,14 @@ def export_text_features(teacher: TextTeacher, texts: Sequence[str], path: str |
     return path
 
 
-def _cfg(cfg: Any) -> dict[str, Any]:
-    if isinstance(cfg, str):
-        return {"kind": cfg}
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-    except ImportError:
-        pass
-    return dict(cfg or {})
+def _kind(cfg: Mapping[str, Any] | str) -> tuple[Any, dict[str, Any]]:
+    """``{"kind": k, **options}`` (or just ``k``) -> (k, options)."""
+    cfg = {"kind": cfg} if isinstance(cfg, str) else dict(cfg or {})
+    return cfg.pop("kind", None), cfg
 
 
 def _path_of(cfg: dict[str, Any]) -> Any:
-    return cfg.pop("checkpoint_path", None) or cfg.pop("path", None) or cfg.pop("local_dir", None)
+    return cfg.pop("checkpoint_path", None) or cfg.pop("path", None) or cfg.pop("local_dir", None) or None
 
 
 def build_image_teacher(cfg: Mapping[str, Any] | str) -> ImageTeacher:
@@ -392,20 +379,14 @@ def build_image_teacher(cfg: Mapping[str, Any] | str) -> ImageTeacher:
     save_pretrained directory, device), scratch (global_dim=256, width=32, seed), random_frozen
     (global_dim=256, width=32, seed=0), mobilenet_v2 (checkpoint_path = optional copy of the
     package's file, map_layer=13, input_size=224, device)."""
-    cfg = _cfg(cfg)
-    kind = cfg.pop("kind", None)
-    if kind == "open_clip":
-        return OpenCLIPImageTeacher(_path_of(cfg), **cfg)
-    if kind == "hf_clip":
-        return HFCLIPImageTeacher(_path_of(cfg), **cfg)
-    if kind == "scratch":
-        return ScratchImageTower(**cfg)
-    if kind == "random_frozen":
-        return RandomFrozenImageTower(**cfg)
-    if kind == "mobilenet_v2":
-        from clar_rl.models.teachers._mobilenet import MobileNetV2ImageTeacher  # imports this module
+    from clar_rl.models.teachers._mobilenet import MobileNetV2ImageTeacher  # imports this module
 
-        return MobileNetV2ImageTeacher(_path_of(cfg), **cfg)
+    kind, options = _kind(cfg)
+    if kind in ("scratch", "random_frozen"):
+        return (ScratchImageTower if kind == "scratch" else RandomFrozenImageTower)(**options)
+    with_path = {"open_clip": OpenCLIPImageTeacher, "hf_clip": HFCLIPImageTeacher, "mobilenet_v2": MobileNetV2ImageTeacher}
+    if kind in with_path:
+        return with_path[kind](_path_of(options), **options)
     raise ValueError(f"unknown image teacher kind {kind!r}; choices: {list(IMAGE_KINDS)}; {OFFLINE_CHOICES}")
 
 
@@ -413,18 +394,13 @@ def build_text_teacher(cfg: Mapping[str, Any] | str | None) -> TextTeacher | Non
     """``{"kind": k, ...}`` -> text teacher or None for "none". Kinds: minilm (checkpoint_path =
     optional model directory, default the package's; device, max_seq_length), open_clip
     (checkpoint_path, model_name), hf_clip (checkpoint_path = directory with tokenizer files)."""
-    cfg = _cfg(cfg if cfg is not None else "none")
-    kind = cfg.pop("kind", None)
+    kind, options = _kind(cfg if cfg is not None else "none")
     if kind == "none":
         return None
-    if kind == "minilm":
-        return MiniLMTextTeacher(_path_of(cfg) or None, **cfg)
-    if kind == "open_clip":
-        return OpenCLIPTextTeacher(_path_of(cfg), **cfg)
-    if kind == "hf_clip":
-        return HFCLIPTextTeacher(_path_of(cfg), **cfg)
-    if kind == "precomputed":
-        return PrecomputedTextTeacher(_path_of(cfg), **cfg)
+    kinds = {"minilm": MiniLMTextTeacher, "open_clip": OpenCLIPTextTeacher, "hf_clip": HFCLIPTextTeacher,
+             "precomputed": PrecomputedTextTeacher}
+    if kind in kinds:
+        return kinds[kind](_path_of(options), **options)
     raise ValueError(f"unknown text teacher kind {kind!r}; choices: {list(TEXT_KINDS)}; {OFFLINE_CHOICES}")
 
 
@@ -472,7 +448,7 @@ class TeacherFeatureCache:
             raise ValueError(f"{teacher.kind} teacher is trainable: its outputs change every step and cannot be cached")
         self.teacher, self.dtype, self.batch_size = teacher, dtype, int(batch_size)
         self.description = teacher.describe()
-        self.teacher_key = description_hash(self.description)
+        self.teacher_key = identity_key(self.description)
         self.directory = Path(root) / f"{teacher.kind}-{self.teacher_key}"
         self._cache = FeatureCache(self.directory, kind=self.KIND, prefix="data-", format_version=self.FORMAT_VERSION)
 
@@ -515,12 +491,12 @@ class TeacherFeatureCache:
                 if out is None:  # written piece by piece: the whole never has to fit in memory
                     out = TensorDict(batch_size=[N]).memmap_(folder)
                     out.make_memmap((keys.VIEWS, keys.IMAGE_FEATURE), (N, V, res.global_feature.shape[-1]), dtype=self.dtype)
-                    out.make_memmap((keys.VIEWS, IMAGE_FEATURE_MAP), (N, V, *res.feature_map.shape[1:]), dtype=self.dtype)
-                    out.make_memmap((keys.VIEWS, IMAGE_UV_SCALE), (N, V, 2), dtype=torch.float32)
+                    out.make_memmap((keys.VIEWS, keys.IMAGE_FEATURE_MAP), (N, V, *res.feature_map.shape[1:]), dtype=self.dtype)
+                    out.make_memmap((keys.VIEWS, keys.IMAGE_UV_SCALE), (N, V, 2), dtype=torch.float32)
                 sl = slice(start, start + b)
                 out.get((keys.VIEWS, keys.IMAGE_FEATURE))[sl] = res.global_feature.reshape(b, V, -1).to("cpu", self.dtype)
-                out.get((keys.VIEWS, IMAGE_FEATURE_MAP))[sl] = res.feature_map.reshape(b, V, *res.feature_map.shape[1:]).to("cpu", self.dtype)
-                out.get((keys.VIEWS, IMAGE_UV_SCALE))[sl] = res.uv_scale.to("cpu", torch.float32).expand(b, V, 2)
+                out.get((keys.VIEWS, keys.IMAGE_FEATURE_MAP))[sl] = res.feature_map.reshape(b, V, *res.feature_map.shape[1:]).to("cpu", self.dtype)
+                out.get((keys.VIEWS, keys.IMAGE_UV_SCALE))[sl] = res.uv_scale.to("cpu", torch.float32).expand(b, V, 2)
             if out is None:
                 raise ValueError("dataset is empty")
             return {"samples": N, "views": V}

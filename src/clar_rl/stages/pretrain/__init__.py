@@ -3,9 +3,6 @@
 """
 
 from clar_rl.stages.pretrain._config import PretrainRunConfig
-from clar_rl.stages.pretrain._run import (
-    RESUME_IGNORED, RESUME_NEVER_ALLOWED, PRETRAIN_RUN_FILES, model_config, build_model, build_data, run,
-)
+from clar_rl.stages.pretrain._run import RESUME_IGNORED, RESUME_NEVER_ALLOWED, PRETRAIN_RUN_FILES, run
 
-__all__ = ["PretrainRunConfig", "RESUME_IGNORED", "RESUME_NEVER_ALLOWED", "PRETRAIN_RUN_FILES", "model_config",
-           "build_model", "build_data", "run"]
+__all__ = ["PretrainRunConfig", "RESUME_IGNORED", "RESUME_NEVER_ALLOWED", "PRETRAIN_RUN_FILES", "run"]
