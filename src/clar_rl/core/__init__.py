@@ -1,7 +1,7 @@
 """clar_rl.core: what every layer may use: tensordict key names (``keys``), the global RNGs
 (``rng``), pictures (``plotting``), the one config base (:class:`Config`) and its value checks."""
 
-from clar_rl.core._config import OMIT, Config, check_bool, check_fields, check_int, check_number, setting
+from clar_rl.core._config import OMIT, Config, check_bool, check_fields, check_int, check_number, plain, setting
 
 __all__ = [
     "check_bool",
@@ -10,5 +10,6 @@ __all__ = [
     "check_number",
     "Config",
     "OMIT",
+    "plain",
     "setting",
 ]

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import operator
-import sys
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
@@ -85,7 +84,7 @@ def check_fields(where: str, d: Any, valid: Sequence[str], what: str) -> dict[st
 
 def setting(default: Any = dataclasses.MISSING, *, factory: Callable[[], Any] | Any = dataclasses.MISSING,
             identity: bool | Callable[[Any], Any] | None = None, never: bool = False, inline: bool = False,
-            missing: str = "", compare: bool = True) -> Any:
+            missing: str = "") -> Any:
     """A config field (``dataclasses.field``) with what :class:`Config` reads from its metadata.
 
     Args:
@@ -97,7 +96,7 @@ def setting(default: Any = dataclasses.MISSING, *, factory: Callable[[], Any] | 
         missing: for a field without a default, the hint of the error when it is absent.
     """
     meta = {"identity": identity, "never": never, "inline": inline, "missing": missing}
-    return dataclasses.field(default=default, default_factory=factory, compare=compare, metadata=meta)
+    return dataclasses.field(default=default, default_factory=factory, metadata=meta)
 
 
 def plain(value: Any) -> Any:
@@ -130,16 +129,7 @@ class Config:
         cached = cls.__dict__.get("_GROUPS_CACHE")
         if cached is not None:
             return cached
-        try:
-            hints = typing.get_type_hints(cls)
-        except Exception:  # an annotation that names something only a type checker sees
-            ns = vars(sys.modules[cls.__module__])
-            hints = {}
-            for f in dataclasses.fields(cls):
-                try:
-                    hints[f.name] = eval(f.type, ns) if isinstance(f.type, str) else f.type
-                except Exception:
-                    hints[f.name] = None
+        hints = typing.get_type_hints(cls)
         out = {}
         for f in dataclasses.fields(cls):
             hint = hints.get(f.name)

@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from clar_rl.core import check_number
+from clar_rl.core import check_int, check_number
 
 
 def _check(points: Tensor) -> None:
@@ -143,9 +143,7 @@ class CloudAugment:
             check_number(f"augment.{name}", getattr(self, name), low=0)
         if not self.dropout < 1.0:
             raise ValueError(f"augment.dropout must be in [0, 1) (the fraction of points dropped), got {self.dropout!r}")
-        r = self.cutout_regions
-        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
-            raise ValueError(f"augment.cutout_regions must be an integer >= 0 (holes per cloud), got {r!r}")
+        r = check_int("augment.cutout_regions", self.cutout_regions, low=0)
         if not 0.0 < self.cutout_min_keep <= 1.0:
             raise ValueError(f"augment.cutout_min_keep must be in (0, 1], got {self.cutout_min_keep!r}")
         if r > 0 and self.cutout_radius_m <= 0:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from clar_rl.core import check_number
+from clar_rl.core import check_int, check_number, plain
 
 # nearer points (metres) are projected at this depth so that uv stays finite
 _MIN_PROJECTION_DEPTH = 1e-6
@@ -83,18 +83,6 @@ def world_to_camera(points: Tensor, extrinsics: Tensor) -> Tensor:
     return (points - t.unsqueeze(-2)) @ R
 
 
-def pixel_centers(
-    height: int, width: int, *, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
-) -> tuple[Tensor, Tensor]:
-    """Pixel centres, flattened row-major: u, v each (H*W,); pixel (i, j) -> (j + 0.5, i + 0.5)."""
-    v, u = torch.meshgrid(
-        torch.arange(height, device=device, dtype=dtype) + 0.5,
-        torch.arange(width, device=device, dtype=dtype) + 0.5,
-        indexing="ij",
-    )
-    return u.reshape(-1), v.reshape(-1)
-
-
 def check_camera_inputs(depth: Tensor | None, intrinsics: Tensor, extrinsics: Tensor) -> None:
     """Reject inputs that would give silently wrong points: ``TypeError`` for an integer depth
     (sensor units, not metres), ``ValueError`` unless intrinsics are (..., 3, 3) and extrinsics
@@ -144,7 +132,9 @@ def depth_to_points(
         valid &= d <= max_depth
     # zero invalid depths first: NaN/inf never reach the output or the gradient
     d = torch.where(valid, d, torch.zeros((), device=d.device, dtype=dtype))
-    u, v = pixel_centers(H, W, device=depth.device, dtype=dtype)
+    # pixel centres, flattened row-major: pixel (i, j) -> (u, v) = (j + 0.5, i + 0.5)
+    v, u = (c.reshape(-1) for c in torch.meshgrid(torch.arange(H, device=depth.device, dtype=dtype) + 0.5,
+                                                   torch.arange(W, device=depth.device, dtype=dtype) + 0.5, indexing="ij"))
     K = intrinsics.to(dtype)
     fx, fy = K[..., 0, 0, None], K[..., 1, 1, None]
     cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
@@ -229,16 +219,6 @@ class CameraOffset:
                 f"_fov{self.fovy_deg:+g}")
 
 
-def spherical_about(eye: Tensor, target: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Azimuth, elevation (radians) and distance (metres), each (...,), of ``eye`` (..., 3) about
-    ``target``: ``eye = target + r (cos el cos az, cos el sin az, sin el)``."""
-    d = eye - target
-    r = d.norm(dim=-1)
-    az = torch.atan2(d[..., 1], d[..., 0])
-    el = torch.asin((d[..., 2] / r.clamp_min(1e-12)).clamp(-1.0, 1.0))
-    return az, el, r
-
-
 def orbit_poses(
     base_xpos: Tensor,
     base_xmat: Tensor,
@@ -255,7 +235,11 @@ def orbit_poses(
     d_az, d_el, scale = (torch.as_tensor(v, dtype=dtype, device=target.device) for v in
                          (azimuth_deg, elevation_deg, distance_scale))
     d_az, d_el, scale = torch.broadcast_tensors(d_az, d_el, scale)
-    az, el, r = spherical_about(base_xpos, target)
+    # the base camera about the target: base_xpos = target + r (cos el cos az, cos el sin az, sin el)
+    d = base_xpos - target
+    r = d.norm(dim=-1)
+    az = torch.atan2(d[..., 1], d[..., 0])
+    el = torch.asin((d[..., 2] / r.clamp_min(1e-12)).clamp(-1.0, 1.0))
     el_new = el + torch.deg2rad(d_el)
     bad = ~((el_new > -math.pi / 2) & (el_new < math.pi / 2))
     if bool(bad.any()):
@@ -338,8 +322,7 @@ class CameraRandomization:
         object.__setattr__(self, "distance_scale", _check_range("distance_scale", self.distance_scale, positive=True))
         if self.per not in RANDOMIZE_PER:
             raise ValueError(f"camera_randomization.per must be one of {', '.join(RANDOMIZE_PER)}, got {self.per!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"camera_randomization.seed must be an integer >= 0, got {self.seed!r}")
+        check_int("camera_randomization.seed", self.seed, low=0)
 
     @classmethod
     def from_any(cls, value) -> "CameraRandomization | None":
@@ -357,8 +340,7 @@ class CameraRandomization:
 
     def to_dict(self) -> dict:
         """JSON-ready fields (ranges as lists)."""
-        return {"azimuth_deg": list(self.azimuth_deg), "elevation_deg": list(self.elevation_deg),
-                "distance_scale": list(self.distance_scale), "per": self.per, "seed": self.seed}
+        return plain(self)
 
     def draw(self, episode_seed: int, steps: int, num_cameras: int) -> Tensor:
         """The offsets of one episode: ``(steps, num_cameras, 3)`` float64 columns (azimuth_deg,
@@ -366,6 +348,5 @@ class CameraRandomization:
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + int(episode_seed))
         n = steps if self.per == "step" else 1
         u = torch.rand(n, num_cameras, 3, generator=g, dtype=torch.float64)
-        low = torch.tensor([self.azimuth_deg[0], self.elevation_deg[0], self.distance_scale[0]], dtype=torch.float64)
-        high = torch.tensor([self.azimuth_deg[1], self.elevation_deg[1], self.distance_scale[1]], dtype=torch.float64)
+        low, high = torch.tensor([self.azimuth_deg, self.elevation_deg, self.distance_scale], dtype=torch.float64).T
         return (low + u * (high - low)).expand(steps, num_cameras, 3).clone()

@@ -186,15 +186,9 @@ def depth_to_cloud(
         raise ValueError(f"depth must be (*B, V, H, W) (V views), got {tuple(depth.shape)}")
     low, high = check_box(low, high)
     views = depth.shape[-3]
-    pts, valid, cols = [], [], []
-    for v in range(views):
-        p, ok, c = back_project(
-            depth[..., v, :, :], intrinsics[..., v, :, :], extrinsics[..., v, :, :],
-            rgb=None if rgb is None else rgb[..., v, :, :, :], max_depth=max_depth,
-        )
-        pts.append(p)
-        valid.append(ok)
-        cols.append(c)
+    pts, valid, cols = zip(*(back_project(depth[..., v, :, :], intrinsics[..., v, :, :], extrinsics[..., v, :, :],
+                                          rgb=None if rgb is None else rgb[..., v, :, :, :], max_depth=max_depth)
+                             for v in range(views)))
     fused, ok = fuse(pts, valid, cols if rgb is not None else None)
     ok = crop(fused, ok, low=low, high=high, table_z=table_z, cameras=cameras if cameras is not None else f"{views} views")
     out, nvalid = sample(fused, ok, num_points, backend=backend)

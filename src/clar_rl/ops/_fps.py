@@ -44,17 +44,13 @@ def farthest_point_sample(
     lo, hi = torch.stack((n_valid.min(), n_valid.max())).tolist()  # the one host sync
     if lo == 0:
         _raise_if_empty_rows(n_valid, lead)
-    fn = _BACKEND_FNS[_resolve_backend(backend, xyz)]
-    n_steps = min(num_samples, hi)
-    picks = fn(xyz, n_steps, valid)
-    idx = pad_cyclic(picks, n_valid, num_samples)
-    return idx.reshape(*lead, num_samples)
+    picks = _BACKEND_FNS[_resolve_backend(backend, xyz)](xyz, min(num_samples, hi), valid)
+    return pad_cyclic(picks, n_valid, num_samples).reshape(*lead, num_samples)
 
 
 def pad_cyclic(picks: Tensor, n_valid: Tensor, num_samples: int) -> Tensor:
     """The padding rule ``idx[k] = picks[k mod n_valid]``: picks (B, S), n_valid (B,) -> (B, N) int64."""
-    k = torch.arange(num_samples, device=picks.device)
-    cols = k.unsqueeze(0) % n_valid.unsqueeze(1)
+    cols = torch.arange(num_samples, device=picks.device).unsqueeze(0) % n_valid.unsqueeze(1)
     return picks.gather(1, cols)
 
 
@@ -89,8 +85,6 @@ def _flatten_inputs(points: Tensor, valid: Tensor | None, num_samples: int) -> t
 def _raise_if_empty_rows(n_valid: Tensor, lead: torch.Size) -> None:
     """ValueError naming the batch rows (as index tuples of the leading shape) with no valid point."""
     empty = torch.nonzero(n_valid == 0).flatten().tolist()
-    if not empty:
-        return
     shape = tuple(lead) or (1,)
     rows = [tuple(torch.unravel_index(torch.tensor(r), shape)) for r in empty[:10]]
     names = [tuple(int(i) for i in r) if len(r) > 1 else int(r[0]) for r in rows]
@@ -217,8 +211,6 @@ def _import_fpsample():
 def _fps_triton(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
     from clar_rl.ops import fps_triton
 
-    if not fps_triton.AVAILABLE:
-        raise ImportError("FPS backend 'triton' needs the `triton` package (installed with CUDA torch)")
     return fps_triton.fps_triton(xyz, n_steps, valid)
 
 

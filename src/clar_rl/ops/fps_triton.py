@@ -116,7 +116,7 @@ def fps_triton(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
     """``clar_rl.ops._fps.fps_torch`` with the Triton kernels (xyz (B, M, 3) float32/float64, invalid
     points zeroed, on CUDA or under TRITON_INTERPRET=1)."""
     if not AVAILABLE:
-        raise ImportError("the Triton FPS backend needs the `triton` package")
+        raise ImportError("FPS backend 'triton' needs the `triton` package (installed with CUDA torch)")
     B, M, _ = xyz.shape
     if M >= 2**31:
         raise ValueError("Triton FPS supports fewer than 2**31 points per cloud")

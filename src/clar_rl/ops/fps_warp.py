@@ -3,16 +3,14 @@ float32 arithmetic of ``fps_torch``, without its per-pick launches."""
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 
-_KERNEL = None
 
-
+@functools.lru_cache(maxsize=None)
 def _kernel():
-    global _KERNEL
-    if _KERNEL is not None:
-        return _KERNEL
     import warp as wp
 
     wp.config.quiet = True
@@ -61,8 +59,7 @@ def _kernel():
                         best_i = m
                 sel = best_i
 
-    _KERNEL = fps_rows
-    return _KERNEL
+    return fps_rows
 
 
 def fps_warp(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:

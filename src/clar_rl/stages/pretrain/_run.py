@@ -6,11 +6,8 @@ Writes into ``run_dir``: ``losses.csv``, ``loss_curves.png``, ``summary.json``, 
 (with the encoder's own config), ``pretrain.log``, ``.hydra/config.yaml`` (sizes filled) and
 ``run.json`` (the run's marker). Nothing is written before the run is accepted: a missing data set,
 a run dir holding anything but a pre-training run's files, checkpoints without ``resume=True``, or a
-resume whose config differs from the checkpoint's (``resume_allow_changes`` aside, never
-``model.*``) is refused first. Rank 0 holds the run dir's lock for the whole run. SIGINT / SIGTERM:
-the step finishes, a checkpoint is written and the result says ``interrupted``. A travel checkpoint
-under ``checkpoints/`` resumes too (:meth:`clar_rl.training.Trainer.restore`). Sizes left null
-come from ``device_defaults`` for the run's device. Model and data modules are imported where used.
+resume whose config differs from the checkpoint's is refused first. Rank 0 holds the run dir's lock
+for the whole run. Model and data modules are imported where used.
 """
 
 from __future__ import annotations
@@ -172,11 +169,10 @@ def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device, model: Any 
             grouped = False  # the indices were into the full cloud
             # a random subset per sample, from the global RNG (restored on resume)
             idx = torch.rand(points.shape[:-1], device=points.device).argsort(-1)[..., :num_points]
-            batch.set(keys.POINT_CLOUD, points.gather(-2, idx[..., None].expand(*idx.shape, points.shape[-1])))
-            ckey = keys.POINT_CLOUD_COLORS
-            if ckey in batch.keys():
-                colors = batch.get(ckey)
-                batch.set(ckey, colors.gather(-2, idx[..., None].expand(*idx.shape, colors.shape[-1])))
+            for key in (keys.POINT_CLOUD, keys.POINT_CLOUD_COLORS):
+                if key in batch.keys():
+                    t = batch.get(key)
+                    batch.set(key, t.gather(-2, idx[..., None].expand(*idx.shape, t.shape[-1])))
         if add_group_indices is not None and not grouped:  # after the subsampling: indices into this cloud
             batch = add_group_indices(batch)
         return batch
