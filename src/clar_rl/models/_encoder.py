@@ -290,7 +290,20 @@ class CLAREncoder(nn.Module):
         """The encoder of a ``recipes/pretrain.py`` checkpoint (a step dir, a checkpoint root or a run
         dir: its latest checkpoint). Only the encoder's shards are read."""
         step_dir = _step_dir(path)
-        encoder = cls(encoder_config_from_checkpoint(step_dir))
+        manifest_path = step_dir / "manifest.json"
+        if not manifest_path.is_file():
+            raise FileNotFoundError(
+                f"checkpoint {step_dir} has no manifest.json, the file that records the encoder's config "
+                "and the checksums of the weights (an incomplete copy?). Copy the whole step_* directory "
+                "as the pre-training recipe wrote it."
+            )
+        record = json.loads(manifest_path.read_text()).get("encoder")
+        if not (isinstance(record, Mapping) and isinstance(record.get("config"), Mapping)):
+            raise OlderArtifact(manifest_path, "it records no 'encoder' record", "python recipes/pretrain.py (a new run)")
+        version = int(record.get("version", 1))
+        if version > ENCODER_RECORD_VERSION:
+            raise ValueError(f"{manifest_path}: encoder record version {version} is newer than this code ({ENCODER_RECORD_VERSION})")
+        encoder = cls(CLAREncoderConfig(**dict(record["config"])))
         load_encoder_weights(step_dir, encoder, prefix=ENCODER_PREFIX, verify=verify)
         return encoder
 
@@ -355,26 +368,6 @@ def encoder_record(config: CLAREncoderConfig, prefix: str = ENCODER_PREFIX) -> d
         "config": config.to_dict(),
         "state_prefix": prefix,
     }
-
-
-def encoder_config_from_checkpoint(step_dir: str | os.PathLike) -> CLAREncoderConfig:
-    """The ``CLAREncoderConfig`` recorded in a checkpoint directory's ``manifest.json``."""
-    step_dir = Path(step_dir)
-    manifest_path = step_dir / "manifest.json"
-    if not manifest_path.is_file():
-        raise FileNotFoundError(
-            f"checkpoint {step_dir} has no manifest.json, the file that records the encoder's config "
-            "and the checksums of the weights (an incomplete copy?). Copy the whole step_* directory "
-            "as the pre-training recipe wrote it."
-        )
-    manifest = json.loads(manifest_path.read_text())
-    record = manifest.get("encoder")
-    if isinstance(record, Mapping) and isinstance(record.get("config"), Mapping):
-        version = int(record.get("version", 1))
-        if version > ENCODER_RECORD_VERSION:
-            raise ValueError(f"{manifest_path}: encoder record version {version} is newer than this code ({ENCODER_RECORD_VERSION})")
-        return CLAREncoderConfig(**dict(record["config"]))
-    raise OlderArtifact(manifest_path, "it records no 'encoder' record", "python recipes/pretrain.py (a new run)")
 
 
 def _step_dir(path: str | os.PathLike) -> Path:

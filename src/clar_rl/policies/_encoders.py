@@ -8,7 +8,6 @@ cloud is). Its forward is ``forward_prepared(*prepare(points))``: ``prepare`` is
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -62,7 +61,7 @@ def clar_readout(encoder: nn.Module, tokens: torch.Tensor, net_centers: torch.Te
 
 def readout_dim(encoder: nn.Module, readout: str) -> int:
     D = encoder.config.trans_dim
-    return {"head": int(encoder.out_dim), "maxmean": 2 * D, "max": D, "mean": D, "moments": 4 * D, "keypoints": 4 * D}[check_readout(readout)]
+    return {"head": int(encoder.out_dim), "maxmean": 2 * D, "max": D, "mean": D, "moments": 4 * D, "keypoints": 4 * D}[readout]
 
 
 def normalize_cloud(points: torch.Tensor, mode: str = "none") -> torch.Tensor:
@@ -153,38 +152,31 @@ class CLARFeature(PointEncoder):
 class PointNetEncoder(PointEncoder):
     """PointNet (no transform nets): shared per-point MLP 3-64-128-256 ReLU, max-pool, Linear 256->256."""
 
+    layer_norm = False  # DP3's: a LayerNorm after every linear layer
+
     def __init__(self, dims: tuple[int, ...] = (64, 128, 256), out_dim: int = 256, normalize: str = "none") -> None:
         super().__init__(normalize)
         layers: list[nn.Module] = []
         a = 3
         for b in dims:
-            layers += [nn.Linear(a, b), nn.ReLU()]
+            layers += [nn.Linear(a, b), *([nn.LayerNorm(b)] if self.layer_norm else []), nn.ReLU()]
             a = b
         self.mlp = nn.Sequential(*layers)
-        self.proj = nn.Linear(a, out_dim)
+        self.proj = nn.Sequential(nn.Linear(a, out_dim), nn.LayerNorm(out_dim)) if self.layer_norm else nn.Linear(a, out_dim)
         self.out_dim = out_dim
 
     def forward_prepared(self, points: torch.Tensor) -> torch.Tensor:
         return self.proj(self.mlp(points).amax(dim=-2))
 
 
-class DP3Encoder(PointEncoder):
+class DP3Encoder(PointNetEncoder):
     """DP3's point encoder: per-point MLP 3-64-128-256 with LayerNorm + ReLU, max-pool,
     Linear 256->64 + LayerNorm."""
 
-    def __init__(self, dims: tuple[int, ...] = (64, 128, 256), out_dim: int = 64, normalize: str = "none") -> None:
-        super().__init__(normalize)
-        layers: list[nn.Module] = []
-        a = 3
-        for b in dims:
-            layers += [nn.Linear(a, b), nn.LayerNorm(b), nn.ReLU()]
-            a = b
-        self.mlp = nn.Sequential(*layers)
-        self.proj = nn.Sequential(nn.Linear(a, out_dim), nn.LayerNorm(out_dim))
-        self.out_dim = out_dim
+    layer_norm = True
 
-    def forward_prepared(self, points: torch.Tensor) -> torch.Tensor:
-        return self.proj(self.mlp(points).amax(dim=-2))
+    def __init__(self, dims: tuple[int, ...] = (64, 128, 256), out_dim: int = 64, normalize: str = "none") -> None:
+        super().__init__(dims, out_dim, normalize)
 
 
 def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "small", normalize: str = "none",
@@ -196,9 +188,6 @@ def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "sm
 
     if kind not in ENCODER_KINDS:
         raise ValueError(f"unknown encoder kind {kind!r}; choices: {', '.join(ENCODER_KINDS)}")
-    if normalize not in NORMALIZE_MODES:
-        raise ValueError(f"unknown cloud normalisation {normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
-    check_readout(readout)
     if readout != "head" and kind not in ("clar", "clar_scratch"):
         raise ValueError(f"readout {readout!r} is a CLAR option; encoder kind {kind!r} takes only 'head'")
     if kind == "state":
@@ -208,8 +197,6 @@ def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "sm
     if kind == "clar":
         if not checkpoint:
             raise ValueError("encoder kind 'clar' needs encoder.checkpoint (a pre-training checkpoint dir)")
-        if not Path(checkpoint).exists():
-            raise FileNotFoundError(f"no CLAR checkpoint at {checkpoint}")
         return CLARFeature(CLAREncode.from_checkpoint(checkpoint).encoder, normalize, readout)
     if kind == "clar_scratch":
         return CLARFeature(CLAREncode(preset=preset).encoder, normalize, readout)

@@ -42,8 +42,7 @@ class DistInfo:
         return self.world_size > 1
 
 
-def init_distributed(backend: str | None = None, device: str | torch.device | None = "auto",
-                     timeout_s: float = 1800.0) -> DistInfo:
+def init_distributed(device: str | torch.device | None = "auto") -> DistInfo:
     """Join the process group described by torchrun's env vars (``RANK``, ``WORLD_SIZE``,
     ``LOCAL_RANK``, ``MASTER_ADDR``, ``MASTER_PORT``). Without them (or ``WORLD_SIZE=1``) it is a
     no-op returning rank 0 of 1. Backend: nccl when the device is CUDA, else gloo. The CUDA
@@ -58,9 +57,9 @@ def init_distributed(backend: str | None = None, device: str | torch.device | No
         return DistInfo(dist.get_rank(), local_rank, dist.get_world_size(), dist.get_backend(), dev)
     if world_size <= 1:
         return DistInfo(0, local_rank, 1, None, dev)
-    backend = backend or ("nccl" if dev.type == "cuda" else "gloo")
+    backend = "nccl" if dev.type == "cuda" else "gloo"
     dist.init_process_group(backend=backend, init_method="env://", rank=rank, world_size=world_size,
-                            timeout=timedelta(seconds=timeout_s))
+                            timeout=timedelta(seconds=1800))
     return DistInfo(rank, local_rank, world_size, backend, dev)
 
 

@@ -118,8 +118,4 @@ class LossHistory:
 
 
 def _fmt(v: Any) -> str:
-    if v is None:
-        return ""
-    if isinstance(v, float):
-        return repr(v)
-    return str(v)
+    return "" if v is None else repr(v) if isinstance(v, float) else str(v)

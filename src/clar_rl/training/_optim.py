@@ -22,13 +22,11 @@ _NORM_TYPES: tuple[type, ...] = (nn.modules.batchnorm._NormBase, nn.LayerNorm, n
                                  nn.RMSNorm)
 
 
-def split_weight_decay_params(
-    model: nn.Module, no_decay_patterns: Sequence[str] = NO_DECAY_PATTERNS
-) -> tuple[list[tuple[str, nn.Parameter]], list[tuple[str, nn.Parameter]]]:
+def split_weight_decay_params(model: nn.Module) -> tuple[list[tuple[str, nn.Parameter]], list[tuple[str, nn.Parameter]]]:
     """(decay, no_decay) lists of ``(name, parameter)`` over the trainable parameters.
 
     No decay: parameters of normalisation modules, biases, anything with fewer than 2 dimensions
-    (norm gains, scalars such as ``logit_scale``), and names matching ``no_decay_patterns``.
+    (norm gains, scalars such as ``logit_scale``), and names matching :data:`NO_DECAY_PATTERNS`.
     Frozen parameters (``requires_grad=False``, e.g. a frozen teacher) are left out entirely."""
     norm_params = {id(p) for m in model.modules() if isinstance(m, _NORM_TYPES) for p in m.parameters(recurse=False)}
     decay: list[tuple[str, nn.Parameter]] = []
@@ -38,18 +36,17 @@ def split_weight_decay_params(
             continue
         parts = name.split(".")
         skip = (id(p) in norm_params or parts[-1] == "bias" or p.ndim < 2
-                or any(pat in part for part in parts for pat in no_decay_patterns))
+                or any(pat in part for part in parts for pat in NO_DECAY_PATTERNS))
         (no_decay if skip else decay).append((name, p))
     return decay, no_decay
 
 
 def build_optimizer(model: nn.Module, lr: float, weight_decay: float, betas: Sequence[float] = (0.9, 0.999), *,
-                    eps: float = 1e-8, no_decay_patterns: Sequence[str] = NO_DECAY_PATTERNS,
                     fused: bool | None = None) -> torch.optim.AdamW:
     """AdamW with param groups ``"decay"`` (``weight_decay``) and ``"no_decay"`` (0) of
     :func:`split_weight_decay_params`, carrying ``group_name`` and ``param_names``. ``fused=None``: the
     fused kernel when every parameter is on CUDA (the step is launch bound there, ``bench/pretrain.py``)."""
-    decay, no_decay = split_weight_decay_params(model, no_decay_patterns)
+    decay, no_decay = split_weight_decay_params(model)
     groups = []
     for group_name, items, wd in (("decay", decay, weight_decay), ("no_decay", no_decay, 0.0)):
         if items:
@@ -59,7 +56,7 @@ def build_optimizer(model: nn.Module, lr: float, weight_decay: float, betas: Seq
         raise ValueError("model has no trainable parameters")
     if fused is None and all(p.is_cuda for _, p in decay + no_decay):
         fused = True
-    return torch.optim.AdamW(groups, lr=lr, betas=tuple(betas), eps=eps, fused=fused)
+    return torch.optim.AdamW(groups, lr=lr, betas=tuple(betas), fused=fused)
 
 
 def cosine_warmup_factor(step: int, warmup_steps: int, total_steps: int, min_lr_ratio: float = 0.0) -> float:
@@ -74,9 +71,7 @@ def cosine_warmup_factor(step: int, warmup_steps: int, total_steps: int, min_lr_
 def cosine_with_warmup(
     optimizer: torch.optim.Optimizer, warmup_steps: int, total_steps: int, min_lr_ratio: float = 0.0
 ) -> torch.optim.lr_scheduler.LambdaLR:
-    """``LambdaLR`` over :func:`cosine_warmup_factor`. A plain closure on purpose: ``LambdaLR.state_dict``
+    """``LambdaLR`` over :func:`cosine_warmup_factor`. A plain lambda on purpose: ``LambdaLR.state_dict``
     does not store it, so a resumed run keeps its own config's schedule (only ``last_epoch`` is restored)."""
-    def factor(step: int) -> float:
-        return cosine_warmup_factor(step, warmup_steps, total_steps, min_lr_ratio)
-
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    return torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: cosine_warmup_factor(step, warmup_steps, total_steps, min_lr_ratio))

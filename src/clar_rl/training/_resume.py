@@ -52,7 +52,7 @@ class ConfigMismatchError(ArtifactMismatch):
 
 def check_resume_config(saved: Mapping[str, Any] | None, current: Mapping[str, Any], *, allow: Iterable[str] = (),
                         ignore: Iterable[str] = (), never_allow: Iterable[str] = (),
-                        checkpoint: str | os.PathLike | None = None, allow_option: str = "resume_allow_changes",
+                        checkpoint: str | os.PathLike | None = None,
                         redo: str = "a fresh run in a new run_dir") -> list[tuple[str, Any, Any]]:
     """Refuse to resume when ``current`` differs from ``saved`` (the checkpoint's config):
     :class:`ConfigMismatchError` naming every differing field with both values, unless it is equal
@@ -72,6 +72,6 @@ def check_resume_config(saved: Mapping[str, Any] | None, current: Mapping[str, A
         what=f"cannot resume from checkpoint{where}: this run's config (requested) differs from the one it was "
              "trained with (stored)",
         fix="Resume with the checkpoint's values (the same overrides as the first run), use a new run_dir, or "
-            f"accept the change on purpose with {allow_option}=[{{fields}}].",
+            "accept the change on purpose with resume_allow_changes=[{fields}].",
     )
     return [(d.field, d.stored, d.requested) for d in accepted]

@@ -18,14 +18,9 @@ class ResumableSampler:
     ``world_size`` ranks of batch ``b`` see the samples of one process of batch ``world_size * b``).
     State: ``(epoch, position)``, position = samples of the shard already consumed."""
 
-    def __init__(self, num_samples: int, batch_size: int, *, seed: int = 0, rank: int = 0, world_size: int = 1,
-                 shuffle: bool = True):
-        self.num_samples = int(num_samples)
-        self.batch_size = int(batch_size)
-        self.seed = int(seed)
-        self.rank = rank
-        self.world_size = world_size
-        self.shuffle = shuffle
+    def __init__(self, num_samples: int, batch_size: int, *, seed: int = 0, rank: int = 0, world_size: int = 1):
+        self.num_samples, self.batch_size, self.seed = int(num_samples), int(batch_size), int(seed)
+        self.rank, self.world_size = rank, world_size
         self.per_rank = self.num_samples // world_size
         if self.per_rank < self.batch_size:
             raise ValueError(
@@ -38,12 +33,9 @@ class ResumableSampler:
 
     def _epoch_shard(self, epoch: int) -> torch.Tensor:
         if self._shard_epoch != epoch:
-            if self.shuffle:
-                # SeedSequence mixes (seed, epoch) so that (seed=0, epoch=1) and (seed=1, epoch=0) differ.
-                mixed = int(np.random.SeedSequence([self.seed, epoch]).generate_state(1, np.uint64)[0] >> 1)
-                perm = torch.randperm(self.num_samples, generator=torch.Generator().manual_seed(mixed))
-            else:
-                perm = torch.arange(self.num_samples)
+            # SeedSequence mixes (seed, epoch) so that (seed=0, epoch=1) and (seed=1, epoch=0) differ.
+            mixed = int(np.random.SeedSequence([self.seed, epoch]).generate_state(1, np.uint64)[0] >> 1)
+            perm = torch.randperm(self.num_samples, generator=torch.Generator().manual_seed(mixed))
             self._shard = perm[: self.per_rank * self.world_size][self.rank :: self.world_size].clone()
             self._shard_epoch = epoch
         assert self._shard is not None
@@ -57,10 +49,6 @@ class ResumableSampler:
         idx = self._epoch_shard(self.epoch)[self.position : self.position + self.batch_size]
         self.position += self.batch_size
         return idx
-
-    def __iter__(self):
-        while True:
-            yield self.next_batch()
 
     def state_dict(self) -> dict[str, int]:
         return {"epoch": self.epoch, "position": self.position, "seed": self.seed, "num_samples": self.num_samples,
@@ -82,18 +70,13 @@ class ResumableSampler:
 
 
 def fetch_batch(data: Any, idx: torch.Tensor) -> Any:
-    """``data.get_batch(idx)`` when the data set defines it; ``data[idx]`` for a TensorDict or tensor;
-    dict of those -> dict; a map-style dataset -> its items stacked (TensorDicts) or default-collated."""
+    """``data.get_batch(idx)`` when the data set defines it; else ``data[idx]`` (a TensorDict, a
+    tensor, an indexable data set); a dict of those -> a dict."""
     if hasattr(data, "get_batch"):
         return data.get_batch(idx)
-    if isinstance(data, torch.Tensor) or hasattr(data, "batch_size"):
-        return data[idx]
-    if isinstance(data, Mapping):
+    if isinstance(data, Mapping) and not hasattr(data, "batch_size"):
         return {k: fetch_batch(v, idx) for k, v in data.items()}
-    items = data.__getitems__(idx.tolist()) if hasattr(data, "__getitems__") else [data[i] for i in idx.tolist()]
-    if items and hasattr(items[0], "batch_size"):
-        return torch.stack(items)
-    return torch.utils.data.default_collate(items)
+    return data[idx]
 
 
 def _num_samples(data: Any) -> int:
@@ -103,11 +86,9 @@ def _num_samples(data: Any) -> int:
 
 
 def to_device(batch: Any, device: torch.device | str, non_blocking: bool = True) -> Any:
-    """Move a TensorDict / tensor / (nested) dict / list of tensors to ``device``."""
+    """Move a TensorDict / tensor / (nested) dict of tensors to ``device``."""
     if isinstance(batch, torch.Tensor) or hasattr(batch, "batch_size"):
         return batch.to(device, non_blocking=non_blocking)
     if isinstance(batch, Mapping):
         return {k: to_device(v, device, non_blocking) for k, v in batch.items()}
-    if isinstance(batch, (list, tuple)):
-        return type(batch)(to_device(v, device, non_blocking) for v in batch)
     return batch

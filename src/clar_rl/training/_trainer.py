@@ -162,11 +162,10 @@ class _PlainOutput(nn.Module):
 
 
 class Trainer:
-    """Step-based training loop over an indexable data set (a TensorDict, tensor, dict of tensors or
-    map-style dataset: :func:`fetch_batch`); every 0-dim entry of the model's output is logged, the
-    scheduler (or None) stepped once per optimizer step. ``run_dir`` gets ``losses.csv``,
-    ``loss_curves.png`` and ``checkpoints/``. On SIGINT/SIGTERM the step is finished, checkpointed and
-    :meth:`fit` returns ``interrupted`` (a second signal stops at once)."""
+    """Step-based training loop over an indexable data set (:func:`fetch_batch`); every 0-dim entry of
+    the model's output is logged, the scheduler (or None) stepped once per optimizer step. ``run_dir``
+    gets ``losses.csv``, ``loss_curves.png`` and ``checkpoints/``. On SIGINT/SIGTERM the step is
+    finished, checkpointed and :meth:`fit` returns ``interrupted`` (a second signal stops at once)."""
 
     loss_key = "loss"
 
