@@ -34,7 +34,6 @@ from clar_rl.models._encoder import (
     _gather,
     _init_weights,
     _no_autocast,
-    check_points,
     mask_indices,
 )
 from clar_rl.models._local_alignment import DeformableSampler, patch_view_validity
@@ -342,7 +341,6 @@ class CLARPretrainer(nn.Module):
         (B, G) and ``patch_index`` (B, G, K), int64 into N. Run eagerly, outside a compiled
         ``forward`` (FPS + KNN sync with the host); ``forward`` then gives the same losses, bit for bit."""
         points = batch.get(keys.POINT_CLOUD)
-        check_points(points, keys.POINT_CLOUD)
         center_idx, idx = self.encoder.group_indices(points)
         batch.set(keys.PATCH_CENTER_INDEX, center_idx)
         batch.set(keys.PATCH_INDEX, idx)
@@ -381,7 +379,6 @@ class CLARPretrainer(nn.Module):
         """
         enc = self.encoder
         points = batch.get(keys.POINT_CLOUD)
-        check_points(points, keys.POINT_CLOUD)
         centers, patches, net_centers = enc.group(points, self.batch_group_indices(batch, points))
         x = enc.embed(patches)
         pos = enc.pos_embed(net_centers)
@@ -419,7 +416,6 @@ class CLARPretrainer(nn.Module):
     def forward(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> TensorDict:
         c = self.config
         points = batch.get(keys.POINT_CLOUD)
-        check_points(points, keys.POINT_CLOUD)
         B = points.shape[0]
         zero = points.new_zeros(())
         out: dict[str, torch.Tensor] = dict(
@@ -444,14 +440,13 @@ class CLARPretrainer(nn.Module):
             out["loss_mae"] = self.mae_loss(visible, patches, net_centers, mask)["loss"]
 
         use_pt = c.use_global and self.text_head is not None
+        if self.layout_head is not None or c.use_global or c.use_local:
+            full = enc.encode(tokens, net_centers)  # every patch: the global and local losses' tokens
         if self.layout_head is not None:
-            full = enc.encode(tokens, net_centers)
             pred = self.layout_head(enc.pool(full))
             with _no_autocast(pred.device):
                 out["loss_layout"] = chamfer_l2(pred.float(), net_centers.float()).mean()
         if c.use_global or c.use_local:
-            if self.layout_head is None:
-                full = enc.encode(tokens, net_centers)
             V = batch.get((keys.VIEWS, keys.INTRINSICS)).shape[1]
             view = self.choose_views(B, V, points.device, generator)
             glob_i, fmap, uv_scale = self.image_outputs(batch, view)
