@@ -286,9 +286,8 @@ class CLARPretrainer(nn.Module):
             if teacher is None:
                 raise KeyError(f"batch has no cached ('views', '{keys.IMAGE_FEATURE_MAP}') and the pre-trainer has no image teacher")
         if teacher is None:
-            glob = _pick_view(batch.get((keys.VIEWS, keys.IMAGE_FEATURE)), view)
-            fmap = _pick_view(batch.get((keys.VIEWS, keys.IMAGE_FEATURE_MAP)), view)
-            scale = _pick_view(batch.get((keys.VIEWS, keys.IMAGE_UV_SCALE)), view)
+            glob, fmap, scale = (_pick_view(batch.get((keys.VIEWS, k)), view)
+                                 for k in (keys.IMAGE_FEATURE, keys.IMAGE_FEATURE_MAP, keys.IMAGE_UV_SCALE))
         else:
             rgb = _pick_view(batch.get((keys.VIEWS, keys.RGB)), view)
             p = next(teacher.parameters(), None)
@@ -353,7 +352,7 @@ class CLARPretrainer(nn.Module):
         if not present:
             return None
         if len(present) == 1:
-            missing = keys.PATCH_INDEX if present[0] == keys.PATCH_CENTER_INDEX else keys.PATCH_CENTER_INDEX
+            (missing,) = {keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX} - set(present)
             raise ValueError(f"batch has '{present[0]}' but not '{missing}': precomputed grouping needs both "
                              "(CLARPretrainer.add_group_indices writes them)")
         c = self.encoder.config

@@ -15,8 +15,7 @@ from clar_rl.ops._camera import (
     world_to_camera,
 )
 from clar_rl.ops._cloud import check_box, check_num_points, compact_valid, depth_to_cloud
-from clar_rl.ops._fps import BACKENDS as FPS_BACKENDS
-from clar_rl.ops._fps import farthest_point_sample, fpsample_available, triton_available
+from clar_rl.ops._fps import BACKENDS as FPS_BACKENDS, farthest_point_sample, fpsample_available, triton_available
 from clar_rl.ops._knn import chamfer_l2, knn_indices
 from clar_rl.ops._patches import group_patches, patch_indices, patches_from_indices
 from clar_rl.ops._sampling import bilinear_sample, pixels_to_grid

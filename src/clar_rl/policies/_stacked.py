@@ -78,8 +78,7 @@ class StackedEncoder(nn.Module):
 
     def compile_forward(self, **compile_kwargs) -> StackedEncoder:
         """``torch.compile`` the training call (:meth:`forward`, all T tasks at once); the evaluation's
-        :meth:`forward_rows`, whose row count changes every step, stays eager. A stacked CLAR step under
-        bf16 on an H100: 42.8 -> 30.0 ms (``bench/results/stacked_compile_h100.md``)."""
+        :meth:`forward_rows`, whose row count changes every step, stays eager."""
         self._compiled_run = torch.compile(StackedEncoder._run, **compile_kwargs)
         return self
 

@@ -20,8 +20,7 @@ from typing import Any
 
 import torch
 
-from clar_rl.core import keys
-from clar_rl.core import Config, check_bool, check_int
+from clar_rl.core import Config, check_bool, check_int, keys
 from clar_rl.core.plotting import save_cloud_png
 from clar_rl.data.demos import check_tasks
 from clar_rl.envs.backend import Backend
@@ -94,9 +93,7 @@ def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
         [cfg.task] * cfg.num_envs, cloud=cfg.cloud, backend=Backend.parse("auto", [cfg.task], cfg.device),
         keep_images=cfg.rerun, device=cfg.device, num_workers=1, max_steps=cfg.steps,
     )
-    logger = None
-    if cfg.rerun:
-        logger = RerunLogger(out / "demo.rrd", cameras=cfg.cameras)
+    logger = RerunLogger(out / "demo.rrd", cameras=cfg.cameras) if cfg.rerun else None
     nvalid = []
     drawn = []  # whether this run drew cloud.png (a file from an earlier demo must not stand for it)
 

@@ -5,10 +5,6 @@ The weights are torchvision's ``mobilenet_v2-b0353104.pth``, shipped by the PyPI
 the file is found through the package and its sha256 checked on every load. The architecture is
 written out here with torchvision's ``state_dict`` keys, since torchvision's matching release is a
 CUDA-only build that does not import next to the CPU torch.
-
-``encode`` gives ``global_feature`` (B, 1280), the pooled input of ImageNet's classifier;
-``feature_map`` (B, 96, S/16, S/16), block 13's output; ``uv_scale`` (2,), with map cell (i, j)
-centred exactly on image point ``((j + 0.5) / su, (i + 0.5) / sv)``.
 """
 
 from __future__ import annotations

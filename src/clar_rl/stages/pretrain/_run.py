@@ -25,7 +25,7 @@ from clar_rl.core.rng import seed_everything
 from clar_rl.stages.pretrain._config import PretrainRunConfig
 from clar_rl.storage.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND, latest_checkpoint, unwrap_model
 from clar_rl.storage.manifest import atomic_file, read_manifest, write_manifest
-from clar_rl.storage.store import FolderLock, FolderLocked, check_owned_dir
+from clar_rl.storage.store import FolderLocked, check_owned_dir, owned_dir
 from clar_rl.training import (
     Callbacks,
     Checkpointing,
@@ -225,12 +225,10 @@ def _is_run(run_dir: Path) -> bool:
     return latest_checkpoint(run_dir / "checkpoints") is not None if (run_dir / "checkpoints").is_dir() else False
 
 
-def check_run_dir(run_dir: Path) -> None:
-    """Before a run writes ``run_dir``: absent, empty or a pre-training run's (its ``run.json``, or a
-    carried travel checkpoint under ``checkpoints/``), holding nothing else at any depth
-    (:data:`PRETRAIN_RUN_FILES`), else :class:`~clar_rl.storage.store.ForeignFolder` naming what."""
-    check_owned_dir(run_dir, files=PRETRAIN_RUN_FILES, kinds=[CHECKPOINT_KIND, PRETRAIN_RUN_KIND],
-                    what="pre-training run", marker=_is_run, doing="write a pre-training run into it")
+#: a run dir a run writes: absent, empty or a pre-training run's (:func:`_is_run`), holding nothing but
+#: :data:`PRETRAIN_RUN_FILES` at any depth (else :class:`~clar_rl.storage.store.ForeignFolder`)
+RUN_DIR_OWNER = dict(files=PRETRAIN_RUN_FILES, kinds=[CHECKPOINT_KIND, PRETRAIN_RUN_KIND], what="pre-training run",
+                     marker=_is_run, doing="write a pre-training run into it")
 
 
 def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: Mapping[str, Any]) -> tuple[Path | None, list]:
@@ -311,15 +309,16 @@ def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] 
         data, tasks = data_builder(cfg)  # checks data.path first: nothing is written before this
         plain_cfg = cfg.to_dict()
         plain_cfg["run_dir"] = str(run_dir)
-        check_run_dir(run_dir)  # a data set or a user's folder: refused before anything is created
-        # one run per run dir: rank 0 holds its lock to the end (every rank learns if it is refused)
+        # a data set or a user's folder is refused before anything is created; one run per run dir:
+        # rank 0 holds its lock to the end (every rank learns if it is refused)
         refused = None
-        if info.is_main:
-            try:
-                held.enter_context(FolderLock(run_dir, purpose="pre-training a run in"))
-                check_run_dir(run_dir)
-            except FolderLocked as err:
-                refused = str(err)
+        try:
+            if info.is_main:
+                held.enter_context(owned_dir(run_dir, purpose="pre-training a run in", **RUN_DIR_OWNER))
+            else:
+                check_owned_dir(run_dir, **RUN_DIR_OWNER)
+        except FolderLocked as err:
+            refused = str(err)
         refused = broadcast_object(refused)
         if refused:
             raise FolderLocked(refused)
