@@ -133,8 +133,8 @@ def depth_to_points(
     # zero invalid depths first: NaN/inf never reach the output or the gradient
     d = torch.where(valid, d, torch.zeros((), device=d.device, dtype=dtype))
     # pixel centres, flattened row-major: pixel (i, j) -> (u, v) = (j + 0.5, i + 0.5)
-    v, u = (c.reshape(-1) for c in torch.meshgrid(torch.arange(H, device=depth.device, dtype=dtype) + 0.5,
-                                                   torch.arange(W, device=depth.device, dtype=dtype) + 0.5, indexing="ij"))
+    rows, cols = (torch.arange(n, device=depth.device, dtype=dtype) + 0.5 for n in (H, W))
+    v, u = (c.reshape(-1) for c in torch.meshgrid(rows, cols, indexing="ij"))
     K = intrinsics.to(dtype)
     fx, fy = K[..., 0, 0, None], K[..., 1, 1, None]
     cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]

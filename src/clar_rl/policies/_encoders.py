@@ -162,7 +162,8 @@ class PointNetEncoder(PointEncoder):
             layers += [nn.Linear(a, b), *([nn.LayerNorm(b)] if self.layer_norm else []), nn.ReLU()]
             a = b
         self.mlp = nn.Sequential(*layers)
-        self.proj = nn.Sequential(nn.Linear(a, out_dim), nn.LayerNorm(out_dim)) if self.layer_norm else nn.Linear(a, out_dim)
+        self.proj = (nn.Sequential(nn.Linear(a, out_dim), nn.LayerNorm(out_dim)) if self.layer_norm
+                     else nn.Linear(a, out_dim))
         self.out_dim = out_dim
 
     def forward_prepared(self, points: torch.Tensor) -> torch.Tensor:

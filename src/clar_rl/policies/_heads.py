@@ -16,24 +16,15 @@ class StackedHead(nn.Module):
     per head exactly ``nn.BatchNorm1d`` and ``nn.Linear`` (their init, statistics per head), the last
     layer's initial weights scaled by ``last_scale`` (near-zero initial actions)."""
 
-    def __init__(
-        self,
-        num_heads: int,
-        in_dim: int,
-        hidden: Sequence[int] = (256, 256, 256),
-        out_dim: int = 4,
-        *,
-        last_scale: float = 0.01,
-        bn_momentum: float = 0.1,
-        bn_eps: float = 1e-5,
-    ) -> None:
+    bn_momentum, bn_eps, last_scale = 0.1, 1e-5, 0.01  # nn.BatchNorm1d's; Lift3D's last-layer scale
+
+    def __init__(self, num_heads: int, in_dim: int, hidden: Sequence[int] = (256, 256, 256), out_dim: int = 4) -> None:
         super().__init__()
         if num_heads < 1 or in_dim < 1:
             raise ValueError(f"num_heads and in_dim must be >= 1, got {num_heads}, {in_dim}")
         T = int(num_heads)
         self.num_heads, self.in_dim, self.out_dim = T, int(in_dim), int(out_dim)
         self.hidden = tuple(int(h) for h in hidden)
-        self.bn_momentum, self.bn_eps = bn_momentum, bn_eps
         self.bn_weight = nn.Parameter(torch.ones(T, in_dim))
         self.bn_bias = nn.Parameter(torch.zeros(T, in_dim))
         self.register_buffer("running_mean", torch.zeros(T, in_dim))
@@ -47,8 +38,8 @@ class StackedHead(nn.Module):
             w = torch.empty(T, a, b).uniform_(-bound, bound)
             bias = torch.empty(T, 1, b).uniform_(-bound, bound)
             if i == len(dims) - 2:
-                w.mul_(last_scale)
-                bias.mul_(last_scale)
+                w.mul_(self.last_scale)
+                bias.mul_(self.last_scale)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(bias))
 

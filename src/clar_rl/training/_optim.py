@@ -22,7 +22,9 @@ _NORM_TYPES: tuple[type, ...] = (nn.modules.batchnorm._NormBase, nn.LayerNorm, n
                                  nn.RMSNorm)
 
 
-def split_weight_decay_params(model: nn.Module) -> tuple[list[tuple[str, nn.Parameter]], list[tuple[str, nn.Parameter]]]:
+def split_weight_decay_params(
+    model: nn.Module,
+) -> tuple[list[tuple[str, nn.Parameter]], list[tuple[str, nn.Parameter]]]:
     """(decay, no_decay) lists of ``(name, parameter)`` over the trainable parameters.
 
     No decay: parameters of normalisation modules, biases, anything with fewer than 2 dimensions

@@ -380,7 +380,8 @@ def build_image_teacher(cfg: Mapping[str, Any] | str) -> ImageTeacher:
     kind, options = _kind(cfg)
     if kind in ("scratch", "random_frozen"):
         return (ScratchImageTower if kind == "scratch" else RandomFrozenImageTower)(**options)
-    with_path = {"open_clip": OpenCLIPImageTeacher, "hf_clip": HFCLIPImageTeacher, "mobilenet_v2": MobileNetV2ImageTeacher}
+    with_path = {"open_clip": OpenCLIPImageTeacher, "hf_clip": HFCLIPImageTeacher,
+                 "mobilenet_v2": MobileNetV2ImageTeacher}
     if kind in with_path:
         return with_path[kind](_path_of(options), **options)
     raise ValueError(f"unknown image teacher kind {kind!r}; choices: {list(IMAGE_KINDS)}; {OFFLINE_CHOICES}")
@@ -418,7 +419,7 @@ def dataset_fingerprint(dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB), *, 
         rgb = torch.as_tensor(rgb).contiguous().cpu()
         if start == 0:
             h.update(f"{tuple(rgb.shape[1:])}:{rgb.dtype}:".encode())
-        h.update(rgb.view(torch.uint8).numpy().tobytes() if rgb.dtype != torch.uint8 else rgb.numpy().tobytes())
+        h.update(rgb.view(torch.uint8).numpy().tobytes())
     return h.hexdigest()
 
 
@@ -427,13 +428,8 @@ class TeacherFeatureCache:
     ``FeatureCache``) under ``root/<kind>-<hash of teacher.describe()>/data-<key>/``, the key hashing
     the description, the image key, ``dtype`` and the data set's content. An entry holds
     ``views/image_feature`` (N, V, D), ``views/image_feature_map`` (N, V, C, h, w) (in ``dtype``) and
-    ``views/image_uv_scale`` (N, V, 2) float32.
-
-    Usage::
-
-        cache = TeacherFeatureCache(root, teacher)
-        feats = cache.build(dataset)            # dataset: TensorDict [N] with views/rgb (N, V, H, W, 3)
-        batch = dataset[idx].update(feats[idx]) # what CLARPretrainer reads
+    ``views/image_uv_scale`` (N, V, 2) float32: ``dataset[idx].update(cache.build(dataset)[idx])`` is
+    what ``CLARPretrainer`` reads.
     """
 
     FORMAT_VERSION = 3  # 3: a clar_rl.storage.store.FeatureCache entry (data/ + checksummed manifest)
