@@ -21,7 +21,6 @@ def info_nce(
     exclude_positive_from_denominator: bool = True,
     *,
     valid: torch.Tensor | None = None,
-    normalize: bool = True,
     reduction: str = "mean",
 ) -> torch.Tensor:
     """Symmetric InfoNCE between paired rows of u (..., M, D) and v (..., M, D).
@@ -34,8 +33,8 @@ def info_nce(
 
     ``exclude_positive_from_denominator=True``: the paper's J(i) = {j != i} (needs M >= 2; the loss
     can go below 0); False: CLIP's, J(i) = all j. ``reduction="mean"`` averages over i (a sum makes
-    the loss scale with the batch; the paper writes a sum: "sum"). ``normalize`` L2-normalises the
-    rows first. ``valid`` (..., M) bool keeps only those pairs, with static shapes (no host sync);
+    the loss scale with the batch; the paper writes a sum: "sum"). Rows are L2-normalised first.
+    ``valid`` (..., M) bool keeps only those pairs, with static shapes (no host sync);
     too few valid pairs give 0. Leading dimensions are independent groups, contrasted only within.
     """
     if u.dim() < 2 or u.shape != v.shape:
@@ -48,9 +47,7 @@ def info_nce(
     if valid is not None and tuple(valid.shape) != tuple(u.shape[:-1]):
         raise ValueError(f"valid must have shape {tuple(u.shape[:-1])} (one flag per pair), got {tuple(valid.shape)}")
     with _no_autocast(u.device):
-        u, v = u.float(), v.float()
-        if normalize:
-            u, v = F.normalize(u, dim=-1), F.normalize(v, dim=-1)
+        u, v = F.normalize(u.float(), dim=-1), F.normalize(v.float(), dim=-1)
         logits = logit_scale * (u @ v.transpose(-1, -2))
         pos = logits.diagonal(dim1=-2, dim2=-1)
         drop = None

@@ -111,11 +111,9 @@ def build_data(cfg: PretrainRunConfig) -> tuple[Any, list[dict[str, Any]]]:
     """(indexable data set of pre-training samples, the task list ``[{name, descriptions}]``): the
     data set at ``data.path``, or for ``data.source=stream`` a stream rendered while training
     (:func:`clar_rl.data._stream.stream_training_data`)."""
-    from clar_rl.data import PretrainDataset
+    from clar_rl.data import PretrainDataset, stream_training_data
 
     if cfg.data.source == "stream":
-        from clar_rl.data import stream_training_data
-
         return stream_training_data(cfg.to_dict())
     data = PretrainDataset(data_path(cfg))
     return data, list(data.manifest.get("tasks", []))
