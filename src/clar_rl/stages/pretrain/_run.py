@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import logging
 import os
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import torch
 
@@ -268,23 +268,23 @@ def write_run_record(plain_cfg: Mapping[str, Any], run_dir: Path, resumed: Path 
             tmp.write_text(OmegaConf.to_yaml(OmegaConf.create(list(overrides))))
 
 
-def attach_log_file(run_dir: Path) -> logging.Handler:
+@contextmanager
+def log_file(run_dir: Path) -> Iterator[logging.Handler]:
     """The run's log into ``run_dir/pretrain.log`` (appended on resume), in :data:`LOG_FORMAT`."""
+    root = logging.getLogger()
     handler = logging.FileHandler(run_dir / "pretrain.log", mode="a", encoding="utf-8")
     handler.setFormatter(logging.Formatter(LOG_FORMAT))
     handler.setLevel(logging.INFO)
-    handler.previous_root_level = logging.getLogger().level  # type: ignore[attr-defined]
-    root = logging.getLogger()
+    level = root.level
     root.addHandler(handler)
     if root.level > logging.INFO or root.level == logging.NOTSET:
         root.setLevel(logging.INFO)  # not launched through Hydra: its job logging did not set it
-    return handler
-
-
-def _detach_log_file(handler: logging.Handler) -> None:
-    logging.getLogger().removeHandler(handler)
-    logging.getLogger().setLevel(handler.previous_root_level)  # type: ignore[attr-defined]
-    handler.close()
+    try:
+        yield handler
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+        handler.close()
 
 
 def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] | None = None,
@@ -326,7 +326,7 @@ def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] 
         if info.is_main:
             run_dir.mkdir(parents=True, exist_ok=True)
             write_run_record(plain_cfg, run_dir, resumed, allowed, overrides)
-            held.callback(_detach_log_file, attach_log_file(run_dir))
+            held.enter_context(log_file(run_dir))
             log.info("clar_rl pre-training -> %s (%d samples from %s, world size %d, device %s)",
                      run_dir, len(data), cfg.data.path, info.world_size, info.device)
             if filled:
