@@ -18,26 +18,11 @@ from clar_rl.storage.store import FeatureCache
 GROUPING_CACHE_KIND = "clar_rl.bc.grouping"
 
 
-@torch.no_grad()
-def compute_group_index(encoder: nn.Module, points: torch.Tensor, device: torch.device, batch: int = 1024,
-                        progress: bool = False, desc: str = "grouping") -> dict[str, torch.Tensor] | None:
-    """``encoder.group_index`` of ``points (M, N, 3|6)``, ``batch`` clouds per call, on the CPU in the
-    smallest integer dtype that holds N (``None``: the encoder has nothing to cache)."""
-    if encoder.grouping_key() is None:
-        return None
-    dtype = torch.int16 if points.shape[-2] <= torch.iinfo(torch.int16).max else torch.int32
-    parts: dict[str, list[torch.Tensor]] = {}
-    for i in tqdm(range(0, points.shape[0], batch), desc=desc, unit="batch", disable=not progress, leave=False):
-        out = encoder.group_index(points[i:i + batch, :, :3].to(device).float())
-        for k, v in out.items():
-            parts.setdefault(k, []).append(v.to("cpu", dtype))
-    return {k: torch.cat(v) for k, v in parts.items()}
-
-
 def cached_group_index(encoder: nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
                        device: torch.device, batch: int = 1024, progress: bool = False) -> dict[str, torch.Tensor] | None:
-    """:func:`compute_group_index`, cached under ``cache_dir`` by (grouping settings, ``key_extra``) in
-    a checksummed ``FeatureCache``."""
+    """``encoder.group_index`` of ``points (M, N, 3|6)`` (``None``: the encoder has nothing to cache),
+    ``batch`` clouds per call, kept on the CPU in the smallest integer dtype that holds N, cached under
+    ``cache_dir`` by (grouping settings, ``key_extra``) in a checksummed ``FeatureCache``."""
     spec = encoder.grouping_key()
     if spec is None:
         return None
@@ -47,9 +32,15 @@ def cached_group_index(encoder: nn.Module, points: torch.Tensor, cache_dir: Path
         if td.batch_size != torch.Size([rows]) or not list(td.keys()):
             raise ValueError(f"holds {tuple(td.batch_size)} rows, ({rows},) expected")
 
+    @torch.no_grad()
     def compute(folder: Path) -> dict[str, int]:
-        out = compute_group_index(encoder, points, device, batch, progress, desc=f"grouping {Path(cache_dir).parent.name}")
-        TensorDict({k: v.contiguous() for k, v in out.items()}, batch_size=[rows]).memmap_(folder)
+        dtype = torch.int16 if points.shape[-2] <= torch.iinfo(torch.int16).max else torch.int32
+        parts: dict[str, list[torch.Tensor]] = {}
+        for i in tqdm(range(0, rows, batch), desc=f"grouping {Path(cache_dir).parent.name}", unit="batch",
+                      disable=not progress, leave=False):
+            for k, v in encoder.group_index(points[i:i + batch, :, :3].to(device).float()).items():
+                parts.setdefault(k, []).append(v.to("cpu", dtype))
+        TensorDict({k: torch.cat(v) for k, v in parts.items()}, batch_size=[rows]).memmap_(folder)
         return {"rows": rows}
 
     cache = FeatureCache(cache_dir, kind=GROUPING_CACHE_KIND)
