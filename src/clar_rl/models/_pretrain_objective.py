@@ -25,9 +25,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from clar_rl.core import keys
-from clar_rl.core import Config, check_int, check_number
-from clar_rl.core.keys import IMAGE_FEATURE_MAP, IMAGE_UV_SCALE
+from clar_rl.core import Config, check_int, check_number, keys
 from clar_rl.models._contrastive import LOGIT_SCALE_INIT, LogitScale, info_nce
 from clar_rl.models._encoder import (
     CLAREncoder,
@@ -36,7 +34,6 @@ from clar_rl.models._encoder import (
     _gather,
     _init_weights,
     _no_autocast,
-    check_points,
     mask_indices,
 )
 from clar_rl.models._local_alignment import DeformableSampler, patch_view_validity
@@ -271,10 +268,9 @@ class CLARPretrainer(nn.Module):
 
     def choose_views(self, batch_size: int, num_views: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
         view = self.config.view
-        if view == "random":
-            if generator is not None:
-                return torch.randint(num_views, (batch_size,), generator=generator, device=generator.device).to(device)
-            return torch.randint(num_views, (batch_size,), device=device)
+        if view == "random":  # drawn on the generator's device (a CPU generator can seed a CUDA run)
+            draw_on = generator.device if generator is not None else device
+            return torch.randint(num_views, (batch_size,), generator=generator, device=draw_on).to(device)
         view = int(view)
         if not 0 <= view < num_views:
             raise ValueError(f"view index {view} out of range for {num_views} views")
@@ -283,16 +279,15 @@ class CLARPretrainer(nn.Module):
     def image_outputs(self, batch: TensorDictBase, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Teacher (global (B, Di), map (B, C, h, w), uv_scale (B, 2)) of the chosen view: from the
         trainable tower, else the batch's cache, else the frozen teacher."""
-        cached = (keys.VIEWS, IMAGE_FEATURE_MAP) in batch.keys(include_nested=True)
+        cached = (keys.VIEWS, keys.IMAGE_FEATURE_MAP) in batch.keys(include_nested=True)
         teacher = self.image_tower
         if teacher is None and not cached:
             teacher = self.frozen_image_teacher
             if teacher is None:
-                raise KeyError(f"batch has no cached ('views', '{IMAGE_FEATURE_MAP}') and the pre-trainer has no image teacher")
+                raise KeyError(f"batch has no cached ('views', '{keys.IMAGE_FEATURE_MAP}') and the pre-trainer has no image teacher")
         if teacher is None:
-            glob = _pick_view(batch.get((keys.VIEWS, keys.IMAGE_FEATURE)), view)
-            fmap = _pick_view(batch.get((keys.VIEWS, IMAGE_FEATURE_MAP)), view)
-            scale = _pick_view(batch.get((keys.VIEWS, IMAGE_UV_SCALE)), view)
+            glob, fmap, scale = (_pick_view(batch.get((keys.VIEWS, k)), view)
+                                 for k in (keys.IMAGE_FEATURE, keys.IMAGE_FEATURE_MAP, keys.IMAGE_UV_SCALE))
         else:
             rgb = _pick_view(batch.get((keys.VIEWS, keys.RGB)), view)
             p = next(teacher.parameters(), None)
@@ -345,7 +340,6 @@ class CLARPretrainer(nn.Module):
         (B, G) and ``patch_index`` (B, G, K), int64 into N. Run eagerly, outside a compiled
         ``forward`` (FPS + KNN sync with the host); ``forward`` then gives the same losses, bit for bit."""
         points = batch.get(keys.POINT_CLOUD)
-        check_points(points, keys.POINT_CLOUD)
         center_idx, idx = self.encoder.group_indices(points)
         batch.set(keys.PATCH_CENTER_INDEX, center_idx)
         batch.set(keys.PATCH_INDEX, idx)
@@ -358,7 +352,7 @@ class CLARPretrainer(nn.Module):
         if not present:
             return None
         if len(present) == 1:
-            missing = keys.PATCH_INDEX if present[0] == keys.PATCH_CENTER_INDEX else keys.PATCH_CENTER_INDEX
+            (missing,) = {keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX} - set(present)
             raise ValueError(f"batch has '{present[0]}' but not '{missing}': precomputed grouping needs both "
                              "(CLARPretrainer.add_group_indices writes them)")
         c = self.encoder.config
@@ -384,7 +378,6 @@ class CLARPretrainer(nn.Module):
         """
         enc = self.encoder
         points = batch.get(keys.POINT_CLOUD)
-        check_points(points, keys.POINT_CLOUD)
         centers, patches, net_centers = enc.group(points, self.batch_group_indices(batch, points))
         x = enc.embed(patches)
         pos = enc.pos_embed(net_centers)
@@ -422,7 +415,6 @@ class CLARPretrainer(nn.Module):
     def forward(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> TensorDict:
         c = self.config
         points = batch.get(keys.POINT_CLOUD)
-        check_points(points, keys.POINT_CLOUD)
         B = points.shape[0]
         zero = points.new_zeros(())
         out: dict[str, torch.Tensor] = dict(
@@ -447,14 +439,13 @@ class CLARPretrainer(nn.Module):
             out["loss_mae"] = self.mae_loss(visible, patches, net_centers, mask)["loss"]
 
         use_pt = c.use_global and self.text_head is not None
+        if self.layout_head is not None or c.use_global or c.use_local:
+            full = enc.encode(tokens, net_centers)  # every patch: the global and local losses' tokens
         if self.layout_head is not None:
-            full = enc.encode(tokens, net_centers)
             pred = self.layout_head(enc.pool(full))
             with _no_autocast(pred.device):
                 out["loss_layout"] = chamfer_l2(pred.float(), net_centers.float()).mean()
         if c.use_global or c.use_local:
-            if self.layout_head is None:
-                full = enc.encode(tokens, net_centers)
             V = batch.get((keys.VIEWS, keys.INTRINSICS)).shape[1]
             view = self.choose_views(B, V, points.device, generator)
             glob_i, fmap, uv_scale = self.image_outputs(batch, view)
@@ -503,7 +494,7 @@ def build_pretrainer(
 
     ``task_descriptions`` (one list of strings per task id): encoded once into the task table.
     """
-    cfg = _to_plain(cfg)
+    cfg = dict(cfg or {})
     encoder = dict(cfg.get("encoder") or {})
     image_teacher = teachers.build_image_teacher(cfg.get("image_teacher") or {"kind": "scratch"})
     text_teacher = teachers.build_text_teacher(cfg.get("text_teacher") or {"kind": "none"})
@@ -516,16 +507,3 @@ def build_pretrainer(
     if text_teacher is not None and task_descriptions is not None:
         model.set_task_text_features(teachers.encode_task_descriptions(text_teacher, task_descriptions))
     return model
-
-
-def _to_plain(cfg: Any) -> dict[str, Any]:
-    if cfg is None:
-        return {}
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-    except ImportError:
-        pass
-    return dict(cfg)

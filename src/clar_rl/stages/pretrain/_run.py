@@ -6,20 +6,17 @@ Writes into ``run_dir``: ``losses.csv``, ``loss_curves.png``, ``summary.json``, 
 (with the encoder's own config), ``pretrain.log``, ``.hydra/config.yaml`` (sizes filled) and
 ``run.json`` (the run's marker). Nothing is written before the run is accepted: a missing data set,
 a run dir holding anything but a pre-training run's files, checkpoints without ``resume=True``, or a
-resume whose config differs from the checkpoint's (``resume_allow_changes`` aside, never
-``model.*``) is refused first. Rank 0 holds the run dir's lock for the whole run. SIGINT / SIGTERM:
-the step finishes, a checkpoint is written and the result says ``interrupted``. A travel checkpoint
-under ``checkpoints/`` resumes too (:meth:`clar_rl.training.Trainer.restore`). Sizes left null
-come from ``device_defaults`` for the run's device. Model and data modules are imported where used.
+resume whose config differs from the checkpoint's is refused first. Rank 0 holds the run dir's lock
+for the whole run. Model and data modules are imported where used.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import torch
 
@@ -28,7 +25,7 @@ from clar_rl.core.rng import seed_everything
 from clar_rl.stages.pretrain._config import PretrainRunConfig
 from clar_rl.storage.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND, latest_checkpoint, unwrap_model
 from clar_rl.storage.manifest import atomic_file, read_manifest, write_manifest
-from clar_rl.storage.store import FolderLock, FolderLocked, check_owned_dir
+from clar_rl.storage.store import FolderLocked, check_owned_dir, owned_dir
 from clar_rl.training import (
     Callbacks,
     Checkpointing,
@@ -114,11 +111,9 @@ def build_data(cfg: PretrainRunConfig) -> tuple[Any, list[dict[str, Any]]]:
     """(indexable data set of pre-training samples, the task list ``[{name, descriptions}]``): the
     data set at ``data.path``, or for ``data.source=stream`` a stream rendered while training
     (:func:`clar_rl.data._stream.stream_training_data`)."""
-    from clar_rl.data import PretrainDataset
+    from clar_rl.data import PretrainDataset, stream_training_data
 
     if cfg.data.source == "stream":
-        from clar_rl.data import stream_training_data
-
         return stream_training_data(cfg.to_dict())
     data = PretrainDataset(data_path(cfg))
     return data, list(data.manifest.get("tasks", []))
@@ -172,11 +167,10 @@ def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device, model: Any 
             grouped = False  # the indices were into the full cloud
             # a random subset per sample, from the global RNG (restored on resume)
             idx = torch.rand(points.shape[:-1], device=points.device).argsort(-1)[..., :num_points]
-            batch.set(keys.POINT_CLOUD, points.gather(-2, idx[..., None].expand(*idx.shape, points.shape[-1])))
-            ckey = keys.POINT_CLOUD_COLORS
-            if ckey in batch.keys():
-                colors = batch.get(ckey)
-                batch.set(ckey, colors.gather(-2, idx[..., None].expand(*idx.shape, colors.shape[-1])))
+            for key in (keys.POINT_CLOUD, keys.POINT_CLOUD_COLORS):
+                if key in batch.keys():
+                    t = batch.get(key)
+                    batch.set(key, t.gather(-2, idx[..., None].expand(*idx.shape, t.shape[-1])))
         if add_group_indices is not None and not grouped:  # after the subsampling: indices into this cloud
             batch = add_group_indices(batch)
         return batch
@@ -229,12 +223,10 @@ def _is_run(run_dir: Path) -> bool:
     return latest_checkpoint(run_dir / "checkpoints") is not None if (run_dir / "checkpoints").is_dir() else False
 
 
-def check_run_dir(run_dir: Path) -> None:
-    """Before a run writes ``run_dir``: absent, empty or a pre-training run's (its ``run.json``, or a
-    carried travel checkpoint under ``checkpoints/``), holding nothing else at any depth
-    (:data:`PRETRAIN_RUN_FILES`), else :class:`~clar_rl.storage.store.ForeignFolder` naming what."""
-    check_owned_dir(run_dir, files=PRETRAIN_RUN_FILES, kinds=[CHECKPOINT_KIND, PRETRAIN_RUN_KIND],
-                    what="pre-training run", marker=_is_run, doing="write a pre-training run into it")
+#: a run dir a run writes: absent, empty or a pre-training run's (:func:`_is_run`), holding nothing but
+#: :data:`PRETRAIN_RUN_FILES` at any depth (else :class:`~clar_rl.storage.store.ForeignFolder`)
+RUN_DIR_OWNER = dict(files=PRETRAIN_RUN_FILES, kinds=[CHECKPOINT_KIND, PRETRAIN_RUN_KIND], what="pre-training run",
+                     marker=_is_run, doing="write a pre-training run into it")
 
 
 def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: Mapping[str, Any]) -> tuple[Path | None, list]:
@@ -276,23 +268,23 @@ def write_run_record(plain_cfg: Mapping[str, Any], run_dir: Path, resumed: Path 
             tmp.write_text(OmegaConf.to_yaml(OmegaConf.create(list(overrides))))
 
 
-def attach_log_file(run_dir: Path) -> logging.Handler:
+@contextmanager
+def log_file(run_dir: Path) -> Iterator[logging.Handler]:
     """The run's log into ``run_dir/pretrain.log`` (appended on resume), in :data:`LOG_FORMAT`."""
+    root = logging.getLogger()
     handler = logging.FileHandler(run_dir / "pretrain.log", mode="a", encoding="utf-8")
     handler.setFormatter(logging.Formatter(LOG_FORMAT))
     handler.setLevel(logging.INFO)
-    handler.previous_root_level = logging.getLogger().level  # type: ignore[attr-defined]
-    root = logging.getLogger()
+    level = root.level
     root.addHandler(handler)
     if root.level > logging.INFO or root.level == logging.NOTSET:
         root.setLevel(logging.INFO)  # not launched through Hydra: its job logging did not set it
-    return handler
-
-
-def _detach_log_file(handler: logging.Handler) -> None:
-    logging.getLogger().removeHandler(handler)
-    logging.getLogger().setLevel(handler.previous_root_level)  # type: ignore[attr-defined]
-    handler.close()
+    try:
+        yield handler
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+        handler.close()
 
 
 def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] | None = None,
@@ -315,15 +307,16 @@ def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] 
         data, tasks = data_builder(cfg)  # checks data.path first: nothing is written before this
         plain_cfg = cfg.to_dict()
         plain_cfg["run_dir"] = str(run_dir)
-        check_run_dir(run_dir)  # a data set or a user's folder: refused before anything is created
-        # one run per run dir: rank 0 holds its lock to the end (every rank learns if it is refused)
+        # a data set or a user's folder is refused before anything is created; one run per run dir:
+        # rank 0 holds its lock to the end (every rank learns if it is refused)
         refused = None
-        if info.is_main:
-            try:
-                held.enter_context(FolderLock(run_dir, purpose="pre-training a run in"))
-                check_run_dir(run_dir)
-            except FolderLocked as err:
-                refused = str(err)
+        try:
+            if info.is_main:
+                held.enter_context(owned_dir(run_dir, purpose="pre-training a run in", **RUN_DIR_OWNER))
+            else:
+                check_owned_dir(run_dir, **RUN_DIR_OWNER)
+        except FolderLocked as err:
+            refused = str(err)
         refused = broadcast_object(refused)
         if refused:
             raise FolderLocked(refused)
@@ -333,7 +326,7 @@ def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] 
         if info.is_main:
             run_dir.mkdir(parents=True, exist_ok=True)
             write_run_record(plain_cfg, run_dir, resumed, allowed, overrides)
-            held.callback(_detach_log_file, attach_log_file(run_dir))
+            held.enter_context(log_file(run_dir))
             log.info("clar_rl pre-training -> %s (%d samples from %s, world size %d, device %s)",
                      run_dir, len(data), cfg.data.path, info.world_size, info.device)
             if filled:
