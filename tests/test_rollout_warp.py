@@ -199,8 +199,9 @@ def test_render_in_place_gives_the_render_state_images():
         td = env.reset()
         td["action"] = torch.tensor([[0.5, -0.3, 0.2, 1.0], [-1.0, 0.4, 0.0, -1.0]])
         td = env.step(td)["next"]
-        copy = RenderRGBD("lever-pull", cams, 40, 40, segmentation=True, device="cpu", source="render_state")
-        bound = RenderRGBD("lever-pull", cams, 40, 40, segmentation=True, device="cpu", source="env").bind_env(env)
+        spec = CloudSpec(cameras=cams, height=40, width=40)
+        copy = RenderRGBD("lever-pull", spec, segmentation=True, device="cpu", source="render_state")
+        bound = RenderRGBD("lever-pull", spec, segmentation=True, device="cpu", source="env").bind_env(env)
         a, b = copy(td.clone()), bound(td.exclude(keys.RENDER_STATE))
         for cam in cams:
             for k in (keys.RGB, keys.DEPTH, keys.SEGMENTATION, keys.INTRINSICS, keys.EXTRINSICS):
@@ -230,11 +231,11 @@ def test_render_in_place_gives_the_render_state_images():
     finally:
         tenv.close()
     with pytest.raises(RuntimeError, match="source='env'.*TransformedEnv.*bind_env"):
-        RenderRGBD("reach", ["corner"], 8, 8, device="cpu", source="env")(td)
+        RenderRGBD("reach", CloudSpec(height=8, width=8), device="cpu", source="env")(td)
     with pytest.raises(ValueError, match="source must be one of.*'env'.*bogus"):
-        RenderRGBD("reach", ["corner"], 8, 8, device="cpu", source="bogus")
+        RenderRGBD("reach", CloudSpec(height=8, width=8), device="cpu", source="bogus")
     with pytest.raises(TypeError, match="MetaWorldWarpEnv"):
-        RenderRGBD("reach", ["corner"], 8, 8, device="cpu").bind_env(make_metaworld_env("reach"))
+        RenderRGBD("reach", CloudSpec(height=8, width=8), device="cpu").bind_env(make_metaworld_env("reach"))
 
 
 def test_pool_rendering_in_place_equals_render_state_pool(pools):

@@ -163,7 +163,7 @@ def test_crop_that_leaves_nothing_names_box_and_cameras():
 
 def test_unknown_camera_is_rejected_with_valid_names():
     with pytest.raises(ValueError, match=r"unknown camera 'front'.*corner2"):
-        RenderRGBD("reach", ["front"])
+        RenderRGBD("reach", CloudSpec(cameras=("front",)))
 
 
 def test_unknown_task_is_rejected_with_valid_names():
@@ -175,7 +175,7 @@ def test_fused_cloud_contains_each_camera_in_the_world_frame():
     """Two cameras fused: every fused point is one of the cameras' own world-frame points."""
     env = make_metaworld_env("assembly", seed=0)
     td = env.reset()
-    chain = [RenderRGBD(env.mj_model, ["corner", "corner2"], 32, 32), DepthToPointCloud(["corner", "corner2"]),
+    chain = [RenderRGBD(env.mj_model, CloudSpec(cameras=("corner", "corner2"), height=32, width=32)), DepthToPointCloud(["corner", "corner2"]),
              FusePointClouds(["corner", "corner2"])]
     for t in chain:
         td = t(td)

@@ -60,6 +60,7 @@ def pose_shape(key: str) -> tuple[int, ...]:
 # for the first time in parallel sometimes got a megakernel whose camera rays were the any-hit
 # shadow cast, so every mesh hit had depth 0 (primitives the first hit found) for the scene's life.
 _WARP_DECLARE_LOCK = threading.Lock()
+_GEOM_GROUPS = (0, 1, 2)  # the geom groups drawn: MuJoCo's viewer default
 
 
 def _warp():
@@ -90,16 +91,12 @@ def normalize_cameras(cameras: Any, name: str = "cameras") -> tuple[str, ...]:
 
 
 def resolve_cameras(mj_model: mujoco.MjModel, cameras: str | Sequence[str]) -> list[int]:
-    """Camera ids for ``cameras``; an unknown name raises ``ValueError`` listing the valid names."""
-    cameras = [cameras] if isinstance(cameras, str) else list(cameras)
-    valid = camera_names(mj_model)
-    if not cameras:
-        raise ValueError(f"at least one camera is needed; valid cameras: {valid}")
+    """Camera ids for ``cameras`` (:func:`normalize_cameras`); an unknown name raises ``ValueError``
+    listing the valid names."""
+    cameras, valid = normalize_cameras(cameras), camera_names(mj_model)
     for name in cameras:
         if name not in valid:
             raise ValueError(f"unknown camera {name!r}; valid cameras of this model: {valid}")
-    if len(set(cameras)) != len(cameras):
-        raise ValueError(f"cameras must be distinct, got {cameras}")
     return [valid.index(name) for name in cameras]
 
 
@@ -123,7 +120,6 @@ class WarpScene:
         rgb, depth, segmentation: which images to produce.
         device: ``"cuda"``, ``"cuda:N"``, ``"cpu"`` or ``None`` (GPU if Warp sees one).
         nworld: initial number of worlds; :meth:`render` re-sizes for other batch sizes.
-        enabled_geom_groups: geom groups to draw (MuJoCo's viewer default: 0, 1, 2).
         sitegroup: which site groups to draw, MuJoCo's ``mjvOption.sitegroup`` convention: 6 flags
             of 0/1 (default ``(1, 1, 1, 0, 0, 0)``, MuJoCo's: groups 0-2; ``(0,) * 6``: no sites).
             A site is drawn when its group is on and its alpha is above 0, as an opaque primitive
@@ -137,12 +133,11 @@ class WarpScene:
             chunks of worlds (or, for one world, groups of cameras) rendered by sub-scenes in
             parallel (bench/results/code_comment_figures.md). Ignored on CUDA. Threaded renders
             are bit-identical to ``threads=1``.
-        backface_culling: drop triangles facing away from the camera, as MuJoCo's OpenGL renderer
-            does. Off by default: the Sawyer's arm, pedestal and head meshes are open shells, and
-            with culling a world-mounted camera sees through them to the table or floor (8-67
-            pixels of a 128 px MetaWorld camera), which a depth sensor would not. Turn it on only
-            for a camera that sits inside a mesh and must see out (MetaWorld's ``behindGripper``
-            starts inside the arm's first link at reset).
+
+    Geom groups 0-2 are drawn (MuJoCo's viewer default), meshes two-sided: the Sawyer's arm,
+    pedestal and head meshes are open shells, and with back-face culling a world-mounted camera
+    sees through them to the table or floor (8-67 pixels of a 128 px MetaWorld camera), which a
+    depth sensor would not.
 
     Images follow ``clar_rl.core.keys``: rgb ``(B, H, W, 3) uint8``, depth ``(B, H, W)`` metres along the
     camera axis with 0 for a miss, segmentation ``(B, H, W) int32``: geom id in ``[0, ngeom)``,
@@ -161,9 +156,7 @@ class WarpScene:
         segmentation: bool = False,
         device: str | None = None,
         nworld: int = 1,
-        enabled_geom_groups: Sequence[int] = (0, 1, 2),
         threads: int | None = None,
-        backface_culling: bool = False,
         sitegroup: Sequence[int] = MUJOCO_SITEGROUP,
         spec: mujoco.MjSpec | None = None,
         _shared: "WarpScene | None" = None,
@@ -177,8 +170,6 @@ class WarpScene:
         self.cameras = [camera_names(mj_model)[i] for i in self.camera_ids]
         self.height, self.width = int(height), int(width)
         self.rgb, self.depth, self.segmentation = bool(rgb), bool(depth), bool(segmentation)
-        self.enabled_geom_groups = list(enabled_geom_groups)
-        self.backface_culling = bool(backface_culling)
         self.sitegroup = tuple(sitegroup)
         if _shared is None:
             self.sites = site_geoms(mj_model, self.sitegroup, spec=spec)
@@ -228,10 +219,10 @@ class WarpScene:
         and every site geom are drawn, whatever the sites' own groups.
         """
         if self.sites is None:
-            return self.mj_model, self.enabled_geom_groups
+            return self.mj_model, list(_GEOM_GROUPS)
         render = copy.deepcopy(self.sites.model)
         ngeom = self.mj_model.ngeom
-        drawn = np.isin(self.mj_model.geom_group, self.enabled_geom_groups)
+        drawn = np.isin(self.mj_model.geom_group, _GEOM_GROUPS)
         render.geom_group[:ngeom] = np.where(drawn, 0, 1)
         render.geom_group[ngeom:] = 0
         return render, [0]
@@ -340,8 +331,7 @@ class WarpScene:
         if key not in self._subs:
             self._subs[key] = WarpScene(
                 self.mj_model, cameras, self.height, self.width, rgb=self.rgb, depth=self.depth,
-                segmentation=self.segmentation, device=str(self._wp_device), nworld=nworld,
-                enabled_geom_groups=self.enabled_geom_groups, threads=1, backface_culling=self.backface_culling,
+                segmentation=self.segmentation, device=str(self._wp_device), nworld=nworld, threads=1,
                 sitegroup=self.sitegroup, _shared=self,
             )
         return self._subs[key]
@@ -392,7 +382,7 @@ class WarpScene:
     def __repr__(self) -> str:
         return (
             f"WarpScene(cameras={self.cameras}, size={self.height}x{self.width}, rgb={self.rgb}, "
-            f"depth={self.depth}, segmentation={self.segmentation}, backface_culling={self.backface_culling}, "
+            f"depth={self.depth}, segmentation={self.segmentation}, "
             f"sites={len(self.site_ids)}, device={self.device}, nworld={self._nworld})"
         )
 
@@ -417,7 +407,7 @@ class _RenderTarget:
                 render_seg=scene.segmentation or scene.depth,
                 cam_active=list(scene.camera_ids),
                 enabled_geom_groups=scene._render_groups,
-                enable_backface_culling=scene.backface_culling,
+                enable_backface_culling=False,  # open mesh shells stay solid (WarpScene's docstring)
             )
         self.rendered = False  # this context's first render declares Warp code: under the lock
         to_t = wp.to_torch

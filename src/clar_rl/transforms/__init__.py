@@ -87,8 +87,7 @@ def point_cloud_transforms(
         model = model_with_fovy(model, fovy) if fovy else model
         source = "render_state"  # an in-place render would miss the override
     transforms = pre + [
-        RenderRGBD(model, cameras, spec.height, spec.width, rgb=spec.colors or keep_images, depth=True,
-                   device=device, sitegroup=spec.sitegroup, source=source),
+        RenderRGBD(model, spec, rgb=spec.colors or keep_images, device=device, source=source),
         DepthToPointCloud(cameras, colors=spec.colors),
         FusePointClouds(cameras, colors=spec.colors),
         CropWorkspace(task=task_name, cameras=cameras, **(spec.crop or {})),

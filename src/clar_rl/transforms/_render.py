@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import mujoco
 import torch
 from tensordict import TensorDictBase
@@ -12,8 +10,9 @@ from torchrl.data import Bounded, Composite, Unbounded
 from clar_rl.core import keys
 from clar_rl.envs import WarpScene, resolve_cameras, task_model
 from clar_rl.envs.warp import MetaWorldWarpEnv
-from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
+from clar_rl.envs.sites import site_geoms
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
+from clar_rl.transforms._cloud_spec import CloudSpec
 
 #: Where :class:`RenderRGBD` reads the poses it renders (``source=``).
 RENDER_SOURCES = ("auto", "render_state", "env")
@@ -21,14 +20,14 @@ RENDER_SOURCES = ("auto", "render_state", "env")
 
 class RenderRGBD(TensorDictTransform):
     """Render per-camera rgb, metric depth, segmentation and camera parameters of the whole batch
-    with ONE mujoco-warp launch (``model``: an ``MjModel`` or a task name; ``device`` None: cuda when
-    Warp sees one; ``threads``, ``backface_culling``: ``WarpScene``'s; ``sitegroup``: MuJoCo's).
+    with ONE mujoco-warp launch (``model``: an ``MjModel`` or a task name; ``spec``: the cameras,
+    image size and sitegroup; ``device`` None: cuda when Warp sees one; ``threads``: ``WarpScene``'s).
 
-    ``source`` of the poses: ``"render_state"`` (the ``in_key`` entry), ``"env"`` (a
-    ``MetaWorldWarpEnv``'s data in place: the env this is appended to, or :meth:`bind_env`'s) or
-    ``"auto"`` (``"env"`` when there is such an env on this CUDA device).
+    ``source`` of the poses: ``"render_state"`` (that entry), ``"env"`` (a ``MetaWorldWarpEnv``'s
+    data in place: the env this is appended to, or :meth:`bind_env`'s) or ``"auto"`` (``"env"`` when
+    there is such an env on this CUDA device).
 
-    Writes ``(out_key, camera, field)``: ``rgb (*B, H, W, 3) uint8``, ``depth (*B, H, W)`` float32
+    Writes ``("cameras", camera, field)``: ``rgb (*B, H, W, 3) uint8``, ``depth (*B, H, W)`` float32
     metres along the camera axis (0 = miss), ``segmentation (*B, H, W) int32`` (geom id, ngeom + site
     id, -1 = miss), ``intrinsics (*B, 3, 3)``, ``extrinsics (*B, 4, 4)`` camera-to-world. A render whose
     depth and segmentation disagree raises ``RuntimeError``.
@@ -37,38 +36,29 @@ class RenderRGBD(TensorDictTransform):
     def __init__(
         self,
         model: mujoco.MjModel | str,
-        cameras: Sequence[str] = ("corner",),
-        height: int = 128,
-        width: int = 128,
+        spec: CloudSpec,
         *,
         rgb: bool = True,
         depth: bool = True,
         segmentation: bool = False,
         device: str | None = None,
         threads: int | None = None,
-        backface_culling: bool = False,
-        sitegroup: Sequence[int] = MUJOCO_SITEGROUP,
         source: str = "auto",
-        in_key: str = keys.RENDER_STATE,
-        out_key: str = keys.CAMERAS,
     ):
-        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        super().__init__(in_keys=[keys.RENDER_STATE], out_keys=[keys.CAMERAS])
         if source not in RENDER_SOURCES:
             raise ValueError(f"source must be one of {RENDER_SOURCES}, got {source!r}")
         self.source = source
         self._bound_env = None
-        if isinstance(model, str):
-            model = task_model(model)
-        self.mj_model = model
-        self.sitegroup = tuple(sitegroup)
-        site_geoms(model, self.sitegroup)  # fail early when the sites cannot be drawn (no spec)
-        resolve_cameras(model, cameras)  # fail early, naming the valid cameras
-        self.cameras = list(cameras)
-        self.height, self.width = int(height), int(width)
+        self.mj_model = task_model(model) if isinstance(model, str) else model
+        self.sitegroup = spec.sitegroup
+        site_geoms(self.mj_model, self.sitegroup)  # fail early when the sites cannot be drawn (no spec)
+        resolve_cameras(self.mj_model, spec.cameras)  # fail early, naming the valid cameras
+        self.cameras = list(spec.cameras)
+        self.height, self.width = spec.height, spec.width
         self.outputs = {"rgb": rgb, "depth": depth, "segmentation": segmentation}
         self._device = device
         self._threads = threads
-        self._backface_culling = bool(backface_culling)
         self._scene: WarpScene | None = None
 
     @property
@@ -77,7 +67,7 @@ class RenderRGBD(TensorDictTransform):
         if self._scene is None:
             self._scene = WarpScene(
                 self.mj_model, self.cameras, self.height, self.width, device=self._device, threads=self._threads,
-                backface_culling=self._backface_culling, sitegroup=self.sitegroup, **self.outputs,
+                sitegroup=self.sitegroup, **self.outputs,
             )
         return self._scene
 
