@@ -445,7 +445,7 @@ def test_graph_capture_failure_falls_back_with_identical_steps():
     (forced here on the CPU device, where capture always fails)."""
     plain = MetaWorldWarpEnv("reach", 2, device="cpu", seed=1, render_state=False)
     tried = MetaWorldWarpEnv("reach", 2, device="cpu", seed=1, render_state=False)
-    tried._graph_tried = False  # as on CUDA with graph=True
+    tried._graph_tried = False  # as on CUDA
     expert = BatchedScriptedExpert("reach")
     a, b = plain.reset(), tried.reset()
     with pytest.warns(RuntimeWarning, match="graph capture failed"):

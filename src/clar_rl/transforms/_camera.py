@@ -41,47 +41,44 @@ def model_with_fovy(model: mujoco.MjModel, fovy: Mapping[str, float]) -> mujoco.
     return out
 
 
-def check_camera_poses(model: mujoco.MjModel, camera_poses: Mapping) -> dict[str, tuple]:
-    """Validate ``{name: (xpos (3,), xmat (3, 3) or (9,), fovy or None)}``; returns it with float64
-    tensors. Raises ``ValueError`` naming the camera and what is wrong."""
-    out = {}
-    resolve_cameras(model, list(camera_poses))  # names the valid cameras
-    for name, pose in camera_poses.items():
-        if not isinstance(pose, Sequence) or len(pose) not in (2, 3):
-            raise ValueError(f"camera_poses[{name!r}] must be (xpos, xmat) or (xpos, xmat, fovy), got {pose!r}")
-        xpos = torch.as_tensor(np.asarray(pose[0], dtype=np.float64))
-        xmat = torch.as_tensor(np.asarray(pose[1], dtype=np.float64))
-        fovy = pose[2] if len(pose) == 3 else None
-        if xpos.shape != (3,):
-            raise ValueError(f"camera_poses[{name!r}] xpos must have shape (3,), got {tuple(xpos.shape)}")
-        if xmat.shape not in ((3, 3), (9,)):
-            raise ValueError(f"camera_poses[{name!r}] xmat must have shape (3, 3) or (9,), got {tuple(xmat.shape)}")
-        xmat = xmat.reshape(3, 3)
-        if not (torch.allclose(xmat.T @ xmat, torch.eye(3, dtype=xmat.dtype), atol=1e-4)
-                and float(torch.linalg.det(xmat)) > 0):
-            raise ValueError(f"camera_poses[{name!r}] xmat is not a rotation (orthonormal, det +1)")
-        if fovy is not None and not 0.0 < float(fovy) < 180.0:
-            raise ValueError(f"camera_poses[{name!r}] fovy must be in (0, 180) degrees, got {fovy}")
-        out[name] = (xpos, xmat, None if fovy is None else float(fovy))
-    return out
+def _is_rotation(xmat: torch.Tensor) -> bool:
+    """Every ``(..., 3, 3)`` matrix of ``xmat`` is orthonormal with det +1."""
+    eye = torch.eye(3, dtype=xmat.dtype).expand_as(xmat)
+    return torch.allclose(xmat.transpose(-1, -2) @ xmat, eye, atol=1e-4) and bool((torch.linalg.det(xmat) > 0).all())
 
 
 class OverrideCameraPose(TensorDictTransform):
     """Write fixed world poses of some cameras into ``render_state``, for the renderer after it.
 
     ``poses``: ``{camera: (xpos (3,), xmat (3, 3) or (9,))}`` world metres / MuJoCo's world-from-camera
-    rotation (a third element, fovy, is ignored here). Every sample gets the same pose unless
-    :meth:`set_rows` gave one per sample; ``cam_xpos`` / ``cam_xmat`` are replaced by new tensors
-    (the input's are never written).
+    rotation; a third element, fovy in degrees (or None), is only checked here. Every sample gets the
+    same pose unless :meth:`set_rows` gave one per sample; ``cam_xpos`` / ``cam_xmat`` are replaced
+    by new tensors (the input's are never written). A bad pose raises ``ValueError`` naming the camera.
     """
 
-    def __init__(self, model: mujoco.MjModel, poses: Mapping, *, in_key: str = keys.RENDER_STATE) -> None:
-        super().__init__(in_keys=[in_key], out_keys=[in_key])
-        checked = check_camera_poses(model, poses)
-        self.camera_ids = resolve_cameras(model, list(checked))
-        self.cameras = list(checked)
-        self._xpos = torch.stack([p[0] for p in checked.values()])  # (C, 3) float64
-        self._xmat = torch.stack([p[1] for p in checked.values()])  # (C, 3, 3) float64
+    def __init__(self, model: mujoco.MjModel, poses: Mapping) -> None:
+        super().__init__(in_keys=[keys.RENDER_STATE], out_keys=[keys.RENDER_STATE])
+        self.camera_ids = resolve_cameras(model, list(poses))  # names the valid cameras
+        self.cameras = list(poses)
+        xpos_all, xmat_all = [], []
+        for name, pose in poses.items():
+            if not isinstance(pose, Sequence) or len(pose) not in (2, 3):
+                raise ValueError(f"camera_poses[{name!r}] must be (xpos, xmat) or (xpos, xmat, fovy), got {pose!r}")
+            xpos = torch.as_tensor(np.asarray(pose[0], dtype=np.float64))
+            xmat = torch.as_tensor(np.asarray(pose[1], dtype=np.float64))
+            fovy = pose[2] if len(pose) == 3 else None
+            if xpos.shape != (3,):
+                raise ValueError(f"camera_poses[{name!r}] xpos must have shape (3,), got {tuple(xpos.shape)}")
+            if xmat.shape not in ((3, 3), (9,)):
+                raise ValueError(f"camera_poses[{name!r}] xmat must have shape (3, 3) or (9,), got {tuple(xmat.shape)}")
+            if not _is_rotation(xmat.reshape(3, 3)):
+                raise ValueError(f"camera_poses[{name!r}] xmat is not a rotation (orthonormal, det +1)")
+            if fovy is not None and not 0.0 < float(fovy) < 180.0:
+                raise ValueError(f"camera_poses[{name!r}] fovy must be in (0, 180) degrees, got {fovy}")
+            xpos_all.append(xpos)
+            xmat_all.append(xmat.reshape(3, 3))
+        self._xpos = torch.stack(xpos_all)  # (C, 3) float64
+        self._xmat = torch.stack(xmat_all)  # (C, 3, 3) float64
         self._rows: tuple[torch.Tensor, torch.Tensor] | None = None  # per-sample poses (set_rows)
 
     def set_rows(self, xpos: torch.Tensor | None, xmat: torch.Tensor | None = None) -> None:
@@ -95,9 +92,7 @@ class OverrideCameraPose(TensorDictTransform):
         if xpos.dim() != 3 or xpos.shape[1:] != (C, 3) or xmat.shape != (xpos.shape[0], C, 3, 3):
             raise ValueError(f"set_rows needs xpos (B, {C}, 3) and xmat (B, {C}, 3, 3) for cameras {self.cameras}, "
                              f"got {tuple(xpos.shape)} and {tuple(xmat.shape)}")
-        eye = torch.eye(3, dtype=xmat.dtype)
-        if not (torch.allclose(xmat.transpose(-1, -2) @ xmat, eye.expand_as(xmat), atol=1e-4)
-                and bool((torch.linalg.det(xmat) > 0).all())):
+        if not _is_rotation(xmat):
             raise ValueError("set_rows: some xmat is not a rotation (orthonormal, det +1)")
         self._rows = (xpos, xmat)
 

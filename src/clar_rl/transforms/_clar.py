@@ -15,20 +15,11 @@ from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
 
 class PatchGroup(TensorDictTransform):
-    """Point-MAE patches of ``in_key`` ``(*B, N, 3|6)``: ``patches_key`` ``(*B, G, K, C)`` (xyz
-    relative to the patch centre, metres) and ``centers_key`` ``(*B, G, 3)`` world metres."""
+    """Point-MAE patches of ``point_cloud`` ``(*B, N, 3|6)``: ``patches`` ``(*B, G, K, C)`` (xyz
+    relative to the patch centre, metres) and ``patch_centers`` ``(*B, G, 3)`` world metres."""
 
-    def __init__(
-        self,
-        num_groups: int = 64,
-        group_size: int = 32,
-        *,
-        in_key: str = keys.POINT_CLOUD,
-        patches_key: str = keys.PATCHES,
-        centers_key: str = keys.PATCH_CENTERS,
-        backend: str = "auto",
-    ):
-        super().__init__(in_keys=[in_key], out_keys=[patches_key, centers_key])
+    def __init__(self, num_groups: int = 64, group_size: int = 32, *, backend: str = "auto"):
+        super().__init__(in_keys=[keys.POINT_CLOUD], out_keys=[keys.PATCHES, keys.PATCH_CENTERS])
         if num_groups <= 0 or group_size <= 0:
             raise ValueError(f"num_groups and group_size must be positive, got {num_groups}, {group_size}")
         self.num_groups, self.group_size, self.backend = int(num_groups), int(group_size), backend

@@ -16,48 +16,37 @@ from clar_rl.ops import _cloud as ops_cloud
 from clar_rl.transforms._base import TensorDictTransform, leading_shape
 
 
-def _cams_spec(observation_spec: Composite, root: str, camera: str) -> Composite:
+def _cams_spec(observation_spec: Composite, camera: str) -> Composite:
     try:
-        return observation_spec[root, camera]
+        return observation_spec[keys.CAMERAS, camera]
     except KeyError as err:
         raise KeyError(
-            f"no spec for ({root!r}, {camera!r}): put RenderRGBD (with this camera) before this transform"
+            f"no spec for ({keys.CAMERAS!r}, {camera!r}): put RenderRGBD (with this camera) before this transform"
         ) from err
 
 
 class DepthToPointCloud(TensorDictTransform):
-    """Back-project each camera's metric depth: writes ``(root, cam, points)`` ``(*B, H*W, 3)``
-    float32 world metres (0 where invalid), ``(root, cam, valid)`` ``(*B, H*W)`` bool and, with
-    ``colors=True``, ``(root, cam, colors)`` ``(*B, H*W, 3)`` float32 in [0, 1]."""
+    """Back-project each camera's metric depth: writes ``("cameras", cam, points)`` ``(*B, H*W, 3)``
+    float32 world metres (0 where invalid), ``("cameras", cam, valid)`` ``(*B, H*W)`` bool and, with
+    ``colors=True``, ``("cameras", cam, colors)`` ``(*B, H*W, 3)`` float32 in [0, 1]."""
 
-    def __init__(
-        self,
-        cameras: Sequence[str],
-        *,
-        colors: bool = False,
-        max_depth: float | None = None,
-        root: str = keys.CAMERAS,
-    ):
+    def __init__(self, cameras: Sequence[str], *, colors: bool = False):
         super().__init__(in_keys=[], out_keys=[])
         self.cameras = list(cameras)
         self.colors = colors
-        self.max_depth = max_depth
-        self.root = root
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         for cam in self.cameras:
-            node = tensordict.get((self.root, cam), None)
+            node = tensordict.get((keys.CAMERAS, cam), None)
             if node is None:
-                raise KeyError(f"{type(self).__name__}: no ({self.root!r}, {cam!r}) in the tensordict")
+                raise KeyError(f"{type(self).__name__}: no ({keys.CAMERAS!r}, {cam!r}) in the tensordict")
             rgb = None
             if self.colors:
                 rgb = node.get(keys.RGB, None)
                 if rgb is None:
-                    raise KeyError(f"colors=True needs ({self.root!r}, {cam!r}, 'rgb'): render rgb")
+                    raise KeyError(f"colors=True needs ({keys.CAMERAS!r}, {cam!r}, 'rgb'): render rgb")
             pts, valid, colors = ops_cloud.back_project(
-                node.get(keys.DEPTH), node.get(keys.INTRINSICS), node.get(keys.EXTRINSICS),
-                rgb=rgb, max_depth=self.max_depth,
-            )
+                node.get(keys.DEPTH), node.get(keys.INTRINSICS), node.get(keys.EXTRINSICS), rgb=rgb)
             node.set(keys.POINTS, pts)
             node.set(keys.VALID, valid)
             if self.colors:
@@ -67,7 +56,7 @@ class DepthToPointCloud(TensorDictTransform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch = leading_shape(observation_spec)
         for cam in self.cameras:
-            cs = _cams_spec(observation_spec, self.root, cam)
+            cs = _cams_spec(observation_spec, cam)
             h, w = cs[keys.DEPTH].shape[-2:]
             dev = cs.device
             cs[keys.POINTS] = Unbounded(shape=(*batch, h * w, 3), dtype=torch.float32, device=dev)
@@ -78,25 +67,16 @@ class DepthToPointCloud(TensorDictTransform):
 
 
 class FusePointClouds(TensorDictTransform):
-    """Concatenate the cameras' world-frame points: ``out_key`` ``(*B, M, 3|6)`` (xyz + rgb with
-    ``colors=True``) and ``valid_key`` ``(*B, M)``, ``M = sum_c H_c * W_c``."""
+    """Concatenate the cameras' world-frame points: ``point_cloud`` ``(*B, M, 3|6)`` (xyz + rgb with
+    ``colors=True``) and ``point_cloud_valid`` ``(*B, M)``, ``M = sum_c H_c * W_c``."""
 
-    def __init__(
-        self,
-        cameras: Sequence[str],
-        *,
-        colors: bool = False,
-        root: str = keys.CAMERAS,
-        out_key: str = keys.POINT_CLOUD,
-        valid_key: str = keys.POINT_CLOUD_VALID,
-    ):
-        super().__init__(in_keys=[], out_keys=[out_key, valid_key])
+    def __init__(self, cameras: Sequence[str], *, colors: bool = False):
+        super().__init__(in_keys=[], out_keys=[keys.POINT_CLOUD, keys.POINT_CLOUD_VALID])
         self.cameras = list(cameras)
         self.colors = colors
-        self.root = root
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
-        nodes = [tensordict.get((self.root, cam)) for cam in self.cameras]
+        nodes = [tensordict.get((keys.CAMERAS, cam)) for cam in self.cameras]
         pts, valid = ops_cloud.fuse(
             [n.get(keys.POINTS) for n in nodes],
             [n.get(keys.VALID) for n in nodes],
@@ -111,9 +91,9 @@ class FusePointClouds(TensorDictTransform):
         m = 0
         dev = None
         for cam in self.cameras:
-            cs = _cams_spec(observation_spec, self.root, cam)
+            cs = _cams_spec(observation_spec, cam)
             if keys.POINTS not in cs.keys():
-                raise KeyError(f"({self.root!r}, {cam!r}, 'points') missing: put DepthToPointCloud first")
+                raise KeyError(f"({keys.CAMERAS!r}, {cam!r}, 'points') missing: put DepthToPointCloud first")
             m += cs[keys.POINTS].shape[-2]
             dev = cs.device
         c = 6 if self.colors else 3
@@ -135,10 +115,8 @@ class CropWorkspace(TensorDictTransform):
         *,
         task: str | None = None,
         cameras: Sequence[str] | None = None,
-        in_key: str = keys.POINT_CLOUD,
-        valid_key: str = keys.POINT_CLOUD_VALID,
     ):
-        super().__init__(in_keys=[in_key, valid_key], out_keys=[valid_key])
+        super().__init__(in_keys=[keys.POINT_CLOUD, keys.POINT_CLOUD_VALID], out_keys=[keys.POINT_CLOUD_VALID])
         box = workspace_for_task(task, low=low, high=high)
         if table_z != "default":
             box["table_z"] = table_z
@@ -160,22 +138,13 @@ class CropWorkspace(TensorDictTransform):
 
 
 class FarthestPointSample(TensorDictTransform):
-    """``num_points`` points by farthest point sampling of the valid points: writes ``out_key``
-    ``(*B, N, C)`` and ``num_valid_key`` ``(*B,)`` int64, ``min(valid points, num_points)`` (fewer
-    valid points repeat cyclically), and removes ``valid_key``."""
+    """``num_points`` points by farthest point sampling of the valid points: writes ``point_cloud``
+    ``(*B, N, C)`` and ``point_cloud_num_valid`` ``(*B,)`` int64, ``min(valid points, num_points)``
+    (fewer valid points repeat cyclically), and removes ``point_cloud_valid``."""
 
-    def __init__(
-        self,
-        num_points: int = 1024,
-        *,
-        in_key: str = keys.POINT_CLOUD,
-        valid_key: str = keys.POINT_CLOUD_VALID,
-        out_key: str | None = None,
-        num_valid_key: str = keys.POINT_CLOUD_NUM_VALID,
-        backend: str = "auto",
-    ):
-        out_key = out_key or in_key
-        super().__init__(in_keys=[in_key, valid_key], out_keys=[out_key, num_valid_key])
+    def __init__(self, num_points: int = 1024, *, backend: str = "auto"):
+        super().__init__(in_keys=[keys.POINT_CLOUD, keys.POINT_CLOUD_VALID],
+                         out_keys=[keys.POINT_CLOUD, keys.POINT_CLOUD_NUM_VALID])
         self.num_points = num_points
         self.backend = backend
 

@@ -38,30 +38,18 @@ class RerunLogger(TensorDictTransform):
         path: ``.rrd`` file to write (``None``: keep the recording in memory).
         cameras: cameras logged (default: all found under ``"cameras"``).
         env_index: which env of a batch is logged.
-        every: log one step in ``every``.
     """
 
-    def __init__(
-        self,
-        path: str | Path | None,
-        *,
-        cameras: Sequence[str] | None = None,
-        application_id: str = "clar_rl",
-        env_index: int = 0,
-        every: int = 1,
-        point_key: str = keys.POINT_CLOUD,
-    ):
+    def __init__(self, path: str | Path | None, *, cameras: Sequence[str] | None = None, env_index: int = 0):
         super().__init__(in_keys=[], out_keys=[])
         rr = import_rerun()
         self.path = None if path is None else Path(path)
-        self.rec = rr.RecordingStream(application_id)
+        self.rec = rr.RecordingStream("clar_rl")
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.rec.save(str(self.path))
         self.cameras = list(cameras) if cameras is not None else None
         self.env_index = env_index
-        self.every = max(1, int(every))
-        self.point_key = point_key
         self._step_count = 0
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
@@ -76,7 +64,7 @@ class RerunLogger(TensorDictTransform):
         td = self._row(tensordict)
         step = self._step_count if step is None else step
         self.rec.set_time("step", sequence=step)
-        cloud = td.get(self.point_key, None)
+        cloud = td.get(keys.POINT_CLOUD, None)
         if cloud is not None:
             c = _np(cloud)
             if c.shape[-1] >= 6:
@@ -89,8 +77,7 @@ class RerunLogger(TensorDictTransform):
         cams = td.get(keys.CAMERAS, None)
         if cams is not None:
             for name in self.cameras or list(cams.keys()):
-                cam = cams.get(name)
-                self._log_camera(rr, name, cam)
+                self._log_camera(rr, name, cams.get(name))
         robot = td.get(keys.ROBOT_STATE, None)
         if robot is not None:
             self.rec.log("world/hand", rr.Points3D(_np(robot[:3])[None], colors=[255, 200, 0], radii=0.01))
@@ -114,13 +101,9 @@ class RerunLogger(TensorDictTransform):
             self.rec.log(f"{base}/depth", rr.DepthImage(_np(depth), meter=1.0))
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self._step_count % self.every == 0:
-            self.log(tensordict)
+        self.log(tensordict)
         self._step_count += 1
         return tensordict
-
-    def _reset(self, tensordict, tensordict_reset):
-        return self._transform(tensordict_reset)
 
     def close(self) -> None:
         """Flush the recording to disk."""

@@ -16,17 +16,14 @@ as torch tensors on the env's device. Per step, everything stays on the device:
    test of the task, in torch, from the device data (a per-task table:
    :mod:`clar_rl.envs.warp._tasks`).
 
-On CUDA, 1-2 run as one captured CUDA graph (``graph=True``); if capture fails the env warns once
-and launches the same kernels uncaptured.
+On CUDA, 1-2 run as one captured CUDA graph; if capture fails the env warns once and launches
+the same kernels uncaptured.
 
 Resets (every ``max_steps`` steps, or masked worlds through ``_reset``) run MetaWorld's own
-``reset`` on one CPU MetaWorld instance, once per world being reset, with that world's own RNG, and
-upload the result: ``qpos``, ``qvel``, ``mocap_pos/quat``, ``ctrl``, ``qacc_warmstart`` and the
-reset-time model edits ``body_pos``/``site_pos`` (per-world model rows: ``put_model(batch_sizes=...)``).
-The reset observation is MetaWorld's own (as in the CPU env); seeding:
-:meth:`MetaWorldWarpEnv.set_world_seeds`. With ``reset_workers`` (default on CUDA), worker processes
-compute every world's next reset while the device steps the current episode, so a reset costs an
-upload. The fast hand reset (``exact_reset=False``) is described in :mod:`clar_rl.envs.warp._resets`.
+``reset`` on a CPU MetaWorld instance with the world's own RNG and upload the result, the reset-time
+model edits ``body_pos``/``site_pos`` included (per-world model rows); the reset observation is
+MetaWorld's own. Seeding: :meth:`MetaWorldWarpEnv.set_world_seeds`; reset workers and the fast hand
+reset (``exact_reset=False``): :mod:`clar_rl.envs.warp._resets`.
 
 Not faithful to MetaWorld (documented limits):
 
@@ -97,7 +94,6 @@ class MetaWorldWarpEnv(EnvBase):
         render_state: write ``render_state`` (world poses for the point-cloud transforms); off
             saves one device copy of every geom pose per step.
         nconmax, njmax: per-world contact / constraint budgets (default: the task table's).
-        graph: capture the physics step as a CUDA graph (CUDA only; falls back with a warning).
         exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: 100 C
             physics steps per world); default replays the cached hand homing (see
             :mod:`clar_rl.envs.warp._resets`).
@@ -130,7 +126,6 @@ class MetaWorldWarpEnv(EnvBase):
         render_state: bool = True,
         nconmax: int | None = None,
         njmax: int | None = None,
-        graph: bool = True,
         exact_reset: bool = False,
         terminate_on_success: bool = False,
         reset_workers: int | None = None,
@@ -157,13 +152,10 @@ class MetaWorldWarpEnv(EnvBase):
         self.check_actions = bool(check_actions)
         self._wp_device = wp_device
 
-        # One CPU MetaWorld instance does every reset (MetaWorld's own randomisation code).
-        self._mw = _build_metaworld_env(task)
-        mw = self._mw
-        mjm = mw.model
-        self.mj_model = mjm
+        # One CPU MetaWorld instance does the in-process resets (MetaWorld's own randomisation code).
+        self._mw = mw = _build_metaworld_env(task)
+        self.mj_model = mjm = mw.model
         self.substeps = int(mw.frame_skip)
-        self.camera_names = tuple(mjm.camera(i).name for i in range(mjm.ncam))
         if not self.exact_reset:
             install_fast_hand_reset(mw, self.spec_row.contact_free_homing)
 
@@ -171,7 +163,6 @@ class MetaWorldWarpEnv(EnvBase):
         self.njmax = int(njmax or self.spec_row.njmax)
         if box_box not in BOX_BOX_COLLIDERS:
             raise ValueError(f"box_box must be one of {BOX_BOX_COLLIDERS}, got {box_box!r}")
-        self.box_box = box_box
         with wp.ScopedDevice(wp_device):
             self._m = mjw.put_model(mjm, batch_sizes={"body_pos": num_worlds, "site_pos": num_worlds})
             if box_box == "primitive":
@@ -217,7 +208,7 @@ class MetaWorldWarpEnv(EnvBase):
         self._reset_workers = max(0, int(reset_workers))
         self._pool = _reset_pool(task, self.exact_reset, self._reset_workers) if self._reset_workers else None
         self._graph = None
-        self._graph_tried = not (graph and wp_device.is_cuda)
+        self._graph_tried = not wp_device.is_cuda
         self._sync_mode: str | None = None
         self.graph_error: str | None = None
         self.set_seed(seed)
@@ -229,9 +220,7 @@ class MetaWorldWarpEnv(EnvBase):
         self._tcp_sites = [m.site("rightEndEffector").id, m.site("leftEndEffector").id]
         # the task table's sources and success test, resolved to this model (warp_task_kinds)
         self._task = compile_task(m, self.spec_row, dev)
-        # MetaWorld's touching_main_object reads contact forces after its post-step mj_forward
-        self._needs_touching = self._task.needs_touching
-        if self._needs_touching:
+        if self._task.needs_touching:  # MetaWorld's touching_main_object reads contact forces
             self._touch_geoms = (m.geom("leftpad_geom").id, m.geom("rightpad_geom").id, m.geom("objGeom").id)
             t, d = _warp().to_torch, self._d
             self._contact_v = {"geom": t(d.contact.geom), "efc_address": t(d.contact.efc_address),
@@ -249,19 +238,9 @@ class MetaWorldWarpEnv(EnvBase):
 
     # ------------------------------------------------------------------ properties
     @property
-    def warp_model(self):
-        """The mujoco-warp ``Model`` (``body_pos``/``site_pos`` batched per world)."""
-        return self._m
-
-    @property
     def warp_data(self):
         """The mujoco-warp ``Data`` of all worlds."""
         return self._d
-
-    @property
-    def metaworld_env(self) -> Any:
-        """The CPU MetaWorld instance that performs resets."""
-        return self._mw
 
     @property
     def seeds(self) -> list[int]:
@@ -301,7 +280,7 @@ class MetaWorldWarpEnv(EnvBase):
         ``mj_forward`` (it leaves ``qacc_warmstart`` alone, so the next step is the same)."""
         import mujoco_warp as mjw
 
-        if self._needs_touching:
+        if self._task.needs_touching:
             mjw.forward(self._m, self._d)
         else:
             self._kinematics()
@@ -396,17 +375,9 @@ class MetaWorldWarpEnv(EnvBase):
         v = self._v
         tcp = v["site_xpos"][:, self._tcp_sites].mean(dim=1)
         extra = {"tcp": tcp, "qpos": v["qpos"], "site_xpos": v["site_xpos"], "reset_attrs": self._reset_attrs}
-        if self._needs_touching:
-            extra["touching"] = self._touching()
+        if self._task.needs_touching:
+            extra["touching"] = touching_main_object(self._contact_v, self._touch_geoms, self.num_worlds, self.device)
         return self.success_from(state, self._target, extra)
-
-    def _touching(self) -> torch.Tensor:
-        """(N,) bool: MetaWorld's ``touching_main_object`` (:func:`~clar_rl.envs.warp.touching_main_object`)."""
-        return touching_main_object(self._contact_v, self._touch_geoms, self.num_worlds, self.device)
-
-    def _render_state(self) -> TensorDict:
-        return TensorDict({k: self._v[k].clone() for k in RENDER_KEYS}, batch_size=[self.num_worlds],
-                          device=self.device)
 
     def _output(self, reward: torch.Tensor | None, done_flags: tuple[torch.Tensor, torch.Tensor]) -> TensorDict:
         terminated, truncated = done_flags
@@ -421,7 +392,8 @@ class MetaWorldWarpEnv(EnvBase):
         if reward is not None:
             out["reward"] = reward
         if self.write_render_state:
-            out[keys.RENDER_STATE] = self._render_state()
+            out[keys.RENDER_STATE] = TensorDict({k: self._v[k].clone() for k in RENDER_KEYS},
+                                                batch_size=self.batch_size, device=self.device)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
     def _robot_state(self) -> torch.Tensor:
