@@ -8,15 +8,7 @@ run on the device, so whatever MetaWorld edited in its model at reset (``body_po
 ``site_pos``) is already folded into the poses the env sent.
 
 The scene runs on ``cuda`` when Warp sees a GPU and on Warp's ``cpu`` device otherwise; outputs are
-torch tensors on that device.
-
-Sites are drawn as MuJoCo's renderer draws them (``sitegroup``, default groups 0-2, alpha > 0;
-see :mod:`clar_rl.envs.sites`): the scene renders a copy of the model with one geom per drawn
-site appended after the model's geoms, posed from ``site_xpos``/``site_xmat`` every render.
-
-Every render checks that depth and segmentation agree (a hit has depth > 0, a miss has depth 0) and
-raises ``RuntimeError`` naming the camera and world when they do not: a wrong image never passes
-silently.
+torch tensors on that device. Sites are drawn as MuJoCo's renderer draws them (:mod:`clar_rl.envs.sites`).
 """
 
 from __future__ import annotations
@@ -120,14 +112,11 @@ class WarpScene:
         rgb, depth, segmentation: which images to produce.
         device: ``"cuda"``, ``"cuda:N"``, ``"cpu"`` or ``None`` (GPU if Warp sees one).
         nworld: initial number of worlds; :meth:`render` re-sizes for other batch sizes.
-        sitegroup: which site groups to draw, MuJoCo's ``mjvOption.sitegroup`` convention: 6 flags
-            of 0/1 (default ``(1, 1, 1, 0, 0, 0)``, MuJoCo's: groups 0-2; ``(0,) * 6``: no sites).
-            A site is drawn when its group is on and its alpha is above 0, as an opaque primitive
-            of its type, size and colour at its simulated pose (``site_xpos``/``site_xmat``, which
-            ``render_state`` then needs). Sites never touch the physics model.
+        sitegroup: site groups to draw, MuJoCo's ``mjvOption.sitegroup`` (6 flags of 0/1; default
+            groups 0-2; ``(0,) * 6``: none). Drawn sites need ``site_xpos``/``site_xmat`` in
+            ``render_state`` (:mod:`clar_rl.envs.sites`).
         spec: the ``MjSpec`` ``mj_model`` was compiled from, to draw its sites (not needed for
-            MetaWorld task models, whose XML ``task_model`` registers; see
-            :func:`clar_rl.envs.sites.site_geoms`).
+            registered models: :func:`clar_rl.envs.sites.site_geoms`).
         threads: CPU only: render with this many threads (default: the machine's cores, at most 8).
             Warp's CPU kernels run on one core but release the GIL, so the batch is split into
             chunks of worlds (or, for one world, groups of cameras) rendered by sub-scenes in
@@ -254,18 +243,10 @@ class WarpScene:
 
     # ------------------------------------------------------------------ rendering
     def render(self, render_state: TensorDictBase) -> TensorDict:
-        """Render every camera of every world of ``render_state``.
-
-        Args:
-            render_state: tensordict with batch shape ``(*B,)`` (``()`` for one env) holding
-                ``geom_xpos (*B, ngeom, 3)``, ``geom_xmat (*B, ngeom, 3, 3)``, ``cam_xpos (*B, ncam, 3)``,
-                ``cam_xmat (*B, ncam, 3, 3)``, ``light_xpos/light_xdir (*B, nlight, 3)``, and when the
-                scene draws sites ``site_xpos (*B, nsite, 3)``, ``site_xmat (*B, nsite, 3, 3)``, world frame.
-
-        Returns:
-            TensorDict of batch ``(*B,)`` on the scene's device: ``<camera>/{rgb, depth,
-            segmentation, intrinsics, extrinsics}`` for the enabled outputs.
-        """
+        """Render every camera of every world of ``render_state`` (batch ``(*B,)``, ``()`` for one env:
+        the :data:`RENDER_KEYS` world poses, the site poses only where this scene draws sites).
+        Returns a ``(*B,)`` TensorDict on the scene's device: ``<camera>/{rgb, depth, segmentation,
+        intrinsics, extrinsics}`` for the enabled outputs."""
         batch = tuple(render_state.batch_size)
         n = math.prod(batch)
         if n == 0:
@@ -276,22 +257,14 @@ class WarpScene:
         return self._render_flat(flat).reshape(batch)
 
     def render_data(self, warp_model, warp_data, nworld: int, *, run=None) -> TensorDict:
-        """Render every camera of every world of a mujoco-warp ``Data`` where it lies (no pose copy).
+        """Render every camera of every world of a mujoco-warp ``Data`` where it lies (no pose copy),
+        e.g. a ``MetaWorldWarpEnv``'s after its kinematics: ``(nworld,)`` images as :meth:`render`.
+        ``warp_model``/``warp_data`` must be of this scene's model (per-world ``body_pos`` edits are
+        fine) and on its device. The first call for a ``Data`` builds a render context of ``nworld``
+        worlds for it, kept for later calls.
 
-        For a simulation that already runs on mujoco-warp (``MetaWorldWarpEnv``): the render reads
-        that ``Data``'s geom, camera and light poses in place. ``warp_model``/``warp_data`` must be of
-        this scene's model (same geoms, cameras, lights; per-world ``body_pos`` edits are fine: they
-        are folded into the poses) and on this scene's device; call this where those poses are
-        current (after the simulation's kinematics). The first call for a ``Data`` builds a render
-        context of ``nworld`` worlds for it (kept for later calls on the same ``Data``).
-
-        ``run``: the simulation's way to order Warp work with torch's stream: ``run(fn)`` calls
-        ``fn(stream)`` once, with torch's current stream ordered before and after it (e.g.
-        ``MetaWorldWarpEnv``'s); the images are read on torch's current stream after it returns.
-
-        Returns:
-            TensorDict of batch ``(nworld,)``, as :meth:`render`.
-        """
+        ``run(fn)``: the simulation's ordering of Warp work with torch's stream (``MetaWorldWarpEnv``'s):
+        calls ``fn(stream)`` once, ordered with torch's current stream, on which the images are read."""
         m = self.mj_model
         if (warp_data.geom_xpos.shape[1], warp_data.cam_xpos.shape[1], warp_data.light_xpos.shape[1]) != (
                 m.ngeom, m.ncam, m.nlight):
@@ -304,9 +277,8 @@ class WarpScene:
             raise ValueError(f"render_data: the Data is on {warp_data.geom_xpos.device}, this scene renders on "
                              f"{self._wp_device}")
         if self.sites is not None:
-            # The site geoms live only in this scene's render model: copy the simulation's poses
-            # into its Data (on torch's current stream, which the simulation's steps are ordered
-            # with) and render that.
+            # the site geoms live only in this scene's render model: copy the simulation's poses
+            # into its Data (on torch's current stream) and render that
             return self._render_flat(self._data_views(warp_data, int(nworld)))
         target = self._bound
         if target is None or target.d is not warp_data or target.nworld != int(nworld):
@@ -346,12 +318,12 @@ class WarpScene:
             bounds = [round(i * n / k) for i in range(k + 1)]
             jobs = [(self._sub_scene(("w", i), self.cameras, bounds[i + 1] - bounds[i]), flat[bounds[i] : bounds[i + 1]])
                     for i in range(k)]
-            parts = list(self._pool.map(lambda job: job[0]._render_flat(job[1]), jobs))
-            return torch.cat(parts, dim=0)
-        k = min(self.threads, len(self.cameras))
-        groups = [self.cameras[i::k] for i in range(k)]
-        jobs = [(self._sub_scene(("c", i), g, 1), flat) for i, g in enumerate(groups)]
+        else:
+            k = min(self.threads, len(self.cameras))
+            jobs = [(self._sub_scene(("c", i), self.cameras[i::k], 1), flat) for i in range(k)]
         parts = list(self._pool.map(lambda job: job[0]._render_flat(job[1]), jobs))
+        if n > 1:
+            return torch.cat(parts, dim=0)
         out = TensorDict({}, batch_size=flat.batch_size, device=self.device)
         for part in parts:
             out.update(part)

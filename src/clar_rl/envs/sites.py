@@ -47,14 +47,9 @@ MUJOCO_SITEGROUP: tuple[int, ...] = (1, 1, 1, 0, 0, 0)
 NO_SITES: tuple[int, ...] = (0, 0, 0, 0, 0, 0)
 
 _NGROUP = mujoco.mjNGROUP  # 6
-# site types MuJoCo draws, and the geom types mujoco-warp traces for them
-_SITE_TYPES = {
-    int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere",
-    int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule",
-    int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): "ellipsoid",
-    int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder",
-    int(mujoco.mjtGeom.mjGEOM_BOX): "box",
-}
+# site types MuJoCo draws, each also a geom type mujoco-warp traces
+_SITE_TYPES = {int(getattr(mujoco.mjtGeom, f"mjGEOM_{t}"))
+               for t in ("SPHERE", "CAPSULE", "ELLIPSOID", "CYLINDER", "BOX")}
 
 
 def check_sitegroup(sitegroup: Sequence[int] | None) -> tuple[int, ...]:
@@ -92,21 +87,16 @@ class SiteGeoms:
         model: the render ``MjModel``: geoms ``[0, ngeom)`` are the physics model's (same order, type,
             size, mesh, material, colour), geom ``ngeom + k`` draws site ``site_ids[k]``.
         site_ids: ``(S,) int64`` physics site id of each appended geom.
-        ngeom: the physics model's geom count (first segmentation label of a site).
-        sitegroup: the flags the sites were chosen by.
     """
 
     model: mujoco.MjModel
     site_ids: np.ndarray
-    ngeom: int
-    sitegroup: tuple[int, ...]
 
 
-# Models whose MjSpec can be rebuilt: id(model) -> (weak reference to the model, XML path). An entry
-# counts only while its reference still points at the very model asked about (ids are reused).
-_SOURCES: dict[int, tuple[weakref.ref, str]] = {}
-# Render models built for registered models: (id(model), sitegroup) -> (weak reference, SiteGeoms).
-_BUILT: dict[tuple[int, tuple[int, ...]], tuple[weakref.ref, SiteGeoms]] = {}
+# Held weakly (an entry goes with its model): the XML path of each registered model, and the render
+# models built for it, per sitegroup.
+_SOURCES: weakref.WeakKeyDictionary[mujoco.MjModel, str] = weakref.WeakKeyDictionary()
+_BUILT: weakref.WeakKeyDictionary[mujoco.MjModel, dict[tuple[int, ...], SiteGeoms]] = weakref.WeakKeyDictionary()
 _LOCK = threading.Lock()
 
 
@@ -119,16 +109,13 @@ def register_model_source(model: mujoco.MjModel, xml_path: str) -> None:
     geoms, cameras, lights and materials is copied from it (:func:`site_geoms`).
     """
     with _LOCK:
-        for key in [k for k, (ref, _) in _SOURCES.items() if ref() is None]:
-            del _SOURCES[key]
-        _SOURCES[id(model)] = (weakref.ref(model), str(xml_path))
+        _SOURCES[model] = str(xml_path)
 
 
 def model_source(model: mujoco.MjModel) -> str | None:
     """The XML path registered for ``model`` (:func:`register_model_source`), or ``None``."""
     with _LOCK:
-        entry = _SOURCES.get(id(model))
-    return entry[1] if entry is not None and entry[0]() is model else None
+        return _SOURCES.get(model)
 
 
 def site_geoms(
@@ -155,9 +142,9 @@ def site_geoms(
         return None
     if spec is None:
         with _LOCK:
-            cached = _BUILT.get((id(model), flags))
-        if cached is not None and cached[0]() is model:
-            return cached[1]
+            cached = _BUILT.get(model, {}).get(flags)
+        if cached is not None:
+            return cached
         path = model_source(model)
         if path is None:
             names = [model.site(int(i)).name or f"#{int(i)}" for i in ids[:5]]
@@ -169,17 +156,15 @@ def site_geoms(
             )
         out = _build(model, mujoco.MjSpec.from_file(path), ids, flags)
         with _LOCK:
-            for key in [k for k, (ref, _) in _BUILT.items() if ref() is None]:
-                del _BUILT[key]
-            _BUILT[(id(model), flags)] = (weakref.ref(model), out)
+            _BUILT.setdefault(model, {})[flags] = out
         return out
     return _build(model, spec.copy(), ids, flags)
 
 
 def _build(model: mujoco.MjModel, spec: mujoco.MjSpec, ids: np.ndarray, flags: tuple[int, ...]) -> SiteGeoms:
-    # One static body, appended last to the world, holds the site geoms: MuJoCo numbers geoms in
-    # body order, so the physics geoms keep their ids and the site geoms come after them.
-    holder = spec.worldbody.add_body(name=_unique_body_name(spec))
+    # One static (unnamed) body, appended last to the world, holds the site geoms: MuJoCo numbers
+    # geoms in body order, so the physics geoms keep their ids and the site geoms come after them.
+    holder = spec.worldbody.add_body()
     for sid in ids:
         sid = int(sid)
         kind = int(model.site_type[sid])
@@ -221,13 +206,4 @@ def _build(model: mujoco.MjModel, spec: mujoco.MjSpec, ids: np.ndarray, flags: t
             dst[:ngeom] = src
         else:
             dst[...] = src
-    return SiteGeoms(model=render, site_ids=ids, ngeom=ngeom, sitegroup=flags)
-
-
-def _unique_body_name(spec: mujoco.MjSpec) -> str:
-    names = {b.name for b in spec.bodies}
-    name, k = "clar_rl_site_geoms", 0
-    while name in names:
-        k += 1
-        name = f"clar_rl_site_geoms_{k}"
-    return name
+    return SiteGeoms(model=render, site_ids=ids)
