@@ -56,7 +56,8 @@ from torchrl.envs import EnvBase
 from clar_rl.core import keys
 from clar_rl.envs.actions import check_action
 from clar_rl.envs._compat import apply_metaworld_patch, fix_weld_eq_data
-from clar_rl.envs._scene import RENDER_KEYS, normalize_cameras, pose_shape, render_state_from_data, resolve_cameras
+from clar_rl.envs._scene import (RENDER_KEYS, camera_names, normalize_cameras, pose_shape, render_state_from_data,
+                                 resolve_cameras)
 from clar_rl.envs.sites import register_model_source
 from clar_rl.envs._tasks import metaworld_name, normalize_task
 
@@ -72,19 +73,13 @@ _CONSTRUCTION_SEED = 0  # only seeds MetaWorld's construction-time reset (global
 
 
 def _build_metaworld_env(task: str) -> Any:
-    """Construct MetaWorld's goal-observable env of ``task`` without touching the global numpy RNG.
-
-    ``ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[name](seed=s)`` seeds the global RNG for its one
-    construction-time reset and restores the previous global state afterwards; without a seed it
-    would draw from (and advance) the global RNG. The construction reset is discarded: our own
-    seeding replaces the random vector before the first real reset.
-    """
+    """MetaWorld's goal-observable env of ``task``, built without touching the global numpy RNG: a
+    seeded construction restores the global state afterwards (unseeded, it would advance it), and
+    its construction-time reset is discarded (our seeding replaces the random vector)."""
     apply_metaworld_patch()
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
-    env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{metaworld_name(task)}-goal-observable"](
-        seed=_CONSTRUCTION_SEED
-    )
+    env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{metaworld_name(task)}-goal-observable"](seed=_CONSTRUCTION_SEED)
     # Draw a fresh random vector at every reset, from env.np_random (not the global RNG).
     env._freeze_rand_vec = False
     env.seeded_rand_vec = True
@@ -97,6 +92,14 @@ def _check_max_steps(max_steps: int) -> int:
         raise ValueError(f"max_steps must be in [1, {METAWORLD_MAX_PATH_LENGTH}] (MetaWorld raises past its "
                          f"{METAWORLD_MAX_PATH_LENGTH}-step limit), got {max_steps}")
     return int(max_steps)
+
+
+def _seed_or_entropy(seed: int | None, bits: int) -> int:
+    """``seed`` (``ValueError`` below 0), or ``bits`` bits of OS entropy for ``None`` (never the global RNG)."""
+    seed = secrets.randbits(bits) if seed is None else int(seed)
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    return seed
 
 
 def _close_quietly(env: Any) -> None:
@@ -158,8 +161,7 @@ class MetaWorldEnv(EnvBase):
         seed: seed of the env's own RNG (initial object/goal positions). ``None``: a seed drawn
             from OS entropy (not from the global numpy RNG); call :meth:`set_seed` to fix it.
         max_steps: episode length: ``truncated`` is True after this many steps (1..500).
-        cameras: camera names, kept for a renderer (``self.cameras``); not used here. Checked
-            against the model's cameras.
+        cameras: camera names, checked against the model's and kept for a renderer (``self.cameras``).
         device: device of the output tensors.
         frame_skip: MuJoCo substeps per env step; ``None`` keeps MetaWorld's (5, i.e. 12.5 ms of
             2.5 ms steps). Other values change the dynamics the scripted experts were tuned for.
@@ -200,11 +202,10 @@ class MetaWorldEnv(EnvBase):
                 raise ValueError(f"frame_skip must be >= 1, got {frame_skip}")
             self._env.frame_skip = int(frame_skip)
         model = self._env.model
-        self.camera_names: tuple[str, ...] = tuple(model.camera(i).name for i in range(model.ncam))
-        if cameras is not None:
-            cameras = normalize_cameras(cameras)
-            resolve_cameras(model, cameras)  # an unknown name raises, listing the model's cameras
-        self.cameras: tuple[str, ...] | None = cameras
+        self.camera_names: tuple[str, ...] = tuple(camera_names(model))
+        self.cameras: tuple[str, ...] | None = None if cameras is None else normalize_cameras(cameras)
+        if self.cameras is not None:
+            resolve_cameras(model, self.cameras)  # an unknown name raises, listing the model's cameras
         self._hand_id, self._rclaw_id, self._lclaw_id = (model.body(b).id for b in ("hand", "rightclaw", "leftclaw"))
         self._step_count = 0
         self._seed: int | None = None
@@ -243,14 +244,8 @@ class MetaWorldEnv(EnvBase):
         gap = np.linalg.norm(d.xpos[self._rclaw_id] - d.xpos[self._lclaw_id])
         return np.concatenate([d.xpos[self._hand_id], [np.clip(gap / 0.1, 0.0, 1.0)]])
 
-    def _output(
-        self,
-        obs: np.ndarray,
-        success: bool,
-        terminated: bool,
-        truncated: bool,
-        reward: float | None,
-    ) -> TensorDict:
+    def _output(self, obs: np.ndarray, success: bool, terminated: bool, truncated: bool,
+                reward: float | None) -> TensorDict:
         out: dict[str, Any] = {
             keys.STATE: torch.from_numpy(np.asarray(obs, dtype=np.float32)),
             keys.ROBOT_STATE: torch.from_numpy(self._robot_state().astype(np.float32)),
@@ -275,7 +270,7 @@ class MetaWorldEnv(EnvBase):
         # the final model. It does not change qpos/qvel or the dynamics of the next step.
         mujoco.mj_forward(self._env.model, self._env.data)
         self._step_count = 0
-        return self._output(obs, success=False, terminated=False, truncated=False, reward=None)
+        return self._output(obs, False, False, False, None)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         if self._step_count >= self.max_steps:
@@ -291,17 +286,11 @@ class MetaWorldEnv(EnvBase):
         success = bool(float(info.get("success", 0.0)) > 0.5)
         truncated = self._step_count >= self.max_steps
         terminated = self.terminate_on_success and success
-        return self._output(
-            obs, success=success, terminated=terminated, truncated=truncated, reward=float(reward)
-        )
+        return self._output(obs, success, terminated, truncated, float(reward))
 
     def _set_seed(self, seed: int | None) -> None:
         """Seed the env's own RNG (``None``: from OS entropy); the next reset draws from it."""
-        if seed is None:
-            seed = secrets.randbits(32)
-        seed = int(seed)
-        if seed < 0:
-            raise ValueError(f"seed must be >= 0, got {seed}")
+        seed = _seed_or_entropy(seed, 32)
         self._env.seed(seed)
         self._seed = seed
 
@@ -317,11 +306,5 @@ class MetaWorldEnv(EnvBase):
 
 
 def make_metaworld_env(task: str, **kwargs: Any) -> MetaWorldEnv:
-    """Build a :class:`MetaWorldEnv` (``kwargs``: its keyword arguments).
-
-    Picklable as ``functools.partial(make_metaworld_env, task, ...)``, so ``ParallelEnv`` workers
-    can build their own env::
-
-        ParallelEnv(4, functools.partial(make_metaworld_env, "reach"))
-    """
+    """``MetaWorldEnv(task, **kwargs)``, e.g. for ``ParallelEnv(4, functools.partial(make_metaworld_env, "reach"))``."""
     return MetaWorldEnv(task, **kwargs)

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import math
 import os
-import secrets
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -51,7 +50,8 @@ from torchrl.envs import EnvBase
 
 from clar_rl.core import keys
 from clar_rl.envs.actions import apply_action_kernel, check_action
-from clar_rl.envs._metaworld_env import _build_metaworld_env, _check_max_steps, _close_quietly, _set_specs
+from clar_rl.envs._metaworld_env import (_build_metaworld_env, _check_max_steps, _close_quietly, _seed_or_entropy,
+                                         _set_specs)
 from clar_rl.envs._scene import RENDER_KEYS, _torch_device, _warp
 from clar_rl.envs._tasks import normalize_task
 from clar_rl.envs.warp._resets import (
@@ -506,11 +506,7 @@ class MetaWorldWarpEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         """World ``i`` gets ``seed + i`` (MetaWorld's ``env.seed``: gymnasium's ``np_random``)."""
-        if seed is None:
-            seed = secrets.randbits(31)
-        seed = int(seed)
-        if seed < 0:
-            raise ValueError(f"seed must be >= 0, got {seed}")
+        seed = _seed_or_entropy(seed, 31)
         self.set_world_seeds([seed + i for i in range(self.num_worlds)])
 
     def set_world_seeds(self, seeds: Sequence[int]) -> None:
