@@ -86,13 +86,15 @@ class SeededMetaWorldEnv(MetaWorldEnv):
         return super()._reset(tensordict, **kwargs)
 
 
+_KINDS = ("geom", "cam", "light", "site")  # the element axes of render_state, each counted by the model's n<kind>
+
+
 def _render_state_counts(task: str) -> dict[str, int]:
-    m = task_model(task)
-    return {"geom": m.ngeom, "cam": m.ncam, "light": m.nlight, "site": m.nsite}
+    return {kind: getattr(task_model(task), "n" + kind) for kind in _KINDS}
 
 
 def _leaf_kind(name: str) -> str:
-    for kind in ("geom", "cam", "light", "site"):
+    for kind in _KINDS:
         if name.startswith(kind + "_"):
             return kind
     raise KeyError(
@@ -155,7 +157,7 @@ class CpuPhysics:
         self.counts = {t: _render_state_counts(t) for t in groups}
         pad = None
         if len(groups) > 1:
-            pad = {k: max(c[k] for c in self.counts.values()) for k in ("geom", "cam", "light", "site")}
+            pad = {k: max(c[k] for c in self.counts.values()) for k in _KINDS}
         # slots beyond E (to fill the last worker) run copies of the last task and are ignored
         workers = max(1, min(int(num_workers), self.num_slots))
         per_worker = math.ceil(self.num_slots / workers)
@@ -232,32 +234,20 @@ WARP_RESET_WORKERS_FROM = 1024
 
 
 class WarpPhysics:
-    """mujoco-warp physics: one ``MetaWorldWarpEnv`` per task, world ``j`` of task ``t`` is slot
+    """mujoco-warp physics: one ``MetaWorldWarpEnv`` per task (``env_kwargs``: its keyword arguments,
+    e.g. ``device``, ``reset_workers``, ``render_state``), world ``j`` of task ``t`` is slot
     ``groups[t][j]`` (seeded with that slot's seed). Returns ``{task: raw}`` as :class:`CpuPhysics`,
     on the env device.
-
-    Args:
-        reset_workers: reset worker processes per task (0: resets in this process).
-        exact_reset: MetaWorld's full reset, hand homing simulated (see ``MetaWorldWarpEnv``).
-        device: Warp device of the envs (``None``: GPU if Warp sees one).
-        render_state: write ``render_state`` (off when the renderer reads the envs' data in place).
-        check_actions: each env refuses non-finite actions; off where the caller checked the whole
-            batch (``TaskPool.step``: one host sync per step instead of one per task).
     """
 
     backend = "warp"
 
-    def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, *, reset_workers: int, device: str | None,
-                 exact_reset: bool = False, render_state: bool = True, check_actions: bool = True) -> None:
+    def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, **env_kwargs: Any) -> None:
         self.groups = groups
         self.envs: dict[str, MetaWorldWarpEnv] = {}
         try:
             for task, idx in groups.items():
-                self.envs[task] = MetaWorldWarpEnv(
-                    task, len(idx), device=device, max_steps=max_steps, render_state=render_state,
-                    exact_reset=exact_reset, reset_workers=reset_workers,
-                    check_actions=check_actions,
-                )
+                self.envs[task] = MetaWorldWarpEnv(task, len(idx), max_steps=max_steps, **env_kwargs)
         except BaseException:
             self.close()
             raise
@@ -381,7 +371,6 @@ class TaskPool:
             for t in self.task_names
         } if self.render else {}
         self.camera_poses = dict(self.cloud.camera_poses or {})
-        self.keep_images = keep_images
         if self.backend == "warp":
             # Every rollout re-seeds its worlds (no prefetched reset pays), and a reset worker costs
             # seconds to spawn: only large pools use them.
@@ -400,7 +389,8 @@ class TaskPool:
             self.physics: CpuPhysics | WarpPhysics = WarpPhysics(
                 self.groups, self.max_steps, reset_workers=workers, device=device,
                 render_state=write_state or (self.render and not self.render_in_place),
-                check_actions=False,  # step() checks the whole batch once, naming slot, task and seed
+                # step() checks the whole batch once, naming slot, task and seed: one host sync per step
+                check_actions=False,
             )
             if self.render_in_place:
                 for task, chain in self.chains.items():

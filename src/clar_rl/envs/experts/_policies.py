@@ -36,6 +36,14 @@ def _cascade(branches: list[tuple[torch.Tensor, torch.Tensor]], default: torch.T
     return out
 
 
+def _approach(o: torch.Tensor, p: torch.Tensor, xy: float, lift: float, dz: float,
+              *later: tuple[torch.Tensor, torch.Tensor], default: torch.Tensor) -> torch.Tensor:
+    """MetaWorld's usual opening branches: ``lift`` above ``p`` until the hand is within ``xy`` of it
+    in x-y, then down to ``p`` until within ``dz`` in z; then the ``later`` branches, else ``default``."""
+    hand = o[:, :3]
+    return _cascade([(_xy(hand, p) > xy, p + _v(o, 0.0, 0.0, lift)), (_dz(hand, p) > dz, p), *later], default)
+
+
 def _grab(cond_open: torch.Tensor, open_value: float, closed_value: float) -> torch.Tensor:
     return torch.where(cond_open, cond_open.new_tensor(open_value, dtype=torch.float64),
                        cond_open.new_tensor(closed_value, dtype=torch.float64))
@@ -55,10 +63,7 @@ def _reach(o):
 def _lever_pull(o):
     hand = o[:, :3]
     lever = o[:, 4:7] + _v(o, 0.0, -0.055, 0.0)
-    target = _cascade(
-        [(_xy(hand, lever) > 0.02, lever + _v(o, 0.0, 0.0, -0.1)), (_dz(hand, lever) > 0.02, lever)],
-        lever + _v(o, 0.0, 0.08, 0.02),
-    )
+    target = _approach(o, lever, 0.02, -0.1, 0.02, default=lever + _v(o, 0.0, 0.08, 0.02))
     return target, 25.0, torch.ones_like(hand[:, 0])
 
 
@@ -114,9 +119,7 @@ def _hammer(o):
 def _sweep_into(o):
     hand, obj, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
     cube = obj + _v(o, -0.005, 0.0, 0.01)
-    target = _cascade(
-        [(_xy(hand, cube) > 0.04, cube + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, cube) > 0.04, cube)], goal
-    )
+    target = _approach(o, cube, 0.04, 0.3, 0.04, default=goal)
     grab = _grab((_xy(hand, obj) > 0.04) | (_dz(hand, obj) > 0.15), -1.0, 0.7)
     return target, 25.0, grab
 
@@ -127,11 +130,7 @@ def _bin_picking(o):
     cube = torch.stack([cube[:, 0], cube[:, 1].clamp(max=0.725).clamp(min=0.675), cube[:, 2]], -1)
     bin_ = _v(o, 0.12, 0.7, 0.02).expand_as(hand)
     lift = torch.where((hand[:, 2] < 0.15)[:, None], hand + _v(o, 0.0, 0.0, 0.1), _xyz(bin_[:, 0], bin_[:, 1], 0.18))
-    target = _cascade(
-        [(_xy(hand, cube) > 0.02, cube + _v(o, 0.0, 0.0, 0.15)), (_dz(hand, cube) > 0.01, cube),
-         (_xy(hand, bin_) > 0.02, lift)],
-        bin_,
-    )
+    target = _approach(o, cube, 0.02, 0.15, 0.01, (_xy(hand, bin_) > 0.02, lift), default=bin_)
     grab = _grab((_xy(hand, cube) > 0.02) | (_dz(hand, cube) > 0.02), -1.0, 0.6)
     return target, 25.0, grab
 
@@ -194,11 +193,11 @@ def _shelf_place(o):
     hand, obj = o[:, :3], o[:, 4:7]
     block = obj + _v(o, -0.005, 0.0, 0.015)
     shelf_x = o[:, 36]
-    target = _cascade(
-        [(_xy(hand, block) > 0.04, block + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, block) > 0.04, block),
-         ((hand[:, 0] - shelf_x).abs() > 0.02, _xyz(shelf_x, hand[:, 1], 0.3)),
-         (hand[:, 2] < 0.30, hand + _v(o, 0.0, 0.0, 0.30))],
-        hand + _v(o, 0.0, 0.05, 0.0),
+    target = _approach(
+        o, block, 0.04, 0.3, 0.04,
+        ((hand[:, 0] - shelf_x).abs() > 0.02, _xyz(shelf_x, hand[:, 1], 0.3)),
+        (hand[:, 2] < 0.30, hand + _v(o, 0.0, 0.0, 0.30)),
+        default=hand + _v(o, 0.0, 0.05, 0.0),
     )
     grab = _grab((_xy(hand, obj) > 0.04) | (_dz(hand, obj) > 0.15), -1.0, 0.7)
     return target, 25.0, grab
@@ -223,10 +222,7 @@ def _pick_place_wall(o):
 def _disassemble(o):
     hand = o[:, :3]
     wrench = o[:, 4:7] + _v(o, -0.02, 0.0, 0.01)
-    target = _cascade(
-        [(_xy(hand, wrench) > 0.02, wrench + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, wrench) > 0.03, wrench)],
-        hand + _v(o, 0.0, 0.0, 0.1),
-    )
+    target = _approach(o, wrench, 0.02, 0.1, 0.03, default=hand + _v(o, 0.0, 0.0, 0.1))
     grab = _grab((_xy(hand, wrench) > 0.02) | (_dz(hand, wrench) > 0.07), 0.0, 0.8)
     return target, 10.0, grab
 
@@ -306,10 +302,7 @@ def _faucet(dx, push_x):
     def policy(o):
         hand = o[:, :3]
         faucet = o[:, 4:7] + _v(o, dx, 0.0, 0.03)
-        target = _cascade(
-            [(_xy(hand, faucet) > 0.04, faucet + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, faucet) > 0.04, faucet)],
-            faucet + _v(o, push_x, 0.05, 0.0),
-        )
+        target = _approach(o, faucet, 0.04, 0.1, 0.04, default=faucet + _v(o, push_x, 0.05, 0.0))
         return target, 25.0, torch.ones_like(hand[:, 0])
 
     return policy
@@ -321,10 +314,7 @@ def _window(dx, lift, push_x):
     def policy(o):
         hand = o[:, :3]
         window = o[:, 4:7] + _v(o, dx, -0.03, -0.08)
-        target = _cascade(
-            [(_xy(hand, window) > 0.04, window + _v(o, 0.0, 0.0, lift)), (_dz(hand, window) > 0.02, window)],
-            window + _v(o, push_x, 0.0, 0.0),
-        )
+        target = _approach(o, window, 0.04, lift, 0.02, default=window + _v(o, push_x, 0.0, 0.0))
         return target, 25.0, torch.ones_like(hand[:, 0])
 
     return policy
@@ -334,10 +324,10 @@ def _basketball(o):
     hand, ball = o[:, :3], o[:, 4:7]
     ball_up = ball + _v(o, 0.0, 0.0, 0.01)
     hoop = _xyz(o[:, 36], torch.full_like(o[:, 36], 0.875), 0.35)
-    target = _cascade(
-        [(_xy(hand, ball_up) > 0.04, ball_up + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, ball_up) > 0.025, ball_up),
-         (_dz(ball_up, hoop) > 0.025, _xyz(hand[:, 0], hand[:, 1], 0.35))],
-        hoop,
+    target = _approach(
+        o, ball_up, 0.04, 0.3, 0.025,
+        (_dz(ball_up, hoop) > 0.025, _xyz(hand[:, 0], hand[:, 1], 0.35)),
+        default=hoop,
     )
     grab = _grab((_xy(hand, ball) > 0.04) | (_dz(hand, ball) > 0.15), -1.0, 0.6)
     return target, 25.0, grab
@@ -347,11 +337,7 @@ def _peg_insert_side(o):
     hand, peg = o[:, :3], o[:, 4:7]
     hole = _xyz(torch.full_like(o[:, 37], -0.35), o[:, 37], 0.16)
     yz = (peg[:, 1:] - hole[:, 1:]).norm(dim=-1)
-    target = _cascade(
-        [(_xy(hand, peg) > 0.04, peg + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, peg) > 0.025, peg),
-         (yz > 0.03, hole + _v(o, 0.4, 0.0, 0.0))],
-        hole,
-    )
+    target = _approach(o, peg, 0.04, 0.3, 0.025, (yz > 0.03, hole + _v(o, 0.4, 0.0, 0.0)), default=hole)
     grab = _grab((_xy(hand, peg) > 0.04) | (_dz(hand, peg) > 0.15), -1.0, 0.6)
     return target, 25.0, grab
 
@@ -359,10 +345,10 @@ def _peg_insert_side(o):
 def _pick_out_of_hole(o):
     hand, goal = o[:, :3], o[:, 36:39]
     puck = o[:, 4:7] + _v(o, 0.0, 0.0, 0.02)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.02, puck + _v(o, 0.0, 0.0, 0.15)), (_dz(hand, puck) > 0.01, puck),
-         (_dz(hand, goal) > 0.04, _xyz(hand[:, 0], hand[:, 1], goal[:, 2]))],
-        goal,
+    target = _approach(
+        o, puck, 0.02, 0.15, 0.01,
+        (_dz(hand, goal) > 0.04, _xyz(hand[:, 0], hand[:, 1], goal[:, 2])),
+        default=goal,
     )
     grab = _grab((_xy(hand, puck) > 0.02) | (_dz(hand, puck) > 0.15), 0.0, 0.1)
     return target, 25.0, grab
@@ -384,10 +370,7 @@ def _pick_place(o):
 def _plate_slide(o):
     hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.0, -0.055, 0.03)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.03, puck + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, puck) > 0.04, puck)],
-        _xyz(o[:, 36], torch.full_like(o[:, 36], 0.9), puck[:, 2]),
-    )
+    target = _approach(o, puck, 0.03, 0.1, 0.04, default=_xyz(o[:, 36], torch.full_like(o[:, 36], 0.9), puck[:, 2]))
     return target, 10.0, torch.full_like(hand[:, 0], -1.0)
 
 
@@ -395,11 +378,11 @@ def _plate_slide_back(o):
     hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.0, -0.065, 0.025)
     y055 = torch.full_like(hand[:, 0], 0.55)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.01, puck + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, puck) > 0.04, puck),
-         (hand[:, 1] > 0.7, hand + _v(o, 0.0, -0.1, 0.0)),
-         (hand[:, 1] > 0.6, _xyz(torch.full_like(y055, 0.15), y055, hand[:, 2]))],
-        _xyz(hand[:, 0] - 0.1, y055, hand[:, 2]),
+    target = _approach(
+        o, puck, 0.01, 0.1, 0.04,
+        (hand[:, 1] > 0.7, hand + _v(o, 0.0, -0.1, 0.0)),
+        (hand[:, 1] > 0.6, _xyz(torch.full_like(y055, 0.15), y055, hand[:, 2])),
+        default=_xyz(hand[:, 0] - 0.1, y055, hand[:, 2]),
     )
     return target, 10.0, torch.full_like(hand[:, 0], -1.0)
 
@@ -407,9 +390,9 @@ def _plate_slide_back(o):
 def _plate_slide_back_side(o):
     hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.023, 0.0, 0.025)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.01, puck + _v(o, 0.0, 0.0, 0.07)), (_dz(hand, puck) > 0.04, puck)],
-        _xyz(hand[:, 0] + 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2]),
+    target = _approach(
+        o, puck, 0.01, 0.07, 0.04,
+        default=_xyz(hand[:, 0] + 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2]),
     )
     return target, 10.0, torch.ones_like(hand[:, 0])
 
@@ -417,10 +400,10 @@ def _plate_slide_back_side(o):
 def _plate_slide_side(o):
     hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.07, 0.0, -0.005)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.04, puck + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, puck) > 0.04, puck),
-         (hand[:, 0] > -0.2, _xyz(hand[:, 0] - 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2]))],
-        puck + _v(o, -0.1, 0.0, 0.0),
+    target = _approach(
+        o, puck, 0.04, 0.1, 0.04,
+        (hand[:, 0] > -0.2, _xyz(hand[:, 0] - 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2])),
+        default=puck + _v(o, -0.1, 0.0, 0.0),
     )
     return target, 25.0, torch.ones_like(hand[:, 0])
 
@@ -485,9 +468,7 @@ def _coffee_button(o):
 def _coffee_pull(o):
     hand, goal = o[:, :3], o[:, 36:39]
     mug = o[:, 4:7] + _v(o, -0.005, 0.0, 0.05)
-    target = _cascade(
-        [(_xy(hand, mug) > 0.06, mug + _v(o, 0.0, 0.0, 0.15)), (_dz(hand, mug) > 0.02, mug)], goal
-    )
+    target = _approach(o, mug, 0.06, 0.15, 0.02, default=goal)
     handle = o[:, 4:7] + _v(o, 0.01, 0.0, 0.05)  # the grab test uses another offset
     grab = _grab((_xy(hand, handle) > 0.06) | (_dz(hand, handle) > 0.1), -1.0, 0.7)
     return target, 10.0, grab
@@ -496,10 +477,7 @@ def _coffee_pull(o):
 def _coffee_push(o):
     hand, goal = o[:, :3], o[:, 36:39]
     mug = o[:, 4:7] + _v(o, 0.01, 0.0, 0.05)
-    target = _cascade(
-        [(_xy(hand, mug) > 0.06, mug + _v(o, 0.0, 0.0, 0.2)), (_dz(hand, mug) > 0.02, mug)],
-        _xyz(goal[:, 0], goal[:, 1], 0.1),
-    )
+    target = _approach(o, mug, 0.06, 0.2, 0.02, default=_xyz(goal[:, 0], goal[:, 1], 0.1))
     grab = _grab((_xy(hand, mug) > 0.06) | (_dz(hand, mug) > 0.1), -1.0, 0.5)
     return target, 10.0, grab
 
@@ -519,10 +497,7 @@ def _handle_press_side(o):
 
 def _handle_pull_side(o):
     hand, handle = o[:, :3], o[:, 4:7]
-    target = _cascade(
-        [(_xy(hand, handle) > 0.04, handle + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, handle) > 0.03, handle)],
-        handle + _v(o, 0.0, 0.0, 1.0),
-    )
+    target = _approach(o, handle, 0.04, 0.1, 0.03, default=handle + _v(o, 0.0, 0.0, 1.0))
     grab = _grab((_xy(hand, handle) > 0.04) | (_dz(hand, handle) > 0.04), 0.0, 0.6)
     return target, 25.0, grab
 
@@ -540,10 +515,8 @@ def _push(o):
 
 def _push_back(o):
     hand, puck, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
-    target = _cascade(
-        [(_xy(hand, puck) > 0.04, puck + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, puck) > 0.055, puck)],
-        _xyz(goal[:, 0], goal[:, 1], goal[:, 2] + hand[:, 2]),  # quirk: goal z + hand z
-    )
+    quirk = _xyz(goal[:, 0], goal[:, 1], goal[:, 2] + hand[:, 2])  # quirk kept: goal z + hand z
+    target = _approach(o, puck, 0.04, 0.3, 0.055, default=quirk)
     grab = _grab((_xy(hand, puck) > 0.04) | (_dz(hand, puck) > 0.05), 0.0, 0.9)
     return target, 10.0, grab
 
@@ -573,11 +546,11 @@ def _soccer(o):
 def _stick(o, stick, thermos, goal):
     """Stick-pull/-push cascade: grab the stick, line it up with the thermos, then go to the goal."""
     hand = o[:, :3]
-    to_thermos = _cascade(
-        [(_xy(hand, stick) > 0.02, stick + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, stick) > 0.02, stick),
-         ((stick[:, 1] - thermos[:, 1]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], stick[:, 2])),
-         ((stick[:, 2] - thermos[:, 2]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], thermos[:, 2]))],
-        thermos,
+    to_thermos = _approach(
+        o, stick, 0.02, 0.1, 0.02,
+        ((stick[:, 1] - thermos[:, 1]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], stick[:, 2])),
+        ((stick[:, 2] - thermos[:, 2]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], thermos[:, 2])),
+        default=thermos,
     )
     target = torch.where(((stick[:, 0] - thermos[:, 0]).abs() > 0.04)[:, None], to_thermos, goal)
     grab = _grab((_xy(hand, stick) > 0.02) | (_dz(hand, stick) > 0.1), -1.0, 0.7)
