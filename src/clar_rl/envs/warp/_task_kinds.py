@@ -1,16 +1,7 @@
-"""The interpreter of the batched MetaWorld env's task table (:data:`clar_rl.envs.warp.WARP_TASKS`).
-
-:mod:`clar_rl.envs.warp._tasks` writes each task's object-observation sources and success test as
-small frozen dataclasses (the types and their meaning are listed there); this module gives them
-meaning on a batch of mujoco-warp worlds, in torch:
-
-- :func:`compile_task`: a table row -> :class:`CompiledTask`, its names resolved to the ids of one
-  MuJoCo model (an unknown type raises, naming the valid ones);
-- :func:`object_poses`: the object slots of MetaWorld's current-frame observation;
-- :func:`success_test`: MetaWorld's ``info["success"]`` of the task, and
-  :func:`touching_main_object`, the grasp test the ``TOUCHING_KINDS`` read.
-
-:class:`~clar_rl.envs.warp.MetaWorldWarpEnv` calls these once per build / step.
+"""The interpreter of the batched MetaWorld env's task table (:mod:`clar_rl.envs.warp._tasks`, whose
+types say what each source and test computes): :func:`compile_task` resolves a row's names to one
+model's ids; :func:`object_poses`, :func:`success_test` and :func:`touching_main_object` evaluate it
+in torch over a batch of mujoco-warp worlds, once per step of ``MetaWorldWarpEnv``.
 """
 
 from __future__ import annotations
@@ -20,41 +11,12 @@ from typing import Any
 
 import torch
 
-from clar_rl.envs.warp._tasks import (
-    POSITION_SOURCES,
-    QUAT_SOURCES,
-    SUCCESS_TESTS,
-    BodyMatQuat,
-    BodyQuat,
-    BodyRef,
-    ConstQuat,
-    DialRef,
-    GeomMatQuat,
-    GeomRef,
-    JointAbove,
-    JointNegNear,
-    NutOverPeg,
-    Obj2Grasped,
-    Obj2Inserted,
-    ObjAboveTarget,
-    ObjAxisDist,
-    ObjDist,
-    ObjDistScaled,
-    ObjDistXY,
-    ObjOffsetDist,
-    SiteDistScaled,
-    SiteMatQuat,
-    SiteRef,
-    SuccessTest,
-    TcpDist,
-    WarpTaskSpec,
-    ZeroQuat,
-)
+import clar_rl.envs.warp._tasks as wt
 
 __all__ = ["TOUCHING_KINDS", "CompiledTask", "compile_task", "matrix_to_quat_scipy", "object_poses", "success_test", "touching_main_object"]
 
 #: Success tests that read MetaWorld's ``touching_main_object`` (``extra["touching"]``).
-TOUCHING_KINDS = (Obj2Grasped,)
+TOUCHING_KINDS = (wt.Obj2Grasped,)
 
 
 def matrix_to_quat_scipy(mat: torch.Tensor) -> torch.Tensor:
@@ -98,13 +60,13 @@ class CompiledTask:
 
     positions: list[tuple]
     quats: list[tuple]
-    success: SuccessTest
+    success: wt.SuccessTest
     qpos_adr: int | None
     site: int | None
     needs_touching: bool
 
 
-def compile_task(m: Any, spec_row: WarpTaskSpec, device: torch.device | str) -> CompiledTask:
+def compile_task(m: Any, spec_row: wt.WarpTaskSpec, device: torch.device | str) -> CompiledTask:
     """Resolve ``spec_row`` against the MuJoCo model ``m``. Raises ValueError on a source or
     success test of a type this interpreter does not know."""
 
@@ -114,38 +76,38 @@ def compile_task(m: Any, spec_row: WarpTaskSpec, device: torch.device | str) -> 
     positions: list[tuple] = []  # (device view, id, offset tensor or None) or ("dial", body id, qpos adr)
     for src in spec_row.positions:
         match src:
-            case BodyRef(name=name, offset=off):
+            case wt.BodyRef(name=name, offset=off):
                 positions.append(("xpos", m.body(name).id, offset(off)))
-            case SiteRef(name=name, offset=off):
+            case wt.SiteRef(name=name, offset=off):
                 positions.append(("site_xpos", m.site(name).id, offset(off)))
-            case GeomRef(name=name):
+            case wt.GeomRef(name=name):
                 positions.append(("geom_xpos", m.geom(name).id, None))
-            case DialRef(name=name, joint=joint):
+            case wt.DialRef(name=name, joint=joint):
                 positions.append(("dial", m.body(name).id, int(m.jnt_qposadr[m.joint(joint).id])))
             case _:
-                raise ValueError(f"unknown position source {src!r}; valid: {', '.join(t.__name__ for t in POSITION_SOURCES)}")
+                raise ValueError(f"unknown position source {src!r}; valid: {wt._names(wt.POSITION_SOURCES)}")
     quats: list[tuple] = []  # ("xquat", id), (a rotation field, id), ("zeros",) or ("const", wxyz tensor)
     for src in spec_row.quats:
         match src:
-            case BodyQuat(name=name):
+            case wt.BodyQuat(name=name):
                 quats.append(("xquat", m.body(name).id))
-            case GeomMatQuat(name=name):
+            case wt.GeomMatQuat(name=name):
                 quats.append(("geom_xmat", m.geom(name).id))
-            case SiteMatQuat(name=name):
+            case wt.SiteMatQuat(name=name):
                 quats.append(("site_xmat", m.site(name).id))
-            case BodyMatQuat(name=name):
+            case wt.BodyMatQuat(name=name):
                 quats.append(("xmat", m.body(name).id))
-            case ZeroQuat():
+            case wt.ZeroQuat():
                 quats.append(("zeros",))
-            case ConstQuat(wxyz=wxyz):
+            case wt.ConstQuat(wxyz=wxyz):
                 quats.append(("const", torch.tensor(wxyz, device=device)))
             case _:
-                raise ValueError(f"unknown quaternion source {src!r}; valid: {', '.join(t.__name__ for t in QUAT_SOURCES)}")
+                raise ValueError(f"unknown quaternion source {src!r}; valid: {wt._names(wt.QUAT_SOURCES)}")
     s = spec_row.success
-    if not isinstance(s, SUCCESS_TESTS):
-        raise ValueError(f"unknown success test {s!r}; valid: {', '.join(t.__name__ for t in SUCCESS_TESTS)}")
-    qpos_adr = int(m.jnt_qposadr[m.joint(s.joint).id]) if isinstance(s, (JointNegNear, JointAbove)) else None
-    site = m.site(s.site).id if isinstance(s, (NutOverPeg, SiteDistScaled, Obj2Inserted)) else None
+    if not isinstance(s, wt.SUCCESS_TESTS):
+        raise ValueError(f"unknown success test {s!r}; valid: {wt._names(wt.SUCCESS_TESTS)}")
+    qpos_adr = int(m.jnt_qposadr[m.joint(s.joint).id]) if isinstance(s, (wt.JointNegNear, wt.JointAbove)) else None
+    site = m.site(s.site).id if isinstance(s, (wt.NutOverPeg, wt.SiteDistScaled, wt.Obj2Inserted)) else None
     return CompiledTask(positions, quats, s, qpos_adr, site, isinstance(s, TOUCHING_KINDS))
 
 
@@ -179,43 +141,43 @@ def success_test(task: CompiledTask, state: torch.Tensor, target: torch.Tensor, 
     obj = state[:, 4:7]
     obj2 = state[:, 11:14]
     match task.success:
-        case ObjDist(threshold=thr, strict=strict):
+        case wt.ObjDist(threshold=thr, strict=strict):
             dist = (obj - target).norm(dim=-1)
             return dist < thr if strict else dist <= thr
-        case ObjDistXY(threshold=thr):
+        case wt.ObjDistXY(threshold=thr):
             return (obj[:, :2] - target[:, :2]).norm(dim=-1) <= thr
-        case ObjAxisDist(axis=axis, threshold=thr):
+        case wt.ObjAxisDist(axis=axis, threshold=thr):
             i = "xyz".index(axis)
             return (target[:, i] - obj[:, i]).abs() <= thr
-        case ObjOffsetDist(offset=offset, threshold=thr):
+        case wt.ObjOffsetDist(offset=offset, threshold=thr):
             return (obj + obj.new_tensor(offset) - target).norm(dim=-1) <= thr
-        case TcpDist(threshold=thr):
+        case wt.TcpDist(threshold=thr):
             return (extra["tcp"] - target).norm(dim=-1) <= thr
-        case JointNegNear(value=value, threshold=thr):
+        case wt.JointNegNear(value=value, threshold=thr):
             return (-extra["qpos"][:, task.qpos_adr] - value).abs() <= thr
-        case JointAbove(value=value):
+        case wt.JointAbove(value=value):
             return extra["qpos"][:, task.qpos_adr] > value
-        case NutOverPeg():
+        case wt.NutOverPeg():
             err = target - extra["site_xpos"][:, task.site]
             return (err[:, :2].norm(dim=-1) < 0.02) & (err[:, 2] > 0.0)
-        case ObjAboveTarget():
+        case wt.ObjAboveTarget():
             return obj[:, 2] > target[:, 2]
-        case ObjDistScaled(scale=scale, threshold=thr, z=z):
+        case wt.ObjDistScaled(scale=scale, threshold=thr, z=z):
             goal = torch.cat([target[:, :2], torch.full_like(target[:, 2:], z)], -1)
             return ((obj - goal) * obj.new_tensor(scale)).norm(dim=-1) <= thr
-        case SiteDistScaled(scale=scale, threshold=thr):
+        case wt.SiteDistScaled(scale=scale, threshold=thr):
             site = extra["site_xpos"][:, task.site]
             return ((site - target) * site.new_tensor(scale)).norm(dim=-1) <= thr
-        case Obj2Inserted(threshold=thr):  # stick-pull: _stick_is_inserted(handle, stick end)
+        case wt.Obj2Inserted(threshold=thr):  # stick-pull: _stick_is_inserted(handle, stick end)
             end = extra["site_xpos"][:, task.site]
             inserted = ((end[:, 0] >= obj2[:, 0]) & ((end[:, 1] - obj2[:, 1]).abs() <= 0.04)
                         & ((end[:, 2] - obj2[:, 2]).abs() <= 0.06))
             return ((obj2 - target).norm(dim=-1) <= thr) & inserted
-        case Obj2Grasped(threshold=thr, lift=lift, init_attr=attr):  # stick-push: grasp_success, container near the goal
+        case wt.Obj2Grasped(threshold=thr, lift=lift, init_attr=attr):  # stick-push: grasp_success, container near the goal
             lifted = obj[:, 2] - lift > extra["reset_attrs"][attr][:, 2]
             grasped = extra["touching"] & (state[:, 3] > 0) & lifted
             return ((obj2 - target).norm(dim=-1) <= thr) & grasped
-    raise ValueError(f"unknown success test {task.success!r}; valid: {', '.join(t.__name__ for t in SUCCESS_TESTS)}")
+    raise ValueError(f"unknown success test {task.success!r}; valid: {wt._names(wt.SUCCESS_TESTS)}")
 
 
 def touching_main_object(contact: dict[str, torch.Tensor], geoms: tuple[int, int, int], num_worlds: int,
