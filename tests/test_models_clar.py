@@ -477,7 +477,7 @@ def test_attention_maps_are_logged_to_rerun(tmp_path):
     import shutil
     import subprocess
 
-    from clar_rl.transforms.rerun_logger import log_attention_maps
+    from clar_rl.transforms import log_attention_maps
 
     rec = rr.RecordingStream("test_attention")
     rec.save(str(tmp_path / "att.rrd"))

@@ -19,6 +19,8 @@ from clar_rl.transforms._base import DropKeys, TensorDictTransform
 from clar_rl.transforms._camera import OverrideCameraPose, model_camera_pose, model_with_fovy
 from clar_rl.transforms._pointcloud import CropWorkspace, DepthToPointCloud, FarthestPointSample, FusePointClouds
 from clar_rl.transforms._render import RenderRGBD
+from clar_rl.transforms._rerun import RerunLogger, log_attention_maps  # rerun itself is imported on use
+from clar_rl.transforms._clar import CLAREncode, PatchGroup
 
 __all__ = [
     "check_cameras",
@@ -30,6 +32,7 @@ __all__ = [
     "DropKeys",
     "FarthestPointSample",
     "FusePointClouds",
+    "log_attention_maps",
     "model_camera_pose",
     "model_with_fovy",
     "OverrideCameraPose",
@@ -41,16 +44,6 @@ __all__ = [
 ]
 
 
-def __getattr__(name):
-    # rerun is optional: import the logger (and rerun) only when asked for
-    if name == "RerunLogger":
-        from clar_rl.transforms.rerun_logger import RerunLogger
-
-        return RerunLogger
-    raise AttributeError(name)
-
-
-from clar_rl.transforms._clar import CLAREncode, PatchGroup  # noqa: E402
 
 
 def point_cloud_transforms(

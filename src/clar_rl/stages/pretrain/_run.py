@@ -186,12 +186,12 @@ def make_prepare_batch(cfg: PretrainRunConfig, device: torch.device, model: Any 
 
 def rerun_hook(cfg: PretrainRunConfig, run_dir: Path) -> Callable[..., None]:
     """Every ``rerun.every_n_steps``: the step's scalars, the first sample's cloud and its attention
-    maps (``clar_rl.transforms.rerun_logger.log_attention_maps``)."""
+    maps (``clar_rl.transforms.log_attention_maps``)."""
     try:
         import rerun as rr
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError("rerun.enabled=true needs rerun-sdk: pip install 'clar_rl[rerun]'") from e
-    from clar_rl.transforms.rerun_logger import log_attention_maps
+    from clar_rl.transforms import log_attention_maps
 
     rec = rr.RecordingStream("clar_rl_pretrain")
     rec.save(str(cfg.rerun.path or run_dir / "pretrain.rrd"))

@@ -15,10 +15,10 @@ from tensordict import TensorDictBase
 from clar_rl.core import keys
 from clar_rl.transforms._base import TensorDictTransform
 
-__all__ = ["RerunLogger", "import_rerun"]
+__all__ = ["RerunLogger", "log_attention_maps"]
 
 
-def import_rerun():
+def _import_rerun():
     try:
         import rerun as rr
     except ImportError as err:  # pragma: no cover - exercised only without the extra
@@ -42,7 +42,7 @@ class RerunLogger(TensorDictTransform):
 
     def __init__(self, path: str | Path | None, *, cameras: Sequence[str] | None = None, env_index: int = 0):
         super().__init__(in_keys=[], out_keys=[])
-        rr = import_rerun()
+        rr = _import_rerun()
         self.path = None if path is None else Path(path)
         self.rec = rr.RecordingStream("clar_rl")
         if self.path is not None:
@@ -60,7 +60,7 @@ class RerunLogger(TensorDictTransform):
 
     def log(self, tensordict: TensorDictBase, step: int | None = None) -> None:
         """Log one (possibly batched) tensordict at ``step`` (default: an internal counter)."""
-        rr = import_rerun()
+        rr = _import_rerun()
         td = self._row(tensordict)
         step = self._step_count if step is None else step
         self.rec.set_time("step", sequence=step)
@@ -123,7 +123,7 @@ def log_attention_maps(rec, model, batch: TensorDictBase, *, index: int = 0, vie
     """Log ``model.attention_maps`` (``CLARPretrainer``) of one sample of ``batch`` under ``prefix``:
     ``cloud``, ``patches`` (coloured by received attention), ``image`` with ``image/centers`` and
     ``image/samples`` (the deformable sampling points, radius ~ weight)."""
-    rr = import_rerun()
+    rr = _import_rerun()
     maps = model.attention_maps(batch[index : index + 1], view=view)
     pts = _np(batch.get(keys.POINT_CLOUD)[index, :, :3]).astype(np.float32)
     rec.log(f"{prefix}/cloud", rr.Points3D(pts, colors=[160, 160, 160], radii=0.002))
