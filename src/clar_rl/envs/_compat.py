@@ -50,8 +50,7 @@ def fix_weld_eq_data(model: mujoco.MjModel) -> None:
     if model.nmocap <= 0:
         return
     row = np.zeros(model.eq_data.shape[1])
-    n = min(row.size, METAWORLD_WELD_DATA.size)
-    row[:n] = METAWORLD_WELD_DATA[:n]
+    row[: METAWORLD_WELD_DATA.size] = METAWORLD_WELD_DATA[: row.size]
     model.eq_data[model.eq_type == mujoco.mjtEq.mjEQ_WELD] = row
 
 

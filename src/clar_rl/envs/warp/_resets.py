@@ -1,25 +1,21 @@
-"""MetaWorld's own resets for the batched warp env (:class:`~clar_rl.envs.warp.MetaWorldWarpEnv`).
-
-- :func:`install_fast_hand_reset`: MetaWorld's 50-step hand homing replaced by a replay of its
-  result (the env's ``exact_reset=False``; what that changes is written below);
-- :func:`metaworld_reset_records`: MetaWorld's ``reset`` once per world RNG, stacked for upload;
-- the reset worker pool: spawned processes, one MetaWorld env each, that compute the next resets
-  while the device steps (shared by every env of a task; :func:`shutdown_reset_workers` stops them).
+"""MetaWorld's own resets for the batched warp env (:class:`~clar_rl.envs.warp.MetaWorldWarpEnv`):
+:func:`install_fast_hand_reset`, :func:`metaworld_reset_records` (MetaWorld's ``reset`` once per
+world RNG, stacked for upload) and the reset worker pool (spawned processes, one MetaWorld env each,
+that compute the next resets while the device steps; shared by every env of a task and stopped by
+:func:`shutdown_reset_workers`).
 
 Fast hand reset (``exact_reset=False``, the default): MetaWorld's ``reset`` simulates 2 x 50 env
-steps to bring the hand home: most of a reset's cost, which adds up over thousands of worlds
-(figures in bench/results/code_comment_figures.md). The
-result of that simulation from MuJoCo's reset state is computed once and replayed instead; the
-random object/goal placement and every model edit still run MetaWorld's own code. It differs from
-the exact reset only where the homing simulation moves objects: MetaWorld's ``reset`` runs
-``reset_model`` twice, and the second homing runs with the fixtures where the first call's random
-draw put them, so a free object resting against a fixture can settle differently (disassemble: the
-nut's orientation, up to ~0.04 in quaternion components; box-close ~1e-3; the other 13 tasks
-< 1e-4). The test
-``test_fast_reset_matches_exact_reset`` bounds the difference. Where the homing fingers can touch a
-fixture (door-lock, door-unlock: the lock), the replayed homing is simulated without contacts: it
-then equals the exact homings that touch nothing (24 of 40 seeds); those that touch the lock end
-with the hand up to ~3 cm away.
+steps to bring the hand home, most of a reset's cost over thousands of worlds (figures in
+bench/results/code_comment_figures.md). That simulation's result from MuJoCo's reset state is
+computed once and replayed; the random object/goal placement and every model edit still run
+MetaWorld's own code. It differs from the exact reset only where the homing moves objects: the
+second of ``reset_model``'s two homings runs with the fixtures where the first call's random draw
+put them, so a free object resting against a fixture can settle differently (disassemble: the nut's
+orientation, up to ~0.04 in quaternion components; box-close ~1e-3; the other 13 tasks < 1e-4;
+bounded by ``test_fast_reset_matches_exact_reset``). Where the homing fingers can touch a fixture
+(door-lock, door-unlock: the lock), the replayed homing is simulated without contacts: it then
+equals the exact homings that touch nothing (24 of 40 seeds); those that touch the lock end with the
+hand up to ~3 cm away.
 """
 
 from __future__ import annotations

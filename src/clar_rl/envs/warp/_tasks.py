@@ -2,40 +2,35 @@
 
 MetaWorld defines, per task class, ``_get_pos_objects`` / ``_get_quat_objects`` (what fills the 14
 object slots of the 39-D observation) and ``evaluate_state`` (``info["success"]``). For all 50
-MetaWorld v3 tasks (:data:`clar_rl.envs.ALL_TASKS`) they reduce to a few patterns, written here as
-one small table (:data:`WARP_TASKS`) of small frozen dataclasses instead of 50 classes;
-:mod:`clar_rl.envs.warp._task_kinds` evaluates the table in torch over a batch of worlds.
-
-Each row (:class:`WarpTaskSpec`) names, per object slot, a position source (3 numbers, world
-metres: :data:`POSITION_SOURCES`) and a quaternion source (4 numbers: :data:`QUAT_SOURCES`), and one
-success test (:data:`SUCCESS_TESTS`); each type's docstring says what it computes, with ``obj =
-obs[4:7]``, ``obj2 = obs[11:14]`` and ``target`` MetaWorld's ``_target_pos`` of the episode.
+MetaWorld v3 tasks they reduce to a few patterns, written here as one table (:data:`WARP_TASKS`) of
+small frozen dataclasses instead of 50 classes; :mod:`clar_rl.envs.warp._task_kinds` evaluates it in
+torch over a batch of worlds. Each row (:class:`WarpTaskSpec`) names, per object slot, a position
+source (3 numbers, world metres: :data:`POSITION_SOURCES`) and a quaternion source (4 numbers:
+:data:`QUAT_SOURCES`), and one success test (:data:`SUCCESS_TESTS`); each type's docstring says what
+it computes, with ``obj = obs[4:7]``, ``obj2 = obs[11:14]`` and ``target`` MetaWorld's
+``_target_pos`` of the episode.
 
 Success tests that read MetaWorld's ``touching_main_object`` (``Obj2Grasped``) get it as
-``extra["touching"]`` (N,) bool: the summed ``efc_force`` of each gripper pad's contacts with the
-task's main object geom (``objGeom``) is > 0 for both pads. MetaWorld evaluates it after its
-``mj_forward`` at the step's final state, so for these tasks the env runs mujoco-warp's
-``forward`` after the substeps (instead of kinematics only); ``forward`` leaves ``qacc_warmstart``
-alone (as C MuJoCo's does), so the dynamics are unchanged.
+``extra["touching"]`` (N,) bool: each gripper pad's summed ``efc_force`` with the task's main object
+geom (``objGeom``) is > 0. MetaWorld evaluates it after its ``mj_forward`` at the step's final state,
+so for these tasks the env runs mujoco-warp's ``forward`` after the substeps (it leaves
+``qacc_warmstart`` alone, as C MuJoCo's does: the dynamics are unchanged).
 
-Reset-time attributes (``WarpTaskSpec.reset_attrs``): names of MetaWorld env attributes that a
-success test reads besides the observation and ``_target_pos`` (e.g. ``"obj_init_pos"``). They
-are read after every reset of a world (MetaWorld's own value for that episode), kept per world
-and passed to the success test as ``extra["reset_attrs"][name]`` (N, k) float32.
+Reset-time attributes (``WarpTaskSpec.reset_attrs``): MetaWorld env attributes a success test reads
+besides the observation and ``_target_pos`` (e.g. ``"obj_init_pos"``), read after every reset of a
+world and passed as ``extra["reset_attrs"][name]`` (N, k) float32.
 
-Contact-free homing (``WarpTaskSpec.contact_free_homing``): the fast reset's cached hand homing
-(:func:`clar_rl.envs.warp.install_fast_hand_reset`) is simulated with contacts disabled,
-for tasks whose fingers would touch a fixture at its construction-time placement during that one
-simulation (door-lock, door-unlock: the lock), which biased every fast reset's hand by ~9 mm.
-Flush geoms (``WarpTaskSpec.flush_geoms``): geoms that C MuJoCo keeps exactly flush with another
-surface (contact distance 0.0: within no margin, so no constraint), e.g. the plate-slide pucks,
-whose slide joints hold them on the table top. In float32 that distance comes out ~ -1e-8, a
-penetration, and the contact's friction then drags the sliding puck (plate-slide's puck lagged C's
-by 4 cm after 50 expert steps). The env lowers these geoms' margin by 1e-6 m in the mujoco-warp
-model only, so such a contact stays inactive as in C; real contacts shift by 1e-6 m.
+Contact-free homing (``WarpTaskSpec.contact_free_homing``): the fast reset's cached hand homing is
+simulated with contacts disabled, for tasks whose fingers would touch a fixture at its
+construction-time placement (door-lock, door-unlock: the lock), which biased every fast reset's hand
+by ~9 mm. Flush geoms (``WarpTaskSpec.flush_geoms``): geoms C MuJoCo keeps exactly flush with another
+surface (contact distance 0.0: no constraint), e.g. the plate-slide pucks on the table top. In
+float32 that distance comes out ~ -1e-8, a penetration whose friction drags the sliding puck
+(plate-slide's puck lagged C's by 4 cm after 50 expert steps); the env lowers these geoms' margin by
+1e-6 m in the mujoco-warp model only, so such a contact stays inactive as in C.
 
 Buffer sizes (``nconmax``, ``njmax``): per-world contact and constraint-row budgets for
-``mujoco_warp.make_data``, about 2x the most seen by C MuJoCo over expert episodes of the task
+``mujoco_warp.make_data``, about 2x the most C MuJoCo saw over expert episodes of the task
 (mujoco-warp's defaults overflowed on assembly).
 """
 
@@ -323,6 +318,10 @@ _OBJ = (BodyRef("obj"),)
 _OBJ_QUAT = (BodyQuat("obj"),)
 _GEOM_OBJ = (GeomRef("objGeom"),)
 _GEOM_QUAT = (GeomMatQuat("objGeom"),)
+_PUCK = (GeomRef("puck"),)
+_PUCK_QUAT = (GeomMatQuat("puck"),)
+_BUTTON_QUAT = (BodyQuat("button"),)
+_STICK_QUATS = (BodyMatQuat("stick"), ZeroQuat())
 
 #: Every MetaWorld v3 task: the paper's 15 evaluation tasks, then the other 35 by family.
 WARP_TASKS: dict[str, WarpTaskSpec] = {
@@ -378,14 +377,10 @@ WARP_TASKS: dict[str, WarpTaskSpec] = {
     # windows: MetaWorld tests the handle site's x (the observation's obj.x) against TARGET_RADIUS
     "window-close": WarpTaskSpec((SiteRef("handleCloseStart"),), (ZeroQuat(),), ObjAxisDist("x", 0.05)),
     "window-open": WarpTaskSpec((SiteRef("handleOpenStart"),), (ZeroQuat(),), ObjAxisDist("x", 0.05)),
-}
-_PUCK = (GeomRef("puck"),)
-_PUCK_QUAT = (GeomMatQuat("puck"),)
-# Further MetaWorld v3 tasks. basketball's ``_target_pos`` is a view of the goal site's xpos: the
-# static hoop's frame (C MuJoCo ignores that site's edited ``site_pos``: the site shares its body's
-# frame; mujoco-warp adds it, but nothing reads that site here), so the target of the reset record
-# (read after ``mj_forward``) holds for the whole episode.
-WARP_TASKS.update({
+    # Further MetaWorld v3 tasks. basketball's ``_target_pos`` is a view of the goal site's xpos: the
+    # static hoop's frame (C MuJoCo ignores that site's edited ``site_pos``: the site shares its body's
+    # frame; mujoco-warp adds it, but nothing reads that site here), so the target of the reset record
+    # (read after ``mj_forward``) holds for the whole episode.
     "basketball": WarpTaskSpec(
         (BodyRef("bsktball"),), (BodyQuat("bsktball"),), ObjDistScaled((1.0, 1.0, 2.0), 0.08, z=0.3)
     ),
@@ -398,11 +393,8 @@ WARP_TASKS.update({
     "plate-slide-back": WarpTaskSpec(_PUCK, _PUCK_QUAT, ObjDist(0.07), flush_geoms=("puck",)),
     "plate-slide-back-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ObjDist(0.07), flush_geoms=("puck",)),
     "plate-slide-side": WarpTaskSpec(_PUCK, _PUCK_QUAT, ObjDist(0.07), flush_geoms=("puck",)),
-})
-# Buttons and handles. Every target here is fixed at reset (a site of the moved fixture, or the
-# sampled goal) and is the observation's goal; none of their success tests reads a reset attribute.
-_BUTTON_QUAT = (BodyQuat("button"),)
-WARP_TASKS.update({
+    # Buttons and handles. Every target here is fixed at reset (a site of the moved fixture, or the
+    # sampled goal) and is the observation's goal; none of their success tests reads a reset attribute.
     "button-press": WarpTaskSpec(
         (BodyRef("button", offset=(0.0, -0.193, 0.0)),), _BUTTON_QUAT, ObjAxisDist("y", 0.02)
     ),
@@ -424,10 +416,7 @@ WARP_TASKS.update({
     "handle-press": WarpTaskSpec((SiteRef("handleStart"),), (ZeroQuat(),), ObjAxisDist("z", 0.02)),
     "handle-press-side": WarpTaskSpec((SiteRef("handleStart"),), (ZeroQuat(),), ObjAxisDist("z", 0.02)),
     "handle-pull-side": WarpTaskSpec((SiteRef("handleCenter"),), (ZeroQuat(),), ObjDist(0.08)),
-})
-_STICK_QUATS = (BodyMatQuat("stick"), ZeroQuat())
-#: Further MetaWorld tasks.
-WARP_TASKS.update({
+    # further MetaWorld tasks
     "push": WarpTaskSpec(_OBJ, _GEOM_QUAT, ObjDist(0.05)),
     "push-back": WarpTaskSpec(_GEOM_OBJ, _GEOM_QUAT, ObjDist(0.07)),
     "reach-wall": WarpTaskSpec(_OBJ, _GEOM_QUAT, TcpDist(0.05)),
@@ -441,7 +430,7 @@ WARP_TASKS.update({
         Obj2Grasped(0.12, lift=0.01, init_attr="stick_init_pos"), reset_attrs=("stick_init_pos",),
     ),
     "sweep": WarpTaskSpec(_OBJ, _OBJ_QUAT, ObjDist(0.05)),
-})
+}
 # (nconmax, njmax): max(32, 2 x contacts), max(128, 2 x constraint rows + 32), rounded up, of C
 # MuJoCo's maxima over 2 expert episodes x 200 steps (soccer: over the 20 parity seeds 1000-1019);
 # the maxima are listed in bench/results/code_comment_figures.md.
