@@ -21,6 +21,7 @@ from clar_rl.envs.warp import (
     MetaWorldWarpEnv,
     matrix_to_quat_scipy,
     shutdown_reset_workers,
+    touching_main_object,
 )
 
 # Largest |warp - C| of hand and object positions (metres) over 50 expert steps from the same
@@ -187,7 +188,7 @@ def test_touching_main_object_equals_metaworld_on_c_states():
     env._run(lambda stream: env._after_step())
     ref = torch.tensor(touching)
     assert ref.any() and not ref.all()
-    assert torch.equal(env._touching(), ref)
+    assert torch.equal(touching_main_object(env._contact_v, env._touch_geoms, steps, env.device), ref)
 
 
 def test_matrix_to_quat_matches_scipy():

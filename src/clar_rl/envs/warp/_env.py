@@ -84,8 +84,7 @@ class MetaWorldWarpEnv(EnvBase):
     """``num_worlds`` worlds of one MetaWorld v3 task stepped together on mujoco-warp.
 
     Args:
-        task: a MetaWorld v3 task (:data:`clar_rl.envs.warp.WARP_TASKS`), with or
-            without ``-v3``.
+        task: a MetaWorld v3 task (:data:`clar_rl.envs.warp.WARP_TASKS`), with or without ``-v3``.
         num_worlds: N, the batch size.
         device: ``"cuda"``, ``"cuda:N"``, ``"cpu"`` (Warp's CPU device) or ``None`` (GPU if Warp
             sees one). Outputs are torch tensors on it.
@@ -95,8 +94,7 @@ class MetaWorldWarpEnv(EnvBase):
             saves one device copy of every geom pose per step.
         nconmax, njmax: per-world contact / constraint budgets (default: the task table's).
         exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: 100 C
-            physics steps per world); default replays the cached hand homing (see
-            :mod:`clar_rl.envs.warp._resets`).
+            physics steps per world); default: the cached hand homing (:mod:`clar_rl.envs.warp._resets`).
         terminate_on_success: ``terminated`` (and ``done``) at the first successful step.
         box_box: collider of box-box geom pairs: ``"primitive"`` (default; C MuJoCo's box-box
             routine, which the CPU env uses: the same contact points) or ``"convex"``
@@ -106,10 +104,9 @@ class MetaWorldWarpEnv(EnvBase):
         reset_workers: processes that compute MetaWorld resets (each with its own CPU MetaWorld
             instance), prefetching every world's next reset while the device steps. ``None``: 0
             on the CPU device, ``min(16, cores - 1)`` on CUDA. 0: resets run in this process.
-        check_actions: refuse a non-finite action naming the world and step
-            (:func:`clar_rl.envs.actions.check_action`; one host sync per step on a GPU). Turn it
-            off only where the caller has already checked the batch (``TaskPool`` does, once for
-            all its tasks); the shape is always checked.
+        check_actions: refuse a non-finite action naming the world and step (one host sync per step
+            on a GPU); off only where the caller checked the batch (``TaskPool``). The shape is
+            always checked.
 
     Raises:
         ValueError: unknown task (the message lists the valid ones), bad sizes.
@@ -510,20 +507,9 @@ class MetaWorldWarpEnv(EnvBase):
         self.set_world_seeds([seed + i for i in range(self.num_worlds)])
 
     def set_world_seeds(self, seeds: Sequence[int]) -> None:
-        """Seed every world's RNG with its own seed: world ``i`` gets ``seeds[i]``.
-
-        The next reset of world ``i`` (and every later one) draws what ``MetaWorldEnv(task,
-        seed=seeds[i])`` draws (MetaWorld's ``env.seed``: gymnasium's ``np_random``), whatever the
-        world drew before; ``set_seed(s)`` is ``set_world_seeds([s, s + 1, ...])``. Resets already
-        prefetched by the reset workers came from the old RNG states: they are dropped (and
-        cancelled where they have not started), so the next reset computes the new seeds' states.
-
-        Args:
-            seeds: ``num_worlds`` integers ``>= 0``.
-
-        Raises:
-            ValueError: not one seed per world, or a negative seed.
-        """
+        """World ``i``'s next resets draw what ``MetaWorldEnv(task, seed=seeds[i])`` draws, whatever it
+        drew before (``seeds``: ``num_worlds`` integers >= 0, else ``ValueError``). Resets the reset
+        workers prefetched from the old RNG states are dropped (cancelled where not started)."""
         from gymnasium.utils import seeding
 
         seeds = [int(s) for s in seeds]
