@@ -41,12 +41,8 @@ _original_reset_mocap_welds: Any = None
 
 
 def fix_weld_eq_data(model: mujoco.MjModel) -> None:
-    """Write MetaWorld's weld data into every weld row of ``model.eq_data``, in place.
-
-    The 11 values of :data:`METAWORLD_WELD_DATA` are padded with zeros to the row length
-    (``mujoco.mjNEQDATA``), so the explicit relpose is kept (see the module docstring). Models
-    without mocap bodies are left untouched, as in MetaWorld.
-    """
+    """Write :data:`METAWORLD_WELD_DATA`, zero-padded to the row length, into every weld row of
+    ``model.eq_data``, in place (models without mocap bodies are left untouched, as in MetaWorld)."""
     if model.nmocap <= 0:
         return
     row = np.zeros(model.eq_data.shape[1])
@@ -70,10 +66,8 @@ def is_patched() -> bool:
 
 
 def apply_metaworld_patch() -> None:
-    """Replace ``SawyerMocapBase.reset_mocap_welds`` with :func:`fix_weld_eq_data`. Idempotent.
-
-    Must run before any MetaWorld env is constructed (its ``__init__`` calls the method).
-    """
+    """Replace ``SawyerMocapBase.reset_mocap_welds`` with :func:`fix_weld_eq_data` (idempotent), before
+    any MetaWorld env is constructed (its ``__init__`` calls the method)."""
     global _original_reset_mocap_welds
     from metaworld.sawyer_xyz_env import SawyerMocapBase
 

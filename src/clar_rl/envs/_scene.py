@@ -349,7 +349,8 @@ class WarpScene:
                 # rows live on the scene's device; a CPU-physics render_state is indexed where it lies
                 src = src.reshape(n, *src.shape[-(view.dim() - 1):]).index_select(1, rows.to(src.device))
             view.copy_(src.reshape(view.shape), non_blocking=True)
-        return self._own.render(on_torch_stream=True)
+        self._own.launch(on_torch_stream=True)
+        return self._own.read()
 
     def __repr__(self) -> str:
         return (
@@ -361,7 +362,7 @@ class WarpScene:
 
 class _RenderTarget:
     """A mujoco-warp render context over one ``Data`` (the scene's own, or a simulation's), with torch
-    views of its image buffers; :meth:`render` ray-traces every camera of every world in one launch."""
+    views of its image buffers; :meth:`launch` ray-traces every camera of every world at once."""
 
     def __init__(self, scene: WarpScene, warp_model, warp_data, nworld: int) -> None:
         wp = _warp()
@@ -389,10 +390,6 @@ class _RenderTarget:
         self.cam_xpos = to_t(warp_data.cam_xpos)
         self.cam_xmat = to_t(warp_data.cam_xmat)
         self._adr_cache: dict[str, list[int]] = {}
-
-    def render(self, *, on_torch_stream: bool = False) -> TensorDict:
-        self.launch(on_torch_stream=on_torch_stream)
-        return self.read()
 
     def launch(self, *, on_torch_stream: bool = False) -> None:
         """The Warp launches of one render: on Warp's current stream of the device, or, with

@@ -124,18 +124,11 @@ def site_geoms(
     *,
     spec: mujoco.MjSpec | None = None,
 ) -> SiteGeoms | None:
-    """The render model drawing ``model``'s sites of ``sitegroup``; ``None`` when no site is drawn.
-
-    Args:
-        model: the physics model (any instance: poses arrive with every render).
-        sitegroup: MuJoCo's 6 flags (default :data:`MUJOCO_SITEGROUP`).
-        spec: the ``MjSpec`` ``model`` was compiled from (it is copied, never edited). Not needed for
-            models registered with :func:`register_model_source` (every MetaWorld task model).
-
-    Raises:
-        ValueError: sites are to be drawn but no spec is known for ``model``, or the spec does not
-            compile to ``model``'s geoms.
-    """
+    """The render model drawing the sites of ``sitegroup`` of the physics model ``model`` (any
+    instance: poses arrive with every render); ``None`` when no site is drawn. ``spec``: the
+    ``MjSpec`` ``model`` was compiled from (copied, never edited), not needed for models registered
+    with :func:`register_model_source` (every MetaWorld task model). ``ValueError`` when sites are
+    to be drawn but no spec is known, or the spec does not compile to ``model``'s geoms."""
     flags = tuple(sitegroup)
     ids = drawn_site_ids(model, flags)
     if ids.size == 0:

@@ -23,12 +23,6 @@ class TensorDictTransform(Transform):
         return self._transform(tensordict_reset)
 
 
-def leading_shape(spec_or_td) -> tuple[int, ...]:
-    """Batch shape of an observation spec (its ``shape``) or tensordict (its ``batch_size``)."""
-    shape = getattr(spec_or_td, "batch_size", None)
-    return tuple(spec_or_td.shape if shape is None else shape)
-
-
 class DropKeys(TensorDictTransform):
     """Remove whole entries, nested nodes such as ``"cameras"`` included (``ExcludeTransform``
     matches only leaf keys in the specs), from the outputs and their specs."""

@@ -11,7 +11,7 @@ from torchrl.data import Composite, Unbounded
 
 from clar_rl.core import keys
 from clar_rl.ops import group_patches
-from clar_rl.transforms._base import TensorDictTransform, leading_shape
+from clar_rl.transforms._base import TensorDictTransform
 
 
 class PatchGroup(TensorDictTransform):
@@ -36,7 +36,7 @@ class PatchGroup(TensorDictTransform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        batch = leading_shape(observation_spec)
+        batch = tuple(observation_spec.shape)
         src = observation_spec[self.in_keys[0]]
         c = src.shape[-1]
         observation_spec[self.out_keys[0]] = Unbounded(
@@ -141,7 +141,7 @@ class CLAREncode(TensorDictTransform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        batch = leading_shape(observation_spec)
+        batch = tuple(observation_spec.shape)
         src = observation_spec[self.in_keys[0]]
         observation_spec[self.out_keys[0]] = Unbounded(shape=(*batch, self.feature_dim), dtype=torch.float32, device=src.device)
         if len(self.out_keys) > 1:

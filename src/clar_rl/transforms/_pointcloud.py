@@ -13,7 +13,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from clar_rl.core import keys
 from clar_rl.envs import workspace_for_task
 from clar_rl.ops import _cloud as ops_cloud
-from clar_rl.transforms._base import TensorDictTransform, leading_shape
+from clar_rl.transforms._base import TensorDictTransform
 
 
 def _cams_spec(observation_spec: Composite, camera: str) -> Composite:
@@ -54,7 +54,7 @@ class DepthToPointCloud(TensorDictTransform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        batch = leading_shape(observation_spec)
+        batch = tuple(observation_spec.shape)
         for cam in self.cameras:
             cs = _cams_spec(observation_spec, cam)
             h, w = cs[keys.DEPTH].shape[-2:]
@@ -87,7 +87,7 @@ class FusePointClouds(TensorDictTransform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        batch = leading_shape(observation_spec)
+        batch = tuple(observation_spec.shape)
         m = 0
         dev = None
         for cam in self.cameras:
@@ -158,7 +158,7 @@ class FarthestPointSample(TensorDictTransform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        batch = leading_shape(observation_spec)
+        batch = tuple(observation_spec.shape)
         src = observation_spec[self.in_keys[0]]
         c = src.shape[-1]
         if self.in_keys[1] in observation_spec.keys(True):

@@ -11,7 +11,7 @@ from clar_rl.core import keys
 from clar_rl.envs import WarpScene, resolve_cameras, task_model
 from clar_rl.envs.warp import MetaWorldWarpEnv
 from clar_rl.envs.sites import site_geoms
-from clar_rl.transforms._base import TensorDictTransform, leading_shape
+from clar_rl.transforms._base import TensorDictTransform
 from clar_rl.transforms._cloud_spec import CloudSpec
 
 #: Where :class:`RenderRGBD` reads the poses it renders (``source=``).
@@ -128,7 +128,7 @@ class RenderRGBD(TensorDictTransform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        batch = leading_shape(observation_spec)
+        batch = tuple(observation_spec.shape)
         h, w = self.height, self.width
         device = observation_spec.device
         cams = Composite(shape=batch, device=device)

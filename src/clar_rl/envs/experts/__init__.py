@@ -5,11 +5,11 @@ tensordict module), ``_policies`` (their torch ports, :data:`POLICIES`) and ``_b
 ports as modules, and ``TaskExperts``: the experts of several tasks over one batch).
 """
 
-from clar_rl.envs.experts._batched import BATCHED_EXPERT_TASKS, batched_expert_action, BatchedScriptedExpert, TaskExperts
+from clar_rl.envs.experts._batched import batched_expert_action, BatchedScriptedExpert, TaskExperts
 from clar_rl.envs.experts._expert import ScriptedExpert
 from clar_rl.envs.experts._policies import POLICIES
 
 __all__ = [
-    "BATCHED_EXPERT_TASKS", "batched_expert_action", "BatchedScriptedExpert", "ScriptedExpert", "TaskExperts",
+    "batched_expert_action", "BatchedScriptedExpert", "ScriptedExpert", "TaskExperts",
     "POLICIES",
 ]

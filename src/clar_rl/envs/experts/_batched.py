@@ -1,10 +1,6 @@
-"""MetaWorld's scripted experts as torch code over a batch (any device), for all 50 MetaWorld v3 tasks.
-
-:class:`BatchedScriptedExpert` computes, for a whole batch at once and without leaving the device,
-the same actions as MetaWorld's per-env policies (``metaworld.policies.ENV_POLICY_MAP``) wrapped by
-:class:`~clar_rl.envs.experts.ScriptedExpert`, from their torch ports (:mod:`clar_rl.envs.experts._policies`,
-quirks kept), cast to float32 and clipped to [-1, 1] (MetaWorld's ``Action`` array is float32;
-``ScriptedExpert`` clips).
+"""MetaWorld's scripted experts as torch code over a batch (any device), for all 50 MetaWorld v3 tasks:
+the same actions as :class:`~clar_rl.envs.experts.ScriptedExpert` (MetaWorld's per-env policies),
+from their torch ports (:mod:`clar_rl.envs.experts._policies`), cast to float32 and clipped to [-1, 1].
 """
 
 from __future__ import annotations
@@ -20,12 +16,9 @@ from clar_rl.envs.experts._expert import ScriptedExpert
 from clar_rl.envs.experts._policies import POLICIES as _POLICIES
 from clar_rl.envs._tasks import ALL_TASKS, normalize_task
 
-__all__ = ["BATCHED_EXPERT_TASKS", "BatchedScriptedExpert", "TaskExperts", "batched_expert_action"]
+__all__ = ["BatchedScriptedExpert", "TaskExperts", "batched_expert_action"]
 
-
-#: Tasks with a batched expert: every MetaWorld v3 task.
-BATCHED_EXPERT_TASKS: tuple[str, ...] = tuple(_POLICIES)
-assert set(_POLICIES) == set(ALL_TASKS)
+assert set(_POLICIES) == set(ALL_TASKS)  # every MetaWorld v3 task has a batched expert
 
 
 def batched_expert_action(task: str, state: torch.Tensor) -> torch.Tensor:
@@ -40,14 +33,8 @@ def batched_expert_action(task: str, state: torch.Tensor) -> torch.Tensor:
 
 
 class BatchedScriptedExpert(TensorDictModuleBase):
-    """Batched torch port of MetaWorld's expert of ``task``: reads ``state``, writes ``action``.
-
-    Shapes: in ``state`` (*B, 39) (goal observable); out ``action`` (*B, 4) float32 in [-1, 1]
-    on the input's device. Same actions as :class:`~clar_rl.envs.experts.ScriptedExpert`.
-
-    Raises:
-        ValueError: unknown task (the message lists the valid ones).
-    """
+    """:func:`batched_expert_action` of ``task`` as a module: reads ``state`` (*B, 39), writes
+    ``action`` (*B, 4). An unknown task raises ``ValueError`` listing the valid ones."""
 
     def __init__(self, task: str) -> None:
         super().__init__()
@@ -65,16 +52,9 @@ class BatchedScriptedExpert(TensorDictModuleBase):
 
 class TaskExperts(TensorDictModuleBase):
     """Scripted experts of several tasks over one batch: row i uses the expert of ``task_id[i]``
-    (:meth:`clar_rl.rollout.TaskPool.expert` picks ``batched`` for the pool's physics).
-
-    in: ``state`` (E, 39), ``task_id`` (E,) index into ``tasks``; out: ``action`` (E, 4) float32 on
-    ``state``'s device.
-
-    Args:
-        tasks: the tasks ``task_id`` indexes.
-        batched: the torch port (:class:`BatchedScriptedExpert`: computed on ``state``'s device,
-            the same actions as MetaWorld's policies); ``False``: MetaWorld's numpy policies
-            (:class:`~clar_rl.envs.experts.ScriptedExpert`, rows computed on the host).
+    (an index into ``tasks``); in ``state`` (E, 39), ``task_id`` (E,); out ``action`` (E, 4) float32
+    on ``state``'s device. ``batched``: the torch ports, computed on that device; ``False``:
+    MetaWorld's numpy policies on the host (:meth:`clar_rl.rollout.TaskPool.expert` picks one).
     """
 
     def __init__(self, tasks: Sequence[str], *, batched: bool = False):

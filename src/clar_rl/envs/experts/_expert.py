@@ -18,20 +18,11 @@ _ACTION_DIM = 4
 
 
 class ScriptedExpert(TensorDictModuleBase):
-    """MetaWorld's hand-written policy of ``task``, reading ``state`` and writing ``action``.
-
-    Wraps ``metaworld.policies.ENV_POLICY_MAP[f"{task}-v3"]().get_action(obs)``. The policies are
-    stateless functions of the 39-D observation, so any batch shape works (rows are looped in
-    numpy, in float64).
-
-    Shapes:
-        in ``state``: (*B, 39) float, MetaWorld's observation (the goal must be observable, as in
-        :class:`~clar_rl.envs.MetaWorldEnv`).
-        out ``action``: (*B, 4) float32 on the input's device, clipped to [-1, 1] (the raw expert
-        actions exceed it; MetaWorld would clip the xyz part anyway).
-
-    Raises:
-        ValueError: unknown task (the message lists the valid names).
+    """MetaWorld's hand-written policy of ``task`` (``metaworld.policies.ENV_POLICY_MAP``), reading
+    ``state`` (*B, 39), MetaWorld's goal-observable observation, and writing ``action`` (*B, 4)
+    float32 on the input's device, clipped to [-1, 1] (the raw expert actions exceed it; MetaWorld
+    would clip the xyz part anyway). The policies are stateless: rows are looped in numpy, float64.
+    An unknown task raises ``ValueError`` listing the valid names.
     """
 
     def __init__(self, task: str) -> None:
