@@ -541,25 +541,23 @@ class TaskPool:
             running = ~success & (horizon > t)  # the slots whose outcome can still change
             if settle and not bool(running.any()):
                 break
+            sub = obs
             if skip_finished:
                 idx = running.nonzero().squeeze(1)
                 sub = obs[idx.to(obs.device)] if obs.device is not None else obs[idx]
                 sub.set("slot", idx.to(sub.device) if sub.device is not None else idx)
-                if transform is not None:
-                    sub = transform(sub)
-                sub = policy(sub)
-                a = sub.get("action")
-                action = a.new_zeros((self.num_slots, *a.shape[1:]))
-                action[idx.to(a.device)] = a
-            else:
-                if transform is not None:
-                    obs = transform(obs)
-                obs = policy(obs)
-                for k in record:
-                    recs[k].append(obs.get(k).detach().cpu())
-                if on_step is not None:
-                    on_step(t, obs)
-                action = obs.get("action")
+            if transform is not None:
+                sub = transform(sub)
+            sub = policy(sub)
+            action = sub.get("action")
+            if skip_finished:  # the finished slots step with a zero action
+                full = action.new_zeros((self.num_slots, *action.shape[1:]))
+                full[idx.to(action.device)] = action
+                action = full
+            for k in record:
+                recs[k].append(sub.get(k).detach().cpu())
+            if on_step is not None:
+                on_step(t, sub)
             # with skip_finished, only the slots the next observation is for are rendered
             obs = self.step(action, running if settle else None,
                             render_slots=~success & (horizon > t + 1) if skip_finished else None)

@@ -94,8 +94,7 @@ def resolve_cameras(mj_model: mujoco.MjModel, cameras: str | Sequence[str]) -> l
 
 def default_render_device() -> str:
     """``"cuda"`` when Warp can use a GPU, else ``"cpu"``."""
-    wp = _warp()
-    return "cuda" if wp.is_cuda_available() else "cpu"
+    return "cuda" if _warp().is_cuda_available() else "cpu"
 
 
 def _torch_device(wp_device) -> torch.device:

@@ -297,7 +297,6 @@ EVAL_TASKS: tuple[str, ...] = tuple(t for ts in EVAL_TASKS_BY_DIFFICULTY.values(
 PRETRAIN_TASKS: tuple[str, ...] = tuple(t for t in ALL_TASKS if t not in EVAL_TASKS)
 
 
-
 #: Three more instructions for the tasks of the paper's language experiments (the 15 evaluation
 #: tasks and button-press), so that a language-conditioned policy sees six per task as in the
 #: paper. Kept apart from :data:`TASK_DESCRIPTIONS` (the text teacher's targets in pre-training,

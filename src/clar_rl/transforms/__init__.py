@@ -44,8 +44,6 @@ __all__ = [
 ]
 
 
-
-
 def point_cloud_transforms(
     task: str | mujoco.MjModel,
     spec: CloudSpec,
