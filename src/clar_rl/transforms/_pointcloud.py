@@ -127,14 +127,10 @@ class CropWorkspace(TensorDictTransform):
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         valid = ops_cloud.crop(
             tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]),
-            low=self.low, high=self.high, table_z=self.table_z, cameras=self.cameras or self._parent_cameras,
+            low=self.low, high=self.high, table_z=self.table_z, cameras=self.cameras,
         )
         tensordict.set(self.out_keys[0], valid)
         return tensordict
-
-    def _parent_cameras(self):
-        return next((t.cameras for t in getattr(self.parent, "transform", []) if isinstance(t, FusePointClouds)),
-                    "unknown")
 
 
 class FarthestPointSample(TensorDictTransform):
