@@ -25,13 +25,11 @@ world-frame poses a batched renderer needs (``render_state``), all read from the
                                                       action_scale) and gripper effort
 
 Seeding (MetaWorld issues #350, #446: ``reset(seed)`` is ignored and initial object/goal positions
-come from the global numpy RNG unless ``seeded_rand_vec`` is on): the wrapped env is switched to
-``seeded_rand_vec=True`` with an unfrozen random vector, so every reset draws new object/goal
-positions from the env's own ``np_random``. :meth:`MetaWorldEnv.set_seed` re-seeds that generator
-(``env.seed(seed)``), so ``set_seed(s)`` followed by resets gives the same sequence of initial
-states for the same ``s`` whatever happened before, and never reads or advances the global numpy
-RNG. ``ParallelEnv``/collectors seed each worker with its own seed (TorchRL chains
-``seed_generator``), so workers differ.
+come from the global numpy RNG unless ``seeded_rand_vec`` is on): the wrapped env draws a fresh
+random vector at every reset from its own ``np_random``, which :meth:`MetaWorldEnv.set_seed`
+re-seeds: ``set_seed(s)`` then resets give the same initial states for the same ``s`` whatever
+happened before, never touching the global numpy RNG. ``ParallelEnv``/collectors seed each worker
+with its own seed (TorchRL chains ``seed_generator``), so workers differ.
 
 Episodes: ``terminated`` is always False unless ``terminate_on_success=True`` (MetaWorld itself never
 terminates); ``truncated`` becomes True at ``max_steps`` (default 200, at most MetaWorld's 500-step
@@ -165,9 +163,8 @@ class MetaWorldEnv(EnvBase):
         device: device of the output tensors.
         frame_skip: MuJoCo substeps per env step; ``None`` keeps MetaWorld's (5, i.e. 12.5 ms of
             2.5 ms steps). Other values change the dynamics the scripted experts were tuned for.
-        terminate_on_success: if True, ``terminated`` (and ``done``) becomes True at the first
-            step with ``success``. Default False (MetaWorld never terminates; the paper's protocol
-            counts success at any step of a 200-step rollout).
+        terminate_on_success: ``terminated`` (and ``done``) at the first step with ``success`` (default
+            off: MetaWorld never terminates; the paper counts success at any step of a rollout).
 
     Attributes:
         task: canonical task name (no ``-v3``).
@@ -235,11 +232,8 @@ class MetaWorldEnv(EnvBase):
 
     # ------------------------------------------------------------------ readers
     def _robot_state(self) -> np.ndarray:
-        """(4,) float64: hand body xpos (world metres) + clip(|rightclaw - leftclaw| / 0.1, 0, 1).
-
-        The same quantity as MetaWorld's ``obs[:4]`` (which is additionally clipped to
-        MetaWorld's hand observation box), read from the live ``MjData``.
-        """
+        """(4,) float64: hand body xpos (world metres) + clip(|rightclaw - leftclaw| / 0.1, 0, 1), from
+        the live ``MjData``: MetaWorld's ``obs[:4]`` without its clip to the hand observation box."""
         d = self._env.data
         gap = np.linalg.norm(d.xpos[self._rclaw_id] - d.xpos[self._lclaw_id])
         return np.concatenate([d.xpos[self._hand_id], [np.clip(gap / 0.1, 0.0, 1.0)]])

@@ -332,14 +332,9 @@ _SUFFIX = "-v3"
 
 
 def normalize_task(name: str) -> str:
-    """Canonical task name: strips a ``-v3`` suffix, surrounding blanks and case.
-
-    ``normalize_task("reach-v3") == normalize_task("Reach") == "reach"``.
-
-    Raises:
-        ValueError: unknown task; the message lists every valid name and, where one is close,
-            says "did you mean ...".
-    """
+    """Canonical task name, without ``-v3``, blanks and case: ``normalize_task("reach-v3") ==
+    normalize_task("Reach") == "reach"``. An unknown task raises ``ValueError`` listing every valid
+    name (and "did you mean ..." where one is close)."""
     if not isinstance(name, str):
         raise ValueError(f"task name must be a string, got {type(name).__name__}: {name!r}")
     key = name.strip().lower()

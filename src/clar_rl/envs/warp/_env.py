@@ -3,21 +3,13 @@
 :class:`MetaWorldWarpEnv` (``batch_size=[N]``) writes the same keys and specs as
 :class:`~clar_rl.envs.MetaWorldEnv`, batched (``state (N, 39)``, ``robot_state (N, 4)``,
 ``success (N, 1)``, ``reward``, ``done/terminated/truncated (N, 1)``, ``render_state/* (N, ...)``),
-as torch tensors on the env's device. Per step, everything stays on the device:
-
-1. MetaWorld's action semantics, in one Warp kernel: ``mocap_pos += clip(a[:3], -1, 1) *
-   action_scale``, clipped to the task's ``mocap_low/high``; ``ctrl = [a[3], -a[3]]`` (``a[3]``
-   clipped to [-1, 1], as the CPU env clips the whole action);
-2. ``frame_skip`` (5) ``mujoco_warp.step`` substeps, then kinematics + camera poses (MetaWorld's
-   ``mj_forward`` after the step only refreshes positions for the observation; it does not change
-   the dynamics);
-3. the 39-D observation (hand, gripper opening, object poses padded to 14, previous frame, goal),
-   clipped to MetaWorld's observation box like MetaWorld's ``step``, and MetaWorld's ``success``
-   test of the task, in torch, from the device data (a per-task table:
-   :mod:`clar_rl.envs.warp._tasks`).
-
-On CUDA, 1-2 run as one captured CUDA graph; if capture fails the env warns once and launches
-the same kernels uncaptured.
+as torch tensors on the env's device. Per step, everything stays on the device: MetaWorld's action
+semantics in one Warp kernel (:func:`~clar_rl.envs.actions.apply_action_kernel`); ``frame_skip`` (5)
+``mujoco_warp.step`` substeps, then kinematics and camera poses (MetaWorld's post-step ``mj_forward``
+only refreshes positions for the observation); the 39-D observation, clipped to MetaWorld's
+observation box, and the task's ``success`` test, in torch from the device data (a per-task table:
+:mod:`clar_rl.envs.warp._tasks`). On CUDA, action and substeps run as one captured CUDA graph; if
+capture fails the env warns once and launches the same kernels uncaptured.
 
 Resets (every ``max_steps`` steps, or masked worlds through ``_reset``) run MetaWorld's own
 ``reset`` on a CPU MetaWorld instance with the world's own RNG and upload the result, the reset-time
