@@ -116,20 +116,19 @@ class WarpScene:
             ``render_state`` (:mod:`clar_rl.envs.sites`).
         spec: the ``MjSpec`` ``mj_model`` was compiled from, to draw its sites (not needed for
             registered models: :func:`clar_rl.envs.sites.site_geoms`).
-        threads: CPU only: render with this many threads (default: the machine's cores, at most 8).
-            Warp's CPU kernels run on one core but release the GIL, so the batch is split into
-            chunks of worlds (or, for one world, groups of cameras) rendered by sub-scenes in
-            parallel (bench/results/code_comment_figures.md). Ignored on CUDA. Threaded renders
-            are bit-identical to ``threads=1``.
+        threads: CPU only: render with this many threads (default: the cores, at most 8). Warp's CPU
+            kernels run on one core but release the GIL, so chunks of worlds (or, for one world,
+            groups of cameras) are rendered by sub-scenes in parallel, bit-identical to
+            ``threads=1`` (bench/results/code_comment_figures.md).
 
     Geom groups 0-2 are drawn (MuJoCo's viewer default), meshes two-sided: the Sawyer's arm,
     pedestal and head meshes are open shells, and with back-face culling a world-mounted camera
     sees through them to the table or floor (8-67 pixels of a 128 px MetaWorld camera), which a
     depth sensor would not.
 
-    Images follow ``clar_rl.core.keys``: rgb ``(B, H, W, 3) uint8``, depth ``(B, H, W)`` metres along the
-    camera axis with 0 for a miss, segmentation ``(B, H, W) int32``: geom id in ``[0, ngeom)``,
-    ``ngeom + site id`` for a site (:attr:`site_label_offset`), -1 for a miss.
+    Images: rgb ``(B, H, W, 3) uint8``, depth ``(B, H, W)`` metres along the camera axis (0: a miss),
+    segmentation ``(B, H, W) int32``: geom id, ``ngeom + site id`` for a site (:attr:`site_label_offset`),
+    -1 for a miss.
     """
 
     def __init__(

@@ -52,14 +52,10 @@ def point_cloud_transforms(
     device: str | None = None,
     fps_backend: str = "auto",
 ) -> Compose:
-    """The observation chain from ``render_state`` to a ``(*B, num_points, 3|6)`` world-frame cloud.
-
-    Args:
-        task: MetaWorld task name (its model and default crop box are used) or a ``MjModel``.
-        spec: the cloud settings (a checked ``CloudSpec``).
-        keep_images: keep the per-camera images and points in the output (large).
-        device: render device (``None``: GPU if Warp sees one).
-        fps_backend: backend of :func:`~clar_rl.ops.farthest_point_sample`.
+    """The observation chain from ``render_state`` to the ``(*B, num_points, 3|6)`` world-frame cloud
+    of ``spec``, for ``task`` (a MetaWorld task name: its model and crop box; or a ``MjModel``).
+    ``keep_images``: keep the per-camera images and points (large); ``device``: render device
+    (``None``: GPU if Warp sees one); ``fps_backend``: :func:`~clar_rl.ops.farthest_point_sample`'s.
 
     Moved cameras (``spec.camera_poses``): an :class:`OverrideCameraPose` writes the poses into
     ``render_state`` before the renderer, which draws a model copy with their fovy and reads
