@@ -281,10 +281,7 @@ class WarpScene:
         target = self._bound
         if target is None or target.d is not warp_data or target.nworld != int(nworld):
             target = self._bound = _RenderTarget(self, warp_model, warp_data, int(nworld))
-        if run is None:
-            target.launch()
-        else:
-            run(lambda stream: target.launch())
+        (run or (lambda fn: fn(None)))(lambda stream: target.launch())
         return target.read()
 
     def _data_views(self, warp_data, nworld: int) -> TensorDict:
