@@ -55,16 +55,18 @@ def _xyz(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor | float) -> torch.Ten
     return torch.stack([x, y, z], -1)
 
 
+def _const(o: torch.Tensor, value: float) -> torch.Tensor:
+    return torch.full_like(o[:, 0], value)
+
+
 def _reach(o):
-    hand, goal = o[:, :3], o[:, 36:39]
-    return goal, 5.0, torch.zeros_like(hand[:, 0])
+    return o[:, 36:39], 5.0, _const(o, 0.0)
 
 
 def _lever_pull(o):
-    hand = o[:, :3]
     lever = o[:, 4:7] + _v(o, 0.0, -0.055, 0.0)
     target = _approach(o, lever, 0.02, -0.1, 0.02, default=lever + _v(o, 0.0, 0.08, 0.02))
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _handle_pull(o):
@@ -75,7 +77,7 @@ def _handle_pull(o):
         [(_xy(hand, handle) > 0.02, handle), (_dz(hand, handle) > 0.02, handle[:, 2:3].expand(-1, 3))],
         handle + _v(o, 0.0, 0.0, 0.1),
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _peg_unplug_side(o):
@@ -97,7 +99,7 @@ def _dial_turn(o):
         [(_xy(hand, dial) > 0.02, _xyz(dial[:, 0], dial[:, 1], 0.2)), (_dz(hand, dial) > 0.02, dial)],
         dial + _v(o, -0.05, 0.005, 0.0),
     )
-    return target, 10.0, torch.ones_like(hand[:, 0])
+    return target, 10.0, _const(o, 1.0)
 
 
 def _hammer(o):
@@ -237,7 +239,7 @@ def _door_close(o):
          (_dz(hand, door) > 0.04, door + _v(o, -0.02, 0.0, 0.0))],
         goal,
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _door_open(o):
@@ -248,7 +250,7 @@ def _door_open(o):
          (_dz(hand, door) > 0.04, door + _v(o, 0.06, 0.02, 0.0))],
         door,
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _door_lock(o):
@@ -260,7 +262,7 @@ def _door_lock(o):
          (_dz(hand, lock) > 0.02, lock)],
         lock + _v(o, -0.1, 0.0, -0.1),
     )
-    return target, 25.0, -torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, -1.0)
 
 
 def _door_unlock(o):
@@ -270,7 +272,7 @@ def _door_unlock(o):
     target = _cascade(
         [(far & (hand[:, 2] > 0.15), hand + _v(o, 0.0, -0.1, -0.1)), (far, lock)], lock + _v(o, 0.1, 0.0, 0.01)
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _drawer_close(o):
@@ -283,7 +285,7 @@ def _drawer_close(o):
          (_dz(hand, drawer) > 0.04, drawer + _v(o, 0.0, -0.075, 0.0))],
         drawer,
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _drawer_open(o):
@@ -293,17 +295,16 @@ def _drawer_open(o):
     far, high = _xy(hand, drawer) > 0.06, _dz(hand, drawer) > 0.04
     target = _cascade([(far, drawer + _v(o, 0.0, 0.0, 0.3)), (high, drawer)], drawer + _v(o, 0.0, -0.06, 0.0))
     p = torch.where(far | high, 4.0, 50.0).to(o.dtype)[:, None]
-    return target, p, -torch.ones_like(hand[:, 0])
+    return target, p, _const(o, -1.0)
 
 
 def _faucet(dx, push_x):
     """faucet-close / faucet-open: the same policy up to the grip offset and the push direction."""
 
     def policy(o):
-        hand = o[:, :3]
         faucet = o[:, 4:7] + _v(o, dx, 0.0, 0.03)
         target = _approach(o, faucet, 0.04, 0.1, 0.04, default=faucet + _v(o, push_x, 0.05, 0.0))
-        return target, 25.0, torch.ones_like(hand[:, 0])
+        return target, 25.0, _const(o, 1.0)
 
     return policy
 
@@ -312,10 +313,9 @@ def _window(dx, lift, push_x):
     """window-close / window-open: the same policy up to the grip offset, lift and push direction."""
 
     def policy(o):
-        hand = o[:, :3]
         window = o[:, 4:7] + _v(o, dx, -0.03, -0.08)
         target = _approach(o, window, 0.04, lift, 0.02, default=window + _v(o, push_x, 0.0, 0.0))
-        return target, 25.0, torch.ones_like(hand[:, 0])
+        return target, 25.0, _const(o, 1.0)
 
     return policy
 
@@ -368,23 +368,22 @@ def _pick_place(o):
 
 
 def _plate_slide(o):
-    hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.0, -0.055, 0.03)
     target = _approach(o, puck, 0.03, 0.1, 0.04, default=_xyz(o[:, 36], torch.full_like(o[:, 36], 0.9), puck[:, 2]))
-    return target, 10.0, torch.full_like(hand[:, 0], -1.0)
+    return target, 10.0, _const(o, -1.0)
 
 
 def _plate_slide_back(o):
     hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.0, -0.065, 0.025)
-    y055 = torch.full_like(hand[:, 0], 0.55)
+    y055 = _const(o, 0.55)
     target = _approach(
         o, puck, 0.01, 0.1, 0.04,
         (hand[:, 1] > 0.7, hand + _v(o, 0.0, -0.1, 0.0)),
         (hand[:, 1] > 0.6, _xyz(torch.full_like(y055, 0.15), y055, hand[:, 2])),
         default=_xyz(hand[:, 0] - 0.1, y055, hand[:, 2]),
     )
-    return target, 10.0, torch.full_like(hand[:, 0], -1.0)
+    return target, 10.0, _const(o, -1.0)
 
 
 def _plate_slide_back_side(o):
@@ -392,9 +391,9 @@ def _plate_slide_back_side(o):
     puck = o[:, 4:7] + _v(o, 0.023, 0.0, 0.025)
     target = _approach(
         o, puck, 0.01, 0.07, 0.04,
-        default=_xyz(hand[:, 0] + 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2]),
+        default=_xyz(hand[:, 0] + 0.1, _const(o, 0.6), hand[:, 2]),
     )
-    return target, 10.0, torch.ones_like(hand[:, 0])
+    return target, 10.0, _const(o, 1.0)
 
 
 def _plate_slide_side(o):
@@ -402,19 +401,15 @@ def _plate_slide_side(o):
     puck = o[:, 4:7] + _v(o, 0.07, 0.0, -0.005)
     target = _approach(
         o, puck, 0.04, 0.1, 0.04,
-        (hand[:, 0] > -0.2, _xyz(hand[:, 0] - 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2])),
+        (hand[:, 0] > -0.2, _xyz(hand[:, 0] - 0.1, _const(o, 0.6), hand[:, 2])),
         default=puck + _v(o, -0.1, 0.0, 0.0),
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _isclose(a: torch.Tensor, b: torch.Tensor, atol: float) -> torch.Tensor:
     """``np.isclose(a, b, atol=atol)`` for finite values (numpy's default ``rtol=1e-5`` included)."""
     return (a - b).abs() <= atol + 1e-5 * b.abs()
-
-
-def _const(o: torch.Tensor, value: float) -> torch.Tensor:
-    return torch.full_like(o[:, 0], value)
 
 
 def _button_press(o):
@@ -526,7 +521,7 @@ def _reach_wall(o):
     x, y = hand[:, 0], hand[:, 1]
     at_wall = (-0.1 <= x) & (x <= 0.3) & (0.60 <= y) & (y <= 0.80) & (hand[:, 2] < 0.25)
     target = torch.where(at_wall[:, None], goal + _v(o, 0.0, 0.0, 1.0), goal)
-    return target, 5.0, torch.zeros_like(hand[:, 0])
+    return target, 5.0, _const(o, 0.0)
 
 
 def _soccer(o):
@@ -540,7 +535,7 @@ def _soccer(o):
     )
     push = _xyz(side[:, 0], side[:, 1], desired_z)
     target = torch.where(((hand - push).norm(dim=-1) > 0.01)[:, None], push, ball)
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _stick(o, stick, thermos, goal):
