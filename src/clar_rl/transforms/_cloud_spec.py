@@ -114,14 +114,11 @@ class CloudSpec:
         set_(self, "crop", _check_crop(self.crop))
         set_(self, "colors", check_bool("colors", self.colors))
         set_(self, "sitegroup", check_sitegroup(self.sitegroup))
-        if self.camera_poses:
-            poses = dict(self.camera_poses)
-            unused = [name for name in poses if name not in cams]
-            if unused:
-                raise ValueError(f"camera_poses moves {unused}, which this chain does not render (cameras={list(cams)})")
-            set_(self, "camera_poses", poses)
-        else:
-            set_(self, "camera_poses", None)
+        poses = dict(self.camera_poses or {})
+        unused = [name for name in poses if name not in cams]
+        if unused:
+            raise ValueError(f"camera_poses moves {unused}, which this chain does not render (cameras={list(cams)})")
+        set_(self, "camera_poses", poses or None)
 
     # ------------------------------------------------------------------ construction
     @classmethod
