@@ -8,15 +8,7 @@ run on the device, so whatever MetaWorld edited in its model at reset (``body_po
 ``site_pos``) is already folded into the poses the env sent.
 
 The scene runs on ``cuda`` when Warp sees a GPU and on Warp's ``cpu`` device otherwise; outputs are
-torch tensors on that device.
-
-Sites are drawn as MuJoCo's renderer draws them (``sitegroup``, default groups 0-2, alpha > 0;
-see :mod:`clar_rl.envs.sites`): the scene renders a copy of the model with one geom per drawn
-site appended after the model's geoms, posed from ``site_xpos``/``site_xmat`` every render.
-
-Every render checks that depth and segmentation agree (a hit has depth > 0, a miss has depth 0) and
-raises ``RuntimeError`` naming the camera and world when they do not: a wrong image never passes
-silently.
+torch tensors on that device. Sites are drawn as MuJoCo's renderer draws them (:mod:`clar_rl.envs.sites`).
 """
 
 from __future__ import annotations
@@ -60,6 +52,7 @@ def pose_shape(key: str) -> tuple[int, ...]:
 # for the first time in parallel sometimes got a megakernel whose camera rays were the any-hit
 # shadow cast, so every mesh hit had depth 0 (primitives the first hit found) for the scene's life.
 _WARP_DECLARE_LOCK = threading.Lock()
+_GEOM_GROUPS = (0, 1, 2)  # the geom groups drawn: MuJoCo's viewer default
 
 
 def _warp():
@@ -90,23 +83,18 @@ def normalize_cameras(cameras: Any, name: str = "cameras") -> tuple[str, ...]:
 
 
 def resolve_cameras(mj_model: mujoco.MjModel, cameras: str | Sequence[str]) -> list[int]:
-    """Camera ids for ``cameras``; an unknown name raises ``ValueError`` listing the valid names."""
-    cameras = [cameras] if isinstance(cameras, str) else list(cameras)
-    valid = camera_names(mj_model)
-    if not cameras:
-        raise ValueError(f"at least one camera is needed; valid cameras: {valid}")
+    """Camera ids for ``cameras`` (:func:`normalize_cameras`); an unknown name raises ``ValueError``
+    listing the valid names."""
+    cameras, valid = normalize_cameras(cameras), camera_names(mj_model)
     for name in cameras:
         if name not in valid:
             raise ValueError(f"unknown camera {name!r}; valid cameras of this model: {valid}")
-    if len(set(cameras)) != len(cameras):
-        raise ValueError(f"cameras must be distinct, got {cameras}")
     return [valid.index(name) for name in cameras]
 
 
 def default_render_device() -> str:
     """``"cuda"`` when Warp can use a GPU, else ``"cpu"``."""
-    wp = _warp()
-    return "cuda" if wp.is_cuda_available() else "cpu"
+    return "cuda" if _warp().is_cuda_available() else "cpu"
 
 
 def _torch_device(wp_device) -> torch.device:
@@ -123,30 +111,24 @@ class WarpScene:
         rgb, depth, segmentation: which images to produce.
         device: ``"cuda"``, ``"cuda:N"``, ``"cpu"`` or ``None`` (GPU if Warp sees one).
         nworld: initial number of worlds; :meth:`render` re-sizes for other batch sizes.
-        enabled_geom_groups: geom groups to draw (MuJoCo's viewer default: 0, 1, 2).
-        sitegroup: which site groups to draw, MuJoCo's ``mjvOption.sitegroup`` convention: 6 flags
-            of 0/1 (default ``(1, 1, 1, 0, 0, 0)``, MuJoCo's: groups 0-2; ``(0,) * 6``: no sites).
-            A site is drawn when its group is on and its alpha is above 0, as an opaque primitive
-            of its type, size and colour at its simulated pose (``site_xpos``/``site_xmat``, which
-            ``render_state`` then needs). Sites never touch the physics model.
+        sitegroup: site groups to draw, MuJoCo's ``mjvOption.sitegroup`` (6 flags of 0/1; default
+            groups 0-2; ``(0,) * 6``: none). Drawn sites need ``site_xpos``/``site_xmat`` in
+            ``render_state`` (:mod:`clar_rl.envs.sites`).
         spec: the ``MjSpec`` ``mj_model`` was compiled from, to draw its sites (not needed for
-            MetaWorld task models, whose XML ``task_model`` registers; see
-            :func:`clar_rl.envs.sites.site_geoms`).
-        threads: CPU only: render with this many threads (default: the machine's cores, at most 8).
-            Warp's CPU kernels run on one core but release the GIL, so the batch is split into
-            chunks of worlds (or, for one world, groups of cameras) rendered by sub-scenes in
-            parallel (bench/results/code_comment_figures.md). Ignored on CUDA. Threaded renders
-            are bit-identical to ``threads=1``.
-        backface_culling: drop triangles facing away from the camera, as MuJoCo's OpenGL renderer
-            does. Off by default: the Sawyer's arm, pedestal and head meshes are open shells, and
-            with culling a world-mounted camera sees through them to the table or floor (8-67
-            pixels of a 128 px MetaWorld camera), which a depth sensor would not. Turn it on only
-            for a camera that sits inside a mesh and must see out (MetaWorld's ``behindGripper``
-            starts inside the arm's first link at reset).
+            registered models: :func:`clar_rl.envs.sites.site_geoms`).
+        threads: CPU only: render with this many threads (default: the cores, at most 8). Warp's CPU
+            kernels run on one core but release the GIL, so chunks of worlds (or, for one world,
+            groups of cameras) are rendered by sub-scenes in parallel, bit-identical to
+            ``threads=1`` (bench/results/code_comment_figures.md).
 
-    Images follow ``clar_rl.core.keys``: rgb ``(B, H, W, 3) uint8``, depth ``(B, H, W)`` metres along the
-    camera axis with 0 for a miss, segmentation ``(B, H, W) int32``: geom id in ``[0, ngeom)``,
-    ``ngeom + site id`` for a site (:attr:`site_label_offset`), -1 for a miss.
+    Geom groups 0-2 are drawn (MuJoCo's viewer default), meshes two-sided: the Sawyer's arm,
+    pedestal and head meshes are open shells, and with back-face culling a world-mounted camera
+    sees through them to the table or floor (8-67 pixels of a 128 px MetaWorld camera), which a
+    depth sensor would not.
+
+    Images: rgb ``(B, H, W, 3) uint8``, depth ``(B, H, W)`` metres along the camera axis (0: a miss),
+    segmentation ``(B, H, W) int32``: geom id, ``ngeom + site id`` for a site (:attr:`site_label_offset`),
+    -1 for a miss.
     """
 
     def __init__(
@@ -161,9 +143,7 @@ class WarpScene:
         segmentation: bool = False,
         device: str | None = None,
         nworld: int = 1,
-        enabled_geom_groups: Sequence[int] = (0, 1, 2),
         threads: int | None = None,
-        backface_culling: bool = False,
         sitegroup: Sequence[int] = MUJOCO_SITEGROUP,
         spec: mujoco.MjSpec | None = None,
         _shared: "WarpScene | None" = None,
@@ -177,8 +157,6 @@ class WarpScene:
         self.cameras = [camera_names(mj_model)[i] for i in self.camera_ids]
         self.height, self.width = int(height), int(width)
         self.rgb, self.depth, self.segmentation = bool(rgb), bool(depth), bool(segmentation)
-        self.enabled_geom_groups = list(enabled_geom_groups)
-        self.backface_culling = bool(backface_culling)
         self.sitegroup = tuple(sitegroup)
         if _shared is None:
             self.sites = site_geoms(mj_model, self.sitegroup, spec=spec)
@@ -228,10 +206,10 @@ class WarpScene:
         and every site geom are drawn, whatever the sites' own groups.
         """
         if self.sites is None:
-            return self.mj_model, self.enabled_geom_groups
+            return self.mj_model, list(_GEOM_GROUPS)
         render = copy.deepcopy(self.sites.model)
         ngeom = self.mj_model.ngeom
-        drawn = np.isin(self.mj_model.geom_group, self.enabled_geom_groups)
+        drawn = np.isin(self.mj_model.geom_group, _GEOM_GROUPS)
         render.geom_group[:ngeom] = np.where(drawn, 0, 1)
         render.geom_group[ngeom:] = 0
         return render, [0]
@@ -263,18 +241,10 @@ class WarpScene:
 
     # ------------------------------------------------------------------ rendering
     def render(self, render_state: TensorDictBase) -> TensorDict:
-        """Render every camera of every world of ``render_state``.
-
-        Args:
-            render_state: tensordict with batch shape ``(*B,)`` (``()`` for one env) holding
-                ``geom_xpos (*B, ngeom, 3)``, ``geom_xmat (*B, ngeom, 3, 3)``, ``cam_xpos (*B, ncam, 3)``,
-                ``cam_xmat (*B, ncam, 3, 3)``, ``light_xpos/light_xdir (*B, nlight, 3)``, and when the
-                scene draws sites ``site_xpos (*B, nsite, 3)``, ``site_xmat (*B, nsite, 3, 3)``, world frame.
-
-        Returns:
-            TensorDict of batch ``(*B,)`` on the scene's device: ``<camera>/{rgb, depth,
-            segmentation, intrinsics, extrinsics}`` for the enabled outputs.
-        """
+        """Render every camera of every world of ``render_state`` (batch ``(*B,)``, ``()`` for one env:
+        the :data:`RENDER_KEYS` world poses, the site poses only where this scene draws sites).
+        Returns a ``(*B,)`` TensorDict on the scene's device: ``<camera>/{rgb, depth, segmentation,
+        intrinsics, extrinsics}`` for the enabled outputs."""
         batch = tuple(render_state.batch_size)
         n = math.prod(batch)
         if n == 0:
@@ -285,22 +255,14 @@ class WarpScene:
         return self._render_flat(flat).reshape(batch)
 
     def render_data(self, warp_model, warp_data, nworld: int, *, run=None) -> TensorDict:
-        """Render every camera of every world of a mujoco-warp ``Data`` where it lies (no pose copy).
+        """Render every camera of every world of a mujoco-warp ``Data`` where it lies (no pose copy),
+        e.g. a ``MetaWorldWarpEnv``'s after its kinematics: ``(nworld,)`` images as :meth:`render`.
+        ``warp_model``/``warp_data`` must be of this scene's model (per-world ``body_pos`` edits are
+        fine) and on its device. The first call for a ``Data`` builds a render context of ``nworld``
+        worlds for it, kept for later calls.
 
-        For a simulation that already runs on mujoco-warp (``MetaWorldWarpEnv``): the render reads
-        that ``Data``'s geom, camera and light poses in place. ``warp_model``/``warp_data`` must be of
-        this scene's model (same geoms, cameras, lights; per-world ``body_pos`` edits are fine: they
-        are folded into the poses) and on this scene's device; call this where those poses are
-        current (after the simulation's kinematics). The first call for a ``Data`` builds a render
-        context of ``nworld`` worlds for it (kept for later calls on the same ``Data``).
-
-        ``run``: the simulation's way to order Warp work with torch's stream: ``run(fn)`` calls
-        ``fn(stream)`` once, with torch's current stream ordered before and after it (e.g.
-        ``MetaWorldWarpEnv``'s); the images are read on torch's current stream after it returns.
-
-        Returns:
-            TensorDict of batch ``(nworld,)``, as :meth:`render`.
-        """
+        ``run(fn)``: the simulation's ordering of Warp work with torch's stream (``MetaWorldWarpEnv``'s):
+        calls ``fn(stream)`` once, ordered with torch's current stream, on which the images are read."""
         m = self.mj_model
         if (warp_data.geom_xpos.shape[1], warp_data.cam_xpos.shape[1], warp_data.light_xpos.shape[1]) != (
                 m.ngeom, m.ncam, m.nlight):
@@ -313,17 +275,13 @@ class WarpScene:
             raise ValueError(f"render_data: the Data is on {warp_data.geom_xpos.device}, this scene renders on "
                              f"{self._wp_device}")
         if self.sites is not None:
-            # The site geoms live only in this scene's render model: copy the simulation's poses
-            # into its Data (on torch's current stream, which the simulation's steps are ordered
-            # with) and render that.
+            # the site geoms live only in this scene's render model: copy the simulation's poses
+            # into its Data (on torch's current stream) and render that
             return self._render_flat(self._data_views(warp_data, int(nworld)))
         target = self._bound
         if target is None or target.d is not warp_data or target.nworld != int(nworld):
             target = self._bound = _RenderTarget(self, warp_model, warp_data, int(nworld))
-        if run is None:
-            target.launch()
-        else:
-            run(lambda stream: target.launch())
+        (run or (lambda fn: fn(None)))(lambda stream: target.launch())
         return target.read()
 
     def _data_views(self, warp_data, nworld: int) -> TensorDict:
@@ -340,8 +298,7 @@ class WarpScene:
         if key not in self._subs:
             self._subs[key] = WarpScene(
                 self.mj_model, cameras, self.height, self.width, rgb=self.rgb, depth=self.depth,
-                segmentation=self.segmentation, device=str(self._wp_device), nworld=nworld,
-                enabled_geom_groups=self.enabled_geom_groups, threads=1, backface_culling=self.backface_culling,
+                segmentation=self.segmentation, device=str(self._wp_device), nworld=nworld, threads=1,
                 sitegroup=self.sitegroup, _shared=self,
             )
         return self._subs[key]
@@ -356,12 +313,12 @@ class WarpScene:
             bounds = [round(i * n / k) for i in range(k + 1)]
             jobs = [(self._sub_scene(("w", i), self.cameras, bounds[i + 1] - bounds[i]), flat[bounds[i] : bounds[i + 1]])
                     for i in range(k)]
-            parts = list(self._pool.map(lambda job: job[0]._render_flat(job[1]), jobs))
-            return torch.cat(parts, dim=0)
-        k = min(self.threads, len(self.cameras))
-        groups = [self.cameras[i::k] for i in range(k)]
-        jobs = [(self._sub_scene(("c", i), g, 1), flat) for i, g in enumerate(groups)]
+        else:
+            k = min(self.threads, len(self.cameras))
+            jobs = [(self._sub_scene(("c", i), self.cameras[i::k], 1), flat) for i in range(k)]
         parts = list(self._pool.map(lambda job: job[0]._render_flat(job[1]), jobs))
+        if n > 1:
+            return torch.cat(parts, dim=0)
         out = TensorDict({}, batch_size=flat.batch_size, device=self.device)
         for part in parts:
             out.update(part)
@@ -387,19 +344,20 @@ class WarpScene:
                 # rows live on the scene's device; a CPU-physics render_state is indexed where it lies
                 src = src.reshape(n, *src.shape[-(view.dim() - 1):]).index_select(1, rows.to(src.device))
             view.copy_(src.reshape(view.shape), non_blocking=True)
-        return self._own.render(on_torch_stream=True)
+        self._own.launch(on_torch_stream=True)
+        return self._own.read()
 
     def __repr__(self) -> str:
         return (
             f"WarpScene(cameras={self.cameras}, size={self.height}x{self.width}, rgb={self.rgb}, "
-            f"depth={self.depth}, segmentation={self.segmentation}, backface_culling={self.backface_culling}, "
+            f"depth={self.depth}, segmentation={self.segmentation}, "
             f"sites={len(self.site_ids)}, device={self.device}, nworld={self._nworld})"
         )
 
 
 class _RenderTarget:
     """A mujoco-warp render context over one ``Data`` (the scene's own, or a simulation's), with torch
-    views of its image buffers; :meth:`render` ray-traces every camera of every world in one launch."""
+    views of its image buffers; :meth:`launch` ray-traces every camera of every world at once."""
 
     def __init__(self, scene: WarpScene, warp_model, warp_data, nworld: int) -> None:
         wp = _warp()
@@ -417,7 +375,7 @@ class _RenderTarget:
                 render_seg=scene.segmentation or scene.depth,
                 cam_active=list(scene.camera_ids),
                 enabled_geom_groups=scene._render_groups,
-                enable_backface_culling=scene.backface_culling,
+                enable_backface_culling=False,  # open mesh shells stay solid (WarpScene's docstring)
             )
         self.rendered = False  # this context's first render declares Warp code: under the lock
         to_t = wp.to_torch
@@ -427,10 +385,6 @@ class _RenderTarget:
         self.cam_xpos = to_t(warp_data.cam_xpos)
         self.cam_xmat = to_t(warp_data.cam_xmat)
         self._adr_cache: dict[str, list[int]] = {}
-
-    def render(self, *, on_torch_stream: bool = False) -> TensorDict:
-        self.launch(on_torch_stream=on_torch_stream)
-        return self.read()
 
     def launch(self, *, on_torch_stream: bool = False) -> None:
         """The Warp launches of one render: on Warp's current stream of the device, or, with

@@ -297,7 +297,6 @@ EVAL_TASKS: tuple[str, ...] = tuple(t for ts in EVAL_TASKS_BY_DIFFICULTY.values(
 PRETRAIN_TASKS: tuple[str, ...] = tuple(t for t in ALL_TASKS if t not in EVAL_TASKS)
 
 
-
 #: Three more instructions for the tasks of the paper's language experiments (the 15 evaluation
 #: tasks and button-press), so that a language-conditioned policy sees six per task as in the
 #: paper. Kept apart from :data:`TASK_DESCRIPTIONS` (the text teacher's targets in pre-training,
@@ -333,14 +332,9 @@ _SUFFIX = "-v3"
 
 
 def normalize_task(name: str) -> str:
-    """Canonical task name: strips a ``-v3`` suffix, surrounding blanks and case.
-
-    ``normalize_task("reach-v3") == normalize_task("Reach") == "reach"``.
-
-    Raises:
-        ValueError: unknown task; the message lists every valid name and, where one is close,
-            says "did you mean ...".
-    """
+    """Canonical task name, without ``-v3``, blanks and case: ``normalize_task("reach-v3") ==
+    normalize_task("Reach") == "reach"``. An unknown task raises ``ValueError`` listing every valid
+    name (and "did you mean ..." where one is close)."""
     if not isinstance(name, str):
         raise ValueError(f"task name must be a string, got {type(name).__name__}: {name!r}")
     key = name.strip().lower()

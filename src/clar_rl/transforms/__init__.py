@@ -19,6 +19,8 @@ from clar_rl.transforms._base import DropKeys, TensorDictTransform
 from clar_rl.transforms._camera import OverrideCameraPose, model_camera_pose, model_with_fovy
 from clar_rl.transforms._pointcloud import CropWorkspace, DepthToPointCloud, FarthestPointSample, FusePointClouds
 from clar_rl.transforms._render import RenderRGBD
+from clar_rl.transforms._rerun import RerunLogger, log_attention_maps  # rerun itself is imported on use
+from clar_rl.transforms._clar import CLAREncode, PatchGroup
 
 __all__ = [
     "check_cameras",
@@ -30,6 +32,7 @@ __all__ = [
     "DropKeys",
     "FarthestPointSample",
     "FusePointClouds",
+    "log_attention_maps",
     "model_camera_pose",
     "model_with_fovy",
     "OverrideCameraPose",
@@ -41,18 +44,6 @@ __all__ = [
 ]
 
 
-def __getattr__(name):
-    # rerun is optional: import the logger (and rerun) only when asked for
-    if name == "RerunLogger":
-        from clar_rl.transforms.rerun_logger import RerunLogger
-
-        return RerunLogger
-    raise AttributeError(name)
-
-
-from clar_rl.transforms._clar import CLAREncode, PatchGroup  # noqa: E402
-
-
 def point_cloud_transforms(
     task: str | mujoco.MjModel,
     spec: CloudSpec,
@@ -61,14 +52,10 @@ def point_cloud_transforms(
     device: str | None = None,
     fps_backend: str = "auto",
 ) -> Compose:
-    """The observation chain from ``render_state`` to a ``(*B, num_points, 3|6)`` world-frame cloud.
-
-    Args:
-        task: MetaWorld task name (its model and default crop box are used) or a ``MjModel``.
-        spec: the cloud settings (a checked ``CloudSpec``).
-        keep_images: keep the per-camera images and points in the output (large).
-        device: render device (``None``: GPU if Warp sees one).
-        fps_backend: backend of :func:`~clar_rl.ops.farthest_point_sample`.
+    """The observation chain from ``render_state`` to the ``(*B, num_points, 3|6)`` world-frame cloud
+    of ``spec``, for ``task`` (a MetaWorld task name: its model and crop box; or a ``MjModel``).
+    ``keep_images``: keep the per-camera images and points (large); ``device``: render device
+    (``None``: GPU if Warp sees one); ``fps_backend``: :func:`~clar_rl.ops.farthest_point_sample`'s.
 
     Moved cameras (``spec.camera_poses``): an :class:`OverrideCameraPose` writes the poses into
     ``render_state`` before the renderer, which draws a model copy with their fovy and reads
@@ -87,8 +74,7 @@ def point_cloud_transforms(
         model = model_with_fovy(model, fovy) if fovy else model
         source = "render_state"  # an in-place render would miss the override
     transforms = pre + [
-        RenderRGBD(model, cameras, spec.height, spec.width, rgb=spec.colors or keep_images, depth=True,
-                   device=device, sitegroup=spec.sitegroup, source=source),
+        RenderRGBD(model, spec, rgb=spec.colors or keep_images, device=device, source=source),
         DepthToPointCloud(cameras, colors=spec.colors),
         FusePointClouds(cameras, colors=spec.colors),
         CropWorkspace(task=task_name, cameras=cameras, **(spec.crop or {})),

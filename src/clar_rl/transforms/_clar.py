@@ -11,24 +11,15 @@ from torchrl.data import Composite, Unbounded
 
 from clar_rl.core import keys
 from clar_rl.ops import group_patches
-from clar_rl.transforms._base import TensorDictTransform, leading_shape
+from clar_rl.transforms._base import TensorDictTransform
 
 
 class PatchGroup(TensorDictTransform):
-    """Point-MAE patches of ``in_key`` ``(*B, N, 3|6)``: ``patches_key`` ``(*B, G, K, C)`` (xyz
-    relative to the patch centre, metres) and ``centers_key`` ``(*B, G, 3)`` world metres."""
+    """Point-MAE patches of ``point_cloud`` ``(*B, N, 3|6)``: ``patches`` ``(*B, G, K, C)`` (xyz
+    relative to the patch centre, metres) and ``patch_centers`` ``(*B, G, 3)`` world metres."""
 
-    def __init__(
-        self,
-        num_groups: int = 64,
-        group_size: int = 32,
-        *,
-        in_key: str = keys.POINT_CLOUD,
-        patches_key: str = keys.PATCHES,
-        centers_key: str = keys.PATCH_CENTERS,
-        backend: str = "auto",
-    ):
-        super().__init__(in_keys=[in_key], out_keys=[patches_key, centers_key])
+    def __init__(self, num_groups: int = 64, group_size: int = 32, *, backend: str = "auto"):
+        super().__init__(in_keys=[keys.POINT_CLOUD], out_keys=[keys.PATCHES, keys.PATCH_CENTERS])
         if num_groups <= 0 or group_size <= 0:
             raise ValueError(f"num_groups and group_size must be positive, got {num_groups}, {group_size}")
         self.num_groups, self.group_size, self.backend = int(num_groups), int(group_size), backend
@@ -45,7 +36,7 @@ class PatchGroup(TensorDictTransform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        batch = leading_shape(observation_spec)
+        batch = tuple(observation_spec.shape)
         src = observation_spec[self.in_keys[0]]
         c = src.shape[-1]
         observation_spec[self.out_keys[0]] = Unbounded(
@@ -150,7 +141,7 @@ class CLAREncode(TensorDictTransform):
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        batch = leading_shape(observation_spec)
+        batch = tuple(observation_spec.shape)
         src = observation_spec[self.in_keys[0]]
         observation_spec[self.out_keys[0]] = Unbounded(shape=(*batch, self.feature_dim), dtype=torch.float32, device=src.device)
         if len(self.out_keys) > 1:

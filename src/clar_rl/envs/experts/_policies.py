@@ -36,6 +36,14 @@ def _cascade(branches: list[tuple[torch.Tensor, torch.Tensor]], default: torch.T
     return out
 
 
+def _approach(o: torch.Tensor, p: torch.Tensor, xy: float, lift: float, dz: float,
+              *later: tuple[torch.Tensor, torch.Tensor], default: torch.Tensor) -> torch.Tensor:
+    """MetaWorld's usual opening branches: ``lift`` above ``p`` until the hand is within ``xy`` of it
+    in x-y, then down to ``p`` until within ``dz`` in z; then the ``later`` branches, else ``default``."""
+    hand = o[:, :3]
+    return _cascade([(_xy(hand, p) > xy, p + _v(o, 0.0, 0.0, lift)), (_dz(hand, p) > dz, p), *later], default)
+
+
 def _grab(cond_open: torch.Tensor, open_value: float, closed_value: float) -> torch.Tensor:
     return torch.where(cond_open, cond_open.new_tensor(open_value, dtype=torch.float64),
                        cond_open.new_tensor(closed_value, dtype=torch.float64))
@@ -47,19 +55,18 @@ def _xyz(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor | float) -> torch.Ten
     return torch.stack([x, y, z], -1)
 
 
+def _const(o: torch.Tensor, value: float) -> torch.Tensor:
+    return torch.full_like(o[:, 0], value)
+
+
 def _reach(o):
-    hand, goal = o[:, :3], o[:, 36:39]
-    return goal, 5.0, torch.zeros_like(hand[:, 0])
+    return o[:, 36:39], 5.0, _const(o, 0.0)
 
 
 def _lever_pull(o):
-    hand = o[:, :3]
     lever = o[:, 4:7] + _v(o, 0.0, -0.055, 0.0)
-    target = _cascade(
-        [(_xy(hand, lever) > 0.02, lever + _v(o, 0.0, 0.0, -0.1)), (_dz(hand, lever) > 0.02, lever)],
-        lever + _v(o, 0.0, 0.08, 0.02),
-    )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    target = _approach(o, lever, 0.02, -0.1, 0.02, default=lever + _v(o, 0.0, 0.08, 0.02))
+    return target, 25.0, _const(o, 1.0)
 
 
 def _handle_pull(o):
@@ -70,7 +77,7 @@ def _handle_pull(o):
         [(_xy(hand, handle) > 0.02, handle), (_dz(hand, handle) > 0.02, handle[:, 2:3].expand(-1, 3))],
         handle + _v(o, 0.0, 0.0, 0.1),
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _peg_unplug_side(o):
@@ -92,7 +99,7 @@ def _dial_turn(o):
         [(_xy(hand, dial) > 0.02, _xyz(dial[:, 0], dial[:, 1], 0.2)), (_dz(hand, dial) > 0.02, dial)],
         dial + _v(o, -0.05, 0.005, 0.0),
     )
-    return target, 10.0, torch.ones_like(hand[:, 0])
+    return target, 10.0, _const(o, 1.0)
 
 
 def _hammer(o):
@@ -114,9 +121,7 @@ def _hammer(o):
 def _sweep_into(o):
     hand, obj, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
     cube = obj + _v(o, -0.005, 0.0, 0.01)
-    target = _cascade(
-        [(_xy(hand, cube) > 0.04, cube + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, cube) > 0.04, cube)], goal
-    )
+    target = _approach(o, cube, 0.04, 0.3, 0.04, default=goal)
     grab = _grab((_xy(hand, obj) > 0.04) | (_dz(hand, obj) > 0.15), -1.0, 0.7)
     return target, 25.0, grab
 
@@ -127,11 +132,7 @@ def _bin_picking(o):
     cube = torch.stack([cube[:, 0], cube[:, 1].clamp(max=0.725).clamp(min=0.675), cube[:, 2]], -1)
     bin_ = _v(o, 0.12, 0.7, 0.02).expand_as(hand)
     lift = torch.where((hand[:, 2] < 0.15)[:, None], hand + _v(o, 0.0, 0.0, 0.1), _xyz(bin_[:, 0], bin_[:, 1], 0.18))
-    target = _cascade(
-        [(_xy(hand, cube) > 0.02, cube + _v(o, 0.0, 0.0, 0.15)), (_dz(hand, cube) > 0.01, cube),
-         (_xy(hand, bin_) > 0.02, lift)],
-        bin_,
-    )
+    target = _approach(o, cube, 0.02, 0.15, 0.01, (_xy(hand, bin_) > 0.02, lift), default=bin_)
     grab = _grab((_xy(hand, cube) > 0.02) | (_dz(hand, cube) > 0.02), -1.0, 0.6)
     return target, 25.0, grab
 
@@ -194,11 +195,11 @@ def _shelf_place(o):
     hand, obj = o[:, :3], o[:, 4:7]
     block = obj + _v(o, -0.005, 0.0, 0.015)
     shelf_x = o[:, 36]
-    target = _cascade(
-        [(_xy(hand, block) > 0.04, block + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, block) > 0.04, block),
-         ((hand[:, 0] - shelf_x).abs() > 0.02, _xyz(shelf_x, hand[:, 1], 0.3)),
-         (hand[:, 2] < 0.30, hand + _v(o, 0.0, 0.0, 0.30))],
-        hand + _v(o, 0.0, 0.05, 0.0),
+    target = _approach(
+        o, block, 0.04, 0.3, 0.04,
+        ((hand[:, 0] - shelf_x).abs() > 0.02, _xyz(shelf_x, hand[:, 1], 0.3)),
+        (hand[:, 2] < 0.30, hand + _v(o, 0.0, 0.0, 0.30)),
+        default=hand + _v(o, 0.0, 0.05, 0.0),
     )
     grab = _grab((_xy(hand, obj) > 0.04) | (_dz(hand, obj) > 0.15), -1.0, 0.7)
     return target, 25.0, grab
@@ -223,10 +224,7 @@ def _pick_place_wall(o):
 def _disassemble(o):
     hand = o[:, :3]
     wrench = o[:, 4:7] + _v(o, -0.02, 0.0, 0.01)
-    target = _cascade(
-        [(_xy(hand, wrench) > 0.02, wrench + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, wrench) > 0.03, wrench)],
-        hand + _v(o, 0.0, 0.0, 0.1),
-    )
+    target = _approach(o, wrench, 0.02, 0.1, 0.03, default=hand + _v(o, 0.0, 0.0, 0.1))
     grab = _grab((_xy(hand, wrench) > 0.02) | (_dz(hand, wrench) > 0.07), 0.0, 0.8)
     return target, 10.0, grab
 
@@ -241,7 +239,7 @@ def _door_close(o):
          (_dz(hand, door) > 0.04, door + _v(o, -0.02, 0.0, 0.0))],
         goal,
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _door_open(o):
@@ -252,7 +250,7 @@ def _door_open(o):
          (_dz(hand, door) > 0.04, door + _v(o, 0.06, 0.02, 0.0))],
         door,
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _door_lock(o):
@@ -264,7 +262,7 @@ def _door_lock(o):
          (_dz(hand, lock) > 0.02, lock)],
         lock + _v(o, -0.1, 0.0, -0.1),
     )
-    return target, 25.0, -torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, -1.0)
 
 
 def _door_unlock(o):
@@ -274,7 +272,7 @@ def _door_unlock(o):
     target = _cascade(
         [(far & (hand[:, 2] > 0.15), hand + _v(o, 0.0, -0.1, -0.1)), (far, lock)], lock + _v(o, 0.1, 0.0, 0.01)
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _drawer_close(o):
@@ -287,7 +285,7 @@ def _drawer_close(o):
          (_dz(hand, drawer) > 0.04, drawer + _v(o, 0.0, -0.075, 0.0))],
         drawer,
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _drawer_open(o):
@@ -297,20 +295,16 @@ def _drawer_open(o):
     far, high = _xy(hand, drawer) > 0.06, _dz(hand, drawer) > 0.04
     target = _cascade([(far, drawer + _v(o, 0.0, 0.0, 0.3)), (high, drawer)], drawer + _v(o, 0.0, -0.06, 0.0))
     p = torch.where(far | high, 4.0, 50.0).to(o.dtype)[:, None]
-    return target, p, -torch.ones_like(hand[:, 0])
+    return target, p, _const(o, -1.0)
 
 
 def _faucet(dx, push_x):
     """faucet-close / faucet-open: the same policy up to the grip offset and the push direction."""
 
     def policy(o):
-        hand = o[:, :3]
         faucet = o[:, 4:7] + _v(o, dx, 0.0, 0.03)
-        target = _cascade(
-            [(_xy(hand, faucet) > 0.04, faucet + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, faucet) > 0.04, faucet)],
-            faucet + _v(o, push_x, 0.05, 0.0),
-        )
-        return target, 25.0, torch.ones_like(hand[:, 0])
+        target = _approach(o, faucet, 0.04, 0.1, 0.04, default=faucet + _v(o, push_x, 0.05, 0.0))
+        return target, 25.0, _const(o, 1.0)
 
     return policy
 
@@ -319,13 +313,9 @@ def _window(dx, lift, push_x):
     """window-close / window-open: the same policy up to the grip offset, lift and push direction."""
 
     def policy(o):
-        hand = o[:, :3]
         window = o[:, 4:7] + _v(o, dx, -0.03, -0.08)
-        target = _cascade(
-            [(_xy(hand, window) > 0.04, window + _v(o, 0.0, 0.0, lift)), (_dz(hand, window) > 0.02, window)],
-            window + _v(o, push_x, 0.0, 0.0),
-        )
-        return target, 25.0, torch.ones_like(hand[:, 0])
+        target = _approach(o, window, 0.04, lift, 0.02, default=window + _v(o, push_x, 0.0, 0.0))
+        return target, 25.0, _const(o, 1.0)
 
     return policy
 
@@ -334,10 +324,10 @@ def _basketball(o):
     hand, ball = o[:, :3], o[:, 4:7]
     ball_up = ball + _v(o, 0.0, 0.0, 0.01)
     hoop = _xyz(o[:, 36], torch.full_like(o[:, 36], 0.875), 0.35)
-    target = _cascade(
-        [(_xy(hand, ball_up) > 0.04, ball_up + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, ball_up) > 0.025, ball_up),
-         (_dz(ball_up, hoop) > 0.025, _xyz(hand[:, 0], hand[:, 1], 0.35))],
-        hoop,
+    target = _approach(
+        o, ball_up, 0.04, 0.3, 0.025,
+        (_dz(ball_up, hoop) > 0.025, _xyz(hand[:, 0], hand[:, 1], 0.35)),
+        default=hoop,
     )
     grab = _grab((_xy(hand, ball) > 0.04) | (_dz(hand, ball) > 0.15), -1.0, 0.6)
     return target, 25.0, grab
@@ -347,11 +337,7 @@ def _peg_insert_side(o):
     hand, peg = o[:, :3], o[:, 4:7]
     hole = _xyz(torch.full_like(o[:, 37], -0.35), o[:, 37], 0.16)
     yz = (peg[:, 1:] - hole[:, 1:]).norm(dim=-1)
-    target = _cascade(
-        [(_xy(hand, peg) > 0.04, peg + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, peg) > 0.025, peg),
-         (yz > 0.03, hole + _v(o, 0.4, 0.0, 0.0))],
-        hole,
-    )
+    target = _approach(o, peg, 0.04, 0.3, 0.025, (yz > 0.03, hole + _v(o, 0.4, 0.0, 0.0)), default=hole)
     grab = _grab((_xy(hand, peg) > 0.04) | (_dz(hand, peg) > 0.15), -1.0, 0.6)
     return target, 25.0, grab
 
@@ -359,10 +345,10 @@ def _peg_insert_side(o):
 def _pick_out_of_hole(o):
     hand, goal = o[:, :3], o[:, 36:39]
     puck = o[:, 4:7] + _v(o, 0.0, 0.0, 0.02)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.02, puck + _v(o, 0.0, 0.0, 0.15)), (_dz(hand, puck) > 0.01, puck),
-         (_dz(hand, goal) > 0.04, _xyz(hand[:, 0], hand[:, 1], goal[:, 2]))],
-        goal,
+    target = _approach(
+        o, puck, 0.02, 0.15, 0.01,
+        (_dz(hand, goal) > 0.04, _xyz(hand[:, 0], hand[:, 1], goal[:, 2])),
+        default=goal,
     )
     grab = _grab((_xy(hand, puck) > 0.02) | (_dz(hand, puck) > 0.15), 0.0, 0.1)
     return target, 25.0, grab
@@ -382,56 +368,48 @@ def _pick_place(o):
 
 
 def _plate_slide(o):
-    hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.0, -0.055, 0.03)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.03, puck + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, puck) > 0.04, puck)],
-        _xyz(o[:, 36], torch.full_like(o[:, 36], 0.9), puck[:, 2]),
-    )
-    return target, 10.0, torch.full_like(hand[:, 0], -1.0)
+    target = _approach(o, puck, 0.03, 0.1, 0.04, default=_xyz(o[:, 36], torch.full_like(o[:, 36], 0.9), puck[:, 2]))
+    return target, 10.0, _const(o, -1.0)
 
 
 def _plate_slide_back(o):
     hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.0, -0.065, 0.025)
-    y055 = torch.full_like(hand[:, 0], 0.55)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.01, puck + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, puck) > 0.04, puck),
-         (hand[:, 1] > 0.7, hand + _v(o, 0.0, -0.1, 0.0)),
-         (hand[:, 1] > 0.6, _xyz(torch.full_like(y055, 0.15), y055, hand[:, 2]))],
-        _xyz(hand[:, 0] - 0.1, y055, hand[:, 2]),
+    y055 = _const(o, 0.55)
+    target = _approach(
+        o, puck, 0.01, 0.1, 0.04,
+        (hand[:, 1] > 0.7, hand + _v(o, 0.0, -0.1, 0.0)),
+        (hand[:, 1] > 0.6, _xyz(torch.full_like(y055, 0.15), y055, hand[:, 2])),
+        default=_xyz(hand[:, 0] - 0.1, y055, hand[:, 2]),
     )
-    return target, 10.0, torch.full_like(hand[:, 0], -1.0)
+    return target, 10.0, _const(o, -1.0)
 
 
 def _plate_slide_back_side(o):
     hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.023, 0.0, 0.025)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.01, puck + _v(o, 0.0, 0.0, 0.07)), (_dz(hand, puck) > 0.04, puck)],
-        _xyz(hand[:, 0] + 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2]),
+    target = _approach(
+        o, puck, 0.01, 0.07, 0.04,
+        default=_xyz(hand[:, 0] + 0.1, _const(o, 0.6), hand[:, 2]),
     )
-    return target, 10.0, torch.ones_like(hand[:, 0])
+    return target, 10.0, _const(o, 1.0)
 
 
 def _plate_slide_side(o):
     hand = o[:, :3]
     puck = o[:, 4:7] + _v(o, 0.07, 0.0, -0.005)
-    target = _cascade(
-        [(_xy(hand, puck) > 0.04, puck + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, puck) > 0.04, puck),
-         (hand[:, 0] > -0.2, _xyz(hand[:, 0] - 0.1, torch.full_like(hand[:, 0], 0.6), hand[:, 2]))],
-        puck + _v(o, -0.1, 0.0, 0.0),
+    target = _approach(
+        o, puck, 0.04, 0.1, 0.04,
+        (hand[:, 0] > -0.2, _xyz(hand[:, 0] - 0.1, _const(o, 0.6), hand[:, 2])),
+        default=puck + _v(o, -0.1, 0.0, 0.0),
     )
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _isclose(a: torch.Tensor, b: torch.Tensor, atol: float) -> torch.Tensor:
     """``np.isclose(a, b, atol=atol)`` for finite values (numpy's default ``rtol=1e-5`` included)."""
     return (a - b).abs() <= atol + 1e-5 * b.abs()
-
-
-def _const(o: torch.Tensor, value: float) -> torch.Tensor:
-    return torch.full_like(o[:, 0], value)
 
 
 def _button_press(o):
@@ -485,9 +463,7 @@ def _coffee_button(o):
 def _coffee_pull(o):
     hand, goal = o[:, :3], o[:, 36:39]
     mug = o[:, 4:7] + _v(o, -0.005, 0.0, 0.05)
-    target = _cascade(
-        [(_xy(hand, mug) > 0.06, mug + _v(o, 0.0, 0.0, 0.15)), (_dz(hand, mug) > 0.02, mug)], goal
-    )
+    target = _approach(o, mug, 0.06, 0.15, 0.02, default=goal)
     handle = o[:, 4:7] + _v(o, 0.01, 0.0, 0.05)  # the grab test uses another offset
     grab = _grab((_xy(hand, handle) > 0.06) | (_dz(hand, handle) > 0.1), -1.0, 0.7)
     return target, 10.0, grab
@@ -496,10 +472,7 @@ def _coffee_pull(o):
 def _coffee_push(o):
     hand, goal = o[:, :3], o[:, 36:39]
     mug = o[:, 4:7] + _v(o, 0.01, 0.0, 0.05)
-    target = _cascade(
-        [(_xy(hand, mug) > 0.06, mug + _v(o, 0.0, 0.0, 0.2)), (_dz(hand, mug) > 0.02, mug)],
-        _xyz(goal[:, 0], goal[:, 1], 0.1),
-    )
+    target = _approach(o, mug, 0.06, 0.2, 0.02, default=_xyz(goal[:, 0], goal[:, 1], 0.1))
     grab = _grab((_xy(hand, mug) > 0.06) | (_dz(hand, mug) > 0.1), -1.0, 0.5)
     return target, 10.0, grab
 
@@ -519,10 +492,7 @@ def _handle_press_side(o):
 
 def _handle_pull_side(o):
     hand, handle = o[:, :3], o[:, 4:7]
-    target = _cascade(
-        [(_xy(hand, handle) > 0.04, handle + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, handle) > 0.03, handle)],
-        handle + _v(o, 0.0, 0.0, 1.0),
-    )
+    target = _approach(o, handle, 0.04, 0.1, 0.03, default=handle + _v(o, 0.0, 0.0, 1.0))
     grab = _grab((_xy(hand, handle) > 0.04) | (_dz(hand, handle) > 0.04), 0.0, 0.6)
     return target, 25.0, grab
 
@@ -540,10 +510,8 @@ def _push(o):
 
 def _push_back(o):
     hand, puck, goal = o[:, :3], o[:, 4:7], o[:, 36:39]
-    target = _cascade(
-        [(_xy(hand, puck) > 0.04, puck + _v(o, 0.0, 0.0, 0.3)), (_dz(hand, puck) > 0.055, puck)],
-        _xyz(goal[:, 0], goal[:, 1], goal[:, 2] + hand[:, 2]),  # quirk: goal z + hand z
-    )
+    quirk = _xyz(goal[:, 0], goal[:, 1], goal[:, 2] + hand[:, 2])  # quirk kept: goal z + hand z
+    target = _approach(o, puck, 0.04, 0.3, 0.055, default=quirk)
     grab = _grab((_xy(hand, puck) > 0.04) | (_dz(hand, puck) > 0.05), 0.0, 0.9)
     return target, 10.0, grab
 
@@ -553,7 +521,7 @@ def _reach_wall(o):
     x, y = hand[:, 0], hand[:, 1]
     at_wall = (-0.1 <= x) & (x <= 0.3) & (0.60 <= y) & (y <= 0.80) & (hand[:, 2] < 0.25)
     target = torch.where(at_wall[:, None], goal + _v(o, 0.0, 0.0, 1.0), goal)
-    return target, 5.0, torch.zeros_like(hand[:, 0])
+    return target, 5.0, _const(o, 0.0)
 
 
 def _soccer(o):
@@ -567,17 +535,17 @@ def _soccer(o):
     )
     push = _xyz(side[:, 0], side[:, 1], desired_z)
     target = torch.where(((hand - push).norm(dim=-1) > 0.01)[:, None], push, ball)
-    return target, 25.0, torch.ones_like(hand[:, 0])
+    return target, 25.0, _const(o, 1.0)
 
 
 def _stick(o, stick, thermos, goal):
     """Stick-pull/-push cascade: grab the stick, line it up with the thermos, then go to the goal."""
     hand = o[:, :3]
-    to_thermos = _cascade(
-        [(_xy(hand, stick) > 0.02, stick + _v(o, 0.0, 0.0, 0.1)), (_dz(hand, stick) > 0.02, stick),
-         ((stick[:, 1] - thermos[:, 1]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], stick[:, 2])),
-         ((stick[:, 2] - thermos[:, 2]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], thermos[:, 2]))],
-        thermos,
+    to_thermos = _approach(
+        o, stick, 0.02, 0.1, 0.02,
+        ((stick[:, 1] - thermos[:, 1]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], stick[:, 2])),
+        ((stick[:, 2] - thermos[:, 2]).abs() > 0.02, _xyz(stick[:, 0], thermos[:, 1], thermos[:, 2])),
+        default=thermos,
     )
     target = torch.where(((stick[:, 0] - thermos[:, 0]).abs() > 0.04)[:, None], to_thermos, goal)
     grab = _grab((_xy(hand, stick) > 0.02) | (_dz(hand, stick) > 0.1), -1.0, 0.7)
