@@ -524,7 +524,7 @@ def test_damaged_teacher_cache_is_recomputed_with_a_warning(tmp_path):
     raw = bytearray(f.read_bytes())
     raw[0] ^= 0xFF
     f.write_bytes(bytes(raw))
-    with pytest.warns(RuntimeWarning, match=r"image_feature\.memmap: its size or sha256 differs.*recomputing"):
+    with pytest.warns(RuntimeWarning, match=r"image_feature\.memmap: sha256 mismatch.*recomputing"):
         assert cache.load(data) is None
     with pytest.warns(RuntimeWarning, match="recomputing"):
         again = cache.build(data)
