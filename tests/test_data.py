@@ -347,7 +347,7 @@ def test_build_config_refuses_bad_fields_before_writing(override, message, tmp_p
 
 
 def test_run_on_a_config_equals_the_keyword_build(built, tmp_path):
-    from clar_rl.data._pretrain import run
+    from clar_rl.data import run_pretrain_build as run
 
     s = run(PretrainBuildConfig(out_dir=str(tmp_path / "c"), data=PretrainDataConfig(**SMALL), **RUNTIME))
     assert (s.samples, s.shards, s.complete, s.backend) == (12, 3, True, "cpu")

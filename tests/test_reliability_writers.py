@@ -457,7 +457,7 @@ def test_a_failed_first_build_leaves_nothing_that_refuses_the_corrected_one(tmp_
     """Item 15: a build that failed before its first shard left a manifest refusing the next config."""
     from clar_rl.data import _pretrain as pretrain
     from clar_rl.data import PretrainBuildConfig
-    from clar_rl.data._pretrain import run
+    from clar_rl.data import run_pretrain_build as run
 
     class Boom(RuntimeError):
         pass

@@ -352,13 +352,13 @@ def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, pb
 def build_pretrain_dataset(
     out_dir: str | os.PathLike, *, on_shard: Callable[[int, Path], None] | None = None, **fields: Any
 ) -> BuildSummary:
-    """Build (or resume) a pre-training data set in ``out_dir``: ``run(PretrainBuildConfig.from_dict(
+    """Build (or resume) a pre-training data set in ``out_dir``: ``run_pretrain_build(PretrainBuildConfig.from_dict(
     {"out_dir": out_dir, **fields}))``, ``fields`` any of :class:`PretrainBuildConfig`'s (the data's
     and the run options; ``tasks=None``: the 35 ``PRETRAIN_TASKS``)."""
-    return run(PretrainBuildConfig.from_dict({"out_dir": os.fspath(out_dir), **fields}), on_shard=on_shard)
+    return run_pretrain_build(PretrainBuildConfig.from_dict({"out_dir": os.fspath(out_dir), **fields}), on_shard=on_shard)
 
 
-def run(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Path], None] | None = None) -> BuildSummary:
+def run_pretrain_build(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Path], None] | None = None) -> BuildSummary:
     """Build (or resume) the data set ``cfg.data`` in ``cfg.out_dir`` (``recipes/build_pretrain_data.py``)
     and return its :class:`BuildSummary`.
 

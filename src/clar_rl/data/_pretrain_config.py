@@ -189,7 +189,7 @@ class PretrainDataConfig(SampleFields):
 
 @dataclass(frozen=True)
 class PretrainBuildConfig(Config):
-    """One build (or resume) of a pre-training data set (:func:`clar_rl.data._pretrain.run`), flat
+    """One build (or resume) of a pre-training data set (:func:`clar_rl.data.run_pretrain_build`), flat
     as ``recipes/config/build_pretrain_data.yaml``: ``data`` (inline) and run options.
 
     Args:

@@ -37,7 +37,7 @@ from clar_rl.models._encoder import (
     mask_indices,
 )
 from clar_rl.models._local_alignment import DeformableSampler, patch_view_validity
-from clar_rl.models.teachers import _teachers as teachers
+import clar_rl.models.teachers as teachers
 from clar_rl.ops import chamfer_l2
 
 

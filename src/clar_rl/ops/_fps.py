@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 Backend = Literal["auto", "torch", "fpsample", "triton", "warp"]
-BACKENDS = ("auto", "torch", "fpsample", "triton", "warp")
+FPS_BACKENDS = ("auto", "torch", "fpsample", "triton", "warp")
 
 # Sentinels of the running min-distance: any real squared distance is >= 0, so a picked point
 # (-1) or an invalid point (-inf) can only win argmax once no valid unpicked point is left.
@@ -94,8 +94,8 @@ def _raise_if_empty_rows(n_valid: Tensor, lead: torch.Size) -> None:
 
 def _resolve_backend(backend: str, xyz: Tensor) -> str:
     """Concrete backend for ``backend`` and the flattened (B, M, 3) input."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown FPS backend {backend!r}; choose one of {BACKENDS}")
+    if backend not in FPS_BACKENDS:
+        raise ValueError(f"unknown FPS backend {backend!r}; choose one of {FPS_BACKENDS}")
     device = xyz.device
     if backend == "auto":
         return _auto_backend(xyz)

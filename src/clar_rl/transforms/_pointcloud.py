@@ -12,7 +12,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 
 from clar_rl.core import keys
 from clar_rl.envs import workspace_for_task
-from clar_rl.ops import _cloud as ops_cloud
+from clar_rl import ops
 from clar_rl.transforms._base import TensorDictTransform
 
 
@@ -45,7 +45,7 @@ class DepthToPointCloud(TensorDictTransform):
                 rgb = node.get(keys.RGB, None)
                 if rgb is None:
                     raise KeyError(f"colors=True needs ({keys.CAMERAS!r}, {cam!r}, 'rgb'): render rgb")
-            pts, valid, colors = ops_cloud.back_project(
+            pts, valid, colors = ops.back_project(
                 node.get(keys.DEPTH), node.get(keys.INTRINSICS), node.get(keys.EXTRINSICS), rgb=rgb)
             node.set(keys.POINTS, pts)
             node.set(keys.VALID, valid)
@@ -77,7 +77,7 @@ class FusePointClouds(TensorDictTransform):
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         nodes = [tensordict.get((keys.CAMERAS, cam)) for cam in self.cameras]
-        pts, valid = ops_cloud.fuse(
+        pts, valid = ops.fuse(
             [n.get(keys.POINTS) for n in nodes],
             [n.get(keys.VALID) for n in nodes],
             [n.get(keys.COLORS) for n in nodes] if self.colors else None,
@@ -120,12 +120,12 @@ class CropWorkspace(TensorDictTransform):
         box = workspace_for_task(task, low=low, high=high)
         if table_z != "default":
             box["table_z"] = table_z
-        self.low, self.high = ops_cloud.check_box(box["low"], box["high"])
+        self.low, self.high = ops.check_box(box["low"], box["high"])
         self.table_z = box["table_z"]
         self.cameras = list(cameras) if cameras is not None else None
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
-        valid = ops_cloud.crop(
+        valid = ops.crop(
             tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]),
             low=self.low, high=self.high, table_z=self.table_z, cameras=self.cameras,
         )
@@ -146,7 +146,7 @@ class FarthestPointSample(TensorDictTransform):
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         valid = tensordict.get(self.in_keys[1], None)
-        out, nvalid = ops_cloud.sample(tensordict.get(self.in_keys[0]), valid, self.num_points, backend=self.backend)
+        out, nvalid = ops.sample(tensordict.get(self.in_keys[0]), valid, self.num_points, backend=self.backend)
         if valid is not None:
             tensordict.exclude(self.in_keys[1], inplace=True)
         tensordict.set(self.out_keys[0], out)
