@@ -256,11 +256,11 @@ def test_build_pretrain_data_and_tables_write_only_into_their_own_folders(tmp_pa
     build = {"out_dir": str(tmp_path / "hidden"), "tasks": ["reach"], "steps_per_episode": 2, "device": "cpu",
              "progress": False}
     with pytest.raises(ForeignFolder, match=r"refusing to build a data set into it.*\.notes"):
-        pretrain.run(PretrainBuildConfig.from_dict(build))
+        pretrain.run_pretrain_build(PretrainBuildConfig.from_dict(build))
     assert [p.name for p in (tmp_path / "hidden").iterdir()] == [".notes"]
     with _LockHolder(tmp_path / "set"):
         with pytest.raises(FolderLocked, match="another process"):
-            pretrain.run(PretrainBuildConfig.from_dict({**build, "out_dir": str(tmp_path / "set")}))
+            pretrain.run_pretrain_build(PretrainBuildConfig.from_dict({**build, "out_dir": str(tmp_path / "set")}))
     assert sorted(p.name for p in (tmp_path / "set").iterdir()) == [".lock"]
 
 
