@@ -214,15 +214,18 @@ def test_tables_compile_reaches_the_trained_clar_rows_only():
     """``compile=true`` compiles the rows whose stacked step traces (trained clar / clar_scratch over
     2+ tasks), and leaves the frozen, state, pointnet and dp3 rows (and one-task or multitask runs) eager."""
     from clar_rl.experiments import tables
-    from clar_rl.stages.bc import BCConfig, EncoderConfig
+    from clar_rl.stages.bc import BCConfig, EncoderConfig, stacked_step_compiles
 
     base = BCConfig(tasks=["reach", "assembly"], demos="d", run_dir="r")
     compiled = {row for row in tables.MAIN_ROWS
-                if tables.row_compiles(tables.row_encoder(row, EncoderConfig(), preset="tiny"), base)}
+                if stacked_step_compiles(tables.row_encoder(row, EncoderConfig(), preset="tiny"), 2, False)}
     assert compiled == {"clar_finetuned", "clar_scratch"}
     trained = tables.row_encoder("clar_finetuned", EncoderConfig())
-    assert not tables.row_compiles(trained, dataclasses.replace(base, tasks=["reach"]))
-    assert not tables.row_compiles(trained, dataclasses.replace(base, multitask=True))
+    assert not stacked_step_compiles(trained, 1, False)
+    assert not stacked_step_compiles(trained, 2, True)
+    for tasks, multitask in ((["reach"], False), (base.tasks, True)):  # BCConfig refuses what does not compile
+        with pytest.raises(ValueError, match="compile=true compiles the stacked step"):
+            BCConfig(tasks=tasks, demos="d", run_dir="r", encoder=trained, multitask=multitask, compile=True)
     # what the row's run gets is a valid BCConfig
     BCConfig(tasks=base.tasks, demos="d", run_dir="r", encoder=trained, compile=True)
 

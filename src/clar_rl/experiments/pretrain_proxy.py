@@ -34,8 +34,7 @@ from clar_rl.models import encoder_record
 from clar_rl.policies import check_readout
 from clar_rl.stages.bc import BCConfig, EncoderConfig, train_bc
 from clar_rl.stages.pretrain import PretrainRunConfig
-from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, ProbeConfig, probe_encoders, run_probe
-from clar_rl.stages.probe import _pooled as probe_pooled
+from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, ProbeConfig, pooled_rmse, probe_encoders, run_probe
 from clar_rl.storage.checkpoint import latest_checkpoint, save_checkpoint
 from clar_rl.storage.manifest import atomic_write_text, read_manifest
 
@@ -331,7 +330,7 @@ def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
             if probe_row is None:
                 cells.append("-")
                 continue
-            v = probe_pooled(probe, probe_row, t)
+            v = pooled_rmse(probe, probe_row, t)
             cells.append(f"{100 * v:.2f}" if t in POSITION_TARGETS else f"{v:.2f}")
         b = bc.get(row)
         for t in tasks:
@@ -339,7 +338,7 @@ def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
         for which in ("best", "final"):
             cells.append(f"{100 * b[which]['success']:.1f} ({b[which]['ci']})" if b else "-")
         lines.append("| " + " | ".join(cells) + " |")
-    ratios = {t: _ratio(probe_pooled(probe, "checkpoint", t), probe_pooled(probe, "random", t)) for t in targets}
+    ratios = {t: _ratio(pooled_rmse(probe, "checkpoint", t), pooled_rmse(probe, "random", t)) for t in targets}
     notes = [f"Variant `{out['name']}`: checkpoint `{out['checkpoint']}`, readout `{out['readout']}`; random init: "
              f"the same architecture, seed {out['config']['random_seed']}"
              + (f" (`{out['random_checkpoint']}`)." if out["random_checkpoint"] else "."),

@@ -22,8 +22,8 @@ from clar_rl.envs import EVAL_TASKS_BY_DIFFICULTY
 from clar_rl.envs.backend import Backend
 from clar_rl.rollout import eval_seeds
 from clar_rl.stages.bc import (
-    COMPILED_KINDS, MAX_SEED, MEASURES, PROTOCOL_FIELDS, PROTOCOLS, RUN_FILES, RUN_MANIFEST_KINDS, BCConfig, EncoderConfig,
-    evaluate_run, make_eval_pool, rollout_episodes, train_bc, wilson_interval,
+    MAX_SEED, MEASURES, PROTOCOL_FIELDS, PROTOCOLS, RUN_FILES, RUN_MANIFEST_KINDS, BCConfig, EncoderConfig,
+    evaluate_run, make_eval_pool, rollout_episodes, stacked_step_compiles, train_bc, wilson_interval,
 )
 from clar_rl.storage.manifest import MANIFEST_NAME, atomic_file, atomic_write_text, read_manifest, to_json, write_manifest
 from clar_rl.storage.store import owned_dir
@@ -193,12 +193,6 @@ def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None,
     )
 
 
-def row_compiles(enc: EncoderConfig, base: BCConfig) -> bool:
-    """Whether a row with encoder ``enc`` over ``base``'s tasks has a stacked step that
-    ``BCConfig.compile`` traces: a trained clar / clar_scratch encoder per task, 2+ tasks."""
-    return enc.kind in COMPILED_KINDS and not enc.is_frozen and len(base.tasks) > 1 and not base.multitask
-
-
 def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[str, dict[str, Any]]:
     """The scripted expert's own success on the evaluation seeds and steps of ``base`` (as a policy's
     evaluation): task -> {n, successes, success_rate}, kept in ``cache`` for a later call with the
@@ -302,7 +296,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     encoders: dict[str, EncoderConfig] = {}
     for row, p, key in entries:
         encoders[row] = enc = row_encoder(row, base.encoder, checkpoint=checkpoint, preset=preset, finetune_lr=finetune_lr)
-        results[key] = _runs_by_seed(dataclasses.replace(configs[p], encoder=enc, compile=compile and row_compiles(enc, base)),
+        results[key] = _runs_by_seed(dataclasses.replace(configs[p], encoder=enc, compile=compile and stacked_step_compiles(enc, len(base.tasks), base.multitask)),
                                      seeds, out, key, timings)
     timings["total_s"] = time.perf_counter() - t0
     all_groups = {**groups, "mean": tasks}

@@ -37,7 +37,7 @@ from clar_rl.training import resolve_device
 
 __all__ = ["PROBE_TARGETS", "POSITION_TARGETS", "DEFAULT_ALPHAS", "RidgeFit", "ProbeConfig", "probe_targets",
            "episode_split", "fit_ridge", "position_rmse", "rotation_rms_deg", "linear_probe", "probe_encoders",
-           "probe_task", "run_probe", "probe_table"]
+           "probe_task", "pooled_rmse", "run_probe", "probe_table"]
 
 #: target name -> the columns of MetaWorld's 39-D ``state`` that hold it (positions: world-frame xyz,
 #: metres; ``object_rot``: the first object's quaternion (w, x, y, z))
@@ -277,7 +277,7 @@ def probe_task(cfg: ProbeConfig, task: str, encoders: Mapping[str, nn.Module], d
     return out
 
 
-def _pooled(results: Mapping[str, Mapping[str, Any]], row: str, target: str) -> float:
+def pooled_rmse(results: Mapping[str, Mapping[str, Any]], row: str, target: str) -> float:
     """RMS error over the test frames of every task together (of the tasks that have the target;
     NaN when none has it)."""
     have = [r[row] for r in results.values() if target == "overall" or target in r[row]["mse"]]
@@ -300,7 +300,7 @@ def _rows(results: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
         row: dict[str, Any] = {"task": task}
         for enc in (*ENCODER_ROWS, "mean"):
             for tgt in (*PROBE_TARGETS, "overall"):
-                row[f"{tgt}_{enc}"] = (_pooled(results, enc, tgt) if task == "all"
+                row[f"{tgt}_{enc}"] = (pooled_rmse(results, enc, tgt) if task == "all"
                                        else results[task][enc]["test"].get(tgt, float("nan")))
         for tgt in (*PROBE_TARGETS, "overall"):
             row[f"{tgt}_ratio"] = row[f"{tgt}_checkpoint"] / row[f"{tgt}_random"] if row[f"{tgt}_random"] > 0 else float("nan")

@@ -7,7 +7,7 @@ written to), ``_stage`` (the stage ``recipes/bc.py`` runs: :class:`BCStageConfig
 """
 
 from clar_rl.stages.bc._config import (
-    COMPILED_KINDS, MAX_SEED, PROTOCOL_FIELDS, PROTOCOLS, CHECKPOINT_KINDS, EncoderConfig, BCConfig, EvalConfig,
+    MAX_SEED, PROTOCOL_FIELDS, PROTOCOLS, CHECKPOINT_KINDS, EncoderConfig, BCConfig, EvalConfig, stacked_step_compiles,
 )
 from clar_rl.stages.bc._data import encoder_digest, compute_features, cached_features, frame_mask, prepare_data
 from clar_rl.stages.bc._results import (
@@ -24,8 +24,8 @@ from clar_rl.stages.bc._training import (
 )
 
 __all__ = [
-    "COMPILED_KINDS", "MAX_SEED", "PROTOCOL_FIELDS", "PROTOCOLS", "CHECKPOINT_KINDS", "EncoderConfig", "BCConfig", "EvalConfig",
-    "encoder_digest", "compute_features", "cached_features", "frame_mask", "prepare_data", "wilson_interval",
+    "MAX_SEED", "PROTOCOL_FIELDS", "PROTOCOLS", "CHECKPOINT_KINDS", "EncoderConfig", "BCConfig", "EvalConfig",
+    "stacked_step_compiles", "encoder_digest", "compute_features", "cached_features", "frame_mask", "prepare_data", "wilson_interval",
     "eval_backend", "eval_cameras", "MEASURES", "selected_epochs", "results_table", "RUN_RECORD", "RUN_FILES",
     "RUN_MANIFEST_KINDS", "NEVER_CHANGED", "ConfigMismatch", "NothingToResume", "check_run_dir", "clear_run_dir",
     "data_identity", "run_identity", "check_resume", "write_run_record", "BCStageConfig", "run", "build_policy",

@@ -39,6 +39,12 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
 LR_SCHEDULES = ("constant", "cosine")
 SELECT_MODES = ("val_mse", "val_rollouts")
 COMPILED_KINDS = ("clar", "clar_scratch")  # encoders whose stacked step torch.compile traces (BCConfig.compile)
+
+
+def stacked_step_compiles(encoder: "EncoderConfig", num_tasks: int, multitask: bool) -> bool:
+    """Whether ``BCConfig.compile`` can trace the run's training step: the stacked step of 2+ tasks'
+    trained clar / clar_scratch encoders (pointnet / dp3 do not trace under vmap)."""
+    return encoder.kind in COMPILED_KINDS and not encoder.is_frozen and num_tasks > 1 and not multitask
 #: a run's checkpoints (``load_policy(which=...)``) and their folders: the last evaluated, the best
 #: mean success on the evaluation rollouts, the per-task choice made without them (``select``)
 CHECKPOINT_KINDS = {"last": "checkpoints", "best": "best", "selected": "selected"}
@@ -193,8 +199,7 @@ class BCConfig(Config):
         self.seed = check_int("seed", self.seed, low=0, high=MAX_SEED)
         for name in ("multitask", "stop_when_all_succeeded", "progress", "bf16", "compile"):
             setattr(self, name, check_bool(name, getattr(self, name)))
-        if self.compile and (self.encoder.is_frozen or self.encoder.kind not in COMPILED_KINDS
-                             or self.multitask or len(self.tasks) < 2):
+        if self.compile and not stacked_step_compiles(self.encoder, len(self.tasks), self.multitask):
             raise ValueError(f"compile=true compiles the stacked step of several tasks' trained encoders: it needs "
                              f"encoder.kind in {list(COMPILED_KINDS)}, encoder.frozen=false, 2+ tasks and "
                              f"multitask=false (got kind={self.encoder.kind!r}, frozen={self.encoder.is_frozen}, "
