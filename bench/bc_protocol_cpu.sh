@@ -35,6 +35,8 @@ declare -A ARGS=(
   [ours_noise]="protocol=ours $off ema=0.999 lr_schedule=cosine obs_noise=0.1"
   [ours_wd]="protocol=ours $off ema=0.999 lr_schedule=cosine weight_decay=0.05"
   [ours_clip]="protocol=ours $off ema=0.999 lr_schedule=cosine grad_clip=0.1"
+  [ema_noise02]="protocol=ours $off ema=0.999 obs_noise=0.02"
+  [ema_lr3e-4]="protocol=ours $off ema=0.999 lr=3e-4"
 )
 [ "$TASKS" = main ] && list=main || list="[$TASKS]"
 python recipes/collect.py "tasks=$list" out_dir=$DEMOS episodes=30 steps=200 num_workers=1 backend=cpu device=cpu clouds=false \
