@@ -20,7 +20,6 @@ from clar_rl.data import (
     PretrainDataConfig,
     PretrainDataset,
     build_pretrain_dataset,
-    fuse_views,
     rh20t,
     sample_cameras,
 )
@@ -328,7 +327,7 @@ def test_build_config_reads_the_recipe_yaml():
     ("progress=maybe", "progress must be true or false, got 'maybe'"),
     ("device=3", "device must be a torch device name"),
     ("steps_per_episode=201", "steps_per_episode must be an integer in \\[1, 200\\]"),
-    ("camera.elevation_deg=[20,90]", "camera.elevation_deg must lie in \\[-89, 89\\]"),
+    ("camera.elevation_deg=[20,90]", "camera.elevation_deg must be a finite number in \\[-89.0, 89.0\\]; got 90"),
     ("backend=gpu", "backend must be one of"),
     ("+num_env=4", "unknown build_pretrain_data config fields \\['num_env'\\]; valid: \\['out_dir', 'tasks'"),
     ("+camera.fov=40", r"unknown camera config fields \['camera\.fov'\]; valid: \['azimuth_deg'"),
@@ -371,17 +370,6 @@ def test_look_at_and_sample_cameras():
     assert torch.equal(p1, p2) and torch.equal(m1, m2) and p1.shape == (3, 3) and m1.shape == (3, 3, 3)
 
 
-def test_fuse_views_empty_crop_raises():
-    depth = torch.ones(1, 1, 4, 4)
-    K = torch.tensor([[2.0, 0, 2], [0, 2.0, 2], [0, 0, 1]]).expand(1, 1, 3, 3)
-    E = torch.eye(4).expand(1, 1, 4, 4)
-    rgb = torch.zeros(1, 1, 4, 4, 3, dtype=torch.uint8)
-    pts, cols, n = fuse_views(depth, rgb, K, E, num_points=20)
-    assert pts.shape == (1, 20, 3) and int(n[0]) == 16 and torch.allclose(pts[..., 2], torch.full((1, 20), -1.0))
-    with pytest.raises(ValueError, match=r"no point in batch rows \[0\].*low=\[5\.0, 5\.0, 5\.0\]"):
-        fuse_views(depth, rgb, K, E, num_points=8, low=(5, 5, 5), high=(6, 6, 6))
-
-
 # ================================================================================================
 # RH20T adapter on a tiny scene written here in RH20T's layout
 # ================================================================================================
@@ -399,6 +387,13 @@ COLORS = ((200, 0, 0), (0, 200, 0))
 def _rot_z(a):
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _quat_wxyz_matrix(q):
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def _pose(R, t):
@@ -454,7 +449,7 @@ def _write_scene(root: Path):
     q = np.array([0.9, 0.1, -0.3, 0.2])
     q /= np.linalg.norm(q)
     tcp = np.concatenate([[0.4, 0.1, 0.3], q])  # [x, y, z, qw, qx, qy, qz]
-    T_tcp = _pose(rh20t._quat_wxyz_to_matrix(q), tcp[:3])
+    T_tcp = _pose(_quat_wxyz_matrix(q), tcp[:3])
     extr[IN_HAND] = tc_mat @ np.linalg.inv(T_tcp) @ np.linalg.inv(marker_from_base)
     intr = {s: np.concatenate([K_CALIB, np.zeros((3, 1))], axis=1) for s in extr}
     np.save(calib / "intrinsics.npy", intr, allow_pickle=True)

@@ -163,7 +163,7 @@ def test_non_integer_point_counts_are_refused(bad):
 
 
 def test_point_cloud_transforms_and_builder_config_refuse_a_float_point_count():
-    from clar_rl.data import PretrainDataConfig, fuse_views
+    from clar_rl.data import PretrainDataConfig
 
     with pytest.raises(ValueError, match=r"num_points must be a positive integer.*2\.5"):
         point_cloud_transforms("reach", CloudSpec(cameras=("corner",), num_points=2.5))
@@ -171,9 +171,6 @@ def test_point_cloud_transforms_and_builder_config_refuse_a_float_point_count():
         PretrainDataConfig(tasks=("reach",), num_points=2.5)
     with pytest.raises(ValueError, match="image_size must be an integer"):
         PretrainDataConfig(tasks=("reach",), image_size=32.0)
-    with pytest.raises(ValueError, match=r"num_samples must be a positive integer.*2\.5"):
-        fuse_views(torch.ones(1, 1, 2, 2), torch.zeros(1, 1, 2, 2, 3, dtype=torch.uint8), torch.eye(3).expand(1, 1, 3, 3),
-                   torch.eye(4).expand(1, 1, 4, 4), num_points=2.5)
     # integer types that are integers are fine
     assert FarthestPointSample(np.int64(8)).num_points == 8
 

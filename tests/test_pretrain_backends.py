@@ -127,7 +127,7 @@ def _old_rollout_chunk(cfg, t, task, episodes, workers, pbar) -> list:
                     keys.POINT_CLOUD: pts.cpu(), "point_cloud_colors": cols.cpu(), keys.POINT_CLOUD_NUM_VALID: nvalid.cpu(),
                     keys.TASK_ID: torch.full((m,), t), keys.VIEWS: TensorDict({k: v.cpu() for k, v in views.items()}, [m])}, [m])))
         if step == t_max:
-            return out
+            return [r for rows, _ in out for r in rows], torch.cat([samples for _, samples in out])
         states = np.stack([td[keys.STATE].numpy() for td in tds])
         actions = _perturbed_actions(cfg, workers.expert.act(states), action_rngs, bursts)
         for i, env in enumerate(envs):

@@ -242,7 +242,7 @@ def test_build_pretrain_data_and_tables_write_only_into_their_own_folders(tmp_pa
     def boom(*args, **kw):
         raise RuntimeError("the build started")
 
-    monkeypatch.setattr(pretrain, "_TaskRollouts", boom)
+    monkeypatch.setattr(pretrain, "_generate_shard", boom)
     user = tmp_path / "user"
     (user / "sub").mkdir(parents=True)
     (user / "sub" / "notes.txt").write_text("mine")

@@ -303,7 +303,7 @@ def test_a_leftover_temp_of_its_writer_is_not_foreign(tmp_path):
     """A writer killed mid-write leaves ``.tmp-<name>-<pid>`` behind (a file or a folder): the
     ownership check ignores it, so no writer's list of files names temps, while any other name the
     writer does not make (the old ``<name>.tmp``) is foreign."""
-    from clar_rl.data._pretrain import PRETRAIN_SET_FILES
+    from clar_rl.data._shards import PRETRAIN_SET_FILES
     from clar_rl.stages.pretrain import PRETRAIN_RUN_FILES
     from clar_rl.storage.checkpoint import CHECKPOINT_FILES
 

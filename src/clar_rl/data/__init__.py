@@ -5,7 +5,7 @@ while training), :mod:`clar_rl.data.rh20t` (real RH20T scenes -> the same format
 "Pre-training samples"); :mod:`clar_rl.data.demos`: expert demonstrations.
 """
 
-from clar_rl.data._pretrain import build_pretrain_dataset, fuse_views, run_pretrain_build, sample_cameras
+from clar_rl.data._pretrain import build_pretrain_dataset, run_pretrain_build, sample_cameras
 from clar_rl.data._pretrain_config import (
     BuildSummary,
     CameraRandomization,
@@ -23,7 +23,6 @@ __all__ = [
     "DATA_SOURCES",
     "DATASET_KIND",
     "FORMAT_VERSION",
-    "fuse_views",
     "PretrainBuildConfig",
     "PretrainDataConfig",
     "PretrainDataset",

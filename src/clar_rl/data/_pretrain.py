@@ -23,8 +23,8 @@ apart (float32 vs float64), so the backend that ran is part of the config. The v
 of a batch are rendered by ONE :class:`~clar_rl.envs.WarpScene` call per kept step from the pool's
 ``render_state``, its camera slots posed as randomised look-at cameras.
 
-The streaming source (:mod:`clar_rl.data._stream`) runs this module's pieces (``_TaskRollouts``,
-:func:`sample_cameras`, :func:`render_episodes`, :func:`sample_batch`), so the two cannot drift apart.
+The streaming source (:mod:`clar_rl.data._stream`) runs :func:`render_episodes` too, so the two
+cannot drift apart.
 """
 
 from __future__ import annotations
@@ -49,9 +49,9 @@ from clar_rl.data._pretrain_config import (
     PretrainBuildConfig,
     PretrainDataConfig,
 )
-from clar_rl.data._shards import DATASET_KIND, SHARD_KIND, ShardedDatasetWriter
-from clar_rl.ops import look_at  # the random views' cameras are look-at cameras
-from clar_rl.storage.store import ArtifactMismatch, owned_dir
+from clar_rl.data._shards import ShardedDatasetWriter
+from clar_rl.ops import depth_to_cloud, look_at
+from clar_rl.storage.store import ArtifactMismatch
 
 if TYPE_CHECKING:
     from clar_rl.rollout import TaskPool
@@ -79,41 +79,6 @@ def sample_cameras(rng: np.random.Generator, num_views: int, camera: CameraRando
     eye = centre + offset
     xmat = look_at(torch.from_numpy(eye), torch.from_numpy(target))
     return torch.from_numpy(eye).float(), xmat.float()
-
-
-def fuse_views(
-    depth: torch.Tensor,
-    rgb: torch.Tensor,
-    intrinsics: torch.Tensor,
-    extrinsics: torch.Tensor,
-    *,
-    num_points: int,
-    low: Sequence[float] | None = None,
-    high: Sequence[float] | None = None,
-    table_z: float | None = None,
-    max_depth: float | None = None,
-    backend: str = "auto",
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One fixed-size world-frame cloud per sample from all of its views, with its colours: the
-    point-cloud transforms' :func:`clar_rl.ops.depth_to_cloud` (crop box ``low <= xyz <= high``,
-    ``z > table_z``, each bound optional; FPS to ``num_points``).
-
-    Args:
-        depth: (B, V, H, W) float metres along the camera axis, 0 = miss; rgb: (B, V, H, W, 3) uint8.
-        intrinsics: (B, V, 3, 3) pinhole K, pixel centres at +0.5.
-        extrinsics: (B, V, 4, 4) camera-to-world (MuJoCo camera frame).
-
-    Returns:
-        points (B, N, 3) float32 world metres, colors (B, N, 3) float32 in [0, 1], num_valid (B,)
-        int64 (``min(kept points, N)``). Raises ``ValueError`` when a sample keeps no point.
-    """
-    from clar_rl.ops import depth_to_cloud
-
-    cloud = depth_to_cloud(
-        depth, intrinsics, extrinsics, num_points=num_points, rgb=rgb, low=low, high=high, table_z=table_z,
-        max_depth=max_depth, backend=backend,
-    )
-    return cloud.points, cloud.colors, cloud.num_valid
 
 
 def _task_word(task: str) -> int:
@@ -224,9 +189,9 @@ def _generate_shard(cfg: PretrainDataConfig, index: int, rollouts: _TaskRollouts
     for t, by_episode in plan.items():
         episodes = list(by_episode.items())
         for c in range(0, len(episodes), max_envs):
-            for dst, samples in _rollout_chunk(cfg, t, cfg.tasks[t], episodes[c : c + max_envs], rollouts, pbar):
-                rows += dst
-                parts.append(samples)
+            dst, samples = _rollout_chunk(cfg, t, cfg.tasks[t], episodes[c : c + max_envs], rollouts, pbar)
+            rows += dst
+            parts.append(samples)
     return torch.cat(parts)[torch.as_tensor(np.argsort(rows))]
 
 
@@ -238,19 +203,20 @@ def _render_views(rollouts: _TaskRollouts, render_state: TensorDictBase) -> dict
 
 
 def _fuse_samples(cfg: PretrainDataConfig, rollouts: _TaskRollouts, views: Mapping[str, torch.Tensor]):
-    """:func:`fuse_views` of each sample with the task's workspace box."""
+    """The cloud of each sample (:func:`clar_rl.ops.depth_to_cloud`, the point-cloud transforms'
+    steps) cropped to the task's workspace box."""
     ws = rollouts.workspace
-    return fuse_views(
-        views[keys.DEPTH], views[keys.RGB], views[keys.INTRINSICS], views[keys.EXTRINSICS],
-        num_points=cfg.num_points, low=ws["low"], high=ws["high"], table_z=ws["table_z"], max_depth=cfg.max_depth,
-    )
+    return depth_to_cloud(views[keys.DEPTH], views[keys.INTRINSICS], views[keys.EXTRINSICS], rgb=views[keys.RGB],
+                          num_points=cfg.num_points, low=ws["low"], high=ws["high"], table_z=ws["table_z"],
+                          max_depth=cfg.max_depth)
 
 
 def sample_batch(task_id: int, views: Mapping[str, torch.Tensor], points: torch.Tensor, colors: torch.Tensor,
                  num_valid: torch.Tensor) -> TensorDict:
     """The samples of one render in the sample format (:mod:`clar_rl.data._shards`), on the render
-    device: the one place the builder and the stream assemble a sample. ``views``: (B, V, ...) as
-    :func:`_render_views` gives them; ``points, colors, num_valid``: as :func:`fuse_views` does."""
+    device: the one place the builder, the stream and the RH20T reader assemble a sample. ``views``:
+    (B, V, ...) as :func:`_render_views` gives them; ``points, colors, num_valid``: the fields of a
+    :func:`~clar_rl.ops.depth_to_cloud` cloud."""
     b, v = views[keys.DEPTH].shape[:2]
     return TensorDict(
         {
@@ -280,18 +246,17 @@ class EpisodePlan:
 
 
 @torch.no_grad()
-def render_episodes(cfg: PretrainDataConfig, task: str, plans: Sequence[EpisodePlan], rollouts: _TaskRollouts,
-                    on_frame: Callable[[int, list[int], int, dict, tuple], None], last_frame: int) -> None:
-    """Roll out ``plans`` together (one chunk of ``task``) up to ``last_frame`` in the pool of
-    ``rollouts``, the pool's expert acting with perturbed actions. At every kept frame ``f`` and camera
-    set ``j`` the worlds are rendered in ONE call and ``on_frame(f, rows, j, views, (points, colors,
-    num_valid))`` gets the episodes ``rows`` that keep ``f`` with their views (``(len(rows), V, ...)``,
-    on the render device) and clouds (:func:`_fuse_samples`).
-    """
-    n = len(plans)
+def render_episodes(cfg: PretrainDataConfig, task_id: int, plans: Sequence[EpisodePlan], rollouts: _TaskRollouts,
+                    last_frame: int, pbar: Any = None) -> tuple[list[tuple[int, int, int]], TensorDict]:
+    """Roll out ``plans`` together (one chunk of task ``task_id``) up to ``last_frame`` in the pool of
+    ``rollouts``, the pool's expert acting with perturbed actions; at every kept frame and camera set
+    the worlds are rendered in ONE call. Returns ``(plan i, frame f, camera set j)`` of every sample
+    and the samples (:func:`sample_batch`, on the render device) in that order."""
+    task, n = cfg.tasks[task_id], len(plans)
     pool = rollouts.use(task, n)
     expert, shadow = pool.expert(), pool.num_slots - n  # the shadow worlds repeat episode n-1
     rngs, randoms, bursts = [p.actions for p in plans], [p.random_actions for p in plans], [0] * n
+    order, parts = [], []
 
     def render(step: int) -> None:  # the frame of env step ``step``, where one is kept
         f = step // cfg.frame_stride
@@ -308,7 +273,10 @@ def render_episodes(cfg: PretrainDataConfig, task: str, plans: Sequence[EpisodeP
             views = _render_views(rollouts, rs)
             which = torch.tensor(rows, device=views[keys.DEPTH].device)
             views = {k: v[which] for k, v in views.items()}
-            on_frame(f, rows, j, views, _fuse_samples(cfg, rollouts, views))
+            parts.append(sample_batch(task_id, views, *_fuse_samples(cfg, rollouts, views)))
+            order.extend((i, f, j) for i in rows)
+            if pbar is not None:
+                pbar.update(len(rows))
 
     def act(obs: TensorDictBase) -> TensorDictBase:
         a = expert(obs[:n]).get("action").cpu().numpy()
@@ -322,6 +290,7 @@ def render_episodes(cfg: PretrainDataConfig, task: str, plans: Sequence[EpisodeP
     else:
         pool.reset(seeds)
     render(t_max)
+    return order, torch.cat(parts)
 
 
 def _frame_cameras(cfg: PretrainDataConfig, task: str, episode: int, frame: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -329,24 +298,16 @@ def _frame_cameras(cfg: PretrainDataConfig, task: str, episode: int, frame: int)
     return [sample_cameras(_rng(cfg.seed, task, episode, frame, _STREAM_CAMERAS), cfg.num_views, cfg.camera)]
 
 
-def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, pbar) -> list[tuple[list[int], TensorDict]]:
+def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, pbar) -> tuple[list[int], TensorDict]:
     """The builder's chunk: ``episodes`` = ``[(episode, {frame: row of the shard})]`` rolled out, as
-    ``[(shard rows, their samples on the CPU)]``."""
+    (shard rows, their samples on the CPU)."""
     plans = [
         EpisodePlan(_episode_seed(cfg.seed, task, e), _rng(cfg.seed, task, e, _STREAM_ACTIONS),
                     functools.partial(_frame_cameras, cfg, task, e), frames)
         for e, frames in episodes
     ]
-
-    out = []
-
-    def keep(f: int, rows: list[int], _set: int, views: dict, cloud: tuple) -> None:
-        out.append(([episodes[i][1][f] for i in rows], sample_batch(t, views, *cloud).cpu()))
-        if pbar is not None:
-            pbar.update(len(rows))
-
-    render_episodes(cfg, task, plans, rollouts, keep, max(max(frames) for _, frames in episodes))
-    return out
+    order, samples = render_episodes(cfg, t, plans, rollouts, max(max(frames) for _, frames in episodes), pbar)
+    return [episodes[i][1][f] for i, f, _ in order], samples.cpu()
 
 
 def build_pretrain_dataset(
@@ -373,51 +334,36 @@ def run_pretrain_build(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Pat
         ForeignFolder: ``out_dir`` holds files a data set does not (at any depth).
         FolderLocked: another build writes ``out_dir``.
     """
-    from clar_rl.storage.manifest import MANIFEST_NAME
-
-    with owned_dir(cfg.out_dir, files=PRETRAIN_SET_FILES, kinds=[DATASET_KIND, SHARD_KIND], what="pre-training data set",
-                   marker=MANIFEST_NAME, doing="build a data set into it", purpose="building a pre-training data set in"):
-        return _run(cfg, on_shard)
-
-
-#: every path of a pre-training data set (``clar_rl.storage.store.check_owned_dir`` patterns), Hydra's log included
-PRETRAIN_SET_FILES = ("manifest.json", "shard_*/*", ".hydra_run/*")
-
-
-def _run(build: PretrainBuildConfig, on_shard: Callable[[int, Path], None] | None) -> BuildSummary:
     from clar_rl.envs import TASK_DESCRIPTIONS, default_render_device
 
-    num_envs, num_threads = build.num_envs, build.num_threads
-    device = build.device or default_render_device()
-    cfg = build.data.resolved(device)  # from here on: the data set's config, as stored
+    device = cfg.device or default_render_device()
+    data = cfg.data.resolved(device)  # from here on: the data set's config, as stored
     writer = ShardedDatasetWriter(
-        build.out_dir, config=cfg.to_dict(), seed=cfg.seed, num_samples=cfg.num_samples, shard_size=cfg.shard_size,
-        tasks=[{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in cfg.tasks],
+        cfg.out_dir, config=data.to_dict(), seed=data.seed, num_samples=data.num_samples, shard_size=data.shard_size,
+        tasks=[{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in data.tasks],
         layout={
             "source": "metaworld",
             "order": "task-major: sample = (task * episodes_per_task + episode) * frames_per_episode + frame",
-            "episodes_per_task": cfg.episodes_per_task,
-            "frames_per_episode": cfg.frames_per_episode,
-            "frame_stride": cfg.frame_stride,
+            "episodes_per_task": data.episodes_per_task,
+            "frames_per_episode": data.frames_per_episode,
+            "frame_stride": data.frame_stride,
         },
     )
-    try:
-        writer.open()
-    except ArtifactMismatch as err:
-        if build.data.backend == "auto" and any(d.field == "backend" for d in err.differences):
-            msg = f"{err}\n(backend='auto' resolved to {cfg.backend!r} on render device {device!r})"
-            raise ArtifactMismatch(msg, err.differences) from None
-        raise
     old_threads = torch.get_num_threads()
-    if num_threads is not None:
-        torch.set_num_threads(num_threads)
-    rollouts = _TaskRollouts(cfg, device, num_envs)
-    extra = {"render_device": str(device), "num_envs": num_envs}
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
+    rollouts = _TaskRollouts(data, device, cfg.num_envs)
+    extra = {"render_device": str(device), "num_envs": cfg.num_envs}
     try:
-        return writer.build(lambda index, pbar: (_generate_shard(cfg, index, rollouts, num_envs, pbar), extra),
-                            desc="pretrain data", progress=build.progress, max_shards=build.max_shards,
-                            on_shard=on_shard, backend=cfg.backend)
+        return writer.build(lambda index, pbar: (_generate_shard(data, index, rollouts, cfg.num_envs, pbar), extra),
+                            desc="pretrain data", progress=cfg.progress, max_shards=cfg.max_shards,
+                            on_shard=on_shard, backend=data.backend)
+    except ArtifactMismatch as err:
+        if cfg.data.backend == "auto" and any(d.field == "backend" for d in err.differences):
+            raise ArtifactMismatch(f"{err}\n(backend='auto' resolved to {data.backend!r} on render device {device!r})",
+                                   err.differences) from None
+        raise
     finally:
         rollouts.close()
-        if num_threads is not None:
+        if cfg.num_threads is not None:
             torch.set_num_threads(old_threads)

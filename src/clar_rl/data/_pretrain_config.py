@@ -45,14 +45,16 @@ class CameraRandomization(Config):
 
     NAME = "camera"
 
-    def validate(self) -> None:
+    def __post_init__(self) -> None:
         from clar_rl.core import check_number
 
-        for name in ("azimuth_deg", "elevation_deg", "radius"):
+        # elevation within [-89, 89]: at +-90 the look-at direction is parallel to "up" (no defined roll)
+        for name, limits in (("azimuth_deg", {}), ("elevation_deg", {"low": -89.0, "high": 89.0}),
+                             ("radius", {"low": 0.0, "low_open": True})):
             value = getattr(self, name)
             if not isinstance(value, (list, tuple)) or len(value) != 2:
                 raise ValueError(f"camera.{name} must be (low, high), got {value!r}")
-            lo, hi = (check_number(f"camera.{name}", v) for v in value)
+            lo, hi = (check_number(f"camera.{name}", v, **limits) for v in value)
             if not lo <= hi:
                 raise ValueError(f"camera.{name} must be (low, high) with low <= high, got {(lo, hi)}")
         if not isinstance(self.target, (list, tuple)) or len(self.target) != 3:
@@ -60,15 +62,9 @@ class CameraRandomization(Config):
         for v in self.target:
             check_number("camera.target", v)
         check_number("camera.target_jitter", self.target_jitter, low=0.0)
-        check_number("camera.fovy_deg", self.fovy_deg, low=0.0, high=180.0, low_open=True, none="the corner camera's")
-        lo, hi = self.elevation_deg
-        if not (-89.0 <= lo and hi <= 89.0):
-            # at +-90 the look-at direction is parallel to "up" and the camera roll is undefined
-            raise ValueError(f"camera.elevation_deg must lie in [-89, 89], got {(lo, hi)}")
-        if self.radius[0] <= 0:
-            raise ValueError(f"camera.radius must be positive, got {self.radius}")
-        if self.fovy_deg is not None and not 0 < self.fovy_deg < 180:
-            raise ValueError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
+        if check_number("camera.fovy_deg", self.fovy_deg, low=0.0, high=180.0, low_open=True,
+                        none="the corner camera's") == 180.0:
+            raise ValueError("camera.fovy_deg must be in (0, 180), got 180")
 
 
 @dataclass(frozen=True)
@@ -129,24 +125,15 @@ class PretrainDataConfig(SampleFields):
     NAME = "pre-training data"
 
     def __post_init__(self) -> None:
+        from clar_rl.core import check_int, check_number
         from clar_rl.envs import PRETRAIN_TASKS, normalize_task
+        from clar_rl.envs.backend import Backend
+        from clar_rl.ops import check_num_points
 
         tasks = tuple(normalize_task(t) for t in (self.tasks or PRETRAIN_TASKS))
         object.__setattr__(self, "tasks", tasks)
         object.__setattr__(self, "sitegroup", check_sitegroup(self.sitegroup))
         self.groups_from_mappings()
-        self.validate()
-
-    @classmethod
-    def _fill(cls, d: dict[str, Any]) -> dict[str, Any]:
-        """``camera: null`` (YAML): the default cameras."""
-        return {k: v for k, v in d.items() if not (k == "camera" and v is None)}
-
-    def validate(self) -> None:
-        from clar_rl.core import check_int, check_number
-        from clar_rl.envs.backend import Backend
-        from clar_rl.ops import check_num_points
-
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks must be distinct, got {list(self.tasks)}")
         check_num_points(self.num_points)
@@ -158,8 +145,12 @@ class PretrainDataConfig(SampleFields):
         check_number("perturb_prob", self.perturb_prob, low=0.0, high=1.0)
         check_int("perturb_steps", self.perturb_steps, low=0)
         check_number("max_depth", self.max_depth, low=0.0, low_open=True, none="no far limit")
-        self.camera.validate()
         Backend.check(self.backend)
+
+    @classmethod
+    def _fill(cls, d: dict[str, Any]) -> dict[str, Any]:
+        """``camera: null`` (YAML): the default cameras."""
+        return {k: v for k, v in d.items() if not (k == "camera" and v is None)}
 
     def resolved(self, device: str | None = None) -> PretrainDataConfig:
         """This config with ``backend`` resolved (``"cpu"`` or ``"warp"``) for the render ``device``
@@ -222,10 +213,9 @@ class PretrainBuildConfig(Config):
             raise ValueError(f"out_dir must be a folder path, got {self.out_dir!r}")
         object.__setattr__(self, "out_dir", str(self.out_dir))
         self.groups_from_mappings()
-        object.__setattr__(self, "num_envs", check_int("num_envs", self.num_envs, low=1))
-        object.__setattr__(self, "max_shards", check_int("max_shards", self.max_shards, low=0, none="no limit"))
-        object.__setattr__(self, "num_threads", check_int("num_threads", self.num_threads, low=1,
-                                                          none="the current torch setting"))
+        for name, low, none in (("num_envs", 1, None), ("max_shards", 0, "no limit"),
+                                ("num_threads", 1, "the current torch setting")):
+            object.__setattr__(self, name, check_int(name, getattr(self, name), low=low, none=none))
         if self.device is not None and not isinstance(self.device, str):
             raise ValueError(f"device must be a torch device name (cpu, cuda, cuda:1) or null, got {self.device!r}")
         object.__setattr__(self, "progress", check_bool("progress", self.progress))

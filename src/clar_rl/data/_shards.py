@@ -52,13 +52,15 @@ from tensordict import TensorDict, TensorDictBase
 from clar_rl.core import keys
 from clar_rl.data._pretrain_config import BuildSummary, PretrainDataConfig
 from clar_rl.storage.manifest import MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, write_manifest
-from clar_rl.storage.store import (OlderArtifact, absent_fields, check_identity, checksum_problems, remove_stale_tmp,
-                                   write_data_shard)
+from clar_rl.storage.store import (OlderArtifact, absent_fields, check_identity, checksum_problems, owned_dir,
+                                   remove_stale_tmp, write_data_shard)
 
 FORMAT_VERSION = 2
 DATASET_KIND = "clar_pretrain_dataset"
 SHARD_KIND = "clar_pretrain_shard"
 _SHARD_PREFIX = "shard_"
+#: every path of a pre-training data set (``clar_rl.storage.store.check_owned_dir`` patterns), Hydra's log included
+PRETRAIN_SET_FILES = ("manifest.json", "shard_*/*", ".hydra_run/*")
 #: what the top manifest records of every shard (:meth:`ShardedDatasetWriter._record`)
 _SHARD_RECORD = ("index", "name", "samples", "first_sample", "manifest_sha256", "content_sha256")
 
@@ -83,8 +85,8 @@ class ShardedDatasetWriter:
         num_samples, shard_size: layout; shard ``k`` holds samples ``[k * shard_size, ...)``.
         layout: extra JSON-ready description of how samples map to the source (stored as is).
 
-    Use :meth:`open` (checks and cleans the directory), then :meth:`build`, or :meth:`write_shard` for
-    each of :meth:`missing` and :meth:`finalize`.
+    Use :meth:`build`, or :meth:`open` (checks and cleans the directory), :meth:`write_shard` for each
+    of :meth:`missing` and :meth:`finalize`.
     """
 
     def __init__(
@@ -114,19 +116,17 @@ class ShardedDatasetWriter:
 
     # ------------------------------------------------------------------ open / resume
     def open(self) -> None:
-        """Check the directory (and start :meth:`build`'s clock): refuse another config, drop partial
-        tmp shards and shards that do not verify against their manifests; rewrite the top manifest.
-        A data set that holds no shard yet holds nothing to protect: its config is replaced by this
-        one, so it never refuses the corrected command.
+        """Check the directory (and start :meth:`build`'s clock): refuse another format or config, drop
+        partial tmp shards and shards that do not verify against their manifests; rewrite the top
+        manifest. A data set that holds no shard yet holds nothing to protect: its config is replaced
+        by this one, so it never refuses the corrected command. Whether the folder is a data set's at
+        all is :meth:`build`'s check (:func:`~clar_rl.storage.store.owned_dir`).
         """
         self._t0 = time.perf_counter()
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        manifest_path = self.out_dir / MANIFEST_NAME
         built = any(p.is_dir() for p in self.out_dir.glob(f"{_SHARD_PREFIX}*"))
-        old = read_manifest(self.out_dir) if manifest_path.exists() else None
-        if old is not None and (built or old.get("kind") != DATASET_KIND):
-            if old.get("kind") != DATASET_KIND:
-                raise ValueError(f"{self.out_dir} holds a {old.get('kind')!r} artifact, not a {DATASET_KIND!r}")
+        old = read_manifest(self.out_dir) if (self.out_dir / MANIFEST_NAME).exists() else None
+        if old is not None and built:
             if old.get("format_version") != FORMAT_VERSION:
                 raise ValueError(
                     f"{self.out_dir} holds format_version {old.get('format_version')}, this code writes {FORMAT_VERSION}: "
@@ -141,13 +141,6 @@ class ShardedDatasetWriter:
                 what=f"{self.out_dir} already holds a data set built with another config (stored)",
                 fix="Use another out_dir, or delete this one to rebuild.",
             )
-        elif old is None:
-            visible = [p.name for p in self.out_dir.iterdir() if not p.name.startswith(".")]
-            if visible:
-                raise ValueError(
-                    f"{self.out_dir} is not empty ({sorted(visible)[:5]}) and holds no {MANIFEST_NAME}: "
-                    "refusing to write a data set into it"
-                )
         remove_stale_tmp(self.out_dir)  # shards (and manifests) whose writing was interrupted
         self._records = {}
         for index in range(self.num_shards):
@@ -183,28 +176,34 @@ class ShardedDatasetWriter:
     def build(self, make: Callable[[int, Any], tuple[TensorDictBase, Mapping[str, Any]]], *, desc: str,
               progress: bool = True, max_shards: int | None = None,
               on_shard: Callable[[int, Path], None] | None = None, backend: str = "") -> BuildSummary:
-        """After :meth:`open`: write ``make(index, pbar) -> (samples, extra)`` as each missing shard (the
-        first ``max_shards`` of them), calling ``on_shard(index, path)`` after each, then
-        :meth:`finalize`; returns the :class:`BuildSummary` (``backend``: recorded in it)."""
+        """With the folder checked to hold a data set or nothing (``ForeignFolder`` else) and locked
+        (``FolderLocked`` while another build writes it), :meth:`open` it, then write ``make(index,
+        pbar) -> (samples, extra)`` as each missing shard (the first ``max_shards`` of them), calling
+        ``on_shard(index, path)`` after each, and :meth:`finalize`; returns the :class:`BuildSummary`
+        (``backend``: recorded in it)."""
         from tqdm.auto import tqdm
 
-        todo = self.missing()
-        skipped = self.num_shards - len(todo)
-        todo = todo if max_shards is None else todo[:max_shards]
-        done = self.num_samples - sum(self.shard_range(i)[1] - self.shard_range(i)[0] for i in todo)
-        built = 0
-        with tqdm(total=self.num_samples, initial=done, disable=not progress, unit="sample", desc=desc) as pbar:
-            for index in todo:
-                samples, extra = make(index, pbar)
-                path = self.write_shard(index, samples, extra)
-                built += samples.batch_size[0]
-                if on_shard is not None:
-                    on_shard(index, path)
-        complete = self.finalize()
-        return BuildSummary(out_dir=self.out_dir, samples=self.num_samples, shards=self.num_shards,
-                            shards_built=len(todo), shards_skipped=skipped, bytes=_dir_bytes(self.out_dir),
-                            seconds=time.perf_counter() - self._t0, complete=complete, built_samples=built,
-                            backend=backend)
+        with owned_dir(self.out_dir, files=PRETRAIN_SET_FILES, kinds=[DATASET_KIND, SHARD_KIND], marker=MANIFEST_NAME,
+                       what="pre-training data set", doing="build a data set into it",
+                       purpose="building a pre-training data set in"):
+            self.open()
+            todo = self.missing()
+            skipped = self.num_shards - len(todo)
+            todo = todo if max_shards is None else todo[:max_shards]
+            done = self.num_samples - sum(self.shard_range(i)[1] - self.shard_range(i)[0] for i in todo)
+            built = 0
+            with tqdm(total=self.num_samples, initial=done, disable=not progress, unit="sample", desc=desc) as pbar:
+                for index in todo:
+                    samples, extra = make(index, pbar)
+                    path = self.write_shard(index, samples, extra)
+                    built += samples.batch_size[0]
+                    if on_shard is not None:
+                        on_shard(index, path)
+            complete = self.finalize()
+            return BuildSummary(out_dir=self.out_dir, samples=self.num_samples, shards=self.num_shards,
+                                shards_built=len(todo), shards_skipped=skipped, bytes=_dir_bytes(self.out_dir),
+                                seconds=time.perf_counter() - self._t0, complete=complete, built_samples=built,
+                                backend=backend)
 
     def write_shard(self, index: int, samples: TensorDictBase, extra: Mapping[str, Any] | None = None) -> Path:
         """Write ``samples`` (batch ``[n]``, CPU) as shard ``index`` (:func:`write_data_shard`, over a

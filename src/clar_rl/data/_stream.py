@@ -1,13 +1,12 @@
 """Streaming pre-training source: samples rendered from MetaWorld while the model trains.
 
 The disk builder (:mod:`clar_rl.data._pretrain`) stays the way to make CPU-reproducible data sets;
-this source removes its disk ceiling. It runs the builder's own pieces (``_TaskRollouts``,
-:func:`~clar_rl.data._pretrain.sample_cameras`, :func:`~clar_rl.data._pretrain.render_episodes`,
-:func:`~clar_rl.data._pretrain.sample_batch`), so a streamed batch has exactly the keys, shapes and
-dtypes of ``PretrainDataset(...)[idx]``, on the render device. What differs
-(:class:`~clar_rl.data._pretrain_config.StreamConfig`): episodes without end, in chunks of ``worlds``
-episodes, one task after the other; every episode holds its camera set(s) for its whole length; a
-fraction of the episodes acts at random; ``mix_chunks`` chunks are pooled and shuffled.
+this source removes its disk ceiling. It runs the builder's :func:`~clar_rl.data._pretrain.render_episodes`,
+so a streamed batch has exactly the keys, shapes and dtypes of ``PretrainDataset(...)[idx]``, on the
+render device. What differs (:class:`~clar_rl.data._pretrain_config.StreamConfig`): episodes without
+end, in chunks of ``worlds`` episodes, one task after the other; every episode holds its camera
+set(s) for its whole length; a fraction of the episodes acts at random; ``mix_chunks`` chunks are
+pooled and shuffled.
 
 Seeds: training episode ``k`` of a task starts from, and is perturbed by, the builder's streams of
 its episode ``k``; DDP rank ``r`` of ``w`` runs episodes ``k = r, r + w, ...``. Held-out episodes
@@ -40,7 +39,6 @@ from clar_rl.data._pretrain import (
     _rng,
     _TaskRollouts,
     render_episodes,
-    sample_batch,
     sample_cameras,
 )
 from clar_rl.data._pretrain_config import StreamConfig
@@ -143,17 +141,10 @@ class StreamingPretrainSource:
             raise ValueError(f"{len(episodes)} episodes exceed worlds={self.cfg.worlds}")
         task, cfg = self.tasks[task_id], self.cfg
         plans = [self.episode_plan(task, k, held_out) for k in episodes]
-        parts, order = [], []
-        S = cfg.views_per_episode
-
-        def keep(f: int, rows: list[int], j: int, views: dict, cloud: tuple) -> None:
-            parts.append(sample_batch(task_id, views, *cloud))
-            order.extend(i * cfg.samples_per_episode + f * S + j for i in rows)
-
         with self._lock:
-            render_episodes(self.data_cfg, task, plans, self._rollouts_of(task), keep, cfg.frames_per_episode - 1)
-        out = torch.cat(parts)
-        return out[torch.as_tensor(np.argsort(order), device=out.device)]
+            order, out = render_episodes(self.data_cfg, task_id, plans, self._rollouts_of(task), cfg.frames_per_episode - 1)
+        rank = [i * cfg.samples_per_episode + f * cfg.views_per_episode + j for i, f, j in order]
+        return out[torch.as_tensor(np.argsort(rank), device=out.device)]
 
     def start_at(self, episode: int) -> None:
         """Number this rank's training episodes from ``episode`` (per task: ``episode + rank``, then

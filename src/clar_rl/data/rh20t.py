@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import bisect
 import json
-import math
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -167,64 +166,36 @@ def load_configurations(path_or_list: str | os.PathLike | Sequence[Mapping[str, 
     return {int(c["conf_num"]): dict(c) for c in path_or_list}
 
 
-# small rotation helpers (transforms3d conventions, so no extra dependency)
-def _quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _euler_sxyz_to_matrix(ai: float, aj: float, ak: float) -> np.ndarray:
-    # transforms3d 'sxyz' (static axes): rotate about x by ai, then y by aj, then z by ak.
-    ci, cj, ck = math.cos(ai), math.cos(aj), math.cos(ak)
-    si, sj, sk = math.sin(ai), math.sin(aj), math.sin(ak)
-    rx = np.array([[1, 0, 0], [0, ci, -si], [0, si, ci]])
-    ry = np.array([[cj, 0, sj], [0, 1, 0], [-sj, 0, cj]])
-    rz = np.array([[ck, -sk, 0], [sk, ck, 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def _rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
-    r = np.asarray(r, dtype=np.float64)
-    theta = np.linalg.norm(r)
-    if theta < 1e-12:
-        return np.eye(3)
-    k = r / theta
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(theta) * K + (1 - math.cos(theta)) * K @ K
-
-
-def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
-
-
 def calib_tcp_matrix(tcp: np.ndarray, robot: str | None = None) -> np.ndarray:
     """Calibration-time TCP pose (``calib/<ts>/tcp.npy``) -> (4, 4) base-from-TCP, metres.
 
     Follows ``RH20TScene._load_calib_tcp`` + ``configurations.py``: UR5 and flexiv poses are used as
     stored; franka's are ``[xyz, rotation vector]`` right-multiplied by diag(1, -1, -1); kuka's are
     ``[xyz in mm, euler sxyz]``. A 7-D pose is ``[x, y, z, qw, qx, qy, qz]``, a 6-D one
-    ``[x, y, z, euler sxyz]``.
+    ``[x, y, z, euler sxyz]`` (transforms3d's conventions, computed by MuJoCo's quaternion functions).
     """
+    import mujoco
+
     tcp = np.asarray(tcp, dtype=np.float64).reshape(-1)
-    if robot == "franka":
-        if tcp.shape[0] < 6:
-            raise ValueError(f"franka calib tcp needs [xyz, rotvec], got {tcp.shape}")
-        return _pose(_rotvec_to_matrix(tcp[3:6]) @ np.diag([1.0, -1.0, -1.0]), tcp[:3])
+    if robot == "franka" and tcp.shape[0] < 6:
+        raise ValueError(f"franka calib tcp needs [xyz, rotvec], got {tcp.shape}")
     if robot == "kuka":
         tcp = np.concatenate([tcp[:3] / 1000.0, np.mod(tcp[3:6], 2 * np.pi)])
-    if tcp.shape[0] >= 7:
-        return _pose(_quat_wxyz_to_matrix(tcp[3:7]), tcp[:3])
-    if tcp.shape[0] == 6:
-        return _pose(_euler_sxyz_to_matrix(*tcp[3:6]), tcp[:3])
-    raise ValueError(f"calib tcp must be 6-D or 7-D, got shape {tcp.shape}")
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    if robot == "franka":
+        mujoco.mju_quatIntegrate(q, tcp[3:6], 1.0)  # a rotation vector is the rate of one unit of time
+    elif tcp.shape[0] >= 7:
+        q = tcp[3:7] / np.linalg.norm(tcp[3:7])
+    elif tcp.shape[0] == 6:
+        mujoco.mju_euler2Quat(q, tcp[3:6], "XYZ")  # sxyz: static (extrinsic) axes x, y, z
+    else:
+        raise ValueError(f"calib tcp must be 6-D or 7-D, got shape {tcp.shape}")
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, q)
+    T = np.eye(4)
+    T[:3, :3] = R.reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]) if robot == "franka" else R.reshape(3, 3)
+    T[:3, 3] = tcp[:3]
+    return T
 
 
 # Scene reader
@@ -532,5 +503,4 @@ def convert_rh20t(
             pbar.update(1)
         return torch.stack(rows), {"samples": prov}
 
-    writer.open()
     return writer.build(make, desc="rh20t", progress=progress)
