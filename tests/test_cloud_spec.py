@@ -76,7 +76,7 @@ def test_round_trip_through_the_manifest_json():
 
 
 def test_a_record_lacking_a_field_is_refused_and_demo_identity_holds_every_field():
-    from clar_rl.data.demos import MATCH_FIELDS, DemoConfig, stored_cloud
+    from clar_rl.data.demos import MATCH_FIELDS, DemoConfig
 
     with pytest.raises(ValueError, match=r"a recorded point-cloud spec lacks sitegroup"):
         CloudSpec.from_record({"cameras": ["corner"], "height": 8, "width": 8, "num_points": 4, "crop": None,
@@ -85,7 +85,7 @@ def test_a_record_lacking_a_field_is_refused_and_demo_identity_holds_every_field
                      sitegroup=[0, 0, 0, 0, 0, 0], backend="cpu")
     identity = json.loads(json.dumps(cfg.identity()))  # what the set's manifest holds
     assert set(identity) == set(MATCH_FIELDS)
-    spec = stored_cloud(identity)
+    spec = CloudSpec.from_record(identity)
     assert spec == CloudSpec(cameras=("corner",), height=32, width=32, num_points=16, crop=None, colors=False,
                              sitegroup=(0, 0, 0, 0, 0, 0))
     assert cfg.cameras == ["corner"] and cfg.cloud == dataclasses.replace(spec)

@@ -121,13 +121,13 @@ def test_a_set_or_shard_written_by_an_older_clar_rl_is_refused(tmp_path):
 def test_manifest_records_the_sites_drawn(tmp_path):
     """Clouds with and without MuJoCo's sites differ: ``sitegroup`` is part of the set's identity,
     and evaluation renders what the demos showed."""
-    from clar_rl.data.demos import stored_cloud
+    from clar_rl.transforms import CloudSpec
 
     out = tmp_path / "demos"
     small = {**SMALL, "steps": 50}
     collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", **small), progress=False)
     identity = read_manifest(out)["identity"]
-    assert identity["sitegroup"] == [1, 1, 1, 0, 0, 0] and list(stored_cloud(identity).sitegroup) == [1, 1, 1, 0, 0, 0]
+    assert identity["sitegroup"] == [1, 1, 1, 0, 0, 0] and list(CloudSpec.from_record(identity).sitegroup) == [1, 1, 1, 0, 0, 0]
     with pytest.raises(DemoSetMismatch, match=r"sitegroup: stored \[1, 1, 1, 0, 0, 0\], requested \[0, 0, 0, 0, 0, 0\]"):
         collect_demos(DemoConfig(out_dir=str(out), episodes=1, backend="cpu", sitegroup=[0] * 6, **small),
                       progress=False)

@@ -43,12 +43,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from clar_rl.core import keys
-from clar_rl.data._pretrain_config import (
-    BuildSummary,
-    CameraRandomization,
-    PretrainBuildConfig,
-    PretrainDataConfig,
-)
+from clar_rl.data._pretrain_config import BuildSummary, CameraRandomization, PretrainBuildConfig, PretrainDataConfig
 from clar_rl.data._shards import ShardedDatasetWriter
 from clar_rl.ops import depth_to_cloud, look_at
 from clar_rl.storage.store import ArtifactMismatch
@@ -156,9 +151,8 @@ class _TaskRollouts:
         self.pools, self.scene, self.task = {}, None, None
 
 
-def _perturbed_actions(
-    cfg: PretrainDataConfig, expert_actions: np.ndarray, rngs: list, bursts: list[int], random_episode: Sequence[bool] | None = None
-) -> np.ndarray:
+def _perturbed_actions(cfg: PretrainDataConfig, expert_actions: np.ndarray, rngs: list, bursts: list[int],
+                       random_episode: Sequence[bool] | None = None) -> np.ndarray:
     """Expert action + Gaussian noise, or a uniformly random action during a burst (per env, in place
     on ``bursts``) or throughout a random-action episode (``random_episode[i]``)."""
     out = np.empty_like(expert_actions)
@@ -310,9 +304,8 @@ def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, pb
     return [episodes[i][1][f] for i, f, _ in order], samples.cpu()
 
 
-def build_pretrain_dataset(
-    out_dir: str | os.PathLike, *, on_shard: Callable[[int, Path], None] | None = None, **fields: Any
-) -> BuildSummary:
+def build_pretrain_dataset(out_dir: str | os.PathLike, *, on_shard: Callable[[int, Path], None] | None = None,
+                           **fields: Any) -> BuildSummary:
     """Build (or resume) a pre-training data set in ``out_dir``: ``run_pretrain_build(PretrainBuildConfig.from_dict(
     {"out_dir": out_dir, **fields}))``, ``fields`` any of :class:`PretrainBuildConfig`'s (the data's
     and the run options; ``tasks=None``: the 35 ``PRETRAIN_TASKS``)."""

@@ -19,21 +19,14 @@ from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 
 @dataclass(frozen=True)
 class CameraRandomization(Config):
-    """Look-at cameras sampled around the workspace, independently per view and per sample.
+    """Look-at cameras sampled around the workspace, independently per view and per sample: at
+    ``target + radius * (cos(el) cos(az), cos(el) sin(az), sin(el))`` (world frame, metres), looking at
+    ``target`` plus a uniform jitter in ``[-target_jitter, target_jitter]^3``, world +z "up" (no roll).
 
-    Position = ``target + radius * (cos(el) cos(az), cos(el) sin(az), sin(el))`` in the world frame,
-    looking at ``target`` plus a uniform jitter in ``[-target_jitter, target_jitter]^3``, with the
-    world +z as "up" (no roll).
-
-    Args:
-        azimuth_deg: range of the azimuth, degrees from the world +x axis in the table plane; the
-            default is the robot's half-circle, where MetaWorld's ``corner*`` cameras sit.
-        elevation_deg: range of the elevation above the table plane, degrees.
-        radius: range of the distance to the look-at point, metres.
-        target: look-at point before jitter, world metres (MetaWorld's table centre is (0, 0.6, 0)).
-        target_jitter: half-width of the uniform jitter of the look-at point, metres.
-        fovy_deg: vertical field of view of every view; ``None`` takes the task model's ``corner``
-            camera's (45 degrees in MetaWorld v3).
+    ``azimuth_deg`` (from the world +x axis in the table plane; default: the robot's half-circle, where
+    MetaWorld's ``corner*`` cameras sit), ``elevation_deg`` (above the table plane) and ``radius`` are
+    ``(low, high)`` ranges; ``target``: MetaWorld's table centre by default; ``fovy_deg``: every view's
+    vertical field of view (``None``: the task model's ``corner`` camera's, 45 degrees in MetaWorld v3).
     """
 
     azimuth_deg: tuple[float, float] = (-180.0, 0.0)
@@ -98,20 +91,17 @@ class PretrainDataConfig(SampleFields):
     manifest; a resume with another is refused). Equal configs write equal samples (same render device).
 
     Args:
-        tasks: MetaWorld task names (without ``-v3``), the manifest's task list in this order.
-        episodes_per_task: episodes rolled out per task.
+        tasks: MetaWorld task names (without ``-v3``; empty: the 35 ``PRETRAIN_TASKS``), in the order
+            of the manifest's task list.
         steps_per_episode: env steps of an episode (1..200, the paper's episode length).
         frame_stride: keep the observation after every ``frame_stride``-th step (and the reset's):
             ``ceil(steps_per_episode / frame_stride)`` samples per episode.
-        num_views: cameras per sample (at most the model's 6).
-        image_size: square image side, pixels.
+        num_views: cameras per sample (at most the model's 6); ``image_size``: their square side.
         num_points: points per fused cloud (FPS).
         action_noise: std of the Gaussian added to the expert's action (then clipped to [-1, 1]).
         perturb_prob, perturb_steps: per-step probability of a burst of uniformly random actions,
             and its length in steps.
-        camera: :class:`CameraRandomization`.
-        shard_size: samples per shard (the last shard may be smaller).
-        seed: root seed of every random draw.
+        seed: root seed of every random draw; ``shard_size``: samples per shard (the last may be smaller).
         max_depth: optional far limit of the depth used for the cloud, metres.
         backend: physics, ``cpu`` (C MuJoCo), ``warp`` (mujoco-warp on the render device) or
             ``auto`` (warp on a GPU when every task is ported), resolved (:meth:`resolved`) before
@@ -185,13 +175,11 @@ class PretrainBuildConfig(Config):
 
     Args:
         out_dir: the data set's folder (created; an existing build there is resumed).
-        data: :class:`PretrainDataConfig` (a mapping of its fields is converted).
         device: render device (``None``: ``cuda`` when Warp sees a GPU, else ``cpu``); FPS, and the
             physics on the warp backend, run there too.
         num_envs: episodes stepped together and rendered by one batched WarpScene call.
         max_shards: build at most this many missing shards, then return; ``None``: all.
         num_threads: torch intra-op threads during the build (restored after); ``None``: unchanged.
-        progress: tqdm bar over samples.
     """
 
     out_dir: str = setting(missing="name the data set's folder, e.g. out_dir=data/pretrain_small")

@@ -1,20 +1,17 @@
 """The on-disk format of pre-training data sets: shard names, the resumable writer and the reader.
 
 Written by the MetaWorld builder (:mod:`clar_rl.data._pretrain`) and the RH20T converter
-(:mod:`clar_rl.data.rh20t`) alike.
+(:mod:`clar_rl.data.rh20t`) alike. Sample format (``docs/CONTRACTS.md``, "Pre-training samples"), one
+row of a shard::
 
-Sample format (``docs/CONTRACTS.md``, "Pre-training samples"), one row of a shard::
-
-    point_cloud            (N, 3)        float32  world metres: fused cloud of ALL V views, cropped
+    point_cloud            (N, 3)        float32  world metres: the fused cloud of ALL V views, cropped
                                                   to the task's workspace box, FPS to N points
     point_cloud_colors     (N, 3)        float32  rgb in [0, 1] of those points
-    point_cloud_num_valid  ()            int64    distinct points in the cloud, min(cropped points, N)
-                                                  (extra key; < N means the cloud repeats points)
+    point_cloud_num_valid  ()            int64    min(cropped points, N): < N means repeated points
     views/rgb              (V, H, W, 3)  uint8
     views/depth            (V, H, W)     float32  metres along the camera axis, 0 = miss
     views/intrinsics       (V, 3, 3)     float32  pinhole K (u right, v down, pixel centres at +0.5)
-    views/extrinsics       (V, 4, 4)     float32  camera-to-world (MuJoCo camera frame: -z forward,
-                                                  +x right, +y up)
+    views/extrinsics       (V, 4, 4)     float32  camera-to-world, MuJoCo camera frame (-z forward, +y up)
     task_id                ()            int64    index into the manifest's task list
 
 On disk::
@@ -89,23 +86,12 @@ class ShardedDatasetWriter:
     of :meth:`missing` and :meth:`finalize`.
     """
 
-    def __init__(
-        self,
-        out_dir: str | os.PathLike,
-        *,
-        config: Mapping[str, Any],
-        seed: int | None,
-        tasks: Sequence[Mapping[str, Any]],
-        num_samples: int,
-        shard_size: int,
-        layout: Mapping[str, Any] | None = None,
-    ) -> None:
-        self.out_dir = Path(out_dir)
-        self.config = json.loads(json.dumps(config))
-        self.seed = seed
+    def __init__(self, out_dir: str | os.PathLike, *, config: Mapping[str, Any], seed: int | None,
+                 tasks: Sequence[Mapping[str, Any]], num_samples: int, shard_size: int,
+                 layout: Mapping[str, Any] | None = None) -> None:
+        self.out_dir, self.config, self.seed = Path(out_dir), json.loads(json.dumps(config)), seed
         self.tasks = [{"name": str(t["name"]), "descriptions": [str(d) for d in t.get("descriptions", [])]} for t in tasks]
-        self.num_samples = int(num_samples)
-        self.shard_size = int(shard_size)
+        self.num_samples, self.shard_size = int(num_samples), int(shard_size)
         self.num_shards = math.ceil(self.num_samples / self.shard_size)
         self.layout = dict(layout or {})
         self._records: dict[int, dict[str, Any]] = {}
@@ -128,19 +114,15 @@ class ShardedDatasetWriter:
         old = read_manifest(self.out_dir) if (self.out_dir / MANIFEST_NAME).exists() else None
         if old is not None and built:
             if old.get("format_version") != FORMAT_VERSION:
-                raise ValueError(
-                    f"{self.out_dir} holds format_version {old.get('format_version')}, this code writes {FORMAT_VERSION}: "
-                    "use another out_dir"
-                )
-            missing = absent_fields(old.get("config") or {}, self.config)
+                raise ValueError(f"{self.out_dir} holds format_version {old.get('format_version')}, this code writes "
+                                 f"{FORMAT_VERSION}: use another out_dir")
+            stored = old.get("config") or {}
+            missing = absent_fields(stored, self.config)
             if missing:
                 raise OlderArtifact(self.out_dir / MANIFEST_NAME, f"its config lacks {', '.join(missing)}",
                                     "another out_dir, or delete this one to rebuild")
-            check_identity(
-                old.get("config") or {}, self.config,
-                what=f"{self.out_dir} already holds a data set built with another config (stored)",
-                fix="Use another out_dir, or delete this one to rebuild.",
-            )
+            check_identity(stored, self.config, fix="Use another out_dir, or delete this one to rebuild.",
+                           what=f"{self.out_dir} already holds a data set built with another config (stored)")
         remove_stale_tmp(self.out_dir)  # shards (and manifests) whose writing was interrupted
         self._records = {}
         for index in range(self.num_shards):
@@ -257,11 +239,9 @@ class PretrainDataset:
         if self.manifest.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"{self.root}: format_version {self.manifest.get('format_version')} is not {FORMAT_VERSION}")
         if not self.manifest.get("complete") and not allow_incomplete:
-            done = self.manifest.get("counts", {}).get("shards_complete")
-            raise ValueError(
-                f"{self.root} is an incomplete build ({done} of {self.manifest['counts']['shards']} shards): "
-                "resume the build, or pass allow_incomplete=True"
-            )
+            counts = self.manifest.get("counts", {})
+            raise ValueError(f"{self.root} is an incomplete build ({counts.get('shards_complete')} of {counts['shards']} "
+                             "shards): resume the build, or pass allow_incomplete=True")
         self._records = sorted(self.manifest.get("shards", []), key=lambda r: r["index"])
         lacks = sorted({k for r in self._records for k in _SHARD_RECORD if k not in r})
         if self.layout.get("source") == "metaworld":
@@ -301,14 +281,12 @@ class PretrainDataset:
     def provenance(self, index: int) -> dict[str, Any]:
         """Where sample ``index`` came from: ``{task, episode, step}`` (MetaWorld) or ``{scene,
         timestamp}`` (RH20T)."""
-        layout = self.layout
-        if layout.get("source") == "metaworld":
+        if self.layout.get("source") == "metaworld":
             cfg = PretrainDataConfig.from_dict(self.config, complete=True)
             t, e, f = cfg.locate(self._global_index(index))
             return {"task": cfg.tasks[t], "episode": e, "step": f * cfg.frame_stride}
         shard, local = self._locate(torch.tensor([index]))
-        manifest = read_manifest(self.root / self._records[int(shard[0])]["name"])
-        samples = manifest.get("samples")
+        samples = read_manifest(self.root / self._records[int(shard[0])]["name"]).get("samples")
         return dict(samples[int(local[0])]) if samples else {}
 
     # ------------------------------------------------------------------ indexing

@@ -31,16 +31,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from clar_rl.data._pretrain import (
-    _STREAM_ACTIONS,
-    _STREAM_CAMERAS,
-    EpisodePlan,
-    _episode_seed,
-    _rng,
-    _TaskRollouts,
-    render_episodes,
-    sample_cameras,
-)
+from clar_rl.data._pretrain import (_STREAM_ACTIONS, _STREAM_CAMERAS, EpisodePlan, _episode_seed, _rng, _TaskRollouts,
+                                    render_episodes, sample_cameras)
 from clar_rl.data._pretrain_config import StreamConfig
 
 #: ``data.source`` of the pre-training recipe.
@@ -241,12 +233,10 @@ class PrefetchQueue:
     def _put(self, item: Any) -> bool:
         t0 = time.perf_counter()
         while not self._stop.is_set():
-            try:
+            with contextlib.suppress(queue.Full):
                 self._queue.put(item, timeout=0.05)
                 self.producer_blocked_s += time.perf_counter() - t0
                 return True
-            except queue.Full:
-                continue
         return False
 
     def _run(self, make_iter: Any) -> None:
@@ -268,8 +258,8 @@ class PrefetchQueue:
                     self.produced += 1
                     if not self._put(item):
                         return
-        except BaseException as err:  # handed to the consumer, raised there
-            self._put(_Failure(err))
+        except BaseException as err:  # handed to the consumer (an item is never an exception), raised there
+            self._put(err)
             return
         self._put(self._DONE)
 
@@ -283,9 +273,9 @@ class PrefetchQueue:
         if item is self._DONE:
             self._finished = True
             raise StopIteration
-        if isinstance(item, _Failure):
+        if isinstance(item, BaseException):
             self._finished = True
-            raise item.error
+            raise item
         self.consumed += 1
         if self._device is not None and self._device.type == "cuda":
             # made on the producer's stream, used on the consumer's: the caching allocator must not
@@ -321,11 +311,6 @@ class PrefetchQueue:
     @property
     def alive(self) -> bool:
         return self._thread.is_alive()
-
-
-class _Failure:
-    def __init__(self, error: BaseException) -> None:
-        self.error = error
 
 
 class StreamData:

@@ -23,14 +23,6 @@ def default_target() -> tuple[float, float, float]:
     return ((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, 0.0)
 
 
-def _base_poses(task: str, cameras: Sequence[str]) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    from clar_rl.envs import task_model
-    from clar_rl.transforms import model_camera_pose
-
-    model = task_model(task)
-    return [model_camera_pose(model, c)[:2] for c in cameras]
-
-
 def episode_camera_poses(rand: CameraRandomization, task: str, seed: int, cameras: Sequence[str],
                          steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The cameras of one episode (``task`` from ``seed``): offsets ``(steps, C, 3)`` (azimuth deg,
@@ -39,10 +31,14 @@ def episode_camera_poses(rand: CameraRandomization, task: str, seed: int, camera
 
     Raises ``ValueError`` (naming ``camera_randomization.elevation_deg``) when a drawn elevation would
     turn a camera over the pole."""
+    from clar_rl.envs import task_model
+    from clar_rl.transforms import model_camera_pose
+
     target = torch.tensor(default_target(), dtype=torch.float64)
     offsets = rand.draw(seed, steps, len(cameras))
     xpos, xmat = [], []
-    for c, (p0, m0) in enumerate(_base_poses(task, cameras)):
+    for c, name in enumerate(cameras):
+        p0, m0 = model_camera_pose(task_model(task), name)[:2]
         try:
             p, m = orbit_poses(p0, m0, target, offsets[:, c, 0], offsets[:, c, 1], offsets[:, c, 2])
         except ValueError as err:

@@ -43,29 +43,16 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
-from clar_rl.core import keys
-from clar_rl.core import Config, check_bool, check_int, setting
-from clar_rl.envs import ALL_TASKS, EVAL_TASKS, normalize_task
+from clar_rl.core import Config, check_bool, check_int, keys, setting
+from clar_rl.envs import ALL_TASKS, EVAL_TASKS, METAWORLD_MAX_PATH_LENGTH, normalize_task
 from clar_rl.envs.backend import DEFAULT_BACKEND, Backend
-from clar_rl.envs import METAWORLD_MAX_PATH_LENGTH
 from clar_rl.envs.sites import MUJOCO_SITEGROUP
 from clar_rl.ops import CameraRandomization
 from clar_rl.policies import GROUPING_CACHE_KIND
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, write_manifest
-from clar_rl.storage.store import (
-    ArtifactMismatch,
-    CorruptArtifact,
-    FolderLock,
-    ForeignFolder,
-    OlderArtifact,
-    check_identity,
-    check_owned_dir,
-    clear_owned_dir,
-    data_records,
-    read_memmap_dir,
-    remove_stale_tmp,
-    write_data_shard,
-)
+from clar_rl.storage.store import (ArtifactMismatch, CorruptArtifact, FolderLock, ForeignFolder, OlderArtifact,
+                                   check_identity, check_owned_dir, clear_owned_dir, data_records, read_memmap_dir,
+                                   remove_stale_tmp, write_data_shard)
 from clar_rl.transforms import CloudSpec
 
 DEMO_FORMAT_VERSION = 1
@@ -223,11 +210,6 @@ def collect_command(out_dir: str | Path, tasks: Sequence[str], episodes: int | N
     return "python recipes/collect.py " + " ".join(shlex.quote(p) for p in parts)
 
 
-def stored_cloud(identity: dict[str, Any]) -> CloudSpec:
-    """The cloud settings a demo set was made with (its :func:`read_identity`)."""
-    return CloudSpec.from_record(identity)
-
-
 def _check_identity(root: Path, stored: dict[str, Any], requested: dict[str, Any], fields: Sequence[str], fix: str) -> None:
     check_identity(stored, requested, what=f"demo set {root} was made with different settings", fields=fields,
                    fix=fix, error=DemoSetMismatch)
@@ -243,11 +225,6 @@ def _check_root(root: Path, identity: dict[str, Any]) -> None:
     if m is not None:
         _check_identity(root, read_identity(root), identity, MATCH_FIELDS,
                         "Use another out_dir, or delete it to recollect.")
-
-
-def _ensure_root(root: Path, identity: dict[str, Any]) -> None:
-    if not (root / MANIFEST_NAME).exists():
-        write_manifest(root, kind=DEMO_KIND, format_version=DEMO_FORMAT_VERSION, extra={"identity": identity})
 
 
 # status of a task on disk
@@ -387,8 +364,7 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
         if not todo:
             break
         # one round: per task as many tries as it still needs (at most per_round)
-        slots: list[str] = []
-        seeds: list[int] = []
+        slots, seeds = [], []
         for t in todo:
             s = status[t]
             n = min(per_round, max_attempts - s["attempts"])
@@ -412,7 +388,8 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
             bar.close()
         finally:
             pool.close()
-        success_steps = _success_per_step(result)
+        fs = result.first_success.unsqueeze(0)  # (T, E): the episode has succeeded by the end of step t
+        success_steps = (fs >= 0) & (torch.arange(result.steps).unsqueeze(1) >= fs)
         for t in todo:
             idx = [i for i, s in enumerate(slots) if s == t]
             s = status[t]
@@ -421,9 +398,7 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
             kept_flags = [i in keep for i in idx]
             episodes = None
             if keep:
-                T = result.steps
-                ki = torch.tensor(keep)
-                e = len(keep)
+                T, ki, e = result.steps, torch.tensor(keep), len(keep)
                 data = {k: result.records[k][:, ki].transpose(0, 1).contiguous() for k in rec}
                 data[keys.SUCCESS] = success_steps[:, ki].transpose(0, 1).contiguous()
                 data["step"] = torch.arange(T).expand(e, T).clone()
@@ -434,18 +409,13 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
             meta = {"task": t, "seeds": [seeds[i] for i in idx], "kept": kept_flags,
                     "succeeded": [bool(result.success[i]) for i in idx],
                     "first_success": [int(result.first_success[i]) for i in idx], "envs_per_task": per_round}
-            _ensure_root(root, identity)
+            if not (root / MANIFEST_NAME).exists():
+                write_manifest(root, kind=DEMO_KIND, format_version=DEMO_FORMAT_VERSION, extra={"identity": identity})
             _write_shard(root / t, status[t]["rounds"], episodes, meta)
     out = _complete_summary(cfg, root)
     assert out is not None, "every task finished above"
     out["_seconds"] = time.perf_counter() - t_start  # type: ignore[assignment]
     return out
-
-
-def _success_per_step(result) -> torch.Tensor:
-    """(T, E) bool: the episode has succeeded by the end of step t (from ``first_success``)."""
-    fs = result.first_success.unsqueeze(0)
-    return (fs >= 0) & (torch.arange(result.steps).unsqueeze(1) >= fs)
 
 
 def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig, per_round: int,
@@ -475,8 +445,6 @@ class DemoTask:
     digest: str
 
 
-
-
 def _command_fields(stored: dict[str, Any]) -> dict[str, Any]:
     return {k: stored[k] for k in COMMAND_FIELDS if k in stored}
 
@@ -491,8 +459,7 @@ def _used_shards(task_dir: Path, num_episodes: int | None, redo: str) -> list[tu
     """(shard, manifest) of the shards holding episodes, in order, up to ``num_episodes``
     (:class:`CorruptArtifact` for a damaged one, :class:`OlderArtifact` for one that lacks
     :data:`SHARD_RECORDS`)."""
-    out = []
-    kept = 0
+    out, kept = [], 0
     for shard in _shards(task_dir):
         if not (shard / MANIFEST_NAME).exists():
             raise _damaged_shard(task_dir.parent, task_dir.name, shard)
@@ -556,14 +523,8 @@ def _check_shard(shard: Path, td: TensorDict, m: dict[str, Any], identity: dict[
             raise CorruptArtifact(f"{shard}: {k} holds non-finite values. {redo}", shard)
 
 
-def load_demo_task(
-    root: str | Path,
-    task: str,
-    *,
-    num_episodes: int | None = None,
-    expect: dict[str, Any] | None = None,
-    collect_hint: dict[str, Any] | None = None,
-) -> DemoTask:
+def load_demo_task(root: str | Path, task: str, *, num_episodes: int | None = None, expect: dict[str, Any] | None = None,
+                   collect_hint: dict[str, Any] | None = None) -> DemoTask:
     """The kept episodes of ``task``, ``(E, T)`` in episode order, loaded into memory and verified:
     every file read-only, size then sha256 against the shard's manifest; shapes against the set's
     identity; float values finite.
@@ -618,14 +579,8 @@ def load_demo_task(
     return DemoTask(data, stored, _episodes_digest(used, num_episodes))
 
 
-def load_demos(
-    root: str | Path,
-    task: str,
-    *,
-    num_episodes: int | None = None,
-    expect: dict[str, Any] | None = None,
-    collect_hint: dict[str, Any] | None = None,
-) -> TensorDict:
+def load_demos(root: str | Path, task: str, *, num_episodes: int | None = None, expect: dict[str, Any] | None = None,
+               collect_hint: dict[str, Any] | None = None) -> TensorDict:
     """The episodes of :func:`load_demo_task` (``(E, T)``, verified)."""
     return load_demo_task(root, task, num_episodes=num_episodes, expect=expect, collect_hint=collect_hint).data
 

@@ -75,14 +75,10 @@ def parse_scene_name(name: str) -> dict[str, int | str]:
     return {"task": f"task_{t:04d}", "task_id": t, "user": u, "scene": s, "cfg": c}
 
 
-def is_l515(serial: str) -> bool:
-    """RH20T's rule (``utils/point_cloud.py``): L515 serials start with a letter, D400 serials are digits."""
-    return bool(serial) and serial[0].isalpha()
-
-
 def depth_unit(serial: str) -> float:
-    """Metres per depth-PNG unit of camera ``serial``: 0.25 mm for L515, 1 mm otherwise."""
-    return 1.0 / 4000.0 if is_l515(serial) else 1.0 / 1000.0
+    """Metres per depth-PNG unit of camera ``serial``: 0.25 mm for an L515, 1 mm otherwise (RH20T's
+    rule, ``utils/point_cloud.py``: L515 serials start with a letter, D400 serials are digits)."""
+    return 1.0 / 4000.0 if serial[:1].isalpha() else 1.0 / 1000.0
 
 
 # Calibration
@@ -218,16 +214,9 @@ class RH20TScene:
     All matrices float64 numpy unless noted.
     """
 
-    def __init__(
-        self,
-        scene_dir: str | os.PathLike,
-        *,
-        calib_root: str | os.PathLike | None = None,
-        frame: str = "marker",
-        configuration: Mapping[str, Any] | Mapping[int, Mapping[str, Any]] | None = None,
-        serials: Sequence[str] | None = None,
-        allow_pickle: bool = False,
-    ) -> None:
+    def __init__(self, scene_dir: str | os.PathLike, *, calib_root: str | os.PathLike | None = None,
+                 frame: str = "marker", configuration: Mapping[str, Any] | Mapping[int, Mapping[str, Any]] | None = None,
+                 serials: Sequence[str] | None = None, allow_pickle: bool = False) -> None:
         self.scene_dir = Path(scene_dir)
         self.allow_pickle = bool(allow_pickle)
         if not self.scene_dir.is_dir():
@@ -291,7 +280,7 @@ class RH20TScene:
 
     def intrinsics(self, serial: str, height: int, width: int) -> np.ndarray:
         """(3, 3) K of ``serial`` for an image of ``height x width`` (pixel centres at +0.5)."""
-        K = self.calib.intrinsics[serial].copy()
+        K = self.calib.intrinsics[serial]
         sy, sx = height / CALIB_SIZE[0], width / CALIB_SIZE[1]
         out = np.eye(3)
         out[0, 0], out[0, 1], out[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx
@@ -391,25 +380,13 @@ class RH20TScene:
             depths.append(torch.from_numpy(np.array(d)))
             Ks.append(torch.from_numpy(self.intrinsics(serial, H, W)).float())
             Es.append(torch.from_numpy(self.camera_to_world(serial)).float())
-        return TensorDict(
-            {keys.RGB: torch.stack(rgbs), keys.DEPTH: torch.stack(depths), keys.INTRINSICS: torch.stack(Ks), keys.EXTRINSICS: torch.stack(Es)},
-            batch_size=[len(serials)],
-        )
+        return TensorDict({keys.RGB: torch.stack(rgbs), keys.DEPTH: torch.stack(depths), keys.INTRINSICS: torch.stack(Ks),
+                           keys.EXTRINSICS: torch.stack(Es)}, batch_size=[len(serials)])
 
-    def sample(
-        self,
-        t: int,
-        *,
-        num_points: int = 1024,
-        low: Sequence[float] | None = None,
-        high: Sequence[float] | None = None,
-        table_z: float | None = None,
-        min_depth: float | None = None,
-        max_depth: float | None = None,
-        image_size: tuple[int, int] | None = None,
-        serials: Sequence[str] | None = None,
-        task_id: int = 0,
-    ) -> TensorDict:
+    def sample(self, t: int, *, num_points: int = 1024, low: Sequence[float] | None = None,
+               high: Sequence[float] | None = None, table_z: float | None = None, min_depth: float | None = None,
+               max_depth: float | None = None, image_size: tuple[int, int] | None = None,
+               serials: Sequence[str] | None = None, task_id: int = 0) -> TensorDict:
         """One pre-training sample (batch ``()``) fused from all views at time ``t``.
 
         ``low``/``high``/``table_z`` crop in the output frame (metres); ``min_depth``/``max_depth``
@@ -423,37 +400,22 @@ class RH20TScene:
         if min_depth is not None:
             depth = torch.where(depth >= min_depth, depth, torch.zeros(()))
         # the same cloud code as the MetaWorld builder and the point-cloud transforms
-        cloud = depth_to_cloud(
-            depth, v[keys.INTRINSICS], v[keys.EXTRINSICS], rgb=v[keys.RGB], num_points=num_points,
-            low=low, high=high, table_z=table_z, max_depth=max_depth, cameras=list(serials or self.serials),
-        )
+        cloud = depth_to_cloud(depth, v[keys.INTRINSICS], v[keys.EXTRINSICS], rgb=v[keys.RGB], num_points=num_points,
+                               low=low, high=high, table_z=table_z, max_depth=max_depth,
+                               cameras=list(serials or self.serials))
         v.set(keys.DEPTH, depth)
-        views = {k: x[None] for k, x in v.items()}  # the builder's sample assembler, on a batch of one
-        return sample_batch(task_id, views, cloud.points[None], cloud.colors[None], cloud.num_valid[None])[0]
+        # the builder's sample assembler, on a batch of one
+        return sample_batch(task_id, {k: x[None] for k, x in v.items()}, *(x[None] for x in cloud))[0]
 
 
 # Conversion to a pre-training data set
-def convert_rh20t(
-    scene_dirs: Sequence[str | os.PathLike],
-    out_dir: str | os.PathLike,
-    *,
-    interval_ms: int = 500,
-    num_views: int | None = None,
-    image_size: tuple[int, int] | None = None,
-    num_points: int = 1024,
-    low: Sequence[float] | None = None,
-    high: Sequence[float] | None = None,
-    table_z: float | None = None,
-    min_depth: float | None = None,
-    max_depth: float | None = None,
-    frame: str = "marker",
-    configurations: str | os.PathLike | Sequence[Mapping[str, Any]] | None = None,
-    calib_root: str | os.PathLike | None = None,
-    task_descriptions: Mapping[str, Sequence[str]] | None = None,
-    shard_size: int = 256,
-    progress: bool = True,
-    allow_pickle: bool = False,
-):
+def convert_rh20t(scene_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike, *, interval_ms: int = 500,
+                  num_views: int | None = None, image_size: tuple[int, int] | None = None, num_points: int = 1024,
+                  low: Sequence[float] | None = None, high: Sequence[float] | None = None, table_z: float | None = None,
+                  min_depth: float | None = None, max_depth: float | None = None, frame: str = "marker",
+                  configurations: str | os.PathLike | Sequence[Mapping[str, Any]] | None = None,
+                  calib_root: str | os.PathLike | None = None, task_descriptions: Mapping[str, Sequence[str]] | None = None,
+                  shard_size: int = 256, progress: bool = True, allow_pickle: bool = False):
     """Convert RH20T scenes into a pre-training data set (:class:`~clar_rl.data.PretrainDataset`) and
     return its :class:`~clar_rl.data.BuildSummary`.
 

@@ -49,7 +49,6 @@ import torch
 from tensordict import TensorDict
 
 from clar_rl.core import keys
-from clar_rl.data.demos import stored_cloud
 from clar_rl.envs.backend import Backend
 from clar_rl.policies import BCPolicy, StackedEncoder, StackedHead, build_encoder
 from clar_rl.rollout import TaskPool, eval_seeds, val_seeds
@@ -63,6 +62,7 @@ from clar_rl.storage.checkpoint_travel import travel_record
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
 from clar_rl.storage.store import Difference, FolderLock, OlderArtifact, check_identity, check_owned_dir, owned_dir
 from clar_rl.training import NonFiniteLoss, RunClock, resolve_device, resume_point
+from clar_rl.transforms import CloudSpec
 
 BC_FORMAT_VERSION = 1
 
@@ -180,12 +180,12 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], ba
                    keep_images: bool = False, camera_poses: dict | None = None, episodes: int | None = None,
                    render: bool | None = None) -> TaskPool:
     """A pool of one slot per episode and task (``episodes``, default ``cfg.eval_episodes``; at most
-    ``cfg.eval_slots``: then in rounds) with the demos' cloud settings (:func:`stored_cloud` of
+    ``cfg.eval_slots``: then in rounds) with the demos' cloud settings (``CloudSpec.from_record`` of
     ``identity``), the run's evaluation cameras (``camera_poses``: moved ones) on ``backend``.
     ``render=None``: only for a policy that reads clouds or kept images (rendering never touches
     the physics); ``False``: never (the scripted expert reads the state)."""
     steps = cfg.eval_steps or identity["steps"]
-    cloud = stored_cloud(identity)
+    cloud = CloudSpec.from_record(identity)
     if cfg.eval_cameras or camera_poses:
         cloud = cloud.replace(cameras=cfg.eval_cameras or cloud.cameras, camera_poses=camera_poses)
     if render is None:
