@@ -78,7 +78,7 @@ class _OldTaskWorkers:
             self.task = task
             self.expert = ScriptedExpert(task)
             self.workspace = workspace_for_task(task)
-            self.scene, self.slots, self.fovy = pretrain.random_view_scene(
+            self.scene, self.slots = pretrain.random_view_scene(
                 self.cfg, task, min(n, self.max_envs), self.device
             )
         while len(self.envs) < n:

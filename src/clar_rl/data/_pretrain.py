@@ -30,10 +30,9 @@ cannot drift apart.
 from __future__ import annotations
 
 import copy
-import functools
 import os
 import zlib
-from collections.abc import Callable, Container, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -58,12 +57,8 @@ _STREAM_CAMERAS = 3
 
 
 def sample_cameras(rng: np.random.Generator, num_views: int, camera: CameraRandomization) -> tuple[torch.Tensor, torch.Tensor]:
-    """Draw ``num_views`` look-at camera poses.
-
-    Returns:
-        cam_xpos: (V, 3) float32 world metres; cam_xmat: (V, 3, 3) float32 world-from-camera
-        (columns: camera x right, y up, z backward).
-    """
+    """``num_views`` look-at camera poses: cam_xpos (V, 3) float32 world metres, cam_xmat (V, 3, 3)
+    float32 world-from-camera (columns: camera x right, y up, z backward)."""
     u = rng.random((num_views, 6))  # one fixed-size draw per sample: the stream never depends on branches
     az = np.deg2rad(camera.azimuth_deg[0] + u[:, 0] * (camera.azimuth_deg[1] - camera.azimuth_deg[0]))
     el = np.deg2rad(camera.elevation_deg[0] + u[:, 1] * (camera.elevation_deg[1] - camera.elevation_deg[0]))
@@ -92,7 +87,7 @@ def _episode_seed(seed: int, task: str, *episode: int) -> int:
 
 
 def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: str | None):
-    """The render scene of ``task``'s random views: ``(scene, slots, fovy)``. The first
+    """The render scene of ``task``'s random views: ``(scene, slots)``. The first
     ``cfg.num_views`` camera slots (``slots``) of a copy of the task's model are the random cameras:
     their poses are overwritten in every ``render_state``, their fovy here."""
     from clar_rl.envs import WarpScene, task_model
@@ -113,7 +108,7 @@ def random_view_scene(cfg: PretrainDataConfig, task: str, nworld: int, device: s
         model.cam_projection[i] = 0  # perspective
     scene = WarpScene(model, [names[i] for i in slots], cfg.image_size, cfg.image_size, device=device, nworld=nworld,
                       sitegroup=cfg.sitegroup)
-    return scene, slots, fovy
+    return scene, slots
 
 
 class _TaskRollouts:
@@ -136,7 +131,7 @@ class _TaskRollouts:
         if task != self.task:
             self.close()
             self.task, self.workspace = task, workspace_for_task(task)
-            self.scene, self.slots, _ = random_view_scene(self.cfg, task, min(n, self.max_envs), self.device)
+            self.scene, self.slots = random_view_scene(self.cfg, task, min(n, self.max_envs), self.device)
         worlds = n if self.cfg.backend == "cpu" else max(n, min(self.max_envs, self.cfg.episodes_per_task))
         if worlds not in self.pools:
             # max_steps=200: one pool serves many episodes of any length <= 200; render_in_place=False:
@@ -212,30 +207,23 @@ def sample_batch(task_id: int, views: Mapping[str, torch.Tensor], points: torch.
     (B, V, ...) as :func:`_render_views` gives them; ``points, colors, num_valid``: the fields of a
     :func:`~clar_rl.ops.depth_to_cloud` cloud."""
     b, v = views[keys.DEPTH].shape[:2]
-    return TensorDict(
-        {
-            keys.POINT_CLOUD: points,
-            keys.POINT_CLOUD_COLORS: colors,
-            keys.POINT_CLOUD_NUM_VALID: num_valid,
-            keys.VIEWS: TensorDict({k: views[k] for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)},
-                                   batch_size=[b, v]),
-            keys.TASK_ID: torch.full((b,), int(task_id), dtype=torch.int64, device=points.device),
-        },
-        batch_size=[b],
-    )
+    return TensorDict({
+        keys.POINT_CLOUD: points, keys.POINT_CLOUD_COLORS: colors, keys.POINT_CLOUD_NUM_VALID: num_valid,
+        keys.VIEWS: TensorDict({k: views[k] for k in (keys.RGB, keys.DEPTH, keys.INTRINSICS, keys.EXTRINSICS)}, [b, v]),
+        keys.TASK_ID: torch.full((b,), int(task_id), dtype=torch.int64, device=points.device),
+    }, batch_size=[b])
 
 
 @dataclass
 class EpisodePlan:
     """One episode to roll out: ``seed`` (its initial state, the same on both backends), ``actions``
-    (its :func:`_perturbed_actions` generator), ``cameras`` (frame -> camera sets ``[(cam_xpos (V, 3),
-    cam_xmat (V, 3, 3)), ...]`` to render it from), the ``frames`` kept (frame ``f``: after env step
-    ``f * frame_stride``), ``random_actions`` (every action uniformly random)."""
+    (its :func:`_perturbed_actions` generator), ``cameras``: the frames kept (frame ``f``: after env
+    step ``f * frame_stride``) -> the camera sets ``[(cam_xpos (V, 3), cam_xmat (V, 3, 3)), ...]`` to
+    render each from, ``random_actions`` (every action uniformly random)."""
 
     seed: int
     actions: np.random.Generator
-    cameras: Callable[[int], Sequence[tuple[torch.Tensor, torch.Tensor]]]
-    frames: Container[int]
+    cameras: Mapping[int, Sequence[tuple[torch.Tensor, torch.Tensor]]]
     random_actions: bool = False
 
 
@@ -254,11 +242,11 @@ def render_episodes(cfg: PretrainDataConfig, task_id: int, plans: Sequence[Episo
 
     def render(step: int) -> None:  # the frame of env step ``step``, where one is kept
         f = step // cfg.frame_stride
-        rows = [i for i, p in enumerate(plans) if f in p.frames]
+        rows = [i for i, p in enumerate(plans) if f in p.cameras]
         if step % cfg.frame_stride or not rows:
             return
         raw = pool.raw[task][:n]
-        sets = [p.cameras(f) for p in plans]
+        sets = [p.cameras.get(f, plans[rows[0]].cameras[f]) for p in plans]  # the rows dropped: any pose
         for j in range(len(sets[0])):
             rs = raw.get(keys.RENDER_STATE).clone()  # on the physics' device (warp: no host copy)
             dev = rs.get(keys.CAM_XPOS).device
@@ -287,19 +275,14 @@ def render_episodes(cfg: PretrainDataConfig, task_id: int, plans: Sequence[Episo
     return order, torch.cat(parts)
 
 
-def _frame_cameras(cfg: PretrainDataConfig, task: str, episode: int, frame: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """The builder's views: one camera set per sample, drawn from ``(seed, task, episode, frame)``."""
-    return [sample_cameras(_rng(cfg.seed, task, episode, frame, _STREAM_CAMERAS), cfg.num_views, cfg.camera)]
-
-
 def _rollout_chunk(cfg, t: int, task: str, episodes, rollouts: _TaskRollouts, pbar) -> tuple[list[int], TensorDict]:
     """The builder's chunk: ``episodes`` = ``[(episode, {frame: row of the shard})]`` rolled out, as
-    (shard rows, their samples on the CPU)."""
-    plans = [
-        EpisodePlan(_episode_seed(cfg.seed, task, e), _rng(cfg.seed, task, e, _STREAM_ACTIONS),
-                    functools.partial(_frame_cameras, cfg, task, e), frames)
-        for e, frames in episodes
-    ]
+    (shard rows, their samples on the CPU); one camera set per sample, drawn from ``(seed, task,
+    episode, frame)``."""
+    plans = [EpisodePlan(_episode_seed(cfg.seed, task, e), _rng(cfg.seed, task, e, _STREAM_ACTIONS),
+                         {f: [sample_cameras(_rng(cfg.seed, task, e, f, _STREAM_CAMERAS), cfg.num_views, cfg.camera)]
+                          for f in frames})
+             for e, frames in episodes]
     order, samples = render_episodes(cfg, t, plans, rollouts, max(max(frames) for _, frames in episodes), pbar)
     return [episodes[i][1][f] for i, f, _ in order], samples.cpu()
 
@@ -334,14 +317,10 @@ def run_pretrain_build(cfg: PretrainBuildConfig, *, on_shard: Callable[[int, Pat
     writer = ShardedDatasetWriter(
         cfg.out_dir, config=data.to_dict(), seed=data.seed, num_samples=data.num_samples, shard_size=data.shard_size,
         tasks=[{"name": t, "descriptions": list(TASK_DESCRIPTIONS.get(t, []))} for t in data.tasks],
-        layout={
-            "source": "metaworld",
-            "order": "task-major: sample = (task * episodes_per_task + episode) * frames_per_episode + frame",
-            "episodes_per_task": data.episodes_per_task,
-            "frames_per_episode": data.frames_per_episode,
-            "frame_stride": data.frame_stride,
-        },
-    )
+        layout={"source": "metaworld",
+                "order": "task-major: sample = (task * episodes_per_task + episode) * frames_per_episode + frame",
+                "episodes_per_task": data.episodes_per_task, "frames_per_episode": data.frames_per_episode,
+                "frame_stride": data.frame_stride})
     old_threads = torch.get_num_threads()
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)

@@ -273,15 +273,9 @@ class BuildSummary:
     def table(self) -> str:
         """Markdown table of the summary."""
         rate = self.built_samples / self.seconds if self.built_samples and self.seconds > 0 else 0.0
-        rows = [
-            ("samples", f"{self.samples}"),
-            ("shards", f"{self.shards} ({self.shards_built} built, {self.shards_skipped} already complete)"),
-            ("bytes", f"{self.bytes} ({self.bytes / 2**20:.1f} MiB)"),
-            ("seconds", f"{self.seconds:.1f}"),
-            ("samples/s (this run)", f"{rate:.2f}"),
-            ("complete", f"{self.complete}"),
-            ("out_dir", f"{self.out_dir}"),
-        ]
-        if self.backend:
-            rows.insert(0, ("physics backend", self.backend))
+        rows = [("physics backend", self.backend)] if self.backend else []
+        rows += [("samples", self.samples),
+                 ("shards", f"{self.shards} ({self.shards_built} built, {self.shards_skipped} already complete)"),
+                 ("bytes", f"{self.bytes} ({self.bytes / 2**20:.1f} MiB)"), ("seconds", f"{self.seconds:.1f}"),
+                 ("samples/s (this run)", f"{rate:.2f}"), ("complete", self.complete), ("out_dir", self.out_dir)]
         return "\n".join(["| field | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows])

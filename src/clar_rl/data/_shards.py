@@ -222,13 +222,10 @@ class ShardedDatasetWriter:
 
 class PretrainDataset:
     """Read a data set written by :func:`build_pretrain_dataset` or :mod:`clar_rl.data.rh20t`, every
-    shard a memory-mapped tensordict (nothing is read until indexed). ``allow_incomplete``: open an
-    unfinished build (its complete shards); default raises.
-
-    ``ds[i]`` -> TensorDict with batch ``()``; ``ds[idx]`` (1-D tensor, list or slice) -> batch
-    ``(len(idx),)`` in that order, in RAM. With a DataLoader (batched reads, ``__getitems__``):
-    ``DataLoader(ds, batch_size=32, shuffle=True, collate_fn=PretrainDataset.collate)``; with
-    torchrl: :meth:`replay_buffer`.
+    shard a memory-mapped tensordict (nothing is read until indexed); ``allow_incomplete``: open an
+    unfinished build (its complete shards). ``ds[i]`` -> batch ``()``; ``ds[idx]`` (1-D tensor, list or
+    slice) -> batch ``(len(idx),)`` in that order, in RAM. With a DataLoader (batched reads,
+    ``__getitems__``): ``collate_fn=PretrainDataset.collate``; with torchrl: :meth:`replay_buffer`.
     """
 
     def __init__(self, root: str | os.PathLike, *, allow_incomplete: bool = False) -> None:

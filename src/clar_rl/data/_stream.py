@@ -78,9 +78,7 @@ class StreamingPretrainSource:
         self._next_task = 0
         self._started = False  # a chunk was rolled out: the episode numbering is fixed
         self._held_out: TensorDict | None = None
-        # one rollout at a time: held_out() from the training thread shares the physics with a
-        # background producer
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # one rollout at a time: held_out() may run beside a background producer
 
     # ------------------------------------------------------------------ metadata
     @property
@@ -116,9 +114,10 @@ class StreamingPretrainSource:
     def episode_plan(self, task: str, k: int, held_out: bool = False) -> EpisodePlan:
         """The plan of episode ``k`` of ``task``: every frame kept, from the episode's camera sets.
         A training episode's env seed and action stream are the builder's episode ``k``'s."""
-        sets = self.episode_cameras(task, k, held_out)
-        return EpisodePlan(_episode_seed(self.cfg.seed, task, *_words(k, held_out)), _rng(self.cfg.seed, task, *_words(k, held_out), _STREAM_ACTIONS), lambda f: sets,
-                           range(self.cfg.frames_per_episode), self.is_random_episode(task, k, held_out))
+        words = _words(k, held_out)
+        return EpisodePlan(_episode_seed(self.cfg.seed, task, *words), _rng(self.cfg.seed, task, *words, _STREAM_ACTIONS),
+                           dict.fromkeys(range(self.cfg.frames_per_episode), self.episode_cameras(task, k, held_out)),
+                           self.is_random_episode(task, k, held_out))
 
     def _rollouts_of(self, task: str) -> _TaskRollouts:
         if task not in self._rollouts:
@@ -191,12 +190,10 @@ class StreamingPretrainSource:
             episodes = math.ceil(n / per)
             by_episode: dict[int, TensorDict] = {}
             for t in range(T):
-                ks = list(range(0, (episodes - t + T - 1) // T))  # episodes j = k * T + t < episodes
-                for c in range(0, len(ks), self.cfg.worlds):
-                    chunk = ks[c:c + self.cfg.worlds]
+                ks = list(range((episodes - t + T - 1) // T))  # episodes j = k * T + t < episodes
+                for chunk in (ks[c:c + self.cfg.worlds] for c in range(0, len(ks), self.cfg.worlds)):
                     samples = self.rollout(t, chunk, held_out=True)
-                    for i, k in enumerate(chunk):
-                        by_episode[k * T + t] = samples[i * per:(i + 1) * per]
+                    by_episode.update({k * T + t: samples[i * per:(i + 1) * per] for i, k in enumerate(chunk)})
             self._held_out = torch.cat([by_episode[j] for j in range(episodes)])
         return self._held_out[:n].clone()
 
@@ -314,13 +311,10 @@ class PrefetchQueue:
 
 
 class StreamData:
-    """A streaming source as the trainer's data: ``get_batch(idx)`` returns the next streamed batch
-    (the indices only fix its size); ``len()`` is a nominal epoch of ``epoch_batches`` batches. The
-    stream starts at the first batch asked for (after :meth:`resume_at`).
-
-    Args:
-        batch_size: samples per batch (the trainer's per-rank batch).
-        prefetch: batches produced ahead in a background thread (0: produced in ``get_batch``).
+    """A streaming source as the trainer's data: ``get_batch(idx)`` returns the next streamed batch of
+    ``batch_size`` (the trainer's per-rank batch; the indices only fix its size); ``len()`` is a nominal
+    epoch of ``epoch_batches`` batches; ``prefetch``: batches produced ahead in a background thread (0:
+    in ``get_batch``). The stream starts at the first batch asked for (after :meth:`resume_at`).
     """
 
     def __init__(self, source: StreamingPretrainSource, batch_size: int, *, prefetch: int = 2,
@@ -339,18 +333,17 @@ class StreamData:
         self._group = group
 
     def _batches(self) -> Iterator[TensorDict]:
-        group = self._group
         for batch in self.source.batches(self.batch_size):
-            yield batch if group is None else group(batch)
+            yield batch if self._group is None else self._group(batch)
 
     def __len__(self) -> int:
         return self._len
 
     def _start(self) -> Any:
-        if self._prefetch > 0:
-            self._iter = PrefetchQueue(self._batches, self._prefetch, device=_torch_device(self.source.device))
-        else:
-            self._iter = self._batches()
+        dev = torch.device(self.source.device)
+        if dev.type == "cuda" and dev.index is None:
+            dev = torch.device("cuda", torch.cuda.current_device())
+        self._iter = PrefetchQueue(self._batches, self._prefetch, device=dev) if self._prefetch > 0 else self._batches()
         return self._iter
 
     def resume_at(self, step: int) -> int:
@@ -384,11 +377,6 @@ class StreamData:
         if isinstance(self._iter, PrefetchQueue):
             self._iter.close()
         self.source.close()
-
-
-def _torch_device(device: str) -> torch.device:
-    dev = torch.device(device)
-    return torch.device("cuda", torch.cuda.current_device()) if dev.type == "cuda" and dev.index is None else dev
 
 
 def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[str, Any]]]:

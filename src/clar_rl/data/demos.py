@@ -290,12 +290,10 @@ def _write_shard(task_dir: Path, index: int, episodes: TensorDict | None, meta: 
 # collection
 def collect_demos(cfg: DemoConfig, *, progress: bool = True) -> dict[str, dict[str, Any]]:
     """Collect ``cfg.episodes`` successful expert episodes of every task (resumable); returns task ->
-    {attempts, kept, acceptance, complete, seconds}.
-
-    Rounds run every unfinished task at once in one :class:`~clar_rl.rollout.TaskPool`
-    (``envs_per_task`` slots each); a task is complete once it has ``episodes`` kept episodes or
-    ``max_attempts`` tries. One collection at a time writes ``out_dir`` (its lock); a complete set
-    is only read, without the lock.
+    {attempts, kept, acceptance, complete, seconds}. Rounds run every unfinished task at once in one
+    :class:`~clar_rl.rollout.TaskPool` (``envs_per_task`` slots each); a task is complete once it has
+    ``episodes`` kept episodes or ``max_attempts`` tries. One collection at a time writes ``out_dir``
+    (its lock); a complete set is only read, without the lock.
 
     Raises:
         DemoSetMismatch: ``out_dir`` holds a demo set made with other settings (names the fields).
@@ -359,7 +357,14 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
             s = status[t]
             if s["kept"] >= cfg.episodes or s["attempts"] >= max_attempts:
                 if not s["complete"] or read_manifest(root / t)["counts"].get("kept") != s["kept"]:
-                    _finish_task(root, t, s, cfg, per_round, identity)
+                    if s["kept"] < cfg.episodes:
+                        raise NotEnoughDemos(f"{t}: only {s['kept']} of {s['attempts']} expert episodes succeeded "
+                                             f"within {cfg.steps} steps; {cfg.episodes} needed (raise max_attempts or "
+                                             "lower episodes)")
+                    write_manifest(root / t, kind=DEMO_TASK_KIND, format_version=DEMO_FORMAT_VERSION,
+                                   counts={k: s[k] for k in ("attempts", "kept", "succeeded")},
+                                   extra={"task": t, "acceptance": s["succeeded"] / max(1, s["attempts"]),
+                                          "identity": identity, "envs_per_task": per_round})
                 todo.remove(t)
         if not todo:
             break
@@ -416,21 +421,6 @@ def _collect(cfg: DemoConfig, root: Path, identity: dict[str, Any], progress: bo
     assert out is not None, "every task finished above"
     out["_seconds"] = time.perf_counter() - t_start  # type: ignore[assignment]
     return out
-
-
-def _finish_task(root: Path, task: str, status: dict[str, Any], cfg: DemoConfig, per_round: int,
-                 identity: dict[str, Any]) -> None:
-    if status["kept"] < cfg.episodes:
-        raise NotEnoughDemos(
-            f"{task}: only {status['kept']} of {status['attempts']} expert episodes succeeded within "
-            f"{cfg.steps} steps; {cfg.episodes} needed (raise max_attempts or lower episodes)"
-        )
-    write_manifest(
-        root / task, kind=DEMO_TASK_KIND, format_version=DEMO_FORMAT_VERSION,
-        counts={"attempts": status["attempts"], "kept": status["kept"], "succeeded": status["succeeded"]},
-        extra={"task": task, "acceptance": status["succeeded"] / max(1, status["attempts"]), "identity": identity,
-               "envs_per_task": per_round},
-    )
 
 
 # loading
@@ -570,12 +560,10 @@ def load_demo_task(root: str | Path, task: str, *, num_episodes: int | None = No
     if not parts:
         raise MissingDemos(f"{root / task} holds no kept episodes. Collect them with:\n  {cmd}")
     data = torch.cat(parts, 0)
-    if num_episodes is not None:
-        if data.batch_size[0] < num_episodes:
-            raise MissingDemos(
-                f"{root / task} holds {data.batch_size[0]} episodes, {num_episodes} needed. Collect more with:\n  {cmd}"
-            )
-        data = data[:num_episodes]
+    if num_episodes is not None and data.batch_size[0] < num_episodes:
+        raise MissingDemos(f"{root / task} holds {data.batch_size[0]} episodes, {num_episodes} needed. Collect more "
+                           f"with:\n  {cmd}")
+    data = data if num_episodes is None else data[:num_episodes]
     return DemoTask(data, stored, _episodes_digest(used, num_episodes))
 
 

@@ -344,9 +344,7 @@ class RH20TScene:
             depth = cam / "depth" / f"{self._nearest(self.timestamps(serial, 'depth'), t)}.png"
         if color is None or not depth.exists():
             if (cam / "color.mp4").exists():
-                raise NotImplementedError(
-                    f"{cam} holds mp4 videos: convert them to images with rh20t_api/extract.py first"
-                )
+                raise NotImplementedError(f"{cam} holds mp4 videos: convert them to images with rh20t_api/extract.py first")
             raise FileNotFoundError(f"{cam}: no colour/depth image for timestamp {t}")
         rgb = np.asarray(Image.open(color).convert("RGB"), dtype=np.uint8)
         raw = np.asarray(Image.open(depth))
