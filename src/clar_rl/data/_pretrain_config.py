@@ -19,21 +19,14 @@ from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 
 @dataclass(frozen=True)
 class CameraRandomization(Config):
-    """Look-at cameras sampled around the workspace, independently per view and per sample.
+    """Look-at cameras sampled around the workspace, independently per view and per sample: at
+    ``target + radius * (cos(el) cos(az), cos(el) sin(az), sin(el))`` (world frame, metres), looking at
+    ``target`` plus a uniform jitter in ``[-target_jitter, target_jitter]^3``, world +z "up" (no roll).
 
-    Position = ``target + radius * (cos(el) cos(az), cos(el) sin(az), sin(el))`` in the world frame,
-    looking at ``target`` plus a uniform jitter in ``[-target_jitter, target_jitter]^3``, with the
-    world +z as "up" (no roll).
-
-    Args:
-        azimuth_deg: range of the azimuth, degrees from the world +x axis in the table plane; the
-            default is the robot's half-circle, where MetaWorld's ``corner*`` cameras sit.
-        elevation_deg: range of the elevation above the table plane, degrees.
-        radius: range of the distance to the look-at point, metres.
-        target: look-at point before jitter, world metres (MetaWorld's table centre is (0, 0.6, 0)).
-        target_jitter: half-width of the uniform jitter of the look-at point, metres.
-        fovy_deg: vertical field of view of every view; ``None`` takes the task model's ``corner``
-            camera's (45 degrees in MetaWorld v3).
+    ``azimuth_deg`` (from the world +x axis in the table plane; default: the robot's half-circle, where
+    MetaWorld's ``corner*`` cameras sit), ``elevation_deg`` (above the table plane) and ``radius`` are
+    ``(low, high)`` ranges; ``target``: MetaWorld's table centre by default; ``fovy_deg``: every view's
+    vertical field of view (``None``: the task model's ``corner`` camera's, 45 degrees in MetaWorld v3).
     """
 
     azimuth_deg: tuple[float, float] = (-180.0, 0.0)
@@ -45,14 +38,16 @@ class CameraRandomization(Config):
 
     NAME = "camera"
 
-    def validate(self) -> None:
+    def __post_init__(self) -> None:
         from clar_rl.core import check_number
 
-        for name in ("azimuth_deg", "elevation_deg", "radius"):
+        # elevation within [-89, 89]: at +-90 the look-at direction is parallel to "up" (no defined roll)
+        for name, limits in (("azimuth_deg", {}), ("elevation_deg", {"low": -89.0, "high": 89.0}),
+                             ("radius", {"low": 0.0, "low_open": True})):
             value = getattr(self, name)
             if not isinstance(value, (list, tuple)) or len(value) != 2:
                 raise ValueError(f"camera.{name} must be (low, high), got {value!r}")
-            lo, hi = (check_number(f"camera.{name}", v) for v in value)
+            lo, hi = (check_number(f"camera.{name}", v, **limits) for v in value)
             if not lo <= hi:
                 raise ValueError(f"camera.{name} must be (low, high) with low <= high, got {(lo, hi)}")
         if not isinstance(self.target, (list, tuple)) or len(self.target) != 3:
@@ -60,15 +55,9 @@ class CameraRandomization(Config):
         for v in self.target:
             check_number("camera.target", v)
         check_number("camera.target_jitter", self.target_jitter, low=0.0)
-        check_number("camera.fovy_deg", self.fovy_deg, low=0.0, high=180.0, low_open=True, none="the corner camera's")
-        lo, hi = self.elevation_deg
-        if not (-89.0 <= lo and hi <= 89.0):
-            # at +-90 the look-at direction is parallel to "up" and the camera roll is undefined
-            raise ValueError(f"camera.elevation_deg must lie in [-89, 89], got {(lo, hi)}")
-        if self.radius[0] <= 0:
-            raise ValueError(f"camera.radius must be positive, got {self.radius}")
-        if self.fovy_deg is not None and not 0 < self.fovy_deg < 180:
-            raise ValueError(f"camera.fovy_deg must be in (0, 180), got {self.fovy_deg}")
+        if check_number("camera.fovy_deg", self.fovy_deg, low=0.0, high=180.0, low_open=True,
+                        none="the corner camera's") == 180.0:
+            raise ValueError("camera.fovy_deg must be in (0, 180), got 180")
 
 
 @dataclass(frozen=True)
@@ -102,20 +91,17 @@ class PretrainDataConfig(SampleFields):
     manifest; a resume with another is refused). Equal configs write equal samples (same render device).
 
     Args:
-        tasks: MetaWorld task names (without ``-v3``), the manifest's task list in this order.
-        episodes_per_task: episodes rolled out per task.
+        tasks: MetaWorld task names (without ``-v3``; empty: the 35 ``PRETRAIN_TASKS``), in the order
+            of the manifest's task list.
         steps_per_episode: env steps of an episode (1..200, the paper's episode length).
         frame_stride: keep the observation after every ``frame_stride``-th step (and the reset's):
             ``ceil(steps_per_episode / frame_stride)`` samples per episode.
-        num_views: cameras per sample (at most the model's 6).
-        image_size: square image side, pixels.
+        num_views: cameras per sample (at most the model's 6); ``image_size``: their square side.
         num_points: points per fused cloud (FPS).
         action_noise: std of the Gaussian added to the expert's action (then clipped to [-1, 1]).
         perturb_prob, perturb_steps: per-step probability of a burst of uniformly random actions,
             and its length in steps.
-        camera: :class:`CameraRandomization`.
-        shard_size: samples per shard (the last shard may be smaller).
-        seed: root seed of every random draw.
+        seed: root seed of every random draw; ``shard_size``: samples per shard (the last may be smaller).
         max_depth: optional far limit of the depth used for the cloud, metres.
         backend: physics, ``cpu`` (C MuJoCo), ``warp`` (mujoco-warp on the render device) or
             ``auto`` (warp on a GPU when every task is ported), resolved (:meth:`resolved`) before
@@ -129,24 +115,15 @@ class PretrainDataConfig(SampleFields):
     NAME = "pre-training data"
 
     def __post_init__(self) -> None:
+        from clar_rl.core import check_int, check_number
         from clar_rl.envs import PRETRAIN_TASKS, normalize_task
+        from clar_rl.envs.backend import Backend
+        from clar_rl.ops import check_num_points
 
         tasks = tuple(normalize_task(t) for t in (self.tasks or PRETRAIN_TASKS))
         object.__setattr__(self, "tasks", tasks)
         object.__setattr__(self, "sitegroup", check_sitegroup(self.sitegroup))
         self.groups_from_mappings()
-        self.validate()
-
-    @classmethod
-    def _fill(cls, d: dict[str, Any]) -> dict[str, Any]:
-        """``camera: null`` (YAML): the default cameras."""
-        return {k: v for k, v in d.items() if not (k == "camera" and v is None)}
-
-    def validate(self) -> None:
-        from clar_rl.core import check_int, check_number
-        from clar_rl.envs.backend import Backend
-        from clar_rl.ops import check_num_points
-
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks must be distinct, got {list(self.tasks)}")
         check_num_points(self.num_points)
@@ -158,8 +135,12 @@ class PretrainDataConfig(SampleFields):
         check_number("perturb_prob", self.perturb_prob, low=0.0, high=1.0)
         check_int("perturb_steps", self.perturb_steps, low=0)
         check_number("max_depth", self.max_depth, low=0.0, low_open=True, none="no far limit")
-        self.camera.validate()
         Backend.check(self.backend)
+
+    @classmethod
+    def _fill(cls, d: dict[str, Any]) -> dict[str, Any]:
+        """``camera: null`` (YAML): the default cameras."""
+        return {k: v for k, v in d.items() if not (k == "camera" and v is None)}
 
     def resolved(self, device: str | None = None) -> PretrainDataConfig:
         """This config with ``backend`` resolved (``"cpu"`` or ``"warp"``) for the render ``device``
@@ -194,13 +175,11 @@ class PretrainBuildConfig(Config):
 
     Args:
         out_dir: the data set's folder (created; an existing build there is resumed).
-        data: :class:`PretrainDataConfig` (a mapping of its fields is converted).
         device: render device (``None``: ``cuda`` when Warp sees a GPU, else ``cpu``); FPS, and the
             physics on the warp backend, run there too.
         num_envs: episodes stepped together and rendered by one batched WarpScene call.
         max_shards: build at most this many missing shards, then return; ``None``: all.
         num_threads: torch intra-op threads during the build (restored after); ``None``: unchanged.
-        progress: tqdm bar over samples.
     """
 
     out_dir: str = setting(missing="name the data set's folder, e.g. out_dir=data/pretrain_small")
@@ -222,10 +201,9 @@ class PretrainBuildConfig(Config):
             raise ValueError(f"out_dir must be a folder path, got {self.out_dir!r}")
         object.__setattr__(self, "out_dir", str(self.out_dir))
         self.groups_from_mappings()
-        object.__setattr__(self, "num_envs", check_int("num_envs", self.num_envs, low=1))
-        object.__setattr__(self, "max_shards", check_int("max_shards", self.max_shards, low=0, none="no limit"))
-        object.__setattr__(self, "num_threads", check_int("num_threads", self.num_threads, low=1,
-                                                          none="the current torch setting"))
+        for name, low, none in (("num_envs", 1, None), ("max_shards", 0, "no limit"),
+                                ("num_threads", 1, "the current torch setting")):
+            object.__setattr__(self, name, check_int(name, getattr(self, name), low=low, none=none))
         if self.device is not None and not isinstance(self.device, str):
             raise ValueError(f"device must be a torch device name (cpu, cuda, cuda:1) or null, got {self.device!r}")
         object.__setattr__(self, "progress", check_bool("progress", self.progress))
@@ -295,15 +273,9 @@ class BuildSummary:
     def table(self) -> str:
         """Markdown table of the summary."""
         rate = self.built_samples / self.seconds if self.built_samples and self.seconds > 0 else 0.0
-        rows = [
-            ("samples", f"{self.samples}"),
-            ("shards", f"{self.shards} ({self.shards_built} built, {self.shards_skipped} already complete)"),
-            ("bytes", f"{self.bytes} ({self.bytes / 2**20:.1f} MiB)"),
-            ("seconds", f"{self.seconds:.1f}"),
-            ("samples/s (this run)", f"{rate:.2f}"),
-            ("complete", f"{self.complete}"),
-            ("out_dir", f"{self.out_dir}"),
-        ]
-        if self.backend:
-            rows.insert(0, ("physics backend", self.backend))
+        rows = [("physics backend", self.backend)] if self.backend else []
+        rows += [("samples", self.samples),
+                 ("shards", f"{self.shards} ({self.shards_built} built, {self.shards_skipped} already complete)"),
+                 ("bytes", f"{self.bytes} ({self.bytes / 2**20:.1f} MiB)"), ("seconds", f"{self.seconds:.1f}"),
+                 ("samples/s (this run)", f"{rate:.2f}"), ("complete", self.complete), ("out_dir", self.out_dir)]
         return "\n".join(["| field | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows])

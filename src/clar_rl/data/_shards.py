@@ -1,20 +1,17 @@
 """The on-disk format of pre-training data sets: shard names, the resumable writer and the reader.
 
 Written by the MetaWorld builder (:mod:`clar_rl.data._pretrain`) and the RH20T converter
-(:mod:`clar_rl.data.rh20t`) alike.
+(:mod:`clar_rl.data.rh20t`) alike. Sample format (``docs/CONTRACTS.md``, "Pre-training samples"), one
+row of a shard::
 
-Sample format (``docs/CONTRACTS.md``, "Pre-training samples"), one row of a shard::
-
-    point_cloud            (N, 3)        float32  world metres: fused cloud of ALL V views, cropped
+    point_cloud            (N, 3)        float32  world metres: the fused cloud of ALL V views, cropped
                                                   to the task's workspace box, FPS to N points
     point_cloud_colors     (N, 3)        float32  rgb in [0, 1] of those points
-    point_cloud_num_valid  ()            int64    distinct points in the cloud, min(cropped points, N)
-                                                  (extra key; < N means the cloud repeats points)
+    point_cloud_num_valid  ()            int64    min(cropped points, N): < N means repeated points
     views/rgb              (V, H, W, 3)  uint8
     views/depth            (V, H, W)     float32  metres along the camera axis, 0 = miss
     views/intrinsics       (V, 3, 3)     float32  pinhole K (u right, v down, pixel centres at +0.5)
-    views/extrinsics       (V, 4, 4)     float32  camera-to-world (MuJoCo camera frame: -z forward,
-                                                  +x right, +y up)
+    views/extrinsics       (V, 4, 4)     float32  camera-to-world, MuJoCo camera frame (-z forward, +y up)
     task_id                ()            int64    index into the manifest's task list
 
 On disk::
@@ -52,13 +49,15 @@ from tensordict import TensorDict, TensorDictBase
 from clar_rl.core import keys
 from clar_rl.data._pretrain_config import BuildSummary, PretrainDataConfig
 from clar_rl.storage.manifest import MANIFEST_NAME, checksums_digest, read_manifest, sha256_file, write_manifest
-from clar_rl.storage.store import (OlderArtifact, absent_fields, check_identity, checksum_problems, remove_stale_tmp,
-                                   write_data_shard)
+from clar_rl.storage.store import (OlderArtifact, absent_fields, check_identity, checksum_problems, owned_dir,
+                                   remove_stale_tmp, write_data_shard)
 
 FORMAT_VERSION = 2
 DATASET_KIND = "clar_pretrain_dataset"
 SHARD_KIND = "clar_pretrain_shard"
 _SHARD_PREFIX = "shard_"
+#: every path of a pre-training data set (``clar_rl.storage.store.check_owned_dir`` patterns), Hydra's log included
+PRETRAIN_SET_FILES = ("manifest.json", "shard_*/*", ".hydra_run/*")
 #: what the top manifest records of every shard (:meth:`ShardedDatasetWriter._record`)
 _SHARD_RECORD = ("index", "name", "samples", "first_sample", "manifest_sha256", "content_sha256")
 
@@ -83,27 +82,16 @@ class ShardedDatasetWriter:
         num_samples, shard_size: layout; shard ``k`` holds samples ``[k * shard_size, ...)``.
         layout: extra JSON-ready description of how samples map to the source (stored as is).
 
-    Use :meth:`open` (checks and cleans the directory), then :meth:`build`, or :meth:`write_shard` for
-    each of :meth:`missing` and :meth:`finalize`.
+    Use :meth:`build`, or :meth:`open` (checks and cleans the directory), :meth:`write_shard` for each
+    of :meth:`missing` and :meth:`finalize`.
     """
 
-    def __init__(
-        self,
-        out_dir: str | os.PathLike,
-        *,
-        config: Mapping[str, Any],
-        seed: int | None,
-        tasks: Sequence[Mapping[str, Any]],
-        num_samples: int,
-        shard_size: int,
-        layout: Mapping[str, Any] | None = None,
-    ) -> None:
-        self.out_dir = Path(out_dir)
-        self.config = json.loads(json.dumps(config))
-        self.seed = seed
+    def __init__(self, out_dir: str | os.PathLike, *, config: Mapping[str, Any], seed: int | None,
+                 tasks: Sequence[Mapping[str, Any]], num_samples: int, shard_size: int,
+                 layout: Mapping[str, Any] | None = None) -> None:
+        self.out_dir, self.config, self.seed = Path(out_dir), json.loads(json.dumps(config)), seed
         self.tasks = [{"name": str(t["name"]), "descriptions": [str(d) for d in t.get("descriptions", [])]} for t in tasks]
-        self.num_samples = int(num_samples)
-        self.shard_size = int(shard_size)
+        self.num_samples, self.shard_size = int(num_samples), int(shard_size)
         self.num_shards = math.ceil(self.num_samples / self.shard_size)
         self.layout = dict(layout or {})
         self._records: dict[int, dict[str, Any]] = {}
@@ -114,40 +102,27 @@ class ShardedDatasetWriter:
 
     # ------------------------------------------------------------------ open / resume
     def open(self) -> None:
-        """Check the directory (and start :meth:`build`'s clock): refuse another config, drop partial
-        tmp shards and shards that do not verify against their manifests; rewrite the top manifest.
-        A data set that holds no shard yet holds nothing to protect: its config is replaced by this
-        one, so it never refuses the corrected command.
+        """Check the directory (and start :meth:`build`'s clock): refuse another format or config, drop
+        partial tmp shards and shards that do not verify against their manifests; rewrite the top
+        manifest. A data set that holds no shard yet holds nothing to protect: its config is replaced
+        by this one, so it never refuses the corrected command. Whether the folder is a data set's at
+        all is :meth:`build`'s check (:func:`~clar_rl.storage.store.owned_dir`).
         """
         self._t0 = time.perf_counter()
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        manifest_path = self.out_dir / MANIFEST_NAME
         built = any(p.is_dir() for p in self.out_dir.glob(f"{_SHARD_PREFIX}*"))
-        old = read_manifest(self.out_dir) if manifest_path.exists() else None
-        if old is not None and (built or old.get("kind") != DATASET_KIND):
-            if old.get("kind") != DATASET_KIND:
-                raise ValueError(f"{self.out_dir} holds a {old.get('kind')!r} artifact, not a {DATASET_KIND!r}")
+        old = read_manifest(self.out_dir) if (self.out_dir / MANIFEST_NAME).exists() else None
+        if old is not None and built:
             if old.get("format_version") != FORMAT_VERSION:
-                raise ValueError(
-                    f"{self.out_dir} holds format_version {old.get('format_version')}, this code writes {FORMAT_VERSION}: "
-                    "use another out_dir"
-                )
-            missing = absent_fields(old.get("config") or {}, self.config)
+                raise ValueError(f"{self.out_dir} holds format_version {old.get('format_version')}, this code writes "
+                                 f"{FORMAT_VERSION}: use another out_dir")
+            stored = old.get("config") or {}
+            missing = absent_fields(stored, self.config)
             if missing:
                 raise OlderArtifact(self.out_dir / MANIFEST_NAME, f"its config lacks {', '.join(missing)}",
                                     "another out_dir, or delete this one to rebuild")
-            check_identity(
-                old.get("config") or {}, self.config,
-                what=f"{self.out_dir} already holds a data set built with another config (stored)",
-                fix="Use another out_dir, or delete this one to rebuild.",
-            )
-        elif old is None:
-            visible = [p.name for p in self.out_dir.iterdir() if not p.name.startswith(".")]
-            if visible:
-                raise ValueError(
-                    f"{self.out_dir} is not empty ({sorted(visible)[:5]}) and holds no {MANIFEST_NAME}: "
-                    "refusing to write a data set into it"
-                )
+            check_identity(stored, self.config, fix="Use another out_dir, or delete this one to rebuild.",
+                           what=f"{self.out_dir} already holds a data set built with another config (stored)")
         remove_stale_tmp(self.out_dir)  # shards (and manifests) whose writing was interrupted
         self._records = {}
         for index in range(self.num_shards):
@@ -183,28 +158,34 @@ class ShardedDatasetWriter:
     def build(self, make: Callable[[int, Any], tuple[TensorDictBase, Mapping[str, Any]]], *, desc: str,
               progress: bool = True, max_shards: int | None = None,
               on_shard: Callable[[int, Path], None] | None = None, backend: str = "") -> BuildSummary:
-        """After :meth:`open`: write ``make(index, pbar) -> (samples, extra)`` as each missing shard (the
-        first ``max_shards`` of them), calling ``on_shard(index, path)`` after each, then
-        :meth:`finalize`; returns the :class:`BuildSummary` (``backend``: recorded in it)."""
+        """With the folder checked to hold a data set or nothing (``ForeignFolder`` else) and locked
+        (``FolderLocked`` while another build writes it), :meth:`open` it, then write ``make(index,
+        pbar) -> (samples, extra)`` as each missing shard (the first ``max_shards`` of them), calling
+        ``on_shard(index, path)`` after each, and :meth:`finalize`; returns the :class:`BuildSummary`
+        (``backend``: recorded in it)."""
         from tqdm.auto import tqdm
 
-        todo = self.missing()
-        skipped = self.num_shards - len(todo)
-        todo = todo if max_shards is None else todo[:max_shards]
-        done = self.num_samples - sum(self.shard_range(i)[1] - self.shard_range(i)[0] for i in todo)
-        built = 0
-        with tqdm(total=self.num_samples, initial=done, disable=not progress, unit="sample", desc=desc) as pbar:
-            for index in todo:
-                samples, extra = make(index, pbar)
-                path = self.write_shard(index, samples, extra)
-                built += samples.batch_size[0]
-                if on_shard is not None:
-                    on_shard(index, path)
-        complete = self.finalize()
-        return BuildSummary(out_dir=self.out_dir, samples=self.num_samples, shards=self.num_shards,
-                            shards_built=len(todo), shards_skipped=skipped, bytes=_dir_bytes(self.out_dir),
-                            seconds=time.perf_counter() - self._t0, complete=complete, built_samples=built,
-                            backend=backend)
+        with owned_dir(self.out_dir, files=PRETRAIN_SET_FILES, kinds=[DATASET_KIND, SHARD_KIND], marker=MANIFEST_NAME,
+                       what="pre-training data set", doing="build a data set into it",
+                       purpose="building a pre-training data set in"):
+            self.open()
+            todo = self.missing()
+            skipped = self.num_shards - len(todo)
+            todo = todo if max_shards is None else todo[:max_shards]
+            done = self.num_samples - sum(self.shard_range(i)[1] - self.shard_range(i)[0] for i in todo)
+            built = 0
+            with tqdm(total=self.num_samples, initial=done, disable=not progress, unit="sample", desc=desc) as pbar:
+                for index in todo:
+                    samples, extra = make(index, pbar)
+                    path = self.write_shard(index, samples, extra)
+                    built += samples.batch_size[0]
+                    if on_shard is not None:
+                        on_shard(index, path)
+            complete = self.finalize()
+            return BuildSummary(out_dir=self.out_dir, samples=self.num_samples, shards=self.num_shards,
+                                shards_built=len(todo), shards_skipped=skipped, bytes=_dir_bytes(self.out_dir),
+                                seconds=time.perf_counter() - self._t0, complete=complete, built_samples=built,
+                                backend=backend)
 
     def write_shard(self, index: int, samples: TensorDictBase, extra: Mapping[str, Any] | None = None) -> Path:
         """Write ``samples`` (batch ``[n]``, CPU) as shard ``index`` (:func:`write_data_shard`, over a
@@ -241,13 +222,10 @@ class ShardedDatasetWriter:
 
 class PretrainDataset:
     """Read a data set written by :func:`build_pretrain_dataset` or :mod:`clar_rl.data.rh20t`, every
-    shard a memory-mapped tensordict (nothing is read until indexed). ``allow_incomplete``: open an
-    unfinished build (its complete shards); default raises.
-
-    ``ds[i]`` -> TensorDict with batch ``()``; ``ds[idx]`` (1-D tensor, list or slice) -> batch
-    ``(len(idx),)`` in that order, in RAM. With a DataLoader (batched reads, ``__getitems__``):
-    ``DataLoader(ds, batch_size=32, shuffle=True, collate_fn=PretrainDataset.collate)``; with
-    torchrl: :meth:`replay_buffer`.
+    shard a memory-mapped tensordict (nothing is read until indexed); ``allow_incomplete``: open an
+    unfinished build (its complete shards). ``ds[i]`` -> batch ``()``; ``ds[idx]`` (1-D tensor, list or
+    slice) -> batch ``(len(idx),)`` in that order, in RAM. With a DataLoader (batched reads,
+    ``__getitems__``): ``collate_fn=PretrainDataset.collate``; with torchrl: :meth:`replay_buffer`.
     """
 
     def __init__(self, root: str | os.PathLike, *, allow_incomplete: bool = False) -> None:
@@ -258,11 +236,9 @@ class PretrainDataset:
         if self.manifest.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"{self.root}: format_version {self.manifest.get('format_version')} is not {FORMAT_VERSION}")
         if not self.manifest.get("complete") and not allow_incomplete:
-            done = self.manifest.get("counts", {}).get("shards_complete")
-            raise ValueError(
-                f"{self.root} is an incomplete build ({done} of {self.manifest['counts']['shards']} shards): "
-                "resume the build, or pass allow_incomplete=True"
-            )
+            counts = self.manifest.get("counts", {})
+            raise ValueError(f"{self.root} is an incomplete build ({counts.get('shards_complete')} of {counts['shards']} "
+                             "shards): resume the build, or pass allow_incomplete=True")
         self._records = sorted(self.manifest.get("shards", []), key=lambda r: r["index"])
         lacks = sorted({k for r in self._records for k in _SHARD_RECORD if k not in r})
         if self.layout.get("source") == "metaworld":
@@ -302,14 +278,12 @@ class PretrainDataset:
     def provenance(self, index: int) -> dict[str, Any]:
         """Where sample ``index`` came from: ``{task, episode, step}`` (MetaWorld) or ``{scene,
         timestamp}`` (RH20T)."""
-        layout = self.layout
-        if layout.get("source") == "metaworld":
+        if self.layout.get("source") == "metaworld":
             cfg = PretrainDataConfig.from_dict(self.config, complete=True)
             t, e, f = cfg.locate(self._global_index(index))
             return {"task": cfg.tasks[t], "episode": e, "step": f * cfg.frame_stride}
         shard, local = self._locate(torch.tensor([index]))
-        manifest = read_manifest(self.root / self._records[int(shard[0])]["name"])
-        samples = manifest.get("samples")
+        samples = read_manifest(self.root / self._records[int(shard[0])]["name"]).get("samples")
         return dict(samples[int(local[0])]) if samples else {}
 
     # ------------------------------------------------------------------ indexing

@@ -1,13 +1,12 @@
 """Streaming pre-training source: samples rendered from MetaWorld while the model trains.
 
 The disk builder (:mod:`clar_rl.data._pretrain`) stays the way to make CPU-reproducible data sets;
-this source removes its disk ceiling. It runs the builder's own pieces (``_TaskRollouts``,
-:func:`~clar_rl.data._pretrain.sample_cameras`, :func:`~clar_rl.data._pretrain.render_episodes`,
-:func:`~clar_rl.data._pretrain.sample_batch`), so a streamed batch has exactly the keys, shapes and
-dtypes of ``PretrainDataset(...)[idx]``, on the render device. What differs
-(:class:`~clar_rl.data._pretrain_config.StreamConfig`): episodes without end, in chunks of ``worlds``
-episodes, one task after the other; every episode holds its camera set(s) for its whole length; a
-fraction of the episodes acts at random; ``mix_chunks`` chunks are pooled and shuffled.
+this source removes its disk ceiling. It runs the builder's :func:`~clar_rl.data._pretrain.render_episodes`,
+so a streamed batch has exactly the keys, shapes and dtypes of ``PretrainDataset(...)[idx]``, on the
+render device. What differs (:class:`~clar_rl.data._pretrain_config.StreamConfig`): episodes without
+end, in chunks of ``worlds`` episodes, one task after the other; every episode holds its camera
+set(s) for its whole length; a fraction of the episodes acts at random; ``mix_chunks`` chunks are
+pooled and shuffled.
 
 Seeds: training episode ``k`` of a task starts from, and is perturbed by, the builder's streams of
 its episode ``k``; DDP rank ``r`` of ``w`` runs episodes ``k = r, r + w, ...``. Held-out episodes
@@ -32,17 +31,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from clar_rl.data._pretrain import (
-    _STREAM_ACTIONS,
-    _STREAM_CAMERAS,
-    EpisodePlan,
-    _episode_seed,
-    _rng,
-    _TaskRollouts,
-    render_episodes,
-    sample_batch,
-    sample_cameras,
-)
+from clar_rl.data._pretrain import (_STREAM_ACTIONS, _STREAM_CAMERAS, EpisodePlan, _episode_seed, _rng, _TaskRollouts,
+                                    render_episodes, sample_cameras)
 from clar_rl.data._pretrain_config import StreamConfig
 
 #: ``data.source`` of the pre-training recipe.
@@ -88,9 +78,7 @@ class StreamingPretrainSource:
         self._next_task = 0
         self._started = False  # a chunk was rolled out: the episode numbering is fixed
         self._held_out: TensorDict | None = None
-        # one rollout at a time: held_out() from the training thread shares the physics with a
-        # background producer
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # one rollout at a time: held_out() may run beside a background producer
 
     # ------------------------------------------------------------------ metadata
     @property
@@ -126,9 +114,10 @@ class StreamingPretrainSource:
     def episode_plan(self, task: str, k: int, held_out: bool = False) -> EpisodePlan:
         """The plan of episode ``k`` of ``task``: every frame kept, from the episode's camera sets.
         A training episode's env seed and action stream are the builder's episode ``k``'s."""
-        sets = self.episode_cameras(task, k, held_out)
-        return EpisodePlan(_episode_seed(self.cfg.seed, task, *_words(k, held_out)), _rng(self.cfg.seed, task, *_words(k, held_out), _STREAM_ACTIONS), lambda f: sets,
-                           range(self.cfg.frames_per_episode), self.is_random_episode(task, k, held_out))
+        words = _words(k, held_out)
+        return EpisodePlan(_episode_seed(self.cfg.seed, task, *words), _rng(self.cfg.seed, task, *words, _STREAM_ACTIONS),
+                           dict.fromkeys(range(self.cfg.frames_per_episode), self.episode_cameras(task, k, held_out)),
+                           self.is_random_episode(task, k, held_out))
 
     def _rollouts_of(self, task: str) -> _TaskRollouts:
         if task not in self._rollouts:
@@ -143,17 +132,10 @@ class StreamingPretrainSource:
             raise ValueError(f"{len(episodes)} episodes exceed worlds={self.cfg.worlds}")
         task, cfg = self.tasks[task_id], self.cfg
         plans = [self.episode_plan(task, k, held_out) for k in episodes]
-        parts, order = [], []
-        S = cfg.views_per_episode
-
-        def keep(f: int, rows: list[int], j: int, views: dict, cloud: tuple) -> None:
-            parts.append(sample_batch(task_id, views, *cloud))
-            order.extend(i * cfg.samples_per_episode + f * S + j for i in rows)
-
         with self._lock:
-            render_episodes(self.data_cfg, task, plans, self._rollouts_of(task), keep, cfg.frames_per_episode - 1)
-        out = torch.cat(parts)
-        return out[torch.as_tensor(np.argsort(order), device=out.device)]
+            order, out = render_episodes(self.data_cfg, task_id, plans, self._rollouts_of(task), cfg.frames_per_episode - 1)
+        rank = [i * cfg.samples_per_episode + f * cfg.views_per_episode + j for i, f, j in order]
+        return out[torch.as_tensor(np.argsort(rank), device=out.device)]
 
     def start_at(self, episode: int) -> None:
         """Number this rank's training episodes from ``episode`` (per task: ``episode + rank``, then
@@ -208,12 +190,10 @@ class StreamingPretrainSource:
             episodes = math.ceil(n / per)
             by_episode: dict[int, TensorDict] = {}
             for t in range(T):
-                ks = list(range(0, (episodes - t + T - 1) // T))  # episodes j = k * T + t < episodes
-                for c in range(0, len(ks), self.cfg.worlds):
-                    chunk = ks[c:c + self.cfg.worlds]
+                ks = list(range((episodes - t + T - 1) // T))  # episodes j = k * T + t < episodes
+                for chunk in (ks[c:c + self.cfg.worlds] for c in range(0, len(ks), self.cfg.worlds)):
                     samples = self.rollout(t, chunk, held_out=True)
-                    for i, k in enumerate(chunk):
-                        by_episode[k * T + t] = samples[i * per:(i + 1) * per]
+                    by_episode.update({k * T + t: samples[i * per:(i + 1) * per] for i, k in enumerate(chunk)})
             self._held_out = torch.cat([by_episode[j] for j in range(episodes)])
         return self._held_out[:n].clone()
 
@@ -250,12 +230,10 @@ class PrefetchQueue:
     def _put(self, item: Any) -> bool:
         t0 = time.perf_counter()
         while not self._stop.is_set():
-            try:
+            with contextlib.suppress(queue.Full):
                 self._queue.put(item, timeout=0.05)
                 self.producer_blocked_s += time.perf_counter() - t0
                 return True
-            except queue.Full:
-                continue
         return False
 
     def _run(self, make_iter: Any) -> None:
@@ -277,8 +255,8 @@ class PrefetchQueue:
                     self.produced += 1
                     if not self._put(item):
                         return
-        except BaseException as err:  # handed to the consumer, raised there
-            self._put(_Failure(err))
+        except BaseException as err:  # handed to the consumer (an item is never an exception), raised there
+            self._put(err)
             return
         self._put(self._DONE)
 
@@ -292,9 +270,9 @@ class PrefetchQueue:
         if item is self._DONE:
             self._finished = True
             raise StopIteration
-        if isinstance(item, _Failure):
+        if isinstance(item, BaseException):
             self._finished = True
-            raise item.error
+            raise item
         self.consumed += 1
         if self._device is not None and self._device.type == "cuda":
             # made on the producer's stream, used on the consumer's: the caching allocator must not
@@ -332,19 +310,11 @@ class PrefetchQueue:
         return self._thread.is_alive()
 
 
-class _Failure:
-    def __init__(self, error: BaseException) -> None:
-        self.error = error
-
-
 class StreamData:
-    """A streaming source as the trainer's data: ``get_batch(idx)`` returns the next streamed batch
-    (the indices only fix its size); ``len()`` is a nominal epoch of ``epoch_batches`` batches. The
-    stream starts at the first batch asked for (after :meth:`resume_at`).
-
-    Args:
-        batch_size: samples per batch (the trainer's per-rank batch).
-        prefetch: batches produced ahead in a background thread (0: produced in ``get_batch``).
+    """A streaming source as the trainer's data: ``get_batch(idx)`` returns the next streamed batch of
+    ``batch_size`` (the trainer's per-rank batch; the indices only fix its size); ``len()`` is a nominal
+    epoch of ``epoch_batches`` batches; ``prefetch``: batches produced ahead in a background thread (0:
+    in ``get_batch``). The stream starts at the first batch asked for (after :meth:`resume_at`).
     """
 
     def __init__(self, source: StreamingPretrainSource, batch_size: int, *, prefetch: int = 2,
@@ -363,18 +333,17 @@ class StreamData:
         self._group = group
 
     def _batches(self) -> Iterator[TensorDict]:
-        group = self._group
         for batch in self.source.batches(self.batch_size):
-            yield batch if group is None else group(batch)
+            yield batch if self._group is None else self._group(batch)
 
     def __len__(self) -> int:
         return self._len
 
     def _start(self) -> Any:
-        if self._prefetch > 0:
-            self._iter = PrefetchQueue(self._batches, self._prefetch, device=_torch_device(self.source.device))
-        else:
-            self._iter = self._batches()
+        dev = torch.device(self.source.device)
+        if dev.type == "cuda" and dev.index is None:
+            dev = torch.device("cuda", torch.cuda.current_device())
+        self._iter = PrefetchQueue(self._batches, self._prefetch, device=dev) if self._prefetch > 0 else self._batches()
         return self._iter
 
     def resume_at(self, step: int) -> int:
@@ -408,11 +377,6 @@ class StreamData:
         if isinstance(self._iter, PrefetchQueue):
             self._iter.close()
         self.source.close()
-
-
-def _torch_device(device: str) -> torch.device:
-    dev = torch.device(device)
-    return torch.device("cuda", torch.cuda.current_device()) if dev.type == "cuda" and dev.index is None else dev
 
 
 def stream_training_data(cfg: Mapping[str, Any]) -> tuple[StreamData, list[dict[str, Any]]]:

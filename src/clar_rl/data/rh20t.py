@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import bisect
 import json
-import math
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -76,14 +75,10 @@ def parse_scene_name(name: str) -> dict[str, int | str]:
     return {"task": f"task_{t:04d}", "task_id": t, "user": u, "scene": s, "cfg": c}
 
 
-def is_l515(serial: str) -> bool:
-    """RH20T's rule (``utils/point_cloud.py``): L515 serials start with a letter, D400 serials are digits."""
-    return bool(serial) and serial[0].isalpha()
-
-
 def depth_unit(serial: str) -> float:
-    """Metres per depth-PNG unit of camera ``serial``: 0.25 mm for L515, 1 mm otherwise."""
-    return 1.0 / 4000.0 if is_l515(serial) else 1.0 / 1000.0
+    """Metres per depth-PNG unit of camera ``serial``: 0.25 mm for an L515, 1 mm otherwise (RH20T's
+    rule, ``utils/point_cloud.py``: L515 serials start with a letter, D400 serials are digits)."""
+    return 1.0 / 4000.0 if serial[:1].isalpha() else 1.0 / 1000.0
 
 
 # Calibration
@@ -167,64 +162,36 @@ def load_configurations(path_or_list: str | os.PathLike | Sequence[Mapping[str, 
     return {int(c["conf_num"]): dict(c) for c in path_or_list}
 
 
-# small rotation helpers (transforms3d conventions, so no extra dependency)
-def _quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _euler_sxyz_to_matrix(ai: float, aj: float, ak: float) -> np.ndarray:
-    # transforms3d 'sxyz' (static axes): rotate about x by ai, then y by aj, then z by ak.
-    ci, cj, ck = math.cos(ai), math.cos(aj), math.cos(ak)
-    si, sj, sk = math.sin(ai), math.sin(aj), math.sin(ak)
-    rx = np.array([[1, 0, 0], [0, ci, -si], [0, si, ci]])
-    ry = np.array([[cj, 0, sj], [0, 1, 0], [-sj, 0, cj]])
-    rz = np.array([[ck, -sk, 0], [sk, ck, 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def _rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
-    r = np.asarray(r, dtype=np.float64)
-    theta = np.linalg.norm(r)
-    if theta < 1e-12:
-        return np.eye(3)
-    k = r / theta
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(theta) * K + (1 - math.cos(theta)) * K @ K
-
-
-def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
-
-
 def calib_tcp_matrix(tcp: np.ndarray, robot: str | None = None) -> np.ndarray:
     """Calibration-time TCP pose (``calib/<ts>/tcp.npy``) -> (4, 4) base-from-TCP, metres.
 
     Follows ``RH20TScene._load_calib_tcp`` + ``configurations.py``: UR5 and flexiv poses are used as
     stored; franka's are ``[xyz, rotation vector]`` right-multiplied by diag(1, -1, -1); kuka's are
     ``[xyz in mm, euler sxyz]``. A 7-D pose is ``[x, y, z, qw, qx, qy, qz]``, a 6-D one
-    ``[x, y, z, euler sxyz]``.
+    ``[x, y, z, euler sxyz]`` (transforms3d's conventions, computed by MuJoCo's quaternion functions).
     """
+    import mujoco
+
     tcp = np.asarray(tcp, dtype=np.float64).reshape(-1)
-    if robot == "franka":
-        if tcp.shape[0] < 6:
-            raise ValueError(f"franka calib tcp needs [xyz, rotvec], got {tcp.shape}")
-        return _pose(_rotvec_to_matrix(tcp[3:6]) @ np.diag([1.0, -1.0, -1.0]), tcp[:3])
+    if robot == "franka" and tcp.shape[0] < 6:
+        raise ValueError(f"franka calib tcp needs [xyz, rotvec], got {tcp.shape}")
     if robot == "kuka":
         tcp = np.concatenate([tcp[:3] / 1000.0, np.mod(tcp[3:6], 2 * np.pi)])
-    if tcp.shape[0] >= 7:
-        return _pose(_quat_wxyz_to_matrix(tcp[3:7]), tcp[:3])
-    if tcp.shape[0] == 6:
-        return _pose(_euler_sxyz_to_matrix(*tcp[3:6]), tcp[:3])
-    raise ValueError(f"calib tcp must be 6-D or 7-D, got shape {tcp.shape}")
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    if robot == "franka":
+        mujoco.mju_quatIntegrate(q, tcp[3:6], 1.0)  # a rotation vector is the rate of one unit of time
+    elif tcp.shape[0] >= 7:
+        q = tcp[3:7] / np.linalg.norm(tcp[3:7])
+    elif tcp.shape[0] == 6:
+        mujoco.mju_euler2Quat(q, tcp[3:6], "XYZ")  # sxyz: static (extrinsic) axes x, y, z
+    else:
+        raise ValueError(f"calib tcp must be 6-D or 7-D, got shape {tcp.shape}")
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, q)
+    T = np.eye(4)
+    T[:3, :3] = R.reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]) if robot == "franka" else R.reshape(3, 3)
+    T[:3, 3] = tcp[:3]
+    return T
 
 
 # Scene reader
@@ -247,16 +214,9 @@ class RH20TScene:
     All matrices float64 numpy unless noted.
     """
 
-    def __init__(
-        self,
-        scene_dir: str | os.PathLike,
-        *,
-        calib_root: str | os.PathLike | None = None,
-        frame: str = "marker",
-        configuration: Mapping[str, Any] | Mapping[int, Mapping[str, Any]] | None = None,
-        serials: Sequence[str] | None = None,
-        allow_pickle: bool = False,
-    ) -> None:
+    def __init__(self, scene_dir: str | os.PathLike, *, calib_root: str | os.PathLike | None = None,
+                 frame: str = "marker", configuration: Mapping[str, Any] | Mapping[int, Mapping[str, Any]] | None = None,
+                 serials: Sequence[str] | None = None, allow_pickle: bool = False) -> None:
         self.scene_dir = Path(scene_dir)
         self.allow_pickle = bool(allow_pickle)
         if not self.scene_dir.is_dir():
@@ -320,7 +280,7 @@ class RH20TScene:
 
     def intrinsics(self, serial: str, height: int, width: int) -> np.ndarray:
         """(3, 3) K of ``serial`` for an image of ``height x width`` (pixel centres at +0.5)."""
-        K = self.calib.intrinsics[serial].copy()
+        K = self.calib.intrinsics[serial]
         sy, sx = height / CALIB_SIZE[0], width / CALIB_SIZE[1]
         out = np.eye(3)
         out[0, 0], out[0, 1], out[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx
@@ -384,9 +344,7 @@ class RH20TScene:
             depth = cam / "depth" / f"{self._nearest(self.timestamps(serial, 'depth'), t)}.png"
         if color is None or not depth.exists():
             if (cam / "color.mp4").exists():
-                raise NotImplementedError(
-                    f"{cam} holds mp4 videos: convert them to images with rh20t_api/extract.py first"
-                )
+                raise NotImplementedError(f"{cam} holds mp4 videos: convert them to images with rh20t_api/extract.py first")
             raise FileNotFoundError(f"{cam}: no colour/depth image for timestamp {t}")
         rgb = np.asarray(Image.open(color).convert("RGB"), dtype=np.uint8)
         raw = np.asarray(Image.open(depth))
@@ -420,25 +378,13 @@ class RH20TScene:
             depths.append(torch.from_numpy(np.array(d)))
             Ks.append(torch.from_numpy(self.intrinsics(serial, H, W)).float())
             Es.append(torch.from_numpy(self.camera_to_world(serial)).float())
-        return TensorDict(
-            {keys.RGB: torch.stack(rgbs), keys.DEPTH: torch.stack(depths), keys.INTRINSICS: torch.stack(Ks), keys.EXTRINSICS: torch.stack(Es)},
-            batch_size=[len(serials)],
-        )
+        return TensorDict({keys.RGB: torch.stack(rgbs), keys.DEPTH: torch.stack(depths), keys.INTRINSICS: torch.stack(Ks),
+                           keys.EXTRINSICS: torch.stack(Es)}, batch_size=[len(serials)])
 
-    def sample(
-        self,
-        t: int,
-        *,
-        num_points: int = 1024,
-        low: Sequence[float] | None = None,
-        high: Sequence[float] | None = None,
-        table_z: float | None = None,
-        min_depth: float | None = None,
-        max_depth: float | None = None,
-        image_size: tuple[int, int] | None = None,
-        serials: Sequence[str] | None = None,
-        task_id: int = 0,
-    ) -> TensorDict:
+    def sample(self, t: int, *, num_points: int = 1024, low: Sequence[float] | None = None,
+               high: Sequence[float] | None = None, table_z: float | None = None, min_depth: float | None = None,
+               max_depth: float | None = None, image_size: tuple[int, int] | None = None,
+               serials: Sequence[str] | None = None, task_id: int = 0) -> TensorDict:
         """One pre-training sample (batch ``()``) fused from all views at time ``t``.
 
         ``low``/``high``/``table_z`` crop in the output frame (metres); ``min_depth``/``max_depth``
@@ -452,37 +398,22 @@ class RH20TScene:
         if min_depth is not None:
             depth = torch.where(depth >= min_depth, depth, torch.zeros(()))
         # the same cloud code as the MetaWorld builder and the point-cloud transforms
-        cloud = depth_to_cloud(
-            depth, v[keys.INTRINSICS], v[keys.EXTRINSICS], rgb=v[keys.RGB], num_points=num_points,
-            low=low, high=high, table_z=table_z, max_depth=max_depth, cameras=list(serials or self.serials),
-        )
+        cloud = depth_to_cloud(depth, v[keys.INTRINSICS], v[keys.EXTRINSICS], rgb=v[keys.RGB], num_points=num_points,
+                               low=low, high=high, table_z=table_z, max_depth=max_depth,
+                               cameras=list(serials or self.serials))
         v.set(keys.DEPTH, depth)
-        views = {k: x[None] for k, x in v.items()}  # the builder's sample assembler, on a batch of one
-        return sample_batch(task_id, views, cloud.points[None], cloud.colors[None], cloud.num_valid[None])[0]
+        # the builder's sample assembler, on a batch of one
+        return sample_batch(task_id, {k: x[None] for k, x in v.items()}, *(x[None] for x in cloud))[0]
 
 
 # Conversion to a pre-training data set
-def convert_rh20t(
-    scene_dirs: Sequence[str | os.PathLike],
-    out_dir: str | os.PathLike,
-    *,
-    interval_ms: int = 500,
-    num_views: int | None = None,
-    image_size: tuple[int, int] | None = None,
-    num_points: int = 1024,
-    low: Sequence[float] | None = None,
-    high: Sequence[float] | None = None,
-    table_z: float | None = None,
-    min_depth: float | None = None,
-    max_depth: float | None = None,
-    frame: str = "marker",
-    configurations: str | os.PathLike | Sequence[Mapping[str, Any]] | None = None,
-    calib_root: str | os.PathLike | None = None,
-    task_descriptions: Mapping[str, Sequence[str]] | None = None,
-    shard_size: int = 256,
-    progress: bool = True,
-    allow_pickle: bool = False,
-):
+def convert_rh20t(scene_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike, *, interval_ms: int = 500,
+                  num_views: int | None = None, image_size: tuple[int, int] | None = None, num_points: int = 1024,
+                  low: Sequence[float] | None = None, high: Sequence[float] | None = None, table_z: float | None = None,
+                  min_depth: float | None = None, max_depth: float | None = None, frame: str = "marker",
+                  configurations: str | os.PathLike | Sequence[Mapping[str, Any]] | None = None,
+                  calib_root: str | os.PathLike | None = None, task_descriptions: Mapping[str, Sequence[str]] | None = None,
+                  shard_size: int = 256, progress: bool = True, allow_pickle: bool = False):
     """Convert RH20T scenes into a pre-training data set (:class:`~clar_rl.data.PretrainDataset`) and
     return its :class:`~clar_rl.data.BuildSummary`.
 
@@ -532,5 +463,4 @@ def convert_rh20t(
             pbar.update(1)
         return torch.stack(rows), {"samples": prov}
 
-    writer.open()
     return writer.build(make, desc="rh20t", progress=progress)
