@@ -154,7 +154,7 @@ def test_corrupted_or_missing_shard_is_named(tmp_path):
     with pytest.raises(CheckpointError, match=shard.name):
         load_checkpoint(tmp_path, Net(), None)
     shard.unlink()
-    with pytest.raises(CheckpointError, match=rf"{shard.name} \(missing\)"):
+    with pytest.raises(CheckpointError, match=rf"{shard.name}: missing"):
         load_checkpoint(path, Net())
 
 

@@ -143,7 +143,7 @@ def test_a_flipped_byte_in_a_travel_checkpoint_is_caught(runs, tmp_path):
     data = bytearray(shard.read_bytes())
     data[-3] ^= 0x01
     shard.write_bytes(bytes(data))
-    with pytest.raises(CheckpointError, match=rf"{shard.name} \(sha256 mismatch\)"):
+    with pytest.raises(CheckpointError, match=rf"{shard.name}: sha256 mismatch"):
         load_checkpoint(copy, Net())
     with pytest.raises(CheckpointError, match="sha256 mismatch"):
         export_travel_checkpoint(copy, tmp_path / "again")

@@ -286,7 +286,7 @@ class CLAREncoder(nn.Module):
         return self.config.out_dim
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True) -> CLAREncoder:
+    def from_checkpoint(cls, path: str | os.PathLike) -> CLAREncoder:
         """The encoder of a ``recipes/pretrain.py`` checkpoint (a step dir, a checkpoint root or a run
         dir: its latest checkpoint). Only the encoder's shards are read."""
         step_dir = _step_dir(path)
@@ -304,7 +304,7 @@ class CLAREncoder(nn.Module):
         if version > ENCODER_RECORD_VERSION:
             raise ValueError(f"{manifest_path}: encoder record version {version} is newer than this code ({ENCODER_RECORD_VERSION})")
         encoder = cls(CLAREncoderConfig(**dict(record["config"])))
-        load_encoder_weights(step_dir, encoder, prefix=ENCODER_PREFIX, verify=verify)
+        load_encoder_weights(step_dir, encoder, prefix=ENCODER_PREFIX)
         return encoder
 
     def group_indices(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

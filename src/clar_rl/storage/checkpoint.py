@@ -39,8 +39,9 @@ import numpy as np
 import torch
 
 from clar_rl.core.rng import capture_rng_state, restore_rng_state
-from clar_rl.storage.manifest import MANIFEST_NAME, atomic_file, checksums_digest, read_manifest, sha256_file, write_manifest
-from clar_rl.storage.store import CorruptArtifact, atomic_dir, confined, remove_stale_tmp
+from clar_rl.storage.manifest import (MANIFEST_NAME, atomic_file, atomic_write_text, checksums_digest, read_manifest,
+                                     sha256_file, write_manifest)
+from clar_rl.storage.store import CorruptArtifact, atomic_dir, checksum_problems, confined, remove_stale_tmp
 
 CHECKPOINT_FORMAT_VERSION = 1
 CHECKPOINT_KIND = "clar_rl.checkpoint"
@@ -70,8 +71,6 @@ class LoadedCheckpoint:
     extra: Any
     rng_state: Any
     manifest: dict[str, Any] = field(repr=False)
-    missing_keys: list[str] = field(default_factory=list)
-    unexpected_keys: list[str] = field(default_factory=list)
 
 
 # JSON skeletons with tensor placeholders (optimizer / scheduler / RNG / extra state)
@@ -161,27 +160,18 @@ def plan_shards(tensors: Mapping[str, torch.Tensor], max_shard_bytes: int) -> li
     return shards
 
 
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
 def _write_shard(path: Path, tensors: dict[str, torch.Tensor]) -> None:
-    """One safetensors file (a function of its own: tests make it fail mid-save)."""
+    """One safetensors file, synced (a function of its own: tests make it fail mid-save)."""
     from safetensors.torch import save_file
 
-    save_file(tensors, str(path), metadata=dict(_SAFETENSORS_META))
-    _fsync_file(path)
+    with atomic_file(path) as part:
+        save_file(tensors, str(part), metadata=dict(_SAFETENSORS_META))
 
 
-def _write_group(
-    directory: Path,
-    group: str,
-    tensors: Mapping[str, torch.Tensor],
-    max_shard_bytes: int,
-    seen_storage: dict[int, str],
-) -> tuple[dict[str, Any], list[str], list[dict[str, Any]]]:
-    """Write one named group of tensors as shards. Returns (index entry, files, oversize notes).
+def _write_group(directory: Path, group: str, tensors: Mapping[str, torch.Tensor], max_shard_bytes: int,
+                 seen_storage: dict[int, str], files: list[str], oversize: list[dict[str, Any]]) -> dict[str, Any]:
+    """Write one named group of tensors as shards (appended to ``files``, the oversize ones noted in
+    ``oversize``); returns its index entry.
     Tied tensors (same storage, shape and strides) are written once and recorded as aliases
     (safetensors refuses shared memory); partial overlaps are cloned."""
     unique: dict[str, torch.Tensor] = {}
@@ -200,8 +190,6 @@ def _write_group(
         unique[name] = t
     plan = plan_shards(unique, max_shard_bytes)
     weight_map: dict[str, str] = {}
-    files: list[str] = []
-    oversize: list[dict[str, Any]] = []
     for i, names in enumerate(plan):
         fname = f"{group}-{i + 1:05d}-of-{len(plan):05d}.safetensors"
         shard: dict[str, torch.Tensor] = {}
@@ -223,7 +211,7 @@ def _write_group(
                 _WARNED_OVERSIZE.add((group, names[0]))
                 warnings.warn(f"tensor {names[0]!r} ({nbytes} bytes) exceeds max_shard_bytes={max_shard_bytes}: "
                               f"written alone to {fname}", stacklevel=3)
-    return {"weight_map": weight_map, "aliases": aliases}, files, oversize
+    return {"weight_map": weight_map, "aliases": aliases}
 
 
 def _read_group(directory: Path, entry: Mapping[str, Any], map_location: Any, names: Iterable[str] | None = None) -> dict[str, torch.Tensor]:
@@ -356,22 +344,11 @@ _RESERVED_MANIFEST_KEYS = frozenset(
 )
 
 
-def save_checkpoint(
-    dir: str | os.PathLike,  # noqa: A002 - the public keyword name
-    *,
-    model: torch.nn.Module,
-    optimizer: torch.optim.Optimizer | None = None,
-    scheduler: Any = None,
-    step: int,
-    rng_state: Any = None,
-    config: Any = None,
-    extra: Any = None,
-    max_shard_bytes: int = 15_000_000,
-    keep_last: int | None = 3,
-    exclude_prefixes: Iterable[str] = (),
-    seed: int | None = None,
-    manifest_extra: Mapping[str, Any] | None = None,
-) -> Path:
+def save_checkpoint(dir: str | os.PathLike, *, model: torch.nn.Module,  # noqa: A002 - the public keyword name
+                    optimizer: torch.optim.Optimizer | None = None, scheduler: Any = None, step: int,
+                    rng_state: Any = None, config: Any = None, extra: Any = None, max_shard_bytes: int = 15_000_000,
+                    keep_last: int | None = 3, exclude_prefixes: Iterable[str] = (), seed: int | None = None,
+                    manifest_extra: Mapping[str, Any] | None = None) -> Path:
     """Write ``dir/step_{step:06d}/`` atomically, point ``dir/latest`` at it, prune old ones; returns
     the new directory (re-saving a step replaces it).
 
@@ -389,11 +366,12 @@ def save_checkpoint(
         seed: recorded in the manifest (default: ``config["seed"]`` when present).
         manifest_extra: more top-level manifest entries (JSON), e.g. the ``"encoder"`` record.
     """
-    root = Path(dir)
+    reserved = sorted(set(manifest_extra or {}) & _RESERVED_MANIFEST_KEYS)
+    if reserved:
+        raise ValueError(f"manifest_extra may not set the manifest's own entries {reserved}")
+    root, step = Path(dir), int(step)
     root.mkdir(parents=True, exist_ok=True)
-    step = int(step)
-    name = _step_dirname(step)
-    final = root / name
+    final = root / _step_dirname(step)
     remove_stale_tmp(root)  # leftovers of a save that was killed (not just interrupted by an exception)
     with atomic_dir(final, replace=True) as tmp:
         exclude = tuple(exclude_prefixes)
@@ -401,18 +379,10 @@ def save_checkpoint(
         seen: dict[int, str] = {}
         files: list[str] = []
         oversize: list[dict[str, Any]] = []
-        groups: dict[str, Any] = {}
-
-        entry, f, o = _write_group(tmp, "model", model_sd, max_shard_bytes, seen)
-        entry["excluded_prefixes"] = list(exclude)
-        groups["model"], files, oversize = entry, files + f, oversize + o
-
+        groups = {"model": _write_group(tmp, "model", model_sd, max_shard_bytes, seen, files, oversize)}
+        groups["model"]["excluded_prefixes"] = list(exclude)
         opt_tensors: dict[str, torch.Tensor] = {}
         opt_skeleton = _encode(optimizer.state_dict(), opt_tensors, "optimizer") if optimizer is not None else None
-        if opt_tensors:
-            entry, f, o = _write_group(tmp, "optimizer", opt_tensors, max_shard_bytes, seen)
-            groups["optimizer"], files, oversize = entry, files + f, oversize + o
-
         if rng_state is None:
             rng_state = {"per_rank": [capture_rng_state()]}
         state_tensors: dict[str, torch.Tensor] = {}
@@ -423,43 +393,21 @@ def save_checkpoint(
             "rng": _encode(rng_state, state_tensors, "rng"),
             "extra": _encode(extra, state_tensors, "extra"),
         }
-        if state_tensors:
-            entry, f, o = _write_group(tmp, "state", state_tensors, max_shard_bytes, seen)
-            groups["state"], files, oversize = entry, files + f, oversize + o
-
-        (tmp / STATE_NAME).write_text(json.dumps(skeleton))
-        index = {
-            "format_version": CHECKPOINT_FORMAT_VERSION,
-            "max_shard_bytes": max_shard_bytes,
-            "groups": groups,
-            "oversize": oversize,
-        }
-        (tmp / INDEX_NAME).write_text(json.dumps(index, indent=1))
-        for fname in (STATE_NAME, INDEX_NAME):
-            _fsync_file(tmp / fname)
+        for group, tensors in (("optimizer", opt_tensors), ("state", state_tensors)):
+            if tensors:
+                groups[group] = _write_group(tmp, group, tensors, max_shard_bytes, seen, files, oversize)
+        atomic_write_text(tmp / STATE_NAME, json.dumps(skeleton))
+        index = {"format_version": CHECKPOINT_FORMAT_VERSION, "max_shard_bytes": max_shard_bytes, "groups": groups,
+                 "oversize": oversize}
+        atomic_write_text(tmp / INDEX_NAME, json.dumps(index, indent=1))
         files += [STATE_NAME, INDEX_NAME]
         if seed is None and isinstance(config, Mapping) and isinstance(config.get("seed"), int):
             seed = config["seed"]
-        reserved = sorted(set(manifest_extra or {}) & _RESERVED_MANIFEST_KEYS)
-        if reserved:
-            raise ValueError(f"manifest_extra may not set the manifest's own entries {reserved}")
-        write_manifest(
-            tmp,
-            kind=CHECKPOINT_KIND,
-            format_version=CHECKPOINT_FORMAT_VERSION,
-            config=config,
-            seed=seed,
-            counts={
-                "step": step,
-                "model_tensors": len(model_sd),
-                "shards": sum(f.endswith(".safetensors") for f in files),
-                "bytes": sum((tmp / f).stat().st_size for f in files),
-            },
-            files=files,
-            extra={**dict(manifest_extra or {}), "step": step},
-        )
-    with atomic_file(root / LATEST_NAME) as pointer:
-        pointer.write_text(name + "\n")
+        counts = {"step": step, "model_tensors": len(model_sd), "shards": sum(f.endswith(".safetensors") for f in files),
+                  "bytes": sum((tmp / f).stat().st_size for f in files)}
+        write_manifest(tmp, kind=CHECKPOINT_KIND, format_version=CHECKPOINT_FORMAT_VERSION, config=config, seed=seed,
+                       counts=counts, files=files, extra={**dict(manifest_extra or {}), "step": step})
+    atomic_write_text(root / LATEST_NAME, final.name + "\n")
     if keep_last:
         _prune(root, keep_last, protect=final)
     return final
@@ -476,71 +424,50 @@ def _prune(root: Path, keep_last: int, protect: Path) -> None:
 
 
 # Load
-def _verify(path: Path, manifest: Mapping[str, Any], only: Iterable[str] | None = None) -> None:
-    checksums: Mapping[str, str] = manifest.get("checksums", {})
-    bad: list[str] = []
-    for fname in list(checksums if only is None else only):
-        fpath = _inside(path, fname)
-        if fname not in checksums:
-            bad.append(f"{fpath} (not listed in the manifest)")
-        elif not fpath.is_file():
-            bad.append(f"{fpath} (missing)")
-        elif sha256_file(fpath) != checksums[fname]:
-            bad.append(f"{fpath} (sha256 mismatch)")
-    if bad:
-        raise CheckpointError(f"corrupted checkpoint {path}: " + "; ".join(bad))
+def _verify(path: Path, manifest: Mapping[str, Any], files: Iterable[str]) -> None:
+    """``files`` against the sha256 ``manifest`` records (:func:`~clar_rl.storage.store.checksum_problems`)."""
+    try:
+        problems = checksum_problems(path, manifest, files)
+    except CorruptArtifact as err:  # a recorded name leading outside the checkpoint
+        problems = [str(err)]
+    if problems:
+        raise CheckpointError(f"corrupted checkpoint {path}: " + "; ".join(problems))
 
 
-def _read_meta(path: Path, verify: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+def _read_meta(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The manifest and the (verified) index of the checkpoint ``path``."""
     manifest = read_manifest(path)
     if manifest.get("kind") != CHECKPOINT_KIND:
         raise CheckpointError(f"{path / MANIFEST_NAME} is a {manifest.get('kind')!r} manifest, not a checkpoint")
     if int(manifest.get("format_version", -1)) > CHECKPOINT_FORMAT_VERSION:
         raise CheckpointError(f"{path} has checkpoint format {manifest['format_version']}, newer than this code ({CHECKPOINT_FORMAT_VERSION})")
-    if verify:
-        _verify(path, manifest, only=[INDEX_NAME])
-    index = json.loads((path / INDEX_NAME).read_text())
-    return manifest, index
+    _verify(path, manifest, [INDEX_NAME])
+    return manifest, json.loads((path / INDEX_NAME).read_text())
 
 
-def load_checkpoint(
-    dir_or_run_dir: str | os.PathLike,
-    model: torch.nn.Module,
-    optimizer: torch.optim.Optimizer | None = None,
-    scheduler: Any = None,
-    map_location: Any = "cpu",
-    *,
-    sampler: Any = None,
-    restore_rng: bool = True,
-    rank: int = 0,
-    strict: bool = True,
-    verify: bool = True,
-) -> LoadedCheckpoint:
+def load_checkpoint(dir_or_run_dir: str | os.PathLike, model: torch.nn.Module,
+                    optimizer: torch.optim.Optimizer | None = None, scheduler: Any = None, map_location: Any = "cpu",
+                    *, sampler: Any = None, restore_rng: bool = True, rank: int = 0) -> LoadedCheckpoint:
     """Verify and restore a checkpoint written by :func:`save_checkpoint` (``dir_or_run_dir``: a
     ``step_*`` directory, a checkpoint root, or a run dir: its ``latest``).
 
-    Every file's sha256 is checked first (``verify``; a mismatch raises :class:`CheckpointError`
-    naming the file). Restores the model (``strict`` as in ``load_state_dict``, tolerating the
-    ``exclude_prefixes`` keys), the optimizer, scheduler and sampler when given and stored, and
-    (``restore_rng``) the global RNG states of ``rank`` (``rank % saved_ranks``, with a warning, when
-    it saved fewer). Tensors are read onto ``map_location``.
+    Every file's sha256 is checked first (a mismatch raises :class:`CheckpointError` naming the
+    file). Restores the model (strictly, but for the ``exclude_prefixes`` keys), the optimizer,
+    scheduler and sampler when given and stored, and (``restore_rng``) the global RNG states of
+    ``rank`` (``rank % saved_ranks``, with a warning, when it saved fewer). Tensors are read onto
+    ``map_location``.
     """
     path = _resolve(dir_or_run_dir)
-    manifest, index = _read_meta(path, verify)
-    if verify:
-        _verify(path, manifest)
+    manifest, index = _read_meta(path)
+    _verify(path, manifest, manifest.get("checksums", {}))
     skeleton = json.loads((path / STATE_NAME).read_text())
     groups = index["groups"]
-
-    model_entry = groups["model"]
-    state_dict = _read_group(path, model_entry, map_location)
-    result = unwrap_model(model).load_state_dict(state_dict, strict=False)
-    excluded = tuple(model_entry.get("excluded_prefixes", []))
+    result = unwrap_model(model).load_state_dict(_read_group(path, groups["model"], map_location), strict=False)
+    excluded = tuple(groups["model"].get("excluded_prefixes", []))
     missing = [k for k in result.missing_keys if not k.startswith(excluded)]
-    unexpected = list(result.unexpected_keys)
-    if strict and (missing or unexpected):
-        raise CheckpointError(f"{path}: model does not match the checkpoint: missing {missing[:10]}, unexpected {unexpected[:10]}")
-
+    if missing or result.unexpected_keys:
+        raise CheckpointError(f"{path}: model does not match the checkpoint: missing {missing[:10]}, "
+                              f"unexpected {result.unexpected_keys[:10]}")
     if optimizer is not None:
         if skeleton.get("optimizer") is None:
             raise CheckpointError(f"{path} holds no optimizer state")
@@ -559,58 +486,29 @@ def load_checkpoint(
         if rank >= len(per_rank):
             warnings.warn(f"checkpoint has RNG states for {len(per_rank)} ranks; rank {rank} reuses rank {rank % len(per_rank)}'s", stacklevel=2)
         restore_rng_state(per_rank[rank % len(per_rank)])
-    return LoadedCheckpoint(
-        path=path,
-        step=int(skeleton["step"]),
-        config=manifest.get("config"),
-        extra=_decode(skeleton.get("extra"), state_tensors),
-        rng_state=rng_state,
-        manifest=manifest,
-        missing_keys=missing,
-        unexpected_keys=unexpected,
-    )
+    return LoadedCheckpoint(path=path, step=int(skeleton["step"]), config=manifest.get("config"),
+                            extra=_decode(skeleton.get("extra"), state_tensors), rng_state=rng_state, manifest=manifest)
 
 
-def load_encoder_weights(
-    path: str | os.PathLike,
-    encoder: torch.nn.Module,
-    *,
-    prefix: str = "encoder.",
-    strict: bool = True,
-    map_location: Any = "cpu",
-    verify: bool = True,
-) -> list[str]:
-    """Load only the ``prefix``-ed model weights (prefix stripped) into ``encoder``.
+def load_encoder_weights(path: str | os.PathLike, encoder: torch.nn.Module, *, prefix: str = "encoder.") -> list[str]:
+    """Load only the ``prefix``-ed model weights (prefix stripped) into ``encoder``, strictly.
 
-    ``path``: a checkpoint directory, checkpoint root or run dir (its latest checkpoint), or a
-    bare ``.safetensors`` file. Only the shards holding those tensors are read (and checksummed),
-    so downstream recipes do not pay for the decoder, teachers or optimizer state.
-    Returns the encoder keys that were loaded.
+    ``path``: a checkpoint directory, checkpoint root or run dir (its latest checkpoint). Only the
+    shards holding those tensors are read (and checksummed), so downstream recipes do not pay for
+    the decoder, teachers or optimizer state. Returns the encoder keys that were loaded.
     """
-    path = Path(path)
-    if path.is_file() and path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        all_tensors = load_file(str(path), device=str(map_location))
-        tensors = {k[len(prefix):]: v for k, v in all_tensors.items() if k.startswith(prefix)}
-        if not tensors:
-            raise CheckpointError(f"{path} has no tensors starting with {prefix!r}")
-    else:
-        ckpt = _resolve(path)
-        manifest, index = _read_meta(ckpt, verify)
-        entry = index["groups"]["model"]
-        names = [k for k in list(entry["weight_map"]) + list(entry.get("aliases", {})) if k.startswith(prefix)]
-        if not names:
-            tops = sorted({k.split(".", 1)[0] + "." for k in entry["weight_map"]})
-            raise CheckpointError(f"{ckpt} has no model tensors starting with {prefix!r} (top-level prefixes: {tops})")
-        if verify:
-            aliases = entry.get("aliases", {})
-            _verify(ckpt, manifest, only=sorted({entry["weight_map"][aliases.get(n, n)] for n in names}))
-        tensors = {k[len(prefix):]: v for k, v in _read_group(ckpt, entry, map_location, names).items()}
+    ckpt = _resolve(path)
+    manifest, index = _read_meta(ckpt)
+    entry = index["groups"]["model"]
+    aliases = entry.get("aliases", {})
+    names = [k for k in list(entry["weight_map"]) + list(aliases) if k.startswith(prefix)]
+    if not names:
+        tops = sorted({k.split(".", 1)[0] + "." for k in entry["weight_map"]})
+        raise CheckpointError(f"{ckpt} has no model tensors starting with {prefix!r} (top-level prefixes: {tops})")
+    _verify(ckpt, manifest, sorted({entry["weight_map"][aliases.get(n, n)] for n in names}))
+    tensors = {k[len(prefix):]: v for k, v in _read_group(ckpt, entry, "cpu", names).items()}
     result = encoder.load_state_dict(tensors, strict=False)
-    if strict and (result.missing_keys or result.unexpected_keys):
-        raise CheckpointError(
-            f"encoder does not match the {prefix!r} weights of {path}: missing {result.missing_keys[:10]}, "
-            f"unexpected {result.unexpected_keys[:10]}"
-        )
+    if result.missing_keys or result.unexpected_keys:
+        raise CheckpointError(f"encoder does not match the {prefix!r} weights of {path}: missing "
+                              f"{result.missing_keys[:10]}, unexpected {result.unexpected_keys[:10]}")
     return sorted(tensors)

@@ -145,8 +145,8 @@ def export_travel_checkpoint(
     """
     dtype = _dtype(dtype)
     path = _resolve(src)
-    manifest, index = _read_meta(path, verify=True)
-    _verify(path, manifest)
+    manifest, index = _read_meta(path)
+    _verify(path, manifest, manifest.get("checksums", {}))
     skeleton = json.loads((path / STATE_NAME).read_text())
     step = int(skeleton["step"])
     dst_root = Path(dst_root)

@@ -185,17 +185,22 @@ def data_records(manifest: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     return {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in manifest.get("checksums", {}).items()}
 
 
-def checksum_problems(directory: str | os.PathLike, manifest: Mapping[str, Any]) -> list[str]:
-    """The one checksum check: how the files under ``directory`` differ from the sha256 its
-    ``manifest`` records (``<file>: missing``, ``: not in the shard manifest``, ``: sha256 mismatch``;
-    empty: they verify), every file streamed. A recorded name leading outside raises
-    :class:`CorruptArtifact`."""
+def checksum_problems(directory: str | os.PathLike, manifest: Mapping[str, Any],
+                      files: Iterable[str] | None = None) -> list[str]:
+    """The one checksum check: how the files under ``directory`` (only ``files`` when given, relative
+    paths) differ from the sha256 its ``manifest`` records (``<file>: missing``, ``: not in the
+    manifest``, ``: sha256 mismatch``; empty: they verify), every file streamed. A name leading
+    outside raises :class:`CorruptArtifact`."""
     directory, checksums = Path(directory), manifest.get("checksums", {})
-    present = set(data_files(directory))
-    return ([f"{f}: missing" for f in sorted(set(checksums) - present)]
-            + [f"{f}: not in the shard manifest" for f in sorted(present - set(checksums))]
-            + [f"{f}: sha256 mismatch" for f, digest in sorted(checksums.items())
-               if f in present and sha256_file(confined(directory, f, what="the listed file")) != digest])
+    names = set(checksums) | set(data_files(directory)) if files is None else set(files)
+    problems = []
+    for f in sorted(names):
+        path = confined(directory, f, what="the listed file")
+        problem = ("not in the manifest" if f not in checksums else "missing" if not path.is_file()
+                   else "sha256 mismatch" if sha256_file(path) != checksums[f] else None)
+        if problem:
+            problems.append(f"{f}: {problem}")
+    return problems
 
 
 def _corrupt(path: Path, problem: str, redo: str) -> CorruptArtifact:

@@ -562,7 +562,7 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
         travel = travel_record(last)
         # a travel checkpoint holds no optimizer state: Adam starts from zero moments (a fresh `opt`)
         ck = load_checkpoint(last, evaluated, None if travel is not None else opt, map_location=device,
-                             restore_rng=True, strict=True)
+                             restore_rng=True)
         history = json.loads(ck.extra["history"])
         start = int(ck.extra["epoch"])
         before = json.loads(ck.extra.get("timings") or "{}")
@@ -696,7 +696,7 @@ def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
     run_cfg = BCConfig.from_dict(stored)
     lang_dim = next(iter(load_text_features(run_cfg.text_features).values())).shape[-1] if run_cfg.multitask else None
     policy = build_policy(run_cfg, lang_dim)
-    load_checkpoint(path, policy, map_location="cpu", restore_rng=False, strict=True)
+    load_checkpoint(path, policy, map_location="cpu", restore_rng=False)
     return policy.to(device).eval(), run_cfg, identity
 
 
