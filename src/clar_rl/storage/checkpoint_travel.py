@@ -31,26 +31,14 @@ import os
 import sys
 import warnings
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Mapping, Sequence
 
 import torch
 
-from clar_rl.storage.checkpoint import (
-    _RESERVED_MANIFEST_KEYS,
-    CHECKPOINT_FILES,
-    CHECKPOINT_KIND,
-    STATE_NAME,
-    CheckpointError,
-    _decode,
-    _read_group,
-    _read_meta,
-    _resolve,
-    _step_dirname,
-    _verify,
-    checkpoint_digest,
-    list_checkpoints,
-    save_checkpoint,
-)
+from clar_rl.storage.checkpoint import (_RESERVED_MANIFEST_KEYS, CHECKPOINT_FILES, CHECKPOINT_KIND, LATEST_NAME,
+                                       STATE_NAME, CheckpointError, _decode, _read_group, _read_meta, _resolve,
+                                       _step_dirname, _verify, checkpoint_digest, list_checkpoints, save_checkpoint)
 from clar_rl.storage.manifest import read_manifest
 from clar_rl.storage.store import ForeignFolder, owned_dir
 
@@ -58,27 +46,6 @@ from clar_rl.storage.store import ForeignFolder, owned_dir
 TRAVEL_KEY = "travel"
 #: dtypes a travel checkpoint may store its trained weights in (by name, as ``--dtype`` takes them).
 TRAVEL_DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
-
-
-class _Weights(torch.nn.Module):
-    """A ready state dict dressed as a module (what :func:`save_checkpoint` saves)."""
-
-    def __init__(self, state: Mapping[str, torch.Tensor]):
-        super().__init__()
-        self._weights = dict(state)
-
-    def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, torch.Tensor]:  # noqa: ARG002
-        return dict(self._weights)
-
-
-class _Stateful:
-    """A stored ``state_dict`` handed back to :func:`save_checkpoint` (scheduler state)."""
-
-    def __init__(self, state: Any):
-        self._state = state
-
-    def state_dict(self) -> Any:
-        return self._state
 
 
 def travel_record(path: str | os.PathLike) -> dict[str, Any] | None:
@@ -122,13 +89,8 @@ def _is_model_state(value: Any, model: Mapping[str, torch.Tensor]) -> bool:
             and set(value) <= set(model))
 
 
-def export_travel_checkpoint(
-    src: str | os.PathLike,
-    dst_root: str | os.PathLike,
-    *,
-    dtype: torch.dtype | str = torch.bfloat16,
-    max_shard_bytes: int = 15_000_000,
-) -> Path:
+def export_travel_checkpoint(src: str | os.PathLike, dst_root: str | os.PathLike, *,
+                             dtype: torch.dtype | str = torch.bfloat16, max_shard_bytes: int = 15_000_000) -> Path:
     """Write the travel form of the checkpoint at ``src`` into the checkpoint root ``dst_root``.
 
     Args:
@@ -165,57 +127,37 @@ def export_travel_checkpoint(
             if not mine:
                 raise CheckpointError(f"{existing} holds another checkpoint of step {step} (not the export of {path}): "
                                       "refusing to replace it. Export into another folder, or move it away yourself.")
-        return _export(path, manifest, index, skeleton, step, dst_root, dtype, max_shard_bytes, source)
+        others = [p.name for p in list_checkpoints(dst_root) if p.name != existing.name]
+        if others:
+            warnings.warn(f"{dst_root} also holds checkpoints {others}: copy only {existing.name} and latest if the "
+                          "channel is small", stacklevel=2)
+        return _save_travel(path, manifest, index["groups"], skeleton, dst_root, dtype, max_shard_bytes, source)
 
 
-def _export(path: Path, manifest: Mapping[str, Any], index: Mapping[str, Any], skeleton: Mapping[str, Any], step: int,
-            dst_root: Path, dtype: torch.dtype, max_shard_bytes: int, source: str) -> Path:
-    others = [p.name for p in list_checkpoints(dst_root) if p.name != _step_dirname(step)]
-    if others:
-        warnings.warn(f"{dst_root} also holds checkpoints {others}: copy only {_step_dirname(step)} and latest if the "
-                      "channel is small", stacklevel=2)
-
-    groups = index["groups"]
-    model_entry = groups["model"]
-    state = _read_group(path, model_entry, "cpu")
+def _save_travel(path: Path, manifest: Mapping[str, Any], groups: Mapping[str, Any], skeleton: Mapping[str, Any],
+                 dst_root: Path, dtype: torch.dtype, max_shard_bytes: int, source: str) -> Path:
+    state = _read_group(path, groups["model"], "cpu")
     source_travel = manifest.get(TRAVEL_KEY) if isinstance(manifest.get(TRAVEL_KEY), Mapping) else None
     trained = _trained_names(skeleton, source_travel, list(state))
     out, cast = _cast(state, trained, dtype)
-    kept = sorted(n for n, t in state.items() if t.is_floating_point() and n not in cast)
-
     state_tensors = _read_group(path, groups["state"], "cpu") if "state" in groups else {}
-    scheduler = skeleton.get("scheduler")
-    rng = _decode(skeleton.get("rng"), state_tensors)
+    scheduler, rng = skeleton.get("scheduler"), _decode(skeleton.get("rng"), state_tensors)
     extra = _decode(skeleton.get("extra"), state_tensors)
     cast_extra = sorted(k for k, v in extra.items() if _is_model_state(v, state)) if isinstance(extra, Mapping) else []
     if cast_extra:
         extra = {k: _cast(v, trained, dtype)[0] if k in cast_extra else v for k, v in extra.items()}
-    record = {
-        "dtype": str(dtype).removeprefix("torch."),
-        "source_step": step,
-        "optimizer": "dropped",
-        "cast": len(cast),
-        "kept": kept,
-        "cast_extra": cast_extra,
-        "source_code_version": manifest.get("code_version"),
-        "source_sha256": source,
-    }
+    record = {"dtype": str(dtype).removeprefix("torch."), "source_step": int(skeleton["step"]), "optimizer": "dropped",
+              "cast": len(cast), "kept": sorted(n for n, t in state.items() if t.is_floating_point() and n not in cast),
+              "cast_extra": cast_extra, "source_code_version": manifest.get("code_version"), "source_sha256": source}
     carried = {k: v for k, v in manifest.items() if k not in _RESERVED_MANIFEST_KEYS and k != TRAVEL_KEY}
+    # save_checkpoint takes objects with a state_dict(); rng None would make it store the exporter's RNG;
+    # keep_last None: never prune a destination folder the caller owns
     return save_checkpoint(
-        dst_root,
-        model=_Weights(out),
-        optimizer=None,
-        scheduler=_Stateful(_decode(scheduler, state_tensors)) if scheduler is not None else None,
-        step=step,
-        rng_state=rng if rng is not None else {},  # None would make save_checkpoint store the exporter's RNG
-        config=manifest.get("config"),
-        extra=extra,
-        max_shard_bytes=max_shard_bytes,
-        keep_last=None,  # never prune a destination folder the caller owns
-        exclude_prefixes=model_entry.get("excluded_prefixes", []),
-        seed=manifest.get("seed"),
-        manifest_extra={**carried, TRAVEL_KEY: record},
-    )
+        dst_root, model=SimpleNamespace(state_dict=lambda: out), step=int(skeleton["step"]),
+        scheduler=None if scheduler is None else SimpleNamespace(state_dict=lambda: _decode(scheduler, state_tensors)),
+        rng_state=rng if rng is not None else {}, config=manifest.get("config"), extra=extra,
+        max_shard_bytes=max_shard_bytes, keep_last=None, exclude_prefixes=groups["model"].get("excluded_prefixes", []),
+        seed=manifest.get("seed"), manifest_extra={**carried, TRAVEL_KEY: record})
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -237,15 +179,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CheckpointError, ValueError, FileNotFoundError, ForeignFolder) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    files = sorted(p for p in out.iterdir() if p.is_file())
-    pointer = out.parent / "latest"
-    total = 0
-    for p in files + [pointer]:
-        size = p.stat().st_size
-        total += size
-        print(f"{size:>12,d}  {p}")
-    mf = travel_record(out)
-    print(f"{len(files) + 1} files, {total / 2**20:.1f} MiB ({total:,d} bytes); weights in {mf['dtype']}, "
+    files = sorted(p for p in out.iterdir() if p.is_file()) + [out.parent / LATEST_NAME]
+    for p in files:
+        print(f"{p.stat().st_size:>12,d}  {p}")
+    total, mf = sum(p.stat().st_size for p in files), travel_record(out)
+    print(f"{len(files)} files, {total / 2**20:.1f} MiB ({total:,d} bytes); weights in {mf['dtype']}, "
           f"step {mf['source_step']}, optimizer state dropped")
     return 0
 
