@@ -6,6 +6,7 @@ through); and the primitives below :mod:`clar_rl.storage.store`: the one file ch
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -33,16 +34,12 @@ def tmp_path(final: str | os.PathLike) -> Path:
 
 def fsync_dir(path: str | os.PathLike) -> None:
     """Make a rename inside ``path`` durable (a no-op where the platform cannot fsync a folder)."""
-    try:
+    with contextlib.suppress(OSError):
         fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 @contextmanager
@@ -118,18 +115,9 @@ def checksums_digest(checksums: Mapping[str, str]) -> str:
     return hashlib.sha256(json.dumps(sorted(checksums.items())).encode()).hexdigest()
 
 
-def write_manifest(
-    directory: str | os.PathLike,
-    *,
-    kind: str,
-    format_version: int,
-    config: Any = None,
-    seed: int | None = None,
-    counts: dict[str, int] | None = None,
-    files: list[str] | None = None,
-    extra: dict[str, Any] | None = None,
-    name: str = MANIFEST_NAME,
-) -> Path:
+def write_manifest(directory: str | os.PathLike, *, kind: str, format_version: int, config: Any = None,
+                   seed: int | None = None, counts: dict[str, int] | None = None, files: list[str] | None = None,
+                   extra: dict[str, Any] | None = None, name: str = MANIFEST_NAME) -> Path:
     """Write ``directory/name`` atomically (:func:`atomic_file`); ``files``: paths relative to
     ``directory`` whose sha256 is recorded."""
     directory = Path(directory)

@@ -1,23 +1,15 @@
 """The artifact store: how clar_rl writes, checks and reads what it keeps on disk (it imports only
 :mod:`clar_rl.storage.manifest`).
 
-- **atomic writes**: a directory or file is written under ``.tmp-<name>-<pid>`` beside its final name
-  and renamed into place when complete (:func:`atomic_dir`, :func:`~clar_rl.storage.manifest.atomic_file`,
-  the one temp convention), so a kill leaves the old artifact or nothing; memory-mapped data is written
-  into space reserved first (:func:`write_memmap`: a full disk is an error, not a SIGBUS).
-- **one shard format** (demo sets, pre-training sets, feature caches): ``data/``, a tensordict memmap,
-  and a ``manifest.json`` recording the sha256 and size of every file (:func:`write_data_shard`).
-- **checksums**: recorded when written, verified (read-only, the size before a byte is read) when
-  read (:func:`read_verified`, :func:`read_memmap_dir`, :func:`checksum_problems`); a mismatch raises :class:`CorruptArtifact`
-  naming the file and the command that redoes it.
-- **identity**: :func:`check_identity` raises :class:`ArtifactMismatch` (stage-specific subclasses)
-  naming every differing field and the fix.
-- **one format**: an artifact written by an older clar_rl is never read, migrated or defaulted:
-  :class:`OlderArtifact` names what it lacks and the command that re-creates it.
-- **one writer per folder**: :class:`FolderLock` (``fcntl.flock``, dies with its process).
-- **owned folders**: a writer writes only into an absent or empty folder or one holding nothing but
-  what it writes (:func:`check_owned_dir`, :func:`owned_dir`, :func:`clear_owned_dir`); names recorded
-  in an artifact never lead outside it (:func:`confined`).
+- **atomic writes** under one temp name (:func:`atomic_dir`; a kill leaves the old artifact or
+  nothing); memory-mapped data into space reserved first (:func:`write_memmap`).
+- **one shard format**: ``data/`` (a tensordict memmap) and a ``manifest.json`` with the sha256 and
+  size of every file (:func:`write_data_shard`), verified when read (:func:`read_memmap_dir`,
+  :func:`checksum_problems`: :class:`CorruptArtifact` names the file and the command that redoes it).
+- **identity**: :func:`check_identity` (:class:`ArtifactMismatch` names every differing field and the
+  fix); an artifact of an older clar_rl is never read (:class:`OlderArtifact`).
+- **one writer per folder** (:class:`FolderLock`), writing only into folders it owns
+  (:func:`owned_dir`, :func:`check_owned_dir`); recorded names never lead outside (:func:`confined`).
 - **one feature cache**: :class:`FeatureCache`, values computed once, keyed on what they depend on.
 """
 
@@ -124,32 +116,25 @@ def atomic_dir(final: str | os.PathLike, *, replace: bool = False) -> Iterator[P
 
 
 def write_memmap(td: Any, folder: str | os.PathLike) -> None:
-    """``td.memmap_(folder)`` (the same files), every file's disk space reserved first
-    (:func:`reserve_space`): a full disk is an ``OSError`` naming the file, never a SIGBUS."""
+    """``td.memmap_(folder)`` (the same files), every file's blocks allocated first
+    (``posix_fallocate``): a full disk is an ``OSError`` (ENOSPC) naming the file, never a SIGBUS."""
     folder = Path(folder)
     mm = td.memmap_like(folder)  # meta.json and files of the right sizes (sparse)
     for path in sorted(folder.rglob("*.memmap")):
-        reserve_space(path)
+        if not (size := os.path.getsize(path)):
+            continue
+        fd = os.open(path, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as err:
+            if err.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise OSError(err.errno, f"no space left on the device for {path} ({size} bytes): free some space and "
+                                         "run the same command again (it resumes where it stopped)") from None
+            if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):  # a file system without fallocate: written as before
+                raise
+        finally:
+            os.close(fd)
     mm.update_(td)
-
-
-def reserve_space(path: str | os.PathLike) -> None:
-    """Allocate the blocks of ``path`` for its whole size (``posix_fallocate``); raises ``OSError``
-    (ENOSPC) naming the file and what it needs when the disk cannot hold it."""
-    size = os.path.getsize(path)
-    if size == 0:
-        return
-    fd = os.open(path, os.O_RDWR)
-    try:
-        os.posix_fallocate(fd, 0, size)
-    except OSError as err:
-        if err.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise OSError(err.errno, f"no space left on the device for {path} ({size} bytes): free some space and run "
-                                     "the same command again (it resumes where it stopped)") from None
-        if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):  # a file system without fallocate: written as before
-            raise
-    finally:
-        os.close(fd)
 
 
 # one shard format, checksums
@@ -248,16 +233,21 @@ def read_memmap_dir(directory: str | os.PathLike, *, records: Mapping[str, Mappi
     """
     from tensordict import TensorDict
 
-    directory = Path(directory)
-    records = records or {}
+    directory, records = Path(directory), records or {}
+    meta_path = directory / "meta.json"
     digests: dict[str, str] = {}
 
-    def rec(name: str) -> Mapping[str, Any]:
-        return records.get(prefix + name, {})
+    def read(name: str, size: int | None = None) -> bytearray:
+        r = records.get(prefix + name, {})
+        if size is not None and r.get("bytes") not in (None, size):
+            raise _corrupt(meta_path, f"entry {name.removesuffix('.memmap')!r} describes {size} bytes, {r['bytes']} "
+                                      "were written", redo)
+        buf = read_verified(directory / name, size=r.get("bytes") if size is None else size, sha256=r.get("sha256"),
+                            redo=redo)
+        digests[prefix + name] = r.get("sha256") or hashlib.sha256(buf).hexdigest()
+        return buf
 
-    meta_path = directory / "meta.json"
-    raw = read_verified(meta_path, size=rec("meta.json").get("bytes"), sha256=rec("meta.json").get("sha256"), redo=redo)
-    digests[prefix + "meta.json"] = hashlib.sha256(raw).hexdigest()
+    raw = read("meta.json")
     try:
         meta = json.loads(bytes(raw).decode())
         batch = [int(s) for s in meta["shape"]]
@@ -267,18 +257,13 @@ def read_memmap_dir(directory: str | os.PathLike, *, records: Mapping[str, Mappi
     for key, leaf in meta.items():
         if not isinstance(leaf, dict) or "dtype" not in leaf:
             continue
-        path = directory / f"{key}.memmap"
         try:
             dtype = _torch_dtype(leaf["dtype"])
             shape = [int(s) for s in leaf["shape"]]
         except (ValueError, KeyError, TypeError) as err:
             raise _corrupt(meta_path, f"entry {key!r} is not readable ({err})", redo) from None
         expected = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
-        r = rec(path.name)
-        if r.get("bytes") not in (None, expected):
-            raise _corrupt(meta_path, f"entry {key!r} describes {expected} bytes, {r['bytes']} were written", redo)
-        buf = read_verified(path, size=expected, sha256=r.get("sha256"), redo=redo)
-        digests[prefix + path.name] = r.get("sha256") or hashlib.sha256(buf).hexdigest()
+        buf = read(f"{key}.memmap", expected)
         t = torch.frombuffer(buf, dtype=dtype) if expected else torch.empty(0, dtype=dtype)
         tensors[key] = t.reshape(shape)
     missing = sorted(set(records) - set(digests) - {prefix + MANIFEST_NAME})
@@ -351,19 +336,10 @@ def absent_fields(stored: Mapping[str, Any], requested: Mapping[str, Any], *, ig
     return sorted(out)
 
 
-def check_identity(
-    stored: Mapping[str, Any],
-    requested: Mapping[str, Any],
-    *,
-    what: str,
-    fix: str = "",
-    allow: Iterable[str] = (),
-    never: Iterable[str] = (),
-    fields: Iterable[str] | None = None,
-    ignore: Iterable[str] = (),
-    hints: Sequence[str] = (),
-    error: type[ArtifactMismatch] = ArtifactMismatch,
-) -> list[Difference]:
+def check_identity(stored: Mapping[str, Any], requested: Mapping[str, Any], *, what: str, fix: str = "",
+                   allow: Iterable[str] = (), never: Iterable[str] = (), fields: Iterable[str] | None = None,
+                   ignore: Iterable[str] = (), hints: Sequence[str] = (),
+                   error: type[ArtifactMismatch] = ArtifactMismatch) -> list[Difference]:
     """Refuse ``requested`` when it differs from ``stored`` (:func:`differences`), naming every field.
 
     A differing field under ``allow`` (a deliberate change, e.g. ``resume_allow_changes=[epochs]``) is
