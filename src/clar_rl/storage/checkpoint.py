@@ -266,14 +266,10 @@ def _inside(path: Path, fname: str) -> Path:
         raise CheckpointError(f"corrupted checkpoint {path}: {err}") from None
 
 
-def _checkpoint_roots(run_dir: Path) -> list[Path]:
-    return [run_dir, run_dir / CHECKPOINTS_SUBDIR]
-
-
 def list_checkpoints(root: str | os.PathLike) -> list[Path]:
     """Complete checkpoints under ``root`` (a checkpoint root or a run dir), oldest step first."""
     found: list[Path] = []
-    for r in _checkpoint_roots(Path(root)):
+    for r in (Path(root), Path(root) / CHECKPOINTS_SUBDIR):
         if r.is_dir():
             found += [p for p in r.iterdir() if p.is_dir() and not p.is_symlink() and _step_of(p) is not None
                       and _is_usable(p)]
@@ -286,7 +282,7 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
     or names anything but a step directory beside it (``../x`` is never followed), the highest
     complete step directory (with a warning). ``None`` when there is no checkpoint at all."""
     run_dir = Path(run_dir)
-    for r in _checkpoint_roots(run_dir):
+    for r in (run_dir, run_dir / CHECKPOINTS_SUBDIR):
         pointer = r / LATEST_NAME
         if pointer.is_file():
             name = pointer.read_text().strip()
@@ -339,9 +335,8 @@ def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
 
 
 # Save
-_RESERVED_MANIFEST_KEYS = frozenset(
-    {"kind", "format_version", "code_version", "created", "host", "seed", "counts", "config", "checksums", "step"}
-)
+_RESERVED_MANIFEST_KEYS = frozenset({"kind", "format_version", "code_version", "created", "host", "seed", "counts",
+                                     "config", "checksums", "step"})
 
 
 def save_checkpoint(dir: str | os.PathLike, *, model: torch.nn.Module,  # noqa: A002 - the public keyword name
@@ -386,13 +381,9 @@ def save_checkpoint(dir: str | os.PathLike, *, model: torch.nn.Module,  # noqa: 
         if rng_state is None:
             rng_state = {"per_rank": [capture_rng_state()]}
         state_tensors: dict[str, torch.Tensor] = {}
-        skeleton = {
-            "step": step,
-            "optimizer": opt_skeleton,
-            "scheduler": _encode(scheduler.state_dict(), state_tensors, "scheduler") if scheduler is not None else None,
-            "rng": _encode(rng_state, state_tensors, "rng"),
-            "extra": _encode(extra, state_tensors, "extra"),
-        }
+        skeleton = {"step": step, "optimizer": opt_skeleton,
+                    "scheduler": None if scheduler is None else _encode(scheduler.state_dict(), state_tensors, "scheduler"),
+                    "rng": _encode(rng_state, state_tensors, "rng"), "extra": _encode(extra, state_tensors, "extra")}
         for group, tensors in (("optimizer", opt_tensors), ("state", state_tensors)):
             if tensors:
                 groups[group] = _write_group(tmp, group, tensors, max_shard_bytes, seen, files, oversize)

@@ -85,20 +85,16 @@ def to_json(obj: Any, **kwargs: Any) -> str:
 
 def code_version() -> str:
     """Package version plus the git commit of the checkout, when there is one."""
-    version = clar_rl.__version__
+    here = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
+
     try:
-        here = Path(__file__).resolve().parent
-        sha = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True, text=True, timeout=5
-        ).stdout.strip()
-        if sha:
-            version += f"+g{sha}" + (".dirty" if dirty else "")
+        sha, dirty = git("rev-parse", "--short", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
-        pass
-    return version
+        sha = ""
+    return clar_rl.__version__ + (f"+g{sha}" + (".dirty" if dirty else "") if sha else "")
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:

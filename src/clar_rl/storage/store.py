@@ -318,19 +318,14 @@ def absent_fields(stored: Mapping[str, Any], requested: Mapping[str, Any], *, ig
     one: ``data.stream``, not its leaves): neither the field, nor a value above it (a ``None`` where a
     mapping is asked for), nor leaves under it; ``ignore``: skipped. Such a ``stored`` was written by
     an older clar_rl (:class:`OlderArtifact`)."""
-    have = flatten(stored)
-    ignore = tuple(ignore)
-
-    def known(name: str) -> bool:
-        return name in have or any(h.startswith(name + ".") for h in have)
-
+    have, ignore = flatten(stored), tuple(ignore)
     out: set[str] = set()
     for name in flatten(requested):
         parts = name.split(".")
         prefixes = [".".join(parts[:i]) for i in range(1, len(parts) + 1)]
         if _under(name, ignore) or any(p in have for p in prefixes[:-1]):
             continue
-        missing = next((p for p in prefixes if not known(p)), None)
+        missing = next((p for p in prefixes if not any(_under(h, [p]) for h in have)), None)
         if missing is not None:
             out.add(missing)
     return sorted(out)
@@ -433,8 +428,8 @@ def confined(base: str | os.PathLike, rel: str, *, what: str = "a file") -> Path
 
 def _kind_of(path: Path) -> str:
     try:
-        return str(json.loads(path.read_text()).get("kind"))
-    except (OSError, ValueError, AttributeError):
+        return str(read_manifest(path.parent, path.name).get("kind"))
+    except (OSError, ValueError):
         return "<unreadable>"
 
 
@@ -442,16 +437,11 @@ def _walk_files(folder: Path) -> Iterator[Path]:
     """Every file (and link, never followed) under ``folder``, temps and locks left out."""
     for root, dirs, files in os.walk(folder):
         here = Path(root)
-        for d in list(dirs):
-            if d.startswith(TMP_PREFIX):
-                dirs.remove(d)
-            elif (here / d).is_symlink():
-                dirs.remove(d)
-                yield here / d
-        for f in files:
-            if f.startswith(TMP_PREFIX) or f == LOCK_NAME:  # temps, and the locks of writers inside (an evaluation)
-                continue
-            yield here / f
+        dirs[:] = [d for d in dirs if not d.startswith(TMP_PREFIX)]
+        yield from (here / d for d in dirs if (here / d).is_symlink())
+        dirs[:] = [d for d in dirs if not (here / d).is_symlink()]
+        # temps, and the locks of writers inside (an evaluation)
+        yield from (here / f for f in files if not f.startswith(TMP_PREFIX) and f != LOCK_NAME)
 
 
 def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: Iterable[str], what: str,
