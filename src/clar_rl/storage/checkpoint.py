@@ -123,10 +123,6 @@ def _decode(obj: Any, tensors: Mapping[str, torch.Tensor]) -> Any:
 
 
 # Sharding
-def _tensor_bytes(t: torch.Tensor) -> int:
-    return t.numel() * t.element_size()
-
-
 def _header_entry_bound(name: str, t: torch.Tensor) -> int:
     """Upper bound of this tensor's entry in a safetensors JSON header (compact JSON, widest dtype
     tag, 16-digit offsets), so a planned shard provably fits its byte budget."""
@@ -143,20 +139,14 @@ def plan_shards(tensors: Mapping[str, torch.Tensor], max_shard_bytes: int) -> li
     if max_shard_bytes <= _HEADER_BASE:
         raise ValueError(f"max_shard_bytes={max_shard_bytes} is too small for a safetensors header")
     shards: list[list[str]] = []
-    current: list[str] = []
-    size = _HEADER_BASE
+    size = max_shard_bytes + 1  # no shard open yet
     for name, t in tensors.items():
-        cost = _tensor_bytes(t) + _header_entry_bound(name, t)
-        if current and size + cost > max_shard_bytes:
-            shards.append(current)
-            current, size = [], _HEADER_BASE
-        current.append(name)
+        cost = t.numel() * t.element_size() + _header_entry_bound(name, t)
+        if size + cost > max_shard_bytes:  # the next shard (an oversize tensor's, which nothing joins)
+            shards.append([])
+            size = _HEADER_BASE
+        shards[-1].append(name)
         size += cost
-        if size > max_shard_bytes:  # oversize tensor: close its shard right away
-            shards.append(current)
-            current, size = [], _HEADER_BASE
-    if current:
-        shards.append(current)
     return shards
 
 
@@ -176,18 +166,16 @@ def _write_group(directory: Path, group: str, tensors: Mapping[str, torch.Tensor
     (safetensors refuses shared memory); partial overlaps are cloned."""
     unique: dict[str, torch.Tensor] = {}
     aliases: dict[str, str] = {}
-    ident: dict[tuple, str] = {}
+    ident: dict[tuple, str] = {}  # storage, offset, shape, strides, dtype -> the first name
     for name, t in tensors.items():
         if not isinstance(t, torch.Tensor):
             raise TypeError(f"{group} entry {name!r} is a {type(t).__name__}, not a tensor")
         t = t.detach()
         key = (t.device, t.untyped_storage().data_ptr(), t.storage_offset(), tuple(t.shape), t.stride(), t.dtype)
-        if t.numel() > 0 and key in ident:
+        if t.numel() > 0 and ident.setdefault(key, name) != name:
             aliases[name] = ident[key]
-            continue
-        if t.numel() > 0:
-            ident[key] = name
-        unique[name] = t
+        else:
+            unique[name] = t
     plan = plan_shards(unique, max_shard_bytes)
     weight_map: dict[str, str] = {}
     for i, names in enumerate(plan):
@@ -304,8 +292,7 @@ def _resolve(path: str | os.PathLike) -> Path:
     if _is_complete(path):
         return path
     if path.is_dir():
-        latest = latest_checkpoint(path)
-        if latest is not None:
+        if (latest := latest_checkpoint(path)) is not None:
             return latest
         if (path / MANIFEST_NAME).exists() or _step_of(path) is not None:
             raise CheckpointError(f"{path} is an incomplete checkpoint (missing {MANIFEST_NAME}/{INDEX_NAME}/{STATE_NAME})")

@@ -66,8 +66,7 @@ def _dtype(dtype: torch.dtype | str) -> torch.dtype:
 def _trained_names(skeleton: Mapping[str, Any], source_travel: Mapping[str, Any] | None, names: Sequence[str]) -> set[str]:
     """Model tensors the source optimizer trains (cast); the rest keep their dtype."""
     if source_travel is not None:  # a travel checkpoint again: keep what it kept
-        kept = set(source_travel.get("kept", []))
-        return {n for n in names if n not in kept}
+        return set(names) - set(source_travel.get("kept", []))
     opt = skeleton.get("optimizer") or {}
     listed = {n for g in opt.get("param_groups", []) if isinstance(g, Mapping) for n in g.get("param_names", []) or []}
     trained = listed & set(names)
@@ -112,13 +111,13 @@ def export_travel_checkpoint(src: str | os.PathLike, dst_root: str | os.PathLike
     skeleton = json.loads((path / STATE_NAME).read_text())
     step = int(skeleton["step"])
     dst_root = Path(dst_root)
-    if (dst_root / _step_dirname(step)).resolve() == path.resolve():
+    existing = dst_root / _step_dirname(step)
+    if existing.resolve() == path.resolve():
         raise CheckpointError(f"cannot export {path} into {dst_root}: the travel checkpoint would replace its source; "
                               "choose another destination folder")
     source = checkpoint_digest(path)
     with owned_dir(dst_root, files=CHECKPOINT_FILES, kinds=[CHECKPOINT_KIND], what="checkpoint root",
                    doing="write a travel checkpoint into it", purpose="writing a travel checkpoint into"):
-        existing = dst_root / _step_dirname(step)
         if existing.exists():
             try:
                 mine = (read_manifest(existing).get(TRAVEL_KEY) or {}).get("source_sha256") == source

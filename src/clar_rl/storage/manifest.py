@@ -125,19 +125,10 @@ def write_manifest(directory: str | os.PathLike, *, kind: str, format_version: i
             config = OmegaConf.to_container(config, resolve=True)
         except Exception:  # noqa: BLE001 - fall back to repr for anything else
             config = repr(config)
-    data = {
-        "kind": kind,
-        "format_version": format_version,
-        "code_version": code_version(),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "host": platform.node(),
-        "seed": seed,
-        "counts": counts or {},
-        "config": config,
-        "checksums": {f: sha256_file(directory / f) for f in (files or [])},
-    }
-    if extra:
-        data.update(extra)
+    data = {"kind": kind, "format_version": format_version, "code_version": code_version(),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "host": platform.node(), "seed": seed,
+            "counts": counts or {}, "config": config,
+            "checksums": {f: sha256_file(directory / f) for f in (files or [])}, **(extra or {})}
     return atomic_write_text(directory / name, to_json(data, indent=2, sort_keys=True))
 
 

@@ -25,6 +25,8 @@ import os
 import re
 import shutil
 import sys
+import tempfile
+import warnings
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -369,8 +371,7 @@ class FolderLock:
     race with a new writer)."""
 
     def __init__(self, folder: str | os.PathLike, *, purpose: str = "writing"):
-        self.folder = Path(folder)
-        self.purpose = purpose
+        self.folder, self.purpose = Path(folder), purpose
         self._key: str | None = None
 
     def __enter__(self) -> "FolderLock":
@@ -391,11 +392,9 @@ class FolderLock:
             os.close(fd)
             if err.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 raise
-            raise FolderLocked(
-                f"{self.folder} is locked by another process ({holder or 'holder unknown'}; lock file {path}): "
-                f"only one process may be {self.purpose} it at a time. Wait for that process to finish, or use "
-                "another folder."
-            ) from None
+            raise FolderLocked(f"{self.folder} is locked by another process ({holder or 'holder unknown'}; lock file "
+                               f"{path}): only one process may be {self.purpose} it at a time. Wait for that process to "
+                               "finish, or use another folder.") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"pid {os.getpid()}: {' '.join(sys.argv)[:300]}\n".encode(), 0)
         _HELD[key] = [fd, 1]
@@ -403,13 +402,12 @@ class FolderLock:
 
     def __exit__(self, *exc: Any) -> None:
         entry = _HELD.get(self._key or "")
-        if entry is None:
-            return
-        entry[1] -= 1
-        if entry[1] == 0:
-            del _HELD[self._key]
-            fcntl.flock(entry[0], fcntl.LOCK_UN)
-            os.close(entry[0])
+        if entry is not None:
+            entry[1] -= 1
+            if entry[1] == 0:
+                del _HELD[self._key]
+                fcntl.flock(entry[0], fcntl.LOCK_UN)
+                os.close(entry[0])
         self._key = None
 
 
@@ -465,7 +463,6 @@ def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: I
         return False
     if not folder.is_dir():
         raise ForeignFolder(f"{folder} is a file, not a folder: refusing to {doing}. Choose another folder.")
-    patterns = list(files)
     kinds = set(kinds)
     real = Path(os.path.realpath(folder))
     inside = [Path(k) for k in keep if Path(os.path.realpath(k)) == real or real in Path(os.path.realpath(k)).parents]
@@ -473,7 +470,7 @@ def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: I
     if not held and not inside:
         return False  # nothing but empty folders
     links = {h for h in held if (folder / h).is_symlink()}
-    owned = re.compile("|".join(f"(?:{fnmatch.translate(pat)})" for pat in patterns) or "(?!)")
+    owned = re.compile("|".join(f"(?:{fnmatch.translate(pat)})" for pat in files) or "(?!)")
     foreign = [h for h in held if h in links or not owned.match(h)]
     data = {h: k for h in held if h not in links and (folder / h).name == MANIFEST_NAME
             and (k := _kind_of(folder / h)) not in kinds and k != "<unreadable>"}
@@ -581,8 +578,6 @@ class FeatureCache:
                 check(values)
             return values
         except Exception as err:  # noqa: BLE001 - a bad cache of any kind is recomputed, never trusted
-            import warnings
-
             warnings.warn(f"feature cache {entry} is unusable ({type(err).__name__}: {err}); recomputing it",
                           RuntimeWarning, stacklevel=3)
             return None
@@ -603,8 +598,6 @@ class FeatureCache:
         except OSError:
             writable = False
         if not writable:  # a read-only data set: compute into a temp folder, every time
-            import tempfile
-
             with tempfile.TemporaryDirectory() as d:
                 compute(Path(d) / "data")
                 return read_memmap_dir(Path(d) / "data")[0]
