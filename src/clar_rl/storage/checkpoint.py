@@ -412,14 +412,15 @@ def _verify(path: Path, manifest: Mapping[str, Any], files: Iterable[str]) -> No
         raise CheckpointError(f"corrupted checkpoint {path}: " + "; ".join(problems))
 
 
-def _read_meta(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The manifest and the (verified) index of the checkpoint ``path``."""
+def _read_meta(path: Path, *, every: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The manifest and the index of the checkpoint ``path``, verified: the index and (``every``)
+    every file the manifest records."""
     manifest = read_manifest(path)
     if manifest.get("kind") != CHECKPOINT_KIND:
         raise CheckpointError(f"{path / MANIFEST_NAME} is a {manifest.get('kind')!r} manifest, not a checkpoint")
     if int(manifest.get("format_version", -1)) > CHECKPOINT_FORMAT_VERSION:
         raise CheckpointError(f"{path} has checkpoint format {manifest['format_version']}, newer than this code ({CHECKPOINT_FORMAT_VERSION})")
-    _verify(path, manifest, [INDEX_NAME])
+    _verify(path, manifest, [INDEX_NAME, *(manifest.get("checksums", {}) if every else ())])
     return manifest, json.loads((path / INDEX_NAME).read_text())
 
 
@@ -436,8 +437,7 @@ def load_checkpoint(dir_or_run_dir: str | os.PathLike, model: torch.nn.Module,
     ``map_location``.
     """
     path = _resolve(dir_or_run_dir)
-    manifest, index = _read_meta(path)
-    _verify(path, manifest, manifest.get("checksums", {}))
+    manifest, index = _read_meta(path, every=True)
     skeleton = json.loads((path / STATE_NAME).read_text())
     groups = index["groups"]
     result = unwrap_model(model).load_state_dict(_read_group(path, groups["model"], map_location), strict=False)
@@ -476,7 +476,7 @@ def load_encoder_weights(path: str | os.PathLike, encoder: torch.nn.Module, *, p
     the decoder, teachers or optimizer state. Returns the encoder keys that were loaded.
     """
     ckpt = _resolve(path)
-    manifest, index = _read_meta(ckpt)
+    manifest, index = _read_meta(ckpt, every=False)
     entry = index["groups"]["model"]
     aliases = entry.get("aliases", {})
     names = [k for k in list(entry["weight_map"]) + list(aliases) if k.startswith(prefix)]

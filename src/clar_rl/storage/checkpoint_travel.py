@@ -38,7 +38,7 @@ import torch
 
 from clar_rl.storage.checkpoint import (_RESERVED_MANIFEST_KEYS, CHECKPOINT_FILES, CHECKPOINT_KIND, LATEST_NAME,
                                        STATE_NAME, CheckpointError, _decode, _read_group, _read_meta, _resolve,
-                                       _step_dirname, _verify, checkpoint_digest, list_checkpoints, save_checkpoint)
+                                       _step_dirname, checkpoint_digest, list_checkpoints, save_checkpoint)
 from clar_rl.storage.manifest import read_manifest
 from clar_rl.storage.store import ForeignFolder, owned_dir
 
@@ -106,8 +106,7 @@ def export_travel_checkpoint(src: str | os.PathLike, dst_root: str | os.PathLike
     """
     dtype = _dtype(dtype)
     path = _resolve(src)
-    manifest, index = _read_meta(path)
-    _verify(path, manifest, manifest.get("checksums", {}))
+    manifest, index = _read_meta(path, every=True)
     skeleton = json.loads((path / STATE_NAME).read_text())
     step = int(skeleton["step"])
     dst_root = Path(dst_root)

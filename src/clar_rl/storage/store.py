@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDict
 
 from clar_rl.storage.manifest import (MANIFEST_NAME, TMP_PREFIX, fsync_dir, read_manifest, sha256_file, tmp_path,
                                      write_manifest)
@@ -233,8 +234,6 @@ def read_memmap_dir(directory: str | os.PathLike, *, records: Mapping[str, Mappi
     Returns ``(tensordict, {relative path: sha256})`` of the files read; raises
     :class:`CorruptArtifact` (names the file and ``redo``).
     """
-    from tensordict import TensorDict
-
     directory, records = Path(directory), records or {}
     meta_path = directory / "meta.json"
     digests: dict[str, str] = {}
@@ -567,8 +566,6 @@ class FeatureCache:
             if m.get("kind") != self.kind or m.get("key") != self.key(identity):
                 raise CorruptArtifact(f"{entry}: holds {m.get('kind')!r} key {m.get('key')!r}, not this entry", entry)
             if mmap:
-                from tensordict import TensorDict
-
                 if problems := checksum_problems(entry, m):
                     raise _corrupt(entry, f"differs from the files recorded when it was written: {problems}", "")
                 values = TensorDict.load_memmap(entry / "data")
