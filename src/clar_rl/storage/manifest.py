@@ -6,6 +6,7 @@ through); and the primitives below :mod:`clar_rl.storage.store`: the one file ch
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -33,16 +34,12 @@ def tmp_path(final: str | os.PathLike) -> Path:
 
 def fsync_dir(path: str | os.PathLike) -> None:
     """Make a rename inside ``path`` durable (a no-op where the platform cannot fsync a folder)."""
-    try:
+    with contextlib.suppress(OSError):
         fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 @contextmanager
@@ -88,20 +85,16 @@ def to_json(obj: Any, **kwargs: Any) -> str:
 
 def code_version() -> str:
     """Package version plus the git commit of the checkout, when there is one."""
-    version = clar_rl.__version__
+    here = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
+
     try:
-        here = Path(__file__).resolve().parent
-        sha = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True, text=True, timeout=5
-        ).stdout.strip()
-        if sha:
-            version += f"+g{sha}" + (".dirty" if dirty else "")
+        sha, dirty = git("rev-parse", "--short", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
-        pass
-    return version
+        sha = ""
+    return clar_rl.__version__ + (f"+g{sha}" + (".dirty" if dirty else "") if sha else "")
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
@@ -118,18 +111,9 @@ def checksums_digest(checksums: Mapping[str, str]) -> str:
     return hashlib.sha256(json.dumps(sorted(checksums.items())).encode()).hexdigest()
 
 
-def write_manifest(
-    directory: str | os.PathLike,
-    *,
-    kind: str,
-    format_version: int,
-    config: Any = None,
-    seed: int | None = None,
-    counts: dict[str, int] | None = None,
-    files: list[str] | None = None,
-    extra: dict[str, Any] | None = None,
-    name: str = MANIFEST_NAME,
-) -> Path:
+def write_manifest(directory: str | os.PathLike, *, kind: str, format_version: int, config: Any = None,
+                   seed: int | None = None, counts: dict[str, int] | None = None, files: list[str] | None = None,
+                   extra: dict[str, Any] | None = None, name: str = MANIFEST_NAME) -> Path:
     """Write ``directory/name`` atomically (:func:`atomic_file`); ``files``: paths relative to
     ``directory`` whose sha256 is recorded."""
     directory = Path(directory)
@@ -141,19 +125,10 @@ def write_manifest(
             config = OmegaConf.to_container(config, resolve=True)
         except Exception:  # noqa: BLE001 - fall back to repr for anything else
             config = repr(config)
-    data = {
-        "kind": kind,
-        "format_version": format_version,
-        "code_version": code_version(),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "host": platform.node(),
-        "seed": seed,
-        "counts": counts or {},
-        "config": config,
-        "checksums": {f: sha256_file(directory / f) for f in (files or [])},
-    }
-    if extra:
-        data.update(extra)
+    data = {"kind": kind, "format_version": format_version, "code_version": code_version(),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "host": platform.node(), "seed": seed,
+            "counts": counts or {}, "config": config,
+            "checksums": {f: sha256_file(directory / f) for f in (files or [])}, **(extra or {})}
     return atomic_write_text(directory / name, to_json(data, indent=2, sort_keys=True))
 
 

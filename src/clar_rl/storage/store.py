@@ -1,23 +1,15 @@
 """The artifact store: how clar_rl writes, checks and reads what it keeps on disk (it imports only
 :mod:`clar_rl.storage.manifest`).
 
-- **atomic writes**: a directory or file is written under ``.tmp-<name>-<pid>`` beside its final name
-  and renamed into place when complete (:func:`atomic_dir`, :func:`~clar_rl.storage.manifest.atomic_file`,
-  the one temp convention), so a kill leaves the old artifact or nothing; memory-mapped data is written
-  into space reserved first (:func:`write_memmap`: a full disk is an error, not a SIGBUS).
-- **one shard format** (demo sets, pre-training sets, feature caches): ``data/``, a tensordict memmap,
-  and a ``manifest.json`` recording the sha256 and size of every file (:func:`write_data_shard`).
-- **checksums**: recorded when written, verified (read-only, the size before a byte is read) when
-  read (:func:`read_verified`, :func:`read_memmap_dir`, :func:`checksum_problems`); a mismatch raises :class:`CorruptArtifact`
-  naming the file and the command that redoes it.
-- **identity**: :func:`check_identity` raises :class:`ArtifactMismatch` (stage-specific subclasses)
-  naming every differing field and the fix.
-- **one format**: an artifact written by an older clar_rl is never read, migrated or defaulted:
-  :class:`OlderArtifact` names what it lacks and the command that re-creates it.
-- **one writer per folder**: :class:`FolderLock` (``fcntl.flock``, dies with its process).
-- **owned folders**: a writer writes only into an absent or empty folder or one holding nothing but
-  what it writes (:func:`check_owned_dir`, :func:`owned_dir`, :func:`clear_owned_dir`); names recorded
-  in an artifact never lead outside it (:func:`confined`).
+- **atomic writes** under one temp name (:func:`atomic_dir`; a kill leaves the old artifact or
+  nothing); memory-mapped data into space reserved first (:func:`write_memmap`).
+- **one shard format**: ``data/`` (a tensordict memmap) and a ``manifest.json`` with the sha256 and
+  size of every file (:func:`write_data_shard`), verified when read (:func:`read_memmap_dir`,
+  :func:`checksum_problems`: :class:`CorruptArtifact` names the file and the command that redoes it).
+- **identity**: :func:`check_identity` (:class:`ArtifactMismatch` names every differing field and the
+  fix); an artifact of an older clar_rl is never read (:class:`OlderArtifact`).
+- **one writer per folder** (:class:`FolderLock`), writing only into folders it owns
+  (:func:`owned_dir`, :func:`check_owned_dir`); recorded names never lead outside (:func:`confined`).
 - **one feature cache**: :class:`FeatureCache`, values computed once, keyed on what they depend on.
 """
 
@@ -33,6 +25,8 @@ import os
 import re
 import shutil
 import sys
+import tempfile
+import warnings
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -40,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDict
 
 from clar_rl.storage.manifest import (MANIFEST_NAME, TMP_PREFIX, fsync_dir, read_manifest, sha256_file, tmp_path,
                                      write_manifest)
@@ -124,32 +119,25 @@ def atomic_dir(final: str | os.PathLike, *, replace: bool = False) -> Iterator[P
 
 
 def write_memmap(td: Any, folder: str | os.PathLike) -> None:
-    """``td.memmap_(folder)`` (the same files), every file's disk space reserved first
-    (:func:`reserve_space`): a full disk is an ``OSError`` naming the file, never a SIGBUS."""
+    """``td.memmap_(folder)`` (the same files), every file's blocks allocated first
+    (``posix_fallocate``): a full disk is an ``OSError`` (ENOSPC) naming the file, never a SIGBUS."""
     folder = Path(folder)
     mm = td.memmap_like(folder)  # meta.json and files of the right sizes (sparse)
     for path in sorted(folder.rglob("*.memmap")):
-        reserve_space(path)
+        if not (size := os.path.getsize(path)):
+            continue
+        fd = os.open(path, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as err:
+            if err.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise OSError(err.errno, f"no space left on the device for {path} ({size} bytes): free some space and "
+                                         "run the same command again (it resumes where it stopped)") from None
+            if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):  # a file system without fallocate: written as before
+                raise
+        finally:
+            os.close(fd)
     mm.update_(td)
-
-
-def reserve_space(path: str | os.PathLike) -> None:
-    """Allocate the blocks of ``path`` for its whole size (``posix_fallocate``); raises ``OSError``
-    (ENOSPC) naming the file and what it needs when the disk cannot hold it."""
-    size = os.path.getsize(path)
-    if size == 0:
-        return
-    fd = os.open(path, os.O_RDWR)
-    try:
-        os.posix_fallocate(fd, 0, size)
-    except OSError as err:
-        if err.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise OSError(err.errno, f"no space left on the device for {path} ({size} bytes): free some space and run "
-                                     "the same command again (it resumes where it stopped)") from None
-        if err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):  # a file system without fallocate: written as before
-            raise
-    finally:
-        os.close(fd)
 
 
 # one shard format, checksums
@@ -185,17 +173,22 @@ def data_records(manifest: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     return {f: {"sha256": sha, "bytes": sizes.get(f)} for f, sha in manifest.get("checksums", {}).items()}
 
 
-def checksum_problems(directory: str | os.PathLike, manifest: Mapping[str, Any]) -> list[str]:
-    """The one checksum check: how the files under ``directory`` differ from the sha256 its
-    ``manifest`` records (``<file>: missing``, ``: not in the shard manifest``, ``: sha256 mismatch``;
-    empty: they verify), every file streamed. A recorded name leading outside raises
-    :class:`CorruptArtifact`."""
+def checksum_problems(directory: str | os.PathLike, manifest: Mapping[str, Any],
+                      files: Iterable[str] | None = None) -> list[str]:
+    """The one checksum check: how the files under ``directory`` (only ``files`` when given, relative
+    paths) differ from the sha256 its ``manifest`` records (``<file>: missing``, ``: not in the
+    manifest``, ``: sha256 mismatch``; empty: they verify), every file streamed. A name leading
+    outside raises :class:`CorruptArtifact`."""
     directory, checksums = Path(directory), manifest.get("checksums", {})
-    present = set(data_files(directory))
-    return ([f"{f}: missing" for f in sorted(set(checksums) - present)]
-            + [f"{f}: not in the shard manifest" for f in sorted(present - set(checksums))]
-            + [f"{f}: sha256 mismatch" for f, digest in sorted(checksums.items())
-               if f in present and sha256_file(confined(directory, f, what="the listed file")) != digest])
+    names = set(checksums) | set(data_files(directory)) if files is None else set(files)
+    problems = []
+    for f in sorted(names):
+        path = confined(directory, f, what="the listed file")
+        problem = ("not in the manifest" if f not in checksums else "missing" if not path.is_file()
+                   else "sha256 mismatch" if sha256_file(path) != checksums[f] else None)
+        if problem:
+            problems.append(f"{f}: {problem}")
+    return problems
 
 
 def _corrupt(path: Path, problem: str, redo: str) -> CorruptArtifact:
@@ -241,18 +234,21 @@ def read_memmap_dir(directory: str | os.PathLike, *, records: Mapping[str, Mappi
     Returns ``(tensordict, {relative path: sha256})`` of the files read; raises
     :class:`CorruptArtifact` (names the file and ``redo``).
     """
-    from tensordict import TensorDict
-
-    directory = Path(directory)
-    records = records or {}
+    directory, records = Path(directory), records or {}
+    meta_path = directory / "meta.json"
     digests: dict[str, str] = {}
 
-    def rec(name: str) -> Mapping[str, Any]:
-        return records.get(prefix + name, {})
+    def read(name: str, size: int | None = None) -> bytearray:
+        r = records.get(prefix + name, {})
+        if size is not None and r.get("bytes") not in (None, size):
+            raise _corrupt(meta_path, f"entry {name.removesuffix('.memmap')!r} describes {size} bytes, {r['bytes']} "
+                                      "were written", redo)
+        buf = read_verified(directory / name, size=r.get("bytes") if size is None else size, sha256=r.get("sha256"),
+                            redo=redo)
+        digests[prefix + name] = r.get("sha256") or hashlib.sha256(buf).hexdigest()
+        return buf
 
-    meta_path = directory / "meta.json"
-    raw = read_verified(meta_path, size=rec("meta.json").get("bytes"), sha256=rec("meta.json").get("sha256"), redo=redo)
-    digests[prefix + "meta.json"] = hashlib.sha256(raw).hexdigest()
+    raw = read("meta.json")
     try:
         meta = json.loads(bytes(raw).decode())
         batch = [int(s) for s in meta["shape"]]
@@ -262,18 +258,13 @@ def read_memmap_dir(directory: str | os.PathLike, *, records: Mapping[str, Mappi
     for key, leaf in meta.items():
         if not isinstance(leaf, dict) or "dtype" not in leaf:
             continue
-        path = directory / f"{key}.memmap"
         try:
             dtype = _torch_dtype(leaf["dtype"])
             shape = [int(s) for s in leaf["shape"]]
         except (ValueError, KeyError, TypeError) as err:
             raise _corrupt(meta_path, f"entry {key!r} is not readable ({err})", redo) from None
         expected = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
-        r = rec(path.name)
-        if r.get("bytes") not in (None, expected):
-            raise _corrupt(meta_path, f"entry {key!r} describes {expected} bytes, {r['bytes']} were written", redo)
-        buf = read_verified(path, size=expected, sha256=r.get("sha256"), redo=redo)
-        digests[prefix + path.name] = r.get("sha256") or hashlib.sha256(buf).hexdigest()
+        buf = read(f"{key}.memmap", expected)
         t = torch.frombuffer(buf, dtype=dtype) if expected else torch.empty(0, dtype=dtype)
         tensors[key] = t.reshape(shape)
     missing = sorted(set(records) - set(digests) - {prefix + MANIFEST_NAME})
@@ -328,37 +319,23 @@ def absent_fields(stored: Mapping[str, Any], requested: Mapping[str, Any], *, ig
     one: ``data.stream``, not its leaves): neither the field, nor a value above it (a ``None`` where a
     mapping is asked for), nor leaves under it; ``ignore``: skipped. Such a ``stored`` was written by
     an older clar_rl (:class:`OlderArtifact`)."""
-    have = flatten(stored)
-    ignore = tuple(ignore)
-
-    def known(name: str) -> bool:
-        return name in have or any(h.startswith(name + ".") for h in have)
-
+    have, ignore = flatten(stored), tuple(ignore)
     out: set[str] = set()
     for name in flatten(requested):
         parts = name.split(".")
         prefixes = [".".join(parts[:i]) for i in range(1, len(parts) + 1)]
         if _under(name, ignore) or any(p in have for p in prefixes[:-1]):
             continue
-        missing = next((p for p in prefixes if not known(p)), None)
+        missing = next((p for p in prefixes if not any(_under(h, [p]) for h in have)), None)
         if missing is not None:
             out.add(missing)
     return sorted(out)
 
 
-def check_identity(
-    stored: Mapping[str, Any],
-    requested: Mapping[str, Any],
-    *,
-    what: str,
-    fix: str = "",
-    allow: Iterable[str] = (),
-    never: Iterable[str] = (),
-    fields: Iterable[str] | None = None,
-    ignore: Iterable[str] = (),
-    hints: Sequence[str] = (),
-    error: type[ArtifactMismatch] = ArtifactMismatch,
-) -> list[Difference]:
+def check_identity(stored: Mapping[str, Any], requested: Mapping[str, Any], *, what: str, fix: str = "",
+                   allow: Iterable[str] = (), never: Iterable[str] = (), fields: Iterable[str] | None = None,
+                   ignore: Iterable[str] = (), hints: Sequence[str] = (),
+                   error: type[ArtifactMismatch] = ArtifactMismatch) -> list[Difference]:
     """Refuse ``requested`` when it differs from ``stored`` (:func:`differences`), naming every field.
 
     A differing field under ``allow`` (a deliberate change, e.g. ``resume_allow_changes=[epochs]``) is
@@ -393,8 +370,7 @@ class FolderLock:
     race with a new writer)."""
 
     def __init__(self, folder: str | os.PathLike, *, purpose: str = "writing"):
-        self.folder = Path(folder)
-        self.purpose = purpose
+        self.folder, self.purpose = Path(folder), purpose
         self._key: str | None = None
 
     def __enter__(self) -> "FolderLock":
@@ -415,11 +391,9 @@ class FolderLock:
             os.close(fd)
             if err.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 raise
-            raise FolderLocked(
-                f"{self.folder} is locked by another process ({holder or 'holder unknown'}; lock file {path}): "
-                f"only one process may be {self.purpose} it at a time. Wait for that process to finish, or use "
-                "another folder."
-            ) from None
+            raise FolderLocked(f"{self.folder} is locked by another process ({holder or 'holder unknown'}; lock file "
+                               f"{path}): only one process may be {self.purpose} it at a time. Wait for that process to "
+                               "finish, or use another folder.") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"pid {os.getpid()}: {' '.join(sys.argv)[:300]}\n".encode(), 0)
         _HELD[key] = [fd, 1]
@@ -427,13 +401,12 @@ class FolderLock:
 
     def __exit__(self, *exc: Any) -> None:
         entry = _HELD.get(self._key or "")
-        if entry is None:
-            return
-        entry[1] -= 1
-        if entry[1] == 0:
-            del _HELD[self._key]
-            fcntl.flock(entry[0], fcntl.LOCK_UN)
-            os.close(entry[0])
+        if entry is not None:
+            entry[1] -= 1
+            if entry[1] == 0:
+                del _HELD[self._key]
+                fcntl.flock(entry[0], fcntl.LOCK_UN)
+                os.close(entry[0])
         self._key = None
 
 
@@ -452,8 +425,8 @@ def confined(base: str | os.PathLike, rel: str, *, what: str = "a file") -> Path
 
 def _kind_of(path: Path) -> str:
     try:
-        return str(json.loads(path.read_text()).get("kind"))
-    except (OSError, ValueError, AttributeError):
+        return str(read_manifest(path.parent, path.name).get("kind"))
+    except (OSError, ValueError):
         return "<unreadable>"
 
 
@@ -461,16 +434,11 @@ def _walk_files(folder: Path) -> Iterator[Path]:
     """Every file (and link, never followed) under ``folder``, temps and locks left out."""
     for root, dirs, files in os.walk(folder):
         here = Path(root)
-        for d in list(dirs):
-            if d.startswith(TMP_PREFIX):
-                dirs.remove(d)
-            elif (here / d).is_symlink():
-                dirs.remove(d)
-                yield here / d
-        for f in files:
-            if f.startswith(TMP_PREFIX) or f == LOCK_NAME:  # temps, and the locks of writers inside (an evaluation)
-                continue
-            yield here / f
+        dirs[:] = [d for d in dirs if not d.startswith(TMP_PREFIX)]
+        yield from (here / d for d in dirs if (here / d).is_symlink())
+        dirs[:] = [d for d in dirs if not (here / d).is_symlink()]
+        # temps, and the locks of writers inside (an evaluation)
+        yield from (here / f for f in files if not f.startswith(TMP_PREFIX) and f != LOCK_NAME)
 
 
 def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: Iterable[str], what: str,
@@ -494,7 +462,6 @@ def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: I
         return False
     if not folder.is_dir():
         raise ForeignFolder(f"{folder} is a file, not a folder: refusing to {doing}. Choose another folder.")
-    patterns = list(files)
     kinds = set(kinds)
     real = Path(os.path.realpath(folder))
     inside = [Path(k) for k in keep if Path(os.path.realpath(k)) == real or real in Path(os.path.realpath(k)).parents]
@@ -502,7 +469,7 @@ def check_owned_dir(folder: str | os.PathLike, *, files: Iterable[str], kinds: I
     if not held and not inside:
         return False  # nothing but empty folders
     links = {h for h in held if (folder / h).is_symlink()}
-    owned = re.compile("|".join(f"(?:{fnmatch.translate(pat)})" for pat in patterns) or "(?!)")
+    owned = re.compile("|".join(f"(?:{fnmatch.translate(pat)})" for pat in files) or "(?!)")
     foreign = [h for h in held if h in links or not owned.match(h)]
     data = {h: k for h in held if h not in links and (folder / h).name == MANIFEST_NAME
             and (k := _kind_of(folder / h)) not in kinds and k != "<unreadable>"}
@@ -599,8 +566,6 @@ class FeatureCache:
             if m.get("kind") != self.kind or m.get("key") != self.key(identity):
                 raise CorruptArtifact(f"{entry}: holds {m.get('kind')!r} key {m.get('key')!r}, not this entry", entry)
             if mmap:
-                from tensordict import TensorDict
-
                 if problems := checksum_problems(entry, m):
                     raise _corrupt(entry, f"differs from the files recorded when it was written: {problems}", "")
                 values = TensorDict.load_memmap(entry / "data")
@@ -610,8 +575,6 @@ class FeatureCache:
                 check(values)
             return values
         except Exception as err:  # noqa: BLE001 - a bad cache of any kind is recomputed, never trusted
-            import warnings
-
             warnings.warn(f"feature cache {entry} is unusable ({type(err).__name__}: {err}); recomputing it",
                           RuntimeWarning, stacklevel=3)
             return None
@@ -632,8 +595,6 @@ class FeatureCache:
         except OSError:
             writable = False
         if not writable:  # a read-only data set: compute into a temp folder, every time
-            import tempfile
-
             with tempfile.TemporaryDirectory() as d:
                 compute(Path(d) / "data")
                 return read_memmap_dir(Path(d) / "data")[0]
