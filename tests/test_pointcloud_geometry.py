@@ -12,7 +12,7 @@ import torch
 
 from clar_rl.core import keys
 from clar_rl.envs import apply_metaworld_patch
-from clar_rl.envs import WarpScene, render_state_from_data
+from clar_rl.envs import IMAGE_KINDS, WarpScene, render_state_from_data
 from clar_rl.envs.sites import NO_SITES  # these tests check geoms against mj_ray, which never hits a site
 from clar_rl.ops import depth_to_points, project_points
 
@@ -53,7 +53,7 @@ def primitives():
     model = mujoco.MjModel.from_xml_string(PRIMITIVES_XML)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    scene = WarpScene(model, ["front", "side"], H, W, segmentation=True, device="cpu", sitegroup=NO_SITES)
+    scene = WarpScene(model, ["front", "side"], H, W, images=IMAGE_KINDS, device="cpu", sitegroup=NO_SITES)
     return model, data, scene.render(render_state_from_data(data))
 
 
@@ -123,7 +123,7 @@ def test_open_arm_shells_are_solid_like_mj_ray(cam):
     depth, not something behind it."""
     env = _metaworld("reach", 0)
     model, data = env.model, env.data
-    out = WarpScene(model, [cam], H, W, rgb=False, segmentation=True, device="cpu", sitegroup=NO_SITES).render(
+    out = WarpScene(model, [cam], H, W, images=("depth", "segmentation"), device="cpu", sitegroup=NO_SITES).render(
         render_state_from_data(data))
     depth = out[cam][keys.DEPTH].reshape(-1).double().numpy()
     ref_depth, ref_geom = camera_depth_by_mj_ray(model, data, cam, H, W)
@@ -157,7 +157,7 @@ def test_sphere_in_metaworld_scene_seen_alike_from_two_cameras():
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     gid = model.geom("probe").id
-    out = WarpScene(model, ["corner", "corner2", "corner3"], H, W, segmentation=True, device="cpu",
+    out = WarpScene(model, ["corner", "corner2", "corner3"], H, W, images=IMAGE_KINDS, device="cpu",
                     sitegroup=NO_SITES).render(
         render_state_from_data(data)
     )
@@ -178,7 +178,7 @@ def test_sphere_in_metaworld_scene_seen_alike_from_two_cameras():
 
 def _mesh_points_near_surface(env, cams, tol=3e-3, min_points=20):
     model, data = env.model, env.data
-    out = WarpScene(model, cams, H, W, segmentation=True, device="cpu", sitegroup=NO_SITES).render(
+    out = WarpScene(model, cams, H, W, images=IMAGE_KINDS, device="cpu", sitegroup=NO_SITES).render(
         render_state_from_data(data))
     n_checked = 0
     for cam in cams:
@@ -208,7 +208,7 @@ def test_fixture_moved_at_reset_is_drawn_where_the_simulator_puts_it():
         shelf = env.model.body("shelf").id
         shelf_positions.append(env.data.xpos[shelf].copy())
         model, data = env.model, env.data
-        out = WarpScene(model, ["corner"], H, W, segmentation=True, device="cpu", sitegroup=NO_SITES).render(
+        out = WarpScene(model, ["corner"], H, W, images=IMAGE_KINDS, device="cpu", sitegroup=NO_SITES).render(
             render_state_from_data(data))
         pts, valid, seg = _cloud(out, "corner")
         shelf_geoms = [
@@ -234,7 +234,7 @@ def test_one_batched_render_equals_each_world_alone():
     envs = [_metaworld("shelf-place", s) for s in (1, 2, 3)]
     model = envs[0].model
     states = torch.stack([render_state_from_data(e.data) for e in envs])
-    scene = WarpScene(model, ["corner", "corner2"], 64, 64, segmentation=True, device="cpu", sitegroup=NO_SITES)
+    scene = WarpScene(model, ["corner", "corner2"], 64, 64, images=IMAGE_KINDS, device="cpu", sitegroup=NO_SITES)
     batched = scene.render(states)
     assert batched.batch_size == (3,)
     for b, e in enumerate(envs):

@@ -14,7 +14,7 @@ import torch
 
 from clar_rl.core import keys
 from clar_rl.envs import task_model
-from clar_rl.envs import WarpScene, render_state_from_data
+from clar_rl.envs import IMAGE_KINDS, WarpScene, render_state_from_data
 
 CAMERAS = ["corner", "corner2", "corner3", "topview"]
 
@@ -40,7 +40,7 @@ def test_fresh_threaded_scenes_under_load_equal_single_thread_render():
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     state = render_state_from_data(data)
-    kw = dict(rgb=False, segmentation=True, device="cpu")
+    kw = dict(images=("depth", "segmentation"), device="cpu")
     ref = WarpScene(model, CAMERAS, 16, 16, threads=1, **kw).render(state)
     for cam in CAMERAS:  # the arm and the table (meshes) are in view
         assert (ref[cam][keys.DEPTH] > 0).sum() > 50
@@ -95,7 +95,7 @@ def _first(mask_row):
 @pytest.mark.parametrize("segmentation", [True, False])
 def test_a_hit_with_depth_zero_raises_naming_camera_and_world(primitives, monkeypatch, segmentation):
     model, states = primitives
-    scene = WarpScene(model, ["front", "side"], 32, 32, segmentation=segmentation, device="cpu", threads=1)
+    scene = WarpScene(model, ["front", "side"], 32, 32, images=IMAGE_KINDS[:3 if segmentation else 2], device="cpu", threads=1)
     healthy = scene.render(states)
     assert (keys.SEGMENTATION in healthy["front"].keys()) == segmentation  # outputs unchanged by the check
 
@@ -110,7 +110,7 @@ def test_a_hit_with_depth_zero_raises_naming_camera_and_world(primitives, monkey
 
 def test_depth_without_a_hit_raises(primitives, monkeypatch):
     model, states = primitives
-    scene = WarpScene(model, ["front"], 32, 32, rgb=False, device="cpu", threads=1)
+    scene = WarpScene(model, ["front"], 32, 32, images=("depth",), device="cpu", threads=1)
     scene.render(states)
 
     def edit(depth, seg):
@@ -133,3 +133,16 @@ def test_threaded_scene_raises_from_its_sub_scenes(primitives, monkeypatch):
     _corrupt_after_render(monkeypatch, edit)
     with pytest.raises(RuntimeError, match=r"inconsistent image: camera '(front|side)', world 0"):
         scene.render(states[0])
+
+
+@pytest.mark.parametrize("images", [(), ("rgb", "rgb"), ("rgb", "normals")])
+def test_images_must_name_distinct_known_images(primitives, images):
+    with pytest.raises(ValueError, match=r"images must name distinct images of \('rgb', 'depth', 'segmentation'\)"):
+        WarpScene(primitives[0], ["front"], 8, 8, images=images, device="cpu")
+
+
+def test_images_come_in_the_order_of_image_kinds(primitives):
+    model, states = primitives
+    scene = WarpScene(model, ["front"], 8, 8, images=["segmentation", "depth"], device="cpu", threads=1)
+    assert scene.images == ("depth", "segmentation")
+    assert set(scene.render(states)["front"].keys()) == {"depth", "segmentation", "intrinsics", "extrinsics"}

@@ -17,7 +17,7 @@ import torch
 from geometry_refs import box_distance, capsule_distance, sphere_distance
 
 from clar_rl.core import keys
-from clar_rl.envs import WarpScene, make_metaworld_env, task_model
+from clar_rl.envs import IMAGE_KINDS, WarpScene, make_metaworld_env, task_model
 from clar_rl.envs import render_state_from_data
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, NO_SITES, check_sitegroup, drawn_site_ids, site_geoms
 from clar_rl.ops import depth_to_points
@@ -51,7 +51,7 @@ def sites_scene():
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    scene = WarpScene(model, ["front"], 160, 160, segmentation=True, device="cpu", threads=1, spec=spec)
+    scene = WarpScene(model, ["front"], 160, 160, images=IMAGE_KINDS, device="cpu", threads=1, spec=spec)
     out = scene.render(render_state_from_data(data))["front"]
     return model, data, scene, out
 
@@ -124,12 +124,12 @@ def test_sites_with_other_sitegroup_and_none(sites_scene):
     model, data, _, _ = sites_scene
     spec = mujoco.MjSpec.from_string(SITES_XML)
     rs = render_state_from_data(data)
-    only3 = WarpScene(model, ["front"], 64, 64, segmentation=True, device="cpu", threads=1, spec=spec,
+    only3 = WarpScene(model, ["front"], 64, 64, images=IMAGE_KINDS, device="cpu", threads=1, spec=spec,
                       sitegroup=[0, 0, 0, 1, 0, 0]).render(rs)["front"]
     labels = set(only3[keys.SEGMENTATION].unique().tolist())
     assert model.ngeom + model.site("hidden_group").id in labels
     assert model.ngeom + model.site("ball").id not in labels
-    plain = WarpScene(model, ["front"], 64, 64, segmentation=True, device="cpu", threads=1,
+    plain = WarpScene(model, ["front"], 64, 64, images=IMAGE_KINDS, device="cpu", threads=1,
                       sitegroup=NO_SITES).render(rs)["front"]
     assert int(plain[keys.SEGMENTATION].max()) < model.ngeom  # no spec needed when nothing is drawn
 
@@ -146,8 +146,8 @@ def test_goal_marker_matches_an_analytic_ray_sphere_cast(reach):
     model = task_model("reach")
     sid = model.site("goal").id
     h = w = 128
-    on = WarpScene(model, ["corner"], h, w, segmentation=True, device="cpu", threads=1).render(td[keys.RENDER_STATE])
-    off = WarpScene(model, ["corner"], h, w, segmentation=True, device="cpu", threads=1,
+    on = WarpScene(model, ["corner"], h, w, images=IMAGE_KINDS, device="cpu", threads=1).render(td[keys.RENDER_STATE])
+    off = WarpScene(model, ["corner"], h, w, images=IMAGE_KINDS, device="cpu", threads=1,
                     sitegroup=NO_SITES).render(td[keys.RENDER_STATE])
     data = env.mj_data
     centre, radius = data.site_xpos[sid].astype(np.float64), float(model.site_size[sid, 0])
@@ -178,7 +178,7 @@ def test_goal_marker_matches_an_analytic_ray_sphere_cast(reach):
 def test_goal_marker_moves_with_the_seed():
     model = task_model("reach")
     sid = model.site("goal").id
-    scene = WarpScene(model, ["corner"], 128, 128, segmentation=True, device="cpu", threads=1)
+    scene = WarpScene(model, ["corner"], 128, 128, images=IMAGE_KINDS, device="cpu", threads=1)
     centres = []
     for seed in (0, 1):
         env = make_metaworld_env("reach", seed=seed)
@@ -241,8 +241,8 @@ def test_threaded_and_batched_site_renders_equal_single_renders(reach):
     env, td = reach
     model = task_model("reach")
     rs = torch.stack([td[keys.RENDER_STATE]] * 3)
-    one = WarpScene(model, ["corner", "corner2"], 48, 48, segmentation=True, device="cpu", threads=1).render(rs)
-    many = WarpScene(model, ["corner", "corner2"], 48, 48, segmentation=True, device="cpu", threads=2).render(rs)
+    one = WarpScene(model, ["corner", "corner2"], 48, 48, images=IMAGE_KINDS, device="cpu", threads=1).render(rs)
+    many = WarpScene(model, ["corner", "corner2"], 48, 48, images=IMAGE_KINDS, device="cpu", threads=2).render(rs)
     for cam in ("corner", "corner2"):
         for f in (keys.DEPTH, keys.SEGMENTATION, keys.RGB):
             assert torch.equal(one[cam, f], many[cam, f]), (cam, f)
@@ -253,7 +253,7 @@ def test_a_cpu_held_render_state_renders_on_a_cuda_scene(reach):
     """C MuJoCo physics (collection, evaluation workers) hands CPU tensors to a CUDA scene."""
     env, td = reach
     rs = torch.stack([td[keys.RENDER_STATE]] * 2)
-    scene = WarpScene(task_model("reach"), ["corner"], 48, 48, segmentation=True, device="cuda")
+    scene = WarpScene(task_model("reach"), ["corner"], 48, 48, images=IMAGE_KINDS, device="cuda")
     moved, held = scene.render(rs.to("cuda")), scene.render(rs)
     assert int((moved["corner", keys.SEGMENTATION] >= task_model("reach").ngeom).sum()) > 0  # sites drawn
     for f in (keys.DEPTH, keys.SEGMENTATION):
@@ -316,7 +316,7 @@ def test_site_pixels_agree_with_mujoco_opengl_segmentation(task, tmp_path):
     td = env.reset()
     env.close()
     model = task_model(task)
-    ours = WarpScene(model, ["corner"], size, size, segmentation=True, device="cpu", threads=1).render(
+    ours = WarpScene(model, ["corner"], size, size, images=IMAGE_KINDS, device="cpu", threads=1).render(
         td[keys.RENDER_STATE])["corner", keys.SEGMENTATION].numpy()
     gl_site = seg_gl[..., 1] == int(mujoco.mjtObj.mjOBJ_SITE)
     seen = np.unique(seg_gl[..., 0][gl_site])

@@ -17,7 +17,7 @@ from torchrl.envs.utils import check_env_specs
 from clar_rl.core import keys
 from clar_rl.envs import make_metaworld_env, render_state_from_data
 from clar_rl.envs.experts import ScriptedExpert
-from clar_rl.envs import WarpScene
+from clar_rl.envs import IMAGE_KINDS, WarpScene
 from clar_rl.transforms import (
     CropWorkspace,
     DepthToPointCloud,
@@ -81,8 +81,8 @@ def test_threaded_cpu_render_equals_one_launch():
     envs = [make_metaworld_env("reach", seed=s) for s in (0, 1, 2)]
     states = torch.stack([e.reset()[keys.RENDER_STATE] for e in envs])
     cams = ["corner", "corner2"]
-    one = WarpScene(task_model("reach"), cams, 32, 32, segmentation=True, device="cpu", threads=1)
-    two = WarpScene(task_model("reach"), cams, 32, 32, segmentation=True, device="cpu", threads=2)
+    one = WarpScene(task_model("reach"), cams, 32, 32, images=IMAGE_KINDS, device="cpu", threads=1)
+    two = WarpScene(task_model("reach"), cams, 32, 32, images=IMAGE_KINDS, device="cpu", threads=2)
     a, b = one.render(states), two.render(states)
     a1, b1 = one.render(states[0]), two.render(states[0])
     for cam in cams:

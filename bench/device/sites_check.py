@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from clar_rl.core import keys
-from clar_rl.envs import WarpScene, make_metaworld_env, task_model
+from clar_rl.envs import IMAGE_KINDS, WarpScene, make_metaworld_env, task_model
 from clar_rl.envs.sites import NO_SITES
 
 
@@ -50,7 +50,7 @@ TASK, SIZE = "reach", 128
 def cpu_reference(rs=None) -> dict:
     """The 8 reach states and their segmentation / depth rendered on Warp's CPU device."""
     rs = _states(TASK, 8) if rs is None else rs
-    cpu = WarpScene(task_model(TASK), ["corner"], SIZE, SIZE, segmentation=True, device="cpu", threads=1).render(rs)
+    cpu = WarpScene(task_model(TASK), ["corner"], SIZE, SIZE, images=IMAGE_KINDS, device="cpu", threads=1).render(rs)
     return {"render_state": rs, "seg": cpu["corner", keys.SEGMENTATION], "depth": cpu["corner", keys.DEPTH]}
 
 
@@ -60,7 +60,7 @@ def main(out_dir: str, ref_path: str | None = None) -> None:
     model = task_model(task)
     ref = torch.load(ref_path, weights_only=False) if ref_path else cpu_reference()
     rs = ref["render_state"]
-    scene = WarpScene(model, ["corner"], size, size, segmentation=True, device="cuda")
+    scene = WarpScene(model, ["corner"], size, size, images=IMAGE_KINDS, device="cuda")
     cuda = scene.render(rs.to("cuda"))
     # a render_state held on the CPU (C MuJoCo physics: collection, evaluation workers) renders the same
     held = scene.render(rs)

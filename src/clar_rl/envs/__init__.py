@@ -14,6 +14,7 @@ from clar_rl.envs._metaworld_env import (  # noqa: E402
     task_model,
 )
 from clar_rl.envs._scene import (  # noqa: E402
+    IMAGE_KINDS,
     WarpScene,
     default_render_device,
     normalize_cameras,
@@ -41,6 +42,7 @@ __all__ = [
     "EVAL_TASKS",
     "EVAL_TASKS_BY_DIFFICULTY",
     "EXTRA_INSTRUCTIONS",
+    "IMAGE_KINDS",
     "make_metaworld_env",
     "METAWORLD_MAX_PATH_LENGTH",
     "metaworld_name",

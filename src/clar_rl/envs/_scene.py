@@ -18,7 +18,7 @@ import copy
 import math
 import os
 import threading
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from typing import Any
 from concurrent.futures import ThreadPoolExecutor
 
@@ -31,7 +31,7 @@ from clar_rl.core import keys
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, site_geoms
 from clar_rl.ops import camera_extrinsics, fovy_intrinsics
 
-__all__ = ["WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_from_data"]
+__all__ = ["IMAGE_KINDS", "WarpScene", "camera_names", "normalize_cameras", "resolve_cameras", "default_render_device", "render_state_from_data"]
 
 #: The ``render_state`` keys, each also the name of the ``MjData`` (and mujoco-warp ``Data``) field it
 #: holds: ``(n<geom|cam|light|site>, 3)`` positions / directions, ``(n..., 3, 3)`` rotations (``*_xmat``).
@@ -53,6 +53,8 @@ def pose_shape(key: str) -> tuple[int, ...]:
 # shadow cast, so every mesh hit had depth 0 (primitives the first hit found) for the scene's life.
 _WARP_DECLARE_LOCK = threading.Lock()
 _GEOM_GROUPS = (0, 1, 2)  # the geom groups drawn: MuJoCo's viewer default
+#: The images a :class:`WarpScene` renders (``images=``), named by their output keys.
+IMAGE_KINDS = (keys.RGB, keys.DEPTH, keys.SEGMENTATION)
 
 
 def _warp():
@@ -93,7 +95,7 @@ def resolve_cameras(mj_model: mujoco.MjModel, cameras: str | Sequence[str]) -> l
 
 
 def default_render_device() -> str:
-    """``"cuda"`` when Warp can use a GPU, else ``"cpu"``."""
+    """``"cuda"`` when Warp can use a GPU, else ``"cpu"``: where scenes render and warp envs step by default."""
     return "cuda" if _warp().is_cuda_available() else "cpu"
 
 
@@ -108,7 +110,7 @@ class WarpScene:
         mj_model: the task's model (any instance: per-env edits arrive through the poses).
         cameras: camera names, rendered in this order.
         height, width: image size in pixels (same for every camera).
-        rgb, depth, segmentation: which images to produce.
+        images: which images to produce, any of :data:`IMAGE_KINDS`.
         device: ``"cuda"``, ``"cuda:N"``, ``"cpu"`` or ``None`` (GPU if Warp sees one).
         nworld: initial number of worlds; :meth:`render` re-sizes for other batch sizes.
         sitegroup: site groups to draw, MuJoCo's ``mjvOption.sitegroup`` (6 flags of 0/1; default
@@ -138,32 +140,26 @@ class WarpScene:
         height: int = 128,
         width: int = 128,
         *,
-        rgb: bool = True,
-        depth: bool = True,
-        segmentation: bool = False,
+        images: Collection[str] = (keys.RGB, keys.DEPTH),
         device: str | None = None,
         nworld: int = 1,
         threads: int | None = None,
         sitegroup: Sequence[int] = MUJOCO_SITEGROUP,
         spec: mujoco.MjSpec | None = None,
-        _shared: "WarpScene | None" = None,
     ):
         if height <= 0 or width <= 0:
             raise ValueError(f"image size must be positive, got height={height}, width={width}")
-        if not (rgb or depth or segmentation):
-            raise ValueError("nothing to render: enable at least one of rgb, depth, segmentation")
+        if not images or any(k not in IMAGE_KINDS for k in images) or len(set(images)) != len(images):
+            raise ValueError(f"images must name distinct images of {IMAGE_KINDS}, at least one; got {images!r}")
+        self.images = tuple(k for k in IMAGE_KINDS if k in images)
         self.mj_model = mj_model
         self.camera_ids = resolve_cameras(mj_model, cameras)
         self.cameras = [camera_names(mj_model)[i] for i in self.camera_ids]
         self.height, self.width = int(height), int(width)
-        self.rgb, self.depth, self.segmentation = bool(rgb), bool(depth), bool(segmentation)
-        self.sitegroup = tuple(sitegroup)
-        if _shared is None:
-            self.sites = site_geoms(mj_model, self.sitegroup, spec=spec)
-            self._render_mjm, self._render_groups = self._render_model()
-        else:  # a sub-scene of a threaded render shares its parent's render model (read-only)
-            self.sites = _shared.sites
-            self._render_mjm, self._render_groups = _shared._render_mjm, _shared._render_groups
+        self.rgb, self.depth, self.segmentation = (k in self.images for k in IMAGE_KINDS)
+        self.sitegroup, self._spec = tuple(sitegroup), spec
+        self.sites = site_geoms(mj_model, self.sitegroup, spec=spec)
+        self._render_mjm, self._render_groups = self._render_model()
         for cid in self.camera_ids:
             if mj_model.cam_projection[cid] != mujoco.mjtProjection.mjPROJ_PERSPECTIVE:
                 raise ValueError(f"camera {camera_names(mj_model)[cid]!r} is not a perspective camera")
@@ -296,11 +292,9 @@ class WarpScene:
 
     def _sub_scene(self, key: tuple, cameras: list[str], nworld: int) -> WarpScene:
         if key not in self._subs:
-            self._subs[key] = WarpScene(
-                self.mj_model, cameras, self.height, self.width, rgb=self.rgb, depth=self.depth,
-                segmentation=self.segmentation, device=str(self._wp_device), nworld=nworld, threads=1,
-                sitegroup=self.sitegroup, _shared=self,
-            )
+            self._subs[key] = WarpScene(self.mj_model, cameras, self.height, self.width, images=self.images,
+                                        device=str(self._wp_device), nworld=nworld, threads=1,
+                                        sitegroup=self.sitegroup, spec=self._spec)
         return self._subs[key]
 
     def _render_threaded(self, flat: TensorDictBase) -> TensorDict:
@@ -349,8 +343,7 @@ class WarpScene:
 
     def __repr__(self) -> str:
         return (
-            f"WarpScene(cameras={self.cameras}, size={self.height}x{self.width}, rgb={self.rgb}, "
-            f"depth={self.depth}, segmentation={self.segmentation}, "
+            f"WarpScene(cameras={self.cameras}, size={self.height}x{self.width}, images={list(self.images)}, "
             f"sites={len(self.site_ids)}, device={self.device}, nworld={self._nworld})"
         )
 
@@ -467,8 +460,8 @@ class _RenderTarget:
         return self._adr_cache[which]
 
 
-def render_state_from_data(mj_data: mujoco.MjData, dtype=torch.float32) -> TensorDict:
-    """World-frame poses of one ``MjData`` that a renderer needs, as a ``render_state`` tensordict
-    (batch ``()``, copies)."""
-    return TensorDict({k: torch.as_tensor(np.array(getattr(mj_data, k), dtype=np.float32).reshape(-1, *pose_shape(k)),
-                                          dtype=dtype) for k in RENDER_KEYS}, batch_size=())
+def render_state_from_data(mj_data: mujoco.MjData) -> TensorDict:
+    """World-frame poses of one ``MjData`` that a renderer needs, as a float32 ``render_state``
+    tensordict (batch ``()``, copies)."""
+    return TensorDict({k: torch.from_numpy(np.array(getattr(mj_data, k), dtype=np.float32).reshape(-1, *pose_shape(k)))
+                       for k in RENDER_KEYS}, batch_size=())

@@ -67,7 +67,7 @@ class RenderRGBD(TensorDictTransform):
         if self._scene is None:
             self._scene = WarpScene(
                 self.mj_model, self.cameras, self.height, self.width, device=self._device, threads=self._threads,
-                sitegroup=self.sitegroup, **self.outputs,
+                sitegroup=self.sitegroup, images=[k for k, on in self.outputs.items() if on],
             )
         return self._scene
 
