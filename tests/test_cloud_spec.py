@@ -165,7 +165,7 @@ def test_task_pool_and_eval_pool_carry_the_spec(tmp_path):
 
 # -- Backend -----------------------------------------------------------------------------------
 def test_backend_is_checked_once_and_resolved_once(monkeypatch):
-    import clar_rl.envs.warp._env as mw
+    import clar_rl.envs._scene as scene
 
     assert BACKEND_CHOICES == ("cpu", "warp", "auto") and DEFAULT_BACKEND in BACKEND_CHOICES
     with pytest.raises(ValueError, match=r"backend must be one of \('cpu', 'warp', 'auto'\), got 'gpu'"):
@@ -176,7 +176,7 @@ def test_backend_is_checked_once_and_resolved_once(monkeypatch):
     assert b == "cpu" and isinstance(b, str) and b.requested == "auto" and repr(b) == "'cpu'"
     assert json.dumps({"backend": b}) == '{"backend": "cpu"}'
     assert Backend.parse("auto", ["reach", "lever-pull"], "cuda:0") == "warp"
-    monkeypatch.setattr(mw, "default_warp_device", lambda: "cuda:0")  # device=None: where Warp would run
+    monkeypatch.setattr(scene, "default_render_device", lambda: "cuda")  # device=None: where Warp would run
     assert Backend.parse("auto", ["reach"]) == "warp"
     w = Backend.parse("warp", "reach")
     assert (w, w.requested) == ("warp", "warp") and Backend.check(w) == "warp"

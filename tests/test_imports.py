@@ -87,7 +87,8 @@ def test_the_graph_reader_sees_known_imports():
     assert "clar_rl.models" in _imports("clar_rl.stages.pretrain._run", top_level_only=False)  # inside build_model
     assert "clar_rl.models" not in _imports("clar_rl.stages.pretrain._run", top_level_only=True)
     assert "clar_rl.models.teachers" in _imports("clar_rl.models._pretrain_objective", top_level_only=True)
-    assert "clar_rl.envs" in _imports("clar_rl.envs.warp._resets", top_level_only=False)
+    assert "clar_rl.envs.warp" in _imports("clar_rl.envs.backend", top_level_only=False)  # inside Backend.parse
+    assert "clar_rl.envs.warp" not in _imports("clar_rl.envs.backend", top_level_only=True)
 
 
 def test_no_import_cycle_at_module_level():

@@ -5,6 +5,8 @@ Everything runs on Warp's CPU device with 1-10 worlds.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -264,11 +266,13 @@ def test_expert_success_rates_agree(task, max_steps):
 
 
 @pytest.mark.parametrize("box_box", ["primitive", "convex"])
-def test_shelf_place_grasp_slips_like_c_mujoco_with_the_primitive_box_box_collider(box_box):
+def test_shelf_place_grasp_slips_like_c_mujoco_with_the_primitive_box_box_collider(box_box, monkeypatch):
     """Seed 1001: C MuJoCo's expert drops shelf-place's block during the lift (steps 50-80) and
     fails. With C's box-box collider (the default) the warp env drops it at the same steps; with
     mujoco-warp's convex path (2 instead of 4 contacts per pad/block pair) the grasp holds."""
-    env = MetaWorldWarpEnv("shelf-place", 1, device="cpu", max_steps=200, render_state=False, box_box=box_box)
+    assert WARP_TASKS["shelf-place"].box_box == "primitive"
+    monkeypatch.setitem(WARP_TASKS, "shelf-place", dataclasses.replace(WARP_TASKS["shelf-place"], box_box=box_box))
+    env = MetaWorldWarpEnv("shelf-place", 1, device="cpu", max_steps=200, render_state=False)
     env.set_world_seeds([1001])
     cpu = make_metaworld_env("shelf-place", seed=1001)
     expert_w, expert_c = BatchedScriptedExpert("shelf-place"), ScriptedExpert("shelf-place")
@@ -288,7 +292,7 @@ def test_shelf_place_grasp_slips_like_c_mujoco_with_the_primitive_box_box_collid
 
 def test_box_box_collider_choices():
     with pytest.raises(ValueError, match=r"box_box must be one of \('primitive', 'convex'\), got 'gjk'"):
-        MetaWorldWarpEnv("reach", 1, device="cpu", box_box="gjk")
+        dataclasses.replace(WARP_TASKS["reach"], box_box="gjk")
 
 
 def test_check_env_specs_and_keys_match_cpu_env():
@@ -420,8 +424,9 @@ def test_auto_backend_without_a_gpu_is_cpu():
         Backend.parse("gpu", "reach")
 
 
-def test_constraint_budget_overflow_warns():
-    env = MetaWorldWarpEnv("assembly", 1, device="cpu", seed=0, njmax=4)
+def test_constraint_budget_overflow_warns(monkeypatch):
+    monkeypatch.setitem(WARP_TASKS, "assembly", dataclasses.replace(WARP_TASKS["assembly"], njmax=4))
+    env = MetaWorldWarpEnv("assembly", 1, device="cpu", seed=0)
     td = env.reset()
     td["action"] = torch.zeros(1, 4)
     env.step(td)

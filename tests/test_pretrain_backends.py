@@ -293,9 +293,9 @@ def test_bad_backend_lists_the_choices(tmp_path):
 
 def _warp_sees_a_gpu() -> bool:
     try:
-        from clar_rl.envs.warp._env import default_warp_device
+        from clar_rl.envs import default_render_device
 
-        return default_warp_device().startswith("cuda")
+        return default_render_device().startswith("cuda")
     except Exception:  # noqa: BLE001 - no Warp / no driver: no GPU
         return False
 

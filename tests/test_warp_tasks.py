@@ -103,16 +103,6 @@ def test_compile_task_resolves_names_and_object_poses_reads_them():
     assert success_test(task, torch.zeros(2, 39), torch.zeros(2, 3), extra).tolist() == [False, True]  # q > 0.1
 
 
-def test_compile_task_refuses_a_stray_tuple_naming_the_valid_types():
-    m = mujoco.MjModel.from_xml_string(_XML)
-    row = wt.WarpTaskSpec((("body", "b"),), (wt.ZeroQuat(),), wt.ObjDist(0.1))
-    with pytest.raises(ValueError, match=r"unknown position source \('body', 'b'\); valid: BodyRef, SiteRef"):
-        compile_task(m, row, "cpu")
-    row = wt.WarpTaskSpec((wt.BodyRef("b"),), (wt.ZeroQuat(),), ("obj_dist", 0.1, False))
-    with pytest.raises(ValueError, match=r"unknown success test \('obj_dist', 0.1, False\); valid: ObjDist"):
-        compile_task(m, row, "cpu")
-
-
 @pytest.mark.parametrize("test, expected", [
     (wt.ObjDist(0.5), [True, True, False]),
     (wt.ObjDist(0.5, strict=True), [True, False, False]),  # exactly at the threshold: only <= holds

@@ -70,7 +70,7 @@ class Backend(str):
             return cls(requested)
         if unported:
             return cls("cpu", "auto")
-        from clar_rl.envs.warp._env import default_warp_device
+        from clar_rl.envs._scene import default_render_device
 
-        gpu = str(device if device is not None else default_warp_device()).startswith("cuda")
+        gpu = str(device if device is not None else default_render_device()).startswith("cuda")
         return cls("warp" if gpu else "cpu", "auto")

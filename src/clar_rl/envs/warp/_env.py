@@ -29,7 +29,6 @@ Every MetaWorld v3 task is ported: :data:`clar_rl.envs.warp.WARP_TASKS` has a ro
 
 from __future__ import annotations
 
-import math
 import os
 import warnings
 from collections.abc import Sequence
@@ -42,9 +41,9 @@ from torchrl.envs import EnvBase
 
 from clar_rl.core import keys
 from clar_rl.envs.actions import apply_action_kernel, check_action
-from clar_rl.envs._metaworld_env import (_build_metaworld_env, _check_max_steps, _close_quietly, _seed_or_entropy,
-                                         _set_specs)
-from clar_rl.envs._scene import RENDER_KEYS, _torch_device, _warp
+from clar_rl.envs._metaworld_env import (_ACTION_DIM, _STATE_DIM, _build_metaworld_env, _check_max_steps,
+                                         _close_quietly, _seed_or_entropy, _set_specs)
+from clar_rl.envs._scene import RENDER_KEYS, _torch_device, _warp, default_render_device
 from clar_rl.envs._tasks import normalize_task
 from clar_rl.envs.warp._resets import (
     _RESET_FIELDS,
@@ -54,22 +53,11 @@ from clar_rl.envs.warp._resets import (
     metaworld_reset_records,
 )
 from clar_rl.envs.warp._task_kinds import compile_task, object_poses, success_test, touching_main_object
-from clar_rl.envs.warp._tasks import WarpTaskSpec, warp_task_spec
+from clar_rl.envs.warp._tasks import WARP_TASKS, WarpTaskSpec
 
-__all__ = ["BOX_BOX_COLLIDERS", "MetaWorldWarpEnv", "default_warp_device"]
+__all__ = ["MetaWorldWarpEnv"]
 
-#: Colliders of box-box geom pairs (``MetaWorldWarpEnv(box_box=...)``).
-BOX_BOX_COLLIDERS = ("primitive", "convex")
-_STATE_DIM = 39
-_ACTION_DIM = 4
-_HAND_LOW = (-0.525, 0.348, -0.0525)  # SawyerXYZEnv._HAND_SPACE
-_HAND_HIGH = (0.525, 1.025, 0.7)
 _FLUSH_MARGIN = 1e-6  # metres: margin removed from spec_row.flush_geoms, above float32 distance noise
-
-
-def default_warp_device() -> str:
-    """``"cuda:0"`` when Warp sees a GPU, else ``"cpu"``."""
-    return "cuda:0" if _warp().is_cuda_available() else "cpu"
 
 
 class MetaWorldWarpEnv(EnvBase):
@@ -84,21 +72,18 @@ class MetaWorldWarpEnv(EnvBase):
         max_steps: ``truncated`` becomes True after this many steps (1..500).
         render_state: write ``render_state`` (world poses for the point-cloud transforms); off
             saves one device copy of every geom pose per step.
-        nconmax, njmax: per-world contact / constraint budgets (default: the task table's).
         exact_reset: run MetaWorld's full reset, hand-homing simulation included (slow: 100 C
             physics steps per world); default: the cached hand homing (:mod:`clar_rl.envs.warp._resets`).
         terminate_on_success: ``terminated`` (and ``done``) at the first successful step.
-        box_box: collider of box-box geom pairs: ``"primitive"`` (default; C MuJoCo's box-box
-            routine, which the CPU env uses: the same contact points) or ``"convex"``
-            (mujoco-warp's default GJK/EPA multi-contact path; shelf-place's expert then never
-            drops the block and succeeds more often than on C MuJoCo:
-            bench/results/expert_parity_h200.md).
         reset_workers: processes that compute MetaWorld resets (each with its own CPU MetaWorld
             instance), prefetching every world's next reset while the device steps. ``None``: 0
             on the CPU device, ``min(16, cores - 1)`` on CUDA. 0: resets run in this process.
         check_actions: refuse a non-finite action naming the world and step (one host sync per step
             on a GPU); off only where the caller checked the batch (``TaskPool``). The shape is
             always checked.
+
+    Contact / constraint budgets and the box-box collider are the task table's
+    (:class:`~clar_rl.envs.warp.WarpTaskSpec` ``nconmax``, ``njmax``, ``box_box``).
 
     Raises:
         ValueError: unknown task (the message lists the valid ones), bad sizes.
@@ -113,24 +98,21 @@ class MetaWorldWarpEnv(EnvBase):
         max_steps: int = 200,
         *,
         render_state: bool = True,
-        nconmax: int | None = None,
-        njmax: int | None = None,
         exact_reset: bool = False,
         terminate_on_success: bool = False,
         reset_workers: int | None = None,
-        box_box: str = "primitive",
         check_actions: bool = True,
     ) -> None:
         wp = _warp()
         import mujoco_warp as mjw
 
         task = normalize_task(task)
-        self.spec_row: WarpTaskSpec = warp_task_spec(task)
+        self.spec_row: WarpTaskSpec = WARP_TASKS[task]
         num_worlds = int(num_worlds)
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
         max_steps = _check_max_steps(max_steps)
-        wp_device = wp.get_device(str(device) if device is not None else default_warp_device())
+        wp_device = wp.get_device(str(device) if device is not None else default_render_device())
         super().__init__(device=_torch_device(wp_device), batch_size=torch.Size([num_worlds]))
         self.task = task
         self.num_worlds = num_worlds
@@ -148,13 +130,9 @@ class MetaWorldWarpEnv(EnvBase):
         if not self.exact_reset:
             install_fast_hand_reset(mw, self.spec_row.contact_free_homing)
 
-        self.nconmax = int(nconmax or self.spec_row.nconmax)
-        self.njmax = int(njmax or self.spec_row.njmax)
-        if box_box not in BOX_BOX_COLLIDERS:
-            raise ValueError(f"box_box must be one of {BOX_BOX_COLLIDERS}, got {box_box!r}")
         with wp.ScopedDevice(wp_device):
             self._m = mjw.put_model(mjm, batch_sizes={"body_pos": num_worlds, "site_pos": num_worlds})
-            if box_box == "primitive":
+            if self.spec_row.box_box == "primitive":
                 # C MuJoCo collides box pairs with its dedicated box-box routine (up to 8 contacts);
                 # mujoco-warp's default sends them through its convex GJK/EPA path, whose contact
                 # manifold differs (2 instead of 4 points per gripper-pad/block pair in
@@ -168,7 +146,8 @@ class MetaWorldWarpEnv(EnvBase):
                 for name in self.spec_row.flush_geoms:
                     margin[:, mjm.geom(name).id] -= _FLUSH_MARGIN
                 self._m.geom_margin = wp.array(margin, dtype=self._m.geom_margin.dtype)
-            self._d = mjw.make_data(mjm, nworld=num_worlds, nconmax=self.nconmax, njmax=self.njmax)
+            self._d = mjw.make_data(mjm, nworld=num_worlds, nconmax=self.spec_row.nconmax,
+                                    njmax=self.spec_row.njmax)
             self._action_wp = wp.zeros((num_worlds, _ACTION_DIM), dtype=wp.float32)
         t = wp.to_torch
         d, m = self._d, self._m
@@ -214,12 +193,9 @@ class MetaWorldWarpEnv(EnvBase):
             t, d = _warp().to_torch, self._d
             self._contact_v = {"geom": t(d.contact.geom), "efc_address": t(d.contact.efc_address),
                                "worldid": t(d.contact.worldid), "nacon": t(d.nacon), "efc_force": t(d.efc.force)}
-        goal_low, goal_high = mw.goal_space.low, mw.goal_space.high
-        inf = math.inf
-        low = list(_HAND_LOW) + [-1.0] + [-inf] * 14 + list(_HAND_LOW) + [-1.0] + [-inf] * 14 + list(goal_low)
-        high = list(_HAND_HIGH) + [1.0] + [inf] * 14 + list(_HAND_HIGH) + [1.0] + [inf] * 14 + list(goal_high)
-        self._obs_low = torch.tensor(low, dtype=torch.float32, device=dev)
-        self._obs_high = torch.tensor(high, dtype=torch.float32, device=dev)
+        box = mw.sawyer_observation_space  # what MetaWorld clips its observation to
+        self._obs_low = torch.tensor(box.low, dtype=torch.float32, device=dev)
+        self._obs_high = torch.tensor(box.high, dtype=torch.float32, device=dev)
         wp = _warp()
         self._mocap_low = wp.vec3(*[float(x) for x in mw.mocap_low])
         self._mocap_high = wp.vec3(*[float(x) for x in mw.mocap_high])
@@ -451,12 +427,12 @@ class MetaWorldWarpEnv(EnvBase):
 
     def _check_overflow(self) -> None:
         """Warn when the contact or constraint budget was used up (host sync: at resets only)."""
-        nefc = int(self._v["nefc"].max())
+        nefc, njmax = int(self._v["nefc"].max()), self.spec_row.njmax
         nacon = int(self._d.nacon.numpy()[0])
-        if nefc >= self.njmax or nacon >= self._d.naconmax:
+        if nefc >= njmax or nacon >= self._d.naconmax:
             warnings.warn(
-                f"MetaWorldWarpEnv({self.task!r}): constraint rows {nefc}/{self.njmax} per world, contacts "
-                f"{nacon}/{self._d.naconmax} in all; pass larger njmax/nconmax (the excess is dropped)",
+                f"MetaWorldWarpEnv({self.task!r}): constraint rows {nefc}/{njmax} per world, contacts "
+                f"{nacon}/{self._d.naconmax} in all; raise the task table's njmax/nconmax (the excess is dropped)",
                 RuntimeWarning,
                 stacklevel=3,
             )

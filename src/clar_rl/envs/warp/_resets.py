@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from clar_rl.envs._metaworld_env import _build_metaworld_env
-from clar_rl.envs.warp._tasks import warp_task_spec
+from clar_rl.envs.warp._tasks import WARP_TASKS
 
 __all__ = ["install_fast_hand_reset", "metaworld_reset_records", "shutdown_reset_workers"]
 
@@ -113,13 +113,11 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(task: str, exact: bool) -> None:
-    import clar_rl.envs  # noqa: F401  (applies the MetaWorld weld patch)
-
-    mw = _build_metaworld_env(task)
+    mw = _build_metaworld_env(task)  # (applies the MetaWorld weld patch)
     if not exact:
-        install_fast_hand_reset(mw, warp_task_spec(task).contact_free_homing)
+        install_fast_hand_reset(mw, WARP_TASKS[task].contact_free_homing)
     _WORKER["mw"] = mw
-    _WORKER["attrs"] = warp_task_spec(task).reset_attrs
+    _WORKER["attrs"] = WARP_TASKS[task].reset_attrs
 
 
 _POOLS: dict[tuple, Any] = {}

@@ -67,8 +67,8 @@ class CompiledTask:
 
 
 def compile_task(m: Any, spec_row: wt.WarpTaskSpec, device: torch.device | str) -> CompiledTask:
-    """Resolve ``spec_row`` against the MuJoCo model ``m``. Raises ValueError on a source or
-    success test of a type this interpreter does not know."""
+    """Resolve ``spec_row`` (a row :func:`~clar_rl.envs.warp.check_task_table` passed) against the
+    MuJoCo model ``m``."""
 
     def offset(value: tuple | None) -> torch.Tensor | None:
         return None if value is None else torch.tensor(value, dtype=torch.float32, device=device)
@@ -84,8 +84,6 @@ def compile_task(m: Any, spec_row: wt.WarpTaskSpec, device: torch.device | str) 
                 positions.append(("geom_xpos", m.geom(name).id, None))
             case wt.DialRef(name=name, joint=joint):
                 positions.append(("dial", m.body(name).id, int(m.jnt_qposadr[m.joint(joint).id])))
-            case _:
-                raise ValueError(f"unknown position source {src!r}; valid: {wt._names(wt.POSITION_SOURCES)}")
     quats: list[tuple] = []  # ("xquat", id), (a rotation field, id), ("zeros",) or ("const", wxyz tensor)
     for src in spec_row.quats:
         match src:
@@ -101,11 +99,7 @@ def compile_task(m: Any, spec_row: wt.WarpTaskSpec, device: torch.device | str) 
                 quats.append(("zeros",))
             case wt.ConstQuat(wxyz=wxyz):
                 quats.append(("const", torch.tensor(wxyz, device=device)))
-            case _:
-                raise ValueError(f"unknown quaternion source {src!r}; valid: {wt._names(wt.QUAT_SOURCES)}")
     s = spec_row.success
-    if not isinstance(s, wt.SUCCESS_TESTS):
-        raise ValueError(f"unknown success test {s!r}; valid: {wt._names(wt.SUCCESS_TESTS)}")
     qpos_adr = int(m.jnt_qposadr[m.joint(s.joint).id]) if isinstance(s, (wt.JointNegNear, wt.JointAbove)) else None
     site = m.site(s.site).id if isinstance(s, (wt.NutOverPeg, wt.SiteDistScaled, wt.Obj2Inserted)) else None
     return CompiledTask(positions, quats, s, qpos_adr, site, isinstance(s, TOUCHING_KINDS))

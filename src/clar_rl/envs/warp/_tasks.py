@@ -32,6 +32,11 @@ float32 that distance comes out ~ -1e-8, a penetration whose friction drags the 
 Buffer sizes (``nconmax``, ``njmax``): per-world contact and constraint-row budgets for
 ``mujoco_warp.make_data``, about 2x the most C MuJoCo saw over expert episodes of the task
 (mujoco-warp's defaults overflowed on assembly).
+
+Box-box collider (``WarpTaskSpec.box_box``, one of :data:`BOX_BOX_COLLIDERS`): ``"primitive"``
+(every row: C MuJoCo's box-box routine, which the CPU env uses: the same contact points) or
+``"convex"`` (mujoco-warp's default GJK/EPA multi-contact path; shelf-place's expert then never
+drops the block and succeeds more often than on C MuJoCo: bench/results/expert_parity_h200.md).
 """
 
 from __future__ import annotations
@@ -42,13 +47,13 @@ from dataclasses import dataclass
 from numbers import Real
 from typing import Union
 
-from clar_rl.envs._tasks import ALL_TASKS, normalize_task
+from clar_rl.envs._tasks import ALL_TASKS
 
 __all__ = [
-    "POSITION_SOURCES", "QUAT_SOURCES", "SUCCESS_TESTS", "WARP_TASKS", "BodyMatQuat", "BodyQuat", "BodyRef",
+    "BOX_BOX_COLLIDERS", "POSITION_SOURCES", "QUAT_SOURCES", "SUCCESS_TESTS", "WARP_TASKS", "BodyMatQuat", "BodyQuat", "BodyRef",
     "ConstQuat", "DialRef", "GeomMatQuat", "GeomRef", "JointAbove", "JointNegNear", "NutOverPeg", "Obj2Grasped",
     "Obj2Inserted", "ObjAboveTarget", "ObjAxisDist", "ObjDist", "ObjDistScaled", "ObjDistXY", "ObjOffsetDist",
-    "SiteDistScaled", "SiteMatQuat", "SiteRef", "TcpDist", "WarpTaskSpec", "check_task_table", "warp_task_spec",
+    "SiteDistScaled", "SiteMatQuat", "SiteRef", "TcpDist", "WarpTaskSpec", "check_task_table",
 ]
 
 
@@ -262,6 +267,8 @@ class Obj2Grasped(_Checked):
     init_attr: str
 
 
+#: Colliders of box-box geom pairs (``WarpTaskSpec.box_box``, module docstring).
+BOX_BOX_COLLIDERS = ("primitive", "convex")
 #: The types each field of :class:`WarpTaskSpec` accepts (what :func:`check_task_table` enforces).
 POSITION_SOURCES = (BodyRef, SiteRef, GeomRef, DialRef)
 QUAT_SOURCES = (BodyQuat, GeomMatQuat, SiteMatQuat, BodyMatQuat, ZeroQuat, ConstQuat)
@@ -286,6 +293,11 @@ class WarpTaskSpec:
     reset_attrs: tuple[str, ...] = ()
     contact_free_homing: bool = False
     flush_geoms: tuple[str, ...] = ()
+    box_box: str = "primitive"
+
+    def __post_init__(self) -> None:
+        if self.box_box not in BOX_BOX_COLLIDERS:
+            raise ValueError(f"box_box must be one of {BOX_BOX_COLLIDERS}, got {self.box_box!r}")
 
 
 def _names(types: tuple[type, ...]) -> str:
@@ -457,9 +469,3 @@ WARP_TASKS = {
 }
 assert set(WARP_TASKS) == set(ALL_TASKS)
 check_task_table(WARP_TASKS)
-
-
-def warp_task_spec(task: str) -> WarpTaskSpec:
-    """The table row of ``task`` (with or without ``-v3``). Every MetaWorld v3 task has one (checked
-    at import); an unknown name raises ``normalize_task``'s ``ValueError`` listing the valid ones."""
-    return WARP_TASKS[normalize_task(task)]
