@@ -36,7 +36,6 @@ __all__ = [
 #: torquescale).
 METAWORLD_WELD_DATA = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0])
 
-_PATCH_FLAG = "_clar_rl_weld_patch"
 _original_reset_mocap_welds: Any = None
 
 
@@ -55,14 +54,11 @@ def _reset_mocap_welds(self: Any) -> None:
     fix_weld_eq_data(self.model)
 
 
-setattr(_reset_mocap_welds, _PATCH_FLAG, True)
-
-
 def is_patched() -> bool:
     """Whether MetaWorld's ``reset_mocap_welds`` is the patched one."""
     from metaworld.sawyer_xyz_env import SawyerMocapBase
 
-    return bool(getattr(SawyerMocapBase.reset_mocap_welds, _PATCH_FLAG, False))
+    return SawyerMocapBase.reset_mocap_welds is _reset_mocap_welds
 
 
 def apply_metaworld_patch() -> None:

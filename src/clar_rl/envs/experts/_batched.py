@@ -12,13 +12,11 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from clar_rl.core import keys
-from clar_rl.envs.experts._expert import ScriptedExpert
+from clar_rl.envs.experts._expert import ScriptedExpert, _TaskExpert
 from clar_rl.envs.experts._policies import POLICIES as _POLICIES
-from clar_rl.envs._tasks import ALL_TASKS, normalize_task
+from clar_rl.envs._tasks import normalize_task
 
 __all__ = ["BatchedScriptedExpert", "TaskExperts", "batched_expert_action"]
-
-assert set(_POLICIES) == set(ALL_TASKS)  # every MetaWorld v3 task has a batched expert
 
 
 def batched_expert_action(task: str, state: torch.Tensor) -> torch.Tensor:
@@ -32,22 +30,12 @@ def batched_expert_action(task: str, state: torch.Tensor) -> torch.Tensor:
     return action.reshape(*state.shape[:-1], 4)
 
 
-class BatchedScriptedExpert(TensorDictModuleBase):
+class BatchedScriptedExpert(_TaskExpert):
     """:func:`batched_expert_action` of ``task`` as a module: reads ``state`` (*B, 39), writes
     ``action`` (*B, 4). An unknown task raises ``ValueError`` listing the valid ones."""
 
-    def __init__(self, task: str) -> None:
-        super().__init__()
-        self.task = normalize_task(task)
-        self.in_keys = [keys.STATE]
-        self.out_keys = ["action"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set("action", batched_expert_action(self.task, tensordict.get(keys.STATE)))
-        return tensordict
-
-    def extra_repr(self) -> str:
-        return f"task={self.task!r}"
+    def action(self, state: torch.Tensor) -> torch.Tensor:
+        return batched_expert_action(self.task, state)
 
 
 class TaskExperts(TensorDictModuleBase):
@@ -67,17 +55,9 @@ class TaskExperts(TensorDictModuleBase):
         state = td.get(keys.STATE).detach()
         tid = td.get(keys.TASK_ID).cpu()
         action = torch.zeros(state.shape[0], 4, device=state.device)
-        host_state = None
         for i, expert in enumerate(self.experts):
-            rows = (tid == i).nonzero().flatten()
-            if not rows.numel():
-                continue
-            if isinstance(expert, BatchedScriptedExpert):
-                r = rows.to(state.device)
-                action[r] = batched_expert_action(expert.task, state[r])
-            else:
-                if host_state is None:
-                    host_state = state.cpu().double().numpy()
-                action[rows.to(state.device)] = torch.from_numpy(expert.act(host_state[rows.numpy()])).to(state.device)
+            rows = (tid == i).nonzero().flatten().to(state.device)
+            if rows.numel():
+                action[rows] = expert.action(state[rows])
         td.set("action", action)
         return td

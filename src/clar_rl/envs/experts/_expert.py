@@ -17,22 +17,40 @@ __all__ = ["ScriptedExpert"]
 _ACTION_DIM = 4
 
 
-class ScriptedExpert(TensorDictModuleBase):
+class _TaskExpert(TensorDictModuleBase):
+    """The expert of ``task`` as a module: ``state`` (*B, 39) in, :meth:`action` of it out as
+    ``action`` (*B, 4) float32 in [-1, 1] on the input's device. An unknown task raises
+    ``ValueError`` listing the valid names."""
+
+    def __init__(self, task: str) -> None:
+        super().__init__()
+        self.task = normalize_task(task)
+        self.in_keys = [keys.STATE]
+        self.out_keys = ["action"]
+
+    def action(self, state: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("action", self.action(tensordict.get(keys.STATE)))
+        return tensordict
+
+    def extra_repr(self) -> str:
+        return f"task={self.task!r}"
+
+
+class ScriptedExpert(_TaskExpert):
     """MetaWorld's hand-written policy of ``task`` (``metaworld.policies.ENV_POLICY_MAP``), reading
     ``state`` (*B, 39), MetaWorld's goal-observable observation, and writing ``action`` (*B, 4)
     float32 on the input's device, clipped to [-1, 1] (the raw expert actions exceed it; MetaWorld
     would clip the xyz part anyway). The policies are stateless: rows are looped in numpy, float64.
-    An unknown task raises ``ValueError`` listing the valid names.
     """
 
     def __init__(self, task: str) -> None:
-        super().__init__()
+        super().__init__(task)
         from metaworld.policies import ENV_POLICY_MAP
 
-        self.task = normalize_task(task)
         self.policy = ENV_POLICY_MAP[metaworld_name(self.task)]()
-        self.in_keys = [keys.STATE]
-        self.out_keys = ["action"]
 
     def act(self, state: np.ndarray) -> np.ndarray:
         """Expert actions of a numpy batch: ``state`` (*B, 39) -> (*B, 4) float32 in [-1, 1]."""
@@ -51,11 +69,5 @@ class ScriptedExpert(TensorDictModuleBase):
         np.clip(out, -1.0, 1.0, out=out)
         return out.reshape(*state.shape[:-1], _ACTION_DIM)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = tensordict.get(keys.STATE)
-        action = self.act(state.detach().to("cpu", torch.float64).numpy())
-        tensordict.set("action", torch.from_numpy(action).to(state.device))
-        return tensordict
-
-    def extra_repr(self) -> str:
-        return f"task={self.task!r}"
+    def action(self, state: torch.Tensor) -> torch.Tensor:
+        return torch.from_numpy(self.act(state.detach().to("cpu", torch.float64).numpy())).to(state.device)

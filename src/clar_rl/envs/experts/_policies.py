@@ -13,6 +13,8 @@ from collections.abc import Callable
 
 import torch
 
+from clar_rl.envs._tasks import ALL_TASKS
+
 __all__ = ["POLICIES"]
 
 
@@ -578,56 +580,9 @@ def _sweep(o):
     return target, 25.0, grab
 
 
-#: Task name -> its policy: ``policy(state (B, 39) float64) -> (target (B, 3), gain, grab (B,))``.
-POLICIES: dict[str, Callable] = {
-    "reach": _reach,
-    "lever-pull": _lever_pull,
-    "handle-pull": _handle_pull,
-    "peg-unplug-side": _peg_unplug_side,
-    "dial-turn": _dial_turn,
-    "hammer": _hammer,
-    "sweep-into": _sweep_into,
-    "bin-picking": _bin_picking,
-    "push-wall": _push_wall,
-    "box-close": _box_close,
-    "assembly": _assembly,
-    "hand-insert": _hand_insert,
-    "shelf-place": _shelf_place,
-    "pick-place-wall": _pick_place_wall,
-    "disassemble": _disassemble,
-    "door-close": _door_close,
-    "door-open": _door_open,
-    "door-lock": _door_lock,
-    "door-unlock": _door_unlock,
-    "drawer-close": _drawer_close,
-    "drawer-open": _drawer_open,
-    "faucet-close": _faucet(0.04, -0.1),
-    "faucet-open": _faucet(-0.04, 0.1),
-    "window-close": _window(0.03, 0.25, -0.1),
-    "window-open": _window(-0.03, 0.3, 0.1),
-    "basketball": _basketball,
-    "peg-insert-side": _peg_insert_side,
-    "pick-out-of-hole": _pick_out_of_hole,
-    "pick-place": _pick_place,
-    "plate-slide": _plate_slide,
-    "plate-slide-back": _plate_slide_back,
-    "plate-slide-back-side": _plate_slide_back_side,
-    "plate-slide-side": _plate_slide_side,
-    "button-press": _button_press,
-    "button-press-topdown": _button_press_topdown,
-    "button-press-topdown-wall": _button_press_topdown_wall,
-    "button-press-wall": _button_press_wall,
-    "coffee-button": _coffee_button,
-    "coffee-pull": _coffee_pull,
-    "coffee-push": _coffee_push,
-    "handle-press": _handle_press,
-    "handle-press-side": _handle_press_side,
-    "handle-pull-side": _handle_pull_side,
-    "push": _push,
-    "push-back": _push_back,
-    "reach-wall": _reach_wall,
-    "soccer": _soccer,
-    "stick-pull": _stick_pull,
-    "stick-push": _stick_push,
-    "sweep": _sweep,
-}
+_faucet_close, _faucet_open = _faucet(0.04, -0.1), _faucet(-0.04, 0.1)
+_window_close, _window_open = _window(0.03, 0.25, -0.1), _window(-0.03, 0.3, 0.1)
+
+#: Task name -> its policy, the function above named after the task (``"bin-picking"``:
+#: ``_bin_picking``): ``policy(state (B, 39) float64) -> (target (B, 3), gain, grab (B,))``.
+POLICIES: dict[str, Callable] = {task: globals()["_" + task.replace("-", "_")] for task in ALL_TASKS}
