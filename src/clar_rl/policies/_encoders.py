@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from clar_rl.core import keys
+from clar_rl.models import CLAREncoder, CLAREncoderConfig
 from clar_rl.policies._state import StateEncoder
 
 ENCODER_KINDS = ("clar", "clar_scratch", "pointnet", "dp3", "state")
@@ -39,24 +40,18 @@ def clar_readout(encoder: nn.Module, tokens: torch.Tensor, net_centers: torch.Te
     - ``keypoints``: ``concat(mean_g t_g, sum_g softmax_g(t_g) c_g^T)``, a spatial soft-argmax over
       the patches (Levine et al. 2016) (4D).
     """
-    if readout == "head":
+    if check_readout(readout) == "head":
         return encoder.pool(tokens)
-    if readout == "maxmean":
-        return torch.cat([tokens.max(dim=1).values, tokens.mean(dim=1)], dim=-1)
-    if readout == "max":
-        return tokens.max(dim=1).values
-    if readout == "mean":
-        return tokens.mean(dim=1)
+    B, G, D = tokens.shape
     if readout == "moments":
-        B, G, D = tokens.shape
-        first = torch.einsum("bgd,bgk->bdk", tokens, net_centers.to(tokens.dtype)) / G
-        return torch.cat([tokens.mean(dim=1), first.reshape(B, 3 * D)], dim=-1)
-    if readout == "keypoints":
-        B, G, D = tokens.shape
+        points = torch.einsum("bgd,bgk->bdk", tokens, net_centers.to(tokens.dtype)) / G
+    elif readout == "keypoints":
         weight = torch.softmax(tokens.float(), dim=1)  # (B, G, D): over the patches, per channel
         points = torch.einsum("bgd,bgk->bdk", weight, net_centers.float()).to(tokens.dtype)
-        return torch.cat([tokens.mean(dim=1), points.reshape(B, 3 * D)], dim=-1)
-    raise ValueError(f"unknown CLAR readout {readout!r}; choices: {', '.join(CLAR_READOUTS)}")
+    else:
+        top, mean = tokens.max(dim=1).values, tokens.mean(dim=1)
+        return {"maxmean": torch.cat([top, mean], dim=-1), "max": top, "mean": mean}[readout]
+    return torch.cat([tokens.mean(dim=1), points.reshape(B, 3 * D)], dim=-1)
 
 
 def readout_dim(encoder: nn.Module, readout: str) -> int:
@@ -102,9 +97,6 @@ class PointEncoder(nn.Module):
     def prepare(self, points: torch.Tensor, index: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
         """Weight-free: ``points (*B, N, 3|6)`` -> the inputs of :meth:`forward_prepared`."""
         return (normalize_cloud(points[..., :3], self.normalize),)
-
-    def forward_prepared(self, *inputs: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         return self.forward_prepared(*self.prepare(points))
@@ -185,8 +177,6 @@ def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "sm
     """An encoder by name: ``clar`` (from ``checkpoint``, a pre-training step dir / run dir),
     ``clar_scratch`` (of ``preset``, randomly initialised), ``pointnet``, ``dp3``, ``state``
     (:class:`StateEncoder`; ``state_goal``: with the goal xyz). ``readout``: CLAR kinds only."""
-    from clar_rl.transforms import CLAREncode
-
     if kind not in ENCODER_KINDS:
         raise ValueError(f"unknown encoder kind {kind!r}; choices: {', '.join(ENCODER_KINDS)}")
     if readout != "head" and kind not in ("clar", "clar_scratch"):
@@ -195,12 +185,9 @@ def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "sm
         if normalize != "none":
             raise ValueError(f"encoder kind 'state' reads no cloud: normalize must be 'none', got {normalize!r}")
         return StateEncoder(goal=state_goal)
-    if kind == "clar":
-        if not checkpoint:
-            raise ValueError("encoder kind 'clar' needs encoder.checkpoint (a pre-training checkpoint dir)")
-        return CLARFeature(CLAREncode.from_checkpoint(checkpoint).encoder, normalize, readout)
-    if kind == "clar_scratch":
-        return CLARFeature(CLAREncode(preset=preset).encoder, normalize, readout)
-    if kind == "pointnet":
-        return PointNetEncoder(normalize=normalize)
-    return DP3Encoder(normalize=normalize)
+    if kind == "clar" and not checkpoint:
+        raise ValueError("encoder kind 'clar' needs encoder.checkpoint (a pre-training checkpoint dir)")
+    if kind in ("clar", "clar_scratch"):  # frozen (eval, no gradients) until the caller trains it
+        enc = CLAREncoder.from_checkpoint(checkpoint) if kind == "clar" else CLAREncoder(CLAREncoderConfig.preset(preset))
+        return CLARFeature(enc.requires_grad_(False).eval(), normalize, readout)
+    return PointNetEncoder(normalize=normalize) if kind == "pointnet" else DP3Encoder(normalize=normalize)

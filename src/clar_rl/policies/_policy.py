@@ -120,28 +120,20 @@ class BCPolicy(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         dev = self.head.bn_weight.device  # inputs follow the policy (the env may render elsewhere)
         rs = td.get(keys.ROBOT_STATE)
-        batch = rs.shape[:-1]
-        rs = rs.reshape(-1, rs.shape[-1]).to(dev, torch.float32)
+        batch, T = rs.shape[:-1], self.head.num_heads
+        if T > 1 and self.head.training:
+            raise RuntimeError("a multi-head policy acts in eval mode (per-head BatchNorm statistics); call .eval()")
+        tid = td.get(keys.TASK_ID).reshape(-1).to(dev).long() if T > 1 or self.stacked else None
         if self.encoder is not None:
             x = td.get(self.encoder_key)
-            x = x.reshape(-1, *x.shape[len(batch):]).to(dev, torch.float32)
-            tid = td.get(keys.TASK_ID).reshape(-1).to(dev) if self.stacked else None
-            feature = self.encode(x, tid)
+            feature = self.encode(x.reshape(-1, *x.shape[len(batch):]).to(dev, torch.float32), tid)
         else:
             feature = td.get(keys.FEATURE).reshape(-1, self.feature_dim).to(dev, torch.float32)
         text = td.get(keys.TEXT_FEATURE, None)
-        if text is not None:
-            text = text.reshape(-1, text.shape[-1]).to(dev, torch.float32)
-        x = self.head_input(feature, rs, text)
-        T = self.head.num_heads
-        if T == 1:
-            action = self.head(x.unsqueeze(0))[0]
-        else:
-            if self.head.training:
-                raise RuntimeError("a multi-head policy acts in eval mode (per-head BatchNorm statistics); call .eval()")
-            tid = td.get(keys.TASK_ID).reshape(-1).to(x.device).long()
-            # every head on every row, then each row's own head: exact in eval mode (row-wise ops)
-            out = self.head(x.unsqueeze(0).expand(T, -1, -1))
-            action = out[tid, torch.arange(x.shape[0], device=x.device)]
-        td.set("action", action.reshape(*batch, -1).to(td.get(keys.ROBOT_STATE).device))
+        text = None if text is None else text.reshape(-1, text.shape[-1]).to(dev, torch.float32)
+        x = self.head_input(feature, rs.reshape(-1, rs.shape[-1]).to(dev, torch.float32), text)
+        # every head on every row, then each row's own head: exact in eval mode (row-wise ops)
+        out = self.head(x.unsqueeze(0).expand(T, -1, -1))
+        action = out[0] if T == 1 else out[tid, torch.arange(x.shape[0], device=dev)]
+        td.set("action", action.reshape(*batch, -1).to(rs.device))
         return td

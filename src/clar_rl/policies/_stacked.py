@@ -139,11 +139,8 @@ class StackedEncoder(nn.Module):
         # (T, M) row table; each task's padding repeats its first row
         table = order[starts.clamp(max=max(E - 1, 0))].unsqueeze(1).expand(T, M).clone()
         table[tid_sorted, rank] = order
-        slot = torch.full((T,), -1, dtype=torch.long, device=tid.device)
-        slot[present] = torch.arange(present.numel(), device=tid.device)
-        sub = None if present.numel() == T else present
-        rows = table[present]
-        out = self._run([x[rows] for x in prepared], sub)  # (P, M, D)
+        out = self._run([x[table[present]] for x in prepared], None if present.numel() == T else present)  # (P, M, D)
+        slot = (counts > 0).cumsum(0) - 1  # each present task's row of out
         feature = out.new_empty(E, out.shape[-1])
         feature[order] = out[slot[tid_sorted], rank]
         return feature
