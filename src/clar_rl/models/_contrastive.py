@@ -14,15 +14,8 @@ LOGIT_SCALE_INIT = math.log(1.0 / 0.07)
 LOGIT_SCALE_MAX = math.log(100.0)
 
 
-def info_nce(
-    u: torch.Tensor,
-    v: torch.Tensor,
-    logit_scale: torch.Tensor | float,
-    exclude_positive_from_denominator: bool = True,
-    *,
-    valid: torch.Tensor | None = None,
-    reduction: str = "mean",
-) -> torch.Tensor:
+def info_nce(u: torch.Tensor, v: torch.Tensor, logit_scale: torch.Tensor | float, exclude_positive_from_denominator: bool = True,
+             *, valid: torch.Tensor | None = None, reduction: str = "mean") -> torch.Tensor:
     """Symmetric InfoNCE between paired rows of u (..., M, D) and v (..., M, D).
 
     ``logit_scale`` is the multiplier 1/tau (already exponentiated). With s_ij = scale <u_i, v_j>:
@@ -75,14 +68,13 @@ class LogitScale(nn.Module):
     """Learnable log(1/tau), init log(1/0.07); ``forward()`` returns exp(clamp(param, 0, ln 100)).
     ``clamp_()`` (after each optimiser step, as OpenCLIP) keeps the parameter itself in range."""
 
-    def __init__(self, init: float = LOGIT_SCALE_INIT, max_log: float = LOGIT_SCALE_MAX):
+    def __init__(self, init: float = LOGIT_SCALE_INIT):
         super().__init__()
-        self.max_log = float(max_log)
         self.log_scale = nn.Parameter(torch.tensor(float(init)))
 
     def forward(self) -> torch.Tensor:
-        return self.log_scale.clamp(0.0, self.max_log).exp()
+        return self.log_scale.clamp(0.0, LOGIT_SCALE_MAX).exp()
 
     @torch.no_grad()
     def clamp_(self) -> None:
-        self.log_scale.clamp_(0.0, self.max_log)
+        self.log_scale.clamp_(0.0, LOGIT_SCALE_MAX)

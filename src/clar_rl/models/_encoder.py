@@ -39,14 +39,14 @@ def _no_autocast(device: torch.device) -> torch.autocast:
     return torch.autocast(device_type=device.type, enabled=False)
 
 
-def check_points(points: torch.Tensor, name: str = "points") -> None:
+def check_points(points: torch.Tensor) -> None:
     """Raise ValueError unless ``points`` is a floating (B, N, 3) tensor."""
     if not isinstance(points, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor of shape (B, N, 3), got {type(points).__name__}")
+        raise ValueError(f"points must be a torch.Tensor of shape (B, N, 3), got {type(points).__name__}")
     if points.dim() != 3 or points.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape (B, N, 3) (xyz only), got shape {tuple(points.shape)}")
+        raise ValueError(f"points must have shape (B, N, 3) (xyz only), got shape {tuple(points.shape)}")
     if not points.is_floating_point():
-        raise ValueError(f"{name} must be a floating tensor, got dtype {points.dtype}")
+        raise ValueError(f"points must be a floating tensor, got dtype {points.dtype}")
 
 
 @dataclass
@@ -286,7 +286,7 @@ class CLAREncoder(nn.Module):
         return self.config.out_dim
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, verify: bool = True) -> CLAREncoder:
+    def from_checkpoint(cls, path: str | os.PathLike) -> CLAREncoder:
         """The encoder of a ``recipes/pretrain.py`` checkpoint (a step dir, a checkpoint root or a run
         dir: its latest checkpoint). Only the encoder's shards are read."""
         step_dir = _step_dir(path)
@@ -304,7 +304,7 @@ class CLAREncoder(nn.Module):
         if version > ENCODER_RECORD_VERSION:
             raise ValueError(f"{manifest_path}: encoder record version {version} is newer than this code ({ENCODER_RECORD_VERSION})")
         encoder = cls(CLAREncoderConfig(**dict(record["config"])))
-        load_encoder_weights(step_dir, encoder, prefix=ENCODER_PREFIX, verify=verify)
+        load_encoder_weights(step_dir, encoder, prefix=ENCODER_PREFIX)
         return encoder
 
     def group_indices(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -360,14 +360,10 @@ class CLAREncoder(nn.Module):
         return self.pool(tokens), tokens, centers
 
 
-def encoder_record(config: CLAREncoderConfig, prefix: str = ENCODER_PREFIX) -> dict[str, Any]:
+def encoder_record(config: CLAREncoderConfig) -> dict[str, Any]:
     """A checkpoint manifest's ``"encoder"`` record: ``{"version", "class", "config", "state_prefix"}``."""
-    return {
-        "version": ENCODER_RECORD_VERSION,
-        "class": "clar_rl.models.CLAREncoder",
-        "config": config.to_dict(),
-        "state_prefix": prefix,
-    }
+    return {"version": ENCODER_RECORD_VERSION, "class": "clar_rl.models.CLAREncoder", "config": config.to_dict(),
+            "state_prefix": ENCODER_PREFIX}
 
 
 def _step_dir(path: str | os.PathLike) -> Path:

@@ -12,16 +12,9 @@ from clar_rl.models._encoder import _no_autocast
 from clar_rl.ops import bilinear_sample, project_points
 
 
-def patch_view_validity(
-    centers: torch.Tensor,
-    intrinsics: torch.Tensor,
-    extrinsics: torch.Tensor,
-    depth: torch.Tensor | None,
-    *,
-    image_size: tuple[int, int],
-    occlusion_tolerance: float = 0.02,
-    miss_is_visible: bool = True,
-) -> dict[str, torch.Tensor]:
+def patch_view_validity(centers: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, depth: torch.Tensor | None,
+                        *, image_size: tuple[int, int], occlusion_tolerance: float = 0.02,
+                        miss_is_visible: bool = True) -> dict[str, torch.Tensor]:
     """Project patch centres into one view per sample and decide which may be aligned.
 
     Args:
@@ -51,7 +44,7 @@ def patch_view_validity(
         no_depth = ~(torch.isfinite(scene) & (scene > 0))
         miss = inside & no_depth
         occluded = inside & ~no_depth & (cam_depth > scene + occlusion_tolerance)
-    valid = inside & ~occluded & (~miss if not miss_is_visible else torch.ones_like(miss))
+    valid = inside & ~occluded & (torch.ones_like(miss) if miss_is_visible else ~miss)
     return dict(uv=uv, cam_depth=cam_depth, valid=valid, out_of_image=out_of_image, occluded=occluded, miss=miss)
 
 
@@ -62,46 +55,28 @@ class DeformableSampler(nn.Module):
     q; the head's channel slice of the map is sampled bilinearly at p_q + dp_hk and summed with
     A_hk, heads are concatenated and ``output_proj`` maps them to ``out_dim``.
     ``value_proj=False`` samples the teacher map itself (``value_dim % num_heads == 0``), as in the
-    paper. ``offset_init``: "grid" (Deformable DETR's ring, point k at ``offset_init_radius * (k + 1)
+    paper; True: through a 1x1 conv first. ``offset_init``: "grid" (Deformable DETR's ring, point k at ``offset_init_radius * (k + 1)
     / num_points`` pixels) or "zero" (every point on the reference point).
     """
 
-    def __init__(
-        self,
-        query_dim: int,
-        value_dim: int,
-        *,
-        num_heads: int = 8,
-        num_points: int = 4,
-        out_dim: int | None = None,
-        value_proj: bool = False,
-        embed_dim: int | None = None,
-        offset_init: str = "grid",
-        offset_init_radius: float = 1.0,
-    ):
+    def __init__(self, query_dim: int, value_dim: int, *, num_heads: int = 8, num_points: int = 4, out_dim: int | None = None,
+                 value_proj: bool = False, offset_init: str = "grid", offset_init_radius: float = 1.0):
         super().__init__()
-        embed_dim = (embed_dim or value_dim) if value_proj else value_dim
-        if embed_dim % num_heads:
-            raise ValueError(
-                f"value channels {embed_dim} not divisible by num_heads={num_heads}; "
-                "use value_proj=True with a divisible embed_dim"
-            )
-        self.num_heads, self.num_points, self.embed_dim = num_heads, num_points, embed_dim
-        self.value_proj = nn.Conv2d(value_dim, embed_dim, 1) if value_proj else nn.Identity()
+        if value_dim % num_heads:
+            raise ValueError(f"value channels {value_dim} not divisible by num_heads={num_heads}")
+        self.num_heads, self.num_points, self.embed_dim = num_heads, num_points, value_dim
+        self.value_proj = nn.Conv2d(value_dim, value_dim, 1) if value_proj else nn.Identity()
         self.sampling_offsets = nn.Linear(query_dim, num_heads * num_points * 2)
         self.attention_weights = nn.Linear(query_dim, num_heads * num_points)
-        self.output_proj = nn.Linear(embed_dim, out_dim or embed_dim)
-        self.reset_parameters(offset_init, offset_init_radius)
-
-    def reset_parameters(self, offset_init: str = "grid", radius: float = 1.0) -> None:
+        self.output_proj = nn.Linear(value_dim, out_dim or value_dim)
         nn.init.zeros_(self.sampling_offsets.weight)  # offsets independent of the query at init
         if offset_init == "zero":
             nn.init.zeros_(self.sampling_offsets.bias)
         elif offset_init == "grid":
-            theta = torch.arange(self.num_heads, dtype=torch.float32) * (2 * math.pi / self.num_heads)
+            theta = torch.arange(num_heads, dtype=torch.float32) * (2 * math.pi / num_heads)
             ring = torch.stack([theta.cos(), theta.sin()], -1)
             ring = ring / ring.abs().max(-1, keepdim=True).values  # Deformable DETR's square ring
-            scale = torch.arange(1, self.num_points + 1, dtype=torch.float32) * (radius / self.num_points)
+            scale = torch.arange(1, num_points + 1, dtype=torch.float32) * (offset_init_radius / num_points)
             with torch.no_grad():
                 self.sampling_offsets.bias.copy_((ring[:, None, :] * scale[None, :, None]).flatten())
         else:
@@ -111,17 +86,24 @@ class DeformableSampler(nn.Module):
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)
 
+    def sample_points(self, query: torch.Tensor, ref_uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """query (B, Q, Dq), ref_uv (B, Q, 2) map pixels -> sampling points (B, Q, heads, P, 2) map
+        pixels and their weights (B, Q, heads, P) (a softmax over P)."""
+        B, Q, _ = query.shape
+        offsets = self.sampling_offsets(query).view(B, Q, self.num_heads, self.num_points, 2)
+        weights = self.attention_weights(query).view(B, Q, self.num_heads, self.num_points).softmax(-1)
+        return ref_uv[:, :, None, None, :] + offsets, weights
+
     def sample(self, query: torch.Tensor, ref_uv: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
         """query (B, Q, Dq), ref_uv (B, Q, 2) map pixels, value (B, C, h, w) -> (B, Q, E) before
         ``output_proj`` (E = embed_dim)."""
         B, Q, _ = query.shape
         Hh, P, E = self.num_heads, self.num_points, self.embed_dim
-        offsets = self.sampling_offsets(query).view(B, Q, Hh, P, 2)
-        weights = self.attention_weights(query).view(B, Q, Hh, P).softmax(-1)
+        loc, weights = self.sample_points(query, ref_uv)
         value = self.value_proj(value)
         h, w = value.shape[-2:]
         value = value.reshape(B * Hh, E // Hh, h, w)  # head-major channel split
-        loc = (ref_uv[:, :, None, None, :] + offsets).permute(0, 2, 1, 3, 4).reshape(B * Hh, Q, P, 2)
+        loc = loc.permute(0, 2, 1, 3, 4).reshape(B * Hh, Q, P, 2)
         sampled = bilinear_sample(value, loc)  # (B * Hh, Q, P, E / Hh)
         sampled = sampled.view(B, Hh, Q, P, E // Hh).permute(0, 2, 1, 3, 4)  # (B, Q, Hh, P, c)
         return (weights[..., None] * sampled).sum(3).reshape(B, Q, E)

@@ -28,13 +28,7 @@ from torch import nn
 from clar_rl.core import Config, check_int, check_number, keys
 from clar_rl.models._contrastive import LOGIT_SCALE_INIT, LogitScale, info_nce
 from clar_rl.models._encoder import (
-    CLAREncoder,
-    CLAREncoderConfig,
-    TransformerStack,
-    _gather,
-    _init_weights,
-    _no_autocast,
-    mask_indices,
+    CLAREncoder, CLAREncoderConfig, TransformerStack, _gather, _init_weights, _no_autocast, mask_indices,
 )
 from clar_rl.models._local_alignment import DeformableSampler, patch_view_validity
 import clar_rl.models.teachers as teachers
@@ -46,13 +40,8 @@ def num_masked(num_groups: int, ratio: float) -> int:
     return int(math.floor(ratio * num_groups + 1e-6))
 
 
-def random_mask(
-    batch_size: int,
-    num_groups: int,
-    ratio: float,
-    generator: torch.Generator | None = None,
-    device: torch.device | str | None = None,
-) -> torch.Tensor:
+def random_mask(batch_size: int, num_groups: int, ratio: float, generator: torch.Generator | None = None,
+                device: torch.device | str | None = None) -> torch.Tensor:
     """Random patch mask (Point-MAE's ``_mask_center_rand``): (B, G) bool, True = masked, exactly
     :func:`num_masked` per row (so visible tokens reshape to a dense (B, G - num_mask, D))."""
     if not 0.0 <= ratio <= 1.0:
@@ -184,16 +173,9 @@ class CLARPretrainer(nn.Module):
     ``local_num_*`` counts and ``logit_scale`` (1/tau in use).
     """
 
-    def __init__(
-        self,
-        config: CLARPretrainConfig | None = None,
-        encoder_config: CLAREncoderConfig | None = None,
-        *,
-        image_teacher: nn.Module | None = None,
-        image_dim: int | None = None,
-        image_map_dim: int | None = None,
-        text_dim: int | None = None,
-    ):
+    def __init__(self, config: CLARPretrainConfig | None = None, encoder_config: CLAREncoderConfig | None = None, *,
+                 image_teacher: nn.Module | None = None, image_dim: int | None = None, image_map_dim: int | None = None,
+                 text_dim: int | None = None):
         super().__init__()
         self.config = config = config or CLARPretrainConfig()
         self.encoder = CLAREncoder(encoder_config)
@@ -219,9 +201,8 @@ class CLARPretrainer(nn.Module):
         if image_map_dim:
             self.local_sampler = DeformableSampler(
                 ecfg.trans_dim, image_map_dim, num_heads=config.local_heads, num_points=config.local_points,
-                out_dim=config.local_dim, value_proj=config.local_value_proj,
-                offset_init=config.offset_init, offset_init_radius=config.offset_init_radius,
-            )
+                out_dim=config.local_dim, value_proj=config.local_value_proj, offset_init=config.offset_init,
+                offset_init_radius=config.offset_init_radius)
             self.local_head = nn.Linear(ecfg.trans_dim, config.local_dim or self.local_sampler.embed_dim)
         else:
             self.local_sampler = self.local_head = None
@@ -306,17 +287,9 @@ class CLARPretrainer(nn.Module):
             return self.task_text_features[batch.get(keys.TASK_ID).long().reshape(-1)]
         raise KeyError(f"L_PT needs '{keys.TEXT_FEATURE}' in the batch or '{keys.TASK_ID}' + set_task_text_features()")
 
-    def local_features(
-        self,
-        patch_tokens: torch.Tensor,
-        centers: torch.Tensor,
-        feature_map: torch.Tensor,
-        uv_scale: torch.Tensor,
-        intrinsics: torch.Tensor,
-        extrinsics: torch.Tensor,
-        depth: torch.Tensor | None,
-        image_size: tuple[int, int],
-    ) -> dict[str, torch.Tensor]:
+    def local_features(self, patch_tokens: torch.Tensor, centers: torch.Tensor, feature_map: torch.Tensor, uv_scale: torch.Tensor,
+                       intrinsics: torch.Tensor, extrinsics: torch.Tensor, depth: torch.Tensor | None,
+                       image_size: tuple[int, int]) -> dict[str, torch.Tensor]:
         """Per-patch features for L_local: patch_tokens (B, G, D), centers (B, G, 3) world, feature_map
         (B, C, h, w), uv_scale (B, 2) map px per image px, the chosen view's camera. Returns ``point``
         / ``image`` (B, G, E), ``ref_uv`` (B, G, 2) map pixels, ``sampled`` (B, G, E) before
@@ -348,24 +321,23 @@ class CLARPretrainer(nn.Module):
     def batch_group_indices(self, batch: TensorDictBase, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The batch's precomputed grouping (:meth:`add_group_indices`) after a shape check (values
         are not checked: that would sync with the host), or None."""
-        present = [k for k in (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX) if k in batch.keys()]
-        if not present:
+        names = (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX)
+        present = [k in batch.keys() for k in names]
+        if not any(present):
             return None
-        if len(present) == 1:
-            (missing,) = {keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX} - set(present)
-            raise ValueError(f"batch has '{present[0]}' but not '{missing}': precomputed grouping needs both "
+        if not all(present):
+            has, lacks = names if present[0] else names[::-1]
+            raise ValueError(f"batch has '{has}' but not '{lacks}': precomputed grouping needs both "
                              "(CLARPretrainer.add_group_indices writes them)")
         c = self.encoder.config
-        B = points.shape[0]
-        center_idx, idx = batch.get(keys.PATCH_CENTER_INDEX), batch.get(keys.PATCH_INDEX)
-        for key, t, shape in ((keys.PATCH_CENTER_INDEX, center_idx, (B, c.num_groups)),
-                              (keys.PATCH_INDEX, idx, (B, c.num_groups, c.group_size))):
+        indices = batch.get(keys.PATCH_CENTER_INDEX), batch.get(keys.PATCH_INDEX)
+        for key, t, shape in zip(names, indices, ((points.shape[0], c.num_groups), (points.shape[0], c.num_groups, c.group_size))):
             if tuple(t.shape) != shape or t.is_floating_point() or t.dtype == torch.bool:
                 raise ValueError(
                     f"'{key}' must be an integer tensor of shape {shape} (B, num_groups, group_size of this "
                     f"encoder), got {t.dtype} {tuple(t.shape)}; CLARPretrainer.add_group_indices writes it"
                 )
-        return center_idx, idx
+        return indices
 
     @torch.no_grad()
     def attention_maps(self, batch: TensorDictBase, view: int = 0) -> dict[str, torch.Tensor]:
@@ -379,12 +351,10 @@ class CLARPretrainer(nn.Module):
         enc = self.encoder
         points = batch.get(keys.POINT_CLOUD)
         centers, patches, net_centers = enc.group(points, self.batch_group_indices(batch, points))
-        x = enc.embed(patches)
-        pos = enc.pos_embed(net_centers)
-        blocks = enc.blocks.blocks
-        for blk in blocks[:-1]:
+        x, pos = enc.embed(patches), enc.pos_embed(net_centers)
+        *body, last = enc.blocks.blocks
+        for blk in body:
             x = blk(x + pos)
-        last = blocks[-1]
         h = last.norm1(x + pos)
         B, G, D = h.shape
         nh = last.attn.num_heads
@@ -393,24 +363,14 @@ class CLARPretrainer(nn.Module):
         out = {"centers": centers, "patch_attention": attn.mean(dim=(1, 2))}
         if not self.config.use_local or self.local_sampler is None:
             return out
-        full = enc.encode(enc.embed(patches), net_centers)
+        full = enc.blocks.norm(last(x + pos))  # = enc.encode(enc.embed(patches), net_centers)
         V = batch.get((keys.VIEWS, keys.INTRINSICS)).shape[1]
         vidx = torch.full((B,), int(view) % V, dtype=torch.long, device=points.device)
         _, fmap, uv_scale = self.image_outputs(batch, vidx)
         loc = self.local_features(full, centers, fmap, uv_scale, *_view_camera(batch, vidx, points))
-        sampler = self.local_sampler
-        Hh, P = sampler.num_heads, sampler.num_points
-        offsets = sampler.sampling_offsets(full).view(B, G, Hh, P, 2)
-        weights = sampler.attention_weights(full).view(B, G, Hh, P).softmax(-1)
-        scale = uv_scale[:, None, None, None, :]
-        out.update(
-            valid=loc["valid"],
-            ref_uv=loc["ref_uv"] / uv_scale[:, None, :],
-            sample_uv=(loc["ref_uv"][:, :, None, None, :] + offsets) / scale,
-            sample_weight=weights,
-            view=vidx,
-        )
-        return out
+        sample_uv, weights = self.local_sampler.sample_points(full, loc["ref_uv"])
+        return dict(out, valid=loc["valid"], ref_uv=loc["ref_uv"] / uv_scale[:, None, :],
+                    sample_uv=sample_uv / uv_scale[:, None, None, None, :], sample_weight=weights, view=vidx)
 
     def forward(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> TensorDict:
         c = self.config
@@ -456,19 +416,14 @@ class CLARPretrainer(nn.Module):
                     out["loss_pt"] = self._nce(self.text_head(feature), self.text_outputs(batch).to(feature), 1)
             if c.use_local:
                 loc = self.local_features(full, centers, fmap, uv_scale, *_view_camera(batch, view, points))
-                n_valid = loc["valid"].sum()
                 # the mask (not boolean indexing) keeps shapes static: no host sync
-                E = loc["point"].shape[-1]
-                if c.local_negatives == "sample":  # (B, G, E): each sample's patches against each other
-                    out["loss_local"] = self._nce(loc["point"], loc["image"], 2, loc["valid"])
-                else:
-                    out["loss_local"] = self._nce(loc["point"].reshape(-1, E), loc["image"].reshape(-1, E), 2,
-                                                  loc["valid"].reshape(-1))
-                out["local_valid_fraction"] = n_valid.to(points.dtype) / loc["valid"].numel()
-                out["local_num_valid"] = n_valid
-                out["local_num_out_of_image"] = loc["out_of_image"].sum()
-                out["local_num_occluded"] = loc["occluded"].sum()
-                out["local_num_miss"] = loc["miss"].sum()
+                point, image, valid = loc["point"], loc["image"], loc["valid"]
+                if c.local_negatives == "batch":  # every valid patch of the batch; "sample": its own sample's
+                    point, image, valid = point.flatten(0, 1), image.flatten(0, 1), valid.flatten()
+                out["loss_local"] = self._nce(point, image, 2, valid)
+                out["local_valid_fraction"] = loc["valid"].sum().to(points.dtype) / valid.numel()
+                for k in ("valid", "out_of_image", "occluded", "miss"):
+                    out[f"local_num_{k}"] = loc[k].sum()
 
         out["loss"] = (
             (c.alpha * out["loss_mae"] if c.use_mae else zero)
@@ -481,10 +436,7 @@ class CLARPretrainer(nn.Module):
         return TensorDict(out, batch_size=[])
 
 
-def build_pretrainer(
-    cfg: Mapping[str, Any],
-    task_descriptions: Sequence[Sequence[str]] | None = None,
-) -> CLARPretrainer:
+def build_pretrainer(cfg: Mapping[str, Any], task_descriptions: Sequence[Sequence[str]] | None = None) -> CLARPretrainer:
     """Build the pre-trainer from a plain / OmegaConf mapping::
 
         encoder: {preset: small, drop_path_rate: 0.1}        # CLAREncoderConfig.preset (default base)

@@ -144,19 +144,19 @@ class CLARFeature(PointEncoder):
 class PointNetEncoder(PointEncoder):
     """PointNet (no transform nets): shared per-point MLP 3-64-128-256 ReLU, max-pool, Linear 256->256."""
 
+    dims, out_dim = (64, 128, 256), 256
     layer_norm = False  # DP3's: a LayerNorm after every linear layer
 
-    def __init__(self, dims: tuple[int, ...] = (64, 128, 256), out_dim: int = 256, normalize: str = "none") -> None:
+    def __init__(self, normalize: str = "none") -> None:
         super().__init__(normalize)
         layers: list[nn.Module] = []
         a = 3
-        for b in dims:
+        for b in self.dims:
             layers += [nn.Linear(a, b), *([nn.LayerNorm(b)] if self.layer_norm else []), nn.ReLU()]
             a = b
         self.mlp = nn.Sequential(*layers)
-        self.proj = (nn.Sequential(nn.Linear(a, out_dim), nn.LayerNorm(out_dim)) if self.layer_norm
-                     else nn.Linear(a, out_dim))
-        self.out_dim = out_dim
+        self.proj = (nn.Sequential(nn.Linear(a, self.out_dim), nn.LayerNorm(self.out_dim)) if self.layer_norm
+                     else nn.Linear(a, self.out_dim))
 
     def forward_prepared(self, points: torch.Tensor) -> torch.Tensor:
         return self.proj(self.mlp(points).amax(dim=-2))
@@ -166,10 +166,7 @@ class DP3Encoder(PointNetEncoder):
     """DP3's point encoder: per-point MLP 3-64-128-256 with LayerNorm + ReLU, max-pool,
     Linear 256->64 + LayerNorm."""
 
-    layer_norm = True
-
-    def __init__(self, dims: tuple[int, ...] = (64, 128, 256), out_dim: int = 64, normalize: str = "none") -> None:
-        super().__init__(dims, out_dim, normalize)
+    out_dim, layer_norm = 64, True
 
 
 def build_encoder(kind: str, *, checkpoint: str | None = None, preset: str = "small", normalize: str = "none",

@@ -36,14 +36,10 @@ class _Prepared(nn.Module):
 
 
 class StackedEncoder(nn.Module):
-    """T encoders of one architecture: ``forward(*prepared (T, B, ...)) -> (T, B, D)``.
+    """T encoders of one architecture, ``encoders`` (``[enc] * T``: T copies of one init):
+    ``forward(*prepared (T, B, ...)) -> (T, B, D)``, with independent drop-path per task."""
 
-    Args:
-        encoders: T ``PointEncoder`` of the same architecture (``[enc] * T``: T copies of one init).
-        randomness: ``vmap``'s randomness (``"different"``: independent drop-path per task).
-    """
-
-    def __init__(self, encoders: Sequence[nn.Module], *, randomness: str = "different") -> None:
+    def __init__(self, encoders: Sequence[nn.Module]) -> None:
         super().__init__()
         encoders = list(encoders)
         if not encoders:
@@ -58,7 +54,6 @@ class StackedEncoder(nn.Module):
         self.num_tasks = len(encoders)
         self.out_dim = int(first.out_dim)
         self.in_key = first.in_key
-        self.randomness = randomness
         net = copy.deepcopy(first)
         for m in net.modules():
             if isinstance(m, Attention):
@@ -105,7 +100,7 @@ class StackedEncoder(nn.Module):
         def one(p, b, *x):
             return functional_call(self.net, (p, b), x)
 
-        return vmap(one, randomness=self.randomness)(params, buffers, *inputs)
+        return vmap(one, randomness="different")(params, buffers, *inputs)
 
     def forward(self, *prepared: torch.Tensor) -> torch.Tensor:
         """Prepared inputs ``(T, B, ...)`` (slice t = task t's rows) -> ``(T, B, D)``."""

@@ -45,12 +45,6 @@ class ImageTeacher(nn.Module):
             glob, fmap = self._encode(x)
         return ImageTeacherOutput(glob, fmap, self._uv_scale(x.shape[-2], x.shape[-1], fmap).to(fmap.device))
 
-    def forward(self, images: torch.Tensor) -> ImageTeacherOutput:
-        return self.encode(images)
-
-    def _encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # pragma: no cover
-        raise NotImplementedError
-
     def _uv_scale(self, H: int, W: int, fmap: torch.Tensor) -> torch.Tensor:
         # Default: the map tiles the whole image uniformly.
         return torch.tensor([fmap.shape[-1] / W, fmap.shape[-2] / H], dtype=torch.float32)

@@ -86,12 +86,10 @@ class InvertedResidual(nn.Module):
     def __init__(self, cin: int, cout: int, stride: int, expand_ratio: int):
         super().__init__()
         hidden = int(round(cin * expand_ratio))
-        self.stride = stride
         self.use_res_connect = stride == 1 and cin == cout
         layers: list[nn.Module] = [ConvBNReLU6(cin, hidden, 1)] if expand_ratio != 1 else []
         layers += [ConvBNReLU6(hidden, hidden, 3, stride, groups=hidden), nn.Conv2d(hidden, cout, 1, bias=False), nn.BatchNorm2d(cout)]
         self.conv = nn.Sequential(*layers)
-        self.out_channels = cout
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.conv(x) if self.use_res_connect else self.conv(x)
@@ -105,21 +103,19 @@ class MobileNetV2(nn.Module):
     """torchvision's MobileNetV2 (width 1.0): ``forward(x (B, 3, H, W) normalised)`` -> ImageNet
     logits (B, 1000). ``strides[k]``: the output stride of ``features[k]``."""
 
-    def __init__(self, num_classes: int = 1000, dropout: float = 0.2):
+    def __init__(self):
         super().__init__()
         features: list[nn.Module] = [ConvBNReLU6(3, 32, 3, 2)]
-        strides, cin = [2], 32
+        strides, channels = [2], [32]  # of each features block's output
         for t, c, n, s in INVERTED_RESIDUAL_SETTING:
             for i in range(n):
-                features.append(InvertedResidual(cin, c, s if i == 0 else 1, t))
+                features.append(InvertedResidual(channels[-1], c, s if i == 0 else 1, t))
                 strides.append(strides[-1] * (s if i == 0 else 1))
-                cin = c
-        features.append(ConvBNReLU6(cin, 1280, 1))
-        strides.append(strides[-1])
+                channels.append(c)
+        features.append(ConvBNReLU6(channels[-1], 1280, 1))
         self.features = nn.Sequential(*features)
-        self.classifier = nn.Sequential(nn.Dropout(p=dropout), nn.Linear(1280, num_classes))
-        self.strides = tuple(strides)
-        self.channels = tuple(m.out_channels if isinstance(m, InvertedResidual) else m[0].out_channels for m in features)
+        self.classifier = nn.Sequential(nn.Dropout(p=0.2), nn.Linear(1280, 1000))
+        self.strides, self.channels = (*strides, strides[-1]), (*channels, 1280)
 
     def pooled(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) normalised -> (B, 1280), the classifier's input."""

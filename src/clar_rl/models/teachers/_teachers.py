@@ -25,6 +25,7 @@ from torch import nn
 
 from clar_rl.core import keys
 from clar_rl.models.teachers._base import ImageTeacher
+from clar_rl.models.teachers._mobilenet import MobileNetV2ImageTeacher
 from clar_rl.storage.store import FeatureCache, identity_key
 
 IMAGE_KINDS = ("open_clip", "hf_clip", "scratch", "random_frozen", "mobilenet_v2")
@@ -67,12 +68,6 @@ class TextTeacher(nn.Module):
     dim: int
     path: str | None = None
     frozen = True
-
-    def encode(self, texts: Sequence[str]) -> torch.Tensor:  # pragma: no cover
-        raise NotImplementedError
-
-    def forward(self, texts: Sequence[str]) -> torch.Tensor:
-        return self.encode(texts)
 
     def train(self, mode: bool = True) -> TextTeacher:
         return super().train(False)
@@ -119,6 +114,8 @@ class _ConvTower(ImageTeacher):
             )
             self.global_head = nn.Sequential(_gn(2 * w), nn.GELU(), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
                                              nn.Linear(2 * w, self.global_dim))
+        if self.frozen:
+            self.requires_grad_(False).eval()
 
     def _encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if x.shape[-1] < self.stride or x.shape[-2] < self.stride:
@@ -148,8 +145,6 @@ class RandomFrozenImageTower(_ConvTower):
 
     def __init__(self, global_dim: int = 256, width: int = 32, seed: int = 0):
         super().__init__(global_dim, width, seed)
-        self.requires_grad_(False)
-        self.eval()
 
 
 def _file_size(p: Path) -> int | None:
@@ -375,8 +370,6 @@ def build_image_teacher(cfg: Mapping[str, Any] | str) -> ImageTeacher:
     save_pretrained directory, device), scratch (global_dim=256, width=32, seed), random_frozen
     (global_dim=256, width=32, seed=0), mobilenet_v2 (checkpoint_path = optional copy of the
     package's file, map_layer=13, input_size=224, device)."""
-    from clar_rl.models.teachers._mobilenet import MobileNetV2ImageTeacher  # imports this module
-
     kind, options = _kind(cfg)
     if kind in ("scratch", "random_frozen"):
         return (ScratchImageTower if kind == "scratch" else RandomFrozenImageTower)(**options)
@@ -415,8 +408,7 @@ def dataset_fingerprint(dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB), *, 
     n = len(dataset)
     h.update(f"images:{n}:".encode())
     for start in range(0, n, chunk):
-        rgb = dataset[start : start + chunk].get(rgb_key)
-        rgb = torch.as_tensor(rgb).contiguous().cpu()
+        rgb = torch.as_tensor(dataset[start : start + chunk].get(rgb_key)).contiguous().cpu()
         if start == 0:
             h.update(f"{tuple(rgb.shape[1:])}:{rgb.dtype}:".encode())
         h.update(rgb.view(torch.uint8).numpy().tobytes())
@@ -446,13 +438,8 @@ class TeacherFeatureCache:
 
     def identity(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> dict[str, Any]:
         """What the features of ``dataset`` read at ``rgb_key`` depend on."""
-        return {
-            "teacher": self.description,
-            "rgb_key": list(rgb_key) if isinstance(rgb_key, tuple) else rgb_key,
-            "dtype": str(self.dtype),
-            "data": dataset_fingerprint(dataset, rgb_key),
-            "samples": len(dataset),
-        }
+        return {"teacher": self.description, "rgb_key": list(rgb_key) if isinstance(rgb_key, tuple) else rgb_key,
+                "dtype": str(self.dtype), "data": dataset_fingerprint(dataset, rgb_key), "samples": len(dataset)}
 
     def directory_for(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> Path:
         return self._cache.entry(self.identity(dataset, rgb_key))
@@ -468,7 +455,7 @@ class TeacherFeatureCache:
         return self._cache.load(self.identity(dataset, rgb_key), check=self._check(len(dataset)), mmap=True)
 
     @torch.no_grad()
-    def build(self, dataset: TensorDictBase, *, rgb_key: Any = (keys.VIEWS, keys.RGB), force: bool = False) -> TensorDictBase:
+    def build(self, dataset: TensorDictBase, *, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> TensorDictBase:
         """Compute (or load) the features of every sample of ``dataset`` (batch size [N])."""
         N = len(dataset)
 
@@ -494,4 +481,4 @@ class TeacherFeatureCache:
             return {"samples": N, "views": V}
 
         return self._cache.get(self.identity(dataset, rgb_key), compute, check=self._check(N), mmap=True,
-                               config=self.description, force=force)
+                               config=self.description)
