@@ -102,10 +102,8 @@ class CLAREncoderConfig:
         if self.input_center is not None:
             self.input_center = tuple(float(x) for x in self.input_center)
         if self.trans_dim % self.num_heads or self.trans_dim % self.decoder_num_heads:
-            raise ValueError(
-                f"trans_dim={self.trans_dim} must be divisible by num_heads={self.num_heads} "
-                f"and decoder_num_heads={self.decoder_num_heads}"
-            )
+            raise ValueError(f"trans_dim={self.trans_dim} must be divisible by num_heads={self.num_heads} "
+                             f"and decoder_num_heads={self.decoder_num_heads}")
         if len(self.patch_embed_dims) != 3:
             raise ValueError(f"patch_embed_dims needs 3 widths, got {self.patch_embed_dims}")
 
@@ -292,11 +290,9 @@ class CLAREncoder(nn.Module):
         step_dir = _step_dir(path)
         manifest_path = step_dir / "manifest.json"
         if not manifest_path.is_file():
-            raise FileNotFoundError(
-                f"checkpoint {step_dir} has no manifest.json, the file that records the encoder's config "
-                "and the checksums of the weights (an incomplete copy?). Copy the whole step_* directory "
-                "as the pre-training recipe wrote it."
-            )
+            raise FileNotFoundError(f"checkpoint {step_dir} has no manifest.json, the file that records the encoder's "
+                                    "config and the checksums of the weights (an incomplete copy?). Copy the whole "
+                                    "step_* directory as the pre-training recipe wrote it.")
         record = json.loads(manifest_path.read_text()).get("encoder")
         if not (isinstance(record, Mapping) and isinstance(record.get("config"), Mapping)):
             raise OlderArtifact(manifest_path, "it records no 'encoder' record", "python recipes/pretrain.py (a new run)")
@@ -313,16 +309,13 @@ class CLAREncoder(nn.Module):
         check_points(points)
         c = self.config
         if points.shape[1] < max(c.num_groups, c.group_size):
-            raise ValueError(
-                f"points has shape {tuple(points.shape)}: need N >= max(num_groups={c.num_groups}, "
-                f"group_size={c.group_size})"
-            )
+            raise ValueError(f"points has shape {tuple(points.shape)}: need N >= max(num_groups={c.num_groups}, "
+                             f"group_size={c.group_size})")
         with _no_autocast(points.device):
             return patch_indices(points.float(), c.num_groups, c.group_size)
 
-    def group(
-        self, points: torch.Tensor, indices: tuple[torch.Tensor, torch.Tensor] | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def group(self, points: torch.Tensor, indices: tuple[torch.Tensor, torch.Tensor] | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """points (B, N, 3) world -> centers (B, G, 3) world, patches (B, G, K, 3) and centres
         (B, G, 3) in network units. ``indices``: the cloud's :meth:`group_indices` (same output)."""
         c = self.config
@@ -340,9 +333,8 @@ class CLAREncoder(nn.Module):
         """(B, G, K, 3) -> (B, G, D) patch tokens (before the transformer)."""
         return self.patch_embed(patches)
 
-    def encode(
-        self, tokens: torch.Tensor, net_centers: torch.Tensor, mask: torch.Tensor | None = None, num_mask: int | None = None
-    ) -> torch.Tensor:
+    def encode(self, tokens: torch.Tensor, net_centers: torch.Tensor, mask: torch.Tensor | None = None,
+               num_mask: int | None = None) -> torch.Tensor:
         """Transformer over the tokens; with ``mask`` (B, G) (True = masked, ``num_mask`` per row)
         only the visible ones: (B, G - num_mask, D) in their original order."""
         if mask is not None:
@@ -375,8 +367,6 @@ def _step_dir(path: str | os.PathLike) -> Path:
         return path
     step_dir = latest_checkpoint(path)
     if step_dir is None:
-        raise FileNotFoundError(
-            f"no CLAR checkpoint under {path} (expected step_*/index.json + manifest.json, as written by "
-            "recipes/pretrain.py into <run_dir>/checkpoints/)"
-        )
+        raise FileNotFoundError(f"no CLAR checkpoint under {path} (expected step_*/index.json + manifest.json, as "
+                                "written by recipes/pretrain.py into <run_dir>/checkpoints/)")
     return step_dir

@@ -333,10 +333,8 @@ class CLARPretrainer(nn.Module):
         indices = batch.get(keys.PATCH_CENTER_INDEX), batch.get(keys.PATCH_INDEX)
         for key, t, shape in zip(names, indices, ((points.shape[0], c.num_groups), (points.shape[0], c.num_groups, c.group_size))):
             if tuple(t.shape) != shape or t.is_floating_point() or t.dtype == torch.bool:
-                raise ValueError(
-                    f"'{key}' must be an integer tensor of shape {shape} (B, num_groups, group_size of this "
-                    f"encoder), got {t.dtype} {tuple(t.shape)}; CLARPretrainer.add_group_indices writes it"
-                )
+                raise ValueError(f"'{key}' must be an integer tensor of shape {shape} (B, num_groups, group_size of "
+                                 f"this encoder), got {t.dtype} {tuple(t.shape)}; CLARPretrainer.add_group_indices writes it")
         return indices
 
     @torch.no_grad()

@@ -35,15 +35,8 @@ class BCPolicy(TensorDictModuleBase):
         frozen_encoder: run the encoder without gradients in eval mode.
     """
 
-    def __init__(
-        self,
-        encoder: nn.Module | None,
-        head: StackedHead,
-        *,
-        feature_dim: int | None = None,
-        lang_dim: int | None = None,
-        frozen_encoder: bool = True,
-    ) -> None:
+    def __init__(self, encoder: nn.Module | None, head: StackedHead, *, feature_dim: int | None = None,
+                 lang_dim: int | None = None, frozen_encoder: bool = True) -> None:
         super().__init__()
         self.encoder = encoder
         self.feature_dim = int(encoder.out_dim if encoder is not None else feature_dim)
@@ -55,16 +48,13 @@ class BCPolicy(TensorDictModuleBase):
         if head.in_dim != expect:
             raise ValueError(f"head.in_dim must be {expect} (feature {self.feature_dim} + robot state 4"
                              f"{' + language ' + str(self.feature_dim) if lang_dim else ''}), got {head.in_dim}")
-        if isinstance(encoder, StackedEncoder) and encoder.num_tasks != head.num_heads:
+        if self.stacked and encoder.num_tasks != head.num_heads:
             raise ValueError(f"a StackedEncoder of {encoder.num_tasks} encoders needs as many heads, got {head.num_heads}")
         if frozen_encoder and encoder is not None:
             encoder.requires_grad_(False)
         self.encoder_key = getattr(encoder, "in_key", keys.POINT_CLOUD) if encoder is not None else keys.FEATURE
-        self.in_keys = [self.encoder_key, keys.ROBOT_STATE]
-        if head.num_heads > 1:
-            self.in_keys.append(keys.TASK_ID)
-        if lang_dim:
-            self.in_keys.append(keys.TEXT_FEATURE)
+        self.in_keys = [self.encoder_key, keys.ROBOT_STATE, *[keys.TASK_ID] * (head.num_heads > 1),
+                        *[keys.TEXT_FEATURE] * bool(lang_dim)]
         self.out_keys = ["action"]
 
     def train(self, mode: bool = True) -> "BCPolicy":

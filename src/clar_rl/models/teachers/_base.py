@@ -20,9 +20,7 @@ def to_float_images(images: torch.Tensor) -> torch.Tensor:
         return images.permute(0, 3, 1, 2).float().div_(255.0)
     if images.dim() == 4 and images.is_floating_point() and images.shape[1] == 3:
         return images.float()
-    raise ValueError(
-        f"images must be (B, H, W, 3) uint8 or (B, 3, H, W) float, got shape {tuple(images.shape)} dtype {images.dtype}"
-    )
+    raise ValueError(f"images must be (B, H, W, 3) uint8 or (B, 3, H, W) float, got shape {tuple(images.shape)} dtype {images.dtype}")
 
 
 class ImageTeacher(nn.Module):
@@ -35,6 +33,7 @@ class ImageTeacher(nn.Module):
     map_dim: int
     frozen: bool = True
     path: str | None = None
+    described: tuple[str, ...] = ()  # the attributes describe() adds
 
     def encode(self, images: torch.Tensor) -> ImageTeacherOutput:
         x = to_float_images(images)
@@ -54,4 +53,5 @@ class ImageTeacher(nn.Module):
         return super().train(mode and not self.frozen)
 
     def describe(self) -> dict[str, Any]:
-        return dict(kind=self.kind, path=self.path, global_dim=self.global_dim, map_dim=self.map_dim, frozen=self.frozen)
+        return dict(kind=self.kind, path=self.path, global_dim=self.global_dim, map_dim=self.map_dim, frozen=self.frozen,
+                    **{k: getattr(self, k) for k in self.described})

@@ -51,10 +51,8 @@ def _lazy_import(module: str, extra: str, pip_name: str | None = None) -> Any:
 def _require_path(path: Any, kind: str, role: str, *, directory: bool = False) -> Path:
     """Local checkpoint file / directory, or a clear error naming the path and offline choices."""
     if path is None or str(path) == "":
-        raise ValueError(
-            f"{kind} {role} teacher needs a local checkpoint {'directory' if directory else 'file'} "
-            f"(checkpoint_path=...): no model hub is reachable; {OFFLINE_CHOICES}"
-        )
+        raise ValueError(f"{kind} {role} teacher needs a local checkpoint {'directory' if directory else 'file'} "
+                         f"(checkpoint_path=...): no model hub is reachable; {OFFLINE_CHOICES}")
     p = Path(os.path.expanduser(str(path)))
     if not p.exists() or (directory and not p.is_dir()):
         raise FileNotFoundError(f"{kind} {role} teacher checkpoint not found: {p} ; {OFFLINE_CHOICES}")
@@ -68,12 +66,13 @@ class TextTeacher(nn.Module):
     dim: int
     path: str | None = None
     frozen = True
+    described: tuple[str, ...] = ()  # the attributes describe() adds
 
     def train(self, mode: bool = True) -> TextTeacher:
         return super().train(False)
 
     def describe(self) -> dict[str, Any]:
-        return dict(kind=self.kind, path=self.path, dim=self.dim, frozen=True)
+        return dict(kind=self.kind, path=self.path, dim=self.dim, frozen=True, **{k: getattr(self, k) for k in self.described})
 
 
 @torch.no_grad()
@@ -97,7 +96,7 @@ class _ConvTower(ImageTeacher):
     strided convs make map pixel (i, j) cover image pixels [8i, 8i+8) x [8j, 8j+8): ``uv_scale = 1/8``.
     ``seed``: the init's (drawn from a forked RNG)."""
 
-    stride = 8
+    stride, described = 8, ("width", "seed")
 
     def __init__(self, global_dim: int = 256, width: int = 32, seed: int | None = None):
         super().__init__()
@@ -126,9 +125,6 @@ class _ConvTower(ImageTeacher):
     def _uv_scale(self, H: int, W: int, fmap: torch.Tensor) -> torch.Tensor:
         return torch.full((2,), 1.0 / self.stride)
 
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "width": self.width, "seed": self.seed}
-
 
 class ScratchImageTower(_ConvTower):
     """Trainable CNN image tower (CrossPoint-style), optimised with the point encoder."""
@@ -156,7 +152,7 @@ class OpenCLIPImageTeacher(ImageTeacher):
     map = the patch tokens projected with ``visual.proj`` (MaskCLIP-style) on the ViT's grid. The
     image is resized without cropping, so the map tiles the whole image."""
 
-    kind = "open_clip"
+    kind, described = "open_clip", ("model_name", "path_bytes")
 
     def __init__(self, checkpoint_path: str | os.PathLike, model_name: str = "ViT-B-16", device: str | torch.device = "cpu"):
         super().__init__()
@@ -172,7 +168,7 @@ class OpenCLIPImageTeacher(ImageTeacher):
         self.register_buffer("mean", torch.tensor(getattr(self.visual, "image_mean", None) or OPENAI_CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(getattr(self.visual, "image_std", None) or OPENAI_CLIP_STD).view(1, 3, 1, 1), persistent=False)
         self.path, self.model_name = str(path), model_name
-        self._path_bytes = _file_size(path)
+        self.path_bytes = _file_size(path)
         with torch.no_grad():
             g, m = self._encode(torch.zeros(1, 3, *self.image_size, device=device))
         self.global_dim, self.map_dim = g.shape[-1], m.shape[1]
@@ -185,14 +181,11 @@ class OpenCLIPImageTeacher(ImageTeacher):
         gh, gw = self.visual.grid_size
         return pooled, tokens.transpose(1, 2).reshape(x.shape[0], -1, gh, gw)
 
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "model_name": self.model_name, "path_bytes": self._path_bytes}
-
 
 class OpenCLIPTextTeacher(TextTeacher):
     """OpenCLIP text tower from a local checkpoint file (tokenizers that need the hub do not work)."""
 
-    kind = "open_clip"
+    kind, described = "open_clip", ("model_name", "path_bytes")
 
     def __init__(self, checkpoint_path: str | os.PathLike, model_name: str = "ViT-B-16", device: str | torch.device = "cpu"):
         super().__init__()
@@ -201,16 +194,13 @@ class OpenCLIPTextTeacher(TextTeacher):
         self.model = open_clip.create_model(model_name, pretrained=str(path), device=device).eval().requires_grad_(False)
         self.model.visual = None  # the text teacher does not need the image tower
         self.tokenizer = open_clip.get_tokenizer(model_name)
-        self.path, self.model_name, self._path_bytes = str(path), model_name, _file_size(path)
+        self.path, self.model_name, self.path_bytes = str(path), model_name, _file_size(path)
         self.dim = int(self.encode(["a"]).shape[-1])
 
     @torch.no_grad()
     def encode(self, texts: Sequence[str]) -> torch.Tensor:
         device = next(self.model.parameters()).device
         return self.model.encode_text(self.tokenizer(list(texts)).to(device)).float()
-
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "model_name": self.model_name, "path_bytes": self._path_bytes}
 
 
 def _hf_clip(local_dir: Path, device: Any) -> Any:
@@ -290,7 +280,7 @@ class MiniLMTextTeacher(TextTeacher):
     """all-MiniLM-L6-v2 sentence embeddings (384-D) from local files: sentence-transformers'
     pipeline (BERT -> mean over non-pad tokens -> L2 normalisation) without that package."""
 
-    kind = "minilm"
+    kind, described = "minilm", ("max_seq_length",)
 
     def __init__(self, model_dir: str | os.PathLike | None = None, device: str | torch.device = "cpu", max_seq_length: int = 256):
         super().__init__()
@@ -311,9 +301,6 @@ class MiniLMTextTeacher(TextTeacher):
         m = tok["attention_mask"].unsqueeze(-1).to(hidden.dtype)
         return F.normalize((hidden * m).sum(1) / m.sum(1).clamp_min(1e-9), dim=-1)
 
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "max_seq_length": self.max_seq_length}
-
 
 class PrecomputedTextTeacher(TextTeacher):
     """Text features computed once by a real text teacher (:func:`export_text_features`), for
@@ -321,7 +308,7 @@ class PrecomputedTextTeacher(TextTeacher):
     ``encode`` raises ``KeyError`` naming a text that was not exported.
     """
 
-    kind = "precomputed"
+    kind, described = "precomputed", ("source",)
 
     def __init__(self, path: str | os.PathLike):
         super().__init__()
@@ -339,9 +326,6 @@ class PrecomputedTextTeacher(TextTeacher):
         if missing:
             raise KeyError(f"precomputed text teacher {self.path} has no feature for {missing[:3]}; re-export with these texts")
         return self.features[[self._index[t] for t in texts]]
-
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "source": self.source}
 
 
 def export_text_features(teacher: TextTeacher, texts: Sequence[str], path: str | os.PathLike) -> Path:
