@@ -85,16 +85,12 @@ class CLAREncoderConfig:
         # Point-MAE: 1024 points -> 64 x 32, width 384, depth 12, 6 heads, decoder depth 4.
         "base": {},
         # CPU-sized: a quarter of base's width, half its depth.
-        "small": dict(
-            trans_dim=192, depth=6, num_heads=3, patch_embed_dims=(64, 128, 256), pos_embed_hidden=64,
-            decoder_depth=2, decoder_num_heads=3,
-        ),
+        "small": dict(trans_dim=192, depth=6, num_heads=3, patch_embed_dims=(64, 128, 256), pos_embed_hidden=64,
+                      decoder_depth=2, decoder_num_heads=3),
         # Tests / smoke runs: 16 patches of 16 points, width 64.
-        "tiny": dict(
-            num_groups=16, group_size=16, trans_dim=64, depth=2, num_heads=2,
-            patch_embed_dims=(32, 64, 128), pos_embed_hidden=32, decoder_depth=1, decoder_num_heads=2,
-            drop_path_rate=0.0, decoder_drop_path_rate=0.0,
-        ),
+        "tiny": dict(num_groups=16, group_size=16, trans_dim=64, depth=2, num_heads=2, patch_embed_dims=(32, 64, 128),
+                     pos_embed_hidden=32, decoder_depth=1, decoder_num_heads=2, drop_path_rate=0.0,
+                     decoder_drop_path_rate=0.0),
     }
 
     def __post_init__(self) -> None:
@@ -218,12 +214,10 @@ class PatchEmbed(nn.Module):
     def __init__(self, out_dim: int, dims: tuple[int, int, int] = (128, 256, 512)):
         super().__init__()
         c1, c2, c3 = dims
-        self.first_conv = nn.Sequential(
-            nn.Linear(3, c1, bias=False), _PointBatchNorm(c1), nn.ReLU(inplace=True), nn.Linear(c1, c2)
-        )
-        self.second_conv = nn.Sequential(
-            nn.Linear(2 * c2, c3, bias=False), _PointBatchNorm(c3), nn.ReLU(inplace=True), nn.Linear(c3, out_dim)
-        )
+        self.first_conv = nn.Sequential(nn.Linear(3, c1, bias=False), _PointBatchNorm(c1), nn.ReLU(inplace=True),
+                                        nn.Linear(c1, c2))
+        self.second_conv = nn.Sequential(nn.Linear(2 * c2, c3, bias=False), _PointBatchNorm(c3), nn.ReLU(inplace=True),
+                                         nn.Linear(c3, out_dim))
 
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
         B, G, K, _ = patches.shape

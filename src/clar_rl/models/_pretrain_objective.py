@@ -63,9 +63,8 @@ class MAEDecoder(nn.Module):
         self.group_size = K
         self.mask_token = nn.Parameter(torch.zeros(1, 1, D))
         self.pos_embed = nn.Sequential(nn.Linear(3, config.pos_embed_hidden), nn.GELU(), nn.Linear(config.pos_embed_hidden, D))
-        self.blocks = TransformerStack(
-            D, config.decoder_depth, config.decoder_num_heads, config.mlp_ratio, config.qkv_bias, config.decoder_drop_path_rate
-        )
+        self.blocks = TransformerStack(D, config.decoder_depth, config.decoder_num_heads, config.mlp_ratio, config.qkv_bias,
+                                       config.decoder_drop_path_rate)
         self.head = nn.Linear(D, 3 * K)
         self.apply(_init_weights)
         nn.init.trunc_normal_(self.mask_token, std=0.02)
@@ -141,6 +140,7 @@ class CLARPretrainConfig(Config):
 
 
 LOCAL_NEGATIVES = ("batch", "sample")
+LOCAL_COUNTS = ("valid", "out_of_image", "occluded", "miss")  # the patches counted as local_num_*
 
 
 def _pick_view(x: torch.Tensor, view: torch.Tensor) -> torch.Tensor:
@@ -295,10 +295,8 @@ class CLARPretrainer(nn.Module):
         / ``image`` (B, G, E), ``ref_uv`` (B, G, 2) map pixels, ``sampled`` (B, G, E) before
         ``output_proj`` and the masks of ``patch_view_validity``."""
         c = self.config
-        vis = patch_view_validity(
-            centers, intrinsics, extrinsics, depth, image_size=image_size,
-            occlusion_tolerance=c.occlusion_tolerance, miss_is_visible=c.miss_is_visible,
-        )
+        vis = patch_view_validity(centers, intrinsics, extrinsics, depth, image_size=image_size,
+                                  occlusion_tolerance=c.occlusion_tolerance, miss_is_visible=c.miss_is_visible)
         ref_uv = vis["uv"] * uv_scale[:, None, :]
         # park invalid patches (dropped from the loss) on the map's first pixel: the sampler stays finite
         ref_uv = torch.where(vis["valid"][..., None], ref_uv, torch.full_like(ref_uv, 0.5))
@@ -375,12 +373,9 @@ class CLARPretrainer(nn.Module):
         points = batch.get(keys.POINT_CLOUD)
         B = points.shape[0]
         zero = points.new_zeros(())
-        out: dict[str, torch.Tensor] = dict(
-            loss_mae=zero, loss_pi=zero, loss_pt=zero, loss_local=zero,
-            local_valid_fraction=points.new_full((), float("nan")),
-            local_num_valid=zero.long(), local_num_out_of_image=zero.long(),
-            local_num_occluded=zero.long(), local_num_miss=zero.long(),
-        )
+        out: dict[str, torch.Tensor] = dict(loss_mae=zero, loss_pi=zero, loss_pt=zero, loss_local=zero,
+                                            local_valid_fraction=points.new_full((), float("nan")),
+                                            **{f"local_num_{k}": zero.long() for k in LOCAL_COUNTS})
         enc = self.encoder
         # FPS + KNN once for both passes (or the batch's precomputed indices: add_group_indices)
         centers, patches, net_centers = enc.group(points, self.batch_group_indices(batch, points))
@@ -396,7 +391,6 @@ class CLARPretrainer(nn.Module):
             visible = enc.encode(tokens, net_centers, mask, M)
             out["loss_mae"] = self.mae_loss(visible, patches, net_centers, mask)["loss"]
 
-        use_pt = c.use_global and self.text_head is not None
         if self.layout_head is not None or c.use_global or c.use_local:
             full = enc.encode(tokens, net_centers)  # every patch: the global and local losses' tokens
         if self.layout_head is not None:
@@ -410,7 +404,7 @@ class CLARPretrainer(nn.Module):
             if c.use_global:
                 feature = enc.pool(full)
                 out["loss_pi"] = self._nce(self.image_head(feature), glob_i, 0)
-                if use_pt:
+                if self.text_head is not None:
                     out["loss_pt"] = self._nce(self.text_head(feature), self.text_outputs(batch).to(feature), 1)
             if c.use_local:
                 loc = self.local_features(full, centers, fmap, uv_scale, *_view_camera(batch, view, points))
@@ -420,16 +414,13 @@ class CLARPretrainer(nn.Module):
                     point, image, valid = point.flatten(0, 1), image.flatten(0, 1), valid.flatten()
                 out["loss_local"] = self._nce(point, image, 2, valid)
                 out["local_valid_fraction"] = loc["valid"].sum().to(points.dtype) / valid.numel()
-                for k in ("valid", "out_of_image", "occluded", "miss"):
+                for k in LOCAL_COUNTS:
                     out[f"local_num_{k}"] = loc[k].sum()
 
-        out["loss"] = (
-            (c.alpha * out["loss_mae"] if c.use_mae else zero)
-            + (c.beta * out["loss_pi"] if c.use_global else zero)
-            + (c.gamma * out["loss_pt"] if use_pt else zero)
-            + (c.theta * out["loss_local"] if c.use_local else zero)
-            + (c.layout_weight * out["loss_layout"] if self.layout_head is not None else zero)
-        )
+        # a disabled loss is 0 here, its weighted term too
+        layout = c.layout_weight * out["loss_layout"] if self.layout_head is not None else zero
+        out["loss"] = (c.alpha * out["loss_mae"] + c.beta * out["loss_pi"] + c.gamma * out["loss_pt"]
+                       + c.theta * out["loss_local"] + layout)
         out["logit_scale"] = self.logit_scale(0).detach()
         return TensorDict(out, batch_size=[])
 
@@ -448,12 +439,9 @@ def build_pretrainer(cfg: Mapping[str, Any], task_descriptions: Sequence[Sequenc
     encoder = dict(cfg.get("encoder") or {})
     image_teacher = teachers.build_image_teacher(cfg.get("image_teacher") or {"kind": "scratch"})
     text_teacher = teachers.build_text_teacher(cfg.get("text_teacher") or {"kind": "none"})
-    model = CLARPretrainer(
-        CLARPretrainConfig.from_dict(cfg.get("pretrain") or {}),
-        CLAREncoderConfig.preset(encoder.pop("preset", "base"), **encoder),
-        image_teacher=image_teacher,
-        text_dim=text_teacher.dim if text_teacher is not None else None,
-    )
+    model = CLARPretrainer(CLARPretrainConfig.from_dict(cfg.get("pretrain") or {}),
+                           CLAREncoderConfig.preset(encoder.pop("preset", "base"), **encoder), image_teacher=image_teacher,
+                           text_dim=text_teacher.dim if text_teacher is not None else None)
     if text_teacher is not None and task_descriptions is not None:
         model.set_task_text_features(teachers.encode_task_descriptions(text_teacher, task_descriptions))
     return model
