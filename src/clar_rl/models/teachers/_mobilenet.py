@@ -12,7 +12,6 @@ from __future__ import annotations
 import importlib.resources
 import os
 from pathlib import Path
-from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -132,8 +131,10 @@ class MobileNetV2ImageTeacher(ImageTeacher):
     (i, j) then lies exactly on ``((j + 0.5) / su, (i + 0.5) / sv)``, ``uv_scale = (S / s / W, S / s / H)``.
     """
 
-    kind = "mobilenet_v2"
-    frozen = True
+    kind, frozen, sha256 = "mobilenet_v2", True, WEIGHTS_SHA256
+    weights = "torchvision MobileNet_V2_Weights.IMAGENET1K_V1"
+    preprocess = "imagenet-norm, bilinear stretch to input_size, half-stride placement"
+    described = ("weights", "sha256", "map_layer", "map_stride", "input_size", "preprocess")
 
     def __init__(self, weights_path: str | os.PathLike | None = None, map_layer: int = 13, input_size: int = 224,
                  device: str | torch.device = "cpu"):
@@ -152,7 +153,7 @@ class MobileNetV2ImageTeacher(ImageTeacher):
         self.net = net.to(device).eval().requires_grad_(False)
         self.map_layer, self.map_stride, self.input_size = map_layer, stride, input_size
         self.global_dim, self.map_dim = 1280, net.channels[map_layer]
-        self.path, self.sha256 = str(path), WEIGHTS_SHA256
+        self.path = str(path)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1).to(device), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1).to(device), persistent=False)
 
@@ -188,10 +189,3 @@ class MobileNetV2ImageTeacher(ImageTeacher):
     def _uv_scale(self, H: int, W: int, fmap: torch.Tensor) -> torch.Tensor:
         n = self.input_size / self.map_stride
         return torch.tensor([n / W, n / H], dtype=torch.float32)
-
-    def describe(self) -> dict[str, Any]:
-        return {
-            **super().describe(), "weights": "torchvision MobileNet_V2_Weights.IMAGENET1K_V1", "sha256": self.sha256,
-            "map_layer": self.map_layer, "map_stride": self.map_stride, "input_size": self.input_size,
-            "preprocess": "imagenet-norm, bilinear stretch to input_size, half-stride placement",
-        }

@@ -224,11 +224,9 @@ class HFCLIPImageTeacher(ImageTeacher):
         self.vision_model, self.visual_projection = model.vision_model, model.visual_projection
         vc = model.config.vision_config
         self.image_size, self.grid = int(vc.image_size), int(vc.image_size) // int(vc.patch_size)
-        mean, std = OPENAI_CLIP_MEAN, OPENAI_CLIP_STD
         pre = path / "preprocessor_config.json"
-        if pre.exists():
-            cfg = json.loads(pre.read_text())
-            mean, std = cfg.get("image_mean", mean), cfg.get("image_std", std)
+        pre = json.loads(pre.read_text()) if pre.exists() else {}
+        mean, std = pre.get("image_mean", OPENAI_CLIP_MEAN), pre.get("image_std", OPENAI_CLIP_STD)
         self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.global_dim = self.map_dim = int(model.config.projection_dim)
