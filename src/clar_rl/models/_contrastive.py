@@ -43,9 +43,7 @@ def info_nce(u: torch.Tensor, v: torch.Tensor, logit_scale: torch.Tensor | float
         u, v = F.normalize(u.float(), dim=-1), F.normalize(v.float(), dim=-1)
         logits = logit_scale * (u @ v.transpose(-1, -2))
         pos = logits.diagonal(dim1=-2, dim2=-1)
-        drop = None
-        if exclude_positive_from_denominator:
-            drop = torch.eye(M, dtype=torch.bool, device=logits.device)
+        drop = torch.eye(M, dtype=torch.bool, device=logits.device) if exclude_positive_from_denominator else None
         if valid is not None:
             invalid = ~valid.to(device=logits.device, dtype=torch.bool)
             pair_drop = invalid[..., :, None] | invalid[..., None, :]

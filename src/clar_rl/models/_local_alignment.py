@@ -32,9 +32,7 @@ def patch_view_validity(centers: torch.Tensor, intrinsics: torch.Tensor, extrins
         uv, cam_depth = project_points(centers.float(), intrinsics.float(), extrinsics.float())
     u, v = uv[..., 0], uv[..., 1]
     inside = (cam_depth > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H) & torch.isfinite(uv).all(-1)
-    out_of_image = ~inside
-    occluded = torch.zeros_like(inside)
-    miss = torch.zeros_like(inside)
+    occluded = miss = torch.zeros_like(inside)
     if depth is not None:
         # depth of the pixel that contains the centre (pixel (i, j) spans u in [j, j+1))
         j = u.floor().clamp(0, W - 1).long()
@@ -45,7 +43,7 @@ def patch_view_validity(centers: torch.Tensor, intrinsics: torch.Tensor, extrins
         miss = inside & no_depth
         occluded = inside & ~no_depth & (cam_depth > scene + occlusion_tolerance)
     valid = inside & ~occluded & (torch.ones_like(miss) if miss_is_visible else ~miss)
-    return dict(uv=uv, cam_depth=cam_depth, valid=valid, out_of_image=out_of_image, occluded=occluded, miss=miss)
+    return dict(uv=uv, cam_depth=cam_depth, valid=valid, out_of_image=~inside, occluded=occluded, miss=miss)
 
 
 class DeformableSampler(nn.Module):

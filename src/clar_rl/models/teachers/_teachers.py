@@ -443,8 +443,7 @@ class TeacherFeatureCache:
 
         def compute(folder: Path) -> dict[str, int]:
             folder.mkdir(parents=True)
-            out = None
-            V = 0
+            out, V = None, 0
             for start in range(0, N, self.batch_size):
                 rgb = dataset[start : start + self.batch_size].get(rgb_key)  # (b, V, H, W, 3)
                 b, V = rgb.shape[:2]
