@@ -31,8 +31,7 @@ class StackedHead(nn.Module):
         self.register_buffer("running_var", torch.ones(T, in_dim))
         self.register_buffer("num_batches_tracked", torch.zeros((), dtype=torch.long))
         dims = [in_dim, *self.hidden, out_dim]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
         for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
             bound = 1.0 / math.sqrt(a)  # nn.Linear's default init (kaiming_uniform a=sqrt(5))
             w = torch.empty(T, a, b).uniform_(-bound, bound)
@@ -49,8 +48,7 @@ class StackedHead(nn.Module):
             mean = x.mean(1)
             var = x.var(1, unbiased=False)
             with torch.no_grad():
-                n = x.shape[1]
-                m = self.bn_momentum
+                n, m = x.shape[1], self.bn_momentum
                 self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
                 self.running_var.mul_(1 - m).add_(var.detach() * (n / max(n - 1, 1)), alpha=m)
                 self.num_batches_tracked += 1
