@@ -39,14 +39,14 @@ def _no_autocast(device: torch.device) -> torch.autocast:
     return torch.autocast(device_type=device.type, enabled=False)
 
 
-def check_points(points: torch.Tensor, name: str = "points") -> None:
+def check_points(points: torch.Tensor) -> None:
     """Raise ValueError unless ``points`` is a floating (B, N, 3) tensor."""
     if not isinstance(points, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor of shape (B, N, 3), got {type(points).__name__}")
+        raise ValueError(f"points must be a torch.Tensor of shape (B, N, 3), got {type(points).__name__}")
     if points.dim() != 3 or points.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape (B, N, 3) (xyz only), got shape {tuple(points.shape)}")
+        raise ValueError(f"points must have shape (B, N, 3) (xyz only), got shape {tuple(points.shape)}")
     if not points.is_floating_point():
-        raise ValueError(f"{name} must be a floating tensor, got dtype {points.dtype}")
+        raise ValueError(f"points must be a floating tensor, got dtype {points.dtype}")
 
 
 @dataclass
@@ -85,16 +85,12 @@ class CLAREncoderConfig:
         # Point-MAE: 1024 points -> 64 x 32, width 384, depth 12, 6 heads, decoder depth 4.
         "base": {},
         # CPU-sized: a quarter of base's width, half its depth.
-        "small": dict(
-            trans_dim=192, depth=6, num_heads=3, patch_embed_dims=(64, 128, 256), pos_embed_hidden=64,
-            decoder_depth=2, decoder_num_heads=3,
-        ),
+        "small": dict(trans_dim=192, depth=6, num_heads=3, patch_embed_dims=(64, 128, 256), pos_embed_hidden=64,
+                      decoder_depth=2, decoder_num_heads=3),
         # Tests / smoke runs: 16 patches of 16 points, width 64.
-        "tiny": dict(
-            num_groups=16, group_size=16, trans_dim=64, depth=2, num_heads=2,
-            patch_embed_dims=(32, 64, 128), pos_embed_hidden=32, decoder_depth=1, decoder_num_heads=2,
-            drop_path_rate=0.0, decoder_drop_path_rate=0.0,
-        ),
+        "tiny": dict(num_groups=16, group_size=16, trans_dim=64, depth=2, num_heads=2, patch_embed_dims=(32, 64, 128),
+                     pos_embed_hidden=32, decoder_depth=1, decoder_num_heads=2, drop_path_rate=0.0,
+                     decoder_drop_path_rate=0.0),
     }
 
     def __post_init__(self) -> None:
@@ -102,10 +98,8 @@ class CLAREncoderConfig:
         if self.input_center is not None:
             self.input_center = tuple(float(x) for x in self.input_center)
         if self.trans_dim % self.num_heads or self.trans_dim % self.decoder_num_heads:
-            raise ValueError(
-                f"trans_dim={self.trans_dim} must be divisible by num_heads={self.num_heads} "
-                f"and decoder_num_heads={self.decoder_num_heads}"
-            )
+            raise ValueError(f"trans_dim={self.trans_dim} must be divisible by num_heads={self.num_heads} "
+                             f"and decoder_num_heads={self.decoder_num_heads}")
         if len(self.patch_embed_dims) != 3:
             raise ValueError(f"patch_embed_dims needs 3 widths, got {self.patch_embed_dims}")
 
@@ -220,12 +214,10 @@ class PatchEmbed(nn.Module):
     def __init__(self, out_dim: int, dims: tuple[int, int, int] = (128, 256, 512)):
         super().__init__()
         c1, c2, c3 = dims
-        self.first_conv = nn.Sequential(
-            nn.Linear(3, c1, bias=False), _PointBatchNorm(c1), nn.ReLU(inplace=True), nn.Linear(c1, c2)
-        )
-        self.second_conv = nn.Sequential(
-            nn.Linear(2 * c2, c3, bias=False), _PointBatchNorm(c3), nn.ReLU(inplace=True), nn.Linear(c3, out_dim)
-        )
+        self.first_conv = nn.Sequential(nn.Linear(3, c1, bias=False), _PointBatchNorm(c1), nn.ReLU(inplace=True),
+                                        nn.Linear(c1, c2))
+        self.second_conv = nn.Sequential(nn.Linear(2 * c2, c3, bias=False), _PointBatchNorm(c3), nn.ReLU(inplace=True),
+                                         nn.Linear(c3, out_dim))
 
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
         B, G, K, _ = patches.shape
@@ -292,11 +284,9 @@ class CLAREncoder(nn.Module):
         step_dir = _step_dir(path)
         manifest_path = step_dir / "manifest.json"
         if not manifest_path.is_file():
-            raise FileNotFoundError(
-                f"checkpoint {step_dir} has no manifest.json, the file that records the encoder's config "
-                "and the checksums of the weights (an incomplete copy?). Copy the whole step_* directory "
-                "as the pre-training recipe wrote it."
-            )
+            raise FileNotFoundError(f"checkpoint {step_dir} has no manifest.json, the file that records the encoder's "
+                                    "config and the checksums of the weights (an incomplete copy?). Copy the whole "
+                                    "step_* directory as the pre-training recipe wrote it.")
         record = json.loads(manifest_path.read_text()).get("encoder")
         if not (isinstance(record, Mapping) and isinstance(record.get("config"), Mapping)):
             raise OlderArtifact(manifest_path, "it records no 'encoder' record", "python recipes/pretrain.py (a new run)")
@@ -313,16 +303,13 @@ class CLAREncoder(nn.Module):
         check_points(points)
         c = self.config
         if points.shape[1] < max(c.num_groups, c.group_size):
-            raise ValueError(
-                f"points has shape {tuple(points.shape)}: need N >= max(num_groups={c.num_groups}, "
-                f"group_size={c.group_size})"
-            )
+            raise ValueError(f"points has shape {tuple(points.shape)}: need N >= max(num_groups={c.num_groups}, "
+                             f"group_size={c.group_size})")
         with _no_autocast(points.device):
             return patch_indices(points.float(), c.num_groups, c.group_size)
 
-    def group(
-        self, points: torch.Tensor, indices: tuple[torch.Tensor, torch.Tensor] | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def group(self, points: torch.Tensor, indices: tuple[torch.Tensor, torch.Tensor] | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """points (B, N, 3) world -> centers (B, G, 3) world, patches (B, G, K, 3) and centres
         (B, G, 3) in network units. ``indices``: the cloud's :meth:`group_indices` (same output)."""
         c = self.config
@@ -340,9 +327,8 @@ class CLAREncoder(nn.Module):
         """(B, G, K, 3) -> (B, G, D) patch tokens (before the transformer)."""
         return self.patch_embed(patches)
 
-    def encode(
-        self, tokens: torch.Tensor, net_centers: torch.Tensor, mask: torch.Tensor | None = None, num_mask: int | None = None
-    ) -> torch.Tensor:
+    def encode(self, tokens: torch.Tensor, net_centers: torch.Tensor, mask: torch.Tensor | None = None,
+               num_mask: int | None = None) -> torch.Tensor:
         """Transformer over the tokens; with ``mask`` (B, G) (True = masked, ``num_mask`` per row)
         only the visible ones: (B, G - num_mask, D) in their original order."""
         if mask is not None:
@@ -360,14 +346,10 @@ class CLAREncoder(nn.Module):
         return self.pool(tokens), tokens, centers
 
 
-def encoder_record(config: CLAREncoderConfig, prefix: str = ENCODER_PREFIX) -> dict[str, Any]:
+def encoder_record(config: CLAREncoderConfig) -> dict[str, Any]:
     """A checkpoint manifest's ``"encoder"`` record: ``{"version", "class", "config", "state_prefix"}``."""
-    return {
-        "version": ENCODER_RECORD_VERSION,
-        "class": "clar_rl.models.CLAREncoder",
-        "config": config.to_dict(),
-        "state_prefix": prefix,
-    }
+    return {"version": ENCODER_RECORD_VERSION, "class": "clar_rl.models.CLAREncoder", "config": config.to_dict(),
+            "state_prefix": ENCODER_PREFIX}
 
 
 def _step_dir(path: str | os.PathLike) -> Path:
@@ -379,8 +361,6 @@ def _step_dir(path: str | os.PathLike) -> Path:
         return path
     step_dir = latest_checkpoint(path)
     if step_dir is None:
-        raise FileNotFoundError(
-            f"no CLAR checkpoint under {path} (expected step_*/index.json + manifest.json, as written by "
-            "recipes/pretrain.py into <run_dir>/checkpoints/)"
-        )
+        raise FileNotFoundError(f"no CLAR checkpoint under {path} (expected step_*/index.json + manifest.json, as "
+                                "written by recipes/pretrain.py into <run_dir>/checkpoints/)")
     return step_dir

@@ -35,15 +35,8 @@ class BCPolicy(TensorDictModuleBase):
         frozen_encoder: run the encoder without gradients in eval mode.
     """
 
-    def __init__(
-        self,
-        encoder: nn.Module | None,
-        head: StackedHead,
-        *,
-        feature_dim: int | None = None,
-        lang_dim: int | None = None,
-        frozen_encoder: bool = True,
-    ) -> None:
+    def __init__(self, encoder: nn.Module | None, head: StackedHead, *, feature_dim: int | None = None,
+                 lang_dim: int | None = None, frozen_encoder: bool = True) -> None:
         super().__init__()
         self.encoder = encoder
         self.feature_dim = int(encoder.out_dim if encoder is not None else feature_dim)
@@ -55,16 +48,13 @@ class BCPolicy(TensorDictModuleBase):
         if head.in_dim != expect:
             raise ValueError(f"head.in_dim must be {expect} (feature {self.feature_dim} + robot state 4"
                              f"{' + language ' + str(self.feature_dim) if lang_dim else ''}), got {head.in_dim}")
-        if isinstance(encoder, StackedEncoder) and encoder.num_tasks != head.num_heads:
+        if self.stacked and encoder.num_tasks != head.num_heads:
             raise ValueError(f"a StackedEncoder of {encoder.num_tasks} encoders needs as many heads, got {head.num_heads}")
         if frozen_encoder and encoder is not None:
             encoder.requires_grad_(False)
         self.encoder_key = getattr(encoder, "in_key", keys.POINT_CLOUD) if encoder is not None else keys.FEATURE
-        self.in_keys = [self.encoder_key, keys.ROBOT_STATE]
-        if head.num_heads > 1:
-            self.in_keys.append(keys.TASK_ID)
-        if lang_dim:
-            self.in_keys.append(keys.TEXT_FEATURE)
+        self.in_keys = [self.encoder_key, keys.ROBOT_STATE, *[keys.TASK_ID] * (head.num_heads > 1),
+                        *[keys.TEXT_FEATURE] * bool(lang_dim)]
         self.out_keys = ["action"]
 
     def train(self, mode: bool = True) -> "BCPolicy":
@@ -120,28 +110,20 @@ class BCPolicy(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         dev = self.head.bn_weight.device  # inputs follow the policy (the env may render elsewhere)
         rs = td.get(keys.ROBOT_STATE)
-        batch = rs.shape[:-1]
-        rs = rs.reshape(-1, rs.shape[-1]).to(dev, torch.float32)
+        batch, T = rs.shape[:-1], self.head.num_heads
+        if T > 1 and self.head.training:
+            raise RuntimeError("a multi-head policy acts in eval mode (per-head BatchNorm statistics); call .eval()")
+        tid = td.get(keys.TASK_ID).reshape(-1).to(dev).long() if T > 1 or self.stacked else None
         if self.encoder is not None:
             x = td.get(self.encoder_key)
-            x = x.reshape(-1, *x.shape[len(batch):]).to(dev, torch.float32)
-            tid = td.get(keys.TASK_ID).reshape(-1).to(dev) if self.stacked else None
-            feature = self.encode(x, tid)
+            feature = self.encode(x.reshape(-1, *x.shape[len(batch):]).to(dev, torch.float32), tid)
         else:
             feature = td.get(keys.FEATURE).reshape(-1, self.feature_dim).to(dev, torch.float32)
         text = td.get(keys.TEXT_FEATURE, None)
-        if text is not None:
-            text = text.reshape(-1, text.shape[-1]).to(dev, torch.float32)
-        x = self.head_input(feature, rs, text)
-        T = self.head.num_heads
-        if T == 1:
-            action = self.head(x.unsqueeze(0))[0]
-        else:
-            if self.head.training:
-                raise RuntimeError("a multi-head policy acts in eval mode (per-head BatchNorm statistics); call .eval()")
-            tid = td.get(keys.TASK_ID).reshape(-1).to(x.device).long()
-            # every head on every row, then each row's own head: exact in eval mode (row-wise ops)
-            out = self.head(x.unsqueeze(0).expand(T, -1, -1))
-            action = out[tid, torch.arange(x.shape[0], device=x.device)]
-        td.set("action", action.reshape(*batch, -1).to(td.get(keys.ROBOT_STATE).device))
+        text = None if text is None else text.reshape(-1, text.shape[-1]).to(dev, torch.float32)
+        x = self.head_input(feature, rs.reshape(-1, rs.shape[-1]).to(dev, torch.float32), text)
+        # every head on every row, then each row's own head: exact in eval mode (row-wise ops)
+        out = self.head(x.unsqueeze(0).expand(T, -1, -1))
+        action = out[0] if T == 1 else out[tid, torch.arange(x.shape[0], device=dev)]
+        td.set("action", action.reshape(*batch, -1).to(rs.device))
         return td

@@ -25,6 +25,7 @@ from torch import nn
 
 from clar_rl.core import keys
 from clar_rl.models.teachers._base import ImageTeacher
+from clar_rl.models.teachers._mobilenet import MobileNetV2ImageTeacher
 from clar_rl.storage.store import FeatureCache, identity_key
 
 IMAGE_KINDS = ("open_clip", "hf_clip", "scratch", "random_frozen", "mobilenet_v2")
@@ -50,10 +51,8 @@ def _lazy_import(module: str, extra: str, pip_name: str | None = None) -> Any:
 def _require_path(path: Any, kind: str, role: str, *, directory: bool = False) -> Path:
     """Local checkpoint file / directory, or a clear error naming the path and offline choices."""
     if path is None or str(path) == "":
-        raise ValueError(
-            f"{kind} {role} teacher needs a local checkpoint {'directory' if directory else 'file'} "
-            f"(checkpoint_path=...): no model hub is reachable; {OFFLINE_CHOICES}"
-        )
+        raise ValueError(f"{kind} {role} teacher needs a local checkpoint {'directory' if directory else 'file'} "
+                         f"(checkpoint_path=...): no model hub is reachable; {OFFLINE_CHOICES}")
     p = Path(os.path.expanduser(str(path)))
     if not p.exists() or (directory and not p.is_dir()):
         raise FileNotFoundError(f"{kind} {role} teacher checkpoint not found: {p} ; {OFFLINE_CHOICES}")
@@ -67,18 +66,13 @@ class TextTeacher(nn.Module):
     dim: int
     path: str | None = None
     frozen = True
-
-    def encode(self, texts: Sequence[str]) -> torch.Tensor:  # pragma: no cover
-        raise NotImplementedError
-
-    def forward(self, texts: Sequence[str]) -> torch.Tensor:
-        return self.encode(texts)
+    described: tuple[str, ...] = ()  # the attributes describe() adds
 
     def train(self, mode: bool = True) -> TextTeacher:
         return super().train(False)
 
     def describe(self) -> dict[str, Any]:
-        return dict(kind=self.kind, path=self.path, dim=self.dim, frozen=True)
+        return dict(kind=self.kind, path=self.path, dim=self.dim, frozen=True, **{k: getattr(self, k) for k in self.described})
 
 
 @torch.no_grad()
@@ -102,7 +96,7 @@ class _ConvTower(ImageTeacher):
     strided convs make map pixel (i, j) cover image pixels [8i, 8i+8) x [8j, 8j+8): ``uv_scale = 1/8``.
     ``seed``: the init's (drawn from a forked RNG)."""
 
-    stride = 8
+    stride, described = 8, ("width", "seed")
 
     def __init__(self, global_dim: int = 256, width: int = 32, seed: int | None = None):
         super().__init__()
@@ -119,6 +113,8 @@ class _ConvTower(ImageTeacher):
             )
             self.global_head = nn.Sequential(_gn(2 * w), nn.GELU(), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
                                              nn.Linear(2 * w, self.global_dim))
+        if self.frozen:
+            self.requires_grad_(False).eval()
 
     def _encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if x.shape[-1] < self.stride or x.shape[-2] < self.stride:
@@ -128,9 +124,6 @@ class _ConvTower(ImageTeacher):
 
     def _uv_scale(self, H: int, W: int, fmap: torch.Tensor) -> torch.Tensor:
         return torch.full((2,), 1.0 / self.stride)
-
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "width": self.width, "seed": self.seed}
 
 
 class ScratchImageTower(_ConvTower):
@@ -148,8 +141,6 @@ class RandomFrozenImageTower(_ConvTower):
 
     def __init__(self, global_dim: int = 256, width: int = 32, seed: int = 0):
         super().__init__(global_dim, width, seed)
-        self.requires_grad_(False)
-        self.eval()
 
 
 def _file_size(p: Path) -> int | None:
@@ -161,7 +152,7 @@ class OpenCLIPImageTeacher(ImageTeacher):
     map = the patch tokens projected with ``visual.proj`` (MaskCLIP-style) on the ViT's grid. The
     image is resized without cropping, so the map tiles the whole image."""
 
-    kind = "open_clip"
+    kind, described = "open_clip", ("model_name", "path_bytes")
 
     def __init__(self, checkpoint_path: str | os.PathLike, model_name: str = "ViT-B-16", device: str | torch.device = "cpu"):
         super().__init__()
@@ -177,7 +168,7 @@ class OpenCLIPImageTeacher(ImageTeacher):
         self.register_buffer("mean", torch.tensor(getattr(self.visual, "image_mean", None) or OPENAI_CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(getattr(self.visual, "image_std", None) or OPENAI_CLIP_STD).view(1, 3, 1, 1), persistent=False)
         self.path, self.model_name = str(path), model_name
-        self._path_bytes = _file_size(path)
+        self.path_bytes = _file_size(path)
         with torch.no_grad():
             g, m = self._encode(torch.zeros(1, 3, *self.image_size, device=device))
         self.global_dim, self.map_dim = g.shape[-1], m.shape[1]
@@ -190,14 +181,11 @@ class OpenCLIPImageTeacher(ImageTeacher):
         gh, gw = self.visual.grid_size
         return pooled, tokens.transpose(1, 2).reshape(x.shape[0], -1, gh, gw)
 
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "model_name": self.model_name, "path_bytes": self._path_bytes}
-
 
 class OpenCLIPTextTeacher(TextTeacher):
     """OpenCLIP text tower from a local checkpoint file (tokenizers that need the hub do not work)."""
 
-    kind = "open_clip"
+    kind, described = "open_clip", ("model_name", "path_bytes")
 
     def __init__(self, checkpoint_path: str | os.PathLike, model_name: str = "ViT-B-16", device: str | torch.device = "cpu"):
         super().__init__()
@@ -206,16 +194,13 @@ class OpenCLIPTextTeacher(TextTeacher):
         self.model = open_clip.create_model(model_name, pretrained=str(path), device=device).eval().requires_grad_(False)
         self.model.visual = None  # the text teacher does not need the image tower
         self.tokenizer = open_clip.get_tokenizer(model_name)
-        self.path, self.model_name, self._path_bytes = str(path), model_name, _file_size(path)
+        self.path, self.model_name, self.path_bytes = str(path), model_name, _file_size(path)
         self.dim = int(self.encode(["a"]).shape[-1])
 
     @torch.no_grad()
     def encode(self, texts: Sequence[str]) -> torch.Tensor:
         device = next(self.model.parameters()).device
         return self.model.encode_text(self.tokenizer(list(texts)).to(device)).float()
-
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "model_name": self.model_name, "path_bytes": self._path_bytes}
 
 
 def _hf_clip(local_dir: Path, device: Any) -> Any:
@@ -239,11 +224,9 @@ class HFCLIPImageTeacher(ImageTeacher):
         self.vision_model, self.visual_projection = model.vision_model, model.visual_projection
         vc = model.config.vision_config
         self.image_size, self.grid = int(vc.image_size), int(vc.image_size) // int(vc.patch_size)
-        mean, std = OPENAI_CLIP_MEAN, OPENAI_CLIP_STD
         pre = path / "preprocessor_config.json"
-        if pre.exists():
-            cfg = json.loads(pre.read_text())
-            mean, std = cfg.get("image_mean", mean), cfg.get("image_std", std)
+        pre = json.loads(pre.read_text()) if pre.exists() else {}
+        mean, std = pre.get("image_mean", OPENAI_CLIP_MEAN), pre.get("image_std", OPENAI_CLIP_STD)
         self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.global_dim = self.map_dim = int(model.config.projection_dim)
@@ -295,7 +278,7 @@ class MiniLMTextTeacher(TextTeacher):
     """all-MiniLM-L6-v2 sentence embeddings (384-D) from local files: sentence-transformers'
     pipeline (BERT -> mean over non-pad tokens -> L2 normalisation) without that package."""
 
-    kind = "minilm"
+    kind, described = "minilm", ("max_seq_length",)
 
     def __init__(self, model_dir: str | os.PathLike | None = None, device: str | torch.device = "cpu", max_seq_length: int = 256):
         super().__init__()
@@ -316,9 +299,6 @@ class MiniLMTextTeacher(TextTeacher):
         m = tok["attention_mask"].unsqueeze(-1).to(hidden.dtype)
         return F.normalize((hidden * m).sum(1) / m.sum(1).clamp_min(1e-9), dim=-1)
 
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "max_seq_length": self.max_seq_length}
-
 
 class PrecomputedTextTeacher(TextTeacher):
     """Text features computed once by a real text teacher (:func:`export_text_features`), for
@@ -326,7 +306,7 @@ class PrecomputedTextTeacher(TextTeacher):
     ``encode`` raises ``KeyError`` naming a text that was not exported.
     """
 
-    kind = "precomputed"
+    kind, described = "precomputed", ("source",)
 
     def __init__(self, path: str | os.PathLike):
         super().__init__()
@@ -344,9 +324,6 @@ class PrecomputedTextTeacher(TextTeacher):
         if missing:
             raise KeyError(f"precomputed text teacher {self.path} has no feature for {missing[:3]}; re-export with these texts")
         return self.features[[self._index[t] for t in texts]]
-
-    def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "source": self.source}
 
 
 def export_text_features(teacher: TextTeacher, texts: Sequence[str], path: str | os.PathLike) -> Path:
@@ -375,8 +352,6 @@ def build_image_teacher(cfg: Mapping[str, Any] | str) -> ImageTeacher:
     save_pretrained directory, device), scratch (global_dim=256, width=32, seed), random_frozen
     (global_dim=256, width=32, seed=0), mobilenet_v2 (checkpoint_path = optional copy of the
     package's file, map_layer=13, input_size=224, device)."""
-    from clar_rl.models.teachers._mobilenet import MobileNetV2ImageTeacher  # imports this module
-
     kind, options = _kind(cfg)
     if kind in ("scratch", "random_frozen"):
         return (ScratchImageTower if kind == "scratch" else RandomFrozenImageTower)(**options)
@@ -415,8 +390,7 @@ def dataset_fingerprint(dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB), *, 
     n = len(dataset)
     h.update(f"images:{n}:".encode())
     for start in range(0, n, chunk):
-        rgb = dataset[start : start + chunk].get(rgb_key)
-        rgb = torch.as_tensor(rgb).contiguous().cpu()
+        rgb = torch.as_tensor(dataset[start : start + chunk].get(rgb_key)).contiguous().cpu()
         if start == 0:
             h.update(f"{tuple(rgb.shape[1:])}:{rgb.dtype}:".encode())
         h.update(rgb.view(torch.uint8).numpy().tobytes())
@@ -446,13 +420,8 @@ class TeacherFeatureCache:
 
     def identity(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> dict[str, Any]:
         """What the features of ``dataset`` read at ``rgb_key`` depend on."""
-        return {
-            "teacher": self.description,
-            "rgb_key": list(rgb_key) if isinstance(rgb_key, tuple) else rgb_key,
-            "dtype": str(self.dtype),
-            "data": dataset_fingerprint(dataset, rgb_key),
-            "samples": len(dataset),
-        }
+        return {"teacher": self.description, "rgb_key": list(rgb_key) if isinstance(rgb_key, tuple) else rgb_key,
+                "dtype": str(self.dtype), "data": dataset_fingerprint(dataset, rgb_key), "samples": len(dataset)}
 
     def directory_for(self, dataset: Any, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> Path:
         return self._cache.entry(self.identity(dataset, rgb_key))
@@ -468,14 +437,13 @@ class TeacherFeatureCache:
         return self._cache.load(self.identity(dataset, rgb_key), check=self._check(len(dataset)), mmap=True)
 
     @torch.no_grad()
-    def build(self, dataset: TensorDictBase, *, rgb_key: Any = (keys.VIEWS, keys.RGB), force: bool = False) -> TensorDictBase:
+    def build(self, dataset: TensorDictBase, *, rgb_key: Any = (keys.VIEWS, keys.RGB)) -> TensorDictBase:
         """Compute (or load) the features of every sample of ``dataset`` (batch size [N])."""
         N = len(dataset)
 
         def compute(folder: Path) -> dict[str, int]:
             folder.mkdir(parents=True)
-            out = None
-            V = 0
+            out, V = None, 0
             for start in range(0, N, self.batch_size):
                 rgb = dataset[start : start + self.batch_size].get(rgb_key)  # (b, V, H, W, 3)
                 b, V = rgb.shape[:2]
@@ -494,4 +462,4 @@ class TeacherFeatureCache:
             return {"samples": N, "views": V}
 
         return self._cache.get(self.identity(dataset, rgb_key), compute, check=self._check(N), mmap=True,
-                               config=self.description, force=force)
+                               config=self.description)
