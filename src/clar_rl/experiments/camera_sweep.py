@@ -24,7 +24,7 @@ import torch
 
 from clar_rl.core import check_bool
 from clar_rl.data.demo_cameras import default_target
-from clar_rl.experiments.tables import _ci
+from clar_rl.experiments.tables import interval_text
 from clar_rl.ops import CameraOffset, orbit_camera
 from clar_rl.stages.bc import CHECKPOINT_KINDS, wilson_interval
 from clar_rl.storage.checkpoint import latest_checkpoint
@@ -199,7 +199,7 @@ def _csv_result(r: dict[str, Any]) -> list[Any]:
 
 def _cell(r: dict[str, Any] | None) -> str:
     """``60 % (31-83)``: success and its 95 % Wilson interval; ``""`` for none."""
-    return "" if r is None else f"{100 * r['success_rate']:.0f} % ({_ci(r['successes'], r['n'])})"
+    return "" if r is None else f"{100 * r['success_rate']:.0f} % ({interval_text(r['successes'], r['n'])})"
 
 
 def write_sweep_results(records: list[dict[str, Any]], out_dir: Path, *, title: str) -> dict[str, str]:

@@ -29,7 +29,7 @@ import torch
 from clar_rl.core import check_fields, check_int, check_number, keys
 from clar_rl.data import PretrainBuildConfig, run_pretrain_build
 from clar_rl.data.demos import DemoConfig, check_tasks, collect_demos, load_demo_task
-from clar_rl.experiments.tables import _ci, _pooled
+from clar_rl.experiments.tables import interval_text, pooled_success
 from clar_rl.models import encoder_record
 from clar_rl.policies import check_readout
 from clar_rl.stages.bc import BCConfig, EncoderConfig, train_bc
@@ -253,8 +253,8 @@ def bc_rows_summary(results: dict[str, Any], tasks: list[str]) -> dict[str, Any]
         r = results["tasks"][t]
         out["tasks"][t] = {k: r[k] for k in ("best_success", "best_ci95", "final_success", "final_ci95", "episodes")}
     for which in ("best", "final"):
-        m, s, n = _pooled([results], tasks, which)
-        out[which] = {"success": m, "successes": s, "rollouts": n, "ci": _ci(s, n)}
+        m, s, n = pooled_success([results], tasks, which)
+        out[which] = {"success": m, "successes": s, "rollouts": n, "ci": interval_text(s, n)}
     return out
 
 

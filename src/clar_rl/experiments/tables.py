@@ -12,7 +12,7 @@ import csv
 import dataclasses
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -62,13 +62,25 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
 
-def _ci(succ: int, n: int) -> str:
-    lo, hi = wilson_interval(succ, n)
+def interval_text(successes: int, n: int) -> str:
+    """``31-83``: the 95 % Wilson interval of ``successes`` in ``n`` rollouts, in whole percent."""
+    lo, hi = wilson_interval(successes, n)
     return f"{100 * lo:.0f}-{100 * hi:.0f}"
 
 
+def markdown_table(head: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+    """The lines of a Markdown table: ``head``, the rule, one line per row of cells."""
+    return [f"| {' | '.join(head)} |", "|" + "---|" * len(head), *(f"| {' | '.join(r)} |" for r in rows)]
+
+
+def write_csv(path: Path, head: Sequence[str], rows: Iterable[Sequence[Any]]) -> None:
+    with atomic_file(path) as tmp, open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(head)
+        w.writerows(rows)
+
+
 def _collect(demo: DemoConfig, timings: dict[str, float], **changes: Any) -> DemoConfig:
-    """Collect the demos of ``demo`` with ``changes``; returns that config."""
     demo = dataclasses.replace(demo, **changes)
     t = time.perf_counter()
     stats = collect_demos(demo)
@@ -84,8 +96,7 @@ def _wall(timings: dict[str, float]) -> str:
 def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, timings: dict[str, float]) -> list[dict[str, Any]]:
     results = []
     for seed in seeds:
-        cfg = dataclasses.replace(base, seed=int(seed), run_dir=str(out / f"{name}_seed{seed}"), resume="auto")
-        r = train_bc(cfg)
+        r = train_bc(dataclasses.replace(base, seed=int(seed), run_dir=str(out / f"{name}_seed{seed}"), resume="auto"))
         for k, v in r["timings"].items():
             timings[f"{name}.{k}"] = timings.get(f"{name}.{k}", 0.0) + v
         results.append(r)
@@ -94,69 +105,63 @@ def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, ti
 
 #: the measures of a run every table prints (:data:`clar_rl.stages.bc.MEASURES` says what each is)
 TABLE_MEASURES = ("best", "final", "last3", "selected")
+_MEASURE_NAMES = {"best": "best", "final": "final", "last3": "last-3 mean", "selected": "selected"}
+#: a row's measures where it was not measured
+_NOT_MEASURED = {k: v for m in TABLE_MEASURES for k, v in ((m, None), (f"{m}_ci", ""))}
 
 
-def _has(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> bool:
-    """Whether every run records ``which`` for every task (else printed as not measured)."""
-    return all(f"{which}_success" in r["tasks"][t] for r in results for t in (r["tasks"] if tasks is None else tasks))
-
-
-def _pooled(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> tuple[float, int, int]:
-    """(mean success, successes, rollouts) over seeds and tasks of ``which`` (best|final|last3|selected);
-    ``tasks=None``: every task of each run (e.g. one run per task)."""
+def pooled_success(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> tuple[float, int, int] | None:
+    """(mean success, successes, rollouts) over the runs ``results`` and ``tasks`` of measure ``which``
+    (best|final|last3|selected); ``tasks=None``: every task of each run; ``None``: a run lacks it."""
     rows = [r["tasks"][t] for r in results for t in (r["tasks"] if tasks is None else tasks)]
+    if not all(f"{which}_success" in tr for tr in rows):
+        return None
     succ = sum(round(tr[f"{which}_success"] * tr["episodes"]) for tr in rows)
     return (sum(tr[f"{which}_success"] for tr in rows) / max(1, len(rows)), succ, sum(tr["episodes"] for tr in rows))
 
 
+def _mean_success(results: list[dict[str, Any]], task: str, which: str) -> float | None:
+    pooled = pooled_success(results, [task], which)
+    return None if pooled is None else pooled[0]
+
+
+def _pooled_evaluations(evals: list[dict[str, Any]]) -> tuple[float, str, int]:
+    """(mean success rate, interval of the pooled rollouts, rollouts) of ``{n, successes, success_rate}``s."""
+    s, n = sum(e["successes"] for e in evals), sum(e["n"] for e in evals)
+    return sum(e["success_rate"] for e in evals) / len(evals), interval_text(s, n), n
+
+
 def _measures(results: list[dict[str, Any]], tasks: Sequence[str] | None) -> dict[str, Any]:
-    """``{m: mean, m_ci: interval}`` of every :data:`TABLE_MEASURES` ``m`` the results record
-    (``None`` and ``""`` for one they lack), and ``rollouts``: one evaluation's pooled rollouts."""
+    """``{m: mean, m_ci: interval}`` of every :data:`TABLE_MEASURES` ``m`` (``None`` and ``""`` for one
+    a run lacks), and ``rollouts``: one evaluation's pooled rollouts."""
     out: dict[str, Any] = {}
     for m in TABLE_MEASURES:
-        if _has(results, tasks, m):
-            v, succ, n = _pooled(results, tasks, m)
-            out.update({m: v, f"{m}_ci": _ci(succ, n), "rollouts": n})
-        else:
-            out.update({m: None, f"{m}_ci": ""})
+        pooled = pooled_success(results, tasks, m)
+        out.update({m: None, f"{m}_ci": ""} if pooled is None else
+                   {m: pooled[0], f"{m}_ci": interval_text(*pooled[1:]), "rollouts": pooled[2]})
     return out
-
-
-def group_rows(results: list[dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
-    """Per group of tasks: :func:`_measures` (mean over tasks and seeds, Wilson interval of the pooled rollouts)."""
-    return [{"group": g, **_measures(results, tasks)} for g, tasks in groups.items()]
 
 
 def _measure_notes() -> list[str]:
     return [f"- {m}: {MEASURES[m]}." for m in TABLE_MEASURES]
 
 
-_MEASURE_NAMES = {"best": "best", "final": "final", "last3": "last-3 mean", "selected": "selected"}
-
-
 def _measure_md(title: str, first: str, extra: list[str], rows: list[tuple[str, dict[str, Any], list[str]]],
                 base: BCConfig, text: str, seeds: Sequence[int], timings: dict[str, float]) -> list[str]:
     """A Markdown table of :data:`TABLE_MEASURES` per row (``rows``: first cell, measures, ``extra``
     cells) and its notes (``text`` before the seeds and wall clock)."""
-    head = " | ".join(f"ours {_MEASURE_NAMES[m]} | (95 % CI)" for m in TABLE_MEASURES)
-    return [f"# {title}", "", f"| {first} | {head} | {' | '.join(extra)} |",
-            "|---|" + "---|" * (2 * len(TABLE_MEASURES) + len(extra)),
-            *(f"| {name} | " + " | ".join(f"{_pct(r[m])} | {r[m + '_ci']}" for m in TABLE_MEASURES)
-              + f" | {' | '.join(cells)} |" for name, r, cells in rows),
-            "", *_measure_notes(), f"- {_protocol_note(base)}.", "",
+    head = [first, *(c for m in TABLE_MEASURES for c in (f"ours {_MEASURE_NAMES[m]}", "(95 % CI)")), *extra]
+    cells = [[name, *(c for m in TABLE_MEASURES for c in (_pct(r[m]), r[m + "_ci"])), *more] for name, r, more in rows]
+    return [f"# {title}", "", *markdown_table(head, cells), "", *_measure_notes(), f"- {_protocol_note(base)}.", "",
             f"{text}Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
 
 
-def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> Path:
+def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> None:
     atomic_write_text(out / f"{name}.md", "\n".join(md) + "\n")
     if rows:
-        with atomic_file(out / f"{name}.csv") as tmp, open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv(out / f"{name}.csv", list(rows[0]), ([r.get(k, "") for k in rows[0]] for r in rows))
     atomic_write_text(out / f"{name}.json", to_json({"rows": rows, **extra}, indent=2))
     print("\n".join(md))
-    return out / f"{name}.md"
 
 
 # -- main table: 15 tasks, one row per encoder, every task's head (and trained encoder) in one run
@@ -232,14 +237,6 @@ def _encoder_note(enc: EncoderConfig, head_lr: float) -> str:
     return ", ".join(parts)
 
 
-def _expert_rows(expert: dict[str, dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
-    rows = []
-    for g, ts in groups.items():
-        s, n = sum(expert[t]["successes"] for t in ts), sum(expert[t]["n"] for t in ts)
-        rows.append({"group": g, "success": sum(expert[t]["success_rate"] for t in ts) / len(ts), "ci": _ci(s, n), "rollouts": n})
-    return rows
-
-
 def _protocol_config(base: BCConfig, protocol: str) -> BCConfig:
     """``base`` under ``protocol``: as it is for its own protocol (settings given with it kept), else
     with the protocol's own settings (:data:`clar_rl.stages.bc.PROTOCOLS`)."""
@@ -302,25 +299,33 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     all_groups = {**groups, "mean": tasks}
     labels = {key: MAIN_ROWS[row][0] + (f", {p} protocol" if len(protocols) > 1 or p != "paper" else "")
               for row, p, key in entries}
-    table = [{"row": row, "protocol": p, "run": key, "label": labels[key], **r, "seeds": len(results[key])}
-             for row, p, key in entries for r in group_rows(results[key], all_groups)]
-    expert_rows = _expert_rows(expert, all_groups)
-    cols = list(all_groups)
-    head = ["| row | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    expert_line = "| expert (same evaluation seeds) | " + " | ".join(f"{_pct(e['success'])} ({e['ci']})" for e in expert_rows) + " |"
+    table = [{"row": row, "protocol": p, "run": key, "label": labels[key], "group": g, **_measures(results[key], ts),
+              "seeds": len(results[key])} for row, p, key in entries for g, ts in all_groups.items()]
+    expert_rows = []
+    for g, ts in all_groups.items():
+        success, ci, n = _pooled_evaluations([expert[t] for t in ts])
+        expert_rows.append({"group": g, "success": success, "ci": ci, "rollouts": n})
+    expert_cells = ["expert (same evaluation seeds)", *(f"{_pct(e['success'])} ({e['ci']})" for e in expert_rows)]
 
     def block(which: str) -> list[str]:
-        lines = list(head)
-        if which == "best":
-            for p in PAPER_MAIN_ROWS:
-                lines.append(f"| paper {p} | " + " | ".join(f"{PAPER['main'][p][g]:.1f}" if g in PAPER["main"][p] else "-"
-                                                         for g in cols) + " |")
-        lines.append(expert_line)
-        for _, p, key in entries:
-            cells = [r for r in table if r["run"] == key]
-            lines.append(f"| {labels[key]} | " + " | ".join(f"{_pct(c[which])} ({c[which + '_ci']})" for c in cells) + " |")
-        return lines
+        paper = [[f"paper {p}", *(f"{PAPER['main'][p][g]:.1f}" if g in PAPER["main"][p] else "-" for g in all_groups)]
+                 for p in PAPER_MAIN_ROWS] if which == "best" else []
+        ours = [[labels[key], *(f"{_pct(c[which])} ({c[which + '_ci']})" for c in table if c["run"] == key)]
+                for _, _, key in entries]
+        return markdown_table(["row", *all_groups], [*paper, expert_cells, *ours])
 
+    task_rows, task_cells = [], []
+    for g, ts in groups.items():
+        for t in ts:
+            cells, rec = [g, t, _pct(expert[t]["success_rate"])], {"group": g, "task": t, "expert": expert[t]["success_rate"]}
+            for _, _, key in entries:
+                rs = results[key]
+                m = {w: _mean_success(rs, t, w) for w in TABLE_MEASURES}
+                cells.append(" / ".join(_pct(m[w]) for w in ("best", "final", "selected")))
+                mse = [r["tasks"][t]["final_val_mse"] for r in rs if r["tasks"][t]["final_val_mse"] is not None]
+                rec[key] = {**m, "val_mse": sum(mse) / len(mse) if mse else None}
+            task_cells.append(cells)
+            task_rows.append(rec)
     enc_lines = [f"- {MAIN_ROWS[row][0]} (`{row}`): {_encoder_note(encoders[row], base.lr)}" for row in rows]
     md = [f"# MetaWorld main table: {len(rows)} rows", "",
           f"{len(tasks)} tasks, {base.num_train} train + {base.num_val} val demos, {base.epochs} epochs, evaluation every "
@@ -338,22 +343,8 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
           "The paper's CLAR w/o pre-training row (its ablation, a 4-task mean) is "
           f"{PAPER['ablation']['no_pretraining']:.0f} %.", "",
           "Per task (best / final / selected, mean over seeds):", "",
-          "| group | task | expert | " + " | ".join(key for _, _, key in entries) + " |",
-          "|---|---|---|" + "---|" * len(entries)]
-    task_rows = []
-    for g, ts in groups.items():
-        for t in ts:
-            cells, rec = [], {"group": g, "task": t, "expert": expert[t]["success_rate"]}
-            for _, _, key in entries:
-                rs = results[key]
-                m = {w: sum(r["tasks"][t][f"{w}_success"] for r in rs) / len(rs) if _has(rs, [t], w) else None
-                     for w in TABLE_MEASURES}
-                cells.append(" / ".join(_pct(m[w]) for w in ("best", "final", "selected")))
-                mse = [r["tasks"][t]["final_val_mse"] for r in rs if r["tasks"][t]["final_val_mse"] is not None]
-                rec[key] = {**m, "val_mse": sum(mse) / len(mse) if mse else None}
-            md.append(f"| {g} | {t} | {_pct(expert[t]['success_rate'])} | " + " | ".join(cells) + " |")
-            task_rows.append(rec)
-    md += ["", "Wall clock per stage (s): " + _wall(timings), "", SETTING_NOTE]
+          *markdown_table(["group", "task", "expert", *(key for _, _, key in entries)], task_cells), "",
+          "Wall clock per stage (s): " + _wall(timings), "", SETTING_NOTE]
     _write(out, "main_table", md, table, {"expert": expert_rows, "tasks": task_rows, "timings": timings,
                                           "seeds": list(seeds), "paper": PAPER["main"],
                                           "protocols": {p: c.protocol_settings() for p, c in configs.items()}})
@@ -385,17 +376,16 @@ def _cross_eval(run: Path, test_cam: str, base: BCConfig, which: str = "best") -
 
 def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
                       tasks: Sequence[str] = ("button-press", "reach", "box-close"),
-                      cameras: tuple[str, str] = ("corner", "corner2"),
                       directions: Sequence[str] = ("forward", "reverse")) -> dict[str, Any]:
     """Train on one camera, evaluate the best and the selected checkpoints on the other. ``directions``:
-    ``forward`` (``cameras[0] -> cameras[1]``) and/or ``reverse``, each resuming on its own (separate
+    ``forward`` (the paper's ``corner -> corner2``) and/or ``reverse``, each resuming on its own (separate
     processes; a last call with both writes the whole table)."""
     unknown = sorted(set(directions) - {"forward", "reverse"})
     if unknown or not directions:
         raise ValueError(f"perspective directions must be a non-empty subset of ['forward', 'reverse'], got {list(directions)}")
     timings: dict[str, float] = {}
     rows = []
-    pairs = [p for p, name in ((tuple(cameras), "forward"), (tuple(cameras[::-1]), "reverse")) if name in directions]
+    pairs = [p for p, name in ((("corner", "corner2"), "forward"), (("corner2", "corner"), "reverse")) if name in directions]
     for train_cam, test_cam in pairs:
         d = _collect(demo, timings, tasks=list(tasks), cameras=[train_cam], out_dir=f"{demo.out_dir}_{train_cam}")
         b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir)
@@ -407,28 +397,19 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
         for t in tasks:
             row = {"train": train_cam, "test": test_cam, "task": t}
             for key in ("cross", "cross_selected"):
-                if all(r[key] is not None for r in results):
-                    n = sum(r[key]["tasks"][t]["n"] for r in results)
-                    s = sum(r[key]["tasks"][t]["successes"] for r in results)
-                    row.update({key: sum(r[key]["tasks"][t]["success_rate"] for r in results) / len(results),
-                                f"{key}_ci": _ci(s, n)})
-                else:
-                    row.update({key: None, f"{key}_ci": ""})
-            for which in ("best", "selected"):
-                row[f"same_{which}"] = (sum(r["tasks"][t][f"{which}_success"] for r in results) / len(results)
-                                        if _has(results, [t], which) else None)
+                cross = (_pooled_evaluations([r[key]["tasks"][t] for r in results])
+                         if all(r[key] is not None for r in results) else (None, ""))
+                row.update({key: cross[0], f"{key}_ci": cross[1]})
+            row.update({f"same_{which}": _mean_success(results, t, which) for which in ("best", "selected")})
             rows.append(row)
     paper = PAPER["perspective"]["CLAR"]
+    head = ["train -> test", "task", "ours cross (best)", "(95 % CI)", "ours cross (selected)", "(95 % CI)",
+            "ours same camera (best)", "ours same camera (selected)", "paper cross (same), corner -> corner2"]
+    cells = [[f"{r['train']} -> {r['test']}", r["task"], _pct(r["cross"]), r["cross_ci"], _pct(r["cross_selected"]),
+              r["cross_selected_ci"], _pct(r["same_best"]), _pct(r["same_selected"]),
+              f"{p[0]:.0f} ({p[1]:.0f})" if (p := paper.get(r["task"])) and r["train"] == "corner" else "-"] for r in rows]
     md = ["# Perspective change (the best and the selected checkpoint of the same-camera run, evaluated on the other camera)",
-          "", "| train -> test | task | ours cross (best) | (95 % CI) | ours cross (selected) | (95 % CI) | "
-          "ours same camera (best) | ours same camera (selected) | paper cross (same), corner -> corner2 |",
-          "|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        p = paper.get(r["task"])
-        ptxt = f"{p[0]:.0f} ({p[1]:.0f})" if p and r["train"] == cameras[0] else "-"
-        md.append(f"| {r['train']} -> {r['test']} | {r['task']} | {_pct(r['cross'])} | {r['cross_ci']} | "
-                  f"{_pct(r['cross_selected'])} | {r['cross_selected_ci']} | {_pct(r['same_best'])} | "
-                  f"{_pct(r['same_selected'])} | {ptxt} |")
+          "", *markdown_table(head, cells)]
 
     def mean(rs: list[dict[str, Any]], key: str) -> float | None:
         return None if any(r[key] is None for r in rs) else sum(r[key] for r in rs) / len(rs)
@@ -437,7 +418,7 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
         rs = [r for r in rows if r["train"] == train_cam]
         md.append(f"| {train_cam} -> other | **mean** | {_pct(mean(rs, 'cross'))} | | {_pct(mean(rs, 'cross_selected'))} | | "
                   f"{_pct(mean(rs, 'same_best'))} | {_pct(mean(rs, 'same_selected'))} | "
-                  f"{'84 (94.6)' if train_cam == cameras[0] else '-'} |")
+                  f"{'84 (94.6)' if train_cam == 'corner' else '-'} |")
     rand = demo.camera_randomization
     robust = {"augment": base.augment.to_dict() if base.augment.enabled else None,
               "camera_randomization": rand.to_dict() if rand else None}
@@ -459,10 +440,8 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
     b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, multitask=True)
     results = _runs_by_seed(b, seeds, out, "multitask", timings)
     paper = PAPER["multitask"]["CLAR"]
-    rows = []
-    for t in list(tasks) + ["mean"]:
-        ts = list(tasks) if t == "mean" else [t]
-        rows.append({"task": t, **_measures(results, ts), "paper": paper.get(t)})
+    rows = [{"task": t, **_measures(results, list(tasks) if t == "mean" else [t]), "paper": paper.get(t)}
+            for t in [*tasks, "mean"]]
     k = {t: len(task_instructions(t)) for t in tasks}
     md = _measure_md("Multi-task with language (one policy, per-task success)", "task", ["paper CLAR"],
                      [(r["task"], r, [str(r["paper"])]) for r in rows], b,
@@ -494,23 +473,16 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
     timings: dict[str, float] = {}
     d = _collect(demo, timings, tasks=list(tasks))
     table = []
-
-    def not_run(row: str, why: str) -> dict[str, Any]:
-        return {"row": row, **{k: v for m in TABLE_MEASURES for k, v in ((m, None), (f"{m}_ci", ""))}, "rollouts": 0,
-                "paper": PAPER["ablation"].get(row), "note": why}
-
     for row in ABLATION_ROWS:
-        ck = checkpoints.get(row)
-        if row not in rows:
-            table.append(not_run(row, "not run"))
-            continue
-        if row in ("no_pretraining", "no_pretraining_frozen"):
+        ck, enc = checkpoints.get(row), None
+        if row in rows and row in ("no_pretraining", "no_pretraining_frozen"):
             enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None,
                                 frozen=row == "no_pretraining_frozen")
-        elif ck:
+        elif row in rows and ck:
             enc = dataclasses.replace(base.encoder, kind="clar", checkpoint=ck)
-        else:
-            table.append(not_run(row, "not run (no checkpoint)"))
+        if enc is None:
+            table.append({"row": row, **_NOT_MEASURED, "rollouts": 0, "paper": PAPER["ablation"].get(row),
+                          "note": "not run (no checkpoint)" if row in rows else "not run"})
             continue
         # every task's head (and trained encoder, stacked) in one run
         per_task = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc),
