@@ -10,7 +10,6 @@ intervals) and ``camera_sweep.png`` (one panel per varied axis).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import itertools
 import json
@@ -24,7 +23,7 @@ import torch
 
 from clar_rl.core import check_bool
 from clar_rl.data.demo_cameras import default_target
-from clar_rl.experiments.tables import interval_text
+from clar_rl.experiments.tables import interval_text, markdown_table, write_csv
 from clar_rl.ops import CameraOffset, orbit_camera
 from clar_rl.stages.bc import CHECKPOINT_KINDS, wilson_interval
 from clar_rl.storage.checkpoint import latest_checkpoint
@@ -202,23 +201,21 @@ def _cell(r: dict[str, Any] | None) -> str:
     return "" if r is None else f"{100 * r['success_rate']:.0f} % ({interval_text(r['successes'], r['n'])})"
 
 
+def _grid_order(offset: dict[str, float]) -> tuple[float, ...]:
+    return tuple(offset[a] for a in AXES)
+
+
 def write_sweep_results(records: list[dict[str, Any]], out_dir: Path, *, title: str) -> dict[str, str]:
     """``camera_sweep.md``, ``camera_sweep.csv`` and ``camera_sweep.png`` from the point records."""
     tasks = list(records[0]["tasks"])
     files = {ext: out_dir / f"camera_sweep.{ext}" for ext in ("md", "csv", "png")}
-    with atomic_file(files["csv"]) as tmp, open(tmp, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["label", *AXES, "task", *CSV_RESULT])
-        for rec in records:
-            for t, r in [*rec["tasks"].items(), ("all", rec["all"])]:
-                w.writerow([rec["label"], *(rec["offset"][a] for a in AXES), t, *_csv_result(r)])
-    head = "| " + " | ".join([*AXES, *tasks, "all"]) + " |"
-    lines = [f"# camera sweep: {title}", "",
-             "success (95 % Wilson interval); the same evaluation seeds at every point", "",
-             head, "|" + "---|" * (len(AXES) + len(tasks) + 1)]
-    for rec in sorted(records, key=lambda r: tuple(r["offset"][a] for a in AXES)):
-        lines.append("| " + " | ".join([*(f"{rec['offset'][a]:g}" for a in AXES),
-                                        *(_cell(rec["tasks"][t]) for t in tasks), _cell(rec["all"])]) + " |")
+    write_csv(files["csv"], ["label", *AXES, "task", *CSV_RESULT],
+              ([rec["label"], *(rec["offset"][a] for a in AXES), t, *_csv_result(r)]
+               for rec in records for t, r in [*rec["tasks"].items(), ("all", rec["all"])]))
+    rows = [[*(f"{rec['offset'][a]:g}" for a in AXES), *(_cell(rec["tasks"][t]) for t in tasks), _cell(rec["all"])]
+            for rec in sorted(records, key=lambda r: _grid_order(r["offset"]))]
+    lines = [f"# camera sweep: {title}", "", "success (95 % Wilson interval); the same evaluation seeds at every point", "",
+             *markdown_table([*AXES, *tasks, "all"], rows)]
     atomic_write_text(files["md"], "\n".join(lines) + "\n")
     _plot_many({"all tasks": records}, files["png"], per_task=True)
     return {ext: str(p) for ext, p in files.items()}
@@ -267,8 +264,7 @@ def read_sweep(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
     paths = sorted(Path(out_dir, "points").glob("*.json"))
     if not paths:
         raise FileNotFoundError(f"{out_dir} holds no sweep points (expected {Path(out_dir, 'points')}/*.json)")
-    records = [json.loads(p.read_text()) for p in paths]
-    return sorted(records, key=lambda r: tuple(r["offset"][a] for a in AXES))
+    return sorted((json.loads(p.read_text()) for p in paths), key=lambda r: _grid_order(r["offset"]))
 
 
 def compare_sweeps(sweeps: dict[str, str | os.PathLike], out_dir: str | os.PathLike) -> dict[str, str]:
@@ -280,18 +276,16 @@ def compare_sweeps(sweeps: dict[str, str | os.PathLike], out_dir: str | os.PathL
     files = {ext: Path(out_dir) / f"camera_sweep_compare.{ext}" for ext in ("md", "csv", "png")}
     data = {label: {r["label"]: r for r in read_sweep(d)} for label, d in sweeps.items()}
     offsets = {r["label"]: r["offset"] for recs in data.values() for r in recs.values()}
-    order = sorted(offsets, key=lambda k: tuple(offsets[k][a] for a in AXES))
+    order = sorted(offsets, key=lambda k: _grid_order(offsets[k]))
+    rows, csv_rows = [], []
+    for key in order:
+        rows.append([*(f"{offsets[key][a]:g}" for a in AXES),
+                     *(_cell(recs[key]["all"] if key in recs else None) for recs in data.values())])
+        csv_rows += [[label, key, *(offsets[key][a] for a in AXES), *_csv_result(recs[key]["all"])]
+                     for label, recs in data.items() if key in recs]
+    write_csv(files["csv"], ["sweep", "label", *AXES, *CSV_RESULT], csv_rows)
     lines = ["# camera sweep comparison: pooled success over the tasks (95 % Wilson interval)", "",
-             "| " + " | ".join([*AXES, *data]) + " |", "|" + "---|" * (len(AXES) + len(data))]
-    with atomic_file(files["csv"]) as tmp, open(tmp, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["sweep", "label", *AXES, *CSV_RESULT])
-        for key in order:
-            cells = [_cell(recs[key]["all"] if key in recs else None) for recs in data.values()]
-            lines.append("| " + " | ".join([*(f"{offsets[key][a]:g}" for a in AXES), *cells]) + " |")
-            for label, recs in data.items():
-                if key in recs:
-                    w.writerow([label, key, *(offsets[key][x] for x in AXES), *_csv_result(recs[key]["all"])])
+             *markdown_table([*AXES, *data], rows)]
     atomic_write_text(files["md"], "\n".join(lines) + "\n")
     _plot_many({label: list(recs.values()) for label, recs in data.items()}, files["png"])
     return {ext: str(p) for ext, p in files.items()}

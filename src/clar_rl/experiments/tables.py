@@ -156,12 +156,14 @@ def _measure_md(title: str, first: str, extra: list[str], rows: list[tuple[str, 
             f"{text}Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
 
 
-def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> None:
+def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> dict[str, Any]:
+    """Writes the table's Markdown, CSV and JSON; returns ``{"rows", "timings"}``."""
     atomic_write_text(out / f"{name}.md", "\n".join(md) + "\n")
     if rows:
         write_csv(out / f"{name}.csv", list(rows[0]), ([r.get(k, "") for k in rows[0]] for r in rows))
     atomic_write_text(out / f"{name}.json", to_json({"rows": rows, **extra}, indent=2))
     print("\n".join(md))
+    return {"rows": rows, "timings": extra["timings"]}
 
 
 # -- main table: 15 tasks, one row per encoder, every task's head (and trained encoder) in one run
@@ -179,8 +181,6 @@ MAIN_ROWS: dict[str, tuple[str, dict[str, Any], str | None]] = {
 }
 #: the paper's rows printed above ours (Table 1, MetaWorld)
 PAPER_MAIN_ROWS = ("CLAR", "Lift3D", "DP3", "PointNet")
-#: the rows the issue's protocol measures, in table order
-DEFAULT_MAIN_ROWS = tuple(MAIN_ROWS)
 
 
 def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None, preset: str | None = None,
@@ -268,7 +268,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     """
     groups = dict(groups or EVAL_TASKS_BY_DIFFICULTY)
     tasks = [t for g in groups.values() for t in g]
-    rows = list(DEFAULT_MAIN_ROWS if rows is None else rows)
+    rows = list(MAIN_ROWS if rows is None else rows)
     unknown = sorted(set(rows) - set(MAIN_ROWS))
     if unknown or not rows:
         raise ValueError(f"main-table rows must be a non-empty list of {list(MAIN_ROWS)}; unknown: {unknown}")
@@ -375,8 +375,7 @@ def _cross_eval(run: Path, test_cam: str, base: BCConfig, which: str = "best") -
 
 
 def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
-                      tasks: Sequence[str] = ("button-press", "reach", "box-close"),
-                      directions: Sequence[str] = ("forward", "reverse")) -> dict[str, Any]:
+                      tasks: Sequence[str], directions: Sequence[str] = ("forward", "reverse")) -> dict[str, Any]:
     """Train on one camera, evaluate the best and the selected checkpoints on the other. ``directions``:
     ``forward`` (the paper's ``corner -> corner2``) and/or ``reverse``, each resuming on its own (separate
     processes; a last call with both writes the whole table)."""
@@ -426,13 +425,11 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
            f"Training clouds: augmentation {robust['augment'] or 'off'}; demo cameras "
            f"{'randomised ' + str(robust['camera_randomization']) if rand else 'as named'} (evaluation: the named camera).",
            "", f"Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
-    _write(out, "perspective_table", md, rows, {"timings": timings, "training": robust})
-    return {"rows": rows, "timings": timings}
+    return _write(out, "perspective_table", md, rows, {"timings": timings, "training": robust})
 
 
 # -- multi-task with language: one head, three tasks, instruction features
-def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
-                    tasks: Sequence[str] = ("button-press", "reach", "lever-pull")) -> dict[str, Any]:
+def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, tasks: Sequence[str]) -> dict[str, Any]:
     from clar_rl.envs import task_instructions
 
     timings: dict[str, float] = {}
@@ -448,8 +445,7 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
                      f"Instructions per task: {k} (the paper uses 6; `clar_rl.envs.task_instructions`), text features "
                      "from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), projected to the "
                      "visual width. ", seeds, timings)
-    _write(out, "multitask_table", md, rows, {"timings": timings})
-    return {"rows": rows, "timings": timings}
+    return _write(out, "multitask_table", md, rows, {"timings": timings})
 
 
 # -- ablation: one row per pre-training checkpoint
@@ -457,8 +453,7 @@ ABLATION_ROWS = ("full", "no_mae", "no_local", "no_local_no_contrastive", "no_pr
 
 
 def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, checkpoints: dict[str, str | None],
-                   tasks: Sequence[str] = ("hammer", "bin-picking", "assembly", "shelf-place"),
-                   rows: Sequence[str] = ABLATION_ROWS) -> dict[str, Any]:
+                   tasks: Sequence[str], rows: Sequence[str] = ABLATION_ROWS) -> dict[str, Any]:
     """One row per pre-training variant, each a frozen encoder under one head per task.
 
     ``checkpoints``: row -> checkpoint of the pre-trained rows (``full``, ``no_mae``, ``no_local``,
@@ -491,8 +486,7 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
         table.append({"row": row, **_measures(per_task, None), "paper": PAPER["ablation"].get(row), "note": note})
     md = _measure_md(f"Ablation (mean over {', '.join(tasks)})", "row", ["paper", "encoder"],
                      [(r["row"], r, ["-" if r["paper"] is None else f"{r['paper']:.0f}", str(r["note"])]) for r in table], base, "", seeds, timings)
-    _write(out, "ablation_table", md, table, {"timings": timings})
-    return {"rows": table, "timings": timings}
+    return _write(out, "ablation_table", md, table, {"timings": timings})
 
 
 # -- baselines in the same harness
@@ -516,8 +510,7 @@ def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
                      "clar = frozen pre-trained CLAR; clar_scratch = the same architecture randomly initialised and "
                      "trained with the head (the paper's 'w/o Pre.'); pointnet / dp3 trained with the head. Paper "
                      "numbers are 15-task means, ours are over the tasks listed. ", seeds, timings)
-    _write(out, "baselines_table", md, rows, {"timings": timings})
-    return {"rows": rows, "timings": timings}
+    return _write(out, "baselines_table", md, rows, {"timings": timings})
 
 
 # -- one config and one entry point (recipes/experiments/tables.py is its Hydra wrapper)
@@ -539,7 +532,7 @@ class TablesConfig(Config):
     seeds: list[int] = dataclasses.field(default_factory=lambda: [0, 1, 2])
     collect_only: bool = False
     groups: dict[str, list[str]] | None = None      # main table; None: the paper's easy / medium / hard split
-    main_rows: list[str] = dataclasses.field(default_factory=lambda: list(DEFAULT_MAIN_ROWS))
+    main_rows: list[str] = dataclasses.field(default_factory=lambda: list(MAIN_ROWS))
     protocols: list[str] | None = None              # main table; None: [bc.protocol]
     clar_checkpoint: str | None = DEFAULT_CHECKPOINT
     scratch_preset: str | None = "small"
@@ -561,7 +554,7 @@ class TablesConfig(Config):
             raise ValueError(f"unknown table {self.table!r}; choices: {', '.join(TABLES)}")
         self.collect_only = check_bool("collect_only", self.collect_only)
         self.compile = check_bool("compile", self.compile)
-        if isinstance(self.seeds, (str, int)) or not isinstance(self.seeds, (list, tuple)):
+        if not isinstance(self.seeds, (list, tuple)):
             raise ValueError(f"seeds must be a list of BC seeds, e.g. seeds=[0,1,2]; got {self.seeds!r}")
         self.seeds = [check_int("seeds", s, low=0, high=MAX_SEED) for s in self.seeds]
         repeated = sorted({s for s in self.seeds if self.seeds.count(s) > 1})
