@@ -23,7 +23,7 @@ import torch
 from clar_rl.core import keys
 from clar_rl.data.demos import load_demo_task
 from clar_rl.policies import CLAR_READOUTS, CLARFeature, clar_readout
-from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, _pooled, linear_probe, probe_encoders, probe_targets
+from clar_rl.stages.probe import POSITION_TARGETS, PROBE_TARGETS, linear_probe, pooled_rmse, probe_encoders, probe_targets
 
 
 @torch.no_grad()
@@ -82,7 +82,7 @@ def table(res: dict) -> str:
     for key, per in res["results"].items():
         cells, ratios = [key], []
         for t in targets:
-            c, r = _pooled(per, "checkpoint", t), _pooled(per, "random", t)
+            c, r = pooled_rmse(per, "checkpoint", t), pooled_rmse(per, "random", t)
             k = 100 if t in POSITION_TARGETS else 1
             cells.append(f"{k * c:.2f} / {k * r:.2f}")
             ratios.append(f"{c / r:.2f}" if r > 0 else "-")

@@ -149,15 +149,11 @@ class CpuPhysics:
     ``render_state`` with the task's own rows (padding removed), on the CPU.
     """
 
-    backend = "cpu"
-
     def __init__(self, tasks: list[str], groups: dict[str, torch.Tensor], max_steps: int, num_workers: int) -> None:
         self.num_slots = len(tasks)
         self.groups = groups
         self.counts = {t: _render_state_counts(t) for t in groups}
-        pad = None
-        if len(groups) > 1:
-            pad = {k: max(c[k] for c in self.counts.values()) for k in _KINDS}
+        pad = {k: max(c[k] for c in self.counts.values()) for k in _KINDS} if len(groups) > 1 else None
         # slots beyond E (to fill the last worker) run copies of the last task and are ignored
         workers = max(1, min(int(num_workers), self.num_slots))
         per_worker = math.ceil(self.num_slots / workers)
@@ -239,8 +235,6 @@ class WarpPhysics:
     ``groups[t][j]`` (seeded with that slot's seed). Returns ``{task: raw}`` as :class:`CpuPhysics`,
     on the env device.
     """
-
-    backend = "warp"
 
     def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, **env_kwargs: Any) -> None:
         self.groups = groups

@@ -29,7 +29,7 @@ import torch
 from clar_rl.core import check_fields, check_int, check_number, keys
 from clar_rl.data import PretrainBuildConfig, run_pretrain_build
 from clar_rl.data.demos import DemoConfig, check_tasks, collect_demos, load_demo_task
-from clar_rl.experiments.tables import interval_text, pooled_success
+from clar_rl.experiments.tables import interval_text, markdown_table, pooled_success
 from clar_rl.models import encoder_record
 from clar_rl.policies import check_readout
 from clar_rl.stages.bc import BCConfig, EncoderConfig, train_bc
@@ -190,25 +190,17 @@ class ProxyConfig:
 
 
 # -- the random-init encoder, as a checkpoint
-def _config_digest(config: Any) -> str:
-    return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
-
-
 def write_random_init(checkpoint: str, seed: int, root: str | Path) -> Path:
     """The probe's random-init encoder of ``checkpoint``'s architecture (:func:`probe_encoders`, ``seed``),
     written once as a checkpoint root ``root/random_<config digest>_seed<seed>/`` (returned), so that
     behaviour cloning loads exactly the weights the probe scored."""
     random = probe_encoders(checkpoint, seed)["random"].encoder
-    out = Path(root) / f"random_{_config_digest(random.config)}_seed{seed}"
+    digest = hashlib.sha256(json.dumps(random.config.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
+    out = Path(root) / f"random_{digest}_seed{seed}"
     if latest_checkpoint(out) is not None:
         return out
-
-    class _Holder(torch.nn.Module):  # state keys "encoder.*", as a pre-training checkpoint has them
-        def __init__(self, encoder: torch.nn.Module):
-            super().__init__()
-            self.encoder = encoder
-
-    save_checkpoint(out, model=_Holder(random), step=0, seed=seed,
+    # state keys "encoder.*", as a pre-training checkpoint has them
+    save_checkpoint(out, model=torch.nn.ModuleDict({"encoder": random}), step=0, seed=seed,
                     config={"random_init": {"seed": seed, "architecture_of": str(checkpoint)}},
                     manifest_extra={"encoder": encoder_record(random.config)})
     return out
@@ -308,10 +300,6 @@ def run_proxy(cfg: ProxyConfig) -> dict[str, Any]:
 
 
 # -- the table
-def _ratio(a: float, b: float) -> float:
-    return a / b if b > 0 else float("nan")
-
-
 def _pct(x: float) -> str:
     return f"{100 * x:.0f}"
 
@@ -322,7 +310,7 @@ def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
     targets = [t for t in PROBE_TARGETS if any(t in r["checkpoint"]["mse"] for r in probe.values())]
     head = ["row", *[f"{t} {'cm' if t in POSITION_TARGETS else 'deg'}" for t in targets],
             *[f"{t} best / final %" for t in tasks], "mean best % (95 % CI)", "mean final % (95 % CI)"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
     names = {"pretrained": "pre-trained (frozen)", "random": "random init (frozen)", "mean": "train mean", "state": "state (ceiling)"}
     for row, probe_row in (("pretrained", "checkpoint"), ("random", "random"), ("mean", "mean"), ("state", None)):
         cells = [names[row]]
@@ -337,8 +325,11 @@ def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
             cells.append(f"{_pct(b['tasks'][t]['best_success'])} / {_pct(b['tasks'][t]['final_success'])}" if b else "-")
         for which in ("best", "final"):
             cells.append(f"{100 * b[which]['success']:.1f} ({b[which]['ci']})" if b else "-")
-        lines.append("| " + " | ".join(cells) + " |")
-    ratios = {t: _ratio(pooled_rmse(probe, "checkpoint", t), pooled_rmse(probe, "random", t)) for t in targets}
+        rows.append(cells)
+    ratios = {}
+    for t in targets:
+        random = pooled_rmse(probe, "random", t)
+        ratios[t] = pooled_rmse(probe, "checkpoint", t) / random if random > 0 else float("nan")
     notes = [f"Variant `{out['name']}`: checkpoint `{out['checkpoint']}`, readout `{out['readout']}`; random init: "
              f"the same architecture, seed {out['config']['random_seed']}"
              + (f" (`{out['random_checkpoint']}`)." if out["random_checkpoint"] else "."),
@@ -362,4 +353,4 @@ def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
             f"{r}: " + ", ".join(f"{k} {v:.0f}" for k, v in bc[r].get("timings", {}).items() if k in ("features_s", "train_s", "eval_s", "total_s"))
             for r in bc))
     notes.append("Seconds (`_s` wall clock, `_cpu_s` this process's CPU time): " + ", ".join(f"{k} {v:.0f}" for k, v in out["timings"].items()))
-    return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
+    return "\n".join(markdown_table(head, rows)) + "\n\n" + "\n".join(notes) + "\n"
