@@ -30,22 +30,6 @@ from clar_rl.envs.actions import check_action
 from clar_rl.envs.backend import Backend
 from clar_rl.transforms import CloudSpec, OverrideCameraPose, RenderRGBD, TensorDictTransform, point_cloud_transforms
 
-__all__ = [
-    "DEMO_SEED_RANGE",
-    "EVAL_SEED_RANGE",
-    "VAL_SEED_RANGE",
-    "SEEDS_PER_TASK",
-    "demo_seeds",
-    "eval_seeds",
-    "val_seeds",
-    "SeededMetaWorldEnv",
-    "PadRenderState",
-    "TaskPool",
-    "RolloutResult",
-    "CpuPhysics",
-    "WarpPhysics",
-]
-
 # Seeds, defined here only: task t's seed i of a range is range.start + t * SEEDS_PER_TASK + i (t: its
 # index in ALL_TASKS). The ranges are disjoint: no evaluation starts from a demo's or validation's seed.
 SEEDS_PER_TASK = 10_000
@@ -299,8 +283,7 @@ class RolloutResult:
         return out
 
 
-def _renderer(chain):
-    """The ``RenderRGBD`` of a point-cloud chain."""
+def _renderer(chain) -> RenderRGBD:
     return next(t for t in chain.transforms if isinstance(t, RenderRGBD))
 
 

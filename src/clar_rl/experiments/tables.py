@@ -157,7 +157,6 @@ def _measure_md(title: str, first: str, extra: list[str], rows: list[tuple[str, 
 
 
 def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> dict[str, Any]:
-    """Writes the table's Markdown, CSV and JSON; returns ``{"rows", "timings"}``."""
     atomic_write_text(out / f"{name}.md", "\n".join(md) + "\n")
     if rows:
         write_csv(out / f"{name}.csv", list(rows[0]), ([r.get(k, "") for k in rows[0]] for r in rows))
@@ -223,7 +222,6 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
 
 
 def _encoder_note(enc: EncoderConfig, head_lr: float) -> str:
-    """``kind=clar, checkpoint ..., trained at lr 0.0001, world-frame clouds``-style summary."""
     parts = [f"kind={enc.kind}"]
     if enc.kind == "clar":
         parts.append(f"checkpoint {enc.checkpoint}")
@@ -276,7 +274,9 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     bad = sorted(set(protocols) - set(PROTOCOLS))
     if bad or len(set(protocols)) != len(protocols):
         raise ValueError(f"main-table protocols must be distinct names of {list(PROTOCOLS)}; got {protocols}")
-    clouds = [r for r in rows if row_encoder(r, base.encoder, checkpoint=checkpoint, preset=preset).reads_clouds]
+    encoders = {row: row_encoder(row, base.encoder, checkpoint=checkpoint, preset=preset, finetune_lr=finetune_lr)
+                for row in rows}
+    clouds = [r for r, enc in encoders.items() if enc.reads_clouds]
     if not demo.clouds and clouds:
         raise ValueError(f"demo.clouds=false collects no point clouds, but rows {clouds} read them: keep demo.clouds=true, "
                          "or run main_rows=[state] only")
@@ -290,11 +290,11 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     configs = {p: _protocol_config(base, p) for p in protocols}
     entries = [(row, p, row if p == "paper" else f"{row}_{p}") for row in rows for p in protocols]
     results: dict[str, list[dict[str, Any]]] = {}
-    encoders: dict[str, EncoderConfig] = {}
     for row, p, key in entries:
-        encoders[row] = enc = row_encoder(row, base.encoder, checkpoint=checkpoint, preset=preset, finetune_lr=finetune_lr)
-        results[key] = _runs_by_seed(dataclasses.replace(configs[p], encoder=enc, compile=compile and stacked_step_compiles(enc, len(base.tasks), base.multitask)),
-                                     seeds, out, key, timings)
+        enc = encoders[row]
+        run = dataclasses.replace(configs[p], encoder=enc,
+                                  compile=compile and stacked_step_compiles(enc, len(tasks), base.multitask))
+        results[key] = _runs_by_seed(run, seeds, out, key, timings)
     timings["total_s"] = time.perf_counter() - t0
     all_groups = {**groups, "mean": tasks}
     labels = {key: MAIN_ROWS[row][0] + (f", {p} protocol" if len(protocols) > 1 or p != "paper" else "")
