@@ -142,23 +142,17 @@ class ProxyConfig:
 
     def bc_config(self, row: str, checkpoint: str | None, horizons: dict[str, int] | None = None):
         if row == "state":
-            enc = EncoderConfig(kind="state", checkpoint=None)
+            enc, run_dir = EncoderConfig(kind="state", checkpoint=None), self.root / "bc" / "state"
         else:
             enc = EncoderConfig(kind="clar", checkpoint=checkpoint, readout=self.readout)
+            # random: shared by every variant of the same architecture, readout and seed
+            run_dir = self.variant_dir / "bc" if row == "pretrained" else self.root / "bc" / Path(checkpoint).name / self.readout
         d = {"device": self.device, "render_device": self.device, "backend": "cpu", "progress": self.progress,
              "rerun_episodes": 0, **self.bc}
         if horizons:
             d["eval_task_steps"] = dict(horizons)
         return BCConfig(tasks=list(self.tasks), demos=str(self.root / "demos"), encoder=enc, resume="auto",
-                        run_dir=str(self.bc_dir(row, checkpoint)), **d)
-
-    def bc_dir(self, row: str, checkpoint: str | None) -> Path:
-        if row == "pretrained":
-            return self.variant_dir / "bc"
-        if row == "state":
-            return self.root / "bc" / "state"
-        # random: shared by every variant of the same architecture, readout and seed
-        return self.root / "bc" / Path(checkpoint).name / self.readout
+                        run_dir=str(run_dir), **d)
 
     def identity(self) -> dict[str, Any]:
         """What a variant's name stands for (``variant.json``)."""
@@ -313,23 +307,13 @@ def proxy_table(out: dict[str, Any], tasks: list[str]) -> str:
     rows = []
     names = {"pretrained": "pre-trained (frozen)", "random": "random init (frozen)", "mean": "train mean", "state": "state (ceiling)"}
     for row, probe_row in (("pretrained", "checkpoint"), ("random", "random"), ("mean", "mean"), ("state", None)):
-        cells = [names[row]]
-        for t in targets:
-            if probe_row is None:
-                cells.append("-")
-                continue
-            v = pooled_rmse(probe, probe_row, t)
-            cells.append(f"{100 * v:.2f}" if t in POSITION_TARGETS else f"{v:.2f}")
         b = bc.get(row)
-        for t in tasks:
-            cells.append(f"{_pct(b['tasks'][t]['best_success'])} / {_pct(b['tasks'][t]['final_success'])}" if b else "-")
-        for which in ("best", "final"):
-            cells.append(f"{100 * b[which]['success']:.1f} ({b[which]['ci']})" if b else "-")
-        rows.append(cells)
-    ratios = {}
-    for t in targets:
-        random = pooled_rmse(probe, "random", t)
-        ratios[t] = pooled_rmse(probe, "checkpoint", t) / random if random > 0 else float("nan")
+        rows.append([names[row], *("-" if probe_row is None else  # positions in cm, angles in degrees
+                                   f"{(100 if t in POSITION_TARGETS else 1) * pooled_rmse(probe, probe_row, t):.2f}" for t in targets),
+                     *(f"{_pct(b['tasks'][t]['best_success'])} / {_pct(b['tasks'][t]['final_success'])}" if b else "-" for t in tasks),
+                     *(f"{100 * b[w]['success']:.1f} ({b[w]['ci']})" if b else "-" for w in ("best", "final"))])
+    ratios = {t: pooled_rmse(probe, "checkpoint", t) / rnd if (rnd := pooled_rmse(probe, "random", t)) > 0 else float("nan")
+              for t in targets}
     notes = [f"Variant `{out['name']}`: checkpoint `{out['checkpoint']}`, readout `{out['readout']}`; random init: "
              f"the same architecture, seed {out['config']['random_seed']}"
              + (f" (`{out['random_checkpoint']}`)." if out["random_checkpoint"] else "."),

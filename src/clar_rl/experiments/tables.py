@@ -106,6 +106,7 @@ def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, ti
 #: the measures of a run every table prints (:data:`clar_rl.stages.bc.MEASURES` says what each is)
 TABLE_MEASURES = ("best", "final", "last3", "selected")
 _MEASURE_NAMES = {"best": "best", "final": "final", "last3": "last-3 mean", "selected": "selected"}
+_MEASURE_NOTES = [f"- {m}: {MEASURES[m]}." for m in TABLE_MEASURES]
 #: a row's measures where it was not measured
 _NOT_MEASURED = {k: v for m in TABLE_MEASURES for k, v in ((m, None), (f"{m}_ci", ""))}
 
@@ -142,17 +143,13 @@ def _measures(results: list[dict[str, Any]], tasks: Sequence[str] | None) -> dic
     return out
 
 
-def _measure_notes() -> list[str]:
-    return [f"- {m}: {MEASURES[m]}." for m in TABLE_MEASURES]
-
-
 def _measure_md(title: str, first: str, extra: list[str], rows: list[tuple[str, dict[str, Any], list[str]]],
                 base: BCConfig, text: str, seeds: Sequence[int], timings: dict[str, float]) -> list[str]:
     """A Markdown table of :data:`TABLE_MEASURES` per row (``rows``: first cell, measures, ``extra``
     cells) and its notes (``text`` before the seeds and wall clock)."""
     head = [first, *(c for m in TABLE_MEASURES for c in (f"ours {_MEASURE_NAMES[m]}", "(95 % CI)")), *extra]
     cells = [[name, *(c for m in TABLE_MEASURES for c in (_pct(r[m]), r[m + "_ci"])), *more] for name, r, more in rows]
-    return [f"# {title}", "", *markdown_table(head, cells), "", *_measure_notes(), f"- {_protocol_note(base)}.", "",
+    return [f"# {title}", "", *markdown_table(head, cells), "", *_MEASURE_NOTES, f"- {_protocol_note(base)}.", "",
             f"{text}Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
 
 
@@ -187,13 +184,12 @@ def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None,
     """The encoder config of main-table row ``row`` (see :data:`MAIN_ROWS`)."""
     if row not in MAIN_ROWS:
         raise ValueError(f"unknown main-table row {row!r}; choices: {list(MAIN_ROWS)}")
-    spec = dict(MAIN_ROWS[row][1])
-    if spec.get("lr") == "finetune":
-        spec["lr"] = float(finetune_lr)
+    spec = MAIN_ROWS[row][1]
     kind = spec["kind"]
     return EncoderConfig(
         kind=kind, checkpoint=(checkpoint or base.checkpoint or DEFAULT_CHECKPOINT) if kind == "clar" else None,
-        preset=preset or base.preset, frozen=spec.get("frozen"), lr=spec.get("lr"), normalize=spec.get("normalize", "none"),
+        preset=preset or base.preset, frozen=spec.get("frozen"), lr=float(finetune_lr) if spec.get("lr") == "finetune" else None,
+        normalize=spec.get("normalize", "none"),
     )
 
 
@@ -228,8 +224,8 @@ def _encoder_note(enc: EncoderConfig, head_lr: float) -> str:
     elif enc.kind == "clar_scratch":
         parts.append(f"preset {enc.preset}, random init")
     if enc.kind != "state":
-        parts.append("frozen (features cached)" if enc.is_frozen else f"trained at lr {enc.lr or head_lr}")
-        parts.append("Lift3D-normalised clouds" if enc.normalize == "lift3d" else "world-frame clouds")
+        parts += ["frozen (features cached)" if enc.is_frozen else f"trained at lr {enc.lr or head_lr}",
+                  "Lift3D-normalised clouds" if enc.normalize == "lift3d" else "world-frame clouds"]
     else:
         parts.append("no weights, no cloud")
     return ", ".join(parts)
@@ -337,7 +333,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
           "Mean of the last 3 evaluations:", "", *block("last3"), "",
           "Selected (each task's checkpoint chosen without the evaluation rollouts, then evaluated on them):", "",
           *block("selected"), "",
-          "Measures:", "", *_measure_notes(), "",
+          "Measures:", "", *_MEASURE_NOTES, "",
           "Protocols:", "", *[f"- {_protocol_note(c)}" for c in configs.values()], "",
           "Rows:", "", *enc_lines, "",
           "The paper's CLAR w/o pre-training row (its ablation, a 4-task mean) is "
