@@ -188,8 +188,8 @@ def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None,
     kind = spec["kind"]
     return EncoderConfig(
         kind=kind, checkpoint=(checkpoint or base.checkpoint or DEFAULT_CHECKPOINT) if kind == "clar" else None,
-        preset=preset or base.preset, frozen=spec.get("frozen"), lr=float(finetune_lr) if spec.get("lr") == "finetune" else None,
-        normalize=spec.get("normalize", "none"),
+        preset=preset or base.preset, frozen=spec.get("frozen"), normalize=spec.get("normalize", "none"),
+        lr=float(finetune_lr) if spec.get("lr") == "finetune" else spec.get("lr"),
     )
 
 
