@@ -30,22 +30,6 @@ from clar_rl.envs.actions import check_action
 from clar_rl.envs.backend import Backend
 from clar_rl.transforms import CloudSpec, OverrideCameraPose, RenderRGBD, TensorDictTransform, point_cloud_transforms
 
-__all__ = [
-    "DEMO_SEED_RANGE",
-    "EVAL_SEED_RANGE",
-    "VAL_SEED_RANGE",
-    "SEEDS_PER_TASK",
-    "demo_seeds",
-    "eval_seeds",
-    "val_seeds",
-    "SeededMetaWorldEnv",
-    "PadRenderState",
-    "TaskPool",
-    "RolloutResult",
-    "CpuPhysics",
-    "WarpPhysics",
-]
-
 # Seeds, defined here only: task t's seed i of a range is range.start + t * SEEDS_PER_TASK + i (t: its
 # index in ALL_TASKS). The ranges are disjoint: no evaluation starts from a demo's or validation's seed.
 SEEDS_PER_TASK = 10_000
@@ -149,15 +133,11 @@ class CpuPhysics:
     ``render_state`` with the task's own rows (padding removed), on the CPU.
     """
 
-    backend = "cpu"
-
     def __init__(self, tasks: list[str], groups: dict[str, torch.Tensor], max_steps: int, num_workers: int) -> None:
         self.num_slots = len(tasks)
         self.groups = groups
         self.counts = {t: _render_state_counts(t) for t in groups}
-        pad = None
-        if len(groups) > 1:
-            pad = {k: max(c[k] for c in self.counts.values()) for k in _KINDS}
+        pad = {k: max(c[k] for c in self.counts.values()) for k in _KINDS} if len(groups) > 1 else None
         # slots beyond E (to fill the last worker) run copies of the last task and are ignored
         workers = max(1, min(int(num_workers), self.num_slots))
         per_worker = math.ceil(self.num_slots / workers)
@@ -240,8 +220,6 @@ class WarpPhysics:
     on the env device.
     """
 
-    backend = "warp"
-
     def __init__(self, groups: dict[str, torch.Tensor], max_steps: int, **env_kwargs: Any) -> None:
         self.groups = groups
         self.envs: dict[str, MetaWorldWarpEnv] = {}
@@ -305,8 +283,7 @@ class RolloutResult:
         return out
 
 
-def _renderer(chain):
-    """The ``RenderRGBD`` of a point-cloud chain."""
+def _renderer(chain) -> RenderRGBD:
     return next(t for t in chain.transforms if isinstance(t, RenderRGBD))
 
 

@@ -12,7 +12,7 @@ import csv
 import dataclasses
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -62,13 +62,25 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
 
-def _ci(succ: int, n: int) -> str:
-    lo, hi = wilson_interval(succ, n)
+def interval_text(successes: int, n: int) -> str:
+    """``31-83``: the 95 % Wilson interval of ``successes`` in ``n`` rollouts, in whole percent."""
+    lo, hi = wilson_interval(successes, n)
     return f"{100 * lo:.0f}-{100 * hi:.0f}"
 
 
+def markdown_table(head: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+    """The lines of a Markdown table: ``head``, the rule, one line per row of cells."""
+    return [f"| {' | '.join(head)} |", "|" + "---|" * len(head), *(f"| {' | '.join(r)} |" for r in rows)]
+
+
+def write_csv(path: Path, head: Sequence[str], rows: Iterable[Sequence[Any]]) -> None:
+    with atomic_file(path) as tmp, open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(head)
+        w.writerows(rows)
+
+
 def _collect(demo: DemoConfig, timings: dict[str, float], **changes: Any) -> DemoConfig:
-    """Collect the demos of ``demo`` with ``changes``; returns that config."""
     demo = dataclasses.replace(demo, **changes)
     t = time.perf_counter()
     stats = collect_demos(demo)
@@ -84,8 +96,7 @@ def _wall(timings: dict[str, float]) -> str:
 def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, timings: dict[str, float]) -> list[dict[str, Any]]:
     results = []
     for seed in seeds:
-        cfg = dataclasses.replace(base, seed=int(seed), run_dir=str(out / f"{name}_seed{seed}"), resume="auto")
-        r = train_bc(cfg)
+        r = train_bc(dataclasses.replace(base, seed=int(seed), run_dir=str(out / f"{name}_seed{seed}"), resume="auto"))
         for k, v in r["timings"].items():
             timings[f"{name}.{k}"] = timings.get(f"{name}.{k}", 0.0) + v
         results.append(r)
@@ -94,69 +105,61 @@ def _runs_by_seed(base: BCConfig, seeds: Sequence[int], out: Path, name: str, ti
 
 #: the measures of a run every table prints (:data:`clar_rl.stages.bc.MEASURES` says what each is)
 TABLE_MEASURES = ("best", "final", "last3", "selected")
+_MEASURE_NAMES = {"best": "best", "final": "final", "last3": "last-3 mean", "selected": "selected"}
+_MEASURE_NOTES = [f"- {m}: {MEASURES[m]}." for m in TABLE_MEASURES]
+#: a row's measures where it was not measured
+_NOT_MEASURED = {k: v for m in TABLE_MEASURES for k, v in ((m, None), (f"{m}_ci", ""))}
 
 
-def _has(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> bool:
-    """Whether every run records ``which`` for every task (else printed as not measured)."""
-    return all(f"{which}_success" in r["tasks"][t] for r in results for t in (r["tasks"] if tasks is None else tasks))
-
-
-def _pooled(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> tuple[float, int, int]:
-    """(mean success, successes, rollouts) over seeds and tasks of ``which`` (best|final|last3|selected);
-    ``tasks=None``: every task of each run (e.g. one run per task)."""
+def pooled_success(results: list[dict[str, Any]], tasks: Sequence[str] | None, which: str) -> tuple[float, int, int] | None:
+    """(mean success, successes, rollouts) over the runs ``results`` and ``tasks`` of measure ``which``
+    (best|final|last3|selected); ``tasks=None``: every task of each run; ``None``: a run lacks it."""
     rows = [r["tasks"][t] for r in results for t in (r["tasks"] if tasks is None else tasks)]
+    if not all(f"{which}_success" in tr for tr in rows):
+        return None
     succ = sum(round(tr[f"{which}_success"] * tr["episodes"]) for tr in rows)
     return (sum(tr[f"{which}_success"] for tr in rows) / max(1, len(rows)), succ, sum(tr["episodes"] for tr in rows))
 
 
+def _mean_success(results: list[dict[str, Any]], task: str, which: str) -> float | None:
+    pooled = pooled_success(results, [task], which)
+    return None if pooled is None else pooled[0]
+
+
+def _pooled_evaluations(evals: list[dict[str, Any]]) -> tuple[float, str, int]:
+    """(mean success rate, interval of the pooled rollouts, rollouts) of ``{n, successes, success_rate}``s."""
+    s, n = sum(e["successes"] for e in evals), sum(e["n"] for e in evals)
+    return sum(e["success_rate"] for e in evals) / len(evals), interval_text(s, n), n
+
+
 def _measures(results: list[dict[str, Any]], tasks: Sequence[str] | None) -> dict[str, Any]:
-    """``{m: mean, m_ci: interval}`` of every :data:`TABLE_MEASURES` ``m`` the results record
-    (``None`` and ``""`` for one they lack), and ``rollouts``: one evaluation's pooled rollouts."""
+    """``{m: mean, m_ci: interval}`` of every :data:`TABLE_MEASURES` ``m`` (``None`` and ``""`` for one
+    a run lacks), and ``rollouts``: one evaluation's pooled rollouts."""
     out: dict[str, Any] = {}
     for m in TABLE_MEASURES:
-        if _has(results, tasks, m):
-            v, succ, n = _pooled(results, tasks, m)
-            out.update({m: v, f"{m}_ci": _ci(succ, n), "rollouts": n})
-        else:
-            out.update({m: None, f"{m}_ci": ""})
+        pooled = pooled_success(results, tasks, m)
+        out.update({m: None, f"{m}_ci": ""} if pooled is None else
+                   {m: pooled[0], f"{m}_ci": interval_text(*pooled[1:]), "rollouts": pooled[2]})
     return out
-
-
-def group_rows(results: list[dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
-    """Per group of tasks: :func:`_measures` (mean over tasks and seeds, Wilson interval of the pooled rollouts)."""
-    return [{"group": g, **_measures(results, tasks)} for g, tasks in groups.items()]
-
-
-def _measure_notes() -> list[str]:
-    return [f"- {m}: {MEASURES[m]}." for m in TABLE_MEASURES]
-
-
-_MEASURE_NAMES = {"best": "best", "final": "final", "last3": "last-3 mean", "selected": "selected"}
 
 
 def _measure_md(title: str, first: str, extra: list[str], rows: list[tuple[str, dict[str, Any], list[str]]],
                 base: BCConfig, text: str, seeds: Sequence[int], timings: dict[str, float]) -> list[str]:
     """A Markdown table of :data:`TABLE_MEASURES` per row (``rows``: first cell, measures, ``extra``
     cells) and its notes (``text`` before the seeds and wall clock)."""
-    head = " | ".join(f"ours {_MEASURE_NAMES[m]} | (95 % CI)" for m in TABLE_MEASURES)
-    return [f"# {title}", "", f"| {first} | {head} | {' | '.join(extra)} |",
-            "|---|" + "---|" * (2 * len(TABLE_MEASURES) + len(extra)),
-            *(f"| {name} | " + " | ".join(f"{_pct(r[m])} | {r[m + '_ci']}" for m in TABLE_MEASURES)
-              + f" | {' | '.join(cells)} |" for name, r, cells in rows),
-            "", *_measure_notes(), f"- {_protocol_note(base)}.", "",
+    head = [first, *(c for m in TABLE_MEASURES for c in (f"ours {_MEASURE_NAMES[m]}", "(95 % CI)")), *extra]
+    cells = [[name, *(c for m in TABLE_MEASURES for c in (_pct(r[m]), r[m + "_ci"])), *more] for name, r, more in rows]
+    return [f"# {title}", "", *markdown_table(head, cells), "", *_MEASURE_NOTES, f"- {_protocol_note(base)}.", "",
             f"{text}Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
 
 
-def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> Path:
+def _write(out: Path, name: str, md: list[str], rows: list[dict[str, Any]], extra: dict[str, Any]) -> dict[str, Any]:
     atomic_write_text(out / f"{name}.md", "\n".join(md) + "\n")
     if rows:
-        with atomic_file(out / f"{name}.csv") as tmp, open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv(out / f"{name}.csv", list(rows[0]), ([r.get(k, "") for k in rows[0]] for r in rows))
     atomic_write_text(out / f"{name}.json", to_json({"rows": rows, **extra}, indent=2))
     print("\n".join(md))
-    return out / f"{name}.md"
+    return {"rows": rows, "timings": extra["timings"]}
 
 
 # -- main table: 15 tasks, one row per encoder, every task's head (and trained encoder) in one run
@@ -174,8 +177,6 @@ MAIN_ROWS: dict[str, tuple[str, dict[str, Any], str | None]] = {
 }
 #: the paper's rows printed above ours (Table 1, MetaWorld)
 PAPER_MAIN_ROWS = ("CLAR", "Lift3D", "DP3", "PointNet")
-#: the rows the issue's protocol measures, in table order
-DEFAULT_MAIN_ROWS = tuple(MAIN_ROWS)
 
 
 def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None, preset: str | None = None,
@@ -183,13 +184,12 @@ def row_encoder(row: str, base: EncoderConfig, *, checkpoint: str | None = None,
     """The encoder config of main-table row ``row`` (see :data:`MAIN_ROWS`)."""
     if row not in MAIN_ROWS:
         raise ValueError(f"unknown main-table row {row!r}; choices: {list(MAIN_ROWS)}")
-    spec = dict(MAIN_ROWS[row][1])
-    if spec.get("lr") == "finetune":
-        spec["lr"] = float(finetune_lr)
+    spec = MAIN_ROWS[row][1]
     kind = spec["kind"]
     return EncoderConfig(
         kind=kind, checkpoint=(checkpoint or base.checkpoint or DEFAULT_CHECKPOINT) if kind == "clar" else None,
-        preset=preset or base.preset, frozen=spec.get("frozen"), lr=spec.get("lr"), normalize=spec.get("normalize", "none"),
+        preset=preset or base.preset, frozen=spec.get("frozen"), normalize=spec.get("normalize", "none"),
+        lr=float(finetune_lr) if spec.get("lr") == "finetune" else spec.get("lr"),
     )
 
 
@@ -218,26 +218,17 @@ def expert_success(base: BCConfig, tasks: Sequence[str], cache: Path) -> dict[st
 
 
 def _encoder_note(enc: EncoderConfig, head_lr: float) -> str:
-    """``kind=clar, checkpoint ..., trained at lr 0.0001, world-frame clouds``-style summary."""
     parts = [f"kind={enc.kind}"]
     if enc.kind == "clar":
         parts.append(f"checkpoint {enc.checkpoint}")
     elif enc.kind == "clar_scratch":
         parts.append(f"preset {enc.preset}, random init")
     if enc.kind != "state":
-        parts.append("frozen (features cached)" if enc.is_frozen else f"trained at lr {enc.lr or head_lr}")
-        parts.append("Lift3D-normalised clouds" if enc.normalize == "lift3d" else "world-frame clouds")
+        parts += ["frozen (features cached)" if enc.is_frozen else f"trained at lr {enc.lr or head_lr}",
+                  "Lift3D-normalised clouds" if enc.normalize == "lift3d" else "world-frame clouds"]
     else:
         parts.append("no weights, no cloud")
     return ", ".join(parts)
-
-
-def _expert_rows(expert: dict[str, dict[str, Any]], groups: dict[str, Sequence[str]]) -> list[dict[str, Any]]:
-    rows = []
-    for g, ts in groups.items():
-        s, n = sum(expert[t]["successes"] for t in ts), sum(expert[t]["n"] for t in ts)
-        rows.append({"group": g, "success": sum(expert[t]["success_rate"] for t in ts) / len(ts), "ci": _ci(s, n), "rollouts": n})
-    return rows
 
 
 def _protocol_config(base: BCConfig, protocol: str) -> BCConfig:
@@ -271,7 +262,7 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     """
     groups = dict(groups or EVAL_TASKS_BY_DIFFICULTY)
     tasks = [t for g in groups.values() for t in g]
-    rows = list(DEFAULT_MAIN_ROWS if rows is None else rows)
+    rows = list(MAIN_ROWS if rows is None else rows)
     unknown = sorted(set(rows) - set(MAIN_ROWS))
     if unknown or not rows:
         raise ValueError(f"main-table rows must be a non-empty list of {list(MAIN_ROWS)}; unknown: {unknown}")
@@ -279,7 +270,9 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     bad = sorted(set(protocols) - set(PROTOCOLS))
     if bad or len(set(protocols)) != len(protocols):
         raise ValueError(f"main-table protocols must be distinct names of {list(PROTOCOLS)}; got {protocols}")
-    clouds = [r for r in rows if row_encoder(r, base.encoder, checkpoint=checkpoint, preset=preset).reads_clouds]
+    encoders = {row: row_encoder(row, base.encoder, checkpoint=checkpoint, preset=preset, finetune_lr=finetune_lr)
+                for row in rows}
+    clouds = [r for r, enc in encoders.items() if enc.reads_clouds]
     if not demo.clouds and clouds:
         raise ValueError(f"demo.clouds=false collects no point clouds, but rows {clouds} read them: keep demo.clouds=true, "
                          "or run main_rows=[state] only")
@@ -293,34 +286,42 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
     configs = {p: _protocol_config(base, p) for p in protocols}
     entries = [(row, p, row if p == "paper" else f"{row}_{p}") for row in rows for p in protocols]
     results: dict[str, list[dict[str, Any]]] = {}
-    encoders: dict[str, EncoderConfig] = {}
     for row, p, key in entries:
-        encoders[row] = enc = row_encoder(row, base.encoder, checkpoint=checkpoint, preset=preset, finetune_lr=finetune_lr)
-        results[key] = _runs_by_seed(dataclasses.replace(configs[p], encoder=enc, compile=compile and stacked_step_compiles(enc, len(base.tasks), base.multitask)),
-                                     seeds, out, key, timings)
+        enc = encoders[row]
+        run = dataclasses.replace(configs[p], encoder=enc,
+                                  compile=compile and stacked_step_compiles(enc, len(tasks), base.multitask))
+        results[key] = _runs_by_seed(run, seeds, out, key, timings)
     timings["total_s"] = time.perf_counter() - t0
     all_groups = {**groups, "mean": tasks}
     labels = {key: MAIN_ROWS[row][0] + (f", {p} protocol" if len(protocols) > 1 or p != "paper" else "")
               for row, p, key in entries}
-    table = [{"row": row, "protocol": p, "run": key, "label": labels[key], **r, "seeds": len(results[key])}
-             for row, p, key in entries for r in group_rows(results[key], all_groups)]
-    expert_rows = _expert_rows(expert, all_groups)
-    cols = list(all_groups)
-    head = ["| row | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    expert_line = "| expert (same evaluation seeds) | " + " | ".join(f"{_pct(e['success'])} ({e['ci']})" for e in expert_rows) + " |"
+    table = [{"row": row, "protocol": p, "run": key, "label": labels[key], "group": g, **_measures(results[key], ts),
+              "seeds": len(results[key])} for row, p, key in entries for g, ts in all_groups.items()]
+    expert_rows = []
+    for g, ts in all_groups.items():
+        success, ci, n = _pooled_evaluations([expert[t] for t in ts])
+        expert_rows.append({"group": g, "success": success, "ci": ci, "rollouts": n})
+    expert_cells = ["expert (same evaluation seeds)", *(f"{_pct(e['success'])} ({e['ci']})" for e in expert_rows)]
 
     def block(which: str) -> list[str]:
-        lines = list(head)
-        if which == "best":
-            for p in PAPER_MAIN_ROWS:
-                lines.append(f"| paper {p} | " + " | ".join(f"{PAPER['main'][p][g]:.1f}" if g in PAPER["main"][p] else "-"
-                                                         for g in cols) + " |")
-        lines.append(expert_line)
-        for _, p, key in entries:
-            cells = [r for r in table if r["run"] == key]
-            lines.append(f"| {labels[key]} | " + " | ".join(f"{_pct(c[which])} ({c[which + '_ci']})" for c in cells) + " |")
-        return lines
+        paper = [[f"paper {p}", *(f"{PAPER['main'][p][g]:.1f}" if g in PAPER["main"][p] else "-" for g in all_groups)]
+                 for p in PAPER_MAIN_ROWS] if which == "best" else []
+        ours = [[labels[key], *(f"{_pct(c[which])} ({c[which + '_ci']})" for c in table if c["run"] == key)]
+                for _, _, key in entries]
+        return markdown_table(["row", *all_groups], [*paper, expert_cells, *ours])
 
+    task_rows, task_cells = [], []
+    for g, ts in groups.items():
+        for t in ts:
+            cells, rec = [g, t, _pct(expert[t]["success_rate"])], {"group": g, "task": t, "expert": expert[t]["success_rate"]}
+            for _, _, key in entries:
+                rs = results[key]
+                m = {w: _mean_success(rs, t, w) for w in TABLE_MEASURES}
+                cells.append(" / ".join(_pct(m[w]) for w in ("best", "final", "selected")))
+                mse = [r["tasks"][t]["final_val_mse"] for r in rs if r["tasks"][t]["final_val_mse"] is not None]
+                rec[key] = {**m, "val_mse": sum(mse) / len(mse) if mse else None}
+            task_cells.append(cells)
+            task_rows.append(rec)
     enc_lines = [f"- {MAIN_ROWS[row][0]} (`{row}`): {_encoder_note(encoders[row], base.lr)}" for row in rows]
     md = [f"# MetaWorld main table: {len(rows)} rows", "",
           f"{len(tasks)} tasks, {base.num_train} train + {base.num_val} val demos, {base.epochs} epochs, evaluation every "
@@ -332,28 +333,14 @@ def main_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path
           "Mean of the last 3 evaluations:", "", *block("last3"), "",
           "Selected (each task's checkpoint chosen without the evaluation rollouts, then evaluated on them):", "",
           *block("selected"), "",
-          "Measures:", "", *_measure_notes(), "",
+          "Measures:", "", *_MEASURE_NOTES, "",
           "Protocols:", "", *[f"- {_protocol_note(c)}" for c in configs.values()], "",
           "Rows:", "", *enc_lines, "",
           "The paper's CLAR w/o pre-training row (its ablation, a 4-task mean) is "
           f"{PAPER['ablation']['no_pretraining']:.0f} %.", "",
           "Per task (best / final / selected, mean over seeds):", "",
-          "| group | task | expert | " + " | ".join(key for _, _, key in entries) + " |",
-          "|---|---|---|" + "---|" * len(entries)]
-    task_rows = []
-    for g, ts in groups.items():
-        for t in ts:
-            cells, rec = [], {"group": g, "task": t, "expert": expert[t]["success_rate"]}
-            for _, _, key in entries:
-                rs = results[key]
-                m = {w: sum(r["tasks"][t][f"{w}_success"] for r in rs) / len(rs) if _has(rs, [t], w) else None
-                     for w in TABLE_MEASURES}
-                cells.append(" / ".join(_pct(m[w]) for w in ("best", "final", "selected")))
-                mse = [r["tasks"][t]["final_val_mse"] for r in rs if r["tasks"][t]["final_val_mse"] is not None]
-                rec[key] = {**m, "val_mse": sum(mse) / len(mse) if mse else None}
-            md.append(f"| {g} | {t} | {_pct(expert[t]['success_rate'])} | " + " | ".join(cells) + " |")
-            task_rows.append(rec)
-    md += ["", "Wall clock per stage (s): " + _wall(timings), "", SETTING_NOTE]
+          *markdown_table(["group", "task", "expert", *(key for _, _, key in entries)], task_cells), "",
+          "Wall clock per stage (s): " + _wall(timings), "", SETTING_NOTE]
     _write(out, "main_table", md, table, {"expert": expert_rows, "tasks": task_rows, "timings": timings,
                                           "seeds": list(seeds), "paper": PAPER["main"],
                                           "protocols": {p: c.protocol_settings() for p, c in configs.items()}})
@@ -384,18 +371,16 @@ def _cross_eval(run: Path, test_cam: str, base: BCConfig, which: str = "best") -
 
 
 def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
-                      tasks: Sequence[str] = ("button-press", "reach", "box-close"),
-                      cameras: tuple[str, str] = ("corner", "corner2"),
-                      directions: Sequence[str] = ("forward", "reverse")) -> dict[str, Any]:
+                      tasks: Sequence[str], directions: Sequence[str] = ("forward", "reverse")) -> dict[str, Any]:
     """Train on one camera, evaluate the best and the selected checkpoints on the other. ``directions``:
-    ``forward`` (``cameras[0] -> cameras[1]``) and/or ``reverse``, each resuming on its own (separate
+    ``forward`` (the paper's ``corner -> corner2``) and/or ``reverse``, each resuming on its own (separate
     processes; a last call with both writes the whole table)."""
     unknown = sorted(set(directions) - {"forward", "reverse"})
     if unknown or not directions:
         raise ValueError(f"perspective directions must be a non-empty subset of ['forward', 'reverse'], got {list(directions)}")
     timings: dict[str, float] = {}
     rows = []
-    pairs = [p for p, name in ((tuple(cameras), "forward"), (tuple(cameras[::-1]), "reverse")) if name in directions]
+    pairs = [p for p, name in ((("corner", "corner2"), "forward"), (("corner2", "corner"), "reverse")) if name in directions]
     for train_cam, test_cam in pairs:
         d = _collect(demo, timings, tasks=list(tasks), cameras=[train_cam], out_dir=f"{demo.out_dir}_{train_cam}")
         b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir)
@@ -407,28 +392,19 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
         for t in tasks:
             row = {"train": train_cam, "test": test_cam, "task": t}
             for key in ("cross", "cross_selected"):
-                if all(r[key] is not None for r in results):
-                    n = sum(r[key]["tasks"][t]["n"] for r in results)
-                    s = sum(r[key]["tasks"][t]["successes"] for r in results)
-                    row.update({key: sum(r[key]["tasks"][t]["success_rate"] for r in results) / len(results),
-                                f"{key}_ci": _ci(s, n)})
-                else:
-                    row.update({key: None, f"{key}_ci": ""})
-            for which in ("best", "selected"):
-                row[f"same_{which}"] = (sum(r["tasks"][t][f"{which}_success"] for r in results) / len(results)
-                                        if _has(results, [t], which) else None)
+                cross = (_pooled_evaluations([r[key]["tasks"][t] for r in results])
+                         if all(r[key] is not None for r in results) else (None, ""))
+                row.update({key: cross[0], f"{key}_ci": cross[1]})
+            row.update({f"same_{which}": _mean_success(results, t, which) for which in ("best", "selected")})
             rows.append(row)
     paper = PAPER["perspective"]["CLAR"]
+    head = ["train -> test", "task", "ours cross (best)", "(95 % CI)", "ours cross (selected)", "(95 % CI)",
+            "ours same camera (best)", "ours same camera (selected)", "paper cross (same), corner -> corner2"]
+    cells = [[f"{r['train']} -> {r['test']}", r["task"], _pct(r["cross"]), r["cross_ci"], _pct(r["cross_selected"]),
+              r["cross_selected_ci"], _pct(r["same_best"]), _pct(r["same_selected"]),
+              f"{p[0]:.0f} ({p[1]:.0f})" if (p := paper.get(r["task"])) and r["train"] == "corner" else "-"] for r in rows]
     md = ["# Perspective change (the best and the selected checkpoint of the same-camera run, evaluated on the other camera)",
-          "", "| train -> test | task | ours cross (best) | (95 % CI) | ours cross (selected) | (95 % CI) | "
-          "ours same camera (best) | ours same camera (selected) | paper cross (same), corner -> corner2 |",
-          "|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        p = paper.get(r["task"])
-        ptxt = f"{p[0]:.0f} ({p[1]:.0f})" if p and r["train"] == cameras[0] else "-"
-        md.append(f"| {r['train']} -> {r['test']} | {r['task']} | {_pct(r['cross'])} | {r['cross_ci']} | "
-                  f"{_pct(r['cross_selected'])} | {r['cross_selected_ci']} | {_pct(r['same_best'])} | "
-                  f"{_pct(r['same_selected'])} | {ptxt} |")
+          "", *markdown_table(head, cells)]
 
     def mean(rs: list[dict[str, Any]], key: str) -> float | None:
         return None if any(r[key] is None for r in rs) else sum(r[key] for r in rs) / len(rs)
@@ -437,7 +413,7 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
         rs = [r for r in rows if r["train"] == train_cam]
         md.append(f"| {train_cam} -> other | **mean** | {_pct(mean(rs, 'cross'))} | | {_pct(mean(rs, 'cross_selected'))} | | "
                   f"{_pct(mean(rs, 'same_best'))} | {_pct(mean(rs, 'same_selected'))} | "
-                  f"{'84 (94.6)' if train_cam == cameras[0] else '-'} |")
+                  f"{'84 (94.6)' if train_cam == 'corner' else '-'} |")
     rand = demo.camera_randomization
     robust = {"augment": base.augment.to_dict() if base.augment.enabled else None,
               "camera_randomization": rand.to_dict() if rand else None}
@@ -445,13 +421,11 @@ def perspective_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], ou
            f"Training clouds: augmentation {robust['augment'] or 'off'}; demo cameras "
            f"{'randomised ' + str(robust['camera_randomization']) if rand else 'as named'} (evaluation: the named camera).",
            "", f"Seeds {list(seeds)}. Wall clock (s): " + _wall(timings), "", SETTING_NOTE]
-    _write(out, "perspective_table", md, rows, {"timings": timings, "training": robust})
-    return {"rows": rows, "timings": timings}
+    return _write(out, "perspective_table", md, rows, {"timings": timings, "training": robust})
 
 
 # -- multi-task with language: one head, three tasks, instruction features
-def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path,
-                    tasks: Sequence[str] = ("button-press", "reach", "lever-pull")) -> dict[str, Any]:
+def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, tasks: Sequence[str]) -> dict[str, Any]:
     from clar_rl.envs import task_instructions
 
     timings: dict[str, float] = {}
@@ -459,18 +433,15 @@ def multitask_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
     b = dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, multitask=True)
     results = _runs_by_seed(b, seeds, out, "multitask", timings)
     paper = PAPER["multitask"]["CLAR"]
-    rows = []
-    for t in list(tasks) + ["mean"]:
-        ts = list(tasks) if t == "mean" else [t]
-        rows.append({"task": t, **_measures(results, ts), "paper": paper.get(t)})
+    rows = [{"task": t, **_measures(results, list(tasks) if t == "mean" else [t]), "paper": paper.get(t)}
+            for t in [*tasks, "mean"]]
     k = {t: len(task_instructions(t)) for t in tasks}
     md = _measure_md("Multi-task with language (one policy, per-task success)", "task", ["paper CLAR"],
                      [(r["task"], r, [str(r["paper"])]) for r in rows], b,
                      f"Instructions per task: {k} (the paper uses 6; `clar_rl.envs.task_instructions`), text features "
                      "from the precomputed MiniLM teacher (assets/minilm_task_descriptions.pt), projected to the "
                      "visual width. ", seeds, timings)
-    _write(out, "multitask_table", md, rows, {"timings": timings})
-    return {"rows": rows, "timings": timings}
+    return _write(out, "multitask_table", md, rows, {"timings": timings})
 
 
 # -- ablation: one row per pre-training checkpoint
@@ -478,8 +449,7 @@ ABLATION_ROWS = ("full", "no_mae", "no_local", "no_local_no_contrastive", "no_pr
 
 
 def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: Path, checkpoints: dict[str, str | None],
-                   tasks: Sequence[str] = ("hammer", "bin-picking", "assembly", "shelf-place"),
-                   rows: Sequence[str] = ABLATION_ROWS) -> dict[str, Any]:
+                   tasks: Sequence[str], rows: Sequence[str] = ABLATION_ROWS) -> dict[str, Any]:
     """One row per pre-training variant, each a frozen encoder under one head per task.
 
     ``checkpoints``: row -> checkpoint of the pre-trained rows (``full``, ``no_mae``, ``no_local``,
@@ -494,23 +464,16 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
     timings: dict[str, float] = {}
     d = _collect(demo, timings, tasks=list(tasks))
     table = []
-
-    def not_run(row: str, why: str) -> dict[str, Any]:
-        return {"row": row, **{k: v for m in TABLE_MEASURES for k, v in ((m, None), (f"{m}_ci", ""))}, "rollouts": 0,
-                "paper": PAPER["ablation"].get(row), "note": why}
-
     for row in ABLATION_ROWS:
-        ck = checkpoints.get(row)
-        if row not in rows:
-            table.append(not_run(row, "not run"))
-            continue
-        if row in ("no_pretraining", "no_pretraining_frozen"):
+        ck, enc = checkpoints.get(row), None
+        if row in rows and row in ("no_pretraining", "no_pretraining_frozen"):
             enc = EncoderConfig(kind="clar_scratch", preset=base.encoder.preset, checkpoint=None,
                                 frozen=row == "no_pretraining_frozen")
-        elif ck:
+        elif row in rows and ck:
             enc = dataclasses.replace(base.encoder, kind="clar", checkpoint=ck)
-        else:
-            table.append(not_run(row, "not run (no checkpoint)"))
+        if enc is None:
+            table.append({"row": row, **_NOT_MEASURED, "rollouts": 0, "paper": PAPER["ablation"].get(row),
+                          "note": "not run (no checkpoint)" if row in rows else "not run"})
             continue
         # every task's head (and trained encoder, stacked) in one run
         per_task = _runs_by_seed(dataclasses.replace(base, tasks=list(tasks), demos=d.out_dir, encoder=enc),
@@ -519,8 +482,7 @@ def ablation_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out: 
         table.append({"row": row, **_measures(per_task, None), "paper": PAPER["ablation"].get(row), "note": note})
     md = _measure_md(f"Ablation (mean over {', '.join(tasks)})", "row", ["paper", "encoder"],
                      [(r["row"], r, ["-" if r["paper"] is None else f"{r['paper']:.0f}", str(r["note"])]) for r in table], base, "", seeds, timings)
-    _write(out, "ablation_table", md, table, {"timings": timings})
-    return {"rows": table, "timings": timings}
+    return _write(out, "ablation_table", md, table, {"timings": timings})
 
 
 # -- baselines in the same harness
@@ -544,8 +506,7 @@ def baselines_table(demo: DemoConfig, base: BCConfig, seeds: Sequence[int], out:
                      "clar = frozen pre-trained CLAR; clar_scratch = the same architecture randomly initialised and "
                      "trained with the head (the paper's 'w/o Pre.'); pointnet / dp3 trained with the head. Paper "
                      "numbers are 15-task means, ours are over the tasks listed. ", seeds, timings)
-    _write(out, "baselines_table", md, rows, {"timings": timings})
-    return {"rows": rows, "timings": timings}
+    return _write(out, "baselines_table", md, rows, {"timings": timings})
 
 
 # -- one config and one entry point (recipes/experiments/tables.py is its Hydra wrapper)
@@ -567,7 +528,7 @@ class TablesConfig(Config):
     seeds: list[int] = dataclasses.field(default_factory=lambda: [0, 1, 2])
     collect_only: bool = False
     groups: dict[str, list[str]] | None = None      # main table; None: the paper's easy / medium / hard split
-    main_rows: list[str] = dataclasses.field(default_factory=lambda: list(DEFAULT_MAIN_ROWS))
+    main_rows: list[str] = dataclasses.field(default_factory=lambda: list(MAIN_ROWS))
     protocols: list[str] | None = None              # main table; None: [bc.protocol]
     clar_checkpoint: str | None = DEFAULT_CHECKPOINT
     scratch_preset: str | None = "small"
@@ -589,7 +550,7 @@ class TablesConfig(Config):
             raise ValueError(f"unknown table {self.table!r}; choices: {', '.join(TABLES)}")
         self.collect_only = check_bool("collect_only", self.collect_only)
         self.compile = check_bool("compile", self.compile)
-        if isinstance(self.seeds, (str, int)) or not isinstance(self.seeds, (list, tuple)):
+        if not isinstance(self.seeds, (list, tuple)):
             raise ValueError(f"seeds must be a list of BC seeds, e.g. seeds=[0,1,2]; got {self.seeds!r}")
         self.seeds = [check_int("seeds", s, low=0, high=MAX_SEED) for s in self.seeds]
         repeated = sorted({s for s in self.seeds if self.seeds.count(s) > 1})
