@@ -14,8 +14,8 @@ from clar_rl.ops._camera import (
     project_points,
     world_to_camera,
 )
-from clar_rl.ops._cloud import back_project, check_box, check_num_points, compact_valid, crop, depth_to_cloud, fuse, sample
-from clar_rl.ops._fps import FPS_BACKENDS, farthest_point_sample, fpsample_available, triton_available
+from clar_rl.ops._cloud import back_project, check_box, compact_valid, crop, depth_to_cloud, fuse, sample
+from clar_rl.ops._fps import FPS_BACKENDS, check_num_points, farthest_point_sample, fpsample_available, triton_available
 from clar_rl.ops._knn import chamfer_l2, knn_indices
 from clar_rl.ops._patches import group_patches, patch_indices, patches_from_indices
 from clar_rl.ops._sampling import bilinear_sample, pixels_to_grid

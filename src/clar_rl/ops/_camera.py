@@ -68,13 +68,6 @@ def camera_extrinsics(cam_xpos: Tensor, cam_xmat: Tensor) -> Tensor:
     return T
 
 
-def camera_to_world(points_cam: Tensor, extrinsics: Tensor) -> Tensor:
-    """Camera-frame points (..., N, 3) metres -> world (..., N, 3); extrinsics (..., 4, 4) camera-to-world."""
-    R = extrinsics[..., :3, :3]
-    t = extrinsics[..., :3, 3]
-    return points_cam @ R.transpose(-1, -2) + t.unsqueeze(-2)
-
-
 def world_to_camera(points: Tensor, extrinsics: Tensor) -> Tensor:
     """World points (..., N, 3) -> camera frame (..., N, 3) metres: ``p_cam = R^T (p_world - t)``
     (the rotation of a rigid camera-to-world (..., 4, 4) is orthonormal)."""
@@ -84,9 +77,8 @@ def world_to_camera(points: Tensor, extrinsics: Tensor) -> Tensor:
 
 
 def check_camera_inputs(depth: Tensor | None, intrinsics: Tensor, extrinsics: Tensor) -> None:
-    """Reject inputs that would give silently wrong points: ``TypeError`` for an integer depth
-    (sensor units, not metres), ``ValueError`` unless intrinsics are (..., 3, 3) and extrinsics
-    (..., 4, 4) (a projection matrix's entries do not sit where K's do)."""
+    """Refuse inputs that would give silently wrong points: an integer depth (sensor units), a
+    projection matrix for K (its entries do not sit where K's do)."""
     if depth is not None and not torch.is_floating_point(depth):
         raise TypeError(
             f"depth must be floating-point metres along the camera axis, got dtype {depth.dtype}; an "
@@ -135,15 +127,10 @@ def depth_to_points(
     # pixel centres, flattened row-major: pixel (i, j) -> (u, v) = (j + 0.5, i + 0.5)
     rows, cols = (torch.arange(n, device=depth.device, dtype=dtype) + 0.5 for n in (H, W))
     v, u = (c.reshape(-1) for c in torch.meshgrid(rows, cols, indexing="ij"))
-    K = intrinsics.to(dtype)
-    fx, fy = K[..., 0, 0, None], K[..., 1, 1, None]
-    cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
-    x = (u - cx) * d / fx
-    y = -(v - cy) * d / fy
-    z = -d
-    x, y, z = torch.broadcast_tensors(x, y, z)
-    points_cam = torch.stack((x, y, z), dim=-1)
-    points = camera_to_world(points_cam, extrinsics.to(dtype))
+    fx, fy, cx, cy = _pinhole(intrinsics.to(dtype))
+    points_cam = torch.stack(torch.broadcast_tensors((u - cx) * d / fx, -(v - cy) * d / fy, -d), dim=-1)
+    E = extrinsics.to(dtype)
+    points = points_cam @ E[..., :3, :3].transpose(-1, -2) + E[..., :3, 3].unsqueeze(-2)
     points = torch.where(valid.unsqueeze(-1), points, torch.zeros((), device=d.device, dtype=dtype))
     if valid.shape != points.shape[:-1]:  # intrinsics/extrinsics carried extra batch dims
         valid = valid.expand(points.shape[:-1]).clone()
@@ -164,12 +151,13 @@ def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tu
     p = world_to_camera(points.to(dtype), extrinsics.to(dtype))
     depth = -p[..., 2]
     d = depth.clamp_min(_MIN_PROJECTION_DEPTH)
-    K = intrinsics.to(dtype)
-    fx, fy = K[..., 0, 0, None], K[..., 1, 1, None]
-    cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
-    u = fx * p[..., 0] / d + cx
-    v = -fy * p[..., 1] / d + cy
-    return torch.stack((u, v), dim=-1), depth
+    fx, fy, cx, cy = _pinhole(intrinsics.to(dtype))
+    return torch.stack((fx * p[..., 0] / d + cx, -fy * p[..., 1] / d + cy), dim=-1), depth
+
+
+def _pinhole(K: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """fx, fy, cx, cy (..., 1) of K (..., 3, 3), to broadcast over a trailing point axis."""
+    return K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 2, None], K[..., 1, 2, None]
 
 
 def look_at(eye: Tensor, target: Tensor, up: Sequence[float] = (0.0, 0.0, 1.0)) -> Tensor:

@@ -7,7 +7,6 @@ order by :func:`depth_to_cloud` and by the transforms, so both give bit-identica
 
 from __future__ import annotations
 
-import operator
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -25,22 +24,6 @@ class Cloud(NamedTuple):
     points: Tensor
     colors: Tensor | None
     num_valid: Tensor
-
-
-def check_num_points(num_points, name: str = "num_points") -> int:
-    """``num_points`` as an int, or ``ValueError`` if it is not a positive integer (2.5, "1024", True)."""
-    if isinstance(num_points, bool):
-        raise ValueError(f"{name} must be a positive integer (points per cloud), got {num_points!r}")
-    try:
-        n = operator.index(num_points)  # ints and integer tensors/numpy scalars; never rounds a float
-    except TypeError:
-        raise ValueError(
-            f"{name} must be a positive integer (points per cloud), got {num_points!r} "
-            f"({type(num_points).__name__}); pass an int such as 1024"
-        ) from None
-    if n < 1:
-        raise ValueError(f"{name} must be a positive integer (points per cloud), got {n}")
-    return int(n)
 
 
 def back_project(
@@ -108,8 +91,7 @@ def crop(
 ) -> Tensor:
     """``valid & low <= xyz <= high & z > table_z`` (each bound optional) of points (*B, M, C>=3)
     world metres -> valid (*B, M); ``low``, ``high``: :func:`check_box`'s. ``cameras``: named in the
-    error only (a callable is called then). Raises ValueError where a batch row keeps no point.
-    """
+    error only. Raises ValueError where a batch row keeps no point."""
     xyz = points[..., :3]
     if low is not None:
         valid = valid & (xyz >= low.to(xyz.device, xyz.dtype)).all(-1)
@@ -120,8 +102,6 @@ def crop(
     empty = ~valid.any(-1)
     if bool(empty.any()):
         rows = empty.reshape(-1).nonzero().flatten().tolist()
-        if callable(cameras):
-            cameras = cameras()
         raise ValueError(
             f"the crop left no point in batch rows {rows[:10]}{'...' if len(rows) > 10 else ''}: box "
             f"low={None if low is None else low.tolist()} high={None if high is None else high.tolist()} "
@@ -168,7 +148,6 @@ def depth_to_cloud(
     high: Sequence[float] | Tensor | None = None,
     table_z: float | None = None,
     max_depth: float | None = None,
-    backend: str = "auto",
     cameras: object = None,
 ) -> Cloud:
     """One fixed-size world-frame :class:`Cloud` per sample from all of its views, by the transform
@@ -191,7 +170,7 @@ def depth_to_cloud(
                              for v in range(views)))
     fused, ok = fuse(pts, valid, cols if rgb is not None else None)
     ok = crop(fused, ok, low=low, high=high, table_z=table_z, cameras=cameras if cameras is not None else f"{views} views")
-    out, nvalid = sample(fused, ok, num_points, backend=backend)
+    out, nvalid = sample(fused, ok, num_points)
     if rgb is None:
         return Cloud(out, None, nvalid)
     return Cloud(out[..., :3], out[..., 3:], nvalid)

@@ -27,6 +27,22 @@ _PICKED = -1.0
 _INVALID = float("-inf")
 
 
+def check_num_points(num_points, name: str = "num_points") -> int:
+    """``num_points`` as an int, or ``ValueError`` if it is not a positive integer (2.5, "1024", True)."""
+    if isinstance(num_points, bool):
+        raise ValueError(f"{name} must be a positive integer (points per cloud), got {num_points!r}")
+    try:
+        n = operator.index(num_points)  # ints and integer tensors/numpy scalars; never rounds a float
+    except TypeError:
+        raise ValueError(
+            f"{name} must be a positive integer (points per cloud), got {num_points!r} "
+            f"({type(num_points).__name__}); pass an int such as 1024"
+        ) from None
+    if n < 1:
+        raise ValueError(f"{name} must be a positive integer (points per cloud), got {n}")
+    return int(n)
+
+
 def farthest_point_sample(
     points: Tensor,
     num_samples: int,
@@ -39,33 +55,22 @@ def farthest_point_sample(
 
     Raises ValueError where a row has no valid point (naming the rows), or on bad shapes / backend.
     """
-    xyz, valid, lead = _flatten_inputs(points, valid, num_samples)
+    num_samples = check_num_points(num_samples, "num_samples")
+    xyz, valid, lead = _flatten_inputs(points, valid)
     n_valid = valid.sum(-1)
     lo, hi = torch.stack((n_valid.min(), n_valid.max())).tolist()  # the one host sync
     if lo == 0:
         _raise_if_empty_rows(n_valid, lead)
-    picks = _BACKEND_FNS[_resolve_backend(backend, xyz)](xyz, min(num_samples, hi), valid)
-    return pad_cyclic(picks, n_valid, num_samples).reshape(*lead, num_samples)
-
-
-def pad_cyclic(picks: Tensor, n_valid: Tensor, num_samples: int) -> Tensor:
-    """The padding rule ``idx[k] = picks[k mod n_valid]``: picks (B, S), n_valid (B,) -> (B, N) int64."""
+    picks = _backend_fn(backend, xyz)(xyz, min(num_samples, hi), valid)
+    # the padding rule idx[k] = picks[k mod n_valid]
     cols = torch.arange(num_samples, device=picks.device).unsqueeze(0) % n_valid.unsqueeze(1)
-    return picks.gather(1, cols)
+    return picks.gather(1, cols).reshape(*lead, num_samples)
 
 
-def _flatten_inputs(points: Tensor, valid: Tensor | None, num_samples: int) -> tuple[Tensor, Tensor, torch.Size]:
+def _flatten_inputs(points: Tensor, valid: Tensor | None) -> tuple[Tensor, Tensor, torch.Size]:
     """Check shapes; return xyz (B, M, 3), valid (B, M) bool and the leading shape."""
     if points.dim() < 2 or points.shape[-1] < 3:
         raise ValueError(f"points must be (..., M, C>=3), got {tuple(points.shape)}")
-    try:
-        if isinstance(num_samples, bool):
-            raise TypeError
-        operator.index(num_samples)  # a float such as 2.5 is refused, never rounded
-    except TypeError:
-        raise ValueError(f"num_samples must be a positive integer, got {num_samples!r} ({type(num_samples).__name__})") from None
-    if num_samples < 1:
-        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
     lead, M = points.shape[:-2], points.shape[-2]
     xyz = points[..., :3].reshape(-1, M, 3)
     if xyz.dtype in (torch.float16, torch.bfloat16):
@@ -92,18 +97,28 @@ def _raise_if_empty_rows(n_valid: Tensor, lead: torch.Size) -> None:
     raise ValueError(f"farthest_point_sample: no valid point in batch rows {names}{more}")
 
 
-def _resolve_backend(backend: str, xyz: Tensor) -> str:
-    """Concrete backend for ``backend`` and the flattened (B, M, 3) input."""
+def _backend_fn(backend: str, xyz: Tensor) -> Callable[[Tensor, int, Tensor], Tensor]:
+    """The FPS function of ``backend`` for the flattened (B, M, 3) input."""
     if backend not in FPS_BACKENDS:
         raise ValueError(f"unknown FPS backend {backend!r}; choose one of {FPS_BACKENDS}")
-    device = xyz.device
     if backend == "auto":
-        return _auto_backend(xyz)
-    if backend == "fpsample" and device.type != "cpu":
+        backend = _auto_backend(xyz)
+    device = xyz.device.type
+    if backend == "fpsample" and device != "cpu":
         raise ValueError("FPS backend 'fpsample' runs on CPU tensors only")
-    if backend == "triton" and device.type != "cuda" and os.environ.get("TRITON_INTERPRET", "0") != "1":
-        raise ValueError("FPS backend 'triton' runs on CUDA tensors only (or CPU under TRITON_INTERPRET=1)")
-    return backend
+    if backend == "warp" and device != "cpu":  # one thread per cloud: far too serial for a GPU
+        raise ValueError("FPS backend 'warp' runs on CPU tensors only; use 'triton' or 'torch' on CUDA")
+    if backend == "triton":
+        if device != "cuda" and os.environ.get("TRITON_INTERPRET", "0") != "1":
+            raise ValueError("FPS backend 'triton' runs on CUDA tensors only (or CPU under TRITON_INTERPRET=1)")
+        from clar_rl.ops.fps_triton import fps_triton
+
+        return fps_triton
+    if backend == "warp":
+        from clar_rl.ops.fps_warp import fps_warp
+
+        return fps_warp
+    return fps_fpsample if backend == "fpsample" else fps_torch
 
 
 def _auto_backend(xyz: Tensor) -> str:
@@ -206,26 +221,3 @@ def _import_fpsample():
     except ImportError as e:  # depends on the environment
         raise ImportError("FPS backend 'fpsample' needs `pip install fpsample` (extra: clar_rl[fps])") from e
     return fpsample
-
-
-def _fps_triton(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
-    from clar_rl.ops import fps_triton
-
-    return fps_triton.fps_triton(xyz, n_steps, valid)
-
-
-def _fps_warp(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
-    from clar_rl.ops.fps_warp import fps_warp
-
-    if xyz.device.type != "cpu":
-        # one thread per cloud: far too serial for a GPU
-        raise ValueError("FPS backend 'warp' runs on CPU tensors only; use 'triton' or 'torch' on CUDA")
-    return fps_warp(xyz, n_steps, valid)
-
-
-_BACKEND_FNS: dict[str, Callable[[Tensor, int, Tensor], Tensor]] = {
-    "torch": fps_torch,
-    "fpsample": fps_fpsample,
-    "triton": _fps_triton,
-    "warp": _fps_warp,
-}

@@ -63,7 +63,7 @@ def _kernel():
 
 
 def fps_warp(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
-    """``fps_torch`` (xyz (B, M, 3), valid (B, M) -> (B, n_steps) int64) on the device of ``xyz``."""
+    """``fps_torch`` (xyz (B, M, 3), valid (B, M) -> (B, n_steps) int64) on CPU tensors."""
     import warp as wp
 
     wp.init()
@@ -72,12 +72,11 @@ def fps_warp(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
     v = valid.to(torch.int32).contiguous()
     dist = torch.empty(B, M, dtype=torch.float32, device=xyz.device)
     out = torch.empty(B, n_steps, dtype=torch.int64, device=xyz.device)
-    device = "cpu" if xyz.device.type == "cpu" else f"cuda:{xyz.device.index or 0}"
     wp.launch(
         _kernel(),
         dim=B,
         inputs=[wp.from_torch(x), wp.from_torch(y), wp.from_torch(z), wp.from_torch(v), int(n_steps), wp.from_torch(dist)],
         outputs=[wp.from_torch(out)],
-        device=device,
+        device="cpu",
     )
     return out
