@@ -54,8 +54,8 @@ class CLAREncode(TensorDictTransform):
         encoder: a ``CLAREncoder`` (or a module ``(B, N, 3) -> (feature (B, D), tokens (B, G, D'),
             centers (B, G, 3))``); default: a new one of ``preset``.
         frozen: eval mode and no gradients; ``False``: it trains with the loss that consumes it.
-        patch_tokens_key: also write the patch tokens ``(*B, G, D')`` (and the centres).
-        device: where the encoder runs; ``None``: the input's device.
+        patch_tokens_key: also write the patch tokens ``(*B, G, D')`` (and the centres); the
+            encoder runs on the input's device.
     """
 
     def __init__(
@@ -66,18 +66,15 @@ class CLAREncode(TensorDictTransform):
         in_key: str = keys.POINT_CLOUD,
         out_key: str = keys.FEATURE,
         patch_tokens_key: str | None = None,
-        patch_centers_key: str = keys.PATCH_CENTERS,
         frozen: bool = True,
-        device: str | torch.device | None = None,
     ):
-        out_keys = [out_key] + ([patch_tokens_key, patch_centers_key] if patch_tokens_key else [])
+        out_keys = [out_key] + ([patch_tokens_key, keys.PATCH_CENTERS] if patch_tokens_key else [])
         super().__init__(in_keys=[in_key], out_keys=out_keys)
         if encoder is None:
             from clar_rl.models import CLAREncoder, CLAREncoderConfig
 
             encoder = CLAREncoder(CLAREncoderConfig.preset(preset))
         self.encoder = encoder
-        self._device = None if device is None else torch.device(device)
         self.frozen = frozen
 
     @property
@@ -110,7 +107,7 @@ class CLAREncode(TensorDictTransform):
 
     @property
     def feature_dim(self) -> int:
-        return int(getattr(self.encoder, "out_dim"))
+        return int(self.encoder.out_dim)
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         key = self.in_keys[0]
@@ -129,15 +126,14 @@ class CLAREncode(TensorDictTransform):
             raise ValueError(f"{key!r} must be (*B, N, 3|6), got {tuple(pts.shape)}")
         batch, n = pts.shape[:-2], pts.shape[-2]
         flat = pts[..., :3].reshape(-1, n, 3)
-        device = self._device or flat.device
-        if next(self.encoder.parameters()).device != device:
-            self.encoder.to(device)
+        if next(self.encoder.parameters()).device != flat.device:
+            self.encoder.to(flat.device)
         with torch.set_grad_enabled(not self._frozen and torch.is_grad_enabled()):
-            feature, tokens, centers = self.encoder(flat.to(device))
-        tensordict.set(self.out_keys[0], feature.reshape(*batch, -1).to(pts.device))
+            feature, tokens, centers = self.encoder(flat)
+        tensordict.set(self.out_keys[0], feature.reshape(*batch, -1))
         if len(self.out_keys) > 1:
-            tensordict.set(self.out_keys[1], tokens.reshape(*batch, *tokens.shape[1:]).to(pts.device))
-            tensordict.set(self.out_keys[2], centers.reshape(*batch, *centers.shape[1:]).to(pts.device))
+            tensordict.set(self.out_keys[1], tokens.reshape(*batch, *tokens.shape[1:]))
+            tensordict.set(self.out_keys[2], centers.reshape(*batch, *centers.shape[1:]))
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:

@@ -39,7 +39,6 @@ class RenderRGBD(TensorDictTransform):
         spec: CloudSpec,
         *,
         rgb: bool = True,
-        depth: bool = True,
         segmentation: bool = False,
         device: str | None = None,
         threads: int | None = None,
@@ -56,7 +55,7 @@ class RenderRGBD(TensorDictTransform):
         resolve_cameras(self.mj_model, spec.cameras)  # fail early, naming the valid cameras
         self.cameras = list(spec.cameras)
         self.height, self.width = spec.height, spec.width
-        self.outputs = {"rgb": rgb, "depth": depth, "segmentation": segmentation}
+        self.outputs = {"rgb": rgb, "depth": True, "segmentation": segmentation}
         self._device = device
         self._threads = threads
         self._scene: WarpScene | None = None
@@ -72,8 +71,7 @@ class RenderRGBD(TensorDictTransform):
         return self._scene
 
     def __getstate__(self):
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
-        state = dict(state)
+        state = dict(super().__getstate__())
         state["_scene"] = None  # device buffers never travel
         state["_bound_env"] = None
         return state
@@ -136,8 +134,7 @@ class RenderRGBD(TensorDictTransform):
             cam = Composite(shape=batch, device=device)
             if self.outputs["rgb"]:
                 cam[keys.RGB] = Bounded(0, 255, shape=(*batch, h, w, 3), dtype=torch.uint8, device=device)
-            if self.outputs["depth"]:
-                cam[keys.DEPTH] = Unbounded(shape=(*batch, h, w), dtype=torch.float32, device=device)
+            cam[keys.DEPTH] = Unbounded(shape=(*batch, h, w), dtype=torch.float32, device=device)
             if self.outputs["segmentation"]:
                 cam[keys.SEGMENTATION] = Unbounded(shape=(*batch, h, w), dtype=torch.int32, device=device)
             cam[keys.INTRINSICS] = Unbounded(shape=(*batch, 3, 3), dtype=torch.float32, device=device)

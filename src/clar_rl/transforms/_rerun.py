@@ -15,9 +15,6 @@ from tensordict import TensorDictBase
 from clar_rl.core import keys
 from clar_rl.transforms._base import TensorDictTransform
 
-__all__ = ["RerunLogger", "log_attention_maps"]
-
-
 def _import_rerun():
     try:
         import rerun as rr
