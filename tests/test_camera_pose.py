@@ -260,7 +260,7 @@ def test_camera_randomization_from_a_config():
     assert r == CameraRandomization(azimuth_deg=(-5.0, 5.0), per="step") and CameraRandomization.from_any(None) is None
     assert r.to_dict() == {"azimuth_deg": [-5.0, 5.0], "elevation_deg": [0.0, 0.0], "distance_scale": [1.0, 1.0],
                            "per": "step", "seed": 0}
-    with pytest.raises(ValueError, match=r"unknown camera_randomization fields \['fovy_deg'\]; valid: \['azimuth_deg'"):
+    with pytest.raises(ValueError, match=r"unknown camera_randomization config fields \['fovy_deg'\]; valid: \['azimuth_deg'"):
         CameraRandomization.from_any({"fovy_deg": [0, 5]})
 
 

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from clar_rl.ops._augment import CloudAugment, cutout, point_dropout, refill, rigid_jitter
+from clar_rl.ops._augment import CloudAugment, cutout, point_dropout, rigid_jitter
 
 
 def _cloud(B=3, N=200, C=6, seed=0):
@@ -62,8 +62,6 @@ def test_point_dropout_drops_exactly_the_ratio_and_refills_from_kept_points():
         dropped = pts[b][changed[b]]
         assert not bool(((out[b][:, None] - dropped[None]).abs().amax(-1) == 0).any())
     assert torch.equal(point_dropout(pts, 0.0), pts)
-    with pytest.raises(ValueError, match=r"ratio must be in \[0, 1\)"):
-        point_dropout(pts, 1.0)
 
 
 def test_cutout_removes_exactly_a_ball_around_a_cloud_point():
@@ -84,20 +82,13 @@ def test_cutout_leaves_a_row_whole_rather_than_erase_it():
     pts = _cloud(B=2, N=40, C=3)
     out = cutout(pts, num_regions=3, radius=10.0, min_keep=0.5)
     assert torch.equal(out, pts)
-    with pytest.raises(ValueError, match="min_keep"):
-        cutout(pts, min_keep=0.0)
 
 
-def test_refill_refuses_an_empty_row_and_bad_masks():
-    pts = _cloud(B=2, N=5, C=3)
-    keep = torch.ones(2, 5, dtype=torch.bool)
-    keep[1] = False
-    with pytest.raises(ValueError, match=r"rows \[1\] keep no point"):
-        refill(pts, keep)
-    with pytest.raises(ValueError, match="bool mask"):
-        refill(pts, torch.ones(2, 4, dtype=torch.bool))
+def test_cloud_augment_refuses_bad_clouds():
     with pytest.raises(ValueError, match=r"\(B, N, C >= 3\)"):
-        rigid_jitter(torch.zeros(5, 3))
+        CloudAugment(dropout=0.1)(torch.zeros(5, 3))
+    with pytest.raises(TypeError, match="floating point"):
+        CloudAugment(dropout=0.1)(torch.zeros(2, 5, 3, dtype=torch.int64))
 
 
 def test_cloud_augment_is_the_three_functions_in_order_and_off_by_default():
@@ -132,5 +123,5 @@ def test_cloud_augment_refuses_bad_settings_naming_the_field(kw, match):
 
 
 def test_cloud_augment_from_a_config_names_unknown_fields():
-    with pytest.raises(ValueError, match=r"unknown augment fields \['drop'\]; valid: .*'dropout'"):
+    with pytest.raises(ValueError, match=r"unknown augment config fields \['drop'\]; valid: .*'dropout'"):
         CloudAugment.from_any({"drop": 0.1})

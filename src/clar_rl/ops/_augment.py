@@ -3,6 +3,7 @@
 Clouds are ``(B, N, C)`` (xyz world metres first, then features that move with their point).
 Dropout and cut-outs keep ``N``: a removed point becomes a copy of a kept point of its row, as a
 cloud with fewer distinct points than ``N`` repeats points. Deterministic given ``generator``.
+Points and settings are checked once, by :class:`CloudAugment`.
 """
 
 from __future__ import annotations
@@ -15,14 +16,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from clar_rl.core import check_int, check_number
-
-
-def _check(points: Tensor) -> None:
-    if points.dim() != 3 or points.shape[-1] < 3:
-        raise ValueError(f"points must be (B, N, C >= 3) with xyz first, got shape {tuple(points.shape)}")
-    if not torch.is_floating_point(points):
-        raise TypeError(f"points must be floating point, got {points.dtype}")
+from clar_rl.core import check_fields, check_int, check_number
 
 
 def _rand(shape, points: Tensor, generator: torch.Generator | None) -> Tensor:
@@ -32,12 +26,7 @@ def _rand(shape, points: Tensor, generator: torch.Generator | None) -> Tensor:
 def refill(points: Tensor, keep: Tensor, generator: torch.Generator | None = None) -> Tensor:
     """Replace the points (B, N, C) where ``keep`` (B, N) is False by uniformly drawn kept points of
     the same row (at least one per row)."""
-    _check(points)
-    if keep.shape != points.shape[:2] or keep.dtype != torch.bool:
-        raise ValueError(f"keep must be a (B, N) bool mask, got {tuple(keep.shape)} {keep.dtype}")
     count = keep.sum(dim=1)  # (B,)
-    if bool((count == 0).any()):
-        raise ValueError(f"rows {torch.nonzero(count == 0).flatten().tolist()} keep no point; nothing to refill from")
     # kept positions first (stable), then pick among the first count[b] of them
     order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)  # (B, N)
     pick = (_rand(keep.shape, points, generator) * count[:, None]).long().clamp_max(count[:, None] - 1)
@@ -66,9 +55,6 @@ def rigid_jitter(
     """One small random rigid motion per cloud (B, N, C) about its centroid: a uniformly random axis,
     an angle uniform in ``[0, max_rotation_deg]``, a translation uniform in ``[-max_translation,
     max_translation]^3`` metres. Features after xyz are unchanged."""
-    _check(points)
-    if max_rotation_deg < 0 or max_translation < 0:
-        raise ValueError(f"max_rotation_deg and max_translation must be >= 0, got {max_rotation_deg}, {max_translation}")
     B = points.shape[0]
     u = _rand((B, 6), points, generator)
     axis = torch.randn(B, 3, generator=generator, device=points.device, dtype=points.dtype)
@@ -84,9 +70,6 @@ def rigid_jitter(
 def point_dropout(points: Tensor, ratio: float = 0.1, *, generator: torch.Generator | None = None) -> Tensor:
     """Drop ``round(ratio * N)`` random points of each cloud (at most ``N - 1``, ``ratio`` in [0, 1)),
     refilled by :func:`refill`."""
-    _check(points)
-    if not 0.0 <= ratio < 1.0:
-        raise ValueError(f"ratio must be in [0, 1), got {ratio}")
     B, N = points.shape[:2]
     drop = min(round(ratio * N), N - 1)
     if drop == 0:
@@ -107,9 +90,6 @@ def cutout(
     """Occlusion-like holes: remove every point within ``radius`` metres of ``num_regions`` centres
     per cloud, drawn among its points, refilled by :func:`refill`. A row that would keep fewer than
     ``ceil(min_keep * N)`` points is left whole."""
-    _check(points)
-    if num_regions < 0 or radius < 0 or not 0.0 < min_keep <= 1.0:
-        raise ValueError(f"need num_regions >= 0, radius >= 0, min_keep in (0, 1]; got {num_regions}, {radius}, {min_keep}")
     B, N = points.shape[:2]
     if num_regions == 0:
         return points.clone()
@@ -151,18 +131,10 @@ class CloudAugment:
 
     @classmethod
     def from_any(cls, value: "CloudAugment | dict[str, Any] | None") -> "CloudAugment":
-        """``None`` (off), a dict of the fields (a config file's), or an instance."""
-        if value is None:
-            return cls()
-        if isinstance(value, cls):
-            return value
-        if isinstance(value, dict):
-            names = {f.name for f in dataclasses.fields(cls)}
-            unknown = sorted(set(value) - names)
-            if unknown:
-                raise ValueError(f"unknown augment fields {unknown}; valid: {sorted(names)}")
-            return cls(**value)
-        raise ValueError(f"augment must be a mapping of {[f.name for f in dataclasses.fields(cls)]} or null, got {value!r}")
+        """``None`` (off), a mapping of the fields (a config file's), or an instance."""
+        if value is None or isinstance(value, cls):
+            return cls() if value is None else value
+        return cls(**check_fields("", value, [f.name for f in dataclasses.fields(cls)], "augment"))
 
     @property
     def enabled(self) -> bool:
@@ -176,6 +148,10 @@ class CloudAugment:
         """(B, N, C) clouds -> (B, N, C) augmented clouds (independent draws per cloud)."""
         if not self.enabled:
             return points
+        if points.dim() != 3 or points.shape[-1] < 3:
+            raise ValueError(f"points must be (B, N, C >= 3) with xyz first, got shape {tuple(points.shape)}")
+        if not torch.is_floating_point(points):
+            raise TypeError(f"points must be floating point, got {points.dtype}")
         if self.jitter_rot_deg > 0 or self.jitter_trans_m > 0:
             points = rigid_jitter(points, max_rotation_deg=self.jitter_rot_deg, max_translation=self.jitter_trans_m,
                                   generator=generator)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from clar_rl.core import check_int, check_number, plain
+from clar_rl.core import check_fields, check_int, check_number, plain
 
 # nearer points (metres) are projected at this depth so that uv stays finite
 _MIN_PROJECTION_DEPTH = 1e-6
@@ -314,17 +314,10 @@ class CameraRandomization:
 
     @classmethod
     def from_any(cls, value) -> "CameraRandomization | None":
-        """``None`` (no randomisation), a dict of the fields (a config file's), or an instance."""
+        """``None`` (no randomisation), a mapping of the fields (a config file's), or an instance."""
         if value is None or isinstance(value, cls):
             return value
-        if isinstance(value, dict):
-            names = [f.name for f in dataclasses.fields(cls)]
-            unknown = sorted(set(value) - set(names))
-            if unknown:
-                raise ValueError(f"unknown camera_randomization fields {unknown}; valid: {names}")
-            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
-        raise ValueError(f"camera_randomization must be a mapping of {[f.name for f in dataclasses.fields(cls)]} "
-                         f"or null, got {value!r}")
+        return cls(**check_fields("", value, [f.name for f in dataclasses.fields(cls)], "camera_randomization"))
 
     def to_dict(self) -> dict:
         """JSON-ready fields (ranges as lists)."""
