@@ -31,13 +31,11 @@ def fovy_intrinsics(
     height: int,
     width: int,
     *,
-    device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> Tensor:
     """Pinhole intrinsics of a MuJoCo camera: ``fovy_deg`` (...,) degrees, image size in pixels ->
     K (..., 3, 3) with fx = fy = (H/2) / tan(fovy/2), cx = W/2, cy = H/2 (device: ``fovy_deg``'s)."""
-    if device is None and isinstance(fovy_deg, Tensor):
-        device = fovy_deg.device
+    device = fovy_deg.device if isinstance(fovy_deg, Tensor) else None
     # f in float64, rounded once: float32 K matches MuJoCo's own float64 maths
     fovy = torch.as_tensor(fovy_deg, device=device).to(torch.float64)
     f = ((height / 2.0) / torch.tan(fovy * (math.pi / 360.0))).to(dtype)

@@ -18,11 +18,11 @@ class PatchGroup(TensorDictTransform):
     """Point-MAE patches of ``point_cloud`` ``(*B, N, 3|6)``: ``patches`` ``(*B, G, K, C)`` (xyz
     relative to the patch centre, metres) and ``patch_centers`` ``(*B, G, 3)`` world metres."""
 
-    def __init__(self, num_groups: int = 64, group_size: int = 32, *, backend: str = "auto"):
+    def __init__(self, num_groups: int = 64, group_size: int = 32):
         super().__init__(in_keys=[keys.POINT_CLOUD], out_keys=[keys.PATCHES, keys.PATCH_CENTERS])
         if num_groups <= 0 or group_size <= 0:
             raise ValueError(f"num_groups and group_size must be positive, got {num_groups}, {group_size}")
-        self.num_groups, self.group_size, self.backend = int(num_groups), int(group_size), backend
+        self.num_groups, self.group_size = int(num_groups), int(group_size)
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         pts = tensordict.get(self.in_keys[0])
@@ -30,7 +30,7 @@ class PatchGroup(TensorDictTransform):
             raise ValueError(f"{self.in_keys[0]!r} must be (*B, N, C>=3), got {tuple(pts.shape)}")
         if pts.shape[-2] < self.group_size:
             raise ValueError(f"{self.in_keys[0]!r} has {pts.shape[-2]} points, fewer than group_size={self.group_size}")
-        centers, patches, _ = group_patches(pts, self.num_groups, self.group_size, backend=self.backend)
+        centers, patches, _ = group_patches(pts, self.num_groups, self.group_size)
         tensordict.set(self.out_keys[0], patches)
         tensordict.set(self.out_keys[1], centers)
         return tensordict

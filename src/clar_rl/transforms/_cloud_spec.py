@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from clar_rl.core import check_bool, check_int, check_number
+from clar_rl.core import check_bool, check_int, check_number, plain
 from clar_rl.envs import normalize_cameras, resolve_cameras, task_model
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 from clar_rl.ops import check_box, check_num_points
@@ -158,9 +158,7 @@ class CloudSpec:
     def to_dict(self) -> dict[str, Any]:
         """The JSON form recorded in identities and manifests (lists, not tuples; ``camera_poses``
         only when cameras are moved)."""
-        out = {"cameras": list(self.cameras), "height": self.height, "width": self.width,
-               "num_points": self.num_points, "crop": None if self.crop is None else dict(self.crop),
-               "colors": self.colors, "sitegroup": list(self.sitegroup)}
+        out = plain({n: getattr(self, n) for n in self.RECORDED})
         if self.camera_poses:
             out["camera_poses"] = {name: [_plain(v) for v in pose] for name, pose in self.camera_poses.items()}
         return out
