@@ -13,6 +13,14 @@ class TensorDictTransform(Transform):
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _need(self, tensordict: TensorDictBase, key, hint: str):
+        """``tensordict[key]``, else ``KeyError`` naming this transform, ``key``, ``hint`` (where the
+        entry comes from) and the keys found."""
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"{type(self).__name__} needs {key!r} ({hint}); found keys {list(tensordict.keys())}")
+        return value
+
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self._transform(next_tensordict)
 

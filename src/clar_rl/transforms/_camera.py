@@ -97,12 +97,7 @@ class OverrideCameraPose(TensorDictTransform):
         self._rows = (xpos, xmat)
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
-        rs = tensordict.get(self.in_keys[0], None)
-        if rs is None:
-            raise KeyError(
-                f"{type(self).__name__} needs {self.in_keys[0]!r} in the tensordict (a camera override works "
-                f"on the render_state path only); found keys {list(tensordict.keys())}"
-            )
+        rs = self._need(tensordict, self.in_keys[0], "a camera override works on the render_state path only")
         xpos, xmat = self._rows or (self._xpos, self._xmat)
         if self._rows is not None and tuple(rs.batch_size) != (xpos.shape[0],):
             raise ValueError(f"{type(self).__name__} holds per-sample poses of {xpos.shape[0]} samples (set_rows), "

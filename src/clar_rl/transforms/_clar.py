@@ -111,15 +111,9 @@ class CLAREncode(TensorDictTransform):
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         key = self.in_keys[0]
-        pts = tensordict.get(key, None)
-        if pts is None:
-            raise KeyError(
-                f"CLAREncode reads the world-frame cloud {key!r} (*B, N, 3|6), which this tensordict lacks "
-                f"(it has {sorted(map(str, tensordict.keys(include_nested=True, leaves_only=True)))[:12]}). "
-                "It is written by the point-cloud chain (clar_rl.transforms.point_cloud_transforms: "
-                "... CropWorkspace, FarthestPointSample): put CLAREncode after it, or pass in_key= the "
-                "key that holds your cloud."
-            )
+        pts = self._need(tensordict, key, "the world-frame cloud (*B, N, 3|6) of the point-cloud chain, "
+                         "clar_rl.transforms.point_cloud_transforms: put CLAREncode after it, or pass in_key= "
+                         "the key that holds your cloud")
         if self._frozen and self.encoder.training:
             self.encoder.eval()  # someone called .train() on the encoder itself
         if pts.ndim < 2 or pts.shape[-1] < 3:

@@ -37,14 +37,8 @@ class DepthToPointCloud(TensorDictTransform):
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         for cam in self.cameras:
-            node = tensordict.get((keys.CAMERAS, cam), None)
-            if node is None:
-                raise KeyError(f"{type(self).__name__}: no ({keys.CAMERAS!r}, {cam!r}) in the tensordict")
-            rgb = None
-            if self.colors:
-                rgb = node.get(keys.RGB, None)
-                if rgb is None:
-                    raise KeyError(f"colors=True needs ({keys.CAMERAS!r}, {cam!r}, 'rgb'): render rgb")
+            node = self._need(tensordict, (keys.CAMERAS, cam), "rendered by RenderRGBD")
+            rgb = self._need(node, keys.RGB, f"colors=True: render {cam}'s rgb") if self.colors else None
             pts, valid, colors = ops.back_project(
                 node.get(keys.DEPTH), node.get(keys.INTRINSICS), node.get(keys.EXTRINSICS), rgb=rgb)
             node.set(keys.POINTS, pts)

@@ -113,13 +113,7 @@ class RenderRGBD(TensorDictTransform):
                 )
             images = env.render_in_place(self.scene)
         else:
-            render_state = tensordict.get(self.in_keys[0], None)
-            if render_state is None:
-                raise KeyError(
-                    f"{type(self).__name__} needs {self.in_keys[0]!r} in the tensordict (written by clar_rl's "
-                    f"MetaWorld envs); found keys {list(tensordict.keys())}"
-                )
-            images = self.scene.render(render_state)
+            images = self.scene.render(self._need(tensordict, self.in_keys[0], "written by clar_rl's MetaWorld envs"))
         if tensordict.device is not None and images.device != tensordict.device:
             images = images.to(tensordict.device)
         tensordict.set(self.out_keys[0], images)

@@ -32,19 +32,18 @@ class RerunLogger(TensorDictTransform):
     (coloured by rgb, else by height), each camera's frustum with its rgb and depth, the hand.
 
     Args:
-        path: ``.rrd`` file to write (``None``: keep the recording in memory).
+        path: ``.rrd`` file to write.
         cameras: cameras logged (default: all found under ``"cameras"``).
         env_index: which env of a batch is logged.
     """
 
-    def __init__(self, path: str | Path | None, *, cameras: Sequence[str] | None = None, env_index: int = 0):
+    def __init__(self, path: str | Path, *, cameras: Sequence[str] | None = None, env_index: int = 0):
         super().__init__(in_keys=[], out_keys=[])
         rr = _import_rerun()
-        self.path = None if path is None else Path(path)
+        self.path = Path(path)
         self.rec = rr.RecordingStream("clar_rl")
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.rec.save(str(self.path))
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec.save(str(self.path))
         self.cameras = list(cameras) if cameras is not None else None
         self.env_index = env_index
         self._step_count = 0
