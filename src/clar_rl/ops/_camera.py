@@ -69,9 +69,7 @@ def camera_extrinsics(cam_xpos: Tensor, cam_xmat: Tensor) -> Tensor:
 def world_to_camera(points: Tensor, extrinsics: Tensor) -> Tensor:
     """World points (..., N, 3) -> camera frame (..., N, 3) metres: ``p_cam = R^T (p_world - t)``
     (the rotation of a rigid camera-to-world (..., 4, 4) is orthonormal)."""
-    R = extrinsics[..., :3, :3]
-    t = extrinsics[..., :3, 3]
-    return (points - t.unsqueeze(-2)) @ R
+    return (points - extrinsics[..., :3, 3].unsqueeze(-2)) @ extrinsics[..., :3, :3]
 
 
 def check_camera_inputs(depth: Tensor | None, intrinsics: Tensor, extrinsics: Tensor) -> None:
@@ -110,8 +108,6 @@ def depth_to_points(
     Returns:
         points: (..., H*W, 3) world metres, row-major pixel order; invalid pixels are exactly 0.
         valid: (..., H*W) bool, True where depth is finite, > 0 (and <= max_depth).
-
-    Raises: as :func:`check_camera_inputs`.
     """
     check_camera_inputs(depth, intrinsics, extrinsics)
     H, W = depth.shape[-2:]
@@ -253,23 +249,16 @@ def orbit_camera(
     base_fovy: float,
 ) -> tuple[Tensor, Tensor, float]:
     """A camera moved by ``offset`` about ``target`` (3,) world metres from a base camera (``xpos``
-    (3,), ``xmat`` (3, 3) or (9,), fovy degrees), as MuJoCo poses.
-
-    The base camera's spherical coordinates about the target are shifted and its rotation relative
-    to its own :func:`look_at` frame is kept (a roll or an off-target aim stays; the zero offset
-    gives the base pose). Returns xpos (3,), xmat (3, 3) in the inputs' promoted dtype, fovy
-    (degrees). Raises ValueError where the elevation leaves (-90, 90) or the fovy (0, 180).
-    """
+    (3,), ``xmat`` (3, 3) or (9,), fovy degrees) -> MuJoCo's xpos (3,), xmat (3, 3) (the inputs'
+    promoted dtype) and fovy degrees; its rotation relative to its own :func:`look_at` frame is kept
+    (a roll or an off-target aim stays). Raises ValueError where the elevation leaves (-90, 90) or
+    the fovy (0, 180)."""
     fovy = float(base_fovy) + offset.fovy_deg
     xpos, xmat = orbit_poses(base_xpos, base_xmat, target, torch.tensor(float(offset.azimuth_deg)),
                              torch.tensor(float(offset.elevation_deg)), torch.tensor(float(offset.distance_scale)))
     if not 0.0 < fovy < 180.0:
         raise ValueError(f"fovy {base_fovy} + {offset.fovy_deg} deg leaves (0, 180)")
     return xpos, xmat, fovy
-
-
-#: the ways a :class:`CameraRandomization` redraws cameras
-RANDOMIZE_PER = ("episode", "step")
 
 
 def _check_range(name: str, value, *, positive: bool = False) -> tuple[float, float]:
@@ -306,8 +295,8 @@ class CameraRandomization:
             raise ValueError(f"camera_randomization.elevation_deg must lie in (-180, 180), got {list(el)}")
         object.__setattr__(self, "elevation_deg", el)
         object.__setattr__(self, "distance_scale", _check_range("distance_scale", self.distance_scale, positive=True))
-        if self.per not in RANDOMIZE_PER:
-            raise ValueError(f"camera_randomization.per must be one of {', '.join(RANDOMIZE_PER)}, got {self.per!r}")
+        if self.per not in ("episode", "step"):
+            raise ValueError(f"camera_randomization.per must be one of episode, step, got {self.per!r}")
         check_int("camera_randomization.seed", self.seed, low=0)
 
     @classmethod

@@ -12,13 +12,11 @@ from __future__ import annotations
 
 import functools
 import operator
-import os
-from typing import Callable, Literal
+from typing import Callable
 
 import torch
 from torch import Tensor
 
-Backend = Literal["auto", "torch", "fpsample", "triton", "warp"]
 FPS_BACKENDS = ("auto", "torch", "fpsample", "triton", "warp")
 
 # Sentinels of the running min-distance: any real squared distance is >= 0, so a picked point
@@ -29,15 +27,13 @@ _INVALID = float("-inf")
 
 def check_num_points(num_points, name: str = "num_points") -> int:
     """``num_points`` as an int, or ``ValueError`` if it is not a positive integer (2.5, "1024", True)."""
-    if isinstance(num_points, bool):
-        raise ValueError(f"{name} must be a positive integer (points per cloud), got {num_points!r}")
     try:
+        if isinstance(num_points, bool):
+            raise TypeError
         n = operator.index(num_points)  # ints and integer tensors/numpy scalars; never rounds a float
     except TypeError:
-        raise ValueError(
-            f"{name} must be a positive integer (points per cloud), got {num_points!r} "
-            f"({type(num_points).__name__}); pass an int such as 1024"
-        ) from None
+        raise ValueError(f"{name} must be a positive integer (points per cloud), got {num_points!r} "
+                         f"({type(num_points).__name__}); pass an int such as 1024") from None
     if n < 1:
         raise ValueError(f"{name} must be a positive integer (points per cloud), got {n}")
     return int(n)
@@ -48,7 +44,7 @@ def farthest_point_sample(
     num_samples: int,
     *,
     valid: Tensor | None = None,
-    backend: Backend = "auto",
+    backend: str = "auto",
 ) -> Tensor:
     """Indices (..., N) int64 of a farthest point sample of each cloud ``points`` (..., M, C >= 3,
     xyz metres first); ``valid`` (..., M) bool: False (or non-finite) points are never picked.
@@ -62,7 +58,6 @@ def farthest_point_sample(
     if lo == 0:
         _raise_if_empty_rows(n_valid, lead)
     picks = _backend_fn(backend, xyz)(xyz, min(num_samples, hi), valid)
-    # the padding rule idx[k] = picks[k mod n_valid]
     cols = torch.arange(num_samples, device=picks.device).unsqueeze(0) % n_valid.unsqueeze(1)
     return picks.gather(1, cols).reshape(*lead, num_samples)
 
@@ -109,10 +104,10 @@ def _backend_fn(backend: str, xyz: Tensor) -> Callable[[Tensor, int, Tensor], Te
     if backend == "warp" and device != "cpu":  # one thread per cloud: far too serial for a GPU
         raise ValueError("FPS backend 'warp' runs on CPU tensors only; use 'triton' or 'torch' on CUDA")
     if backend == "triton":
-        if device != "cuda" and os.environ.get("TRITON_INTERPRET", "0") != "1":
-            raise ValueError("FPS backend 'triton' runs on CUDA tensors only (or CPU under TRITON_INTERPRET=1)")
-        from clar_rl.ops.fps_triton import fps_triton
+        from clar_rl.ops.fps_triton import fps_triton, interpreting
 
+        if device != "cuda" and not interpreting():
+            raise ValueError("FPS backend 'triton' runs on CUDA tensors only (or CPU under TRITON_INTERPRET=1)")
         return fps_triton
     if backend == "warp":
         from clar_rl.ops.fps_warp import fps_warp

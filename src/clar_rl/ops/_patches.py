@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from clar_rl.ops._fps import Backend, farthest_point_sample
+from clar_rl.ops._fps import farthest_point_sample
 from clar_rl.ops._knn import knn_indices
 
 
@@ -23,14 +23,13 @@ def patch_indices(
     group_size: int,
     *,
     valid: Tensor | None = None,
-    backend: Backend = "auto",
 ) -> tuple[Tensor, Tensor]:
     """The indices of :func:`group_patches` (only xyz read): center_idx (..., G) int64 into N, the FPS
     centres, and idx (..., G, K) int64, each centre's K nearest points (the centre first)."""
     lead, N, C = points.shape[:-2], points.shape[-2], points.shape[-1]
     flat = points.reshape(-1, N, C)
     flat_valid = None if valid is None else valid.reshape(-1, N)
-    center_idx = farthest_point_sample(flat, num_groups, valid=flat_valid, backend=backend)
+    center_idx = farthest_point_sample(flat, num_groups, valid=flat_valid)
     centers = gather_points(flat[..., :3], center_idx)
     idx = knn_indices(centers, flat[..., :3], group_size, valid=flat_valid)
     return center_idx.reshape(*lead, num_groups), idx.reshape(*lead, num_groups, group_size)
@@ -55,7 +54,6 @@ def group_patches(
     group_size: int,
     *,
     valid: Tensor | None = None,
-    backend: Backend = "auto",
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Split each cloud (..., N, C) world metres into ``num_groups`` patches: FPS centres and their
     ``group_size`` nearest points (``valid`` (..., N): invalid points are neither).
@@ -65,6 +63,6 @@ def group_patches(
         patches: (..., G, K, C) with xyz relative to the patch centre (metres).
         idx: (..., G, K) int64 into N.
     """
-    center_idx, idx = patch_indices(points, num_groups, group_size, valid=valid, backend=backend)
+    center_idx, idx = patch_indices(points, num_groups, group_size, valid=valid)
     centers, patches = patches_from_indices(points, center_idx, idx)
     return centers, patches, idx
