@@ -118,7 +118,6 @@ def depth_to_points(
         valid &= d <= max_depth
     # zero invalid depths first: NaN/inf never reach the output or the gradient
     d = torch.where(valid, d, torch.zeros((), device=d.device, dtype=dtype))
-    # pixel centres, flattened row-major: pixel (i, j) -> (u, v) = (j + 0.5, i + 0.5)
     rows, cols = (torch.arange(n, device=depth.device, dtype=dtype) + 0.5 for n in (H, W))
     v, u = (c.reshape(-1) for c in torch.meshgrid(rows, cols, indexing="ij"))
     fx, fy, cx, cy = _pinhole(intrinsics.to(dtype))

@@ -153,24 +153,17 @@ def fps_torch(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
         out[:, k : k + 1] = sel
         if k + 1 == n_steps:
             break
-        _sq_dist_to(x, y, z, sel, d, tmp)
+        # d = |p - p[sel]|^2 per row, summed as (dx^2 + dy^2) + dz^2 (the other backends' order)
+        torch.sub(x, x.gather(1, sel), out=d)
+        d.mul_(d)
+        for c in (y, z):
+            torch.sub(c, c.gather(1, sel), out=tmp)
+            d.add_(tmp.mul_(tmp))
         torch.minimum(dist, d, out=dist)
         # mark the pick (its distance is 0) so that duplicates of it still win ties
         dist.scatter_(1, sel, _PICKED)
         sel = dist.argmax(1, keepdim=True)
     return out
-
-
-def _sq_dist_to(x: Tensor, y: Tensor, z: Tensor, sel: Tensor, d: Tensor, tmp: Tensor) -> None:
-    """d = |p - p[sel]|^2 per row, summed as (dx^2 + dy^2) + dz^2 into preallocated buffers."""
-    torch.sub(x, x.gather(1, sel), out=d)
-    d.mul_(d)
-    torch.sub(y, y.gather(1, sel), out=tmp)
-    tmp.mul_(tmp)
-    d.add_(tmp)
-    torch.sub(z, z.gather(1, sel), out=tmp)
-    tmp.mul_(tmp)
-    d.add_(tmp)
 
 
 def fps_fpsample(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:

@@ -120,16 +120,11 @@ class CloudSpec:
             raise ValueError(f"camera_poses moves {unused}, which this chain does not render (cameras={list(cams)})")
         set_(self, "camera_poses", poses or None)
 
-    # ------------------------------------------------------------------ construction
-    @classmethod
-    def field_names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(cls))
-
     @classmethod
     def from_fields(cls, obj: Any) -> "CloudSpec":
         """The spec of a config with flat fields of the same names (e.g. ``DemoConfig``); fields
         the object lacks keep their defaults."""
-        return cls(**{n: getattr(obj, n) for n in cls.field_names() if hasattr(obj, n)})
+        return cls(**{f.name: getattr(obj, f.name) for f in dataclasses.fields(cls) if hasattr(obj, f.name)})
 
     @classmethod
     def from_record(cls, d: Mapping[str, Any]) -> "CloudSpec":
@@ -138,13 +133,12 @@ class CloudSpec:
         missing = [n for n in cls.RECORDED if n not in d]
         if missing:
             raise ValueError(f"a recorded point-cloud spec lacks {', '.join(missing)}")
-        return cls(**{n: d[n] for n in cls.field_names() if n in d})
+        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
 
     def replace(self, **changes: Any) -> "CloudSpec":
         """A checked copy with ``changes`` (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
 
-    # ------------------------------------------------------------------ checks and views
     def check_tasks(self, tasks: Sequence[str]) -> "CloudSpec":
         """``self`` when every task's model has :attr:`cameras`, else ``ValueError`` naming the valid ones."""
         check_cameras(self.cameras, tasks)
