@@ -60,12 +60,11 @@ class OverrideCameraPose(TensorDictTransform):
         super().__init__(in_keys=[keys.RENDER_STATE], out_keys=[keys.RENDER_STATE])
         self.camera_ids = resolve_cameras(model, list(poses))  # names the valid cameras
         self.cameras = list(poses)
-        xpos_all, xmat_all = [], []
+        checked = []
         for name, pose in poses.items():
             if not isinstance(pose, Sequence) or len(pose) not in (2, 3):
                 raise ValueError(f"camera_poses[{name!r}] must be (xpos, xmat) or (xpos, xmat, fovy), got {pose!r}")
-            xpos = torch.as_tensor(np.asarray(pose[0], dtype=np.float64))
-            xmat = torch.as_tensor(np.asarray(pose[1], dtype=np.float64))
+            xpos, xmat = (torch.as_tensor(np.asarray(v, dtype=np.float64)) for v in pose[:2])
             fovy = pose[2] if len(pose) == 3 else None
             if xpos.shape != (3,):
                 raise ValueError(f"camera_poses[{name!r}] xpos must have shape (3,), got {tuple(xpos.shape)}")
@@ -75,10 +74,8 @@ class OverrideCameraPose(TensorDictTransform):
                 raise ValueError(f"camera_poses[{name!r}] xmat is not a rotation (orthonormal, det +1)")
             if fovy is not None and not 0.0 < float(fovy) < 180.0:
                 raise ValueError(f"camera_poses[{name!r}] fovy must be in (0, 180) degrees, got {fovy}")
-            xpos_all.append(xpos)
-            xmat_all.append(xmat.reshape(3, 3))
-        self._xpos = torch.stack(xpos_all)  # (C, 3) float64
-        self._xmat = torch.stack(xmat_all)  # (C, 3, 3) float64
+            checked.append((xpos, xmat.reshape(3, 3)))
+        self._xpos, self._xmat = (torch.stack(v) for v in zip(*checked))  # (C, 3), (C, 3, 3) float64
         self._rows: tuple[torch.Tensor, torch.Tensor] | None = None  # per-sample poses (set_rows)
 
     def set_rows(self, xpos: torch.Tensor | None, xmat: torch.Tensor | None = None) -> None:

@@ -24,18 +24,14 @@ from clar_rl.ops import check_box, check_num_points
 def check_device(name: str, value: Any, *, auto: bool = True, none: str | None = None) -> str | None:
     """A torch device name (``cpu``, ``cuda``, ``cuda:1``; ``auto`` when allowed), else
     ``ValueError`` naming the field and the valid values. ``none``: what ``None`` means."""
-    if value is None and none is not None:
-        return None
-    valid = ("auto, " if auto else "") + "cpu, cuda or cuda:N" + (f", or null for {none}" if none else "")
-    if isinstance(value, str) and (value == "auto" and auto):
+    if (value is None and none is not None) or (auto and isinstance(value, str) and value == "auto"):
         return value
     try:
-        if not isinstance(value, (str, torch.device)) or not str(value):
-            raise TypeError
-        dev = torch.device(value)
+        kind = torch.device(value).type if isinstance(value, (str, torch.device)) and str(value) else None
     except (RuntimeError, TypeError, ValueError):
-        raise ValueError(f"{name} must be {valid}; got {value!r}") from None
-    if dev.type not in ("cpu", "cuda"):
+        kind = None
+    if kind not in ("cpu", "cuda"):
+        valid = ("auto, " if auto else "") + "cpu, cuda or cuda:N" + (f", or null for {none}" if none else "")
         raise ValueError(f"{name} must be {valid}; got {value!r}")
     return str(value)
 
