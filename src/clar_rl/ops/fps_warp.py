@@ -20,23 +20,14 @@ def _kernel():
         x: wp.array2d(dtype=wp.float32),
         y: wp.array2d(dtype=wp.float32),
         z: wp.array2d(dtype=wp.float32),
-        valid: wp.array2d(dtype=wp.int32),
+        start: wp.array(dtype=wp.int64),
         n_steps: int,
         dist: wp.array2d(dtype=wp.float32),
         out: wp.array2d(dtype=wp.int64),
     ):
         b = wp.tid()
         m_count = x.shape[1]
-        sel = int(0)
-        found = int(0)
-        for m in range(m_count):
-            if valid[b, m] != 0:
-                dist[b, m] = 1.0e38
-                if found == 0:
-                    sel = m
-                    found = 1
-            else:
-                dist[b, m] = -1.0e38
+        sel = int(start[b])
         for k in range(n_steps):
             out[b, k] = wp.int64(sel)
             if k + 1 < n_steps:
@@ -67,15 +58,16 @@ def fps_warp(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
     import warp as wp
 
     wp.init()
-    B, M, _ = xyz.shape
+    B = xyz.shape[0]
     x, y, z = (c.contiguous() for c in xyz.to(torch.float32).unbind(-1))
-    v = valid.to(torch.int32).contiguous()
-    dist = torch.empty(B, M, dtype=torch.float32, device=xyz.device)
+    start = valid.to(torch.uint8).argmax(1).to(torch.int64)  # first valid point
+    # the running min-distance: 1e38 unpicked, -1e38 invalid (no pick while a valid point is left)
+    dist = torch.full(valid.shape, 1.0e38, dtype=torch.float32).masked_fill_(~valid, -1.0e38)
     out = torch.empty(B, n_steps, dtype=torch.int64, device=xyz.device)
     wp.launch(
         _kernel(),
         dim=B,
-        inputs=[wp.from_torch(x), wp.from_torch(y), wp.from_torch(z), wp.from_torch(v), int(n_steps), wp.from_torch(dist)],
+        inputs=[wp.from_torch(x), wp.from_torch(y), wp.from_torch(z), wp.from_torch(start), int(n_steps), wp.from_torch(dist)],
         outputs=[wp.from_torch(out)],
         device="cpu",
     )
