@@ -91,16 +91,13 @@ def cutout(
     per cloud, drawn among its points, refilled by :func:`refill`. A row that would keep fewer than
     ``ceil(min_keep * N)`` points is left whole."""
     B, N = points.shape[:2]
-    if num_regions == 0:
-        return points.clone()
     xyz = points[..., :3]
     idx = (_rand((B, num_regions), points, generator) * N).long().clamp_max(N - 1)
     centres = torch.gather(xyz, 1, idx.unsqueeze(-1).expand(B, num_regions, 3))  # (B, R, 3)
     # exact differences, not cdist (its matmul path rounds at ~1e-8 and would blur the ball's edge)
     inside = ((xyz[:, :, None, :] - centres[:, None, :, :]).norm(dim=-1) < radius).any(dim=-1)  # (B, N)
     keep = ~inside
-    too_few = keep.sum(dim=1) < math.ceil(min_keep * N)
-    keep = keep | too_few[:, None]
+    keep |= (keep.sum(dim=1) < math.ceil(min_keep * N))[:, None]  # too few kept: the row stays whole
     return refill(points, keep, generator)
 
 

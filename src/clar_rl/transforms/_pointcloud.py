@@ -141,8 +141,7 @@ class FarthestPointSample(TensorDictTransform):
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         valid = tensordict.get(self.in_keys[1], None)
         out, nvalid = ops.sample(tensordict.get(self.in_keys[0]), valid, self.num_points, backend=self.backend)
-        if valid is not None:
-            tensordict.exclude(self.in_keys[1], inplace=True)
+        tensordict.exclude(self.in_keys[1], inplace=True)
         tensordict.set(self.out_keys[0], out)
         tensordict.set(self.out_keys[1], nvalid)
         return tensordict

@@ -14,10 +14,6 @@ from clar_rl.envs.sites import site_geoms
 from clar_rl.transforms._base import TensorDictTransform
 from clar_rl.transforms._cloud_spec import CloudSpec
 
-#: Where :class:`RenderRGBD` reads the poses it renders (``source=``).
-RENDER_SOURCES = ("auto", "render_state", "env")
-
-
 class RenderRGBD(TensorDictTransform):
     """Render per-camera rgb, metric depth, segmentation and camera parameters of the whole batch
     with ONE mujoco-warp launch (``model``: an ``MjModel`` or a task name; ``spec``: the cameras,
@@ -45,8 +41,8 @@ class RenderRGBD(TensorDictTransform):
         source: str = "auto",
     ):
         super().__init__(in_keys=[keys.RENDER_STATE], out_keys=[keys.CAMERAS])
-        if source not in RENDER_SOURCES:
-            raise ValueError(f"source must be one of {RENDER_SOURCES}, got {source!r}")
+        if source not in ("auto", "render_state", "env"):
+            raise ValueError(f"source must be one of ('auto', 'render_state', 'env'), got {source!r}")
         self.source = source
         self._bound_env = None
         self.mj_model = task_model(model) if isinstance(model, str) else model
