@@ -66,9 +66,8 @@ def point_cloud_transforms(
                         f"point_cloud_transforms(task, CloudSpec(cameras=('corner',))); got {type(spec).__name__}")
     cameras = list(spec.cameras)
     task_name = task if isinstance(task, str) else None
-    model, pre, source = task, [], "auto"
+    model, pre, source = task_model(task) if task_name else task, [], "auto"
     if spec.camera_poses:
-        model = task_model(task) if isinstance(task, str) else task
         pre = [OverrideCameraPose(model, spec.camera_poses)]
         fovy = {name: pose[2] for name, pose in spec.camera_poses.items() if len(pose) == 3 and pose[2] is not None}
         model = model_with_fovy(model, fovy) if fovy else model

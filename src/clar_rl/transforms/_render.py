@@ -110,9 +110,7 @@ class RenderRGBD(TensorDictTransform):
             images = env.render_in_place(self.scene)
         else:
             images = self.scene.render(self._need(tensordict, self.in_keys[0], "written by clar_rl's MetaWorld envs"))
-        if tensordict.device is not None and images.device != tensordict.device:
-            images = images.to(tensordict.device)
-        tensordict.set(self.out_keys[0], images)
+        tensordict.set(self.out_keys[0], images)  # moved to the tensordict's device, if it has one
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
