@@ -11,6 +11,7 @@ point in 1.0.2 and are not used), ``"triton"`` (CUDA, ``fps_triton.py``), ``"war
 from __future__ import annotations
 
 import functools
+import importlib
 import operator
 from typing import Callable
 
@@ -130,11 +131,9 @@ def _auto_backend(xyz: Tensor) -> str:
 @functools.lru_cache(maxsize=None)
 def triton_available() -> bool:
     """True when the optional Triton FPS kernel can be imported."""
-    try:
-        from clar_rl.ops import fps_triton
-    except ImportError:
-        return False
-    return fps_triton.AVAILABLE
+    from clar_rl.ops.fps_triton import AVAILABLE
+
+    return AVAILABLE
 
 
 def fps_torch(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
@@ -170,7 +169,9 @@ def fps_fpsample(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
     """``fps_torch`` by ``fpsample.fps_sampling`` (float32, one row at a time): only the valid
     points are passed, REVERSED with ``start_idx`` = last, since fpsample breaks ties towards the
     highest index; a row where it re-picked a duplicate point is recomputed with ``fps_torch``."""
-    fpsample = _import_fpsample()
+    if not fpsample_available():
+        raise ImportError("FPS backend 'fpsample' needs `pip install fpsample` (extra: clar_rl[fps])")
+    import fpsample
     import numpy as np
 
     B = xyz.shape[0]
@@ -197,15 +198,7 @@ def fps_fpsample(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
 def fpsample_available() -> bool:
     """True when the optional ``fpsample`` package can be imported."""
     try:
-        _import_fpsample()
+        importlib.import_module("fpsample")
     except ImportError:
         return False
     return True
-
-
-def _import_fpsample():
-    try:
-        import fpsample
-    except ImportError as e:  # depends on the environment
-        raise ImportError("FPS backend 'fpsample' needs `pip install fpsample` (extra: clar_rl[fps])") from e
-    return fpsample
