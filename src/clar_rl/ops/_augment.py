@@ -75,8 +75,7 @@ def point_dropout(points: Tensor, ratio: float = 0.1, *, generator: torch.Genera
     if drop == 0:
         return points.clone()
     rank = torch.argsort(_rand((B, N), points, generator), dim=1)  # a random permutation per row
-    keep = rank >= drop
-    return refill(points, keep, generator)
+    return refill(points, rank >= drop, generator)
 
 
 def cutout(

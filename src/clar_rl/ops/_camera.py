@@ -97,17 +97,10 @@ def depth_to_points(
     *,
     max_depth: float | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Back-project a depth image to world-frame points: x = (u - cx) d / fx, y = -(v - cy) d / fy,
-    z = -d in the camera frame (skew ignored: MuJoCo cameras have none).
-
-    Args:
-        depth: (..., H, W) metres along the camera axis, 0 = miss.
-        intrinsics: (..., 3, 3) pinhole K in pixels; extrinsics: (..., 4, 4) camera-to-world.
-        max_depth: optional far limit in metres; deeper pixels are invalid.
-
-    Returns:
-        points: (..., H*W, 3) world metres, row-major pixel order; invalid pixels are exactly 0.
-        valid: (..., H*W) bool, True where depth is finite, > 0 (and <= max_depth).
+    """Back-project depth images (..., H, W), metres along the camera axis (0 = miss), through
+    pinhole K (..., 3, 3) in pixels (no skew: MuJoCo cameras have none) and camera-to-world
+    extrinsics (..., 4, 4) -> points (..., H*W, 3) world metres in row-major pixel order, exactly 0
+    where invalid, and valid (..., H*W) bool: depth finite, > 0 and <= ``max_depth`` metres if given.
     """
     check_camera_inputs(depth, intrinsics, extrinsics)
     H, W = depth.shape[-2:]
@@ -132,13 +125,8 @@ def depth_to_points(
 
 def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tuple[Tensor, Tensor]:
     """Project world points (..., N, 3) metres into a camera (intrinsics (..., 3, 3), extrinsics
-    (..., 4, 4) camera-to-world).
-
-    Returns:
-        uv: (..., N, 2) pixels (u right, v down; pixel centres at +0.5), finite also for points
-            behind the camera (mask those with ``depth > 0``).
-        depth: (..., N) metres along the camera axis, positive in front of the camera.
-    """
+    (..., 4, 4) camera-to-world) -> uv (..., N, 2) pixels (u right, v down, centres at +0.5; finite
+    also behind the camera: mask with ``depth > 0``), depth (..., N) metres along the camera axis."""
     check_camera_inputs(None, intrinsics, extrinsics)
     dtype = torch.promote_types(torch.promote_types(points.dtype, intrinsics.dtype), extrinsics.dtype)
     p = world_to_camera(points.to(dtype), extrinsics.to(dtype))

@@ -150,17 +150,11 @@ def depth_to_cloud(
     max_depth: float | None = None,
     cameras: object = None,
 ) -> Cloud:
-    """One fixed-size world-frame :class:`Cloud` per sample from all of its views, by the transform
-    chain's steps.
-
-    Args:
-        depth: (*B, V, H, W) float metres along the camera axis, 0 = miss.
-        intrinsics: (*B, V, 3, 3) pinhole K in pixels; extrinsics: (*B, V, 4, 4) camera-to-world.
-        num_points: N, a positive int.
-        rgb: optional (*B, V, H, W, 3) uint8: the cloud's colours.
-        low, high, table_z: the crop (each optional); max_depth: far limit, metres.
-        cameras: view names, used in error messages only.
-    """
+    """One fixed-size world-frame :class:`Cloud` of ``num_points`` per sample from its V views, by
+    the transform chain's steps: depth (*B, V, H, W) float metres along the camera axis (0 = miss),
+    intrinsics (*B, V, 3, 3) pixels, extrinsics (*B, V, 4, 4) camera-to-world, optional rgb
+    (*B, V, H, W, 3) uint8 (the colours); the optional crop ``low``, ``high``, ``table_z`` and far
+    limit ``max_depth`` in metres; ``cameras``: view names, for error messages only."""
     if depth.dim() < 3:
         raise ValueError(f"depth must be (*B, V, H, W) (V views), got {tuple(depth.shape)}")
     low, high = check_box(low, high)

@@ -71,13 +71,10 @@ def _flatten_inputs(points: Tensor, valid: Tensor | None) -> tuple[Tensor, Tenso
     xyz = points[..., :3].reshape(-1, M, 3)
     if xyz.dtype in (torch.float16, torch.bfloat16):
         xyz = xyz.float()
+    if valid is not None and valid.shape != points.shape[:-1]:
+        raise ValueError(f"valid must be {tuple(points.shape[:-1])}, got {tuple(valid.shape)}")
     finite = torch.isfinite(xyz).all(-1)
-    if valid is None:
-        valid = finite
-    else:
-        if valid.shape != points.shape[:-1]:
-            raise ValueError(f"valid must be {tuple(points.shape[:-1])}, got {tuple(valid.shape)}")
-        valid = valid.reshape(-1, M).to(torch.bool) & finite
+    valid = finite if valid is None else valid.reshape(-1, M).to(torch.bool) & finite
     # zero invalid coordinates: a NaN would survive torch.minimum against -inf and win argmax
     xyz = torch.where(valid.unsqueeze(-1), xyz, torch.zeros((), device=xyz.device, dtype=xyz.dtype))
     return xyz, valid, lead

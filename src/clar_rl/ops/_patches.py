@@ -56,13 +56,9 @@ def group_patches(
     valid: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Split each cloud (..., N, C) world metres into ``num_groups`` patches: FPS centres and their
-    ``group_size`` nearest points (``valid`` (..., N): invalid points are neither).
-
-    Returns:
-        centers: (..., G, 3) world metres.
-        patches: (..., G, K, C) with xyz relative to the patch centre (metres).
-        idx: (..., G, K) int64 into N.
-    """
+    ``group_size`` nearest points (``valid`` (..., N): invalid points are neither) -> centers
+    (..., G, 3) world metres, patches (..., G, K, C) (xyz relative to the centre, metres) and idx
+    (..., G, K) int64 into N."""
     center_idx, idx = patch_indices(points, num_groups, group_size, valid=valid)
     centers, patches = patches_from_indices(points, center_idx, idx)
     return centers, patches, idx

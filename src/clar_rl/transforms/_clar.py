@@ -99,8 +99,7 @@ class CLAREncode(TensorDictTransform):
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs: Any) -> "CLAREncode":
-        """The encoder of a pre-training checkpoint (``CLAREncoder.from_checkpoint``); ``kwargs`` go to
-        ``CLAREncode``."""
+        """A ``CLAREncode(**kwargs)`` of a pre-training checkpoint's ``CLAREncoder.from_checkpoint``."""
         from clar_rl.models import CLAREncoder
 
         return cls(CLAREncoder.from_checkpoint(path), **kwargs)

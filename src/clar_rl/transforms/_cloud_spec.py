@@ -84,8 +84,6 @@ class CloudSpec:
         sitegroup: site groups drawn (MuJoCo's ``mjvOption.sitegroup``, 6 flags of 0/1).
         camera_poses: moved cameras ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``
             (checked against the model where the chain is built); not compared by ``==``.
-
-    Every field is checked here (``ValueError`` naming the field and the valid values).
     """
 
     cameras: tuple[str, ...] = ("corner",)

@@ -28,22 +28,17 @@ def _np(x: torch.Tensor) -> np.ndarray:
 
 
 class RerunLogger(TensorDictTransform):
-    """Log what the model sees under ``world/``, one rerun time step per env step: the cloud
-    (coloured by rgb, else by height), each camera's frustum with its rgb and depth, the hand.
-
-    Args:
-        path: ``.rrd`` file to write.
-        cameras: cameras logged (default: all found under ``"cameras"``).
-        env_index: which env of a batch is logged.
-    """
+    """Log what the model sees to the ``.rrd`` file ``path``, under ``world/``, one rerun time step
+    per env step: the cloud (coloured by rgb, else by height), each camera's frustum with its rgb
+    and depth, the hand; ``cameras``: those logged (default: all under ``"cameras"``);
+    ``env_index``: the env of a batch logged."""
 
     def __init__(self, path: str | Path, *, cameras: Sequence[str] | None = None, env_index: int = 0):
         super().__init__(in_keys=[], out_keys=[])
         rr = _import_rerun()
-        self.path = Path(path)
         self.rec = rr.RecordingStream("clar_rl")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec.save(str(self.path))
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.rec.save(str(path))
         self.cameras = list(cameras) if cameras is not None else None
         self.env_index = env_index
         self._step_count = 0
@@ -58,8 +53,7 @@ class RerunLogger(TensorDictTransform):
         """Log one (possibly batched) tensordict at ``step`` (default: an internal counter)."""
         rr = _import_rerun()
         td = self._row(tensordict)
-        step = self._step_count if step is None else step
-        self.rec.set_time("step", sequence=step)
+        self.rec.set_time("step", sequence=self._step_count if step is None else step)
         cloud = td.get(keys.POINT_CLOUD, None)
         if cloud is not None:
             c = _np(cloud)
