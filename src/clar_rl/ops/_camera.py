@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from clar_rl.core import check_int, check_number, plain
+from clar_rl.core import check_fields, check_int, check_number, plain
 
 # nearer points (metres) are projected at this depth so that uv stays finite
 _MIN_PROJECTION_DEPTH = 1e-6
@@ -31,13 +31,11 @@ def fovy_intrinsics(
     height: int,
     width: int,
     *,
-    device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> Tensor:
     """Pinhole intrinsics of a MuJoCo camera: ``fovy_deg`` (...,) degrees, image size in pixels ->
     K (..., 3, 3) with fx = fy = (H/2) / tan(fovy/2), cx = W/2, cy = H/2 (device: ``fovy_deg``'s)."""
-    if device is None and isinstance(fovy_deg, Tensor):
-        device = fovy_deg.device
+    device = fovy_deg.device if isinstance(fovy_deg, Tensor) else None
     # f in float64, rounded once: float32 K matches MuJoCo's own float64 maths
     fovy = torch.as_tensor(fovy_deg, device=device).to(torch.float64)
     f = ((height / 2.0) / torch.tan(fovy * (math.pi / 360.0))).to(dtype)
@@ -68,25 +66,15 @@ def camera_extrinsics(cam_xpos: Tensor, cam_xmat: Tensor) -> Tensor:
     return T
 
 
-def camera_to_world(points_cam: Tensor, extrinsics: Tensor) -> Tensor:
-    """Camera-frame points (..., N, 3) metres -> world (..., N, 3); extrinsics (..., 4, 4) camera-to-world."""
-    R = extrinsics[..., :3, :3]
-    t = extrinsics[..., :3, 3]
-    return points_cam @ R.transpose(-1, -2) + t.unsqueeze(-2)
-
-
 def world_to_camera(points: Tensor, extrinsics: Tensor) -> Tensor:
     """World points (..., N, 3) -> camera frame (..., N, 3) metres: ``p_cam = R^T (p_world - t)``
     (the rotation of a rigid camera-to-world (..., 4, 4) is orthonormal)."""
-    R = extrinsics[..., :3, :3]
-    t = extrinsics[..., :3, 3]
-    return (points - t.unsqueeze(-2)) @ R
+    return (points - extrinsics[..., :3, 3].unsqueeze(-2)) @ extrinsics[..., :3, :3]
 
 
 def check_camera_inputs(depth: Tensor | None, intrinsics: Tensor, extrinsics: Tensor) -> None:
-    """Reject inputs that would give silently wrong points: ``TypeError`` for an integer depth
-    (sensor units, not metres), ``ValueError`` unless intrinsics are (..., 3, 3) and extrinsics
-    (..., 4, 4) (a projection matrix's entries do not sit where K's do)."""
+    """Refuse inputs that would give silently wrong points: an integer depth (sensor units), a
+    projection matrix for K (its entries do not sit where K's do)."""
     if depth is not None and not torch.is_floating_point(depth):
         raise TypeError(
             f"depth must be floating-point metres along the camera axis, got dtype {depth.dtype}; an "
@@ -109,19 +97,10 @@ def depth_to_points(
     *,
     max_depth: float | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Back-project a depth image to world-frame points: x = (u - cx) d / fx, y = -(v - cy) d / fy,
-    z = -d in the camera frame (skew ignored: MuJoCo cameras have none).
-
-    Args:
-        depth: (..., H, W) metres along the camera axis, 0 = miss.
-        intrinsics: (..., 3, 3) pinhole K in pixels; extrinsics: (..., 4, 4) camera-to-world.
-        max_depth: optional far limit in metres; deeper pixels are invalid.
-
-    Returns:
-        points: (..., H*W, 3) world metres, row-major pixel order; invalid pixels are exactly 0.
-        valid: (..., H*W) bool, True where depth is finite, > 0 (and <= max_depth).
-
-    Raises: as :func:`check_camera_inputs`.
+    """Back-project depth images (..., H, W), metres along the camera axis (0 = miss), through
+    pinhole K (..., 3, 3) in pixels (no skew: MuJoCo cameras have none) and camera-to-world
+    extrinsics (..., 4, 4) -> points (..., H*W, 3) world metres in row-major pixel order, exactly 0
+    where invalid, and valid (..., H*W) bool: depth finite, > 0 and <= ``max_depth`` metres if given.
     """
     check_camera_inputs(depth, intrinsics, extrinsics)
     H, W = depth.shape[-2:]
@@ -132,18 +111,12 @@ def depth_to_points(
         valid &= d <= max_depth
     # zero invalid depths first: NaN/inf never reach the output or the gradient
     d = torch.where(valid, d, torch.zeros((), device=d.device, dtype=dtype))
-    # pixel centres, flattened row-major: pixel (i, j) -> (u, v) = (j + 0.5, i + 0.5)
     rows, cols = (torch.arange(n, device=depth.device, dtype=dtype) + 0.5 for n in (H, W))
     v, u = (c.reshape(-1) for c in torch.meshgrid(rows, cols, indexing="ij"))
-    K = intrinsics.to(dtype)
-    fx, fy = K[..., 0, 0, None], K[..., 1, 1, None]
-    cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
-    x = (u - cx) * d / fx
-    y = -(v - cy) * d / fy
-    z = -d
-    x, y, z = torch.broadcast_tensors(x, y, z)
-    points_cam = torch.stack((x, y, z), dim=-1)
-    points = camera_to_world(points_cam, extrinsics.to(dtype))
+    fx, fy, cx, cy = _pinhole(intrinsics.to(dtype))
+    points_cam = torch.stack(torch.broadcast_tensors((u - cx) * d / fx, -(v - cy) * d / fy, -d), dim=-1)
+    E = extrinsics.to(dtype)
+    points = points_cam @ E[..., :3, :3].transpose(-1, -2) + E[..., :3, 3].unsqueeze(-2)
     points = torch.where(valid.unsqueeze(-1), points, torch.zeros((), device=d.device, dtype=dtype))
     if valid.shape != points.shape[:-1]:  # intrinsics/extrinsics carried extra batch dims
         valid = valid.expand(points.shape[:-1]).clone()
@@ -152,24 +125,20 @@ def depth_to_points(
 
 def project_points(points: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> tuple[Tensor, Tensor]:
     """Project world points (..., N, 3) metres into a camera (intrinsics (..., 3, 3), extrinsics
-    (..., 4, 4) camera-to-world).
-
-    Returns:
-        uv: (..., N, 2) pixels (u right, v down; pixel centres at +0.5), finite also for points
-            behind the camera (mask those with ``depth > 0``).
-        depth: (..., N) metres along the camera axis, positive in front of the camera.
-    """
+    (..., 4, 4) camera-to-world) -> uv (..., N, 2) pixels (u right, v down, centres at +0.5; finite
+    also behind the camera: mask with ``depth > 0``), depth (..., N) metres along the camera axis."""
     check_camera_inputs(None, intrinsics, extrinsics)
     dtype = torch.promote_types(torch.promote_types(points.dtype, intrinsics.dtype), extrinsics.dtype)
     p = world_to_camera(points.to(dtype), extrinsics.to(dtype))
     depth = -p[..., 2]
     d = depth.clamp_min(_MIN_PROJECTION_DEPTH)
-    K = intrinsics.to(dtype)
-    fx, fy = K[..., 0, 0, None], K[..., 1, 1, None]
-    cx, cy = K[..., 0, 2, None], K[..., 1, 2, None]
-    u = fx * p[..., 0] / d + cx
-    v = -fy * p[..., 1] / d + cy
-    return torch.stack((u, v), dim=-1), depth
+    fx, fy, cx, cy = _pinhole(intrinsics.to(dtype))
+    return torch.stack((fx * p[..., 0] / d + cx, -fy * p[..., 1] / d + cy), dim=-1), depth
+
+
+def _pinhole(K: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """fx, fy, cx, cy (..., 1) of K (..., 3, 3), to broadcast over a trailing point axis."""
+    return K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 2, None], K[..., 1, 2, None]
 
 
 def look_at(eye: Tensor, target: Tensor, up: Sequence[float] = (0.0, 0.0, 1.0)) -> Tensor:
@@ -267,23 +236,16 @@ def orbit_camera(
     base_fovy: float,
 ) -> tuple[Tensor, Tensor, float]:
     """A camera moved by ``offset`` about ``target`` (3,) world metres from a base camera (``xpos``
-    (3,), ``xmat`` (3, 3) or (9,), fovy degrees), as MuJoCo poses.
-
-    The base camera's spherical coordinates about the target are shifted and its rotation relative
-    to its own :func:`look_at` frame is kept (a roll or an off-target aim stays; the zero offset
-    gives the base pose). Returns xpos (3,), xmat (3, 3) in the inputs' promoted dtype, fovy
-    (degrees). Raises ValueError where the elevation leaves (-90, 90) or the fovy (0, 180).
-    """
+    (3,), ``xmat`` (3, 3) or (9,), fovy degrees) -> MuJoCo's xpos (3,), xmat (3, 3) (the inputs'
+    promoted dtype) and fovy degrees; its rotation relative to its own :func:`look_at` frame is kept
+    (a roll or an off-target aim stays). Raises ValueError where the elevation leaves (-90, 90) or
+    the fovy (0, 180)."""
     fovy = float(base_fovy) + offset.fovy_deg
     xpos, xmat = orbit_poses(base_xpos, base_xmat, target, torch.tensor(float(offset.azimuth_deg)),
                              torch.tensor(float(offset.elevation_deg)), torch.tensor(float(offset.distance_scale)))
     if not 0.0 < fovy < 180.0:
         raise ValueError(f"fovy {base_fovy} + {offset.fovy_deg} deg leaves (0, 180)")
     return xpos, xmat, fovy
-
-
-#: the ways a :class:`CameraRandomization` redraws cameras
-RANDOMIZE_PER = ("episode", "step")
 
 
 def _check_range(name: str, value, *, positive: bool = False) -> tuple[float, float]:
@@ -320,23 +282,16 @@ class CameraRandomization:
             raise ValueError(f"camera_randomization.elevation_deg must lie in (-180, 180), got {list(el)}")
         object.__setattr__(self, "elevation_deg", el)
         object.__setattr__(self, "distance_scale", _check_range("distance_scale", self.distance_scale, positive=True))
-        if self.per not in RANDOMIZE_PER:
-            raise ValueError(f"camera_randomization.per must be one of {', '.join(RANDOMIZE_PER)}, got {self.per!r}")
+        if self.per not in ("episode", "step"):
+            raise ValueError(f"camera_randomization.per must be one of episode, step, got {self.per!r}")
         check_int("camera_randomization.seed", self.seed, low=0)
 
     @classmethod
     def from_any(cls, value) -> "CameraRandomization | None":
-        """``None`` (no randomisation), a dict of the fields (a config file's), or an instance."""
+        """``None`` (no randomisation), a mapping of the fields (a config file's), or an instance."""
         if value is None or isinstance(value, cls):
             return value
-        if isinstance(value, dict):
-            names = [f.name for f in dataclasses.fields(cls)]
-            unknown = sorted(set(value) - set(names))
-            if unknown:
-                raise ValueError(f"unknown camera_randomization fields {unknown}; valid: {names}")
-            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
-        raise ValueError(f"camera_randomization must be a mapping of {[f.name for f in dataclasses.fields(cls)]} "
-                         f"or null, got {value!r}")
+        return cls(**check_fields("", value, [f.name for f in dataclasses.fields(cls)], "camera_randomization"))
 
     def to_dict(self) -> dict:
         """JSON-ready fields (ranges as lists)."""

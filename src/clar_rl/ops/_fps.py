@@ -11,14 +11,13 @@ point in 1.0.2 and are not used), ``"triton"`` (CUDA, ``fps_triton.py``), ``"war
 from __future__ import annotations
 
 import functools
+import importlib
 import operator
-import os
-from typing import Callable, Literal
+from typing import Callable
 
 import torch
 from torch import Tensor
 
-Backend = Literal["auto", "torch", "fpsample", "triton", "warp"]
 FPS_BACKENDS = ("auto", "torch", "fpsample", "triton", "warp")
 
 # Sentinels of the running min-distance: any real squared distance is >= 0, so a picked point
@@ -27,56 +26,55 @@ _PICKED = -1.0
 _INVALID = float("-inf")
 
 
+def check_num_points(num_points, name: str = "num_points") -> int:
+    """``num_points`` as an int, or ``ValueError`` if it is not a positive integer (2.5, "1024", True)."""
+    try:
+        if isinstance(num_points, bool):
+            raise TypeError
+        n = operator.index(num_points)  # ints and integer tensors/numpy scalars; never rounds a float
+    except TypeError:
+        raise ValueError(f"{name} must be a positive integer (points per cloud), got {num_points!r} "
+                         f"({type(num_points).__name__}); pass an int such as 1024") from None
+    if n < 1:
+        raise ValueError(f"{name} must be a positive integer (points per cloud), got {n}")
+    return int(n)
+
+
 def farthest_point_sample(
     points: Tensor,
     num_samples: int,
     *,
     valid: Tensor | None = None,
-    backend: Backend = "auto",
+    backend: str = "auto",
 ) -> Tensor:
     """Indices (..., N) int64 of a farthest point sample of each cloud ``points`` (..., M, C >= 3,
     xyz metres first); ``valid`` (..., M) bool: False (or non-finite) points are never picked.
 
     Raises ValueError where a row has no valid point (naming the rows), or on bad shapes / backend.
     """
-    xyz, valid, lead = _flatten_inputs(points, valid, num_samples)
+    num_samples = check_num_points(num_samples, "num_samples")
+    xyz, valid, lead = _flatten_inputs(points, valid)
     n_valid = valid.sum(-1)
     lo, hi = torch.stack((n_valid.min(), n_valid.max())).tolist()  # the one host sync
     if lo == 0:
         _raise_if_empty_rows(n_valid, lead)
-    picks = _BACKEND_FNS[_resolve_backend(backend, xyz)](xyz, min(num_samples, hi), valid)
-    return pad_cyclic(picks, n_valid, num_samples).reshape(*lead, num_samples)
-
-
-def pad_cyclic(picks: Tensor, n_valid: Tensor, num_samples: int) -> Tensor:
-    """The padding rule ``idx[k] = picks[k mod n_valid]``: picks (B, S), n_valid (B,) -> (B, N) int64."""
+    picks = _backend_fn(backend, xyz)(xyz, min(num_samples, hi), valid)
     cols = torch.arange(num_samples, device=picks.device).unsqueeze(0) % n_valid.unsqueeze(1)
-    return picks.gather(1, cols)
+    return picks.gather(1, cols).reshape(*lead, num_samples)
 
 
-def _flatten_inputs(points: Tensor, valid: Tensor | None, num_samples: int) -> tuple[Tensor, Tensor, torch.Size]:
+def _flatten_inputs(points: Tensor, valid: Tensor | None) -> tuple[Tensor, Tensor, torch.Size]:
     """Check shapes; return xyz (B, M, 3), valid (B, M) bool and the leading shape."""
     if points.dim() < 2 or points.shape[-1] < 3:
         raise ValueError(f"points must be (..., M, C>=3), got {tuple(points.shape)}")
-    try:
-        if isinstance(num_samples, bool):
-            raise TypeError
-        operator.index(num_samples)  # a float such as 2.5 is refused, never rounded
-    except TypeError:
-        raise ValueError(f"num_samples must be a positive integer, got {num_samples!r} ({type(num_samples).__name__})") from None
-    if num_samples < 1:
-        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
     lead, M = points.shape[:-2], points.shape[-2]
     xyz = points[..., :3].reshape(-1, M, 3)
     if xyz.dtype in (torch.float16, torch.bfloat16):
         xyz = xyz.float()
+    if valid is not None and valid.shape != points.shape[:-1]:
+        raise ValueError(f"valid must be {tuple(points.shape[:-1])}, got {tuple(valid.shape)}")
     finite = torch.isfinite(xyz).all(-1)
-    if valid is None:
-        valid = finite
-    else:
-        if valid.shape != points.shape[:-1]:
-            raise ValueError(f"valid must be {tuple(points.shape[:-1])}, got {tuple(valid.shape)}")
-        valid = valid.reshape(-1, M).to(torch.bool) & finite
+    valid = finite if valid is None else valid.reshape(-1, M).to(torch.bool) & finite
     # zero invalid coordinates: a NaN would survive torch.minimum against -inf and win argmax
     xyz = torch.where(valid.unsqueeze(-1), xyz, torch.zeros((), device=xyz.device, dtype=xyz.dtype))
     return xyz, valid, lead
@@ -92,18 +90,28 @@ def _raise_if_empty_rows(n_valid: Tensor, lead: torch.Size) -> None:
     raise ValueError(f"farthest_point_sample: no valid point in batch rows {names}{more}")
 
 
-def _resolve_backend(backend: str, xyz: Tensor) -> str:
-    """Concrete backend for ``backend`` and the flattened (B, M, 3) input."""
+def _backend_fn(backend: str, xyz: Tensor) -> Callable[[Tensor, int, Tensor], Tensor]:
+    """The FPS function of ``backend`` for the flattened (B, M, 3) input."""
     if backend not in FPS_BACKENDS:
         raise ValueError(f"unknown FPS backend {backend!r}; choose one of {FPS_BACKENDS}")
-    device = xyz.device
     if backend == "auto":
-        return _auto_backend(xyz)
-    if backend == "fpsample" and device.type != "cpu":
+        backend = _auto_backend(xyz)
+    device = xyz.device.type
+    if backend == "fpsample" and device != "cpu":
         raise ValueError("FPS backend 'fpsample' runs on CPU tensors only")
-    if backend == "triton" and device.type != "cuda" and os.environ.get("TRITON_INTERPRET", "0") != "1":
-        raise ValueError("FPS backend 'triton' runs on CUDA tensors only (or CPU under TRITON_INTERPRET=1)")
-    return backend
+    if backend == "warp" and device != "cpu":  # one thread per cloud: far too serial for a GPU
+        raise ValueError("FPS backend 'warp' runs on CPU tensors only; use 'triton' or 'torch' on CUDA")
+    if backend == "triton":
+        from clar_rl.ops.fps_triton import fps_triton, interpreting
+
+        if device != "cuda" and not interpreting():
+            raise ValueError("FPS backend 'triton' runs on CUDA tensors only (or CPU under TRITON_INTERPRET=1)")
+        return fps_triton
+    if backend == "warp":
+        from clar_rl.ops.fps_warp import fps_warp
+
+        return fps_warp
+    return fps_fpsample if backend == "fpsample" else fps_torch
 
 
 def _auto_backend(xyz: Tensor) -> str:
@@ -120,11 +128,9 @@ def _auto_backend(xyz: Tensor) -> str:
 @functools.lru_cache(maxsize=None)
 def triton_available() -> bool:
     """True when the optional Triton FPS kernel can be imported."""
-    try:
-        from clar_rl.ops import fps_triton
-    except ImportError:
-        return False
-    return fps_triton.AVAILABLE
+    from clar_rl.ops.fps_triton import AVAILABLE
+
+    return AVAILABLE
 
 
 def fps_torch(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
@@ -143,7 +149,12 @@ def fps_torch(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
         out[:, k : k + 1] = sel
         if k + 1 == n_steps:
             break
-        _sq_dist_to(x, y, z, sel, d, tmp)
+        # d = |p - p[sel]|^2 per row, summed as (dx^2 + dy^2) + dz^2 (the other backends' order)
+        torch.sub(x, x.gather(1, sel), out=d)
+        d.mul_(d)
+        for c in (y, z):
+            torch.sub(c, c.gather(1, sel), out=tmp)
+            d.add_(tmp.mul_(tmp))
         torch.minimum(dist, d, out=dist)
         # mark the pick (its distance is 0) so that duplicates of it still win ties
         dist.scatter_(1, sel, _PICKED)
@@ -151,23 +162,13 @@ def fps_torch(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
     return out
 
 
-def _sq_dist_to(x: Tensor, y: Tensor, z: Tensor, sel: Tensor, d: Tensor, tmp: Tensor) -> None:
-    """d = |p - p[sel]|^2 per row, summed as (dx^2 + dy^2) + dz^2 into preallocated buffers."""
-    torch.sub(x, x.gather(1, sel), out=d)
-    d.mul_(d)
-    torch.sub(y, y.gather(1, sel), out=tmp)
-    tmp.mul_(tmp)
-    d.add_(tmp)
-    torch.sub(z, z.gather(1, sel), out=tmp)
-    tmp.mul_(tmp)
-    d.add_(tmp)
-
-
 def fps_fpsample(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
     """``fps_torch`` by ``fpsample.fps_sampling`` (float32, one row at a time): only the valid
     points are passed, REVERSED with ``start_idx`` = last, since fpsample breaks ties towards the
     highest index; a row where it re-picked a duplicate point is recomputed with ``fps_torch``."""
-    fpsample = _import_fpsample()
+    if not fpsample_available():
+        raise ImportError("FPS backend 'fpsample' needs `pip install fpsample` (extra: clar_rl[fps])")
+    import fpsample
     import numpy as np
 
     B = xyz.shape[0]
@@ -194,38 +195,7 @@ def fps_fpsample(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
 def fpsample_available() -> bool:
     """True when the optional ``fpsample`` package can be imported."""
     try:
-        _import_fpsample()
+        importlib.import_module("fpsample")
     except ImportError:
         return False
     return True
-
-
-def _import_fpsample():
-    try:
-        import fpsample
-    except ImportError as e:  # depends on the environment
-        raise ImportError("FPS backend 'fpsample' needs `pip install fpsample` (extra: clar_rl[fps])") from e
-    return fpsample
-
-
-def _fps_triton(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
-    from clar_rl.ops import fps_triton
-
-    return fps_triton.fps_triton(xyz, n_steps, valid)
-
-
-def _fps_warp(xyz: Tensor, n_steps: int, valid: Tensor) -> Tensor:
-    from clar_rl.ops.fps_warp import fps_warp
-
-    if xyz.device.type != "cpu":
-        # one thread per cloud: far too serial for a GPU
-        raise ValueError("FPS backend 'warp' runs on CPU tensors only; use 'triton' or 'torch' on CUDA")
-    return fps_warp(xyz, n_steps, valid)
-
-
-_BACKEND_FNS: dict[str, Callable[[Tensor, int, Tensor], Tensor]] = {
-    "torch": fps_torch,
-    "fpsample": fps_fpsample,
-    "triton": _fps_triton,
-    "warp": _fps_warp,
-}

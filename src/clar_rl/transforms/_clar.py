@@ -18,11 +18,11 @@ class PatchGroup(TensorDictTransform):
     """Point-MAE patches of ``point_cloud`` ``(*B, N, 3|6)``: ``patches`` ``(*B, G, K, C)`` (xyz
     relative to the patch centre, metres) and ``patch_centers`` ``(*B, G, 3)`` world metres."""
 
-    def __init__(self, num_groups: int = 64, group_size: int = 32, *, backend: str = "auto"):
+    def __init__(self, num_groups: int = 64, group_size: int = 32):
         super().__init__(in_keys=[keys.POINT_CLOUD], out_keys=[keys.PATCHES, keys.PATCH_CENTERS])
         if num_groups <= 0 or group_size <= 0:
             raise ValueError(f"num_groups and group_size must be positive, got {num_groups}, {group_size}")
-        self.num_groups, self.group_size, self.backend = int(num_groups), int(group_size), backend
+        self.num_groups, self.group_size = int(num_groups), int(group_size)
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         pts = tensordict.get(self.in_keys[0])
@@ -30,7 +30,7 @@ class PatchGroup(TensorDictTransform):
             raise ValueError(f"{self.in_keys[0]!r} must be (*B, N, C>=3), got {tuple(pts.shape)}")
         if pts.shape[-2] < self.group_size:
             raise ValueError(f"{self.in_keys[0]!r} has {pts.shape[-2]} points, fewer than group_size={self.group_size}")
-        centers, patches, _ = group_patches(pts, self.num_groups, self.group_size, backend=self.backend)
+        centers, patches, _ = group_patches(pts, self.num_groups, self.group_size)
         tensordict.set(self.out_keys[0], patches)
         tensordict.set(self.out_keys[1], centers)
         return tensordict
@@ -54,8 +54,8 @@ class CLAREncode(TensorDictTransform):
         encoder: a ``CLAREncoder`` (or a module ``(B, N, 3) -> (feature (B, D), tokens (B, G, D'),
             centers (B, G, 3))``); default: a new one of ``preset``.
         frozen: eval mode and no gradients; ``False``: it trains with the loss that consumes it.
-        patch_tokens_key: also write the patch tokens ``(*B, G, D')`` (and the centres).
-        device: where the encoder runs; ``None``: the input's device.
+        patch_tokens_key: also write the patch tokens ``(*B, G, D')`` (and the centres); the
+            encoder runs on the input's device.
     """
 
     def __init__(
@@ -66,18 +66,15 @@ class CLAREncode(TensorDictTransform):
         in_key: str = keys.POINT_CLOUD,
         out_key: str = keys.FEATURE,
         patch_tokens_key: str | None = None,
-        patch_centers_key: str = keys.PATCH_CENTERS,
         frozen: bool = True,
-        device: str | torch.device | None = None,
     ):
-        out_keys = [out_key] + ([patch_tokens_key, patch_centers_key] if patch_tokens_key else [])
+        out_keys = [out_key] + ([patch_tokens_key, keys.PATCH_CENTERS] if patch_tokens_key else [])
         super().__init__(in_keys=[in_key], out_keys=out_keys)
         if encoder is None:
             from clar_rl.models import CLAREncoder, CLAREncoderConfig
 
             encoder = CLAREncoder(CLAREncoderConfig.preset(preset))
         self.encoder = encoder
-        self._device = None if device is None else torch.device(device)
         self.frozen = frozen
 
     @property
@@ -102,42 +99,34 @@ class CLAREncode(TensorDictTransform):
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs: Any) -> "CLAREncode":
-        """The encoder of a pre-training checkpoint (``CLAREncoder.from_checkpoint``); ``kwargs`` go to
-        ``CLAREncode``."""
+        """A ``CLAREncode(**kwargs)`` of a pre-training checkpoint's ``CLAREncoder.from_checkpoint``."""
         from clar_rl.models import CLAREncoder
 
         return cls(CLAREncoder.from_checkpoint(path), **kwargs)
 
     @property
     def feature_dim(self) -> int:
-        return int(getattr(self.encoder, "out_dim"))
+        return int(self.encoder.out_dim)
 
     def _transform(self, tensordict: TensorDictBase) -> TensorDictBase:
         key = self.in_keys[0]
-        pts = tensordict.get(key, None)
-        if pts is None:
-            raise KeyError(
-                f"CLAREncode reads the world-frame cloud {key!r} (*B, N, 3|6), which this tensordict lacks "
-                f"(it has {sorted(map(str, tensordict.keys(include_nested=True, leaves_only=True)))[:12]}). "
-                "It is written by the point-cloud chain (clar_rl.transforms.point_cloud_transforms: "
-                "... CropWorkspace, FarthestPointSample): put CLAREncode after it, or pass in_key= the "
-                "key that holds your cloud."
-            )
+        pts = self._need(tensordict, key, "the world-frame cloud (*B, N, 3|6) of the point-cloud chain, "
+                         "clar_rl.transforms.point_cloud_transforms: put CLAREncode after it, or pass in_key= "
+                         "the key that holds your cloud")
         if self._frozen and self.encoder.training:
             self.encoder.eval()  # someone called .train() on the encoder itself
         if pts.ndim < 2 or pts.shape[-1] < 3:
             raise ValueError(f"{key!r} must be (*B, N, 3|6), got {tuple(pts.shape)}")
         batch, n = pts.shape[:-2], pts.shape[-2]
         flat = pts[..., :3].reshape(-1, n, 3)
-        device = self._device or flat.device
-        if next(self.encoder.parameters()).device != device:
-            self.encoder.to(device)
+        if next(self.encoder.parameters()).device != flat.device:
+            self.encoder.to(flat.device)
         with torch.set_grad_enabled(not self._frozen and torch.is_grad_enabled()):
-            feature, tokens, centers = self.encoder(flat.to(device))
-        tensordict.set(self.out_keys[0], feature.reshape(*batch, -1).to(pts.device))
+            feature, tokens, centers = self.encoder(flat)
+        tensordict.set(self.out_keys[0], feature.reshape(*batch, -1))
         if len(self.out_keys) > 1:
-            tensordict.set(self.out_keys[1], tokens.reshape(*batch, *tokens.shape[1:]).to(pts.device))
-            tensordict.set(self.out_keys[2], centers.reshape(*batch, *centers.shape[1:]).to(pts.device))
+            tensordict.set(self.out_keys[1], tokens.reshape(*batch, *tokens.shape[1:]))
+            tensordict.set(self.out_keys[2], centers.reshape(*batch, *centers.shape[1:]))
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:

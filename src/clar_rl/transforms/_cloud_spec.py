@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from clar_rl.core import check_bool, check_int, check_number
+from clar_rl.core import check_bool, check_int, check_number, plain
 from clar_rl.envs import normalize_cameras, resolve_cameras, task_model
 from clar_rl.envs.sites import MUJOCO_SITEGROUP, check_sitegroup
 from clar_rl.ops import check_box, check_num_points
@@ -24,18 +24,14 @@ from clar_rl.ops import check_box, check_num_points
 def check_device(name: str, value: Any, *, auto: bool = True, none: str | None = None) -> str | None:
     """A torch device name (``cpu``, ``cuda``, ``cuda:1``; ``auto`` when allowed), else
     ``ValueError`` naming the field and the valid values. ``none``: what ``None`` means."""
-    if value is None and none is not None:
-        return None
-    valid = ("auto, " if auto else "") + "cpu, cuda or cuda:N" + (f", or null for {none}" if none else "")
-    if isinstance(value, str) and (value == "auto" and auto):
+    if (value is None and none is not None) or (auto and isinstance(value, str) and value == "auto"):
         return value
     try:
-        if not isinstance(value, (str, torch.device)) or not str(value):
-            raise TypeError
-        dev = torch.device(value)
+        kind = torch.device(value).type if isinstance(value, (str, torch.device)) and str(value) else None
     except (RuntimeError, TypeError, ValueError):
-        raise ValueError(f"{name} must be {valid}; got {value!r}") from None
-    if dev.type not in ("cpu", "cuda"):
+        kind = None
+    if kind not in ("cpu", "cuda"):
+        valid = ("auto, " if auto else "") + "cpu, cuda or cuda:N" + (f", or null for {none}" if none else "")
         raise ValueError(f"{name} must be {valid}; got {value!r}")
     return str(value)
 
@@ -88,8 +84,6 @@ class CloudSpec:
         sitegroup: site groups drawn (MuJoCo's ``mjvOption.sitegroup``, 6 flags of 0/1).
         camera_poses: moved cameras ``{camera: (xpos (3,), xmat (3, 3), fovy degrees or None)}``
             (checked against the model where the chain is built); not compared by ``==``.
-
-    Every field is checked here (``ValueError`` naming the field and the valid values).
     """
 
     cameras: tuple[str, ...] = ("corner",)
@@ -120,16 +114,11 @@ class CloudSpec:
             raise ValueError(f"camera_poses moves {unused}, which this chain does not render (cameras={list(cams)})")
         set_(self, "camera_poses", poses or None)
 
-    # ------------------------------------------------------------------ construction
-    @classmethod
-    def field_names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(cls))
-
     @classmethod
     def from_fields(cls, obj: Any) -> "CloudSpec":
         """The spec of a config with flat fields of the same names (e.g. ``DemoConfig``); fields
         the object lacks keep their defaults."""
-        return cls(**{n: getattr(obj, n) for n in cls.field_names() if hasattr(obj, n)})
+        return cls(**{f.name: getattr(obj, f.name) for f in dataclasses.fields(cls) if hasattr(obj, f.name)})
 
     @classmethod
     def from_record(cls, d: Mapping[str, Any]) -> "CloudSpec":
@@ -138,13 +127,12 @@ class CloudSpec:
         missing = [n for n in cls.RECORDED if n not in d]
         if missing:
             raise ValueError(f"a recorded point-cloud spec lacks {', '.join(missing)}")
-        return cls(**{n: d[n] for n in cls.field_names() if n in d})
+        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
 
     def replace(self, **changes: Any) -> "CloudSpec":
         """A checked copy with ``changes`` (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
 
-    # ------------------------------------------------------------------ checks and views
     def check_tasks(self, tasks: Sequence[str]) -> "CloudSpec":
         """``self`` when every task's model has :attr:`cameras`, else ``ValueError`` naming the valid ones."""
         check_cameras(self.cameras, tasks)
@@ -158,9 +146,7 @@ class CloudSpec:
     def to_dict(self) -> dict[str, Any]:
         """The JSON form recorded in identities and manifests (lists, not tuples; ``camera_poses``
         only when cameras are moved)."""
-        out = {"cameras": list(self.cameras), "height": self.height, "width": self.width,
-               "num_points": self.num_points, "crop": None if self.crop is None else dict(self.crop),
-               "colors": self.colors, "sitegroup": list(self.sitegroup)}
+        out = plain({n: getattr(self, n) for n in self.RECORDED})
         if self.camera_poses:
             out["camera_poses"] = {name: [_plain(v) for v in pose] for name, pose in self.camera_poses.items()}
         return out

@@ -14,10 +14,6 @@ from clar_rl.envs.sites import site_geoms
 from clar_rl.transforms._base import TensorDictTransform
 from clar_rl.transforms._cloud_spec import CloudSpec
 
-#: Where :class:`RenderRGBD` reads the poses it renders (``source=``).
-RENDER_SOURCES = ("auto", "render_state", "env")
-
-
 class RenderRGBD(TensorDictTransform):
     """Render per-camera rgb, metric depth, segmentation and camera parameters of the whole batch
     with ONE mujoco-warp launch (``model``: an ``MjModel`` or a task name; ``spec``: the cameras,
@@ -39,15 +35,14 @@ class RenderRGBD(TensorDictTransform):
         spec: CloudSpec,
         *,
         rgb: bool = True,
-        depth: bool = True,
         segmentation: bool = False,
         device: str | None = None,
         threads: int | None = None,
         source: str = "auto",
     ):
         super().__init__(in_keys=[keys.RENDER_STATE], out_keys=[keys.CAMERAS])
-        if source not in RENDER_SOURCES:
-            raise ValueError(f"source must be one of {RENDER_SOURCES}, got {source!r}")
+        if source not in ("auto", "render_state", "env"):
+            raise ValueError(f"source must be one of ('auto', 'render_state', 'env'), got {source!r}")
         self.source = source
         self._bound_env = None
         self.mj_model = task_model(model) if isinstance(model, str) else model
@@ -56,7 +51,7 @@ class RenderRGBD(TensorDictTransform):
         resolve_cameras(self.mj_model, spec.cameras)  # fail early, naming the valid cameras
         self.cameras = list(spec.cameras)
         self.height, self.width = spec.height, spec.width
-        self.outputs = {"rgb": rgb, "depth": depth, "segmentation": segmentation}
+        self.outputs = {"rgb": rgb, "depth": True, "segmentation": segmentation}
         self._device = device
         self._threads = threads
         self._scene: WarpScene | None = None
@@ -72,8 +67,7 @@ class RenderRGBD(TensorDictTransform):
         return self._scene
 
     def __getstate__(self):
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
-        state = dict(state)
+        state = dict(super().__getstate__())
         state["_scene"] = None  # device buffers never travel
         state["_bound_env"] = None
         return state
@@ -115,16 +109,8 @@ class RenderRGBD(TensorDictTransform):
                 )
             images = env.render_in_place(self.scene)
         else:
-            render_state = tensordict.get(self.in_keys[0], None)
-            if render_state is None:
-                raise KeyError(
-                    f"{type(self).__name__} needs {self.in_keys[0]!r} in the tensordict (written by clar_rl's "
-                    f"MetaWorld envs); found keys {list(tensordict.keys())}"
-                )
-            images = self.scene.render(render_state)
-        if tensordict.device is not None and images.device != tensordict.device:
-            images = images.to(tensordict.device)
-        tensordict.set(self.out_keys[0], images)
+            images = self.scene.render(self._need(tensordict, self.in_keys[0], "written by clar_rl's MetaWorld envs"))
+        tensordict.set(self.out_keys[0], images)  # moved to the tensordict's device, if it has one
         return tensordict
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -136,8 +122,7 @@ class RenderRGBD(TensorDictTransform):
             cam = Composite(shape=batch, device=device)
             if self.outputs["rgb"]:
                 cam[keys.RGB] = Bounded(0, 255, shape=(*batch, h, w, 3), dtype=torch.uint8, device=device)
-            if self.outputs["depth"]:
-                cam[keys.DEPTH] = Unbounded(shape=(*batch, h, w), dtype=torch.float32, device=device)
+            cam[keys.DEPTH] = Unbounded(shape=(*batch, h, w), dtype=torch.float32, device=device)
             if self.outputs["segmentation"]:
                 cam[keys.SEGMENTATION] = Unbounded(shape=(*batch, h, w), dtype=torch.int32, device=device)
             cam[keys.INTRINSICS] = Unbounded(shape=(*batch, 3, 3), dtype=torch.float32, device=device)
