@@ -29,24 +29,12 @@ import clar_rl
 from clar_rl.data.demos import DEMO_KIND, MissingDemos, demo_digest, load_demo_task, read_identity
 from clar_rl.stages.bc._config import BCConfig
 from clar_rl.storage.checkpoint import (
-    CHECKPOINT_FILES,
-    CHECKPOINT_KIND,
-    CheckpointError,
-    _resolve,
-    checkpoint_digest,
-    latest_checkpoint,
+    CHECKPOINT_FILES, CHECKPOINT_KIND, CheckpointError, checkpoint_digest, latest_checkpoint,
 )
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, write_manifest
 from clar_rl.storage.store import (
-    ArtifactMismatch,
-    ForeignFolder,
-    OlderArtifact,
-    absent_fields,
-    check_identity,
-    check_owned_dir,
-    clear_owned_dir,
-    differences,
-    flatten,
+    ArtifactMismatch, ForeignFolder, OlderArtifact, absent_fields, check_identity, check_owned_dir, clear_owned_dir,
+    differences, flatten,
 )
 
 RUN_KIND = "clar_rl.bc.run"
@@ -102,23 +90,14 @@ def check_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike) -> Path 
         return None
     if not run_dir.is_dir():
         raise ForeignFolder(f"run_dir {run_dir} is a file, not a folder")
-
-    def data_set(what: str) -> ForeignFolder:
-        return ForeignFolder(f"run_dir {run_dir} is or contains a data set ({what}): a run never writes into one. "
-                             "Choose another run_dir.")
-
-    if _contains(run_dir, demos):
-        raise data_set(f"the demos, {demos}")
-    if (run_dir / MANIFEST_NAME).exists():
-        raise data_set(f"{run_dir / MANIFEST_NAME}")
+    real, data = Path(os.path.realpath(run_dir)), Path(os.path.realpath(demos))
+    what = f"the demos, {demos}" if real == data or real in data.parents else None
+    if what or (run_dir / MANIFEST_NAME).exists():
+        raise ForeignFolder(f"run_dir {run_dir} is or contains a data set ({what or run_dir / MANIFEST_NAME}): a run "
+                            "never writes into one. Choose another run_dir.")
     check_owned_dir(run_dir, files=RUN_FILES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run",
                     marker=_is_run_marker, doing="write a behaviour-cloning run into it")
     return latest_checkpoint(run_dir / "checkpoints") if (run_dir / "checkpoints").exists() else None
-
-
-def _contains(folder: Path, path: str | os.PathLike) -> bool:
-    a, b = Path(os.path.realpath(folder)), Path(os.path.realpath(path))
-    return a == b or a in b.parents
 
 
 def clear_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike, *, dry_run: bool = False) -> None:
@@ -165,9 +144,11 @@ def check_inputs(cfg: Any) -> dict[str, str]:
     ``{"text_features": path}`` (multitask); ``FileNotFoundError`` naming the field."""
     out = {}
     if cfg.encoder.kind == "clar":
-        found = find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint")
-        try:
-            out["encoder.checkpoint"] = str(found if Path(found).is_file() else _resolve(found))
+        found = Path(find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint"))
+        try:  # a file, a step dir, or the latest step of a run (checkpoint_digest refuses anything else)
+            step = found if found.is_file() else latest_checkpoint(found) or found
+            checkpoint_digest(step)
+            out["encoder.checkpoint"] = str(step)
         except (CheckpointError, OSError) as err:
             raise FileNotFoundError(f"encoder.checkpoint={cfg.encoder.checkpoint}: no pre-training checkpoint there "
                                     f"({err}). Give a recipes/pretrain.py step dir, checkpoint root or run dir, e.g. "
@@ -283,7 +264,7 @@ def write_run_record(run_dir: Path, identity: dict[str, Any], config: dict[str, 
         try:
             changes = read_manifest(run_dir, RUN_RECORD).get("changes", [])
         except (OSError, ValueError):
-            changes = []
+            pass
     changes += [{"field": d.field, "from": d.stored, "to": d.requested} for d in accepted]
     write_manifest(run_dir, kind=RUN_KIND, format_version=RUN_FORMAT_VERSION, config=config, seed=config.get("seed"),
                    name=RUN_RECORD, extra={"identity": identity, "paths": recorded_paths(config, run_dir),

@@ -1,18 +1,15 @@
 """Behaviour cloning on point-cloud features: training, batched evaluation, results.
 
-The protocol of Lift3D (``shared/REFERENCE.md``): per task 25 train + 5 validation expert episodes
-of 200 steps, an MLP head on [visual feature, robot state], MSE, Adam 1e-3, batch 16, 150 epochs;
-every 10 epochs 25 rollouts from seeds disjoint from the demos' (:func:`clar_rl.rollout.eval_seeds`),
-success at any step. ``protocol=ours`` adds the settings of :data:`clar_rl.stages.bc.PROTOCOLS` (a
-moving average of the weights, evaluated and saved; a cosine learning rate; ...), all in
-:func:`train_epoch`.
+Lift3D's protocol (``shared/REFERENCE.md``): per task 25 train + 5 validation expert episodes of
+200 steps, an MLP head on [visual feature, robot state], MSE, Adam 1e-3, batch 16, 150 epochs; every
+10 epochs 25 rollouts from seeds disjoint from the demos', success at any step. ``protocol=ours``
+adds :data:`clar_rl.stages.bc.PROTOCOLS` (weight average, cosine LR, ...), all in :func:`train_epoch`.
 
 Several tasks train concurrently: their heads are one :class:`~clar_rl.policies.StackedHead` (the
-loss is the sum of per-head means, so every head gets the gradient it would get alone) and trained
+loss is the sum of per-head means: every head gets the gradient it would get alone), trained
 encoders one :class:`~clar_rl.policies.StackedEncoder`; one evaluation rolls out every task's
-episodes as one batch (:class:`~clar_rl.rollout.TaskPool`). ``multitask=True`` trains one head on
-all tasks with a language feature. A frozen encoder's features, and CLAR's grouping, are cached
-beside the demos (:mod:`clar_rl.stages.bc._data`); ``augment`` turns the caches off.
+episodes as one batch (:class:`~clar_rl.rollout.TaskPool`). ``multitask=True``: one head on all
+tasks with a language feature.
 
 Run directory (:mod:`clar_rl.stages.bc._run`)::
 
@@ -554,29 +551,26 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     average = WeightAverage(policy, cfg.ema, _saved_prefixes(cfg)) if cfg.ema else None
     evaluated = average.model if average is not None else policy  # what is evaluated and saved
     chosen = copy.deepcopy(evaluated)  # every task's selected head so far
-    history: list[dict[str, Any]] = []
-    start = 0
-    before: dict[str, float] = {}  # the interrupted part's seconds
-    travels: list[dict[str, Any]] = []  # the resumes from travel checkpoints so far (results' travel_resumes)
+    # before: the interrupted part's seconds; travels: the resumes from travel checkpoints (results' travel_resumes)
+    history, start, before, travels = [], 0, {}, []
     if last is not None:
-        travel = travel_record(last)
-        # a travel checkpoint holds no optimizer state: Adam starts from zero moments (a fresh `opt`)
-        ck = load_checkpoint(last, evaluated, None if travel is not None else opt, map_location=device,
-                             restore_rng=True)
-        history = json.loads(ck.extra["history"])
-        start = int(ck.extra["epoch"])
-        before = json.loads(ck.extra.get("timings") or "{}")
-        travels = json.loads(ck.extra.get("travel_resumes") or "[]")
+        travel = travel_record(last)  # it holds no optimizer state: Adam starts from zero moments (a fresh `opt`)
+        extra = load_checkpoint(last, evaluated, None if travel is not None else opt, map_location=device,
+                                restore_rng=True).extra
+        history, start = json.loads(extra["history"]), int(extra["epoch"])
+        before, travels = json.loads(extra.get("timings") or "{}"), json.loads(extra.get("travel_resumes") or "[]")
         if travel is not None:
-            travels.append(_travel_note(start, travel))
-            warnings.warn(f"{last}: {travels[-1]['note']}; not bit-identical to an uninterrupted run", stacklevel=2)
+            dtype = travel.get("dtype", "?")
+            note = f"resumed at epoch {start} from a travel checkpoint ({dtype} weights, Adam moments reset)"
+            travels.append({"epoch": start, "dtype": dtype, "optimizer": "Adam moments reset",
+                            "source_sha256": travel.get("source_sha256"), "note": note})
+            warnings.warn(f"{last}: {note}; not bit-identical to an uninterrupted run", stacklevel=2)
         if average is not None:  # the live weights (a checkpoint written without the average: its weights)
-            _load_saved_state(policy, ck.extra.get("train_state") or _saved_state(evaluated, cfg), cfg,
-                              f"{last}'s train_state")
-        if "selected_state" not in ck.extra:  # written before runs kept their selection
+            _load_saved_state(policy, extra.get("train_state") or _saved_state(evaluated, cfg), cfg, f"{last}'s train_state")
+        if "selected_state" not in extra:
             raise OlderArtifact(last, "it records no selected_state (the selection so far)",
                                 "a fresh run: python recipes/bc.py run_dir=<a new dir> (the same settings)")
-        _load_saved_state(chosen, ck.extra["selected_state"], cfg, f"{last}'s selected_state")
+        _load_saved_state(chosen, extra["selected_state"], cfg, f"{last}'s selected_state")
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     pool = None
     val_rollouts = cfg.select == "val_rollouts"
@@ -584,8 +578,7 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
         if start < cfg.epochs:  # one pool serves both rollouts (in rounds where it has fewer slots)
             pool = make_eval_pool(cfg, demo_identity, cfg.tasks, identity["backend"], keep_images=cfg.rerun_episodes > 0,
                                   episodes=max(cfg.eval_episodes, cfg.val_episodes if val_rollouts else 0))
-    # the earlier part(s)' wall clock (runs saved before total_s was: at least their training and evaluation)
-    clock.before = float(before.get("total_s", before.get("train_s", 0.0) + before.get("eval_s", 0.0)))
+    clock.before = float(before.get("total_s", 0.0))  # the earlier parts' wall clock
     for k in ("train_s", "eval_s") + (("val_eval_s",) if val_rollouts else ()):
         clock.seconds[k] = float(before.get(k, 0.0))
     best_mean = max((h["mean_success"] for h in history if "mean_success" in h), default=-1.0)
@@ -618,12 +611,10 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
                         rerun_episodes=cfg.rerun_episodes if final else 0, desc=f"eval epoch {done}",
                     )
                 mean = sum(r["success_rate"] for r in res.values()) / len(res)
-                tasks = {}
-                for t, r in res.items():
-                    tasks[t] = {"success_rate": r["success_rate"], "successes": r["successes"], "n": r["n"],
-                                "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)]}
-                    if vres is not None:
-                        tasks[t].update(val_successes=vres[t]["successes"], val_n=vres[t]["n"])
+                tasks = {t: {"success_rate": r["success_rate"], "successes": r["successes"], "n": r["n"],
+                             "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)],
+                             **({"val_successes": vres[t]["successes"], "val_n": vres[t]["n"]} if vres else {})}
+                         for t, r in res.items()}
                 row = {"epoch": done, "train_loss": loss, "mean_success": mean, "backend": pool.backend,
                        "cameras": list(identity["eval_cameras"]), "tasks": tasks}
                 history.append(row)
@@ -637,11 +628,10 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
                 if mean > best_mean:
                     best_mean = mean
                     _save(run_dir, "best", evaluated, opt, done, cfg, history, keep=1, timings=timings, identity=identity)
-                extra = {"selected_state": _saved_state(chosen, cfg)}
-                if average is not None:
-                    extra["train_state"] = _saved_state(policy, cfg)
-                if travels:  # carried on by every later checkpoint (and its travel form)
-                    extra["travel_resumes"] = json.dumps(travels)
+                # travel_resumes: carried on by every later checkpoint (and its travel form)
+                extra = {"selected_state": _saved_state(chosen, cfg),
+                         **({"train_state": _saved_state(policy, cfg)} if average is not None else {}),
+                         **({"travel_resumes": json.dumps(travels)} if travels else {})}
                 # last: a resume continues from it, so the selection and best above are never behind it
                 _save(run_dir, "checkpoints", evaluated, opt, done, cfg, history, keep=2, timings=timings,
                       identity=identity, extra=extra)
@@ -653,13 +643,6 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     if travels:
         results["travel_resumes"] = travels
     return write_results(run_dir, results, history)
-
-
-def _travel_note(epoch: int, travel: dict[str, Any]) -> dict[str, Any]:
-    """What a resume from a travel checkpoint changed (``travel``: its manifest entry), for the results."""
-    dtype = travel.get("dtype", "?")
-    return {"epoch": epoch, "dtype": dtype, "optimizer": "Adam moments reset", "source_sha256": travel.get("source_sha256"),
-            "note": f"resumed at epoch {epoch} from a travel checkpoint ({dtype} weights, Adam moments reset)"}
 
 
 # -- evaluation of a saved run
