@@ -88,11 +88,8 @@ def run(cfg: DemoRunConfig) -> dict[str, Any]:
 def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
     from tqdm import tqdm
 
-    # one implementation of batched rollouts: clar_rl.rollout (envs in-process, one batched render)
-    pool = TaskPool(
-        [cfg.task] * cfg.num_envs, cloud=cfg.cloud, backend=Backend.parse("auto", [cfg.task], cfg.device),
-        keep_images=cfg.rerun, device=cfg.device, num_workers=1, max_steps=cfg.steps,
-    )
+    pool = TaskPool([cfg.task] * cfg.num_envs, cloud=cfg.cloud, backend=Backend.parse("auto", [cfg.task], cfg.device),
+                    keep_images=cfg.rerun, device=cfg.device, num_workers=1, max_steps=cfg.steps)
     logger = RerunLogger(out / "demo.rrd", cameras=cfg.cameras) if cfg.rerun else None
     nvalid = []
     drawn = []  # whether this run drew cloud.png (a file from an earlier demo must not stand for it)
@@ -107,13 +104,11 @@ def _run(cfg: DemoRunConfig, out: Path) -> dict[str, Any]:
             drawn.append(step)
 
     t0 = time.perf_counter()
-    bar = tqdm(total=cfg.steps, desc=f"{cfg.task} expert", unit="step")
     try:
-        result = pool.rollout(pool.expert(), [cfg.seed + i for i in range(cfg.num_envs)], cfg.steps,
-                              on_step=on_step, progress=bar)
+        with pool, tqdm(total=cfg.steps, desc=f"{cfg.task} expert", unit="step") as bar:
+            result = pool.rollout(pool.expert(), [cfg.seed + i for i in range(cfg.num_envs)], cfg.steps,
+                                  on_step=on_step, progress=bar)
     finally:
-        bar.close()
-        pool.close()
         if logger is not None:
             logger.close()
     elapsed = time.perf_counter() - t0

@@ -32,7 +32,7 @@ from clar_rl.data.demos import check_tasks, load_demo_task
 from clar_rl.models import CLAREncoder
 from clar_rl.policies import STATE_DIM, CLARFeature, build_encoder, check_readout
 from clar_rl.stages.bc import cached_features
-from clar_rl.storage.manifest import atomic_file
+from clar_rl.storage.manifest import atomic_file, atomic_write_text
 from clar_rl.training import resolve_device
 
 __all__ = ["PROBE_TARGETS", "POSITION_TARGETS", "DEFAULT_ALPHAS", "RidgeFit", "ProbeConfig", "probe_targets",
@@ -190,16 +190,14 @@ def linear_probe(features: torch.Tensor | None, targets: Mapping[str, torch.Tens
             y = _align_quaternions(y, _align_quaternions(y[tr], y[tr][0]).mean(0))
         if features is None:
             mean = y[tr].mean(0)
-            pred_te, pred_va = mean.expand(te.numel(), -1), mean.expand(va.numel(), -1)
-            out["alpha"][name] = None
-            out["val"][name] = _error(name, pred_va, y[va])
+            pred_te = mean.expand(te.numel(), -1)
+            out["alpha"][name], out["val"][name] = None, _error(name, mean.expand(va.numel(), -1), y[va])
         else:
             fits = fit_ridge(x[tr], y[tr], list(alphas))
             val = [_error(name, f.predict(x[va]), y[va]) for f in fits]
             best = min(range(len(fits)), key=lambda i: (val[i], -fits[i].alpha))  # ties: the stronger penalty
             pred_te = fits[best].predict(x[te])
-            out["alpha"][name] = fits[best].alpha
-            out["val"][name] = val[best]
+            out["alpha"][name], out["val"][name] = fits[best].alpha, val[best]
         out["test"][name] = _error(name, pred_te, y[te])
         out["mse"][name] = out["test"][name] ** 2
     positions = [out["mse"][t] for t in targets if t in POSITION_TARGETS]
@@ -208,7 +206,6 @@ def linear_probe(features: torch.Tensor | None, targets: Mapping[str, torch.Tens
     return out
 
 
-# -- encoders, demo sets, the table
 def probe_encoders(checkpoint: str, seed: int = 0, readout: str = "head") -> dict[str, nn.Module]:
     """``{"checkpoint": the frozen CLAR encoder of checkpoint, "random": the same architecture
     (the checkpoint's recorded encoder config) randomly initialised from ``seed``}``, both
@@ -245,9 +242,8 @@ class ProbeConfig:
         self.num_test = check_int("num_test", self.num_test, low=1)
         self.episodes = check_int("episodes", self.episodes, low=self.num_val + self.num_test + 1,
                                   none="all stored episodes")
-        self.frame_stride = check_int("frame_stride", self.frame_stride, low=1)
-        self.feature_batch = check_int("feature_batch", self.feature_batch, low=1)
-        self.random_seed = check_int("random_seed", self.random_seed, low=0)
+        for name, low in (("frame_stride", 1), ("feature_batch", 1), ("random_seed", 0)):
+            setattr(self, name, check_int(name, getattr(self, name), low=low))
         self.alphas = _check_alphas(self.alphas)
         check_readout(self.readout)
         self.progress = check_bool("progress", self.progress)
@@ -349,12 +345,10 @@ def run_probe(cfg: ProbeConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     table = probe_table(results, cfg)
     rows = _rows(results)
-    with atomic_file(out / "probe.md") as tmp:
-        tmp.write_text(table)
+    atomic_write_text(out / "probe.md", table)
     with atomic_file(out / "probe.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    with atomic_file(out / "probe.json") as tmp:
-        tmp.write_text(json.dumps({"config": asdict(cfg), "results": results}, indent=1, default=str))
+    atomic_write_text(out / "probe.json", json.dumps({"config": asdict(cfg), "results": results}, indent=1, default=str))
     return {"results": results, "table": table, "files": {k: str(out / f"probe.{k}") for k in ("md", "csv", "json")}}

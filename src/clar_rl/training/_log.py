@@ -56,7 +56,6 @@ class LossHistory:
             self._write_all(["step", *keys], [])
         elif any(k not in self._fields for k in keys):
             self._write_all(self.fields + [k for k in keys if k not in self._fields], self.read())
-        assert self._fields is not None
         with open(self.path, "a", newline="") as f:
             w = csv.writer(f)
             for r in rows:
@@ -76,8 +75,7 @@ class LossHistory:
         return len(rows)
 
     def reset(self) -> None:
-        if self.path.exists():
-            self.path.unlink()
+        self.path.unlink(missing_ok=True)
         self._fields = None
 
     def plot(self, png_path: str | os.PathLike, smoothing: float = 0.9, title: str | None = None) -> Path | None:

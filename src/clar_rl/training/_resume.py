@@ -62,8 +62,7 @@ def check_resume_config(saved: Mapping[str, Any] | None, current: Mapping[str, A
     where = f" {checkpoint}" if checkpoint else ""
     if saved is None:
         raise ConfigMismatchError(f"cannot resume from checkpoint{where}: it records no run config to compare with")
-    missing = absent_fields(saved, current, ignore=ignore)
-    if missing:
+    if missing := absent_fields(saved, current, ignore=ignore):
         raise OlderArtifact(checkpoint or "the checkpoint", f"its run config lacks {', '.join(missing)}", redo)
     preset = [d for d in differences(saved, current, ignore=ignore) if d.field == "model.preset"]
     hints = [f"The checkpoint was trained with model preset {preset[0].stored!r}: resume with model={preset[0].stored}."] if preset else []

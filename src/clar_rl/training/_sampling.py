@@ -23,11 +23,9 @@ class ResumableSampler:
         self.rank, self.world_size = rank, world_size
         self.per_rank = self.num_samples // world_size
         if self.per_rank < self.batch_size:
-            raise ValueError(
-                f"{num_samples} samples over {world_size} ranks give {self.per_rank} per rank, fewer than batch_size {batch_size}"
-            )
-        self.epoch = 0
-        self.position = 0
+            raise ValueError(f"{num_samples} samples over {world_size} ranks give {self.per_rank} per rank, fewer than "
+                             f"batch_size {batch_size}")
+        self.epoch, self.position = 0, 0
         self._shard: torch.Tensor | None = None
         self._shard_epoch = -1
 
@@ -38,7 +36,6 @@ class ResumableSampler:
             perm = torch.randperm(self.num_samples, generator=torch.Generator().manual_seed(mixed))
             self._shard = perm[: self.per_rank * self.world_size][self.rank :: self.world_size].clone()
             self._shard_epoch = epoch
-        assert self._shard is not None
         return self._shard
 
     def next_batch(self) -> torch.Tensor:

@@ -32,7 +32,8 @@ from clar_rl.core.rng import capture_rng_state, seed_everything
 from clar_rl.storage.checkpoint import (
     CHECKPOINTS_SUBDIR, latest_checkpoint, load_checkpoint, save_checkpoint, unwrap_model,
 )
-from clar_rl.storage.manifest import atomic_file, to_json
+from clar_rl.storage.checkpoint_travel import travel_record
+from clar_rl.storage.manifest import atomic_write_text, to_json
 from clar_rl.training._distributed import (
     DistInfo, _collective_device, all_gather_objects, all_reduce_mean, barrier, get_rank, get_world_size,
     is_distributed, resolve_device,
@@ -67,9 +68,6 @@ class TrainResult:
     run_dir: Path
     wall_time_s: float
     resumed_from: int | None
-
-
-Hook = Callable[["Trainer", int, Any, Any], None]
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -143,7 +141,7 @@ class Callbacks:
     ``CLARPretrainer.clamp_parameters_`` to keep the logit scale in range."""
 
     prepare_batch: Callable[[Any], Any] | None = None
-    hooks: Sequence[Hook] = ()
+    hooks: Sequence[Callable[["Trainer", int, Any, Any], None]] = ()
     after_optimizer_step: Callable[[], Any] | None = None
 
 
@@ -196,17 +194,12 @@ class Trainer:
         self._last_saved_step: int | None = None
         self._start_step = 0
 
-        module: nn.Module = self.model
-        if info.distributed:
-            module = nn.parallel.DistributedDataParallel(
-                _PlainOutput(module), device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                find_unused_parameters=runtime.find_unused_parameters)
-        self.ddp_model = module
-        compile_ = runtime.compile
+        self.ddp_model: nn.Module = self.model if not info.distributed else nn.parallel.DistributedDataParallel(
+            _PlainOutput(self.model), device_ids=[self.device.index] if self.device.type == "cuda" else None,
+            find_unused_parameters=runtime.find_unused_parameters)
+        c = runtime.compile
         self.forward_model: Callable[[Any], Any] = (
-            torch.compile(module, mode=None if compile_ is True else compile_, dynamic=False) if compile_ else module)
-
-    # -- checkpoints -------------------------------------------------------------------------
+            torch.compile(self.ddp_model, mode=None if c is True else c, dynamic=False) if c else self.ddp_model)
 
     def save(self) -> Path | None:
         """Checkpoint the current step (collective: every rank's RNG state is gathered; rank 0 writes)."""
@@ -234,44 +227,32 @@ class Trainer:
         sampler and this rank's RNG; truncate the loss CSV to the restored step. From a travel
         checkpoint the optimizer starts empty at the schedule's LR, which is ramped back over
         ``rewarmup_steps`` steps (logged as a warning)."""
-        from clar_rl.storage.checkpoint_travel import travel_record
-
         target = path or latest_checkpoint(self.run_dir)
         if target is None:
             raise FileNotFoundError(f"no checkpoint in {self.run_dir}")
         travel = travel_record(target)
         info = load_checkpoint(target, self.model, None if travel is not None else self.optimizer, self.scheduler,
                                map_location="cpu", sampler=self.sampler, restore_rng=True, rank=self.dist.rank)
-        self.step = info.step
-        self._last_saved_step = info.step
-        self.rewarmup = None
-        if isinstance(info.extra, Mapping):
-            self.clock.before = float(info.extra.get("elapsed_s", 0.0))
-            ramp = info.extra.get("rewarmup")
-            if isinstance(ramp, Mapping):
-                self.rewarmup = (int(ramp["start"]), int(ramp["steps"]))
-        if travel is not None:
-            self._start_fresh_optimizer(info.path, travel)
+        self.step = self._last_saved_step = info.step
+        extra = info.extra if isinstance(info.extra, Mapping) else {}
+        self.clock.before = float(extra.get("elapsed_s", self.clock.before))
+        ramp = extra.get("rewarmup")
+        self.rewarmup = (int(ramp["start"]), int(ramp["steps"])) if isinstance(ramp, Mapping) else None
+        if travel is not None:  # empty optimizer state, the restored schedule's LR, a new LR ramp
+            self.optimizer.state.clear()
+            last_lr = getattr(self.scheduler, "get_last_lr", None)
+            for group, lr in zip(self.optimizer.param_groups, last_lr() if last_lr is not None else ()):
+                group["lr"] = lr
+            n = self.steps.rewarmup_steps
+            self.rewarmup = (self.step, n) if n > 0 else None
+            if self.dist.is_main:
+                ramp = (f"the LR is re-warmed linearly over {n} steps (steps {self.step + 1}-{self.step + n}, "
+                        "optim.rewarmup_steps)") if n else "no LR re-warm-up (rewarmup_steps=0)"
+                log.warning("resuming from travel checkpoint %s (weights stored in %s): the optimizer state was "
+                            "dropped, AdamW restarts from zero moments; %s", info.path, travel.get("dtype", "?"), ramp)
         if self.dist.is_main:
             self.history.truncate(self.step)
         return self.step
-
-    def _start_fresh_optimizer(self, path: Path, travel: Mapping[str, Any]) -> None:
-        """After a travel checkpoint: empty optimizer state, the restored schedule's LR, a new LR ramp."""
-        self.optimizer.state.clear()
-        last_lr = getattr(self.scheduler, "get_last_lr", None)
-        if last_lr is not None:
-            for group, lr in zip(self.optimizer.param_groups, last_lr()):
-                group["lr"] = lr
-        n = self.steps.rewarmup_steps
-        self.rewarmup = (self.step, n) if n > 0 else None
-        if self.dist.is_main:
-            ramp = (f"the LR is re-warmed linearly over {n} steps (steps {self.step + 1}-{self.step + n}, "
-                    "optim.rewarmup_steps)") if n else "no LR re-warm-up (rewarmup_steps=0)"
-            log.warning("resuming from travel checkpoint %s (weights stored in %s): the optimizer state was dropped, "
-                        "AdamW restarts from zero moments; %s", path, travel.get("dtype", "?"), ramp)
-
-    # -- logging -----------------------------------------------------------------------------
 
     def _scalars(self, out: Any) -> torch.Tensor:
         if self._log_keys is None:
@@ -289,11 +270,9 @@ class Trainer:
         (buffered: no ``.item()`` sync per step on GPU)."""
         if not self._pending or self._log_keys is None:
             return
-        steps = [s for s, _, _ in self._pending]
-        lrs = [lr for _, _, lr in self._pending]
-        vals = torch.stack([v for _, v, _ in self._pending])
+        steps, vals, lrs = zip(*self._pending)
         self._pending = []
-        vals = all_reduce_mean(vals)
+        vals = all_reduce_mean(torch.stack(vals))
         cols = list(self._log_keys) + (["grad_norm"] if self.steps.grad_clip else [])
         rows = [{"step": s, **dict(zip(cols, r)), "lr": lr} for s, r, lr in zip(steps, vals.cpu().tolist(), lrs)]
         if self.dist.is_main:
@@ -306,10 +285,8 @@ class Trainer:
 
     def _log_progress(self, row: Mapping[str, Any]) -> None:
         """One log line per flush (the recipe puts it on the console and into ``pretrain.log``)."""
-        step = int(row["step"])
-        done = step - self._start_step
-        spent = time.perf_counter() - self.clock.start
-        per_step = spent / done if done > 0 else float("nan")
+        step, done = int(row["step"]), int(row["step"]) - self._start_step
+        per_step = (time.perf_counter() - self.clock.start) / done if done > 0 else float("nan")
         eta = per_step * (self.total_steps - step)
         eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) and eta < 86400 * 30 else "?"
         others = "  ".join(f"{k} {row[k]:.4g}" for k in (self._log_keys or [])[1:] if k.startswith("loss_") and k in row)
@@ -317,11 +294,8 @@ class Trainer:
                  step, self.total_steps, self.loss_key, row[self.loss_key], others, row["lr"], per_step, eta_s)
 
     def plot(self) -> Path | None:
-        if not self.dist.is_main:
-            return None
-        return self.history.plot(self.run_dir / "loss_curves.png", title=str(self.run_dir.name))
-
-    # -- signals -----------------------------------------------------------------------------
+        return (self.history.plot(self.run_dir / "loss_curves.png", title=str(self.run_dir.name))
+                if self.dist.is_main else None)
 
     def _install_signals(self) -> dict[int, Any]:
         if threading.current_thread() is not threading.main_thread():
@@ -340,8 +314,6 @@ class Trainer:
         flag = torch.tensor([1.0 if self._stop_signal is not None else 0.0], device=_collective_device())
         dist.all_reduce(flag, op=dist.ReduceOp.MAX)
         return bool(flag.item() > 0)
-
-    # -- loop --------------------------------------------------------------------------------
 
     def train_step(self, batch: Any) -> Any:
         """One optimizer step; returns the model output."""
@@ -443,9 +415,9 @@ class Trainer:
             pbar.close()
             for sig, h in old_handlers.items():
                 signal.signal(sig, h)
-        ckpt = latest_checkpoint(self.run_dir) if self.dist.is_main else None
         return TrainResult(step=self.step, total_steps=self.total_steps, interrupted=interrupted,
-                           signal=self._stop_signal if interrupted else None, last=dict(self._last_row), checkpoint=ckpt,
+                           signal=self._stop_signal if interrupted else None, last=dict(self._last_row),
+                           checkpoint=latest_checkpoint(self.run_dir) if self.dist.is_main else None,
                            run_dir=self.run_dir, wall_time_s=self.clock.total(), resumed_from=resumed_from)
 
 
@@ -455,23 +427,12 @@ def write_summary(run_dir: str | os.PathLike, result: TrainResult, *, tail: int 
     run_dir = Path(run_dir)
     rows = LossHistory(run_dir / "losses.csv").read()
     last_rows = rows[-tail:]
-    final = dict(result.last) or (dict(rows[-1]) if rows else {})
     keys = [k for k in (rows[-1] if rows else {}) if k != "step"]
-    tail_mean = {k: float(np.mean([r[k] for r in last_rows if k in r])) for k in keys}
-    summary = {
-        "final": final,
-        "tail_mean": tail_mean,
-        "tail_steps": len(last_rows),
-        "step": result.step,
-        "total_steps": result.total_steps,
-        "completed": result.step >= result.total_steps,
-        "interrupted": result.interrupted,
-        "signal": result.signal,
-        "resumed_from": result.resumed_from,
-        "checkpoint": str(result.checkpoint) if result.checkpoint else None,
-        "wall_time_s": result.wall_time_s,
-        **(dict(extra) if extra else {}),
-    }
-    with atomic_file(run_dir / "summary.json") as tmp:
-        tmp.write_text(to_json(summary, indent=2))
-    return run_dir / "summary.json"
+    summary = {"final": dict(result.last) or (dict(rows[-1]) if rows else {}),
+               "tail_mean": {k: float(np.mean([r[k] for r in last_rows if k in r])) for k in keys},
+               "tail_steps": len(last_rows), "step": result.step, "total_steps": result.total_steps,
+               "completed": result.step >= result.total_steps, "interrupted": result.interrupted,
+               "signal": result.signal, "resumed_from": result.resumed_from,
+               "checkpoint": str(result.checkpoint) if result.checkpoint else None, "wall_time_s": result.wall_time_s,
+               **(dict(extra) if extra else {})}
+    return atomic_write_text(run_dir / "summary.json", to_json(summary, indent=2))

@@ -74,17 +74,13 @@ class EncoderConfig(Config):
     readout: str = setting("head", never=True, identity=lambda e: e.readout if e.readout != "head" else OMIT)
 
     def __post_init__(self) -> None:
-        if self.kind not in ENCODER_KINDS:
-            raise ValueError(f"unknown encoder.kind {self.kind!r}; choices: {', '.join(ENCODER_KINDS)}")
-        if self.normalize not in NORMALIZE_MODES:
-            raise ValueError(f"unknown encoder.normalize {self.normalize!r}; choices: {', '.join(NORMALIZE_MODES)}")
-        if self.readout not in CLAR_READOUTS:
-            raise ValueError(f"unknown encoder.readout {self.readout!r}; choices: {', '.join(CLAR_READOUTS)}")
+        for name, choices in (("kind", ENCODER_KINDS), ("normalize", NORMALIZE_MODES), ("readout", CLAR_READOUTS),
+                              ("preset", CLAREncoderConfig.PRESETS)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"unknown encoder.{name} {getattr(self, name)!r}; choices: {', '.join(choices)}")
         if self.readout != "head" and self.kind not in ("clar", "clar_scratch"):
             raise ValueError(f"encoder.readout={self.readout!r} reads CLAR tokens: it needs encoder.kind clar or "
                              f"clar_scratch, got {self.kind!r}")
-        if self.preset not in CLAREncoderConfig.PRESETS:
-            raise ValueError(f"unknown encoder.preset {self.preset!r}; choices: {', '.join(CLAREncoderConfig.PRESETS)}")
         if self.checkpoint is not None and (not isinstance(self.checkpoint, str) or not self.checkpoint):
             raise ValueError(f"encoder.checkpoint must be a pre-training checkpoint (a path) or null; got {self.checkpoint!r}")
         if self.kind == "clar" and not self.checkpoint:
@@ -95,11 +91,6 @@ class EncoderConfig(Config):
         if self.kind == "state" and (self.frozen is False or self.normalize != "none"):
             raise ValueError("encoder.kind=state has no weights and reads no cloud: it takes neither "
                              f"encoder.frozen=false nor encoder.normalize (got frozen={self.frozen}, normalize={self.normalize!r})")
-
-    @classmethod
-    def from_stored(cls, d: dict[str, Any]) -> "EncoderConfig":
-        """From a recorded encoder config (fields it does not know, from other versions, ignored)."""
-        return cls(**{k: v for k, v in d.items() if k in cls.field_names()})
 
     @property
     def reads_clouds(self) -> bool:
@@ -194,10 +185,11 @@ class BCConfig(Config):
         self.hidden = [check_int("hidden", h, low=1, high=MAX_HIDDEN) for h in self.hidden]
         self.backend = Backend.check(self.backend)
         for name, low in (("num_train", 1), ("num_val", 0), ("epochs", 1), ("eval_every", 1), ("batch_size", 1),
-                          ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0)):
+                          ("eval_episodes", 1), ("num_workers", 1), ("feature_batch", 1), ("rerun_episodes", 0),
+                          ("frame_stride", 1), ("val_episodes", 1)):
             setattr(self, name, check_int(name, getattr(self, name), low=low))
         self.seed = check_int("seed", self.seed, low=0, high=MAX_SEED)
-        for name in ("multitask", "stop_when_all_succeeded", "progress", "bf16", "compile"):
+        for name in ("multitask", "stop_when_all_succeeded", "progress", "bf16", "compile", "eval_skip_finished"):
             setattr(self, name, check_bool(name, getattr(self, name)))
         if self.compile and not stacked_step_compiles(self.encoder, len(self.tasks), self.multitask):
             raise ValueError(f"compile=true compiles the stacked step of several tasks' trained encoders: it needs "
@@ -209,9 +201,7 @@ class BCConfig(Config):
         self.render_device = check_device("render_device", self.render_device, auto=False,
                                           none="cuda if Warp sees a GPU, else cpu")
         for name in ("demos", "run_dir", "text_features"):
-            value = getattr(self, name)
-            if isinstance(value, os.PathLike):
-                value = os.fspath(value)
+            value = os.fspath(v) if isinstance(v := getattr(self, name), os.PathLike) else v
             if not isinstance(value, str) or not value.strip():
                 raise ValueError(f"{name} must be a path; got {value!r}")
             setattr(self, name, value)
@@ -227,8 +217,6 @@ class BCConfig(Config):
             if extra:
                 raise ValueError(f"eval_task_steps names tasks {extra} that are not in tasks {self.tasks}")
             self.eval_task_steps = steps or None
-        self.eval_skip_finished = check_bool("eval_skip_finished", self.eval_skip_finished)
-        self.frame_stride = check_int("frame_stride", self.frame_stride, low=1)
         self.frames_after_success = check_int("frames_after_success", self.frames_after_success, low=0,
                                               none="every frame of a demo")
         if self.rerun_episodes > self.eval_episodes:
@@ -245,7 +233,6 @@ class BCConfig(Config):
         self._resolve_protocol()
         if self.select not in SELECT_MODES:
             raise ValueError(f"select must be one of {', '.join(SELECT_MODES)}, got {self.select!r}")
-        self.val_episodes = check_int("val_episodes", self.val_episodes, low=1)
         if os.path.realpath(self.run_dir) == os.path.realpath(self.demos):
             raise ValueError(f"run_dir and demos are the same folder ({self.run_dir}): a run never writes into its "
                              "demo set; choose another run_dir")
@@ -265,12 +252,11 @@ class BCConfig(Config):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < high:
                 raise ValueError(f"{name} must be a number in [0, {high}) (0: off), got {v!r}")
             setattr(self, name, float(v))
-        if self.protocol == "paper":
-            other = {n: getattr(self, n) for n in PROTOCOL_FIELDS if getattr(self, n) != preset[n]}
-            if other:
-                raise ValueError(f"protocol=paper is Lift3D's protocol exactly ({_describe(preset)}), so it takes no "
-                                 f"other {', '.join(f'{k}={v}' for k, v in other.items())}: use protocol=ours "
-                                 f"({_describe(PROTOCOLS['ours'])}) and set them there")
+        other = {n: getattr(self, n) for n in PROTOCOL_FIELDS if getattr(self, n) != preset[n]}
+        if self.protocol == "paper" and other:
+            raise ValueError(f"protocol=paper is Lift3D's protocol exactly ({_describe(preset)}), so it takes no "
+                             f"other {', '.join(f'{k}={v}' for k, v in other.items())}: use protocol=ours "
+                             f"({_describe(PROTOCOLS['ours'])}) and set them there")
 
     def protocol_settings(self) -> dict[str, Any]:
         """The training settings of the run's protocol (resolved): ``ema``, ``lr_schedule``, ..."""

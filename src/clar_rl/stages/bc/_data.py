@@ -62,29 +62,20 @@ def compute_features(encoder: torch.nn.Module, points: torch.Tensor, device: tor
     from tqdm import tqdm
 
     encoder.eval()
-    out = []
-    for i in tqdm(range(0, points.shape[0], batch), desc=desc, unit="batch", disable=not progress, leave=False):
-        out.append(encoder(points[i:i + batch, :, :3].to(device).float()).float().cpu())
-    return torch.cat(out)
-
-
-def encoder_settings(encoder: torch.nn.Module) -> dict[str, Any]:
-    """What an encoder's output depends on besides its weights: its class, cloud normalisation and,
-    for CLAR, its whole config (other grouping, other features)."""
-    out: dict[str, Any] = {"class": type(encoder).__name__, "normalize": getattr(encoder, "normalize", None)}
-    inner = getattr(encoder, "encoder", None)
-    config = getattr(inner, "config", None)
-    if config is not None and hasattr(config, "to_dict"):
-        out["config"] = config.to_dict()
-    return out
+    return torch.cat([encoder(points[i:i + batch, :, :3].to(device).float()).float().cpu()
+                      for i in tqdm(range(0, points.shape[0], batch), desc=desc, unit="batch", disable=not progress,
+                                    leave=False)])
 
 
 def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: Path, key_extra: dict[str, Any],
                     device: torch.device, batch: int = 256, progress: bool = False) -> torch.Tensor:
     """``(M, D)`` features of a frozen encoder for ``points (M, N, 3|6)``, computed once per encoder
-    (weights and :func:`encoder_settings`) and ``key_extra`` and kept in ``cache_dir``; a missing or
-    damaged entry is recomputed."""
+    (weights; class, cloud normalisation and a CLAR encoder's whole config) and ``key_extra`` and kept
+    in ``cache_dir``; a missing or damaged entry is recomputed."""
     rows = points.shape[0]
+    config = getattr(getattr(encoder, "encoder", None), "config", None)
+    settings = {"class": type(encoder).__name__, "normalize": getattr(encoder, "normalize", None),
+                **({"config": config.to_dict()} if hasattr(config, "to_dict") else {})}
 
     def check(td) -> None:
         f = td.get("feature", None)
@@ -97,7 +88,7 @@ def cached_features(encoder: torch.nn.Module, points: torch.Tensor, cache_dir: P
         return {"rows": rows, "dim": f.shape[1]}
 
     cache = FeatureCache(cache_dir, kind=FEATURE_CACHE_KIND)
-    identity = {"encoder": encoder_digest(encoder), "encoder_settings": encoder_settings(encoder), **key_extra}
+    identity = {"encoder": encoder_digest(encoder), "encoder_settings": settings, **key_extra}
     return cache.get(identity, compute, check=check).get("feature")
 
 
@@ -156,10 +147,8 @@ def prepare_data(cfg: BCConfig, encoder: torch.nn.Module, device: torch.device) 
             out[keep] = v
             return out
 
-        rows: dict[str, torch.Tensor] = {
-            keys.ROBOT_STATE: demos.get(keys.ROBOT_STATE).float(),
-            "action": demos.get("action").float(),
-        }
+        rows: dict[str, torch.Tensor] = {keys.ROBOT_STATE: demos.get(keys.ROBOT_STATE).float(),
+                                         "action": demos.get("action").float()}
         extra = {"task": task, "episodes": n_ep, "identity": ident, "data": loaded.digest}
         if cfg.encoder.normalize != "none":  # part of the cache key only when it changes the clouds
             extra["normalize"] = cfg.encoder.normalize

@@ -103,16 +103,13 @@ def summarize(cfg: Any, history: list[dict[str, Any]], identity: dict[str, Any],
         if "val_successes" in sel:
             tasks[t]["selected_val_success"] = sel["val_successes"] / sel["val_n"]
     mean = lambda k: sum(v[k] for v in tasks.values()) / max(1, len(tasks))  # noqa: E731
-    return {
-        "config": cfg.to_dict(), "demos": identity, "seed": cfg.seed, "tasks": tasks,
-        "protocol": cfg.protocol, "protocol_settings": cfg.protocol_settings(), "select": cfg.select,
-        "eval_backend": eval_backend(history),
-        "eval_cameras": eval_cameras(history),
-        "mean_best_success": mean("best_success"), "mean_final_success": mean("final_success"),
-        "mean_last3_success": mean("last3_success"), "mean_selected_success": mean("selected_success"),
-        "timings": timings, "interval": "95 % Wilson score interval over the episodes of one evaluation",
-        "measures": MEASURES,
-    }
+    return {"config": cfg.to_dict(), "demos": identity, "seed": cfg.seed, "tasks": tasks,
+            "protocol": cfg.protocol, "protocol_settings": cfg.protocol_settings(), "select": cfg.select,
+            "eval_backend": eval_backend(history), "eval_cameras": eval_cameras(history),
+            "mean_best_success": mean("best_success"), "mean_final_success": mean("final_success"),
+            "mean_last3_success": mean("last3_success"), "mean_selected_success": mean("selected_success"),
+            "timings": timings, "interval": "95 % Wilson score interval over the episodes of one evaluation",
+            "measures": MEASURES}
 
 
 def _cell(r: dict[str, Any], which: str) -> str:
@@ -161,11 +158,9 @@ def write_results(run_dir: Path, results: dict[str, Any], history: list[dict[str
             for t, r in h["tasks"].items():
                 w.writerow([h["epoch"], t, r["success_rate"], r["successes"], r["n"], r["val_mse"], h["train_loss"],
                             r.get("val_successes", ""), r.get("val_n", "")])
-    cfg = results["config"]
-    enc = cfg["encoder"]
-    frozen = EncoderConfig.from_stored(enc).is_frozen
+    cfg, enc = results["config"], results["config"]["encoder"]
     md = [f"# behaviour cloning: {', '.join(results['tasks'])}", "",
-          f"encoder {enc['kind']} ({'frozen' if frozen else 'trained'}"
+          f"encoder {enc['kind']} ({'frozen' if EncoderConfig(**enc).is_frozen else 'trained'}"
           f"{', ' + str(enc['checkpoint']) if enc['kind'] == 'clar' else ''}); {cfg['num_train']} train + {cfg['num_val']} val "
           f"demos; {cfg['epochs']} epochs, batch {cfg['batch_size']}, Adam {cfg['lr']}; evaluation every "
           f"{cfg['eval_every']} epochs, {cfg['eval_episodes']} rollouts, success at any step, "

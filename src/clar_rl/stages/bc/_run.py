@@ -33,8 +33,7 @@ from clar_rl.storage.checkpoint import (
 )
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, write_manifest
 from clar_rl.storage.store import (
-    ArtifactMismatch, ForeignFolder, OlderArtifact, absent_fields, check_identity, check_owned_dir, clear_owned_dir,
-    differences, flatten,
+    ArtifactMismatch, OlderArtifact, absent_fields, check_identity, check_owned_dir, clear_owned_dir, differences, flatten,
 )
 
 RUN_KIND = "clar_rl.bc.run"
@@ -65,7 +64,6 @@ class NothingToResume(FileNotFoundError):
     """``resume=true`` for a run directory that holds no checkpoint."""
 
 
-# -- the folder
 def _is_run_marker(run_dir: Path) -> bool:
     """``run_dir`` holds a run: its ``run.json``, or only ``checkpoints/`` with a behaviour-cloning
     checkpoint (a travel checkpoint copied there on a fresh machine to resume the run)."""
@@ -74,7 +72,7 @@ def _is_run_marker(run_dir: Path) -> bool:
             return read_manifest(run_dir, RUN_RECORD).get("kind") == RUN_KIND
         except (OSError, ValueError):
             return False
-    last = latest_checkpoint(run_dir / "checkpoints") if (run_dir / "checkpoints").is_dir() else None
+    last = latest_checkpoint(run_dir / "checkpoints")
     try:
         return last is not None and "run_identity" in (json.loads((last / "state.json").read_text()).get("extra") or {})
     except (OSError, ValueError, AttributeError):
@@ -86,18 +84,9 @@ def check_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike) -> Path 
     :class:`~clar_rl.storage.store.ForeignFolder` when it is or contains a data set (``demos``
     included) or holds, at any depth, files a run does not write (:data:`RUN_FILES`)."""
     run_dir = Path(run_dir)
-    if not run_dir.exists():
-        return None
-    if not run_dir.is_dir():
-        raise ForeignFolder(f"run_dir {run_dir} is a file, not a folder")
-    real, data = Path(os.path.realpath(run_dir)), Path(os.path.realpath(demos))
-    what = f"the demos, {demos}" if real == data or real in data.parents else None
-    if what or (run_dir / MANIFEST_NAME).exists():
-        raise ForeignFolder(f"run_dir {run_dir} is or contains a data set ({what or run_dir / MANIFEST_NAME}): a run "
-                            "never writes into one. Choose another run_dir.")
-    check_owned_dir(run_dir, files=RUN_FILES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run",
+    check_owned_dir(run_dir, files=RUN_FILES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run", keep=[demos],
                     marker=_is_run_marker, doing="write a behaviour-cloning run into it")
-    return latest_checkpoint(run_dir / "checkpoints") if (run_dir / "checkpoints").exists() else None
+    return latest_checkpoint(run_dir / "checkpoints")
 
 
 def clear_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike, *, dry_run: bool = False) -> None:
@@ -112,7 +101,6 @@ def clear_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike, *, dry_r
                         marker=_is_run_marker, keep=[demos], spare=[".hydra_run"])
 
 
-# -- identity
 def data_identity(demos: str | os.PathLike, tasks: Sequence[str], episodes: int) -> dict[str, Any]:
     """``{"demos": set identity, "episodes": {task: digest}}`` from the demo manifests; :class:`MissingDemos`
     (with the command that collects them) before anything is written."""
@@ -131,9 +119,8 @@ def data_identity(demos: str | os.PathLike, tasks: Sequence[str], episodes: int)
 
 def run_identity(cfg: Any, data: dict[str, Any], backend: str, inputs: dict[str, str] | None = None) -> dict[str, Any]:
     """The run identity of ``cfg`` on ``data`` and ``backend``; ``inputs``: :func:`check_inputs` of ``cfg``."""
-    digest = {}
-    if cfg.encoder.kind == "clar":
-        digest[ENCODER_DIGEST] = checkpoint_digest((inputs or check_inputs(cfg))["encoder.checkpoint"])
+    clar = cfg.encoder.kind == "clar"
+    digest = {ENCODER_DIGEST: checkpoint_digest((inputs or check_inputs(cfg))["encoder.checkpoint"])} if clar else {}
     return {**cfg.identity(), **digest, "eval_cameras": list(cfg.eval_cameras or data["demos"]["cameras"]),
             "backend": backend, "data": data}
 
@@ -172,9 +159,7 @@ def stored_identity(checkpoint: Path, cfg_type: Any) -> dict[str, Any]:
     except (TypeError, ValueError) as err:
         raise ConfigMismatch(f"checkpoint {checkpoint} carries no readable BC config ({err})") from err
     identity = json.loads(extra.get("run_identity") or "{}")
-    want = [*cfg.identity(), "eval_cameras", "backend", "data"]
-    if cfg.encoder.kind == "clar":
-        want.append(ENCODER_DIGEST)
+    want = [*cfg.identity(), "eval_cameras", "backend", "data", *([ENCODER_DIGEST] if cfg.encoder.kind == "clar" else [])]
     lacks = [f"config.{n}" for n in absent_fields(stored, cfg.to_dict())]
     lacks += [f"identity {k}" for k in want if k not in identity]
     lacks += [f"identity data.{k}" for k in ("demos", "episodes") if "data" in identity and k not in identity["data"]]
@@ -188,8 +173,7 @@ def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoin
                  allow: Iterable[str] = ()) -> list[Any]:
     """Refuse to resume ``checkpoint`` under a differing identity (:class:`ConfigMismatch` naming
     every field and ``resume_allow_changes``); returns the accepted differences."""
-    hints = []
-    diffs = [d.field for d in differences(stored, requested)]
+    hints, diffs = [], [d.field for d in differences(stored, requested)]
     if any(f.startswith("data.episodes.") for f in diffs):
         hints.append("data.episodes.<task> is a digest of the episodes' content: the demos differ from the ones the "
                      "run trained on (recollected with other settings, or replaced).")
@@ -215,7 +199,6 @@ def expect_check(identity: dict[str, Any], expect: dict[str, Any], where: str) -
                    fields=list(want), error=ConfigMismatch)
 
 
-# -- paths a run reads later (the frozen encoder, text features): found from any directory
 PATH_FIELDS = ("encoder.checkpoint", "text_features")
 
 
@@ -241,20 +224,12 @@ def find_recorded_path(value: str | None, field: str, run_dir: Path | None = Non
     if not value or Path(value).exists():
         return value
     rec = (paths or {}).get(field, {})
-    candidates = []
-    if rec.get("from_run") and run_dir is not None:
-        candidates.append(Path(run_dir) / rec["from_run"])
-    if rec.get("absolute"):
-        candidates.append(Path(rec["absolute"]))
-    if not Path(value).is_absolute():
-        candidates.append(Path(clar_rl.__file__).resolve().parents[2] / value)
-    for c in candidates:
-        if c.exists():
-            return str(c)
-    return value
+    candidates = [Path(run_dir) / rec["from_run"] if rec.get("from_run") and run_dir is not None else None,
+                  Path(rec["absolute"]) if rec.get("absolute") else None,
+                  None if Path(value).is_absolute() else Path(clar_rl.__file__).resolve().parents[2] / value]
+    return next((str(c) for c in candidates if c is not None and c.exists()), value)
 
 
-# -- the record
 def write_run_record(run_dir: Path, identity: dict[str, Any], config: dict[str, Any],
                      accepted: Sequence[Any] = (), *, fresh: bool = False) -> None:
     """``run.json``: the run's marker, identity, config and paths; ``changes``: what resumes were allowed

@@ -32,6 +32,7 @@ selection and epoch, and says so in the results (``travel_resumes``): not bit-id
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import json
@@ -59,12 +60,11 @@ from clar_rl.storage.checkpoint_travel import travel_record
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, to_json, write_manifest
 from clar_rl.storage.store import Difference, FolderLock, OlderArtifact, check_identity, check_owned_dir, owned_dir
 from clar_rl.training import NonFiniteLoss, RunClock, resolve_device, resume_point
-from clar_rl.transforms import CloudSpec
+from clar_rl.transforms import CloudSpec, RerunLogger
 
 BC_FORMAT_VERSION = 1
 
 
-# -- model
 def build_policy(cfg: BCConfig, lang_dim: int | None = None, *, checkpoint: str | None = None) -> BCPolicy:
     """The policy of ``cfg``: encoder (+ language projection) and one head per task (one for
     multitask); a trained encoder over several tasks is a :class:`StackedEncoder` of copies of one
@@ -76,13 +76,11 @@ def build_policy(cfg: BCConfig, lang_dim: int | None = None, *, checkpoint: str 
     enc = build_encoder(cfg.encoder.kind, checkpoint=checkpoint, preset=cfg.encoder.preset,
                         normalize=cfg.encoder.normalize, state_goal=cfg.encoder.state_goal,
                         readout=cfg.encoder.readout)
-    frozen = cfg.encoder.is_frozen
+    frozen, heads = cfg.encoder.is_frozen, 1 if cfg.multitask else len(cfg.tasks)
+    in_dim = enc.out_dim * (2 if lang_dim else 1) + 4
     if not frozen:
         enc.requires_grad_(True)
-    in_dim = enc.out_dim * (2 if lang_dim else 1) + 4
-    heads = 1 if cfg.multitask else len(cfg.tasks)
-    if not frozen and heads > 1:
-        enc = StackedEncoder([enc] * heads)
+        enc = StackedEncoder([enc] * heads) if heads > 1 else enc
     return BCPolicy(enc, StackedHead(heads, in_dim, cfg.hidden), lang_dim=lang_dim, frozen_encoder=frozen)
 
 
@@ -147,7 +145,6 @@ class WeightAverage:
         self._copied = [(avg[n], live[n]) for n in names if not live[n].is_floating_point()]
 
     def rate(self, step: int) -> float:
-        """``d`` of optimizer step ``step``."""
         return min(self.decay, (1.0 + step) / (10.0 + step))
 
     @torch.no_grad()
@@ -155,22 +152,6 @@ class WeightAverage:
         torch._foreach_lerp_(self._avg, self._live, 1.0 - self.rate(step))
         for a, b in self._copied:
             a.copy_(b)
-
-
-# -- evaluation
-class _SlotFeatures:
-    """Adds per-slot constant entries (e.g. the instruction's text feature) to observations (of
-    every slot, or of the slots ``td["slot"]`` names: :meth:`TaskPool.rollout`'s ``skip_finished``)."""
-
-    def __init__(self, values: dict[str, torch.Tensor]):
-        self.values = values
-
-    def __call__(self, td):
-        slot = td.get("slot", None)
-        for k, v in self.values.items():
-            v = v if slot is None else v[slot.to(v.device)]
-            td.set(k, v.to(td.device) if td.device is not None else v)
-        return td
 
 
 def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], backend: Backend, *,
@@ -181,7 +162,6 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], ba
     ``identity``), the run's evaluation cameras (``camera_poses``: moved ones) on ``backend``.
     ``render=None``: only for a policy that reads clouds or kept images (rendering never touches
     the physics); ``False``: never (the scripted expert reads the state)."""
-    steps = cfg.eval_steps or identity["steps"]
     cloud = CloudSpec.from_record(identity)
     if cfg.eval_cameras or camera_poses:
         cloud = cloud.replace(cameras=cfg.eval_cameras or cloud.cameras, camera_poses=camera_poses)
@@ -189,10 +169,9 @@ def make_eval_pool(cfg: BCConfig, identity: dict[str, Any], tasks: list[str], ba
         render = cfg.encoder.reads_clouds or keep_images
     return TaskPool(
         [t for t in tasks for _ in range(min(episodes or cfg.eval_episodes, cfg.eval_slots or math.inf))],
-        cloud=cloud if render else cloud.replace(camera_poses=None),
-        num_workers=cfg.num_workers, max_steps=steps, device=cfg.render_device, keep_images=keep_images,
-        backend=backend, render=render,
-    )
+        cloud=cloud if render else cloud.replace(camera_poses=None), num_workers=cfg.num_workers,
+        max_steps=cfg.eval_steps or identity["steps"], device=cfg.render_device, keep_images=keep_images,
+        backend=backend, render=render)
 
 
 @torch.no_grad()
@@ -210,23 +189,27 @@ def rollout_episodes(pool: TaskPool, policy: Any, seeds: dict[str, list[int]], s
     slot_steps = [min(steps, task_steps.get(t, steps)) for t in pool.tasks] if task_steps else None
     rounds = max(math.ceil(len(seeds[t]) / len(slots[t])) for t in slots)
     success: dict[str, list[bool]] = {t: [] for t in slots}
+
+    def add_values(td):  # to every slot, or to those td["slot"] names (TaskPool.rollout's skip_finished)
+        slot = td.get("slot", None)
+        for k, v in values.items():
+            v = v if slot is None else v[slot.to(v.device)]
+            td.set(k, v.to(td.device) if td.device is not None else v)
+        return td
+
     for r in range(rounds):
         episode = [0] * pool.num_slots
         for t, idx in slots.items():
             for j, i in enumerate(idx):
                 episode[i] = min(r * len(idx) + j, len(seeds[t]) - 1)
         values = extra(episode) if extra is not None else None
-        bar = tqdm(total=steps, desc=desc if rounds == 1 else f"{desc} ({r + 1}/{rounds})", unit="step", leave=False,
-                   disable=not progress)
-        try:
+        with tqdm(total=steps, desc=desc if rounds == 1 else f"{desc} ({r + 1}/{rounds})", unit="step", leave=False,
+                  disable=not progress) as bar:
             result = pool.rollout(
                 policy, [seeds[pool.tasks[i]][e] for i, e in enumerate(episode)], steps,
-                transform=_SlotFeatures(values) if values else None,
+                transform=add_values if values else None,
                 stop_when_all_succeeded=stop_when_all_succeeded, on_step=on_step if r == 0 else None, progress=bar,
-                slot_steps=slot_steps, skip_finished=skip_finished,
-            )
-        finally:
-            bar.close()
+                slot_steps=slot_steps, skip_finished=skip_finished)
         for t, idx in slots.items():
             success[t] += [bool(result.success[i]) for j, i in enumerate(idx) if r * len(idx) + j < len(seeds[t])]
     return success
@@ -254,25 +237,21 @@ def evaluate_policy(policy: BCPolicy, pool: TaskPool, cfg: BCConfig, *,
                 feats[idx] = instruction_features(t, len(seeds[t]), text_table)[[episode[i] for i in idx]]
             values[keys.TEXT_FEATURE] = feats
         if policy.head.num_heads > 1:
-            # head index of each slot = position of its task in cfg.tasks
             values[keys.TASK_ID] = torch.tensor([cfg.tasks.index(t) for t in pool.tasks])
         return values
 
     loggers = []
     if rerun_dir is not None and rerun_episodes > 0:
-        from clar_rl.transforms import RerunLogger
+        import rerun as rr
 
         rerun_dir.mkdir(parents=True, exist_ok=True)
-        for t in tasks:
-            for j, i in enumerate(pool.groups[t].tolist()[:rerun_episodes]):
-                loggers.append((i, RerunLogger(rerun_dir / f"{t}_ep{j}.rrd", env_index=i)))
+        loggers = [(i, RerunLogger(rerun_dir / f"{t}_ep{j}.rrd", env_index=i))
+                   for t in tasks for j, i in enumerate(pool.groups[t].tolist()[:rerun_episodes])]
 
     def on_step(step, td):
         for i, lg in loggers:
             lg.log(td, step=step)
             try:
-                import rerun as rr
-
                 for d, v in enumerate(td.get("action")[i].tolist()):
                     lg.rec.log(f"action/{d}", rr.Scalars([v]))
             except Exception:  # noqa: BLE001 - action plots are a nicety of newer rerun versions
@@ -286,43 +265,29 @@ def evaluate_policy(policy: BCPolicy, pool: TaskPool, cfg: BCConfig, *,
     finally:
         for _, lg in loggers:
             lg.close()
-    out = {}
-    for t in tasks:
-        k = sum(success[t])
-        out[t] = {"n": len(seeds[t]), "successes": k, "success_rate": k / len(seeds[t]), "seeds": seeds[t],
-                  "success": success[t], "ci95": wilson_interval(k, len(seeds[t]))}
-    return out
+    return {t: {"n": len(seeds[t]), "successes": (k := sum(success[t])), "success_rate": k / len(seeds[t]),
+                "seeds": seeds[t], "success": success[t], "ci95": wilson_interval(k, len(seeds[t]))} for t in tasks}
 
 
-# -- training
 @torch.no_grad()
-def _val_mse(policy: BCPolicy, data: list[TaskData], device: torch.device) -> list[float]:
+def _val_mse(policy: BCPolicy, data: list[TaskData], device: torch.device, chunk: int = 1024) -> list[float]:
+    """Per task the MSE of the policy's actions on its validation rows, ``chunk`` rows a forward (NaN: none)."""
     policy.eval()
     out = []
     for h, d in enumerate(data):
-        if d.val.batch_size[0] == 0:
-            out.append(float("nan"))
-            continue
-        pred = _predict(policy, d.val, device, head=0 if policy.head.num_heads == 1 else h)
-        out.append(float(((pred - d.val.get("action").to(device)) ** 2).mean()))
+        head, preds = 0 if policy.head.num_heads == 1 else h, []
+        for i in range(0, d.val.batch_size[0], chunk):
+            r = d.val[i:i + chunk].to(device)
+            if policy.encoder is None or keys.FEATURE in r.keys():
+                feat = r.get(keys.FEATURE)
+            else:
+                index = {k: r.get(k) for k in (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX) if k in r.keys()} or None
+                tid = torch.full((r.batch_size[0],), head, dtype=torch.long, device=device) if policy.stacked else None
+                feat = policy.encode(r.get(policy.encoder_key), tid, index)
+            x = policy.head_input(feat, r.get(keys.ROBOT_STATE), r.get(keys.TEXT_FEATURE, None))
+            preds.append(policy.head(x.unsqueeze(0).expand(policy.head.num_heads, -1, -1))[head])
+        out.append(float(((torch.cat(preds) - d.val.get("action").to(device)) ** 2).mean()) if preds else float("nan"))
     return out
-
-
-def _predict(policy: BCPolicy, rows: TensorDict, device: torch.device, head: int, chunk: int = 1024) -> torch.Tensor:
-    preds = []
-    index_keys = (keys.PATCH_CENTER_INDEX, keys.PATCH_INDEX)
-    for i in range(0, rows.batch_size[0], chunk):
-        r = rows[i:i + chunk].to(device)
-        if policy.encoder is None or keys.FEATURE in r.keys():
-            feat = r.get(keys.FEATURE)
-        else:
-            index = {k: r.get(k) for k in index_keys if k in r.keys()} or None
-            tid = torch.full((r.batch_size[0],), head, dtype=torch.long, device=device) if policy.stacked else None
-            feat = policy.encode(r.get(policy.encoder_key), tid, index)
-        x = policy.head_input(feat, r.get(keys.ROBOT_STATE), r.get(keys.TEXT_FEATURE, None))
-        xs = x.unsqueeze(0).expand(policy.head.num_heads, -1, -1)
-        preds.append(policy.head(xs)[head])
-    return torch.cat(preds)
 
 
 def _epoch_order(cfg: BCConfig, epoch: int, n: int, streams: int) -> torch.Tensor:
@@ -378,8 +343,7 @@ def _clip_per_head(opt: torch.optim.Optimizer, heads: int, max_norm: float) -> t
     grads = [p.grad for g in opt.param_groups for p in g["params"] if p.grad is not None]
     if heads > 1 and any(g.dim() == 0 or g.shape[0] != heads for g in grads):
         raise RuntimeError(f"grad_clip per task needs every trained tensor stacked ({heads}, ...)")
-    sq = torch.stack([g.pow(2).reshape(heads, -1).sum(1) for g in grads]).sum(0)
-    norm = sq.sqrt()
+    norm = torch.stack([g.pow(2).reshape(heads, -1).sum(1) for g in grads]).sum(0).sqrt()
     factor = (max_norm / (norm + 1e-6)).clamp(max=1.0)
     for g in grads:
         g.mul_(factor.view(heads, *([1] * (g.dim() - 1))) if heads > 1 else factor)
@@ -395,8 +359,7 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
         streams = [TensorDict.cat([d.train for d in data])] if len(data) > 1 else [data[0].train]
     else:
         streams = [d.train for d in data]
-    n = min(s.batch_size[0] for s in streams)
-    bs = cfg.batch_size
+    n, bs = min(s.batch_size[0] for s in streams), cfg.batch_size
     steps = n // bs if n >= bs else 1
     order = _epoch_order(cfg, epoch, n, len(streams)).to(device)
     generator = _epoch_generator(cfg, epoch, device, "augment")
@@ -427,55 +390,37 @@ def train_epoch(policy: BCPolicy, opt: torch.optim.Optimizer, data: list[TaskDat
             batch = TensorDict({k: v[rows, idx] for k, v in S.items(True, True)}, batch_size=idx.shape, device=S.device)
             if generator is not None:  # independent draws per cloud (T, B, N, 3)
                 pc = batch.get(keys.POINT_CLOUD)
-                pc_aug = cfg.augment(pc.reshape(-1, *pc.shape[2:]), generator=generator)
-                batch.set(keys.POINT_CLOUD, pc_aug.reshape(pc.shape))
+                batch.set(keys.POINT_CLOUD, cfg.augment(pc.reshape(-1, *pc.shape[2:]), generator=generator).reshape(pc.shape))
             per_head = train_step(policy, opt, batch, noise=noise, clip=cfg.grad_clip,
                                   bf16=cfg.bf16 and not cfg.encoder.is_frozen)
         if average is not None:
             average.update(step)
         step_losses[i] = per_head
-    _check_finite_losses(step_losses, epoch, cfg)
+    bad = ~torch.isfinite(step_losses)
+    if bool(bad.any()):  # before the epoch is checkpointed or evaluated
+        batch, head = (int(v) for v in bad.nonzero()[0])
+        raise NonFiniteLoss(
+            f"training stopped: the loss is {float(step_losses[batch, head])} at epoch {epoch + 1} of {cfg.epochs}, "
+            f"batch {batch + 1} of {steps} (task {'all tasks (multitask)' if cfg.multitask else cfg.tasks[head]}). "
+            "Nothing of this epoch was saved; the run resumes from its last checkpoint. Check the demos (values far "
+            f"outside the actions' [-1, 1]) or lower lr (now {cfg.lr}).")
     return float(step_losses.mean(1).sum()) / steps
 
 
-def _check_finite_losses(step_losses: torch.Tensor, epoch: int, cfg: BCConfig) -> None:
-    """(steps, heads) losses of one epoch: :class:`NonFiniteLoss` at the first non-finite one (before
-    the epoch is checkpointed or evaluated)."""
-    bad = ~torch.isfinite(step_losses)
-    if not bool(bad.any()):
-        return
-    batch, head = (int(v) for v in bad.nonzero()[0])
-    task = "all tasks (multitask)" if cfg.multitask else cfg.tasks[head]
-    raise NonFiniteLoss(
-        f"training stopped: the loss is {float(step_losses[batch, head])} at epoch {epoch + 1} of {cfg.epochs}, "
-        f"batch {batch + 1} of {step_losses.shape[0]} (task {task}). Nothing of this epoch was saved; the run "
-        f"resumes from its last checkpoint. Check the demos (values far outside the actions' [-1, 1]) or lower lr "
-        f"(now {cfg.lr})."
-    )
-
-
-def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, history: list, keep: int,
-          timings: dict[str, float] | None = None, identity: dict[str, Any] | None = None,
-          extra: dict[str, Any] | None = None) -> Path:
-    """Checkpoint ``policy`` (the evaluated weights) under ``run_dir/sub``; ``extra``: more entries of
-    its ``extra`` (state dicts ``train_state``: the live weights under ema, ``selected_state``: the selection
-    so far; ``travel_resumes``: JSON of the resumes from travel checkpoints)."""
-    return save_checkpoint(
-        run_dir / sub, model=policy, optimizer=opt, step=epoch, config=cfg.to_dict(),
-        extra={"history": json.dumps(history), "identity": json.dumps(cfg.identity()), "epoch": epoch,
-               "run_identity": json.dumps(identity or {}), "paths": json.dumps(bc_run.recorded_paths(cfg.to_dict(), run_dir)),
-               "format_version": BC_FORMAT_VERSION, "timings": json.dumps(timings or {}), **(extra or {})},
-        keep_last=keep, exclude_prefixes=_saved_prefixes(cfg), seed=cfg.seed,
-    )
+def _save(run_dir: Path, sub: str, policy: BCPolicy, opt, epoch: int, cfg: BCConfig, keep: int,
+          extra: dict[str, Any]) -> Path:
+    """Checkpoint ``policy`` (the evaluated weights) under ``run_dir/sub``; ``extra``: the run's record
+    (history, identities, paths, timings) and in the last checkpoint state dicts ``selected_state``
+    (the selection so far), ``train_state`` (the live weights under ema) and ``travel_resumes`` (JSON)."""
+    return save_checkpoint(run_dir / sub, model=policy, optimizer=opt, step=epoch, config=cfg.to_dict(), extra=extra,
+                           keep_last=keep, exclude_prefixes=_saved_prefixes(cfg), seed=cfg.seed)
 
 
 @torch.no_grad()
 def _take_heads(dst: BCPolicy, src: BCPolicy, heads: list[int], cfg: BCConfig) -> None:
     """Copy heads ``heads`` of ``src`` into ``dst``: the rows of every saved tensor stacked ``(T, ...)``
     per head (with a stacked encoder, those tasks' encoders too); the other tensors whole."""
-    T = src.head.num_heads
-    have = src.state_dict()
-    rows = torch.tensor(heads, dtype=torch.long)
+    T, have, rows = src.head.num_heads, src.state_dict(), torch.tensor(heads, dtype=torch.long)
     for k, v in dst.state_dict().items():
         if k.startswith(_saved_prefixes(cfg)):
             continue
@@ -518,11 +463,9 @@ def train_bc(cfg: BCConfig) -> dict[str, Any]:
     backend = Backend.parse(cfg.backend, cfg.tasks, cfg.render_device)
     data_id = bc_run.data_identity(cfg.demos, cfg.tasks, cfg.num_train + cfg.num_val)
     identity = bc_run.run_identity(cfg, data_id, backend, inputs)
-    accepted = []
-    if last is not None:
-        accepted = bc_run.check_resume(stored, identity, checkpoint=last, allow=cfg.resume_allow_changes)
-        if complete:  # its results as recorded, without loading demos, features or the policy
-            return json.loads((run_dir / "results.json").read_text())
+    accepted = bc_run.check_resume(stored, identity, checkpoint=last, allow=cfg.resume_allow_changes) if last else []
+    if last is not None and complete:  # its results as recorded, without loading demos, features or the policy
+        return json.loads((run_dir / "results.json").read_text())
     with FolderLock(run_dir, purpose="training a behaviour-cloning run in"):
         if bc_run.check_run_dir(run_dir, cfg.demos) != last:
             raise RuntimeError(f"{run_dir} changed while this run was starting (another process wrote a checkpoint)")
@@ -544,7 +487,6 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
     policy = build_policy(cfg, lang_dim, checkpoint=inputs.get("encoder.checkpoint")).to(device)
     if cfg.compile:  # BCConfig allows it only where the encoder is a StackedEncoder
         policy.encoder.compile_forward()
-    # demos and (cached) features
     with clock.section("features_s"):
         data, demo_identity = prepare_data(cfg, policy.encoder, device)
     opt = make_optimizer(cfg, policy)
@@ -572,20 +514,20 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
                                 "a fresh run: python recipes/bc.py run_dir=<a new dir> (the same settings)")
         _load_saved_state(chosen, extra["selected_state"], cfg, f"{last}'s selected_state")
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
-    pool = None
     val_rollouts = cfg.select == "val_rollouts"
-    with clock.section("pool_start_s"):
-        if start < cfg.epochs:  # one pool serves both rollouts (in rounds where it has fewer slots)
-            pool = make_eval_pool(cfg, demo_identity, cfg.tasks, identity["backend"], keep_images=cfg.rerun_episodes > 0,
-                                  episodes=max(cfg.eval_episodes, cfg.val_episodes if val_rollouts else 0))
+    with clock.section("pool_start_s"):  # one pool serves both rollouts (in rounds where it has fewer slots)
+        pool = None if start >= cfg.epochs else make_eval_pool(
+            cfg, demo_identity, cfg.tasks, identity["backend"], keep_images=cfg.rerun_episodes > 0,
+            episodes=max(cfg.eval_episodes, cfg.val_episodes if val_rollouts else 0))
     clock.before = float(before.get("total_s", 0.0))  # the earlier parts' wall clock
     for k in ("train_s", "eval_s") + (("val_eval_s",) if val_rollouts else ()):
         clock.seconds[k] = float(before.get(k, 0.0))
-    best_mean = max((h["mean_success"] for h in history if "mean_success" in h), default=-1.0)
+    best_mean = max((h["mean_success"] for h in history), default=-1.0)
+    paths = json.dumps(bc_run.recorded_paths(cfg.to_dict(), run_dir))
     bar = tqdm(range(start, cfg.epochs), initial=start, total=cfg.epochs, desc=f"bc {'+'.join(cfg.tasks)}",
                unit="epoch", disable=not cfg.progress)
     loss = float("nan")
-    try:
+    with contextlib.nullcontext() if pool is None else pool:
         for epoch in bar:
             threads = torch.get_num_threads()
             if device.type == "cpu" and cfg.encoder.is_frozen and not cfg.augment.enabled:
@@ -599,60 +541,52 @@ def _train(cfg: BCConfig, run_dir: Path, last: Path | None, identity: dict[str, 
             if done % cfg.eval_every == 0 or done == cfg.epochs:
                 with clock.section("val_eval_s" if val_rollouts else "eval_s"):
                     val = _val_mse(evaluated, data, device)
-                    vres = None
-                    if val_rollouts:
-                        vres = evaluate_policy(evaluated, pool, cfg, text_table=text_table, seeds_of=val_seeds,
-                                               episodes=cfg.val_episodes, desc=f"validation rollouts epoch {done}")
+                    vres = (evaluate_policy(evaluated, pool, cfg, text_table=text_table, seeds_of=val_seeds,
+                                            episodes=cfg.val_episodes, desc=f"validation rollouts epoch {done}")
+                            if val_rollouts else None)
                 final = done == cfg.epochs
                 with clock.section("eval_s"):
                     res = evaluate_policy(
                         evaluated, pool, cfg, text_table=text_table, episodes=cfg.eval_episodes,
                         rerun_dir=run_dir / "eval_rollouts" if final else None,
-                        rerun_episodes=cfg.rerun_episodes if final else 0, desc=f"eval epoch {done}",
-                    )
+                        rerun_episodes=cfg.rerun_episodes if final else 0, desc=f"eval epoch {done}")
                 mean = sum(r["success_rate"] for r in res.values()) / len(res)
                 tasks = {t: {"success_rate": r["success_rate"], "successes": r["successes"], "n": r["n"],
                              "val_mse": val[0 if cfg.multitask else cfg.tasks.index(t)],
                              **({"val_successes": vres[t]["successes"], "val_n": vres[t]["n"]} if vres else {})}
                          for t, r in res.items()}
-                row = {"epoch": done, "train_loss": loss, "mean_success": mean, "backend": pool.backend,
-                       "cameras": list(identity["eval_cameras"]), "tasks": tasks}
-                history.append(row)
+                history.append({"epoch": done, "train_loss": loss, "mean_success": mean, "backend": pool.backend,
+                                "cameras": list(identity["eval_cameras"]), "tasks": tasks})
                 bar.set_postfix(loss=f"{loss:.4f}", success=f"{mean:.2f}")
-                timings = {**clock.seconds, "total_s": clock.total()}
+                record = {"history": json.dumps(history), "identity": json.dumps(cfg.identity()), "epoch": done,
+                          "run_identity": json.dumps(identity), "paths": paths, "format_version": BC_FORMAT_VERSION,
+                          "timings": json.dumps({**clock.seconds, "total_s": clock.total()})}
                 picked = selected_epochs(history, cfg.tasks, cfg.select, multitask=cfg.multitask)
                 heads = sorted({0 if cfg.multitask else cfg.tasks.index(t) for t, e in picked.items() if e == done})
                 if heads:
                     _take_heads(chosen, evaluated, heads, cfg)
-                    _save(run_dir, "selected", chosen, None, done, cfg, history, keep=1, timings=timings, identity=identity)
+                    _save(run_dir, "selected", chosen, None, done, cfg, 1, record)
                 if mean > best_mean:
                     best_mean = mean
-                    _save(run_dir, "best", evaluated, opt, done, cfg, history, keep=1, timings=timings, identity=identity)
+                    _save(run_dir, "best", evaluated, opt, done, cfg, 1, record)
+                # last: a resume continues from it, so the selection and best above are never behind it;
                 # travel_resumes: carried on by every later checkpoint (and its travel form)
-                extra = {"selected_state": _saved_state(chosen, cfg),
-                         **({"train_state": _saved_state(policy, cfg)} if average is not None else {}),
-                         **({"travel_resumes": json.dumps(travels)} if travels else {})}
-                # last: a resume continues from it, so the selection and best above are never behind it
-                _save(run_dir, "checkpoints", evaluated, opt, done, cfg, history, keep=2, timings=timings,
-                      identity=identity, extra=extra)
-    finally:
-        if pool is not None:
-            pool.close()
-    timings = {**clock.seconds, "total_s": clock.total()}
-    results = summarize(cfg, history, demo_identity, timings)
+                _save(run_dir, "checkpoints", evaluated, opt, done, cfg, 2,
+                      {**record, "selected_state": _saved_state(chosen, cfg),
+                       **({"train_state": _saved_state(policy, cfg)} if average is not None else {}),
+                       **({"travel_resumes": json.dumps(travels)} if travels else {})})
+    results = summarize(cfg, history, demo_identity, {**clock.seconds, "total_s": clock.total()})
     if travels:
         results["travel_resumes"] = travels
     return write_results(run_dir, results, history)
 
 
-# -- evaluation of a saved run
 def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | None = None,
                 device: str | torch.device = "cpu") -> tuple[BCPolicy, BCConfig]:
     """The policy (the evaluated weights) of a run's ``which`` checkpoint (:data:`CHECKPOINT_KINDS`) and
     its config. With ``cfg``, the checkpoint must have been made under it (else :class:`ConfigMismatch`
     naming the fields). The encoder's checkpoint and text features are found from any directory."""
-    policy, run_cfg, _ = _load_run_policy(run_dir, which=which, cfg=cfg, device=device)
-    return policy, run_cfg
+    return _load_run_policy(run_dir, which=which, cfg=cfg, device=device)[:2]
 
 
 def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
@@ -662,7 +596,7 @@ def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
     sub = CHECKPOINT_KINDS.get(which)
     if sub is None:
         raise ValueError(f"which must be one of {', '.join(CHECKPOINT_KINDS)}, got {which!r}")
-    path = latest_checkpoint(run_dir / sub) if (run_dir / sub).exists() else None
+    path = latest_checkpoint(run_dir / sub)
     if path is None:
         raise FileNotFoundError(f"no {which} checkpoint under {run_dir} (expected {run_dir / sub}/step_*)")
     identity = bc_run.stored_identity(path, BCConfig)  # an older run's checkpoint: OlderArtifact
@@ -725,18 +659,16 @@ def evaluate(cfg: EvalConfig, *, camera_poses: dict | None = None) -> dict[str, 
             res = evaluate_policy(policy, pool, bc, text_table=text_table, rerun_dir=out_dir / "rollouts",
                                   rerun_episodes=cfg.rerun_episodes, desc=f"eval {which}", episodes=bc.eval_episodes)
             physics = pool.backend
-        out = {"run_dir": str(run_dir), "which": which, "backend": physics,
-               "cameras": bc.eval_cameras or demos["cameras"],
+        out = {"run_dir": str(run_dir), "which": which, "backend": physics, "cameras": bc.eval_cameras or demos["cameras"],
                "train_cameras": demos["cameras"], "seconds": time.perf_counter() - t0, "tasks": res,
                "mean_success": sum(r["success_rate"] for r in res.values()) / len(res),
                "interval": "95 % Wilson score interval"}
         (out_dir / "eval.json").write_text(to_json(out, indent=2))
         lines = [f"# evaluation of {run_dir} ({which}), cameras {out['cameras']} (trained on {out['train_cameras']}), "
-                 f"{physics} physics", "",
-                 "| task | success | (95 % CI) | episodes |", "|---|---|---|---|"]
-        for t, r in res.items():
-            lines.append(f"| {t} | {100 * r['success_rate']:.0f} % | {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f} | {r['n']} |")
-        lines.append(f"| **mean** | **{100 * out['mean_success']:.1f} %** | | |")
+                 f"{physics} physics", "", "| task | success | (95 % CI) | episodes |", "|---|---|---|---|",
+                 *(f"| {t} | {100 * r['success_rate']:.0f} % | {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f} | "
+                   f"{r['n']} |" for t, r in res.items()),
+                 f"| **mean** | **{100 * out['mean_success']:.1f} %** | | |"]
         (out_dir / "eval.md").write_text("\n".join(lines) + "\n")
         write_manifest(out_dir, kind=bc_run.EVAL_KIND, format_version=1, config=config,
                        counts={"tasks": len(res), "episodes": sum(r["n"] for r in res.values())},

@@ -7,7 +7,7 @@ Writes into ``run_dir``: ``losses.csv``, ``loss_curves.png``, ``summary.json``, 
 ``run.json`` (the run's marker). Nothing is written before the run is accepted: a missing data set,
 a run dir holding anything but a pre-training run's files, checkpoints without ``resume=True``, or a
 resume whose config differs from the checkpoint's is refused first. Rank 0 holds the run dir's lock
-for the whole run. Model and data modules are imported where used.
+for the whole run.
 """
 
 from __future__ import annotations
@@ -22,28 +22,17 @@ import torch
 
 from clar_rl.core import keys
 from clar_rl.core.rng import seed_everything
+from clar_rl.data import PretrainDataset, stream_training_data
 from clar_rl.stages.pretrain._config import PretrainRunConfig
 from clar_rl.storage.checkpoint import CHECKPOINT_FILES, CHECKPOINT_KIND, latest_checkpoint, unwrap_model
-from clar_rl.storage.manifest import atomic_file, read_manifest, write_manifest
+from clar_rl.storage.manifest import atomic_write_text, read_manifest, write_manifest
 from clar_rl.storage.store import FolderLocked, check_owned_dir, owned_dir
 from clar_rl.training import (
-    Callbacks,
-    Checkpointing,
-    Runtime,
-    Trainer,
-    TrainResult,
-    TrainSteps,
-    barrier,
-    broadcast_object,
-    build_optimizer,
-    check_resume_config,
-    cleanup_distributed,
-    cosine_with_warmup,
-    init_distributed,
-    resume_point,
-    to_device,
+    Callbacks, Checkpointing, Runtime, Trainer, TrainResult, TrainSteps, barrier, broadcast_object, build_optimizer,
+    check_resume_config, cleanup_distributed, cosine_with_warmup, init_distributed, resume_point, to_device,
     write_summary,
 )
+from clar_rl.transforms import log_attention_maps
 
 log = logging.getLogger("clar_rl.pretrain")
 #: The format of Hydra's console handler (``recipes/config/hydra/job_logging/clar.yaml``).
@@ -73,17 +62,13 @@ def model_config(cfg: PretrainRunConfig) -> dict[str, Any]:
     w, ab, t = cfg.loss_weights, cfg.ablation, cfg.teacher
     pretrain = {"mask_ratio": cfg.mask_ratio, "alpha": w.mae, "beta": w.pi, "gamma": w.pt, "theta": w.local,
                 "use_mae": ab.use_mae, "use_global": ab.use_global, "use_local": ab.use_local, **cfg.pretrain_options}
-    image = {"kind": t.image, **t.image_options}
-    if t.image_checkpoint:
-        image["checkpoint_path"] = t.image_checkpoint
-    text = {"kind": t.text, **t.text_options}
-    if t.text_checkpoint:
-        text["checkpoint_path"] = t.text_checkpoint
+    image = {"kind": t.image, **t.image_options, **({"checkpoint_path": t.image_checkpoint} if t.image_checkpoint else {})}
+    text = {"kind": t.text, **t.text_options, **({"checkpoint_path": t.text_checkpoint} if t.text_checkpoint else {})}
     return {"encoder": encoder, "pretrain": pretrain, "image_teacher": image, "text_teacher": text}
 
 
 def build_model(cfg: PretrainRunConfig, tasks: list[dict[str, Any]]) -> torch.nn.Module:
-    from clar_rl.models import build_pretrainer
+    from clar_rl.models import build_pretrainer  # model modules are imported where used
 
     # One list of descriptions per task id; the text teacher encodes them once into a table.
     descriptions = [list(t.get("descriptions") or [t["name"]]) for t in tasks] if tasks else None
@@ -111,8 +96,6 @@ def build_data(cfg: PretrainRunConfig) -> tuple[Any, list[dict[str, Any]]]:
     """(indexable data set of pre-training samples, the task list ``[{name, descriptions}]``): the
     data set at ``data.path``, or for ``data.source=stream`` a stream rendered while training
     (:func:`clar_rl.data._stream.stream_training_data`)."""
-    from clar_rl.data import PretrainDataset, stream_training_data
-
     if cfg.data.source == "stream":
         return stream_training_data(cfg.to_dict())
     data = PretrainDataset(data_path(cfg))
@@ -185,14 +168,12 @@ def rerun_hook(cfg: PretrainRunConfig, run_dir: Path) -> Callable[..., None]:
         import rerun as rr
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError("rerun.enabled=true needs rerun-sdk: pip install 'clar_rl[rerun]'") from e
-    from clar_rl.transforms import log_attention_maps
 
     rec = rr.RecordingStream("clar_rl_pretrain")
     rec.save(str(cfg.rerun.path or run_dir / "pretrain.rrd"))
-    every = cfg.rerun.every_n_steps
 
     def hook(trainer: Trainer, step: int, batch: Any, out: Any) -> None:
-        if step % every:
+        if step % cfg.rerun.every_n_steps:
             return
         rec.set_time("step", sequence=step)
         for k, v in out.items():
@@ -220,29 +201,13 @@ def _is_run(run_dir: Path) -> bool:
             return read_manifest(run_dir, RUN_RECORD).get("kind") == PRETRAIN_RUN_KIND
         except (OSError, ValueError):
             return False
-    return latest_checkpoint(run_dir / "checkpoints") is not None if (run_dir / "checkpoints").is_dir() else False
+    return latest_checkpoint(run_dir / "checkpoints") is not None
 
 
 #: a run dir a run writes: absent, empty or a pre-training run's (:func:`_is_run`), holding nothing but
 #: :data:`PRETRAIN_RUN_FILES` at any depth (else :class:`~clar_rl.storage.store.ForeignFolder`)
 RUN_DIR_OWNER = dict(files=PRETRAIN_RUN_FILES, kinds=[CHECKPOINT_KIND, PRETRAIN_RUN_KIND], what="pre-training run",
                      marker=_is_run, doing="write a pre-training run into it")
-
-
-def check_fresh_or_resumable(cfg: PretrainRunConfig, run_dir: Path, plain_cfg: Mapping[str, Any]) -> tuple[Path | None, list]:
-    """Before anything is written: a fresh run must not find checkpoints in ``run_dir``; a resume
-    must find the checkpoint's config equal to this run's (``resume_allow_changes`` aside).
-    Returns (checkpoint resumed from or None, the allowed differences)."""
-    ckpt = resume_point(run_dir, latest_checkpoint(run_dir), cfg.resume)
-    if ckpt is None:
-        return None, []
-    saved = read_manifest(ckpt).get("config")
-    allowed = check_resume_config(
-        saved, plain_cfg, allow=cfg.resume_allow_changes, ignore=RESUME_IGNORED,
-        never_allow=RESUME_NEVER_ALLOWED, checkpoint=ckpt,
-        redo="a fresh run: python recipes/pretrain.py run_dir=<a new dir> (the same overrides)",
-    )
-    return ckpt, allowed
 
 
 def write_run_record(plain_cfg: Mapping[str, Any], run_dir: Path, resumed: Path | None, allowed: list,
@@ -261,11 +226,9 @@ def write_run_record(plain_cfg: Mapping[str, Any], run_dir: Path, resumed: Path 
         if not allowed:
             return
         os.replace(target, record / f"config.before_{resumed.name}.yaml")
-    with atomic_file(target) as tmp:
-        tmp.write_text(OmegaConf.to_yaml(OmegaConf.create(dict(plain_cfg))))
+    atomic_write_text(target, OmegaConf.to_yaml(OmegaConf.create(dict(plain_cfg))))
     if overrides is not None:
-        with atomic_file(record / "overrides.yaml") as tmp:
-            tmp.write_text(OmegaConf.to_yaml(OmegaConf.create(list(overrides))))
+        atomic_write_text(record / "overrides.yaml", OmegaConf.to_yaml(OmegaConf.create(list(overrides))))
 
 
 @contextmanager
@@ -305,8 +268,7 @@ def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] 
             torch.backends.cudnn.allow_tf32 = True
         cfg, filled = cfg.with_device_sizes(info.device)
         data, tasks = data_builder(cfg)  # checks data.path first: nothing is written before this
-        plain_cfg = cfg.to_dict()
-        plain_cfg["run_dir"] = str(run_dir)
+        plain_cfg = {**cfg.to_dict(), "run_dir": str(run_dir)}
         # a data set or a user's folder is refused before anything is created; one run per run dir:
         # rank 0 holds its lock to the end (every rank learns if it is refused)
         refused = None
@@ -320,7 +282,12 @@ def run(cfg: PretrainRunConfig | Mapping[str, Any], *, overrides: Sequence[str] 
         refused = broadcast_object(refused)
         if refused:
             raise FolderLocked(refused)
-        resumed, allowed = check_fresh_or_resumable(cfg, run_dir, plain_cfg)
+        # a fresh run finds no checkpoint; a resume, the checkpoint's config equal to this one (allowed changes aside)
+        resumed = resume_point(run_dir, latest_checkpoint(run_dir), cfg.resume)
+        allowed = [] if resumed is None else check_resume_config(
+            read_manifest(resumed).get("config"), plain_cfg, allow=cfg.resume_allow_changes, ignore=RESUME_IGNORED,
+            never_allow=RESUME_NEVER_ALLOWED, checkpoint=resumed,
+            redo="a fresh run: python recipes/pretrain.py run_dir=<a new dir> (the same overrides)")
         barrier()
         # Accepted: from here on the run dir is this run's.
         if info.is_main:
@@ -359,16 +326,13 @@ def _fit(cfg: PretrainRunConfig, plain_cfg: dict[str, Any], run_dir: Path, info:
         data.set_group(model.add_group_indices)
     o, c = cfg.optim, cfg.checkpoint
     optimizer = build_optimizer(model, o.lr, o.weight_decay, tuple(o.betas))
-    scheduler = cosine_with_warmup(optimizer, o.warmup_steps, o.total_steps, o.min_lr_ratio)
     hooks = [rerun_hook(cfg, run_dir)] if cfg.rerun.enabled and info.is_main else []
-    encoder = getattr(model, "encoder", None)
-    manifest_extra = {}
-    if encoder is not None and hasattr(encoder, "config") and hasattr(encoder.config, "to_dict"):
-        from clar_rl.models import encoder_record
+    from clar_rl.models import encoder_record
 
-        manifest_extra["encoder"] = encoder_record(encoder.config)
-    trainer = Trainer(
-        model, optimizer, scheduler, data, run_dir,
+    config = getattr(getattr(model, "encoder", None), "config", None)
+    manifest_extra = {"encoder": encoder_record(config)} if hasattr(config, "to_dict") else {}
+    return Trainer(
+        model, optimizer, cosine_with_warmup(optimizer, o.warmup_steps, o.total_steps, o.min_lr_ratio), data, run_dir,
         TrainSteps(o.total_steps, o.batch_size, stop_at_step=o.stop_at_step, seed=cfg.seed, grad_clip=o.grad_clip,
                    rewarmup_steps=o.rewarmup_steps),
         Checkpointing(every=c.every_n_steps, keep_last=c.keep_last, max_shard_bytes=int(c.max_shard_mb * 1_000_000),
@@ -377,5 +341,4 @@ def _fit(cfg: PretrainRunConfig, plain_cfg: dict[str, Any], run_dir: Path, info:
                 find_unused_parameters=cfg.ddp.find_unused_parameters, progress=cfg.progress),
         Callbacks(prepare_batch=make_prepare_batch(cfg, info.device, model), hooks=hooks,
                   after_optimizer_step=getattr(model, "clamp_parameters_", None)),
-    )
-    return trainer.fit(resume=resumed is not None)
+    ).fit(resume=resumed is not None)
