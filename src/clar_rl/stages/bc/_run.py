@@ -29,24 +29,11 @@ import clar_rl
 from clar_rl.data.demos import DEMO_KIND, MissingDemos, demo_digest, load_demo_task, read_identity
 from clar_rl.stages.bc._config import BCConfig
 from clar_rl.storage.checkpoint import (
-    CHECKPOINT_FILES,
-    CHECKPOINT_KIND,
-    CheckpointError,
-    _resolve,
-    checkpoint_digest,
-    latest_checkpoint,
+    CHECKPOINT_FILES, CHECKPOINT_KIND, CheckpointError, checkpoint_digest, latest_checkpoint,
 )
 from clar_rl.storage.manifest import MANIFEST_NAME, read_manifest, write_manifest
 from clar_rl.storage.store import (
-    ArtifactMismatch,
-    ForeignFolder,
-    OlderArtifact,
-    absent_fields,
-    check_identity,
-    check_owned_dir,
-    clear_owned_dir,
-    differences,
-    flatten,
+    ArtifactMismatch, OlderArtifact, absent_fields, check_identity, check_owned_dir, clear_owned_dir, differences, flatten,
 )
 
 RUN_KIND = "clar_rl.bc.run"
@@ -77,7 +64,6 @@ class NothingToResume(FileNotFoundError):
     """``resume=true`` for a run directory that holds no checkpoint."""
 
 
-# -- the folder
 def _is_run_marker(run_dir: Path) -> bool:
     """``run_dir`` holds a run: its ``run.json``, or only ``checkpoints/`` with a behaviour-cloning
     checkpoint (a travel checkpoint copied there on a fresh machine to resume the run)."""
@@ -86,7 +72,7 @@ def _is_run_marker(run_dir: Path) -> bool:
             return read_manifest(run_dir, RUN_RECORD).get("kind") == RUN_KIND
         except (OSError, ValueError):
             return False
-    last = latest_checkpoint(run_dir / "checkpoints") if (run_dir / "checkpoints").is_dir() else None
+    last = latest_checkpoint(run_dir / "checkpoints")
     try:
         return last is not None and "run_identity" in (json.loads((last / "state.json").read_text()).get("extra") or {})
     except (OSError, ValueError, AttributeError):
@@ -98,27 +84,9 @@ def check_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike) -> Path 
     :class:`~clar_rl.storage.store.ForeignFolder` when it is or contains a data set (``demos``
     included) or holds, at any depth, files a run does not write (:data:`RUN_FILES`)."""
     run_dir = Path(run_dir)
-    if not run_dir.exists():
-        return None
-    if not run_dir.is_dir():
-        raise ForeignFolder(f"run_dir {run_dir} is a file, not a folder")
-
-    def data_set(what: str) -> ForeignFolder:
-        return ForeignFolder(f"run_dir {run_dir} is or contains a data set ({what}): a run never writes into one. "
-                             "Choose another run_dir.")
-
-    if _contains(run_dir, demos):
-        raise data_set(f"the demos, {demos}")
-    if (run_dir / MANIFEST_NAME).exists():
-        raise data_set(f"{run_dir / MANIFEST_NAME}")
-    check_owned_dir(run_dir, files=RUN_FILES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run",
+    check_owned_dir(run_dir, files=RUN_FILES, kinds=RUN_MANIFEST_KINDS, what="behaviour-cloning run", keep=[demos],
                     marker=_is_run_marker, doing="write a behaviour-cloning run into it")
-    return latest_checkpoint(run_dir / "checkpoints") if (run_dir / "checkpoints").exists() else None
-
-
-def _contains(folder: Path, path: str | os.PathLike) -> bool:
-    a, b = Path(os.path.realpath(folder)), Path(os.path.realpath(path))
-    return a == b or a in b.parents
+    return latest_checkpoint(run_dir / "checkpoints")
 
 
 def clear_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike, *, dry_run: bool = False) -> None:
@@ -133,7 +101,6 @@ def clear_run_dir(run_dir: str | os.PathLike, demos: str | os.PathLike, *, dry_r
                         marker=_is_run_marker, keep=[demos], spare=[".hydra_run"])
 
 
-# -- identity
 def data_identity(demos: str | os.PathLike, tasks: Sequence[str], episodes: int) -> dict[str, Any]:
     """``{"demos": set identity, "episodes": {task: digest}}`` from the demo manifests; :class:`MissingDemos`
     (with the command that collects them) before anything is written."""
@@ -152,9 +119,8 @@ def data_identity(demos: str | os.PathLike, tasks: Sequence[str], episodes: int)
 
 def run_identity(cfg: Any, data: dict[str, Any], backend: str, inputs: dict[str, str] | None = None) -> dict[str, Any]:
     """The run identity of ``cfg`` on ``data`` and ``backend``; ``inputs``: :func:`check_inputs` of ``cfg``."""
-    digest = {}
-    if cfg.encoder.kind == "clar":
-        digest[ENCODER_DIGEST] = checkpoint_digest((inputs or check_inputs(cfg))["encoder.checkpoint"])
+    clar = cfg.encoder.kind == "clar"
+    digest = {ENCODER_DIGEST: checkpoint_digest((inputs or check_inputs(cfg))["encoder.checkpoint"])} if clar else {}
     return {**cfg.identity(), **digest, "eval_cameras": list(cfg.eval_cameras or data["demos"]["cameras"]),
             "backend": backend, "data": data}
 
@@ -165,9 +131,11 @@ def check_inputs(cfg: Any) -> dict[str, str]:
     ``{"text_features": path}`` (multitask); ``FileNotFoundError`` naming the field."""
     out = {}
     if cfg.encoder.kind == "clar":
-        found = find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint")
-        try:
-            out["encoder.checkpoint"] = str(found if Path(found).is_file() else _resolve(found))
+        found = Path(find_recorded_path(cfg.encoder.checkpoint, "encoder.checkpoint"))
+        try:  # a file, a step dir, or the latest step of a run (checkpoint_digest refuses anything else)
+            step = found if found.is_file() else latest_checkpoint(found) or found
+            checkpoint_digest(step)
+            out["encoder.checkpoint"] = str(step)
         except (CheckpointError, OSError) as err:
             raise FileNotFoundError(f"encoder.checkpoint={cfg.encoder.checkpoint}: no pre-training checkpoint there "
                                     f"({err}). Give a recipes/pretrain.py step dir, checkpoint root or run dir, e.g. "
@@ -191,9 +159,7 @@ def stored_identity(checkpoint: Path, cfg_type: Any) -> dict[str, Any]:
     except (TypeError, ValueError) as err:
         raise ConfigMismatch(f"checkpoint {checkpoint} carries no readable BC config ({err})") from err
     identity = json.loads(extra.get("run_identity") or "{}")
-    want = [*cfg.identity(), "eval_cameras", "backend", "data"]
-    if cfg.encoder.kind == "clar":
-        want.append(ENCODER_DIGEST)
+    want = [*cfg.identity(), "eval_cameras", "backend", "data", *([ENCODER_DIGEST] if cfg.encoder.kind == "clar" else [])]
     lacks = [f"config.{n}" for n in absent_fields(stored, cfg.to_dict())]
     lacks += [f"identity {k}" for k in want if k not in identity]
     lacks += [f"identity data.{k}" for k in ("demos", "episodes") if "data" in identity and k not in identity["data"]]
@@ -207,8 +173,7 @@ def check_resume(stored: dict[str, Any], requested: dict[str, Any], *, checkpoin
                  allow: Iterable[str] = ()) -> list[Any]:
     """Refuse to resume ``checkpoint`` under a differing identity (:class:`ConfigMismatch` naming
     every field and ``resume_allow_changes``); returns the accepted differences."""
-    hints = []
-    diffs = [d.field for d in differences(stored, requested)]
+    hints, diffs = [], [d.field for d in differences(stored, requested)]
     if any(f.startswith("data.episodes.") for f in diffs):
         hints.append("data.episodes.<task> is a digest of the episodes' content: the demos differ from the ones the "
                      "run trained on (recollected with other settings, or replaced).")
@@ -234,7 +199,6 @@ def expect_check(identity: dict[str, Any], expect: dict[str, Any], where: str) -
                    fields=list(want), error=ConfigMismatch)
 
 
-# -- paths a run reads later (the frozen encoder, text features): found from any directory
 PATH_FIELDS = ("encoder.checkpoint", "text_features")
 
 
@@ -260,20 +224,12 @@ def find_recorded_path(value: str | None, field: str, run_dir: Path | None = Non
     if not value or Path(value).exists():
         return value
     rec = (paths or {}).get(field, {})
-    candidates = []
-    if rec.get("from_run") and run_dir is not None:
-        candidates.append(Path(run_dir) / rec["from_run"])
-    if rec.get("absolute"):
-        candidates.append(Path(rec["absolute"]))
-    if not Path(value).is_absolute():
-        candidates.append(Path(clar_rl.__file__).resolve().parents[2] / value)
-    for c in candidates:
-        if c.exists():
-            return str(c)
-    return value
+    candidates = [Path(run_dir) / rec["from_run"] if rec.get("from_run") and run_dir is not None else None,
+                  Path(rec["absolute"]) if rec.get("absolute") else None,
+                  None if Path(value).is_absolute() else Path(clar_rl.__file__).resolve().parents[2] / value]
+    return next((str(c) for c in candidates if c is not None and c.exists()), value)
 
 
-# -- the record
 def write_run_record(run_dir: Path, identity: dict[str, Any], config: dict[str, Any],
                      accepted: Sequence[Any] = (), *, fresh: bool = False) -> None:
     """``run.json``: the run's marker, identity, config and paths; ``changes``: what resumes were allowed
@@ -283,7 +239,7 @@ def write_run_record(run_dir: Path, identity: dict[str, Any], config: dict[str, 
         try:
             changes = read_manifest(run_dir, RUN_RECORD).get("changes", [])
         except (OSError, ValueError):
-            changes = []
+            pass
     changes += [{"field": d.field, "from": d.stored, "to": d.requested} for d in accepted]
     write_manifest(run_dir, kind=RUN_KIND, format_version=RUN_FORMAT_VERSION, config=config, seed=config.get("seed"),
                    name=RUN_RECORD, extra={"identity": identity, "paths": recorded_paths(config, run_dir),
