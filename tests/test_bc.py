@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from functools import partial
 
 import pytest
 import torch
@@ -148,18 +147,10 @@ def test_tiny_run_writes_results_and_checkpoints(demos, tmp_path):
         train_bc(tiny_cfg(demos, run))
 
 
-def test_interrupted_run_resumes_to_the_same_result(demos, tmp_path, monkeypatch):
+def test_interrupted_run_resumes_to_the_same_result(demos, tmp_path, monkeypatch, kill_bc_in_epoch):
     full = train_bc(tiny_cfg(demos, tmp_path / "full", epochs=3))
+    kill_bc_in_epoch(tiny_cfg(demos, tmp_path / "cut", epochs=3), 2)
     real = bc_mod.train_epoch
-
-    def killed_at_epoch_2(policy, opt, data, cfg, epoch, device, **kw):
-        if epoch == 2:
-            raise KeyboardInterrupt
-        return real(policy, opt, data, cfg, epoch, device, **kw)
-
-    monkeypatch.setattr(bc_mod, "train_epoch", killed_at_epoch_2)
-    with pytest.raises(KeyboardInterrupt):
-        train_bc(tiny_cfg(demos, tmp_path / "cut", epochs=3))
     epochs_run = []
 
     def counting(policy, opt, data, cfg, epoch, device, **kw):

@@ -5,7 +5,6 @@ a resumed run that selects and averages exactly as the uninterrupted one."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 
@@ -247,7 +246,8 @@ def test_a_state_policy_is_evaluated_without_rendering_and_succeeded_slots_stop_
 
 
 # ---------------------------------------------------------------------------------------------- runs
-def test_selected_checkpoint_is_deployable_and_a_resumed_run_selects_the_same(state_demos, tmp_path, monkeypatch):
+def test_selected_checkpoint_is_deployable_and_a_resumed_run_selects_the_same(state_demos, tmp_path, monkeypatch,
+                                                                              kill_bc_in_epoch):
     evaluated = {}  # epoch -> the weights evaluated (and saved as the last checkpoint) at that epoch
     real_save = bc_mod._save
 
@@ -301,17 +301,8 @@ def test_selected_checkpoint_is_deployable_and_a_resumed_run_selects_the_same(st
     # epoch 3: the head selected at epoch 2 exists only in the checkpoint's selected_state), then resumed:
     # the same selection, average, weights and results as the uninterrupted run
     assert min(r["selected_epoch"] for r in full["tasks"].values()) == 2
-    real = bc_mod.train_epoch
     for cut in (2, 3):  # 0-based epoch index the run is killed in
-        def killed(policy, opt, data, cfg, epoch, device, **kw):
-            if epoch == cut:
-                raise KeyboardInterrupt
-            return real(policy, opt, data, cfg, epoch, device, **kw)
-
-        monkeypatch.setattr(bc_mod, "train_epoch", killed)
-        with pytest.raises(KeyboardInterrupt):
-            train_bc(state_cfg(state_demos, tmp_path / f"cut{cut}"))
-        monkeypatch.setattr(bc_mod, "train_epoch", real)
+        kill_bc_in_epoch(state_cfg(state_demos, tmp_path / f"cut{cut}"), cut)
         resumed = train_bc(state_cfg(state_demos, tmp_path / f"cut{cut}", resume=True))
         assert resumed["tasks"] == full["tasks"], cut
         assert steps == full_steps, cut  # the resumed part goes on counting where the interrupted one stopped
@@ -323,7 +314,7 @@ def test_selected_checkpoint_is_deployable_and_a_resumed_run_selects_the_same(st
                 torch.testing.assert_close(x, y, msg=f"cut in epoch {cut + 1}, {which}: {n}", rtol=0, atol=0)
 
 
-def test_a_run_resumes_from_its_travel_checkpoint_in_a_fresh_run_dir(state_demos, tmp_path, monkeypatch):
+def test_a_run_resumes_from_its_travel_checkpoint_in_a_fresh_run_dir(state_demos, tmp_path, monkeypatch, kill_bc_in_epoch):
     """A GPU window's end: the run is interrupted in epoch 3, its last checkpoint (epoch 2) goes out as a
     travel checkpoint (bf16 weights, selection and live weights; no Adam), seeds a new run_dir's
     checkpoints/ and resumes there: the same epochs, history and selection so far, Adam from zero
@@ -334,17 +325,7 @@ def test_a_run_resumes_from_its_travel_checkpoint_in_a_fresh_run_dir(state_demos
     from clar_rl.stages.bc import ConfigMismatch
     from clar_rl.storage.checkpoint_travel import export_travel_checkpoint, travel_record
 
-    real = bc_mod.train_epoch
-
-    def killed(policy, opt, data, cfg, epoch, device, **kw):
-        if epoch == 2:
-            raise KeyboardInterrupt
-        return real(policy, opt, data, cfg, epoch, device, **kw)
-
-    monkeypatch.setattr(bc_mod, "train_epoch", killed)
-    with pytest.raises(KeyboardInterrupt):
-        train_bc(state_cfg(state_demos, tmp_path / "cut"))
-    monkeypatch.setattr(bc_mod, "train_epoch", real)
+    kill_bc_in_epoch(state_cfg(state_demos, tmp_path / "cut"), 2)
     source = sorted((tmp_path / "cut" / "checkpoints").glob("step_*"))[-1]
     assert source.name == "step_000002"
     policy = bc_mod.build_policy(state_cfg(state_demos, tmp_path / "x"))
@@ -388,7 +369,7 @@ def test_a_run_resumes_from_its_travel_checkpoint_in_a_fresh_run_dir(state_demos
         train_bc(state_cfg(state_demos, seeded("other"), hidden=[8, 8], resume=True))
 
     loaded, epochs = {}, []
-    real_load = bc_mod._load_saved_state
+    real_load, real_epoch = bc_mod._load_saved_state, bc_mod.train_epoch
 
     def load_spy(model, state, cfg, what):
         real_load(model, state, cfg, what)
@@ -399,7 +380,7 @@ def test_a_run_resumes_from_its_travel_checkpoint_in_a_fresh_run_dir(state_demos
             loaded["adam_state"] = len(opt.state)
             loaded["evaluated"] = {n: v.clone() for n, v in kw["average"].model.state_dict().items()}
         epochs.append(epoch)
-        return real(policy, opt, data, cfg, epoch, device, **kw)
+        return real_epoch(policy, opt, data, cfg, epoch, device, **kw)
 
     monkeypatch.setattr(bc_mod, "_load_saved_state", load_spy)
     monkeypatch.setattr(bc_mod, "train_epoch", first_epoch)

@@ -442,18 +442,8 @@ def test_resume_true_with_nothing_to_resume_is_an_error(demos, tmp_path):
     assert train_bc(tiny_cfg(demos, run, resume="auto")) == json.loads((run / "results.json").read_text())
 
 
-def test_total_time_covers_the_interrupted_part_after_a_resume(demos, tmp_path, monkeypatch):
-    real = bc_mod.train_epoch
-
-    def killed_at_epoch_3(policy, opt, data, cfg, epoch, device, **kw):
-        if epoch == 2:
-            raise KeyboardInterrupt
-        return real(policy, opt, data, cfg, epoch, device, **kw)
-
-    monkeypatch.setattr(bc_mod, "train_epoch", killed_at_epoch_3)
-    with pytest.raises(KeyboardInterrupt):
-        train_bc(tiny_cfg(demos, tmp_path / "run", epochs=3))
-    monkeypatch.setattr(bc_mod, "train_epoch", real)
+def test_total_time_covers_the_interrupted_part_after_a_resume(demos, tmp_path, kill_bc_in_epoch):
+    kill_bc_in_epoch(tiny_cfg(demos, tmp_path / "run", epochs=3), 2)
     t = train_bc(tiny_cfg(demos, tmp_path / "run", epochs=3, resume=True))["timings"]
     assert t["total_s"] >= t["train_s"] + t["eval_s"] > 0
 
