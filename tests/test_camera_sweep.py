@@ -13,7 +13,7 @@ import torch
 from clar_rl.data.demos import DemoConfig, collect_demos
 from clar_rl.experiments.camera_sweep import CameraSweepConfig, run_camera_sweep, sweep_offsets
 from clar_rl.ops import CameraOffset
-from clar_rl.stages.bc import _training as bc_mod
+from clar_rl.experiments import camera_sweep
 from clar_rl.stages.bc import BCConfig, EncoderConfig, evaluate_run, train_bc, wilson_interval
 
 REPO = Path(__file__).resolve().parents[1]
@@ -82,13 +82,13 @@ def test_sweep_end_to_end_writes_tables_and_plot_and_resumes(run, tmp_path, monk
     assert (out / "camera_sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # resume: the stored points are read back, only the new one is evaluated
     calls = []
-    real = bc_mod.evaluate_run
+    real = camera_sweep.evaluate_run
 
     def spy(*a, **k):
         calls.append(k["camera_poses"])
         return real(*a, **k)
 
-    monkeypatch.setattr(bc_mod, "evaluate_run", spy)
+    monkeypatch.setattr(camera_sweep, "evaluate_run", spy)
     again = run_camera_sweep(_cfg(run, out))  # adds elevation +10
     assert len(calls) == 1 and len(again["points"]) == 3
     assert {r["label"]: r for r in again["points"]}["az+30_el+0_d1_fov+0"] == moved
@@ -129,13 +129,13 @@ def test_recipe_builds_the_config_from_hydra(run, tmp_path):
 
 
 def test_a_run_on_several_cameras_needs_the_camera_named(run, tmp_path, monkeypatch):
-    real = bc_mod._load_run_policy
+    real = camera_sweep.run_checkpoint
 
     def two_cameras(*a, **k):
-        policy, cfg, identity = real(*a, **k)
-        return policy, cfg, {**identity, "eval_cameras": ["corner", "corner2"]}
+        path, cfg, identity = real(*a, **k)
+        return path, cfg, {**identity, "eval_cameras": ["corner", "corner2"]}
 
-    monkeypatch.setattr(bc_mod, "_load_run_policy", two_cameras)
+    monkeypatch.setattr(camera_sweep, "run_checkpoint", two_cameras)
     with pytest.raises(ValueError, match=r"camera=<name>"):
         run_camera_sweep(_cfg(run, tmp_path / "x"))
 

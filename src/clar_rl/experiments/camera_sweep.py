@@ -25,8 +25,7 @@ from clar_rl.core import check_bool
 from clar_rl.data.demo_cameras import default_target
 from clar_rl.experiments.tables import interval_text, markdown_table, write_csv
 from clar_rl.ops import CameraOffset, orbit_camera
-from clar_rl.stages.bc import CHECKPOINT_KINDS, wilson_interval
-from clar_rl.storage.checkpoint import latest_checkpoint
+from clar_rl.stages.bc import CHECKPOINT_KINDS, evaluate_run, run_checkpoint, wilson_interval
 from clar_rl.storage.manifest import atomic_file, atomic_write_text
 
 #: the grid's axes: ``CameraOffset`` field -> (its base value, its label in plots)
@@ -116,10 +115,8 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     results) and ``all`` (pooled over tasks). ``ValueError``: the run evaluates on several cameras
     and ``camera`` is unset; ``out_dir`` holds another sweep's points; an offset leaves the valid range.
     """
-    from clar_rl.stages.bc import _training as bc
-
     run_dir = Path(cfg.run_dir)
-    _, run_cfg, identity = bc._load_run_policy(run_dir, which=cfg.which, cfg=None, device="cpu")
+    checkpoint, run_cfg, identity = run_checkpoint(run_dir, which=cfg.which)
     camera = cfg.camera
     if camera is None:
         cams = identity["eval_cameras"]
@@ -134,7 +131,6 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
     out_dir = Path(cfg.out_dir or run_dir / f"camera_sweep_{cfg.which}_{camera}")
     points_dir = out_dir / "points"
     points_dir.mkdir(parents=True, exist_ok=True)
-    checkpoint = latest_checkpoint(run_dir / CHECKPOINT_KINDS[cfg.which])
     # a point evaluated from another checkpoint (the run trained on since) is not this sweep's
     sweep_id = {"run_dir": str(run_dir.resolve()), "which": cfg.which, "checkpoint": checkpoint.name, "camera": camera,
                 "target": target.tolist(), "episodes": cfg.episodes, "steps": cfg.steps, "backend": cfg.backend}
@@ -155,7 +151,7 @@ def run_camera_sweep(cfg: CameraSweepConfig) -> dict[str, Any]:
             records.append(rec)
             continue
         xpos, xmat, fovy = poses[offset]
-        ev = bc.evaluate_run(
+        ev = evaluate_run(
             run_dir, which=cfg.which, episodes=cfg.episodes, cameras=[camera], steps=cfg.steps,
             num_workers=cfg.num_workers, render_device=cfg.render_device, out_dir=points_dir / offset.label,
             device=cfg.device, backend=cfg.backend, progress=cfg.progress,

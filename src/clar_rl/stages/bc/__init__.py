@@ -20,7 +20,7 @@ from clar_rl.stages.bc._run import (
 from clar_rl.stages.bc._stage import BCStageConfig, run
 from clar_rl.stages.bc._training import (
     build_policy, make_eval_pool, rollout_episodes, evaluate_policy, train_step,
-    train_bc, load_policy, evaluate_run, evaluate,
+    train_bc, run_checkpoint, load_policy, evaluate_run, evaluate,
 )
 
 __all__ = [
@@ -29,6 +29,6 @@ __all__ = [
     "eval_backend", "eval_cameras", "MEASURES", "selected_epochs", "results_table", "RUN_RECORD", "RUN_FILES",
     "RUN_MANIFEST_KINDS", "NEVER_CHANGED", "ConfigMismatch", "NothingToResume", "check_run_dir", "clear_run_dir",
     "data_identity", "run_identity", "check_resume", "write_run_record", "BCStageConfig", "run", "build_policy",
-    "make_eval_pool", "rollout_episodes", "evaluate_policy", "train_step", "train_bc", "load_policy",
+    "make_eval_pool", "rollout_episodes", "evaluate_policy", "train_step", "train_bc", "run_checkpoint", "load_policy",
     "evaluate_run", "evaluate",
 ]

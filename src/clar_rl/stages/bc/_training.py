@@ -589,9 +589,11 @@ def load_policy(run_dir: str | Path, *, which: str = "best", cfg: BCConfig | Non
     return _load_run_policy(run_dir, which=which, cfg=cfg, device=device)[:2]
 
 
-def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
-                     device: str | torch.device) -> tuple[BCPolicy, BCConfig, dict[str, Any]]:
-    """(policy, config, recorded identity) of a run's checkpoint."""
+def run_checkpoint(run_dir: str | Path, *, which: str = "best",
+                   cfg: BCConfig | None = None) -> tuple[Path, BCConfig, dict[str, Any]]:
+    """(path, config, recorded identity) of a run's ``which`` checkpoint (:data:`CHECKPOINT_KINDS`),
+    without building the policy; the config's encoder checkpoint and text features are found from any
+    directory. With ``cfg``, the checkpoint must have been made under it (else :class:`ConfigMismatch`)."""
     run_dir = Path(run_dir)
     sub = CHECKPOINT_KINDS.get(which)
     if sub is None:
@@ -610,7 +612,13 @@ def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
     stored["encoder"]["checkpoint"] = bc_run.find_recorded_path(stored["encoder"].get("checkpoint"),
                                                                 "encoder.checkpoint", run_dir, paths)
     stored["text_features"] = bc_run.find_recorded_path(stored.get("text_features"), "text_features", run_dir, paths)
-    run_cfg = BCConfig.from_dict(stored)
+    return path, BCConfig.from_dict(stored), identity
+
+
+def _load_run_policy(run_dir: str | Path, *, which: str, cfg: BCConfig | None,
+                     device: str | torch.device) -> tuple[BCPolicy, BCConfig, dict[str, Any]]:
+    """(policy, config, recorded identity) of a run's checkpoint."""
+    path, run_cfg, identity = run_checkpoint(run_dir, which=which, cfg=cfg)
     lang_dim = next(iter(load_text_features(run_cfg.text_features).values())).shape[-1] if run_cfg.multitask else None
     policy = build_policy(run_cfg, lang_dim)
     load_checkpoint(path, policy, map_location="cpu", restore_rng=False)
